@@ -1,0 +1,188 @@
+"""Least-squares moment solve: per-pixel responses to P conditions -> (M0, M1, M2).
+
+By linearity of light transport (design notes; paper eqs. 4-6) the response of a pixel with reflectance
+function ``R(w)`` (BRDF x cosine over incident directions) to ``E(w) = w^T A w + b . w + c`` is::
+
+    I = c M0 + b . M1 + tr(A M2),  M0 = int R,  M1 = int w R,  M2 = int w w^T R,  tr M2 = M0.
+
+On a discrete LED stage the integrals become weighted sums over the LEDs; the algebra is identical.
+With ``M0 = tr M2`` eliminated there are 9 unknowns, ordered::
+
+    x = [M1_x, M1_y, M1_z, M2_xx, M2_yy, M2_zz, M2_xy, M2_xz, M2_yz]
+
+and a condition contributes the row ``[b_x, b_y, b_z, A_xx + c, A_yy + c, A_zz + c, 2A_xy, 2A_xz, 2A_yz]``.
+The operator is the Moore-Penrose pseudo-inverse of the ``(P, 9)`` design matrix, computed once in float64
+when the solver is built.  A linear functional of ``x`` is *determined* by the set iff it lies in the row
+space of the design matrix; for those the minimum-norm solution is exact (and least squares when
+``P`` exceeds the rank, e.g. forward + reverse gradients).  A solver asked for a quantity that the set does
+not determine is refused at construction, naming what is missing.
+"""
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+
+import torch
+from torch import nn
+
+from ._checks import check_floating, check_shape
+from .errors import PatternSetError, ShapeError
+from .patterns import PatternSet
+
+__all__ = [
+    "UNKNOWNS",
+    "design_matrix",
+    "MomentSolver",
+    "solve_moments",
+    "moments_from_unknowns",
+    "unknowns_from_moments",
+    "responses_from_moments",
+]
+
+UNKNOWNS: tuple[str, ...] = ("M1_x", "M1_y", "M1_z", "M2_xx", "M2_yy", "M2_zz", "M2_xy", "M2_xz", "M2_yz")
+
+_AX = "xyz"
+# index of M2_ij in the unknown vector
+_M2_INDEX = {(0, 0): 3, (1, 1): 4, (2, 2): 5, (0, 1): 6, (1, 0): 6, (0, 2): 7, (2, 0): 7, (1, 2): 8, (2, 1): 8}
+
+# Quantities a solver can be asked for, as functionals of the unknowns (float64 rows).
+def _functional(name: str) -> torch.Tensor:
+    f = torch.zeros(9, dtype=torch.float64)
+    if name == "M0":
+        f[3:6] = 1.0
+    elif name.startswith("M1_"):
+        f[_AX.index(name[-1])] = 1.0
+    elif name.startswith("M2_"):
+        i, j = _AX.index(name[-2]), _AX.index(name[-1])
+        f[_M2_INDEX[(i, j)]] = 1.0
+    else:  # pragma: no cover - internal names only
+        raise KeyError(name)
+    return f
+
+
+def _explain(name: str) -> str:
+    if name == "M0":
+        return "M0 (no constant-like condition: the total response is not determined)"
+    if name.startswith("M1_"):
+        return f"{name} (no first-order condition along {name[-1]})"
+    i, j = name[-2], name[-1]
+    if i == j:
+        return f"{name} (no second-order condition along {i})"
+    return f"{name} (no second-order condition for {i}{j})"
+
+
+def design_matrix(patterns: PatternSet) -> torch.Tensor:
+    """The ``(P, 9)`` float64 design matrix of a pattern set (module docstring for the row layout)."""
+    A, b, c = patterns.A, patterns.b, patterns.c
+    return torch.stack(
+        [
+            b[:, 0], b[:, 1], b[:, 2],
+            A[:, 0, 0] + c, A[:, 1, 1] + c, A[:, 2, 2] + c,
+            2 * A[:, 0, 1], 2 * A[:, 0, 2], 2 * A[:, 1, 2],
+        ],
+        dim=-1,
+    )
+
+
+def moments_from_unknowns(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Split ``(..., 9)`` unknowns into ``M0 (...)``, ``M1 (..., 3)``, ``M2 (..., 3, 3)``."""
+    m1 = x[..., 0:3]
+    xx, yy, zz, xy, xz, yz = x[..., 3:9].unbind(-1)
+    m2 = torch.stack(
+        [torch.stack([xx, xy, xz], -1), torch.stack([xy, yy, yz], -1), torch.stack([xz, yz, zz], -1)], -2
+    )
+    return xx + yy + zz, m1, m2
+
+
+def unknowns_from_moments(m1: torch.Tensor, m2: torch.Tensor) -> torch.Tensor:
+    """Inverse of :func:`moments_from_unknowns` (``M0`` is ``tr M2``)."""
+    return torch.cat(
+        [m1, torch.stack([m2[..., 0, 0], m2[..., 1, 1], m2[..., 2, 2], m2[..., 0, 1], m2[..., 0, 2], m2[..., 1, 2]], -1)],
+        -1,
+    )
+
+
+def responses_from_moments(patterns: PatternSet, m0: torch.Tensor, m1: torch.Tensor, m2: torch.Tensor) -> torch.Tensor:
+    """Forward model ``I_p = c_p M0 + b_p . M1 + tr(A_p M2)``.
+
+    Args:
+        m0: ``(...)``, m1: ``(..., 3)``, m2: ``(..., 3, 3)``.
+    Returns:
+        ``(..., P)``.
+    """
+    A, b, c = patterns.A.to(m1), patterns.b.to(m1), patterns.c.to(m1)
+    return m0[..., None] * c + m1 @ b.transpose(0, 1) + torch.einsum("pij,...ij->...p", A, m2)
+
+
+class MomentSolver(nn.Module):
+    """Fixed least-squares operator from the ``P`` responses of each pixel to its moments.
+
+    Args:
+        patterns: the conditions, in the order of the responses.
+        require: quantities that must be determined, any of ``"M0"``, ``"M1_x"`` .. ``"M1_z"``,
+            ``"M2_xx"`` .. ``"M2_yz"``; default all nine unknowns (full second-order solve).
+        rcond: relative singular-value cutoff of the pseudo-inverse (float64).
+
+    Raises:
+        PatternSetError: when the set does not determine a required quantity; the message lists each
+            missing one with the condition that would supply it.
+
+    Shapes (``forward``):
+        responses ``(B, P, C, H, W)`` -> ``M0 (B, C, H, W)``, ``M1 (B, C, H, W, 3)``, ``M2 (B, C, H, W, 3, 3)``.
+        Undetermined unknowns come out as their minimum-norm value 0; ``determined`` says which are valid.
+    """
+
+    def __init__(self, patterns: PatternSet, require: Iterable[str] | None = None, rcond: float = 1e-10) -> None:
+        super().__init__()
+        if not isinstance(patterns, PatternSet):
+            patterns = PatternSet.from_specs(patterns)  # type: ignore[arg-type]
+        self.patterns = patterns
+        D = design_matrix(patterns)
+        U, S, Vh = torch.linalg.svd(D, full_matrices=True)
+        smax = S.max() if S.numel() else torch.tensor(0.0, dtype=torch.float64)
+        rank = int((S > rcond * smax).sum()) if smax > 0 else 0
+        self.rank = rank
+        self.condition_number = float(S[0] / S[rank - 1]) if rank > 0 else float("inf")
+        null = Vh[rank:]  # (9 - rank, 9) basis of the null space
+        self.register_buffer("null_space", null.clone(), persistent=False)
+        self._null64 = null.clone()
+        pinv = torch.linalg.pinv(D, rtol=rcond)  # (9, P)
+        self.register_buffer("operator", pinv.clone())
+        self.determined = {n: self.is_determined(_functional(n)) for n in ("M0",) + UNKNOWNS}
+        req = list(UNKNOWNS) if require is None else list(require)
+        unknown = [r for r in req if r not in self.determined]
+        if unknown:
+            raise PatternSetError(f"unknown quantities {unknown}: expected names from {('M0',) + UNKNOWNS}")
+        missing = [r for r in req if not self.determined[r]]
+        if missing:
+            raise PatternSetError(
+                f"pattern set {patterns.names} cannot determine: " + "; ".join(_explain(m) for m in missing)
+            )
+        # Noise gain of each unknown for unit i.i.d. response noise: sqrt(diag(D+ D+^T)).
+        self.noise_gain = dict(zip(UNKNOWNS, torch.sqrt((pinv**2).sum(-1)).tolist()))
+
+    def is_determined(self, functional: torch.Tensor, tol: float = 1e-9) -> bool:
+        """Whether the linear functional ``f . x`` (``(9,)`` float64) is fixed by the conditions."""
+        f = torch.as_tensor(functional, dtype=torch.float64).reshape(9)
+        if self._null64.numel() == 0:
+            return True
+        return bool((self._null64 @ f).abs().max() <= tol * max(1.0, float(f.abs().max())))
+
+    def unknowns(self, responses: torch.Tensor) -> torch.Tensor:
+        """``(B, P, C, H, W)`` responses -> ``(B, C, H, W, 9)`` unknowns."""
+        check_shape(responses, ("B", len(self.patterns), "C", "H", "W"), "responses")
+        check_floating(responses, "responses")
+        op = self.operator.to(responses)
+        return torch.einsum("kp,bpchw->bchwk", op, responses)
+
+    def forward(self, responses: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        return moments_from_unknowns(self.unknowns(responses))
+
+
+def solve_moments(
+    responses: torch.Tensor, patterns: PatternSet | Sequence, require: Iterable[str] | None = None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Function form of :class:`MomentSolver` (builds the operator on every call)."""
+    if responses.dim() != 5:
+        raise ShapeError(f"responses: expected (B, P, C, H, W), got {tuple(responses.shape)}")
+    ps = patterns if isinstance(patterns, PatternSet) else PatternSet.from_specs(patterns)
+    return MomentSolver(ps, require).to(responses.device)(responses)

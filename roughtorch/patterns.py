@@ -1,0 +1,419 @@
+"""Illumination conditions as quadratic polynomials of the direction, and the emitters that show them.
+
+Conventions (capture format v1, ``shared/spec/capture-format.md``):
+
+* Directions ``w`` are unit 3-vectors in the right-handed stage frame, pointing *away from the object*
+  (toward the light).  Per-pixel math keeps vectors in the last dimension, shape ``(..., 3)``.
+* A pattern is the radiance the emitter sends toward the object from ``w``; every v1 pattern is
+  ``E(w) = w^T A w + b . w + c`` with ``A`` symmetric ``(3, 3)``, ``b`` ``(3,)`` and ``c`` scalar.
+* Presets (spec table): ``const`` = 1; ``x``/``y``/``z`` = (1 + w_i)/2; ``-x``/``-y``/``-z`` = (1 - w_i)/2;
+  ``xx``/``yy``/``zz`` = w_i^2; ``xy``/``xz``/``yz`` = (1 + 2 w_i w_j)/2;
+  ``sh:l,m`` (l <= 2) = (1 + Y_lm(w) / max|Y_lm|)/2 and ``sh:0,0`` = 1.
+* Real spherical harmonics in the graphics convention, no Condon-Shortley phase, orthonormal on the
+  sphere: Y_00 = 1/(2 sqrt(pi)); Y_1,-1 = c1 y, Y_1,0 = c1 z, Y_1,1 = c1 x with c1 = sqrt(3/(4 pi));
+  Y_2,-2 = c2 xy, Y_2,-1 = c2 yz, Y_2,1 = c2 xz with c2 = sqrt(15/(4 pi)); Y_2,0 = c20 (3 z^2 - 1) with
+  c20 = sqrt(5/(16 pi)); Y_2,2 = c22 (x^2 - y^2) with c22 = sqrt(15/(16 pi)).  Ordering index
+  ``l * (l + 1) + m``.
+
+Pattern coefficients are kept in float64 (they are exact small rationals) and cast to the caller's
+dtype and device when used, as e3nn does with its constants.
+
+Emitters (paper §5.1): a continuous sphere (ideal), a cone of given half-angle around an axis (LCD panel,
+reflective dome: nothing is emitted outside it), and a discrete list of LEDs with weights (LED ``i``
+shines ``E(l_i) * weight_i``; a pattern is then evaluated at each LED).
+"""
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from .errors import PatternError, ShapeError
+
+__all__ = [
+    "PRESET_NAMES",
+    "Pattern",
+    "PatternSet",
+    "parse_pattern",
+    "preset",
+    "sh_pattern",
+    "sh_polynomial",
+    "real_sh",
+    "evaluate_patterns",
+    "EvaluatePatterns",
+    "Emitter",
+    "ContinuousEmitter",
+    "ConeEmitter",
+    "LEDEmitter",
+    "PAPER_ISOTROPIC_7",
+    "SH_9",
+    "GRADIENT_9",
+    "LIMITED_7",
+]
+
+_AXES = {"x": 0, "y": 1, "z": 2}
+
+# (l, m) -> (A, b, c) of the *unnormalised* real SH polynomial P_lm with Y_lm = k_lm * P_lm, and max|P_lm|
+# over the unit sphere.  Exact rationals; the orthonormalisation constants k_lm are in _SH_CONST.
+_SH_POLY: dict[tuple[int, int], tuple[list[list[float]], list[float], float, float]] = {
+    (0, 0): ([[0, 0, 0], [0, 0, 0], [0, 0, 0]], [0, 0, 0], 1.0, 1.0),
+    (1, -1): ([[0, 0, 0], [0, 0, 0], [0, 0, 0]], [0, 1, 0], 0.0, 1.0),
+    (1, 0): ([[0, 0, 0], [0, 0, 0], [0, 0, 0]], [0, 0, 1], 0.0, 1.0),
+    (1, 1): ([[0, 0, 0], [0, 0, 0], [0, 0, 0]], [1, 0, 0], 0.0, 1.0),
+    (2, -2): ([[0, 0.5, 0], [0.5, 0, 0], [0, 0, 0]], [0, 0, 0], 0.0, 0.5),  # xy
+    (2, -1): ([[0, 0, 0], [0, 0, 0.5], [0, 0.5, 0]], [0, 0, 0], 0.0, 0.5),  # yz
+    (2, 0): ([[0, 0, 0], [0, 0, 0], [0, 0, 3]], [0, 0, 0], -1.0, 2.0),  # 3z^2 - 1
+    (2, 1): ([[0, 0, 0.5], [0, 0, 0], [0.5, 0, 0]], [0, 0, 0], 0.0, 0.5),  # xz
+    (2, 2): ([[1, 0, 0], [0, -1, 0], [0, 0, 0]], [0, 0, 0], 0.0, 1.0),  # x^2 - y^2
+}
+_SH_CONST = {
+    (0, 0): 0.5 / math.sqrt(math.pi),
+    (1, -1): math.sqrt(3 / (4 * math.pi)),
+    (1, 0): math.sqrt(3 / (4 * math.pi)),
+    (1, 1): math.sqrt(3 / (4 * math.pi)),
+    (2, -2): math.sqrt(15 / (4 * math.pi)),
+    (2, -1): math.sqrt(15 / (4 * math.pi)),
+    (2, 0): math.sqrt(5 / (16 * math.pi)),
+    (2, 1): math.sqrt(15 / (4 * math.pi)),
+    (2, 2): math.sqrt(15 / (16 * math.pi)),
+}
+
+PRESET_NAMES: tuple[str, ...] = (
+    ("const", "x", "y", "z", "-x", "-y", "-z", "xx", "yy", "zz", "xy", "xz", "yz")
+    + tuple(f"sh:{l},{m}" for l in range(3) for m in range(-l, l + 1))
+)
+
+_SH_RE = re.compile(r"^sh:\s*(-?\d+)\s*,\s*(-?\d+)$")
+
+
+@dataclass(frozen=True)
+class Pattern:
+    """One illumination condition ``E(w) = w^T A w + b . w + c`` (float64, exact).
+
+    Attributes:
+        A: symmetric 3x3 as nested tuples.
+        b: 3-tuple.
+        c: scalar.
+        name: preset name or ``"custom"``.
+    """
+
+    A: tuple[tuple[float, float, float], ...]
+    b: tuple[float, float, float]
+    c: float
+    name: str = "custom"
+
+    def scaled(self, gain: float) -> "Pattern":
+        g = float(gain)
+        return Pattern(
+            tuple(tuple(g * a for a in row) for row in self.A),  # type: ignore[arg-type]
+            tuple(g * v for v in self.b),  # type: ignore[arg-type]
+            g * self.c,
+            self.name if g == 1.0 else f"{self.name}*{g:g}",
+        )
+
+    def tensors(self, dtype=torch.float64, device=None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        return (
+            torch.tensor(self.A, dtype=dtype, device=device),
+            torch.tensor(self.b, dtype=dtype, device=device),
+            torch.tensor(self.c, dtype=dtype, device=device),
+        )
+
+    def __call__(self, w: torch.Tensor) -> torch.Tensor:
+        """Evaluate at directions ``w`` of shape ``(..., 3)``; returns ``(...)``."""
+        A, b, c = self.tensors(w.dtype, w.device)
+        return evaluate_patterns(A[None], b[None], c[None], w)[..., 0]
+
+
+def _make(A, b, c, name) -> Pattern:
+    return Pattern(
+        tuple(tuple(float(v) for v in row) for row in A),  # type: ignore[arg-type]
+        tuple(float(v) for v in b),  # type: ignore[arg-type]
+        float(c),
+        name,
+    )
+
+
+def sh_polynomial(l: int, m: int) -> Pattern:
+    """The real SH ``Y_lm`` itself (with its orthonormalisation constant) as an exact polynomial."""
+    if (l, m) not in _SH_POLY:
+        raise PatternError(f"spherical harmonic (l={l}, m={m}) is not available: expected 0 <= l <= 2, |m| <= l")
+    A, b, c, _ = _SH_POLY[(l, m)]
+    k = _SH_CONST[(l, m)]
+    return _make([[k * v for v in row] for row in A], [k * v for v in b], k * c, f"Y{l},{m}")
+
+
+def sh_pattern(l: int, m: int) -> Pattern:
+    """The spec's non-negative SH preset ``sh:l,m`` = (1 + Y_lm / max|Y_lm|) / 2, and ``sh:0,0`` = 1."""
+    if (l, m) not in _SH_POLY:
+        raise PatternError(f"unknown preset 'sh:{l},{m}': expected 0 <= l <= 2 and -l <= m <= l")
+    name = f"sh:{l},{m}"
+    if l == 0:
+        return _make([[0] * 3] * 3, [0, 0, 0], 1.0, name)
+    A, b, c, mx = _SH_POLY[(l, m)]
+    s = 0.5 / mx
+    return _make([[s * v for v in row] for row in A], [s * v for v in b], 0.5 + s * c, name)
+
+
+def preset(name: str) -> Pattern:
+    """The polynomial of a preset of the capture spec (see the module docstring for the table)."""
+    if not isinstance(name, str):
+        raise PatternError(f"pattern preset must be a string, got {type(name).__name__}")
+    key = name.strip()
+    zero = [[0.0] * 3 for _ in range(3)]
+    if key == "const":
+        return _make(zero, [0, 0, 0], 1.0, key)
+    if key in _AXES or (key.startswith("-") and key[1:] in _AXES):
+        sign = -1.0 if key.startswith("-") else 1.0
+        b = [0.0, 0.0, 0.0]
+        b[_AXES[key.lstrip("-")]] = 0.5 * sign
+        return _make(zero, b, 0.5, key)
+    if len(key) == 2 and key[0] in _AXES and key[1] in _AXES:
+        i, j = _AXES[key[0]], _AXES[key[1]]
+        A = [[0.0] * 3 for _ in range(3)]
+        if i == j:
+            A[i][i] = 1.0
+            return _make(A, [0, 0, 0], 0.0, key)
+        if i < j:
+            A[i][j] = A[j][i] = 0.5  # (1 + 2 w_i w_j)/2 = 1/2 + w_i w_j
+            return _make(A, [0, 0, 0], 0.5, key)
+    m = _SH_RE.match(key)
+    if m:
+        return sh_pattern(int(m.group(1)), int(m.group(2)))
+    raise PatternError(f"unknown pattern preset {name!r}: expected one of {', '.join(PRESET_NAMES)}")
+
+
+def _as_matrix(value, what: str) -> list[list[float]]:
+    try:
+        rows = [[float(v) for v in row] for row in value]
+    except (TypeError, ValueError):
+        raise PatternError(f"{what}: expected a 3x3 array of numbers") from None
+    if len(rows) != 3 or any(len(r) != 3 for r in rows):
+        raise PatternError(f"{what}: expected a 3x3 array of numbers")
+    return rows
+
+
+def parse_pattern(spec: str | Mapping | Pattern, gain: float | None = None) -> Pattern:
+    """A pattern from a preset name, an explicit ``{"A", "b", "c"}`` mapping (optional ``"gain"``) or a Pattern.
+
+    An explicit ``A`` must be symmetric (to 1e-12 relative); ``b`` defaults to zero and ``c`` to zero.
+    The gain multiplies the whole polynomial.
+    """
+    if isinstance(spec, Pattern):
+        pat = spec
+    elif isinstance(spec, str):
+        pat = preset(spec)
+    elif isinstance(spec, Mapping):
+        unknown = set(spec) - {"A", "b", "c", "gain", "name"}
+        if unknown:
+            raise PatternError(f"explicit pattern: unknown field(s) {sorted(unknown)}: expected A, b, c, gain")
+        if "A" not in spec and "b" not in spec and "c" not in spec:
+            raise PatternError("explicit pattern: expected at least one of A, b, c")
+        A = _as_matrix(spec.get("A", [[0] * 3] * 3), "explicit pattern A")
+        for i in range(3):
+            for j in range(i + 1, 3):
+                if abs(A[i][j] - A[j][i]) > 1e-12 * max(1.0, abs(A[i][j]), abs(A[j][i])):
+                    raise PatternError(f"explicit pattern A: expected a symmetric matrix, A[{i}][{j}] != A[{j}][{i}]")
+        try:
+            b = [float(v) for v in spec.get("b", [0, 0, 0])]
+            c = float(spec.get("c", 0.0))
+        except (TypeError, ValueError):
+            raise PatternError("explicit pattern: b must be 3 numbers and c a number") from None
+        if len(b) != 3:
+            raise PatternError("explicit pattern b: expected 3 numbers")
+        vals = [v for row in A for v in row] + b + [c]
+        if not all(math.isfinite(v) for v in vals):
+            raise PatternError("explicit pattern: coefficients must be finite")
+        pat = _make(A, b, c, str(spec.get("name", "custom")))
+        if "gain" in spec:
+            g = spec["gain"]
+            if not isinstance(g, (int, float)) or isinstance(g, bool) or not math.isfinite(g) or g <= 0:
+                raise PatternError(f"pattern gain: expected a positive finite number, got {g!r}")
+            pat = pat.scaled(float(g))
+    else:
+        raise PatternError(f"pattern: expected a preset string or an object with A, b, c; got {type(spec).__name__}")
+    if gain is not None:
+        if not math.isfinite(gain) or gain <= 0:
+            raise PatternError(f"pattern gain: expected a positive finite number, got {gain!r}")
+        pat = pat.scaled(gain)
+    return pat
+
+
+def evaluate_patterns(A: torch.Tensor, b: torch.Tensor, c: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """Evaluate ``P`` polynomials at directions.
+
+    Args:
+        A: ``(P, 3, 3)``, b: ``(P, 3)``, c: ``(P,)``.
+        w: ``(..., 3)`` directions.
+
+    Returns:
+        ``(..., P)``: ``E_p(w) = w^T A_p w + b_p . w + c_p``.
+    """
+    quad = torch.einsum("...i,pij,...j->...p", w, A.to(w), w)
+    return quad + w @ b.to(w).transpose(0, 1) + c.to(w)
+
+
+class EvaluatePatterns(nn.Module):
+    """Module form of :func:`evaluate_patterns` for a fixed :class:`PatternSet` (coefficients are buffers)."""
+
+    def __init__(self, patterns: "PatternSet") -> None:
+        super().__init__()
+        self.register_buffer("A", patterns.A.clone())
+        self.register_buffer("b", patterns.b.clone())
+        self.register_buffer("c", patterns.c.clone())
+
+    def forward(self, w: torch.Tensor) -> torch.Tensor:
+        return evaluate_patterns(self.A, self.b, self.c, w)
+
+
+@dataclass(frozen=True)
+class PatternSet:
+    """An ordered set of ``P`` illumination conditions.
+
+    ``A``, ``b``, ``c`` are float64 CPU tensors of shapes ``(P, 3, 3)``, ``(P, 3)``, ``(P,)``.
+    """
+
+    patterns: tuple[Pattern, ...]
+    A: torch.Tensor = field(init=False, repr=False, compare=False)
+    b: torch.Tensor = field(init=False, repr=False, compare=False)
+    c: torch.Tensor = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if len(self.patterns) == 0:
+            raise PatternError("a pattern set needs at least one condition")
+        object.__setattr__(self, "A", torch.tensor([p.A for p in self.patterns], dtype=torch.float64))
+        object.__setattr__(self, "b", torch.tensor([p.b for p in self.patterns], dtype=torch.float64))
+        object.__setattr__(self, "c", torch.tensor([p.c for p in self.patterns], dtype=torch.float64))
+
+    @classmethod
+    def from_specs(cls, specs: Iterable[str | Mapping | Pattern]) -> "PatternSet":
+        """From preset names, explicit mappings or patterns, e.g. ``PatternSet.from_specs(SH_9)``."""
+        return cls(tuple(parse_pattern(s) for s in specs))
+
+    def __len__(self) -> int:
+        return len(self.patterns)
+
+    @property
+    def names(self) -> list[str]:
+        return [p.name for p in self.patterns]
+
+    def __call__(self, w: torch.Tensor) -> torch.Tensor:
+        """Evaluate all conditions at ``w`` ``(..., 3)``; returns ``(..., P)``."""
+        return evaluate_patterns(self.A, self.b, self.c, w)
+
+
+def real_sh(w: torch.Tensor, lmax: int = 2) -> torch.Tensor:
+    """Orthonormal real spherical harmonics up to ``lmax`` <= 2 (graphics convention, no Condon-Shortley).
+
+    Args:
+        w: ``(..., 3)`` unit directions.
+    Returns:
+        ``(..., (lmax + 1)**2)`` in the order ``l * (l + 1) + m``.
+    """
+    if lmax not in (0, 1, 2):
+        raise ShapeError(f"real_sh: expected lmax in 0..2, got {lmax}")
+    x, y, z = w.unbind(-1)
+    k = {key: torch.as_tensor(v, dtype=torch.float64).to(w) for key, v in _SH_CONST.items()}
+    out = [k[(0, 0)] * torch.ones_like(x)]
+    if lmax >= 1:
+        out += [k[(1, -1)] * y, k[(1, 0)] * z, k[(1, 1)] * x]
+    if lmax >= 2:
+        out += [
+            k[(2, -2)] * x * y,
+            k[(2, -1)] * y * z,
+            k[(2, 0)] * (3 * z * z - 1),
+            k[(2, 1)] * x * z,
+            k[(2, 2)] * (x * x - y * y),
+        ]
+    return torch.stack(out, dim=-1)
+
+
+# Named sets used throughout (paper §3, §5.1, §5.2).
+SH_9: tuple[str, ...] = tuple(f"sh:{l},{m}" for l in range(3) for m in range(-l, l + 1))
+"""The 9 real SH conditions up to l = 2 (anisotropic capture, paper §3 and §6)."""
+GRADIENT_9: tuple[str, ...] = ("const", "x", "y", "z", "xx", "yy", "xy", "xz", "yz")
+"""Constant, 3 linear and 5 second-order gradients (zz follows from tr M2 = M0)."""
+PAPER_ISOTROPIC_7: tuple[str, ...] = ("const", "x", "y", "z", "sh:2,0", "sh:2,1", "sh:2,2")
+"""The paper's 7 isotropic conditions: constant, 3 linear and Z^2, XZ, X^2 - Y^2 (paper §3)."""
+LIMITED_7: tuple[str, ...] = ("const", "x", "-x", "y", "-y", "xx", "yy")
+"""Limited-coverage set (LCD panel / reflective dome): forward and reverse gradients, xx, yy (eq. 9)."""
+
+
+# --------------------------------------------------------------------------------------------- emitters
+class Emitter:
+    """Where and how an emitter can send light.  ``support(w)`` is the emitted fraction at ``w`` (0 or 1)."""
+
+    kind: str = "continuous"
+
+    def support(self, w: torch.Tensor) -> torch.Tensor:
+        return torch.ones_like(w[..., 0])
+
+
+class ContinuousEmitter(Emitter):
+    """Ideal emitter over the whole sphere of directions (as in simulation)."""
+
+    kind = "continuous"
+
+
+class ConeEmitter(Emitter):
+    """Emitter covering a cone of half-angle ``half_angle`` (radians) around ``axis`` (toward the camera).
+
+    Models the LCD panel and the reflective dome of paper §5.1: outside the cone nothing is emitted.
+    """
+
+    kind = "cone"
+
+    def __init__(self, axis: Sequence[float] | torch.Tensor, half_angle: float) -> None:
+        a = torch.as_tensor(axis, dtype=torch.float64).reshape(3)
+        n = torch.linalg.vector_norm(a)
+        if not torch.isfinite(n) or n <= 0:
+            raise ShapeError("ConeEmitter: axis must be a finite non-zero 3-vector")
+        if not (0 < half_angle <= math.pi):
+            raise ShapeError(f"ConeEmitter: half_angle must be in (0, pi] radians, got {half_angle}")
+        self.axis = a / n
+        self.half_angle = float(half_angle)
+        self.cos_half = math.cos(self.half_angle)
+
+    def support(self, w: torch.Tensor) -> torch.Tensor:
+        return (w @ self.axis.to(w) >= self.cos_half).to(w.dtype)
+
+
+class LEDEmitter(Emitter):
+    """A discrete LED stage: ``N`` unit directions toward the LEDs and their weights.
+
+    Weight = solid angle times calibrated intensity (spec ``lights.csv``); LED ``i`` shines
+    ``E(l_i) * weight_i`` for pattern ``E``.
+    """
+
+    kind = "leds"
+
+    def __init__(self, directions: torch.Tensor, weights: torch.Tensor | None = None) -> None:
+        d = torch.as_tensor(directions, dtype=torch.float64)
+        if d.dim() != 2 or d.shape[-1] != 3 or d.shape[0] == 0:
+            raise ShapeError(f"LEDEmitter: directions must be (N, 3) with N >= 1, got {tuple(d.shape)}")
+        n = torch.linalg.vector_norm(d, dim=-1, keepdim=True)
+        if not torch.isfinite(d).all() or (n <= 0).any():
+            raise ShapeError("LEDEmitter: directions must be finite and non-zero")
+        self.directions = d / n
+        if weights is None:
+            w = torch.full((d.shape[0],), 4 * math.pi / d.shape[0], dtype=torch.float64)
+        else:
+            w = torch.as_tensor(weights, dtype=torch.float64).reshape(-1)
+            if w.shape[0] != d.shape[0]:
+                raise ShapeError(f"LEDEmitter: {w.shape[0]} weights for {d.shape[0]} directions")
+            if not torch.isfinite(w).all() or (w < 0).any():
+                raise ShapeError("LEDEmitter: weights must be finite and non-negative")
+        self.weights = w
+
+    def __len__(self) -> int:
+        return self.directions.shape[0]
+
+    def drive(self, patterns: PatternSet) -> torch.Tensor:
+        """Pattern values at each LED, ``(P, N)`` (before the LED weights)."""
+        return patterns(self.directions).transpose(0, 1)
+
+    def support(self, w: torch.Tensor) -> torch.Tensor:  # pragma: no cover - a discrete emitter has no density
+        raise TypeError("LEDEmitter is discrete: integrate with its directions and weights, not a support")
