@@ -1,0 +1,234 @@
+"""OpenEXR read and write through the ``OpenEXR`` (>= 3.2) Python binding.
+
+Reading (:func:`read_exr`):
+
+* values are returned as stored: half and float become float32 exactly; uint becomes float32 (exact up
+  to 2**24, a warning says when larger values lose precision);
+* scanline and tiled files; mip- and rip-mapped files are read at full resolution (level 0); for
+  multi-part files the first part is read (a warning says so); deep files are refused;
+* **data window vs display window**: the returned image covers the *display window*.  The data window's
+  pixels are placed at their display-window position; display pixels outside the data window are 0 and
+  ``Image.valid`` is False there.  Data-window pixels outside the display window are cropped (warning).
+  This keeps pixel (row i, column j) of every image of a capture at the same place on the sensor, which
+  is what the per-pixel estimator needs;
+* luminance/chroma files: the binding exposes the luminance as channel ``Y`` (chroma channels ``RY``,
+  ``BY`` are sub-sampled and are not returned by default); channels must be full resolution;
+* NaN and Inf are returned as stored; ``Image.finite`` marks them so callers can mask with a reason.
+
+The binding prints diagnostics and returns an empty file (no parts) on truncated or corrupt pixel data
+instead of raising; :func:`read_exr` captures those lines (they would break the command line's one-line
+error contract) and raises :class:`ImageReadError` carrying the library's reason.
+
+Writing (:func:`write_exr`): float32 (default) or half, ZIP-compressed scanline, into a temporary sibling
+file that is renamed over ``path`` when complete, so an error never leaves a truncated file.
+"""
+from __future__ import annotations
+
+import ctypes
+import os
+import tempfile
+import threading
+from collections.abc import Sequence
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import ImageReadError, ShapeError
+from .images import Image, _check_file, _fail, _one_line, select_channels
+
+__all__ = ["read_exr", "write_exr"]
+
+_EXR_MAGIC = b"\x76\x2f\x31\x01"
+_FD_LOCK = threading.Lock()
+
+
+@contextmanager
+def _captured_output():
+    """Redirect the process's stdout/stderr file descriptors into a buffer while OpenEXR runs.
+
+    Yields a list that receives the captured text (one string) on exit.
+    """
+    import sys
+
+    out: list[str] = []
+    with _FD_LOCK:
+        for s in (sys.stdout, sys.stderr):
+            try:
+                s.flush()
+            except Exception:  # a closed or replaced stream: nothing to flush
+                pass
+        try:
+            saved = [os.dup(1), os.dup(2)]
+        except OSError:  # no usable descriptors (embedded interpreter): run without capturing
+            yield out
+            return
+        with tempfile.TemporaryFile(mode="w+b") as sink:
+            try:
+                os.dup2(sink.fileno(), 1)
+                os.dup2(sink.fileno(), 2)
+                yield out
+            finally:
+                try:
+                    ctypes.CDLL(None).fflush(None)
+                except Exception:  # libc not reachable: buffered C output may appear later
+                    pass
+                os.dup2(saved[0], 1)
+                os.dup2(saved[1], 2)
+                os.close(saved[0])
+                os.close(saved[1])
+                sink.seek(0)
+                out.append(sink.read().decode("utf-8", "replace"))
+
+
+def _library_reason(text: str, path: Path) -> str:
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    if not lines:
+        return ""
+    reason = lines[-1]
+    for ln in lines:
+        if "EXR_ERR" in ln:
+            reason = ln
+            break
+    return _one_line(reason.replace(str(path), "").lstrip(": "))
+
+
+def read_exr(path: str | os.PathLike, *, channels: Sequence[str] | None = None,
+             field: str | None = None) -> Image:
+    """Read an OpenEXR file as a float32 ``(C, H, W)`` :class:`Image` covering the display window.
+
+    Default channels: R,G,B if present, else Y; ``channels=`` picks named channels explicitly.
+    ``Image.saturation`` is None (float data has no maximum code value).
+    """
+    import OpenEXR
+
+    p = Path(path)
+    _check_file(p, field)
+    try:
+        with open(p, "rb") as fh:
+            head = fh.read(4)
+    except OSError as e:
+        raise _fail(p, f"cannot read image file ({e.strerror or e})", field) from None
+    if head != _EXR_MAGIC:
+        raise _fail(p, "not an OpenEXR file (missing EXR magic number)", field)
+    warnings: list[str] = []
+    try:
+        with _captured_output() as captured:
+            try:
+                f = OpenEXR.File(str(p), separate_channels=True)
+                nparts = len(f.parts)
+                if nparts:
+                    header = f.header(0)
+                    chans = f.channels(0)
+                    pix = {name: ch.pixels for name, ch in chans.items()}
+                    sampling = {name: (ch.xSampling, ch.ySampling) for name, ch in chans.items()}
+                error = None
+            except Exception as e:  # the binding raises RuntimeError/ValueError/TypeError on bad files
+                error = e
+                nparts = 0
+    except OSError as e:
+        raise _fail(p, f"cannot read image file ({e})", field) from None
+    reason = _library_reason(captured[0] if captured else "", p)
+    if error is not None:
+        msg = reason or _one_line(f"{type(error).__name__}: {error}")
+        raise _fail(p, f"corrupt or truncated OpenEXR file ({msg})", field)
+    if nparts == 0:
+        raise _fail(p, f"corrupt or truncated OpenEXR file ({reason or 'no readable part'})", field)
+    if nparts > 1:
+        warnings.append(f"{p.name}: multi-part EXR with {nparts} parts, read part 0 only")
+    storage = header.get("type")
+    if storage is not None and "deep" in str(storage).lower():
+        raise _fail(p, "unsupported OpenEXR: deep images are not read", field)
+    names = list(pix)
+    full = [n for n in names if sampling[n] == (1, 1)]
+    sel = select_channels(full if channels is None else names, channels, p, field)
+    for n in sel:
+        if sampling[n] != (1, 1):
+            raise _fail(p, f"channel {n} is sub-sampled {sampling[n]}; only full-resolution channels are read",
+                        field)
+    try:
+        (dx0, dy0), (dx1, dy1) = (tuple(int(v) for v in c) for c in header["dataWindow"])
+        (wx0, wy0), (wx1, wy1) = (tuple(int(v) for v in c) for c in header["displayWindow"])
+    except Exception:
+        raise _fail(p, "corrupt OpenEXR header: dataWindow/displayWindow missing or malformed", field) from None
+    dh, dw = dy1 - dy0 + 1, dx1 - dx0 + 1
+    hh, ww = wy1 - wy0 + 1, wx1 - wx0 + 1
+    if dh <= 0 or dw <= 0 or hh <= 0 or ww <= 0:
+        raise _fail(p, f"corrupt OpenEXR header: empty data or display window {header['dataWindow']}", field)
+    arrays = []
+    dtypes = set()
+    for n in sel:
+        a = pix[n]
+        if a is None or not isinstance(a, np.ndarray) or a.shape != (dh, dw):
+            got = None if a is None else getattr(a, "shape", None)
+            raise _fail(p, f"corrupt OpenEXR: channel {n} has shape {got}, data window is {dh}x{dw}", field)
+        dtypes.add(a.dtype)
+        arrays.append(a)
+    if any(d.kind == "u" for d in dtypes) and any(int(a.max(initial=0)) > (1 << 24) for a in arrays
+                                                  if a.dtype.kind == "u"):
+        warnings.append(f"{p.name}: uint channel values above 2**24 lose precision as float32")
+    data = np.zeros((len(sel), hh, ww), dtype=np.float32)
+    valid = np.zeros((hh, ww), dtype=bool)
+    # Intersection of data and display windows, in display-window pixel coordinates.
+    x0, x1 = max(dx0, wx0), min(dx1, wx1)
+    y0, y1 = max(dy0, wy0), min(dy1, wy1)
+    if x0 > x1 or y0 > y1:
+        warnings.append(f"{p.name}: data window {(dx0, dy0, dx1, dy1)} lies outside the display window "
+                        f"{(wx0, wy0, wx1, wy1)}; the image holds no data")
+    else:
+        if (x0, y0, x1, y1) != (dx0, dy0, dx1, dy1):
+            warnings.append(f"{p.name}: data window {(dx0, dy0, dx1, dy1)} extends beyond the display window "
+                            f"{(wx0, wy0, wx1, wy1)}; cropped to it")
+        if (dx0, dy0, dx1, dy1) != (wx0, wy0, wx1, wy1):
+            warnings.append(f"{p.name}: data window {(dx0, dy0, dx1, dy1)} inside display window "
+                            f"{(wx0, wy0, wx1, wy1)}; pixels outside the data window are 0 and not valid")
+        for i, a in enumerate(arrays):
+            data[i, y0 - wy0:y1 - wy0 + 1, x0 - wx0:x1 - wx0 + 1] = a[y0 - dy0:y1 - dy0 + 1, x0 - dx0:x1 - dx0 + 1]
+        valid[y0 - wy0:y1 - wy0 + 1, x0 - wx0:x1 - wx0 + 1] = True
+    widest = max(dtypes, key=lambda d: d.itemsize)
+    dtype_name = {"float16": "float16", "float32": "float32", "uint32": "uint32"}.get(widest.name, widest.name)
+    return Image(data=data, channels=sel, path=str(p), bit_depth=widest.itemsize * 8, dtype_on_disk=dtype_name,
+                 saturation=None, warnings=warnings, valid=valid)
+
+
+def write_exr(path: str | os.PathLike, data: np.ndarray, channels: Sequence[str] = ("R", "G", "B"), *,
+              half: bool = False) -> None:
+    """Write ``data`` float ``(C, H, W)`` (or ``(H, W)`` with one channel) as a ZIP scanline OpenEXR file.
+
+    Args:
+        path: destination; written to a temporary sibling first and renamed when complete.
+        data: real array, stored as float32 (default) or half (``half=True``); NaN/Inf are stored as is.
+        channels: one unique name per channel, e.g. ``("R", "G", "B")``, ``("Y",)``, ``("sigma_u", "sigma_v")``.
+
+    Raises:
+        ShapeError: wrong shape, non-real dtype, or channel names that do not match ``data``.
+    """
+    import OpenEXR
+
+    a = np.asarray(data)
+    if isinstance(channels, str):
+        channels = (channels,)
+    channels = tuple(channels)
+    if a.ndim == 2:
+        a = a[None]
+    if a.ndim != 3 or 0 in a.shape:
+        raise ShapeError(f"write_exr data: expected (C, H, W) or (H, W), got shape {a.shape}")
+    if a.dtype.kind not in "fiub":
+        raise ShapeError(f"write_exr data: expected a real array, got dtype {a.dtype}")
+    if len(channels) != a.shape[0]:
+        raise ShapeError(f"write_exr: {len(channels)} channel names {channels} for {a.shape[0]} channels")
+    if len(set(channels)) != len(channels) or not all(isinstance(c, str) and c for c in channels):
+        raise ShapeError(f"write_exr: channel names must be unique non-empty strings, got {channels}")
+    target = np.float16 if half else np.float32
+    pixels = {c: np.ascontiguousarray(a[i].astype(target)) for i, c in enumerate(channels)}
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    p = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".part.exr", dir=str(p.parent if str(p.parent) else "."))
+    os.close(fd)
+    try:
+        with OpenEXR.File(header, pixels) as f:
+            f.write(tmp)
+        os.replace(tmp, p)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
