@@ -7,18 +7,26 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
-from . import errors, patterns, moments  # noqa: E402
+from . import errors, patterns, moments, statistics, separation, diffuse, estimator  # noqa: E402
 from .errors import RoughtorchError  # noqa: E402
 from .patterns import PatternSet  # noqa: E402
 from .moments import MomentSolver, solve_moments  # noqa: E402
+from .estimator import Estimator, estimate, maps_from_moments  # noqa: E402
 
 __all__ = [
     "__version__",
     "errors",
     "patterns",
     "moments",
+    "statistics",
+    "separation",
+    "diffuse",
+    "estimator",
     "RoughtorchError",
     "PatternSet",
     "MomentSolver",
     "solve_moments",
+    "Estimator",
+    "estimate",
+    "maps_from_moments",
 ]

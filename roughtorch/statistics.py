@@ -1,0 +1,206 @@
+"""Second-order statistics of a reflectance lobe: mean, covariance, frames, 2x2 eigensolve, tangents.
+
+From the moments of a pixel's specular reflectance function (paper eqs. 1-6)::
+
+    albedo = M0,   mu = M1 / M0,   Sigma = M2 / M0 - mu mu^T            (eq. 3 on the sphere)
+
+The reflection vector is ``r = mu / |mu|`` (Ma et al. 2007).  The paper rotates the second-order SH
+responses into a frame whose Z is ``r`` (§3); for the quadratic-polynomial formulation this rotation is
+exactly ``R Sigma R^T``, and its upper-left 2x2 block is ``E^T Sigma E`` for an orthonormal pair
+``E = [e1, e2]`` orthogonal to ``r``.  Its eigenvalues are ``sigma_u^2 >= sigma_v^2`` (eq. 8) and its
+major eigenvector is the lobe's major axis (§5.2: "the local X and Y orientations with the largest
+anisotropy").
+
+Conventions: vectors in the last dimension ``(..., 3)``; matrices ``(..., 3, 3)``; stage frame, directions
+pointing away from the surface.  The pair ``(e1, e2)`` is built by the minimal rotation taking a fixed
+reference axis to the view vector and then the view vector to ``r``; it is continuous over an image except
+where ``r = -v`` (grazing reflections, masked).  Tangent directions are axial (defined up to sign): they
+are sign-normalised so that the first component of (x, y, z) that is not ~0 is positive.
+
+All functions are branch-free tensor code (``torch.where`` instead of Python conditionals), so they
+export to ONNX and have finite gradients everywhere, including exactly isotropic lobes, where the
+eigenvalue split ``d = sqrt(((a - c)/2)^2 + b^2)`` is 0 (its gradient is taken as 0, the symmetric
+sub-gradient, as PyTorch3D's ``_sqrt_positive_part`` does).
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+__all__ = [
+    "safe_sqrt",
+    "safe_normalize",
+    "safe_atan2",
+    "mean_and_covariance",
+    "branchless_onb",
+    "rotate_minimal",
+    "tangent_frame",
+    "project_2x2",
+    "eig2x2_symmetric",
+    "Eig2x2Symmetric",
+    "specular_normal",
+    "surface_tangent",
+    "sign_normalize_axis",
+    "luminance",
+    "REC709_LUMINANCE",
+]
+
+REC709_LUMINANCE = (0.2126, 0.7152, 0.0722)
+"""Rec. 709 / sRGB luminance weights of linear R, G, B (used to combine channels for geometry)."""
+
+
+def _tiny(x: torch.Tensor) -> torch.Tensor:
+    return torch.as_tensor(torch.finfo(x.dtype).tiny, dtype=x.dtype, device=x.device)
+
+
+def safe_sqrt(x: torch.Tensor) -> torch.Tensor:
+    """``sqrt(max(x, 0))`` with gradient 0 (not inf/NaN) at and below 0."""
+    pos = x > 0
+    return torch.where(pos, torch.sqrt(torch.where(pos, x, torch.ones_like(x))), torch.zeros_like(x))
+
+
+def safe_normalize(v: torch.Tensor, eps: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Unit vector and norm of ``v`` ``(..., 3)``; the unit vector is 0 where ``|v| <= eps``.
+
+    ``eps`` defaults to ``finfo(dtype).eps``-scale.  Gradients are finite everywhere.
+    """
+    n2 = (v * v).sum(-1, keepdim=True)
+    e = torch.finfo(v.dtype).eps if eps is None else eps
+    ok = n2 > e * e
+    n = torch.sqrt(torch.where(ok, n2, torch.ones_like(n2)))
+    unit = torch.where(ok, v / n, torch.zeros_like(v))
+    return unit, torch.where(ok, n, torch.zeros_like(n))[..., 0]
+
+
+def safe_atan2(y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``atan2(y, x)`` in (-pi, pi], 0 with zero gradient at ``x = y = 0``."""
+    ok = (x * x + y * y) > _tiny(x)
+    return torch.where(ok, torch.atan2(torch.where(ok, y, torch.zeros_like(y)), torch.where(ok, x, torch.ones_like(x))), torch.zeros_like(x))
+
+
+def mean_and_covariance(
+    m0: torch.Tensor, m1: torch.Tensor, m2: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean ``mu = M1 / M0`` ``(..., 3)`` and covariance ``Sigma = M2 / M0 - mu mu^T`` ``(..., 3, 3)``.
+
+    Where ``M0 <= tiny`` both are 0 (the caller masks such pixels as "M0 <= 0").
+    """
+    ok = m0 > _tiny(m0)
+    inv = torch.where(ok, 1.0 / torch.where(ok, m0, torch.ones_like(m0)), torch.zeros_like(m0))
+    mu = m1 * inv[..., None]
+    cov = m2 * inv[..., None, None] - mu[..., :, None] * mu[..., None, :]
+    return mu, cov
+
+
+def branchless_onb(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Orthonormal ``(b1, b2)`` with ``(b1, b2, n)`` right-handed (Duff et al. 2017, branchless ONB)."""
+    x, y, z = n.unbind(-1)
+    s = torch.where(z >= 0, torch.ones_like(z), -torch.ones_like(z))
+    a = -1.0 / (s + z)
+    b = x * y * a
+    b1 = torch.stack([1.0 + s * x * x * a, s * b, -s * x], -1)
+    b2 = torch.stack([b, s + y * y * a, -y], -1)
+    return b1, b2
+
+
+def rotate_minimal(u: torch.Tensor, p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    """Apply the minimal rotation taking unit ``p`` to unit ``q`` to vectors ``u`` (Rodrigues form).
+
+    ``R u = c u + k x u + k (k . u) / (1 + c)`` with ``k = p x q``, ``c = p . q``; defined for ``c > -1``
+    (where ``1 + c`` is tiny the result is taken as ``-u`` reflected about ``p``'s plane: masked upstream).
+    """
+    k = torch.cross(p.expand_as(q), q, dim=-1)
+    c = (p * q).sum(-1, keepdim=True)
+    den = 1.0 + c
+    ok = den > torch.finfo(u.dtype).eps
+    inv = torch.where(ok, 1.0 / torch.where(ok, den, torch.ones_like(den)), torch.zeros_like(den))
+    ku = (k * u).sum(-1, keepdim=True)
+    return c * u + torch.cross(k.expand_as(u), u, dim=-1) + k * ku * inv
+
+
+def tangent_frame(
+    r: torch.Tensor, view: torch.Tensor, reference: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """A continuous orthonormal pair ``(e1, e2)`` orthogonal to the unit reflection vector ``r``.
+
+    Args:
+        r: ``(..., 3)`` unit reflection vectors.
+        view: ``(..., 3)`` unit view vectors of the same pixels.
+        reference: ``(3,)`` or broadcastable unit axis (e.g. the camera's mean view direction), whose
+            branchless ONB is carried to ``view`` and then to ``r`` by minimal rotations.
+    """
+    ref = reference.expand_as(view)
+    b1, b2 = branchless_onb(ref)
+    v1, v2 = rotate_minimal(b1, ref, view), rotate_minimal(b2, ref, view)
+    return rotate_minimal(v1, view, r), rotate_minimal(v2, view, r)
+
+
+def project_2x2(cov: torch.Tensor, e1: torch.Tensor, e2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Entries ``(a, b, c)`` of the 2x2 block ``[[e1.S.e1, e1.S.e2], [e2.S.e1, e2.S.e2]]`` of ``cov``."""
+    s1 = (cov @ e1[..., None])[..., 0]
+    s2 = (cov @ e2[..., None])[..., 0]
+    return (e1 * s1).sum(-1), (e2 * s1).sum(-1), (e2 * s2).sum(-1)
+
+
+def eig2x2_symmetric(
+    a: torch.Tensor, b: torch.Tensor, c: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Closed-form eigensolve of ``[[a, b], [b, c]]``.
+
+    Returns ``(lam1, lam2, cos_t, sin_t)`` with ``lam1 >= lam2`` and ``(cos_t, sin_t)`` the unit major
+    eigenvector, ``t = atan2(b, (a - c) / 2) / 2`` folded into (-pi/2, pi/2].
+
+    Stability: ``lam = m +- d`` with ``m = (a + c)/2`` and ``d = sqrt(h^2 + b^2)``, ``h = (a - c)/2``,
+    never subtracts nearly equal large numbers (unlike the characteristic polynomial), is exact for
+    diagonal inputs, and keeps finite gradients at ``d = 0`` (isotropy: the eigenvalues' gradient is
+    that of ``m``; the axis is undefined there and reported as ``t = 0`` with zero gradient).
+    """
+    h = 0.5 * (a - c)
+    m = 0.5 * (a + c)
+    d = safe_sqrt(h * h + b * b)
+    t = 0.5 * safe_atan2(b, h)
+    return m + d, m - d, torch.cos(t), torch.sin(t)
+
+
+class Eig2x2Symmetric(nn.Module):
+    """Module form of :func:`eig2x2_symmetric`."""
+
+    def forward(self, a: torch.Tensor, b: torch.Tensor, c: torch.Tensor):
+        return eig2x2_symmetric(a, b, c)
+
+
+def specular_normal(r: torch.Tensor, view: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``normalize(r + v)`` ``(..., 3)`` and ``|r + v|`` (0 where ``r = -v``; Ma et al. 2007)."""
+    return safe_normalize(r + view)
+
+
+def sign_normalize_axis(t: torch.Tensor, tol: float = 1e-6) -> torch.Tensor:
+    """Flip axial directions so the first of (x, y, z) with ``|t_i| > tol`` is positive."""
+    x, y, z = t.unbind(-1)
+    one = torch.ones_like(x)
+    sx = torch.where(x < 0, -one, one)
+    sy = torch.where(y < 0, -one, one)
+    sz = torch.where(z < 0, -one, one)
+    s = torch.where(x.abs() > tol, sx, torch.where(y.abs() > tol, sy, sz))
+    return t * s[..., None]
+
+
+def surface_tangent(axis: torch.Tensor, normal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Map a lobe axis to the surface: project onto the plane orthogonal to ``normal``, normalise, sign-normalise.
+
+    Returns the unit tangent ``(..., 3)`` and the projected length (0 where the axis is along the normal).
+    """
+    proj = axis - (axis * normal).sum(-1, keepdim=True) * normal
+    t, n = safe_normalize(proj, eps=1e-6)
+    return sign_normalize_axis(t), n
+
+
+def luminance(x: torch.Tensor, dim: int, weights=REC709_LUMINANCE) -> torch.Tensor:
+    """Weighted channel sum along ``dim`` (Rec. 709 for 3 channels; identity for 1 channel)."""
+    C = x.shape[dim]
+    if C == 1:
+        return x.select(dim, 0)
+    w = torch.as_tensor(weights if C == 3 else [1.0 / C] * C, dtype=torch.float64).to(x)
+    shape = [1] * x.dim()
+    shape[dim] = C
+    return (x * w.reshape(shape)).sum(dim)
