@@ -1,0 +1,518 @@
+"""Camera models of the capture format: per-pixel rays and view vectors (kornia for lens distortion).
+
+Conventions (capture format v1, ``shared/spec/capture-format.md``):
+
+* Stage frame right-handed; a *view vector* is the unit vector from the surface point **toward the camera**.
+* Pixel (row ``i``, column ``j``) has image coordinates ``(u, v) = (j, i)``; pixel centres are at integer
+  coordinates (OpenCV).  Images are ``(B, C, H, W)``; per-pixel vectors keep the last dimension 3.
+* **Pinhole** (OpenCV): ``x_cam = R x_stage + t`` with camera axes x right, y down, z forward.  A pixel's
+  camera ray is ``d_cam = K^-1 [u', v', 1]^T`` where ``(u', v')`` is the pixel with the lens distortion
+  removed (OpenCV order ``k1, k2, p1, p2[, k3[, k4, k5, k6[, s1..s4[, tau_x, tau_y]]]]``, inverted with
+  :func:`kornia.geometry.calibration.undistort_points`).  The stage ray direction is ``R^T d_cam``
+  (normalised), the camera centre ``-R^T t``, and the view vector the reversed stage ray direction.
+* **Orthographic**: a constant view vector ``view``; ``up`` is the stage direction of decreasing image row
+  (made orthogonal to ``view``: ``up' = normalize(up - (up . view) view)``); ``right = normalize(up x view)``
+  so that ``(right, up', view)`` is right-handed.  Rays are parallel to ``-view`` and start on the plane
+  through the stage origin perpendicular to ``view`` at
+  ``(j - (W - 1)/2) s right - (i - (H - 1)/2) s up'``, with ``s = pixel_size`` in stage units per pixel
+  (default ``2 / max(W, H)``: the longer image side spans 2 stage units, the unit-radius object fills it).
+  An orthographic ray is a line: a ray tracer intersecting it with an object should accept negative ray
+  parameters (the origin plane goes through the object).
+
+All parameters are float64 buffers; every output is computed in the requested dtype from the float64
+constants cast once (K^-1 and R are inverted/transposed in float64).  The per-pixel paths use only
+elementwise arithmetic, ``arange``, ``stack`` and matrix products, so a module computing the views of a
+fixed camera exports to ONNX (they fold into a constant of the fixed ``H, W``).
+"""
+from __future__ import annotations
+
+import abc
+import json
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import torch
+from kornia.geometry.calibration import distort_points, undistort_points
+from torch import nn
+
+from ..errors import CalibrationError, CaptureError, ShapeError
+
+__all__ = [
+    "Camera",
+    "OrthographicCamera",
+    "PinholeCamera",
+    "camera_from_dict",
+    "camera_axis",
+    "pixel_grid",
+    "read_opencv_calibration",
+    "DISTORTION_SIZES",
+]
+
+#: Numbers of OpenCV distortion coefficients accepted (k1 k2 p1 p2 | k3 | k4 k5 k6 | s1..s4 | tau_x tau_y).
+DISTORTION_SIZES = (4, 5, 8, 12, 14)
+_ORTHO_TOL = 1e-6  # orthonormality / determinant tolerance for R (spec contract)
+
+
+def pixel_grid(height: int, width: int, dtype=torch.float32, device=None) -> torch.Tensor:
+    """Pixel-centre coordinates ``(H, W, 2)`` with ``[..., 0] = u = j`` (column) and ``[..., 1] = v = i`` (row)."""
+    v = torch.arange(height, dtype=dtype, device=device)
+    u = torch.arange(width, dtype=dtype, device=device)
+    vv = v[:, None].expand(height, width)
+    uu = u[None, :].expand(height, width)
+    return torch.stack([uu, vv], dim=-1)
+
+
+def _normalize(x: torch.Tensor) -> torch.Tensor:
+    n = torch.linalg.vector_norm(x, dim=-1, keepdim=True)
+    return x / n.clamp_min(torch.finfo(x.dtype).tiny)
+
+
+def _to_image(x: torch.Tensor) -> torch.Tensor:
+    """(H, W, 3) -> (1, 3, H, W)."""
+    return x.permute(2, 0, 1).unsqueeze(0)
+
+
+class Camera(nn.Module, abc.ABC):
+    """Base class: ``forward`` gives per-pixel view vectors ``(1, 3, H, W)``; ``rays`` gives origins and
+    directions ``(1, 3, H, W)`` each (directions point from the camera into the scene, ``= -view``)."""
+
+    model: str = "camera"
+    width: int
+    height: int
+
+    @abc.abstractmethod
+    def pixel_to_ray(self, uv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rays of pixel coordinates ``uv (..., 2)``: origins and unit directions ``(..., 3)`` (stage frame)."""
+
+    def pixel_to_view(self, uv: torch.Tensor) -> torch.Tensor:
+        """Unit view vectors (toward the camera, stage frame) ``(..., 3)`` at pixel coordinates ``uv (..., 2)``."""
+        return -self.pixel_to_ray(uv)[1]
+
+    @abc.abstractmethod
+    def project(self, points: torch.Tensor) -> torch.Tensor:
+        """Pixel coordinates ``(..., 2)`` (``(u, v)``, distortion applied) of stage points ``(..., 3)``."""
+
+    def _grid(self, dtype, device) -> torch.Tensor:
+        return pixel_grid(self.height, self.width, dtype=dtype, device=device)
+
+    def rays(self, dtype: torch.dtype = torch.float32, device=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-pixel ray origins and unit directions, each ``(1, 3, H, W)`` in the stage frame."""
+        o, d = self.pixel_to_ray(self._grid(dtype, device))
+        return _to_image(o), _to_image(d)
+
+    def forward(self, dtype: torch.dtype = torch.float32, device=None) -> torch.Tensor:
+        """Per-pixel unit view vectors ``(1, 3, H, W)`` (toward the camera, stage frame)."""
+        return _to_image(self.pixel_to_view(self._grid(dtype, device)))
+
+    @abc.abstractmethod
+    def to_dict(self) -> dict[str, Any]:
+        """The capture.json ``camera`` block (inverse of :func:`camera_from_dict`)."""
+
+
+def _vec3(value, what: str, *, file=None, field=None) -> torch.Tensor:
+    try:
+        t = torch.as_tensor(value, dtype=torch.float64)
+    except (TypeError, ValueError, RuntimeError):
+        raise CaptureError(f"{what} must be a list of 3 numbers, got {value!r}", file=file, field=field) from None
+    if t.shape != (3,) or not torch.isfinite(t).all():
+        raise CaptureError(f"{what} must be a list of 3 finite numbers, got {value!r}", file=file, field=field)
+    return t
+
+
+def _mat3(value, what: str, *, file=None, field=None) -> torch.Tensor:
+    try:
+        t = torch.as_tensor(value, dtype=torch.float64)
+    except (TypeError, ValueError, RuntimeError):
+        raise CaptureError(f"{what} must be a 3x3 list of numbers, got {value!r}", file=file, field=field) from None
+    if t.shape != (3, 3) or not torch.isfinite(t).all():
+        raise CaptureError(f"{what} must be a 3x3 list of finite numbers, got {value!r}", file=file, field=field)
+    return t
+
+
+def _size(value, what: str, *, file=None, field=None) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+        raise CaptureError(f"{what} must be a positive integer, got {value!r}", file=file, field=field)
+    return int(value)
+
+
+class OrthographicCamera(Camera):
+    """Orthographic camera with constant view vector (capture spec ``"model": "orthographic"``).
+
+    Args:
+        width, height: image size in pixels.
+        view: 3-vector toward the camera (normalised here).
+        up: stage direction of decreasing image row; must not be parallel to ``view``.
+        pixel_size: stage units per pixel for the ray origins; default ``2 / max(width, height)``.
+    """
+
+    model = "orthographic"
+
+    def __init__(self, width: int, height: int, view: Sequence[float] | torch.Tensor = (0.0, 0.0, 1.0),
+                 up: Sequence[float] | torch.Tensor = (0.0, 1.0, 0.0), pixel_size: float | None = None) -> None:
+        super().__init__()
+        self.width = _size(width, "width", field="camera.width")
+        self.height = _size(height, "height", field="camera.height")
+        v = _vec3(view, "view", field="camera.view")
+        u = _vec3(up, "up", field="camera.up")
+        nv, nu = torch.linalg.vector_norm(v), torch.linalg.vector_norm(u)
+        if nv <= 0:
+            raise CaptureError("view must be non-zero", field="camera.view")
+        if nu <= 0:
+            raise CaptureError("up must be non-zero", field="camera.up")
+        v, u = v / nv, u / nu
+        cr = torch.linalg.cross(u, v)
+        if torch.linalg.vector_norm(cr) <= 1e-6:
+            raise CaptureError("up must not be parallel to view", field="camera.up")
+        self._pixel_size_given = pixel_size is not None
+        if pixel_size is None:
+            pixel_size = 2.0 / max(self.width, self.height)
+        if isinstance(pixel_size, bool) or not (isinstance(pixel_size, (int, float)) and math.isfinite(pixel_size)
+                                                and pixel_size > 0):
+            raise CaptureError(f"pixel_size must be a positive number, got {pixel_size!r}", field="camera.pixel_size")
+        self.pixel_size = float(pixel_size)
+        right = cr / torch.linalg.vector_norm(cr)
+        up_o = torch.linalg.cross(v, right)  # = normalize(up - (up.v) v), exactly orthonormal
+        self._given_view = [float(x) for x in torch.as_tensor(view, dtype=torch.float64)]
+        self._given_up = [float(x) for x in torch.as_tensor(up, dtype=torch.float64)]
+        self.register_buffer("view", v)
+        self.register_buffer("up", up_o)
+        self.register_buffer("right", right)
+
+    def pixel_to_ray(self, uv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        dt, dev = uv.dtype, uv.device
+        s = self.pixel_size
+        x = (uv[..., 0:1] - (self.width - 1) / 2.0) * s
+        y = (uv[..., 1:2] - (self.height - 1) / 2.0) * s
+        origin = x * self.right.to(device=dev, dtype=dt) - y * self.up.to(device=dev, dtype=dt)
+        d = (-self.view).to(device=dev, dtype=dt).expand_as(origin)
+        return origin, d
+
+    def pixel_to_view(self, uv: torch.Tensor) -> torch.Tensor:
+        return self.view.to(device=uv.device, dtype=uv.dtype).expand(*uv.shape[:-1], 3)
+
+    def project(self, points: torch.Tensor) -> torch.Tensor:
+        dt, dev = points.dtype, points.device
+        s = self.pixel_size
+        u = (points @ self.right.to(device=dev, dtype=dt)) / s + (self.width - 1) / 2.0
+        v = -(points @ self.up.to(device=dev, dtype=dt)) / s + (self.height - 1) / 2.0
+        return torch.stack([u, v], dim=-1)
+
+    def to_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {"model": "orthographic", "width": self.width, "height": self.height,
+                             "view": list(self._given_view), "up": list(self._given_up)}
+        if self._pixel_size_given:
+            d["pixel_size"] = self.pixel_size
+        return d
+
+    def extra_repr(self) -> str:
+        return f"width={self.width}, height={self.height}, view={self.view.tolist()}, up={self.up.tolist()}"
+
+
+class PinholeCamera(Camera):
+    """Pinhole camera with OpenCV intrinsics, distortion and pose (capture spec ``"model": "pinhole"``).
+
+    Args:
+        width, height: image size in pixels.
+        K: ``(3, 3)`` intrinsics (positive focal lengths, last row ``[0, 0, 1]``; skew allowed).
+        distortion: OpenCV coefficients (4, 5, 8, 12 or 14) or ``None``.
+        R: ``(3, 3)`` rotation stage -> camera (default identity), orthonormal with det +1 to 1e-6.
+        t: ``(3,)`` translation (default zero): ``x_cam = R x_stage + t``.
+        undistort_iters: fixed-point steps of :func:`kornia.geometry.calibration.undistort_points`
+            (default 20: the step contracts by roughly the distortion's local slope; 20 steps reach ~1e-9 of
+            the normalised coordinate for the moderate lenses of light stages, see ``tests/test_calib_camera.py``).
+    """
+
+    model = "pinhole"
+
+    def __init__(self, width: int, height: int, K, distortion=None, R=None, t=None, undistort_iters: int = 20) -> None:
+        super().__init__()
+        self.width = _size(width, "width", field="camera.width")
+        self.height = _size(height, "height", field="camera.height")
+        Km = _mat3(K, "K", field="camera.K")
+        if not (Km[0, 0] > 0 and Km[1, 1] > 0):
+            raise CaptureError(f"K must have positive focal lengths K[0][0], K[1][1], got {Km[0, 0].item()}, "
+                               f"{Km[1, 1].item()}", field="camera.K")
+        if (Km[2] - torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)).abs().max() > 1e-12 or Km[1, 0] != 0:
+            raise CaptureError(f"K must be upper triangular with last row [0, 0, 1], got {Km.tolist()}",
+                               field="camera.K")
+        Rm = torch.eye(3, dtype=torch.float64) if R is None else _mat3(R, "R", field="camera.R")
+        err = (Rm @ Rm.T - torch.eye(3, dtype=torch.float64)).abs().max().item()
+        det = torch.linalg.det(Rm).item()
+        if err > _ORTHO_TOL or abs(det - 1.0) > _ORTHO_TOL:
+            raise CaptureError(f"R must be a rotation (orthonormal to 1e-6, det +1), got max|R R^T - I| = {err:.3g}, "
+                               f"det = {det:.6g}", field="camera.R")
+        tv = torch.zeros(3, dtype=torch.float64) if t is None else _vec3(t, "t", field="camera.t")
+        self._has_pose = R is not None or t is not None
+        dist = None
+        if distortion is not None:
+            try:
+                dist = torch.as_tensor(distortion, dtype=torch.float64)
+            except (TypeError, ValueError, RuntimeError):
+                raise CaptureError(f"distortion must be a list of numbers, got {distortion!r}",
+                                   field="camera.distortion") from None
+            if dist.dim() != 1 or dist.shape[0] not in DISTORTION_SIZES or not torch.isfinite(dist).all():
+                raise CaptureError(f"distortion must be a list of 4, 5, 8, 12 or 14 finite numbers (OpenCV order "
+                                   f"k1, k2, p1, p2[, k3...]), got {distortion!r}", field="camera.distortion")
+        if isinstance(undistort_iters, bool) or not isinstance(undistort_iters, int) or undistort_iters < 1:
+            raise ShapeError(f"undistort_iters must be a positive integer, got {undistort_iters!r}")
+        self.undistort_iters = undistort_iters
+        self._dist_given = dist is not None
+        # all-zero coefficients are the identity: skip the iteration (decided once, per fixed camera)
+        self._distorted = dist is not None and bool((dist != 0).any())
+        self.register_buffer("K", Km)
+        self.register_buffer("K_inv", torch.linalg.inv(Km))
+        self.register_buffer("R", Rm)
+        self.register_buffer("t", tv)
+        self.register_buffer("center", -(Rm.T @ tv))
+        self.register_buffer("distortion", dist if dist is not None else torch.zeros(0, dtype=torch.float64))
+
+    # normalised (z = 1 plane) coordinates of distorted pixels -> undistorted normalised coordinates
+    def _undistort_normalized(self, xy: torch.Tensor) -> torch.Tensor:
+        if not self._distorted:
+            return xy
+        eye = torch.eye(3, dtype=xy.dtype, device=xy.device)
+        flat = xy.reshape(-1, 2)
+        out = undistort_points(flat, eye, self.distortion.to(device=xy.device, dtype=xy.dtype), num_iters=self.undistort_iters)
+        return out.reshape(xy.shape)
+
+    def pixel_to_camera_ray(self, uv: torch.Tensor) -> torch.Tensor:
+        """Camera-frame ray ``K^-1 [u', v', 1]`` (``z = 1``, not normalised) ``(..., 3)`` of pixels ``uv (..., 2)``."""
+        dt, dev = uv.dtype, uv.device
+        Ki = self.K_inv.to(device=dev, dtype=dt)
+        ones = torch.ones_like(uv[..., :1])
+        # distorted pixel -> distorted normalised coordinates (K^-1 handles skew exactly), then undistort
+        xd = torch.cat([uv, ones], dim=-1) @ Ki.T
+        xy = self._undistort_normalized(xd[..., :2])
+        return torch.cat([xy, ones], dim=-1)
+
+    def pixel_to_ray(self, uv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        dt, dev = uv.dtype, uv.device
+        d_cam = self.pixel_to_camera_ray(uv)
+        d = _normalize(d_cam @ self.R.to(device=dev, dtype=dt))  # row-vector form of R^T d_cam
+        o = self.center.to(device=dev, dtype=dt).expand_as(d)
+        return o, d
+
+    def project(self, points: torch.Tensor) -> torch.Tensor:
+        """OpenCV projection (``cv2.projectPoints``) of stage points ``(..., 3)`` to pixels ``(..., 2)``.
+
+        Points behind the camera (``z_cam <= 0``) have no image; their result is meaningless (not NaN).
+        """
+        dt, dev = points.dtype, points.device
+        xc = points @ self.R.to(device=dev, dtype=dt).T + self.t.to(device=dev, dtype=dt)
+        z = xc[..., 2:3]
+        tiny = torch.finfo(dt).tiny
+        z = torch.where(z.abs() < tiny, torch.full_like(z, tiny), z)
+        xy = xc[..., :2] / z
+        if self._distorted:
+            eye = torch.eye(3, dtype=dt, device=dev)
+            xy = distort_points(xy.reshape(-1, 2), eye, self.distortion.to(device=dev, dtype=dt)).reshape(xy.shape)
+        ones = torch.ones_like(xy[..., :1])
+        return (torch.cat([xy, ones], dim=-1) @ self.K.to(device=dev, dtype=dt).T)[..., :2]
+
+    def to_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {"model": "pinhole", "width": self.width, "height": self.height, "K": self.K.tolist()}
+        if self._dist_given:
+            d["distortion"] = self.distortion.tolist()
+        d["R"] = self.R.tolist()
+        d["t"] = self.t.tolist()
+        return d
+
+    def extra_repr(self) -> str:
+        return f"width={self.width}, height={self.height}, distortion={self.distortion.numel()} coefficients"
+
+
+def camera_axis(camera: Camera) -> torch.Tensor:
+    """View direction of the optical axis ``(3,)`` float64: orthographic ``view``, pinhole ``-R^T [0, 0, 1]``.
+
+    This is the axis of the capture spec's coverage cone (``coverage_deg``).
+    """
+    if isinstance(camera, OrthographicCamera):
+        return camera.view.clone()
+    if isinstance(camera, PinholeCamera):
+        return -camera.R[2].clone()
+    raise ShapeError(f"camera_axis: expected an OrthographicCamera or PinholeCamera, got {type(camera).__name__}")
+
+
+_KEYS = {
+    "orthographic": {"model", "width", "height", "view", "up", "pixel_size"},
+    "pinhole": {"model", "width", "height", "K", "distortion", "R", "t"},
+}
+
+
+def camera_from_dict(d: Mapping[str, Any], *, file: str | None = None) -> Camera:
+    """Parse a capture.json ``camera`` block (capture spec) into a camera module.
+
+    Orthographic: ``width``, ``height``, ``view``, ``up`` (+ documented extension ``pixel_size``).
+    Pinhole: ``width``, ``height``, ``K``, optional ``distortion``, ``R``, ``t`` (defaults identity and zero,
+    i.e. the camera frame is the stage frame).  Unknown fields are an error (they are most likely typos).
+
+    Raises:
+        CaptureError: naming ``file`` and the field (``camera.K`` ...) and what was expected.
+    """
+    if not isinstance(d, Mapping):
+        raise CaptureError(f"expected an object, got {type(d).__name__}", file=file, field="camera")
+    model = d.get("model")
+    if model not in _KEYS:
+        raise CaptureError(f"model must be 'orthographic' or 'pinhole', got {model!r}", file=file, field="camera.model")
+    unknown = sorted(set(d) - _KEYS[model])
+    if unknown:
+        raise CaptureError(f"unknown field(s) {unknown} for a {model} camera (allowed: {sorted(_KEYS[model])})",
+                           file=file, field="camera")
+    for key in ("width", "height") + (("view", "up") if model == "orthographic" else ("K",)):
+        if key not in d:
+            raise CaptureError(f"missing required field for a {model} camera", file=file, field=f"camera.{key}")
+    try:
+        if model == "orthographic":
+            return OrthographicCamera(d["width"], d["height"], d["view"], d["up"], pixel_size=d.get("pixel_size"))
+        return PinholeCamera(d["width"], d["height"], d["K"], distortion=d.get("distortion"), R=d.get("R"),
+                             t=d.get("t"))
+    except CaptureError as err:
+        if file is None:
+            raise
+        raise CaptureError(str(err).split(": ", 1)[1] if err.field else str(err), file=file, field=err.field) from None
+
+
+# ------------------------------------------------------------------------------------- OpenCV calibration files
+_K_NAMES = ("camera_matrix", "cameraMatrix", "K", "intrinsic_matrix", "intrinsics", "M")
+_D_NAMES = ("distortion_coefficients", "distCoeffs", "dist_coeffs", "D", "distortion", "dist")
+_W_NAMES = ("image_width", "width", "imageWidth")
+_H_NAMES = ("image_height", "height", "imageHeight")
+
+
+def _parse_fs_yaml(text: str, path: str) -> dict[str, Any]:
+    """Minimal reader of OpenCV FileStorage YAML (``%YAML:1.0``): top-level scalars and ``!!opencv-matrix``
+    maps with ``rows``, ``cols``, ``dt`` and a flow-sequence ``data: [ ... ]`` (possibly over several lines).
+    """
+    out: dict[str, Any] = {}
+    lines = text.splitlines()
+    i = 0
+    current: str | None = None
+    mat: dict[str, Any] = {}
+    while i < len(lines):
+        raw = lines[i]
+        line = raw.split("#", 1)[0].rstrip() if not raw.lstrip().startswith("%") else ""
+        i += 1
+        if not line.strip() or line.strip() == "---":
+            continue
+        indented = line[0] in " \t"
+        key, sep, value = line.strip().partition(":")
+        if not sep:
+            raise CalibrationError(f"{path}: line {i}: expected 'key: value', got {raw.strip()!r}")
+        key, value = key.strip(), value.strip()
+        if not indented:
+            current = None
+            if value.startswith("!!opencv-matrix") or value.startswith("!<tag:yaml.org,2002:opencv-matrix>"):
+                current = key
+                mat = {}
+                out[key] = mat
+            elif value == "":
+                current = key
+                mat = {}
+                out[key] = mat
+            else:
+                out[key] = _yaml_scalar(value)
+            continue
+        if current is None:
+            raise CalibrationError(f"{path}: line {i}: unexpected indented line {raw.strip()!r}")
+        if key == "data":
+            buf = value
+            while buf.count("[") > buf.count("]") and i < len(lines):
+                buf += " " + lines[i].split("#", 1)[0].strip()
+                i += 1
+            if not (buf.startswith("[") and buf.endswith("]")):
+                raise CalibrationError(f"{path}: {current}.data: expected a list '[ ... ]'")
+            try:
+                mat["data"] = [float(x) for x in buf[1:-1].replace("\n", " ").split(",") if x.strip()]
+            except ValueError:
+                raise CalibrationError(f"{path}: {current}.data: expected numbers, got {buf!r}") from None
+        else:
+            mat[key] = _yaml_scalar(value)
+    return out
+
+
+def _yaml_scalar(value: str) -> Any:
+    v = value.strip().strip('"').strip("'")
+    for conv in (int, float):
+        try:
+            return conv(v)
+        except ValueError:
+            pass
+    return v
+
+
+def _as_matrix(obj: Any, name: str, path: str) -> list[list[float]] | list[float]:
+    """An OpenCV matrix map ``{rows, cols, dt, data}`` or a plain (nested) list -> nested list of floats."""
+    if isinstance(obj, Mapping):
+        if "data" not in obj:
+            raise CalibrationError(f"{path}: {name}: expected an opencv-matrix with rows, cols and data")
+        data = [float(x) for x in obj["data"]]
+        rows, cols = int(obj.get("rows", 1)), int(obj.get("cols", len(data)))
+        if rows * cols != len(data):
+            raise CalibrationError(f"{path}: {name}: rows*cols = {rows * cols} but data has {len(data)} values")
+        return [data[r * cols:(r + 1) * cols] for r in range(rows)]
+    if isinstance(obj, (list, tuple)):
+        return [list(map(float, r)) if isinstance(r, (list, tuple)) else float(r) for r in obj]  # type: ignore[misc]
+    raise CalibrationError(f"{path}: {name}: expected a matrix, got {type(obj).__name__}")
+
+
+def read_opencv_calibration(path) -> dict[str, Any]:
+    """Read an OpenCV camera calibration (FileStorage YAML ``%YAML:1.0`` with ``!!opencv-matrix``, or JSON).
+
+    Recognised names: ``camera_matrix``/``cameraMatrix``/``K`` (3x3), ``distortion_coefficients``/
+    ``distCoeffs``/``D`` (4, 5, 8, 12 or 14 values, any of 1xN / Nx1), ``image_width``/``image_height``.
+
+    Returns:
+        ``{"K": 3x3 list, "distortion": list or None, "width": int or None, "height": int or None}``.
+
+    Raises:
+        CalibrationError: unreadable file, missing camera matrix, wrong sizes (one line naming the file).
+    """
+    p = str(path)
+    try:
+        with open(p, encoding="utf-8") as fh:
+            text = fh.read()
+    except OSError as err:
+        raise CalibrationError(f"{p}: cannot read OpenCV calibration file: {err.strerror or err}") from None
+    stripped = text.lstrip()
+    if stripped.startswith("{"):
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as err:
+            raise CalibrationError(f"{p}: invalid JSON at line {err.lineno}: {err.msg}") from None
+        if isinstance(data, Mapping) and "opencv_storage" in data and isinstance(data["opencv_storage"], Mapping):
+            data = data["opencv_storage"]
+        if not isinstance(data, Mapping):
+            raise CalibrationError(f"{p}: expected a JSON object at the top level")
+    elif stripped.startswith("%YAML") or ":" in stripped:
+        data = _parse_fs_yaml(text, p)
+    else:
+        raise CalibrationError(f"{p}: not an OpenCV FileStorage YAML (%YAML:1.0) or JSON file")
+
+    def pick(names):
+        for n in names:
+            if n in data:
+                return n, data[n]
+        return None, None
+
+    kname, kobj = pick(_K_NAMES)
+    if kobj is None:
+        raise CalibrationError(f"{p}: no camera matrix (expected one of {', '.join(_K_NAMES)})")
+    K = _as_matrix(kobj, kname, p)
+    Kt = torch.as_tensor(K, dtype=torch.float64)
+    if Kt.numel() != 9:
+        raise CalibrationError(f"{p}: {kname}: expected a 3x3 matrix, got {Kt.numel()} values")
+    K = Kt.reshape(3, 3).tolist()
+    dname, dobj = pick(_D_NAMES)
+    dist = None
+    if dobj is not None:
+        dl = torch.as_tensor(_as_matrix(dobj, dname, p), dtype=torch.float64).reshape(-1).tolist()
+        if len(dl) not in DISTORTION_SIZES:
+            raise CalibrationError(f"{p}: {dname}: expected 4, 5, 8, 12 or 14 coefficients, got {len(dl)}")
+        dist = dl
+    _, w = pick(_W_NAMES)
+    _, h = pick(_H_NAMES)
+    for name, v in (("image_width", w), ("image_height", h)):
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v <= 0):
+            raise CalibrationError(f"{p}: {name}: expected a positive integer, got {v!r}")
+    return {"K": K, "distortion": dist, "width": w, "height": h}
