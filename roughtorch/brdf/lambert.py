@@ -1,0 +1,46 @@
+"""Lambertian (ideal diffuse) BRDF.
+
+Lambert 1760, *Photometria*; any rendering text, e.g. Pharr, Jakob & Humphreys, PBRT 4th ed. §9.2::
+
+    f_r(wi, wo) = 1 / pi    if n.wi > 0 and n.wo > 0, else 0      [sr^-1]
+
+Directional albedo ``int f_r cos(theta_i) dw_i = 1`` exactly for every ``wo``; scale by the diffuse albedo
+``rho`` outside.  No parameters.
+
+==============  =========================  ==========
+input           domain                     range
+==============  =========================  ==========
+``wi, wo, n``   unit ``(..., 3)``          f in {0, 1/pi}
+==============  =========================  ==========
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from ._geometry import geometry
+
+__all__ = ["lambert", "Lambert"]
+
+
+def lambert(
+    wi: torch.Tensor, wo: torch.Tensor, normal: torch.Tensor, tangent: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Lambertian BRDF ``1/pi`` above the surface, 0 below; shape = broadcast leading dims.
+
+    ``tangent`` is accepted (and may be ``None``) for a uniform model signature; it does not change the value.
+    """
+    g = geometry(wi, wo, normal, tangent)
+    # 0 * cos keeps the result attached to the inputs' autograd graph (gradient exactly 0).
+    return g.mask(torch.full_like(g.cos_i, 1.0 / math.pi) + 0.0 * g.cos_i)
+
+
+class Lambert(nn.Module):
+    """Module form of :func:`lambert`."""
+
+    def forward(
+        self, wi: torch.Tensor, wo: torch.Tensor, normal: torch.Tensor, tangent: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        return lambert(wi, wo, normal, tangent)

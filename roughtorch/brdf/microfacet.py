@@ -1,0 +1,214 @@
+"""Torrance-Sparrow / Cook-Torrance microfacet BRDF with anisotropic Beckmann and GGX distributions.
+
+Cook & Torrance 1982; Walter et al. 2007, "Microfacet Models for Refraction through Rough Surfaces" (EGSR),
+eq. 20; anisotropic D and Smith Lambda as in Heitz 2014, "Understanding the Masking-Shadowing Function in
+Microfacet-Based BRDFs" (JCGT 3(2)), which replace ``alpha`` by the projected roughness
+``a_proj^2 = a_u^2 cos^2(phi) + a_v^2 sin^2(phi)`` in Walter's isotropic formulas::
+
+    f_r(wi, wo) = F(wi.h) D(h) G2(wi, wo, h) / (4 cos_i cos_o),     h = (wi + wo) / |wi + wo|
+
+Distributions, with ``(h_t, h_b, h_n)`` the local coordinates of ``h``::
+
+    Beckmann:  D(h) = exp(-(h_t^2/a_u^2 + h_b^2/a_v^2) / h_n^2) / (pi a_u a_v h_n^4)
+    GGX:       D(h) = 1 / (pi a_u a_v (h_t^2/a_u^2 + h_b^2/a_v^2 + h_n^2)^2)
+
+both normalised as ``int D(h) (h.n) dw_h = 1`` (tested).  Exact Smith ``Lambda`` of a direction ``v`` with
+local coordinates ``(x, y, z)``, ``q = (a_u^2 x^2 + a_v^2 y^2) / z^2`` (``= a_proj^2 tan^2 theta``)::
+
+    Beckmann:  a = 1/sqrt(q),  Lambda = (erf(a) - 1)/2 + exp(-a^2) / (2 a sqrt(pi))   (Walter 2007, exact Beckmann G1 = 1/(1+Lambda))
+    GGX:       Lambda = (sqrt(1 + q) - 1) / 2                                      (Walter 2007, GGX G1 = 1/(1+Lambda))
+
+Masking-shadowing ``G2`` (keyword ``masking``):
+
+* ``"correlated"`` (default): height-correlated Smith, ``G2 = 1 / (1 + Lambda(wi) + Lambda(wo))``
+  (Heitz 2014, height-correlated form).  Chosen because a microfacet high on the surface is both less
+  masked and less shadowed; the separable product ignores that correlation and over-darkens, most at
+  grazing angles (Heitz 2014 recommends the correlated form as the more accurate one).
+* ``"separable"``: uncorrelated, ``G2 = G1(wi) G1(wo)``, ``G1 = 1 / (1 + Lambda)`` (Walter 2007, separable Smith approximation).
+
+For reflection both ``wi.h = wo.h > 0`` and ``h.n > 0`` whenever ``wi, wo`` are above the surface, so the
+``chi+`` factors of the papers are 1 on the valid set.  With ``F = 1`` the white-furnace albedo is ``<= 1``
+for every view (microfacet energy bound; tested), approaching 1 for smooth surfaces at normal incidence.
+
+Fresnel: ``f0`` -> Schlick ``F(wi.h)``; ``ior`` -> exact unpolarized dielectric ``F(wi.h)``; neither ->
+``F = 1`` (perfect reflector, default); both -> error.
+
+=============  =======================  ==========================================
+parameter      domain                   notes
+=============  =======================  ==========================================
+``alpha_u``    [1e-3, 1] (clamped >=    roughness along ``tangent`` (Beckmann: RMS
+               1e-4); GGX also >1 ok    slope; GGX: Trowbridge-Reitz width)
+``alpha_v``    same                     roughness along ``n x tangent``
+``f0``         [0, 1] or None           Schlick; None -> F = 1
+``ior``        (0, inf) or None         typ. 1.3-2.5; eta < 1 gives TIR (F = 1)
+=============  =======================  ==========================================
+
+Range: ``f_r >= 0``, finite; 0 below the horizon.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from ..errors import RoughtorchError
+from ._geometry import Geometry, as_param, broadcast_params, geometry
+from .fresnel import dielectric, schlick
+
+__all__ = [
+    "ALPHA_MIN",
+    "MASKING",
+    "beckmann_d",
+    "ggx_d",
+    "beckmann_lambda",
+    "ggx_lambda",
+    "beckmann",
+    "ggx",
+    "Beckmann",
+    "GGX",
+]
+
+ALPHA_MIN = 1e-4
+MASKING = ("correlated", "separable")
+_A_MAX = 40.0  # Beckmann Lambda(a) underflows to 0 in float64 well before a = 27
+
+
+def beckmann_d(hx, hy, hz, alpha_u, alpha_v) -> torch.Tensor:
+    """Anisotropic Beckmann NDF of a unit ``h`` with local coordinates ``(hx, hy, hz)``, ``hz > 0``."""
+    ex = ((hx / alpha_u) ** 2 + (hy / alpha_v) ** 2) / (hz * hz)
+    # exp of a sum so that exp(-ex) -> 0 is never multiplied by an overflowing 1/hz^4 (float32 gradients)
+    return torch.exp(-ex - 4.0 * torch.log(hz)) / (math.pi * alpha_u * alpha_v)
+
+
+def ggx_d(hx, hy, hz, alpha_u, alpha_v) -> torch.Tensor:
+    """Anisotropic GGX (Trowbridge-Reitz) NDF of a unit ``h``; written without division by ``hz``."""
+    s = (hx / alpha_u) ** 2 + (hy / alpha_v) ** 2 + hz * hz
+    return 1.0 / (math.pi * alpha_u * alpha_v * s * s)
+
+
+def _q(x, y, z, alpha_u, alpha_v):
+    return (alpha_u * alpha_u) * (x * x) + (alpha_v * alpha_v) * (y * y), z
+
+
+def beckmann_lambda(x, y, z, alpha_u, alpha_v) -> torch.Tensor:
+    """Exact Smith Lambda of the anisotropic Beckmann NDF for a direction with local coords ``(x, y, z > 0)``."""
+    tiny = torch.finfo(z.dtype).tiny
+    s2, z = _q(x, y, z, alpha_u, alpha_v)
+    a = (z * torch.rsqrt(s2.clamp(min=tiny))).clamp(max=_A_MAX)
+    return 0.5 * (torch.exp(-a * a) / (a * math.sqrt(math.pi)) - torch.special.erfc(a))
+
+
+def ggx_lambda(x, y, z, alpha_u, alpha_v) -> torch.Tensor:
+    """Exact Smith Lambda of the anisotropic GGX NDF, ``(sqrt(1 + q) - 1)/2`` in cancellation-free form."""
+    s2, z = _q(x, y, z, alpha_u, alpha_v)
+    q = s2 / (z * z)
+    return q / (2.0 * (torch.sqrt(1.0 + q) + 1.0))
+
+
+def _fresnel(g: Geometry, f0, ior) -> torch.Tensor | None:
+    if f0 is not None and ior is not None:
+        raise RoughtorchError("fresnel: give f0 (Schlick) or ior (dielectric), not both")
+    if ior is not None:
+        return dielectric(g.cos_d, as_param(ior, "ior", g.hz))
+    if f0 is not None:
+        return schlick(g.cos_d, as_param(f0, "f0", g.hz))
+    return None
+
+
+def _microfacet(dist, lam, wi, wo, normal, tangent, alpha_u, alpha_v, f0, ior, masking) -> torch.Tensor:
+    if masking not in MASKING:
+        raise RoughtorchError(f"masking: expected one of {MASKING}, got {masking!r}")
+    g = geometry(wi, wo, normal, tangent)
+    au = as_param(alpha_u, "alpha_u", g.hz, lo=ALPHA_MIN)
+    av = as_param(alpha_v, "alpha_v", g.hz, lo=ALPHA_MIN)
+    broadcast_params(g, alpha_u=au, alpha_v=av)
+    d = dist(g.hx, g.hy, g.hz, au, av)
+    li = lam(g.xi, g.yi, g.cos_i, au, av)
+    lo = lam(g.xo, g.yo, g.cos_o, au, av)
+    if masking == "correlated":
+        g2 = 1.0 / (1.0 + (li + lo))
+    else:
+        g2 = 1.0 / ((1.0 + li) * (1.0 + lo))
+    f = d * g2 / (4.0 * g.cos_i * g.cos_o)
+    fr = _fresnel(g, f0, ior)
+    if fr is not None:
+        f = f * fr
+    return g.mask(f)
+
+
+def beckmann(
+    wi: torch.Tensor,
+    wo: torch.Tensor,
+    normal: torch.Tensor,
+    tangent: torch.Tensor,
+    alpha_u: torch.Tensor | float,
+    alpha_v: torch.Tensor | float,
+    f0: torch.Tensor | float | None = None,
+    ior: torch.Tensor | float | None = None,
+    *,
+    masking: str = "correlated",
+) -> torch.Tensor:
+    """Cook-Torrance BRDF with the anisotropic Beckmann NDF and exact Smith masking (module docstring).
+
+    Args:
+        wi, wo, normal: ``(..., 3)`` unit vectors pointing away from the surface.
+        tangent: ``(..., 3)``, direction of ``alpha_u``.
+        alpha_u, alpha_v: Beckmann RMS slopes, broadcastable to the leading dims.
+        f0: Schlick reflectance at normal incidence, or ``None``.
+        ior: relative index of refraction for the exact dielectric Fresnel, or ``None``.
+        masking: ``"correlated"`` (default) or ``"separable"`` Smith ``G2``.
+
+    Returns:
+        ``(...)`` BRDF values in ``sr^-1``, 0 below the horizon.
+
+    Raises:
+        RoughtorchError: both ``f0`` and ``ior`` given, or an unknown ``masking``.
+        ShapeError: malformed or non-broadcasting inputs.
+    """
+    return _microfacet(beckmann_d, beckmann_lambda, wi, wo, normal, tangent, alpha_u, alpha_v, f0, ior, masking)
+
+
+def ggx(
+    wi: torch.Tensor,
+    wo: torch.Tensor,
+    normal: torch.Tensor,
+    tangent: torch.Tensor,
+    alpha_u: torch.Tensor | float,
+    alpha_v: torch.Tensor | float,
+    f0: torch.Tensor | float | None = None,
+    ior: torch.Tensor | float | None = None,
+    *,
+    masking: str = "correlated",
+) -> torch.Tensor:
+    """Cook-Torrance BRDF with the anisotropic GGX NDF and exact Smith masking (module docstring).
+
+    Arguments, returns and errors as :func:`beckmann`; ``alpha_u, alpha_v`` are GGX widths.
+    """
+    return _microfacet(ggx_d, ggx_lambda, wi, wo, normal, tangent, alpha_u, alpha_v, f0, ior, masking)
+
+
+class Beckmann(nn.Module):
+    """Module form of :func:`beckmann`; ``masking`` is fixed at construction."""
+
+    def __init__(self, masking: str = "correlated") -> None:
+        super().__init__()
+        if masking not in MASKING:
+            raise RoughtorchError(f"masking: expected one of {MASKING}, got {masking!r}")
+        self.masking = masking
+
+    def forward(self, wi, wo, normal, tangent, alpha_u, alpha_v, f0=None, ior=None) -> torch.Tensor:  # noqa: D102
+        return beckmann(wi, wo, normal, tangent, alpha_u, alpha_v, f0, ior, masking=self.masking)
+
+
+class GGX(nn.Module):
+    """Module form of :func:`ggx`; ``masking`` is fixed at construction."""
+
+    def __init__(self, masking: str = "correlated") -> None:
+        super().__init__()
+        if masking not in MASKING:
+            raise RoughtorchError(f"masking: expected one of {MASKING}, got {masking!r}")
+        self.masking = masking
+
+    def forward(self, wi, wo, normal, tangent, alpha_u, alpha_v, f0=None, ior=None) -> torch.Tensor:  # noqa: D102
+        return ggx(wi, wo, normal, tangent, alpha_u, alpha_v, f0, ior, masking=self.masking)
