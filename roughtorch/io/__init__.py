@@ -10,6 +10,18 @@ from __future__ import annotations
 
 from .exr import read_exr, write_exr
 from .images import Image, read_image, read_png, read_tiff, write_png, write_png16, write_tiff16
+from .raw import (
+    Demosaic,
+    RawMosaic,
+    WhiteBalance,
+    demosaic,
+    demosaic_saturation,
+    linearize,
+    read_raw,
+    read_raw_image,
+    white_balance,
+    white_balance_gains,
+)
 
 __all__ = [
     "Image",
@@ -21,4 +33,14 @@ __all__ = [
     "write_png",
     "write_png16",
     "write_tiff16",
+    "RawMosaic",
+    "read_raw",
+    "read_raw_image",
+    "linearize",
+    "demosaic",
+    "Demosaic",
+    "demosaic_saturation",
+    "white_balance",
+    "white_balance_gains",
+    "WhiteBalance",
 ]

@@ -1,0 +1,385 @@
+"""Camera RAW on the photometric path: rawpy mosaic -> linear -> exportable demosaic, explicit white balance.
+
+Decode (``../shared/spec/capture-format.md``, "Pixels": RAW is linear via its black and white levels)::
+
+    linear(i, j) = (mosaic(i, j) - black(i mod 2, j mod 2)) / (white - black(i mod 2, j mod 2))
+
+``mosaic`` is rawpy's ``raw_image_visible`` (sensor orientation, the file's ``flip`` is *not* applied: every
+image of a capture comes from the same sensor, and a warning says when the file asks for a rotation),
+``black`` the per-CFA-site black level (rawpy ``black_level_per_channel`` indexed by the colour of each
+site) and ``white`` rawpy's ``white_level``.  Values are not clipped: below-black noise stays negative
+(unbiased averages; callers mask negatives with a reason) and ``saturation`` marks sites at/above
+``white``.  LibRaw's ``postprocess`` is never used here: it applies a gamma curve, auto-brightness and a
+content-dependent maximum, which break linearity between the images of a capture.
+
+Demosaic (:func:`demosaic`, :class:`Demosaic`), batch-first ``(B, 1, H, W) -> (B, 3, H', W')``:
+
+* ``"bilinear"``: a sampled channel keeps its sample exactly; missing ones are the normalised convolution
+  ``conv(x * m_c, T) / conv(m_c, T)`` with the tent kernel ``T = [[1,2,1],[2,4,2],[1,2,1]]`` and the CFA
+  mask ``m_c``.  For a Bayer CFA this is exactly bilinear interpolation (the mean of the 2 or 4 nearest
+  same-colour sites); at the borders it averages the neighbours that exist.  Only convolutions,
+  arithmetic and ``where``: ONNX-exportable with dynamic H, W.  (kornia's ``raw_to_rgb`` covers the four
+  Bayer layouts with a different border rule; these fixed kernels serve any 2x2 CFA and keep samples
+  bit-exact.)  Reproduces constant colours everywhere and linear ramps exactly away from the border.
+* ``"bin2x2"``: each 2x2 CFA block gives one pixel (H' = H // 2, W' = W // 2; an odd last row/column is
+  dropped): R and B are the block's samples, G the mean of its greens.  No interpolation, half resolution.
+
+White balance (:func:`white_balance`, :func:`white_balance_gains`) is a separate, explicit step; the
+default everywhere is ``"none"``.  It is a per-channel gain, so it cancels in every ratio of two images of
+the same channel: the moments (M1/M0, M2/M0: normals, reflection vectors, roughness) do not depend on it.
+It does matter for colour albedo (diffuse/specular ``R, G, B``): without it, albedo is in camera RGB
+(sensor primaries under the stage's illuminant).  Use ``"camera"`` (as-shot), ``"daylight"`` or user gains
+only when colour albedo must be comparable across cameras, and apply the same gains to every image.
+"""
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .._checks import check_floating, check_shape
+from ..errors import ImageReadError, ShapeError
+from .exr import _captured_output, _library_reason
+from .images import Image, _check_file, _fail, _one_line, select_channels
+
+__all__ = [
+    "RawMosaic",
+    "read_raw",
+    "linearize",
+    "cfa_from_string",
+    "demosaic",
+    "Demosaic",
+    "demosaic_saturation",
+    "white_balance_gains",
+    "white_balance",
+    "WhiteBalance",
+    "read_raw_image",
+]
+
+_COLOUR_INDEX = {"R": 0, "G": 1, "B": 2}
+
+
+@dataclass
+class RawMosaic:
+    """A camera RAW mosaic with what is needed to make it linear.
+
+    Attributes:
+        mosaic: float32 ``(H, W)`` raw code values (rawpy ``raw_image_visible``), not normalised.
+        cfa: int ``(2, 2)`` colour of each site of the repeating block at the top-left: 0 = R, 1 = G, 2 = B.
+        black_level: float64 ``(2, 2)`` black level of each CFA site.
+        white_level: float, the saturation code value.
+        saturation: bool ``(H, W)``, True where ``mosaic >= white_level``.
+        camera_white_balance: float64 ``(3,)`` as-shot R, G, B gains normalised to G = 1, or None.
+        daylight_white_balance: float64 ``(3,)`` daylight gains normalised to G = 1, or None.
+        rgb_xyz_matrix: float64 ``(3, 3)`` camera-from-XYZ matrix (rows R, G, B), or None when the file has none.
+        color_desc: rawpy's colour letters (e.g. ``"RGBG"``); raw_pattern: rawpy's ``(2, 2)`` indices into them.
+        path, warnings: the file and notes about the decode.
+    """
+
+    mosaic: np.ndarray
+    cfa: np.ndarray
+    black_level: np.ndarray
+    white_level: float
+    saturation: np.ndarray
+    camera_white_balance: np.ndarray | None
+    daylight_white_balance: np.ndarray | None
+    rgb_xyz_matrix: np.ndarray | None
+    color_desc: str
+    raw_pattern: np.ndarray
+    path: str
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def bit_depth(self) -> int:
+        return max(1, int(np.ceil(np.log2(self.white_level + 1))))
+
+
+def _gains(values, desc: str) -> np.ndarray | None:
+    """rawpy 4-vector in colour_desc order -> (3,) RGB gains normalised to G = 1 (None if unusable)."""
+    try:
+        v = [float(x) for x in values]
+    except (TypeError, ValueError):
+        return None
+    acc = {0: [], 1: [], 2: []}
+    for letter, val in zip(desc, v):
+        if letter in _COLOUR_INDEX and np.isfinite(val) and val > 0:
+            acc[_COLOUR_INDEX[letter]].append(val)
+    if not all(acc.values()):
+        return None
+    g = np.array([np.mean(acc[c]) for c in range(3)], dtype=np.float64)
+    return g / g[1]
+
+
+def _rawpy_fields(rawpy, p: Path):
+    """Open with rawpy and copy out what :func:`read_raw` needs (no LibRaw post-processing)."""
+    with rawpy.imread(str(p)) as r:
+        desc = r.color_desc.decode("ascii", "replace")
+        pattern = None if r.raw_pattern is None else np.array(r.raw_pattern, dtype=np.int64)
+        mosaic_u = r.raw_image_visible
+        mosaic_u = None if mosaic_u is None else np.array(mosaic_u, copy=True)
+        colours = r.raw_colors_visible
+        colours = None if colours is None else np.array(colours[:2, :2], dtype=np.int64)
+        blpc = list(r.black_level_per_channel)
+        white = float(r.white_level)
+        cam_wb = list(r.camera_whitebalance)
+        day_wb = list(r.daylight_whitebalance)
+        try:
+            mat = np.array(r.rgb_xyz_matrix, dtype=np.float64)
+        except Exception:  # not every build exposes it
+            mat = None
+        flip = int(r.sizes.flip)
+    return desc, pattern, mosaic_u, colours, blpc, white, cam_wb, day_wb, mat, flip
+
+
+def read_raw(path: str | os.PathLike, *, field: str | None = None) -> RawMosaic:
+    """Read a camera RAW file with rawpy (no post-processing): mosaic, CFA, black/white levels, WB, matrix.
+
+    Raises:
+        ImageReadError: missing/unreadable/corrupt file, a format LibRaw does not read, or a sensor that is
+            not a 2x2 R/G/B colour filter array (X-Trans, 4-colour CMYG, Foveon and linear DNGs are refused).
+    """
+    import rawpy
+
+    p = Path(path)
+    _check_file(p, field)
+    error: Exception | None = None
+    with _captured_output() as captured:  # LibRaw prints diagnostics such as "Unexpected end of file"
+        try:
+            result = _rawpy_fields(rawpy, p)
+        except Exception as e:
+            error = e
+    if error is not None:
+        e = error
+        if isinstance(e, MemoryError):
+            raise _fail(p, "not enough memory to decode the RAW file (corrupt size fields?)", field) from None
+        msg = _one_line(e).strip("b'\"")
+        said = _library_reason(captured[0] if captured else "", p)
+        if said:
+            msg = f"{msg}; LibRaw: {said}"
+        raise _fail(p, f"cannot decode camera RAW file with rawpy/LibRaw ({type(e).__name__}: {msg})",
+                    field) from None
+    desc, pattern, mosaic_u, colours, blpc, white, cam_wb, day_wb, mat, flip = result
+    if mosaic_u is None or mosaic_u.ndim != 2 or pattern is None or colours is None:
+        raise _fail(p, "unsupported RAW: not a colour-filter-array mosaic (linear or Foveon data?)", field)
+    if pattern.shape != (2, 2) or mosaic_u.shape[0] < 2 or mosaic_u.shape[1] < 2:
+        raise _fail(p, f"unsupported RAW: CFA pattern of shape {pattern.shape}; only 2x2 (Bayer) CFAs are "
+                       "read", field)
+    letters = [[desc[int(c)] if 0 <= int(c) < len(desc) else "?" for c in row] for row in colours]
+    if any(ch not in _COLOUR_INDEX for row in letters for ch in row) or \
+            {ch for row in letters for ch in row} != {"R", "G", "B"}:
+        raise _fail(p, f"unsupported RAW: CFA colours {letters} (colour_desc {desc!r}); expected a 2x2 "
+                       "R/G/B pattern", field)
+    cfa = np.array([[_COLOUR_INDEX[ch] for ch in row] for row in letters], dtype=np.int64)
+    if len(blpc) < 4:
+        blpc = (blpc + [0] * 4)[:4]
+    black = np.array([[float(blpc[int(c)]) for c in row] for row in colours], dtype=np.float64)
+    if not np.isfinite(white) or white <= black.max():
+        raise _fail(p, f"corrupt RAW: white level {white} not above black levels {black.ravel().tolist()}", field)
+    warnings: list[str] = []
+    if flip:
+        warnings.append(f"{p.name}: file asks for orientation flip {flip}; returned in sensor orientation")
+    if mat is not None and (mat.shape[0] < 3 or mat.shape[1] != 3 or not np.isfinite(mat).all()
+                            or not np.any(mat[:3])):
+        mat = None
+    elif mat is not None:
+        mat = mat[:3]
+    return RawMosaic(
+        mosaic=mosaic_u.astype(np.float32),
+        cfa=cfa,
+        black_level=black,
+        white_level=white,
+        saturation=mosaic_u >= white,
+        camera_white_balance=_gains(cam_wb, desc),
+        daylight_white_balance=_gains(day_wb, desc),
+        rgb_xyz_matrix=mat,
+        color_desc=desc,
+        raw_pattern=pattern,
+        path=str(p),
+        warnings=warnings,
+    )
+
+
+def linearize(raw: RawMosaic) -> np.ndarray:
+    """``(mosaic - black) / (white - black)`` per CFA site, float32 ``(H, W)``; computed in float64, unclipped."""
+    h, w = raw.mosaic.shape
+    reps = ((h + 1) // 2, (w + 1) // 2)
+    black = np.tile(raw.black_level, reps)[:h, :w]
+    return ((raw.mosaic.astype(np.float64) - black) / (raw.white_level - black)).astype(np.float32)
+
+
+# ------------------------------------------------------------------------------------------ demosaic
+_BAYER = {"RGGB": ((0, 1), (1, 2)), "BGGR": ((2, 1), (1, 0)), "GRBG": ((1, 0), (2, 1)), "GBRG": ((1, 2), (0, 1))}
+
+
+def cfa_from_string(name: str) -> np.ndarray:
+    """``"RGGB"``, ``"BGGR"``, ``"GRBG"`` or ``"GBRG"`` (row-major top-left 2x2 block) -> int ``(2, 2)``."""
+    key = str(name).upper()
+    if key not in _BAYER:
+        raise ShapeError(f"cfa: expected one of {sorted(_BAYER)} or a (2, 2) array of 0/1/2, got {name!r}")
+    return np.array(_BAYER[key], dtype=np.int64)
+
+
+def _as_cfa(cfa) -> tuple[tuple[int, int], tuple[int, int]]:
+    if isinstance(cfa, str):
+        cfa = cfa_from_string(cfa)
+    a = np.asarray(cfa.detach().cpu() if isinstance(cfa, torch.Tensor) else cfa)
+    if a.shape != (2, 2) or a.dtype.kind not in "iu" or not set(a.ravel().tolist()) == {0, 1, 2}:
+        raise ShapeError(f"cfa: expected a (2, 2) integer array using each of 0=R, 1=G, 2=B, got {a.tolist()}")
+    return ((int(a[0, 0]), int(a[0, 1])), (int(a[1, 0]), int(a[1, 1])))
+
+
+def _site_masks(cfa, h: int, w: int, device, dtype) -> torch.Tensor:
+    """(3, H, W) masks: 1 where the CFA samples channel c (built from arange: dynamic-shape exportable)."""
+    rows = torch.arange(h, device=device) % 2
+    cols = torch.arange(w, device=device) % 2
+    site = rows[:, None] * 2 + cols[None, :]
+    flat = torch.tensor([cfa[0][0], cfa[0][1], cfa[1][0], cfa[1][1]], device=device)
+    colour = flat[site]
+    return torch.stack([(colour == c) for c in range(3)]).to(dtype)
+
+
+def _check_mosaic(x: torch.Tensor, name: str = "mosaic") -> None:
+    check_shape(x, ("B", 1, "H", "W"), name)
+    check_floating(x, name)
+    if x.shape[-2] < 2 or x.shape[-1] < 2:
+        raise ShapeError(f"{name}: expected H, W >= 2 for a 2x2 CFA, got {tuple(x.shape)}")
+
+
+def demosaic(mosaic: torch.Tensor, cfa, method: str = "bilinear") -> torch.Tensor:
+    """Demosaic a linear CFA mosaic.
+
+    Args:
+        mosaic: ``(B, 1, H, W)`` float, linear (see :func:`linearize`).
+        cfa: ``(2, 2)`` ints 0=R 1=G 2=B for the top-left block, or ``"RGGB"``-style string.
+        method: ``"bilinear"`` -> ``(B, 3, H, W)``; ``"bin2x2"`` -> ``(B, 3, H // 2, W // 2)``.
+
+    Returns:
+        ``(B, 3, H', W')`` linear R, G, B on the input's device and dtype.
+    """
+    pattern = _as_cfa(cfa)
+    _check_mosaic(mosaic)
+    if method == "bilinear":
+        h, w = mosaic.shape[-2:]
+        m = _site_masks(pattern, h, w, mosaic.device, mosaic.dtype)[None]  # (1, 3, H, W)
+        tent = torch.tensor([[1.0, 2.0, 1.0], [2.0, 4.0, 2.0], [1.0, 2.0, 1.0]], dtype=torch.float64)
+        kernel = (tent / 4.0).to(device=mosaic.device, dtype=mosaic.dtype).expand(3, 1, 3, 3)
+        num = F.conv2d(mosaic * m, kernel, padding=1, groups=3)
+        den = F.conv2d(m.expand(mosaic.shape[0], 3, h, w), kernel, padding=1, groups=3)
+        return torch.where(m > 0, mosaic.expand(-1, 3, -1, -1), num / den)
+    if method == "bin2x2":
+        h2, w2 = (mosaic.shape[-2] // 2) * 2, (mosaic.shape[-1] // 2) * 2
+        blocks = F.pixel_unshuffle(mosaic[..., :h2, :w2], 2)  # (B, 4, H/2, W/2), site order (0,0),(0,1),(1,0),(1,1)
+        weights = torch.zeros(3, 4, dtype=torch.float64)
+        for k, c in enumerate((pattern[0][0], pattern[0][1], pattern[1][0], pattern[1][1])):
+            weights[c, k] = 1.0
+        weights = weights / weights.sum(dim=1, keepdim=True)
+        weights = weights.to(device=mosaic.device, dtype=mosaic.dtype)
+        return F.conv2d(blocks, weights[:, :, None, None])
+    raise ShapeError(f"demosaic method: expected 'bilinear' or 'bin2x2', got {method!r}")
+
+
+class Demosaic(nn.Module):
+    """:func:`demosaic` as a module: ``(B, 1, H, W) -> (B, 3, H', W')`` for a fixed CFA and method."""
+
+    def __init__(self, cfa, method: str = "bilinear") -> None:
+        super().__init__()
+        if method not in ("bilinear", "bin2x2"):
+            raise ShapeError(f"Demosaic method: expected 'bilinear' or 'bin2x2', got {method!r}")
+        self.cfa = _as_cfa(cfa)
+        self.method = method
+
+    def forward(self, mosaic: torch.Tensor) -> torch.Tensor:
+        return demosaic(mosaic, self.cfa, self.method)
+
+    def extra_repr(self) -> str:
+        return f"cfa={self.cfa}, method={self.method!r}"
+
+
+def demosaic_saturation(saturation: np.ndarray | torch.Tensor, cfa, method: str = "bilinear") -> np.ndarray:
+    """Saturation on the demosaiced grid: True where any output channel uses a saturated site.
+
+    ``saturation``: bool ``(H, W)`` on the mosaic.  Both methods use nonnegative weights, so an output is
+    contaminated exactly where the demosaic of the indicator is positive.  Returns bool ``(H', W')``.
+    """
+    s = torch.as_tensor(np.asarray(saturation), dtype=torch.float32)[None, None]
+    return (demosaic(s, cfa, method) > 0).any(dim=1)[0].numpy()
+
+
+# ------------------------------------------------------------------------------------- white balance
+def white_balance_gains(raw: RawMosaic | None = None, mode: str | Sequence[float] = "none") -> np.ndarray:
+    """R, G, B gains (float64 ``(3,)``, G = 1 for file modes) for ``mode``.
+
+    ``"none"`` -> (1, 1, 1) (default: keeps camera RGB, see the module docstring); ``"camera"`` -> the
+    file's as-shot gains; ``"daylight"`` -> the file's daylight gains; three positive numbers -> user gains.
+    """
+    if isinstance(mode, str):
+        if mode == "none":
+            return np.ones(3)
+        if mode in ("camera", "daylight"):
+            if raw is None:
+                raise ShapeError(f"white balance {mode!r} needs the RawMosaic it comes from")
+            g = raw.camera_white_balance if mode == "camera" else raw.daylight_white_balance
+            if g is None:
+                raise ImageReadError(f"file has no usable {mode} white balance", file=raw.path,
+                                     field=f"white_balance={mode}")
+            return np.asarray(g, dtype=np.float64)
+        raise ShapeError(f"white balance: expected 'none', 'camera', 'daylight' or 3 gains, got {mode!r}")
+    g = np.asarray(mode, dtype=np.float64)
+    if g.shape != (3,) or not np.isfinite(g).all() or (g <= 0).any():
+        raise ShapeError(f"white balance gains: expected 3 positive finite numbers, got {mode!r}")
+    return g
+
+
+def white_balance(rgb: torch.Tensor, gains) -> torch.Tensor:
+    """Multiply ``rgb`` ``(B, 3, H, W)`` by per-channel ``gains`` (3,) (see :func:`white_balance_gains`)."""
+    check_shape(rgb, ("B", 3, "H", "W"), "rgb")
+    check_floating(rgb, "rgb")
+    if isinstance(gains, torch.Tensor):
+        g = gains.to(device=rgb.device, dtype=rgb.dtype)
+    else:
+        g = torch.as_tensor(np.asarray(gains, dtype=np.float64)).to(device=rgb.device, dtype=rgb.dtype)
+    if g.shape != (3,):
+        raise ShapeError(f"white balance gains: expected shape (3,), got {tuple(g.shape)}")
+    return rgb * g[None, :, None, None]
+
+
+class WhiteBalance(nn.Module):
+    """:func:`white_balance` with fixed gains: ``(B, 3, H, W) -> (B, 3, H, W)``."""
+
+    def __init__(self, gains) -> None:
+        super().__init__()
+        g = white_balance_gains(None, gains)
+        self.register_buffer("gains", torch.as_tensor(g, dtype=torch.float64), persistent=False)
+
+    def forward(self, rgb: torch.Tensor) -> torch.Tensor:
+        return white_balance(rgb, self.gains)
+
+
+# ------------------------------------------------------------------------------------ read_image path
+def read_raw_image(path: str | os.PathLike, *, channels: Sequence[str] | None = None, field: str | None = None,
+                   method: str = "bilinear", wb: str | Sequence[float] = "none") -> Image:
+    """Camera RAW -> linear demosaiced :class:`Image` (R, G, B), as :func:`read_image` returns it.
+
+    linearize -> :func:`demosaic` (``method``, default bilinear) -> :func:`white_balance` (``wb``, default
+    none).  ``saturation`` is the mosaic's white-level mask carried to the output grid
+    (:func:`demosaic_saturation`).
+    """
+    raw = read_raw(path, field=field)
+    lin = torch.from_numpy(linearize(raw))[None, None]
+    with torch.no_grad():
+        rgb = demosaic(lin, raw.cfa, method)
+        rgb = white_balance(rgb, white_balance_gains(raw, wb))
+    data = rgb[0].numpy().astype(np.float32, copy=False)
+    names = ("R", "G", "B")
+    sel = select_channels(names, channels, raw.path, field)
+    if sel != names:
+        data = data[[names.index(c) for c in sel]]
+    sat = demosaic_saturation(raw.saturation, raw.cfa, method)
+    return Image(data=np.ascontiguousarray(data), channels=sel, path=raw.path, bit_depth=raw.bit_depth,
+                 dtype_on_disk="raw", saturation=sat, warnings=list(raw.warnings))
