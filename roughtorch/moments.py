@@ -148,7 +148,7 @@ class MomentSolver(nn.Module):
         pinv = torch.linalg.pinv(D, rtol=rcond)  # (9, P)
         self.register_buffer("operator", pinv.clone())
         self.determined = {n: self.is_determined(_functional(n)) for n in ("M0",) + UNKNOWNS}
-        req = list(UNKNOWNS) if require is None else list(require)
+        req = ["M0", *UNKNOWNS] if require is None else list(require)
         unknown = [r for r in req if r not in self.determined]
         if unknown:
             raise PatternSetError(f"unknown quantities {unknown}: expected names from {('M0',) + UNKNOWNS}")
