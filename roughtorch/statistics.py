@@ -151,8 +151,8 @@ def eig2x2_symmetric(
     eigenvector, ``t = atan2(b, (a - c) / 2) / 2`` folded into (-pi/2, pi/2].
 
     Stability: ``lam = m +- d`` with ``m = (a + c)/2`` and ``d = sqrt(h^2 + b^2)``, ``h = (a - c)/2``,
-    never subtracts nearly equal large numbers (unlike the characteristic polynomial), is exact for
-    diagonal inputs, and keeps finite gradients at ``d = 0`` (isotropy: the eigenvalues' gradient is
+    never subtracts nearly equal large numbers (unlike the characteristic polynomial), is accurate to
+    round-off for diagonal inputs, and keeps finite gradients at ``d = 0`` (isotropy: the eigenvalues' gradient is
     that of ``m``; the axis is undefined there and reported as ``t = 0`` with zero gradient).
     """
     h = 0.5 * (a - c)
