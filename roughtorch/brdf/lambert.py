@@ -34,7 +34,7 @@ def lambert(
     """
     g = geometry(wi, wo, normal, tangent)
     # 0 * cos keeps the result attached to the inputs' autograd graph (gradient exactly 0).
-    return g.mask(torch.full_like(g.cos_i, 1.0 / math.pi) + 0.0 * g.cos_i)
+    return g.mask(torch.full_like(g.cos_i, 1.0 / math.pi) + 0.0 * (g.cos_i + g.cos_o))
 
 
 class Lambert(nn.Module):
