@@ -240,30 +240,36 @@ class Estimator(nn.Module):
 
     # ----------------------------------------------------------------------------------------- limited
     def _build_limited(self, gradients: str) -> None:
+        """Sub-solvers for the paper's choice between forward and reverse gradients (§5.2).
+
+        For each sign combination of (mu_x, mu_y) the solve uses the set without the gradients that point
+        away from the reflection vector along an axis that has both; the four operators are stacked as
+        ``select_ops (4, 9, P)`` in the order (+x+y, +x-y, -x+y, -x-y).
+        """
         self.has_mz = self.solver.determined["M1_z"]
-        self.gradients = gradients
+        b = self.patterns.b
         ops = []
         if gradients == "select":
-            b = self.patterns.b
-            for axis in (0, 1):
-                fwd = b[:, axis] > 0
-                rev = b[:, axis] < 0
-                if not (fwd.any() and rev.any()):
-                    ops.append(None)
-                    continue
-                sel = []
-                for keep in (~rev, ~fwd):
+            for sx in (1.0, -1.0):
+                for sy in (1.0, -1.0):
+                    keep = torch.ones(len(self.patterns), dtype=torch.bool)
+                    for axis, sgn in ((0, sx), (1, sy)):
+                        if (b[:, axis] > 0).any() and (b[:, axis] < 0).any():
+                            keep &= ~(b[:, axis] * sgn < 0)
                     sub = PatternSet(tuple(p for p, k in zip(self.patterns.patterns, keep.tolist()) if k))
                     s = MomentSolver(sub, require=())
-                    if not s.determined[UNKNOWNS[axis]]:
-                        sel = None
+                    if not all(s.determined[k] for k in ("M0", "M1_x", "M1_y", "M2_xx", "M2_yy")):
+                        ops = []
                         break
                     op = torch.zeros(9, len(self.patterns), dtype=torch.float64)
                     op[:, keep] = s.operator
-                    sel.append(op[axis])
-                ops.append(None if sel is None else torch.stack(sel))
-        for i, op in enumerate(ops if gradients == "select" else [None, None]):
-            self.register_buffer(f"select_{i}", op if op is not None else torch.zeros(0, len(self.patterns), dtype=torch.float64))
+                    ops.append(op)
+                if not ops:
+                    break
+        self.gradients = gradients if ops else "lstsq"
+        self.register_buffer(
+            "select_ops", torch.stack(ops) if ops else torch.zeros(0, 9, len(self.patterns), dtype=torch.float64)
+        )
 
     # ----------------------------------------------------------------------------------------- forward
     def forward(
@@ -381,26 +387,24 @@ class Estimator(nn.Module):
         }
 
     def _limited(self, xl: torch.Tensor, spec: torch.Tensor, v: torch.Tensor) -> dict[str, torch.Tensor]:
+        if self.gradients == "select":
+            lum = luminance(spec, 2)  # (B, P, H, W)
+            xs = torch.einsum("skp,bphw->sbhwk", self.select_ops.to(lum), lum)
+            px = (xl[..., 0] >= 0)[..., None]
+            py = (xl[..., 1] >= 0)[..., None]
+            xl = torch.where(px, torch.where(py, xs[0], xs[1]), torch.where(py, xs[2], xs[3]))
         m0 = xl[..., 3:6].sum(-1)
         ok = m0 > torch.finfo(m0.dtype).tiny
         inv = torch.where(ok, 1.0 / torch.where(ok, m0, torch.ones_like(m0)), torch.zeros_like(m0))
-        mu = [xl[..., 0] * inv, xl[..., 1] * inv]
-        if self.gradients == "select":
-            lum = luminance(spec, 2)  # (B, P, H, W)
-            for axis in (0, 1):
-                op = getattr(self, f"select_{axis}")
-                if op.shape[0] == 0:
-                    continue
-                est = torch.einsum("kp,bphw->bhwk", op.to(lum), lum) * inv[..., None]
-                mu[axis] = torch.where(mu[axis] >= 0, est[..., 0], est[..., 1])
+        mux, muy = xl[..., 0] * inv, xl[..., 1] * inv
         mxx, myy = xl[..., 3] * inv, xl[..., 4] * inv
         if self.has_mz:
             mz = xl[..., 2] * inv
         else:
             mz = safe_sqrt(1.0 - mxx - myy)
-        vx, vy = mxx - mu[0] ** 2, myy - mu[1] ** 2
+        vx, vy = mxx - mux**2, myy - muy**2
         var = 0.5 * (vx + vy)
-        r, length = safe_normalize(torch.stack([mu[0], mu[1], mz], -1))
+        r, length = safe_normalize(torch.stack([mux, muy, mz], -1))
         ns, _ = specular_normal(r, v)
         s = safe_sqrt(var)
         return {

@@ -53,6 +53,9 @@ def _tiny(x: torch.Tensor) -> torch.Tensor:
     return torch.as_tensor(torch.finfo(x.dtype).tiny, dtype=x.dtype, device=x.device)
 
 
+_SPLIT_EPS = {torch.float64: 1e-9, torch.float32: 1e-6}
+
+
 def safe_sqrt(x: torch.Tensor) -> torch.Tensor:
     """``sqrt(max(x, 0))`` with gradient 0 (not inf/NaN) at and below 0."""
     pos = x > 0
@@ -151,13 +154,24 @@ def eig2x2_symmetric(
     eigenvector, ``t = atan2(b, (a - c) / 2) / 2`` folded into (-pi/2, pi/2].
 
     Stability: ``lam = m +- d`` with ``m = (a + c)/2`` and ``d = sqrt(h^2 + b^2)``, ``h = (a - c)/2``,
-    never subtracts nearly equal large numbers (unlike the characteristic polynomial), is accurate to
-    round-off for diagonal inputs, and keeps finite gradients at ``d = 0`` (isotropy: the eigenvalues' gradient is
-    that of ``m``; the axis is undefined there and reported as ``t = 0`` with zero gradient).
+    never subtracts nearly equal large numbers (unlike the characteristic polynomial) and is accurate to
+    round-off for diagonal inputs.  At isotropy (``d = 0``) ``sqrt`` has an infinite derivative and the
+    eigenvalues a cone singularity; ``d`` is therefore evaluated as ``x / sqrt(x + eps_d^2)`` with
+    ``x = h^2 + b^2`` and ``eps_d`` = 1e-9 in float64, 1e-6 in float32 (above the round-off of ``Sigma``,
+    whose entries come from differences of O(1) moments), which differs from ``sqrt(x)`` by a relative
+    ``eps_d^2 / (2x)`` (5e-7 of ``d`` at ``d = 1e-6`` in float64, 5e-5 at ``d = 1e-4`` in float32, i.e.
+    eigenvalue errors of 5e-13 and 5e-9) and has the symmetric sub-gradient 0 at isotropy, also a
+    round-off distance away from it, so float64 gradcheck passes there.
+    The axis is undefined at isotropy and reported as ``t = 0`` with zero gradient.
     """
     h = 0.5 * (a - c)
     m = 0.5 * (a + c)
-    d = safe_sqrt(h * h + b * b)
+    x = h * h + b * b
+    # d = x / sqrt(x + eps_d^2) equals sqrt(x) to a relative eps_d^2 / (2 x) and is smooth at x = 0, so the
+    # eigenvalues keep a well-defined gradient at (and at round-off distance from) isotropy.  eps_d is
+    # absolute (variances of unit directions are <= 1) and sits well above the round-off of Sigma.
+    eps_d = _SPLIT_EPS.get(a.dtype, 1e-3)
+    d = x / torch.sqrt(x + eps_d * eps_d)
     t = 0.5 * safe_atan2(b, h)
     return m + d, m - d, torch.cos(t), torch.sin(t)
 

@@ -55,12 +55,16 @@ def test_eig2x2_diagonal_exact_and_isotropic():
 
 
 def test_eig2x2_near_isotropy_is_stable_float32():
-    # eigenvalues of nearly equal size: m +- d formulation keeps relative accuracy of the split
-    a = torch.tensor([1e-2 + 1e-7], dtype=torch.float32)
+    # eigenvalues of nearly equal size: the m +- d formulation keeps the split; the smoothing of d at
+    # isotropy (eps_d = 1e-6 in float32) biases a split of 2d = 1e-5 by eps_d^2/(2 d^2) = 2 % of d
+    a = torch.tensor([1e-2 + 1e-5], dtype=torch.float32)
     c = torch.tensor([1e-2], dtype=torch.float32)
     b = torch.tensor([0.0], dtype=torch.float32)
     l1, l2, _, _ = eig2x2_symmetric(a, b, c)
-    assert abs(float(l1 - l2) - 1e-7) < 2e-9
+    assert abs(float(l1 - l2) - 1e-5) < 0.05e-5
+    # a split of 1e-3 is exact to float32 round-off
+    l1, l2, _, _ = eig2x2_symmetric(a + 1e-3, b, c)
+    assert abs(float(l1 - l2) - 1.01e-3) < 1e-8
 
 
 def test_eig2x2_finite_gradients_at_isotropy():
