@@ -1,0 +1,591 @@
+"""The capture manifest (``capture.json``, capture format v1): parse, validate, describe.
+
+Normative contract: ``../shared/spec/capture-format.md``.  Validation runs in two stages:
+
+1. **Structure** against the published JSON Schema ``roughtorch/data/capture.schema.json``
+   (:func:`capture_schema`, draft 2020-12, checked with ``jsonschema``).  Unknown top-level fields are
+   allowed and kept (:attr:`Capture.extra`, copied into the fit report); an unknown field inside an image
+   entry is an error.
+2. **Semantics**: pattern polynomials (presets, explicit ``{"A", "b", "c"}``, optional ``gain`` inside the
+   pattern object or, as a documented extension, in the image entry), light indices against ``lights``,
+   camera block (:func:`roughtorch.calib.camera.camera_from_dict`), files exist, polarization groups are
+   complete (a cross/parallel pair, a series of >= 3 polarizer angles, or ``none``), no mix of pattern and
+   one-light-at-a-time (OLAT) entries.
+
+Every failure raises :class:`~roughtorch.errors.CaptureError` whose one-line message names the file, the
+JSON path of the field (e.g. ``images[3].polarization``) and what was expected.  No other exception
+escapes :func:`load_capture` / :func:`parse_manifest` (a hypothesis fuzz test holds it to that).
+
+Conditions.  Images are grouped into *conditions*: one per distinct pattern polynomial (pattern mode) or
+per LED (OLAT mode).  Within a condition the images are grouped by polarization and, inside that, the
+exposures of one group are merged into one HDR response (:mod:`roughtorch.io.load`).  Polarizations are
+normalised to polarizer angles in degrees where that makes sense: ``parallel`` = 0, ``cross`` = 90.
+
+OLAT captures (``light`` entries) are turned into pattern responses by synthesis,
+``I_p = sum_i E_p(l_i) * image_i`` (spec, ``images[].light``); the synthesized set is
+:data:`OLAT_PATTERNS_FULL` (the 9 SH conditions) for ``led_sphere``/``continuous`` and
+:data:`OLAT_PATTERNS_LIMITED` (const, +-x, +-y, xx, yy) for ``lcd_panel``/``reflective_dome``.
+With ``lights`` present in pattern mode the pattern polynomials are used unchanged: the moment solve is
+the same, with sums over the LEDs in place of integrals.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from functools import lru_cache
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from ..errors import CaptureError, PatternError, RoughtorchError
+from ..patterns import LIMITED_7, SH_9, LEDEmitter, Pattern, PatternSet, parse_pattern
+
+__all__ = [
+    "FORMAT",
+    "SETUPS",
+    "LIMITED_SETUPS",
+    "OLAT_PATTERNS_FULL",
+    "OLAT_PATTERNS_LIMITED",
+    "ImageEntry",
+    "PolarizationGroup",
+    "Condition",
+    "Capture",
+    "capture_schema",
+    "schema_path",
+    "parse_manifest",
+    "load_capture",
+    "read_lights_csv",
+    "json_path",
+]
+
+FORMAT = "roughtorch.capture/1"
+SETUPS = ("led_sphere", "lcd_panel", "reflective_dome", "continuous")
+LIMITED_SETUPS = ("lcd_panel", "reflective_dome")
+OLAT_PATTERNS_FULL: tuple[str, ...] = SH_9
+OLAT_PATTERNS_LIMITED: tuple[str, ...] = LIMITED_7
+_MAX_JSON_BYTES = 64 << 20
+
+
+def json_path(parts) -> str:
+    """``["images", 3, "polarization"]`` -> ``images[3].polarization`` (``$`` for the root)."""
+    out = ""
+    for p in parts:
+        if isinstance(p, int):
+            out += f"[{p}]"
+        else:
+            out += ("." if out else "") + str(p)
+    return out or "$"
+
+
+def schema_path() -> Path:
+    """Filesystem path of the shipped JSON Schema of capture.json (format v1)."""
+    return Path(str(resources.files("roughtorch") / "data" / "capture.schema.json"))
+
+
+@lru_cache(maxsize=1)
+def capture_schema() -> dict:
+    """The JSON Schema of capture.json (format v1) as a dict (draft 2020-12)."""
+    return json.loads(schema_path().read_text(encoding="utf-8"))
+
+
+@lru_cache(maxsize=1)
+def _validator():
+    import jsonschema
+
+    schema = capture_schema()
+    cls = jsonschema.validators.validator_for(schema)
+    return cls(schema)
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    try:
+        text = json.dumps(value, allow_nan=True)
+    except (TypeError, ValueError):
+        text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _schema_error_message(err) -> tuple[str, str]:
+    """(field, message) for a jsonschema ValidationError, one line."""
+    path = json_path(list(err.absolute_path))
+    expect = err.schema.get("x-expect") if isinstance(err.schema, Mapping) else None
+    v = err.validator
+    if v == "required":
+        missing = err.message.split("'")[1] if "'" in err.message else err.message
+        sub = json_path(list(err.absolute_path) + [missing])
+        return sub, "missing required field" + (f" ({expect})" if expect and path == "$" else "")
+    if v == "additionalProperties":
+        return path, " ".join(err.message.split()) + (f"; expected {expect}" if expect else "")
+    if expect:
+        return path, f"expected {expect}, got {_short(err.instance)}"
+    return path, " ".join(err.message.split())
+
+
+# --------------------------------------------------------------------------------------------- data model
+@dataclass(frozen=True)
+class ImageEntry:
+    """One ``images[]`` entry, resolved.
+
+    Attributes:
+        index: position in ``images``.
+        file: absolute path of the image.
+        rel: the path as written in capture.json.
+        pattern: the condition's polynomial (gain applied), or None for an OLAT entry.
+        light: LED index for an OLAT entry, else None.
+        polarization: ``"cross"``, ``"parallel"``, ``"none"`` or an angle in degrees (float).
+        exposure: relative exposure (values are divided by it).
+    """
+
+    index: int
+    file: Path
+    rel: str
+    pattern: Pattern | None
+    light: int | None
+    polarization: str | float
+    exposure: float
+
+    @property
+    def field(self) -> str:
+        return f"images[{self.index}]"
+
+    @property
+    def angle(self) -> float | None:
+        """Polarizer angle in degrees (parallel = 0, cross = 90), None for ``none``."""
+        if self.polarization == "none":
+            return None
+        if self.polarization == "parallel":
+            return 0.0
+        if self.polarization == "cross":
+            return 90.0
+        return float(self.polarization)
+
+
+@dataclass
+class PolarizationGroup:
+    """The images of one condition under one polarization (several exposures are merged to HDR)."""
+
+    polarization: str | float
+    entries: list[ImageEntry]
+
+    @property
+    def key(self) -> str:
+        return polarization_key(self.polarization)
+
+
+@dataclass
+class Condition:
+    """One illumination condition: a pattern (pattern mode) or one LED (OLAT mode).
+
+    ``mode`` is ``"pair"`` (cross + parallel), ``"series"`` (>= 3 polarizer angles) or ``"none"``
+    (unpolarized: specular only).  ``groups`` are ordered: pair -> (parallel, cross); series -> by angle.
+    """
+
+    key: tuple
+    pattern: Pattern | None
+    light: int | None
+    mode: str
+    groups: list[PolarizationGroup]
+
+    @property
+    def name(self) -> str:
+        return self.pattern.name if self.pattern is not None else f"light {self.light}"
+
+    @property
+    def angles(self) -> list[float]:
+        return [float(g.entries[0].angle) for g in self.groups]  # type: ignore[arg-type]
+
+    @property
+    def entries(self) -> list[ImageEntry]:
+        return [e for g in self.groups for e in g.entries]
+
+
+def polarization_key(pol: str | float) -> str:
+    """Canonical text of a polarization: ``cross``/``parallel``/``none`` or the angle, e.g. ``45``."""
+    if isinstance(pol, str):
+        return pol
+    return f"{float(pol):g}"
+
+
+@dataclass
+class Capture:
+    """A validated capture (capture format v1); images are not decoded yet (see :mod:`roughtorch.io.load`).
+
+    Attributes:
+        path: the capture.json file; ``root`` its folder (relative paths are resolved against it).
+        manifest: the parsed JSON (unmodified).
+        setup: one of :data:`SETUPS`.
+        camera: a :class:`roughtorch.calib.camera.Camera` module.
+        width, height: image size from the camera block.
+        lights: an :class:`~roughtorch.patterns.LEDEmitter` when ``lights`` is given, else None.
+        coverage_deg: the coverage cone half-angle, or None.
+        mask, dark: resolved paths (``dark`` a path or a dict polarization key -> path).
+        images: all entries; conditions: grouped (see :class:`Condition`).
+        olat: True for one-light-at-a-time captures.
+        extra: unknown top-level fields (kept in the report).
+        warnings: notes found while validating (non-fatal).
+    """
+
+    path: Path
+    root: Path
+    manifest: dict
+    setup: str
+    camera: Any
+    width: int
+    height: int
+    lights: LEDEmitter | None
+    lights_file: Path | None
+    coverage_deg: float | None
+    mask: Path | None
+    dark: Path | dict[str, Path] | None
+    images: list[ImageEntry]
+    conditions: list[Condition]
+    olat: bool
+    extra: dict = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+    # ------------------------------------------------------------------------------------ derived facts
+    @property
+    def polarization_modes(self) -> list[str]:
+        """Distinct polarization modes of the conditions (``pair``, ``series``, ``none``)."""
+        return sorted({c.mode for c in self.conditions})
+
+    @property
+    def has_diffuse(self) -> bool:
+        """True when polarization separates a diffuse part (every condition is a pair or a series)."""
+        return all(c.mode != "none" for c in self.conditions)
+
+    @property
+    def pattern_set(self) -> PatternSet:
+        """The conditions whose responses the estimator sees, in order.
+
+        Pattern mode: the capture's distinct patterns in order of first appearance.  OLAT mode: the
+        synthesized set (module docstring).
+        """
+        if self.olat:
+            names = OLAT_PATTERNS_LIMITED if self.setup in LIMITED_SETUPS else OLAT_PATTERNS_FULL
+            return PatternSet.from_specs(names)
+        return PatternSet(tuple(c.pattern for c in self.conditions))  # type: ignore[misc]
+
+    def coverage(self) -> tuple[Any, float] | None:
+        """``(axis (3,), half_angle_rad)`` of the emitter cone for limited setups, else None."""
+        if self.coverage_deg is None or self.setup not in LIMITED_SETUPS:
+            return None
+        from ..calib.camera import camera_axis
+
+        return camera_axis(self.camera), math.radians(self.coverage_deg)
+
+    def files(self) -> list[tuple[str, Path]]:
+        """Every file the capture refers to, as (field, path)."""
+        out: list[tuple[str, Path]] = []
+        if self.lights_file is not None:
+            out.append(("lights", self.lights_file))
+        if self.mask is not None:
+            out.append(("mask", self.mask))
+        if isinstance(self.dark, dict):
+            out += [(f"dark.{k}", p) for k, p in self.dark.items()]
+        elif self.dark is not None:
+            out.append(("dark", self.dark))
+        out += [(f"{e.field}.file", e.file) for e in self.images]
+        return out
+
+    def dark_for(self, pol: str | float) -> tuple[str, Path] | None:
+        """The dark frame (field, path) for images of polarization ``pol`` (or None)."""
+        if self.dark is None:
+            return None
+        if isinstance(self.dark, Path):
+            return "dark", self.dark
+        key = polarization_key(pol)
+        return f"dark.{key}", self.dark[key]
+
+
+# ---------------------------------------------------------------------------------------------- parsing
+def _err(msg: str, file, fld: str | None = None) -> CaptureError:
+    return CaptureError(" ".join(str(msg).split()), file=str(file), field=fld)
+
+
+def _resolve(root: Path, rel: str, file, fld: str, *, must_exist: bool = True) -> Path:
+    if "\x00" in rel:
+        raise _err("path contains a NUL character", file, fld)
+    p = Path(rel)
+    p = p if p.is_absolute() else root / p
+    if must_exist:
+        try:
+            exists = p.exists()
+        except (OSError, ValueError):
+            exists = False
+        if not exists:
+            raise _err(f"file not found: {p}", file, fld)
+        if not p.is_file():
+            raise _err(f"expected a file, found a directory or special file: {p}", file, fld)
+    return p
+
+
+def read_lights_csv(path: str | Path, *, field: str = "lights") -> LEDEmitter:
+    """Read a lights CSV (header ``x,y,z,weight``; one LED per row: direction toward it and its weight)."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as e:
+        raise _err(f"cannot read the lights CSV ({getattr(e, 'strerror', None) or e})", p, field) from None
+    rows = list(csv.reader(io.StringIO(text)))
+    rows = [r for r in rows if r and any(c.strip() for c in r)]
+    if not rows:
+        raise _err("lights CSV is empty: expected a header x,y,z,weight and one row per LED", p, field)
+    header = [c.strip().lower() for c in rows[0]]
+    if header[:4] != ["x", "y", "z", "weight"]:
+        raise _err(f"lights CSV header is {','.join(header)!r}: expected x,y,z,weight", p, field)
+    dirs, weights = [], []
+    for i, r in enumerate(rows[1:]):
+        try:
+            vals = [float(c) for c in r[:4]]
+        except ValueError:
+            vals = []
+        if len(vals) != 4 or not all(math.isfinite(v) for v in vals):
+            raise _err(f"row {i + 2}: expected 4 finite numbers x,y,z,weight, got {','.join(r)!r}", p, field)
+        if math.hypot(*vals[:3]) <= 0:
+            raise _err(f"row {i + 2}: LED direction (x, y, z) must be non-zero", p, field)
+        if vals[3] < 0:
+            raise _err(f"row {i + 2}: weight must be >= 0, got {vals[3]}", p, field)
+        dirs.append(vals[:3])
+        weights.append(vals[3])
+    if not dirs:
+        raise _err("lights CSV has a header but no LED rows", p, field)
+    import torch
+
+    return LEDEmitter(torch.tensor(dirs, dtype=torch.float64), torch.tensor(weights, dtype=torch.float64))
+
+
+def _pattern_key(p: Pattern) -> tuple:
+    return (p.A, p.b, p.c)
+
+
+def _polarization(value, file, fld: str) -> str | float:
+    if isinstance(value, str):
+        if value not in ("cross", "parallel", "none"):  # schema catches this; kept for direct callers
+            raise _err(f"expected \"cross\", \"parallel\", \"none\" or an angle in degrees, got {_short(value)}", file, fld)
+        return value
+    v = float(value)
+    if not math.isfinite(v):
+        raise _err(f"polarizer angle must be finite, got {value!r}", file, fld)
+    return v
+
+
+def _group_condition(key, pattern, light, entries: list[ImageEntry], file) -> Condition:
+    name = pattern.name if pattern is not None else f"light {light}"
+    where = ", ".join(e.field for e in entries)
+    pols = {}
+    for e in entries:
+        pols.setdefault(e.polarization if isinstance(e.polarization, str) else float(e.polarization), []).append(e)
+    if "none" in pols:
+        if len(pols) > 1:
+            raise _err(f"condition {name!r} mixes polarization \"none\" with polarized images ({where}): "
+                       "expected either unpolarized images only or polarized ones only", file,
+                       f"{pols['none'][0].field}.polarization")
+        return Condition(key, pattern, light, "none", [PolarizationGroup("none", pols["none"])])
+    by_angle: dict[float, list[ImageEntry]] = {}
+    for e in entries:
+        a = float(e.angle) % 180.0  # type: ignore[arg-type]
+        a = 0.0 if abs(a - 180.0) < 1e-9 else a
+        by_angle.setdefault(round(a, 9), []).append(e)
+    angles = sorted(by_angle)
+    if set(angles) <= {0.0, 90.0}:
+        if len(angles) == 2:
+            groups = [PolarizationGroup("parallel", by_angle[0.0]), PolarizationGroup("cross", by_angle[90.0])]
+            return Condition(key, pattern, light, "pair", groups)
+        missing = "cross" if angles == [0.0] else "parallel"
+        have = entries[0]
+        raise _err(f"condition {name!r} has no {missing} image (only {polarization_key(have.polarization)} in {where}): "
+                   "expected a cross/parallel pair, a series of >= 3 polarizer angles, or \"none\"", file,
+                   f"{have.field}.polarization")
+    if len(angles) < 3:
+        raise _err(f"condition {name!r} has polarizer angles {angles} ({where}): expected a cross/parallel pair "
+                   "(90 and 0 degrees) or >= 3 distinct angles modulo 180 for a series fit", file,
+                   f"{entries[0].field}.polarization")
+    groups = [PolarizationGroup(by_angle[a][0].polarization, by_angle[a]) for a in angles]
+    return Condition(key, pattern, light, "series", groups)
+
+
+def parse_manifest(data: Any, *, file: str | Path = "capture.json", root: str | Path | None = None,
+                   check_files: bool = True) -> Capture:
+    """Validate a parsed capture.json and resolve it into a :class:`Capture`.
+
+    Args:
+        data: the parsed JSON value.
+        file: name used in error messages (the capture.json path).
+        root: folder that relative paths are resolved against (default: the folder of ``file``).
+        check_files: require every referenced file to exist (default True).
+
+    Raises:
+        CaptureError: naming ``file``, the JSON path and the expectation; nothing else escapes.
+    """
+    try:
+        return _parse_manifest(data, Path(file), Path(root) if root is not None else Path(file).parent, check_files)
+    except CaptureError:
+        raise
+    except RoughtorchError as e:  # PatternError, ShapeError, CalibrationError from helpers
+        raise _err(str(e), file) from None
+    except RecursionError:
+        raise _err("JSON nesting too deep", file) from None
+    except (TypeError, ValueError, KeyError, IndexError, AttributeError, OverflowError) as e:
+        raise _err(f"invalid manifest ({type(e).__name__}: {e})", file) from None
+
+
+def _parse_manifest(data: Any, file: Path, root: Path, check_files: bool) -> Capture:
+    if not isinstance(data, dict):
+        raise _err(f"expected a JSON object at the top level, got {type(data).__name__}", file, "$")
+    if "format" in data and data["format"] != FORMAT:
+        raise _err(f"expected the string \"{FORMAT}\", got {_short(data['format'])}", file, "format")
+    errors = sorted(_validator().iter_errors(data), key=lambda e: (len(list(e.absolute_path)), list(map(str, e.absolute_path))))
+    if errors:
+        import jsonschema
+
+        best = jsonschema.exceptions.best_match(errors)
+        # prefer the deepest precise error below a oneOf at the image level (e.g. a bad polarization)
+        fld, msg = _schema_error_message(best)
+        raise _err(msg, file, fld)
+
+    setup = data["setup"]
+    from ..calib.camera import camera_from_dict
+
+    camera = camera_from_dict(data["camera"], file=str(file))
+    width, height = int(camera.width), int(camera.height)
+
+    lights = lights_file = None
+    if "lights" in data:
+        lights_file = _resolve(root, data["lights"], file, "lights", must_exist=True)
+        lights = read_lights_csv(lights_file)
+    coverage = float(data["coverage_deg"]) if "coverage_deg" in data else None
+    mask = _resolve(root, data["mask"], file, "mask", must_exist=check_files) if "mask" in data else None
+
+    entries: list[ImageEntry] = []
+    for i, d in enumerate(data["images"]):
+        fld = f"images[{i}]"
+        path = _resolve(root, d["file"], file, f"{fld}.file", must_exist=check_files)
+        pattern = None
+        light = None
+        if "pattern" in d:
+            try:
+                pattern = parse_pattern(d["pattern"])
+                if "gain" in d:
+                    pattern = pattern.scaled(float(d["gain"]))
+            except PatternError as e:
+                raise _err(str(e), file, f"{fld}.pattern") from None
+        else:
+            light = int(d["light"])
+            if lights is None:
+                raise _err("a one-light-at-a-time entry needs the top-level \"lights\" CSV", file, f"{fld}.light")
+            if light >= len(lights):
+                raise _err(f"LED index {light} out of range: {lights_file} has {len(lights)} LEDs (0..{len(lights) - 1})",
+                           file, f"{fld}.light")
+            if "gain" in d:
+                raise _err("gain applies to patterns only, not to one-light-at-a-time entries", file, f"{fld}.gain")
+        pol = _polarization(d["polarization"], file, f"{fld}.polarization")
+        exposure = float(d.get("exposure", 1.0))
+        if not math.isfinite(exposure) or exposure <= 0:
+            raise _err(f"expected a positive finite exposure, got {d.get('exposure')!r}", file, f"{fld}.exposure")
+        entries.append(ImageEntry(i, path, d["file"], pattern, light, pol, exposure))
+
+    olat_entries = [e for e in entries if e.light is not None]
+    olat = bool(olat_entries)
+    if olat and len(olat_entries) != len(entries):
+        first = next(e for e in entries if e.pattern is not None)
+        raise _err("capture mixes one-light-at-a-time (light) entries with pattern entries: expected one kind only",
+                   file, f"{first.field}.pattern")
+
+    groups: dict[tuple, list[ImageEntry]] = {}
+    for e in entries:
+        key = ("light", e.light) if olat else _pattern_key(e.pattern)  # type: ignore[arg-type]
+        groups.setdefault(key, []).append(e)
+    conditions = [
+        _group_condition(k, None if olat else es[0].pattern, es[0].light if olat else None, es, file)
+        for k, es in groups.items()
+    ]
+    if olat:
+        ref = conditions[0]
+        for c in conditions[1:]:
+            if [g.key for g in c.groups] != [g.key for g in ref.groups]:
+                raise _err(f"light {c.light} has polarizations {[g.key for g in c.groups]}, expected "
+                           f"{[g.key for g in ref.groups]} like light {ref.light}: every LED of an OLAT capture needs "
+                           "the same polarizations", file, f"{c.entries[0].field}.polarization")
+    if len({c.mode == "none" for c in conditions}) > 1:
+        c = next(c for c in conditions if c.mode == "none")
+        raise _err("some conditions are unpolarized (\"none\") and others polarized: expected one kind for the "
+                   "whole capture", file, f"{c.entries[0].field}.polarization")
+
+    dark: Path | dict[str, Path] | None = None
+    if "dark" in data:
+        if isinstance(data["dark"], str):
+            dark = _resolve(root, data["dark"], file, "dark", must_exist=check_files)
+        else:
+            dark = {}
+            for k, rel in data["dark"].items():
+                try:
+                    key = k if k in ("cross", "parallel", "none") else polarization_key(float(k))
+                except ValueError:
+                    raise _err(f"expected a polarization key (\"cross\", \"parallel\", \"none\" or an angle), got {k!r}",
+                               file, f"dark.{k}") from None
+                dark[key] = _resolve(root, rel, file, f"dark.{k}", must_exist=check_files)
+            for e in entries:
+                if polarization_key(e.polarization) not in dark:
+                    raise _err(f"no dark frame for polarization {polarization_key(e.polarization)!r} "
+                               f"(used by {e.field}); expected keys {sorted(dark)} to cover every polarization",
+                               file, "dark")
+
+    warnings: list[str] = []
+    if setup in LIMITED_SETUPS and coverage is None:
+        warnings.append(f"setup {setup!r} without coverage_deg: pixels whose lobe leaves the emitter cone are not flagged")
+    if lights is not None and olat:
+        used = {e.light for e in entries}
+        unused = len(lights) - len(used)
+        if unused:
+            warnings.append(f"{unused} of {len(lights)} LEDs have no image: the synthesized patterns omit them")
+    for c in conditions:
+        for g in c.groups:
+            exps = [e.exposure for e in g.entries]
+            if len(exps) != len(set(exps)):
+                warnings.append(f"condition {c.name!r} ({g.key}): repeated exposures {exps} are averaged")
+    extra = {k: v for k, v in data.items() if k not in capture_schema()["properties"]}
+    return Capture(
+        path=file, root=root, manifest=data, setup=setup, camera=camera, width=width, height=height,
+        lights=lights, lights_file=lights_file, coverage_deg=coverage, mask=mask, dark=dark, images=entries,
+        conditions=conditions, olat=olat, extra=extra, warnings=warnings,
+    )
+
+
+def load_capture(path: str | Path, *, check_files: bool = True) -> Capture:
+    """Read and validate ``capture.json`` (``path`` is the file or its folder).
+
+    Raises:
+        CaptureError: unreadable or malformed JSON, schema or semantic violations (message names the file,
+            the JSON path and the expectation).
+    """
+    p = Path(path)
+    if p.is_dir():
+        p = p / "capture.json"
+    if not p.is_file():
+        raise _err("capture manifest not found (expected a folder holding capture.json, or the file itself)", p)
+    try:
+        raw = p.read_bytes()
+    except OSError as e:
+        raise _err(f"cannot read the manifest ({e.strerror or e})", p) from None
+    if len(raw) > _MAX_JSON_BYTES:
+        raise _err(f"manifest is larger than {_MAX_JSON_BYTES >> 20} MiB", p)
+    try:
+        data = json.loads(raw.decode("utf-8-sig"), parse_constant=_reject_constant)
+    except UnicodeDecodeError as e:
+        raise _err(f"not UTF-8 text ({e.reason} at byte {e.start})", p) from None
+    except json.JSONDecodeError as e:
+        raise _err(f"malformed JSON at line {e.lineno} column {e.colno}: {e.msg}", p) from None
+    except RecursionError:
+        raise _err("malformed JSON: nesting too deep", p) from None
+    except ValueError as e:
+        raise _err(f"malformed JSON: {e}", p) from None
+    return parse_manifest(data, file=p, root=p.parent, check_files=check_files)
+
+
+def _reject_constant(name: str):
+    raise ValueError(f"{name} is not valid JSON (numbers must be finite)")

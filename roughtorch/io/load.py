@@ -1,0 +1,325 @@
+"""Decode and normalise a capture's images into per-condition specular and diffuse responses.
+
+Steps, per image (capture spec, ``images[]``; design notes "normalise" and "separate"):
+
+1. decode with :func:`roughtorch.io.images.read_image` (EXR as stored, 16-bit PNG/TIFF value / 65535,
+   RAW via its black/white levels); the size must match the camera block and every image must have the
+   same channels;
+2. **invalid input**: NaN/Inf values, EXR pixels outside the data window and negative values of
+   non-RAW images (RAW keeps its below-black noise, which is unbiased) are invalid;
+3. **exposure normalisation** ``x = value / exposure``, then **dark-frame subtraction** ``x -= dark``
+   (one dark frame, or one per polarization; the dark is given in exposure-normalised units);
+4. **HDR merge** of the exposures of one (condition, polarization) group with saturation-aware weights::
+
+       merged = sum_k w_k x_k / sum_k w_k,   w_k = exposure_k  if the pixel is neither saturated nor invalid
+                                                           in image k, else 0
+
+   so a saturated pixel of a longer exposure is dropped, not averaged; exposure weights favour the
+   longer (less noisy) exposures.  A pixel saturated in every exposure, or invalid in all of them, is
+   invalid;
+5. **polarization** (:mod:`roughtorch.separation`): a cross/parallel pair gives ``S = parallel - cross``,
+   ``D = 2 cross``; a series of >= 3 polarizer angles is fitted per pixel by least squares to
+   ``a + b cos 2(theta - phi)`` (``series="lstsq"``) or separated by the paper's max/min
+   (``series="max_min"``); ``none`` gives ``S`` = the image and no diffuse;
+6. **OLAT** captures: every (light, polarization) image is streamed into the synthesized pattern responses
+   ``I_p += E_p(l_i) * image_i`` (spec ``images[].light``), so memory holds the P responses, not the N
+   images.
+
+Invalid pixels come out as NaN in the responses, which the estimator masks with
+:attr:`~roughtorch.estimator.Reason.INVALID_INPUT`.  Arrays are numpy float32 ``(P, C, H, W)``.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..errors import CaptureError
+from ..patterns import PatternSet
+from ..separation import PolarizerSeriesFit, separate_max_min
+from .capture import Capture, Condition, ImageEntry
+from .images import Image, read_image
+
+__all__ = ["Responses", "load_responses", "read_mask", "SERIES_METHODS"]
+
+SERIES_METHODS = ("lstsq", "max_min")
+_ROWS = 256  # row chunk for per-pixel separation (bounded temporaries)
+
+
+@dataclass
+class Responses:
+    """Per-condition responses of a capture, ready for the estimator.
+
+    Attributes:
+        specular: float32 ``(P, C, H, W)``; NaN at invalid pixels.
+        diffuse: float32 ``(P, C, H, W)`` or None (unpolarized capture).
+        patterns: the pattern set of the ``P`` axis.
+        channels: channel names of ``C`` (``("R", "G", "B")`` or ``("Y",)``).
+        mask: bool ``(H, W)`` object mask, or None when the capture has no mask.
+        invalid: bool ``(H, W)``, invalid input somewhere (NaN/Inf, negative, saturated in every
+            exposure, outside an EXR data window).
+        counts: pixel counts per kind of invalid input.
+        warnings: decode notes (8-bit files, RAW orientation, ...).
+        residual: float32 ``(H, W)`` RMS misfit of the polarizer-series fit (largest over conditions and
+            channels), or None without a series.
+    """
+
+    specular: np.ndarray
+    diffuse: np.ndarray | None
+    patterns: PatternSet
+    channels: tuple[str, ...]
+    mask: np.ndarray | None
+    invalid: np.ndarray
+    counts: dict[str, int] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    residual: np.ndarray | None = None
+
+
+class _Reader:
+    """Reads images of one capture with the size/channel checks and per-image invalid masks."""
+
+    def __init__(self, capture: Capture, progress: Callable[[int], None] | None) -> None:
+        self.capture = capture
+        self.channels: tuple[str, ...] | None = None
+        self.progress = progress
+        self.warnings: list[str] = []
+        self._darks: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self.counts = {"non-finite (NaN/Inf) input": 0, "negative input": 0,
+                       "outside the EXR data window": 0, "saturated in every exposure": 0}
+
+    def read(self, path: Path, fld: str, *, channels=None) -> Image:
+        im = read_image(path, channels=channels, field=fld)
+        c = self.capture
+        if (im.height, im.width) != (c.height, c.width):
+            raise CaptureError(
+                f"image is {im.width}x{im.height} pixels, expected {c.width}x{c.height} (camera.width x camera.height)"
+                " like every image of the capture", file=str(path), field=fld)
+        for w in im.warnings:
+            if w not in self.warnings:
+                self.warnings.append(w)
+        return im
+
+    def bad(self, im: Image) -> np.ndarray:
+        nonfinite = ~im.finite
+        outside = ~im.valid
+        neg = np.zeros_like(nonfinite)
+        if im.dtype_on_disk != "raw":
+            with np.errstate(invalid="ignore"):
+                neg = (im.data < 0).any(axis=0) & ~nonfinite
+        self.counts["non-finite (NaN/Inf) input"] += int(nonfinite.sum())
+        self.counts["outside the EXR data window"] += int((outside & ~nonfinite).sum())
+        self.counts["negative input"] += int(neg.sum())
+        return nonfinite | outside | neg
+
+    def image(self, e: ImageEntry) -> Image:
+        im = self.read(e.file, f"{e.field}.file")
+        if self.channels is None:
+            self.channels = im.channels
+        elif im.channels != self.channels:
+            raise CaptureError(
+                f"image has channels {','.join(im.channels)}, expected {','.join(self.channels)} like the capture's "
+                "first image (every image of a capture needs the same channels)", file=str(e.file), field=f"{e.field}.file")
+        if self.progress is not None:
+            self.progress(1)
+        return im
+
+    def dark(self, pol) -> tuple[np.ndarray, np.ndarray] | None:
+        d = self.capture.dark_for(pol)
+        if d is None:
+            return None
+        fld, path = d
+        key = str(path)
+        if key not in self._darks:
+            im = self.read(path, fld)
+            bad = ~im.finite | ~im.valid
+            data = np.where(bad[None], 0.0, im.data).astype(np.float32)
+            if self.channels is not None and im.channels != self.channels:
+                if im.channels == ("Y",):
+                    data = np.broadcast_to(data, (len(self.channels),) + data.shape[1:])
+                else:
+                    raise CaptureError(f"dark frame has channels {','.join(im.channels)}, expected "
+                                       f"{','.join(self.channels)} (or Y) like the images", file=str(path), field=fld)
+            self._darks[key] = (data, bad)
+        return self._darks[key]
+
+    def merged(self, entries: list[ImageEntry]) -> tuple[np.ndarray, np.ndarray]:
+        """HDR merge of the exposures of one group -> (float32 (C, H, W), invalid (H, W))."""
+        num = den = None
+        all_sat = None
+        any_ok = None
+        for e in entries:
+            im = self.image(e)
+            bad = self.bad(im)
+            x = np.where(bad[None], np.float32(0), im.data).astype(np.float32, copy=False)
+            x = x / np.float32(e.exposure)
+            d = self.dark(e.polarization)
+            if d is not None:
+                x = x - d[0]
+                bad = bad | d[1]
+            sat = im.saturation if im.saturation is not None else np.zeros_like(bad)
+            ok = ~bad & ~sat
+            w = np.float32(e.exposure) * ok.astype(np.float32)
+            if num is None:
+                num, den = x * w, w
+                all_sat, any_ok = sat & ~bad, ok
+            else:
+                num += x * w
+                den += w
+                all_sat &= sat | bad
+                any_ok |= ok
+            del im, x
+        sat_only = all_sat & ~any_ok
+        self.counts["saturated in every exposure"] += int(sat_only.sum())
+        invalid = den <= 0
+        out = num / np.where(invalid, np.float32(1), den)[None]
+        return out.astype(np.float32, copy=False), invalid
+
+
+def read_mask(capture: Capture) -> np.ndarray | None:
+    """The object mask ``(H, W)`` bool (non-zero in any channel), None without ``mask``.
+
+    Raises:
+        CaptureError: unreadable, wrong size, or empty (no non-zero pixel).
+    """
+    if capture.mask is None:
+        return None
+    im = read_image(capture.mask, field="mask")
+    if (im.height, im.width) != (capture.height, capture.width):
+        raise CaptureError(f"mask is {im.width}x{im.height} pixels, expected {capture.width}x{capture.height} "
+                           "(camera.width x camera.height)", file=str(capture.mask), field="mask")
+    m = (np.nan_to_num(im.data, nan=0.0) != 0).any(axis=0) & im.valid
+    if not m.any():
+        raise CaptureError("mask is empty: expected non-zero pixels where the object is", file=str(capture.mask),
+                           field="mask")
+    return m
+
+
+def _check_series(series: str) -> None:
+    if series not in SERIES_METHODS:
+        raise CaptureError(f"polarizer series method: expected one of {SERIES_METHODS}, got {series!r}")
+
+
+def _separate(cond: Condition, merged: list[np.ndarray], series: str, residual: np.ndarray | None):
+    """-> (specular (C, H, W), diffuse (C, H, W) or None) for one condition's merged groups (in order)."""
+    if cond.mode == "none":
+        return merged[0], None
+    if cond.mode == "pair":
+        par, cross = merged
+        return par - cross, 2.0 * cross
+    return _series(merged, cond.angles, series, residual)
+
+
+def _series(merged: list[np.ndarray], angles: list[float], series: str, residual: np.ndarray | None):
+    stack = np.stack(merged)  # (K, C, H, W)
+    K, C, H, W = stack.shape
+    spec = np.empty((C, H, W), np.float32)
+    diff = np.empty((C, H, W), np.float32)
+    fit = PolarizerSeriesFit(angles) if series == "lstsq" else None
+    with torch.no_grad():
+        for r0 in range(0, H, _ROWS):
+            t = torch.from_numpy(stack[:, :, r0:r0 + _ROWS])[None]  # (1, K, C, h, w)
+            if fit is not None:
+                out = fit(t)
+                s, d = out["specular"][0], out["diffuse"][0]
+                if residual is not None:
+                    res = torch.nan_to_num(out["residual"][0], nan=0.0).amax(0).numpy()
+                    np.maximum(residual[r0:r0 + _ROWS], res, out=residual[r0:r0 + _ROWS])
+            else:
+                s, d = separate_max_min(t)
+                s, d = s[0], d[0]
+            spec[:, r0:r0 + _ROWS] = s.numpy()
+            diff[:, r0:r0 + _ROWS] = d.numpy()
+    return spec, diff
+
+
+def load_responses(capture: Capture, *, series: str = "lstsq",
+                   progress: Callable[[int], None] | None = None) -> Responses:
+    """Decode every image of ``capture`` and build the responses (module docstring).
+
+    Args:
+        capture: a validated :class:`~roughtorch.io.capture.Capture`.
+        series: polarizer-series separation, ``"lstsq"`` (sinusoid fit) or ``"max_min"`` (paper).
+        progress: called with 1 after each decoded image.
+
+    Raises:
+        CaptureError / ImageReadError: unreadable, truncated, corrupt or wrongly sized images, empty mask,
+        all-dark capture.
+    """
+    _check_series(series)
+    H, W = capture.height, capture.width
+    reader = _Reader(capture, progress)
+    mask = read_mask(capture)
+    patterns = capture.pattern_set
+    P = len(patterns)
+    has_series = any(c.mode == "series" for c in capture.conditions)
+    residual = np.zeros((H, W), np.float32) if has_series and series == "lstsq" else None
+    invalid = np.zeros((H, W), bool)
+    peak = -np.inf
+    specular = diffuse = None
+
+    def alloc(C: int, with_diffuse: bool):
+        s = np.zeros((P, C, H, W), np.float32)
+        d = np.zeros((P, C, H, W), np.float32) if with_diffuse else None
+        return s, d
+
+    def track_peak(x: np.ndarray, bad: np.ndarray) -> float:
+        sel = ~bad if mask is None else (~bad & mask)
+        return float(x[:, sel].max()) if sel.any() else -np.inf
+
+    if not capture.olat:
+        for p, cond in enumerate(capture.conditions):
+            merged = []
+            for g in cond.groups:
+                x, bad = reader.merged(g.entries)
+                invalid |= bad
+                peak = max(peak, track_peak(x, bad))
+                merged.append(x)
+            s, d = _separate(cond, merged, series, residual)
+            del merged
+            if specular is None:
+                specular, diffuse = alloc(s.shape[0], d is not None)
+            specular[p] = s
+            if diffuse is not None and d is not None:
+                diffuse[p] = d
+    else:
+        drive = capture.lights.drive(patterns).to(torch.float32).numpy()  # (P, N)
+        acc: dict[str, np.ndarray] = {}
+        for cond in capture.conditions:
+            for g in cond.groups:
+                x, bad = reader.merged(g.entries)
+                invalid |= bad
+                peak = max(peak, track_peak(x, bad))
+                if g.key not in acc:
+                    acc[g.key] = np.zeros((P,) + x.shape, np.float32)
+                a = acc[g.key]
+                for q in range(P):  # a += drive[:, i] x, one pattern at a time (no (P, C, H, W) temporary)
+                    a[q] += drive[q, cond.light] * x
+                del x
+        modes = {c.mode for c in capture.conditions}
+        C = next(iter(acc.values())).shape[1]
+        specular, diffuse = alloc(C, "none" not in modes)
+        cond0 = capture.conditions[0]
+        for p in range(P):
+            merged = [acc[k][p] for k in [g.key for g in cond0.groups]]
+            s, d = _separate(cond0, merged, series, residual)
+            specular[p] = s
+            if diffuse is not None and d is not None:
+                diffuse[p] = d
+        del acc
+    if not np.isfinite(peak) or peak <= 0:
+        raise CaptureError(
+            "every image is dark (no positive value" + (" inside the mask" if mask is not None else "")
+            + " after exposure normalisation and dark subtraction): nothing to fit", file=str(capture.path),
+            field="images")
+    if invalid.any():
+        specular[:, :, invalid] = np.nan
+        if diffuse is not None:
+            diffuse[:, :, invalid] = np.nan
+    return Responses(
+        specular=specular, diffuse=diffuse, patterns=patterns, channels=reader.channels or ("Y",), mask=mask,
+        invalid=invalid, counts={k: v for k, v in reader.counts.items() if v}, warnings=reader.warnings,
+        residual=residual,
+    )

@@ -1,0 +1,217 @@
+"""Write the fit's outputs (capture spec, "Output of roughtorch fit"): EXR maps, report, previews.
+
+* one float32 EXR per map with the spec's channel names (:data:`roughtorch.estimator.MAP_CHANNELS`),
+  ``mask.exr`` (``Y``), all vectors in the stage frame;
+* ``report.json`` (any JSON-serialisable dict; NaN/Inf become null);
+* ``previews/*.png`` (8-bit, for people): normals and reflection vectors as RGB ``(n + 1) / 2``;
+  albedos tone-mapped (99.5th percentile of the object to 1, then ``x^(1/2.2)``); roughness with a
+  viridis colour bar labelled in sigma units; tangents as hue (the in-image direction of the tangent modulo
+  180 degrees, ``right`` = red, ``up`` = cyan), brightness = its in-image length; the mask in grey.
+  Previews are reduced by an integer stride to at most :data:`PREVIEW_MAX` pixels on the long side.
+
+Atomic output: everything is written into a hidden temporary folder beside ``out`` and renamed to ``out``
+when complete, so an interrupted or failed run never leaves a folder that looks finished.  An existing
+``out`` that holds files is refused unless ``overwrite=True`` (:func:`check_output_dir`, called before any
+work so bad input fails early).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import CaptureError
+from .exr import write_exr
+from .images import write_png
+
+__all__ = ["check_output_dir", "write_outputs", "previews", "colormap_viridis", "PREVIEW_MAX"]
+
+PREVIEW_MAX = 1024
+
+# viridis, 9 control points (matplotlib's viridis sampled at 0, 1/8, ..., 1), linearly interpolated
+_VIRIDIS = np.array([
+    [0.267004, 0.004874, 0.329415],
+    [0.278826, 0.175490, 0.483397],
+    [0.229739, 0.322361, 0.545706],
+    [0.172719, 0.448791, 0.557885],
+    [0.127568, 0.566949, 0.550556],
+    [0.157851, 0.683765, 0.501686],
+    [0.369214, 0.788888, 0.382914],
+    [0.678489, 0.863742, 0.189503],
+    [0.993248, 0.906157, 0.143936],
+], dtype=np.float64)
+
+
+def check_output_dir(out: str | Path, overwrite: bool = False) -> Path:
+    """Refuse an output folder that already holds files (unless ``overwrite``) or is not a folder.
+
+    Raises:
+        CaptureError: naming the folder and the ``--out`` option.
+    """
+    p = Path(out)
+    if p.exists() and not p.is_dir():
+        raise CaptureError("exists and is not a folder: expected a new or empty output folder", file=str(p), field="--out")
+    if p.is_dir() and any(p.iterdir()) and not overwrite:
+        raise CaptureError("output folder already holds files: choose a new or empty folder, or pass --overwrite",
+                           file=str(p), field="--out")
+    parent = p.resolve().parent
+    if not parent.is_dir():
+        raise CaptureError(f"parent folder {parent} does not exist", file=str(p), field="--out")
+    return p
+
+
+def colormap_viridis(t: np.ndarray) -> np.ndarray:
+    """Viridis colours ``(..., 3)`` in [0, 1] for ``t`` in [0, 1] (clipped)."""
+    t = np.clip(np.nan_to_num(np.asarray(t, dtype=np.float64), nan=0.0), 0.0, 1.0) * (len(_VIRIDIS) - 1)
+    i = np.minimum(t.astype(np.int64), len(_VIRIDIS) - 2)
+    f = (t - i)[..., None]
+    return _VIRIDIS[i] * (1 - f) + _VIRIDIS[i + 1] * f
+
+
+def _u8(rgb: np.ndarray) -> np.ndarray:
+    """(H, W, 3) float [0, 1] -> (3, H, W) uint8."""
+    return np.ascontiguousarray(np.moveaxis(np.clip(np.round(np.nan_to_num(rgb) * 255), 0, 255).astype(np.uint8), -1, 0))
+
+
+def _stride(h: int, w: int) -> int:
+    return max(1, math.ceil(max(h, w) / PREVIEW_MAX))
+
+
+def _hsv_to_rgb(h: np.ndarray, s: np.ndarray, v: np.ndarray) -> np.ndarray:
+    i = np.floor(h * 6.0).astype(np.int64) % 6
+    f = h * 6.0 - np.floor(h * 6.0)
+    p, q, t = v * (1 - s), v * (1 - s * f), v * (1 - s * (1 - f))
+    r = np.choose(i, [v, q, p, p, t, v])
+    g = np.choose(i, [t, v, v, q, p, p])
+    b = np.choose(i, [p, p, t, v, v, q])
+    return np.stack([r, g, b], -1)
+
+
+def _colour_bar(img: np.ndarray, lo: float, hi: float, label: str) -> np.ndarray:
+    """Append a vertical viridis bar with tick labels to an (H, W, 3) float image."""
+    from PIL import Image as PILImage
+    from PIL import ImageDraw
+
+    h = max(img.shape[0], 64)
+    bar_w, text_w = max(8, h // 24), 64
+    ramp = colormap_viridis(np.linspace(1.0, 0.0, h))[:, None, :].repeat(bar_w, 1)
+    canvas = np.ones((h, img.shape[1] + 6 + bar_w + text_w, 3))
+    canvas[: img.shape[0], : img.shape[1]] = img
+    canvas[:, img.shape[1] + 6: img.shape[1] + 6 + bar_w] = ramp
+    pil = PILImage.fromarray(np.clip(canvas * 255, 0, 255).astype(np.uint8))
+    draw = ImageDraw.Draw(pil)
+    x = img.shape[1] + 8 + bar_w
+    for k in range(5):
+        frac = k / 4
+        y = int((h - 12) * (1 - frac))
+        draw.text((x, y), f"{lo + frac * (hi - lo):.3g}", fill=(0, 0, 0))
+    draw.text((x, h // 2 - 6), label, fill=(90, 90, 90))
+    return np.asarray(pil, dtype=np.float64) / 255.0
+
+
+def previews(maps: Mapping[str, np.ndarray], right_up: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+    """8-bit preview images ``(3, h, w)`` uint8 keyed by file stem (module docstring for the colour maps).
+
+    Args:
+        maps: ``(C, H, W)`` float maps keyed by the spec's stems, with ``mask`` ``(1, H, W)``.
+        right_up: stage directions of image right and up ``((3,), (3,))`` for the tangent hue; default
+            x and y.
+    """
+    mask = maps["mask"][0] > 0.5
+    s = _stride(*mask.shape)
+    m = mask[::s, ::s]
+    out: dict[str, np.ndarray] = {}
+    for key in ("diffuse_normal", "specular_normal", "reflection"):
+        if key in maps:
+            n = np.moveaxis(maps[key][:, ::s, ::s], 0, -1).astype(np.float64)
+            out[key] = _u8(np.where(m[..., None], (n + 1) / 2, 0.0))
+    for key in ("diffuse_albedo", "specular_albedo"):
+        if key in maps:
+            a = np.moveaxis(maps[key][:, ::s, ::s], 0, -1).astype(np.float64)
+            if a.shape[-1] == 1:
+                a = np.repeat(a, 3, -1)
+            ref = float(np.percentile(a[m], 99.5)) if m.any() else 1.0
+            ref = ref if ref > 0 and math.isfinite(ref) else 1.0
+            out[key] = _u8(np.where(m[..., None], np.clip(a / ref, 0, 1) ** (1 / 2.2), 0.0))
+    if "roughness" in maps:
+        r = maps["roughness"][:, ::s, ::s].astype(np.float64)
+        vals = r[:, m]
+        hi = float(np.percentile(vals, 99)) if vals.size else 1.0
+        hi = hi if hi > 0 and math.isfinite(hi) else 1.0
+        panels = [np.where(m[..., None], colormap_viridis(r[i] / hi), 1.0) for i in range(r.shape[0])]
+        gap = np.ones((m.shape[0], 6, 3))
+        img = np.concatenate([panels[0], gap, panels[1]], 1) if len(panels) == 2 else panels[0]
+        out["roughness"] = _u8(_colour_bar(img, 0.0, hi, "sigma"))
+    if "tangent" in maps:
+        t = np.moveaxis(maps["tangent"][:, ::s, ::s], 0, -1).astype(np.float64)
+        right, up = right_up if right_up is not None else (np.array([1.0, 0, 0]), np.array([0, 1.0, 0]))
+        tx, ty = t @ np.asarray(right, np.float64), t @ np.asarray(up, np.float64)
+        hue = (np.arctan2(ty, tx) % math.pi) / math.pi
+        val = np.clip(np.hypot(tx, ty), 0, 1)
+        out["tangent"] = _u8(np.where(m[..., None], _hsv_to_rgb(hue, np.ones_like(hue), val), 0.0))
+    out["mask"] = _u8(np.repeat(m[..., None].astype(np.float64), 3, -1))
+    return out
+
+
+def _json_safe(x):
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {str(k): _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, (np.floating, np.integer)):
+        return _json_safe(x.item())
+    if isinstance(x, Path):
+        return str(x)
+    return x
+
+
+def write_outputs(
+    out: str | Path,
+    maps: Mapping[str, np.ndarray],
+    channels: Mapping[str, tuple[str, ...]],
+    report: Mapping,
+    *,
+    overwrite: bool = False,
+    with_previews: bool = True,
+    right_up: tuple[np.ndarray, np.ndarray] | None = None,
+) -> Path:
+    """Write ``maps`` (``(C, H, W)`` float32, keyed by stem; only the keys of ``channels``), the report and
+    previews into ``out``, atomically (module docstring).  Returns ``out``.
+
+    Raises:
+        CaptureError: ``out`` holds files and ``overwrite`` is False.
+    """
+    out = check_output_dir(out, overwrite)
+    parent = out.resolve().parent
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=parent))
+    try:
+        for stem, names in channels.items():
+            write_exr(tmp / f"{stem}.exr", np.asarray(maps[stem], dtype=np.float32), names)
+        if with_previews:
+            (tmp / "previews").mkdir()
+            for stem, img in previews({k: maps[k] for k in channels}, right_up).items():
+                write_png(tmp / "previews" / f"{stem}.png", img, bit_depth=8)
+        text = json.dumps(_json_safe(dict(report)), indent=2, allow_nan=False)
+        (tmp / "report.json").write_text(text + "\n", encoding="utf-8")
+        old = None
+        if out.exists():
+            if any(out.iterdir()):
+                old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=parent))
+                os.rename(out, old / "out")
+            else:
+                out.rmdir()
+        os.rename(tmp, out)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out

@@ -1,0 +1,346 @@
+"""The composed fit: capture folder -> reflectance maps (``roughtorch fit``), tiled, on CPU or CUDA.
+
+Stages: :func:`roughtorch.io.capture.load_capture` (manifest) -> :func:`roughtorch.io.load.load_responses`
+(decode, exposure, HDR merge, dark frame, mask, polarization, OLAT synthesis) -> :class:`TiledFit` (the
+core :class:`~roughtorch.estimator.Estimator` over tiles of ``tile x tile`` pixels, with per-tile view
+vectors from the capture's camera) -> :func:`roughtorch.io.maps.write_outputs`.
+
+Memory: the responses (``P`` conditions, specular + diffuse, float32) and the output maps are the only
+full-size arrays; one tile's worth of estimator temporaries is added, so peak memory does not grow with
+image size beyond the inputs (``scripts/bench_fit.py`` measures it).
+
+Method selection (:func:`choose_method`): ``auto`` follows the spec's ``setup``: ``led_sphere`` and
+``continuous`` -> ``full`` when the pattern set determines all nine unknowns, else ``isotropic`` when it
+determines that; ``lcd_panel`` and ``reflective_dome`` -> ``limited`` (eq. 9) with the coverage cone of
+``coverage_deg`` around the camera axis.  A set that cannot determine the requested method raises
+:class:`~roughtorch.errors.PatternSetError`.  ``tangent.exr`` is written for ``full`` only (the other
+methods do not estimate a tangent); the diffuse maps only when polarization separates a diffuse part.
+"""
+from __future__ import annotations
+
+import platform
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from .errors import PatternSetError, RoughtorchError
+from .estimator import MAP_CHANNELS, REASON_TEXT, Estimator, Reason
+from .io.capture import LIMITED_SETUPS, Capture, load_capture
+from .io.load import Responses, load_responses
+
+__all__ = ["choose_method", "method_support", "build_estimator", "TiledFit", "FitResult", "fit_capture",
+           "fit", "output_channels", "resolve_device"]
+
+_KEEP = tuple(MAP_CHANNELS)  # maps kept from the estimator
+
+
+def method_support(capture: Capture) -> dict[str, str | None]:
+    """For each method ``full``/``isotropic``/``limited``: None if the capture's pattern set determines it,
+    else the reason (the :class:`PatternSetError` text)."""
+    out: dict[str, str | None] = {}
+    for m in ("full", "isotropic", "limited"):
+        try:
+            Estimator(capture.pattern_set, m)
+            out[m] = None
+        except PatternSetError as e:
+            out[m] = " ".join(str(e).split())
+    return out
+
+
+def choose_method(capture: Capture, requested: str = "auto") -> tuple[str, str]:
+    """The method to run and why (module docstring).
+
+    Raises:
+        PatternSetError: the capture's pattern set cannot determine ``requested`` (or any method that
+            ``auto`` allows for the setup); the message names capture.json, the patterns and what is missing.
+    """
+    where = f"{capture.path}: images[].pattern"
+    if requested not in ("auto", "full", "isotropic", "limited"):
+        raise PatternSetError(f"--method: expected auto, full, isotropic or limited, got {requested!r}")
+    support = method_support(capture)
+    names = capture.pattern_set.names
+    if requested != "auto":
+        if support[requested] is not None:
+            raise PatternSetError(f"{where}: method {requested!r} cannot be estimated from {names}: {support[requested]}")
+        return requested, f"requested with --method {requested}"
+    if capture.setup in LIMITED_SETUPS:
+        if support["limited"] is not None:
+            raise PatternSetError(f"{where}: setup {capture.setup!r} needs the limited-coverage method, which "
+                                  f"{names} cannot give: {support['limited']}")
+        return "limited", f"setup {capture.setup!r}: limited-coverage estimate (paper eq. 9)"
+    if support["full"] is None:
+        return "full", f"setup {capture.setup!r}: the pattern set determines all second moments"
+    if support["isotropic"] is None:
+        return "isotropic", (f"setup {capture.setup!r}: the pattern set determines an isotropic roughness only "
+                             f"({support['full']})")
+    raise PatternSetError(f"{where}: {names} determine neither the full second moments ({support['full']}) nor an "
+                          f"isotropic roughness ({support['isotropic']})")
+
+
+def build_estimator(capture: Capture, method: str) -> Estimator:
+    """The core estimator for ``capture`` with ``method`` (coverage cone for limited setups)."""
+    return Estimator(capture.pattern_set, method, coverage=capture.coverage())
+
+
+def output_channels(method: str, has_diffuse: bool) -> dict[str, tuple[str, ...]]:
+    """The spec's maps written for ``method``: tangent only for ``full``, diffuse maps only with a diffuse part."""
+    out = dict(MAP_CHANNELS)
+    if method != "full":
+        out.pop("tangent")
+    if not has_diffuse:
+        out.pop("diffuse_albedo")
+        out.pop("diffuse_normal")
+    return out
+
+
+def resolve_device(device: str | torch.device) -> torch.device:
+    """``cpu``/``cuda``/``cuda:N`` -> device; refuses CUDA when it is not available (RoughtorchError)."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise RoughtorchError(f"--device: expected cpu or cuda, got {device!r}") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise RoughtorchError("--device cuda: CUDA is not available on this machine (use --device cpu)")
+    if dev.type not in ("cpu", "cuda"):
+        raise RoughtorchError(f"--device: expected cpu or cuda, got {device!r}")
+    return dev
+
+
+class TiledFit(nn.Module):
+    """Run an :class:`Estimator` over ``(tile x tile)`` pixel tiles of full-size numpy responses.
+
+    Args:
+        estimator: the core estimator.
+        camera: a :class:`roughtorch.calib.camera.Camera` (per-tile view vectors via ``pixel_to_view``).
+        tile: tile edge in pixels.
+        keep: map keys to keep (default the spec's maps), plus ``reason``.
+
+    ``forward(responses, progress=None)`` returns float32 numpy maps ``(C, H, W)`` and ``reason`` int32
+    ``(1, H, W)``.
+    """
+
+    def __init__(self, estimator: Estimator, camera: nn.Module, tile: int = 512, keep=_KEEP) -> None:
+        super().__init__()
+        if int(tile) < 1:
+            raise RoughtorchError(f"tile: expected a positive number of pixels, got {tile}")
+        self.estimator = estimator
+        self.camera = camera
+        self.tile = int(tile)
+        self.keep = tuple(keep)
+
+    def tiles(self, H: int, W: int) -> list[tuple[int, int, int, int]]:
+        t = self.tile
+        return [(r, min(r + t, H), c, min(c + t, W)) for r in range(0, H, t) for c in range(0, W, t)]
+
+    @torch.no_grad()
+    def forward(self, responses: Responses, progress: Callable[[int], None] | None = None) -> dict[str, np.ndarray]:
+        spec, diff = responses.specular, responses.diffuse
+        P, C, H, W = spec.shape
+        dev = next(iter(self.estimator.buffers()), torch.zeros(0)).device
+        out: dict[str, np.ndarray] = {}
+        for r0, r1, c0, c1 in self.tiles(H, W):
+            s = torch.from_numpy(np.ascontiguousarray(spec[:, :, r0:r1, c0:c1]))[None].to(dev)
+            d = None if diff is None else torch.from_numpy(np.ascontiguousarray(diff[:, :, r0:r1, c0:c1]))[None].to(dev)
+            v = torch.arange(r0, r1, dtype=torch.float64)
+            u = torch.arange(c0, c1, dtype=torch.float64)
+            uv = torch.stack([u[None, :].expand(r1 - r0, -1), v[:, None].expand(-1, c1 - c0)], -1)
+            view = self.camera.pixel_to_view(uv).to(torch.float32).permute(2, 0, 1)[None].to(dev)
+            m = None
+            if responses.mask is not None:
+                m = torch.from_numpy(responses.mask[r0:r1, c0:c1].astype(np.float32))[None, None].to(dev)
+            maps = self.estimator(s, d, view, m)
+            for k in self.keep + ("reason",):
+                t = maps[k][0].cpu().numpy()
+                if k not in out:
+                    out[k] = np.empty((t.shape[0], H, W), dtype=np.int32 if k == "reason" else np.float32)
+                out[k][:, r0:r1, c0:c1] = t
+            if progress is not None:
+                progress(1)
+        return out
+
+
+@dataclass
+class FitResult:
+    """Maps of a fit (float32 ``(C, H, W)`` numpy, plus ``reason`` int32), the method and the report."""
+
+    maps: dict[str, np.ndarray]
+    channels: dict[str, tuple[str, ...]]
+    method: str
+    report: dict
+    capture: Capture = field(repr=False)
+
+
+def _progress(quiet: bool, total: int, desc: str):
+    from tqdm import tqdm
+
+    disable = quiet or not sys.stderr.isatty()
+    return tqdm(total=total, desc=desc, unit="img" if desc == "loading" else "tile", disable=disable,
+                leave=False, file=sys.stderr)
+
+
+def _stats(x: np.ndarray, sel: np.ndarray) -> dict:
+    v = x[sel].astype(np.float64)
+    if v.size == 0:
+        return {"count": 0}
+    return {"count": int(v.size), "min": float(v.min()), "max": float(v.max()), "mean": float(v.mean()),
+            "median": float(np.median(v)), "p01": float(np.percentile(v, 1)), "p99": float(np.percentile(v, 99))}
+
+
+def _versions() -> dict:
+    import numpy
+
+    from . import __version__
+
+    return {"roughtorch": __version__, "torch": torch.__version__, "numpy": numpy.__version__,
+            "python": platform.python_version()}
+
+
+def fit_capture(
+    capture: Capture | str | Path,
+    *,
+    method: str = "auto",
+    device: str | torch.device = "cpu",
+    tile: int = 512,
+    series: str = "lstsq",
+    quiet: bool = True,
+) -> FitResult:
+    """Fit a capture in memory (no files written): manifest -> responses -> tiled estimator -> maps + report.
+
+    Args:
+        capture: a :class:`Capture` or the capture folder / capture.json path.
+        method: ``auto``, ``full``, ``isotropic`` or ``limited`` (:func:`choose_method`).
+        device: ``cpu`` or ``cuda``.
+        tile: tile edge in pixels (bounded memory).
+        series: polarizer series separation, ``lstsq`` (sinusoid fit) or ``max_min`` (paper).
+        quiet: no progress bars (they are also off when stderr is not a terminal).
+
+    Raises:
+        RoughtorchError (CaptureError, ImageReadError, PatternSetError): bad input, one line naming file and field.
+    """
+    t0 = time.perf_counter()
+    cap = capture if isinstance(capture, Capture) else load_capture(capture)
+    dev = resolve_device(device)
+    chosen, why = choose_method(cap, method)
+    estimator = build_estimator(cap, chosen).to(dev)
+    t1 = time.perf_counter()
+    with _progress(quiet, len(cap.images) + (1 if cap.mask else 0), "loading") as bar:
+        resp = load_responses(cap, series=series, progress=bar.update)
+    t2 = time.perf_counter()
+    runner = TiledFit(estimator, cap.camera, tile=tile)
+    with _progress(quiet, len(runner.tiles(cap.height, cap.width)), "fitting") as bar:
+        maps = runner(resp, progress=bar.update)
+    t3 = time.perf_counter()
+    channels = output_channels(chosen, resp.diffuse is not None)
+    report = _report(cap, resp, maps, chosen, why, channels, series, dev, tile,
+                     {"validate_s": t1 - t0, "load_s": t2 - t1, "fit_s": t3 - t2})
+    return FitResult(maps=maps, channels=channels, method=chosen, report=report, capture=cap)
+
+
+def _report(cap: Capture, resp: Responses, maps, method, why, channels, series, dev, tile, timings) -> dict:
+    obj = resp.mask if resp.mask is not None else np.ones((cap.height, cap.width), bool)
+    reason = maps["reason"][0]
+    valid = maps["mask"][0] > 0.5
+    n_obj = int(obj.sum())
+    masked = {}
+    for flag in Reason:
+        if flag == Reason.OUTSIDE_MASK:
+            continue
+        n = int(((reason & int(flag)) != 0)[obj].sum())
+        if n:
+            masked[REASON_TEXT[flag]] = n
+    warnings = list(cap.warnings) + list(resp.warnings)
+    for text, n in resp.counts.items():
+        warnings.append(f"{n} pixel(s) with {text} masked (reason: {REASON_TEXT[Reason.INVALID_INPUT]})")
+    n_valid = int((valid & obj).sum())
+    if n_obj and n_valid < n_obj:
+        warnings.append(f"{n_obj - n_valid} of {n_obj} object pixels masked; by reason: "
+                        + "; ".join(f"{k}: {v}" for k, v in masked.items()))
+    if n_valid == 0:
+        warnings.append("no valid pixel: every map is masked")
+    if resp.diffuse is None:
+        warnings.append("unpolarized capture: treated as specular only; no diffuse maps written")
+    if method != "full":
+        warnings.append(f"method {method!r} does not estimate a tangent: tangent.exr not written")
+    if cap.lights is not None and not cap.olat:
+        warnings.append("discrete LED stage: pattern polynomials used unchanged (moment sums over the LEDs)")
+    stats = {}
+    for stem, names in channels.items():
+        if stem == "mask":
+            continue
+        stats[stem] = {n: _stats(maps[stem][i], valid) for i, n in enumerate(names)}
+    inputs = {
+        "capture": str(cap.path),
+        "setup": cap.setup,
+        "camera": cap.manifest.get("camera"),
+        "size": [cap.width, cap.height],
+        "channels": list(resp.channels),
+        "images": len(cap.images),
+        "conditions": [{"name": c.name, "polarization": c.mode, "images": [e.rel for e in c.entries]}
+                       for c in cap.conditions],
+        "patterns": cap.pattern_set.names,
+        "olat": cap.olat,
+        "lights": None if cap.lights is None else {"file": str(cap.lights_file), "count": len(cap.lights)},
+        "coverage_deg": cap.coverage_deg,
+        "mask": None if cap.mask is None else str(cap.mask),
+        "dark": None if cap.dark is None else (str(cap.dark) if isinstance(cap.dark, Path)
+                                              else {k: str(v) for k, v in cap.dark.items()}),
+        "polarizer_series": series if any(c.mode == "series" for c in cap.conditions) else None,
+    }
+    return {
+        "format": "roughtorch.report/1",
+        "inputs": inputs,
+        "method": {"name": method, "why": why},
+        "outputs": {stem: list(names) for stem, names in channels.items()},
+        "object_pixels": n_obj,
+        "valid_pixels": n_valid,
+        "valid_fraction": (n_valid / n_obj) if n_obj else 0.0,
+        "masked_pixels_by_reason": masked,
+        "statistics": stats,
+        "warnings": warnings,
+        "timings": {k: round(v, 4) for k, v in timings.items()},
+        "device": str(dev),
+        "tile": tile,
+        "versions": _versions(),
+        "capture_extra_fields": cap.extra,
+    }
+
+
+def fit(
+    capture_dir: str | Path,
+    out: str | Path,
+    *,
+    method: str = "auto",
+    device: str | torch.device = "cpu",
+    quiet: bool = True,
+    overwrite: bool = False,
+    tile: int = 512,
+    series: str = "lstsq",
+    previews: bool = True,
+) -> FitResult:
+    """``roughtorch fit``: fit a capture folder and write the spec's outputs into ``out`` atomically.
+
+    The output folder is checked first (it must be new or empty unless ``overwrite``), so bad input fails
+    before any work; nothing that looks complete is left behind on failure.
+    """
+    from .io.maps import check_output_dir, write_outputs
+
+    check_output_dir(out, overwrite)
+    res = fit_capture(capture_dir, method=method, device=device, tile=tile, series=series, quiet=quiet)
+    t = time.perf_counter()
+    cam = res.capture.camera
+    right_up = None
+    if hasattr(cam, "right") and hasattr(cam, "up"):
+        right_up = (cam.right.double().numpy(), cam.up.double().numpy())
+    elif hasattr(cam, "R"):
+        R = torch.as_tensor(cam.R).double().numpy()
+        right_up = (R[0], -R[1])
+    write_outputs(out, res.maps, res.channels, res.report, overwrite=overwrite, with_previews=previews,
+                  right_up=right_up)
+    res.report["timings"]["write_s"] = round(time.perf_counter() - t, 4)
+    return res
