@@ -384,6 +384,21 @@ def test_truncated_exr_and_png(tmp_path, capfd):
     _assert_one_line(e.value, p)
 
 
+def test_damaged_tiff_quiet(tmp_path, capfd):
+    write_tiff16(tmp_path / "ok.tif", np.arange(3 * 20 * 30, dtype=np.uint16).reshape(3, 20, 30))
+    data = bytearray((tmp_path / "ok.tif").read_bytes())
+    p = tmp_path / "bad.tif"
+    for cut in (len(data) // 2, 40):
+        p.write_bytes(bytes(data[:cut]))
+        try:
+            im = read_image(p)
+        except ImageReadError as e:
+            _assert_one_line(e, p)
+        else:
+            assert any("tifffile" in w for w in im.warnings)
+    assert capfd.readouterr().err == ""  # tifffile's log lines are recorded, not printed
+
+
 @pytest.mark.parametrize("ext", [".exr", ".png", ".tif", ".tiff", ".dng", ".kdc"])
 def test_random_bytes(tmp_path, ext):
     p = tmp_path / f"junk{ext}"
@@ -422,11 +437,12 @@ def test_fuzz_random_bytes(tmp_path, data, ext, magic):
 
 @pytest.fixture
 def valid_files(tmp_path):
-    return {".png": _valid_png(tmp_path), ".exr": _valid_exr(tmp_path)}
+    write_tiff16(tmp_path / "ok.tif", np.arange(3 * 6 * 5, dtype=np.uint16).reshape(3, 6, 5) * 700)
+    return {".png": _valid_png(tmp_path), ".exr": _valid_exr(tmp_path), ".tif": (tmp_path / "ok.tif").read_bytes()}
 
 
 @FUZZ
-@given(ext=st.sampled_from([".png", ".exr"]),
+@given(ext=st.sampled_from([".png", ".exr", ".tif"]),
        edits=st.lists(st.tuples(st.floats(0, 1, exclude_max=True), st.integers(0, 255)), min_size=1, max_size=8),
        cut=st.one_of(st.none(), st.floats(0, 1)))
 def test_fuzz_mutations(tmp_path, valid_files, ext, edits, cut):

@@ -280,3 +280,17 @@ def test_white_balance_cancels_in_ratios(dtype):
     torch.testing.assert_close(wa / wb, a / b)  # moment ratios do not see white balance
     torch.testing.assert_close(wa[:, 0], 2.0 * a[:, 0])  # colour albedo does
     assert torch.equal(WhiteBalance(gains)(a), wa)
+
+
+def test_corrupt_kdc_does_not_exhaust_memory(tmp_path, kdc):
+    # Found by fuzzing: this one-byte change makes LibRaw try to allocate ~19 GiB while unpacking.
+    data = bytearray(kdc.read_bytes())
+    data[71238] = 189
+    p = tmp_path / "bomb.kdc"
+    p.write_bytes(bytes(data))
+    import resource
+
+    before = resource.getrlimit(resource.RLIMIT_AS)
+    with pytest.raises(ImageReadError, match=r"bomb\.kdc: cannot decode camera RAW"):
+        read_image(p)
+    assert resource.getrlimit(resource.RLIMIT_AS) == before  # the temporary cap is lifted again

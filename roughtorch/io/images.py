@@ -33,6 +33,7 @@ expectation; no library exception escapes.
 """
 from __future__ import annotations
 
+import logging
 import os
 import struct
 import zlib
@@ -267,25 +268,32 @@ def _unfilter(filtered: np.ndarray, ftypes: np.ndarray, bpp: int) -> np.ndarray:
             if ftypes[r] == 2:
                 out[r] = (out[r] + out[r - 1]) & 255
         return out.astype(np.uint8).reshape(h, stride)
-    x = np.zeros((h + 1, units + 1, bpp), dtype=np.int16)
-    rows_all = np.arange(h)
+    # Skewed layout: diagonal k = r + j is the contiguous row S[k + 1], entry r + 1 (entry 0 and the
+    # never-written cells are the zeros of PNG's virtual row above / column left of the image).
+    kk = h + units
+    rr, jj = np.meshgrid(np.arange(h), np.arange(units), indexing="ij")
+    fs = np.zeros((kk, h + 1, bpp), dtype=np.int16)
+    fs[rr + jj + 1, rr + 1] = f
+    del f
+    s = np.zeros_like(fs)
+    ft_all = np.concatenate([[0], ftypes]).astype(np.int16)[:, None]
     for k in range(h + units - 1):
         r0 = max(0, k - units + 1)
         r1 = min(h - 1, k)
-        rr = rows_all[r0:r1 + 1]
-        jj = k - rr
-        a = x[rr + 1, jj]
-        b = x[rr, jj + 1]
-        c = x[rr, jj]
-        ft = ftypes[rr][:, None]
+        lo, hi = r0 + 1, r1 + 2
+        a = s[k, lo:hi]
+        b = s[k, lo - 1:hi - 1]
+        c = s[k - 1, lo - 1:hi - 1] if k > 0 else np.zeros_like(a)
+        ft = ft_all[lo:hi]
         p = a + b - c
         pa = np.abs(p - a)
         pb = np.abs(p - b)
         pc = np.abs(p - c)
         paeth = np.where((pa <= pb) & (pa <= pc), a, np.where(pb <= pc, b, c))
-        pred = np.select([ft == 1, ft == 2, ft == 3, ft == 4], [a, b, (a + b) >> 1, paeth], 0)
-        x[rr + 1, jj + 1] = (f[rr, jj] + pred) & 255
-    return x[1:, 1:].astype(np.uint8).reshape(h, stride)
+        pred = np.where(ft == 1, a, np.where(ft == 2, b, np.where(ft == 3, (a + b) >> 1,
+                                                                  np.where(ft == 4, paeth, 0))))
+        s[k + 1, lo:hi] = (fs[k + 1, lo:hi] + pred) & 255
+    return s[rr + jj + 1, rr + 1].astype(np.uint8).reshape(h, stride)
 
 
 def _parse_png(data: bytes, path: Path, field: str | None):
@@ -456,6 +464,15 @@ def write_png16(path: str | os.PathLike, data: np.ndarray) -> None:
 
 
 # ------------------------------------------------------------------------------------------------ TIFF
+class _ListHandler(logging.Handler):
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.messages: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.messages.append(record.getMessage())
+
+
 def read_tiff(path: str | os.PathLike, *, channels: Sequence[str] | None = None,
               field: str | None = None) -> Image:
     """Read the first image of a TIFF with tifffile: uint8/uint16 -> value / (2**bits - 1), float as stored."""
@@ -466,6 +483,11 @@ def read_tiff(path: str | os.PathLike, *, channels: Sequence[str] | None = None,
     data = _read_bytes(p, field)
     if data[:4] not in (b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+"):
         raise _fail(p, "not a TIFF file (missing TIFF signature)", field)
+    logger = logging.getLogger("tifffile")
+    notes = _ListHandler()
+    old_propagate = logger.propagate
+    logger.addHandler(notes)
+    logger.propagate = False  # tifffile logs recoverable damage; keep stderr to one line, record it here
     try:
         with tifffile.TiffFile(p) as tf:
             if not tf.pages:
@@ -480,6 +502,10 @@ def read_tiff(path: str | os.PathLike, *, channels: Sequence[str] | None = None,
         raise _fail(p, "not enough memory to decode the TIFF (corrupt size fields?)", field) from None
     except Exception as e:
         raise _fail(p, f"corrupt or unsupported TIFF ({type(e).__name__}: {e})", field) from None
+    finally:
+        logger.removeHandler(notes)
+        logger.propagate = old_propagate
+    tiff_warnings = [f"{p.name}: tifffile: {_one_line(m)}" for m in notes.messages]
     if photometric not in (0, 1, 2):
         raise _fail(p, f"unsupported TIFF photometric interpretation {photometric}: expected greyscale or RGB "
                        "(a CFA mosaic belongs in a .dng file)", field)
@@ -500,12 +526,13 @@ def read_tiff(path: str | os.PathLike, *, channels: Sequence[str] | None = None,
     if photometric == 0 and a.dtype.kind == "u":  # min-is-white: invert
         a = np.iinfo(a.dtype).max - a
     if a.dtype in (np.uint8, np.uint16):
-        return _finish_integer(p, np.ascontiguousarray(a), names, a.dtype.itemsize * 8, channels, field)
+        return _finish_integer(p, np.ascontiguousarray(a), names, a.dtype.itemsize * 8, channels, field,
+                               tiff_warnings)
     if a.dtype.kind == "f":
         sel = select_channels(names, channels, p, field)
         out = a[[names.index(s) for s in sel]].astype(np.float32)
         return Image(data=np.ascontiguousarray(out), channels=sel, path=str(p), bit_depth=a.dtype.itemsize * 8,
-                     dtype_on_disk=a.dtype.name, saturation=None, warnings=[])
+                     dtype_on_disk=a.dtype.name, saturation=None, warnings=tiff_warnings)
     raise _fail(p, f"unsupported TIFF sample type {a.dtype}: expected uint8, uint16 or float", field)
 
 

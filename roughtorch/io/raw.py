@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -46,7 +47,7 @@ from torch import nn
 from .._checks import check_floating, check_shape
 from ..errors import ImageReadError, ShapeError
 from .exr import _captured_output, _library_reason
-from .images import Image, _check_file, _fail, _one_line, select_channels
+from .images import MAX_PIXELS, Image, _check_file, _fail, _one_line, select_channels
 
 __all__ = [
     "RawMosaic",
@@ -116,13 +117,47 @@ def _gains(values, desc: str) -> np.ndarray | None:
     return g / g[1]
 
 
+@contextmanager
+def _address_space_budget(extra_bytes: int):
+    """Cap the process address space at its current size + ``extra_bytes`` while LibRaw unpacks.
+
+    A corrupt size field can make LibRaw allocate tens of GiB (seen with a mutated KDC); with the cap the
+    allocation fails and LibRaw reports an error instead.  Linux only (elsewhere: no cap).  The cap is
+    process-wide for the duration of the unpack.
+    """
+    try:
+        import resource
+
+        with open("/proc/self/statm") as fh:
+            current = int(fh.read().split()[0]) * os.sysconf("SC_PAGE_SIZE")
+        soft, hard = resource.getrlimit(resource.RLIMIT_AS)
+    except (ImportError, OSError, ValueError, AttributeError):
+        yield
+        return
+    cap = current + int(extra_bytes)
+    if hard != resource.RLIM_INFINITY:
+        cap = min(cap, hard)
+    if soft != resource.RLIM_INFINITY and soft <= cap:
+        yield
+        return
+    resource.setrlimit(resource.RLIMIT_AS, (cap, hard))
+    try:
+        yield
+    finally:
+        resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
+
+
 def _rawpy_fields(rawpy, p: Path):
     """Open with rawpy and copy out what :func:`read_raw` needs (no LibRaw post-processing)."""
-    with rawpy.imread(str(p)) as r:
+    with rawpy.imread(str(p)) as r:  # reads the header only; the mosaic is unpacked on first access
         desc = r.color_desc.decode("ascii", "replace")
         pattern = None if r.raw_pattern is None else np.array(r.raw_pattern, dtype=np.int64)
-        mosaic_u = r.raw_image_visible
-        mosaic_u = None if mosaic_u is None else np.array(mosaic_u, copy=True)
+        npix = int(r.sizes.raw_height) * int(r.sizes.raw_width)
+        if npix > MAX_PIXELS:
+            raise _fail(p, f"unsupported RAW: {npix} pixels exceed the limit of {MAX_PIXELS}")
+        with _address_space_budget(24 * npix + (1 << 30)):
+            mosaic_u = r.raw_image_visible
+            mosaic_u = None if mosaic_u is None else np.array(mosaic_u, copy=True)
         colours = r.raw_colors_visible
         colours = None if colours is None else np.array(colours[:2, :2], dtype=np.int64)
         blpc = list(r.black_level_per_channel)
@@ -152,6 +187,8 @@ def read_raw(path: str | os.PathLike, *, field: str | None = None) -> RawMosaic:
     with _captured_output() as captured:  # LibRaw prints diagnostics such as "Unexpected end of file"
         try:
             result = _rawpy_fields(rawpy, p)
+        except ImageReadError:
+            raise
         except Exception as e:
             error = e
     if error is not None:
