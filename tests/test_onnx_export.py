@@ -1,0 +1,112 @@
+"""The composed estimator exports to ONNX (dynamo) with dynamic H, W and onnxruntime matches eager."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("onnx")
+pytest.importorskip("onnxscript")
+ort = pytest.importorskip("onnxruntime")
+
+from roughtorch.estimator import Estimator  # noqa: E402
+from roughtorch.export import OUTPUT_NAMES, EstimatorGraph, export_estimator  # noqa: E402
+from roughtorch.moments import responses_from_moments  # noqa: E402
+from roughtorch.patterns import LIMITED_7, PAPER_ISOTROPIC_7, SH_9, PatternSet  # noqa: E402
+
+
+def _inputs(ps, B, H, W, seed=0):
+    """Physically plausible responses: random anisotropic lobes around random reflection vectors + Lambert."""
+    g = torch.Generator().manual_seed(seed)
+    N = B * H * W
+    n = torch.randn(N, 3, generator=g, dtype=torch.float64) * torch.tensor([0.3, 0.3, 1.0], dtype=torch.float64)
+    n[:, 2] = n[:, 2].abs() + 0.5
+    n = n / n.norm(dim=-1, keepdim=True)
+    v = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    r = 2 * (n @ v)[:, None] * n - v
+    t = torch.linalg.cross(r, torch.randn(N, 3, generator=g, dtype=torch.float64))
+    t = t / t.norm(dim=-1, keepdim=True)
+    bt = torch.linalg.cross(r, t)
+    su = 0.05 + 0.3 * torch.rand(N, generator=g, dtype=torch.float64)
+    sv = su * (0.2 + 0.8 * torch.rand(N, generator=g, dtype=torch.float64))
+    su[:3] = sv[:3]  # a few exactly isotropic lobes
+    cov = su[:, None, None] ** 2 * t[:, :, None] * t[:, None, :] + sv[:, None, None] ** 2 * bt[:, :, None] * bt[:, None, :]
+    m1 = r * (1 - 0.5 * (su**2 + sv**2))[:, None]
+    m2 = cov + m1[:, :, None] * m1[:, None, :]
+    m2 = m2 + (1 - m2.diagonal(dim1=1, dim2=2).sum(-1))[:, None, None] * r[:, :, None] * r[:, None, :]
+    alb = 0.2 + torch.rand(N, 3, generator=g, dtype=torch.float64)
+    spec = responses_from_moments(ps, torch.ones(N, dtype=torch.float64), m1, m2)[:, None, :] * alb[:, :, None]
+    ln = n
+    diff = responses_from_moments(
+        ps, torch.ones(N, dtype=torch.float64), 2 / 3 * ln, (torch.eye(3, dtype=torch.float64) + ln[:, :, None] * ln[:, None, :]) / 4
+    )[:, None, :] * alb[:, :, None]
+    shape = lambda x: x.reshape(B, H, W, 3, -1).permute(0, 4, 3, 1, 2).float().contiguous()
+    view = torch.zeros(B, 3, H, W)
+    view[:, 2] = 1
+    return shape(spec), shape(diff), view
+
+
+SETS = {"full": SH_9, "isotropic": PAPER_ISOTROPIC_7, "limited": LIMITED_7}
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    """Export once per method (dynamo export takes ~20 s) and share the files between tests."""
+    cache = {}
+
+    def get(method):
+        if method not in cache:
+            path = tmp_path_factory.mktemp(method) / "est.onnx"
+            cache[method] = export_estimator(path, PatternSet.from_specs(SETS[method]), method)
+        return cache[method]
+
+    return get
+
+
+@pytest.mark.parametrize("method", list(SETS))
+def test_export_matches_eager(exported, method):
+    ps = PatternSet.from_specs(SETS[method])
+    path = exported(method)
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    assert [o.name for o in sess.get_outputs()] == list(OUTPUT_NAMES)
+    graph = EstimatorGraph(Estimator(ps, method).eval())
+    for B, H, W in [(1, 5, 7), (2, 12, 3)]:  # dynamic batch, height and width, unlike the example input
+        spec, diff, view = _inputs(ps, B, H, W)
+        eager = graph(spec, diff, view)
+        got = sess.run(None, {"specular": spec.numpy(), "diffuse": diff.numpy(), "view": view.numpy()})
+        for name, e, o in zip(OUTPUT_NAMES, eager, got):
+            e = e.detach().numpy()
+            assert o.shape == e.shape, name
+            if name == "tangent":
+                # axial: compare modulo pi (up to sign)
+                dot = np.abs((o * e).sum(1))
+                valid = np.linalg.norm(e, axis=1) > 0.5
+                aniso = eager[5][:, 0].numpy() - eager[5][:, 1].numpy() > 1e-3
+                assert np.all(dot[valid & aniso] > 1 - 1e-5), name
+            elif name == "reason":
+                np.testing.assert_array_equal(o, e)
+            else:
+                np.testing.assert_allclose(o, e, rtol=1e-5, atol=1e-5, err_msg=name)
+
+
+def test_torch_free_runner(tmp_path, exported):
+    """onnx/run_onnx.py runs the exported graph with onnxruntime + numpy, with torch made unimportable."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    ps = PatternSet.from_specs(SH_9)
+    model = exported("full")
+    spec, diff, view = _inputs(ps, 1, 4, 6, seed=3)
+    np.savez(tmp_path / "in.npz", specular=spec.numpy(), diffuse=diff.numpy(), view=view.numpy())
+    runner = Path(__file__).resolve().parents[1] / "onnx" / "run_onnx.py"
+    code = (
+        "import sys, runpy; sys.modules['torch'] = None; "
+        f"sys.argv = ['run_onnx.py', {str(model)!r}, {str(tmp_path / 'in.npz')!r}, {str(tmp_path / 'out.npz')!r}]; "
+        f"runpy.run_path({str(runner)!r}, run_name='__main__')"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    eager = EstimatorGraph(Estimator(ps, "full").eval())(spec, diff, view)
+    with np.load(tmp_path / "out.npz") as out:
+        np.testing.assert_allclose(out["roughness"], eager[5].numpy(), rtol=1e-5, atol=1e-5)
