@@ -122,7 +122,8 @@ class TiledFit(nn.Module):
         keep: map keys to keep (default the spec's maps), plus ``reason``.
 
     ``forward(responses, progress=None)`` returns float32 numpy maps ``(C, H, W)`` and ``reason`` int32
-    ``(1, H, W)``.
+    ``(1, H, W)``.  Tiles without any object pixel (with a capture mask) are not evaluated: their maps
+    are 0 and their reason is ``OUTSIDE_MASK``.
     """
 
     def __init__(self, estimator: Estimator, camera: nn.Module, tile: int = 512, keep=_KEEP) -> None:
@@ -138,13 +139,25 @@ class TiledFit(nn.Module):
         t = self.tile
         return [(r, min(r + t, H), c, min(c + t, W)) for r in range(0, H, t) for c in range(0, W, t)]
 
+    def _channels(self, spec: np.ndarray, diff: np.ndarray | None) -> dict[str, int]:
+        C = spec.shape[1]
+        n = {"diffuse_albedo": C, "specular_albedo": C, "roughness": 2, "mask": 1, "reason": 1}
+        return {k: n.get(k, 3) for k in self.keep + ("reason",)}
+
     @torch.no_grad()
     def forward(self, responses: Responses, progress: Callable[[int], None] | None = None) -> dict[str, np.ndarray]:
         spec, diff = responses.specular, responses.diffuse
         P, C, H, W = spec.shape
         dev = next(iter(self.estimator.buffers()), torch.zeros(0)).device
         out: dict[str, np.ndarray] = {}
+        for k, c in self._channels(spec, diff).items():
+            out[k] = np.zeros((c, H, W), dtype=np.int32 if k == "reason" else np.float32)
         for r0, r1, c0, c1 in self.tiles(H, W):
+            if responses.mask is not None and not responses.mask[r0:r1, c0:c1].any():
+                out["reason"][:, r0:r1, c0:c1] = int(Reason.OUTSIDE_MASK)  # nothing to fit: maps stay 0
+                if progress is not None:
+                    progress(1)
+                continue
             s = torch.from_numpy(np.ascontiguousarray(spec[:, :, r0:r1, c0:c1]))[None].to(dev)
             d = None if diff is None else torch.from_numpy(np.ascontiguousarray(diff[:, :, r0:r1, c0:c1]))[None].to(dev)
             v = torch.arange(r0, r1, dtype=torch.float64)
@@ -155,11 +168,8 @@ class TiledFit(nn.Module):
             if responses.mask is not None:
                 m = torch.from_numpy(responses.mask[r0:r1, c0:c1].astype(np.float32))[None, None].to(dev)
             maps = self.estimator(s, d, view, m)
-            for k in self.keep + ("reason",):
-                t = maps[k][0].cpu().numpy()
-                if k not in out:
-                    out[k] = np.empty((t.shape[0], H, W), dtype=np.int32 if k == "reason" else np.float32)
-                out[k][:, r0:r1, c0:c1] = t
+            for k in out:
+                out[k][:, r0:r1, c0:c1] = maps[k][0].cpu().numpy()
             if progress is not None:
                 progress(1)
         return out

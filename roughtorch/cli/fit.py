@@ -1,0 +1,51 @@
+"""``roughtorch fit CAPTURE_DIR --out DIR``: fit a capture (format v1) and write the spec's maps.
+
+Outputs (capture spec, "Output of roughtorch fit"): one float32 EXR per map, ``mask.exr``,
+``report.json`` and ``previews/*.png``, written to a temporary folder and renamed when complete.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from ..estimator import METHODS
+from ..io.load import SERIES_METHODS
+
+__all__ = ["add_parser", "run"]
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "fit",
+        help="fit a capture folder and write reflectance maps",
+        description="Fit a capture (capture.json format v1 + images) and write diffuse/specular albedo, normals, "
+        "reflection vectors, roughness (sigma_u, sigma_v), tangents (full method), mask.exr, report.json and "
+        "previews/*.png into --out.  Exit status: 0 success, 2 bad input, 1 internal error.",
+    )
+    p.add_argument("capture", metavar="CAPTURE_DIR", help="folder holding capture.json (or the capture.json file)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (must be new or empty unless --overwrite)")
+    p.add_argument("--method", choices=METHODS, default="auto",
+                   help="auto (default: follows the capture's setup), full, isotropic or limited (paper eq. 9)")
+    p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
+    p.add_argument("--quiet", action="store_true", help="no progress bars and no summary line")
+    p.add_argument("--overwrite", action="store_true", help="replace an output folder that already holds files")
+    p.add_argument("--tile", type=int, default=512, metavar="PIXELS",
+                   help="tile edge in pixels for bounded memory (default 512)")
+    p.add_argument("--polarizer-fit", choices=SERIES_METHODS, default="lstsq", dest="series",
+                   help="polarizer-angle series: lstsq sinusoid fit (default) or max_min (the paper's)")
+    p.add_argument("--no-previews", action="store_true", help="do not write previews/*.png")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..pipeline import fit
+
+    res = fit(args.capture, args.out, method=args.method, device=args.device, quiet=args.quiet,
+              overwrite=args.overwrite, tile=args.tile, series=args.series, previews=not args.no_previews)
+    if not args.quiet:
+        r = res.report
+        print(f"roughtorch fit: method {res.method}; {r['valid_pixels']} of {r['object_pixels']} object pixels valid "
+              f"({100 * r['valid_fraction']:.1f}%); wrote {len(res.channels)} maps to {args.out}", file=sys.stdout)
+        for w in r["warnings"]:
+            print(f"  warning: {w}", file=sys.stderr)
+    return 0

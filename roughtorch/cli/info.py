@@ -1,0 +1,89 @@
+"""``roughtorch info CAPTURE_DIR``: validate and summarise a capture without fitting.
+
+Prints the setup, camera, conditions and their polarization, what can be estimated by which method,
+and every problem found (each image is decoded to check that it is readable and of the right size).
+Exit status 0 when no problem is found, 2 otherwise (the last line on stderr names the first problem).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from ..errors import CaptureError, RoughtorchError
+
+__all__ = ["add_parser", "run", "summarise"]
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "info",
+        help="validate and summarise a capture (no fitting)",
+        description="Validate capture.json and its files and summarise the capture: conditions, polarization, "
+        "which methods the pattern set supports, and problems found.  Exit 0 when valid, 2 otherwise.",
+    )
+    p.add_argument("capture", metavar="CAPTURE_DIR", help="folder holding capture.json (or the capture.json file)")
+    p.add_argument("--no-decode", action="store_true", help="check the manifest and file presence only")
+    return p
+
+
+def summarise(capture, decode: bool = True) -> tuple[list[str], list[str]]:
+    """-> (summary lines, problems) for a validated :class:`~roughtorch.io.capture.Capture`."""
+    from ..io.images import read_image
+    from ..pipeline import choose_method, method_support
+
+    lines = [
+        f"capture:      {capture.path}",
+        f"setup:        {capture.setup}" + (f" (coverage {capture.coverage_deg:g} deg)" if capture.coverage_deg else ""),
+        f"camera:       {capture.camera.model} {capture.width}x{capture.height}",
+        f"images:       {len(capture.images)}" + (" (one light at a time)" if capture.olat else ""),
+    ]
+    if capture.lights is not None:
+        lines.append(f"lights:       {len(capture.lights)} LEDs from {capture.lights_file}")
+    lines.append(f"polarization: {', '.join(capture.polarization_modes)}"
+                 + ("" if capture.has_diffuse else " (specular only: no diffuse maps)"))
+    lines.append(f"conditions:   {len(capture.conditions)}")
+    for c in capture.conditions:
+        pols = ", ".join(f"{g.key} x{len(g.entries)}" if len(g.entries) > 1 else g.key for g in c.groups)
+        lines.append(f"  {c.name:<14} {c.mode:<7} [{pols}]")
+    if capture.olat:
+        lines.append(f"synthesized:  {', '.join(capture.pattern_set.names)}")
+    problems: list[str] = []
+    lines.append("methods:")
+    for m, why in method_support(capture).items():
+        lines.append(f"  {m:<10} {'yes' if why is None else 'no: ' + why}")
+    try:
+        chosen, why = choose_method(capture, "auto")
+        lines.append(f"auto picks:   {chosen} ({why})")
+    except RoughtorchError as e:
+        problems.append(" ".join(str(e).split()))
+    if decode:
+        for fld, path in capture.files():
+            if fld == "lights":
+                continue
+            try:
+                im = read_image(path, field=fld)
+            except RoughtorchError as e:
+                problems.append(" ".join(str(e).split()))
+                continue
+            if (im.height, im.width) != (capture.height, capture.width):
+                problems.append(f"{path}: {fld}: image is {im.width}x{im.height}, expected "
+                                f"{capture.width}x{capture.height} (camera.width x camera.height)")
+    for w in capture.warnings:
+        lines.append(f"warning:      {w}")
+    return lines, problems
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..io.capture import load_capture
+
+    cap = load_capture(args.capture)
+    lines, problems = summarise(cap, decode=not args.no_decode)
+    for line in lines:
+        print(line)
+    if problems:
+        print(f"problems:     {len(problems)}")
+        for p in problems:
+            print(f"  {p}")
+        raise CaptureError(f"{len(problems)} problem(s) found; first: {problems[0]}")
+    print("problems:     none")
+    return 0
