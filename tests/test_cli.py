@@ -1,0 +1,128 @@
+"""The ``roughtorch`` command line: fit / info / demo help, outputs per spec, exit codes, quiet mode."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from roughtorch.cli import COMMANDS, main
+from roughtorch.estimator import MAP_CHANNELS
+from roughtorch.io import read_exr, read_image
+from roughtorch.patterns import PAPER_ISOTROPIC_7, SH_9
+
+from .capture_factory import write_capture
+
+
+@pytest.fixture(scope="module")
+def fitted(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cli")
+    write_capture(root / "cap", SH_9, size=12, extra={"operator": "test bench", "notes": [1, 2]})
+    rc = main(["fit", str(root / "cap"), "--out", str(root / "out"), "--quiet"])
+    assert rc == 0
+    return root
+
+
+@pytest.mark.parametrize("cmd", COMMANDS)
+def test_help(cmd, capsys):
+    with pytest.raises(SystemExit) as e:
+        main([cmd, "--help"])
+    assert e.value.code == 0
+    assert f"roughtorch {cmd}" in capsys.readouterr().out
+
+
+def test_outputs_exactly_per_spec(fitted):
+    out = fitted / "out"
+    exrs = sorted(p.stem for p in out.glob("*.exr"))
+    assert exrs == sorted(MAP_CHANNELS)
+    for stem, names in MAP_CHANNELS.items():
+        im = read_exr(out / f"{stem}.exr", channels=names)
+        assert im.channels == names and im.dtype_on_disk == "float32"
+        assert np.isfinite(im.data).all()
+    mask = read_exr(out / "mask.exr", channels=("Y",)).data
+    assert set(np.unique(mask)) <= {0.0, 1.0}
+    previews = sorted(p.name for p in (out / "previews").iterdir())
+    assert "roughness.png" in previews and "tangent.png" in previews and "specular_normal.png" in previews
+    im = read_image(out / "previews" / "roughness.png")
+    assert im.bit_depth == 8 and im.channels == ("R", "G", "B")
+    report = json.loads((out / "report.json").read_text())
+    assert report["method"]["name"] == "full"
+    assert report["capture_extra_fields"] == {"operator": "test bench", "notes": [1, 2]}
+    assert set(report["statistics"]) == set(MAP_CHANNELS) - {"mask"}
+    assert report["statistics"]["roughness"]["sigma_u"]["median"] > 0
+    assert {"roughtorch", "torch", "numpy", "python"} <= set(report["versions"])
+    assert {"validate_s", "load_s", "fit_s"} <= set(report["timings"])
+    assert not [p for p in fitted.iterdir() if p.name.startswith(".out.")]
+
+
+def test_isotropic_outputs_no_tangent(tmp_path):
+    write_capture(tmp_path / "cap", PAPER_ISOTROPIC_7, size=10, anisotropic=False)
+    assert main(["fit", str(tmp_path / "cap"), "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    assert not (tmp_path / "out" / "tangent.exr").exists()
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert report["method"]["name"] == "isotropic"
+    assert any("tangent.exr not written" in w for w in report["warnings"])
+
+
+def test_method_override(tmp_path):
+    write_capture(tmp_path / "cap", SH_9, size=10)
+    assert main(["fit", str(tmp_path / "cap"), "--out", str(tmp_path / "out"), "--quiet", "--method", "isotropic"]) == 0
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert report["method"]["name"] == "isotropic"
+    r = read_exr(tmp_path / "out" / "roughness.exr", channels=("sigma_u", "sigma_v")).data
+    np.testing.assert_array_equal(r[0], r[1])
+
+
+def test_summary_line_unless_quiet(tmp_path, capsys):
+    write_capture(tmp_path / "cap", SH_9, size=8)
+    assert main(["fit", str(tmp_path / "cap"), "--out", str(tmp_path / "out")]) == 0
+    out = capsys.readouterr().out
+    assert "method full" in out and "object pixels valid" in out
+    assert main(["fit", str(tmp_path / "cap"), "--out", str(tmp_path / "out2"), "--quiet"]) == 0
+    assert capsys.readouterr().out == ""
+
+
+def test_info(fitted, capsys):
+    assert main(["info", str(fitted / "cap")]) == 0
+    out = capsys.readouterr().out
+    assert "setup:        continuous" in out
+    assert "conditions:   9" in out and "pair" in out
+    assert "full       yes" in out and "auto picks:   full" in out
+    assert "problems:     none" in out
+
+
+def test_info_reports_problems(tmp_path, capsys):
+    write_capture(tmp_path / "cap", PAPER_ISOTROPIC_7, size=8, anisotropic=False)
+    m = json.loads((tmp_path / "cap" / "capture.json").read_text())
+    (tmp_path / "cap" / m["images"][3]["file"]).write_bytes(b"garbage")
+    assert main(["info", str(tmp_path / "cap")]) == 2
+    cap = capsys.readouterr()
+    assert "full       no:" in cap.out and "isotropic  yes" in cap.out
+    assert "images[3].file" in cap.err and len(cap.err.strip().splitlines()) == 1
+
+
+def test_internal_error_exit_1_and_debug(tmp_path, capsys, monkeypatch):
+    write_capture(tmp_path / "cap", SH_9, size=8)
+    import roughtorch.pipeline as pl
+
+    def boom(*a, **k):
+        raise RuntimeError("kaboom")
+
+    monkeypatch.setattr(pl, "load_responses", boom)
+    assert main(["fit", str(tmp_path / "cap"), "--out", str(tmp_path / "o"), "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert "internal error" in err and "kaboom" in err and "Traceback" not in err
+    assert main(["--debug", "fit", str(tmp_path / "cap"), "--out", str(tmp_path / "o"), "--quiet"]) == 1
+    assert "Traceback" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def test_python_dash_m_roughtorch(fitted):
+    """The module entry point runs as a subprocess (no TTY: progress bars are off), exit 2 on bad input."""
+    r = subprocess.run([sys.executable, "-m", "roughtorch", "info", str(fitted / "nope")], capture_output=True,
+                       text=True, cwd=Path(__file__).resolve().parents[1], timeout=120)
+    assert r.returncode == 2
+    assert "capture manifest not found" in r.stderr and len(r.stderr.strip().splitlines()) == 1
