@@ -107,11 +107,10 @@ def _colour_bar(img: np.ndarray, lo: float, hi: float, label: str) -> np.ndarray
     pil = PILImage.fromarray(np.clip(canvas * 255, 0, 255).astype(np.uint8))
     draw = ImageDraw.Draw(pil)
     x = img.shape[1] + 8 + bar_w
-    for k in range(5):
-        frac = k / 4
+    for frac in (0.0, 0.5, 1.0):
         y = int((h - 12) * (1 - frac))
         draw.text((x, y), f"{lo + frac * (hi - lo):.3g}", fill=(0, 0, 0))
-    draw.text((x, h // 2 - 6), label, fill=(90, 90, 90))
+    draw.text((x, int((h - 12) * 0.25)), label, fill=(90, 90, 90))
     return np.asarray(pil, dtype=np.float64) / 255.0
 
 
