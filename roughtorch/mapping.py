@@ -1,0 +1,790 @@
+"""From model-independent roughness to BRDF-model parameters: view- and stage-aware look-up tables.
+
+The paper (§5.2) maps its roughness to a model by "a scale factor or a look-up table".  A single scale is
+not enough: the measured lobe of an isotropic Ward material foreshortens at oblique view (sigma_v/sigma_u
+down to ~0.5 at 60 deg), the projected tangent drifts and the lobe's mean (hence the specular normal)
+leaves the true normal.  This module tabulates the *forward* map with the simulator's quadrature and
+inverts it per pixel.
+
+**Forward table** (one per model and emitter).  Local frame: normal ``n = z``, view ``v = (sin th, 0, cos th)``
+(plane of incidence = xz), tangent ``t = (cos ph, sin ph, 0)``; model parameters from the equivalent
+roughness pair ``a_u >= a_v`` (Ward/Beckmann/GGX: ``alpha_u, alpha_v``; Blinn-Phong and Ashikhmin-Shirley:
+exponents ``2 / a^2 - 2``, Walter et al. 2007).  The reflectance ``R(w) = f(w, v) max(0, n.w)`` is integrated
+(:func:`roughtorch.sim.integrate_moments`, or LED sums for a stage) to ``M0, M1, M2``; from them, exactly as
+the estimator does: ``mu = M1/M0``, ``Sigma = M2/M0 - mu mu^T``, ``r = mu/|mu|``, ``n_s = normalize(r + v)``.
+Stored per node (axes ``log a_u`` x ``q = (a_v/a_u)^2`` x ``ph in [0, pi/2]`` x ``th``):
+
+    0-2  ``(c_pp, c_ps, c_ss) / a_u^2``: the 2x2 covariance in the *measured frame* (below), which is
+         nearly linear in ``(a_u^2, a_v^2)``, hence the ``q`` axis;
+    3-4  ``(n_s . p, n_s . s) / a_u^2``: the specular normal's offset in the true frame ``(p, s, n)``;
+    5    ``M0``: the lobe's albedo (divides the measured specular albedo);
+    6    (stage tables) the spread across stage orientations of ``log sigma_v`` (0 for continuous).
+
+Measured frame (computable from the estimator's maps alone): ``p' = normalize(v - (v.n_s) n_s)`` (the
+branchless ONB of ``n_s`` where ``v = n_s``), ``s' = n_s x p'``, ``e_s = normalize(s' - (s'.r) r)``,
+``e_p = e_s x r``.  Mirror symmetry ``y -> -y`` maps ``ph -> -ph`` and flips ``c_ps`` and the ``s`` offset,
+so ``ph`` in ``[0, pi/2]`` with ``a_u >= a_v`` covers every case.
+
+**Inverse** (per pixel, fixed iteration count, no data-dependent control flow, exportable): unknowns the
+true normal ``n`` and the tangent-plane tensor ``Q = R(ph) diag(a_u^2, a_v^2) R(ph)^T`` in the frame
+``(p, s)`` of ``n`` (smooth through isotropy, where ``ph`` is undefined).  Each iteration: one Newton step
+for ``Q`` on the three covariance equations (Jacobian by finite differences of the interpolated table,
+3x3 solved by the adjugate), then the normal is rotated by the minimal rotation taking the predicted
+specular normal to the measured one.  Multilinear interpolation is an explicit 16-corner gather.
+
+**Stage tables**: the same built with the LED sums of a ``lights.csv`` layout, the measured statistics
+taken as the median over random orientations of the local frame (the stage is not rotation invariant) and
+their spread stored; a pixel is *unresolved* (flag, never a confident wrong number) where the measured
+minor sigma is below what the layout resolves (``roughtorch.calib.leds.resolvable_roughness`` of its
+nearest-neighbour spacing, paper §5.3) or the orientation spread at the solution exceeds ``max_spread``.
+
+Tables are versioned (:data:`TABLE_VERSION`), cached (``$ROUGHTORCH_CACHE`` or ``~/.cache/roughtorch``, keyed
+by model + layout hash + version), shipped for the continuous emitter in ``roughtorch/data/lut_<model>.npz``
+and built by ``roughtorch lut``; each carries its own round-trip accuracy on held-out off-grid points.
+"""
+from __future__ import annotations
+
+import enum
+import hashlib
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from .errors import RoughtorchError, ShapeError
+from .statistics import branchless_onb, eig2x2_symmetric, rotate_minimal, safe_normalize, sign_normalize_axis
+
+__all__ = [
+    "TABLE_VERSION",
+    "MAPPED_MODELS",
+    "MappingReason",
+    "MAPPING_REASON_TEXT",
+    "MappingTable",
+    "TableGrid",
+    "build_table",
+    "load_table",
+    "save_table",
+    "get_table",
+    "shipped_table_path",
+    "forward_lookup",
+    "invert",
+    "apply_mapping",
+    "Mapping",
+    "model_parameters",
+    "measured_frame",
+    "layout_hash",
+    "round_trip_accuracy",
+]
+
+TABLE_VERSION = 1
+MAPPED_MODELS = ("ward", "beckmann", "ggx", "blinn_phong", "ashikhmin_shirley")
+_ISOTROPIC = {"blinn_phong"}
+_EXPONENT = {"blinn_phong", "ashikhmin_shirley"}
+_DATA = Path(__file__).resolve().parent / "data"
+
+
+class MappingReason(enum.IntFlag):
+    """Bit flags of the ``mapping_reason`` map."""
+
+    INPUT_MASKED = 1
+    OUT_OF_TABLE = 2
+    NOT_CONVERGED = 4
+    UNRESOLVED_BY_LAYOUT = 8
+    NO_TANGENT = 16
+
+
+MAPPING_REASON_TEXT = {
+    MappingReason.INPUT_MASKED: "masked by the estimator (see reason)",
+    MappingReason.OUT_OF_TABLE: "solution outside the table (roughness, anisotropy or view angle range)",
+    MappingReason.NOT_CONVERGED: "inversion residual above tolerance (inconsistent statistics)",
+    MappingReason.UNRESOLVED_BY_LAYOUT: "lobe narrower than the LED layout resolves (stage bias not correctable)",
+    MappingReason.NO_TANGENT: "no tangent measured: isotropic inversion (mean variance)",
+}
+
+
+@dataclass(frozen=True)
+class TableGrid:
+    """Axes of a table: ``alpha`` (log-spaced, ``n_alpha`` from ``alpha_min`` to ``alpha_max``), ``q`` =
+    ``(a_v / a_u)^2`` (``n_q`` uniform from ``q_min`` to 1; 1 node for isotropic models), ``phi``
+    (``n_phi`` uniform on ``[0, pi/2]``), ``theta`` (``n_theta`` uniform on ``[0, theta_max]``)."""
+
+    alpha_min: float = 0.02
+    alpha_max: float = 0.6
+    n_alpha: int = 14
+    q_min: float = 0.04
+    n_q: int = 9
+    n_phi: int = 13
+    theta_max_deg: float = 80.0
+    n_theta: int = 17
+
+    def axes(self, isotropic: bool = False) -> list[np.ndarray]:
+        la = np.linspace(math.log(self.alpha_min), math.log(self.alpha_max), self.n_alpha)
+        q = np.ones(1) if isotropic else np.linspace(self.q_min, 1.0, self.n_q)
+        ph = np.zeros(1) if isotropic else np.linspace(0.0, math.pi / 2, self.n_phi)
+        th = np.linspace(0.0, math.radians(self.theta_max_deg), self.n_theta)
+        return [la, q, ph, th]
+
+
+@dataclass
+class MappingTable:
+    """A forward table (module docstring) with its metadata.
+
+    Attributes:
+        model: BRDF model name.
+        axes: 4 float64 arrays (log a_u, q, phi, theta).
+        values: ``(Na, Nq, Np, Nt, 7)`` float32 table.
+        emitter: ``"continuous"`` or ``"leds"``.
+        layout: hash of the LED layout ('' for continuous).
+        sigma_floor: measured sigma below which a stage does not resolve the lobe (0 for continuous).
+        accuracy: round-trip report (dict).
+        version: :data:`TABLE_VERSION` at build time.
+    """
+
+    model: str
+    axes: list[np.ndarray]
+    values: np.ndarray
+    emitter: str = "continuous"
+    layout: str = ""
+    sigma_floor: float = 0.0
+    accuracy: dict = field(default_factory=dict)
+    version: int = TABLE_VERSION
+
+    @property
+    def isotropic(self) -> bool:
+        return len(self.axes[1]) == 1
+
+    def key(self) -> str:
+        return f"{self.model}-{self.emitter}-{self.layout or 'none'}-v{self.version}"
+
+
+# ------------------------------------------------------------------------------------------ model params
+def model_parameters(model: str, a_u: torch.Tensor, a_v: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The model's parameters (``MODELS[model].params`` names) from the equivalent roughness pair."""
+    if model not in MAPPED_MODELS:
+        raise RoughtorchError(f"model: expected one of {MAPPED_MODELS}, got {model!r}")
+    if model in ("ward", "beckmann", "ggx"):
+        return {"alpha_u": a_u, "alpha_v": a_v}
+    if model == "blinn_phong":
+        return {"exponent": 2.0 / (a_u * a_u) - 2.0}
+    return {"n_u": 2.0 / (a_u * a_u) - 2.0, "n_v": 2.0 / (a_v * a_v) - 2.0}
+
+
+# ------------------------------------------------------------------------------------------ frames
+def _dot(a, b):
+    return (a * b).sum(-1, keepdim=True)
+
+
+def _plane_frame(n: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``p = normalize(v - (v.n) n)`` (ONB fallback where ``v ~ n``) and ``s = n x p``."""
+    p0 = v - _dot(v, n) * n
+    ok = (p0 * p0).sum(-1, keepdim=True) > 1e-14
+    p, _ = safe_normalize(torch.where(ok, p0, torch.ones_like(p0)))
+    fb, _ = branchless_onb(n)
+    p = torch.where(ok, p, fb)
+    return p, torch.cross(n, p, dim=-1)
+
+
+def measured_frame(ns: torch.Tensor, v: torch.Tensor, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The measured frame ``(e_p, e_s)`` orthogonal to ``r`` (module docstring), ``(..., 3)`` each."""
+    _, s1 = _plane_frame(ns, v)
+    es, _ = safe_normalize(s1 - _dot(s1, r) * r)
+    return torch.cross(es, r, dim=-1), es
+
+
+def _cov_entries(cov, ep, es):
+    sp = (cov @ ep[..., None])[..., 0]
+    ss = (cov @ es[..., None])[..., 0]
+    return (ep * sp).sum(-1), (es * sp).sum(-1), (es * ss).sum(-1)
+
+
+def _stats(m0, m1, m2, v):
+    """Measured ``(r, n_s, c_pp, c_ps, c_ss, M0)`` from moments (float64)."""
+    mu = m1 / m0[..., None]
+    cov = m2 / m0[..., None, None] - mu[..., :, None] * mu[..., None, :]
+    r, _ = safe_normalize(mu)
+    ns, _ = safe_normalize(r + v)
+    ep, es = measured_frame(ns, v, r)
+    return r, ns, _cov_entries(cov, ep, es)
+
+
+# ------------------------------------------------------------------------------------------ building
+def _local_configs(axes: list[np.ndarray]):
+    la, q, ph, th = (torch.as_tensor(a, dtype=torch.float64) for a in axes)
+    A, Qg, P, T = torch.meshgrid(la, q, ph, th, indexing="ij")
+    au = torch.exp(A).reshape(-1)
+    av = au * torch.sqrt(Qg.reshape(-1))
+    phi, theta = P.reshape(-1), T.reshape(-1)
+    z = torch.zeros_like(theta)
+    n = torch.stack([z, z, torch.ones_like(z)], -1)
+    v = torch.stack([torch.sin(theta), z, torch.cos(theta)], -1)
+    t = torch.stack([torch.cos(phi), torch.sin(phi), z], -1)
+    return au, av, n, v, t
+
+
+def _reflectance(model, w, v, n, t, au, av):
+    """``R(w) = f(w, v) max(0, n.w)`` for nodes ``w (N, K, 3)``; per-config vectors ``(N, 3)``."""
+    from .brdf import evaluate
+
+    prm = {k: p[:, None] for k, p in model_parameters(model, au, av).items()}
+    f = evaluate(model, w, v[:, None].expand_as(w), n[:, None].expand_as(w), t[:, None].expand_as(w), **prm)
+    return f * (w * n[:, None]).sum(-1).clamp_min(0.0)
+
+
+def _pack(au, v, n, r, ns, c, m0, spread):
+    p, s = _plane_frame(n, v)
+    a2 = au * au
+    cols = [c[0] / a2, c[1] / a2, c[2] / a2, (ns * p).sum(-1) / a2, (ns * s).sum(-1) / a2, m0, spread]
+    return torch.stack(cols, -1)
+
+
+def _random_rotations(k: int, seed: int = 0) -> torch.Tensor:
+    """``k`` rotation matrices from uniformly random unit quaternions (fixed seed), ``(k, 3, 3)`` float64."""
+    g = np.random.default_rng(seed)
+    qv = g.normal(size=(k, 4))
+    qv /= np.linalg.norm(qv, axis=1, keepdims=True)
+    w, x, y, z = qv.T
+    R = np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+    return torch.as_tensor(R, dtype=torch.float64)
+
+
+def _forward_exact(model, au, av, n, v, t, leds=None, n_rot=16, rule=None):
+    """Exact measured quantities ``(N, 7)`` for explicit local configurations (float64)."""
+    from .sim import DEFAULT_RULE, integrate_moments
+
+    rule = rule or DEFAULT_RULE
+    if leds is None:
+        r0 = 2 * _dot(n, v) * n - v
+        scale = (torch.minimum(au, av) * _dot(n, v)[..., 0].clamp(0.1, 1.0)).clamp(2e-3, 1.0)
+
+        def fn(w, idx):
+            return _reflectance(model, w, v[idx], n[idx], t[idx], au[idx], av[idx])
+
+        m0, m1, m2 = integrate_moments(fn, r0, n, scale, rule)
+        r, ns, c = _stats(m0, m1, m2, v)
+        return _pack(au, v, n, r, ns, c, m0, torch.zeros_like(m0))
+    dirs, wts = leds
+    Rs = _random_rotations(n_rot)
+    outs = []
+    for R in Rs:  # a fixed number of stage orientations (build time only)
+        nr, vr, tr = n @ R.T, v @ R.T, t @ R.T
+        chunk = 4096
+        parts = []
+        for i in range(0, nr.shape[0], chunk):
+            sl = slice(i, i + chunk)
+            w = dirs[None].expand(nr[sl].shape[0], -1, -1)
+            Rv = _reflectance(model, w, vr[sl], nr[sl], tr[sl], au[sl], av[sl]) * wts
+            m0 = Rv.sum(-1)
+            m1 = Rv @ dirs
+            m2 = torch.einsum("nk,ki,kj->nij", Rv, dirs, dirs)
+            m0c = m0.clamp_min(torch.finfo(m0.dtype).tiny)
+            r, ns, c = _stats(m0c, m1 @ R, R.T @ m2 @ R, v[sl])  # back to the local frame
+            parts.append(torch.stack([*c, m0, *(ns - 0).unbind(-1)], -1))
+        outs.append(torch.cat(parts))
+    o = torch.stack(outs)  # (rot, N, 7): c_pp, c_ps, c_ss, m0, ns xyz
+    med = o.median(0).values
+    lam_minor = 0.5 * (o[..., 0] + o[..., 2]) - torch.sqrt((0.5 * (o[..., 0] - o[..., 2])) ** 2 + o[..., 1] ** 2)
+    spread = 0.5 * torch.log(lam_minor.clamp_min(1e-12)).std(0)
+    ns, _ = safe_normalize(med[:, 4:7])
+    c = (med[:, 0], med[:, 1], med[:, 2])
+    return _pack(au, v, n, None, ns, c, med[:, 3], spread)
+
+
+def build_table(
+    model: str,
+    leds: tuple[torch.Tensor, torch.Tensor] | None = None,
+    grid: TableGrid | None = None,
+    n_rot: int = 16,
+    accuracy_points: int = 200,
+    rule=None,
+) -> MappingTable:
+    """Build the forward table of ``model`` for the continuous emitter or an LED layout ``(dirs (N,3), weights (N,))``.
+
+    ``accuracy_points`` held-out random off-grid configurations are inverted to fill ``table.accuracy``
+    (0 to skip).
+    """
+    if model not in MAPPED_MODELS:
+        raise RoughtorchError(f"model: expected one of {MAPPED_MODELS}, got {model!r}")
+    grid = grid or TableGrid()
+    axes = grid.axes(model in _ISOTROPIC)
+    au, av, n, v, t = _local_configs(axes)
+    led64 = None
+    floor = 0.0
+    lay = ""
+    if leds is not None:
+        d = torch.as_tensor(leds[0], dtype=torch.float64)
+        d = d / d.norm(dim=-1, keepdim=True)
+        wt = torch.as_tensor(leds[1], dtype=torch.float64).reshape(-1)
+        led64 = (d, wt)
+        from .calib.leds import nearest_neighbour_angles, resolvable_roughness
+
+        floor = resolvable_roughness(float(nearest_neighbour_angles(d).median()))
+        lay = layout_hash(d, wt)
+    vals = _forward_exact(model, au, av, n, v, t, led64, n_rot, rule)
+    shape = [len(a) for a in axes] + [vals.shape[-1]]
+    table = MappingTable(
+        model, axes, vals.reshape(shape).to(torch.float32).numpy(), "leds" if leds is not None else "continuous",
+        lay, floor,
+    )
+    if accuracy_points:
+        table.accuracy = round_trip_accuracy(table, accuracy_points, leds=led64, n_rot=n_rot, rule=rule)
+    return table
+
+
+def layout_hash(directions: torch.Tensor, weights: torch.Tensor) -> str:
+    """A short stable hash of an LED layout (rounded to 1e-9)."""
+    a = np.round(np.concatenate([np.asarray(directions, np.float64).ravel(), np.asarray(weights, np.float64).ravel()]), 9)
+    return hashlib.sha256(a.tobytes()).hexdigest()[:16]
+
+
+# ------------------------------------------------------------------------------------------ persistence
+def save_table(table: MappingTable, path) -> Path:
+    """Write a table as ``.npz`` (atomically: temporary name, then rename)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(p.name + ".tmp.npz")
+    meta = {"model": table.model, "emitter": table.emitter, "layout": table.layout, "version": table.version,
+            "sigma_floor": table.sigma_floor, "accuracy": table.accuracy}
+    np.savez_compressed(tmp, values=table.values, a0=table.axes[0], a1=table.axes[1], a2=table.axes[2],
+                        a3=table.axes[3], meta=np.array(json.dumps(meta)))
+    os.replace(tmp, p)
+    return p
+
+
+def load_table(path) -> MappingTable:
+    """Read a table written by :func:`save_table`; refuses other versions."""
+    p = Path(path)
+    try:
+        z = np.load(p, allow_pickle=False)
+        meta = json.loads(str(z["meta"]))
+        axes = [z[f"a{i}"] for i in range(4)]
+        values = z["values"]
+    except (OSError, KeyError, ValueError) as err:
+        raise RoughtorchError(f"{p}: not a roughtorch look-up table ({err})") from None
+    if meta.get("version") != TABLE_VERSION:
+        raise RoughtorchError(f"{p}: table version {meta.get('version')}, expected {TABLE_VERSION}: rebuild with roughtorch lut")
+    return MappingTable(meta["model"], axes, values, meta["emitter"], meta["layout"], float(meta["sigma_floor"]),
+                        meta.get("accuracy", {}), meta["version"])
+
+
+def shipped_table_path(model: str) -> Path:
+    return _DATA / f"lut_{model}.npz"
+
+
+def _cache_dir() -> Path:
+    env = os.environ.get("ROUGHTORCH_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "roughtorch"
+
+
+_MEMO: dict[str, MappingTable] = {}
+
+
+def get_table(model: str, leds: tuple[torch.Tensor, torch.Tensor] | None = None, build: bool = True) -> MappingTable:
+    """The table for ``model`` and an emitter: shipped (continuous), cached, or built and cached (stages).
+
+    Raises:
+        RoughtorchError: unknown model, or no table and ``build=False``.
+    """
+    if model not in MAPPED_MODELS:
+        raise RoughtorchError(f"model: expected one of {MAPPED_MODELS}, got {model!r}")
+    lay = "" if leds is None else layout_hash(*leds)
+    key = f"{model}-{lay or 'continuous'}-v{TABLE_VERSION}"
+    if key in _MEMO:
+        return _MEMO[key]
+    if leds is None and shipped_table_path(model).is_file():
+        t = load_table(shipped_table_path(model))
+    else:
+        path = _cache_dir() / "lut" / f"{key}.npz"
+        if path.is_file():
+            t = load_table(path)
+        elif not build:
+            raise RoughtorchError(f"no look-up table for {model} ({'continuous' if leds is None else 'layout ' + lay}): run roughtorch lut")
+        else:
+            t = build_table(model, leds)
+            try:
+                save_table(t, path)
+            except OSError:
+                pass  # a read-only cache is not an error: the table is kept in memory
+    _MEMO[key] = t
+    return t
+
+
+# ------------------------------------------------------------------------------------------ interpolation
+class _Interp:
+    """Multilinear interpolation of a table on a regular grid (explicit corner gather; clamps to the grid)."""
+
+    def __init__(self, table: MappingTable, like: torch.Tensor) -> None:
+        self.vals = torch.as_tensor(table.values).to(like)
+        self.shape = self.vals.shape[:4]
+        self.K = self.vals.shape[4]
+        self.flat = self.vals.reshape(-1, self.K)
+        self.lo = [float(a[0]) for a in table.axes]
+        self.step = [float(a[1] - a[0]) if len(a) > 1 else 1.0 for a in table.axes]
+        self.hi = [float(a[-1]) for a in table.axes]
+
+    def __call__(self, coords: list[torch.Tensor]) -> torch.Tensor:
+        idx0, frac = [], []
+        for d, x in enumerate(coords):
+            n = self.shape[d]
+            if n == 1:
+                idx0.append(torch.zeros_like(x, dtype=torch.long))
+                frac.append(torch.zeros_like(x))
+                continue
+            u = ((x - self.lo[d]) / self.step[d]).clamp(0.0, n - 1.0)
+            i0 = torch.floor(u).clamp(max=n - 2)
+            idx0.append(i0.to(torch.long))
+            frac.append(u - i0)
+        strides = [int(np.prod(self.shape[d + 1:])) for d in range(4)]
+        out = 0.0
+        for corner in range(16):  # 2^4 corners: a static loop, not per pixel
+            w = 1.0
+            lin = 0
+            for d in range(4):
+                bit = (corner >> d) & 1
+                if self.shape[d] == 1 and bit:
+                    w = None
+                    break
+                w = w * (frac[d] if bit else (1.0 - frac[d]))
+                lin = lin + (idx0[d] + bit) * strides[d]
+            if w is None:
+                continue
+            out = out + w[..., None] * self.flat[lin.reshape(-1)].reshape(*lin.shape, self.K)
+        return out
+
+
+def _q_to_params(Q):
+    """``Q = (qpp, qps, qss)`` -> ``a_u^2 >= a_v^2``, ``cos/sin`` of the major axis in ``(p, s)``."""
+    l1, l2, ct, st = eig2x2_symmetric(Q[..., 0], Q[..., 1], Q[..., 2])
+    return l1, l2, ct, st
+
+
+def forward_lookup(interp: _Interp, Q: torch.Tensor, theta: torch.Tensor, alpha_min: float) -> torch.Tensor:
+    """Interpolated forward map at tangent-plane tensors ``Q (..., 3)`` and view angles ``theta (...)``.
+
+    Returns ``(..., 7)``: predicted ``c_pp, c_ps, c_ss`` (absolute), ``n_s . p, n_s . s`` (absolute), ``M0``, spread.
+    """
+    l1, l2, ct, st = _q_to_params(Q)
+    tiny = alpha_min * alpha_min * 1e-2
+    l1c = l1.clamp_min(tiny)
+    q = (l2.clamp_min(0.0) / l1c).clamp(0.0, 1.0)
+    phi = torch.atan2(st, ct)  # (-pi/2, pi/2]
+    sgn = torch.where(phi < 0, -torch.ones_like(phi), torch.ones_like(phi))
+    out = interp([0.5 * torch.log(l1c), q, phi.abs(), theta])
+    flip = torch.stack([torch.ones_like(sgn), sgn, torch.ones_like(sgn), torch.ones_like(sgn), sgn,
+                        torch.ones_like(sgn), torch.ones_like(sgn)], -1)
+    scale = torch.stack([l1c, l1c, l1c, l1c, l1c, torch.ones_like(l1c), torch.ones_like(l1c)], -1)
+    return out * flip * scale
+
+
+def _solve3(J: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Solve ``J x = b`` for ``(..., 3, 3)`` by the adjugate (0 where singular)."""
+    a, bb, c = J[..., 0, 0], J[..., 0, 1], J[..., 0, 2]
+    d, e, f = J[..., 1, 0], J[..., 1, 1], J[..., 1, 2]
+    g, h, i = J[..., 2, 0], J[..., 2, 1], J[..., 2, 2]
+    A, B, C = e * i - f * h, -(d * i - f * g), d * h - e * g
+    det = a * A + bb * B + c * C
+    adj = torch.stack([
+        torch.stack([A, -(bb * i - c * h), bb * f - c * e], -1),
+        torch.stack([B, a * i - c * g, -(a * f - c * d)], -1),
+        torch.stack([C, -(a * h - bb * g), a * e - bb * d], -1),
+    ], -2)
+    ok = det.abs() > torch.finfo(J.dtype).tiny * 1e6
+    inv_det = torch.where(ok, 1.0 / torch.where(ok, det, torch.ones_like(det)), torch.zeros_like(det))
+    return (adj @ b[..., None])[..., 0] * inv_det[..., None]
+
+
+def _project_pd(Q, lo2, hi2):
+    l1, l2, ct, st = _q_to_params(Q)
+    l1 = l1.clamp(lo2, hi2)
+    l2 = l2.clamp(lo2, hi2)
+    c2, s2, cs = ct * ct, st * st, ct * st
+    return torch.stack([l1 * c2 + l2 * s2, (l1 - l2) * cs, l1 * s2 + l2 * c2], -1)
+
+
+def invert(
+    table: MappingTable,
+    r: torch.Tensor,
+    ns: torch.Tensor,
+    cov: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+    v: torch.Tensor,
+    isotropic: torch.Tensor | None = None,
+    iterations: int = 10,
+) -> dict[str, torch.Tensor]:
+    """Per-pixel inversion (module docstring).
+
+    Args:
+        r, ns, v: ``(N, 3)`` measured reflection vector, specular normal and view vector.
+        cov: measured ``(c_pp, c_ps, c_ss)`` ``(N,)`` each, in :func:`measured_frame`.
+        isotropic: ``(N,)`` bool, pixels to invert with ``a_u = a_v`` on the trace only.
+    Returns:
+        dict of ``a_u, a_v (N,)``, ``normal, tangent (N, 3)``, ``theta (N,)``, ``residual (N,)`` (relative),
+        ``albedo_factor (N,)`` (the lobe's ``M0``) and ``spread (N,)``.
+    """
+    interp = _Interp(table, r)
+    amin, amax = float(math.exp(table.axes[0][0])), float(math.exp(table.axes[0][-1]))
+    lo2, hi2 = (0.5 * amin) ** 2, (1.5 * amax) ** 2
+    C = torch.stack(cov, -1)
+    trace = (C[..., 0] + C[..., 2]).clamp_min(torch.finfo(C.dtype).tiny)
+    iso = torch.zeros_like(trace, dtype=torch.bool) if isotropic is None else isotropic
+    if table.isotropic:
+        iso = torch.ones_like(iso)
+    # start: Q from the measured covariance rotated into the frame of n_s, Ward's sigma ~ sqrt(2) alpha
+    n = ns
+    p, s = _plane_frame(n, v)
+    ep, es = measured_frame(ns, v, r)
+    # the measured frame is close to (p, s) rotated onto the plane orthogonal to r; start with Q = C / 2
+    Q = _project_pd(0.5 * C, lo2, hi2)
+    Qiso = 0.25 * trace
+    eye_iso = torch.stack([torch.ones_like(trace), torch.zeros_like(trace), torch.ones_like(trace)], -1)
+    for _ in range(iterations):
+        cosv = _dot(n, v)[..., 0].clamp(-1.0, 1.0)
+        theta = torch.acos(cosv)
+        # anisotropic Newton step on Q
+        F0 = forward_lookup(interp, Q, theta, amin)
+        h = 1e-3 * (Q[..., 0] + Q[..., 2]).clamp_min(lo2)
+        cols = []
+        for k in range(3):
+            dQ = torch.zeros_like(Q)
+            dQ[..., k] = h
+            cols.append((forward_lookup(interp, Q + dQ, theta, amin)[..., :3] - F0[..., :3]) / h[..., None])
+        J = torch.stack(cols, -1)
+        step = _solve3(J, C - F0[..., :3])
+        Qn = _project_pd(Q + step, lo2, hi2)
+        # isotropic scalar Newton step on the trace
+        Fi = forward_lookup(interp, Qiso[..., None] * eye_iso, theta, amin)
+        hi = 1e-3 * Qiso.clamp_min(lo2)
+        Fi2 = forward_lookup(interp, (Qiso + hi)[..., None] * eye_iso, theta, amin)
+        ti, ti2 = Fi[..., 0] + Fi[..., 2], Fi2[..., 0] + Fi2[..., 2]
+        slope = (ti2 - ti) / hi
+        ok = slope.abs() > 0
+        Qiso = (Qiso + torch.where(ok, (trace - ti) / torch.where(ok, slope, torch.ones_like(slope)), torch.zeros_like(slope))).clamp(lo2, hi2)
+        Q = torch.where(iso[..., None], Qiso[..., None] * eye_iso, Qn)
+        # normal update: rotate n by the rotation taking the predicted specular normal to the measured one
+        F = forward_lookup(interp, Q, theta, amin)
+        p, s = _plane_frame(n, v)
+        xs, ys = F[..., 3:4], F[..., 4:5]
+        zs = torch.sqrt((1 - xs * xs - ys * ys).clamp_min(0.0))
+        ns_pred, _ = safe_normalize(xs * p + ys * s + zs * n)
+        n, _ = safe_normalize(rotate_minimal(n, ns_pred, ns))
+    cosv = _dot(n, v)[..., 0].clamp(-1.0, 1.0)
+    theta = torch.acos(cosv)
+    F = forward_lookup(interp, Q, theta, amin)
+    res = (C - F[..., :3]).abs().sum(-1) / trace
+    res = torch.where(iso, ((F[..., 0] + F[..., 2]) - trace).abs() / trace, res)
+    l1, l2, ct, st = _q_to_params(Q)
+    p, s = _plane_frame(n, v)
+    t = ct[..., None] * p + st[..., None] * s
+    return {
+        "a_u": torch.sqrt(l1.clamp_min(0.0)),
+        "a_v": torch.sqrt(l2.clamp_min(0.0)),
+        "normal": n,
+        "tangent": sign_normalize_axis(t),
+        "theta": theta,
+        "residual": res,
+        "albedo_factor": F[..., 5],
+        "spread": F[..., 6],
+        "q": (l2 / l1.clamp_min(lo2)),
+    }
+
+
+# ------------------------------------------------------------------------------------------ accuracy
+def _angle(a, b, axial=False):
+    c = (a * b).sum(-1)
+    if axial:
+        c = c.abs()
+    return torch.acos(c.clamp(-1.0, 1.0))
+
+
+def round_trip_accuracy(table: MappingTable, points: int = 200, seed: int = 1, leds=None, n_rot: int = 16,
+                        rule=None, theta_max_deg: float = 60.0) -> dict:
+    """Invert exact measurements of random off-grid configurations (view <= ``theta_max_deg``).
+
+    Returns medians and 95th percentiles of the relative roughness error (both axes), normal error and
+    (anisotropic lobes, ``a_v/a_u < 0.8``) tangent error in degrees.
+    """
+    g = np.random.default_rng(seed)
+    la0, la1 = table.axes[0][0], table.axes[0][-1]
+    au = np.exp(g.uniform(la0 + 0.1, la1 - 0.1, points))
+    q = np.ones(points) if table.isotropic else g.uniform(max(table.axes[1][0], 0.1), 1.0, points)
+    av = au * np.sqrt(q)
+    th = np.radians(g.uniform(0.0, theta_max_deg, points))
+    ph = g.uniform(0, math.pi, points)
+    t64 = lambda x: torch.as_tensor(x, dtype=torch.float64)  # noqa: E731
+    au_t, av_t, th_t, ph_t = t64(au), t64(av), t64(th), t64(ph)
+    z = torch.zeros_like(th_t)
+    n = torch.stack([z, z, torch.ones_like(z)], -1)
+    v = torch.stack([torch.sin(th_t), z, torch.cos(th_t)], -1)
+    t = torch.stack([torch.cos(ph_t), torch.sin(ph_t), z], -1)
+    m = _measure(table.model, au_t, av_t, n, v, t, leds, n_rot, rule)
+    out = invert(table, m["r"], m["ns"], m["cov"], v)
+    eu = (out["a_u"] / au_t - 1).abs()
+    ev = (out["a_v"] / av_t - 1).abs()
+    en = torch.rad2deg(_angle(out["normal"], n))
+    et = torch.rad2deg(_angle(out["tangent"], t, axial=True))[q < 0.64]
+    e_ns = torch.rad2deg(_angle(m["ns"], n))
+    pct = lambda x, p: float(np.percentile(x.numpy(), p)) if x.numel() else 0.0  # noqa: E731
+    return {
+        "points": points,
+        "theta_max_deg": theta_max_deg,
+        "alpha_rel_err_median": pct(torch.cat([eu, ev]), 50),
+        "alpha_rel_err_p95": pct(torch.cat([eu, ev]), 95),
+        "normal_err_deg_median": pct(en, 50),
+        "normal_err_deg_p95": pct(en, 95),
+        "uncorrected_normal_err_deg_median": pct(e_ns, 50),
+        "tangent_err_deg_median": pct(et, 50),
+        "tangent_err_deg_p95": pct(et, 95),
+    }
+
+
+def _measure(model, au, av, n, v, t, leds=None, n_rot=16, rule=None, rotation=None):
+    """Exact measured ``r, n_s, cov`` (measured frame) for configurations (continuous or one stage orientation)."""
+    from .sim import DEFAULT_RULE, integrate_moments
+
+    if leds is None:
+        r0 = 2 * _dot(n, v) * n - v
+        scale = (torch.minimum(au, av) * _dot(n, v)[..., 0].clamp(0.1, 1.0)).clamp(2e-3, 1.0)
+
+        def fn(w, idx):
+            return _reflectance(model, w, v[idx], n[idx], t[idx], au[idx], av[idx])
+
+        m0, m1, m2 = integrate_moments(fn, r0, n, scale, rule or DEFAULT_RULE)
+    else:
+        dirs, wts = leds
+        R = _random_rotations(1, seed=12345)[0] if rotation is None else rotation
+        nr, vr, tr = n @ R.T, v @ R.T, t @ R.T
+        w = dirs[None].expand(n.shape[0], -1, -1)
+        Rv = _reflectance(model, w, vr, nr, tr, au, av) * wts
+        m0 = Rv.sum(-1).clamp_min(1e-300)
+        m1 = (Rv @ dirs) @ R
+        m2 = R.T @ torch.einsum("nk,ki,kj->nij", Rv, dirs, dirs) @ R
+    r, ns, c = _stats(m0, m1, m2, v)
+    return {"r": r, "ns": ns, "cov": c, "m0": m0}
+
+
+# ------------------------------------------------------------------------------------------ maps
+def _img_vec(x: torch.Tensor) -> torch.Tensor:
+    v, _ = safe_normalize(x.permute(0, 2, 3, 1))
+    return v
+
+
+def apply_mapping(
+    maps: dict[str, torch.Tensor],
+    view: torch.Tensor,
+    model: str,
+    table: MappingTable | None = None,
+    iterations: int = 10,
+    max_spread: float = 0.05,
+    max_residual: float = 0.02,
+) -> dict[str, torch.Tensor]:
+    """Add model parameters, corrected normals and tangents to the estimator's maps.
+
+    Args:
+        maps: the estimator's dict (``reflection``, ``specular_normal``, ``roughness`` (sigma_u, sigma_v),
+            ``tangent``, ``mask``; ``(B, C, H, W)``).
+        view: ``(B|1, 3, H, W)`` unit vectors toward the camera.
+        model: one of :data:`MAPPED_MODELS`.
+        table: a :class:`MappingTable` (default: the shipped continuous-emitter table of ``model``).
+    Returns:
+        A new dict: the input maps plus ``brdf_<model>`` ``(B, P, H, W)`` (channels
+        ``MODELS[model].params``), ``surface_normal`` and ``surface_tangent`` ``(B, 3, H, W)``,
+        ``mapping_reason`` ``(B, 1, H, W)`` int32 (:class:`MappingReason`), ``mapping_mask`` ``(B, 1, H, W)``
+        (1 where the mapping is confident), ``mapping_residual`` and ``lobe_albedo`` ``(B, 1, H, W)``.
+        Unconfident pixels keep finite values.
+    """
+    if model not in MAPPED_MODELS:
+        raise RoughtorchError(f"model: expected one of {MAPPED_MODELS}, got {model!r}")
+    table = table if table is not None else get_table(model)
+    if table.model != model:
+        raise RoughtorchError(f"table: built for {table.model!r}, expected {model!r}")
+    for k in ("reflection", "specular_normal", "roughness", "tangent"):
+        if k not in maps:
+            raise ShapeError(f"maps: missing {k!r} (estimator output)")
+    rough = maps["roughness"]
+    if rough.dim() != 4 or rough.shape[1] != 2:
+        raise ShapeError(f"roughness: expected (B, 2, H, W), got {tuple(rough.shape)}")
+    B, _, H, W = rough.shape
+    if view.dim() != 4 or view.shape[1] != 3 or view.shape[2:] != (H, W) or view.shape[0] not in (1, B):
+        raise ShapeError(f"view: expected ({B} or 1, 3, {H}, {W}), got {tuple(view.shape)}")
+    dt = rough.dtype
+    work = torch.float64 if dt == torch.float64 else torch.float32
+    r = _img_vec(maps["reflection"].to(work)).reshape(-1, 3)
+    ns = _img_vec(maps["specular_normal"].to(work)).reshape(-1, 3)
+    v = _img_vec(view.to(work)).expand(B, H, W, 3).reshape(-1, 3)
+    tan_raw = maps["tangent"].to(work).permute(0, 2, 3, 1).reshape(-1, 3)
+    su = rough[:, 0].to(work).reshape(-1)
+    sv = rough[:, 1].to(work).reshape(-1)
+    has_t = (tan_raw * tan_raw).sum(-1) > 0.25
+    # lobe axis: orthogonal to r and projecting onto the estimator's surface tangent (along n_s)
+    tn, _ = safe_normalize(tan_raw)
+    nsr = (ns * r).sum(-1, keepdim=True)
+    ok = nsr.abs() > 1e-3
+    a = tn - (tn * r).sum(-1, keepdim=True) / torch.where(ok, nsr, torch.ones_like(nsr)) * ns
+    a = a - (a * r).sum(-1, keepdim=True) * r
+    a, alen = safe_normalize(a)
+    fb, _ = branchless_onb(r)
+    a = torch.where((alen > 0)[..., None], a, fb)
+    b = torch.cross(r, a, dim=-1)
+    ep, es = measured_frame(ns, v, r)
+    ca, cb = (ep * a).sum(-1), (es * a).sum(-1)
+    da, db = (ep * b).sum(-1), (es * b).sum(-1)
+    su2, sv2 = su * su, sv * sv
+    cpp = su2 * ca * ca + sv2 * da * da
+    cps = su2 * ca * cb + sv2 * da * db
+    css = su2 * cb * cb + sv2 * db * db
+    iso = ~has_t
+    out = invert(table, r, ns, (cpp, cps, css), v, isotropic=iso, iterations=iterations)
+
+    reason = torch.zeros_like(su, dtype=torch.int32)
+    if "mask" in maps:
+        reason = reason | ((maps["mask"][:, 0].reshape(-1) <= 0).to(torch.int32) * int(MappingReason.INPUT_MASKED))
+    amin, amax = float(math.exp(table.axes[0][0])), float(math.exp(table.axes[0][-1]))
+    oot = (out["a_u"] > amax * 1.001) | (out["a_v"] < amin * 0.999) | (out["theta"] > float(table.axes[3][-1]))
+    if not table.isotropic:
+        oot = oot | ((out["q"] < float(table.axes[1][0]) * 0.999) & has_t)
+    reason = reason | (oot.to(torch.int32) * int(MappingReason.OUT_OF_TABLE))
+    reason = reason | ((~(out["residual"] <= max_residual)).to(torch.int32) * int(MappingReason.NOT_CONVERGED))
+    if table.emitter == "leds":
+        unres = (sv < table.sigma_floor) | (out["spread"] > max_spread)
+        reason = reason | (unres.to(torch.int32) * int(MappingReason.UNRESOLVED_BY_LAYOUT))
+    reason = reason | (iso.to(torch.int32) * int(MappingReason.NO_TANGENT)) * int(not table.isotropic)
+    confident = (reason & ~int(MappingReason.NO_TANGENT)) == 0
+
+    from .brdf import MODELS
+
+    prm = model_parameters(model, out["a_u"], out["a_v"])
+    chans = [prm[k] for k in MODELS[model].params]
+    res = dict(maps)
+
+    def img(x, k):
+        x = torch.where(torch.isfinite(x), x, torch.zeros_like(x))
+        return x.reshape(B, H, W, k).permute(0, 3, 1, 2).to(dt)
+
+    res[f"brdf_{model}"] = img(torch.stack(chans, -1), len(chans))
+    res["surface_normal"] = img(out["normal"], 3)
+    res["surface_tangent"] = img(torch.where(iso[..., None], sign_normalize_axis(tn), out["tangent"]), 3)
+    res["mapping_reason"] = reason.reshape(B, 1, H, W)
+    res["mapping_mask"] = confident.to(dt).reshape(B, 1, H, W)
+    res["mapping_residual"] = img(out["residual"], 1)
+    res["lobe_albedo"] = img(out["albedo_factor"], 1)
+    return res
+
+
+class Mapping(nn.Module):
+    """Module form of :func:`apply_mapping` for a fixed model and table."""
+
+    def __init__(self, model: str, table: MappingTable | None = None, iterations: int = 10) -> None:
+        super().__init__()
+        self.model = model
+        self.table = table if table is not None else get_table(model)
+        self.iterations = iterations
+
+    def forward(self, maps: dict[str, torch.Tensor], view: torch.Tensor) -> dict[str, torch.Tensor]:
+        return apply_mapping(maps, view, self.model, self.table, self.iterations)

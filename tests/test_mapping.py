@@ -1,0 +1,196 @@
+"""Tests of roughtorch.mapping: exact-moment round trips through the estimator's statistics, stage tables,
+persistence, flags and bad input.
+
+Ground truth comes from the simulator's quadrature (``roughtorch.sim.integrate_moments``, accurate to
+1e-6 in sigma) of random Ward lobes in the stage frame, reduced to maps by the estimator's own
+``maps_from_moments``; the mapping must undo the view dependence to the issue's tolerances.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from roughtorch import mapping as M
+from roughtorch.errors import RoughtorchError, ShapeError
+from roughtorch.estimator import maps_from_moments
+
+
+def _random_configs(N, seed, aniso, theta_max=60.0, a_lo=0.05, a_hi=0.4):
+    g = np.random.default_rng(seed)
+    v = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).expand(N, 3)
+    th = np.radians(g.uniform(0.0, theta_max, N))
+    az = g.uniform(0, 2 * math.pi, N)
+    n = torch.as_tensor(np.stack([np.sin(th) * np.cos(az), np.sin(th) * np.sin(az), np.cos(th)], -1))
+    au = np.exp(g.uniform(math.log(a_lo), math.log(a_hi), N))
+    av = au * (g.uniform(0.35, 0.8, N) if aniso else np.ones(N))
+    raw = torch.as_tensor(g.normal(size=(N, 3)))
+    t = raw - (raw * n).sum(-1, keepdim=True) * n
+    t = t / t.norm(dim=-1, keepdim=True)
+    return n, v.clone(), t, torch.as_tensor(au), torch.as_tensor(av)
+
+
+def _maps(n, v, t, au, av, leds=None, rotation=None):
+    """Exact moments (continuous: quadrature; stage: LED sums) -> the estimator's maps, as a 1 x N image."""
+    from roughtorch.sim import integrate_moments
+
+    def fn(w, idx):
+        return M._reflectance("ward", w, v[idx], n[idx], t[idx], au[idx], av[idx])
+
+    if leds is None:
+        r0 = 2 * (n * v).sum(-1, keepdim=True) * n - v
+        scale = (torch.minimum(au, av) * (n * v).sum(-1).clamp(0.1, 1.0)).clamp(2e-3, 1.0)
+        m0, m1, m2 = integrate_moments(fn, r0, n, scale)
+    else:
+        dirs, wts = leds
+        w = dirs[None].expand(n.shape[0], -1, -1)
+        R = M._reflectance("ward", w, v, n, t, au, av) * wts
+        m0, m1, m2 = R.sum(-1), R @ dirs, torch.einsum("nk,ki,kj->nij", R, dirs, dirs)
+    N = n.shape[0]
+    img = lambda x: x.reshape(1, 1, 1, N, *x.shape[1:])  # noqa: E731
+    view = v.T.reshape(1, 3, 1, N)
+    maps = maps_from_moments(img(m0), img(m1), img(m2), view)
+    return maps, view
+
+
+def _angle(a, b, axial=False):
+    c = (a * b).sum(-1)
+    return torch.rad2deg(torch.acos((c.abs() if axial else c).clamp(-1, 1)))
+
+
+@pytest.fixture(scope="module")
+def ward_table():
+    return M.get_table("ward")
+
+
+@pytest.mark.parametrize("aniso", [False, True], ids=["isotropic", "anisotropic"])
+def test_continuous_ward_acceptance(ward_table, aniso):
+    n, v, t, au, av = _random_configs(60, 3 + aniso, aniso)
+    maps, view = _maps(n, v, t, au, av)
+    out = M.apply_mapping(maps, view, "ward", ward_table)
+    a = out["brdf_ward"][0, :, 0].T  # (N, 2)
+    rel = torch.cat([(a[:, 0] / au - 1).abs(), (a[:, 1] / av - 1).abs()])
+    assert float(rel.median()) < 0.03 and float(torch.quantile(rel, 0.95)) < 0.10
+    sn = out["surface_normal"][0, :, 0].T
+    en = _angle(sn, n)
+    assert float(en.median()) < 0.5
+    # the uncorrected specular normal is measurably worse (this is what the correction is for)
+    e_raw = _angle(maps["specular_normal"][0, :, 0].T, n)
+    assert float(e_raw.max()) > float(en.max())
+    if aniso:
+        et = _angle(out["surface_tangent"][0, :, 0].T, t, axial=True)
+        assert float(et.median()) < 1.0
+    assert float(out["mapping_mask"].mean()) > 0.95
+    for k in ("brdf_ward", "surface_normal", "surface_tangent", "mapping_residual", "lobe_albedo"):
+        assert torch.isfinite(out[k]).all()
+
+
+def test_raw_sigma_is_not_a_scale_factor(ward_table):
+    """The issue's measurement: sigma / (sqrt(2) alpha) varies with view angle (why a table is needed)."""
+    n, v, t, au, av = _random_configs(40, 7, False)
+    maps, _ = _maps(n, v, t, au, av)
+    ratio = maps["roughness"][0, 1, 0] / (math.sqrt(2) * au)
+    assert float(ratio.max() - ratio.min()) > 0.1
+
+
+def test_tiny_table_build_save_load(tmp_path):
+    g = M.TableGrid(n_alpha=4, n_q=3, n_phi=3, n_theta=4, alpha_min=0.05, alpha_max=0.4)
+    from roughtorch.sim import QuadratureRule
+
+    tab = M.build_table("ward", grid=g, accuracy_points=20, rule=QuadratureRule(16, 24))
+    assert tab.values.shape == (4, 3, 3, 4, 7) and np.isfinite(tab.values).all()
+    assert set(tab.accuracy) >= {"alpha_rel_err_median", "normal_err_deg_median", "tangent_err_deg_median"}
+    p = M.save_table(tab, tmp_path / "t.npz")
+    back = M.load_table(p)
+    np.testing.assert_array_equal(back.values, tab.values)
+    assert back.model == "ward" and back.version == M.TABLE_VERSION and back.key() == tab.key()
+    iso = M.build_table("blinn_phong", grid=g, accuracy_points=10, rule=QuadratureRule(16, 24))
+    assert iso.isotropic and iso.values.shape == (4, 1, 1, 4, 7)
+    assert iso.accuracy["alpha_rel_err_median"] < 0.05
+
+
+def test_version_refused(tmp_path):
+    g = M.TableGrid(n_alpha=2, n_q=2, n_phi=2, n_theta=2)
+    from roughtorch.sim import QuadratureRule
+
+    tab = M.build_table("ward", grid=g, accuracy_points=0, rule=QuadratureRule(8, 8))
+    tab.version = 999
+    p = M.save_table(tab, tmp_path / "old.npz")
+    with pytest.raises(RoughtorchError):
+        M.load_table(p)
+    (tmp_path / "junk.npz").write_bytes(b"not a table")
+    with pytest.raises(RoughtorchError):
+        M.load_table(tmp_path / "junk.npz")
+
+
+def test_shipped_tables_exist_small_and_accurate():
+    for model in M.MAPPED_MODELS:
+        p = M.shipped_table_path(model)
+        assert p.is_file() and p.stat().st_size < 2_000_000
+        acc = M.load_table(p).accuracy
+        assert acc["alpha_rel_err_median"] < 0.03, (model, acc)
+
+
+def test_model_parameters():
+    a = torch.tensor([0.1])
+    assert M.model_parameters("ward", a, a / 2)["alpha_v"].item() == pytest.approx(0.05)
+    assert M.model_parameters("blinn_phong", a, a)["exponent"].item() == pytest.approx(198.0)
+    assert M.model_parameters("ashikhmin_shirley", a, a / 2)["n_v"].item() == pytest.approx(798.0)
+    with pytest.raises(RoughtorchError):
+        M.model_parameters("phong", a, a)
+
+
+def test_led_stage_table_flags_and_bias():
+    from roughtorch.calib.leds import geodesic_layout
+    from roughtorch.sim import QuadratureRule
+
+    lay = geodesic_layout(142)
+    leds = (lay.directions, lay.weights)
+    g = M.TableGrid(n_alpha=6, n_q=3, n_phi=3, n_theta=5, alpha_min=0.04, alpha_max=0.5, theta_max_deg=60)
+    tab = M.build_table("ward", leds=leds, grid=g, n_rot=6, accuracy_points=0, rule=QuadratureRule(8, 8))
+    assert tab.emitter == "leds" and tab.sigma_floor > 0.1 and len(tab.layout) == 16
+    n, v, t, au, av = _random_configs(80, 11, False, theta_max=50.0, a_lo=0.05, a_hi=0.4)
+    maps, view = _maps(n, v, t, au, av, leds=leds)
+    out = M.apply_mapping(maps, view, "ward", tab)
+    flag = (out["mapping_reason"][0, 0, 0] & int(M.MappingReason.UNRESOLVED_BY_LAYOUT)) > 0
+    sv = maps["roughness"][0, 1, 0]
+    assert bool(flag[sv < tab.sigma_floor].all())  # below the layout's resolution: always flagged
+    ok = ~flag & (out["mapping_mask"][0, 0, 0] > 0)
+    assert int(ok.sum()) >= 10
+    a = out["brdf_ward"][0, :, 0].T
+    bias = (a[ok, 1] / av[ok] - 1).median().abs()
+    assert float(bias) < 0.03
+
+
+def test_errors(ward_table):
+    n, v, t, au, av = _random_configs(4, 0, False)
+    maps, view = _maps(n, v, t, au, av)
+    with pytest.raises(RoughtorchError):
+        M.apply_mapping(maps, view, "phong")
+    with pytest.raises(RoughtorchError):
+        M.apply_mapping(maps, view, "ggx", ward_table)
+    with pytest.raises(ShapeError):
+        M.apply_mapping(maps, view[:, :2], "ward", ward_table)
+    bad = dict(maps)
+    del bad["tangent"]
+    with pytest.raises(ShapeError):
+        M.apply_mapping(bad, view, "ward", ward_table)
+
+
+def test_module_equals_function_and_masked_input(ward_table):
+    n, v, t, au, av = _random_configs(6, 5, True)
+    maps, view = _maps(n, v, t, au, av)
+    maps["mask"] = maps["mask"].clone()
+    maps["mask"][..., 0] = 0
+    a = M.Mapping("ward", ward_table)(maps, view)
+    b = M.apply_mapping(maps, view, "ward", ward_table)
+    torch.testing.assert_close(a["brdf_ward"], b["brdf_ward"])
+    assert int(a["mapping_reason"][0, 0, 0, 0]) & int(M.MappingReason.INPUT_MASKED)
+    assert float(a["mapping_mask"][0, 0, 0, 0]) == 0.0
+    # float32 maps give float32 outputs close to float64
+    m32 = {k: (x.float() if torch.is_floating_point(x) else x) for k, x in maps.items()}
+    c = M.apply_mapping(m32, view.float(), "ward", ward_table)
+    assert c["brdf_ward"].dtype == torch.float32
+    torch.testing.assert_close(c["brdf_ward"].double(), b["brdf_ward"], rtol=2e-3, atol=1e-4)
