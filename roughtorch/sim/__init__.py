@@ -1,0 +1,18 @@
+"""Physically based capture simulator (issue 3): scenes, exact per-pixel reflectance moments by quadrature,
+pattern responses by linearity, polarization, camera noise, OLAT, and capture-format v1 output with
+ground truth.  See :func:`simulate_capture` and :func:`write_capture`.
+"""
+from __future__ import annotations
+
+from .noise import CameraNoise, apply_noise
+from .polarization import polarized_image
+from .quadrature import DEFAULT_RULE, QuadratureRule, integrate_moments, lobe_nodes
+from .reflectance import Material, PixelMoments, disk_rule, reflectance_moments
+from .scenes import Scene, maps_scene, plane_scene, sphere_scene
+from .simulator import SETUPS, SimResult, parse_polarization, simulate_capture
+
+__all__ = [
+    "CameraNoise", "apply_noise", "polarized_image", "DEFAULT_RULE", "QuadratureRule", "integrate_moments",
+    "lobe_nodes", "Material", "PixelMoments", "disk_rule", "reflectance_moments", "Scene", "maps_scene",
+    "plane_scene", "sphere_scene", "SETUPS", "SimResult", "parse_polarization", "simulate_capture",
+]

@@ -1,0 +1,93 @@
+"""Camera noise: exposure, photon (shot) noise and read noise in electrons, saturation, quantisation.
+
+Model (per pixel and channel, ``x`` the noiseless image value in radiance units at exposure 1):
+
+    e     = Poisson(exposure * x * gain) + Normal(0, read_noise)      electrons
+    e     = clip(e, 0, full_well)                                       saturation
+    DN    = round(e / full_well * (2^bits - 1))                          quantisation (bits=None: none)
+    value = DN / (2^bits - 1) * full_well / gain                         stored value (= exposure * x on average)
+
+``gain`` is electrons per unit of image value (so the noiseless signal ``exposure * x`` maps to
+``exposure * x * gain`` electrons); a reader divides the stored value by ``exposure`` (capture spec).
+The quantisation step in stored units is ``full_well / gain / (2^bits - 1)``; stored values are saturated
+at ``full_well / gain``.  Randomness comes from a seeded :class:`torch.Generator`, so a capture is
+reproducible; Poisson and normal draws are taken in float64 on the CPU generator.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from ..errors import RoughtorchError
+
+__all__ = ["CameraNoise", "apply_noise"]
+
+
+@dataclass(frozen=True)
+class CameraNoise:
+    """Sensor parameters (see module docstring).
+
+    Attributes:
+        gain: electrons per unit image value (> 0).
+        full_well: saturation, electrons (> 0).
+        read_noise: read noise std, electrons (>= 0).
+        bits: ADC bit depth (1..32) or None for no quantisation.
+        shot: whether photon noise is drawn.
+        seed: RNG seed.
+    """
+
+    gain: float = 1000.0
+    full_well: float = 20000.0
+    read_noise: float = 3.0
+    bits: int | None = 12
+    shot: bool = True
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("gain", "full_well"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise RoughtorchError(f"noise {name}: expected a positive number, got {v!r}")
+        if not (isinstance(self.read_noise, (int, float)) and math.isfinite(self.read_noise) and self.read_noise >= 0):
+            raise RoughtorchError(f"noise read_noise: expected a number >= 0 electrons, got {self.read_noise!r}")
+        if self.bits is not None and (isinstance(self.bits, bool) or not isinstance(self.bits, int)
+                                      or not 1 <= self.bits <= 32):
+            raise RoughtorchError(f"noise bits: expected an integer in 1..32 or None, got {self.bits!r}")
+
+    @property
+    def saturation(self) -> float:
+        """Largest stored value (image units at exposure 1)."""
+        return self.full_well / self.gain
+
+    @property
+    def step(self) -> float:
+        """Quantisation step in stored units (0 without quantisation)."""
+        return 0.0 if self.bits is None else self.saturation / (2**self.bits - 1)
+
+
+def apply_noise(image: torch.Tensor, noise: CameraNoise, exposure: float = 1.0,
+                generator: torch.Generator | None = None) -> torch.Tensor:
+    """Stored image values of a noiseless image ``(...)`` (module docstring); same shape, dtype, device.
+
+    Args:
+        image: noiseless values in radiance units (at exposure 1), non-negative.
+        noise: sensor parameters.
+        exposure: relative exposure (> 0); the result is ``~ exposure * image``.
+        generator: RNG; default a CPU generator seeded with ``noise.seed``.
+    """
+    if not (isinstance(exposure, (int, float)) and math.isfinite(exposure) and exposure > 0):
+        raise RoughtorchError(f"exposure: expected a positive number, got {exposure!r}")
+    g = generator if generator is not None else torch.Generator().manual_seed(noise.seed)
+    x = image.detach().to("cpu", torch.float64).clamp_min(0.0)
+    e = x * (exposure * noise.gain)
+    if noise.shot:
+        e = torch.poisson(e, generator=g)
+    if noise.read_noise > 0:
+        e = e + noise.read_noise * torch.randn(e.shape, generator=g, dtype=torch.float64)
+    e = e.clamp(0.0, noise.full_well)
+    if noise.bits is not None:
+        levels = 2**noise.bits - 1
+        e = torch.round(e / noise.full_well * levels) * (noise.full_well / levels)
+    return (e / noise.gain).to(device=image.device, dtype=image.dtype)

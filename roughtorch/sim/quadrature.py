@@ -1,0 +1,218 @@
+"""Per-pixel quadrature of reflectance moments over the sphere of incident directions.
+
+Conventions: directions are unit 3-vectors in the stage frame pointing away from the surface; per-pixel
+math keeps vectors in the last dimension ``(..., 3)``; a pixel is one leading index.
+
+**The rule** (one per pixel, built around a *centre* direction ``c``: the mirror direction
+``r = 2 (n.v) n - v`` for a specular lobe, the normal ``n`` for a Lambertian lobe).  Polar coordinates
+``(rho, phi)`` about ``c`` in the orthonormal frame ``(e1, e2, c)`` (Duff et al. 2017 branchless basis):
+
+    w(rho, phi) = cos(rho) c + sin(rho) (cos(phi) e1 + sin(phi) e2),     dw = sin(rho) drho dphi.
+
+* The visible hemisphere ``n.w > 0`` is *exactly* ``0 <= rho < rho_h(phi)`` with
+  ``rho_h(phi) = pi/2 + atan2(n.d(phi), n.c)`` (every great circle through ``c`` leaves the hemisphere once),
+  so the horizon is an endpoint of each radial integral, never a kink inside it.
+* A coverage cone ``v.w >= cos(beta)`` (LCD panel, reflective dome) cuts each great circle in one arc
+  ``[delta - gamma, delta + gamma]`` with ``delta = atan2(v.d, v.c)``, ``gamma = acos(cos(beta) / |(v.c, v.d)|)``;
+  its intersection with ``[0, rho_h)`` is at most two intervals, each integrated separately, so the cone's
+  step is also an endpoint.
+* Radially, each interval ``[lo, hi]`` is mapped from ``u in (0, 1)`` by ``x = 1 - (1 - u)^2`` (removes the
+  ``sqrt(n.w)`` endpoint behaviour of Ward-type lobes at the horizon) and ``rho = lo + s (exp(lambda x) - 1)``,
+  ``lambda = log(1 + (hi - lo) / s)`` (nodes spaced ~``s`` near the lobe centre, geometric grading toward
+  the horizon: the same grid resolves the peak and the rough/diffuse tail, so no separate global part is
+  needed); ``n_radial`` Gauss-Legendre nodes in ``u``.  ``s`` is the lobe scale (``~alpha``).
+* Azimuthally, the trapezoid rule with ``n_azimuth`` nodes (periodic, analytic integrand: spectral accuracy).
+
+Measured accuracy (``tests/test_sim_quadrature.py``, float64, against the same rule with 4x the radial and
+2.7x the azimuthal nodes): with the defaults ``n_radial=40, n_azimuth=64`` and ``s = alpha_min`` the relative
+error of ``M0`` and of ``sigma`` (square roots of the eigenvalues of the covariance of ``w`` in the plane
+orthogonal to the mean) is below 1e-6 for Ward and Beckmann lobes with ``alpha`` in [0.02, 0.4] at view
+angles 0 and 45 degrees, and below 1e-9 for Lambert.  Under a cone the trapezoid loses its spectral rate at
+azimuths where the interval end switches from the horizon to the cone (a kink in ``phi``); the error is then
+algebraic (stated in the test, below 1e-4 for the defaults).
+
+Moments are accumulated in the local frame ``(e1, e2, c)`` (no cancellation between ``c c^T`` and the
+small covariance, so float32 keeps ~1e-6 relative accuracy of sigma) and rotated to the stage frame in
+float64.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+import torch
+
+from ..errors import RoughtorchError
+
+__all__ = ["QuadratureRule", "DEFAULT_RULE", "frame", "lobe_nodes", "integrate_moments", "local_to_stage"]
+
+
+@dataclass(frozen=True)
+class QuadratureRule:
+    """Node counts of the per-pixel rule (see module docstring).
+
+    Attributes:
+        n_radial: Gauss-Legendre nodes per radial interval.
+        n_azimuth: trapezoid nodes in azimuth.
+        chunk: pixels integrated at once (bounds memory: ``chunk * n_radial * n_azimuth`` nodes).
+    """
+
+    n_radial: int = 32
+    n_azimuth: int = 48
+    chunk: int = 2048
+
+    def __post_init__(self) -> None:
+        for name in ("n_radial", "n_azimuth", "chunk"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise RoughtorchError(f"QuadratureRule.{name}: expected a positive integer, got {v!r}")
+
+    def refined(self, radial: float = 4.0, azimuth: float = 8.0 / 3.0) -> "QuadratureRule":
+        """A denser rule (for accuracy checks)."""
+        return QuadratureRule(int(round(self.n_radial * radial)), int(round(self.n_azimuth * azimuth)), self.chunk)
+
+
+DEFAULT_RULE = QuadratureRule()
+
+
+@lru_cache(maxsize=32)
+def _gauss_legendre01(n: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    x, w = np.polynomial.legendre.leggauss(n)
+    return tuple(((x + 1) / 2).tolist()), tuple((w / 2).tolist())
+
+
+def frame(c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Two unit vectors ``e1, e2`` ``(..., 3)`` with ``(e1, e2, c)`` right-handed orthonormal (Duff et al. 2017)."""
+    x, y, z = c.unbind(-1)
+    sign = torch.where(z >= 0, torch.ones_like(z), -torch.ones_like(z))
+    a = -1.0 / (sign + z)
+    b = x * y * a
+    e1 = torch.stack([1.0 + sign * x * x * a, sign * b, -sign * x], -1)
+    e2 = torch.stack([b, sign + y * y * a, -y], -1)
+    return e1, e2
+
+
+def _intervals(centre, normal, e1, e2, cosphi, sinphi, cone_axis, cos_half):
+    """Radial intervals ``lo, hi`` ``(Np, I, A)`` and directions ``d`` ``(Np, A, 3)``."""
+    d = cosphi[:, None] * e1[:, None, :] + sinphi[:, None] * e2[:, None, :]  # (Np, A, 3)
+    nc = (normal * centre).sum(-1, keepdim=True)  # (Np, 1)
+    nd = (normal[:, None, :] * d).sum(-1)  # (Np, A)
+    rho_h = math.pi / 2 + torch.atan2(nd, nc.expand_as(nd))
+    if cone_axis is None:
+        return torch.zeros_like(rho_h)[:, None], rho_h[:, None], d
+    p = (cone_axis * centre).sum(-1, keepdim=True).expand_as(nd)
+    q = (cone_axis[:, None, :] * d).sum(-1)
+    rr = torch.sqrt(p * p + q * q).clamp_min(torch.finfo(p.dtype).tiny)
+    delta = torch.atan2(q, p)
+    gamma = torch.acos((cos_half / rr).clamp(-1.0, 1.0))
+    two_pi = 2 * math.pi
+    a0 = torch.remainder(delta - gamma, two_pi)
+    end = a0 + 2 * gamma
+    lo1, hi1 = a0, torch.maximum(torch.minimum(end, rho_h), a0)
+    lo2 = torch.zeros_like(a0)
+    hi2 = torch.minimum(end - two_pi, rho_h).clamp_min(0.0)
+    return torch.stack([lo1, lo2], 1), torch.stack([hi1, hi2], 1), d
+
+
+def lobe_nodes(
+    centre: torch.Tensor,
+    normal: torch.Tensor,
+    scale: torch.Tensor,
+    rule: QuadratureRule = DEFAULT_RULE,
+    cone_axis: torch.Tensor | None = None,
+    cos_half: float | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Nodes and weights of the per-pixel rule.
+
+    Args:
+        centre: ``(Np, 3)`` unit centre directions (``n.c > 0``).
+        normal: ``(Np, 3)`` unit normals (the horizon is ``n.w = 0``).
+        scale: ``(Np,)`` lobe scale ``s`` in radians (positive).
+        rule: node counts.
+        cone_axis: ``(Np, 3)`` cone axes, or ``None`` for the whole hemisphere.
+        cos_half: cosine of the cone half-angle (with ``cone_axis``).
+
+    Returns:
+        ``w (Np, K, 3)`` directions, ``local (Np, K, 3)`` the same in the frame ``(e1, e2, c)``,
+        ``weight (Np, K)`` quadrature weights (steradian; zero on empty intervals).
+    """
+    dt, dev = centre.dtype, centre.device
+    e1, e2 = frame(centre)
+    na = rule.n_azimuth
+    phi = (torch.arange(na, dtype=torch.float64, device=dev) + 0.5) * (2 * math.pi / na)
+    cosphi, sinphi = torch.cos(phi).to(dt), torch.sin(phi).to(dt)
+    lo, hi, d = _intervals(centre, normal, e1, e2, cosphi, sinphi, cone_axis, cos_half)
+    gx, gw = _gauss_legendre01(rule.n_radial)
+    u = torch.tensor(gx, dtype=torch.float64, device=dev).to(dt)
+    wu = torch.tensor(gw, dtype=torch.float64, device=dev).to(dt)
+    x = 1 - (1 - u) ** 2
+    dxdu = 2 * (1 - u)
+    s = scale[:, None, None, None]
+    length = (hi - lo).clamp_min(0.0)[..., None]  # (Np, I, A, 1)
+    lam = torch.log1p(length / s)
+    ex = torch.exp(lam * x)
+    rho = lo[..., None] + s * (ex - 1)  # (Np, I, A, R)
+    drho = s * lam * ex * dxdu
+    weight = wu * drho * torch.sin(rho) * (2 * math.pi / na)
+    cr, sr = torch.cos(rho), torch.sin(rho)
+    # Directions (Np, I, A, R, 3) stored component-planar (memory order (3, Np, K)): the BRDFs' dot products
+    # (a * b).sum(-1) then reduce over a strided axis, ~3x faster on CPU than over a contiguous last dim of 3.
+    cT, dT = centre.transpose(0, 1), d.permute(2, 0, 1)  # (3, Np), (3, Np, A)
+    w = cr[None] * cT[:, :, None, None, None] + sr[None] * dT[:, :, None, :, None]  # (3, Np, I, A, R)
+    local = torch.stack([sr * cosphi[None, None, :, None], sr * sinphi[None, None, :, None], cr], 0)
+    npix = centre.shape[0]
+    return (w.reshape(3, npix, -1).permute(1, 2, 0), local.reshape(3, npix, -1).permute(1, 2, 0),
+            weight.reshape(npix, -1))
+
+
+def local_to_stage(centre: torch.Tensor, m1l: torch.Tensor, m2l: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rotate local-frame moments ``(Np, 3)``, ``(Np, 3, 3)`` to the stage frame (in float64)."""
+    c64 = centre.to(torch.float64)
+    e1, e2 = frame(c64)
+    F = torch.stack([e1, e2, c64], -1)  # columns
+    m1 = (F @ m1l.to(torch.float64)[..., None])[..., 0]
+    m2 = F @ m2l.to(torch.float64) @ F.transpose(-1, -2)
+    return m1, 0.5 * (m2 + m2.transpose(-1, -2))
+
+
+def integrate_moments(
+    fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    centre: torch.Tensor,
+    normal: torch.Tensor,
+    scale: torch.Tensor,
+    rule: QuadratureRule = DEFAULT_RULE,
+    cone_axis: torch.Tensor | None = None,
+    cos_half: float | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Moments ``M0 = int R``, ``M1 = int w R``, ``M2 = int w w^T R`` of per-pixel reflectance functions.
+
+    Args:
+        fn: ``fn(w, index)`` with ``w (n, K, 3)`` directions for the pixels ``index (n,)`` (a LongTensor into
+            the ``Np`` pixels) returning ``R (n, K)``; it must be zero-safe for ``n.w`` near 0.
+        centre, normal: ``(Np, 3)``; scale ``(Np,)``; rule, cone_axis ``(Np, 3)``, cos_half: see :func:`lobe_nodes`.
+
+    Returns:
+        ``M0 (Np,)``, ``M1 (Np, 3)``, ``M2 (Np, 3, 3)`` in float64 (stage frame).
+    """
+    npix = centre.shape[0]
+    dev = centre.device
+    m0 = torch.zeros(npix, dtype=torch.float64, device=dev)
+    m1 = torch.zeros(npix, 3, dtype=torch.float64, device=dev)
+    m2 = torch.zeros(npix, 3, 3, dtype=torch.float64, device=dev)
+    for start in range(0, npix, rule.chunk):
+        idx = torch.arange(start, min(start + rule.chunk, npix), device=dev)
+        ax = None if cone_axis is None else cone_axis[idx]
+        w, loc, wt = lobe_nodes(centre[idx], normal[idx], scale[idx], rule, ax, cos_half)
+        r = fn(w, idx) * wt  # (n, K)
+        r = torch.where(wt > 0, r, torch.zeros_like(r))
+        l0 = r.sum(-1)
+        l1 = torch.einsum("nk,nki->ni", r, loc)
+        l2 = torch.einsum("nk,nki,nkj->nij", r, loc, loc)
+        s1, s2 = local_to_stage(centre[idx], l1, l2)
+        m0[idx] = l0.to(torch.float64)
+        m1[idx] = s1
+        m2[idx] = s2
+    return m0, m1, m2
