@@ -194,3 +194,18 @@ def test_module_equals_function_and_masked_input(ward_table):
     c = M.apply_mapping(m32, view.float(), "ward", ward_table)
     assert c["brdf_ward"].dtype == torch.float32
     torch.testing.assert_close(c["brdf_ward"].double(), b["brdf_ward"], rtol=2e-3, atol=1e-4)
+
+
+def test_cli_lut(tmp_path, monkeypatch, capsys):
+    import json
+
+    from roughtorch.cli import main
+
+    out = tmp_path / "bp.npz"
+    monkeypatch.setenv("ROUGHTORCH_CACHE", str(tmp_path / "cache"))
+    assert main(["lut", "--model", "blinn_phong", "--grid", "quick", "--accuracy-points", "5", "--out", str(out), "--cache"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["model"] == "blinn_phong" and len(rep["files"]) == 2 and "alpha_rel_err_median" in rep["accuracy"]
+    assert M.load_table(out).isotropic
+    assert (tmp_path / "cache" / "lut" / f"blinn_phong-continuous-v{M.TABLE_VERSION}.npz").is_file()
+    assert main(["lut", "--model", "ward"]) == 2  # neither --out nor --cache

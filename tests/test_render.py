@@ -220,3 +220,48 @@ def test_gradcheck_every_map():
     out = fn_lights(*leaves).sum()
     grads = torch.autograd.grad(out, leaves)
     assert all(float(g.abs().sum()) > 0 for g in grads)
+
+
+def _write_maps(folder, H=6, W=7):
+    from roughtorch.io import write_exr
+
+    maps, view, _ = _sphere(H, W, torch.float32)
+    folder.mkdir(parents=True, exist_ok=True)
+    put = lambda stem, x, ch: write_exr(folder / f"{stem}.exr", x[0].numpy(), ch)  # noqa: E731
+    put("diffuse_albedo", maps["diffuse_albedo"], ("R", "G", "B"))
+    put("specular_albedo", maps["specular_albedo"].expand(1, 3, H, W), ("R", "G", "B"))
+    put("diffuse_normal", maps["diffuse_normal"], ("X", "Y", "Z"))
+    put("surface_normal", maps["specular_normal"], ("X", "Y", "Z"))
+    put("surface_tangent", maps["tangent"], ("X", "Y", "Z"))
+    put("brdf_ward", maps["brdf_ward"], ("alpha_u", "alpha_v"))
+    put("mask", torch.ones(1, 1, H, W), ("Y",))
+    return maps, view
+
+
+def test_cli_render_and_validate(tmp_path):
+    import json
+
+    from roughtorch.cli import main
+    from roughtorch.io import read_image
+
+    maps, view = _write_maps(tmp_path / "maps")
+    out = tmp_path / "img.exr"
+    assert main(["render", str(tmp_path / "maps"), "--light", "dir:0.2,0.1,1:2", "--out", str(out)]) == 0
+    img = read_image(out).data
+    expect = render.render_lights(maps, view, render.directional_lights([[0.2, 0.1, 1.0]], 2.0), "ward")[0].numpy()
+    np.testing.assert_allclose(img, expect, rtol=1e-5, atol=1e-6)
+    assert main(["render", str(tmp_path / "maps"), "--light", "point:1,2,5:30", "--sphere", "--out", str(tmp_path / "p.exr")]) == 0
+    assert main(["validate", str(tmp_path / "maps"), "--photo", str(out), "--light", "dir:0.2,0.1,1:2",
+                 "--out-dir", str(tmp_path / "val")]) == 0
+    rep = json.loads((tmp_path / "val" / "validate.json").read_text())
+    assert rep["relative_error"] < 1e-6 and rep["psnr_db"] > 80
+    png = read_image(tmp_path / "val" / "validate.png")
+    assert png.data.shape == (3, 6, 21)
+    # a darker photo gives a measurable error
+    assert main(["validate", str(tmp_path / "maps"), "--photo", str(out), "--exposure", "2", "--light",
+                 "dir:0.2,0.1,1:2", "--out-dir", str(tmp_path / "val2")]) == 0
+    rep2 = json.loads((tmp_path / "val2" / "validate.json").read_text())
+    assert abs(rep2["relative_error"] - 1.0) < 1e-5  # r = 2 p  ->  ||r - p|| / ||p|| = 1
+    # bad input: exit status 2, one line
+    assert main(["render", str(tmp_path / "maps"), "--light", "spot:0,0,1", "--out", str(out)]) == 2
+    assert main(["render", str(tmp_path / "nope"), "--light", "dir:0,0,1", "--out", str(out)]) == 2
