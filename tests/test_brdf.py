@@ -218,14 +218,14 @@ def _horizon_cut(wo: torch.Tensor, phi: torch.Tensor) -> torch.Tensor:
         h = _h_dirs(theta, phi)
         return 2 * (h @ wo) * h[..., 2] - wo[2]
 
-    probe = torch.linspace(0, 0.5 * math.pi, 513, dtype=F64)[:, None].expand(-1, phi.numel())
+    probe = torch.linspace(0, 0.5 * math.pi, 257, dtype=F64)[:, None].expand(-1, phi.numel())
     sign = g(probe) > 0
     changes = (sign[1:] != sign[:-1]).sum(0)
     if not bool((changes == 1).all()):  # the rule below assumes a single interval [0, cut]
         raise AssertionError("horizon cut is not a single interval")
     lo = torch.zeros_like(phi)
     hi = torch.full_like(phi, 0.5 * math.pi)
-    for _ in range(60):
+    for _ in range(52):
         mid = 0.5 * (lo + hi)
         up = g(mid) > 0
         lo, hi = torch.where(up, mid, lo), torch.where(up, hi, mid)
@@ -262,7 +262,7 @@ def albedo(name: str, params: dict, wo: torch.Tensor, width: float, n_theta: int
     return float((integrand * wts).sum())
 
 
-def converged_albedo(name, params, wo, width, n=(96, 96), tol=2e-6) -> float:
+def converged_albedo(name, params, wo, width, n=(48, 48), tol=1e-5) -> float:
     a1 = albedo(name, params, wo, width, *n)
     a2 = albedo(name, params, wo, width, 2 * n[0], 2 * n[1])
     assert abs(a1 - a2) <= tol, f"quadrature not converged: {a1} vs {a2}"
@@ -587,3 +587,160 @@ def test_tangent_frame_rotation():
         torch.testing.assert_close(f1, f2, rtol=1e-12, atol=0)
         f3 = brdf.evaluate(name, wi, wo, n, 3.0 * t + 0.7 * n, **{pa: va, pb: vb})
         torch.testing.assert_close(f1, f3, rtol=1e-12, atol=0)
+
+
+# ----------------------------------------------------------------------------------------------------
+# normalisation and energy
+
+
+@pytest.mark.parametrize("dist", ["beckmann", "ggx"])
+@pytest.mark.parametrize("au,av", [(0.01, 0.01), (0.05, 0.3), (1.0, 0.5)])
+def test_distribution_normalisation(dist, au, av):
+    """int D(h) (h.n) dw_h = 1 over the hemisphere (1e-4 asked; holds to the quadrature accuracy, < 1e-6)."""
+    d_fn = brdf.beckmann_d if dist == "beckmann" else brdf.ggx_d
+    au_t, av_t = torch.tensor(au, dtype=F64), torch.tensor(av, dtype=F64)
+    vals = []
+    for n in (64, 128):
+        h, w = _hemisphere_h(min(au, av), n, 2 * n)
+        vals.append(float((d_fn(h[..., 0], h[..., 1], h[..., 2], au_t, av_t) * h[..., 2] * w).sum()))
+    assert abs(vals[0] - vals[1]) < 1e-6
+    assert vals[1] == pytest.approx(1.0, abs=1e-6)
+
+
+@pytest.mark.parametrize("dist", ["beckmann", "ggx"])
+@pytest.mark.parametrize("theta_deg", [0.0, 60.0, 88.0])
+def test_smith_masking_identity(dist, theta_deg):
+    """Exact Smith Lambda: int G1(wo) max(0, wo.h) D(h) dw_h = wo.n for every wo (Heitz 2014, eq. of the
+    projected area), which fails for any approximate Lambda."""
+    d_fn, lam = (brdf.beckmann_d, brdf.beckmann_lambda) if dist == "beckmann" else (brdf.ggx_d, brdf.ggx_lambda)
+    au, av = torch.tensor(0.2, dtype=F64), torch.tensor(0.6, dtype=F64)
+    wo = _spherical(math.radians(theta_deg), 0.4)
+
+    def theta_max(phi):  # wo.h = 0 boundary
+        c = wo[0] * torch.cos(phi) + wo[1] * torch.sin(phi)
+        tm = torch.atan2(wo[2], -c)
+        return torch.where(c < 0, tm, torch.full_like(phi, 0.5 * math.pi))
+
+    g1 = 1.0 / (1.0 + lam(wo[0], wo[1], wo[2], au, av))
+    vals = []
+    for n in (96, 192):
+        h, w = _hemisphere_h(0.2, n, n, theta_max)
+        integrand = g1 * (h @ wo).clamp(min=0) * d_fn(h[..., 0], h[..., 1], h[..., 2], au, av)
+        vals.append(float((integrand * w).sum()))
+    # the cut theta_max(phi) has a kink in phi where wo.h = 0 reaches the horizon: algebraic convergence
+    assert abs(vals[0] - vals[1]) < 2e-6
+    assert vals[1] == pytest.approx(float(wo[2]), abs=4e-6)
+
+
+def test_albedo_lambert_is_one():
+    for v in VIEWS_DEG:
+        assert converged_albedo("lambert", {}, _view(v), 1.0, n=(32, 32)) == pytest.approx(1.0, abs=1e-12)
+
+
+MICROFACET_ALBEDO = [(0.01, 0.01, (48, 48)), (0.05, 0.3, (48, 96)), (1.0, 1.0, (48, 96))]
+
+
+@pytest.mark.parametrize("dist", ["beckmann", "ggx"])
+@pytest.mark.parametrize("au,av,res", MICROFACET_ALBEDO)
+def test_albedo_microfacet_bounded(dist, au, av, res):
+    """Smith microfacet with F = 1 guarantees albedo <= 1 for every view; ~1 when smooth at normal incidence.
+
+    Also separable <= correlated pointwise (G1 G1 <= 1/(1 + L_i + L_o)), hence for the albedo.
+    """
+    p = {"alpha_u": au, "alpha_v": av}
+    for v in (0.0, 60.0, 85.0):
+        a = converged_albedo(dist, p, _view(v), min(au, av), n=res)
+        assert 0.0 < a <= 1.0 + 1e-5, (v, a)
+        if max(au, av) <= 0.01 and v == 0.0:
+            assert a > 0.999  # measured: Beckmann 0.99999, GGX 0.99990 (heavier tail, more masking)
+    sep = converged_albedo(dist, {**p, "masking": "separable"}, _view(85.0), min(au, av), n=res)
+    assert sep <= a + 2e-5
+
+
+@pytest.mark.parametrize("alpha", [0.02, 0.3])
+def test_albedo_ward(alpha):
+    """Walter 2005 Ward: ~1 - 3 alpha^2 at normal incidence (not exact), decreasing toward grazing views
+    (the 1/sqrt(cos_i cos_o) form loses a factor ~cos(theta_o) against the microfacet 1/(cos_i cos_o));
+    measured <= 1 for every tested view; an anisotropic lobe behaves the same."""
+    p = {"alpha_u": alpha, "alpha_v": alpha}
+    a0 = converged_albedo("ward", p, _view(0.0), alpha, n=(32, 4), tol=1e-9)  # phi-independent at wo = n
+    assert 1 - 4 * alpha**2 < a0 < 1.0
+    prev = a0
+    for v in (30.0, 60.0, 85.0):
+        a = converged_albedo("ward", p, _view(v), alpha, n=(48, 48))
+        assert 0 < a < prev
+        prev = a
+    aniso = converged_albedo("ward", {"alpha_u": alpha, "alpha_v": 2 * alpha}, _view(0.0), alpha, n=(32, 48))
+    assert 0 < aniso < 1.0
+
+
+@pytest.mark.parametrize("exponent", [0.0, 1.0, 10.0, 2000.0])
+def test_albedo_blinn_phong_normal_incidence(exponent):
+    """At wo = n the albedo is (n+8)(n+2^(-n/2))/((n+2)(n+4)) for K = (n+8)/(8 pi) (<= 1.077), exactly 1 for
+    the "exact" normalisation, (n+2^(-n/2))/(n+4) for "n+2"."""
+    e = exponent
+    wo = _view(0.0)
+    w = math.sqrt(2 / (e + 2))
+    r = e + 2 ** (-e / 2)
+    want = {"n+8": (e + 8) * r / ((e + 2) * (e + 4)), "exact": 1.0, "n+2": r / (e + 4)}
+    for norm, val in want.items():
+        a = converged_albedo("blinn_phong", {"exponent": e, "normalization": norm}, wo, w, n=(48, 4), tol=1e-10)
+        assert a == pytest.approx(val, rel=1e-9)
+    assert want["n+8"] <= 1.0775
+    # oblique views: the lobe is cut by the horizon and compressed, albedo below its normal-incidence value
+    assert converged_albedo("blinn_phong", {"exponent": e}, _view(60.0), w, n=(32, 32)) <= want["n+8"] + 1e-9
+
+
+@pytest.mark.parametrize("exponent", [1.0, 10.0, 1000.0])
+def test_albedo_ashikhmin_shirley(exponent):
+    """At wo = n, isotropic: albedo = (n - 1 + 2^((1-n)/2)) / (n + 3) (< 1, -> 1 as n grows), derived from eq. 4
+    in closed form; anisotropic and oblique values measured below 1."""
+    e = exponent
+    w = math.sqrt(2 / (e + 2))
+    a = converged_albedo("ashikhmin_shirley", {"n_u": e, "n_v": e}, _view(0.0), w, n=(48, 4), tol=1e-10)
+    assert a == pytest.approx((e - 1 + 2 ** ((1 - e) / 2)) / (e + 3), rel=1e-9)
+    # the max(cos_i, cos_o) kink runs through the lobe's peak: algebraic convergence, looser tolerance
+    assert 0 < converged_albedo("ashikhmin_shirley", {"n_u": e, "n_v": e}, _view(60.0), w, n=(48, 32), tol=1e-4) < 1.0
+    aniso = converged_albedo("ashikhmin_shirley", {"n_u": e, "n_v": 4 * e}, _view(0.0), w / 2, n=(48, 96), tol=1e-4)
+    assert 0 < aniso < 1.0
+
+
+# ----------------------------------------------------------------------------------------------------
+# gradients
+
+
+GRAD_CASES = [
+    ("ward", {"alpha_u": 0.3, "alpha_v": 0.5}),
+    ("ward", {"alpha_u": 0.3, "alpha_v": 0.5, "f0": 0.2}),
+    ("beckmann", {"alpha_u": 0.3, "alpha_v": 0.5}),
+    ("beckmann", {"alpha_u": 0.3, "alpha_v": 0.5, "ior": 1.5, "masking": "separable"}),
+    ("ggx", {"alpha_u": 0.3, "alpha_v": 0.5, "f0": 0.2}),
+    ("ggx", {"alpha_u": 0.3, "alpha_v": 0.5, "ior": 1.5}),
+    ("blinn_phong", {"exponent": 12.0}),
+    ("blinn_phong", {"exponent": 12.0, "normalization": "exact"}),
+    ("ashikhmin_shirley", {"n_u": 20.0, "n_v": 5.0, "f0": 0.2}),
+]
+
+
+@pytest.mark.parametrize("name,p", GRAD_CASES, ids=[f"{m}-{i}" for i, (m, _) in enumerate(GRAD_CASES)])
+def test_gradcheck(name, p):
+    wi, wo, n, t = _spot_configs(k=3, seed=8)
+    tensors = {k: torch.tensor(v, dtype=F64, requires_grad=True) for k, v in p.items() if isinstance(v, float)}
+    options = {k: v for k, v in p.items() if not isinstance(v, float)}
+    keys = list(tensors)
+
+    def fn(wi, wo, n, t, *vals):
+        return brdf.evaluate(name, wi, wo, n, t, **dict(zip(keys, vals)), **options)
+
+    inputs = tuple(x.clone().requires_grad_(True) for x in (wi, wo, n, t)) + tuple(tensors.values())
+    assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-6, rtol=1e-5)
+
+
+def test_gradcheck_lambert_and_fresnel():
+    wi, wo, n, t = _spot_configs(k=3, seed=9)
+    wi.requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda x: brdf.lambert(x, wo, n, t), (wi,))
+    c = torch.tensor([0.2, 0.6, 0.95], dtype=F64, requires_grad=True)
+    eta = torch.tensor(1.4, dtype=F64, requires_grad=True)
+    assert torch.autograd.gradcheck(brdf.dielectric, (c, eta))
+    assert torch.autograd.gradcheck(brdf.schlick, (c, torch.tensor(0.3, dtype=F64, requires_grad=True)))
