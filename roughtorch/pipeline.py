@@ -246,6 +246,9 @@ def fit_capture(
     with _progress(quiet, len(runner.tiles(cap.height, cap.width)), "fitting") as bar:
         maps = runner(resp, progress=bar.update)
     t3 = time.perf_counter()
+    if resp.specular.shape[1] == 1:  # luminance-only capture: the spec's albedo maps are R, G, B
+        for k in ("diffuse_albedo", "specular_albedo"):
+            maps[k] = np.repeat(maps[k], 3, axis=0)
     channels = output_channels(chosen, resp.diffuse is not None)
     report = _report(cap, resp, maps, chosen, why, channels, series, dev, tile,
                      {"validate_s": t1 - t0, "load_s": t2 - t1, "fit_s": t3 - t2})
@@ -273,6 +276,8 @@ def _report(cap: Capture, resp: Responses, maps, method, why, channels, series, 
                         + "; ".join(f"{k}: {v}" for k, v in masked.items()))
     if n_valid == 0:
         warnings.append("no valid pixel: every map is masked")
+    if resp.specular.shape[1] == 1:
+        warnings.append("single-channel (Y) images: albedo maps repeat Y in R, G and B")
     if resp.diffuse is None:
         warnings.append("unpolarized capture: treated as specular only; no diffuse maps written")
     if method != "full":

@@ -318,3 +318,17 @@ def test_fit_writes_atomically(tmp_path, monkeypatch):
     assert not (tmp_path / "out").exists()
     assert [p.name for p in tmp_path.iterdir()] == ["cap"]
     shutil.rmtree(tmp_path / "cap")
+
+
+def test_luminance_only_capture(tmp_path):
+    """Single-channel (Y) EXR images fit like RGB ones; the albedo maps repeat Y in R, G, B (spec channels)."""
+    info = write_capture(tmp_path / "cap", SH_9, size=10)
+    m = json.loads((tmp_path / "cap" / "capture.json").read_text())
+    for e in m["images"]:
+        p = tmp_path / "cap" / e["file"]
+        write_exr(p, read_image(p).data[1:2], ("Y",))
+    res = fit_capture(tmp_path / "cap")
+    obj = info["mask"]
+    np.testing.assert_allclose(res.maps["roughness"][:, obj], info["truth"]["roughness"][:, obj], rtol=1e-3)
+    assert res.maps["diffuse_albedo"].shape[0] == 3
+    np.testing.assert_allclose(res.maps["diffuse_albedo"][0][obj], 0.4, rtol=1e-4)
