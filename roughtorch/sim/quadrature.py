@@ -24,12 +24,15 @@ math keeps vectors in the last dimension ``(..., 3)``; a pixel is one leading in
 * Azimuthally, the trapezoid rule with ``n_azimuth`` nodes (periodic, analytic integrand: spectral accuracy).
 
 Measured accuracy (``tests/test_sim_quadrature.py``, float64, against the same rule with 4x the radial and
-2.7x the azimuthal nodes): with the defaults ``n_radial=40, n_azimuth=64`` and ``s = alpha_min`` the relative
-error of ``M0`` and of ``sigma`` (square roots of the eigenvalues of the covariance of ``w`` in the plane
-orthogonal to the mean) is below 1e-6 for Ward and Beckmann lobes with ``alpha`` in [0.02, 0.4] at view
-angles 0 and 45 degrees, and below 1e-9 for Lambert.  Under a cone the trapezoid loses its spectral rate at
-azimuths where the interval end switches from the horizon to the cone (a kink in ``phi``); the error is then
-algebraic (stated in the test, below 1e-4 for the defaults).
+2.7x the azimuthal nodes): with the defaults ``n_radial=32, n_azimuth=48`` (1536 nodes per pixel) and
+``s = 2 alpha_min max(n.v, 0.1)``, the relative error of ``M0`` is <= 1.3e-6 and that of ``sigma`` (square
+roots of the eigenvalues of the covariance of ``w`` in the plane orthogonal to the mean) <= 8.6e-6 for
+isotropic Ward and Beckmann lobes with ``alpha`` in {0.02, 0.1, 0.4} at view angles 0 and 45 degrees
+(Lambert: exact to ~1e-12).  Anisotropic 3:1 lobes with ``alpha_v = 0.02`` reach ~2e-4 in sigma at 45 deg,
+and grazing views (75 deg) with such narrow anisotropic lobes ~1e-2: raise ``n_azimuth`` there.
+Under a cone the rule stays spectral while the lobe lies inside it (<= 1.4e-6 measured); where the cone
+edge crosses the lobe the azimuthal integrand has kinks and the error becomes algebraic in
+``n_azimuth`` (measured 1e-2 in M0 for alpha = 0.1 with the mirror direction on the edge).
 
 Moments are accumulated in the local frame ``(e1, e2, c)`` (no cancellation between ``c c^T`` and the
 small covariance, so float32 keeps ~1e-6 relative accuracy of sigma) and rotated to the stage frame in

@@ -324,7 +324,7 @@ def reflectance_moments(
                 out[idx] = (vals.reshape(-1, N, K) * sw_d).sum(-1).to(torch.float64)
             spec_led[sel] = out
             continue
-        scale = lobe_scale({q: p[sel].to(torch.float64) for q, p in pk.items()}, cos_v[sel]).to(dtype)
+        scale = lobe_scale({q: p.to(torch.float64) for q, p in pk.items()}, cos_v[sel]).to(dtype)
         axis = None
         cos_half = None
         if isinstance(emitter, ConeEmitter):
