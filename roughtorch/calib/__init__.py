@@ -17,6 +17,17 @@ from .camera import (
     pixel_grid,
     read_opencv_calibration,
 )
+from .leds import (
+    LEDLayout,
+    geodesic_layout,
+    nearest_neighbour_angles,
+    read_lights_csv,
+    relative_intensities,
+    resolvable_roughness,
+    voronoi_solid_angles,
+    write_lights_csv,
+)
+from .mirror_ball import LEDCalibration, MirrorBall, find_ball, label_highlights, led_directions, triangulate_leds
 
 __all__ = [
     "Camera",
@@ -26,4 +37,18 @@ __all__ = [
     "camera_from_dict",
     "pixel_grid",
     "read_opencv_calibration",
+    "LEDLayout",
+    "geodesic_layout",
+    "nearest_neighbour_angles",
+    "read_lights_csv",
+    "relative_intensities",
+    "resolvable_roughness",
+    "voronoi_solid_angles",
+    "write_lights_csv",
+    "LEDCalibration",
+    "MirrorBall",
+    "find_ball",
+    "label_highlights",
+    "led_directions",
+    "triangulate_leds",
 ]

@@ -1,0 +1,381 @@
+"""LED layouts of light stages: geodesic layouts, exact spherical-Voronoi solid angles, relative intensities
+from a white reference, and the ``lights.csv`` file of the capture spec.
+
+Conventions: directions are unit 3-vectors in the stage frame pointing from the object toward the LED;
+solid angles in steradians; angles in radians (degrees only in files and reports for people).
+
+``lights.csv`` (capture spec): header ``x,y,z,weight``, one LED per row (row order = the ``light`` index of
+``images[]``); ``weight`` = solid angle times calibrated relative intensity (LED ``i`` shines
+``E(l_i) * weight_i`` in pattern mode).
+
+Spherical Voronoi cells are computed exactly: the cell of LED ``i`` is the intersection of the hemispheres
+``{w : w . (l_i - l_j) >= 0}``; each of the six cube faces (gnomonic charts, where great circles are straight
+lines) is clipped by these half-planes (only the violated ones, most violated first) and the clipped convex
+polygons' solid angles are summed with the Van Oosterom-Strackee triangle formula.  The result is exact up to
+float64 rounding (the cells sum to 4 pi to ~1e-12), for any layout, including partial ones (cells of LEDs at
+the border of a partial stage then extend over the empty part of the sphere: pass ``weights`` explicitly or
+use :func:`voronoi_solid_angles` with ``cap`` to clip to the stage's support cone).
+"""
+from __future__ import annotations
+
+import csv
+import io
+import math
+import os
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from ..errors import CalibrationError, CaptureError
+
+__all__ = [
+    "LEDLayout",
+    "fibonacci_directions",
+    "icosphere_directions",
+    "geodesic_layout",
+    "voronoi_solid_angles",
+    "nearest_neighbour_angles",
+    "resolvable_roughness",
+    "relative_intensities",
+    "read_lights_csv",
+    "write_lights_csv",
+]
+
+
+class LEDLayout(NamedTuple):
+    """An LED layout: ``directions (N, 3)`` float64 unit vectors and ``weights (N,)`` float64 (steradians
+    times relative intensity; the solid angles alone for generated layouts)."""
+
+    directions: torch.Tensor
+    weights: torch.Tensor
+
+
+# ------------------------------------------------------------------------------------------------- layouts
+def fibonacci_directions(n: int) -> torch.Tensor:
+    """``n`` near-uniform unit directions ``(n, 3)`` float64 on a Fibonacci (golden-angle) spiral, z from
+    ``1 - 1/n`` to ``-1 + 1/n`` (equal-area latitude bands)."""
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise CalibrationError(f"number of LEDs must be a positive integer, got {n!r}")
+    k = torch.arange(n, dtype=torch.float64)
+    z = 1.0 - (2.0 * k + 1.0) / n
+    phi = k * (math.pi * (3.0 - math.sqrt(5.0)))
+    s = torch.sqrt((1.0 - z * z).clamp_min(0.0))
+    return torch.stack([s * torch.cos(phi), s * torch.sin(phi), z], dim=-1)
+
+
+def icosphere_directions(frequency: int) -> torch.Tensor:
+    """Vertices ``(10 f^2 + 2, 3)`` of the icosahedron with each edge divided into ``f`` parts (class I
+    geodesic sphere), projected on the unit sphere; f = 4 gives 162 LEDs ~16 degrees apart."""
+    if isinstance(frequency, bool) or not isinstance(frequency, int) or frequency < 1:
+        raise CalibrationError(f"icosphere frequency must be a positive integer, got {frequency!r}")
+    p = (1.0 + math.sqrt(5.0)) / 2.0
+    V = np.array([[-1, p, 0], [1, p, 0], [-1, -p, 0], [1, -p, 0], [0, -1, p], [0, 1, p],
+                  [0, -1, -p], [0, 1, -p], [p, 0, -1], [p, 0, 1], [-p, 0, -1], [-p, 0, 1]], float)
+    F = [(0, 11, 5), (0, 5, 1), (0, 1, 7), (0, 7, 10), (0, 10, 11), (1, 5, 9), (5, 11, 4), (11, 10, 2),
+         (10, 7, 6), (7, 1, 8), (3, 9, 4), (3, 4, 2), (3, 2, 6), (3, 6, 8), (3, 8, 9), (4, 9, 5), (2, 4, 11),
+         (6, 2, 10), (8, 6, 7), (9, 8, 1)]
+    f = frequency
+    pts = []
+    for a, b, c in F:
+        A, B, C = V[a], V[b], V[c]
+        for i in range(f + 1):
+            for j in range(f + 1 - i):
+                pts.append((A * (f - i - j) + B * i + C * j) / f)
+    P = np.asarray(pts)
+    P /= np.linalg.norm(P, axis=1, keepdims=True)
+    # deduplicate shared edge/corner points
+    key = np.round(P * 1e9).astype(np.int64)
+    _, idx = np.unique(key, axis=0, return_index=True)
+    P = P[np.sort(idx)]
+    return torch.as_tensor(P, dtype=torch.float64)
+
+
+def geodesic_layout(n_or_spacing: int | float = 150, method: str = "fibonacci") -> LEDLayout:
+    """A full-sphere LED layout with exact spherical-Voronoi solid-angle weights (sum 4 pi).
+
+    Args:
+        n_or_spacing: an ``int`` is the number of LEDs; a ``float`` is the target nearest-neighbour spacing
+            in radians (hexagonal packing: ``n = round(4 pi / (sqrt(3)/2 spacing^2))``; 18 degrees gives 147,
+            the paper's ~150-LED sphere).  With ``method="icosphere"`` an int is the subdivision frequency
+            (10 f^2 + 2 LEDs) and a float picks the frequency whose edge length is closest to the spacing.
+        method: ``"fibonacci"`` or ``"icosphere"``.
+
+    Returns:
+        :class:`LEDLayout` (directions ``(N, 3)``, weights ``(N,)`` steradians), float64.
+    """
+    if isinstance(n_or_spacing, bool) or not isinstance(n_or_spacing, (int, float)):
+        raise CalibrationError(f"n_or_spacing must be an int (count) or a float (radians), got {n_or_spacing!r}")
+    if isinstance(n_or_spacing, float) and not (0 < n_or_spacing < math.pi / 2):
+        raise CalibrationError(f"LED spacing must be in (0, pi/2) radians, got {n_or_spacing!r}")
+    if method == "fibonacci":
+        if isinstance(n_or_spacing, float):
+            n = max(4, int(round(4 * math.pi / (math.sqrt(3) / 2 * n_or_spacing**2))))
+        else:
+            n = n_or_spacing
+        d = fibonacci_directions(n)
+    elif method == "icosphere":
+        if isinstance(n_or_spacing, float):
+            edge = 1.1071487177940904  # icosahedron edge angle, radians
+            f = max(1, int(round(edge / n_or_spacing)))
+        else:
+            f = n_or_spacing
+        d = icosphere_directions(f)
+    else:
+        raise CalibrationError(f"layout method must be 'fibonacci' or 'icosphere', got {method!r}")
+    return LEDLayout(d, voronoi_solid_angles(d))
+
+
+# ---------------------------------------------------------------------------------------- spherical Voronoi
+def _triangle_solid_angle(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Solid angle of spherical triangles with (unnormalised) vertex rays ``(..., 3)`` (Van Oosterom-Strackee)."""
+    la, lb, lc = (np.linalg.norm(x, axis=-1) for x in (a, b, c))
+    num = np.abs(np.einsum("...i,...i->...", a, np.cross(b, c)))
+    den = la * lb * lc + np.einsum("...i,...i->...", a, b) * lc + np.einsum("...i,...i->...", a, c) * lb \
+        + np.einsum("...i,...i->...", b, c) * la
+    return 2.0 * np.arctan2(num, den)
+
+
+_FACES = [(np.array(a, float), np.array(e1, float), np.array(e2, float)) for a, e1, e2 in (
+    ((1, 0, 0), (0, 1, 0), (0, 0, 1)), ((-1, 0, 0), (0, 0, 1), (0, 1, 0)),
+    ((0, 1, 0), (0, 0, 1), (1, 0, 0)), ((0, -1, 0), (1, 0, 0), (0, 0, 1)),
+    ((0, 0, 1), (1, 0, 0), (0, 1, 0)), ((0, 0, -1), (0, 1, 0), (1, 0, 0)))]
+
+
+def _clip(poly: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """Clip a convex polygon (vertices on a chart plane, ``(V, 3)``) to ``{x : n . x >= 0}``."""
+    f = poly @ n
+    out = []
+    V = len(poly)
+    for k in range(V):
+        p, q = poly[k], poly[(k + 1) % V]
+        fp, fq = f[k], f[(k + 1) % V]
+        if fp >= 0:
+            out.append(p)
+        if (fp >= 0) != (fq >= 0):
+            out.append(p + (fp / (fp - fq)) * (q - p))
+    return np.asarray(out) if out else np.zeros((0, 3))
+
+
+def _cell_solid_angle(i: int, P: np.ndarray, normals: np.ndarray, cap_normals: np.ndarray) -> float:
+    total = 0.0
+    for a, e1, e2 in _FACES:
+        cons = np.concatenate([normals, cap_normals]) if len(cap_normals) else normals
+        if np.any(cons @ a + np.abs(cons @ e1) + np.abs(cons @ e2) < 0):
+            continue  # the face lies entirely outside one half-space
+        poly = np.stack([a - e1 - e2, a + e1 - e2, a + e1 + e2, a - e1 + e2])
+        for _ in range(len(cons) + 1):
+            if len(poly) < 3:
+                break
+            viol = poly @ cons.T  # (V, M)
+            worst = viol.min(axis=0)
+            m = int(np.argmin(worst))
+            if worst[m] >= -1e-15:
+                break
+            poly = _clip(poly, cons[m])
+        if len(poly) >= 3:
+            total += float(_triangle_solid_angle(poly[0][None], poly[1:-1], poly[2:]).sum())
+    return total
+
+
+def voronoi_solid_angles(directions: torch.Tensor | np.ndarray, cap: tuple[Sequence[float], float] | None = None
+                         ) -> torch.Tensor:
+    """Exact solid angles ``(N,)`` float64 of the spherical Voronoi cells of ``directions (N, 3)``.
+
+    Args:
+        directions: LED directions (normalised here); must be distinct.
+        cap: optional ``(axis, half_angle)`` with ``half_angle <= pi/2``, for partial stages: clip every cell to
+            the cone ``w . axis >= cos(half_angle)``, represented by the circumscribed 64-sided polygonal cone
+            (planes through the origin tangent to the cone; its solid angle exceeds the cap's by < 0.1 %).
+
+    Raises:
+        CalibrationError: fewer than 1 direction, non-finite or duplicate directions.
+    """
+    P = torch.as_tensor(directions, dtype=torch.float64).detach().cpu().numpy()
+    if P.ndim != 2 or P.shape[-1] != 3 or len(P) < 1 or not np.isfinite(P).all():
+        raise CalibrationError(f"LED directions must be a finite (N, 3) array with N >= 1, got shape {P.shape}")
+    nrm = np.linalg.norm(P, axis=1, keepdims=True)
+    if (nrm <= 0).any():
+        raise CalibrationError("LED directions must be non-zero")
+    P = P / nrm
+    cap_normals = np.zeros((0, 3))
+    if cap is not None:
+        axis = np.asarray(cap[0], float)
+        axis = axis / np.linalg.norm(axis)
+        half = float(cap[1])
+        if not (0 < half <= math.pi / 2):
+            raise CalibrationError(f"cap half-angle must be in (0, pi/2] radians (a convex cone), got {half}")
+        t1 = np.cross(axis, [1.0, 0, 0] if abs(axis[0]) < 0.9 else [0, 1.0, 0])
+        t1 /= np.linalg.norm(t1)
+        t2 = np.cross(axis, t1)
+        ang = np.linspace(0, 2 * math.pi, 64, endpoint=False)
+        # plane through the origin tangent to the cone along the ruling axis cos h + u sin h
+        u = np.cos(ang)[:, None] * t1 + np.sin(ang)[:, None] * t2
+        cap_normals = axis[None] * math.sin(half) - u * math.cos(half)
+    out = np.zeros(len(P))
+    if len(P) == 1 and cap is None:
+        return torch.full((1,), 4 * math.pi, dtype=torch.float64)
+    for i in range(len(P)):
+        d = P[i][None] - np.delete(P, i, axis=0)
+        if (np.linalg.norm(d, axis=1) < 1e-12).any():
+            raise CalibrationError(f"LED {i}: duplicate direction {P[i].tolist()}")
+        out[i] = _cell_solid_angle(i, P, d, cap_normals)
+    return torch.as_tensor(out, dtype=torch.float64)
+
+
+def nearest_neighbour_angles(directions: torch.Tensor) -> torch.Tensor:
+    """Angle (radians) from each LED to its nearest neighbour, ``(N,)`` float64."""
+    d = torch.as_tensor(directions, dtype=torch.float64)
+    d = d / d.norm(dim=-1, keepdim=True)
+    if d.shape[0] < 2:
+        raise CalibrationError("nearest-neighbour spacing needs at least 2 LEDs")
+    c = (d @ d.T).clamp(-1, 1)
+    c.fill_diagonal_(-2.0)
+    # stable small angles: 2 asin(|a - b| / 2)
+    idx = c.argmax(dim=1)
+    return 2 * torch.asin(((d - d[idx]).norm(dim=-1) / 2).clamp(max=1.0))
+
+
+def resolvable_roughness(spacing: float) -> float:
+    """Smallest model-independent roughness sigma an LED stage of nearest-neighbour ``spacing`` (radians)
+    resolves, after paper §5.3: the ring of ``2 pi / spacing`` LEDs resolves SH order ``F_max = pi / spacing``;
+    a BRDF over a hemisphere halves it, ``F = pi / (2 spacing)``, and ``sigma ~ 1 / F`` [RH02], so
+    ``sigma_min = 2 spacing / pi`` (18 degrees -> 0.2, the paper's value)."""
+    return 2.0 * float(spacing) / math.pi
+
+
+# ------------------------------------------------------------------------------------- relative intensities
+def relative_intensities(values: torch.Tensor, directions: torch.Tensor, normals: torch.Tensor,
+                         min_cosine: float = 0.2) -> tuple[torch.Tensor, torch.Tensor]:
+    """Relative LED intensities from photos of a diffuse (Lambertian) white reference.
+
+    Under LED ``i`` a Lambertian reference pixel with normal ``n_p`` records
+    ``I_ip = (rho / pi) E_i max(0, n_p . l_i)``, so ``E_i ~ sum_p I_ip / sum_p max(0, n_p . l_i)``.
+
+    Args:
+        values: ``(N, P)`` reference pixel values per LED (dark frame subtracted), ``P`` pixels.
+        directions: ``(N, 3)`` LED directions.
+        normals: ``(P, 3)`` or ``(3,)`` reference normals (a flat target: one normal; a white ball: per pixel).
+        min_cosine: LEDs whose mean cosine ``sum_p max(0, n_p . l_i) / P`` is below it are not measurable
+            (grazing or behind the reference) and get intensity 1 and ``valid = False``.
+
+    Returns:
+        ``(intensity (N,), valid (N,) bool)``, normalised so that the mean over valid LEDs is 1.
+
+    Raises:
+        CalibrationError: shapes disagree, non-finite or negative values, or no LED is measurable.
+    """
+    v = torch.as_tensor(values, dtype=torch.float64)
+    d = torch.as_tensor(directions, dtype=torch.float64)
+    n = torch.as_tensor(normals, dtype=torch.float64)
+    if n.dim() == 1:
+        n = n[None]
+    if v.dim() == 1:
+        v = v[:, None]
+    if v.dim() != 2 or d.shape != (v.shape[0], 3) or n.dim() != 2 or n.shape[-1] != 3 or \
+            (n.shape[0] not in (1, v.shape[1])):
+        raise CalibrationError(f"relative_intensities: values (N, P), directions (N, 3), normals (P, 3) or (3,) "
+                               f"expected, got {tuple(v.shape)}, {tuple(d.shape)}, {tuple(n.shape)}")
+    if not torch.isfinite(v).all():
+        raise CalibrationError("white reference values must be finite")
+    d = d / d.norm(dim=-1, keepdim=True)
+    n = n / n.norm(dim=-1, keepdim=True)
+    cos = (d @ n.T).clamp_min(0.0)  # (N, P')
+    mean_cos = cos.mean(dim=1)
+    if n.shape[0] == 1:
+        geo = cos[:, 0] * v.shape[1]
+    else:
+        geo = cos.sum(dim=1)
+    valid = mean_cos >= min_cosine
+    if not valid.any():
+        raise CalibrationError(f"no LED lights the white reference at a mean cosine >= {min_cosine}")
+    inten = torch.ones(v.shape[0], dtype=torch.float64)
+    inten[valid] = v.sum(dim=1)[valid] / geo[valid]
+    if (inten[valid] <= 0).any():
+        bad = torch.nonzero(valid & (inten <= 0)).flatten().tolist()
+        raise CalibrationError(f"LEDs {bad}: the white reference is not lit (non-positive signal)")
+    inten[valid] = inten[valid] / inten[valid].mean()
+    return inten, valid
+
+
+# ------------------------------------------------------------------------------------------------ lights.csv
+def write_lights_csv(path, directions: torch.Tensor, weights: torch.Tensor) -> None:
+    """Write ``lights.csv`` (header ``x,y,z,weight``; directions normalised; 17 significant digits), atomically
+    (temporary file in the same folder, then rename)."""
+    d = torch.as_tensor(directions, dtype=torch.float64)
+    w = torch.as_tensor(weights, dtype=torch.float64).reshape(-1)
+    if d.dim() != 2 or d.shape[-1] != 3 or d.shape[0] != w.shape[0] or d.shape[0] == 0:
+        raise CalibrationError(f"write_lights_csv: directions (N, 3) and weights (N,) expected, got "
+                               f"{tuple(d.shape)} and {tuple(w.shape)}")
+    if not (torch.isfinite(d).all() and torch.isfinite(w).all()) or (w < 0).any():
+        raise CalibrationError("write_lights_csv: directions and weights must be finite, weights >= 0")
+    nrm = d.norm(dim=-1, keepdim=True)
+    if (nrm <= 0).any():
+        raise CalibrationError("write_lights_csv: directions must be non-zero")
+    d = d / nrm
+    buf = io.StringIO()
+    wr = csv.writer(buf, lineterminator="\n")
+    wr.writerow(["x", "y", "z", "weight"])
+    for row, wt in zip(d.tolist(), w.tolist()):
+        wr.writerow([repr(float(x)) for x in row] + [repr(float(wt))])
+    _atomic_write_text(Path(path), buf.getvalue())
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent or "."))
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def read_lights_csv(path) -> LEDLayout:
+    """Read ``lights.csv`` (header ``x,y,z,weight``, any column order, surrounding spaces allowed).
+
+    Directions are normalised (a non-unit row is accepted, a zero one is an error).
+
+    Raises:
+        CaptureError: unreadable file, wrong header, non-numeric, non-finite, zero direction, negative weight
+            (message names the file, ``lights`` and the row).
+    """
+    p = str(path)
+    try:
+        with open(p, encoding="utf-8-sig", newline="") as fh:
+            rows = list(csv.reader(fh))
+    except OSError as err:
+        raise CaptureError(f"cannot read: {err.strerror or err}", file=p, field="lights") from None
+    rows = [r for r in rows if any(c.strip() for c in r)]
+    if not rows:
+        raise CaptureError("empty file, expected header x,y,z,weight", file=p, field="lights")
+    header = [c.strip().lower() for c in rows[0]]
+    if sorted(header) != ["weight", "x", "y", "z"]:
+        raise CaptureError(f"header must be x,y,z,weight, got {','.join(rows[0])}", file=p, field="lights")
+    cols = [header.index(k) for k in ("x", "y", "z", "weight")]
+    if len(rows) < 2:
+        raise CaptureError("no LED rows after the header", file=p, field="lights")
+    data = []
+    for k, r in enumerate(rows[1:], start=2):
+        if len(r) != 4:
+            raise CaptureError(f"line {k}: expected 4 values, got {len(r)}", file=p, field="lights")
+        try:
+            vals = [float(r[c]) for c in cols]
+        except ValueError:
+            raise CaptureError(f"line {k}: expected numbers, got {','.join(r)}", file=p, field="lights") from None
+        if not all(math.isfinite(x) for x in vals):
+            raise CaptureError(f"line {k}: values must be finite", file=p, field="lights")
+        if vals[3] < 0:
+            raise CaptureError(f"line {k}: weight must be >= 0, got {vals[3]}", file=p, field="lights")
+        if math.sqrt(sum(x * x for x in vals[:3])) <= 0:
+            raise CaptureError(f"line {k}: direction must be non-zero", file=p, field="lights")
+        data.append(vals)
+    a = torch.tensor(data, dtype=torch.float64)
+    d = a[:, :3] / a[:, :3].norm(dim=-1, keepdim=True)
+    return LEDLayout(d, a[:, 3].clone())
