@@ -78,6 +78,7 @@ __all__ = [
     "model_parameters",
     "measured_frame",
     "layout_hash",
+    "add_model_maps",
     "round_trip_accuracy",
 ]
 
@@ -788,3 +789,64 @@ class Mapping(nn.Module):
 
     def forward(self, maps: dict[str, torch.Tensor], view: torch.Tensor) -> dict[str, torch.Tensor]:
         return apply_mapping(maps, view, self.model, self.table, self.iterations)
+
+
+def add_model_maps(
+    maps: dict[str, np.ndarray],
+    channels: dict[str, tuple[str, ...]],
+    capture,
+    model: str,
+    device: str | torch.device = "cpu",
+    rows_per_chunk: int = 128,
+) -> dict:
+    """Integration with ``roughtorch fit --model``: add the model maps to a fit's numpy maps in place.
+
+    Args:
+        maps: the fit's maps, float32 ``(C, H, W)`` numpy keyed by stem (``reflection``, ``specular_normal``,
+            ``roughness``, ``tangent``, ``mask``), as in ``roughtorch.pipeline.FitResult.maps``.
+        channels: the fit's stem -> channel names (what gets written); extended here.
+        capture: the :class:`roughtorch.io.capture.Capture` (its ``camera`` gives the view vectors and its
+            ``lights`` (an LEDEmitter or None) picks the stage-aware table).
+        model: one of :data:`MAPPED_MODELS`.
+    Adds ``brdf_<model>`` (the model's parameter names), ``surface_normal``, ``surface_tangent`` (X, Y, Z)
+    and ``mapping_mask`` (Y: 1 where the mapping is confident); returns a JSON-able report section.
+    """
+    from .brdf import MODELS
+
+    leds = None
+    if getattr(capture, "lights", None) is not None:
+        leds = (capture.lights.directions, capture.lights.weights)
+    table = get_table(model, leds)
+    dev = torch.device(device)
+    view = capture.camera(dtype=torch.float32).to(dev)
+    H, W = maps["roughness"].shape[1:]
+    keys = ("reflection", "specular_normal", "roughness", "tangent", "mask")
+    parts: dict[str, list[np.ndarray]] = {}
+    for r0 in range(0, H, rows_per_chunk):  # bounded memory: a fixed number of row bands
+        sl = slice(r0, min(H, r0 + rows_per_chunk))
+        m = {k: torch.from_numpy(np.ascontiguousarray(maps[k][:, sl])).to(dev)[None] for k in keys if k in maps}
+        out = apply_mapping(m, view[:, :, sl], model, table)
+        for k in (f"brdf_{model}", "surface_normal", "surface_tangent", "mapping_mask", "mapping_reason"):
+            parts.setdefault(k, []).append(out[k][0].cpu().numpy())
+    for k, v in parts.items():
+        maps[k] = np.concatenate(v, axis=1).astype(np.int32 if k == "mapping_reason" else np.float32)
+    channels[f"brdf_{model}"] = tuple(MODELS[model].params)
+    channels["surface_normal"] = ("X", "Y", "Z")
+    channels["surface_tangent"] = ("X", "Y", "Z")
+    channels["mapping_mask"] = ("Y",)
+    reason = maps["mapping_reason"][0]
+    obj = maps["mask"][0] > 0 if "mask" in maps else np.ones((H, W), bool)
+    counts = {MAPPING_REASON_TEXT[f]: int(((reason & int(f)) > 0)[obj].sum()) for f in MappingReason}
+    stats = {}
+    conf = (maps["mapping_mask"][0] > 0) & obj
+    for i, name in enumerate(channels[f"brdf_{model}"]):
+        vals = maps[f"brdf_{model}"][i][conf]
+        stats[name] = {"median": float(np.median(vals)) if vals.size else None,
+                       "p05": float(np.percentile(vals, 5)) if vals.size else None,
+                       "p95": float(np.percentile(vals, 95)) if vals.size else None}
+    note = None
+    if getattr(capture, "coverage_deg", None) is not None and leds is None:
+        note = "coverage cone: the continuous-emitter table is used (no cone-specific table)"
+    return {"model": model, "table": table.key(), "emitter": table.emitter, "sigma_floor": table.sigma_floor,
+            "table_accuracy": table.accuracy, "refinement": "off", "confident_pixels": int(conf.sum()),
+            "object_pixels": int(obj.sum()), "flags": counts, "parameters": stats, "note": note}

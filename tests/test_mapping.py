@@ -209,3 +209,21 @@ def test_cli_lut(tmp_path, monkeypatch, capsys):
     assert M.load_table(out).isotropic
     assert (tmp_path / "cache" / "lut" / f"blinn_phong-continuous-v{M.TABLE_VERSION}.npz").is_file()
     assert main(["lut", "--model", "ward"]) == 2  # neither --out nor --cache
+
+
+def test_add_model_maps_fit_integration(ward_table):
+    from types import SimpleNamespace
+
+    from roughtorch.calib.camera import OrthographicCamera
+
+    n, v, t, au, av = _random_configs(12, 21, True)
+    maps, view = _maps(n, v, t, au, av)
+    np_maps = {k: maps[k][0].float().numpy() for k in ("reflection", "specular_normal", "roughness", "tangent", "mask")}
+    channels = {"roughness": ("sigma_u", "sigma_v")}
+    cap = SimpleNamespace(camera=OrthographicCamera(12, 1), lights=None, coverage_deg=None)
+    rep = M.add_model_maps(np_maps, channels, cap, "ward", rows_per_chunk=1)
+    assert np_maps["brdf_ward"].shape == (2, 1, 12) and channels["brdf_ward"] == ("alpha_u", "alpha_v")
+    assert channels["surface_normal"] == ("X", "Y", "Z") and rep["refinement"] == "off"
+    assert rep["confident_pixels"] >= 11 and rep["emitter"] == "continuous"
+    rel = np.abs(np_maps["brdf_ward"][:, 0].T / torch.stack([au, av], -1).numpy() - 1)
+    assert float(np.median(rel)) < 0.03
