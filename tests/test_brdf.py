@@ -686,7 +686,7 @@ def test_albedo_blinn_phong_normal_incidence(exponent):
     for norm, val in want.items():
         a = converged_albedo("blinn_phong", {"exponent": e, "normalization": norm}, wo, w, n=(48, 4), tol=1e-10)
         assert a == pytest.approx(val, rel=1e-9)
-    assert want["n+8"] <= 1.0775
+    assert want["n+8"] <= 1.0753
     # oblique views: the lobe is cut by the horizon and compressed, albedo below its normal-incidence value
     assert converged_albedo("blinn_phong", {"exponent": e}, _view(60.0), w, n=(32, 32)) <= want["n+8"] + 1e-9
 

@@ -10,12 +10,14 @@ Giesen 2009, "Derivation of Phong and Blinn-Phong BRDF normalization factors"::
 
 * ``"n+8"`` (default): ``K = (n + 8) / (8 pi)``.  Chosen because the contract asks for albedo ~ 1 at
   normal incidence: its albedo at ``wo = n`` is ``(n + 8)(n + 2^(-n/2)) / ((n + 2)(n + 4))``, exactly 1 at
-  ``n = 0`` (Lambert) and ``n -> inf``, at most ~1.077 (near n = 10) in between.  The other common choice
+  ``n = 0`` (Lambert) and ``n -> inf``, at most 1.0752 (at n ~ 8.8) in between.  The other common choice
   ``(n + 2)/(8 pi)`` (``"n+2"``; microfacet ``D = (n+2)/(2 pi) cos^n`` with the implicit ``G = cos_i cos_o``)
   gives only ``(n + 2^(-n/2))/(n + 4)`` (0.25 at n = 0, 0.72 at n = 10).
 * ``"exact"``: ``K = (n + 2)(n + 4) / (8 pi (n + 2^(-n/2)))``, albedo exactly 1 at normal incidence
   (Giesen 2009; the closed form above inverted).
 
+Measured albedo (K = (n+8)/(8 pi)), views 0/30/60/85 deg: n = 10: 1.075/0.865/0.430/0.145;
+n = 100: 1.018/0.769/0.270/0.025 (the lobe is cut by the horizon and narrows toward grazing views).
 No Fresnel term (scale outside).  Isotropic only; a Beckmann roughness ``alpha`` corresponds to
 ``n = 2/alpha^2 - 2`` (Walter 2007).
 

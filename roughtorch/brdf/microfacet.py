@@ -29,6 +29,9 @@ Masking-shadowing ``G2`` (keyword ``masking``):
 For reflection both ``wi.h = wo.h > 0`` and ``h.n > 0`` whenever ``wi, wo`` are above the surface, so the
 ``chi+`` factors of the papers are 1 on the valid set.  With ``F = 1`` the white-furnace albedo is ``<= 1``
 for every view (microfacet energy bound; tested), approaching 1 for smooth surfaces at normal incidence.
+The rest is lost to single-scattering masking.  Measured (correlated, F = 1), views 0/30/60/85 deg:
+Beckmann alpha 0.01: 1.000 (all); 0.3: 0.9997/0.991/0.923/0.947; 1.0: 0.462/0.548/0.767/0.959.
+GGX alpha 0.01: 0.9999/0.9999/0.9997/0.992; 0.3: 0.877/0.864/0.822/0.898; 1.0: 0.307/0.335/0.451/0.780.
 
 Fresnel: ``f0`` -> Schlick ``F(wi.h)``; ``ior`` -> exact unpolarized dielectric ``F(wi.h)``; neither ->
 ``F = 1`` (perfect reflector, default); both -> error.
