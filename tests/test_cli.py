@@ -126,3 +126,18 @@ def test_python_dash_m_roughtorch(fitted):
                        text=True, cwd=Path(__file__).resolve().parents[1], timeout=120)
     assert r.returncode == 2
     assert "capture manifest not found" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_demo_small(tmp_path, capsys):
+    """The demo pipeline end to end on a small object: table printed, maps and captures written atomically."""
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--size", "20", "--leds", "300", "--quiet"]) == 0
+    text = capsys.readouterr().out
+    assert "led_sphere" in text and "continuous" in text and "led_sphere+noise" in text
+    errors = json.loads((out / "errors.json").read_text())
+    for run in ("led_sphere", "continuous"):  # noiseless: exact up to float32
+        assert errors[run]["sigma_u_med_%"] < 0.1 and errors[run]["spec_normal_med_deg"] < 0.01
+        assert (out / run / "maps" / "roughness.exr").exists()
+        assert (out / run / "capture" / "capture.json").exists()
+    assert main(["demo", "--out", str(out), "--size", "20", "--quiet"]) == 2  # folder holds files
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".demo.")]
