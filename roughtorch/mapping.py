@@ -608,8 +608,11 @@ def round_trip_accuracy(table: MappingTable, points: int = 200, seed: int = 1, l
                         rule=None, theta_max_deg: float = 60.0) -> dict:
     """Invert exact measurements of random off-grid configurations (view <= ``theta_max_deg``).
 
-    Returns medians and 95th percentiles of the relative roughness error (both axes), normal error and
-    (anisotropic lobes, ``a_v/a_u < 0.8``) tangent error in degrees.
+    Returns medians and 95th percentiles of the relative roughness error (both axes, in the equivalent
+    ``alpha``: an exponent's relative error is about twice it), normal error and (anisotropic lobes,
+    ``a_v/a_u < 0.8``) tangent error in degrees.  For stage tables the statistics cover the points the
+    mapping calls resolvable (``resolvable_fraction`` of them), measured at one fixed stage orientation
+    not among the build orientations.
     """
     g = np.random.default_rng(seed)
     la0, la1 = table.axes[0][0], table.axes[0][-1]
@@ -626,14 +629,20 @@ def round_trip_accuracy(table: MappingTable, points: int = 200, seed: int = 1, l
     t = torch.stack([torch.cos(ph_t), torch.sin(ph_t), z], -1)
     m = _measure(table.model, au_t, av_t, n, v, t, leds, n_rot, rule)
     out = invert(table, m["r"], m["ns"], m["cov"], v)
-    eu = (out["a_u"] / au_t - 1).abs()
-    ev = (out["a_v"] / av_t - 1).abs()
-    en = torch.rad2deg(_angle(out["normal"], n))
-    et = torch.rad2deg(_angle(out["tangent"], t, axial=True))[q < 0.64]
-    e_ns = torch.rad2deg(_angle(m["ns"], n))
+    keep = torch.ones_like(au_t, dtype=torch.bool)
+    if table.emitter == "leds":  # report on the pixels the mapping would call resolvable
+        c = m["cov"]
+        sv_meas = torch.sqrt((0.5 * (c[0] + c[2]) - torch.sqrt((0.5 * (c[0] - c[2])) ** 2 + c[1] ** 2)).clamp_min(0.0))
+        keep = (sv_meas >= table.sigma_floor) & (out["spread"] <= 0.05)
+    eu = (out["a_u"] / au_t - 1).abs()[keep]
+    ev = (out["a_v"] / av_t - 1).abs()[keep]
+    en = torch.rad2deg(_angle(out["normal"], n))[keep]
+    et = torch.rad2deg(_angle(out["tangent"], t, axial=True))[torch.as_tensor(q < 0.64) & keep]
+    e_ns = torch.rad2deg(_angle(m["ns"], n))[keep]
     pct = lambda x, p: float(np.percentile(x.numpy(), p)) if x.numel() else 0.0  # noqa: E731
     return {
         "points": points,
+        "resolvable_fraction": float(keep.to(torch.float64).mean()),
         "theta_max_deg": theta_max_deg,
         "alpha_rel_err_median": pct(torch.cat([eu, ev]), 50),
         "alpha_rel_err_p95": pct(torch.cat([eu, ev]), 95),
