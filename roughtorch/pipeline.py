@@ -126,7 +126,7 @@ class TiledFit(nn.Module):
     are 0 and their reason is ``OUTSIDE_MASK``.
     """
 
-    def __init__(self, estimator: Estimator, camera: nn.Module, tile: int = 512, keep=_KEEP) -> None:
+    def __init__(self, estimator: Estimator, camera: nn.Module, tile: int = 256, keep=_KEEP) -> None:
         super().__init__()
         if int(tile) < 1:
             raise RoughtorchError(f"tile: expected a positive number of pixels, got {tile}")
@@ -216,7 +216,7 @@ def fit_capture(
     *,
     method: str = "auto",
     device: str | torch.device = "cpu",
-    tile: int = 512,
+    tile: int = 256,
     series: str = "lstsq",
     quiet: bool = True,
 ) -> FitResult:
@@ -334,7 +334,7 @@ def fit(
     device: str | torch.device = "cpu",
     quiet: bool = True,
     overwrite: bool = False,
-    tile: int = 512,
+    tile: int = 256,
     series: str = "lstsq",
     previews: bool = True,
 ) -> FitResult:

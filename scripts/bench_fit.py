@@ -87,7 +87,7 @@ def main() -> int:
     ap.add_argument("--megapixels", type=float, default=24.0)
     ap.add_argument("--channels", type=int, choices=(1, 3), default=1)
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--tile", type=int, default=512)
+    ap.add_argument("--tile", type=int, default=256)
     ap.add_argument("--work", type=Path, default=Path("bench_fit_work"))
     ap.add_argument("--keep", action="store_true", help="keep the capture and the output")
     args = ap.parse_args()

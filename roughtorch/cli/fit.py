@@ -29,8 +29,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
     p.add_argument("--quiet", action="store_true", help="no progress bars and no summary line")
     p.add_argument("--overwrite", action="store_true", help="replace an output folder that already holds files")
-    p.add_argument("--tile", type=int, default=512, metavar="PIXELS",
-                   help="tile edge in pixels for bounded memory (default 512)")
+    p.add_argument("--tile", type=int, default=256, metavar="PIXELS",
+                   help="tile edge in pixels for bounded memory (default 256)")
     p.add_argument("--polarizer-fit", choices=SERIES_METHODS, default="lstsq", dest="series",
                    help="polarizer-angle series: lstsq sinusoid fit (default) or max_min (the paper's)")
     p.add_argument("--no-previews", action="store_true", help="do not write previews/*.png")

@@ -150,23 +150,26 @@ class _Reader:
         num = den = None
         all_sat = None
         any_ok = None
-        for e in entries:
+        for e in entries:  # in place: one decoded image plus the accumulators are alive at a time
             im = self.image(e)
             bad = self.bad(im)
-            x = np.where(bad[None], np.float32(0), im.data).astype(np.float32, copy=False)
-            x = x / np.float32(e.exposure)
+            x = im.data if (im.data.flags.writeable and im.data.dtype == np.float32) else im.data.astype(np.float32)
+            x[:, bad] = 0
+            x *= np.float32(1.0 / e.exposure)
             d = self.dark(e.polarization)
             if d is not None:
-                x = x - d[0]
+                x -= d[0]
                 bad = bad | d[1]
             sat = im.saturation if im.saturation is not None else np.zeros_like(bad)
             ok = ~bad & ~sat
-            w = np.float32(e.exposure) * ok.astype(np.float32)
+            w = ok.astype(np.float32)
+            w *= np.float32(e.exposure)
+            x *= w[None]
             if num is None:
-                num, den = x * w, w
+                num, den = x, w
                 all_sat, any_ok = sat & ~bad, ok
             else:
-                num += x * w
+                num += x
                 den += w
                 all_sat &= sat | bad
                 any_ok |= ok
@@ -174,8 +177,9 @@ class _Reader:
         sat_only = all_sat & ~any_ok
         self.counts["saturated in every exposure"] += int(sat_only.sum())
         invalid = den <= 0
-        out = num / np.where(invalid, np.float32(1), den)[None]
-        return out.astype(np.float32, copy=False), invalid
+        den[invalid] = 1
+        num /= den[None]
+        return num, invalid
 
 
 def read_mask(capture: Capture) -> np.ndarray | None:
@@ -202,14 +206,19 @@ def _check_series(series: str) -> None:
         raise CaptureError(f"polarizer series method: expected one of {SERIES_METHODS}, got {series!r}")
 
 
-def _separate(cond: Condition, merged: list[np.ndarray], series: str, residual: np.ndarray | None):
-    """-> (specular (C, H, W), diffuse (C, H, W) or None) for one condition's merged groups (in order)."""
+def _separate(cond: Condition, merged: list[np.ndarray], series: str, residual: np.ndarray | None,
+              spec_out: np.ndarray, diff_out: np.ndarray | None) -> None:
+    """Write one condition's specular (and diffuse) ``(C, H, W)`` from its merged groups (in order)."""
     if cond.mode == "none":
-        return merged[0], None
-    if cond.mode == "pair":
+        spec_out[...] = merged[0]
+    elif cond.mode == "pair":
         par, cross = merged
-        return par - cross, 2.0 * cross
-    return _series(merged, cond.angles, series, residual)
+        np.subtract(par, cross, out=spec_out)
+        np.multiply(cross, np.float32(2), out=diff_out)
+    else:
+        s, d = _series(merged, cond.angles, series, residual)
+        spec_out[...] = s
+        diff_out[...] = d
 
 
 def _series(merged: list[np.ndarray], angles: list[float], series: str, residual: np.ndarray | None):
@@ -277,13 +286,10 @@ def load_responses(capture: Capture, *, series: str = "lstsq",
                 invalid |= bad
                 peak = max(peak, track_peak(x, bad))
                 merged.append(x)
-            s, d = _separate(cond, merged, series, residual)
-            del merged
             if specular is None:
-                specular, diffuse = alloc(s.shape[0], d is not None)
-            specular[p] = s
-            if diffuse is not None and d is not None:
-                diffuse[p] = d
+                specular, diffuse = alloc(merged[0].shape[0], cond.mode != "none")
+            _separate(cond, merged, series, residual, specular[p], None if diffuse is None else diffuse[p])
+            del merged
     else:
         drive = capture.lights.drive(patterns).to(torch.float32).numpy()  # (P, N)
         acc: dict[str, np.ndarray] = {}
@@ -304,10 +310,7 @@ def load_responses(capture: Capture, *, series: str = "lstsq",
         cond0 = capture.conditions[0]
         for p in range(P):
             merged = [acc[k][p] for k in [g.key for g in cond0.groups]]
-            s, d = _separate(cond0, merged, series, residual)
-            specular[p] = s
-            if diffuse is not None and d is not None:
-                diffuse[p] = d
+            _separate(cond0, merged, series, residual, specular[p], None if diffuse is None else diffuse[p])
         del acc
     if not np.isfinite(peak) or peak <= 0:
         raise CaptureError(
