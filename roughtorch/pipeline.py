@@ -194,12 +194,19 @@ def _progress(quiet: bool, total: int, desc: str):
                 leave=False, file=sys.stderr)
 
 
+_STATS_SAMPLE = 1_000_000
+
+
 def _stats(x: np.ndarray, sel: np.ndarray) -> dict:
-    v = x[sel].astype(np.float64)
+    """min, max, mean (exact) and median, 1st/99th percentiles (over a regular subsample of at most
+    :data:`_STATS_SAMPLE` pixels for large maps) of ``x`` where ``sel``."""
+    v = x[sel]
     if v.size == 0:
         return {"count": 0}
-    return {"count": int(v.size), "min": float(v.min()), "max": float(v.max()), "mean": float(v.mean()),
-            "median": float(np.median(v)), "p01": float(np.percentile(v, 1)), "p99": float(np.percentile(v, 99))}
+    q = v[:: v.size // _STATS_SAMPLE + 1].astype(np.float64)
+    p01, med, p99 = np.percentile(q, [1, 50, 99])
+    return {"count": int(v.size), "min": float(v.min()), "max": float(v.max()), "mean": float(v.mean(dtype=np.float64)),
+            "median": float(med), "p01": float(p01), "p99": float(p99)}
 
 
 def _versions() -> dict:

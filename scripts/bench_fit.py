@@ -60,17 +60,17 @@ def write_bench_capture(root: Path, megapixels: float, channels: int) -> tuple[i
     (root / "img").mkdir(parents=True, exist_ok=True)
     names = ("R", "G", "B") if channels == 3 else ("Y",)
     entries = []
+    par = np.empty((len(SH_9), H, W), np.float32)
+    cross = np.empty((len(SH_9), H, W), np.float32)
+    for r0 in range(0, H, 256):  # every pattern from one moment evaluation per row block
+        rows = np.arange(r0, min(r0 + 256, H))
+        spec, diff = _block_moments(rows, H, W)
+        S = responses_from_moments(ps, *spec).permute(2, 0, 1).numpy()
+        D = responses_from_moments(ps, *diff).permute(2, 0, 1).numpy()
+        par[:, rows] = D / 2 + S
+        cross[:, rows] = D / 2
     for p, pat in enumerate(SH_9):
-        par = np.empty((H, W), np.float32)
-        cross = np.empty((H, W), np.float32)
-        for r0 in range(0, H, 512):
-            rows = np.arange(r0, min(r0 + 512, H))
-            spec, diff = _block_moments(rows, H, W)
-            S = responses_from_moments(ps, *spec)[..., p].numpy()
-            D = responses_from_moments(ps, *diff)[..., p].numpy()
-            par[rows] = D / 2 + S
-            cross[rows] = D / 2
-        for pol, img in (("parallel", par), ("cross", cross)):
+        for pol, img in (("parallel", par[p]), ("cross", cross[p])):
             f = f"img/p{p}_{pol}.exr"
             write_exr(root / f, np.broadcast_to(img, (channels, H, W)), names)
             entries.append({"file": f, "pattern": pat, "polarization": pol})

@@ -332,3 +332,21 @@ def test_luminance_only_capture(tmp_path):
     np.testing.assert_allclose(res.maps["roughness"][:, obj], info["truth"]["roughness"][:, obj], rtol=1e-3)
     assert res.maps["diffuse_albedo"].shape[0] == 3
     np.testing.assert_allclose(res.maps["diffuse_albedo"][0][obj], 0.4, rtol=1e-4)
+
+
+def test_dark_frame_per_polarization(tmp_path):
+    info = write_capture(tmp_path / "cap", SH_9, size=10)
+    root = tmp_path / "cap"
+    m = json.loads((root / "capture.json").read_text())
+    darks = {"cross": 0.01, "parallel": 0.03}
+    for pol, level in darks.items():
+        write_exr(root / f"dark_{pol}.exr", np.full((3, 10, 10), level, np.float32))
+    for e in m["images"]:
+        im = read_image(root / e["file"]).data
+        write_exr(root / e["file"], im + darks[e["polarization"]])
+    m["dark"] = {pol: f"dark_{pol}.exr" for pol in darks}
+    (root / "capture.json").write_text(json.dumps(m))
+    res = fit_capture(root)
+    obj = info["mask"]
+    np.testing.assert_allclose(res.maps["roughness"][:, obj], info["truth"]["roughness"][:, obj], rtol=1e-3)
+    assert res.report["inputs"]["dark"] == {k: str(root / f"dark_{k}.exr") for k in darks}

@@ -304,13 +304,18 @@ def load_responses(capture: Capture, *, series: str = "lstsq",
                 for q in range(P):  # a += drive[:, i] x, one pattern at a time (no (P, C, H, W) temporary)
                     a[q] += drive[q, cond.light] * x
                 del x
-        modes = {c.mode for c in capture.conditions}
-        C = next(iter(acc.values())).shape[1]
-        specular, diffuse = alloc(C, "none" not in modes)
-        cond0 = capture.conditions[0]
-        for p in range(P):
-            merged = [acc[k][p] for k in [g.key for g in cond0.groups]]
-            _separate(cond0, merged, series, residual, specular[p], None if diffuse is None else diffuse[p])
+        cond0 = capture.conditions[0]  # every LED has the same polarizations (manifest check)
+        keys = [g.key for g in cond0.groups]
+        if cond0.mode == "none":
+            specular, diffuse = acc[keys[0]], None
+        elif cond0.mode == "pair":  # separate in place: no second copy of the responses
+            specular, diffuse = acc[keys[0]], acc[keys[1]]
+            specular -= diffuse
+            diffuse *= np.float32(2)
+        else:
+            specular, diffuse = alloc(next(iter(acc.values())).shape[1], True)
+            for p in range(P):
+                _separate(cond0, [acc[k][p] for k in keys], series, residual, specular[p], diffuse[p])
         del acc
     if not np.isfinite(peak) or peak <= 0:
         raise CaptureError(
