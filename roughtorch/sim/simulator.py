@@ -278,5 +278,5 @@ def _is_preset(pat) -> bool:
 
     try:
         return preset(pat.name) == pat
-    except Exception:  # noqa: BLE001 - a custom name is not a preset
+    except RoughtorchError:  # a custom name is not a preset
         return False
