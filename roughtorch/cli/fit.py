@@ -34,13 +34,40 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--polarizer-fit", choices=SERIES_METHODS, default="lstsq", dest="series",
                    help="polarizer-angle series: lstsq sinusoid fit (default) or max_min (the paper's)")
     p.add_argument("--no-previews", action="store_true", help="do not write previews/*.png")
+    p.add_argument("--model", choices=("ward", "beckmann", "ggx", "blinn_phong", "ashikhmin_shirley"),
+                   help="also write brdf_<model>.exr (the model's parameters), surface_normal.exr, surface_tangent.exr "
+                   "and mapping_mask.exr from view- and stage-aware look-up tables (roughtorch.mapping)")
     return p
+
+
+def _fit_with_model(args: argparse.Namespace):
+    """fit_capture -> roughtorch.mapping.add_model_maps -> write_outputs (same atomic writer as pipeline.fit)."""
+    import torch
+
+    from ..io.maps import check_output_dir, write_outputs
+    from ..mapping import add_model_maps
+    from ..pipeline import fit_capture
+
+    check_output_dir(args.out, args.overwrite)
+    res = fit_capture(args.capture, method=args.method, device=args.device, tile=args.tile, series=args.series,
+                      quiet=args.quiet)
+    res.report["mapping"] = add_model_maps(res.maps, res.channels, res.capture, args.model, device=args.device)
+    cam = res.capture.camera
+    right_up = None
+    if hasattr(cam, "right") and hasattr(cam, "up"):
+        right_up = (cam.right.double().numpy(), cam.up.double().numpy())
+    elif hasattr(cam, "R"):
+        R = torch.as_tensor(cam.R).double().numpy()
+        right_up = (R[0], -R[1])
+    write_outputs(args.out, res.maps, res.channels, res.report, overwrite=args.overwrite,
+                  with_previews=not args.no_previews, right_up=right_up)
+    return res
 
 
 def run(args: argparse.Namespace) -> int:
     from ..pipeline import fit
 
-    res = fit(args.capture, args.out, method=args.method, device=args.device, quiet=args.quiet,
+    res = _fit_with_model(args) if getattr(args, "model", None) else fit(args.capture, args.out, method=args.method, device=args.device, quiet=args.quiet,
               overwrite=args.overwrite, tile=args.tile, series=args.series, previews=not args.no_previews)
     if not args.quiet:
         r = res.report
