@@ -127,13 +127,16 @@ def relative_error(rendering: torch.Tensor, photo: torch.Tensor, mask: torch.Ten
 
 
 def psnr(rendering: torch.Tensor, photo: torch.Tensor, mask: torch.Tensor | None = None, peak: float | None = None) -> torch.Tensor:
-    """Peak signal-to-noise ratio in dB over masked pixels; ``peak`` defaults to the photo's masked maximum."""
-    mse = reconstruction_loss(rendering, photo, mask, "l2")
+    """Peak signal-to-noise ratio in dB over masked pixels (float64, no gradient); ``peak`` defaults to the
+    photo's masked maximum; identical images give the finite cap ``-20 log10(eps)`` of the input dtype."""
+    mse = reconstruction_loss(rendering, photo, mask, "l2").detach().to(torch.float64)
     if peak is None:
-        y = torch.where(torch.isfinite(photo), photo, torch.zeros_like(photo))
+        y = torch.where(torch.isfinite(photo), photo, torch.zeros_like(photo)).detach().to(torch.float64)
         if mask is not None:
             y = y * (mask.to(y) > 0)
-        peak_t = y.max().clamp_min(torch.finfo(y.dtype).tiny)
+        peak_t = y.max().clamp_min(torch.finfo(torch.float64).tiny)
     else:
-        peak_t = torch.as_tensor(peak, dtype=rendering.dtype)
-    return 10.0 * torch.log10(peak_t**2 / mse.clamp_min(torch.finfo(rendering.dtype).tiny))
+        peak_t = torch.as_tensor(peak, dtype=torch.float64)
+    # identical images: capped at 10 log10(peak^2 / (eps peak)^2) (finite, JSON-safe), in float64
+    floor = (torch.finfo(rendering.dtype).eps * peak_t) ** 2
+    return 10.0 * torch.log10(peak_t**2 / torch.maximum(mse, floor))
