@@ -11,8 +11,8 @@ image size beyond the inputs (``scripts/bench_fit.py`` measures it).
 
 Method selection (:func:`choose_method`): ``auto`` follows the spec's ``setup``: ``led_sphere`` and
 ``continuous`` -> ``full`` when the pattern set determines all nine unknowns, else ``isotropic`` when it
-determines that; ``lcd_panel`` and ``reflective_dome`` -> ``limited`` (eq. 9) with the coverage cone of
-``coverage_deg`` around the camera axis.  A set that cannot determine the requested method raises
+determines that, else ``limited`` when only that is determined; ``lcd_panel`` and ``reflective_dome`` ->
+``limited`` (eq. 9) with the coverage cone of ``coverage_deg`` around the camera axis.  A set that cannot determine the requested method raises
 :class:`~roughtorch.errors.PatternSetError`.  ``tangent.exr`` is written for ``full`` only (the other
 methods do not estimate a tangent); the diffuse maps only when polarization separates a diffuse part.
 """
@@ -79,8 +79,12 @@ def choose_method(capture: Capture, requested: str = "auto") -> tuple[str, str]:
     if support["isotropic"] is None:
         return "isotropic", (f"setup {capture.setup!r}: the pattern set determines an isotropic roughness only "
                              f"({support['full']})")
-    raise PatternSetError(f"{where}: {names} determine neither the full second moments ({support['full']}) nor an "
-                          f"isotropic roughness ({support['isotropic']})")
+    if support["limited"] is None:
+        return "limited", (f"setup {capture.setup!r}: the pattern set determines neither the full second moments nor "
+                           "an isotropic roughness, only the limited-coverage estimate (eq. 9, near-flat samples)")
+    raise PatternSetError(f"{where}: {names} determine neither the full second moments ({support['full']}), nor an "
+                          f"isotropic roughness ({support['isotropic']}), nor the limited-coverage estimate "
+                          f"({support['limited']})")
 
 
 def build_estimator(capture: Capture, method: str) -> Estimator:

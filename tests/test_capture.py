@@ -306,3 +306,15 @@ def test_only_documented_errors_escape_on_pathological_json(tmp_path):
     (tmp_path / "capture.json").write_text(deep)
     with pytest.raises(RoughtorchError):
         load_capture(tmp_path)
+
+
+def test_dark_keys_accept_angle_aliases():
+    m = base_manifest()
+    m["images"][0]["polarization"] = 90
+    m["images"][1]["polarization"] = 0
+    m["dark"] = {"cross": "dc.exr", "parallel": "dp.exr"}
+    cap = parse(m)
+    assert cap.conditions[0].mode == "pair"
+    assert cap.dark_for(90.0)[1].name == "dc.exr" and cap.dark_for(0.0)[1].name == "dp.exr"
+    m["dark"] = {"90": "dc.exr", "0": "dp.exr"}
+    assert parse(m).dark_for("cross")[1].name == "dc.exr"

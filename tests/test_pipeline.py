@@ -350,3 +350,14 @@ def test_dark_frame_per_polarization(tmp_path):
     obj = info["mask"]
     np.testing.assert_allclose(res.maps["roughness"][:, obj], info["truth"]["roughness"][:, obj], rtol=1e-3)
     assert res.report["inputs"]["dark"] == {k: str(root / f"dark_{k}.exr") for k in darks}
+
+
+def test_auto_method_follows_setup(tmp_path):
+    """led_sphere/continuous: full, else isotropic, else limited; lcd_panel: limited even with 9 SH conditions."""
+    from roughtorch.pipeline import choose_method
+
+    cases = [("continuous", SH_9, "full"), ("led_sphere", PAPER_ISOTROPIC_7, "isotropic"),
+             ("led_sphere", LIMITED_7, "limited"), ("lcd_panel", SH_9, "limited")]
+    for i, (setup, pats, expect) in enumerate(cases):
+        write_capture(tmp_path / f"c{i}", pats, size=4, setup=setup, mask=False)
+        assert choose_method(load_capture(tmp_path / f"c{i}"))[0] == expect, (setup, pats)

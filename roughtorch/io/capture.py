@@ -298,8 +298,17 @@ class Capture:
             return None
         if isinstance(self.dark, Path):
             return "dark", self.dark
-        key = polarization_key(pol)
-        return f"dark.{key}", self.dark[key]
+        for key in _dark_keys(pol):
+            if key in self.dark:
+                return f"dark.{key}", self.dark[key]
+        raise CaptureError(f"no dark frame for polarization {polarization_key(pol)!r}", file=str(self.path), field="dark")
+
+
+def _dark_keys(pol: str | float) -> list[str]:
+    """Keys of a per-polarization ``dark`` object that serve images of ``pol`` (``parallel`` = 0, ``cross`` = 90)."""
+    key = polarization_key(pol)
+    alias = {"parallel": "0", "cross": "90", "0": "parallel", "90": "cross"}.get(key)
+    return [key] + ([alias] if alias else [])
 
 
 # ---------------------------------------------------------------------------------------------- parsing
@@ -530,7 +539,7 @@ def _parse_manifest(data: Any, file: Path, root: Path, check_files: bool) -> Cap
                                file, f"dark.{k}") from None
                 dark[key] = _resolve(root, rel, file, f"dark.{k}", must_exist=check_files)
             for e in entries:
-                if polarization_key(e.polarization) not in dark:
+                if not any(k in dark for k in _dark_keys(e.polarization)):
                     raise _err(f"no dark frame for polarization {polarization_key(e.polarization)!r} "
                                f"(used by {e.field}); expected keys {sorted(dark)} to cover every polarization",
                                file, "dark")
