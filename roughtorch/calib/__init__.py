@@ -28,6 +28,17 @@ from .leds import (
     write_lights_csv,
 )
 from .mirror_ball import LEDCalibration, MirrorBall, find_ball, label_highlights, led_directions, triangulate_leds
+from .stage import PatternTable, lobe_resolution, pattern_table, quadrature_error, vmf_moments
+from .structured_light import (
+    DirectionMap,
+    StructuredLightSequence,
+    decode,
+    direction_map,
+    emitter_image,
+    load_direction_map,
+    save_direction_map,
+    structured_light_sequence,
+)
 
 __all__ = [
     "Camera",
@@ -51,4 +62,17 @@ __all__ = [
     "label_highlights",
     "led_directions",
     "triangulate_leds",
+    "PatternTable",
+    "lobe_resolution",
+    "pattern_table",
+    "quadrature_error",
+    "vmf_moments",
+    "DirectionMap",
+    "StructuredLightSequence",
+    "decode",
+    "direction_map",
+    "emitter_image",
+    "load_direction_map",
+    "save_direction_map",
+    "structured_light_sequence",
 ]

@@ -1,0 +1,432 @@
+"""``roughtorch calib camera|leds|lcd|patterns|layout``: geometric calibration of a light stage (paper §5.1).
+
+* ``camera --opencv FILE --capture DIR``: import an OpenCV calibration (FileStorage YAML/JSON) into
+  ``DIR/capture.json``'s ``camera`` block (pinhole; R, t kept if present; atomic rewrite).
+* ``leds PHOTOS... --capture DIR (--ball-photo F | --ball U,V,R) --out lights.csv``: LED directions from
+  one-light-at-a-time mirror-ball photos (in LED order), weights = spherical-Voronoi solid angle (times
+  white-reference intensity with ``--white``), and a report (per-LED residuals, missing and grazing LEDs,
+  spacing, resolvable roughness).
+* ``lcd PHOTOS... --sequence seq.json --capture DIR (--ball-photo F | --ball U,V,R) --out map.npz``: decode
+  structured light on the ball into a per-emitter-pixel direction map (and write ``coverage_deg`` into the
+  capture with ``--update-capture``).
+* ``patterns``: ``--structured-light W H --out DIR`` writes the emitter images of the Gray code + phase
+  sequence (16-bit PNG display values) and ``seq.json``; ``--lights lights.csv --out table.csv|json`` writes
+  the LED drive table of the conditions, with the quadrature error and the reference-lobe analysis;
+  ``--direction-map map.npz --out DIR`` writes the emitter images of the conditions for an LCD / dome.
+* ``layout --count N | --spacing-deg S --out lights.csv``: a geodesic layout with solid-angle weights.
+
+Angles on the command line are in degrees.  Every output is written to a temporary name and renamed.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+import torch
+
+from ..errors import CalibrationError, CaptureError
+
+__all__ = ["add_parser", "run"]
+
+_CONDITION_SETS = {"sh9": "SH_9", "gradient9": "GRADIENT_9", "isotropic7": "PAPER_ISOTROPIC_7", "limited7": "LIMITED_7"}
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser("calib", help="calibrate cameras, LEDs, LCD/dome emitters; pattern tables",
+                              description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="calib_command", metavar="WHAT")
+    sub.required = True
+
+    c = sub.add_parser("camera", help="import an OpenCV camera calibration into capture.json")
+    c.add_argument("--opencv", required=True, metavar="FILE", help="OpenCV FileStorage YAML or JSON calibration")
+    c.add_argument("--capture", required=True, metavar="DIR", help="capture folder (or its capture.json)")
+    c.add_argument("--width", type=int, help="image width, if neither file gives it")
+    c.add_argument("--height", type=int, help="image height, if neither file gives it")
+
+    def ball_args(q):
+        q.add_argument("--capture", metavar="DIR", help="capture folder whose camera block is used")
+        q.add_argument("--camera", metavar="JSON", help="a JSON file holding a camera block (instead of --capture)")
+        g = q.add_mutually_exclusive_group(required=True)
+        g.add_argument("--ball-photo", metavar="FILE", help="photo in which the ball stands out from the background")
+        g.add_argument("--ball", metavar="U,V,R", help="ball image centre and radius in pixels")
+        q.add_argument("--ball-radius", type=float, help="pinhole: ball radius in stage units (default 1)")
+        q.add_argument("--dark", metavar="FILE", help="dark frame subtracted from every photo")
+
+    l = sub.add_parser("leds", help="LED directions from mirror-ball photos -> lights.csv")
+    l.add_argument("photos", nargs="*", metavar="PHOTO", help="one photo per LED, in LED order")
+    ball_args(l)
+    l.add_argument("--out", required=True, metavar="CSV", help="lights.csv to write")
+    l.add_argument("--report", metavar="JSON", help="write the full report as JSON")
+    l.add_argument("--layout", metavar="CSV", help="approximate layout (lights.csv): residuals, fallback rows, "
+                   "and labels for --all-lit")
+    l.add_argument("--all-lit", metavar="FILE", help="one photo with every LED lit (needs --layout)")
+    l.add_argument("--allow-missing", action="store_true", help="write missing LEDs from --layout instead of failing")
+    l.add_argument("--saturation", type=float, help="clipping level of the photos (default: detected)")
+    l.add_argument("--second", nargs="+", metavar="PHOTO", help="photos of the ball at a second position (parallax)")
+    l.add_argument("--second-ball-photo", metavar="FILE", help="ball photo at the second position")
+    l.add_argument("--second-ball", metavar="U,V,R", help="ball circle at the second position")
+    l.add_argument("--white", nargs="+", metavar="PHOTO", help="photos of a flat white reference, one per LED")
+    l.add_argument("--white-region", metavar="U0,V0,U1,V1", help="pixel box of the white reference")
+    l.add_argument("--white-normal", metavar="X,Y,Z", help="normal of the white reference (default: the view axis)")
+    l.add_argument("--weights", choices=("voronoi", "uniform"), default="voronoi", help="solid-angle model")
+
+    d = sub.add_parser("lcd", help="LCD / dome direction map from structured light on the mirror ball")
+    d.add_argument("photos", nargs="+", metavar="PHOTO", help="photos in the order of the sequence's names")
+    ball_args(d)
+    d.add_argument("--sequence", required=True, metavar="JSON", help="seq.json written by 'calib patterns'")
+    d.add_argument("--out", required=True, metavar="NPZ", help="direction map to write")
+    d.add_argument("--geometry", choices=("plane", "sphere", "infinite"), default="plane")
+    d.add_argument("--distance", type=float, help="dome radius (geometry sphere), stage units")
+    d.add_argument("--update-capture", action="store_true", help="write coverage_deg into capture.json")
+
+    t = sub.add_parser("patterns", help="structured-light images, LED drive tables, emitter images")
+    g = t.add_mutually_exclusive_group(required=True)
+    g.add_argument("--structured-light", nargs=2, type=int, metavar=("W", "H"), help="emitter size in pixels")
+    g.add_argument("--lights", metavar="CSV", help="lights.csv of an LED stage")
+    g.add_argument("--direction-map", metavar="NPZ", help="direction map of an LCD / dome")
+    t.add_argument("--out", required=True, help="output folder, or the table file (.csv/.json) for --lights")
+    t.add_argument("--conditions", default="sh9", help="sh9, gradient9, isotropic7, limited7, or a comma list of "
+                   "presets (default sh9)")
+    t.add_argument("--period", type=float, default=32.0, help="structured light: period in emitter pixels")
+    t.add_argument("--steps", type=int, default=4, help="structured light: phase steps")
+    t.add_argument("--gamma", type=float, default=2.2, help="emitter response exponent")
+    t.add_argument("--black", type=float, default=0.0, help="emitter black level (fraction of white)")
+    t.add_argument("--no-dark-frame", action="store_true", help="emitter images: captures have no dark frame")
+    t.add_argument("--solid-angles", choices=("voronoi", "none"), default="voronoi",
+                   help="LED tables: compensate the solid angle in the drive (default voronoi)")
+    t.add_argument("--report", metavar="JSON", help="LED tables: write the quadrature analysis as JSON")
+
+    y = sub.add_parser("layout", help="geodesic LED layout with solid-angle weights -> lights.csv")
+    gy = y.add_mutually_exclusive_group(required=True)
+    gy.add_argument("--count", type=int, help="number of LEDs (icosphere: subdivision frequency)")
+    gy.add_argument("--spacing-deg", type=float, help="target spacing in degrees")
+    y.add_argument("--method", choices=("fibonacci", "icosphere"), default="fibonacci")
+    y.add_argument("--out", required=True, metavar="CSV")
+    return p
+
+
+# ------------------------------------------------------------------------------------------------- helpers
+def _capture_json(path: str) -> Path:
+    p = Path(path)
+    if p.is_dir():
+        p = p / "capture.json"
+    if not p.is_file():
+        raise CaptureError("capture.json not found", file=str(p))
+    return p
+
+
+def _read_json(p: Path) -> dict:
+    try:
+        data = json.loads(p.read_text(encoding="utf-8"))
+    except OSError as err:
+        raise CaptureError(f"cannot read: {err.strerror or err}", file=str(p)) from None
+    except json.JSONDecodeError as err:
+        raise CaptureError(f"invalid JSON at line {err.lineno}: {err.msg}", file=str(p)) from None
+    if not isinstance(data, dict):
+        raise CaptureError("expected a JSON object", file=str(p))
+    return data
+
+
+def _write_json_atomic(p: Path, data: dict) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=str(p.parent))
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            json.dump(data, fh, indent=2)
+            fh.write("\n")
+        os.replace(tmp, p)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _camera(args):
+    from ..calib.camera import camera_from_dict
+
+    if args.camera:
+        p = Path(args.camera)
+        d = _read_json(p)
+        return camera_from_dict(d.get("camera", d), file=str(p))
+    if args.capture:
+        p = _capture_json(args.capture)
+        d = _read_json(p)
+        if "camera" not in d:
+            raise CaptureError("missing required field", file=str(p), field="camera")
+        return camera_from_dict(d["camera"], file=str(p))
+    raise CalibrationError("give the camera with --capture DIR or --camera JSON")
+
+
+def _image(path: str):
+    from ..calib.mirror_ball import to_gray
+    from ..io.images import read_image
+
+    return to_gray(torch.from_numpy(read_image(path).data), path)
+
+
+def _floats(text: str, n: int, flag: str) -> list[float]:
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) != n or not all(math.isfinite(v) for v in vals):
+        raise CalibrationError(f"{flag}: expected {n} comma-separated numbers, got {text!r}")
+    return vals
+
+
+def _ball(args, cam, photo_flag: str = "ball_photo", circle_flag: str = "ball"):
+    from ..calib.mirror_ball import MirrorBall, find_ball
+
+    photo, circle = getattr(args, photo_flag, None), getattr(args, circle_flag, None)
+    if photo:
+        return find_ball(_image(photo), cam, ball_radius=args.ball_radius, name=photo)
+    if circle:
+        u, v, r = _floats(circle, 3, "--" + circle_flag.replace("_", "-"))
+        return MirrorBall.from_image_circle(cam, (u, v), r, ball_radius=args.ball_radius)
+    raise CalibrationError(f"give the ball with --{photo_flag.replace('_', '-')} or --{circle_flag.replace('_', '-')}")
+
+
+def _conditions(text: str):
+    from .. import patterns as P
+
+    key = text.strip().lower()
+    if key in _CONDITION_SETS:
+        return P.PatternSet.from_specs(getattr(P, _CONDITION_SETS[key]))
+    specs = [s.strip() for s in text.split(";" if ";" in text else ",") if s.strip()]
+    if not specs:
+        raise CalibrationError(f"--conditions: no condition in {text!r}")
+    return P.PatternSet.from_specs(specs)
+
+
+# ---------------------------------------------------------------------------------------------- subcommands
+def _run_camera(args) -> int:
+    from ..calib.camera import PinholeCamera, read_opencv_calibration
+
+    cal = read_opencv_calibration(args.opencv)
+    p = _capture_json(args.capture)
+    data = _read_json(p)
+    old = data.get("camera") if isinstance(data.get("camera"), dict) else {}
+    w = cal["width"] or args.width or old.get("width")
+    h = cal["height"] or args.height or old.get("height")
+    if w is None or h is None:
+        raise CalibrationError(f"{args.opencv}: no image size; pass --width and --height")
+    for name, a, b in (("width", args.width, cal["width"]), ("height", args.height, cal["height"])):
+        if a is not None and b is not None and a != b:
+            raise CalibrationError(f"--{name} {a} disagrees with {args.opencv}'s image_{name} {b}")
+    block = {"model": "pinhole", "width": int(w), "height": int(h), "K": cal["K"]}
+    if cal["distortion"] is not None:
+        block["distortion"] = cal["distortion"]
+    if old.get("model") == "pinhole":
+        for k in ("R", "t"):
+            if k in old:
+                block[k] = old[k]
+    cam = PinholeCamera(block["width"], block["height"], block["K"], distortion=block.get("distortion"),
+                        R=block.get("R"), t=block.get("t"))  # validates (CaptureError naming camera.*)
+    del cam
+    data["camera"] = block
+    _write_json_atomic(p, data)
+    kept = " (kept R, t)" if "R" in block or "t" in block else ""
+    print(f"{p}: camera set to pinhole {w}x{h}, fx={block['K'][0][0]:.6g}, fy={block['K'][1][1]:.6g}, "
+          f"{len(block.get('distortion', []))} distortion coefficients{kept}")
+    return 0
+
+
+def _run_leds(args) -> int:
+    from ..calib.camera import camera_axis
+    from ..calib.leds import read_lights_csv, relative_intensities, voronoi_solid_angles, write_lights_csv
+    from ..calib.mirror_ball import label_highlights, led_directions, triangulate_leds
+
+    cam = _camera(args)
+    ball = _ball(args, cam)
+    layout = read_lights_csv(args.layout) if args.layout else None
+    dark = _image(args.dark) if args.dark else None
+    if args.all_lit:
+        if layout is None:
+            raise CalibrationError("--all-lit needs --layout (the approximate layout labels the highlights)")
+        photo = _image(args.all_lit)
+        if dark is not None:
+            photo = photo - dark
+        cal = label_highlights(photo, ball, layout.directions, saturation=args.saturation, name=args.all_lit)
+    else:
+        if not args.photos:
+            raise CalibrationError("no LED photos given (or use --all-lit with --layout)")
+        if layout is not None and layout.directions.shape[0] != len(args.photos):
+            raise CalibrationError(f"--layout has {layout.directions.shape[0]} LEDs but {len(args.photos)} photos "
+                                   f"were given")
+        photos = [_image(f) for f in args.photos]
+        cal = led_directions(photos, ball, names=args.photos, saturation=args.saturation,
+                             allow_missing=args.allow_missing,
+                             fallback=layout.directions if layout is not None else None, dark=dark)
+        if args.allow_missing and layout is None and not bool(cal.found.all()):
+            raise CalibrationError("missing LEDs need --layout to write their rows (lights.csv keeps LED order)")
+    directions = cal.directions
+    notes = []
+    if args.second:
+        if len(args.second) != len(cal.highlights):
+            raise CalibrationError(f"--second has {len(args.second)} photos for {len(cal.highlights)} LEDs")
+        ball2 = _ball(args, cam, "second_ball_photo", "second_ball")
+        cal2 = led_directions([_image(f) for f in args.second], ball2, names=args.second,
+                              saturation=args.saturation, dark=dark)
+        directions, _, miss = triangulate_leds(cal, cal2)
+        notes.append(f"parallax removed from two ball positions (median ray miss {float(miss.median()):.4g})")
+    N = directions.shape[0]
+    if args.weights == "voronoi":
+        solid = voronoi_solid_angles(directions)
+    else:
+        solid = torch.full((N,), 4 * math.pi / N, dtype=torch.float64)
+    intensity = torch.ones(N, dtype=torch.float64)
+    if args.white:
+        if len(args.white) != N:
+            raise CalibrationError(f"--white has {len(args.white)} photos for {N} LEDs")
+        if not args.white_region:
+            raise CalibrationError("--white needs --white-region U0,V0,U1,V1")
+        u0, v0, u1, v1 = (int(round(x)) for x in _floats(args.white_region, 4, "--white-region"))
+        if not (0 <= u0 < u1 <= cam.width and 0 <= v0 < v1 <= cam.height):
+            raise CalibrationError(f"--white-region {args.white_region} is not a box inside the "
+                                   f"{cam.width}x{cam.height} image")
+        vals = []
+        for f in args.white:
+            g = _image(f)
+            if dark is not None:
+                g = g - dark
+            vals.append(g[v0:v1, u0:u1].reshape(-1))
+        normal = torch.tensor(_floats(args.white_normal, 3, "--white-normal")) if args.white_normal \
+            else camera_axis(cam)
+        intensity, ok = relative_intensities(torch.stack(vals), directions, normal)
+        if not bool(ok.all()):
+            notes.append(f"LEDs {torch.nonzero(~ok).flatten().tolist()} do not light the white reference: "
+                         f"intensity 1 assumed")
+    weights = solid * intensity
+    write_lights_csv(args.out, directions, weights)
+    report = cal.report(nominal=layout.directions if layout is not None else None)
+    report["notes"] += notes
+    report["weights"] = {"model": args.weights, "solid_angle_sum_sr": float(solid.sum()),
+                         "intensity_min": float(intensity.min()), "intensity_max": float(intensity.max())}
+    if args.report:
+        _write_json_atomic(Path(args.report), report)
+    nn = report.get("nearest_neighbour_deg", {})
+    print(f"{args.out}: {N} LEDs ({len(report['missing'])} missing, {len(report['rim'])} grazing beyond "
+          f"{cal.rim_fraction:g} of the ball radius)")
+    print(f"ball: centre ({ball.center_px[0]:.2f}, {ball.center_px[1]:.2f}) px, radius {ball.radius_px:.2f} px, "
+          f"edge residual {ball.residual_px:.3f} px")
+    if nn:
+        print(f"spacing: median {nn['median']:.2f} deg (min {nn['min']:.2f}); roughness below "
+              f"{report['resolvable_roughness']:.3f} is not resolved (paper 5.3)")
+    if "residual_deg" in report:
+        print(f"residual to --layout: median {report['residual_deg']['median']:.3f} deg, "
+              f"max {report['residual_deg']['max']:.3f} deg (grazing LEDs excluded)")
+    for n in report["notes"]:
+        print(f"note: {n}")
+    return 0
+
+
+def _run_lcd(args) -> int:
+    from ..calib.structured_light import StructuredLightSequence, decode, direction_map, save_direction_map
+
+    cam = _camera(args)
+    ball = _ball(args, cam)
+    seq = StructuredLightSequence.from_dict(_read_json(Path(args.sequence)))
+    photos = [_image(f) for f in args.photos]
+    dark = _image(args.dark) if args.dark else None
+    q, valid, stats = decode(photos, seq, ball, dark=dark, names=args.photos)
+    dm = direction_map(ball, q, valid, (seq.width, seq.height), geometry=args.geometry, distance=args.distance,
+                       stats=stats)
+    save_direction_map(args.out, dm)
+    print(f"{args.out}: {int(dm.valid.sum())} of {seq.width * seq.height} emitter pixels have a direction "
+          f"({stats['valid_pixels']} ball pixels decoded); coverage {dm.coverage_sr:.4f} sr, "
+          f"cone half-angle {dm.coverage_deg:.2f} deg about the view axis")
+    if "plane_residual_deg" in dm.meta:
+        r = dm.meta["plane_residual_deg"]
+        print(f"plane fit residual: median {r['median']:.4f} deg, max {r['max']:.4f} deg")
+    if args.update_capture:
+        if not args.capture:
+            raise CalibrationError("--update-capture needs --capture DIR")
+        p = _capture_json(args.capture)
+        data = _read_json(p)
+        data["coverage_deg"] = round(dm.coverage_deg, 4)
+        _write_json_atomic(p, data)
+        print(f"{p}: coverage_deg = {data['coverage_deg']}")
+    return 0
+
+
+def _run_patterns(args) -> int:
+    from ..io.images import write_png16
+
+    out = Path(args.out)
+    if args.structured_light:
+        from ..calib.structured_light import display_values, structured_light_sequence
+
+        W, H = args.structured_light
+        seq = structured_light_sequence(W, H, args.period, args.steps)
+        out.mkdir(parents=True, exist_ok=True)
+        for k, name in enumerate(seq.names):
+            d = display_values(seq.image(name), args.gamma, args.black)
+            write_png16(out / f"{k:03d}_{name.replace(':', '_')}.png",
+                        (d.numpy() * 65535 + 0.5).clip(0, 65535).astype("uint16"))
+        _write_json_atomic(out / "seq.json", seq.to_dict())
+        print(f"{out}: {len(seq.names)} emitter images ({W}x{H}, period {args.period:g}, {args.steps} steps, "
+              f"gamma {args.gamma:g}) and seq.json; photograph them in this order")
+        return 0
+    ps = _conditions(args.conditions)
+    if args.lights:
+        from ..calib.leds import read_lights_csv, voronoi_solid_angles
+        from ..calib.stage import lobe_resolution, pattern_table, quadrature_error
+
+        L = read_lights_csv(args.lights)
+        solid = voronoi_solid_angles(L.directions)
+        table = pattern_table(L.directions, L.weights, ps, solid_angles=solid if args.solid_angles == "voronoi"
+                              else None)
+        table.write(out)
+        q = quadrature_error(L.directions, solid, ps)
+        lobes = lobe_resolution(L.directions, solid)
+        if args.report:
+            _write_json_atomic(Path(args.report), {"quadrature": q, "lobes": lobes,
+                                                   "gains": dict(zip(table.names, table.gains.tolist()))})
+        print(f"{out}: drive table of {len(ps)} conditions for {L.directions.shape[0]} LEDs")
+        for row, g in zip(q, table.gains.tolist()):
+            print(f"  {row['name']:<10} gain {g:.5g}  quadrature error: int E {row['m0_rel']:.2e} (rel), "
+                  f"int E w {row['m1_abs']:.2e}, int E ww^T {row['m2_abs']:.2e}")
+        for r in lobes["lobes"]:
+            print(f"  lobe sigma {r['sigma']:.2f}: M0 {100 * r['m0_rel_max']:.2f}% max, direction "
+                  f"{r['direction_deg_max']:.3f} deg max, sigma {100 * r['sigma_rel_max']:.2f}% max")
+        lim = lobes["sigma_min"]
+        print(f"  resolvable roughness (sigma within {100 * lobes['tolerance']:.0f}%): "
+              f"{'none tested' if lim is None else f'>= {lim:.2f}'}")
+        return 0
+    from ..calib.structured_light import emitter_image, load_direction_map
+
+    dm = load_direction_map(args.direction_map)
+    out.mkdir(parents=True, exist_ok=True)
+    gains = {}
+    for k, p in enumerate(ps.patterns):
+        d, gain, offset = emitter_image(p, dm, args.gamma, args.black, dark_subtracted=not args.no_dark_frame)
+        fn = f"{k:02d}_{p.name.replace(':', '_').replace(',', '_')}.png"
+        write_png16(out / fn, (d.numpy() * 65535 + 0.5).clip(0, 65535).astype("uint16"))
+        gains[fn] = {"pattern": p.name, "gain": gain, "offset": offset}
+    _write_json_atomic(out / "emitter_images.json", {"format": "roughtorch.emitter_images/1", "gamma": args.gamma,
+                                                     "black": args.black, "images": gains})
+    print(f"{out}: {len(gains)} emitter images and emitter_images.json (gain and offset per condition)")
+    return 0
+
+
+def _run_layout(args) -> int:
+    from ..calib.leds import geodesic_layout, nearest_neighbour_angles, resolvable_roughness, write_lights_csv
+
+    arg = args.count if args.count is not None else math.radians(args.spacing_deg)
+    L = geodesic_layout(arg, method=args.method)
+    write_lights_csv(args.out, L.directions, L.weights)
+    nn = float(nearest_neighbour_angles(L.directions).median())
+    print(f"{args.out}: {L.directions.shape[0]} LEDs, median spacing {math.degrees(nn):.2f} deg, resolvable "
+          f"roughness {resolvable_roughness(nn):.3f}")
+    return 0
+
+
+def run(args) -> int:
+    handlers = {"camera": _run_camera, "leds": _run_leds, "lcd": _run_lcd, "patterns": _run_patterns,
+                "layout": _run_layout}
+    sys.stdout.flush()
+    return handlers[args.calib_command](args)
