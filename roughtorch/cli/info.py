@@ -7,11 +7,14 @@ Exit status 0 when no problem is found, 2 otherwise (the last line on stderr nam
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from ..errors import CaptureError, RoughtorchError
 
 __all__ = ["add_parser", "run", "summarise"]
+
+_MAX_LISTED = 24
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -42,9 +45,12 @@ def summarise(capture, decode: bool = True) -> tuple[list[str], list[str]]:
     lines.append(f"polarization: {', '.join(capture.polarization_modes)}"
                  + ("" if capture.has_diffuse else " (specular only: no diffuse maps)"))
     lines.append(f"conditions:   {len(capture.conditions)}")
-    for c in capture.conditions:
+    shown = capture.conditions if len(capture.conditions) <= _MAX_LISTED else capture.conditions[:_MAX_LISTED]
+    for c in shown:
         pols = ", ".join(f"{g.key} x{len(g.entries)}" if len(g.entries) > 1 else g.key for g in c.groups)
         lines.append(f"  {c.name:<14} {c.mode:<7} [{pols}]")
+    if len(shown) < len(capture.conditions):
+        lines.append(f"  ... and {len(capture.conditions) - len(shown)} more")
     if capture.olat:
         lines.append(f"synthesized:  {', '.join(capture.pattern_set.names)}")
     problems: list[str] = []
@@ -57,6 +63,7 @@ def summarise(capture, decode: bool = True) -> tuple[list[str], list[str]]:
     except RoughtorchError as e:
         problems.append(" ".join(str(e).split()))
     if decode:
+        saturated = []
         for fld, path in capture.files():
             if fld == "lights":
                 continue
@@ -68,6 +75,12 @@ def summarise(capture, decode: bool = True) -> tuple[list[str], list[str]]:
             if (im.height, im.width) != (capture.height, capture.width):
                 problems.append(f"{path}: {fld}: image is {im.width}x{im.height}, expected "
                                 f"{capture.width}x{capture.height} (camera.width x camera.height)")
+            if fld != "mask" and im.saturation is not None and im.saturation.any():
+                saturated.append((int(im.saturation.sum()), fld))
+        if saturated:
+            n, fld = max(saturated)
+            lines.append(f"saturation:   {len(saturated)} image(s) have saturated pixels (most: {n} in {fld}); "
+                         "they are masked unless another exposure of the same condition covers them")
     for w in capture.warnings:
         lines.append(f"warning:      {w}")
     return lines, problems
@@ -78,12 +91,13 @@ def run(args: argparse.Namespace) -> int:
 
     cap = load_capture(args.capture)
     lines, problems = summarise(cap, decode=not args.no_decode)
-    for line in lines:
-        print(line)
+    lines.append(f"problems:     {len(problems) or 'none'}")
+    lines += [f"  {p}" for p in problems]
+    try:
+        print("\n".join(lines))
+        sys.stdout.flush()
+    except BrokenPipeError:  # e.g. piped into head: not an error of the capture (Python docs' recipe)
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     if problems:
-        print(f"problems:     {len(problems)}")
-        for p in problems:
-            print(f"  {p}")
         raise CaptureError(f"{len(problems)} problem(s) found; first: {problems[0]}")
-    print("problems:     none")
     return 0
