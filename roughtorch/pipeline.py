@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .errors import PatternSetError, RoughtorchError
+from .errors import CaptureError, PatternSetError, RoughtorchError
 from .estimator import MAP_CHANNELS, REASON_TEXT, Estimator, Reason
 from .io.capture import LIMITED_SETUPS, Capture, load_capture
 from .io.load import Responses, load_responses
@@ -148,7 +148,7 @@ class TiledFit(nn.Module):
         n = {"diffuse_albedo": C, "specular_albedo": C, "roughness": 2, "mask": 1, "reason": 1}
         return {k: n.get(k, 3) for k in self.keep + ("reason",)}
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def forward(self, responses: Responses, progress: Callable[[int], None] | None = None) -> dict[str, np.ndarray]:
         spec, diff = responses.specular, responses.diffuse
         P, C, H, W = spec.shape
@@ -357,6 +357,12 @@ def fit(
     from .io.maps import check_output_dir, write_outputs
 
     check_output_dir(out, overwrite)
+    src = Path(capture_dir).resolve()
+    src = src.parent if src.is_file() else src
+    dst = Path(out).resolve()
+    if dst == src or dst in src.parents:
+        raise CaptureError(f"the output folder would replace the capture folder {src}: choose another --out",
+                           file=str(out), field="--out")
     res = fit_capture(capture_dir, method=method, device=device, tile=tile, series=series, quiet=quiet)
     t = time.perf_counter()
     cam = res.capture.camera

@@ -233,3 +233,11 @@ def test_cuda_unavailable_is_bad_input(cap, capsys):
     if torch.cuda.is_available():
         pytest.skip("CUDA is available here: --device cuda is valid input")
     check_refused(cap, capsys, "--device cuda", extra=("--device", "cuda"))
+
+
+def test_output_folder_is_the_capture(cap, capsys):
+    rc = main(["fit", str(cap), "--out", str(cap), "--quiet", "--overwrite"])
+    assert rc == 2 and "--out" in capsys.readouterr().err
+    assert (cap / "capture.json").exists()
+    rc = main(["fit", str(cap), "--out", str(cap.parent), "--quiet", "--overwrite"])
+    assert rc == 2 and (cap / "capture.json").exists()
