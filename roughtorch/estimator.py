@@ -46,6 +46,7 @@ from .moments import UNKNOWNS, MomentSolver, moments_from_unknowns
 from .patterns import PatternSet
 from .statistics import (
     eig2x2_symmetric,
+    halfvector_tangent,
     luminance,
     mean_and_covariance,
     project_2x2,
@@ -164,6 +165,10 @@ class Estimator(nn.Module):
         coverage: optional ``(axis (3,), half_angle_rad)`` of the emitter's cone: pixels whose reflection
             vector plus 2.5 sigma leave the cone are flagged ``OUTSIDE_COVERAGE``.
         require_diffuse: mask pixels without a diffuse signal when diffuse responses are given.
+        tangent: ``"halfvector"`` (default): the lobe's covariance pulled back through the mirror reflection
+            to the surface plane, then its major axis; ``"projection"``: the w-space major axis projected
+            onto the plane orthogonal to the specular normal (paper §5.2).  Identical at normal view; the
+            pull-back removes the first-order foreshortening drift at oblique views.
 
     Forward:
         specular ``(B, P, C, H, W)``, diffuse ``(B, P, C, H, W)`` or ``None``, view ``(B|1, 3, H, W)`` unit
@@ -182,12 +187,16 @@ class Estimator(nn.Module):
         min_variance: float = 0.0,
         coverage: tuple[Sequence[float], float] | None = None,
         require_diffuse: bool = True,
+        tangent: str = "halfvector",
     ) -> None:
         super().__init__()
         if not isinstance(patterns, PatternSet):
             patterns = PatternSet.from_specs(patterns)
         if method not in METHODS:
             raise PatternSetError(f"method: expected one of {METHODS}, got {method!r}")
+        if tangent not in ("halfvector", "projection"):
+            raise PatternSetError(f"tangent: expected 'halfvector' or 'projection', got {tangent!r}")
+        self.tangent = tangent
         if gradients not in ("select", "lstsq"):
             raise PatternSetError(f"gradients: expected 'select' or 'lstsq', got {gradients!r}")
         self.patterns = patterns
@@ -305,7 +314,7 @@ class Estimator(nn.Module):
         ref, _ = safe_normalize(v.mean((1, 2), keepdim=True))
 
         if self.method == "full":
-            out = _full_statistics(*moments_from_unknowns(xl), v, ref)
+            out = _full_statistics(*moments_from_unknowns(xl), v, ref, self.min_mean_length, self.tangent)
         elif self.method == "isotropic":
             out = self._isotropic(xl, v, ref)
         else:
@@ -424,9 +433,14 @@ def _flag(cond: torch.Tensor, flag: Reason) -> torch.Tensor:
 
 def _full_statistics(
     m0: torch.Tensor, m1: torch.Tensor, m2: torch.Tensor, v: torch.Tensor, ref: torch.Tensor,
-    min_mean_length: float = 0.05,
+    min_mean_length: float = 0.05, tangent: str = "halfvector",
 ) -> dict[str, torch.Tensor]:
-    """Full second-order statistics of luminance moments ``m0 (B,H,W)``, ``m1 (...,3)``, ``m2 (...,3,3)``."""
+    """Full second-order statistics of luminance moments ``m0 (B,H,W)``, ``m1 (...,3)``, ``m2 (...,3,3)``.
+
+    ``tangent``: ``"halfvector"`` pulls the lobe's covariance back through the mirror reflection
+    (:func:`~roughtorch.statistics.halfvector_tangent`); ``"projection"`` projects the w-space major axis
+    onto the plane orthogonal to the specular normal (the paper's mapping).  Both agree at normal view.
+    """
     mu, cov = mean_and_covariance(m0, m1, m2)
     r, length = safe_normalize(mu)
     e1, e2 = tangent_frame(r, v, ref)
@@ -434,7 +448,11 @@ def _full_statistics(
     lam1, lam2, ct, st = eig2x2_symmetric(a, b, c)
     axis = ct[..., None] * e1 + st[..., None] * e2
     ns, _ = specular_normal(r, v)
-    tangent, tlen = surface_tangent(axis, ns)
+    t_proj, tlen = surface_tangent(axis, ns)
+    if tangent == "halfvector":
+        t_out, _ = halfvector_tangent(a, b, c, e1, e2, ns, v, ref)
+    else:
+        t_out = t_proj
     reason = _flag((length < min_mean_length) | (tlen <= 0) | (1.0 + (r * v).sum(-1) <= 1e-6), Reason.ILL_CONDITIONED)
     return {
         "reflection": r,
@@ -442,7 +460,7 @@ def _full_statistics(
         "sigma_u": safe_sqrt(lam1),
         "sigma_v": safe_sqrt(lam2),
         "variance_minor": lam2,
-        "tangent": tangent,
+        "tangent": t_out,
         "axis": axis,
         "reason": reason,
     }
@@ -455,6 +473,7 @@ def maps_from_moments(
     view: torch.Tensor,
     diff_m0: torch.Tensor | None = None,
     diff_m1: torch.Tensor | None = None,
+    tangent: str = "halfvector",
 ) -> dict[str, torch.Tensor]:
     """The spec's maps computed directly from exact moments (ground truth for simulators).
 
@@ -468,7 +487,7 @@ def maps_from_moments(
     B, C, H, W = spec_m0.shape
     v, _ = safe_normalize(view.to(spec_m0).permute(0, 2, 3, 1).expand(B, H, W, 3))
     ref, _ = safe_normalize(v.mean((1, 2), keepdim=True))
-    out = _full_statistics(luminance(spec_m0, 1), luminance(spec_m1, 1), luminance(spec_m2, 1), v, ref)
+    out = _full_statistics(luminance(spec_m0, 1), luminance(spec_m1, 1), luminance(spec_m2, 1), v, ref, tangent=tangent)
     reason = out["reason"] | _flag(luminance(spec_m0, 1) <= 0, Reason.NONPOSITIVE_M0)
     maps = {
         "specular_albedo": spec_m0,

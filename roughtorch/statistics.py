@@ -40,6 +40,7 @@ __all__ = [
     "Eig2x2Symmetric",
     "specular_normal",
     "surface_tangent",
+    "halfvector_tangent",
     "sign_normalize_axis",
     "luminance",
     "REC709_LUMINANCE",
@@ -207,6 +208,57 @@ def surface_tangent(axis: torch.Tensor, normal: torch.Tensor) -> tuple[torch.Ten
     proj = axis - (axis * normal).sum(-1, keepdim=True) * normal
     t, n = safe_normalize(proj, eps=1e-6)
     return sign_normalize_axis(t), n
+
+
+def halfvector_tangent(
+    a: torch.Tensor,
+    b: torch.Tensor,
+    c: torch.Tensor,
+    e1: torch.Tensor,
+    e2: torch.Tensor,
+    normal: torch.Tensor,
+    view: torch.Tensor,
+    reference: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Surface tangent from the w-space covariance block pulled back through the mirror reflection.
+
+    A small tilt ``dh`` of the half vector in the surface plane (orthogonal to ``normal``) moves the mirror
+    direction ``w = 2 (v . h) h - v`` by ``dw = 2 (v . n) dh + 2 (v . dh) n``, which lies in the plane
+    orthogonal to ``r``.  With ``J`` the 2x2 matrix of this map from a continuous basis ``(t1, t2)`` of the
+    surface plane to ``(e1, e2)``, the half-vector covariance is ``J^-1 S J^-T`` for the w-space block ``S``;
+    its major axis is the surface tangent to first order in the lobe width.  At normal view ``J = 2 I`` and
+    this equals the projection of :func:`surface_tangent`; at oblique views it undoes the foreshortening of
+    the lobe along the plane of incidence, which the projection leaves in.  ``adj(J)`` replaces ``J^-1``
+    (the scale does not move the axes), so nothing is divided.
+
+    Args:
+        a, b, c: ``(...)`` entries of ``S`` in the basis ``(e1, e2)`` orthogonal to ``r``.
+        normal: ``(..., 3)`` unit specular normal; view: ``(..., 3)``; reference: axis for the surface basis.
+    Returns:
+        unit tangent ``(..., 3)`` (sign-normalised) and the major/minor ratio of the pulled-back covariance's
+        eigenvalue split (0 at isotropy).
+    """
+    t1, t2 = tangent_frame(normal, view, reference)
+    vn = (view * normal).sum(-1, keepdim=True)
+
+    def dw(t):
+        return 2.0 * vn * t + 2.0 * (view * t).sum(-1, keepdim=True) * normal
+
+    d1, d2 = dw(t1), dw(t2)
+    p, q = (e1 * d1).sum(-1), (e1 * d2).sum(-1)
+    r, s = (e2 * d1).sum(-1), (e2 * d2).sum(-1)
+    # adj(J) = [[s, -q], [-r, p]];  S' = adj(J) S adj(J)^T
+    u11, u12, u21, u22 = s, -q, -r, p
+    w11 = u11 * a + u12 * b
+    w12 = u11 * b + u12 * c
+    w21 = u21 * a + u22 * b
+    w22 = u21 * b + u22 * c
+    A = w11 * u11 + w12 * u12
+    B = w11 * u21 + w12 * u22
+    C = w21 * u21 + w22 * u22
+    l1, l2, ct, st = eig2x2_symmetric(A, B, C)
+    t = ct[..., None] * t1 + st[..., None] * t2
+    return sign_normalize_axis(t), l1 - l2
 
 
 def luminance(x: torch.Tensor, dim: int, weights=REC709_LUMINANCE) -> torch.Tensor:

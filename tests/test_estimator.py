@@ -67,7 +67,7 @@ def test_full_method_exact_on_anisotropic_lobes(names):
         Is.append(I)
         truth.append((m, r, tt))
     view = v.reshape(1, 3, 1, 1).expand(1, 3, 1, len(Is))
-    out = Estimator(ps, "full")(stack_pixels(Is), None, view)
+    out = Estimator(ps, "full", tangent="projection")(stack_pixels(Is), None, view)
     assert Estimator(ps, "auto").method == "full"
     for k, (m, r, tt) in enumerate(truth):
         l1, l2, axis, rr = tangent_block_eigen(*m)
@@ -325,3 +325,30 @@ def test_gradcheck_whole_chain_including_isotropic_pixels():
     o = est(spec, diff, view)
     sum(t.sum() for t in (o["roughness"], o["tangent"], o["reflection"])).backward()
     assert torch.isfinite(spec.grad).all()
+
+
+def test_halfvector_tangent_undoes_foreshortening():
+    # a lobe that is Gaussian in the half vector's surface coordinates (a microfacet-like lobe) seen at
+    # 40 degrees: its w-space image is foreshortened along the plane of incidence, which turns the w-space
+    # axis; the pull-back through the mirror reflection recovers the surface tangent to first order
+    ps = PatternSet.from_specs(SH_9)
+    n = Z
+    th = math.radians(40)
+    v = torch.tensor([math.sin(th), 0.0, math.cos(th)], dtype=F64)
+    tan = _unit([1.0, 1.0, 0.0])
+    bit = torch.linalg.cross(n, tan)
+    r = reflect(n, v)
+    w, q = polar_rule(r, [0.0, 1.0, 0.0], n_theta=160, n_phi=160, cos_min=0.9)
+    h = (w + v) / (w + v).norm(dim=-1, keepdim=True)
+    hx, hy = (h @ tan) / (h @ n), (h @ bit) / (h @ n)
+    R = torch.exp(-0.5 * (hx / 0.03) ** 2 - 0.5 * (hy / 0.01) ** 2) / (4 * (w * h).sum(-1).abs())
+    I = (ps(w) * (q * R)[:, None]).sum(0)
+    view = v.reshape(1, 3, 1, 1)
+    err = {}
+    for mode in ("halfvector", "projection"):
+        t = Estimator(ps, tangent=mode)(stack_pixels([I]), None, view)["tangent"][0, :, 0, 0]
+        err[mode] = math.degrees(math.acos(min(1.0, abs(float(t @ tan)))))
+    assert err["halfvector"] < 0.1, err
+    assert err["projection"] > 5 * err["halfvector"], err
+    with pytest.raises(PatternSetError):
+        Estimator(ps, tangent="bogus")
