@@ -55,6 +55,15 @@ def _pinhole(dist=DIST, K=K0, R=R0, t=T0, w=640, h=480):
     return PinholeCamera(w, h, K.tolist(), distortion=None if dist is None else list(dist), R=R.tolist(), t=t.tolist())
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Small tensors: one intra-op thread is faster on a busy 2-core runner."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 # ------------------------------------------------------------------------------------------- orthographic
 def test_orthographic_views_constant_and_right_handed(dtype):
     cam = OrthographicCamera(5, 4, view=[0, -2, 1], up=[0, 1, 1])
@@ -157,7 +166,8 @@ def test_pinhole_gradient_wrt_pixel():
 
 
 def test_dict_roundtrip():
-    for cam in (_pinhole(), _pinhole(dist=None), OrthographicCamera(3, 2, [0, 0, 2], [0, 1, 0])):
+    small = np.array([[30.0, 0, 15.5], [0, 30.0, 11.5], [0, 0, 1]])
+    for cam in (_pinhole(w=32, h=24, K=small), _pinhole(dist=None), OrthographicCamera(3, 2, [0, 0, 2], [0, 1, 0])):
         d = json.loads(json.dumps(cam.to_dict()))
         cam2 = camera_from_dict(d)
         assert type(cam2) is type(cam) and cam2.to_dict() == d
@@ -165,7 +175,7 @@ def test_dict_roundtrip():
 
 
 def test_module_buffers_follow_to():
-    cam = _pinhole()
+    cam = _pinhole(w=32, h=24)
     assert cam.K.dtype == torch.float64 and "K" in dict(cam.named_buffers())
     assert cam(dtype=torch.float32).dtype == torch.float32
 
@@ -321,3 +331,18 @@ def test_read_opencv_errors(tmp_path, text, match):
         read_opencv_calibration(p)
     with pytest.raises(CalibrationError, match="cannot read"):
         read_opencv_calibration(tmp_path / "missing.yml")
+
+
+def test_strong_distortion_newton():
+    """A strong barrel lens where kornia's 5 fixed-point steps alone are far off: Newton closes the round trip."""
+    dist = [-0.45, 0.2, 0.002, -0.001, -0.05]
+    cam = _pinhole(dist=dist)
+    plain = PinholeCamera(640, 480, K0.tolist(), distortion=dist, newton_iters=0)
+    xy = np.stack(np.meshgrid(np.linspace(-0.75, 0.75, 9), np.linspace(-0.55, 0.55, 7)), -1).reshape(-1, 2)
+    uv = _project_numpy(np.c_[xy, np.ones(len(xy))], K0, dist, np.eye(3), np.zeros(3))
+    ray = cam.pixel_to_camera_ray(torch.as_tensor(uv)).numpy()
+    np.testing.assert_allclose(ray[:, :2], xy, atol=1e-10)
+    fp = plain.pixel_to_camera_ray(torch.as_tensor(uv)).numpy()
+    assert np.abs(fp[:, :2] - xy).max() > 1e-4  # the fixed point alone has not converged here
+    with pytest.raises(Exception, match="newton_iters"):
+        PinholeCamera(4, 4, K0.tolist(), newton_iters=-1)

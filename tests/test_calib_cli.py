@@ -149,6 +149,19 @@ def test_leds_cli(tmp_path, capsys):
     assert main(["calib", "leds", files[0], str(tmp_path / "dark.png"), "--capture", str(cap), "--ball", ball,
                  "--out", str(out), "--allow-missing"]) == 2
     assert "need --layout" in _err_line(capsys)
+    # without --ball/--ball-photo the ball is looked for in the mean of the photos
+    assert main(["calib", "leds", *files[:3], "--capture", str(cap), "--out", str(out)]) == 2
+    assert "no mirror ball found" in (e := _err_line(capsys)) and "give the ball with" in e
+    lit = []
+    base = render_ball_photo(cam, c, R, supersample=2, noise=1e-3)
+    for k, d in enumerate(truth[:3]):
+        f = tmp_path / f"lit_{k}.png"
+        _png(f, 0.5 * base + render_led_photo(cam, c, R, direction=d, supersample=4))
+        lit.append(str(f))
+    assert main(["calib", "leds", *lit, "--capture", str(cap), "--out", str(out)]) == 0
+    got = read_lights_csv(out)
+    ang = torch.rad2deg(torch.acos((got.directions * truth[:3]).sum(-1).clamp(-1, 1)))
+    assert float(ang.max()) < 0.5  # ball of 100 px: sub-pixel highlights
 
 
 def test_lcd_and_emitter_images_cli(tmp_path, capsys):

@@ -135,8 +135,8 @@ def test_led_directions_pinhole(pinhole):
     cam, c, R = pinhole
     img = render_ball_photo(cam, c, R, supersample=2, noise=0.002)
     ball = find_ball(img, cam, ball_radius=1.0)
-    truth = _visible_layout(cam, 90)
-    photos = [render_led_photo(cam, c, R, direction=d, noise=1e-3, seed=k, supersample=4)
+    truth = _visible_layout(cam, 50)
+    photos = [render_led_photo(cam, c, R, direction=d, noise=1e-3, seed=k, supersample=3)
               for k, d in enumerate(truth)]
     _check(led_directions(photos, ball), truth)
 

@@ -218,14 +218,16 @@ class PinholeCamera(Camera):
         distortion: OpenCV coefficients (4, 5, 8, 12 or 14) or ``None``.
         R: ``(3, 3)`` rotation stage -> camera (default identity), orthonormal with det +1 to 1e-6.
         t: ``(3,)`` translation (default zero): ``x_cam = R x_stage + t``.
-        undistort_iters: fixed-point steps of :func:`kornia.geometry.calibration.undistort_points`
-            (default 20: the step contracts by roughly the distortion's local slope; 20 steps reach ~1e-9 of
-            the normalised coordinate for the moderate lenses of light stages, see ``tests/test_calib_camera.py``).
+        undistort_iters: fixed-point steps of :func:`kornia.geometry.calibration.undistort_points` (default 5,
+            kornia's and OpenCV's), followed by ``newton_iters`` Newton steps (default 3) on kornia's forward
+            model :func:`~kornia.geometry.calibration.distort_points`, which converge quadratically from there
+            (round trip < 1e-12 px in float64 for the lenses of ``tests/test_calib_camera.py``).
     """
 
     model = "pinhole"
 
-    def __init__(self, width: int, height: int, K, distortion=None, R=None, t=None, undistort_iters: int = 20) -> None:
+    def __init__(self, width: int, height: int, K, distortion=None, R=None, t=None, undistort_iters: int = 5,
+                 newton_iters: int = 3) -> None:
         super().__init__()
         self.width = _size(width, "width", field="camera.width")
         self.height = _size(height, "height", field="camera.height")
@@ -256,7 +258,10 @@ class PinholeCamera(Camera):
                                    f"k1, k2, p1, p2[, k3...]), got {distortion!r}", field="camera.distortion")
         if isinstance(undistort_iters, bool) or not isinstance(undistort_iters, int) or undistort_iters < 1:
             raise ShapeError(f"undistort_iters must be a positive integer, got {undistort_iters!r}")
+        if isinstance(newton_iters, bool) or not isinstance(newton_iters, int) or newton_iters < 0:
+            raise ShapeError(f"newton_iters must be a non-negative integer, got {newton_iters!r}")
         self.undistort_iters = undistort_iters
+        self.newton_iters = newton_iters
         self._dist_given = dist is not None
         # all-zero coefficients are the identity: skip the iteration (decided once, per fixed camera)
         self._distorted = dist is not None and bool((dist != 0).any())
@@ -271,10 +276,30 @@ class PinholeCamera(Camera):
     def _undistort_normalized(self, xy: torch.Tensor) -> torch.Tensor:
         if not self._distorted:
             return xy
-        eye = torch.eye(3, dtype=xy.dtype, device=xy.device)
+        dt, dev = xy.dtype, xy.device
+        eye = torch.eye(3, dtype=dt, device=dev)
+        dist = self.distortion.to(device=dev, dtype=dt)
         flat = xy.reshape(-1, 2)
-        out = undistort_points(flat, eye, self.distortion.to(device=xy.device, dtype=xy.dtype), num_iters=self.undistort_iters)
-        return out.reshape(xy.shape)
+        x = undistort_points(flat, eye, dist, num_iters=self.undistort_iters)
+        # Newton polish of distort(x) = flat (kornia's fixed point converges linearly and can stall for strong
+        # lenses); Jacobian by central differences of kornia's forward model, solved in closed form (2x2)
+        h = 1e-3 if dt in (torch.float32, torch.float16, torch.bfloat16) else 1e-6
+        ex = torch.tensor([h, 0.0], dtype=dt, device=dev)
+        ey = torch.tensor([0.0, h], dtype=dt, device=dev)
+        n = flat.shape[0]
+        for _ in range(self.newton_iters):
+            # one batched call of the forward model per step (keeps the exported graph small)
+            f = distort_points(torch.cat([x, x + ex, x - ex, x + ey, x - ey], 0), eye, dist)
+            r = f[:n] - flat
+            jx = (f[n:2 * n] - f[2 * n:3 * n]) / (2 * h)
+            jy = (f[3 * n:4 * n] - f[4 * n:]) / (2 * h)
+            a, c = jx[:, 0], jx[:, 1]
+            b, d = jy[:, 0], jy[:, 1]
+            det = a * d - b * c
+            det = torch.where(det.abs() > torch.finfo(dt).tiny, det, torch.ones_like(det))
+            step = torch.stack([(d * r[:, 0] - b * r[:, 1]) / det, (-c * r[:, 0] + a * r[:, 1]) / det], -1)
+            x = x - step
+        return x.reshape(xy.shape)
 
     def pixel_to_camera_ray(self, uv: torch.Tensor) -> torch.Tensor:
         """Camera-frame ray ``K^-1 [u', v', 1]`` (``z = 1``, not normalised) ``(..., 3)`` of pixels ``uv (..., 2)``."""

@@ -15,7 +15,8 @@ Geometry (stage frame, directions away from the object, capture-spec cameras of 
   direction (only the surface points used for parallax).
 * **Highlights** (:func:`highlight`): inside the ball (minus a 1.5 px rim band), threshold at
   ``background + frac * (peak - background)`` (and above the noise floor, ``median + 8 * 1.4826 * MAD``), keep the
-  4-connected component of the peak, weight pixels by ``min(I, saturation) - threshold`` (saturated pixels
+  4-connected component of the peak, subtract the local background (a plane fitted to a ring 2-4 px around
+  the component), weight pixels by ``min(I, saturation) - background - frac * (peak - background)`` (saturated pixels
   get equal weight, so a clipped plateau counts by area, not by its unknown true radiance), and average the
   *reflected directions* of the pixels (not their image positions).  For an orthographic camera each pixel
   covers the same reflected solid angle, ``4 A_pixel / R^2`` (``d omega_r = 4 (n . v) d omega_n``), so this is
@@ -213,8 +214,10 @@ def _edges(gray: torch.Tensor, rel_threshold: float) -> tuple[torch.Tensor, torc
     g = kornia.filters.spatial_gradient(gray[None, None], mode="sobel", order=1, normalized=True)[0, 0]
     gx, gy = g[0], g[1]
     mag = torch.sqrt(gx * gx + gy * gy)
-    top = torch.quantile(mag.flatten()[:: max(1, mag.numel() // 200000)], 0.999).item()
-    thr = rel_threshold * max(top, 1e-300)
+    sub = mag.flatten()[:: max(1, mag.numel() // 200000)]
+    top = torch.quantile(sub, 0.999).item()
+    noise = torch.quantile(sub, 0.5).item()  # most pixels are flat: the median gradient is the noise's
+    thr = max(rel_threshold * max(top, 1e-300), 8.0 * noise)
     cand = mag > thr
     cand[:2] = False
     cand[-2:] = False
@@ -334,10 +337,12 @@ def find_ball(image: torch.Tensor, camera: Camera, *, min_radius_px: float = 8.0
     radial = ((rel * dirs).sum(-1) / dist.clamp_min(1e-9)).abs()
     sel = ((dist - r).abs() < 1.5) & (radial > 0.9)
     cov = _coverage(pts[sel], cen) if sel.any() else 0.0
-    if cov < min_coverage or not (min_radius_px <= r <= rmax):
+    density = int(sel.sum()) / (2 * math.pi * max(r, 1e-9))  # edge points per pixel of outline (~1 for a ball)
+    if cov < min_coverage or density < 0.5 * min_coverage or not (min_radius_px <= r <= rmax):
         raise CalibrationError(f"{name}: no mirror ball found (best circle r = {r:.1f} px at ({cen[0]:.1f}, "
-                               f"{cen[1]:.1f}) has edges on only {100 * cov:.0f}% of its outline, need "
-                               f"{100 * min_coverage:.0f}%)")
+                               f"{cen[1]:.1f}) has edges on {100 * cov:.0f}% of its outline and "
+                               f"{100 * density:.0f}% of its length, need {100 * min_coverage:.0f}% and "
+                               f"{50 * min_coverage:.0f}%)")
     rms = float(torch.sqrt(((dist - r)[sel] ** 2).mean()))
     if isinstance(camera, OrthographicCamera):
         ball = MirrorBall.from_image_circle(camera, (float(cen[0]), float(cen[1])), r, depth=depth)
@@ -493,7 +498,27 @@ def highlight(photo: torch.Tensor, ball: MirrorBall, *, saturation: float | None
     ii, jj = torch.nonzero(comp_c, as_tuple=True)
     ii, jj = ii + a0, jj + b0
     v = g[ii, jj]
-    wts = (torch.minimum(v, torch.full_like(v, sat)) - thr).clamp_min(0.0)
+    # local background: a plane fitted to a ring 2..4 px around the component (removes the bias a sloping
+    # background, e.g. ambient light or a lit backdrop, would give the weighted centroid)
+    crop = comp_c[None, None].to(torch.float32)
+    k1 = torch.ones(1, 1, 5, 5)
+    k2 = torch.ones(1, 1, 9, 9)
+    near = F.conv2d(F.pad(crop, (4, 4, 4, 4)), k1, padding=2)[0, 0, 4:-4, 4:-4] > 0
+    far = F.conv2d(F.pad(crop, (4, 4, 4, 4)), k2, padding=4)[0, 0, 4:-4, 4:-4] > 0
+    ring = far & ~near & bmask[a0:a1, b0:b1] & ~(above[a0:a1, b0:b1])
+    ri, rj = torch.nonzero(ring, as_tuple=True)
+    base = torch.zeros_like(v)
+    base_peak = med
+    if ri.numel() >= 12:
+        A = torch.stack([torch.ones_like(ri, dtype=torch.float64), (rj + b0 - pj).to(torch.float64),
+                         (ri + a0 - pi).to(torch.float64)], -1)
+        coef = torch.linalg.lstsq(A, g[ri + a0, rj + b0][:, None]).solution[:, 0]
+        base = coef[0] + coef[1] * (jj - pj).to(torch.float64) + coef[2] * (ii - pi).to(torch.float64)
+        base_peak = float(coef[0])
+    else:
+        base = torch.full_like(v, med)
+    cut = frac * (peak - base_peak)
+    wts = (torch.minimum(v, torch.full_like(v, sat)) - base - cut).clamp_min(0.0)
     if float(wts.sum()) <= 0:
         wts = torch.ones_like(v)
     uv = torch.stack([jj + j0, ii + i0], -1).to(torch.float64)

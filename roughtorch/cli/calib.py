@@ -51,8 +51,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     def ball_args(q):
         q.add_argument("--capture", metavar="DIR", help="capture folder whose camera block is used")
         q.add_argument("--camera", metavar="JSON", help="a JSON file holding a camera block (instead of --capture)")
-        g = q.add_mutually_exclusive_group(required=True)
-        g.add_argument("--ball-photo", metavar="FILE", help="photo in which the ball stands out from the background")
+        g = q.add_mutually_exclusive_group()
+        g.add_argument("--ball-photo", metavar="FILE", help="photo in which the ball stands out from the background "
+                       "(default: look for it in the mean of the photos)")
         g.add_argument("--ball", metavar="U,V,R", help="ball image centre and radius in pixels")
         q.add_argument("--ball-radius", type=float, help="pinhole: ball radius in stage units (default 1)")
         q.add_argument("--dark", metavar="FILE", help="dark frame subtracted from every photo")
@@ -178,7 +179,7 @@ def _floats(text: str, n: int, flag: str) -> list[float]:
     return vals
 
 
-def _ball(args, cam, photo_flag: str = "ball_photo", circle_flag: str = "ball"):
+def _ball(args, cam, photo_flag: str = "ball_photo", circle_flag: str = "ball", photos=None):
     from ..calib.mirror_ball import MirrorBall, find_ball
 
     photo, circle = getattr(args, photo_flag, None), getattr(args, circle_flag, None)
@@ -187,7 +188,16 @@ def _ball(args, cam, photo_flag: str = "ball_photo", circle_flag: str = "ball"):
     if circle:
         u, v, r = _floats(circle, 3, "--" + circle_flag.replace("_", "-"))
         return MirrorBall.from_image_circle(cam, (u, v), r, ball_radius=args.ball_radius)
-    raise CalibrationError(f"give the ball with --{photo_flag.replace('_', '-')} or --{circle_flag.replace('_', '-')}")
+    flags = f"--{photo_flag.replace('_', '-')} or --{circle_flag.replace('_', '-')}"
+    if not photos:
+        raise CalibrationError(f"give the ball with {flags}")
+    sizes = {tuple(p.shape) for p in photos}
+    if len(sizes) > 1:
+        raise CalibrationError(f"photos have inconsistent sizes {sorted(sizes)}")
+    try:
+        return find_ball(torch.stack(photos).mean(0), cam, ball_radius=args.ball_radius, name="mean of the photos")
+    except CalibrationError as err:
+        raise CalibrationError(f"{err}; give the ball with {flags}") from None
 
 
 def _conditions(text: str):
@@ -241,13 +251,13 @@ def _run_leds(args) -> int:
     from ..calib.mirror_ball import label_highlights, led_directions, triangulate_leds
 
     cam = _camera(args)
-    ball = _ball(args, cam)
     layout = read_lights_csv(args.layout) if args.layout else None
     dark = _image(args.dark) if args.dark else None
     if args.all_lit:
         if layout is None:
             raise CalibrationError("--all-lit needs --layout (the approximate layout labels the highlights)")
         photo = _image(args.all_lit)
+        ball = _ball(args, cam, photos=[photo])
         if dark is not None:
             photo = photo - dark
         cal = label_highlights(photo, ball, layout.directions, saturation=args.saturation, name=args.all_lit)
@@ -258,6 +268,7 @@ def _run_leds(args) -> int:
             raise CalibrationError(f"--layout has {layout.directions.shape[0]} LEDs but {len(args.photos)} photos "
                                    f"were given")
         photos = [_image(f) for f in args.photos]
+        ball = _ball(args, cam, photos=photos)
         cal = led_directions(photos, ball, names=args.photos, saturation=args.saturation,
                              allow_missing=args.allow_missing,
                              fallback=layout.directions if layout is not None else None, dark=dark)
@@ -268,8 +279,9 @@ def _run_leds(args) -> int:
     if args.second:
         if len(args.second) != len(cal.highlights):
             raise CalibrationError(f"--second has {len(args.second)} photos for {len(cal.highlights)} LEDs")
-        ball2 = _ball(args, cam, "second_ball_photo", "second_ball")
-        cal2 = led_directions([_image(f) for f in args.second], ball2, names=args.second,
+        photos2 = [_image(f) for f in args.second]
+        ball2 = _ball(args, cam, "second_ball_photo", "second_ball", photos=photos2)
+        cal2 = led_directions(photos2, ball2, names=args.second,
                               saturation=args.saturation, dark=dark)
         directions, _, miss = triangulate_leds(cal, cal2)
         notes.append(f"parallax removed from two ball positions (median ray miss {float(miss.median()):.4g})")
@@ -328,9 +340,9 @@ def _run_lcd(args) -> int:
     from ..calib.structured_light import StructuredLightSequence, decode, direction_map, save_direction_map
 
     cam = _camera(args)
-    ball = _ball(args, cam)
     seq = StructuredLightSequence.from_dict(_read_json(Path(args.sequence)))
     photos = [_image(f) for f in args.photos]
+    ball = _ball(args, cam, photos=photos[:1])  # default: the ball in the all-white frame
     dark = _image(args.dark) if args.dark else None
     q, valid, stats = decode(photos, seq, ball, dark=dark, names=args.photos)
     dm = direction_map(ball, q, valid, (seq.width, seq.height), geometry=args.geometry, distance=args.distance,
