@@ -60,6 +60,13 @@ def pinhole():
     return cam, torch.tensor([0.02, -0.03, 0.01], dtype=torch.float64), 1.0
 
 
+@pytest.fixture(scope="module")
+def pinhole_ball(pinhole):
+    cam, c, R = pinhole
+    img = render_ball_photo(cam, c, R, supersample=2, noise=0.002)
+    return img, find_ball(img, cam, ball_radius=1.0)
+
+
 def _visible_layout(cam, n=150):
     L = geodesic_layout(n)
     keep = (L.directions @ camera_axis(cam)) > -0.75  # LEDs hidden behind the ball are not photographed
@@ -80,10 +87,9 @@ def test_find_ball_orthographic(ortho):
     assert abs(ball3.radius_px - ball.radius_px) < 1e-6
 
 
-def test_find_ball_pinhole(pinhole):
+def test_find_ball_pinhole(pinhole, pinhole_ball):
     cam, c, R = pinhole
-    img = render_ball_photo(cam, c, R, supersample=2, noise=0.002)
-    ball = find_ball(img, cam, ball_radius=1.0)
+    img, ball = pinhole_ball
     # the cone is fitted, so the centre is exact up to edge noise: compare directions from the camera
     d_true = (c - cam.center) / (c - cam.center).norm()
     d_est = (ball.center - cam.center) / (ball.center - cam.center).norm()
@@ -131,10 +137,9 @@ def test_led_directions_orthographic(ortho):
     assert rep["residual_deg"]["max"] < 0.5 and len(rep["rim"]) == int(cal.rim.sum())
 
 
-def test_led_directions_pinhole(pinhole):
+def test_led_directions_pinhole(pinhole, pinhole_ball):
     cam, c, R = pinhole
-    img = render_ball_photo(cam, c, R, supersample=2, noise=0.002)
-    ball = find_ball(img, cam, ball_radius=1.0)
+    _, ball = pinhole_ball
     truth = _visible_layout(cam, 50)
     photos = [render_led_photo(cam, c, R, direction=d, noise=1e-3, seed=k, supersample=3)
               for k, d in enumerate(truth)]

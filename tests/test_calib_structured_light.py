@@ -8,7 +8,6 @@ Acceptance (issue 5): direction maps within 0.2 deg median (we get ~0.002 deg wi
 from __future__ import annotations
 
 import json
-import math
 
 import pytest
 import torch

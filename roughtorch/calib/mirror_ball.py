@@ -38,7 +38,7 @@ import torch
 import torch.nn.functional as F
 
 from ..errors import CalibrationError
-from .camera import Camera, OrthographicCamera, PinholeCamera, pixel_grid
+from .camera import Camera, OrthographicCamera, pixel_grid
 
 __all__ = [
     "MirrorBall",
@@ -180,21 +180,59 @@ class MirrorBall:
             v = v / v.norm(dim=-1, keepdim=True)
         return self.camera.project(self.center + self.radius * n)
 
+    def bbox(self, pad: int = 3) -> tuple[int, int, int, int]:
+        """Pixel box ``(i0, i1, j0, j1)`` (rows, columns; end exclusive) holding the ball's silhouette plus ``pad``:
+        the projections of 96 points of the tangent circle (the silhouette cone's contact points)."""
+        cam = self.camera
+        if isinstance(cam, OrthographicCamera):
+            cu, cv = self.center_px
+            r = self.radius_px
+            box = (cv - r, cv + r, cu - r, cu + r)
+        else:
+            v = cam.center - self.center
+            dist = float(v.norm())
+            v = v / dist
+            a = torch.tensor([1.0, 0, 0], dtype=torch.float64) if abs(float(v[0])) < 0.9 else \
+                torch.tensor([0, 1.0, 0], dtype=torch.float64)
+            t1 = torch.linalg.cross(v, a)
+            t1 = t1 / t1.norm()
+            t2 = torch.linalg.cross(v, t1)
+            ca = self.radius / dist  # contact circle: c + R (cos b v + sin b u), cos b = R / dist
+            sa = math.sqrt(max(0.0, 1 - ca * ca))
+            ang = torch.linspace(0, 2 * math.pi, 97, dtype=torch.float64)[:-1]
+            u = torch.cos(ang)[:, None] * t1 + torch.sin(ang)[:, None] * t2
+            pts = self.center + self.radius * (ca * v + sa * u)
+            uv = cam.project(pts)
+            box = (float(uv[:, 1].min()), float(uv[:, 1].max()), float(uv[:, 0].min()), float(uv[:, 0].max()))
+        i0 = max(0, int(math.floor(box[0])) - pad)
+        i1 = min(cam.height, int(math.ceil(box[1])) + pad + 1)
+        j0 = max(0, int(math.floor(box[2])) - pad)
+        j1 = min(cam.width, int(math.ceil(box[3])) + pad + 1)
+        return i0, max(i0, i1), j0, max(j0, j1)
+
     def mask(self, margin_px: float = 0.0) -> torch.Tensor:
         """``(H, W)`` bool: pixels whose ray meets the ball, at least ``margin_px`` inside its silhouette
-        (orthographic: exact distance to the circle; pinhole: erosion by a disc of ``ceil(margin_px)``)."""
-        uv = pixel_grid(self.camera.height, self.camera.width, dtype=torch.float64)
+        (orthographic: exact distance to the circle; pinhole: erosion by a disc of ``ceil(margin_px)``).
+        Rays are traced only inside :meth:`bbox`."""
+        H, W = self.camera.height, self.camera.width
+        i0, i1, j0, j1 = self.bbox()
+        out = torch.zeros(H, W, dtype=torch.bool)
+        if i1 <= i0 or j1 <= j0:
+            return out
+        uv = pixel_grid(H, W, dtype=torch.float64)[i0:i1, j0:j1]
         hit, *_ = self.intersect(uv)
-        if margin_px <= 0:
-            return hit
-        if isinstance(self.camera, OrthographicCamera):
-            c = torch.tensor(self.center_px, dtype=torch.float64)
-            return hit & ((uv - c).norm(dim=-1) <= self.radius_px - margin_px)
-        k = int(math.ceil(margin_px))
-        yy, xx = torch.meshgrid(torch.arange(-k, k + 1), torch.arange(-k, k + 1), indexing="ij")
-        disc = ((yy * yy + xx * xx) <= margin_px * margin_px + 1e-9).to(torch.float32)[None, None]
-        outside = F.conv2d((~hit).to(torch.float32)[None, None], disc, padding=k)[0, 0] > 0
-        return hit & ~outside
+        if margin_px > 0:
+            if isinstance(self.camera, OrthographicCamera):
+                c = torch.tensor(self.center_px, dtype=torch.float64)
+                hit = hit & ((uv - c).norm(dim=-1) <= self.radius_px - margin_px)
+            else:
+                k = int(math.ceil(margin_px))
+                yy, xx = torch.meshgrid(torch.arange(-k, k + 1), torch.arange(-k, k + 1), indexing="ij")
+                disc = ((yy * yy + xx * xx) <= margin_px * margin_px + 1e-9).to(torch.float32)[None, None]
+                outside = F.conv2d(F.pad((~hit).to(torch.float32)[None, None], (k, k, k, k), value=1.0), disc)[0, 0]
+                hit = hit & ~(outside > 0)
+        out[i0:i1, j0:j1] = hit
+        return out
 
     def to_dict(self) -> dict:
         return {"center": self.center.tolist(), "radius": self.radius, "center_px": list(self.center_px),
@@ -421,11 +459,10 @@ def _ball_crop(ball: MirrorBall, rim_margin_px: float, cache: dict | None):
     if cache is not None and key in cache:
         return cache[key]
     m = ball.mask(rim_margin_px)
-    full = ball.mask(0.0)
-    if full.sum() == 0:
+    if m.sum() == 0:
         raise CalibrationError("the mirror ball is not in the image")
-    rows = torch.nonzero(full.any(1)).flatten()
-    cols = torch.nonzero(full.any(0)).flatten()
+    rows = torch.nonzero(m.any(1)).flatten()
+    cols = torch.nonzero(m.any(0)).flatten()
     i0, i1, j0, j1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
     out = ((i0, i1, j0, j1), m[i0:i1, j0:j1])
     if cache is not None:

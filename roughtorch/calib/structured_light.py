@@ -45,7 +45,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from ..errors import CalibrationError
 from ..patterns import Pattern, parse_pattern

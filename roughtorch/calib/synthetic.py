@@ -15,7 +15,7 @@ filter).  A ray hits the ball at ``x`` with normal ``n`` and reflects toward ``r
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
@@ -106,7 +106,7 @@ def render_led_photo(camera: Camera, center, radius: float, *, direction=None, p
     rp = radius / (camera.pixel_size if isinstance(camera, OrthographicCamera) else 1.0)
     if not isinstance(camera, OrthographicCamera):
         rp = float(camera.K[0, 0]) * radius / float((camera.center - c).norm())
-    o, d = camera.pixel_to_ray(uv0[None])
+    _, d = camera.pixel_to_ray(uv0[None])
     cos_t = max(float(-(n0[0] * d[0]).sum()), 0.05) if bool(hit[0]) else 0.05
     ang = led_radius if size is None else size / float((P - c).norm())
     win = int(math.ceil(4 + 2.5 * rp * ang / cos_t))
