@@ -348,11 +348,13 @@ def fit(
     tile: int = 256,
     series: str = "lstsq",
     previews: bool = True,
+    postprocess: Callable[[FitResult], None] | None = None,
 ) -> FitResult:
     """``roughtorch fit``: fit a capture folder and write the spec's outputs into ``out`` atomically.
 
     The output folder is checked first (it must be new or empty unless ``overwrite``), so bad input fails
-    before any work; nothing that looks complete is left behind on failure.
+    before any work; nothing that looks complete is left behind on failure.  ``postprocess(result)`` may add
+    maps (with their channel names in ``result.channels``) and report sections before anything is written.
     """
     from .io.maps import check_output_dir, write_outputs
 
@@ -364,6 +366,8 @@ def fit(
         raise CaptureError(f"the output folder would replace the capture folder {src}: choose another --out",
                            file=str(out), field="--out")
     res = fit_capture(capture_dir, method=method, device=device, tile=tile, series=series, quiet=quiet)
+    if postprocess is not None:
+        postprocess(res)
     t = time.perf_counter()
     cam = res.capture.camera
     right_up = None

@@ -40,35 +40,23 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
-def _fit_with_model(args: argparse.Namespace):
-    """fit_capture -> roughtorch.mapping.add_model_maps -> write_outputs (same atomic writer as pipeline.fit)."""
-    import torch
-
-    from ..io.maps import check_output_dir, write_outputs
+def _add_model_maps(args: argparse.Namespace):
+    """A :func:`roughtorch.pipeline.fit` postprocess: roughtorch.mapping.add_model_maps for ``--model``."""
     from ..mapping import add_model_maps
-    from ..pipeline import fit_capture
 
-    check_output_dir(args.out, args.overwrite)
-    res = fit_capture(args.capture, method=args.method, device=args.device, tile=args.tile, series=args.series,
-                      quiet=args.quiet)
-    res.report["mapping"] = add_model_maps(res.maps, res.channels, res.capture, args.model, device=args.device)
-    cam = res.capture.camera
-    right_up = None
-    if hasattr(cam, "right") and hasattr(cam, "up"):
-        right_up = (cam.right.double().numpy(), cam.up.double().numpy())
-    elif hasattr(cam, "R"):
-        R = torch.as_tensor(cam.R).double().numpy()
-        right_up = (R[0], -R[1])
-    write_outputs(args.out, res.maps, res.channels, res.report, overwrite=args.overwrite,
-                  with_previews=not args.no_previews, right_up=right_up)
-    return res
+    def post(res) -> None:
+        res.report["mapping"] = add_model_maps(res.maps, res.channels, res.capture, args.model, device=args.device)
+
+    return post
 
 
 def run(args: argparse.Namespace) -> int:
     from ..pipeline import fit
 
-    res = _fit_with_model(args) if getattr(args, "model", None) else fit(args.capture, args.out, method=args.method, device=args.device, quiet=args.quiet,
-              overwrite=args.overwrite, tile=args.tile, series=args.series, previews=not args.no_previews)
+    post = _add_model_maps(args) if getattr(args, "model", None) else None
+    res = fit(args.capture, args.out, method=args.method, device=args.device, quiet=args.quiet,
+              overwrite=args.overwrite, tile=args.tile, series=args.series, previews=not args.no_previews,
+              postprocess=post)
     if not args.quiet:
         r = res.report
         print(f"roughtorch fit: method {res.method}; {r['valid_pixels']} of {r['object_pixels']} object pixels valid "
