@@ -4,7 +4,6 @@ from __future__ import annotations
 import copy
 import json
 import math
-from pathlib import Path
 
 import jsonschema
 import numpy as np

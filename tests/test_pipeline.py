@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 import torch
 
-from .capture_factory import moments, sphere_geometry, write_capture
+from .capture_factory import sphere_geometry, write_capture
 from roughtorch.cli import main
 from roughtorch.io import read_image, write_exr
 from roughtorch.io.capture import load_capture
