@@ -50,7 +50,7 @@ def _material(model: str, f0: float | None) -> Material:
 def main(argv: Sequence[str] | None = None) -> dict:
     args = parse_args(__doc__, argv)
     t0 = time.perf_counter()
-    size, step = (32, 10.0) if args.quick else (160, 5.0)
+    size, step = (24, 10.0) if args.quick else (160, 5.0)
     scene = sphere_scene(size, min_cos_view=math.cos(math.radians(82.0)))
     theta = torch.rad2deg(torch.acos((scene.normal * scene.view).sum(1)[0].clamp(-1, 1)))
     obj = scene.mask[0, 0]

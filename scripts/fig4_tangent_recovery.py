@@ -65,7 +65,7 @@ def _view(size: int, tilt_deg: float) -> dict:
 def main(argv: Sequence[str] | None = None) -> dict:
     args = parse_args(__doc__, argv)
     t0 = time.perf_counter()
-    size = 48 if args.quick else 200
+    size = 40 if args.quick else 200
     tilt = 45.0
     rows, results = [], {}
     for vd in (0.0, tilt):
@@ -129,7 +129,7 @@ def _plot(results, rows, path) -> None:
         a.legend()
     fig.suptitle(f"Fig. 4 - tangent recovery, flat disk, Ward alpha_u = {ALPHA_U:g}, alpha_v = {ALPHA_V:g}, "
                  "tangent angle = atan2(y, x), continuous emitter, 9 SH")
-    save(fig, path)
+    save(fig, path, dpi=85)
 
 
 if __name__ == "__main__":
