@@ -79,6 +79,7 @@ __all__ = [
     "measured_frame",
     "layout_hash",
     "add_model_maps",
+    "measured_covariance",
     "round_trip_accuracy",
 ]
 
@@ -537,11 +538,9 @@ def invert(
     iso = torch.zeros_like(trace, dtype=torch.bool) if isotropic is None else isotropic
     if table.isotropic:
         iso = torch.ones_like(iso)
-    # start: Q from the measured covariance rotated into the frame of n_s, Ward's sigma ~ sqrt(2) alpha
+    # start: n = n_s and Q = C / 2 (the measured frame is close to (p, s) carried onto the plane orthogonal
+    # to r, and Ward's sigma ~ sqrt(2) alpha near normal view)
     n = ns
-    p, s = _plane_frame(n, v)
-    ep, es = measured_frame(ns, v, r)
-    # the measured frame is close to (p, s) rotated onto the plane orthogonal to r; start with Q = C / 2
     Q = _project_pd(0.5 * C, lo2, hi2)
     Qiso = 0.25 * trace
     eye_iso = torch.stack([torch.ones_like(trace), torch.zeros_like(trace), torch.ones_like(trace)], -1)
@@ -680,6 +679,86 @@ def _measure(model, au, av, n, v, t, leds=None, n_rot=16, rule=None, rotation=No
 
 
 # ------------------------------------------------------------------------------------------ maps
+def measured_covariance(
+    r: torch.Tensor,
+    ns: torch.Tensor,
+    v: torch.Tensor,
+    tangent: torch.Tensor,
+    sigma_u: torch.Tensor,
+    sigma_v: torch.Tensor,
+    convention: str = "halfvector",
+    lobe_axis: torch.Tensor | None = None,
+    both: bool = False,
+):
+    """The w-space 2x2 covariance ``(c_pp, c_ps, c_ss)`` in :func:`measured_frame` from the estimator's maps.
+
+    ``sigma_u, sigma_v`` are its eigenvalues' square roots; its axes come from (in order of preference):
+
+    * ``lobe_axis`` ``(N, 3)``: the w-space major axis itself;
+    * ``convention="projection"``: ``tangent`` is that axis projected along ``n_s`` onto the plane
+      orthogonal to ``n_s`` (paper §5.2), so the axis is the vector orthogonal to ``r`` projecting onto it;
+    * ``convention="halfvector"``: ``tangent`` is the major axis of ``H = L^-1 S L^-T`` with
+      ``L u = 2 (v.n_s) u + 2 (v.u) n_s`` (:func:`roughtorch.statistics.halfvector_tangent`).  With
+      ``x = L t``, ``y = L (n_s x t)``, ``S = h1 x x^T + h2 y y^T`` and ``tr S``, ``det S`` fixed by the sigmas,
+      ``h1`` solves ``X h1^2 - T h1 + D Y / G = 0`` (``X = |x|^2``, ``Y = |y|^2``, ``G = det[x y]^2``,
+      ``T = su^2 + sv^2``, ``D = su^2 sv^2``).  The root with ``h1 >= h2`` is taken; where both qualify (the
+      lobe's foreshortening rivals its anisotropy) the data are ambiguous: the less anisotropic ``H`` comes
+      first, and with ``both=True`` the result is ``(first, second, ambiguous)`` so the caller can decide (in
+      :func:`apply_mapping`: the candidate whose corrected normal is closer to the diffuse normal).
+    """
+    ep, es = measured_frame(ns, v, r)
+    su2, sv2 = sigma_u * sigma_u, sigma_v * sigma_v
+    if lobe_axis is not None or convention == "projection":
+        if lobe_axis is not None:
+            a = lobe_axis
+        else:
+            nsr = (ns * r).sum(-1, keepdim=True)
+            ok = nsr.abs() > 1e-3
+            a = tangent - (tangent * r).sum(-1, keepdim=True) / torch.where(ok, nsr, torch.ones_like(nsr)) * ns
+        a = a - (a * r).sum(-1, keepdim=True) * r
+        a, alen = safe_normalize(a)
+        fb, _ = branchless_onb(r)
+        a = torch.where((alen > 0)[..., None], a, fb)
+        b = torch.cross(r, a, dim=-1)
+        ca, cb = (ep * a).sum(-1), (es * a).sum(-1)
+        da, db = (ep * b).sum(-1), (es * b).sum(-1)
+        c = (su2 * ca * ca + sv2 * da * da, su2 * ca * cb + sv2 * da * db, su2 * cb * cb + sv2 * db * db)
+        return (c, c, torch.zeros_like(su2, dtype=torch.bool)) if both else c
+    if convention != "halfvector":
+        raise RoughtorchError(f"tangent_convention: expected 'halfvector' or 'projection', got {convention!r}")
+    t = tangent - (tangent * ns).sum(-1, keepdim=True) * ns
+    t, tl = safe_normalize(t)
+    fb, _ = branchless_onb(ns)
+    t = torch.where((tl > 0)[..., None], t, fb)
+    bt = torch.cross(ns, t, dim=-1)
+    vn = (v * ns).sum(-1, keepdim=True)
+    x = 2 * vn * t + 2 * (v * t).sum(-1, keepdim=True) * ns
+    y = 2 * vn * bt + 2 * (v * bt).sum(-1, keepdim=True) * ns
+    xp, xs = (x * ep).sum(-1), (x * es).sum(-1)
+    yp, ys = (y * ep).sum(-1), (y * es).sum(-1)
+    tiny = torch.finfo(x.dtype).tiny
+    X = (xp * xp + xs * xs).clamp_min(tiny)
+    Y = (yp * yp + ys * ys).clamp_min(tiny)
+    G = ((xp * ys - xs * yp) ** 2).clamp_min(tiny)
+    T, D = su2 + sv2, su2 * sv2
+    disc = (T * T - 4 * X * Y * D / G).clamp_min(0.0)
+    sq = torch.sqrt(disc)
+    h1p, h1m = (T + sq) / (2 * X), ((T - sq) / (2 * X)).clamp_min(tiny)
+    h2p, h2m = (T - h1p * X) / Y, (T - h1m * X) / Y
+    okp = (h1p >= h2p) & (h2p >= 0)
+    okm = (h1m >= h2m) & (h2m >= 0)
+    rp, rm = h2p / h1p.clamp_min(tiny), h2m / h1m.clamp_min(tiny)
+    use_m = okm & (~okp | (rm > rp))  # ambiguous: the less anisotropic H first
+
+    def cov(h1, h2):
+        h2 = h2.clamp_min(0.0)
+        return h1 * xp * xp + h2 * yp * yp, h1 * xp * xs + h2 * yp * ys, h1 * xs * xs + h2 * ys * ys
+
+    first = cov(torch.where(use_m, h1m, h1p), torch.where(use_m, h2m, h2p))
+    if not both:
+        return first
+    return first, cov(torch.where(use_m, h1p, h1m), torch.where(use_m, h2p, h2m)), okp & okm
+
 def _img_vec(x: torch.Tensor) -> torch.Tensor:
     v, _ = safe_normalize(x.permute(0, 2, 3, 1))
     return v
@@ -693,6 +772,7 @@ def apply_mapping(
     iterations: int = 10,
     max_spread: float = 0.05,
     max_residual: float = 0.02,
+    tangent_convention: str = "halfvector",
 ) -> dict[str, torch.Tensor]:
     """Add model parameters, corrected normals and tangents to the estimator's maps.
 
@@ -702,6 +782,9 @@ def apply_mapping(
         view: ``(B|1, 3, H, W)`` unit vectors toward the camera.
         model: one of :data:`MAPPED_MODELS`.
         table: a :class:`MappingTable` (default: the shipped continuous-emitter table of ``model``).
+        tangent_convention: how the estimator's ``tangent`` map was made (see :func:`measured_covariance`):
+            ``"halfvector"`` (the estimator's default) or ``"projection"``; a ``lobe_axis`` map, when present,
+            is used instead.
     Returns:
         A new dict: the input maps plus ``brdf_<model>`` ``(B, P, H, W)`` (channels
         ``MODELS[model].params``), ``surface_normal`` and ``surface_tangent`` ``(B, 3, H, W)``,
@@ -711,6 +794,8 @@ def apply_mapping(
     """
     if model not in MAPPED_MODELS:
         raise RoughtorchError(f"model: expected one of {MAPPED_MODELS}, got {model!r}")
+    if tangent_convention not in ("halfvector", "projection"):
+        raise RoughtorchError(f"tangent_convention: expected 'halfvector' or 'projection', got {tangent_convention!r}")
     table = table if table is not None else get_table(model)
     if table.model != model:
         raise RoughtorchError(f"table: built for {table.model!r}, expected {model!r}")
@@ -732,26 +817,25 @@ def apply_mapping(
     su = rough[:, 0].to(work).reshape(-1)
     sv = rough[:, 1].to(work).reshape(-1)
     has_t = (tan_raw * tan_raw).sum(-1) > 0.25
-    # lobe axis: orthogonal to r and projecting onto the estimator's surface tangent (along n_s)
     tn, _ = safe_normalize(tan_raw)
-    nsr = (ns * r).sum(-1, keepdim=True)
-    ok = nsr.abs() > 1e-3
-    a = tn - (tn * r).sum(-1, keepdim=True) / torch.where(ok, nsr, torch.ones_like(nsr)) * ns
-    a = a - (a * r).sum(-1, keepdim=True) * r
-    a, alen = safe_normalize(a)
-    fb, _ = branchless_onb(r)
-    a = torch.where((alen > 0)[..., None], a, fb)
-    b = torch.cross(r, a, dim=-1)
-    ep, es = measured_frame(ns, v, r)
-    ca, cb = (ep * a).sum(-1), (es * a).sum(-1)
-    da, db = (ep * b).sum(-1), (es * b).sum(-1)
-    su2, sv2 = su * su, sv * sv
-    cpp = su2 * ca * ca + sv2 * da * da
-    cps = su2 * ca * cb + sv2 * da * db
-    css = su2 * cb * cb + sv2 * db * db
+    lobe_axis = None
+    if "lobe_axis" in maps:
+        lobe_axis = maps["lobe_axis"].to(work).permute(0, 2, 3, 1).reshape(-1, 3)
+    c1, c2, amb = measured_covariance(r, ns, v, tn, su, sv, tangent_convention, lobe_axis, both=True)
     iso = ~has_t
-    out = invert(table, r, ns, (cpp, cps, css), v, isotropic=iso, iterations=iterations)
-
+    out = invert(table, r, ns, c1, v, isotropic=iso, iterations=iterations)
+    if tangent_convention == "halfvector" and lobe_axis is None and not table.isotropic:
+        # Ambiguous pull-back (the lobe's foreshortening rivals its anisotropy): both candidates reproduce
+        # the estimator's maps.  With a diffuse normal (Ma et al. 2007: an independent normal estimate) the
+        # candidate whose corrected normal agrees with it wins; without one the less anisotropic stays.
+        dn = maps.get("diffuse_normal")
+        if dn is not None and dn.shape[1] == 3 and dn.shape[0] in (1, B):
+            nd = _img_vec(dn.to(work)).expand(B, H, W, 3).reshape(-1, 3)
+            alt = invert(table, r, ns, c2, v, isotropic=iso, iterations=iterations)
+            has_d = (nd * nd).sum(-1) > 0.25
+            pick = amb & has_d & ((alt["normal"] * nd).sum(-1) > (out["normal"] * nd).sum(-1))
+            pick = pick & (alt["residual"] <= max_residual)
+            out = {k: torch.where(pick.reshape(pick.shape + (1,) * (x.dim() - 1)), alt[k], x) for k, x in out.items()}
     reason = torch.zeros_like(su, dtype=torch.int32)
     if "mask" in maps:
         reason = reason | ((maps["mask"][:, 0].reshape(-1) <= 0).to(torch.int32) * int(MappingReason.INPUT_MASKED))
@@ -829,7 +913,7 @@ def add_model_maps(
     dev = torch.device(device)
     view = capture.camera(dtype=torch.float32).to(dev)
     H, W = maps["roughness"].shape[1:]
-    keys = ("reflection", "specular_normal", "roughness", "tangent", "mask")
+    keys = ("reflection", "specular_normal", "roughness", "tangent", "mask", "diffuse_normal", "lobe_axis")
     parts: dict[str, list[np.ndarray]] = {}
     for r0 in range(0, H, rows_per_chunk):  # bounded memory: a fixed number of row bands
         sl = slice(r0, min(H, r0 + rows_per_chunk))

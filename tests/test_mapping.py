@@ -32,7 +32,7 @@ def _random_configs(N, seed, aniso, theta_max=60.0, a_lo=0.05, a_hi=0.4):
     return n, v.clone(), t, torch.as_tensor(au), torch.as_tensor(av)
 
 
-def _maps(n, v, t, au, av, leds=None, rotation=None):
+def _maps(n, v, t, au, av, leds=None, tangent="halfvector"):
     """Exact moments (continuous: quadrature; stage: LED sums) -> the estimator's maps, as a 1 x N image."""
     from roughtorch.sim import integrate_moments
 
@@ -51,7 +51,9 @@ def _maps(n, v, t, au, av, leds=None, rotation=None):
     N = n.shape[0]
     img = lambda x: x.reshape(1, 1, 1, N, *x.shape[1:])  # noqa: E731
     view = v.T.reshape(1, 3, 1, N)
-    maps = maps_from_moments(img(m0), img(m1), img(m2), view)
+    # Lambertian diffuse moments are exact: M0 = 1, M1 = 2/3 n (design notes); they give the diffuse normal
+    maps = maps_from_moments(img(m0), img(m1), img(m2), view, img(torch.ones_like(m0)), img(2.0 / 3.0 * n),
+                             tangent=tangent)
     return maps, view
 
 
@@ -85,6 +87,34 @@ def test_continuous_ward_acceptance(ward_table, aniso):
     assert float(out["mapping_mask"].mean()) > 0.95
     for k in ("brdf_ward", "surface_normal", "surface_tangent", "mapping_residual", "lobe_albedo"):
         assert torch.isfinite(out[k]).all()
+
+
+@pytest.mark.parametrize("convention", ["projection", "lobe_axis", "no_diffuse"])
+def test_tangent_conventions(ward_table, convention):
+    """The estimator's tangent as the projected w-space axis, an explicit lobe axis, or the half-vector
+    pull-back without a diffuse normal to break its ambiguity (then isotropic lobes still map exactly)."""
+    aniso = convention != "no_diffuse"
+    n, v, t, au, av = _random_configs(40, 30, aniso)
+    kw = {}
+    if convention == "projection":
+        maps, view = _maps(n, v, t, au, av, tangent="projection")
+        kw["tangent_convention"] = "projection"
+    else:
+        maps, view = _maps(n, v, t, au, av)
+        if convention == "lobe_axis":
+            ref = _maps(n, v, t, au, av, tangent="projection")[0]
+            r, tp, ns = (ref[k][0, :, 0].T for k in ("reflection", "tangent", "specular_normal"))
+            a = tp - (tp * r).sum(-1, keepdim=True) / (ns * r).sum(-1, keepdim=True) * ns
+            maps["lobe_axis"] = a.T.reshape(1, 3, 1, -1)
+        else:
+            del maps["diffuse_normal"]
+    out = M.apply_mapping(maps, view, "ward", ward_table, **kw)
+    a = out["brdf_ward"][0, :, 0].T
+    rel = torch.cat([(a[:, 0] / au - 1).abs(), (a[:, 1] / av - 1).abs()])
+    assert float(rel.median()) < 0.03 and float(torch.quantile(rel, 0.95)) < 0.10
+    assert float(_angle(out["surface_normal"][0, :, 0].T, n).median()) < 0.5
+    with pytest.raises(RoughtorchError):
+        M.apply_mapping(maps, view, "ward", ward_table, tangent_convention="sideways")
 
 
 def test_raw_sigma_is_not_a_scale_factor(ward_table):
