@@ -32,6 +32,14 @@ for ``Q`` on the three covariance equations (Jacobian by finite differences of t
 3x3 solved by the adjugate), then the normal is rotated by the minimal rotation taking the predicted
 specular normal to the measured one.  Multilinear interpolation is an explicit 16-corner gather.
 
+**From the estimator's maps** (:func:`measured_covariance`): the covariance is rebuilt from ``sigma_u``,
+``sigma_v`` and the ``tangent`` map.  The estimator's default tangent is the major axis of the lobe pulled
+back through the mirror reflection (:func:`roughtorch.statistics.halfvector_tangent`); inverting that
+pull-back has two roots where the lobe's foreshortening rivals its anisotropy (oblique views of mildly
+anisotropic or isotropic lobes).  Both candidates are inverted and the one whose corrected normal agrees
+with the diffuse normal (an independent estimate, Ma et al. 2007) is kept; a ``lobe_axis`` map (the w-space
+major axis), when given, removes the ambiguity altogether.
+
 **Stage tables**: the same built with the LED sums of a ``lights.csv`` layout, the measured statistics
 taken as the median over random orientations of the local frame (the stage is not rotation invariant) and
 their spread stored; a pixel is *unresolved* (flag, never a confident wrong number) where the measured
