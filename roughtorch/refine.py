@@ -15,7 +15,6 @@ The best iterate of each pixel is kept, so no pixel ends worse than its start on
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch

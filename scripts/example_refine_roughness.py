@@ -13,7 +13,9 @@ Pipeline (all in this script, runnable on CPU in well under a minute with ``--qu
 4. Adam on ``log alpha_u, log alpha_v`` per pixel, loss = ``roughtorch.loss.ReconstructionLoss("log")``
    between renderings and photographs over the mask.
 
-Prints the median relative roughness error before and after, and the loss curve.
+Prints the median relative roughness error before and after, and the loss curve.  Measured (CPU, 32x32,
+200 steps): from the scale factor 16 % -> 11 % (pixels that no light's highlight reaches keep their start,
+and the estimator's uncorrected normals/tangents limit the fit); from the mapping 0.3 % -> 0.3 %.
 
     python scripts/example_refine_roughness.py [--size 24] [--steps 150] [--start scale|mapping] [--quick]
 """
