@@ -69,10 +69,10 @@ def test_training_loop_decreases():
     for _ in range(30):
         opt.zero_grad()
         loss = crit(torch.sigmoid(p), y)
-        first = float(loss) if first is None else first
+        first = float(loss.detach()) if first is None else first
         loss.backward()
         opt.step()
-    assert float(loss) < 0.1 * first
+    assert float(loss.detach()) < 0.1 * first
 
 
 def test_metrics():
