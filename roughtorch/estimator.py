@@ -27,7 +27,9 @@ Methods (paper §3 and §5.2; spec ``setup`` picks the default):
 Outputs are a dict of ``(B, C, H, W)`` tensors named after the spec's files (``diffuse_albedo``,
 ``diffuse_normal``, ``specular_albedo``, ``reflection``, ``specular_normal``, ``roughness``
 (sigma_u, sigma_v), ``tangent``, ``mask``), plus ``reason`` (int32 bit flags of :class:`Reason`),
-``anisotropy`` (``1 - sigma_v / sigma_u``) and ``diffuse_normals`` (per-channel normals, ``(B, 3C, H, W)``).
+``anisotropy`` (``1 - sigma_v / sigma_u``), ``diffuse_normals`` (per-channel normals, ``(B, 3C, H, W)``) and
+``lobe_axis`` (the w-space major axis of the lobe, orthogonal to the reflection vector; ``full`` only,
+used by :mod:`roughtorch.mapping`).
 Every value is finite; pixels failing a check are 0 in ``mask`` with their reason set.
 """
 from __future__ import annotations
@@ -37,14 +39,15 @@ import math
 from collections.abc import Sequence
 
 import torch
-from torch import nn
 
 from ._checks import check_floating
+from ._float64 import Float64Module
 from .diffuse import diffuse_maps
 from .errors import PatternSetError, ShapeError
 from .moments import UNKNOWNS, MomentSolver, moments_from_unknowns
 from .patterns import PatternSet
 from .statistics import (
+    cross,
     eig2x2_symmetric,
     halfvector_tangent,
     luminance,
@@ -149,7 +152,7 @@ def _find_isotropic_axis(null: torch.Tensor, tol: float = 1e-8) -> torch.Tensor 
     return None
 
 
-class Estimator(nn.Module):
+class Estimator(Float64Module):
     """Responses to a pattern set + view vectors -> reflectance maps (paper §3, §5.2; Ma et al. 2007).
 
     Args:
@@ -303,11 +306,13 @@ class Estimator(nn.Module):
         v = view.permute(0, 2, 3, 1).expand(B, H, W, 3)
         v, _ = safe_normalize(v)
 
-        finite = torch.isfinite(specular).all(1).all(1)
-        spec = torch.where(torch.isfinite(specular), specular, torch.zeros_like(specular))
+        fin = torch.isfinite(specular)
+        finite = fin.all(1).all(1)
+        spec = torch.where(fin, specular, 0.0)
         if diffuse is not None:
-            finite = finite & torch.isfinite(diffuse).all(1).all(1)
-            diff = torch.where(torch.isfinite(diffuse), diffuse, torch.zeros_like(diffuse))
+            fin = torch.isfinite(diffuse)
+            finite = finite & fin.all(1).all(1)
+            diff = torch.where(fin, diffuse, 0.0)
         x = self.solver.unknowns(spec)  # (B, C, H, W, 9)
         albedo = x[..., 3:6].sum(-1)  # M0 per channel
         xl = luminance(x, 1)  # (B, H, W, 9)
@@ -361,13 +366,14 @@ class Estimator(nn.Module):
         maps["specular_normal"] = _to_img(ns)
         maps["roughness"] = torch.stack([su, sv], 1)
         maps["tangent"] = _to_img(out["tangent"])
-        aniso = torch.where(su > 0, 1.0 - sv / torch.where(su > 0, su, torch.ones_like(su)), torch.zeros_like(su))
+        maps["lobe_axis"] = _to_img(out.get("axis", torch.zeros_like(r)))
+        aniso = torch.where(su > 0, 1.0 - sv / torch.where(su > 0, su, 1.0), 0.0)
         maps["anisotropy"] = aniso[:, None]
         maps["mask"] = valid.to(spec.dtype)[:, None]
         maps["reason"] = reason[:, None]
         for k, t in maps.items():  # safety net: a finite output is part of the contract
             if torch.is_floating_point(t):
-                maps[k] = torch.where(torch.isfinite(t), t, torch.zeros_like(t))
+                maps[k] = torch.where(torch.isfinite(t), t, 0.0)
         return maps
 
     def _isotropic(self, xl: torch.Tensor, v: torch.Tensor, ref: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -381,7 +387,7 @@ class Estimator(nn.Module):
             var = 0.5 * (a + c)
             reason = _flag(length < self.min_mean_length, Reason.ILL_CONDITIONED)
         else:
-            d, dl = safe_normalize(torch.cross(self.iso_axis.to(r).expand_as(r), r, dim=-1), eps=1e-3)
+            d, dl = safe_normalize(cross(self.iso_axis.to(r), r), eps=1e-3)
             var = (d * (cov @ d[..., None])[..., 0]).sum(-1)
             reason = _flag((length < self.min_mean_length) | (dl <= 0), Reason.ILL_CONDITIONED)
         s = safe_sqrt(var)
@@ -404,7 +410,7 @@ class Estimator(nn.Module):
             xl = torch.where(px, torch.where(py, xs[0], xs[1]), torch.where(py, xs[2], xs[3]))
         m0 = xl[..., 3:6].sum(-1)
         ok = m0 > torch.finfo(m0.dtype).tiny
-        inv = torch.where(ok, 1.0 / torch.where(ok, m0, torch.ones_like(m0)), torch.zeros_like(m0))
+        inv = torch.where(ok, 1.0 / torch.where(ok, m0, 1.0), 0.0)
         mux, muy = xl[..., 0] * inv, xl[..., 1] * inv
         mxx, myy = xl[..., 3] * inv, xl[..., 4] * inv
         if self.has_mz:

@@ -22,9 +22,9 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 
 import torch
-from torch import nn
 
 from ._checks import check_floating, check_shape
+from ._float64 import Float64Module
 from .errors import PatternSetError, ShapeError
 from .patterns import PatternSet
 
@@ -113,7 +113,7 @@ def responses_from_moments(patterns: PatternSet, m0: torch.Tensor, m1: torch.Ten
     return m0[..., None] * c + m1 @ b.transpose(0, 1) + torch.einsum("pij,...ij->...p", A, m2)
 
 
-class MomentSolver(nn.Module):
+class MomentSolver(Float64Module):
     """Fixed least-squares operator from the ``P`` responses of each pixel to its moments.
 
     Args:

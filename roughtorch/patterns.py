@@ -30,8 +30,8 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import torch
-from torch import nn
 
+from ._float64 import Float64Module
 from .errors import PatternError, ShapeError
 
 __all__ = [
@@ -256,7 +256,7 @@ def evaluate_patterns(A: torch.Tensor, b: torch.Tensor, c: torch.Tensor, w: torc
     return quad + w @ b.to(w).transpose(0, 1) + c.to(w)
 
 
-class EvaluatePatterns(nn.Module):
+class EvaluatePatterns(Float64Module):
     """Module form of :func:`evaluate_patterns` for a fixed :class:`PatternSet` (coefficients are buffers)."""
 
     def __init__(self, patterns: "PatternSet") -> None:

@@ -23,6 +23,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from ._float64 import Float64Module
 from .errors import ShapeError
 from .statistics import safe_atan2, safe_sqrt
 
@@ -54,7 +55,7 @@ def _series_operator(angles_rad: torch.Tensor) -> torch.Tensor:
     return torch.linalg.pinv(X)  # (3, K)
 
 
-class PolarizerSeriesFit(nn.Module):
+class PolarizerSeriesFit(Float64Module):
     """Least-squares fit of ``a + b cos 2(theta - phi)`` to a series of polarizer angles (degrees).
 
     Args:

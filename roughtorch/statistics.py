@@ -28,6 +28,8 @@ import torch
 from torch import nn
 
 __all__ = [
+    "cross",
+    "dot",
     "safe_sqrt",
     "safe_normalize",
     "safe_atan2",
@@ -50,6 +52,19 @@ REC709_LUMINANCE = (0.2126, 0.7152, 0.0722)
 """Rec. 709 / sRGB luminance weights of linear R, G, B (used to combine channels for geometry)."""
 
 
+def cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Cross product over the last dimension, broadcasting (component form: faster than
+    ``torch.linalg.cross`` with expanded inputs on CPU, and plain elementwise ops in ONNX)."""
+    ax, ay, az = a.unbind(-1)
+    bx, by, bz = b.unbind(-1)
+    return torch.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], -1)
+
+
+def dot(a: torch.Tensor, b: torch.Tensor, keepdim: bool = False) -> torch.Tensor:
+    """Dot product over the last dimension, broadcasting."""
+    return (a * b).sum(-1, keepdim=keepdim)
+
+
 def _tiny(x: torch.Tensor) -> torch.Tensor:
     return torch.as_tensor(torch.finfo(x.dtype).tiny, dtype=x.dtype, device=x.device)
 
@@ -60,7 +75,7 @@ _SPLIT_EPS = {torch.float64: 1e-9, torch.float32: 1e-6}
 def safe_sqrt(x: torch.Tensor) -> torch.Tensor:
     """``sqrt(max(x, 0))`` with gradient 0 (not inf/NaN) at and below 0."""
     pos = x > 0
-    return torch.where(pos, torch.sqrt(torch.where(pos, x, torch.ones_like(x))), torch.zeros_like(x))
+    return torch.where(pos, torch.sqrt(torch.where(pos, x, 1.0)), 0.0)
 
 
 def safe_normalize(v: torch.Tensor, eps: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -71,15 +86,15 @@ def safe_normalize(v: torch.Tensor, eps: float | None = None) -> tuple[torch.Ten
     n2 = (v * v).sum(-1, keepdim=True)
     e = torch.finfo(v.dtype).eps if eps is None else eps
     ok = n2 > e * e
-    n = torch.sqrt(torch.where(ok, n2, torch.ones_like(n2)))
-    unit = torch.where(ok, v / n, torch.zeros_like(v))
-    return unit, torch.where(ok, n, torch.zeros_like(n))[..., 0]
+    n = torch.sqrt(torch.where(ok, n2, 1.0))
+    unit = torch.where(ok, v / n, 0.0)
+    return unit, torch.where(ok, n, 0.0)[..., 0]
 
 
 def safe_atan2(y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """``atan2(y, x)`` in (-pi, pi], 0 with zero gradient at ``x = y = 0``."""
     ok = (x * x + y * y) > _tiny(x)
-    return torch.where(ok, torch.atan2(torch.where(ok, y, torch.zeros_like(y)), torch.where(ok, x, torch.ones_like(x))), torch.zeros_like(x))
+    return torch.where(ok, torch.atan2(torch.where(ok, y, 0.0), torch.where(ok, x, 1.0)), 0.0)
 
 
 def mean_and_covariance(
@@ -90,7 +105,7 @@ def mean_and_covariance(
     Where ``M0 <= tiny`` both are 0 (the caller masks such pixels as "M0 <= 0").
     """
     ok = m0 > _tiny(m0)
-    inv = torch.where(ok, 1.0 / torch.where(ok, m0, torch.ones_like(m0)), torch.zeros_like(m0))
+    inv = torch.where(ok, 1.0 / torch.where(ok, m0, 1.0), 0.0)
     mu = m1 * inv[..., None]
     cov = m2 * inv[..., None, None] - mu[..., :, None] * mu[..., None, :]
     return mu, cov
@@ -99,7 +114,7 @@ def mean_and_covariance(
 def branchless_onb(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Orthonormal ``(b1, b2)`` with ``(b1, b2, n)`` right-handed (Duff et al. 2017, branchless ONB)."""
     x, y, z = n.unbind(-1)
-    s = torch.where(z >= 0, torch.ones_like(z), -torch.ones_like(z))
+    s = torch.where(z >= 0, 1.0, -1.0).to(n.dtype)
     a = -1.0 / (s + z)
     b = x * y * a
     b1 = torch.stack([1.0 + s * x * x * a, s * b, -s * x], -1)
@@ -113,13 +128,12 @@ def rotate_minimal(u: torch.Tensor, p: torch.Tensor, q: torch.Tensor) -> torch.T
     ``R u = c u + k x u + k (k . u) / (1 + c)`` with ``k = p x q``, ``c = p . q``; defined for ``c > -1``
     (where ``1 + c`` is tiny the result is taken as ``-u`` reflected about ``p``'s plane: masked upstream).
     """
-    k = torch.cross(p.expand_as(q), q, dim=-1)
-    c = (p * q).sum(-1, keepdim=True)
+    k = cross(p, q)
+    c = dot(p, q, keepdim=True)
     den = 1.0 + c
     ok = den > torch.finfo(u.dtype).eps
-    inv = torch.where(ok, 1.0 / torch.where(ok, den, torch.ones_like(den)), torch.zeros_like(den))
-    ku = (k * u).sum(-1, keepdim=True)
-    return c * u + torch.cross(k.expand_as(u), u, dim=-1) + k * ku * inv
+    inv = torch.where(ok, 1.0 / torch.where(ok, den, 1.0), 0.0)
+    return c * u + cross(k, u) + k * (dot(k, u, keepdim=True) * inv)
 
 
 def tangent_frame(
@@ -192,11 +206,8 @@ def specular_normal(r: torch.Tensor, view: torch.Tensor) -> tuple[torch.Tensor, 
 def sign_normalize_axis(t: torch.Tensor, tol: float = 1e-6) -> torch.Tensor:
     """Flip axial directions so the first of (x, y, z) with ``|t_i| > tol`` is positive."""
     x, y, z = t.unbind(-1)
-    one = torch.ones_like(x)
-    sx = torch.where(x < 0, -one, one)
-    sy = torch.where(y < 0, -one, one)
-    sz = torch.where(z < 0, -one, one)
-    s = torch.where(x.abs() > tol, sx, torch.where(y.abs() > tol, sy, sz))
+    neg = torch.where(x.abs() > tol, x < 0, torch.where(y.abs() > tol, y < 0, z < 0))
+    s = torch.where(neg, -1.0, 1.0).to(t.dtype)
     return t * s[..., None]
 
 

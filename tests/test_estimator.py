@@ -352,3 +352,15 @@ def test_halfvector_tangent_undoes_foreshortening():
     assert err["projection"] > 5 * err["halfvector"], err
     with pytest.raises(PatternSetError):
         Estimator(ps, tangent="bogus")
+
+
+def test_float64_constants_survive_dtype_round_trips():
+    # .float() then .double() must not leave a float32-rounded operator behind (e3nn-style constants)
+    ps = PatternSet.from_specs(SH_9)
+    est = Estimator(ps)
+    op = est.solver.operator.clone()
+    est.float().double()
+    assert est.solver.operator.dtype == F64 and torch.equal(est.solver.operator, op)
+    I, m, _, _ = lobe_pixel(ps, _unit([0.2, -0.1, 1]), Z, _unit([1.0, 0.5, 0]), 0.25, 0.08, n_rule=32)
+    out = est.half()(stack_pixels([I]), None, Z.reshape(1, 3, 1, 1))
+    torch.testing.assert_close(out["roughness"][0, 0, 0, 0], tangent_block_eigen(*m)[0].sqrt(), rtol=1e-9, atol=0)
