@@ -10,7 +10,9 @@ and their moments ``M0 = int R``, ``M1 = int w R``, ``M2 = int w w^T R`` (paper 
 are taken over the emitter's support:
 
 * continuous sphere: the specular part by the quadrature of :mod:`.quadrature` around the mirror
-  direction ``r = 2 (n.v) n - v``; the diffuse part analytically, ``M0 = 1``, ``M1 = 2/3 n``,
+  direction ``r = 2 (n.v) n - v`` (for the registry models ``ward``, ``beckmann`` and ``ggx`` the same rule
+  through the fused local-frame kernel of :mod:`.lobe_kernel`, ~10x faster; other models and callables through
+  :func:`~.quadrature.integrate_moments`); the diffuse part analytically, ``M0 = 1``, ``M1 = 2/3 n``,
   ``M2 = (I + n n^T)/4``;
 * cone (LCD panel, reflective dome): both parts by the quadrature with the cone cut as an interval end;
 * discrete LEDs (directions ``l_i``, weights ``W_i``): ``M0 = sum_i W_i Rbar_i``, ``M1 = sum_i W_i Rbar_i l_i``,
@@ -33,6 +35,7 @@ import torch
 
 from ..errors import RoughtorchError, ShapeError
 from ..patterns import ConeEmitter, ContinuousEmitter, Emitter, LEDEmitter
+from .lobe_kernel import fused_supported, lobe_moments
 from .quadrature import DEFAULT_RULE, QuadratureRule, frame, integrate_moments
 from .scenes import Scene
 
@@ -303,11 +306,27 @@ def reflectance_moments(
         sel = torch.nonzero(labels == k, as_tuple=False)[:, 0]
         if sel.numel() == 0:
             continue
-        pk = {key: p[sel] for key, p in params.items() if accepted is None or key in accepted}
         if accepted is not None:
             missing = [a for a in _required(model) if a not in params]
             if missing:
                 raise RoughtorchError(f"brdf {name!r}: missing parameter(s) {missing} in params")
+        everywhere = sel.shape[0] == npix
+
+        def rows(x: torch.Tensor, sel=sel, everywhere=everywhere) -> torch.Tensor:
+            return x if everywhere else x[sel]
+
+        pk64 = {key: rows(p) for key, p in params64.items() if accepted is None or key in accepted}
+        axis = None
+        cos_half = None
+        if isinstance(emitter, ConeEmitter):
+            axis = emitter.axis.to(torch.float64)[None].expand(sel.shape[0], 3)
+            cos_half = emitter.cos_half
+        if not is_led and fused_supported(model, pk64):  # Ward / Beckmann / GGX: local-frame kernel
+            spec[0][sel], spec[1][sel], spec[2][sel] = lobe_moments(
+                model, rows(r64), rows(n64), rows(v64), rows(t64), pk64, lobe_scale(pk64, rows(cos_v)), rule, dtype,
+                axis, cos_half)
+            continue
+        pk = {key: p[sel] for key, p in params.items() if accepted is None or key in accepted}
         ns, vs, ts = _planar(n[sel]), _planar(v[sel]), _planar(t[sel])
 
         def R(w: torch.Tensor, idx: torch.Tensor, ns=ns, vs=vs, ts=ts, pk=pk, fn=fn) -> torch.Tensor:
@@ -324,13 +343,9 @@ def reflectance_moments(
                 out[idx] = (vals.reshape(-1, N, K) * sw_d).sum(-1).to(torch.float64)
             spec_led[sel] = out
             continue
-        scale = lobe_scale({q: p.to(torch.float64) for q, p in pk.items()}, cos_v[sel]).to(dtype)
-        axis = None
-        cos_half = None
-        if isinstance(emitter, ConeEmitter):
-            axis = emitter.axis.to(dtype)[None].expand(sel.shape[0], 3)
-            cos_half = emitter.cos_half
-        m0, m1, m2 = integrate_moments(R, r64[sel].to(dtype), ns, scale, rule, axis, cos_half)
+        scale = lobe_scale(pk64, rows(cos_v)).to(dtype)
+        m0, m1, m2 = integrate_moments(R, r64[sel].to(dtype), ns, scale, rule,
+                                       None if axis is None else axis.to(dtype), cos_half)
         spec[0][sel], spec[1][sel], spec[2][sel] = m0, m1, m2
 
     if is_led:

@@ -150,7 +150,10 @@ class SimResult:
             p = int(e["_index"])
             D, S = self.diffuse[0, p], self.specular[0, p]
         img = polarized_image(D, S, e["polarization"], self.extinction, self._phi if self._phi is not None else 0.0)
-        return img * float(e.get("exposure", 1.0)) * self.scene.mask[0].to(img.dtype)
+        exposure = float(e.get("exposure", 1.0))
+        if exposure != 1.0:
+            img = img * exposure
+        return img * self.scene.mask[0]  # bool mask: promotes to the image dtype in the product
 
     def images(self) -> Iterator[tuple[dict[str, Any], torch.Tensor]]:
         """``(entry, image (3, H, W) in self.dtype)`` in order; noise drawn from one seeded generator."""
@@ -191,6 +194,18 @@ def _colour(moments: PixelMoments, rgb: torch.Tensor, H: int, W: int, which: str
     m1 = c[..., None] * m1.reshape(1, H, W, 3)
     m2 = c[..., None, None] * m2.reshape(1, H, W, 3, 3)
     return m0[None], m1[None], m2[None]
+
+
+def _responses(patterns: PatternSet, moments: PixelMoments, rgb: torch.Tensor, H: int, W: int,
+               which: str) -> torch.Tensor:
+    """Responses ``(1, P, 3, H, W)`` of the ``which`` part: the forward model
+    (:func:`roughtorch.moments.responses_from_moments`) on the colourless moments of the masked pixels, times
+    the RGB map ``(1, 3, H, W)`` (equal to the responses of the coloured moments, by linearity)."""
+    r = responses_from_moments(patterns, getattr(moments, f"{which}_m0"), getattr(moments, f"{which}_m1"),
+                               getattr(moments, f"{which}_m2"))  # (Np, P)
+    full = torch.zeros(r.shape[1], H * W, dtype=torch.float64)
+    full[:, moments.index] = r.transpose(0, 1)
+    return (full.reshape(1, -1, 1, H, W) * rgb[:, None]).contiguous()
 
 
 def simulate_capture(
@@ -247,10 +262,8 @@ def simulate_capture(
     diff_rgb = _as_map(material.diffuse_albedo, "diffuse_albedo", H, W, 3)
     sm0, sm1, sm2 = _colour(mom, spec_rgb, H, W, "spec")
     dm0, dm1, dm2 = _colour(mom, diff_rgb, H, W, "diff")
-    S = responses_from_moments(ps, sm0, sm1, sm2)  # (1, 3, H, W, P)
-    D = responses_from_moments(ps, dm0, dm1, dm2)
-    S = S.permute(0, 4, 1, 2, 3).contiguous()
-    D = D.permute(0, 4, 1, 2, 3).contiguous()
+    S = _responses(ps, mom, spec_rgb, H, W, "spec")  # (1, P, 3, H, W)
+    D = _responses(ps, mom, diff_rgb, H, W, "diff")
     phi = material.polarization_angle
     phi_t = None if isinstance(phi, (int, float)) and phi == 0 else _as_map(phi, "polarization_angle", H, W)[0]
     entries: list[dict[str, Any]] = []

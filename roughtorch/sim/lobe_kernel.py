@@ -1,0 +1,299 @@
+"""Fused per-pixel moment quadrature of the Ward, Beckmann and GGX lobes, evaluated in the rule's local frame.
+
+This is the fast path of :func:`~roughtorch.sim.reflectance.reflectance_moments` for the registry models
+``ward``, ``beckmann`` and ``ggx`` under the continuous and cone emitters.  It integrates the same rule as
+:func:`~roughtorch.sim.quadrature.integrate_moments` (same nodes and weights, :mod:`.quadrature`) and the same
+BRDF formulas as :mod:`roughtorch.brdf` (agreement to 1e-12 in float64 is tested in
+``tests/test_sim_lobe_kernel.py``), but never forms node direction vectors.
+
+**Local-frame geometry.** With the rule's frame ``(e1, e2, c)``, ``d(phi) = cos(phi) e1 + sin(phi) e2`` and the
+half-angle quantities ``p = sin(rho/2) cos(rho/2)``, ``m = sin^2(rho/2)`` (so ``sin(rho) = 2 p`` and
+``cos(rho) = 1 - 2 m`` without cancellation near the lobe centre), a node is
+``w = cos(rho) c + sin(rho) d(phi)`` and for every per-pixel vector ``a`` (normal, tangent, bitangent, view)
+
+    a.w = a_c - 2 a_c m + 2 a_d(phi) p,        a_c = a.c,   a_d(phi) = cos(phi) a.e1 + sin(phi) a.e2,
+
+two fused multiply-adds per node with coefficients computed per pixel (and azimuth) in float64.  The models
+depend on the halfway vector only through ``s = w + v`` (Walter 2005; Walter et al. 2007 eq. 20), whose
+tangent-plane components ``s.t = (t.c + t.v) - 2 t_c m + 2 t_d p`` have their constant ``t.c + t.v`` formed in
+float64 (it is 0 for the mirror centre): float32 node arithmetic never cancels O(1) terms at the peak.  Ward's
+``1/alpha`` is folded into those coefficients.
+
+**Radial map in one exponential.** The rule's ``rho = lo + s (e^(lam x) - 1)`` with weight
+``w_u s lam e^(lam x) dx/du sin(rho) (2 pi / A)`` is evaluated as ``y = lam x + log(w_u dx/du)``,
+``rho / 2 = (lo - s)/2 + s e^y / (2 w_u dx/du)``; for Ward the lobe's ``exp(-E)`` and the weight's ``e^y``
+share one ``exp(y - E)``.
+
+**Moments.** Radial sums per (pixel, azimuth) of ``q = R x weight`` times ``1, p, m, p m, m^2`` (and
+``p^2 = m - m^2``, no cancellation as ``m^2 << m`` near the centre) give every local moment by one float64
+azimuthal sum (``M1_z = sum (S0 - 2 Sm)``, ``M2_zz = sum (S0 - 4 Sm + 4 Smm)``,
+``M2_xz = sum cos(phi) (2 Sp - 4 Spm)``, ...); :func:`~roughtorch.sim.quadrature.local_to_stage` rotates them in
+float64.
+
+**CPU parallelism.** Pixels are processed in blocks by ``torch.get_num_threads()`` Python worker threads
+(torch releases the GIL inside kernels); every node array stays below ATen's intra-op grain size (32768
+elements), so each op runs on its calling thread.  This avoids one OpenMP fork/join per elementwise op, which
+on a loaded 2-core machine costs more than the arithmetic.  Results do not depend on the thread count.
+
+**Underflow.** Ward's node value ``exp(y - E)`` is floored at ``e^cut``, ``cut = 0.7 log(finfo(dtype).tiny)``
+(float32: ``e^-61 ~ 3e-27``; float64: ``e^-496``), relative to a lobe peak of ``e^y <= e^8``: far below the
+working precision, and it keeps ``exp`` and every later product out of the underflow and denormal paths
+(each ~20-50x slower per element on x86).  Only a pixel whose lobe lies entirely outside a cone emitter (true
+``M0`` below ``e^cut``) sees it, as an absolute ``M0`` of that order.
+
+The working precision ``dtype`` (float32 by default) applies to the per-node arithmetic only.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from concurrent.futures import ThreadPoolExecutor
+
+import torch
+
+from ..brdf.fresnel import dielectric, schlick
+from ..brdf.microfacet import ALPHA_MIN, beckmann_d, beckmann_lambda, ggx_d, ggx_lambda
+from ..errors import RoughtorchError
+from .quadrature import DEFAULT_RULE, QuadratureRule, _gauss_legendre01, _intervals, frame, local_to_stage
+
+__all__ = ["FUSED_MODELS", "fused_supported", "lobe_moments"]
+
+FUSED_MODELS = ("ward", "beckmann", "ggx")
+_PARAMS = frozenset({"alpha_u", "alpha_v", "f0", "ior"})
+_GRAIN = 32768  # at::internal::GRAIN_SIZE: smaller elementwise ops run on the calling thread
+_CUT = 0.7  # Ward's log node value is floored at 0.7 log(finfo.tiny) (module docstring)
+_BLOCK_PIXELS = 256  # pixels per worker task (float64 per-pixel prep stays below the grain size too)
+
+
+def fused_supported(model: object, params: Mapping[str, torch.Tensor]) -> bool:
+    """Whether :func:`lobe_moments` evaluates ``model`` with these parameters (no autograd through it)."""
+    if not (isinstance(model, str) and model in FUSED_MODELS and {"alpha_u", "alpha_v"} <= set(params)
+            and set(params) <= _PARAMS and not (model == "ward" and "ior" in params)):
+        return False
+    return not (torch.is_grad_enabled() and any(p.requires_grad for p in params.values()))
+
+
+def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return (a * b).sum(-1)
+
+
+def _lin(k: torch.Tensor, cm: torch.Tensor, cp: torch.Tensor, m: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    """``k + cm m + cp p`` (node arrays ``m, p``; per-pixel ``k, cm``, per-azimuth ``cp``)."""
+    return torch.addcmul(k, cm, m).addcmul_(cp, p)
+
+
+class _Block:
+    """Per-pixel float64 coefficients of one block of pixels, cast to the working dtype and shaped to broadcast
+    against the node arrays ``(P, I, A, R)``."""
+
+    def __init__(self, model, c, n, v, t, params, scale, cosphi, sinphi, cone_axis, cos_half, dtype):
+        f64 = torch.float64
+        fi = torch.finfo(dtype)
+        t = t - _dot(t, n)[:, None] * n
+        t = t * torch.rsqrt(_dot(t, t).clamp_min(torch.finfo(f64).tiny))[:, None]
+        b = torch.linalg.cross(n, t, dim=-1)
+        e1, e2 = frame(c)
+        lo, hi, _ = _intervals(c, n, e1, e2, cosphi, sinphi, cone_axis, cos_half)  # (B, I, A)
+        lam = torch.log1p((hi - lo).clamp_min(0.0) / scale[:, None, None])
+        au = params["alpha_u"].clamp_min(ALPHA_MIN)
+        av = params["alpha_v"].clamp_min(ALPHA_MIN)
+        cos_o64 = _dot(n, v)
+        valid = (cos_o64 > 0).to(f64)
+        cos_o = cos_o64.clamp_min(float(fi.eps))
+        self.model, self.dtype, self.eps, self.tiny = model, dtype, float(fi.eps), float(fi.tiny)
+        self.log_cut = _CUT * math.log(fi.tiny)
+
+        def pix(x: torch.Tensor) -> torch.Tensor:  # (B,) -> (B, 1, 1, 1)
+            return x.to(dtype)[:, None, None, None]
+
+        def coef(a: torch.Tensor, k: torch.Tensor | None = None, f: torch.Tensor | float = 1.0):
+            """``(k, cm, cp)`` of ``f a.w`` (``k`` replaces the constant ``a.c``, e.g. by ``s.a``)."""
+            ac = _dot(a, c)
+            ad = _dot(a, e1)[:, None] * cosphi + _dot(a, e2)[:, None] * sinphi  # (B, A)
+            f = torch.as_tensor(f, dtype=f64)
+            fb = f[:, None] if f.dim() else f
+            return (pix((ac if k is None else k) * f), pix(-2.0 * ac * f),
+                    (2.0 * ad * fb).to(dtype)[:, None, :, None])
+
+        # radial map: y = lam x + log g, rho/2 = h0 + hs e^y (g = w_u dx/du per radial node, module docstring)
+        self.lam = lam.to(dtype)[..., None]
+        self.h0 = ((lo - scale[:, None, None]) * 0.5).to(dtype)[..., None]
+        self.scale = scale
+        # azimuthal trapezoid weight, s lam from drho, 2 from sin(rho) = 2 p, and the per-pixel model constant
+        if model == "ward":
+            k = valid / (4.0 * math.pi * au * av * torch.sqrt(cos_o))
+        else:
+            k = valid / (4.0 * cos_o)
+        self.cw = ((2 * math.pi / cosphi.shape[0]) * 2.0 * scale[:, None, None] * lam * k[:, None, None]).to(
+            dtype)[..., None]
+        self.n = coef(n)
+        if model == "ward":  # s.t / alpha_u, s.b / alpha_v
+            self.su = coef(t, _dot(t, c) + _dot(t, v), 1.0 / au)
+            self.sv = coef(b, _dot(b, c) + _dot(b, v), 1.0 / av)
+        else:
+            self.su = coef(t, _dot(t, c) + _dot(t, v))
+            self.sv = coef(b, _dot(b, c) + _dot(b, v))
+            self.t, self.b = coef(t), coef(b)
+            lam_fn = beckmann_lambda if model == "beckmann" else ggx_lambda
+            self.lam_o1 = pix(1.0 + lam_fn(_dot(v, t), _dot(v, b), cos_o, au, av))
+        self.cos_o = pix(cos_o)
+        self.au, self.av = pix(au), pix(av)
+        self.fresnel = None
+        if model != "ward" or "f0" in params or "ior" in params:
+            self.v = coef(v)
+        if "f0" in params or "ior" in params:
+            self.fresnel = (schlick, pix(params["f0"])) if "f0" in params else (dielectric, pix(params["ior"]))
+
+    def rows(self, sl: slice) -> "_Block":
+        """The same coefficients for the pixels ``sl`` of the block."""
+        out = _Block.__new__(_Block)
+        for key, val in vars(self).items():
+            if isinstance(val, torch.Tensor):
+                val = val[sl]
+            elif isinstance(val, tuple):
+                val = tuple(x[sl] if isinstance(x, torch.Tensor) else x for x in val)
+            out.__dict__[key] = val
+        return out
+
+
+def _node_sums(bk: _Block, x: torch.Tensor, log_g: torch.Tensor, hs: torch.Tensor) -> torch.Tensor:
+    """Radial sums ``(P, 5, A)`` (float64) of ``q x (1, p, m, p m, m^2)`` for the block rows ``bk``; radial
+    nodes ``x (R,)``, ``log_g (R,)`` and ``hs = s / (2 g)`` ``(P, 1, 1, R)`` (module docstring)."""
+    y = torch.addcmul(log_g, bk.lam, x)  # (P, I, A, R): lam x + log g
+    ey = torch.exp(y)
+    h = torch.addcmul(bk.h0, hs, ey)  # rho / 2
+    sh = torch.sin(h)
+    p = h.cos_().mul_(sh)
+    m = sh.square_()
+    wn = _lin(*bk.n, m, p)  # n.w
+    wv = None if bk.model == "ward" and bk.fresnel is None else _lin(*bk.v, m, p)  # w.v
+    if bk.model == "ward":
+        sv = _lin(*bk.sv, m, p)
+        e = _lin(*bk.su, m, p).square_().addcmul_(sv, sv)  # (s.t / au)^2 + (s.b / av)^2
+        e.div_((wn + bk.cos_o).square_())  # / (s.n)^2
+        # exp(-E) e^y, floored at e^cut (module docstring): smaller values would take exp's underflow path and
+        # make denormals in the products below (each ~20-50x slower per element)
+        q = torch.sub(y, e).clamp_min_(bk.log_cut).exp_()
+        q.mul_(wn.clamp_min_(0.0).sqrt_())  # f cos_i = exp(-E) sqrt(cos_i) / (4 pi au av sqrt(cos_o))
+    else:
+        q = _microfacet(bk, m, p, wn, wv).mul_(ey)
+    if bk.fresnel is not None:
+        fn, arg = bk.fresnel
+        cos_d = wv.mul_(0.5).add_(0.5).clamp_min_(0.0).sqrt_().clamp_(bk.eps, 1.0)  # |w + v| / 2
+        q.mul_(fn(cos_d, arg))
+    q.mul_(p).mul_(bk.cw)  # x weight
+    qp, qm = q * p, q * m
+    dims = (1, 3)
+    return torch.stack([q.sum(dims), qp.sum(dims), qm.sum(dims), qp.mul_(m).sum(dims), qm.mul_(m).sum(dims)],
+                       1).to(torch.float64)
+
+
+def _microfacet(bk: _Block, m: torch.Tensor, p: torch.Tensor, wn: torch.Tensor, wv: torch.Tensor) -> torch.Tensor:
+    """``f_r cos_i`` of the Cook-Torrance model with correlated Smith G2 (:mod:`roughtorch.brdf.microfacet`)."""
+    eps = bk.eps
+    cos_i = wn.clamp_min(eps)
+    inv = torch.rsqrt((2.0 * wv).add_(2.0).clamp_min_(bk.tiny))  # 1 / |w + v|
+    dist = beckmann_d if bk.model == "beckmann" else ggx_d
+    lam = beckmann_lambda if bk.model == "beckmann" else ggx_lambda
+    d = dist(_lin(*bk.su, m, p).mul_(inv), _lin(*bk.sv, m, p).mul_(inv), (cos_i + bk.cos_o).mul_(inv).clamp_min_(eps),
+             bk.au, bk.av)
+    li = lam(_lin(*bk.t, m, p), _lin(*bk.b, m, p), cos_i, bk.au, bk.av)
+    return d.div_(li.add_(bk.lam_o1)).div_(cos_i).mul_(wn.clamp_min(0.0))
+
+
+def lobe_moments(
+    model: str,
+    centre: torch.Tensor,
+    normal: torch.Tensor,
+    view: torch.Tensor,
+    tangent: torch.Tensor,
+    params: Mapping[str, torch.Tensor],
+    scale: torch.Tensor,
+    rule: QuadratureRule = DEFAULT_RULE,
+    dtype: torch.dtype = torch.float32,
+    cone_axis: torch.Tensor | None = None,
+    cos_half: float | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Moments ``M0, M1, M2`` of ``R(w) = f_r(w, v) max(0, n.w)`` for a fused model (module docstring).
+
+    Args:
+        model: ``"ward"``, ``"beckmann"`` or ``"ggx"`` (registry names; microfacet with correlated Smith G2).
+        centre: ``(Np, 3)`` rule centres (the mirror directions); normal, view, tangent: ``(Np, 3)`` unit
+            vectors (the tangent is orthogonalised against the normal).
+        params: ``alpha_u``, ``alpha_v`` ``(Np,)`` and optionally ``f0`` or (microfacet) ``ior`` ``(Np,)``.
+        scale: ``(Np,)`` radial lobe scale of the rule (radians).
+        rule, cone_axis ``(Np, 3)``, cos_half: as :func:`~roughtorch.sim.quadrature.integrate_moments`.
+        dtype: working precision of the node arithmetic (per-pixel coefficients and sums are float64).
+
+    Returns:
+        ``M0 (Np,)``, ``M1 (Np, 3)``, ``M2 (Np, 3, 3)`` in float64 (stage frame).
+
+    Raises:
+        RoughtorchError: a model or parameter set that is not fused, or both ``f0`` and ``ior``.
+    """
+    if not fused_supported(model, params):
+        raise RoughtorchError(f"lobe_moments: model {model!r} with parameters {sorted(params)} is not fused; "
+                              f"expected one of {FUSED_MODELS} with alpha_u, alpha_v and optional f0/ior")
+    if "f0" in params and "ior" in params:
+        raise RoughtorchError("fresnel: give f0 (Schlick) or ior (dielectric), not both")
+    f64 = torch.float64
+    dev = centre.device
+    npix = centre.shape[0]
+    na, nr = rule.n_azimuth, rule.n_radial
+    phi = (torch.arange(na, dtype=f64, device=dev) + 0.5) * (2 * math.pi / na)
+    cosphi, sinphi = torch.cos(phi), torch.sin(phi)
+    trig = torch.stack([cosphi, sinphi, cosphi * cosphi, cosphi * sinphi, sinphi * sinphi], -1)  # (A, 5)
+    gx, gw = _gauss_legendre01(nr)
+    u = torch.tensor(gx, dtype=f64, device=dev)
+    x = (1 - (1 - u) ** 2).to(dtype)
+    g = torch.tensor(gw, dtype=f64, device=dev) * 2 * (1 - u)  # w_u dx/du
+    log_g = g.log().to(dtype)
+    n_int = 1 if cone_axis is None else 2
+    nodes = n_int * na * nr
+    sub = max(1, (_GRAIN - 1) // nodes)  # rows per node array: below the intra-op grain size
+    block = min(rule.chunk, max(sub, _BLOCK_PIXELS // sub * sub))
+    p64 = {k: v.to(f64) for k, v in params.items()}
+    c64, n64, v64, t64, s64 = (a.to(f64) for a in (centre, normal, view, tangent, scale))
+    ax64 = None if cone_axis is None else cone_axis.to(f64)
+
+    def run(start: int):
+        rows = slice(start, min(start + block, npix))
+        bk = _Block(model, c64[rows], n64[rows], v64[rows], t64[rows], {k: v[rows] for k, v in p64.items()},
+                    s64[rows], cosphi, sinphi, None if ax64 is None else ax64[rows], cos_half, dtype)
+        hs_all = (s64[rows, None] * 0.5 / g).to(dtype)[:, None, None, :]  # (B, 1, 1, R)
+        sums = []
+        for s0 in range(0, rows.stop - rows.start, sub):
+            sl = slice(s0, min(s0 + sub, rows.stop - rows.start))
+            part = bk.rows(sl)
+            sums.append(_node_sums(part, x, log_g, hs_all[sl]))
+        S = torch.cat(sums, 0)  # (B, 5, A): sums of q x (1, p, m, p m, m^2)
+        S0, Sp, Sm, Spm, Smm = S.unbind(1)
+        Spp = Sm - Smm  # p^2 = m (1 - m)
+        l0 = S0.sum(-1)
+        a_s = (2.0 * Sp) @ trig[:, :2]  # sin(rho) (cos, sin)
+        a_ss = (4.0 * Spp) @ trig[:, 2:]  # sin^2(rho) (cos^2, cos sin, sin^2)
+        a_sc = (2.0 * Sp - 4.0 * Spm) @ trig[:, :2]  # sin(rho) cos(rho) (cos, sin)
+        lz = l0 - 2.0 * Sm.sum(-1)
+        lzz = l0 - 4.0 * Sm.sum(-1) + 4.0 * Smm.sum(-1)
+        l1 = torch.stack([a_s[:, 0], a_s[:, 1], lz], -1)
+        l2 = torch.stack([
+            torch.stack([a_ss[:, 0], a_ss[:, 1], a_sc[:, 0]], -1),
+            torch.stack([a_ss[:, 1], a_ss[:, 2], a_sc[:, 1]], -1),
+            torch.stack([a_sc[:, 0], a_sc[:, 1], lzz], -1),
+        ], -2)
+        s1, s2 = local_to_stage(c64[rows], l1, l2)
+        return rows, l0, s1, s2
+
+    starts = range(0, npix, block)
+    workers = torch.get_num_threads() if dev.type == "cpu" else 1
+    if workers > 1 and len(starts) > 1:
+        with ThreadPoolExecutor(min(workers, len(starts))) as ex:
+            results = list(ex.map(run, starts))
+    else:
+        results = [run(s) for s in starts]
+    m0 = torch.zeros(npix, dtype=f64, device=dev)
+    m1 = torch.zeros(npix, 3, dtype=f64, device=dev)
+    m2 = torch.zeros(npix, 3, 3, dtype=f64, device=dev)
+    for rows, l0, s1, s2 in results:
+        m0[rows], m1[rows], m2[rows] = l0, s1, s2
+    return m0, m1, m2
