@@ -390,16 +390,7 @@ class Estimator(Float64Module):
             d, dl = safe_normalize(cross(self.iso_axis.to(r), r), eps=1e-3)
             var = (d * (cov @ d[..., None])[..., 0]).sum(-1)
             reason = _flag((length < self.min_mean_length) | (dl <= 0), Reason.ILL_CONDITIONED)
-        s = safe_sqrt(var)
-        return {
-            "reflection": r,
-            "specular_normal": ns,
-            "sigma_u": s,
-            "sigma_v": s,
-            "variance_minor": var,
-            "tangent": torch.zeros_like(r),
-            "reason": reason,
-        }
+        return _isotropic_result(r, ns, var, var, reason)
 
     def _limited(self, xl: torch.Tensor, spec: torch.Tensor, v: torch.Tensor) -> dict[str, torch.Tensor]:
         if self.gradients == "select":
@@ -421,16 +412,24 @@ class Estimator(Float64Module):
         var = 0.5 * (vx + vy)
         r, length = safe_normalize(torch.stack([mux, muy, mz], -1))
         ns, _ = specular_normal(r, v)
-        s = safe_sqrt(var)
-        return {
-            "reflection": r,
-            "specular_normal": ns,
-            "sigma_u": s,
-            "sigma_v": s,
-            "variance_minor": torch.minimum(vx, vy),
-            "tangent": torch.zeros_like(r),
-            "reason": _flag(length < self.min_mean_length, Reason.ILL_CONDITIONED),
-        }
+        reason = _flag(length < self.min_mean_length, Reason.ILL_CONDITIONED)
+        return _isotropic_result(r, ns, var, torch.minimum(vx, vy), reason)
+
+
+def _isotropic_result(
+    r: torch.Tensor, ns: torch.Tensor, var: torch.Tensor, minor: torch.Tensor, reason: torch.Tensor
+) -> dict[str, torch.Tensor]:
+    """Statistics of a method that reports one variance (``sigma_u = sigma_v``) and no tangent."""
+    s = safe_sqrt(var)
+    return {
+        "reflection": r,
+        "specular_normal": ns,
+        "sigma_u": s,
+        "sigma_v": s,
+        "variance_minor": minor,
+        "tangent": torch.zeros_like(r),
+        "reason": reason,
+    }
 
 
 def _flag(cond: torch.Tensor, flag: Reason) -> torch.Tensor:
