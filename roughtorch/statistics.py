@@ -206,8 +206,9 @@ def specular_normal(r: torch.Tensor, view: torch.Tensor) -> tuple[torch.Tensor, 
 def sign_normalize_axis(t: torch.Tensor, tol: float = 1e-6) -> torch.Tensor:
     """Flip axial directions so the first of (x, y, z) with ``|t_i| > tol`` is positive."""
     x, y, z = t.unbind(-1)
-    neg = torch.where(x.abs() > tol, x < 0, torch.where(y.abs() > tol, y < 0, z < 0))
-    s = torch.where(neg, -1.0, 1.0).to(t.dtype)
+    # float-valued selections: onnxruntime's CPU Where has no boolean kernel
+    sx, sy, sz = (torch.where(c < 0, -1.0, 1.0).to(t.dtype) for c in (x, y, z))
+    s = torch.where(x.abs() > tol, sx, torch.where(y.abs() > tol, sy, sz))
     return t * s[..., None]
 
 
