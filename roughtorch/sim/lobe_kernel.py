@@ -35,11 +35,12 @@ float64.
 elements), so each op runs on its calling thread.  This avoids one OpenMP fork/join per elementwise op, which
 on a loaded 2-core machine costs more than the arithmetic.  Results do not depend on the thread count.
 
-**Underflow.** Ward's node value ``exp(y - E)`` is floored at ``e^cut``, ``cut = 0.7 log(finfo(dtype).tiny)``
-(float32: ``e^-61 ~ 3e-27``; float64: ``e^-496``), relative to a lobe peak of ``e^y <= e^8``: far below the
-working precision, and it keeps ``exp`` and every later product out of the underflow and denormal paths
-(each ~20-50x slower per element on x86).  Only a pixel whose lobe lies entirely outside a cone emitter (true
-``M0`` below ``e^cut``) sees it, as an absolute ``M0`` of that order.
+**Underflow.** Ward's node value ``exp(y - E)`` and Beckmann's ``D`` exponent are floored at ``e^cut``,
+``cut = 0.7 log(finfo(dtype).tiny)`` (float32: ``e^-61 ~ 3e-27``; float64: ``e^-496``), relative to a lobe peak
+of ``e^y <= e^8``, and Beckmann's Smith ``Lambda`` argument is capped where ``Lambda < e^cut``: far below the
+working precision, and it keeps ``exp``/``erfc`` and every later product out of the underflow and denormal
+paths (each ~20-50x slower per element on x86).  Only a pixel whose lobe lies entirely outside a cone emitter
+(true ``M0`` below ``e^cut``) sees it, as an absolute ``M0`` of that order.
 
 The working precision ``dtype`` (float32 by default) applies to the per-node arithmetic only.
 """
@@ -52,7 +53,7 @@ from concurrent.futures import ThreadPoolExecutor
 import torch
 
 from ..brdf.fresnel import dielectric, schlick
-from ..brdf.microfacet import ALPHA_MIN, beckmann_d, beckmann_lambda, ggx_d, ggx_lambda
+from ..brdf.microfacet import ALPHA_MIN, beckmann_lambda, ggx_d, ggx_lambda
 from ..errors import RoughtorchError
 from .quadrature import DEFAULT_RULE, QuadratureRule, _gauss_legendre01, _intervals, frame, local_to_stage
 
@@ -188,16 +189,35 @@ def _node_sums(bk: _Block, x: torch.Tensor, log_g: torch.Tensor, hs: torch.Tenso
                        1).to(torch.float64)
 
 
+def _beckmann_d(hx, hy, hz, au, av, cut: float) -> torch.Tensor:
+    """:func:`roughtorch.brdf.microfacet.beckmann_d` with its log floored at ``cut`` (module docstring)."""
+    ex = (hx / au).square_().addcmul_(hy / av, hy / av).div_(hz * hz)
+    return torch.exp(torch.log(hz).mul_(-4.0).sub_(ex).clamp_min_(cut)).div_(math.pi * au * av)
+
+
+def _beckmann_lambda(x, y, z, au, av, cut: float) -> torch.Tensor:
+    """:func:`roughtorch.brdf.microfacet.beckmann_lambda` with ``a`` capped at ``sqrt(-cut)`` instead of 40:
+    ``Lambda`` is below ``e^cut`` there (float32: ``a = 7.8``, ``Lambda < 1e-29``), and larger ``a`` would take
+    the underflow paths of ``exp`` and ``erfc``."""
+    s2 = (au * x).square_().addcmul_(av * y, av * y)
+    a = torch.rsqrt(s2.clamp_min_(torch.finfo(z.dtype).tiny)).mul_(z).clamp_max_(min(40.0, math.sqrt(-cut)))
+    return (torch.exp(-a * a) / (a * math.sqrt(math.pi))).sub_(torch.special.erfc(a)).mul_(0.5)
+
+
 def _microfacet(bk: _Block, m: torch.Tensor, p: torch.Tensor, wn: torch.Tensor, wv: torch.Tensor) -> torch.Tensor:
     """``f_r cos_i`` of the Cook-Torrance model with correlated Smith G2 (:mod:`roughtorch.brdf.microfacet`)."""
     eps = bk.eps
     cos_i = wn.clamp_min(eps)
     inv = torch.rsqrt((2.0 * wv).add_(2.0).clamp_min_(bk.tiny))  # 1 / |w + v|
-    dist = beckmann_d if bk.model == "beckmann" else ggx_d
-    lam = beckmann_lambda if bk.model == "beckmann" else ggx_lambda
-    d = dist(_lin(*bk.su, m, p).mul_(inv), _lin(*bk.sv, m, p).mul_(inv), (cos_i + bk.cos_o).mul_(inv).clamp_min_(eps),
-             bk.au, bk.av)
-    li = lam(_lin(*bk.t, m, p), _lin(*bk.b, m, p), cos_i, bk.au, bk.av)
+    hx, hy = _lin(*bk.su, m, p).mul_(inv), _lin(*bk.sv, m, p).mul_(inv)
+    hz = (cos_i + bk.cos_o).mul_(inv).clamp_min_(eps)
+    x_i, y_i = _lin(*bk.t, m, p), _lin(*bk.b, m, p)
+    if bk.model == "beckmann":
+        d = _beckmann_d(hx, hy, hz, bk.au, bk.av, bk.log_cut)
+        li = _beckmann_lambda(x_i, y_i, cos_i, bk.au, bk.av, bk.log_cut)
+    else:
+        d = ggx_d(hx, hy, hz, bk.au, bk.av)
+        li = ggx_lambda(x_i, y_i, cos_i, bk.au, bk.av)
     return d.div_(li.add_(bk.lam_o1)).div_(cos_i).mul_(wn.clamp_min(0.0))
 
 
