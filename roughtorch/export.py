@@ -57,7 +57,7 @@ def export_estimator(
     Requires the ``onnx`` and ``onnxscript`` packages (the ``test`` extra).
     """
     est = Estimator(patterns, method, **estimator_kwargs).eval()
-    graph = EstimatorGraph(est)
+    graph = EstimatorGraph(est).eval()
     P = len(est.patterns)
     H, W = example_size
     spec = torch.rand(2, P, channels, H, W)
