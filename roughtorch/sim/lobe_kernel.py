@@ -33,7 +33,8 @@ float64.
 **CPU parallelism.** Pixels are processed in blocks by ``torch.get_num_threads()`` Python worker threads
 (torch releases the GIL inside kernels); every node array stays below ATen's intra-op grain size (32768
 elements), so each op runs on its calling thread.  This avoids one OpenMP fork/join per elementwise op, which
-on a loaded 2-core machine costs more than the arithmetic.  Results do not depend on the thread count.
+on a loaded 2-core machine costs more than the arithmetic.  Results do not depend on the thread count.  On other
+devices the node arrays hold ``rule.chunk`` pixels and one host thread launches them.
 
 **Underflow.** Ward's node value ``exp(y - E)`` and Beckmann's ``D`` exponent are floored at ``e^cut``,
 ``cut = 0.7 log(finfo(dtype).tiny)`` (float32: ``e^-61 ~ 3e-27``; float64: ``e^-496``), relative to a lobe peak
@@ -62,7 +63,7 @@ __all__ = ["FUSED_MODELS", "fused_supported", "lobe_moments"]
 FUSED_MODELS = ("ward", "beckmann", "ggx")
 _PARAMS = frozenset({"alpha_u", "alpha_v", "f0", "ior"})
 _GRAIN = 32768  # at::internal::GRAIN_SIZE: smaller elementwise ops run on the calling thread
-_CUT = 0.7  # Ward's log node value is floored at 0.7 log(finfo.tiny) (module docstring)
+_CUT = 0.7  # Ward / Beckmann exponents are floored at 0.7 log(finfo.tiny) (module docstring)
 _BLOCK_PIXELS = 256  # pixels per worker task (float64 per-pixel prep stays below the grain size too)
 
 
@@ -270,8 +271,11 @@ def lobe_moments(
     log_g = g.log().to(dtype)
     n_int = 1 if cone_axis is None else 2
     nodes = n_int * na * nr
-    sub = max(1, (_GRAIN - 1) // nodes)  # rows per node array: below the intra-op grain size
-    block = min(rule.chunk, max(sub, _BLOCK_PIXELS // sub * sub))
+    if dev.type == "cpu":
+        sub = max(1, (_GRAIN - 1) // nodes)  # rows per node array: below the intra-op grain size
+        block = min(rule.chunk, max(sub, _BLOCK_PIXELS // sub * sub))
+    else:  # accelerators: few large kernels, one host thread
+        sub = block = rule.chunk
     p64 = {k: v.to(f64) for k, v in params.items()}
     c64, n64, v64, t64, s64 = (a.to(f64) for a in (centre, normal, view, tangent, scale))
     ax64 = None if cone_axis is None else cone_axis.to(f64)
