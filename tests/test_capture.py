@@ -216,7 +216,7 @@ def test_olat_manifest(tmp_path):
         ("", "empty"),
         ("a,b,c,d\n1,2,3,4\n", "header"),
         ("x,y,z,weight\n", "no LED rows"),
-        ("x,y,z,weight\n0,0,1\n", "row 2"),
+        ("x,y,z,weight\n0,0,1\n", "line 2"),
         ("x,y,z,weight\n0,0,0,1\n", "non-zero"),
         ("x,y,z,weight\n0,0,1,-1\n", "weight"),
         ("x,y,z,weight\n0,0,1,nan\n", "finite"),

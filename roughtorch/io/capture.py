@@ -30,8 +30,6 @@ the same, with sums over the LEDs in place of integrals.
 """
 from __future__ import annotations
 
-import csv
-import io
 import json
 import math
 from collections.abc import Mapping
@@ -334,38 +332,19 @@ def _resolve(root: Path, rel: str, file, fld: str, *, must_exist: bool = True) -
 
 
 def read_lights_csv(path: str | Path, *, field: str = "lights") -> LEDEmitter:
-    """Read a lights CSV (header ``x,y,z,weight``; one LED per row: direction toward it and its weight)."""
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8-sig")
-    except (OSError, UnicodeDecodeError) as e:
-        raise _err(f"cannot read the lights CSV ({getattr(e, 'strerror', None) or e})", p, field) from None
-    rows = list(csv.reader(io.StringIO(text)))
-    rows = [r for r in rows if r and any(c.strip() for c in r)]
-    if not rows:
-        raise _err("lights CSV is empty: expected a header x,y,z,weight and one row per LED", p, field)
-    header = [c.strip().lower() for c in rows[0]]
-    if header[:4] != ["x", "y", "z", "weight"]:
-        raise _err(f"lights CSV header is {','.join(header)!r}: expected x,y,z,weight", p, field)
-    dirs, weights = [], []
-    for i, r in enumerate(rows[1:]):
-        try:
-            vals = [float(c) for c in r[:4]]
-        except ValueError:
-            vals = []
-        if len(vals) != 4 or not all(math.isfinite(v) for v in vals):
-            raise _err(f"row {i + 2}: expected 4 finite numbers x,y,z,weight, got {','.join(r)!r}", p, field)
-        if math.hypot(*vals[:3]) <= 0:
-            raise _err(f"row {i + 2}: LED direction (x, y, z) must be non-zero", p, field)
-        if vals[3] < 0:
-            raise _err(f"row {i + 2}: weight must be >= 0, got {vals[3]}", p, field)
-        dirs.append(vals[:3])
-        weights.append(vals[3])
-    if not dirs:
-        raise _err("lights CSV has a header but no LED rows", p, field)
-    import torch
+    """Read a lights CSV (header ``x,y,z,weight``; one LED per row: direction toward it and its weight).
 
-    return LEDEmitter(torch.tensor(dirs, dtype=torch.float64), torch.tensor(weights, dtype=torch.float64))
+    Parsing and validation are :func:`roughtorch.calib.leds.read_lights_csv`'s; this returns the emitter.
+    """
+    from ..calib.leds import read_lights_csv as _read_layout
+
+    try:
+        layout = _read_layout(path)
+    except CaptureError as err:
+        if field == "lights":
+            raise
+        raise CaptureError(str(err).replace(": lights: ", f": {field}: ", 1)) from None
+    return LEDEmitter(layout.directions, layout.weights)
 
 
 def _pattern_key(p: Pattern) -> tuple:
