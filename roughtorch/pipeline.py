@@ -37,7 +37,7 @@ from .io.load import Responses, load_responses
 __all__ = ["choose_method", "method_support", "build_estimator", "TiledFit", "FitResult", "fit_capture",
            "fit", "output_channels", "resolve_device"]
 
-_KEEP = tuple(MAP_CHANNELS)  # maps kept from the estimator
+_KEEP = tuple(MAP_CHANNELS) + ("lobe_axis",)  # maps kept from the estimator (lobe_axis: for the mapping, not written)
 
 
 def method_support(capture: Capture) -> dict[str, str | None]:
@@ -181,13 +181,19 @@ class TiledFit(nn.Module):
 
 @dataclass
 class FitResult:
-    """Maps of a fit (float32 ``(C, H, W)`` numpy, plus ``reason`` int32), the method and the report."""
+    """Maps of a fit (float32 ``(C, H, W)`` numpy, plus ``reason`` int32), the method and the report.
+
+    ``maps`` holds the written maps (the keys of ``channels``) plus ``reason`` and, for the full method,
+    ``lobe_axis`` (the w-space major axis that :mod:`roughtorch.mapping` inverts; not written).
+    ``responses`` are the loaded responses (specular ``(P, C, H, W)``), kept for refinement.
+    """
 
     maps: dict[str, np.ndarray]
     channels: dict[str, tuple[str, ...]]
     method: str
     report: dict
     capture: Capture = field(repr=False)
+    responses: Responses | None = field(default=None, repr=False)
 
 
 def _progress(quiet: bool, total: int, desc: str):
@@ -257,13 +263,15 @@ def fit_capture(
     with _progress(quiet, len(runner.tiles(cap.height, cap.width)), "fitting") as bar:
         maps = runner(resp, progress=bar.update)
     t3 = time.perf_counter()
+    if chosen != "full":
+        maps.pop("lobe_axis", None)  # only the full method measures the lobe's axis
     if resp.specular.shape[1] == 1:  # luminance-only capture: the spec's albedo maps are R, G, B
         for k in ("diffuse_albedo", "specular_albedo"):
             maps[k] = np.repeat(maps[k], 3, axis=0)
     channels = output_channels(chosen, resp.diffuse is not None)
     report = _report(cap, resp, maps, chosen, why, channels, series, dev, tile,
                      {"validate_s": t1 - t0, "load_s": t2 - t1, "fit_s": t3 - t2})
-    return FitResult(maps=maps, channels=channels, method=chosen, report=report, capture=cap)
+    return FitResult(maps=maps, channels=channels, method=chosen, report=report, capture=cap, responses=resp)
 
 
 def _report(cap: Capture, resp: Responses, maps, method, why, channels, series, dev, tile, timings) -> dict:

@@ -257,3 +257,74 @@ def test_add_model_maps_fit_integration(ward_table):
     assert rep["confident_pixels"] >= 11 and rep["emitter"] == "continuous"
     rel = np.abs(np_maps["brdf_ward"][:, 0].T / torch.stack([au, av], -1).numpy() - 1)
     assert float(np.median(rel)) < 0.03
+
+
+def estimator_maps(n, v, t, au, av):
+    """The real path: exact 9-SH responses of Ward lobes through the Estimator (full method), so the maps
+    carry the estimator's own ``lobe_axis``; no diffuse part (hence no diffuse normal)."""
+    from roughtorch.estimator import Estimator
+    from roughtorch.moments import responses_from_moments
+    from roughtorch.patterns import SH_9, PatternSet
+    from roughtorch.sim import integrate_moments
+
+    def fn(w, idx):
+        return M._reflectance("ward", w, v[idx], n[idx], t[idx], au[idx], av[idx])
+
+    r0 = 2 * (n * v).sum(-1, keepdim=True) * n - v
+    scale = (torch.minimum(au, av) * (n * v).sum(-1).clamp(0.1, 1.0)).clamp(2e-3, 1.0)
+    m0, m1, m2 = integrate_moments(fn, r0, n, scale)
+    ps = PatternSet.from_specs(SH_9)
+    N = n.shape[0]
+    spec = responses_from_moments(ps, m0, m1, m2).T.reshape(1, len(ps), 1, 1, N)
+    view = v.T.reshape(1, 3, 1, N)
+    return Estimator(ps, "full").double()(spec, None, view), view
+
+
+def test_lobe_axis_oblique_anisotropic_without_diffuse_normal(ward_table):
+    """With the estimator's lobe_axis the half-vector tangent's ambiguity does not arise: random anisotropic
+    lobes at oblique views (35-60 deg), no diffuse normal, alpha within ~1 % at the 95th percentile.  The
+    same maps without lobe_axis (the pull-back's first root) are measurably worse there."""
+    n, v, t, au, av = _random_configs(80, 41, True, theta_max=60.0)
+    cos_min = math.cos(math.radians(35.0))
+    keep = (n * v).sum(-1) < cos_min
+    n, v, t, au, av = n[keep], v[keep], t[keep], au[keep], av[keep]
+    assert n.shape[0] >= 30
+    maps, view = estimator_maps(n, v, t, au, av)
+    assert "lobe_axis" in maps and "diffuse_normal" in maps and float(maps["diffuse_normal"].abs().max()) == 0.0
+    out = M.apply_mapping(maps, view, "ward", ward_table)
+    a = out["brdf_ward"][0, :, 0].T
+    rel = torch.cat([(a[:, 0] / au - 1).abs(), (a[:, 1] / av - 1).abs()])
+    p95 = float(torch.quantile(rel, 0.95))
+    assert p95 < 0.015, p95
+    assert float(_angle(out["surface_normal"][0, :, 0].T, n).median()) < 0.5
+    assert float(_angle(out["surface_tangent"][0, :, 0].T, t, axial=True).median()) < 1.0
+    assert float(out["mapping_mask"].mean()) == 1.0
+    no_axis = {k: x for k, x in maps.items() if k not in ("lobe_axis", "diffuse_normal")}
+    b = M.apply_mapping(no_axis, view, "ward", ward_table)["brdf_ward"][0, :, 0].T
+    rel_b = torch.cat([(b[:, 0] / au - 1).abs(), (b[:, 1] / av - 1).abs()])
+    assert float(torch.quantile(rel_b, 0.95)) > 2 * p95
+    # a zero lobe axis (e.g. a method without one) falls back to the tangent, pixel by pixel
+    part = dict(maps)
+    part["lobe_axis"] = maps["lobe_axis"].clone()
+    part["lobe_axis"][..., ::2] = 0
+    c = M.apply_mapping(part, view, "ward", ward_table)["brdf_ward"]
+    torch.testing.assert_close(c[..., 1::2], out["brdf_ward"][..., 1::2])
+
+
+def test_mapping_module_equals_apply_mapping(ward_table):
+    n, v, t, au, av = _random_configs(10, 43, True)
+    maps, view = estimator_maps(n, v, t, au, av)
+    ref = M.apply_mapping({k: x for k, x in maps.items() if k != "diffuse_normal"}, view, "ward", ward_table)
+    mod = M.MappingModule("ward", ward_table, iterations=10)
+    got = mod(maps["reflection"], maps["specular_normal"], maps["roughness"], maps["tangent"], maps["lobe_axis"],
+              view, maps["mask"])
+    assert len(got) == len(M.MAPPING_OUTPUTS)
+    for k, x in zip(M.MAPPING_OUTPUTS, got):
+        y = ref["brdf_ward" if k == "params" else k]
+        torch.testing.assert_close(x, y.to(x.dtype), msg=k)
+    # the exported default (2 Newton steps from the inverse-table start) stays within 1 % of 10 steps
+    two = M.MappingModule("ward", ward_table)(maps["reflection"], maps["specular_normal"], maps["roughness"],
+                                              maps["tangent"], maps["lobe_axis"], view, maps["mask"])
+    assert float((two[0] / got[0] - 1).abs().max()) < 0.01
+    with pytest.raises(RoughtorchError):
+        M.MappingModule("ggx", ward_table)
