@@ -204,7 +204,6 @@ BASE_O = {"model": "orthographic", "width": 64, "height": 48, "view": [0, 0, 1],
         ({"distortion": [0.1, 0.2, 0.3]}, "camera.distortion"),
         ({"distortion": [0.1] * 6}, "camera.distortion"),
         ({"distortion": "none"}, "camera.distortion"),
-        ({"view": [0, 0, 1]}, "camera"),
     ],
 )
 def test_pinhole_errors(patch, field):
@@ -223,13 +222,21 @@ def test_pinhole_errors(patch, field):
         ({"up": [0, 0, -3]}, "camera.up"),
         ({"view": [0, 1]}, "camera.view"),
         ({"pixel_size": -1}, "camera.pixel_size"),
-        ({"K": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]}, "camera"),
     ],
 )
 def test_orthographic_errors(patch, field):
     with pytest.raises(CaptureError) as exc:
         camera_from_dict(dict(BASE_O, **patch), file="c.json")
     assert exc.value.field == field
+
+
+def test_unknown_camera_fields_are_ignored_and_recorded():
+    # the spec makes only unknown fields of an image entry an error; camera extras are reported
+    cam = camera_from_dict(dict(BASE_P, view=[0, 0, 1], name="cam0"))
+    assert cam.ignored_fields == ("name", "view")
+    cam = camera_from_dict(dict(BASE_O, K=[[1, 0, 0], [0, 1, 0], [0, 0, 1]]))
+    assert cam.ignored_fields == ("K",)
+    assert camera_from_dict(BASE_O).ignored_fields == ()
 
 
 def test_missing_fields():

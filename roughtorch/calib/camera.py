@@ -370,7 +370,9 @@ def camera_from_dict(d: Mapping[str, Any], *, file: str | None = None) -> Camera
 
     Orthographic: ``width``, ``height``, ``view``, ``up`` (+ documented extension ``pixel_size``).
     Pinhole: ``width``, ``height``, ``K``, optional ``distortion``, ``R``, ``t`` (defaults identity and zero,
-    i.e. the camera frame is the stage frame).  Unknown fields are an error (they are most likely typos).
+    i.e. the camera frame is the stage frame).  Unknown fields are ignored and listed in the returned
+    camera's ``ignored_fields`` (the capture spec makes only unknown fields of an image entry an error;
+    callers report them as warnings, since they may be typos).
 
     Raises:
         CaptureError: naming ``file`` and the field (``camera.K`` ...) and what was expected.
@@ -381,17 +383,17 @@ def camera_from_dict(d: Mapping[str, Any], *, file: str | None = None) -> Camera
     if model not in _KEYS:
         raise CaptureError(f"model must be 'orthographic' or 'pinhole', got {model!r}", file=file, field="camera.model")
     unknown = sorted(set(d) - _KEYS[model])
-    if unknown:
-        raise CaptureError(f"unknown field(s) {unknown} for a {model} camera (allowed: {sorted(_KEYS[model])})",
-                           file=file, field="camera")
     for key in ("width", "height") + (("view", "up") if model == "orthographic" else ("K",)):
         if key not in d:
             raise CaptureError(f"missing required field for a {model} camera", file=file, field=f"camera.{key}")
     try:
         if model == "orthographic":
-            return OrthographicCamera(d["width"], d["height"], d["view"], d["up"], pixel_size=d.get("pixel_size"))
-        return PinholeCamera(d["width"], d["height"], d["K"], distortion=d.get("distortion"), R=d.get("R"),
-                             t=d.get("t"))
+            cam = OrthographicCamera(d["width"], d["height"], d["view"], d["up"], pixel_size=d.get("pixel_size"))
+        else:
+            cam = PinholeCamera(d["width"], d["height"], d["K"], distortion=d.get("distortion"), R=d.get("R"),
+                                t=d.get("t"))
+        cam.ignored_fields = tuple(unknown)
+        return cam
     except CaptureError as err:
         if file is None:
             raise

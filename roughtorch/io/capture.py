@@ -524,6 +524,8 @@ def _parse_manifest(data: Any, file: Path, root: Path, check_files: bool) -> Cap
                                file, "dark")
 
     warnings: list[str] = []
+    if camera.ignored_fields:
+        warnings.append(f"camera: unknown field(s) {list(camera.ignored_fields)} ignored")
     if setup in LIMITED_SETUPS and coverage is None:
         warnings.append(f"setup {setup!r} without coverage_deg: pixels whose lobe leaves the emitter cone are not flagged")
     if lights is not None and olat:
