@@ -421,19 +421,22 @@ def get_table(model: str, leds: tuple[torch.Tensor, torch.Tensor] | None = None,
     if key in _MEMO:
         return _MEMO[key]
     if leds is None and shipped_table_path(model).is_file():
-        t = load_table(shipped_table_path(model))
+        path = shipped_table_path(model)
+        t, source = load_table(path), "shipped"
     else:
         path = _cache_dir() / "lut" / f"{key}.npz"
         if path.is_file():
-            t = load_table(path)
+            t, source = load_table(path), "cache"
         elif not build:
             raise RoughtorchError(f"no look-up table for {model} ({'continuous' if leds is None else 'layout ' + lay}): run roughtorch lut")
         else:
-            t = build_table(model, leds)
+            t, source = build_table(model, leds), "built"
             try:
                 save_table(t, path)
             except OSError:
-                pass  # a read-only cache is not an error: the table is kept in memory
+                source = "built (not cached: the cache folder is read-only)"
+    t.__dict__["source"] = source  # where this process got it (report); not part of the table
+    t.__dict__["path"] = str(path)
     _MEMO[key] = t
     return t
 
@@ -1207,6 +1210,9 @@ def add_model_maps(
     note = None
     if getattr(capture, "coverage_deg", None) is not None and leds is None:
         note = "coverage cone: the continuous-emitter table is used (no cone-specific table)"
+    lights = getattr(capture, "lights_file", None)
     return {"model": model, "table": table.key(), "emitter": table.emitter, "sigma_floor": table.sigma_floor,
+            "table_source": table.__dict__.get("source", "given"), "table_file": table.__dict__.get("path"),
+            "lights_file": None if lights is None or leds is None else str(lights),
             "table_accuracy": table.accuracy, "refinement": "off", "confident_pixels": int(conf.sum()),
             "object_pixels": int(obj.sum()), "flags": counts, "parameters": stats, "note": note}

@@ -35,7 +35,7 @@ from .io.capture import LIMITED_SETUPS, Capture, load_capture
 from .io.load import Responses, load_responses
 
 __all__ = ["choose_method", "method_support", "build_estimator", "TiledFit", "FitResult", "fit_capture",
-           "fit", "output_channels", "resolve_device"]
+           "fit", "output_channels", "resolve_device", "refine_model_maps"]
 
 _KEEP = tuple(MAP_CHANNELS) + ("lobe_axis",)  # maps kept from the estimator (lobe_axis: for the mapping, not written)
 
@@ -343,6 +343,68 @@ def _report(cap: Capture, resp: Responses, maps, method, why, channels, series, 
         "versions": _versions(),
         "capture_extra_fields": cap.extra,
     }
+
+
+def refine_model_maps(
+    res: FitResult,
+    model: str,
+    *,
+    device: str | torch.device = "cpu",
+    iterations: int = 60,
+    rows_per_chunk: int = 16,
+) -> dict:
+    """Refine the model maps of :func:`roughtorch.mapping.add_model_maps` in place against the fit's measured
+    specular responses (:func:`roughtorch.refine.refine`), with the capture's patterns and emitter
+    (continuous, the coverage cone of limited setups, or the LED layout of ``lights.csv``).
+
+    Bands of ``rows_per_chunk`` rows bound the memory.  Only confident pixels (``mapping_mask``) are refined;
+    each keeps its best iterate, so no pixel ends worse than the mapping on the data term.  Returns the
+    report section: iterations, data term before/after (median over refined pixels), pixels refined,
+    improved and worse (always 0), ``never_worse``.
+    """
+    from .patterns import ConeEmitter
+    from .refine import refine
+
+    if res.responses is None:
+        raise RoughtorchError("refinement needs the fit's responses (FitResult.responses is None)")
+    key = f"brdf_{model}"
+    for k in (key, "surface_normal", "surface_tangent", "mapping_mask"):
+        if k not in res.maps:
+            raise RoughtorchError(f"refinement: missing {k!r}: run roughtorch.mapping.add_model_maps first")
+    dev = resolve_device(device)
+    cap = res.capture
+    leds = None if cap.lights is None else (cap.lights.directions, cap.lights.weights)
+    cov = cap.coverage()
+    cone = None if cov is None or leds is not None else ConeEmitter(cov[0], cov[1])
+    emitter = "leds" if leds is not None else ("cone" if cone is not None else "continuous")
+    spec = res.responses.specular  # (P, C, H, W)
+    H, W = spec.shape[2:]
+    view_all = cap.camera(dtype=torch.float32)
+    initial, final = [], []
+    for r0 in range(0, H, rows_per_chunk):
+        sl = slice(r0, min(H, r0 + rows_per_chunk))
+        if not (res.maps["mapping_mask"][0, sl] > 0).any():
+            continue
+        m = {k: torch.from_numpy(np.ascontiguousarray(res.maps[k][:, sl]))[None].to(dev)
+             for k in (key, "surface_normal", "surface_tangent", "mapping_mask")}  # float32: the working precision
+        s = torch.from_numpy(np.ascontiguousarray(spec[:, :, sl]))[None].to(dev)
+        out, rep = refine(m, s, cap.pattern_set, view_all[:, :, sl].to(dev), model, leds=leds,
+                          iterations=iterations, cone=cone)
+        for k in (key, "surface_normal", "surface_tangent"):
+            res.maps[k][:, sl] = out[k][0].float().cpu().numpy()
+        initial.append(rep.initial.cpu())
+        final.append(rep.final.cpu())
+    if initial:
+        li, lf = torch.cat(initial).double(), torch.cat(final).double()
+    else:
+        li = lf = torch.zeros(0, dtype=torch.float64)
+    med = lambda x: float(x.median()) if x.numel() else None  # noqa: E731
+    return {"iterations": iterations, "emitter": emitter, "pixels_refined": int(li.numel()),
+            "data_term_before_median": med(li), "data_term_after_median": med(lf),
+            "data_term_before_mean": float(li.mean()) if li.numel() else None,
+            "data_term_after_mean": float(lf.mean()) if lf.numel() else None,
+            "pixels_improved": int((lf < li).sum()), "pixels_worse": int((lf > li).sum()),
+            "never_worse": bool((lf <= li).all())}
 
 
 def fit(

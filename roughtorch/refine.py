@@ -46,8 +46,9 @@ class RefineReport:
                 "final_median": self.final_median, "improved_fraction": self.improved_fraction}
 
 
-def _moments(model, n, v, t, au, av, leds, n_radial, n_azimuth):
-    """Unit-albedo moments ``M0 (N,)``, ``M1 (N, 3)``, ``M2 (N, 3, 3)`` of the lobe."""
+def _moments(model, n, v, t, au, av, leds, n_radial, n_azimuth, cone=None):
+    """Unit-albedo moments ``M0 (N,)``, ``M1 (N, 3)``, ``M2 (N, 3, 3)`` of the lobe (times a cone emitter's
+    support ``cone.support(w)`` where given)."""
     from .brdf import evaluate
 
     prm = model_parameters(model, au, av)
@@ -62,12 +63,15 @@ def _moments(model, n, v, t, au, av, leds, n_radial, n_azimuth):
     f = evaluate(model, w, v[:, None].expand_as(w), n[:, None].expand_as(w), t[:, None].expand_as(w),
                  **{k: p[:, None] for k, p in prm.items()})
     R = f * (w * n[:, None]).sum(-1).clamp_min(0.0) * wt
+    if cone is not None:
+        R = R * cone.support(w).to(R)
     return R.sum(-1), torch.einsum("nk,nki->ni", R, w), torch.einsum("nk,nki,nkj->nij", R, w, w)
 
 
-def forward_responses(patterns: PatternSet, model, n, v, t, au, av, leds=None, n_radial=24, n_azimuth=32):
-    """Unit-albedo responses ``(N, P)`` of per-pixel lobes (module docstring)."""
-    m0, m1, m2 = _moments(model, n, v, t, au, av, leds, n_radial, n_azimuth)
+def forward_responses(patterns: PatternSet, model, n, v, t, au, av, leds=None, n_radial=24, n_azimuth=32, cone=None):
+    """Unit-albedo responses ``(N, P)`` of per-pixel lobes (module docstring); ``leds`` ``(dirs, weights)``
+    for a stage, ``cone`` a :class:`~roughtorch.patterns.ConeEmitter` for limited coverage."""
+    m0, m1, m2 = _moments(model, n, v, t, au, av, leds, n_radial, n_azimuth, cone)
     return responses_from_moments(patterns, m0, m1, m2)
 
 
@@ -85,6 +89,7 @@ def refine_pixels(
     lr: float = 0.01,
     n_radial: int = 24,
     n_azimuth: int = 32,
+    cone=None,
 ) -> tuple[dict[str, torch.Tensor], RefineReport]:
     """Refine ``N`` pixels.
 
@@ -119,7 +124,7 @@ def refine_pixels(
 
     def loss_fn(x):
         n, tt, au, av = unpack(x)
-        pred = forward_responses(patterns, model, n, view, tt, au, av, leds, n_radial, n_azimuth)
+        pred = forward_responses(patterns, model, n, view, tt, au, av, leds, n_radial, n_azimuth, cone)
         rho = (pred * y).sum(-1) / (pred * pred).sum(-1).clamp_min(torch.finfo(y.dtype).tiny)
         return ((rho[:, None] * pred - y) ** 2).sum(-1) / ynorm, rho
 
@@ -161,6 +166,7 @@ def refine(
     leds: tuple[torch.Tensor, torch.Tensor] | None = None,
     iterations: int = 60,
     lr: float = 0.01,
+    cone=None,
 ) -> tuple[dict[str, torch.Tensor], RefineReport]:
     """Refine the output of :func:`roughtorch.mapping.apply_mapping` against specular responses ``(B, P, C, H, W)``.
 
@@ -190,7 +196,7 @@ def refine(
     sel = (maps["mapping_mask"].reshape(-1) > 0) if "mapping_mask" in maps else torch.ones_like(au, dtype=torch.bool)
     idx = torch.nonzero(sel)[:, 0]
     out, report = refine_pixels(patterns, model, lum[idx], v[idx], vec("surface_normal")[idx], vec("surface_tangent")[idx],
-                                au[idx], av[idx], leds, iterations, lr)
+                                au[idx], av[idx], leds, iterations, lr, cone=cone)
     res = dict(maps)
     new_prm = prm.clone()
     p2 = model_parameters(model, out["a_u"], out["a_v"])

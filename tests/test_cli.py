@@ -141,3 +141,70 @@ def test_demo_small(tmp_path, capsys):
         assert (out / run / "capture" / "capture.json").exists()
     assert main(["demo", "--out", str(out), "--size", "20", "--quiet"]) == 2  # folder holds files
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".demo.")]
+
+
+def test_fit_model_ward_refine_end_to_end(tmp_path):
+    """A simulated anisotropic Ward sphere (roughtorch.sim, 16 x 16, 30 deg view): ``fit --model ward --refine``
+    writes brdf_ward.exr, the report says refinement on, and no pixel's data term got worse."""
+    import math
+
+    from roughtorch.sim import Material, simulate_capture, sphere_scene
+    from roughtorch.sim.capture_writer import write_capture as write_sim
+
+    scene = sphere_scene(16, view_angle=math.radians(30.0))
+    mat = Material("ward", {"alpha_u": 0.25, "alpha_v": 0.12})
+    write_sim(simulate_capture(scene, mat, SH_9), tmp_path / "cap", ground_truth=False)
+    out = tmp_path / "out"
+    assert main(["fit", str(tmp_path / "cap"), "--out", str(out), "--quiet", "--model", "ward", "--refine",
+                 "--refine-iterations", "6", "--no-previews"]) == 0
+    im = read_exr(out / "brdf_ward.exr", channels=("alpha_u", "alpha_v"))
+    assert np.isfinite(im.data).all()
+    assert not (out / "lobe_axis.exr").exists()  # kept in memory for the mapping, not an output
+    rep = json.loads((out / "report.json").read_text())["mapping"]
+    assert rep["refinement"] == "on" and rep["emitter"] == "continuous"
+    rr = rep["refinement_report"]
+    assert rr["pixels_refined"] > 100 and rr["never_worse"] and rr["pixels_worse"] == 0
+    assert rr["data_term_after_median"] <= rr["data_term_before_median"] and rr["iterations"] == 6
+    mask = read_exr(out / "mapping_mask.exr", channels=("Y",)).data[0] > 0
+    a = im.data[:, mask]
+    assert abs(float(np.median(a[0])) / 0.25 - 1) < 0.05 and abs(float(np.median(a[1])) / 0.12 - 1) < 0.05
+    assert main(["fit", str(tmp_path / "cap"), "--out", str(tmp_path / "o2"), "--quiet", "--refine"]) == 2
+
+
+def test_fit_model_led_sphere_uses_stage_table(tmp_path, monkeypatch):
+    """An LED-sphere capture (142 LEDs): ``fit --model ward`` builds the stage-aware table for its lights.csv on
+    first use (a tiny grid injected here to stay fast), caches it, reuses it, and the report says which."""
+    import functools
+
+    from roughtorch import mapping as M
+    from roughtorch.calib.leds import geodesic_layout
+    from roughtorch.patterns import LEDEmitter
+    from roughtorch.sim import Material, QuadratureRule, simulate_capture, sphere_scene
+    from roughtorch.sim.capture_writer import write_capture as write_sim
+
+    lay = geodesic_layout(142)
+    em = LEDEmitter(lay.directions, lay.weights)
+    res = simulate_capture(sphere_scene(12), Material("ward", {"alpha_u": 0.3, "alpha_v": 0.3}), SH_9, emitter=em)
+    write_sim(res, tmp_path / "cap", ground_truth=False)
+    monkeypatch.setenv("ROUGHTORCH_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(M, "_MEMO", {})
+    calls = []
+    tiny = M.TableGrid(n_alpha=4, n_q=2, n_phi=2, n_theta=4, alpha_min=0.05, alpha_max=0.5, theta_max_deg=60)
+    real = functools.partial(M.build_table, grid=tiny, n_rot=3, accuracy_points=0, rule=QuadratureRule(8, 8))
+    monkeypatch.setattr(M, "build_table", lambda model, leds=None, **k: calls.append(model) or real(model, leds))
+    args = ["fit", str(tmp_path / "cap"), "--quiet", "--model", "ward", "--no-previews"]
+    assert main(args + ["--out", str(tmp_path / "o1")]) == 0
+    rep = json.loads((tmp_path / "o1" / "report.json").read_text())["mapping"]
+    assert calls == ["ward"] and rep["emitter"] == "leds" and rep["table_source"] == "built"
+    assert rep["lights_file"].endswith("lights.csv") and rep["sigma_floor"] > 0 and rep["refinement"] == "off"
+    from roughtorch.io.capture import load_capture
+
+    cap = load_capture(tmp_path / "cap")
+    lay_hash = M.layout_hash(cap.lights.directions, cap.lights.weights)
+    assert lay_hash in rep["table"].replace("-", " ") or lay_hash in rep["table_file"]
+    assert (tmp_path / "cache" / "lut" / Path(rep["table_file"]).name).is_file()
+    monkeypatch.setattr(M, "_MEMO", {})
+    assert main(args + ["--out", str(tmp_path / "o2")]) == 0
+    rep2 = json.loads((tmp_path / "o2" / "report.json").read_text())["mapping"]
+    assert calls == ["ward"] and rep2["table_source"] == "cache" and rep2["table_file"] == rep["table_file"]
+    assert (tmp_path / "o2" / "brdf_ward.exr").is_file()

@@ -37,6 +37,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--model", choices=("ward", "beckmann", "ggx", "blinn_phong", "ashikhmin_shirley"),
                    help="also write brdf_<model>.exr (the model's parameters), surface_normal.exr, surface_tangent.exr "
                    "and mapping_mask.exr from view- and stage-aware look-up tables (roughtorch.mapping)")
+    p.add_argument("--refine", action="store_true",
+                   help="with --model: refine the mapped parameters, normal and tangent per pixel against the measured "
+                   "specular responses (roughtorch.refine; off by default; no pixel ends worse on the data term)")
+    p.add_argument("--refine-iterations", type=int, default=60, metavar="N",
+                   help="optimiser iterations of --refine (default 60)")
     return p
 
 
@@ -45,14 +50,27 @@ def _add_model_maps(args: argparse.Namespace):
     from ..mapping import add_model_maps
 
     def post(res) -> None:
-        res.report["mapping"] = add_model_maps(res.maps, res.channels, res.capture, args.model, device=args.device)
+        rep = add_model_maps(res.maps, res.channels, res.capture, args.model, device=args.device)
+        rep["refinement"] = "off"
+        if getattr(args, "refine", False):
+            from ..pipeline import refine_model_maps
+
+            rep["refinement"] = "on"
+            rep["refinement_report"] = refine_model_maps(res, args.model, device=args.device,
+                                                         iterations=args.refine_iterations)
+        res.report["mapping"] = rep
 
     return post
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..errors import RoughtorchError
     from ..pipeline import fit
 
+    if getattr(args, "refine", False) and not getattr(args, "model", None):
+        raise RoughtorchError("--refine: needs --model (it refines the model's parameters)")
+    if getattr(args, "refine_iterations", 1) < 1:
+        raise RoughtorchError(f"--refine-iterations: expected a positive integer, got {args.refine_iterations}")
     post = _add_model_maps(args) if getattr(args, "model", None) else None
     res = fit(args.capture, args.out, method=args.method, device=args.device, quiet=args.quiet,
               overwrite=args.overwrite, tile=args.tile, series=args.series, previews=not args.no_previews,
