@@ -458,7 +458,7 @@ class _Interp:
         self.active = [d for d in range(4) if self.shape[d] > 1]
         strides = [int(np.prod(self.shape[d + 1:])) for d in range(4)]
         axes = table.axes
-        f64 = dict(dtype=torch.float64)
+        f64 = {"dtype": torch.float64}
         self.lo = torch.tensor([float(axes[d][0]) for d in self.active], **f64).to(like)
         self.inv_step = torch.tensor([1.0 / float(axes[d][1] - axes[d][0]) for d in self.active], **f64).to(like)
         self.umax = torch.tensor([self.shape[d] - 1.0 for d in self.active], **f64).to(like)
@@ -680,7 +680,6 @@ def inverse_table(table: MappingTable, iterations: int = 10) -> MappingTable:
     ns = torch.stack([z, z, torch.ones_like(z)], -1)
     v = torch.stack([torch.sin(T), z, torch.cos(T)], -1)
     r = 2 * _dot(ns, v) * ns - v
-    ep, es = measured_frame(ns, v, r)
     l1 = torch.exp(2 * L)
     l2 = l1 * Rh * Rh
     c, s_ = torch.cos(P), torch.sin(P)
@@ -709,7 +708,6 @@ def _inverse_start(table: MappingTable, r, ns, C, v):
     """Start ``(n (N, 3), Q (N, 3))`` of the inversion: one lookup in :func:`inverse_table`."""
     inv = inverse_table(table)
     interp = _Interp(inv, r)
-    ep, es = measured_frame(ns, v, r)
     l1, l2, ct, st = eig2x2_symmetric(C[..., 0], C[..., 1], C[..., 2])
     l1c = l1.clamp_min(torch.finfo(C.dtype).tiny)
     rho = torch.sqrt((l2.clamp_min(0.0) / l1c).clamp(0.0, 1.0))
