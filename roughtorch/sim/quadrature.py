@@ -211,11 +211,13 @@ def integrate_moments(
         w, loc, wt = lobe_nodes(centre[idx], normal[idx], scale[idx], rule, ax, cos_half)
         r = fn(w, idx) * wt  # (n, K)
         r = torch.where(wt > 0, r, torch.zeros_like(r))
-        l0 = r.sum(-1)
         l1 = torch.einsum("nk,nki->ni", r, loc)
         l2 = torch.einsum("nk,nki,nkj->nij", r, loc, loc)
         s1, s2 = local_to_stage(centre[idx], l1, l2)
-        m0[idx] = l0.to(torch.float64)
+        # M0 = tr M2 exactly (unit directions).  Summing r separately in a float32 evaluation would break
+        # the identity by ~1e-7 relative, and the 9-unknown solve would put that inconsistency into the
+        # small tangent-plane entries of M2 (up to 3e-3 relative in sigma for narrow lobes).
+        m0[idx] = s2.diagonal(dim1=-2, dim2=-1).sum(-1)
         m1[idx] = s1
         m2[idx] = s2
     return m0, m1, m2
