@@ -500,6 +500,7 @@ def maps_from_moments(
         "specular_normal": _to_img(out["specular_normal"]),
         "roughness": torch.stack([out["sigma_u"], out["sigma_v"]], 1),
         "tangent": _to_img(out["tangent"]),
+        "lobe_axis": _to_img(out["axis"]),
     }
     if diff_m0 is not None and diff_m1 is not None:
         d = diffuse_maps(diff_m0, diff_m1)

@@ -4,6 +4,7 @@ ground truth.  See :func:`simulate_capture` and :func:`write_capture`.
 """
 from __future__ import annotations
 
+from .capture_writer import write_capture
 from .noise import CameraNoise, apply_noise
 from .polarization import polarized_image
 from .quadrature import DEFAULT_RULE, QuadratureRule, integrate_moments, lobe_nodes
@@ -14,5 +15,5 @@ from .simulator import SETUPS, SimResult, parse_polarization, simulate_capture
 __all__ = [
     "CameraNoise", "apply_noise", "polarized_image", "DEFAULT_RULE", "QuadratureRule", "integrate_moments",
     "lobe_nodes", "Material", "PixelMoments", "disk_rule", "reflectance_moments", "Scene", "maps_scene",
-    "plane_scene", "sphere_scene", "SETUPS", "SimResult", "parse_polarization", "simulate_capture",
+    "plane_scene", "sphere_scene", "SETUPS", "SimResult", "parse_polarization", "simulate_capture", "write_capture",
 ]

@@ -28,8 +28,9 @@ import numpy as np
 import torch
 
 from .. import __version__
-from ..errors import RoughtorchError
 from ..calib.leds import write_lights_csv
+from ..errors import RoughtorchError
+from ..estimator import MAP_CHANNELS
 from ..io.exr import write_exr
 from ..io.images import write_png, write_png16
 from ..patterns import ConeEmitter, LEDEmitter
@@ -37,19 +38,6 @@ from .reflectance import _as_map
 from .simulator import SimResult
 
 __all__ = ["write_capture", "MAP_CHANNELS"]
-
-#: Output maps of the spec and their EXR channel names.
-MAP_CHANNELS: dict[str, tuple[str, ...]] = {
-    "diffuse_albedo": ("R", "G", "B"),
-    "diffuse_normal": ("X", "Y", "Z"),
-    "specular_albedo": ("R", "G", "B"),
-    "reflection": ("X", "Y", "Z"),
-    "specular_normal": ("X", "Y", "Z"),
-    "roughness": ("sigma_u", "sigma_v"),
-    "tangent": ("X", "Y", "Z"),
-    "mask": ("Y",),
-}
-
 
 def _np(x: torch.Tensor) -> np.ndarray:
     return x.detach().to("cpu", torch.float32).numpy()
