@@ -1136,7 +1136,7 @@ class MappingModule(nn.Module):
 def export_mapping(path, model: str, table: MappingTable | None = None, iterations: int = 2,
                    example_size: tuple[int, int] = (4, 5)) -> Path:
     """Export :class:`MappingModule` to ONNX (``torch.onnx.export(dynamo=True)``, dynamic batch, H and W)."""
-    mod = MappingModule(model, table, iterations)
+    mod = MappingModule(model, table, iterations).eval()
     H, W = example_size
     g = torch.Generator().manual_seed(0)
     vec = lambda: torch.nn.functional.normalize(torch.randn(2, 3, H, W, generator=g), dim=1)  # noqa: E731
