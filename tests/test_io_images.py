@@ -459,3 +459,14 @@ def test_fuzz_mutations(tmp_path, valid_files, ext, edits, cut):
         _assert_one_line(e, p)
     else:
         assert im.data.dtype == np.float32 and im.data.ndim == 3
+
+
+def test_vector_maps_read_as_xyz_by_default(tmp_path):
+    # roughtorch's own normal/tangent maps (channels X, Y, Z) must not be read as luminance Y alone
+    from roughtorch.io import read_image, write_exr
+
+    data = np.stack([np.full((3, 4), v, np.float32) for v in (0.1, 0.2, 0.97)])
+    write_exr(tmp_path / "n.exr", data, channels=("X", "Y", "Z"))
+    img = read_image(tmp_path / "n.exr")
+    assert img.channels == ("X", "Y", "Z")
+    np.testing.assert_array_equal(img.data, data)

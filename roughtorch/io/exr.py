@@ -97,7 +97,7 @@ def read_exr(path: str | os.PathLike, *, channels: Sequence[str] | None = None,
              field: str | None = None) -> Image:
     """Read an OpenEXR file as a float32 ``(C, H, W)`` :class:`Image` covering the display window.
 
-    Default channels: R,G,B if present, else Y; ``channels=`` picks named channels explicitly.
+    Default channels: R,G,B if present, else X,Y,Z, else Y; ``channels=`` picks named channels explicitly.
     ``Image.saturation`` is None (float data has no maximum code value).
     """
     import OpenEXR

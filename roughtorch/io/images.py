@@ -160,9 +160,10 @@ def _read_bytes(path: Path, field: str | None) -> bytes:
 def select_channels(
     names: Sequence[str], requested: Sequence[str] | None, path: str | os.PathLike, field: str | None = None
 ) -> tuple[str, ...]:
-    """Channels to return: ``requested`` verbatim (each must exist), else R,G,B when present, else Y.
+    """Channels to return: ``requested`` verbatim (each must exist), else R,G,B when present, else X,Y,Z
+    (the vector maps roughtorch writes: normals, reflection, tangents), else Y.
 
-    Files with neither R,G,B nor Y and no ``requested`` are refused (the caller must name channels).
+    Files with none of these and no ``requested`` are refused (the caller must name channels).
     """
     names = list(names)
     if requested is not None:
@@ -178,6 +179,8 @@ def select_channels(
         return req
     if all(c in names for c in ("R", "G", "B")):
         return ("R", "G", "B")
+    if all(c in names for c in ("X", "Y", "Z")):
+        return ("X", "Y", "Z")
     if "Y" in names:
         return ("Y",)
     raise _fail(path, f"expected channels R,G,B or Y, the file has {', '.join(names) or 'none'}; "
