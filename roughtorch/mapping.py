@@ -52,6 +52,7 @@ and built by ``roughtorch lut``; each carries its own round-trip accuracy on hel
 """
 from __future__ import annotations
 
+import contextlib
 import enum
 import hashlib
 import json
@@ -667,12 +668,10 @@ def inverse_table(table: MappingTable, iterations: int = 10) -> MappingTable:
     digest = hashlib.sha256(np.ascontiguousarray(table.values, np.float32).tobytes()).hexdigest()[:16]
     path = _cache_dir() / "lut" / f"inverse-{table.key()}-{digest}-{iterations}.npz"
     if path.is_file():
-        try:
+        with contextlib.suppress(RoughtorchError):  # a damaged cache entry is rebuilt below
             inv = load_table(path)
             table.__dict__["_inverse"] = inv
             return inv
-        except RoughtorchError:
-            pass  # a damaged cache entry is rebuilt
     axes = _inverse_axes(table)
     g = [torch.as_tensor(a, dtype=torch.float32) for a in axes]  # the table's precision
     L, Rh, P, T = (x.reshape(-1) for x in torch.meshgrid(*g, indexing="ij"))
@@ -697,10 +696,8 @@ def inverse_table(table: MappingTable, iterations: int = 10) -> MappingTable:
     shape = [len(a) for a in axes] + [vals.shape[-1]]
     inv = MappingTable(table.model, axes, vals.reshape(shape).to(torch.float32).numpy(), table.emitter, table.layout)
     table.__dict__["_inverse"] = inv
-    try:
+    with contextlib.suppress(OSError):  # a read-only cache is not an error: the table stays in memory
         save_table(inv, path)
-    except OSError:
-        pass  # a read-only cache is not an error: the inverse table is kept in memory
     return inv
 
 
