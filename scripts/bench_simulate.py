@@ -6,7 +6,7 @@ follows linearly, so this measures the quadrature.  Prints the median of ``--rep
 callable, which takes the generic :func:`roughtorch.sim.integrate_moments` path (node direction vectors and the
 ``roughtorch.brdf`` function: the code path before the fused kernel of ``roughtorch.sim.lobe_kernel``), and
 prints the largest relative difference of the specular ``M0`` and images between the two.
-Usage: ``python scripts/bench_simulate.py [--size 512] [--threads 2] [--repeats 3] [--rule 32,48]
+Usage: ``python scripts/bench_simulate.py [--size 512] [--threads 2] [--repeats 3] [--rule 48,96]
 [--brdf ward] [--baseline]``.
 """
 from __future__ import annotations
@@ -36,7 +36,7 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=512)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--rule", default="32,48", help="n_radial,n_azimuth")
+    ap.add_argument("--rule", default="48,96", help="n_radial,n_azimuth")
     ap.add_argument("--brdf", default="ward", choices=("ward", "beckmann", "ggx"))
     ap.add_argument("--baseline", action="store_true", help="also time the generic (pre-fused) path, interleaved")
     args = ap.parse_args()

@@ -144,3 +144,17 @@ def test_rule_validation():
         QuadratureRule(0, 4)
     with pytest.raises(RoughtorchError):
         QuadratureRule(8, 2.5)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("model", [ward, beckmann], ids=["ward", "beckmann"])
+def test_accuracy_at_grazing_views(model):
+    """The default rule keeps 1e-4 in M0 and sigma for narrow isotropic lobes at oblique and grazing views
+    (60, 75, 80 deg), where the reflected lobe is compressed in the plane of incidence."""
+    cases = [(a, t) for a in (0.02, 0.06) for t in (60.0, 75.0, 80.0)]
+    R, r, n, s = _lobe_setup(model, cases)
+    m0, m1, m2 = integrate_moments(R, r, n, s, DEFAULT_RULE)
+    M0, M1, M2 = integrate_moments(R, r, n, s, DEFAULT_RULE.refined())
+    e0 = ((m0 - M0) / M0).abs()
+    es = ((_sigma(m0, m1, m2) - _sigma(M0, M1, M2)) / _sigma(M0, M1, M2)).abs().amax(-1)
+    assert e0.max() < 1e-4, e0
+    assert es.max() < 1e-4, es

@@ -71,7 +71,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="noise RNG seed (default 0)")
     p.add_argument("--format", choices=("exr", "png16"), default="exr", help="image files (default exr)")
     p.add_argument("--quadrature", default=None, metavar="NR,NA",
-                   help="radial,azimuthal nodes of the per-pixel rule (default 32,48)")
+                   help="radial,azimuthal nodes of the per-pixel rule (default 48,96)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     return p
 

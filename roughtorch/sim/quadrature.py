@@ -24,12 +24,14 @@ math keeps vectors in the last dimension ``(..., 3)``; a pixel is one leading in
 * Azimuthally, the trapezoid rule with ``n_azimuth`` nodes (periodic, analytic integrand: spectral accuracy).
 
 Measured accuracy (``tests/test_sim_quadrature.py``, float64, against the same rule with 4x the radial and
-2.7x the azimuthal nodes): with the defaults ``n_radial=32, n_azimuth=48`` (1536 nodes per pixel) and
-``s = 2 alpha_min max(n.v, 0.1)``, the relative error of ``M0`` is <= 1.3e-6 and that of ``sigma`` (square
-roots of the eigenvalues of the covariance of ``w`` in the plane orthogonal to the mean) <= 8.6e-6 for
-isotropic Ward and Beckmann lobes with ``alpha`` in {0.02, 0.1, 0.4} at view angles 0 and 45 degrees
-(Lambert: exact to ~1e-12).  Anisotropic 3:1 lobes with ``alpha_v = 0.02`` reach ~2e-4 in sigma at 45 deg,
-and grazing views (75 deg) with such narrow anisotropic lobes ~1e-2: raise ``n_azimuth`` there.
+2.7x the azimuthal nodes): with the defaults ``n_radial=48, n_azimuth=96`` (4608 nodes per pixel) and
+``s = 2 alpha_min max(n.v, 0.1)``, the relative error of ``M0`` is <= 4.2e-6 and that of ``sigma`` (square
+roots of the eigenvalues of the covariance of ``w`` in the plane orthogonal to the mean) <= 3.1e-5 for
+isotropic Ward and Beckmann lobes with ``alpha`` in {0.02, 0.1, 0.4} at view angles 0 to 80 degrees, and
+<= 2e-5 for anisotropic 3:1 lobes (``alpha_v = 0.02``) up to 60 degrees (Lambert: exact to ~1e-12).  The
+hardest case measured, a 3:1 lobe with ``alpha_v = 0.02`` whose major axis lies in the plane of incidence
+at 75 degrees, reaches 4e-3 (3e-5 with ``n_azimuth=192``).  The previous default, 32 x 48 nodes, stays
+below 1e-4 only up to about 60 degrees for narrow lobes (7e-5 .. 4e-3 at 75-80 degrees).
 Under a cone the rule stays spectral while the lobe lies inside it (<= 1.4e-6 measured); where the cone
 edge crosses the lobe the azimuthal integrand has kinks and the error becomes algebraic in
 ``n_azimuth`` (measured 1e-2 in M0 for alpha = 0.1 with the mirror direction on the edge).
@@ -63,8 +65,8 @@ class QuadratureRule:
         chunk: pixels integrated at once (bounds memory: ``chunk * n_radial * n_azimuth`` nodes).
     """
 
-    n_radial: int = 32
-    n_azimuth: int = 48
+    n_radial: int = 48
+    n_azimuth: int = 96
     chunk: int = 2048
 
     def __post_init__(self) -> None:
