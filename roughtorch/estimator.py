@@ -172,6 +172,11 @@ class Estimator(Float64Module):
             to the surface plane, then its major axis; ``"projection"``: the w-space major axis projected
             onto the plane orthogonal to the specular normal (paper §5.2).  Identical at normal view; the
             pull-back removes the first-order foreshortening drift at oblique views.
+        tangent_plane: the surface plane the tangent is expressed in.  ``"auto"`` (default): orthogonal to
+            the diffuse normal where diffuse responses give one, else to the specular normal;
+            ``"specular"``: always orthogonal to the specular normal (the paper).  The mean of a rough lobe
+            leans off the surface normal (by ~1 deg for alpha = 0.4 at 15 deg view), and the tangent's tilt
+            follows the normal it is made orthogonal to; its azimuth is the same either way.
 
     Forward:
         specular ``(B, P, C, H, W)``, diffuse ``(B, P, C, H, W)`` or ``None``, view ``(B|1, 3, H, W)`` unit
@@ -191,6 +196,7 @@ class Estimator(Float64Module):
         coverage: tuple[Sequence[float], float] | None = None,
         require_diffuse: bool = True,
         tangent: str = "halfvector",
+        tangent_plane: str = "auto",
     ) -> None:
         super().__init__()
         if not isinstance(patterns, PatternSet):
@@ -200,6 +206,9 @@ class Estimator(Float64Module):
         if tangent not in ("halfvector", "projection"):
             raise PatternSetError(f"tangent: expected 'halfvector' or 'projection', got {tangent!r}")
         self.tangent = tangent
+        if tangent_plane not in ("auto", "specular"):
+            raise PatternSetError(f"tangent_plane: expected 'auto' or 'specular', got {tangent_plane!r}")
+        self.tangent_plane = tangent_plane
         if gradients not in ("select", "lstsq"):
             raise PatternSetError(f"gradients: expected 'select' or 'lstsq', got {gradients!r}")
         self.patterns = patterns
@@ -348,6 +357,13 @@ class Estimator(Float64Module):
             maps["diffuse_normals"] = d["normals"].permute(0, 1, 4, 2, 3).reshape(B, 3 * C, H, W)
             if self.require_diffuse:
                 reason = reason | _flag(~d["valid"], Reason.NO_DIFFUSE)
+            if self.method == "full" and self.tangent_plane == "auto":
+                # the mean of a rough lobe is tilted off the surface normal (cosine weighting), which tilts a
+                # tangent taken orthogonal to the specular normal; the diffuse normal is the unbiased surface
+                # normal wherever a diffuse signal exists (Ma et al. 2007)
+                t_d, t_len = surface_tangent(out["tangent"], d["normal"])
+                use = (d["valid"] & (t_len > 0))[..., None]
+                out["tangent"] = torch.where(use, t_d, out["tangent"])
         else:
             zeros3 = spec.new_zeros(B, 3, H, W)
             maps["diffuse_albedo"] = spec.new_zeros(B, C, H, W)

@@ -364,3 +364,25 @@ def test_float64_constants_survive_dtype_round_trips():
     I, m, _, _ = lobe_pixel(ps, _unit([0.2, -0.1, 1]), Z, _unit([1.0, 0.5, 0]), 0.25, 0.08, n_rule=32)
     out = est.half()(stack_pixels([I]), None, Z.reshape(1, 3, 1, 1))
     torch.testing.assert_close(out["roughness"][0, 0, 0, 0], tangent_block_eigen(*m)[0].sqrt(), rtol=1e-9, atol=0)
+
+
+def test_tangent_plane_follows_diffuse_normal_when_available():
+    # a rough anisotropic lobe whose mean leans off the surface normal: with a Lambertian diffuse part the
+    # tangent is made orthogonal to the (unbiased) diffuse normal; its azimuth is unchanged
+    ps = PatternSet.from_specs(SH_9)
+    n = _unit([0.15, 0.05, 1.0])
+    lean = _unit([0.17, 0.05, 1.0])  # the specular normal the lobe's mean implies
+    I, _, _, _ = lobe_pixel(ps, lean, Z, _unit([1.0, 0.3, 0.0]), 0.3, 0.1, n_rule=48)
+    diff = stack_pixels([lambert_responses(ps, 0.5, n)])
+    view = Z.reshape(1, 3, 1, 1)
+    auto = Estimator(ps)(stack_pixels([I]), diff, view)
+    spec = Estimator(ps, tangent_plane="specular")(stack_pixels([I]), diff, view)
+    ta, ts = auto["tangent"][0, :, 0, 0], spec["tangent"][0, :, 0, 0]
+    assert abs(float(ta @ n)) < 1e-12 and abs(float(ts @ n)) > 1e-3
+    proj = ts - (ts @ n) * n
+    assert abs(abs(float(ta @ (proj / proj.norm()))) - 1) < 1e-12
+    # without diffuse responses the specular normal is used
+    none = Estimator(ps)(stack_pixels([I]), None, view)["tangent"][0, :, 0, 0]
+    torch.testing.assert_close(none, ts)
+    with pytest.raises(PatternSetError):
+        Estimator(ps, tangent_plane="bogus")
