@@ -358,12 +358,7 @@ class Estimator(Float64Module):
             if self.require_diffuse:
                 reason = reason | _flag(~d["valid"], Reason.NO_DIFFUSE)
             if self.method == "full" and self.tangent_plane == "auto":
-                # the mean of a rough lobe is tilted off the surface normal (cosine weighting), which tilts a
-                # tangent taken orthogonal to the specular normal; the diffuse normal is the unbiased surface
-                # normal wherever a diffuse signal exists (Ma et al. 2007)
-                t_d, t_len = surface_tangent(out["tangent"], d["normal"])
-                use = (d["valid"] & (t_len > 0))[..., None]
-                out["tangent"] = torch.where(use, t_d, out["tangent"])
+                out["tangent"] = _tangent_on_diffuse_plane(out["tangent"], d)
         else:
             zeros3 = spec.new_zeros(B, 3, H, W)
             maps["diffuse_albedo"] = spec.new_zeros(B, C, H, W)
@@ -448,6 +443,18 @@ def _isotropic_result(
     }
 
 
+def _tangent_on_diffuse_plane(tangent: torch.Tensor, diffuse: dict[str, torch.Tensor]) -> torch.Tensor:
+    """Re-express ``tangent (B, H, W, 3)`` orthogonal to the diffuse normal where that is defined.
+
+    The mean of a rough lobe leans off the surface normal (cosine weighting), which tilts a tangent taken
+    orthogonal to the specular normal; the diffuse normal is the unbiased surface normal wherever a diffuse
+    signal exists (Ma et al. 2007).  The tangent's azimuth about the normal is unchanged.
+    """
+    t_d, t_len = surface_tangent(tangent, diffuse["normal"])
+    use = (diffuse["valid"] & (t_len > 0))[..., None]
+    return torch.where(use, t_d, tangent)
+
+
 def _flag(cond: torch.Tensor, flag: Reason) -> torch.Tensor:
     return cond.to(torch.int32) * int(flag)
 
@@ -495,6 +502,7 @@ def maps_from_moments(
     diff_m0: torch.Tensor | None = None,
     diff_m1: torch.Tensor | None = None,
     tangent: str = "halfvector",
+    tangent_plane: str = "auto",
 ) -> dict[str, torch.Tensor]:
     """The spec's maps computed directly from exact moments (ground truth for simulators).
 
@@ -502,6 +510,7 @@ def maps_from_moments(
         spec_m0 ``(B, C, H, W)``, spec_m1 ``(B, C, H, W, 3)``, spec_m2 ``(B, C, H, W, 3, 3)``: specular
             moments per channel; geometry uses their Rec. 709 luminance combination, as the estimator does.
         view ``(B|1, 3, H, W)``; diff_m0, diff_m1: diffuse moments per channel (optional).
+        tangent, tangent_plane: as for :class:`Estimator`.
     Returns:
         The same keys as :class:`Estimator` (``full`` method).
     """
@@ -523,6 +532,8 @@ def maps_from_moments(
         maps["diffuse_albedo"] = diff_m0
         maps["diffuse_normal"] = _to_img(d["normal"])
         reason = reason | _flag(~d["valid"], Reason.NO_DIFFUSE)
+        if tangent_plane == "auto":
+            maps["tangent"] = _to_img(_tangent_on_diffuse_plane(out["tangent"], d))
     maps["mask"] = (reason == 0).to(spec_m0.dtype)[:, None]
     maps["reason"] = reason[:, None]
     return maps

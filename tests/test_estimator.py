@@ -386,3 +386,18 @@ def test_tangent_plane_follows_diffuse_normal_when_available():
     torch.testing.assert_close(none, ts)
     with pytest.raises(PatternSetError):
         Estimator(ps, tangent_plane="bogus")
+
+
+def test_maps_from_moments_match_estimator_with_diffuse():
+    ps = PatternSet.from_specs(SH_9)
+    I, m, _, _ = lobe_pixel(ps, _unit([0.2, -0.1, 1]), Z, _unit([1.0, 0.5, 0]), 0.3, 0.1, n_rule=32)
+    n = _unit([0.18, -0.1, 1])
+    rho = 0.4
+    dm = (torch.tensor(rho, dtype=F64), 2 / 3 * rho * n, rho / 4 * (torch.eye(3, dtype=F64) + torch.outer(n, n)))
+    view = Z.reshape(1, 3, 1, 1)
+    est = Estimator(ps)(stack_pixels([I]), stack_pixels([responses_from_moments(ps, *dm)]), view)
+    m0, m1, m2 = (t.reshape((1, 1, 1, 1) + t.shape) for t in m)
+    gt = maps_from_moments(m0, m1, m2, view, dm[0].reshape(1, 1, 1, 1), dm[1].reshape(1, 1, 1, 1, 3))
+    for k in ("roughness", "tangent", "diffuse_normal", "mask"):
+        torch.testing.assert_close(est[k], gt[k], rtol=1e-9, atol=1e-12)
+    assert abs(float(gt["tangent"][0, :, 0, 0] @ n)) < 1e-12
