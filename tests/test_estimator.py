@@ -8,7 +8,6 @@ from roughtorch.estimator import Estimator, Reason, estimate, maps_from_moments
 from roughtorch.moments import responses_from_moments
 from roughtorch.patterns import GRADIENT_9, LIMITED_7, PAPER_ISOTROPIC_7, SH_9, ConeEmitter, PatternSet
 
-from .conftest import tol
 from .lobes import gaussian_lobe, moments, polar_rule, tangent_block_eigen
 
 F64 = torch.float64
@@ -283,7 +282,6 @@ def test_shape_errors():
 
 def test_module_equals_function():
     ps = PatternSet.from_specs(GRADIENT_9)
-    g = torch.Generator().manual_seed(0)
     I = [lobe_pixel(ps, _unit([0.1 * k, 0.05, 1]), Z, torch.tensor([1.0, 0, 0], dtype=F64), 0.2, 0.1, n_rule=32)[0] for k in range(3)]
     spec = stack_pixels(I)
     view = Z.reshape(1, 3, 1, 1).expand(1, 3, 1, 3)

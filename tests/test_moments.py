@@ -5,7 +5,6 @@ import torch
 
 from roughtorch.errors import PatternSetError, ShapeError
 from roughtorch.moments import (
-    UNKNOWNS,
     MomentSolver,
     design_matrix,
     moments_from_unknowns,

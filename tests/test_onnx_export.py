@@ -1,5 +1,4 @@
 """The composed estimator exports to ONNX (dynamo) with dynamic H, W and onnxruntime matches eager."""
-import math
 
 import numpy as np
 import pytest

@@ -1,6 +1,5 @@
 import math
 
-import numpy as np
 import pytest
 import torch
 
@@ -15,7 +14,6 @@ from roughtorch.patterns import (
     parse_pattern,
     preset,
     real_sh,
-    sh_pattern,
     sh_polynomial,
 )
 

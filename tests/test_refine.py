@@ -84,7 +84,7 @@ def test_led_forward_and_map_wrapper():
     n, v, t, au, av = _truth(4, seed=3)
     y = forward_responses(PATS, "ward", n, v, t, au, av, leds=leds)
     assert y.shape == (4, 9) and torch.isfinite(y).all()
-    B, H, W = 1, 2, 2
+    H, W = 2, 2
     img = lambda x: x.T.reshape(1, -1, H, W)  # noqa: E731
     maps = {"brdf_ward": img(torch.stack([au * 1.1, av], -1)), "surface_normal": img(n), "surface_tangent": img(t),
             "mapping_mask": torch.ones(1, 1, H, W, dtype=torch.float64)}

@@ -1,5 +1,4 @@
 """The simulator's moments satisfy tr M2 = M0, which the 9-unknown moment solve relies on."""
-import torch
 
 from roughtorch.estimator import Estimator
 from roughtorch.patterns import SH_9

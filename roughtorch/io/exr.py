@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import ImageReadError, ShapeError
+from ..errors import ShapeError
 from .images import Image, _check_file, _fail, _one_line, select_channels
 
 __all__ = ["read_exr", "write_exr"]

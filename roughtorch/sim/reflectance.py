@@ -45,7 +45,6 @@ __all__ = [
     "resolve_brdf",
     "lobe_scale",
     "reflectance_moments",
-    "led_reflectance",
     "disk_rule",
 ]
 

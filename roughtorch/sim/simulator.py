@@ -16,7 +16,7 @@ Images are ``(C=3, H, W)`` in radiance units times the image's exposure (a reade
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
