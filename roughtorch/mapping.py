@@ -69,6 +69,7 @@ from .errors import RoughtorchError, ShapeError
 from .statistics import (
     branchless_onb,
     cross,
+    dot,
     eig2x2_symmetric,
     rotate_minimal,
     safe_normalize,
@@ -197,13 +198,9 @@ def model_parameters(model: str, a_u: torch.Tensor, a_v: torch.Tensor) -> dict[s
 
 
 # ------------------------------------------------------------------------------------------ frames
-def _dot(a, b):
-    return (a * b).sum(-1, keepdim=True)
-
-
 def _plane_frame(n: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``p = normalize(v - (v.n) n)`` (ONB fallback where ``v ~ n``) and ``s = n x p``."""
-    p0 = v - _dot(v, n) * n
+    p0 = v - dot(v, n, keepdim=True) * n
     ok = (p0 * p0).sum(-1, keepdim=True) > 1e-14
     p, _ = safe_normalize(torch.where(ok, p0, torch.ones_like(p0)))
     fb, _ = branchless_onb(n)
@@ -214,7 +211,7 @@ def _plane_frame(n: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.
 def measured_frame(ns: torch.Tensor, v: torch.Tensor, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The measured frame ``(e_p, e_s)`` orthogonal to ``r`` (module docstring), ``(..., 3)`` each."""
     _, s1 = _plane_frame(ns, v)
-    es, _ = safe_normalize(s1 - _dot(s1, r) * r)
+    es, _ = safe_normalize(s1 - dot(s1, r, keepdim=True) * r)
     return cross(es, r), es
 
 
@@ -284,8 +281,8 @@ def _forward_exact(model, au, av, n, v, t, leds=None, n_rot=16, rule=None):
 
     rule = rule or DEFAULT_RULE
     if leds is None:
-        r0 = 2 * _dot(n, v) * n - v
-        scale = (torch.minimum(au, av) * _dot(n, v)[..., 0].clamp(0.1, 1.0)).clamp(2e-3, 1.0)
+        r0 = 2 * dot(n, v, keepdim=True) * n - v
+        scale = (torch.minimum(au, av) * dot(n, v, keepdim=True)[..., 0].clamp(0.1, 1.0)).clamp(2e-3, 1.0)
 
         def fn(w, idx):
             return _reflectance(model, w, v[idx], n[idx], t[idx], au[idx], av[idx])
@@ -580,7 +577,7 @@ def invert(
         Q_i = _project_pd(Q_i, lo2, hi2)
 
         def misfit(nn, QQ):
-            F = forward_lookup(interp, QQ, torch.acos(_dot(nn, v)[..., 0].clamp(-1.0, 1.0)), amin)
+            F = forward_lookup(interp, QQ, torch.acos(dot(nn, v, keepdim=True)[..., 0].clamp(-1.0, 1.0)), amin)
             p, s = _plane_frame(nn, v)
             zs = torch.sqrt((1 - F[..., 3:4] ** 2 - F[..., 4:5] ** 2).clamp_min(0.0))
             ns_pred, _ = safe_normalize(F[..., 3:4] * p + F[..., 4:5] * s + zs * nn)
@@ -593,7 +590,7 @@ def invert(
     eye_iso = torch.stack([torch.ones_like(trace), torch.zeros_like(trace), torch.ones_like(trace)], -1)
     eye3 = torch.eye(3, dtype=C.dtype, device=C.device)
     for _ in range(iterations):  # a fixed number of steps (exportable, no data-dependent control flow)
-        cosv = _dot(n, v)[..., 0].clamp(-1.0, 1.0)
+        cosv = dot(n, v, keepdim=True)[..., 0].clamp(-1.0, 1.0)
         theta = torch.acos(cosv)
         # one batched lookup: Q, Q + h e_k (finite-difference Jacobian), the isotropic trace and trace + h
         h = 1e-3 * (Q[..., 0] + Q[..., 2]).clamp_min(lo2)
@@ -619,7 +616,7 @@ def invert(
         zs = torch.sqrt((1 - xs * xs - ys * ys).clamp_min(0.0))
         ns_pred, _ = safe_normalize(xs * p + ys * s + zs * n)
         n, _ = safe_normalize(rotate_minimal(n, ns_pred, ns))
-    cosv = _dot(n, v)[..., 0].clamp(-1.0, 1.0)
+    cosv = dot(n, v, keepdim=True)[..., 0].clamp(-1.0, 1.0)
     theta = torch.acos(cosv)
     F = forward_lookup(interp, Q, theta, amin)
     res = (C - F[..., :3]).abs().sum(-1) / trace
@@ -678,7 +675,7 @@ def inverse_table(table: MappingTable, iterations: int = 10) -> MappingTable:
     z = torch.zeros_like(T)
     ns = torch.stack([z, z, torch.ones_like(z)], -1)
     v = torch.stack([torch.sin(T), z, torch.cos(T)], -1)
-    r = 2 * _dot(ns, v) * ns - v
+    r = 2 * dot(ns, v, keepdim=True) * ns - v
     l1 = torch.exp(2 * L)
     l2 = l1 * Rh * Rh
     c, s_ = torch.cos(P), torch.sin(P)
@@ -710,7 +707,7 @@ def _inverse_start(table: MappingTable, r, ns, C, v):
     rho = torch.sqrt((l2.clamp_min(0.0) / l1c).clamp(0.0, 1.0))
     phi = torch.atan2(st, ct)
     sgn = torch.where(phi < 0, -1.0, 1.0).to(phi.dtype)
-    theta_s = torch.acos(_dot(ns, v)[..., 0].clamp(-1.0, 1.0))
+    theta_s = torch.acos(dot(ns, v, keepdim=True)[..., 0].clamp(-1.0, 1.0))
     F = interp([0.5 * torch.log(l1c), rho, phi.abs(), theta_s])
     p_s, s_s = _plane_frame(ns, v)
     x, y = F[..., 0:1], sgn[..., None] * F[..., 1:2]
@@ -783,8 +780,8 @@ def _measure(model, au, av, n, v, t, leds=None, n_rot=16, rule=None, rotation=No
     from .sim import DEFAULT_RULE, integrate_moments
 
     if leds is None:
-        r0 = 2 * _dot(n, v) * n - v
-        scale = (torch.minimum(au, av) * _dot(n, v)[..., 0].clamp(0.1, 1.0)).clamp(2e-3, 1.0)
+        r0 = 2 * dot(n, v, keepdim=True) * n - v
+        scale = (torch.minimum(au, av) * dot(n, v, keepdim=True)[..., 0].clamp(0.1, 1.0)).clamp(2e-3, 1.0)
 
         def fn(w, idx):
             return _reflectance(model, w, v[idx], n[idx], t[idx], au[idx], av[idx])

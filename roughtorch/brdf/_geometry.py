@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import torch
 
 from ..errors import ShapeError
+from ..statistics import dot as _dot
 
 __all__ = ["Geometry", "geometry", "as_param", "broadcast_params"]
 
@@ -58,10 +59,6 @@ def _check_vector(x: object, name: str) -> torch.Tensor:
     if x.dim() < 1 or x.shape[-1] != 3:
         raise ShapeError(f"{name}: expected shape (..., 3), got {tuple(x.shape)}")
     return x
-
-
-def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    return (a * b).sum(-1)
 
 
 def geometry(

@@ -38,6 +38,7 @@ import torch
 import torch.nn.functional as F
 
 from ..errors import CalibrationError
+from ..statistics import luminance
 from .camera import Camera, OrthographicCamera, pixel_grid
 
 __all__ = [
@@ -63,10 +64,7 @@ def to_gray(image: torch.Tensor, name: str = "photo") -> torch.Tensor:
     if x.dim() == 4 and x.shape[0] == 1:
         x = x[0]
     if x.dim() == 3:
-        if x.shape[0] == 3:
-            x = 0.2126 * x[0] + 0.7152 * x[1] + 0.0722 * x[2]
-        else:
-            x = x.mean(0)
+        x = luminance(x, 0)  # Rec. 709 for RGB, the channel mean otherwise
     if x.dim() != 2 or x.shape[0] < 8 or x.shape[1] < 8:
         raise CalibrationError(f"{name}: expected an image (H, W), (C, H, W) or (1, C, H, W) of at least 8x8, "
                                f"got shape {tuple(torch.as_tensor(image).shape)}")

@@ -56,7 +56,15 @@ import torch
 from ..brdf.fresnel import dielectric, schlick
 from ..brdf.microfacet import ALPHA_MIN, beckmann_lambda, ggx_d, ggx_lambda
 from ..errors import RoughtorchError
-from .quadrature import DEFAULT_RULE, QuadratureRule, _gauss_legendre01, _intervals, frame, local_to_stage
+from ..statistics import dot as _dot
+from .quadrature import (
+    DEFAULT_RULE,
+    QuadratureRule,
+    _gauss_legendre01,
+    _intervals,
+    frame,
+    local_to_stage,
+)
 
 __all__ = ["FUSED_MODELS", "fused_supported", "lobe_moments"]
 
@@ -73,10 +81,6 @@ def fused_supported(model: object, params: Mapping[str, torch.Tensor]) -> bool:
             and set(params) <= _PARAMS and not (model == "ward" and "ior" in params)):
         return False
     return not (torch.is_grad_enabled() and any(p.requires_grad for p in params.values()))
-
-
-def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    return (a * b).sum(-1)
 
 
 def _lin(k: torch.Tensor, cm: torch.Tensor, cp: torch.Tensor, m: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
