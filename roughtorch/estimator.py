@@ -24,6 +24,17 @@ Methods (paper §3 and §5.2; spec ``setup`` picks the default):
 ``auto``
     ``full`` if the set determines it, else ``isotropic``, else ``limited``.
 
+The per-pixel path is a chain of pure functions over pixel rows: one moment solve for all channels
+(:func:`roughtorch.moments.apply_operator` of a fused operator, responses viewed as ``(B, P*C, N)``) ->
+lobe statistics of the method (:func:`full_statistics`, :func:`isotropic_statistics`,
+:func:`limited_statistics`, :func:`diffuse_statistics`) -> validity flags
+(:mod:`roughtorch.validity`) -> :func:`assemble_maps`, which :func:`maps_from_moments` shares.  Inside it
+every per-pixel quantity is a contiguous ``(B, N)`` row and vectors are ``(x, y, z)`` tuples of rows
+(:mod:`roughtorch.statistics`), so each step is an elementwise pass over contiguous memory.  On the CPU
+the rows are processed in blocks of :attr:`Estimator.block_pixels` pixels, small enough that the
+temporaries stay in cache; on other devices, under autograd and in ONNX export the whole input is one
+block.  The math is the same code in every case.
+
 Outputs are a dict of ``(B, C, H, W)`` tensors named after the spec's files (``diffuse_albedo``,
 ``diffuse_normal``, ``specular_albedo``, ``reflection``, ``specular_normal``, ``roughness``
 (sigma_u, sigma_v), ``tangent``, ``mask``), plus ``reason`` (int32 bit flags of :class:`Reason`),
@@ -31,25 +42,32 @@ Outputs are a dict of ``(B, C, H, W)`` tensors named after the spec's files (``d
 ``lobe_axis`` (the w-space major axis of the lobe, orthogonal to the reflection vector; ``full`` only,
 used by :mod:`roughtorch.mapping`).
 Every value is finite; pixels failing a check are 0 in ``mask`` with their reason set.
+
+References:
+    Ghosh et al. (2009), §3 (SH rotation, eq. 8), §5.2 (limited coverage, eq. 9, tangents).
+    Ma et al. (2007): polarized separation, reflection vector and specular normal, diffuse normals.
 """
 from __future__ import annotations
 
-import enum
 import math
 from collections.abc import Sequence
 
 import torch
+from torch import Tensor
 
 from ._checks import check_floating
 from ._float64 import Float64Module
-from .diffuse import diffuse_maps
 from .errors import PatternSetError, ShapeError
-from .moments import UNKNOWNS, MomentSolver, moments_from_unknowns
+from .moments import UNKNOWNS, MomentSolver, apply_operator, channel_operator
 from .patterns import PatternSet
 from .statistics import (
+    REC709_LUMINANCE,
+    Vec3,
     cross,
+    dot,
     eig2x2_symmetric,
     halfvector_tangent,
+    incidence_frame,
     luminance,
     mean_and_covariance,
     project_2x2,
@@ -57,41 +75,14 @@ from .statistics import (
     safe_sqrt,
     specular_normal,
     surface_tangent,
-    tangent_frame,
 )
+from .validity import REASON_TEXT, Reason, flag, validity_flags
 
-__all__ = ["Reason", "REASON_TEXT", "Estimator", "estimate", "maps_from_moments", "MAP_CHANNELS", "METHODS"]
+__all__ = ["Reason", "REASON_TEXT", "Estimator", "estimate", "maps_from_moments", "MAP_CHANNELS", "METHODS",
+           "full_statistics", "isotropic_statistics", "limited_statistics", "diffuse_statistics",
+           "assemble_maps"]
 
 METHODS = ("auto", "full", "isotropic", "limited")
-
-
-class Reason(enum.IntFlag):
-    """Why a pixel is masked (bit flags in the ``reason`` map)."""
-
-    NO_SIGNAL = 1
-    NONPOSITIVE_M0 = 2
-    BELOW_HORIZON = 4
-    NEGATIVE_VARIANCE = 8
-    UNRESOLVED_VARIANCE = 16
-    ILL_CONDITIONED = 32
-    INVALID_INPUT = 64
-    OUTSIDE_MASK = 128
-    NO_DIFFUSE = 256
-    OUTSIDE_COVERAGE = 512
-
-
-REASON_TEXT = {
-    Reason.NO_SIGNAL: "specular albedo below the signal floor",
-    Reason.NONPOSITIVE_M0: "specular zeroth moment M0 <= 0",
-    Reason.BELOW_HORIZON: "reflection vector below the horizon (grazing: r close to -v)",
-    Reason.NEGATIVE_VARIANCE: "negative variance (noise or inconsistent responses)",
-    Reason.UNRESOLVED_VARIANCE: "variance not resolved (sigma_v^2 <= the resolvable floor)",
-    Reason.ILL_CONDITIONED: "ill-conditioned: mean direction or estimation frame undefined",
-    Reason.INVALID_INPUT: "NaN, Inf or negative input pixel",
-    Reason.OUTSIDE_MASK: "outside the object mask",
-    Reason.NO_DIFFUSE: "no diffuse signal (diffuse albedo or normal undefined)",
-    Reason.OUTSIDE_COVERAGE: "lobe extends beyond the emitter's coverage cone",
-}
 
 MAP_CHANNELS: dict[str, tuple[str, ...]] = {
     "diffuse_albedo": ("R", "G", "B"),
@@ -105,26 +96,21 @@ MAP_CHANNELS: dict[str, tuple[str, ...]] = {
 }
 """The spec's output maps and their channel names (capture format v1, 'Output of roughtorch fit')."""
 
-
-def _to_img(v: torch.Tensor) -> torch.Tensor:
-    """``(B, H, W, K)`` -> ``(B, K, H, W)``."""
-    return v.permute(0, 3, 1, 2)
+_DEFAULT_BLOCK = 16384
 
 
-def _functional(pairs: dict[int, float]) -> torch.Tensor:
-    f = torch.zeros(9, dtype=torch.float64)
-    for k, v in pairs.items():
-        f[k] = v
-    return f
+def _channel_weights(C: int) -> list[float]:
+    """Weights that combine ``C`` channels for geometry (Rec. 709 for RGB; as :func:`luminance`)."""
+    return list(REC709_LUMINANCE) if C == 3 else [1.0 / C] * C
 
 
-def _find_isotropic_axis(null: torch.Tensor, tol: float = 1e-8) -> torch.Tensor | None:
+def _find_isotropic_axis(null: Tensor, tol: float = 1e-8) -> Tensor | None:
     """An axis ``a`` such that every quadratic form in the plane orthogonal to ``a`` is determined.
 
     ``null`` is the ``(k, 9)`` null space of the design matrix.  A null vector ``n`` acts on
     ``d^T M2 d`` through the symmetric matrix ``S`` of its M2 part; the requirement is ``P S P = 0`` with
     ``P = I - a a^T`` for every ``S``, i.e. ``S = a b^T + b a^T``.  Candidates come from the eigen-
-    decomposition of the first ``S`` (float64, at build time).
+    decomposition of the first ``S`` (float64, at build time, not per pixel).
     """
     if null.shape[0] == 0:
         return None
@@ -152,6 +138,180 @@ def _find_isotropic_axis(null: torch.Tensor, tol: float = 1e-8) -> torch.Tensor 
     return None
 
 
+# ----------------------------------------------------------------------------------------- statistics
+def _split_unknowns(x: Tensor) -> tuple[Tensor, Vec3, tuple]:
+    """``(B, 9, N)`` unknown rows -> ``M0``, ``M1`` components, packed ``M2``."""
+    m1x, m1y, m1z, xx, yy, zz, xy, xz, yz = x.unbind(1)
+    return xx + yy + zz, (m1x, m1y, m1z), (xx, yy, zz, xy, xz, yz)
+
+
+def full_statistics(
+    x: Tensor, v: Vec3, *, min_mean_length: float = 0.05, tangent: str = "halfvector"
+) -> dict:
+    """Full second-order statistics of luminance unknowns ``x (B, 9, N)`` (paper §3, eq. 8).
+
+    The covariance's 2x2 block orthogonal to ``r`` (the paper's SH rotation) is taken in the
+    :func:`~roughtorch.statistics.incidence_frame` of the specular normal, whose pair ``(w1, q)`` is
+    orthogonal to ``r``: its eigenvalues are ``sigma_u^2 >= sigma_v^2`` and its major axis the lobe's axis
+    (both independent of the basis), and the same block pulls back to the surface through a diagonal map
+    (:func:`~roughtorch.statistics.halfvector_tangent`).
+
+    Args:
+        x: rows ``[M1_x, M1_y, M1_z, M2_xx, M2_yy, M2_zz, M2_xy, M2_xz, M2_yz]`` per pixel.
+        v: unit view vectors (components ``(B|1, N)``).
+        min_mean_length: ``|mu|`` below which the mean direction is ill-conditioned.
+        tangent: ``"halfvector"`` pulls the lobe's covariance back through the mirror reflection;
+            ``"projection"`` projects the w-space major axis onto the plane orthogonal to the specular
+            normal (the paper's mapping).  Both agree at normal view.
+    Returns:
+        ``reflection``, ``specular_normal``, ``tangent``, ``axis`` (Vec3), ``sigma_u``, ``sigma_v``,
+        ``variance_minor`` (rows) and ``reason`` (int32 ILL_CONDITIONED flags).
+    """
+    m0, m1, m2 = _split_unknowns(x)
+    mu, cov = mean_and_covariance(m0, m1, m2)
+    r, length = safe_normalize(mu)
+    ns, _ = specular_normal(r, v)
+    fr = incidence_frame(ns, v)
+    a, b, c = project_2x2(cov, fr["w1"], fr["q"])
+    lam1, lam2, ct, st = eig2x2_symmetric(a, b, c)
+    axis = tuple(ct * p + st * q for p, q in zip(fr["w1"], fr["q"]))
+    vn = fr["vn"]
+    if tangent == "halfvector":
+        t_out, _ = halfvector_tangent(a, b, c, fr)
+        tlen2 = ct * ct * vn * vn + st * st  # |axis projected onto the surface plane|^2
+    else:
+        t_out, tlen = surface_tangent(axis, ns)
+        tlen2 = tlen * tlen
+    ill = (length < min_mean_length) | (tlen2 <= 0) | (1.0 + dot(r, v) <= 1e-6)
+    return {"reflection": r, "specular_normal": ns, "sigma_u": safe_sqrt(lam1), "sigma_v": safe_sqrt(lam2),
+            "variance_minor": lam2, "tangent": t_out, "axis": axis, "reason": flag(ill, Reason.ILL_CONDITIONED)}
+
+
+def _single_variance(r: Vec3, ns: Vec3, var: Tensor, minor: Tensor, ill: Tensor) -> dict:
+    """Statistics of a method that reports one variance (``sigma_u = sigma_v``) and no tangent."""
+    s = safe_sqrt(var)
+    zero = torch.zeros_like(s)
+    return {"reflection": r, "specular_normal": ns, "sigma_u": s, "sigma_v": s, "variance_minor": minor,
+            "tangent": (zero, zero, zero), "reason": flag(ill, Reason.ILL_CONDITIONED)}
+
+
+def isotropic_statistics(x: Tensor, v: Vec3, axis: Tensor | None, *, min_mean_length: float = 0.05) -> dict:
+    """Isotropic roughness (paper §3, 7 conditions): the variance along ``d = normalize(axis x r)``.
+
+    ``axis`` ``(3,)`` is the direction along which the set leaves ``M2`` undetermined (``y`` for the paper's
+    set); ``None`` when the set determines everything: the variance is then the mean of the 2x2 block's
+    eigenvalues, ``(tr Sigma - r^T Sigma r) / 2`` (no frame needed).  Keys as :func:`full_statistics` (no
+    ``axis``).
+    """
+    m0, m1, m2 = _split_unknowns(x)
+    mu, cov = mean_and_covariance(m0, m1, m2)
+    r, length = safe_normalize(mu)
+    ns, _ = specular_normal(r, v)
+    if axis is None:
+        var = 0.5 * (cov[0] + cov[1] + cov[2] - project_2x2(cov, r, r)[0])
+        ill = length < min_mean_length
+    else:
+        ax = tuple(axis.to(m0).unbind(0))
+        d, dl = safe_normalize(cross(ax, r), eps=1e-3)
+        var = project_2x2(cov, d, d)[0]
+        ill = (length < min_mean_length) | (dl <= 0)
+    return _single_variance(r, ns, var, var, ill)
+
+
+def limited_statistics(x: Tensor, v: Vec3, *, has_mz: bool, min_mean_length: float = 0.05) -> dict:
+    """Limited-coverage estimate (paper eq. 9) from unknown rows ``x (B, 9, N)`` (rows 0-4 used, and row 2
+    when ``has_mz``): ``sigma^2 = (sigma_x^2 + sigma_y^2) / 2``; keys as :func:`isotropic_statistics`."""
+    m0 = x[:, 3] + x[:, 4] + x[:, 5]
+    ok = m0 > torch.finfo(m0.dtype).tiny
+    inv = torch.where(ok, 1.0 / torch.where(ok, m0, 1.0), 0.0)
+    mux, muy = x[:, 0] * inv, x[:, 1] * inv
+    mxx, myy = x[:, 3] * inv, x[:, 4] * inv
+    mz = x[:, 2] * inv if has_mz else safe_sqrt(1.0 - mxx - myy)
+    vx, vy = mxx - mux * mux, myy - muy * muy
+    r, length = safe_normalize((mux, muy, mz))
+    ns, _ = specular_normal(r, v)
+    return _single_variance(r, ns, 0.5 * (vx + vy), torch.minimum(vx, vy), length < min_mean_length)
+
+
+def diffuse_statistics(m0: Tensor, m1: Tensor, weights: Sequence[float]) -> dict:
+    """Diffuse albedo and normals from per-channel first-order moments (Ma et al. 2007).
+
+    For a Lambertian reflectance ``rho/pi max(0, n . w)`` over the whole sphere ``M0 = rho`` and
+    ``M1 = (2/3) rho n``: the zeroth moment is the albedo and the normalised first moment the normal, exactly.
+
+    Args:
+        m0: ``(B, C, N)`` per-channel ``M0``; m1: ``(B, C, 3, N)`` per-channel ``M1``; weights: the ``C``
+            channel weights of the luminance normal (Rec. 709 for RGB).
+    Returns:
+        ``albedo (B, C, N)``, ``normal`` (Vec3 rows, luminance), ``normals (B, C, 3, N)`` (per channel; they
+        differ for translucent materials, Ma et al.'s hybrid normals) and ``valid`` (luminance ``M0 > 0``
+        and a defined normal).
+
+    Example:
+        >>> d = diffuse_statistics(torch.tensor([[[0.5]]]), torch.tensor([[[[0.0], [0.0], [1 / 3]]]]), [1.0])
+        >>> [float(c) for c in d["normal"]], bool(d["valid"])
+        ([0.0, 0.0, 1.0], True)
+    """
+    w = torch.as_tensor(weights, dtype=torch.float64).to(m0)
+    lum0 = (m0 * w[:, None]).sum(1)
+    lum1 = (m1 * w[:, None, None]).sum(1).unbind(1)
+    normal, length = safe_normalize(lum1)
+    n2 = (m1 * m1).sum(2, keepdim=True)
+    eps = torch.finfo(m1.dtype).eps
+    ok = n2 > eps * eps
+    normals = m1 * torch.where(ok, torch.rsqrt(torch.where(ok, n2, 1.0)), 0.0)
+    return {"albedo": m0, "normal": normal, "normals": normals, "valid": (lum0 > 0) & (length > 0)}
+
+
+def _tangent_on_diffuse_plane(tangent: Vec3, diffuse: dict) -> Vec3:
+    """Re-express ``tangent`` orthogonal to the diffuse normal where that is defined.
+
+    The mean of a rough lobe leans off the surface normal (cosine weighting), which tilts a tangent taken
+    orthogonal to the specular normal; the diffuse normal is the unbiased surface normal wherever a diffuse
+    signal exists (Ma et al. 2007).  The tangent's azimuth about the normal is unchanged.
+    """
+    t_d, t_len = surface_tangent(tangent, diffuse["normal"])
+    use = diffuse["valid"] & (t_len > 0)
+    return tuple(torch.where(use, a, b) for a, b in zip(t_d, tangent))
+
+
+def assemble_maps(stats: dict, specular_albedo: Sequence[Tensor], reason: Tensor,
+                  diffuse: dict | None = None) -> dict[str, list[Tensor] | Tensor]:
+    """The output maps, each a list of channel rows or a ``(B, K, N)`` tensor (:attr:`MAP_CHANNELS` plus extras).
+
+    Args:
+        stats: a statistics dict (:func:`full_statistics` and siblings).
+        specular_albedo: per-channel ``M0`` rows.
+        reason: combined flags (all checks applied; written as int32).
+        diffuse: :func:`diffuse_statistics` or None (then no diffuse maps).
+    Returns:
+        ``specular_albedo``, ``reflection``, ``specular_normal``, ``roughness``, ``tangent``, ``lobe_axis``,
+        ``anisotropy``, ``mask``, ``reason`` and with ``diffuse`` also ``diffuse_albedo``, ``diffuse_normal``,
+        ``diffuse_normals`` (per channel, 3 rows each).
+    """
+    su, sv = stats["sigma_u"], stats["sigma_v"]
+    reason = reason.to(torch.int32)
+    pos = su > 0
+    maps: dict[str, list[Tensor]] = {
+        "specular_albedo": list(specular_albedo),
+        "reflection": list(stats["reflection"]),
+        "specular_normal": list(stats["specular_normal"]),
+        "roughness": [su, sv],
+        "tangent": list(stats["tangent"]),
+        "lobe_axis": list(stats.get("axis", (torch.zeros_like(su),) * 3)),
+        "anisotropy": [torch.where(pos, 1.0 - sv / torch.where(pos, su, 1.0), 0.0)],
+        "mask": [(reason == 0).to(su.dtype)],
+        "reason": [reason],
+    }
+    if diffuse is not None:
+        B, C = diffuse["normals"].shape[:2]
+        maps["diffuse_albedo"] = diffuse["albedo"]
+        maps["diffuse_normal"] = list(diffuse["normal"])
+        maps["diffuse_normals"] = diffuse["normals"].reshape(B, 3 * C, -1)
+    return maps
+
+
+# ----------------------------------------------------------------------------------------- module
 class Estimator(Float64Module):
     """Responses to a pattern set + view vectors -> reflectance maps (paper §3, §5.2; Ma et al. 2007).
 
@@ -178,9 +338,22 @@ class Estimator(Float64Module):
             leans off the surface normal (by ~1 deg for alpha = 0.4 at 15 deg view), and the tangent's tilt
             follows the normal it is made orthogonal to; its azimuth is the same either way.
 
+    Attributes:
+        block_pixels: pixels per block of the CPU path (default 16384: a block's ~100 float32 rows of
+            temporaries then stay in the L2/L3 cache; ``scripts/bench_estimator.py`` measures the choice).
+            0 processes the whole input as one block.  Blocks change nothing but speed.
+
     Forward:
         specular ``(B, P, C, H, W)``, diffuse ``(B, P, C, H, W)`` or ``None``, view ``(B|1, 3, H, W)`` unit
         vectors toward the camera, mask ``(B|1, 1, H, W)`` optional (non-zero = object).
+
+    Example:
+        >>> from roughtorch.patterns import SH_9
+        >>> est = Estimator(SH_9)
+        >>> spec = torch.rand(1, 9, 3, 4, 4)
+        >>> view = torch.tensor([0.0, 0.0, 1.0]).reshape(1, 3, 1, 1).expand(1, 3, 4, 4)
+        >>> est(spec, None, view)["roughness"].shape
+        torch.Size([1, 2, 4, 4])
     """
 
     def __init__(
@@ -217,6 +390,7 @@ class Estimator(Float64Module):
         self.min_cos_view = float(min_cos_view)
         self.min_variance = float(min_variance)
         self.require_diffuse = bool(require_diffuse)
+        self.block_pixels = _DEFAULT_BLOCK
         probe = MomentSolver(patterns, require=())
         if method == "auto":
             if all(probe.determined[k] for k in UNKNOWNS):
@@ -292,219 +466,177 @@ class Estimator(Float64Module):
             "select_ops", torch.stack(ops) if ops else torch.zeros(0, 9, len(self.patterns), dtype=torch.float64)
         )
 
-    # ----------------------------------------------------------------------------------------- forward
-    def forward(
+
+    # ----------------------------------------------------------------------------------------- operators
+    def _operators(self, C: int, dtype: torch.dtype) -> tuple[Tensor, Tensor | None]:
+        """Fused specular and diffuse operators on responses viewed as ``(B, P*C, N)`` (float64 -> dtype).
+
+        Specular rows: the 9 luminance unknowns, then each channel's ``M0``, then (limited, ``select``) the
+        9 luminance unknowns of each of the four sub-solves.  Diffuse rows: each channel's ``M1_x, M1_y,
+        M1_z, M0``.
+        """
+        w = _channel_weights(C)
+        op = self.solver.operator
+        m0 = op[3:6].sum(0, keepdim=True)
+        eye = torch.eye(C, dtype=torch.float64).tolist()
+        rows = [channel_operator(op, w)] + [channel_operator(m0, e) for e in eye]
+        if self.method == "limited" and self.gradients == "select":
+            rows += [channel_operator(s, w) for s in self.select_ops]
+        spec = torch.cat(rows).to(dtype)
+        diff = None
+        if self.diffuse_solver is not None:
+            d = self.diffuse_solver.operator
+            d4 = torch.cat([d[0:3], d[3:6].sum(0, keepdim=True)])
+            diff = torch.cat([channel_operator(d4, e) for e in eye]).to(dtype)
+        return spec, diff
+
+    # ----------------------------------------------------------------------------------------- rows
+    def estimate_rows(
         self,
-        specular: torch.Tensor,
-        diffuse: torch.Tensor | None = None,
-        view: torch.Tensor | None = None,
-        mask: torch.Tensor | None = None,
-    ) -> dict[str, torch.Tensor]:
+        xs: Tensor,
+        xd: Tensor | None,
+        v: Vec3,
+        finite: Tensor,
+        object_mask: Tensor | None,
+        C: int,
+    ) -> dict[str, list[Tensor]]:
+        """The per-pixel chain on one block of rows: statistics -> validity -> :func:`assemble_maps`.
+
+        Args:
+            xs: ``(B, K, n)`` fused specular unknowns (:meth:`_operators` row order); xd: ``(B, 4C, n)``
+                diffuse moments or None.
+            v: unit view vectors (rows).
+            finite: ``(B, n)`` bool, all responses of the pixel finite; object_mask: ``(B|1, n)`` or None.
+        """
+        xl = xs[:, :9]
+        albedo = list(xs[:, 9:9 + C].unbind(1))
+        m0l = xl[:, 3] + xl[:, 4] + xl[:, 5]
+        if self.method == "full":
+            st = full_statistics(xl, v, min_mean_length=self.min_mean_length, tangent=self.tangent)
+        elif self.method == "isotropic":
+            axis = self.iso_axis if self.iso_mode == "axis" else None
+            st = isotropic_statistics(xl, v, axis, min_mean_length=self.min_mean_length)
+        else:
+            if self.gradients == "select":
+                k = 9 + C
+                px, py = (xl[:, 0] >= 0)[:, None], (xl[:, 1] >= 0)[:, None]
+                sel = [xs[:, k + 9 * i:k + 9 * (i + 1)] for i in range(4)]
+                xl = torch.where(px, torch.where(py, sel[0], sel[1]), torch.where(py, sel[2], sel[3]))
+            st = limited_statistics(xl, v, has_mz=self.has_mz, min_mean_length=self.min_mean_length)
+        reason = st["reason"] | flag(~finite, Reason.INVALID_INPUT) | validity_flags(
+            m0l, dot(st["specular_normal"], v), st["variance_minor"], min_signal=self.min_signal,
+            min_cos_view=self.min_cos_view, min_variance=self.min_variance)
+        if self.coverage_axis is not None:
+            ax = tuple(self.coverage_axis.to(m0l).unbind(0))
+            ang = torch.acos(dot(st["reflection"], ax).clamp(-1.0, 1.0))
+            reason = reason | flag(ang + 2.5 * st["sigma_u"] > self.coverage_half_angle, Reason.OUTSIDE_COVERAGE)
+        diffuse = None
+        if xd is not None:
+            xd = xd.reshape(xd.shape[0], C, 4, -1)
+            diffuse = diffuse_statistics(xd[:, :, 3], xd[:, :, :3], _channel_weights(C))
+            if self.require_diffuse:
+                reason = reason | flag(~diffuse["valid"], Reason.NO_DIFFUSE)
+            if self.method == "full" and self.tangent_plane == "auto":
+                st["tangent"] = _tangent_on_diffuse_plane(st["tangent"], diffuse)
+        if object_mask is not None:
+            reason = reason | flag(object_mask == 0, Reason.OUTSIDE_MASK)
+        return assemble_maps(st, albedo, reason, diffuse)
+
+    # ----------------------------------------------------------------------------------------- forward
+    def _check(self, specular, diffuse, view, mask) -> None:
         P = len(self.patterns)
         if specular.dim() != 5 or specular.shape[1] != P:
             raise ShapeError(f"specular: expected (B, {P}, C, H, W), got {tuple(specular.shape)}")
         check_floating(specular, "specular")
-        B, _, C, H, W = specular.shape
+        B, H, W = specular.shape[0], specular.shape[3], specular.shape[4]
         if diffuse is not None and diffuse.shape != specular.shape:
             raise ShapeError(f"diffuse: expected {tuple(specular.shape)}, got {tuple(diffuse.shape)}")
         if view is None:
             raise ShapeError("view: expected (B, 3, H, W) unit view vectors, got None")
         if view.dim() != 4 or view.shape[1] != 3 or view.shape[2:] != (H, W) or view.shape[0] not in (1, B):
             raise ShapeError(f"view: expected ({B} or 1, 3, {H}, {W}), got {tuple(view.shape)}")
-        view = view.to(specular)
-        v = view.permute(0, 2, 3, 1).expand(B, H, W, 3)
-        v, _ = safe_normalize(v)
+        if mask is not None and (mask.dim() != 4 or mask.shape[1] != 1 or mask.shape[2:] != (H, W)
+                                 or mask.shape[0] not in (1, B)):
+            raise ShapeError(f"mask: expected (B or 1, 1, {H}, {W}), got {tuple(mask.shape)}")
 
-        fin = torch.isfinite(specular)
-        finite = fin.all(1).all(1)
-        spec = torch.where(fin, specular, 0.0)
-        if diffuse is not None:
-            fin = torch.isfinite(diffuse)
-            finite = finite & fin.all(1).all(1)
-            diff = torch.where(fin, diffuse, 0.0)
-        x = self.solver.unknowns(spec)  # (B, C, H, W, 9)
-        albedo = x[..., 3:6].sum(-1)  # M0 per channel
-        xl = luminance(x, 1)  # (B, H, W, 9)
-        ref, _ = safe_normalize(v.mean((1, 2), keepdim=True))
+    def _block(self, x: Tensor, N: int, *tensors: Tensor | None) -> int:
+        """Pixels per block: :attr:`block_pixels` on the CPU in inference; the whole input otherwise."""
+        if (self.block_pixels <= 0 or x.device.type != "cpu" or torch.compiler.is_compiling()
+                or torch.compiler.is_exporting() or torch.onnx.is_in_onnx_export()
+                or (torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors))):
+            return N
+        return min(N, self.block_pixels)
 
-        if self.method == "full":
-            out = _full_statistics(*moments_from_unknowns(xl), v, ref, self.min_mean_length, self.tangent)
-        elif self.method == "isotropic":
-            out = self._isotropic(xl, v, ref)
-        else:
-            out = self._limited(xl, spec, v)
-
-        reason = out["reason"] | _flag(~finite, Reason.INVALID_INPUT)
-        m0l = luminance(albedo, 1)
-        reason = reason | _flag(m0l <= 0, Reason.NONPOSITIVE_M0) | _flag((m0l > 0) & (m0l < self.min_signal), Reason.NO_SIGNAL)
-        ns, r = out["specular_normal"], out["reflection"]
-        reason = reason | _flag((ns * v).sum(-1) <= self.min_cos_view, Reason.BELOW_HORIZON)
-        lam2 = out["variance_minor"]
-        tol = 64 * torch.finfo(spec.dtype).eps
-        reason = reason | _flag(lam2 < -tol, Reason.NEGATIVE_VARIANCE)
-        reason = reason | _flag((lam2 >= -tol) & (lam2 <= self.min_variance), Reason.UNRESOLVED_VARIANCE)
-        if self.coverage_axis is not None:
-            ang = torch.acos((r * self.coverage_axis.to(r)).sum(-1).clamp(-1.0, 1.0))
-            reach = ang + 2.5 * out["sigma_u"]
-            reason = reason | _flag(reach > self.coverage_half_angle, Reason.OUTSIDE_COVERAGE)
-
-        maps: dict[str, torch.Tensor] = {}
-        if diffuse is not None and self.diffuse_solver is not None:
-            dm0, dm1, _ = moments_from_unknowns(self.diffuse_solver.unknowns(diff))
-            d = diffuse_maps(dm0, dm1)
-            maps["diffuse_albedo"] = dm0
-            maps["diffuse_normal"] = _to_img(d["normal"])
-            maps["diffuse_normals"] = d["normals"].permute(0, 1, 4, 2, 3).reshape(B, 3 * C, H, W)
-            if self.require_diffuse:
-                reason = reason | _flag(~d["valid"], Reason.NO_DIFFUSE)
-            if self.method == "full" and self.tangent_plane == "auto":
-                out["tangent"] = _tangent_on_diffuse_plane(out["tangent"], d)
-        else:
-            zeros3 = spec.new_zeros(B, 3, H, W)
-            maps["diffuse_albedo"] = spec.new_zeros(B, C, H, W)
-            maps["diffuse_normal"] = zeros3
-            maps["diffuse_normals"] = spec.new_zeros(B, 3 * C, H, W)
-        if mask is not None:
-            m = mask.to(spec.device)
-            if m.dim() != 4 or m.shape[1] != 1 or m.shape[2:] != (H, W):
-                raise ShapeError(f"mask: expected (B or 1, 1, {H}, {W}), got {tuple(m.shape)}")
-            reason = reason | _flag(m[:, 0].expand(B, H, W) == 0, Reason.OUTSIDE_MASK)
-
-        valid = reason == 0
-        su, sv = out["sigma_u"], out["sigma_v"]
-        maps["specular_albedo"] = albedo
-        maps["reflection"] = _to_img(r)
-        maps["specular_normal"] = _to_img(ns)
-        maps["roughness"] = torch.stack([su, sv], 1)
-        maps["tangent"] = _to_img(out["tangent"])
-        maps["lobe_axis"] = _to_img(out.get("axis", torch.zeros_like(r)))
-        aniso = torch.where(su > 0, 1.0 - sv / torch.where(su > 0, su, 1.0), 0.0)
-        maps["anisotropy"] = aniso[:, None]
-        maps["mask"] = valid.to(spec.dtype)[:, None]
-        maps["reason"] = reason[:, None]
+    def forward(
+        self,
+        specular: Tensor,
+        diffuse: Tensor | None = None,
+        view: Tensor | None = None,
+        mask: Tensor | None = None,
+    ) -> dict[str, Tensor]:
+        self._check(specular, diffuse, view, mask)
+        B, P, C, H, W = specular.shape
+        N = H * W
+        S = specular.reshape(B, P * C, N)
+        D = None if diffuse is None or self.diffuse_solver is None else diffuse.reshape(B, P * C, N)
+        vn, _ = safe_normalize(tuple(view.to(specular).reshape(view.shape[0], 3, N).unbind(1)))
+        m = None if mask is None else mask.to(specular.device).reshape(mask.shape[0], N)
+        op_s, op_d = self._operators(C, specular.dtype)
+        op_s, op_d = op_s.to(specular.device), None if op_d is None else op_d.to(specular.device)
+        n = self._block(specular, N, specular, diffuse, view)
+        out: dict[str, Tensor] = {}
+        for s in range(0, N, n):
+            e = min(N, s + n)
+            xs = apply_operator(op_s, S[..., s:e])
+            fin = torch.isfinite(S[..., s:e].sum(1))
+            xd = None
+            if D is not None:
+                xd = apply_operator(op_d, D[..., s:e])
+                fin = fin & torch.isfinite(D[..., s:e].sum(1))
+            v = tuple(c[..., s:e] for c in vn)
+            rows = self.estimate_rows(xs, xd, v, fin, None if m is None else m[:, s:e], C)
+            if n == N:
+                out = {k: _stacked(r) for k, r in rows.items()}
+                break
+            if not out:
+                out = {k: specular.new_empty((B, r.shape[1], N), dtype=r.dtype) if isinstance(r, Tensor)
+                       else specular.new_empty((B, len(r), N), dtype=r[0].dtype) for k, r in rows.items()}
+            for k, r in rows.items():
+                if isinstance(r, Tensor):
+                    out[k][:, :, s:e] = r
+                else:
+                    for i, row in enumerate(r):
+                        out[k][:, i, s:e] = row
+        maps = {k: t.reshape(B, t.shape[1], H, W) for k, t in out.items()}
+        if "diffuse_albedo" not in maps:
+            maps["diffuse_albedo"] = specular.new_zeros(B, C, H, W)
+            maps["diffuse_normal"] = specular.new_zeros(B, 3, H, W)
+            maps["diffuse_normals"] = specular.new_zeros(B, 3 * C, H, W)
         for k, t in maps.items():  # safety net: a finite output is part of the contract
             if torch.is_floating_point(t):
-                maps[k] = torch.where(torch.isfinite(t), t, 0.0)
+                maps[k] = torch.nan_to_num(t, nan=0.0, posinf=0.0, neginf=0.0)
         return maps
 
-    def _isotropic(self, xl: torch.Tensor, v: torch.Tensor, ref: torch.Tensor) -> dict[str, torch.Tensor]:
-        m0, m1, m2 = moments_from_unknowns(xl)
-        mu, cov = mean_and_covariance(m0, m1, m2)
-        r, length = safe_normalize(mu)
-        ns, _ = specular_normal(r, v)
-        if self.iso_mode == "mean":
-            e1, e2 = tangent_frame(r, v, ref)
-            a, _, c = project_2x2(cov, e1, e2)
-            var = 0.5 * (a + c)
-            reason = _flag(length < self.min_mean_length, Reason.ILL_CONDITIONED)
-        else:
-            d, dl = safe_normalize(cross(self.iso_axis.to(r), r), eps=1e-3)
-            var = (d * (cov @ d[..., None])[..., 0]).sum(-1)
-            reason = _flag((length < self.min_mean_length) | (dl <= 0), Reason.ILL_CONDITIONED)
-        return _isotropic_result(r, ns, var, var, reason)
 
-    def _limited(self, xl: torch.Tensor, spec: torch.Tensor, v: torch.Tensor) -> dict[str, torch.Tensor]:
-        if self.gradients == "select":
-            lum = luminance(spec, 2)  # (B, P, H, W)
-            xs = torch.einsum("skp,bphw->sbhwk", self.select_ops.to(lum), lum)
-            px = (xl[..., 0] >= 0)[..., None]
-            py = (xl[..., 1] >= 0)[..., None]
-            xl = torch.where(px, torch.where(py, xs[0], xs[1]), torch.where(py, xs[2], xs[3]))
-        m0 = xl[..., 3:6].sum(-1)
-        ok = m0 > torch.finfo(m0.dtype).tiny
-        inv = torch.where(ok, 1.0 / torch.where(ok, m0, 1.0), 0.0)
-        mux, muy = xl[..., 0] * inv, xl[..., 1] * inv
-        mxx, myy = xl[..., 3] * inv, xl[..., 4] * inv
-        if self.has_mz:
-            mz = xl[..., 2] * inv
-        else:
-            mz = safe_sqrt(1.0 - mxx - myy)
-        vx, vy = mxx - mux**2, myy - muy**2
-        var = 0.5 * (vx + vy)
-        r, length = safe_normalize(torch.stack([mux, muy, mz], -1))
-        ns, _ = specular_normal(r, v)
-        reason = _flag(length < self.min_mean_length, Reason.ILL_CONDITIONED)
-        return _isotropic_result(r, ns, var, torch.minimum(vx, vy), reason)
-
-
-def _isotropic_result(
-    r: torch.Tensor, ns: torch.Tensor, var: torch.Tensor, minor: torch.Tensor, reason: torch.Tensor
-) -> dict[str, torch.Tensor]:
-    """Statistics of a method that reports one variance (``sigma_u = sigma_v``) and no tangent."""
-    s = safe_sqrt(var)
-    return {
-        "reflection": r,
-        "specular_normal": ns,
-        "sigma_u": s,
-        "sigma_v": s,
-        "variance_minor": minor,
-        "tangent": torch.zeros_like(r),
-        "reason": reason,
-    }
-
-
-def _tangent_on_diffuse_plane(tangent: torch.Tensor, diffuse: dict[str, torch.Tensor]) -> torch.Tensor:
-    """Re-express ``tangent (B, H, W, 3)`` orthogonal to the diffuse normal where that is defined.
-
-    The mean of a rough lobe leans off the surface normal (cosine weighting), which tilts a tangent taken
-    orthogonal to the specular normal; the diffuse normal is the unbiased surface normal wherever a diffuse
-    signal exists (Ma et al. 2007).  The tangent's azimuth about the normal is unchanged.
-    """
-    t_d, t_len = surface_tangent(tangent, diffuse["normal"])
-    use = (diffuse["valid"] & (t_len > 0))[..., None]
-    return torch.where(use, t_d, tangent)
-
-
-def _flag(cond: torch.Tensor, flag: Reason) -> torch.Tensor:
-    return cond.to(torch.int32) * int(flag)
-
-
-def _full_statistics(
-    m0: torch.Tensor, m1: torch.Tensor, m2: torch.Tensor, v: torch.Tensor, ref: torch.Tensor,
-    min_mean_length: float = 0.05, tangent: str = "halfvector",
-) -> dict[str, torch.Tensor]:
-    """Full second-order statistics of luminance moments ``m0 (B,H,W)``, ``m1 (...,3)``, ``m2 (...,3,3)``.
-
-    ``tangent``: ``"halfvector"`` pulls the lobe's covariance back through the mirror reflection
-    (:func:`~roughtorch.statistics.halfvector_tangent`); ``"projection"`` projects the w-space major axis
-    onto the plane orthogonal to the specular normal (the paper's mapping).  Both agree at normal view.
-    """
-    mu, cov = mean_and_covariance(m0, m1, m2)
-    r, length = safe_normalize(mu)
-    e1, e2 = tangent_frame(r, v, ref)
-    a, b, c = project_2x2(cov, e1, e2)
-    lam1, lam2, ct, st = eig2x2_symmetric(a, b, c)
-    axis = ct[..., None] * e1 + st[..., None] * e2
-    ns, _ = specular_normal(r, v)
-    t_proj, tlen = surface_tangent(axis, ns)
-    if tangent == "halfvector":
-        t_out, _ = halfvector_tangent(a, b, c, e1, e2, ns, v, ref)
-    else:
-        t_out = t_proj
-    reason = _flag((length < min_mean_length) | (tlen <= 0) | (1.0 + (r * v).sum(-1) <= 1e-6), Reason.ILL_CONDITIONED)
-    return {
-        "reflection": r,
-        "specular_normal": ns,
-        "sigma_u": safe_sqrt(lam1),
-        "sigma_v": safe_sqrt(lam2),
-        "variance_minor": lam2,
-        "tangent": t_out,
-        "axis": axis,
-        "reason": reason,
-    }
+def _stacked(rows: list[Tensor] | Tensor) -> Tensor:
+    """A map's channel rows as one ``(B, K, N)`` tensor."""
+    return rows if isinstance(rows, Tensor) else torch.stack(torch.broadcast_tensors(*rows), 1)
 
 
 def maps_from_moments(
-    spec_m0: torch.Tensor,
-    spec_m1: torch.Tensor,
-    spec_m2: torch.Tensor,
-    view: torch.Tensor,
-    diff_m0: torch.Tensor | None = None,
-    diff_m1: torch.Tensor | None = None,
+    spec_m0: Tensor,
+    spec_m1: Tensor,
+    spec_m2: Tensor,
+    view: Tensor,
+    diff_m0: Tensor | None = None,
+    diff_m1: Tensor | None = None,
     tangent: str = "halfvector",
     tangent_plane: str = "auto",
-) -> dict[str, torch.Tensor]:
+) -> dict[str, Tensor]:
     """The spec's maps computed directly from exact moments (ground truth for simulators).
+
+    The same statistics and :func:`assemble_maps` as :class:`Estimator` (``full`` method), without the
+    moment solve; flags: ``ILL_CONDITIONED``, ``NONPOSITIVE_M0`` and, with diffuse moments, ``NO_DIFFUSE``.
 
     Args:
         spec_m0 ``(B, C, H, W)``, spec_m1 ``(B, C, H, W, 3)``, spec_m2 ``(B, C, H, W, 3, 3)``: specular
@@ -512,40 +644,39 @@ def maps_from_moments(
         view ``(B|1, 3, H, W)``; diff_m0, diff_m1: diffuse moments per channel (optional).
         tangent, tangent_plane: as for :class:`Estimator`.
     Returns:
-        The same keys as :class:`Estimator` (``full`` method).
+        ``specular_albedo``, ``reflection``, ``specular_normal``, ``roughness``, ``tangent``, ``lobe_axis``,
+        ``mask``, ``reason`` and with diffuse moments ``diffuse_albedo`` and ``diffuse_normal``.
     """
     B, C, H, W = spec_m0.shape
-    v, _ = safe_normalize(view.to(spec_m0).permute(0, 2, 3, 1).expand(B, H, W, 3))
-    ref, _ = safe_normalize(v.mean((1, 2), keepdim=True))
-    out = _full_statistics(luminance(spec_m0, 1), luminance(spec_m1, 1), luminance(spec_m2, 1), v, ref, tangent=tangent)
-    reason = out["reason"] | _flag(luminance(spec_m0, 1) <= 0, Reason.NONPOSITIVE_M0)
-    maps = {
-        "specular_albedo": spec_m0,
-        "reflection": _to_img(out["reflection"]),
-        "specular_normal": _to_img(out["specular_normal"]),
-        "roughness": torch.stack([out["sigma_u"], out["sigma_v"]], 1),
-        "tangent": _to_img(out["tangent"]),
-        "lobe_axis": _to_img(out["axis"]),
-    }
+    N = H * W
+    w = _channel_weights(C)
+    m1 = luminance(spec_m1, 1, w)
+    m2 = luminance(spec_m2, 1, w)
+    x = torch.stack([m1[..., 0], m1[..., 1], m1[..., 2], m2[..., 0, 0], m2[..., 1, 1], m2[..., 2, 2],
+                     m2[..., 0, 1], m2[..., 0, 2], m2[..., 1, 2]], 1).reshape(B, 9, N)
+    vn, _ = safe_normalize(tuple(view.to(spec_m0).reshape(view.shape[0], 3, N).unbind(1)))
+    st = full_statistics(x, vn, tangent=tangent)
+    m0l = luminance(spec_m0, 1, w).reshape(B, N)
+    reason = st["reason"] | flag(m0l <= 0, Reason.NONPOSITIVE_M0)
+    diffuse = None
     if diff_m0 is not None and diff_m1 is not None:
-        d = diffuse_maps(diff_m0, diff_m1)
-        maps["diffuse_albedo"] = diff_m0
-        maps["diffuse_normal"] = _to_img(d["normal"])
-        reason = reason | _flag(~d["valid"], Reason.NO_DIFFUSE)
+        diffuse = diffuse_statistics(diff_m0.reshape(B, C, N), diff_m1.reshape(B, C, N, 3).transpose(2, 3), w)
+        reason = reason | flag(~diffuse["valid"], Reason.NO_DIFFUSE)
         if tangent_plane == "auto":
-            maps["tangent"] = _to_img(_tangent_on_diffuse_plane(out["tangent"], d))
-    maps["mask"] = (reason == 0).to(spec_m0.dtype)[:, None]
-    maps["reason"] = reason[:, None]
-    return maps
+            st["tangent"] = _tangent_on_diffuse_plane(st["tangent"], diffuse)
+    rows = assemble_maps(st, spec_m0.reshape(B, C, N).unbind(1), reason, diffuse)
+    keep = ("specular_albedo", "reflection", "specular_normal", "roughness", "tangent", "lobe_axis", "mask",
+            "reason") + (("diffuse_albedo", "diffuse_normal") if diffuse is not None else ())
+    return {k: _stacked(rows[k]).reshape(B, -1, H, W) for k in keep}
 
 
 def estimate(
-    specular: torch.Tensor,
+    specular: Tensor,
     patterns: PatternSet | Sequence,
-    view: torch.Tensor,
-    diffuse: torch.Tensor | None = None,
+    view: Tensor,
+    diffuse: Tensor | None = None,
     method: str = "auto",
     **kwargs,
-) -> dict[str, torch.Tensor]:
+) -> dict[str, Tensor]:
     """Function form of :class:`Estimator` (builds the operators on every call)."""
     return Estimator(patterns, method, **kwargs).to(specular.device)(specular, diffuse, view)

@@ -36,6 +36,8 @@ __all__ = [
     "moments_from_unknowns",
     "unknowns_from_moments",
     "responses_from_moments",
+    "channel_operator",
+    "apply_operator",
 ]
 
 UNKNOWNS: tuple[str, ...] = ("M1_x", "M1_y", "M1_z", "M2_xx", "M2_yy", "M2_zz", "M2_xy", "M2_xz", "M2_yz")
@@ -111,6 +113,30 @@ def responses_from_moments(patterns: PatternSet, m0: torch.Tensor, m1: torch.Ten
     """
     A, b, c = patterns.A.to(m1), patterns.b.to(m1), patterns.c.to(m1)
     return m0[..., None] * c + m1 @ b.transpose(0, 1) + torch.einsum("pij,...ij->...p", A, m2)
+
+
+def channel_operator(operator: torch.Tensor, weights: Sequence[float] | torch.Tensor) -> torch.Tensor:
+    """Fold per-channel weights into an operator: ``(K, P)`` and ``(C,)`` -> ``(K, P * C)``.
+
+    Applied to responses laid out as ``(B, P * C, N)`` (a view of ``(B, P, C, H, W)``), the result is
+    ``sum_c weights[c] * (operator @ responses[:, :, c])``: e.g. the luminance unknowns with the Rec. 709
+    weights, or one channel's unknowns with a one-hot ``weights``.  Built in the operator's dtype.
+
+    Example:
+        >>> channel_operator(torch.tensor([[1.0, 2.0]]), [0.5, 0.25])
+        tensor([[0.5000, 0.2500, 1.0000, 0.5000]])
+    """
+    w = torch.as_tensor(weights, dtype=operator.dtype, device=operator.device)
+    return (operator[:, :, None] * w).reshape(operator.shape[0], -1)
+
+
+def apply_operator(operator: torch.Tensor, responses: torch.Tensor) -> torch.Tensor:
+    """One fixed linear operator for every pixel: ``(K, Q)`` applied to ``(B, Q, N)`` -> ``(B, K, N)``.
+
+    A single matrix product over contiguous pixel rows (the estimator's moment solve); the operator is cast
+    to the responses' dtype and device.
+    """
+    return torch.matmul(operator.to(responses), responses)
 
 
 class MomentSolver(Float64Module):

@@ -8,26 +8,43 @@ The reflection vector is ``r = mu / |mu|`` (Ma et al. 2007).  The paper rotates 
 responses into a frame whose Z is ``r`` (§3); for the quadratic-polynomial formulation this rotation is
 exactly ``R Sigma R^T``, and its upper-left 2x2 block is ``E^T Sigma E`` for an orthonormal pair
 ``E = [e1, e2]`` orthogonal to ``r``.  Its eigenvalues are ``sigma_u^2 >= sigma_v^2`` (eq. 8) and its
-major eigenvector is the lobe's major axis (§5.2: "the local X and Y orientations with the largest
-anisotropy").
+major eigenvector is the lobe's major axis (§5.2).
 
-Conventions: vectors in the last dimension ``(..., 3)``; matrices ``(..., 3, 3)``; stage frame, directions
-pointing away from the surface.  The pair ``(e1, e2)`` is built by the minimal rotation taking a fixed
-reference axis to the view vector and then the view vector to ``r``; it is continuous over an image except
-where ``r = -v`` (grazing reflections, masked).  Tangent directions are axial (defined up to sign): they
-are sign-normalised so that the first component of (x, y, z) that is not ~0 is positive.
+Two layouts, one implementation
+    Every function takes vectors either as ``(..., 3)`` tensors or as ``(x, y, z)`` tuples of equally
+    shaped tensors (:data:`Vec3`, "structure of arrays"), and returns the layout it was given.  Symmetric
+    3x3 matrices are ``(..., 3, 3)`` tensors or packed :data:`Sym3` tuples ``(xx, yy, zz, xy, xz, yz)``
+    (the order of the moment solver's unknowns).  The math is written once, on components: the
+    estimator's per-pixel path calls it with tuples of contiguous ``(B, N)`` rows, which keeps every
+    operation a plain elementwise pass over contiguous memory (no stack/unbind/permute on 5-D tensors)
+    and exports to ONNX as the same elementwise graph.
+
+Conventions: stage frame, directions pointing away from the surface.  The pair ``(e1, e2)`` is built by
+the minimal rotation taking a fixed reference axis to the view vector and then the view vector to ``r``;
+it is continuous over an image except where ``r = -v`` (grazing reflections, masked).  Tangent
+directions are axial (defined up to sign): they are sign-normalised so that the first component of
+(x, y, z) that is not ~0 is positive.
 
 All functions are branch-free tensor code (``torch.where`` instead of Python conditionals), so they
 export to ONNX and have finite gradients everywhere, including exactly isotropic lobes, where the
 eigenvalue split ``d = sqrt(((a - c)/2)^2 + b^2)`` is 0 (its gradient is taken as 0, the symmetric
 sub-gradient, as PyTorch3D's ``_sqrt_positive_part`` does).
+
+References:
+    Ghosh, A., Chen, T., Peers, P., Wilson, C. A., Debevec, P. (2009). Estimating Specular Roughness and
+    Anisotropy from Second Order Spherical Gradient Illumination. Computer Graphics Forum 28(4).
+    Ma, W.-C., Hawkins, T., Peers, P., Chabert, C.-F., Weiss, M., Debevec, P. (2007). Rapid Acquisition of
+    Specular and Diffuse Normal Maps from Polarized Spherical Gradient Illumination. EGSR.
+    Duff, T., Burgess, J., Christensen, P., et al. (2017). Building an Orthonormal Basis, Revisited. JCGT 6(1).
 """
 from __future__ import annotations
 
 import torch
-from torch import nn
+from torch import Tensor, nn
 
 __all__ = [
+    "Vec3",
+    "Sym3",
     "cross",
     "dot",
     "safe_sqrt",
@@ -36,6 +53,7 @@ __all__ = [
     "mean_and_covariance",
     "branchless_onb",
     "rotate_minimal",
+    "incidence_frame",
     "tangent_frame",
     "project_2x2",
     "eig2x2_symmetric",
@@ -48,121 +66,227 @@ __all__ = [
     "REC709_LUMINANCE",
 ]
 
+Vec3 = tuple[Tensor, Tensor, Tensor]
+"""A 3-vector as its components ``(x, y, z)``, each a tensor of the same (broadcastable) shape."""
+Sym3 = tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]
+"""A symmetric 3x3 matrix packed as ``(xx, yy, zz, xy, xz, yz)``."""
+VecLike = Tensor | Vec3
+
 REC709_LUMINANCE = (0.2126, 0.7152, 0.0722)
 """Rec. 709 / sRGB luminance weights of linear R, G, B (used to combine channels for geometry)."""
-
-
-def cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Cross product over the last dimension, broadcasting (component form: faster than
-    ``torch.linalg.cross`` with expanded inputs on CPU, and plain elementwise ops in ONNX)."""
-    ax, ay, az = a.unbind(-1)
-    bx, by, bz = b.unbind(-1)
-    return torch.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], -1)
-
-
-def dot(a: torch.Tensor, b: torch.Tensor, keepdim: bool = False) -> torch.Tensor:
-    """Dot product over the last dimension, broadcasting."""
-    return (a * b).sum(-1, keepdim=keepdim)
-
-
-def _tiny(x: torch.Tensor) -> torch.Tensor:
-    return torch.as_tensor(torch.finfo(x.dtype).tiny, dtype=x.dtype, device=x.device)
-
 
 _SPLIT_EPS = {torch.float64: 1e-9, torch.float32: 1e-6}
 
 
-def safe_sqrt(x: torch.Tensor) -> torch.Tensor:
-    """``sqrt(max(x, 0))`` with gradient 0 (not inf/NaN) at and below 0."""
+# ----------------------------------------------------------------------------------------- layouts
+def _c(v: VecLike) -> Vec3:
+    """Components of a vector given as ``(..., 3)`` tensor or ``Vec3``."""
+    return tuple(v.unbind(-1)) if isinstance(v, Tensor) else tuple(v)  # type: ignore[return-value]
+
+
+def _like(v: Vec3, like: VecLike):
+    """Return ``v`` in the layout of ``like``."""
+    return torch.stack(v, -1) if isinstance(like, Tensor) else v
+
+
+def _sym(m: Tensor | Sym3) -> Sym3:
+    if isinstance(m, Tensor):
+        return (m[..., 0, 0], m[..., 1, 1], m[..., 2, 2], m[..., 0, 1], m[..., 0, 2], m[..., 1, 2])
+    return tuple(m)  # type: ignore[return-value]
+
+
+def _sym_like(s: Sym3, like) -> Tensor | Sym3:
+    if not isinstance(like, Tensor):
+        return s
+    xx, yy, zz, xy, xz, yz = s
+    return torch.stack([torch.stack([xx, xy, xz], -1), torch.stack([xy, yy, yz], -1),
+                        torch.stack([xz, yz, zz], -1)], -2)
+
+
+def _dot(a: Vec3, b: Vec3) -> Tensor:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _cross(a: Vec3, b: Vec3) -> Vec3:
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _scale(s: Tensor, a: Vec3) -> Vec3:
+    return (s * a[0], s * a[1], s * a[2])
+
+
+def _comb(s: Tensor, a: Vec3, t: Tensor, b: Vec3) -> Vec3:
+    """``s a + t b``."""
+    return (s * a[0] + t * b[0], s * a[1] + t * b[1], s * a[2] + t * b[2])
+
+
+def _tiny(x: Tensor) -> float:
+    return torch.finfo(x.dtype).tiny
+
+
+# ----------------------------------------------------------------------------------------- algebra
+def cross(a: VecLike, b: VecLike) -> VecLike:
+    """Cross product, broadcasting (component form: plain elementwise ops in ONNX).
+
+    Example:
+        >>> cross(torch.tensor([1.0, 0, 0]), torch.tensor([0.0, 1, 0]))
+        tensor([0., 0., 1.])
+    """
+    return _like(_cross(_c(a), _c(b)), a if isinstance(a, Tensor) else b)
+
+
+def dot(a: VecLike, b: VecLike, keepdim: bool = False) -> Tensor:
+    """Dot product over the vector components, broadcasting (``keepdim`` for ``(..., 3)`` tensors).
+
+    Example:
+        >>> dot(torch.tensor([1.0, 2, 3]), torch.tensor([4.0, 5, 6]))
+        tensor(32.)
+    """
+    if isinstance(a, Tensor) and isinstance(b, Tensor):
+        return (a * b).sum(-1, keepdim=keepdim)
+    d = _dot(_c(a), _c(b))
+    return d[..., None] if keepdim else d
+
+
+def safe_sqrt(x: Tensor) -> Tensor:
+    """``sqrt(max(x, 0))`` with gradient 0 (not inf/NaN) at and below 0.
+
+    Example:
+        >>> safe_sqrt(torch.tensor([4.0, -1.0]))
+        tensor([2., 0.])
+    """
     pos = x > 0
     return torch.where(pos, torch.sqrt(torch.where(pos, x, 1.0)), 0.0)
 
 
-def safe_normalize(v: torch.Tensor, eps: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Unit vector and norm of ``v`` ``(..., 3)``; the unit vector is 0 where ``|v| <= eps``.
+def safe_normalize(v: VecLike, eps: float | None = None) -> tuple[VecLike, Tensor]:
+    """Unit vector and norm of ``v``; the unit vector is 0 where ``|v| <= eps``.
 
-    ``eps`` defaults to ``finfo(dtype).eps``-scale.  Gradients are finite everywhere.
+    ``eps`` defaults to ``finfo(dtype).eps``.  Gradients are finite everywhere.
+
+    Example:
+        >>> safe_normalize(torch.tensor([3.0, 0.0, 4.0]))
+        (tensor([0.6000, 0.0000, 0.8000]), tensor(5.))
     """
-    n2 = (v * v).sum(-1, keepdim=True)
-    e = torch.finfo(v.dtype).eps if eps is None else eps
+    c = _c(v)
+    n2 = _dot(c, c)
+    e = torch.finfo(n2.dtype).eps if eps is None else eps
     ok = n2 > e * e
-    n = torch.sqrt(torch.where(ok, n2, 1.0))
-    unit = torch.where(ok, v / n, 0.0)
-    return unit, torch.where(ok, n, 0.0)[..., 0]
+    inv = torch.where(ok, torch.rsqrt(torch.where(ok, n2, 1.0)), 0.0)
+    n = n2 * inv
+    return _like(_scale(inv, c), v), n
 
 
-def safe_atan2(y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+def safe_atan2(y: Tensor, x: Tensor) -> Tensor:
     """``atan2(y, x)`` in (-pi, pi], 0 with zero gradient at ``x = y = 0``."""
     ok = (x * x + y * y) > _tiny(x)
     return torch.where(ok, torch.atan2(torch.where(ok, y, 0.0), torch.where(ok, x, 1.0)), 0.0)
 
 
-def mean_and_covariance(
-    m0: torch.Tensor, m1: torch.Tensor, m2: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mean ``mu = M1 / M0`` ``(..., 3)`` and covariance ``Sigma = M2 / M0 - mu mu^T`` ``(..., 3, 3)``.
+def mean_and_covariance(m0: Tensor, m1: VecLike, m2: Tensor | Sym3) -> tuple[VecLike, Tensor | Sym3]:
+    """Mean ``mu = M1 / M0`` and covariance ``Sigma = M2 / M0 - mu mu^T`` (eq. 3).
 
-    Where ``M0 <= tiny`` both are 0 (the caller masks such pixels as "M0 <= 0").
+    ``m1`` is ``(..., 3)`` or :data:`Vec3`; ``m2`` is ``(..., 3, 3)`` or packed :data:`Sym3`; the outputs
+    follow.  Where ``M0 <= tiny`` both are 0 (the caller masks such pixels as "M0 <= 0").
+
+    Example:
+        >>> mu, cov = mean_and_covariance(torch.tensor(2.0), torch.tensor([0.0, 0, 1.8]), torch.diag(torch.tensor([0.02, 0.02, 1.96])))
+        >>> mu, cov.diagonal()
+        (tensor([0.0000, 0.0000, 0.9000]), tensor([0.0100, 0.0100, 0.1700]))
     """
     ok = m0 > _tiny(m0)
     inv = torch.where(ok, 1.0 / torch.where(ok, m0, 1.0), 0.0)
-    mu = m1 * inv[..., None]
-    cov = m2 * inv[..., None, None] - mu[..., :, None] * mu[..., None, :]
-    return mu, cov
+    mx, my, mz = _scale(inv, _c(m1))
+    xx, yy, zz, xy, xz, yz = _sym(m2)
+    cov = (xx * inv - mx * mx, yy * inv - my * my, zz * inv - mz * mz,
+           xy * inv - mx * my, xz * inv - mx * mz, yz * inv - my * mz)
+    return _like((mx, my, mz), m1), _sym_like(cov, m2)
 
 
-def branchless_onb(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Orthonormal ``(b1, b2)`` with ``(b1, b2, n)`` right-handed (Duff et al. 2017, branchless ONB)."""
-    x, y, z = n.unbind(-1)
-    s = torch.where(z >= 0, 1.0, -1.0).to(n.dtype)
+def _sym_apply(s: Sym3, u: Vec3) -> Vec3:
+    xx, yy, zz, xy, xz, yz = s
+    return (xx * u[0] + xy * u[1] + xz * u[2], xy * u[0] + yy * u[1] + yz * u[2], xz * u[0] + yz * u[1] + zz * u[2])
+
+
+# ----------------------------------------------------------------------------------------- frames
+def branchless_onb(n: VecLike) -> tuple[VecLike, VecLike]:
+    """Orthonormal ``(b1, b2)`` with ``(b1, b2, n)`` right-handed (Duff et al. 2017, branchless ONB).
+
+    Example:
+        >>> b1, b2 = branchless_onb(torch.tensor([0.0, 0.0, 1.0]))
+        >>> b1.abs(), b2.abs()
+        (tensor([1., 0., 0.]), tensor([0., 1., 0.]))
+    """
+    x, y, z = _c(n)
+    s = torch.where(z >= 0, 1.0, -1.0).to(z.dtype)
     a = -1.0 / (s + z)
     b = x * y * a
-    b1 = torch.stack([1.0 + s * x * x * a, s * b, -s * x], -1)
-    b2 = torch.stack([b, s + y * y * a, -y], -1)
-    return b1, b2
+    b1 = (1.0 + s * x * x * a, s * b, -s * x)
+    b2 = (b, s + y * y * a, -y)
+    return _like(b1, n), _like(b2, n)
 
 
-def rotate_minimal(u: torch.Tensor, p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+def _rotation(p: Vec3, q: Vec3) -> tuple[Vec3, Tensor, Tensor]:
+    """``(k, c, 1/(1+c))`` of the minimal rotation taking unit ``p`` to unit ``q`` (0 where ``c ~ -1``)."""
+    k = _cross(p, q)
+    c = _dot(p, q)
+    den = 1.0 + c
+    ok = den > torch.finfo(c.dtype).eps
+    return k, c, torch.where(ok, 1.0 / torch.where(ok, den, 1.0), 0.0)
+
+
+def _rotate(rot: tuple[Vec3, Tensor, Tensor], u: Vec3) -> Vec3:
+    k, c, inv = rot
+    ku = _cross(k, u)
+    s = _dot(k, u) * inv
+    return (c * u[0] + ku[0] + s * k[0], c * u[1] + ku[1] + s * k[1], c * u[2] + ku[2] + s * k[2])
+
+
+def rotate_minimal(u: VecLike, p: VecLike, q: VecLike) -> VecLike:
     """Apply the minimal rotation taking unit ``p`` to unit ``q`` to vectors ``u`` (Rodrigues form).
 
     ``R u = c u + k x u + k (k . u) / (1 + c)`` with ``k = p x q``, ``c = p . q``; defined for ``c > -1``
-    (where ``1 + c`` is tiny the result is taken as ``-u`` reflected about ``p``'s plane: masked upstream).
+    (where ``1 + c`` is tiny the last term is dropped: such pixels are masked upstream).
+
+    Example:
+        >>> rotate_minimal(torch.tensor([1.0, 0, 0]), torch.tensor([1.0, 0, 0]), torch.tensor([0.0, 1, 0]))
+        tensor([0., 1., 0.])
     """
-    k = cross(p, q)
-    c = dot(p, q, keepdim=True)
-    den = 1.0 + c
-    ok = den > torch.finfo(u.dtype).eps
-    inv = torch.where(ok, 1.0 / torch.where(ok, den, 1.0), 0.0)
-    return c * u + cross(k, u) + k * (dot(k, u, keepdim=True) * inv)
+    return _like(_rotate(_rotation(_c(p), _c(q)), _c(u)), u)
 
 
-def tangent_frame(
-    r: torch.Tensor, view: torch.Tensor, reference: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
+def tangent_frame(r: VecLike, view: VecLike, reference: VecLike) -> tuple[VecLike, VecLike]:
     """A continuous orthonormal pair ``(e1, e2)`` orthogonal to the unit reflection vector ``r``.
 
     Args:
-        r: ``(..., 3)`` unit reflection vectors.
-        view: ``(..., 3)`` unit view vectors of the same pixels.
-        reference: ``(3,)`` or broadcastable unit axis (e.g. the camera's mean view direction), whose
-            branchless ONB is carried to ``view`` and then to ``r`` by minimal rotations.
+        r: unit reflection vectors.
+        view: unit view vectors of the same pixels.
+        reference: a unit axis (e.g. the camera's mean view direction), broadcastable, whose branchless ONB
+            is carried to ``view`` and then to ``r`` by minimal rotations.
+
+    Example:
+        >>> z = torch.tensor([0.0, 0.0, 1.0])
+        >>> tangent_frame(z, z, z)
+        (tensor([1., 0., 0.]), tensor([0., 1., 0.]))
     """
-    ref = reference.expand_as(view)
+    if isinstance(reference, Tensor) and isinstance(view, Tensor):
+        reference = reference.expand_as(view)
+    ref, vc = _c(reference), _c(view)
     b1, b2 = branchless_onb(ref)
-    v1, v2 = rotate_minimal(b1, ref, view), rotate_minimal(b2, ref, view)
-    return rotate_minimal(v1, view, r), rotate_minimal(v2, view, r)
+    to_view, to_r = _rotation(ref, vc), _rotation(vc, _c(r))
+    e1, e2 = _rotate(to_r, _rotate(to_view, b1)), _rotate(to_r, _rotate(to_view, b2))
+    return _like(e1, r), _like(e2, r)
 
 
-def project_2x2(cov: torch.Tensor, e1: torch.Tensor, e2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def project_2x2(cov: Tensor | Sym3, e1: VecLike, e2: VecLike) -> tuple[Tensor, Tensor, Tensor]:
     """Entries ``(a, b, c)`` of the 2x2 block ``[[e1.S.e1, e1.S.e2], [e2.S.e1, e2.S.e2]]`` of ``cov``."""
-    s1 = (cov @ e1[..., None])[..., 0]
-    s2 = (cov @ e2[..., None])[..., 0]
-    return (e1 * s1).sum(-1), (e2 * s1).sum(-1), (e2 * s2).sum(-1)
+    u, w = _c(e1), _c(e2)
+    s = _sym(cov)
+    s1, s2 = _sym_apply(s, u), _sym_apply(s, w)
+    return _dot(u, s1), _dot(w, s1), _dot(w, s2)
 
 
-def eig2x2_symmetric(
-    a: torch.Tensor, b: torch.Tensor, c: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def eig2x2_symmetric(a: Tensor, b: Tensor, c: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Closed-form eigensolve of ``[[a, b], [b, c]]``.
 
     Returns ``(lam1, lam2, cos_t, sin_t)`` with ``lam1 >= lam2`` and ``(cos_t, sin_t)`` the unit major
@@ -178,13 +302,14 @@ def eig2x2_symmetric(
     eigenvalue errors of 5e-13 and 5e-9) and has the symmetric sub-gradient 0 at isotropy, also a
     round-off distance away from it, so float64 gradcheck passes there.
     The axis is undefined at isotropy and reported as ``t = 0`` with zero gradient.
+
+    Example:
+        >>> eig2x2_symmetric(torch.tensor([0.01]), torch.tensor([0.0]), torch.tensor([0.04]))[:2]
+        (tensor([0.0400]), tensor([0.0100]))
     """
     h = 0.5 * (a - c)
     m = 0.5 * (a + c)
     x = h * h + b * b
-    # d = x / sqrt(x + eps_d^2) equals sqrt(x) to a relative eps_d^2 / (2 x) and is smooth at x = 0, so the
-    # eigenvalues keep a well-defined gradient at (and at round-off distance from) isotropy.  eps_d is
-    # absolute (variances of unit directions are <= 1) and sits well above the round-off of Sigma.
     eps_d = _SPLIT_EPS.get(a.dtype, 1e-3)
     d = x / torch.sqrt(x + eps_d * eps_d)
     t = 0.5 * safe_atan2(b, h)
@@ -194,87 +319,115 @@ def eig2x2_symmetric(
 class Eig2x2Symmetric(nn.Module):
     """Module form of :func:`eig2x2_symmetric`."""
 
-    def forward(self, a: torch.Tensor, b: torch.Tensor, c: torch.Tensor):
+    def forward(self, a: Tensor, b: Tensor, c: Tensor):
         return eig2x2_symmetric(a, b, c)
 
 
-def specular_normal(r: torch.Tensor, view: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``normalize(r + v)`` ``(..., 3)`` and ``|r + v|`` (0 where ``r = -v``; Ma et al. 2007)."""
-    return safe_normalize(r + view)
+def specular_normal(r: VecLike, view: VecLike) -> tuple[VecLike, Tensor]:
+    """``normalize(r + v)`` and ``|r + v|`` (0 where ``r = -v``; Ma et al. 2007).
+
+    Example:
+        >>> specular_normal(torch.tensor([0.0, 0, 1]), torch.tensor([0.0, 0, 1]))
+        (tensor([0., 0., 1.]), tensor(2.))
+    """
+    rc, vc = _c(r), _c(view)
+    n, length = safe_normalize((rc[0] + vc[0], rc[1] + vc[1], rc[2] + vc[2]))
+    return _like(n, r if isinstance(r, Tensor) else view), length
 
 
-def sign_normalize_axis(t: torch.Tensor, tol: float = 1e-6) -> torch.Tensor:
-    """Flip axial directions so the first of (x, y, z) with ``|t_i| > tol`` is positive."""
-    x, y, z = t.unbind(-1)
-    # float-valued selections: onnxruntime's CPU Where has no boolean kernel
-    sx, sy, sz = (torch.where(c < 0, -1.0, 1.0).to(t.dtype) for c in (x, y, z))
-    s = torch.where(x.abs() > tol, sx, torch.where(y.abs() > tol, sy, sz))
-    return t * s[..., None]
+def sign_normalize_axis(t: VecLike, tol: float = 1e-6) -> VecLike:
+    """Flip axial directions so the first of (x, y, z) with ``|t_i| > tol`` is positive.
+
+    Example:
+        >>> sign_normalize_axis(torch.tensor([-0.6, 0.8, 0.0]))
+        tensor([ 0.6000, -0.8000, -0.0000])
+    """
+    x, y, z = _c(t)
+    lead = torch.where(x.abs() > tol, x, torch.where(y.abs() > tol, y, z))
+    # a float-valued selection: onnxruntime's CPU Where has no boolean kernel
+    s = torch.where(lead < 0, -1.0, 1.0).to(lead.dtype)
+    return _like(_scale(s, (x, y, z)), t)
 
 
-def surface_tangent(axis: torch.Tensor, normal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def surface_tangent(axis: VecLike, normal: VecLike) -> tuple[VecLike, Tensor]:
     """Map a lobe axis to the surface: project onto the plane orthogonal to ``normal``, normalise, sign-normalise.
 
-    Returns the unit tangent ``(..., 3)`` and the projected length (0 where the axis is along the normal).
+    Returns the unit tangent and the projected length (0 where the axis is along the normal).
+
+    Example:
+        >>> surface_tangent(torch.tensor([1.0, 0, 1]), torch.tensor([0.0, 0, 1]))
+        (tensor([1., 0., 0.]), tensor(1.))
     """
-    proj = axis - (axis * normal).sum(-1, keepdim=True) * normal
-    t, n = safe_normalize(proj, eps=1e-6)
-    return sign_normalize_axis(t), n
+    a, n = _c(axis), _c(normal)
+    an = _dot(a, n)
+    proj = (a[0] - an * n[0], a[1] - an * n[1], a[2] - an * n[2])
+    t, length = safe_normalize(proj, eps=1e-6)
+    return _like(sign_normalize_axis(t), axis), length
 
 
-def halfvector_tangent(
-    a: torch.Tensor,
-    b: torch.Tensor,
-    c: torch.Tensor,
-    e1: torch.Tensor,
-    e2: torch.Tensor,
-    normal: torch.Tensor,
-    view: torch.Tensor,
-    reference: torch.Tensor,
-) -> tuple[torch.Tensor, torch.Tensor]:
+def incidence_frame(normal: VecLike, view: VecLike) -> dict:
+    """Orthonormal frames of the specular normal's plane of incidence, for the surface and the mirror lobe.
+
+    With ``n`` the unit specular normal and ``v`` the unit view vector, ``vn = v . n``, the in-plane surface
+    direction ``p = normalize(v - vn n)`` and ``q = n x p`` span the surface plane.  The mirror direction
+    ``w = 2 (v . h) h - v`` moves under a small tilt ``dh`` of the half vector in the surface plane by
+    ``dw = L dh = 2 vn dh + 2 (v . dh) n``; ``L`` maps ``q`` to ``2 vn q`` and ``p`` to
+    ``2 (vn p + |v - vn n| n)``, a vector of length 2.  So ``w1 = vn p + |v - vn n| n`` and ``q`` are an
+    orthonormal pair orthogonal to the reflection vector ``r = 2 vn n - v`` in which ``L = diag(2, 2 vn)``:
+    the w-space block of the lobe's covariance in ``(w1, q)`` pulls back to the surface through a diagonal
+    map (:func:`halfvector_tangent`).  Where ``v = n`` exactly (``p`` undefined) the Duff basis of ``n``
+    stands in; any basis gives the same eigenvalues and axes, so this choice only fixes the arbitrary axis
+    reported for exactly isotropic lobes.
+
+    Returns:
+        dict of ``p``, ``q``, ``w1`` (vectors in the layout of ``normal``) and ``vn`` (the cosine ``v . n``).
+
+    Example:
+        >>> f = incidence_frame(torch.tensor([0.0, 0, 1]), torch.tensor([0.6, 0, 0.8]))
+        >>> f["p"], f["w1"], f["vn"]
+        (tensor([1., 0., 0.]), tensor([0.8000, 0.0000, 0.6000]), tensor(0.8000))
+    """
+    n, v = _c(normal), _c(view)
+    vn = _dot(v, n)
+    p, length = safe_normalize((v[0] - vn * n[0], v[1] - vn * n[1], v[2] - vn * n[2]), eps=1e-12)
+    b1, _ = branchless_onb(n)
+    use = length > 0
+    p = tuple(torch.where(use, a, b) for a, b in zip(p, b1))
+    q = _cross(n, p)
+    w1 = _comb(vn, p, length, n)
+    return {"p": _like(p, normal), "q": _like(q, normal), "w1": _like(w1, normal), "vn": vn}
+
+
+def halfvector_tangent(a: Tensor, b: Tensor, c: Tensor, frame: dict) -> tuple[VecLike, Tensor]:
     """Surface tangent from the w-space covariance block pulled back through the mirror reflection.
 
-    A small tilt ``dh`` of the half vector in the surface plane (orthogonal to ``normal``) moves the mirror
-    direction ``w = 2 (v . h) h - v`` by ``dw = 2 (v . n) dh + 2 (v . dh) n``, which lies in the plane
-    orthogonal to ``r``.  With ``J`` the 2x2 matrix of this map from a continuous basis ``(t1, t2)`` of the
-    surface plane to ``(e1, e2)``, the half-vector covariance is ``J^-1 S J^-T`` for the w-space block ``S``;
-    its major axis is the surface tangent to first order in the lobe width.  At normal view ``J = 2 I`` and
-    this equals the projection of :func:`surface_tangent`; at oblique views it undoes the foreshortening of
-    the lobe along the plane of incidence, which the projection leaves in.  ``adj(J)`` replaces ``J^-1``
-    (the scale does not move the axes), so nothing is divided.
+    ``(a, b, c)`` is the lobe's w-space covariance block in the :func:`incidence_frame` basis ``(w1, q)``,
+    where the map from half-vector tilts on the surface to mirror-direction changes is ``L = diag(2, 2 vn)``
+    (basis ``(p, q)`` of the surface plane).  The half-vector covariance ``L^-1 S L^-T`` is proportional to
+    ``[[a vn^2, b vn], [b vn, c]]`` (scaled by ``4 vn^2``; the scale does not move the axes, so nothing is
+    divided); its major axis, expressed in ``(p, q)``, is the surface tangent to first order in the lobe
+    width.  At normal view ``L = 2 I`` and this equals the w-space axis projected onto the surface
+    (:func:`surface_tangent`); at oblique views it undoes the foreshortening of the lobe along the plane of
+    incidence, which the projection leaves in.
 
-    Args:
-        a, b, c: ``(...)`` entries of ``S`` in the basis ``(e1, e2)`` orthogonal to ``r``.
-        normal: ``(..., 3)`` unit specular normal; view: ``(..., 3)``; reference: axis for the surface basis.
     Returns:
-        unit tangent ``(..., 3)`` (sign-normalised) and the major/minor ratio of the pulled-back covariance's
-        eigenvalue split (0 at isotropy).
+        unit tangent (sign-normalised, layout of ``frame["p"]``) and the eigenvalue split ``l1 - l2`` of the
+        scaled pulled-back covariance (0 at isotropy).
     """
-    t1, t2 = tangent_frame(normal, view, reference)
-    vn = (view * normal).sum(-1, keepdim=True)
-
-    def dw(t):
-        return 2.0 * vn * t + 2.0 * (view * t).sum(-1, keepdim=True) * normal
-
-    d1, d2 = dw(t1), dw(t2)
-    p, q = (e1 * d1).sum(-1), (e1 * d2).sum(-1)
-    r, s = (e2 * d1).sum(-1), (e2 * d2).sum(-1)
-    # adj(J) = [[s, -q], [-r, p]];  S' = adj(J) S adj(J)^T
-    u11, u12, u21, u22 = s, -q, -r, p
-    w11 = u11 * a + u12 * b
-    w12 = u11 * b + u12 * c
-    w21 = u21 * a + u22 * b
-    w22 = u21 * b + u22 * c
-    A = w11 * u11 + w12 * u12
-    B = w11 * u21 + w12 * u22
-    C = w21 * u21 + w22 * u22
-    l1, l2, ct, st = eig2x2_symmetric(A, B, C)
-    t = ct[..., None] * t1 + st[..., None] * t2
-    return sign_normalize_axis(t), l1 - l2
+    vn = frame["vn"]
+    l1, l2, ct, st = eig2x2_symmetric(a * vn * vn, b * vn, c)
+    p = frame["p"]
+    t = sign_normalize_axis(_comb(ct, _c(p), st, _c(frame["q"])))
+    return _like(t, p), l1 - l2
 
 
-def luminance(x: torch.Tensor, dim: int, weights=REC709_LUMINANCE) -> torch.Tensor:
-    """Weighted channel sum along ``dim`` (Rec. 709 for 3 channels; identity for 1 channel)."""
+def luminance(x: Tensor, dim: int, weights=REC709_LUMINANCE) -> Tensor:
+    """Weighted channel sum along ``dim`` (Rec. 709 for 3 channels, the mean otherwise; identity for 1).
+
+    Example:
+        >>> luminance(torch.tensor([[1.0, 0.0, 0.0]]), 1)
+        tensor([0.2126])
+    """
     C = x.shape[dim]
     if C == 1:
         return x.select(dim, 0)
