@@ -1,7 +1,10 @@
 """``roughtorch calib camera|leds|lcd|patterns|layout``: geometric calibration of a light stage (paper §5.1).
 
-* ``camera --opencv FILE --capture DIR``: import an OpenCV calibration (FileStorage YAML/JSON) into
-  ``DIR/capture.json``'s ``camera`` block (pinhole; R, t kept if present; atomic rewrite).
+* ``camera (--opencv FILE [--view N] | --colmap SPARSE_DIR --image NAME) --capture DIR``: import a camera
+  into ``DIR/capture.json``'s ``camera`` block (pinhole; atomic rewrite) from an OpenCV calibration
+  (FileStorage YAML/XML/JSON) or a COLMAP model (text or binary); the pose comes from the file (OpenCV
+  extrinsics of view N, R/T nodes; the COLMAP image), optionally mapped by ``--stage-from-world M``
+  (``x_stage = M [x_world; 1]``), else the capture's R, t are kept.  The size must match the capture's images.
 * ``leds PHOTOS... --capture DIR (--ball-photo F | --ball U,V,R) --out lights.csv``: LED directions from
   one-light-at-a-time mirror-ball photos (in LED order), weights = spherical-Voronoi solid angle (times
   white-reference intensity with ``--white``), and a report (per-LED residuals, missing and grazing LEDs,
@@ -42,11 +45,19 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="calib_command", metavar="WHAT")
     sub.required = True
 
-    c = sub.add_parser("camera", help="import an OpenCV camera calibration into capture.json")
-    c.add_argument("--opencv", required=True, metavar="FILE", help="OpenCV FileStorage YAML or JSON calibration")
+    c = sub.add_parser("camera", help="import a camera (OpenCV calibration or COLMAP model) into capture.json")
+    cs = c.add_mutually_exclusive_group(required=True)
+    cs.add_argument("--opencv", metavar="FILE", help="OpenCV FileStorage calibration (YAML, XML or JSON)")
+    cs.add_argument("--colmap", metavar="SPARSE_DIR", help="COLMAP sparse model folder (cameras/images .bin or .txt)")
+    c.add_argument("--image", metavar="NAME", help="--colmap: the image whose camera and pose are imported")
+    c.add_argument("--view", type=int, metavar="N", help="--opencv: take the pose of view N (0-based) of "
+                   "extrinsic_parameters (the calibration board of that view becomes the world frame)")
+    c.add_argument("--stage-from-world", metavar="M", help="4x4 similarity x_stage = M [x_world; 1] applied to the "
+                   "imported pose: 16 numbers, row-major, comma/space separated, or a file holding them")
+    c.add_argument("--keep-pose", action="store_true", help="keep the capture's R, t even if the file has a pose")
     c.add_argument("--capture", required=True, metavar="DIR", help="capture folder (or its capture.json)")
-    c.add_argument("--width", type=int, help="image width, if neither file gives it")
-    c.add_argument("--height", type=int, help="image height, if neither file gives it")
+    c.add_argument("--width", type=int, help="image width, if neither the file nor the images give it")
+    c.add_argument("--height", type=int, help="image height, if neither the file nor the images give it")
 
     def ball_args(q):
         q.add_argument("--capture", metavar="DIR", help="capture folder whose camera block is used")
@@ -213,35 +224,125 @@ def _conditions(text: str):
 
 
 # ---------------------------------------------------------------------------------------------- subcommands
-def _run_camera(args) -> int:
-    from ..calib.camera import PinholeCamera, read_opencv_calibration
+def _matrix4(text: str) -> list[list[float]]:
+    """``--stage-from-world``: 16 numbers (row-major, commas/blanks), or a file of them (text or JSON)."""
+    src = text
+    if os.path.isfile(text):
+        try:
+            src = Path(text).read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as err:
+            raise CalibrationError(f"--stage-from-world: cannot read {text}: {err}") from None
+        try:
+            obj = json.loads(src)
+            src = " ".join(str(v) for v in torch.as_tensor(obj, dtype=torch.float64).reshape(-1).tolist())
+        except (ValueError, TypeError, RuntimeError):
+            pass
+    parts = [x for x in src.replace(",", " ").replace("[", " ").replace("]", " ").replace(";", " ").split() if x]
+    try:
+        vals = [float(x) for x in parts]
+    except ValueError:
+        vals = []
+    if len(vals) != 16 or not all(math.isfinite(v) for v in vals):
+        raise CalibrationError(f"--stage-from-world: expected 16 numbers (a 4x4 matrix, row-major), got {text!r}")
+    return [vals[4 * r:4 * r + 4] for r in range(4)]
 
-    cal = read_opencv_calibration(args.opencv)
+
+def _capture_image_size(p: Path, data: dict):
+    """``(width, height, file)`` of the capture's first image file that exists, else None; and a note."""
+    from ..errors import RoughtorchError
+    from ..io.images import read_image
+
+    images = data.get("images")
+    for k, entry in enumerate(images if isinstance(images, list) else []):
+        f = entry.get("file") if isinstance(entry, dict) else None
+        if not isinstance(f, str):
+            continue
+        path = p.parent / f
+        if not path.is_file():
+            continue
+        try:
+            im = read_image(path, field=f"images[{k}].file")
+        except RoughtorchError as err:
+            return None, f"could not check the size against the images ({' '.join(str(err).split())})"
+        return (im.width, im.height, str(path)), None
+    return None, None
+
+
+def _run_camera(args) -> int:
+    from ..calib.camera import PinholeCamera, pose_in_stage, read_opencv_calibration
+
+    if args.colmap is not None:
+        from ..calib.colmap import colmap_camera
+
+        if args.image is None:
+            raise CalibrationError("--colmap needs --image NAME (the image whose camera and pose are imported)")
+        if args.view is not None:
+            raise CalibrationError("--view picks a view of an --opencv file; with --colmap pick the image with --image")
+        src = args.colmap
+        cal = colmap_camera(src, args.image)
+    else:
+        if args.image is not None:
+            raise CalibrationError("--image picks an image of a --colmap model; with --opencv pick a view with --view")
+        src = args.opencv
+        cal = read_opencv_calibration(src, view=args.view)
+    if args.keep_pose and (args.stage_from_world or args.view is not None):
+        raise CalibrationError("--keep-pose keeps the capture's pose: it cannot be combined with --view or "
+                               "--stage-from-world")
+    M = _matrix4(args.stage_from_world) if args.stage_from_world else None
     p = _capture_json(args.capture)
     data = _read_json(p)
     old = data.get("camera") if isinstance(data.get("camera"), dict) else {}
-    w = cal["width"] or args.width or old.get("width")
-    h = cal["height"] or args.height or old.get("height")
-    if w is None or h is None:
-        raise CalibrationError(f"{args.opencv}: no image size; pass --width and --height")
     for name, a, b in (("width", args.width, cal["width"]), ("height", args.height, cal["height"])):
         if a is not None and b is not None and a != b:
-            raise CalibrationError(f"--{name} {a} disagrees with {args.opencv}'s image_{name} {b}")
+            raise CalibrationError(f"--{name} {a} disagrees with {src}'s image {name} {b}")
+    w = cal["width"] if cal["width"] is not None else args.width
+    h = cal["height"] if cal["height"] is not None else args.height
+    img, note = _capture_image_size(p, data)
+    if img is not None:
+        iw, ih, f = img
+        if (w is not None and w != iw) or (h is not None and h != ih):
+            said = f"{w if w is not None else '?'}x{h if h is not None else '?'}"
+            given = "--width/--height" if cal["width"] is None and cal["height"] is None else src
+            raise CalibrationError(f"{given}: the camera is for {said} images but the capture's images are "
+                                   f"{iw}x{ih} ({f}); calibrate at the capture's resolution")
+        w, h = iw, ih
+    if w is None:
+        w = old.get("width")
+    if h is None:
+        h = old.get("height")
+    if w is None or h is None:
+        raise CalibrationError(f"{src}: no image size in the file or the capture; pass --width and --height")
     block = {"model": "pinhole", "width": int(w), "height": int(h), "K": cal["K"]}
     if cal["distortion"] is not None:
         block["distortion"] = cal["distortion"]
-    if old.get("model") == "pinhole":
-        for k in ("R", "t"):
-            if k in old:
-                block[k] = old[k]
-    cam = PinholeCamera(block["width"], block["height"], block["K"], distortion=block.get("distortion"),
-                        R=block.get("R"), t=block.get("t"))  # validates (CaptureError naming camera.*)
-    del cam
+    if cal["R"] is not None and not args.keep_pose:
+        R, t = cal["R"], cal["t"]
+        if M is not None:
+            Rs, ts = pose_in_stage(R, t, M)
+            R, t = Rs.tolist(), ts.tolist()
+        block["R"], block["t"] = R, t
+        pose = f"pose from {cal['pose']}" + (" mapped by --stage-from-world" if M is not None else "")
+    else:
+        if M is not None:
+            raise CalibrationError(f"--stage-from-world maps the file's pose, but {src} gives none"
+                                   + (f" without --view (it has {cal['views']} views)" if cal.get("views") else ""))
+        pose = "no pose"
+        if old.get("model") == "pinhole" and ("R" in old or "t" in old):
+            for k in ("R", "t"):
+                if k in old:
+                    block[k] = old[k]
+            pose = "kept R, t"
+        if cal.get("views") and not args.keep_pose:
+            pose += f"; {src} has {cal['views']} views: pass --view N to take the pose of one"
+    PinholeCamera(block["width"], block["height"], block["K"], distortion=block.get("distortion"),
+                  R=block.get("R"), t=block.get("t"))  # validates (CaptureError naming camera.*)
     data["camera"] = block
     _write_json_atomic(p, data)
-    kept = " (kept R, t)" if "R" in block or "t" in block else ""
-    print(f"{p}: camera set to pinhole {w}x{h}, fx={block['K'][0][0]:.6g}, fy={block['K'][1][1]:.6g}, "
-          f"{len(block.get('distortion', []))} distortion coefficients{kept}")
+    what = f"COLMAP {cal['model']} camera {cal['camera_id']}" if "model" in cal else "OpenCV calibration"
+    print(f"{p}: camera set to pinhole {w}x{h} from {what} ({src}), fx={block['K'][0][0]:.6g}, "
+          f"fy={block['K'][1][1]:.6g}, {len(block.get('distortion', []))} distortion coefficients; {pose}")
+    if note:
+        print(f"note: {note}")
     return 0
 
 
