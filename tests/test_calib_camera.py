@@ -353,3 +353,335 @@ def test_strong_distortion_newton():
     assert np.abs(fp[:, :2] - xy).max() > 1e-4  # the fixed point alone has not converged here
     with pytest.raises(Exception, match="newton_iters"):
         PinholeCamera(4, 4, K0.tolist(), newton_iters=-1)
+
+
+# ------------------------------------------------------------- OpenCV sample output: layouts, parity, errors
+# The files below follow byte for byte the layout of OpenCV's camera_calibration sample
+# (samples/cpp/tutorial_code/calib3d/camera_calibration, saveCameraParams): the 2.4/3.x spelling
+# (Camera_Matrix, image_Width, Extrinsic_Parameters, Image_points with dt "2f", 3-digit exponents as MSVC
+# writes them) and the 4.x spelling (camera_matrix, image_width, "---" after the directive, fisheye_model).
+# Parity: the imported camera reprojects stage points to the pixels of OpenCV's documented formula
+# (tests/projection_reference.py) to 1e-6 px; the file holds %.16e values, so the expected error is ~1e-12 px.
+from roughtorch.calib.camera import pose_in_stage, read_opencv_storage, rotation_from_rodrigues  # noqa: E402
+from roughtorch.cli import main  # noqa: E402
+from roughtorch.io.images import write_png16  # noqa: E402
+
+from .projection_reference import opencv_project, points_in_view, rotation_exp  # noqa: E402
+
+W, H = 32, 24
+KS = np.array([[41.5, 0.0, 15.25], [0.0, 40.75, 11.6], [0.0, 0.0, 1.0]])
+RVECS = np.array([[0.31, -0.42, 0.17], [2.6, 0.4, -0.9], [-0.05, 0.02, 0.011]])
+TVECS = np.array([[0.1, -0.2, 2.5], [-0.3, 0.25, 3.1], [0.02, 0.01, 1.9]])
+DISTS = {
+    5: [-0.21, 0.08, 0.0012, -0.0009, -0.015],
+    8: [0.12, -0.05, 0.0011, -0.0007, 0.01, 0.2, -0.03, 0.008],
+    12: [0.12, -0.05, 0.0011, -0.0007, 0.01, 0.2, -0.03, 0.008, 0.0013, -0.0004, -0.0009, 0.0002],
+}
+
+
+def _num(v, old):
+    if v == 0:
+        return "0."
+    s = f"{v:.16e}"
+    if old:  # MSVC's 3-digit exponents, as in the tutorial's out_camera_data files
+        m, e = s.split("e")
+        s = f"{m}e{e[0]}{int(e[1:]):03d}"
+    return s
+
+
+def _yaml_mat(name, rows, cols, dt, vals, old, per_line=4):
+    parts = [_num(float(v), old) for v in vals]
+    lines = [", ".join(parts[i:i + per_line]) for i in range(0, len(parts), per_line)]
+    data = ",\n       ".join(lines)
+    return (f"{name}: !!opencv-matrix\n   rows: {rows}\n   cols: {cols}\n   dt: {dt}\n   data: [ {data} ]\n")
+
+
+def _xml_mat(name, rows, cols, dt, vals, old, per_line=4):
+    parts = [_num(float(v), old) for v in vals]
+    lines = [" ".join(parts[i:i + per_line]) for i in range(0, len(parts), per_line)]
+    return (f'<{name} type_id="opencv-matrix">\n  <rows>{rows}</rows>\n  <cols>{cols}</cols>\n  <dt>{dt}</dt>\n'
+            f"  <data>\n    " + "\n    ".join(lines) + f"</data></{name}>\n")
+
+
+def _views(n):
+    return np.c_[RVECS[:n], TVECS[:n]]
+
+
+def _image_points(n, dist, npts=4):
+    pts = []
+    for i in range(n):
+        R = rotation_exp(RVECS[i])
+        X = points_in_view(R, TVECS[i], n=2, depths=(2.0,))
+        pts.append(opencv_project(X, KS, dist, R, TVECS[i])[:npts])
+    return np.array(pts, dtype=np.float32).reshape(-1)
+
+
+def opencv_sample_file(fmt: str, dist, nviews: int = 3, K=KS, w=W, h=H, extra: str = "") -> str:
+    """The camera_calibration sample's output file (fmt: yaml24, yaml4, xml24, xml4, json4)."""
+    ext = _views(nviews).reshape(-1)
+    errs = np.linspace(0.2, 0.4, nviews)
+    ipts = _image_points(nviews, dist)
+    old = fmt.endswith("24")
+    if fmt.startswith("yaml"):
+        if old:
+            head = ("%YAML:1.0\ncalibration_Time: \"Sat Jan 12 10:00:00 2013\"\n"
+                    f"nrOfFrames: {nviews}\nimage_Width: {w}\nimage_Height: {h}\nboard_Width: 9\nboard_Height: 6\n"
+                    "square_Size: 50.\nFixAspectRatio: 1.\n"
+                    "# flags:  +fix_aspectRatio +fix_principal_point +zero_tangent_dist\nflagValue: 14\n")
+            names = ("Camera_Matrix", "Distortion_Coefficients", "Avg_Reprojection_Error",
+                     "Per_View_Reprojection_Errors", "Extrinsic_Parameters", "Image_points")
+        else:
+            head = ("%YAML:1.0\n---\ncalibration_time: \"Mon 15 Dec 2026 10:00:00 AM UTC\"\n"
+                    f"nr_of_frames: {nviews}\nimage_width: {w}\nimage_height: {h}\nboard_width: 9\nboard_height: 6\n"
+                    "square_size: 50.\nmarker_size: 25.\nflags: 0\nfisheye_model: 0\n")
+            names = ("camera_matrix", "distortion_coefficients", "avg_reprojection_error",
+                     "per_view_reprojection_errors", "extrinsic_parameters", "image_points")
+        return (head + extra + _yaml_mat(names[0], 3, 3, "d", K.reshape(-1), old)
+                + _yaml_mat(names[1], len(dist), 1, "d", dist, old)
+                + f"{names[2]}: {_num(0.31, old)}\n" + _yaml_mat(names[3], nviews, 1, "f", errs, old)
+                + "# a set of 6-tuples (rotation vector + translation vector) for each view\n"
+                + _yaml_mat(names[4], nviews, 6, "d", ext, old) + _yaml_mat(names[5], nviews, 4, '"2f"', ipts, old))
+    if fmt.startswith("xml"):
+        if old:
+            head = ('<?xml version="1.0"?>\n<opencv_storage>\n<calibration_Time>"Sat Jan 12 10:00:00 2013"'
+                    f"</calibration_Time>\n<nrOfFrames>{nviews}</nrOfFrames>\n<image_Width>{w}</image_Width>\n"
+                    f"<image_Height>{h}</image_Height>\n<board_Width>9</board_Width>\n<board_Height>6</board_Height>\n"
+                    "<square_Size>50.</square_Size>\n<FixAspectRatio>1.</FixAspectRatio>\n"
+                    "<!-- flags:  +fix_aspectRatio +fix_principal_point +zero_tangent_dist -->\n"
+                    "<flagValue>14</flagValue>\n")
+            names = ("Camera_Matrix", "Distortion_Coefficients", "Avg_Reprojection_Error",
+                     "Per_View_Reprojection_Errors", "Extrinsic_Parameters", "Image_points")
+        else:
+            head = ('<?xml version="1.0"?>\n<opencv_storage>\n<calibration_time>"Mon 15 Dec 2026 10:00:00 AM UTC"'
+                    f"</calibration_time>\n<nr_of_frames>{nviews}</nr_of_frames>\n<image_width>{w}</image_width>\n"
+                    f"<image_height>{h}</image_height>\n<board_width>9</board_width>\n<board_height>6</board_height>\n"
+                    "<square_size>50.</square_size>\n<flags>0</flags>\n<fisheye_model>0</fisheye_model>\n")
+            names = ("camera_matrix", "distortion_coefficients", "avg_reprojection_error",
+                     "per_view_reprojection_errors", "extrinsic_parameters", "image_points")
+        return (head + extra + _xml_mat(names[0], 3, 3, "d", K.reshape(-1), old)
+                + _xml_mat(names[1], len(dist), 1, "d", dist, old)
+                + f"<{names[2]}>{_num(0.31, old)}</{names[2]}>\n" + _xml_mat(names[3], nviews, 1, "f", errs, old)
+                + "<!-- a set of 6-tuples (rotation vector + translation vector) for each view -->\n"
+                + _xml_mat(names[4], nviews, 6, "d", ext, old) + _xml_mat(names[5], nviews, 4, '"2f"', ipts, old)
+                + "</opencv_storage>\n")
+    if fmt == "json4":
+        def mat(rows, cols, dt, vals):
+            return {"type_id": "opencv-matrix", "rows": rows, "cols": cols, "dt": dt,
+                    "data": [float(v) for v in vals]}
+
+        d = {"calibration_time": "Mon 15 Dec 2026 10:00:00 AM UTC", "nr_of_frames": nviews, "image_width": w,
+             "image_height": h, "board_width": 9, "board_height": 6, "square_size": 50.0, "flags": 0,
+             "fisheye_model": 0, "camera_matrix": mat(3, 3, "d", K.reshape(-1)),
+             "distortion_coefficients": mat(len(dist), 1, "d", dist), "avg_reprojection_error": 0.31,
+             "per_view_reprojection_errors": mat(nviews, 1, "f", errs),
+             "extrinsic_parameters": mat(nviews, 6, "d", ext), "image_points": mat(nviews, 4, "2f", ipts)}
+        return json.dumps(d, indent=4)
+    raise ValueError(fmt)
+
+
+def _write_capture(tmp_path, size=(W, H), camera=None):
+    d = tmp_path / "cap"
+    d.mkdir()
+    (d / "img").mkdir()
+    write_png16(d / "img" / "const.png", np.full((size[1], size[0]), 1000, np.uint16))
+    cam = camera or {"model": "orthographic", "width": size[0], "height": size[1], "view": [0, 0, 1],
+                     "up": [0, 1, 0]}
+    (d / "capture.json").write_text(json.dumps({"format": "roughtorch.capture/1", "setup": "led_sphere",
+                                                "camera": cam, "images": [{"file": "img/const.png",
+                                                                           "pattern": "const",
+                                                                           "polarization": "cross"}]}))
+    return d
+
+
+def _one_err_line(capsys):
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    return err[0]
+
+
+def _imported(cap):
+    return camera_from_dict(json.loads((cap / "capture.json").read_text())["camera"])
+
+
+@pytest.mark.parametrize("fmt", ["yaml24", "yaml4", "xml24", "xml4", "json4"])
+@pytest.mark.parametrize("n", [5, 8, 12])
+def test_opencv_sample_output_parity(tmp_path, capsys, fmt, n):
+    """Every layout of the sample's output: K, distortion and the pose of view 1 reproject stage points to
+    OpenCV's pixels (independent formula, rotation by matrix exponential) to 1e-6 px."""
+    dist = DISTS[n]
+    f = tmp_path / ("out_camera_data." + {"y": "yml", "x": "xml", "j": "json"}[fmt[0]])
+    f.write_text(opencv_sample_file(fmt, dist))
+    c = read_opencv_calibration(f)
+    assert (c["width"], c["height"], c["views"], c["R"]) == (W, H, 3, None)
+    np.testing.assert_array_equal(c["K"], KS)
+    np.testing.assert_array_equal(c["distortion"], dist)
+    cap = _write_capture(tmp_path)
+    assert main(["calib", "camera", "--opencv", str(f), "--view", "1", "--capture", str(cap)]) == 0
+    out = capsys.readouterr().out
+    assert f"pose from {'Extrinsic_Parameters' if fmt.endswith('24') else 'extrinsic_parameters'} view 1" in out
+    cam = _imported(cap)
+    R = rotation_exp(RVECS[1])
+    X = points_in_view(R, TVECS[1])
+    ref = opencv_project(X, KS, dist, R, TVECS[1])
+    got = cam.project(torch.as_tensor(X)).numpy()
+    assert np.abs(got - ref).max() < 1e-6
+    # the pose is the board's: the board origin lies at t in the camera frame
+    np.testing.assert_allclose(cam.center.numpy(), -R.T @ TVECS[1], atol=1e-12)
+
+
+def test_opencv_stage_from_world_parity(tmp_path, capsys):
+    """--stage-from-world (a rotation, a scale of 1/50 -- board squares of 50 mm to stage units of 1 m at
+    scale 20 -- and a shift): the imported camera sees stage point s Q x + b where OpenCV saw board point x."""
+    f = tmp_path / "out_camera_data.yml"
+    f.write_text(opencv_sample_file("yaml24", DISTS[5]))
+    Q = rotation_exp([0.2, -0.7, 0.4])
+    s, b = 0.02, np.array([0.3, -0.1, 0.05])
+    M = np.eye(4)
+    M[:3, :3], M[:3, 3] = s * Q, b
+    cap = _write_capture(tmp_path)
+    arg = ",".join(f"{v:.17g}" for v in M.reshape(-1))
+    assert main(["calib", "camera", "--opencv", str(f), "--view", "0", "--stage-from-world", arg,
+                 "--capture", str(cap)]) == 0
+    assert "mapped by --stage-from-world" in capsys.readouterr().out
+    cam = _imported(cap)
+    R = rotation_exp(RVECS[0])
+    Xw = points_in_view(R, TVECS[0])
+    Xs = Xw @ (s * Q).T + b
+    ref = opencv_project(Xw, KS, DISTS[5], R, TVECS[0])
+    assert np.abs(cam.project(torch.as_tensor(Xs)).numpy() - ref).max() < 1e-6
+    np.testing.assert_allclose(cam.center.numpy(), s * Q @ (-R.T @ TVECS[0]) + b, atol=1e-12)
+    # the same matrix from a file (JSON nested list)
+    (tmp_path / "M.json").write_text(json.dumps(M.tolist()))
+    R2, t2 = pose_in_stage(R, TVECS[0], M)
+    assert main(["calib", "camera", "--opencv", str(f), "--view", "0", "--stage-from-world",
+                 str(tmp_path / "M.json"), "--capture", str(cap)]) == 0
+    np.testing.assert_allclose(_imported(cap).R.numpy(), R2.numpy(), atol=1e-15)
+    np.testing.assert_allclose(_imported(cap).t.numpy(), t2.numpy(), atol=1e-15)
+
+
+def test_rodrigues_matches_matrix_exponential():
+    for r in list(RVECS) + [[1e-14, 0, 0], [0, 0, math.pi - 1e-9], [0, 0, 0]]:
+        np.testing.assert_allclose(rotation_from_rodrigues(r).numpy(), rotation_exp(r), atol=1e-14)
+
+
+@pytest.mark.parametrize("dt,vals", [("d", KS.reshape(-1)), ("f", KS.reshape(-1)), ('"3d"', KS.reshape(-1)),
+                                      ("i", [40, 0, 16, 0, 41, 12, 0, 0, 1]), ("w", [40, 0, 16, 0, 41, 12, 0, 0, 1])])
+def test_opencv_matrix_types(tmp_path, dt, vals):
+    """dt d, f, i, w and multi-channel ("3d": a 3x1 matrix of 3 channels) all give the 9 values of K."""
+    rows, cols = (3, 1) if "3" in dt else (3, 3)
+    p = tmp_path / "k.yml"
+    p.write_text("%YAML:1.0\n---\n" + _yaml_mat("cameraMatrix", rows, cols, dt, vals, False)
+                 + "imageSize: [ 32, 24 ]\n")
+    c = read_opencv_calibration(p)
+    np.testing.assert_array_equal(np.array(c["K"]).reshape(-1), np.asarray(vals, float))
+    assert (c["width"], c["height"]) == (32, 24)
+
+
+def test_opencv_multichannel_image_points(tmp_path):
+    """The sample's Image_points (dt "2f": rows x cols x 2 values) parse; a wrong count names the node."""
+    p = tmp_path / "out_camera_data.yml"
+    p.write_text(opencv_sample_file("yaml24", DISTS[5]))
+    node = read_opencv_storage(p)["Image_points"]
+    assert (node["rows"], node["cols"], node["dt"], len(node["data"])) == (3, 4, "2f", 24)
+    p.write_text("%YAML:1.0\nK: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: \"2d\"\n   data: [1, 0, 0, 0, 1, 0, 0,"
+                 " 0, 1]\n")
+    with pytest.raises(CalibrationError, match=r"K: rows\*cols\*channels = 18"):
+        read_opencv_calibration(p)
+
+
+def test_opencv_name_spellings_and_pose_nodes(tmp_path):
+    """Case-insensitive spellings (Camera_Matrix, CAMERAMATRIX, dist_coeffs, D, imageSize), a nested camera
+    map, and a single pose from R / T or rvec / tvec nodes."""
+    R = rotation_exp(RVECS[0])
+
+    def _j(a):
+        return ", ".join(repr(float(v)) for v in np.ravel(a))
+
+    text = ("%YAML:1.0\n---\nrig:\n  CAMERAMATRIX: !!opencv-matrix\n     rows: 3\n     cols: 3\n     dt: d\n"
+            f"     data: [ {_j(KS.reshape(-1))} ]\n  dist_coeffs: [ {_j(DISTS[5])} ]\n"
+            f"  R: !!opencv-matrix\n     rows: 3\n     cols: 3\n     dt: d\n     data: [ {_j(R.reshape(-1))} ]\n"
+            f"  T: [ {_j(TVECS[0])} ]\n  Image_Size: [ 32, 24 ]\n")
+    p = tmp_path / "c.yaml"
+    p.write_text(text)
+    c = read_opencv_calibration(p)
+    np.testing.assert_array_equal(c["K"], KS)
+    np.testing.assert_array_equal(c["R"], R)
+    assert c["t"] == list(TVECS[0]) and c["pose"] == "R/T" and (c["width"], c["height"]) == (32, 24)
+    p.write_text(json.dumps({"K": KS.tolist(), "D": [[d] for d in DISTS[5]], "rvec": list(RVECS[2]),
+                             "tvec": [[v] for v in TVECS[2]], "image_width": 32, "image_height": 24}))
+    c = read_opencv_calibration(p)
+    np.testing.assert_allclose(c["R"], rotation_exp(RVECS[2]), atol=1e-14)
+    assert c["pose"] == "rvec/tvec"
+
+
+@pytest.mark.parametrize(
+    "text,match",
+    [
+        (opencv_sample_file("yaml4", DISTS[5]).replace("fisheye_model: 0", "fisheye_model: 1"), "fisheye"),
+        ("%YAML:1.0\ncamera_matrix:\n  rows: 3\n  cols: 3\n  data: [1, 0, 0, 0, 1, 0, 0, 0, 1]\n"
+         "distortion_model: equidistant\n", "equidistant"),
+        ("%YAML:1.0\nK: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: q\n   data: [1, 0, 0, 0, 1, 0, 0, 0, 1]\n",
+         "not an OpenCV matrix type"),
+        ("%YAML:1.0\nK: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: i\n   data: [1.5, 0, 0, 0, 1, 0, 0, 0, 1]\n",
+         "integer type"),
+        ("%YAML:1.0\nK: [[1, 0, 0], [0, 1, 0], [0, 0, 1]]\nk: [[2, 0, 0], [0, 1, 0], [0, 0, 1]]\n", "differ"),
+        ("%YAML:1.0\nK: [1, 0, 0, 0, 1, 0, 0, 0, 1]\nimage_width: 32\nimage_size: [ 30, 24 ]\n", "contradicts"),
+        ("%YAML:1.0\nK: [1, 0, 0, 0, 1, 0, 0, 0, 1\n", "unterminated"),
+        ("%YAML:1.0\nK: [1, 0, 0, 0, 1, 0, 0, 0, 1]\nR: [1, 0, 0, 0, 1, 0, 0, 0, 1]\n", "without its translation"),
+        ("%YAML:1.0\nK: [1, 0, 0, 0, 1, 0, 0, 0, 1]\nD: !!binary |\n  AAAA\n", "base64"),
+        ('<?xml version="1.0"?>\n<opencv_storage>\n<K>1 0 0</opencv_storage>\n', "invalid XML"),
+        ('<?xml version="1.0"?>\n<calibration><K>1</K></calibration>\n', "opencv_storage"),
+        ("%YAML:1.0\ncamera_name: x\nimage_width: 640\n", "the file has: camera_name, image_width"),
+    ],
+)
+def test_opencv_import_errors(tmp_path, text, match):
+    p = tmp_path / "bad.yml"
+    p.write_text(text)
+    with pytest.raises(CalibrationError, match=match) as err:
+        read_opencv_calibration(p)
+    assert "\n" not in str(err.value) and str(p) in str(err.value)
+
+
+def test_opencv_view_errors(tmp_path):
+    p = tmp_path / "out_camera_data.xml"
+    p.write_text(opencv_sample_file("xml24", DISTS[5]))
+    with pytest.raises(CalibrationError, match="no view 3 .*3 views: 0 to 2"):
+        read_opencv_calibration(p, view=3)
+    p2 = tmp_path / "k.json"
+    p2.write_text(json.dumps({"K": KS.tolist()}))
+    with pytest.raises(CalibrationError, match="no extrinsic_parameters"):
+        read_opencv_calibration(p2, view=0)
+
+
+def test_opencv_cli_size_and_refusals(tmp_path, capsys):
+    """A size that contradicts the capture's images is refused (one line, exit 2, capture.json untouched);
+    without --view the file's views are reported and the pose is left alone."""
+    f = tmp_path / "out_camera_data.yml"
+    f.write_text(opencv_sample_file("yaml24", DISTS[5], w=64, h=48))
+    cap = _write_capture(tmp_path)
+    before = (cap / "capture.json").read_bytes()
+    assert main(["calib", "camera", "--opencv", str(f), "--capture", str(cap)]) == 2
+    line = _one_err_line(capsys)
+    assert "64x48" in line and "32x24" in line and "const.png" in line
+    assert (cap / "capture.json").read_bytes() == before and not list(cap.glob(".capture.json*"))
+    f.write_text(opencv_sample_file("yaml24", DISTS[5]))
+    for extra, match in ((["--view", "7"], "no view 7"), (["--view", "-1"], "non-negative"),
+                         (["--image", "a.png"], "--image picks an image of a --colmap model"),
+                         (["--stage-from-world", "1,2,3"], "16 numbers"),
+                         (["--view", "0", "--stage-from-world", ",".join(["1", "0", "0", "0", "0", "1", "0", "0", "0",
+                                                                          "0", "-1", "0", "0", "0", "0", "1"])],
+                          "positive determinant"),
+                         (["--view", "0", "--stage-from-world", ",".join(["2", "0", "0", "0", "0", "1", "0", "0", "0",
+                                                                          "0", "1", "0", "0", "0", "0", "1"])],
+                          "uniform scale"),
+                         (["--stage-from-world", ",".join(["1", "0", "0", "0", "0", "1", "0", "0", "0", "0", "1",
+                                                           "0", "0", "0", "0", "1"])], "without --view"),
+                         (["--keep-pose", "--view", "0"], "--keep-pose")):
+        assert main(["calib", "camera", "--opencv", str(f), "--capture", str(cap), *extra]) == 2, extra
+        assert match in _one_err_line(capsys), extra
+        assert (cap / "capture.json").read_bytes() == before
+    assert main(["calib", "camera", "--opencv", str(f), "--capture", str(cap)]) == 0
+    out = capsys.readouterr().out
+    assert "has 3 views: pass --view N" in out and "no pose" in out
+    d = json.loads((cap / "capture.json").read_text())["camera"]
+    assert "R" not in d and d["width"] == W and d["distortion"] == DISTS[5]

@@ -703,6 +703,8 @@ class _YamlParser:
             tag, _, rest = rest.partition(" ")
             rest = rest.strip()
         where = f"{self.path}: line {no}: {name}"
+        if tag is not None and ("binary" in tag or "base64" in tag):
+            _tagged(None, tag, where)  # raises: base64 data
         if rest[:1] in ("&", "*", "|", ">"):
             raise self.fail(no, f"{name}: YAML anchors, aliases and block scalars are not OpenCV FileStorage")
         if rest == "":
