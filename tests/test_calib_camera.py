@@ -20,9 +20,16 @@ from roughtorch.calib.camera import (
     camera_axis,
     camera_from_dict,
     pixel_grid,
+    pose_in_stage,
     read_opencv_calibration,
+    rotation_from_rodrigues,
 )
+from roughtorch.calib.opencv_storage import read_opencv_storage
+from roughtorch.cli import main
 from roughtorch.errors import CalibrationError, CaptureError
+from roughtorch.io.images import write_png16
+
+from .projection_reference import opencv_project, points_in_view, rotation_exp
 
 
 def _rot(axis, angle):
@@ -362,11 +369,6 @@ def test_strong_distortion_newton():
 # writes them) and the 4.x spelling (camera_matrix, image_width, "---" after the directive, fisheye_model).
 # Parity: the imported camera reprojects stage points to the pixels of OpenCV's documented formula
 # (tests/projection_reference.py) to 1e-6 px; the file holds %.16e values, so the expected error is ~1e-12 px.
-from roughtorch.calib.camera import pose_in_stage, read_opencv_storage, rotation_from_rodrigues  # noqa: E402
-from roughtorch.cli import main  # noqa: E402
-from roughtorch.io.images import write_png16  # noqa: E402
-
-from .projection_reference import opencv_project, points_in_view, rotation_exp  # noqa: E402
 
 W, H = 32, 24
 KS = np.array([[41.5, 0.0, 15.25], [0.0, 40.75, 11.6], [0.0, 0.0, 1.0]])

@@ -41,8 +41,8 @@ import torch
 
 from ..errors import CalibrationError
 
-__all__ = ["COLMAP_MODELS", "SUPPORTED_MODELS", "ColmapCamera", "ColmapImage", "read_colmap_model",
-           "rotation_from_quaternion", "colmap_camera"]
+__all__ = ["COLMAP_MODELS", "SUPPORTED_MODELS", "ColmapCamera", "ColmapImage", "colmap_camera", "read_colmap_model",
+           "rotation_from_quaternion"]
 
 #: COLMAP camera model ids -> (name, number of parameters), as in ``read_write_model.py`` (and
 #: RAD_TAN_THIN_PRISM_FISHEYE, id 11, 16 parameters, of COLMAP 3.9+).
