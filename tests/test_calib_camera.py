@@ -687,3 +687,67 @@ def test_opencv_cli_size_and_refusals(tmp_path, capsys):
     assert "has 3 views: pass --view N" in out and "no pose" in out
     d = json.loads((cap / "capture.json").read_text())["camera"]
     assert "R" not in d and d["width"] == W and d["distortion"] == DISTS[5]
+
+
+ROS_CAMERA_INFO = """image_width: 800
+image_height: 600
+camera_name: narrow_stereo
+camera_matrix:
+  rows: 3
+  cols: 3
+  data: [538.63, 0, 457.698, 0, 539.723, 297.003, 0, 0, 1]
+distortion_model: plumb_bob
+distortion_coefficients:
+  rows: 1
+  cols: 5
+  data: [-0.30678, 0.0825017, 0.0028784, -0.00015829, 0]
+rectification_matrix:
+  rows: 3
+  cols: 3
+  data: [1, 0, 0, 0, 1, 0, 0, 0, 1]
+projection_matrix:
+  rows: 3
+  cols: 4
+  data: [538.63, 0, 457.698, 0, 0, 539.723, 297.003, 0, 0, 0, 1, 0]
+"""
+
+
+def test_ros_camera_info_and_nested_xml(tmp_path):
+    """ROS camera_calibration's YAML (untagged rows/cols/data maps, no %YAML header) and an XML file with a
+    nested camera map whose rvecs/tvecs are <_> sequences (one pose per view)."""
+    p = tmp_path / "ost.yaml"
+    p.write_text(ROS_CAMERA_INFO)
+    c = read_opencv_calibration(p)
+    assert c["K"] == [[538.63, 0.0, 457.698], [0.0, 539.723, 297.003], [0.0, 0.0, 1.0]]
+    assert c["distortion"] == [-0.30678, 0.0825017, 0.0028784, -0.00015829, 0.0]
+    assert (c["width"], c["height"], c["R"]) == (800, 600, None)
+    p.write_text(ROS_CAMERA_INFO.replace("plumb_bob", "equidistant"))
+    with pytest.raises(CalibrationError, match="distortion_model = 'equidistant'"):
+        read_opencv_calibration(p)
+    x = tmp_path / "cam.xml"
+    x.write_text('<?xml version="1.0"?>\n<opencv_storage>\n<cam>\n'
+                 '  <K type_id="opencv-matrix"><rows>3</rows><cols>3</cols><dt>f</dt>\n'
+                 "    <data>500. 0. 320. 0. 500. 240. 0. 0. 1.</data></K>\n"
+                 '  <D type_id="opencv-matrix"><rows>1</rows><cols>4</cols><dt>d</dt><data>0.1 0.01 0. 0.</data></D>\n'
+                 "  <imageSize>640 480</imageSize>\n"
+                 f"  <rvecs><_>0 0 0</_><_>{' '.join(map(str, RVECS[0]))}</_></rvecs>\n"
+                 f"  <tvecs><_>1 2 3</_><_>{' '.join(map(str, TVECS[0]))}</_></tvecs>\n</cam>\n</opencv_storage>\n")
+    c = read_opencv_calibration(x)
+    assert (c["views"], c["R"], c["width"], c["height"]) == (2, None, 640, 480)
+    c = read_opencv_calibration(x, view=1)
+    np.testing.assert_allclose(c["R"], rotation_exp(RVECS[0]), atol=1e-14)
+    assert c["t"] == list(TVECS[0]) and c["pose"] == "rvecs/tvecs view 1"
+
+
+def test_opencv_cli_size_from_images_and_principal_point_note(tmp_path, capsys):
+    """A file without a size takes the images' size; a principal point outside the image is reported."""
+    cap = _write_capture(tmp_path)
+    f = tmp_path / "k.json"
+    K = KS.copy()
+    K[0, 2] = 100.0  # calibrated at a larger resolution, perhaps
+    f.write_text(json.dumps({"camera_matrix": K.tolist(), "dist_coeffs": DISTS[5]}))
+    assert main(["calib", "camera", "--opencv", str(f), "--capture", str(cap)]) == 0
+    out = capsys.readouterr().out
+    assert "pinhole 32x24" in out and "principal point (100, 11.6) lies outside the 32x24 image" in out
+    assert main(["calib", "camera", "--opencv", str(f), "--capture", str(cap), "--width", "64"]) == 2
+    assert "--width/--height: the camera is for 64x? images but the capture's images are 32x24" in _one_err_line(capsys)

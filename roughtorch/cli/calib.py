@@ -336,6 +336,11 @@ def _run_camera(args) -> int:
             pose += f"; {src} has {cal['views']} views: pass --view N to take the pose of one"
     PinholeCamera(block["width"], block["height"], block["K"], distortion=block.get("distortion"),
                   R=block.get("R"), t=block.get("t"))  # validates (CaptureError naming camera.*)
+    cx, cy = block["K"][0][2], block["K"][1][2]
+    if not (-0.5 <= cx <= w - 0.5 and -0.5 <= cy <= h - 0.5):
+        extra = f"principal point ({cx:.6g}, {cy:.6g}) lies outside the {w}x{h} image: was the camera calibrated " \
+                f"at another resolution?"
+        note = f"{note}; {extra}" if note else extra
     data["camera"] = block
     _write_json_atomic(p, data)
     what = f"COLMAP {cal['model']} camera {cal['camera_id']}" if "model" in cal else "OpenCV calibration"
