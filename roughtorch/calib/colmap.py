@@ -11,7 +11,9 @@ Layout (COLMAP ``doc/format.rst`` and ``scripts/python/read_write_model.py``):
   ``tx ty tz``, ``int32 camera_id``, the NUL-terminated UTF-8 name, ``uint64 num_points2D`` and that many
   ``(float64 x, float64 y, int64 point3D_id)``.
 
-When a folder holds both forms COLMAP reads the binary one; so does this module.
+When a folder holds both forms COLMAP reads the binary one; so does this module.  COLMAP 3.12+ adds
+``rigs.*`` and ``frames.*`` but still writes every image's ``cam_from_world`` pose in ``images.*`` in the
+layout above (``src/colmap/scene/reconstruction_io_binary.cc``); the rig files are not needed here.
 
 Conventions converted into the capture format (``shared/spec/capture-format.md``):
 
