@@ -66,6 +66,7 @@ import torch
 from torch import nn
 
 from .errors import RoughtorchError, ShapeError
+from .io.atomic import atomic_file
 from .statistics import (
     branchless_onb,
     cross,
@@ -369,12 +370,11 @@ def save_table(table: MappingTable, path) -> Path:
     """Write a table as ``.npz`` (atomically: temporary name, then rename)."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(p.name + ".tmp.npz")
     meta = {"model": table.model, "emitter": table.emitter, "layout": table.layout, "version": table.version,
             "sigma_floor": table.sigma_floor, "accuracy": table.accuracy}
-    np.savez_compressed(tmp, values=table.values, a0=table.axes[0], a1=table.axes[1], a2=table.axes[2],
-                        a3=table.axes[3], meta=np.array(json.dumps(meta)))
-    os.replace(tmp, p)
+    with atomic_file(p, suffix=".npz") as tmp:  # a unique temporary name: concurrent savers do not collide
+        np.savez_compressed(tmp, values=table.values, a0=table.axes[0], a1=table.axes[1], a2=table.axes[2],
+                            a3=table.axes[3], meta=np.array(json.dumps(meta)))
     return p
 
 

@@ -21,16 +21,14 @@ from __future__ import annotations
 import csv
 import io
 import math
-import os
-import tempfile
 from collections.abc import Sequence
-from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 import torch
 
 from ..errors import CalibrationError, CaptureError
+from ..io.atomic import atomic_write
 
 __all__ = [
     "LEDLayout",
@@ -321,20 +319,7 @@ def write_lights_csv(path, directions: torch.Tensor, weights: torch.Tensor) -> N
     wr.writerow(["x", "y", "z", "weight"])
     for row, wt in zip(d.tolist(), w.tolist()):
         wr.writerow([repr(float(x)) for x in row] + [repr(float(wt))])
-    _atomic_write_text(Path(path), buf.getvalue())
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent or "."))
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write(path, buf.getvalue())
 
 
 def read_lights_csv(path) -> LEDLayout:

@@ -37,8 +37,9 @@ from pathlib import Path
 import torch
 
 from ..errors import CalibrationError
+from ..io.atomic import atomic_write
 from ..patterns import Pattern, PatternSet, parse_pattern
-from .leds import _atomic_write_text, fibonacci_directions
+from .leds import fibonacci_directions
 
 __all__ = [
     "PatternTable",
@@ -116,9 +117,9 @@ class PatternTable:
         """Write ``.csv`` or ``.json`` (by suffix), atomically."""
         p = Path(path)
         if p.suffix.lower() == ".csv":
-            _atomic_write_text(p, self.to_csv())
+            atomic_write(p, self.to_csv())
         elif p.suffix.lower() == ".json":
-            _atomic_write_text(p, json.dumps(self.to_dict(), indent=1) + "\n")
+            atomic_write(p, json.dumps(self.to_dict(), indent=1) + "\n")
         else:
             raise CalibrationError(f"{p}: pattern table must be written as .csv or .json")
 

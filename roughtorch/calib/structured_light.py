@@ -484,25 +484,17 @@ def _coverage(dirs: torch.Tensor, mask: torch.Tensor, axis: torch.Tensor) -> tup
 
 def save_direction_map(path, dmap: DirectionMap) -> None:
     """Write the calibration file (``.npz``, keys in the module notes), atomically."""
-    import os
-    import tempfile
+    from ..io.atomic import atomic_file
 
     p = Path(path)
     if p.suffix != ".npz":
         raise CalibrationError(f"{p}: the direction map is written as .npz")
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".npz", dir=str(p.parent))
-    os.close(fd)
-    try:
+    with atomic_file(p, suffix=".npz") as tmp:
         np.savez_compressed(tmp, format=np.array(FORMAT), directions=dmap.directions.numpy().astype(np.float32),
                             valid=dmap.valid.numpy().astype(np.uint8), geometry=np.array(dmap.geometry),
                             model=dmap.model.numpy(), axis=dmap.axis.numpy(),
                             coverage_sr=np.array(dmap.coverage_sr), coverage_deg=np.array(dmap.coverage_deg),
                             meta=np.array(json.dumps(dmap.meta)))
-        os.replace(tmp, p)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def load_direction_map(path) -> DirectionMap:

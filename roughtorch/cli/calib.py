@@ -22,14 +22,13 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 import torch
 
 from ..errors import CalibrationError, CaptureError
+from ..io.atomic import atomic_write
 
 __all__ = ["add_parser", "run"]
 
@@ -134,16 +133,7 @@ def _read_json(p: Path) -> dict:
 
 
 def _write_json_atomic(p: Path, data: dict) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=str(p.parent))
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(data, fh, indent=2)
-            fh.write("\n")
-        os.replace(tmp, p)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write(p, json.dumps(data, indent=2) + "\n")
 
 
 def _camera(args):

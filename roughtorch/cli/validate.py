@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from ..errors import ShapeError
+from ..io.atomic import atomic_write
 from .render import add_common, render_from_args
 
 
@@ -56,6 +57,6 @@ def run(args: argparse.Namespace) -> int:
     write_png(out / "validate.png", panel, bit_depth=8)
     report = {"maps": str(args.maps), "photo": str(args.photo), "lights": args.light, "env": args.env, "sh": args.sh,
               "relative_error": rel, "psnr_db": p, "pixels": int(m.sum()), "panel": "render | photo | |difference|"}
-    (out / "validate.json").write_text(json.dumps(report, indent=1))
+    atomic_write(out / "validate.json", json.dumps(report, indent=1) + "\n")
     print(json.dumps({"relative_error": rel, "psnr_db": p}))
     return 0

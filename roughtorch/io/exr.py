@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ShapeError
+from .atomic import atomic_file
 from .images import Image, _check_file, _fail, _one_line, select_channels
 
 __all__ = ["read_exr", "write_exr"]
@@ -222,13 +223,5 @@ def write_exr(path: str | os.PathLike, data: np.ndarray, channels: Sequence[str]
     target = np.float16 if half else np.float32
     pixels = {c: np.ascontiguousarray(a[i].astype(target)) for i, c in enumerate(channels)}
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-    p = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".part.exr", dir=str(p.parent if str(p.parent) else "."))
-    os.close(fd)
-    try:
-        with OpenEXR.File(header, pixels) as f:
-            f.write(tmp)
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_file(path, suffix=".part.exr") as tmp, OpenEXR.File(header, pixels) as f:
+        f.write(str(tmp))

@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ImageReadError, ShapeError
+from .atomic import atomic_write
 
 __all__ = [
     "Image",
@@ -437,18 +438,6 @@ def _as_planes(data, name: str, dtype) -> np.ndarray:
     return a
 
 
-def _write_bytes_safely(path: Path, payload: bytes) -> None:
-    """Write ``payload`` so that an error never leaves a partial file at ``path``."""
-    tmp = path.with_name(f".{path.name}.part-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as fh:
-            fh.write(payload)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
 def write_png(path: str | os.PathLike, data: np.ndarray, *, bit_depth: int = 16) -> None:
     """Write uint16 (``bit_depth=16``) or uint8 (``bit_depth=8``) ``(H, W)`` or ``(C, H, W)`` data as PNG.
 
@@ -458,7 +447,7 @@ def write_png(path: str | os.PathLike, data: np.ndarray, *, bit_depth: int = 16)
     if bit_depth not in (8, 16):
         raise ShapeError(f"write_png: bit_depth must be 8 or 16, got {bit_depth}")
     planes = _as_planes(data, "write_png data", np.uint16 if bit_depth == 16 else np.uint8)
-    _write_bytes_safely(Path(path), _png_bytes(planes, bit_depth))
+    atomic_write(path, _png_bytes(planes, bit_depth))
 
 
 def write_png16(path: str | os.PathLike, data: np.ndarray) -> None:
@@ -553,4 +542,4 @@ def write_tiff16(path: str | os.PathLike, data: np.ndarray) -> None:
         tifffile.imwrite(buf, planes[0], photometric="minisblack")
     else:
         tifffile.imwrite(buf, np.moveaxis(planes, 0, -1), photometric="rgb")
-    _write_bytes_safely(Path(path), buf.getvalue())
+    atomic_write(path, buf.getvalue())

@@ -31,6 +31,7 @@ from .. import __version__
 from ..calib.leds import write_lights_csv
 from ..errors import RoughtorchError
 from ..estimator import MAP_CHANNELS
+from ..io.atomic import atomic_write
 from ..io.exr import write_exr
 from ..io.images import write_png, write_png16
 from ..patterns import ConeEmitter, LEDEmitter
@@ -107,11 +108,9 @@ def write_capture(result: SimResult, out_dir: str | os.PathLike, image_format: s
     manifest["mask"] = "mask.png"
     manifest["images"] = entries
     manifest["simulator"] = {"roughtorch": __version__, "ground_truth": "ground_truth/ground_truth.json"}
-    tmp = out / "capture.json.tmp"
-    tmp.write_text(json.dumps(manifest, indent=2) + "\n")
     if ground_truth:
         _write_ground_truth(result, out / "ground_truth", rule_info or {})
-    os.replace(tmp, out / "capture.json")
+    atomic_write(out / "capture.json", json.dumps(manifest, indent=2) + "\n")  # last: marks the capture complete
     return out / "capture.json"
 
 
@@ -169,4 +168,4 @@ def _write_ground_truth(result: SimResult, gt_dir: Path, rule_info: dict) -> Non
         "moments": "ground-truth maps are roughtorch.estimator.maps_from_moments of the exact simulated moments",
         **rule_info,
     }
-    (gt_dir / "ground_truth.json").write_text(json.dumps(desc, indent=2) + "\n")
+    atomic_write(gt_dir / "ground_truth.json", json.dumps(desc, indent=2) + "\n")

@@ -1,0 +1,213 @@
+"""Atomic outputs: one file writer and one folder writer for everything roughtorch writes.
+
+* :func:`atomic_file` / :func:`atomic_write`: a file is written under a unique temporary name in its
+  destination folder (``.NAME.<random>.part``, from :func:`tempfile.mkstemp`, so concurrent writers of the same
+  path never share a temporary file), flushed and ``fsync``-ed, given the mode a plain ``open()`` would give
+  (``0o666 & ~umask``, typically ``0644``; ``mkstemp`` alone gives ``0600``), then renamed over the
+  destination with :func:`os.replace`.  On any error the temporary file is removed and the destination is
+  untouched: a reader sees the old file or the complete new one, never a partial one.
+* :func:`atomic_directory`: a folder of outputs is built in a hidden sibling ``.NAME.tmp-<random>``
+  (mode ``0o777 & ~umask``, typically ``0755``) and renamed to ``NAME`` when complete.  Missing parent
+  folders are created (like ``mkdir -p``).  While it is being written the temporary folder is locked
+  (``fcntl.flock`` on the folder itself, released when the process ends, even when killed), so another
+  run never removes a live run's folder.  Before a run starts, leftovers of killed runs into the same
+  parent (``.NAME.tmp-*`` and ``.NAME.old-*`` folders older than :data:`STALE_AFTER_S` that are not
+  locked) are removed; the others are listed in :attr:`AtomicDirectory.left` so the caller can report them.
+
+Plain Python (``os``, ``tempfile``, ``fcntl``): importable without torch.  On platforms without ``fcntl``
+there is no lock, and only age decides what is stale.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+try:
+    import fcntl
+except ImportError:  # pragma: no cover - Windows
+    fcntl = None  # type: ignore[assignment]
+
+__all__ = ["atomic_file", "atomic_write", "atomic_directory", "AtomicDirectory", "umask_mode",
+           "remove_stale_temporaries", "STALE_AFTER_S"]
+
+STALE_AFTER_S = 24 * 3600.0
+"""A temporary output folder untouched for this long (seconds), and not locked, is a killed run's leftover."""
+
+
+def umask_mode(base: int = 0o666) -> int:
+    """``base & ~umask``: the mode ``open()`` (``base=0o666``) or ``mkdir`` (``base=0o777``) would give."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return base & ~mask
+
+
+def _fsync_dir(folder: Path) -> None:
+    """Make a rename in ``folder`` durable (best effort: not every platform opens folders)."""
+    try:
+        fd = os.open(str(folder), os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+@contextmanager
+def atomic_file(path: str | os.PathLike, *, suffix: str = ".part") -> Iterator[Path]:
+    """Yield a unique temporary path beside ``path``; on normal exit it becomes ``path`` atomically.
+
+    For writers that want a file name (OpenEXR, ``numpy.savez``).  ``suffix`` keeps an extension a writer
+    insists on (``numpy.savez`` appends ``.npz`` unless the name ends with it).  The parent folder must
+    exist.  On an exception the temporary file is removed and ``path`` is left as it was.
+    """
+    p = Path(path)
+    folder = p.parent if str(p.parent) else Path(".")
+    fd, name = tempfile.mkstemp(prefix=f".{p.name}.", suffix=suffix, dir=str(folder))
+    os.close(fd)
+    tmp = Path(name)
+    try:
+        yield tmp
+        with open(tmp, "rb+") as fh:  # the writer may have replaced the file: sync what is there now
+            os.fsync(fh.fileno())
+        os.chmod(tmp, umask_mode(0o666))
+        os.replace(tmp, p)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    _fsync_dir(folder)
+
+
+def atomic_write(path: str | os.PathLike, data: bytes | str, *, encoding: str = "utf-8") -> Path:
+    """Write ``data`` (bytes, or text encoded with ``encoding``, newlines unchanged) to ``path`` atomically.
+
+    Returns ``path`` as a :class:`~pathlib.Path`.
+    """
+    payload = data.encode(encoding) if isinstance(data, str) else bytes(data)
+    p = Path(path)
+    with atomic_file(p) as tmp:
+        with open(tmp, "wb") as fh:
+            fh.write(payload)
+    return p
+
+
+# --------------------------------------------------------------------------------------------- folders
+def _lock(fd: int, blocking: bool) -> bool:
+    """flock ``fd`` exclusively; False when another process holds it (non-blocking)."""
+    if fcntl is None:
+        return True
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | (0 if blocking else fcntl.LOCK_NB))
+    except OSError:
+        return False
+    return True
+
+
+def _prefixes(name: str) -> tuple[str, str]:
+    return f".{name}.tmp-", f".{name}.old-"
+
+
+def remove_stale_temporaries(out: str | os.PathLike, *, older_than_s: float = STALE_AFTER_S,
+                             now: float | None = None) -> tuple[list[Path], list[tuple[Path, str]]]:
+    """Remove killed runs' temporary folders for ``out`` (``.NAME.tmp-*``, ``.NAME.old-*`` beside it).
+
+    A folder is removed when its modification time is older than ``older_than_s`` seconds and no process
+    holds its lock.  Returns ``(removed, left)``; ``left`` pairs each folder kept with why it was kept.
+    """
+    p = Path(out)
+    parent = p.parent if str(p.parent) else Path(".")
+    now = time.time() if now is None else now
+    removed: list[Path] = []
+    left: list[tuple[Path, str]] = []
+    if not parent.is_dir():
+        return removed, left
+    prefixes = _prefixes(p.name)
+    for entry in sorted(parent.iterdir()):
+        if not entry.name.startswith(prefixes) or entry.is_symlink() or not entry.is_dir():
+            continue
+        try:
+            age = now - entry.stat().st_mtime
+            fd = os.open(str(entry), os.O_RDONLY)
+        except OSError:
+            continue
+        try:
+            if not _lock(fd, blocking=False):
+                left.append((entry, "in use by a running process (locked)"))
+                continue
+            if age < older_than_s:
+                left.append((entry, f"younger than {older_than_s / 3600:g} h: may belong to a running process"))
+                continue
+            shutil.rmtree(entry, ignore_errors=True)
+            if entry.exists():
+                left.append((entry, "could not be removed"))
+            else:
+                removed.append(entry)
+        finally:
+            os.close(fd)
+    return removed, left
+
+
+@dataclass
+class AtomicDirectory:
+    """The folder being written (:attr:`tmp`), its destination and the leftovers of earlier runs."""
+
+    out: Path
+    tmp: Path
+    removed: list[Path] = field(default_factory=list)
+    left: list[tuple[Path, str]] = field(default_factory=list)
+
+    def report(self) -> dict:
+        """The ``temporary_folders`` report section: leftovers removed and kept (with why)."""
+        return {"removed": [str(p) for p in self.removed],
+                "left": [{"path": str(p), "why": why} for p, why in self.left]}
+
+
+@contextmanager
+def atomic_directory(out: str | os.PathLike, *, overwrite: bool = False,
+                     older_than_s: float = STALE_AFTER_S) -> Iterator[AtomicDirectory]:
+    """Build a folder of outputs in a locked temporary sibling and rename it to ``out`` on normal exit.
+
+    Creates the parents of ``out`` (``mkdir -p``) and removes stale leftovers first
+    (:func:`remove_stale_temporaries`).  An existing ``out`` is replaced only when it is empty or
+    ``overwrite`` is True (callers validate that beforehand, e.g. :func:`roughtorch.io.maps.check_output_dir`);
+    otherwise :class:`FileExistsError`.  On an exception the temporary folder is removed and ``out`` is
+    left as it was.
+    """
+    out = Path(out)
+    parent = out.absolute().parent
+    parent.mkdir(parents=True, exist_ok=True)
+    removed, left = remove_stale_temporaries(out, older_than_s=older_than_s)
+    tmp = Path(tempfile.mkdtemp(prefix=_prefixes(out.name)[0], dir=str(parent)))
+    fd = os.open(str(tmp), os.O_RDONLY)
+    try:
+        _lock(fd, blocking=True)  # a new folder: nobody else holds it
+        os.chmod(tmp, umask_mode(0o777))
+        state = AtomicDirectory(out=out, tmp=tmp, removed=removed, left=left)
+        try:
+            yield state
+            old = None
+            if out.exists():
+                if out.is_dir() and any(out.iterdir()):
+                    if not overwrite:
+                        raise FileExistsError(f"{out}: output folder already holds files")
+                    old = Path(tempfile.mkdtemp(prefix=_prefixes(out.name)[1], dir=str(parent)))
+                    os.rename(out, old / "out")
+                else:
+                    out.rmdir()
+            os.rename(tmp, out)
+            _fsync_dir(parent)
+            if old is not None:
+                shutil.rmtree(old, ignore_errors=True)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+    finally:
+        os.close(fd)
