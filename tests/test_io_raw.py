@@ -21,6 +21,7 @@ from roughtorch.io import (
     linearize,
     read_image,
     read_raw,
+    read_raw_image,
     white_balance,
     white_balance_gains,
 )
@@ -38,8 +39,9 @@ def _rat(values, den=10000):
 
 
 def write_dng(path, mosaic: np.ndarray, layout: str = "GRBG", black=(64, 64, 64, 64), white=4095,
-              neutral=(0.5, 1.0, 0.6)) -> None:
-    """Minimal uncompressed CFA DNG (the tags LibRaw needs); ``black`` per site of the 2x2 block, row-major."""
+              neutral=(0.5, 1.0, 0.6), extra=()) -> None:
+    """Minimal uncompressed CFA DNG (the tags LibRaw needs); ``black`` per site of the 2x2 block, row-major;
+    ``extra``: more tags as tifffile ``extratags`` tuples."""
     cfa = tuple(_LETTER[c] for c in layout)
     identity = [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0]
     tags = [
@@ -57,7 +59,7 @@ def write_dng(path, mosaic: np.ndarray, layout: str = "GRBG", black=(64, 64, 64,
         (50721, 10, 9, _rat(identity), True),           # ColorMatrix1
         (50778, 3, 1, 21, True),                        # CalibrationIlluminant1: D65
         (50728, 5, 3, _rat(neutral), True),             # AsShotNeutral
-    ]
+    ] + list(extra)
     tifffile.imwrite(path, mosaic.astype(np.uint16), photometric=32803, compression=None, subfiletype=0,
                      extratags=tags)
 
@@ -294,3 +296,176 @@ def test_corrupt_kdc_does_not_exhaust_memory(tmp_path, kdc):
     with pytest.raises(ImageReadError, match=r"bomb\.kdc: cannot decode camera RAW"):
         read_image(p)
     assert resource.getrlimit(resource.RLIMIT_AS) == before  # the temporary cap is lifted again
+
+
+# ------------------------------------------------------------------ RAW edge cases (issue: real files)
+def test_linearization_table_below_white_level_clips(tmp_path):
+    """A DNG LinearizationTable that tops out below WhiteLevel (a Blackmagic DNG: 65472 < 65535): LibRaw
+    applies the table while unpacking, so clipped highlights read the table's top; they must come out as
+    exactly 1 and saturated."""
+    top = 4000
+    table = tuple(min(i, top) for i in range(4096))
+    mosaic = np.full((32, 32), 1320, np.uint16)
+    mosaic[4, 6] = 4095  # clipped highlight (an R site): the table maps it to 4000
+    mosaic[20, 20] = 4001
+    write_dng(tmp_path / "lin.dng", mosaic, "RGGB", black=(64,) * 4, white=4095,
+              extra=[(50712, 3, len(table), table, True)])  # LinearizationTable
+    with rawpy.imread(str(tmp_path / "lin.dng")) as r:
+        assert r.white_level == 4095 and int(r.tone_curve.max()) == top  # what LibRaw reports
+        assert r.raw_image_visible[4, 6] == top
+    raw = read_raw(tmp_path / "lin.dng")
+    assert raw.white_level == top and raw.file_white_level == 4095
+    assert any("linearisation curve tops out at 4000" in w for w in raw.warnings)
+    assert raw.saturation.sum() == 2 and raw.saturation[4, 6] and raw.saturation[20, 20]
+    lin = linearize(raw)
+    assert lin[4, 6] == 1.0 and lin[20, 20] == 1.0
+    assert lin[0, 0] == np.float32((1320 - 64) / (top - 64.0))
+    im = read_image(tmp_path / "lin.dng")
+    assert im.saturation[3:6, 5:8].all() and im.saturation[19:22, 19:22].all()
+    assert im.saturation.sum() == 18  # the two 3x3 neighbourhoods that interpolate from R sites
+
+
+def test_no_linearization_table_keeps_white_level(tmp_path):
+    write_dng(tmp_path / "plain.dng", np.full((32, 32), 4095, np.uint16), white=4095)
+    raw = read_raw(tmp_path / "plain.dng")
+    assert raw.white_level == 4095 and raw.saturation.all() and not raw.warnings
+
+
+def test_default_crop_masks_the_border(tmp_path):
+    """DNG ActiveArea (top 2, left 4) and DefaultCrop (origin (2, 6) in the active area, 20 x 18): the
+    columns outside the crop hold code 0 (below black: negative if decoded); they must not be valid."""
+    h, w = 30, 28  # the active area
+    mosaic = np.zeros((32, 32), np.uint16)
+    rng = np.random.default_rng(3)
+    mosaic[2:, 4:] = 0
+    x0, y0, cw, ch = 2, 6, 20, 18
+    mosaic[2 + y0:2 + y0 + ch, 4 + x0:4 + x0 + cw] = rng.integers(200, 3000, (ch, cw))
+    write_dng(tmp_path / "crop.dng", mosaic, "RGGB", black=(64,) * 4,
+              extra=[(50829, 4, 4, (2, 4, 32, 32), True),   # ActiveArea top, left, bottom, right
+                     (50719, 4, 2, (x0, y0), True),          # DefaultCropOrigin
+                     (50720, 4, 2, (cw, ch), True)])         # DefaultCropSize
+    raw = read_raw(tmp_path / "crop.dng")
+    assert raw.mosaic.shape == (h, w)
+    expect = np.zeros((h, w), bool)
+    expect[y0:y0 + ch, x0:x0 + cw] = True
+    assert np.array_equal(raw.valid, expect)
+    assert any("default crop (2, 6, 20, 18)" in m for m in raw.warnings)
+    im = read_image(tmp_path / "crop.dng")
+    inner = np.zeros((h, w), bool)
+    inner[y0 + 1:y0 + ch - 1, x0 + 1:x0 + cw - 1] = True  # bilinear uses the 3x3 neighbourhood
+    assert np.array_equal(im.valid, inner)
+    assert (im.data[:, ~inner] == 0).all() and (im.data[:, inner] > 0).all()
+    lin = linearize(raw)
+    for i in range(2):
+        for j in range(2):
+            c = raw.cfa[i, j]
+            sl = (slice(i, None, 2), slice(j, None, 2))
+            assert np.array_equal(im.data[c][sl][inner[sl]], lin[sl][inner[sl]])
+    binned = read_raw_image(tmp_path / "crop.dng", method="bin2x2")
+    assert np.array_equal(binned.valid, expect.reshape(h // 2, 2, w // 2, 2).all(axis=(1, 3)))
+
+
+def test_crop_of_the_whole_image_is_no_crop(tmp_path):
+    write_dng(tmp_path / "full.dng", np.full((32, 32), 500, np.uint16),
+              extra=[(50719, 4, 2, (0, 0), True), (50720, 4, 2, (32, 32), True)])
+    raw = read_raw(tmp_path / "full.dng")
+    assert raw.valid.all() and not raw.warnings
+    assert read_image(tmp_path / "full.dng").valid.all()
+
+
+def _linear_dng(path):
+    """A LinearRaw (demosaiced) DNG: rawpy reports RawType.Stack."""
+    data = np.random.default_rng(0).integers(0, 4000, (32, 32, 3)).astype(np.uint16)
+    tags = [(271, 2, 0, "roughtorch", True), (50706, 1, 4, (1, 4, 0, 0), True), (50707, 1, 4, (1, 1, 0, 0), True),
+            (50708, 2, 0, "roughtorch test camera", True), (50717, 3, 1, 4095, True),
+            (50721, 10, 9, _rat([1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0]), True), (50778, 3, 1, 21, True)]
+    tifffile.imwrite(path, data, photometric=34892, compression=None, subfiletype=0, extratags=tags)
+
+
+def test_non_mosaic_raw_says_so(tmp_path):
+    _linear_dng(tmp_path / "linear.dng")
+    with rawpy.imread(str(tmp_path / "linear.dng")) as r:
+        assert r.raw_type == rawpy.RawType.Stack
+    with pytest.raises(ImageReadError, match="not a colour-filter-array mosaic .rawpy raw type Stack") as e:
+        read_image(tmp_path / "linear.dng")
+    assert "not flat" not in str(e.value) and "\n" not in str(e.value)
+
+
+def test_truncated_real_raw_refused_everywhere(tmp_path, kdc):
+    """The real KDC cut at many lengths: never read as valid data."""
+    data = kdc.read_bytes()
+    for n in (64, 2000, 6000, 20000, len(data) // 2, len(data) - 1):
+        p = tmp_path / f"cut{n}.kdc"
+        p.write_bytes(data[:n])
+        with pytest.raises(ImageReadError, match=f"cut{n}.kdc: (cannot decode|truncated)"):
+            read_raw(p)
+
+
+def test_all_zero_mosaic_refused(tmp_path):
+    write_dng(tmp_path / "zero.dng", np.zeros((32, 32), np.uint16), black=(0,) * 4)
+    with pytest.raises(ImageReadError, match="every site of the mosaic is 0"):
+        read_raw(tmp_path / "zero.dng")
+
+
+class _RawPyWith:
+    """A real rawpy object with some attributes replaced (what LibRaw hands back for a corrupt file)."""
+
+    def __init__(self, real, **override):
+        self._real, self._override = real, override
+
+    def __getattr__(self, name):
+        return self._override[name] if name in self._override else getattr(self._real, name)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self._real.close()
+
+
+def test_mosaic_beyond_white_level_refused(tmp_path, monkeypatch):
+    """Uninitialised memory from LibRaw (a truncated Blackmagic DNG read values up to 14x the white level):
+    the real file's mosaic replaced by such garbage is refused."""
+    write_dng(tmp_path / "g.dng", np.full((32, 32), 700, np.uint16), white=4095)
+    garbage = np.random.default_rng(1).integers(0, 60000, (32, 32)).astype(np.uint16)
+    real_imread = rawpy.imread
+    monkeypatch.setattr(rawpy, "imread", lambda f: _RawPyWith(real_imread(f), raw_image_visible=garbage))
+    with pytest.raises(ImageReadError, match=r"g\.dng: truncated or corrupt RAW: mosaic holds code \d+, beyond "
+                                             r"the 4095 that white level 4095 allows"):
+        read_raw(tmp_path / "g.dng")
+    monkeypatch.setattr(rawpy, "imread", real_imread)
+    assert read_raw(tmp_path / "g.dng").mosaic.max() == 700  # the file itself is fine
+
+
+def test_saturation_demosaic_skipped_when_nothing_saturated(tmp_path, monkeypatch, kdc):
+    import roughtorch.io.raw as raw_module
+
+    calls = []
+    real = raw_module.demosaic_saturation
+    monkeypatch.setattr(raw_module, "demosaic_saturation", lambda *a, **k: calls.append(1) or real(*a, **k))
+    write_dng(tmp_path / "dim.dng", np.full((32, 32), 700, np.uint16))
+    im = read_image(tmp_path / "dim.dng")
+    assert calls == [] and im.saturation.shape == (32, 32) and not im.saturation.any()
+    im = read_image(kdc)  # the real file has saturated sites: the demosaic of the indicator runs
+    assert calls == [1] and im.saturation.any()
+
+
+def test_header_only_frame_refused_by_file_size(tmp_path, monkeypatch):
+    """The case seen: a 13.6 KB DNG whose header declares a 2314 x 3474 frame, which LibRaw 'reads' into
+    uninitialised memory.  Here a real 14 KB DNG whose header rawpy reports with that frame size."""
+    write_dng(tmp_path / "h.dng", np.full((64, 96), 700, np.uint16))
+    assert (tmp_path / "h.dng").stat().st_size < 14_000
+    real_imread = rawpy.imread
+
+    def imread(f):
+        real = real_imread(f)
+        sizes = real.sizes._replace(raw_height=3474, raw_width=2314, height=3474, width=2314)
+        return _RawPyWith(real, sizes=sizes)
+
+    monkeypatch.setattr(rawpy, "imread", imread)
+    with pytest.raises(ImageReadError, match=r"h\.dng: images\[0\]\.file: truncated or header-only RAW: \d+ bytes "
+                                             r"cannot hold a 2314x3474 frame \(0\.0\d+ bit/site") as e:
+        read_image(tmp_path / "h.dng", field="images[0].file")
+    assert "\n" not in str(e.value)
+    monkeypatch.setattr(rawpy, "imread", real_imread)
+    assert read_raw(tmp_path / "h.dng").mosaic.shape == (64, 96)  # the real header: small enough file is fine

@@ -7,10 +7,27 @@ Decode (``../shared/spec/capture-format.md``, "Pixels": RAW is linear via its bl
 ``mosaic`` is rawpy's ``raw_image_visible`` (sensor orientation, the file's ``flip`` is *not* applied: every
 image of a capture comes from the same sensor, and a warning says when the file asks for a rotation),
 ``black`` the per-CFA-site black level (rawpy ``black_level_per_channel`` indexed by the colour of each
-site) and ``white`` rawpy's ``white_level``.  Values are not clipped: below-black noise stays negative
-(unbiased averages; callers mask negatives with a reason) and ``saturation`` marks sites at/above
-``white``.  LibRaw's ``postprocess`` is never used here: it applies a gamma curve, auto-brightness and a
-content-dependent maximum, which break linearity between the images of a capture.
+site) and ``white`` rawpy's ``white_level``, clipped to the top of the file's linearisation curve: LibRaw
+applies a DNG ``LinearizationTable`` (and the decoding curves of other makers) while unpacking, so the
+mosaic can never exceed ``max(tone_curve)``; when that is below ``WhiteLevel`` (seen: 65472 < 65535)
+``white = max(tone_curve)`` and clipped highlights come out as exactly 1 and saturated.  Values are not
+clipped: below-black noise stays negative (unbiased averages; callers mask negatives with a reason) and
+``saturation`` marks sites at/above ``white``.  LibRaw's ``postprocess`` is never used here: it applies a
+gamma curve, auto-brightness and a content-dependent maximum, which break linearity between the images
+of a capture.
+
+Checks before anything is decoded as valid (:class:`~roughtorch.errors.ImageReadError`, one line):
+
+* the raw type first: a ``Stack`` (demosaiced / linear DNG, film scanner, Foveon) file is "not a
+  colour-filter-array mosaic";
+* truncated or header-only files: a file smaller than :data:`MIN_BITS_PER_SITE` bits per sensor site
+  cannot hold the frame (LibRaw then returns uninitialised memory); a mosaic that is 0 everywhere, or
+  holds codes beyond the bit depth that the white level implies (``2^ceil(log2(white + 1)) - 1``), is
+  refused as corrupt;
+* DNG ``DefaultCrop`` (rawpy ``sizes.crop_*``, relative to the full sensor): pixels outside the crop
+  rectangle are kept in the grid (the image keeps rawpy's visible size) but marked not valid
+  (:attr:`RawMosaic.valid`, :attr:`Image.valid`) and set to 0, and so is every demosaiced pixel that
+  interpolates from them.
 
 Demosaic (:func:`demosaic`, :class:`Demosaic`), batch-first ``(B, 1, H, W) -> (B, 3, H', W')``:
 
@@ -65,6 +82,11 @@ __all__ = [
 
 _COLOUR_INDEX = {"R": 0, "G": 1, "B": 2}
 
+MIN_BITS_PER_SITE = 0.125
+"""A RAW file below this many bits per sensor site cannot hold its frame.  Lossless RAW compression (DNG's
+lossless JPEG, maker Huffman codes) spends at least 1 bit per site; this bound leaves 8x for lossy
+schemes, and still refuses a header-only file (a 13.6 KB DNG for 2314 x 3474 sites is 0.014 bit/site)."""
+
 
 @dataclass
 class RawMosaic:
@@ -81,6 +103,8 @@ class RawMosaic:
         rgb_xyz_matrix: float64 ``(3, 3)`` camera-from-XYZ matrix (rows R, G, B), or None when the file has none.
         color_desc: rawpy's colour letters (e.g. ``"RGBG"``); raw_pattern: rawpy's ``(2, 2)`` indices into them.
         path, warnings: the file and notes about the decode.
+        valid: bool ``(H, W)``, False outside the file's DNG DefaultCrop (all True without one).
+        file_white_level: the file's white level before clipping to the linearisation curve.
     """
 
     mosaic: np.ndarray
@@ -95,6 +119,14 @@ class RawMosaic:
     raw_pattern: np.ndarray
     path: str
     warnings: list[str] = field(default_factory=list)
+    valid: np.ndarray | None = None
+    file_white_level: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.valid is None:
+            self.valid = np.ones(self.mosaic.shape, dtype=bool)
+        if self.file_white_level is None:
+            self.file_white_level = self.white_level
 
     @property
     def bit_depth(self) -> int:
@@ -147,29 +179,66 @@ def _address_space_budget(extra_bytes: int):
         resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
 
 
-def _rawpy_fields(rawpy, p: Path):
-    """Open with rawpy and copy out what :func:`read_raw` needs (no LibRaw post-processing)."""
+def _crop_rect(sizes, h: int, w: int) -> tuple[int, int, int, int] | None:
+    """DNG DefaultCrop as ``(y0, x0, y1, x1)`` in visible-image coordinates, or None (none / whole image).
+
+    rawpy's ``crop_left_margin``/``crop_top_margin`` count from the full sensor (verified: a DNG with
+    ActiveArea left 4 and DefaultCropOrigin 2 gives ``crop_left_margin`` 6), so the visible margins are
+    subtracted.  A rectangle that does not fit the visible image is ignored (no crop applied).
+    """
+    cw, ch = int(getattr(sizes, "crop_width", 0) or 0), int(getattr(sizes, "crop_height", 0) or 0)
+    if cw <= 0 or ch <= 0:
+        return None
+    x0 = int(getattr(sizes, "crop_left_margin", 0) or 0) - int(sizes.left_margin)
+    y0 = int(getattr(sizes, "crop_top_margin", 0) or 0) - int(sizes.top_margin)
+    if x0 < 0 or y0 < 0 or x0 + cw > w or y0 + ch > h or (x0, y0, cw, ch) == (0, 0, w, h):
+        return None
+    return y0, x0, y0 + ch, x0 + cw
+
+
+def _rawpy_fields(rawpy, p: Path, field: str | None = None) -> dict:
+    """Open with rawpy and copy out what :func:`read_raw` needs (no LibRaw post-processing).
+
+    The raw type is checked before anything that needs a flat mosaic, and the file size against the
+    frame before the mosaic is unpacked (module docstring).
+    """
     with rawpy.imread(str(p)) as r:  # reads the header only; the mosaic is unpacked on first access
         desc = r.color_desc.decode("ascii", "replace")
-        pattern = None if r.raw_pattern is None else np.array(r.raw_pattern, dtype=np.int64)
+        kind = getattr(r.raw_type, "name", str(r.raw_type))
+        if r.raw_type != rawpy.RawType.Flat:
+            raise _fail(p, f"unsupported RAW: not a colour-filter-array mosaic (rawpy raw type {kind}: "
+                           "demosaiced or linear data, a film scanner or a Foveon sensor)", field)
         npix = int(r.sizes.raw_height) * int(r.sizes.raw_width)
         if npix > MAX_PIXELS:
-            raise _fail(p, f"unsupported RAW: {npix} pixels exceed the limit of {MAX_PIXELS}")
+            raise _fail(p, f"unsupported RAW: {npix} pixels exceed the limit of {MAX_PIXELS}", field)
+        size = p.stat().st_size
+        if 8 * size < MIN_BITS_PER_SITE * npix:
+            raise _fail(p, f"truncated or header-only RAW: {size} bytes cannot hold a {r.sizes.raw_width}x"
+                           f"{r.sizes.raw_height} frame ({8 * size / max(npix, 1):.3g} bit/site, expected at "
+                           f"least {MIN_BITS_PER_SITE:g})", field)
+        pattern = None if r.raw_pattern is None else np.array(r.raw_pattern, dtype=np.int64)
         with _address_space_budget(24 * npix + (1 << 30)):
             mosaic_u = r.raw_image_visible
             mosaic_u = None if mosaic_u is None else np.array(mosaic_u, copy=True)
         colours = r.raw_colors_visible
         colours = None if colours is None else np.array(colours[:2, :2], dtype=np.int64)
-        blpc = list(r.black_level_per_channel)
-        white = float(r.white_level)
-        cam_wb = list(r.camera_whitebalance)
-        day_wb = list(r.daylight_whitebalance)
         try:
-            mat = np.array(r.rgb_xyz_matrix, dtype=np.float64)
+            curve = np.asarray(r.tone_curve)
+            curve_max = float(curve.max()) if curve.size else None
         except Exception:  # not every build exposes it
-            mat = None
-        flip = int(r.sizes.flip)
-    return desc, pattern, mosaic_u, colours, blpc, white, cam_wb, day_wb, mat, flip
+            curve_max = None
+        crop = None if mosaic_u is None or mosaic_u.ndim != 2 else _crop_rect(r.sizes, *mosaic_u.shape)
+        fields = {
+            "desc": desc, "pattern": pattern, "mosaic": mosaic_u, "colours": colours,
+            "black": list(r.black_level_per_channel), "white": float(r.white_level), "curve_max": curve_max,
+            "cam_wb": list(r.camera_whitebalance), "day_wb": list(r.daylight_whitebalance),
+            "flip": int(r.sizes.flip), "crop": crop,
+        }
+        try:
+            fields["matrix"] = np.array(r.rgb_xyz_matrix, dtype=np.float64)
+        except Exception:  # not every build exposes it
+            fields["matrix"] = None
+    return fields
 
 
 def read_raw(path: str | os.PathLike, *, field: str | None = None) -> RawMosaic:
@@ -186,7 +255,7 @@ def read_raw(path: str | os.PathLike, *, field: str | None = None) -> RawMosaic:
     error: Exception | None = None
     with _captured_output() as captured:  # LibRaw prints diagnostics such as "Unexpected end of file"
         try:
-            result = _rawpy_fields(rawpy, p)
+            result = _rawpy_fields(rawpy, p, field)
         except ImageReadError:
             raise
         except Exception as e:
@@ -201,7 +270,8 @@ def read_raw(path: str | os.PathLike, *, field: str | None = None) -> RawMosaic:
             msg = f"{msg}; LibRaw: {said}"
         raise _fail(p, f"cannot decode camera RAW file with rawpy/LibRaw ({type(e).__name__}: {msg})",
                     field) from None
-    desc, pattern, mosaic_u, colours, blpc, white, cam_wb, day_wb, mat, flip = result
+    desc, pattern, mosaic_u, colours = result["desc"], result["pattern"], result["mosaic"], result["colours"]
+    blpc, white, mat, flip = result["black"], result["white"], result["matrix"], result["flip"]
     if mosaic_u is None or mosaic_u.ndim != 2 or pattern is None or colours is None:
         raise _fail(p, "unsupported RAW: not a colour-filter-array mosaic (linear or Foveon data?)", field)
     if pattern.shape != (2, 2) or mosaic_u.shape[0] < 2 or mosaic_u.shape[1] < 2:
@@ -216,9 +286,29 @@ def read_raw(path: str | os.PathLike, *, field: str | None = None) -> RawMosaic:
     if len(blpc) < 4:
         blpc = (blpc + [0] * 4)[:4]
     black = np.array([[float(blpc[int(c)]) for c in row] for row in colours], dtype=np.float64)
+    warnings: list[str] = []
+    file_white = white
+    curve_max = result["curve_max"]
+    if curve_max is not None and np.isfinite(white) and black.max() < curve_max < white:
+        white = curve_max
+        warnings.append(f"{p.name}: linearisation curve tops out at {curve_max:g}, below the white level "
+                        f"{file_white:g}: white level clipped to {curve_max:g}")
     if not np.isfinite(white) or white <= black.max():
         raise _fail(p, f"corrupt RAW: white level {white} not above black levels {black.ravel().tolist()}", field)
-    warnings: list[str] = []
+    top = int(mosaic_u.max())
+    if top == 0:
+        raise _fail(p, "truncated or corrupt RAW: every site of the mosaic is 0", field)
+    cap = 2 ** max(1, int(np.ceil(np.log2(file_white + 1)))) - 1
+    if top > cap:
+        raise _fail(p, f"truncated or corrupt RAW: mosaic holds code {top}, beyond the {cap} that white level "
+                       f"{file_white:g} allows", field)
+    valid = np.ones(mosaic_u.shape, dtype=bool)
+    if result["crop"] is not None:
+        y0, x0, y1, x1 = result["crop"]
+        valid[:] = False
+        valid[y0:y1, x0:x1] = True
+        warnings.append(f"{p.name}: DNG default crop {(x0, y0, x1 - x0, y1 - y0)} (x, y, width, height) inside the "
+                        f"{mosaic_u.shape[1]}x{mosaic_u.shape[0]} sensor image; pixels outside it are 0 and not valid")
     if flip:
         warnings.append(f"{p.name}: file asks for orientation flip {flip}; returned in sensor orientation")
     if mat is not None and (mat.shape[0] < 3 or mat.shape[1] != 3 or not np.isfinite(mat).all()
@@ -232,13 +322,15 @@ def read_raw(path: str | os.PathLike, *, field: str | None = None) -> RawMosaic:
         black_level=black,
         white_level=white,
         saturation=mosaic_u >= white,
-        camera_white_balance=_gains(cam_wb, desc),
-        daylight_white_balance=_gains(day_wb, desc),
+        camera_white_balance=_gains(result["cam_wb"], desc),
+        daylight_white_balance=_gains(result["day_wb"], desc),
         rgb_xyz_matrix=mat,
         color_desc=desc,
         raw_pattern=pattern,
         path=str(p),
         warnings=warnings,
+        valid=valid,
+        file_white_level=file_white,
     )
 
 
@@ -405,7 +497,8 @@ def read_raw_image(path: str | os.PathLike, *, channels: Sequence[str] | None = 
 
     linearize -> :func:`demosaic` (``method``, default bilinear) -> :func:`white_balance` (``wb``, default
     none).  ``saturation`` is the mosaic's white-level mask carried to the output grid
-    (:func:`demosaic_saturation`).
+    (:func:`demosaic_saturation`; skipped, all False, when no site is saturated).  ``valid`` is False where
+    an output pixel uses a site outside the DNG default crop; those pixels are 0.
     """
     raw = read_raw(path, field=field)
     lin = torch.from_numpy(linearize(raw))[None, None]
@@ -417,6 +510,15 @@ def read_raw_image(path: str | os.PathLike, *, channels: Sequence[str] | None = 
     sel = select_channels(names, channels, raw.path, field)
     if sel != names:
         data = data[[names.index(c) for c in sel]]
-    sat = demosaic_saturation(raw.saturation, raw.cfa, method)
+    out_shape = data.shape[1:]
+    if raw.saturation.any():
+        sat = demosaic_saturation(raw.saturation, raw.cfa, method)
+    else:  # nothing saturated: no need for a full-size demosaic of the indicator
+        sat = np.zeros(out_shape, dtype=bool)
+    if raw.valid.all():
+        valid = np.ones(out_shape, dtype=bool)
+    else:  # an output pixel is valid when no site it uses lies outside the crop (same rule as saturation)
+        valid = ~demosaic_saturation(~raw.valid, raw.cfa, method)
+        data = np.where(valid[None], data, np.float32(0))
     return Image(data=np.ascontiguousarray(data), channels=sel, path=raw.path, bit_depth=raw.bit_depth,
-                 dtype_on_disk="raw", saturation=sat, warnings=list(raw.warnings))
+                 dtype_on_disk="raw", saturation=sat, warnings=list(raw.warnings), valid=valid)
