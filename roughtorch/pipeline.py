@@ -274,24 +274,46 @@ def fit_capture(
     return FitResult(maps=maps, channels=channels, method=chosen, report=report, capture=cap, responses=resp)
 
 
+PRIMARY_REASON_ORDER: tuple[Reason, ...] = (
+    Reason.INVALID_INPUT, Reason.NO_SIGNAL, Reason.NONPOSITIVE_M0, Reason.BELOW_HORIZON, Reason.ILL_CONDITIONED,
+    Reason.NEGATIVE_VARIANCE, Reason.UNRESOLVED_VARIANCE, Reason.OUTSIDE_COVERAGE, Reason.NO_DIFFUSE,
+    Reason.OUTSIDE_MASK,
+)
+"""Priority of the reasons when a masked pixel carries several flags: the report counts it once, under the
+first flag it has in this order.  Causes come before their consequences: invalid input, then no specular
+signal (a pixel without signal also fails every later test: M0, variance, conditioning, diffuse), then the
+geometric and variance tests, then coverage, then the diffuse-only flag.  ``OUTSIDE_MASK`` is last and never
+counted inside the object.  The ``reason`` map keeps every flag."""
+
+
+def _reason_counts(reason: np.ndarray, sel: np.ndarray) -> tuple[dict[str, int], dict[str, int]]:
+    """Masked pixels of ``sel`` by primary reason (:data:`PRIMARY_REASON_ORDER`; each pixel counted once)
+    and by every flag it carries (a pixel counted under each of its flags)."""
+    r = reason[sel]
+    primary: dict[str, int] = {}
+    left = r != 0
+    for flag in PRIMARY_REASON_ORDER:
+        hit = left & ((r & int(flag)) != 0)
+        left &= ~hit
+        if flag != Reason.OUTSIDE_MASK and hit.any():
+            primary[REASON_TEXT[flag]] = int(hit.sum())
+    every = {REASON_TEXT[f]: int(((r & int(f)) != 0).sum()) for f in Reason
+             if f != Reason.OUTSIDE_MASK and ((r & int(f)) != 0).any()}
+    return primary, every
+
+
 def _report(cap: Capture, resp: Responses, maps, method, why, channels, series, dev, tile, timings) -> dict:
     obj = resp.mask if resp.mask is not None else np.ones((cap.height, cap.width), bool)
     reason = maps["reason"][0]
     valid = maps["mask"][0] > 0.5
     n_obj = int(obj.sum())
-    masked = {}
-    for flag in Reason:
-        if flag == Reason.OUTSIDE_MASK:
-            continue
-        n = int(((reason & int(flag)) != 0)[obj].sum())
-        if n:
-            masked[REASON_TEXT[flag]] = n
+    masked, masked_all_flags = _reason_counts(reason, obj)
     warnings = list(cap.warnings) + list(resp.warnings)
     for text, n in resp.counts.items():
         warnings.append(f"{n} pixel(s) with {text} masked (reason: {REASON_TEXT[Reason.INVALID_INPUT]})")
     n_valid = int((valid & obj).sum())
     if n_obj and n_valid < n_obj:
-        warnings.append(f"{n_obj - n_valid} of {n_obj} object pixels masked; by reason: "
+        warnings.append(f"{n_obj - n_valid} of {n_obj} object pixels masked; by primary reason: "
                         + "; ".join(f"{k}: {v}" for k, v in masked.items()))
     if n_valid == 0:
         warnings.append("no valid pixel: every map is masked")
@@ -335,6 +357,7 @@ def _report(cap: Capture, resp: Responses, maps, method, why, channels, series, 
         "valid_pixels": n_valid,
         "valid_fraction": (n_valid / n_obj) if n_obj else 0.0,
         "masked_pixels_by_reason": masked,
+        "masked_pixels_by_flag": masked_all_flags,
         "statistics": stats,
         "warnings": warnings,
         "timings": {k: round(v, 4) for k, v in timings.items()},

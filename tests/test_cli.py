@@ -139,6 +139,11 @@ def test_demo_small(tmp_path, capsys):
         assert errors[run]["sigma_u_med_%"] < 0.1 and errors[run]["spec_normal_med_deg"] < 0.01
         assert (out / run / "maps" / "roughness.exr").exists()
         assert (out / run / "capture" / "capture.json").exists()
+        text = (out / run / "maps" / "report.json").read_text()
+        assert ".demo.tmp-" not in text  # the reports name where the files are, not the renamed-away folder
+        report = json.loads(text)
+        assert report["inputs"]["capture"].startswith(str(out.absolute() / run / "capture"))
+        assert Path(report["inputs"]["capture"]).exists()
     assert main(["demo", "--out", str(out), "--size", "20", "--quiet"]) == 2  # folder holds files
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".demo.")]
 
@@ -208,3 +213,93 @@ def test_fit_model_led_sphere_uses_stage_table(tmp_path, monkeypatch):
     rep2 = json.loads((tmp_path / "o2" / "report.json").read_text())["mapping"]
     assert calls == ["ward"] and rep2["table_source"] == "cache" and rep2["table_file"] == rep["table_file"]
     assert (tmp_path / "o2" / "brdf_ward.exr").is_file()
+
+
+def _modes(root: Path) -> set[tuple[str, int]]:
+    import stat
+
+    return {("d" if p.is_dir() else "f", stat.S_IMODE(p.stat().st_mode)) for p in [root, *root.rglob("*")]}
+
+
+def test_out_parents_umask_and_stale_temporaries(tmp_path):
+    """``--out results/run1`` creates ``results/`` (mkdir -p); files 0644 and folders 0755 under umask 022
+    (not mkstemp's 0600); a killed run's old temporary folder beside it is removed, a young one is listed."""
+    import os
+    import time
+
+    write_capture(tmp_path / "cap", SH_9, size=10)
+    old_mask = os.umask(0o022)
+    try:
+        out = tmp_path / "results" / "run1"
+        assert main(["fit", str(tmp_path / "cap"), "--out", str(out), "--quiet"]) == 0
+        assert _modes(out) == {("d", 0o755), ("f", 0o644)}
+        report = json.loads((out / "report.json").read_text())
+        assert report["temporary_folders"] == {"removed": [], "left": []}
+        dead = tmp_path / "results" / ".run2.tmp-killed"
+        (dead / "previews").mkdir(parents=True)
+        (dead / "roughness.exr").write_bytes(b"partial")
+        t = time.time() - 2 * 86400
+        os.utime(dead, (t, t))
+        young = tmp_path / "results" / ".run2.tmp-recent"
+        young.mkdir()
+        assert main(["fit", str(tmp_path / "cap"), "--out", str(tmp_path / "results" / "run2"), "--quiet"]) == 0
+        report = json.loads((tmp_path / "results" / "run2" / "report.json").read_text())
+        assert report["temporary_folders"]["removed"] == [str(dead)]
+        assert [d["path"] for d in report["temporary_folders"]["left"]] == [str(young)]
+        assert not dead.exists() and young.exists()
+        assert sorted(p.name for p in (tmp_path / "results").iterdir()) == [".run2.tmp-recent", "run1", "run2"]
+    finally:
+        os.umask(old_mask)
+
+
+def test_out_below_a_file_is_refused(tmp_path, capsys):
+    write_capture(tmp_path / "cap", SH_9, size=10)
+    (tmp_path / "afile").write_text("x")
+    assert main(["fit", str(tmp_path / "cap"), "--out", str(tmp_path / "afile" / "run"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "afile" in err[0] and "--out" in err[0] and "not a folder" in err[0]
+
+
+def test_masked_pixels_counted_once_by_primary_reason(tmp_path):
+    """Without a mask the background fails several tests at once; the report counts each masked pixel
+    once (primary reason), the reason map and ``masked_pixels_by_flag`` keep every flag."""
+    from roughtorch.estimator import REASON_TEXT, Reason
+    from roughtorch.pipeline import PRIMARY_REASON_ORDER
+
+    cap = write_capture(tmp_path / "cap", SH_9, size=12, mask=False)
+    from roughtorch.io import write_exr
+
+    for entry in cap["manifest"]["images"]:  # a black background, as a real photograph without a mask has
+        f = tmp_path / "cap" / entry["file"]
+        write_exr(f, read_exr(f).data * cap["mask"][None], ("R", "G", "B"))
+    assert main(["fit", str(tmp_path / "cap"), "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    reason = read_exr(tmp_path / "out" / "mask.exr", channels=("Y",)).data[0] == 0
+    n_masked = report["object_pixels"] - report["valid_pixels"]
+    assert n_masked == int(reason.sum()) > 0
+    by = report["masked_pixels_by_reason"]
+    assert sum(by.values()) == n_masked  # each masked pixel once
+    m0 = REASON_TEXT[Reason.NONPOSITIVE_M0]
+    assert by == {m0: n_masked}  # black background: M0 = 0 is the cause, listed once
+    flags = report["masked_pixels_by_flag"]
+    assert flags[m0] == n_masked and len(flags) >= 2 and sum(flags.values()) > n_masked  # several flags each
+    warning = next(w for w in report["warnings"] if "object pixels masked" in w)
+    assert warning.endswith(f"by primary reason: {m0}: {n_masked}")
+    assert PRIMARY_REASON_ORDER[:3] == (Reason.INVALID_INPUT, Reason.NO_SIGNAL, Reason.NONPOSITIVE_M0)
+    assert set(PRIMARY_REASON_ORDER) == set(Reason)
+
+
+def test_reason_counts_priority():
+    from roughtorch.estimator import REASON_TEXT, Reason
+    from roughtorch.pipeline import _reason_counts
+
+    R = Reason
+    reason = np.array([[R.NO_SIGNAL | R.NONPOSITIVE_M0 | R.ILL_CONDITIONED | R.NO_DIFFUSE,
+                        R.NONPOSITIVE_M0 | R.UNRESOLVED_VARIANCE, R.UNRESOLVED_VARIANCE | R.NO_DIFFUSE,
+                        R.INVALID_INPUT | R.NO_SIGNAL, 0, R.OUTSIDE_MASK]], dtype=np.int32)
+    sel = np.array([[True, True, True, True, True, False]])
+    primary, every = _reason_counts(reason, sel)
+    T = REASON_TEXT
+    assert primary == {T[R.INVALID_INPUT]: 1, T[R.NO_SIGNAL]: 1, T[R.NONPOSITIVE_M0]: 1, T[R.UNRESOLVED_VARIANCE]: 1}
+    assert every == {T[R.NO_SIGNAL]: 2, T[R.NONPOSITIVE_M0]: 2, T[R.ILL_CONDITIONED]: 1, T[R.NO_DIFFUSE]: 2,
+                     T[R.UNRESOLVED_VARIANCE]: 2, T[R.INVALID_INPUT]: 1}

@@ -16,16 +16,16 @@ Layout of ``--out``::
     <run>/maps/             the fit: the spec's EXR maps, mask.exr, report.json, previews/*.png
     errors.json             the printed table
 
-Everything is written into a temporary folder and renamed to ``--out`` when complete.
+Everything is written into a temporary folder and renamed to ``--out`` when complete
+(:func:`roughtorch.io.atomic.atomic_directory`); the reports name the final paths under ``--out``, not the
+temporary folder.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import math
-import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -102,6 +102,7 @@ def demo(out: str | Path, *, size: int = 64, leds: int = 1200, device: str = "cp
 
     from ..calib.leds import fibonacci_directions
     from ..errors import RoughtorchError
+    from ..io.atomic import atomic_directory
     from ..io.maps import check_output_dir
     from ..patterns import SH_9, ContinuousEmitter, LEDEmitter
     from ..pipeline import fit
@@ -120,16 +121,17 @@ def demo(out: str | Path, *, size: int = 64, leds: int = 1200, device: str = "cp
     if noise:  # 1e6 e- per unit (e.g. many averaged frames), 2 units full scale, 16-bit ADC
         runs["led_sphere+noise"] = ("led_sphere", led, CameraNoise(gain=1e6, full_well=2e6, read_noise=5.0,
                                                                  bits=16, seed=1))
-    parent = out.resolve().parent
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=parent))
     results = {}
-    try:
+    with atomic_directory(out, overwrite=overwrite) as state:
+        tmp = state.tmp
+        final = str(out.absolute())
         for name, (setup, em, nz) in runs.items():
             t0 = time.perf_counter()
             sim = simulate_capture(scene, material, SH_9, "cross_parallel", em, setup=setup, noise=nz)
             write_capture(sim, tmp / name / "capture")
             t1 = time.perf_counter()
-            res = fit(tmp / name / "capture", tmp / name / "maps", device=device, quiet=True)
+            res = fit(tmp / name / "capture", tmp / name / "maps", device=device, quiet=True,
+                      postprocess=lambda r: r.report.update(_relocated(r.report, tmp, final)))
             t2 = time.perf_counter()
             gt = {k: v[0].numpy() for k, v in sim.ground_truth().items()}
             obj = scene.mask[0, 0].numpy()
@@ -139,16 +141,20 @@ def demo(out: str | Path, *, size: int = 64, leds: int = 1200, device: str = "cp
             if not quiet:
                 print(f"{name}: simulated in {t1 - t0:.1f} s, fitted ({res.method}) in {t2 - t1:.1f} s", file=sys.stderr)
         (tmp / "errors.json").write_text(json.dumps(results, indent=2) + "\n")
-        if out.exists():
-            if any(out.iterdir()):
-                shutil.rmtree(out)
-            else:
-                out.rmdir()
-        tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return results
+
+
+def _relocated(obj, tmp: Path, final: str):
+    """``obj`` (JSON-like) with every path string under the temporary folder ``tmp`` moved to ``final``."""
+    if isinstance(obj, str):
+        for t in {str(tmp), str(tmp.resolve())}:
+            obj = obj.replace(t, final)
+        return obj
+    if isinstance(obj, dict):
+        return {k: _relocated(v, tmp, final) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_relocated(v, tmp, final) for v in obj]
+    return obj
 
 
 def _table(results: dict) -> str:

@@ -91,7 +91,12 @@ def atomic_write(path: str | os.PathLike, data: bytes | str, *, encoding: str = 
 
     Returns ``path`` as a :class:`~pathlib.Path`.
     """
-    payload = data.encode(encoding) if isinstance(data, str) else bytes(data)
+    if isinstance(data, str):
+        payload = data.encode(encoding)
+    elif isinstance(data, (bytes, bytearray, memoryview)):
+        payload = bytes(data)
+    else:
+        raise TypeError(f"atomic_write {path}: expected bytes or str, got {type(data).__name__}")
     p = Path(path)
     with atomic_file(p) as tmp:
         with open(tmp, "wb") as fh:

@@ -9,24 +9,25 @@
   180 degrees, ``right`` = red, ``up`` = cyan), brightness = its in-image length; the mask in grey.
   Previews are reduced by an integer stride to at most :data:`PREVIEW_MAX` pixels on the long side.
 
-Atomic output: everything is written into a hidden temporary folder beside ``out`` and renamed to ``out``
-when complete, so an interrupted or failed run never leaves a folder that looks finished.  An existing
-``out`` that holds files is refused unless ``overwrite=True`` (:func:`check_output_dir`, called before any
-work so bad input fails early).
+Atomic output (:func:`roughtorch.io.atomic.atomic_directory`): everything is written into a hidden, locked
+temporary folder beside ``out`` and renamed to ``out`` when complete, so an interrupted or failed run never
+leaves a folder that looks finished.  Missing parents of ``out`` are created (like ``mkdir -p``); files get
+the umask's mode (typically 0644, folders 0755).  Leftover ``.NAME.tmp-*`` folders of killed runs into the
+same parent are removed when older than a day and not locked; the report's ``temporary_folders`` lists
+what was removed and what was left.  An existing ``out`` that holds files is refused unless
+``overwrite=True`` (:func:`check_output_dir`, called before any work so bad input fails early).
 """
 from __future__ import annotations
 
 import json
 import math
-import os
-import shutil
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import CaptureError
+from .atomic import atomic_directory
 from .exr import write_exr
 from .images import write_png
 
@@ -60,9 +61,12 @@ def check_output_dir(out: str | Path, overwrite: bool = False) -> Path:
     if p.is_dir() and any(p.iterdir()) and not overwrite:
         raise CaptureError("output folder already holds files: choose a new or empty folder, or pass --overwrite",
                            file=str(p), field="--out")
-    parent = p.resolve().parent
-    if not parent.is_dir():
-        raise CaptureError(f"parent folder {parent} does not exist", file=str(p), field="--out")
+    parent = p.absolute().parent
+    while not parent.exists() and parent != parent.parent:  # missing parents are created (mkdir -p) ...
+        parent = parent.parent
+    if not parent.is_dir():  # ... unless something on the way is a file
+        raise CaptureError(f"{parent} is not a folder: cannot create the output folder inside it",
+                           file=str(p), field="--out")
     return p
 
 
@@ -185,32 +189,24 @@ def write_outputs(
     """Write ``maps`` (``(C, H, W)`` float32, keyed by stem; only the keys of ``channels``), the report and
     previews into ``out``, atomically (module docstring).  Returns ``out``.
 
+    The written report is ``report`` plus ``temporary_folders`` (earlier runs' leftovers removed/left);
+    ``report`` itself is updated with that section too.
+
     Raises:
         CaptureError: ``out`` holds files and ``overwrite`` is False.
     """
     out = check_output_dir(out, overwrite)
-    parent = out.resolve().parent
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=parent))
-    try:
+    with atomic_directory(out, overwrite=overwrite) as state:
+        tmp = state.tmp
         for stem, names in channels.items():
             write_exr(tmp / f"{stem}.exr", np.asarray(maps[stem], dtype=np.float32), names)
         if with_previews:
             (tmp / "previews").mkdir()
             for stem, img in previews({k: maps[k] for k in channels}, right_up).items():
                 write_png(tmp / "previews" / f"{stem}.png", img, bit_depth=8)
-        text = json.dumps(_json_safe(dict(report)), indent=2, allow_nan=False)
+        if isinstance(report, dict):
+            report["temporary_folders"] = state.report()
+        full = {**dict(report), "temporary_folders": state.report()}
+        text = json.dumps(_json_safe(full), indent=2, allow_nan=False)
         (tmp / "report.json").write_text(text + "\n", encoding="utf-8")
-        old = None
-        if out.exists():
-            if any(out.iterdir()):
-                old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=parent))
-                os.rename(out, old / "out")
-            else:
-                out.rmdir()
-        os.rename(tmp, out)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out
