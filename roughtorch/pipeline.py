@@ -254,6 +254,9 @@ def fit_capture(
     cap = capture if isinstance(capture, Capture) else load_capture(capture)
     dev = resolve_device(device)
     chosen, why = choose_method(cap, method)
+    if cap.reference is not None and not cap.has_diffuse:
+        raise CaptureError("the albedo reference patch needs a diffuse albedo, which an unpolarized capture does "
+                           "not separate", file=str(cap.path), field="reference")
     estimator = build_estimator(cap, chosen).to(dev)
     t1 = time.perf_counter()
     with _progress(quiet, len(cap.images) + (1 if cap.mask else 0), "loading") as bar:
@@ -268,9 +271,17 @@ def fit_capture(
     if resp.specular.shape[1] == 1:  # luminance-only capture: the spec's albedo maps are R, G, B
         for k in ("diffuse_albedo", "specular_albedo"):
             maps[k] = np.repeat(maps[k], 3, axis=0)
+    calibration = None
+    if cap.reference is not None:  # absolute albedo from the reference patch (roughtorch.calib.albedo)
+        from .calib.albedo import apply_albedo_scale, reference_scale
+
+        scale, calibration = reference_scale(maps["diffuse_albedo"], maps["mask"][0] > 0.5, cap.reference.region,
+                                             cap.reference.albedo, file=str(cap.path))
+        apply_albedo_scale(maps, scale)
     channels = output_channels(chosen, resp.diffuse is not None)
     report = _report(cap, resp, maps, chosen, why, channels, series, dev, tile,
                      {"validate_s": t1 - t0, "load_s": t2 - t1, "fit_s": t3 - t2})
+    report["albedo_calibration"] = calibration
     return FitResult(maps=maps, channels=channels, method=chosen, report=report, capture=cap, responses=resp)
 
 

@@ -138,6 +138,21 @@ def test_corrupt_raw(cap, capsys, shared_data):
     check_refused(cap, capsys, "bad.kdc", "images[0].file")
 
 
+def test_non_mosaic_and_all_zero_raw(cap, capsys, tmp_path):
+    """RAW files LibRaw opens but that hold no usable mosaic: exit 2, one line naming the file and field."""
+    from .test_io_raw import _linear_dng, write_dng
+
+    _linear_dng(cap / "img" / "scan.dng")
+    m = manifest(cap)
+    m["images"][1]["file"] = "img/scan.dng"
+    save(cap, m)
+    check_refused(cap, capsys, "scan.dng", "images[1].file", "not a colour-filter-array mosaic")
+    write_dng(cap / "img" / "zero.dng", np.zeros((32, 32), np.uint16), black=(0,) * 4)
+    m["images"][1]["file"] = "img/zero.dng"
+    save(cap, m)
+    check_refused(cap, capsys, "zero.dng", "images[1].file", "every site of the mosaic is 0")
+
+
 def test_images_of_different_sizes(cap, capsys):
     m = manifest(cap)
     write_exr(cap / m["images"][7]["file"], np.full((3, 8, 9), 0.1, np.float32))

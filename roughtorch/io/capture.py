@@ -10,7 +10,8 @@ Normative contract: ``../shared/spec/capture-format.md``.  Validation runs in tw
    pattern object or, as a documented extension, in the image entry), light indices against ``lights``,
    camera block (:func:`roughtorch.calib.camera.camera_from_dict`), files exist, polarization groups are
    complete (a cross/parallel pair, a series of >= 3 polarizer angles, or ``none``), no mix of pattern and
-   one-light-at-a-time (OLAT) entries.
+   one-light-at-a-time (OLAT) entries.  The ``reference`` extension (a patch of known albedo, see
+   :class:`Reference`) must lie inside the image and be non-empty.
 
 Every failure raises :class:`~roughtorch.errors.CaptureError` whose one-line message names the file, the
 JSON path of the field (e.g. ``images[3].polarization``) and what was expected.  No other exception
@@ -49,6 +50,7 @@ __all__ = [
     "OLAT_PATTERNS_FULL",
     "OLAT_PATTERNS_LIMITED",
     "ImageEntry",
+    "Reference",
     "PolarizationGroup",
     "Condition",
     "Capture",
@@ -201,6 +203,41 @@ class Condition:
         return [e for g in self.groups for e in g.entries]
 
 
+@dataclass(frozen=True)
+class Reference:
+    """The ``reference`` extension: a patch of known diffuse reflectance (capture.json
+    ``"reference": {"region": [u0, v0, u1, v1], "albedo": [r, g, b]}``).
+
+    Attributes:
+        region: integer pixel bounds ``(u0, v0, u1, v1)``: columns ``u0 <= u < u1``, rows ``v0 <= v < v1``
+            (half-open, like Python slices ``[v0:v1, u0:u1]``), inside the image.
+        albedo: the patch's diffuse reflectance per channel ``(r, g, b)``, each in (0, 1] (e.g. a
+            calibrated grey card or a Spectralon tile).
+    """
+
+    region: tuple[int, int, int, int]
+    albedo: tuple[float, float, float]
+
+    def slices(self) -> tuple[slice, slice]:
+        """``(rows, columns)`` slices of the patch."""
+        u0, v0, u1, v1 = self.region
+        return slice(v0, v1), slice(u0, u1)
+
+
+def _reference(value: dict, width: int, height: int, file) -> Reference:
+    """Semantic checks of ``reference`` after the schema (integers, 4 and 3 items, albedo in (0, 1])."""
+    u0, v0, u1, v1 = (int(x) for x in value["region"])
+    if not (u0 < u1 and v0 < v1):
+        raise _err(f"expected u0 < u1 and v0 < v1 (a non-empty patch), got {[u0, v0, u1, v1]}", file, "reference.region")
+    if u1 > width or v1 > height:
+        raise _err(f"patch {[u0, v0, u1, v1]} extends beyond the {width}x{height} image: expected u1 <= {width} "
+                   f"and v1 <= {height}", file, "reference.region")
+    albedo = tuple(float(x) for x in value["albedo"])
+    if not all(math.isfinite(a) for a in albedo):
+        raise _err(f"expected finite reflectances in (0, 1], got {list(albedo)}", file, "reference.albedo")
+    return Reference(region=(u0, v0, u1, v1), albedo=albedo)  # type: ignore[arg-type]
+
+
 def polarization_key(pol: str | float) -> str:
     """Canonical text of a polarization: ``cross``/``parallel``/``none`` or the angle, e.g. ``45``."""
     if isinstance(pol, str):
@@ -225,6 +262,7 @@ class Capture:
         olat: True for one-light-at-a-time captures.
         extra: unknown top-level fields (kept in the report).
         warnings: notes found while validating (non-fatal).
+        reference: the albedo reference patch (:class:`Reference`), or None.
     """
 
     path: Path
@@ -244,6 +282,7 @@ class Capture:
     olat: bool
     extra: dict = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    reference: Reference | None = None
 
     # ------------------------------------------------------------------------------------ derived facts
     @property
@@ -448,6 +487,7 @@ def _parse_manifest(data: Any, file: Path, root: Path, check_files: bool) -> Cap
         lights = read_lights_csv(lights_file)
     coverage = float(data["coverage_deg"]) if "coverage_deg" in data else None
     mask = _resolve(root, data["mask"], file, "mask", must_exist=check_files) if "mask" in data else None
+    reference = _reference(data["reference"], width, height, file) if "reference" in data else None
 
     entries: list[ImageEntry] = []
     for i, d in enumerate(data["images"]):
@@ -542,7 +582,7 @@ def _parse_manifest(data: Any, file: Path, root: Path, check_files: bool) -> Cap
     return Capture(
         path=file, root=root, manifest=data, setup=setup, camera=camera, width=width, height=height,
         lights=lights, lights_file=lights_file, coverage_deg=coverage, mask=mask, dark=dark, images=entries,
-        conditions=conditions, olat=olat, extra=extra, warnings=warnings,
+        conditions=conditions, olat=olat, extra=extra, warnings=warnings, reference=reference,
     )
 
 
