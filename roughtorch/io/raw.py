@@ -96,7 +96,8 @@ class RawMosaic:
         mosaic: float32 ``(H, W)`` raw code values (rawpy ``raw_image_visible``), not normalised.
         cfa: int ``(2, 2)`` colour of each site of the repeating block at the top-left: 0 = R, 1 = G, 2 = B.
         black_level: float64 ``(2, 2)`` black level of each CFA site.
-        white_level: float, the saturation code value.
+        white_level: float, the saturation code value used for decoding: the file's white level, clipped to
+            the top of its linearisation curve (module docstring).
         saturation: bool ``(H, W)``, True where ``mosaic >= white_level``.
         camera_white_balance: float64 ``(3,)`` as-shot R, G, B gains normalised to G = 1, or None.
         daylight_white_balance: float64 ``(3,)`` daylight gains normalised to G = 1, or None.
@@ -241,6 +242,42 @@ def _rawpy_fields(rawpy, p: Path, field: str | None = None) -> dict:
     return fields
 
 
+def _white_level(p: Path, white: float, curve_max: float | None, black: np.ndarray, warnings: list[str],
+                 field: str | None) -> float:
+    """The decoding white level: the file's, clipped to the top of its linearisation curve (module docstring)."""
+    if curve_max is not None and np.isfinite(white) and black.max() < curve_max < white:
+        warnings.append(f"{p.name}: linearisation curve tops out at {curve_max:g}, below the white level "
+                        f"{white:g}: white level clipped to {curve_max:g}")
+        white = curve_max
+    if not np.isfinite(white) or white <= black.max():
+        raise _fail(p, f"corrupt RAW: white level {white} not above black levels {black.ravel().tolist()}", field)
+    return white
+
+
+def _check_codes(p: Path, mosaic: np.ndarray, file_white: float, field: str | None) -> None:
+    """Refuse a mosaic that is 0 everywhere or holds codes beyond the white level's bit depth (what LibRaw
+    returns for a truncated file: uninitialised memory)."""
+    top = int(mosaic.max())
+    if top == 0:
+        raise _fail(p, "truncated or corrupt RAW: every site of the mosaic is 0", field)
+    cap = 2 ** max(1, int(np.ceil(np.log2(file_white + 1)))) - 1
+    if top > cap:
+        raise _fail(p, f"truncated or corrupt RAW: mosaic holds code {top}, beyond the {cap} that white level "
+                       f"{file_white:g} allows", field)
+
+
+def _crop_valid(p: Path, shape: tuple[int, int], crop, warnings: list[str]) -> np.ndarray:
+    """bool ``(H, W)``: True inside the DNG default crop ``(y0, x0, y1, x1)`` (everywhere without one)."""
+    valid = np.ones(shape, dtype=bool)
+    if crop is not None:
+        y0, x0, y1, x1 = crop
+        valid[:] = False
+        valid[y0:y1, x0:x1] = True
+        warnings.append(f"{p.name}: DNG default crop {(x0, y0, x1 - x0, y1 - y0)} (x, y, width, height) inside the "
+                        f"{shape[1]}x{shape[0]} sensor image; pixels outside it are 0 and not valid")
+    return valid
+
+
 def read_raw(path: str | os.PathLike, *, field: str | None = None) -> RawMosaic:
     """Read a camera RAW file with rawpy (no post-processing): mosaic, CFA, black/white levels, WB, matrix.
 
@@ -288,27 +325,9 @@ def read_raw(path: str | os.PathLike, *, field: str | None = None) -> RawMosaic:
     black = np.array([[float(blpc[int(c)]) for c in row] for row in colours], dtype=np.float64)
     warnings: list[str] = []
     file_white = white
-    curve_max = result["curve_max"]
-    if curve_max is not None and np.isfinite(white) and black.max() < curve_max < white:
-        white = curve_max
-        warnings.append(f"{p.name}: linearisation curve tops out at {curve_max:g}, below the white level "
-                        f"{file_white:g}: white level clipped to {curve_max:g}")
-    if not np.isfinite(white) or white <= black.max():
-        raise _fail(p, f"corrupt RAW: white level {white} not above black levels {black.ravel().tolist()}", field)
-    top = int(mosaic_u.max())
-    if top == 0:
-        raise _fail(p, "truncated or corrupt RAW: every site of the mosaic is 0", field)
-    cap = 2 ** max(1, int(np.ceil(np.log2(file_white + 1)))) - 1
-    if top > cap:
-        raise _fail(p, f"truncated or corrupt RAW: mosaic holds code {top}, beyond the {cap} that white level "
-                       f"{file_white:g} allows", field)
-    valid = np.ones(mosaic_u.shape, dtype=bool)
-    if result["crop"] is not None:
-        y0, x0, y1, x1 = result["crop"]
-        valid[:] = False
-        valid[y0:y1, x0:x1] = True
-        warnings.append(f"{p.name}: DNG default crop {(x0, y0, x1 - x0, y1 - y0)} (x, y, width, height) inside the "
-                        f"{mosaic_u.shape[1]}x{mosaic_u.shape[0]} sensor image; pixels outside it are 0 and not valid")
+    white = _white_level(p, white, result["curve_max"], black, warnings, field)
+    _check_codes(p, mosaic_u, file_white, field)
+    valid = _crop_valid(p, mosaic_u.shape, result["crop"], warnings)
     if flip:
         warnings.append(f"{p.name}: file asks for orientation flip {flip}; returned in sensor orientation")
     if mat is not None and (mat.shape[0] < 3 or mat.shape[1] != 3 or not np.isfinite(mat).all()
