@@ -105,15 +105,30 @@ def atomic_write(path: str | os.PathLike, data: bytes | str, *, encoding: str = 
 
 
 # --------------------------------------------------------------------------------------------- folders
-def _lock(fd: int, blocking: bool) -> bool:
-    """flock ``fd`` exclusively; False when another process holds it (non-blocking)."""
+def _open_folder(folder: Path) -> int | None:
+    """A read-only descriptor of ``folder`` to lock, or None where folders cannot be opened or locked."""
     if fcntl is None:
+        return None
+    try:
+        return os.open(str(folder), os.O_RDONLY)
+    except OSError:
+        return None
+
+
+def _lock(fd: int | None, blocking: bool) -> bool:
+    """flock ``fd`` exclusively; False when another process holds it (non-blocking).  True without a lock."""
+    if fd is None or fcntl is None:
         return True
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | (0 if blocking else fcntl.LOCK_NB))
     except OSError:
         return False
     return True
+
+
+def _close(fd: int | None) -> None:
+    if fd is not None:
+        os.close(fd)
 
 
 def _prefixes(name: str) -> tuple[str, str]:
@@ -140,9 +155,9 @@ def remove_stale_temporaries(out: str | os.PathLike, *, older_than_s: float = ST
             continue
         try:
             age = now - entry.stat().st_mtime
-            fd = os.open(str(entry), os.O_RDONLY)
         except OSError:
             continue
+        fd = _open_folder(entry)
         try:
             if not _lock(fd, blocking=False):
                 left.append((entry, "in use by a running process (locked)"))
@@ -156,7 +171,7 @@ def remove_stale_temporaries(out: str | os.PathLike, *, older_than_s: float = ST
             else:
                 removed.append(entry)
         finally:
-            os.close(fd)
+            _close(fd)
     return removed, left
 
 
@@ -191,7 +206,7 @@ def atomic_directory(out: str | os.PathLike, *, overwrite: bool = False,
     parent.mkdir(parents=True, exist_ok=True)
     removed, left = remove_stale_temporaries(out, older_than_s=older_than_s)
     tmp = Path(tempfile.mkdtemp(prefix=_prefixes(out.name)[0], dir=str(parent)))
-    fd = os.open(str(tmp), os.O_RDONLY)
+    fd = _open_folder(tmp)
     try:
         _lock(fd, blocking=True)  # a new folder: nobody else holds it
         os.chmod(tmp, umask_mode(0o777))
@@ -215,4 +230,4 @@ def atomic_directory(out: str | os.PathLike, *, overwrite: bool = False,
             shutil.rmtree(tmp, ignore_errors=True)
             raise
     finally:
-        os.close(fd)
+        _close(fd)
