@@ -98,9 +98,8 @@ def atomic_write(path: str | os.PathLike, data: bytes | str, *, encoding: str = 
     else:
         raise TypeError(f"atomic_write {path}: expected bytes or str, got {type(data).__name__}")
     p = Path(path)
-    with atomic_file(p) as tmp:
-        with open(tmp, "wb") as fh:
-            fh.write(payload)
+    with atomic_file(p) as tmp, open(tmp, "wb") as fh:
+        fh.write(payload)
     return p
 
 
