@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 
 import torch
 from torch import Tensor
@@ -478,7 +479,7 @@ class Estimator(Float64Module):
         w = _channel_weights(C)
         op = self.solver.operator
         m0 = op[3:6].sum(0, keepdim=True)
-        eye = torch.eye(C, dtype=torch.float64).tolist()
+        eye = [[float(i == j) for j in range(C)] for i in range(C)]
         rows = [channel_operator(op, w)] + [channel_operator(m0, e) for e in eye]
         if self.method == "limited" and self.gradients == "select":
             rows += [channel_operator(s, w) for s in self.select_ops]
@@ -567,6 +568,17 @@ class Estimator(Float64Module):
             return N
         return min(N, self.block_pixels)
 
+    def _rows(self, ops, S, D, V, M, C: int, s: int, e: int) -> dict:
+        """The per-pixel chain on pixels ``s:e``: moment solve, finiteness, view normalisation, rows."""
+        xs = apply_operator(ops[0], S[..., s:e])
+        fin = torch.isfinite(S[..., s:e].sum(1))
+        xd = None
+        if D is not None:
+            xd = apply_operator(ops[1], D[..., s:e])
+            fin = fin & torch.isfinite(D[..., s:e].sum(1))
+        v, _ = safe_normalize(tuple(V[:, :, s:e].unbind(1)))
+        return self.estimate_rows(xs, xd, v, fin, None if M is None else M[:, s:e], C)
+
     def forward(
         self,
         specular: Tensor,
@@ -579,43 +591,90 @@ class Estimator(Float64Module):
         N = H * W
         S = specular.reshape(B, P * C, N)
         D = None if diffuse is None or self.diffuse_solver is None else diffuse.reshape(B, P * C, N)
-        vn, _ = safe_normalize(tuple(view.to(specular).reshape(view.shape[0], 3, N).unbind(1)))
-        m = None if mask is None else mask.to(specular.device).reshape(mask.shape[0], N)
+        V = view.to(specular).reshape(view.shape[0], 3, N)
+        M = None if mask is None else mask.to(specular.device).reshape(mask.shape[0], N)
         op_s, op_d = self._operators(C, specular.dtype)
-        op_s, op_d = op_s.to(specular.device), None if op_d is None else op_d.to(specular.device)
+        ops = (op_s.to(specular.device), None if op_d is None else op_d.to(specular.device))
         n = self._block(specular, N, specular, diffuse, view)
-        out: dict[str, Tensor] = {}
-        for s in range(0, N, n):
-            e = min(N, s + n)
-            xs = apply_operator(op_s, S[..., s:e])
-            fin = torch.isfinite(S[..., s:e].sum(1))
-            xd = None
-            if D is not None:
-                xd = apply_operator(op_d, D[..., s:e])
-                fin = fin & torch.isfinite(D[..., s:e].sum(1))
-            v = tuple(c[..., s:e] for c in vn)
-            rows = self.estimate_rows(xs, xd, v, fin, None if m is None else m[:, s:e], C)
-            if n == N:
-                out = {k: _stacked(r) for k, r in rows.items()}
-                break
-            if not out:
-                out = {k: specular.new_empty((B, r.shape[1], N), dtype=r.dtype) if isinstance(r, Tensor)
-                       else specular.new_empty((B, len(r), N), dtype=r[0].dtype) for k, r in rows.items()}
-            for k, r in rows.items():
-                if isinstance(r, Tensor):
-                    out[k][:, :, s:e] = r
-                else:
-                    for i, row in enumerate(r):
-                        out[k][:, i, s:e] = row
+        if n == N:  # one block: autograd, export, compile and non-CPU devices
+            rows = self._rows(ops, S, D, V, M, C, 0, N)
+            out = {k: _finite(_stacked(r)) for k, r in rows.items()}
+        else:
+            out = _run_blocks(lambda s, e: self._rows(ops, S, D, V, M, C, s, e), B, N, n, specular)
         maps = {k: t.reshape(B, t.shape[1], H, W) for k, t in out.items()}
         if "diffuse_albedo" not in maps:
             maps["diffuse_albedo"] = specular.new_zeros(B, C, H, W)
             maps["diffuse_normal"] = specular.new_zeros(B, 3, H, W)
             maps["diffuse_normals"] = specular.new_zeros(B, 3 * C, H, W)
-        for k, t in maps.items():  # safety net: a finite output is part of the contract
-            if torch.is_floating_point(t):
-                maps[k] = torch.nan_to_num(t, nan=0.0, posinf=0.0, neginf=0.0)
         return maps
+
+
+def _finite(t: Tensor) -> Tensor:
+    """The safety net of the contract (every output value finite): NaN/Inf -> 0 (a no-op on valid maps)."""
+    return torch.nan_to_num(t, nan=0.0, posinf=0.0, neginf=0.0) if torch.is_floating_point(t) else t
+
+
+_POOLS: dict[int, ThreadPoolExecutor] = {}
+
+
+def _worker_init() -> None:
+    torch.set_num_threads(1)  # per thread (OpenMP ICV / MKL local): the caller's setting is untouched
+
+
+def _pool(threads: int) -> ThreadPoolExecutor:
+    """A process-wide pool of ``threads`` workers whose torch ops run single-threaded."""
+    if threads not in _POOLS:
+        _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="roughtorch-block",
+                                             initializer=_worker_init)
+    return _POOLS[threads]
+
+
+def _run_blocks(rows_of, B: int, N: int, n: int, like: Tensor) -> dict[str, Tensor]:
+    """Evaluate ``rows_of(s, e)`` over blocks of ``n`` pixels into preallocated ``(B, K, N)`` outputs.
+
+    The blocks run on ``torch.get_num_threads()`` worker threads (of the calling thread), each running its
+    ops single-threaded: the blocks are small enough for the cache, so parallelism across blocks beats
+    splitting each small op over threads (and keeps no thread waiting at a barrier for a descheduled one
+    when the machine is loaded).  The workers follow the caller's inference/no-grad mode.
+    """
+    inference = torch.is_inference_mode_enabled()
+    out: dict[str, Tensor] = {}
+
+    def write(s: int, e: int, rows: dict) -> None:
+        for k, r in rows.items():
+            dst = out[k][:, :, s:e]
+            if isinstance(r, Tensor):
+                dst.copy_(r)
+            else:
+                for i, row in enumerate(r):
+                    dst[:, i].copy_(row)
+            if dst.is_floating_point():
+                torch.nan_to_num_(dst, nan=0.0, posinf=0.0, neginf=0.0)
+
+    def task(s: int, first: bool = False):
+        with torch.inference_mode(inference), torch.no_grad():
+            e = min(N, s + n)
+            rows = rows_of(s, e)
+            if first:
+                return rows
+            write(s, e, rows)
+            return None
+
+    threads = max(1, torch.get_num_threads())
+    starts = list(range(0, N, n))
+    run = (lambda f, *a: f(*a)) if threads == 1 else None
+    rows0 = task(0, True) if run else _pool(threads).submit(task, 0, True).result()
+    for k, r in rows0.items():
+        K, dtype = (r.shape[1], r.dtype) if isinstance(r, Tensor) else (len(r), r[0].dtype)
+        out[k] = like.new_empty((B, K, N), dtype=dtype)
+    write(0, min(N, n), rows0)
+    if run:
+        for s in starts[1:]:
+            task(s)
+    else:
+        for f in [_pool(threads).submit(task, s) for s in starts[1:]]:
+            f.result()
+    return out
 
 
 def _stacked(rows: list[Tensor] | Tensor) -> Tensor:

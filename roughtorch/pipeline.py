@@ -18,6 +18,7 @@ methods do not estimate a tangent); the diffuse maps only when polarization sepa
 """
 from __future__ import annotations
 
+import os
 import platform
 import sys
 import time
@@ -34,7 +35,7 @@ from .estimator import MAP_CHANNELS, REASON_TEXT, Estimator, Reason
 from .io.capture import LIMITED_SETUPS, Capture, load_capture
 from .io.load import Responses, load_responses
 
-__all__ = ["choose_method", "method_support", "build_estimator", "TiledFit", "FitResult", "fit_capture",
+__all__ = ["available_cores", "set_threads", "choose_method", "method_support", "build_estimator", "TiledFit", "FitResult", "fit_capture",
            "fit", "output_channels", "resolve_device", "refine_model_maps"]
 
 _KEEP = tuple(MAP_CHANNELS) + ("lobe_axis",)  # maps kept from the estimator (lobe_axis: for the mapping, not written)
@@ -101,6 +102,32 @@ def output_channels(method: str, has_diffuse: bool) -> dict[str, tuple[str, ...]
         out.pop("diffuse_albedo")
         out.pop("diffuse_normal")
     return out
+
+
+def available_cores() -> int:
+    """Cores this process may run on (its CPU affinity), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def set_threads(threads: int | None) -> int:
+    """Use ``threads`` cores (None: :func:`available_cores`) for this process's torch ops, the estimator's
+    block workers (:class:`~roughtorch.estimator.Estimator` runs blocks on ``torch.get_num_threads()``
+    workers) and OpenEXR's decode/encode pool.  Returns the number set.
+
+    Raises:
+        RoughtorchError: ``threads`` is not a positive integer.
+    """
+    from .io.exr import set_exr_threads
+
+    n = available_cores() if threads is None else threads
+    if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+        raise RoughtorchError(f"--threads: expected a positive number of threads, got {threads!r}")
+    torch.set_num_threads(n)
+    set_exr_threads(n)
+    return n
 
 
 def resolve_device(device: str | torch.device) -> torch.device:

@@ -34,6 +34,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--polarizer-fit", choices=SERIES_METHODS, default="lstsq", dest="series",
                    help="polarizer-angle series: lstsq sinusoid fit (default) or max_min (the paper's)")
     p.add_argument("--no-previews", action="store_true", help="do not write previews/*.png")
+    p.add_argument("--threads", type=int, default=None, metavar="N",
+                   help="cores to use for decoding, the estimator and encoding (default: all this process may use)")
     p.add_argument("--model", choices=("ward", "beckmann", "ggx", "blinn_phong", "ashikhmin_shirley"),
                    help="also write brdf_<model>.exr (the model's parameters), surface_normal.exr, surface_tangent.exr "
                    "and mapping_mask.exr from view- and stage-aware look-up tables (roughtorch.mapping)")
@@ -71,6 +73,9 @@ def run(args: argparse.Namespace) -> int:
         raise RoughtorchError("--refine: needs --model (it refines the model's parameters)")
     if getattr(args, "refine_iterations", 1) < 1:
         raise RoughtorchError(f"--refine-iterations: expected a positive integer, got {args.refine_iterations}")
+    from ..pipeline import set_threads
+
+    set_threads(getattr(args, "threads", None))
     post = _add_model_maps(args) if getattr(args, "model", None) else None
     res = fit(args.capture, args.out, method=args.method, device=args.device, quiet=args.quiet,
               overwrite=args.overwrite, tile=args.tile, series=args.series, previews=not args.no_previews,

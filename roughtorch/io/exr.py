@@ -38,7 +38,7 @@ from ..errors import ShapeError
 from .atomic import atomic_file
 from .images import Image, _check_file, _fail, _one_line, select_channels
 
-__all__ = ["read_exr", "write_exr"]
+__all__ = ["read_exr", "write_exr", "set_exr_threads"]
 
 _EXR_MAGIC = b"\x76\x2f\x31\x01"
 _FD_LOCK = threading.Lock()
@@ -92,6 +92,17 @@ def _library_reason(text: str, path: Path) -> str:
             reason = ln
             break
     return _one_line(reason.replace(str(path), "").lstrip(": "))
+
+
+def set_exr_threads(threads: int) -> None:
+    """Size OpenEXR's global worker pool, which decodes and encodes a file's line blocks in parallel.
+
+    ``0`` decodes in the calling thread only (OpenEXR's default); ``n >= 1`` adds a pool of ``n`` workers
+    (OpenEXR's ``setGlobalThreadCount``).  A process-wide setting: applications and the CLI set it once.
+    """
+    import OpenEXR
+
+    OpenEXR.set_global_thread_count(max(0, int(threads)))
 
 
 def read_exr(path: str | os.PathLike, *, channels: Sequence[str] | None = None,

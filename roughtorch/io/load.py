@@ -146,11 +146,34 @@ class _Reader:
         return self._darks[key]
 
     def merged(self, entries: list[ImageEntry]) -> tuple[np.ndarray, np.ndarray]:
-        """HDR merge of the exposures of one group -> (float32 (C, H, W), invalid (H, W))."""
+        """HDR merge of the exposures of one group -> (float32 (C, H, W), invalid (H, W)).
+
+        Works in place on the decoded images (one decoded image plus the accumulators are alive at a
+        time).  A single exposure needs no weights: ``x = value / exposure - dark``, invalid where bad or
+        saturated (the weighted mean of one sample is the sample).
+        """
+        if len(entries) == 1:
+            e = entries[0]
+            im = self.image(e)
+            bad = self.bad(im)
+            x = im.data if (im.data.flags.writeable and im.data.dtype == np.float32) else im.data.astype(np.float32)
+            if e.exposure != 1:
+                x *= np.float32(1.0 / e.exposure)
+            d = self.dark(e.polarization)
+            if d is not None:
+                x -= d[0]
+                bad = bad | d[1]
+            if im.saturation is not None:
+                sat_only = im.saturation & ~bad
+                self.counts["saturated in every exposure"] += int(np.count_nonzero(sat_only))
+                bad = bad | im.saturation
+            if bad.any():
+                x[:, bad] = 0
+            return x, bad
         num = den = None
         all_sat = None
         any_ok = None
-        for e in entries:  # in place: one decoded image plus the accumulators are alive at a time
+        for e in entries:
             im = self.image(e)
             bad = self.bad(im)
             x = im.data if (im.data.flags.writeable and im.data.dtype == np.float32) else im.data.astype(np.float32)
@@ -275,8 +298,12 @@ def load_responses(capture: Capture, *, series: str = "lstsq",
         return s, d
 
     def track_peak(x: np.ndarray, bad: np.ndarray) -> float:
+        """Largest value over valid (object) pixels: one reduction over channels, no gathered copy."""
         sel = ~bad if mask is None else (~bad & mask)
-        return float(x[:, sel].max()) if sel.any() else -np.inf
+        if not sel.any():
+            return -np.inf
+        top = x.max(axis=0) if x.shape[0] > 1 else x[0]
+        return float(np.max(top, where=sel, initial=-np.inf))
 
     if not capture.olat:
         for p, cond in enumerate(capture.conditions):
