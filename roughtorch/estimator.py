@@ -392,6 +392,7 @@ class Estimator(Float64Module):
         self.min_variance = float(min_variance)
         self.require_diffuse = bool(require_diffuse)
         self.block_pixels = _DEFAULT_BLOCK
+        self._operator_cache: dict = {}  # (C, dtype, device) -> fused operators (:meth:`_operators`)
         probe = MomentSolver(patterns, require=())
         if method == "auto":
             if all(probe.determined[k] for k in UNKNOWNS):
@@ -474,8 +475,13 @@ class Estimator(Float64Module):
 
         Specular rows: the 9 luminance unknowns, then each channel's ``M0``, then (limited, ``select``) the
         9 luminance unknowns of each of the four sub-solves.  Diffuse rows: each channel's ``M1_x, M1_y,
-        M1_z, M0``.
+        M1_z, M0``.  Cached per ``(C, dtype, device)`` outside tracing (export/compile build them in the graph).
         """
+        tracing = torch.compiler.is_compiling() or torch.compiler.is_exporting() or torch.onnx.is_in_onnx_export()
+        key = (C, dtype, self.solver.operator.device)
+        cache = self._operator_cache
+        if not tracing and key in cache:
+            return cache[key]
         w = _channel_weights(C)
         op = self.solver.operator
         m0 = op[3:6].sum(0, keepdim=True)
@@ -489,6 +495,8 @@ class Estimator(Float64Module):
             d = self.diffuse_solver.operator
             d4 = torch.cat([d[0:3], d[3:6].sum(0, keepdim=True)])
             diff = torch.cat([channel_operator(d4, e) for e in eye]).to(dtype)
+        if not tracing:
+            cache[key] = (spec, diff)
         return spec, diff
 
     # ----------------------------------------------------------------------------------------- rows
@@ -568,16 +576,24 @@ class Estimator(Float64Module):
             return N
         return min(N, self.block_pixels)
 
-    def _rows(self, ops, S, D, V, M, C: int, s: int, e: int) -> dict:
-        """The per-pixel chain on pixels ``s:e``: moment solve, finiteness, view normalisation, rows."""
-        xs = apply_operator(ops[0], S[..., s:e])
-        fin = torch.isfinite(S[..., s:e].sum(1))
+    def block_maps(self, ops: tuple[Tensor, Tensor | None], S: Tensor, D: Tensor | None, V: Tensor,
+                   M: Tensor | None, C: int) -> dict:
+        """The per-pixel chain on one block of pixel rows: moment solve, finiteness, view normalisation,
+        :meth:`estimate_rows`.
+
+        Args:
+            ops: the fused operators of :meth:`_operators` (in the responses' dtype and device).
+            S, D: ``(B, P*C, n)`` specular / diffuse responses (D may be None); V: ``(B|1, 3, n)`` views;
+                M: ``(B|1, n)`` object mask or None.
+        """
+        xs = apply_operator(ops[0], S)
+        fin = torch.isfinite(S.sum(1))
         xd = None
         if D is not None:
-            xd = apply_operator(ops[1], D[..., s:e])
-            fin = fin & torch.isfinite(D[..., s:e].sum(1))
-        v, _ = safe_normalize(tuple(V[:, :, s:e].unbind(1)))
-        return self.estimate_rows(xs, xd, v, fin, None if M is None else M[:, s:e], C)
+            xd = apply_operator(ops[1], D)
+            fin = fin & torch.isfinite(D.sum(1))
+        v, _ = safe_normalize(tuple(V.unbind(1)))
+        return self.estimate_rows(xs, xd, v, fin, M, C)
 
     def forward(
         self,
@@ -593,14 +609,17 @@ class Estimator(Float64Module):
         D = None if diffuse is None or self.diffuse_solver is None else diffuse.reshape(B, P * C, N)
         V = view.to(specular).reshape(view.shape[0], 3, N)
         M = None if mask is None else mask.to(specular.device).reshape(mask.shape[0], N)
-        op_s, op_d = self._operators(C, specular.dtype)
-        ops = (op_s.to(specular.device), None if op_d is None else op_d.to(specular.device))
+        ops = self._operators(C, specular.dtype)
         n = self._block(specular, N, specular, diffuse, view)
         if n == N:  # one block: autograd, export, compile and non-CPU devices
-            rows = self._rows(ops, S, D, V, M, C, 0, N)
+            rows = self.block_maps(ops, S, D, V, M, C)
             out = {k: _finite(_stacked(r)) for k, r in rows.items()}
         else:
-            out = _run_blocks(lambda s, e: self._rows(ops, S, D, V, M, C, s, e), B, N, n, specular)
+            def rows_of(s: int, e: int) -> dict:
+                return self.block_maps(ops, S[..., s:e], None if D is None else D[..., s:e], V[..., s:e],
+                                       None if M is None else M[:, s:e], C)
+
+            out = _run_blocks(rows_of, B, N, n, specular)
         maps = {k: t.reshape(B, t.shape[1], H, W) for k, t in out.items()}
         if "diffuse_albedo" not in maps:
             maps["diffuse_albedo"] = specular.new_zeros(B, C, H, W)

@@ -1,25 +1,33 @@
-"""Benchmark ``roughtorch fit`` on a large capture: peak RSS and wall time (not run by the tests).
+"""Benchmark ``roughtorch fit`` against decoding its own images: wall time, ratio, peak RSS (not a test).
 
-Writes a synthetic capture (default 24 megapixels, 18 images: the 9 SH conditions as cross/parallel
-pairs, one luminance channel ``Y``, float32 EXR) into ``--work``, then runs ``python -m roughtorch fit`` in a
-child process and reports its wall time and peak resident memory (``getrusage(RUSAGE_CHILDREN)``), next
-to the size of the decoded inputs, so one can check that peak memory stays bounded by the inputs (the
-fit streams images into the per-condition responses and runs the estimator over tiles).
+Writes a synthetic capture into ``--work`` (default 24 megapixels, one luminance channel ``Y``, the 9 SH
+conditions as 18 cross/parallel float32 EXR images; ``--setup lcd_panel`` writes the 7 limited-coverage
+conditions of eq. 9 as 14 images), then in the same run, alternating, ``--repeats`` times each:
 
-    python scripts/bench_fit.py                      # 24 MP, 18 images
-    python scripts/bench_fit.py --megapixels 4 --channels 3 --device cuda
+- **decode**: a child process that only decodes the same EXR files with the OpenEXR binding (its pool sized
+  to ``--threads`` like the fit's) -- the floor a fit cannot beat;
+- **fit**: ``python -m roughtorch fit`` in a child process (``--threads``), its wall time and peak resident
+  memory (``getrusage(RUSAGE_CHILDREN)`` of a fresh child each time).
+
+Prints the medians, the fit/decode ratio, the peak RSS against the decoded-input size, and the fit's own
+phase timings from ``report.json``.
+
+    python scripts/bench_fit.py                                  # 24 MP, Y, 18 images
+    python scripts/bench_fit.py --size 2064x2064 --channels 3    # 2064², RGB
+    python scripts/bench_fit.py --size 2064x2064 --channels 3 --setup lcd_panel
 
 Image content: a sphere with Lambertian diffuse moments (M0 = rho, M1 = 2/3 rho n, M2 = rho/4 (I + nn^T))
 plus an isotropic specular lobe around the mirror direction (sigma = 0.15), rendered row-block by
-row-block through the exact forward model :func:`roughtorch.moments.responses_from_moments`.
+row-block through the exact forward model :func:`roughtorch.moments.responses_from_moments`, with
+photo-like noise (``--noise``, relative) so that the files compress like photographs.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import math
-import resource
 import shutil
+import statistics
 import subprocess
 import sys
 import time
@@ -30,7 +38,7 @@ import torch
 
 from roughtorch.io import write_exr
 from roughtorch.moments import responses_from_moments
-from roughtorch.patterns import SH_9, PatternSet
+from roughtorch.patterns import LIMITED_7, SH_9, PatternSet
 
 
 def _block_moments(rows: np.ndarray, H: int, W: int):
@@ -53,15 +61,18 @@ def _block_moments(rows: np.ndarray, H: int, W: int):
     return spec, diff
 
 
-def write_bench_capture(root: Path, megapixels: float, channels: int) -> tuple[int, int]:
-    W = int(round(math.sqrt(megapixels * 1e6 * 1.5)))
-    H = int(round(megapixels * 1e6 / W))
-    ps = PatternSet.from_specs(SH_9)
+def write_bench_capture(root: Path, W: int, H: int, channels: int, setup: str = "continuous",
+                        noise: float = 0.005, seed: int = 0) -> list[Path]:
+    """Write the capture (module docstring); returns the image files."""
+    names_p = SH_9 if setup == "continuous" else LIMITED_7
+    ps = PatternSet.from_specs(names_p)
     (root / "img").mkdir(parents=True, exist_ok=True)
     names = ("R", "G", "B") if channels == 3 else ("Y",)
-    entries = []
-    par = np.empty((len(SH_9), H, W), np.float32)
-    cross = np.empty((len(SH_9), H, W), np.float32)
+    gains = np.array([0.9, 0.7, 0.5] if channels == 3 else [1.0], np.float32)[:, None, None]
+    entries, files = [], []
+    P = len(names_p)
+    par = np.empty((P, H, W), np.float32)
+    cross = np.empty((P, H, W), np.float32)
     for r0 in range(0, H, 256):  # every pattern from one moment evaluation per row block
         rows = np.arange(r0, min(r0 + 256, H))
         spec, diff = _block_moments(rows, H, W)
@@ -69,51 +80,108 @@ def write_bench_capture(root: Path, megapixels: float, channels: int) -> tuple[i
         D = responses_from_moments(ps, *diff).permute(2, 0, 1).numpy()
         par[:, rows] = D / 2 + S
         cross[:, rows] = D / 2
-    for p, pat in enumerate(SH_9):
+    rng = np.random.default_rng(seed)
+    for p, pat in enumerate(names_p):
         for pol, img in (("parallel", par[p]), ("cross", cross[p])):
             f = f"img/p{p}_{pol}.exr"
-            write_exr(root / f, np.broadcast_to(img, (channels, H, W)), names)
+            x = img[None] * gains
+            if noise > 0:  # photo-like: relative noise, so the files compress like photographs
+                x = x * (1 + noise * rng.standard_normal(x.shape, dtype=np.float32))
+            write_exr(root / f, np.clip(x, 0, None).astype(np.float32), names)
             entries.append({"file": f, "pattern": pat, "polarization": pol})
-        print(f"  wrote condition {p + 1}/9", flush=True)
-    m = {"format": "roughtorch.capture/1", "setup": "continuous",
+            files.append(root / f)
+        print(f"  wrote condition {p + 1}/{P}", flush=True)
+    m = {"format": "roughtorch.capture/1", "setup": setup,
          "camera": {"model": "orthographic", "width": W, "height": H, "view": [0, 0, 1], "up": [0, 1, 0]},
          "images": entries}
+    if setup != "continuous":
+        m["coverage_deg"] = 50.0
     (root / "capture.json").write_text(json.dumps(m, indent=1))
-    return H, W
+    return files
+
+
+_DECODE = """
+import sys
+import OpenEXR
+OpenEXR.set_global_thread_count(int(sys.argv[1]))
+for f in sys.argv[2:]:
+    with OpenEXR.File(f, separate_channels=True) as exr:
+        [c.pixels for c in exr.channels().values()]
+"""
+
+
+def _child(cmd: list[str]) -> tuple[float, float, subprocess.CompletedProcess]:
+    """Wall time and peak RSS (GiB) of a fresh child process."""
+    import os
+
+    t = time.perf_counter()
+    pid = os.fork()
+    if pid == 0:  # the child execs the command; its own rusage gives a clean peak
+        try:
+            os.execvp(cmd[0], cmd)
+        finally:
+            os._exit(127)
+    _, status, ru = os.wait4(pid, 0)
+    wall = time.perf_counter() - t
+    return wall, ru.ru_maxrss / 2**20, os.waitstatus_to_exitcode(status)
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--megapixels", type=float, default=24.0)
+    ap.add_argument("--size", default="6000x4000", help="WxH (default 6000x4000, 24 MP)")
     ap.add_argument("--channels", type=int, choices=(1, 3), default=1)
+    ap.add_argument("--setup", choices=("continuous", "lcd_panel"), default="continuous")
+    ap.add_argument("--noise", type=float, default=0.005, help="relative image noise (default 0.005)")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--tile", type=int, default=256)
+    ap.add_argument("--threads", type=int, default=None, help="--threads of the fit and of the decoder")
+    ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--work", type=Path, default=Path("bench_fit_work"))
     ap.add_argument("--keep", action="store_true", help="keep the capture and the output")
+    ap.add_argument("--reuse", action="store_true", help="reuse a capture already in --work")
     args = ap.parse_args()
+    W, H = (int(v) for v in args.size.lower().split("x"))
     cap, out = args.work / "capture", args.work / "out"
-    shutil.rmtree(args.work, ignore_errors=True)
-    t = time.perf_counter()
-    print(f"writing a {args.megapixels:g}-megapixel, 18-image capture ({args.channels} channel(s)) ...", flush=True)
-    H, W = write_bench_capture(cap, args.megapixels, args.channels)
-    print(f"  {W}x{H} in {time.perf_counter() - t:.1f} s", flush=True)
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    t = time.perf_counter()
-    r = subprocess.run([sys.executable, "-m", "roughtorch", "fit", str(cap), "--out", str(out), "--quiet",
-                        "--device", args.device, "--tile", str(args.tile)])
-    wall = time.perf_counter() - t
-    peak_kib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    if r.returncode != 0:
-        print(f"fit failed with exit status {r.returncode}")
-        return r.returncode
-    inputs = 18 * H * W * args.channels * 4
+    if not (args.reuse and (cap / "capture.json").exists()):
+        shutil.rmtree(args.work, ignore_errors=True)
+        t = time.perf_counter()
+        print(f"writing a {W}x{H} {args.setup} capture ({args.channels} channel(s)) ...", flush=True)
+        files = write_bench_capture(cap, W, H, args.channels, args.setup, args.noise)
+        print(f"  {len(files)} images in {time.perf_counter() - t:.1f} s", flush=True)
+    else:
+        files = sorted((cap / "img").glob("*.exr"))
+    threads = args.threads or len(__import__("os").sched_getaffinity(0))
+    decode, fit, rss = [], [], []
+    for _ in range(args.repeats):
+        wall, _, code = _child([sys.executable, "-c", _DECODE, str(threads)] + [str(f) for f in files])
+        if code != 0:
+            print(f"decode failed with exit status {code}")
+            return 1
+        decode.append(wall)
+        shutil.rmtree(out, ignore_errors=True)
+        wall, peak, code = _child([sys.executable, "-m", "roughtorch", "fit", str(cap), "--out", str(out),
+                                   "--quiet", "--device", args.device, "--tile", str(args.tile),
+                                   "--threads", str(threads)])
+        if code != 0:
+            print(f"fit failed with exit status {code}")
+            return code
+        fit.append(wall)
+        rss.append(peak)
+    med = statistics.median
+    inputs = len(files) * H * W * args.channels * 4
     report = json.loads((out / "report.json").read_text())
-    print(f"pixels:            {H * W / 1e6:.1f} MP ({W}x{H}), 18 images, {args.channels} channel(s)")
+    tm = report["timings"]
+    print(f"capture:           {W}x{H} ({H * W / 1e6:.1f} MP), {len(files)} images, {args.channels} channel(s), "
+          f"{args.setup}, {threads} thread(s), median of {args.repeats}")
     print(f"decoded inputs:    {inputs / 2**30:.2f} GiB")
-    print(f"fit wall time:     {wall:.1f} s  (load {report['timings']['load_s']:.1f} s, "
-          f"estimate {report['timings']['fit_s']:.1f} s, rest = writing outputs and start-up)")
-    print(f"peak RSS (child):  {peak_kib / 2**20:.2f} GiB  ({peak_kib * 1024 / inputs:.2f} x the decoded inputs)"
-          + ("" if before == 0 else "  [includes earlier children]"))
+    print(f"decode alone:      {med(decode):.2f} s  (runs {', '.join(f'{t:.2f}' for t in decode)})")
+    rest = fit[-1] - tm["load_s"] - tm["fit_s"]
+    print(f"fit wall time:     {med(fit):.2f} s  (runs {', '.join(f'{t:.2f}' for t in fit)}); last run: load "
+          f"{tm['load_s']:.2f} s, estimate {tm['fit_s']:.2f} s, start-up + writing {rest:.2f} s")
+    print(f"fit / decode:      {med(fit) / med(decode):.2f}x  (pairwise "
+          f"{', '.join(f'{f / d:.2f}' for f, d in zip(fit, decode))})")
+    print(f"peak RSS (fit):    {med(rss):.2f} GiB = decoded inputs + {med(rss) - inputs / 2**30:.2f} GiB "
+          f"({med(rss) * 2**30 / inputs:.2f}x)")
     print(f"valid fraction:    {report['valid_fraction']:.4f}")
     if not args.keep:
         shutil.rmtree(args.work, ignore_errors=True)
