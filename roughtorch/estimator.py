@@ -51,7 +51,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
 
 import torch
 from torch import Tensor
@@ -77,6 +76,7 @@ from .statistics import (
     specular_normal,
     surface_tangent,
 )
+from .threads import map_in_workers
 from .validity import REASON_TEXT, Reason, flag, validity_flags
 
 __all__ = ["Reason", "REASON_TEXT", "Estimator", "estimate", "maps_from_moments", "MAP_CHANNELS", "METHODS",
@@ -633,30 +633,13 @@ def _finite(t: Tensor) -> Tensor:
     return torch.nan_to_num(t, nan=0.0, posinf=0.0, neginf=0.0) if torch.is_floating_point(t) else t
 
 
-_POOLS: dict[int, ThreadPoolExecutor] = {}
-
-
-def _worker_init() -> None:
-    torch.set_num_threads(1)  # per thread (OpenMP ICV / MKL local): the caller's setting is untouched
-
-
-def _pool(threads: int) -> ThreadPoolExecutor:
-    """A process-wide pool of ``threads`` workers whose torch ops run single-threaded."""
-    if threads not in _POOLS:
-        _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="roughtorch-block",
-                                             initializer=_worker_init)
-    return _POOLS[threads]
-
-
 def _run_blocks(rows_of, B: int, N: int, n: int, like: Tensor) -> dict[str, Tensor]:
     """Evaluate ``rows_of(s, e)`` over blocks of ``n`` pixels into preallocated ``(B, K, N)`` outputs.
 
-    The blocks run on ``torch.get_num_threads()`` worker threads (of the calling thread), each running its
-    ops single-threaded: the blocks are small enough for the cache, so parallelism across blocks beats
-    splitting each small op over threads (and keeps no thread waiting at a barrier for a descheduled one
-    when the machine is loaded).  The workers follow the caller's inference/no-grad mode.
+    The blocks run on :func:`roughtorch.threads.map_in_workers` (``torch.get_num_threads()`` workers of the
+    calling thread, each running its ops on one thread: the blocks are small enough for the cache, so
+    parallelism across blocks beats splitting each small op over threads).
     """
-    inference = torch.is_inference_mode_enabled()
     out: dict[str, Tensor] = {}
 
     def write(s: int, e: int, rows: dict) -> None:
@@ -670,29 +653,17 @@ def _run_blocks(rows_of, B: int, N: int, n: int, like: Tensor) -> dict[str, Tens
             if dst.is_floating_point():
                 torch.nan_to_num_(dst, nan=0.0, posinf=0.0, neginf=0.0)
 
-    def task(s: int, first: bool = False):
-        with torch.inference_mode(inference), torch.no_grad():
-            e = min(N, s + n)
-            rows = rows_of(s, e)
-            if first:
-                return rows
-            write(s, e, rows)
-            return None
+    def block(s: int) -> None:
+        e = min(N, s + n)
+        rows = rows_of(s, e)
+        if not out:  # the first block (run alone) fixes the outputs' channels and dtypes
+            for k, r in rows.items():
+                K, dtype = (r.shape[1], r.dtype) if isinstance(r, Tensor) else (len(r), r[0].dtype)
+                out[k] = like.new_empty((B, K, N), dtype=dtype)
+        write(s, e, rows)
 
-    threads = max(1, torch.get_num_threads())
-    starts = list(range(0, N, n))
-    run = (lambda f, *a: f(*a)) if threads == 1 else None
-    rows0 = task(0, True) if run else _pool(threads).submit(task, 0, True).result()
-    for k, r in rows0.items():
-        K, dtype = (r.shape[1], r.dtype) if isinstance(r, Tensor) else (len(r), r[0].dtype)
-        out[k] = like.new_empty((B, K, N), dtype=dtype)
-    write(0, min(N, n), rows0)
-    if run:
-        for s in starts[1:]:
-            task(s)
-    else:
-        for f in [_pool(threads).submit(task, s) for s in starts[1:]]:
-            f.result()
+    map_in_workers(block, [0])
+    map_in_workers(block, range(n, N, n))
     return out
 
 

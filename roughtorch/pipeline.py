@@ -34,6 +34,7 @@ from .errors import CaptureError, PatternSetError, RoughtorchError
 from .estimator import MAP_CHANNELS, REASON_TEXT, Estimator, Reason
 from .io.capture import LIMITED_SETUPS, Capture, load_capture
 from .io.load import Responses, load_responses
+from .threads import map_in_workers
 
 __all__ = ["available_cores", "set_threads", "choose_method", "method_support", "build_estimator", "TiledFit", "FitResult", "fit_capture",
            "fit", "output_channels", "resolve_device", "refine_model_maps"]
@@ -183,12 +184,12 @@ class TiledFit(nn.Module):
         out: dict[str, np.ndarray] = {}
         for k, c in self._channels(spec, diff).items():
             out[k] = np.zeros((c, H, W), dtype=np.int32 if k == "reason" else np.float32)
-        for r0, r1, c0, c1 in self.tiles(H, W):
+
+        def one(tile: tuple[int, int, int, int]) -> None:
+            r0, r1, c0, c1 = tile
             if responses.mask is not None and not responses.mask[r0:r1, c0:c1].any():
                 out["reason"][:, r0:r1, c0:c1] = int(Reason.OUTSIDE_MASK)  # nothing to fit: maps stay 0
-                if progress is not None:
-                    progress(1)
-                continue
+                return
             s = torch.from_numpy(np.ascontiguousarray(spec[:, :, r0:r1, c0:c1]))[None].to(dev)
             d = None if diff is None else torch.from_numpy(np.ascontiguousarray(diff[:, :, r0:r1, c0:c1]))[None].to(dev)
             v = torch.arange(r0, r1, dtype=torch.float64)
@@ -201,8 +202,12 @@ class TiledFit(nn.Module):
             maps = self.estimator(s, d, view, m)
             for k in out:
                 out[k][:, r0:r1, c0:c1] = maps[k][0].cpu().numpy()
-            if progress is not None:
-                progress(1)
+
+        # CPU: tiles on single-threaded workers (roughtorch.threads), one per core; the estimator then runs
+        # each tile's blocks in its worker.  Other devices: tiles in order from this thread.
+        threads = torch.get_num_threads() if dev.type == "cpu" else 1
+        map_in_workers(one, self.tiles(H, W), threads,
+                       done=None if progress is None else (lambda _: progress(1)))
         return out
 
 

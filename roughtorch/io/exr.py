@@ -179,6 +179,14 @@ def read_exr(path: str | os.PathLike, *, channels: Sequence[str] | None = None,
     if any(d.kind == "u" for d in dtypes) and any(int(a.max(initial=0)) > (1 << 24) for a in arrays
                                                   if a.dtype.kind == "u"):
         warnings.append(f"{p.name}: uint channel values above 2**24 lose precision as float32")
+    if (dx0, dy0, dx1, dy1) == (wx0, wy0, wx1, wy1):  # the common case: one converting copy per channel
+        data = np.empty((len(sel), hh, ww), dtype=np.float32)
+        for i, a in enumerate(arrays):
+            data[i] = a
+        widest = max(dtypes, key=lambda d: d.itemsize)
+        return Image(data=data, channels=sel, path=str(p), bit_depth=widest.itemsize * 8,
+                     dtype_on_disk={"float16": "float16", "float32": "float32", "uint32": "uint32"}.get(widest.name, widest.name),
+                     saturation=None, warnings=warnings, valid=np.ones((hh, ww), dtype=bool))
     data = np.zeros((len(sel), hh, ww), dtype=np.float32)
     valid = np.zeros((hh, ww), dtype=bool)
     # Intersection of data and display windows, in display-window pixel coordinates.

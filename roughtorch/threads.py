@@ -1,0 +1,70 @@
+"""Worker threads whose torch ops run single-threaded: parallelism across blocks of pixels, not inside ops.
+
+The per-pixel path works on blocks small enough to stay in the cache; splitting each of their small ops
+over OpenMP threads costs a barrier per op, and on a loaded machine a barrier waits for a descheduled
+thread (milliseconds per op).  Running whole blocks (estimator blocks, ``roughtorch fit`` tiles) on a pool
+of workers that each run their ops on one thread uses every core without barriers.  torch releases the
+GIL inside its ops, so the workers overlap.  ``torch.set_num_threads`` is per thread (OpenMP ICV, MKL
+local setting): the workers' setting leaves the caller's untouched.
+"""
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable, Iterable
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from typing import TypeVar
+
+import torch
+
+__all__ = ["worker_pool", "map_in_workers"]
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+_POOLS: dict[int, ThreadPoolExecutor] = {}
+_PREFIX = "roughtorch-worker"
+
+
+def _init() -> None:
+    torch.set_num_threads(1)
+
+
+def worker_pool(threads: int) -> ThreadPoolExecutor:
+    """The process-wide pool of ``threads`` single-threaded torch workers (created on first use)."""
+    threads = max(1, int(threads))
+    if threads not in _POOLS:
+        _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix=_PREFIX, initializer=_init)
+    return _POOLS[threads]
+
+
+def map_in_workers(fn: Callable[[T], R], items: Iterable[T], threads: int | None = None,
+                   done: Callable[[R], None] | None = None) -> list[R]:
+    """``[fn(x) for x in items]`` on :func:`worker_pool` workers, in the caller's grad/inference mode.
+
+    ``threads`` defaults to the caller's ``torch.get_num_threads()``; with 1, or when called from a worker,
+    the items run in the calling thread.  ``done(result)`` is called in the calling thread as results arrive
+    (e.g. a progress bar).  Exceptions propagate.
+    """
+    items = list(items)
+    threads = torch.get_num_threads() if threads is None else threads
+    grad, inference = torch.is_grad_enabled(), torch.is_inference_mode_enabled()
+    if threads <= 1 or not items or threading.current_thread().name.startswith(_PREFIX):
+        out = []
+        for x in items:
+            out.append(fn(x))
+            if done is not None:
+                done(out[-1])
+        return out
+
+    def run(x):
+        with torch.inference_mode(inference), torch.set_grad_enabled(grad):
+            return fn(x)
+
+    pool = worker_pool(threads)
+    futures = {pool.submit(run, x): i for i, x in enumerate(items)}
+    results: list = [None] * len(items)
+    for f in as_completed(futures):
+        results[futures[f]] = f.result()
+        if done is not None:
+            done(results[futures[f]])
+    return results
