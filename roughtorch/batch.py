@@ -9,8 +9,9 @@ see the capture and output folders at the same paths.
 
 Names: ``<name>`` is the capture folder's name.  Captures whose folder names clash are named by their
 shortest distinguishing path suffix joined with ``__`` (``objA/view1`` and ``objB/view1`` ->
-``objA__view1``, ``objB__view1``); any clash left is numbered ``-2``, ``-3``, ... in sorted path order, so
-names depend on the set of captures only, not on their order.  A capture given twice is fitted once.
+``objA__view1``, ``objB__view1``; characters other than letters, digits and ``._+-`` become ``_``); names
+that still clash (made equal by that replacement, or ``batch.json``) are numbered ``-2``, ``-3``, ... in
+sorted path order, so names depend on the set of captures only, not on the order given.  A capture given twice is fitted once.
 
 Resumable, idempotent: each output's ``report.json`` carries ``batch.input_hash`` (:func:`input_hash`: a
 SHA-256 of capture.json's content, the size and mtime of every file it references, the fit options and
@@ -47,14 +48,25 @@ import tempfile
 import time
 import uuid
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 from .errors import RoughtorchError
 
-__all__ = ["fit_many", "fit_one", "input_hash", "capture_names", "default_workers", "local_cluster",
-           "DaskMissingError", "FIT_OPTIONS", "MODELS", "BATCH_FORMAT"]
+__all__ = [
+    "BATCH_FORMAT",
+    "FIT_OPTIONS",
+    "MODELS",
+    "DaskMissingError",
+    "capture_names",
+    "dashboard_link",
+    "default_workers",
+    "fit_many",
+    "fit_one",
+    "input_hash",
+    "local_cluster",
+]
 
 BATCH_FORMAT = "roughtorch.batch/1"
 #: The models of ``--model`` (roughtorch.mapping).
@@ -121,6 +133,10 @@ def capture_names(paths: Iterable[str | Path]) -> list[tuple[str, Path]]:
             break
         for d in grow:
             depth[d] += 1
+    final_names = [name(d) for d in dirs]
+    for d in dirs:  # names only sanitising made equal ("a b", "a_b"): back to the folder name, numbered below
+        if final_names.count(name(d)) > 1:
+            depth[d] = 1
     taken: dict[str, Path] = {}
     final: dict[Path, str] = {}
     for d in sorted(dirs, key=str):  # anything still clashing (or reserved): numbered in sorted path order
@@ -224,7 +240,9 @@ def _read_report(dst: Path) -> dict | None:
 
 
 def _outputs_complete(dst: Path, rep: dict) -> bool:
-    return all((dst / f"{stem}.exr").is_file() for stem in rep.get("outputs", {}))
+    """Every map the report's batch section lists (the fit's and the postprocess's) is there."""
+    maps = rep.get("batch", {}).get("maps")
+    return bool(maps) and all((dst / f"{stem}.exr").is_file() for stem in maps)
 
 
 def _worker_address() -> str | None:
@@ -280,6 +298,7 @@ def fit_one(path: str, name: str, dst: str, options: Mapping[str, Any], postproc
             if postprocess is not None:
                 postprocess(res)
             res.report["batch"] = {"name": name, "input_hash": h, "options": dict(options),
+                                   "maps": {k: list(v) for k, v in res.channels.items()},
                                    "hash_of": "capture.json content, size and mtime of each file it references, "
                                               "fit options, roughtorch version"}
 
@@ -434,7 +453,7 @@ def fit_many(
         if on_start is not None:
             on_start(client)
         _clean_leftovers(out, (n for n, _ in named))
-        started = datetime.now(timezone.utc).isoformat(timespec="seconds")
+        started = datetime.now(UTC).isoformat(timespec="seconds")
         doc = {"format": BATCH_FORMAT, "out": str(out), "options": options, "force": bool(force),
                "scheduler": client.scheduler_info().get("address"), "workers": len(client.scheduler_info()["workers"]),
                "started": started, "finished": None, "summary": {}, "captures": []}
@@ -462,7 +481,7 @@ def fit_many(
                 bar.update(1)
                 bar.set_postfix_str(f"{n}: {rows[i]['status']}")
         doc.update(captures=rows, summary=_summary(rows),
-                   finished=datetime.now(timezone.utc).isoformat(timespec="seconds"))
+                   finished=datetime.now(UTC).isoformat(timespec="seconds"))
         _write_table(out, doc)
         return rows
     finally:
