@@ -432,7 +432,7 @@ def fit_many(
         raise RoughtorchError(f"{out}: --out: parent folder {out.resolve().parent} does not exist")
     named = capture_names(paths)
     _distributed()
-    from distributed import Client, as_completed
+    from distributed import Client
 
     own_client = own_cluster = None
     try:
@@ -455,7 +455,7 @@ def fit_many(
         _clean_leftovers(out, (n for n, _ in named))
         started = datetime.now(UTC).isoformat(timespec="seconds")
         doc = {"format": BATCH_FORMAT, "out": str(out), "options": options, "force": bool(force),
-               "scheduler": client.scheduler_info().get("address"), "workers": len(client.scheduler_info()["workers"]),
+               "scheduler": client.scheduler_info().get("address"), "workers": len(client.nthreads()),
                "started": started, "finished": None, "summary": {}, "captures": []}
         rows: list[dict] = [{"name": n, "path": str(d), "output": str(out / n), "status": "pending", "method": None,
                              "valid_fraction": None, "timings": {}, "worker": None, "error": None} for n, d in named]
@@ -463,23 +463,11 @@ def fit_many(
         futures = [client.submit(fit_one, str(d), n, str(out / n), options, post, bool(force), torch_threads,
                                  key=f"roughtorch-fit-{n}-{token}", retries=retries, pure=False) for n, d in named]
         index = {f.key: i for i, f in enumerate(futures)}
-        from tqdm import tqdm
-
-        with tqdm(total=len(rows), unit="capture", desc="captures", file=sys.stderr, leave=False,
-                  disable=not progress or not sys.stderr.isatty()) as bar:
-            for fut in as_completed(futures):
-                i = index[fut.key]
-                n, d = named[i]
-                try:
-                    rows[i] = fut.result()
-                except Exception as err:  # noqa: BLE001 - retries spent or the worker died too often
-                    rows[i] = _failed_row(n, d, out / n, err)
-                fut.release()
-                doc["captures"] = rows
-                doc["summary"] = _summary(rows)
-                _write_table(out, doc)
-                bar.update(1)
-                bar.set_postfix_str(f"{n}: {rows[i]['status']}")
+        try:
+            _collect(futures, index, named, rows, doc, out, progress)
+        except BaseException:  # interrupted: do not leave the tasks running on a shared cluster
+            client.cancel(futures)
+            raise
         doc.update(captures=rows, summary=_summary(rows),
                    finished=datetime.now(UTC).isoformat(timespec="seconds"))
         _write_table(out, doc)
@@ -491,6 +479,28 @@ def fit_many(
             own_cluster.close()
         if out.is_dir():
             _clean_leftovers(out, (n for n, _ in named))
+
+
+def _collect(futures, index, named, rows, doc, out: Path, progress: bool) -> None:
+    """Fill ``rows`` as the tasks finish, rewriting batch.json after each; a tqdm bar over captures."""
+    from distributed import as_completed
+    from tqdm import tqdm
+
+    with tqdm(total=len(rows), unit="capture", desc="captures", file=sys.stderr, leave=False,
+              disable=not progress or not sys.stderr.isatty()) as bar:
+        for fut in as_completed(futures):
+            i = index[fut.key]
+            n, d = named[i]
+            try:
+                rows[i] = fut.result()
+            except Exception as err:  # noqa: BLE001 - retries spent or the worker died too often
+                rows[i] = _failed_row(n, d, out / n, err)
+            fut.release()
+            doc["captures"] = rows
+            doc["summary"] = _summary(rows)
+            _write_table(out, doc)
+            bar.update(1)
+            bar.set_postfix_str(f"{n}: {rows[i]['status']}")
 
 
 def _summary(rows: Sequence[dict]) -> dict:

@@ -37,11 +37,11 @@ from .capture_factory import write_capture
 
 ROOT = Path(__file__).resolve().parents[1]
 GOOD = {  # output name -> (folder, write_capture arguments)
-    "a__view1": ("a/view1", dict(patterns=SH_9, size=32)),
-    "b__view1": ("b/view1", dict(patterns=SH_9, size=32, anisotropic=False)),
-    "iso7": ("iso7", dict(patterns=PAPER_ISOTROPIC_7, size=24, anisotropic=False)),
-    "series": ("series", dict(patterns=SH_9, size=24, polarization="series")),
-    "unpolarized": ("unpolarized", dict(patterns=SH_9, size=24, polarization="none")),
+    "a__view1": ("a/view1", {"patterns": SH_9, "size": 32}),
+    "b__view1": ("b/view1", {"patterns": SH_9, "size": 32, "anisotropic": False}),
+    "iso7": ("iso7", {"patterns": PAPER_ISOTROPIC_7, "size": 24, "anisotropic": False}),
+    "series": ("series", {"patterns": SH_9, "size": 24, "polarization": "series"}),
+    "unpolarized": ("unpolarized", {"patterns": SH_9, "size": 24, "polarization": "none"}),
 }
 FIT_ARGS = ["--tile", "16"]  # the same options for the single fits and the batch (several tiles per capture)
 
@@ -161,7 +161,7 @@ def test_rerun_skips_complete_outputs_force_refits_touch_refits_one(caps, first_
         _assert_identical(out / name, caps["ref"] / name)
         assert (out / name / "report.json").stat().st_mtime_ns != before[name]["report.json"]
 
-    img = sorted((caps["paths"]["iso7"] / "img").iterdir())[0]  # same bytes, new mtime: inputs may have changed
+    img = min((caps["paths"]["iso7"] / "img").iterdir())  # same bytes, new mtime: inputs may have changed
     st = img.stat()
     os.utime(img, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
     rows = fit_many(list(caps["paths"].values())[:5], out, client, tile=16)
@@ -194,7 +194,7 @@ def _stall_first_attempt(res) -> None:
 
 
 def test_worker_killed_mid_task_batch_completes(caps, cluster):
-    c, client = cluster
+    _c, client = cluster
     root = caps["root"] / "fault"
     names = ("a__view1", "iso7", "unpolarized")
     paths = [caps["paths"][n] for n in names]
@@ -223,6 +223,39 @@ def test_worker_killed_mid_task_batch_completes(caps, cluster):
     rep = json.loads((root / "out" / "slow" / "report.json").read_text())
     assert rep["batch"]["options"]["postprocess"].endswith("_stall_first_attempt")
     assert sorted(p.name for p in (root / "out").iterdir()) == sorted([r["name"] for r in rows] + ["batch.json"])
+
+
+def _fail_or_die(res) -> None:
+    """postprocess hook: counts its attempts in the capture folder; ``raise`` there: an unexpected exception,
+    ``die`` there: the worker process dies (SIGKILL of itself)."""
+    root = Path(res.capture.root)
+    if (root / "raise").exists() or (root / "die").exists():
+        with open(root / "attempts", "a") as f:
+            f.write(f"{os.getpid()}\n")
+    if (root / "raise").exists():
+        raise RuntimeError("unexpected trouble")
+    if (root / "die").exists():
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+def test_unexpected_error_retried_then_row_and_worker_deaths_give_up(caps, cluster, tmp_path):
+    """An unexpected exception is re-run ``retries`` times, then fails its row alone; a capture that kills its
+    worker every time is given up after the allowed failures (KilledWorker), with no output; the good one is fitted."""
+    _, client = cluster
+    for name, flag in (("raises", "raise"), ("dies", "die")):
+        write_capture(tmp_path / name, SH_9, size=12)
+        (tmp_path / name / flag).touch()
+    rows = fit_many([tmp_path / "raises", caps["paths"]["iso7"], tmp_path / "dies"], tmp_path / "out", client,
+                    retries=1, postprocess=_fail_or_die)
+    by = {r["name"]: r for r in rows}
+    assert by["iso7"]["status"] == "ok"
+    assert by["raises"]["status"] == "failed" and by["raises"]["error"] == "internal error: RuntimeError: unexpected trouble"
+    assert len((tmp_path / "raises" / "attempts").read_text().split()) == 2  # the first run and 1 retry
+    assert by["dies"]["status"] == "failed" and "worker died while fitting, 3 time(s)" in by["dies"]["error"]
+    assert len((tmp_path / "dies" / "attempts").read_text().split()) == 3  # allowed-failures 2 (the cluster's) + 1
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["batch.json", "iso7"]
+    table = json.loads((tmp_path / "out" / "batch.json").read_text())
+    assert table["summary"] == {"ok": 1, "skipped": 0, "failed": 2, "pending": 0} and table["finished"]
 
 
 _KILL_WHILE_WRITING = """
