@@ -65,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
         link = dashboard_link(client)
         where = args.scheduler or "a local cluster"
         print(f"roughtorch batch: {len(args.captures)} capture(s) on {where} ({info.get('address')}, "
-              f"{len(info.get('workers', {}))} worker(s))", file=sys.stdout)
+              f"{len(client.nthreads())} worker(s))", file=sys.stdout)
         print(f"  dashboard: {link}" if link else
               "  dashboard: not available (the scheduler needs bokeh>=3.1: pip install 'bokeh>=3.1')", file=sys.stdout)
         sys.stdout.flush()
