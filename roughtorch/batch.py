@@ -236,13 +236,17 @@ def _read_report(dst: Path) -> dict | None:
         rep = json.loads((dst / "report.json").read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return None
-    return rep if isinstance(rep, dict) and rep.get("format") == "roughtorch.report/1" else None
+    if not isinstance(rep, dict) or rep.get("format") != "roughtorch.report/1":
+        return None
+    if not isinstance(rep.get("batch"), dict):  # a fit's report without (or with a garbled) batch section
+        rep["batch"] = {}
+    return rep
 
 
 def _outputs_complete(dst: Path, rep: dict) -> bool:
     """Every map the report's batch section lists (the fit's and the postprocess's) is there."""
-    maps = rep.get("batch", {}).get("maps")
-    return bool(maps) and all((dst / f"{stem}.exr").is_file() for stem in maps)
+    maps = rep["batch"].get("maps")
+    return isinstance(maps, dict) and bool(maps) and all((dst / f"{stem}.exr").is_file() for stem in maps)
 
 
 def _worker_address() -> str | None:
@@ -277,9 +281,10 @@ def fit_one(path: str, name: str, dst: str, options: Mapping[str, Any], postproc
         cap = load_capture(path)
         h = input_hash(cap, options)
         prev = _read_report(out)
-        if not force and prev is not None and prev.get("batch", {}).get("input_hash") == h \
+        if not force and prev is not None and prev["batch"].get("input_hash") == h \
                 and _outputs_complete(out, prev):
-            row.update(status="skipped", method=prev.get("method", {}).get("name"),
+            method = prev.get("method")
+            row.update(status="skipped", method=method.get("name") if isinstance(method, dict) else None,
                        valid_fraction=prev.get("valid_fraction"),
                        timings={"task_s": round(time.perf_counter() - t0, 4)})
             return row
