@@ -26,7 +26,10 @@ Failures: a bad capture (a :class:`~roughtorch.errors.RoughtorchError`) fails al
 error in its row, and is not retried.  An unexpected exception is retried ``retries`` times, on any
 worker.  A worker that dies mid-task (killed, out of memory, pre-empted) is restarted by its nanny and
 the scheduler re-runs its task elsewhere, up to ``distributed.scheduler.allowed-failures`` times (set
-to ``retries`` on the local cluster made here), after which the row says so.
+to ``retries`` on the local cluster made here), after which the row says so.  On the local cluster a
+worker holds only the task it runs; on another cluster, set ``distributed.scheduler.worker-saturation: 1.0``
+on the scheduler for the same isolation (Dask's default 1.1 queues a second task on a single-threaded
+worker, and a worker's death counts against every task it holds).
 
 The table (one row per capture, in the order given) is returned and written to ``DIR/batch.json``
 after every finished capture (atomically): ``name``, ``path``, ``output``, ``status``
@@ -323,7 +326,8 @@ def fit_one(path: str, name: str, dst: str, options: Mapping[str, Any], postproc
 def local_cluster(workers: int | None = None, *, allowed_failures: int = 2, quiet: bool = True):
     """A :class:`distributed.LocalCluster` of ``workers`` (default: the cores) single-threaded worker
     processes with nannies (a killed worker is restarted), the dashboard on a free port when bokeh is
-    installed, and ``allowed-failures`` worker deaths per task before it is given up."""
+    installed, ``allowed-failures`` worker deaths per task before it is given up, and one task at a time
+    per worker (``worker-saturation`` 1.0: a dying worker takes no queued capture down with it)."""
     import logging
 
     _distributed()
@@ -331,7 +335,10 @@ def local_cluster(workers: int | None = None, *, allowed_failures: int = 2, quie
     from distributed import LocalCluster
 
     n = default_workers() if workers is None else int(workers)
-    with dask.config.set({"distributed.scheduler.allowed-failures": int(allowed_failures)}):
+    # worker-saturation 1.0: a worker holds only the task it runs (Dask's default 1.1 queues a second one on a
+    # single-threaded worker), so a worker's death counts against no other capture's allowed failures
+    with dask.config.set({"distributed.scheduler.allowed-failures": int(allowed_failures),
+                          "distributed.scheduler.worker-saturation": 1.0}):
         return LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
                             silence_logs=logging.ERROR if quiet else logging.WARNING)
 
