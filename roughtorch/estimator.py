@@ -178,7 +178,7 @@ def full_statistics(
     axis = tuple(ct * p + st * q for p, q in zip(fr["w1"], fr["q"]))
     vn = fr["vn"]
     if tangent == "halfvector":
-        t_out, _ = halfvector_tangent(a, b, c, fr)
+        t_out = halfvector_tangent(a, b, c, fr)
         tlen2 = ct * ct * vn * vn + st * st  # |axis projected onto the surface plane|^2
     else:
         t_out, tlen = surface_tangent(axis, ns)

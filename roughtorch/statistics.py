@@ -58,6 +58,7 @@ __all__ = [
     "project_2x2",
     "eig2x2_symmetric",
     "Eig2x2Symmetric",
+    "principal_axis_2x2",
     "specular_normal",
     "surface_tangent",
     "halfvector_tangent",
@@ -316,6 +317,18 @@ def eig2x2_symmetric(a: Tensor, b: Tensor, c: Tensor) -> tuple[Tensor, Tensor, T
     return m + d, m - d, torch.cos(t), torch.sin(t)
 
 
+def principal_axis_2x2(a: Tensor, b: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
+    """The major eigenvector ``(cos t, sin t)`` of ``[[a, b], [b, c]]`` alone (as :func:`eig2x2_symmetric`,
+    ``t = atan2(b, (a - c)/2) / 2`` in (-pi/2, pi/2], 0 at isotropy), without the eigenvalues.
+
+    Example:
+        >>> principal_axis_2x2(torch.tensor([0.01]), torch.tensor([0.0]), torch.tensor([0.04]))
+        (tensor([-4.3711e-08]), tensor([1.]))
+    """
+    t = 0.5 * safe_atan2(b, 0.5 * (a - c))
+    return torch.cos(t), torch.sin(t)
+
+
 class Eig2x2Symmetric(nn.Module):
     """Module form of :func:`eig2x2_symmetric`."""
 
@@ -398,7 +411,7 @@ def incidence_frame(normal: VecLike, view: VecLike) -> dict:
     return {"p": _like(p, normal), "q": _like(q, normal), "w1": _like(w1, normal), "vn": vn}
 
 
-def halfvector_tangent(a: Tensor, b: Tensor, c: Tensor, frame: dict) -> tuple[VecLike, Tensor]:
+def halfvector_tangent(a: Tensor, b: Tensor, c: Tensor, frame: dict) -> VecLike:
     """Surface tangent from the w-space covariance block pulled back through the mirror reflection.
 
     ``(a, b, c)`` is the lobe's w-space covariance block in the :func:`incidence_frame` basis ``(w1, q)``,
@@ -411,14 +424,12 @@ def halfvector_tangent(a: Tensor, b: Tensor, c: Tensor, frame: dict) -> tuple[Ve
     incidence, which the projection leaves in.
 
     Returns:
-        unit tangent (sign-normalised, layout of ``frame["p"]``) and the eigenvalue split ``l1 - l2`` of the
-        scaled pulled-back covariance (0 at isotropy).
+        the unit tangent (sign-normalised, layout of ``frame["p"]``).
     """
     vn = frame["vn"]
-    l1, l2, ct, st = eig2x2_symmetric(a * vn * vn, b * vn, c)
+    ct, st = principal_axis_2x2(a * vn * vn, b * vn, c)
     p = frame["p"]
-    t = sign_normalize_axis(_comb(ct, _c(p), st, _c(frame["q"])))
-    return _like(t, p), l1 - l2
+    return _like(sign_normalize_axis(_comb(ct, _c(p), st, _c(frame["q"]))), p)
 
 
 def luminance(x: Tensor, dim: int, weights=REC709_LUMINANCE) -> Tensor:

@@ -3,8 +3,10 @@
 For each method (``full`` with the 9 SH conditions, ``isotropic`` with the paper's 7, ``limited`` with the
 LCD set of eq. 9), RGB specular + diffuse responses of ``--size``² pixels are run through
 
-- ``Estimator`` in eager torch on the CPU (and CUDA when present), in the tiles ``roughtorch fit`` uses;
-- the same graph exported to ONNX and run with onnxruntime's CPU provider (and CUDA when present);
+- ``Estimator`` in eager torch on the CPU (and CUDA when present), called once on the whole image (it runs
+  cache-sized blocks of pixels on ``torch.get_num_threads()`` single-threaded workers);
+- the same graph exported to ONNX and run with onnxruntime's CPU provider (and CUDA when present), on the
+  ``--tile`` tiles a deployment runner feeds it;
 
 and, in the same run, the *floor*: copying the same input tensors once into preallocated buffers
 (``torch.Tensor.copy_``), the least any per-pixel estimator must pay to read its inputs.  Every figure is
@@ -21,6 +23,9 @@ the timing reflects real inputs (the per-pixel path is branch-free: its cost doe
 from __future__ import annotations
 
 import argparse
+import contextlib
+import functools
+import io
 import math
 import statistics
 import sys
@@ -50,7 +55,7 @@ def sphere_responses(patterns: PatternSet, size: int, channels: int = 3, device=
     a = torch.linalg.cross(r, torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64).expand_as(r))
     a = a / torch.linalg.vector_norm(a, dim=-1, keepdim=True).clamp_min(1e-9)
     b = torch.linalg.cross(r, a)
-    outer = lambda p, q: p[..., :, None] * q[..., None, :]  # noqa: E731
+    outer = lambda p, q: p[..., :, None] * q[..., None, :]
     s2 = 0.04 * outer(a, a) + 0.01 * outer(b, b)
     k = math.sqrt(1 - 0.05)
     m2 = s2 + k * k * outer(r, r)
@@ -94,14 +99,6 @@ def floor_time(spec, diff, view, repeats, device) -> float:
     return median_time(copy, repeats, device)
 
 
-def tiled(est: Estimator, spec, diff, view, tile: int):
-    H, W = spec.shape[-2:]
-    for r0 in range(0, H, tile):
-        for c0 in range(0, W, tile):
-            est(spec[..., r0:r0 + tile, c0:c0 + tile], diff[..., r0:r0 + tile, c0:c0 + tile],
-                view[..., r0:r0 + tile, c0:c0 + tile])
-
-
 def onnx_time(est: Estimator, spec, diff, view, repeats: int, tile: int, provider: str) -> float | None:
     try:
         import onnxruntime as ort
@@ -112,8 +109,11 @@ def onnx_time(est: Estimator, spec, diff, view, repeats: int, tile: int, provide
     if provider not in ort.get_available_providers():
         return None
     with tempfile.TemporaryDirectory() as d:
-        path = export_estimator(Path(d) / "est.onnx", est.patterns, est.method, verbose=False)
-        sess = ort.InferenceSession(str(path), providers=[provider])
+        with contextlib.redirect_stdout(io.StringIO()):  # the exporter's progress lines
+            path = export_estimator(Path(d) / "est.onnx", est.patterns, est.method)
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = torch.get_num_threads()
+        sess = ort.InferenceSession(str(path), so, providers=[provider])
     names = [o.name for o in sess.get_outputs()]
     S, D, V = (t.cpu().numpy() for t in (spec, diff, view))
     H, W = S.shape[-2:]
@@ -131,7 +131,7 @@ def onnx_time(est: Estimator, spec, diff, view, repeats: int, tile: int, provide
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--size", type=int, default=1024, help="image edge in pixels (default 1024)")
-    ap.add_argument("--tile", type=int, default=256, help="tile edge (default 256, as roughtorch fit)")
+    ap.add_argument("--tile", type=int, default=256, help="onnxruntime tile edge (default 256)")
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--methods", default="full,isotropic,limited")
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
@@ -153,8 +153,7 @@ def main(argv=None) -> int:
             est = Estimator(ps, method).to(dev).eval()
             with torch.inference_mode():
                 floor = floor_time(spec, diff, view, a.repeats, dev)
-                tile = a.tile if dev == "cpu" else a.size
-                t_eager = median_time(lambda: tiled(est, spec, diff, view, tile), a.repeats, dev)
+                t_eager = median_time(functools.partial(est, spec, diff, view), a.repeats, dev)
             valid = float(est(spec[..., :64, :64], diff[..., :64, :64], view[..., :64, :64])["mask"].mean())
             print(f"{method:9s} {len(ps)} conditions  {dev:4s} floor {mpix / floor:8.1f} Mpix/s | "
                   f"eager {mpix / t_eager:7.1f} Mpix/s ({t_eager / floor:5.1f}x floor)  [valid {valid:.2f}]")

@@ -240,7 +240,8 @@ def write_exr(path: str | os.PathLike, data: np.ndarray, channels: Sequence[str]
     if len(set(channels)) != len(channels) or not all(isinstance(c, str) and c for c in channels):
         raise ShapeError(f"write_exr: channel names must be unique non-empty strings, got {channels}")
     target = np.float16 if half else np.float32
-    pixels = {c: np.ascontiguousarray(a[i].astype(target)) for i, c in enumerate(channels)}
+    # no copy for float32 (C, H, W) maps: each channel plane is already contiguous
+    pixels = {c: np.ascontiguousarray(a[i], dtype=target) for i, c in enumerate(channels)}
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     with atomic_file(path, suffix=".part.exr") as tmp, OpenEXR.File(header, pixels) as f:
         f.write(str(tmp))
