@@ -4,8 +4,9 @@ The per-pixel path works on blocks small enough to stay in the cache; splitting 
 over OpenMP threads costs a barrier per op, and on a loaded machine a barrier waits for a descheduled
 thread (milliseconds per op).  Running whole blocks (estimator blocks, ``roughtorch fit`` tiles) on a pool
 of workers that each run their ops on one thread uses every core without barriers.  torch releases the
-GIL inside its ops, so the workers overlap.  ``torch.set_num_threads`` is per thread (OpenMP ICV, MKL
-local setting): the workers' setting leaves the caller's untouched.
+GIL inside its ops, so the workers overlap.  Each task makes sure its worker runs one thread
+(``torch.set_num_threads(1)``); OpenMP may share that setting with the calling thread, whose own
+``torch.get_num_threads()`` is restored when the work is done.
 """
 from __future__ import annotations
 
@@ -57,14 +58,21 @@ def map_in_workers(fn: Callable[[T], R], items: Iterable[T], threads: int | None
         return out
 
     def run(x):
+        if torch.get_num_threads() != 1:  # the caller may have changed the setting since the worker started
+            torch.set_num_threads(1)
         with torch.inference_mode(inference), torch.set_grad_enabled(grad):
             return fn(x)
 
     pool = worker_pool(threads)
-    futures = {pool.submit(run, x): i for i, x in enumerate(items)}
-    results: list = [None] * len(items)
-    for f in as_completed(futures):
-        results[futures[f]] = f.result()
-        if done is not None:
-            done(results[futures[f]])
+    caller = torch.get_num_threads()
+    try:
+        futures = {pool.submit(run, x): i for i, x in enumerate(items)}
+        results: list = [None] * len(items)
+        for f in as_completed(futures):
+            results[futures[f]] = f.result()
+            if done is not None:
+                done(results[futures[f]])
+    finally:  # OpenMP may share the workers' setting with this thread: give it back its own
+        if torch.get_num_threads() != caller:
+            torch.set_num_threads(caller)
     return results

@@ -1,0 +1,178 @@
+"""The estimator's fast per-pixel path: fused operator, row statistics, blocks on worker threads.
+
+Every check here compares the fast path with an independent computation of the same quantity (einsum
+solve, a dense frame, one block on the calling thread): the restructuring for speed must change nothing
+but speed.  Tolerances: exact (0) where the same float operations run in another order only across
+blocks or threads (the per-pixel chain is identical), 1e-12 in float64 where a different formula is used.
+"""
+import math
+import threading
+
+import pytest
+import torch
+
+from roughtorch.estimator import Estimator
+from roughtorch.moments import MomentSolver, apply_operator, channel_operator, responses_from_moments
+from roughtorch.patterns import LIMITED_7, PAPER_ISOTROPIC_7, SH_9, PatternSet
+from roughtorch.statistics import (
+    eig2x2_symmetric,
+    halfvector_tangent,
+    incidence_frame,
+    principal_axis_2x2,
+    project_2x2,
+    surface_tangent,
+)
+from roughtorch.threads import map_in_workers
+from roughtorch.validity import REASON_PRIORITY, Reason, primary_reason, validity_flags
+
+F64 = torch.float64
+
+
+def _random_lobes(ps: PatternSet, n: int, seed: int = 0, dtype=F64, channels: int = 3):
+    """Responses ``(1, P, C, 1, n)`` of random anisotropic lobes + Lambertian diffuse, views ``(1, 3, 1, n)``."""
+    g = torch.Generator().manual_seed(seed)
+    nrm = torch.nn.functional.normalize(torch.randn(n, 3, generator=g, dtype=F64) * 0.3 + torch.tensor([0, 0, 1.0], dtype=F64), dim=-1)
+    view = torch.nn.functional.normalize(torch.randn(n, 3, generator=g, dtype=F64) * 0.2 + torch.tensor([0, 0, 1.0], dtype=F64), dim=-1)
+    r = 2 * (nrm * view).sum(-1, keepdim=True) * nrm - view
+    a = torch.nn.functional.normalize(torch.linalg.cross(r, torch.randn(n, 3, generator=g, dtype=F64)), dim=-1)
+    b = torch.linalg.cross(r, a)
+    su2 = 0.005 + 0.05 * torch.rand(n, generator=g, dtype=F64)
+    sv2 = su2 * torch.rand(n, generator=g, dtype=F64)
+    outer = lambda p, q: p[:, :, None] * q[:, None, :]  # noqa: E731
+    k2 = 1 - su2 - sv2
+    m2 = su2[:, None, None] * outer(a, a) + sv2[:, None, None] * outer(b, b) + k2[:, None, None] * outer(r, r)
+    spec = responses_from_moments(ps, torch.ones(n, dtype=F64), k2.sqrt()[:, None] * r, m2)  # (n, P)
+    eye = torch.eye(3, dtype=F64)
+    diff = responses_from_moments(ps, torch.ones(n, dtype=F64), 2 / 3 * nrm, 0.25 * (eye + outer(nrm, nrm)))
+    gains = torch.tensor([0.9, 0.6, 0.4], dtype=F64)[:channels]
+    S = (0.3 * spec.T[:, None, :] * gains[:, None]).reshape(1, len(ps), channels, 1, n).to(dtype)
+    D = (0.5 * diff.T[:, None, :] * gains[:, None]).reshape(1, len(ps), channels, 1, n).to(dtype)
+    return S, D, view.T.reshape(1, 3, 1, n).to(dtype)
+
+
+def test_fused_operator_equals_per_channel_solve():
+    ps = PatternSet.from_specs(SH_9)
+    solver = MomentSolver(ps)
+    S, _, _ = _random_lobes(ps, 50)
+    x = solver.unknowns(S)  # (1, C, 1, n, 9), the per-channel einsum solve
+    w = torch.tensor([0.2126, 0.7152, 0.0722], dtype=F64)
+    fused = apply_operator(channel_operator(solver.operator, w.tolist()), S.reshape(1, 27, -1))  # (1, 9, n)
+    ref = (x[0, :, 0] * w[:, None, None]).sum(0).T
+    torch.testing.assert_close(fused[0], ref, rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.parametrize("names,method", [(SH_9, "full"), (PAPER_ISOTROPIC_7, "isotropic"), (LIMITED_7, "limited")])
+def test_blocks_and_worker_threads_change_nothing(names, method):
+    ps = PatternSet.from_specs(names)
+    S, D, V = _random_lobes(ps, 3000, dtype=torch.float32)
+    est = Estimator(ps, method)
+    est.block_pixels = 0
+    with torch.inference_mode():
+        one = est(S, D, V)
+        est.block_pixels = 256  # 12 blocks on the worker pool
+        torch.set_num_threads(2)
+        many = est(S, D, V)
+    assert one.keys() == many.keys()
+    for k in one:
+        assert torch.equal(one[k], many[k]), k
+
+
+def test_incidence_frame_is_orthonormal_and_orthogonal_to_the_mirror_direction():
+    g = torch.Generator().manual_seed(1)
+    n = torch.nn.functional.normalize(torch.randn(500, 3, generator=g, dtype=F64) + torch.tensor([0, 0, 2.0], dtype=F64), dim=-1)
+    v = torch.nn.functional.normalize(torch.randn(500, 3, generator=g, dtype=F64) + torch.tensor([0, 0, 2.0], dtype=F64), dim=-1)
+    v[0] = n[0]  # exactly normal view: the Duff basis stands in
+    f = incidence_frame(n, v)
+    r = 2 * (v * n).sum(-1, keepdim=True) * n - v
+    for a, b in (("p", "q"), ("w1", "q")):
+        torch.testing.assert_close((f[a] * f[b]).sum(-1), torch.zeros(500, dtype=F64), atol=1e-14, rtol=0)
+    for k in ("p", "q", "w1"):
+        torch.testing.assert_close(f[k].norm(dim=-1), torch.ones(500, dtype=F64), atol=1e-14, rtol=0)
+    torch.testing.assert_close((f["p"] * n).sum(-1), torch.zeros(500, dtype=F64), atol=1e-14, rtol=0)
+    torch.testing.assert_close((f["w1"] * r).sum(-1), torch.zeros(500, dtype=F64), atol=1e-14, rtol=0)
+    torch.testing.assert_close((f["q"] * r).sum(-1), torch.zeros(500, dtype=F64), atol=1e-14, rtol=0)
+
+
+def test_halfvector_tangent_is_the_dense_pullback():
+    # independent construction: J maps surface tilts (p, q) to mirror-direction changes, expressed in
+    # (w1, q) by explicit dot products; the half-vector covariance is J^-1 S J^-T, eigen-decomposed densely
+    g = torch.Generator().manual_seed(2)
+    n = torch.nn.functional.normalize(torch.randn(200, 3, generator=g, dtype=F64) * 0.3 + torch.tensor([0, 0, 1.0], dtype=F64), dim=-1)
+    v = torch.nn.functional.normalize(torch.randn(200, 3, generator=g, dtype=F64) * 0.5 + torch.tensor([0, 0, 1.0], dtype=F64), dim=-1)
+    f = incidence_frame(n, v)
+    A = torch.rand(200, 2, 2, generator=g, dtype=F64)
+    S = A @ A.transpose(1, 2) + 0.01 * torch.eye(2, dtype=F64)
+    a, b, c = S[:, 0, 0], S[:, 0, 1], S[:, 1, 1]
+    t = halfvector_tangent(a, b, c, f)
+    vn = (v * n).sum(-1, keepdim=True)
+
+    def L(u):
+        return 2 * vn * u + 2 * (v * u).sum(-1, keepdim=True) * n
+
+    J = torch.stack([torch.stack([(f["w1"] * L(f[i])).sum(-1) for i in ("p", "q")], -1),
+                     torch.stack([(f["q"] * L(f[i])).sum(-1) for i in ("p", "q")], -1)], -2)
+    Ji = torch.linalg.inv(J)
+    Sh = Ji @ S @ Ji.transpose(1, 2)
+    _, vec = torch.linalg.eigh(Sh)
+    major = vec[:, 0, 1:2] * f["p"] + vec[:, 1, 1:2] * f["q"]
+    torch.testing.assert_close((t * major).sum(-1).abs(), torch.ones(200, dtype=F64), atol=1e-10, rtol=0)
+    # at normal view the pull-back is the projection of the w-space axis
+    f0 = incidence_frame(n, n)
+    l1, l2, ct, st = eig2x2_symmetric(a, b, c)
+    axis = ct[:, None] * f0["w1"] + st[:, None] * f0["q"]
+    proj, _ = surface_tangent(axis, n)
+    torch.testing.assert_close((halfvector_tangent(a, b, c, f0) * proj).sum(-1).abs(), torch.ones(200, dtype=F64),
+                               atol=1e-12, rtol=0)
+
+
+def test_principal_axis_matches_the_eigensolve():
+    g = torch.Generator().manual_seed(3)
+    a, b, c = (torch.randn(300, generator=g, dtype=F64) for _ in range(3))
+    _, _, ct, st = eig2x2_symmetric(a, b, c)
+    pc, ps_ = principal_axis_2x2(a, b, c)
+    assert torch.equal(pc, ct) and torch.equal(ps_, st)
+
+
+def test_project_2x2_packed_equals_matrix_form():
+    g = torch.Generator().manual_seed(4)
+    M = torch.randn(100, 3, 3, generator=g, dtype=F64)
+    M = M + M.transpose(1, 2)
+    e1, e2 = torch.randn(100, 3, generator=g, dtype=F64), torch.randn(100, 3, generator=g, dtype=F64)
+    packed = (M[:, 0, 0], M[:, 1, 1], M[:, 2, 2], M[:, 0, 1], M[:, 0, 2], M[:, 1, 2])
+    ref = ((e1[:, None] @ M @ e1[:, :, None]).flatten(), (e2[:, None] @ M @ e1[:, :, None]).flatten(),
+           (e2[:, None] @ M @ e2[:, :, None]).flatten())
+    for got_m, got_p, want in zip(project_2x2(M, e1, e2), project_2x2(packed, tuple(e1.T), tuple(e2.T)), ref):
+        torch.testing.assert_close(got_m, want, rtol=1e-12, atol=1e-14)
+        torch.testing.assert_close(got_p, want, rtol=1e-12, atol=1e-14)
+
+
+def test_validity_flags_and_primary_reason():
+    m0 = torch.tensor([0.5, 0.0, 1e-8, 0.5, 0.5, 0.5])
+    cos_view = torch.tensor([1.0, 1.0, 1.0, 0.0, 1.0, 1.0])
+    minor = torch.tensor([0.01, 0.01, 0.01, 0.01, -0.1, 0.0])
+    f = validity_flags(m0, cos_view, minor, min_signal=1e-6, min_cos_view=math.cos(math.radians(89)), min_variance=0.0)
+    assert f.tolist() == [0, Reason.NONPOSITIVE_M0, Reason.NO_SIGNAL, Reason.BELOW_HORIZON,
+                          Reason.NEGATIVE_VARIANCE, Reason.UNRESOLVED_VARIANCE]
+    every = torch.tensor([sum(int(r) for r in Reason)], dtype=torch.int32)
+    assert int(primary_reason(every)) == int(REASON_PRIORITY[0])
+    assert set(REASON_PRIORITY) == set(Reason)  # every flag has a place in the order
+
+
+def test_map_in_workers_keeps_order_mode_and_errors():
+    seen = set()
+
+    def f(x):
+        seen.add(threading.current_thread().name)
+        assert torch.get_num_threads() == 1 or threading.current_thread() is threading.main_thread()
+        return x * x, torch.is_inference_mode_enabled()
+
+    torch.set_num_threads(1)
+    torch.set_num_threads(2)  # the caller's own setting, which must survive the workers' single thread
+    with torch.inference_mode():
+        out = map_in_workers(f, range(20), threads=2)
+    assert torch.get_num_threads() == 2
+    assert [o[0] for o in out] == [x * x for x in range(20)] and all(o[1] for o in out)
+    assert any(name.startswith("roughtorch-worker") for name in seen)
+    with pytest.raises(ZeroDivisionError):
+        map_in_workers(lambda x: 1 / x, [1, 0, 2], threads=2)
+    assert map_in_workers(f, [3], threads=1)[0][0] == 9
