@@ -97,7 +97,7 @@ MAP_CHANNELS: dict[str, tuple[str, ...]] = {
 }
 """The spec's output maps and their channel names (capture format v1, 'Output of roughtorch fit')."""
 
-_DEFAULT_BLOCK = 16384
+_DEFAULT_BLOCK = 32768
 
 
 def _channel_weights(C: int) -> list[float]:
@@ -340,8 +340,9 @@ class Estimator(Float64Module):
             follows the normal it is made orthogonal to; its azimuth is the same either way.
 
     Attributes:
-        block_pixels: pixels per block of the CPU path (default 16384: a block's ~100 float32 rows of
-            temporaries then stay in the L2/L3 cache; ``scripts/bench_estimator.py`` measures the choice).
+        block_pixels: pixels per block of the CPU path (default 32768: a block's live float32 rows of
+            temporaries then stay in the L2/L3 cache; per-core CPU time on the 2-core machines was 3.3,
+            3.6 and 3.0 Mpix/s for 16k, 32k and 64k blocks).
             0 processes the whole input as one block.  Blocks change nothing but speed.
 
     Forward:
