@@ -34,7 +34,7 @@ from .estimator import MAP_CHANNELS, REASON_TEXT, Estimator, Reason
 from .io.capture import LIMITED_SETUPS, Capture, load_capture
 from .io.load import Responses, load_responses
 
-__all__ = ["choose_method", "method_support", "build_estimator", "TiledFit", "FitResult", "fit_capture",
+__all__ = ["choose_method", "method_support", "build_estimator", "diffuse_support", "TiledFit", "FitResult", "fit_capture",
            "fit", "output_channels", "resolve_device", "refine_model_maps"]
 
 _KEEP = tuple(MAP_CHANNELS) + ("lobe_axis",)  # maps kept from the estimator (lobe_axis: for the mapping, not written)
@@ -87,9 +87,29 @@ def choose_method(capture: Capture, requested: str = "auto") -> tuple[str, str]:
                           f"({support['limited']})")
 
 
-def build_estimator(capture: Capture, method: str) -> Estimator:
-    """The core estimator for ``capture`` with ``method`` (coverage cone for limited setups)."""
-    return Estimator(capture.pattern_set, method, coverage=capture.coverage())
+def build_estimator(capture: Capture, method: str) -> nn.Module:
+    """The estimator for ``capture`` with ``method``: the core :class:`Estimator`, or under a coverage cone
+    (limited setups) a :class:`~roughtorch.cone_fit.ConeEstimator` (cone diffuse fit, truncation correction)."""
+    cov = capture.coverage()
+    if cov is None:
+        return Estimator(capture.pattern_set, method)
+    from .cone_fit import ConeEstimator
+
+    return ConeEstimator(capture.pattern_set, method, cov[0], cov[1])
+
+
+def diffuse_support(estimator: nn.Module, has_diffuse: bool) -> str | None:
+    """None if the fit writes diffuse maps, else why not (the capture spec: never a map of zeros)."""
+    if not has_diffuse:
+        return "unpolarized capture: no diffuse part is separated"
+    if getattr(estimator, "diffuse_solver", None) is not None:
+        return None
+    why = getattr(estimator, "diffuse_why", None)
+    if why:
+        return why
+    names = estimator.patterns.names if hasattr(estimator, "patterns") else "the patterns"
+    return (f"the patterns {names} do not determine the diffuse moments M0 and M1 over the whole sphere "
+            "(a constant and three linear gradients are needed)")
 
 
 def output_channels(method: str, has_diffuse: bool) -> dict[str, tuple[str, ...]]:
@@ -145,7 +165,8 @@ class TiledFit(nn.Module):
 
     def _channels(self, spec: np.ndarray, diff: np.ndarray | None) -> dict[str, int]:
         C = spec.shape[1]
-        n = {"diffuse_albedo": C, "specular_albedo": C, "roughness": 2, "mask": 1, "reason": 1}
+        n = {"diffuse_albedo": C, "specular_albedo": C, "roughness": 2, "mask": 1, "reason": 1,
+             "coverage_correction": 1}
         return {k: n.get(k, 3) for k in self.keep + ("reason",)}
 
     @torch.inference_mode()
@@ -258,11 +279,16 @@ def fit_capture(
         raise CaptureError("the albedo reference patch needs a diffuse albedo, which an unpolarized capture does "
                            "not separate", file=str(cap.path), field="reference")
     estimator = build_estimator(cap, chosen).to(dev)
+    if cap.reference is not None and diffuse_support(estimator, True) is not None:
+        raise CaptureError(f"the albedo reference patch needs a diffuse albedo, which this capture does not "
+                           f"determine: {diffuse_support(estimator, True)}", file=str(cap.path), field="reference")
     t1 = time.perf_counter()
     with _progress(quiet, len(cap.images) + (1 if cap.mask else 0), "loading") as bar:
         resp = load_responses(cap, series=series, progress=bar.update)
     t2 = time.perf_counter()
-    runner = TiledFit(estimator, cap.camera, tile=tile)
+    no_diffuse = diffuse_support(estimator, resp.diffuse is not None)
+    correcting = getattr(estimator, "correction", None) is not None
+    runner = TiledFit(estimator, cap.camera, tile=tile, keep=_KEEP + (("coverage_correction",) if correcting else ()))
     with _progress(quiet, len(runner.tiles(cap.height, cap.width)), "fitting") as bar:
         maps = runner(resp, progress=bar.update)
     t3 = time.perf_counter()
@@ -278,11 +304,38 @@ def fit_capture(
         scale, calibration = reference_scale(maps["diffuse_albedo"], maps["mask"][0] > 0.5, cap.reference.region,
                                              cap.reference.albedo, file=str(cap.path))
         apply_albedo_scale(maps, scale)
-    channels = output_channels(chosen, resp.diffuse is not None)
+    channels = output_channels(chosen, no_diffuse is None)
+    corrected_map = maps.pop("coverage_correction", None)
     report = _report(cap, resp, maps, chosen, why, channels, series, dev, tile,
                      {"validate_s": t1 - t0, "load_s": t2 - t1, "fit_s": t3 - t2})
     report["albedo_calibration"] = calibration
+    report["diffuse"] = _diffuse_report(estimator, no_diffuse)
+    if no_diffuse is not None and resp.diffuse is not None:
+        report["warnings"].append(f"diffuse_albedo.exr and diffuse_normal.exr not written: {no_diffuse}")
+    if cap.coverage() is not None:
+        report["coverage_correction"] = _coverage_report(estimator, corrected_map, resp, maps)
     return FitResult(maps=maps, channels=channels, method=chosen, report=report, capture=cap, responses=resp)
+
+
+def _diffuse_report(estimator: nn.Module, no_diffuse: str | None) -> dict:
+    """The report's ``diffuse`` section: written or not (and why), and the model used."""
+    cone = hasattr(estimator, "diffuse_determined")
+    model = ("Lambertian response model under the coverage cone (roughtorch.cone_diffuse)" if cone
+             else "full-sphere Lambertian moments (Ma et al. 2007)")
+    return {"written": no_diffuse is None, "why_not": no_diffuse, "model": model}
+
+
+def _coverage_report(estimator: nn.Module, corrected: np.ndarray | None, resp: Responses, maps) -> dict:
+    """The report's ``coverage_correction`` section (limited setups with a cone)."""
+    corr = getattr(estimator, "correction", None)
+    if corr is None or corrected is None:
+        why = getattr(estimator, "correction_why", None) or "the method's own coverage rule applies (not limited)"
+        return {"applied": False, "why_not": why, "pixels_corrected": 0}
+    obj = resp.mask if resp.mask is not None else np.ones(corrected.shape[1:], bool)
+    sel = (corrected[0] > 0.5) & obj & (maps["mask"][0] > 0.5)
+    outside = int(((maps["reason"][0] & int(Reason.OUTSIDE_COVERAGE)) != 0)[obj].sum())
+    return {"applied": True, "pixels_corrected": int(sel.sum()), "pixels_out_of_table_range": outside,
+            "table": corr.table_info}
 
 
 PRIMARY_REASON_ORDER: tuple[Reason, ...] = (

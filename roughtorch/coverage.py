@@ -1,0 +1,312 @@
+"""Truncated specular lobes under a cone emitter: a simulator-built correction of the eq. 9 estimate.
+
+Under an LCD panel or a reflective dome (capture spec ``coverage_deg``, cone of half-angle ``gamma`` around
+the camera axis) a lobe that reaches past the cone's edge is measured truncated: its variance and albedo
+come out too small.  Paper §5.1 restricts the estimate to lobes entirely inside the cone; with the
+estimator's rule (mirror direction plus 2.5 sigma inside) that masks half of a near-flat sample with Ward
+alpha 0.08-0.40 under a 50 deg cone.  The truncation is a deterministic function of the lobe (its sigma,
+its mirror direction's angle ``psi`` to the cone axis) and of ``gamma``, so it is corrected here.
+
+**Measured coordinates** (from moments the limited pattern set determines, paper eq. 9, near-flat samples
+viewed along the cone axis ``z``): ``mu = M1/M0``,
+
+    s = sqrt((M2_xx/M0 - mu_x^2 + M2_yy/M0 - mu_y^2) / 2)   (the estimator's limited sigma)
+    p = sqrt(mu_x^2 + mu_y^2)                               (the mean's offset from the axis)
+
+**Forward table** (:func:`forward_grid`, built with the simulator's fused Ward kernel,
+:func:`roughtorch.sim.lobe_kernel.lobe_moments`): isotropic Ward lobes with ``alpha`` on a log grid and
+normals tilted by ``psi / 2`` from the view ``v = z`` (mirror direction at ``psi`` from the axis) on a
+grid of ``psi in [0, gamma]``, each integrated once under the cone and once over the whole sphere.
+Stored per node: ``s`` and ``p`` under the cone, ``s`` and ``M0`` over the sphere, ``M0`` under the cone.
+
+**Inverse table** (:func:`build_table`): on a regular grid of the measured ``(log s, p)`` a 2-D Newton
+solve (float64, at build time) on the bilinear interpolant of the forward table finds the lobe
+``(log alpha, psi)``; stored are the correction factors ``k_sigma = s_sphere / s_cone`` and
+``k_albedo = M0_sphere / M0_cone`` and a validity flag: the solve converged inside the forward grid and the
+truncation is moderate (``k_albedo <= MAX_ALBEDO_FACTOR``, at least 40 % of the lobe's energy inside the cone;
+beyond that the correction depends on the lobe's far tail, i.e. on the BRDF model, more than on the data).
+Where the truncation vanishes ``k = 1`` (to the quadrature's round-off).
+
+**Per pixel** (:func:`lookup`, :class:`TruncationCorrection`): bilinear look-up of ``k_sigma``, ``k_albedo``
+and the flag (all four corners valid), no data-dependent control flow (ONNX-exportable ops).  The
+roughness is multiplied by ``k_sigma`` and the specular albedo by ``k_albedo``; a pixel is masked
+(``OUTSIDE_COVERAGE``) only where it is out of the table's range *and* the estimator's rule says its
+lobe leaves the cone.
+
+Model dependence: the table is exact for isotropic Ward lobes; a lobe with a longer tail (GGX) loses more
+energy at the same sigma, so the correction is approximate for other models.  The view is taken along the
+cone axis (orthographic camera looking down the stage's ``z``, the setting of eq. 9).
+
+Tables are versioned (:data:`TABLE_VERSION`) and cached per cone angle in ``$ROUGHTORCH_CACHE`` or
+``~/.cache/roughtorch`` (the mapping tables' folder) under ``coverage/``; a build takes a few seconds.
+
+References: Ghosh et al. (2009) §5.1-5.2 (limited coverage, eq. 9); Ward (1992).
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ._float64 import Float64Module
+from .errors import RoughtorchError
+from .io.atomic import atomic_file
+
+__all__ = ["TABLE_VERSION", "CoverageTable", "forward_grid", "build_table", "get_table", "save_table",
+           "load_table", "measured_coordinates", "lookup", "TruncationCorrection", "MAX_ALBEDO_FACTOR"]
+
+TABLE_VERSION = 1
+MAX_ALBEDO_FACTOR = 2.5
+"""Largest albedo correction (sphere M0 / cone M0) the table accepts: at least 40 % of the lobe inside."""
+
+_ALPHA = (0.01, 0.9, 56)  # Ward alpha: log grid (min, max, nodes)
+_PSI_NODES = 40  # mirror angle: [0, gamma]
+_LOG_S = (math.log(0.008), math.log(0.75), 64)  # inverse grid: log s
+_P_NODES = 48  # inverse grid: p in [0, sin(gamma)]
+
+
+@dataclass
+class CoverageTable:
+    """The inverse table of one cone angle.
+
+    Attributes:
+        half_angle: the cone's half-angle (radians).
+        log_s: ``(Ns,)`` nodes of ``log s``; p: ``(Np,)`` nodes of ``p``.
+        values: ``(Ns, Np, 3)`` float64: ``k_sigma``, ``k_albedo``, valid (1/0).
+        info: build settings and the forward grid's ranges (reported).
+    """
+
+    half_angle: float
+    log_s: np.ndarray
+    p: np.ndarray
+    values: np.ndarray
+    info: dict = field(default_factory=dict)
+    version: int = TABLE_VERSION
+
+    def key(self) -> str:
+        return f"cone-{math.degrees(self.half_angle):.6f}deg-v{self.version}"
+
+
+def measured_coordinates(m0: Tensor, m1x: Tensor, m1y: Tensor, m2xx: Tensor, m2yy: Tensor) -> tuple[Tensor, Tensor]:
+    """``(s, p)`` of the module docstring from moments (any matching shapes; 0 where ``M0 <= 0``)."""
+    ok = m0 > 0
+    inv = torch.where(ok, 1.0 / torch.where(ok, m0, 1.0), 0.0)
+    mx, my = m1x * inv, m1y * inv
+    var = 0.5 * (m2xx * inv - mx * mx + m2yy * inv - my * my)
+    return torch.sqrt(var.clamp_min(0.0)), torch.sqrt(mx * mx + my * my)
+
+
+def _moments(half_angle: float | None, alpha: np.ndarray, psi: np.ndarray, rule) -> tuple[Tensor, ...]:
+    """Ward moments of the configurations (flattened ``alpha x psi``) under the cone (or the sphere: None)."""
+    from .sim.lobe_kernel import lobe_moments
+    from .sim.reflectance import lobe_scale
+
+    A, P = np.meshgrid(alpha, psi, indexing="ij")
+    a = torch.from_numpy(A.reshape(-1))
+    beta = torch.from_numpy(P.reshape(-1) / 2)
+    N = a.shape[0]
+    n = torch.stack([torch.sin(beta), torch.zeros_like(beta), torch.cos(beta)], 1)
+    v = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).expand(N, 3).contiguous()
+    r = 2 * (n * v).sum(1, keepdim=True) * n - v
+    t = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64).expand(N, 3).contiguous()
+    params = {"alpha_u": a, "alpha_v": a.clone()}
+    axis = None if half_angle is None else v.clone()
+    cos_half = None if half_angle is None else math.cos(half_angle)
+    return lobe_moments("ward", r, n, v, t, params, lobe_scale(params, n[:, 2]), rule, torch.float64, axis,
+                        cos_half)
+
+
+def forward_grid(half_angle: float, rule=None) -> dict[str, np.ndarray]:
+    """The forward table (module docstring): axes ``log_alpha (Na,)``, ``psi (Npsi,)`` and ``(Na, Npsi)``
+    arrays ``s_cone``, ``p_cone``, ``m0_cone``, ``s_sphere``, ``m0_sphere`` (float64)."""
+    from .sim.quadrature import DEFAULT_RULE
+
+    rule = DEFAULT_RULE if rule is None else rule
+    la = np.linspace(math.log(_ALPHA[0]), math.log(_ALPHA[1]), _ALPHA[2])
+    psi = np.linspace(0.0, half_angle, _PSI_NODES)
+    out: dict[str, np.ndarray] = {"log_alpha": la, "psi": psi}
+    shape = (la.size, psi.size)
+    for name, g in (("cone", half_angle), ("sphere", None)):
+        m0, m1, m2 = _moments(g, np.exp(la), psi, rule)
+        s, p = measured_coordinates(m0, m1[:, 0], m1[:, 1], m2[:, 0, 0], m2[:, 1, 1])
+        out[f"s_{name}"] = s.numpy().reshape(shape)
+        out[f"p_{name}"] = p.numpy().reshape(shape)
+        out[f"m0_{name}"] = m0.numpy().reshape(shape)
+    return out
+
+
+def _bilinear(grid: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear interpolation of ``grid (Nx, Ny)`` at fractional indices ``x, y`` (clamped)."""
+    nx, ny = grid.shape
+    x = np.clip(x, 0, nx - 1 - 1e-9)
+    y = np.clip(y, 0, ny - 1 - 1e-9)
+    i, j = np.floor(x).astype(int), np.floor(y).astype(int)
+    fx, fy = x - i, y - j
+    return ((1 - fx) * (1 - fy) * grid[i, j] + fx * (1 - fy) * grid[i + 1, j] + (1 - fx) * fy * grid[i, j + 1]
+            + fx * fy * grid[i + 1, j + 1])
+
+
+def build_table(half_angle: float, rule=None, iterations: int = 40) -> CoverageTable:
+    """Forward grid -> inverse table by Newton on the forward interpolant (module docstring; float64)."""
+    if not (0.0 < half_angle < math.pi / 2):
+        raise RoughtorchError(f"coverage correction: cone half-angle must be in (0, 90) deg, got "
+                              f"{math.degrees(half_angle):g}")
+    fw = forward_grid(half_angle, rule)
+    ls_f = np.log(np.maximum(fw["s_cone"], 1e-300))
+    pf = fw["p_cone"]
+    na, npsi = ls_f.shape
+    log_s = np.linspace(*_LOG_S[:2], _LOG_S[2])
+    pn = np.linspace(0.0, math.sin(half_angle), _P_NODES)
+    T_ls, T_p = np.meshgrid(log_s, pn, indexing="ij")
+    T_ls, T_p = T_ls.reshape(-1), T_p.reshape(-1)
+    # start: alpha index from the psi = 0 column (monotone in alpha), psi from p ~ sin(psi)
+    x = np.interp(T_ls, ls_f[:, 0], np.arange(na, dtype=np.float64))
+    y = np.arcsin(np.clip(T_p, 0, 1)) / fw["psi"][-1] * (npsi - 1)
+    h = 1e-4
+    for _ in range(iterations):
+        f1, f2 = _bilinear(ls_f, x, y) - T_ls, _bilinear(pf, x, y) - T_p
+        j11 = (_bilinear(ls_f, x + h, y) - _bilinear(ls_f, x - h, y)) / (2 * h)
+        j12 = (_bilinear(ls_f, x, y + h) - _bilinear(ls_f, x, y - h)) / (2 * h)
+        j21 = (_bilinear(pf, x + h, y) - _bilinear(pf, x - h, y)) / (2 * h)
+        j22 = (_bilinear(pf, x, y + h) - _bilinear(pf, x, y - h)) / (2 * h)
+        det = j11 * j22 - j12 * j21
+        det = np.where(np.abs(det) > 1e-300, det, 1e-300)
+        dx = -(j22 * f1 - j12 * f2) / det
+        dy = -(j11 * f2 - j21 * f1) / det
+        step = np.maximum(1.0, np.hypot(dx, dy) / 2.0)  # at most 2 cells per step
+        x = np.clip(x + dx / step, 0, na - 1)
+        y = np.clip(y + dy / step, 0, npsi - 1)
+    res = np.maximum(np.abs(_bilinear(ls_f, x, y) - T_ls), np.abs(_bilinear(pf, x, y) - T_p))
+    k_sigma = _bilinear(fw["s_sphere"], x, y) / np.maximum(_bilinear(fw["s_cone"], x, y), 1e-300)
+    k_albedo = _bilinear(fw["m0_sphere"], x, y) / np.maximum(_bilinear(fw["m0_cone"], x, y), 1e-300)
+    inside = (x > 0) & (x < na - 1) & (y < npsi - 1)  # psi = 0 (y = 0) is a genuine boundary, not a clamp
+    valid = (res < 1e-7) & inside & (k_albedo <= MAX_ALBEDO_FACTOR) & (k_sigma >= 1.0 - 1e-6) & (k_sigma < 3.0)
+    k_sigma = np.where(valid, k_sigma, 1.0)
+    k_albedo = np.where(valid, k_albedo, 1.0)
+    shape = (log_s.size, pn.size)
+    values = np.stack([k_sigma.reshape(shape), k_albedo.reshape(shape), valid.reshape(shape).astype(np.float64)], -1)
+    info = {"model": "ward (isotropic)", "alpha_range": [_ALPHA[0], _ALPHA[1]], "alpha_nodes": _ALPHA[2],
+            "psi_nodes": _PSI_NODES, "max_albedo_factor": MAX_ALBEDO_FACTOR,
+            "valid_fraction": float(valid.mean())}
+    return CoverageTable(float(half_angle), log_s, pn, values, info)
+
+
+# ------------------------------------------------------------------------------------------ persistence
+def save_table(table: CoverageTable, path) -> Path:
+    """Write ``table`` as ``.npz`` atomically."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    meta = {"half_angle": table.half_angle, "version": table.version, "info": table.info}
+    with atomic_file(p, suffix=".npz") as tmp:
+        np.savez_compressed(tmp, log_s=table.log_s, p=table.p, values=table.values, meta=np.array(json.dumps(meta)))
+    return p
+
+
+def load_table(path) -> CoverageTable:
+    """Read a table of :func:`save_table`; refuses another version (RoughtorchError)."""
+    p = Path(path)
+    try:
+        z = np.load(p, allow_pickle=False)
+        meta = json.loads(str(z["meta"]))
+        t = CoverageTable(float(meta["half_angle"]), z["log_s"], z["p"], z["values"], meta.get("info", {}),
+                          int(meta["version"]))
+    except (OSError, KeyError, ValueError, TypeError) as err:
+        raise RoughtorchError(f"{p}: not a roughtorch coverage table ({err})") from None
+    if t.version != TABLE_VERSION or t.values.shape != (t.log_s.size, t.p.size, 3):
+        raise RoughtorchError(f"{p}: coverage table version {t.version}, expected {TABLE_VERSION}")
+    return t
+
+
+def _cache_dir() -> Path:
+    env = os.environ.get("ROUGHTORCH_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "roughtorch"
+
+
+_MEMO: dict[str, CoverageTable] = {}
+
+
+def get_table(half_angle: float) -> CoverageTable:
+    """The table of a cone angle: from memory, the cache (``coverage/``), or built now and cached."""
+    key = CoverageTable(float(half_angle), np.zeros(0), np.zeros(0), np.zeros((0, 0, 3))).key()
+    if key in _MEMO:
+        return _MEMO[key]
+    path = _cache_dir() / "coverage" / f"{key}.npz"
+    t = None
+    if path.is_file():
+        with contextlib.suppress(RoughtorchError):  # a damaged cache entry is rebuilt
+            t = load_table(path)
+            source = "cache"
+    if t is None:
+        t = build_table(half_angle)
+        source = "built"
+        try:
+            save_table(t, path)
+        except OSError:
+            source = "built (not cached: the cache folder is not writable)"
+    t.info = dict(t.info, source=source, path=str(path))
+    _MEMO[key] = t
+    return t
+
+
+# ------------------------------------------------------------------------------------------ per pixel
+def lookup(values: Tensor, log_s0: float, dlog_s: float, dp: float, s: Tensor, p: Tensor) -> tuple[Tensor, ...]:
+    """Bilinear look-up of ``values (Ns, Np, 3)`` at measured ``s, p`` (any shape, same dtype).
+
+    Returns ``k_sigma``, ``k_albedo`` and ``in_range`` (bool: inside the grid and all four corners valid).
+    """
+    Ns, Np = values.shape[0], values.shape[1]
+    ls = torch.log(s.clamp_min(1e-30))
+    x = (ls - log_s0) / dlog_s
+    y = p / dp
+    in_grid = (x >= 0) & (x <= Ns - 1) & (y >= 0) & (y <= Np - 1)
+    x = x.clamp(0.0, Ns - 1.000001)
+    y = y.clamp(0.0, Np - 1.000001)
+    i, j = torch.floor(x), torch.floor(y)
+    fx, fy = x - i, y - j
+    i, j = i.to(torch.long), j.to(torch.long)
+    flat = values.reshape(Ns * Np, 3)
+    base = (i * Np + j).reshape(-1)
+    c00 = flat.index_select(0, base)
+    c10 = flat.index_select(0, base + Np)
+    c01 = flat.index_select(0, base + 1)
+    c11 = flat.index_select(0, base + Np + 1)
+    fx, fy = fx.reshape(-1, 1), fy.reshape(-1, 1)
+    v = (1 - fx) * (1 - fy) * c00 + fx * (1 - fy) * c10 + (1 - fx) * fy * c01 + fx * fy * c11
+    allv = torch.minimum(torch.minimum(c00[:, 2], c10[:, 2]), torch.minimum(c01[:, 2], c11[:, 2]))
+    shape = s.shape
+    return v[:, 0].reshape(shape), v[:, 1].reshape(shape), in_grid & (allv.reshape(shape) > 0.5)
+
+
+class TruncationCorrection(Float64Module):
+    """Per-pixel truncation correction of the limited estimate under a cone (module docstring).
+
+    Args:
+        half_angle: the cone's half-angle (radians, below 90 deg); table: a :class:`CoverageTable` (default
+            :func:`get_table`).
+
+    Forward:
+        ``m0, m1x, m1y, m2xx, m2yy`` luminance moment rows (any matching shape) -> ``k_sigma``, ``k_albedo``,
+        ``in_range`` (bool), ``s`` (the measured limited sigma), ``p``.
+    """
+
+    def __init__(self, half_angle: float, table: CoverageTable | None = None) -> None:
+        super().__init__()
+        self.table_info = None
+        t = get_table(half_angle) if table is None else table
+        self.table_info = dict(t.info, half_angle_deg=math.degrees(t.half_angle), version=t.version)
+        self.register_buffer("values", torch.from_numpy(np.ascontiguousarray(t.values, dtype=np.float64)))
+        self.log_s0 = float(t.log_s[0])
+        self.dlog_s = float(t.log_s[1] - t.log_s[0])
+        self.dp = float(t.p[1] - t.p[0])
+
+    def forward(self, m0: Tensor, m1x: Tensor, m1y: Tensor, m2xx: Tensor, m2yy: Tensor) -> dict[str, Tensor]:
+        s, p = measured_coordinates(m0, m1x, m1y, m2xx, m2yy)
+        ks, ka, ok = lookup(self.values.to(s), self.log_s0, self.dlog_s, self.dp, s, p)
+        return {"k_sigma": ks, "k_albedo": ka, "in_range": ok, "s": s, "p": p}
