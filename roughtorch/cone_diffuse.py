@@ -152,8 +152,8 @@ def linear_operator(patterns: PatternSet, axis: Tensor, half_angle: float, n_pol
 def _interp(table: Tensor, theta: Tensor) -> Tensor:
     """Linear interpolation of ``table (T, 7)`` at ``theta (...)`` in ``[0, pi]`` -> ``(7, ...)``."""
     T = table.shape[0]
-    u = (theta * ((T - 1) / math.pi)).clamp(0.0, T - 1.000001)
-    i0 = torch.floor(u)
+    u = (theta * ((T - 1) / math.pi)).clamp(0.0, T - 1)
+    i0 = torch.floor(u).clamp(max=T - 2)  # the last cell includes its end (float32-safe)
     f = u - i0
     i0 = i0.to(torch.long)
     flat = i0.reshape(-1)

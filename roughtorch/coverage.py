@@ -265,10 +265,10 @@ def lookup(values: Tensor, log_s0: float, dlog_s: float, dp: float, s: Tensor, p
     ls = torch.log(s.clamp_min(1e-30))
     x = (ls - log_s0) / dlog_s
     y = p / dp
-    in_grid = (x >= 0) & (x <= Ns - 1) & (y >= 0) & (y <= Np - 1)
-    x = x.clamp(0.0, Ns - 1.000001)
-    y = y.clamp(0.0, Np - 1.000001)
-    i, j = torch.floor(x), torch.floor(y)
+    in_grid = (x >= 0) & (x <= Ns - 1) & (y >= 0) & (y <= Np - 1)  # False for NaN
+    x = torch.nan_to_num(x, nan=0.0).clamp(0.0, Ns - 1)
+    y = torch.nan_to_num(y, nan=0.0).clamp(0.0, Np - 1)
+    i, j = torch.floor(x).clamp(max=Ns - 2), torch.floor(y).clamp(max=Np - 2)  # the last cell includes its end
     fx, fy = x - i, y - j
     i, j = i.to(torch.long), j.to(torch.long)
     flat = values.reshape(Ns * Np, 3)

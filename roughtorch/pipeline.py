@@ -108,8 +108,8 @@ def diffuse_support(estimator: nn.Module, has_diffuse: bool) -> str | None:
     if why:
         return why
     names = estimator.patterns.names if hasattr(estimator, "patterns") else "the patterns"
-    return (f"the patterns {names} do not determine the diffuse moments M0 and M1 over the whole sphere "
-            "(a constant and three linear gradients are needed)")
+    return (f"the patterns {names} do not determine the diffuse moments M0, M1_x, M1_y and M1_z of the "
+            "full-sphere Lambertian model (Ma et al. 2007: a constant and three linear gradients)")
 
 
 def output_channels(method: str, has_diffuse: bool) -> dict[str, tuple[str, ...]]:

@@ -1,0 +1,169 @@
+"""Diffuse albedo and normals under a cone emitter (issue 11, LCD panel and reflective dome).
+
+* The clipped-cosine table against an independent brute-force quadrature (midpoint rule on a 700 x 700
+  grid over the cone, error ~1e-6 absolute) and against the closed form of the unclipped regime
+  (``theta <= pi/2 - gamma``: ``m0 = cos(theta) sin^2(gamma)``, ``m1 = K n / pi`` with ``K`` the cone's
+  second-moment matrix), both to 1e-5.
+* Fits on simulated ``lcd_panel`` (50 deg, the limited 7 conditions) and ``reflective_dome`` (70 deg)
+  captures: albedo within 1 % and normals within 0.5 deg where the normal is at least 10 deg inside the cone
+  (the issue's target; measured: < 0.001 deg and < 1e-5 on these).
+* Through ``fit_capture``: the maps are written and match; a capture whose patterns cannot determine them
+  does not write them and says why (capture spec: never a map of zeros).
+"""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from roughtorch.cone_diffuse import ConeDiffuse, cone_moment_table, cone_moments_numpy, linear_operator
+from roughtorch.patterns import LIMITED_7, ConeEmitter, PatternSet
+from roughtorch.sim.capture_writer import write_capture
+from roughtorch.sim.reflectance import Material
+from roughtorch.sim.scenes import sphere_scene
+from roughtorch.sim.simulator import simulate_capture
+
+RHO = (0.5, 0.4, 0.3)
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b, axis=0), axis=0), (a * b).sum(0)))
+
+
+def _brute(theta: float, gamma: float, n: int = 700) -> np.ndarray:
+    al = (np.arange(n) + 0.5) * gamma / n
+    be = (np.arange(n) + 0.5) * 2 * np.pi / n
+    A, B = np.meshgrid(al, be, indexing="ij")
+    w = np.stack([np.sin(A) * np.cos(B), np.sin(A) * np.sin(B), np.cos(A)], -1)
+    dw = np.sin(A) * (gamma / n) * (2 * np.pi / n)
+    c = np.clip(w @ np.array([np.sin(theta), 0.0, np.cos(theta)]), 0, None) * dw / np.pi
+    x, y, z = w[..., 0], w[..., 1], w[..., 2]
+    return np.array([c.sum(), (c * x).sum(), (c * z).sum(), (c * x * x).sum(), (c * y * y).sum(), (c * z * z).sum(),
+                     (c * x * z).sum()])
+
+
+@pytest.mark.parametrize("gamma_deg", [50.0, 120.0])
+def test_table_against_brute_force(gamma_deg):
+    g = math.radians(gamma_deg)
+    th = np.radians([0.0, 39.0, 41.0, 75.0, 135.0, 160.0])
+    m = cone_moments_numpy(th, g)
+    ref = np.stack([_brute(t, g) for t in th])
+    np.testing.assert_allclose(m, ref, atol=1e-5)
+    # the cached table interpolates the same function (linear interpolation error ~1e-7)
+    tab = cone_moment_table(g).numpy()
+    u = th / math.pi * (tab.shape[0] - 1)
+    i = np.minimum(np.floor(u).astype(int), tab.shape[0] - 2)
+    f = (u - i)[:, None]
+    np.testing.assert_allclose(tab[i] * (1 - f) + tab[i + 1] * f, m, atol=1e-6)
+
+
+def test_unclipped_regime_closed_form():
+    g = math.radians(50)
+    cg = math.cos(g)
+    k_par = 2 * math.pi * (1 - cg ** 3) / 3  # int_K w_z^2 dw
+    k_perp = math.pi * ((1 - cg) - (1 - cg ** 3) / 3)  # int_K w_x^2 dw
+    th = np.radians([0.0, 10.0, 25.0, 39.9])
+    m = cone_moments_numpy(th, g)
+    np.testing.assert_allclose(m[:, 0], np.cos(th) * math.sin(g) ** 2, atol=1e-12)
+    np.testing.assert_allclose(m[:, 1], k_perp * np.sin(th) / math.pi, atol=1e-12)
+    np.testing.assert_allclose(m[:, 2], k_par * np.cos(th) / math.pi, atol=1e-12)
+    # the linear operator: y = rho G n for the limited set in the unclipped regime
+    G = linear_operator(PatternSet.from_specs(LIMITED_7), torch.tensor([0.0, 0.0, 1.0]), g).numpy()
+    n = np.array([math.sin(0.3), 0.0, math.cos(0.3)])
+    ps = PatternSet.from_specs(LIMITED_7)
+    mm = cone_moments_numpy(np.array([0.3]), g)[0]
+    m1 = np.array([mm[1], 0.0, mm[2]])
+    m2 = np.array([[mm[3], 0, mm[6]], [0, mm[4], 0], [mm[6], 0, mm[5]]])
+    y = ps.c.numpy() * mm[0] + ps.b.numpy() @ m1 + np.einsum("pij,ij->p", ps.A.numpy(), m2)
+    np.testing.assert_allclose(G @ n, y, atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def cone_captures():
+    out = {}
+    for setup, deg in (("lcd_panel", 50.0), ("reflective_dome", 70.0)):
+        scene = sphere_scene(32)
+        cone = ConeEmitter(scene.camera.view, math.radians(deg))
+        mat = Material(params={"alpha_u": 0.1, "alpha_v": 0.1}, diffuse_albedo=RHO)
+        out[setup] = (deg, scene, simulate_capture(scene, mat, LIMITED_7, emitter=cone, setup=setup))
+    return out
+
+
+@pytest.mark.parametrize("setup", ["lcd_panel", "reflective_dome"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_fit_on_simulated_cone_capture(cone_captures, setup, dtype):
+    deg, scene, res = cone_captures[setup]
+    cd = ConeDiffuse(LIMITED_7, scene.camera.view, math.radians(deg))
+    assert cd.determined and cd.why is None
+    out = cd(res.diffuse.to(dtype))
+    n = scene.normal[0].numpy()
+    m = scene.mask[0, 0].numpy()
+    inside = m & (np.degrees(np.arccos(np.clip(n[2], -1, 1))) <= deg - 10)
+    assert inside.sum() > 250
+    err = _angle_deg(out["diffuse_normal"][0].double().numpy(), n)
+    assert err[inside].max() < 0.5
+    rel = np.abs(out["diffuse_albedo"][0].double().numpy() / np.array(RHO)[:, None, None] - 1)
+    assert rel[:, inside].max() < 0.01
+    assert out["valid"][0, 0].numpy()[inside].all()
+    for v in out.values():
+        assert torch.isfinite(v.double()).all() if v.is_floating_point() else True
+
+
+def test_undetermined_pattern_set_says_why():
+    cd = ConeDiffuse(("const", "x", "-x", "xx"), torch.tensor([0.0, 0.0, 1.0]), math.radians(50))
+    assert not cd.determined
+    assert "2 of the 3" in cd.why
+
+
+def test_fit_capture_writes_cone_diffuse_maps(cone_captures, tmp_path):
+    from roughtorch.pipeline import fit
+
+    deg, scene, res = cone_captures["lcd_panel"]
+    write_capture(res, tmp_path / "cap", ground_truth=False)
+    out = fit(tmp_path / "cap", tmp_path / "out", quiet=True, previews=False)
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert rep["diffuse"]["written"] and "cone" in rep["diffuse"]["model"]
+    assert (tmp_path / "out" / "diffuse_albedo.exr").is_file() and (tmp_path / "out" / "diffuse_normal.exr").is_file()
+    n = scene.normal[0].numpy()
+    m = scene.mask[0, 0].numpy() & (np.degrees(np.arccos(np.clip(n[2], -1, 1))) <= deg - 10)
+    assert _angle_deg(out.maps["diffuse_normal"].astype(np.float64), n)[m].max() < 0.5
+    np.testing.assert_allclose(out.maps["diffuse_albedo"][:, m], np.broadcast_to(np.array(RHO)[:, None], (3, m.sum())),
+                               rtol=0.01)
+
+
+def test_undetermined_diffuse_maps_not_written(tmp_path):
+    """Over the whole sphere the limited set leaves M1_z undetermined: no diffuse maps (they were zeros)."""
+    from roughtorch.pipeline import fit
+
+    from .capture_factory import write_capture as write_analytic
+
+    write_analytic(tmp_path / "cap", LIMITED_7, size=10, flat=True, setup="continuous")
+    out = fit(tmp_path / "cap", tmp_path / "out", quiet=True, previews=False)
+    assert out.method == "limited"
+    assert not (tmp_path / "out" / "diffuse_albedo.exr").exists()
+    assert not (tmp_path / "out" / "diffuse_normal.exr").exists()
+    assert (tmp_path / "out" / "roughness.exr").is_file()
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert rep["diffuse"]["written"] is False and "M1_z" in rep["diffuse"]["why_not"]
+    assert "diffuse_albedo" not in rep["outputs"] and "diffuse_albedo" not in rep["statistics"]
+    assert any("diffuse_albedo.exr and diffuse_normal.exr not written" in w for w in rep["warnings"])
+    assert "diffuse_albedo" not in out.channels
+
+
+def test_normals_facing_away_and_float32_ends():
+    """Normals at theta = pi (float32 index at the table's end) and a zero response: finite, invalid, 0."""
+    cd = ConeDiffuse(LIMITED_7, torch.tensor([0.0, 0.0, 1.0]), math.radians(50))
+    y = torch.zeros(1, 7, 3, 1, 2)
+    out = cd(y)
+    assert not out["valid"].any()
+    assert all(torch.isfinite(v).all() for k, v in out.items() if k != "valid")
+    assert float(out["diffuse_albedo"].abs().max()) == 0.0
+    from roughtorch.cone_diffuse import _interp
+
+    tab = cone_moment_table(math.radians(50)).float()
+    v = _interp(tab, torch.tensor([math.pi, 0.0], dtype=torch.float32))
+    torch.testing.assert_close(v[:, 0], tab[-1])
+    torch.testing.assert_close(v[:, 1], tab[0])
