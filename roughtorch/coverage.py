@@ -16,7 +16,7 @@ viewed along the cone axis ``z``): ``mu = M1/M0``,
 **Forward table** (:func:`forward_grid`, built with the simulator's fused Ward kernel,
 :func:`roughtorch.sim.lobe_kernel.lobe_moments`): isotropic Ward lobes with ``alpha`` on a log grid and
 normals tilted by ``psi / 2`` from the view ``v = z`` (mirror direction at ``psi`` from the axis) on a
-grid of ``psi in [0, gamma]``, each integrated once under the cone and once over the whole sphere.
+grid of ``psi in [0, gamma]`` (quadratically denser toward the edge), each integrated once under the cone and once over the whole sphere.
 Stored per node: ``s`` and ``p`` under the cone, ``s`` and ``M0`` over the sphere, ``M0`` under the cone.
 
 **Inverse table** (:func:`build_table`): on a regular grid of the measured ``(log s, p)`` a 2-D Newton
@@ -60,16 +60,21 @@ from .errors import RoughtorchError
 from .io.atomic import atomic_file
 
 __all__ = ["TABLE_VERSION", "CoverageTable", "forward_grid", "build_table", "get_table", "save_table",
-           "load_table", "measured_coordinates", "lookup", "TruncationCorrection", "MAX_ALBEDO_FACTOR"]
+           "load_table", "measured_coordinates", "lookup", "TruncationCorrection", "MAX_ALBEDO_FACTOR", "MAX_GAIN",
+           "round_trip_accuracy"]
 
-TABLE_VERSION = 1
+TABLE_VERSION = 2
 MAX_ALBEDO_FACTOR = 2.5
 """Largest albedo correction (sphere M0 / cone M0) the table accepts: at least 40 % of the lobe inside."""
 
 _ALPHA = (0.01, 0.9, 56)  # Ward alpha: log grid (min, max, nodes)
-_PSI_NODES = 40  # mirror angle: [0, gamma]
-_LOG_S = (math.log(0.008), math.log(0.75), 64)  # inverse grid: log s
-_P_NODES = 48  # inverse grid: p in [0, sin(gamma)]
+_PSI_NODES = 48  # mirror angle: [0, gamma], quadratic spacing (dense at the edge)
+_LOG_S = (math.log(0.008), math.log(0.75), 128)  # inverse grid: log s
+_P_NODES = 128  # inverse grid: p in [0, sin(gamma)]
+_PROBES = 96  # held-out lobes of the accuracy check
+MAX_GAIN = 5.0
+"""Largest ``d log(alpha) / d log(s)`` accepted: where truncation saturates the measured sigma, an error of
+1 % in it would become more than 5 % in the corrected roughness."""
 
 
 @dataclass
@@ -104,13 +109,12 @@ def measured_coordinates(m0: Tensor, m1x: Tensor, m1y: Tensor, m2xx: Tensor, m2y
 
 
 def _moments(half_angle: float | None, alpha: np.ndarray, psi: np.ndarray, rule) -> tuple[Tensor, ...]:
-    """Ward moments of the configurations (flattened ``alpha x psi``) under the cone (or the sphere: None)."""
+    """Ward moments of the configurations ``(alpha[i], psi[i])`` under the cone (or the sphere: None)."""
     from .sim.lobe_kernel import lobe_moments
     from .sim.reflectance import lobe_scale
 
-    A, P = np.meshgrid(alpha, psi, indexing="ij")
-    a = torch.from_numpy(A.reshape(-1))
-    beta = torch.from_numpy(P.reshape(-1) / 2)
+    a = torch.from_numpy(np.asarray(alpha, dtype=np.float64).reshape(-1))
+    beta = torch.from_numpy(np.asarray(psi, dtype=np.float64).reshape(-1) / 2)
     N = a.shape[0]
     n = torch.stack([torch.sin(beta), torch.zeros_like(beta), torch.cos(beta)], 1)
     v = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).expand(N, 3).contiguous()
@@ -123,22 +127,34 @@ def _moments(half_angle: float | None, alpha: np.ndarray, psi: np.ndarray, rule)
                         cos_half)
 
 
-def forward_grid(half_angle: float, rule=None) -> dict[str, np.ndarray]:
+def forward_grid(half_angle: float, rule=None, probes: tuple[np.ndarray, np.ndarray] | None = None
+                 ) -> dict[str, np.ndarray]:
     """The forward table (module docstring): axes ``log_alpha (Na,)``, ``psi (Npsi,)`` and ``(Na, Npsi)``
-    arrays ``s_cone``, ``p_cone``, ``m0_cone``, ``s_sphere``, ``m0_sphere`` (float64)."""
+    arrays ``s_cone``, ``p_cone``, ``m0_cone``, ``s_sphere``, ``p_sphere``, ``m0_sphere`` (float64).
+
+    ``probes = (alpha (K,), psi (K,))``: extra configurations integrated in the same pass (one simulator
+    call per emitter), returned as ``probe_s_cone`` etc. ``(K,)``.
+    """
     from .sim.quadrature import DEFAULT_RULE
 
     rule = DEFAULT_RULE if rule is None else rule
     la = np.linspace(math.log(_ALPHA[0]), math.log(_ALPHA[1]), _ALPHA[2])
-    psi = np.linspace(0.0, half_angle, _PSI_NODES)
+    u = np.linspace(0.0, 1.0, _PSI_NODES)
+    psi = half_angle * (1.0 - (1.0 - u) ** 2)  # dense toward the cone's edge, where truncation changes fast
     out: dict[str, np.ndarray] = {"log_alpha": la, "psi": psi}
     shape = (la.size, psi.size)
+    A, P = np.meshgrid(np.exp(la), psi, indexing="ij")
+    A, P = A.reshape(-1), P.reshape(-1)
+    G = A.size
+    if probes is not None:
+        A, P = np.concatenate([A, probes[0]]), np.concatenate([P, probes[1]])
     for name, g in (("cone", half_angle), ("sphere", None)):
-        m0, m1, m2 = _moments(g, np.exp(la), psi, rule)
+        m0, m1, m2 = _moments(g, A, P, rule)
         s, p = measured_coordinates(m0, m1[:, 0], m1[:, 1], m2[:, 0, 0], m2[:, 1, 1])
-        out[f"s_{name}"] = s.numpy().reshape(shape)
-        out[f"p_{name}"] = p.numpy().reshape(shape)
-        out[f"m0_{name}"] = m0.numpy().reshape(shape)
+        for key, x in (("s", s), ("p", p), ("m0", m0)):
+            out[f"{key}_{name}"] = x[:G].numpy().reshape(shape)
+            if probes is not None:
+                out[f"probe_{key}_{name}"] = x[G:].numpy()
     return out
 
 
@@ -158,7 +174,9 @@ def build_table(half_angle: float, rule=None, iterations: int = 40) -> CoverageT
     if not (0.0 < half_angle < math.pi / 2):
         raise RoughtorchError(f"coverage correction: cone half-angle must be in (0, 90) deg, got "
                               f"{math.degrees(half_angle):g}")
-    fw = forward_grid(half_angle, rule)
+    rng = np.random.default_rng(1)  # held-out lobes for the table's own accuracy (round_trip_accuracy)
+    probes = (np.exp(rng.uniform(math.log(0.03), math.log(0.6), _PROBES)), rng.uniform(0.0, half_angle, _PROBES))
+    fw = forward_grid(half_angle, rule, probes)
     ls_f = np.log(np.maximum(fw["s_cone"], 1e-300))
     pf = fw["p_cone"]
     na, npsi = ls_f.shape
@@ -168,7 +186,7 @@ def build_table(half_angle: float, rule=None, iterations: int = 40) -> CoverageT
     T_ls, T_p = T_ls.reshape(-1), T_p.reshape(-1)
     # start: alpha index from the psi = 0 column (monotone in alpha), psi from p ~ sin(psi)
     x = np.interp(T_ls, ls_f[:, 0], np.arange(na, dtype=np.float64))
-    y = np.arcsin(np.clip(T_p, 0, 1)) / fw["psi"][-1] * (npsi - 1)
+    y = np.interp(np.arcsin(np.clip(T_p, 0, 1)), fw["psi"], np.arange(npsi, dtype=np.float64))
     h = 1e-4
     for _ in range(iterations):
         f1, f2 = _bilinear(ls_f, x, y) - T_ls, _bilinear(pf, x, y) - T_p
@@ -187,15 +205,43 @@ def build_table(half_angle: float, rule=None, iterations: int = 40) -> CoverageT
     k_sigma = _bilinear(fw["s_sphere"], x, y) / np.maximum(_bilinear(fw["s_cone"], x, y), 1e-300)
     k_albedo = _bilinear(fw["m0_sphere"], x, y) / np.maximum(_bilinear(fw["m0_cone"], x, y), 1e-300)
     inside = (x > 0) & (x < na - 1) & (y < npsi - 1)  # psi = 0 (y = 0) is a genuine boundary, not a clamp
-    valid = (res < 1e-7) & inside & (k_albedo <= MAX_ALBEDO_FACTOR) & (k_sigma >= 1.0 - 1e-6) & (k_sigma < 3.0)
+    j11 = (_bilinear(ls_f, x + h, y) - _bilinear(ls_f, x - h, y)) / (2 * h)
+    j12 = (_bilinear(ls_f, x, y + h) - _bilinear(ls_f, x, y - h)) / (2 * h)
+    j21 = (_bilinear(pf, x + h, y) - _bilinear(pf, x - h, y)) / (2 * h)
+    j22 = (_bilinear(pf, x, y + h) - _bilinear(pf, x, y - h)) / (2 * h)
+    det = j11 * j22 - j12 * j21
+    gain = np.abs(j22 / np.where(np.abs(det) > 1e-300, det, 1e-300)) * (fw["log_alpha"][1] - fw["log_alpha"][0])
+    valid = ((res < 1e-7) & inside & (k_albedo <= MAX_ALBEDO_FACTOR) & (k_sigma >= 1.0 - 1e-6) & (k_sigma < 3.0)
+             & (gain <= MAX_GAIN))
     k_sigma = np.where(valid, k_sigma, 1.0)
     k_albedo = np.where(valid, k_albedo, 1.0)
     shape = (log_s.size, pn.size)
     values = np.stack([k_sigma.reshape(shape), k_albedo.reshape(shape), valid.reshape(shape).astype(np.float64)], -1)
     info = {"model": "ward (isotropic)", "alpha_range": [_ALPHA[0], _ALPHA[1]], "alpha_nodes": _ALPHA[2],
-            "psi_nodes": _PSI_NODES, "max_albedo_factor": MAX_ALBEDO_FACTOR,
+            "psi_nodes": _PSI_NODES, "max_albedo_factor": MAX_ALBEDO_FACTOR, "max_gain": MAX_GAIN,
             "valid_fraction": float(valid.mean())}
-    return CoverageTable(float(half_angle), log_s, pn, values, info)
+    table = CoverageTable(float(half_angle), log_s, pn, values, info)
+    table.info["accuracy"] = round_trip_accuracy(table, {k[6:]: torch.from_numpy(v) for k, v in fw.items()
+                                                         if k.startswith("probe_")})
+    return table
+
+
+def round_trip_accuracy(table: CoverageTable, probe: dict[str, Tensor]) -> dict:
+    """Relative errors of the looked-up factors against the simulator at held-out lobes (``probe``: the
+    ``s_cone``, ``p_cone``, ``m0_cone``, ``s_sphere``, ``m0_sphere`` of Ward lobes with alpha in
+    [0.03, 0.6] and mirror angles in [0, gamma]) that the table accepts: median, max and how many."""
+    sc, pc, c0 = probe["s_cone"], probe["p_cone"], probe["m0_cone"]
+    ss, s0 = probe["s_sphere"], probe["m0_sphere"]
+    points = int(sc.numel())
+    v = torch.from_numpy(table.values)
+    ks, ka, ok = lookup(v, float(table.log_s[0]), float(table.log_s[1] - table.log_s[0]),
+                        float(table.p[1] - table.p[0]), sc, pc)
+    es = (ks / (ss / sc) - 1).abs()[ok].numpy()
+    ea = (ka / (s0 / c0) - 1).abs()[ok].numpy()
+    if es.size == 0:
+        return {"points": 0}
+    return {"points": int(es.size), "of": points, "k_sigma_median": float(np.median(es)), "k_sigma_max": float(es.max()),
+            "k_albedo_median": float(np.median(ea)), "k_albedo_max": float(ea.max())}
 
 
 # ------------------------------------------------------------------------------------------ persistence
