@@ -24,7 +24,8 @@ solve (float64, at build time) on the bilinear interpolant of the forward table 
 ``(log alpha, psi)``; stored are the correction factors ``k_sigma = s_sphere / s_cone`` and
 ``k_albedo = M0_sphere / M0_cone`` and a validity flag: the solve converged inside the forward grid and the
 truncation is moderate (``k_albedo <= MAX_ALBEDO_FACTOR``, at least 40 % of the lobe's energy inside the cone;
-beyond that the correction depends on the lobe's far tail, i.e. on the BRDF model, more than on the data).
+beyond that the correction depends on the lobe's far tail, i.e. on the BRDF model, more than on the data)
+and the inversion's noise gain ``d log(alpha) / d log(s)`` is at most :data:`MAX_GAIN`.
 Where the truncation vanishes ``k = 1`` (to the quadrature's round-off).
 
 **Per pixel** (:func:`lookup`, :class:`TruncationCorrection`): bilinear look-up of ``k_sigma``, ``k_albedo``
@@ -63,7 +64,7 @@ __all__ = ["TABLE_VERSION", "CoverageTable", "forward_grid", "build_table", "get
            "load_table", "measured_coordinates", "lookup", "TruncationCorrection", "MAX_ALBEDO_FACTOR", "MAX_GAIN",
            "round_trip_accuracy"]
 
-TABLE_VERSION = 2
+TABLE_VERSION = 3
 MAX_ALBEDO_FACTOR = 2.5
 """Largest albedo correction (sphere M0 / cone M0) the table accepts: at least 40 % of the lobe inside."""
 
@@ -72,9 +73,10 @@ _PSI_NODES = 48  # mirror angle: [0, gamma], quadratic spacing (dense at the edg
 _LOG_S = (math.log(0.008), math.log(0.75), 128)  # inverse grid: log s
 _P_NODES = 128  # inverse grid: p in [0, sin(gamma)]
 _PROBES = 96  # held-out lobes of the accuracy check
-MAX_GAIN = 5.0
-"""Largest ``d log(alpha) / d log(s)`` accepted: where truncation saturates the measured sigma, an error of
-1 % in it would become more than 5 % in the corrected roughness."""
+MAX_GAIN = 8.0
+"""Largest ``d log(alpha) / d log(s)`` accepted (the noise gain of the inversion): where truncation saturates
+the measured sigma, an error of 1 % in it becomes up to 8 % in the corrected roughness (Ward alpha 0.4 under
+a 50 deg cone with the mirror direction 20-28 deg off the axis has a gain of 5-8)."""
 
 
 @dataclass
