@@ -185,7 +185,8 @@ def _basis(n: Tensor, table: Tensor, frame: Tensor) -> Tensor:
     loc = torch.einsum("ki,bin->bkn", frame, n)
     u1, u2, c = loc.unbind(1)
     s = torch.sqrt(u1 * u1 + u2 * u2)
-    theta = torch.atan2(s, c)
+    den = 1.0 + c  # theta = 2 atan(s / (1 + c)): accurate near the axis, and exports (atan2 is decomposed in ONNX)
+    theta = torch.where(den > 1e-30, 2.0 * torch.atan(s / torch.where(den > 1e-30, den, 1.0)), math.pi)
     ok = s > 1e-12
     inv = torch.where(ok, 1.0 / torch.where(ok, s, 1.0), 0.0)
     cp = torch.where(ok, u1 * inv, 1.0)

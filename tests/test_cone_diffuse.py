@@ -7,6 +7,8 @@
 * Fits on simulated ``lcd_panel`` (50 deg, the limited 7 conditions) and ``reflective_dome`` (70 deg)
   captures: albedo within 1 % and normals within 0.5 deg where the normal is at least 10 deg inside the cone
   (the issue's target; measured: < 0.001 deg and < 1e-5 on these).
+* The Gauss-Newton fit recovers normals of the clipped regime from exact model responses; the module
+  exports to ONNX and ONNX Runtime matches (normals on both sides of 90 deg from the axis).
 * Through ``fit_capture``: the maps are written and match; a capture whose patterns cannot determine them
   does not write them and says why (capture spec: never a map of zeros).
 """
@@ -167,3 +169,57 @@ def test_normals_facing_away_and_float32_ends():
     v = _interp(tab, torch.tensor([math.pi, 0.0], dtype=torch.float32))
     torch.testing.assert_close(v[:, 0], tab[-1])
     torch.testing.assert_close(v[:, 1], tab[0])
+
+
+def _model_responses(gamma: float, thetas_deg, rho: float = 0.6):
+    """Exact responses of the tabulated model at normals tilted by ``thetas_deg`` (azimuths spread), and the
+    normals ``(3, 1, N)``."""
+    from roughtorch.cone_diffuse import _model, pattern_coefficients
+
+    cd = ConeDiffuse(LIMITED_7, torch.tensor([0.0, 0.0, 1.0]), gamma)
+    th = torch.tensor(thetas_deg, dtype=torch.float64).deg2rad()
+    ph = torch.linspace(0.3, 5.9, th.numel(), dtype=torch.float64)
+    n = torch.stack([th.sin() * ph.cos(), th.sin() * ph.sin(), th.cos()])[None]  # (1, 3, N)
+    F = _model(n, cd.table, cd.frame, pattern_coefficients(cd.patterns, cd.frame))  # (1, P, N)
+    y = (rho * F)[:, :, None, None, :].expand(1, 7, 3, 1, -1).contiguous()
+    return cd, y, n[0]
+
+
+def test_round_trip_in_the_clipped_regime():
+    """Normals past the unclipped regime (up to 25 deg outside a 50 deg cone): Gauss-Newton recovers them."""
+    thetas = [0.0, 10.0, 35.0, 45.0, 55.0, 65.0, 75.0]
+    cd, y, n = _model_responses(math.radians(50), thetas)
+    out = cd(y)
+    assert out["valid"].all()
+    err = _angle_deg(out["diffuse_normal"][0, :, 0].numpy(), n.numpy())
+    assert err.max() < 1e-4, err
+    np.testing.assert_allclose(out["diffuse_albedo"][0, :, 0].numpy(), 0.6, rtol=1e-6)
+
+
+@pytest.mark.filterwarnings("ignore::torch.jit.TracerWarning")
+def test_onnx_export_matches():
+    """Exportable ops only: ONNX Runtime gives the same maps (normals on both sides of 90 deg from the axis)."""
+    import io
+
+    ort = pytest.importorskip("onnxruntime")
+
+    cd, y, _ = _model_responses(math.radians(70), [5.0, 40.0, 80.0, 95.0, 110.0, 130.0])
+    y = y.float()
+
+    class Maps(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.cd = cd
+
+        def forward(self, d):
+            o = self.cd(d)
+            return o["diffuse_albedo"], o["diffuse_normal"], o["valid"]
+
+    f = io.BytesIO()
+    torch.onnx.export(Maps(), (y,), f, opset_version=17, dynamo=False)
+    sess = ort.InferenceSession(f.getvalue())
+    got = sess.run(None, {sess.get_inputs()[0].name: y.numpy()})
+    ref = Maps()(y)
+    np.testing.assert_array_equal(got[2], ref[2].numpy())
+    np.testing.assert_allclose(got[0], ref[0].numpy(), atol=1e-5)
+    np.testing.assert_allclose(got[1], ref[1].numpy(), atol=1e-5)
