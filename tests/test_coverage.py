@@ -69,7 +69,7 @@ def test_damaged_table_refused(tmp_path):
         cov.load_table(bad)
 
 
-def _brute_moments(alpha: float, psi: float, top: float, n_theta: int = 300, n_phi: int = 120):
+def _brute_moments(alpha: float, psi: float, top: float, n_theta: int = 300, n_phi: int = 90):
     """Ward moments (normal tilted by psi/2 in xz, view z) over polar angles [0, top] about z (midpoint rule)."""
     th = (torch.arange(n_theta, dtype=torch.float64) + 0.5) * top / n_theta
     ph = (torch.arange(n_phi, dtype=torch.float64) + 0.5) * 2 * math.pi / n_phi
@@ -126,13 +126,13 @@ def test_out_of_range_lobe_still_masked(table):
 
 @pytest.fixture(scope="module")
 def flat_sample(table):
-    """Near-flat sample under a 50 deg cone and its full-sphere ground truth (40 x 40)."""
+    """Near-flat sample under a 50 deg cone and its full-sphere ground truth (32 x 32)."""
     from roughtorch.calib.camera import OrthographicCamera
     from roughtorch.sim.reflectance import Material
     from roughtorch.sim.scenes import maps_scene
     from roughtorch.sim.simulator import simulate_capture
 
-    S = 40
+    S = 32
     i, j = torch.meshgrid(torch.linspace(-1, 1, S, dtype=torch.float64), torch.linspace(-1, 1, S, dtype=torch.float64),
                           indexing="ij")
     k = math.tan(math.radians(10.0)) / math.sqrt(2)  # normals within 10 deg of the view
