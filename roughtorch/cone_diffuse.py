@@ -51,9 +51,15 @@ from .errors import ShapeError
 from .patterns import PatternSet
 from .statistics import REC709_LUMINANCE
 
-__all__ = ["cone_moment_table", "cone_moments_numpy", "linear_operator", "pattern_coefficients", "ConeDiffuse",
-           "fit_cone_diffuse",
-           "TABLE_NODES"]
+__all__ = [
+    "TABLE_NODES",
+    "ConeDiffuse",
+    "cone_moment_table",
+    "cone_moments_numpy",
+    "fit_cone_diffuse",
+    "linear_operator",
+    "pattern_coefficients",
+]
 
 TABLE_NODES = 4097
 """Angles ``theta`` in ``[0, pi]`` of the clipped-cosine table."""

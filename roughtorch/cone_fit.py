@@ -33,7 +33,7 @@ from .patterns import PatternSet
 from .statistics import REC709_LUMINANCE
 from .validity import Reason
 
-__all__ = ["ConeEstimator", "CORRECTED_TOLERANCE"]
+__all__ = ["CORRECTED_TOLERANCE", "ConeEstimator"]
 
 CORRECTED_TOLERANCE = 1e-3
 """A pixel counts as corrected where a factor differs from 1 by more than this."""

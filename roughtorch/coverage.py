@@ -60,9 +60,21 @@ from ._float64 import Float64Module
 from .errors import RoughtorchError
 from .io.atomic import atomic_file
 
-__all__ = ["TABLE_VERSION", "CoverageTable", "forward_grid", "build_table", "get_table", "save_table",
-           "load_table", "measured_coordinates", "lookup", "TruncationCorrection", "MAX_ALBEDO_FACTOR", "MAX_GAIN",
-           "round_trip_accuracy"]
+__all__ = [
+    "MAX_ALBEDO_FACTOR",
+    "MAX_GAIN",
+    "TABLE_VERSION",
+    "CoverageTable",
+    "TruncationCorrection",
+    "build_table",
+    "forward_grid",
+    "get_table",
+    "load_table",
+    "lookup",
+    "measured_coordinates",
+    "round_trip_accuracy",
+    "save_table",
+]
 
 TABLE_VERSION = 3
 MAX_ALBEDO_FACTOR = 2.5

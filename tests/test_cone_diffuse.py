@@ -21,7 +21,12 @@ import numpy as np
 import pytest
 import torch
 
-from roughtorch.cone_diffuse import ConeDiffuse, cone_moment_table, cone_moments_numpy, linear_operator
+from roughtorch.cone_diffuse import (
+    ConeDiffuse,
+    cone_moment_table,
+    cone_moments_numpy,
+    linear_operator,
+)
 from roughtorch.patterns import LIMITED_7, ConeEmitter, PatternSet
 from roughtorch.sim.capture_writer import write_capture
 from roughtorch.sim.reflectance import Material
