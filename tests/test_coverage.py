@@ -171,3 +171,20 @@ def test_flat_sample_target(flat_sample, table, tmp_path):
     gsa = gt["specular_albedo"][0, 0].numpy()
     assert np.median(np.abs(fit.maps["specular_albedo"][0] / gsa - 1)[valid]) < 0.01
     assert all(np.isfinite(m).all() for m in fit.maps.values())
+
+
+def test_correction_not_applicable_keeps_the_rule():
+    """A 90 deg dome, a tilted cone axis or a non-limited method: no table; the core's rule masks."""
+    from roughtorch.cone_fit import ConeEstimator
+    from roughtorch.patterns import SH_9
+
+    for pats, method, axis, half, why in ((LIMITED_7, "limited", (0.0, 0.0, 1.0), math.radians(90.0), "89 deg"),
+                                          (LIMITED_7, "limited", (0.3, 0.0, 1.0), GAMMA, "not the stage z axis"),
+                                          (SH_9, "full", (0.0, 0.0, 1.0), GAMMA, None)):
+        est = ConeEstimator(pats, method, axis, half)
+        assert est.correction is None and est.moment_op is None
+        assert est.core.coverage_axis is not None and est.core.coverage_half_angle == pytest.approx(half)
+        if why is None:
+            assert est.correction_why is None
+        else:
+            assert why in est.correction_why
