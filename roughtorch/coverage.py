@@ -16,7 +16,8 @@ viewed along the cone axis ``z``): ``mu = M1/M0``,
 **Forward table** (:func:`forward_grid`, built with the simulator's fused Ward kernel,
 :func:`roughtorch.sim.lobe_kernel.lobe_moments`): isotropic Ward lobes with ``alpha`` on a log grid and
 normals tilted by ``psi / 2`` from the view ``v = z`` (mirror direction at ``psi`` from the axis) on a
-grid of ``psi in [0, gamma]`` (quadratically denser toward the edge), each integrated once under the cone and once over the whole sphere.
+grid of ``psi in [0, gamma]`` (quadratically denser toward the edge), each integrated once under the cone
+and once over the whole sphere.
 Stored per node: ``s`` and ``p`` under the cone, ``s`` and ``M0`` over the sphere, ``M0`` under the cone.
 
 **Inverse table** (:func:`build_table`): on a regular grid of the measured ``(log s, p)`` a 2-D Newton
@@ -254,7 +255,8 @@ def round_trip_accuracy(table: CoverageTable, probe: dict[str, Tensor]) -> dict:
     ea = (ka / (s0 / c0) - 1).abs()[ok].numpy()
     if es.size == 0:
         return {"points": 0}
-    return {"points": int(es.size), "of": points, "k_sigma_median": float(np.median(es)), "k_sigma_max": float(es.max()),
+    return {"points": int(es.size), "of": points, "k_sigma_median": float(np.median(es)),
+            "k_sigma_max": float(es.max()),
             "k_albedo_median": float(np.median(ea)), "k_albedo_max": float(ea.max())}
 
 

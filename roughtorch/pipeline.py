@@ -34,8 +34,8 @@ from .estimator import MAP_CHANNELS, REASON_TEXT, Estimator, Reason
 from .io.capture import LIMITED_SETUPS, Capture, load_capture
 from .io.load import Responses, load_responses
 
-__all__ = ["choose_method", "method_support", "build_estimator", "diffuse_support", "TiledFit", "FitResult", "fit_capture",
-           "fit", "output_channels", "resolve_device", "refine_model_maps"]
+__all__ = ["choose_method", "method_support", "build_estimator", "diffuse_support", "TiledFit", "FitResult",
+           "fit_capture", "fit", "output_channels", "resolve_device", "refine_model_maps"]
 
 _KEEP = tuple(MAP_CHANNELS) + ("lobe_axis",)  # maps kept from the estimator (lobe_axis: for the mapping, not written)
 
