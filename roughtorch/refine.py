@@ -70,14 +70,19 @@ from .statistics import branchless_onb, cross, dot, luminance, safe_normalize
 
 __all__ = ["RefineReport", "refine_pixels", "refine", "forward_responses", "DEFAULT_N_RADIAL", "DEFAULT_N_AZIMUTH"]
 
-DEFAULT_N_RADIAL = 10
-DEFAULT_N_AZIMUTH = 12
+DEFAULT_N_RADIAL = 12
+DEFAULT_N_AZIMUTH = 16
 """Default node counts of the lobe-adapted rule (``10 x 12 = 120`` nodes per pixel)."""
 
 ALPHA_RANGE = (1e-3, 1.0)
 _TRUNC = 8.0
-_KAPPA = 1.0
-_BLOCK = 256  # pixels per evaluation block (node arrays ~256 x 120 x 6 values)
+_AZ_POWER = 0.75
+_SMOOTH_END = 5.0
+_GAIN_TOL = 1e-6  # a pixel stops when the Gauss-Newton model predicts less relative gain
+_MAX_REJECTS = 3  # ... or after this many rejected steps in a row
+_KAPPA = 2.0
+_LM_BLOCK = 4096  # the most pixels per LM worker task (fewer, larger ops: per-op dispatch dominates small ones)
+_BLOCK = 1024  # pixels per evaluation block (node arrays 1024 x 120 x 6 values)
 
 
 @dataclass
@@ -142,9 +147,13 @@ def _lobe_rule(n, v, t, au, av, n_radial, n_azimuth, cone, dtype) -> _Rule:
     e2 = cb * q2 - sb * q1
     s1, s2 = torch.sqrt(l1)[:, None], torch.sqrt(l2)[:, None]
     psi = (torch.arange(n_azimuth, dtype=f64, device=dev) + 0.5) * (2 * math.pi / n_azimuth)
-    r = torch.sqrt((s1 * torch.cos(psi)) ** 2 + (s2 * torch.sin(psi)) ** 2)  # (N, A)
-    cphi, sphi = s1 * torch.cos(psi) / r, s2 * torch.sin(psi) / r
-    dphi = s1 * s2 / (r * r)
+    # azimuth: eccentric anomaly of an ellipse with axis ratio (s2 / s1)^_AZ_POWER; radial scale: the lobe
+    # ellipse's radius along each node azimuth
+    a2 = s1 * (s2 / s1) ** _AZ_POWER
+    ra = torch.sqrt((s1 * torch.cos(psi)) ** 2 + (a2 * torch.sin(psi)) ** 2)  # (N, A)
+    cphi, sphi = s1 * torch.cos(psi) / ra, a2 * torch.sin(psi) / ra
+    dphi = s1 * a2 / (ra * ra)
+    r = torch.rsqrt((cphi / s1) ** 2 + (sphi / s2) ** 2)
     dvec = cphi[..., None] * e1[:, None] + sphi[..., None] * e2[:, None]  # (N, A, 3)
     nc = dot(n, c)[:, None]
     nd = (n[:, None] * dvec).sum(-1)
@@ -166,24 +175,25 @@ def _lobe_rule(n, v, t, au, av, n_radial, n_azimuth, cone, dtype) -> _Rule:
     # the lobe beyond _TRUNC ellipse radii is below exp(-_TRUNC^2 / 2) of its peak: intervals end there
     s = r.clamp(2e-3, 1.0)[..., None]  # (N, A, 1): radial scale along each azimuth
     cut = _TRUNC * s
-    trunc = (hi > cut)[..., None]  # (N, A, I, 1): the interval ends inside the lobe's tail, not at the horizon
+    trunc = (hi > _SMOOTH_END * s)[..., None]  # (N, A, I, 1): the lobe is negligible at the interval's end
     lo, hi = torch.minimum(lo, cut), torch.minimum(hi, cut)
     s = _KAPPA * s[..., None]
     gx, gw = _gauss_legendre01(n_radial)
     u = torch.tensor(gx, dtype=f64, device=dev)
     wu = torch.tensor(gw, dtype=f64, device=dev)
     # x = 1 - (1 - u)^2 at a horizon end (sqrt(n.w) endpoint behaviour), x = u at a truncation
-    x = torch.where(trunc, u, 1 - (1 - u) ** 2)
-    g = torch.where(trunc, wu, wu * 2 * (1 - u))  # w_u dx/du
+    x = torch.where(trunc, u, 1 - (1 - u) ** 2).to(dtype)  # (N, A, I, R)
+    g = torch.where(trunc, wu, wu * 2 * (1 - u)).to(dtype)  # w_u dx/du
     lam = torch.log1p((hi - lo).clamp_min(0.0)[..., None] / s)  # (N, A, I, 1)
-    ex = torch.exp(lam * x)
-    h = 0.5 * (lo[..., None] + s * (ex - 1))  # rho / 2, (N, A, I, R)
-    sh, ch = torch.sin(h), torch.cos(h)
-    p = sh * ch
-    wt = (g * (4.0 * math.pi / n_azimuth)) * s * lam * ex * p * dphi[..., None, None]  # 2 p = sin(rho)
+    # node arithmetic in the working dtype: rho / 2 = (lo - s) / 2 + (s / 2) e^(lam x)
+    ex = torch.exp(x.mul_(lam.to(dtype)))
+    h = torch.addcmul((0.5 * (lo[..., None] - s)).to(dtype), (0.5 * s).to(dtype), ex)
+    sh = torch.sin(h)
+    p = h.cos_().mul_(sh)
+    wt = ex.mul_(g).mul_(p).mul_((((4.0 * math.pi / n_azimuth) * dphi)[..., None, None] * s * lam).to(dtype))
     N = n.shape[0]
-    flat = lambda z: z.reshape(N, n_azimuth, -1).to(dtype)  # noqa: E731
-    return _Rule(torch.stack([e1, e2, c], -1), cphi, sphi, flat(sh * sh), flat(p), flat(wt))
+    flat = lambda z: z.reshape(N, n_azimuth, -1)  # noqa: E731
+    return _Rule(torch.stack([e1, e2, c], -1), cphi, sphi, flat(sh.square_()), flat(p), flat(wt))
 
 
 def _coef(a, rule: _Rule, const=None, scale=None):
@@ -204,55 +214,60 @@ def _lin(coef, rule: _Rule) -> torch.Tensor:
 
 
 def _ward_nodes(wn, X, Y, wt, cos_o, au, av, vt, vb, jac: bool) -> torch.Tensor:
-    """Ward node values and their parameter derivatives (module docstring), stacked ``(..., J, K)``.
+    """Ward node values and their parameter derivatives (module docstring).
 
-    ``wn = n.w``, ``X = s.t / a_u``, ``Y = s.b / a_v`` and the weights ``wt`` are node arrays ``(..., K)``;
-    ``cos_o, au, av, vt = v.t, vb = v.b`` per pixel, broadcasting.  ``J = 1`` (value) or 6 (value and the
-    node-dependent parts of the 5 derivatives times the value; the per-pixel parts are added on the moments).
+    ``wn = n.w``, ``X = s.t / a_u``, ``Y = s.b / a_v`` and the weights ``wt`` are node arrays ``(N, A, K)``
+    (consumed); ``cos_o, au, av, vt = v.t, vb = v.b`` per pixel, broadcasting.  Returns ``(N, J, A, K)``:
+    ``J = 1`` (value) or 6 (value and the node-dependent parts of the 5 derivatives times the value; the
+    per-pixel parts are added on the moments), written into one buffer (no stacking copies).
     """
-    Z = (wn + cos_o).clamp_min_(1e-6)  # s.n > 0 on the visible nodes of a valid pixel
-    iz = Z.reciprocal_()
+    shape = torch.broadcast_shapes(wn.shape, X.shape, Y.shape)
+    Q = torch.empty((shape[0], 6 if jac else 1) + tuple(shape[1:]), dtype=wn.dtype, device=wn.device)
+    iz = torch.add(wn, cos_o).clamp_min_(1e-6).reciprocal_()  # 1 / s.n (s.n > 0 on a valid pixel's nodes)
     xs, ys = X * iz, Y * iz
-    xs2, ys2 = xs * xs, ys * ys
+    xs2 = torch.mul(xs, xs, out=Q[:, 1]) if jac else xs * xs
+    ys2 = torch.mul(ys, ys, out=Q[:, 2]) if jac else ys * ys
     E = xs2 + ys2
-    q = torch.exp(-E.clamp_max(40.0)).mul_(wn.clamp_min(0.0).sqrt_()).mul_(wt)
+    q = torch.clamp_max(E, 40.0, out=Q[:, 0]).neg_().exp_().mul_(wn.clamp_min(0.0).sqrt_()).mul_(wt)
     if not jac:
-        return q[..., None, :]
-    iw = 0.5 / wn.clamp_min(1e-12)
-    g_d1 = xs * (2.0 / au + 2.0 * au * E) + (au * X - vt) * iw
-    g_d2 = ys * (2.0 / av + 2.0 * av * E) + (av * Y - vb) * iw
-    g_ps = xs * ys * (2.0 * (au / av - av / au))
-    return torch.stack([q, q * (2.0 * xs2), q * (2.0 * ys2), q * g_d1, q * g_d2, q * g_ps], -2)
+        return Q
+    iw = wn.clamp_min_(1e-12).reciprocal_().mul_(0.5)  # 1 / (2 n.w)
+    # tilts: 2 (X/Z) (1/a + E a) + (w.t) / (2 n.w), w.t = a_u X - v.t (per-pixel parts added on the moments)
+    torch.mul(E, 2.0 * au, out=Q[:, 3]).add_(2.0 / au).mul_(xs).add_(X.mul_(au).sub_(vt).mul_(iw)).mul_(q)
+    torch.mul(E, 2.0 * av, out=Q[:, 4]).add_(2.0 / av).mul_(ys).add_(Y.mul_(av).sub_(vb).mul_(iw)).mul_(q)
+    torch.mul(xs, ys, out=Q[:, 5]).mul_(2.0 * (au / av - av / au)).mul_(q)
+    xs2.mul_(2.0).mul_(q)
+    ys2.mul_(2.0).mul_(q)
+    return Q
 
 
 def _rule_moments(Q: torch.Tensor, rule: _Rule):
     """Stage-frame moments ``M0 (N, J)``, ``M1 (N, J, 3)``, ``M2 (N, J, 3, 3)`` (float64) of node values
-    ``Q (N, A, J, K)`` on the rule (local radial sums of ``Q (1, p, m, p m, m^2)``, then azimuth sums)."""
+    ``Q (N, J, A, K)`` on the rule: one batched product per pixel with the local-frame monomials
+    ``(x, y, z, xx, xy, xz, yy, yz, zz)`` of ``w = (2 p cos phi, 2 p sin phi, 1 - 2 m)``, rotated in float64;
+    ``M0 = tr M2`` (unit directions; as :func:`roughtorch.sim.quadrature.integrate_moments`)."""
     m, p = rule.m, rule.p
-    B = torch.stack([torch.ones_like(m), p, m, p * m, m * m], -1)  # (N, A, K, 5)
-    S = torch.matmul(Q, B).to(torch.float64)  # (N, A, J, 5)
-    S0, Sp, Sm, Spm, Smm = S.unbind(-1)
-    cph, sph = rule.cphi[..., None], rule.sphi[..., None]
-    l0 = S0.sum(1)
-    sm, smm = Sm.sum(1), Smm.sum(1)
-    sp2 = 2.0 * Sp
-    spp4 = 4.0 * (Sm - Smm)
-    sc = sp2 - 4.0 * Spm
-    x, y = (sp2 * cph).sum(1), (sp2 * sph).sum(1)
-    xx, xy, yy = (spp4 * cph * cph).sum(1), (spp4 * cph * sph).sum(1), (spp4 * sph * sph).sum(1)
-    xz, yz = (sc * cph).sum(1), (sc * sph).sum(1)
-    z, zz = l0 - 2.0 * sm, l0 - 4.0 * sm + 4.0 * smm
-    l1 = torch.stack([x, y, z], -1)
+    N, J, A, K = Q.shape
+    dt = m.dtype
+    Phi = torch.empty(N, 9, A, K, dtype=dt, device=m.device)
+    x = torch.mul(p, (2.0 * rule.cphi).to(dt)[..., None], out=Phi[:, 0])
+    y = torch.mul(p, (2.0 * rule.sphi).to(dt)[..., None], out=Phi[:, 1])
+    z = torch.mul(m, -2.0, out=Phi[:, 2]).add_(1.0)
+    for i, (u, w) in enumerate(((x, x), (x, y), (x, z), (y, y), (y, z), (z, z))):
+        torch.mul(u, w, out=Phi[:, 3 + i])
+    L = torch.bmm(Q.reshape(N, J, A * K), Phi.reshape(N, 9, A * K).transpose(1, 2)).to(torch.float64)
+    l1 = L[..., :3]
+    xx, xy, xz, yy, yz, zz = L[..., 3:].unbind(-1)
     l2 = torch.stack([torch.stack([xx, xy, xz], -1), torch.stack([xy, yy, yz], -1), torch.stack([xz, yz, zz], -1)], -2)
     F = rule.F[:, None]  # (N, 1, 3, 3)
     M1 = (F @ l1[..., None])[..., 0]
     M2 = F @ l2 @ F.transpose(-1, -2)
-    return l0, M1, 0.5 * (M2 + M2.transpose(-1, -2))
+    return xx + yy + zz, M1, M2
 
 
 def _led_moments(Q: torch.Tensor, dirs: torch.Tensor):
-    """Moments (float64) of LED-node values ``Q (N, 1, J, L)`` at ``dirs (L, 3)`` (weights inside ``Q``)."""
-    Q = Q[:, 0].to(torch.float64)
+    """Moments (float64) of LED-node values ``Q (N, J, 1, L)`` at ``dirs (L, 3)`` (weights inside ``Q``)."""
+    Q = Q[:, :, 0].to(torch.float64)
     d = dirs.to(Q)
     M0 = Q.sum(-1)
     M1 = Q @ d
@@ -351,37 +366,46 @@ def _generic_moments(model, n, v, t, au, av, leds, rule, jac):
         f = evaluate(model, we, v[:, None, None].expand(shp), nn[:, None, None].expand(shp),
                      tt[:, None, None].expand(shp), **prm)
         vals.append(f * (we * nn[:, None, None]).sum(-1).clamp_min(0.0) * wt)
-    Q = torch.stack(vals, 2)  # (N, A, J, K)
+    Q = torch.stack(vals, 1)  # (N, J, A, K)
     if jac:
-        Q = torch.cat([Q[:, :, :1], (Q[:, :, 1:] - Q[:, :, :1]) / _FD_STEP], 2)
+        Q = torch.cat([Q[:, :1], (Q[:, 1:] - Q[:, :1]) / _FD_STEP], 1)
     if rule is None:
         return _led_moments(Q, leds[0])
     return _rule_moments(Q, rule)
 
 
 def _evaluate(model, patterns, n, v, t, au, av, leds, cone, n_radial, n_azimuth, dtype, jac):
-    """:func:`_evaluate_block` over blocks of :data:`_BLOCK` pixels (worker threads on CPU: torch releases the
-    GIL inside kernels)."""
+    """:func:`_evaluate_block` over blocks of :data:`_BLOCK` pixels (bounds the node arrays)."""
     N = n.shape[0]
-    starts = list(range(0, N, _BLOCK))
-
-    def run(s):
-        sl = slice(s, min(N, s + _BLOCK))
-        return _evaluate_block(model, patterns, n[sl], v[sl], t[sl], au[sl], av[sl], leds, cone, n_radial,
-                               n_azimuth, dtype, jac)
-
-    workers = min(torch.get_num_threads(), len(starts)) if n.device.type == "cpu" else 1
-    if workers > 1:
-        with ThreadPoolExecutor(workers) as ex:
-            parts = list(ex.map(run, starts))
-    else:
-        parts = [run(s) for s in starts]
+    parts = [_evaluate_block(model, patterns, n[s:s + _BLOCK], v[s:s + _BLOCK], t[s:s + _BLOCK], au[s:s + _BLOCK],
+                             av[s:s + _BLOCK], leds, cone, n_radial, n_azimuth, dtype, jac) for s in range(0, N, _BLOCK)]
     if not parts:
         P = len(patterns)
         z = torch.zeros(0, P, dtype=torch.float64, device=n.device)
         return z, (torch.zeros(0, P, 5, dtype=torch.float64, device=n.device) if jac else None)
+    if len(parts) == 1:
+        return parts[0]
     f = torch.cat([p[0] for p in parts])
     return f, (torch.cat([p[1] for p in parts]) if jac else None)
+
+
+def _parallel(fn, n_items: int, block: int, device: torch.device):
+    """``fn(slice)`` over blocks of ``block`` items on ``torch.get_num_threads()`` Python worker threads, with
+    torch's intra-op parallelism off meanwhile (torch releases the GIL inside kernels).  One fork/join per
+    elementwise op on these small per-pixel arrays costs more than the arithmetic, and far more on a loaded
+    machine (measured on 2 shared cores: a 4096-pixel retraction 9.6 ms median single-threaded, 143 ms with 2
+    intra-op threads).  Results do not depend on the thread count."""
+    slices = [slice(s, min(n_items, s + block)) for s in range(0, n_items, block)]
+    threads = torch.get_num_threads()
+    workers = min(threads, len(slices)) if device.type == "cpu" else 1
+    if workers <= 1:
+        return [fn(sl) for sl in slices]
+    torch.set_num_threads(1)
+    try:
+        with ThreadPoolExecutor(workers) as ex:
+            return list(ex.map(fn, slices))
+    finally:
+        torch.set_num_threads(threads)
 
 
 def _projected(f, Jf, y, ynorm):
@@ -462,7 +486,7 @@ def _refine_lm(patterns, model, y, v, n, t, au, av, leds, cone, iterations, n_ra
         rejects[active] = torch.where(ok, 0, rejects[active] + 1)
         ra = torch.where(ok[:, None], r2, ra)
         Ja = torch.where(ok[:, None, None], Jr2, Ja)
-        done = (rejects[active] >= 6) | (ok & (pred <= 1e-9 * la_loss)) | (loss[active] <= 1e-28)
+        done = (rejects[active] >= _MAX_REJECTS) | (ok & (pred <= _GAIN_TOL * la_loss)) | (loss[active] <= 1e-28)
         keep = ~done
         active, ra, Ja = active[keep], ra[keep], Ja[keep]
     return n, t, au, av, rho, l_init, loss, used
@@ -530,8 +554,17 @@ def refine_pixels(
     if model == "blinn_phong":
         av0 = au0
     dtype = measured.dtype if measured.dtype in (torch.float32, torch.float64) else f64
-    n, t, au, av, rho, l_init, loss, used = _refine_lm(patterns, model, y, v64, n0, t0, au0, av0, leds, cone,
-                                                       int(iterations), nr, na, dtype)
+
+    def run(sl):
+        return _refine_lm(patterns, model, y[sl], v64[sl], n0[sl], t0[sl], au0[sl], av0[sl], leds, cone,
+                          int(iterations), nr, na, dtype)
+
+    threads = max(1, torch.get_num_threads())
+    parts = _parallel(run, N, max(64, min(_LM_BLOCK, -(-N // threads))), y.device)
+    if parts:
+        n, t, au, av, rho, l_init, loss, used = (torch.cat(z) for z in zip(*parts))
+    else:
+        n, t, au, av, rho, l_init, loss, used = n0, t0, au0, av0, au0 * 0, au0 * 0, au0 * 0, au0.long()
     if model == "blinn_phong":
         av = au
     report = RefineReport(int(iterations), float(l_init.median()) if N else float("nan"),
