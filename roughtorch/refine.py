@@ -76,6 +76,7 @@ DEFAULT_N_AZIMUTH = 16
 
 ALPHA_RANGE = (1e-3, 1.0)
 _TRUNC = 8.0
+_HEAVY_TAILS = frozenset({"ggx"})  # lobes with algebraic tails: no truncation
 _AZ_POWER = 0.75
 _SMOOTH_END = 5.0
 _GAIN_TOL = 1e-6  # a pixel stops when the Gauss-Newton model predicts less relative gain
@@ -118,8 +119,9 @@ class _Rule:
     wt: torch.Tensor
 
 
-def _lobe_rule(n, v, t, au, av, n_radial, n_azimuth, cone, dtype) -> _Rule:
-    """The lobe-adapted rule of the module docstring (all inputs float64, ``(N, 3)`` / ``(N,)``)."""
+def _lobe_rule(n, v, t, au, av, n_radial, n_azimuth, cone, dtype, truncate: bool = True) -> _Rule:
+    """The lobe-adapted rule of the module docstring (all inputs float64, ``(N, 3)`` / ``(N,)``);
+    ``truncate``: end each interval at :data:`_TRUNC` ellipse radii (Gaussian-tailed lobes only)."""
     f64 = torch.float64
     dev = n.device
     cos_o = dot(n, v)
@@ -172,11 +174,15 @@ def _lobe_rule(n, v, t, au, av, n_radial, n_azimuth, cone, dtype) -> _Rule:
         lo = torch.stack([a0, torch.zeros_like(a0)], -1)
         hi = torch.stack([torch.maximum(torch.minimum(end, rho_h), a0),
                           torch.minimum(end - 2 * math.pi, rho_h).clamp_min(0.0)], -1)
-    # the lobe beyond _TRUNC ellipse radii is below exp(-_TRUNC^2 / 2) of its peak: intervals end there
+    # a Gaussian-tailed lobe beyond _TRUNC ellipse radii is below exp(-_TRUNC^2 / 2) of its peak: intervals
+    # end there; where the lobe is negligible at an interval's end, the plain map x = u is used
     s = r.clamp(2e-3, 1.0)[..., None]  # (N, A, 1): radial scale along each azimuth
-    cut = _TRUNC * s
-    trunc = (hi > _SMOOTH_END * s)[..., None]  # (N, A, I, 1): the lobe is negligible at the interval's end
-    lo, hi = torch.minimum(lo, cut), torch.minimum(hi, cut)
+    if truncate:
+        cut = _TRUNC * s
+        trunc = (hi > _SMOOTH_END * s)[..., None]  # (N, A, I, 1)
+        lo, hi = torch.minimum(lo, cut), torch.minimum(hi, cut)
+    else:
+        trunc = torch.zeros_like(hi, dtype=torch.bool)[..., None]
     s = _KAPPA * s[..., None]
     gx, gw = _gauss_legendre01(n_radial)
     u = torch.tensor(gx, dtype=f64, device=dev)
@@ -246,9 +252,9 @@ def _rule_moments(Q: torch.Tensor, rule: _Rule):
     ``Q (N, J, A, K)`` on the rule: one batched product per pixel with the local-frame monomials
     ``(x, y, z, xx, xy, xz, yy, yz, zz)`` of ``w = (2 p cos phi, 2 p sin phi, 1 - 2 m)``, rotated in float64;
     ``M0 = tr M2`` (unit directions; as :func:`roughtorch.sim.quadrature.integrate_moments`)."""
-    m, p = rule.m, rule.p
     N, J, A, K = Q.shape
-    dt = m.dtype
+    dt = Q.dtype  # the generic path's float64 differences on a float32 rule
+    m, p = rule.m.to(dt), rule.p.to(dt)
     Phi = torch.empty(N, 9, A, K, dtype=dt, device=m.device)
     x = torch.mul(p, (2.0 * rule.cphi).to(dt)[..., None], out=Phi[:, 0])
     y = torch.mul(p, (2.0 * rule.sphi).to(dt)[..., None], out=Phi[:, 1])
@@ -299,7 +305,8 @@ def _evaluate_block(model, patterns, n, v, t, au, av, leds, cone, n_radial, n_az
     f64 = torch.float64
     cos_o = dot(n, v)
     valid = (cos_o > 0).to(f64)
-    rule = None if leds is not None else _lobe_rule(n, v, t, au, av, n_radial, n_azimuth, cone, dtype)
+    rule = None if leds is not None else _lobe_rule(n, v, t, au, av, n_radial, n_azimuth, cone, dtype,
+                                                    truncate=model not in _HEAVY_TAILS)
     if model == "ward":
         b = cross(n, t)
         vt, vb = dot(v, t), dot(v, b)

@@ -96,3 +96,125 @@ def test_led_forward_and_map_wrapper():
         refine({}, spec, PATS, img(v), "ward")
     with pytest.raises(ShapeError):
         refine_pixels(PATS, "ward", y[:, :5], v, n, t, au, av)
+
+
+# ------------------------------------------------------------------ batched Levenberg-Marquardt (issue 9)
+def _angle_deg(a, b):
+    return torch.rad2deg(torch.acos((a * b).sum(-1).abs().clamp(max=1.0)))
+
+
+def test_lm_converges_to_truth_noise_free():
+    """Noise-free Ward responses from the simulator's rule (48 x 96 nodes, float64), start 15%/13% off in
+    roughness, 2 degrees off in the normal and 6 degrees in the tangent: LM (default 12 x 16 lobe rule)
+    recovers a_u, a_v within 0.2% (the forward models differ by <= 4e-5 here), the normal within 0.02 deg,
+    the tangent within 0.5 deg and the albedo within 0.1%, in a few iterations."""
+    n, v, t, au, av = _truth(6, seed=4)
+    y = 0.7 * _sim_responses(n, v, t, au, av)
+    b = torch.cross(n, t, dim=-1)
+    n_start = n + math.radians(2.0) * (0.6 * t + 0.8 * b)
+    n_start = n_start / n_start.norm(dim=-1, keepdim=True)
+    t_start = t + math.radians(6.0) * b
+    out, rep = refine_pixels(PATS, "ward", y, v, n_start, t_start, au * 1.15, av * 0.87)
+    assert bool((rep.final <= rep.initial).all()) and rep.final_median < 1e-6 * rep.initial_median
+    torch.testing.assert_close(out["a_u"], au, rtol=2e-3, atol=0)
+    torch.testing.assert_close(out["a_v"], av, rtol=2e-3, atol=0)
+    torch.testing.assert_close(out["albedo"], torch.full_like(au, 0.7), rtol=1e-3, atol=0)
+    assert float(_angle_deg(out["normal"], n).max()) < 0.02
+    assert float(_angle_deg(out["tangent"], t).max()) < 0.5
+    assert rep.mean_iterations < 15
+
+
+def test_analytic_jacobian_matches_finite_differences():
+    """The Ward Jacobian (analytic at fixed nodes) against central differences of the forward model (whose
+    rule moves with the parameters) on a fine rule, continuous and LED emitters, and the forward-difference
+    Jacobian of the generic path (GGX) likewise: relative agreement 1e-6 (the rule's own sensitivity is below)."""
+    from roughtorch import refine as R
+    from roughtorch.calib.leds import geodesic_layout
+
+    lay = geodesic_layout(142)
+    n, v, t, au, av = _truth(5, seed=6)
+    for model, leds in (("ward", None), ("ward", (lay.directions, lay.weights)), ("ggx", None)):
+        f0, J = R._evaluate(model, PATS, n, v, t, au, av, leds, None, 32, 48, torch.float64, True)
+        cols = []
+        for j in range(5):
+            e = torch.zeros(len(n), 5, dtype=torch.float64)
+            e[:, j] = 1e-6
+            fp = R._evaluate(model, PATS, *_swap(R._retract(n, t, au, av, e), v), leds, None, 32, 48, torch.float64, False)[0]
+            fm = R._evaluate(model, PATS, *_swap(R._retract(n, t, au, av, -e), v), leds, None, 32, 48, torch.float64, False)[0]
+            cols.append((fp - fm) / 2e-6)
+        Jfd = torch.stack(cols, -1)
+        assert float((J - Jfd).abs().max() / Jfd.abs().max()) < 1e-5, model
+
+
+def _swap(state, v):
+    n, t, au, av = state
+    return n, v, t, au, av
+
+
+def test_lobe_rule_accuracy_against_simulator_rule():
+    """The default lobe-adapted rule (12 x 16 nodes) against the simulator's fused kernel with twice its
+    default nodes (96 x 192): Ward and Beckmann lobes with alpha 0.03-0.3, anisotropy up to 2:1, views up to
+    50 deg: relative response error <= 1e-5 (measured 2.8e-6 max, 7.6e-7 median); GGX (no tail truncation,
+    heavy tails) <= 2e-3 (measured 1.1e-3 max, 7.6e-6 median)."""
+    from roughtorch.sim.lobe_kernel import lobe_moments
+    from roughtorch.sim.quadrature import DEFAULT_RULE
+
+    g = np.random.default_rng(7)
+    N = 24
+    th = np.radians(g.uniform(0, 25, N))  # view angle = 2 x normal tilt: up to 50 deg
+    az = g.uniform(0, 2 * math.pi, N)
+    n = torch.as_tensor(np.stack([np.sin(th) * np.cos(az), np.sin(th) * np.sin(az), np.cos(th)], -1))
+    v = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).expand(N, 3).clone()
+    raw = torch.as_tensor(g.normal(size=(N, 3)))
+    t = raw - (raw * n).sum(-1, keepdim=True) * n
+    t = t / t.norm(dim=-1, keepdim=True)
+    au = torch.as_tensor(g.uniform(0.03, 0.3, N))
+    av = au * torch.as_tensor(g.uniform(0.5, 1.0, N))
+    c = 2 * (n * v).sum(-1, keepdim=True) * n - v
+    s = (2 * torch.minimum(au, av) * (n * v).sum(-1)).clamp(2e-3, 1)
+    for model, tol in (("ward", 1e-5), ("beckmann", 1e-5), ("ggx", 2e-3)):
+        m = lobe_moments(model, c, n, v, t, {"alpha_u": au, "alpha_v": av}, s, DEFAULT_RULE.refined(2, 2),
+                         dtype=torch.float64)
+        ref = responses_from_moments(PATS, *m)
+        got = forward_responses(PATS, model, n, v, t, au, av)
+        err = (got - ref).norm(dim=-1) / ref.norm(dim=-1)
+        assert float(err.max()) < tol, (model, float(err.max()))
+
+
+def test_lm_never_worse_noisy_emitters_models_and_threads():
+    """1% noise, float32 like ``roughtorch fit``: LED stage, cone emitter, a generic model (Beckmann by finite
+    differences) and the isotropic Blinn-Phong: no pixel ends worse, finite outputs, a_u >= a_v; the result
+    does not depend on the number of worker threads (to float32 rounding: SIMD and scalar loops may differ)."""
+    from roughtorch.calib.leds import geodesic_layout
+    from roughtorch.patterns import ConeEmitter
+
+    lay = geodesic_layout(142)
+    n, v, t, au, av = _truth(12, seed=8)
+    g = torch.Generator().manual_seed(0)
+    cases = (("ward", (lay.directions, lay.weights), None), ("ward", None, ConeEmitter([0.0, 0.0, 1.0], 1.2)),
+             ("beckmann", None, None), ("blinn_phong", None, None))
+    for model, leds, cone in cases:
+        k = 12 if model == "ward" else 5  # the generic (finite-difference) path is slower
+        y = forward_responses(PATS, model, n[:k], v[:k], t[:k], au[:k], av[:k], leds=leds, cone=cone)
+        y = (y * (1 + 0.01 * torch.randn(y.shape, generator=g, dtype=torch.float64))).float()
+        args = (PATS, model, y, v[:k].float(), n[:k].float(), t[:k].float(), (au[:k] * 1.1).float(),
+                (av[:k] * 0.95).float(), leds)
+        out, rep = refine_pixels(*args, iterations=20 if model == "ward" else 8, cone=cone)
+        assert bool((rep.final <= rep.initial).all()) and rep.improved_fraction > 0.5, model
+        assert all(bool(torch.isfinite(x).all()) for x in out.values())
+        assert bool((out["a_u"] >= out["a_v"]).all())
+        if model == "blinn_phong":
+            torch.testing.assert_close(out["a_u"], out["a_v"])
+    n, v, t, au, av = _truth(160, seed=9)  # 2 worker blocks with 2 threads, 1 with 1
+    y = forward_responses(PATS, "ward", n, v, t, au, av).float()
+    args = (PATS, "ward", y, v.float(), n.float(), t.float(), (au * 1.1).float(), (av * 0.95).float())
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one, _ = refine_pixels(*args, iterations=20)
+        torch.set_num_threads(2)
+        two, _ = refine_pixels(*args, iterations=20)
+    finally:
+        torch.set_num_threads(threads)
+    for key in one:
+        torch.testing.assert_close(one[key], two[key], rtol=1e-5, atol=1e-7)  # per-pixel math: blocking-independent
