@@ -156,16 +156,15 @@ def _lobe_rule(n, v, t, au, av, n_radial, n_azimuth, cone, dtype, truncate: bool
     cphi, sphi = s1 * torch.cos(psi) / ra, a2 * torch.sin(psi) / ra
     dphi = s1 * a2 / (ra * ra)
     r = torch.rsqrt((cphi / s1) ** 2 + (sphi / s2) ** 2)
-    dvec = cphi[..., None] * e1[:, None] + sphi[..., None] * e2[:, None]  # (N, A, 3)
     nc = dot(n, c)[:, None]
-    nd = (n[:, None] * dvec).sum(-1)
+    nd = dot(n, e1)[:, None] * cphi + dot(n, e2)[:, None] * sphi  # n.d(phi), d = cos phi e1 + sin phi e2
     rho_h = math.pi / 2 + torch.atan2(nd, nc.expand_as(nd))
     if cone is None:
         lo, hi = torch.zeros_like(rho_h)[..., None], rho_h[..., None]  # (N, A, 1)
     else:  # the cone v.w >= cos(beta) cuts each great circle in one arc (roughtorch.sim.quadrature)
         ax = cone.axis.to(n)
         pa = dot(ax, c)[:, None].expand_as(nd)
-        qa = (ax * dvec).sum(-1)
+        qa = dot(ax, e1)[:, None] * cphi + dot(ax, e2)[:, None] * sphi
         rr = torch.sqrt(pa * pa + qa * qa).clamp_min(torch.finfo(f64).tiny)
         delta = torch.atan2(qa, pa)
         gamma = torch.acos((cone.cos_half / rr).clamp(-1.0, 1.0))
@@ -255,20 +254,29 @@ def _rule_moments(Q: torch.Tensor, rule: _Rule):
     N, J, A, K = Q.shape
     dt = Q.dtype  # the generic path's float64 differences on a float32 rule
     m, p = rule.m.to(dt), rule.p.to(dt)
-    Phi = torch.empty(N, 9, A, K, dtype=dt, device=m.device)
-    x = torch.mul(p, (2.0 * rule.cphi).to(dt)[..., None], out=Phi[:, 0])
-    y = torch.mul(p, (2.0 * rule.sphi).to(dt)[..., None], out=Phi[:, 1])
-    z = torch.mul(m, -2.0, out=Phi[:, 2]).add_(1.0)
+    Phi = torch.empty(9, N, A, K, dtype=dt, device=m.device)  # monomial-major: contiguous slices
+    x = torch.mul(p, (2.0 * rule.cphi).to(dt)[..., None], out=Phi[0])
+    y = torch.mul(p, (2.0 * rule.sphi).to(dt)[..., None], out=Phi[1])
+    z = torch.mul(m, -2.0, out=Phi[2]).add_(1.0)
     for i, (u, w) in enumerate(((x, x), (x, y), (x, z), (y, y), (y, z), (z, z))):
-        torch.mul(u, w, out=Phi[:, 3 + i])
-    L = torch.bmm(Q.reshape(N, J, A * K), Phi.reshape(N, 9, A * K).transpose(1, 2)).to(torch.float64)
-    l1 = L[..., :3]
-    xx, xy, xz, yy, yz, zz = L[..., 3:].unbind(-1)
-    l2 = torch.stack([torch.stack([xx, xy, xz], -1), torch.stack([xy, yy, yz], -1), torch.stack([xz, yz, zz], -1)], -2)
-    F = rule.F[:, None]  # (N, 1, 3, 3)
-    M1 = (F @ l1[..., None])[..., 0]
-    M2 = F @ l2 @ F.transpose(-1, -2)
-    return xx + yy + zz, M1, M2
+        torch.mul(u, w, out=Phi[3 + i])
+    L = torch.bmm(Q.reshape(N, J, A * K), Phi.reshape(9, N, A * K).permute(1, 2, 0)).to(torch.float64)
+    return _local_to_stage(L, rule.F)
+
+
+_SYM = (3, 4, 5, 4, 6, 7, 5, 7, 8)  # (xx, xy, xz, yy, yz, zz) -> row-major 3 x 3
+
+
+def _local_to_stage(L: torch.Tensor, F: torch.Tensor):
+    """Local monomial sums ``L (N, J, 9)`` (x, y, z, xx, xy, xz, yy, yz, zz) -> stage ``M0, M1, M2`` with the
+    frame ``F (N, 3, 3)`` (columns ``e1, e2, c``), by broadcasting (tiny batched matmuls are slow on CPU)."""
+    N, J = L.shape[:2]
+    l2 = L[..., list(_SYM)].reshape(N, J, 3, 3)
+    Fb = F[:, None]  # (N, 1, 3, 3)
+    M1 = (Fb * L[..., None, :3]).sum(-1)  # F l1
+    T = (Fb[..., :, :, None] * l2[..., None, :, :]).sum(-2)  # F l2: (N, J, 3, 3)
+    M2 = (T[..., :, None, :] * Fb[..., None, :, :]).sum(-1)  # F l2 F^T
+    return L[..., 3] + L[..., 6] + L[..., 8], M1, M2
 
 
 def _led_moments(Q: torch.Tensor, dirs: torch.Tensor):
