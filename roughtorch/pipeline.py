@@ -351,16 +351,18 @@ def refine_model_maps(
     *,
     device: str | torch.device = "cpu",
     iterations: int = 60,
-    rows_per_chunk: int = 16,
+    rows_per_chunk: int = 64,
 ) -> dict:
     """Refine the model maps of :func:`roughtorch.mapping.add_model_maps` in place against the fit's measured
     specular responses (:func:`roughtorch.refine.refine`), with the capture's patterns and emitter
     (continuous, the coverage cone of limited setups, or the LED layout of ``lights.csv``).
 
-    Bands of ``rows_per_chunk`` rows bound the memory.  Only confident pixels (``mapping_mask``) are refined;
-    each keeps its best iterate, so no pixel ends worse than the mapping on the data term.  Returns the
-    report section: iterations, data term before/after (median over refined pixels), pixels refined,
-    improved and worse (always 0), ``never_worse``.
+    Bands of ``rows_per_chunk`` rows bound the memory; within a band all confident pixels (``mapping_mask``)
+    are refined at once (batched Levenberg-Marquardt, at most ``iterations`` steps per pixel); each keeps its
+    best iterate, so no pixel ends worse than the mapping on the data term.  Returns the report section:
+    iterations (the most per pixel) and ``mean_iterations`` (run), data term before/after (median over
+    refined pixels), pixels refined, improved and worse (always 0), ``never_worse``, ``seconds`` and
+    ``pixels_per_second``.
     """
     from .patterns import ConeEmitter
     from .refine import refine
@@ -380,7 +382,8 @@ def refine_model_maps(
     spec = res.responses.specular  # (P, C, H, W)
     H, W = spec.shape[2:]
     view_all = cap.camera(dtype=torch.float32)
-    initial, final = [], []
+    initial, final, used = [], [], []
+    t0 = time.perf_counter()
     for r0 in range(0, H, rows_per_chunk):
         sl = slice(r0, min(H, r0 + rows_per_chunk))
         if not (res.maps["mapping_mask"][0, sl] > 0).any():
@@ -394,17 +397,21 @@ def refine_model_maps(
             res.maps[k][:, sl] = out[k][0].float().cpu().numpy()
         initial.append(rep.initial.cpu())
         final.append(rep.final.cpu())
+        used.append(rep.mean_iterations * rep.initial.numel())
+    seconds = time.perf_counter() - t0
     if initial:
         li, lf = torch.cat(initial).double(), torch.cat(final).double()
     else:
         li = lf = torch.zeros(0, dtype=torch.float64)
     med = lambda x: float(x.median()) if x.numel() else None  # noqa: E731
-    return {"iterations": iterations, "emitter": emitter, "pixels_refined": int(li.numel()),
+    return {"iterations": iterations, "method": "levenberg_marquardt", "emitter": emitter,
+            "mean_iterations": (sum(used) / li.numel()) if li.numel() else 0.0, "pixels_refined": int(li.numel()),
             "data_term_before_median": med(li), "data_term_after_median": med(lf),
             "data_term_before_mean": float(li.mean()) if li.numel() else None,
             "data_term_after_mean": float(lf.mean()) if lf.numel() else None,
             "pixels_improved": int((lf < li).sum()), "pixels_worse": int((lf > li).sum()),
-            "never_worse": bool((lf <= li).all())}
+            "never_worse": bool((lf <= li).all()), "seconds": round(seconds, 4),
+            "pixels_per_second": (li.numel() / seconds) if seconds > 0 and li.numel() else None}
 
 
 def fit(

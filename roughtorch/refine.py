@@ -15,8 +15,11 @@ accepted step); the albedo ``rho`` is the closed-form least-squares scale (varia
 diag(J^T J)``), all pixels of a batch at once: residual Jacobians ``(N, P, 5)``, the ``5 x 5`` damped normal
 equations solved batched, per-pixel damping (``lambda / 3`` on an accepted step, ``x 5`` on a rejected one).
 A step is kept only if it lowers the pixel's data term, so the current iterate is always the pixel's best and
-no pixel ends worse than its start.  A pixel stops when the Gauss-Newton model predicts a relative gain below
-``1e-9``, after 6 consecutive rejected steps, or at ``iterations``; finished pixels leave the batch.
+no pixel ends worse than its start.  A pixel stops when the Gauss-Newton model predicts a gain below ``1e-4``
+of its data term (far below the noise: measured on 0.2% noise, the result does not change from ``1e-6`` to
+``1e-3``), after 3 consecutive rejected steps, or at ``iterations``; finished pixels leave the batch.  Steps are
+capped at 0.5 (log roughness, radians).  Pixels are split over ``torch.get_num_threads()`` worker threads
+(intra-op parallelism off meanwhile, :func:`_parallel`).
 ``method="adam"`` is the previous first-order optimiser (Adam on the autograd gradient over the
 mirror-centred rule of :func:`roughtorch.render.mirror_quadrature`), kept for comparison
 (``scripts/bench_refine.py``).
@@ -79,7 +82,7 @@ _TRUNC = 8.0
 _HEAVY_TAILS = frozenset({"ggx"})  # lobes with algebraic tails: no truncation
 _AZ_POWER = 0.75
 _SMOOTH_END = 5.0
-_GAIN_TOL = 1e-6  # a pixel stops when the Gauss-Newton model predicts less relative gain
+_GAIN_TOL = 1e-4  # a pixel stops when the Gauss-Newton model predicts less relative gain
 _MAX_REJECTS = 3  # ... or after this many rejected steps in a row
 _KAPPA = 2.0
 _LM_BLOCK = 4096  # the most pixels per LM worker task (fewer, larger ops: per-op dispatch dominates small ones)
