@@ -190,11 +190,13 @@ def _lobe_rule(n, v, t, au, av, n_radial, n_azimuth, cone, dtype, truncate: bool
     u = torch.tensor(gx, dtype=f64, device=dev)
     wu = torch.tensor(gw, dtype=f64, device=dev)
     # x = 1 - (1 - u)^2 at a horizon end (sqrt(n.w) endpoint behaviour), x = u at a truncation
-    x = torch.where(trunc, u, 1 - (1 - u) ** 2).to(dtype)  # (N, A, I, R)
-    g = torch.where(trunc, wu, wu * 2 * (1 - u)).to(dtype)  # w_u dx/du
     lam = torch.log1p((hi - lo).clamp_min(0.0)[..., None] / s)  # (N, A, I, 1)
+    tau = (~trunc).to(dtype)  # 1 - (1 - u)^2 = u + (u - u^2); its dx/du = 1 + (1 - 2 u)
+    lam32 = lam.to(dtype)
+    u32, wu32 = u.to(dtype), wu.to(dtype)
+    g = torch.addcmul(wu32, tau, wu32 * (1 - 2 * u32))  # w_u dx/du, (N, A, I, R)
     # node arithmetic in the working dtype: rho / 2 = (lo - s) / 2 + (s / 2) e^(lam x)
-    ex = torch.exp(x.mul_(lam.to(dtype)))
+    ex = torch.addcmul(lam32 * u32, tau * lam32, u32 - u32 * u32).exp_()
     h = torch.addcmul((0.5 * (lo[..., None] - s)).to(dtype), (0.5 * s).to(dtype), ex)
     sh = torch.sin(h)
     p = h.cos_().mul_(sh)
