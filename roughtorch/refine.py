@@ -27,16 +27,34 @@ mirror-centred rule of :func:`roughtorch.render.mirror_quadrature`), kept for co
 **Forward model and Jacobian.**  Continuous and cone emitters: a per-pixel *lobe-adapted* quadrature.  Polar
 coordinates ``(rho, phi)`` about the mirror direction ``c`` as in :mod:`roughtorch.sim.quadrature` (exact
 horizon ``rho_h(phi) = pi/2 + atan2(n.d, n.c)`` and exact cone edges as interval endpoints, radial map
-``rho = lo + s (e^(lambda x) - 1)``, ``x = 1 - (1 - u)^2``, Gauss-Legendre in ``u``), but the frame ``(e1, e2)``
-is the lobe's principal axes in the plane of ``c`` and the azimuth is the ellipse's eccentric anomaly
-``psi`` (trapezoid): ``(cos phi, sin phi) ~ (s1 cos psi, s2 sin psi)``, ``dphi/dpsi = s1 s2 / r^2``, with the
-radial scale ``s = r(psi) = sqrt(s1^2 cos^2 psi + s2^2 sin^2 psi)``.  ``s1, s2`` and the axes come from the
-half-vector slope covariance ``diag(a_u^2, a_v^2) / 2`` (Ward) mapped to the plane of ``c`` by
-``dw = (2 dh_p, 2 (n.v) dh_s)`` (``p`` in the plane of incidence): an anisotropic or grazing-view lobe
-looks isotropic to the rule, so ``n_radial x n_azimuth = 10 x 12`` nodes give what the mirror-centred
-rule needs ~40x more nodes for (accuracy below).  LED stages: sums over the LEDs.  Dot products with the
-nodes are two fused multiply-adds on ``m = sin^2(rho/2)``, ``p = sin(rho/2) cos(rho/2)`` (as in
-:mod:`roughtorch.sim.lobe_kernel`); moments from radial sums of ``q (1, p, m, p m, m^2)`` per azimuth.
+``rho = lo + s (e^(lambda x) - 1)``, Gauss-Legendre in ``u``), but adapted to the lobe's shape:
+
+* ``s1 >= s2`` and the axes ``(e1, e2)`` are the lobe's w-space widths and principal axes in the plane of
+  ``c``: the half-vector slope covariance ``diag(a_u^2, a_v^2) / 2`` (Ward) mapped by the mirror map's
+  Jacobian ``dw = (2 dh_p, 2 (n.v) dh_s)`` (``p`` in the plane of incidence; the grazing compression);
+* the azimuth is the eccentric anomaly ``psi`` (trapezoid) of an ellipse with axis ratio
+  ``(s2 / s1)^0.75``: ``(cos phi, sin phi) ~ (s1 cos psi, a2 sin psi)``, ``dphi/dpsi = s1 a2 / r_a^2`` (nodes
+  concentrate where an elongated lobe is; the power 0.75 was the best measured for rough lobes);
+* radially, ``s = 2 r(phi)`` with ``r(phi)`` the lobe ellipse's radius along the ray; Gaussian-tailed lobes
+  (every model but GGX) end at ``8 r(phi)`` (``exp(-32)`` of the peak); where the lobe is negligible at an
+  interval's end (beyond ``5 r``) ``x = u``, else ``x = 1 - (1 - u)^2`` (the ``sqrt(n.w)`` horizon endpoint).
+
+Dot products with the nodes are two fused multiply-adds on ``m = sin^2(rho/2)``, ``p = sin(rho/2)
+cos(rho/2)`` (as in :mod:`roughtorch.sim.lobe_kernel`); the moments of the 6 node-value sets (value and 5
+derivatives) are one batched product per pixel with the local monomials of ``w``, rotated in float64.  LED
+stages: the sums over the LEDs (same as the simulator).
+
+Measured accuracy of the responses (float64, against the simulator's fused kernel with 96 x 192 nodes, twice
+its default; ``tests/test_refine.py``): Ward and Beckmann, ``alpha`` 0.03-0.3, anisotropy up to 2:1, views
+up to 50 deg: the default 12 x 16 rule (192 nodes) max 3.0e-6, median 7.8e-7 (12 x 12: 1.2e-5; 10 x 12:
+6.7e-5).  On a grid of 180 lobes (``alpha`` 0.03-0.5, anisotropy 1:1-4:1, views 0-75 deg, 4 tangent angles)
+at 12 x 16: <= 3.8e-5 for ``alpha <= 0.3``, 2:1, <= 50 deg; <= 7.8e-3 for ``alpha <= 0.3``, 4:1, <= 65 deg;
+median 4.4e-6; worst 0.1 (``alpha_u`` 0.5 at 4:1 and 75 deg: a lobe mostly cut by the horizon); the
+mirror-centred rule with the previous path's 24 x 32 nodes and scale: median 1.6e-5, worst 0.16.  GGX (no truncation):
+max 1.1e-3, median 7.6e-6.  Cone emitters: lobes inside the cone 1e-6; lobes cut by the cone's edge
+converge only algebraically (the kink moves through the azimuths; 1e-3 to 0.2 at 12 x 16, as for the
+simulator's rule; the previous node mask gave 4e-4 to 0.7 at 96 x 192 on the same pixels).  LED sums agree
+with the previous path to 1e-15.
 
 Ward (Walter 2005 form): with ``X = s.t / a_u``, ``Y = s.b / a_v``, ``Z = s.n`` (``s = w + v``),
 ``E = (X^2 + Y^2) / Z^2``, the node value is ``q = exp(-E) sqrt(n.w) x weight`` times the per-pixel
@@ -71,11 +89,12 @@ from .render import mirror_quadrature
 from .sim.quadrature import _gauss_legendre01
 from .statistics import branchless_onb, cross, dot, luminance, safe_normalize
 
-__all__ = ["RefineReport", "refine_pixels", "refine", "forward_responses", "DEFAULT_N_RADIAL", "DEFAULT_N_AZIMUTH"]
+__all__ = ["DEFAULT_N_AZIMUTH", "DEFAULT_N_RADIAL", "RefineReport", "forward_responses", "refine", "refine_pixels"]
 
 DEFAULT_N_RADIAL = 12
 DEFAULT_N_AZIMUTH = 16
-"""Default node counts of the lobe-adapted rule (``10 x 12 = 120`` nodes per pixel)."""
+"""Default node counts of the lobe-adapted rule (``12 x 16 = 192`` nodes per pixel; accuracy in the module
+docstring)."""
 
 ALPHA_RANGE = (1e-3, 1.0)
 _TRUNC = 8.0
@@ -86,7 +105,7 @@ _GAIN_TOL = 1e-4  # a pixel stops when the Gauss-Newton model predicts less rela
 _MAX_REJECTS = 3  # ... or after this many rejected steps in a row
 _KAPPA = 2.0
 _LM_BLOCK = 4096  # the most pixels per LM worker task (fewer, larger ops: per-op dispatch dominates small ones)
-_BLOCK = 1024  # pixels per evaluation block (node arrays 1024 x 120 x 6 values)
+_BLOCK = 1024  # pixels per evaluation block (node arrays 1024 x 192 x 6 values)
 
 
 @dataclass
@@ -624,7 +643,7 @@ def refine(
             raise ShapeError(f"maps: missing {k!r}: run roughtorch.mapping.apply_mapping first")
     if specular.dim() != 5:
         raise ShapeError(f"specular: expected (B, P, C, H, W), got {tuple(specular.shape)}")
-    B, P, C, H, W = specular.shape
+    B, P, _, H, W = specular.shape
     if P != len(patterns):
         raise ShapeError(f"specular: expected {len(patterns)} responses, got {P}")
     lum = luminance(specular, 2).permute(0, 2, 3, 1).reshape(-1, P)

@@ -134,7 +134,7 @@ def test_analytic_jacobian_matches_finite_differences():
     lay = geodesic_layout(142)
     n, v, t, au, av = _truth(5, seed=6)
     for model, leds in (("ward", None), ("ward", (lay.directions, lay.weights)), ("ggx", None)):
-        f0, J = R._evaluate(model, PATS, n, v, t, au, av, leds, None, 32, 48, torch.float64, True)
+        _, J = R._evaluate(model, PATS, n, v, t, au, av, leds, None, 32, 48, torch.float64, True)
         cols = []
         for j in range(5):
             e = torch.zeros(len(n), 5, dtype=torch.float64)
