@@ -525,7 +525,9 @@ def _refine_lm(patterns, model, y, v, n, t, au, av, leds, cone, iterations, n_ra
         rejects[active] = torch.where(ok, 0, rejects[active] + 1)
         ra = torch.where(ok[:, None], r2, ra)
         Ja = torch.where(ok[:, None, None], Jr2, Ja)
-        done = (rejects[active] >= _MAX_REJECTS) | (ok & (pred <= _GAIN_TOL * la_loss)) | (loss[active] <= 1e-28)
+        # converged: the (mildly damped) Gauss-Newton model promised almost nothing, or steps keep failing
+        small = ok & (pred <= _GAIN_TOL * la_loss) & (la <= 1.0)
+        done = (rejects[active] >= _MAX_REJECTS) | small | (loss[active] <= 1e-28)
         keep = ~done
         active, ra, Ja = active[keep], ra[keep], Ja[keep]
     return n, t, au, av, rho, l_init, loss, used
