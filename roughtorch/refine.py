@@ -288,18 +288,20 @@ def _rule_moments(Q: torch.Tensor, rule: _Rule):
     return _local_to_stage(L, rule.F)
 
 
-_SYM = (3, 4, 5, 4, 6, 7, 5, 7, 8)  # (xx, xy, xz, yy, yz, zz) -> row-major 3 x 3
-
-
 def _local_to_stage(L: torch.Tensor, F: torch.Tensor):
     """Local monomial sums ``L (N, J, 9)`` (x, y, z, xx, xy, xz, yy, yz, zz) -> stage ``M0, M1, M2`` with the
-    frame ``F (N, 3, 3)`` (columns ``e1, e2, c``), by broadcasting (tiny batched matmuls are slow on CPU)."""
-    N, J = L.shape[:2]
-    l2 = L[..., list(_SYM)].reshape(N, J, 3, 3)
-    Fb = F[:, None]  # (N, 1, 3, 3)
-    M1 = (Fb * L[..., None, :3]).sum(-1)  # F l1
-    T = (Fb[..., :, :, None] * l2[..., None, :, :]).sum(-2)  # F l2: (N, J, 3, 3)
-    M2 = (T[..., :, None, :] * Fb[..., None, :, :]).sum(-1)  # F l2 F^T
+    frame ``F (N, 3, 3)`` (columns ``f1, f2, f3 = e1, e2, c``): ``M1 = F l1``, ``M2 = sum_ab l_ab f_a f_b^T``
+    (elementwise)."""
+    f = F.unbind(-1)
+    outer = lambda a, b: a[:, :, None] * b[:, None, :]  # noqa: E731
+    sym = lambda a, b: outer(f[a], f[b]) + outer(f[b], f[a])  # noqa: E731
+    O = (outer(f[0], f[0]), sym(0, 1), sym(0, 2), outer(f[1], f[1]), sym(1, 2), outer(f[2], f[2]))
+    M2 = L[..., 3, None, None] * O[0][:, None]
+    for k in range(1, 6):  # unrolled: batched 3 x 3 products are slow on CPU
+        M2.addcmul_(L[..., 3 + k, None, None], O[k][:, None])
+    M1 = L[..., 0, None] * f[0][:, None]
+    for k in (1, 2):
+        M1.addcmul_(L[..., k, None], f[k][:, None])
     return L[..., 3] + L[..., 6] + L[..., 8], M1, M2
 
 
@@ -457,7 +459,7 @@ def _projected(f, Jf, y, ynorm):
     loss = (r * r).sum(-1) / ynorm
     if Jf is None:
         return rho, loss, None, None
-    drho = (torch.einsum("npk,np->nk", Jf, y) - 2.0 * rho[:, None] * torch.einsum("npk,np->nk", Jf, f)) / ff[:, None]
+    drho = (Jf * (y - 2.0 * rho[:, None] * f)[..., None]).sum(1) / ff[:, None]  # (J^T y - 2 rho J^T f) / f.f
     Jr = rho[:, None, None] * Jf + f[..., None] * drho[:, None, :]
     s = torch.rsqrt(ynorm)
     return rho, loss, r * s[:, None], Jr * s[:, None, None]
@@ -485,7 +487,7 @@ def _refine_lm(patterns, model, y, v, n, t, au, av, leds, cone, iterations, n_ra
     f64 = torch.float64
     N = y.shape[0]
     ynorm = (y * y).sum(-1).clamp_min(torch.finfo(f64).tiny)
-    ev = lambda idx, nn, tt, a, b: _evaluate(model, patterns, nn, v[idx], tt, a, b, leds, cone,  # noqa: E731
+    ev = lambda idx, nn, tt, a, b: _evaluate(model, patterns, nn, v.index_select(0, idx), tt, a, b, leds, cone,  # noqa: E731
                                              n_radial, n_azimuth, dtype, True)
     allidx = torch.arange(N, device=y.device)
     f, Jf = ev(allidx, n, t, au, av)
@@ -502,20 +504,23 @@ def _refine_lm(patterns, model, y, v, n, t, au, av, leds, cone, iterations, n_ra
     for _ in range(iterations):
         if active.numel() == 0:
             break
-        A = Ja.transpose(1, 2) @ Ja  # (n, 5, 5)
-        g = (Ja.transpose(1, 2) @ ra[..., None])[..., 0]
+        A = Ja[:, 0, :, None] * Ja[:, 0, None, :]  # J^T J (n, 5, 5), unrolled over the P responses
+        for q in range(1, Ja.shape[1]):  # (batched 5 x 5 products are slow on CPU)
+            A.addcmul_(Ja[:, q, :, None], Ja[:, q, None, :])
+        g = (Ja * ra[..., None]).sum(1)  # J^T r
         dg = A.diagonal(dim1=-2, dim2=-1)
         D = dg + 1e-9 * dg.amax(-1, keepdim=True) + 1e-30
-        la = lam[active]
+        take = lambda x: x.index_select(0, active)  # noqa: E731
+        la = take(lam)
         delta, info = torch.linalg.solve_ex(A + la[:, None, None] * D[:, :, None] * eye, -g)
         delta = torch.where((info == 0)[:, None] & torch.isfinite(delta).all(-1, keepdim=True), delta, 0.0)
         big = delta.abs().amax(-1, keepdim=True)
         delta = delta * (0.5 / big.clamp_min(0.5))  # at most 0.5 (log roughness, radians) per step
-        pred = -(g * delta).sum(-1) - 0.5 * (delta[:, None] @ A @ delta[..., None])[:, 0, 0]  # GN model gain
-        la_loss = loss[active]
-        n2, t2, au2, av2 = _retract(n[active], t[active], au[active], av[active], delta)
+        pred = -(g * delta).sum(-1) - 0.5 * (A * delta[:, :, None] * delta[:, None, :]).sum((1, 2))  # GN model gain
+        la_loss = take(loss)
+        n2, t2, au2, av2 = _retract(take(n), take(t), take(au), take(av), delta)
         f2, J2 = ev(active, n2, t2, au2, av2)
-        rho2, loss2, r2, Jr2 = _projected(f2, J2, y[active], ynorm[active])
+        rho2, loss2, r2, Jr2 = _projected(f2, J2, take(y), take(ynorm))
         ok = torch.isfinite(loss2) & (loss2 < la_loss)
         used[active] += 1
         idx = active[ok]
@@ -529,7 +534,8 @@ def _refine_lm(patterns, model, y, v, n, t, au, av, leds, cone, iterations, n_ra
         small = ok & (pred <= _GAIN_TOL * la_loss) & (la <= 1.0)
         done = (rejects[active] >= _MAX_REJECTS) | small | (loss[active] <= 1e-28)
         keep = ~done
-        active, ra, Ja = active[keep], ra[keep], Ja[keep]
+        ki = torch.nonzero(keep)[:, 0]
+        active, ra, Ja = active.index_select(0, ki), ra.index_select(0, ki), Ja.index_select(0, ki)
     return n, t, au, av, rho, l_init, loss, used
 
 
