@@ -19,7 +19,7 @@ no pixel ends worse than its start.  A pixel stops when the Gauss-Newton model p
 of its data term (far below the noise: measured on 0.2% noise, the result does not change from ``1e-6`` to
 ``1e-3``), after 3 consecutive rejected steps, or at ``iterations``; finished pixels leave the batch.  Steps are
 capped at 0.5 (log roughness, radians).  Pixels are split over ``torch.get_num_threads()`` worker threads
-(intra-op parallelism off meanwhile, :func:`_parallel`).
+(single-threaded workers, :func:`_parallel`).
 ``method="adam"`` is the previous first-order optimiser (Adam on the autograd gradient over the
 mirror-centred rule of :func:`roughtorch.render.mirror_quadrature`), kept for comparison
 (``scripts/bench_refine.py``).
@@ -76,7 +76,6 @@ shrinking are used).
 from __future__ import annotations
 
 import math
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import torch
@@ -88,6 +87,7 @@ from .patterns import PatternSet
 from .render import mirror_quadrature
 from .sim.quadrature import _gauss_legendre01
 from .statistics import branchless_onb, cross, dot, luminance, safe_normalize
+from .threads import map_in_workers
 
 __all__ = ["DEFAULT_N_AZIMUTH", "DEFAULT_N_RADIAL", "RefineReport", "forward_responses", "refine", "refine_pixels"]
 
@@ -431,22 +431,13 @@ def _evaluate(model, patterns, n, v, t, au, av, leds, cone, n_radial, n_azimuth,
 
 
 def _parallel(fn, n_items: int, block: int, device: torch.device):
-    """``fn(slice)`` over blocks of ``block`` items on ``torch.get_num_threads()`` Python worker threads, with
-    torch's intra-op parallelism off meanwhile (torch releases the GIL inside kernels).  One fork/join per
+    """``fn(slice)`` over blocks of ``block`` items on single-threaded torch workers
+    (:func:`roughtorch.threads.map_in_workers`; torch releases the GIL inside kernels).  One fork/join per
     elementwise op on these small per-pixel arrays costs more than the arithmetic, and far more on a loaded
     machine (measured on 2 shared cores: a 4096-pixel retraction 9.6 ms median single-threaded, 143 ms with 2
     intra-op threads).  Results do not depend on the thread count."""
     slices = [slice(s, min(n_items, s + block)) for s in range(0, n_items, block)]
-    threads = torch.get_num_threads()
-    workers = min(threads, len(slices)) if device.type == "cpu" else 1
-    if workers <= 1:
-        return [fn(sl) for sl in slices]
-    torch.set_num_threads(1)
-    try:
-        with ThreadPoolExecutor(workers) as ex:
-            return list(ex.map(fn, slices))
-    finally:
-        torch.set_num_threads(threads)
+    return map_in_workers(fn, slices, None if device.type == "cpu" else 1)
 
 
 def _projected(f, Jf, y, ynorm):
