@@ -3,7 +3,8 @@
 
     python onnx/export_estimator.py --patterns sh9 --method full --out estimator_sh9.onnx
 
-``--patterns`` takes a named set (sh9, gradient9, iso7, limited7) or a comma-separated list of presets.
+``--patterns`` takes a named set of ``roughtorch.patterns.NAMED_SETS`` (sh9, gradient9, isotropic7 or its alias
+iso7, limited7) or a comma-separated list of presets.
 The graph has dynamic batch, height and width; inputs ``specular``, ``diffuse`` ``(B, P, C, H, W)`` and
 ``view`` ``(B, 3, H, W)`` float32; outputs as in ``roughtorch.export.OUTPUT_NAMES``.
 """
@@ -15,8 +16,6 @@ import sys
 from roughtorch import patterns as P
 from roughtorch.export import export_estimator
 
-NAMED = {"sh9": P.SH_9, "gradient9": P.GRADIENT_9, "iso7": P.PAPER_ISOTROPIC_7, "limited7": P.LIMITED_7}
-
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -25,7 +24,7 @@ def main(argv=None) -> int:
     ap.add_argument("--channels", type=int, default=3)
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
-    names = NAMED.get(a.patterns) or tuple(s.strip() for s in a.patterns.split(","))
+    names = P.parse_pattern_names(a.patterns)
     path = export_estimator(a.out, P.PatternSet.from_specs(names), a.method, channels=a.channels)
     print(f"wrote {path} ({len(names)} conditions, method {a.method})")
     return 0

@@ -1,13 +1,13 @@
 """Input checks that raise typed errors (kornia ``core/check.py`` style, surviving ``python -O``)."""
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
 import torch
 
-from .errors import ShapeError
+from .errors import ChoiceError, ShapeError
 
-__all__ = ["check_shape", "check_same_device_dtype", "check_floating"]
+__all__ = ["check_shape", "check_floating", "validate_choice"]
 
 
 def check_shape(x: torch.Tensor, shape: Sequence[str | int], name: str = "input") -> None:
@@ -37,11 +37,31 @@ def check_floating(x: torch.Tensor, name: str = "input") -> None:
         raise ShapeError(f"{name}: expected a floating-point tensor, got {x.dtype}")
 
 
-def check_same_device_dtype(*xs: torch.Tensor, names: Sequence[str] | None = None) -> None:
-    ref = xs[0]
-    for i, x in enumerate(xs[1:], 1):
-        if x.device != ref.device or x.dtype != ref.dtype:
-            n = names[i] if names else f"argument {i}"
-            raise ShapeError(
-                f"{n}: expected device {ref.device} and dtype {ref.dtype}, got {x.device} and {x.dtype}"
-            )
+def validate_choice(value, choices: Iterable, name: str):
+    """Return ``value`` if it is one of ``choices``, else raise :class:`~roughtorch.errors.ChoiceError`.
+
+    The one check behind every option string of the package (the colour-science ``validate_method``
+    pattern): ``choices`` is the registry itself (a tuple, or the keys of a mapping), so the message lists
+    exactly what is accepted.
+
+    Args:
+        value: the option given by the caller.
+        choices: the accepted values (iterated once; a mapping contributes its keys).
+        name: what the option is, as the caller knows it (``"method"``, ``"--brdf"``...), named in the message.
+
+    Examples:
+        >>> validate_choice("ward", ("ward", "ggx"), "model")
+        'ward'
+        >>> validate_choice("phong", ("ward", "ggx"), "model")
+        Traceback (most recent call last):
+        ...
+        roughtorch.errors.ChoiceError: model: expected one of 'ward', 'ggx', got 'phong'
+    """
+    options = tuple(choices)
+    try:
+        ok = value in options
+    except TypeError:  # an unhashable or incomparable value is never a valid choice
+        ok = False
+    if not ok:
+        raise ChoiceError(f"{name}: expected one of {', '.join(map(repr, options))}, got {value!r}")
+    return value

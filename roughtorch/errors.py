@@ -14,6 +14,7 @@ __all__ = [
     "CaptureError",
     "ImageReadError",
     "CalibrationError",
+    "ChoiceError",
 ]
 
 
@@ -53,3 +54,7 @@ class ImageReadError(CaptureError):
 
 class CalibrationError(RoughtorchError):
     """Calibration input (photos, layouts, calibration files) cannot give a reliable result."""
+
+
+class ChoiceError(RoughtorchError):
+    """An option string (method, model, setup, named set...) is not one of the names its registry accepts."""

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 import torch
 
 from ._float64 import Float64Module
+from ._checks import validate_choice
 from .errors import PatternError, ShapeError
 
 __all__ = [
@@ -53,6 +54,10 @@ __all__ = [
     "SH_9",
     "GRADIENT_9",
     "LIMITED_7",
+    "NAMED_SETS",
+    "NAMED_SET_ALIASES",
+    "named_set",
+    "parse_pattern_names",
 ]
 
 _AXES = {"x": 0, "y": 1, "z": 2}
@@ -313,8 +318,7 @@ def real_sh(w: torch.Tensor, lmax: int = 2) -> torch.Tensor:
     Returns:
         ``(..., (lmax + 1)**2)`` in the order ``l * (l + 1) + m``.
     """
-    if lmax not in (0, 1, 2):
-        raise ShapeError(f"real_sh: expected lmax in 0..2, got {lmax}")
+    validate_choice(lmax, (0, 1, 2), "real_sh lmax")
     x, y, z = w.unbind(-1)
     k = {key: torch.as_tensor(v, dtype=torch.float64).to(w) for key, v in _SH_CONST.items()}
     out = [k[(0, 0)] * torch.ones_like(x)]
@@ -340,6 +344,63 @@ PAPER_ISOTROPIC_7: tuple[str, ...] = ("const", "x", "y", "z", "sh:2,0", "sh:2,1"
 """The paper's 7 isotropic conditions: constant, 3 linear and Z^2, XZ, X^2 - Y^2 (paper §3)."""
 LIMITED_7: tuple[str, ...] = ("const", "x", "-x", "y", "-y", "xx", "yy")
 """Limited-coverage set (LCD panel / reflective dome): forward and reverse gradients, xx, yy (eq. 9)."""
+
+NAMED_SETS: dict[str, tuple[str, ...]] = {
+    "sh9": SH_9,
+    "gradient9": GRADIENT_9,
+    "isotropic7": PAPER_ISOTROPIC_7,
+    "limited7": LIMITED_7,
+}
+"""The one registry of named condition sets (command lines, ONNX export): name -> preset names."""
+NAMED_SET_ALIASES: dict[str, str] = {"iso7": "isotropic7"}
+"""Other accepted spellings of a :data:`NAMED_SETS` key."""
+
+
+def named_set(name: str) -> tuple[str, ...]:
+    """The preset names of a named set of :data:`NAMED_SETS` (or an alias of one), case-insensitive.
+
+    Raises:
+        ChoiceError: ``name`` is neither a key of :data:`NAMED_SETS` nor of :data:`NAMED_SET_ALIASES`.
+
+    Examples:
+        >>> named_set("iso7") == named_set("isotropic7") == PAPER_ISOTROPIC_7
+        True
+        >>> len(named_set("SH9"))
+        9
+    """
+    key = str(name).strip().lower()
+    key = NAMED_SET_ALIASES.get(key, key)
+    return NAMED_SETS[validate_choice(key, tuple(NAMED_SETS) + tuple(NAMED_SET_ALIASES), "named pattern set")]
+
+
+def parse_pattern_names(text: str) -> tuple[str, ...]:
+    """Condition specs from a command-line string: a named set, or a list of presets.
+
+    The list is separated by ``;`` when the text holds a ``;`` or an ``sh:l,m`` preset (whose own comma
+    would split it), else by ``,``.  The presets themselves are checked when the set is built
+    (:meth:`PatternSet.from_specs`).
+
+    Raises:
+        PatternError: the text names no condition.
+
+    Examples:
+        >>> parse_pattern_names("limited7") == LIMITED_7
+        True
+        >>> parse_pattern_names("const, x,y")
+        ('const', 'x', 'y')
+        >>> parse_pattern_names("const;sh:2,1")
+        ('const', 'sh:2,1')
+    """
+    key = str(text).strip()
+    canonical = NAMED_SET_ALIASES.get(key.lower(), key.lower())
+    if canonical in NAMED_SETS:
+        return NAMED_SETS[canonical]
+    sep = ";" if (";" in key or "sh:" in key) else ","
+    specs = tuple(s.strip() for s in key.split(sep) if s.strip())
+    if not specs:
+        raise PatternError(f"conditions: expected a named set ({', '.join(NAMED_SETS)}) or a list of presets, "
+                           f"got {text!r}")
+    return specs
 
 
 # --------------------------------------------------------------------------------------------- emitters

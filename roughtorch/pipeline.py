@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ._checks import validate_choice
 from .errors import CaptureError, PatternSetError, RoughtorchError
 from .estimator import MAP_CHANNELS, REASON_TEXT, Estimator, Reason
 from .io.capture import LIMITED_SETUPS, Capture, load_capture
@@ -61,8 +62,7 @@ def choose_method(capture: Capture, requested: str = "auto") -> tuple[str, str]:
             ``auto`` allows for the setup); the message names capture.json, the patterns and what is missing.
     """
     where = f"{capture.path}: images[].pattern"
-    if requested not in ("auto", "full", "isotropic", "limited"):
-        raise PatternSetError(f"--method: expected auto, full, isotropic or limited, got {requested!r}")
+    validate_choice(requested, ("auto", "full", "isotropic", "limited"), "--method")
     support = method_support(capture)
     names = capture.pattern_set.names
     if requested != "auto":

@@ -16,7 +16,8 @@ import torch
 
 from roughtorch.calib.camera import OrthographicCamera, PinholeCamera, camera_axis
 from roughtorch.calib.leds import fibonacci_directions
-from roughtorch.calib.mirror_ball import find_ball, led_directions
+from roughtorch.calib.highlights import led_directions
+from roughtorch.calib.mirror_ball import find_ball
 from roughtorch.calib.synthetic import render_ball_photo, render_led_photo
 
 

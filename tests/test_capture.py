@@ -18,7 +18,7 @@ from roughtorch.io.capture import (
     json_path,
     load_capture,
     parse_manifest,
-    read_lights_csv,
+    load_led_emitter,
     schema_path,
 )
 from roughtorch.patterns import LIMITED_7, SH_9, preset
@@ -226,7 +226,7 @@ def test_lights_csv_errors(tmp_path, text, needle):
     p = tmp_path / "lights.csv"
     p.write_text(text)
     with pytest.raises(CaptureError, match=needle) as e:
-        read_lights_csv(p)
+        load_led_emitter(p)
     assert str(p) in str(e.value)
 
 

@@ -12,7 +12,7 @@ import rawpy
 import tifffile
 import torch
 
-from roughtorch.errors import ImageReadError, ShapeError
+from roughtorch.errors import ChoiceError, ImageReadError, ShapeError
 from roughtorch.io import (
     Demosaic,
     WhiteBalance,
@@ -228,13 +228,13 @@ def test_demosaic_gradcheck():
 
 def test_demosaic_errors():
     x = torch.rand(1, 1, 4, 4)
-    with pytest.raises(ShapeError, match="cfa"):
+    with pytest.raises(ChoiceError, match="cfa"):  # an option string: a choice, not a shape
         demosaic(x, "RGBW")
     with pytest.raises(ShapeError, match="cfa"):
         demosaic(x, [[0, 0], [0, 1]])
-    with pytest.raises(ShapeError, match="method"):
+    with pytest.raises(ChoiceError, match="method"):
         demosaic(x, "RGGB", "ahd")
-    with pytest.raises(ShapeError, match="method"):
+    with pytest.raises(ChoiceError, match="method"):
         Demosaic("RGGB", "vng")
     with pytest.raises(ShapeError, match=r"\(B, 1, H, W\)|shape"):
         demosaic(torch.rand(1, 3, 4, 4), "RGGB")
@@ -266,7 +266,7 @@ def test_white_balance_modes(tmp_path):
     assert np.array_equal(white_balance_gains(None, (1.5, 1.0, 2.0)), [1.5, 1.0, 2.0])
     with pytest.raises(ShapeError, match="positive"):
         white_balance_gains(None, (1.0, -1.0, 1.0))
-    with pytest.raises(ShapeError, match="expected"):
+    with pytest.raises(ChoiceError, match="expected"):
         white_balance_gains(raw, "auto")
     with pytest.raises(ShapeError, match="needs the RawMosaic"):
         white_balance_gains(None, "camera")

@@ -169,3 +169,40 @@ def test_led_emitter_drive_and_checks():
         LEDEmitter(d, torch.ones(3))
     with pytest.raises(ShapeError):
         LEDEmitter(d, -torch.ones(150))
+
+
+# ------------------------------------------------------------------------------------ named-set registry
+def test_named_sets_one_registry_with_aliases():
+    from roughtorch._checks import validate_choice
+    from roughtorch.errors import ChoiceError, RoughtorchError
+    from roughtorch.patterns import (
+        GRADIENT_9,
+        LIMITED_7,
+        NAMED_SETS,
+        PAPER_ISOTROPIC_7,
+        SH_9,
+        named_set,
+        parse_pattern_names,
+    )
+
+    assert NAMED_SETS == {"sh9": SH_9, "gradient9": GRADIENT_9, "isotropic7": PAPER_ISOTROPIC_7, "limited7": LIMITED_7}
+    # the two spellings the command lines used to disagree on name one entry
+    assert named_set("iso7") is named_set("isotropic7") is PAPER_ISOTROPIC_7
+    assert parse_pattern_names(" ISO7 ") is PAPER_ISOTROPIC_7
+    assert parse_pattern_names("x;sh:2,1") == ("x", "sh:2,1")
+    assert parse_pattern_names("const,x") == ("const", "x")
+    with pytest.raises(ChoiceError, match="named pattern set: expected one of 'sh9'.*got 'sh7'"):
+        named_set("sh7")
+    with pytest.raises(PatternError, match="no condition|expected a named set"):
+        parse_pattern_names(" , ")
+    assert issubclass(ChoiceError, RoughtorchError) and issubclass(ChoiceError, ValueError)
+    with pytest.raises(ChoiceError):
+        validate_choice([1], (1, 2), "x")  # unhashable: never a valid choice, and no TypeError
+
+
+def test_command_lines_share_the_named_sets():
+    from roughtorch.cli.calib import _conditions
+    from roughtorch.patterns import PAPER_ISOTROPIC_7
+
+    for name in ("iso7", "isotropic7"):
+        assert tuple(_conditions(name).names) == PAPER_ISOTROPIC_7

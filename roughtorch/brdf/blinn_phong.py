@@ -36,7 +36,7 @@ import math
 import torch
 from torch import nn
 
-from ..errors import RoughtorchError
+from .._checks import validate_choice
 from ._geometry import as_param, broadcast_params, geometry
 
 __all__ = ["blinn_phong", "BlinnPhong", "NORMALIZATIONS"]
@@ -45,13 +45,12 @@ NORMALIZATIONS = ("n+8", "n+2", "exact")
 
 
 def _k(n: torch.Tensor, normalization: str) -> torch.Tensor:
+    validate_choice(normalization, NORMALIZATIONS, "normalization")
     if normalization == "n+8":
         return (n + 8.0) / (8.0 * math.pi)
     if normalization == "n+2":
         return (n + 2.0) / (8.0 * math.pi)
-    if normalization == "exact":
-        return (n + 2.0) * (n + 4.0) / (8.0 * math.pi * (n + torch.exp2(-0.5 * n)))
-    raise RoughtorchError(f"normalization: expected one of {NORMALIZATIONS}, got {normalization!r}")
+    return (n + 2.0) * (n + 4.0) / (8.0 * math.pi * (n + torch.exp2(-0.5 * n)))  # "exact"
 
 
 def blinn_phong(
@@ -74,8 +73,7 @@ def blinn_phong(
     Raises:
         RoughtorchError: unknown ``normalization``.
     """
-    if normalization not in NORMALIZATIONS:
-        raise RoughtorchError(f"normalization: expected one of {NORMALIZATIONS}, got {normalization!r}")
+    validate_choice(normalization, NORMALIZATIONS, "normalization")
     g = geometry(wi, wo, normal, tangent)
     n = as_param(exponent, "exponent", g.hz, lo=0.0)
     broadcast_params(g, exponent=n)
@@ -88,8 +86,7 @@ class BlinnPhong(nn.Module):
 
     def __init__(self, normalization: str = "n+8") -> None:
         super().__init__()
-        if normalization not in NORMALIZATIONS:
-            raise RoughtorchError(f"normalization: expected one of {NORMALIZATIONS}, got {normalization!r}")
+        validate_choice(normalization, NORMALIZATIONS, "normalization")
         self.normalization = normalization
 
     def forward(self, wi, wo, normal, tangent, exponent) -> torch.Tensor:  # noqa: D102

@@ -55,6 +55,7 @@ import math
 import torch
 from torch import nn
 
+from .._checks import validate_choice
 from ..errors import RoughtorchError
 from ._geometry import Geometry, as_param, broadcast_params, geometry
 from .fresnel import dielectric, schlick
@@ -120,8 +121,7 @@ def _fresnel(g: Geometry, f0, ior) -> torch.Tensor | None:
 
 
 def _microfacet(dist, lam, wi, wo, normal, tangent, alpha_u, alpha_v, f0, ior, masking) -> torch.Tensor:
-    if masking not in MASKING:
-        raise RoughtorchError(f"masking: expected one of {MASKING}, got {masking!r}")
+    validate_choice(masking, MASKING, "masking")
     g = geometry(wi, wo, normal, tangent)
     au = as_param(alpha_u, "alpha_u", g.hz, lo=ALPHA_MIN)
     av = as_param(alpha_v, "alpha_v", g.hz, lo=ALPHA_MIN)
@@ -196,8 +196,7 @@ class Beckmann(nn.Module):
 
     def __init__(self, masking: str = "correlated") -> None:
         super().__init__()
-        if masking not in MASKING:
-            raise RoughtorchError(f"masking: expected one of {MASKING}, got {masking!r}")
+        validate_choice(masking, MASKING, "masking")
         self.masking = masking
 
     def forward(self, wi, wo, normal, tangent, alpha_u, alpha_v, f0=None, ior=None) -> torch.Tensor:  # noqa: D102
@@ -209,8 +208,7 @@ class GGX(nn.Module):
 
     def __init__(self, masking: str = "correlated") -> None:
         super().__init__()
-        if masking not in MASKING:
-            raise RoughtorchError(f"masking: expected one of {MASKING}, got {masking!r}")
+        validate_choice(masking, MASKING, "masking")
         self.masking = masking
 
     def forward(self, wi, wo, normal, tangent, alpha_u, alpha_v, f0=None, ior=None) -> torch.Tensor:  # noqa: D102

@@ -19,6 +19,7 @@ from types import MappingProxyType
 import torch
 from torch import nn
 
+from .._checks import validate_choice
 from ..errors import RoughtorchError
 from .ashikhmin_shirley import AshikhminShirley, ashikhmin_shirley
 from .blinn_phong import BlinnPhong, blinn_phong
@@ -131,9 +132,7 @@ def evaluate(
     Raises:
         RoughtorchError: unknown model, a required parameter missing, or an unknown parameter.
     """
-    info = MODELS.get(model_name)
-    if info is None:
-        raise RoughtorchError(f"model: expected one of {tuple(MODELS)}, got {model_name!r}")
+    info = MODELS[validate_choice(model_name, tuple(MODELS), "model")]
     options = {"masking"} if model_name in ("beckmann", "ggx") else (
         {"normalization"} if model_name == "blinn_phong" else set())
     missing = [p for p in info.params if p not in params]

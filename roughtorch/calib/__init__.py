@@ -1,10 +1,13 @@
 """Geometric calibration of light stages (paper §5.1): cameras, LED directions from a mirror ball,
 LCD / dome direction maps from structured light, LED layouts and pattern tables.
 
-Modules: :mod:`.camera` (capture-spec cameras, kornia distortion), :mod:`.mirror_ball` (ball detection,
-LED directions), :mod:`.leds` (layouts, spherical-Voronoi weights, ``lights.csv``), :mod:`.structured_light`
-(Gray code + phase shift decoding, direction maps, emitter images), :mod:`.stage` (pattern tables,
-quadrature error).
+Modules: :mod:`.camera` (capture-spec cameras, kornia distortion), :mod:`.mirror_ball` (ball geometry and
+detection), :mod:`.highlights` (LED directions from highlights on the ball, parallax), :mod:`.leds` (layouts,
+spherical-Voronoi weights, white-reference intensities, ``lights.csv``, the whole LED calibration),
+:mod:`.angles` (angles between directions, LED spacing), :mod:`.structured_light` (Gray code + phase shift
+decoding, direction maps, emitter images), :mod:`.stage` (pattern tables, quadrature error),
+:mod:`.colmap` and :mod:`.opencv_storage` (camera files of other tools), :mod:`.albedo` (albedo scale from a
+reference), :mod:`.synthetic` (exact synthetic calibration photos for tests).
 """
 from __future__ import annotations
 
@@ -27,7 +30,8 @@ from .leds import (
     voronoi_solid_angles,
     write_lights_csv,
 )
-from .mirror_ball import LEDCalibration, MirrorBall, find_ball, label_highlights, led_directions, triangulate_leds
+from .highlights import LEDCalibration, label_highlights, led_directions, triangulate_leds
+from .mirror_ball import MirrorBall, find_ball
 from .stage import PatternTable, lobe_resolution, pattern_table, quadrature_error, vmf_moments
 from .structured_light import (
     DirectionMap,

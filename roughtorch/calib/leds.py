@@ -22,6 +22,7 @@ import csv
 import io
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
@@ -29,6 +30,11 @@ import torch
 
 from ..errors import CalibrationError, CaptureError
 from ..io.atomic import atomic_write
+from .._checks import validate_choice
+from .angles import nearest_neighbour_angles, resolvable_roughness  # re-exported: part of the layout API
+from .camera import camera_axis
+from .highlights import LEDCalibration, label_highlights, led_directions, triangulate_leds
+from .mirror_ball import MirrorBall, to_gray
 
 __all__ = [
     "LEDLayout",
@@ -41,6 +47,8 @@ __all__ = [
     "relative_intensities",
     "read_lights_csv",
     "write_lights_csv",
+    "LEDStageCalibration",
+    "calibrate_leds",
 ]
 
 
@@ -224,27 +232,6 @@ def voronoi_solid_angles(directions: torch.Tensor | np.ndarray, cap: tuple[Seque
     return torch.as_tensor(out, dtype=torch.float64)
 
 
-def nearest_neighbour_angles(directions: torch.Tensor) -> torch.Tensor:
-    """Angle (radians) from each LED to its nearest neighbour, ``(N,)`` float64."""
-    d = torch.as_tensor(directions, dtype=torch.float64)
-    d = d / d.norm(dim=-1, keepdim=True)
-    if d.shape[0] < 2:
-        raise CalibrationError("nearest-neighbour spacing needs at least 2 LEDs")
-    c = (d @ d.T).clamp(-1, 1)
-    c.fill_diagonal_(-2.0)
-    # stable small angles: 2 asin(|a - b| / 2)
-    idx = c.argmax(dim=1)
-    return 2 * torch.asin(((d - d[idx]).norm(dim=-1) / 2).clamp(max=1.0))
-
-
-def resolvable_roughness(spacing: float) -> float:
-    """Smallest model-independent roughness sigma an LED stage of nearest-neighbour ``spacing`` (radians)
-    resolves, after paper §5.3: the ring of ``2 pi / spacing`` LEDs resolves SH order ``F_max = pi / spacing``;
-    a BRDF over a hemisphere halves it, ``F = pi / (2 spacing)``, and ``sigma ~ 1 / F`` [RH02], so
-    ``sigma_min = 2 spacing / pi`` (18 degrees -> 0.2, the paper's value)."""
-    return 2.0 * float(spacing) / math.pi
-
-
 # ------------------------------------------------------------------------------------- relative intensities
 def relative_intensities(values: torch.Tensor, directions: torch.Tensor, normals: torch.Tensor,
                          min_cosine: float = 0.2) -> tuple[torch.Tensor, torch.Tensor]:
@@ -364,3 +351,131 @@ def read_lights_csv(path) -> LEDLayout:
     a = torch.tensor(data, dtype=torch.float64)
     d = a[:, :3] / a[:, :3].norm(dim=-1, keepdim=True)
     return LEDLayout(d, a[:, 3].clone())
+
+
+# ------------------------------------------------------------------------------------- the whole calibration
+@dataclass
+class LEDStageCalibration:
+    """Result of :func:`calibrate_leds` for ``N`` LEDs.
+
+    Attributes:
+        directions: ``(N, 3)`` float64 unit directions (parallax removed when a second ball position was given).
+        weights: ``(N,)`` float64 ``lights.csv`` weights, ``solid_angles * intensities``.
+        solid_angles: ``(N,)`` steradians (spherical Voronoi cells, or ``4 pi / N`` each).
+        intensities: ``(N,)`` relative intensities (1 without a white reference).
+        calibration: the :class:`~roughtorch.calib.highlights.LEDCalibration` of the (first) ball position.
+        report: JSON-ready summary (per-LED rows, missing and grazing LEDs, spacing, weights, notes).
+    """
+
+    directions: torch.Tensor
+    weights: torch.Tensor
+    solid_angles: torch.Tensor
+    intensities: torch.Tensor
+    calibration: LEDCalibration
+    report: dict
+
+
+def _white_intensities(white_photos: Sequence[torch.Tensor], region: Sequence[int], directions: torch.Tensor,
+                       normal: torch.Tensor, dark: torch.Tensor | None, notes: list[str]) -> torch.Tensor:
+    """Relative intensities from white-reference photos (one per LED), over the pixel box ``region``."""
+    N = directions.shape[0]
+    if len(white_photos) != N:
+        raise CalibrationError(f"white reference: {len(white_photos)} photos for {N} LEDs")
+    u0, v0, u1, v1 = (int(round(x)) for x in region)
+    vals = []
+    for k, photo in enumerate(white_photos):
+        g = to_gray(photo, f"white reference photo {k}")
+        if not (0 <= u0 < u1 <= g.shape[1] and 0 <= v0 < v1 <= g.shape[0]):
+            raise CalibrationError(f"white region {tuple(region)} is not a box inside the {g.shape[1]}x{g.shape[0]} "
+                                   f"image")
+        if dark is not None:
+            g = g - dark
+        vals.append(g[v0:v1, u0:u1].reshape(-1))
+    intensity, ok = relative_intensities(torch.stack(vals), directions, normal)
+    if not bool(ok.all()):
+        notes.append(f"LEDs {torch.nonzero(~ok).flatten().tolist()} do not light the white reference: "
+                     f"intensity 1 assumed")
+    return intensity
+
+
+def calibrate_leds(ball: MirrorBall, photos: Sequence[torch.Tensor] | None = None, *,
+                   names: Sequence[str] | None = None, all_lit: torch.Tensor | None = None,
+                   all_lit_name: str = "all-lit photo", layout: LEDLayout | None = None,
+                   saturation: float | None = None, allow_missing: bool = False, dark: torch.Tensor | None = None,
+                   second_ball: MirrorBall | None = None, second_photos: Sequence[torch.Tensor] | None = None,
+                   second_names: Sequence[str] | None = None, white_photos: Sequence[torch.Tensor] | None = None,
+                   white_region: Sequence[int] | None = None, white_normal: Sequence[float] | None = None,
+                   weights: str = "voronoi") -> LEDStageCalibration:
+    """Calibrate an LED stage: directions from mirror-ball photos, solid angles, intensities, a report.
+
+    The steps of ``roughtorch calib leds`` (paper §5.1): LED directions from one photo per LED
+    (:func:`~roughtorch.calib.highlights.led_directions`) or from one photo with all LEDs lit labelled by an
+    approximate ``layout`` (:func:`~roughtorch.calib.highlights.label_highlights`); parallax removed with
+    photos at a second ball position (:func:`~roughtorch.calib.highlights.triangulate_leds`); solid angles
+    (:func:`voronoi_solid_angles`, or ``4 pi / N`` each for ``weights="uniform"``); relative intensities
+    from photos of a flat white reference (:func:`relative_intensities`).
+
+    Args:
+        ball: the ball in the photos (:func:`~roughtorch.calib.mirror_ball.find_ball`).
+        photos: one linear photo per LED, in LED order (not with ``all_lit``).
+        names: photo names for messages.
+        all_lit: one photo with every LED lit (needs ``layout``), instead of ``photos``.
+        layout: approximate layout: labels for ``all_lit``, fallback rows for missing LEDs, residuals.
+        saturation, allow_missing, dark: as :func:`~roughtorch.calib.highlights.led_directions` (``dark`` is
+            subtracted from every photo, white references included).
+        second_ball, second_photos, second_names: the ball and its photos (same LED order) at a second position.
+        white_photos: one photo of a flat white reference per LED; ``white_region`` its pixel box
+            ``(u0, v0, u1, v1)``; ``white_normal`` its normal (default: the camera axis).
+        weights: ``"voronoi"`` or ``"uniform"`` solid angles.
+
+    Raises:
+        CalibrationError: inconsistent inputs (counts, sizes, a missing layout), missing highlights, or an
+            unlit white reference, in one line.
+        ChoiceError: unknown ``weights``.
+    """
+    validate_choice(weights, ("voronoi", "uniform"), "weights")
+    dk = to_gray(dark, "dark frame") if dark is not None else None
+    nominal = layout.directions if layout is not None else None
+    if all_lit is not None:
+        if nominal is None:
+            raise CalibrationError("--all-lit needs --layout (the approximate layout labels the highlights)")
+        photo = to_gray(all_lit, all_lit_name)
+        cal = label_highlights(photo - dk if dk is not None else photo, ball, nominal, saturation=saturation,
+                               name=all_lit_name)
+    else:
+        if not photos:
+            raise CalibrationError("no LED photos given (or use --all-lit with --layout)")
+        if nominal is not None and nominal.shape[0] != len(photos):
+            raise CalibrationError(f"--layout has {nominal.shape[0]} LEDs but {len(photos)} photos were given")
+        cal = led_directions(photos, ball, names=names, saturation=saturation, allow_missing=allow_missing,
+                             fallback=nominal, dark=dk)
+        if allow_missing and nominal is None and not bool(cal.found.all()):
+            raise CalibrationError("missing LEDs need --layout to write their rows (lights.csv keeps LED order)")
+    directions = cal.directions
+    notes: list[str] = []
+    if second_photos:
+        if len(second_photos) != len(cal.highlights):
+            raise CalibrationError(f"second ball position: {len(second_photos)} photos for {len(cal.highlights)} LEDs")
+        if second_ball is None:
+            raise CalibrationError("second ball position: photos given without the ball")
+        cal2 = led_directions(second_photos, second_ball, names=second_names, saturation=saturation, dark=dk)
+        directions, _, miss = triangulate_leds(cal, cal2)
+        notes.append(f"parallax removed from two ball positions (median ray miss {float(miss.median()):.4g})")
+    N = directions.shape[0]
+    if weights == "voronoi":
+        solid = voronoi_solid_angles(directions)
+    else:
+        solid = torch.full((N,), 4 * math.pi / N, dtype=torch.float64)
+    intensity = torch.ones(N, dtype=torch.float64)
+    if white_photos:
+        if white_region is None:
+            raise CalibrationError("--white needs --white-region U0,V0,U1,V1")
+        normal = torch.as_tensor(white_normal, dtype=torch.float64) if white_normal is not None \
+            else camera_axis(ball.camera)
+        intensity = _white_intensities(white_photos, white_region, directions, normal, dk, notes)
+    report = cal.report(nominal=nominal)
+    report["notes"] += notes
+    report["weights"] = {"model": weights, "solid_angle_sum_sr": float(solid.sum()),
+                         "intensity_min": float(intensity.min()), "intensity_max": float(intensity.max())}
+    return LEDStageCalibration(directions, solid * intensity, solid, intensity, cal, report)
+

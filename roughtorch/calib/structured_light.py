@@ -46,6 +46,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .._checks import validate_choice
 from ..errors import CalibrationError
 from ..patterns import Pattern, parse_pattern
 from .camera import camera_axis, pixel_grid
@@ -62,9 +63,11 @@ __all__ = [
     "save_direction_map",
     "load_direction_map",
     "emitter_image",
+    "EMITTER_GEOMETRIES",
 ]
 
 FORMAT = "roughtorch.emitter_directions/1"
+EMITTER_GEOMETRIES = ("plane", "sphere", "infinite")  # LCD panel, dome of known radius, emitter at infinity
 
 
 # ------------------------------------------------------------------------------------------------ sequence
@@ -403,8 +406,7 @@ def direction_map(ball: MirrorBall, coords: torch.Tensor, valid: torch.Tensor, e
         CalibrationError: unknown geometry, too few samples, or an ill-posed plane fit.
     """
     We, He = int(emitter_size[0]), int(emitter_size[1])
-    if geometry not in ("plane", "sphere", "infinite"):
-        raise CalibrationError(f"emitter geometry must be 'plane', 'sphere' or 'infinite', got {geometry!r}")
+    validate_choice(geometry, EMITTER_GEOMETRIES, "emitter geometry")
     if geometry == "sphere" and not (distance is not None and distance > 0):
         raise CalibrationError("emitter geometry 'sphere' needs its radius (distance > 0)")
     o = torch.as_tensor(origin, dtype=torch.float64)

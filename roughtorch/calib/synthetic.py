@@ -1,11 +1,11 @@
-"""Synthetic calibration photos with exact geometry (for tests, benchmarks and the simulator).
+"""Synthetic calibration photos with exact geometry (used by the calibration tests and benchmarks).
 
 A perfect mirror ball (centre ``c``, radius ``R``, reflectance ``rho``, no Fresnel variation) seen by a
 capture-spec camera: every pixel is integrated over ``supersample x supersample`` sub-pixel rays (box pixel
 filter).  A ray hits the ball at ``x`` with normal ``n`` and reflects toward ``r = 2 (n . v) n - v``.
 
-* :func:`render_ball_photo`: the ball against a bright backdrop (for :func:`~.mirror_ball.find_ball`), the
-  ball reflecting a dim smooth environment.
+* :func:`render_ball_photo`: the ball against a bright backdrop (for
+  :func:`~roughtorch.calib.mirror_ball.find_ball`), the ball reflecting a dim smooth environment.
 * :func:`render_led_photo`: one LED, a disc of angular radius ``led_radius`` (radians, as seen from the ball
   centre for a distant LED, or of physical radius ``led_size`` at ``position``) with a linear soft edge of
   20 % of its radius; only a window around the analytic highlight is rendered (the rest is background).

@@ -32,10 +32,11 @@ import torch
 
 from ..errors import CalibrationError, CaptureError
 from ..io.atomic import atomic_write
+from ..patterns import NAMED_SET_ALIASES, NAMED_SETS
+from ._args import parse_floats
 
 __all__ = ["add_parser", "run"]
 
-_CONDITION_SETS = {"sh9": "SH_9", "gradient9": "GRADIENT_9", "isotropic7": "PAPER_ISOTROPIC_7", "limited7": "LIMITED_7"}
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -101,8 +102,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--lights", metavar="CSV", help="lights.csv of an LED stage")
     g.add_argument("--direction-map", metavar="NPZ", help="direction map of an LCD / dome")
     t.add_argument("--out", required=True, help="output folder, or the table file (.csv/.json) for --lights")
-    t.add_argument("--conditions", default="sh9", help="sh9, gradient9, isotropic7, limited7, or a comma list of "
-                   "presets (default sh9)")
+    t.add_argument("--conditions", default="sh9", help=f"{', '.join(list(NAMED_SETS) + list(NAMED_SET_ALIASES))}, "
+                   "or a comma list of presets (default sh9)")
     t.add_argument("--period", type=float, default=32.0, help="structured light: period in emitter pixels")
     t.add_argument("--steps", type=int, default=4, help="structured light: phase steps")
     t.add_argument("--gamma", type=float, default=2.2, help="emitter response exponent")
@@ -170,16 +171,6 @@ def _image(path: str):
     return to_gray(torch.from_numpy(read_image(path).data), path)
 
 
-def _floats(text: str, n: int, flag: str) -> list[float]:
-    try:
-        vals = [float(v) for v in text.split(",")]
-    except ValueError:
-        vals = []
-    if len(vals) != n or not all(math.isfinite(v) for v in vals):
-        raise CalibrationError(f"{flag}: expected {n} comma-separated numbers, got {text!r}")
-    return vals
-
-
 def _ball(args, cam, photo_flag: str = "ball_photo", circle_flag: str = "ball", photos=None):
     from ..calib.mirror_ball import MirrorBall, find_ball
 
@@ -187,7 +178,7 @@ def _ball(args, cam, photo_flag: str = "ball_photo", circle_flag: str = "ball", 
     if photo:
         return find_ball(_image(photo), cam, ball_radius=args.ball_radius, name=photo)
     if circle:
-        u, v, r = _floats(circle, 3, "--" + circle_flag.replace("_", "-"))
+        u, v, r = parse_floats(circle, "--" + circle_flag.replace("_", "-"), 3, CalibrationError)
         return MirrorBall.from_image_circle(cam, (u, v), r, ball_radius=args.ball_radius)
     flags = f"--{photo_flag.replace('_', '-')} or --{circle_flag.replace('_', '-')}"
     if not photos:
@@ -202,22 +193,16 @@ def _ball(args, cam, photo_flag: str = "ball_photo", circle_flag: str = "ball", 
 
 
 def _conditions(text: str):
-    from .. import patterns as P
+    from ..patterns import PatternSet, parse_pattern_names
 
-    key = text.strip().lower()
-    if key in _CONDITION_SETS:
-        return P.PatternSet.from_specs(getattr(P, _CONDITION_SETS[key]))
-    specs = [s.strip() for s in text.split(";" if ";" in text else ",") if s.strip()]
-    if not specs:
-        raise CalibrationError(f"--conditions: no condition in {text!r}")
-    return P.PatternSet.from_specs(specs)
+    return PatternSet.from_specs(parse_pattern_names(text))
 
 
 # ---------------------------------------------------------------------------------------------- subcommands
 def _matrix4(text: str) -> list[list[float]]:
     """``--stage-from-world``: 16 numbers (row-major, commas/blanks), or a file of them (text or JSON)."""
     src = text
-    if os.path.isfile(text):
+    if Path(text).is_file():
         try:
             src = Path(text).read_text(encoding="utf-8")
         except (OSError, UnicodeDecodeError) as err:
@@ -342,83 +327,40 @@ def _run_camera(args) -> int:
 
 
 def _run_leds(args) -> int:
-    from ..calib.camera import camera_axis
-    from ..calib.leds import read_lights_csv, relative_intensities, voronoi_solid_angles, write_lights_csv
-    from ..calib.mirror_ball import label_highlights, led_directions, triangulate_leds
+    from ..calib.leds import calibrate_leds, read_lights_csv, write_lights_csv
 
     cam = _camera(args)
     layout = read_lights_csv(args.layout) if args.layout else None
-    dark = _image(args.dark) if args.dark else None
+    photos = all_lit = None
     if args.all_lit:
         if layout is None:
             raise CalibrationError("--all-lit needs --layout (the approximate layout labels the highlights)")
-        photo = _image(args.all_lit)
-        ball = _ball(args, cam, photos=[photo])
-        if dark is not None:
-            photo = photo - dark
-        cal = label_highlights(photo, ball, layout.directions, saturation=args.saturation, name=args.all_lit)
+        all_lit = _image(args.all_lit)
+        ball = _ball(args, cam, photos=[all_lit])
     else:
         if not args.photos:
             raise CalibrationError("no LED photos given (or use --all-lit with --layout)")
-        if layout is not None and layout.directions.shape[0] != len(args.photos):
-            raise CalibrationError(f"--layout has {layout.directions.shape[0]} LEDs but {len(args.photos)} photos "
-                                   f"were given")
         photos = [_image(f) for f in args.photos]
         ball = _ball(args, cam, photos=photos)
-        cal = led_directions(photos, ball, names=args.photos, saturation=args.saturation,
-                             allow_missing=args.allow_missing,
-                             fallback=layout.directions if layout is not None else None, dark=dark)
-        if args.allow_missing and layout is None and not bool(cal.found.all()):
-            raise CalibrationError("missing LEDs need --layout to write their rows (lights.csv keeps LED order)")
-    directions = cal.directions
-    notes = []
+    ball2 = photos2 = None
     if args.second:
-        if len(args.second) != len(cal.highlights):
-            raise CalibrationError(f"--second has {len(args.second)} photos for {len(cal.highlights)} LEDs")
         photos2 = [_image(f) for f in args.second]
         ball2 = _ball(args, cam, "second_ball_photo", "second_ball", photos=photos2)
-        cal2 = led_directions(photos2, ball2, names=args.second,
-                              saturation=args.saturation, dark=dark)
-        directions, _, miss = triangulate_leds(cal, cal2)
-        notes.append(f"parallax removed from two ball positions (median ray miss {float(miss.median()):.4g})")
-    N = directions.shape[0]
-    if args.weights == "voronoi":
-        solid = voronoi_solid_angles(directions)
-    else:
-        solid = torch.full((N,), 4 * math.pi / N, dtype=torch.float64)
-    intensity = torch.ones(N, dtype=torch.float64)
-    if args.white:
-        if len(args.white) != N:
-            raise CalibrationError(f"--white has {len(args.white)} photos for {N} LEDs")
-        if not args.white_region:
-            raise CalibrationError("--white needs --white-region U0,V0,U1,V1")
-        u0, v0, u1, v1 = (int(round(x)) for x in _floats(args.white_region, 4, "--white-region"))
-        if not (0 <= u0 < u1 <= cam.width and 0 <= v0 < v1 <= cam.height):
-            raise CalibrationError(f"--white-region {args.white_region} is not a box inside the "
-                                   f"{cam.width}x{cam.height} image")
-        vals = []
-        for f in args.white:
-            g = _image(f)
-            if dark is not None:
-                g = g - dark
-            vals.append(g[v0:v1, u0:u1].reshape(-1))
-        normal = torch.tensor(_floats(args.white_normal, 3, "--white-normal")) if args.white_normal \
-            else camera_axis(cam)
-        intensity, ok = relative_intensities(torch.stack(vals), directions, normal)
-        if not bool(ok.all()):
-            notes.append(f"LEDs {torch.nonzero(~ok).flatten().tolist()} do not light the white reference: "
-                         f"intensity 1 assumed")
-    weights = solid * intensity
-    write_lights_csv(args.out, directions, weights)
-    report = cal.report(nominal=layout.directions if layout is not None else None)
-    report["notes"] += notes
-    report["weights"] = {"model": args.weights, "solid_angle_sum_sr": float(solid.sum()),
-                         "intensity_min": float(intensity.min()), "intensity_max": float(intensity.max())}
+    region = [int(round(x)) for x in parse_floats(args.white_region, "--white-region", 4, CalibrationError)] \
+        if args.white_region else None
+    normal = parse_floats(args.white_normal, "--white-normal", 3, CalibrationError) if args.white_normal else None
+    res = calibrate_leds(ball, photos, names=args.photos, all_lit=all_lit, all_lit_name=args.all_lit or "",
+                         layout=layout, saturation=args.saturation, allow_missing=args.allow_missing,
+                         dark=_image(args.dark) if args.dark else None, second_ball=ball2, second_photos=photos2,
+                         second_names=args.second, white_photos=[_image(f) for f in args.white or []],
+                         white_region=region, white_normal=normal, weights=args.weights)
+    write_lights_csv(args.out, res.directions, res.weights)
+    report = res.report
     if args.report:
         _write_json_atomic(Path(args.report), report)
     nn = report.get("nearest_neighbour_deg", {})
-    print(f"{args.out}: {N} LEDs ({len(report['missing'])} missing, {len(report['rim'])} grazing beyond "
-          f"{cal.rim_fraction:g} of the ball radius)")
+    print(f"{args.out}: {res.directions.shape[0]} LEDs ({len(report['missing'])} missing, {len(report['rim'])} "
+          f"grazing beyond {res.calibration.rim_fraction:g} of the ball radius)")
     print(f"ball: centre ({ball.center_px[0]:.2f}, {ball.center_px[1]:.2f}) px, radius {ball.radius_px:.2f} px, "
           f"edge residual {ball.residual_px:.3f} px")
     if nn:

@@ -21,20 +21,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .._checks import validate_choice
 from ..errors import CaptureError, RoughtorchError
+from ._args import parse_floats
 
 _VEC = {"diffuse_normal": ("X", "Y", "Z"), "specular_normal": ("X", "Y", "Z"), "surface_normal": ("X", "Y", "Z"),
         "tangent": ("X", "Y", "Z"), "surface_tangent": ("X", "Y", "Z")}
-
-
-def _floats(text: str, n: int | None, what: str) -> list[float]:
-    try:
-        vals = [float(x) for x in text.split(",")]
-    except ValueError:
-        raise RoughtorchError(f"{what}: expected comma-separated numbers, got {text!r}") from None
-    if n is not None and len(vals) != n:
-        raise RoughtorchError(f"{what}: expected {n} numbers, got {text!r}")
-    return vals
 
 
 def parse_light(text: str):
@@ -42,8 +34,8 @@ def parse_light(text: str):
     parts = text.split(":")
     if len(parts) not in (2, 3) or parts[0] not in ("dir", "point"):
         raise RoughtorchError(f"--light: expected dir:X,Y,Z[:INTENSITY] or point:X,Y,Z[:INTENSITY], got {text!r}")
-    vec = _floats(parts[1], 3, "--light")
-    inten = _floats(parts[2], None, "--light intensity") if len(parts) == 3 else [1.0]
+    vec = parse_floats(parts[1], "--light", 3)
+    inten = parse_floats(parts[2], "--light intensity") if len(parts) == 3 else [1.0]
     return ("directional" if parts[0] == "dir" else "point"), vec, inten
 
 
@@ -80,8 +72,7 @@ def read_maps(folder: str, model: str | None) -> tuple[dict[str, torch.Tensor], 
         if len(found) != 1:
             raise CaptureError(f"expected exactly one brdf_<model>.exr (found {found}); pass --model", file=str(d))
         model = found[0]
-    if model not in MODELS:
-        raise RoughtorchError(f"--model: expected one of {tuple(MODELS)}, got {model!r}")
+    validate_choice(model, tuple(MODELS), "--model")
     maps: dict[str, torch.Tensor] = {}
 
     def load(stem, channels):
@@ -111,7 +102,7 @@ def view_and_points(args, H: int, W: int, dtype=torch.float32):
             raise CaptureError(f"expected a readable capture.json with a camera block ({err})", file=args.capture) from None
         cam = camera_from_dict(cam_d, file=args.capture)
     else:
-        cam = OrthographicCamera(W, H, _floats(args.view, 3, "--view"), _floats(args.up, 3, "--up"))
+        cam = OrthographicCamera(W, H, parse_floats(args.view, "--view", 3), parse_floats(args.up, "--up", 3))
     view = cam(dtype=dtype)
     origins, dirs = cam.rays(dtype=dtype)
     if args.sphere:  # intersect the rays with the unit sphere (nearest hit; misses keep the origin)

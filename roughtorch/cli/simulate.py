@@ -5,11 +5,14 @@ import argparse
 import math
 import time
 
+from .._checks import validate_choice
 from ..errors import RoughtorchError
+from ..io.capture import SETUPS
+from ..patterns import NAMED_SET_ALIASES, NAMED_SETS
+from ..sim.capture_writer import IMAGE_FORMATS
+from ._args import parse_floats
 
 __all__ = ["add_parser", "run"]
-
-_PATTERN_SETS = {"sh9": "SH_9", "gradient9": "GRADIENT_9", "iso7": "PAPER_ISOTROPIC_7", "limited7": "LIMITED_7"}
 
 _EPILOG = """\
 examples:
@@ -49,7 +52,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--size", type=int, default=256, help="image width and height in pixels (default 256)")
     p.add_argument("--view-angle", type=float, default=0.0, metavar="DEG",
                    help="camera direction from +z toward +x, degrees (default 0)")
-    p.add_argument("--setup", choices=("continuous", "led_sphere", "lcd_panel", "reflective_dome"),
+    p.add_argument("--setup", choices=SETUPS,
                    default=None, help="emitter (default continuous, or led_sphere with --lights/--geodesic)")
     p.add_argument("--coverage", type=float, default=60.0, metavar="DEG",
                    help="cone half-angle for lcd_panel/reflective_dome, degrees (default 60)")
@@ -59,7 +62,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--led-size", type=float, default=0.0, metavar="DEG",
                    help="angular radius of each LED's disk, degrees (default 0: point LEDs)")
     p.add_argument("--patterns", default="sh9",
-                   help="sh9, gradient9, iso7, limited7 or a comma list of presets, e.g. const,x,y,z (default sh9)")
+                   help=f"{', '.join(list(NAMED_SETS) + list(NAMED_SET_ALIASES))} or a comma list of presets, "
+                   "e.g. const,x,y,z (default sh9)")
     p.add_argument("--polarization", default="cross_parallel",
                    help="cross_parallel, none, or angles:DEG,DEG,... (default cross_parallel)")
     p.add_argument("--extinction", type=float, default=None, help="polarizer extinction ratio (default ideal)")
@@ -69,42 +73,31 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="sensor noise: electrons per unit, full well (e-), read noise (e-), ADC bits "
                    "(default: noiseless)")
     p.add_argument("--seed", type=int, default=0, help="noise RNG seed (default 0)")
-    p.add_argument("--format", choices=("exr", "png16"), default="exr", help="image files (default exr)")
+    p.add_argument("--format", choices=IMAGE_FORMATS, default="exr", help="image files (default exr)")
     p.add_argument("--quadrature", default=None, metavar="NR,NA",
                    help="radial,azimuthal nodes of the per-pixel rule (default 48,96)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     return p
 
 
-def _floats(text: str, what: str, n: tuple[int, ...]) -> list[float]:
-    try:
-        vals = [float(v) for v in str(text).split(",") if v.strip()]
-    except ValueError:
-        raise RoughtorchError(f"--{what} {text!r}: expected comma-separated numbers") from None
-    if len(vals) not in n or not all(math.isfinite(v) for v in vals):
-        raise RoughtorchError(f"--{what} {text!r}: expected {' or '.join(map(str, n))} finite numbers")
-    return vals
-
-
 def run(args: argparse.Namespace) -> int:
     from .. import patterns as P
     from ..calib.leds import geodesic_layout
-    from ..io.capture import read_lights_csv
+    from ..io.capture import load_led_emitter
     from ..sim import CameraNoise, Material, QuadratureRule, plane_scene, simulate_capture, sphere_scene
     from ..sim.capture_writer import write_capture
 
     t0 = time.perf_counter()
     if args.size < 1 or args.size > 8192:
         raise RoughtorchError(f"--size {args.size}: expected 1..8192 pixels")
-    alpha = _floats(args.alpha, "alpha", (1, 2))
+    alpha = parse_floats(args.alpha, "--alpha", (1, 2))
     if any(a <= 0 for a in alpha):
         raise RoughtorchError(f"--alpha {args.alpha!r}: expected positive roughness")
     au, av = alpha[0], alpha[-1]
     params: dict[str, float] = {}
     from ..brdf import MODELS
 
-    if args.brdf not in MODELS:
-        raise RoughtorchError(f"--brdf {args.brdf!r}: expected one of {', '.join(sorted(MODELS))}")
+    validate_choice(args.brdf, sorted(MODELS), "--brdf")
     if "alpha_u" in MODELS[args.brdf].params:
         params.update(alpha_u=au, alpha_v=av)
     for item in args.param:
@@ -123,8 +116,8 @@ def run(args: argparse.Namespace) -> int:
     if missing:
         raise RoughtorchError(f"--brdf {args.brdf}: missing parameter(s) {missing}: give --param NAME=VALUE")
     material = Material(brdf=args.brdf, params=params,
-                        diffuse_albedo=_floats(args.diffuse, "diffuse", (3,)),
-                        specular_albedo=_floats(args.specular, "specular", (3,)),
+                        diffuse_albedo=parse_floats(args.diffuse, "--diffuse", (3,)),
+                        specular_albedo=parse_floats(args.specular, "--specular", (3,)),
                         tangent_angle=math.radians(args.tangent_angle))
     if not -89.0 <= args.view_angle <= 89.0:
         raise RoughtorchError(f"--view-angle {args.view_angle}: expected degrees in [-89, 89]")
@@ -133,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
     setup = args.setup or ("led_sphere" if (args.lights or args.geodesic) else "continuous")
     if setup == "led_sphere":
         if args.lights:
-            emitter = read_lights_csv(args.lights)
+            emitter = load_led_emitter(args.lights)
         else:
             n = 150 if args.geodesic is None else args.geodesic
             if n < 4:
@@ -149,18 +142,16 @@ def run(args: argparse.Namespace) -> int:
             if not 0 < args.coverage <= 180:
                 raise RoughtorchError(f"--coverage {args.coverage}: expected degrees in (0, 180]")
             emitter = P.ConeEmitter(scene.camera.view, math.radians(args.coverage))
-    pat_key = args.patterns.strip()
-    pats = getattr(P, _PATTERN_SETS[pat_key]) if pat_key in _PATTERN_SETS else tuple(
-        s.strip() for s in pat_key.split(";" if "sh:" in pat_key else ",") if s.strip())
+    pats = P.parse_pattern_names(args.patterns)
     noise = None
     if args.noise:
-        g, fw, rn, bits = _floats(args.noise, "noise", (4,))
+        g, fw, rn, bits = parse_floats(args.noise, "--noise", (4,))
         if bits != int(bits):
             raise RoughtorchError(f"--noise {args.noise!r}: BITS must be an integer")
         noise = CameraNoise(gain=g, full_well=fw, read_noise=rn, bits=int(bits), seed=args.seed)
     rule = QuadratureRule()
     if args.quadrature:
-        nr, na = _floats(args.quadrature, "quadrature", (2,))
+        nr, na = parse_floats(args.quadrature, "--quadrature", (2,))
         rule = QuadratureRule(int(nr), int(na))
     if args.led_size < 0 or args.led_size >= 45:
         raise RoughtorchError(f"--led-size {args.led_size}: expected degrees in [0, 45)")

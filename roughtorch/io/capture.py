@@ -47,6 +47,7 @@ __all__ = [
     "FORMAT",
     "SETUPS",
     "LIMITED_SETUPS",
+    "POLARIZATIONS",
     "OLAT_PATTERNS_FULL",
     "OLAT_PATTERNS_LIMITED",
     "ImageEntry",
@@ -58,13 +59,14 @@ __all__ = [
     "schema_path",
     "parse_manifest",
     "load_capture",
-    "read_lights_csv",
+    "load_led_emitter",
     "json_path",
 ]
 
 FORMAT = "roughtorch.capture/1"
 SETUPS = ("led_sphere", "lcd_panel", "reflective_dome", "continuous")
 LIMITED_SETUPS = ("lcd_panel", "reflective_dome")
+POLARIZATIONS = ("cross", "parallel", "none")  # named polarizer settings (an angle in degrees is the other kind)
 OLAT_PATTERNS_FULL: tuple[str, ...] = SH_9
 OLAT_PATTERNS_LIMITED: tuple[str, ...] = LIMITED_7
 _MAX_JSON_BYTES = 64 << 20
@@ -370,10 +372,11 @@ def _resolve(root: Path, rel: str, file, fld: str, *, must_exist: bool = True) -
     return p
 
 
-def read_lights_csv(path: str | Path, *, field: str = "lights") -> LEDEmitter:
-    """Read a lights CSV (header ``x,y,z,weight``; one LED per row: direction toward it and its weight).
+def load_led_emitter(path: str | Path, *, field: str = "lights") -> LEDEmitter:
+    """The :class:`~roughtorch.patterns.LEDEmitter` of a lights CSV (header ``x,y,z,weight``; one LED per row).
 
-    Parsing and validation are :func:`roughtorch.calib.leds.read_lights_csv`'s; this returns the emitter.
+    Parsing and validation are :func:`roughtorch.calib.leds.read_lights_csv`'s (which returns the
+    :class:`~roughtorch.calib.leds.LEDLayout`); ``field`` names the manifest field in error messages.
     """
     from ..calib.leds import read_lights_csv as _read_layout
 
@@ -392,7 +395,7 @@ def _pattern_key(p: Pattern) -> tuple:
 
 def _polarization(value, file, fld: str) -> str | float:
     if isinstance(value, str):
-        if value not in ("cross", "parallel", "none"):  # schema catches this; kept for direct callers
+        if value not in POLARIZATIONS:  # schema catches this; kept for direct callers
             raise _err(f"expected \"cross\", \"parallel\", \"none\" or an angle in degrees, got {_short(value)}", file, fld)
         return value
     v = float(value)
@@ -484,7 +487,7 @@ def _parse_manifest(data: Any, file: Path, root: Path, check_files: bool) -> Cap
     lights = lights_file = None
     if "lights" in data:
         lights_file = _resolve(root, data["lights"], file, "lights", must_exist=True)
-        lights = read_lights_csv(lights_file)
+        lights = load_led_emitter(lights_file)
     coverage = float(data["coverage_deg"]) if "coverage_deg" in data else None
     mask = _resolve(root, data["mask"], file, "mask", must_exist=check_files) if "mask" in data else None
     reference = _reference(data["reference"], width, height, file) if "reference" in data else None
@@ -552,7 +555,7 @@ def _parse_manifest(data: Any, file: Path, root: Path, check_files: bool) -> Cap
             dark = {}
             for k, rel in data["dark"].items():
                 try:
-                    key = k if k in ("cross", "parallel", "none") else polarization_key(float(k))
+                    key = k if k in POLARIZATIONS else polarization_key(float(k))
                 except ValueError:
                     raise _err(f"expected a polarization key (\"cross\", \"parallel\", \"none\" or an angle), got {k!r}",
                                file, f"dark.{k}") from None

@@ -61,8 +61,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .._checks import check_floating, check_shape
-from ..errors import ImageReadError, ShapeError
+from .._checks import check_floating, check_shape, validate_choice
+from ..errors import ChoiceError, ImageReadError, ShapeError
 from .exr import _captured_output, _library_reason
 from .images import MAX_PIXELS, Image, _check_file, _fail, _one_line, select_channels
 
@@ -71,6 +71,7 @@ __all__ = [
     "read_raw",
     "linearize",
     "cfa_from_string",
+    "DEMOSAIC_METHODS",
     "demosaic",
     "Demosaic",
     "demosaic_saturation",
@@ -362,6 +363,7 @@ def linearize(raw: RawMosaic) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------------ demosaic
+DEMOSAIC_METHODS = ("bilinear", "bin2x2")
 _BAYER = {"RGGB": ((0, 1), (1, 2)), "BGGR": ((2, 1), (1, 0)), "GRBG": ((1, 0), (2, 1)), "GBRG": ((1, 2), (0, 1))}
 
 
@@ -369,7 +371,7 @@ def cfa_from_string(name: str) -> np.ndarray:
     """``"RGGB"``, ``"BGGR"``, ``"GRBG"`` or ``"GBRG"`` (row-major top-left 2x2 block) -> int ``(2, 2)``."""
     key = str(name).upper()
     if key not in _BAYER:
-        raise ShapeError(f"cfa: expected one of {sorted(_BAYER)} or a (2, 2) array of 0/1/2, got {name!r}")
+        raise ChoiceError(f"cfa: expected one of {sorted(_BAYER)} or a (2, 2) array of 0/1/2, got {name!r}")
     return np.array(_BAYER[key], dtype=np.int64)
 
 
@@ -410,6 +412,7 @@ def demosaic(mosaic: torch.Tensor, cfa, method: str = "bilinear") -> torch.Tenso
     Returns:
         ``(B, 3, H', W')`` linear R, G, B on the input's device and dtype.
     """
+    validate_choice(method, DEMOSAIC_METHODS, "demosaic method")
     pattern = _as_cfa(cfa)
     _check_mosaic(mosaic)
     if method == "bilinear":
@@ -420,16 +423,15 @@ def demosaic(mosaic: torch.Tensor, cfa, method: str = "bilinear") -> torch.Tenso
         num = F.conv2d(mosaic * m, kernel, padding=1, groups=3)
         den = F.conv2d(m.expand(mosaic.shape[0], 3, h, w), kernel, padding=1, groups=3)
         return torch.where(m > 0, mosaic.expand(-1, 3, -1, -1), num / den)
-    if method == "bin2x2":
-        h2, w2 = (mosaic.shape[-2] // 2) * 2, (mosaic.shape[-1] // 2) * 2
-        blocks = F.pixel_unshuffle(mosaic[..., :h2, :w2], 2)  # (B, 4, H/2, W/2), site order (0,0),(0,1),(1,0),(1,1)
-        weights = torch.zeros(3, 4, dtype=torch.float64)
-        for k, c in enumerate((pattern[0][0], pattern[0][1], pattern[1][0], pattern[1][1])):
-            weights[c, k] = 1.0
-        weights = weights / weights.sum(dim=1, keepdim=True)
-        weights = weights.to(device=mosaic.device, dtype=mosaic.dtype)
-        return F.conv2d(blocks, weights[:, :, None, None])
-    raise ShapeError(f"demosaic method: expected 'bilinear' or 'bin2x2', got {method!r}")
+    # "bin2x2" (the method was validated above)
+    h2, w2 = (mosaic.shape[-2] // 2) * 2, (mosaic.shape[-1] // 2) * 2
+    blocks = F.pixel_unshuffle(mosaic[..., :h2, :w2], 2)  # (B, 4, H/2, W/2), site order (0,0),(0,1),(1,0),(1,1)
+    weights = torch.zeros(3, 4, dtype=torch.float64)
+    for k, c in enumerate((pattern[0][0], pattern[0][1], pattern[1][0], pattern[1][1])):
+        weights[c, k] = 1.0
+    weights = weights / weights.sum(dim=1, keepdim=True)
+    weights = weights.to(device=mosaic.device, dtype=mosaic.dtype)
+    return F.conv2d(blocks, weights[:, :, None, None])
 
 
 class Demosaic(nn.Module):
@@ -437,8 +439,7 @@ class Demosaic(nn.Module):
 
     def __init__(self, cfa, method: str = "bilinear") -> None:
         super().__init__()
-        if method not in ("bilinear", "bin2x2"):
-            raise ShapeError(f"Demosaic method: expected 'bilinear' or 'bin2x2', got {method!r}")
+        validate_choice(method, DEMOSAIC_METHODS, "Demosaic method")
         self.cfa = _as_cfa(cfa)
         self.method = method
 
@@ -477,7 +478,7 @@ def white_balance_gains(raw: RawMosaic | None = None, mode: str | Sequence[float
                 raise ImageReadError(f"file has no usable {mode} white balance", file=raw.path,
                                      field=f"white_balance={mode}")
             return np.asarray(g, dtype=np.float64)
-        raise ShapeError(f"white balance: expected 'none', 'camera', 'daylight' or 3 gains, got {mode!r}")
+        raise ChoiceError(f"white balance: expected 'none', 'camera', 'daylight' or 3 gains, got {mode!r}")
     g = np.asarray(mode, dtype=np.float64)
     if g.shape != (3,) or not np.isfinite(g).all() or (g <= 0).any():
         raise ShapeError(f"white balance gains: expected 3 positive finite numbers, got {mode!r}")

@@ -29,6 +29,7 @@ import torch
 
 from .. import __version__
 from ..calib.leds import write_lights_csv
+from .._checks import validate_choice
 from ..errors import RoughtorchError
 from ..estimator import MAP_CHANNELS
 from ..io.atomic import atomic_write
@@ -38,7 +39,9 @@ from ..patterns import ConeEmitter, LEDEmitter
 from .reflectance import _as_map
 from .simulator import SimResult
 
-__all__ = ["write_capture", "MAP_CHANNELS"]
+__all__ = ["write_capture", "MAP_CHANNELS", "IMAGE_FORMATS"]
+
+IMAGE_FORMATS = ("exr", "png16")  # float32 OpenEXR, or 16-bit PNG = value * 65535 clipped to 1
 
 def _np(x: torch.Tensor) -> np.ndarray:
     return x.detach().to("cpu", torch.float32).numpy()
@@ -72,8 +75,7 @@ def write_capture(result: SimResult, out_dir: str | os.PathLike, image_format: s
         ground_truth: also write ``ground_truth/``.
         rule_info: extra settings recorded in ground_truth.json (e.g. the quadrature rule).
     """
-    if image_format not in ("exr", "png16"):
-        raise RoughtorchError(f"image format {image_format!r}: expected 'exr' or 'png16'")
+    validate_choice(image_format, IMAGE_FORMATS, "image format")
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise RoughtorchError(f"--out {out}: exists and is not a directory")

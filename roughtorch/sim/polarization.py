@@ -20,10 +20,9 @@ import math
 import torch
 
 from ..errors import RoughtorchError
+from ..io.capture import POLARIZATIONS
 
 __all__ = ["polarized_image", "POLARIZATIONS"]
-
-POLARIZATIONS = ("cross", "parallel", "none")
 
 
 def _leak(extinction: float | None) -> float:

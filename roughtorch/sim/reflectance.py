@@ -33,6 +33,7 @@ from functools import lru_cache
 import numpy as np
 import torch
 
+from .._checks import validate_choice
 from ..errors import RoughtorchError, ShapeError
 from ..patterns import ConeEmitter, ContinuousEmitter, Emitter, LEDEmitter
 from .lobe_kernel import fused_supported, lobe_moments
@@ -57,8 +58,7 @@ def resolve_brdf(model: str | BRDFFunction) -> tuple[BRDFFunction, tuple[str, ..
         return model, None, getattr(model, "__name__", "custom")
     from .. import brdf as _brdf
 
-    if not isinstance(model, str) or model not in _brdf.MODELS:
-        raise RoughtorchError(f"brdf: unknown model {model!r}: expected one of {', '.join(sorted(_brdf.MODELS))}")
+    validate_choice(model, sorted(_brdf.MODELS), "brdf model")
     entry = _brdf.MODELS[model]
     names = tuple(entry.params) + tuple(getattr(entry, "optional", ()))
     return entry.function, names, model

@@ -22,18 +22,19 @@ from typing import Any
 
 import torch
 
+from .._checks import validate_choice
 from ..errors import RoughtorchError
+from ..io.capture import SETUPS
 from ..moments import responses_from_moments
 from ..patterns import ConeEmitter, ContinuousEmitter, Emitter, LEDEmitter, PatternSet, SH_9
 from .noise import CameraNoise, apply_noise
-from .polarization import polarized_image
+from .polarization import POLARIZATIONS, polarized_image
 from .quadrature import DEFAULT_RULE, QuadratureRule
 from .reflectance import Material, PixelMoments, _as_map, reflectance_moments
 from .scenes import Scene
 
 __all__ = ["SimResult", "simulate_capture", "parse_polarization", "SETUPS"]
 
-SETUPS = ("continuous", "led_sphere", "lcd_panel", "reflective_dome")
 
 
 def parse_polarization(spec: str | Sequence) -> list[str | float]:
@@ -57,7 +58,7 @@ def parse_polarization(spec: str | Sequence) -> list[str | float]:
     out: list[str | float] = []
     for item in spec:
         if isinstance(item, str):
-            if item not in ("cross", "parallel", "none"):
+            if item not in POLARIZATIONS:
                 raise RoughtorchError(f"polarization {item!r}: expected cross, parallel, none or a number (degrees)")
             out.append(item)
         elif isinstance(item, (int, float)) and not isinstance(item, bool) and math.isfinite(item):
@@ -246,8 +247,7 @@ def simulate_capture(
     ps = patterns if isinstance(patterns, PatternSet) else PatternSet.from_specs(patterns)
     pols = parse_polarization(polarization)
     setup = _default_setup(emitter) if setup is None else setup
-    if setup not in SETUPS:
-        raise RoughtorchError(f"setup {setup!r}: expected one of {', '.join(SETUPS)}")
+    validate_choice(setup, SETUPS, "setup")
     ok = {"led_sphere": LEDEmitter, "lcd_panel": ConeEmitter, "reflective_dome": ConeEmitter,
           "continuous": ContinuousEmitter}[setup]
     if not isinstance(emitter, ok):
