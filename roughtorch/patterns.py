@@ -31,8 +31,8 @@ from dataclasses import dataclass, field
 
 import torch
 
-from ._float64 import Float64Module
 from ._checks import validate_choice
+from ._float64 import Float64Module
 from .errors import PatternError, ShapeError
 
 __all__ = [

@@ -14,9 +14,10 @@ import time
 
 import torch
 
+from roughtorch.calib.angles import angle_between
 from roughtorch.calib.camera import OrthographicCamera, PinholeCamera, camera_axis
-from roughtorch.calib.leds import fibonacci_directions
 from roughtorch.calib.highlights import led_directions
+from roughtorch.calib.leds import fibonacci_directions
 from roughtorch.calib.mirror_ball import find_ball
 from roughtorch.calib.synthetic import render_ball_photo, render_led_photo
 
@@ -55,8 +56,7 @@ def main() -> None:
     t2 = time.perf_counter()
     cal = led_directions(photos, ball)
     t3 = time.perf_counter()
-    err = torch.rad2deg(torch.atan2(torch.linalg.cross(cal.directions, L, dim=-1).norm(dim=-1),
-                                    (cal.directions * L).sum(-1)))
+    err = torch.rad2deg(angle_between(cal.directions, L))
     inner = ~cal.rim
     print(f"camera {'pinhole' if args.pinhole else 'orthographic'} {N}x{N}, ball radius {ball.radius_px:.2f} px "
           f"(edge residual {ball.residual_px:.3f} px), {len(L)} LEDs ({int(inner.sum())} inner, "

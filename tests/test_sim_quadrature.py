@@ -9,7 +9,8 @@ import torch
 
 from roughtorch.brdf import beckmann, ward
 from roughtorch.errors import RoughtorchError
-from roughtorch.sim.quadrature import DEFAULT_RULE, QuadratureRule, frame, integrate_moments, lobe_nodes
+from roughtorch.sim.quadrature import DEFAULT_RULE, QuadratureRule, integrate_moments, lobe_nodes
+from roughtorch.statistics import branchless_onb
 from roughtorch.sim.reflectance import lobe_scale
 
 F64 = torch.float64
@@ -45,7 +46,7 @@ def test_frame_orthonormal():
     c = torch.nn.functional.normalize(torch.randn(200, 3, dtype=F64), dim=-1)
     c[0] = torch.tensor([0, 0, -1.0])
     c[1] = torch.tensor([0, 0, 1.0])
-    e1, e2 = frame(c)
+    e1, e2 = branchless_onb(c)
     F = torch.stack([e1, e2, c], -1)
     torch.testing.assert_close(F.transpose(-1, -2) @ F, torch.eye(3, dtype=F64).expand(200, 3, 3), atol=1e-12, rtol=0)
     torch.testing.assert_close(torch.linalg.det(F), torch.ones(200, dtype=F64), atol=1e-12, rtol=0)

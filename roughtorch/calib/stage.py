@@ -39,6 +39,7 @@ import torch
 from ..errors import CalibrationError
 from ..io.atomic import atomic_write
 from ..patterns import Pattern, PatternSet, parse_pattern
+from .angles import angle_between
 from .leds import fibonacci_directions
 
 __all__ = [
@@ -285,7 +286,7 @@ def lobe_resolution(directions, solid_angles, sigmas: Sequence[float] = (0.05, 0
         q1 = val @ d
         q2 = torch.einsum("ln,ni,nj->lij", val, d, d)
         n, su, sv = _sigma_from_moments(q0, q1, q2)
-        ang = torch.rad2deg(torch.atan2(torch.linalg.cross(n, R, dim=-1).norm(dim=-1), (n * R).sum(-1)))
+        ang = torch.rad2deg(angle_between(n, R))
         sig_est = torch.sqrt((su**2 + sv**2) / 2)
         rel = (sig_est / sig - 1).abs()
         m0r = (q0 / e0 - 1).abs()

@@ -49,6 +49,7 @@ import torch
 from .._checks import validate_choice
 from ..errors import CalibrationError
 from ..patterns import Pattern, parse_pattern
+from .angles import angle_between
 from .camera import camera_axis, pixel_grid
 from .mirror_ball import MirrorBall, to_gray
 
@@ -430,7 +431,7 @@ def direction_map(ball: MirrorBall, coords: torch.Tensor, valid: torch.Tensor, e
         Pk = torch.cat([qk, torch.ones_like(qk[:, :1])], -1) @ M.T
         dk = Pk - sk
         dk = dk / dk.norm(dim=-1, keepdim=True)
-        res = torch.rad2deg(torch.atan2(torch.linalg.cross(dk, rk, dim=-1).norm(dim=-1), (dk * rk).sum(-1)))
+        res = torch.rad2deg(angle_between(dk, rk))
         meta["plane_residual_deg"] = {"median": float(res.median()), "max": float(res.max())}
         jj, ii = torch.meshgrid(torch.arange(We, dtype=torch.float64), torch.arange(He, dtype=torch.float64),
                                 indexing="xy")

@@ -70,8 +70,13 @@ def _material(size: int):
 
 
 def _angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    a, b = a.astype(np.float64), b.astype(np.float64)
-    return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b, axis=0), axis=0), (a * b).sum(0)))
+    """Angle in degrees between ``(3, H, W)`` vector maps."""
+    import torch
+
+    from ..calib.angles import angle_between
+
+    ta, tb = (torch.from_numpy(np.asarray(x, dtype=np.float64)) for x in (a, b))
+    return np.degrees(angle_between(ta, tb, dim=0).numpy())
 
 
 def _errors(maps: dict, gt: dict, obj: np.ndarray, aniso: np.ndarray, view: np.ndarray) -> dict:

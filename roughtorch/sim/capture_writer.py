@@ -36,7 +36,7 @@ from ..io.atomic import atomic_write
 from ..io.exr import write_exr
 from ..io.images import write_png, write_png16
 from ..patterns import ConeEmitter, LEDEmitter
-from .reflectance import _as_map
+from .reflectance import as_map
 from .simulator import SimResult
 
 __all__ = ["write_capture", "MAP_CHANNELS", "IMAGE_FORMATS"]
@@ -127,13 +127,13 @@ def _write_ground_truth(result: SimResult, gt_dir: Path, rule_info: dict) -> Non
     m = result.scene.mask[0].to(torch.float64)
     for k, v in mat.params.items():
         if v is not None:
-            write_exr(gt_dir / "params" / f"{k}.exr", _np(_as_map(v, k, H, W)[0] * m), ("Y",))
+            write_exr(gt_dir / "params" / f"{k}.exr", _np(as_map(v, k, H, W)[0] * m), ("Y",))
     write_exr(gt_dir / "params" / "diffuse_albedo.exr",
-              _np(_as_map(mat.diffuse_albedo, "diffuse_albedo", H, W, 3)[0] * m), ("R", "G", "B"))
+              _np(as_map(mat.diffuse_albedo, "diffuse_albedo", H, W, 3)[0] * m), ("R", "G", "B"))
     write_exr(gt_dir / "params" / "specular_albedo.exr",
-              _np(_as_map(mat.specular_albedo, "specular_albedo", H, W, 3)[0] * m), ("R", "G", "B"))
+              _np(as_map(mat.specular_albedo, "specular_albedo", H, W, 3)[0] * m), ("R", "G", "B"))
     write_exr(gt_dir / "params" / "tangent_angle.exr",
-              _np(_as_map(mat.tangent_angle, "tangent_angle", H, W)[0] * m), ("Y",))
+              _np(as_map(mat.tangent_angle, "tangent_angle", H, W)[0] * m), ("Y",))
     write_exr(gt_dir / "params" / "normal.exr", _np(result.scene.normal[0]), ("X", "Y", "Z"))
     write_exr(gt_dir / "params" / "tangent.exr",
               _np(result.scene.with_tangent_angle(mat.tangent_angle).tangent[0]), ("X", "Y", "Z"))

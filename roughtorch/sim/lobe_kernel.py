@@ -56,15 +56,9 @@ import torch
 from ..brdf.fresnel import dielectric, schlick
 from ..brdf.microfacet import ALPHA_MIN, beckmann_lambda, ggx_d, ggx_lambda
 from ..errors import RoughtorchError
+from ..statistics import branchless_onb
 from ..statistics import dot as _dot
-from .quadrature import (
-    DEFAULT_RULE,
-    QuadratureRule,
-    _gauss_legendre01,
-    _intervals,
-    frame,
-    local_to_stage,
-)
+from .quadrature import DEFAULT_RULE, QuadratureRule, gauss_legendre01, local_to_stage, radial_intervals
 
 __all__ = ["FUSED_MODELS", "fused_supported", "lobe_moments"]
 
@@ -98,8 +92,8 @@ class _Block:
         t = t - _dot(t, n)[:, None] * n
         t = t * torch.rsqrt(_dot(t, t).clamp_min(torch.finfo(f64).tiny))[:, None]
         b = torch.linalg.cross(n, t, dim=-1)
-        e1, e2 = frame(c)
-        lo, hi, _ = _intervals(c, n, e1, e2, cosphi, sinphi, cone_axis, cos_half)  # (B, I, A)
+        e1, e2 = branchless_onb(c)
+        lo, hi, _ = radial_intervals(c, n, e1, e2, cosphi, sinphi, cone_axis, cos_half)  # (B, I, A)
         lam = torch.log1p((hi - lo).clamp_min(0.0) / scale[:, None, None])
         au = params["alpha_u"].clamp_min(ALPHA_MIN)
         av = params["alpha_v"].clamp_min(ALPHA_MIN)
@@ -268,7 +262,7 @@ def lobe_moments(
     phi = (torch.arange(na, dtype=f64, device=dev) + 0.5) * (2 * math.pi / na)
     cosphi, sinphi = torch.cos(phi), torch.sin(phi)
     trig = torch.stack([cosphi, sinphi, cosphi * cosphi, cosphi * sinphi, sinphi * sinphi], -1)  # (A, 5)
-    gx, gw = _gauss_legendre01(nr)
+    gx, gw = gauss_legendre01(nr)
     u = torch.tensor(gx, dtype=f64, device=dev)
     x = (1 - (1 - u) ** 2).to(dtype)
     g = torch.tensor(gw, dtype=f64, device=dev) * 2 * (1 - u)  # w_u dx/du

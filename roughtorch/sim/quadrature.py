@@ -5,7 +5,8 @@ math keeps vectors in the last dimension ``(..., 3)``; a pixel is one leading in
 
 **The rule** (one per pixel, built around a *centre* direction ``c``: the mirror direction
 ``r = 2 (n.v) n - v`` for a specular lobe, the normal ``n`` for a Lambertian lobe).  Polar coordinates
-``(rho, phi)`` about ``c`` in the orthonormal frame ``(e1, e2, c)`` (Duff et al. 2017 branchless basis):
+``(rho, phi)`` about ``c`` in the orthonormal frame ``(e1, e2, c)`` (Duff et al. 2017 branchless basis,
+:func:`roughtorch.statistics.branchless_onb`):
 
     w(rho, phi) = cos(rho) c + sin(rho) (cos(phi) e1 + sin(phi) e2),     dw = sin(rho) drho dphi.
 
@@ -51,8 +52,10 @@ import numpy as np
 import torch
 
 from ..errors import RoughtorchError
+from ..statistics import branchless_onb
 
-__all__ = ["QuadratureRule", "DEFAULT_RULE", "frame", "lobe_nodes", "integrate_moments", "local_to_stage"]
+__all__ = ["QuadratureRule", "DEFAULT_RULE", "gauss_legendre01", "radial_intervals", "lobe_nodes", "integrate_moments",
+           "local_to_stage"]
 
 
 @dataclass(frozen=True)
@@ -84,23 +87,19 @@ DEFAULT_RULE = QuadratureRule()
 
 
 @lru_cache(maxsize=32)
-def _gauss_legendre01(n: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
+def gauss_legendre01(n: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """``n`` Gauss-Legendre nodes and weights on ``[0, 1]`` (exact for polynomials of degree ``2n - 1``).
+
+    Examples:
+        >>> x, w = gauss_legendre01(2)
+        >>> [round(v, 12) for v in x], [round(v, 12) for v in w]
+        ([0.211324865405, 0.788675134595], [0.5, 0.5])
+    """
     x, w = np.polynomial.legendre.leggauss(n)
     return tuple(((x + 1) / 2).tolist()), tuple((w / 2).tolist())
 
 
-def frame(c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Two unit vectors ``e1, e2`` ``(..., 3)`` with ``(e1, e2, c)`` right-handed orthonormal (Duff et al. 2017)."""
-    x, y, z = c.unbind(-1)
-    sign = torch.where(z >= 0, torch.ones_like(z), -torch.ones_like(z))
-    a = -1.0 / (sign + z)
-    b = x * y * a
-    e1 = torch.stack([1.0 + sign * x * x * a, sign * b, -sign * x], -1)
-    e2 = torch.stack([b, sign + y * y * a, -y], -1)
-    return e1, e2
-
-
-def _intervals(centre, normal, e1, e2, cosphi, sinphi, cone_axis, cos_half):
+def radial_intervals(centre, normal, e1, e2, cosphi, sinphi, cone_axis, cos_half):
     """Radial intervals ``lo, hi`` ``(Np, I, A)`` and directions ``d`` ``(Np, A, 3)``."""
     d = cosphi[:, None] * e1[:, None, :] + sinphi[:, None] * e2[:, None, :]  # (Np, A, 3)
     nc = (normal * centre).sum(-1, keepdim=True)  # (Np, 1)
@@ -145,12 +144,12 @@ def lobe_nodes(
         ``weight (Np, K)`` quadrature weights (steradian; zero on empty intervals).
     """
     dt, dev = centre.dtype, centre.device
-    e1, e2 = frame(centre)
+    e1, e2 = branchless_onb(centre)
     na = rule.n_azimuth
     phi = (torch.arange(na, dtype=torch.float64, device=dev) + 0.5) * (2 * math.pi / na)
     cosphi, sinphi = torch.cos(phi).to(dt), torch.sin(phi).to(dt)
-    lo, hi, d = _intervals(centre, normal, e1, e2, cosphi, sinphi, cone_axis, cos_half)
-    gx, gw = _gauss_legendre01(rule.n_radial)
+    lo, hi, d = radial_intervals(centre, normal, e1, e2, cosphi, sinphi, cone_axis, cos_half)
+    gx, gw = gauss_legendre01(rule.n_radial)
     u = torch.tensor(gx, dtype=torch.float64, device=dev).to(dt)
     wu = torch.tensor(gw, dtype=torch.float64, device=dev).to(dt)
     x = 1 - (1 - u) ** 2
@@ -176,7 +175,7 @@ def lobe_nodes(
 def local_to_stage(centre: torch.Tensor, m1l: torch.Tensor, m2l: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Rotate local-frame moments ``(Np, 3)``, ``(Np, 3, 3)`` to the stage frame (in float64)."""
     c64 = centre.to(torch.float64)
-    e1, e2 = frame(c64)
+    e1, e2 = branchless_onb(c64)
     F = torch.stack([e1, e2, c64], -1)  # columns
     m1 = (F @ m1l.to(torch.float64)[..., None])[..., 0]
     m2 = F @ m2l.to(torch.float64) @ F.transpose(-1, -2)

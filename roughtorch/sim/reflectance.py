@@ -36,12 +36,14 @@ import torch
 from .._checks import validate_choice
 from ..errors import RoughtorchError, ShapeError
 from ..patterns import ConeEmitter, ContinuousEmitter, Emitter, LEDEmitter
+from ..statistics import branchless_onb
 from .lobe_kernel import fused_supported, lobe_moments
-from .quadrature import DEFAULT_RULE, QuadratureRule, frame, integrate_moments
+from .quadrature import DEFAULT_RULE, QuadratureRule, integrate_moments
 from .scenes import Scene
 
 __all__ = [
     "Material",
+    "as_map",
     "PixelMoments",
     "resolve_brdf",
     "lobe_scale",
@@ -72,8 +74,13 @@ def _required(model: str | BRDFFunction) -> tuple[str, ...]:
     return tuple(_brdf.MODELS[model].params)
 
 
-def _as_map(value, name: str, H: int, W: int, channels: int = 1) -> torch.Tensor:
-    """A scalar/RGB constant or a map -> float64 ``(1, channels, H, W)``."""
+def as_map(value, name: str, H: int, W: int, channels: int = 1) -> torch.Tensor:
+    """A scalar/RGB constant or a map -> float64 ``(1, channels, H, W)`` (materials and camera settings).
+
+    Examples:
+        >>> as_map(0.5, "albedo", 2, 3).shape
+        torch.Size([1, 1, 2, 3])
+    """
     t = torch.as_tensor(value, dtype=torch.float64)
     if t.dim() == 0 or (t.dim() == 1 and t.shape[0] == channels):
         return t.reshape(1, -1, 1, 1).expand(1, channels, H, W)
@@ -204,7 +211,7 @@ def _pixel_params(material: Material, scene: Scene, index: torch.Tensor) -> dict
     for k, v in material.params.items():
         if v is None:
             continue
-        out[k] = _flat(_as_map(v, f"params[{k!r}]", H, W), index)[:, 0]
+        out[k] = _flat(as_map(v, f"params[{k!r}]", H, W), index)[:, 0]
     return out
 
 
@@ -290,7 +297,7 @@ def reflectance_moments(
         wts64 = emitter.weights
         if led_radius > 0:
             loc, sw = disk_rule(led_radius)
-            e1, e2 = frame(dirs64)
+            e1, e2 = branchless_onb(dirs64)
             sub = loc[None, :, 0:1] * e1[:, None] + loc[None, :, 1:2] * e2[:, None] + loc[None, :, 2:3] * dirs64[:, None]
         else:
             sub, sw = dirs64[:, None, :], torch.ones(1, dtype=torch.float64)

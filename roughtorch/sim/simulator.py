@@ -30,7 +30,7 @@ from ..patterns import ConeEmitter, ContinuousEmitter, Emitter, LEDEmitter, Patt
 from .noise import CameraNoise, apply_noise
 from .polarization import POLARIZATIONS, polarized_image
 from .quadrature import DEFAULT_RULE, QuadratureRule
-from .reflectance import Material, PixelMoments, _as_map, reflectance_moments
+from .reflectance import Material, PixelMoments, as_map, reflectance_moments
 from .scenes import Scene
 
 __all__ = ["SimResult", "simulate_capture", "parse_polarization", "SETUPS"]
@@ -138,8 +138,8 @@ class SimResult:
         d = torch.zeros(H * W, dtype=torch.float64)
         s[m.index] = w * m.spec_led[:, i]
         d[m.index] = w * m.diff_led[:, i]
-        spec_rgb = _as_map(self.material.specular_albedo, "specular_albedo", H, W, 3)[0]
-        diff_rgb = _as_map(self.material.diffuse_albedo, "diffuse_albedo", H, W, 3)[0]
+        spec_rgb = as_map(self.material.specular_albedo, "specular_albedo", H, W, 3)[0]
+        diff_rgb = as_map(self.material.diffuse_albedo, "diffuse_albedo", H, W, 3)[0]
         return diff_rgb * d.reshape(1, H, W), spec_rgb * s.reshape(1, H, W)
 
     def clean_image(self, k: int) -> torch.Tensor:
@@ -258,14 +258,14 @@ def simulate_capture(
         raise RoughtorchError(f"exposure: expected a positive number, got {exposure!r}")
     H, W = scene.height, scene.width
     mom = reflectance_moments(scene, material, emitter, rule, dtype, led_radius, keep_led=olat)
-    spec_rgb = _as_map(material.specular_albedo, "specular_albedo", H, W, 3)
-    diff_rgb = _as_map(material.diffuse_albedo, "diffuse_albedo", H, W, 3)
+    spec_rgb = as_map(material.specular_albedo, "specular_albedo", H, W, 3)
+    diff_rgb = as_map(material.diffuse_albedo, "diffuse_albedo", H, W, 3)
     sm0, sm1, sm2 = _colour(mom, spec_rgb, H, W, "spec")
     dm0, dm1, dm2 = _colour(mom, diff_rgb, H, W, "diff")
     S = _responses(ps, mom, spec_rgb, H, W, "spec")  # (1, P, 3, H, W)
     D = _responses(ps, mom, diff_rgb, H, W, "diff")
     phi = material.polarization_angle
-    phi_t = None if isinstance(phi, (int, float)) and phi == 0 else _as_map(phi, "polarization_angle", H, W)[0]
+    phi_t = None if isinstance(phi, (int, float)) and phi == 0 else as_map(phi, "polarization_angle", H, W)[0]
     entries: list[dict[str, Any]] = []
     if olat:
         for i in range(len(emitter)):
