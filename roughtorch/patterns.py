@@ -1,6 +1,6 @@
 """Illumination conditions as quadratic polynomials of the direction, and the emitters that show them.
 
-Conventions (capture format v1, ``shared/spec/capture-format.md``):
+Conventions (capture format v1; its JSON Schema ships as ``roughtorch/data/capture.schema.json``):
 
 * Directions ``w`` are unit 3-vectors in the right-handed stage frame, pointing *away from the object*
   (toward the light).  Per-pixel math keeps vectors in the last dimension, shape ``(..., 3)``.
@@ -21,6 +21,14 @@ dtype and device when used, as e3nn does with its constants.
 Emitters (paper §5.1): a continuous sphere (ideal), a cone of given half-angle around an axis (LCD panel,
 reflective dome: nothing is emitted outside it), and a discrete list of LEDs with weights (LED ``i``
 shines ``E(l_i) * weight_i``; a pattern is then evaluated at each LED).
+
+References:
+    * A. Ghosh, T. Chen, P. Peers, C. A. Wilson, P. Debevec. "Estimating Specular Roughness and Anisotropy
+      from Second Order Spherical Gradient Illumination". Computer Graphics Forum (EGSR) 28(4), 2009.
+    * W.-C. Ma, T. Hawkins, P. Peers, C.-F. Chabert, M. Weiss, P. Debevec. "Rapid Acquisition of Specular and
+      Diffuse Normal Maps from Polarized Spherical Gradient Illumination". EGSR 2007.
+    * R. Ramamoorthi, P. Hanrahan. "An Efficient Representation for Irradiance Environment Maps".
+      SIGGRAPH 2001 (real spherical harmonics).
 """
 from __future__ import annotations
 
@@ -104,6 +112,13 @@ class Pattern:
         b: 3-tuple.
         c: scalar.
         name: preset name or ``"custom"``.
+
+    Examples:
+        >>> p = preset('xy')  # (1 + 2 w_x w_y) / 2
+        >>> float(p(torch.tensor([math.sqrt(0.5), math.sqrt(0.5), 0.0], dtype=torch.float64)))
+        1.0
+        >>> p.scaled(2.0).name
+        'xy*2'
     """
 
     A: tuple[tuple[float, float, float], ...]
@@ -143,7 +158,13 @@ def _make(A, b, c, name) -> Pattern:
 
 
 def sh_polynomial(l: int, m: int) -> Pattern:
-    """The real SH ``Y_lm`` itself (with its orthonormalisation constant) as an exact polynomial."""
+    """The real SH ``Y_lm`` itself (with its orthonormalisation constant) as an exact polynomial.
+
+    Examples:
+        >>> w = torch.tensor([[0.6, 0.0, 0.8]], dtype=torch.float64)
+        >>> torch.allclose(sh_polynomial(2, 1)(w), real_sh(w)[:, 7])  # the same Y_2,1 as real_sh, index l(l+1)+m
+        True
+    """
     if (l, m) not in _SH_POLY:
         raise PatternError(f"spherical harmonic (l={l}, m={m}) is not available: expected 0 <= l <= 2, |m| <= l")
     A, b, c, _ = _SH_POLY[(l, m)]
@@ -152,7 +173,13 @@ def sh_polynomial(l: int, m: int) -> Pattern:
 
 
 def sh_pattern(l: int, m: int) -> Pattern:
-    """The spec's non-negative SH preset ``sh:l,m`` = (1 + Y_lm / max|Y_lm|) / 2, and ``sh:0,0`` = 1."""
+    """The spec's non-negative SH preset ``sh:l,m`` = (1 + Y_lm / max|Y_lm|) / 2, and ``sh:0,0`` = 1.
+
+    Examples:
+        >>> p = sh_pattern(1, 0)  # (1 + Y_10 / max|Y_10|) / 2 = (1 + z) / 2
+        >>> p.b, p.c
+        ((0.0, 0.0, 0.5), 0.5)
+    """
     if (l, m) not in _SH_POLY:
         raise PatternError(f"unknown preset 'sh:{l},{m}': expected 0 <= l <= 2 and -l <= m <= l")
     name = f"sh:{l},{m}"
@@ -164,7 +191,15 @@ def sh_pattern(l: int, m: int) -> Pattern:
 
 
 def preset(name: str) -> Pattern:
-    """The polynomial of a preset of the capture spec (see the module docstring for the table)."""
+    """The polynomial of a preset of the capture spec (see the module docstring for the table).
+
+    Examples:
+        >>> p = preset('x')  # (1 + w_x) / 2
+        >>> p.b, p.c
+        ((0.5, 0.0, 0.0), 0.5)
+        >>> [round(float(v), 6) for v in p(torch.tensor([[1.0, 0, 0], [-1.0, 0, 0], [0, 0, 1.0]]))]
+        [1.0, 0.0, 0.5]
+    """
     if not isinstance(name, str):
         raise PatternError(f"pattern preset must be a string, got {type(name).__name__}")
     key = name.strip()
@@ -206,6 +241,12 @@ def parse_pattern(spec: str | Mapping | Pattern, gain: float | None = None) -> P
 
     An explicit ``A`` must be symmetric (to 1e-12 relative); ``b`` defaults to zero and ``c`` to zero.
     The gain multiplies the whole polynomial.
+
+    Examples:
+        >>> parse_pattern({'A': [[0, 0, 0], [0, 0, 0], [0, 0, 1]], 'c': 0.5, 'gain': 2}).c  # gain scales the polynomial
+        1.0
+        >>> parse_pattern('zz', gain=0.5).A[2][2]
+        0.5
     """
     if isinstance(spec, Pattern):
         pat = spec
@@ -256,13 +297,24 @@ def evaluate_patterns(A: torch.Tensor, b: torch.Tensor, c: torch.Tensor, w: torc
 
     Returns:
         ``(..., P)``: ``E_p(w) = w^T A_p w + b_p . w + c_p``.
+
+    Examples:
+        >>> ps = PatternSet.from_specs(['const', 'z', 'zz'])
+        >>> evaluate_patterns(ps.A, ps.b, ps.c, torch.tensor([[0.0, 0.6, 0.8]], dtype=torch.float64))
+        tensor([[1.0000, 0.9000, 0.6400]], dtype=torch.float64)
     """
     quad = torch.einsum("...i,pij,...j->...p", w, A.to(w), w)
     return quad + w @ b.to(w).transpose(0, 1) + c.to(w)
 
 
 class EvaluatePatterns(Float64Module):
-    """Module form of :func:`evaluate_patterns` for a fixed :class:`PatternSet` (coefficients are buffers)."""
+    """Module form of :func:`evaluate_patterns` for a fixed :class:`PatternSet` (coefficients are buffers).
+
+    Examples:
+        >>> ps = PatternSet.from_specs(SH_9)
+        >>> EvaluatePatterns(ps)(torch.zeros(2, 4, 3).float() + torch.tensor([0.0, 0.0, 1.0])).shape
+        torch.Size([2, 4, 9])
+    """
 
     def __init__(self, patterns: "PatternSet") -> None:
         super().__init__()
@@ -279,6 +331,11 @@ class PatternSet:
     """An ordered set of ``P`` illumination conditions.
 
     ``A``, ``b``, ``c`` are float64 CPU tensors of shapes ``(P, 3, 3)``, ``(P, 3)``, ``(P,)``.
+
+    Examples:
+        >>> ps = PatternSet.from_specs(LIMITED_7)
+        >>> len(ps), ps.names[:3], tuple(ps.A.shape)
+        (7, ['const', 'x', '-x'], (7, 3, 3))
     """
 
     patterns: tuple[Pattern, ...]
@@ -317,6 +374,11 @@ def real_sh(w: torch.Tensor, lmax: int = 2) -> torch.Tensor:
         w: ``(..., 3)`` unit directions.
     Returns:
         ``(..., (lmax + 1)**2)`` in the order ``l * (l + 1) + m``.
+
+    Examples:
+        >>> w = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+        >>> [round(v, 6) for v in real_sh(w, lmax=1).tolist()]  # Y_00 = 1/(2 sqrt(pi)), Y_10 = sqrt(3/(4 pi)) z
+        [0.282095, 0.0, 0.488603, 0.0]
     """
     validate_choice(lmax, (0, 1, 2), "real_sh lmax")
     x, y, z = w.unbind(-1)
@@ -423,6 +485,11 @@ class ConeEmitter(Emitter):
     """Emitter covering a cone of half-angle ``half_angle`` (radians) around ``axis`` (toward the camera).
 
     Models the LCD panel and the reflective dome of paper §5.1: outside the cone nothing is emitted.
+
+    Examples:
+        >>> e = ConeEmitter([0.0, 0.0, 1.0], math.radians(60))
+        >>> e.support(torch.tensor([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])).tolist()
+        [1.0, 0.0]
     """
 
     kind = "cone"
@@ -447,6 +514,13 @@ class LEDEmitter(Emitter):
 
     Weight = solid angle times calibrated intensity (spec ``lights.csv``); LED ``i`` shines
     ``E(l_i) * weight_i`` for pattern ``E``.
+
+    Examples:
+        >>> e = LEDEmitter(torch.tensor([[0.0, 0.0, 2.0], [1.0, 0.0, 0.0]]))  # directions are normalised
+        >>> len(e), e.directions[0].tolist(), round(float(e.weights.sum()), 6) == round(4 * math.pi, 6)
+        (2, [0.0, 0.0, 1.0], True)
+        >>> e.drive(PatternSet.from_specs(['const', 'z'])).tolist()
+        [[1.0, 1.0], [1.0, 0.5]]
     """
 
     kind = "leds"

@@ -14,6 +14,12 @@ A camera polarizer at angle ``theta`` (0 = parallel, 90 deg = cross) sees, by Ma
 and cross) is :func:`separate_max_min`.  An unpolarized capture (``none``) is treated as specular only.
 
 Images are ``(B, ..., H, W)``; the angle axis of a series is ``dim=1``: ``(B, K, ..., H, W)``.
+
+References:
+    * W.-C. Ma, T. Hawkins, P. Peers, C.-F. Chabert, M. Weiss, P. Debevec. "Rapid Acquisition of Specular and
+      Diffuse Normal Maps from Polarized Spherical Gradient Illumination". EGSR 2007.
+    * A. Ghosh, T. Chen, P. Peers, C. A. Wilson, P. Debevec. "Estimating Specular Roughness and Anisotropy
+      from Second Order Spherical Gradient Illumination". Computer Graphics Forum (EGSR) 28(4), 2009.
 """
 from __future__ import annotations
 
@@ -37,14 +43,25 @@ __all__ = [
 
 
 def separate_pair(parallel: torch.Tensor, cross: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(specular, diffuse) = (parallel - cross, 2 cross)`` for same-shaped tensors."""
+    """``(specular, diffuse) = (parallel - cross, 2 cross)`` for same-shaped tensors.
+
+    Examples:
+        >>> specular, diffuse = separate_pair(torch.tensor([0.9]), torch.tensor([0.25]))  # parallel = D/2 + S, cross = D/2
+        >>> specular, diffuse
+        (tensor([0.6500]), tensor([0.5000]))
+    """
     if parallel.shape != cross.shape:
         raise ShapeError(f"parallel {tuple(parallel.shape)} and cross {tuple(cross.shape)} must have the same shape")
     return parallel - cross, 2.0 * cross
 
 
 class SeparatePair(nn.Module):
-    """Module form of :func:`separate_pair`."""
+    """Module form of :func:`separate_pair`.
+
+    Examples:
+        >>> SeparatePair()(torch.tensor([0.9]), torch.tensor([0.25]))
+        (tensor([0.6500]), tensor([0.5000]))
+    """
 
     def forward(self, parallel: torch.Tensor, cross: torch.Tensor):
         return separate_pair(parallel, cross)
@@ -63,6 +80,12 @@ class PolarizerSeriesFit(Float64Module):
 
     ``forward(series (B, K, ...))`` returns a dict with ``specular`` ``2b``, ``diffuse`` ``2(a - b)``,
     ``angle`` ``phi`` in radians folded to (-pi/2, pi/2], and ``residual`` (RMS misfit per pixel).
+
+    Examples:
+        >>> fit = PolarizerSeriesFit([0.0, 60.0, 120.0])
+        >>> out = fit(torch.full((1, 3, 1, 2, 2), 0.5, dtype=torch.float64))  # unpolarized: no specular
+        >>> float(out['specular'].abs().max()), float(out['diffuse'].mean())
+        (1.1102230246251565e-16, 0.9999999999999999)
     """
 
     def __init__(self, angles_deg: Sequence[float]) -> None:
@@ -98,12 +121,27 @@ class PolarizerSeriesFit(Float64Module):
 
 
 def fit_polarizer_series(series: torch.Tensor, angles_deg: Sequence[float]) -> dict[str, torch.Tensor]:
-    """Function form of :class:`PolarizerSeriesFit`."""
+    """Function form of :class:`PolarizerSeriesFit`.
+
+    Examples:
+        >>> theta = torch.tensor([0.0, 45.0, 90.0, 135.0], dtype=torch.float64)
+        >>> D, S = 0.5, 0.3  # I(theta) = D/2 + S cos^2(theta)
+        >>> series = (D / 2 + S * torch.cos(torch.deg2rad(theta)) ** 2).reshape(1, 4, 1, 1, 1)
+        >>> fit = fit_polarizer_series(series, theta.tolist())
+        >>> round(float(fit['specular']), 9), round(float(fit['diffuse']), 9)
+        (0.3, 0.5)
+    """
     return PolarizerSeriesFit(angles_deg).to(series.device)(series)
 
 
 def separate_max_min(series: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The paper's separation: max over angles as parallel, min as cross (``dim=1``) -> ``(S, D)``."""
+    """The paper's separation: max over angles as parallel, min as cross (``dim=1``) -> ``(S, D)``.
+
+    Examples:
+        >>> series = torch.tensor([[0.25, 0.4, 0.9, 0.4]]).reshape(1, 4, 1)
+        >>> separate_max_min(series)
+        (tensor([[0.6500]]), tensor([[0.5000]]))
+    """
     hi = series.amax(1)
     lo = series.amin(1)
     return separate_pair(hi, lo)

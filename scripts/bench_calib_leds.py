@@ -1,4 +1,4 @@
-"""Benchmark: LED directions from simulated 1024x1024 mirror-ball OLAT photos (issue 5 acceptance case).
+"""Benchmark: LED directions from simulated 1024x1024 mirror-ball OLAT photos (the acceptance case).
 
 Scene: ball radius ~200 px, LEDs 1 degree across (soft-edged discs), an irregular ~150-LED layout (a
 Fibonacci sphere with every LED displaced by up to ~3 degrees), box-filtered pixels, Gaussian noise, and a

@@ -11,7 +11,9 @@ Tolerances and why:
 """
 from __future__ import annotations
 
+import importlib
 import math
+import re
 
 import numpy as np
 import pytest
@@ -744,3 +746,53 @@ def test_gradcheck_lambert_and_fresnel():
     eta = torch.tensor(1.4, dtype=F64, requires_grad=True)
     assert torch.autograd.gradcheck(brdf.dielectric, (c, eta))
     assert torch.autograd.gradcheck(brdf.schlick, (c, torch.tensor(0.3, dtype=F64, requires_grad=True)))
+
+
+# ---------------------------------------------------------------------------- figures quoted in docstrings
+_FIGURE = re.compile(r"(?:(Beckmann|GGX) alpha |alpha |n = )?(\d+(?:\.\d+)?): (1\.000 \(all\)|(?:\d\.\d+/){3}\d\.\d+)")
+
+
+def _docstring_figures(module, section: str):
+    """``(label, value, [albedo at 0/30/60/85 deg], [decimals])`` quoted in ``module``'s docstring after ``section``."""
+    text = " ".join(module.__doc__.split(section, 1)[1].split("\n\n", 1)[0].split())
+    label, rows = None, []
+    for m in _FIGURE.finditer(text):
+        label = m.group(1) or label
+        vals = ["1.000"] * 4 if m.group(3).startswith("1.000 (all)") else m.group(3).split("/")
+        rows.append((label, float(m.group(2)), [float(v) for v in vals], [len(v.split(".")[1]) for v in vals]))
+    return rows
+
+
+def _check_figures(rows, model_params, expected_rows: int, nodes: int = 48):
+    assert len(rows) == expected_rows, rows  # the regex found every quoted row
+    for label, value, figures, decimals in rows:
+        name, params = model_params(label, value)
+        for view, fig, dec in zip((0.0, 30.0, 60.0, 85.0), figures, decimals):
+            # the docstring rounds to `dec` decimals: half a unit of the last digit, plus the quadrature error
+            # (asked to be below 0.3 of a unit: the `nodes` and 2 x `nodes` rules must agree that well)
+            tol = 0.3 * 10.0**-dec
+            got = converged_albedo(name, params, _view(view), _width(name, params), n=(nodes, nodes), tol=tol)
+            assert abs(got - fig) <= 0.5 * 10.0**-dec + tol, (name, params, view, got, fig)
+
+
+def test_docstring_albedo_figures_ward():
+    """brdf/ward.py quotes white-furnace albedos (F = 1); they are recomputed here with the quadrature above."""
+    module = importlib.import_module("roughtorch.brdf.ward")  # (roughtorch.brdf.ward is also the function)
+    rows = _docstring_figures(module, "views 0/30/60/85 deg:")
+    _check_figures(rows, lambda _, a: ("ward", {"alpha_u": a, "alpha_v": a}), 3)
+
+
+def test_docstring_albedo_figures_microfacet():
+    module = importlib.import_module("roughtorch.brdf.microfacet")
+    rows = _docstring_figures(module, "views 0/30/60/85 deg:")
+    _check_figures(rows, lambda lab, a: (lab.lower(), {"alpha_u": a, "alpha_v": a}), 6)
+
+
+def test_docstring_albedo_figures_blinn_phong_and_ashikhmin_shirley():
+    blinn_phong = importlib.import_module("roughtorch.brdf.blinn_phong")
+    ashikhmin_shirley = importlib.import_module("roughtorch.brdf.ashikhmin_shirley")
+    _check_figures(_docstring_figures(blinn_phong, "views 0/30/60/85 deg:"),
+                   lambda _, n: ("blinn_phong", {"exponent": n}), 2)
+    # the max(cos_i, cos_o) of Ashikhmin-Shirley is a kink the rule resolves only algebraically: more nodes
+    _check_figures(_docstring_figures(ashikhmin_shirley, "views 0/30/60/85 deg:"),
+                   lambda _, n: ("ashikhmin_shirley", {"n_u": n, "n_v": n}), 2, nodes=96)

@@ -2,7 +2,7 @@
 
 Scenes: 512x512 photos, ball radius ~200 px (the size of the hidden 1024^2 benchmark's ball, so the pixel
 accuracy needed is the same; scripts/bench_calib_leds.py runs the 1024^2 case), LEDs 1 degree across,
-box-filtered pixels (6x6 sub-samples), Gaussian noise.  Acceptance (issue 5): LED directions within 0.2 deg
+box-filtered pixels (6x6 sub-samples), Gaussian noise.  Acceptance: LED directions within 0.2 deg
 median and 0.5 deg worst for highlights inside 0.9 of the ball's radius; grazing ones are flagged ``rim``.
 """
 from __future__ import annotations

@@ -3,7 +3,7 @@
 Scene: orthographic 256x256 camera, ball radius 110 px (~0.86 stage units), an LCD of 320x200 pixels, flat,
 tilted, 2.5 units from the object (strong parallax: up to ~20 degrees between the ball's surface points),
 shown through a gamma-2.2 response with a 2 % black level; photos integrate 2x2 sub-pixel rays plus noise.
-Acceptance (issue 5): direction maps within 0.2 deg median (we get ~0.002 deg with the plane model).
+Acceptance: direction maps within 0.2 deg median (we get ~0.002 deg with the plane model).
 """
 from __future__ import annotations
 

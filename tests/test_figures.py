@@ -1,4 +1,4 @@
-"""The error-analysis scripts (``scripts/fig*_*.py``, issue 3): each ``--quick`` run writes its PNG and CSV,
+"""The error-analysis scripts (``scripts/fig*_*.py``): each ``--quick`` run writes its PNG and CSV,
 and the CSV's key numbers satisfy physics-based checks.
 
 Tolerances and why:

@@ -2,7 +2,7 @@
 
 Captures come from analytic moments (``tests/capture_factory.py``): responses are exact, so the core
 estimator's maps must match the ground truth (``maps_from_moments`` of the same moments) up to float32
-EXR storage.  Tolerances (from issue 2's "What will be checked"): 9 SH conditions -> sigma within 0.1 %
+EXR storage.  Tolerances (the acceptance tolerances of the fit): 9 SH conditions -> sigma within 0.1 %
 (median; 1 % at the 99th percentile), normals/reflection within 0.01 deg, mask keeps >= 98 % of the
 object; 7 isotropic conditions -> sigma within 1 % where the view is within 10 deg of the normal; LCD
 panel limited mode -> median sigma error within 4 %.  Angles are measured with atan2(|a x b|, a.b), which

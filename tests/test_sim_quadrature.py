@@ -91,7 +91,8 @@ def test_accuracy_vs_denser_rule(model):
     es = ((_sigma(m0, m1, m2) - _sigma(M0, M1, M2)) / _sigma(M0, M1, M2)).abs().amax(-1)
     assert e0.max() < 1e-4, e0
     assert es.max() < 1e-4, es
-    # sanity of the physics: sigma ~ sqrt(2) alpha at normal incidence for small alpha (design notes)
+    # sanity of the physics: sigma ~ sqrt(2) alpha at normal incidence for small alpha (small-angle limit:
+    # the half-vector slopes spread alpha/sqrt(2) per axis, and reflection doubles the angle)
     assert abs(_sigma(M0, M1, M2)[0, 0].item() / (math.sqrt(2) * 0.02) - 1) < 0.01
 
 

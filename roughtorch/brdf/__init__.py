@@ -17,6 +17,18 @@ Common contract (every model):
   microfacet models, ``ior`` (exact dielectric) is given.
 
 See :data:`MODELS` for names, parameters and ranges, and :func:`evaluate` to call a model by name.
+
+References:
+    * G. J. Ward. "Measuring and Modeling Anisotropic Reflection". SIGGRAPH 1992.
+    * B. Walter. "Notes on the Ward BRDF". Technical Report PCG-05-06, Cornell University, 2005.
+    * R. L. Cook, K. E. Torrance. "A Reflectance Model for Computer Graphics". ACM TOG 1(1), 1982.
+    * B. Walter, S. R. Marschner, H. Li, K. E. Torrance. "Microfacet Models for Refraction through Rough
+      Surfaces". EGSR 2007.
+    * E. Heitz. "Understanding the Masking-Shadowing Function in Microfacet-Based BRDFs". JCGT 3(2), 2014.
+    * J. F. Blinn. "Models of Light Reflection for Computer Synthesized Pictures". SIGGRAPH 1977.
+    * M. Ashikhmin, P. Shirley. "An Anisotropic Phong BRDF Model". Journal of Graphics Tools 5(2), 2000.
+    * C. Schlick. "An Inexpensive BRDF Model for Physically-based Rendering". Computer Graphics Forum 13(3),
+      1994.
 """
 from __future__ import annotations
 

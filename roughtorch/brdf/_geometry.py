@@ -15,6 +15,11 @@ Conventions (all models):
   ulps above the horizon stays finite (the floor changes nothing above ``cos = eps``).
 * Parameters are tensors broadcastable to the leading dims, or Python numbers; they are clamped into the
   domain documented by each model (a per-pixel path cannot raise on data).
+
+References:
+    * B. Walter, S. R. Marschner, H. Li, K. E. Torrance. "Microfacet Models for Refraction through Rough
+      Surfaces". EGSR 2007.
+    * E. Heitz. "Understanding the Masking-Shadowing Function in Microfacet-Based BRDFs". JCGT 3(2), 2014.
 """
 from __future__ import annotations
 
@@ -30,7 +35,14 @@ __all__ = ["Geometry", "geometry", "as_param", "broadcast_params"]
 
 @dataclass(frozen=True)
 class Geometry:
-    """Local quantities of a batch of ``(wi, wo)`` pairs; every tensor has the broadcast leading shape."""
+    """Local quantities of a batch of ``(wi, wo)`` pairs; every tensor has the broadcast leading shape.
+
+    Examples:
+        >>> n = torch.tensor([0.0, 0.0, 1.0])
+        >>> g = geometry(torch.tensor([0.6, 0.0, -0.8]), n, n, None)  # light below the horizon
+        >>> bool(g.valid), float(g.mask(torch.tensor(5.0)))
+        (False, 0.0)
+    """
 
     valid: torch.Tensor  # bool, n.wi > 0 and n.wo > 0
     cos_i: torch.Tensor  # n.wi, floored at eps (stand-in 1 where invalid)
@@ -69,6 +81,12 @@ def geometry(
     Raises:
         ShapeError: a vector is not a floating tensor of shape ``(..., 3)``, the vectors differ in dtype or
             device, or their leading dims do not broadcast.
+
+    Examples:
+        >>> n, t = torch.tensor([0.0, 0.0, 1.0]), torch.tensor([1.0, 0.0, 0.0])
+        >>> g = geometry(torch.tensor([0.6, 0.0, 0.8]), torch.tensor([-0.6, 0.0, 0.8]), n, t)
+        >>> bool(g.valid), round(float(g.cos_i), 6), round(float(g.hz), 6), round(float(g.cos_d), 6)
+        (True, 0.8, 1.0, 0.8)
     """
     names = ("wi", "wo", "normal", "tangent")
     vecs = [wi, wo, normal] + ([tangent] if tangent is not None else [])
@@ -136,6 +154,12 @@ def as_param(
 
     Raises:
         ShapeError: a tensor parameter of another dtype/device, or not floating point.
+
+    Examples:
+        >>> as_param(0.5, 'alpha', torch.zeros(2, 3), lo=1e-3).shape
+        torch.Size([])
+        >>> round(float(as_param(torch.tensor(-1.0), 'alpha', torch.zeros(()), lo=1e-3)), 6)  # clamped into the domain
+        0.001
     """
     if isinstance(p, torch.Tensor):
         if not torch.is_floating_point(p):
@@ -156,7 +180,13 @@ def as_param(
 
 
 def broadcast_params(g: Geometry, **params: torch.Tensor) -> None:
-    """Raise a one-line :class:`ShapeError` if parameters do not broadcast against the directions."""
+    """Raise a one-line :class:`ShapeError` if parameters do not broadcast against the directions.
+
+    Examples:
+        >>> n = torch.tensor([0.0, 0.0, 1.0])
+        >>> g = geometry(n.expand(4, 3), n.expand(4, 3), n.expand(4, 3), None)
+        >>> broadcast_params(g, alpha=torch.ones(4))  # broadcastable: returns None, raises ShapeError otherwise
+    """
     try:
         torch.broadcast_shapes(g.valid.shape, *(p.shape for p in params.values()))
     except RuntimeError as err:

@@ -26,6 +26,11 @@ parameter      domain                   notes
 =============  =======================  ==========================================
 
 Range: ``f_r >= 0``, finite (cosines floored at ``finfo.eps``); 0 below the horizon.
+
+References:
+    * M. Ashikhmin, P. Shirley. "An Anisotropic Phong BRDF Model". Journal of Graphics Tools 5(2), 2000.
+    * C. Schlick. "An Inexpensive BRDF Model for Physically-based Rendering". Computer Graphics Forum 13(3),
+      1994.
 """
 from __future__ import annotations
 
@@ -59,6 +64,12 @@ def ashikhmin_shirley(
 
     Returns:
         ``(...)`` BRDF values, 0 below the horizon.
+
+    Examples:
+        >>> n, t = torch.tensor([0.0, 0.0, 1.0]), torch.tensor([1.0, 0.0, 0.0])
+        >>> wi, wo = torch.tensor([0.6, 0.0, 0.8]), torch.tensor([-0.6, 0.0, 0.8])  # h = n, h.k = 0.8
+        >>> round(float(ashikhmin_shirley(wi, wo, n, t, 100.0, 100.0)), 4), round(101 / (8 * math.pi * 0.8 * 0.8), 4)
+        (6.2792, 6.2792)
     """
     g = geometry(wi, wo, normal, tangent)
     nu = as_param(n_u, "n_u", g.hz, lo=0.0)
@@ -75,7 +86,14 @@ def ashikhmin_shirley(
 
 
 class AshikhminShirley(nn.Module):
-    """Module form of :func:`ashikhmin_shirley`."""
+    """Module form of :func:`ashikhmin_shirley`.
+
+    Examples:
+        >>> n, t = torch.tensor([0.0, 0.0, 1.0]), torch.tensor([1.0, 0.0, 0.0])
+        >>> wi, wo = torch.tensor([0.6, 0.0, 0.8]), torch.tensor([-0.6, 0.0, 0.8])
+        >>> bool(AshikhminShirley()(wi, wo, n, t, 10.0, 100.0) == ashikhmin_shirley(wi, wo, n, t, 10.0, 100.0))
+        True
+    """
 
     def forward(self, wi, wo, normal, tangent, n_u, n_v, f0=None) -> torch.Tensor:  # noqa: D102
         return ashikhmin_shirley(wi, wo, normal, tangent, n_u, n_v, f0)

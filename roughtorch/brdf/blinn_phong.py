@@ -28,6 +28,12 @@ parameter      domain                  notes
 =============  ======================  ===========================================
 
 Range: ``0 <= f_r <= K(n)``; 0 below the horizon.
+
+References:
+    * J. F. Blinn. "Models of Light Reflection for Computer Synthesized Pictures". SIGGRAPH 1977.
+    * F. Giesen. "Derivation of Phong and Blinn-Phong BRDF normalization factors", 2009.
+    * B. Walter, S. R. Marschner, H. Li, K. E. Torrance. "Microfacet Models for Refraction through Rough
+      Surfaces". EGSR 2007.
 """
 from __future__ import annotations
 
@@ -72,6 +78,12 @@ def blinn_phong(
 
     Raises:
         RoughtorchError: unknown ``normalization``.
+
+    Examples:
+        >>> n = torch.tensor([0.0, 0.0, 1.0])
+        >>> wi, wo = torch.tensor([0.6, 0.0, 0.8]), torch.tensor([-0.6, 0.0, 0.8])  # h = n: f = K(n)
+        >>> round(float(blinn_phong(wi, wo, n, None, 100.0)), 4), round(108 / (8 * math.pi), 4)
+        (4.2972, 4.2972)
     """
     validate_choice(normalization, NORMALIZATIONS, "normalization")
     g = geometry(wi, wo, normal, tangent)
@@ -82,7 +94,14 @@ def blinn_phong(
 
 
 class BlinnPhong(nn.Module):
-    """Module form of :func:`blinn_phong`; ``normalization`` is fixed at construction."""
+    """Module form of :func:`blinn_phong`; ``normalization`` is fixed at construction.
+
+    Examples:
+        >>> n = torch.tensor([0.0, 0.0, 1.0])
+        >>> wi, wo = torch.tensor([0.6, 0.0, 0.8]), torch.tensor([-0.6, 0.0, 0.8])
+        >>> bool(BlinnPhong('exact')(wi, wo, n, None, 50.0) == blinn_phong(wi, wo, n, None, 50.0, normalization='exact'))
+        True
+    """
 
     def __init__(self, normalization: str = "n+8") -> None:
         super().__init__()

@@ -24,6 +24,13 @@ parameter  domain (clamped to)   range of F
 =========  ====================  =====================================
 
 Both are ONNX-exportable elementwise expressions; gradients are finite everywhere on the domain.
+
+References:
+    * C. Schlick. "An Inexpensive BRDF Model for Physically-based Rendering". Computer Graphics Forum 13(3),
+      1994.
+    * B. Walter, S. R. Marschner, H. Li, K. E. Torrance. "Microfacet Models for Refraction through Rough
+      Surfaces". EGSR 2007.
+    * R. L. Cook, K. E. Torrance. "A Reflectance Model for Computer Graphics". ACM TOG 1(1), 1982.
 """
 from __future__ import annotations
 
@@ -35,7 +42,12 @@ IOR_MIN = 1e-3
 
 
 def schlick(cos_d: torch.Tensor, f0: torch.Tensor) -> torch.Tensor:
-    """Schlick's approximation ``F0 + (1 - F0)(1 - cos_d)^5`` (Schlick 1994); ``f0`` clamped to [0, 1]."""
+    """Schlick's approximation ``F0 + (1 - F0)(1 - cos_d)^5`` (Schlick 1994); ``f0`` clamped to [0, 1].
+
+    Examples:
+        >>> [round(float(schlick(torch.tensor(c), torch.tensor(0.04))), 4) for c in (1.0, 0.5, 0.0)]  # f0 .. 1
+        [0.04, 0.07, 1.0]
+    """
     f0 = f0.clamp(0.0, 1.0)
     m = (1.0 - cos_d).clamp(min=0.0)
     m2 = m * m
@@ -43,7 +55,14 @@ def schlick(cos_d: torch.Tensor, f0: torch.Tensor) -> torch.Tensor:
 
 
 def dielectric(cos_d: torch.Tensor, ior: torch.Tensor) -> torch.Tensor:
-    """Exact unpolarized dielectric Fresnel reflectance (Walter et al. 2007 eq. 22); 1 under total internal reflection."""
+    """Exact unpolarized dielectric Fresnel reflectance (Walter et al. 2007 eq. 22); 1 under total internal reflection.
+
+    Examples:
+        >>> round(float(dielectric(torch.tensor(1.0), torch.tensor(1.5))), 6)  # ((eta - 1) / (eta + 1))^2 at normal incidence
+        0.04
+        >>> round(float(dielectric(torch.tensor(0.0), torch.tensor(1.5))), 6)  # total at grazing incidence
+        1.0
+    """
     tiny = torch.finfo(cos_d.dtype).tiny
     eta = ior.clamp(min=IOR_MIN)
     c = cos_d

@@ -12,6 +12,9 @@ input           domain                     range
 ==============  =========================  ==========
 ``wi, wo, n``   unit ``(..., 3)``          f in {0, 1/pi}
 ==============  =========================  ==========
+
+References:
+    * J. H. Lambert. *Photometria*, 1760.
 """
 from __future__ import annotations
 
@@ -31,6 +34,14 @@ def lambert(
     """Lambertian BRDF ``1/pi`` above the surface, 0 below; shape = broadcast leading dims.
 
     ``tangent`` is accepted (and may be ``None``) for a uniform model signature; it does not change the value.
+
+    Examples:
+        >>> n = torch.tensor([0.0, 0.0, 1.0])
+        >>> wi, wo = torch.tensor([0.6, 0.0, 0.8]), torch.tensor([0.0, 0.0, 1.0])
+        >>> round(float(lambert(wi, wo, n, None)), 6), round(1 / math.pi, 6)
+        (0.31831, 0.31831)
+        >>> float(lambert(-wi, wo, n, None))  # below the horizon
+        0.0
     """
     g = geometry(wi, wo, normal, tangent)
     # 0 * cos keeps the result attached to the inputs' autograd graph (gradient exactly 0).
@@ -38,7 +49,13 @@ def lambert(
 
 
 class Lambert(nn.Module):
-    """Module form of :func:`lambert`."""
+    """Module form of :func:`lambert`.
+
+    Examples:
+        >>> n = torch.tensor([0.0, 0.0, 1.0])
+        >>> round(float(Lambert()(n, n, n, None)), 6)
+        0.31831
+    """
 
     def forward(
         self, wi: torch.Tensor, wo: torch.Tensor, normal: torch.Tensor, tangent: torch.Tensor | None = None

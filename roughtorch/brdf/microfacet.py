@@ -47,6 +47,12 @@ parameter      domain                   notes
 =============  =======================  ==========================================
 
 Range: ``f_r >= 0``, finite; 0 below the horizon.
+
+References:
+    * R. L. Cook, K. E. Torrance. "A Reflectance Model for Computer Graphics". ACM TOG 1(1), 1982.
+    * B. Walter, S. R. Marschner, H. Li, K. E. Torrance. "Microfacet Models for Refraction through Rough
+      Surfaces". EGSR 2007.
+    * E. Heitz. "Understanding the Masking-Shadowing Function in Microfacet-Based BRDFs". JCGT 3(2), 2014.
 """
 from __future__ import annotations
 
@@ -79,14 +85,26 @@ _A_MAX = 40.0  # Beckmann Lambda(a) underflows to 0 in float64 well before a = 2
 
 
 def beckmann_d(hx, hy, hz, alpha_u, alpha_v) -> torch.Tensor:
-    """Anisotropic Beckmann NDF of a unit ``h`` with local coordinates ``(hx, hy, hz)``, ``hz > 0``."""
+    """Anisotropic Beckmann NDF of a unit ``h`` with local coordinates ``(hx, hy, hz)``, ``hz > 0``.
+
+    Examples:
+        >>> one, zero = torch.tensor(1.0), torch.tensor(0.0)
+        >>> round(float(beckmann_d(zero, zero, one, 0.2, 0.2)), 4), round(1 / (math.pi * 0.2**2), 4)  # D(h = n) = 1/(pi a^2)
+        (7.9577, 7.9577)
+    """
     ex = ((hx / alpha_u) ** 2 + (hy / alpha_v) ** 2) / (hz * hz)
     # exp of a sum so that exp(-ex) -> 0 is never multiplied by an overflowing 1/hz^4 (float32 gradients)
     return torch.exp(-ex - 4.0 * torch.log(hz)) / (math.pi * alpha_u * alpha_v)
 
 
 def ggx_d(hx, hy, hz, alpha_u, alpha_v) -> torch.Tensor:
-    """Anisotropic GGX (Trowbridge-Reitz) NDF of a unit ``h``; written without division by ``hz``."""
+    """Anisotropic GGX (Trowbridge-Reitz) NDF of a unit ``h``; written without division by ``hz``.
+
+    Examples:
+        >>> one, zero = torch.tensor(1.0), torch.tensor(0.0)
+        >>> round(float(ggx_d(zero, zero, one, 0.2, 0.2)), 4), round(1 / (math.pi * 0.2**2), 4)  # D(h = n) = 1/(pi a^2)
+        (7.9577, 7.9577)
+    """
     s = (hx / alpha_u) ** 2 + (hy / alpha_v) ** 2 + hz * hz
     return 1.0 / (math.pi * alpha_u * alpha_v * s * s)
 
@@ -96,7 +114,17 @@ def _q(x, y, z, alpha_u, alpha_v):
 
 
 def beckmann_lambda(x, y, z, alpha_u, alpha_v) -> torch.Tensor:
-    """Exact Smith Lambda of the anisotropic Beckmann NDF for a direction with local coords ``(x, y, z > 0)``."""
+    """Exact Smith Lambda of the anisotropic Beckmann NDF for a direction with local coords ``(x, y, z > 0)``.
+
+    Examples:
+        >>> float(beckmann_lambda(torch.tensor(0.0), torch.tensor(0.0), torch.tensor(1.0), 0.3, 0.3))  # no masking along n
+        0.0
+        >>> a = 0.6 / (0.3 * 0.8)  # cot(theta) / alpha at 53 deg from the normal
+        >>> lam = (math.erf(a) - 1) / 2 + math.exp(-a * a) / (2 * a * math.sqrt(math.pi))
+        >>> x, y, z = torch.tensor([0.8, 0.0, 0.6], dtype=torch.float64)
+        >>> round(float(beckmann_lambda(x, y, z, 0.3, 0.3)) / lam, 9)
+        1.0
+    """
     tiny = torch.finfo(z.dtype).tiny
     s2, z = _q(x, y, z, alpha_u, alpha_v)
     a = (z * torch.rsqrt(s2.clamp(min=tiny))).clamp(max=_A_MAX)
@@ -104,7 +132,15 @@ def beckmann_lambda(x, y, z, alpha_u, alpha_v) -> torch.Tensor:
 
 
 def ggx_lambda(x, y, z, alpha_u, alpha_v) -> torch.Tensor:
-    """Exact Smith Lambda of the anisotropic GGX NDF, ``(sqrt(1 + q) - 1)/2`` in cancellation-free form."""
+    """Exact Smith Lambda of the anisotropic GGX NDF, ``(sqrt(1 + q) - 1)/2`` in cancellation-free form.
+
+    Examples:
+        >>> float(ggx_lambda(torch.tensor(0.0), torch.tensor(0.0), torch.tensor(1.0), 0.3, 0.3))  # no masking along n
+        0.0
+        >>> q = (0.3 * 0.6 / 0.8) ** 2  # alpha^2 tan^2(theta)
+        >>> round(float(ggx_lambda(torch.tensor(0.6), torch.tensor(0.0), torch.tensor(0.8), 0.3, 0.3)), 6), round((math.sqrt(1 + q) - 1) / 2, 6)
+        (0.0125, 0.0125)
+    """
     s2, z = _q(x, y, z, alpha_u, alpha_v)
     q = s2 / (z * z)
     return q / (2.0 * (torch.sqrt(1.0 + q) + 1.0))
@@ -168,6 +204,14 @@ def beckmann(
     Raises:
         RoughtorchError: both ``f0`` and ``ior`` given, or an unknown ``masking``.
         ShapeError: malformed or non-broadcasting inputs.
+
+    Examples:
+        >>> n, t = torch.tensor([0.0, 0.0, 1.0]), torch.tensor([1.0, 0.0, 0.0])
+        >>> wi, wo = torch.tensor([0.6, 0.0, 0.8]), torch.tensor([-0.6, 0.0, 0.8])  # mirror pair: h = n
+        >>> lam = beckmann_lambda(torch.tensor(0.6), torch.tensor(0.0), torch.tensor(0.8), 0.2, 0.2)
+        >>> d_g2 = 1 / (math.pi * 0.04) / (1 + 2 * lam)  # D(n) times height-correlated G2
+        >>> round(float(beckmann(wi, wo, n, t, 0.2, 0.2)), 4), round(float(d_g2 / (4 * 0.8 * 0.8)), 4)
+        (3.1085, 3.1085)
     """
     return _microfacet(beckmann_d, beckmann_lambda, wi, wo, normal, tangent, alpha_u, alpha_v, f0, ior, masking)
 
@@ -187,12 +231,27 @@ def ggx(
     """Cook-Torrance BRDF with the anisotropic GGX NDF and exact Smith masking (module docstring).
 
     Arguments, returns and errors as :func:`beckmann`; ``alpha_u, alpha_v`` are GGX widths.
+
+    Examples:
+        >>> n, t = torch.tensor([0.0, 0.0, 1.0]), torch.tensor([1.0, 0.0, 0.0])
+        >>> wi, wo = torch.tensor([0.6, 0.0, 0.8]), torch.tensor([-0.6, 0.0, 0.8])
+        >>> f = ggx(wi, wo, n, t, 0.2, 0.2, masking='separable')
+        >>> lam = ggx_lambda(torch.tensor(0.6), torch.tensor(0.0), torch.tensor(0.8), 0.2, 0.2)
+        >>> round(float(f), 4), round(float(1 / (math.pi * 0.04) / (1 + lam) ** 2 / (4 * 0.64)), 4)
+        (3.074, 3.074)
     """
     return _microfacet(ggx_d, ggx_lambda, wi, wo, normal, tangent, alpha_u, alpha_v, f0, ior, masking)
 
 
 class Beckmann(nn.Module):
-    """Module form of :func:`beckmann`; ``masking`` is fixed at construction."""
+    """Module form of :func:`beckmann`; ``masking`` is fixed at construction.
+
+    Examples:
+        >>> n, t = torch.tensor([0.0, 0.0, 1.0]), torch.tensor([1.0, 0.0, 0.0])
+        >>> wi, wo = torch.tensor([0.6, 0.0, 0.8]), torch.tensor([-0.6, 0.0, 0.8])
+        >>> bool(Beckmann('separable')(wi, wo, n, t, 0.2, 0.2) == beckmann(wi, wo, n, t, 0.2, 0.2, masking='separable'))
+        True
+    """
 
     def __init__(self, masking: str = "correlated") -> None:
         super().__init__()
@@ -204,7 +263,14 @@ class Beckmann(nn.Module):
 
 
 class GGX(nn.Module):
-    """Module form of :func:`ggx`; ``masking`` is fixed at construction."""
+    """Module form of :func:`ggx`; ``masking`` is fixed at construction.
+
+    Examples:
+        >>> n, t = torch.tensor([0.0, 0.0, 1.0]), torch.tensor([1.0, 0.0, 0.0])
+        >>> wi, wo = torch.tensor([0.6, 0.0, 0.8]), torch.tensor([-0.6, 0.0, 0.8])
+        >>> bool(GGX()(wi, wo, n, t, 0.2, 0.2) == ggx(wi, wo, n, t, 0.2, 0.2))
+        True
+    """
 
     def __init__(self, masking: str = "correlated") -> None:
         super().__init__()

@@ -9,6 +9,13 @@ slope, giving the conventional isotropic counterpart of that lobe (Walter 2007: 
 ``n = 2/alpha^2 - 2``; Ward and Beckmann share ``alpha``; GGX uses the same number, a lobe of similar
 width but heavier tails).  These are *name* equivalences for initialisation and plots, not fits: the
 lobes differ in shape, which is what ``roughtorch.mapping`` look-up tables are for.
+
+References:
+    * A. Ghosh, T. Chen, P. Peers, C. A. Wilson, P. Debevec. "Estimating Specular Roughness and Anisotropy
+      from Second Order Spherical Gradient Illumination". Computer Graphics Forum (EGSR) 28(4), 2009.
+    * B. Walter, S. R. Marschner, H. Li, K. E. Torrance. "Microfacet Models for Refraction through Rough
+      Surfaces". EGSR 2007.
+    * E. Heitz. "Understanding the Masking-Shadowing Function in Microfacet-Based BRDFs". JCGT 3(2), 2014.
 """
 from __future__ import annotations
 
@@ -47,6 +54,11 @@ class ModelInfo:
         ranges: documented valid (tested) range ``(lo, hi)`` per parameter name.
         isotropic_equivalents: parameter name -> expression in the Beckmann ``alpha`` (module docstring).
         reference: the publication the formula follows.
+
+    Examples:
+        >>> info = MODELS['blinn_phong']
+        >>> info.params, info.optional, info.ranges['exponent']
+        (('exponent',), (), (0.0, 20000.0))
     """
 
     name: str
@@ -131,6 +143,14 @@ def evaluate(
 
     Raises:
         RoughtorchError: unknown model, a required parameter missing, or an unknown parameter.
+
+    Examples:
+        >>> n, t = torch.tensor([0.0, 0.0, 1.0]), torch.tensor([1.0, 0.0, 0.0])
+        >>> wi, wo = torch.tensor([0.6, 0.0, 0.8]), torch.tensor([-0.6, 0.0, 0.8])
+        >>> round(float(evaluate('ward', wi, wo, n, t, alpha_u=0.2, alpha_v=0.2)), 4)
+        2.4868
+        >>> MODELS['ggx'].params
+        ('alpha_u', 'alpha_v')
     """
     info = MODELS[validate_choice(model_name, tuple(MODELS), "model")]
     options = {"masking"} if model_name in ("beckmann", "ggx") else (

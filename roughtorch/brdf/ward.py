@@ -29,6 +29,10 @@ parameter      domain                   notes
 =============  =======================  =====================================
 
 Range: ``f_r >= 0``, finite (cosines floored at ``finfo.eps``; see ``_geometry``); 0 below the horizon.
+
+References:
+    * G. J. Ward. "Measuring and Modeling Anisotropic Reflection". SIGGRAPH 1992.
+    * B. Walter. "Notes on the Ward BRDF". Technical Report PCG-05-06, Cornell University, 2005.
 """
 from __future__ import annotations
 
@@ -64,6 +68,14 @@ def ward(
 
     Returns:
         ``(...)`` BRDF values, 0 where ``n.wi <= 0`` or ``n.wo <= 0``.
+
+    Examples:
+        >>> n, t = torch.tensor([0.0, 0.0, 1.0]), torch.tensor([1.0, 0.0, 0.0])
+        >>> wi, wo = torch.tensor([0.6, 0.0, 0.8]), torch.tensor([-0.6, 0.0, 0.8])  # mirror pair: h = n
+        >>> round(float(ward(wi, wo, n, t, 0.2, 0.2)), 4)  # 1 / (4 pi a_u a_v sqrt(cos_i cos_o))
+        2.4868
+        >>> round(1 / (4 * math.pi * 0.2 * 0.2 * 0.8), 4)
+        2.4868
     """
     g = geometry(wi, wo, normal, tangent)
     au = as_param(alpha_u, "alpha_u", g.hz, lo=ALPHA_MIN)
@@ -77,7 +89,14 @@ def ward(
 
 
 class Ward(nn.Module):
-    """Module form of :func:`ward`."""
+    """Module form of :func:`ward`.
+
+    Examples:
+        >>> n, t = torch.tensor([0.0, 0.0, 1.0]), torch.tensor([1.0, 0.0, 0.0])
+        >>> wi, wo = torch.tensor([0.6, 0.0, 0.8]), torch.tensor([-0.6, 0.0, 0.8])
+        >>> bool(Ward()(wi, wo, n, t, 0.2, 0.3) == ward(wi, wo, n, t, 0.2, 0.3))
+        True
+    """
 
     def forward(self, wi, wo, normal, tangent, alpha_u, alpha_v, f0=None) -> torch.Tensor:  # noqa: D102
         return ward(wi, wo, normal, tangent, alpha_u, alpha_v, f0)

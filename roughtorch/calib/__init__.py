@@ -8,6 +8,11 @@ spherical-Voronoi weights, white-reference intensities, ``lights.csv``, the whol
 decoding, direction maps, emitter images), :mod:`.stage` (pattern tables, quadrature error),
 :mod:`.colmap` and :mod:`.opencv_storage` (camera files of other tools), :mod:`.albedo` (albedo scale from a
 reference), :mod:`.synthetic` (exact synthetic calibration photos for tests).
+
+References:
+    * A. Ghosh, T. Chen, P. Peers, C. A. Wilson, P. Debevec. "Estimating Specular Roughness and Anisotropy
+      from Second Order Spherical Gradient Illumination". Computer Graphics Forum (EGSR) 28(4), 2009.
+    * P. Debevec. "Rendering Synthetic Objects into Real Scenes". SIGGRAPH 1998 (mirrored-ball light probes).
 """
 from __future__ import annotations
 

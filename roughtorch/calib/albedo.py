@@ -14,6 +14,12 @@ roughness, do not change).  The mean is an unweighted mean over the patch pixels
 
 Capture field: ``"reference": {"region": [u0, v0, u1, v1], "albedo": [r, g, b]}`` (an extension of the
 capture format; :class:`roughtorch.io.capture.Reference`).
+
+References:
+    * W.-C. Ma, T. Hawkins, P. Peers, C.-F. Chabert, M. Weiss, P. Debevec. "Rapid Acquisition of Specular and
+      Diffuse Normal Maps from Polarized Spherical Gradient Illumination". EGSR 2007.
+    * A. Ghosh, T. Chen, P. Peers, C. A. Wilson, P. Debevec. "Estimating Specular Roughness and Anisotropy
+      from Second Order Spherical Gradient Illumination". Computer Graphics Forum (EGSR) 28(4), 2009.
 """
 from __future__ import annotations
 
@@ -43,6 +49,13 @@ def reference_scale(diffuse_albedo: np.ndarray, valid: np.ndarray, region: tuple
     Raises:
         CaptureError: no valid pixel in the patch, or a patch mean that is not positive and finite
             (field ``reference.region``).
+
+    Examples:
+        >>> import numpy as np
+        >>> fitted = np.full((3, 4, 4), 0.25)
+        >>> scale, section = reference_scale(fitted, np.ones((4, 4), bool), (0, 0, 2, 2), [0.5, 0.5, 0.5])
+        >>> scale.tolist(), section['pixels']
+        ([2.0, 2.0, 2.0], 4)
     """
     u0, v0, u1, v1 = (int(x) for x in region)
     a = np.asarray(albedo, dtype=np.float64)

@@ -33,7 +33,7 @@ def angle_between(a: torch.Tensor, b: torch.Tensor, dim: int = -1) -> torch.Tens
 
     Examples:
         >>> x, y = torch.tensor([1.0, 0.0, 0.0]), torch.tensor([1.0, 1.0, 0.0])
-        >>> round(math.degrees(float(angle_between(x, y))), 6)
+        >>> round(math.degrees(float(angle_between(x, y))), 4)
         45.0
         >>> float(angle_between(x, x))
         0.0

@@ -1,6 +1,6 @@
 """Camera models of the capture format: per-pixel rays and view vectors (kornia for lens distortion).
 
-Conventions (capture format v1, ``shared/spec/capture-format.md``):
+Conventions (capture format v1; its JSON Schema ships as ``roughtorch/data/capture.schema.json``):
 
 * Stage frame right-handed; a *view vector* is the unit vector from the surface point **toward the camera**.
 * Pixel (row ``i``, column ``j``) has image coordinates ``(u, v) = (j, i)``; pixel centres are at integer
@@ -23,6 +23,10 @@ All parameters are float64 buffers; every output is computed in the requested dt
 constants cast once (K^-1 and R are inverted/transposed in float64).  The per-pixel paths use only
 elementwise arithmetic, ``arange``, ``stack`` and matrix products, so a module computing the views of a
 fixed camera exports to ONNX (they fold into a constant of the fixed ``H, W``).
+
+References:
+    * Z. Zhang. "A Flexible New Technique for Camera Calibration". IEEE TPAMI 22(11), 2000 (the pinhole and
+      distortion model OpenCV implements).
 """
 from __future__ import annotations
 
@@ -57,7 +61,12 @@ _ORTHO_TOL = 1e-6  # orthonormality / determinant tolerance for R (spec contract
 
 
 def pixel_grid(height: int, width: int, dtype=torch.float32, device=None) -> torch.Tensor:
-    """Pixel-centre coordinates ``(H, W, 2)`` with ``[..., 0] = u = j`` (column) and ``[..., 1] = v = i`` (row)."""
+    """Pixel-centre coordinates ``(H, W, 2)`` with ``[..., 0] = u = j`` (column) and ``[..., 1] = v = i`` (row).
+
+    Examples:
+        >>> pixel_grid(2, 3)[0, :, :].tolist()  # (u, v) of the first row: pixel centres at integers
+        [[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]]
+    """
     v = torch.arange(height, dtype=dtype, device=device)
     u = torch.arange(width, dtype=dtype, device=device)
     vv = v[:, None].expand(height, width)
@@ -353,6 +362,10 @@ def camera_axis(camera: Camera) -> torch.Tensor:
     """View direction of the optical axis ``(3,)`` float64: orthographic ``view``, pinhole ``-R^T [0, 0, 1]``.
 
     This is the axis of the capture spec's coverage cone (``coverage_deg``).
+
+    Examples:
+        >>> camera_axis(OrthographicCamera(8, 8, view=(0.0, 0.0, 2.0))).tolist()  # toward the camera, unit
+        [0.0, 0.0, 1.0]
     """
     if isinstance(camera, OrthographicCamera):
         return camera.view.clone()
@@ -378,6 +391,11 @@ def camera_from_dict(d: Mapping[str, Any], *, file: str | None = None) -> Camera
 
     Raises:
         CaptureError: naming ``file`` and the field (``camera.K`` ...) and what was expected.
+
+    Examples:
+        >>> cam = camera_from_dict({'model': 'orthographic', 'width': 4, 'height': 3, 'view': [0, 0, 1], 'up': [0, 1, 0]})
+        >>> type(cam).__name__, cam.width, cam.height
+        ('OrthographicCamera', 4, 3)
     """
     if not isinstance(d, Mapping):
         raise CaptureError(f"expected an object, got {type(d).__name__}", file=file, field="camera")
@@ -408,6 +426,11 @@ def rotation_from_rodrigues(rvec) -> torch.Tensor:
 
     ``R = I + sin(theta) [k]_x + (1 - cos(theta)) [k]_x^2`` with ``theta = |rvec|``, ``k = rvec / theta``
     (Rodrigues' formula); below ``theta = 1e-12`` the first-order ``I + [rvec]_x`` (exact to double precision).
+
+    Examples:
+        >>> R = rotation_from_rodrigues([0.0, 0.0, math.pi / 2])  # 90 deg about z
+        >>> [[round(v, 9) + 0.0 for v in row] for row in R.tolist()]
+        [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
     """
     r = torch.as_tensor(rvec, dtype=torch.float64).reshape(3)
     theta = float(torch.linalg.vector_norm(r))

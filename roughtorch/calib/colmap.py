@@ -15,7 +15,7 @@ When a folder holds both forms COLMAP reads the binary one; so does this module.
 ``rigs.*`` and ``frames.*`` but still writes every image's ``cam_from_world`` pose in ``images.*`` in the
 layout above (``src/colmap/scene/reconstruction_io_binary.cc``); the rig files are not needed here.
 
-Conventions converted into the capture format (``shared/spec/capture-format.md``):
+Conventions converted into capture format v1 (schema: ``roughtorch/data/capture.schema.json``):
 
 * **Pose.** COLMAP stores world-to-camera ``x_cam = R(q) x_world + t`` with the Hamilton unit quaternion
   ``q = (qw, qx, qy, qz)`` and OpenCV camera axes (x right, y down, z forward) -- the spec's ``R``, ``t``
@@ -29,6 +29,9 @@ Conventions converted into the capture format (``shared/spec/capture-format.md``
   Their distortion is OpenCV's (radial polynomial, rational for FULL_OPENCV, tangential p1 p2), written as
   the spec's OpenCV coefficient list ``k1 k2 p1 p2[ k3 k4 k5 k6]``.  Fisheye and FOV models are refused by
   name.
+
+References:
+    * J. L. Schönberger, J.-M. Frahm. "Structure-from-Motion Revisited". CVPR 2016 (COLMAP).
 """
 from __future__ import annotations
 
@@ -77,7 +80,12 @@ class ColmapImage:
 
 
 def rotation_from_quaternion(q) -> torch.Tensor:
-    """Rotation ``(3, 3)`` float64 of a Hamilton quaternion ``(qw, qx, qy, qz)`` (normalised here)."""
+    """Rotation ``(3, 3)`` float64 of a Hamilton quaternion ``(qw, qx, qy, qz)`` (normalised here).
+
+    Examples:
+        >>> [[round(v, 9) + 0.0 for v in row] for row in rotation_from_quaternion([1.0, 0.0, 0.0, 0.0]).tolist()]
+        [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+    """
     w, x, y, z = (float(v) for v in q)
     n = math.sqrt(w * w + x * x + y * y + z * z)
     w, x, y, z = w / n, x / n, y / n, z / n

@@ -136,7 +136,39 @@ def highlight(photo: torch.Tensor, ball: MirrorBall, *, saturation: float | None
         raise CalibrationError(f"{name}: the ball covers fewer than 20 pixels")
     g = gray[i0:i1, j0:j1]
     search = bmask if region is None else (bmask & region[i0:i1, j0:j1])
-    vals = g[bmask]
+    med, noise, sat = _levels(g[bmask], saturation, name)
+    sv = torch.where(search, g, torch.full_like(g, -float("inf")))
+    pi, pj = divmod(int(torch.argmax(sv)), g.shape[1])
+    peak = float(g[pi, pj])
+    zero3 = torch.zeros(3, dtype=torch.float64)
+    if not (peak > noise and peak > med):
+        return Highlight(False, zero3, zero3.clone(), peak=peak)
+    above = search & (g > max(noise, med + frac * (peak - med)))
+    comp_c, (a0, a1, b0, b1) = _peak_component(above, pi, pj)
+    ii, jj = torch.nonzero(comp_c, as_tuple=True)
+    ii, jj = ii + a0, jj + b0
+    v = g[ii, jj]
+    ring = _background_ring(comp_c) & bmask[a0:a1, b0:b1] & ~(above[a0:a1, b0:b1])
+    ri, rj = torch.nonzero(ring, as_tuple=True)
+    base, base_peak = _local_background(g, ri + a0, rj + b0, ii, jj, pi, pj, med)
+    wts = (torch.minimum(v, torch.full_like(v, sat)) - base - frac * (peak - base_peak)).clamp_min(0.0)
+    if float(wts.sum()) <= 0:
+        wts = torch.ones_like(v)
+    uv = torch.stack([jj + j0, ii + i0], -1).to(torch.float64)
+    direction, point, cen, spread = _weighted_reflection(ball, uv, wts)
+    n_above = int(above.sum())
+    stray = (n_above - ii.numel()) / max(n_above, 1)
+    frac_r = float(ball.radius_fraction(cen[None])[0])
+    return Highlight(True, direction, point, (float(cen[0]), float(cen[1])), frac_r, peak, int(ii.numel()),
+                     int((v >= sat).sum()), spread, float(stray))
+
+
+def _levels(vals: torch.Tensor, saturation: float | None, name: str) -> tuple[float, float, float]:
+    """``(median, noise floor, saturation level)`` of the ball's pixel values ``vals`` (1-D).
+
+    The noise floor is ``median + 8 * 1.4826 * MAD`` (a robust 8-sigma bound, on at most ~20000 samples);
+    without a given ``saturation``, the maximum counts as the clipping level when at least two pixels share it.
+    """
     sub = vals[:: max(1, vals.numel() // 20000)]
     med = float(sub.median())
     mad = float((sub - med).abs().median())
@@ -150,16 +182,15 @@ def highlight(photo: torch.Tensor, ball: MirrorBall, *, saturation: float | None
     if n_sat_ball > 0.5 * vals.numel():
         raise CalibrationError(f"{name}: {100 * n_sat_ball / vals.numel():.0f}% of the ball is saturated (at "
                                f"{sat:g}); lower the exposure")
-    sv = torch.where(search, g, torch.full_like(g, -float("inf")))
-    h, w = g.shape
-    flat = int(torch.argmax(sv))
-    pi, pj = divmod(flat, w)
-    peak = float(g[pi, pj])
-    zero3 = torch.zeros(3, dtype=torch.float64)
-    if not (peak > noise and peak > med):
-        return Highlight(False, zero3, zero3.clone(), peak=peak)
-    thr = max(noise, med + frac * (peak - med))
-    above = search & (g > thr)
+    return med, noise, sat
+
+
+def _peak_component(above: torch.Tensor, pi: int, pj: int) -> tuple[torch.Tensor, tuple[int, int, int, int]]:
+    """The 4-connected component of ``above`` holding the peak ``(pi, pj)``, in a window grown until it holds it.
+
+    Returns the component inside the window and the window ``(a0, a1, b0, b1)`` (rows, columns).
+    """
+    h, w = above.shape
     win = 24
     while True:
         a0, a1 = max(0, pi - win), min(h, pi + win + 1)
@@ -168,35 +199,40 @@ def highlight(photo: torch.Tensor, ball: MirrorBall, *, saturation: float | None
         open_edge = (a0 > 0 and bool(comp_c[0].any())) or (a1 < h and bool(comp_c[-1].any())) or \
                     (b0 > 0 and bool(comp_c[:, 0].any())) or (b1 < w and bool(comp_c[:, -1].any()))
         if not open_edge or win >= max(h, w):
-            break
+            return comp_c, (a0, a1, b0, b1)
         win *= 4
-    ii, jj = torch.nonzero(comp_c, as_tuple=True)
-    ii, jj = ii + a0, jj + b0
-    v = g[ii, jj]
-    # local background: a plane fitted to a ring 2..4 px around the component (removes the bias a sloping
-    # background, e.g. ambient light or a lit backdrop, would give the weighted centroid)
-    crop = comp_c[None, None].to(torch.float32)
+
+
+def _background_ring(comp: torch.Tensor) -> torch.Tensor:
+    """Pixels 2..4 px (square dilations of 5 and 9 px) around the component ``comp`` (same window)."""
+    crop = comp[None, None].to(torch.float32)
     k1 = torch.ones(1, 1, 5, 5)
     k2 = torch.ones(1, 1, 9, 9)
     near = F.conv2d(F.pad(crop, (4, 4, 4, 4)), k1, padding=2)[0, 0, 4:-4, 4:-4] > 0
     far = F.conv2d(F.pad(crop, (4, 4, 4, 4)), k2, padding=4)[0, 0, 4:-4, 4:-4] > 0
-    ring = far & ~near & bmask[a0:a1, b0:b1] & ~(above[a0:a1, b0:b1])
-    ri, rj = torch.nonzero(ring, as_tuple=True)
-    base = torch.zeros_like(v)
-    base_peak = med
-    if ri.numel() >= 12:
-        A = torch.stack([torch.ones_like(ri, dtype=torch.float64), (rj + b0 - pj).to(torch.float64),
-                         (ri + a0 - pi).to(torch.float64)], -1)
-        coef = torch.linalg.lstsq(A, g[ri + a0, rj + b0][:, None]).solution[:, 0]
-        base = coef[0] + coef[1] * (jj - pj).to(torch.float64) + coef[2] * (ii - pi).to(torch.float64)
-        base_peak = float(coef[0])
-    else:
-        base = torch.full_like(v, med)
-    cut = frac * (peak - base_peak)
-    wts = (torch.minimum(v, torch.full_like(v, sat)) - base - cut).clamp_min(0.0)
-    if float(wts.sum()) <= 0:
-        wts = torch.ones_like(v)
-    uv = torch.stack([jj + j0, ii + i0], -1).to(torch.float64)
+    return far & ~near
+
+
+def _local_background(g: torch.Tensor, ri: torch.Tensor, rj: torch.Tensor, ii: torch.Tensor, jj: torch.Tensor,
+                      pi: int, pj: int, med: float) -> tuple[torch.Tensor, float]:
+    """Background under the component pixels ``(ii, jj)`` and at the peak, from the ring pixels ``(ri, rj)``.
+
+    A plane fitted (least squares) to at least 12 ring pixels removes the bias a sloping background, e.g.
+    ambient light or a lit backdrop, would give the weighted centroid; with fewer, the ball's median.
+    """
+    if ri.numel() < 12:
+        return torch.full(ii.shape, med, dtype=g.dtype), med
+    A = torch.stack([torch.ones_like(ri, dtype=torch.float64), (rj - pj).to(torch.float64),
+                     (ri - pi).to(torch.float64)], -1)
+    coef = torch.linalg.lstsq(A, g[ri, rj][:, None]).solution[:, 0]
+    base = coef[0] + coef[1] * (jj - pj).to(torch.float64) + coef[2] * (ii - pi).to(torch.float64)
+    return base, float(coef[0])
+
+
+def _weighted_reflection(ball: MirrorBall, uv: torch.Tensor, wts: torch.Tensor
+                         ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, float]:
+    """``(direction, point, centroid_px, spread)``: weighted mean reflected direction of the pixels ``uv``,
+    mean surface point, image centroid and RMS angular radius of the directions about the mean."""
     _, x, _, r = ball.intersect(uv)
     wsum = wts.sum()
     mean_r = (wts[:, None] * r).sum(0)
@@ -204,12 +240,7 @@ def highlight(photo: torch.Tensor, ball: MirrorBall, *, saturation: float | None
     point = (wts[:, None] * x).sum(0) / wsum
     cen = (wts[:, None] * uv).sum(0) / wsum
     dev = 2 * torch.asin(((r - direction).norm(dim=-1) / 2).clamp(max=1))
-    spread = float(torch.sqrt((wts * dev**2).sum() / wsum))
-    n_above = int(above.sum())
-    stray = (n_above - ii.numel()) / max(n_above, 1)
-    frac_r = float(ball.radius_fraction(cen[None])[0])
-    return Highlight(True, direction, point, (float(cen[0]), float(cen[1])), frac_r, peak, int(ii.numel()),
-                     int((v >= sat).sum()), spread, float(stray))
+    return direction, point, cen, float(torch.sqrt((wts * dev**2).sum() / wsum))
 
 
 # --------------------------------------------------------------------------------------------- LED directions

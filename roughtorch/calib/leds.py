@@ -15,6 +15,14 @@ polygons' solid angles are summed with the Van Oosterom-Strackee triangle formul
 float64 rounding (the cells sum to 4 pi to ~1e-12), for any layout, including partial ones (cells of LEDs at
 the border of a partial stage then extend over the empty part of the sphere: pass ``weights`` explicitly or
 use :func:`voronoi_solid_angles` with ``cap`` to clip to the stage's support cone).
+
+References:
+    * A. Ghosh, T. Chen, P. Peers, C. A. Wilson, P. Debevec. "Estimating Specular Roughness and Anisotropy
+      from Second Order Spherical Gradient Illumination". Computer Graphics Forum (EGSR) 28(4), 2009.
+    * A. Van Oosterom, J. Strackee. "The Solid Angle of a Plane Triangle". IEEE Trans. Biomedical
+      Engineering 30(2), 1983.
+    * E. B. Saff, A. B. J. Kuijlaars. "Distributing Many Points on a Sphere". The Mathematical Intelligencer
+      19(1), 1997 (spiral / Fibonacci point sets).
 """
 from __future__ import annotations
 
@@ -54,7 +62,13 @@ __all__ = [
 
 class LEDLayout(NamedTuple):
     """An LED layout: ``directions (N, 3)`` float64 unit vectors and ``weights (N,)`` float64 (steradians
-    times relative intensity; the solid angles alone for generated layouts)."""
+    times relative intensity; the solid angles alone for generated layouts).
+
+    Examples:
+        >>> lay = geodesic_layout(20)
+        >>> tuple(lay.directions.shape), tuple(lay.weights.shape)
+        ((20, 3), (20,))
+    """
 
     directions: torch.Tensor
     weights: torch.Tensor
@@ -63,7 +77,13 @@ class LEDLayout(NamedTuple):
 # ------------------------------------------------------------------------------------------------- layouts
 def fibonacci_directions(n: int) -> torch.Tensor:
     """``n`` near-uniform unit directions ``(n, 3)`` float64 on a Fibonacci (golden-angle) spiral, z from
-    ``1 - 1/n`` to ``-1 + 1/n`` (equal-area latitude bands)."""
+    ``1 - 1/n`` to ``-1 + 1/n`` (equal-area latitude bands).
+
+    Examples:
+        >>> d = fibonacci_directions(100)
+        >>> tuple(d.shape), bool(torch.allclose(d.norm(dim=-1), torch.ones(100, dtype=torch.float64)))
+        ((100, 3), True)
+    """
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise CalibrationError(f"number of LEDs must be a positive integer, got {n!r}")
     k = torch.arange(n, dtype=torch.float64)
@@ -75,7 +95,14 @@ def fibonacci_directions(n: int) -> torch.Tensor:
 
 def icosphere_directions(frequency: int) -> torch.Tensor:
     """Vertices ``(10 f^2 + 2, 3)`` of the icosahedron with each edge divided into ``f`` parts (class I
-    geodesic sphere), projected on the unit sphere; f = 4 gives 162 LEDs ~16 degrees apart."""
+    geodesic sphere), projected on the unit sphere; f = 4 gives 162 LEDs ~16 degrees apart.
+
+    Examples:
+        >>> icosphere_directions(1).shape  # the icosahedron's 12 vertices
+        torch.Size([12, 3])
+        >>> icosphere_directions(2).shape  # 10 f^2 + 2
+        torch.Size([42, 3])
+    """
     if isinstance(frequency, bool) or not isinstance(frequency, int) or frequency < 1:
         raise CalibrationError(f"icosphere frequency must be a positive integer, got {frequency!r}")
     p = (1.0 + math.sqrt(5.0)) / 2.0
@@ -112,6 +139,11 @@ def geodesic_layout(n_or_spacing: int | float = 150, method: str = "fibonacci") 
 
     Returns:
         :class:`LEDLayout` (directions ``(N, 3)``, weights ``(N,)`` steradians), float64.
+
+    Examples:
+        >>> lay = geodesic_layout(150)
+        >>> lay.directions.shape[0], round(float(lay.weights.sum()), 9) == round(4 * math.pi, 9)
+        (150, True)
     """
     if isinstance(n_or_spacing, bool) or not isinstance(n_or_spacing, (int, float)):
         raise CalibrationError(f"n_or_spacing must be an int (count) or a float (radians), got {n_or_spacing!r}")
@@ -199,6 +231,11 @@ def voronoi_solid_angles(directions: torch.Tensor | np.ndarray, cap: tuple[Seque
 
     Raises:
         CalibrationError: fewer than 1 direction, non-finite or duplicate directions.
+
+    Examples:
+        >>> octahedron = torch.tensor([[1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0], [0, 0, 1.0], [0, 0, -1.0]])
+        >>> [round(v / math.pi, 9) for v in voronoi_solid_angles(octahedron).tolist()]  # 4 pi / 6 each
+        [0.666666667, 0.666666667, 0.666666667, 0.666666667, 0.666666667, 0.666666667]
     """
     P = torch.as_tensor(directions, dtype=torch.float64).detach().cpu().numpy()
     if P.ndim != 2 or P.shape[-1] != 3 or len(P) < 1 or not np.isfinite(P).all():
@@ -252,6 +289,13 @@ def relative_intensities(values: torch.Tensor, directions: torch.Tensor, normals
 
     Raises:
         CalibrationError: shapes disagree, non-finite or negative values, or no LED is measurable.
+
+    Examples:
+        >>> d = torch.tensor([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8]], dtype=torch.float64)
+        >>> values = torch.tensor([[1.0], [2 * 0.8]], dtype=torch.float64)  # LED 1 twice as bright, cosine 0.8
+        >>> intensity, valid = relative_intensities(values, d, torch.tensor([0.0, 0.0, 1.0]))
+        >>> [round(v, 9) for v in intensity.tolist()], valid.tolist()  # ratio 2, mean 1
+        ([0.666666667, 1.333333333], [True, True])
     """
     v = torch.as_tensor(values, dtype=torch.float64)
     d = torch.as_tensor(directions, dtype=torch.float64)
@@ -289,7 +333,17 @@ def relative_intensities(values: torch.Tensor, directions: torch.Tensor, normals
 # ------------------------------------------------------------------------------------------------ lights.csv
 def write_lights_csv(path, directions: torch.Tensor, weights: torch.Tensor) -> None:
     """Write ``lights.csv`` (header ``x,y,z,weight``; directions normalised; 17 significant digits), atomically
-    (temporary file in the same folder, then rename)."""
+    (temporary file in the same folder, then rename).
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> path = pathlib.Path(tempfile.mkdtemp()) / 'lights.csv'
+        >>> write_lights_csv(path, torch.tensor([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0]]), torch.tensor([0.5, 0.5]))
+        >>> print(path.read_text())
+        x,y,z,weight
+        0.0,0.0,1.0,0.5
+        0.0,1.0,0.0,0.5
+    """
     d = torch.as_tensor(directions, dtype=torch.float64)
     w = torch.as_tensor(weights, dtype=torch.float64).reshape(-1)
     if d.dim() != 2 or d.shape[-1] != 3 or d.shape[0] != w.shape[0] or d.shape[0] == 0:
@@ -317,6 +371,14 @@ def read_lights_csv(path) -> LEDLayout:
     Raises:
         CaptureError: unreadable file, wrong header, non-numeric, non-finite, zero direction, negative weight
             (message names the file, ``lights`` and the row).
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> path = pathlib.Path(tempfile.mkdtemp()) / 'lights.csv'
+        >>> _ = path.write_text(' x, y ,z,weight\\n0,0,2,0.5\\n1,0,0,0.25\\n')  # spaces allowed, rows normalised
+        >>> lay = read_lights_csv(path)
+        >>> lay.directions.tolist(), lay.weights.tolist()
+        ([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]], [0.5, 0.25])
     """
     p = str(path)
     try:

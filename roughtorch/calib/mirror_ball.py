@@ -45,7 +45,12 @@ __all__ = [
 
 def to_gray(image: torch.Tensor, name: str = "photo") -> torch.Tensor:
     """``(H, W)``, ``(C, H, W)`` or ``(1, C, H, W)`` linear image -> ``(H, W)`` float64 (Rec. 709 luminance
-    for 3 channels, the mean otherwise)."""
+    for 3 channels, the mean otherwise).
+
+    Examples:
+        >>> to_gray(torch.ones(3, 8, 8)).shape, to_gray(torch.ones(3, 8, 8)).dtype
+        (torch.Size([8, 8]), torch.float64)
+    """
     x = torch.as_tensor(image)
     if not torch.is_floating_point(x):
         x = x.to(torch.float64)
@@ -75,6 +80,13 @@ class MirrorBall:
         radius_px: apparent radius in pixels (orthographic: exact; pinhole: ``f * tan(alpha)``).
         residual_px: RMS distance of the inlier edges to the fitted silhouette, pixels.
         coverage: fraction of the silhouette's 36 angular sectors holding inlier edges.
+
+    Examples:
+        >>> cam = OrthographicCamera(64, 64)
+        >>> ball = MirrorBall.from_image_circle(cam, (31.5, 31.5), 20.0)
+        >>> hit, x, n, r = ball.intersect(torch.tensor([[31.5, 31.5]], dtype=torch.float64))  # the ball's centre pixel
+        >>> bool(hit), [round(v, 9) + 0.0 for v in r[0].tolist()]  # reflects straight back to the camera
+        (True, [0.0, 0.0, 1.0])
     """
 
     camera: Camera
@@ -283,6 +295,60 @@ def _coverage(pts: torch.Tensor, center: torch.Tensor) -> float:
     return torch.unique(bins).numel() / 36.0
 
 
+def _ransac_circle(pts: torch.Tensor, dirs: torch.Tensor, iterations: int, gen: torch.Generator,
+                   min_radius: float, max_radius: float) -> tuple[torch.Tensor, float] | None:
+    """RANSAC over 3-point circles of the edge points ``pts (K, 2)`` with unit gradients ``dirs (K, 2)``.
+
+    A hypothesis scores its inliers (within 1 px of the circle, gradient within ~25 deg of radial) per unit
+    circumference; returns the best ``(centre (2,), radius)`` with radius in ``[min_radius, max_radius]``,
+    or ``None``.
+    """
+    K = pts.shape[0]
+    best = None
+    for chunk in range(0, iterations, 500):
+        m = min(500, iterations - chunk)
+        tri = torch.randint(0, K, (m, 3), generator=gen)
+        cen, r = _circle3(pts[tri])
+        ok = torch.isfinite(r) & (r >= min_radius) & (r <= max_radius)
+        if not ok.any():
+            continue
+        cen, r = cen[ok], r[ok]
+        rel = pts[None] - cen[:, None]  # (M, K, 2)
+        dist = rel.norm(dim=-1)
+        radial = ((rel * dirs[None]).sum(-1) / dist.clamp_min(1e-9)).abs()
+        inl = ((dist - r[:, None]).abs() < 1.0) & (radial > 0.9)
+        score = inl.sum(1).to(torch.float64) / (2 * math.pi * r).clamp_min(1.0)  # support per unit circumference
+        k = int(torch.argmax(score))
+        if best is None or score[k] > best[0]:
+            best = (float(score[k]), cen[k].clone(), float(r[k]))
+    return None if best is None else (best[1], best[2])
+
+
+def _refine_circle(pts: torch.Tensor, dirs: torch.Tensor, cen: torch.Tensor, r: float
+                   ) -> tuple[torch.Tensor, float]:
+    """Huber-weighted Gauss-Newton refinement of ``(cu, cv, r)`` on radial edges near the circle."""
+    for it in range(12):
+        rel = pts - cen
+        dist = rel.norm(dim=-1)
+        radial = ((rel * dirs).sum(-1) / dist.clamp_min(1e-9)).abs()
+        res = dist - r
+        band = 3.0 if it < 4 else 1.5
+        sel = (res.abs() < band) & (radial > 0.9)
+        if sel.sum() < 10:
+            break
+        rs, rl, ds = res[sel], rel[sel], dist[sel]
+        w = torch.where(rs.abs() < 0.5, torch.ones_like(rs), 0.5 / rs.abs())
+        J = torch.cat([-rl / ds[:, None], -torch.ones_like(ds)[:, None]], 1)
+        A = (J * w[:, None]).T @ J
+        b = (J * w[:, None]).T @ rs
+        step = torch.linalg.solve(A, -b)
+        cen = cen + step[:2]
+        r = r + float(step[2])
+        if step.abs().max() < 1e-6:
+            break
+    return cen, r
+
+
 def find_ball(image: torch.Tensor, camera: Camera, *, min_radius_px: float = 8.0, max_radius_px: float | None = None,
               ball_radius: float | None = None, depth: float = 0.0, edge_threshold: float = 0.2,
               min_coverage: float = 0.6, iterations: int = 2000, seed: int = 0, name: str = "ball photo"
@@ -316,47 +382,10 @@ def find_ball(image: torch.Tensor, camera: Camera, *, min_radius_px: float = 8.0
     if pts.shape[0] > 6000:
         idx = torch.argsort(mag, descending=True)[:6000]
         pts, dirs, mag = pts[idx], dirs[idx], mag[idx]
-    K = pts.shape[0]
-    best = None
-    for chunk in range(0, iterations, 500):
-        m = min(500, iterations - chunk)
-        tri = torch.randint(0, K, (m, 3), generator=gen)
-        cen, r = _circle3(pts[tri])
-        ok = torch.isfinite(r) & (r >= min_radius_px) & (r <= rmax)
-        if not ok.any():
-            continue
-        cen, r = cen[ok], r[ok]
-        rel = pts[None] - cen[:, None]  # (M, K, 2)
-        dist = rel.norm(dim=-1)
-        radial = ((rel * dirs[None]).sum(-1) / dist.clamp_min(1e-9)).abs()
-        inl = ((dist - r[:, None]).abs() < 1.0) & (radial > 0.9)
-        score = inl.sum(1).to(torch.float64) / (2 * math.pi * r).clamp_min(1.0)  # support per unit circumference
-        k = int(torch.argmax(score))
-        if best is None or score[k] > best[0]:
-            best = (float(score[k]), cen[k].clone(), float(r[k]))
+    best = _ransac_circle(pts, dirs, iterations, gen, min_radius_px, rmax)
     if best is None:
         raise CalibrationError(f"{name}: no mirror ball found (no circle of radius {min_radius_px:g}..{rmax:g} px)")
-    _, cen, r = best
-    # Huber-weighted Gauss-Newton refinement of (cu, cv, r) on radial edges near the circle
-    for it in range(12):
-        rel = pts - cen
-        dist = rel.norm(dim=-1)
-        radial = ((rel * dirs).sum(-1) / dist.clamp_min(1e-9)).abs()
-        res = dist - r
-        band = 3.0 if it < 4 else 1.5
-        sel = (res.abs() < band) & (radial > 0.9)
-        if sel.sum() < 10:
-            break
-        rs, rl, ds = res[sel], rel[sel], dist[sel]
-        w = torch.where(rs.abs() < 0.5, torch.ones_like(rs), 0.5 / rs.abs())
-        J = torch.cat([-rl / ds[:, None], -torch.ones_like(ds)[:, None]], 1)
-        A = (J * w[:, None]).T @ J
-        b = (J * w[:, None]).T @ rs
-        step = torch.linalg.solve(A, -b)
-        cen = cen + step[:2]
-        r = r + float(step[2])
-        if step.abs().max() < 1e-6:
-            break
+    cen, r = _refine_circle(pts, dirs, *best)
     rel = pts - cen
     dist = rel.norm(dim=-1)
     radial = ((rel * dirs).sum(-1) / dist.clamp_min(1e-9)).abs()

@@ -13,6 +13,9 @@ Matrices come back as :class:`OpenCVMatrix` (a dict with ``rows``, ``cols``, ``d
 :func:`matrix_values` reads any of them, for every ``dt`` (``u c w s i f d h`` with an optional channel
 count, e.g. ``"2f"``).  Node names are compared with :func:`lookup` case-insensitively and ignoring
 ``_``, ``-`` and blanks.  base64-encoded data (``cv::FileStorage::BASE64``) is refused.
+
+References:
+    * G. Bradski. "The OpenCV Library". Dr. Dobb's Journal of Software Tools, 2000 (FileStorage format).
 """
 from __future__ import annotations
 
@@ -28,7 +31,12 @@ __all__ = ["OpenCVMatrix", "lookup", "matrix_values", "norm_name", "read_opencv_
 
 def norm_name(name: str) -> str:
     """Node names compare case-insensitively and ignoring ``_``, ``-`` and spaces (``Camera_Matrix`` ==
-    ``cameraMatrix``)."""
+    ``cameraMatrix``).
+
+    Examples:
+        >>> norm_name('Camera_Matrix'), norm_name('distortion-coefficients')
+        ('cameramatrix', 'distortioncoefficients')
+    """
     return "".join(ch for ch in str(name).lower() if ch.isalnum())
 
 

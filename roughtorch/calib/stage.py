@@ -23,6 +23,11 @@ model-independent roughness (spec: square root of the covariance eigenvalue orth
 ``sigma = sqrt(A / kappa)``, about ``1 / sqrt(kappa)``.  The stage's sums over LEDs replace the integrals; we
 report for each sigma, over many lobe directions, the relative error of M0, the angle of the mean direction,
 and the relative error of the recovered sigma.
+
+References:
+    * A. Ghosh, T. Chen, P. Peers, C. A. Wilson, P. Debevec. "Estimating Specular Roughness and Anisotropy
+      from Second Order Spherical Gradient Illumination". Computer Graphics Forum (EGSR) 28(4), 2009.
+    * R. A. Fisher. "Dispersion on a Sphere". Proc. Royal Society A 217, 1953 (the von Mises-Fisher lobe).
 """
 from __future__ import annotations
 
@@ -135,6 +140,13 @@ def pattern_table(directions, weights, patterns, solid_angles=None) -> PatternTa
 
     Raises:
         CalibrationError: shapes, a pattern negative at some LED, or zero at every LED.
+
+    Examples:
+        >>> from roughtorch.calib.leds import geodesic_layout
+        >>> lay = geodesic_layout(150)
+        >>> table = pattern_table(lay.directions, lay.weights, ['const', 'x'])
+        >>> table.names, tuple(table.drive.shape)
+        (['const', 'x'], (2, 150))
     """
     d = _dirs(directions)
     N = d.shape[0]
@@ -179,6 +191,13 @@ def quadrature_error(directions, solid_angles, patterns) -> list[dict]:
         one dict per condition: ``name``, ``integral`` (exact ``int E``), ``m0_rel`` (relative error of
         ``int E``), ``m1_abs`` and ``m2_abs`` (largest absolute error of ``int E w`` and ``int E w w^T``,
         divided by ``int E``).
+
+    Examples:
+        >>> from roughtorch.calib.leds import geodesic_layout
+        >>> lay = geodesic_layout(150)
+        >>> rows = quadrature_error(lay.directions, lay.weights, ['const', 'z'])
+        >>> [r['name'] for r in rows], rows[0]['m0_rel'] < 1e-12  # the Voronoi cells sum to 4 pi
+        (['const', 'z'], True)
     """
     d = _dirs(directions)
     s = _vec(solid_angles, d.shape[0], "solid_angles")
@@ -211,7 +230,13 @@ def _A(kappa: torch.Tensor) -> torch.Tensor:
 
 def vmf_kappa(sigma: float) -> float:
     """Concentration ``kappa`` of the vMF lobe whose model-independent roughness ``sqrt(A(kappa) / kappa)``
-    equals ``sigma`` (bisection in float64 on log kappa; ``0 < sigma < 1 / sqrt(3)``)."""
+    equals ``sigma`` (bisection in float64 on log kappa; ``0 < sigma < 1 / sqrt(3)``).
+
+    Examples:
+        >>> k = vmf_kappa(0.2)
+        >>> round(k, 3), round(float((1 / math.tanh(k) - 1 / k) / k) ** 0.5, 9)  # sqrt(A(kappa) / kappa) = sigma
+        (23.956, 0.2)
+    """
     if not (0 < sigma < 1 / math.sqrt(3)):
         raise CalibrationError(f"reference roughness must be in (0, 1/sqrt(3)), got {sigma}")
     lo, hi = math.log(1e-6), math.log(1e9)
@@ -228,7 +253,15 @@ def vmf_kappa(sigma: float) -> float:
 
 def vmf_moments(kappa: float, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Exact moments of ``exp(kappa (w . r - 1))`` over the sphere for unit ``r (..., 3)``:
-    ``M0 (...)``, ``M1 (..., 3)``, ``M2 (..., 3, 3)`` (float64)."""
+    ``M0 (...)``, ``M1 (..., 3)``, ``M2 (..., 3, 3)`` (float64).
+
+    Examples:
+        >>> m0, m1, m2 = vmf_moments(10.0, torch.tensor([0.0, 0.0, 1.0]))
+        >>> round(float(m0), 6), round(2 * math.pi * (1 - math.exp(-20)) / 10, 6)  # 2 pi (1 - e^(-2 kappa)) / kappa
+        (0.628319, 0.628319)
+        >>> bool(torch.allclose(m2.diagonal().sum(), m0))  # tr M2 = M0 for unit directions
+        True
+    """
     r = torch.as_tensor(r, dtype=torch.float64)
     k = torch.tensor(float(kappa), dtype=torch.float64)
     m0 = 2 * math.pi * (-torch.expm1(-2 * k)) / k * torch.ones(r.shape[:-1], dtype=torch.float64)

@@ -35,6 +35,12 @@ axis that the emitter covers completely) and ``meta`` (JSON string: camera, ball
 ``L(1) = 1``), is ``L(d) - L(0) = gain * E(w)`` (the capture's dark frame, taken showing 0, removes ``L(0)``);
 with ``dark_subtracted=False`` it is ``L(d) = gain * (E(w) + offset)``, so record the pattern with ``c``
 increased by ``offset``.  Pixels without a direction display 0.
+
+References:
+    * A. Ghosh, T. Chen, P. Peers, C. A. Wilson, P. Debevec. "Estimating Specular Roughness and Anisotropy
+      from Second Order Spherical Gradient Illumination". Computer Graphics Forum (EGSR) 28(4), 2009.
+    * J. Salvi, J. Pagès, J. Batlle. "Pattern Codification Strategies in Structured Light Systems". Pattern
+      Recognition 37(4), 2004 (Gray code and phase shifting).
 """
 from __future__ import annotations
 
@@ -131,6 +137,11 @@ def structured_light_sequence(width: int, height: int, period: float = 32.0, ste
         period: sinusoid period in emitter pixels; choose it at least ~4x the footprint of a camera pixel on
             the emitter (the ball magnifies strongly), and even.
         steps: phase steps (>= 3).
+
+    Examples:
+        >>> seq = structured_light_sequence(64, 32, period=16.0, steps=4)
+        >>> seq.names[:3], len(seq.names)
+        (['white', 'black', 'u:gray:0'], 20)
     """
     for v, nm in ((width, "width"), (height, "height"), (steps, "steps")):
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -160,14 +171,25 @@ def _check_response(gamma: float, black: float) -> None:
 
 
 def radiance_from_display(d: torch.Tensor, gamma: float = 2.2, black: float = 0.0) -> torch.Tensor:
-    """Emitted radiance ``L(d) = black + (1 - black) d^gamma`` of display values ``d`` in [0, 1]."""
+    """Emitted radiance ``L(d) = black + (1 - black) d^gamma`` of display values ``d`` in [0, 1].
+
+    Examples:
+        >>> radiance_from_display(torch.tensor([0.0, 0.5, 1.0], dtype=torch.float64), gamma=2.0, black=0.1).tolist()
+        [0.1, 0.325, 1.0]
+    """
     _check_response(gamma, black)
     return black + (1 - black) * d.clamp(0, 1) ** gamma
 
 
 def display_values(radiance: torch.Tensor, gamma: float = 2.2, black: float = 0.0) -> torch.Tensor:
     """Display values ``d`` for which ``L(d) - L(0) = (1 - black) * radiance`` (``radiance`` in [0, 1]; the
-    dark frame removes ``L(0)``): ``d = radiance^(1 / gamma)``.  For structured light only the shape matters."""
+    dark frame removes ``L(0)``): ``d = radiance^(1 / gamma)``.  For structured light only the shape matters.
+
+    Examples:
+        >>> d = display_values(torch.tensor([0.0, 0.25, 1.0], dtype=torch.float64), gamma=2.0)
+        >>> d.tolist(), radiance_from_display(d, gamma=2.0).tolist()  # round trip
+        ([0.0, 0.5, 1.0], [0.0, 0.25, 1.0])
+    """
     _check_response(gamma, black)
     return radiance.clamp(0, 1) ** (1.0 / gamma)
 

@@ -11,6 +11,9 @@ filter).  A ray hits the ball at ``x`` with normal ``n`` and reflects toward ``r
   20 % of its radius; only a window around the analytic highlight is rendered (the rest is background).
 * :func:`render_emitter_reflection`: the ball reflecting an emitter that shows an image, through a map from
   directions (or points and directions) to emitter pixel coordinates (LCD panel, dome), bilinear lookup.
+
+References:
+    * P. Debevec. "Rendering Synthetic Objects into Real Scenes". SIGGRAPH 1998 (mirrored-ball light probes).
 """
 from __future__ import annotations
 

@@ -45,6 +45,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="calib_command", metavar="WHAT")
     sub.required = True
 
+    _add_camera_parser(sub)
+    _add_leds_parser(sub)
+    _add_emitter_parsers(sub)
+    return p
+
+
+def _add_camera_parser(sub) -> None:
     c = sub.add_parser("camera", help="import a camera (OpenCV calibration or COLMAP model) into capture.json")
     cs = c.add_mutually_exclusive_group(required=True)
     cs.add_argument("--opencv", metavar="FILE", help="OpenCV FileStorage calibration (YAML, XML or JSON)")
@@ -59,19 +66,22 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     c.add_argument("--width", type=int, help="image width, if neither the file nor the images give it")
     c.add_argument("--height", type=int, help="image height, if neither the file nor the images give it")
 
-    def ball_args(q):
-        q.add_argument("--capture", metavar="DIR", help="capture folder whose camera block is used")
-        q.add_argument("--camera", metavar="JSON", help="a JSON file holding a camera block (instead of --capture)")
-        g = q.add_mutually_exclusive_group()
-        g.add_argument("--ball-photo", metavar="FILE", help="photo in which the ball stands out from the background "
-                       "(default: look for it in the mean of the photos)")
-        g.add_argument("--ball", metavar="U,V,R", help="ball image centre and radius in pixels")
-        q.add_argument("--ball-radius", type=float, help="pinhole: ball radius in stage units (default 1)")
-        q.add_argument("--dark", metavar="FILE", help="dark frame subtracted from every photo")
 
+def _ball_args(q) -> None:
+    q.add_argument("--capture", metavar="DIR", help="capture folder whose camera block is used")
+    q.add_argument("--camera", metavar="JSON", help="a JSON file holding a camera block (instead of --capture)")
+    g = q.add_mutually_exclusive_group()
+    g.add_argument("--ball-photo", metavar="FILE", help="photo in which the ball stands out from the background "
+                   "(default: look for it in the mean of the photos)")
+    g.add_argument("--ball", metavar="U,V,R", help="ball image centre and radius in pixels")
+    q.add_argument("--ball-radius", type=float, help="pinhole: ball radius in stage units (default 1)")
+    q.add_argument("--dark", metavar="FILE", help="dark frame subtracted from every photo")
+
+
+def _add_leds_parser(sub) -> None:
     l = sub.add_parser("leds", help="LED directions from mirror-ball photos -> lights.csv")
     l.add_argument("photos", nargs="*", metavar="PHOTO", help="one photo per LED, in LED order")
-    ball_args(l)
+    _ball_args(l)
     l.add_argument("--out", required=True, metavar="CSV", help="lights.csv to write")
     l.add_argument("--report", metavar="JSON", help="write the full report as JSON")
     l.add_argument("--layout", metavar="CSV", help="approximate layout (lights.csv): residuals, fallback rows, "
@@ -87,9 +97,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     l.add_argument("--white-normal", metavar="X,Y,Z", help="normal of the white reference (default: the view axis)")
     l.add_argument("--weights", choices=("voronoi", "uniform"), default="voronoi", help="solid-angle model")
 
+
+def _add_emitter_parsers(sub) -> None:
     d = sub.add_parser("lcd", help="LCD / dome direction map from structured light on the mirror ball")
     d.add_argument("photos", nargs="+", metavar="PHOTO", help="photos in the order of the sequence's names")
-    ball_args(d)
+    _ball_args(d)
     d.add_argument("--sequence", required=True, metavar="JSON", help="seq.json written by 'calib patterns'")
     d.add_argument("--out", required=True, metavar="NPZ", help="direction map to write")
     d.add_argument("--geometry", choices=("plane", "sphere", "infinite"), default="plane")
@@ -119,7 +131,6 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     gy.add_argument("--spacing-deg", type=float, help="target spacing in degrees")
     y.add_argument("--method", choices=("fibonacci", "icosphere"), default="fibonacci")
     y.add_argument("--out", required=True, metavar="CSV")
-    return p
 
 
 # ------------------------------------------------------------------------------------------------- helpers
@@ -243,6 +254,32 @@ def _capture_image_size(p: Path, data: dict):
     return None, None
 
 
+def _camera_size(args, cal: dict, src: str, p: Path, data: dict, old: dict):
+    """``(width, height, note)`` of the imported camera: the file's size, else ``--width/--height``, checked
+    against the capture's images (which win), else the capture's old camera block."""
+    for name, a, b in (("width", args.width, cal["width"]), ("height", args.height, cal["height"])):
+        if a is not None and b is not None and a != b:
+            raise CalibrationError(f"--{name} {a} disagrees with {src}'s image {name} {b}")
+    w = cal["width"] if cal["width"] is not None else args.width
+    h = cal["height"] if cal["height"] is not None else args.height
+    img, note = _capture_image_size(p, data)
+    if img is not None:
+        iw, ih, f = img
+        if (w is not None and w != iw) or (h is not None and h != ih):
+            said = f"{w if w is not None else '?'}x{h if h is not None else '?'}"
+            given = "--width/--height" if cal["width"] is None and cal["height"] is None else src
+            raise CalibrationError(f"{given}: the camera is for {said} images but the capture's images are "
+                                   f"{iw}x{ih} ({f}); calibrate at the capture's resolution")
+        w, h = iw, ih
+    if w is None:
+        w = old.get("width")
+    if h is None:
+        h = old.get("height")
+    if w is None or h is None:
+        raise CalibrationError(f"{src}: no image size in the file or the capture; pass --width and --height")
+    return w, h, note
+
+
 def _run_camera(args) -> int:
     from ..calib.camera import PinholeCamera, pose_in_stage, read_opencv_calibration
 
@@ -267,26 +304,7 @@ def _run_camera(args) -> int:
     p = _capture_json(args.capture)
     data = _read_json(p)
     old = data.get("camera") if isinstance(data.get("camera"), dict) else {}
-    for name, a, b in (("width", args.width, cal["width"]), ("height", args.height, cal["height"])):
-        if a is not None and b is not None and a != b:
-            raise CalibrationError(f"--{name} {a} disagrees with {src}'s image {name} {b}")
-    w = cal["width"] if cal["width"] is not None else args.width
-    h = cal["height"] if cal["height"] is not None else args.height
-    img, note = _capture_image_size(p, data)
-    if img is not None:
-        iw, ih, f = img
-        if (w is not None and w != iw) or (h is not None and h != ih):
-            said = f"{w if w is not None else '?'}x{h if h is not None else '?'}"
-            given = "--width/--height" if cal["width"] is None and cal["height"] is None else src
-            raise CalibrationError(f"{given}: the camera is for {said} images but the capture's images are "
-                                   f"{iw}x{ih} ({f}); calibrate at the capture's resolution")
-        w, h = iw, ih
-    if w is None:
-        w = old.get("width")
-    if h is None:
-        h = old.get("height")
-    if w is None or h is None:
-        raise CalibrationError(f"{src}: no image size in the file or the capture; pass --width and --height")
+    w, h, note = _camera_size(args, cal, src, p, data, old)
     block = {"model": "pinhole", "width": int(w), "height": int(h), "K": cal["K"]}
     if cal["distortion"] is not None:
         block["distortion"] = cal["distortion"]

@@ -80,23 +80,16 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
-def run(args: argparse.Namespace) -> int:
-    from .. import patterns as P
-    from ..calib.leds import geodesic_layout
-    from ..io.capture import load_led_emitter
-    from ..sim import CameraNoise, Material, QuadratureRule, plane_scene, simulate_capture, sphere_scene
-    from ..sim.capture_writer import write_capture
+def _material(args: argparse.Namespace):
+    """The :class:`~roughtorch.sim.Material` of ``--brdf``, ``--alpha``, ``--param``, ``--diffuse``..."""
+    from ..brdf import MODELS
+    from ..sim import Material
 
-    t0 = time.perf_counter()
-    if args.size < 1 or args.size > 8192:
-        raise RoughtorchError(f"--size {args.size}: expected 1..8192 pixels")
     alpha = parse_floats(args.alpha, "--alpha", (1, 2))
     if any(a <= 0 for a in alpha):
         raise RoughtorchError(f"--alpha {args.alpha!r}: expected positive roughness")
     au, av = alpha[0], alpha[-1]
     params: dict[str, float] = {}
-    from ..brdf import MODELS
-
     validate_choice(args.brdf, sorted(MODELS), "--brdf")
     if "alpha_u" in MODELS[args.brdf].params:
         params.update(alpha_u=au, alpha_v=av)
@@ -115,10 +108,23 @@ def run(args: argparse.Namespace) -> int:
     missing = sorted(set(MODELS[args.brdf].params) - set(params))
     if missing:
         raise RoughtorchError(f"--brdf {args.brdf}: missing parameter(s) {missing}: give --param NAME=VALUE")
-    material = Material(brdf=args.brdf, params=params,
-                        diffuse_albedo=parse_floats(args.diffuse, "--diffuse", (3,)),
-                        specular_albedo=parse_floats(args.specular, "--specular", (3,)),
-                        tangent_angle=math.radians(args.tangent_angle))
+    return Material(brdf=args.brdf, params=params,
+                    diffuse_albedo=parse_floats(args.diffuse, "--diffuse", (3,)),
+                    specular_albedo=parse_floats(args.specular, "--specular", (3,)),
+                    tangent_angle=math.radians(args.tangent_angle))
+
+
+def run(args: argparse.Namespace) -> int:
+    from .. import patterns as P
+    from ..calib.leds import geodesic_layout
+    from ..io.capture import load_led_emitter
+    from ..sim import CameraNoise, QuadratureRule, plane_scene, simulate_capture, sphere_scene
+    from ..sim.capture_writer import write_capture
+
+    t0 = time.perf_counter()
+    if args.size < 1 or args.size > 8192:
+        raise RoughtorchError(f"--size {args.size}: expected 1..8192 pixels")
+    material = _material(args)
     if not -89.0 <= args.view_angle <= 89.0:
         raise RoughtorchError(f"--view-angle {args.view_angle}: expected degrees in [-89, 89]")
     va = math.radians(args.view_angle)

@@ -464,6 +464,106 @@ def parse_manifest(data: Any, *, file: str | Path = "capture.json", root: str | 
         raise _err(f"invalid manifest ({type(e).__name__}: {e})", file) from None
 
 
+def _image_entries(images: list, file: Path, root: Path, check_files: bool, lights: LEDEmitter | None,
+                   lights_file: Path | None) -> list[ImageEntry]:
+    """The ``images[]`` entries (schema-valid) resolved: file, pattern (with gain) or LED, polarization, exposure."""
+    entries: list[ImageEntry] = []
+    for i, d in enumerate(images):
+        fld = f"images[{i}]"
+        path = _resolve(root, d["file"], file, f"{fld}.file", must_exist=check_files)
+        pattern = None
+        light = None
+        if "pattern" in d:
+            try:
+                pattern = parse_pattern(d["pattern"])
+                if "gain" in d:
+                    pattern = pattern.scaled(float(d["gain"]))
+            except PatternError as e:
+                raise _err(str(e), file, f"{fld}.pattern") from None
+        else:
+            light = int(d["light"])
+            if lights is None:
+                raise _err("a one-light-at-a-time entry needs the top-level \"lights\" CSV", file, f"{fld}.light")
+            if light >= len(lights):
+                raise _err(f"LED index {light} out of range: {lights_file} has {len(lights)} LEDs (0..{len(lights) - 1})",
+                           file, f"{fld}.light")
+            if "gain" in d:
+                raise _err("gain applies to patterns only, not to one-light-at-a-time entries", file, f"{fld}.gain")
+        pol = _polarization(d["polarization"], file, f"{fld}.polarization")
+        exposure = float(d.get("exposure", 1.0))
+        if not math.isfinite(exposure) or exposure <= 0:
+            raise _err(f"expected a positive finite exposure, got {d.get('exposure')!r}", file, f"{fld}.exposure")
+        entries.append(ImageEntry(i, path, d["file"], pattern, light, pol, exposure))
+    return entries
+
+
+def _conditions(entries: list[ImageEntry], olat: bool, file: Path) -> list[Condition]:
+    """Images grouped into conditions (one per pattern, or per LED for OLAT), each a pair, a series or "none"."""
+    groups: dict[tuple, list[ImageEntry]] = {}
+    for e in entries:
+        key = ("light", e.light) if olat else _pattern_key(e.pattern)  # type: ignore[arg-type]
+        groups.setdefault(key, []).append(e)
+    conditions = [
+        _group_condition(k, None if olat else es[0].pattern, es[0].light if olat else None, es, file)
+        for k, es in groups.items()
+    ]
+    if olat:
+        ref = conditions[0]
+        for c in conditions[1:]:
+            if [g.key for g in c.groups] != [g.key for g in ref.groups]:
+                raise _err(f"light {c.light} has polarizations {[g.key for g in c.groups]}, expected "
+                           f"{[g.key for g in ref.groups]} like light {ref.light}: every LED of an OLAT capture needs "
+                           "the same polarizations", file, f"{c.entries[0].field}.polarization")
+    if len({c.mode == "none" for c in conditions}) > 1:
+        c = next(c for c in conditions if c.mode == "none")
+        raise _err("some conditions are unpolarized (\"none\") and others polarized: expected one kind for the "
+                   "whole capture", file, f"{c.entries[0].field}.polarization")
+    return conditions
+
+
+def _dark_frames(spec, entries: list[ImageEntry], file: Path, root: Path, check_files: bool
+                 ) -> Path | dict[str, Path]:
+    """The ``dark`` field: one frame, or one per polarization key covering every image's polarization."""
+    if isinstance(spec, str):
+        dark = _resolve(root, spec, file, "dark", must_exist=check_files)
+    else:
+        dark = {}
+        for k, rel in spec.items():
+            try:
+                key = k if k in POLARIZATIONS else polarization_key(float(k))
+            except ValueError:
+                raise _err(f"expected a polarization key (\"cross\", \"parallel\", \"none\" or an angle), got {k!r}",
+                           file, f"dark.{k}") from None
+            dark[key] = _resolve(root, rel, file, f"dark.{k}", must_exist=check_files)
+        for e in entries:
+            if not any(k in dark for k in _dark_keys(e.polarization)):
+                raise _err(f"no dark frame for polarization {polarization_key(e.polarization)!r} "
+                           f"(used by {e.field}); expected keys {sorted(dark)} to cover every polarization",
+                           file, "dark")
+    return dark
+
+
+def _manifest_warnings(camera, setup: str, coverage: float | None, lights: LEDEmitter | None, olat: bool,
+                       entries: list[ImageEntry], conditions: list[Condition]) -> list[str]:
+    """Non-fatal findings copied into the fit report (ignored camera fields, unflagged cones, unused LEDs...)."""
+    warnings: list[str] = []
+    if camera.ignored_fields:
+        warnings.append(f"camera: unknown field(s) {list(camera.ignored_fields)} ignored")
+    if setup in LIMITED_SETUPS and coverage is None:
+        warnings.append(f"setup {setup!r} without coverage_deg: pixels whose lobe leaves the emitter cone are not flagged")
+    if lights is not None and olat:
+        used = {e.light for e in entries}
+        unused = len(lights) - len(used)
+        if unused:
+            warnings.append(f"{unused} of {len(lights)} LEDs have no image: the synthesized patterns omit them")
+    for c in conditions:
+        for g in c.groups:
+            exps = [e.exposure for e in g.entries]
+            if len(exps) != len(set(exps)):
+                warnings.append(f"condition {c.name!r} ({g.key}): repeated exposures {exps} are averaged")
+    return warnings
+
+
 def _parse_manifest(data: Any, file: Path, root: Path, check_files: bool) -> Capture:
     if not isinstance(data, dict):
         raise _err(f"expected a JSON object at the top level, got {type(data).__name__}", file, "$")
@@ -492,33 +592,7 @@ def _parse_manifest(data: Any, file: Path, root: Path, check_files: bool) -> Cap
     mask = _resolve(root, data["mask"], file, "mask", must_exist=check_files) if "mask" in data else None
     reference = _reference(data["reference"], width, height, file) if "reference" in data else None
 
-    entries: list[ImageEntry] = []
-    for i, d in enumerate(data["images"]):
-        fld = f"images[{i}]"
-        path = _resolve(root, d["file"], file, f"{fld}.file", must_exist=check_files)
-        pattern = None
-        light = None
-        if "pattern" in d:
-            try:
-                pattern = parse_pattern(d["pattern"])
-                if "gain" in d:
-                    pattern = pattern.scaled(float(d["gain"]))
-            except PatternError as e:
-                raise _err(str(e), file, f"{fld}.pattern") from None
-        else:
-            light = int(d["light"])
-            if lights is None:
-                raise _err("a one-light-at-a-time entry needs the top-level \"lights\" CSV", file, f"{fld}.light")
-            if light >= len(lights):
-                raise _err(f"LED index {light} out of range: {lights_file} has {len(lights)} LEDs (0..{len(lights) - 1})",
-                           file, f"{fld}.light")
-            if "gain" in d:
-                raise _err("gain applies to patterns only, not to one-light-at-a-time entries", file, f"{fld}.gain")
-        pol = _polarization(d["polarization"], file, f"{fld}.polarization")
-        exposure = float(d.get("exposure", 1.0))
-        if not math.isfinite(exposure) or exposure <= 0:
-            raise _err(f"expected a positive finite exposure, got {d.get('exposure')!r}", file, f"{fld}.exposure")
-        entries.append(ImageEntry(i, path, d["file"], pattern, light, pol, exposure))
+    entries = _image_entries(data["images"], file, root, check_files, lights, lights_file)
 
     olat_entries = [e for e in entries if e.light is not None]
     olat = bool(olat_entries)
@@ -527,60 +601,11 @@ def _parse_manifest(data: Any, file: Path, root: Path, check_files: bool) -> Cap
         raise _err("capture mixes one-light-at-a-time (light) entries with pattern entries: expected one kind only",
                    file, f"{first.field}.pattern")
 
-    groups: dict[tuple, list[ImageEntry]] = {}
-    for e in entries:
-        key = ("light", e.light) if olat else _pattern_key(e.pattern)  # type: ignore[arg-type]
-        groups.setdefault(key, []).append(e)
-    conditions = [
-        _group_condition(k, None if olat else es[0].pattern, es[0].light if olat else None, es, file)
-        for k, es in groups.items()
-    ]
-    if olat:
-        ref = conditions[0]
-        for c in conditions[1:]:
-            if [g.key for g in c.groups] != [g.key for g in ref.groups]:
-                raise _err(f"light {c.light} has polarizations {[g.key for g in c.groups]}, expected "
-                           f"{[g.key for g in ref.groups]} like light {ref.light}: every LED of an OLAT capture needs "
-                           "the same polarizations", file, f"{c.entries[0].field}.polarization")
-    if len({c.mode == "none" for c in conditions}) > 1:
-        c = next(c for c in conditions if c.mode == "none")
-        raise _err("some conditions are unpolarized (\"none\") and others polarized: expected one kind for the "
-                   "whole capture", file, f"{c.entries[0].field}.polarization")
+    conditions = _conditions(entries, olat, file)
 
-    dark: Path | dict[str, Path] | None = None
-    if "dark" in data:
-        if isinstance(data["dark"], str):
-            dark = _resolve(root, data["dark"], file, "dark", must_exist=check_files)
-        else:
-            dark = {}
-            for k, rel in data["dark"].items():
-                try:
-                    key = k if k in POLARIZATIONS else polarization_key(float(k))
-                except ValueError:
-                    raise _err(f"expected a polarization key (\"cross\", \"parallel\", \"none\" or an angle), got {k!r}",
-                               file, f"dark.{k}") from None
-                dark[key] = _resolve(root, rel, file, f"dark.{k}", must_exist=check_files)
-            for e in entries:
-                if not any(k in dark for k in _dark_keys(e.polarization)):
-                    raise _err(f"no dark frame for polarization {polarization_key(e.polarization)!r} "
-                               f"(used by {e.field}); expected keys {sorted(dark)} to cover every polarization",
-                               file, "dark")
+    dark = _dark_frames(data["dark"], entries, file, root, check_files) if "dark" in data else None
 
-    warnings: list[str] = []
-    if camera.ignored_fields:
-        warnings.append(f"camera: unknown field(s) {list(camera.ignored_fields)} ignored")
-    if setup in LIMITED_SETUPS and coverage is None:
-        warnings.append(f"setup {setup!r} without coverage_deg: pixels whose lobe leaves the emitter cone are not flagged")
-    if lights is not None and olat:
-        used = {e.light for e in entries}
-        unused = len(lights) - len(used)
-        if unused:
-            warnings.append(f"{unused} of {len(lights)} LEDs have no image: the synthesized patterns omit them")
-    for c in conditions:
-        for g in c.groups:
-            exps = [e.exposure for e in g.entries]
-            if len(exps) != len(set(exps)):
-                warnings.append(f"condition {c.name!r} ({g.key}): repeated exposures {exps} are averaged")
+    warnings = _manifest_warnings(camera, setup, coverage, lights, olat, entries, conditions)
     extra = {k: v for k, v in data.items() if k not in capture_schema()["properties"]}
     return Capture(
         path=file, root=root, manifest=data, setup=setup, camera=camera, width=width, height=height,

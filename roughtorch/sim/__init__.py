@@ -1,6 +1,12 @@
-"""Physically based capture simulator (issue 3): scenes, exact per-pixel reflectance moments by quadrature,
+"""Physically based capture simulator: scenes, exact per-pixel reflectance moments by quadrature,
 pattern responses by linearity, polarization, camera noise, OLAT, and capture-format v1 output with
 ground truth.  See :func:`simulate_capture` and :func:`write_capture`.
+
+References:
+    * A. Ghosh, T. Chen, P. Peers, C. A. Wilson, P. Debevec. "Estimating Specular Roughness and Anisotropy
+      from Second Order Spherical Gradient Illumination". Computer Graphics Forum (EGSR) 28(4), 2009.
+    * W.-C. Ma, T. Hawkins, P. Peers, C.-F. Chabert, M. Weiss, P. Debevec. "Rapid Acquisition of Specular and
+      Diffuse Normal Maps from Polarized Spherical Gradient Illumination". EGSR 2007.
 """
 from __future__ import annotations
 

@@ -15,6 +15,10 @@ Layout of ``out_dir``::
       ground_truth.json   scene, material, emitter, quadrature and noise settings
 
 ``coverage_deg`` is written for cone emitters (``lcd_panel``/``reflective_dome``).
+
+References:
+    * A. Ghosh, T. Chen, P. Peers, C. A. Wilson, P. Debevec. "Estimating Specular Roughness and Anisotropy
+      from Second Order Spherical Gradient Illumination". Computer Graphics Forum (EGSR) 28(4), 2009.
 """
 from __future__ import annotations
 

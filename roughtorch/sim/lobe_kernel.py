@@ -44,6 +44,14 @@ paths (each ~20-50x slower per element on x86).  Only a pixel whose lobe lies en
 (true ``M0`` below ``e^cut``) sees it, as an absolute ``M0`` of that order.
 
 The working precision ``dtype`` (float32 by default) applies to the per-node arithmetic only.
+
+References:
+    * B. Walter. "Notes on the Ward BRDF". Technical Report PCG-05-06, Cornell University, 2005.
+    * B. Walter, S. R. Marschner, H. Li, K. E. Torrance. "Microfacet Models for Refraction through Rough
+      Surfaces". EGSR 2007.
+    * E. Heitz. "Understanding the Masking-Shadowing Function in Microfacet-Based BRDFs". JCGT 3(2), 2014.
+    * T. Duff, J. Burgess, P. Christensen, C. Hery, A. Kensler, M. Liani, R. Villemin. "Building an
+      Orthonormal Basis, Revisited". JCGT 6(1), 2017.
 """
 from __future__ import annotations
 
@@ -220,6 +228,38 @@ def _microfacet(bk: _Block, m: torch.Tensor, p: torch.Tensor, wn: torch.Tensor, 
     return d.div_(li.add_(bk.lam_o1)).div_(cos_i).mul_(wn.clamp_min(0.0))
 
 
+def _radial_nodes(nr: int, dtype: torch.dtype, dev) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Radial nodes ``x = 1 - (1 - u)^2`` (``dtype``) of ``nr`` Gauss-Legendre ``u`` on [0, 1], the float64
+    weights ``g = w_u dx/du`` and ``log g`` (``dtype``)."""
+    gx, gw = gauss_legendre01(nr)
+    u = torch.tensor(gx, dtype=torch.float64, device=dev)
+    x = (1 - (1 - u) ** 2).to(dtype)
+    g = torch.tensor(gw, dtype=torch.float64, device=dev) * 2 * (1 - u)  # w_u dx/du
+    return x, g, g.log().to(dtype)
+
+
+def _local_moments(S: torch.Tensor, trig: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Local-frame ``(M0 (B,), M1 (B, 3), M2 (B, 3, 3))`` from the node sums ``S (B, 5, A)`` of
+    ``q x (1, p, m, p m, m^2)`` per azimuth and ``trig (A, 5) = (cos, sin, cos^2, cos sin, sin^2)``."""
+    S0, Sp, Sm, Spm, Smm = S.unbind(1)
+    Spp = Sm - Smm  # p^2 = m (1 - m)
+    l0 = S0.sum(-1)
+    a_s = (2.0 * Sp) @ trig[:, :2]  # sin(rho) (cos, sin)
+    a_ss = (4.0 * Spp) @ trig[:, 2:]  # sin^2(rho) (cos^2, cos sin, sin^2)
+    a_sc = (2.0 * Sp - 4.0 * Spm) @ trig[:, :2]  # sin(rho) cos(rho) (cos, sin)
+    lz = l0 - 2.0 * Sm.sum(-1)
+    lzz = l0 - 4.0 * Sm.sum(-1) + 4.0 * Smm.sum(-1)
+    l1 = torch.stack([a_s[:, 0], a_s[:, 1], lz], -1)
+    l2 = torch.stack([
+        torch.stack([a_ss[:, 0], a_ss[:, 1], a_sc[:, 0]], -1),
+        torch.stack([a_ss[:, 1], a_ss[:, 2], a_sc[:, 1]], -1),
+        torch.stack([a_sc[:, 0], a_sc[:, 1], lzz], -1),
+    ], -2)
+    return l0, l1, l2
+
+
+# Length (about 80 lines, a quarter of them signature and docstring): node set-up, the block worker and the
+# thread pool share the per-call node arrays; the arithmetic itself is in _Block, _node_sums, _local_moments.
 def lobe_moments(
     model: str,
     centre: torch.Tensor,
@@ -262,11 +302,7 @@ def lobe_moments(
     phi = (torch.arange(na, dtype=f64, device=dev) + 0.5) * (2 * math.pi / na)
     cosphi, sinphi = torch.cos(phi), torch.sin(phi)
     trig = torch.stack([cosphi, sinphi, cosphi * cosphi, cosphi * sinphi, sinphi * sinphi], -1)  # (A, 5)
-    gx, gw = gauss_legendre01(nr)
-    u = torch.tensor(gx, dtype=f64, device=dev)
-    x = (1 - (1 - u) ** 2).to(dtype)
-    g = torch.tensor(gw, dtype=f64, device=dev) * 2 * (1 - u)  # w_u dx/du
-    log_g = g.log().to(dtype)
+    x, g, log_g = _radial_nodes(nr, dtype, dev)
     n_int = 1 if cone_axis is None else 2
     nodes = n_int * na * nr
     if dev.type == "cpu":
@@ -288,21 +324,7 @@ def lobe_moments(
             sl = slice(s0, min(s0 + sub, rows.stop - rows.start))
             part = bk.rows(sl)
             sums.append(_node_sums(part, x, log_g, hs_all[sl]))
-        S = torch.cat(sums, 0)  # (B, 5, A): sums of q x (1, p, m, p m, m^2)
-        S0, Sp, Sm, Spm, Smm = S.unbind(1)
-        Spp = Sm - Smm  # p^2 = m (1 - m)
-        l0 = S0.sum(-1)
-        a_s = (2.0 * Sp) @ trig[:, :2]  # sin(rho) (cos, sin)
-        a_ss = (4.0 * Spp) @ trig[:, 2:]  # sin^2(rho) (cos^2, cos sin, sin^2)
-        a_sc = (2.0 * Sp - 4.0 * Spm) @ trig[:, :2]  # sin(rho) cos(rho) (cos, sin)
-        lz = l0 - 2.0 * Sm.sum(-1)
-        lzz = l0 - 4.0 * Sm.sum(-1) + 4.0 * Smm.sum(-1)
-        l1 = torch.stack([a_s[:, 0], a_s[:, 1], lz], -1)
-        l2 = torch.stack([
-            torch.stack([a_ss[:, 0], a_ss[:, 1], a_sc[:, 0]], -1),
-            torch.stack([a_ss[:, 1], a_ss[:, 2], a_sc[:, 1]], -1),
-            torch.stack([a_sc[:, 0], a_sc[:, 1], lzz], -1),
-        ], -2)
+        l0, l1, l2 = _local_moments(torch.cat(sums, 0), trig)
         s1, s2 = local_to_stage(c64[rows], l1, l2)
         return rows, l0, s1, s2
 

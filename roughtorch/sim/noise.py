@@ -12,6 +12,10 @@ Model (per pixel and channel, ``x`` the noiseless image value in radiance units 
 The quantisation step in stored units is ``full_well / gain / (2^bits - 1)``; stored values are saturated
 at ``full_well / gain``.  Randomness comes from a seeded :class:`torch.Generator`, so a capture is
 reproducible; Poisson and normal draws are taken in float64 on the CPU generator.
+
+References:
+    * G. E. Healey, R. Kondepudy. "Radiometric CCD Camera Calibration and Noise Estimation". IEEE TPAMI
+      16(3), 1994.
 """
 from __future__ import annotations
 

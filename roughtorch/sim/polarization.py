@@ -12,6 +12,12 @@ so ``phi_s = 0`` means *parallel* at ``theta = 0`` and *cross* at ``theta = 90 d
     none     = D + S      (no camera polarizer).
 
 ``extinction`` is the polarizer's extinction ratio (transmission of the aligned over the crossed state).
+
+References:
+    * W.-C. Ma, T. Hawkins, P. Peers, C.-F. Chabert, M. Weiss, P. Debevec. "Rapid Acquisition of Specular and
+      Diffuse Normal Maps from Polarized Spherical Gradient Illumination". EGSR 2007.
+    * A. Ghosh, T. Chen, P. Peers, C. A. Wilson, P. Debevec. "Estimating Specular Roughness and Anisotropy
+      from Second Order Spherical Gradient Illumination". Computer Graphics Forum (EGSR) 28(4), 2009.
 """
 from __future__ import annotations
 

@@ -40,6 +40,14 @@ edge crosses the lobe the azimuthal integrand has kinks and the error becomes al
 Moments are accumulated in the local frame ``(e1, e2, c)`` (no cancellation between ``c c^T`` and the
 small covariance, so float32 keeps ~1e-6 relative accuracy of sigma) and rotated to the stage frame in
 float64.
+
+References:
+    * T. Duff, J. Burgess, P. Christensen, C. Hery, A. Kensler, M. Liani, R. Villemin. "Building an
+      Orthonormal Basis, Revisited". JCGT 6(1), 2017.
+    * P. J. Davis, P. Rabinowitz. *Methods of Numerical Integration*, 2nd ed. Academic Press, 1984
+      (Gauss-Legendre rules).
+    * L. N. Trefethen, J. A. C. Weideman. "The Exponentially Convergent Trapezoidal Rule". SIAM Review 56(3),
+      2014.
 """
 from __future__ import annotations
 

@@ -6,7 +6,7 @@ directions ``w`` (stage frame, away from the surface) are
     R_s(w) = f_spec(w, v) max(0, n.w)        (specular, times the specular albedo RGB)
     R_d(w) = max(0, n.w) / pi                (Lambertian, times the diffuse albedo RGB)
 
-and their moments ``M0 = int R``, ``M1 = int w R``, ``M2 = int w w^T R`` (paper eqs. 4-6, design notes)
+and their moments ``M0 = int R``, ``M1 = int w R``, ``M2 = int w w^T R`` (paper eqs. 4-6)
 are taken over the emitter's support:
 
 * continuous sphere: the specular part by the quadrature of :mod:`.quadrature` around the mirror
@@ -22,6 +22,14 @@ are taken over the emitter's support:
   holds exactly.
 
 Per-pixel work runs on the masked pixels only, vectorised over pixels and nodes (chunks bound memory).
+
+References:
+    * A. Ghosh, T. Chen, P. Peers, C. A. Wilson, P. Debevec. "Estimating Specular Roughness and Anisotropy
+      from Second Order Spherical Gradient Illumination". Computer Graphics Forum (EGSR) 28(4), 2009.
+    * W.-C. Ma, T. Hawkins, P. Peers, C.-F. Chabert, M. Weiss, P. Debevec. "Rapid Acquisition of Specular and
+      Diffuse Normal Maps from Polarized Spherical Gradient Illumination". EGSR 2007.
+    * T. Duff, J. Burgess, P. Christensen, C. Hery, A. Kensler, M. Liani, R. Villemin. "Building an
+      Orthonormal Basis, Revisited". JCGT 6(1), 2017.
 """
 from __future__ import annotations
 
@@ -250,6 +258,71 @@ def _led_sum(R: torch.Tensor, dirs: torch.Tensor, weights: torch.Tensor):
     return wR.sum(-1), wR @ dirs, torch.einsum("pn,ni,nj->pij", wR, dirs, dirs)
 
 
+def _led_samples(emitter: LEDEmitter, led_radius: float, n: torch.Tensor
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Sample directions ``(N * K, 3)`` over the ``N`` LEDs' disks (``K`` per LED; the LED itself for point
+    LEDs, ``led_radius = 0``), the ``K`` sample weights of one disk (both in ``n``'s dtype), and the Lambertian
+    response ``(Np, N)`` float64 of the pixels with normals ``n (Np, 3)`` to each LED."""
+    dirs64 = emitter.directions
+    dtype = n.dtype
+    if led_radius > 0:
+        loc, sw = disk_rule(led_radius)
+        e1, e2 = branchless_onb(dirs64)
+        sub = loc[None, :, 0:1] * e1[:, None] + loc[None, :, 1:2] * e2[:, None] + loc[None, :, 2:3] * dirs64[:, None]
+    else:
+        sub, sw = dirs64[:, None, :], torch.ones(1, dtype=torch.float64)
+    sub_d, sw_d = sub.reshape(-1, 3).to(dtype), sw.to(dtype)
+    cosl = (n @ sub_d.T).clamp_min(0.0)  # (Np, N*K)
+    diff_led = ((cosl / math.pi).reshape(n.shape[0], dirs64.shape[0], -1) * sw_d).sum(-1).to(torch.float64)
+    return sub_d, sw_d, diff_led
+
+
+def _led_responses(R: Callable, rows: int, sub_d: torch.Tensor, sw_d: torch.Tensor, N: int,
+                   rule: QuadratureRule) -> torch.Tensor:
+    """``(rows, N)`` float64 cosine-weighted reflectance ``R`` averaged over each LED's disk samples, in chunks
+    of about as many BRDF evaluations as one chunk of the continuous rule."""
+    K = sw_d.shape[0]
+    chunk = max(1, rule.chunk * rule.n_radial * rule.n_azimuth // max(1, N * K))
+    out = torch.zeros(rows, N, dtype=torch.float64)
+    for s0 in range(0, rows, chunk):
+        idx = torch.arange(s0, min(s0 + chunk, rows))
+        vals = R(sub_d[None].expand(idx.shape[0], -1, -1), idx)
+        out[idx] = (vals.reshape(-1, N, K) * sw_d).sum(-1).to(torch.float64)
+    return out
+
+
+def _diffuse_moments(emitter: Emitter, n: torch.Tensor, n64: torch.Tensor, rule: QuadratureRule):
+    """Lambertian ``(M0, M1, M2)`` of every pixel: closed form over the sphere, quadrature under a cone."""
+    if isinstance(emitter, ConeEmitter):
+        npix = n.shape[0]
+        axis = emitter.axis.to(n.dtype)[None].expand(npix, 3)
+
+        def Rd(w: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+            return (w * n[idx][:, None, :]).sum(-1).clamp_min(0.0) / math.pi
+
+        return integrate_moments(Rd, n, n, torch.ones(npix, dtype=n.dtype), rule, axis, emitter.cos_half)
+    if isinstance(emitter, ContinuousEmitter) or type(emitter) is Emitter:
+        return _diffuse_analytic(n64)
+    raise RoughtorchError(f"emitter: expected a ContinuousEmitter, ConeEmitter or LEDEmitter, got "
+                          f"{type(emitter).__name__}")
+
+
+def _cosine_weighted(fn: Callable, ns: torch.Tensor, vs: torch.Tensor, ts: torch.Tensor,
+                     pk: Mapping[str, torch.Tensor]) -> Callable:
+    """``R(w, idx)``: the BRDF ``fn`` times ``max(0, n . w)`` at directions ``w (len(idx), M, 3)`` of the pixel
+    rows ``idx`` (normals ``ns``, views ``vs``, tangents ``ts``, parameters ``pk``, all per row)."""
+
+    def R(w: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        nn_ = ns[idx][:, None, :]
+        f = fn(w, vs[idx][:, None, :], nn_, ts[idx][:, None, :], **{q: p[idx][:, None] for q, p in pk.items()})
+        return f * (w * nn_).sum(-1).clamp_min(0.0)
+
+    return R
+
+
+# Length (about 85 lines, a fifth of them signature and docstring): the loop over BRDF models shares a dozen
+# per-pixel arrays between its three paths (fused kernel, LED sums, generic quadrature), which read best side by
+# side; the steps that stand alone are the helpers above.
 def reflectance_moments(
     scene: Scene,
     material: Material,
@@ -275,9 +348,8 @@ def reflectance_moments(
     if not (0.0 <= led_radius < math.pi / 2):
         raise RoughtorchError(f"led_radius: expected radians in [0, pi/2), got {led_radius!r}")
     index = torch.nonzero(scene.mask.reshape(-1), as_tuple=False)[:, 0]
-    n64 = _flat(scene.normal, index)
-    v64 = _flat(scene.view, index)
-    t64 = _flat(scene.with_tangent_angle(material.tangent_angle).tangent, index)
+    n64, v64, t64 = (_flat(x, index) for x in (scene.normal, scene.view,
+                                                 scene.with_tangent_angle(material.tangent_angle).tangent))
     models = material.models()
     labels = _model_labels(material, scene, index, len(models))
     params64 = _pixel_params(material, scene, index)
@@ -293,61 +365,37 @@ def reflectance_moments(
     is_led = isinstance(emitter, LEDEmitter)
     spec_led = diff_led = None
     if is_led:
-        dirs64 = emitter.directions
-        wts64 = emitter.weights
-        if led_radius > 0:
-            loc, sw = disk_rule(led_radius)
-            e1, e2 = branchless_onb(dirs64)
-            sub = loc[None, :, 0:1] * e1[:, None] + loc[None, :, 1:2] * e2[:, None] + loc[None, :, 2:3] * dirs64[:, None]
-        else:
-            sub, sw = dirs64[:, None, :], torch.ones(1, dtype=torch.float64)
-        N, K = sub.shape[0], sub.shape[1]
-        sub_d, sw_d = sub.reshape(-1, 3).to(dtype), sw.to(dtype)
+        sub_d, sw_d, diff_led = _led_samples(emitter, led_radius, n)
+        N = emitter.directions.shape[0]
         spec_led = torch.zeros(npix, N, dtype=torch.float64)
-        cosl = (n @ sub_d.T).clamp_min(0.0)  # (Np, N*K)
-        diff_led = ((cosl / math.pi).reshape(npix, N, K) * sw_d).sum(-1).to(torch.float64)
 
     for k, model in enumerate(models):
         fn, accepted, name = resolve_brdf(model)
         sel = torch.nonzero(labels == k, as_tuple=False)[:, 0]
         if sel.numel() == 0:
             continue
-        if accepted is not None:
-            missing = [a for a in _required(model) if a not in params]
-            if missing:
-                raise RoughtorchError(f"brdf {name!r}: missing parameter(s) {missing} in params")
+        missing = [a for a in _required(model) if a not in params] if accepted is not None else []
+        if missing:
+            raise RoughtorchError(f"brdf {name!r}: missing parameter(s) {missing} in params")
         everywhere = sel.shape[0] == npix
 
         def rows(x: torch.Tensor, sel=sel, everywhere=everywhere) -> torch.Tensor:
             return x if everywhere else x[sel]
 
         pk64 = {key: rows(p) for key, p in params64.items() if accepted is None or key in accepted}
-        axis = None
-        cos_half = None
-        if isinstance(emitter, ConeEmitter):
-            axis = emitter.axis.to(torch.float64)[None].expand(sel.shape[0], 3)
-            cos_half = emitter.cos_half
+        cone = isinstance(emitter, ConeEmitter)
+        axis = emitter.axis.to(torch.float64)[None].expand(sel.shape[0], 3) if cone else None
+        cos_half = emitter.cos_half if cone else None
         if not is_led and fused_supported(model, pk64):  # Ward / Beckmann / GGX: local-frame kernel
             spec[0][sel], spec[1][sel], spec[2][sel] = lobe_moments(
                 model, rows(r64), rows(n64), rows(v64), rows(t64), pk64, lobe_scale(pk64, rows(cos_v)), rule, dtype,
                 axis, cos_half)
             continue
         pk = {key: p[sel] for key, p in params.items() if accepted is None or key in accepted}
-        ns, vs, ts = _planar(n[sel]), _planar(v[sel]), _planar(t[sel])
-
-        def R(w: torch.Tensor, idx: torch.Tensor, ns=ns, vs=vs, ts=ts, pk=pk, fn=fn) -> torch.Tensor:
-            nn_ = ns[idx][:, None, :]
-            f = fn(w, vs[idx][:, None, :], nn_, ts[idx][:, None, :], **{q: p[idx][:, None] for q, p in pk.items()})
-            return f * (w * nn_).sum(-1).clamp_min(0.0)
-
+        ns = _planar(n[sel])
+        R = _cosine_weighted(fn, ns, _planar(v[sel]), _planar(t[sel]), pk)
         if is_led:
-            chunk = max(1, rule.chunk * rule.n_radial * rule.n_azimuth // max(1, N * K))
-            out = torch.zeros(sel.shape[0], N, dtype=torch.float64)
-            for s0 in range(0, sel.shape[0], chunk):
-                idx = torch.arange(s0, min(s0 + chunk, sel.shape[0]))
-                vals = R(sub_d[None].expand(idx.shape[0], -1, -1), idx)
-                out[idx] = (vals.reshape(-1, N, K) * sw_d).sum(-1).to(torch.float64)
-            spec_led[sel] = out
+            spec_led[sel] = _led_responses(R, sel.shape[0], sub_d, sw_d, N, rule)
             continue
         scale = lobe_scale(pk64, rows(cos_v)).to(dtype)
         m0, m1, m2 = integrate_moments(R, r64[sel].to(dtype), ns, scale, rule,
@@ -355,19 +403,9 @@ def reflectance_moments(
         spec[0][sel], spec[1][sel], spec[2][sel] = m0, m1, m2
 
     if is_led:
-        spec = list(_led_sum(spec_led, dirs64, wts64))
-        diff = _led_sum(diff_led, dirs64, wts64)
-    elif isinstance(emitter, ConeEmitter):
-        axis = emitter.axis.to(dtype)[None].expand(npix, 3)
-
-        def Rd(w: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-            return (w * n[idx][:, None, :]).sum(-1).clamp_min(0.0) / math.pi
-
-        diff = integrate_moments(Rd, n, n, torch.ones(npix, dtype=dtype), rule, axis, emitter.cos_half)
-    elif isinstance(emitter, ContinuousEmitter) or type(emitter) is Emitter:
-        diff = _diffuse_analytic(n64)
+        spec = list(_led_sum(spec_led, emitter.directions, emitter.weights))
+        diff = _led_sum(diff_led, emitter.directions, emitter.weights)
     else:
-        raise RoughtorchError(f"emitter: expected a ContinuousEmitter, ConeEmitter or LEDEmitter, got "
-                              f"{type(emitter).__name__}")
+        diff = _diffuse_moments(emitter, n, n64, rule)
     return PixelMoments(index, spec[0], spec[1], spec[2], diff[0], diff[1], diff[2],
                         spec_led if keep_led else None, diff_led if keep_led else None)

@@ -13,6 +13,10 @@ view vector ``v``); images are ``(1, C, H, W)``; the camera is a :mod:`roughtorc
 * :func:`maps_scene`: arbitrary per-pixel normal and tangent maps (re-orthonormalised).
 
 Pixels whose ``n . v`` is below ``min_cos_view`` are masked out (grazing views make every model singular).
+
+References:
+    * A. Ghosh, T. Chen, P. Peers, C. A. Wilson, P. Debevec. "Estimating Specular Roughness and Anisotropy
+      from Second Order Spherical Gradient Illumination". Computer Graphics Forum (EGSR) 28(4), 2009.
 """
 from __future__ import annotations
 

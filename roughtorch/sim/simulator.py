@@ -12,6 +12,14 @@ Pipeline (all per-pixel work vectorised; see :mod:`.reflectance` and :mod:`.quad
 4. optional sensor noise (:mod:`.noise`) with a seeded generator.
 
 Images are ``(C=3, H, W)`` in radiance units times the image's exposure (a reader divides by it).
+
+References:
+    * A. Ghosh, T. Chen, P. Peers, C. A. Wilson, P. Debevec. "Estimating Specular Roughness and Anisotropy
+      from Second Order Spherical Gradient Illumination". Computer Graphics Forum (EGSR) 28(4), 2009.
+    * W.-C. Ma, T. Hawkins, P. Peers, C.-F. Chabert, M. Weiss, P. Debevec. "Rapid Acquisition of Specular and
+      Diffuse Normal Maps from Polarized Spherical Gradient Illumination". EGSR 2007.
+    * G. E. Healey, R. Kondepudy. "Radiometric CCD Camera Calibration and Noise Estimation". IEEE TPAMI
+      16(3), 1994.
 """
 from __future__ import annotations
 
