@@ -26,7 +26,7 @@ from roughtorch.calib.structured_light import (
     structured_light_sequence,
 )
 from roughtorch.calib.synthetic import render_emitter_reflection
-from roughtorch.errors import CalibrationError
+from roughtorch.errors import CalibrationError, ChoiceError
 
 We, He = 320, 200
 GAMMA, BLACK = 2.2, 0.02
@@ -220,7 +220,7 @@ def test_decode_errors(scene, tmp_path):
     with pytest.raises(CalibrationError, match="could be decoded"):
         decode(photos[:2] + [photos[0]] * (len(photos) - 2), seq, ball)  # no modulation
     q, valid, _ = decode(photos, seq, ball)
-    with pytest.raises(CalibrationError, match="geometry"):
+    with pytest.raises(ChoiceError, match="geometry"):  # an option string: a choice
         direction_map(ball, q, valid, (We, He), geometry="cylinder")
     with pytest.raises(CalibrationError, match="too few"):
         direction_map(ball, q, torch.zeros_like(valid), (We, He))

@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -213,7 +214,7 @@ def _conditions(text: str):
 def _matrix4(text: str) -> list[list[float]]:
     """``--stage-from-world``: 16 numbers (row-major, commas/blanks), or a file of them (text or JSON)."""
     src = text
-    if Path(text).is_file():
+    if os.path.isfile(text):  # False (no OSError) for a matrix too long to be a file name
         try:
             src = Path(text).read_text(encoding="utf-8")
         except (OSError, UnicodeDecodeError) as err:
