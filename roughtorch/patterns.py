@@ -467,7 +467,12 @@ def parse_pattern_names(text: str) -> tuple[str, ...]:
 
 # --------------------------------------------------------------------------------------------- emitters
 class Emitter:
-    """Where and how an emitter can send light.  ``support(w)`` is the emitted fraction at ``w`` (0 or 1)."""
+    """Where and how an emitter can send light.  ``support(w)`` is the emitted fraction at ``w`` (0 or 1).
+
+    Examples:
+        >>> Emitter().support(torch.zeros(2, 3)).tolist()  # the base class emits everywhere
+        [1.0, 1.0]
+    """
 
     kind: str = "continuous"
 
@@ -476,7 +481,13 @@ class Emitter:
 
 
 class ContinuousEmitter(Emitter):
-    """Ideal emitter over the whole sphere of directions (as in simulation)."""
+    """Ideal emitter over the whole sphere of directions (as in simulation).
+
+    Examples:
+        >>> e = ContinuousEmitter()
+        >>> e.kind, e.support(torch.tensor([[0.0, 0.0, -1.0]])).tolist()
+        ('continuous', [1.0])
+    """
 
     kind = "continuous"
 

@@ -46,7 +46,8 @@ def separate_pair(parallel: torch.Tensor, cross: torch.Tensor) -> tuple[torch.Te
     """``(specular, diffuse) = (parallel - cross, 2 cross)`` for same-shaped tensors.
 
     Examples:
-        >>> specular, diffuse = separate_pair(torch.tensor([0.9]), torch.tensor([0.25]))  # parallel = D/2 + S, cross = D/2
+        >>> # parallel = D/2 + S, cross = D/2
+        >>> specular, diffuse = separate_pair(torch.tensor([0.9]), torch.tensor([0.25]))
         >>> specular, diffuse
         (tensor([0.6500]), tensor([0.5000]))
     """

@@ -13,7 +13,8 @@ near ``h = n``).  Only the specular term (eq. 4) is implemented; the paper's cou
 Fresnel default ``f0 = None`` -> ``F = 1`` (a perfect reflector, so the lobe alone is measured; the
 paper's Fig. 2 setting is ``f0 = 0.1``).  The normalisation gives albedo ~ 1 at normal incidence for
 large exponents; the model is not exactly energy conserving.  At ``wo = n``, isotropic, the albedo is
-``(n - 1 + 2^((1-n)/2)) / (n + 3)`` in closed form (tested); measured, views 0/30/60/85 deg:
+``(n - 1 + 2^((1-n)/2)) / (n + 3)`` in closed form (tested); measured (pinned by ``tests/brdf/test_brdf.py``),
+views 0/30/60/85 deg:
 n = 10: 0.696/0.688/0.613/0.520; n = 100: 0.961/0.934/0.846/0.583.
 Isotropic equivalent of a Beckmann ``alpha``: ``n_u = n_v = 2/alpha^2 - 2`` (Blinn-Phong relation).
 

@@ -16,7 +16,8 @@ Giesen 2009, "Derivation of Phong and Blinn-Phong BRDF normalization factors"::
 * ``"exact"``: ``K = (n + 2)(n + 4) / (8 pi (n + 2^(-n/2)))``, albedo exactly 1 at normal incidence
   (Giesen 2009; the closed form above inverted).
 
-Measured albedo (K = (n+8)/(8 pi)), views 0/30/60/85 deg: n = 10: 1.075/0.865/0.430/0.145;
+Measured albedo (K = (n+8)/(8 pi); pinned by ``tests/brdf/test_brdf.py``), views 0/30/60/85 deg:
+n = 10: 1.075/0.865/0.430/0.145;
 n = 100: 1.018/0.769/0.270/0.025 (the lobe is cut by the horizon and narrows toward grazing views).
 No Fresnel term (scale outside).  Isotropic only; a Beckmann roughness ``alpha`` corresponds to
 ``n = 2/alpha^2 - 2`` (Walter 2007).
@@ -99,7 +100,8 @@ class BlinnPhong(nn.Module):
     Examples:
         >>> n = torch.tensor([0.0, 0.0, 1.0])
         >>> wi, wo = torch.tensor([0.6, 0.0, 0.8]), torch.tensor([-0.6, 0.0, 0.8])
-        >>> bool(BlinnPhong('exact')(wi, wo, n, None, 50.0) == blinn_phong(wi, wo, n, None, 50.0, normalization='exact'))
+        >>> f = blinn_phong(wi, wo, n, None, 50.0, normalization='exact')
+        >>> bool(BlinnPhong('exact')(wi, wo, n, None, 50.0) == f)
         True
     """
 

@@ -29,7 +29,8 @@ Masking-shadowing ``G2`` (keyword ``masking``):
 For reflection both ``wi.h = wo.h > 0`` and ``h.n > 0`` whenever ``wi, wo`` are above the surface, so the
 ``chi+`` factors of the papers are 1 on the valid set.  With ``F = 1`` the white-furnace albedo is ``<= 1``
 for every view (microfacet energy bound; tested), approaching 1 for smooth surfaces at normal incidence.
-The rest is lost to single-scattering masking.  Measured (correlated, F = 1), views 0/30/60/85 deg:
+The rest is lost to single-scattering masking.  Measured (correlated, F = 1; pinned by
+``tests/brdf/test_brdf.py``), views 0/30/60/85 deg:
 Beckmann alpha 0.01: 1.000 (all); 0.3: 0.9997/0.991/0.923/0.947; 1.0: 0.462/0.548/0.767/0.959.
 GGX alpha 0.01: 0.9999/0.9999/0.9997/0.992; 0.3: 0.877/0.864/0.822/0.898; 1.0: 0.307/0.335/0.451/0.780.
 
@@ -89,7 +90,7 @@ def beckmann_d(hx, hy, hz, alpha_u, alpha_v) -> torch.Tensor:
 
     Examples:
         >>> one, zero = torch.tensor(1.0), torch.tensor(0.0)
-        >>> round(float(beckmann_d(zero, zero, one, 0.2, 0.2)), 4), round(1 / (math.pi * 0.2**2), 4)  # D(h = n) = 1/(pi a^2)
+        >>> round(float(beckmann_d(zero, zero, one, 0.2, 0.2)), 4), round(1 / (math.pi * 0.2**2), 4)  # 1/(pi a^2)
         (7.9577, 7.9577)
     """
     ex = ((hx / alpha_u) ** 2 + (hy / alpha_v) ** 2) / (hz * hz)
@@ -102,7 +103,7 @@ def ggx_d(hx, hy, hz, alpha_u, alpha_v) -> torch.Tensor:
 
     Examples:
         >>> one, zero = torch.tensor(1.0), torch.tensor(0.0)
-        >>> round(float(ggx_d(zero, zero, one, 0.2, 0.2)), 4), round(1 / (math.pi * 0.2**2), 4)  # D(h = n) = 1/(pi a^2)
+        >>> round(float(ggx_d(zero, zero, one, 0.2, 0.2)), 4), round(1 / (math.pi * 0.2**2), 4)  # 1/(pi a^2)
         (7.9577, 7.9577)
     """
     s = (hx / alpha_u) ** 2 + (hy / alpha_v) ** 2 + hz * hz
@@ -117,7 +118,7 @@ def beckmann_lambda(x, y, z, alpha_u, alpha_v) -> torch.Tensor:
     """Exact Smith Lambda of the anisotropic Beckmann NDF for a direction with local coords ``(x, y, z > 0)``.
 
     Examples:
-        >>> float(beckmann_lambda(torch.tensor(0.0), torch.tensor(0.0), torch.tensor(1.0), 0.3, 0.3))  # no masking along n
+        >>> float(beckmann_lambda(*torch.tensor([0.0, 0.0, 1.0]), 0.3, 0.3))  # no masking along n
         0.0
         >>> a = 0.6 / (0.3 * 0.8)  # cot(theta) / alpha at 53 deg from the normal
         >>> lam = (math.erf(a) - 1) / 2 + math.exp(-a * a) / (2 * a * math.sqrt(math.pi))
@@ -138,7 +139,8 @@ def ggx_lambda(x, y, z, alpha_u, alpha_v) -> torch.Tensor:
         >>> float(ggx_lambda(torch.tensor(0.0), torch.tensor(0.0), torch.tensor(1.0), 0.3, 0.3))  # no masking along n
         0.0
         >>> q = (0.3 * 0.6 / 0.8) ** 2  # alpha^2 tan^2(theta)
-        >>> round(float(ggx_lambda(torch.tensor(0.6), torch.tensor(0.0), torch.tensor(0.8), 0.3, 0.3)), 6), round((math.sqrt(1 + q) - 1) / 2, 6)
+        >>> got = ggx_lambda(*torch.tensor([0.6, 0.0, 0.8]), 0.3, 0.3)
+        >>> round(float(got), 6), round((math.sqrt(1 + q) - 1) / 2, 6)
         (0.0125, 0.0125)
     """
     s2, z = _q(x, y, z, alpha_u, alpha_v)

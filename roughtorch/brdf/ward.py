@@ -12,8 +12,8 @@ tech. report PCG-05-06)::
 with ``t`` the tangent (u axis), ``b = n x t``.  ``rho_s`` of the paper is 1 (scale outside).  The
 normalisation makes the lobe integrate to ~1 - 3 alpha^2 at normal incidence; it is not exact, and the
 ``1/sqrt(cos_i cos_o)`` factor (instead of the microfacet ``1/(cos_i cos_o)``) makes the albedo fall like
-~cos(theta_o) toward grazing views.  White-furnace albedo measured by quadrature (``tests/test_brdf.py``),
-views 0/30/60/85 deg: alpha 0.02: 0.999/0.865/0.500/0.088; 0.1: 0.971/0.842/0.489/0.120;
+~cos(theta_o) toward grazing views.  White-furnace albedo measured by quadrature (pinned by
+``tests/brdf/test_brdf.py``), views 0/30/60/85 deg: alpha 0.02: 0.999/0.865/0.500/0.088; 0.1: 0.971/0.842/0.489/0.120;
 0.3: 0.794/0.691/0.422/0.234.  It stays below 1 in every tested case.
 
 Fresnel: none by default (``F = 1``, the published model); ``f0`` given -> Schlick ``F(wi.h)``.

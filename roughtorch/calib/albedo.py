@@ -84,7 +84,15 @@ def reference_scale(diffuse_albedo: np.ndarray, valid: np.ndarray, region: tuple
 
 def apply_albedo_scale(maps: dict, scale: np.ndarray, keys=("diffuse_albedo", "specular_albedo")) -> None:
     """Multiply the albedo maps ``(C, H, W)`` of ``maps`` by ``scale`` ``(C,)`` in place (masked pixels
-    are 0 and stay 0)."""
+    are 0 and stay 0).
+
+    Examples:
+        >>> import numpy as np
+        >>> maps = {'diffuse_albedo': np.full((3, 2, 2), 0.25), 'specular_albedo': np.full((3, 2, 2), 0.1)}
+        >>> apply_albedo_scale(maps, np.array([2.0, 2.0, 2.0]))  # in place
+        >>> float(maps['diffuse_albedo'][0, 0, 0]), float(maps['specular_albedo'][0, 0, 0])
+        (0.5, 0.2)
+    """
     s = np.asarray(scale, dtype=np.float64)
     for k in keys:
         if k in maps:

@@ -155,6 +155,12 @@ class OrthographicCamera(Camera):
         view: 3-vector toward the camera (normalised here).
         up: stage direction of decreasing image row; must not be parallel to ``view``.
         pixel_size: stage units per pixel for the ray origins; default ``2 / max(width, height)``.
+
+    Examples:
+        >>> cam = OrthographicCamera(4, 4, view=(0.0, 0.0, 1.0), up=(0.0, 1.0, 0.0))
+        >>> o, d = cam.pixel_to_ray(torch.tensor([[1.5, 1.5]], dtype=torch.float64))  # the image centre
+        >>> [round(v, 9) + 0.0 for v in d[0].tolist()]  # from the camera into the scene: minus the view vector
+        [0.0, 0.0, -1.0]
     """
 
     model = "orthographic"
@@ -232,7 +238,13 @@ class PinholeCamera(Camera):
         undistort_iters: fixed-point steps of :func:`kornia.geometry.calibration.undistort_points` (default 5,
             kornia's and OpenCV's), followed by ``newton_iters`` Newton steps (default 3) on kornia's forward
             model :func:`~kornia.geometry.calibration.distort_points`, which converge quadratically from there
-            (round trip < 1e-12 px in float64 for the lenses of ``tests/test_calib_camera.py``).
+            (round trip < 1e-12 px in float64 for the lenses of ``tests/calib/test_camera.py``).
+
+    Examples:
+        >>> cam = PinholeCamera(64, 48, [[50.0, 0, 31.5], [0, 50.0, 23.5], [0, 0, 1]])
+        >>> o, d = cam.pixel_to_ray(torch.tensor([[31.5, 23.5]], dtype=torch.float64))  # the principal point
+        >>> [[round(v, 9) + 0.0 for v in x[0].tolist()] for x in (o, d)]  # R = I, t = 0: at the origin, along +z
+        [[0.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
     """
 
     model = "pinhole"
@@ -393,7 +405,8 @@ def camera_from_dict(d: Mapping[str, Any], *, file: str | None = None) -> Camera
         CaptureError: naming ``file`` and the field (``camera.K`` ...) and what was expected.
 
     Examples:
-        >>> cam = camera_from_dict({'model': 'orthographic', 'width': 4, 'height': 3, 'view': [0, 0, 1], 'up': [0, 1, 0]})
+        >>> block = {'model': 'orthographic', 'width': 4, 'height': 3, 'view': [0, 0, 1], 'up': [0, 1, 0]}
+        >>> cam = camera_from_dict(block)
         >>> type(cam).__name__, cam.width, cam.height
         ('OrthographicCamera', 4, 3)
     """
@@ -463,6 +476,12 @@ def pose_in_stage(R, t, stage_from_world) -> tuple[torch.Tensor, torch.Tensor]:
     Raises:
         CalibrationError: ``M`` is not a finite similarity (last row ``0 0 0 1``, ``Q`` orthonormal to 1e-6,
             ``det > 0``).
+
+    Examples:
+        >>> M = [[2.0, 0, 0, 1.0], [0, 2.0, 0, 0], [0, 0, 2.0, 0], [0, 0, 0, 1]]  # x_stage = 2 x_world + (1, 0, 0)
+        >>> R, t = pose_in_stage([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]], [0.0, 0.0, 3.0], M)
+        >>> R.tolist(), t.tolist()
+        ([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], [-1.0, 0.0, 6.0])
     """
     M = torch.as_tensor(stage_from_world, dtype=torch.float64)
     if M.shape != (4, 4) or not torch.isfinite(M).all():

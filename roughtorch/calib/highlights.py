@@ -338,7 +338,8 @@ def led_directions(photos: Sequence[torch.Tensor], ball: MirrorBall, *, names: S
         g = to_gray(p, nm)
         if dk is not None:
             if dk.shape != g.shape:
-                raise CalibrationError(f"dark frame is {dk.shape[1]}x{dk.shape[0]} but {nm} is {g.shape[1]}x{g.shape[0]}")
+                raise CalibrationError(f"dark frame is {dk.shape[1]}x{dk.shape[0]} but {nm} is "
+                                       f"{g.shape[1]}x{g.shape[0]}")
             g = g - dk
         cache["checked"] = g
         hs.append(highlight(g, ball, saturation=saturation, frac=frac, name=nm, _mask_cache=cache))

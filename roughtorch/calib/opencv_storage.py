@@ -398,7 +398,12 @@ def matrix_values(obj: Any, name: str, path: str) -> list[float]:
 
 def lookup(data: Mapping[str, Any], names: Sequence[str], path: str) -> tuple[str | None, Any]:
     """The node of ``data`` whose name matches one of ``names`` (case-insensitively, ignoring ``_ -`` and
-    blanks); several matching nodes must agree."""
+    blanks); several matching nodes must agree.
+
+    Examples:
+        >>> lookup({'Camera_Matrix': 1, 'other': 2}, ['camera_matrix', 'K'], 'calib.yml')  # (name found, node)
+        ('Camera_Matrix', 1)
+    """
     wanted = {norm_name(n) for n in names}
     hits = [(k, v) for k, v in data.items() if norm_name(k) in wanted]
     if not hits:
@@ -418,6 +423,13 @@ def read_opencv_storage(path) -> dict[str, Any]:
 
     Raises:
         CalibrationError: unreadable file or syntax error (one line naming the file and the line).
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> path = pathlib.Path(tempfile.mkdtemp()) / 'calib.yml'
+        >>> _ = path.write_text('%YAML:1.0\\n---\\nimage_width: 640\\nflags: [1, 2]\\n')
+        >>> read_opencv_storage(path)
+        {'image_width': 640, 'flags': [1, 2]}
     """
     p = str(path)
     try:

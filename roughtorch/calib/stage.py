@@ -91,6 +91,13 @@ class PatternTable:
         drive: ``(P, N)`` float64 in [0, 1].
         gains: ``(P,)`` the factor by which each condition's photo shows its pattern (capture ``"gain"``).
         directions: ``(N, 3)``; weights: ``(N,)`` (lights.csv).
+
+    Examples:
+        >>> from roughtorch.calib.leds import geodesic_layout
+        >>> lay = geodesic_layout(60)
+        >>> table = pattern_table(lay.directions, lay.weights, ['const', '-z'])
+        >>> bool(table.drive.max() <= 1.0), bool(table.drive.min() >= 0.0), len(table.gains)
+        (True, True, 2)
     """
 
     names: list[str]

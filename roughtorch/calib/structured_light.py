@@ -80,7 +80,15 @@ EMITTER_GEOMETRIES = ("plane", "sphere", "infinite")  # LCD panel, dome of known
 # ------------------------------------------------------------------------------------------------ sequence
 @dataclass
 class StructuredLightSequence:
-    """Emitter images ``(K, He, We)`` float64 linear radiance, their ``names`` and the parameters."""
+    """Emitter images ``(K, He, We)`` float64 linear radiance, their ``names`` and the parameters.
+
+    Examples:
+        >>> seq = structured_light_sequence(16, 8, period=8.0, steps=4)
+        >>> StructuredLightSequence.from_dict(seq.to_dict()).names == seq.names  # JSON round trip (seq.json)
+        True
+        >>> tuple(seq.image(seq.names[0]).shape)  # (H, W) emitter radiance in [0, 1]
+        (8, 16)
+    """
 
     width: int
     height: int

@@ -35,7 +35,16 @@ def _sub_offsets(s: int) -> torch.Tensor:
 
 
 def ball_hits(camera: Camera, uv: torch.Tensor, center, radius: float):
-    """Ray-sphere hits at pixel coordinates ``uv (..., 2)``: ``(hit, x, n, r)`` (independent of mirror_ball)."""
+    """Ray-sphere hits at pixel coordinates ``uv (..., 2)``: ``(hit, x, n, r)`` (independent of mirror_ball).
+
+    Examples:
+        >>> from roughtorch.calib.camera import OrthographicCamera
+        >>> cam = OrthographicCamera(32, 32)
+        >>> uv = torch.tensor([[15.5, 15.5], [0.0, 0.0]], dtype=torch.float64)
+        >>> hit, x, n, r = ball_hits(cam, uv, (0.0, 0.0, 0.0), 10.0)
+        >>> hit.tolist(), [round(v, 9) + 0.0 for v in r[0].tolist()]  # the centre pixel reflects back along +z
+        ([True, True], [0.0, 0.0, 1.0])
+    """
     c = torch.as_tensor(center, dtype=torch.float64)
     o, d = camera.pixel_to_ray(uv)
     oc = o - c

@@ -4,7 +4,7 @@ This is the fast path of :func:`~roughtorch.sim.reflectance.reflectance_moments`
 ``ward``, ``beckmann`` and ``ggx`` under the continuous and cone emitters.  It integrates the same rule as
 :func:`~roughtorch.sim.quadrature.integrate_moments` (same nodes and weights, :mod:`.quadrature`) and the same
 BRDF formulas as :mod:`roughtorch.brdf` (agreement to 1e-12 in float64 is tested in
-``tests/test_sim_lobe_kernel.py``), but never forms node direction vectors.
+``tests/sim/test_lobe_kernel.py``), but never forms node direction vectors.
 
 **Local-frame geometry.** With the rule's frame ``(e1, e2, c)``, ``d(phi) = cos(phi) e1 + sin(phi) e2`` and the
 half-angle quantities ``p = sin(rho/2) cos(rho/2)``, ``m = sin^2(rho/2)`` (so ``sin(rho) = 2 p`` and

@@ -24,7 +24,7 @@ math keeps vectors in the last dimension ``(..., 3)``; a pixel is one leading in
   needed); ``n_radial`` Gauss-Legendre nodes in ``u``.  ``s`` is the lobe scale (``~alpha``).
 * Azimuthally, the trapezoid rule with ``n_azimuth`` nodes (periodic, analytic integrand: spectral accuracy).
 
-Measured accuracy (``tests/test_sim_quadrature.py``, float64, against the same rule with 4x the radial and
+Measured accuracy (``tests/sim/test_quadrature.py``, float64, against the same rule with 4x the radial and
 2.7x the azimuthal nodes): with the defaults ``n_radial=48, n_azimuth=96`` (4608 nodes per pixel) and
 ``s = 2 alpha_min max(n.v, 0.1)``, the relative error of ``M0`` is <= 4.2e-6 and that of ``sigma`` (square
 roots of the eigenvalues of the covariance of ``w`` in the plane orthogonal to the mean) <= 3.1e-5 for
