@@ -140,7 +140,7 @@ def test_corrupt_raw(cap, capsys, shared_data):
 
 def test_non_mosaic_and_all_zero_raw(cap, capsys, tmp_path):
     """RAW files LibRaw opens but that hold no usable mosaic: exit 2, one line naming the file and field."""
-    from .test_io_raw import _linear_dng, write_dng
+    from .io.test_raw import _linear_dng, write_dng
 
     _linear_dng(cap / "img" / "scan.dng")
     m = manifest(cap)

@@ -14,7 +14,7 @@ from roughtorch.estimator import MAP_CHANNELS
 from roughtorch.io import read_exr, read_image
 from roughtorch.patterns import PAPER_ISOTROPIC_7, SH_9
 
-from .capture_factory import write_capture
+from ..capture_factory import write_capture
 
 
 @pytest.fixture(scope="module")
@@ -123,7 +123,7 @@ def test_internal_error_exit_1_and_debug(tmp_path, capsys, monkeypatch):
 def test_python_dash_m_roughtorch(fitted):
     """The module entry point runs as a subprocess (no TTY: progress bars are off), exit 2 on bad input."""
     r = subprocess.run([sys.executable, "-m", "roughtorch", "info", str(fitted / "nope")], capture_output=True,
-                       text=True, cwd=Path(__file__).resolve().parents[1], timeout=120)
+                       text=True, cwd=Path(__file__).resolve().parents[2], timeout=120)
     assert r.returncode == 2
     assert "capture manifest not found" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 

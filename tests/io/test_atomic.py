@@ -200,7 +200,7 @@ def test_live_run_folder_is_locked_while_written(tmp_path):
         _age(state.tmp, 10 * STALE_AFTER_S)
         code = ("import sys; from roughtorch.io.atomic import remove_stale_temporaries as r; "
                 "removed, left = r(sys.argv[1]); print(len(removed), [w for _, w in left])")
-        env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+        env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[2]))
         out = subprocess.run([sys.executable, "-c", code, str(tmp_path / "run")], capture_output=True, text=True,
                              env=env, check=True).stdout
         assert out.startswith("0 ") and "locked" in out
@@ -210,12 +210,12 @@ def test_live_run_folder_is_locked_while_written(tmp_path):
 
 
 def test_atomic_module_does_not_import_torch():
-    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[2]))
     # the module itself needs no torch: load it standalone from its file
     code = ("import importlib.util, sys; spec = importlib.util.spec_from_file_location('a', sys.argv[1]); "
             "m = importlib.util.module_from_spec(spec); sys.modules['a'] = m; spec.loader.exec_module(m); "
             "print('torch' in sys.modules)")
-    path = Path(__file__).resolve().parents[1] / "roughtorch" / "io" / "atomic.py"
+    path = Path(__file__).resolve().parents[2] / "roughtorch" / "io" / "atomic.py"
     out = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, env=env,
                          check=True).stdout
     assert out.strip() == "False"

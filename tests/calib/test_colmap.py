@@ -24,7 +24,7 @@ from roughtorch.cli import main
 from roughtorch.errors import CalibrationError
 from roughtorch.io.images import write_png16
 
-from .projection_reference import colmap_project, points_in_view, quat_rotate, rotation_exp
+from ..projection_reference import colmap_project, points_in_view, quat_rotate, rotation_exp
 
 W, H = 32, 24
 MODELS = {

@@ -23,7 +23,7 @@ from roughtorch.io.capture import (
 )
 from roughtorch.patterns import LIMITED_7, SH_9, preset
 
-from .capture_factory import write_capture
+from ..capture_factory import write_capture
 
 
 def base_manifest() -> dict:

@@ -29,7 +29,7 @@ from roughtorch.cli import main
 from roughtorch.errors import CalibrationError, CaptureError
 from roughtorch.io.images import write_png16
 
-from .projection_reference import opencv_project, points_in_view, rotation_exp
+from ..projection_reference import opencv_project, points_in_view, rotation_exp
 
 
 def _rot(axis, angle):

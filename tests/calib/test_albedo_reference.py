@@ -159,7 +159,7 @@ def test_reference_patch_outside_the_object(simulated, capsys):
 
 
 def test_reference_needs_polarization(tmp_path, capsys):
-    from .capture_factory import write_capture as write_factory_capture
+    from ..capture_factory import write_capture as write_factory_capture
 
     write_factory_capture(tmp_path / "cap", SH_9, size=10, polarization="none")
     m = json.loads((tmp_path / "cap" / "capture.json").read_text())

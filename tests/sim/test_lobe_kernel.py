@@ -15,7 +15,7 @@ from roughtorch.sim.lobe_kernel import fused_supported, lobe_moments
 from roughtorch.sim.quadrature import DEFAULT_RULE, QuadratureRule, integrate_moments
 from roughtorch.sim.reflectance import lobe_scale
 
-from .test_sim_quadrature import _sigma
+from .test_quadrature import _sigma
 
 F64 = torch.float64
 MODELS = {"ward": ward, "beckmann": beckmann, "ggx": ggx}
