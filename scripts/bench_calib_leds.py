@@ -1,4 +1,4 @@
-"""Benchmark: LED directions from simulated 1024x1024 mirror-ball OLAT photos (issue 5 acceptance case).
+"""Benchmark: LED directions from simulated 1024x1024 mirror-ball OLAT photos (the acceptance case).
 
 Scene: ball radius ~200 px, LEDs 1 degree across (soft-edged discs), an irregular ~150-LED layout (a
 Fibonacci sphere with every LED displaced by up to ~3 degrees), box-filtered pixels, Gaussian noise, and a
@@ -14,9 +14,11 @@ import time
 
 import torch
 
+from roughtorch.calib.angles import angle_between
 from roughtorch.calib.camera import OrthographicCamera, PinholeCamera, camera_axis
+from roughtorch.calib.highlights import led_directions
 from roughtorch.calib.leds import fibonacci_directions
-from roughtorch.calib.mirror_ball import find_ball, led_directions
+from roughtorch.calib.mirror_ball import find_ball
 from roughtorch.calib.synthetic import render_ball_photo, render_led_photo
 
 
@@ -54,8 +56,7 @@ def main() -> None:
     t2 = time.perf_counter()
     cal = led_directions(photos, ball)
     t3 = time.perf_counter()
-    err = torch.rad2deg(torch.atan2(torch.linalg.cross(cal.directions, L, dim=-1).norm(dim=-1),
-                                    (cal.directions * L).sum(-1)))
+    err = torch.rad2deg(angle_between(cal.directions, L))
     inner = ~cal.rim
     print(f"camera {'pinhole' if args.pinhole else 'orthographic'} {N}x{N}, ball radius {ball.radius_px:.2f} px "
           f"(edge residual {ball.residual_px:.3f} px), {len(L)} LEDs ({int(inner.sum())} inner, "

@@ -13,7 +13,8 @@ near ``h = n``).  Only the specular term (eq. 4) is implemented; the paper's cou
 Fresnel default ``f0 = None`` -> ``F = 1`` (a perfect reflector, so the lobe alone is measured; the
 paper's Fig. 2 setting is ``f0 = 0.1``).  The normalisation gives albedo ~ 1 at normal incidence for
 large exponents; the model is not exactly energy conserving.  At ``wo = n``, isotropic, the albedo is
-``(n - 1 + 2^((1-n)/2)) / (n + 3)`` in closed form (tested); measured, views 0/30/60/85 deg:
+``(n - 1 + 2^((1-n)/2)) / (n + 3)`` in closed form (tested); measured (pinned by ``tests/brdf/test_brdf.py``),
+views 0/30/60/85 deg:
 n = 10: 0.696/0.688/0.613/0.520; n = 100: 0.961/0.934/0.846/0.583.
 Isotropic equivalent of a Beckmann ``alpha``: ``n_u = n_v = 2/alpha^2 - 2`` (Blinn-Phong relation).
 
@@ -26,6 +27,11 @@ parameter      domain                   notes
 =============  =======================  ==========================================
 
 Range: ``f_r >= 0``, finite (cosines floored at ``finfo.eps``); 0 below the horizon.
+
+References:
+    * M. Ashikhmin, P. Shirley. "An Anisotropic Phong BRDF Model". Journal of Graphics Tools 5(2), 2000.
+    * C. Schlick. "An Inexpensive BRDF Model for Physically-based Rendering". Computer Graphics Forum 13(3),
+      1994.
 """
 from __future__ import annotations
 
@@ -59,6 +65,12 @@ def ashikhmin_shirley(
 
     Returns:
         ``(...)`` BRDF values, 0 below the horizon.
+
+    Examples:
+        >>> n, t = torch.tensor([0.0, 0.0, 1.0]), torch.tensor([1.0, 0.0, 0.0])
+        >>> wi, wo = torch.tensor([0.6, 0.0, 0.8]), torch.tensor([-0.6, 0.0, 0.8])  # h = n, h.k = 0.8
+        >>> round(float(ashikhmin_shirley(wi, wo, n, t, 100.0, 100.0)), 4), round(101 / (8 * math.pi * 0.8 * 0.8), 4)
+        (6.2792, 6.2792)
     """
     g = geometry(wi, wo, normal, tangent)
     nu = as_param(n_u, "n_u", g.hz, lo=0.0)
@@ -75,7 +87,14 @@ def ashikhmin_shirley(
 
 
 class AshikhminShirley(nn.Module):
-    """Module form of :func:`ashikhmin_shirley`."""
+    """Module form of :func:`ashikhmin_shirley`.
+
+    Examples:
+        >>> n, t = torch.tensor([0.0, 0.0, 1.0]), torch.tensor([1.0, 0.0, 0.0])
+        >>> wi, wo = torch.tensor([0.6, 0.0, 0.8]), torch.tensor([-0.6, 0.0, 0.8])
+        >>> bool(AshikhminShirley()(wi, wo, n, t, 10.0, 100.0) == ashikhmin_shirley(wi, wo, n, t, 10.0, 100.0))
+        True
+    """
 
     def forward(self, wi, wo, normal, tangent, n_u, n_v, f0=None) -> torch.Tensor:  # noqa: D102
         return ashikhmin_shirley(wi, wo, normal, tangent, n_u, n_v, f0)

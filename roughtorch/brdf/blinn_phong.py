@@ -16,7 +16,8 @@ Giesen 2009, "Derivation of Phong and Blinn-Phong BRDF normalization factors"::
 * ``"exact"``: ``K = (n + 2)(n + 4) / (8 pi (n + 2^(-n/2)))``, albedo exactly 1 at normal incidence
   (Giesen 2009; the closed form above inverted).
 
-Measured albedo (K = (n+8)/(8 pi)), views 0/30/60/85 deg: n = 10: 1.075/0.865/0.430/0.145;
+Measured albedo (K = (n+8)/(8 pi); pinned by ``tests/brdf/test_brdf.py``), views 0/30/60/85 deg:
+n = 10: 1.075/0.865/0.430/0.145;
 n = 100: 1.018/0.769/0.270/0.025 (the lobe is cut by the horizon and narrows toward grazing views).
 No Fresnel term (scale outside).  Isotropic only; a Beckmann roughness ``alpha`` corresponds to
 ``n = 2/alpha^2 - 2`` (Walter 2007).
@@ -28,6 +29,12 @@ parameter      domain                  notes
 =============  ======================  ===========================================
 
 Range: ``0 <= f_r <= K(n)``; 0 below the horizon.
+
+References:
+    * J. F. Blinn. "Models of Light Reflection for Computer Synthesized Pictures". SIGGRAPH 1977.
+    * F. Giesen. "Derivation of Phong and Blinn-Phong BRDF normalization factors", 2009.
+    * B. Walter, S. R. Marschner, H. Li, K. E. Torrance. "Microfacet Models for Refraction through Rough
+      Surfaces". EGSR 2007.
 """
 from __future__ import annotations
 
@@ -36,7 +43,7 @@ import math
 import torch
 from torch import nn
 
-from ..errors import RoughtorchError
+from .._checks import validate_choice
 from ._geometry import as_param, broadcast_params, geometry
 
 __all__ = ["blinn_phong", "BlinnPhong", "NORMALIZATIONS"]
@@ -45,13 +52,12 @@ NORMALIZATIONS = ("n+8", "n+2", "exact")
 
 
 def _k(n: torch.Tensor, normalization: str) -> torch.Tensor:
+    validate_choice(normalization, NORMALIZATIONS, "normalization")
     if normalization == "n+8":
         return (n + 8.0) / (8.0 * math.pi)
     if normalization == "n+2":
         return (n + 2.0) / (8.0 * math.pi)
-    if normalization == "exact":
-        return (n + 2.0) * (n + 4.0) / (8.0 * math.pi * (n + torch.exp2(-0.5 * n)))
-    raise RoughtorchError(f"normalization: expected one of {NORMALIZATIONS}, got {normalization!r}")
+    return (n + 2.0) * (n + 4.0) / (8.0 * math.pi * (n + torch.exp2(-0.5 * n)))  # "exact"
 
 
 def blinn_phong(
@@ -73,9 +79,14 @@ def blinn_phong(
 
     Raises:
         RoughtorchError: unknown ``normalization``.
+
+    Examples:
+        >>> n = torch.tensor([0.0, 0.0, 1.0])
+        >>> wi, wo = torch.tensor([0.6, 0.0, 0.8]), torch.tensor([-0.6, 0.0, 0.8])  # h = n: f = K(n)
+        >>> round(float(blinn_phong(wi, wo, n, None, 100.0)), 4), round(108 / (8 * math.pi), 4)
+        (4.2972, 4.2972)
     """
-    if normalization not in NORMALIZATIONS:
-        raise RoughtorchError(f"normalization: expected one of {NORMALIZATIONS}, got {normalization!r}")
+    validate_choice(normalization, NORMALIZATIONS, "normalization")
     g = geometry(wi, wo, normal, tangent)
     n = as_param(exponent, "exponent", g.hz, lo=0.0)
     broadcast_params(g, exponent=n)
@@ -84,12 +95,19 @@ def blinn_phong(
 
 
 class BlinnPhong(nn.Module):
-    """Module form of :func:`blinn_phong`; ``normalization`` is fixed at construction."""
+    """Module form of :func:`blinn_phong`; ``normalization`` is fixed at construction.
+
+    Examples:
+        >>> n = torch.tensor([0.0, 0.0, 1.0])
+        >>> wi, wo = torch.tensor([0.6, 0.0, 0.8]), torch.tensor([-0.6, 0.0, 0.8])
+        >>> f = blinn_phong(wi, wo, n, None, 50.0, normalization='exact')
+        >>> bool(BlinnPhong('exact')(wi, wo, n, None, 50.0) == f)
+        True
+    """
 
     def __init__(self, normalization: str = "n+8") -> None:
         super().__init__()
-        if normalization not in NORMALIZATIONS:
-            raise RoughtorchError(f"normalization: expected one of {NORMALIZATIONS}, got {normalization!r}")
+        validate_choice(normalization, NORMALIZATIONS, "normalization")
         self.normalization = normalization
 
     def forward(self, wi, wo, normal, tangent, exponent) -> torch.Tensor:  # noqa: D102

@@ -29,7 +29,8 @@ Masking-shadowing ``G2`` (keyword ``masking``):
 For reflection both ``wi.h = wo.h > 0`` and ``h.n > 0`` whenever ``wi, wo`` are above the surface, so the
 ``chi+`` factors of the papers are 1 on the valid set.  With ``F = 1`` the white-furnace albedo is ``<= 1``
 for every view (microfacet energy bound; tested), approaching 1 for smooth surfaces at normal incidence.
-The rest is lost to single-scattering masking.  Measured (correlated, F = 1), views 0/30/60/85 deg:
+The rest is lost to single-scattering masking.  Measured (correlated, F = 1; pinned by
+``tests/brdf/test_brdf.py``), views 0/30/60/85 deg:
 Beckmann alpha 0.01: 1.000 (all); 0.3: 0.9997/0.991/0.923/0.947; 1.0: 0.462/0.548/0.767/0.959.
 GGX alpha 0.01: 0.9999/0.9999/0.9997/0.992; 0.3: 0.877/0.864/0.822/0.898; 1.0: 0.307/0.335/0.451/0.780.
 
@@ -47,6 +48,12 @@ parameter      domain                   notes
 =============  =======================  ==========================================
 
 Range: ``f_r >= 0``, finite; 0 below the horizon.
+
+References:
+    * R. L. Cook, K. E. Torrance. "A Reflectance Model for Computer Graphics". ACM TOG 1(1), 1982.
+    * B. Walter, S. R. Marschner, H. Li, K. E. Torrance. "Microfacet Models for Refraction through Rough
+      Surfaces". EGSR 2007.
+    * E. Heitz. "Understanding the Masking-Shadowing Function in Microfacet-Based BRDFs". JCGT 3(2), 2014.
 """
 from __future__ import annotations
 
@@ -55,6 +62,7 @@ import math
 import torch
 from torch import nn
 
+from .._checks import validate_choice
 from ..errors import RoughtorchError
 from ._geometry import Geometry, as_param, broadcast_params, geometry
 from .fresnel import dielectric, schlick
@@ -78,14 +86,26 @@ _A_MAX = 40.0  # Beckmann Lambda(a) underflows to 0 in float64 well before a = 2
 
 
 def beckmann_d(hx, hy, hz, alpha_u, alpha_v) -> torch.Tensor:
-    """Anisotropic Beckmann NDF of a unit ``h`` with local coordinates ``(hx, hy, hz)``, ``hz > 0``."""
+    """Anisotropic Beckmann NDF of a unit ``h`` with local coordinates ``(hx, hy, hz)``, ``hz > 0``.
+
+    Examples:
+        >>> one, zero = torch.tensor(1.0), torch.tensor(0.0)
+        >>> round(float(beckmann_d(zero, zero, one, 0.2, 0.2)), 4), round(1 / (math.pi * 0.2**2), 4)  # 1/(pi a^2)
+        (7.9577, 7.9577)
+    """
     ex = ((hx / alpha_u) ** 2 + (hy / alpha_v) ** 2) / (hz * hz)
     # exp of a sum so that exp(-ex) -> 0 is never multiplied by an overflowing 1/hz^4 (float32 gradients)
     return torch.exp(-ex - 4.0 * torch.log(hz)) / (math.pi * alpha_u * alpha_v)
 
 
 def ggx_d(hx, hy, hz, alpha_u, alpha_v) -> torch.Tensor:
-    """Anisotropic GGX (Trowbridge-Reitz) NDF of a unit ``h``; written without division by ``hz``."""
+    """Anisotropic GGX (Trowbridge-Reitz) NDF of a unit ``h``; written without division by ``hz``.
+
+    Examples:
+        >>> one, zero = torch.tensor(1.0), torch.tensor(0.0)
+        >>> round(float(ggx_d(zero, zero, one, 0.2, 0.2)), 4), round(1 / (math.pi * 0.2**2), 4)  # 1/(pi a^2)
+        (7.9577, 7.9577)
+    """
     s = (hx / alpha_u) ** 2 + (hy / alpha_v) ** 2 + hz * hz
     return 1.0 / (math.pi * alpha_u * alpha_v * s * s)
 
@@ -95,7 +115,17 @@ def _q(x, y, z, alpha_u, alpha_v):
 
 
 def beckmann_lambda(x, y, z, alpha_u, alpha_v) -> torch.Tensor:
-    """Exact Smith Lambda of the anisotropic Beckmann NDF for a direction with local coords ``(x, y, z > 0)``."""
+    """Exact Smith Lambda of the anisotropic Beckmann NDF for a direction with local coords ``(x, y, z > 0)``.
+
+    Examples:
+        >>> float(beckmann_lambda(*torch.tensor([0.0, 0.0, 1.0]), 0.3, 0.3))  # no masking along n
+        0.0
+        >>> a = 0.6 / (0.3 * 0.8)  # cot(theta) / alpha at 53 deg from the normal
+        >>> lam = (math.erf(a) - 1) / 2 + math.exp(-a * a) / (2 * a * math.sqrt(math.pi))
+        >>> x, y, z = torch.tensor([0.8, 0.0, 0.6], dtype=torch.float64)
+        >>> round(float(beckmann_lambda(x, y, z, 0.3, 0.3)) / lam, 9)
+        1.0
+    """
     tiny = torch.finfo(z.dtype).tiny
     s2, z = _q(x, y, z, alpha_u, alpha_v)
     a = (z * torch.rsqrt(s2.clamp(min=tiny))).clamp(max=_A_MAX)
@@ -103,7 +133,16 @@ def beckmann_lambda(x, y, z, alpha_u, alpha_v) -> torch.Tensor:
 
 
 def ggx_lambda(x, y, z, alpha_u, alpha_v) -> torch.Tensor:
-    """Exact Smith Lambda of the anisotropic GGX NDF, ``(sqrt(1 + q) - 1)/2`` in cancellation-free form."""
+    """Exact Smith Lambda of the anisotropic GGX NDF, ``(sqrt(1 + q) - 1)/2`` in cancellation-free form.
+
+    Examples:
+        >>> float(ggx_lambda(torch.tensor(0.0), torch.tensor(0.0), torch.tensor(1.0), 0.3, 0.3))  # no masking along n
+        0.0
+        >>> q = (0.3 * 0.6 / 0.8) ** 2  # alpha^2 tan^2(theta)
+        >>> got = ggx_lambda(*torch.tensor([0.6, 0.0, 0.8]), 0.3, 0.3)
+        >>> round(float(got), 6), round((math.sqrt(1 + q) - 1) / 2, 6)
+        (0.0125, 0.0125)
+    """
     s2, z = _q(x, y, z, alpha_u, alpha_v)
     q = s2 / (z * z)
     return q / (2.0 * (torch.sqrt(1.0 + q) + 1.0))
@@ -120,8 +159,7 @@ def _fresnel(g: Geometry, f0, ior) -> torch.Tensor | None:
 
 
 def _microfacet(dist, lam, wi, wo, normal, tangent, alpha_u, alpha_v, f0, ior, masking) -> torch.Tensor:
-    if masking not in MASKING:
-        raise RoughtorchError(f"masking: expected one of {MASKING}, got {masking!r}")
+    validate_choice(masking, MASKING, "masking")
     g = geometry(wi, wo, normal, tangent)
     au = as_param(alpha_u, "alpha_u", g.hz, lo=ALPHA_MIN)
     av = as_param(alpha_v, "alpha_v", g.hz, lo=ALPHA_MIN)
@@ -168,6 +206,14 @@ def beckmann(
     Raises:
         RoughtorchError: both ``f0`` and ``ior`` given, or an unknown ``masking``.
         ShapeError: malformed or non-broadcasting inputs.
+
+    Examples:
+        >>> n, t = torch.tensor([0.0, 0.0, 1.0]), torch.tensor([1.0, 0.0, 0.0])
+        >>> wi, wo = torch.tensor([0.6, 0.0, 0.8]), torch.tensor([-0.6, 0.0, 0.8])  # mirror pair: h = n
+        >>> lam = beckmann_lambda(torch.tensor(0.6), torch.tensor(0.0), torch.tensor(0.8), 0.2, 0.2)
+        >>> d_g2 = 1 / (math.pi * 0.04) / (1 + 2 * lam)  # D(n) times height-correlated G2
+        >>> round(float(beckmann(wi, wo, n, t, 0.2, 0.2)), 4), round(float(d_g2 / (4 * 0.8 * 0.8)), 4)
+        (3.1085, 3.1085)
     """
     return _microfacet(beckmann_d, beckmann_lambda, wi, wo, normal, tangent, alpha_u, alpha_v, f0, ior, masking)
 
@@ -187,17 +233,31 @@ def ggx(
     """Cook-Torrance BRDF with the anisotropic GGX NDF and exact Smith masking (module docstring).
 
     Arguments, returns and errors as :func:`beckmann`; ``alpha_u, alpha_v`` are GGX widths.
+
+    Examples:
+        >>> n, t = torch.tensor([0.0, 0.0, 1.0]), torch.tensor([1.0, 0.0, 0.0])
+        >>> wi, wo = torch.tensor([0.6, 0.0, 0.8]), torch.tensor([-0.6, 0.0, 0.8])
+        >>> f = ggx(wi, wo, n, t, 0.2, 0.2, masking='separable')
+        >>> lam = ggx_lambda(torch.tensor(0.6), torch.tensor(0.0), torch.tensor(0.8), 0.2, 0.2)
+        >>> round(float(f), 4), round(float(1 / (math.pi * 0.04) / (1 + lam) ** 2 / (4 * 0.64)), 4)
+        (3.074, 3.074)
     """
     return _microfacet(ggx_d, ggx_lambda, wi, wo, normal, tangent, alpha_u, alpha_v, f0, ior, masking)
 
 
 class Beckmann(nn.Module):
-    """Module form of :func:`beckmann`; ``masking`` is fixed at construction."""
+    """Module form of :func:`beckmann`; ``masking`` is fixed at construction.
+
+    Examples:
+        >>> n, t = torch.tensor([0.0, 0.0, 1.0]), torch.tensor([1.0, 0.0, 0.0])
+        >>> wi, wo = torch.tensor([0.6, 0.0, 0.8]), torch.tensor([-0.6, 0.0, 0.8])
+        >>> bool(Beckmann('separable')(wi, wo, n, t, 0.2, 0.2) == beckmann(wi, wo, n, t, 0.2, 0.2, masking='separable'))
+        True
+    """
 
     def __init__(self, masking: str = "correlated") -> None:
         super().__init__()
-        if masking not in MASKING:
-            raise RoughtorchError(f"masking: expected one of {MASKING}, got {masking!r}")
+        validate_choice(masking, MASKING, "masking")
         self.masking = masking
 
     def forward(self, wi, wo, normal, tangent, alpha_u, alpha_v, f0=None, ior=None) -> torch.Tensor:  # noqa: D102
@@ -205,12 +265,18 @@ class Beckmann(nn.Module):
 
 
 class GGX(nn.Module):
-    """Module form of :func:`ggx`; ``masking`` is fixed at construction."""
+    """Module form of :func:`ggx`; ``masking`` is fixed at construction.
+
+    Examples:
+        >>> n, t = torch.tensor([0.0, 0.0, 1.0]), torch.tensor([1.0, 0.0, 0.0])
+        >>> wi, wo = torch.tensor([0.6, 0.0, 0.8]), torch.tensor([-0.6, 0.0, 0.8])
+        >>> bool(GGX()(wi, wo, n, t, 0.2, 0.2) == ggx(wi, wo, n, t, 0.2, 0.2))
+        True
+    """
 
     def __init__(self, masking: str = "correlated") -> None:
         super().__init__()
-        if masking not in MASKING:
-            raise RoughtorchError(f"masking: expected one of {MASKING}, got {masking!r}")
+        validate_choice(masking, MASKING, "masking")
         self.masking = masking
 
     def forward(self, wi, wo, normal, tangent, alpha_u, alpha_v, f0=None, ior=None) -> torch.Tensor:  # noqa: D102

@@ -12,8 +12,8 @@ tech. report PCG-05-06)::
 with ``t`` the tangent (u axis), ``b = n x t``.  ``rho_s`` of the paper is 1 (scale outside).  The
 normalisation makes the lobe integrate to ~1 - 3 alpha^2 at normal incidence; it is not exact, and the
 ``1/sqrt(cos_i cos_o)`` factor (instead of the microfacet ``1/(cos_i cos_o)``) makes the albedo fall like
-~cos(theta_o) toward grazing views.  White-furnace albedo measured by quadrature (``tests/test_brdf.py``),
-views 0/30/60/85 deg: alpha 0.02: 0.999/0.865/0.500/0.088; 0.1: 0.971/0.842/0.489/0.120;
+~cos(theta_o) toward grazing views.  White-furnace albedo measured by quadrature (pinned by
+``tests/brdf/test_brdf.py``), views 0/30/60/85 deg: alpha 0.02: 0.999/0.865/0.500/0.088; 0.1: 0.971/0.842/0.489/0.120;
 0.3: 0.794/0.691/0.422/0.234.  It stays below 1 in every tested case.
 
 Fresnel: none by default (``F = 1``, the published model); ``f0`` given -> Schlick ``F(wi.h)``.
@@ -29,6 +29,10 @@ parameter      domain                   notes
 =============  =======================  =====================================
 
 Range: ``f_r >= 0``, finite (cosines floored at ``finfo.eps``; see ``_geometry``); 0 below the horizon.
+
+References:
+    * G. J. Ward. "Measuring and Modeling Anisotropic Reflection". SIGGRAPH 1992.
+    * B. Walter. "Notes on the Ward BRDF". Technical Report PCG-05-06, Cornell University, 2005.
 """
 from __future__ import annotations
 
@@ -64,6 +68,14 @@ def ward(
 
     Returns:
         ``(...)`` BRDF values, 0 where ``n.wi <= 0`` or ``n.wo <= 0``.
+
+    Examples:
+        >>> n, t = torch.tensor([0.0, 0.0, 1.0]), torch.tensor([1.0, 0.0, 0.0])
+        >>> wi, wo = torch.tensor([0.6, 0.0, 0.8]), torch.tensor([-0.6, 0.0, 0.8])  # mirror pair: h = n
+        >>> round(float(ward(wi, wo, n, t, 0.2, 0.2)), 4)  # 1 / (4 pi a_u a_v sqrt(cos_i cos_o))
+        2.4868
+        >>> round(1 / (4 * math.pi * 0.2 * 0.2 * 0.8), 4)
+        2.4868
     """
     g = geometry(wi, wo, normal, tangent)
     au = as_param(alpha_u, "alpha_u", g.hz, lo=ALPHA_MIN)
@@ -77,7 +89,14 @@ def ward(
 
 
 class Ward(nn.Module):
-    """Module form of :func:`ward`."""
+    """Module form of :func:`ward`.
+
+    Examples:
+        >>> n, t = torch.tensor([0.0, 0.0, 1.0]), torch.tensor([1.0, 0.0, 0.0])
+        >>> wi, wo = torch.tensor([0.6, 0.0, 0.8]), torch.tensor([-0.6, 0.0, 0.8])
+        >>> bool(Ward()(wi, wo, n, t, 0.2, 0.3) == ward(wi, wo, n, t, 0.2, 0.3))
+        True
+    """
 
     def forward(self, wi, wo, normal, tangent, alpha_u, alpha_v, f0=None) -> torch.Tensor:  # noqa: D102
         return ward(wi, wo, normal, tangent, alpha_u, alpha_v, f0)

@@ -23,6 +23,11 @@ model-independent roughness (spec: square root of the covariance eigenvalue orth
 ``sigma = sqrt(A / kappa)``, about ``1 / sqrt(kappa)``.  The stage's sums over LEDs replace the integrals; we
 report for each sigma, over many lobe directions, the relative error of M0, the angle of the mean direction,
 and the relative error of the recovered sigma.
+
+References:
+    * A. Ghosh, T. Chen, P. Peers, C. A. Wilson, P. Debevec. "Estimating Specular Roughness and Anisotropy
+      from Second Order Spherical Gradient Illumination". Computer Graphics Forum (EGSR) 28(4), 2009.
+    * R. A. Fisher. "Dispersion on a Sphere". Proc. Royal Society A 217, 1953 (the von Mises-Fisher lobe).
 """
 from __future__ import annotations
 
@@ -39,6 +44,7 @@ import torch
 from ..errors import CalibrationError
 from ..io.atomic import atomic_write
 from ..patterns import Pattern, PatternSet, parse_pattern
+from .angles import angle_between
 from .leds import fibonacci_directions
 
 __all__ = [
@@ -85,6 +91,13 @@ class PatternTable:
         drive: ``(P, N)`` float64 in [0, 1].
         gains: ``(P,)`` the factor by which each condition's photo shows its pattern (capture ``"gain"``).
         directions: ``(N, 3)``; weights: ``(N,)`` (lights.csv).
+
+    Examples:
+        >>> from roughtorch.calib.leds import geodesic_layout
+        >>> lay = geodesic_layout(60)
+        >>> table = pattern_table(lay.directions, lay.weights, ['const', '-z'])
+        >>> bool(table.drive.max() <= 1.0), bool(table.drive.min() >= 0.0), len(table.gains)
+        (True, True, 2)
     """
 
     names: list[str]
@@ -134,6 +147,13 @@ def pattern_table(directions, weights, patterns, solid_angles=None) -> PatternTa
 
     Raises:
         CalibrationError: shapes, a pattern negative at some LED, or zero at every LED.
+
+    Examples:
+        >>> from roughtorch.calib.leds import geodesic_layout
+        >>> lay = geodesic_layout(150)
+        >>> table = pattern_table(lay.directions, lay.weights, ['const', 'x'])
+        >>> table.names, tuple(table.drive.shape)
+        (['const', 'x'], (2, 150))
     """
     d = _dirs(directions)
     N = d.shape[0]
@@ -178,6 +198,13 @@ def quadrature_error(directions, solid_angles, patterns) -> list[dict]:
         one dict per condition: ``name``, ``integral`` (exact ``int E``), ``m0_rel`` (relative error of
         ``int E``), ``m1_abs`` and ``m2_abs`` (largest absolute error of ``int E w`` and ``int E w w^T``,
         divided by ``int E``).
+
+    Examples:
+        >>> from roughtorch.calib.leds import geodesic_layout
+        >>> lay = geodesic_layout(150)
+        >>> rows = quadrature_error(lay.directions, lay.weights, ['const', 'z'])
+        >>> [r['name'] for r in rows], rows[0]['m0_rel'] < 1e-12  # the Voronoi cells sum to 4 pi
+        (['const', 'z'], True)
     """
     d = _dirs(directions)
     s = _vec(solid_angles, d.shape[0], "solid_angles")
@@ -210,7 +237,13 @@ def _A(kappa: torch.Tensor) -> torch.Tensor:
 
 def vmf_kappa(sigma: float) -> float:
     """Concentration ``kappa`` of the vMF lobe whose model-independent roughness ``sqrt(A(kappa) / kappa)``
-    equals ``sigma`` (bisection in float64 on log kappa; ``0 < sigma < 1 / sqrt(3)``)."""
+    equals ``sigma`` (bisection in float64 on log kappa; ``0 < sigma < 1 / sqrt(3)``).
+
+    Examples:
+        >>> k = vmf_kappa(0.2)
+        >>> round(k, 3), round(float((1 / math.tanh(k) - 1 / k) / k) ** 0.5, 9)  # sqrt(A(kappa) / kappa) = sigma
+        (23.956, 0.2)
+    """
     if not (0 < sigma < 1 / math.sqrt(3)):
         raise CalibrationError(f"reference roughness must be in (0, 1/sqrt(3)), got {sigma}")
     lo, hi = math.log(1e-6), math.log(1e9)
@@ -227,7 +260,15 @@ def vmf_kappa(sigma: float) -> float:
 
 def vmf_moments(kappa: float, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Exact moments of ``exp(kappa (w . r - 1))`` over the sphere for unit ``r (..., 3)``:
-    ``M0 (...)``, ``M1 (..., 3)``, ``M2 (..., 3, 3)`` (float64)."""
+    ``M0 (...)``, ``M1 (..., 3)``, ``M2 (..., 3, 3)`` (float64).
+
+    Examples:
+        >>> m0, m1, m2 = vmf_moments(10.0, torch.tensor([0.0, 0.0, 1.0]))
+        >>> round(float(m0), 6), round(2 * math.pi * (1 - math.exp(-20)) / 10, 6)  # 2 pi (1 - e^(-2 kappa)) / kappa
+        (0.628319, 0.628319)
+        >>> bool(torch.allclose(m2.diagonal().sum(), m0))  # tr M2 = M0 for unit directions
+        True
+    """
     r = torch.as_tensor(r, dtype=torch.float64)
     k = torch.tensor(float(kappa), dtype=torch.float64)
     m0 = 2 * math.pi * (-torch.expm1(-2 * k)) / k * torch.ones(r.shape[:-1], dtype=torch.float64)
@@ -285,7 +326,7 @@ def lobe_resolution(directions, solid_angles, sigmas: Sequence[float] = (0.05, 0
         q1 = val @ d
         q2 = torch.einsum("ln,ni,nj->lij", val, d, d)
         n, su, sv = _sigma_from_moments(q0, q1, q2)
-        ang = torch.rad2deg(torch.atan2(torch.linalg.cross(n, R, dim=-1).norm(dim=-1), (n * R).sum(-1)))
+        ang = torch.rad2deg(angle_between(n, R))
         sig_est = torch.sqrt((su**2 + sv**2) / 2)
         rel = (sig_est / sig - 1).abs()
         m0r = (q0 / e0 - 1).abs()

@@ -1,16 +1,19 @@
-"""Synthetic calibration photos with exact geometry (for tests, benchmarks and the simulator).
+"""Synthetic calibration photos with exact geometry (used by the calibration tests and benchmarks).
 
 A perfect mirror ball (centre ``c``, radius ``R``, reflectance ``rho``, no Fresnel variation) seen by a
 capture-spec camera: every pixel is integrated over ``supersample x supersample`` sub-pixel rays (box pixel
 filter).  A ray hits the ball at ``x`` with normal ``n`` and reflects toward ``r = 2 (n . v) n - v``.
 
-* :func:`render_ball_photo`: the ball against a bright backdrop (for :func:`~.mirror_ball.find_ball`), the
-  ball reflecting a dim smooth environment.
+* :func:`render_ball_photo`: the ball against a bright backdrop (for
+  :func:`~roughtorch.calib.mirror_ball.find_ball`), the ball reflecting a dim smooth environment.
 * :func:`render_led_photo`: one LED, a disc of angular radius ``led_radius`` (radians, as seen from the ball
   centre for a distant LED, or of physical radius ``led_size`` at ``position``) with a linear soft edge of
   20 % of its radius; only a window around the analytic highlight is rendered (the rest is background).
 * :func:`render_emitter_reflection`: the ball reflecting an emitter that shows an image, through a map from
   directions (or points and directions) to emitter pixel coordinates (LCD panel, dome), bilinear lookup.
+
+References:
+    * P. Debevec. "Rendering Synthetic Objects into Real Scenes". SIGGRAPH 1998 (mirrored-ball light probes).
 """
 from __future__ import annotations
 
@@ -32,7 +35,16 @@ def _sub_offsets(s: int) -> torch.Tensor:
 
 
 def ball_hits(camera: Camera, uv: torch.Tensor, center, radius: float):
-    """Ray-sphere hits at pixel coordinates ``uv (..., 2)``: ``(hit, x, n, r)`` (independent of mirror_ball)."""
+    """Ray-sphere hits at pixel coordinates ``uv (..., 2)``: ``(hit, x, n, r)`` (independent of mirror_ball).
+
+    Examples:
+        >>> from roughtorch.calib.camera import OrthographicCamera
+        >>> cam = OrthographicCamera(32, 32)
+        >>> uv = torch.tensor([[15.5, 15.5], [0.0, 0.0]], dtype=torch.float64)
+        >>> hit, x, n, r = ball_hits(cam, uv, (0.0, 0.0, 0.0), 10.0)
+        >>> hit.tolist(), [round(v, 9) + 0.0 for v in r[0].tolist()]  # the centre pixel reflects back along +z
+        ([True, True], [0.0, 0.0, 1.0])
+    """
     c = torch.as_tensor(center, dtype=torch.float64)
     o, d = camera.pixel_to_ray(uv)
     oc = o - c

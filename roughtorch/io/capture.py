@@ -47,6 +47,7 @@ __all__ = [
     "FORMAT",
     "SETUPS",
     "LIMITED_SETUPS",
+    "POLARIZATIONS",
     "OLAT_PATTERNS_FULL",
     "OLAT_PATTERNS_LIMITED",
     "ImageEntry",
@@ -58,13 +59,14 @@ __all__ = [
     "schema_path",
     "parse_manifest",
     "load_capture",
-    "read_lights_csv",
+    "load_led_emitter",
     "json_path",
 ]
 
 FORMAT = "roughtorch.capture/1"
 SETUPS = ("led_sphere", "lcd_panel", "reflective_dome", "continuous")
 LIMITED_SETUPS = ("lcd_panel", "reflective_dome")
+POLARIZATIONS = ("cross", "parallel", "none")  # named polarizer settings (an angle in degrees is the other kind)
 OLAT_PATTERNS_FULL: tuple[str, ...] = SH_9
 OLAT_PATTERNS_LIMITED: tuple[str, ...] = LIMITED_7
 _MAX_JSON_BYTES = 64 << 20
@@ -370,10 +372,11 @@ def _resolve(root: Path, rel: str, file, fld: str, *, must_exist: bool = True) -
     return p
 
 
-def read_lights_csv(path: str | Path, *, field: str = "lights") -> LEDEmitter:
-    """Read a lights CSV (header ``x,y,z,weight``; one LED per row: direction toward it and its weight).
+def load_led_emitter(path: str | Path, *, field: str = "lights") -> LEDEmitter:
+    """The :class:`~roughtorch.patterns.LEDEmitter` of a lights CSV (header ``x,y,z,weight``; one LED per row).
 
-    Parsing and validation are :func:`roughtorch.calib.leds.read_lights_csv`'s; this returns the emitter.
+    Parsing and validation are :func:`roughtorch.calib.leds.read_lights_csv`'s (which returns the
+    :class:`~roughtorch.calib.leds.LEDLayout`); ``field`` names the manifest field in error messages.
     """
     from ..calib.leds import read_lights_csv as _read_layout
 
@@ -392,7 +395,7 @@ def _pattern_key(p: Pattern) -> tuple:
 
 def _polarization(value, file, fld: str) -> str | float:
     if isinstance(value, str):
-        if value not in ("cross", "parallel", "none"):  # schema catches this; kept for direct callers
+        if value not in POLARIZATIONS:  # schema catches this; kept for direct callers
             raise _err(f"expected \"cross\", \"parallel\", \"none\" or an angle in degrees, got {_short(value)}", file, fld)
         return value
     v = float(value)
@@ -461,36 +464,11 @@ def parse_manifest(data: Any, *, file: str | Path = "capture.json", root: str | 
         raise _err(f"invalid manifest ({type(e).__name__}: {e})", file) from None
 
 
-def _parse_manifest(data: Any, file: Path, root: Path, check_files: bool) -> Capture:
-    if not isinstance(data, dict):
-        raise _err(f"expected a JSON object at the top level, got {type(data).__name__}", file, "$")
-    if "format" in data and data["format"] != FORMAT:
-        raise _err(f"expected the string \"{FORMAT}\", got {_short(data['format'])}", file, "format")
-    errors = sorted(_validator().iter_errors(data), key=lambda e: (len(list(e.absolute_path)), list(map(str, e.absolute_path))))
-    if errors:
-        import jsonschema
-
-        best = jsonschema.exceptions.best_match(errors)
-        # prefer the deepest precise error below a oneOf at the image level (e.g. a bad polarization)
-        fld, msg = _schema_error_message(best)
-        raise _err(msg, file, fld)
-
-    setup = data["setup"]
-    from ..calib.camera import camera_from_dict
-
-    camera = camera_from_dict(data["camera"], file=str(file))
-    width, height = int(camera.width), int(camera.height)
-
-    lights = lights_file = None
-    if "lights" in data:
-        lights_file = _resolve(root, data["lights"], file, "lights", must_exist=True)
-        lights = read_lights_csv(lights_file)
-    coverage = float(data["coverage_deg"]) if "coverage_deg" in data else None
-    mask = _resolve(root, data["mask"], file, "mask", must_exist=check_files) if "mask" in data else None
-    reference = _reference(data["reference"], width, height, file) if "reference" in data else None
-
+def _image_entries(images: list, file: Path, root: Path, check_files: bool, lights: LEDEmitter | None,
+                   lights_file: Path | None) -> list[ImageEntry]:
+    """The ``images[]`` entries (schema-valid) resolved: file, pattern (with gain) or LED, polarization, exposure."""
     entries: list[ImageEntry] = []
-    for i, d in enumerate(data["images"]):
+    for i, d in enumerate(images):
         fld = f"images[{i}]"
         path = _resolve(root, d["file"], file, f"{fld}.file", must_exist=check_files)
         pattern = None
@@ -516,14 +494,11 @@ def _parse_manifest(data: Any, file: Path, root: Path, check_files: bool) -> Cap
         if not math.isfinite(exposure) or exposure <= 0:
             raise _err(f"expected a positive finite exposure, got {d.get('exposure')!r}", file, f"{fld}.exposure")
         entries.append(ImageEntry(i, path, d["file"], pattern, light, pol, exposure))
+    return entries
 
-    olat_entries = [e for e in entries if e.light is not None]
-    olat = bool(olat_entries)
-    if olat and len(olat_entries) != len(entries):
-        first = next(e for e in entries if e.pattern is not None)
-        raise _err("capture mixes one-light-at-a-time (light) entries with pattern entries: expected one kind only",
-                   file, f"{first.field}.pattern")
 
+def _conditions(entries: list[ImageEntry], olat: bool, file: Path) -> list[Condition]:
+    """Images grouped into conditions (one per pattern, or per LED for OLAT), each a pair, a series or "none"."""
     groups: dict[tuple, list[ImageEntry]] = {}
     for e in entries:
         key = ("light", e.light) if olat else _pattern_key(e.pattern)  # type: ignore[arg-type]
@@ -543,26 +518,34 @@ def _parse_manifest(data: Any, file: Path, root: Path, check_files: bool) -> Cap
         c = next(c for c in conditions if c.mode == "none")
         raise _err("some conditions are unpolarized (\"none\") and others polarized: expected one kind for the "
                    "whole capture", file, f"{c.entries[0].field}.polarization")
+    return conditions
 
-    dark: Path | dict[str, Path] | None = None
-    if "dark" in data:
-        if isinstance(data["dark"], str):
-            dark = _resolve(root, data["dark"], file, "dark", must_exist=check_files)
-        else:
-            dark = {}
-            for k, rel in data["dark"].items():
-                try:
-                    key = k if k in ("cross", "parallel", "none") else polarization_key(float(k))
-                except ValueError:
-                    raise _err(f"expected a polarization key (\"cross\", \"parallel\", \"none\" or an angle), got {k!r}",
-                               file, f"dark.{k}") from None
-                dark[key] = _resolve(root, rel, file, f"dark.{k}", must_exist=check_files)
-            for e in entries:
-                if not any(k in dark for k in _dark_keys(e.polarization)):
-                    raise _err(f"no dark frame for polarization {polarization_key(e.polarization)!r} "
-                               f"(used by {e.field}); expected keys {sorted(dark)} to cover every polarization",
-                               file, "dark")
 
+def _dark_frames(spec, entries: list[ImageEntry], file: Path, root: Path, check_files: bool
+                 ) -> Path | dict[str, Path]:
+    """The ``dark`` field: one frame, or one per polarization key covering every image's polarization."""
+    if isinstance(spec, str):
+        dark = _resolve(root, spec, file, "dark", must_exist=check_files)
+    else:
+        dark = {}
+        for k, rel in spec.items():
+            try:
+                key = k if k in POLARIZATIONS else polarization_key(float(k))
+            except ValueError:
+                raise _err(f"expected a polarization key (\"cross\", \"parallel\", \"none\" or an angle), got {k!r}",
+                           file, f"dark.{k}") from None
+            dark[key] = _resolve(root, rel, file, f"dark.{k}", must_exist=check_files)
+        for e in entries:
+            if not any(k in dark for k in _dark_keys(e.polarization)):
+                raise _err(f"no dark frame for polarization {polarization_key(e.polarization)!r} "
+                           f"(used by {e.field}); expected keys {sorted(dark)} to cover every polarization",
+                           file, "dark")
+    return dark
+
+
+def _manifest_warnings(camera, setup: str, coverage: float | None, lights: LEDEmitter | None, olat: bool,
+                       entries: list[ImageEntry], conditions: list[Condition]) -> list[str]:
+    """Non-fatal findings copied into the fit report (ignored camera fields, unflagged cones, unused LEDs...)."""
     warnings: list[str] = []
     if camera.ignored_fields:
         warnings.append(f"camera: unknown field(s) {list(camera.ignored_fields)} ignored")
@@ -578,6 +561,51 @@ def _parse_manifest(data: Any, file: Path, root: Path, check_files: bool) -> Cap
             exps = [e.exposure for e in g.entries]
             if len(exps) != len(set(exps)):
                 warnings.append(f"condition {c.name!r} ({g.key}): repeated exposures {exps} are averaged")
+    return warnings
+
+
+def _parse_manifest(data: Any, file: Path, root: Path, check_files: bool) -> Capture:
+    if not isinstance(data, dict):
+        raise _err(f"expected a JSON object at the top level, got {type(data).__name__}", file, "$")
+    if "format" in data and data["format"] != FORMAT:
+        raise _err(f"expected the string \"{FORMAT}\", got {_short(data['format'])}", file, "format")
+    errors = sorted(_validator().iter_errors(data), key=lambda e: (len(list(e.absolute_path)), list(map(str, e.absolute_path))))
+    if errors:
+        import jsonschema
+
+        best = jsonschema.exceptions.best_match(errors)
+        # prefer the deepest precise error below a oneOf at the image level (e.g. a bad polarization)
+        fld, msg = _schema_error_message(best)
+        raise _err(msg, file, fld)
+
+    setup = data["setup"]
+    from ..calib.camera import camera_from_dict
+
+    camera = camera_from_dict(data["camera"], file=str(file))
+    width, height = int(camera.width), int(camera.height)
+
+    lights = lights_file = None
+    if "lights" in data:
+        lights_file = _resolve(root, data["lights"], file, "lights", must_exist=True)
+        lights = load_led_emitter(lights_file)
+    coverage = float(data["coverage_deg"]) if "coverage_deg" in data else None
+    mask = _resolve(root, data["mask"], file, "mask", must_exist=check_files) if "mask" in data else None
+    reference = _reference(data["reference"], width, height, file) if "reference" in data else None
+
+    entries = _image_entries(data["images"], file, root, check_files, lights, lights_file)
+
+    olat_entries = [e for e in entries if e.light is not None]
+    olat = bool(olat_entries)
+    if olat and len(olat_entries) != len(entries):
+        first = next(e for e in entries if e.pattern is not None)
+        raise _err("capture mixes one-light-at-a-time (light) entries with pattern entries: expected one kind only",
+                   file, f"{first.field}.pattern")
+
+    conditions = _conditions(entries, olat, file)
+
+    dark = _dark_frames(data["dark"], entries, file, root, check_files) if "dark" in data else None
+
+    warnings = _manifest_warnings(camera, setup, coverage, lights, olat, entries, conditions)
     extra = {k: v for k, v in data.items() if k not in capture_schema()["properties"]}
     return Capture(
         path=file, root=root, manifest=data, setup=setup, camera=camera, width=width, height=height,

@@ -15,6 +15,10 @@ Layout of ``out_dir``::
       ground_truth.json   scene, material, emitter, quadrature and noise settings
 
 ``coverage_deg`` is written for cone emitters (``lcd_panel``/``reflective_dome``).
+
+References:
+    * A. Ghosh, T. Chen, P. Peers, C. A. Wilson, P. Debevec. "Estimating Specular Roughness and Anisotropy
+      from Second Order Spherical Gradient Illumination". Computer Graphics Forum (EGSR) 28(4), 2009.
 """
 from __future__ import annotations
 
@@ -29,16 +33,19 @@ import torch
 
 from .. import __version__
 from ..calib.leds import write_lights_csv
+from .._checks import validate_choice
 from ..errors import RoughtorchError
 from ..estimator import MAP_CHANNELS
 from ..io.atomic import atomic_write
 from ..io.exr import write_exr
 from ..io.images import write_png, write_png16
 from ..patterns import ConeEmitter, LEDEmitter
-from .reflectance import _as_map
+from .reflectance import as_map
 from .simulator import SimResult
 
-__all__ = ["write_capture", "MAP_CHANNELS"]
+__all__ = ["write_capture", "MAP_CHANNELS", "IMAGE_FORMATS"]
+
+IMAGE_FORMATS = ("exr", "png16")  # float32 OpenEXR, or 16-bit PNG = value * 65535 clipped to 1
 
 def _np(x: torch.Tensor) -> np.ndarray:
     return x.detach().to("cpu", torch.float32).numpy()
@@ -72,8 +79,7 @@ def write_capture(result: SimResult, out_dir: str | os.PathLike, image_format: s
         ground_truth: also write ``ground_truth/``.
         rule_info: extra settings recorded in ground_truth.json (e.g. the quadrature rule).
     """
-    if image_format not in ("exr", "png16"):
-        raise RoughtorchError(f"image format {image_format!r}: expected 'exr' or 'png16'")
+    validate_choice(image_format, IMAGE_FORMATS, "image format")
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise RoughtorchError(f"--out {out}: exists and is not a directory")
@@ -125,13 +131,13 @@ def _write_ground_truth(result: SimResult, gt_dir: Path, rule_info: dict) -> Non
     m = result.scene.mask[0].to(torch.float64)
     for k, v in mat.params.items():
         if v is not None:
-            write_exr(gt_dir / "params" / f"{k}.exr", _np(_as_map(v, k, H, W)[0] * m), ("Y",))
+            write_exr(gt_dir / "params" / f"{k}.exr", _np(as_map(v, k, H, W)[0] * m), ("Y",))
     write_exr(gt_dir / "params" / "diffuse_albedo.exr",
-              _np(_as_map(mat.diffuse_albedo, "diffuse_albedo", H, W, 3)[0] * m), ("R", "G", "B"))
+              _np(as_map(mat.diffuse_albedo, "diffuse_albedo", H, W, 3)[0] * m), ("R", "G", "B"))
     write_exr(gt_dir / "params" / "specular_albedo.exr",
-              _np(_as_map(mat.specular_albedo, "specular_albedo", H, W, 3)[0] * m), ("R", "G", "B"))
+              _np(as_map(mat.specular_albedo, "specular_albedo", H, W, 3)[0] * m), ("R", "G", "B"))
     write_exr(gt_dir / "params" / "tangent_angle.exr",
-              _np(_as_map(mat.tangent_angle, "tangent_angle", H, W)[0] * m), ("Y",))
+              _np(as_map(mat.tangent_angle, "tangent_angle", H, W)[0] * m), ("Y",))
     write_exr(gt_dir / "params" / "normal.exr", _np(result.scene.normal[0]), ("X", "Y", "Z"))
     write_exr(gt_dir / "params" / "tangent.exr",
               _np(result.scene.with_tangent_angle(mat.tangent_angle).tangent[0]), ("X", "Y", "Z"))

@@ -12,6 +12,14 @@ Pipeline (all per-pixel work vectorised; see :mod:`.reflectance` and :mod:`.quad
 4. optional sensor noise (:mod:`.noise`) with a seeded generator.
 
 Images are ``(C=3, H, W)`` in radiance units times the image's exposure (a reader divides by it).
+
+References:
+    * A. Ghosh, T. Chen, P. Peers, C. A. Wilson, P. Debevec. "Estimating Specular Roughness and Anisotropy
+      from Second Order Spherical Gradient Illumination". Computer Graphics Forum (EGSR) 28(4), 2009.
+    * W.-C. Ma, T. Hawkins, P. Peers, C.-F. Chabert, M. Weiss, P. Debevec. "Rapid Acquisition of Specular and
+      Diffuse Normal Maps from Polarized Spherical Gradient Illumination". EGSR 2007.
+    * G. E. Healey, R. Kondepudy. "Radiometric CCD Camera Calibration and Noise Estimation". IEEE TPAMI
+      16(3), 1994.
 """
 from __future__ import annotations
 
@@ -22,18 +30,19 @@ from typing import Any
 
 import torch
 
+from .._checks import validate_choice
 from ..errors import RoughtorchError
+from ..io.capture import SETUPS
 from ..moments import responses_from_moments
 from ..patterns import ConeEmitter, ContinuousEmitter, Emitter, LEDEmitter, PatternSet, SH_9
 from .noise import CameraNoise, apply_noise
-from .polarization import polarized_image
+from .polarization import POLARIZATIONS, polarized_image
 from .quadrature import DEFAULT_RULE, QuadratureRule
-from .reflectance import Material, PixelMoments, _as_map, reflectance_moments
+from .reflectance import Material, PixelMoments, as_map, reflectance_moments
 from .scenes import Scene
 
 __all__ = ["SimResult", "simulate_capture", "parse_polarization", "SETUPS"]
 
-SETUPS = ("continuous", "led_sphere", "lcd_panel", "reflective_dome")
 
 
 def parse_polarization(spec: str | Sequence) -> list[str | float]:
@@ -57,7 +66,7 @@ def parse_polarization(spec: str | Sequence) -> list[str | float]:
     out: list[str | float] = []
     for item in spec:
         if isinstance(item, str):
-            if item not in ("cross", "parallel", "none"):
+            if item not in POLARIZATIONS:
                 raise RoughtorchError(f"polarization {item!r}: expected cross, parallel, none or a number (degrees)")
             out.append(item)
         elif isinstance(item, (int, float)) and not isinstance(item, bool) and math.isfinite(item):
@@ -137,8 +146,8 @@ class SimResult:
         d = torch.zeros(H * W, dtype=torch.float64)
         s[m.index] = w * m.spec_led[:, i]
         d[m.index] = w * m.diff_led[:, i]
-        spec_rgb = _as_map(self.material.specular_albedo, "specular_albedo", H, W, 3)[0]
-        diff_rgb = _as_map(self.material.diffuse_albedo, "diffuse_albedo", H, W, 3)[0]
+        spec_rgb = as_map(self.material.specular_albedo, "specular_albedo", H, W, 3)[0]
+        diff_rgb = as_map(self.material.diffuse_albedo, "diffuse_albedo", H, W, 3)[0]
         return diff_rgb * d.reshape(1, H, W), spec_rgb * s.reshape(1, H, W)
 
     def clean_image(self, k: int) -> torch.Tensor:
@@ -246,8 +255,7 @@ def simulate_capture(
     ps = patterns if isinstance(patterns, PatternSet) else PatternSet.from_specs(patterns)
     pols = parse_polarization(polarization)
     setup = _default_setup(emitter) if setup is None else setup
-    if setup not in SETUPS:
-        raise RoughtorchError(f"setup {setup!r}: expected one of {', '.join(SETUPS)}")
+    validate_choice(setup, SETUPS, "setup")
     ok = {"led_sphere": LEDEmitter, "lcd_panel": ConeEmitter, "reflective_dome": ConeEmitter,
           "continuous": ContinuousEmitter}[setup]
     if not isinstance(emitter, ok):
@@ -258,14 +266,14 @@ def simulate_capture(
         raise RoughtorchError(f"exposure: expected a positive number, got {exposure!r}")
     H, W = scene.height, scene.width
     mom = reflectance_moments(scene, material, emitter, rule, dtype, led_radius, keep_led=olat)
-    spec_rgb = _as_map(material.specular_albedo, "specular_albedo", H, W, 3)
-    diff_rgb = _as_map(material.diffuse_albedo, "diffuse_albedo", H, W, 3)
+    spec_rgb = as_map(material.specular_albedo, "specular_albedo", H, W, 3)
+    diff_rgb = as_map(material.diffuse_albedo, "diffuse_albedo", H, W, 3)
     sm0, sm1, sm2 = _colour(mom, spec_rgb, H, W, "spec")
     dm0, dm1, dm2 = _colour(mom, diff_rgb, H, W, "diff")
     S = _responses(ps, mom, spec_rgb, H, W, "spec")  # (1, P, 3, H, W)
     D = _responses(ps, mom, diff_rgb, H, W, "diff")
     phi = material.polarization_angle
-    phi_t = None if isinstance(phi, (int, float)) and phi == 0 else _as_map(phi, "polarization_angle", H, W)[0]
+    phi_t = None if isinstance(phi, (int, float)) and phi == 0 else as_map(phi, "polarization_angle", H, W)[0]
     entries: list[dict[str, Any]] = []
     if olat:
         for i in range(len(emitter)):

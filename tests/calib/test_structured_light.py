@@ -3,7 +3,7 @@
 Scene: orthographic 256x256 camera, ball radius 110 px (~0.86 stage units), an LCD of 320x200 pixels, flat,
 tilted, 2.5 units from the object (strong parallax: up to ~20 degrees between the ball's surface points),
 shown through a gamma-2.2 response with a 2 % black level; photos integrate 2x2 sub-pixel rays plus noise.
-Acceptance (issue 5): direction maps within 0.2 deg median (we get ~0.002 deg with the plane model).
+Acceptance: direction maps within 0.2 deg median (we get ~0.002 deg with the plane model).
 """
 from __future__ import annotations
 
@@ -26,7 +26,7 @@ from roughtorch.calib.structured_light import (
     structured_light_sequence,
 )
 from roughtorch.calib.synthetic import render_emitter_reflection
-from roughtorch.errors import CalibrationError
+from roughtorch.errors import CalibrationError, ChoiceError
 
 We, He = 320, 200
 GAMMA, BLACK = 2.2, 0.02
@@ -220,7 +220,7 @@ def test_decode_errors(scene, tmp_path):
     with pytest.raises(CalibrationError, match="could be decoded"):
         decode(photos[:2] + [photos[0]] * (len(photos) - 2), seq, ball)  # no modulation
     q, valid, _ = decode(photos, seq, ball)
-    with pytest.raises(CalibrationError, match="geometry"):
+    with pytest.raises(ChoiceError, match="geometry"):  # an option string: a choice
         direction_map(ball, q, valid, (We, He), geometry="cylinder")
     with pytest.raises(CalibrationError, match="too few"):
         direction_map(ball, q, torch.zeros_like(valid), (We, He))
