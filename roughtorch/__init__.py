@@ -7,7 +7,7 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
-from . import errors, patterns, moments, statistics, separation, diffuse, estimator  # noqa: E402
+from . import errors, patterns, moments, statistics, separation, estimator  # noqa: E402
 from .errors import RoughtorchError  # noqa: E402
 from .patterns import PatternSet  # noqa: E402
 from .moments import MomentSolver, solve_moments  # noqa: E402
@@ -20,7 +20,6 @@ __all__ = [
     "moments",
     "statistics",
     "separation",
-    "diffuse",
     "estimator",
     "RoughtorchError",
     "PatternSet",

@@ -85,7 +85,7 @@ from .mapping import MAPPED_MODELS, model_parameters
 from .moments import responses_from_moments
 from .patterns import PatternSet
 from .render import mirror_quadrature
-from .sim.quadrature import _gauss_legendre01
+from .sim.quadrature import gauss_legendre01
 from .statistics import branchless_onb, cross, dot, luminance, safe_normalize
 from .threads import map_in_workers
 
@@ -205,7 +205,7 @@ def _lobe_rule(n, v, t, au, av, n_radial, n_azimuth, cone, dtype, truncate: bool
     else:
         trunc = torch.zeros_like(hi, dtype=torch.bool)[..., None]
     s = _KAPPA * s[..., None]
-    gx, gw = _gauss_legendre01(n_radial)
+    gx, gw = gauss_legendre01(n_radial)
     u = torch.tensor(gx, dtype=f64, device=dev)
     wu = torch.tensor(gw, dtype=f64, device=dev)
     # x = 1 - (1 - u)^2 at a horizon end (sqrt(n.w) endpoint behaviour), x = u at a truncation
