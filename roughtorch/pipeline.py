@@ -33,9 +33,21 @@ from .errors import CaptureError, PatternSetError, RoughtorchError
 from .estimator import MAP_CHANNELS, REASON_TEXT, Estimator, Reason
 from .io.capture import LIMITED_SETUPS, Capture, load_capture
 from .io.load import Responses, load_responses
+from .mapping import MAPPING_REASON_TEXT, MappingReason, apply_mapping, get_table
 
-__all__ = ["choose_method", "method_support", "build_estimator", "TiledFit", "FitResult", "fit_capture",
-           "fit", "output_channels", "resolve_device", "refine_model_maps"]
+__all__ = [
+    "FitResult",
+    "TiledFit",
+    "add_model_maps",
+    "build_estimator",
+    "choose_method",
+    "fit",
+    "fit_capture",
+    "method_support",
+    "output_channels",
+    "refine_model_maps",
+    "resolve_device",
+]
 
 _KEEP = tuple(MAP_CHANNELS) + ("lobe_axis",)  # maps kept from the estimator (lobe_axis: for the mapping, not written)
 
@@ -345,6 +357,70 @@ def _report(cap: Capture, resp: Responses, maps, method, why, channels, series, 
     }
 
 
+def add_model_maps(
+    maps: dict[str, np.ndarray],
+    channels: dict[str, tuple[str, ...]],
+    capture,
+    model: str,
+    device: str | torch.device = "cpu",
+    rows_per_chunk: int = 128,
+) -> dict:
+    """Integration with ``roughtorch fit --model``: add the model maps to a fit's numpy maps in place.
+
+    Args:
+        maps: the fit's maps, float32 ``(C, H, W)`` numpy keyed by stem (``reflection``, ``specular_normal``,
+            ``roughness``, ``tangent``, ``mask``), as in :attr:`FitResult.maps`.
+        channels: the fit's stem -> channel names (what gets written); extended here.
+        capture: the :class:`roughtorch.io.capture.Capture` (its ``camera`` gives the view vectors and its
+            ``lights`` (an LEDEmitter or None) picks the stage-aware table).
+        model: one of :data:`roughtorch.mapping.MAPPED_MODELS`.
+    Adds ``brdf_<model>`` (the model's parameter names), ``surface_normal``, ``surface_tangent`` (X, Y, Z)
+    and ``mapping_mask`` (Y: 1 where the mapping is confident); returns a JSON-able report section.
+    """
+    from .brdf import MODELS
+
+    leds = None
+    if getattr(capture, "lights", None) is not None:
+        leds = (capture.lights.directions, capture.lights.weights)
+    table = get_table(model, leds)
+    dev = torch.device(device)
+    view = capture.camera(dtype=torch.float32).to(dev)
+    H, W = maps["roughness"].shape[1:]
+    keys = ("reflection", "specular_normal", "roughness", "tangent", "mask", "diffuse_normal", "lobe_axis")
+    parts: dict[str, list[np.ndarray]] = {}
+    for r0 in range(0, H, rows_per_chunk):  # bounded memory: a fixed number of row bands
+        sl = slice(r0, min(H, r0 + rows_per_chunk))
+        m = {k: torch.from_numpy(np.ascontiguousarray(maps[k][:, sl])).to(dev)[None] for k in keys if k in maps}
+        out = apply_mapping(m, view[:, :, sl], model, table)
+        for k in (f"brdf_{model}", "surface_normal", "surface_tangent", "mapping_mask", "mapping_reason"):
+            parts.setdefault(k, []).append(out[k][0].cpu().numpy())
+    for k, v in parts.items():
+        maps[k] = np.concatenate(v, axis=1).astype(np.int32 if k == "mapping_reason" else np.float32)
+    channels[f"brdf_{model}"] = tuple(MODELS[model].params)
+    channels["surface_normal"] = ("X", "Y", "Z")
+    channels["surface_tangent"] = ("X", "Y", "Z")
+    channels["mapping_mask"] = ("Y",)
+    reason = maps["mapping_reason"][0]
+    obj = maps["mask"][0] > 0 if "mask" in maps else np.ones((H, W), bool)
+    counts = {MAPPING_REASON_TEXT[f]: int(((reason & int(f)) > 0)[obj].sum()) for f in MappingReason}
+    stats = {}
+    conf = (maps["mapping_mask"][0] > 0) & obj
+    for i, name in enumerate(channels[f"brdf_{model}"]):
+        vals = maps[f"brdf_{model}"][i][conf]
+        stats[name] = {"median": float(np.median(vals)) if vals.size else None,
+                       "p05": float(np.percentile(vals, 5)) if vals.size else None,
+                       "p95": float(np.percentile(vals, 95)) if vals.size else None}
+    note = None
+    if getattr(capture, "coverage_deg", None) is not None and leds is None:
+        note = "coverage cone: the continuous-emitter table is used (no cone-specific table)"
+    lights = getattr(capture, "lights_file", None)
+    return {"model": model, "table": table.key(), "emitter": table.emitter, "sigma_floor": table.sigma_floor,
+            "table_source": table.source, "table_file": table.path,
+            "lights_file": None if lights is None or leds is None else str(lights),
+            "table_accuracy": table.accuracy, "refinement": "off", "confident_pixels": int(conf.sum()),
+            "object_pixels": int(obj.sum()), "flags": counts, "parameters": stats, "note": note}
+
+
 def refine_model_maps(
     res: FitResult,
     model: str,
@@ -353,7 +429,7 @@ def refine_model_maps(
     iterations: int = 60,
     rows_per_chunk: int = 16,
 ) -> dict:
-    """Refine the model maps of :func:`roughtorch.mapping.add_model_maps` in place against the fit's measured
+    """Refine the model maps of :func:`add_model_maps` in place against the fit's measured
     specular responses (:func:`roughtorch.refine.refine`), with the capture's patterns and emitter
     (continuous, the coverage cone of limited setups, or the LED layout of ``lights.csv``).
 
@@ -370,7 +446,7 @@ def refine_model_maps(
     key = f"brdf_{model}"
     for k in (key, "surface_normal", "surface_tangent", "mapping_mask"):
         if k not in res.maps:
-            raise RoughtorchError(f"refinement: missing {k!r}: run roughtorch.mapping.add_model_maps first")
+            raise RoughtorchError(f"refinement: missing {k!r}: run roughtorch.pipeline.add_model_maps first")
     dev = resolve_device(device)
     cap = res.capture
     leds = None if cap.lights is None else (cap.lights.directions, cap.lights.weights)
@@ -398,7 +474,7 @@ def refine_model_maps(
         li, lf = torch.cat(initial).double(), torch.cat(final).double()
     else:
         li = lf = torch.zeros(0, dtype=torch.float64)
-    med = lambda x: float(x.median()) if x.numel() else None  # noqa: E731
+    med = lambda x: float(x.median()) if x.numel() else None
     return {"iterations": iterations, "emitter": emitter, "pixels_refined": int(li.numel()),
             "data_term_before_median": med(li), "data_term_after_median": med(lf),
             "data_term_before_mean": float(li.mean()) if li.numel() else None,

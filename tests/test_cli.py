@@ -178,6 +178,7 @@ def test_fit_model_led_sphere_uses_stage_table(tmp_path, monkeypatch):
 
     from roughtorch import mapping as M
     from roughtorch.calib.leds import geodesic_layout
+    from roughtorch.mapping import build as MB
     from roughtorch.patterns import LEDEmitter
     from roughtorch.sim import Material, QuadratureRule, simulate_capture, sphere_scene
     from roughtorch.sim.capture_writer import write_capture as write_sim
@@ -187,11 +188,11 @@ def test_fit_model_led_sphere_uses_stage_table(tmp_path, monkeypatch):
     res = simulate_capture(sphere_scene(12), Material("ward", {"alpha_u": 0.3, "alpha_v": 0.3}), SH_9, emitter=em)
     write_sim(res, tmp_path / "cap", ground_truth=False)
     monkeypatch.setenv("ROUGHTORCH_CACHE", str(tmp_path / "cache"))
-    monkeypatch.setattr(M, "_MEMO", {})
+    monkeypatch.setattr(MB, "_MEMO", {})
     calls = []
     tiny = M.TableGrid(n_alpha=4, n_q=2, n_phi=2, n_theta=4, alpha_min=0.05, alpha_max=0.5, theta_max_deg=60)
     real = functools.partial(M.build_table, grid=tiny, n_rot=3, accuracy_points=0, rule=QuadratureRule(8, 8))
-    monkeypatch.setattr(M, "build_table", lambda model, leds=None, **k: calls.append(model) or real(model, leds))
+    monkeypatch.setattr(MB, "build_table", lambda model, leds=None, **k: calls.append(model) or real(model, leds))
     args = ["fit", str(tmp_path / "cap"), "--quiet", "--model", "ward", "--no-previews"]
     assert main(args + ["--out", str(tmp_path / "o1")]) == 0
     rep = json.loads((tmp_path / "o1" / "report.json").read_text())["mapping"]
@@ -203,7 +204,7 @@ def test_fit_model_led_sphere_uses_stage_table(tmp_path, monkeypatch):
     lay_hash = M.layout_hash(cap.lights.directions, cap.lights.weights)
     assert lay_hash in rep["table"].replace("-", " ") or lay_hash in rep["table_file"]
     assert (tmp_path / "cache" / "lut" / Path(rep["table_file"]).name).is_file()
-    monkeypatch.setattr(M, "_MEMO", {})
+    monkeypatch.setattr(MB, "_MEMO", {})
     assert main(args + ["--out", str(tmp_path / "o2")]) == 0
     rep2 = json.loads((tmp_path / "o2" / "report.json").read_text())["mapping"]
     assert calls == ["ward"] and rep2["table_source"] == "cache" and rep2["table_file"] == rep["table_file"]

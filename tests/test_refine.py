@@ -35,7 +35,7 @@ def _sim_responses(n, v, t, au, av):
     from roughtorch.sim import integrate_moments
 
     def fn(w, idx):
-        return M._reflectance("ward", w, v[idx], n[idx], t[idx], au[idx], av[idx])
+        return M.model_reflectance("ward", w, v[idx], n[idx], t[idx], au[idx], av[idx])
 
     r0 = 2 * (n * v).sum(-1, keepdim=True) * n - v
     m0, m1, m2 = integrate_moments(fn, r0, n, torch.minimum(au, av) * 0.8)
@@ -85,7 +85,7 @@ def test_led_forward_and_map_wrapper():
     y = forward_responses(PATS, "ward", n, v, t, au, av, leds=leds)
     assert y.shape == (4, 9) and torch.isfinite(y).all()
     H, W = 2, 2
-    img = lambda x: x.T.reshape(1, -1, H, W)  # noqa: E731
+    img = lambda x: x.T.reshape(1, -1, H, W)
     maps = {"brdf_ward": img(torch.stack([au * 1.1, av], -1)), "surface_normal": img(n), "surface_tangent": img(t),
             "mapping_mask": torch.ones(1, 1, H, W, dtype=torch.float64)}
     spec = y.T.reshape(1, 9, 1, H, W)

@@ -46,8 +46,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def _add_model_maps(args: argparse.Namespace):
-    """A :func:`roughtorch.pipeline.fit` postprocess: roughtorch.mapping.add_model_maps for ``--model``."""
-    from ..mapping import add_model_maps
+    """A :func:`roughtorch.pipeline.fit` postprocess: :func:`roughtorch.pipeline.add_model_maps` for ``--model``."""
+    from ..pipeline import add_model_maps
 
     def post(res) -> None:
         rep = add_model_maps(res.maps, res.channels, res.capture, args.model, device=args.device)

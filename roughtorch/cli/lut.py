@@ -57,8 +57,7 @@ def run(args: argparse.Namespace) -> int:
     if args.out:
         written.append(str(M.save_table(table, args.out)))
     if args.cache:
-        key = f"{args.model}-{table.layout or 'continuous'}-v{M.TABLE_VERSION}"
-        written.append(str(M.save_table(table, M._cache_dir() / "lut" / f"{key}.npz")))
+        written.append(str(M.save_table(table, M.cache_path(args.model, table.layout))))
     print(json.dumps({"model": table.model, "emitter": table.emitter, "layout": table.layout,
                       "sigma_floor": table.sigma_floor, "version": table.version, "files": written,
                       "seconds": round(time.perf_counter() - t0, 1), "accuracy": table.accuracy}, indent=1))
