@@ -68,9 +68,10 @@ from .build import (
     get_table,
     model_reflectance,
     round_trip_accuracy,
+    stage_moments_per_node,
 )
 from .frames import covariance_entries, lobe_statistics, measured_frame, plane_frame
-from .invert import TableInterpolator, forward_lookup, inverse_table, invert
+from .invert import TableInterpolator, forward_lookup, inverse_table, invert, lobe_albedo
 from .maps import (
     apply_mapping,
     image_to_pixels,
@@ -136,4 +137,6 @@ __all__ = [
     "round_trip_accuracy",
     "save_table",
     "shipped_table_path",
+    "stage_moments_per_node",
+    "lobe_albedo",
 ]

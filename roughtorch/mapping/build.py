@@ -19,7 +19,7 @@ import torch
 
 from ..errors import RoughtorchError
 from ..statistics import dot, safe_normalize
-from .frames import lobe_statistics, plane_frame
+from .frames import lobe_statistics, lobe_statistics_rows, plane_frame
 from .invert import invert
 from .table import (
     ISOTROPIC_MODELS,
@@ -81,46 +81,89 @@ def _random_rotations(k: int, seed: int = 0) -> torch.Tensor:
     return torch.as_tensor(R, dtype=torch.float64)
 
 
-def _forward_exact(model, au, av, n, v, t, leds=None, n_rot=16, rule=None):
-    """Exact measured quantities ``(N, 7)`` for explicit local configurations (float64)."""
+def _continuous_forward(model, au, av, n, v, t, rule=None):
+    """Exact measured quantities ``(N, 7)`` of explicit local configurations under the continuous emitter
+    (the simulator's adaptive quadrature per configuration, float64)."""
     from ..sim import DEFAULT_RULE, integrate_moments
 
-    rule = rule or DEFAULT_RULE
-    if leds is None:
-        r0 = 2 * dot(n, v, keepdim=True) * n - v
-        scale = (torch.minimum(au, av) * dot(n, v, keepdim=True)[..., 0].clamp(0.1, 1.0)).clamp(2e-3, 1.0)
+    r0 = 2 * dot(n, v, keepdim=True) * n - v
+    scale = (torch.minimum(au, av) * dot(n, v, keepdim=True)[..., 0].clamp(0.1, 1.0)).clamp(2e-3, 1.0)
 
-        def fn(w, idx):
-            return model_reflectance(model, w, v[idx], n[idx], t[idx], au[idx], av[idx])
+    def fn(w, idx):
+        return model_reflectance(model, w, v[idx], n[idx], t[idx], au[idx], av[idx])
 
-        m0, m1, m2 = integrate_moments(fn, r0, n, scale, rule)
-        r, ns, c = lobe_statistics(m0, m1, m2, v)
-        return _pack(au, v, n, r, ns, c, m0, torch.zeros_like(m0))
+    m0, m1, m2 = integrate_moments(fn, r0, n, scale, rule or DEFAULT_RULE)
+    r, ns, c = lobe_statistics(m0, m1, m2, v)
+    return _pack(au, v, n, r, ns, c, m0, torch.zeros_like(m0))
+
+
+def _stage_orientation(model, axes, dirs, wts, R, alpha_chunk=7):
+    """LED sums of every table node at one stage orientation ``R (3, 3)``: ``(N, 13)`` moments ``(M0, M1,
+    M2 row-major)`` in the local frame, ``N`` in the grid's ``(a, q, phi, theta)`` order.
+
+    The BRDF is rotation invariant, so instead of rotating every node's frame into the stage the LEDs are
+    rotated into the local frame once (``w_loc = R^T w``).  The grid is then a product: the direction
+    geometry (half vector in the tangent frame, cosines) depends on ``(phi, theta, LED)`` only and the lobe
+    on ``(a_u, q)`` only, so :func:`roughtorch.brdf.evaluate` runs on broadcast shapes ``(A, Q, 1, 1, 1)``
+    (parameters) x ``(1, 1, P, T, K)`` (directions) and the geometry is computed once per ``alpha_chunk``
+    roughness rows instead of once per node (~30 MB of temporaries per row at the default grid, 142 LEDs).
+    """
+    from ..brdf import evaluate
+
+    la, q, ph, th = (torch.as_tensor(a, dtype=torch.float64) for a in axes)
+    P, T, K = len(ph), len(th), dirs.shape[0]
+    wl = dirs @ R
+    w = wl.reshape(1, 1, 1, 1, K, 3)
+    z = torch.zeros_like(th)
+    v = torch.stack([torch.sin(th), z, torch.cos(th)], -1).reshape(1, 1, 1, T, 1, 3)
+    t = torch.stack([torch.cos(ph), torch.sin(ph), torch.zeros_like(ph)], -1).reshape(1, 1, P, 1, 1, 3)
+    n = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).reshape(1, 1, 1, 1, 1, 3)
+    cos_w = wl[:, 2].clamp_min(0.0) * wts  # max(0, n.w) times the LED weight, (K,)
+    basis = torch.cat([torch.ones(K, 1, dtype=torch.float64), wl, (wl[:, :, None] * wl[:, None, :]).reshape(K, 9)], 1)
+    parts = []
+    for i in range(0, len(la), alpha_chunk):
+        au = torch.exp(la[i:i + alpha_chunk]).reshape(-1, 1, 1, 1, 1)
+        av = au * torch.sqrt(q).reshape(1, -1, 1, 1, 1)
+        f = evaluate(model, w, v, n, t, **model_parameters(model, au, av))
+        parts.append(f.reshape(-1, K) @ (cos_w[:, None] * basis))  # (rows, 13): M0, M1, M2
+    return torch.cat(parts)
+
+
+def stage_moments_per_node(model, axes, dirs, wts, R, chunk=4096):
+    """Reference for :func:`_stage_orientation` (the straightforward method it replaces): every node's
+    frame rotated into the stage (``n R^T`` ...), the BRDF evaluated node by node at every LED, the moments
+    rotated back.  Same ``(N, 13)`` output; ~10-20x slower.  Kept for the equivalence test and
+    ``scripts/bench_stage_table.py``."""
+    au, av, n, v, t = _local_configs(axes)
+    nr, vr, tr = n @ R.T, v @ R.T, t @ R.T
+    parts = []
+    for i in range(0, nr.shape[0], chunk):
+        sl = slice(i, i + chunk)
+        w = dirs[None].expand(nr[sl].shape[0], -1, -1)
+        Rv = model_reflectance(model, w, vr[sl], nr[sl], tr[sl], au[sl], av[sl]) * wts
+        m1 = (Rv @ dirs) @ R
+        m2 = R.T @ torch.einsum("nk,ki,kj->nij", Rv, dirs, dirs) @ R
+        parts.append(torch.cat([Rv.sum(-1, keepdim=True), m1, m2.reshape(-1, 9)], -1))
+    return torch.cat(parts)
+
+
+def _stage_forward(model, axes, leds, n_rot=16, per_node=False):
+    """Exact measured quantities ``(N, 7)`` of every node for an LED layout ``(dirs (K, 3), weights (K,))``:
+    the median over ``n_rot`` fixed random stage orientations, and the spread of ``log sigma_v`` across them
+    (``per_node=True``: with the reference :func:`stage_moments_per_node`)."""
     dirs, wts = leds
-    Rs = _random_rotations(n_rot)
-    outs = []
-    for R in Rs:  # a fixed number of stage orientations (build time only)
-        nr, vr, tr = n @ R.T, v @ R.T, t @ R.T
-        chunk = 4096
-        parts = []
-        for i in range(0, nr.shape[0], chunk):
-            sl = slice(i, i + chunk)
-            w = dirs[None].expand(nr[sl].shape[0], -1, -1)
-            Rv = model_reflectance(model, w, vr[sl], nr[sl], tr[sl], au[sl], av[sl]) * wts
-            m0 = Rv.sum(-1)
-            m1 = Rv @ dirs
-            m2 = torch.einsum("nk,ki,kj->nij", Rv, dirs, dirs)
-            m0c = m0.clamp_min(torch.finfo(m0.dtype).tiny)
-            r, ns, c = lobe_statistics(m0c, m1 @ R, R.T @ m2 @ R, v[sl])  # back to the local frame
-            parts.append(torch.stack([*c, m0, *(ns - 0).unbind(-1)], -1))
-        outs.append(torch.cat(parts))
-    o = torch.stack(outs)  # (rot, N, 7): c_pp, c_ps, c_ss, m0, ns xyz
+    au, _, n, v, _ = _local_configs(axes)
+    moments = stage_moments_per_node if per_node else _stage_orientation
+    m = torch.stack([moments(model, axes, dirs, wts, R) for R in _random_rotations(n_rot)])
+    m0 = m[..., :1].clone()  # stored as is; clamped only for the statistics
+    m[..., 0] = m[..., 0].clamp_min(torch.finfo(m.dtype).tiny)
+    st = lobe_statistics_rows(m.reshape(-1, 13), v.repeat(n_rot, 1)).reshape(n_rot, -1, 6)
+    o = torch.cat([st[..., :3], m0, st[..., 3:]], -1)  # (rot, N, 7): c_pp, c_ps, c_ss, m0, ns xyz
     med = o.median(0).values
     lam_minor = 0.5 * (o[..., 0] + o[..., 2]) - torch.sqrt((0.5 * (o[..., 0] - o[..., 2])) ** 2 + o[..., 1] ** 2)
     spread = 0.5 * torch.log(lam_minor.clamp_min(1e-12)).std(0)
     ns, _ = safe_normalize(med[:, 4:7])
-    c = (med[:, 0], med[:, 1], med[:, 2])
-    return _pack(au, v, n, None, ns, c, med[:, 3], spread)
+    return _pack(au, v, n, None, ns, (med[:, 0], med[:, 1], med[:, 2]), med[:, 3], spread)
 
 
 def build_table(
@@ -130,11 +173,13 @@ def build_table(
     n_rot: int = 16,
     accuracy_points: int = 200,
     rule=None,
+    per_node: bool = False,
 ) -> MappingTable:
     """Build the forward table of ``model`` for the continuous emitter or an LED layout ``(dirs (N,3), weights (N,))``.
 
     ``accuracy_points`` held-out random off-grid configurations are inverted to fill ``table.accuracy``
-    (0 to skip).
+    (0 to skip).  ``per_node=True`` builds a stage table with the slow reference method
+    (:func:`stage_moments_per_node`; for tests and benchmarks).
     """
     check_model(model)
     grid = grid or TableGrid()
@@ -152,7 +197,10 @@ def build_table(
 
         floor = resolvable_roughness(float(nearest_neighbour_angles(d).median()))
         lay = layout_hash(d, wt)
-    vals = _forward_exact(model, au, av, n, v, t, led64, n_rot, rule)
+    if led64 is None:
+        vals = _continuous_forward(model, au, av, n, v, t, rule)
+    else:
+        vals = _stage_forward(model, axes, led64, n_rot, per_node)
     shape = [len(a) for a in axes] + [vals.shape[-1]]
     table = MappingTable(
         model, axes, vals.reshape(shape).to(torch.float32).numpy(), "leds" if leds is not None else "continuous",
@@ -161,9 +209,6 @@ def build_table(
     if accuracy_points:
         table.accuracy = round_trip_accuracy(table, accuracy_points, leds=led64, n_rot=n_rot, rule=rule)
     return table
-
-
-
 
 _MEMO: dict[str, MappingTable] = {}
 

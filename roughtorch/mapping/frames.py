@@ -58,3 +58,50 @@ def lobe_statistics(m0: torch.Tensor, m1: torch.Tensor, m2: torch.Tensor, v: tor
     ns, _ = safe_normalize(r + v)
     ep, es = measured_frame(ns, v, r)
     return r, ns, covariance_entries(cov, ep, es)
+
+
+def lobe_statistics_rows(m: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """:func:`lobe_statistics` in component form for many rows at once (the table build's hot path).
+
+    Args:
+        m: ``(N, 13)`` moments ``(M0, M1 xyz, M2 row-major 3x3)``, ``M0 > 0``.
+        v: ``(N, 3)`` unit view vectors.
+    Returns:
+        ``(N, 6)``: ``c_pp, c_ps, c_ss`` (measured frame) and ``n_s`` xyz -- the same numbers as
+        :func:`lobe_statistics` (equal to rounding; ``tests/mapping/test_build.py``), computed with
+        elementwise ops on ``(N,)`` columns only (no reductions over a length-3 axis, which are slow on CPU).
+    """
+    def norm3(x, y, z):
+        inv = torch.rsqrt((x * x + y * y + z * z).clamp_min(torch.finfo(x.dtype).tiny))
+        return x * inv, y * inv, z * inv
+
+    def cross3(a, b):
+        return a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]
+
+    def dot3(a, b):
+        return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+    c = m.unbind(-1)
+    m0 = c[0]
+    mu = (c[1] / m0, c[2] / m0, c[3] / m0)
+    S = [[c[4 + 3 * i + j] / m0 - mu[i] * mu[j] for j in range(3)] for i in range(3)]
+    vv = v.unbind(-1)
+    r = norm3(*mu)
+    ns = norm3(r[0] + vv[0], r[1] + vv[1], r[2] + vv[2])
+    # plane frame of n_s (ONB fallback where v ~ n_s), as plane_frame
+    vn = dot3(vv, ns)
+    p0 = tuple(vv[i] - vn * ns[i] for i in range(3))
+    ok = dot3(p0, p0) > 1e-14
+    fb, _ = branchless_onb(torch.stack(ns, -1))
+    fb = fb.unbind(-1)
+    p = norm3(*(torch.where(ok, p0[i], torch.ones_like(p0[i])) for i in range(3)))
+    p = tuple(torch.where(ok, p[i], fb[i]) for i in range(3))
+    s1 = cross3(ns, p)
+    s1r = dot3(s1, r)
+    es = norm3(*(s1[i] - s1r * r[i] for i in range(3)))
+    ep = cross3(es, r)
+
+    def quad(a, b):
+        return sum(a[i] * S[i][j] * b[j] for i in range(3) for j in range(3))
+
+    return torch.stack([quad(ep, ep), quad(es, ep), quad(es, es), *ns], -1)

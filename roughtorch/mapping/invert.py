@@ -40,7 +40,8 @@ class TableInterpolator:
 
     Vectorised for export: the ``2^D`` corners (``D`` = axes with more than one node) are one constant
     offset vector added to the base index, gathered with a single ``index_select`` and weighted by
-    ``prod_d (bit_d ? f_d : 1 - f_d)``; no Python loop runs per call beyond building that graph.
+    ``prod_d (bit_d ? f_d : 1 - f_d)`` (one matmul); the Python loop over the ``D <= 4`` axes only builds
+    the graph (elementwise per axis: no reductions over a length-D dimension, which are slow on CPU).
     """
 
     def __init__(self, table: MappingTable, like: torch.Tensor) -> None:
@@ -62,20 +63,29 @@ class TableInterpolator:
                             device=like.device)
         self.offsets = (bits * self.strides).sum(-1)  # (2^D,)
         self.bits = bits.to(torch.bool)
+        self._lo = [float(axes[d][0]) for d in self.active]  # graph constants of __call__
+        self._inv = [1.0 / float(axes[d][1] - axes[d][0]) for d in self.active]
+        self._umax = [self.shape[d] - 1.0 for d in self.active]
+        self._imax = [self.shape[d] - 2.0 for d in self.active]
+        self._strides = [strides[d] for d in self.active]
 
     def __call__(self, coords: list[torch.Tensor]) -> torch.Tensor:
         """``coords``: 4 tensors of one shape ``(...)`` (log a_u, q, phi, theta) -> ``(..., K)``."""
         if not self.active:
             return self.flat[0].expand(*coords[0].shape, self.K)
-        x = torch.stack([coords[d] for d in self.active], -1)  # (..., D)
-        u = torch.minimum(torch.maximum((x - self.lo) * self.inv_step, torch.zeros_like(x)), self.umax)
-        i0 = torch.minimum(torch.floor(u), self.imax)
-        f = u - i0
-        base = (i0.to(torch.long) * self.strides).sum(-1)  # (...)
+        # per axis, elementwise (no reductions over the short axis dimension: they are slow on CPU)
+        base, w = None, None
+        for j, d in enumerate(self.active):
+            u = ((coords[d] - self._lo[j]) * self._inv[j]).clamp(0.0, self._umax[j])
+            i0 = torch.minimum(torch.floor(u), torch.full_like(u, self._imax[j]))
+            f = (u - i0)[..., None]
+            term = i0.to(torch.long) * self._strides[j]
+            base = term if base is None else base + term
+            wj = torch.where(self.bits[:, j], f, 1.0 - f)  # (..., 2^D)
+            w = wj if w is None else w * wj
         lin = base[..., None] + self.offsets  # (..., 2^D)
-        w = torch.where(self.bits, f[..., None, :], 1.0 - f[..., None, :]).prod(-1)  # (..., 2^D)
         vals = torch.index_select(self.flat, 0, lin.reshape(-1)).reshape(*lin.shape, self.K)
-        return (w[..., None] * vals).sum(-2)
+        return (w[..., None, :] @ vals)[..., 0, :]
 
 
 def _q_to_params(Q):
@@ -330,4 +340,23 @@ def _inverse_start(table: MappingTable, r, ns, C, v):
     Q = torch.stack([F[..., 2], sgn * F[..., 3], F[..., 4]], -1) * l1c[..., None]
     return n, Q
 
+
+def lobe_albedo(table: MappingTable, a_u: torch.Tensor, a_v: torch.Tensor, normal: torch.Tensor,
+                tangent: torch.Tensor, view: torch.Tensor) -> torch.Tensor:
+    """The model's directional albedo at unit scale ``a(v, roughness)`` from the table's ``albedo`` column.
+
+    Args:
+        a_u, a_v: ``(N,)`` equivalent roughness pair (``a_u >= a_v`` not required).
+        normal, tangent, view: ``(N, 3)`` unit surface normal, tangent (``a_u`` axis) and view vector.
+    Returns:
+        ``(N,)``: ``M0`` of the unit-scale lobe for that configuration (continuous: the quadrature; stage
+        table: the median LED sum), so that ``specular_albedo = rho_s * a``.
+    """
+    p, s = plane_frame(normal, view)
+    c, sn = (tangent * p).sum(-1), (tangent * s).sum(-1)
+    a2, b2 = a_u * a_u, a_v * a_v
+    Q = torch.stack([a2 * c * c + b2 * sn * sn, (a2 - b2) * c * sn, a2 * sn * sn + b2 * c * c], -1)
+    theta = torch.acos(dot(normal, view, keepdim=True)[..., 0].clamp(-1.0, 1.0))
+    amin = float(math.exp(table.axes[0][0]))
+    return forward_lookup(TableInterpolator(table, a_u), Q, theta, amin)[..., 5]
 
