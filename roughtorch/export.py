@@ -24,6 +24,7 @@ from .mapping import (
     map_pixels,
     parameter_rows,
     pixels_to_image,
+    specular_scale,
 )
 from .patterns import PatternSet
 from .statistics import safe_normalize
@@ -107,9 +108,11 @@ MAPPING_OUTPUTS = ("params", "surface_normal", "surface_tangent", "mapping_mask"
 class MappingModule(nn.Module):
     """The exportable mapping (tensors in, tensors out) for the full method's maps.
 
-    ``forward(reflection, specular_normal, roughness, tangent, lobe_axis, view, mask)`` with
-    ``(B, 3, H, W)`` vectors, ``roughness (B, 2, H, W)``, ``mask (B, 1, H, W)`` returns the tuple
-    :data:`MAPPING_OUTPUTS`: ``params (B, P, H, W)`` (``MODELS[model].params``), ``surface_normal``,
+    ``forward(reflection, specular_normal, roughness, tangent, lobe_axis, view, mask[, specular_albedo])``
+    with ``(B, 3, H, W)`` vectors, ``roughness (B, 2, H, W)``, ``mask (B, 1, H, W)`` and optionally the
+    estimator's ``specular_albedo (B, C, H, W)`` returns the tuple :data:`MAPPING_OUTPUTS`: ``params (B, P, H,
+    W)`` (``MODELS[model].params``; with ``specular_albedo``: ``(B, P + C, H, W)``, the model's specular scale
+    per channel following, :func:`roughtorch.mapping.specular_scale`), ``surface_normal``,
     ``surface_tangent (B, 3, H, W)``, ``mapping_mask (B, 1, H, W)`` (1: confident) and ``mapping_reason``
     ``(B, 1, H, W)`` int32.  Equal to :func:`roughtorch.mapping.apply_mapping` without a diffuse normal (the lobe axis makes it
     unnecessary); the tables are graph constants; the graph is one inverse-table lookup (the start) then
@@ -130,7 +133,7 @@ class MappingModule(nn.Module):
         self.max_spread, self.max_residual = float(max_spread), float(max_residual)
         inverse_table(self.table)  # built (or read from the cache) now, not while tracing
 
-    def forward(self, reflection, specular_normal, roughness, tangent, lobe_axis, view, mask):
+    def forward(self, reflection, specular_normal, roughness, tangent, lobe_axis, view, mask, specular_albedo=None):
         B, _, H, W = roughness.shape
         dt = roughness.dtype
 
@@ -144,27 +147,39 @@ class MappingModule(nn.Module):
                          flat(roughness[:, 1:2], 1)[:, 0], lobe_axis=flat(lobe_axis, 3),
                          input_mask=flat(mask, 1)[:, 0], iterations=self.iterations,
                          max_spread=self.max_spread, max_residual=self.max_residual)
+
         def img(x):
             return pixels_to_image(x, B, H, W, dt)
 
-        return (img(parameter_rows(self.model, out)), img(out["normal"]), img(out["tangent"]),
+        params = img(parameter_rows(self.model, out))
+        if specular_albedo is not None:
+            scale = specular_scale(specular_albedo, out["albedo_factor"].reshape(B, H, W, 1).permute(0, 3, 1, 2))
+            params = torch.cat([params, scale.to(dt)], 1)
+        return (params, img(out["normal"]), img(out["tangent"]),
                 img(out["confident"].to(dt)), out["reason"].reshape(B, H, W, 1).permute(0, 3, 1, 2))
 
 
 def export_mapping(path, model: str, table: MappingTable | None = None, iterations: int = 2,
-                   example_size: tuple[int, int] = (4, 5)) -> Path:
-    """Export :class:`MappingModule` to ONNX (``torch.onnx.export(dynamo=True)``, dynamic batch, H and W)."""
+                   example_size: tuple[int, int] = (4, 5), albedo_channels: int = 3) -> Path:
+    """Export :class:`MappingModule` to ONNX (``torch.onnx.export(dynamo=True)``, dynamic batch, H and W).
+
+    Inputs ``reflection, specular_normal, roughness, tangent, lobe_axis, view, mask`` and, unless
+    ``albedo_channels=0``, ``specular_albedo (B, albedo_channels, H, W)`` (then ``params`` carries the
+    specular scale per channel)."""
     mod = MappingModule(model, table, iterations).eval()
     H, W = example_size
     g = torch.Generator().manual_seed(0)
     vec = lambda: torch.nn.functional.normalize(torch.randn(2, 3, H, W, generator=g), dim=1)
     ex = (vec(), vec(), torch.rand(2, 2, H, W, generator=g), vec(), vec(), vec(), torch.ones(2, 1, H, W))
+    names = ["reflection", "specular_normal", "roughness", "tangent", "lobe_axis", "view", "mask"]
+    if albedo_channels:
+        ex = (*ex, torch.rand(2, albedo_channels, H, W, generator=g))
+        names.append("specular_albedo")
     dim = torch.export.Dim
     b, h, w = dim("batch", min=1), dim("height", min=1), dim("width", min=1)
     dyn = tuple({0: b, 2: h, 3: w} for _ in ex)
     program = torch.onnx.export(mod, ex, dynamo=True, dynamic_shapes=dyn,
-                                input_names=["reflection", "specular_normal", "roughness", "tangent", "lobe_axis",
-                                             "view", "mask"], output_names=list(MAPPING_OUTPUTS))
+                                input_names=names, output_names=list(MAPPING_OUTPUTS))
     path = Path(path)
     program.save(str(path))
     return path

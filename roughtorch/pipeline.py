@@ -33,7 +33,7 @@ from .errors import CaptureError, PatternSetError, RoughtorchError
 from .estimator import MAP_CHANNELS, REASON_TEXT, Estimator, Reason
 from .io.capture import LIMITED_SETUPS, Capture, load_capture
 from .io.load import Responses, load_responses
-from .mapping import MAPPING_REASON_TEXT, MappingReason, apply_mapping, get_table
+from .mapping import MAPPING_REASON_TEXT, MappingReason, apply_mapping, brdf_channels, get_table
 
 __all__ = [
     "FitResult",
@@ -374,10 +374,10 @@ def add_model_maps(
         capture: the :class:`roughtorch.io.capture.Capture` (its ``camera`` gives the view vectors and its
             ``lights`` (an LEDEmitter or None) picks the stage-aware table).
         model: one of :data:`roughtorch.mapping.MAPPED_MODELS`.
-    Adds ``brdf_<model>`` (the model's parameter names), ``surface_normal``, ``surface_tangent`` (X, Y, Z)
+    Adds ``brdf_<model>`` (the model's parameter names, then its specular scale per channel of
+    ``specular_albedo`` when the fit has one: :func:`roughtorch.mapping.brdf_channels`), ``surface_normal``, ``surface_tangent`` (X, Y, Z)
     and ``mapping_mask`` (Y: 1 where the mapping is confident); returns a JSON-able report section.
     """
-    from .brdf import MODELS
 
     leds = None
     if getattr(capture, "lights", None) is not None:
@@ -386,7 +386,8 @@ def add_model_maps(
     dev = torch.device(device)
     view = capture.camera(dtype=torch.float32).to(dev)
     H, W = maps["roughness"].shape[1:]
-    keys = ("reflection", "specular_normal", "roughness", "tangent", "mask", "diffuse_normal", "lobe_axis")
+    keys = ("reflection", "specular_normal", "roughness", "tangent", "mask", "diffuse_normal", "lobe_axis",
+            "specular_albedo")
     parts: dict[str, list[np.ndarray]] = {}
     for r0 in range(0, H, rows_per_chunk):  # bounded memory: a fixed number of row bands
         sl = slice(r0, min(H, r0 + rows_per_chunk))
@@ -396,7 +397,11 @@ def add_model_maps(
             parts.setdefault(k, []).append(out[k][0].cpu().numpy())
     for k, v in parts.items():
         maps[k] = np.concatenate(v, axis=1).astype(np.int32 if k == "mapping_reason" else np.float32)
-    channels[f"brdf_{model}"] = tuple(MODELS[model].params)
+    albedo_ch = None
+    if "specular_albedo" in maps:
+        n_ch = maps["specular_albedo"].shape[0]
+        albedo_ch = channels.get("specular_albedo") or (("Y",) if n_ch == 1 else ("R", "G", "B")[:n_ch])
+    channels[f"brdf_{model}"] = brdf_channels(model, albedo_ch)
     channels["surface_normal"] = ("X", "Y", "Z")
     channels["surface_tangent"] = ("X", "Y", "Z")
     channels["mapping_mask"] = ("Y",)
@@ -454,6 +459,9 @@ def refine_model_maps(
     cone = None if cov is None or leds is not None else ConeEmitter(cov[0], cov[1])
     emitter = "leds" if leds is not None else ("cone" if cone is not None else "continuous")
     spec = res.responses.specular  # (P, C, H, W)
+    from .brdf import MODELS
+
+    n_par = len(MODELS[model].params)
     H, W = spec.shape[2:]
     view_all = cap.camera(dtype=torch.float32)
     initial, final = [], []
@@ -463,10 +471,12 @@ def refine_model_maps(
             continue
         m = {k: torch.from_numpy(np.ascontiguousarray(res.maps[k][:, sl]))[None].to(dev)
              for k in (key, "surface_normal", "surface_tangent", "mapping_mask")}  # float32: the working precision
+        m[key] = m[key][:, :n_par]  # the parameters (the specular scale channels that follow are kept)
         s = torch.from_numpy(np.ascontiguousarray(spec[:, :, sl]))[None].to(dev)
         out, rep = refine(m, s, cap.pattern_set, view_all[:, :, sl].to(dev), model, leds=leds,
                           iterations=iterations, cone=cone)
-        for k in (key, "surface_normal", "surface_tangent"):
+        res.maps[key][:n_par, sl] = out[key][0].float().cpu().numpy()
+        for k in ("surface_normal", "surface_tangent"):
             res.maps[k][:, sl] = out[k][0].float().cpu().numpy()
         initial.append(rep.initial.cpu())
         final.append(rep.final.cpu())

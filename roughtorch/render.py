@@ -5,6 +5,10 @@ Ghosh et al. 2009 §6 validation renderings)::
 
     L_c = sum_l E_lc [ rho_dc / pi * max(0, n_dc . l) + rho_sc * f_s(l, v; n_s, t, params) * max(0, n_s . l) ]
 
+with ``rho_s`` the model's specular scale when ``brdf_<model>`` carries it (``roughtorch fit --model``), else
+``specular_albedo`` (reported: :func:`specular_scale_from_maps`); :func:`render_inputs` builds these maps
+from fitted maps (the mapping's surface normal and tangent, the model's scale)
+
 with ``E_l`` the irradiance of light ``l`` at normal incidence (a directional light's intensity; a point
 light's intensity divided by the squared distance, inverse-square falloff), ``f_s`` any specular model of
 :mod:`roughtorch.brdf` (``f_r`` without the cosine), ``v`` the per-pixel view vector.
@@ -59,6 +63,10 @@ __all__ = [
     "mirror_quadrature",
     "Renderer",
     "model_params_from_maps",
+    "specular_scale_from_maps",
+    "render_inputs",
+    "render_conditions",
+    "pattern_sh_coefficients",
     "RH_BAND_FACTORS",
 ]
 
@@ -203,20 +211,47 @@ def _diffuse_normals(maps: Mapping[str, torch.Tensor], C: int) -> torch.Tensor:
     return _vec(maps["diffuse_normal"])[:, None]
 
 
+def specular_scale_from_maps(maps: Mapping[str, torch.Tensor], model: str) -> tuple[torch.Tensor, str]:
+    """The specular scale ``rho_s`` the renderer multiplies the model BRDF by, and where it came from.
+
+    ``rho_s`` is the model's own scale when ``brdf_<model>`` carries it (the channels after the parameters,
+    written by ``roughtorch fit --model``: :func:`roughtorch.mapping.brdf_channels`); otherwise
+    ``specular_albedo``, the lobe's zeroth moment ``M0 = rho_s a(v, roughness)``, which renders the highlight
+    too dark by the model's directional albedo ``a`` (``a < 1``) -- the fallback is reported, not silent.
+
+    Returns:
+        ``(rho (B, 1|C, H, W), source)`` with ``source`` ``"model"`` or ``"specular_albedo (fallback: no model
+        scale in brdf_<model>)"``.
+    """
+    from .brdf import MODELS
+
+    key = f"brdf_{model}"
+    if model in MODELS and model != "lambert" and key in maps:
+        P = len(MODELS[model].params)
+        t = maps[key]
+        if isinstance(t, torch.Tensor) and t.dim() == 4 and t.shape[1] > P:
+            return t[:, P:], "model"
+    if "specular_albedo" not in maps:
+        raise ShapeError(f"maps: missing 'specular_albedo' (B, C, H, W) and no specular scale in {key}")
+    return maps["specular_albedo"], f"specular_albedo (fallback: no model scale in {key})"
+
+
 def _inputs(maps: Mapping[str, torch.Tensor], view: torch.Tensor, model: str):
-    for k in ("diffuse_albedo", "specular_albedo", "specular_normal"):
+    for k in ("diffuse_albedo", "specular_normal"):
         if k not in maps:
             raise ShapeError(f"maps: missing {k!r} (B, C, H, W)")
-    rho_d, rho_s = maps["diffuse_albedo"], maps["specular_albedo"]
+    rho_d = maps["diffuse_albedo"]
+    rho_s, _ = specular_scale_from_maps(maps, model) if model != "lambert" else (maps.get(
+        "specular_albedo", torch.zeros_like(rho_d[:, :1])), "")
     _check_img(rho_d, "diffuse_albedo")
-    _check_img(rho_s, "specular_albedo")
+    _check_img(rho_s, "specular scale")
     _check_img(maps["specular_normal"], "specular_normal", (3,))
     _check_img(view, "view", (3,))
     B, C, H, W = rho_d.shape
     if view.shape[2:] != (H, W) or view.shape[0] not in (1, B):
         raise ShapeError(f"view: expected ({B} or 1, 3, {H}, {W}), got {tuple(view.shape)}")
     if rho_s.shape[1] not in (1, C) or rho_s.shape[2:] != (H, W):
-        raise ShapeError(f"specular_albedo: expected (B, 1 or {C}, {H}, {W}), got {tuple(rho_s.shape)}")
+        raise ShapeError(f"specular scale: expected (B, 1 or {C}, {H}, {W}), got {tuple(rho_s.shape)}")
     v = _vec(view.to(rho_d)).expand(B, H, W, 3)
     nd = _diffuse_normals(maps, C)
     ns = _vec(maps["specular_normal"])
@@ -226,6 +261,55 @@ def _inputs(maps: Mapping[str, torch.Tensor], view: torch.Tensor, model: str):
     else:
         params = model_params_from_maps(maps, model)
     return rho_d, rho_s, nd, ns, t, v, params
+
+
+def render_inputs(maps: Mapping, model: str, device=None, dtype=torch.float32) -> dict[str, torch.Tensor]:
+    """The renderer's input dict from fitted maps (the one way to get the right specular scale).
+
+    For training pipelines that compare renders with photographs (:class:`roughtorch.loss.ReconstructionLoss`):
+    takes the maps of ``roughtorch fit --model M`` (a :class:`roughtorch.pipeline.FitResult`'s ``maps``
+    (numpy ``(C, H, W)``) or torch ``(B, C, H, W)`` tensors, e.g. the output of
+    :func:`roughtorch.mapping.apply_mapping`) and returns torch ``(B, C, H, W)`` maps for :func:`shade`,
+    :func:`render_lights`, :func:`render_sh`, :func:`render_equirect` and :class:`Renderer`:
+
+    * ``specular_normal`` and ``tangent``: the mapping's ``surface_normal`` and ``surface_tangent`` (the
+      model's normal and tangent; the estimator's specular normal is the lobe's, tilted at oblique views);
+      the estimator's own maps where no mapping was run;
+    * ``brdf_<model>``: parameters and the model's specular scale (:func:`specular_scale_from_maps`);
+    * ``diffuse_albedo``, ``diffuse_normal`` (or ``diffuse_normals``), ``specular_albedo``, ``mask`` as given.
+
+    Raises:
+        ShapeError: ``brdf_<model>`` or the diffuse maps missing.
+
+    Example:
+        >>> import torch
+        >>> m = {"diffuse_albedo": torch.ones(1, 3, 2, 2), "diffuse_normal": torch.ones(1, 3, 2, 2),
+        ...      "specular_normal": torch.ones(1, 3, 2, 2), "brdf_ward": torch.ones(1, 5, 2, 2)}
+        >>> sorted(render_inputs(m, "ward"))
+        ['brdf_ward', 'diffuse_albedo', 'diffuse_normal', 'specular_normal']
+    """
+    def tens(x):
+        t = torch.as_tensor(x)
+        t = t[None] if t.dim() == 3 else t
+        return t.to(device=device, dtype=dtype) if torch.is_floating_point(t) else t.to(device=device)
+
+    key = f"brdf_{model}"
+    if model != "lambert" and key not in maps:
+        raise ShapeError(f"maps: missing {key!r}: run roughtorch fit --model {model} (or roughtorch.mapping.apply_mapping)")
+    out = {}
+    for k in ("diffuse_albedo", "diffuse_normal", "diffuse_normals", "specular_albedo", "mask", key):
+        if k in maps:
+            out[k] = tens(maps[k])
+    for dst, src in (("specular_normal", "surface_normal"), ("tangent", "surface_tangent")):
+        if src in maps:
+            out[dst] = tens(maps[src])
+        elif dst in maps:
+            out[dst] = tens(maps[dst])
+    if "diffuse_albedo" not in out or not ({"diffuse_normal", "diffuse_normals"} & set(out)):
+        raise ShapeError("maps: expected diffuse_albedo and diffuse_normal (B, 3, H, W) or diffuse_normals")
+    if "specular_normal" not in out:
+        raise ShapeError("maps: expected surface_normal or specular_normal (B, 3, H, W)")
+    return out
 
 
 def _specular_brdf(model: str, wi, wo, n, t, params, options) -> torch.Tensor:
@@ -394,6 +478,64 @@ def render_sh(
         return (real_sh(w, 2) @ coeff.transpose(0, 1)).permute(0, 1, 4, 2, 3)  # (B, K, C, H, W)
 
     return diffuse + _specular_integral(maps, view, model, radiance, n_radial, n_azimuth, options, lobe_scale)
+
+
+def pattern_sh_coefficients(patterns, dtype=torch.float64) -> torch.Tensor:
+    """SH coefficients ``(P, 9)`` of illumination patterns of degree <= 2 (every pattern of
+    :mod:`roughtorch.patterns` is a quadratic ``w^T A w + b.w + c``, so it lies exactly in SH bands 0-2).
+
+    Projection by Gauss-Legendre (8 nodes in ``cos theta``) x uniform (16 in ``phi``) quadrature, exact for
+    polynomials of degree <= 15 on the sphere (the products here have degree <= 4).
+    """
+    x, wx = np.polynomial.legendre.leggauss(8)
+    ph = (np.arange(16) + 0.5) * 2 * math.pi / 16
+    ct, p = np.meshgrid(x, ph, indexing="ij")
+    st = np.sqrt(1 - ct ** 2)
+    w = torch.as_tensor(np.stack([st * np.cos(p), st * np.sin(p), ct], -1).reshape(-1, 3), dtype=torch.float64)
+    wt = torch.as_tensor((wx[:, None] * np.full(16, 2 * math.pi / 16)[None]).reshape(-1), dtype=torch.float64)
+    vals = patterns(w)
+    vals = vals if vals.shape[0] == len(patterns) else vals.transpose(0, 1)  # (P, N)
+    return ((vals * wt) @ real_sh(w)).to(dtype)
+
+
+def render_conditions(maps: Mapping[str, torch.Tensor], view: torch.Tensor, patterns, model: str,
+                      emitter=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Re-render a capture's conditions: specular and diffuse responses ``(B, P, C, H, W)`` each.
+
+    What a light-stage capture measures under each pattern ``P_k`` after polarization separation: the
+    specular part ``int P_k(w) rho_s f_s(w, v) max(0, n_s.w) dw`` and the diffuse part, from the maps
+    (:func:`render_inputs`).  Emitters: continuous (``None`` or ``ContinuousEmitter``; the pattern as an SH
+    environment, :func:`pattern_sh_coefficients`, :func:`render_sh`) or an LED stage (``LEDEmitter``: one
+    directional light per LED of irradiance ``P_k(d) weight``, :func:`render_lights`).  A cross-polarized
+    image is the diffuse part, a parallel one diffuse + specular (ideal polarizers).
+
+    Raises:
+        RoughtorchError: another emitter (coverage cones are not band-limited: not supported).
+    """
+    from .patterns import ContinuousEmitter, LEDEmitter
+
+    like = maps["diffuse_albedo"]
+    no_diffuse = dict(maps)
+    no_diffuse["diffuse_albedo"] = torch.zeros_like(like)
+    if emitter is None or isinstance(emitter, ContinuousEmitter):
+        coeff = pattern_sh_coefficients(patterns).to(like)
+
+        def render(mp, k):
+            return render_sh(mp, view, coeff[k].reshape(1, 9).expand(like.shape[1], 9), model)
+    elif isinstance(emitter, LEDEmitter):
+        drive = emitter.drive(patterns).to(torch.float64) * emitter.weights.to(torch.float64).reshape(1, -1)
+
+        def render(mp, k):
+            return render_lights(mp, view, directional_lights(emitter.directions, drive[k]), model)
+    else:
+        raise RoughtorchError(f"emitter: expected a continuous or LED emitter, got {type(emitter).__name__} "
+                              "(coverage cones are not supported by render_conditions)")
+    spec, diff = [], []
+    for k in range(len(patterns)):  # a handful of conditions, each a full-image render
+        s = render(no_diffuse, k)
+        spec.append(s)
+        diff.append(render(maps, k) - s)
+    return torch.stack(spec, 1), torch.stack(diff, 1)
 
 
 # ------------------------------------------------------------------------------------------ equirect

@@ -96,9 +96,26 @@ def read_maps(folder: str, model: str | None) -> tuple[dict[str, torch.Tensor], 
     if (d / f"{tan}.exr").is_file():
         maps["tangent"] = load(tan, ("X", "Y", "Z"))
     if model != "lambert":
-        maps[f"brdf_{model}"] = load(f"brdf_{model}", MODELS[model].params)
+        maps[f"brdf_{model}"] = _load_brdf(load, model)
     maps["mask"] = load("mask", ("Y",)) if (d / "mask.exr").is_file() else torch.ones_like(maps["diffuse_albedo"][:, :1])
     return maps, model
+
+
+def _load_brdf(load, model: str) -> torch.Tensor:
+    """``brdf_<model>``: the parameters and, when the file has them (``fit --model`` writes them), the
+    model's specular scale per channel (``rho_s.R`` ...; :func:`roughtorch.mapping.brdf_channels`)."""
+    from ..brdf import MODELS
+    from ..errors import ImageReadError
+    from ..mapping import MAPPED_MODELS, brdf_channels
+
+    stem = f"brdf_{model}"
+    if model in MAPPED_MODELS:
+        for chans in (("R", "G", "B"), ("Y",)):
+            try:
+                return load(stem, brdf_channels(model, chans))
+            except ImageReadError:
+                continue
+    return load(stem, MODELS[model].params)
 
 
 def view_and_points(args, H: int, W: int, dtype=torch.float32):
@@ -123,7 +140,9 @@ def view_and_points(args, H: int, W: int, dtype=torch.float32):
     return view, origins
 
 
-def render_from_args(args) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def render_from_args(args) -> tuple[torch.Tensor, dict[str, torch.Tensor], str]:
+    """Render the maps of ``args.maps`` as the options say; returns the image ``(1, 3, H, W)``, the maps and
+    where the specular scale came from (:func:`roughtorch.render.specular_scale_from_maps`)."""
     from .. import render as R
 
     maps, model = read_maps(args.maps, args.model)
@@ -155,13 +174,14 @@ def render_from_args(args) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
             coeff = torch.tensor([sh[c] for c in ("R", "G", "B")] if isinstance(sh, dict) else [sh], dtype=torch.float32)
             img = R.render_sh(maps, view, coeff, model)
     img = img * (maps["mask"] > 0)
-    return img, maps
+    source = R.specular_scale_from_maps(maps, model)[1] if model != "lambert" else "none (lambert)"
+    return img, maps, source
 
 
 def run(args: argparse.Namespace) -> int:
     from ..io import write_exr
 
-    img, _ = render_from_args(args)
+    img, _, source = render_from_args(args)
     write_exr(args.out, img[0].cpu().numpy().astype(np.float32), ("R", "G", "B"))
-    print(f"wrote {args.out}")
+    print(f"wrote {args.out} (specular scale: {source})")
     return 0

@@ -74,11 +74,13 @@ from .frames import covariance_entries, lobe_statistics, measured_frame, plane_f
 from .invert import TableInterpolator, forward_lookup, inverse_table, invert, lobe_albedo
 from .maps import (
     apply_mapping,
+    brdf_channels,
     image_to_pixels,
     map_pixels,
     measured_covariance,
     parameter_rows,
     pixels_to_image,
+    specular_scale,
 )
 from .table import (
     COLUMNS,
@@ -137,6 +139,8 @@ __all__ = [
     "round_trip_accuracy",
     "save_table",
     "shipped_table_path",
+    "specular_scale",
+    "brdf_channels",
     "stage_moments_per_node",
     "lobe_albedo",
 ]

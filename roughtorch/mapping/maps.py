@@ -25,7 +25,7 @@ from ..statistics import branchless_onb, cross, safe_normalize, sign_normalize_a
 from .build import get_table
 from .frames import measured_frame
 from .invert import invert
-from .table import MappingReason, MappingTable, check_model, model_parameters
+from .table import SCALE_NAMES, MappingReason, MappingTable, check_model, model_parameters
 
 __all__ = [
     "apply_mapping",
@@ -244,7 +244,8 @@ def apply_mapping(
             pull-back's ambiguity is broken by ``diffuse_normal`` when present.
     Returns:
         A new dict: the input maps plus ``brdf_<model>`` ``(B, P, H, W)`` (channels
-        ``MODELS[model].params``), ``surface_normal`` and ``surface_tangent`` ``(B, 3, H, W)``,
+        ``MODELS[model].params``; with a ``specular_albedo (B, C, H, W)`` in ``maps``, ``(B, P + C, H, W)``:
+        then the model's specular scale per channel, :func:`specular_scale`, names :func:`brdf_channels`), ``surface_normal`` and ``surface_tangent`` ``(B, 3, H, W)``,
         ``mapping_reason`` ``(B, 1, H, W)`` int32 (:class:`MappingReason`), ``mapping_mask`` ``(B, 1, H, W)``
         (1 where the mapping is confident), ``mapping_residual`` and ``lobe_albedo`` ``(B, 1, H, W)``.
         Unconfident pixels keep finite values.
@@ -272,6 +273,9 @@ def apply_mapping(
     )
     res = dict(maps)
     res[f"brdf_{model}"] = pixels_to_image(parameter_rows(model, out), B, H, W, dt)
+    if "specular_albedo" in maps:
+        scale = specular_scale(maps["specular_albedo"], out["albedo_factor"].reshape(B, 1, H, W))
+        res[f"brdf_{model}"] = torch.cat([res[f"brdf_{model}"], scale.to(dt)], 1)
     res["surface_normal"] = pixels_to_image(out["normal"], B, H, W, dt)
     res["surface_tangent"] = pixels_to_image(out["tangent"], B, H, W, dt)
     res["mapping_reason"] = out["reason"].reshape(B, 1, H, W)
@@ -281,12 +285,48 @@ def apply_mapping(
     return res
 
 
+def specular_scale(specular_albedo: torch.Tensor, lobe_albedo: torch.Tensor) -> torch.Tensor:
+    """The model's specular scale ``rho_s = M0 / a`` (:data:`roughtorch.mapping.SCALE_NAMES`) per channel.
+
+    The estimator's ``specular_albedo`` is the lobe's zeroth moment ``M0 = rho_s a(v, roughness)``, ``a`` the
+    model's directional albedo at unit scale (the table's ``albedo`` column: the quadrature for the continuous
+    emitter, the stage's own LED sums for a stage table).  Args: ``specular_albedo (B|1, C, H, W)``,
+    ``lobe_albedo (B, 1, H, W)``; returns ``(B, C, H, W)``, 0 where ``a`` is 0 or not finite.
+
+    Example:
+        >>> import torch
+        >>> specular_scale(torch.full((1, 3, 1, 1), 0.4), torch.full((1, 1, 1, 1), 0.5)).flatten().tolist()
+        [0.8, 0.8, 0.8]
+    """
+    tiny = torch.finfo(lobe_albedo.dtype).tiny
+    ok = torch.isfinite(lobe_albedo) & (lobe_albedo > tiny)
+    a = torch.where(ok, lobe_albedo, torch.ones_like(lobe_albedo))
+    x = specular_albedo.to(lobe_albedo) / a
+    return torch.where(ok & torch.isfinite(x), x, torch.zeros_like(x))
+
+
 def parameter_rows(model: str, out: dict[str, torch.Tensor]) -> torch.Tensor:
     """The model's parameters ``(N, P)`` (``MODELS[model].params`` order) from :func:`map_pixels` output."""
     from ..brdf import MODELS
 
     prm = model_parameters(model, out["a_u"], out["a_v"])
     return torch.stack([prm[k] for k in MODELS[model].params], -1)
+
+
+def brdf_channels(model: str, albedo_channels: tuple[str, ...] | None = None) -> tuple[str, ...]:
+    """Channel names of ``brdf_<model>``: the model's parameters (``MODELS[model].params``), then, when the
+    maps carried a ``specular_albedo`` with channels ``albedo_channels``, the specular scale per channel as
+    ``<scale>.<channel>`` (e.g. ``rho_s.R``, ``Rs.Y``; :data:`roughtorch.mapping.SCALE_NAMES`).
+
+    Example:
+        >>> brdf_channels("ward", ("R", "G", "B"))
+        ('alpha_u', 'alpha_v', 'rho_s.R', 'rho_s.G', 'rho_s.B')
+    """
+    from ..brdf import MODELS
+
+    check_model(model)
+    extra = tuple(f"{SCALE_NAMES[model]}.{c}" for c in albedo_channels) if albedo_channels else ()
+    return tuple(MODELS[model].params) + extra
 
 
 def _check_maps(maps: dict[str, torch.Tensor], view: torch.Tensor) -> tuple[int, int, int]:
