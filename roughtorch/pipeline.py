@@ -33,7 +33,7 @@ from .errors import CaptureError, PatternSetError, RoughtorchError
 from .estimator import MAP_CHANNELS, REASON_TEXT, Estimator, Reason
 from .io.capture import LIMITED_SETUPS, Capture, load_capture
 from .io.load import Responses, load_responses
-from .mapping import MAPPING_REASON_TEXT, MappingReason, apply_mapping, brdf_channels, get_table
+from .mapping import MAPPING_REASON_TEXT, MappingReason, apply_mapping, brdf_channels, get_table, specular_scale
 
 __all__ = [
     "FitResult",
@@ -426,6 +426,27 @@ def add_model_maps(
             "object_pixels": int(obj.sum()), "flags": counts, "parameters": stats, "note": note}
 
 
+def _rescale_band(maps: dict, key: str, n_par: int, model: str, table, view: torch.Tensor, sl: slice) -> None:
+    """Recompute the specular scale channels of ``maps[key]`` (rows ``sl``) at the refined parameters, for the
+    confident pixels (the refined ones): ``specular_albedo / a`` with ``a`` the table's directional albedo."""
+    from .mapping import lobe_albedo
+
+    prm = torch.from_numpy(np.ascontiguousarray(maps[key][:n_par, sl])).double()
+    if model in ("ward", "beckmann", "ggx"):
+        au, av = prm[0], prm[1]
+    else:  # exponents: alpha = sqrt(2 / (n + 2)) (Walter et al. 2007)
+        au = torch.sqrt(2.0 / (prm[0].clamp_min(0.0) + 2.0))
+        av = torch.sqrt(2.0 / (prm[-1].clamp_min(0.0) + 2.0))
+    rows = lambda x: torch.from_numpy(np.ascontiguousarray(x)).double().reshape(3, -1).T  # noqa: E731
+    n, t = rows(maps["surface_normal"][:, sl]), rows(maps["surface_tangent"][:, sl])
+    v = view[0].double().reshape(3, -1).T
+    a = lobe_albedo(table, au.reshape(-1), av.reshape(-1), n, t, v).reshape(1, 1, *au.shape)
+    rho = torch.from_numpy(np.ascontiguousarray(maps["specular_albedo"][:, sl])).double()[None]
+    scale = specular_scale(rho, a)[0].numpy().astype(np.float32)
+    conf = maps["mapping_mask"][0, sl] > 0
+    maps[key][n_par:, sl] = np.where(conf[None], scale, maps[key][n_par:, sl])
+
+
 def refine_model_maps(
     res: FitResult,
     model: str,
@@ -462,6 +483,7 @@ def refine_model_maps(
     from .brdf import MODELS
 
     n_par = len(MODELS[model].params)
+    rescale = res.maps[key].shape[0] > n_par and "specular_albedo" in res.maps
     H, W = spec.shape[2:]
     view_all = cap.camera(dtype=torch.float32)
     initial, final = [], []
@@ -478,6 +500,8 @@ def refine_model_maps(
         res.maps[key][:n_par, sl] = out[key][0].float().cpu().numpy()
         for k in ("surface_normal", "surface_tangent"):
             res.maps[k][:, sl] = out[k][0].float().cpu().numpy()
+        if rescale:  # the specular scale follows the refined roughness, normal and tangent: M0 / a(refined)
+            _rescale_band(res.maps, key, n_par, model, get_table(model, leds), view_all[:, :, sl], sl)
         initial.append(rep.initial.cpu())
         final.append(rep.final.cpu())
     if initial:

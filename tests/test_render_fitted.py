@@ -185,6 +185,13 @@ def test_fit_writes_rho_s_and_render_uses_it(tmp_path, capsys):
         assert abs(float(np.median(im.data[2 + c][mask])) / RHO_S[c] - 1) < 0.02
     rep = json.loads((out / "report.json").read_text())["mapping"]
     assert "rho_s.R" in rep["parameters"]
+    # --refine: the scale follows the refined parameters (still within 2 %)
+    out_r = tmp_path / "out_r"
+    assert main(["fit", str(tmp_path / "cap"), "--out", str(out_r), "--quiet", "--model", "ward", "--refine",
+                 "--refine-iterations", "4", "--no-previews"]) == 0
+    im_r = read_exr(out_r / "brdf_ward.exr", channels=chans)
+    for c in range(3):
+        assert abs(float(np.median(im_r.data[2 + c][mask])) / RHO_S[c] - 1) < 0.02
     capsys.readouterr()
     assert main(["render", str(out), "--light", "dir:0.4,0.3,1:3", "--out", str(tmp_path / "r.exr")]) == 0
     assert "specular scale: model" in capsys.readouterr().out
