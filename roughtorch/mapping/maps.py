@@ -295,8 +295,8 @@ def specular_scale(specular_albedo: torch.Tensor, lobe_albedo: torch.Tensor) -> 
 
     Example:
         >>> import torch
-        >>> specular_scale(torch.full((1, 3, 1, 1), 0.4), torch.full((1, 1, 1, 1), 0.5)).flatten().tolist()
-        [0.8, 0.8, 0.8]
+        >>> specular_scale(torch.full((1, 3, 1, 1), 0.375), torch.full((1, 1, 1, 1), 0.5)).flatten().tolist()
+        [0.75, 0.75, 0.75]
     """
     tiny = torch.finfo(lobe_albedo.dtype).tiny
     ok = torch.isfinite(lobe_albedo) & (lobe_albedo > tiny)

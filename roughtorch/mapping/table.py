@@ -160,8 +160,8 @@ def model_parameters(model: str, a_u: torch.Tensor, a_v: torch.Tensor) -> dict[s
 
     Example:
         >>> import torch
-        >>> model_parameters("blinn_phong", torch.tensor([0.1]), torch.tensor([0.1]))["exponent"]
-        tensor([198.])
+        >>> model_parameters("blinn_phong", torch.tensor([0.5]), torch.tensor([0.5]))["exponent"]
+        tensor([6.])
     """
     check_model(model)
     if model in ("ward", "beckmann", "ggx"):
