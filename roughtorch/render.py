@@ -464,6 +464,17 @@ def render_sh(
     lobe_scale: float | torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Render under a distant SH environment ``L(w) = sum_lm sh[c, lm] Y_lm(w)`` (l <= 2), ``(B, C, H, W)``."""
+    diffuse, coeff = _sh_diffuse(maps, sh)
+
+    def radiance(w: torch.Tensor) -> torch.Tensor:
+        return (real_sh(w, 2) @ coeff.transpose(0, 1)).permute(0, 1, 4, 2, 3)  # (B, K, C, H, W)
+
+    return diffuse + _specular_integral(maps, view, model, radiance, n_radial, n_azimuth, options, lobe_scale)
+
+
+def _sh_diffuse(maps: Mapping[str, torch.Tensor], sh: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The diffuse term of :func:`render_sh` ``(B, C, H, W)`` (Ramamoorthi-Hanrahan) and the ``(C, 9)``
+    coefficients."""
     rho_d = maps["diffuse_albedo"]
     _check_img(rho_d, "diffuse_albedo")
     C = rho_d.shape[1]
@@ -472,12 +483,7 @@ def render_sh(
     coeff = coeff.expand(C, 9)
     E = sh_irradiance(coeff, nd)  # (B, Cn, H, W, C)
     E = E[:, 0].permute(0, 3, 1, 2) if nd.shape[1] == 1 else torch.diagonal(E, dim1=1, dim2=4).permute(0, 3, 1, 2)
-    diffuse = rho_d / math.pi * E
-
-    def radiance(w: torch.Tensor) -> torch.Tensor:
-        return (real_sh(w, 2) @ coeff.transpose(0, 1)).permute(0, 1, 4, 2, 3)  # (B, K, C, H, W)
-
-    return diffuse + _specular_integral(maps, view, model, radiance, n_radial, n_azimuth, options, lobe_scale)
+    return rho_d / math.pi * E, coeff
 
 
 def pattern_sh_coefficients(patterns, dtype=torch.float64) -> torch.Tensor:
@@ -522,19 +528,24 @@ def render_conditions(maps: Mapping[str, torch.Tensor], view: torch.Tensor, patt
 
         def render(mp, k):
             return render_sh(mp, view, coeff[k].reshape(1, 9).expand(like.shape[1], 9), model)
+
+        def diffuse(k):
+            return _sh_diffuse(maps, coeff[k].reshape(1, 9).expand(like.shape[1], 9))[0]
     elif isinstance(emitter, LEDEmitter):
         drive = emitter.drive(patterns).to(torch.float64) * emitter.weights.to(torch.float64).reshape(1, -1)
 
         def render(mp, k):
             return render_lights(mp, view, directional_lights(emitter.directions, drive[k]), model)
+
+        def diffuse(k):
+            return render_lights(maps, view, directional_lights(emitter.directions, drive[k]), "lambert")
     else:
         raise RoughtorchError(f"emitter: expected a continuous or LED emitter, got {type(emitter).__name__} "
                               "(coverage cones are not supported by render_conditions)")
     spec, diff = [], []
     for k in range(len(patterns)):  # a handful of conditions, each a full-image render
-        s = render(no_diffuse, k)
-        spec.append(s)
-        diff.append(render(maps, k) - s)
+        spec.append(render(no_diffuse, k))
+        diff.append(diffuse(k))
     return torch.stack(spec, 1), torch.stack(diff, 1)
 
 
