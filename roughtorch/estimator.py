@@ -55,7 +55,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from ._checks import check_floating
+from ._checks import check_floating, validate_choice
 from ._float64 import Float64Module
 from .errors import PatternSetError, ShapeError
 from .moments import UNKNOWNS, MomentSolver, apply_operator, channel_operator
@@ -376,16 +376,12 @@ class Estimator(Float64Module):
         super().__init__()
         if not isinstance(patterns, PatternSet):
             patterns = PatternSet.from_specs(patterns)
-        if method not in METHODS:
-            raise PatternSetError(f"method: expected one of {METHODS}, got {method!r}")
-        if tangent not in ("halfvector", "projection"):
-            raise PatternSetError(f"tangent: expected 'halfvector' or 'projection', got {tangent!r}")
+        validate_choice(method, METHODS, "method")
+        validate_choice(tangent, ("halfvector", "projection"), "tangent")
         self.tangent = tangent
-        if tangent_plane not in ("auto", "specular"):
-            raise PatternSetError(f"tangent_plane: expected 'auto' or 'specular', got {tangent_plane!r}")
+        validate_choice(tangent_plane, ("auto", "specular"), "tangent_plane")
         self.tangent_plane = tangent_plane
-        if gradients not in ("select", "lstsq"):
-            raise PatternSetError(f"gradients: expected 'select' or 'lstsq', got {gradients!r}")
+        validate_choice(gradients, ("select", "lstsq"), "gradients")
         self.patterns = patterns
         self.min_signal = float(min_signal)
         self.min_mean_length = float(min_mean_length)

@@ -1,6 +1,6 @@
 """Least-squares moment solve: per-pixel responses to P conditions -> (M0, M1, M2).
 
-By linearity of light transport (design notes; paper eqs. 4-6) the response of a pixel with reflectance
+By linearity of light transport (paper eqs. 4-6) the response of a pixel with reflectance
 function ``R(w)`` (BRDF x cosine over incident directions) to ``E(w) = w^T A w + b . w + c`` is::
 
     I = c M0 + b . M1 + tr(A M2),  M0 = int R,  M1 = int w R,  M2 = int w w^T R,  tr M2 = M0.

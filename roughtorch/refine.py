@@ -1,7 +1,7 @@
 """Per-pixel refinement of model parameters, normal and tangent against the measured responses.
 
 The paper's future work (§7: "the obtained roughness estimates can serve as the starting point for any
-off-line numerical optimization").  Forward model per pixel (design notes, paper eqs. 4-6)::
+off-line numerical optimization").  Forward model per pixel (paper eqs. 4-6)::
 
     R(w) = f(w, v; n, t, a_u, a_v) max(0, n.w),  M_k = int R w^(k)  (or LED sums),
     I_p = rho (c_p M0 + b_p . M1 + tr(A_p M2))                                   (responses_from_moments)
@@ -80,6 +80,7 @@ from dataclasses import dataclass
 
 import torch
 
+from ._checks import validate_choice
 from .errors import ShapeError
 from .mapping import MAPPED_MODELS, model_parameters
 from .moments import responses_from_moments
@@ -562,8 +563,7 @@ def refine_pixels(
         ``({"a_u", "a_v", "normal", "tangent", "albedo", "loss"}, report)`` with the best iterate per pixel
         (``a_u >= a_v``; the tangent is the ``a_u`` direction).
     """
-    if model not in MAPPED_MODELS:
-        raise ShapeError(f"model: expected one of {MAPPED_MODELS}, got {model!r}")
+    validate_choice(model, MAPPED_MODELS, "model")
     if measured.dim() != 2 or measured.shape[1] != len(patterns):
         raise ShapeError(f"measured: expected (N, {len(patterns)}), got {tuple(measured.shape)}")
     N = measured.shape[0]

@@ -46,6 +46,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ._checks import validate_choice
 from .errors import RoughtorchError, ShapeError
 from .patterns import real_sh
 from .statistics import branchless_onb, safe_normalize
@@ -154,7 +155,7 @@ def model_params_from_maps(maps: Mapping[str, torch.Tensor], model: str) -> dict
 
     info = MODELS.get(model)
     if info is None:
-        raise RoughtorchError(f"model: expected one of {tuple(MODELS)}, got {model!r}")
+        validate_choice(model, MODELS, "model")
     key = f"brdf_{model}"
     if key in maps:
         t = maps[key]

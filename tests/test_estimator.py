@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from roughtorch.errors import PatternSetError, ShapeError
+from roughtorch.errors import ChoiceError, PatternSetError, ShapeError
 from roughtorch.estimator import Estimator, Reason, estimate, maps_from_moments
 from roughtorch.moments import responses_from_moments
 from roughtorch.patterns import GRADIENT_9, LIMITED_7, PAPER_ISOTROPIC_7, SH_9, ConeEmitter, PatternSet
@@ -153,7 +153,7 @@ def test_isotropic_refusals():
         Estimator(PatternSet.from_specs(PAPER_ISOTROPIC_7), "full")
     with pytest.raises(PatternSetError, match="M2_xx"):
         Estimator(PatternSet.from_specs(("const", "x", "-x", "y", "-y", "yy")), "limited")
-    with pytest.raises(PatternSetError):
+    with pytest.raises(ChoiceError, match="method"):  # an option string, not a pattern-set problem
         Estimator(PatternSet.from_specs(SH_9), "bogus")
 
 
@@ -348,7 +348,7 @@ def test_halfvector_tangent_undoes_foreshortening():
         err[mode] = math.degrees(math.acos(min(1.0, abs(float(t @ tan)))))
     assert err["halfvector"] < 0.1, err
     assert err["projection"] > 5 * err["halfvector"], err
-    with pytest.raises(PatternSetError):
+    with pytest.raises(ChoiceError, match="tangent"):
         Estimator(ps, tangent="bogus")
 
 
@@ -382,7 +382,7 @@ def test_tangent_plane_follows_diffuse_normal_when_available():
     # without diffuse responses the specular normal is used
     none = Estimator(ps)(stack_pixels([I]), None, view)["tangent"][0, :, 0, 0]
     torch.testing.assert_close(none, ts)
-    with pytest.raises(PatternSetError):
+    with pytest.raises(ChoiceError, match="tangent_plane"):
         Estimator(ps, tangent_plane="bogus")
 
 

@@ -1,6 +1,6 @@
 """Decode and normalise a capture's images into per-condition specular and diffuse responses.
 
-Steps, per image (capture spec, ``images[]``; design notes "normalise" and "separate"):
+Steps, per image (capture spec, ``images[]``):
 
 1. decode with :func:`roughtorch.io.images.read_image` (EXR as stored, 16-bit PNG/TIFF value / 65535,
    RAW via its black/white levels); the size must match the camera block and every image must have the
@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .._checks import validate_choice
 from ..errors import CaptureError
 from ..patterns import PatternSet
 from ..separation import PolarizerSeriesFit, separate_max_min
@@ -225,8 +226,7 @@ def read_mask(capture: Capture) -> np.ndarray | None:
 
 
 def _check_series(series: str) -> None:
-    if series not in SERIES_METHODS:
-        raise CaptureError(f"polarizer series method: expected one of {SERIES_METHODS}, got {series!r}")
+    validate_choice(series, SERIES_METHODS, "polarizer series method")
 
 
 def _separate(cond: Condition, merged: list[np.ndarray], series: str, residual: np.ndarray | None,

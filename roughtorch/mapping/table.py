@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .._checks import validate_choice
 from ..errors import RoughtorchError
 from ..io.atomic import atomic_file
 
@@ -147,9 +148,8 @@ class MappingTable:
 
 
 def check_model(model: str) -> None:
-    """Raise :class:`RoughtorchError` unless ``model`` is one of :data:`MAPPED_MODELS`."""
-    if model not in MAPPED_MODELS:
-        raise RoughtorchError(f"model: expected one of {MAPPED_MODELS}, got {model!r}")
+    """Raise :class:`~roughtorch.errors.ChoiceError` unless ``model`` is one of :data:`MAPPED_MODELS`."""
+    validate_choice(model, MAPPED_MODELS, "model")
 
 
 def model_parameters(model: str, a_u: torch.Tensor, a_v: torch.Tensor) -> dict[str, torch.Tensor]:
