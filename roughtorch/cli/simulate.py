@@ -22,6 +22,8 @@ Images are linear radiance (EXR float32, or 16-bit PNG = value*65535 clipped to 
 ground_truth/ holds the spec's output maps computed from the exact simulated moments, the parameter maps
 and ground_truth.json.  Polarization model: I(theta) = D/2 + S (cos^2(theta) + sin^2(theta)/extinction),
 parallel = theta 0, cross = theta 90, none = D + S.
+With --noise, capture.json carries the matching noise model ("noise": {"shot": 1/GAIN, "read": ...}, the
+read term including the quantisation), so `roughtorch fit` writes uncertainty.exr for it.
 """
 
 
@@ -67,7 +69,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--exposure", type=float, default=1.0, help="relative exposure (default 1)")
     p.add_argument("--noise", default=None, metavar="GAIN,FULLWELL,READ,BITS",
                    help="sensor noise: electrons per unit, full well (e-), read noise (e-), ADC bits "
-                   "(default: noiseless)")
+                   "(default: noiseless); capture.json then carries the matching \"noise\" block")
     p.add_argument("--seed", type=int, default=0, help="noise RNG seed (default 0)")
     p.add_argument("--format", choices=("exr", "png16"), default="exr", help="image files (default exr)")
     p.add_argument("--quadrature", default=None, metavar="NR,NA",

@@ -51,6 +51,7 @@ __all__ = [
     "OLAT_PATTERNS_LIMITED",
     "ImageEntry",
     "Reference",
+    "Noise",
     "PolarizationGroup",
     "Condition",
     "Capture",
@@ -127,6 +128,40 @@ def _schema_error_message(err) -> tuple[str, str]:
 
 # --------------------------------------------------------------------------------------------- data model
 @dataclass(frozen=True)
+class Noise:
+    """Camera noise model of stored image values (capture.json ``"noise": {"shot": s, "read": r}``).
+
+    ``Var(x) = shot * x + read**2`` for a value ``x`` as stored in the file (RAW: after black-level subtraction
+    and division by the white-level range), before exposure normalisation and dark subtraction.  ``shot`` is
+    in stored units (variance per unit value, e.g. ``1 / gain`` for ``gain`` electrons per unit), ``read``
+    a standard deviation in stored units.
+    """
+
+    shot: float
+    read: float
+
+    def variance(self, x):
+        """``shot * max(x, 0) + read**2`` (elementwise; numpy arrays or floats)."""
+        import numpy as np
+
+        return self.shot * np.maximum(x, 0.0) + self.read * self.read
+
+    def to_dict(self) -> dict:
+        return {"shot": self.shot, "read": self.read}
+
+
+def _noise(value: dict, file, fld: str) -> Noise:
+    """Semantic check of a ``noise`` object after the schema (finite, non-negative, not both zero)."""
+    shot, read = float(value["shot"]), float(value["read"])
+    for name, v in (("shot", shot), ("read", read)):
+        if not math.isfinite(v) or v < 0:
+            raise _err(f"expected a finite number >= 0, got {value[name]!r}", file, f"{fld}.{name}")
+    if shot == 0 and read == 0:
+        raise _err("expected shot > 0 or read > 0 (a noise model with zero variance gives no uncertainty)", file, fld)
+    return Noise(shot, read)
+
+
+@dataclass(frozen=True)
 class ImageEntry:
     """One ``images[]`` entry, resolved.
 
@@ -138,6 +173,7 @@ class ImageEntry:
         light: LED index for an OLAT entry, else None.
         polarization: ``"cross"``, ``"parallel"``, ``"none"`` or an angle in degrees (float).
         exposure: relative exposure (values are divided by it).
+        noise: the entry's own noise model (``images[].noise``), or None (the capture's applies).
     """
 
     index: int
@@ -147,6 +183,7 @@ class ImageEntry:
     light: int | None
     polarization: str | float
     exposure: float
+    noise: Noise | None = None
 
     @property
     def field(self) -> str:
@@ -263,6 +300,7 @@ class Capture:
         extra: unknown top-level fields (kept in the report).
         warnings: notes found while validating (non-fatal).
         reference: the albedo reference patch (:class:`Reference`), or None.
+        noise: the capture's camera noise model (:class:`Noise`, ``noise``), or None.
     """
 
     path: Path
@@ -283,6 +321,11 @@ class Capture:
     extra: dict = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     reference: Reference | None = None
+    noise: Noise | None = None
+
+    def noise_for(self, entry: ImageEntry) -> Noise | None:
+        """The noise model of an image entry: its own ``noise``, else the capture's (None without either)."""
+        return entry.noise if entry.noise is not None else self.noise
 
     # ------------------------------------------------------------------------------------ derived facts
     @property
@@ -488,6 +531,7 @@ def _parse_manifest(data: Any, file: Path, root: Path, check_files: bool) -> Cap
     coverage = float(data["coverage_deg"]) if "coverage_deg" in data else None
     mask = _resolve(root, data["mask"], file, "mask", must_exist=check_files) if "mask" in data else None
     reference = _reference(data["reference"], width, height, file) if "reference" in data else None
+    noise = _noise(data["noise"], file, "noise") if "noise" in data else None
 
     entries: list[ImageEntry] = []
     for i, d in enumerate(data["images"]):
@@ -515,7 +559,8 @@ def _parse_manifest(data: Any, file: Path, root: Path, check_files: bool) -> Cap
         exposure = float(d.get("exposure", 1.0))
         if not math.isfinite(exposure) or exposure <= 0:
             raise _err(f"expected a positive finite exposure, got {d.get('exposure')!r}", file, f"{fld}.exposure")
-        entries.append(ImageEntry(i, path, d["file"], pattern, light, pol, exposure))
+        inoise = _noise(d["noise"], file, f"{fld}.noise") if "noise" in d else None
+        entries.append(ImageEntry(i, path, d["file"], pattern, light, pol, exposure, inoise))
 
     olat_entries = [e for e in entries if e.light is not None]
     olat = bool(olat_entries)
@@ -582,7 +627,7 @@ def _parse_manifest(data: Any, file: Path, root: Path, check_files: bool) -> Cap
     return Capture(
         path=file, root=root, manifest=data, setup=setup, camera=camera, width=width, height=height,
         lights=lights, lights_file=lights_file, coverage_deg=coverage, mask=mask, dark=dark, images=entries,
-        conditions=conditions, olat=olat, extra=extra, warnings=warnings, reference=reference,
+        conditions=conditions, olat=olat, extra=extra, warnings=warnings, reference=reference, noise=noise,
     )
 
 

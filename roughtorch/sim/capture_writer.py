@@ -106,6 +106,8 @@ def write_capture(result: SimResult, out_dir: str | os.PathLike, image_format: s
     if isinstance(result.emitter, ConeEmitter):
         manifest["coverage_deg"] = math.degrees(result.emitter.half_angle)
     manifest["mask"] = "mask.png"
+    if result.noise is not None:  # the stored values' noise model (capture spec, noise): drives uncertainty.exr
+        manifest["noise"] = result.noise.capture_block(1.0 / 65535.0 if image_format == "png16" else 0.0)
     manifest["images"] = entries
     manifest["simulator"] = {"roughtorch": __version__, "ground_truth": "ground_truth/ground_truth.json"}
     if ground_truth:

@@ -12,6 +12,13 @@ Model (per pixel and channel, ``x`` the noiseless image value in radiance units 
 The quantisation step in stored units is ``full_well / gain / (2^bits - 1)``; stored values are saturated
 at ``full_well / gain``.  Randomness comes from a seeded :class:`torch.Generator`, so a capture is
 reproducible; Poisson and normal draws are taken in float64 on the CPU generator.
+
+The matching capture-format noise model (capture.json ``"noise"``, :meth:`CameraNoise.capture_block`) of the
+stored values ``y`` follows from it: ``Var(y) = y / gain + (read_noise / gain)^2 + step^2 / 12``
+(Poisson variance of the electrons, read noise, uniform quantisation error), i.e. ``shot = 1 / gain`` and
+``read = sqrt((read_noise / gain)^2 + step^2 / 12)``; saturation (clipping at the full well) and the clip at
+0 electrons are outside the model (they only matter within a few standard deviations of 0 or of the
+full well).
 """
 from __future__ import annotations
 
@@ -65,6 +72,21 @@ class CameraNoise:
     def step(self) -> float:
         """Quantisation step in stored units (0 without quantisation)."""
         return 0.0 if self.bits is None else self.saturation / (2**self.bits - 1)
+
+    def capture_block(self, file_step: float = 0.0) -> dict[str, float]:
+        """The capture.json ``noise`` block ``{"shot": s, "read": r}`` of the stored values (module docstring).
+
+        Args:
+            file_step: a further quantisation step of the image file in stored units (e.g. ``1 / 65535``
+                for 16-bit PNG), added as ``file_step^2 / 12``.
+
+        Example:
+            >>> CameraNoise(gain=1000.0, read_noise=3.0, bits=None).capture_block()
+            {'shot': 0.001, 'read': 0.003}
+        """
+        shot = 1.0 / self.gain if self.shot else 0.0
+        var_read = (self.read_noise / self.gain) ** 2 + (self.step**2 + file_step**2) / 12.0
+        return {"shot": shot, "read": math.sqrt(var_read)}
 
 
 def apply_noise(image: torch.Tensor, noise: CameraNoise, exposure: float = 1.0,
