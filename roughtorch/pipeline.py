@@ -266,6 +266,8 @@ def fit_capture(
     with _progress(quiet, len(runner.tiles(cap.height, cap.width)), "fitting") as bar:
         maps = runner(resp, progress=bar.update)
     t3 = time.perf_counter()
+    unc_names, unc_report = _add_uncertainty(cap, resp, estimator, maps, tile, dev)
+    t4 = time.perf_counter()
     if chosen != "full":
         maps.pop("lobe_axis", None)  # only the full method measures the lobe's axis
     if resp.specular.shape[1] == 1:  # luminance-only capture: the spec's albedo maps are R, G, B
@@ -279,10 +281,38 @@ def fit_capture(
                                              cap.reference.albedo, file=str(cap.path))
         apply_albedo_scale(maps, scale)
     channels = output_channels(chosen, resp.diffuse is not None)
+    if unc_names:
+        channels["uncertainty"] = unc_names
     report = _report(cap, resp, maps, chosen, why, channels, series, dev, tile,
-                     {"validate_s": t1 - t0, "load_s": t2 - t1, "fit_s": t3 - t2})
+                     {"validate_s": t1 - t0, "load_s": t2 - t1, "fit_s": t3 - t2, "uncertainty_s": t4 - t3})
     report["albedo_calibration"] = calibration
+    report["uncertainty"] = unc_report
+    if not unc_names:
+        report["warnings"].append(unc_report["why"])
     return FitResult(maps=maps, channels=channels, method=chosen, report=report, capture=cap, responses=resp)
+
+
+def _add_uncertainty(cap: Capture, resp: Responses, estimator: Estimator, maps: dict, tile: int,
+                     dev: torch.device) -> tuple[tuple[str, ...], dict]:
+    """``maps["uncertainty"]`` from the capture's noise model (:mod:`roughtorch.uncertainty`), zero where the
+    mask is 0; returns its channel names (empty when not computed) and the report section."""
+    from .uncertainty import uncertainty_maps, uncertainty_support
+
+    why = uncertainty_support(cap)
+    if why is not None:
+        return (), {"written": False, "why": why}
+    unc, names, notes = uncertainty_maps(cap, resp, estimator, tile=tile, device=dev)
+    valid = maps["mask"][0] > 0.5
+    unc *= valid[None]
+    maps["uncertainty"] = unc
+    med = {n: (float(np.median(unc[i][valid])) if valid.any() else None) for i, n in enumerate(names)}
+    return names, {"written": True, "noise": None if cap.noise is None else cap.noise.to_dict(),
+                   "per_image_noise": sum(e.noise is not None for e in cap.images), "channels": list(names),
+                   "median_standard_errors": med,
+                   "units": {"sigma_u": "roughness", "sigma_v": "roughness", "specular_normal_deg": "degrees",
+                             "tangent_deg": "degrees", "specular_albedo": "relative", "diffuse_normal_deg": "degrees",
+                             "diffuse_albedo": "relative"},
+                   "notes": notes}
 
 
 PRIMARY_REASON_ORDER: tuple[Reason, ...] = (

@@ -86,6 +86,8 @@ __all__ = [
     "output_names",
     "standard_errors",
     "StandardErrors",
+    "uncertainty_maps",
+    "full_gradients",
 ]
 
 UNCERTAINTY_CHANNELS: tuple[str, ...] = ("sigma_u", "sigma_v", "specular_normal_deg", "tangent_deg",
@@ -533,3 +535,50 @@ class StandardErrors(nn.Module):
                              common_specular, common_diffuse)
         self.names = tuple(se)
         return torch.cat([se[k] for k in self.names], 1)
+
+
+# ----------------------------------------------------------------------------------------- capture maps
+def uncertainty_maps(capture, responses, estimator: Estimator, *, tile: int = 256,
+                     device: torch.device | str = "cpu") -> tuple[np.ndarray, tuple[str, ...], list[str]]:
+    """``uncertainty.exr`` of a loaded capture: standard errors tile by tile, as :class:`~roughtorch.pipeline.TiledFit`.
+
+    Args:
+        capture: the :class:`~roughtorch.io.capture.Capture` (with a noise model; :func:`uncertainty_support`).
+        responses: its loaded :class:`~roughtorch.io.load.Responses`.
+        estimator: the estimator of the fit (its method decides the channels).
+        tile: tile edge in pixels; device: where the tiles are computed.
+    Returns:
+        float32 ``(K, H, W)`` standard errors, their channel names (:func:`output_names`) and notes for the
+        report.  Pixels outside the capture mask are 0 (the caller also zeroes masked pixels).
+    """
+    rv = response_variances(capture, responses)
+    spec, diff = responses.specular, responses.diffuse
+    P, C, H, W = spec.shape
+    names = output_names(estimator.method, diff is not None and estimator.diffuse_solver is not None)
+    out = np.zeros((len(names), H, W), np.float32)
+    dev = torch.device(device)
+
+    def t(a, r0, r1, c0, c1, lead=True):
+        if a is None:
+            return None
+        x = np.ascontiguousarray(a[..., r0:r1, c0:c1])
+        return torch.from_numpy(np.nan_to_num(x, nan=0.0))[None].to(dev)
+
+    with torch.no_grad():
+        for r0 in range(0, H, tile):
+            for c0 in range(0, W, tile):
+                r1, c1 = min(H, r0 + tile), min(W, c0 + tile)
+                if responses.mask is not None and not responses.mask[r0:r1, c0:c1].any():
+                    continue
+                v = torch.arange(r0, r1, dtype=torch.float64)
+                u = torch.arange(c0, c1, dtype=torch.float64)
+                uv = torch.stack([u[None, :].expand(r1 - r0, -1), v[:, None].expand(-1, c1 - c0)], -1)
+                view = capture.camera.pixel_to_view(uv).to(torch.float32).permute(2, 0, 1)[None].to(dev)
+                box = (r0, r1, c0, c1)
+                se = standard_errors(estimator, t(spec, *box), t(diff, *box), view, t(rv.specular, *box),
+                                     t(rv.diffuse, *box), t(rv.common_specular, *box), t(rv.common_diffuse, *box))
+                for i, k in enumerate(names):
+                    out[i, r0:r1, c0:c1] = se[k][0, 0].cpu().numpy()
+    if responses.mask is not None:
+        out *= responses.mask[None]
+    return out, names, rv.notes
