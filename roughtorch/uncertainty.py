@@ -483,21 +483,19 @@ def standard_errors(
             px, py = (xl[:, 0] >= 0)[:, None], (xl[:, 1] >= 0)[:, None]
             xl = torch.where(px, torch.where(py, sel[0], sel[1]), torch.where(py, sel[2], sel[3]))
             ops = estimator.select_ops.to(dt)[:, None, :, :, None]  # (4, 1, 9, P, 1)
-            px, py = px[..., None], py[..., None]  # (B, 1, 1, N)
-            opx = torch.where(px[:, None], torch.where(py[:, None], ops[0], ops[1]), torch.where(py[:, None], ops[2], ops[3]))
-            opx = opx.expand(B, 9, P, N)
-            m0 = xl[:, 3] + xl[:, 4] + xl[:, 5]
+            qx, qy = px[:, :, None], py[:, :, None]  # (B, 1, 1, N)
+            opx = torch.where(qx, torch.where(qy, ops[0], ops[1]), torch.where(qy, ops[2], ops[3]))
+            opx = opx.expand(B, 9, P, N)  # the sub-solve each pixel uses (paper §5.2)
         G = _jvp_rows(fn, xl)
         var = _variance(G, opx, Vl, cl)
         out["sigma_u"] = torch.sqrt(var[:, 0])
         out["sigma_v"] = out["sigma_u"]
         out["specular_normal_deg"] = torch.sqrt(var[:, 1] + var[:, 2] + var[:, 3]) * _DEG
-    # specular albedo (luminance M0, linear), relative
+    # specular albedo (luminance M0 of the main solve, as the estimator's albedo; linear), relative
     f0 = torch.zeros(9, dtype=dt, device=specular.device)
     f0[3:6] = 1.0
     G0 = f0[None, None, :, None].expand(B, 1, 9, N)
-    opm = op if method != "limited" or estimator.gradients != "select" else opx
-    v0 = _variance(G0, opm, Vl, cl)[:, 0]
+    v0 = _variance(G0, op, Vl, cl)[:, 0]
     out["specular_albedo"] = torch.sqrt(v0) / m0.abs().clamp_min(torch.finfo(dt).tiny)
     if diffuse is not None and var_diffuse is not None and estimator.diffuse_solver is not None:
         d = estimator.diffuse_solver.operator.to(dt)

@@ -1,0 +1,355 @@
+"""Per-pixel uncertainty (issue 12): noise model parsing, exact operator covariance, gradients, Monte Carlo.
+
+Tolerances and why:
+
+* ``A+ Sigma A+^T`` (diagonal plus the dark frame's rank-one term) against a dense per-pixel product in
+  float64: 1e-12 relative (pure linear algebra; measured ~1e-16).
+* Closed-form gradients of the ``full`` statistics against forward-mode autodiff of
+  :func:`roughtorch.estimator.full_statistics`: 1e-9 relative (measured ~1e-13; the estimator's eigen-split
+  regularisation eps_d = 1e-9 changes the eigenvalues' gradients by ~eps_d^2 / split^2).
+* Standard errors of every method against central finite differences of the whole :class:`Estimator`
+  (responses -> maps, float64, step 1e-6): 1e-4 relative (the finite-difference truncation error).
+* Monte Carlo (64 noise seeds, 16x16 sphere, Ward alpha 0.1 / 0.2 / 0.4 and an anisotropic lobe, continuous
+  9 SH and a 150-LED stage, shot + read noise at a parallel-image SNR ~300 and ~1000): the median over valid
+  pixels of predicted / empirical standard deviation within 0.85-1.15 (issue 12).  The sampling error of
+  one pixel's empirical standard deviation over 64 seeds is ~9 %, its median over >= 30 pixels ~2 %.
+* The simulator's noise block against the empirical variance of :func:`roughtorch.sim.apply_noise`
+  (200k draws): 2 % (sampling error ~0.3 %).
+"""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from roughtorch.errors import CaptureError
+from roughtorch.estimator import Estimator, full_statistics
+from roughtorch.io import read_exr
+from roughtorch.io.capture import parse_manifest
+from roughtorch.moments import channel_operator
+from roughtorch.patterns import LIMITED_7, PAPER_ISOTROPIC_7, SH_9, LEDEmitter
+from roughtorch.sim import CameraNoise, Material, QuadratureRule, apply_noise, simulate_capture, sphere_scene
+from roughtorch.statistics import branchless_onb, cross, luminance
+from roughtorch.uncertainty import (
+    UNCERTAINTY_CHANNELS,
+    StandardErrors,
+    _jvp_rows,
+    _variance,
+    full_gradients,
+    image_variance,
+    merged_variance,
+    output_names,
+    pair_variances,
+    standard_errors,
+    unknowns_covariance,
+)
+
+RULE = QuadratureRule(24, 48)
+
+
+# ----------------------------------------------------------------------------------------- manifest
+def _manifest(**extra):
+    m = {"format": "roughtorch.capture/1", "setup": "continuous",
+         "camera": {"model": "orthographic", "width": 4, "height": 4, "view": [0, 0, 1], "up": [0, 1, 0]},
+         "images": [{"file": "a.exr", "pattern": "const", "polarization": "none"}]}
+    m.update(extra)
+    return m
+
+
+def test_noise_block_parsed_and_overridden():
+    cap = parse_manifest(_manifest(noise={"shot": 1e-3, "read": 2e-3}), check_files=False)
+    assert (cap.noise.shot, cap.noise.read) == (1e-3, 2e-3)
+    m = _manifest(noise={"shot": 1e-3, "read": 2e-3})
+    m["images"][0]["noise"] = {"shot": 4e-3, "read": 0.0}
+    cap = parse_manifest(m, check_files=False)
+    assert cap.noise_for(cap.images[0]).shot == 4e-3
+    assert parse_manifest(_manifest(), check_files=False).noise is None
+    assert cap.noise.variance(np.array([-1.0, 2.0])).tolist() == pytest.approx([4e-6, 2e-3 + 4e-6])
+
+
+@pytest.mark.parametrize("noise, field", [
+    ({"shot": -1.0, "read": 0.0}, "noise.shot"),
+    ({"shot": 1e-3}, "noise.read"),
+    ({"shot": 1e-3, "read": 1e-3, "gain": 2}, "noise"),
+    ({"shot": 0.0, "read": 0.0}, "noise"),
+    ("1e-3", "noise"),
+])
+def test_noise_block_refused(noise, field):
+    with pytest.raises(CaptureError) as e:
+        parse_manifest(_manifest(noise=noise), check_files=False)
+    msg = str(e.value)
+    assert "\n" not in msg and f"capture.json: {field}:" in msg
+
+
+def test_image_noise_refused():
+    m = _manifest()
+    m["images"][0]["noise"] = {"shot": "x", "read": 0}
+    with pytest.raises(CaptureError, match=r"images\[0\]\.noise\.shot"):
+        parse_manifest(m, check_files=False)
+
+
+def test_simulator_noise_block_matches_draws():
+    noise = CameraNoise(gain=5000.0, full_well=20000.0, read_noise=4.0, bits=9)  # quantisation ~4 % of the variance
+    blk = noise.capture_block()
+    x = torch.full((200_000,), 0.3, dtype=torch.float64)
+    y = apply_noise(x, noise, 2.0, torch.Generator().manual_seed(3))  # stored = exposure * x on average
+    assert float(y.var()) == pytest.approx(blk["shot"] * 0.6 + blk["read"] ** 2, rel=0.02)
+    assert image_variance(0.3, blk["shot"], blk["read"], 2.0) == pytest.approx(float((y / 2).var()), rel=0.02)
+
+
+# ----------------------------------------------------------------------------------------- linear steps
+def test_merged_variance_hdr_and_saturation():
+    # two exposures 1 and 4 of x = 0.2: Var = (s*0.2 + r^2 + s*0.8 + r^2) / 5^2
+    s, r = 1e-3, 1e-2
+    v = merged_variance(np.array([0.2]), [1.0, 4.0], [s, s], [r, r])
+    assert v[0] == pytest.approx((s * 1.0 + 2 * r * r) / 25)
+    # the long exposure saturates at 1 (integer format): only the short one counts
+    v = merged_variance(np.array([0.3]), [1.0, 4.0], [s, s], [r, r], saturation=[1.0, 1.0])
+    assert v[0] == pytest.approx(s * 0.3 + r * r)
+    # Monte Carlo of load.py's merge: sum_k w_k y_k / e_k / sum_k w_k with w_k = e_k
+    g = np.random.default_rng(0)
+    y = [e * 0.2 + np.sqrt(s * e * 0.2 + r * r) * g.standard_normal(400_000) for e in (1.0, 4.0)]
+    merged = (y[0] + y[1]) / 5.0
+    assert merged.var() == pytest.approx(merged_variance(np.array([0.2]), [1.0, 4.0], [s, s], [r, r])[0], rel=0.02)
+
+
+def test_pair_variances():
+    vs, vd, c = pair_variances(np.array(2.0), np.array(3.0))
+    assert (vs, vd, c) == (5.0, 12.0, -6.0)
+
+
+def test_unknowns_covariance_exact_dense():
+    """A+ Sigma A+^T to 1e-12 in float64 against a dense per-pixel computation (diagonal + dark term)."""
+    op = Estimator(SH_9).solver.operator  # (9, 9) float64
+    g = torch.Generator().manual_seed(0)
+    V = torch.rand(2, 9, 5, generator=g, dtype=torch.float64)
+    c = torch.rand(2, 5, generator=g, dtype=torch.float64)
+    got = unknowns_covariance(op, V, c)
+    for b in range(2):
+        for n in range(5):
+            Sig = torch.diag(V[b, :, n]) + c[b, n] * torch.ones(9, 9, dtype=torch.float64)
+            want = op @ Sig @ op.T
+            assert torch.allclose(got[b, :, :, n], want, rtol=1e-12, atol=1e-12 * float(want.abs().max()))
+    # the fast path of standard_errors (h = A+^T g) equals g^T Cov g
+    G = torch.randn(2, 3, 9, 5, generator=g, dtype=torch.float64)
+    fast = _variance(G, op, V, c)
+    dense = torch.einsum("bjkn,bkln,bjln->bjn", G, got, G)
+    assert torch.allclose(fast, dense, rtol=1e-12, atol=0)
+
+
+# ----------------------------------------------------------------------------------------- gradients
+def _lobe_unknowns(view_angle_deg: float, n: int = 40) -> tuple[torch.Tensor, tuple]:
+    """Luminance unknowns of anisotropic lobes around the mirror directions of random normals (float64)."""
+    g = torch.Generator().manual_seed(1)
+    a = math.radians(view_angle_deg)
+    v = torch.tensor([math.sin(a), 0.0, math.cos(a)], dtype=torch.float64).expand(n, 3)
+    nrm = torch.nn.functional.normalize(v + 0.5 * torch.randn(n, 3, generator=g, dtype=torch.float64), dim=-1)
+    r = 2 * (nrm * v).sum(-1, keepdim=True) * nrm - v
+    e1 = torch.nn.functional.normalize(torch.linalg.cross(r, torch.randn(n, 3, generator=g, dtype=torch.float64)), dim=-1)
+    e2 = torch.linalg.cross(r, e1)
+    su = 0.05 + 0.2 * torch.rand(n, generator=g, dtype=torch.float64)
+    sv = su * (0.3 + 0.6 * torch.rand(n, generator=g, dtype=torch.float64))
+    k = 0.9
+    outer = lambda p, q: p[:, :, None] * q[:, None, :]  # noqa: E731
+    m2 = (su**2)[:, None, None] * outer(e1, e1) + (sv**2)[:, None, None] * outer(e2, e2) + k * k * outer(r, r)
+    m2 = m2 / m2.diagonal(dim1=-2, dim2=-1).sum(-1)[:, None, None]
+    x = torch.stack([k * r[:, 0], k * r[:, 1], k * r[:, 2], m2[:, 0, 0], m2[:, 1, 1], m2[:, 2, 2], m2[:, 0, 1],
+                     m2[:, 0, 2], m2[:, 1, 2]], 0)[None]
+    return x, tuple(c[None] for c in v.unbind(-1))
+
+
+@pytest.mark.parametrize("view_angle", [0.0, 35.0])
+def test_closed_form_gradients_match_autodiff(view_angle):
+    x, v = _lobe_unknowns(view_angle)
+    g = full_gradients(x, v)
+
+    def fn(xx):
+        st = full_statistics(xx, v)
+        return torch.stack([st["sigma_u"] ** 2, st["variance_minor"], *st["specular_normal"], *st["tangent"]], 1)
+
+    J = _jvp_rows(fn, x)
+    st = full_statistics(x, v)
+    scale = J.abs().amax()
+    assert torch.allclose(g["lam1"][:, 0], J[:, 0], atol=1e-9 * scale)
+    assert torch.allclose(g["lam2"][:, 0], J[:, 1], atol=1e-9 * scale)
+    for i, t in enumerate(branchless_onb(st["specular_normal"])):
+        want = sum(J[:, 2 + k] * t[k][:, None] for k in range(3))
+        assert torch.allclose(g["normal"][:, i], want, atol=1e-9 * scale)
+    m = cross(st["specular_normal"], st["tangent"])  # rotation of the tangent about the normal
+    want = sum(J[:, 5 + k] * m[k][:, None] for k in range(3))
+    assert torch.allclose(g["tangent"][:, 0] / g["split"][:, None], want, atol=1e-9 * scale)
+
+
+def _sphere(patterns, alpha=(0.25, 0.15), size=8, emitter=None, view_angle=0.0, tangent=20.0):
+    sim = simulate_capture(sphere_scene(size, view_angle=math.radians(view_angle)),
+                           Material(params={"alpha_u": alpha[0], "alpha_v": alpha[1]},
+                                    tangent_angle=math.radians(tangent)),
+                           patterns, emitter=emitter, rule=RULE)
+    m = sim.scene.mask.double()
+    return sim.specular.double() * m[:, None], sim.diffuse.double() * m[:, None], sim.scene.view.double(), m
+
+
+def _angle_rows(n, n0, basis):
+    return [((n - n0) * torch.stack(t, 0)).sum(0) for t in basis]
+
+
+@pytest.mark.parametrize("patterns, method", [(SH_9, "full"), (PAPER_ISOTROPIC_7, "isotropic"),
+                                              (LIMITED_7, "limited")])
+def test_standard_errors_match_finite_differences(patterns, method):
+    """Every channel against central differences of the whole Estimator (responses -> maps), float64.
+
+    The tangent is taken on the specular plane (``tangent_plane="specular"``), whose rotation about the
+    specular normal ``tangent_deg`` is; on the diffuse plane (the default) it differs by ~1e-3 relative.
+    """
+    S, D, view, mask = _sphere(patterns, view_angle=20.0)
+    est = Estimator(patterns, method, tangent_plane="specular")
+    B, P, C, H, W = S.shape
+    g = torch.Generator().manual_seed(2)
+    VS = 1e-4 * (0.5 + torch.rand(S.shape, generator=g, dtype=torch.float64))
+    VD = 1e-4 * (0.5 + torch.rand(D.shape, generator=g, dtype=torch.float64))
+    se = standard_errors(est, S, D, view, VS, VD)
+    assert tuple(se) == output_names(method, est.diffuse_solver is not None)  # LIMITED_7: no diffuse normal
+    base = est(S, D, view, mask)
+    ns0, nd0 = base["specular_normal"][0], base["diffuse_normal"][0]
+    bs, bd = branchless_onb(ns0.unbind(0)), branchless_onb(nd0.unbind(0))
+
+    def feats(m):
+        f = {"sigma_u": [m["roughness"][0, 0]], "sigma_v": [m["roughness"][0, 1]],
+             "specular_normal_deg": _angle_rows(m["specular_normal"][0], ns0, bs),
+             "specular_albedo": [luminance(m["specular_albedo"][0], 0) / luminance(base["specular_albedo"][0], 0)],
+             "diffuse_normal_deg": _angle_rows(m["diffuse_normal"][0], nd0, bd),
+             "diffuse_albedo": [luminance(m["diffuse_albedo"][0], 0)
+                                / luminance(base["diffuse_albedo"][0], 0).clamp_min(1e-30)]}
+        if "diffuse_normal_deg" not in se:
+            f = {k: v for k, v in f.items() if not k.startswith("diffuse")}
+        if method == "full":
+            f["tangent_deg"] = [((m["tangent"][0] - base["tangent"][0])
+                                 * torch.linalg.cross(ns0, base["tangent"][0], dim=0)).sum(0)]
+        return f
+
+    h = 1e-6
+    var = {k: 0.0 for k in se}
+    for which, X, V in (("s", S, VS), ("d", D, VD)):
+        for p in range(P):
+            for c in range(C):
+                Xp, Xm = X.clone(), X.clone()
+                Xp[0, p, c] += h
+                Xm[0, p, c] -= h
+                args_p = (Xp, D) if which == "s" else (S, Xp)
+                args_m = (Xm, D) if which == "s" else (S, Xm)
+                fp, fm = feats(est(*args_p, view, mask)), feats(est(*args_m, view, mask))
+                for k in se:
+                    for a, b in zip(fp[k], fm[k]):
+                        var[k] = var[k] + ((a - b) / (2 * h)) ** 2 * V[0, p, c]
+    ok = (base["mask"][0, 0] > 0) & (mask[0, 0] > 0)
+    assert int(ok.sum()) >= 20
+    for k in se:
+        want = var[k].sqrt() * (180 / math.pi if k.endswith("_deg") else 1.0)
+        got = se[k][0, 0]
+        sel = ok if k != "tangent_deg" else ok & (got < 50)
+        assert torch.allclose(got[sel], want[sel], rtol=1e-4, atol=1e-9), k
+
+
+def test_module_equals_function_and_float32():
+    S, D, view, mask = _sphere(SH_9)
+    est = Estimator(SH_9)
+    VS, VD, _ = pair_variances(image_variance(S + D / 2, 1e-5, 1e-4), image_variance(D / 2, 1e-5, 1e-4))
+    se = standard_errors(est, S, D, view, VS, VD)
+    mod = StandardErrors(est)
+    out = mod(S, D, view, VS, VD)
+    assert mod.names == UNCERTAINTY_CHANNELS
+    assert torch.equal(out, torch.cat([se[k] for k in mod.names], 1))
+    out32 = mod(S.float(), D.float(), view.float(), VS.float(), VD.float())
+    ok = est(S, D, view, mask)["mask"][0, 0] > 0
+    for i, k in enumerate(mod.names):
+        if k != "tangent_deg":
+            assert torch.allclose(out32[0, i][ok].double(), out[0, i][ok], rtol=2e-3), k
+    assert torch.isfinite(out).all() and torch.isfinite(out32).all()
+    no_diffuse = standard_errors(est, S, None, view, VS)
+    assert tuple(no_diffuse) == output_names("full", False)
+
+
+# ----------------------------------------------------------------------------------------- Monte Carlo
+def monte_carlo(patterns, alpha, gain, *, seeds=64, size=16, emitter=None, read_noise=5.0, tangent=0.0):
+    """Predicted / empirical standard deviation per channel (median over pixels valid in every seed)."""
+    S0, D0, view, mask = _sphere(patterns, alpha, size, emitter, tangent=tangent)
+    par0, cr0 = D0 / 2 + S0, D0 / 2
+    noise = CameraNoise(gain=gain, full_well=1e15, read_noise=read_noise, bits=None)
+    blk = noise.capture_block()
+    est = Estimator(patterns)
+    gen = torch.Generator().manual_seed(7)
+    maps, pred = [], []
+    for _ in range(seeds):
+        par, cr = apply_noise(par0, noise, 1.0, gen), apply_noise(cr0, noise, 1.0, gen)
+        S, D = par - cr, 2 * cr
+        maps.append(est(S, D, view, mask))
+        vs, vd, _ = pair_variances(image_variance(par, blk["shot"], blk["read"]),
+                                   image_variance(cr, blk["shot"], blk["read"]))
+        pred.append(standard_errors(est, S, D, view, vs, vd))
+    valid = torch.stack([m["mask"][0, 0] > 0 for m in maps]).all(0) & (mask[0, 0] > 0)
+    stack = lambda f: torch.stack([f(m) for m in maps])  # noqa: E731
+    emp = {"sigma_u": stack(lambda m: m["roughness"][0, 0]).std(0),
+           "sigma_v": stack(lambda m: m["roughness"][0, 1]).std(0)}
+    for key in ("specular_normal", "diffuse_normal"):
+        n = stack(lambda m: m[key][0])
+        mean = torch.nn.functional.normalize(n.mean(0), dim=0)
+        emp[key + "_deg"] = torch.acos((n * mean).sum(1).clamp(-1, 1)).pow(2).mean(0).sqrt() * 180 / math.pi
+    for key in ("specular_albedo", "diffuse_albedo"):
+        a = stack(lambda m: luminance(m[key][0], 0))
+        emp[key] = a.std(0) / a.mean(0)
+    ratios = {}
+    for k, e in emp.items():
+        p = torch.stack([q[k][0, 0] for q in pred]).pow(2).mean(0).sqrt()
+        ratios[k] = float((p / e)[valid].median())
+    snr = float((par0 / torch.sqrt(image_variance(par0, blk["shot"], blk["read"])))[:, :, :, mask[0, 0] > 0].median())
+    return ratios, int(valid.sum()), snr
+
+
+@pytest.mark.parametrize("alpha, gain", [((0.1, 0.1), 2e6), ((0.2, 0.2), 2e5), ((0.4, 0.4), 2e5),
+                                         ((0.3, 0.1), 2e5)])
+def test_monte_carlo_continuous_sh9(alpha, gain):
+    ratios, n, snr = monte_carlo(SH_9, alpha, gain, tangent=30.0)
+    assert n >= 30 and 250 <= snr <= 1500
+    for k, r in ratios.items():
+        assert 0.85 <= r <= 1.15, (k, r, ratios)
+
+
+def test_monte_carlo_led_stage():
+    from roughtorch.calib.leds import geodesic_layout
+
+    lay = geodesic_layout(150)
+    ratios, n, snr = monte_carlo(SH_9, (0.3, 0.3), 2e5, emitter=LEDEmitter(lay.directions, lay.weights))
+    assert n >= 30
+    for k, r in ratios.items():
+        assert 0.85 <= r <= 1.15, (k, r, ratios)
+
+
+# ----------------------------------------------------------------------------------------- end to end
+def test_cli_writes_uncertainty(tmp_path):
+    from roughtorch.cli import main
+
+    assert main(["simulate", "--size", "12", "--alpha", "0.3", "--noise", "100000,300000,5,16",
+                 "--out", str(tmp_path / "cap")]) == 0
+    block = json.loads((tmp_path / "cap" / "capture.json").read_text())["noise"]
+    assert block["shot"] == pytest.approx(1e-5)
+    assert main(["fit", str(tmp_path / "cap"), "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    im = read_exr(tmp_path / "out" / "uncertainty.exr", channels=list(UNCERTAINTY_CHANNELS))
+    assert im.channels == UNCERTAINTY_CHANNELS and np.isfinite(im.data).all()
+    mask = read_exr(tmp_path / "out" / "mask.exr").data[0] > 0.5
+    assert (im.data[:, ~mask] == 0).all() and (im.data[:, mask] > 0).all()
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    med = rep["uncertainty"]["median_standard_errors"]
+    assert rep["uncertainty"]["written"] and set(med) == set(UNCERTAINTY_CHANNELS)
+    assert 0 < med["sigma_u"] < 0.05 and 0 < med["specular_normal_deg"] < 5
+    # without a noise block: no uncertainty.exr, and the report says why
+    cap = json.loads((tmp_path / "cap" / "capture.json").read_text())
+    del cap["noise"]
+    (tmp_path / "cap" / "capture.json").write_text(json.dumps(cap))
+    assert main(["fit", str(tmp_path / "cap"), "--out", str(tmp_path / "out2"), "--quiet"]) == 0
+    assert not (tmp_path / "out2" / "uncertainty.exr").exists()
+    rep = json.loads((tmp_path / "out2" / "report.json").read_text())
+    assert rep["uncertainty"]["written"] is False and "no noise model" in rep["uncertainty"]["why"]
+    assert any("no noise model" in w for w in rep["warnings"])
