@@ -303,16 +303,30 @@ def _proj(r: Vec3, y: Vec3) -> Vec3:
 
 
 def full_gradients(x: Tensor, v: Vec3, tangent: str = "halfvector") -> dict[str, Tensor]:
+    """Closed-form gradients of the ``full`` method (:func:`_full_gradient_rows`) as ``(B, k, 9, N)`` tensors.
+
+    Keys ``lam1``, ``lam2`` (k = 1), ``normal`` (k = 2, zero outside the ``M1`` part), ``tangent`` (k = 1),
+    and the values ``lam1_value``, ``lam2_value``, ``split`` ``(B, N)``.
+    """
+    g = _full_gradient_rows(x, v, tangent)
+    z = torch.zeros_like(g["split"])
+    out = {k: torch.stack(g[k], 1)[:, None] for k in ("lam1", "lam2", "tangent")}
+    out["normal"] = torch.stack([torch.stack([*r, z, z, z, z, z, z], 1) for r in g["normal"]], 1)
+    out.update({k: g[k] for k in ("lam1_value", "lam2_value", "split")})
+    return out
+
+
+def _full_gradient_rows(x: Tensor, v: Vec3, tangent: str = "halfvector") -> dict:
     """Closed-form gradients of the ``full`` method's outputs with respect to the 9 luminance unknowns.
 
     Args:
         x: ``(B, 9, N)`` unknown rows (:data:`roughtorch.moments.UNKNOWNS` order); v: unit view rows.
         tangent: the estimator's tangent mode; the closed form covers ``"halfvector"``.
     Returns:
-        ``(B, k, 9, N)`` gradient rows keyed ``lam1``/``lam2`` (eigenvalues ``sigma^2``; k = 1),
-        ``normal`` (k = 2: the specular normal along an orthonormal pair orthogonal to it, radians),
-        ``tangent`` (k = 1: rotation of the tangent about the specular normal, radians, divided by the
-        eigenvalue split, see ``split``), plus the values ``lam1``, ``lam2``, ``split`` ``(B, N)``.
+        lists of ``(B, N)`` gradient rows: ``lam1``/``lam2`` (9 rows: eigenvalues ``sigma^2``), ``normal``
+        (two lists of 3 ``M1`` rows: the specular normal along an orthonormal pair orthogonal to it, radians),
+        ``tangent`` (9 rows: rotation of the tangent about the specular normal, radians, times the
+        eigenvalue split ``split``), plus the values ``lam1_value``, ``lam2_value``, ``split`` ``(B, N)``.
     """
     m1 = tuple(x[:, i] for i in range(3))
     m2 = tuple(x[:, 3 + i] for i in range(6))
@@ -325,7 +339,6 @@ def full_gradients(x: Tensor, v: Vec3, tangent: str = "halfvector") -> dict[str,
     inv0 = torch.where(m0 > tiny, 1.0 / torch.where(m0 > tiny, m0, 1.0), 0.0)
     inv1 = torch.where(len1 > tiny, 1.0 / torch.where(len1 > tiny, len1, 1.0), 0.0)
     invrv = torch.where(lrv > 1e-6, 1.0 / torch.where(lrv > 1e-6, lrv, 1.0), 0.0)
-    zero = torch.zeros_like(m0)
     _, cov = mean_and_covariance(m0, m1, m2)
     M2r = _sym_mv(m2, r)
     out: dict[str, Tensor] = {}
@@ -334,15 +347,15 @@ def full_gradients(x: Tensor, v: Vec3, tangent: str = "halfvector") -> dict[str,
         kappa = -2.0 * dot(u, M2r) * inv1
         g1 = [kappa * c for c in u]
         g2 = [t - lam if i < 3 else t for i, t in enumerate(_pack_outer(u, u))]
-        out[key] = torch.stack([*g1, *g2], 1)[:, None] * inv0[:, None, None]
+        out[key] = [g * inv0 for g in (*g1, *g2)]
         out[key + "_value"] = lam
     # specular normal: dn = P_n P_r dM1 / (|M1| |r + v|); along t_i (orthogonal to n) only the M1 part
     t1, t2 = branchless_onb(n)
     rows = []
     for t in (t1, t2):
         y = _proj(r, t)
-        rows.append(torch.stack([*(c * inv1 * invrv for c in y), zero, zero, zero, zero, zero, zero], 1))
-    out["normal"] = torch.stack(rows, 1)
+        rows.append([c * (inv1 * invrv) for c in y])
+    out["normal"] = rows  # the M1 part only (the rest is 0)
     # tangent: rotation about n of the major eigenvector t of T = P_n P_r Sigma P_r P_n
     t = st["tangent"]
     m = cross(n, t)
@@ -359,7 +372,7 @@ def full_gradients(x: Tensor, v: Vec3, tangent: str = "halfvector") -> dict[str,
     c_r = tuple(-rsa * mi - mr * sai - rt * sbi - bsr * ti - (nsa * mi + nsb * ti) * invrv
                 for mi, sai, sbi, ti in zip(m, Sa, Sb, t))
     g_m1 = [c * inv1 for c in _proj(r, c_r)]
-    out["tangent"] = torch.stack([*g_m1, *g_m2], 1)[:, None]
+    out["tangent"] = [*g_m1, *g_m2]
     out["split"] = split
     return out
 
@@ -380,16 +393,21 @@ def _variance(G: Tensor, op: Tensor, var: Tensor, common: Tensor | None) -> Tens
     ``op (K, P)`` (or ``(B, K, P, N)`` per pixel); ``var (B, P, N)``; ``common (B, N)`` or None.
     """
     if op.dim() == 2:
-        h = torch.einsum("kp,bjkn->bjpn", op, G)
-        a = op.sum(1)
-        gc = torch.einsum("k,bjkn->bjn", a, G)
+        h = torch.matmul(op.transpose(0, 1), G)  # (B, k, P, N): one batched product for all pixels
+        gc = torch.matmul(op.sum(1), G) if common is not None else None
     else:
         h = torch.einsum("bkpn,bjkn->bjpn", op, G)
-        gc = torch.einsum("bkn,bjkn->bjn", op.sum(2), G)
+        gc = torch.einsum("bkn,bjkn->bjn", op.sum(2), G) if common is not None else None
     out = (h * h * var[:, None]).sum(2)
     if common is not None:
         out = out + gc * gc * common[:, None]
     return out
+
+
+def _fixed_variance(f: Tensor, var: Tensor, common: Tensor | None) -> Tensor:
+    """Variance of the fixed linear functional ``f . z`` (``f (P,)``) of responses with ``var (B, P, N)``."""
+    out = torch.matmul(f * f, var)
+    return out if common is None else out + f.sum() ** 2 * common
 
 
 def output_names(method: str, has_diffuse: bool) -> tuple[str, ...]:
@@ -435,36 +453,77 @@ def standard_errors(
         common_specular, common_diffuse: ``(B, C, H, W)`` common-mode (dark frame) variances, or None.
     Returns:
         ``{channel: (B, 1, H, W)}`` for :func:`output_names` of the method (finite; 0 where undefined).
+
+    On the CPU (without autograd) the pixel rows are processed in blocks of ``estimator.block_pixels``, as
+    the estimator does; blocks change nothing but speed.
     """
     if specular.dim() != 5 or var_specular.shape != specular.shape:
         raise ShapeError(f"var_specular: expected {tuple(specular.shape)}, got {tuple(var_specular.shape)}")
     if diffuse is not None and var_diffuse is not None and var_diffuse.shape != diffuse.shape:
         raise ShapeError(f"var_diffuse: expected {tuple(diffuse.shape)}, got {tuple(var_diffuse.shape)}")
+    if view.dim() != 4 or view.shape[1] != 3 or view.shape[2:] != specular.shape[3:]:
+        raise ShapeError(f"view: expected (B or 1, 3, H, W) like the responses, got {tuple(view.shape)}")
     B, P, C, H, W = specular.shape
     N = H * W
     dt = specular.dtype
-    w = _channel_weights(C)
+    with_diffuse = diffuse is not None and var_diffuse is not None and estimator.diffuse_solver is not None
+    names = output_names(estimator.method, with_diffuse)
     S = specular.reshape(B, P * C, N)
+    VS = var_specular.to(dt).reshape(B, P, C, N)
+    D = diffuse.reshape(B, P * C, N) if with_diffuse else None
+    VD = var_diffuse.to(dt).reshape(B, P, C, N) if with_diffuse else None
+    cs = None if common_specular is None else common_specular.to(dt).reshape(B, C, N)
+    cd = None if common_diffuse is None or not with_diffuse else common_diffuse.to(dt).reshape(B, C, N)
     vn, _ = safe_normalize(tuple(view.to(specular).reshape(view.shape[0], 3, N).unbind(1)))
     vn = tuple(c.expand(B, N) for c in vn)
+    n = estimator._block(specular, N, specular, diffuse, view, var_specular, var_diffuse)
+    sl = lambda t, a, b: None if t is None else t[..., a:b]  # noqa: E731
+    out = {k: specular.new_empty(B, N) for k in names} if n < N else {}
+    for a in range(0, N, n):
+        b = min(N, a + n)
+        rows = _standard_error_rows(estimator, S[..., a:b], sl(D, a, b), tuple(c[..., a:b] for c in vn),
+                                    VS[..., a:b], sl(VD, a, b), sl(cs, a, b), sl(cd, a, b), C)
+        if n == N:
+            out = rows
+            break
+        for k in names:
+            out[k][:, a:b] = rows[k]
+    return {k: torch.nan_to_num(out[k], nan=0.0, posinf=0.0, neginf=0.0).reshape(B, 1, H, W) for k in names}
+
+
+def _standard_error_rows(estimator: Estimator, S: Tensor, D: Tensor | None, vn: Vec3, VS: Tensor,
+                         VD: Tensor | None, cs: Tensor | None, cd: Tensor | None, C: int) -> dict[str, Tensor]:
+    """:func:`standard_errors` on pixel rows: ``S, D (B, P*C, n)``, ``VS, VD (B, P, C, n)``, ``cs, cd (B, C, n)``."""
+    B, PC, N = S.shape
+    P = PC // C
+    dt = S.dtype
+    w = _channel_weights(C)
     op = estimator.solver.operator.to(dt)
-    xl = torch.matmul(channel_operator(op, w), S)  # (B, 9, N)
-    Vl = _lum_var(torch.nan_to_num(var_specular.to(dt)).reshape(B, P, C, N), w)
-    cl = _lum_common(None if common_specular is None else common_specular.to(dt).reshape(B, C, N), w)
+    xl = torch.matmul(channel_operator(op, w), S)  # (B, 9, n)
+    Vl = _lum_var(VS, w)
+    cl = _lum_common(cs, w)
     out: dict[str, Tensor] = {}
     method = estimator.method
     m0 = xl[:, 3] + xl[:, 4] + xl[:, 5]
     eps = torch.finfo(dt).eps
     if method == "full":
-        g = full_gradients(xl, vn, estimator.tangent)
-        G = torch.cat([g["lam1"], g["lam2"], g["normal"], g["tangent"]], 1)
+        g = _full_gradient_rows(xl, vn, estimator.tangent)
+        G = S.new_empty(B, 3, 9, N)  # rows written once: lam1, lam2, tangent
+        for j, key in enumerate(("lam1", "lam2", "tangent")):
+            for i, row in enumerate(g[key]):
+                G[:, j, i] = row
+        Gn = S.new_empty(B, 2, 3, N)
+        for j, rows in enumerate(g["normal"]):
+            for i, row in enumerate(rows):
+                Gn[:, j, i] = row
         var = _variance(G, op, Vl, cl)
+        vnorm = _variance(Gn, op[:3], Vl, cl)
         su2, sv2 = g["lam1_value"].clamp_min(0), g["lam2_value"].clamp_min(0)
         out["sigma_u"] = torch.sqrt(var[:, 0] / (4.0 * su2).clamp_min(eps))
         out["sigma_v"] = torch.sqrt(var[:, 1] / (4.0 * sv2).clamp_min(eps))
-        out["specular_normal_deg"] = torch.sqrt(var[:, 2] + var[:, 3]) * _DEG
+        out["specular_normal_deg"] = torch.sqrt(vnorm[:, 0] + vnorm[:, 1]) * _DEG
         split = g["split"]
-        tan = torch.sqrt(var[:, 4]) / split.abs().clamp_min(torch.finfo(dt).tiny) * _DEG
+        tan = torch.sqrt(var[:, 2]) / split.abs().clamp_min(torch.finfo(dt).tiny) * _DEG
         out["tangent_deg"] = torch.where(split > 0, tan.clamp_max(TANGENT_CAP_DEG), TANGENT_CAP_DEG)
     else:
         if method == "isotropic":
@@ -492,29 +551,25 @@ def standard_errors(
         out["sigma_v"] = out["sigma_u"]
         out["specular_normal_deg"] = torch.sqrt(var[:, 1] + var[:, 2] + var[:, 3]) * _DEG
     # specular albedo (luminance M0 of the main solve, as the estimator's albedo; linear), relative
-    f0 = torch.zeros(9, dtype=dt, device=specular.device)
-    f0[3:6] = 1.0
-    G0 = f0[None, None, :, None].expand(B, 1, 9, N)
-    v0 = _variance(G0, op, Vl, cl)[:, 0]
+    v0 = _fixed_variance(op[3:6].sum(0), Vl, cl)
     out["specular_albedo"] = torch.sqrt(v0) / m0.abs().clamp_min(torch.finfo(dt).tiny)
-    if diffuse is not None and var_diffuse is not None and estimator.diffuse_solver is not None:
+    if D is not None:
         d = estimator.diffuse_solver.operator.to(dt)
         d4 = torch.cat([d[0:3], d[3:6].sum(0, keepdim=True)])  # (4, P): M1_x, M1_y, M1_z, M0
-        xd = torch.matmul(channel_operator(d4, w), diffuse.reshape(B, P * C, N))  # luminance (B, 4, N)
-        Vd = _lum_var(torch.nan_to_num(var_diffuse.to(dt)).reshape(B, P, C, N), w)
-        cd = _lum_common(None if common_diffuse is None else common_diffuse.to(dt).reshape(B, C, N), w)
+        xd = torch.matmul(channel_operator(d4, w), D)  # luminance (B, 4, n)
+        Vd = _lum_var(VD, w)
+        cd = _lum_common(cd, w)
         nd, ld = safe_normalize(tuple(xd[:, i] for i in range(3)))
         invd = torch.where(ld > torch.finfo(dt).tiny, 1.0 / ld.clamp_min(torch.finfo(dt).tiny), 0.0)
-        t1, t2 = branchless_onb(nd)
-        z = torch.zeros_like(invd)
-        Gd = torch.stack([torch.stack([*(c * invd for c in t), z], 1) for t in (t1, t2)]
-                         + [torch.stack([z, z, z, torch.ones_like(z)], 1)], 1)
-        vd = _variance(Gd, d4, Vd, cd)
+        Gd = S.new_empty(B, 2, 3, N)
+        for j, t in enumerate(branchless_onb(nd)):
+            for i, c in enumerate(t):
+                Gd[:, j, i] = c * invd
+        vd = _variance(Gd, d4[:3], Vd, cd)
         out["diffuse_normal_deg"] = torch.sqrt(vd[:, 0] + vd[:, 1]) * _DEG
-        out["diffuse_albedo"] = torch.sqrt(vd[:, 2]) / xd[:, 3].abs().clamp_min(torch.finfo(dt).tiny)
-    names = output_names(method, diffuse is not None and var_diffuse is not None
-                         and estimator.diffuse_solver is not None)
-    return {k: torch.nan_to_num(out[k], nan=0.0, posinf=0.0, neginf=0.0).reshape(B, 1, H, W) for k in names}
+        out["diffuse_albedo"] = (torch.sqrt(_fixed_variance(d4[3], Vd, cd))
+                                 / xd[:, 3].abs().clamp_min(torch.finfo(dt).tiny))
+    return out
 
 
 class StandardErrors(nn.Module):

@@ -1,0 +1,97 @@
+"""Benchmark: what the per-pixel uncertainty (:mod:`roughtorch.uncertainty`) adds to the estimator's time.
+
+For each method (``full`` with the 9 SH conditions, ``isotropic`` with the paper's 7, ``limited`` with the
+LCD set of eq. 9), RGB specular + diffuse responses of a ``--size``² sphere (the exact forward model of
+``scripts/bench_estimator.py``) are processed in tiles of ``--tile``² pixels, as ``roughtorch fit`` does:
+
+- ``estimator``: :class:`~roughtorch.estimator.Estimator` on every tile (eager torch, CPU, float32);
+- ``uncertainty``: :func:`roughtorch.uncertainty.standard_errors` on the same tiles (the response variances
+  given, as the fit computes them once per capture);
+- ``variances``: :func:`roughtorch.uncertainty.pair_variances` / ``image_variance`` of the images (numpy),
+  the rest of what the fit adds.
+
+Every figure is the median over ``--repeats`` runs; ``ratio`` = (uncertainty + variances) / estimator.
+
+    python scripts/bench_uncertainty.py                # 1024², tiles of 256², all methods
+    python scripts/bench_uncertainty.py --quick        # 256², 3 repeats
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from bench_estimator import SETS, sphere_responses  # noqa: E402
+
+from roughtorch import Estimator  # noqa: E402
+from roughtorch.uncertainty import image_variance, pair_variances, standard_errors  # noqa: E402
+
+
+def _median_time(fn, repeats: int) -> float:
+    fn()  # warm-up
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
+    ap.add_argument("--size", type=int, default=1024)
+    ap.add_argument("--tile", type=int, default=256)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--methods", default="full,isotropic,limited")
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (default: torch's choice)")
+    ap.add_argument("--quick", action="store_true", help="256², 3 repeats")
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.size, args.repeats = 256, 3
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    print(f"size {args.size}^2, tiles {args.tile}^2, torch {torch.__version__}, {torch.get_num_threads()} threads")
+    for method in args.methods.split(","):
+        est = Estimator(SETS[method], method)
+        spec, diff, view = sphere_responses(est.patterns, args.size)[:3]
+        shot, read = 1e-5, 5e-5
+        H = W = args.size
+        t = args.tile
+        tiles = [(r, min(r + t, H), c, min(c + t, W)) for r in range(0, H, t) for c in range(0, W, t)]
+
+        def variances():
+            par, cr = (spec + diff / 2).numpy(), (diff / 2).numpy()
+            return pair_variances(image_variance(par, shot, read), image_variance(cr, shot, read))
+
+        vs, vd, _ = variances()
+        vs, vd = torch.from_numpy(vs), torch.from_numpy(vd)
+
+        def run_est():
+            with torch.inference_mode():
+                for r0, r1, c0, c1 in tiles:
+                    est(spec[..., r0:r1, c0:c1], diff[..., r0:r1, c0:c1], view[..., r0:r1, c0:c1])
+
+        def run_unc():
+            with torch.no_grad():
+                for r0, r1, c0, c1 in tiles:
+                    standard_errors(est, spec[..., r0:r1, c0:c1], diff[..., r0:r1, c0:c1], view[..., r0:r1, c0:c1],
+                                    vs[..., r0:r1, c0:c1], vd[..., r0:r1, c0:c1])
+
+        te = _median_time(run_est, args.repeats)
+        tu = _median_time(run_unc, args.repeats)
+        tv = _median_time(variances, args.repeats)
+        mpix = H * W / 1e6
+        print(f"{method:10s} estimator {te * 1e3:8.1f} ms ({mpix / te:6.2f} Mpix/s)   uncertainty {tu * 1e3:8.1f} ms   "
+              f"variances {tv * 1e3:7.1f} ms   ratio (uncertainty + variances) / estimator {(tu + tv) / te:5.2f}",
+              flush=True)
+
+
+if __name__ == "__main__":
+    main()
