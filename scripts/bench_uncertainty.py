@@ -11,6 +11,9 @@ LCD set of eq. 9), RGB specular + diffuse responses of a ``--size``² sphere (th
   the rest of what the fit adds.
 
 Every figure is the median over ``--repeats`` runs; ``ratio`` = (uncertainty + variances) / estimator.
+``--flush-denormal`` sets :func:`torch.set_flush_denormal` for the run: the bench sphere's float32 rows
+produce denormal intermediates (products of nearly orthogonal directions), which cost ~100x per operation on
+x86 CPUs in both the estimator and the uncertainty.
 
     python scripts/bench_uncertainty.py                # 1024², tiles of 256², all methods
     python scripts/bench_uncertainty.py --quick        # 256², 3 repeats
@@ -52,12 +55,17 @@ def main(argv=None) -> None:
     ap.add_argument("--methods", default="full,isotropic,limited")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (default: torch's choice)")
     ap.add_argument("--quick", action="store_true", help="256², 3 repeats")
+    ap.add_argument("--flush-denormal", action="store_true",
+                    help="torch.set_flush_denormal(True) for this run (float32 denormals slow both paths on x86)")
     args = ap.parse_args(argv)
     if args.quick:
         args.size, args.repeats = 256, 3
     if args.threads > 0:
         torch.set_num_threads(args.threads)
-    print(f"size {args.size}^2, tiles {args.tile}^2, torch {torch.__version__}, {torch.get_num_threads()} threads")
+    if args.flush_denormal:
+        torch.set_flush_denormal(True)
+    print(f"size {args.size}^2, tiles {args.tile}^2, torch {torch.__version__}, {torch.get_num_threads()} threads, "
+          f"flush denormals {args.flush_denormal}")
     for method in args.methods.split(","):
         est = Estimator(SETS[method], method)
         spec, diff, view = sphere_responses(est.patterns, args.size)[:3]

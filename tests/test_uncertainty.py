@@ -328,7 +328,7 @@ def test_monte_carlo_led_stage():
 
 
 # ----------------------------------------------------------------------------------------- end to end
-def test_cli_writes_uncertainty(tmp_path):
+def test_cli_writes_uncertainty(tmp_path, capsys):
     from roughtorch.cli import main
 
     assert main(["simulate", "--size", "12", "--alpha", "0.3", "--noise", "100000,300000,5,16",
@@ -353,3 +353,8 @@ def test_cli_writes_uncertainty(tmp_path):
     rep = json.loads((tmp_path / "out2" / "report.json").read_text())
     assert rep["uncertainty"]["written"] is False and "no noise model" in rep["uncertainty"]["why"]
     assert any("no noise model" in w for w in rep["warnings"])
+    # a bad noise block: exit 2, one line naming the field, nothing written
+    cap["noise"] = {"shot": -1.0, "read": 0.0}
+    (tmp_path / "cap" / "capture.json").write_text(json.dumps(cap))
+    assert main(["fit", str(tmp_path / "cap"), "--out", str(tmp_path / "out3"), "--quiet"]) == 2
+    assert "noise.shot" in capsys.readouterr().err and not (tmp_path / "out3").exists()
