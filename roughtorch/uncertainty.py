@@ -159,9 +159,18 @@ def merged_variance(x: np.ndarray, exposures: Sequence[float], shots: Sequence[f
         x: merged values (any shape); exposures, shots, reads: per exposure ``k``; saturation: stored level
             at which exposure ``k`` saturates (``inf`` for EXR), default none; dark: the dark frame (broadcast).
     """
-    num = np.zeros(np.shape(x), np.float64)
-    den = np.zeros(np.shape(x), np.float64)
-    signal = np.maximum(np.asarray(x, np.float64) + dark, 0.0)
+    x = np.asarray(x)
+    dtype = x.dtype.type if x.dtype in (np.float32, np.float64) else np.float64
+    if len(exposures) == 1 and (saturation is None or math.isinf(saturation[0])):  # one exposure, no saturation
+        e = float(exposures[0])
+        out = np.add(x, dark, dtype=dtype)
+        np.maximum(out, 0.0, out=out)
+        out *= dtype(shots[0] / e)
+        out += dtype(reads[0] ** 2 / (e * e))
+        return out
+    num = np.zeros(np.shape(x), dtype)
+    den = np.zeros(np.shape(x), dtype)
+    signal = np.maximum(x.astype(dtype) + dark, 0.0)
     for k, e in enumerate(exposures):
         y = e * signal
         ok = np.ones(np.shape(x), bool) if saturation is None else (y < saturation[k])
@@ -233,8 +242,8 @@ def response_variances(capture, responses) -> ResponseVariances:
     why = uncertainty_support(capture)
     if why is not None:
         raise RoughtorchError(why)
-    S = np.nan_to_num(responses.specular.astype(np.float64), nan=0.0)
-    D = None if responses.diffuse is None else np.nan_to_num(responses.diffuse.astype(np.float64), nan=0.0)
+    S = np.nan_to_num(responses.specular, nan=0.0)  # float32, as the responses (invalid pixels are masked)
+    D = None if responses.diffuse is None else np.nan_to_num(responses.diffuse, nan=0.0)
     C = S.shape[1]
     darks: dict[str, tuple[np.ndarray, np.ndarray]] = {}
 
@@ -245,7 +254,7 @@ def response_variances(capture, responses) -> ResponseVariances:
         fld, path = d
         if str(path) not in darks:
             im = read_image(path, field=fld)
-            data = np.nan_to_num(im.data.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+            data = np.nan_to_num(im.data.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)
             data = np.broadcast_to(data, (C,) + data.shape[1:]) if data.shape[0] != C else data
             nz = capture.noise if capture.noise is not None else capture.noise_for(capture.images[0])
             darks[str(path)] = (data, nz.variance(data))
