@@ -15,6 +15,8 @@ Tolerances and why:
   one pixel's empirical standard deviation over 64 seeds is ~9 %, its median over >= 30 pixels ~2 %.
 * The simulator's noise block against the empirical variance of :func:`roughtorch.sim.apply_noise`
   (200k draws): 2 % (sampling error ~0.3 %).
+* Capture-level response variances (pair, per-polarization dark frames) against the formulas on the loaded
+  responses: 1e-5 relative (float32 responses).
 """
 from __future__ import annotations
 
@@ -358,3 +360,52 @@ def test_cli_writes_uncertainty(tmp_path, capsys):
     (tmp_path / "cap" / "capture.json").write_text(json.dumps(cap))
     assert main(["fit", str(tmp_path / "cap"), "--out", str(tmp_path / "out3"), "--quiet"]) == 2
     assert "noise.shot" in capsys.readouterr().err and not (tmp_path / "out3").exists()
+
+
+def test_response_variances_dark_and_support(tmp_path):
+    from roughtorch.io.capture import load_capture
+    from roughtorch.io.exr import write_exr
+    from roughtorch.io.load import load_responses
+    from roughtorch.uncertainty import response_variances, uncertainty_support
+
+    from .capture_factory import write_capture
+
+    s, r = 1e-3, 2e-3
+    for k, v in (("dc", 0.01), ("dp", 0.02)):
+        write_exr(tmp_path / f"{k}.exr", np.full((3, 6, 6), v, np.float32), ("R", "G", "B"))
+    write_capture(tmp_path, SH_9, size=6, extra={"noise": {"shot": s, "read": r},
+                                                  "dark": {"cross": "dc.exr", "parallel": "dp.exr"}})
+    cap = load_capture(tmp_path)
+    assert uncertainty_support(cap) is None
+    resp = load_responses(cap)
+    rv = response_variances(cap, resp)
+    S, D = np.nan_to_num(resp.specular), np.nan_to_num(resp.diffuse)
+    var = lambda x: s * np.maximum(x, 0) + r * r  # noqa: E731  (stored value = x + dark at exposure 1)
+    v_par, v_cross = var(S + D / 2 + 0.02), var(D / 2 + 0.01)
+    assert np.allclose(rv.specular, v_par + v_cross, rtol=1e-5)
+    assert np.allclose(rv.diffuse, 4 * v_cross, rtol=1e-5)
+    assert np.allclose(rv.specular_diffuse, -2 * v_cross, rtol=1e-5)
+    assert np.allclose(rv.common_specular, var(0.02) + var(0.01), rtol=1e-5)  # -d_par + d_cross in S
+    assert np.allclose(rv.common_diffuse, 4 * var(0.01), rtol=1e-5)
+    # one dark frame for both polarizations cancels in S = par - cross
+    m = json.loads((tmp_path / "capture.json").read_text())
+    m["dark"] = "dc.exr"
+    (tmp_path / "capture.json").write_text(json.dumps(m))
+    cap = load_capture(tmp_path)
+    rv = response_variances(cap, load_responses(cap))
+    assert np.all(rv.common_specular == 0) and np.allclose(rv.common_diffuse, 4 * var(0.01), rtol=1e-5)
+    # the common term raises every standard error it reaches
+    est = Estimator(SH_9)
+    t = lambda a: torch.from_numpy(np.nan_to_num(a))[None].double()  # noqa: E731
+    view = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).reshape(1, 3, 1, 1).expand(1, 3, 6, 6)
+    resp = load_responses(cap)
+    base = standard_errors(est, t(resp.specular), t(resp.diffuse), view, t(rv.specular), t(rv.diffuse))
+    more = standard_errors(est, t(resp.specular), t(resp.diffuse), view, t(rv.specular), t(rv.diffuse),
+                           None, t(rv.common_diffuse))
+    assert (more["diffuse_albedo"] > base["diffuse_albedo"]).any()
+    assert (more["diffuse_albedo"] >= base["diffuse_albedo"] * (1 - 1e-9)).all()
+    # not propagated: a polarizer series, a capture without a model
+    write_capture(tmp_path / "series", SH_9, size=4, polarization="series", extra={"noise": {"shot": s, "read": r}})
+    assert "series" in uncertainty_support(load_capture(tmp_path / "series"))
+    write_capture(tmp_path / "plain", SH_9, size=4)
+    assert "no noise model" in uncertainty_support(load_capture(tmp_path / "plain"))
