@@ -69,25 +69,38 @@ import torch
 from torch import Tensor, nn
 
 from .errors import ShapeError
-from .estimator import Estimator, _channel_weights, full_statistics, isotropic_statistics, limited_statistics
+from .estimator import (
+    Estimator,
+    _channel_weights,
+    full_statistics,
+    isotropic_statistics,
+    limited_statistics,
+)
 from .moments import channel_operator
-from .statistics import Vec3, branchless_onb, cross, dot, mean_and_covariance, safe_normalize
+from .statistics import (
+    Vec3,
+    branchless_onb,
+    cross,
+    dot,
+    mean_and_covariance,
+    safe_normalize,
+)
 
 __all__ = [
-    "UNCERTAINTY_CHANNELS",
     "TANGENT_CAP_DEG",
-    "unknowns_covariance",
+    "UNCERTAINTY_CHANNELS",
+    "ResponseVariances",
+    "StandardErrors",
+    "full_gradients",
     "image_variance",
     "merged_variance",
-    "pair_variances",
-    "ResponseVariances",
-    "uncertainty_support",
-    "response_variances",
     "output_names",
+    "pair_variances",
+    "response_variances",
     "standard_errors",
-    "StandardErrors",
     "uncertainty_maps",
-    "full_gradients",
+    "uncertainty_support",
+    "unknowns_covariance",
 ]
 
 UNCERTAINTY_CHANNELS: tuple[str, ...] = ("sigma_u", "sigma_v", "specular_normal_deg", "tangent_deg",
@@ -285,11 +298,11 @@ def response_variances(capture, responses) -> ResponseVariances:
                 common_d = 4.0 * d_cross[1][1]
                 same = d_par is not None and d_par[0] == d_cross[0]
                 common_s = np.zeros_like(d_cross[1][1]) if same else d_par[1][1] + d_cross[1][1]
-    notes = ["first-order propagation at the measured values; images independent; HDR saturation predicted "
-             "from the merged value (integer formats saturate at 1)"]
+    notes = [("first-order propagation at the measured values; images independent; HDR saturation predicted "
+              "from the merged value (integer formats saturate at 1)")]
     if common_s is not None:
         notes.append("dark frame noise propagated as a common-mode term of every condition")
-    f32 = lambda a: None if a is None else np.ascontiguousarray(a, dtype=np.float32)  # noqa: E731
+    f32 = lambda a: None if a is None else np.ascontiguousarray(a, dtype=np.float32)
     return ResponseVariances(f32(vs), f32(vd), f32(csd), f32(common_s), f32(common_d), notes)
 
 
@@ -486,7 +499,7 @@ def standard_errors(
     vn, _ = safe_normalize(tuple(view.to(specular).reshape(view.shape[0], 3, N).unbind(1)))
     vn = tuple(c.expand(B, N) for c in vn)
     n = estimator._block(specular, N, specular, diffuse, view, var_specular, var_diffuse)
-    sl = lambda t, a, b: None if t is None else t[..., a:b]  # noqa: E731
+    sl = lambda t, a, b: None if t is None else t[..., a:b]
     out = {k: specular.new_empty(B, N) for k in names} if n < N else {}
     for a in range(0, N, n):
         b = min(N, a + n)
@@ -615,7 +628,7 @@ def uncertainty_maps(capture, responses, estimator: Estimator, *, tile: int = 25
     """
     rv = response_variances(capture, responses)
     spec, diff = responses.specular, responses.diffuse
-    P, C, H, W = spec.shape
+    H, W = spec.shape[2:]
     names = output_names(estimator.method, diff is not None and estimator.diffuse_solver is not None)
     out = np.zeros((len(names), H, W), np.float32)
     dev = torch.device(device)

@@ -31,10 +31,10 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_estimator import SETS, sphere_responses  # noqa: E402
+from bench_estimator import SETS, sphere_responses
 
-from roughtorch import Estimator  # noqa: E402
-from roughtorch.uncertainty import image_variance, pair_variances, standard_errors  # noqa: E402
+from roughtorch import Estimator
+from roughtorch.uncertainty import image_variance, pair_variances, standard_errors
 
 
 def _median_time(fn, repeats: int) -> float:
@@ -67,38 +67,43 @@ def main(argv=None) -> None:
     print(f"size {args.size}^2, tiles {args.tile}^2, torch {torch.__version__}, {torch.get_num_threads()} threads, "
           f"flush denormals {args.flush_denormal}")
     for method in args.methods.split(","):
-        est = Estimator(SETS[method], method)
-        spec, diff, view = sphere_responses(est.patterns, args.size)[:3]
-        shot, read = 1e-5, 5e-5
-        H = W = args.size
-        t = args.tile
-        tiles = [(r, min(r + t, H), c, min(c + t, W)) for r in range(0, H, t) for c in range(0, W, t)]
+        _bench(method, args)
 
-        def variances():
-            par, cr = (spec + diff / 2).numpy(), (diff / 2).numpy()
-            return pair_variances(image_variance(par, shot, read), image_variance(cr, shot, read))
 
-        vs, vd, _ = variances()
-        vs, vd = torch.from_numpy(vs), torch.from_numpy(vd)
+def _bench(method: str, args: argparse.Namespace) -> None:
+    """Time one method (module docstring) and print one line."""
+    est = Estimator(SETS[method], method)
+    spec, diff, view = sphere_responses(est.patterns, args.size)[:3]
+    shot, read = 1e-5, 5e-5
+    H = W = args.size
+    t = args.tile
+    tiles = [(r, min(r + t, H), c, min(c + t, W)) for r in range(0, H, t) for c in range(0, W, t)]
 
-        def run_est():
-            with torch.inference_mode():
-                for r0, r1, c0, c1 in tiles:
-                    est(spec[..., r0:r1, c0:c1], diff[..., r0:r1, c0:c1], view[..., r0:r1, c0:c1])
+    def variances():
+        par, cr = (spec + diff / 2).numpy(), (diff / 2).numpy()
+        return pair_variances(image_variance(par, shot, read), image_variance(cr, shot, read))
 
-        def run_unc():
-            with torch.no_grad():
-                for r0, r1, c0, c1 in tiles:
-                    standard_errors(est, spec[..., r0:r1, c0:c1], diff[..., r0:r1, c0:c1], view[..., r0:r1, c0:c1],
-                                    vs[..., r0:r1, c0:c1], vd[..., r0:r1, c0:c1])
+    vs, vd, _ = variances()
+    vs, vd = torch.from_numpy(vs), torch.from_numpy(vd)
 
-        te = _median_time(run_est, args.repeats)
-        tu = _median_time(run_unc, args.repeats)
-        tv = _median_time(variances, args.repeats)
-        mpix = H * W / 1e6
-        print(f"{method:10s} estimator {te * 1e3:8.1f} ms ({mpix / te:6.2f} Mpix/s)   uncertainty {tu * 1e3:8.1f} ms   "
-              f"variances {tv * 1e3:7.1f} ms   ratio (uncertainty + variances) / estimator {(tu + tv) / te:5.2f}",
-              flush=True)
+    def run_est():
+        with torch.inference_mode():
+            for r0, r1, c0, c1 in tiles:
+                est(spec[..., r0:r1, c0:c1], diff[..., r0:r1, c0:c1], view[..., r0:r1, c0:c1])
+
+    def run_unc():
+        with torch.no_grad():
+            for r0, r1, c0, c1 in tiles:
+                standard_errors(est, spec[..., r0:r1, c0:c1], diff[..., r0:r1, c0:c1], view[..., r0:r1, c0:c1],
+                                vs[..., r0:r1, c0:c1], vd[..., r0:r1, c0:c1])
+
+    te = _median_time(run_est, args.repeats)
+    tu = _median_time(run_unc, args.repeats)
+    tv = _median_time(variances, args.repeats)
+    mpix = H * W / 1e6
+    print(f"{method:10s} estimator {te * 1e3:8.1f} ms ({mpix / te:6.2f} Mpix/s)   uncertainty {tu * 1e3:8.1f} ms   "
+          f"variances {tv * 1e3:7.1f} ms   ratio (uncertainty + variances) / estimator {(tu + tv) / te:5.2f}",
+          flush=True)
 
 
 if __name__ == "__main__":

@@ -29,14 +29,21 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _figures import parse_args, pyplot, write_csv  # noqa: E402
+from _figures import parse_args, pyplot, write_csv
 
-from roughtorch.calib.leds import geodesic_layout  # noqa: E402
-from roughtorch.estimator import Estimator  # noqa: E402
-from roughtorch.patterns import SH_9, LEDEmitter  # noqa: E402
-from roughtorch.sim import CameraNoise, Material, QuadratureRule, apply_noise, simulate_capture, sphere_scene  # noqa: E402
-from roughtorch.statistics import luminance  # noqa: E402
-from roughtorch.uncertainty import image_variance, pair_variances, standard_errors  # noqa: E402
+from roughtorch.calib.leds import geodesic_layout
+from roughtorch.estimator import Estimator
+from roughtorch.patterns import SH_9, LEDEmitter
+from roughtorch.sim import (
+    CameraNoise,
+    Material,
+    QuadratureRule,
+    apply_noise,
+    simulate_capture,
+    sphere_scene,
+)
+from roughtorch.statistics import luminance
+from roughtorch.uncertainty import image_variance, pair_variances, standard_errors
 
 CHANNELS = ("sigma_u", "sigma_v", "specular_normal_deg", "specular_albedo", "diffuse_normal_deg", "diffuse_albedo")
 
@@ -61,15 +68,15 @@ def monte_carlo(alpha: float, gain: float, emitter=None, seeds: int = 64, size: 
                                    image_variance(cr, blk["shot"], blk["read"]))
         pred.append(standard_errors(est, S, D, view, vs, vd))
     valid = torch.stack([m["mask"][0, 0] > 0 for m in maps]).all(0) & (mask[0, 0] > 0)
-    stack = lambda f: torch.stack([f(m) for m in maps])  # noqa: E731
+    stack = lambda f: torch.stack([f(m) for m in maps])
     emp = {"sigma_u": stack(lambda m: m["roughness"][0, 0]).std(0),
            "sigma_v": stack(lambda m: m["roughness"][0, 1]).std(0)}
     for key in ("specular_normal", "diffuse_normal"):
-        n = stack(lambda m: m[key][0])
+        n = stack(lambda m, key=key: m[key][0])
         mean = torch.nn.functional.normalize(n.mean(0), dim=0)
         emp[key + "_deg"] = torch.rad2deg(torch.acos((n * mean).sum(1).clamp(-1, 1)).pow(2).mean(0).sqrt())
     for key in ("specular_albedo", "diffuse_albedo"):
-        a = stack(lambda m: luminance(m[key][0], 0))
+        a = stack(lambda m, key=key: luminance(m[key][0], 0))
         emp[key] = a.std(0) / a.mean(0)
     out = {}
     for k in CHANNELS:

@@ -31,9 +31,15 @@ from roughtorch.errors import CaptureError
 from roughtorch.estimator import Estimator, full_statistics
 from roughtorch.io import read_exr
 from roughtorch.io.capture import parse_manifest
-from roughtorch.moments import channel_operator
 from roughtorch.patterns import LIMITED_7, PAPER_ISOTROPIC_7, SH_9, LEDEmitter
-from roughtorch.sim import CameraNoise, Material, QuadratureRule, apply_noise, simulate_capture, sphere_scene
+from roughtorch.sim import (
+    CameraNoise,
+    Material,
+    QuadratureRule,
+    apply_noise,
+    simulate_capture,
+    sphere_scene,
+)
 from roughtorch.statistics import branchless_onb, cross, luminance
 from roughtorch.uncertainty import (
     UNCERTAINTY_CHANNELS,
@@ -155,7 +161,7 @@ def _lobe_unknowns(view_angle_deg: float, n: int = 40) -> tuple[torch.Tensor, tu
     su = 0.05 + 0.2 * torch.rand(n, generator=g, dtype=torch.float64)
     sv = su * (0.3 + 0.6 * torch.rand(n, generator=g, dtype=torch.float64))
     k = 0.9
-    outer = lambda p, q: p[:, :, None] * q[:, None, :]  # noqa: E731
+    outer = lambda p, q: p[:, :, None] * q[:, None, :]
     m2 = (su**2)[:, None, None] * outer(e1, e1) + (sv**2)[:, None, None] * outer(e2, e2) + k * k * outer(r, r)
     m2 = m2 / m2.diagonal(dim1=-2, dim2=-1).sum(-1)[:, None, None]
     x = torch.stack([k * r[:, 0], k * r[:, 1], k * r[:, 2], m2[:, 0, 0], m2[:, 1, 1], m2[:, 2, 2], m2[:, 0, 1],
@@ -208,7 +214,7 @@ def test_standard_errors_match_finite_differences(patterns, method):
     """
     S, D, view, mask = _sphere(patterns, view_angle=20.0)
     est = Estimator(patterns, method, tangent_plane="specular")
-    B, P, C, H, W = S.shape
+    P, C = S.shape[1:3]
     g = torch.Generator().manual_seed(2)
     VS = 1e-4 * (0.5 + torch.rand(S.shape, generator=g, dtype=torch.float64))
     VD = 1e-4 * (0.5 + torch.rand(D.shape, generator=g, dtype=torch.float64))
@@ -292,15 +298,15 @@ def monte_carlo(patterns, alpha, gain, *, seeds=64, size=16, emitter=None, read_
                                    image_variance(cr, blk["shot"], blk["read"]))
         pred.append(standard_errors(est, S, D, view, vs, vd))
     valid = torch.stack([m["mask"][0, 0] > 0 for m in maps]).all(0) & (mask[0, 0] > 0)
-    stack = lambda f: torch.stack([f(m) for m in maps])  # noqa: E731
+    stack = lambda f: torch.stack([f(m) for m in maps])
     emp = {"sigma_u": stack(lambda m: m["roughness"][0, 0]).std(0),
            "sigma_v": stack(lambda m: m["roughness"][0, 1]).std(0)}
     for key in ("specular_normal", "diffuse_normal"):
-        n = stack(lambda m: m[key][0])
+        n = stack(lambda m, key=key: m[key][0])
         mean = torch.nn.functional.normalize(n.mean(0), dim=0)
         emp[key + "_deg"] = torch.acos((n * mean).sum(1).clamp(-1, 1)).pow(2).mean(0).sqrt() * 180 / math.pi
     for key in ("specular_albedo", "diffuse_albedo"):
-        a = stack(lambda m: luminance(m[key][0], 0))
+        a = stack(lambda m, key=key: luminance(m[key][0], 0))
         emp[key] = a.std(0) / a.mean(0)
     ratios = {}
     for k, e in emp.items():
@@ -324,7 +330,7 @@ def test_monte_carlo_led_stage():
 
     lay = geodesic_layout(150)
     ratios, n, snr = monte_carlo(SH_9, (0.3, 0.3), 2e5, emitter=LEDEmitter(lay.directions, lay.weights))
-    assert n >= 30
+    assert n >= 30 and 250 <= snr <= 1500
     for k, r in ratios.items():
         assert 0.85 <= r <= 1.15, (k, r, ratios)
 
@@ -380,7 +386,7 @@ def test_response_variances_dark_and_support(tmp_path):
     resp = load_responses(cap)
     rv = response_variances(cap, resp)
     S, D = np.nan_to_num(resp.specular), np.nan_to_num(resp.diffuse)
-    var = lambda x: s * np.maximum(x, 0) + r * r  # noqa: E731  (stored value = x + dark at exposure 1)
+    var = lambda x: s * np.maximum(x, 0) + r * r
     v_par, v_cross = var(S + D / 2 + 0.02), var(D / 2 + 0.01)
     assert np.allclose(rv.specular, v_par + v_cross, rtol=1e-5)
     assert np.allclose(rv.diffuse, 4 * v_cross, rtol=1e-5)
@@ -396,7 +402,7 @@ def test_response_variances_dark_and_support(tmp_path):
     assert np.all(rv.common_specular == 0) and np.allclose(rv.common_diffuse, 4 * var(0.01), rtol=1e-5)
     # the common term raises every standard error it reaches
     est = Estimator(SH_9)
-    t = lambda a: torch.from_numpy(np.nan_to_num(a))[None].double()  # noqa: E731
+    t = lambda a: torch.from_numpy(np.nan_to_num(a))[None].double()
     view = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).reshape(1, 3, 1, 1).expand(1, 3, 6, 6)
     resp = load_responses(cap)
     base = standard_errors(est, t(resp.specular), t(resp.diffuse), view, t(rv.specular), t(rv.diffuse))
