@@ -151,12 +151,18 @@ def image_variance(x, shot: float, read: float, exposure: float = 1.0):
     numpy arrays and tensors alike.
 
     Example:
-        >>> image_variance(0.5, 0.001, 0.002, exposure=2.0)
+        >>> round(image_variance(0.5, 0.001, 0.002, exposure=2.0), 12)
         0.000251
     """
-    xe = x * exposure
-    xe = xe.clip(min=0.0) if hasattr(xe, "clip") else max(xe, 0.0)
-    return (shot * xe + read * read) / (exposure * exposure)
+    a, c = shot / exposure, read * read / (exposure * exposure)  # (s e x + r^2) / e^2 = (s / e) x + r^2 / e^2
+    if isinstance(x, np.ndarray):  # in place on one new array: three passes over memory
+        out = np.maximum(x, 0.0)
+        out *= out.dtype.type(a)
+        out += out.dtype.type(c)
+        return out
+    if isinstance(x, Tensor):
+        return x.clamp_min(0.0) * a + c
+    return a * max(x, 0.0) + c
 
 
 def merged_variance(x: np.ndarray, exposures: Sequence[float], shots: Sequence[float], reads: Sequence[float],
