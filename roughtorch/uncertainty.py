@@ -41,7 +41,7 @@ Closed-form gradients (``full``).  With ``M0 = tr M2``, ``mu = M1 / M0``, ``Sigm
 - the half-vector tangent is the major eigenvector ``t`` of ``T = P_n P_r Sigma P_r P_n`` on the surface
   plane (the estimator's pull-back ``diag(vn, 1) B diag(vn, 1)`` in the incidence frame is this tensor);
   its rotation about ``n`` is ``(m^T dT t) / (t^T T t - m^T T m)``, ``m = n x t``, expanded through
-  ``dSigma``, ``dr`` and ``dn``;
+  ``dSigma``, ``dr`` and ``dn`` (an estimator with ``tangent="projection"`` gets this one from autodiff);
 - a unit vector's RMS angle is ``sqrt(trace)`` of its covariance in the tangent plane:
   ``sum_i Var(t_i . n)`` over an orthonormal pair ``t_i`` orthogonal to ``n``;
 - albedos are linear (``M0``), reported relative to the luminance albedo.
@@ -552,6 +552,17 @@ def _standard_error_rows(estimator: Estimator, S: Tensor, D: Tensor | None, vn: 
         out["specular_normal_deg"] = torch.sqrt(vnorm[:, 0] + vnorm[:, 1]) * _DEG
         split = g["split"]
         tan = torch.sqrt(var[:, 2]) / split.abs().clamp_min(torch.finfo(dt).tiny) * _DEG
+        if estimator.tangent != "halfvector":  # the closed form covers the pull-back; autodiff for "projection"
+
+            def fn(x):
+                st = full_statistics(x, vn, tangent=estimator.tangent)
+                return torch.stack(st["tangent"], 1)
+
+            st = full_statistics(xl, vn, tangent=estimator.tangent)
+            m = cross(st["specular_normal"], st["tangent"])
+            J = _jvp_rows(fn, xl)  # (B, 3, 9, n)
+            Gt = (J * torch.stack(m, 1)[:, :, None]).sum(1, keepdim=True)
+            tan = torch.sqrt(_variance(Gt, op, Vl, cl)[:, 0]) * _DEG
         out["tangent_deg"] = torch.where(split > 0, tan.clamp_max(TANGENT_CAP_DEG), TANGENT_CAP_DEG)
     else:
         if method == "isotropic":

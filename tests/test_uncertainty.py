@@ -204,16 +204,17 @@ def _angle_rows(n, n0, basis):
     return [((n - n0) * torch.stack(t, 0)).sum(0) for t in basis]
 
 
-@pytest.mark.parametrize("patterns, method", [(SH_9, "full"), (PAPER_ISOTROPIC_7, "isotropic"),
-                                              (LIMITED_7, "limited")])
-def test_standard_errors_match_finite_differences(patterns, method):
+@pytest.mark.parametrize("patterns, method, tangent", [(SH_9, "full", "halfvector"), (SH_9, "full", "projection"),
+                                                       (PAPER_ISOTROPIC_7, "isotropic", "halfvector"),
+                                                       (LIMITED_7, "limited", "halfvector")])
+def test_standard_errors_match_finite_differences(patterns, method, tangent):
     """Every channel against central differences of the whole Estimator (responses -> maps), float64.
 
     The tangent is taken on the specular plane (``tangent_plane="specular"``), whose rotation about the
     specular normal ``tangent_deg`` is; on the diffuse plane (the default) it differs by ~1e-3 relative.
     """
     S, D, view, mask = _sphere(patterns, view_angle=20.0)
-    est = Estimator(patterns, method, tangent_plane="specular")
+    est = Estimator(patterns, method, tangent_plane="specular", tangent=tangent)
     P, C = S.shape[1:3]
     g = torch.Generator().manual_seed(2)
     VS = 1e-4 * (0.5 + torch.rand(S.shape, generator=g, dtype=torch.float64))
