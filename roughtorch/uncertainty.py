@@ -46,6 +46,9 @@ Closed-form gradients (``full``).  With ``M0 = tr M2``, ``mu = M1 / M0``, ``Sigm
   ``sum_i Var(t_i . n)`` over an orthonormal pair ``t_i`` orthogonal to ``n``;
 - albedos are linear (``M0``), reported relative to the luminance albedo.
 
+ONNX: :func:`export_standard_errors` exports the ``full`` method's graph (closed form: elementwise ops and
+matrix products); the autodiff path of the other methods does not export.
+
 Output channels (spec): ``sigma_u``, ``sigma_v`` (roughness units), ``specular_normal_deg``, ``tangent_deg``
 (``full`` only), ``specular_albedo`` (relative), ``diffuse_normal_deg``, ``diffuse_albedo`` (relative) (the
 diffuse ones only with a diffuse part).  ``tangent_deg`` is capped at ``90 / sqrt(3)`` degrees, the spread
@@ -674,3 +677,55 @@ def uncertainty_maps(capture, responses, estimator: Estimator, *, tile: int = 25
     if responses.mask is not None:
         out *= responses.mask[None]
     return out, names, rv.notes
+
+
+# ----------------------------------------------------------------------------------------- ONNX
+class StandardErrorsGraph(nn.Module):
+    """Exportable form of :class:`StandardErrors` (five required inputs, one ``(B, K, H, W)`` output)."""
+
+    def __init__(self, estimator: Estimator) -> None:
+        super().__init__()
+        self.estimator = estimator
+
+    def forward(self, specular: Tensor, diffuse: Tensor, view: Tensor, var_specular: Tensor,
+                var_diffuse: Tensor) -> Tensor:
+        se = standard_errors(self.estimator, specular, diffuse, view, var_specular, var_diffuse)
+        return torch.cat(list(se.values()), 1)
+
+
+def export_standard_errors(path, patterns, *, channels: int = 3, example_size: tuple[int, int] = (8, 8)):
+    """Export the ``full`` method's standard errors to ONNX (dynamo, dynamic batch, H and W).
+
+    Inputs ``specular``, ``diffuse``, ``view``, ``var_specular``, ``var_diffuse`` (shapes as
+    :func:`standard_errors`); output ``standard_errors`` ``(B, 7, H, W)`` in :data:`UNCERTAINTY_CHANNELS`
+    order.  Only the ``full`` method exports: the others take their gradients from ``torch.func``.
+
+    Raises:
+        PatternSetError: the pattern set does not determine the full second moments.
+    """
+    from pathlib import Path
+
+    from .errors import PatternSetError
+
+    est = Estimator(patterns, "full")
+    if est.diffuse_solver is None:  # pragma: no cover - a full set always determines the diffuse moments
+        raise PatternSetError("the pattern set gives no diffuse moments: the exported graph needs them")
+    graph = StandardErrorsGraph(est).eval()
+    P = len(est.patterns)
+    H, W = example_size
+    g = torch.Generator().manual_seed(0)
+    spec = torch.rand(2, P, channels, H, W, generator=g)
+    diff = torch.rand(2, P, channels, H, W, generator=g)
+    view = torch.zeros(2, 3, H, W)
+    view[:, 2] = 1.0
+    var = torch.full_like(spec, 1e-5)
+    dim = torch.export.Dim
+    b, h, w = dim("batch", min=1), dim("height", min=1), dim("width", min=1)
+    r5 = {0: b, 3: h, 4: w}
+    program = torch.onnx.export(graph, (spec, diff, view, var, var.clone()), dynamo=True,
+                                dynamic_shapes=(r5, r5, {0: b, 2: h, 3: w}, r5, r5),
+                                input_names=["specular", "diffuse", "view", "var_specular", "var_diffuse"],
+                                output_names=["standard_errors"])
+    path = Path(path)
+    program.save(str(path))
+    return path

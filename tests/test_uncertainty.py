@@ -416,3 +416,23 @@ def test_response_variances_dark_and_support(tmp_path):
     assert "series" in uncertainty_support(load_capture(tmp_path / "series"))
     write_capture(tmp_path / "plain", SH_9, size=4)
     assert "no noise model" in uncertainty_support(load_capture(tmp_path / "plain"))
+
+
+@pytest.mark.slow
+def test_onnx_export_matches_eager(tmp_path):
+    """The full method's standard errors export to ONNX (dynamic H, W) and onnxruntime matches eager (float32)."""
+    pytest.importorskip("onnx")
+    pytest.importorskip("onnxscript")
+    ort = pytest.importorskip("onnxruntime")
+    from roughtorch.uncertainty import StandardErrorsGraph, export_standard_errors
+
+    path = export_standard_errors(tmp_path / "se.onnx", SH_9)
+    S, D, view, mask = (t.float() for t in _sphere(SH_9, size=7))
+    VS, VD, _ = pair_variances(image_variance(S + D / 2, 1e-5, 1e-4), image_variance(D / 2, 1e-5, 1e-4))
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    feed = {"specular": S.numpy(), "diffuse": D.numpy(), "view": view.expand(1, 3, 7, 7).contiguous().numpy(),
+            "var_specular": VS.numpy(), "var_diffuse": VD.numpy()}
+    got = sess.run(None, feed)[0]
+    want = StandardErrorsGraph(Estimator(SH_9))(S, D, view, VS, VD).numpy()
+    assert got.shape == (1, len(UNCERTAINTY_CHANNELS), 7, 7)
+    assert np.allclose(got, want, rtol=1e-3, atol=1e-6)
