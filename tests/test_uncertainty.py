@@ -427,7 +427,7 @@ def test_onnx_export_matches_eager(tmp_path):
     from roughtorch.uncertainty import StandardErrorsGraph, export_standard_errors
 
     path = export_standard_errors(tmp_path / "se.onnx", SH_9)
-    S, D, view, mask = (t.float() for t in _sphere(SH_9, size=7))
+    S, D, view, _ = (t.float() for t in _sphere(SH_9, size=7))
     VS, VD, _ = pair_variances(image_variance(S + D / 2, 1e-5, 1e-4), image_variance(D / 2, 1e-5, 1e-4))
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     feed = {"specular": S.numpy(), "diffuse": D.numpy(), "view": view.expand(1, 3, 7, 7).contiguous().numpy(),
