@@ -5,74 +5,60 @@ Modules: :mod:`.camera` (capture-spec cameras, kornia distortion), :mod:`.mirror
 LED directions), :mod:`.leds` (layouts, spherical-Voronoi weights, ``lights.csv``), :mod:`.structured_light`
 (Gray code + phase shift decoding, direction maps, emitter images), :mod:`.stage` (pattern tables,
 quadrature error).
+
+Lazy (PEP 562): a name loads its module on first use, so ``roughtorch.calib.albedo`` imports without torch.
 """
 from __future__ import annotations
 
-from .camera import (
-    Camera,
-    OrthographicCamera,
-    PinholeCamera,
-    camera_axis,
-    camera_from_dict,
-    pixel_grid,
-    read_opencv_calibration,
-)
-from .leds import (
-    LEDLayout,
-    geodesic_layout,
-    nearest_neighbour_angles,
-    read_lights_csv,
-    relative_intensities,
-    resolvable_roughness,
-    voronoi_solid_angles,
-    write_lights_csv,
-)
-from .mirror_ball import LEDCalibration, MirrorBall, find_ball, label_highlights, led_directions, triangulate_leds
-from .stage import PatternTable, lobe_resolution, pattern_table, quadrature_error, vmf_moments
-from .structured_light import (
-    DirectionMap,
-    StructuredLightSequence,
-    decode,
-    direction_map,
-    emitter_image,
-    load_direction_map,
-    save_direction_map,
-    structured_light_sequence,
-)
+import importlib
 
-__all__ = [
-    "Camera",
-    "OrthographicCamera",
-    "PinholeCamera",
-    "camera_axis",
-    "camera_from_dict",
-    "pixel_grid",
-    "read_opencv_calibration",
-    "LEDLayout",
-    "geodesic_layout",
-    "nearest_neighbour_angles",
-    "read_lights_csv",
-    "relative_intensities",
-    "resolvable_roughness",
-    "voronoi_solid_angles",
-    "write_lights_csv",
-    "LEDCalibration",
-    "MirrorBall",
-    "find_ball",
-    "label_highlights",
-    "led_directions",
-    "triangulate_leds",
-    "PatternTable",
-    "lobe_resolution",
-    "pattern_table",
-    "quadrature_error",
-    "vmf_moments",
-    "DirectionMap",
-    "StructuredLightSequence",
-    "decode",
-    "direction_map",
-    "emitter_image",
-    "load_direction_map",
-    "save_direction_map",
-    "structured_light_sequence",
-]
+_NAMES = {
+    "Camera": "camera",
+    "OrthographicCamera": "camera",
+    "PinholeCamera": "camera",
+    "camera_axis": "camera",
+    "camera_from_dict": "camera",
+    "pixel_grid": "camera",
+    "read_opencv_calibration": "camera",
+    "LEDLayout": "leds",
+    "geodesic_layout": "leds",
+    "nearest_neighbour_angles": "leds",
+    "read_lights_csv": "leds",
+    "relative_intensities": "leds",
+    "resolvable_roughness": "leds",
+    "voronoi_solid_angles": "leds",
+    "write_lights_csv": "leds",
+    "LEDCalibration": "mirror_ball",
+    "MirrorBall": "mirror_ball",
+    "find_ball": "mirror_ball",
+    "label_highlights": "mirror_ball",
+    "led_directions": "mirror_ball",
+    "triangulate_leds": "mirror_ball",
+    "PatternTable": "stage",
+    "lobe_resolution": "stage",
+    "pattern_table": "stage",
+    "quadrature_error": "stage",
+    "vmf_moments": "stage",
+    "DirectionMap": "structured_light",
+    "StructuredLightSequence": "structured_light",
+    "decode": "structured_light",
+    "direction_map": "structured_light",
+    "emitter_image": "structured_light",
+    "load_direction_map": "structured_light",
+    "save_direction_map": "structured_light",
+    "structured_light_sequence": "structured_light",
+}
+
+__all__ = list(_NAMES)
+
+
+def __getattr__(name: str):
+    if name not in _NAMES:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{_NAMES[name]}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

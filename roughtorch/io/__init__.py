@@ -5,42 +5,48 @@
 * :func:`write_exr`, :func:`write_png16`, :func:`write_png`, :func:`write_tiff16` -- exact writers;
 * :func:`read_raw`, :func:`linearize`, :class:`Demosaic` / :func:`demosaic`, :func:`white_balance` --
   the photometric RAW path (rawpy mosaic, black/white levels, exportable demosaic, explicit white balance).
+
+Lazy (PEP 562): the names load their module on first use.  :mod:`~roughtorch.io.capture`,
+:mod:`~roughtorch.io.images`, :mod:`~roughtorch.io.exr`, :mod:`~roughtorch.io.rawfile` (RAW decode) and
+:mod:`~roughtorch.io.maps` import without torch; :mod:`~roughtorch.io.raw` (demosaic) and
+:mod:`~roughtorch.io.load` need it.
 """
 from __future__ import annotations
 
-from .exr import read_exr, write_exr
-from .images import Image, read_image, read_png, read_tiff, write_png, write_png16, write_tiff16
-from .raw import (
-    Demosaic,
-    RawMosaic,
-    WhiteBalance,
-    demosaic,
-    demosaic_saturation,
-    linearize,
-    read_raw,
-    read_raw_image,
-    white_balance,
-    white_balance_gains,
-)
+import importlib
 
-__all__ = [
-    "Image",
-    "read_image",
-    "read_exr",
-    "read_png",
-    "read_tiff",
-    "write_exr",
-    "write_png",
-    "write_png16",
-    "write_tiff16",
-    "RawMosaic",
-    "read_raw",
-    "read_raw_image",
-    "linearize",
-    "demosaic",
-    "Demosaic",
-    "demosaic_saturation",
-    "white_balance",
-    "white_balance_gains",
-    "WhiteBalance",
-]
+_NAMES = {
+    "Image": "images",
+    "read_image": "images",
+    "read_png": "images",
+    "read_tiff": "images",
+    "write_png": "images",
+    "write_png16": "images",
+    "write_tiff16": "images",
+    "read_exr": "exr",
+    "write_exr": "exr",
+    "RawMosaic": "rawfile",
+    "read_raw": "rawfile",
+    "linearize": "rawfile",
+    "read_raw_image": "raw",
+    "demosaic": "raw",
+    "Demosaic": "raw",
+    "demosaic_saturation": "raw",
+    "white_balance": "raw",
+    "white_balance_gains": "raw",
+    "WhiteBalance": "raw",
+}
+
+__all__ = list(_NAMES)
+
+
+def __getattr__(name: str):
+    if name not in _NAMES:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{_NAMES[name]}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

@@ -38,10 +38,12 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ..errors import CaptureError, PatternError, RoughtorchError
-from ..patterns import LIMITED_7, SH_9, LEDEmitter, Pattern, PatternSet, parse_pattern
+
+if TYPE_CHECKING:  # the pattern and camera modules need torch; they are imported where they are used
+    from ..patterns import LEDEmitter, Pattern, PatternSet
 
 __all__ = [
     "FORMAT",
@@ -58,6 +60,8 @@ __all__ = [
     "schema_path",
     "parse_manifest",
     "load_capture",
+    "read_manifest",
+    "check_schema",
     "read_lights_csv",
     "json_path",
 ]
@@ -65,8 +69,9 @@ __all__ = [
 FORMAT = "roughtorch.capture/1"
 SETUPS = ("led_sphere", "lcd_panel", "reflective_dome", "continuous")
 LIMITED_SETUPS = ("lcd_panel", "reflective_dome")
-OLAT_PATTERNS_FULL: tuple[str, ...] = SH_9
-OLAT_PATTERNS_LIMITED: tuple[str, ...] = LIMITED_7
+#: The synthesized pattern sets of OLAT captures (``roughtorch.patterns.SH_9`` / ``LIMITED_7``); loaded on
+#: first use (PEP 562) so that this module imports without torch.
+_OLAT_SETS = {"OLAT_PATTERNS_FULL": "SH_9", "OLAT_PATTERNS_LIMITED": "LIMITED_7"}
 _MAX_JSON_BYTES = 64 << 20
 
 
@@ -302,8 +307,10 @@ class Capture:
         Pattern mode: the capture's distinct patterns in order of first appearance.  OLAT mode: the
         synthesized set (module docstring).
         """
+        from ..patterns import LIMITED_7, SH_9, PatternSet
+
         if self.olat:
-            names = OLAT_PATTERNS_LIMITED if self.setup in LIMITED_SETUPS else OLAT_PATTERNS_FULL
+            names = LIMITED_7 if self.setup in LIMITED_SETUPS else SH_9
             return PatternSet.from_specs(names)
         return PatternSet(tuple(c.pattern for c in self.conditions))  # type: ignore[misc]
 
@@ -376,6 +383,7 @@ def read_lights_csv(path: str | Path, *, field: str = "lights") -> LEDEmitter:
     Parsing and validation are :func:`roughtorch.calib.leds.read_lights_csv`'s; this returns the emitter.
     """
     from ..calib.leds import read_lights_csv as _read_layout
+    from ..patterns import LEDEmitter
 
     try:
         layout = _read_layout(path)
@@ -461,7 +469,12 @@ def parse_manifest(data: Any, *, file: str | Path = "capture.json", root: str | 
         raise _err(f"invalid manifest ({type(e).__name__}: {e})", file) from None
 
 
-def _parse_manifest(data: Any, file: Path, root: Path, check_files: bool) -> Capture:
+def check_schema(data: Any, file: str | Path = "capture.json") -> None:
+    """Structural checks of a parsed capture.json: a JSON object, ``format``, the published JSON Schema.
+
+    Raises:
+        CaptureError: naming ``file``, the JSON path and the expectation.
+    """
     if not isinstance(data, dict):
         raise _err(f"expected a JSON object at the top level, got {type(data).__name__}", file, "$")
     if "format" in data and data["format"] != FORMAT:
@@ -475,8 +488,13 @@ def _parse_manifest(data: Any, file: Path, root: Path, check_files: bool) -> Cap
         fld, msg = _schema_error_message(best)
         raise _err(msg, file, fld)
 
+
+def _parse_manifest(data: Any, file: Path, root: Path, check_files: bool) -> Capture:
+    check_schema(data, file)
+
     setup = data["setup"]
     from ..calib.camera import camera_from_dict
+    from ..patterns import parse_pattern
 
     camera = camera_from_dict(data["camera"], file=str(file))
     width, height = int(camera.width), int(camera.height)
@@ -593,6 +611,19 @@ def load_capture(path: str | Path, *, check_files: bool = True) -> Capture:
         CaptureError: unreadable or malformed JSON, schema or semantic violations (message names the file,
             the JSON path and the expectation).
     """
+    data, p = read_manifest(path)
+    return parse_manifest(data, file=p, root=p.parent, check_files=check_files)
+
+
+def read_manifest(path: str | Path) -> tuple[Any, Path]:
+    """The parsed JSON of ``capture.json`` (``path`` is the file or its folder) and the file's path.
+
+    Only the JSON is read (no schema or semantic checks: :func:`check_schema`, :func:`parse_manifest`);
+    needs neither torch nor jsonschema.
+
+    Raises:
+        CaptureError: missing, unreadable, oversized, non-UTF-8 or malformed JSON (NaN/Infinity refused).
+    """
     p = Path(path)
     if p.is_dir():
         p = p / "capture.json"
@@ -614,8 +645,16 @@ def load_capture(path: str | Path, *, check_files: bool = True) -> Capture:
         raise _err("malformed JSON: nesting too deep", p) from None
     except ValueError as e:
         raise _err(f"malformed JSON: {e}", p) from None
-    return parse_manifest(data, file=p, root=p.parent, check_files=check_files)
+    return data, p
 
 
 def _reject_constant(name: str):
     raise ValueError(f"{name} is not valid JSON (numbers must be finite)")
+
+
+def __getattr__(name: str):
+    if name in _OLAT_SETS:
+        from .. import patterns
+
+        return getattr(patterns, _OLAT_SETS[name])
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
