@@ -15,7 +15,7 @@ from torch import nn
 from .estimator import Estimator
 from .patterns import PatternSet
 
-__all__ = ["OUTPUT_NAMES", "EstimatorGraph", "export_estimator"]
+__all__ = ["OUTPUT_NAMES", "EstimatorGraph", "export_estimator", "freeze_operators"]
 
 OUTPUT_NAMES: tuple[str, ...] = (
     "diffuse_albedo",
@@ -28,6 +28,22 @@ OUTPUT_NAMES: tuple[str, ...] = (
     "mask",
     "reason",
 )
+
+
+def freeze_operators(estimator: Estimator, channels: int, dtype: torch.dtype = torch.float32) -> Estimator:
+    """Compute ``estimator``'s fused moment operators for ``channels`` now, so that tracing sees constants.
+
+    The estimator builds its ``(K, P*C)`` operators per call from float64 buffers (``Tensor.tolist`` on the
+    way), which ``torch.export`` cannot trace (a data-dependent guard).  Exported graphs hold them as
+    constants instead; the values are the ones the eager estimator uses.  Returns ``estimator``.
+    """
+    frozen = {(channels, dtype): estimator._operators(channels, dtype)}
+
+    def operators(C: int, dt: torch.dtype):
+        return frozen[(C, dt)] if (C, dt) in frozen else type(estimator)._operators(estimator, C, dt)
+
+    estimator._operators = operators  # instance attribute: shadows the method for this estimator only
+    return estimator
 
 
 class EstimatorGraph(nn.Module):
@@ -56,7 +72,7 @@ def export_estimator(
 
     Requires the ``onnx`` and ``onnxscript`` packages (the ``test`` extra).
     """
-    est = Estimator(patterns, method, **estimator_kwargs).eval()
+    est = freeze_operators(Estimator(patterns, method, **estimator_kwargs).eval(), channels)
     graph = EstimatorGraph(est).eval()
     P = len(est.patterns)
     H, W = example_size

@@ -33,9 +33,10 @@ from .errors import CaptureError, PatternSetError, RoughtorchError
 from .estimator import MAP_CHANNELS, REASON_TEXT, Estimator, Reason
 from .io.capture import LIMITED_SETUPS, Capture, load_capture
 from .io.load import Responses, load_responses
+from .report import ReasonTable, build_report, reason_counts
 
 __all__ = ["choose_method", "method_support", "build_estimator", "TiledFit", "FitResult", "fit_capture",
-           "fit", "output_channels", "resolve_device", "refine_model_maps"]
+           "fit", "output_channels", "resolve_device", "refine_model_maps", "reason_table", "report_inputs"]
 
 _KEEP = tuple(MAP_CHANNELS) + ("lobe_axis",)  # maps kept from the estimator (lobe_axis: for the mapping, not written)
 
@@ -204,21 +205,6 @@ def _progress(quiet: bool, total: int, desc: str):
                 leave=False, file=sys.stderr)
 
 
-_STATS_SAMPLE = 1_000_000
-
-
-def _stats(x: np.ndarray, sel: np.ndarray) -> dict:
-    """min, max, mean (exact) and median, 1st/99th percentiles (over a regular subsample of at most
-    :data:`_STATS_SAMPLE` pixels for large maps) of ``x`` where ``sel``."""
-    v = x[sel]
-    if v.size == 0:
-        return {"count": 0}
-    q = v[:: v.size // _STATS_SAMPLE + 1].astype(np.float64)
-    p01, med, p99 = np.percentile(q, [1, 50, 99])
-    return {"count": int(v.size), "min": float(v.min()), "max": float(v.max()), "mean": float(v.mean(dtype=np.float64)),
-            "median": float(med), "p01": float(p01), "p99": float(p99)}
-
-
 def _versions() -> dict:
     import numpy
 
@@ -297,56 +283,28 @@ geometric and variance tests, then coverage, then the diffuse-only flag.  ``OUTS
 counted inside the object.  The ``reason`` map keeps every flag."""
 
 
+def reason_table() -> ReasonTable:
+    """The estimator's reason bits for :func:`roughtorch.report.build_report` (also stored in an exported
+    pipeline's ``pipeline.json``)."""
+    return ReasonTable(primary=tuple((int(f), REASON_TEXT[f]) for f in PRIMARY_REASON_ORDER),
+                       every=tuple((int(f), REASON_TEXT[f]) for f in Reason),
+                       outside_mask=int(Reason.OUTSIDE_MASK), invalid_input=REASON_TEXT[Reason.INVALID_INPUT])
+
+
 def _reason_counts(reason: np.ndarray, sel: np.ndarray) -> tuple[dict[str, int], dict[str, int]]:
     """Masked pixels of ``sel`` by primary reason (:data:`PRIMARY_REASON_ORDER`; each pixel counted once)
-    and by every flag it carries (a pixel counted under each of its flags)."""
-    r = reason[sel]
-    primary: dict[str, int] = {}
-    left = r != 0
-    for flag in PRIMARY_REASON_ORDER:
-        hit = left & ((r & int(flag)) != 0)
-        left &= ~hit
-        if flag != Reason.OUTSIDE_MASK and hit.any():
-            primary[REASON_TEXT[flag]] = int(hit.sum())
-    every = {REASON_TEXT[f]: int(((r & int(f)) != 0).sum()) for f in Reason
-             if f != Reason.OUTSIDE_MASK and ((r & int(f)) != 0).any()}
-    return primary, every
+    and by every flag it carries (:func:`roughtorch.report.reason_counts`)."""
+    return reason_counts(reason, sel, reason_table())
 
 
-def _report(cap: Capture, resp: Responses, maps, method, why, channels, series, dev, tile, timings) -> dict:
-    obj = resp.mask if resp.mask is not None else np.ones((cap.height, cap.width), bool)
-    reason = maps["reason"][0]
-    valid = maps["mask"][0] > 0.5
-    n_obj = int(obj.sum())
-    masked, masked_all_flags = _reason_counts(reason, obj)
-    warnings = list(cap.warnings) + list(resp.warnings)
-    for text, n in resp.counts.items():
-        warnings.append(f"{n} pixel(s) with {text} masked (reason: {REASON_TEXT[Reason.INVALID_INPUT]})")
-    n_valid = int((valid & obj).sum())
-    if n_obj and n_valid < n_obj:
-        warnings.append(f"{n_obj - n_valid} of {n_obj} object pixels masked; by primary reason: "
-                        + "; ".join(f"{k}: {v}" for k, v in masked.items()))
-    if n_valid == 0:
-        warnings.append("no valid pixel: every map is masked")
-    if resp.specular.shape[1] == 1:
-        warnings.append("single-channel (Y) images: albedo maps repeat Y in R, G and B")
-    if resp.diffuse is None:
-        warnings.append("unpolarized capture: treated as specular only; no diffuse maps written")
-    if method != "full":
-        warnings.append(f"method {method!r} does not estimate a tangent: tangent.exr not written")
-    if cap.lights is not None and not cap.olat:
-        warnings.append("discrete LED stage: pattern polynomials used unchanged (moment sums over the LEDs)")
-    stats = {}
-    for stem, names in channels.items():
-        if stem == "mask":
-            continue
-        stats[stem] = {n: _stats(maps[stem][i], valid) for i, n in enumerate(names)}
-    inputs = {
+def report_inputs(cap: Capture, channels: tuple[str, ...], series: str) -> dict:
+    """The report's ``inputs`` section for ``cap``."""
+    return {
         "capture": str(cap.path),
         "setup": cap.setup,
         "camera": cap.manifest.get("camera"),
         "size": [cap.width, cap.height],
-        "channels": list(resp.channels),
+        "channels": list(channels),
         "images": len(cap.images),
         "conditions": [{"name": c.name, "polarization": c.mode, "images": [e.rel for e in c.entries]}
                        for c in cap.conditions],
@@ -359,24 +317,16 @@ def _report(cap: Capture, resp: Responses, maps, method, why, channels, series, 
                                               else {k: str(v) for k, v in cap.dark.items()}),
         "polarizer_series": series if any(c.mode == "series" for c in cap.conditions) else None,
     }
-    return {
-        "format": "roughtorch.report/1",
-        "inputs": inputs,
-        "method": {"name": method, "why": why},
-        "outputs": {stem: list(names) for stem, names in channels.items()},
-        "object_pixels": n_obj,
-        "valid_pixels": n_valid,
-        "valid_fraction": (n_valid / n_obj) if n_obj else 0.0,
-        "masked_pixels_by_reason": masked,
-        "masked_pixels_by_flag": masked_all_flags,
-        "statistics": stats,
-        "warnings": warnings,
-        "timings": {k: round(v, 4) for k, v in timings.items()},
-        "device": str(dev),
-        "tile": tile,
-        "versions": _versions(),
-        "capture_extra_fields": cap.extra,
-    }
+
+
+def _report(cap: Capture, resp: Responses, maps, method, why, channels, series, dev, tile, timings) -> dict:
+    obj = resp.mask if resp.mask is not None else np.ones((cap.height, cap.width), bool)
+    return build_report(
+        inputs=report_inputs(cap, resp.channels, series), maps=maps, channels=channels, object_mask=obj,
+        method=method, why=why, reasons=reason_table(), warnings=list(cap.warnings) + list(resp.warnings),
+        input_counts=resp.counts, luminance_only=resp.specular.shape[1] == 1, has_diffuse=resp.diffuse is not None,
+        discrete_leds=cap.lights is not None and not cap.olat, timings=timings, device=str(dev), tile=tile,
+        versions=_versions(), extra=cap.extra)
 
 
 def refine_model_maps(

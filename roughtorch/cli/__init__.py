@@ -18,7 +18,7 @@ from ..errors import RoughtorchError
 __all__ = ["main", "build_parser", "COMMANDS"]
 
 #: Subcommand modules, in the order ``--help`` lists them.
-COMMANDS: tuple[str, ...] = ("fit", "info", "demo", "lut", "render", "validate", "simulate", "calib")
+COMMANDS: tuple[str, ...] = ("fit", "export", "info", "demo", "lut", "render", "validate", "simulate", "calib")
 
 
 def build_parser() -> argparse.ArgumentParser:

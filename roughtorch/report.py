@@ -1,0 +1,148 @@
+"""``report.json`` of a fit (capture spec, "Output of roughtorch fit"): counts, statistics and warnings.
+
+Shared by ``roughtorch fit`` (:func:`roughtorch.pipeline.fit`) and the torch-free onnxruntime path
+(``onnx/run_capture.py``): numpy only, so it imports without torch.  The reason bits are passed in as a
+:class:`ReasonTable` (``roughtorch.validity.Reason`` in the torch path, ``pipeline.json`` in a deployment).
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["ReasonTable", "map_statistics", "reason_counts", "build_report", "STATS_SAMPLE"]
+
+STATS_SAMPLE = 1_000_000
+
+
+@dataclass(frozen=True)
+class ReasonTable:
+    """The ``reason`` map's bits for the report.
+
+    Attributes:
+        primary: ``(bit, text)`` in the order a masked pixel is counted under its first flag
+            (``roughtorch.pipeline.PRIMARY_REASON_ORDER``); ``outside_mask`` is never counted inside the object.
+        every: ``(bit, text)`` of every flag, in flag order (the ``masked_pixels_by_flag`` section).
+        outside_mask: the bit of "outside the object mask".
+        invalid_input: the text of the invalid-input flag (named in the input warnings).
+    """
+
+    primary: tuple[tuple[int, str], ...]
+    every: tuple[tuple[int, str], ...]
+    outside_mask: int
+    invalid_input: str
+
+    def to_json(self) -> dict:
+        return {"primary": [list(x) for x in self.primary], "every": [list(x) for x in self.every],
+                "outside_mask": self.outside_mask, "invalid_input": self.invalid_input}
+
+    @classmethod
+    def from_json(cls, d: Mapping) -> ReasonTable:
+        return cls(tuple((int(b), str(t)) for b, t in d["primary"]), tuple((int(b), str(t)) for b, t in d["every"]),
+                   int(d["outside_mask"]), str(d["invalid_input"]))
+
+
+def map_statistics(x: np.ndarray, sel: np.ndarray) -> dict:
+    """min, max, mean (exact) and median, 1st/99th percentiles (over a regular subsample of at most
+    :data:`STATS_SAMPLE` pixels for large maps) of ``x`` where ``sel``."""
+    v = x[sel]
+    if v.size == 0:
+        return {"count": 0}
+    q = v[:: v.size // STATS_SAMPLE + 1].astype(np.float64)
+    p01, med, p99 = np.percentile(q, [1, 50, 99])
+    return {"count": int(v.size), "min": float(v.min()), "max": float(v.max()), "mean": float(v.mean(dtype=np.float64)),
+            "median": float(med), "p01": float(p01), "p99": float(p99)}
+
+
+def reason_counts(reason: np.ndarray, sel: np.ndarray, table: ReasonTable) -> tuple[dict[str, int], dict[str, int]]:
+    """Masked pixels of ``sel`` by primary reason (each pixel counted once, under its first flag in
+    ``table.primary``) and by every flag it carries (a pixel counted under each of its flags)."""
+    r = reason[sel]
+    primary: dict[str, int] = {}
+    left = r != 0
+    for bit, text in table.primary:
+        hit = left & ((r & bit) != 0)
+        left &= ~hit
+        if bit != table.outside_mask and hit.any():
+            primary[text] = int(hit.sum())
+    every = {text: int(((r & bit) != 0).sum()) for bit, text in table.every
+             if bit != table.outside_mask and ((r & bit) != 0).any()}
+    return primary, every
+
+
+def build_report(
+    *,
+    inputs: dict,
+    maps: Mapping[str, np.ndarray],
+    channels: Mapping[str, Sequence[str]],
+    object_mask: np.ndarray,
+    method: str,
+    why: str,
+    reasons: ReasonTable,
+    warnings: Sequence[str],
+    input_counts: Mapping[str, int],
+    luminance_only: bool,
+    has_diffuse: bool,
+    discrete_leds: bool,
+    timings: Mapping[str, float],
+    device: str,
+    tile: int,
+    versions: dict,
+    extra: dict,
+) -> dict:
+    """The report dict (``format`` ``roughtorch.report/1``).
+
+    Args:
+        inputs: the ``inputs`` section (capture, setup, camera, size, channels, conditions, ...).
+        maps: float32 ``(C, H, W)`` maps with ``reason`` int32 ``(1, H, W)`` and ``mask``.
+        channels: the written maps' stem -> channel names (``statistics`` covers them, ``mask`` aside).
+        object_mask: bool ``(H, W)`` object pixels (all True without a capture mask).
+        warnings: manifest and decode notes, in order; input_counts: pixel counts per kind of invalid input.
+        luminance_only / has_diffuse / discrete_leds: facts that add the corresponding warnings.
+    """
+    obj = object_mask
+    reason = maps["reason"][0]
+    valid = maps["mask"][0] > 0.5
+    n_obj = int(obj.sum())
+    masked, masked_all_flags = reason_counts(reason, obj, reasons)
+    warn = list(warnings)
+    for text, n in input_counts.items():
+        warn.append(f"{n} pixel(s) with {text} masked (reason: {reasons.invalid_input})")
+    n_valid = int((valid & obj).sum())
+    if n_obj and n_valid < n_obj:
+        warn.append(f"{n_obj - n_valid} of {n_obj} object pixels masked; by primary reason: "
+                    + "; ".join(f"{k}: {v}" for k, v in masked.items()))
+    if n_valid == 0:
+        warn.append("no valid pixel: every map is masked")
+    if luminance_only:
+        warn.append("single-channel (Y) images: albedo maps repeat Y in R, G and B")
+    if not has_diffuse:
+        warn.append("unpolarized capture: treated as specular only; no diffuse maps written")
+    if method != "full":
+        warn.append(f"method {method!r} does not estimate a tangent: tangent.exr not written")
+    if discrete_leds:
+        warn.append("discrete LED stage: pattern polynomials used unchanged (moment sums over the LEDs)")
+    stats = {}
+    for stem, names in channels.items():
+        if stem == "mask":
+            continue
+        stats[stem] = {n: map_statistics(maps[stem][i], valid) for i, n in enumerate(names)}
+    return {
+        "format": "roughtorch.report/1",
+        "inputs": inputs,
+        "method": {"name": method, "why": why},
+        "outputs": {stem: list(names) for stem, names in channels.items()},
+        "object_pixels": n_obj,
+        "valid_pixels": n_valid,
+        "valid_fraction": (n_valid / n_obj) if n_obj else 0.0,
+        "masked_pixels_by_reason": masked,
+        "masked_pixels_by_flag": masked_all_flags,
+        "statistics": stats,
+        "warnings": warn,
+        "timings": {k: round(v, 4) for k, v in timings.items()},
+        "device": device,
+        "tile": tile,
+        "versions": versions,
+        "capture_extra_fields": extra,
+    }
