@@ -27,8 +27,8 @@ Inputs (float32; ``h, w`` the tile, dynamic; RAW planes are ``h + 2 halo`` by ``
 ``planes (1, N, Cin, h, w)`` (the N images of ``images[]`` in manifest order; RAW: raw mosaic codes,
 ``Cin = 1``), ``nodata (1, N, h, w)`` (1 = no data), ``saturated (1, N, h, w)`` (non-RAW: the decoder's
 saturation), ``support (1, 1, h, w)`` (RAW: 1 inside the image), ``dark (1, D, Cd, h, w)`` and
-``dark_nodata (1, D, h, w)`` (captures with dark frames), ``view (1, 3, h, w)`` and ``mask (1, 1, h, w)``
-(captures with a mask).  Outputs: the maps of :func:`output_names`, plus ``input_counts (1, 4, h, w)``
+``dark_nodata (1, D, h, w)`` (captures with dark frames), ``view_vectors (1, 3, h, w)`` (unit vectors toward
+the camera, e.g. from ``camera.onnx``) and ``object_mask (1, 1, h, w)`` (captures with a mask).  Outputs: the maps of :func:`output_names`, plus ``input_counts (1, 4, h, w)``
 (per pixel: images with non-finite input, without data, with negative input; groups saturated in every
 exposure) and ``peak (1, 1, h, w)`` (largest merged value of the valid, masked pixel; -3e38 elsewhere) that
 the runner needs for the report and the all-dark check.
@@ -210,7 +210,7 @@ def output_names(cfg: PipelineConfig) -> list[str]:
     names = list(output_channels(cfg.method, cfg.has_diffuse))
     names.append("reason")
     if cfg.model is not None:
-        names += [f"brdf_{cfg.model}", "surface_normal", "surface_tangent", "mapping_mask"]
+        names += [f"brdf_{cfg.model}", "surface_normal", "surface_tangent", "mapping_mask", "mapping_reason"]
     return names + ["input_counts", "peak"]
 
 
@@ -218,9 +218,9 @@ def input_names(cfg: PipelineConfig) -> list[str]:
     names = ["planes", "nodata"] + (["support"] if cfg.kind == "raw" else ["saturated"])
     if cfg.darks:
         names += ["dark", "dark_nodata"]
-    names.append("view")
+    names.append("view_vectors")
     if cfg.has_mask:
-        names.append("mask")
+        names.append("object_mask")
     return names
 
 
@@ -310,7 +310,7 @@ class CaptureGraph(nn.Module):
             dd, _, dn = self._planes(x["dark"], x["dark_nodata"], x["support"] if cfg.kind == "raw" else x["dark_nodata"])
             dark_bad = ~torch.isfinite(dd).all(2) | dn
             dark = torch.where(dark_bad[:, :, None], torch.zeros_like(dd), dd)
-        mask = x.get("mask")
+        mask = x.get("object_mask")
         merged, invalid_g = [], []
         n_sat = torch.zeros_like(n_neg)
         peak = torch.full_like(n_neg, _LOW)
@@ -365,7 +365,7 @@ class CaptureGraph(nn.Module):
         nan = torch.tensor(float("nan"))
         S = torch.where(invalid[:, None, None], nan, torch.stack(spec, 1))
         D = torch.where(invalid[:, None, None], nan, torch.stack(diff, 1)) if diff else None
-        maps = self.estimator(S, D, x["view"], mask)
+        maps = self.estimator(S, D, x["view_vectors"], mask)
         if cfg.method != "full":
             maps.pop("lobe_axis", None)
         out = {k: maps[k] for k in self.outputs if k in maps}
@@ -373,8 +373,8 @@ class CaptureGraph(nn.Module):
             from .mapping import apply_mapping
 
             keys = ("reflection", "specular_normal", "roughness", "tangent", "mask", "diffuse_normal", "lobe_axis")
-            mm = apply_mapping({k: maps[k] for k in keys if k in maps}, x["view"], cfg.model, self.table)
-            for k in (f"brdf_{cfg.model}", "surface_normal", "surface_tangent", "mapping_mask"):
+            mm = apply_mapping({k: maps[k] for k in keys if k in maps}, x["view_vectors"], cfg.model, self.table)
+            for k in (f"brdf_{cfg.model}", "surface_normal", "surface_tangent", "mapping_mask", "mapping_reason"):
                 out[k] = mm[k]
         out["input_counts"] = torch.stack([n_nonfinite, n_outside, n_neg, n_sat], 1)
         out["peak"] = peak[:, None]
@@ -399,9 +399,9 @@ def _example(cfg: PipelineConfig, h: int, w: int) -> tuple[torch.Tensor, ...]:
     ex = {"planes": torch.rand(1, N, cfg.in_channels, H, W, generator=g) * (1000.0 if cfg.kind == "raw" else 1.0),
           "nodata": torch.zeros(1, N, H, W), "saturated": torch.zeros(1, N, H, W), "support": torch.ones(1, 1, H, W),
           "dark": torch.zeros(1, len(cfg.darks), max([d["channels"] for d in cfg.darks] or [1]), H, W),
-          "dark_nodata": torch.zeros(1, len(cfg.darks), H, W), "view": torch.zeros(1, 3, h, w),
-          "mask": torch.ones(1, 1, h, w)}
-    ex["view"][:, 2] = 1.0
+          "dark_nodata": torch.zeros(1, len(cfg.darks), H, W), "view_vectors": torch.zeros(1, 3, h, w),
+          "object_mask": torch.ones(1, 1, h, w)}
+    ex["view_vectors"][:, 2] = 1.0
     return tuple(ex[k] for k in input_names(cfg))
 
 
@@ -438,7 +438,7 @@ def export_pipeline(capture, out: str | Path, *, method: str = "auto", series: s
     ex = _example(cfg, 6, 10)
     dyn = []
     for name, t in zip(input_names(cfg), ex):
-        if name in ("view", "mask") or a == 0:
+        if name in ("view_vectors", "object_mask") or a == 0:
             dyn.append({t.dim() - 2: h, t.dim() - 1: w})
         else:
             dyn.append({t.dim() - 2: h + 2 * a, t.dim() - 1: w + 2 * a})
@@ -450,12 +450,13 @@ def export_pipeline(capture, out: str | Path, *, method: str = "auto", series: s
     uv = torch.rand(12, 2, dtype=torch.float64) * 4
     with torch.no_grad():
         cprog = torch.onnx.export(cam, (uv,), dynamo=True, dynamic_shapes=({0: dim("pixels", min=1)},),
-                                  input_names=["uv"], output_names=["view"], opset_version=OPSET)
+                                  input_names=["uv"], output_names=["pixel_view"], opset_version=OPSET)
     cprog.save(str(out / "camera.onnx"))
     channels = {k: list(v) for k, v in output_channels(cfg.method, cfg.has_diffuse).items()}
     mapping = None
     if model is not None:
         from .brdf import MODELS
+        from .mapping import MAPPING_REASON_TEXT, MappingReason
 
         channels[f"brdf_{model}"] = list(MODELS[model].params)
         channels.update(surface_normal=["X", "Y", "Z"], surface_tangent=["X", "Y", "Z"], mapping_mask=["Y"])
@@ -465,7 +466,8 @@ def export_pipeline(capture, out: str | Path, *, method: str = "auto", series: s
                    "table_source": t.__dict__.get("source", "given"), "table_file": t.__dict__.get("path"),
                    "lights_file": str(capture.lights_file) if leds else None, "table_accuracy": t.accuracy,
                    "note": "coverage cone: the continuous-emitter table is used (no cone-specific table)"
-                   if capture.coverage_deg is not None and not leds else None}
+                   if capture.coverage_deg is not None and not leds else None,
+                   "reasons": [[int(f), MAPPING_REASON_TEXT[f]] for f in MappingReason]}
     cam = capture.camera
     right_up = None
     if hasattr(cam, "right") and hasattr(cam, "up"):
@@ -476,12 +478,12 @@ def export_pipeline(capture, out: str | Path, *, method: str = "auto", series: s
     shapes = {}
     for name, t in zip(input_names(cfg), ex):
         sh = ["1"] + [str(d) for d in t.shape[1:-2]]
-        edge = "" if name in ("view", "mask") or a == 0 else f" + {2 * a}"
+        edge = "" if name in ("view_vectors", "object_mask") or a == 0 else f" + {2 * a}"
         shapes[name] = sh + [f"h{edge}", f"w{edge}"]
     spec = {
         "format": PIPELINE_FORMAT,
         "graph": "pipeline.onnx",
-        "camera_graph": {"file": "camera.onnx", "inputs": {"uv": ["pixels", 2]}, "outputs": {"view": ["pixels", 3]},
+        "camera_graph": {"file": "camera.onnx", "inputs": {"uv": ["pixels", 2]}, "outputs": {"pixel_view": ["pixels", 3]},
                          "dtype": "float64", "note": "uv = (column, row) pixel coordinates; cast view to float32"},
         "inputs": {k: {"shape": v, "dtype": "float32"} for k, v in shapes.items()},
         "outputs": output_names(cfg),

@@ -61,6 +61,8 @@ __all__ = [
     "parse_manifest",
     "load_capture",
     "read_manifest",
+    "resolve_file",
+    "parse_reference",
     "check_schema",
     "read_lights_csv",
     "json_path",
@@ -375,6 +377,20 @@ def _resolve(root: Path, rel: str, file, fld: str, *, must_exist: bool = True) -
         if not p.is_file():
             raise _err(f"expected a file, found a directory or special file: {p}", file, fld)
     return p
+
+
+def resolve_file(root: Path, rel: str, file, fld: str, *, must_exist: bool = True) -> Path:
+    """``rel`` (as written in capture.json ``file``) resolved against the capture folder ``root``.
+
+    Raises:
+        CaptureError: NUL in the path; with ``must_exist`` a missing file or a directory (naming ``fld``).
+    """
+    return _resolve(root, rel, file, fld, must_exist=must_exist)
+
+
+def parse_reference(value: dict, width: int, height: int, file) -> Reference:
+    """The ``reference`` block (schema-checked) as a :class:`Reference` inside a ``width x height`` image."""
+    return _reference(value, width, height, file)
 
 
 def read_lights_csv(path: str | Path, *, field: str = "lights") -> LEDEmitter:

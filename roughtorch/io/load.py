@@ -42,6 +42,7 @@ from ..patterns import PatternSet
 from ..separation import PolarizerSeriesFit, separate_max_min
 from .capture import Capture, Condition, ImageEntry
 from .images import Image, read_image
+from .mask import read_mask
 
 __all__ = ["Responses", "load_responses", "read_mask", "SERIES_METHODS"]
 
@@ -180,25 +181,6 @@ class _Reader:
         den[invalid] = 1
         num /= den[None]
         return num, invalid
-
-
-def read_mask(capture: Capture) -> np.ndarray | None:
-    """The object mask ``(H, W)`` bool (non-zero in any channel), None without ``mask``.
-
-    Raises:
-        CaptureError: unreadable, wrong size, or empty (no non-zero pixel).
-    """
-    if capture.mask is None:
-        return None
-    im = read_image(capture.mask, field="mask")
-    if (im.height, im.width) != (capture.height, capture.width):
-        raise CaptureError(f"mask is {im.width}x{im.height} pixels, expected {capture.width}x{capture.height} "
-                           "(camera.width x camera.height)", file=str(capture.mask), field="mask")
-    m = (np.nan_to_num(im.data, nan=0.0) != 0).any(axis=0) & im.valid
-    if not m.any():
-        raise CaptureError("mask is empty: expected non-zero pixels where the object is", file=str(capture.mask),
-                           field="mask")
-    return m
 
 
 def _check_series(series: str) -> None:
