@@ -90,6 +90,10 @@ def main() -> int:
     ap.add_argument("--tile", type=int, default=256)
     ap.add_argument("--work", type=Path, default=Path("bench_fit_work"))
     ap.add_argument("--keep", action="store_true", help="keep the capture and the output")
+    ap.add_argument("--onnxruntime", action="store_true",
+                    help="also export the capture's pipeline (roughtorch export) and time onnx/run_capture.py on it "
+                    "(onnxruntime; --device cpu|cuda), beside roughtorch fit")
+    ap.add_argument("--threads", type=int, default=0, help="onnxruntime intra-op threads for --onnxruntime (0: default)")
     args = ap.parse_args()
     cap, out = args.work / "capture", args.work / "out"
     shutil.rmtree(args.work, ignore_errors=True)
@@ -115,8 +119,49 @@ def main() -> int:
     print(f"peak RSS (child):  {peak_kib / 2**20:.2f} GiB  ({peak_kib * 1024 / inputs:.2f} x the decoded inputs)"
           + ("" if before == 0 else "  [includes earlier children]"))
     print(f"valid fraction:    {report['valid_fraction']:.4f}")
+    if args.onnxruntime:
+        rc = _bench_onnxruntime(args, cap, wall, report)
+        if rc:
+            return rc
     if not args.keep:
         shutil.rmtree(args.work, ignore_errors=True)
+    return 0
+
+
+_PEAK_RSS = ("import resource, runpy, sys; sys.argv = sys.argv[1:]; code = 0\n"
+             "try:\n    runpy.run_path(sys.argv[0], run_name='__main__')\n"
+             "except SystemExit as e:\n    code = e.code or 0\n"
+             "print('PEAK_RSS_KIB', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)\n"
+             "sys.exit(code)")
+
+
+def _bench_onnxruntime(args, cap: Path, torch_wall: float, torch_report: dict) -> int:
+    """The onnxruntime path: ``roughtorch export`` once, then ``onnx/run_capture.py`` (its own peak RSS)."""
+    graph, out = args.work / "graph", args.work / "out_onnxruntime"
+    t = time.perf_counter()
+    r = subprocess.run([sys.executable, "-m", "roughtorch", "export", str(cap), "--out", str(graph), "--quiet",
+                        "--tile", str(args.tile)], capture_output=True, text=True)
+    export_s = time.perf_counter() - t
+    if r.returncode != 0:
+        print(f"export failed with exit status {r.returncode}: {r.stderr.strip().splitlines()[-1:]}")
+        return r.returncode
+    runner = Path(__file__).resolve().parents[1] / "onnx" / "run_capture.py"
+    t = time.perf_counter()
+    r = subprocess.run([sys.executable, "-c", _PEAK_RSS, str(runner), str(cap), "--graph", str(graph), "--out",
+                        str(out), "--quiet", "--device", args.device, "--threads", str(args.threads)],
+                       capture_output=True, text=True)
+    wall = time.perf_counter() - t
+    if r.returncode != 0:
+        print(f"run_capture failed with exit status {r.returncode}: {r.stderr.strip()}")
+        return r.returncode
+    peak = [int(line.split()[1]) for line in r.stderr.splitlines() if line.startswith("PEAK_RSS_KIB")]
+    rep = json.loads((out / "report.json").read_text())
+    print(f"onnxruntime path:  export {export_s:.1f} s (once per configuration); run_capture wall {wall:.1f} s "
+          f"(decode {rep['timings']['load_s']:.1f} s, graph {rep['timings']['fit_s']:.1f} s)"
+          + (f", peak RSS {peak[0] / 2**20:.2f} GiB" if peak else ""))
+    print(f"  ratio to roughtorch fit: wall {wall / torch_wall:.2f}x, estimate stage "
+          f"{rep['timings']['fit_s'] / max(torch_report['timings']['fit_s'], 1e-9):.2f}x; "
+          f"valid fraction {rep['valid_fraction']:.4f} (torch {torch_report['valid_fraction']:.4f})")
     return 0
 
 
