@@ -94,6 +94,13 @@ def check_configuration(data: dict, file: Path, spec: dict) -> None:
     if (cap["lights"] is None) != ("lights" not in data):
         raise CaptureError(f"the exported graph {'has no' if cap['lights'] is None else 'needs a'} lights CSV{why}",
                            file=str(file), field="lights")
+    if cap["lights"] is not None:
+        import hashlib
+
+        lf = resolve_file(file.parent, data["lights"], file, "lights")
+        if hashlib.sha256(lf.read_bytes()).hexdigest() != cap["lights"]["sha256"]:
+            raise CaptureError(f"{lf.name} differs from the LED layout the graph was exported with{why}", file=str(file),
+                               field="lights")
     dark = data.get("dark")
     if (dark is None) != (cap["dark"] is None) or (isinstance(dark, dict) != isinstance(cap["dark"], dict)) or \
             (isinstance(dark, dict) and sorted(dark) != sorted(cap["dark"])):
@@ -316,8 +323,10 @@ def _run_tiles(session, camera, spec, planes: Planes, darks: Planes | None, mask
         feed["nodata"] = _tile(planes.nodata, r0, r1, c0, c1, a)[None]
         if "saturated" in in_names:
             feed["saturated"] = _tile(planes.saturated, r0, r1, c0, c1, a)[None]
-        if "support" in in_names:
-            feed["support"] = _tile(np.ones((1, H, W), np.float32), r0, r1, c0, c1, a)[None]
+        if "support" in in_names:  # 1 inside the image, 0 in the halo beyond its border
+            sup = np.zeros((1, 1, r1 - r0 + 2 * a, c1 - c0 + 2 * a), np.float32)
+            sup[..., max(a - r0, 0):min(r1 - r0 + 2 * a, H - r0 + a), max(a - c0, 0):min(c1 - c0 + 2 * a, W - c0 + a)] = 1
+            feed["support"] = sup
         if darks is not None:
             feed["dark"] = _tile(darks.data, r0, r1, c0, c1, a)[None]
             feed["dark_nodata"] = _tile(darks.nodata, r0, r1, c0, c1, a)[None]

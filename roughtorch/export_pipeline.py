@@ -39,6 +39,7 @@ albedo reference patches need nothing from the graph (the runner applies them to
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import platform
 from dataclasses import asdict, dataclass, field
@@ -416,8 +417,12 @@ def _versions() -> dict:
 
 
 def export_pipeline(capture, out: str | Path, *, method: str = "auto", series: str = "lstsq",
-                    model: str | None = None, tile: int = 256) -> dict:
+                    model: str | None = None, tile: int = 256, optimize: bool | None = None) -> dict:
     """Export ``capture``'s pipeline: ``out/pipeline.onnx``, ``out/camera.onnx`` and ``out/pipeline.json``.
+
+    ``optimize``: run onnxscript's graph optimizer (constant folding, pattern rewrites) on the exported
+    graph; default: only without ``model`` (the mapping's graph makes the rewriter take tens of minutes on
+    two cores, while onnxruntime's own graph optimizations still apply when the session loads it).
 
     Returns the pipeline.json dict.  Requires onnx and onnxscript (the ``test`` extra).
 
@@ -429,6 +434,7 @@ def export_pipeline(capture, out: str | Path, *, method: str = "auto", series: s
     if int(tile) < 2 or int(tile) % 2:
         raise ExportError(f"--tile: expected an even number of pixels >= 2 (RAW tiles keep the CFA phase), got {tile}")
     cfg = pipeline_config(capture, method, series, model)
+    optimize = model is None if optimize is None else bool(optimize)
     graph = CaptureGraph(cfg, capture).eval()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -444,7 +450,7 @@ def export_pipeline(capture, out: str | Path, *, method: str = "auto", series: s
             dyn.append({t.dim() - 2: h + 2 * a, t.dim() - 1: w + 2 * a})
     with torch.no_grad():
         program = torch.onnx.export(graph, ex, dynamo=True, dynamic_shapes=(tuple(dyn),), input_names=input_names(cfg),
-                                    output_names=output_names(cfg), opset_version=OPSET)
+                                    output_names=output_names(cfg), opset_version=OPSET, optimize=optimize)
     program.save(str(out / "pipeline.onnx"))
     cam = CameraViews(capture.camera).eval()
     uv = torch.rand(12, 2, dtype=torch.float64) * 4
@@ -494,8 +500,9 @@ def export_pipeline(capture, out: str | Path, *, method: str = "auto", series: s
         "config": asdict(cfg),
         "capture": {"setup": capture.setup, "camera": capture.manifest.get("camera"),
                     "patterns": capture.pattern_set.names, "coverage_deg": capture.coverage_deg,
-                    "lights": None if capture.lights is None else {"file": capture.manifest.get("lights"),
-                                                                   "count": len(capture.lights)},
+                    "lights": None if capture.lights is None else {
+                        "file": capture.manifest.get("lights"), "count": len(capture.lights),
+                        "sha256": hashlib.sha256(capture.lights_file.read_bytes()).hexdigest()},
                     "dark": capture.manifest.get("dark"), "mask": capture.mask is not None,
                     "warnings": list(capture.warnings)},
         "reasons": reason_table().to_json(),
