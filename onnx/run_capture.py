@@ -296,7 +296,7 @@ def run_capture(capture: str | Path, graph: str | Path, out: str | Path, *, thre
     report["albedo_calibration"] = calibration
     report["engine"] = {"name": "onnxruntime", "graph": str(graph / spec["graph"]), "exported_with": spec["versions"]}
     if spec.get("mapping"):
-        report["mapping"] = _mapping_report(maps, channels, spec, obj)
+        report["mapping"] = _mapping_report(maps, channels, spec, maps["mask"][0] > 0)
     t = time.perf_counter()
     right_up = None if spec["right_up"] is None else tuple(np.asarray(v, dtype=np.float64) for v in spec["right_up"])
     write_outputs(out, maps, channels, report, overwrite=overwrite, with_previews=previews, right_up=right_up)
@@ -382,6 +382,8 @@ def _extra(data: dict) -> dict:
 
 
 def _mapping_report(maps, channels, spec, obj) -> dict:
+    """The report's ``mapping`` section (that of ``roughtorch.mapping.add_model_maps``; ``obj``: the fit's valid
+    pixels, as there)."""
     mp = spec["mapping"]
     model = mp["model"]
     reason = maps["mapping_reason"][0]

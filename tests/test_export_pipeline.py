@@ -170,9 +170,15 @@ def _assert_same_maps(fit: Path, ort: Path) -> None:
     np.testing.assert_array_equal(a["mask"], b["mask"])
     if "mapping_mask" in a:
         np.testing.assert_array_equal(a["mapping_mask"], b["mapping_mask"])
+    conf = a["mapping_mask"][0] > 0 if "mapping_mask" in a else None
     for k in a:
         x, y = a[k], b[k]
         assert np.isfinite(y).all(), k
+        if k.startswith(("brdf_", "surface_")):
+            # the mapping's Newton inversion is compared where it is confident (identical mapping_mask above);
+            # where it flags a failure (solution outside the table, residual above tolerance) the iterate is
+            # ill-conditioned and float32 rounding differences grow (seen: 17 such pixels of 392 differ)
+            x, y = x[:, conf][:, :, None], y[:, conf][:, :, None]
         if k in VECTORS:
             nz = (np.linalg.norm(x, axis=0) > 0) | (np.linalg.norm(y, axis=0) > 0)
             ang = _angle_deg(x, y, axial=k in ("tangent", "surface_tangent"))[nz]
@@ -218,7 +224,7 @@ def test_run_capture_without_torch_equals_fit(exported, tmp_path, name):
         assert ra[k] == rb[k], k
     assert ra["inputs"] == rb["inputs"]
     if "mapping" in ra:
-        for k in ("model", "table", "confident_pixels", "object_pixels", "flags", "refinement"):
+        for k in ("model", "table", "table_accuracy", "confident_pixels", "object_pixels", "flags", "refinement"):
             assert ra["mapping"][k] == rb["mapping"][k], k
     assert sorted(p.name for p in (root / "fit" / "previews").iterdir()) == \
         sorted(p.name for p in (tmp_path / "ort" / "previews").iterdir())
