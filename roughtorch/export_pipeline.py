@@ -175,7 +175,7 @@ def pipeline_config(capture, method: str = "auto", series: str = "lstsq", model:
             if _is_raw(path) != (kind == "raw"):
                 raise ExportError(f"{capture.path}: {fld}: the dark frame must be of the images' kind "
                                   f"({'camera RAW' if kind == 'raw' else 'decoded'}) to go through the same graph")
-            dkind, dch, draw = _probe(path, fld)
+            _, dch, draw = _probe(path, fld)
             if kind == "raw" and draw != raw:
                 raise ExportError(f"{capture.path}: {fld}: RAW dark frame levels {draw} differ from the images' {raw}")
             if dch != channels and dch != ("Y",):
