@@ -33,9 +33,10 @@ the camera, e.g. from ``camera.onnx``) and ``object_mask (1, 1, h, w)`` (capture
 exposure) and ``peak (1, 1, h, w)`` (largest merged value of the valid, masked pixel; -3e38 elsewhere) that
 the runner needs for the report and the all-dark check.
 
-Not exported (refused with :class:`~roughtorch.errors.ExportError`): OLAT captures (the synthesis of the
-patterns from one image per LED is a weighted sum over hundreds or thousands of images per tile) and
-albedo reference patches need nothing from the graph (the runner applies them to the maps).
+Not exported (refused with :class:`ExportError`, one line): OLAT captures (the synthesis of the patterns
+from one image per LED is a weighted sum over hundreds or thousands of images per tile), captures mixing RAW
+and decoded images, dark frames of another kind or RAW layout than the images.  Outside the graph (numpy, in
+the runner): the albedo reference patch scale, the all-dark check and the repetition of Y albedo in R, G, B.
 """
 from __future__ import annotations
 
@@ -308,6 +309,7 @@ class CaptureGraph(nn.Module):
         n_neg = neg.to(torch.float32).sum(1)
         dark = dark_bad = None
         if cfg.darks:
+            # a dark frame's saturation is not used (load_responses ignores it): its no-data flags fill the slot
             dd, _, dn = self._planes(x["dark"], x["dark_nodata"], x["support"] if cfg.kind == "raw" else x["dark_nodata"])
             dark_bad = ~torch.isfinite(dd).all(2) | dn
             dark = torch.where(dark_bad[:, :, None], torch.zeros_like(dd), dd)
