@@ -308,3 +308,19 @@ def test_io_layer_imports_without_torch(tmp_path):
             "sys; assert 'torch' not in sys.modules; print(roughtorch.__version__)")
     proc = subprocess.run([sys.executable, "-c", code], env=_no_torch_env(tmp_path), capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
+
+
+def test_other_tile_size_with_empty_tiles(exported, tmp_path):
+    """``--tile 4`` (not the export's 16): the four corner tiles hold no object pixel (fit skips them; the runner
+    gives their maps as fit does) and every RAW tile takes its halo from its neighbours (36 tiles)."""
+    from roughtorch.io.images import read_image
+
+    root = exported("raw")
+    mask = read_image(root / "capture" / "mask.png").data[0] > 0
+    assert not mask[:4, :4].any() and not mask[20:, 20:].any() and mask[8:16, 8:16].all()
+    assert cli_main(["fit", str(root / "capture"), "--out", str(tmp_path / "fit"), "--tile", "4", "--quiet"]) == 0
+    proc = _run_capture(root / "capture", root / "graph", tmp_path / "ort", _no_torch_env(tmp_path), "--tile", "4")
+    assert proc.returncode == 0, proc.stderr
+    _assert_same_maps(tmp_path / "fit", tmp_path / "ort")
+    valid = read_exr(tmp_path / "ort" / "mask.exr").data
+    assert (valid[:, :4, :4] == 0).all() and valid.sum() > 300
