@@ -157,9 +157,9 @@ def linear_operator(patterns: PatternSet, axis: Tensor, half_angle: float, n_pol
 
 def _interp(table: Tensor, theta: Tensor) -> Tensor:
     """Linear interpolation of ``table (T, 7)`` at ``theta (...)`` in ``[0, pi]`` -> ``(7, ...)``."""
-    T = table.shape[0]
-    u = (theta * ((T - 1) / math.pi)).clamp(0.0, T - 1)
-    i0 = torch.floor(u).clamp(max=T - 2)  # the last cell includes its end (float32-safe)
+    T = int(table.shape[0])  # static table size (an int, not a traced shape)
+    u = (theta * ((T - 1) / math.pi)).clamp(0.0, float(T - 1))  # float bounds: the exporter's clamp takes one kind
+    i0 = torch.floor(u).clamp(max=float(T - 2))  # the last cell includes its end (float32-safe)
     f = u - i0
     i0 = i0.to(torch.long)
     flat = i0.reshape(-1)
@@ -192,7 +192,10 @@ def _basis(n: Tensor, table: Tensor, frame: Tensor) -> Tensor:
     u1, u2, c = loc.unbind(1)
     s = torch.sqrt(u1 * u1 + u2 * u2)
     den = 1.0 + c  # theta = 2 atan(s / (1 + c)): accurate near the axis, and exports (atan2 is decomposed in ONNX)
-    theta = torch.where(den > 1e-30, 2.0 * torch.atan(s / torch.where(den > 1e-30, den, 1.0)), math.pi)
+    ratio = s / torch.where(den > 1e-30, den, 1.0)
+    # onnxruntime's CPU Atan has a float32 kernel only: float64 input goes through float32 (1e-7 rad)
+    at = torch.atan(ratio.to(torch.float32)).to(ratio.dtype) if ratio.dtype == torch.float64 else torch.atan(ratio)
+    theta = torch.where(den > 1e-30, 2.0 * at, math.pi)
     ok = s > 1e-12
     inv = torch.where(ok, 1.0 / torch.where(ok, s, 1.0), 0.0)
     cp = torch.where(ok, u1 * inv, 1.0)
@@ -345,17 +348,19 @@ class ConeDiffuse(Float64Module):
         y = diffuse.reshape(B, P, C, H * W)
         w = torch.tensor(list(REC709_LUMINANCE) if C == 3 else [1.0 / C] * C, dtype=dt, device=diffuse.device)
         yl = (y * w[None, None, :, None]).sum(2)
-        d = diffuse.device
-        fit = fit_cone_diffuse(yl, self.table.to(d, dt), self.frame.to(d, dt),
-                               self.K.to(d, dt), self.G_pinv.to(d, dt),
+        d, f64 = diffuse.device, torch.float64
+        # the iterative solve runs in float64 (its forward-difference Jacobian and 8 steps would otherwise
+        # amplify float32 rounding to ~1e-4 and differ between torch and onnxruntime); a few ops per pixel
+        fit = fit_cone_diffuse(yl.to(f64), self.table.to(d, f64), self.frame.to(d, f64),
+                               self.K.to(d, f64), self.G_pinv.to(d, f64),
                                iterations=self.iterations)
         F = fit["F"]
         ff = (F * F).sum(1)
         ok = fit["valid"] & torch.isfinite(y).all(1).all(1)
         inv = torch.where(ok, 1.0 / torch.where(ok & (ff > 0), ff, 1.0), 0.0)
-        albedo = torch.einsum("bpn,bpcn->bcn", F, y) * inv[:, None]
+        albedo = (torch.einsum("bpn,bpcn->bcn", F, y.to(f64)) * inv[:, None]).to(dt)
         albedo = torch.nan_to_num(albedo, nan=0.0, posinf=0.0, neginf=0.0)
-        normal = torch.where(ok[:, None], torch.nan_to_num(fit["normal"]), 0.0)
+        normal = torch.where(ok[:, None], torch.nan_to_num(fit["normal"]).to(dt), 0.0)
         return {"diffuse_albedo": albedo.reshape(B, C, H, W), "diffuse_normal": normal.reshape(B, 3, H, W),
                 "diffuse_normals": normal.repeat(1, C, 1).reshape(B, 3 * C, H, W),
                 "valid": ok.reshape(B, 1, H, W)}

@@ -323,14 +323,14 @@ def lookup(values: Tensor, log_s0: float, dlog_s: float, dp: float, s: Tensor, p
 
     Returns ``k_sigma``, ``k_albedo`` and ``in_range`` (bool: inside the grid and all four corners valid).
     """
-    Ns, Np = values.shape[0], values.shape[1]
+    Ns, Np = int(values.shape[0]), int(values.shape[1])  # static table size (ints, not traced shapes)
     ls = torch.log(s.clamp_min(1e-30))
     x = (ls - log_s0) / dlog_s
     y = p / dp
     in_grid = (x >= 0) & (x <= Ns - 1) & (y >= 0) & (y <= Np - 1)  # False for NaN
-    x = torch.nan_to_num(x, nan=0.0).clamp(0.0, Ns - 1)
-    y = torch.nan_to_num(y, nan=0.0).clamp(0.0, Np - 1)
-    i, j = torch.floor(x).clamp(max=Ns - 2), torch.floor(y).clamp(max=Np - 2)  # the last cell includes its end
+    x = torch.nan_to_num(x, nan=0.0).clamp(0.0, float(Ns - 1))  # float bounds: the exporter's clamp takes one kind
+    y = torch.nan_to_num(y, nan=0.0).clamp(0.0, float(Np - 1))
+    i, j = torch.floor(x).clamp(max=float(Ns - 2)), torch.floor(y).clamp(max=float(Np - 2))  # the last cell includes its end
     fx, fy = x - i, y - j
     i, j = i.to(torch.long), j.to(torch.long)
     flat = values.reshape(Ns * Np, 3)

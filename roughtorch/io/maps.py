@@ -21,7 +21,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from collections.abc import Mapping
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +33,7 @@ from .atomic import atomic_directory
 from .exr import write_exr
 from .images import write_png
 
-__all__ = ["check_output_dir", "write_outputs", "previews", "colormap_viridis", "PREVIEW_MAX"]
+__all__ = ["available_cores", "check_output_dir", "write_outputs", "previews", "colormap_viridis", "PREVIEW_MAX"]
 
 PREVIEW_MAX = 1024
 
@@ -176,6 +178,14 @@ def _json_safe(x):
     return x
 
 
+def available_cores() -> int:
+    """Cores this process may run on (its CPU affinity), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
 def write_outputs(
     out: str | Path,
     maps: Mapping[str, np.ndarray],
@@ -185,9 +195,13 @@ def write_outputs(
     overwrite: bool = False,
     with_previews: bool = True,
     right_up: tuple[np.ndarray, np.ndarray] | None = None,
+    threads: int | None = None,
 ) -> Path:
     """Write ``maps`` (``(C, H, W)`` float32, keyed by stem; only the keys of ``channels``), the report and
     previews into ``out``, atomically (module docstring).  Returns ``out``.
+
+    The EXR files are encoded ``threads`` at a time (default: the cores this process may use; the
+    encoder releases the GIL, and OpenEXR's own pool splits each file's line blocks).
 
     The written report is ``report`` plus ``temporary_folders`` (earlier runs' leftovers removed/left);
     ``report`` itself is updated with that section too.
@@ -198,8 +212,16 @@ def write_outputs(
     out = check_output_dir(out, overwrite)
     with atomic_directory(out, overwrite=overwrite) as state:
         tmp = state.tmp
-        for stem, names in channels.items():
-            write_exr(tmp / f"{stem}.exr", np.asarray(maps[stem], dtype=np.float32), names)
+        jobs = [(tmp / f"{stem}.exr", np.asarray(maps[stem], dtype=np.float32), names)
+                for stem, names in channels.items()]
+        n = threads or available_cores()
+        if n > 1 and len(jobs) > 1:
+            with ThreadPoolExecutor(min(n, len(jobs)), thread_name_prefix="roughtorch-exr") as pool:
+                for f in [pool.submit(write_exr, *job) for job in jobs]:
+                    f.result()
+        else:
+            for job in jobs:
+                write_exr(*job)
         if with_previews:
             (tmp / "previews").mkdir()
             for stem, img in previews({k: maps[k] for k in channels}, right_up).items():
