@@ -263,8 +263,9 @@ def fit_cone_diffuse(
     def resid(n: Tensor) -> Tensor:
         return _project(_model(n, table, frame, K), y)[1]
 
-    def unit(v: Tensor) -> Tensor:
-        return v / torch.linalg.vector_norm(v, dim=1, keepdim=True).clamp_min(1e-30)
+    def unit(v: Tensor) -> Tensor:  # components summed explicitly: a norm over the 3-long dim 1 is a slow path
+        n2 = v[:, 0:1] * v[:, 0:1] + v[:, 1:2] * v[:, 1:2] + v[:, 2:3] * v[:, 2:3]
+        return v * torch.rsqrt(n2.clamp_min(1e-60))
 
     h = float(step)
     cond = torch.zeros_like(yy)
