@@ -13,7 +13,7 @@ Lazy (PEP 562): the names load their module on first use.  :mod:`~roughtorch.io.
 """
 from __future__ import annotations
 
-import importlib
+from .._lazy import lazy_attributes
 
 _NAMES = {
     "Image": "images",
@@ -40,13 +40,4 @@ _NAMES = {
 __all__ = list(_NAMES)
 
 
-def __getattr__(name: str):
-    if name not in _NAMES:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{_NAMES[name]}", __name__), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_attributes(__name__, _NAMES)
