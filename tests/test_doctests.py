@@ -44,7 +44,7 @@ def _import(name: str):
     if name in NOT_IMPORTED:
         source = importlib.util.find_spec(name).loader.get_source(name)
         assert ">>>" not in source, f"{name} has examples but is not imported ({NOT_IMPORTED[name]})"
-        pytest.skip(f"{name}: not imported, {NOT_IMPORTED[name]}; it has no examples")
+        return None  # checked on its source: nothing to run
     dep = OPTIONAL.get(name)
     if dep is not None and importlib.util.find_spec(dep) is None:
         pytest.skip(f"{name} needs the optional dependency {dep!r}")
@@ -54,6 +54,8 @@ def _import(name: str):
 @pytest.mark.parametrize("name", MODULES)
 def test_module_examples(name):
     module = _import(name)
+    if module is None:
+        return
     finder = doctest.DocTestFinder(exclude_empty=True)
     runner = doctest.DocTestRunner(optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
     tests = [t for t in finder.find(module, name) if t.examples]
