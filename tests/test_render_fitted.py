@@ -209,3 +209,73 @@ def test_fit_writes_rho_s_and_render_uses_it(tmp_path, capsys):
     capsys.readouterr()
     assert main(["render", str(out), "--light", "dir:0.4,0.3,1:3", "--out", str(tmp_path / "r2.exr")]) == 0
     assert "fallback" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_led_stage_rerendered_capture_within_1_percent(tmp_path, monkeypatch):
+    """A 142-LED stage (geodesic layout): ``fit --model ward`` (stage-aware table built for its lights.csv)
+    then ``validate --capture`` re-renders every condition from the fitted maps under the stage's own LED
+    sums.  The parallel (captured) images agree within 1 % over the confident pixels (measured 0.48 %); the
+    material is rough enough (alpha 0.4 / 0.35) for the layout to resolve its lobes (issue 15)."""
+    import json
+
+    from roughtorch.calib.leds import geodesic_layout
+    from roughtorch.cli import main
+    from roughtorch.mapping import build as MB
+    from roughtorch.patterns import LEDEmitter
+    from roughtorch.sim.capture_writer import write_capture as write_sim
+
+    monkeypatch.setenv("ROUGHTORCH_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(MB, "_MEMO", {})
+    lay = geodesic_layout(142)
+    mat = Material("ward", {"alpha_u": 0.4, "alpha_v": 0.35}, diffuse_albedo=RHO_D, specular_albedo=RHO_S)
+    res = simulate_capture(_scene(16), mat, SH_9, emitter=LEDEmitter(lay.directions, lay.weights))
+    write_sim(res, tmp_path / "cap", ground_truth=False)
+    out = tmp_path / "out"
+    assert main(["fit", str(tmp_path / "cap"), "--out", str(out), "--quiet", "--model", "ward", "--no-previews"]) == 0
+    rep = json.loads((out / "report.json").read_text())["mapping"]
+    assert rep["emitter"] == "leds"
+    assert main(["validate", str(out), "--capture", str(tmp_path / "cap"), "--out-dir", str(tmp_path / "vc")]) == 0
+    vc = json.loads((tmp_path / "vc" / "validate.json").read_text())
+    assert vc["emitter"] == "leds" and vc["specular_scale"] == "model" and len(vc["conditions"]) == 9
+    assert vc["confident_pixels"] > 50, vc["confident_pixels"]
+    assert rep["table_source"] == "built", rep["table_source"]  # the stage-aware table, not the continuous one
+    print("LED stage re-render:", rep["table_source"], vc["confident_pixels"], vc["worst"])
+    assert vc["worst"]["parallel_rel_err"] < 0.01, vc["worst"]
+
+
+@pytest.mark.slow
+def test_led_stage_fitted_maps_render_like_the_true_material(tmp_path, monkeypatch):
+    """The same material on a 142-LED stage (stage-aware table, built here): renders of the fitted maps
+    under directional lights and an SH environment within 2 % of renders of the true material over the
+    confident pixels (issue 15, "continuous and an LED stage")."""
+    from roughtorch.calib.leds import geodesic_layout
+    from roughtorch.mapping import build as MB
+    from roughtorch.patterns import LEDEmitter
+
+    monkeypatch.setenv("ROUGHTORCH_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(MB, "_MEMO", {})
+    model, alpha = "ward", {"alpha_u": 0.4, "alpha_v": 0.35}
+    lay = geodesic_layout(142)
+    scene = _scene(16)
+    mat = Material(model, alpha, diffuse_albedo=RHO_D, specular_albedo=RHO_S)
+    sim = simulate_capture(scene, mat, SH_9, emitter=LEDEmitter(lay.directions, lay.weights), dtype=torch.float64)
+    est = Estimator(PatternSet.from_specs(SH_9), "full").double()
+    maps = est(sim.specular.double(), sim.diffuse.double(), scene.view.double())
+    table = M.get_table(model, (lay.directions, lay.weights))
+    out = M.apply_mapping(maps, scene.view.double(), model, table)
+    truth = _truth_maps(scene, model)
+    H, W = scene.mask.shape[-2:]
+    ones = torch.ones(1, 1, H, W, dtype=torch.float64)
+    truth[f"brdf_{model}"] = torch.cat([ones * alpha["alpha_u"], ones * alpha["alpha_v"],
+                                        torch.tensor(RHO_S, dtype=torch.float64).reshape(1, 3, 1, 1) * ones], 1)
+    fit = R.render_inputs(out, model, dtype=torch.float64)
+    assert R.specular_scale_from_maps(fit, model)[1] == "model"
+    m = _mask(scene, out)
+    assert float(m.sum()) > 50
+    view = scene.view.double()
+    for render in (lambda mp: R.render_lights(mp, view, LIGHTS, model),
+                   lambda mp: R.render_sh(mp, view, SH_ENV, model)):
+        err = float(relative_error(render(fit), render(truth), m))
+        print("LED stage render error:", err)
+        assert err < 0.02, err
