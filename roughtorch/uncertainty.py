@@ -85,6 +85,7 @@ from .statistics import (
     branchless_onb,
     cross,
     dot,
+    luminance,
     mean_and_covariance,
     safe_normalize,
 )
@@ -97,6 +98,7 @@ __all__ = [
     "full_gradients",
     "image_variance",
     "merged_variance",
+    "monte_carlo_spread",
     "output_names",
     "pair_variances",
     "response_variances",
@@ -729,3 +731,43 @@ def export_standard_errors(path, patterns, *, channels: int = 3, example_size: t
     path = Path(path)
     program.save(str(path))
     return path
+
+
+def monte_carlo_spread(estimator, parallel: Tensor, cross: Tensor, view: Tensor, mask: Tensor, noise,
+                       seeds: int, generator: torch.Generator) -> tuple[dict, dict, Tensor]:
+    """Predicted and empirical standard errors of a cross/parallel pair capture, for checking the propagation.
+
+    ``seeds`` noisy copies of the noise-free ``parallel`` and ``cross`` images ``(1, P, C, H, W)`` are drawn
+    with ``noise`` (a :class:`roughtorch.sim.CameraNoise`) and fitted with ``estimator``.  Returns
+    ``(predicted, empirical, valid)``: per channel (``sigma_u``, ``sigma_v``, ``specular_normal_deg``,
+    ``diffuse_normal_deg``, ``specular_albedo``, ``diffuse_albedo``) the RMS over seeds of
+    :func:`standard_errors` and the spread over seeds of the fitted maps (``(H, W)`` each), and the pixels
+    valid in every seed (and in ``mask``).
+    """
+    from .sim import apply_noise
+
+    blk = noise.capture_block()
+    maps, pred = [], []
+    for _ in range(seeds):
+        par, cr = apply_noise(parallel, noise, 1.0, generator), apply_noise(cross, noise, 1.0, generator)
+        S, D = par - cr, 2 * cr
+        maps.append(estimator(S, D, view, mask))
+        vs, vd, _ = pair_variances(image_variance(par, blk["shot"], blk["read"]),
+                                   image_variance(cr, blk["shot"], blk["read"]))
+        pred.append(standard_errors(estimator, S, D, view, vs, vd))
+    valid = torch.stack([m["mask"][0, 0] > 0 for m in maps]).all(0) & (mask[0, 0] > 0)
+
+    def stack(f):
+        return torch.stack([f(m) for m in maps])
+
+    emp = {"sigma_u": stack(lambda m: m["roughness"][0, 0]).std(0),
+           "sigma_v": stack(lambda m: m["roughness"][0, 1]).std(0)}
+    for key in ("specular_normal", "diffuse_normal"):
+        n = stack(lambda m, key=key: m[key][0])
+        mean = torch.nn.functional.normalize(n.mean(0), dim=0)
+        emp[key + "_deg"] = torch.rad2deg(torch.acos((n * mean).sum(1).clamp(-1, 1)).pow(2).mean(0).sqrt())
+    for key in ("specular_albedo", "diffuse_albedo"):
+        a = stack(lambda m, key=key: luminance(m[key][0], 0))
+        emp[key] = a.std(0) / a.mean(0)
+    predicted = {k: torch.stack([q[k][0, 0] for q in pred]).pow(2).mean(0).sqrt() for k in emp}
+    return predicted, emp, valid

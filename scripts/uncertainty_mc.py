@@ -38,12 +38,10 @@ from roughtorch.sim import (
     CameraNoise,
     Material,
     QuadratureRule,
-    apply_noise,
     simulate_capture,
     sphere_scene,
 )
-from roughtorch.statistics import luminance
-from roughtorch.uncertainty import image_variance, pair_variances, standard_errors
+from roughtorch.uncertainty import image_variance, monte_carlo_spread
 
 CHANNELS = ("sigma_u", "sigma_v", "specular_normal_deg", "specular_albedo", "diffuse_normal_deg", "diffuse_albedo")
 
@@ -57,31 +55,9 @@ def monte_carlo(alpha: float, gain: float, emitter=None, seeds: int = 64, size: 
     par0, cr0 = D0 / 2 + S0, D0 / 2
     noise = CameraNoise(gain=gain, full_well=1e15, read_noise=read_noise, bits=None)
     blk = noise.capture_block()
-    est = Estimator(SH_9)
-    gen = torch.Generator().manual_seed(11)
-    maps, pred = [], []
-    for _ in range(seeds):
-        par, cr = apply_noise(par0, noise, 1.0, gen), apply_noise(cr0, noise, 1.0, gen)
-        S, D = par - cr, 2 * cr
-        maps.append(est(S, D, view, mask))
-        vs, vd, _ = pair_variances(image_variance(par, blk["shot"], blk["read"]),
-                                   image_variance(cr, blk["shot"], blk["read"]))
-        pred.append(standard_errors(est, S, D, view, vs, vd))
-    valid = torch.stack([m["mask"][0, 0] > 0 for m in maps]).all(0) & (mask[0, 0] > 0)
-    stack = lambda f: torch.stack([f(m) for m in maps])
-    emp = {"sigma_u": stack(lambda m: m["roughness"][0, 0]).std(0),
-           "sigma_v": stack(lambda m: m["roughness"][0, 1]).std(0)}
-    for key in ("specular_normal", "diffuse_normal"):
-        n = stack(lambda m, key=key: m[key][0])
-        mean = torch.nn.functional.normalize(n.mean(0), dim=0)
-        emp[key + "_deg"] = torch.rad2deg(torch.acos((n * mean).sum(1).clamp(-1, 1)).pow(2).mean(0).sqrt())
-    for key in ("specular_albedo", "diffuse_albedo"):
-        a = stack(lambda m, key=key: luminance(m[key][0], 0))
-        emp[key] = a.std(0) / a.mean(0)
-    out = {}
-    for k in CHANNELS:
-        p = torch.stack([q[k][0, 0] for q in pred]).pow(2).mean(0).sqrt()
-        out[k] = (p[valid], emp[k][valid])
+    pred, emp, valid = monte_carlo_spread(Estimator(SH_9), par0, cr0, view, mask, noise, seeds,
+                                          torch.Generator().manual_seed(11))
+    out = {k: (pred[k][valid], emp[k][valid]) for k in CHANNELS}
     sel = mask[0, 0] > 0
     snr = float((par0 / torch.sqrt(image_variance(par0, blk["shot"], blk["read"])))[:, :, :, sel].median())
     return out, snr

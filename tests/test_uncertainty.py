@@ -49,6 +49,7 @@ from roughtorch.uncertainty import (
     full_gradients,
     image_variance,
     merged_variance,
+    monte_carlo_spread,
     output_names,
     pair_variances,
     standard_errors,
@@ -288,31 +289,9 @@ def monte_carlo(patterns, alpha, gain, *, seeds=64, size=16, emitter=None, read_
     par0, cr0 = D0 / 2 + S0, D0 / 2
     noise = CameraNoise(gain=gain, full_well=1e15, read_noise=read_noise, bits=None)
     blk = noise.capture_block()
-    est = Estimator(patterns)
-    gen = torch.Generator().manual_seed(7)
-    maps, pred = [], []
-    for _ in range(seeds):
-        par, cr = apply_noise(par0, noise, 1.0, gen), apply_noise(cr0, noise, 1.0, gen)
-        S, D = par - cr, 2 * cr
-        maps.append(est(S, D, view, mask))
-        vs, vd, _ = pair_variances(image_variance(par, blk["shot"], blk["read"]),
-                                   image_variance(cr, blk["shot"], blk["read"]))
-        pred.append(standard_errors(est, S, D, view, vs, vd))
-    valid = torch.stack([m["mask"][0, 0] > 0 for m in maps]).all(0) & (mask[0, 0] > 0)
-    stack = lambda f: torch.stack([f(m) for m in maps])
-    emp = {"sigma_u": stack(lambda m: m["roughness"][0, 0]).std(0),
-           "sigma_v": stack(lambda m: m["roughness"][0, 1]).std(0)}
-    for key in ("specular_normal", "diffuse_normal"):
-        n = stack(lambda m, key=key: m[key][0])
-        mean = torch.nn.functional.normalize(n.mean(0), dim=0)
-        emp[key + "_deg"] = torch.acos((n * mean).sum(1).clamp(-1, 1)).pow(2).mean(0).sqrt() * 180 / math.pi
-    for key in ("specular_albedo", "diffuse_albedo"):
-        a = stack(lambda m, key=key: luminance(m[key][0], 0))
-        emp[key] = a.std(0) / a.mean(0)
-    ratios = {}
-    for k, e in emp.items():
-        p = torch.stack([q[k][0, 0] for q in pred]).pow(2).mean(0).sqrt()
-        ratios[k] = float((p / e)[valid].median())
+    pred, emp, valid = monte_carlo_spread(Estimator(patterns), par0, cr0, view, mask, noise, seeds,
+                                          torch.Generator().manual_seed(7))
+    ratios = {k: float((pred[k] / e)[valid].median()) for k, e in emp.items()}
     snr = float((par0 / torch.sqrt(image_variance(par0, blk["shot"], blk["read"])))[:, :, :, mask[0, 0] > 0].median())
     return ratios, int(valid.sum()), snr
 
