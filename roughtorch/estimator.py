@@ -584,11 +584,8 @@ class Estimator(Float64Module):
                 M: ``(B|1, n)`` object mask or None.
         """
         xs = apply_operator(ops[0], S)
-        fin = torch.isfinite(S.sum(1))
-        xd = None
-        if D is not None:
-            xd = apply_operator(ops[1], D)
-            fin = fin & torch.isfinite(D.sum(1))
+        xd = None if D is None else apply_operator(ops[1], D)
+        fin = _all_finite(S, xs) if xd is None else _all_finite(S, xs) & _all_finite(D, xd)
         v, _ = safe_normalize(tuple(V.unbind(1)))
         return self.estimate_rows(xs, xd, v, fin, M, C)
 
@@ -625,6 +622,21 @@ class Estimator(Float64Module):
         return maps
 
 
+def _all_finite(rows: Tensor, solved: Tensor) -> Tensor:
+    """``(B, n)`` bool: every response of the pixel is finite, read from the solved rows when possible.
+
+    A NaN or infinite response reaches every unknown whose operator row weighs it (IEEE: ``0 * inf`` and
+    ``c * nan`` are NaN, ``c * inf`` is infinite), and every response of a full-rank solve is weighed by
+    some row, so the sum of the ``K`` solved rows is finite exactly when the responses are (or when the
+    solve overflows float range, which is then reported as invalid input too).  The solved rows are fewer
+    than the ``P * C`` responses, so this reads less memory.  Under tracing (ONNX export) the responses are
+    checked directly, so the graph does not depend on how the runtime's matrix product treats NaN.
+    """
+    if torch.onnx.is_in_onnx_export() or torch.compiler.is_exporting():
+        return torch.isfinite(rows.sum(1))
+    return torch.isfinite(solved.sum(1))
+
+
 def _finite(t: Tensor) -> Tensor:
     """The safety net of the contract (every output value finite): NaN/Inf -> 0 (a no-op on valid maps)."""
     return torch.nan_to_num(t, nan=0.0, posinf=0.0, neginf=0.0) if torch.is_floating_point(t) else t
@@ -647,8 +659,6 @@ def _run_blocks(rows_of, B: int, N: int, n: int, like: Tensor) -> dict[str, Tens
             else:
                 for i, row in enumerate(r):
                     dst[:, i].copy_(row)
-            if dst.is_floating_point():
-                torch.nan_to_num_(dst, nan=0.0, posinf=0.0, neginf=0.0)
 
     def block(s: int) -> None:
         e = min(N, s + n)
@@ -661,6 +671,9 @@ def _run_blocks(rows_of, B: int, N: int, n: int, like: Tensor) -> dict[str, Tens
 
     map_in_workers(block, [0])
     map_in_workers(block, range(n, N, n))
+    for t in out.values():  # the safety net of :func:`_finite`, once per contiguous output (all threads)
+        if t.is_floating_point():
+            torch.nan_to_num_(t, nan=0.0, posinf=0.0, neginf=0.0)
     return out
 
 

@@ -21,7 +21,7 @@ from __future__ import annotations
 import platform
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -35,6 +35,7 @@ from .estimator import MAP_CHANNELS, REASON_TEXT, Estimator, Reason
 from .io.capture import LIMITED_SETUPS, Capture, load_capture
 from .io.load import Responses, load_responses
 from .io.maps import available_cores
+from .io.spill import InMemoryMaps, SpilledMaps
 from .mapping import MAPPING_REASON_TEXT, MappingReason, apply_mapping, brdf_channels, get_table, specular_scale
 from .report import ReasonTable, build_report, reason_counts
 from .threads import map_in_workers
@@ -208,18 +209,24 @@ class TiledFit(nn.Module):
         return {k: n.get(k, 3) for k in self.keep + ("reason",)}
 
     @torch.inference_mode()
-    def forward(self, responses: Responses, progress: Callable[[int], None] | None = None) -> dict[str, np.ndarray]:
+    def forward(self, responses: Responses, progress: Callable[[int], None] | None = None,
+                store: SpilledMaps | None = None) -> dict[str, np.ndarray] | SpilledMaps:
+        """Fit every tile, one row band of tiles at a time, into ``store`` (default: maps in memory).
+
+        A :class:`~roughtorch.io.spill.SpilledMaps` store receives each finished band as one write per map
+        channel, so only one band of maps is ever held in memory.
+        """
         spec, diff = responses.specular, responses.diffuse
         P, C, H, W = spec.shape
         dev = next(iter(self.estimator.buffers()), torch.zeros(0)).device
-        out: dict[str, np.ndarray] = {}
+        out = InMemoryMaps(H, W) if store is None else store
         for k, c in self._channels(spec, diff).items():
-            out[k] = np.zeros((c, H, W), dtype=np.int32 if k == "reason" else np.float32)
+            out.allocate(k, c, np.int32 if k == "reason" else np.float32)
 
-        def one(tile: tuple[int, int, int, int]) -> None:
+        def one(tile: tuple[int, int, int, int], band: dict[str, np.ndarray]) -> None:
             r0, r1, c0, c1 = tile
             if responses.mask is not None and not responses.mask[r0:r1, c0:c1].any():
-                out["reason"][:, r0:r1, c0:c1] = int(Reason.OUTSIDE_MASK)  # nothing to fit: maps stay 0
+                band["reason"][:, :, c0:c1] = int(Reason.OUTSIDE_MASK)  # nothing to fit: maps stay 0
                 return
             s = torch.from_numpy(np.ascontiguousarray(spec[:, :, r0:r1, c0:c1]))[None].to(dev)
             d = None if diff is None else torch.from_numpy(np.ascontiguousarray(diff[:, :, r0:r1, c0:c1]))[None].to(dev)
@@ -231,15 +238,20 @@ class TiledFit(nn.Module):
             if responses.mask is not None:
                 m = torch.from_numpy(responses.mask[r0:r1, c0:c1].astype(np.float32))[None, None].to(dev)
             maps = self.estimator(s, d, view, m)
-            for k in out:
-                out[k][:, r0:r1, c0:c1] = maps[k][0].cpu().numpy()
+            for k in band:
+                band[k][:, :, c0:c1] = maps[k][0].cpu().numpy()
 
-        # CPU: tiles on single-threaded workers (roughtorch.threads), one per core; the estimator then runs
-        # each tile's blocks in its worker.  Other devices: tiles in order from this thread.
+        # CPU: the tiles of a band on single-threaded workers (roughtorch.threads), one per core; the
+        # estimator then runs each tile's blocks in its worker.  Other devices: tiles in order.
         threads = torch.get_num_threads() if dev.type == "cpu" else 1
-        map_in_workers(one, self.tiles(H, W), threads,
-                       done=None if progress is None else (lambda _: progress(1)))
-        return out
+        tiles = self.tiles(H, W)
+        for r0 in range(0, H, self.tile):
+            r1 = min(r0 + self.tile, H)
+            band = out.band(r0, r1)
+            map_in_workers(lambda t: one(t, band), [t for t in tiles if t[0] == r0], threads,
+                           done=None if progress is None else (lambda _: progress(1)))
+            out.flush()
+        return dict(out) if store is None else out
 
 
 @dataclass
@@ -284,8 +296,9 @@ def fit_capture(
     tile: int = 256,
     series: str = "lstsq",
     quiet: bool = True,
+    spill: str | Path | None = None,
 ) -> FitResult:
-    """Fit a capture in memory (no files written): manifest -> responses -> tiled estimator -> maps + report.
+    """Fit a capture (no output files written): manifest -> responses -> tiled estimator -> maps + report.
 
     Args:
         capture: a :class:`Capture` or the capture folder / capture.json path.
@@ -294,6 +307,9 @@ def fit_capture(
         tile: tile edge in pixels (bounded memory).
         series: polarizer series separation, ``lstsq`` (sinusoid fit) or ``max_min`` (paper).
         quiet: no progress bars (they are also off when stderr is not a terminal).
+        spill: an existing folder: keep the full-size maps there (:class:`~roughtorch.io.spill.SpilledMaps`,
+            written band by band) instead of in memory; ``result.maps[key]`` then reads a copy back.  A
+            spilled fit keeps the spec's maps only (not ``lobe_axis``, which only the mapping reads).
 
     Raises:
         RoughtorchError (CaptureError, ImageReadError, PatternSetError): bad input, one line naming file and field.
@@ -315,14 +331,17 @@ def fit_capture(
     t2 = time.perf_counter()
     no_diffuse = diffuse_support(estimator, resp.diffuse is not None)
     correcting = getattr(estimator, "correction", None) is not None
-    runner = TiledFit(estimator, cap.camera, tile=tile, keep=_KEEP + (("coverage_correction",) if correcting else ()))
+    keep = _KEEP if spill is None else tuple(MAP_CHANNELS)  # spilled: no postprocess reads lobe_axis
+    runner = TiledFit(estimator, cap.camera, tile=tile, keep=keep + (("coverage_correction",) if correcting else ()))
     with _progress(quiet, len(runner.tiles(cap.height, cap.width)), "fitting") as bar:
-        maps = runner(resp, progress=bar.update)
+        maps = runner(resp, progress=bar.update,
+                      store=None if spill is None else SpilledMaps(spill, cap.height, cap.width))
     t3 = time.perf_counter()
     unc_names, unc_report = _add_uncertainty(cap, resp, estimator, maps, tile, dev)
     t4 = time.perf_counter()
     if chosen != "full":
-        maps.pop("lobe_axis", None)  # only the full method measures the lobe's axis
+        if "lobe_axis" in maps:
+            del maps["lobe_axis"]  # only the full method measures the lobe's axis
     if resp.specular.shape[1] == 1:  # luminance-only capture: the spec's albedo maps are R, G, B
         for k in ("diffuse_albedo", "specular_albedo"):
             maps[k] = np.repeat(maps[k], 3, axis=0)
@@ -632,13 +651,23 @@ def fit(
     series: str = "lstsq",
     previews: bool = True,
     postprocess: Callable[[FitResult], None] | None = None,
+    spill: bool | str = "auto",
 ) -> FitResult:
     """``roughtorch fit``: fit a capture folder and write the spec's outputs into ``out`` atomically.
 
     The output folder is checked first (it must be new or empty unless ``overwrite``), so bad input fails
     before any work; nothing that looks complete is left behind on failure.  ``postprocess(result)`` may add
     maps (with their channel names in ``result.channels``) and report sections before anything is written.
+
+    Memory: without ``postprocess`` the decoded responses are released before the maps are encoded, and
+    with ``spill`` (``"auto"``: captures of :data:`SPILL_PIXELS` pixels or more; ``True``; ``False``) the
+    full-size maps wait in raw files beside ``out`` (:class:`~roughtorch.io.spill.SpilledMaps`, removed
+    afterwards) instead of in memory, so the fit holds its inputs plus one band of maps, then one map
+    being encoded at a time per encoder thread.  ``postprocess`` edits maps in place, so it keeps them in
+    memory.  The written files are the same either way.
     """
+    import tempfile
+
     from .io.maps import check_output_dir, write_outputs
 
     check_output_dir(out, overwrite)
@@ -648,18 +677,69 @@ def fit(
     if dst == src or dst in src.parents:
         raise CaptureError(f"the output folder would replace the capture folder {src}: choose another --out",
                            file=str(out), field="--out")
-    res = fit_capture(capture_dir, method=method, device=device, tile=tile, series=series, quiet=quiet)
-    if postprocess is not None:
-        postprocess(res)
-    t = time.perf_counter()
-    cam = res.capture.camera
-    right_up = None
-    if hasattr(cam, "right") and hasattr(cam, "up"):
-        right_up = (cam.right.double().numpy(), cam.up.double().numpy())
-    elif hasattr(cam, "R"):
-        R = torch.as_tensor(cam.R).double().numpy()
-        right_up = (R[0], -R[1])
-    write_outputs(out, res.maps, res.channels, res.report, overwrite=overwrite, with_previews=previews,
-                  right_up=right_up)
-    res.report["timings"]["write_s"] = round(time.perf_counter() - t, 4)
+    validate_choice(spill, (True, False, "auto"), "spill")
+    cap = load_capture(capture_dir)
+    use_spill = postprocess is None and (spill is True or (spill == "auto" and cap.height * cap.width >= SPILL_PIXELS))
+    with tempfile.TemporaryDirectory(prefix=".roughtorch-maps-", dir=_spill_parent(dst)) if use_spill \
+            else _no_folder() as folder:
+        res = fit_capture(cap, method=method, device=device, tile=tile, series=series, quiet=quiet, spill=folder)
+        if postprocess is not None:
+            postprocess(res)
+        else:
+            res.responses = None  # nothing reads them any more: release the decoded inputs before encoding
+        t = time.perf_counter()
+        cam = res.capture.camera
+        right_up = None
+        if hasattr(cam, "right") and hasattr(cam, "up"):
+            right_up = (cam.right.double().numpy(), cam.up.double().numpy())
+        elif hasattr(cam, "R"):
+            R = torch.as_tensor(cam.R).double().numpy()
+            right_up = (R[0], -R[1])
+        write_outputs(out, res.maps, res.channels, res.report, overwrite=overwrite, with_previews=previews,
+                      right_up=right_up)
+        res.report["timings"]["write_s"] = round(time.perf_counter() - t, 4)
+        if use_spill:  # the spill folder goes away: the result reads the written maps back on access
+            res.maps = WrittenMaps(out, res.channels)
     return res
+
+
+class WrittenMaps(Mapping):
+    """The maps a :func:`fit` wrote into ``out``, read back from their EXR files on access (float32
+    ``(C, H, W)``, keyed by stem as ``channels``); what a spilled fit returns as ``FitResult.maps``."""
+
+    def __init__(self, out: str | Path, channels: Mapping[str, tuple[str, ...]]) -> None:
+        self.out, self.channels = Path(out), dict(channels)
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        from .io.exr import read_exr
+
+        if key not in self.channels:
+            raise KeyError(key)
+        return read_exr(self.out / f"{key}.exr", channels=self.channels[key]).data
+
+    def __iter__(self):
+        return iter(self.channels)
+
+    def __len__(self) -> int:
+        return len(self.channels)
+
+
+SPILL_PIXELS = 12_000_000
+"""Captures of this many pixels or more keep their maps on disk during ``fit`` (``spill="auto"``): from
+about 12 megapixels the maps of a fit (17 to 30 float32 planes) outgrow a gigabyte."""
+
+
+def _spill_parent(dst: Path) -> Path | None:
+    """The folder for the spilled maps: beside the output folder (same disk), else the system's default."""
+    parent = dst.parent
+    return parent if parent.is_dir() else None
+
+
+class _no_folder:
+    """A context manager standing in for the spill folder when maps stay in memory (yields None)."""
+
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, *exc) -> bool:
+        return False

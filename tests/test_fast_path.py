@@ -176,3 +176,32 @@ def test_map_in_workers_keeps_order_mode_and_errors():
     with pytest.raises(ZeroDivisionError):
         map_in_workers(lambda x: 1 / x, [1, 0, 2], threads=2)
     assert map_in_workers(f, [3], threads=1)[0][0] == 9
+
+
+@pytest.mark.parametrize("names", [SH_9, PAPER_ISOTROPIC_7, LIMITED_7])
+def test_non_finite_responses_flag_exactly_their_pixels(names):
+    """The finiteness check reads the solved rows (``estimator._all_finite``): a NaN or +-Inf in any one
+    response of any pixel, in blocks of the production size and in the single-block path, flags exactly
+    those pixels as INVALID_INPUT, and every output stays finite.  (A set without a diffuse solve, LIMITED_7,
+    does not read the diffuse responses, so their values do not matter.)"""
+    est = Estimator(names)
+    P, C, side = len(names), 3, 200  # 40 000 pixels: one full 32k block and a partial one
+    g = torch.Generator().manual_seed(3)
+    spec = torch.rand(1, P, C, side, side, generator=g) + 0.1
+    diff = torch.rand(1, P, C, side, side, generator=g) + 0.1
+    view = torch.tensor([0.0, 0.0, 1.0]).reshape(1, 3, 1, 1).expand(1, 3, side, side)
+    bad = torch.zeros(side * side, dtype=torch.bool)
+    idx = torch.randperm(side * side, generator=g)[:60]
+    for i, k in enumerate(idx.tolist()):
+        which = spec if i % 2 == 0 else diff
+        p, c = i % P, (i // P) % C
+        which.view(1, P, C, -1)[0, p, c, k] = (float("nan"), float("inf"), -float("inf"))[i % 3]
+        bad[k] |= which is spec or est.diffuse_solver is not None  # unused diffuse responses are ignored
+    for block in (Estimator(names).block_pixels, 0):
+        est.block_pixels = block
+        out = est(spec, diff, view)
+        flagged = (out["reason"].reshape(-1) & int(Reason.INVALID_INPUT)) != 0
+        assert torch.equal(flagged, bad), block
+        for k, t in out.items():
+            if t.is_floating_point():
+                assert torch.isfinite(t).all(), (k, block)

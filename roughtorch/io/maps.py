@@ -186,6 +186,24 @@ def available_cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+class _Only(Mapping):
+    """The entries ``keys`` of ``maps``, fetched on access (``maps`` may read them from disk)."""
+
+    def __init__(self, maps: Mapping, keys: tuple[str, ...]) -> None:
+        self._maps, self._keys = maps, tuple(k for k in keys if k in maps)
+
+    def __getitem__(self, key: str):
+        if key not in self._keys:
+            raise KeyError(key)
+        return self._maps[key]
+
+    def __iter__(self):
+        return iter(self._keys)
+
+    def __len__(self) -> int:
+        return len(self._keys)
+
+
 def write_outputs(
     out: str | Path,
     maps: Mapping[str, np.ndarray],
@@ -212,19 +230,20 @@ def write_outputs(
     out = check_output_dir(out, overwrite)
     with atomic_directory(out, overwrite=overwrite) as state:
         tmp = state.tmp
-        jobs = [(tmp / f"{stem}.exr", np.asarray(maps[stem], dtype=np.float32), names)
-                for stem, names in channels.items()]
+        def encode(stem: str) -> None:  # each map is fetched when its file is encoded (maps may be on disk)
+            write_exr(tmp / f"{stem}.exr", np.asarray(maps[stem], dtype=np.float32), channels[stem])
+
         n = threads or available_cores()
-        if n > 1 and len(jobs) > 1:
-            with ThreadPoolExecutor(min(n, len(jobs)), thread_name_prefix="roughtorch-exr") as pool:
-                for f in [pool.submit(write_exr, *job) for job in jobs]:
+        if n > 1 and len(channels) > 1:
+            with ThreadPoolExecutor(min(n, len(channels)), thread_name_prefix="roughtorch-exr") as pool:
+                for f in [pool.submit(encode, stem) for stem in channels]:
                     f.result()
         else:
-            for job in jobs:
-                write_exr(*job)
+            for stem in channels:
+                encode(stem)
         if with_previews:
             (tmp / "previews").mkdir()
-            for stem, img in previews({k: maps[k] for k in channels}, right_up).items():
+            for stem, img in previews(_Only(maps, tuple(channels)), right_up).items():
                 write_png(tmp / "previews" / f"{stem}.png", img, bit_depth=8)
         if isinstance(report, dict):
             report["temporary_folders"] = state.report()

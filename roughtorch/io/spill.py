@@ -1,0 +1,165 @@
+"""Full-size maps kept on disk while a fit runs: bounded memory for large captures.
+
+:class:`SpilledMaps` is a mapping of map name -> ``(C, H, W)`` numpy array whose arrays live in raw
+files of a folder, one per map, written band by band as the tiles of a row band finish
+(:meth:`SpilledMaps.band` / :meth:`SpilledMaps.flush`) or whole by assignment; ``maps[key]`` reads a
+fresh copy back.  A fit of a 24-megapixel capture then holds its decoded inputs, one band of maps and the
+map being encoded, instead of every full-size map at once (the written maps of a 24 MP luminance capture
+are 17 float32 planes, 1.5 GiB).  The files go through the page cache, which the kernel can write back
+and evict under memory pressure, unlike the process's own memory.
+
+:class:`InMemoryMaps` has the same interface over plain arrays (small captures, and fits whose
+post-processing edits maps in place).
+
+Not thread-safe for concurrent writes to the same band buffer region; the fit's tiles of one band write
+disjoint column ranges.  Importable without torch.
+
+Example:
+    >>> import tempfile
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     maps = SpilledMaps(d, height=4, width=3)
+    ...     maps.allocate("roughness", 2, np.float32)
+    ...     band = maps.band(0, 2)
+    ...     band["roughness"][:, :, 1] = 0.5
+    ...     maps.flush()
+    ...     maps["roughness"][:, :, 1].tolist()
+    [[0.5, 0.5, 0.0, 0.0], [0.5, 0.5, 0.0, 0.0]]
+"""
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator, MutableMapping
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["InMemoryMaps", "SpilledMaps"]
+
+
+def _pwrite_all(fd: int, a: np.ndarray, offset: int) -> None:
+    view = memoryview(a).cast("B")
+    while view.nbytes:
+        n = os.pwrite(fd, view, offset)
+        view, offset = view[n:], offset + n
+
+
+class InMemoryMaps(MutableMapping):
+    """Maps as plain ``(C, H, W)`` arrays; :meth:`band` returns views, so tiles write in place.
+
+    Example:
+        >>> maps = InMemoryMaps(height=2, width=2)
+        >>> maps.allocate("mask", 1, np.float32)
+        >>> maps.band(0, 1)["mask"][:] = 1.0
+        >>> maps["mask"][0].tolist()
+        [[1.0, 1.0], [0.0, 0.0]]
+    """
+
+    def __init__(self, height: int, width: int) -> None:
+        self.height, self.width = int(height), int(width)
+        self._arrays: dict[str, np.ndarray] = {}
+
+    def allocate(self, key: str, channels: int, dtype) -> None:
+        """A zero ``(channels, H, W)`` map."""
+        self._arrays[key] = np.zeros((channels, self.height, self.width), dtype=dtype)
+
+    def band(self, r0: int, r1: int) -> dict[str, np.ndarray]:
+        """Writable ``(C, r1 - r0, W)`` views of rows ``r0:r1`` of every allocated map."""
+        return {k: a[:, r0:r1] for k, a in self._arrays.items()}
+
+    def flush(self) -> None:
+        """Nothing to do: band views write the maps directly."""
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        return self._arrays[key]
+
+    def __setitem__(self, key: str, value: np.ndarray) -> None:
+        self._arrays[key] = value
+
+    def __delitem__(self, key: str) -> None:
+        del self._arrays[key]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._arrays)
+
+    def __len__(self) -> int:
+        return len(self._arrays)
+
+
+class SpilledMaps(MutableMapping):
+    """Maps in raw files under ``folder`` (C-order ``(C, H, W)``, one file per map), read back on access.
+
+    ``maps[key]`` returns a new array each time: edit it and assign it back (``maps[key] = edited``) to
+    keep a change.  ``folder`` must exist; the files are removed by :meth:`clear` / ``del`` (the fit puts
+    the folder in a temporary directory of its own).
+
+    Args:
+        folder: where the raw files go.
+        height, width: the maps' size in pixels.
+    """
+
+    def __init__(self, folder: str | Path, height: int, width: int) -> None:
+        self.folder = Path(folder)
+        self.height, self.width = int(height), int(width)
+        self._meta: dict[str, tuple[int, np.dtype]] = {}
+        self._pending: tuple[int, int, dict[str, np.ndarray]] | None = None
+
+    def _path(self, key: str) -> Path:
+        return self.folder / f"{key}.raw"
+
+    def allocate(self, key: str, channels: int, dtype) -> None:
+        """A zero ``(channels, H, W)`` map (a sparse file of the right size)."""
+        dtype = np.dtype(dtype)
+        with open(self._path(key), "wb") as f:
+            f.truncate(channels * self.height * self.width * dtype.itemsize)
+        self._meta[key] = (int(channels), dtype)
+
+    def band(self, r0: int, r1: int) -> dict[str, np.ndarray]:
+        """Zero ``(C, r1 - r0, W)`` buffers of rows ``r0:r1`` of every map, written by :meth:`flush`."""
+        if self._pending is not None:
+            self.flush()
+        bufs = {k: np.zeros((c, r1 - r0, self.width), dtype=dt) for k, (c, dt) in self._meta.items()}
+        self._pending = (int(r0), int(r1), bufs)
+        return bufs
+
+    def flush(self) -> None:
+        """Write the pending band (one contiguous write per map and channel) and drop its buffers."""
+        if self._pending is None:
+            return
+        r0, r1, bufs = self._pending
+        self._pending = None
+        for k, buf in bufs.items():
+            c, dt = self._meta[k]
+            plane = self.height * self.width * dt.itemsize
+            fd = os.open(self._path(k), os.O_WRONLY)
+            try:
+                for i in range(c):
+                    _pwrite_all(fd, np.ascontiguousarray(buf[i]), i * plane + r0 * self.width * dt.itemsize)
+            finally:
+                os.close(fd)
+
+    def channels(self, key: str) -> int:
+        """Number of channels of map ``key`` without reading it."""
+        return self._meta[key][0]
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        if key not in self._meta:
+            raise KeyError(key)
+        c, dt = self._meta[key]
+        return np.fromfile(self._path(key), dtype=dt).reshape(c, self.height, self.width)
+
+    def __setitem__(self, key: str, value: np.ndarray) -> None:
+        value = np.asarray(value)
+        if value.ndim != 3 or value.shape[1:] != (self.height, self.width):
+            raise ValueError(f"map {key!r}: expected (C, {self.height}, {self.width}), got {value.shape}")
+        np.ascontiguousarray(value).tofile(self._path(key))
+        self._meta[key] = (value.shape[0], value.dtype)
+
+    def __delitem__(self, key: str) -> None:
+        del self._meta[key]
+        self._path(key).unlink(missing_ok=True)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(list(self._meta))
+
+    def __len__(self) -> int:
+        return len(self._meta)
