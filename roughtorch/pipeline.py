@@ -36,7 +36,14 @@ from .io.capture import LIMITED_SETUPS, Capture, load_capture
 from .io.load import Responses, load_responses
 from .io.maps import available_cores
 from .io.spill import InMemoryMaps, SpilledMaps
-from .mapping import MAPPING_REASON_TEXT, MappingReason, apply_mapping, brdf_channels, get_table, specular_scale
+from .mapping import (
+    MAPPING_REASON_TEXT,
+    MappingReason,
+    apply_mapping,
+    brdf_channels,
+    get_table,
+    specular_scale,
+)
 from .report import ReasonTable, build_report, reason_counts
 from .threads import map_in_workers
 

@@ -12,7 +12,12 @@ import pytest
 import torch
 
 from roughtorch.estimator import Estimator
-from roughtorch.moments import MomentSolver, apply_operator, channel_operator, responses_from_moments
+from roughtorch.moments import (
+    MomentSolver,
+    apply_operator,
+    channel_operator,
+    responses_from_moments,
+)
 from roughtorch.patterns import LIMITED_7, PAPER_ISOTROPIC_7, SH_9, PatternSet
 from roughtorch.statistics import (
     eig2x2_symmetric,

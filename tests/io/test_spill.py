@@ -7,11 +7,12 @@ import json
 import numpy as np
 import pytest
 
-from ..capture_factory import write_capture
 from roughtorch.io import read_image
 from roughtorch.io.spill import InMemoryMaps, SpilledMaps
 from roughtorch.patterns import SH_9
 from roughtorch.pipeline import fit
+
+from ..capture_factory import write_capture
 
 
 def test_spilled_store_round_trip(tmp_path):
