@@ -48,6 +48,8 @@ __all__ = [
     "cross",
     "dot",
     "safe_sqrt",
+    "step",
+    "blend",
     "safe_normalize",
     "safe_atan2",
     "mean_and_covariance",
@@ -77,6 +79,8 @@ REC709_LUMINANCE = (0.2126, 0.7152, 0.0722)
 """Rec. 709 / sRGB luminance weights of linear R, G, B (used to combine channels for geometry)."""
 
 _SPLIT_EPS = {torch.float64: 1e-9, torch.float32: 1e-6}
+_SQRT_TINY = {dt: torch.finfo(dt).tiny ** 0.5 for dt in (torch.float64, torch.float32, torch.float16, torch.bfloat16)}
+"""Offset that makes the zero vector of :func:`_half_angle` the unit ``(1, 0)``: its square is still normal."""
 
 
 # ----------------------------------------------------------------------------------------- layouts
@@ -149,6 +153,31 @@ def dot(a: VecLike, b: VecLike, keepdim: bool = False) -> Tensor:
     return d[..., None] if keepdim else d
 
 
+def step(u: Tensor) -> Tensor:
+    """``1.0`` where ``u > 0``, else ``0.0``, in ``u``'s dtype, with zero gradient.
+
+    The per-pixel chain builds its masks with this instead of comparisons: on the CPU a comparison (a
+    bool tensor) and ``torch.where`` cost 3-5 times a multiply, and a float mask blends with one.  NaN
+    stays NaN (callers sanitise the solved moments first).
+
+    Example:
+        >>> step(torch.tensor([-1.0, 0.0, 2.0]))
+        tensor([0., 0., 1.])
+    """
+    return torch.sign(torch.clamp_min(u, 0.0))
+
+
+def blend(mask: Tensor, a: Tensor, b: Tensor | float) -> Tensor:
+    """``a`` where the float ``mask`` is 1, ``b`` where it is 0 (``b + mask (a - b)``; as ``torch.where``
+    for finite values, without a bool tensor).
+
+    Example:
+        >>> blend(torch.tensor([1.0, 0.0]), torch.tensor([2.0, 2.0]), torch.tensor([5.0, 5.0]))
+        tensor([2., 5.])
+    """
+    return b + mask * (a - b)
+
+
 def safe_sqrt(x: Tensor) -> Tensor:
     """``sqrt(max(x, 0))`` with gradient 0 (not inf/NaN) at and below 0.
 
@@ -156,8 +185,7 @@ def safe_sqrt(x: Tensor) -> Tensor:
         >>> safe_sqrt(torch.tensor([4.0, -1.0]))
         tensor([2., 0.])
     """
-    pos = x > 0
-    return torch.where(pos, torch.sqrt(torch.where(pos, x, 1.0)), 0.0)
+    return torch.sqrt(torch.clamp_min(x, _tiny(x))) * step(x)
 
 
 def safe_normalize(v: VecLike, eps: float | None = None) -> tuple[VecLike, Tensor]:
@@ -172,8 +200,7 @@ def safe_normalize(v: VecLike, eps: float | None = None) -> tuple[VecLike, Tenso
     c = _c(v)
     n2 = _dot(c, c)
     e = torch.finfo(n2.dtype).eps if eps is None else eps
-    ok = n2 > e * e
-    inv = torch.where(ok, torch.rsqrt(torch.where(ok, n2, 1.0)), 0.0)
+    inv = torch.sqrt(torch.clamp_min(n2, e * e)).reciprocal() * step(n2 - e * e)
     n = n2 * inv
     return _like(_scale(inv, c), v), n
 
@@ -195,8 +222,7 @@ def mean_and_covariance(m0: Tensor, m1: VecLike, m2: Tensor | Sym3) -> tuple[Vec
         >>> mu, cov.diagonal()
         (tensor([0.0000, 0.0000, 0.9000]), tensor([0.0100, 0.0100, 0.1700]))
     """
-    ok = m0 > _tiny(m0)
-    inv = torch.where(ok, 1.0 / torch.where(ok, m0, 1.0), 0.0)
+    inv = torch.clamp_min(m0, _tiny(m0)).reciprocal() * step(m0 - _tiny(m0))
     mx, my, mz = _scale(inv, _c(m1))
     xx, yy, zz, xy, xz, yz = _sym(m2)
     cov = (xx * inv - mx * mx, yy * inv - my * my, zz * inv - mz * mz,
@@ -219,7 +245,7 @@ def branchless_onb(n: VecLike) -> tuple[VecLike, VecLike]:
         (tensor([1., 0., 0.]), tensor([0., 1., 0.]))
     """
     x, y, z = _c(n)
-    s = torch.where(z >= 0, 1.0, -1.0).to(z.dtype)
+    s = 1.0 - 2.0 * step(-z)  # sign(z), +1 at z = 0
     a = -1.0 / (s + z)
     b = x * y * a
     b1 = (1.0 + s * x * x * a, s * b, -s * x)
@@ -313,8 +339,26 @@ def eig2x2_symmetric(a: Tensor, b: Tensor, c: Tensor) -> tuple[Tensor, Tensor, T
     x = h * h + b * b
     eps_d = _SPLIT_EPS.get(a.dtype, 1e-3)
     d = x / torch.sqrt(x + eps_d * eps_d)
-    t = 0.5 * safe_atan2(b, h)
-    return m + d, m - d, torch.cos(t), torch.sin(t)
+    ct, st = _half_angle(h, b, x)
+    return m + d, m - d, ct, st
+
+
+def _half_angle(h: Tensor, b: Tensor, x: Tensor) -> tuple[Tensor, Tensor]:
+    """``(cos t, sin t)`` of ``t = atan2(b, h) / 2`` in (-pi/2, pi/2] (``x = h^2 + b^2``), without trigonometry.
+
+    The unit major eigenvector of ``[[h, b], [b, -h]]`` is ``(h + d, b)`` normalised for ``h >= 0`` and
+    ``(|b|, sign(b) (d - h))`` for ``h < 0`` (``d = sqrt(x)``; the two are parallel, and each choice adds
+    numbers of one sign, so neither cancels), with ``sign(0) = +1`` (``t = pi/2`` for ``b = 0``, ``h < 0``;
+    ``atan2`` would give ``-pi/2`` for ``b = -0.0``: the same axis, opposite sign).  At ``h = b = 0`` the
+    result is ``(1, 0)`` (``t = 0``), with zero gradient.  On the CPU this costs a third of ``atan2`` +
+    ``cos`` + ``sin``; every op exports to ONNX.
+    """
+    d = torch.sqrt(torch.clamp_min(x, _tiny(x)))
+    right = 1.0 - step(-h)  # h >= 0
+    u = blend(right, h + d, b.abs()) + _SQRT_TINY.get(h.dtype, 1e-19)
+    w = blend(right, b, (1.0 - 2.0 * step(-b)) * (d - h))
+    inv = torch.sqrt(u * u + w * w).reciprocal()
+    return u * inv, w * inv
 
 
 def principal_axis_2x2(a: Tensor, b: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
@@ -322,11 +366,12 @@ def principal_axis_2x2(a: Tensor, b: Tensor, c: Tensor) -> tuple[Tensor, Tensor]
     ``t = atan2(b, (a - c)/2) / 2`` in (-pi/2, pi/2], 0 at isotropy), without the eigenvalues.
 
     Example:
-        >>> principal_axis_2x2(torch.tensor([0.01]), torch.tensor([0.0]), torch.tensor([0.04]))
-        (tensor([-4.3711e-08]), tensor([1.]))
+        >>> ct, st = principal_axis_2x2(torch.tensor([0.01]), torch.tensor([0.0]), torch.tensor([0.04]))
+        >>> ct.abs() < 1e-6, st
+        (tensor([True]), tensor([1.]))
     """
-    t = 0.5 * safe_atan2(b, 0.5 * (a - c))
-    return torch.cos(t), torch.sin(t)
+    h = 0.5 * (a - c)
+    return _half_angle(h, b, h * h + b * b)
 
 
 class Eig2x2Symmetric(nn.Module):
@@ -356,9 +401,10 @@ def sign_normalize_axis(t: VecLike, tol: float = 1e-6) -> VecLike:
         tensor([ 0.6000, -0.8000, -0.0000])
     """
     x, y, z = _c(t)
-    lead = torch.where(x.abs() > tol, x, torch.where(y.abs() > tol, y, z))
-    # a float-valued selection: onnxruntime's CPU Where has no boolean kernel
-    s = torch.where(lead < 0, -1.0, 1.0).to(lead.dtype)
+    use_x = step(x.abs() - tol)
+    use_y = step(y.abs() - tol)
+    lead = blend(use_x, x, blend(use_y, y, z))
+    s = 1.0 - 2.0 * step(-lead)  # -1 where lead < 0, else 1 (a float mask: no boolean kernels either)
     return _like(_scale(s, (x, y, z)), t)
 
 
@@ -404,8 +450,8 @@ def incidence_frame(normal: VecLike, view: VecLike) -> dict:
     vn = _dot(v, n)
     p, length = safe_normalize((v[0] - vn * n[0], v[1] - vn * n[1], v[2] - vn * n[2]), eps=1e-12)
     b1, _ = branchless_onb(n)
-    use = length > 0
-    p = tuple(torch.where(use, a, b) for a, b in zip(p, b1))
+    use = step(length)
+    p = tuple(blend(use, a, b) for a, b in zip(p, b1))
     q = _cross(n, p)
     w1 = _comb(vn, p, length, n)
     return {"p": _like(p, normal), "q": _like(q, normal), "w1": _like(w1, normal), "vn": vn}
