@@ -69,11 +69,13 @@ from .statistics import (
     halfvector_tangent,
     incidence_frame,
     luminance,
+    blend,
     mean_and_covariance,
     project_2x2,
     safe_normalize,
     safe_sqrt,
     specular_normal,
+    step,
     surface_tangent,
 )
 from .threads import map_in_workers
@@ -166,7 +168,8 @@ def full_statistics(
             normal (the paper's mapping).  Both agree at normal view.
     Returns:
         ``reflection``, ``specular_normal``, ``tangent``, ``axis`` (Vec3), ``sigma_u``, ``sigma_v``,
-        ``variance_minor`` (rows) and ``reason`` (int32 ILL_CONDITIONED flags).
+        ``variance_minor`` (rows) and ``reason`` (ILL_CONDITIONED flags as float bit values,
+        :func:`roughtorch.validity.flag`).
     """
     m0, m1, m2 = _split_unknowns(x)
     mu, cov = mean_and_covariance(m0, m1, m2)
@@ -183,13 +186,15 @@ def full_statistics(
     else:
         t_out, tlen = surface_tangent(axis, ns)
         tlen2 = tlen * tlen
-    ill = (length < min_mean_length) | (tlen2 <= 0) | (1.0 + dot(r, v) <= 1e-6)
+    ill = torch.maximum(torch.maximum(step(min_mean_length - length), 1.0 - step(tlen2)),
+                        1.0 - step(1.0 + dot(r, v) - 1e-6))
     return {"reflection": r, "specular_normal": ns, "sigma_u": safe_sqrt(lam1), "sigma_v": safe_sqrt(lam2),
             "variance_minor": lam2, "tangent": t_out, "axis": axis, "reason": flag(ill, Reason.ILL_CONDITIONED)}
 
 
 def _single_variance(r: Vec3, ns: Vec3, var: Tensor, minor: Tensor, ill: Tensor) -> dict:
-    """Statistics of a method that reports one variance (``sigma_u = sigma_v``) and no tangent."""
+    """Statistics of a method that reports one variance (``sigma_u = sigma_v``) and no tangent (``ill``: a
+    float 0/1 indicator)."""
     s = safe_sqrt(var)
     zero = torch.zeros_like(s)
     return {"reflection": r, "specular_normal": ns, "sigma_u": s, "sigma_v": s, "variance_minor": minor,
@@ -210,12 +215,12 @@ def isotropic_statistics(x: Tensor, v: Vec3, axis: Tensor | None, *, min_mean_le
     ns, _ = specular_normal(r, v)
     if axis is None:
         var = 0.5 * (cov[0] + cov[1] + cov[2] - project_2x2(cov, r, r)[0])
-        ill = length < min_mean_length
+        ill = step(min_mean_length - length)
     else:
         ax = tuple(axis.to(m0).unbind(0))
         d, dl = safe_normalize(cross(ax, r), eps=1e-3)
         var = project_2x2(cov, d, d)[0]
-        ill = (length < min_mean_length) | (dl <= 0)
+        ill = torch.maximum(step(min_mean_length - length), 1.0 - step(dl))
     return _single_variance(r, ns, var, var, ill)
 
 
@@ -223,15 +228,15 @@ def limited_statistics(x: Tensor, v: Vec3, *, has_mz: bool, min_mean_length: flo
     """Limited-coverage estimate (paper eq. 9) from unknown rows ``x (B, 9, N)`` (rows 0-4 used, and row 2
     when ``has_mz``): ``sigma^2 = (sigma_x^2 + sigma_y^2) / 2``; keys as :func:`isotropic_statistics`."""
     m0 = x[:, 3] + x[:, 4] + x[:, 5]
-    ok = m0 > torch.finfo(m0.dtype).tiny
-    inv = torch.where(ok, 1.0 / torch.where(ok, m0, 1.0), 0.0)
+    tiny = torch.finfo(m0.dtype).tiny
+    inv = torch.clamp_min(m0, tiny).reciprocal() * step(m0 - tiny)
     mux, muy = x[:, 0] * inv, x[:, 1] * inv
     mxx, myy = x[:, 3] * inv, x[:, 4] * inv
     mz = x[:, 2] * inv if has_mz else safe_sqrt(1.0 - mxx - myy)
     vx, vy = mxx - mux * mux, myy - muy * muy
     r, length = safe_normalize((mux, muy, mz))
     ns, _ = specular_normal(r, v)
-    return _single_variance(r, ns, 0.5 * (vx + vy), torch.minimum(vx, vy), length < min_mean_length)
+    return _single_variance(r, ns, 0.5 * (vx + vy), torch.minimum(vx, vy), step(min_mean_length - length))
 
 
 def diffuse_statistics(m0: Tensor, m1: Tensor, weights: Sequence[float]) -> dict:
@@ -245,23 +250,22 @@ def diffuse_statistics(m0: Tensor, m1: Tensor, weights: Sequence[float]) -> dict
             channel weights of the luminance normal (Rec. 709 for RGB).
     Returns:
         ``albedo (B, C, N)``, ``normal`` (Vec3 rows, luminance), ``normals (B, C, 3, N)`` (per channel; they
-        differ for translucent materials, Ma et al.'s hybrid normals) and ``valid`` (luminance ``M0 > 0``
-        and a defined normal).
+        differ for translucent materials, Ma et al.'s hybrid normals) and ``valid`` (a float 0/1 indicator:
+        luminance ``M0 > 0`` and a defined normal).
 
     Example:
         >>> d = diffuse_statistics(torch.tensor([[[0.5]]]), torch.tensor([[[[0.0], [0.0], [1 / 3]]]]), [1.0])
         >>> [float(c) for c in d["normal"]], bool(d["valid"])
         ([0.0, 0.0, 1.0], True)
     """
-    w = torch.as_tensor(weights, dtype=torch.float64).to(m0)
-    lum0 = (m0 * w[:, None]).sum(1)
-    lum1 = (m1 * w[:, None, None]).sum(1).unbind(1)
+    w = [float(x) for x in weights]
+    rows0 = m0.unbind(1)
+    rows1 = [tuple(m1[:, c].unbind(1)) for c in range(m0.shape[1])]
+    lum0 = sum(wc * r for wc, r in zip(w, rows0))
+    lum1 = tuple(sum(wc * r[i] for wc, r in zip(w, rows1)) for i in range(3))
     normal, length = safe_normalize(lum1)
-    n2 = (m1 * m1).sum(2, keepdim=True)
-    eps = torch.finfo(m1.dtype).eps
-    ok = n2 > eps * eps
-    normals = m1 * torch.where(ok, torch.rsqrt(torch.where(ok, n2, 1.0)), 0.0)
-    return {"albedo": m0, "normal": normal, "normals": normals, "valid": (lum0 > 0) & (length > 0)}
+    normals = torch.stack([t for r in rows1 for t in safe_normalize(r)[0]], 1).reshape(m1.shape)
+    return {"albedo": m0, "normal": normal, "normals": normals, "valid": step(lum0) * step(length)}
 
 
 def _tangent_on_diffuse_plane(tangent: Vec3, diffuse: dict) -> Vec3:
@@ -272,8 +276,8 @@ def _tangent_on_diffuse_plane(tangent: Vec3, diffuse: dict) -> Vec3:
     signal exists (Ma et al. 2007).  The tangent's azimuth about the normal is unchanged.
     """
     t_d, t_len = surface_tangent(tangent, diffuse["normal"])
-    use = diffuse["valid"] & (t_len > 0)
-    return tuple(torch.where(use, a, b) for a, b in zip(t_d, tangent))
+    use = diffuse["valid"] * step(t_len)
+    return tuple(blend(use, a, b) for a, b in zip(t_d, tangent))
 
 
 def assemble_maps(stats: dict, specular_albedo: Sequence[Tensor], reason: Tensor,
@@ -283,7 +287,7 @@ def assemble_maps(stats: dict, specular_albedo: Sequence[Tensor], reason: Tensor
     Args:
         stats: a statistics dict (:func:`full_statistics` and siblings).
         specular_albedo: per-channel ``M0`` rows.
-        reason: combined flags (all checks applied; written as int32).
+        reason: combined flags (all checks applied; float bit sums or integers; written as int32).
         diffuse: :func:`diffuse_statistics` or None (then no diffuse maps).
     Returns:
         ``specular_albedo``, ``reflection``, ``specular_normal``, ``roughness``, ``tangent``, ``lobe_axis``,
@@ -291,8 +295,8 @@ def assemble_maps(stats: dict, specular_albedo: Sequence[Tensor], reason: Tensor
         ``diffuse_normals`` (per channel, 3 rows each).
     """
     su, sv = stats["sigma_u"], stats["sigma_v"]
+    valid = 1.0 - step(reason.to(su.dtype))  # no flag set
     reason = reason.to(torch.int32)
-    pos = su > 0
     maps: dict[str, list[Tensor]] = {
         "specular_albedo": list(specular_albedo),
         "reflection": list(stats["reflection"]),
@@ -300,8 +304,8 @@ def assemble_maps(stats: dict, specular_albedo: Sequence[Tensor], reason: Tensor
         "roughness": [su, sv],
         "tangent": list(stats["tangent"]),
         "lobe_axis": list(stats.get("axis", (torch.zeros_like(su),) * 3)),
-        "anisotropy": [torch.where(pos, 1.0 - sv / torch.where(pos, su, 1.0), 0.0)],
-        "mask": [(reason == 0).to(su.dtype)],
+        "anisotropy": [(1.0 - sv / torch.clamp_min(su, torch.finfo(su.dtype).tiny)) * step(su)],
+        "mask": [valid],
         "reason": [reason],
     }
     if diffuse is not None:
@@ -512,7 +516,7 @@ class Estimator(Float64Module):
             xs: ``(B, K, n)`` fused specular unknowns (:meth:`_operators` row order); xd: ``(B, 4C, n)``
                 diffuse moments or None.
             v: unit view vectors (rows).
-            finite: ``(B, n)`` bool, all responses of the pixel finite; object_mask: ``(B|1, n)`` or None.
+            finite: ``(B, n)`` float 1/0: all responses of the pixel finite; object_mask: ``(B|1, n)`` or None.
         """
         xl = xs[:, :9]
         albedo = list(xs[:, 9:9 + C].unbind(1))
@@ -529,23 +533,29 @@ class Estimator(Float64Module):
                 sel = [xs[:, k + 9 * i:k + 9 * (i + 1)] for i in range(4)]
                 xl = torch.where(px, torch.where(py, sel[0], sel[1]), torch.where(py, sel[2], sel[3]))
             st = limited_statistics(xl, v, has_mz=self.has_mz, min_mean_length=self.min_mean_length)
-        reason = st["reason"] | flag(~finite, Reason.INVALID_INPUT) | validity_flags(
+        # flags as float bit sums (each bit set once; validity.flag), cast to int32 in assemble_maps
+        reason = st["reason"] + validity_flags(
             m0l, dot(st["specular_normal"], v), st["variance_minor"], min_signal=self.min_signal,
             min_cos_view=self.min_cos_view, min_variance=self.min_variance)
         if self.coverage_axis is not None:
             ax = tuple(self.coverage_axis.to(m0l).unbind(0))
             ang = torch.acos(dot(st["reflection"], ax).clamp(-1.0, 1.0))
-            reason = reason | flag(ang + 2.5 * st["sigma_u"] > self.coverage_half_angle, Reason.OUTSIDE_COVERAGE)
+            reason = reason + flag(step(ang + 2.5 * st["sigma_u"] - self.coverage_half_angle), Reason.OUTSIDE_COVERAGE)
         diffuse = None
         if xd is not None:
             xd = xd.reshape(xd.shape[0], C, 4, -1)
             diffuse = diffuse_statistics(xd[:, :, 3], xd[:, :, :3], _channel_weights(C))
             if self.require_diffuse:
-                reason = reason | flag(~diffuse["valid"], Reason.NO_DIFFUSE)
+                reason = reason + flag(1.0 - diffuse["valid"], Reason.NO_DIFFUSE)
             if self.method == "full" and self.tangent_plane == "auto":
                 st["tangent"] = _tangent_on_diffuse_plane(st["tangent"], diffuse)
+        # a pixel with non-finite input carries exactly INVALID_INPUT (its other tests read garbage); a
+        # pixel whose statistics are not finite (float overflow) is ill-conditioned
+        reason = blend(finite, torch.nan_to_num(reason, nan=float(Reason.ILL_CONDITIONED)),
+                       float(Reason.INVALID_INPUT))
         if object_mask is not None:
-            reason = reason | flag(object_mask == 0, Reason.OUTSIDE_MASK)
+            inside = step(torch.nan_to_num(object_mask.to(reason.dtype).abs(), nan=1.0))  # non-zero = object
+            reason = reason + flag(1.0 - inside, Reason.OUTSIDE_MASK)
         return assemble_maps(st, albedo, reason, diffuse)
 
     # ----------------------------------------------------------------------------------------- forward
@@ -585,7 +595,7 @@ class Estimator(Float64Module):
         """
         xs = apply_operator(ops[0], S)
         xd = None if D is None else apply_operator(ops[1], D)
-        fin = _all_finite(S, xs) if xd is None else _all_finite(S, xs) & _all_finite(D, xd)
+        fin = _all_finite(S, xs) if xd is None else _all_finite(S, xs) * _all_finite(D, xd)
         v, _ = safe_normalize(tuple(V.unbind(1)))
         return self.estimate_rows(xs, xd, v, fin, M, C)
 
@@ -623,18 +633,18 @@ class Estimator(Float64Module):
 
 
 def _all_finite(rows: Tensor, solved: Tensor) -> Tensor:
-    """``(B, n)`` bool: every response of the pixel is finite, read from the solved rows when possible.
+    """``(B, n)`` float 1/0: every response of the pixel is finite, read from the solved rows when possible.
 
-    A NaN or infinite response reaches every unknown whose operator row weighs it (IEEE: ``0 * inf`` and
-    ``c * nan`` are NaN, ``c * inf`` is infinite), and every response of a full-rank solve is weighed by
-    some row, so the sum of the ``K`` solved rows is finite exactly when the responses are (or when the
-    solve overflows float range, which is then reported as invalid input too).  The solved rows are fewer
-    than the ``P * C`` responses, so this reads less memory.  Under tracing (ONNX export) the responses are
-    checked directly, so the graph does not depend on how the runtime's matrix product treats NaN.
+    A NaN or infinite response reaches every unknown of a dense matrix product (IEEE: ``0 * inf`` and
+    ``c * nan`` are NaN, ``c * inf`` is infinite), so the sum of the ``K`` solved rows is finite exactly
+    when the responses are (or when the solve overflows float range, which is then reported as invalid
+    input too).  The solved rows are fewer than the ``P * C`` responses, so this reads less memory.  Under
+    tracing (ONNX export) the responses are checked directly, so the graph does not depend on how the
+    runtime's matrix product treats NaN.  ``x * 0`` is 0 for finite ``x`` and NaN otherwise: the test is
+    float arithmetic (``torch.isfinite`` builds a bool tensor at 20x the cost of a multiply on the CPU).
     """
-    if torch.onnx.is_in_onnx_export() or torch.compiler.is_exporting():
-        return torch.isfinite(rows.sum(1))
-    return torch.isfinite(solved.sum(1))
+    x = rows if torch.onnx.is_in_onnx_export() or torch.compiler.is_exporting() else solved
+    return 1.0 - torch.nan_to_num(x.sum(1) * 0.0, nan=1.0)
 
 
 def _finite(t: Tensor) -> Tensor:
@@ -716,13 +726,14 @@ def maps_from_moments(
     vn, _ = safe_normalize(tuple(view.to(spec_m0).reshape(view.shape[0], 3, N).unbind(1)))
     st = full_statistics(x, vn, tangent=tangent)
     m0l = luminance(spec_m0, 1, w).reshape(B, N)
-    reason = st["reason"] | flag(m0l <= 0, Reason.NONPOSITIVE_M0)
+    reason = st["reason"] + flag(1.0 - step(m0l), Reason.NONPOSITIVE_M0)
     diffuse = None
     if diff_m0 is not None and diff_m1 is not None:
         diffuse = diffuse_statistics(diff_m0.reshape(B, C, N), diff_m1.reshape(B, C, N, 3).transpose(2, 3), w)
-        reason = reason | flag(~diffuse["valid"], Reason.NO_DIFFUSE)
+        reason = reason + flag(1.0 - diffuse["valid"], Reason.NO_DIFFUSE)
         if tangent_plane == "auto":
             st["tangent"] = _tangent_on_diffuse_plane(st["tangent"], diffuse)
+    reason = torch.nan_to_num(reason, nan=float(Reason.ILL_CONDITIONED))  # statistics that overflowed
     rows = assemble_maps(st, spec_m0.reshape(B, C, N).unbind(1), reason, diffuse)
     keep = ("specular_albedo", "reflection", "specular_normal", "roughness", "tangent", "lobe_axis", "mask",
             "reason") + (("diffuse_albedo", "diffuse_normal") if diffuse is not None else ())

@@ -2,7 +2,7 @@
 
 A pixel is valid (``mask`` 1) when no flag is set.  Every flag is a separate bit, so a pixel can carry
 several reasons; :func:`primary_reason` picks the one a person should be told first.  The checks are
-branch-free elementwise comparisons (exportable to ONNX); ``reason`` is int32.
+branch-free float arithmetic (exportable to ONNX); ``reason`` is int32.
 """
 from __future__ import annotations
 
@@ -10,6 +10,8 @@ import enum
 
 import torch
 from torch import Tensor
+
+from .statistics import step
 
 __all__ = ["Reason", "REASON_TEXT", "REASON_PRIORITY", "flag", "validity_flags", "primary_reason"]
 
@@ -59,8 +61,20 @@ or unusable first (outside the object, bad input, no signal), then what follows 
 
 
 def flag(cond: Tensor, reason: Reason) -> Tensor:
-    """``reason`` where ``cond``, else 0 (int64, one elementwise op; cast the combined flags to int32 once)."""
-    return torch.where(cond, int(reason), 0)
+    """``reason``'s bit value where ``cond``, else 0.
+
+    ``cond`` is a float 0/1 indicator (:func:`roughtorch.statistics.step`; the per-pixel chain's form: the
+    result is a float of the same dtype, and flags of different bits combine by addition, exact in float32
+    for every sum of :class:`Reason` bits) or a bool tensor (the result is then int64, combined with ``|``).
+    Cast the combined flags to int32 once.
+
+    Example:
+        >>> flag(torch.tensor([1.0, 0.0]), Reason.NO_SIGNAL) + flag(torch.tensor([1.0, 1.0]), Reason.BELOW_HORIZON)
+        tensor([5., 4.])
+    """
+    if cond.dtype == torch.bool:
+        return torch.where(cond, int(reason), 0)
+    return cond * float(int(reason))
 
 
 def validity_flags(
@@ -77,18 +91,21 @@ def validity_flags(
     ``NONPOSITIVE_M0`` (``M0 <= 0``), ``NO_SIGNAL`` (``0 < M0 < min_signal``), ``BELOW_HORIZON``
     (``n_s . v <= min_cos_view``), ``NEGATIVE_VARIANCE`` (``sigma_v^2 < -64 eps``) and
     ``UNRESOLVED_VARIANCE`` (``-64 eps <= sigma_v^2 <= min_variance``); ``eps`` of the input's dtype (the
-    round-off of ``Sigma``, whose entries are differences of O(1) moments).
+    round-off of ``Sigma``, whose entries are differences of O(1) moments).  Returns the flags as float bit
+    sums in the inputs' dtype (:func:`flag`; the tests are float arithmetic, no bool tensors).
 
     Example:
         >>> validity_flags(torch.tensor([0.5, 0.0]), torch.tensor([1.0, 1.0]), torch.tensor([0.01, 0.01]),
         ...                min_signal=1e-6, min_cos_view=0.0, min_variance=0.0)
-        tensor([0, 2])
+        tensor([0., 2.])
     """
     tol = 64 * torch.finfo(m0.dtype).eps
-    return (flag(m0 <= 0, Reason.NONPOSITIVE_M0) | flag((m0 > 0) & (m0 < min_signal), Reason.NO_SIGNAL)
-            | flag(cos_view <= min_cos_view, Reason.BELOW_HORIZON)
-            | flag(variance_minor < -tol, Reason.NEGATIVE_VARIANCE)
-            | flag((variance_minor >= -tol) & (variance_minor <= min_variance), Reason.UNRESOLVED_VARIANCE))
+    positive = step(m0)
+    negative_var = step(-tol - variance_minor)
+    return (flag(1.0 - positive, Reason.NONPOSITIVE_M0) + flag(positive * step(min_signal - m0), Reason.NO_SIGNAL)
+            + flag(1.0 - step(cos_view - min_cos_view), Reason.BELOW_HORIZON)
+            + flag(negative_var, Reason.NEGATIVE_VARIANCE)
+            + flag((1.0 - negative_var) * (1.0 - step(variance_minor - min_variance)), Reason.UNRESOLVED_VARIANCE))
 
 
 def primary_reason(reason: Tensor) -> Tensor:
