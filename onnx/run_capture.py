@@ -8,9 +8,9 @@
 
 Needs numpy, OpenEXR, onnxruntime, rawpy (RAW captures), tifffile, pillow, jsonschema and tqdm, and
 roughtorch's I/O layer, which imports without torch (``pip install --no-deps -e .``): the manifest
-(:mod:`roughtorch.io.capture`: JSON and schema checks; the capture's configuration must equal the one the
+(:mod:`roughtorch.io.manifest`: JSON and schema checks; the capture's configuration must equal the one the
 graph was exported for), the decoders (:mod:`roughtorch.io.images`, :mod:`roughtorch.io.rawfile`), the
-mask, the report (:mod:`roughtorch.report`) and the writers (:mod:`roughtorch.io.maps`).
+mask, the report (:mod:`roughtorch.report`) and the writers (:mod:`roughtorch.io.outputs`).
 
 Memory: the decoded planes go to a disk-backed array (``numpy.memmap`` in a temporary folder), so RAM holds
 one decoded image, one tile of every plane and the output maps.  Every tile of ``tile x tile`` pixels (plus
@@ -36,10 +36,11 @@ except ImportError:  # run from a checkout without installing: use the repositor
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from roughtorch.errors import CaptureError, ImageReadError, RoughtorchError  # noqa: E402
-from roughtorch.io.capture import check_schema, parse_reference, read_manifest, resolve_file  # noqa: E402
+from roughtorch.io.capture import parse_reference, resolve_file  # noqa: E402
+from roughtorch.io.manifest import check_schema, read_manifest  # noqa: E402
 
 PROG = "run_capture"
-#: Order of the report's invalid-input warnings (that of roughtorch.io.load's counts).
+#: Order of the report's invalid-input warnings (that of roughtorch.io.responses's counts).
 _COUNT_ORDER = ("non-finite (NaN/Inf) input", "negative input", "outside the EXR data window",
                 "saturated in every exposure")
 
@@ -211,7 +212,7 @@ def _sessions(graph: Path, spec: dict, device: str, threads: int):
 def run_capture(capture: str | Path, graph: str | Path, out: str | Path, *, threads: int = 0, device: str = "cpu",
                 tile: int | None = None, overwrite: bool = False, previews: bool = True, quiet: bool = True) -> dict:
     """Run ``capture`` through the exported graph in ``graph`` and write the maps into ``out``; returns the report."""
-    from roughtorch.io.maps import check_output_dir, write_outputs
+    from roughtorch.io.outputs import check_output_dir, write_outputs
     from roughtorch.io.mask import read_mask
     from roughtorch.report import ReasonTable, build_report
 
@@ -379,7 +380,7 @@ def _inputs(data, file, spec, files, cap_mask, lights_file, dark_paths) -> dict:
 
 
 def _extra(data: dict) -> dict:
-    from roughtorch.io.capture import capture_schema
+    from roughtorch.io.manifest import capture_schema
 
     return {k: v for k, v in data.items() if k not in capture_schema()["properties"]}
 

@@ -5,7 +5,7 @@ Order Spherical Gradient Illumination" (EGSR), building on Ma et al. 2007.  See 
 
 The package imports lazily (PEP 562 ``__getattr__``): ``import roughtorch`` loads no submodule, and the
 capture and image I/O layer (:mod:`roughtorch.io.capture`, :mod:`roughtorch.io.images`,
-:mod:`roughtorch.io.maps`, :mod:`roughtorch.report`) imports without torch, so that a deployment runs
+:mod:`roughtorch.io.outputs`, :mod:`roughtorch.report`) imports without torch, so that a deployment runs
 exported graphs with onnxruntime alone (``onnx/run_capture.py``).  The names below load their module on
 first use.
 """

@@ -17,7 +17,7 @@ Resumable, idempotent: each output's ``report.json`` carries ``batch.input_hash`
 SHA-256 of capture.json's content, the size and mtime of every file it references, the fit options and
 the roughtorch version).  A capture whose ``DIR/<name>/report.json`` holds the same hash is skipped;
 ``force=True`` refits.  A changed input or option refits and replaces the old output.  Outputs are
-written atomically by :func:`roughtorch.io.maps.write_outputs` (a hidden ``.<name>.tmp-*`` folder renamed
+written atomically by :func:`roughtorch.io.outputs.write_outputs` (a hidden ``.<name>.tmp-*`` folder renamed
 when complete), so a task killed mid-way never leaves a folder that looks finished; hidden leftovers of
 killed tasks are removed at the start and the end of a batch (so one output ``DIR`` serves one batch at a
 time).
@@ -199,7 +199,7 @@ def input_hash(capture, options: Mapping[str, Any]) -> str:
 def _check_options(fit_options: Mapping[str, Any]) -> tuple[dict, Callable | None]:
     """Validate ``fit_options`` -> (JSON-serialisable options with defaults, postprocess or None)."""
     from .estimator import METHODS
-    from .io.load import SERIES_METHODS
+    from .io.responses import SERIES_METHODS
 
     opts = dict(fit_options)
     post = opts.pop("postprocess", None)

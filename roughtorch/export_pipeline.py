@@ -2,7 +2,7 @@
 
 :class:`CaptureGraph` composes the existing modules for one capture configuration (pattern set, setup,
 polarization scheme, coverage, exposures, dark frames, RAW layout) and reproduces, per tile, what
-:func:`roughtorch.io.load.load_responses` + :class:`roughtorch.pipeline.TiledFit` (+ ``--model``:
+:func:`roughtorch.io.responses.load_responses` + :class:`roughtorch.pipeline.TiledFit` (+ ``--model``:
 :func:`roughtorch.mapping.apply_mapping`) do for ``roughtorch fit``:
 
 1. **decode** (camera RAW only): ``linear = (mosaic - black) / (white - black)`` with the CFA-site black
@@ -60,7 +60,7 @@ RAW_HALO = 2
 
 COUNT_NAMES = ("non-finite (NaN/Inf) input", "outside the EXR data window", "negative input",
                "saturated in every exposure")
-"""The ``input_counts`` channels (the report's invalid-input warnings, :mod:`roughtorch.io.load`)."""
+"""The ``input_counts`` channels (the report's invalid-input warnings, :mod:`roughtorch.io.responses`)."""
 
 PIPELINE_FORMAT = "roughtorch.pipeline/1"
 OPSET = 18
@@ -113,7 +113,7 @@ class PipelineConfig:
 
 
 def _is_raw(path: Path) -> bool:
-    from .io.images import RAW_EXTENSIONS
+    from .io.rawfile import RAW_EXTENSIONS
 
     return path.suffix.lower() in RAW_EXTENSIONS
 
@@ -143,7 +143,7 @@ def pipeline_config(capture, method: str = "auto", series: str = "lstsq", model:
             unpolarized capture, ...).
     """
     from .errors import CaptureError
-    from .io.load import SERIES_METHODS
+    from .io.responses import SERIES_METHODS
     from .pipeline import choose_method
 
     if capture.olat:

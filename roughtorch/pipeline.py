@@ -1,9 +1,9 @@
 """The composed fit: capture folder -> reflectance maps (``roughtorch fit``), tiled, on CPU or CUDA.
 
-Stages: :func:`roughtorch.io.capture.load_capture` (manifest) -> :func:`roughtorch.io.load.load_responses`
+Stages: :func:`roughtorch.io.capture.load_capture` (manifest) -> :func:`roughtorch.io.responses.load_responses`
 (decode, exposure, HDR merge, dark frame, mask, polarization, OLAT synthesis) -> :class:`TiledFit` (the
 core :class:`~roughtorch.estimator.Estimator` over tiles of ``tile x tile`` pixels, with per-tile view
-vectors from the capture's camera) -> :func:`roughtorch.io.maps.write_outputs`.
+vectors from the capture's camera) -> :func:`roughtorch.io.outputs.write_outputs`.
 
 Memory: the responses (``P`` conditions, specular + diffuse, float32) and the output maps are the only
 full-size arrays; one tile's worth of estimator temporaries is added, so peak memory does not grow with
@@ -33,8 +33,8 @@ from ._checks import validate_choice
 from .errors import CaptureError, PatternSetError, RoughtorchError
 from .estimator import MAP_CHANNELS, REASON_TEXT, Estimator, Reason
 from .io.capture import LIMITED_SETUPS, Capture, load_capture
-from .io.load import Responses, load_responses
-from .io.maps import available_cores
+from .io.outputs import available_cores
+from .io.responses import Responses, load_responses
 from .mapping import MAPPING_REASON_TEXT, MappingReason, apply_mapping, brdf_channels, get_table, specular_scale
 from .report import ReasonTable, build_report, reason_counts
 from .threads import map_in_workers
@@ -639,7 +639,7 @@ def fit(
     before any work; nothing that looks complete is left behind on failure.  ``postprocess(result)`` may add
     maps (with their channel names in ``result.channels``) and report sections before anything is written.
     """
-    from .io.maps import check_output_dir, write_outputs
+    from .io.outputs import check_output_dir, write_outputs
 
     check_output_dir(out, overwrite)
     src = Path(capture_dir).resolve()

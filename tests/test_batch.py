@@ -260,13 +260,13 @@ def test_unexpected_error_retried_then_row_and_worker_deaths_give_up(caps, clust
 
 _KILL_WHILE_WRITING = """
 import sys, time, pathlib
-import roughtorch.io.maps as maps
+import roughtorch.io.outputs as outputs
 from roughtorch.batch import FIT_OPTIONS, fit_one
 signal_file = pathlib.Path(sys.argv[3])
 def stall(*a, **k):  # the previews come after the EXR maps and before report.json
     signal_file.write_text("writing")
     time.sleep(120)
-maps.write_png = stall
+outputs.write_png = stall
 fit_one(sys.argv[1], "x", sys.argv[2], dict(FIT_OPTIONS), force=True)
 """
 

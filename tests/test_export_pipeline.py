@@ -35,7 +35,7 @@ pytest.importorskip("onnxruntime")
 
 from roughtorch.cli import main as cli_main  # noqa: E402
 from roughtorch.io.exr import read_exr, write_exr  # noqa: E402
-from roughtorch.io.images import write_png  # noqa: E402
+from roughtorch.io.png import write_png  # noqa: E402
 from roughtorch.patterns import LIMITED_7, SH_9  # noqa: E402
 
 from .capture_factory import moments, responses, write_capture  # noqa: E402
@@ -303,8 +303,9 @@ def test_olat_capture_refused(tmp_path, capsys):
 
 
 def test_io_layer_imports_without_torch(tmp_path):
-    code = ("import roughtorch, roughtorch.io, roughtorch.io.capture, roughtorch.io.images, roughtorch.io.exr, "
-            "roughtorch.io.rawfile, roughtorch.io.maps, roughtorch.io.mask, roughtorch.report, roughtorch.calib.albedo, "
+    code = ("import roughtorch, roughtorch.io, roughtorch.io.capture, roughtorch.io.manifest, roughtorch.io.common, "
+            "roughtorch.io.images, roughtorch.io.png, roughtorch.io.tiff, roughtorch.io.exr, roughtorch.io.rawfile, "
+            "roughtorch.io.outputs, roughtorch.io.mask, roughtorch.report, roughtorch.calib.albedo, "
             "sys; assert 'torch' not in sys.modules; print(roughtorch.__version__)")
     proc = subprocess.run([sys.executable, "-c", code], env=_no_torch_env(tmp_path), capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr

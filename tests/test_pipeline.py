@@ -23,7 +23,7 @@ from .capture_factory import sphere_geometry, write_capture
 from roughtorch.cli import main
 from roughtorch.io import read_image, write_exr
 from roughtorch.io.capture import load_capture
-from roughtorch.io.load import load_responses
+from roughtorch.io.responses import load_responses
 from roughtorch.patterns import LIMITED_7, PAPER_ISOTROPIC_7, SH_9, PatternSet
 from roughtorch.pipeline import TiledFit, build_estimator, fit, fit_capture
 
@@ -307,12 +307,12 @@ def test_pinhole_camera_views(tmp_path):
 def test_fit_writes_atomically(tmp_path, monkeypatch):
     """A failure while writing leaves no output folder and no temporary folder behind."""
     write_capture(tmp_path / "cap", SH_9, size=10)
-    import roughtorch.io.maps as maps_mod
+    import roughtorch.io.outputs as outputs_mod
 
     def boom(*a, **k):
         raise OSError("disk full")
 
-    monkeypatch.setattr(maps_mod, "write_png", boom)
+    monkeypatch.setattr(outputs_mod, "write_png", boom)
     with pytest.raises(OSError):
         fit(tmp_path / "cap", tmp_path / "out")
     assert not (tmp_path / "out").exists()

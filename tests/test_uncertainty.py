@@ -351,7 +351,7 @@ def test_cli_writes_uncertainty(tmp_path, capsys):
 def test_response_variances_dark_and_support(tmp_path):
     from roughtorch.io.capture import load_capture
     from roughtorch.io.exr import write_exr
-    from roughtorch.io.load import load_responses
+    from roughtorch.io.responses import load_responses
     from roughtorch.uncertainty import response_variances, uncertainty_support
 
     from .capture_factory import write_capture

@@ -13,7 +13,7 @@ import sys
 
 from ..batch import MODELS
 from ..estimator import METHODS
-from ..io.load import SERIES_METHODS
+from ..io.responses import SERIES_METHODS
 
 __all__ = ["add_parser", "run"]
 

@@ -423,7 +423,7 @@ def _run_lcd(args) -> int:
 
 
 def _run_patterns(args) -> int:
-    from ..io.images import write_png16
+    from ..io.png import write_png16
 
     out = Path(args.out)
     if args.structured_light:

@@ -108,7 +108,7 @@ def demo(out: str | Path, *, size: int = 64, leds: int = 1200, device: str = "cp
     from ..calib.leds import fibonacci_directions
     from ..errors import RoughtorchError
     from ..io.atomic import atomic_directory
-    from ..io.maps import check_output_dir
+    from ..io.outputs import check_output_dir
     from ..patterns import SH_9, ContinuousEmitter, LEDEmitter
     from ..pipeline import fit
     from ..sim import CameraNoise, simulate_capture, sphere_scene

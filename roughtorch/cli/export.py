@@ -41,7 +41,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from ..errors import RoughtorchError
     from ..io.capture import load_capture
-    from ..io.maps import check_output_dir
+    from ..io.outputs import check_output_dir
 
     try:
         import onnx  # noqa: F401

@@ -9,7 +9,7 @@ import argparse
 import sys
 
 from ..estimator import METHODS
-from ..io.load import SERIES_METHODS
+from ..io.responses import SERIES_METHODS
 
 __all__ = ["add_parser", "run"]
 

@@ -49,7 +49,7 @@ def _run_capture(args: argparse.Namespace) -> int:
     from .. import render as R
     from ..errors import RoughtorchError
     from ..io.capture import load_capture
-    from ..io.load import load_responses
+    from ..io.responses import load_responses
     from ..loss import relative_error
     from .render import read_maps
 

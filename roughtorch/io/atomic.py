@@ -196,7 +196,7 @@ def atomic_directory(out: str | os.PathLike, *, overwrite: bool = False,
 
     Creates the parents of ``out`` (``mkdir -p``) and removes stale leftovers first
     (:func:`remove_stale_temporaries`).  An existing ``out`` is replaced only when it is empty or
-    ``overwrite`` is True (callers validate that beforehand, e.g. :func:`roughtorch.io.maps.check_output_dir`);
+    ``overwrite`` is True (callers validate that beforehand, e.g. :func:`roughtorch.io.outputs.check_output_dir`);
     otherwise :class:`FileExistsError`.  On an exception the temporary folder is removed and ``out`` is
     left as it was.
     """

@@ -3,8 +3,9 @@
 Normative contract: ``../shared/spec/capture-format.md``.  Validation runs in two stages:
 
 1. **Structure** against the published JSON Schema ``roughtorch/data/capture.schema.json``
-   (:func:`capture_schema`, draft 2020-12, checked with ``jsonschema``).  Unknown top-level fields are
-   allowed and kept (:attr:`Capture.extra`, copied into the fit report); an unknown field inside an image
+   (:mod:`roughtorch.io.manifest`: :func:`~roughtorch.io.manifest.read_manifest`,
+   :func:`~roughtorch.io.manifest.check_schema`, draft 2020-12, checked with ``jsonschema``).  Unknown
+   top-level fields are allowed and kept (:attr:`Capture.extra`, copied into the fit report); an unknown field inside an image
    entry is an error.
 2. **Semantics**: pattern polynomials (presets, explicit ``{"A", "b", "c"}``, optional ``gain`` inside the
    pattern object or, as a documented extension, in the image entry), light indices against ``lights``,
@@ -19,7 +20,7 @@ escapes :func:`load_capture` / :func:`parse_manifest` (a hypothesis fuzz test ho
 
 Conditions.  Images are grouped into *conditions*: one per distinct pattern polynomial (pattern mode) or
 per LED (OLAT mode).  Within a condition the images are grouped by polarization and, inside that, the
-exposures of one group are merged into one HDR response (:mod:`roughtorch.io.load`).  Polarizations are
+exposures of one group are merged into one HDR response (:mod:`roughtorch.io.responses`).  Polarizations are
 normalised to polarizer angles in degrees where that makes sense: ``parallel`` = 0, ``cross`` = 90.
 
 OLAT captures (``light`` entries) are turned into pattern responses by synthesis,
@@ -31,22 +32,24 @@ the same, with sums over the LEDs in place of integrals.
 """
 from __future__ import annotations
 
-import json
 import math
-from collections.abc import Mapping
 from dataclasses import dataclass, field
-from functools import lru_cache
-from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ..errors import CaptureError, PatternError, RoughtorchError
+from .manifest import (
+    capture_schema,
+    check_schema,
+    manifest_error,
+    read_manifest,
+    short_json,
+)
 
 if TYPE_CHECKING:  # the pattern and camera modules need torch; they are imported where they are used
     from ..patterns import LEDEmitter, Pattern, PatternSet
 
 __all__ = [
-    "FORMAT",
     "SETUPS",
     "LIMITED_SETUPS",
     "POLARIZATIONS",
@@ -58,81 +61,19 @@ __all__ = [
     "PolarizationGroup",
     "Condition",
     "Capture",
-    "capture_schema",
-    "schema_path",
     "parse_manifest",
     "load_capture",
     "load_led_emitter",
-    "read_manifest",
     "resolve_file",
     "parse_reference",
-    "check_schema",
-    "json_path",
 ]
 
-FORMAT = "roughtorch.capture/1"
 SETUPS = ("led_sphere", "lcd_panel", "reflective_dome", "continuous")
 LIMITED_SETUPS = ("lcd_panel", "reflective_dome")
 POLARIZATIONS = ("cross", "parallel", "none")  # named polarizer settings (an angle in degrees is the other kind)
 #: The synthesized pattern sets of OLAT captures (``roughtorch.patterns.SH_9`` / ``LIMITED_7``); loaded on
 #: first use (PEP 562) so that this module imports without torch.
 _OLAT_SETS = {"OLAT_PATTERNS_FULL": "SH_9", "OLAT_PATTERNS_LIMITED": "LIMITED_7"}
-_MAX_JSON_BYTES = 64 << 20
-
-
-def json_path(parts) -> str:
-    """``["images", 3, "polarization"]`` -> ``images[3].polarization`` (``$`` for the root)."""
-    out = ""
-    for p in parts:
-        if isinstance(p, int):
-            out += f"[{p}]"
-        else:
-            out += ("." if out else "") + str(p)
-    return out or "$"
-
-
-def schema_path() -> Path:
-    """Filesystem path of the shipped JSON Schema of capture.json (format v1)."""
-    return Path(str(resources.files("roughtorch") / "data" / "capture.schema.json"))
-
-
-@lru_cache(maxsize=1)
-def capture_schema() -> dict:
-    """The JSON Schema of capture.json (format v1) as a dict (draft 2020-12)."""
-    return json.loads(schema_path().read_text(encoding="utf-8"))
-
-
-@lru_cache(maxsize=1)
-def _validator():
-    import jsonschema
-
-    schema = capture_schema()
-    cls = jsonschema.validators.validator_for(schema)
-    return cls(schema)
-
-
-def _short(value: Any, limit: int = 60) -> str:
-    try:
-        text = json.dumps(value, allow_nan=True)
-    except (TypeError, ValueError):
-        text = repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
-def _schema_error_message(err) -> tuple[str, str]:
-    """(field, message) for a jsonschema ValidationError, one line."""
-    path = json_path(list(err.absolute_path))
-    expect = err.schema.get("x-expect") if isinstance(err.schema, Mapping) else None
-    v = err.validator
-    if v == "required":
-        missing = err.message.split("'")[1] if "'" in err.message else err.message
-        sub = json_path(list(err.absolute_path) + [missing])
-        return sub, "missing required field" + (f" ({expect})" if expect and path == "$" else "")
-    if v == "additionalProperties":
-        return path, " ".join(err.message.split()) + (f"; expected {expect}" if expect else "")
-    if expect:
-        return path, f"expected {expect}, got {_short(err.instance)}"
-    return path, " ".join(err.message.split())
 
 
 # --------------------------------------------------------------------------------------------- data model
@@ -164,9 +105,9 @@ def _noise(value: dict, file, fld: str) -> Noise:
     shot, read = float(value["shot"]), float(value["read"])
     for name, v in (("shot", shot), ("read", read)):
         if not math.isfinite(v) or v < 0:
-            raise _err(f"expected a finite number >= 0, got {value[name]!r}", file, f"{fld}.{name}")
+            raise manifest_error(f"expected a finite number >= 0, got {value[name]!r}", file, f"{fld}.{name}")
     if shot == 0 and read == 0:
-        raise _err("expected shot > 0 or read > 0 (a noise model with zero variance gives no uncertainty)", file, fld)
+        raise manifest_error("expected shot > 0 or read > 0 (a noise model with zero variance gives no uncertainty)", file, fld)
     return Noise(shot, read)
 
 
@@ -274,13 +215,13 @@ def _reference(value: dict, width: int, height: int, file) -> Reference:
     """Semantic checks of ``reference`` after the schema (integers, 4 and 3 items, albedo in (0, 1])."""
     u0, v0, u1, v1 = (int(x) for x in value["region"])
     if not (u0 < u1 and v0 < v1):
-        raise _err(f"expected u0 < u1 and v0 < v1 (a non-empty patch), got {[u0, v0, u1, v1]}", file, "reference.region")
+        raise manifest_error(f"expected u0 < u1 and v0 < v1 (a non-empty patch), got {[u0, v0, u1, v1]}", file, "reference.region")
     if u1 > width or v1 > height:
-        raise _err(f"patch {[u0, v0, u1, v1]} extends beyond the {width}x{height} image: expected u1 <= {width} "
+        raise manifest_error(f"patch {[u0, v0, u1, v1]} extends beyond the {width}x{height} image: expected u1 <= {width} "
                    f"and v1 <= {height}", file, "reference.region")
     albedo = tuple(float(x) for x in value["albedo"])
     if not all(math.isfinite(a) for a in albedo):
-        raise _err(f"expected finite reflectances in (0, 1], got {list(albedo)}", file, "reference.albedo")
+        raise manifest_error(f"expected finite reflectances in (0, 1], got {list(albedo)}", file, "reference.albedo")
     return Reference(region=(u0, v0, u1, v1), albedo=albedo)  # type: ignore[arg-type]
 
 
@@ -293,7 +234,7 @@ def polarization_key(pol: str | float) -> str:
 
 @dataclass
 class Capture:
-    """A validated capture (capture format v1); images are not decoded yet (see :mod:`roughtorch.io.load`).
+    """A validated capture (capture format v1); images are not decoded yet (see :mod:`roughtorch.io.responses`).
 
     Attributes:
         path: the capture.json file; ``root`` its folder (relative paths are resolved against it).
@@ -403,13 +344,9 @@ def _dark_keys(pol: str | float) -> list[str]:
 
 
 # ---------------------------------------------------------------------------------------------- parsing
-def _err(msg: str, file, fld: str | None = None) -> CaptureError:
-    return CaptureError(" ".join(str(msg).split()), file=str(file), field=fld)
-
-
 def _resolve(root: Path, rel: str, file, fld: str, *, must_exist: bool = True) -> Path:
     if "\x00" in rel:
-        raise _err("path contains a NUL character", file, fld)
+        raise manifest_error("path contains a NUL character", file, fld)
     p = Path(rel)
     p = p if p.is_absolute() else root / p
     if must_exist:
@@ -418,9 +355,9 @@ def _resolve(root: Path, rel: str, file, fld: str, *, must_exist: bool = True) -
         except (OSError, ValueError):
             exists = False
         if not exists:
-            raise _err(f"file not found: {p}", file, fld)
+            raise manifest_error(f"file not found: {p}", file, fld)
         if not p.is_file():
-            raise _err(f"expected a file, found a directory or special file: {p}", file, fld)
+            raise manifest_error(f"expected a file, found a directory or special file: {p}", file, fld)
     return p
 
 
@@ -463,11 +400,11 @@ def _pattern_key(p: Pattern) -> tuple:
 def _polarization(value, file, fld: str) -> str | float:
     if isinstance(value, str):
         if value not in POLARIZATIONS:  # schema catches this; kept for direct callers
-            raise _err(f"expected \"cross\", \"parallel\", \"none\" or an angle in degrees, got {_short(value)}", file, fld)
+            raise manifest_error(f"expected \"cross\", \"parallel\", \"none\" or an angle in degrees, got {short_json(value)}", file, fld)
         return value
     v = float(value)
     if not math.isfinite(v):
-        raise _err(f"polarizer angle must be finite, got {value!r}", file, fld)
+        raise manifest_error(f"polarizer angle must be finite, got {value!r}", file, fld)
     return v
 
 
@@ -479,7 +416,7 @@ def _group_condition(key, pattern, light, entries: list[ImageEntry], file) -> Co
         pols.setdefault(e.polarization if isinstance(e.polarization, str) else float(e.polarization), []).append(e)
     if "none" in pols:
         if len(pols) > 1:
-            raise _err(f"condition {name!r} mixes polarization \"none\" with polarized images ({where}): "
+            raise manifest_error(f"condition {name!r} mixes polarization \"none\" with polarized images ({where}): "
                        "expected either unpolarized images only or polarized ones only", file,
                        f"{pols['none'][0].field}.polarization")
         return Condition(key, pattern, light, "none", [PolarizationGroup("none", pols["none"])])
@@ -495,11 +432,11 @@ def _group_condition(key, pattern, light, entries: list[ImageEntry], file) -> Co
             return Condition(key, pattern, light, "pair", groups)
         missing = "cross" if angles == [0.0] else "parallel"
         have = entries[0]
-        raise _err(f"condition {name!r} has no {missing} image (only {polarization_key(have.polarization)} in {where}): "
+        raise manifest_error(f"condition {name!r} has no {missing} image (only {polarization_key(have.polarization)} in {where}): "
                    "expected a cross/parallel pair, a series of >= 3 polarizer angles, or \"none\"", file,
                    f"{have.field}.polarization")
     if len(angles) < 3:
-        raise _err(f"condition {name!r} has polarizer angles {angles} ({where}): expected a cross/parallel pair "
+        raise manifest_error(f"condition {name!r} has polarizer angles {angles} ({where}): expected a cross/parallel pair "
                    "(90 and 0 degrees) or >= 3 distinct angles modulo 180 for a series fit", file,
                    f"{entries[0].field}.polarization")
     groups = [PolarizationGroup(by_angle[a][0].polarization, by_angle[a]) for a in angles]
@@ -524,11 +461,11 @@ def parse_manifest(data: Any, *, file: str | Path = "capture.json", root: str | 
     except CaptureError:
         raise
     except RoughtorchError as e:  # PatternError, ShapeError, CalibrationError from helpers
-        raise _err(str(e), file) from None
+        raise manifest_error(str(e), file) from None
     except RecursionError:
-        raise _err("JSON nesting too deep", file) from None
+        raise manifest_error("JSON nesting too deep", file) from None
     except (TypeError, ValueError, KeyError, IndexError, AttributeError, OverflowError) as e:
-        raise _err(f"invalid manifest ({type(e).__name__}: {e})", file) from None
+        raise manifest_error(f"invalid manifest ({type(e).__name__}: {e})", file) from None
 
 
 def _image_entries(images: list, file: Path, root: Path, check_files: bool, lights: LEDEmitter | None,
@@ -548,20 +485,20 @@ def _image_entries(images: list, file: Path, root: Path, check_files: bool, ligh
                 if "gain" in d:
                     pattern = pattern.scaled(float(d["gain"]))
             except PatternError as e:
-                raise _err(str(e), file, f"{fld}.pattern") from None
+                raise manifest_error(str(e), file, f"{fld}.pattern") from None
         else:
             light = int(d["light"])
             if lights is None:
-                raise _err("a one-light-at-a-time entry needs the top-level \"lights\" CSV", file, f"{fld}.light")
+                raise manifest_error("a one-light-at-a-time entry needs the top-level \"lights\" CSV", file, f"{fld}.light")
             if light >= len(lights):
-                raise _err(f"LED index {light} out of range: {lights_file} has {len(lights)} LEDs (0..{len(lights) - 1})",
+                raise manifest_error(f"LED index {light} out of range: {lights_file} has {len(lights)} LEDs (0..{len(lights) - 1})",
                            file, f"{fld}.light")
             if "gain" in d:
-                raise _err("gain applies to patterns only, not to one-light-at-a-time entries", file, f"{fld}.gain")
+                raise manifest_error("gain applies to patterns only, not to one-light-at-a-time entries", file, f"{fld}.gain")
         pol = _polarization(d["polarization"], file, f"{fld}.polarization")
         exposure = float(d.get("exposure", 1.0))
         if not math.isfinite(exposure) or exposure <= 0:
-            raise _err(f"expected a positive finite exposure, got {d.get('exposure')!r}", file, f"{fld}.exposure")
+            raise manifest_error(f"expected a positive finite exposure, got {d.get('exposure')!r}", file, f"{fld}.exposure")
         inoise = _noise(d["noise"], file, f"{fld}.noise") if "noise" in d else None
         entries.append(ImageEntry(i, path, d["file"], pattern, light, pol, exposure, inoise))
     return entries
@@ -581,12 +518,12 @@ def _conditions(entries: list[ImageEntry], olat: bool, file: Path) -> list[Condi
         ref = conditions[0]
         for c in conditions[1:]:
             if [g.key for g in c.groups] != [g.key for g in ref.groups]:
-                raise _err(f"light {c.light} has polarizations {[g.key for g in c.groups]}, expected "
+                raise manifest_error(f"light {c.light} has polarizations {[g.key for g in c.groups]}, expected "
                            f"{[g.key for g in ref.groups]} like light {ref.light}: every LED of an OLAT capture needs "
                            "the same polarizations", file, f"{c.entries[0].field}.polarization")
     if len({c.mode == "none" for c in conditions}) > 1:
         c = next(c for c in conditions if c.mode == "none")
-        raise _err("some conditions are unpolarized (\"none\") and others polarized: expected one kind for the "
+        raise manifest_error("some conditions are unpolarized (\"none\") and others polarized: expected one kind for the "
                    "whole capture", file, f"{c.entries[0].field}.polarization")
     return conditions
 
@@ -602,12 +539,12 @@ def _dark_frames(spec, entries: list[ImageEntry], file: Path, root: Path, check_
             try:
                 key = k if k in POLARIZATIONS else polarization_key(float(k))
             except ValueError:
-                raise _err(f"expected a polarization key (\"cross\", \"parallel\", \"none\" or an angle), got {k!r}",
+                raise manifest_error(f"expected a polarization key (\"cross\", \"parallel\", \"none\" or an angle), got {k!r}",
                            file, f"dark.{k}") from None
             dark[key] = _resolve(root, rel, file, f"dark.{k}", must_exist=check_files)
         for e in entries:
             if not any(k in dark for k in _dark_keys(e.polarization)):
-                raise _err(f"no dark frame for polarization {polarization_key(e.polarization)!r} "
+                raise manifest_error(f"no dark frame for polarization {polarization_key(e.polarization)!r} "
                            f"(used by {e.field}); expected keys {sorted(dark)} to cover every polarization",
                            file, "dark")
     return dark
@@ -634,26 +571,6 @@ def _manifest_warnings(camera, setup: str, coverage: float | None, lights: LEDEm
     return warnings
 
 
-def check_schema(data: Any, file: str | Path = "capture.json") -> None:
-    """Structural checks of a parsed capture.json: a JSON object, ``format``, the published JSON Schema.
-
-    Raises:
-        CaptureError: naming ``file``, the JSON path and the expectation.
-    """
-    if not isinstance(data, dict):
-        raise _err(f"expected a JSON object at the top level, got {type(data).__name__}", file, "$")
-    if "format" in data and data["format"] != FORMAT:
-        raise _err(f"expected the string \"{FORMAT}\", got {_short(data['format'])}", file, "format")
-    errors = sorted(_validator().iter_errors(data), key=lambda e: (len(list(e.absolute_path)), list(map(str, e.absolute_path))))
-    if errors:
-        import jsonschema
-
-        best = jsonschema.exceptions.best_match(errors)
-        # prefer the deepest precise error below a oneOf at the image level (e.g. a bad polarization)
-        fld, msg = _schema_error_message(best)
-        raise _err(msg, file, fld)
-
-
 def _parse_manifest(data: Any, file: Path, root: Path, check_files: bool) -> Capture:
     check_schema(data, file)
     setup = data["setup"]
@@ -677,7 +594,7 @@ def _parse_manifest(data: Any, file: Path, root: Path, check_files: bool) -> Cap
     olat = bool(olat_entries)
     if olat and len(olat_entries) != len(entries):
         first = next(e for e in entries if e.pattern is not None)
-        raise _err("capture mixes one-light-at-a-time (light) entries with pattern entries: expected one kind only",
+        raise manifest_error("capture mixes one-light-at-a-time (light) entries with pattern entries: expected one kind only",
                    file, f"{first.field}.pattern")
 
     conditions = _conditions(entries, olat, file)
@@ -702,43 +619,6 @@ def load_capture(path: str | Path, *, check_files: bool = True) -> Capture:
     """
     data, p = read_manifest(path)
     return parse_manifest(data, file=p, root=p.parent, check_files=check_files)
-
-
-def read_manifest(path: str | Path) -> tuple[Any, Path]:
-    """The parsed JSON of ``capture.json`` (``path`` is the file or its folder) and the file's path.
-
-    Only the JSON is read (no schema or semantic checks: :func:`check_schema`, :func:`parse_manifest`);
-    needs neither torch nor jsonschema.
-
-    Raises:
-        CaptureError: missing, unreadable, oversized, non-UTF-8 or malformed JSON (NaN/Infinity refused).
-    """
-    p = Path(path)
-    if p.is_dir():
-        p = p / "capture.json"
-    if not p.is_file():
-        raise _err("capture manifest not found (expected a folder holding capture.json, or the file itself)", p)
-    try:
-        raw = p.read_bytes()
-    except OSError as e:
-        raise _err(f"cannot read the manifest ({e.strerror or e})", p) from None
-    if len(raw) > _MAX_JSON_BYTES:
-        raise _err(f"manifest is larger than {_MAX_JSON_BYTES >> 20} MiB", p)
-    try:
-        data = json.loads(raw.decode("utf-8-sig"), parse_constant=_reject_constant)
-    except UnicodeDecodeError as e:
-        raise _err(f"not UTF-8 text ({e.reason} at byte {e.start})", p) from None
-    except json.JSONDecodeError as e:
-        raise _err(f"malformed JSON at line {e.lineno} column {e.colno}: {e.msg}", p) from None
-    except RecursionError:
-        raise _err("malformed JSON: nesting too deep", p) from None
-    except ValueError as e:
-        raise _err(f"malformed JSON: {e}", p) from None
-    return data, p
-
-
-def _reject_constant(name: str):
-    raise ValueError(f"{name} is not valid JSON (numbers must be finite)")
 
 
 def __getattr__(name: str):

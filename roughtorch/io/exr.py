@@ -24,74 +24,30 @@ file that is renamed over ``path`` when complete, so an error never leaves a tru
 """
 from __future__ import annotations
 
-import ctypes
 import os
-import tempfile
-import threading
 from collections.abc import Sequence
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import ShapeError
-from .atomic import atomic_file
-from .images import Image, _check_file, _fail, _one_line, select_channels
+from .common import (
+    Image,
+    atomic_file,
+    captured_output,
+    check_file,
+    image_error,
+    library_reason,
+    one_line,
+    read_bytes,
+    select_channels,
+)
 
-__all__ = ["read_exr", "write_exr", "set_exr_threads"]
+__all__ = ["EXR_EXTENSIONS", "read_exr", "write_exr", "set_exr_threads"]
+
+EXR_EXTENSIONS = frozenset({".exr"})
 
 _EXR_MAGIC = b"\x76\x2f\x31\x01"
-_FD_LOCK = threading.Lock()
-
-
-@contextmanager
-def _captured_output():
-    """Redirect the process's stdout/stderr file descriptors into a buffer while OpenEXR runs.
-
-    Yields a list that receives the captured text (one string) on exit.
-    """
-    import sys
-
-    out: list[str] = []
-    with _FD_LOCK:
-        for s in (sys.stdout, sys.stderr):
-            try:
-                s.flush()
-            except Exception:  # a closed or replaced stream: nothing to flush
-                pass
-        try:
-            saved = [os.dup(1), os.dup(2)]
-        except OSError:  # no usable descriptors (embedded interpreter): run without capturing
-            yield out
-            return
-        with tempfile.TemporaryFile(mode="w+b") as sink:
-            try:
-                os.dup2(sink.fileno(), 1)
-                os.dup2(sink.fileno(), 2)
-                yield out
-            finally:
-                try:
-                    ctypes.CDLL(None).fflush(None)
-                except Exception:  # libc not reachable: buffered C output may appear later
-                    pass
-                os.dup2(saved[0], 1)
-                os.dup2(saved[1], 2)
-                os.close(saved[0])
-                os.close(saved[1])
-                sink.seek(0)
-                out.append(sink.read().decode("utf-8", "replace"))
-
-
-def _library_reason(text: str, path: Path) -> str:
-    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
-    if not lines:
-        return ""
-    reason = lines[-1]
-    for ln in lines:
-        if "EXR_ERR" in ln:
-            reason = ln
-            break
-    return _one_line(reason.replace(str(path), "").lstrip(": "))
 
 
 def set_exr_threads(threads: int) -> None:
@@ -105,27 +61,17 @@ def set_exr_threads(threads: int) -> None:
     OpenEXR.set_global_thread_count(max(0, int(threads)))
 
 
-def read_exr(path: str | os.PathLike, *, channels: Sequence[str] | None = None,
-             field: str | None = None) -> Image:
-    """Read an OpenEXR file as a float32 ``(C, H, W)`` :class:`Image` covering the display window.
+def _open_part0(p: Path, field: str | None, warnings: list[str]) -> tuple[dict, dict, dict]:
+    """``(header, pixels, sampling)`` of the file's first part, the binding's diagnostics captured.
 
-    Default channels: R,G,B if present, else X,Y,Z, else Y; ``channels=`` picks named channels explicitly.
-    ``Image.saturation`` is None (float data has no maximum code value).
+    ``pixels`` maps each channel name to its ``(data-window H, W)`` array, ``sampling`` to its
+    ``(xSampling, ySampling)``.  The binding prints and returns no parts on a truncated or corrupt file (module
+    docstring): that, and any exception of the binding, becomes :class:`ImageReadError` with the library's reason.
     """
     import OpenEXR
 
-    p = Path(path)
-    _check_file(p, field)
     try:
-        with open(p, "rb") as fh:
-            head = fh.read(4)
-    except OSError as e:
-        raise _fail(p, f"cannot read image file ({e.strerror or e})", field) from None
-    if head != _EXR_MAGIC:
-        raise _fail(p, "not an OpenEXR file (missing EXR magic number)", field)
-    warnings: list[str] = []
-    try:
-        with _captured_output() as captured:
+        with captured_output() as captured:
             try:
                 f = OpenEXR.File(str(p), separate_channels=True)
                 nparts = len(f.parts)
@@ -139,75 +85,107 @@ def read_exr(path: str | os.PathLike, *, channels: Sequence[str] | None = None,
                 error = e
                 nparts = 0
     except OSError as e:
-        raise _fail(p, f"cannot read image file ({e})", field) from None
-    reason = _library_reason(captured[0] if captured else "", p)
+        raise image_error(p, f"cannot read image file ({e})", field) from None
+    reason = library_reason(captured[0] if captured else "", p)
     if error is not None:
-        msg = reason or _one_line(f"{type(error).__name__}: {error}")
-        raise _fail(p, f"corrupt or truncated OpenEXR file ({msg})", field)
+        msg = reason or one_line(f"{type(error).__name__}: {error}")
+        raise image_error(p, f"corrupt or truncated OpenEXR file ({msg})", field)
     if nparts == 0:
-        raise _fail(p, f"corrupt or truncated OpenEXR file ({reason or 'no readable part'})", field)
+        raise image_error(p, f"corrupt or truncated OpenEXR file ({reason or 'no readable part'})", field)
     if nparts > 1:
         warnings.append(f"{p.name}: multi-part EXR with {nparts} parts, read part 0 only")
-    storage = header.get("type")
-    if storage is not None and "deep" in str(storage).lower():
-        raise _fail(p, "unsupported OpenEXR: deep images are not read", field)
-    names = list(pix)
-    full = [n for n in names if sampling[n] == (1, 1)]
-    sel = select_channels(full if channels is None else names, channels, p, field)
-    for n in sel:
-        if sampling[n] != (1, 1):
-            raise _fail(p, f"channel {n} is sub-sampled {sampling[n]}; only full-resolution channels are read",
-                        field)
+    return header, pix, sampling
+
+
+def _windows(header: dict, p: Path, field: str | None) -> tuple[tuple[int, int, int, int], tuple[int, int, int, int]]:
+    """The data and display windows ``(x0, y0, x1, y1)`` (inclusive pixel bounds); refused when empty."""
     try:
         (dx0, dy0), (dx1, dy1) = (tuple(int(v) for v in c) for c in header["dataWindow"])
         (wx0, wy0), (wx1, wy1) = (tuple(int(v) for v in c) for c in header["displayWindow"])
     except Exception:
-        raise _fail(p, "corrupt OpenEXR header: dataWindow/displayWindow missing or malformed", field) from None
-    dh, dw = dy1 - dy0 + 1, dx1 - dx0 + 1
-    hh, ww = wy1 - wy0 + 1, wx1 - wx0 + 1
-    if dh <= 0 or dw <= 0 or hh <= 0 or ww <= 0:
-        raise _fail(p, f"corrupt OpenEXR header: empty data or display window {header['dataWindow']}", field)
+        raise image_error(p, "corrupt OpenEXR header: dataWindow/displayWindow missing or malformed", field) from None
+    if dy1 < dy0 or dx1 < dx0 or wy1 < wy0 or wx1 < wx0:
+        raise image_error(p, f"corrupt OpenEXR header: empty data or display window {header['dataWindow']}", field)
+    return (dx0, dy0, dx1, dy1), (wx0, wy0, wx1, wy1)
+
+
+def _channel_arrays(pix: dict, sel: tuple[str, ...], shape: tuple[int, int], p: Path, field: str | None,
+                    warnings: list[str]) -> list[np.ndarray]:
+    """The selected channels' arrays, each checked to be ``shape`` (the data window's ``(H, W)``)."""
     arrays = []
-    dtypes = set()
     for n in sel:
         a = pix[n]
-        if a is None or not isinstance(a, np.ndarray) or a.shape != (dh, dw):
+        if a is None or not isinstance(a, np.ndarray) or a.shape != shape:
             got = None if a is None else getattr(a, "shape", None)
-            raise _fail(p, f"corrupt OpenEXR: channel {n} has shape {got}, data window is {dh}x{dw}", field)
-        dtypes.add(a.dtype)
+            raise image_error(p, f"corrupt OpenEXR: channel {n} has shape {got}, data window is "
+                                 f"{shape[0]}x{shape[1]}", field)
         arrays.append(a)
-    if any(d.kind == "u" for d in dtypes) and any(int(a.max(initial=0)) > (1 << 24) for a in arrays
-                                                  if a.dtype.kind == "u"):
+    if any(a.dtype.kind == "u" and int(a.max(initial=0)) > (1 << 24) for a in arrays):
         warnings.append(f"{p.name}: uint channel values above 2**24 lose precision as float32")
-    if (dx0, dy0, dx1, dy1) == (wx0, wy0, wx1, wy1):  # the common case: one converting copy per channel
-        data = np.empty((len(sel), hh, ww), dtype=np.float32)
+    return arrays
+
+
+def _on_display_window(arrays: list[np.ndarray], data_win, display_win, name: str,
+                       warnings: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """float32 ``(C, H, W)`` on the display window and its ``valid`` mask (module docstring): data-window pixels
+    at their display position, 0 and not valid elsewhere, data outside the display window cropped."""
+    dx0, dy0, dx1, dy1 = data_win
+    wx0, wy0, wx1, wy1 = display_win
+    hh, ww = wy1 - wy0 + 1, wx1 - wx0 + 1
+    if data_win == display_win:  # the common case: one converting copy per channel
+        data = np.empty((len(arrays), hh, ww), dtype=np.float32)
         for i, a in enumerate(arrays):
             data[i] = a
-        widest = max(dtypes, key=lambda d: d.itemsize)
-        return Image(data=data, channels=sel, path=str(p), bit_depth=widest.itemsize * 8,
-                     dtype_on_disk={"float16": "float16", "float32": "float32", "uint32": "uint32"}.get(widest.name, widest.name),
-                     saturation=None, warnings=warnings, valid=np.ones((hh, ww), dtype=bool))
-    data = np.zeros((len(sel), hh, ww), dtype=np.float32)
+        return data, np.ones((hh, ww), dtype=bool)
+    data = np.zeros((len(arrays), hh, ww), dtype=np.float32)
     valid = np.zeros((hh, ww), dtype=bool)
     # Intersection of data and display windows, in display-window pixel coordinates.
     x0, x1 = max(dx0, wx0), min(dx1, wx1)
     y0, y1 = max(dy0, wy0), min(dy1, wy1)
     if x0 > x1 or y0 > y1:
-        warnings.append(f"{p.name}: data window {(dx0, dy0, dx1, dy1)} lies outside the display window "
-                        f"{(wx0, wy0, wx1, wy1)}; the image holds no data")
-    else:
-        if (x0, y0, x1, y1) != (dx0, dy0, dx1, dy1):
-            warnings.append(f"{p.name}: data window {(dx0, dy0, dx1, dy1)} extends beyond the display window "
-                            f"{(wx0, wy0, wx1, wy1)}; cropped to it")
-        if (dx0, dy0, dx1, dy1) != (wx0, wy0, wx1, wy1):
-            warnings.append(f"{p.name}: data window {(dx0, dy0, dx1, dy1)} inside display window "
-                            f"{(wx0, wy0, wx1, wy1)}; pixels outside the data window are 0 and not valid")
-        for i, a in enumerate(arrays):
-            data[i, y0 - wy0:y1 - wy0 + 1, x0 - wx0:x1 - wx0 + 1] = a[y0 - dy0:y1 - dy0 + 1, x0 - dx0:x1 - dx0 + 1]
-        valid[y0 - wy0:y1 - wy0 + 1, x0 - wx0:x1 - wx0 + 1] = True
-    widest = max(dtypes, key=lambda d: d.itemsize)
-    dtype_name = {"float16": "float16", "float32": "float32", "uint32": "uint32"}.get(widest.name, widest.name)
-    return Image(data=data, channels=sel, path=str(p), bit_depth=widest.itemsize * 8, dtype_on_disk=dtype_name,
+        warnings.append(f"{name}: data window {data_win} lies outside the display window {display_win}; "
+                        "the image holds no data")
+        return data, valid
+    if (x0, y0, x1, y1) != data_win:
+        warnings.append(f"{name}: data window {data_win} extends beyond the display window {display_win}; "
+                        "cropped to it")
+    warnings.append(f"{name}: data window {data_win} inside display window {display_win}; pixels outside the "
+                    "data window are 0 and not valid")
+    for i, a in enumerate(arrays):
+        data[i, y0 - wy0:y1 - wy0 + 1, x0 - wx0:x1 - wx0 + 1] = a[y0 - dy0:y1 - dy0 + 1, x0 - dx0:x1 - dx0 + 1]
+    valid[y0 - wy0:y1 - wy0 + 1, x0 - wx0:x1 - wx0 + 1] = True
+    return data, valid
+
+
+def read_exr(path: str | os.PathLike, *, channels: Sequence[str] | None = None,
+             field: str | None = None) -> Image:
+    """Read an OpenEXR file as a float32 ``(C, H, W)`` :class:`Image` covering the display window.
+
+    Default channels: R,G,B if present, else X,Y,Z, else Y; ``channels=`` picks named channels explicitly.
+    ``Image.saturation`` is None (float data has no maximum code value).
+    """
+    p = Path(path)
+    check_file(p, field)
+    if read_bytes(p, field, 4) != _EXR_MAGIC:
+        raise image_error(p, "not an OpenEXR file (missing EXR magic number)", field)
+    warnings: list[str] = []
+    header, pix, sampling = _open_part0(p, field, warnings)
+    storage = header.get("type")
+    if storage is not None and "deep" in str(storage).lower():
+        raise image_error(p, "unsupported OpenEXR: deep images are not read", field)
+    names = list(pix)
+    full = [n for n in names if sampling[n] == (1, 1)]
+    sel = select_channels(full if channels is None else names, channels, p, field)
+    for n in sel:
+        if sampling[n] != (1, 1):
+            raise image_error(p, f"channel {n} is sub-sampled {sampling[n]}; only full-resolution channels are "
+                                 "read", field)
+    data_win, display_win = _windows(header, p, field)
+    shape = (data_win[3] - data_win[1] + 1, data_win[2] - data_win[0] + 1)
+    arrays = _channel_arrays(pix, sel, shape, p, field, warnings)
+    data, valid = _on_display_window(arrays, data_win, display_win, p.name, warnings)
+    widest = max((a.dtype for a in arrays), key=lambda d: d.itemsize)
+    return Image(data=data, channels=sel, path=str(p), bit_depth=widest.itemsize * 8, dtype_on_disk=widest.name,
                  saturation=None, warnings=warnings, valid=valid)
 
 

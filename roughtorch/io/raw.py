@@ -60,8 +60,8 @@ from torch import nn
 
 from .._checks import check_floating, check_shape, validate_choice
 from ..errors import ChoiceError, ImageReadError, ShapeError
-from .images import Image, select_channels
-from .rawfile import _COLOUR_INDEX, MIN_BITS_PER_SITE, RawMosaic, linearize, read_raw  # noqa: F401 (re-exported)
+from .common import Image, select_channels
+from .rawfile import MIN_BITS_PER_SITE, RawMosaic, linearize, read_raw  # noqa: F401 (re-exported)
 
 __all__ = [
     "RawMosaic",

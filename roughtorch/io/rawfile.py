@@ -19,10 +19,23 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ImageReadError
-from .exr import _captured_output, _library_reason
-from .images import MAX_PIXELS, _check_file, _fail, _one_line
+from .common import (
+    MAX_PIXELS,
+    captured_output,
+    check_file,
+    image_error,
+    library_reason,
+    one_line,
+)
 
-__all__ = ["RawMosaic", "read_raw", "linearize", "MIN_BITS_PER_SITE"]
+__all__ = ["RAW_EXTENSIONS", "RawMosaic", "read_raw", "linearize", "MIN_BITS_PER_SITE"]
+
+#: Camera RAW extensions handed to rawpy (DNG included; a DNG is a TIFF but holds a CFA mosaic).
+RAW_EXTENSIONS = frozenset({
+    ".dng", ".kdc", ".dcr", ".cr2", ".cr3", ".crw", ".nef", ".nrw", ".arw", ".srf", ".sr2", ".raf",
+    ".orf", ".rw2", ".pef", ".ptx", ".srw", ".3fr", ".fff", ".iiq", ".erf", ".mef", ".mos", ".mrw",
+    ".x3f", ".raw", ".rwl", ".k25", ".dc2",
+})
 
 _COLOUR_INDEX = {"R": 0, "G": 1, "B": 2}
 
@@ -151,14 +164,14 @@ def _rawpy_fields(rawpy, p: Path, field: str | None = None) -> dict:
         desc = r.color_desc.decode("ascii", "replace")
         kind = getattr(r.raw_type, "name", str(r.raw_type))
         if r.raw_type != rawpy.RawType.Flat:
-            raise _fail(p, f"unsupported RAW: not a colour-filter-array mosaic (rawpy raw type {kind}: "
+            raise image_error(p, f"unsupported RAW: not a colour-filter-array mosaic (rawpy raw type {kind}: "
                            "demosaiced or linear data, a film scanner or a Foveon sensor)", field)
         npix = int(r.sizes.raw_height) * int(r.sizes.raw_width)
         if npix > MAX_PIXELS:
-            raise _fail(p, f"unsupported RAW: {npix} pixels exceed the limit of {MAX_PIXELS}", field)
+            raise image_error(p, f"unsupported RAW: {npix} pixels exceed the limit of {MAX_PIXELS}", field)
         size = p.stat().st_size
         if 8 * size < MIN_BITS_PER_SITE * npix:
-            raise _fail(p, f"truncated or header-only RAW: {size} bytes cannot hold a {r.sizes.raw_width}x"
+            raise image_error(p, f"truncated or header-only RAW: {size} bytes cannot hold a {r.sizes.raw_width}x"
                            f"{r.sizes.raw_height} frame ({8 * size / max(npix, 1):.3g} bit/site, expected at "
                            f"least {MIN_BITS_PER_SITE:g})", field)
         pattern = None if r.raw_pattern is None else np.array(r.raw_pattern, dtype=np.int64)
@@ -194,7 +207,7 @@ def _white_level(p: Path, white: float, curve_max: float | None, black: np.ndarr
                         f"{white:g}: white level clipped to {curve_max:g}")
         white = curve_max
     if not np.isfinite(white) or white <= black.max():
-        raise _fail(p, f"corrupt RAW: white level {white} not above black levels {black.ravel().tolist()}", field)
+        raise image_error(p, f"corrupt RAW: white level {white} not above black levels {black.ravel().tolist()}", field)
     return white
 
 
@@ -203,10 +216,10 @@ def _check_codes(p: Path, mosaic: np.ndarray, file_white: float, field: str | No
     returns for a truncated file: uninitialised memory)."""
     top = int(mosaic.max())
     if top == 0:
-        raise _fail(p, "truncated or corrupt RAW: every site of the mosaic is 0", field)
+        raise image_error(p, "truncated or corrupt RAW: every site of the mosaic is 0", field)
     cap = 2 ** max(1, int(np.ceil(np.log2(file_white + 1)))) - 1
     if top > cap:
-        raise _fail(p, f"truncated or corrupt RAW: mosaic holds code {top}, beyond the {cap} that white level "
+        raise image_error(p, f"truncated or corrupt RAW: mosaic holds code {top}, beyond the {cap} that white level "
                        f"{file_white:g} allows", field)
 
 
@@ -232,9 +245,9 @@ def read_raw(path: str | os.PathLike, *, field: str | None = None) -> RawMosaic:
     import rawpy
 
     p = Path(path)
-    _check_file(p, field)
+    check_file(p, field)
     error: Exception | None = None
-    with _captured_output() as captured:  # LibRaw prints diagnostics such as "Unexpected end of file"
+    with captured_output() as captured:  # LibRaw prints diagnostics such as "Unexpected end of file"
         try:
             result = _rawpy_fields(rawpy, p, field)
         except ImageReadError:
@@ -244,24 +257,24 @@ def read_raw(path: str | os.PathLike, *, field: str | None = None) -> RawMosaic:
     if error is not None:
         e = error
         if isinstance(e, MemoryError):
-            raise _fail(p, "not enough memory to decode the RAW file (corrupt size fields?)", field) from None
-        msg = _one_line(e).strip("b'\"")
-        said = _library_reason(captured[0] if captured else "", p)
+            raise image_error(p, "not enough memory to decode the RAW file (corrupt size fields?)", field) from None
+        msg = one_line(e).strip("b'\"")
+        said = library_reason(captured[0] if captured else "", p)
         if said:
             msg = f"{msg}; LibRaw: {said}"
-        raise _fail(p, f"cannot decode camera RAW file with rawpy/LibRaw ({type(e).__name__}: {msg})",
+        raise image_error(p, f"cannot decode camera RAW file with rawpy/LibRaw ({type(e).__name__}: {msg})",
                     field) from None
     desc, pattern, mosaic_u, colours = result["desc"], result["pattern"], result["mosaic"], result["colours"]
     blpc, white, mat, flip = result["black"], result["white"], result["matrix"], result["flip"]
     if mosaic_u is None or mosaic_u.ndim != 2 or pattern is None or colours is None:
-        raise _fail(p, "unsupported RAW: not a colour-filter-array mosaic (linear or Foveon data?)", field)
+        raise image_error(p, "unsupported RAW: not a colour-filter-array mosaic (linear or Foveon data?)", field)
     if pattern.shape != (2, 2) or mosaic_u.shape[0] < 2 or mosaic_u.shape[1] < 2:
-        raise _fail(p, f"unsupported RAW: CFA pattern of shape {pattern.shape}; only 2x2 (Bayer) CFAs are "
+        raise image_error(p, f"unsupported RAW: CFA pattern of shape {pattern.shape}; only 2x2 (Bayer) CFAs are "
                        "read", field)
     letters = [[desc[int(c)] if 0 <= int(c) < len(desc) else "?" for c in row] for row in colours]
     if any(ch not in _COLOUR_INDEX for row in letters for ch in row) or \
             {ch for row in letters for ch in row} != {"R", "G", "B"}:
-        raise _fail(p, f"unsupported RAW: CFA colours {letters} (colour_desc {desc!r}); expected a 2x2 "
+        raise image_error(p, f"unsupported RAW: CFA colours {letters} (colour_desc {desc!r}); expected a 2x2 "
                        "R/G/B pattern", field)
     cfa = np.array([[_COLOUR_INDEX[ch] for ch in row] for row in letters], dtype=np.int64)
     if len(blpc) < 4:

@@ -38,7 +38,7 @@ from ..errors import RoughtorchError
 from ..estimator import MAP_CHANNELS
 from ..io.atomic import atomic_write
 from ..io.exr import write_exr
-from ..io.images import write_png, write_png16
+from ..io.png import write_png, write_png16
 from ..patterns import ConeEmitter, LEDEmitter
 from .reflectance import as_map
 from .simulator import SimResult

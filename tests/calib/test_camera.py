@@ -27,7 +27,7 @@ from roughtorch.calib.camera import (
 from roughtorch.calib.opencv_storage import read_opencv_storage
 from roughtorch.cli import main
 from roughtorch.errors import CalibrationError, CaptureError
-from roughtorch.io.images import write_png16
+from roughtorch.io.png import write_png16
 
 from ..projection_reference import opencv_project, points_in_view, rotation_exp
 

@@ -19,7 +19,7 @@ from roughtorch.calib.structured_light import (
 )
 from roughtorch.calib.synthetic import render_ball_photo, render_emitter_reflection, render_led_photo
 from roughtorch.cli import main
-from roughtorch.io.images import write_png16
+from roughtorch.io.png import write_png16
 
 YAML = """%YAML:1.0
 ---

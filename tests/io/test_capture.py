@@ -12,15 +12,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from roughtorch.errors import CaptureError, RoughtorchError
-from roughtorch.io.capture import (
-    FORMAT,
-    capture_schema,
-    json_path,
-    load_capture,
-    parse_manifest,
-    load_led_emitter,
-    schema_path,
-)
+from roughtorch.io.capture import load_capture, load_led_emitter, parse_manifest
+from roughtorch.io.manifest import FORMAT, capture_schema, json_path, schema_path
 from roughtorch.patterns import LIMITED_7, SH_9, preset
 
 from ..capture_factory import write_capture

@@ -31,7 +31,7 @@ import numpy as np
 from ..errors import CaptureError
 from .atomic import atomic_directory
 from .exr import write_exr
-from .images import write_png
+from .png import write_png
 
 __all__ = ["available_cores", "check_output_dir", "write_outputs", "previews", "colormap_viridis", "PREVIEW_MAX"]
 

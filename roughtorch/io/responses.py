@@ -42,10 +42,11 @@ from ..errors import CaptureError
 from ..patterns import PatternSet
 from ..separation import PolarizerSeriesFit, separate_max_min
 from .capture import Capture, Condition, ImageEntry
-from .images import Image, read_image
+from .common import Image
+from .images import read_image
 from .mask import read_mask
 
-__all__ = ["Responses", "load_responses", "read_mask", "SERIES_METHODS"]
+__all__ = ["Responses", "load_responses", "SERIES_METHODS"]
 
 SERIES_METHODS = ("lstsq", "max_min")
 _ROWS = 256  # row chunk for per-pixel separation (bounded temporaries)
@@ -249,6 +250,85 @@ def _series(merged: list[np.ndarray], angles: list[float], series: str, residual
     return spec, diff
 
 
+class _Tally:
+    """What every merged group adds to the whole capture: the invalid pixels and the largest valid value."""
+
+    def __init__(self, shape: tuple[int, int], mask: np.ndarray | None) -> None:
+        self.mask = mask
+        self.invalid = np.zeros(shape, bool)
+        self.peak = -np.inf
+
+    def add(self, x: np.ndarray, bad: np.ndarray) -> None:
+        """Count one merged group ``x`` ``(C, H, W)`` with its invalid pixels ``bad`` ``(H, W)``."""
+        self.invalid |= bad
+        self.peak = max(self.peak, self._peak(x, bad))
+
+    def _peak(self, x: np.ndarray, bad: np.ndarray) -> float:
+        """Largest value over valid (object) pixels: one reduction over channels, no gathered copy."""
+        sel = ~bad if self.mask is None else (~bad & self.mask)
+        if not sel.any():
+            return -np.inf
+        top = x.max(axis=0) if x.shape[0] > 1 else x[0]
+        return float(np.max(top, where=sel, initial=-np.inf))
+
+
+def _zeros(P: int, C: int, H: int, W: int, with_diffuse: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    """Zeroed float32 ``(P, C, H, W)`` specular (and diffuse) responses."""
+    s = np.zeros((P, C, H, W), np.float32)
+    d = np.zeros((P, C, H, W), np.float32) if with_diffuse else None
+    return s, d
+
+
+def _pattern_responses(capture: Capture, patterns: PatternSet, reader: _Reader, tally: _Tally, series: str,
+                       residual: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+    """Pattern captures: each condition's groups merged and separated into its row of the responses."""
+    P, H, W = len(patterns), capture.height, capture.width
+    specular = diffuse = None
+    for p, cond in enumerate(capture.conditions):
+        merged = []
+        for g in cond.groups:
+            x, bad = reader.merged(g.entries)
+            tally.add(x, bad)
+            merged.append(x)
+        if specular is None:
+            specular, diffuse = _zeros(P, merged[0].shape[0], H, W, cond.mode != "none")
+        _separate(cond, merged, series, residual, specular[p], None if diffuse is None else diffuse[p])
+        del merged
+    return specular, diffuse
+
+
+def _olat_responses(capture: Capture, patterns: PatternSet, reader: _Reader, tally: _Tally, series: str,
+                    residual: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+    """OLAT captures: every LED's merged groups streamed into the synthesized ``patterns`` (module docstring,
+    step 6), then separated once per pattern."""
+    P = len(patterns)
+    drive = capture.lights.drive(patterns).to(torch.float32).numpy()  # (P, N)
+    acc: dict[str, np.ndarray] = {}
+    for cond in capture.conditions:
+        for g in cond.groups:
+            x, bad = reader.merged(g.entries)
+            tally.add(x, bad)
+            if g.key not in acc:
+                acc[g.key] = np.zeros((P,) + x.shape, np.float32)
+            a = acc[g.key]
+            for q in range(P):  # a += drive[:, i] x, one pattern at a time (no (P, C, H, W) temporary)
+                a[q] += drive[q, cond.light] * x
+            del x
+    cond0 = capture.conditions[0]  # every LED has the same polarizations (manifest check)
+    keys = [g.key for g in cond0.groups]
+    if cond0.mode == "none":
+        return acc[keys[0]], None
+    if cond0.mode == "pair":  # separate in place: no second copy of the responses
+        specular, diffuse = acc[keys[0]], acc[keys[1]]
+        specular -= diffuse
+        diffuse *= np.float32(2)
+        return specular, diffuse
+    specular, diffuse = _zeros(P, next(iter(acc.values())).shape[1], capture.height, capture.width, True)
+    for p in range(P):
+        _separate(cond0, [acc[k][p] for k in keys], series, residual, specular[p], diffuse[p])
+    return specular, diffuse
+
+
 def load_responses(capture: Capture, *, series: str = "lstsq",
                    progress: Callable[[int], None] | None = None) -> Responses:
     """Decode every image of ``capture`` and build the responses (module docstring).
@@ -266,77 +346,24 @@ def load_responses(capture: Capture, *, series: str = "lstsq",
     H, W = capture.height, capture.width
     reader = _Reader(capture, progress)
     mask = read_mask(capture)
-    patterns = capture.pattern_set
-    P = len(patterns)
     has_series = any(c.mode == "series" for c in capture.conditions)
     residual = np.zeros((H, W), np.float32) if has_series and series == "lstsq" else None
-    invalid = np.zeros((H, W), bool)
-    peak = -np.inf
-    specular = diffuse = None
-
-    def alloc(C: int, with_diffuse: bool):
-        s = np.zeros((P, C, H, W), np.float32)
-        d = np.zeros((P, C, H, W), np.float32) if with_diffuse else None
-        return s, d
-
-    def track_peak(x: np.ndarray, bad: np.ndarray) -> float:
-        """Largest value over valid (object) pixels: one reduction over channels, no gathered copy."""
-        sel = ~bad if mask is None else (~bad & mask)
-        if not sel.any():
-            return -np.inf
-        top = x.max(axis=0) if x.shape[0] > 1 else x[0]
-        return float(np.max(top, where=sel, initial=-np.inf))
-
-    if not capture.olat:
-        for p, cond in enumerate(capture.conditions):
-            merged = []
-            for g in cond.groups:
-                x, bad = reader.merged(g.entries)
-                invalid |= bad
-                peak = max(peak, track_peak(x, bad))
-                merged.append(x)
-            if specular is None:
-                specular, diffuse = alloc(merged[0].shape[0], cond.mode != "none")
-            _separate(cond, merged, series, residual, specular[p], None if diffuse is None else diffuse[p])
-            del merged
-    else:
-        drive = capture.lights.drive(patterns).to(torch.float32).numpy()  # (P, N)
-        acc: dict[str, np.ndarray] = {}
-        for cond in capture.conditions:
-            for g in cond.groups:
-                x, bad = reader.merged(g.entries)
-                invalid |= bad
-                peak = max(peak, track_peak(x, bad))
-                if g.key not in acc:
-                    acc[g.key] = np.zeros((P,) + x.shape, np.float32)
-                a = acc[g.key]
-                for q in range(P):  # a += drive[:, i] x, one pattern at a time (no (P, C, H, W) temporary)
-                    a[q] += drive[q, cond.light] * x
-                del x
-        cond0 = capture.conditions[0]  # every LED has the same polarizations (manifest check)
-        keys = [g.key for g in cond0.groups]
-        if cond0.mode == "none":
-            specular, diffuse = acc[keys[0]], None
-        elif cond0.mode == "pair":  # separate in place: no second copy of the responses
-            specular, diffuse = acc[keys[0]], acc[keys[1]]
-            specular -= diffuse
-            diffuse *= np.float32(2)
-        else:
-            specular, diffuse = alloc(next(iter(acc.values())).shape[1], True)
-            for p in range(P):
-                _separate(cond0, [acc[k][p] for k in keys], series, residual, specular[p], diffuse[p])
-        del acc
-    if not np.isfinite(peak) or peak <= 0:
+    tally = _Tally((H, W), mask)
+    patterns = capture.pattern_set
+    build = _olat_responses if capture.olat else _pattern_responses
+    specular, diffuse = build(capture, patterns, reader, tally, series, residual)
+    if not np.isfinite(tally.peak) or tally.peak <= 0:
         raise CaptureError(
             "every image is dark (no positive value" + (" inside the mask" if mask is not None else "")
             + " after exposure normalisation and dark subtraction): nothing to fit", file=str(capture.path),
             field="images")
+    invalid = tally.invalid
     if invalid.any():
         specular[:, :, invalid] = np.nan
         if diffuse is not None:
             diffuse[:, :, invalid] = np.nan
     return Responses(
-        specular=specular, diffuse=diffuse, patterns=patterns, channels=reader.channels or ("Y",), mask=mask,
-        invalid=invalid, counts={k: v for k, v in reader.counts.items() if v}, warnings=reader.warnings,
+        specular=specular, diffuse=diffuse, patterns=patterns, channels=reader.channels or ("Y",),
+        mask=mask, invalid=invalid, counts={k: v for k, v in reader.counts.items() if v}, warnings=reader.warnings,
         residual=residual,
     )
