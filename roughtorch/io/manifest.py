@@ -88,7 +88,13 @@ def _schema_error_message(err) -> tuple[str, str]:
 
 
 def manifest_error(msg: str, file, fld: str | None = None) -> CaptureError:
-    """The :class:`~roughtorch.errors.CaptureError` (not raised) naming ``file``, the JSON path ``fld`` and ``msg`` on one line."""
+    """The :class:`~roughtorch.errors.CaptureError` (not raised) naming ``file``, the JSON path ``fld`` and ``msg``
+    (on one line).
+
+    Example:
+        >>> str(manifest_error("expected a positive finite exposure,\\n got -1", "capture.json", "images[3].exposure"))
+        'capture.json: images[3].exposure: expected a positive finite exposure, got -1'
+    """
     return CaptureError(" ".join(str(msg).split()), file=str(file), field=fld)
 
 
@@ -115,8 +121,8 @@ def check_schema(data: Any, file: str | Path = "capture.json") -> None:
 def read_manifest(path: str | Path) -> tuple[Any, Path]:
     """The parsed JSON of ``capture.json`` (``path`` is the file or its folder) and the file's path.
 
-    Only the JSON is read (no schema or semantic checks: :func:`check_schema`, :func:`parse_manifest`);
-    needs neither torch nor jsonschema.
+    Only the JSON is read (no schema or semantic checks: :func:`check_schema`,
+    :func:`roughtorch.io.capture.parse_manifest`); needs neither torch nor jsonschema.
 
     Raises:
         CaptureError: missing, unreadable, oversized, non-UTF-8 or malformed JSON (NaN/Infinity refused).
