@@ -184,7 +184,7 @@ def read_exr(path: str | os.PathLike, *, channels: Sequence[str] | None = None,
     shape = (data_win[3] - data_win[1] + 1, data_win[2] - data_win[0] + 1)
     arrays = _channel_arrays(pix, sel, shape, p, field, warnings)
     data, valid = _on_display_window(arrays, data_win, display_win, p.name, warnings)
-    widest = max((a.dtype for a in arrays), key=lambda d: d.itemsize)
+    widest = max({a.dtype for a in arrays}, key=lambda d: d.itemsize)
     return Image(data=data, channels=sel, path=str(p), bit_depth=widest.itemsize * 8, dtype_on_disk=widest.name,
                  saturation=None, warnings=warnings, valid=valid)
 
