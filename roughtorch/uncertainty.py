@@ -5,7 +5,7 @@ Chain (capture spec, ``noise`` and ``uncertainty.exr``; design notes "data flow"
 1. **Image variances.**  A stored value ``y`` has ``Var(y) = s y + r^2`` (:class:`roughtorch.io.capture.Noise`,
    per capture or per image entry), evaluated at the measured value (an unbiased plug-in: the model is
    linear in the mean).
-2. **Normalisation** (:mod:`roughtorch.io.load`): ``x = y / e - d`` for exposure ``e`` and dark frame ``d``.
+2. **Normalisation** (:mod:`roughtorch.io.responses`): ``x = y / e - d`` for exposure ``e`` and dark frame ``d``.
    The HDR merge ``x = sum_k w_k x_k / sum_k w_k`` with ``w_k = e_k`` over the unsaturated exposures gives
    ``Var(x) = sum_k Var(y_k) / (sum_k e_k)^2`` (the stored values are predicted as ``y_k = e_k (x + d)``;
    for 16-bit PNG/TIFF and RAW a predicted ``y_k >= 1`` counts as saturated, EXR never saturates).  The
@@ -172,7 +172,7 @@ def image_variance(x, shot: float, read: float, exposure: float = 1.0):
 
 def merged_variance(x: np.ndarray, exposures: Sequence[float], shots: Sequence[float], reads: Sequence[float],
                     saturation: Sequence[float] | None = None, dark: np.ndarray | float = 0.0) -> np.ndarray:
-    """Variance of an HDR-merged, dark-subtracted value ``x`` (:mod:`roughtorch.io.load` step 4).
+    """Variance of an HDR-merged, dark-subtracted value ``x`` (:mod:`roughtorch.io.responses` step 4).
 
     ``x = sum_k w_k (y_k / e_k - d) / sum_k w_k`` with ``w_k = e_k`` where exposure ``k`` is unsaturated;
     with ``y_k`` predicted as ``e_k (x + d)``, ``Var(x) = sum_k (s_k y_k + r_k^2) / (sum_k e_k)^2``.  The
@@ -211,7 +211,7 @@ def pair_variances(var_parallel, var_cross):
 # ----------------------------------------------------------------------------------------- capture
 @dataclass
 class ResponseVariances:
-    """Response covariance of a capture (float32 numpy, layout of :class:`roughtorch.io.load.Responses`).
+    """Response covariance of a capture (float32 numpy, layout of :class:`roughtorch.io.responses.Responses`).
 
     Attributes:
         specular: ``(P, C, H, W)`` ``Var(S_p)``; diffuse: ``(P, C, H, W)`` ``Var(D_p)`` or None.
@@ -255,7 +255,7 @@ def response_variances(capture, responses) -> ResponseVariances:
 
     Args:
         capture: a :class:`~roughtorch.io.capture.Capture` with a noise model.
-        responses: its :class:`~roughtorch.io.load.Responses` (``load_responses``).
+        responses: its :class:`~roughtorch.io.responses.Responses` (``load_responses``).
 
     Raises:
         RoughtorchError: :func:`uncertainty_support` refuses the capture (the message says why).
@@ -641,7 +641,7 @@ def uncertainty_maps(capture, responses, estimator: Estimator, *, tile: int = 25
 
     Args:
         capture: the :class:`~roughtorch.io.capture.Capture` (with a noise model; :func:`uncertainty_support`).
-        responses: its loaded :class:`~roughtorch.io.load.Responses`.
+        responses: its loaded :class:`~roughtorch.io.responses.Responses`.
         estimator: the estimator of the fit (its method decides the channels).
         tile: tile edge in pixels; device: where the tiles are computed.
     Returns:
