@@ -83,7 +83,7 @@ from .validity import REASON_TEXT, Reason, flag, validity_flags
 
 __all__ = ["Reason", "REASON_TEXT", "Estimator", "estimate", "maps_from_moments", "MAP_CHANNELS", "METHODS",
            "full_statistics", "isotropic_statistics", "limited_statistics", "diffuse_statistics",
-           "assemble_maps"]
+           "assemble_maps", "channel_weights"]
 
 METHODS = ("auto", "full", "isotropic", "limited")
 
@@ -102,8 +102,14 @@ MAP_CHANNELS: dict[str, tuple[str, ...]] = {
 _DEFAULT_BLOCK = 32768
 
 
-def _channel_weights(C: int) -> list[float]:
-    """Weights that combine ``C`` channels for geometry (Rec. 709 for RGB; as :func:`luminance`)."""
+def channel_weights(C: int) -> list[float]:
+    """Weights that combine ``C`` channels for geometry (Rec. 709 for RGB, the mean otherwise; as
+    :func:`~roughtorch.statistics.luminance`).
+
+    Example:
+        >>> channel_weights(3), channel_weights(2)
+        ([0.2126, 0.7152, 0.0722], [0.5, 0.5])
+    """
     return list(REC709_LUMINANCE) if C == 3 else [1.0 / C] * C
 
 
@@ -483,7 +489,7 @@ class Estimator(Float64Module):
         cache = self._operator_cache
         if not tracing and key in cache:
             return cache[key]
-        w = _channel_weights(C)
+        w = channel_weights(C)
         op = self.solver.operator
         m0 = op[3:6].sum(0, keepdim=True)
         eye = [[float(i == j) for j in range(C)] for i in range(C)]
@@ -544,7 +550,7 @@ class Estimator(Float64Module):
         diffuse = None
         if xd is not None:
             xd = xd.reshape(xd.shape[0], C, 4, -1)
-            diffuse = diffuse_statistics(xd[:, :, 3], xd[:, :, :3], _channel_weights(C))
+            diffuse = diffuse_statistics(xd[:, :, 3], xd[:, :, :3], channel_weights(C))
             if self.require_diffuse:
                 reason = reason + flag(1.0 - diffuse["valid"], Reason.NO_DIFFUSE)
             if self.method == "full" and self.tangent_plane == "auto":
@@ -718,7 +724,7 @@ def maps_from_moments(
     """
     B, C, H, W = spec_m0.shape
     N = H * W
-    w = _channel_weights(C)
+    w = channel_weights(C)
     m1 = luminance(spec_m1, 1, w)
     m2 = luminance(spec_m2, 1, w)
     x = torch.stack([m1[..., 0], m1[..., 1], m1[..., 2], m2[..., 0, 0], m2[..., 1, 1], m2[..., 2, 2],

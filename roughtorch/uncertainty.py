@@ -74,7 +74,7 @@ from torch import Tensor, nn
 from .errors import ShapeError
 from .estimator import (
     Estimator,
-    _channel_weights,
+    channel_weights,
     full_statistics,
     isotropic_statistics,
     limited_statistics,
@@ -530,7 +530,7 @@ def _standard_error_rows(estimator: Estimator, S: Tensor, D: Tensor | None, vn: 
     B, PC, N = S.shape
     P = PC // C
     dt = S.dtype
-    w = _channel_weights(C)
+    w = channel_weights(C)
     op = estimator.solver.operator.to(dt)
     xl = torch.matmul(channel_operator(op, w), S)  # (B, 9, n)
     Vl = _lum_var(VS, w)
