@@ -100,6 +100,7 @@ MAP_CHANNELS: dict[str, tuple[str, ...]] = {
 """The spec's output maps and their channel names (capture format v1, 'Output of roughtorch fit')."""
 
 _DEFAULT_BLOCK = 32768
+_ILL, _INVALID = float(int(Reason.ILL_CONDITIONED)), float(int(Reason.INVALID_INPUT))  # float bit values
 
 
 def channel_weights(C: int) -> list[float]:
@@ -399,6 +400,7 @@ class Estimator(Float64Module):
         self.min_variance = float(min_variance)
         self.require_diffuse = bool(require_diffuse)
         self.block_pixels = _DEFAULT_BLOCK
+        self._compiled = None  # compile_blocks()
         self._operator_cache: dict = {}  # (C, dtype, device) -> fused operators (:meth:`_operators`)
         probe = MomentSolver(patterns, require=())
         if method == "auto":
@@ -557,8 +559,7 @@ class Estimator(Float64Module):
                 st["tangent"] = _tangent_on_diffuse_plane(st["tangent"], diffuse)
         # a pixel with non-finite input carries exactly INVALID_INPUT (its other tests read garbage); a
         # pixel whose statistics are not finite (float overflow) is ill-conditioned
-        reason = blend(finite, torch.nan_to_num(reason, nan=float(Reason.ILL_CONDITIONED)),
-                       float(Reason.INVALID_INPUT))
+        reason = blend(finite, torch.nan_to_num(reason, nan=_ILL), _INVALID)
         if object_mask is not None:
             inside = step(torch.nan_to_num(object_mask.to(reason.dtype).abs(), nan=1.0))  # non-zero = object
             reason = reason + flag(1.0 - inside, Reason.OUTSIDE_MASK)
@@ -605,6 +606,39 @@ class Estimator(Float64Module):
         v, _ = safe_normalize(tuple(V.unbind(1)))
         return self.estimate_rows(xs, xd, v, fin, M, C)
 
+    def compile_blocks(self, enable: bool = True, **options) -> Estimator:
+        """Run the CPU path's full-size blocks through ``torch.compile`` (default off; returns ``self``).
+
+        Eager, a block costs some 600 elementwise passes over its rows; inductor fuses them into a few C++
+        loops (about 4x less CPU time per pixel on the 2-core machines, scripts/bench_estimator.py).  The
+        first block compiles (15-60 s on 2 cores; inductor caches the code on disk for later processes),
+        so this pays off for large or repeated inputs.  Blocks other than :attr:`block_pixels` long (the
+        last one) run eagerly; compiled blocks agree with eager ones to float32 round-off (fused
+        multiply-adds).  Without a working compiler the first block warns once and the estimator stays
+        eager.  CUDA, autograd and export run the whole input as one eager block, as before.
+
+        Args:
+            enable: compile (True) or go back to eager (False).
+            options: passed to ``torch.compile`` (default ``dynamic=False``: one block shape).
+        """
+        self._compiled = torch.compile(self._block_stacked, **{"dynamic": False, **options}) if enable else None
+        return self
+
+    def _block_stacked(self, ops, S, D, V, M, C: int) -> dict[str, Tensor]:
+        return {k: _stacked(r) for k, r in self.block_maps(ops, S, D, V, M, C).items()}
+
+    def _run_compiled(self, args: tuple) -> dict[str, Tensor]:
+        compiled = self._compiled
+        try:
+            return compiled(*args)
+        except Exception as e:  # no C++ toolchain, or an inductor limitation: warn once, stay eager
+            import warnings
+
+            self._compiled = None
+            warnings.warn(f"Estimator.compile_blocks: torch.compile failed ({type(e).__name__}: "
+                          f"{str(e).splitlines()[0] if str(e) else ''}); running eagerly", RuntimeWarning, stacklevel=2)
+            return self.block_maps(*args)
+
     def forward(
         self,
         specular: Tensor,
@@ -626,8 +660,11 @@ class Estimator(Float64Module):
             out = {k: _finite(_stacked(r)) for k, r in rows.items()}
         else:
             def rows_of(s: int, e: int) -> dict:
-                return self.block_maps(ops, S[..., s:e], None if D is None else D[..., s:e], V[..., s:e],
-                                       None if M is None else M[:, s:e], C)
+                args = (ops, S[..., s:e], None if D is None else D[..., s:e], V[..., s:e],
+                        None if M is None else M[:, s:e], C)
+                if self._compiled is not None and e - s == n:
+                    return self._run_compiled(args)
+                return self.block_maps(*args)
 
             out = _run_blocks(rows_of, B, N, n, specular)
         maps = {k: t.reshape(B, t.shape[1], H, W) for k, t in out.items()}
@@ -739,7 +776,7 @@ def maps_from_moments(
         reason = reason + flag(1.0 - diffuse["valid"], Reason.NO_DIFFUSE)
         if tangent_plane == "auto":
             st["tangent"] = _tangent_on_diffuse_plane(st["tangent"], diffuse)
-    reason = torch.nan_to_num(reason, nan=float(Reason.ILL_CONDITIONED))  # statistics that overflowed
+    reason = torch.nan_to_num(reason, nan=_ILL)  # statistics that overflowed
     rows = assemble_maps(st, spec_m0.reshape(B, C, N).unbind(1), reason, diffuse)
     keep = ("specular_albedo", "reflection", "specular_normal", "roughness", "tangent", "lobe_axis", "mask",
             "reason") + (("diffuse_albedo", "diffuse_normal") if diffuse is not None else ())

@@ -15,6 +15,7 @@ the median over ``--repeats`` runs; the ratio to the floor is printed beside it.
     python scripts/bench_estimator.py                 # 1024², full/isotropic/limited, eager + onnxruntime
     python scripts/bench_estimator.py --size 2048 --methods full --no-onnx
     python scripts/bench_estimator.py --quick         # 256², 3 repeats (a smoke run)
+    python scripts/bench_estimator.py --compiled      # also Estimator.compile_blocks() (torch.compile)
 
 The responses come from the exact forward model (:func:`roughtorch.moments.responses_from_moments`) of a
 sphere with a Lambertian diffuse part and an anisotropic specular lobe, so almost every pixel is valid and
@@ -136,6 +137,8 @@ def main(argv=None) -> int:
     ap.add_argument("--methods", default="full,isotropic,limited")
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     ap.add_argument("--no-onnx", action="store_true")
+    ap.add_argument("--compiled", action="store_true",
+                    help="also time Estimator.compile_blocks() (torch.compile; the compile itself is timed apart)")
     ap.add_argument("--quick", action="store_true", help="256², 3 repeats")
     a = ap.parse_args(argv)
     if a.quick:
@@ -157,6 +160,17 @@ def main(argv=None) -> int:
             valid = float(est(spec[..., :64, :64], diff[..., :64, :64], view[..., :64, :64])["mask"].mean())
             print(f"{method:9s} {len(ps)} conditions  {dev:4s} floor {mpix / floor:8.1f} Mpix/s | "
                   f"eager {mpix / t_eager:7.1f} Mpix/s ({t_eager / floor:5.1f}x floor)  [valid {valid:.2f}]")
+            if a.compiled and dev == "cpu":
+                est.compile_blocks()
+                with torch.inference_mode():
+                    t0 = time.perf_counter()
+                    est(spec, diff, view)  # the first call compiles
+                    t_compile = time.perf_counter() - t0
+                    t_comp = median_time(functools.partial(est, spec, diff, view), a.repeats, dev)
+                est.compile_blocks(False)
+                print(f"{'':9s} {'':13s} {dev:4s} compiled {mpix / t_comp:7.1f} Mpix/s "
+                      f"({t_comp / floor:5.1f}x floor, {t_eager / t_comp:4.2f}x eager's speed; first call "
+                      f"{t_compile:.0f} s)")
             if not a.no_onnx:
                 prov = "CPUExecutionProvider" if dev == "cpu" else "CUDAExecutionProvider"
                 t_onnx = onnx_time(est.cpu(), spec, diff, view, a.repeats, a.tile, prov)

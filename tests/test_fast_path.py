@@ -210,3 +210,67 @@ def test_non_finite_responses_flag_exactly_their_pixels(names):
         for k, t in out.items():
             if t.is_floating_point():
                 assert torch.isfinite(t).all(), (k, block)
+
+
+def _small_sphere_inputs(side: int = 40):
+    ps = PatternSet.from_specs(SH_9)
+    t = torch.linspace(-0.9, 0.9, side, dtype=torch.float64)
+    y, x = torch.meshgrid(-t, t, indexing="ij")
+    n = torch.stack([x, y, torch.sqrt((1 - x * x - y * y).clamp_min(0.05))], -1)
+    n = n / torch.linalg.vector_norm(n, dim=-1, keepdim=True)
+    v = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    r = 2 * (n @ v)[..., None] * n - v
+    eye = torch.eye(3, dtype=torch.float64)
+    a = torch.linalg.cross(r, torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64).expand_as(r))
+    a = a / torch.linalg.vector_norm(a, dim=-1, keepdim=True)
+    b = torch.linalg.cross(r, a)
+    outer = lambda p, q: p[..., :, None] * q[..., None, :]  # noqa: E731
+    m2 = 0.04 * outer(a, a) + 0.01 * outer(b, b) + 0.95 * outer(r, r)  # anisotropic: the axis is defined
+    spec = responses_from_moments(ps, torch.ones_like(x), 0.95 ** 0.5 * r, m2).permute(2, 0, 1)[:, None]
+    diff = responses_from_moments(ps, torch.ones_like(x), (2 / 3) * n, 0.25 * (eye + n[..., :, None] * n[..., None, :]))
+    diff = diff.permute(2, 0, 1)[:, None]
+    gains = torch.tensor([0.9, 0.7, 0.5], dtype=torch.float64)[:, None, None]
+    S, D = (0.3 * spec * gains).float()[None], (0.5 * diff * gains).float()[None]
+    view = v.float().reshape(1, 3, 1, 1).expand(1, 3, side, side)
+    return S, D, view
+
+
+def test_compiled_blocks_match_eager():
+    """Estimator.compile_blocks(): the full-size blocks run through torch.compile (inductor), the last one
+    eagerly; the maps agree with eager to float32 round-off of fused multiply-adds (measured <= 3e-6 on
+    unit vectors and roughness; 1e-5 is the bound), the flags exactly."""
+    S, D, V = _small_sphere_inputs()
+    est = Estimator(SH_9)
+    est.block_pixels = 512  # 1600 pixels: three compiled blocks and a partial eager one
+    ref = est(S, D, V)
+    with torch.inference_mode():
+        out = est.compile_blocks()(S, D, V)
+    assert est._compiled is not None  # it compiled (no fallback)
+    for k, t in ref.items():
+        if t.is_floating_point():
+            torch.testing.assert_close(out[k], t, rtol=1e-5, atol=1e-5, msg=k)
+        else:
+            assert torch.equal(out[k], t), k
+    est.compile_blocks(False)
+    assert est._compiled is None
+
+
+def test_compiled_blocks_fall_back_to_eager_with_a_warning(monkeypatch):
+    """A failing compile (no C++ toolchain) warns once and the estimator stays eager, same maps."""
+    S, D, V = _small_sphere_inputs(20)
+    est = Estimator(SH_9)
+    est.block_pixels = 128
+    ref = est(S, D, V)
+
+    def broken(fn, **kw):
+        def run(*a, **k):
+            raise RuntimeError("no compiler")
+        return run
+
+    monkeypatch.setattr(torch, "compile", broken)
+    est.compile_blocks()
+    with pytest.warns(RuntimeWarning, match="torch.compile failed .*no compiler.*running eagerly"):
+        out = est(S, D, V)
+    assert est._compiled is None
+    for k, t in ref.items():
+        assert torch.equal(out[k], t), k
