@@ -40,7 +40,16 @@ import torch
 
 from .patterns import PatternSet
 from .sim.quadrature import gauss_legendre01
-from .statistics import branchless_onb, cross, dot, safe_normalize
+from .statistics import branchless_onb, dot
+
+_cross = torch.linalg.cross  # one kernel (the component form of roughtorch.statistics.cross is ten, for ONNX)
+
+
+def _unit(v: torch.Tensor) -> torch.Tensor:
+    """``v / |v|`` over the last dimension, 0 where ``|v| <= eps`` (as :func:`roughtorch.statistics.safe_normalize`)."""
+    n2 = (v * v).sum(-1, keepdim=True)
+    e = torch.finfo(v.dtype).eps
+    return v * torch.where(n2 > e * e, torch.rsqrt(n2), 0.0)
 
 __all__ = ["DEFAULT_N_AZIMUTH", "DEFAULT_N_RADIAL", "SUB_BLOCK", "LobeRule", "lobe_rule", "monomial_sums",
            "node_linear", "response_matrix"]
@@ -100,14 +109,16 @@ def _lobe_axes(n, v, t, au, av):
     """Mirror direction ``c``, the lobe's principal axes ``e1, e2`` in the plane of ``c`` and widths
     ``s1 >= s2`` ``(N, 1)`` (module docstring), float64."""
     cos_o = dot(n, v)
-    c, _ = safe_normalize(2.0 * cos_o.clamp_min(0.0)[:, None] * n - v)
+    c = _unit(2.0 * cos_o.clamp_min(0.0)[:, None] * n - v)
     c = torch.where((cos_o > 0)[:, None], c, n)  # invalid pixels (n.v <= 0, responses 0): a centre in the hemisphere
     pv = v - cos_o[:, None] * n
-    pdir, _ = safe_normalize(torch.where(((pv * pv).sum(-1) > 1e-14)[:, None], pv, t))
-    sdir = cross(n, pdir)
-    q1, _ = safe_normalize(pdir - dot(pdir, c)[:, None] * c)
-    q1 = torch.where((dot(q1, q1) > 0.5)[:, None], q1, branchless_onb(c)[0])
-    q2 = cross(c, q1)
+    pdir = _unit(torch.where(((pv * pv).sum(-1) > 1e-14)[:, None], pv, t))
+    sdir = _cross(n, pdir)
+    q1 = _unit(pdir - dot(pdir, c)[:, None] * c)
+    bad = dot(q1, q1) <= 0.5
+    if bool(bad.any()):  # pdir along c (normal incidence): any axis orthogonal to c
+        q1 = torch.where(bad[:, None], branchless_onb(c)[0], q1)
+    q2 = _cross(c, q1)
     sgn = torch.where(dot(sdir, q2) >= 0, 1.0, -1.0).to(n.dtype)
     tp, ts = dot(t, pdir), dot(t, sdir)
     au2, av2 = au * au, av * av
@@ -182,18 +193,20 @@ def lobe_rule(n, v, t, au, av, n_radial, n_azimuth, cone, dtype, truncate: bool 
                     (0.5 * (lo[..., None] - s)).to(dtype), (0.5 * s).to(dtype), wscale, u, wu, wu * (1 - 2 * u))
 
 
-def node_linear(a: torch.Tensor, rule: LobeRule, const=None, scale=None):
-    """Coefficients of ``a.w = k + cm m + cp p`` on the rule's nodes (``k`` replaced by ``const`` where given,
-    all times ``scale``): ``k, cm (N, 1, 1)``, ``cp (N, A, 1)`` in the working dtype; ``a (N, 3)`` float64.
-    Apply to a sub-block ``sl`` with ``torch.addcmul(k[sl], cm[sl], m).addcmul_(cp[sl], p)``."""
-    F = rule.F
-    ac = dot(a, F[..., 2])
-    ad = dot(a, F[..., 0])[:, None] * rule.cphi + dot(a, F[..., 1])[:, None] * rule.sphi
-    k = ac if const is None else const
-    f = 1.0 if scale is None else scale
-    fa = f if scale is None else f[:, None]
+def node_linear(V: torch.Tensor, rule: LobeRule, offset=None, scale=None):
+    """Coefficients of ``a.w = k + cm m + cp p`` on the rule's nodes for the vectors ``a = V[:, j]``
+    (``V (N, J, 3)`` float64), plus ``offset (N, J)`` where given, all times ``scale (N, J)``:
+    ``k, cm (N, J, 1, 1)``, ``cp (N, J, A, 1)`` in the working dtype.  Apply to a sub-block ``sl`` with
+    ``torch.addcmul(k[sl], cm[sl], m[:, None]).addcmul_(cp[sl], p[:, None])`` (``(n, J, A, K)``)."""
+    G = (V[:, :, :, None] * rule.F[:, None]).sum(2)  # (N, J, 3): a.e1, a.e2, a.c
+    ac = G[..., 2]
+    ad = G[..., 0, None] * rule.cphi[:, None] + G[..., 1, None] * rule.sphi[:, None]  # (N, J, A)
+    k = ac if offset is None else ac + offset
     dt = rule.lam.dtype
-    return (k * f).to(dt)[:, None, None], (-2.0 * ac * f).to(dt)[:, None, None], (2.0 * ad * fa).to(dt)[..., None]
+    if scale is None:
+        return k.to(dt)[..., None, None], (-2.0 * ac).to(dt)[..., None, None], (2.0 * ad).to(dt)[..., None]
+    return ((k * scale).to(dt)[..., None, None], (-2.0 * ac * scale).to(dt)[..., None, None],
+            (2.0 * ad * scale[..., None]).to(dt)[..., None])
 
 
 def monomial_sums(Q: torch.Tensor, m: torch.Tensor, p: torch.Tensor, c2: torch.Tensor, s2: torch.Tensor):

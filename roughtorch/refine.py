@@ -68,8 +68,8 @@ import torch
 
 from ._checks import validate_choice
 from .errors import ShapeError
-from .lobe_rule import (DEFAULT_N_AZIMUTH, DEFAULT_N_RADIAL, SUB_BLOCK, LobeRule, lobe_rule, monomial_sums,
-                        node_linear, response_matrix)
+from .lobe_rule import (DEFAULT_N_AZIMUTH, DEFAULT_N_RADIAL, SUB_BLOCK, LobeRule, _cross, _unit, lobe_rule,
+                        monomial_sums, node_linear, response_matrix)
 from .mapping import MAPPED_MODELS, model_parameters
 from .patterns import PatternSet
 from .statistics import branchless_onb, cross, dot, luminance, safe_normalize
@@ -139,18 +139,18 @@ def _ward_nodes(wn, X, Y, wt, cos_o, au, av, vt, vb, jac: bool) -> torch.Tensor:
 def _retract(n, t, au, av, delta):
     """Apply a step ``delta (N, 5)`` of the local chart (log a_u, log a_v, tilt to t, tilt to b, rotation about
     n): roughness scaled by ``exp``, ``(n, t)`` rotated by ``exp([w]x)``, ``w = d_t b - d_b t + d_r n``."""
-    b = cross(n, t)
+    b = _cross(n, t)
     w = delta[:, 2:3] * b - delta[:, 3:4] * t + delta[:, 4:5] * n
     th = torch.sqrt((w * w).sum(-1, keepdim=True))
     k = w / th.clamp_min(1e-300)
     ct, st = torch.cos(th), torch.sin(th)
 
     def rot(x):
-        return x * ct + cross(k, x) * st + k * dot(k, x, keepdim=True) * (1.0 - ct)
+        return x * ct + _cross(k, x) * st + k * dot(k, x, keepdim=True) * (1.0 - ct)
 
-    n2, _ = safe_normalize(rot(n))
+    n2 = _unit(rot(n))
     t2 = rot(t)
-    t2, _ = safe_normalize(t2 - dot(t2, n2, keepdim=True) * n2)
+    t2 = _unit(t2 - dot(t2, n2, keepdim=True) * n2)
     lo, hi = ALPHA_RANGE
     return n2, t2, (au * torch.exp(delta[:, 0])).clamp(lo, hi), (av * torch.exp(delta[:, 1])).clamp(lo, hi)
 
@@ -169,7 +169,7 @@ def _sub_blocks(N: int):
 def _ward_sums(n, v, t, au, av, cos_o, leds, rule: LobeRule | None, dtype, jac):
     """Monomial sums ``(N, J, 9)`` (float64, :func:`roughtorch.lobe_rule.monomial_sums`; the stage frame for
     LEDs) of the Ward node values of :func:`_ward_nodes`, node sub-block by sub-block."""
-    b = cross(n, t)
+    b = _cross(n, t)
     vt, vb = dot(v, t), dot(v, b)
     px = lambda z: z.to(dtype)[:, None, None]  # noqa: E731
     pix = (px(cos_o.clamp_min(1e-6)), px(au), px(av), px(vt), px(vb))
@@ -186,14 +186,13 @@ def _ward_sums(n, v, t, au, av, cos_o, leds, rule: LobeRule | None, dtype, jac):
             Q = _ward_nodes(wn, X, Y, wts, *(z[sl] for z in pix), jac)
             out[sl] = Q[:, :, 0].to(torch.float64).transpose(0, 1) @ Phi
         return out
-    F = rule.F
-    cw = node_linear(n, rule)
-    cx = node_linear(t, rule, dot(t, F[..., 2]) + vt, 1.0 / au)
-    cy = node_linear(b, rule, dot(b, F[..., 2]) + vb, 1.0 / av)
+    one, zero = torch.ones_like(vt), torch.zeros_like(vt)
+    k, cm, cp = node_linear(torch.stack([n, t, b], 1), rule, torch.stack([zero, vt, vb], 1),  # n.w, X = s.t / a_u,
+                            torch.stack([one, 1.0 / au, 1.0 / av], 1))  # Y = s.b / a_v
     c2, s2 = (2.0 * rule.cphi).to(dtype)[..., None], (2.0 * rule.sphi).to(dtype)[..., None]
     for sl in _sub_blocks(N):
         m, p, wt = rule.nodes(sl)
-        wn, X, Y = (torch.addcmul(k[sl], cm[sl], m).addcmul_(cp[sl], p) for k, cm, cp in (cw, cx, cy))
+        wn, X, Y = torch.addcmul(k[sl], cm[sl], m[:, None]).addcmul_(cp[sl], p[:, None]).unbind(1)
         Q = _ward_nodes(wn, X, Y, wt, *(z[sl] for z in pix), jac)
         out[sl] = monomial_sums(Q, m, p, c2[sl], s2[sl])
     return out
@@ -259,7 +258,7 @@ def _evaluate(model, patterns, n, v, t, au, av, leds, cone, n_radial, n_azimuth,
     if model == "ward":
         co = cos_o.clamp_min(1e-6)
         if jac:  # per-pixel parts of d log q: -1 (1 / a_u a_v), -(v.t) / (2 n.v), -(v.b) / (2 n.v)
-            b = cross(n, t)
+            b = _cross(n, t)
             gc = torch.stack([-torch.ones_like(co), -torch.ones_like(co), -0.5 * dot(v, t) / co,
                               -0.5 * dot(v, b) / co, torch.zeros_like(co)], -1)  # (N, 5)
             f[:, 1:].addcmul_(gc[..., None], f[:, :1])
@@ -314,63 +313,72 @@ def forward_responses(patterns: PatternSet, model, n, v, t, au, av, leds=None, n
 
 
 # ------------------------------------------------------------------------------------------ optimiser
+def _lm_step(Ja, ra, lam):
+    """The damped Gauss-Newton step ``(n, 5)`` of each active pixel (capped at 0.5) and its predicted gain
+    ``(n,)`` from the residual Jacobians ``Ja (n, P, 5)``, residuals ``ra (n, P)`` and damping ``lam (n,)``."""
+    A = Ja[:, 0, :, None] * Ja[:, 0, None, :]  # J^T J (n, 5, 5), unrolled over the P responses
+    for q in range(1, Ja.shape[1]):  # (batched 5 x 5 products are slow on CPU)
+        A.addcmul_(Ja[:, q, :, None], Ja[:, q, None, :])
+    g = (Ja * ra[..., None]).sum(1)  # J^T r
+    dg = A.diagonal(dim1=-2, dim2=-1)
+    D = dg + 1e-9 * dg.amax(-1, keepdim=True) + 1e-30
+    delta, info = torch.linalg.solve_ex(torch.diag_embed(lam[:, None] * D).add_(A), -g)
+    delta = torch.where((info == 0)[:, None] & torch.isfinite(delta).all(-1, keepdim=True), delta, 0.0)
+    delta = delta * (0.5 / delta.abs().amax(-1, keepdim=True).clamp_min(0.5))  # at most 0.5 (log a, radians)
+    pred = -(g * delta).sum(-1) - 0.5 * (A * delta[:, :, None] * delta[:, None, :]).sum((1, 2))  # GN model gain
+    return delta, pred
+
+
 def _refine_lm(patterns, model, y, v, n, t, au, av, leds, cone, iterations, n_radial, n_azimuth, dtype):
     """Batched Levenberg-Marquardt (module docstring); all inputs float64.  Returns the final state, albedo,
-    initial and final data terms and the iterations run per pixel."""
+    initial and final data terms and the iterations run per pixel.
+
+    The optimiser state is kept for the active pixels only (compacted when pixels finish; a finished pixel's
+    best iterate is written out then).  A pixel finishes before its trial evaluation when the Gauss-Newton
+    model of the step it would try promises less than :data:`_GAIN_TOL` of its data term (with mild damping,
+    ``lambda <= 1``), after :data:`_MAX_REJECTS` rejected steps in a row, at a zero data term, or at
+    ``iterations``."""
     f64 = torch.float64
     N = y.shape[0]
     ynorm = (y * y).sum(-1).clamp_min(torch.finfo(f64).tiny)
-    ev = lambda idx, nn, tt, a, b: _evaluate(model, patterns, nn, v.index_select(0, idx), tt, a, b, leds, cone,  # noqa: E731
-                                             n_radial, n_azimuth, dtype, True)
-    allidx = torch.arange(N, device=y.device)
-    f, Jf = ev(allidx, n, t, au, av)
+    f, Jf = _evaluate(model, patterns, n, v, t, au, av, leds, cone, n_radial, n_azimuth, dtype, True)
     rho, loss, r, Jr = _projected(f, Jf, y, ynorm)
     l_init = loss.clone()
-    n, t, au, av = n.clone(), t.clone(), au.clone(), av.clone()
-    used = torch.zeros(N, dtype=torch.long, device=y.device)
-    active = allidx
-    lam = torch.full((N,), 1e-3, dtype=f64, device=y.device)
-    rejects = torch.zeros(N, dtype=torch.long, device=y.device)
-    eye = torch.eye(5, dtype=f64, device=y.device)
-    # per-active-pixel working copies of r, Jr
-    ra, Ja = r, Jr
-    for _ in range(iterations):
-        if active.numel() == 0:
+    out = [n.clone(), t.clone(), au.clone(), av.clone(), rho, loss.clone(), torch.zeros(N, dtype=torch.long,
+                                                                                        device=y.device)]
+    # active-pixel state: index, n, t, a_u, a_v, rho, loss, iterations, y, |y|^2, v, lambda, rejects, r, Jr
+    S = [torch.arange(N, device=y.device), n, t, au, av, rho, loss, out[6].clone(), y, ynorm, v,
+         torch.full((N,), 1e-3, dtype=f64, device=y.device), torch.zeros(N, dtype=torch.long, device=y.device), r, Jr]
+    for it in range(iterations + 1):
+        idx, n, t, au, av, rho, loss, used, ya, yn, va, lam, rej, ra, Ja = S
+        if idx.numel() == 0:
             break
-        A = Ja[:, 0, :, None] * Ja[:, 0, None, :]  # J^T J (n, 5, 5), unrolled over the P responses
-        for q in range(1, Ja.shape[1]):  # (batched 5 x 5 products are slow on CPU)
-            A.addcmul_(Ja[:, q, :, None], Ja[:, q, None, :])
-        g = (Ja * ra[..., None]).sum(1)  # J^T r
-        dg = A.diagonal(dim1=-2, dim2=-1)
-        D = dg + 1e-9 * dg.amax(-1, keepdim=True) + 1e-30
-        take = lambda x: x.index_select(0, active)  # noqa: E731
-        la = take(lam)
-        delta, info = torch.linalg.solve_ex(A + la[:, None, None] * D[:, :, None] * eye, -g)
-        delta = torch.where((info == 0)[:, None] & torch.isfinite(delta).all(-1, keepdim=True), delta, 0.0)
-        big = delta.abs().amax(-1, keepdim=True)
-        delta = delta * (0.5 / big.clamp_min(0.5))  # at most 0.5 (log roughness, radians) per step
-        pred = -(g * delta).sum(-1) - 0.5 * (A * delta[:, :, None] * delta[:, None, :]).sum((1, 2))  # GN model gain
-        la_loss = take(loss)
-        n2, t2, au2, av2 = _retract(take(n), take(t), take(au), take(av), delta)
-        f2, J2 = ev(active, n2, t2, au2, av2)
-        rho2, loss2, r2, Jr2 = _projected(f2, J2, take(y), take(ynorm))
-        ok = torch.isfinite(loss2) & (loss2 < la_loss)
-        used[active] += 1
-        idx = active[ok]
-        n[idx], t[idx], au[idx], av[idx] = n2[ok], t2[ok], au2[ok], av2[ok]
-        loss[idx], rho[idx] = loss2[ok], rho2[ok]
-        lam[active] = torch.where(ok, (la / 3.0).clamp_min(1e-12), la * 5.0)
-        rejects[active] = torch.where(ok, 0, rejects[active] + 1)
-        ra = torch.where(ok[:, None], r2, ra)
-        Ja = torch.where(ok[:, None, None], Jr2, Ja)
-        # converged: the (mildly damped) Gauss-Newton model promised almost nothing, or steps keep failing
-        small = ok & (pred <= _GAIN_TOL * la_loss) & (la <= 1.0)
-        done = (rejects[active] >= _MAX_REJECTS) | small | (loss[active] <= 1e-28)
-        keep = ~done
-        ki = torch.nonzero(keep)[:, 0]
-        active, ra, Ja = active.index_select(0, ki), ra.index_select(0, ki), Ja.index_select(0, ki)
+        delta, pred = _lm_step(Ja, ra, lam)
+        # finished: the mildly damped Gauss-Newton step promises almost nothing, steps keep failing, or the last
+        done = ((pred <= _GAIN_TOL * loss) & (lam <= 1.0)) | (rej >= _MAX_REJECTS) | (loss <= 1e-28)
+        if it == iterations:
+            done = torch.ones_like(done)
+        if bool(done.any()):
+            di = idx[done]
+            for o, x in zip(out, (n, t, au, av, rho, loss, used)):
+                o[di] = x[done]
+            keep = torch.nonzero(~done)[:, 0]
+            S = [x.index_select(0, keep) for x in S]
+            delta, pred = delta.index_select(0, keep), pred.index_select(0, keep)
+            idx, n, t, au, av, rho, loss, used, ya, yn, va, lam, rej, ra, Ja = S
+            if idx.numel() == 0:
+                break
+        n2, t2, au2, av2 = _retract(n, t, au, av, delta)
+        f2, J2 = _evaluate(model, patterns, n2, va, t2, au2, av2, leds, cone, n_radial, n_azimuth, dtype, True)
+        rho2, loss2, r2, Jr2 = _projected(f2, J2, ya, yn)
+        ok = torch.isfinite(loss2) & (loss2 < loss)
+        o1, o2 = ok[:, None], ok[:, None, None]
+        S = [idx, torch.where(o1, n2, n), torch.where(o1, t2, t), torch.where(ok, au2, au), torch.where(ok, av2, av),
+             torch.where(ok, rho2, rho), torch.where(ok, loss2, loss), used + 1, ya, yn, va,
+             torch.where(ok, (lam / 3.0).clamp_min(1e-12), lam * 5.0), torch.where(ok, 0, rej + 1),
+             torch.where(o1, r2, ra), torch.where(o2, Jr2, Ja)]
+    n, t, au, av, rho, loss, used = out
     return n, t, au, av, rho, l_init, loss, used
-
 
 
 def _check_inputs(patterns: PatternSet, model, measured, view, normal, tangent, a_u, a_v) -> None:
