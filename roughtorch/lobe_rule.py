@@ -52,7 +52,7 @@ def _unit(v: torch.Tensor) -> torch.Tensor:
     return v * torch.where(n2 > e * e, torch.rsqrt(n2), 0.0)
 
 __all__ = ["DEFAULT_N_AZIMUTH", "DEFAULT_N_RADIAL", "SUB_BLOCK", "LobeRule", "lobe_rule", "monomial_sums",
-           "node_linear", "response_matrix"]
+           "node_linear", "response_constants", "response_matrix"]
 
 DEFAULT_N_RADIAL = 12
 DEFAULT_N_AZIMUTH = 16
@@ -156,18 +156,34 @@ def _intervals(n, c, e1, e2, cphi, sphi, cone):
     return lo, hi
 
 
+_CONSTS: dict = {}
+
+
+def _rule_constants(n_radial: int, n_azimuth: int, dtype, device):
+    """``cos psi, sin psi (A,)`` (float64) and the Gauss-Legendre nodes ``u, wu, wu (1 - 2 u)`` ``(R,)`` in
+    ``dtype``, built once per ``(n_radial, n_azimuth, dtype, device)`` (constants; never written to)."""
+    key = (n_radial, n_azimuth, dtype, str(device))
+    if key not in _CONSTS:
+        psi = (torch.arange(n_azimuth, dtype=torch.float64, device=device) + 0.5) * (2 * math.pi / n_azimuth)
+        gx, gw = gauss_legendre01(n_radial)
+        u = torch.tensor(gx, dtype=dtype, device=device)
+        wu = torch.tensor(gw, dtype=dtype, device=device)
+        _CONSTS[key] = (torch.cos(psi), torch.sin(psi), u, wu, wu * (1 - 2 * u))
+    return _CONSTS[key]
+
+
 def lobe_rule(n, v, t, au, av, n_radial, n_azimuth, cone, dtype, truncate: bool = True) -> LobeRule:
     """The lobe-adapted rule of the module docstring for ``N`` pixels (inputs float64, ``(N, 3)`` / ``(N,)``;
     ``cone`` a :class:`~roughtorch.patterns.ConeEmitter` or ``None``); ``truncate``: end each interval at
     :data:`TRUNC` ellipse radii (Gaussian-tailed lobes only).  Node arithmetic in ``dtype``."""
-    f64, dev = torch.float64, n.device
+    dev = n.device
     c, e1, e2, s1, s2 = _lobe_axes(n, v, t, au, av)
-    psi = (torch.arange(n_azimuth, dtype=f64, device=dev) + 0.5) * (2 * math.pi / n_azimuth)
+    cpsi, spsi, u, wu, wu1 = _rule_constants(n_radial, n_azimuth, dtype, dev)
     # azimuth: eccentric anomaly of an ellipse with axis ratio (s2 / s1)^_AZ_POWER; radial scale: the lobe
     # ellipse's radius along each node azimuth
     a2 = s1 * (s2 / s1) ** _AZ_POWER
-    ra = torch.sqrt((s1 * torch.cos(psi)) ** 2 + (a2 * torch.sin(psi)) ** 2)  # (N, A)
-    cphi, sphi = s1 * torch.cos(psi) / ra, a2 * torch.sin(psi) / ra
+    ra = torch.sqrt((s1 * cpsi) ** 2 + (a2 * spsi) ** 2)  # (N, A)
+    cphi, sphi = s1 * cpsi / ra, a2 * spsi / ra
     dphi = s1 * a2 / (ra * ra)
     r = torch.rsqrt((cphi / s1) ** 2 + (sphi / s2) ** 2)
     lo, hi = _intervals(n, c, e1, e2, cphi, sphi, cone)
@@ -181,16 +197,13 @@ def lobe_rule(n, v, t, au, av, n_radial, n_azimuth, cone, dtype, truncate: bool 
     else:
         trunc = torch.zeros_like(hi, dtype=torch.bool)[..., None]
     s = _KAPPA * s[..., None]
-    gx, gw = gauss_legendre01(n_radial)
-    u = torch.tensor(gx, dtype=dtype, device=dev)
-    wu = torch.tensor(gw, dtype=dtype, device=dev)
     # x = 1 - (1 - u)^2 at a horizon end (sqrt(n.w) endpoint behaviour), x = u at a truncation
     lam = torch.log1p((hi - lo).clamp_min(0.0)[..., None] / s)  # (N, A, I, 1)
     tau = (~trunc).to(dtype)  # 1 - (1 - u)^2 = u + (u - u^2); its dx/du = 1 + (1 - 2 u)
     lam_d = lam.to(dtype)
     wscale = (((4.0 * math.pi / n_azimuth) * dphi)[..., None, None] * s * lam).to(dtype)
     return LobeRule(torch.stack([e1, e2, c], -1), cphi, sphi, lam_d, tau, tau * lam_d,
-                    (0.5 * (lo[..., None] - s)).to(dtype), (0.5 * s).to(dtype), wscale, u, wu, wu * (1 - 2 * u))
+                    (0.5 * (lo[..., None] - s)).to(dtype), (0.5 * s).to(dtype), wscale, u, wu, wu1)
 
 
 def node_linear(V: torch.Tensor, rule: LobeRule, offset=None, scale=None):
@@ -228,18 +241,26 @@ def monomial_sums(Q: torch.Tensor, m: torch.Tensor, p: torch.Tensor, c2: torch.T
 _IA, _IB = (0, 0, 0, 1, 1, 2), (0, 1, 2, 1, 2, 2)  # the quadratic monomials xx, xy, xz, yy, yz, zz
 
 
-def response_matrix(patterns: PatternSet, F: torch.Tensor) -> torch.Tensor:
+def response_constants(patterns: PatternSet, dtype=torch.float64, device=None):
+    """The pattern-dependent parts of :func:`response_matrix` (build once per batch): ``(A + A^T)`` as
+    ``(9, P)``, ``b^T (3, P)``, the weights ``(6, 1)`` (1/2 on the diagonal monomials) and ``c_p`` on the
+    diagonal ones ``(6, P)``, the monomial index pairs."""
+    A, b, c = (x.to(dtype=dtype, device=device) for x in (patterns.A, patterns.b, patterns.c))
+    half = torch.tensor([0.5, 1.0, 1.0, 0.5, 1.0, 0.5], dtype=dtype, device=device)[:, None]
+    diag = torch.tensor([1.0, 0.0, 0.0, 1.0, 0.0, 1.0], dtype=dtype, device=device)[:, None]
+    return ((A + A.transpose(1, 2)).reshape(A.shape[0], 9).T, b.T, half, diag * c,
+            torch.tensor(_IA, device=device), torch.tensor(_IB, device=device))
+
+
+def response_matrix(consts, F: torch.Tensor) -> torch.Tensor:
     """Per-pixel map ``(N, 9, P)`` (float64) from the monomial sums of :func:`monomial_sums` in the frame
     ``F (N, 3, 3)`` (columns ``f1, f2, f3``; the identity for the stage frame) to the responses
     ``c_p M0 + b_p . M1 + tr(A_p M2)``: ``b_p . f_a`` for ``x_a``; for ``x_a x_b``
-    ``f_a^T (A_p + A_p^T) f_b`` (``a < b``), ``f_a^T A_p f_a + c_p`` (``a = b``, unit ``w``: ``M0 = tr M2``)."""
-    dt = F.dtype
-    A, b, c = patterns.A.to(F), patterns.b.to(F), patterns.c.to(F)
-    P = A.shape[0]
+    ``f_a^T (A_p + A_p^T) f_b`` (``a < b``), ``f_a^T A_p f_a + c_p`` (``a = b``, unit ``w``: ``M0 = tr M2``).
+    ``consts``: :func:`response_constants` (or a :class:`~roughtorch.patterns.PatternSet`)."""
+    if isinstance(consts, PatternSet):
+        consts = response_constants(consts, F.dtype, F.device)
+    As, bT, half, cdiag, ia, ib = consts
     Ft = F.transpose(1, 2)  # (N, a, i): rows f_a
-    ia, ib = torch.tensor(_IA, device=F.device), torch.tensor(_IB, device=F.device)
     FF = (Ft.index_select(1, ia)[:, :, :, None] * Ft.index_select(1, ib)[:, :, None, :]).reshape(-1, 6, 9)
-    half = torch.tensor([0.5, 1.0, 1.0, 0.5, 1.0, 0.5], dtype=dt, device=F.device)[:, None]
-    diag = torch.tensor([1.0, 0.0, 0.0, 1.0, 0.0, 1.0], dtype=dt, device=F.device)[:, None]
-    quad = torch.matmul(FF, (A + A.transpose(1, 2)).reshape(P, 9).T).mul_(half).add_(diag * c)
-    return torch.cat([torch.matmul(Ft, b.T), quad], 1)
+    return torch.cat([torch.matmul(Ft, bT), torch.matmul(FF, As).mul_(half).add_(cdiag)], 1)

@@ -69,7 +69,7 @@ import torch
 from ._checks import validate_choice
 from .errors import ShapeError
 from .lobe_rule import (DEFAULT_N_AZIMUTH, DEFAULT_N_RADIAL, SUB_BLOCK, LobeRule, _cross, _unit, lobe_rule,
-                        monomial_sums, node_linear, response_matrix)
+                        monomial_sums, node_linear, response_constants, response_matrix)
 from .mapping import MAPPED_MODELS, model_parameters
 from .patterns import PatternSet
 from .statistics import branchless_onb, cross, dot, luminance, safe_normalize
@@ -237,9 +237,10 @@ def _generic_sums(model, n, v, t, au, av, leds, rule: LobeRule | None, jac):
     return out
 
 
-def _evaluate(model, patterns, n, v, t, au, av, leds, cone, n_radial, n_azimuth, dtype, jac):
+def _evaluate(model, patterns, n, v, t, au, av, leds, cone, n_radial, n_azimuth, dtype, jac, consts=None):
     """Unit-albedo responses ``f (N, P)`` and, with ``jac``, ``df/dtheta (N, P, 5)`` (float64): the rule's
-    per-pixel part for all ``N`` pixels, its nodes in sub-blocks (:mod:`roughtorch.lobe_rule`)."""
+    per-pixel part for all ``N`` pixels, its nodes in sub-blocks (:mod:`roughtorch.lobe_rule`); ``consts``:
+    :func:`roughtorch.lobe_rule.response_constants` of ``patterns`` (built here when not given)."""
     f64 = torch.float64
     N, P = n.shape[0], len(patterns)
     if N == 0:
@@ -253,7 +254,8 @@ def _evaluate(model, patterns, n, v, t, au, av, leds, cone, n_radial, n_azimuth,
         L = _ward_sums(n, v, t, au, av, cos_o, leds, rule, dtype, jac)
     else:
         L = _generic_sums(model, n, v, t, au, av, leds, rule, jac)
-    T = response_matrix(patterns, torch.eye(3, dtype=f64, device=n.device)[None] if rule is None else rule.F)
+    consts = response_constants(patterns, f64, n.device) if consts is None else consts
+    T = response_matrix(consts, torch.eye(3, dtype=f64, device=n.device)[None] if rule is None else rule.F)
     f = torch.matmul(L, T)  # (N, J, P)
     if model == "ward":
         co = cos_o.clamp_min(1e-6)
@@ -316,10 +318,9 @@ def forward_responses(patterns: PatternSet, model, n, v, t, au, av, leds=None, n
 def _lm_step(Ja, ra, lam):
     """The damped Gauss-Newton step ``(n, 5)`` of each active pixel (capped at 0.5) and its predicted gain
     ``(n,)`` from the residual Jacobians ``Ja (n, P, 5)``, residuals ``ra (n, P)`` and damping ``lam (n,)``."""
-    A = Ja[:, 0, :, None] * Ja[:, 0, None, :]  # J^T J (n, 5, 5), unrolled over the P responses
-    for q in range(1, Ja.shape[1]):  # (batched 5 x 5 products are slow on CPU)
-        A.addcmul_(Ja[:, q, :, None], Ja[:, q, None, :])
-    g = (Ja * ra[..., None]).sum(1)  # J^T r
+    Jt = Ja.transpose(1, 2)
+    A = torch.matmul(Jt, Ja)  # J^T J (n, 5, 5)
+    g = torch.matmul(Jt, ra[..., None])[..., 0]  # J^T r
     dg = A.diagonal(dim1=-2, dim2=-1)
     D = dg + 1e-9 * dg.amax(-1, keepdim=True) + 1e-30
     delta, info = torch.linalg.solve_ex(torch.diag_embed(lam[:, None] * D).add_(A), -g)
@@ -341,7 +342,8 @@ def _refine_lm(patterns, model, y, v, n, t, au, av, leds, cone, iterations, n_ra
     f64 = torch.float64
     N = y.shape[0]
     ynorm = (y * y).sum(-1).clamp_min(torch.finfo(f64).tiny)
-    f, Jf = _evaluate(model, patterns, n, v, t, au, av, leds, cone, n_radial, n_azimuth, dtype, True)
+    consts = response_constants(patterns, f64, y.device)
+    f, Jf = _evaluate(model, patterns, n, v, t, au, av, leds, cone, n_radial, n_azimuth, dtype, True, consts)
     rho, loss, r, Jr = _projected(f, Jf, y, ynorm)
     l_init = loss.clone()
     out = [n.clone(), t.clone(), au.clone(), av.clone(), rho, loss.clone(), torch.zeros(N, dtype=torch.long,
@@ -369,7 +371,7 @@ def _refine_lm(patterns, model, y, v, n, t, au, av, leds, cone, iterations, n_ra
             if idx.numel() == 0:
                 break
         n2, t2, au2, av2 = _retract(n, t, au, av, delta)
-        f2, J2 = _evaluate(model, patterns, n2, va, t2, au2, av2, leds, cone, n_radial, n_azimuth, dtype, True)
+        f2, J2 = _evaluate(model, patterns, n2, va, t2, au2, av2, leds, cone, n_radial, n_azimuth, dtype, True, consts)
         rho2, loss2, r2, Jr2 = _projected(f2, J2, ya, yn)
         ok = torch.isfinite(loss2) & (loss2 < loss)
         o1, o2 = ok[:, None], ok[:, None, None]

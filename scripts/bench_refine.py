@@ -1,18 +1,23 @@
 """Benchmark: ``--refine`` throughput, batched Levenberg-Marquardt against the previous Adam path (issue 9).
 
-Simulated Ward pixels (9 SH conditions, continuous emitter): random normals up to 40 deg from the view,
-tangents, ``alpha_u`` in [0.05, 0.3] with anisotropy up to 2:1, albedo 0.25-0.75; the measured responses
-come from the simulator's fused quadrature (:func:`roughtorch.sim.lobe_kernel.lobe_moments`, its default
-48 x 96 rule, float64) with photo-like noise (``--noise`` relative Gaussian, default 0.2%), float32 like
-``roughtorch fit``.  The start is the truth perturbed like a mapping output: roughness x U(0.88, 1.12),
-normal 1.5 deg and tangent 5 deg off (``--start-noise`` scales these).
+Fixed problem: simulated Ward pixels under the 9 SH conditions (continuous emitter): random normals up to
+40 deg from the view, tangents, ``alpha_u, alpha_v`` in [0.05, 0.5] (``alpha_u`` uniform, anisotropy up to
+2:1), albedo 0.25-0.75; the measured responses come from the simulator's fused quadrature
+(:func:`roughtorch.sim.lobe_kernel.lobe_moments`, its default 48 x 96 rule, float64) with photo-like noise
+(``--noise`` relative Gaussian, default 0.2%), float32 like ``roughtorch fit``.  The start is the truth
+perturbed like a mapping output: roughness x U(0.88, 1.12), normal 1.5 deg and tangent 5 deg off
+(``--start-noise`` scales these).
 
-Prints, for ``--pixels`` pixels and the median of ``--repeats`` runs, the LM's wall-clock pixels/s and its
-pixels per CPU-second (process time: meaningful when other work shares the cores), the mean iterations per
-pixel; in the same run the old path (``method="adam"``, 60 iterations, 24 x 32 mirror-centred nodes) on
-``--old-pixels`` pixels and the ratio; for both, the median data term, roughness error and normal error
-before/after and whether any pixel got worse.  ``uptime`` load averages are printed before and after.
-Usage: ``python scripts/bench_refine.py [--pixels 20000] [--old-pixels 48] [--threads 2] [--repeats 5]``.
+Prints, for ``--pixels`` pixels (default 8192) on ``--threads`` worker threads (default 2, as ``roughtorch
+fit`` on a 2-core machine) and the median of ``--repeats`` runs (after one warm-up run): the LM's wall-clock
+pixels/s and its pixels per CPU-second (``time.process_time`` of the process, all threads; the robust number
+when other work shares the cores: wall-clock then measures the neighbours too), and the mean iterations per
+pixel.  ``10,000`` pixels/s wall on 2 cores needs ``>= 5,000`` pixels per CPU-second (two workers of
+:func:`roughtorch.threads.map_in_workers`, one per core).  In the same run the old path (``method="adam"``,
+60 iterations, 24 x 32 mirror-centred nodes) on ``--old-pixels`` pixels and the ratio; for both, the median
+data term, roughness error and normal error before/after and whether any pixel got worse.  ``uptime`` load
+averages are printed before and after.
+Usage: ``python scripts/bench_refine.py [--pixels 8192] [--old-pixels 48] [--threads 2] [--repeats 5]``.
 """
 from __future__ import annotations
 
@@ -43,8 +48,8 @@ def _scene(N: int, noise: float, start_noise: float, seed: int = 0):
     raw = torch.randn(N, 3, generator=g, dtype=f64)
     t = raw - (raw * n).sum(-1, keepdim=True) * n
     t = t / t.norm(dim=-1, keepdim=True)
-    au = 0.05 + 0.25 * rnd(N)
-    av = au * (0.5 + 0.5 * rnd(N))
+    au = 0.05 + 0.45 * rnd(N)
+    av = (au * (0.5 + 0.5 * rnd(N))).clamp_min(0.05)
     rho = 0.25 + 0.5 * rnd(N)
     c = 2 * (n * v).sum(-1, keepdim=True) * n - v
     scale = (2 * torch.minimum(au, av) * (n * v).sum(-1)).clamp(2e-3, 1.0)
@@ -86,7 +91,7 @@ def _load() -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--pixels", type=int, default=20000)
+    ap.add_argument("--pixels", type=int, default=8192)
     ap.add_argument("--old-pixels", type=int, default=48)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=5)
@@ -98,16 +103,22 @@ def main() -> None:
     print(f"load averages (1, 5, 15 min) before: {_load()}  [{os.cpu_count()} CPUs, torch threads {args.threads}]")
     P, y, v, truth, start = _scene(args.pixels, args.noise, args.start_noise)
     N = args.pixels
+    _run(P, y, v, start, "lm", args.iterations, slice(0, min(N, 512)))  # warm-up (allocator, kernels, workers)
     walls, cpus = [], []
     for _ in range(args.repeats):
         w, c, out, rep = _run(P, y, v, start, "lm", args.iterations)
         walls.append(w)
         cpus.append(c)
     lm_px = N / statistics.median(walls)
+    cpu_px = N / statistics.median(cpus)
     e0 = _errors(start[0], start[2], start[3], truth)
     e1 = _errors(out["normal"], out["a_u"], out["a_v"], truth)
-    print(f"LM   {N} px, {args.repeats} runs: median {lm_px:,.0f} px/s wall ({[round(N / x) for x in walls]}), "
-          f"{N / statistics.median(cpus):,.0f} px per CPU-second; {rep.mean_iterations:.1f} iterations/pixel")
+    print(f"LM   {N} px, {args.threads} threads, {args.repeats} runs: median {lm_px:,.0f} px/s wall "
+          f"(runs {[round(N / x) for x in walls]}), {cpu_px:,.0f} px per CPU-second "
+          f"(runs {[round(N / x) for x in cpus]}); {rep.mean_iterations:.2f} iterations/pixel")
+    print(f"     10,000 px/s wall on 2 cores needs >= 5,000 px per CPU-second: "
+          f"{'met' if cpu_px >= 5000 else 'NOT met'} ({cpu_px / 5000:.1f}x; 2 free cores would give "
+          f"~{2 * cpu_px:,.0f} px/s)")
     print(f"     data term median {rep.initial_median:.3e} -> {rep.final_median:.3e}; roughness error median "
           f"{100 * e0[0]:.2f}% -> {100 * e1[0]:.2f}%; normal error median {e0[1]:.3f} -> {e1[1]:.3f} deg; "
           f"pixels worse: {int((rep.final > rep.initial).sum())}")
