@@ -261,6 +261,8 @@ def response_matrix(consts, F: torch.Tensor) -> torch.Tensor:
     if isinstance(consts, PatternSet):
         consts = response_constants(consts, F.dtype, F.device)
     As, bT, half, cdiag, ia, ib = consts
-    Ft = F.transpose(1, 2)  # (N, a, i): rows f_a
-    FF = (Ft.index_select(1, ia)[:, :, :, None] * Ft.index_select(1, ib)[:, :, None, :]).reshape(-1, 6, 9)
-    return torch.cat([torch.matmul(Ft, bT), torch.matmul(FF, As).mul_(half).add_(cdiag)], 1)
+    N, P = F.shape[0], bT.shape[1]
+    Ft = F.transpose(1, 2).contiguous()  # (N, a, i): rows f_a
+    FF = Ft.index_select(1, ia)[:, :, :, None] * Ft.index_select(1, ib)[:, :, None, :]  # (N, 6, 3, 3)
+    return torch.cat([torch.mm(Ft.reshape(-1, 3), bT).view(N, 3, P),
+                      torch.mm(FF.reshape(-1, 9), As).view(N, 6, P).mul_(half).add_(cdiag)], 1)

@@ -89,6 +89,20 @@ def _load() -> str:
         return "n/a"
 
 
+def _compare_old(P, y, v, truth, start, k, iterations, lm_px):
+    """The previous path (Adam, 60 iterations) on the first ``k`` pixels, and the LM on the same pixels."""
+    sl = slice(0, k)
+    w, c, out_o, rep_o = _run(P, y, v, start, "adam", 60, sl)
+    old_px = k / w
+    _, _, out_l, rep_l = _run(P, y, v, start, "lm", iterations, sl)
+    tr = tuple(x[sl] for x in truth)
+    eo, el = _errors(out_o["normal"], out_o["a_u"], out_o["a_v"], tr), _errors(out_l["normal"], out_l["a_u"], out_l["a_v"], tr)
+    print(f"old  Adam 60 iterations, {k} px: {old_px:,.1f} px/s wall ({k / c:,.1f} px per CPU-second); data term median "
+          f"{rep_o.initial_median:.3e} -> {rep_o.final_median:.3e} (LM on the same pixels: {rep_l.final_median:.3e}); "
+          f"roughness error {100 * eo[0]:.2f}% (LM {100 * el[0]:.2f}%), normal {eo[1]:.3f} deg (LM {el[1]:.3f})")
+    print(f"speed-up LM / old: {lm_px / old_px:,.0f}x (wall, same run)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--pixels", type=int, default=8192)
@@ -117,22 +131,13 @@ def main() -> None:
           f"(runs {[round(N / x) for x in walls]}), {cpu_px:,.0f} px per CPU-second "
           f"(runs {[round(N / x) for x in cpus]}); {rep.mean_iterations:.2f} iterations/pixel")
     print(f"     10,000 px/s wall on 2 cores needs >= 5,000 px per CPU-second: "
-          f"{'met' if cpu_px >= 5000 else 'NOT met'} ({cpu_px / 5000:.1f}x; 2 free cores would give "
-          f"~{2 * cpu_px:,.0f} px/s)")
+          f"{'met' if cpu_px >= 5000 else 'NOT met'} ({cpu_px / 5000:.1f}x the bar; on 2 otherwise idle cores "
+          f"this is ~{2 * cpu_px:,.0f} px/s wall, an estimate)")
     print(f"     data term median {rep.initial_median:.3e} -> {rep.final_median:.3e}; roughness error median "
           f"{100 * e0[0]:.2f}% -> {100 * e1[0]:.2f}%; normal error median {e0[1]:.3f} -> {e1[1]:.3f} deg; "
           f"pixels worse: {int((rep.final > rep.initial).sum())}")
-    k = min(args.old_pixels, N)
-    sl = slice(0, k)
-    w, c, out_o, rep_o = _run(P, y, v, start, "adam", 60, sl)
-    old_px = k / w
-    _, _, out_l, rep_l = _run(P, y, v, start, "lm", args.iterations, sl)
-    tr = tuple(x[sl] for x in truth)
-    eo, el = _errors(out_o["normal"], out_o["a_u"], out_o["a_v"], tr), _errors(out_l["normal"], out_l["a_u"], out_l["a_v"], tr)
-    print(f"old  Adam 60 iterations, {k} px: {old_px:,.1f} px/s wall ({k / c:,.1f} px per CPU-second); data term median "
-          f"{rep_o.initial_median:.3e} -> {rep_o.final_median:.3e} (LM on the same pixels: {rep_l.final_median:.3e}); "
-          f"roughness error {100 * eo[0]:.2f}% (LM {100 * el[0]:.2f}%), normal {eo[1]:.3f} deg (LM {el[1]:.3f})")
-    print(f"speed-up LM / old: {lm_px / old_px:,.0f}x (wall, same run)")
+    if args.old_pixels > 0:
+        _compare_old(P, y, v, truth, start, min(args.old_pixels, N), args.iterations, lm_px)
     print(f"load averages after: {_load()}")
 
 

@@ -218,3 +218,54 @@ def test_lm_never_worse_noisy_emitters_models_and_threads():
         torch.set_num_threads(threads)
     for key in one:
         torch.testing.assert_close(one[key], two[key], rtol=1e-5, atol=1e-7)  # per-pixel math: blocking-independent
+
+
+# ------------------------------------------------------------------ batched evaluation internals (issue 9, speed)
+def test_response_matrix_equals_rotated_moments():
+    """The per-pixel 9 x P response matrix of ``roughtorch.lobe_rule`` against the direct path: local monomial
+    sums rotated to stage moments (``M1 = F l1``, ``M2 = F L2 F^T``, ``M0 = tr M2``) and
+    :func:`~roughtorch.moments.responses_from_moments`, for random orthonormal frames and random sums
+    (float64, agreement to 1e-13 relative: both are exact linear maps); and for one unit direction in the
+    stage frame it is the patterns evaluated there (``E_p(w) = w^T A_p w + b_p . w + c_p``)."""
+    from roughtorch.lobe_rule import response_constants, response_matrix
+
+    g = torch.Generator().manual_seed(3)
+    N = 7
+    F, _ = torch.linalg.qr(torch.randn(N, 3, 3, generator=g, dtype=torch.float64))
+    L = torch.randn(N, 4, 9, generator=g, dtype=torch.float64)
+    got = torch.matmul(L, response_matrix(response_constants(PATS), F))
+    l1 = L[..., :3]
+    i, j = (0, 0, 0, 1, 1, 2), (0, 1, 2, 1, 2, 2)
+    L2 = torch.zeros(N, 4, 3, 3, dtype=torch.float64)
+    for k in range(6):
+        L2[..., i[k], j[k]] = L[..., 3 + k]
+        L2[..., j[k], i[k]] = L[..., 3 + k]
+    M1 = torch.einsum("nab,njb->nja", F, l1)
+    M2 = torch.einsum("nab,njbc,ndc->njad", F, L2, F)
+    ref = responses_from_moments(PATS, M2.diagonal(dim1=-2, dim2=-1).sum(-1), M1, M2)
+    assert float((got - ref).abs().max() / ref.abs().max()) < 1e-13
+    w = torch.nn.functional.normalize(torch.randn(5, 3, generator=g, dtype=torch.float64), dim=-1)
+    x, y, z = w.unbind(-1)
+    mono = torch.stack([x, y, z, x * x, x * y, x * z, y * y, y * z, z * z], -1)[:, None]  # (5, 1, 9)
+    eye = torch.eye(3, dtype=torch.float64)[None]
+    torch.testing.assert_close(torch.matmul(mono, response_matrix(PATS, eye))[:, 0], PATS(w), rtol=1e-13, atol=1e-14)
+
+
+def test_evaluation_independent_of_sub_blocks(monkeypatch):
+    """The node arithmetic runs on sub-blocks of pixels (cache-sized): responses and Jacobians do not depend on
+    the sub-block size (1e-13; per-pixel math), continuous, cone and LED emitters, Ward and a generic model."""
+    from roughtorch import refine as R
+    from roughtorch.calib.leds import geodesic_layout
+    from roughtorch.patterns import ConeEmitter
+
+    lay = geodesic_layout(142)
+    n, v, t, au, av = _truth(11, seed=5)
+    for model, leds, cone in (("ward", None, None), ("ward", None, ConeEmitter([0.0, 0.0, 1.0], 1.2)),
+                              ("ward", (lay.directions, lay.weights), None), ("beckmann", None, None)):
+        res = []
+        for sub in (4096, 4, 3):
+            monkeypatch.setattr(R, "SUB_BLOCK", sub)
+            res.append(R._evaluate(model, PATS, n, v, t, au, av, leds, cone, 12, 16, torch.float64, True))
+        for f, J in res[1:]:
+            torch.testing.assert_close(f, res[0][0], rtol=1e-13, atol=1e-16)
+            torch.testing.assert_close(J, res[0][1], rtol=1e-13, atol=1e-15)
