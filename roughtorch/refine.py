@@ -15,11 +15,17 @@ accepted step); the albedo ``rho`` is the closed-form least-squares scale (varia
 diag(J^T J)``), all pixels of a batch at once: residual Jacobians ``(N, P, 5)``, the ``5 x 5`` damped normal
 equations solved batched, per-pixel damping (``lambda / 3`` on an accepted step, ``x 5`` on a rejected one).
 A step is kept only if it lowers the pixel's data term, so the current iterate is always the pixel's best and
-no pixel ends worse than its start.  A pixel stops when the Gauss-Newton model predicts a gain below ``1e-4``
-of its data term (far below the noise: measured on 0.2% noise, the result does not change from ``1e-6`` to
-``1e-3``), after 3 consecutive rejected steps, or at ``iterations``; finished pixels leave the batch.  Steps are
+no pixel ends worse than its start.  A pixel stops, before evaluating its next step, when the Gauss-Newton
+model of that step predicts a gain below ``1e-4`` of its data term (far below the noise: measured on 0.2%
+noise, the result does not change from ``1e-6`` to ``1e-3``; skipping that last tiny step instead of trying it
+saves ~30% of the evaluations and changes the per-pixel data term by at most 3.5e-4 relative, median 8e-6,
+with identical roughness and normal error statistics against the truth on ``scripts/bench_refine.py``'s
+problem), after 3 consecutive rejected steps, or at ``iterations``; finished pixels leave the batch.  Steps are
 capped at 0.5 (log roughness, radians).  Pixels are split over ``torch.get_num_threads()`` worker threads
-(single-threaded workers, :func:`_parallel`), at most :data:`_LM_BLOCK` per task.
+(single-threaded workers, :func:`_parallel`), at most :data:`_LM_BLOCK` per task.  Cost per pixel
+(``scripts/bench_refine.py``: Ward, 9 SH conditions, ``alpha`` 0.05-0.5, 0.2% noise, float32): ~3.4
+evaluations (forward model and Jacobian on 192 nodes, ~10 us per pixel each on one core of this project's
+Xeon), ~11-14 k pixels per CPU-second.
 ``method="adam"`` is the previous first-order optimiser (:mod:`roughtorch.refine_adam`), kept for comparison
 (``scripts/bench_refine.py``).
 
