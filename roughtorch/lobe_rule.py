@@ -20,9 +20,10 @@ cos(rho/2)`` (as in :mod:`roughtorch.sim.lobe_kernel`): ``a.w = a.c + (-2 a.c) m
 **Evaluation in two parts** (speed, issue 9).  :func:`lobe_rule` computes everything per pixel and per azimuth
 (the frame, the azimuths, the interval ends and radial maps: ``(N, A, I, 1)`` arrays) for a whole batch at
 once; :meth:`LobeRule.nodes` expands a slice of pixels to its ``(n, A, K)`` node arrays, so the node arithmetic
-runs on sub-blocks that stay in the cache (:data:`SUB_BLOCK` pixels: measured on this project's 2-core Xeon,
-one float32 multiply over 1024 x 192 nodes takes 47 us, over 256 x 192 nodes 5.6 us) while the per-pixel
-operations are dispatched once per batch.  Moments are accumulated as sums of the local-frame monomials
+runs on sub-blocks that stay in the cache while the per-pixel operations are dispatched once per batch
+(:data:`SUB_BLOCK` pixels; on this project's 2-core Xeon one float32 multiply over 1024 x 192 nodes took 47 us,
+over 256 x 192 nodes 5.6 us, and of 128 / 256 / 512 pixels per sub-block 256 refined a 4096-pixel tile fastest:
+9.6 k / 10.3 k / 8.7 k pixels per CPU-second, under load).  Moments are accumulated as sums of the local-frame monomials
 ``(x, y, z, xx, xy, xz, yy, yz, zz)`` of ``w`` (:func:`monomial_sums`, one batched product), and mapped to the
 responses of a :class:`~roughtorch.patterns.PatternSet` by the per-pixel ``9 x P`` matrix of
 :func:`response_matrix` (paper eqs. 4-6: ``I_p = c_p M0 + b_p . M1 + tr(A_p M2)`` with ``M1 = F l1``,

@@ -133,7 +133,7 @@ def _ward_nodes(wn, X, Y, wt, cos_o, au, av, vt, vb, jac: bool) -> torch.Tensor:
     if not jac:
         return Q
     iw = wn.clamp_min_(1e-12).reciprocal_().mul_(0.5)  # 1 / (2 n.w)
-    # tilts: 2 (X/Z) (1/a + E a) + (w.t) / (2 n.w), w.t = a_u X - v.t (per-pixel parts added on the moments)
+    # tilts: 2 (X/Z) (1/a + E a) + (w.t) / (2 n.w), w.t = a_u X - v.t (per-pixel parts added on the responses)
     torch.mul(E, 2.0 * au, out=Q[3]).add_(2.0 / au).mul_(xs).add_(X.mul_(au).sub_(vt).mul_(iw)).mul_(q)
     torch.mul(E, 2.0 * av, out=Q[4]).add_(2.0 / av).mul_(ys).add_(Y.mul_(av).sub_(vb).mul_(iw)).mul_(q)
     torch.mul(xs, ys, out=Q[5]).mul_(2.0 * (au / av - av / au)).mul_(q)
@@ -161,7 +161,6 @@ def _retract(n, t, au, av, delta):
     return n2, t2, (au * torch.exp(delta[:, 0])).clamp(lo, hi), (av * torch.exp(delta[:, 1])).clamp(lo, hi)
 
 
-
 def _led_monomials(dirs: torch.Tensor) -> torch.Tensor:
     """Stage-frame monomials ``(L, 9)`` (x, y, z, xx, xy, xz, yy, yz, zz) of the LED directions ``(L, 3)``."""
     x, y, z = dirs.unbind(-1)
@@ -169,6 +168,7 @@ def _led_monomials(dirs: torch.Tensor) -> torch.Tensor:
 
 
 def _sub_blocks(N: int):
+    """Slices of :data:`~roughtorch.lobe_rule.SUB_BLOCK` pixels covering ``N``."""
     return [slice(s, min(N, s + SUB_BLOCK)) for s in range(0, N, SUB_BLOCK)]
 
 
