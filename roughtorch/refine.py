@@ -454,8 +454,9 @@ def refine_pixels(
     if method == "adam":
         from .refine_adam import refine_adam
 
-        return refine_adam(patterns, model, measured, view, normal, tangent, a_u, a_v, leds, iterations, lr,
-                           24 if n_radial is None else n_radial, 32 if n_azimuth is None else n_azimuth, cone)
+        out, fields = refine_adam(patterns, model, measured, view, normal, tangent, a_u, a_v, leds, iterations, lr,
+                                  24 if n_radial is None else n_radial, 32 if n_azimuth is None else n_azimuth, cone)
+        return out, RefineReport(*fields)
     if method != "lm":
         raise ShapeError(f"method: expected 'lm' or 'adam', got {method!r}")
     f64, N = torch.float64, measured.shape[0]

@@ -12,7 +12,6 @@ import torch
 from .mapping import model_parameters
 from .moments import responses_from_moments
 from .patterns import PatternSet
-from .refine import RefineReport
 from .render import mirror_quadrature
 from .statistics import branchless_onb, safe_normalize
 
@@ -50,7 +49,11 @@ def _forward_mirror(patterns: PatternSet, model, n, v, t, au, av, leds=None, n_r
 
 def refine_adam(patterns, model, measured, view, normal, tangent, a_u, a_v, leds, iterations, lr, n_radial,
                  n_azimuth, cone):
-    """The previous optimiser: Adam on the autograd gradient, best iterate per pixel (module docstring)."""
+    """The previous optimiser: Adam on the autograd gradient, best iterate per pixel (module docstring).
+
+    Returns the refined maps and the fields of :class:`roughtorch.refine.RefineReport` in order (the caller
+    builds the report, so this module does not import :mod:`roughtorch.refine`, which imports it).
+    """
     y = measured.detach()
     n0, _ = safe_normalize(normal.detach())
     e1, e2 = branchless_onb(n0)
@@ -98,8 +101,8 @@ def refine_adam(patterns, model, measured, view, normal, tangent, a_u, a_v, leds
         best_x = torch.where(better[:, None], x.detach(), best_x)
         rho_best = torch.where(better, rho, rho_best)
         n, tt, au, av = unpack(best_x)
-    report = RefineReport(iterations, float(l_init.median()), float(best_l.median()),
-                          float((best_l < l_init).to(torch.float64).mean()), l_init, best_l, float(iterations))
+    report = (iterations, float(l_init.median()), float(best_l.median()),
+              float((best_l < l_init).to(torch.float64).mean()), l_init, best_l, float(iterations))
     out = {"a_u": torch.maximum(au, av), "a_v": torch.minimum(au, av), "normal": n,
            "tangent": torch.where((au >= av)[:, None], tt, torch.cross(n, tt, dim=-1)), "albedo": rho_best, "loss": best_l}
     return out, report
