@@ -46,14 +46,20 @@ from .statistics import branchless_onb, dot
 _cross = torch.linalg.cross  # one kernel (the component form of roughtorch.statistics.cross is ten, for ONNX)
 
 
-def _unit(v: torch.Tensor) -> torch.Tensor:
-    """``v / |v|`` over the last dimension, 0 where ``|v| <= eps`` (as :func:`roughtorch.statistics.safe_normalize`)."""
+def unit_rows(v: torch.Tensor) -> torch.Tensor:
+    """``v / |v|`` over the last dimension, 0 where ``|v| <= eps`` (as :func:`roughtorch.statistics.safe_normalize`).
+
+    Example:
+        >>> unit_rows(torch.tensor([[3.0, 0.0, 4.0], [0.0, 0.0, 0.0]]))
+        tensor([[0.6000, 0.0000, 0.8000],
+                [0.0000, 0.0000, 0.0000]])
+    """
     n2 = (v * v).sum(-1, keepdim=True)
     e = torch.finfo(v.dtype).eps
     return v * torch.where(n2 > e * e, torch.rsqrt(n2), 0.0)
 
 __all__ = ["DEFAULT_N_AZIMUTH", "DEFAULT_N_RADIAL", "SUB_BLOCK", "LobeRule", "lobe_rule", "monomial_sums",
-           "node_linear", "response_constants", "response_matrix"]
+           "node_linear", "response_constants", "response_matrix", "unit_rows"]
 
 DEFAULT_N_RADIAL = 12
 DEFAULT_N_AZIMUTH = 16
@@ -110,12 +116,12 @@ def _lobe_axes(n, v, t, au, av):
     """Mirror direction ``c``, the lobe's principal axes ``e1, e2`` in the plane of ``c`` and widths
     ``s1 >= s2`` ``(N, 1)`` (module docstring), float64."""
     cos_o = dot(n, v)
-    c = _unit(2.0 * cos_o.clamp_min(0.0)[:, None] * n - v)
+    c = unit_rows(2.0 * cos_o.clamp_min(0.0)[:, None] * n - v)
     c = torch.where((cos_o > 0)[:, None], c, n)  # invalid pixels (n.v <= 0, responses 0): a centre in the hemisphere
     pv = v - cos_o[:, None] * n
-    pdir = _unit(torch.where(((pv * pv).sum(-1) > 1e-14)[:, None], pv, t))
+    pdir = unit_rows(torch.where(((pv * pv).sum(-1) > 1e-14)[:, None], pv, t))
     sdir = _cross(n, pdir)
-    q1 = _unit(pdir - dot(pdir, c)[:, None] * c)
+    q1 = unit_rows(pdir - dot(pdir, c)[:, None] * c)
     bad = dot(q1, q1) <= 0.5
     if bool(bad.any()):  # pdir along c (normal incidence): any axis orthogonal to c
         q1 = torch.where(bad[:, None], branchless_onb(c)[0], q1)

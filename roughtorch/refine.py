@@ -74,8 +74,18 @@ import torch
 
 from ._checks import validate_choice
 from .errors import ShapeError
-from .lobe_rule import (DEFAULT_N_AZIMUTH, DEFAULT_N_RADIAL, SUB_BLOCK, LobeRule, _cross, _unit, lobe_rule,
-                        monomial_sums, node_linear, response_constants, response_matrix)
+from .lobe_rule import (
+    DEFAULT_N_AZIMUTH,
+    DEFAULT_N_RADIAL,
+    SUB_BLOCK,
+    LobeRule,
+    lobe_rule,
+    monomial_sums,
+    node_linear,
+    response_constants,
+    response_matrix,
+    unit_rows,
+)
 from .mapping import MAPPED_MODELS, model_parameters
 from .patterns import PatternSet
 from .statistics import branchless_onb, cross, dot, luminance, safe_normalize
@@ -145,18 +155,18 @@ def _ward_nodes(wn, X, Y, wt, cos_o, au, av, vt, vb, jac: bool) -> torch.Tensor:
 def _retract(n, t, au, av, delta):
     """Apply a step ``delta (N, 5)`` of the local chart (log a_u, log a_v, tilt to t, tilt to b, rotation about
     n): roughness scaled by ``exp``, ``(n, t)`` rotated by ``exp([w]x)``, ``w = d_t b - d_b t + d_r n``."""
-    b = _cross(n, t)
+    b = torch.linalg.cross(n, t)
     w = delta[:, 2:3] * b - delta[:, 3:4] * t + delta[:, 4:5] * n
     th = torch.sqrt((w * w).sum(-1, keepdim=True))
     k = w / th.clamp_min(1e-300)
     ct, st = torch.cos(th), torch.sin(th)
 
     def rot(x):
-        return x * ct + _cross(k, x) * st + k * dot(k, x, keepdim=True) * (1.0 - ct)
+        return x * ct + torch.linalg.cross(k, x) * st + k * dot(k, x, keepdim=True) * (1.0 - ct)
 
-    n2 = _unit(rot(n))
+    n2 = unit_rows(rot(n))
     t2 = rot(t)
-    t2 = _unit(t2 - dot(t2, n2, keepdim=True) * n2)
+    t2 = unit_rows(t2 - dot(t2, n2, keepdim=True) * n2)
     lo, hi = ALPHA_RANGE
     return n2, t2, (au * torch.exp(delta[:, 0])).clamp(lo, hi), (av * torch.exp(delta[:, 1])).clamp(lo, hi)
 
@@ -175,7 +185,7 @@ def _sub_blocks(N: int):
 def _ward_sums(n, v, t, au, av, cos_o, leds, rule: LobeRule | None, dtype, jac):
     """Monomial sums ``(N, J, 9)`` (float64, :func:`roughtorch.lobe_rule.monomial_sums`; the stage frame for
     LEDs) of the Ward node values of :func:`_ward_nodes`, node sub-block by sub-block."""
-    b = _cross(n, t)
+    b = torch.linalg.cross(n, t)
     vt, vb = dot(v, t), dot(v, b)
     px = lambda z: z.to(dtype)[:, None, None]  # noqa: E731
     pix = (px(cos_o.clamp_min(1e-6)), px(au), px(av), px(vt), px(vb))
@@ -266,7 +276,7 @@ def _evaluate(model, patterns, n, v, t, au, av, leds, cone, n_radial, n_azimuth,
     if model == "ward":
         co = cos_o.clamp_min(1e-6)
         if jac:  # per-pixel parts of d log q: -1 (1 / a_u a_v), -(v.t) / (2 n.v), -(v.b) / (2 n.v)
-            b = _cross(n, t)
+            b = torch.linalg.cross(n, t)
             gc = torch.stack([-torch.ones_like(co), -torch.ones_like(co), -0.5 * dot(v, t) / co,
                               -0.5 * dot(v, b) / co, torch.zeros_like(co)], -1)  # (N, 5)
             f[:, 1:].addcmul_(gc[..., None], f[:, :1])
