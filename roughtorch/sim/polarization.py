@@ -26,9 +26,7 @@ import math
 import torch
 
 from ..errors import RoughtorchError
-from ..io.capture import POLARIZATIONS
-
-__all__ = ["polarized_image", "POLARIZATIONS"]
+__all__ = ["polarized_image"]
 
 
 def _leak(extinction: float | None) -> float:

@@ -32,11 +32,11 @@ import torch
 
 from .._checks import validate_choice
 from ..errors import RoughtorchError
-from ..io.capture import SETUPS
+from ..io.capture import POLARIZATIONS, SETUPS
 from ..moments import responses_from_moments
 from ..patterns import ConeEmitter, ContinuousEmitter, Emitter, LEDEmitter, PatternSet, SH_9
 from .noise import CameraNoise, apply_noise
-from .polarization import POLARIZATIONS, polarized_image
+from .polarization import polarized_image
 from .quadrature import DEFAULT_RULE, QuadratureRule
 from .reflectance import Material, PixelMoments, as_map, reflectance_moments
 from .scenes import Scene
@@ -52,7 +52,7 @@ def parse_polarization(spec: str | Sequence) -> list[str | float]:
         s = spec.strip()
         if s == "cross_parallel":
             return ["cross", "parallel"]
-        if s in ("none", "cross", "parallel"):
+        if s in POLARIZATIONS:
             return [s]
         if s.startswith("angles:"):
             try:
