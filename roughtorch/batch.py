@@ -40,7 +40,6 @@ Dask is imported here only, lazily: ``pip install 'roughtorch[batch]'``.
 """
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import os
@@ -270,9 +269,8 @@ def fit_one(path: str, name: str, dst: str, options: Mapping[str, Any], postproc
     """
     import torch
 
-    from .cli.fit import _add_model_maps
     from .io.capture import load_capture
-    from .pipeline import fit
+    from .pipeline import fit, model_maps_postprocess
 
     t0 = time.perf_counter()
     if torch_threads is not None and torch.get_num_threads() != torch_threads:
@@ -296,9 +294,9 @@ def fit_one(path: str, name: str, dst: str, options: Mapping[str, Any], postproc
                                   "--force to replace them")
         model_post = None
         if options.get("model"):
-            model_post = _add_model_maps(argparse.Namespace(
-                model=options["model"], device=options["device"], refine=options["refine"],
-                refine_iterations=options["refine_iterations"]))
+            model_post = model_maps_postprocess(options["model"], device=options["device"],
+                                                refine=options["refine"],
+                                                refine_iterations=options["refine_iterations"])
 
         def post(res) -> None:
             if model_post is not None:
@@ -388,6 +386,52 @@ def _failed_row(name: str, path: Path, dst: Path, err: BaseException) -> dict:
             "valid_fraction": None, "timings": {}, "worker": None, "error": " ".join(msg.split())}
 
 
+def _check_cluster_args(retries, workers, torch_threads, existing_cluster: bool) -> None:
+    """:func:`fit_many`'s cluster arguments (RoughtorchError naming the option)."""
+    if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
+        raise RoughtorchError(f"--retries: expected a non-negative integer, got {retries!r}")
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise RoughtorchError(f"--workers: expected a positive integer, got {workers!r}")
+    if workers is not None and existing_cluster:
+        raise RoughtorchError("--workers: sizes the local cluster only; an existing scheduler has its own workers")
+    if torch_threads is not None and (not isinstance(torch_threads, int) or torch_threads < 1):
+        raise RoughtorchError(f"torch_threads: expected a positive integer, got {torch_threads!r}")
+
+
+def _connect(scheduler: str | None, workers: int | None, retries: int, torch_threads: int | None,
+             connect_timeout: float):
+    """A client of ``scheduler``, or of a new local cluster: ``(client, local cluster or None, torch_threads)``
+    (on the local cluster ``torch_threads`` defaults to ``cores // workers``)."""
+    from distributed import Client
+
+    if scheduler:
+        try:
+            return Client(scheduler, timeout=connect_timeout), None, torch_threads
+        except (OSError, ValueError, TypeError) as err:
+            raise RoughtorchError(f"--scheduler: cannot connect to {scheduler!r}: "
+                                  f"{' '.join(str(err).split())}") from None
+    cluster = local_cluster(workers, allowed_failures=retries)
+    try:
+        client = Client(cluster)
+    except BaseException:
+        cluster.close()
+        raise
+    if torch_threads is None:
+        torch_threads = max(1, default_workers() // len(cluster.workers))
+    return client, cluster, torch_threads
+
+
+def _new_table(client, out: Path, options: dict, force: bool, named) -> tuple[dict, list[dict]]:
+    """batch.json's document at the start (no rows finished) and its ``pending`` rows."""
+    started = datetime.now(UTC).isoformat(timespec="seconds")
+    doc = {"format": BATCH_FORMAT, "out": str(out), "options": options, "force": bool(force),
+           "scheduler": client.scheduler_info().get("address"), "workers": len(client.nthreads()),
+           "started": started, "finished": None, "summary": {}, "captures": []}
+    rows: list[dict] = [{"name": n, "path": str(d), "output": str(out / n), "status": "pending", "method": None,
+                         "valid_fraction": None, "timings": {}, "worker": None, "error": None} for n, d in named]
+    return doc, rows
+
+
 def fit_many(
     paths: Sequence[str | Path],
     out: str | Path,
@@ -429,14 +473,7 @@ def fit_many(
     if not paths:
         raise RoughtorchError("no CAPTURE_DIR given: expected one or more capture folders")
     options, post = _check_options(fit_options)
-    if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
-        raise RoughtorchError(f"--retries: expected a non-negative integer, got {retries!r}")
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
-        raise RoughtorchError(f"--workers: expected a positive integer, got {workers!r}")
-    if workers is not None and (client is not None or scheduler):
-        raise RoughtorchError("--workers: sizes the local cluster only; an existing scheduler has its own workers")
-    if torch_threads is not None and (not isinstance(torch_threads, int) or torch_threads < 1):
-        raise RoughtorchError(f"torch_threads: expected a positive integer, got {torch_threads!r}")
+    _check_cluster_args(retries, workers, torch_threads, client is not None or bool(scheduler))
     out = Path(out).expanduser()
     if out.exists() and not out.is_dir():
         raise RoughtorchError(f"{out}: --out: exists and is not a folder")
@@ -444,33 +481,19 @@ def fit_many(
         raise RoughtorchError(f"{out}: --out: parent folder {out.resolve().parent} does not exist")
     named = capture_names(paths)
     _distributed()
-    from distributed import Client
 
     own_client = own_cluster = None
     try:
         if client is None:
-            if scheduler:
-                try:
-                    client = own_client = Client(scheduler, timeout=connect_timeout)
-                except (OSError, ValueError, TypeError) as err:
-                    raise RoughtorchError(f"--scheduler: cannot connect to {scheduler!r}: "
-                                          f"{' '.join(str(err).split())}") from None
-            else:
-                own_cluster = local_cluster(workers, allowed_failures=retries)
-                client = own_client = Client(own_cluster)
-                if torch_threads is None:
-                    torch_threads = max(1, default_workers() // len(own_cluster.workers))
+            own_client, own_cluster, torch_threads = _connect(scheduler, workers, retries, torch_threads,
+                                                              connect_timeout)
+            client = own_client
         out.mkdir(exist_ok=True)
         out = out.resolve()
         if on_start is not None:
             on_start(client)
         _clean_leftovers(out, (n for n, _ in named))
-        started = datetime.now(UTC).isoformat(timespec="seconds")
-        doc = {"format": BATCH_FORMAT, "out": str(out), "options": options, "force": bool(force),
-               "scheduler": client.scheduler_info().get("address"), "workers": len(client.nthreads()),
-               "started": started, "finished": None, "summary": {}, "captures": []}
-        rows: list[dict] = [{"name": n, "path": str(d), "output": str(out / n), "status": "pending", "method": None,
-                             "valid_fraction": None, "timings": {}, "worker": None, "error": None} for n, d in named]
+        doc, rows = _new_table(client, out, options, force, named)
         token = uuid.uuid4().hex[:8]
         futures = [client.submit(fit_one, str(d), n, str(out / n), options, post, bool(force), torch_threads,
                                  key=f"roughtorch-fit-{n}-{token}", retries=retries, pure=False) for n, d in named]

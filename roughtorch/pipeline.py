@@ -50,6 +50,7 @@ __all__ = [
     "fit",
     "fit_capture",
     "method_support",
+    "model_maps_postprocess",
     "output_channels",
     "reason_table",
     "refine_model_maps",
@@ -618,6 +619,33 @@ def refine_model_maps(
             "pixels_improved": int((lf < li).sum()), "pixels_worse": int((lf > li).sum()),
             "never_worse": bool((lf <= li).all()), "seconds": round(seconds, 4),
             "pixels_per_second": (li.numel() / seconds) if seconds > 0 and li.numel() else None}
+
+
+def model_maps_postprocess(
+    model: str,
+    *,
+    device: str | torch.device = "cpu",
+    refine: bool = False,
+    refine_iterations: int = 60,
+) -> Callable[[FitResult], None]:
+    """The :func:`fit` ``postprocess`` of ``roughtorch fit --model`` (and ``--refine``): :func:`add_model_maps`,
+    then :func:`refine_model_maps` when ``refine``; the report gains a ``mapping`` section.
+
+    Example:
+        >>> post = model_maps_postprocess("ward", refine=True, refine_iterations=30)
+        >>> callable(post)
+        True
+    """
+
+    def post(res: FitResult) -> None:
+        rep = add_model_maps(res.maps, res.channels, res.capture, model, device=device)
+        rep["refinement"] = "off"
+        if refine:
+            rep["refinement"] = "on"
+            rep["refinement_report"] = refine_model_maps(res, model, device=device, iterations=refine_iterations)
+        res.report["mapping"] = rep
+
+    return post
 
 
 def fit(

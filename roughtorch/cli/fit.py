@@ -48,21 +48,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def _add_model_maps(args: argparse.Namespace):
-    """A :func:`roughtorch.pipeline.fit` postprocess: :func:`roughtorch.pipeline.add_model_maps` for ``--model``."""
-    from ..pipeline import add_model_maps
+    """A :func:`roughtorch.pipeline.fit` postprocess for ``--model`` (:func:`roughtorch.pipeline.model_maps_postprocess`)."""
+    from ..pipeline import model_maps_postprocess
 
-    def post(res) -> None:
-        rep = add_model_maps(res.maps, res.channels, res.capture, args.model, device=args.device)
-        rep["refinement"] = "off"
-        if getattr(args, "refine", False):
-            from ..pipeline import refine_model_maps
-
-            rep["refinement"] = "on"
-            rep["refinement_report"] = refine_model_maps(res, args.model, device=args.device,
-                                                         iterations=args.refine_iterations)
-        res.report["mapping"] = rep
-
-    return post
+    return model_maps_postprocess(args.model, device=args.device, refine=getattr(args, "refine", False),
+                                  refine_iterations=getattr(args, "refine_iterations", 60))
 
 
 def run(args: argparse.Namespace) -> int:
