@@ -86,7 +86,17 @@ def _to_image(x: torch.Tensor) -> torch.Tensor:
 
 class Camera(nn.Module, abc.ABC):
     """Base class: ``forward`` gives per-pixel view vectors ``(1, 3, H, W)``; ``rays`` gives origins and
-    directions ``(1, 3, H, W)`` each (directions point from the camera into the scene, ``= -view``)."""
+    directions ``(1, 3, H, W)`` each (directions point from the camera into the scene, ``= -view``).
+
+    Examples:
+        >>> cam = OrthographicCamera(5, 4)  # a concrete camera
+        >>> view = cam(dtype=torch.float64)
+        >>> tuple(view.shape), view[0, :, 0, 0].tolist()
+        ((1, 3, 4, 5), [0.0, 0.0, 1.0])
+        >>> o, d = cam.rays()
+        >>> tuple(o.shape), bool(torch.equal(d, -cam()))
+        ((1, 3, 4, 5), True)
+    """
 
     model: str = "camera"
     width: int
@@ -580,6 +590,17 @@ def read_opencv_calibration(path, view: int | None = None) -> dict[str, Any]:
     Raises:
         CalibrationError: unreadable file, missing camera matrix, wrong sizes, a fisheye model, a ``view``
             that the file does not have (one line naming the file and the node).
+
+    Examples:
+        >>> import json, os, tempfile
+        >>> path = os.path.join(tempfile.mkdtemp(), "calib.json")
+        >>> with open(path, "w") as f:
+        ...     json.dump({"image_width": 640, "image_height": 480,
+        ...                "camera_matrix": {"type_id": "opencv-matrix", "rows": 3, "cols": 3, "dt": "d",
+        ...                                  "data": [500.0, 0, 319.5, 0, 500.0, 239.5, 0, 0, 1]}}, f)
+        >>> cal = read_opencv_calibration(path)
+        >>> cal["K"][0], cal["width"], cal["height"], cal["distortion"], cal["views"]
+        ([500.0, 0.0, 319.5], 640, 480, None, 0)
     """
     p = str(path)
     data = read_opencv_storage(p)

@@ -63,6 +63,15 @@ SUPPORTED_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPE
 
 @dataclass(frozen=True)
 class ColmapCamera:
+    """One ``cameras.*`` entry: id, COLMAP model name, image size in pixels and the model's parameters
+    (COLMAP's pixel convention: the top-left pixel's centre at (0.5, 0.5)).
+
+    Examples:
+        >>> cam = ColmapCamera(1, "PINHOLE", 640, 480, (500.0, 500.0, 320.0, 240.0))
+        >>> cam.model, cam.width, len(cam.params) == _PARAMS[cam.model]
+        ('PINHOLE', 640, True)
+    """
+
     camera_id: int
     model: str
     width: int
@@ -72,6 +81,15 @@ class ColmapCamera:
 
 @dataclass(frozen=True)
 class ColmapImage:
+    """One ``images.*`` entry: id, world-to-camera pose (unit quaternion ``qw qx qy qz`` and translation,
+    ``x_cam = R(q) x_world + t``), the id of its camera and the image name.
+
+    Examples:
+        >>> im = ColmapImage(7, (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 2.0), 1, "cam07.exr")
+        >>> rotation_from_quaternion(im.qvec).diagonal().tolist(), im.tvec[2], im.name
+        ([1.0, 1.0, 1.0], 2.0, 'cam07.exr')
+    """
+
     image_id: int
     qvec: tuple[float, float, float, float]  # qw, qx, qy, qz (world -> camera)
     tvec: tuple[float, float, float]
@@ -252,6 +270,15 @@ def read_colmap_model(sparse_dir) -> tuple[dict[int, ColmapCamera], list[ColmapI
 
     Raises:
         CalibrationError: no model in the folder, truncated or malformed files (one line naming the file).
+
+    Examples:
+        >>> import tempfile
+        >>> d = Path(tempfile.mkdtemp())
+        >>> _ = (d / "cameras.txt").write_text("# ID MODEL WIDTH HEIGHT PARAMS\\n1 PINHOLE 640 480 500 500 320 240\\n")
+        >>> _ = (d / "images.txt").write_text("1 1 0 0 0 0 0 2 1 cam01.exr\\n\\n")
+        >>> cams, images, fmt = read_colmap_model(d)
+        >>> cams[1].model, [im.name for im in images], fmt
+        ('PINHOLE', ['cam01.exr'], 'txt')
     """
     d = Path(sparse_dir)
     if not d.is_dir():
@@ -301,6 +328,15 @@ def colmap_camera(sparse_dir, image: str) -> dict[str, Any]:
 
     Raises:
         CalibrationError: image not found, a model other than :data:`SUPPORTED_MODELS`, bad files.
+
+    Examples:
+        >>> import tempfile
+        >>> d = Path(tempfile.mkdtemp())
+        >>> _ = (d / "cameras.txt").write_text("1 SIMPLE_RADIAL 640 480 500 320 240 0.01\\n")
+        >>> _ = (d / "images.txt").write_text("1 1 0 0 0 0 0 2 1 cam01.exr\\n\\n")
+        >>> cam = colmap_camera(d, "cam01")  # a unique stem matches
+        >>> cam["K"][0], cam["distortion"], cam["t"]  # principal point moved by -0.5 px
+        ([500.0, 0.0, 319.5], [0.01, 0.0, 0.0, 0.0], [0.0, 0.0, 2.0])
     """
     cams, images, fmt = read_colmap_model(sparse_dir)
     where = f"{Path(sparse_dir) / ('images.' + fmt)}"

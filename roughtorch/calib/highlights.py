@@ -62,6 +62,16 @@ class Highlight:
         spread: RMS angular radius (radians) of the weighted reflected directions about the mean (the LED's
             apparent size; large values flag blur or several LEDs).
         stray: fraction of above-threshold ball pixels outside the component (another light, interreflection).
+
+    Examples:
+        >>> from roughtorch.calib.camera import OrthographicCamera
+        >>> from roughtorch.calib.synthetic import render_led_photo
+        >>> ball = MirrorBall.from_image_circle(OrthographicCamera(96, 96), (47.5, 47.5), 40.0)
+        >>> w = torch.tensor([0.3, 0.2, 1.0], dtype=torch.float64) / math.sqrt(1.13)
+        >>> h = highlight(render_led_photo(ball.camera, ball.center, ball.radius, direction=w,
+        ...                                led_radius=math.radians(3.0)), ball)
+        >>> h.found, h.direction.shape, h.saturated, 0.0 < h.radius_fraction < 0.9
+        (True, torch.Size([3]), 0, True)
     """
 
     found: bool
@@ -124,6 +134,16 @@ def highlight(photo: torch.Tensor, ball: MirrorBall, *, saturation: float | None
 
     Raises:
         CalibrationError: wrong size, or the ball is mostly saturated.
+
+    Examples:
+        >>> from roughtorch.calib.camera import OrthographicCamera
+        >>> from roughtorch.calib.synthetic import render_led_photo
+        >>> ball = MirrorBall.from_image_circle(OrthographicCamera(96, 96), (47.5, 47.5), 40.0)
+        >>> w = torch.tensor([0.3, 0.2, 1.0], dtype=torch.float64) / math.sqrt(1.13)
+        >>> photo = render_led_photo(ball.camera, ball.center, ball.radius, direction=w, led_radius=math.radians(3.0))
+        >>> h = highlight(photo, ball)
+        >>> h.found, math.degrees(float(angle_between(h.direction, w))) < 0.5  # measured 0.2 deg at this size
+        (True, True)
     """
     gray = photo if (isinstance(photo, torch.Tensor) and photo.dim() == 2 and photo.dtype == torch.float64
                      and _mask_cache is not None and _mask_cache.get("checked") is photo) else to_gray(photo, name)
@@ -251,6 +271,18 @@ class LEDCalibration:
     Attributes (N LEDs): ``directions (N, 3)`` float64 (rows of missing LEDs hold ``fallback`` directions or
     zeros), ``found (N,)`` bool, ``rim (N,)`` bool (highlight beyond ``rim_fraction`` of the radius),
     ``points (N, 3)`` ball surface points, ``highlights`` (per-LED :class:`Highlight`), ``names``, ``ball``.
+
+    Examples:
+        >>> from roughtorch.calib.camera import OrthographicCamera
+        >>> from roughtorch.calib.synthetic import render_led_photo
+        >>> ball = MirrorBall.from_image_circle(OrthographicCamera(96, 96), (47.5, 47.5), 40.0)
+        >>> dirs = torch.tensor([[0.3, 0.2, 1.0], [-0.4, 0.1, 1.0]], dtype=torch.float64)
+        >>> photos = [render_led_photo(ball.camera, ball.center, ball.radius, direction=d, led_radius=math.radians(3.0))
+        ...           for d in dirs]
+        >>> cal = led_directions(photos, ball)
+        >>> rep = cal.report(nominal=dirs)
+        >>> rep["count"], rep["missing"], rep["residual_deg"]["max"] < 0.5
+        (2, [], True)
     """
 
     directions: torch.Tensor
@@ -318,6 +350,18 @@ def led_directions(photos: Sequence[torch.Tensor], ball: MirrorBall, *, names: S
     Raises:
         CalibrationError: no photos, inconsistent sizes, saturated ball, or missing highlights (unless
             ``allow_missing``), each in one line naming the photos.
+
+    Examples:
+        >>> from roughtorch.calib.camera import OrthographicCamera
+        >>> from roughtorch.calib.synthetic import render_led_photo
+        >>> ball = MirrorBall.from_image_circle(OrthographicCamera(96, 96), (47.5, 47.5), 40.0)
+        >>> dirs = torch.tensor([[0.3, 0.2, 1.0], [-0.4, 0.1, 1.0]], dtype=torch.float64)
+        >>> dirs = dirs / dirs.norm(dim=-1, keepdim=True)
+        >>> photos = [render_led_photo(ball.camera, ball.center, ball.radius, direction=d, led_radius=math.radians(3.0))
+        ...           for d in dirs]
+        >>> cal = led_directions(photos, ball, names=["led0.exr", "led1.exr"])
+        >>> cal.found.tolist(), bool((angle_between(cal.directions, dirs) < math.radians(0.5)).all())
+        ([True, True], True)
     """
     if len(photos) == 0:
         raise CalibrationError("no LED photos given")
@@ -379,6 +423,19 @@ def label_highlights(photo: torch.Tensor, ball: MirrorBall, approx_directions: t
     Raises:
         CalibrationError: as :func:`led_directions`; LEDs whose disc holds no highlight are reported missing
             (and raise unless every LED is found, since a label cannot be guessed).
+
+    Examples:
+        >>> from roughtorch.calib.camera import OrthographicCamera
+        >>> from roughtorch.calib.synthetic import render_led_photo
+        >>> ball = MirrorBall.from_image_circle(OrthographicCamera(96, 96), (47.5, 47.5), 40.0)
+        >>> dirs = torch.tensor([[0.3, 0.2, 1.0], [-0.4, 0.1, 1.0]], dtype=torch.float64)
+        >>> dirs = dirs / dirs.norm(dim=-1, keepdim=True)
+        >>> photo = sum(render_led_photo(ball.camera, ball.center, ball.radius, direction=d,
+        ...                              led_radius=math.radians(3.0)) for d in dirs)  # both LEDs lit
+        >>> approx = dirs + 0.05 * torch.tensor([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0]], dtype=torch.float64)
+        >>> cal = label_highlights(photo, ball, approx)  # labelled by the nearby approximate layout
+        >>> bool((angle_between(cal.directions, dirs) < math.radians(0.5)).all())
+        True
     """
     gray = to_gray(photo, name)
     approx = torch.as_tensor(approx_directions, dtype=torch.float64)
@@ -424,6 +481,18 @@ def triangulate_leds(first: LEDCalibration, second: LEDCalibration, origin: Sequ
 
     Raises:
         CalibrationError: different LED counts, or LEDs missing from either calibration.
+
+    Examples:
+        >>> from roughtorch.calib.camera import OrthographicCamera
+        >>> ball = MirrorBall.from_image_circle(OrthographicCamera(8, 8), (3.5, 3.5), 2.0)
+        >>> led = torch.tensor([0.0, 0.0, 10.0], dtype=torch.float64)  # the LED's position
+        >>> def seen_from(p):  # an exact calibration: ball surface point and direction toward the LED
+        ...     p = torch.tensor([p], dtype=torch.float64)
+        ...     r = (led - p) / (led - p).norm(dim=-1, keepdim=True)
+        ...     return LEDCalibration(r, torch.tensor([True]), torch.tensor([False]), p, [], ["photo"], ball)
+        >>> dirs, pos, miss = triangulate_leds(seen_from([1.0, 0.0, 0.0]), seen_from([-1.0, 0.0, 0.0]))
+        >>> [round(v, 9) + 0.0 for v in pos[0].tolist()], [round(v, 9) + 0.0 for v in dirs[0].tolist()]
+        ([0.0, 0.0, 10.0], [0.0, 0.0, 1.0])
     """
     if first.directions.shape != second.directions.shape:
         raise CalibrationError(f"two ball positions have {first.directions.shape[0]} and "
