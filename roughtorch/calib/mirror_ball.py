@@ -367,6 +367,14 @@ def find_ball(image: torch.Tensor, camera: Camera, *, min_radius_px: float = 8.0
 
     Raises:
         CalibrationError: wrong image size, or no circle with enough edge support (one line).
+
+    Examples:
+        >>> from roughtorch.calib.synthetic import render_ball_photo
+        >>> cam = OrthographicCamera(64, 64)
+        >>> photo = render_ball_photo(cam, (0.1, -0.05, 0.0), 20 * cam.pixel_size, supersample=2)
+        >>> ball = find_ball(photo, cam)
+        >>> [round(v, 1) for v in ball.center_px], round(ball.radius_px, 1)  # truth (34.7, 33.1), 20 px
+        ([34.7, 33.1], 20.0)
     """
     gray = to_gray(image, name)
     H, W = gray.shape

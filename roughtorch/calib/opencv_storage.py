@@ -46,7 +46,17 @@ _DT_TYPES = "ucwsifdh"
 
 class OpenCVMatrix(dict):
     """An OpenCV matrix node (``!!opencv-matrix`` / ``type_id="opencv-matrix"``): ``rows``, ``cols``, ``dt``,
-    ``data`` (or ``sizes`` for ``opencv-nd-matrix``)."""
+    ``data`` (or ``sizes`` for ``opencv-nd-matrix``).
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> path = pathlib.Path(tempfile.mkdtemp()) / 'calib.yml'
+        >>> _ = path.write_text('%YAML:1.0\\n---\\nD: !!opencv-matrix\\n  rows: 1\\n  cols: 2\\n  dt: d\\n'
+        ...                     '  data: [0.1, -0.02]\\n')
+        >>> node = read_opencv_storage(path)["D"]
+        >>> isinstance(node, OpenCVMatrix), node["rows"], node["cols"], node["data"]
+        (True, 1, 2, [0.1, -0.02])
+    """
 
 
 def _scalar(text: str) -> Any:
@@ -356,6 +366,12 @@ def matrix_values(obj: Any, name: str, path: str) -> list[float]:
 
     A matrix map has ``rows``, ``cols`` (or ``sizes`` for an n-d matrix), ``dt`` (``u c w s i f d h``, with an
     optional channel count: ``"2f"``) and ``data`` with ``rows * cols * channels`` numbers.
+
+    Examples:
+        >>> matrix_values({'rows': 2, 'cols': 2, 'dt': 'd', 'data': [1, 0, 0, 2]}, 'K', 'calib.yml')
+        [1.0, 0.0, 0.0, 2.0]
+        >>> matrix_values([[1, 2], [3, 4]], 'K', 'calib.yml')  # a plain nested list
+        [1.0, 2.0, 3.0, 4.0]
     """
     if isinstance(obj, Mapping):
         keys = {norm_name(k): k for k in obj}

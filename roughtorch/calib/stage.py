@@ -312,6 +312,12 @@ def lobe_resolution(directions, solid_angles, sigmas: Sequence[float] = (0.05, 0
         ``{"lobes": [{"sigma", "kappa", "m0_rel_median", "m0_rel_max", "direction_deg_median",
         "direction_deg_max", "sigma_rel_median", "sigma_rel_max", "anisotropy_max"}...],
         "sigma_min": smallest sigma whose worst relative sigma error is below tolerance (None if none)}``.
+
+    Examples:
+        >>> from roughtorch.calib.leds import fibonacci_directions
+        >>> res = lobe_resolution(fibonacci_directions(300), torch.ones(300), sigmas=(0.05, 0.3), n_lobes=20)
+        >>> res["sigma_min"], res["lobes"][0]["sigma_rel_max"] > 0.1, res["lobes"][1]["sigma_rel_max"] < 0.01
+        (0.3, True, True)
     """
     d = _dirs(directions)
     s = _vec(solid_angles, d.shape[0], "solid_angles")

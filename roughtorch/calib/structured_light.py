@@ -212,6 +212,13 @@ def emitter_image(pattern, dmap: "DirectionMap", gamma: float = 2.2, black: floa
 
     Raises:
         CalibrationError: the pattern is negative or zero over the emitter, or no pixel is valid.
+
+    Examples:
+        >>> d = torch.tensor([[[0.0, 0.0, 1.0], [0.6, 0.0, 0.8]]], dtype=torch.float64)  # a 2x1 emitter
+        >>> dmap = DirectionMap(d, torch.tensor([[True, True]]), "infinite", torch.zeros(0), d[0, 0])
+        >>> display, gain, offset = emitter_image("z", dmap, gamma=2.0)  # E(w) = (1 + w_z) / 2: 1 and 0.9
+        >>> [round(v, 6) for v in display[0].tolist()], gain, offset  # sqrt(E / max E) for gamma 2
+        ([1.0, 0.948683], 1.0, 0.0)
     """
     _check_response(gamma, black)
     p: Pattern = parse_pattern(pattern)
@@ -250,6 +257,24 @@ def decode(photos, sequence: StructuredLightSequence, ball: MirrorBall, *, min_c
 
     Raises:
         CalibrationError: wrong number or sizes of photos, or no decodable ball pixel.
+
+    Examples:
+        >>> from roughtorch.calib.camera import OrthographicCamera, pixel_grid
+        >>> ball = MirrorBall.from_image_circle(OrthographicCamera(40, 40), (19.5, 19.5), 17.0)
+        >>> def panel(x, r):  # reflected rays -> pixels of a 32x20 panel in the plane z = 2 (0.2 units per pixel)
+        ...     lam = (2.0 - x[..., 2]) / r[..., 2].clamp_min(1e-9)
+        ...     p = x + lam[..., None] * r
+        ...     uv = torch.stack([p[..., 0] / 0.2 + 15.5, 9.5 - p[..., 1] / 0.2], -1)
+        ...     return uv, (lam > 0) & ((uv[..., 0] - 15.5).abs() < 16) & ((uv[..., 1] - 9.5).abs() < 10)
+        >>> hit, x, _, r = ball.intersect(pixel_grid(40, 40, dtype=torch.float64))
+        >>> q, ok = panel(x, r)  # exact emitter coordinates of the ball pixels (what decode measures)
+        >>> from roughtorch.calib.synthetic import render_emitter_reflection
+        >>> seq = structured_light_sequence(32, 20, period=8.0)
+        >>> photos = [render_emitter_reflection(ball.camera, ball.center, ball.radius, img, panel, supersample=1)
+        ...           for img in seq.images()]
+        >>> coords, valid, stats = decode(photos, seq, ball)
+        >>> stats["valid_pixels"] > 100, bool((coords - q).norm(dim=-1)[valid].max() < 0.05)  # emitter pixels
+        (True, True)
     """
     K = len(sequence.names)
     if len(photos) != K:
@@ -318,7 +343,15 @@ def decode(photos, sequence: StructuredLightSequence, ball: MirrorBall, *, min_c
 class DirectionMap:
     """Per-emitter-pixel directions: ``directions (He, We, 3)`` float64 (unit, from the stage origin toward the
     emitting point; zero where invalid), ``valid (He, We)`` bool, ``geometry``, ``model`` (plane M (3, 3),
-    ``[distance]`` or empty), ``axis`` (3,), coverage (``coverage_sr``, ``coverage_deg``) and ``meta``."""
+    ``[distance]`` or empty), ``axis`` (3,), coverage (``coverage_sr``, ``coverage_deg``) and ``meta``.
+
+    Examples:
+        >>> d = torch.zeros(2, 3, 3, dtype=torch.float64)
+        >>> d[..., 2] = 1.0  # every pixel straight up the axis
+        >>> dmap = DirectionMap(d, torch.ones(2, 3, dtype=torch.bool), "infinite", torch.zeros(0), d[0, 0])
+        >>> tuple(dmap.directions.shape), int(dmap.valid.sum()), dmap.geometry
+        ((2, 3, 3), 6, 'infinite')
+    """
 
     directions: torch.Tensor
     valid: torch.Tensor
@@ -435,6 +468,25 @@ def direction_map(ball: MirrorBall, coords: torch.Tensor, valid: torch.Tensor, e
 
     Raises:
         CalibrationError: unknown geometry, too few samples, or an ill-posed plane fit.
+
+    Examples:
+        >>> from roughtorch.calib.camera import OrthographicCamera, pixel_grid
+        >>> ball = MirrorBall.from_image_circle(OrthographicCamera(40, 40), (19.5, 19.5), 17.0)
+        >>> def panel(x, r):  # reflected rays -> pixels of a 32x20 panel in the plane z = 2 (0.2 units per pixel)
+        ...     lam = (2.0 - x[..., 2]) / r[..., 2].clamp_min(1e-9)
+        ...     p = x + lam[..., None] * r
+        ...     uv = torch.stack([p[..., 0] / 0.2 + 15.5, 9.5 - p[..., 1] / 0.2], -1)
+        ...     return uv, (lam > 0) & ((uv[..., 0] - 15.5).abs() < 16) & ((uv[..., 1] - 9.5).abs() < 10)
+        >>> hit, x, _, r = ball.intersect(pixel_grid(40, 40, dtype=torch.float64))
+        >>> q, ok = panel(x, r)  # exact emitter coordinates of the ball pixels (what decode measures)
+        >>> dmap = direction_map(ball, q, hit & ok, (32, 20))  # emitter size (width, height)
+        >>> [round(v, 6) + 0.0 for v in dmap.model[0].tolist()]  # first row of the fitted panel M: exact
+        [0.2, 0.0, -3.1]
+        >>> jj, ii = torch.meshgrid(torch.arange(32.0), torch.arange(20.0), indexing="xy")
+        >>> P = torch.stack([(jj - 15.5) * 0.2, (9.5 - ii) * 0.2, torch.full_like(jj, 2.0)], -1).double()
+        >>> cos = (P / P.norm(dim=-1, keepdim=True) * dmap.directions).sum(-1)[dmap.valid]
+        >>> bool(cos.min() > math.cos(math.radians(1e-4)))  # every valid pixel's direction, parallax included
+        True
     """
     We, He = int(emitter_size[0]), int(emitter_size[1])
     validate_choice(geometry, EMITTER_GEOMETRIES, "emitter geometry")
@@ -516,7 +568,18 @@ def _coverage(dirs: torch.Tensor, mask: torch.Tensor, axis: torch.Tensor) -> tup
 
 
 def save_direction_map(path, dmap: DirectionMap) -> None:
-    """Write the calibration file (``.npz``, keys in the module notes), atomically."""
+    """Write the calibration file (``.npz``, keys in the module docstring), atomically.
+
+    Examples:
+        >>> import tempfile
+        >>> d = torch.zeros(1, 2, 3, dtype=torch.float64)
+        >>> d[..., 2] = 1.0
+        >>> path = Path(tempfile.mkdtemp()) / "emitter.npz"
+        >>> save_direction_map(path, DirectionMap(d, torch.ones(1, 2, dtype=torch.bool), "infinite", torch.zeros(0),
+        ...                                       d[0, 0]))
+        >>> sorted(np.load(path).files)[:4], str(np.load(path)["format"])
+        (['axis', 'coverage_deg', 'coverage_sr', 'directions'], 'roughtorch.emitter_directions/1')
+    """
     from ..io.atomic import atomic_file
 
     p = Path(path)
@@ -535,6 +598,18 @@ def load_direction_map(path) -> DirectionMap:
 
     Raises:
         CalibrationError: unreadable, wrong format, or inconsistent arrays.
+
+    Examples:
+        >>> import tempfile
+        >>> d = torch.zeros(2, 3, 3, dtype=torch.float64)
+        >>> d[..., 2] = 1.0
+        >>> dmap = DirectionMap(d, torch.ones(2, 3, dtype=torch.bool), "infinite", torch.zeros(0), d[0, 0],
+        ...                     meta={"note": "example"})
+        >>> path = Path(tempfile.mkdtemp()) / "emitter.npz"
+        >>> save_direction_map(path, dmap)
+        >>> back = load_direction_map(path)
+        >>> bool(torch.equal(back.directions, d)), back.geometry, back.meta
+        (True, 'infinite', {'note': 'example'})
     """
     p = str(path)
     try:

@@ -62,7 +62,16 @@ def render_ball_photo(camera: Camera, center, radius: float, *, backdrop: float 
                       environment: Callable[[torch.Tensor], torch.Tensor] | None = None, supersample: int = 4,
                       noise: float = 0.0, seed: int = 0) -> torch.Tensor:
     """``(H, W)`` float64 photo of the ball against a uniform ``backdrop``; inside, ``rho * environment(r)``
-    (default ``0.15 + 0.1 * r_y``)."""
+    (default ``0.15 + 0.1 * r_y``).
+
+    Examples:
+        >>> cam = OrthographicCamera(32, 32)
+        >>> photo = render_ball_photo(cam, (0.0, 0.0, 0.0), 10 * cam.pixel_size, supersample=2)
+        >>> tuple(photo.shape), photo[0, 0].item()  # the backdrop off the ball
+        ((32, 32), 1.0)
+        >>> round(photo[16, 16].item(), 4)  # rho (0.15 + 0.1 r_y) on the ball, r_y = -0.1 at this pixel
+        0.112
+    """
     env = environment or (lambda r: 0.15 + 0.1 * r[..., 1])
     H, W = camera.height, camera.width
     uv = pixel_grid(H, W, dtype=torch.float64)
@@ -99,6 +108,13 @@ def render_led_photo(camera: Camera, center, radius: float, *, direction=None, p
     The LED is a disc of angular radius ``led_radius`` (distant LED) or of physical radius ``led_size`` at
     ``position`` (its angular radius then varies over the ball), with a 20 % linear soft edge.  Pixel values:
     ``background + rho * radiance * coverage``, plus Gaussian ``noise``, clipped at ``saturation``.
+
+    Examples:
+        >>> cam = OrthographicCamera(32, 32)
+        >>> photo = render_led_photo(cam, (0.0, 0.0, 0.0), 12 * cam.pixel_size, direction=(0.0, 0.0, 1.0),
+        ...                          led_radius=math.radians(10.0))
+        >>> round(photo.max().item(), 4), int((photo > 0).sum())  # rho * the LED's pixel coverage (< 1); pixels lit
+        (0.6722, 12)
     """
     c = torch.as_tensor(center, dtype=torch.float64)
     H, W = camera.height, camera.width
@@ -158,6 +174,16 @@ def render_emitter_reflection(camera: Camera, center, radius: float, emitter_ima
     ``to_emitter(points (..., 3), directions (..., 3)) -> (uv_e (..., 2), valid (...))`` maps a reflected ray
     to emitter pixel coordinates (``u`` column, ``v`` row, pixel centres at integers); the image is looked up
     bilinearly.
+
+    Examples:
+        >>> cam = OrthographicCamera(16, 16)
+        >>> def dome(x, r):  # a distant emitter of 8x8 pixels indexed by the reflected direction's x and y
+        ...     uv = torch.stack([(r[..., 0] + 1) * 3.5, (1 - r[..., 1]) * 3.5], -1)
+        ...     return uv, torch.ones_like(r[..., 0], dtype=torch.bool)
+        >>> white = torch.ones(8, 8, dtype=torch.float64)
+        >>> photo = render_emitter_reflection(cam, (0.0, 0.0, 0.0), 6 * cam.pixel_size, white, dome)
+        >>> round(photo[8, 8].item(), 6), photo[0, 0].item()  # rho on the ball, the background off it
+        (0.8, 0.0)
     """
     c = torch.as_tensor(center, dtype=torch.float64)
     He, We = emitter_image.shape[-2:]
