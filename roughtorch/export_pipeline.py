@@ -291,31 +291,14 @@ class CaptureGraph(nn.Module):
         return planes, extra > 0.5, nodata > 0.5
 
     # ------------------------------------------------------------------------------------------ forward
-    def forward(self, *inputs: torch.Tensor):
+    def _merge_groups(self, data, bad_all, sat, dark, dark_bad, mask):
+        """Exposure-merged group images (list of ``(1, C, h, w)``), their union invalid flag ``(1, h, w)``, the
+        count of all-saturated groups and the peak over valid object pixels (``(1, h, w)`` each)."""
         cfg = self.cfg
-        x = dict(zip(self.names, inputs))
-        data, sat, nod = self._planes(x["planes"], x["nodata"], x["support"] if cfg.kind == "raw" else x["saturated"])
         C = len(cfg.channels)
-        finite = torch.isfinite(data).all(2)
-        outside = nod & finite
-        if cfg.kind == "raw":
-            neg = torch.zeros_like(finite)
-        else:
-            neg = (data < 0).any(2) & finite
-        bad_all = ~finite | nod | neg
-        n_nonfinite = (~finite).to(torch.float32).sum(1)
-        n_outside = outside.to(torch.float32).sum(1)
-        n_neg = neg.to(torch.float32).sum(1)
-        dark = dark_bad = None
-        if cfg.darks:
-            # a dark frame's saturation is not used (load_responses ignores it): its no-data flags fill the slot
-            dd, _, dn = self._planes(x["dark"], x["dark_nodata"], x["support"] if cfg.kind == "raw" else x["dark_nodata"])
-            dark_bad = ~torch.isfinite(dd).all(2) | dn
-            dark = torch.where(dark_bad[:, :, None], torch.zeros_like(dd), dd)
-        mask = x.get("object_mask")
         merged, invalid_g = [], []
-        n_sat = torch.zeros_like(n_neg)
-        peak = torch.full_like(n_neg, _LOW)
+        n_sat = torch.zeros_like(bad_all[:, 0], dtype=torch.float32)
+        peak = torch.full_like(n_sat, _LOW)
         for members in cfg.groups:
             num = den = all_sat = any_ok = None
             for k in members:
@@ -345,8 +328,12 @@ class CaptureGraph(nn.Module):
         invalid = invalid_g[0]
         for inv in invalid_g[1:]:
             invalid = invalid | inv
+        return merged, invalid, n_sat, peak
+
+    def _separate(self, merged):
+        """Per condition: specular and diffuse responses from its merged groups (pair, series or none)."""
         spec, diff = [], []
-        for c, fi in zip(cfg.conditions, self._fit_of):
+        for c, fi in zip(self.cfg.conditions, self._fit_of):
             gs = [merged[i] for i in c["groups"]]
             if c["mode"] == "none":
                 spec.append(gs[0])
@@ -364,6 +351,46 @@ class CaptureGraph(nn.Module):
                 s, d = separate_max_min(torch.stack(gs, 1))
                 spec.append(s)
                 diff.append(d)
+        return spec, diff
+
+    def _model_maps(self, maps, view_vectors) -> dict:
+        """The ``--model`` outputs (:func:`roughtorch.mapping.apply_mapping`) of the estimator's maps."""
+        from .mapping import apply_mapping
+
+        model = self.cfg.model
+        keys = ("reflection", "specular_normal", "roughness", "tangent", "mask", "diffuse_normal", "lobe_axis",
+                "specular_albedo")
+        mm = apply_mapping({k: maps[k] for k in keys if k in maps}, view_vectors, model, self.table)
+        brdf = mm[f"brdf_{model}"]
+        if maps["specular_albedo"].shape[1] == 1:  # Y capture: the scale is written as R, G, B like the albedo
+            brdf = torch.cat([brdf, brdf[:, -1:], brdf[:, -1:]], 1)
+        mm[f"brdf_{model}"] = brdf
+        return {k: mm[k] for k in (f"brdf_{model}", "surface_normal", "surface_tangent", "mapping_mask",
+                                   "mapping_reason")}
+
+    def forward(self, *inputs: torch.Tensor):
+        cfg = self.cfg
+        x = dict(zip(self.names, inputs))
+        data, sat, nod = self._planes(x["planes"], x["nodata"], x["support"] if cfg.kind == "raw" else x["saturated"])
+        finite = torch.isfinite(data).all(2)
+        outside = nod & finite
+        if cfg.kind == "raw":
+            neg = torch.zeros_like(finite)
+        else:
+            neg = (data < 0).any(2) & finite
+        bad_all = ~finite | nod | neg
+        n_nonfinite = (~finite).to(torch.float32).sum(1)
+        n_outside = outside.to(torch.float32).sum(1)
+        n_neg = neg.to(torch.float32).sum(1)
+        dark = dark_bad = None
+        if cfg.darks:
+            # a dark frame's saturation is not used (load_responses ignores it): its no-data flags fill the slot
+            dd, _, dn = self._planes(x["dark"], x["dark_nodata"], x["support"] if cfg.kind == "raw" else x["dark_nodata"])
+            dark_bad = ~torch.isfinite(dd).all(2) | dn
+            dark = torch.where(dark_bad[:, :, None], torch.zeros_like(dd), dd)
+        mask = x.get("object_mask")
+        merged, invalid, n_sat, peak = self._merge_groups(data, bad_all, sat, dark, dark_bad, mask)
+        spec, diff = self._separate(merged)
         nan = torch.tensor(float("nan"))
         S = torch.where(invalid[:, None, None], nan, torch.stack(spec, 1))
         D = torch.where(invalid[:, None, None], nan, torch.stack(diff, 1)) if diff else None
@@ -372,17 +399,7 @@ class CaptureGraph(nn.Module):
             maps.pop("lobe_axis", None)
         out = {k: maps[k] for k in self.outputs if k in maps}
         if cfg.model is not None:
-            from .mapping import apply_mapping
-
-            keys = ("reflection", "specular_normal", "roughness", "tangent", "mask", "diffuse_normal", "lobe_axis",
-                    "specular_albedo")
-            mm = apply_mapping({k: maps[k] for k in keys if k in maps}, x["view_vectors"], cfg.model, self.table)
-            brdf = mm[f"brdf_{cfg.model}"]
-            if maps["specular_albedo"].shape[1] == 1:  # Y capture: the scale is written as R, G, B like the albedo
-                brdf = torch.cat([brdf, brdf[:, -1:], brdf[:, -1:]], 1)
-            mm[f"brdf_{cfg.model}"] = brdf
-            for k in (f"brdf_{cfg.model}", "surface_normal", "surface_tangent", "mapping_mask", "mapping_reason"):
-                out[k] = mm[k]
+            out.update(self._model_maps(maps, x["view_vectors"]))
         out["input_counts"] = torch.stack([n_nonfinite, n_outside, n_neg, n_sat], 1)
         out["peak"] = peak[:, None]
         return tuple(out[k] for k in self.outputs)
@@ -420,6 +437,31 @@ def _versions() -> dict:
 
     return {"roughtorch": __version__, "torch": torch.__version__, "onnx": onnx.__version__,
             "onnxruntime": onnxruntime.__version__, "numpy": np.__version__, "python": platform.python_version()}
+
+
+def _mapping_section(capture, model: str, t, channels: dict) -> dict:
+    """pipeline.json's ``mapping`` section for ``--model`` (table ``t``); adds the model's maps to ``channels``."""
+    from .mapping import MAPPING_REASON_TEXT, MappingReason, brdf_channels
+
+    channels[f"brdf_{model}"] = list(brdf_channels(model, ("R", "G", "B")))  # the spec's albedo channels
+    channels.update(surface_normal=["X", "Y", "Z"], surface_tangent=["X", "Y", "Z"], mapping_mask=["Y"])
+    leds = capture.lights is not None
+    return {"model": model, "table": t.key(), "emitter": t.emitter, "sigma_floor": t.sigma_floor,
+            "table_source": t.__dict__.get("source", "given"), "table_file": t.__dict__.get("path"),
+            "lights_file": str(capture.lights_file) if leds else None, "table_accuracy": t.accuracy,
+            "note": "coverage cone: the continuous-emitter table is used (no cone-specific table)"
+            if capture.coverage_deg is not None and not leds else None,
+            "reasons": [[int(f), MAPPING_REASON_TEXT[f]] for f in MappingReason]}
+
+
+def _right_up(cam) -> list | None:
+    """The camera's image right and up axes in stage coordinates (for the previews), or None."""
+    if hasattr(cam, "right") and hasattr(cam, "up"):
+        return [cam.right.double().tolist(), cam.up.double().tolist()]
+    if hasattr(cam, "R"):
+        R = torch.as_tensor(cam.R).double()
+        return [R[0].tolist(), (-R[1]).tolist()]
+    return None
 
 
 def export_pipeline(capture, out: str | Path, *, method: str = "auto", series: str = "lstsq",
@@ -465,27 +507,8 @@ def export_pipeline(capture, out: str | Path, *, method: str = "auto", series: s
                                   input_names=["uv"], output_names=["pixel_view"], opset_version=OPSET)
     cprog.save(str(out / "camera.onnx"))
     channels = {k: list(v) for k, v in output_channels(cfg.method, cfg.has_diffuse).items()}
-    mapping = None
-    if model is not None:
-        from .mapping import MAPPING_REASON_TEXT, MappingReason, brdf_channels
-
-        channels[f"brdf_{model}"] = list(brdf_channels(model, ("R", "G", "B")))  # the spec's albedo channels
-        channels.update(surface_normal=["X", "Y", "Z"], surface_tangent=["X", "Y", "Z"], mapping_mask=["Y"])
-        t = graph.table
-        leds = capture.lights is not None
-        mapping = {"model": model, "table": t.key(), "emitter": t.emitter, "sigma_floor": t.sigma_floor,
-                   "table_source": t.__dict__.get("source", "given"), "table_file": t.__dict__.get("path"),
-                   "lights_file": str(capture.lights_file) if leds else None, "table_accuracy": t.accuracy,
-                   "note": "coverage cone: the continuous-emitter table is used (no cone-specific table)"
-                   if capture.coverage_deg is not None and not leds else None,
-                   "reasons": [[int(f), MAPPING_REASON_TEXT[f]] for f in MappingReason]}
-    cam = capture.camera
-    right_up = None
-    if hasattr(cam, "right") and hasattr(cam, "up"):
-        right_up = [cam.right.double().tolist(), cam.up.double().tolist()]
-    elif hasattr(cam, "R"):
-        R = torch.as_tensor(cam.R).double()
-        right_up = [R[0].tolist(), (-R[1]).tolist()]
+    mapping = None if model is None else _mapping_section(capture, model, graph.table, channels)
+    right_up = _right_up(capture.camera)
     shapes = {}
     for name, t in zip(input_names(cfg), ex):
         sh = ["1"] + [str(d) for d in t.shape[1:-2]]

@@ -258,8 +258,33 @@ def _local_moments(S: torch.Tensor, trig: torch.Tensor) -> tuple[torch.Tensor, t
     return l0, l1, l2
 
 
-# Length (about 80 lines, a quarter of them signature and docstring): node set-up, the block worker and the
-# thread pool share the per-call node arrays; the arithmetic itself is in _Block, _node_sums, _local_moments.
+def _block_rows(nodes: int, chunk: int, dev: torch.device) -> tuple[int, int]:
+    """``(sub, block)``: pixel rows per node array and per worker block for ``nodes`` nodes per pixel."""
+    if dev.type == "cpu":
+        sub = max(1, (_GRAIN - 1) // nodes)  # rows per node array: below the intra-op grain size
+        return sub, min(chunk, max(sub, _BLOCK_PIXELS // sub * sub))
+    return chunk, chunk  # accelerators: few large kernels, one host thread
+
+
+def _run_blocks(run, npix: int, block: int, dev: torch.device):
+    """``run(start) -> (rows, M0, M1, M2)`` over the blocks (a thread pool on the CPU), gathered into
+    ``M0 (Np,)``, ``M1 (Np, 3)``, ``M2 (Np, 3, 3)`` float64."""
+    starts = range(0, npix, block)
+    workers = torch.get_num_threads() if dev.type == "cpu" else 1
+    if workers > 1 and len(starts) > 1:
+        with ThreadPoolExecutor(min(workers, len(starts))) as ex:
+            results = list(ex.map(run, starts))
+    else:
+        results = [run(s) for s in starts]
+    f64 = torch.float64
+    m0 = torch.zeros(npix, dtype=f64, device=dev)
+    m1 = torch.zeros(npix, 3, dtype=f64, device=dev)
+    m2 = torch.zeros(npix, 3, 3, dtype=f64, device=dev)
+    for rows, l0, s1, s2 in results:
+        m0[rows], m1[rows], m2[rows] = l0, s1, s2
+    return m0, m1, m2
+
+
 def lobe_moments(
     model: str,
     centre: torch.Tensor,
@@ -305,11 +330,7 @@ def lobe_moments(
     x, g, log_g = _radial_nodes(nr, dtype, dev)
     n_int = 1 if cone_axis is None else 2
     nodes = n_int * na * nr
-    if dev.type == "cpu":
-        sub = max(1, (_GRAIN - 1) // nodes)  # rows per node array: below the intra-op grain size
-        block = min(rule.chunk, max(sub, _BLOCK_PIXELS // sub * sub))
-    else:  # accelerators: few large kernels, one host thread
-        sub = block = rule.chunk
+    sub, block = _block_rows(nodes, rule.chunk, dev)
     p64 = {k: v.to(f64) for k, v in params.items()}
     c64, n64, v64, t64, s64 = (a.to(f64) for a in (centre, normal, view, tangent, scale))
     ax64 = None if cone_axis is None else cone_axis.to(f64)
@@ -328,16 +349,4 @@ def lobe_moments(
         s1, s2 = local_to_stage(c64[rows], l1, l2)
         return rows, l0, s1, s2
 
-    starts = range(0, npix, block)
-    workers = torch.get_num_threads() if dev.type == "cpu" else 1
-    if workers > 1 and len(starts) > 1:
-        with ThreadPoolExecutor(min(workers, len(starts))) as ex:
-            results = list(ex.map(run, starts))
-    else:
-        results = [run(s) for s in starts]
-    m0 = torch.zeros(npix, dtype=f64, device=dev)
-    m1 = torch.zeros(npix, 3, dtype=f64, device=dev)
-    m2 = torch.zeros(npix, 3, 3, dtype=f64, device=dev)
-    for rows, l0, s1, s2 in results:
-        m0[rows], m1[rows], m2[rows] = l0, s1, s2
-    return m0, m1, m2
+    return _run_blocks(run, npix, block, dev)

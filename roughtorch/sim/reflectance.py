@@ -320,9 +320,20 @@ def _cosine_weighted(fn: Callable, ns: torch.Tensor, vs: torch.Tensor, ts: torch
     return R
 
 
-# Length (about 85 lines, a fifth of them signature and docstring): the loop over BRDF models shares a dozen
-# per-pixel arrays between its three paths (fused kernel, LED sums, generic quadrature), which read best side by
-# side; the steps that stand alone are the helpers above.
+def _pixel_frames(scene: Scene, material: Material):
+    """Masked pixels: flat ``index (Np,)``; float64 normal, view, tangent (rotated by the material's
+    ``tangent_angle``) ``(Np, 3)``; ``cos_v = n . v (Np,)``; the unit mirror direction ``r (Np, 3)``."""
+    index = torch.nonzero(scene.mask.reshape(-1), as_tuple=False)[:, 0]
+    n64, v64, t64 = (_flat(x, index) for x in (scene.normal, scene.view,
+                                                 scene.with_tangent_angle(material.tangent_angle).tangent))
+    cos_v = (n64 * v64).sum(-1)
+    r64 = 2 * cos_v[:, None] * n64 - v64
+    r64 = r64 / torch.linalg.vector_norm(r64, dim=-1, keepdim=True)
+    return index, n64, v64, t64, cos_v, r64
+
+
+# The loop over BRDF models shares a dozen per-pixel arrays between its three paths (fused kernel, LED sums,
+# generic quadrature), which read best side by side; the steps that stand alone are the helpers above.
 def reflectance_moments(
     scene: Scene,
     material: Material,
@@ -347,18 +358,13 @@ def reflectance_moments(
     emitter = ContinuousEmitter() if emitter is None else emitter
     if not (0.0 <= led_radius < math.pi / 2):
         raise RoughtorchError(f"led_radius: expected radians in [0, pi/2), got {led_radius!r}")
-    index = torch.nonzero(scene.mask.reshape(-1), as_tuple=False)[:, 0]
-    n64, v64, t64 = (_flat(x, index) for x in (scene.normal, scene.view,
-                                                 scene.with_tangent_angle(material.tangent_angle).tangent))
+    index, n64, v64, t64, cos_v, r64 = _pixel_frames(scene, material)
     models = material.models()
     labels = _model_labels(material, scene, index, len(models))
     params64 = _pixel_params(material, scene, index)
     npix = index.shape[0]
     n, v, t = n64.to(dtype), v64.to(dtype), t64.to(dtype)
     params = {k: p.to(dtype) for k, p in params64.items()}
-    cos_v = (n64 * v64).sum(-1)
-    r64 = 2 * cos_v[:, None] * n64 - v64
-    r64 = r64 / torch.linalg.vector_norm(r64, dim=-1, keepdim=True)
 
     spec = [torch.zeros(npix, dtype=torch.float64), torch.zeros(npix, 3, dtype=torch.float64),
             torch.zeros(npix, 3, 3, dtype=torch.float64)]
