@@ -1,41 +1,17 @@
 """Torrance-Sparrow / Cook-Torrance microfacet BRDF with anisotropic Beckmann and GGX distributions.
 
-Cook & Torrance 1982; Walter et al. 2007, "Microfacet Models for Refraction through Rough Surfaces" (EGSR),
-eq. 20; anisotropic D and Smith Lambda as in Heitz 2014, "Understanding the Masking-Shadowing Function in
-Microfacet-Based BRDFs" (JCGT 3(2)), which replace ``alpha`` by the projected roughness
-``a_proj^2 = a_u^2 cos^2(phi) + a_v^2 sin^2(phi)`` in Walter's isotropic formulas::
+Cook & Torrance 1982; Walter et al. 2007 eq. 20, with the anisotropic ``D`` and Smith ``Lambda`` of Heitz 2014
+(``alpha`` replaced by the projected roughness ``a_proj^2 = a_u^2 cos^2(phi) + a_v^2 sin^2(phi)``)::
 
     f_r(wi, wo) = F(wi.h) D(h) G2(wi, wo, h) / (4 cos_i cos_o),     h = (wi + wo) / |wi + wo|
 
-Distributions, with ``(h_t, h_b, h_n)`` the local coordinates of ``h``::
-
-    Beckmann:  D(h) = exp(-(h_t^2/a_u^2 + h_b^2/a_v^2) / h_n^2) / (pi a_u a_v h_n^4)
-    GGX:       D(h) = 1 / (pi a_u a_v (h_t^2/a_u^2 + h_b^2/a_v^2 + h_n^2)^2)
-
-both normalised as ``int D(h) (h.n) dw_h = 1`` (tested).  Exact Smith ``Lambda`` of a direction ``v`` with
-local coordinates ``(x, y, z)``, ``q = (a_u^2 x^2 + a_v^2 y^2) / z^2`` (``= a_proj^2 tan^2 theta``)::
-
-    Beckmann:  a = 1/sqrt(q),  Lambda = (erf(a) - 1)/2 + exp(-a^2) / (2 a sqrt(pi))   (Walter 2007, exact Beckmann G1 = 1/(1+Lambda))
-    GGX:       Lambda = (sqrt(1 + q) - 1) / 2                                      (Walter 2007, GGX G1 = 1/(1+Lambda))
-
-Masking-shadowing ``G2`` (keyword ``masking``):
-
-* ``"correlated"`` (default): height-correlated Smith, ``G2 = 1 / (1 + Lambda(wi) + Lambda(wo))``
-  (Heitz 2014, height-correlated form).  Chosen because a microfacet high on the surface is both less
-  masked and less shadowed; the separable product ignores that correlation and over-darkens, most at
-  grazing angles (Heitz 2014 recommends the correlated form as the more accurate one).
-* ``"separable"``: uncorrelated, ``G2 = G1(wi) G1(wo)``, ``G1 = 1 / (1 + Lambda)`` (Walter 2007, separable Smith approximation).
-
-For reflection both ``wi.h = wo.h > 0`` and ``h.n > 0`` whenever ``wi, wo`` are above the surface, so the
-``chi+`` factors of the papers are 1 on the valid set.  With ``F = 1`` the white-furnace albedo is ``<= 1``
-for every view (microfacet energy bound; tested), approaching 1 for smooth surfaces at normal incidence.
-The rest is lost to single-scattering masking.  Measured (correlated, F = 1; pinned by
-``tests/brdf/test_brdf.py``), views 0/30/60/85 deg:
-Beckmann alpha 0.01: 1.000 (all); 0.3: 0.9997/0.991/0.923/0.947; 1.0: 0.462/0.548/0.767/0.959.
-GGX alpha 0.01: 0.9999/0.9999/0.9997/0.992; 0.3: 0.877/0.864/0.822/0.898; 1.0: 0.307/0.335/0.451/0.780.
-
-Fresnel: ``f0`` -> Schlick ``F(wi.h)``; ``ior`` -> exact unpolarized dielectric ``F(wi.h)``; neither ->
-``F = 1`` (perfect reflector, default); both -> error.
+``D`` is Beckmann or GGX, normalised as ``int D(h) (h.n) dw_h = 1`` (tested); ``Lambda`` is the exact Smith
+function of each.  ``G2`` (keyword ``masking``): ``"correlated"`` (default), height-correlated Smith
+``1 / (1 + Lambda(wi) + Lambda(wo))``, the more accurate form (Heitz 2014); ``"separable"``, ``G1(wi) G1(wo)``.
+With ``F = 1`` the white-furnace albedo is ``<= 1`` for every view (tested).  Fresnel: ``f0`` -> Schlick
+``F(wi.h)``; ``ior`` -> exact unpolarized dielectric ``F(wi.h)``; neither -> ``F = 1`` (perfect reflector,
+default); both -> error.  The formulas of ``D`` and ``Lambda``, the choice of ``G2`` and the measured albedo
+table are in ``docs/microfacet.md``.
 
 =============  =======================  ==========================================
 parameter      domain                   notes

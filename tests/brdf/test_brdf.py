@@ -14,6 +14,7 @@ from __future__ import annotations
 import importlib
 import math
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -749,12 +750,15 @@ def test_gradcheck_lambert_and_fresnel():
 
 
 # ---------------------------------------------------------------------------- figures quoted in docstrings
+MICROFACET_DOC = Path(__file__).resolve().parents[2] / "docs" / "microfacet.md"
 _FIGURE = re.compile(r"(?:(Beckmann|GGX) alpha |alpha |n = )?(\d+(?:\.\d+)?): (1\.000 \(all\)|(?:\d\.\d+/){3}\d\.\d+)")
 
 
 def _docstring_figures(module, section: str):
-    """``(label, value, [albedo at 0/30/60/85 deg], [decimals])`` quoted in ``module``'s docstring after ``section``."""
-    text = " ".join(module.__doc__.split(section, 1)[1].split("\n\n", 1)[0].split())
+    """``(label, value, [albedo at 0/30/60/85 deg], [decimals])`` quoted after ``section`` in ``module``'s
+    docstring (a module) or in a text (the docs page a docstring points to)."""
+    doc = module if isinstance(module, str) else module.__doc__
+    text = " ".join(doc.split(section, 1)[1].split("\n\n", 1)[0].split())
     label, rows = None, []
     for m in _FIGURE.finditer(text):
         label = m.group(1) or label
@@ -783,8 +787,9 @@ def test_docstring_albedo_figures_ward():
 
 
 def test_docstring_albedo_figures_microfacet():
-    module = importlib.import_module("roughtorch.brdf.microfacet")
-    rows = _docstring_figures(module, "views 0/30/60/85 deg:")
+    """The microfacet albedo table moved with the derivation to docs/microfacet.md (the module points there)."""
+    assert "docs/microfacet.md" in importlib.import_module("roughtorch.brdf.microfacet").__doc__
+    rows = _docstring_figures(MICROFACET_DOC.read_text(encoding="utf-8"), "views 0/30/60/85 deg:")
     _check_figures(rows, lambda lab, a: (lab.lower(), {"alpha_u": a, "alpha_v": a}), 6)
 
 
