@@ -4,46 +4,16 @@ This is the fast path of :func:`~roughtorch.sim.reflectance.reflectance_moments`
 ``ward``, ``beckmann`` and ``ggx`` under the continuous and cone emitters.  It integrates the same rule as
 :func:`~roughtorch.sim.quadrature.integrate_moments` (same nodes and weights, :mod:`.quadrature`) and the same
 BRDF formulas as :mod:`roughtorch.brdf` (agreement to 1e-12 in float64 is tested in
-``tests/sim/test_lobe_kernel.py``), but never forms node direction vectors.
-
-**Local-frame geometry.** With the rule's frame ``(e1, e2, c)``, ``d(phi) = cos(phi) e1 + sin(phi) e2`` and the
-half-angle quantities ``p = sin(rho/2) cos(rho/2)``, ``m = sin^2(rho/2)`` (so ``sin(rho) = 2 p`` and
-``cos(rho) = 1 - 2 m`` without cancellation near the lobe centre), a node is
-``w = cos(rho) c + sin(rho) d(phi)`` and for every per-pixel vector ``a`` (normal, tangent, bitangent, view)
-
-    a.w = a_c - 2 a_c m + 2 a_d(phi) p,        a_c = a.c,   a_d(phi) = cos(phi) a.e1 + sin(phi) a.e2,
-
-two fused multiply-adds per node with coefficients computed per pixel (and azimuth) in float64.  The models
-depend on the halfway vector only through ``s = w + v`` (Walter 2005; Walter et al. 2007 eq. 20), whose
-tangent-plane components ``s.t = (t.c + t.v) - 2 t_c m + 2 t_d p`` have their constant ``t.c + t.v`` formed in
-float64 (it is 0 for the mirror centre): float32 node arithmetic never cancels O(1) terms at the peak.  Ward's
-``1/alpha`` is folded into those coefficients.
-
-**Radial map in one exponential.** The rule's ``rho = lo + s (e^(lam x) - 1)`` with weight
-``w_u s lam e^(lam x) dx/du sin(rho) (2 pi / A)`` is evaluated as ``y = lam x + log(w_u dx/du)``,
-``rho / 2 = (lo - s)/2 + s e^y / (2 w_u dx/du)``; for Ward the lobe's ``exp(-E)`` and the weight's ``e^y``
-share one ``exp(y - E)``.
-
-**Moments.** Radial sums per (pixel, azimuth) of ``q = R x weight`` times ``1, p, m, p m, m^2`` (and
-``p^2 = m - m^2``, no cancellation as ``m^2 << m`` near the centre) give every local moment by one float64
-azimuthal sum (``M1_z = sum (S0 - 2 Sm)``, ``M2_zz = sum (S0 - 4 Sm + 4 Smm)``,
-``M2_xz = sum cos(phi) (2 Sp - 4 Spm)``, ...); :func:`~roughtorch.sim.quadrature.local_to_stage` rotates them in
-float64.
-
-**CPU parallelism.** Pixels are processed in blocks by ``torch.get_num_threads()`` Python worker threads
-(torch releases the GIL inside kernels); every node array stays below ATen's intra-op grain size (32768
-elements), so each op runs on its calling thread.  This avoids one OpenMP fork/join per elementwise op, which
-on a loaded 2-core machine costs more than the arithmetic.  Results do not depend on the thread count.  On other
-devices the node arrays hold ``rule.chunk`` pixels and one host thread launches them.
-
-**Underflow.** Ward's node value ``exp(y - E)`` and Beckmann's ``D`` exponent are floored at ``e^cut``,
-``cut = 0.7 log(finfo(dtype).tiny)`` (float32: ``e^-61 ~ 3e-27``; float64: ``e^-496``), relative to a lobe peak
-of ``e^y <= e^8``, and Beckmann's Smith ``Lambda`` argument is capped where ``Lambda < e^cut``: far below the
-working precision, and it keeps ``exp``/``erfc`` and every later product out of the underflow and denormal
-paths (each ~20-50x slower per element on x86).  Only a pixel whose lobe lies entirely outside a cone emitter
-(true ``M0`` below ``e^cut``) sees it, as an absolute ``M0`` of that order.
-
-The working precision ``dtype`` (float32 by default) applies to the per-node arithmetic only.
+``tests/sim/test_lobe_kernel.py``), but never forms node direction vectors: every per-pixel dot product with a
+node is two fused multiply-adds in the half-angle quantities ``p = sin(rho/2) cos(rho/2)``, ``m = sin^2(rho/2)``
+with float64 per-pixel coefficients, so float32 node arithmetic never cancels O(1) terms at the lobe peak; the
+radial sums of ``1, p, m, p m, m^2`` give every local moment by one float64 azimuthal sum.  On the CPU, pixel
+blocks run on ``torch.get_num_threads()`` Python threads with node arrays below ATen's intra-op grain size
+(results do not depend on the thread count).  Node values are floored at ``e^cut``,
+``cut = 0.7 log(finfo(dtype).tiny)``, far below the working precision, to stay off the denormal paths.
+The working precision ``dtype`` (float32 by default) applies to the per-node arithmetic only.  The derivation
+(local-frame geometry, the radial map in one exponential, the moment sums, parallelism, underflow) is in
+``docs/simulator-quadrature.md``.
 
 References:
     * B. Walter. "Notes on the Ward BRDF". Technical Report PCG-05-06, Cornell University, 2005.
@@ -123,7 +93,7 @@ class _Block:
             return (pix((ac if k is None else k) * f), pix(-2.0 * ac * f),
                     (2.0 * ad * fb).to(dtype)[:, None, :, None])
 
-        # radial map: y = lam x + log g, rho/2 = h0 + hs e^y (g = w_u dx/du per radial node, module docstring)
+        # radial map (docs/simulator-quadrature.md): y = lam x + log g, rho/2 = h0 + hs e^y, g = w_u dx/du
         self.lam = lam.to(dtype)[..., None]
         self.h0 = ((lo - scale[:, None, None]) * 0.5).to(dtype)[..., None]
         self.scale = scale
@@ -166,7 +136,7 @@ class _Block:
 
 def _node_sums(bk: _Block, x: torch.Tensor, log_g: torch.Tensor, hs: torch.Tensor) -> torch.Tensor:
     """Radial sums ``(P, 5, A)`` (float64) of ``q x (1, p, m, p m, m^2)`` for the block rows ``bk``; radial
-    nodes ``x (R,)``, ``log_g (R,)`` and ``hs = s / (2 g)`` ``(P, 1, 1, R)`` (module docstring)."""
+    nodes ``x (R,)``, ``log_g (R,)`` and ``hs = s / (2 g)`` ``(P, 1, 1, R)`` (docs/simulator-quadrature.md)."""
     y = torch.addcmul(log_g, bk.lam, x)  # (P, I, A, R): lam x + log g
     ey = torch.exp(y)
     h = torch.addcmul(bk.h0, hs, ey)  # rho / 2

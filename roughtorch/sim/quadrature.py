@@ -3,43 +3,19 @@
 Conventions: directions are unit 3-vectors in the stage frame pointing away from the surface; per-pixel
 math keeps vectors in the last dimension ``(..., 3)``; a pixel is one leading index.
 
-**The rule** (one per pixel, built around a *centre* direction ``c``: the mirror direction
-``r = 2 (n.v) n - v`` for a specular lobe, the normal ``n`` for a Lambertian lobe).  Polar coordinates
-``(rho, phi)`` about ``c`` in the orthonormal frame ``(e1, e2, c)`` (Duff et al. 2017 branchless basis,
-:func:`roughtorch.statistics.branchless_onb`):
+One rule per pixel, in polar coordinates ``(rho, phi)`` about a *centre* direction ``c`` (the mirror direction
+for a specular lobe, the normal for a Lambertian one) in the frame ``(e1, e2, c)`` of Duff et al. 2017::
 
     w(rho, phi) = cos(rho) c + sin(rho) (cos(phi) e1 + sin(phi) e2),     dw = sin(rho) drho dphi.
 
-* The visible hemisphere ``n.w > 0`` is *exactly* ``0 <= rho < rho_h(phi)`` with
-  ``rho_h(phi) = pi/2 + atan2(n.d(phi), n.c)`` (every great circle through ``c`` leaves the hemisphere once),
-  so the horizon is an endpoint of each radial integral, never a kink inside it.
-* A coverage cone ``v.w >= cos(beta)`` (LCD panel, reflective dome) cuts each great circle in one arc
-  ``[delta - gamma, delta + gamma]`` with ``delta = atan2(v.d, v.c)``, ``gamma = acos(cos(beta) / |(v.c, v.d)|)``;
-  its intersection with ``[0, rho_h)`` is at most two intervals, each integrated separately, so the cone's
-  step is also an endpoint.
-* Radially, each interval ``[lo, hi]`` is mapped from ``u in (0, 1)`` by ``x = 1 - (1 - u)^2`` (removes the
-  ``sqrt(n.w)`` endpoint behaviour of Ward-type lobes at the horizon) and ``rho = lo + s (exp(lambda x) - 1)``,
-  ``lambda = log(1 + (hi - lo) / s)`` (nodes spaced ~``s`` near the lobe centre, geometric grading toward
-  the horizon: the same grid resolves the peak and the rough/diffuse tail, so no separate global part is
-  needed); ``n_radial`` Gauss-Legendre nodes in ``u``.  ``s`` is the lobe scale (``~alpha``).
-* Azimuthally, the trapezoid rule with ``n_azimuth`` nodes (periodic, analytic integrand: spectral accuracy).
-
-Measured accuracy (``tests/sim/test_quadrature.py``, float64, against the same rule with 4x the radial and
-2.7x the azimuthal nodes): with the defaults ``n_radial=48, n_azimuth=96`` (4608 nodes per pixel) and
-``s = 2 alpha_min max(n.v, 0.1)``, the relative error of ``M0`` is <= 4.2e-6 and that of ``sigma`` (square
-roots of the eigenvalues of the covariance of ``w`` in the plane orthogonal to the mean) <= 3.1e-5 for
-isotropic Ward and Beckmann lobes with ``alpha`` in {0.02, 0.1, 0.4} at view angles 0 to 80 degrees, and
-<= 2e-5 for anisotropic 3:1 lobes (``alpha_v = 0.02``) up to 60 degrees (Lambert: exact to ~1e-12).  The
-hardest case measured, a 3:1 lobe with ``alpha_v = 0.02`` whose major axis lies in the plane of incidence
-at 75 degrees, reaches 4e-3 (3e-5 with ``n_azimuth=192``).  The previous default, 32 x 48 nodes, stays
-below 1e-4 only up to about 60 degrees for narrow lobes (7e-5 .. 4e-3 at 75-80 degrees).
-Under a cone the rule stays spectral while the lobe lies inside it (<= 1.4e-6 measured); where the cone
-edge crosses the lobe the azimuthal integrand has kinks and the error becomes algebraic in
-``n_azimuth`` (measured 1e-2 in M0 for alpha = 0.1 with the mirror direction on the edge).
-
-Moments are accumulated in the local frame ``(e1, e2, c)`` (no cancellation between ``c c^T`` and the
-small covariance, so float32 keeps ~1e-6 relative accuracy of sigma) and rotated to the stage frame in
-float64.
+The horizon ``n.w = 0`` and a coverage cone's edge are endpoints of each radial interval (never kinks inside
+it); radially ``n_radial`` Gauss-Legendre nodes on a map graded from the lobe scale ``s`` (~alpha) toward the
+horizon, azimuthally the trapezoid rule with ``n_azimuth`` nodes (spectral for the periodic integrand).
+Moments are accumulated in the local frame and rotated to the stage frame in float64.  Measured accuracy
+(``tests/sim/test_quadrature.py``): with the defaults ``n_radial=48, n_azimuth=96`` the relative error of
+``M0`` is <= 4.2e-6 and of ``sigma`` <= 3.1e-5 for Ward and Beckmann lobes, alpha 0.02-0.4, views 0-80 deg.
+The derivation, the radial map and the full accuracy table (anisotropic lobes, cones) are in
+``docs/simulator-quadrature.md``.
 
 References:
     * T. Duff, J. Burgess, P. Christensen, C. Hery, A. Kensler, M. Liani, R. Villemin. "Building an

@@ -127,7 +127,7 @@ def test_cone_diffuse_analytic():
 def test_cone_accuracy_vs_denser_rule():
     """Ward lobes inside a 60 deg cone (view 0 and 20 deg): rel. 1e-4 against the denser rule.  Where the cone
     edge crosses the lobe (view 30 deg: r on the edge) the azimuthal trapezoid loses its spectral rate: the
-    error there is ~1e-2 at alpha 0.1 with the defaults (stated in the module docstring) and shrinks with
+    error there is ~1e-2 at alpha 0.1 with the defaults (stated in docs/simulator-quadrature.md) and shrinks with
     n_azimuth; checked loosely here (< 3e-2)."""
     cases = [(0.02, 0.0), (0.1, 20.0), (0.4, 20.0), (0.1, 30.0)]
     R, r, n, s = _lobe_setup(ward, cases)
