@@ -3,7 +3,8 @@
 Scene: orthographic 256x256 camera, ball radius 110 px (~0.86 stage units), an LCD of 320x200 pixels, flat,
 tilted, 2.5 units from the object (strong parallax: up to ~20 degrees between the ball's surface points),
 shown through a gamma-2.2 response with a 2 % black level; photos integrate 2x2 sub-pixel rays plus noise.
-Acceptance: direction maps within 0.2 deg median (we get ~0.002 deg with the plane model).
+Acceptance: direction maps within 0.2 deg median; the tests also hold the measured accuracy (0.0015 deg
+median with the plane model, 0.004 deg for the dome) to ~2-3x.
 """
 from __future__ import annotations
 
@@ -132,7 +133,8 @@ def test_decode_accuracy(scene):
     qt, ok = lcd(x, r)
     assert stats["valid_pixels"] > 3000 and bool((ok | ~valid).all())
     err = (q - qt)[valid].norm(dim=-1)
-    assert float(err.median()) < 0.05 and float(err.max()) < 0.5  # emitter pixels
+    # emitter pixels; measured 0.012 median, 0.047 max (seeded noise): bounds at ~2x that
+    assert float(err.median()) < 0.025 and float(err.max()) < 0.1
 
 
 def test_direction_map_plane(scene, tmp_path):
@@ -141,8 +143,9 @@ def test_direction_map_plane(scene, tmp_path):
     dm = direction_map(ball, q, valid, (We, He), geometry="plane", stats=stats)
     assert dm.directions.shape == (He, We, 3) and dm.valid.float().mean() > 0.8
     err = _deg(dm.directions, lcd.truth())[dm.valid]
-    assert float(err.median()) < 0.2 and float(err.max()) < 0.5, (float(err.median()), float(err.max()))
-    assert float(err.median()) < 0.02
+    assert float(err.median()) < 0.2 and float(err.max()) < 0.5, (float(err.median()), float(err.max()))  # acceptance
+    # measured 0.0015 deg median, 0.0020 deg max (the module's plane model is exact; this is decoding noise)
+    assert float(err.median()) < 0.005 and float(err.max()) < 0.01, (float(err.median()), float(err.max()))
     # coverage against the true map on the same mask
     from roughtorch.calib.structured_light import _coverage
 
@@ -204,7 +207,8 @@ def test_direction_map_sphere_dome():
     w = torch.stack([(jj / (We2 - 1) - 0.5) * span[0], (0.5 - ii / (He2 - 1)) * span[1], torch.ones_like(jj)], -1)
     w = w / w.norm(dim=-1, keepdim=True)
     err = _deg(dm.directions, w)[dm.valid]
-    assert dm.valid.float().mean() > 0.7 and float(err.median()) < 0.2
+    assert dm.valid.float().mean() > 0.7 and float(err.median()) < 0.2  # acceptance
+    assert float(err.median()) < 0.01 and float(err.max()) < 0.05  # measured 0.0043 median, 0.018 max (deg)
     with pytest.raises(CalibrationError, match="distance"):
         direction_map(ball, q, valid, (We2, He2), geometry="sphere")
 
