@@ -18,6 +18,11 @@ from .common import angle_deg, estimator_maps, exact_maps, random_configs
 # the bounds leave a margin of ~1.4x (median) and ~2x (p95) over the worst measured case for the small samples.
 MEDIAN_BOUND = 0.005
 P95_BOUND = 0.02
+# Bounds on the surface normal and tangent errors (median, degrees).  README "From statistics to BRDF
+# parameters" documents <= 0.034 deg (normal) and <= 0.12 deg (tangent) p95 end to end; these exact-moment
+# tests measure 0.0018-0.0049 deg (normal) and 0.023-0.033 deg (tangent) median: bounds at ~3x.
+NORMAL_BOUND_DEG = 0.015
+TANGENT_BOUND_DEG = 0.1
 
 
 @pytest.mark.parametrize("aniso", [False, True], ids=["isotropic", "anisotropic"])
@@ -30,13 +35,13 @@ def test_continuous_ward_acceptance(ward_table, aniso):
     assert float(rel.median()) < MEDIAN_BOUND and float(torch.quantile(rel, 0.95)) < P95_BOUND
     sn = out["surface_normal"][0, :, 0].T
     en = angle_deg(sn, n)
-    assert float(en.median()) < 0.5
+    assert float(en.median()) < NORMAL_BOUND_DEG
     # the uncorrected specular normal is measurably worse (this is what the correction is for)
     e_raw = angle_deg(maps["specular_normal"][0, :, 0].T, n)
     assert float(e_raw.max()) > float(en.max())
     if aniso:
         et = angle_deg(out["surface_tangent"][0, :, 0].T, t, axial=True)
-        assert float(et.median()) < 1.0
+        assert float(et.median()) < TANGENT_BOUND_DEG
     assert float(out["mapping_mask"].mean()) > 0.95
     for k in ("brdf_ward", "surface_normal", "surface_tangent", "mapping_residual", "lobe_albedo"):
         assert torch.isfinite(out[k]).all()
@@ -65,7 +70,7 @@ def test_tangent_conventions(ward_table, convention):
     a = out["brdf_ward"][0, :, 0].T
     rel = torch.cat([(a[:, 0] / au - 1).abs(), (a[:, 1] / av - 1).abs()])
     assert float(rel.median()) < MEDIAN_BOUND and float(torch.quantile(rel, 0.95)) < P95_BOUND
-    assert float(angle_deg(out["surface_normal"][0, :, 0].T, n).median()) < 0.5
+    assert float(angle_deg(out["surface_normal"][0, :, 0].T, n).median()) < NORMAL_BOUND_DEG
     with pytest.raises(RoughtorchError):
         M.apply_mapping(maps, view, "ward", ward_table, tangent_convention="sideways")
 
@@ -126,8 +131,8 @@ def test_lobe_axis_oblique_anisotropic_without_diffuse_normal(ward_table):
     rel = torch.cat([(a[:, 0] / au - 1).abs(), (a[:, 1] / av - 1).abs()])
     p95 = float(torch.quantile(rel, 0.95))
     assert p95 < 0.015, p95
-    assert float(angle_deg(out["surface_normal"][0, :, 0].T, n).median()) < 0.5
-    assert float(angle_deg(out["surface_tangent"][0, :, 0].T, t, axial=True).median()) < 1.0
+    assert float(angle_deg(out["surface_normal"][0, :, 0].T, n).median()) < NORMAL_BOUND_DEG
+    assert float(angle_deg(out["surface_tangent"][0, :, 0].T, t, axial=True).median()) < TANGENT_BOUND_DEG
     assert float(out["mapping_mask"].mean()) == 1.0
     no_axis = {k: x for k, x in maps.items() if k not in ("lobe_axis", "diffuse_normal")}
     b = M.apply_mapping(no_axis, view, "ward", ward_table)["brdf_ward"][0, :, 0].T
