@@ -87,8 +87,9 @@ def test_find_ball_pinhole(pinhole, pinhole_ball):
     # the cone is fitted, so the centre is exact up to edge noise: compare directions from the camera
     d_true = (c - cam.center) / (c - cam.center).norm()
     d_est = (ball.center - cam.center) / (ball.center - cam.center).norm()
-    assert float(_deg(d_true, d_est)) < 0.002 and abs(float((ball.center - cam.center).norm()) / float(
-        (c - cam.center).norm()) - 1) < 2e-3
+    # measured 0.00021 deg and 1.5e-5 relative distance (seeded edge noise): bounds at ~5x
+    assert float(_deg(d_true, d_est)) < 0.001 and abs(float((ball.center - cam.center).norm()) / float(
+        (c - cam.center).norm()) - 1) < 1e-4
 
 
 def test_find_ball_errors(ortho):
@@ -108,12 +109,14 @@ def test_find_ball_errors(ortho):
 
 
 # -------------------------------------------------------------------------------------------- LED directions
-def _check(cal, truth, median=0.2, worst=0.5):
+def _check(cal, truth, median, worst):
+    """The acceptance (module docstring: 0.2 deg median, 0.5 deg worst inside 0.9 of the radius) and the
+    test's own bounds, ~2-3x what it measures (seeded noise)."""
     err = _deg(cal.directions, truth)
     inner = ~cal.rim
     assert inner.sum() > 0.7 * len(truth)
-    assert float(err[inner].median()) < median, float(err[inner].median())
-    assert float(err[inner].max()) < worst, float(err[inner].max())
+    assert float(err[inner].median()) < min(0.2, median), float(err[inner].median())
+    assert float(err[inner].max()) < min(0.5, worst), float(err[inner].max())
     return err
 
 
@@ -123,8 +126,7 @@ def test_led_directions_orthographic(ortho):
     truth = _visible_layout(cam)
     photos = [render_led_photo(cam, c, R, direction=d, noise=1e-3, seed=k) for k, d in enumerate(truth)]
     cal = led_directions(photos, ball)
-    err = _check(cal, truth)
-    assert float(err[~cal.rim].median()) < 0.06  # typically ~0.03 deg
+    _check(cal, truth, median=0.06, worst=0.35)  # measured 0.026 deg median, 0.17 deg worst
     assert cal.rim.any()  # the layout has grazing LEDs; they are flagged, not judged
     rep = cal.report(nominal=truth)
     assert rep["count"] == len(truth) and rep["missing"] == [] and "resolvable_roughness" in rep
@@ -137,7 +139,7 @@ def test_led_directions_pinhole(pinhole, pinhole_ball):
     truth = _visible_layout(cam, 50)
     photos = [render_led_photo(cam, c, R, direction=d, noise=1e-3, seed=k, supersample=3)
               for k, d in enumerate(truth)]
-    _check(led_directions(photos, ball), truth)
+    _check(led_directions(photos, ball), truth, median=0.06, worst=0.25)  # measured 0.023 / 0.10 deg
 
 
 def test_saturated_highlights(ortho):
@@ -149,7 +151,7 @@ def test_saturated_highlights(ortho):
               for k, d in enumerate(truth)]
     cal = led_directions(photos, ball)
     assert all(h.saturated > 0 for h in cal.highlights)
-    _check(cal, truth)
+    _check(cal, truth, median=0.16, worst=0.3)  # measured 0.080 / 0.13 deg (clipped plateaus)
     # explicit saturation level gives the same
     cal2 = led_directions(photos, ball, saturation=1.0)
     assert float(_deg(cal.directions, cal2.directions).max()) < 1e-9
@@ -166,7 +168,7 @@ def test_label_highlights_all_lit(ortho):
     g = torch.Generator().manual_seed(2)
     approx = truth + 0.035 * torch.randn(truth.shape, generator=g, dtype=torch.float64)
     cal = label_highlights(photo, ball, approx)
-    _check(cal, truth)
+    _check(cal, truth, median=0.06, worst=0.12)  # measured 0.022 / 0.047 deg
 
 
 def test_parallax_two_ball_positions():
@@ -188,8 +190,10 @@ def test_parallax_two_ball_positions():
     dirs, p, miss = triangulate_leds(cals[0], cals[1])
     err = _deg(dirs, L)
     inner = ~(cals[0].rim | cals[1].rim)
-    assert float(err[inner].median()) < 0.2 and float(err[inner].max()) < 0.5
-    assert float(miss[inner].max()) < 0.05
+    assert float(err[inner].median()) < 0.2 and float(err[inner].max()) < 0.5  # acceptance
+    # measured 0.026 deg median, 0.10 deg worst, rays 0.0096 apart at most: bounds at ~2.5x
+    assert float(err[inner].median()) < 0.06 and float(err[inner].max()) < 0.25
+    assert float(miss[inner].max()) < 0.025
     with pytest.raises(CalibrationError, match="LEDs"):
         cals[1].found[0] = False
         triangulate_leds(cals[0], cals[1])
@@ -228,4 +232,4 @@ def test_dark_frame_subtraction(ortho):
     glow = 0.3 * torch.exp(-((torch.arange(N, dtype=torch.float64)[:, None] - 200) ** 2) / 2e3).expand(N, N)
     photo = render_led_photo(cam, c, R, direction=d, radiance=0.5) + glow
     cal = led_directions([photo], ball, dark=glow)
-    assert float(_deg(cal.directions[0], d / d.norm())) < 0.2
+    assert float(_deg(cal.directions[0], d / d.norm())) < 0.05  # measured 0.018 deg

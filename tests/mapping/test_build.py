@@ -30,7 +30,7 @@ def test_led_stage_table_flags_and_bias():
     assert int(ok.sum()) >= 10
     a = out["brdf_ward"][0, :, 0].T
     bias = (a[ok, 1] / av[ok] - 1).median().abs()
-    assert float(bias) < 0.03
+    assert float(bias) < 0.01  # measured 0.0033 (median relative alpha_v bias of the resolved pixels)
 
 
 @pytest.mark.parametrize("model", ["ward", "ggx", "blinn_phong", "ashikhmin_shirley"])
