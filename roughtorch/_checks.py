@@ -14,6 +14,13 @@ def check_shape(x: torch.Tensor, shape: Sequence[str | int], name: str = "input"
     """Check ``x.shape`` against a pattern such as ``("B", 3, "H", "W")``; ``"*"`` matches any leading dims.
 
     Strings are free names (any size), integers must match exactly.
+
+    Examples:
+        >>> check_shape(torch.zeros(2, 3, 4, 5), ("B", 3, "H", "W"))  # passes silently
+        >>> check_shape(torch.zeros(2, 1, 4, 5), ("B", 3, "H", "W"), "responses")
+        Traceback (most recent call last):
+        ...
+        roughtorch.errors.ShapeError: responses: expected shape ('B', 3, 'H', 'W'), got (2, 1, 4, 5)
     """
     if not isinstance(x, torch.Tensor):
         raise ShapeError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
@@ -33,6 +40,15 @@ def check_shape(x: torch.Tensor, shape: Sequence[str | int], name: str = "input"
 
 
 def check_floating(x: torch.Tensor, name: str = "input") -> None:
+    """Raise :class:`~roughtorch.errors.ShapeError` unless ``x`` is a floating-point tensor.
+
+    Examples:
+        >>> check_floating(torch.zeros(2))  # float32 passes
+        >>> check_floating(torch.zeros(2, dtype=torch.int64), "mask")
+        Traceback (most recent call last):
+        ...
+        roughtorch.errors.ShapeError: mask: expected a floating-point tensor, got torch.int64
+    """
     if not torch.is_floating_point(x):
         raise ShapeError(f"{name}: expected a floating-point tensor, got {x.dtype}")
 

@@ -14,7 +14,14 @@ __all__ = ["Float64Module"]
 
 
 class Float64Module(nn.Module):
-    """``nn.Module`` whose float64 buffers and parameters keep their dtype (only the device follows)."""
+    """``nn.Module`` whose float64 buffers and parameters keep their dtype (only the device follows).
+
+    Examples:
+        >>> m = Float64Module()
+        >>> m.register_buffer("c", torch.tensor([1 / 3], dtype=torch.float64))
+        >>> m.float().c.dtype, m.c.item() == 1 / 3  # not rounded to float32
+        (torch.float64, True)
+    """
 
     def _apply(self, fn, recurse: bool = True):
         def keep64(t: torch.Tensor) -> torch.Tensor:

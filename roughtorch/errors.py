@@ -19,25 +19,54 @@ __all__ = [
 
 
 class RoughtorchError(ValueError):
-    """Base class of every input error raised by roughtorch."""
+    """Base class of every input error raised by roughtorch.
+
+    Examples:
+        >>> issubclass(ShapeError, RoughtorchError) and issubclass(RoughtorchError, ValueError)
+        True
+    """
 
 
 class ShapeError(RoughtorchError):
-    """A tensor has the wrong shape, dtype or device."""
+    """A tensor has the wrong shape, dtype or device.
+
+    Examples:
+        >>> str(ShapeError("responses: expected shape ('B', 9, 'C', 'H', 'W'), got (9, 3)"))
+        "responses: expected shape ('B', 9, 'C', 'H', 'W'), got (9, 3)"
+    """
 
 
 class PatternError(RoughtorchError):
-    """An illumination pattern (preset name or explicit polynomial) is malformed."""
+    """An illumination pattern (preset name or explicit polynomial) is malformed.
+
+    Examples:
+        >>> from roughtorch.patterns import parse_pattern
+        >>> try:
+        ...     parse_pattern("sh:9,0")
+        ... except PatternError as err:
+        ...     print(type(err).__name__)
+        PatternError
+    """
 
 
 class PatternSetError(RoughtorchError):
-    """A set of illumination conditions cannot determine what was asked of it."""
+    """A set of illumination conditions cannot determine what was asked of it.
+
+    Examples:
+        >>> issubclass(PatternSetError, RoughtorchError)
+        True
+    """
 
 
 class CaptureError(RoughtorchError):
     """A capture (``capture.json`` and its files) breaks the capture-format contract.
 
     The message names the file, the field (as a JSON path) and what was expected.
+
+    Examples:
+        >>> err = CaptureError("expected a number, got 'x'", file="capture.json", field="images[3].exposure")
+        >>> str(err), err.field
+        ("capture.json: images[3].exposure: expected a number, got 'x'", 'images[3].exposure')
     """
 
     def __init__(self, message: str, *, file: str | None = None, field: str | None = None) -> None:
@@ -49,12 +78,31 @@ class CaptureError(RoughtorchError):
 
 
 class ImageReadError(CaptureError):
-    """An image file is missing, unreadable, truncated or of an unsupported kind."""
+    """An image file is missing, unreadable, truncated or of an unsupported kind.
+
+    Examples:
+        >>> str(ImageReadError("cannot read: truncated file", file="img/x.exr"))
+        'img/x.exr: cannot read: truncated file'
+    """
 
 
 class CalibrationError(RoughtorchError):
-    """Calibration input (photos, layouts, calibration files) cannot give a reliable result."""
+    """Calibration input (photos, layouts, calibration files) cannot give a reliable result.
+
+    Examples:
+        >>> issubclass(CalibrationError, RoughtorchError)
+        True
+    """
 
 
 class ChoiceError(RoughtorchError):
-    """An option string (method, model, setup, named set...) is not one of the names its registry accepts."""
+    """An option string (method, model, setup, named set...) is not one of the names its registry accepts.
+
+    Examples:
+        >>> from roughtorch._checks import validate_choice
+        >>> try:
+        ...     validate_choice("fast", ("auto", "full"), "method")
+        ... except ChoiceError as err:
+        ...     print(err)
+        method: expected one of 'auto', 'full', got 'fast'
+    """

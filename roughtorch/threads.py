@@ -31,7 +31,12 @@ def _init() -> None:
 
 
 def worker_pool(threads: int) -> ThreadPoolExecutor:
-    """The process-wide pool of ``threads`` single-threaded torch workers (created on first use)."""
+    """The process-wide pool of ``threads`` single-threaded torch workers (created on first use).
+
+    Examples:
+        >>> worker_pool(2) is worker_pool(2), worker_pool(2).submit(torch.get_num_threads).result()
+        (True, 1)
+    """
     threads = max(1, int(threads))
     if threads not in _POOLS:
         _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix=_PREFIX, initializer=_init)
@@ -45,6 +50,10 @@ def map_in_workers(fn: Callable[[T], R], items: Iterable[T], threads: int | None
     ``threads`` defaults to the caller's ``torch.get_num_threads()``; with 1, or when called from a worker,
     the items run in the calling thread.  ``done(result)`` is called in the calling thread as results arrive
     (e.g. a progress bar).  Exceptions propagate.
+
+    Examples:
+        >>> map_in_workers(lambda x: x * x, [1, 2, 3], threads=2)  # results in item order
+        [1, 4, 9]
     """
     items = list(items)
     threads = torch.get_num_threads() if threads is None else threads
