@@ -64,6 +64,14 @@ def reconstruction_loss(
         channel_weights: ``C`` non-negative weights (default 1).
         delta: floor of the relative penalty's denominator (image units).
         reduction: ``"mean"`` (weighted mean, scalar), ``"sum"`` or ``"none"`` (``(B, C, H, W)``).
+
+    Examples:
+        >>> x, y = torch.full((1, 3, 2, 2), 0.5), torch.full((1, 3, 2, 2), 0.25)
+        >>> reconstruction_loss(x, y).item(), reconstruction_loss(x, y, kind="l2").item()
+        (0.25, 0.0625)
+        >>> mask = torch.tensor([[[[1.0, 0.0], [0.0, 0.0]]]])  # one pixel counts
+        >>> reconstruction_loss(x, y, mask, channel_weights=[1.0, 0.0, 0.0], reduction="sum").item()
+        0.25
     """
     if kind not in KINDS:
         raise RoughtorchError(f"loss kind: expected one of {KINDS}, got {kind!r}")
@@ -102,6 +110,13 @@ class ReconstructionLoss(nn.Module):
     """Module form of :func:`reconstruction_loss`; ``forward(rendering, photo, mask=None)``.
 
     Channel weights are a buffer (they follow ``.to(device)``).
+
+    Examples:
+        >>> loss = ReconstructionLoss("l1", channel_weights=[1.0, 1.0, 2.0])
+        >>> x = torch.zeros(1, 3, 2, 2, requires_grad=True)
+        >>> value = loss(x, torch.ones(1, 3, 2, 2))
+        >>> value.item(), tuple(torch.autograd.grad(value, x)[0][0, :, 0, 0].tolist())  # weighted mean, gradient
+        (1.0, (-0.0625, -0.0625, -0.125))
     """
 
     def __init__(self, kind: str = "l1", channel_weights: Sequence[float] | None = None, delta: float = 1e-2,
@@ -120,7 +135,13 @@ class ReconstructionLoss(nn.Module):
 
 
 def relative_error(rendering: torch.Tensor, photo: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-    """``||m (x - y)||_2 / ||m y||_2`` over the masked pixels (0 when the photo is 0 there)."""
+    """``||m (x - y)||_2 / ||m y||_2`` over the masked pixels (0 when the photo is 0 there).
+
+    Examples:
+        >>> y = torch.ones(1, 1, 2, 2)
+        >>> round(relative_error(1.1 * y, y).item(), 6)  # a 10 % brighter rendering
+        0.1
+    """
     num = reconstruction_loss(rendering, photo, mask, "l2", reduction="sum")
     den = reconstruction_loss(torch.zeros_like(photo), photo, mask, "l2", reduction="sum")
     return torch.sqrt(num / den.clamp_min(torch.finfo(rendering.dtype).tiny))
@@ -128,7 +149,15 @@ def relative_error(rendering: torch.Tensor, photo: torch.Tensor, mask: torch.Ten
 
 def psnr(rendering: torch.Tensor, photo: torch.Tensor, mask: torch.Tensor | None = None, peak: float | None = None) -> torch.Tensor:
     """Peak signal-to-noise ratio in dB over masked pixels (float64, no gradient); ``peak`` defaults to the
-    photo's masked maximum; identical images give the finite cap ``-20 log10(eps)`` of the input dtype."""
+    photo's masked maximum; identical images give the finite cap ``-20 log10(eps)`` of the input dtype.
+
+    Examples:
+        >>> y = torch.ones(1, 1, 4, 4)
+        >>> round(psnr(y + 0.01, y).item(), 4)  # peak 1, RMS error 0.01 (float32 round-off in the 6th digit)
+        40.0
+        >>> round(psnr(y, y).item(), 2)  # identical float32 images: the cap -20 log10(eps)
+        138.47
+    """
     mse = reconstruction_loss(rendering, photo, mask, "l2").detach().to(torch.float64)
     if peak is None:
         y = torch.where(torch.isfinite(photo), photo, torch.zeros_like(photo)).detach().to(torch.float64)

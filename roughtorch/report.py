@@ -26,6 +26,12 @@ class ReasonTable:
         every: ``(bit, text)`` of every flag, in flag order (the ``masked_pixels_by_flag`` section).
         outside_mask: the bit of "outside the object mask".
         invalid_input: the text of the invalid-input flag (named in the input warnings).
+
+    Examples:
+        >>> t = ReasonTable(primary=((2, "saturated"), (1, "outside mask")), every=((1, "outside mask"),
+        ...                 (2, "saturated")), outside_mask=1, invalid_input="invalid input")
+        >>> ReasonTable.from_json(t.to_json()) == t  # stored in report.json / pipeline.json
+        True
     """
 
     primary: tuple[tuple[int, str], ...]
@@ -45,7 +51,14 @@ class ReasonTable:
 
 def map_statistics(x: np.ndarray, sel: np.ndarray) -> dict:
     """min, max, mean (exact) and median, 1st/99th percentiles (over a regular subsample of at most
-    :data:`STATS_SAMPLE` pixels for large maps) of ``x`` where ``sel``."""
+    :data:`STATS_SAMPLE` pixels for large maps) of ``x`` where ``sel``.
+
+    Examples:
+        >>> x = np.arange(5, dtype=np.float32)
+        >>> s = map_statistics(x, x > 0)
+        >>> s["count"], s["min"], s["max"], s["mean"], s["median"]
+        (4, 1.0, 4.0, 2.5, 2.5)
+    """
     v = x[sel]
     if v.size == 0:
         return {"count": 0}
@@ -57,7 +70,16 @@ def map_statistics(x: np.ndarray, sel: np.ndarray) -> dict:
 
 def reason_counts(reason: np.ndarray, sel: np.ndarray, table: ReasonTable) -> tuple[dict[str, int], dict[str, int]]:
     """Masked pixels of ``sel`` by primary reason (each pixel counted once, under its first flag in
-    ``table.primary``) and by every flag it carries (a pixel counted under each of its flags)."""
+    ``table.primary``) and by every flag it carries (a pixel counted under each of its flags).
+
+    Examples:
+        >>> t = ReasonTable(primary=((2, "saturated"), (4, "too dark"), (1, "outside mask")),
+        ...                 every=((1, "outside mask"), (2, "saturated"), (4, "too dark")), outside_mask=1,
+        ...                 invalid_input="invalid input")
+        >>> reason = np.array([0, 2, 6, 4, 1])  # 6 = saturated and too dark
+        >>> reason_counts(reason, np.ones(5, dtype=bool), t)
+        ({'saturated': 2, 'too dark': 1}, {'saturated': 2, 'too dark': 2})
+    """
     r = reason[sel]
     primary: dict[str, int] = {}
     left = r != 0
@@ -100,6 +122,18 @@ def build_report(
         object_mask: bool ``(H, W)`` object pixels (all True without a capture mask).
         warnings: manifest and decode notes, in order; input_counts: pixel counts per kind of invalid input.
         luminance_only / has_diffuse / discrete_leds: facts that add the corresponding warnings.
+
+    Examples:
+        >>> t = ReasonTable(((1, "outside mask"),), ((1, "outside mask"),), 1, "invalid input")
+        >>> maps = {"reason": np.zeros((1, 2, 2), np.int32), "mask": np.ones((1, 2, 2), np.float32),
+        ...         "roughness": np.full((2, 2, 2), 0.1, np.float32)}
+        >>> rep = build_report(inputs={}, maps=maps, channels={"roughness": ("U", "V")},
+        ...                    object_mask=np.ones((2, 2), bool), method="full", why="given", reasons=t,
+        ...                    warnings=[], input_counts={}, luminance_only=False, has_diffuse=True,
+        ...                    discrete_leds=False, timings={"fit_s": 0.5}, device="cpu", tile=256, versions={},
+        ...                    extra={})
+        >>> rep["format"], rep["valid_fraction"], round(rep["statistics"]["roughness"]["U"]["median"], 4)
+        ('roughtorch.report/1', 1.0, 0.1)
     """
     obj = object_mask
     reason = maps["reason"][0]
