@@ -47,6 +47,11 @@ class CameraNoise:
         bits: ADC bit depth (1..32) or None for no quantisation.
         shot: whether photon noise is drawn.
         seed: RNG seed.
+
+    Examples:
+        >>> n = CameraNoise(gain=1000.0, full_well=20000.0, read_noise=3.0, bits=12)
+        >>> n.saturation, round(n.step, 6)  # full well / gain; 12-bit steps of the stored values
+        (20.0, 0.004884)
     """
 
     gain: float = 1000.0
@@ -102,6 +107,14 @@ def apply_noise(image: torch.Tensor, noise: CameraNoise, exposure: float = 1.0,
         noise: sensor parameters.
         exposure: relative exposure (> 0); the result is ``~ exposure * image``.
         generator: RNG; default a CPU generator seeded with ``noise.seed``.
+
+    Examples:
+        >>> x = torch.full((100000,), 0.5, dtype=torch.float64)
+        >>> y = apply_noise(x, CameraNoise(gain=1000.0, read_noise=0.0, bits=None))
+        >>> round(y.mean().item(), 3), round(y.std().item() / math.sqrt(0.5 / 1000), 1)  # Poisson: std sqrt(x/gain)
+        (0.5, 1.0)
+        >>> apply_noise(torch.full((2,), 30.0), CameraNoise()).tolist()  # clipped at the full well
+        [20.0, 20.0]
     """
     if not (isinstance(exposure, (int, float)) and math.isfinite(exposure) and exposure > 0):
         raise RoughtorchError(f"exposure: expected a positive number, got {exposure!r}")

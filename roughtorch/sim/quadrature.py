@@ -50,6 +50,10 @@ class QuadratureRule:
         n_radial: Gauss-Legendre nodes per radial interval.
         n_azimuth: trapezoid nodes in azimuth.
         chunk: pixels integrated at once (bounds memory: ``chunk * n_radial * n_azimuth`` nodes).
+
+    Examples:
+        >>> QuadratureRule(16, 32).refined()  # the denser rule of the accuracy checks
+        QuadratureRule(n_radial=64, n_azimuth=85, chunk=2048)
     """
 
     n_radial: int = 48
@@ -84,7 +88,16 @@ def gauss_legendre01(n: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
 
 
 def radial_intervals(centre, normal, e1, e2, cosphi, sinphi, cone_axis, cos_half):
-    """Radial intervals ``lo, hi`` ``(Np, I, A)`` and directions ``d`` ``(Np, A, 3)``."""
+    """Radial intervals ``lo, hi`` ``(Np, I, A)`` and directions ``d`` ``(Np, A, 3)``.
+
+    Examples:
+        >>> z = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64)  # centre = normal: the whole hemisphere
+        >>> e1, e2 = branchless_onb(z)
+        >>> phi = (torch.arange(4, dtype=torch.float64) + 0.5) * (math.pi / 2)
+        >>> lo, hi, d = radial_intervals(z, z, e1, e2, torch.cos(phi), torch.sin(phi), None, None)
+        >>> tuple(hi.shape), lo.max().item(), [round(v, 6) for v in hi[0, 0].tolist()]  # rho from 0 to pi/2
+        ((1, 1, 4), 0.0, [1.570796, 1.570796, 1.570796, 1.570796])
+    """
     d = cosphi[:, None] * e1[:, None, :] + sinphi[:, None] * e2[:, None, :]  # (Np, A, 3)
     nc = (normal * centre).sum(-1, keepdim=True)  # (Np, 1)
     nd = (normal[:, None, :] * d).sum(-1)  # (Np, A)
@@ -126,6 +139,12 @@ def lobe_nodes(
     Returns:
         ``w (Np, K, 3)`` directions, ``local (Np, K, 3)`` the same in the frame ``(e1, e2, c)``,
         ``weight (Np, K)`` quadrature weights (steradian; zero on empty intervals).
+
+    Examples:
+        >>> z = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64)
+        >>> w, local, weight = lobe_nodes(z, z, torch.tensor([0.3], dtype=torch.float64), QuadratureRule(16, 32))
+        >>> tuple(w.shape), round(weight.sum().item() / (2 * math.pi), 12)  # 16 x 32 nodes; the hemisphere's 2 pi
+        ((1, 512, 3), 1.0)
     """
     dt, dev = centre.dtype, centre.device
     e1, e2 = branchless_onb(centre)
@@ -157,7 +176,15 @@ def lobe_nodes(
 
 
 def local_to_stage(centre: torch.Tensor, m1l: torch.Tensor, m2l: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Rotate local-frame moments ``(Np, 3)``, ``(Np, 3, 3)`` to the stage frame (in float64)."""
+    """Rotate local-frame moments ``(Np, 3)``, ``(Np, 3, 3)`` to the stage frame (in float64).
+
+    Examples:
+        >>> c = torch.tensor([[0.6, 0.0, 0.8]], dtype=torch.float64)
+        >>> m1, m2 = local_to_stage(c, torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64),
+        ...                         torch.diag(torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))[None])
+        >>> [round(v, 12) + 0.0 for v in m1[0].tolist()], round(m2[0, 0, 2].item(), 12)  # local z is the centre
+        ([0.6, 0.0, 0.8], 0.48)
+    """
     c64 = centre.to(torch.float64)
     e1, e2 = branchless_onb(c64)
     F = torch.stack([e1, e2, c64], -1)  # columns
@@ -184,6 +211,13 @@ def integrate_moments(
 
     Returns:
         ``M0 (Np,)``, ``M1 (Np, 3)``, ``M2 (Np, 3, 3)`` in float64 (stage frame).
+
+    Examples:
+        >>> z = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64)
+        >>> lambert = lambda w, idx: w[..., 2].clamp_min(0) / math.pi  # R = cos / pi: albedo 1
+        >>> m0, m1, m2 = integrate_moments(lambert, z, z, torch.ones(1, dtype=torch.float64), QuadratureRule(16, 32))
+        >>> round(m0.item(), 10), round(m1[0, 2].item(), 10), [round(m2[0, i, i].item(), 10) for i in range(3)]
+        (1.0, 0.6666666667, [0.25, 0.25, 0.5])
     """
     npix = centre.shape[0]
     dev = centre.device

@@ -43,6 +43,11 @@ class Scene:
         mask: ``(1, 1, H, W)`` bool, the object.
         camera: the camera module (its ``to_dict()`` is the capture's camera block).
         kind: ``"sphere"``, ``"plane"`` or ``"maps"``.
+
+    Examples:
+        >>> s = plane_scene(4)
+        >>> (s.height, s.width), s.kind, s.with_tangent_angle(math.pi / 2).tangent[0, :, 0, 0].round().tolist()
+        ((4, 4), 'plane', [0.0, 1.0, 0.0])
     """
 
     normal: torch.Tensor
@@ -71,7 +76,14 @@ def _normalize(x: torch.Tensor, dim: int = 1) -> torch.Tensor:
 
 
 def rotate_tangent(normal: torch.Tensor, tangent: torch.Tensor, angle: float | torch.Tensor) -> torch.Tensor:
-    """``cos(a) t + sin(a) (n x t)`` for ``(1, 3, H, W)`` normals and tangents; ``angle`` in radians."""
+    """``cos(a) t + sin(a) (n x t)`` for ``(1, 3, H, W)`` normals and tangents; ``angle`` in radians.
+
+    Examples:
+        >>> n = torch.tensor([0.0, 0.0, 1.0]).reshape(1, 3, 1, 1)
+        >>> t = torch.tensor([1.0, 0.0, 0.0]).reshape(1, 3, 1, 1)
+        >>> [round(v, 6) + 0.0 for v in rotate_tangent(n, t, math.pi / 2).flatten().tolist()]  # x -> y about z
+        [0.0, 1.0, 0.0]
+    """
     a = torch.as_tensor(angle, dtype=normal.dtype, device=normal.device)
     if a.dim() == 2:
         a = a[None, None]
@@ -120,6 +132,11 @@ def sphere_scene(
 
     Returns:
         :class:`Scene` (float64).
+
+    Examples:
+        >>> s = sphere_scene(8)  # orthographic 8x8, the unit sphere fills the image
+        >>> int(s.mask.sum()), [round(v, 4) for v in s.normal[0, :, 4, 4].tolist()]  # pixel centre (4.5, 3.5)
+        (52, [0.125, -0.125, 0.9843])
     """
     _check_min_cos(min_cos_view)
     if camera is None:
@@ -149,7 +166,13 @@ def plane_scene(
     tangent: Sequence[float] = (1.0, 0.0, 0.0),
     min_cos_view: float = 0.05,
 ) -> Scene:
-    """A flat surface filling the image: constant ``normal`` and ``tangent`` (projected into the plane)."""
+    """A flat surface filling the image: constant ``normal`` and ``tangent`` (projected into the plane).
+
+    Examples:
+        >>> s = plane_scene(4, view_angle=math.radians(30.0))
+        >>> bool(s.mask.all()), [round(v, 4) for v in s.view[0, :, 0, 0].tolist()]  # view (sin 30, 0, cos 30)
+        (True, [0.5, 0.0, 0.866])
+    """
     _check_min_cos(min_cos_view)
     if camera is None:
         if isinstance(size, bool) or not isinstance(size, int) or size < 1:
@@ -169,7 +192,16 @@ def maps_scene(
     mask: torch.Tensor | None = None,
     min_cos_view: float = 0.05,
 ) -> Scene:
-    """A scene from per-pixel maps ``normal``, ``tangent`` ``(1, 3, H, W)`` and optional ``mask (1, 1, H, W)``."""
+    """A scene from per-pixel maps ``normal``, ``tangent`` ``(1, 3, H, W)`` and optional ``mask (1, 1, H, W)``.
+
+    Examples:
+        >>> from roughtorch.calib.camera import OrthographicCamera
+        >>> normal, tangent = torch.zeros(1, 3, 2, 2), torch.zeros(1, 3, 2, 2)
+        >>> normal[:, 2], tangent[:, 0] = 1.0, 1.0
+        >>> s = maps_scene(normal, tangent, OrthographicCamera(2, 2))
+        >>> int(s.mask.sum()), s.kind, s.normal.dtype
+        (4, 'maps', torch.float64)
+    """
     _check_min_cos(min_cos_view)
     for name, x in (("normal", normal), ("tangent", tangent)):
         if not isinstance(x, torch.Tensor) or x.dim() != 4 or x.shape[:2] != (1, 3):
