@@ -78,6 +78,15 @@ def write_capture(result: SimResult, out_dir: str | os.PathLike, image_format: s
         image_format: ``"exr"`` (float32) or ``"png16"``.
         ground_truth: also write ``ground_truth/``.
         rule_info: extra settings recorded in ground_truth.json (e.g. the quadrature rule).
+
+    Examples:
+        >>> import json, tempfile
+        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture
+        >>> res = simulate_capture(plane_scene(4), patterns=["sh:0,0"], rule=QuadratureRule(16, 32))
+        >>> path = write_capture(res, tempfile.mkdtemp(), ground_truth=False)
+        >>> doc = json.loads(path.read_text())
+        >>> path.name, doc["setup"], [im["file"] for im in doc["images"]]
+        ('capture.json', 'continuous', ['img/00_sh0_0_cross.exr', 'img/00_sh0_0_par.exr'])
     """
     validate_choice(image_format, IMAGE_FORMATS, "image format")
     out = Path(out_dir)

@@ -48,7 +48,13 @@ _BLOCK_PIXELS = 256  # pixels per worker task (float64 per-pixel prep stays belo
 
 
 def fused_supported(model: object, params: Mapping[str, torch.Tensor]) -> bool:
-    """Whether :func:`lobe_moments` evaluates ``model`` with these parameters (no autograd through it)."""
+    """Whether :func:`lobe_moments` evaluates ``model`` with these parameters (no autograd through it).
+
+    Examples:
+        >>> a = torch.tensor([0.2])
+        >>> fused_supported("ward", {"alpha_u": a, "alpha_v": a}), fused_supported("blinn_phong", {"exponent": a})
+        (True, False)
+    """
     if not (isinstance(model, str) and model in FUSED_MODELS and {"alpha_u", "alpha_v"} <= set(params)
             and set(params) <= _PARAMS and not (model == "ward" and "ior" in params)):
         return False
@@ -284,6 +290,15 @@ def lobe_moments(
 
     Raises:
         RoughtorchError: a model or parameter set that is not fused, or both ``f0`` and ``ior``.
+
+    Examples:
+        >>> z = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64)  # normal = view = mirror direction
+        >>> x = torch.tensor([[1.0, 0.0, 0.0]], dtype=torch.float64)
+        >>> a = torch.tensor([0.2], dtype=torch.float64)
+        >>> m0, m1, m2 = lobe_moments("ward", z, z, z, x, {"alpha_u": a, "alpha_v": a}, 2 * a,
+        ...                           QuadratureRule(16, 32), torch.float64)
+        >>> round(m0.item(), 3), tuple(m2.shape)  # the Ward albedo of sim.reflectance_moments at normal incidence
+        (0.895, (1, 3, 3))
     """
     if not fused_supported(model, params):
         raise RoughtorchError(f"lobe_moments: model {model!r} with parameters {sorted(params)} is not fused; "

@@ -51,6 +51,15 @@ def polarized_image(
         polarization: ``"cross"``, ``"parallel"``, ``"none"``, or the polarizer angle in **degrees** (0 = parallel).
         extinction: extinction ratio (>= 1) or None for an ideal polarizer.
         phi_s: specular polarization angle in radians (number or tensor broadcasting against the images).
+
+    Examples:
+        >>> D, S = torch.tensor([0.4]), torch.tensor([0.3])
+        >>> [round(polarized_image(D, S, p).item(), 6) for p in ("parallel", "cross", "none")]  # D/2+S, D/2, D+S
+        [0.5, 0.2, 0.7]
+        >>> round(polarized_image(D, S, 45.0).item(), 6)  # D/2 + S cos^2(45 deg)
+        0.35
+        >>> round(polarized_image(D, S, "cross", extinction=100).item(), 6)  # D/2 + S / extinction
+        0.203
     """
     leak = _leak(extinction)
     if polarization == "none":

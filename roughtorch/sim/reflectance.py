@@ -63,7 +63,17 @@ BRDFFunction = Callable[..., torch.Tensor]
 
 
 def resolve_brdf(model: str | BRDFFunction) -> tuple[BRDFFunction, tuple[str, ...] | None, str]:
-    """``(function, accepted parameter names or None for any, name)`` of a registry name or a callable."""
+    """``(function, accepted parameter names or None for any, name)`` of a registry name or a callable.
+
+    Examples:
+        >>> fn, names, name = resolve_brdf("ward")
+        >>> names, name
+        (('alpha_u', 'alpha_v', 'f0'), 'ward')
+        >>> def white(wi, wo, normal, tangent):  # a custom callable takes any parameters
+        ...     return torch.full_like(wi[..., 0], 1 / math.pi)
+        >>> resolve_brdf(white)[1:]
+        (None, 'white')
+    """
     if callable(model):
         return model, None, getattr(model, "__name__", "custom")
     from .. import brdf as _brdf
@@ -119,6 +129,10 @@ class Material:
         model_map: ``(H, W)`` integer map indexing ``brdf`` (a sequence), or None.
         polarization_angle: specular polarization angle ``phi_s`` (radians, number or map) for
             polarizer-angle series (:mod:`.polarization`).
+
+    Examples:
+        >>> Material().model_names(), Material(["ward", "ggx"], model_map=torch.zeros(2, 2, dtype=torch.long)).models()
+        (['ward'], ['ward', 'ggx'])
     """
 
     brdf: str | BRDFFunction | Sequence[str | BRDFFunction] = "ward"
@@ -151,6 +165,10 @@ def lobe_scale(params: Mapping[str, torch.Tensor], cos_view: torch.Tensor) -> to
     ``alpha_min`` is the smallest of the roughness parameters present (``alpha_u``, ``alpha_v``, ``alpha``; a
     Phong-type exponent ``e`` counts as ``sqrt(2 / (e + 2))``); 0.02 when the model has none.  The
     ``n.v`` factor follows the lobe's compression at grazing view.  Clamped to ``[2e-3, 1]``.
+
+    Examples:
+        >>> lobe_scale({"alpha_u": torch.tensor([0.2]), "alpha_v": torch.tensor([0.1])}, torch.tensor([0.5]))
+        tensor([0.1000])
     """
     s = None
     for k in _SCALE_KEYS_ALPHA:
@@ -184,7 +202,13 @@ def _disk_rule_cached(radius: float, n_ring: int, n_az: int):
 
 def disk_rule(radius: float, n_ring: int = 3, n_az: int = 8) -> tuple[torch.Tensor, torch.Tensor]:
     """Sub-sample rule of a spherical cap of angular radius ``radius`` about ``+z``: local directions
-    ``(K, 3)`` and weights ``(K,)`` summing to 1 (uniform in solid angle: Gauss-Legendre in ``cos``)."""
+    ``(K, 3)`` and weights ``(K,)`` summing to 1 (uniform in solid angle: Gauss-Legendre in ``cos``).
+
+    Examples:
+        >>> loc, w = disk_rule(0.1)  # 3 rings x 8 azimuths
+        >>> tuple(loc.shape), round(w.sum().item(), 12), bool((loc[:, 2] >= math.cos(0.1)).all())
+        ((24, 3), 1.0, True)
+    """
     loc, w = _disk_rule_cached(float(radius), int(n_ring), int(n_az))
     return torch.from_numpy(loc.copy()), torch.from_numpy(w.copy())
 
@@ -195,6 +219,13 @@ class PixelMoments:
 
     ``spec_m0 (Np,)``, ``spec_m1 (Np, 3)``, ``spec_m2 (Np, 3, 3)``, and the same for the diffuse part;
     ``spec_led``/``diff_led`` ``(Np, N)``: ``Rbar`` at the LEDs (LED emitters only, else None).
+
+    Examples:
+        >>> from roughtorch.sim.scenes import plane_scene
+        >>> from roughtorch.sim.quadrature import QuadratureRule
+        >>> pm = reflectance_moments(plane_scene(2), Material(), rule=QuadratureRule(16, 32))
+        >>> pm.index.tolist(), tuple(pm.spec_m2.shape), pm.spec_led is None
+        ([0, 1, 2, 3], (4, 3, 3), True)
     """
 
     index: torch.Tensor
@@ -354,6 +385,14 @@ def reflectance_moments(
             Sums are accumulated in the lobe's local frame and rotated in float64.
         led_radius: angular radius (radians) of each LED's disk; 0 = point LEDs.
         keep_led: keep ``Rbar`` at the LEDs (needed for OLAT images).
+
+    Examples:
+        >>> from roughtorch.sim.scenes import plane_scene
+        >>> from roughtorch.sim.quadrature import QuadratureRule
+        >>> m = Material("ward", {"alpha_u": 0.2, "alpha_v": 0.2})
+        >>> pm = reflectance_moments(plane_scene(2), m, rule=QuadratureRule(16, 32))  # normal incidence
+        >>> round(pm.spec_m0[0].item(), 3), round(pm.diff_m0[0].item(), 12)  # Ward albedo ~1 - 3 alpha^2; Lambert 1
+        (0.895, 1.0)
     """
     emitter = ContinuousEmitter() if emitter is None else emitter
     if not (0.0 <= led_radius < math.pi / 2):

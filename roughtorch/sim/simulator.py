@@ -47,7 +47,14 @@ __all__ = ["SimResult", "simulate_capture", "parse_polarization", "SETUPS"]
 
 def parse_polarization(spec: str | Sequence) -> list[str | float]:
     """``"cross_parallel"`` -> ``["cross", "parallel"]``; ``"none"``; ``"cross"``; ``"parallel"``;
-    ``"angles:0,45,90,135"`` -> degrees ``[0.0, 45.0, 90.0, 135.0]``; or a list of those items."""
+    ``"angles:0,45,90,135"`` -> degrees ``[0.0, 45.0, 90.0, 135.0]``; or a list of those items.
+
+    Examples:
+        >>> parse_polarization("cross_parallel"), parse_polarization("angles:0,45,90")
+        (['cross', 'parallel'], [0.0, 45.0, 90.0])
+        >>> parse_polarization(["cross", 30])
+        ['cross', 30.0]
+    """
     if isinstance(spec, str):
         s = spec.strip()
         if s == "cross_parallel":
@@ -105,6 +112,12 @@ class SimResult:
         entries: one capture.json image entry per image (``file`` filled by the writer), in order.
         noise, exposure, extinction, olat: image formation settings.
         dtype: dtype of the images (float32).
+
+    Examples:
+        >>> from roughtorch.sim.scenes import plane_scene
+        >>> res = simulate_capture(plane_scene(4), rule=QuadratureRule(16, 32))
+        >>> tuple(res.specular.shape), len(res.entries), res.entries[0]["pattern"], res.entries[0]["polarization"]
+        ((1, 9, 3, 4, 4), 18, 'sh:0,0', 'cross')
     """
 
     scene: Scene
@@ -249,6 +262,13 @@ def simulate_capture(
         olat: one image per LED instead of patterns (LED emitters only).
         led_radius: angular radius (radians) of each LED's disk (LED emitters).
         rule: quadrature node counts; dtype: working precision of the BRDF evaluation.
+
+    Examples:
+        >>> from roughtorch.sim.scenes import plane_scene
+        >>> res = simulate_capture(plane_scene(4), patterns=["sh:0,0", "z"], polarization="none",
+        ...                        rule=QuadratureRule(16, 32))
+        >>> res.setup, [e["pattern"] for e in res.entries], tuple(res.diffuse.shape)
+        ('continuous', ['sh:0,0', 'z'], (1, 2, 3, 4, 4))
     """
     material = Material() if material is None else material
     emitter = ContinuousEmitter() if emitter is None else emitter
