@@ -64,7 +64,7 @@ def test_point_light_matches_independent_ward():
             f = _ward_numpy(l, np.array([0.0, 0.0, 1.0]), n, t, 0.2, 0.1)
             ref = inten / dist2 * (rho_d / math.pi * max(0.0, n @ l) + 0.6 * f * max(0.0, n @ l))
             worst = max(worst, float(np.max(np.abs(img[:, i, j] - ref) / np.maximum(np.abs(ref), 1e-12))))
-    assert worst < 1e-3  # acceptance: 1e-3 relative (float64 gives ~1e-12)
+    assert worst < 1e-10, worst  # acceptance 1e-3 relative; float64 measures 4e-15 (bound: round-off margin)
 
 
 def test_directional_lambert_analytic(dtype):

@@ -126,9 +126,9 @@ def test_cone_diffuse_analytic():
 
 def test_cone_accuracy_vs_denser_rule():
     """Ward lobes inside a 60 deg cone (view 0 and 20 deg): rel. 1e-4 against the denser rule.  Where the cone
-    edge crosses the lobe (view 30 deg: r on the edge) the azimuthal trapezoid loses its spectral rate: the
-    error there is ~1e-2 at alpha 0.1 with the defaults (stated in docs/simulator-quadrature.md) and shrinks with
-    n_azimuth; checked loosely here (< 3e-2)."""
+    edge crosses the lobe (view 30 deg: r on the edge) the azimuthal trapezoid loses its spectral rate: there
+    the difference is measured 1.7e-4 in M0 and 8.6e-4 in sigma at alpha 0.1 with the defaults (stated in
+    docs/simulator-quadrature.md); bounds at ~3-6x that."""
     cases = [(0.02, 0.0), (0.1, 20.0), (0.4, 20.0), (0.1, 30.0)]
     R, r, n, s = _lobe_setup(ward, cases)
     v = torch.tensor([[math.sin(math.radians(t)), 0.0, math.cos(math.radians(t))] for _, t in cases], dtype=F64)
@@ -138,7 +138,7 @@ def test_cone_accuracy_vs_denser_rule():
     e0 = ((m[0] - M[0]) / M[0]).abs()
     es = ((_sigma(*m) - _sigma(*M)) / _sigma(*M)).abs().amax(-1)
     assert e0[:3].max() < 1e-4 and es[:3].max() < 1e-4, (e0, es)
-    assert e0[3] < 3e-2 and es[3] < 3e-2
+    assert e0[3] < 1e-3 and es[3] < 3e-3, (e0, es)
 
 
 def test_rule_validation():
