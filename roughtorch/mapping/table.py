@@ -63,7 +63,14 @@ _DATA = Path(__file__).resolve().parent.parent / "data"
 
 
 class MappingReason(enum.IntFlag):
-    """Bit flags of the ``mapping_reason`` map."""
+    """Bit flags of the ``mapping_reason`` map.
+
+    Examples:
+        >>> [f.name for f in MappingReason if f & 9]  # a mapping_reason value of 9
+        ['INPUT_MASKED', 'UNRESOLVED_BY_LAYOUT']
+        >>> MAPPING_REASON_TEXT[MappingReason.OUT_OF_TABLE].split(" (")[0]
+        'solution outside the table'
+    """
 
     INPUT_MASKED = 1
     OUT_OF_TABLE = 2
@@ -85,7 +92,13 @@ MAPPING_REASON_TEXT = {
 class TableGrid:
     """Axes of a table: ``alpha`` (log-spaced, ``n_alpha`` from ``alpha_min`` to ``alpha_max``), ``q`` =
     ``(a_v / a_u)^2`` (``n_q`` uniform from ``q_min`` to 1; 1 node for isotropic models), ``phi``
-    (``n_phi`` uniform on ``[0, pi/2]``), ``theta`` (``n_theta`` uniform on ``[0, theta_max]``)."""
+    (``n_phi`` uniform on ``[0, pi/2]``), ``theta`` (``n_theta`` uniform on ``[0, theta_max]``).
+
+    Examples:
+        >>> g = TableGrid(n_alpha=3, n_q=2, n_phi=2, n_theta=2)
+        >>> [len(a) for a in g.axes()], [len(a) for a in g.axes(isotropic=True)]
+        ([3, 2, 2, 2], [3, 1, 1, 2])
+    """
 
     alpha_min: float = 0.02
     alpha_max: float = 0.6
@@ -123,6 +136,12 @@ class MappingTable:
         path: the file it was read from or cached to (``None``: in memory only); not written.
         inverse: the resampled inverse table once built (``roughtorch.mapping.invert.inverse_table``);
             a memo, not written.
+
+    Examples:
+        >>> axes = TableGrid(n_alpha=2, n_q=2, n_phi=2, n_theta=2).axes()
+        >>> table = MappingTable("ward", axes, np.zeros((2, 2, 2, 2, 7), np.float32))
+        >>> table.key() == f"ward-continuous-none-v{TABLE_VERSION}", table.isotropic
+        (True, False)
     """
 
     model: str
@@ -148,7 +167,15 @@ class MappingTable:
 
 
 def check_model(model: str) -> None:
-    """Raise :class:`~roughtorch.errors.ChoiceError` unless ``model`` is one of :data:`MAPPED_MODELS`."""
+    """Raise :class:`~roughtorch.errors.ChoiceError` unless ``model`` is one of :data:`MAPPED_MODELS`.
+
+    Examples:
+        >>> check_model("ggx")  # passes
+        >>> check_model("lambert")
+        Traceback (most recent call last):
+        ...
+        roughtorch.errors.ChoiceError: model: expected one of 'ward', 'beckmann', ..., got 'lambert'
+    """
     validate_choice(model, MAPPED_MODELS, "model")
 
 
@@ -172,7 +199,14 @@ def model_parameters(model: str, a_u: torch.Tensor, a_v: torch.Tensor) -> dict[s
 
 
 def layout_hash(directions: torch.Tensor, weights: torch.Tensor) -> str:
-    """A short stable hash of an LED layout (rounded to 1e-9)."""
+    """A short stable hash of an LED layout (rounded to 1e-9).
+
+    Examples:
+        >>> d, w = torch.eye(3, dtype=torch.float64), torch.ones(3, dtype=torch.float64)
+        >>> h = layout_hash(d, w)
+        >>> len(h), h == layout_hash(d + 1e-12, w), h == layout_hash(d, 2 * w)
+        (16, True, False)
+    """
     a = np.round(np.concatenate([np.asarray(directions, np.float64).ravel(), np.asarray(weights, np.float64).ravel()]), 9)
     return hashlib.sha256(a.tobytes()).hexdigest()[:16]
 
@@ -180,7 +214,16 @@ def layout_hash(directions: torch.Tensor, weights: torch.Tensor) -> str:
 # ------------------------------------------------------------------------------------------ persistence
 def save_table(table: MappingTable, path) -> Path:
     """Write a table as ``.npz`` atomically (:func:`roughtorch.io.atomic.atomic_file`: a unique temporary
-    name, fsync, rename, so concurrent savers do not collide); returns the path."""
+    name, fsync, rename, so concurrent savers do not collide); returns the path.
+
+    Examples:
+        >>> import tempfile
+        >>> axes = TableGrid(n_alpha=2, n_q=2, n_phi=2, n_theta=2).axes()
+        >>> table = MappingTable("ward", axes, np.zeros((2, 2, 2, 2, 7), np.float32))
+        >>> path = save_table(table, Path(tempfile.mkdtemp()) / "ward.npz")
+        >>> path.name, load_table(path).key() == table.key()
+        ('ward.npz', True)
+    """
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     meta = {"model": table.model, "emitter": table.emitter, "layout": table.layout, "version": table.version,
@@ -192,7 +235,16 @@ def save_table(table: MappingTable, path) -> Path:
 
 
 def load_table(path) -> MappingTable:
-    """Read a table written by :func:`save_table`; refuses other versions and other files."""
+    """Read a table written by :func:`save_table`; refuses other versions and other files.
+
+    Examples:
+        >>> import tempfile
+        >>> axes = TableGrid(n_alpha=2, n_q=2, n_phi=2, n_theta=2).axes()
+        >>> table = MappingTable("ward", axes, np.zeros((2, 2, 2, 2, 7), np.float32))
+        >>> back = load_table(save_table(table, Path(tempfile.mkdtemp()) / "ward.npz"))
+        >>> back.source, back.values.shape, bool((back.values == table.values).all())
+        ('file', (2, 2, 2, 2, 7), True)
+    """
     p = Path(path)
     try:
         z = np.load(p, allow_pickle=False)
@@ -208,16 +260,33 @@ def load_table(path) -> MappingTable:
 
 
 def shipped_table_path(model: str) -> Path:
-    """The continuous-emitter table shipped in ``roughtorch/data/lut_<model>.npz``."""
+    """The continuous-emitter table shipped in ``roughtorch/data/lut_<model>.npz``.
+
+    Examples:
+        >>> shipped_table_path("ward").name, shipped_table_path("ward").is_file()
+        ('lut_ward.npz', True)
+    """
     return _DATA / f"lut_{model}.npz"
 
 
 def cache_dir() -> Path:
-    """The cache folder: ``$ROUGHTORCH_CACHE`` or ``~/.cache/roughtorch``."""
+    """The cache folder: ``$ROUGHTORCH_CACHE`` or ``~/.cache/roughtorch``.
+
+    Examples:
+        >>> os.environ["ROUGHTORCH_CACHE"], old = "/tmp/rt-cache", os.environ.get("ROUGHTORCH_CACHE")
+        >>> str(cache_dir())
+        '/tmp/rt-cache'
+        >>> _ = os.environ.pop("ROUGHTORCH_CACHE") if old is None else os.environ.update(ROUGHTORCH_CACHE=old)
+    """
     env = os.environ.get("ROUGHTORCH_CACHE")
     return Path(env) if env else Path.home() / ".cache" / "roughtorch"
 
 
 def cache_path(model: str, layout: str = "") -> Path:
-    """Where the cached table of ``model`` for an LED layout hash (``''``: continuous) lives."""
+    """Where the cached table of ``model`` for an LED layout hash (``''``: continuous) lives.
+
+    Examples:
+        >>> cache_path("ward").name == f"ward-continuous-v{TABLE_VERSION}.npz", cache_path("ggx", "43cf8647").parent.name
+        (True, 'lut')
+    """
     return cache_dir() / "lut" / f"{model}-{layout or 'continuous'}-v{TABLE_VERSION}.npz"
