@@ -35,14 +35,29 @@ def plane_frame(n: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.T
 
 
 def measured_frame(ns: torch.Tensor, v: torch.Tensor, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The measured frame ``(e_p, e_s)`` orthogonal to ``r`` (module docstring), ``(..., 3)`` each."""
+    """The measured frame ``(e_p, e_s)`` orthogonal to ``r`` (module docstring), ``(..., 3)`` each.
+
+    Examples:
+        >>> v = torch.tensor([[0.6, 0.0, 0.8]], dtype=torch.float64)  # view 36.9 deg off the normal z
+        >>> r = torch.tensor([[-0.6, 0.0, 0.8]], dtype=torch.float64)  # its mirror direction
+        >>> ep, es = measured_frame(torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64), v, r)
+        >>> [round(x, 6) + 0.0 for x in ep[0].tolist()], es[0].tolist(), float(dot(ep, r)) == 0.0
+        ([0.8, 0.0, 0.6], [0.0, 1.0, 0.0], True)
+    """
     _, s1 = plane_frame(ns, v)
     es, _ = safe_normalize(s1 - dot(s1, r, keepdim=True) * r)
     return cross(es, r), es
 
 
 def covariance_entries(cov: torch.Tensor, ep: torch.Tensor, es: torch.Tensor):
-    """``(e_p' C e_p, e_s' C e_p, e_s' C e_s)`` of ``cov (..., 3, 3)`` in the frame ``(e_p, e_s)``."""
+    """``(e_p' C e_p, e_s' C e_p, e_s' C e_s)`` of ``cov (..., 3, 3)`` in the frame ``(e_p, e_s)``.
+
+    Examples:
+        >>> cov = torch.diag(torch.tensor([0.04, 0.01, 0.0], dtype=torch.float64))
+        >>> ex, ey = torch.eye(3, dtype=torch.float64)[:2]
+        >>> [float(c) for c in covariance_entries(cov, ex, ey)]
+        [0.04, 0.0, 0.01]
+    """
     sp = (cov @ ep[..., None])[..., 0]
     ss = (cov @ es[..., None])[..., 0]
     return (ep * sp).sum(-1), (es * sp).sum(-1), (es * ss).sum(-1)
@@ -51,7 +66,16 @@ def covariance_entries(cov: torch.Tensor, ep: torch.Tensor, es: torch.Tensor):
 def lobe_statistics(m0: torch.Tensor, m1: torch.Tensor, m2: torch.Tensor, v: torch.Tensor):
     """Measured ``(r, n_s, (c_pp, c_ps, c_ss))`` from moments ``M0 (N,)``, ``M1 (N, 3)``, ``M2 (N, 3, 3)``
     exactly as the estimator computes them (``mu = M1/M0``, ``Sigma = M2/M0 - mu mu^T``, ``r = mu/|mu|``,
-    ``n_s = normalize(r + v)``), covariance in :func:`measured_frame`."""
+    ``n_s = normalize(r + v)``), covariance in :func:`measured_frame`.
+
+    Examples:
+        >>> z = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64)  # a lobe about z seen along z
+        >>> cov = torch.diag(torch.tensor([0.04, 0.01, 0.0], dtype=torch.float64))[None]
+        >>> m0, m1, m2 = torch.tensor([2.0], dtype=torch.float64), 2 * z, 2 * (z[:, :, None] * z[:, None, :] + cov)
+        >>> r, ns, (cpp, cps, css) = lobe_statistics(m0, m1, m2, z)
+        >>> r[0].tolist(), [round(float(c), 12) + 0.0 for c in (cpp, cps, css)]
+        ([0.0, 0.0, 1.0], [0.04, 0.0, 0.01])
+    """
     mu = m1 / m0[..., None]
     cov = m2 / m0[..., None, None] - mu[..., :, None] * mu[..., None, :]
     r, _ = safe_normalize(mu)
@@ -70,6 +94,14 @@ def lobe_statistics_rows(m: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         ``(N, 6)``: ``c_pp, c_ps, c_ss`` (measured frame) and ``n_s`` xyz -- the same numbers as
         :func:`lobe_statistics` (equal to rounding; ``tests/mapping/test_build.py``), computed with
         elementwise ops on ``(N,)`` columns only (no reductions over a length-3 axis, which are slow on CPU).
+
+    Examples:
+        >>> z = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64)  # a lobe about z seen along z
+        >>> cov = torch.diag(torch.tensor([0.04, 0.01, 0.0], dtype=torch.float64))[None]
+        >>> m0, m1, m2 = torch.tensor([2.0], dtype=torch.float64), 2 * z, 2 * (z[:, :, None] * z[:, None, :] + cov)
+        >>> rows = lobe_statistics_rows(torch.cat([m0[:, None], m1, m2.reshape(1, 9)], 1), z)
+        >>> [round(x, 12) + 0.0 for x in rows[0].tolist()]  # c_pp, c_ps, c_ss, n_s
+        [0.04, 0.0, 0.01, 0.0, 0.0, 1.0]
     """
     def norm3(x, y, z):
         inv = torch.rsqrt((x * x + y * y + z * z).clamp_min(torch.finfo(x.dtype).tiny))
