@@ -63,6 +63,22 @@ def measured_covariance(
       lobe's foreshortening rivals its anisotropy) the data are ambiguous: the less anisotropic ``H`` comes
       first, and with ``both=True`` the result is ``(first, second, ambiguous)`` so the caller can decide (in
       :func:`apply_mapping`: the candidate whose corrected normal is closer to the diffuse normal).
+
+    Examples:
+        >>> from roughtorch.estimator import maps_from_moments
+        >>> from roughtorch.mapping import model_reflectance
+        >>> from roughtorch.sim import QuadratureRule, integrate_moments
+        >>> z, x = torch.eye(3, dtype=torch.float64)[[2, 0]][:, None]  # normal = view = z, tangent x
+        >>> a = torch.tensor([0.2], dtype=torch.float64)  # isotropic Ward, alpha 0.2, seen along the normal
+        >>> R = lambda w, i: model_reflectance("ward", w, z, z, x, a, a)
+        >>> m0, m1, m2 = integrate_moments(R, z, z, 2 * a, QuadratureRule(24, 48))
+        >>> img, view = (lambda t: t.reshape(1, 1, 1, 1, *t.shape[1:])), z.T.reshape(1, 3, 1, 1)
+        >>> maps = maps_from_moments(img(m0), img(m1), img(m2), view, img(torch.ones_like(m0)), img(2 / 3 * z))
+        >>> r, ns, t = (maps[k][0, :, 0].T for k in ("reflection", "specular_normal", "tangent"))
+        >>> su, sv = maps["roughness"][0, :, 0]
+        >>> cpp, cps, css = measured_covariance(r, ns, z, t, su, sv)
+        >>> round(float(cpp), 4), float(cps), round(float(css), 4)  # an isotropic lobe: sigma^2 on both axes
+        (0.0628, 0.0, 0.0628)
     """
     ep, es = measured_frame(ns, v, r)
     su2, sv2 = sigma_u * sigma_u, sigma_v * sigma_v
@@ -160,6 +176,22 @@ def map_pixels(
         ``a_u, a_v (N,)``, ``normal, tangent (N, 3)`` (tangent: the measured one where none was inverted),
         ``reason (N,)`` int32 (:class:`MappingReason`), ``confident (N,)`` bool, ``residual``,
         ``albedo_factor (N,)``.
+
+    Examples:
+        >>> from roughtorch.estimator import maps_from_moments
+        >>> from roughtorch.mapping import model_reflectance
+        >>> from roughtorch.sim import QuadratureRule, integrate_moments
+        >>> z, x = torch.eye(3, dtype=torch.float64)[[2, 0]][:, None]  # normal = view = z, tangent x
+        >>> a = torch.tensor([0.2], dtype=torch.float64)  # isotropic Ward, alpha 0.2, seen along the normal
+        >>> R = lambda w, i: model_reflectance("ward", w, z, z, x, a, a)
+        >>> m0, m1, m2 = integrate_moments(R, z, z, 2 * a, QuadratureRule(24, 48))
+        >>> img, view = (lambda t: t.reshape(1, 1, 1, 1, *t.shape[1:])), z.T.reshape(1, 3, 1, 1)
+        >>> maps = maps_from_moments(img(m0), img(m1), img(m2), view, img(torch.ones_like(m0)), img(2 / 3 * z))
+        >>> r, ns, t = (maps[k][0, :, 0].T for k in ("reflection", "specular_normal", "tangent"))
+        >>> su, sv = maps["roughness"][0, :, 0]
+        >>> out = map_pixels(get_table("ward"), r, ns, z, t, su, sv)
+        >>> round(float(out["a_u"]), 2), round(float(out["a_v"]), 2), bool(out["confident"])
+        (0.2, 0.2, True)
     """
     has_t = (tangent * tangent).sum(-1) > 0.25
     tn, _ = safe_normalize(tangent)
@@ -207,14 +239,25 @@ def map_pixels(
 
 def pixels_to_image(x: torch.Tensor, B: int, H: int, W: int, dtype: torch.dtype) -> torch.Tensor:
     """Flat ``(B*H*W, K)`` (or ``(B*H*W,)``) per-pixel values to a ``(B, K, H, W)`` image of ``dtype``, with
-    non-finite values replaced by 0 (outputs never carry NaN/Inf)."""
+    non-finite values replaced by 0 (outputs never carry NaN/Inf).
+
+    Examples:
+        >>> rows = torch.tensor([[0.0, 3.0], [1.0, float("nan")], [2.0, 5.0]])  # 3 pixels, 2 channels
+        >>> pixels_to_image(rows, 1, 1, 3, torch.float32).tolist()
+        [[[[0.0, 1.0, 2.0]], [[3.0, 0.0, 5.0]]]]
+    """
     x = x.reshape(B * H * W, -1)
     x = torch.where(torch.isfinite(x), x, torch.zeros_like(x))
     return x.reshape(B, H, W, x.shape[-1]).permute(0, 3, 1, 2).to(dtype)
 
 
 def image_to_pixels(x: torch.Tensor, B: int, dtype: torch.dtype | None = None) -> torch.Tensor:
-    """A ``(B|1, K, H, W)`` image to flat ``(B*H*W, K)`` rows (broadcast over the batch)."""
+    """A ``(B|1, K, H, W)`` image to flat ``(B*H*W, K)`` rows (broadcast over the batch).
+
+    Examples:
+        >>> image_to_pixels(torch.arange(6.0).reshape(1, 2, 1, 3), 2).shape  # batch 2: the image broadcast
+        torch.Size([6, 2])
+    """
     _, K, H, W = x.shape
     x = x if dtype is None else x.to(dtype)
     return x.permute(0, 2, 3, 1).expand(B, H, W, K).reshape(-1, K)
@@ -249,6 +292,22 @@ def apply_mapping(
         ``mapping_reason`` ``(B, 1, H, W)`` int32 (:class:`MappingReason`), ``mapping_mask`` ``(B, 1, H, W)``
         (1 where the mapping is confident), ``mapping_residual`` and ``lobe_albedo`` ``(B, 1, H, W)``.
         Unconfident pixels keep finite values.
+
+    Examples:
+        >>> from roughtorch.estimator import maps_from_moments
+        >>> from roughtorch.mapping import model_reflectance
+        >>> from roughtorch.sim import QuadratureRule, integrate_moments
+        >>> z, x = torch.eye(3, dtype=torch.float64)[[2, 0]][:, None]  # normal = view = z, tangent x
+        >>> a = torch.tensor([0.2], dtype=torch.float64)  # isotropic Ward, alpha 0.2, seen along the normal
+        >>> R = lambda w, i: model_reflectance("ward", w, z, z, x, a, a)
+        >>> m0, m1, m2 = integrate_moments(R, z, z, 2 * a, QuadratureRule(24, 48))
+        >>> img, view = (lambda t: t.reshape(1, 1, 1, 1, *t.shape[1:])), z.T.reshape(1, 3, 1, 1)
+        >>> maps = maps_from_moments(img(m0), img(m1), img(m2), view, img(torch.ones_like(m0)), img(2 / 3 * z))
+        >>> out = apply_mapping(maps, view, "ward")  # the shipped continuous-emitter table
+        >>> [round(v, 2) for v in out["brdf_ward"].flatten().tolist()]  # alpha_u, alpha_v, rho_s (specular scale)
+        [0.2, 0.2, 1.0]
+        >>> [round(v, 6) + 0.0 for v in out["surface_normal"].flatten().tolist()], out["mapping_mask"].item()
+        ([0.0, 0.0, 1.0], 1.0)
     """
     check_model(model)
     if tangent_convention not in ("halfvector", "projection"):
@@ -306,7 +365,12 @@ def specular_scale(specular_albedo: torch.Tensor, lobe_albedo: torch.Tensor) -> 
 
 
 def parameter_rows(model: str, out: dict[str, torch.Tensor]) -> torch.Tensor:
-    """The model's parameters ``(N, P)`` (``MODELS[model].params`` order) from :func:`map_pixels` output."""
+    """The model's parameters ``(N, P)`` (``MODELS[model].params`` order) from :func:`map_pixels` output.
+
+    Examples:
+        >>> parameter_rows("blinn_phong", {"a_u": torch.tensor([0.5]), "a_v": torch.tensor([0.5])})
+        tensor([[6.]])
+    """
     from ..brdf import MODELS
 
     prm = model_parameters(model, out["a_u"], out["a_v"])

@@ -47,7 +47,7 @@ def exact_maps(n, v, t, au, av, leds=None, tangent="halfvector"):
     N = n.shape[0]
     img = lambda x: x.reshape(1, 1, 1, N, *x.shape[1:])
     view = v.T.reshape(1, 3, 1, N)
-    # Lambertian diffuse moments are exact: M0 = 1, M1 = 2/3 n (design notes); they give the diffuse normal
+    # Lambertian diffuse moments are exact: M0 = 1, M1 = 2/3 n (closed form); they give the diffuse normal
     maps = maps_from_moments(img(m0), img(m1), img(m2), view, img(torch.ones_like(m0)), img(2.0 / 3.0 * n),
                              tangent=tangent)
     return maps, view
