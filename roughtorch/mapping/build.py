@@ -52,7 +52,14 @@ def _local_configs(axes: list[np.ndarray]):
 
 
 def model_reflectance(model, w, v, n, t, au, av):
-    """``R(w) = f(w, v) max(0, n.w)`` for nodes ``w (N, K, 3)``; per-config vectors ``(N, 3)``."""
+    """``R(w) = f(w, v) max(0, n.w)`` for nodes ``w (N, K, 3)``; per-config vectors ``(N, 3)``.
+
+    Examples:
+        >>> z, x = torch.eye(3, dtype=torch.float64)[[2, 0]][:, None]  # normal = view = z, tangent x
+        >>> a = torch.tensor([0.2], dtype=torch.float64)
+        >>> round(model_reflectance("ward", z[:, None], z, z, x, a, a).item(), 4)  # Ward's peak 1 / (4 pi alpha^2)
+        1.9894
+    """
     from ..brdf import evaluate
 
     prm = {k: p[:, None] for k, p in model_parameters(model, au, av).items()}
@@ -133,7 +140,16 @@ def stage_moments_per_node(model, axes, dirs, wts, R, chunk=4096):
     """Reference for :func:`_stage_orientation` (the straightforward method it replaces): every node's
     frame rotated into the stage (``n R^T`` ...), the BRDF evaluated node by node at every LED, the moments
     rotated back.  Same ``(N, 13)`` output; ~10-20x slower.  Kept for the equivalence test and
-    ``scripts/bench_stage_table.py``."""
+    ``scripts/bench_stage_table.py``.
+
+    Examples:
+        >>> from roughtorch.calib.leds import geodesic_layout
+        >>> lay = geodesic_layout(40)
+        >>> axes = TableGrid(n_alpha=3, n_q=2, n_phi=2, n_theta=3).axes()
+        >>> m = stage_moments_per_node("ward", axes, lay.directions, lay.weights, torch.eye(3, dtype=torch.float64))
+        >>> tuple(m.shape)  # 3 x 2 x 2 x 3 nodes; M0, M1 xyz, M2 row-major
+        (36, 13)
+    """
     au, av, n, v, t = _local_configs(axes)
     nr, vr, tr = n @ R.T, v @ R.T, t @ R.T
     parts = []
@@ -180,6 +196,13 @@ def build_table(
     ``accuracy_points`` held-out random off-grid configurations are inverted to fill ``table.accuracy``
     (0 to skip).  ``per_node=True`` builds a stage table with the slow reference method
     (:func:`stage_moments_per_node`; for tests and benchmarks).
+
+    Examples:
+        >>> from roughtorch.sim import QuadratureRule
+        >>> g = TableGrid(n_alpha=3, n_q=2, n_phi=2, n_theta=3, alpha_min=0.05, alpha_max=0.4, theta_max_deg=40)
+        >>> t = build_table("ward", grid=g, accuracy_points=0, rule=QuadratureRule(12, 24))  # a tiny table
+        >>> t.values.shape, t.emitter, t.isotropic
+        ((3, 2, 2, 3, 7), 'continuous', False)
     """
     check_model(model)
     grid = grid or TableGrid()
@@ -218,6 +241,11 @@ def get_table(model: str, leds: tuple[torch.Tensor, torch.Tensor] | None = None,
 
     Raises:
         RoughtorchError: unknown model, or no table and ``build=False``.
+
+    Examples:
+        >>> t = get_table("ward")  # the continuous-emitter table shipped in roughtorch/data
+        >>> t.source, t.emitter, t.model
+        ('shipped', 'continuous', 'ward')
     """
     check_model(model)
     lay = "" if leds is None else layout_hash(*leds)
@@ -262,6 +290,12 @@ def round_trip_accuracy(table: MappingTable, points: int = 200, seed: int = 1, l
     ``a_v/a_u < 0.8``) tangent error in degrees.  For stage tables the statistics cover the points the
     mapping calls resolvable (``resolvable_fraction`` of them), measured at one fixed stage orientation
     not among the build orientations.
+
+    Examples:
+        >>> from roughtorch.sim import QuadratureRule
+        >>> acc = round_trip_accuracy(get_table("ward"), points=4, rule=QuadratureRule(16, 32))
+        >>> acc["points"], acc["alpha_rel_err_median"] < 0.01, acc["normal_err_deg_median"] < 0.1
+        (4, True, True)
     """
     g = np.random.default_rng(seed)
     la0, la1 = table.axes[0][0], table.axes[0][-1]
@@ -304,7 +338,16 @@ def round_trip_accuracy(table: MappingTable, points: int = 200, seed: int = 1, l
 
 
 def exact_measurements(model, au, av, n, v, t, leds=None, n_rot=16, rule=None, rotation=None):
-    """Exact measured ``r, n_s, cov`` (measured frame) for configurations (continuous or one stage orientation)."""
+    """Exact measured ``r, n_s, cov`` (measured frame) for configurations (continuous or one stage orientation).
+
+    Examples:
+        >>> from roughtorch.sim import QuadratureRule
+        >>> z, x = torch.eye(3, dtype=torch.float64)[[2, 0]][:, None]  # normal = view = z, tangent x
+        >>> a = torch.tensor([0.2], dtype=torch.float64)
+        >>> m = exact_measurements("ward", a, a, z, z, x, rule=QuadratureRule(24, 48))
+        >>> [round(float(c), 5) for c in m["cov"]], round(float(m["m0"]), 4)  # sigma^2 per axis; the albedo
+        ([0.06284, 0.0, 0.06284], 0.8949)
+    """
     from ..sim import DEFAULT_RULE, integrate_moments
 
     if leds is None:

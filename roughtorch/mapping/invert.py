@@ -42,6 +42,13 @@ class TableInterpolator:
     offset vector added to the base index, gathered with a single ``index_select`` and weighted by
     ``prod_d (bit_d ? f_d : 1 - f_d)`` (one matmul); the Python loop over the ``D <= 4`` axes only builds
     the graph (elementwise per axis: no reductions over a length-D dimension, which are slow on CPU).
+
+    Examples:
+        >>> from roughtorch.mapping import get_table
+        >>> table = get_table("ward")
+        >>> interp = TableInterpolator(table, torch.zeros(1, dtype=torch.float64))
+        >>> interp.shape == table.values.shape[:4], interp.K, interp.active  # axes with more than one node
+        (True, 7, [0, 1, 2, 3])
     """
 
     def __init__(self, table: MappingTable, like: torch.Tensor) -> None:
@@ -98,6 +105,15 @@ def forward_lookup(interp: TableInterpolator, Q: torch.Tensor, theta: torch.Tens
     """Interpolated forward map at tangent-plane tensors ``Q (..., 3)`` and view angles ``theta (...)``.
 
     Returns ``(..., 7)``: predicted ``c_pp, c_ps, c_ss`` (absolute), ``n_s . p, n_s . s`` (absolute), ``M0``, spread.
+
+    Examples:
+        >>> from roughtorch.mapping import get_table
+        >>> table = get_table("ward")
+        >>> Q = torch.tensor([[0.04, 0.0, 0.04]], dtype=torch.float64)  # isotropic, alpha 0.2
+        >>> F = forward_lookup(TableInterpolator(table, Q), Q, torch.zeros(1, dtype=torch.float64),
+        ...                    math.exp(table.axes[0][0]))  # seen along the normal
+        >>> round(F[0, 0].item(), 4), round(F[0, 2].item(), 4), round(F[0, 5].item(), 3)  # c_pp, c_ss, M0
+        (0.0625, 0.0625, 0.892)
     """
     l1, l2, ct, st = _q_to_params(Q)
     tiny = alpha_min * alpha_min * 1e-2
@@ -244,6 +260,18 @@ def invert(
     Returns:
         dict of ``a_u, a_v (N,)``, ``normal, tangent (N, 3)``, ``theta (N,)``, ``residual (N,)`` (relative),
         ``albedo_factor (N,)`` (the lobe's directional albedo ``M0`` at unit scale), ``spread (N,)``, ``q (N,)``.
+
+    Examples:
+        >>> from roughtorch.mapping import exact_measurements, get_table
+        >>> from roughtorch.sim import QuadratureRule
+        >>> z, x = torch.eye(3, dtype=torch.float64)[[2, 0]][:, None]  # normal = view = z, tangent x
+        >>> a = torch.tensor([0.2], dtype=torch.float64)
+        >>> m = exact_measurements("ward", a, a, z, z, x, rule=QuadratureRule(24, 48))
+        >>> out = invert(get_table("ward"), m["r"], m["ns"], m["cov"], z)
+        >>> round(float(out["a_u"]), 2), round(float(out["a_v"]), 2)
+        (0.2, 0.2)
+        >>> [round(v, 6) + 0.0 for v in out["normal"][0].tolist()]
+        [0.0, 0.0, 1.0]
     """
     interp = TableInterpolator(table, r)
     amin, amax = float(math.exp(table.axes[0][0])), float(math.exp(table.axes[0][-1]))
@@ -282,6 +310,13 @@ def inverse_table(table: MappingTable, iterations: int = 10) -> MappingTable:
     start and stored as ``(n . p_s, n . s_s, Q_pp, Q_ps, Q_ss)`` with ``Q`` divided by ``lambda1`` (``p_s, s_s``
     the plane frame of ``n_s``; ``Q`` in the plane frame of the true normal).  Used only as a start: the
     Newton iterations on the forward table that follow make the result independent of its resolution.
+
+    Examples:
+        >>> from roughtorch.mapping import get_table
+        >>> table = get_table("ward")
+        >>> inv = inverse_table(table)  # built once, then cached on disk and memoised
+        >>> inv is inverse_table(table), inv.values.shape[-1]
+        (True, 7)
     """
     if table.inverse is not None:
         return table.inverse
@@ -351,6 +386,13 @@ def lobe_albedo(table: MappingTable, a_u: torch.Tensor, a_v: torch.Tensor, norma
     Returns:
         ``(N,)``: ``M0`` of the unit-scale lobe for that configuration (continuous: the quadrature; stage
         table: the median LED sum), so that ``specular_albedo = rho_s * a``.
+
+    Examples:
+        >>> from roughtorch.mapping import get_table
+        >>> z, x = torch.eye(3, dtype=torch.float64)[[2, 0]][:, None]  # normal = view = z, tangent x
+        >>> a = torch.tensor([0.2], dtype=torch.float64)
+        >>> round(lobe_albedo(get_table("ward"), a, a, z, x, z).item(), 3)  # the quadrature gives 0.8949
+        0.892
     """
     p, s = plane_frame(normal, view)
     c, sn = (tangent * p).sum(-1), (tangent * s).sum(-1)
