@@ -84,6 +84,11 @@ class Lights:
         vectors: ``(L, 3)`` directions toward the lights (directional) or positions (point), stage frame.
         intensity: ``(L, C)`` or ``(L, 1)``: irradiance at normal incidence (directional) or radiant
             intensity (point; irradiance = intensity / distance^2).
+
+    Examples:
+        >>> lights = Lights("directional", torch.tensor([[0.0, 0.0, 1.0]]), torch.tensor([[1.0]]))
+        >>> lights.kind, tuple(lights.vectors.shape), tuple(lights.intensity.shape)
+        ('directional', (1, 3), (1, 1))
     """
 
     kind: str
@@ -136,13 +141,37 @@ class Lights:
 
 
 def directional_lights(directions, intensity=1.0) -> Lights:
-    """Directional lights: ``directions`` ``(L, 3)`` toward the lights, irradiance ``(L, C)``/``(L,)``/scalar."""
+    """Directional lights: ``directions`` ``(L, 3)`` toward the lights, irradiance ``(L, C)``/``(L,)``/scalar.
+
+    Examples:
+        >>> f64 = torch.float64
+        >>> n = torch.tensor([0.0, 0.0, 1.0], dtype=f64).reshape(1, 3, 1, 1)  # one pixel facing the camera
+        >>> maps = {"diffuse_albedo": torch.full((1, 3, 1, 1), 0.5, dtype=f64), "diffuse_normal": n,
+        ...         "specular_normal": n, "specular_albedo": torch.zeros(1, 1, 1, 1, dtype=f64),
+        ...         "tangent": torch.tensor([1.0, 0.0, 0.0], dtype=f64).reshape(1, 3, 1, 1),
+        ...         "brdf_ward": torch.full((1, 2, 1, 1), 0.2, dtype=f64)}
+        >>> [round(v, 6) for v in render_lights(maps, n, directional_lights([[0.0, 0.0, 1.0]])).flatten().tolist()]
+        [0.159155, 0.159155, 0.159155]
+    """
     d = torch.as_tensor(directions, dtype=torch.float64)
     return Lights("directional", d, torch.as_tensor(intensity, dtype=torch.float64))
 
 
 def point_lights(positions, intensity=1.0) -> Lights:
-    """Point lights at ``positions`` ``(L, 3)`` (stage units), radiant intensity ``(L, C)``/``(L,)``/scalar."""
+    """Point lights at ``positions`` ``(L, 3)`` (stage units), radiant intensity ``(L, C)``/``(L,)``/scalar.
+
+    Examples:
+        >>> f64 = torch.float64
+        >>> n = torch.tensor([0.0, 0.0, 1.0], dtype=f64).reshape(1, 3, 1, 1)  # one pixel facing the camera
+        >>> maps = {"diffuse_albedo": torch.full((1, 3, 1, 1), 0.5, dtype=f64), "diffuse_normal": n,
+        ...         "specular_normal": n, "specular_albedo": torch.zeros(1, 1, 1, 1, dtype=f64),
+        ...         "tangent": torch.tensor([1.0, 0.0, 0.0], dtype=f64).reshape(1, 3, 1, 1),
+        ...         "brdf_ward": torch.full((1, 2, 1, 1), 0.2, dtype=f64)}
+        >>> lights = point_lights([[0.0, 0.0, 2.0]], 4.0)  # irradiance 4 / 2^2 = 1 at the origin
+        >>> img = render_lights(maps, n, lights, points=torch.zeros(1, 3, 1, 1, dtype=f64))
+        >>> [round(v, 6) for v in img.flatten().tolist()]  # rho_d / pi
+        [0.159155, 0.159155, 0.159155]
+    """
     p = torch.as_tensor(positions, dtype=torch.float64)
     return Lights("point", p, torch.as_tensor(intensity, dtype=torch.float64))
 
@@ -150,7 +179,13 @@ def point_lights(positions, intensity=1.0) -> Lights:
 # ------------------------------------------------------------------------------------------ maps/params
 def model_params_from_maps(maps: Mapping[str, torch.Tensor], model: str) -> dict[str, torch.Tensor]:
     """Model parameters ``{name: (B, 1, H, W)}`` from ``maps["brdf_<model>"]`` (channels in
-    ``MODELS[model].params`` order) or from per-parameter maps ``maps[name]``."""
+    ``MODELS[model].params`` order) or from per-parameter maps ``maps[name]``.
+
+    Examples:
+        >>> maps = {"brdf_ward": torch.tensor([0.2, 0.1, 0.7], dtype=torch.float64).reshape(1, 3, 1, 1)}  # + rho_s
+        >>> {k: v.flatten().tolist() for k, v in model_params_from_maps(maps, "ward").items()}
+        {'alpha_u': [0.2], 'alpha_v': [0.1]}
+    """
     from .brdf import MODELS
 
     info = MODELS.get(model)
@@ -223,6 +258,15 @@ def specular_scale_from_maps(maps: Mapping[str, torch.Tensor], model: str) -> tu
     Returns:
         ``(rho (B, 1|C, H, W), source)`` with ``source`` ``"model"`` or ``"specular_albedo (fallback: no model
         scale in brdf_<model>)"``.
+
+    Examples:
+        >>> brdf = torch.tensor([0.2, 0.1, 0.7]).reshape(1, 3, 1, 1)  # alpha_u, alpha_v, then rho_s
+        >>> rho, source = specular_scale_from_maps({"brdf_ward": brdf}, "ward")
+        >>> round(rho.item(), 6), source
+        (0.7, 'model')
+        >>> specular_scale_from_maps({"brdf_ward": torch.ones(1, 2, 1, 1), "specular_albedo": torch.ones(1, 1, 1, 1)},
+        ...                          "ward")[1]
+        'specular_albedo (fallback: no model scale in brdf_ward)'
     """
     from .brdf import MODELS
 
@@ -344,6 +388,18 @@ def shade(
         irradiance: ``(B, L, C|1, H, W)`` irradiance at normal incidence.
     Returns:
         ``(B, C, H, W)`` linear radiance.
+
+    Examples:
+        >>> f64 = torch.float64
+        >>> n = torch.tensor([0.0, 0.0, 1.0], dtype=f64).reshape(1, 3, 1, 1)  # one pixel facing the camera
+        >>> maps = {"diffuse_albedo": torch.full((1, 3, 1, 1), 0.5, dtype=f64), "diffuse_normal": n,
+        ...         "specular_normal": n, "specular_albedo": torch.zeros(1, 1, 1, 1, dtype=f64),
+        ...         "tangent": torch.tensor([1.0, 0.0, 0.0], dtype=f64).reshape(1, 3, 1, 1),
+        ...         "brdf_ward": torch.full((1, 2, 1, 1), 0.2, dtype=f64)}
+        >>> wi = torch.tensor([0.0, 0.6, 0.8], dtype=f64).reshape(1, 1, 1, 1, 3)  # one light, 36.9 deg off
+        >>> img = shade(maps, n, wi, torch.ones(1, 1, 1, 1, 1, dtype=f64))
+        >>> [round(v, 6) for v in img.flatten().tolist()]  # rho_d / pi * cos
+        [0.127324, 0.127324, 0.127324]
     """
     rho_d, rho_s, nd, ns, t, v, params = _inputs(maps, view, model)
     opts = dict(options or {})
@@ -367,7 +423,20 @@ def render_lights(
     points: torch.Tensor | None = None,
     options: Mapping | None = None,
 ) -> torch.Tensor:
-    """Render under directional or point lights; ``points (B, 3, H, W)`` surface positions for point lights."""
+    """Render under directional or point lights; ``points (B, 3, H, W)`` surface positions for point lights.
+
+    Examples:
+        >>> f64 = torch.float64
+        >>> n = torch.tensor([0.0, 0.0, 1.0], dtype=f64).reshape(1, 3, 1, 1)  # one pixel facing the camera
+        >>> maps = {"diffuse_albedo": torch.full((1, 3, 1, 1), 0.5, dtype=f64), "diffuse_normal": n,
+        ...         "specular_normal": n, "specular_albedo": torch.zeros(1, 1, 1, 1, dtype=f64),
+        ...         "tangent": torch.tensor([1.0, 0.0, 0.0], dtype=f64).reshape(1, 3, 1, 1),
+        ...         "brdf_ward": torch.full((1, 2, 1, 1), 0.2, dtype=f64)}
+        >>> maps["specular_albedo"] = torch.ones(1, 1, 1, 1, dtype=f64)
+        >>> img = render_lights(maps, n, directional_lights([[0.0, 0.0, 1.0]], [[1.0, 1.0, 1.0]]), "ward")
+        >>> round(img[0, 0].item(), 4)  # rho_d / pi + Ward's peak 1 / (4 pi alpha^2) at normal incidence
+        2.1486
+    """
     like = maps["diffuse_albedo"]
     _check_img(like, "diffuse_albedo")
     wi, E = lights.incident(points, like)
@@ -390,6 +459,12 @@ def mirror_quadrature(
         normal, view: ``(B, H, W, 3)`` unit vectors; scale: ``(B, H, W)`` lobe width (radians, > 0).
     Returns:
         ``w (B, K, H, W, 3)`` directions and ``weight (B, K, H, W)`` (steradian), ``K = n_radial * n_azimuth``.
+
+    Examples:
+        >>> z = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).reshape(1, 1, 1, 3)
+        >>> w, weight = mirror_quadrature(z, z, torch.full((1, 1, 1), 0.2, dtype=torch.float64))
+        >>> tuple(w.shape), round(weight.sum().item() / (2 * math.pi), 9)  # the hemisphere's 2 pi
+        ((1, 768, 1, 1, 3), 1.0)
     """
     dt, dev = normal.dtype, normal.device
     c = 2.0 * (normal * view).sum(-1, keepdim=True) * normal - view
@@ -440,7 +515,15 @@ def _specular_integral(maps, view, model, radiance_fn, n_radial, n_azimuth, opti
 
 # ------------------------------------------------------------------------------------------ SH environment
 def sh_irradiance(sh: torch.Tensor, normal: torch.Tensor) -> torch.Tensor:
-    """Ramamoorthi-Hanrahan irradiance ``E(n) = sum A_l L_lm Y_lm(n)``; sh ``(C, 9)``, normal ``(..., 3)`` -> ``(..., C)``."""
+    """Ramamoorthi-Hanrahan irradiance ``E(n) = sum A_l L_lm Y_lm(n)``; sh ``(C, 9)``, normal ``(..., 3)`` -> ``(..., C)``.
+
+    Examples:
+        >>> f64 = torch.float64
+        >>> sh = torch.zeros(3, 9, dtype=f64)
+        >>> sh[:, 0] = 1 / 0.28209479177387814  # L(w) = 1 everywhere (Y_00 = 1 / sqrt(4 pi))
+        >>> [round(v, 6) for v in sh_irradiance(sh, torch.tensor([0.0, 0.0, 1.0], dtype=f64)).tolist()]  # pi
+        [3.141593, 3.141593, 3.141593]
+    """
     A = torch.tensor([RH_BAND_FACTORS[0]] + [RH_BAND_FACTORS[1]] * 3 + [RH_BAND_FACTORS[2]] * 5, dtype=torch.float64)
     return real_sh(normal, 2) @ (sh * A.to(sh)).transpose(0, 1)
 
@@ -464,7 +547,23 @@ def render_sh(
     options: Mapping | None = None,
     lobe_scale: float | torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Render under a distant SH environment ``L(w) = sum_lm sh[c, lm] Y_lm(w)`` (l <= 2), ``(B, C, H, W)``."""
+    """Render under a distant SH environment ``L(w) = sum_lm sh[c, lm] Y_lm(w)`` (l <= 2), ``(B, C, H, W)``.
+
+    Examples:
+        >>> f64 = torch.float64
+        >>> n = torch.tensor([0.0, 0.0, 1.0], dtype=f64).reshape(1, 3, 1, 1)  # one pixel facing the camera
+        >>> maps = {"diffuse_albedo": torch.full((1, 3, 1, 1), 0.5, dtype=f64), "diffuse_normal": n,
+        ...         "specular_normal": n, "specular_albedo": torch.zeros(1, 1, 1, 1, dtype=f64),
+        ...         "tangent": torch.tensor([1.0, 0.0, 0.0], dtype=f64).reshape(1, 3, 1, 1),
+        ...         "brdf_ward": torch.full((1, 2, 1, 1), 0.2, dtype=f64)}
+        >>> sh = torch.zeros(3, 9, dtype=f64)
+        >>> sh[:, 0] = 1 / 0.28209479177387814  # L(w) = 1 everywhere (Y_00 = 1 / sqrt(4 pi))
+        >>> round(render_sh(maps, n, sh)[0, 0].item(), 6)  # diffuse only: rho_d
+        0.5
+        >>> maps["specular_albedo"] = torch.ones(1, 1, 1, 1, dtype=f64)
+        >>> round(render_sh(maps, n, sh)[0, 0].item(), 4)  # plus Ward's directional albedo (alpha 0.2)
+        1.3949
+    """
     diffuse, coeff = _sh_diffuse(maps, sh)
 
     def radiance(w: torch.Tensor) -> torch.Tensor:
@@ -493,6 +592,12 @@ def pattern_sh_coefficients(patterns, dtype=torch.float64) -> torch.Tensor:
 
     Projection by Gauss-Legendre (8 nodes in ``cos theta``) x uniform (16 in ``phi``) quadrature, exact for
     polynomials of degree <= 15 on the sphere (the products here have degree <= 4).
+
+    Examples:
+        >>> from roughtorch.patterns import PatternSet
+        >>> c = pattern_sh_coefficients(PatternSet.from_specs(["sh:0,0", "z"]))
+        >>> tuple(c.shape), [round(v, 4) + 0.0 for v in c[1, :3].tolist()]  # (1 + z) / 2: Y_00 and Y_10 only
+        ((2, 9), [1.7725, 0.0, 1.0233])
     """
     x, wx = np.polynomial.legendre.leggauss(8)
     ph = (np.arange(16) + 0.5) * 2 * math.pi / 16
@@ -518,6 +623,18 @@ def render_conditions(maps: Mapping[str, torch.Tensor], view: torch.Tensor, patt
 
     Raises:
         RoughtorchError: another emitter (coverage cones are not band-limited: not supported).
+
+    Examples:
+        >>> from roughtorch.patterns import PatternSet
+        >>> f64 = torch.float64
+        >>> n = torch.tensor([0.0, 0.0, 1.0], dtype=f64).reshape(1, 3, 1, 1)  # one pixel facing the camera
+        >>> maps = {"diffuse_albedo": torch.full((1, 3, 1, 1), 0.5, dtype=f64), "diffuse_normal": n,
+        ...         "specular_normal": n, "specular_albedo": torch.ones(1, 1, 1, 1, dtype=f64),
+        ...         "tangent": torch.tensor([1.0, 0.0, 0.0], dtype=f64).reshape(1, 3, 1, 1),
+        ...         "brdf_ward": torch.full((1, 2, 1, 1), 0.2, dtype=f64)}
+        >>> spec, diff = render_conditions(maps, n, PatternSet.from_specs(["sh:0,0", "z"]), "ward")
+        >>> tuple(spec.shape), round(spec[0, 0, 0].item(), 4), round(diff[0, 0, 0].item(), 4)  # Ward albedo; rho_d
+        ((1, 2, 3, 1, 1), 0.8949, 0.5)
     """
     from .patterns import ContinuousEmitter, LEDEmitter
 
@@ -557,6 +674,11 @@ def equirect_directions(n_theta: int, dtype=torch.float64, device=None) -> tuple
     Row ``i`` spans polar angle ``[i, i+1] pi / n_theta`` from ``+z``; column ``j`` longitude
     ``[j, j+1] pi / n_theta`` from ``+x`` toward ``+y``.  Returns ``w (N, 3)``, ``dw (N,)`` (sum = 4 pi),
     ``uv (N, 2)`` in ``grid_sample`` coordinates of the map ([-1, 1], x = longitude, y = polar angle).
+
+    Examples:
+        >>> w, dw, uv = equirect_directions(8)  # 8 x 16 texels
+        >>> tuple(w.shape), round(dw.sum().item() / (4 * math.pi), 12), tuple(uv.shape)
+        ((128, 3), 1.0, (128, 2))
     """
     nt, nphi = n_theta, 2 * n_theta
     i = torch.arange(nt, dtype=torch.float64)
@@ -602,6 +724,17 @@ def render_equirect(
 
     Diffuse: stratified ``n_theta x 2 n_theta`` grid (texel centres, exact solid angles).  Specular: the
     mirror-centred quadrature with the map sampled bilinearly at its nodes.
+
+    Examples:
+        >>> f64 = torch.float64
+        >>> n = torch.tensor([0.0, 0.0, 1.0], dtype=f64).reshape(1, 3, 1, 1)  # one pixel facing the camera
+        >>> maps = {"diffuse_albedo": torch.full((1, 3, 1, 1), 0.5, dtype=f64), "diffuse_normal": n,
+        ...         "specular_normal": n, "specular_albedo": torch.ones(1, 1, 1, 1, dtype=f64),
+        ...         "tangent": torch.tensor([1.0, 0.0, 0.0], dtype=f64).reshape(1, 3, 1, 1),
+        ...         "brdf_ward": torch.full((1, 2, 1, 1), 0.2, dtype=f64)}
+        >>> maps["specular_albedo"] = torch.zeros(1, 1, 1, 1, dtype=f64)
+        >>> round(render_equirect(maps, n, torch.ones(3, 8, 16, dtype=f64))[0, 0].item(), 3)  # rho_d (coarse env)
+        0.501
     """
     rho_d = maps["diffuse_albedo"]
     _check_img(rho_d, "diffuse_albedo")
@@ -633,6 +766,18 @@ class Renderer(nn.Module):
     """Module form: ``Renderer(model)(maps, view, lights=..., sh=..., env=..., points=...)`` -> ``(B, C, H, W)``.
 
     Exactly one of ``lights`` (:class:`Lights`), ``sh`` (``(C, 9)``) or ``env`` (``(C, He, We)``) is given.
+
+    Examples:
+        >>> f64 = torch.float64
+        >>> n = torch.tensor([0.0, 0.0, 1.0], dtype=f64).reshape(1, 3, 1, 1)  # one pixel facing the camera
+        >>> maps = {"diffuse_albedo": torch.full((1, 3, 1, 1), 0.5, dtype=f64), "diffuse_normal": n,
+        ...         "specular_normal": n, "specular_albedo": torch.ones(1, 1, 1, 1, dtype=f64),
+        ...         "tangent": torch.tensor([1.0, 0.0, 0.0], dtype=f64).reshape(1, 3, 1, 1),
+        ...         "brdf_ward": torch.full((1, 2, 1, 1), 0.2, dtype=f64)}
+        >>> r = Renderer("ward")
+        >>> maps["specular_albedo"] = torch.zeros(1, 1, 1, 1, dtype=f64)
+        >>> round(r(maps, n, lights=directional_lights([[0.0, 0.0, 1.0]]))[0, 0].item(), 6)  # rho_d / pi
+        0.159155
     """
 
     def __init__(self, model: str = "ward", n_radial: int = 24, n_azimuth: int = 32, n_theta: int = 32) -> None:
