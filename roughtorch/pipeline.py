@@ -64,7 +64,17 @@ _KEEP = tuple(MAP_CHANNELS) + ("lobe_axis",)  # maps kept from the estimator (lo
 
 def method_support(capture: Capture) -> dict[str, str | None]:
     """For each method ``full``/``isotropic``/``limited``: None if the capture's pattern set determines it,
-    else the reason (the :class:`PatternSetError` text)."""
+    else the reason (the :class:`PatternSetError` text).
+
+    Examples:
+        >>> import tempfile
+        >>> from roughtorch.io.capture import load_capture
+        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
+        >>> path = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), tempfile.mkdtemp())
+        >>> cap = load_capture(path)  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
+        >>> method_support(cap)  # the 9 SH patterns determine every method
+        {'full': None, 'isotropic': None, 'limited': None}
+    """
     out: dict[str, str | None] = {}
     for m in ("full", "isotropic", "limited"):
         try:
@@ -81,6 +91,17 @@ def choose_method(capture: Capture, requested: str = "auto") -> tuple[str, str]:
     Raises:
         PatternSetError: the capture's pattern set cannot determine ``requested`` (or any method that
             ``auto`` allows for the setup); the message names capture.json, the patterns and what is missing.
+
+    Examples:
+        >>> import tempfile
+        >>> from roughtorch.io.capture import load_capture
+        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
+        >>> path = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), tempfile.mkdtemp())
+        >>> cap = load_capture(path)  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
+        >>> choose_method(cap)
+        ('full', "setup 'continuous': the pattern set determines all second moments")
+        >>> choose_method(cap, "isotropic")[1]
+        'requested with --method isotropic'
     """
     where = f"{capture.path}: images[].pattern"
     validate_choice(requested, ("auto", "full", "isotropic", "limited"), "--method")
@@ -110,7 +131,17 @@ def choose_method(capture: Capture, requested: str = "auto") -> tuple[str, str]:
 
 def build_estimator(capture: Capture, method: str) -> nn.Module:
     """The estimator for ``capture`` with ``method``: the core :class:`Estimator`, or under a coverage cone
-    (limited setups) a :class:`~roughtorch.cone_fit.ConeEstimator` (cone diffuse fit, truncation correction)."""
+    (limited setups) a :class:`~roughtorch.cone_fit.ConeEstimator` (cone diffuse fit, truncation correction).
+
+    Examples:
+        >>> import tempfile
+        >>> from roughtorch.io.capture import load_capture
+        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
+        >>> path = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), tempfile.mkdtemp())
+        >>> cap = load_capture(path)  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
+        >>> type(build_estimator(cap, "full")).__name__  # no coverage cone: the core estimator
+        'Estimator'
+    """
     cov = capture.coverage()
     if cov is None:
         return Estimator(capture.pattern_set, method)
@@ -120,7 +151,18 @@ def build_estimator(capture: Capture, method: str) -> nn.Module:
 
 
 def diffuse_support(estimator: nn.Module, has_diffuse: bool) -> str | None:
-    """None if the fit writes diffuse maps, else why not (the capture spec: never a map of zeros)."""
+    """None if the fit writes diffuse maps, else why not (the capture spec: never a map of zeros).
+
+    Examples:
+        >>> import tempfile
+        >>> from roughtorch.io.capture import load_capture
+        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
+        >>> path = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), tempfile.mkdtemp())
+        >>> cap = load_capture(path)  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
+        >>> est = build_estimator(cap, "full")
+        >>> diffuse_support(est, has_diffuse=True), diffuse_support(est, has_diffuse=False)
+        (None, 'unpolarized capture: no diffuse part is separated')
+    """
     if not has_diffuse:
         return "unpolarized capture: no diffuse part is separated"
     if getattr(estimator, "diffuse_solver", None) is not None:
@@ -134,7 +176,12 @@ def diffuse_support(estimator: nn.Module, has_diffuse: bool) -> str | None:
 
 
 def output_channels(method: str, has_diffuse: bool) -> dict[str, tuple[str, ...]]:
-    """The spec's maps written for ``method``: tangent only for ``full``, diffuse maps only with a diffuse part."""
+    """The spec's maps written for ``method``: tangent only for ``full``, diffuse maps only with a diffuse part.
+
+    Examples:
+        >>> list(output_channels("isotropic", has_diffuse=False))
+        ['specular_albedo', 'reflection', 'specular_normal', 'roughness', 'mask']
+    """
     out = dict(MAP_CHANNELS)
     if method != "full":
         out.pop("tangent")
@@ -151,6 +198,12 @@ def set_threads(threads: int | None) -> int:
 
     Raises:
         RoughtorchError: ``threads`` is not a positive integer.
+
+    Examples:
+        >>> before = torch.get_num_threads()
+        >>> set_threads(1), torch.get_num_threads()
+        (1, 1)
+        >>> _ = set_threads(before)
     """
     from .io.exr import set_exr_threads
 
@@ -163,7 +216,12 @@ def set_threads(threads: int | None) -> int:
 
 
 def resolve_device(device: str | torch.device) -> torch.device:
-    """``cpu``/``cuda``/``cuda:N`` -> device; refuses CUDA when it is not available (RoughtorchError)."""
+    """``cpu``/``cuda``/``cuda:N`` -> device; refuses CUDA when it is not available (RoughtorchError).
+
+    Examples:
+        >>> resolve_device("cpu")
+        device(type='cpu')
+    """
     try:
         dev = torch.device(device)
     except (RuntimeError, TypeError):
@@ -187,6 +245,18 @@ class TiledFit(nn.Module):
     ``forward(responses, progress=None)`` returns float32 numpy maps ``(C, H, W)`` and ``reason`` int32
     ``(1, H, W)``.  Tiles without any object pixel (with a capture mask) are not evaluated: their maps
     are 0 and their reason is ``OUTSIDE_MASK``.
+
+    Examples:
+        >>> import tempfile
+        >>> from roughtorch.io.capture import load_capture
+        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
+        >>> path = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), tempfile.mkdtemp())
+        >>> cap = load_capture(path)  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
+        >>> from roughtorch.io.load import load_responses
+        >>> tiled = TiledFit(build_estimator(cap, "full"), cap.camera, tile=1)  # one pixel per tile
+        >>> maps = tiled(load_responses(cap))
+        >>> maps["roughness"].shape, maps["reason"].dtype, round(float(maps["roughness"][0, 0, 0]), 3)
+        ((2, 2, 2), dtype('int32'), 0.251)
     """
 
     def __init__(self, estimator: Estimator, camera: nn.Module, tile: int = 256, keep=_KEEP) -> None:
@@ -250,6 +320,16 @@ class FitResult:
     ``maps`` holds the written maps (the keys of ``channels``) plus ``reason`` and, for the full method,
     ``lobe_axis`` (the w-space major axis that :mod:`roughtorch.mapping` inverts; not written).
     ``responses`` are the loaded responses (specular ``(P, C, H, W)``), kept for refinement.
+
+    Examples:
+        >>> import tempfile
+        >>> from roughtorch.io.capture import load_capture
+        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
+        >>> path = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), tempfile.mkdtemp())
+        >>> cap = load_capture(path)  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
+        >>> res = fit_capture(cap)
+        >>> type(res).__name__, res.method, res.maps["mask"].shape, res.responses.specular.shape
+        ('FitResult', 'full', (1, 2, 2), (9, 3, 2, 2))
     """
 
     maps: dict[str, np.ndarray]
@@ -298,6 +378,16 @@ def fit_capture(
 
     Raises:
         RoughtorchError (CaptureError, ImageReadError, PatternSetError): bad input, one line naming file and field.
+
+    Examples:
+        >>> import tempfile
+        >>> from roughtorch.io.capture import load_capture
+        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
+        >>> path = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), tempfile.mkdtemp())
+        >>> cap = load_capture(path)  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
+        >>> res = fit_capture(path.parent)  # the folder (or capture.json, or a Capture)
+        >>> res.method, res.report["valid_fraction"], [round(float(s), 3) for s in res.maps["roughness"][:, 0, 0]]
+        ('full', 1.0, [0.251, 0.251])
     """
     t0 = time.perf_counter()
     cap = capture if isinstance(capture, Capture) else load_capture(capture)
@@ -410,7 +500,13 @@ counted inside the object.  The ``reason`` map keeps every flag."""
 
 def reason_table() -> ReasonTable:
     """The estimator's reason bits for :func:`roughtorch.report.build_report` (also stored in an exported
-    pipeline's ``pipeline.json``)."""
+    pipeline's ``pipeline.json``).
+
+    Examples:
+        >>> t = reason_table()
+        >>> t.invalid_input in {text for _, text in t.every}, t.outside_mask in {bit for bit, _ in t.every}
+        (True, True)
+    """
     return ReasonTable(primary=tuple((int(f), REASON_TEXT[f]) for f in PRIMARY_REASON_ORDER),
                        every=tuple((int(f), REASON_TEXT[f]) for f in Reason),
                        outside_mask=int(Reason.OUTSIDE_MASK), invalid_input=REASON_TEXT[Reason.INVALID_INPUT])
@@ -423,7 +519,18 @@ def _reason_counts(reason: np.ndarray, sel: np.ndarray) -> tuple[dict[str, int],
 
 
 def report_inputs(cap: Capture, channels: tuple[str, ...], series: str) -> dict:
-    """The report's ``inputs`` section for ``cap``."""
+    """The report's ``inputs`` section for ``cap``.
+
+    Examples:
+        >>> import tempfile
+        >>> from roughtorch.io.capture import load_capture
+        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
+        >>> path = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), tempfile.mkdtemp())
+        >>> cap = load_capture(path)  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
+        >>> inputs = report_inputs(cap, ("R", "G", "B"), "lstsq")
+        >>> inputs["setup"], inputs["size"], inputs["images"], inputs["patterns"][:2]
+        ('continuous', [2, 2], 18, ['sh:0,0', 'sh:1,-1'])
+    """
     return {
         "capture": str(cap.path),
         "setup": cap.setup,
@@ -474,6 +581,17 @@ def add_model_maps(
     Adds ``brdf_<model>`` (the model's parameter names, then its specular scale per channel of
     ``specular_albedo`` when the fit has one: :func:`roughtorch.mapping.brdf_channels`), ``surface_normal``, ``surface_tangent`` (X, Y, Z)
     and ``mapping_mask`` (Y: 1 where the mapping is confident); returns a JSON-able report section.
+
+    Examples:
+        >>> import tempfile
+        >>> from roughtorch.io.capture import load_capture
+        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
+        >>> path = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), tempfile.mkdtemp())
+        >>> cap = load_capture(path)  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
+        >>> res = fit_capture(cap)
+        >>> rep = add_model_maps(res.maps, res.channels, res.capture, "ward")
+        >>> [round(float(v), 2) for v in res.maps["brdf_ward"][:, 0, 0]], rep["model"]  # alpha_u, alpha_v, rho_s
+        ([0.2, 0.2, 1.0, 1.0, 1.0], 'ward')
     """
 
     leds = None
@@ -666,6 +784,20 @@ def fit(
     The output folder is checked first (it must be new or empty unless ``overwrite``), so bad input fails
     before any work; nothing that looks complete is left behind on failure.  ``postprocess(result)`` may add
     maps (with their channel names in ``result.channels``) and report sections before anything is written.
+
+    Examples:
+        >>> import tempfile
+        >>> from roughtorch.io.capture import load_capture
+        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
+        >>> path = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), tempfile.mkdtemp())
+        >>> cap = load_capture(path)  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
+        >>> import os
+        >>> out = os.path.join(tempfile.mkdtemp(), "maps")
+        >>> res = fit(path.parent, out)
+        >>> sorted(f for f in os.listdir(out) if f.endswith(".exr"))[:4]
+        ['diffuse_albedo.exr', 'diffuse_normal.exr', 'mask.exr', 'reflection.exr']
+        >>> os.path.isfile(os.path.join(out, "report.json"))
+        True
     """
     from .io.maps import check_output_dir, write_outputs
 
