@@ -81,7 +81,12 @@ _RESERVED = {"batch.json"}
 
 
 class DaskMissingError(RoughtorchError, ImportError):
-    """``dask[distributed]`` is not installed (``pip install 'roughtorch[batch]'``)."""
+    """``dask[distributed]`` is not installed (``pip install 'roughtorch[batch]'``).
+
+    Examples:
+        >>> issubclass(DaskMissingError, ImportError) and issubclass(DaskMissingError, RoughtorchError)
+        True
+    """
 
 
 def _distributed():
@@ -94,7 +99,12 @@ def _distributed():
 
 
 def default_workers() -> int:
-    """The cores this process may use (``sched_getaffinity``, else ``os.cpu_count()``)."""
+    """The cores this process may use (``sched_getaffinity``, else ``os.cpu_count()``).
+
+    Examples:
+        >>> default_workers() >= 1
+        True
+    """
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # not on Linux
@@ -114,7 +124,12 @@ def _safe(name: str) -> str:
 
 def capture_names(paths: Iterable[str | Path]) -> list[tuple[str, Path]]:
     """Unique output names for capture folders (module docstring), in the order given, duplicates of one
-    resolved folder dropped.  ``-> [(name, folder), ...]``."""
+    resolved folder dropped.  ``-> [(name, folder), ...]``.
+
+    Examples:
+        >>> [n for n, _ in capture_names(["/data/a/cap", "/data/b/cap", "/data/c", "/data/c/capture.json"])]
+        ['a__cap', 'b__cap', 'c']
+    """
     dirs: list[Path] = []
     for p in paths:
         d = _capture_dir(p)
@@ -174,6 +189,14 @@ def input_hash(capture, options: Mapping[str, Any]) -> str:
         capture: a :class:`~roughtorch.io.capture.Capture` or its folder / capture.json path.
     Raises:
         CaptureError: the capture is malformed (from :func:`~roughtorch.io.capture.load_capture`).
+
+    Examples:
+        >>> import tempfile
+        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
+        >>> path = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), tempfile.mkdtemp())
+        >>> h = input_hash(path, {"method": "auto"})
+        >>> len(h), h == input_hash(path.parent, {"method": "auto"}), h == input_hash(path, {"method": "full"})
+        (64, True, False)
     """
     from . import __version__
     from .io.capture import Capture, load_capture
@@ -266,6 +289,19 @@ def fit_one(path: str, name: str, dst: str, options: Mapping[str, Any], postproc
     (the Dask task of :func:`fit_many`; plain Python, usable without Dask).  Returns the table row.
 
     Bad input (a RoughtorchError) gives a ``failed`` row; any other exception propagates (Dask retries).
+
+    Examples:
+        >>> import tempfile
+        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
+        >>> path = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), tempfile.mkdtemp())
+        >>> import os
+        >>> out = os.path.join(tempfile.mkdtemp(), "cap")
+        >>> options = dict(FIT_OPTIONS, previews=False)
+        >>> row = fit_one(str(path.parent), "cap", out, options)
+        >>> row["status"], row["method"], row["valid_fraction"]
+        ('ok', 'full', 1.0)
+        >>> fit_one(str(path.parent), "cap", out, options)["status"]  # same inputs, complete outputs
+        'skipped'
     """
     import torch
 
@@ -343,7 +379,18 @@ def local_cluster(workers: int | None = None, *, allowed_failures: int = 2, quie
 
 def dashboard_link(client) -> str | None:
     """The dashboard URL, or None when the scheduler serves none, or only the page saying that bokeh is missing
-    (the dashboard needs ``bokeh>=3.1`` on the scheduler)."""
+    (the dashboard needs ``bokeh>=3.1`` on the scheduler).
+
+    Examples:
+        >>> class NoDashboard:  # a client whose scheduler serves no dashboard
+        ...     dashboard_link = "http://127.0.0.1:8787/status"
+        ...     def scheduler_info(self):
+        ...         return {"services": {}}
+        ...     def run_on_scheduler(self, fn):
+        ...         return fn()
+        >>> dashboard_link(NoDashboard()) is None
+        True
+    """
     try:
         services = client.scheduler_info().get("services", {})
         # a lambda pickles by value: the scheduler needs no roughtorch to run it
