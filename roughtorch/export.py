@@ -52,7 +52,16 @@ OUTPUT_NAMES: tuple[str, ...] = (
 
 
 class EstimatorGraph(nn.Module):
-    """An :class:`Estimator` with positional inputs and a tuple of outputs, for export."""
+    """An :class:`Estimator` with positional inputs and a tuple of outputs, for export.
+
+    Examples:
+        >>> from roughtorch.patterns import SH_9
+        >>> graph = EstimatorGraph(Estimator(PatternSet.from_specs(SH_9), "full"))
+        >>> view = torch.tensor([0.0, 0.0, 1.0]).reshape(1, 3, 1, 1).expand(1, 3, 2, 2)
+        >>> out = graph(torch.rand(1, 9, 1, 2, 2), torch.rand(1, 9, 1, 2, 2), view)  # (B, P, C, H, W) responses
+        >>> len(out) == len(OUTPUT_NAMES), tuple(out[OUTPUT_NAMES.index("roughness")].shape)
+        (True, (1, 2, 2, 2))
+    """
 
     def __init__(self, estimator: Estimator, with_diffuse: bool = True) -> None:
         super().__init__()
@@ -119,6 +128,22 @@ class MappingModule(nn.Module):
     ``iterations`` Newton steps of 2 single-gather lookups each.  On the shipped Ward table's round trip
     (200 points, view <= 60 deg) 2 steps give alpha error 0.24 % median / 1.2 % p95 and tangent 0.7 deg p95,
     10 steps 0.23 % / 1.06 % and 0.37 deg (apply_mapping's default).
+
+    Examples:
+        >>> from roughtorch.estimator import maps_from_moments
+        >>> from roughtorch.mapping import model_reflectance
+        >>> from roughtorch.sim import QuadratureRule, integrate_moments
+        >>> z, x = torch.eye(3, dtype=torch.float64)[[2, 0]][:, None]  # normal = view = z, tangent x
+        >>> a = torch.tensor([0.2], dtype=torch.float64)  # isotropic Ward, alpha 0.2
+        >>> m0, m1, m2 = integrate_moments(lambda w, i: model_reflectance("ward", w, z, z, x, a, a), z, z, 2 * a,
+        ...                                QuadratureRule(24, 48))
+        >>> img, view = (lambda t: t.reshape(1, 1, 1, 1, *t.shape[1:])), z.T.reshape(1, 3, 1, 1)
+        >>> maps = maps_from_moments(img(m0), img(m1), img(m2), view, img(torch.ones_like(m0)), img(2 / 3 * z))
+        >>> keys = ("reflection", "specular_normal", "roughness", "tangent", "lobe_axis")
+        >>> params, normal, tangent, confident, reason = MappingModule("ward")(*(maps[k] for k in keys), view,
+        ...                                                                    maps["mask"])
+        >>> [round(v, 2) for v in params.flatten().tolist()], confident.item()  # alpha_u, alpha_v
+        ([0.2, 0.2], 1.0)
     """
 
     def __init__(self, model: str, table: MappingTable | None = None, iterations: int = 2,

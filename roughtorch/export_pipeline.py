@@ -68,7 +68,12 @@ _LOW = -3.0e38  # "no value" of the peak output (finite: every output of the gra
 
 
 class ExportError(RoughtorchError):
-    """A capture whose configuration cannot be exported as one graph (one-line reason)."""
+    """A capture whose configuration cannot be exported as one graph (one-line reason).
+
+    Examples:
+        >>> issubclass(ExportError, RoughtorchError)  # bad input: a ValueError, one line
+        True
+    """
 
 
 @dataclass
@@ -86,6 +91,16 @@ class PipelineConfig:
         raw: ``{"cfa", "black", "white"}`` for RAW captures.
         method, why, series, model: the estimator method (and the reason it was chosen), the polarizer
             series separation and the BRDF model (or None).
+
+    Examples:
+        >>> import tempfile
+        >>> from roughtorch.io.capture import load_capture
+        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
+        >>> cap = load_capture(write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)),
+        ...                                  tempfile.mkdtemp()))
+        >>> cfg = pipeline_config(cap)
+        >>> cfg.kind, cfg.method, cfg.channels, cfg.has_diffuse, cfg.halo
+        ('decoded', 'full', ['R', 'G', 'B'], True, 0)
     """
 
     kind: str
@@ -141,6 +156,16 @@ def pipeline_config(capture, method: str = "auto", series: str = "lstsq", model:
         ExportError: OLAT captures; images of mixed kinds or RAW layouts; dark frames whose kind differs.
         PatternSetError / CaptureError: as ``roughtorch fit`` (method not determined, reference patch on an
             unpolarized capture, ...).
+
+    Examples:
+        >>> import tempfile
+        >>> from roughtorch.io.capture import load_capture
+        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
+        >>> cap = load_capture(write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)),
+        ...                                  tempfile.mkdtemp()))
+        >>> cfg = pipeline_config(cap, model="ward")
+        >>> cfg.model, len(cfg.conditions), cfg.conditions[0]["mode"]  # 9 cross/parallel pairs
+        ('ward', 9, 'pair')
     """
     from .errors import CaptureError
     from .io.load import SERIES_METHODS
@@ -206,7 +231,17 @@ def pipeline_config(capture, method: str = "auto", series: str = "lstsq", model:
 
 
 def output_names(cfg: PipelineConfig) -> list[str]:
-    """The graph's outputs: the estimator's maps, ``reason``, the mapping's maps, then ``input_counts``, ``peak``."""
+    """The graph's outputs: the estimator's maps, ``reason``, the mapping's maps, then ``input_counts``, ``peak``.
+
+    Examples:
+        >>> import tempfile
+        >>> from roughtorch.io.capture import load_capture
+        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
+        >>> cap = load_capture(write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)),
+        ...                                  tempfile.mkdtemp()))
+        >>> output_names(pipeline_config(cap))[-4:]
+        ['mask', 'reason', 'input_counts', 'peak']
+    """
     from .pipeline import output_channels
 
     names = list(output_channels(cfg.method, cfg.has_diffuse))
@@ -217,6 +252,18 @@ def output_names(cfg: PipelineConfig) -> list[str]:
 
 
 def input_names(cfg: PipelineConfig) -> list[str]:
+    """The graph's inputs, in ``forward`` order: the image planes and their flags, the dark frames (if any),
+    the view vectors and the object mask (if the capture has one).
+
+    Examples:
+        >>> import tempfile
+        >>> from roughtorch.io.capture import load_capture
+        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
+        >>> cap = load_capture(write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)),
+        ...                                  tempfile.mkdtemp()))
+        >>> input_names(pipeline_config(cap))  # decoded images, no dark frame, the simulator's object mask
+        ['planes', 'nodata', 'saturated', 'view_vectors', 'object_mask']
+    """
     names = ["planes", "nodata"] + (["support"] if cfg.kind == "raw" else ["saturated"])
     if cfg.darks:
         names += ["dark", "dark_nodata"]
@@ -228,7 +275,20 @@ def input_names(cfg: PipelineConfig) -> list[str]:
 
 class CaptureGraph(nn.Module):
     """The capture pipeline of one configuration (module docstring); ``forward(*inputs)`` in
-    :func:`input_names` order returns the tuple of :func:`output_names`."""
+    :func:`input_names` order returns the tuple of :func:`output_names`.
+
+    Examples:
+        >>> import tempfile
+        >>> from roughtorch.io.capture import load_capture
+        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
+        >>> cap = load_capture(write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)),
+        ...                                  tempfile.mkdtemp()))
+        >>> cfg = pipeline_config(cap)
+        >>> graph = CaptureGraph(cfg, cap).eval()
+        >>> out = graph(*_example(cfg, 2, 3))  # example inputs of a 2x3 tile
+        >>> len(out) == len(output_names(cfg)), tuple(out[output_names(cfg).index("roughness")].shape)
+        (True, (1, 2, 2, 3))
+    """
 
     def __init__(self, cfg: PipelineConfig, capture) -> None:
         super().__init__()
@@ -406,7 +466,14 @@ class CaptureGraph(nn.Module):
 
 
 class CameraViews(nn.Module):
-    """``uv (N, 2)`` float64 pixel coordinates -> unit view vectors ``(N, 3)`` (the capture's camera)."""
+    """``uv (N, 2)`` float64 pixel coordinates -> unit view vectors ``(N, 3)`` (the capture's camera).
+
+    Examples:
+        >>> from roughtorch.calib.camera import OrthographicCamera
+        >>> views = CameraViews(OrthographicCamera(4, 4))(torch.tensor([[1.5, 1.5]], dtype=torch.float64))
+        >>> views.tolist()
+        [[0.0, 0.0, 1.0]]
+    """
 
     def __init__(self, camera: nn.Module) -> None:
         super().__init__()
