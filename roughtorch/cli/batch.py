@@ -19,6 +19,15 @@ __all__ = ["add_parser", "run"]
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
+    """The ``batch`` subcommand's arguments.
+
+    Examples:
+        >>> import argparse
+        >>> sub = argparse.ArgumentParser(prog="roughtorch").add_subparsers(dest="command")
+        >>> args = add_parser(sub).parse_args(["a", "b", "--out", "fits"])
+        >>> args.captures, args.out, args.retries, args.workers
+        (['a', 'b'], 'fits', 2, None)
+    """
     p = subparsers.add_parser(
         "batch",
         help="fit many capture folders as Dask tasks (local cluster or a running scheduler)",

@@ -41,6 +41,15 @@ __all__ = ["add_parser", "run"]
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
+    """The ``calib`` subcommand and its ``camera``, ``leds``, ``lcd``, ``patterns`` and ``layout`` parts.
+
+    Examples:
+        >>> import argparse
+        >>> sub = argparse.ArgumentParser(prog="roughtorch").add_subparsers(dest="command")
+        >>> args = add_parser(sub).parse_args(["layout", "--count", "150", "--out", "lights.csv"])
+        >>> args.calib_command, args.count, args.method, args.out
+        ('layout', 150, 'fibonacci', 'lights.csv')
+    """
     p = subparsers.add_parser("calib", help="calibrate cameras, LEDs, LCD/dome emitters; pattern tables",
                               description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="calib_command", metavar="WHAT")

@@ -35,6 +35,15 @@ __all__ = ["add_parser", "run", "demo"]
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
+    """The ``demo`` subcommand's arguments.
+
+    Examples:
+        >>> import argparse
+        >>> sub = argparse.ArgumentParser(prog="roughtorch").add_subparsers(dest="command")
+        >>> args = add_parser(sub).parse_args(["--size", "64"])
+        >>> args.out, args.size, args.leds, args.no_noise
+        ('roughtorch_demo', 64, 1200, False)
+    """
     p = subparsers.add_parser(
         "demo",
         help="simulate a built-in object, fit it and print errors against the ground truth",

@@ -17,6 +17,15 @@ MODELS = ("ward", "beckmann", "ggx", "blinn_phong", "ashikhmin_shirley")
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
+    """The ``export`` subcommand's arguments.
+
+    Examples:
+        >>> import argparse
+        >>> sub = argparse.ArgumentParser(prog="roughtorch").add_subparsers(dest="command")
+        >>> args = add_parser(sub).parse_args(["cap", "--out", "onnx"])
+        >>> args.out, args.method, args.model, args.tile
+        ('onnx', 'auto', None, 256)
+    """
     p = subparsers.add_parser(
         "export",
         help="export a capture's whole pipeline (decode, HDR, separation, estimator, mapping) to ONNX",

@@ -15,6 +15,15 @@ __all__ = ["add_parser", "run"]
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
+    """The ``fit`` subcommand's arguments.
+
+    Examples:
+        >>> import argparse
+        >>> sub = argparse.ArgumentParser(prog="roughtorch").add_subparsers(dest="command")
+        >>> args = add_parser(sub).parse_args(["cap", "--out", "maps", "--model", "ward"])
+        >>> args.capture, args.out, args.method, args.model, args.refine
+        ('cap', 'maps', 'auto', 'ward', False)
+    """
     p = subparsers.add_parser(
         "fit",
         help="fit a capture folder and write reflectance maps",

@@ -18,6 +18,15 @@ _MAX_LISTED = 24
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
+    """The ``info`` subcommand's arguments.
+
+    Examples:
+        >>> import argparse
+        >>> sub = argparse.ArgumentParser(prog="roughtorch").add_subparsers(dest="command")
+        >>> args = add_parser(sub).parse_args(["cap", "--no-decode"])
+        >>> args.capture, args.no_decode
+        ('cap', True)
+    """
     p = subparsers.add_parser(
         "info",
         help="validate and summarise a capture (no fitting)",

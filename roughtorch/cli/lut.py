@@ -23,6 +23,15 @@ GRIDS = {
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
+    """The ``lut`` subcommand's arguments.
+
+    Examples:
+        >>> import argparse
+        >>> sub = argparse.ArgumentParser(prog="roughtorch").add_subparsers(dest="command")
+        >>> args = add_parser(sub).parse_args(["--model", "ggx"])
+        >>> args.model, args.lights, args.grid, args.accuracy_points
+        ('ggx', None, 'default', 200)
+    """
     from ..mapping import MAPPED_MODELS
 
     p = subparsers.add_parser("lut", help="build a roughness -> BRDF-parameter look-up table",

@@ -53,6 +53,15 @@ def add_common(p: argparse.ArgumentParser) -> None:
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
+    """The ``render`` subcommand's arguments (:func:`add_common` and ``--out``).
+
+    Examples:
+        >>> import argparse
+        >>> sub = argparse.ArgumentParser(prog="roughtorch").add_subparsers(dest="command")
+        >>> args = add_parser(sub).parse_args(["maps", "--light", "dir:0,0,1", "--out", "img.exr"])
+        >>> args.maps, args.light, args.view, args.out
+        ('maps', ['dir:0,0,1'], '0,0,1', 'img.exr')
+    """
     p = subparsers.add_parser("render", help="render fitted maps under lights or an environment",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_common(p)

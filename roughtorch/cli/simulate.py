@@ -31,6 +31,15 @@ read term including the quantisation), so `roughtorch fit` writes uncertainty.ex
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
+    """The ``simulate`` subcommand's arguments.
+
+    Examples:
+        >>> import argparse
+        >>> sub = argparse.ArgumentParser(prog="roughtorch").add_subparsers(dest="command")
+        >>> args = add_parser(sub).parse_args(["--out", "cap", "--scene", "plane", "--alpha", "0.3,0.1"])
+        >>> args.out, args.scene, args.brdf, args.alpha, args.patterns, args.polarization
+        ('cap', 'plane', 'ward', '0.3,0.1', 'sh9', 'cross_parallel')
+    """
     p = subparsers.add_parser(
         "simulate",
         help="simulate a light-stage capture (format v1) with ground truth",

@@ -30,6 +30,15 @@ from .render import add_common, render_from_args
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
+    """The ``validate`` subcommand's arguments (the render options, ``--photo``, ``--out-dir``).
+
+    Examples:
+        >>> import argparse
+        >>> sub = argparse.ArgumentParser(prog="roughtorch").add_subparsers(dest="command")
+        >>> args = add_parser(sub).parse_args(["maps", "--out-dir", "val"])
+        >>> args.maps, args.out_dir, args.photo, args.exposure
+        ('maps', 'val', None, 1.0)
+    """
     p = subparsers.add_parser("validate", help="compare a rendering of fitted maps with a photograph",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_common(p)
