@@ -23,6 +23,13 @@ COMMANDS: tuple[str, ...] = ("fit", "export", "info", "demo", "lut", "render", "
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``roughtorch`` parser with every subcommand of :data:`COMMANDS` (each sets ``_run``).
+
+    Examples:
+        >>> args = build_parser().parse_args(["info", "cap", "--no-decode"])
+        >>> args.command, args._run.__module__, args.no_decode
+        ('info', 'roughtorch.cli.info', True)
+    """
     from .. import __version__
 
     parser = argparse.ArgumentParser(
@@ -42,6 +49,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line ``argv`` (default ``sys.argv[1:]``); returns the exit status (0, 2 bad input, 1 internal).
+
+    Examples:
+        >>> main(["info", "/nonexistent/capture"])  # bad input: one line on stderr, exit status 2
+        2
+        >>> main([])  # no command: the help on stderr
+        2
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     debug = bool(getattr(args, "debug", False))

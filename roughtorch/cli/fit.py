@@ -65,6 +65,20 @@ def _add_model_maps(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
+    """``roughtorch fit``: fit ``args.capture`` into ``args.out`` (with ``--model``/``--refine``: the model maps too).
+
+    Examples:
+        >>> import os, tempfile
+        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
+        >>> d = tempfile.mkdtemp()
+        >>> cap = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), os.path.join(d, "cap"))
+        >>> from roughtorch.cli import build_parser
+        >>> args = build_parser().parse_args(["fit", str(cap.parent), "--out", os.path.join(d, "maps"),
+        ...                                   "--no-previews"])
+        >>> run(args)  # (warnings go to stderr)
+        roughtorch fit: method full; 4 of 4 object pixels valid (100.0%); wrote 8 maps to .../maps
+        0
+    """
     from ..errors import RoughtorchError
     from ..pipeline import fit
 

@@ -39,7 +39,21 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def summarise(capture, decode: bool = True) -> tuple[list[str], list[str]]:
-    """-> (summary lines, problems) for a validated :class:`~roughtorch.io.capture.Capture`."""
+    """-> (summary lines, problems) for a validated :class:`~roughtorch.io.capture.Capture`.
+
+    Examples:
+        >>> import os, tempfile
+        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
+        >>> d = tempfile.mkdtemp()
+        >>> cap = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), os.path.join(d, "cap"))
+        >>> from roughtorch.io.capture import load_capture
+        >>> lines, problems = summarise(load_capture(cap))
+        >>> print("\\n".join(line for line in lines if line.startswith(("setup", "auto picks"))))
+        setup:        continuous
+        auto picks:   full (setup 'continuous': the pattern set determines all second moments)
+        >>> problems
+        []
+    """
     from ..io.images import read_image
     from ..pipeline import choose_method, method_support
 
@@ -96,6 +110,21 @@ def summarise(capture, decode: bool = True) -> tuple[list[str], list[str]]:
 
 
 def run(args: argparse.Namespace) -> int:
+    """``roughtorch info``: print the summary of ``args.capture``; a CaptureError (exit 2) when it has problems.
+
+    Examples:
+        >>> import os, tempfile
+        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
+        >>> d = tempfile.mkdtemp()
+        >>> cap = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), os.path.join(d, "cap"))
+        >>> from roughtorch.cli import build_parser
+        >>> run(build_parser().parse_args(["info", str(cap.parent)]))
+        capture:      .../cap/capture.json
+        setup:        continuous
+        ...
+        problems:     none
+        0
+    """
     from ..io.capture import load_capture
 
     cap = load_capture(args.capture)

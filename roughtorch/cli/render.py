@@ -30,7 +30,12 @@ _VEC = {"diffuse_normal": ("X", "Y", "Z"), "specular_normal": ("X", "Y", "Z"), "
 
 
 def parse_light(text: str):
-    """``dir:x,y,z[:I]`` or ``point:x,y,z[:I]`` -> (kind, vector, intensity)."""
+    """``dir:x,y,z[:I]`` or ``point:x,y,z[:I]`` -> (kind, vector, intensity).
+
+    Examples:
+        >>> parse_light("point:0,0,2:4"), parse_light("dir:0,0,1")
+        (('point', [0.0, 0.0, 2.0], [4.0]), ('directional', [0.0, 0.0, 1.0], [1.0]))
+    """
     parts = text.split(":")
     if len(parts) not in (2, 3) or parts[0] not in ("dir", "point"):
         raise RoughtorchError(f"--light: expected dir:X,Y,Z[:INTENSITY] or point:X,Y,Z[:INTENSITY], got {text!r}")
@@ -40,6 +45,15 @@ def parse_light(text: str):
 
 
 def add_common(p: argparse.ArgumentParser) -> None:
+    """The options ``render`` and ``validate`` share: the maps folder, lights or an environment, the model, the camera.
+
+    Examples:
+        >>> p = argparse.ArgumentParser()
+        >>> add_common(p)
+        >>> args = p.parse_args(["maps", "--light", "dir:0,0,1", "--light", "point:0,0,2:4", "--sphere"])
+        >>> args.light, args.sphere, args.model
+        (['dir:0,0,1', 'point:0,0,2:4'], True, None)
+    """
     p.add_argument("maps", metavar="MAPS", help="folder of fitted maps (roughtorch fit --model ...)")
     p.add_argument("--light", action="append", default=[], metavar="KIND:X,Y,Z[:I]", help="a light (repeatable)")
     p.add_argument("--env", metavar="EXR", help="equirectangular environment map (z up, row 0 = +z)")
@@ -70,6 +84,20 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def read_maps(folder: str, model: str | None) -> tuple[dict[str, torch.Tensor], str]:
+    """The fitted maps of ``folder`` as ``(1, C, H, W)`` tensors and the model (default: the folder's
+    ``brdf_<model>.exr``).
+
+    Examples:
+        >>> import os, tempfile
+        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
+        >>> d = tempfile.mkdtemp()
+        >>> cap = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), os.path.join(d, "cap"))
+        >>> from roughtorch.pipeline import fit, model_maps_postprocess
+        >>> _ = fit(cap.parent, os.path.join(d, "maps"), previews=False, postprocess=model_maps_postprocess("ward"))
+        >>> maps, model = read_maps(os.path.join(d, "maps"), None)
+        >>> model, tuple(maps["brdf_ward"].shape)  # alpha_u, alpha_v, rho_s R G B
+        ('ward', (1, 5, 2, 2))
+    """
     from ..brdf import MODELS
     from ..io import read_image
 
@@ -119,6 +147,16 @@ def _load_brdf(load, model: str) -> torch.Tensor:
 
 
 def view_and_points(args, H: int, W: int, dtype=torch.float32):
+    """View vectors and surface points ``(1, 3, H, W)`` of the options' camera (``--capture`` or
+    ``--view``/``--up``; ``--sphere``: the unit sphere).
+
+    Examples:
+        >>> p = argparse.ArgumentParser()
+        >>> add_common(p)
+        >>> view, points = view_and_points(p.parse_args(["maps", "--sphere"]), 2, 2)
+        >>> tuple(view.shape), view[0, :, 0, 0].tolist(), round(points.norm(dim=1).max().item(), 6)
+        ((1, 3, 2, 2), [0.0, 0.0, 1.0], 1.0)
+    """
     from ..calib.camera import OrthographicCamera, camera_from_dict
 
     if args.capture:
@@ -142,7 +180,22 @@ def view_and_points(args, H: int, W: int, dtype=torch.float32):
 
 def render_from_args(args) -> tuple[torch.Tensor, dict[str, torch.Tensor], str]:
     """Render the maps of ``args.maps`` as the options say; returns the image ``(1, 3, H, W)``, the maps and
-    where the specular scale came from (:func:`roughtorch.render.specular_scale_from_maps`)."""
+    where the specular scale came from (:func:`roughtorch.render.specular_scale_from_maps`).
+
+    Examples:
+        >>> import os, tempfile
+        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
+        >>> d = tempfile.mkdtemp()
+        >>> cap = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), os.path.join(d, "cap"))
+        >>> from roughtorch.pipeline import fit, model_maps_postprocess
+        >>> _ = fit(cap.parent, os.path.join(d, "maps"), previews=False, postprocess=model_maps_postprocess("ward"))
+        >>> from roughtorch.cli import build_parser
+        >>> args = build_parser().parse_args(["render", os.path.join(d, "maps"), "--light", "dir:0,0,1",
+        ...                                   "--out", os.path.join(d, "img.exr")])
+        >>> img, maps, source = render_from_args(args)
+        >>> tuple(img.shape), round(img[0, 0, 0, 0].item(), 2), source  # rho_d / pi + rho_s Ward peak
+        ((1, 3, 2, 2), 2.14, 'model')
+    """
     from .. import render as R
 
     maps, model = read_maps(args.maps, args.model)
@@ -179,6 +232,24 @@ def render_from_args(args) -> tuple[torch.Tensor, dict[str, torch.Tensor], str]:
 
 
 def run(args: argparse.Namespace) -> int:
+    """``roughtorch render``: write the rendering of ``args.maps`` to ``args.out`` (linear EXR).
+
+    Examples:
+        >>> import os, tempfile
+        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
+        >>> d = tempfile.mkdtemp()
+        >>> cap = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), os.path.join(d, "cap"))
+        >>> from roughtorch.pipeline import fit, model_maps_postprocess
+        >>> _ = fit(cap.parent, os.path.join(d, "maps"), previews=False, postprocess=model_maps_postprocess("ward"))
+        >>> from roughtorch.cli import build_parser
+        >>> args = build_parser().parse_args(["render", os.path.join(d, "maps"), "--light", "dir:0,0,1",
+        ...                                   "--out", os.path.join(d, "img.exr")])
+        >>> run(args)
+        wrote .../img.exr (specular scale: model)
+        0
+        >>> os.path.isfile(os.path.join(d, "img.exr"))
+        True
+    """
     from ..io import write_exr
 
     img, _, source = render_from_args(args)
