@@ -504,6 +504,16 @@ def _run_layout(args) -> int:
 
 
 def run(args) -> int:
+    """``roughtorch calib WHAT``: run the chosen calibration (``args.calib_command``).
+
+    Examples:
+        >>> import os, tempfile
+        >>> from roughtorch.cli import build_parser
+        >>> out = os.path.join(tempfile.mkdtemp(), "lights.csv")
+        >>> run(build_parser().parse_args(["calib", "layout", "--count", "40", "--out", out]))
+        /.../lights.csv: 40 LEDs, median spacing 30.50 deg, resolvable roughness 0.339
+        0
+    """
     handlers = {"camera": _run_camera, "leds": _run_leds, "lcd": _run_lcd, "patterns": _run_patterns,
                 "layout": _run_layout}
     sys.stdout.flush()

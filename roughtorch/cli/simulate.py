@@ -126,6 +126,18 @@ def _material(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
+    """``roughtorch simulate``: simulate a capture as the options say and write it to ``args.out``.
+
+    Examples:
+        >>> import os, tempfile
+        >>> from roughtorch.cli import build_parser
+        >>> out = os.path.join(tempfile.mkdtemp(), "sim")
+        >>> args = build_parser().parse_args(["simulate", "--out", out, "--size", "4", "--scene", "plane",
+        ...                                   "--quadrature", "16,32"])
+        >>> run(args)
+        wrote .../sim/capture.json (18 images, 16 object pixels, ... s)
+        0
+    """
     from .. import patterns as P
     from ..calib.leds import geodesic_layout
     from ..io.capture import load_led_emitter
