@@ -6,10 +6,12 @@ only when the dependency is missing.  Modules without examples are imported and 
 """
 from __future__ import annotations
 
+import ast
 import doctest
 import importlib
 import importlib.util
 import pkgutil
+from pathlib import Path
 
 import pytest
 
@@ -70,3 +72,48 @@ def test_modules_found_and_examples_present():
     finder = doctest.DocTestFinder(exclude_empty=True)
     for name in MUST_HAVE_EXAMPLES:
         assert any(t.examples for t in finder.find(importlib.import_module(name), name)), name
+
+
+# Public functions and classes (top level, no leading underscore) that have no ``Examples`` section yet, and
+# why.  Everything else under roughtorch/ must have one (issue 14, item 7); the test below fails on a new
+# public object without an example, and on an entry here that has gained one (so the list stays true).
+NO_EXAMPLE_YET: dict[str, str] = {
+    # a real run takes far longer than a doctest should (ONNX export: 10-60 s; a Dask cluster: seconds to
+    # start); tests/test_onnx_export.py, tests/test_export_pipeline.py, tests/test_batch.py run them
+    "roughtorch.export.export_estimator": "ONNX export",
+    "roughtorch.export.export_mapping": "ONNX export (~40 s CPU)",
+    "roughtorch.export_pipeline.export_pipeline": "ONNX export",
+    "roughtorch.cli.export.run": "ONNX export",
+    "roughtorch.batch.local_cluster": "starts a Dask cluster",
+    "roughtorch.batch.fit_many": "starts a Dask cluster",
+    "roughtorch.cli.batch.run": "starts a Dask cluster",
+    "roughtorch.cli.demo.demo": "simulates and fits several captures (~8 s)",
+    "roughtorch.cli.demo.run": "simulates and fits several captures (~8 s)",
+    "roughtorch.cli.lut.run": "builds a table (~12 s even with --grid quick)",
+    "roughtorch.cli.validate.run": "needs fitted maps and a photograph; tests/cli/test_cli.py runs it",
+}
+# modules being rewritten elsewhere while this list was made: their examples are added with that work
+PENDING_MODULES = ("roughtorch.io.", "roughtorch.estimator", "roughtorch.statistics", "roughtorch.validity",
+                   "roughtorch.moments", "roughtorch.uncertainty", "roughtorch.refine", "roughtorch.cone_diffuse",
+                   "roughtorch.cone_fit", "roughtorch.coverage", "roughtorch.pipeline.refine_model_maps")
+
+
+def _public_without_examples() -> list[str]:
+    root = Path(roughtorch.__file__).resolve().parent
+    out = []
+    for path in sorted(root.rglob("*.py")):
+        rel = path.relative_to(root.parent).with_suffix("")
+        mod = ".".join(rel.parts[:-1] if rel.name == "__init__" else rel.parts)
+        for node in ast.parse(path.read_text(encoding="utf-8")).body:
+            if isinstance(node, (ast.FunctionDef, ast.ClassDef)) and not node.name.startswith("_"):
+                if "Example" not in (ast.get_docstring(node) or ""):
+                    out.append(f"{mod}.{node.name}")
+    return out
+
+
+def test_every_public_object_has_an_example():
+    missing = _public_without_examples()
+    new = [m for m in missing if m not in NO_EXAMPLE_YET and not m.startswith(PENDING_MODULES)]
+    assert not new, f"public functions/classes without an Examples section: {new}"
+    gained = [m for m in NO_EXAMPLE_YET if m not in missing]
+    assert not gained, f"these have examples now: remove them from NO_EXAMPLE_YET: {gained}"
