@@ -75,7 +75,7 @@ def test_modules_found_and_examples_present():
 
 
 # Public functions and classes (top level, no leading underscore) that have no ``Examples`` section yet, and
-# why.  Everything else under roughtorch/ must have one (issue 14, item 7); the test below fails on a new
+# why.  Everything else under roughtorch/ must have one (kornia / colour-science style); the test below fails on a new
 # public object without an example, and on an entry here that has gained one (so the list stays true).
 NO_EXAMPLE_YET: dict[str, str] = {
     # a real run takes far longer than a doctest should (ONNX export: 10-60 s; a Dask cluster: seconds to

@@ -81,8 +81,9 @@ def test_fitted_scale_is_the_models_rho_s(fitted):
 
 
 def test_render_fitted_maps_matches_true_material(fitted):
-    """Directional lights and an SH environment: renders of the fitted maps (render_inputs) within 2 % of
-    renders of the true material over the mask (measured 0.27-0.46 % lights, 0.04-0.16 % SH).  The
+    """Directional lights and an SH environment: renders of the fitted maps (render_inputs) within 1 % and
+    0.4 % of renders of the true material over the mask (README: 0.5 % and 0.2 %; measured 0.27-0.46 % lights,
+    0.04-0.16 % SH: bounds at ~2x the documented figure).  The
     fallback (specular_albedo as the scale) is reported, and for Ward 10 % off (the issue's 11 %)."""
     model, scene, _, out = fitted
     truth = _truth_maps(scene, model)
@@ -90,11 +91,11 @@ def test_render_fitted_maps_matches_true_material(fitted):
     assert R.specular_scale_from_maps(fit, model)[1] == "model"
     view = scene.view.double()
     m = _mask(scene, out)
-    for render in (lambda mp: R.render_lights(mp, view, LIGHTS, model),
-                   lambda mp: R.render_sh(mp, view, SH_ENV, model)):
+    for render, bound in ((lambda mp: R.render_lights(mp, view, LIGHTS, model), 0.01),
+                          (lambda mp: R.render_sh(mp, view, SH_ENV, model), 0.004)):
         ref = render(truth)
         err = float(relative_error(render(fit), ref, m))
-        assert err < 0.02, (model, err)
+        assert err < bound, (model, err)
     old = {k: v for k, v in fit.items() if k != f"brdf_{model}"}
     old[f"brdf_{model}"] = fit[f"brdf_{model}"][:, :2]  # parameters only: falls back to specular_albedo
     assert "fallback" in R.specular_scale_from_maps(old, model)[1]
@@ -119,7 +120,7 @@ def _pattern_sh(patterns: PatternSet) -> torch.Tensor:
 
 def test_rerendered_capture_images_within_1_percent(fitted):
     """The capture's own images (the simulator's noise-free specular and diffuse responses under each of the
-    9 SH patterns) re-rendered from the fitted maps: within 1 % per image over the mask (measured <= 0.18 %;
+    9 SH patterns) re-rendered from the fitted maps: within 0.5 % per image over the mask (measured <= 0.18 %;
     the library side of ``validate --capture``, :func:`roughtorch.render.render_conditions`, gives the same)."""
     model, scene, sim, out = fitted
     ps = PatternSet.from_specs(SH_9)
@@ -134,8 +135,8 @@ def test_rerendered_capture_images_within_1_percent(fitted):
     for k in range(len(ps)):
         photo = (sim.specular[:, k] + sim.diffuse[:, k]).double()
         err = float(relative_error(spec[:, k] + diff[:, k], photo, m))
-        assert err < 0.01, (model, ps.names[k], err)
-        assert float(relative_error(spec[:, k], sim.specular[:, k].double(), m)) < 0.01
+        assert err < 0.005, (model, ps.names[k], err)
+        assert float(relative_error(spec[:, k], sim.specular[:, k].double(), m)) < 0.006
 
 
 def test_reconstruction_loss_zero_at_truth_and_alpha_scan():
@@ -198,12 +199,12 @@ def test_fit_writes_rho_s_and_render_uses_it(tmp_path, capsys):
                  "--out-dir", str(tmp_path / "val")]) == 0
     assert json.loads((tmp_path / "val" / "validate.json").read_text())["specular_scale"] == "model"
     # self-consistency: every condition of the capture re-rendered from the fitted maps (continuous, 9 SH):
-    # within 1 % (measured: specular <= 0.26 %, diffuse ~1e-7, parallel image <= 0.15 %)
+    # measured: specular <= 0.26 %, diffuse ~1e-7, parallel image <= 0.15 % (README: continuous <= 0.15 %)
     assert main(["validate", str(out), "--capture", str(tmp_path / "cap"), "--out-dir", str(tmp_path / "vc")]) == 0
     vc = json.loads((tmp_path / "vc" / "validate.json").read_text())
     assert len(vc["conditions"]) == 9 and vc["pixels"] > 100 and vc["specular_scale"] == "model"
-    assert vc["worst"]["parallel_rel_err"] < 0.01 and vc["worst"]["specular_rel_err"] < 0.01
-    assert vc["worst"]["diffuse_rel_err"] < 0.01
+    assert vc["worst"]["parallel_rel_err"] < 0.004 and vc["worst"]["specular_rel_err"] < 0.006
+    assert vc["worst"]["diffuse_rel_err"] < 1e-4
     assert main(["validate", str(out), "--out-dir", str(tmp_path / "vx")]) == 2  # neither --photo nor --capture
     write_exr(out / "brdf_ward.exr", im.data[:2], ("alpha_u", "alpha_v"))  # an older fit: parameters only
     capsys.readouterr()
@@ -216,7 +217,7 @@ def test_led_stage_rerendered_capture_within_1_percent(tmp_path, monkeypatch):
     """A 142-LED stage (geodesic layout): ``fit --model ward`` (stage-aware table built for its lights.csv)
     then ``validate --capture`` re-renders every condition from the fitted maps under the stage's own LED
     sums.  The parallel (captured) images agree within 1 % over the confident pixels (measured 0.48 %); the
-    material is rough enough (alpha 0.4 / 0.35) for the layout to resolve its lobes (issue 15)."""
+    material is rough enough (alpha 0.4 / 0.35) for the layout to resolve its lobes)."""
     import json
 
     from roughtorch.calib.leds import geodesic_layout
@@ -247,8 +248,8 @@ def test_led_stage_rerendered_capture_within_1_percent(tmp_path, monkeypatch):
 @pytest.mark.slow
 def test_led_stage_fitted_maps_render_like_the_true_material(tmp_path, monkeypatch):
     """The same material on a 142-LED stage (stage-aware table, built here): renders of the fitted maps
-    under directional lights and an SH environment within 2 % of renders of the true material over the
-    confident pixels (issue 15, "continuous and an LED stage")."""
+    under directional lights and an SH environment within 0.6 % of renders of the true material over the
+    confident pixels (measured 0.18-0.20 %: bound at ~3x)."""
     from roughtorch.calib.leds import geodesic_layout
     from roughtorch.mapping import build as MB
     from roughtorch.patterns import LEDEmitter
@@ -277,5 +278,4 @@ def test_led_stage_fitted_maps_render_like_the_true_material(tmp_path, monkeypat
     for render in (lambda mp: R.render_lights(mp, view, LIGHTS, model),
                    lambda mp: R.render_sh(mp, view, SH_ENV, model)):
         err = float(relative_error(render(fit), render(truth), m))
-        print("LED stage render error:", err)
-        assert err < 0.02, err
+        assert err < 0.006, err
