@@ -40,7 +40,6 @@ Dask is imported here only, lazily: ``pip install 'roughtorch[batch]'``.
 """
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import os
@@ -82,7 +81,12 @@ _RESERVED = {"batch.json"}
 
 
 class DaskMissingError(RoughtorchError, ImportError):
-    """``dask[distributed]`` is not installed (``pip install 'roughtorch[batch]'``)."""
+    """``dask[distributed]`` is not installed (``pip install 'roughtorch[batch]'``).
+
+    Examples:
+        >>> issubclass(DaskMissingError, ImportError) and issubclass(DaskMissingError, RoughtorchError)
+        True
+    """
 
 
 def _distributed():
@@ -95,7 +99,12 @@ def _distributed():
 
 
 def default_workers() -> int:
-    """The cores this process may use (``sched_getaffinity``, else ``os.cpu_count()``)."""
+    """The cores this process may use (``sched_getaffinity``, else ``os.cpu_count()``).
+
+    Examples:
+        >>> default_workers() >= 1
+        True
+    """
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # not on Linux
@@ -115,7 +124,12 @@ def _safe(name: str) -> str:
 
 def capture_names(paths: Iterable[str | Path]) -> list[tuple[str, Path]]:
     """Unique output names for capture folders (module docstring), in the order given, duplicates of one
-    resolved folder dropped.  ``-> [(name, folder), ...]``."""
+    resolved folder dropped.  ``-> [(name, folder), ...]``.
+
+    Examples:
+        >>> [n for n, _ in capture_names(["/data/a/cap", "/data/b/cap", "/data/c", "/data/c/capture.json"])]
+        ['a__cap', 'b__cap', 'c']
+    """
     dirs: list[Path] = []
     for p in paths:
         d = _capture_dir(p)
@@ -175,6 +189,14 @@ def input_hash(capture, options: Mapping[str, Any]) -> str:
         capture: a :class:`~roughtorch.io.capture.Capture` or its folder / capture.json path.
     Raises:
         CaptureError: the capture is malformed (from :func:`~roughtorch.io.capture.load_capture`).
+
+    Examples:
+        >>> import tempfile
+        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
+        >>> path = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), tempfile.mkdtemp())
+        >>> h = input_hash(path, {"method": "auto"})
+        >>> len(h), h == input_hash(path.parent, {"method": "auto"}), h == input_hash(path, {"method": "full"})
+        (64, True, False)
     """
     from . import __version__
     from .io.capture import Capture, load_capture
@@ -267,12 +289,24 @@ def fit_one(path: str, name: str, dst: str, options: Mapping[str, Any], postproc
     (the Dask task of :func:`fit_many`; plain Python, usable without Dask).  Returns the table row.
 
     Bad input (a RoughtorchError) gives a ``failed`` row; any other exception propagates (Dask retries).
+
+    Examples:
+        >>> import tempfile
+        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
+        >>> path = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), tempfile.mkdtemp())
+        >>> import os
+        >>> out = os.path.join(tempfile.mkdtemp(), "cap")
+        >>> options = dict(FIT_OPTIONS, previews=False)
+        >>> row = fit_one(str(path.parent), "cap", out, options)
+        >>> row["status"], row["method"], row["valid_fraction"]
+        ('ok', 'full', 1.0)
+        >>> fit_one(str(path.parent), "cap", out, options)["status"]  # same inputs, complete outputs
+        'skipped'
     """
     import torch
 
-    from .cli.fit import _add_model_maps
     from .io.capture import load_capture
-    from .pipeline import fit
+    from .pipeline import fit, model_maps_postprocess
 
     t0 = time.perf_counter()
     if torch_threads is not None and torch.get_num_threads() != torch_threads:
@@ -296,9 +330,9 @@ def fit_one(path: str, name: str, dst: str, options: Mapping[str, Any], postproc
                                   "--force to replace them")
         model_post = None
         if options.get("model"):
-            model_post = _add_model_maps(argparse.Namespace(
-                model=options["model"], device=options["device"], refine=options["refine"],
-                refine_iterations=options["refine_iterations"]))
+            model_post = model_maps_postprocess(options["model"], device=options["device"],
+                                                refine=options["refine"],
+                                                refine_iterations=options["refine_iterations"])
 
         def post(res) -> None:
             if model_post is not None:
@@ -345,7 +379,18 @@ def local_cluster(workers: int | None = None, *, allowed_failures: int = 2, quie
 
 def dashboard_link(client) -> str | None:
     """The dashboard URL, or None when the scheduler serves none, or only the page saying that bokeh is missing
-    (the dashboard needs ``bokeh>=3.1`` on the scheduler)."""
+    (the dashboard needs ``bokeh>=3.1`` on the scheduler).
+
+    Examples:
+        >>> class NoDashboard:  # a client whose scheduler serves no dashboard
+        ...     dashboard_link = "http://127.0.0.1:8787/status"
+        ...     def scheduler_info(self):
+        ...         return {"services": {}}
+        ...     def run_on_scheduler(self, fn):
+        ...         return fn()
+        >>> dashboard_link(NoDashboard()) is None
+        True
+    """
     try:
         services = client.scheduler_info().get("services", {})
         # a lambda pickles by value: the scheduler needs no roughtorch to run it
@@ -386,6 +431,52 @@ def _failed_row(name: str, path: Path, dst: Path, err: BaseException) -> dict:
         msg = f"internal error: {type(err).__name__}: {err}"
     return {"name": name, "path": str(path), "output": str(dst), "status": "failed", "method": None,
             "valid_fraction": None, "timings": {}, "worker": None, "error": " ".join(msg.split())}
+
+
+def _check_cluster_args(retries, workers, torch_threads, existing_cluster: bool) -> None:
+    """:func:`fit_many`'s cluster arguments (RoughtorchError naming the option)."""
+    if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
+        raise RoughtorchError(f"--retries: expected a non-negative integer, got {retries!r}")
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise RoughtorchError(f"--workers: expected a positive integer, got {workers!r}")
+    if workers is not None and existing_cluster:
+        raise RoughtorchError("--workers: sizes the local cluster only; an existing scheduler has its own workers")
+    if torch_threads is not None and (not isinstance(torch_threads, int) or torch_threads < 1):
+        raise RoughtorchError(f"torch_threads: expected a positive integer, got {torch_threads!r}")
+
+
+def _connect(scheduler: str | None, workers: int | None, retries: int, torch_threads: int | None,
+             connect_timeout: float):
+    """A client of ``scheduler``, or of a new local cluster: ``(client, local cluster or None, torch_threads)``
+    (on the local cluster ``torch_threads`` defaults to ``cores // workers``)."""
+    from distributed import Client
+
+    if scheduler:
+        try:
+            return Client(scheduler, timeout=connect_timeout), None, torch_threads
+        except (OSError, ValueError, TypeError) as err:
+            raise RoughtorchError(f"--scheduler: cannot connect to {scheduler!r}: "
+                                  f"{' '.join(str(err).split())}") from None
+    cluster = local_cluster(workers, allowed_failures=retries)
+    try:
+        client = Client(cluster)
+    except BaseException:
+        cluster.close()
+        raise
+    if torch_threads is None:
+        torch_threads = max(1, default_workers() // len(cluster.workers))
+    return client, cluster, torch_threads
+
+
+def _new_table(client, out: Path, options: dict, force: bool, named) -> tuple[dict, list[dict]]:
+    """batch.json's document at the start (no rows finished) and its ``pending`` rows."""
+    started = datetime.now(UTC).isoformat(timespec="seconds")
+    doc = {"format": BATCH_FORMAT, "out": str(out), "options": options, "force": bool(force),
+           "scheduler": client.scheduler_info().get("address"), "workers": len(client.nthreads()),
+           "started": started, "finished": None, "summary": {}, "captures": []}
+    rows: list[dict] = [{"name": n, "path": str(d), "output": str(out / n), "status": "pending", "method": None,
+                         "valid_fraction": None, "timings": {}, "worker": None, "error": None} for n, d in named]
+    return doc, rows
 
 
 def fit_many(
@@ -429,14 +520,7 @@ def fit_many(
     if not paths:
         raise RoughtorchError("no CAPTURE_DIR given: expected one or more capture folders")
     options, post = _check_options(fit_options)
-    if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
-        raise RoughtorchError(f"--retries: expected a non-negative integer, got {retries!r}")
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
-        raise RoughtorchError(f"--workers: expected a positive integer, got {workers!r}")
-    if workers is not None and (client is not None or scheduler):
-        raise RoughtorchError("--workers: sizes the local cluster only; an existing scheduler has its own workers")
-    if torch_threads is not None and (not isinstance(torch_threads, int) or torch_threads < 1):
-        raise RoughtorchError(f"torch_threads: expected a positive integer, got {torch_threads!r}")
+    _check_cluster_args(retries, workers, torch_threads, client is not None or bool(scheduler))
     out = Path(out).expanduser()
     if out.exists() and not out.is_dir():
         raise RoughtorchError(f"{out}: --out: exists and is not a folder")
@@ -444,33 +528,19 @@ def fit_many(
         raise RoughtorchError(f"{out}: --out: parent folder {out.resolve().parent} does not exist")
     named = capture_names(paths)
     _distributed()
-    from distributed import Client
 
     own_client = own_cluster = None
     try:
         if client is None:
-            if scheduler:
-                try:
-                    client = own_client = Client(scheduler, timeout=connect_timeout)
-                except (OSError, ValueError, TypeError) as err:
-                    raise RoughtorchError(f"--scheduler: cannot connect to {scheduler!r}: "
-                                          f"{' '.join(str(err).split())}") from None
-            else:
-                own_cluster = local_cluster(workers, allowed_failures=retries)
-                client = own_client = Client(own_cluster)
-                if torch_threads is None:
-                    torch_threads = max(1, default_workers() // len(own_cluster.workers))
+            own_client, own_cluster, torch_threads = _connect(scheduler, workers, retries, torch_threads,
+                                                              connect_timeout)
+            client = own_client
         out.mkdir(exist_ok=True)
         out = out.resolve()
         if on_start is not None:
             on_start(client)
         _clean_leftovers(out, (n for n, _ in named))
-        started = datetime.now(UTC).isoformat(timespec="seconds")
-        doc = {"format": BATCH_FORMAT, "out": str(out), "options": options, "force": bool(force),
-               "scheduler": client.scheduler_info().get("address"), "workers": len(client.nthreads()),
-               "started": started, "finished": None, "summary": {}, "captures": []}
-        rows: list[dict] = [{"name": n, "path": str(d), "output": str(out / n), "status": "pending", "method": None,
-                             "valid_fraction": None, "timings": {}, "worker": None, "error": None} for n, d in named]
+        doc, rows = _new_table(client, out, options, force, named)
         token = uuid.uuid4().hex[:8]
         futures = [client.submit(fit_one, str(d), n, str(out / n), options, post, bool(force), torch_threads,
                                  key=f"roughtorch-fit-{n}-{token}", retries=retries, pure=False) for n, d in named]

@@ -41,6 +41,15 @@ __all__ = ["add_parser", "run"]
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
+    """The ``calib`` subcommand and its ``camera``, ``leds``, ``lcd``, ``patterns`` and ``layout`` parts.
+
+    Examples:
+        >>> import argparse
+        >>> sub = argparse.ArgumentParser(prog="roughtorch").add_subparsers(dest="command")
+        >>> args = add_parser(sub).parse_args(["layout", "--count", "150", "--out", "lights.csv"])
+        >>> args.calib_command, args.count, args.method, args.out
+        ('layout', 150, 'fibonacci', 'lights.csv')
+    """
     p = subparsers.add_parser("calib", help="calibrate cameras, LEDs, LCD/dome emitters; pattern tables",
                               description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="calib_command", metavar="WHAT")
@@ -495,6 +504,16 @@ def _run_layout(args) -> int:
 
 
 def run(args) -> int:
+    """``roughtorch calib WHAT``: run the chosen calibration (``args.calib_command``).
+
+    Examples:
+        >>> import os, tempfile
+        >>> from roughtorch.cli import build_parser
+        >>> out = os.path.join(tempfile.mkdtemp(), "lights.csv")
+        >>> run(build_parser().parse_args(["calib", "layout", "--count", "40", "--out", out]))
+        /.../lights.csv: 40 LEDs, median spacing 30.50 deg, resolvable roughness 0.339
+        0
+    """
     handlers = {"camera": _run_camera, "leds": _run_leds, "lcd": _run_lcd, "patterns": _run_patterns,
                 "layout": _run_layout}
     sys.stdout.flush()

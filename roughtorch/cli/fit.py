@@ -15,6 +15,15 @@ __all__ = ["add_parser", "run"]
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
+    """The ``fit`` subcommand's arguments.
+
+    Examples:
+        >>> import argparse
+        >>> sub = argparse.ArgumentParser(prog="roughtorch").add_subparsers(dest="command")
+        >>> args = add_parser(sub).parse_args(["cap", "--out", "maps", "--model", "ward"])
+        >>> args.capture, args.out, args.method, args.model, args.refine
+        ('cap', 'maps', 'auto', 'ward', False)
+    """
     p = subparsers.add_parser(
         "fit",
         help="fit a capture folder and write reflectance maps",
@@ -48,24 +57,28 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def _add_model_maps(args: argparse.Namespace):
-    """A :func:`roughtorch.pipeline.fit` postprocess: :func:`roughtorch.pipeline.add_model_maps` for ``--model``."""
-    from ..pipeline import add_model_maps
+    """A :func:`roughtorch.pipeline.fit` postprocess for ``--model`` (:func:`roughtorch.pipeline.model_maps_postprocess`)."""
+    from ..pipeline import model_maps_postprocess
 
-    def post(res) -> None:
-        rep = add_model_maps(res.maps, res.channels, res.capture, args.model, device=args.device)
-        rep["refinement"] = "off"
-        if getattr(args, "refine", False):
-            from ..pipeline import refine_model_maps
-
-            rep["refinement"] = "on"
-            rep["refinement_report"] = refine_model_maps(res, args.model, device=args.device,
-                                                         iterations=args.refine_iterations)
-        res.report["mapping"] = rep
-
-    return post
+    return model_maps_postprocess(args.model, device=args.device, refine=getattr(args, "refine", False),
+                                  refine_iterations=getattr(args, "refine_iterations", 60))
 
 
 def run(args: argparse.Namespace) -> int:
+    """``roughtorch fit``: fit ``args.capture`` into ``args.out`` (with ``--model``/``--refine``: the model maps too).
+
+    Examples:
+        >>> import os, tempfile
+        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
+        >>> d = tempfile.mkdtemp()
+        >>> cap = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), os.path.join(d, "cap"))
+        >>> from roughtorch.cli import build_parser
+        >>> args = build_parser().parse_args(["fit", str(cap.parent), "--out", os.path.join(d, "maps"),
+        ...                                   "--no-previews"])
+        >>> run(args)  # (warnings go to stderr)
+        roughtorch fit: method full; 4 of 4 object pixels valid (100.0%); wrote 8 maps to .../maps
+        0
+    """
     from ..errors import RoughtorchError
     from ..pipeline import fit
 

@@ -31,6 +31,15 @@ read term including the quantisation), so `roughtorch fit` writes uncertainty.ex
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
+    """The ``simulate`` subcommand's arguments.
+
+    Examples:
+        >>> import argparse
+        >>> sub = argparse.ArgumentParser(prog="roughtorch").add_subparsers(dest="command")
+        >>> args = add_parser(sub).parse_args(["--out", "cap", "--scene", "plane", "--alpha", "0.3,0.1"])
+        >>> args.out, args.scene, args.brdf, args.alpha, args.patterns, args.polarization
+        ('cap', 'plane', 'ward', '0.3,0.1', 'sh9', 'cross_parallel')
+    """
     p = subparsers.add_parser(
         "simulate",
         help="simulate a light-stage capture (format v1) with ground truth",
@@ -117,6 +126,18 @@ def _material(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
+    """``roughtorch simulate``: simulate a capture as the options say and write it to ``args.out``.
+
+    Examples:
+        >>> import os, tempfile
+        >>> from roughtorch.cli import build_parser
+        >>> out = os.path.join(tempfile.mkdtemp(), "sim")
+        >>> args = build_parser().parse_args(["simulate", "--out", out, "--size", "4", "--scene", "plane",
+        ...                                   "--quadrature", "16,32"])
+        >>> run(args)
+        wrote .../sim/capture.json (18 images, 16 object pixels, ... s)
+        0
+    """
     from .. import patterns as P
     from ..calib.leds import geodesic_layout
     from ..io.capture import load_led_emitter

@@ -3,43 +3,19 @@
 Conventions: directions are unit 3-vectors in the stage frame pointing away from the surface; per-pixel
 math keeps vectors in the last dimension ``(..., 3)``; a pixel is one leading index.
 
-**The rule** (one per pixel, built around a *centre* direction ``c``: the mirror direction
-``r = 2 (n.v) n - v`` for a specular lobe, the normal ``n`` for a Lambertian lobe).  Polar coordinates
-``(rho, phi)`` about ``c`` in the orthonormal frame ``(e1, e2, c)`` (Duff et al. 2017 branchless basis,
-:func:`roughtorch.statistics.branchless_onb`):
+One rule per pixel, in polar coordinates ``(rho, phi)`` about a *centre* direction ``c`` (the mirror direction
+for a specular lobe, the normal for a Lambertian one) in the frame ``(e1, e2, c)`` of Duff et al. 2017::
 
     w(rho, phi) = cos(rho) c + sin(rho) (cos(phi) e1 + sin(phi) e2),     dw = sin(rho) drho dphi.
 
-* The visible hemisphere ``n.w > 0`` is *exactly* ``0 <= rho < rho_h(phi)`` with
-  ``rho_h(phi) = pi/2 + atan2(n.d(phi), n.c)`` (every great circle through ``c`` leaves the hemisphere once),
-  so the horizon is an endpoint of each radial integral, never a kink inside it.
-* A coverage cone ``v.w >= cos(beta)`` (LCD panel, reflective dome) cuts each great circle in one arc
-  ``[delta - gamma, delta + gamma]`` with ``delta = atan2(v.d, v.c)``, ``gamma = acos(cos(beta) / |(v.c, v.d)|)``;
-  its intersection with ``[0, rho_h)`` is at most two intervals, each integrated separately, so the cone's
-  step is also an endpoint.
-* Radially, each interval ``[lo, hi]`` is mapped from ``u in (0, 1)`` by ``x = 1 - (1 - u)^2`` (removes the
-  ``sqrt(n.w)`` endpoint behaviour of Ward-type lobes at the horizon) and ``rho = lo + s (exp(lambda x) - 1)``,
-  ``lambda = log(1 + (hi - lo) / s)`` (nodes spaced ~``s`` near the lobe centre, geometric grading toward
-  the horizon: the same grid resolves the peak and the rough/diffuse tail, so no separate global part is
-  needed); ``n_radial`` Gauss-Legendre nodes in ``u``.  ``s`` is the lobe scale (``~alpha``).
-* Azimuthally, the trapezoid rule with ``n_azimuth`` nodes (periodic, analytic integrand: spectral accuracy).
-
-Measured accuracy (``tests/sim/test_quadrature.py``, float64, against the same rule with 4x the radial and
-2.7x the azimuthal nodes): with the defaults ``n_radial=48, n_azimuth=96`` (4608 nodes per pixel) and
-``s = 2 alpha_min max(n.v, 0.1)``, the relative error of ``M0`` is <= 4.2e-6 and that of ``sigma`` (square
-roots of the eigenvalues of the covariance of ``w`` in the plane orthogonal to the mean) <= 3.1e-5 for
-isotropic Ward and Beckmann lobes with ``alpha`` in {0.02, 0.1, 0.4} at view angles 0 to 80 degrees, and
-<= 2e-5 for anisotropic 3:1 lobes (``alpha_v = 0.02``) up to 60 degrees (Lambert: exact to ~1e-12).  The
-hardest case measured, a 3:1 lobe with ``alpha_v = 0.02`` whose major axis lies in the plane of incidence
-at 75 degrees, reaches 4e-3 (3e-5 with ``n_azimuth=192``).  The previous default, 32 x 48 nodes, stays
-below 1e-4 only up to about 60 degrees for narrow lobes (7e-5 .. 4e-3 at 75-80 degrees).
-Under a cone the rule stays spectral while the lobe lies inside it (<= 1.4e-6 measured); where the cone
-edge crosses the lobe the azimuthal integrand has kinks and the error becomes algebraic in
-``n_azimuth`` (measured 1e-2 in M0 for alpha = 0.1 with the mirror direction on the edge).
-
-Moments are accumulated in the local frame ``(e1, e2, c)`` (no cancellation between ``c c^T`` and the
-small covariance, so float32 keeps ~1e-6 relative accuracy of sigma) and rotated to the stage frame in
-float64.
+The horizon ``n.w = 0`` and a coverage cone's edge are endpoints of each radial interval (never kinks inside
+it); radially ``n_radial`` Gauss-Legendre nodes on a map graded from the lobe scale ``s`` (~alpha) toward the
+horizon, azimuthally the trapezoid rule with ``n_azimuth`` nodes (spectral for the periodic integrand).
+Moments are accumulated in the local frame and rotated to the stage frame in float64.  Measured accuracy
+(``tests/sim/test_quadrature.py``): with the defaults ``n_radial=48, n_azimuth=96`` the relative error of
+``M0`` is <= 4.2e-6 and of ``sigma`` <= 3.1e-5 for Ward and Beckmann lobes, alpha 0.02-0.4, views 0-80 deg.
+The derivation, the radial map and the full accuracy table (anisotropic lobes, cones) are in
+``docs/simulator-quadrature.md``.
 
 References:
     * T. Duff, J. Burgess, P. Christensen, C. Hery, A. Kensler, M. Liani, R. Villemin. "Building an
@@ -74,6 +50,10 @@ class QuadratureRule:
         n_radial: Gauss-Legendre nodes per radial interval.
         n_azimuth: trapezoid nodes in azimuth.
         chunk: pixels integrated at once (bounds memory: ``chunk * n_radial * n_azimuth`` nodes).
+
+    Examples:
+        >>> QuadratureRule(16, 32).refined()  # the denser rule of the accuracy checks
+        QuadratureRule(n_radial=64, n_azimuth=85, chunk=2048)
     """
 
     n_radial: int = 48
@@ -108,7 +88,16 @@ def gauss_legendre01(n: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
 
 
 def radial_intervals(centre, normal, e1, e2, cosphi, sinphi, cone_axis, cos_half):
-    """Radial intervals ``lo, hi`` ``(Np, I, A)`` and directions ``d`` ``(Np, A, 3)``."""
+    """Radial intervals ``lo, hi`` ``(Np, I, A)`` and directions ``d`` ``(Np, A, 3)``.
+
+    Examples:
+        >>> z = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64)  # centre = normal: the whole hemisphere
+        >>> e1, e2 = branchless_onb(z)
+        >>> phi = (torch.arange(4, dtype=torch.float64) + 0.5) * (math.pi / 2)
+        >>> lo, hi, d = radial_intervals(z, z, e1, e2, torch.cos(phi), torch.sin(phi), None, None)
+        >>> tuple(hi.shape), lo.max().item(), [round(v, 6) for v in hi[0, 0].tolist()]  # rho from 0 to pi/2
+        ((1, 1, 4), 0.0, [1.570796, 1.570796, 1.570796, 1.570796])
+    """
     d = cosphi[:, None] * e1[:, None, :] + sinphi[:, None] * e2[:, None, :]  # (Np, A, 3)
     nc = (normal * centre).sum(-1, keepdim=True)  # (Np, 1)
     nd = (normal[:, None, :] * d).sum(-1)  # (Np, A)
@@ -150,6 +139,12 @@ def lobe_nodes(
     Returns:
         ``w (Np, K, 3)`` directions, ``local (Np, K, 3)`` the same in the frame ``(e1, e2, c)``,
         ``weight (Np, K)`` quadrature weights (steradian; zero on empty intervals).
+
+    Examples:
+        >>> z = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64)
+        >>> w, local, weight = lobe_nodes(z, z, torch.tensor([0.3], dtype=torch.float64), QuadratureRule(16, 32))
+        >>> tuple(w.shape), round(weight.sum().item() / (2 * math.pi), 12)  # 16 x 32 nodes; the hemisphere's 2 pi
+        ((1, 512, 3), 1.0)
     """
     dt, dev = centre.dtype, centre.device
     e1, e2 = branchless_onb(centre)
@@ -181,7 +176,15 @@ def lobe_nodes(
 
 
 def local_to_stage(centre: torch.Tensor, m1l: torch.Tensor, m2l: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Rotate local-frame moments ``(Np, 3)``, ``(Np, 3, 3)`` to the stage frame (in float64)."""
+    """Rotate local-frame moments ``(Np, 3)``, ``(Np, 3, 3)`` to the stage frame (in float64).
+
+    Examples:
+        >>> c = torch.tensor([[0.6, 0.0, 0.8]], dtype=torch.float64)
+        >>> m1, m2 = local_to_stage(c, torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64),
+        ...                         torch.diag(torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))[None])
+        >>> [round(v, 12) + 0.0 for v in m1[0].tolist()], round(m2[0, 0, 2].item(), 12)  # local z is the centre
+        ([0.6, 0.0, 0.8], 0.48)
+    """
     c64 = centre.to(torch.float64)
     e1, e2 = branchless_onb(c64)
     F = torch.stack([e1, e2, c64], -1)  # columns
@@ -208,6 +211,13 @@ def integrate_moments(
 
     Returns:
         ``M0 (Np,)``, ``M1 (Np, 3)``, ``M2 (Np, 3, 3)`` in float64 (stage frame).
+
+    Examples:
+        >>> z = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64)
+        >>> lambert = lambda w, idx: w[..., 2].clamp_min(0) / math.pi  # R = cos / pi: albedo 1
+        >>> m0, m1, m2 = integrate_moments(lambert, z, z, torch.ones(1, dtype=torch.float64), QuadratureRule(16, 32))
+        >>> round(m0.item(), 10), round(m1[0, 2].item(), 10), [round(m2[0, i, i].item(), 10) for i in range(3)]
+        (1.0, 0.6666666667, [0.25, 0.25, 0.5])
     """
     npix = centre.shape[0]
     dev = centre.device
