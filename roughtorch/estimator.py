@@ -79,9 +79,20 @@ from .statistics import (
 from .threads import map_in_workers
 from .validity import REASON_TEXT, Reason, flag, validity_flags
 
-__all__ = ["Reason", "REASON_TEXT", "Estimator", "estimate", "maps_from_moments", "MAP_CHANNELS", "METHODS",
-           "full_statistics", "isotropic_statistics", "limited_statistics", "diffuse_statistics",
-           "assemble_maps"]
+__all__ = [
+    "MAP_CHANNELS",
+    "METHODS",
+    "REASON_TEXT",
+    "Estimator",
+    "Reason",
+    "assemble_maps",
+    "diffuse_statistics",
+    "estimate",
+    "full_statistics",
+    "isotropic_statistics",
+    "limited_statistics",
+    "maps_from_moments",
+]
 
 METHODS = ("auto", "full", "isotropic", "limited")
 
@@ -103,6 +114,9 @@ _DEFAULT_BLOCK = 32768
 def _channel_weights(C: int) -> list[float]:
     """Weights that combine ``C`` channels for geometry (Rec. 709 for RGB; as :func:`luminance`)."""
     return list(REC709_LUMINANCE) if C == 3 else [1.0 / C] * C
+
+
+channel_weights = _channel_weights
 
 
 def _find_isotropic_axis(null: Tensor, tol: float = 1e-8) -> Tensor | None:

@@ -44,9 +44,11 @@ from roughtorch.statistics import branchless_onb, cross, luminance
 from roughtorch.uncertainty import (
     UNCERTAINTY_CHANNELS,
     StandardErrors,
-    _jvp_rows,
-    _variance,
+    autodiff_jacobian,
     full_gradients,
+    gradient_variance,
+    isotropic_gradients,
+    limited_gradients,
     image_variance,
     merged_variance,
     monte_carlo_spread,
@@ -144,7 +146,7 @@ def test_unknowns_covariance_exact_dense():
             assert torch.allclose(got[b, :, :, n], want, rtol=1e-12, atol=1e-12 * float(want.abs().max()))
     # the fast path of standard_errors (h = A+^T g) equals g^T Cov g
     G = torch.randn(2, 3, 9, 5, generator=g, dtype=torch.float64)
-    fast = _variance(G, op, V, c)
+    fast = gradient_variance(G, op, V, c)
     dense = torch.einsum("bjkn,bkln,bjln->bjn", G, got, G)
     assert torch.allclose(fast, dense, rtol=1e-12, atol=0)
 
@@ -173,23 +175,50 @@ def _lobe_unknowns(view_angle_deg: float, n: int = 40) -> tuple[torch.Tensor, tu
 @pytest.mark.parametrize("view_angle", [0.0, 35.0])
 def test_closed_form_gradients_match_autodiff(view_angle):
     x, v = _lobe_unknowns(view_angle)
-    g = full_gradients(x, v)
+    G, val = full_gradients(x, v)
 
     def fn(xx):
         st = full_statistics(xx, v)
         return torch.stack([st["sigma_u"] ** 2, st["variance_minor"], *st["specular_normal"], *st["tangent"]], 1)
 
-    J = _jvp_rows(fn, x)
+    J = autodiff_jacobian(fn, x)
     st = full_statistics(x, v)
     scale = J.abs().amax()
-    assert torch.allclose(g["lam1"][:, 0], J[:, 0], atol=1e-9 * scale)
-    assert torch.allclose(g["lam2"][:, 0], J[:, 1], atol=1e-9 * scale)
+    assert torch.allclose(G[:, 0], J[:, 0], atol=1e-9 * scale)
+    assert torch.allclose(G[:, 1], J[:, 1], atol=1e-9 * scale)
     for i, t in enumerate(branchless_onb(st["specular_normal"])):
         want = sum(J[:, 2 + k] * t[k][:, None] for k in range(3))
-        assert torch.allclose(g["normal"][:, i], want, atol=1e-9 * scale)
+        assert torch.allclose(G[:, 3 + i], want, atol=1e-9 * scale)
     m = cross(st["specular_normal"], st["tangent"])  # rotation of the tangent about the normal
     want = sum(J[:, 5 + k] * m[k][:, None] for k in range(3))
-    assert torch.allclose(g["tangent"][:, 0] / g["split"][:, None], want, atol=1e-9 * scale)
+    assert torch.allclose(G[:, 2] / val["split"][:, None], want, atol=1e-9 * scale)
+
+
+@pytest.mark.parametrize("method, option", [("isotropic", None), ("isotropic", (0.0, 1.0, 0.0)),
+                                            ("isotropic", (0.6, 0.0, 0.8)), ("limited", True),
+                                            ("limited", False)])
+@pytest.mark.parametrize("view_angle", [0.0, 35.0])
+def test_single_variance_gradients_match_autodiff(method, option, view_angle):
+    """isotropic (no axis, the paper's y axis, an oblique axis) and limited (with / without M1_z) closed forms
+    against forward-mode autodiff of the estimator's statistics, float64: 1e-9 relative (measured ~1e-15)."""
+    from roughtorch.estimator import isotropic_statistics, limited_statistics
+
+    x, v = _lobe_unknowns(view_angle)
+    if method == "isotropic":
+        axis = None if option is None else torch.tensor(option, dtype=torch.float64)
+        G, val = isotropic_gradients(x, v, axis)
+        stats = lambda xx: isotropic_statistics(xx, v, axis)
+    else:
+        G, val = limited_gradients(x, v, option)
+        stats = lambda xx: limited_statistics(xx, v, has_mz=option)
+    J = autodiff_jacobian(lambda xx: torch.stack([stats(xx)["variance_minor"] if method == "isotropic"
+                                                  else stats(xx)["sigma_u"] ** 2, *stats(xx)["specular_normal"]], 1), x)
+    st = stats(x)
+    assert torch.allclose(val["var"], st["sigma_u"] ** 2, rtol=1e-12)
+    scale = J.abs().amax()
+    assert torch.allclose(G[:, 0], J[:, 0], atol=1e-9 * scale)
+    for i, t in enumerate(branchless_onb(st["specular_normal"])):
+        assert torch.allclose(G[:, 1 + i], sum(J[:, 1 + k] * t[k][:, None] for k in range(3)), atol=1e-9 * scale)
 
 
 def _sphere(patterns, alpha=(0.25, 0.15), size=8, emitter=None, view_angle=0.0, tangent=20.0):
@@ -398,20 +427,31 @@ def test_response_variances_dark_and_support(tmp_path):
 
 
 @pytest.mark.slow
-def test_onnx_export_matches_eager(tmp_path):
-    """The full method's standard errors export to ONNX (dynamic H, W) and onnxruntime matches eager (float32)."""
+@pytest.mark.parametrize("patterns, method", [(SH_9, "full"), (PAPER_ISOTROPIC_7, "isotropic"),
+                                              (LIMITED_7, "limited")])
+def test_onnx_export_matches_eager(tmp_path, patterns, method):
+    """Every method's standard errors export to ONNX (dynamic H, W) and onnxruntime matches eager (float32):
+    1e-3 relative + 1e-6 absolute (float32 kernels of the two runtimes differ by a few ulp per op; the
+    chain has ~200 ops, measured max ~1e-5 relative)."""
     pytest.importorskip("onnx")
     pytest.importorskip("onnxscript")
     ort = pytest.importorskip("onnxruntime")
-    from roughtorch.uncertainty import StandardErrorsGraph, export_standard_errors
+    from roughtorch.uncertainty import SpecularErrorsGraph, StandardErrorsGraph, export_standard_errors
 
-    path = export_standard_errors(tmp_path / "se.onnx", SH_9)
-    S, D, view, _ = (t.float() for t in _sphere(SH_9, size=7))
+    path = export_standard_errors(tmp_path / "se.onnx", patterns, method)
+    S, D, view, _ = (t.float() for t in _sphere(patterns, size=7, view_angle=20.0))
     VS, VD, _ = pair_variances(image_variance(S + D / 2, 1e-5, 1e-4), image_variance(D / 2, 1e-5, 1e-4))
+    est = Estimator(patterns, method)
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    feed = {"specular": S.numpy(), "diffuse": D.numpy(), "view": view.expand(1, 3, 7, 7).contiguous().numpy(),
-            "var_specular": VS.numpy(), "var_diffuse": VD.numpy()}
+    v = view.expand(1, 3, 7, 7).contiguous().numpy()
+    if est.diffuse_solver is not None:
+        feed = {"specular": S.numpy(), "diffuse": D.numpy(), "view": v, "var_specular": VS.numpy(),
+                "var_diffuse": VD.numpy()}
+        want = StandardErrorsGraph(est)(S, D, view, VS, VD).numpy()
+    else:
+        feed = {"specular": S.numpy(), "view": v, "var_specular": VS.numpy()}
+        want = SpecularErrorsGraph(est)(S, view, VS).numpy()
     got = sess.run(None, feed)[0]
-    want = StandardErrorsGraph(Estimator(SH_9))(S, D, view, VS, VD).numpy()
-    assert got.shape == (1, len(UNCERTAINTY_CHANNELS), 7, 7)
-    assert np.allclose(got, want, rtol=1e-3, atol=1e-6)
+    assert got.shape == (1, len(output_names(method, est.diffuse_solver is not None)), 7, 7)
+    assert np.isfinite(got).all()
+    assert np.allclose(got, want, rtol=1e-3, atol=1e-6), float(np.abs(got - want).max())

@@ -1,0 +1,99 @@
+"""Capture-level uncertainty: ``uncertainty.exr`` tile by tile, and the Monte Carlo check of the propagation."""
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..estimator import Estimator
+from ..statistics import luminance
+from .propagate import output_names, standard_errors
+from .variances import image_variance, pair_variances, response_variances
+
+__all__ = ["monte_carlo_spread", "uncertainty_maps"]
+
+
+def uncertainty_maps(capture, responses, estimator: Estimator, *, tile: int = 256,
+                     device: torch.device | str = "cpu") -> tuple[np.ndarray, tuple[str, ...], list[str]]:
+    """``uncertainty.exr`` of a loaded capture: standard errors tile by tile, as :class:`~roughtorch.pipeline.TiledFit`.
+
+    Args:
+        capture: the :class:`~roughtorch.io.capture.Capture` (with a noise model; :func:`uncertainty_support`).
+        responses: its loaded :class:`~roughtorch.io.load.Responses`.
+        estimator: the estimator of the fit (its method decides the channels).
+        tile: tile edge in pixels; device: where the tiles are computed.
+    Returns:
+        float32 ``(K, H, W)`` standard errors, their channel names (:func:`output_names`) and notes for the
+        report.  Pixels outside the capture mask are 0 (the caller also zeroes masked pixels).
+    """
+    rv = response_variances(capture, responses)
+    spec, diff = responses.specular, responses.diffuse
+    H, W = spec.shape[2:]
+    names = output_names(estimator.method, diff is not None and estimator.diffuse_solver is not None)
+    out = np.zeros((len(names), H, W), np.float32)
+    dev = torch.device(device)
+
+    def t(a, r0, r1, c0, c1, lead=True):
+        if a is None:
+            return None
+        x = np.ascontiguousarray(a[..., r0:r1, c0:c1])
+        return torch.from_numpy(np.nan_to_num(x, nan=0.0))[None].to(dev)
+
+    with torch.no_grad():
+        for r0 in range(0, H, tile):
+            for c0 in range(0, W, tile):
+                r1, c1 = min(H, r0 + tile), min(W, c0 + tile)
+                if responses.mask is not None and not responses.mask[r0:r1, c0:c1].any():
+                    continue
+                v = torch.arange(r0, r1, dtype=torch.float64)
+                u = torch.arange(c0, c1, dtype=torch.float64)
+                uv = torch.stack([u[None, :].expand(r1 - r0, -1), v[:, None].expand(-1, c1 - c0)], -1)
+                view = capture.camera.pixel_to_view(uv).to(torch.float32).permute(2, 0, 1)[None].to(dev)
+                box = (r0, r1, c0, c1)
+                se = standard_errors(estimator, t(spec, *box), t(diff, *box), view, t(rv.specular, *box),
+                                     t(rv.diffuse, *box), t(rv.common_specular, *box), t(rv.common_diffuse, *box))
+                for i, k in enumerate(names):
+                    out[i, r0:r1, c0:c1] = se[k][0, 0].cpu().numpy()
+    if responses.mask is not None:
+        out *= responses.mask[None]
+    return out, names, rv.notes
+
+
+def monte_carlo_spread(estimator, parallel: Tensor, cross: Tensor, view: Tensor, mask: Tensor, noise,
+                       seeds: int, generator: torch.Generator) -> tuple[dict, dict, Tensor]:
+    """Predicted and empirical standard errors of a cross/parallel pair capture, for checking the propagation.
+
+    ``seeds`` noisy copies of the noise-free ``parallel`` and ``cross`` images ``(1, P, C, H, W)`` are drawn
+    with ``noise`` (a :class:`roughtorch.sim.CameraNoise`) and fitted with ``estimator``.  Returns
+    ``(predicted, empirical, valid)``: per channel (``sigma_u``, ``sigma_v``, ``specular_normal_deg``,
+    ``diffuse_normal_deg``, ``specular_albedo``, ``diffuse_albedo``) the RMS over seeds of
+    :func:`standard_errors` and the spread over seeds of the fitted maps (``(H, W)`` each), and the pixels
+    valid in every seed (and in ``mask``).
+    """
+    from ..sim import apply_noise
+
+    blk = noise.capture_block()
+    maps, pred = [], []
+    for _ in range(seeds):
+        par, cr = apply_noise(parallel, noise, 1.0, generator), apply_noise(cross, noise, 1.0, generator)
+        S, D = par - cr, 2 * cr
+        maps.append(estimator(S, D, view, mask))
+        vs, vd, _ = pair_variances(image_variance(par, blk["shot"], blk["read"]),
+                                   image_variance(cr, blk["shot"], blk["read"]))
+        pred.append(standard_errors(estimator, S, D, view, vs, vd))
+    valid = torch.stack([m["mask"][0, 0] > 0 for m in maps]).all(0) & (mask[0, 0] > 0)
+
+    def stack(f):
+        return torch.stack([f(m) for m in maps])
+
+    emp = {"sigma_u": stack(lambda m: m["roughness"][0, 0]).std(0),
+           "sigma_v": stack(lambda m: m["roughness"][0, 1]).std(0)}
+    for key in ("specular_normal", "diffuse_normal"):
+        n = stack(lambda m, key=key: m[key][0])
+        mean = torch.nn.functional.normalize(n.mean(0), dim=0)
+        emp[key + "_deg"] = torch.rad2deg(torch.acos((n * mean).sum(1).clamp(-1, 1)).pow(2).mean(0).sqrt())
+    for key in ("specular_albedo", "diffuse_albedo"):
+        a = stack(lambda m, key=key: luminance(m[key][0], 0))
+        emp[key] = a.std(0) / a.mean(0)
+    predicted = {k: torch.stack([q[k][0, 0] for q in pred]).pow(2).mean(0).sqrt() for k in emp}
+    return predicted, emp, valid

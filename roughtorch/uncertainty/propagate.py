@@ -1,0 +1,226 @@
+"""Standard errors of the estimator's maps (steps 5-6 of :mod:`roughtorch.uncertainty`).
+
+``Var(f) = g^T Cov(x) g`` for the gradient ``g`` (:mod:`.jacobians`) of each output ``f`` with respect to the
+unknowns ``x = A+ z``, evaluated without forming ``Cov(x)``: ``h = A+^T g`` (one batched matrix product for all
+pixels) and ``Var(f) = sum_p h_p^2 Var(z_p) + (g . A+ 1)^2 Var(common)``.  Pixel rows ``(B, K, N)`` inside,
+``(B, C, H, W)`` at the boundaries.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from ..errors import ShapeError
+from ..estimator import Estimator, channel_weights, full_statistics
+from ..moments import channel_operator
+from ..statistics import branchless_onb, cross, safe_normalize
+from .jacobians import (
+    autodiff_jacobian,
+    full_gradients,
+    isotropic_gradients,
+    limited_gradients,
+)
+
+__all__ = ["TANGENT_CAP_DEG", "UNCERTAINTY_CHANNELS", "StandardErrors", "gradient_variance", "output_names",
+           "standard_errors"]
+
+UNCERTAINTY_CHANNELS: tuple[str, ...] = ("sigma_u", "sigma_v", "specular_normal_deg", "tangent_deg",
+                                         "specular_albedo", "diffuse_normal_deg", "diffuse_albedo")
+"""Channels of ``uncertainty.exr`` (capture spec), in order."""
+
+TANGENT_CAP_DEG = 90.0 / math.sqrt(3.0)
+"""Largest reported ``tangent_deg``: the standard deviation of a uniformly random axis angle in (-90, 90]."""
+
+_DEG = 180.0 / math.pi
+
+
+def gradient_variance(G: Tensor, op: Tensor, var: Tensor, common: Tensor | None) -> Tensor:
+    """``g^T A+ Sigma A+^T g`` per pixel for gradient rows ``G (B, k, K, N)`` (module docstring, step 5).
+
+    ``op (K, P)`` (or ``(B, K, P, N)`` per pixel); ``var (B, P, N)``; ``common (B, N)`` or None.
+    """
+    if op.dim() == 2:
+        h = torch.matmul(op.transpose(0, 1), G)  # (B, k, P, N): one batched product for all pixels
+        gc = torch.matmul(op.sum(1), G) if common is not None else None
+    else:
+        h = torch.einsum("bkpn,bjkn->bjpn", op, G)
+        gc = torch.einsum("bkn,bjkn->bjn", op.sum(2), G) if common is not None else None
+    out = (h * h * var[:, None]).sum(2)
+    if common is not None:
+        out = out + gc * gc * common[:, None]
+    return out
+
+
+def _fixed_variance(f: Tensor, var: Tensor, common: Tensor | None) -> Tensor:
+    """Variance of the fixed linear functional ``f . z`` (``f (P,)``) of responses with ``var (B, P, N)``."""
+    out = torch.matmul(f * f, var)
+    return out if common is None else out + f.sum() ** 2 * common
+
+
+def output_names(method: str, has_diffuse: bool) -> tuple[str, ...]:
+    """The uncertainty channels a method estimates (spec: a quantity the method does not estimate is absent)."""
+    names = [c for c in UNCERTAINTY_CHANNELS if (method == "full" or c != "tangent_deg")]
+    return tuple(c for c in names if has_diffuse or not c.startswith("diffuse"))
+
+
+def _lum_var(var: Tensor, w: Sequence[float]) -> Tensor:
+    """``(B, P, C, N)`` per-channel variances -> ``(B, P, N)`` variance of the luminance combination."""
+    w2 = torch.as_tensor([c * c for c in w], dtype=torch.float64).to(var)
+    return (var * w2[:, None]).sum(2)
+
+
+def _lum_common(common: Tensor | None, w: Sequence[float]) -> Tensor | None:
+    if common is None:
+        return None
+    w2 = torch.as_tensor([c * c for c in w], dtype=torch.float64).to(common)
+    return (common * w2[:, None]).sum(1)
+
+
+def _rows(t: Tensor | None, B: int, N: int) -> Tensor | None:
+    return None if t is None else t.reshape(t.shape[0], *t.shape[1:-2], N).expand(B, *t.shape[1:-2], N)
+
+
+def standard_errors(
+    estimator: Estimator,
+    specular: Tensor,
+    diffuse: Tensor | None,
+    view: Tensor,
+    var_specular: Tensor,
+    var_diffuse: Tensor | None = None,
+    common_specular: Tensor | None = None,
+    common_diffuse: Tensor | None = None,
+) -> dict[str, Tensor]:
+    """Per-pixel standard errors of the estimator's maps (module docstring).
+
+    Args:
+        estimator: the :class:`~roughtorch.estimator.Estimator` that makes the maps.
+        specular, diffuse: responses ``(B, P, C, H, W)`` as given to the estimator (diffuse may be None).
+        view: ``(B|1, 3, H, W)`` unit view vectors.
+        var_specular, var_diffuse: ``(B, P, C, H, W)`` response variances (:func:`response_variances`).
+        common_specular, common_diffuse: ``(B, C, H, W)`` common-mode (dark frame) variances, or None.
+    Returns:
+        ``{channel: (B, 1, H, W)}`` for :func:`output_names` of the method (finite; 0 where undefined).
+
+    On the CPU (without autograd) the pixel rows are processed in blocks of ``estimator.block_pixels``, as
+    the estimator does; blocks change nothing but speed.
+    """
+    if specular.dim() != 5 or var_specular.shape != specular.shape:
+        raise ShapeError(f"var_specular: expected {tuple(specular.shape)}, got {tuple(var_specular.shape)}")
+    if diffuse is not None and var_diffuse is not None and var_diffuse.shape != diffuse.shape:
+        raise ShapeError(f"var_diffuse: expected {tuple(diffuse.shape)}, got {tuple(var_diffuse.shape)}")
+    if view.dim() != 4 or view.shape[1] != 3 or view.shape[2:] != specular.shape[3:]:
+        raise ShapeError(f"view: expected (B or 1, 3, H, W) like the responses, got {tuple(view.shape)}")
+    B, P, C, H, W = specular.shape
+    N = H * W
+    dt = specular.dtype
+    with_diffuse = diffuse is not None and var_diffuse is not None and estimator.diffuse_solver is not None
+    names = output_names(estimator.method, with_diffuse)
+    S = specular.reshape(B, P * C, N)
+    VS = var_specular.to(dt).reshape(B, P, C, N)
+    D = diffuse.reshape(B, P * C, N) if with_diffuse else None
+    VD = var_diffuse.to(dt).reshape(B, P, C, N) if with_diffuse else None
+    cs = None if common_specular is None else common_specular.to(dt).reshape(B, C, N)
+    cd = None if common_diffuse is None or not with_diffuse else common_diffuse.to(dt).reshape(B, C, N)
+    vn, _ = safe_normalize(tuple(view.to(specular).reshape(view.shape[0], 3, N).unbind(1)))
+    vn = tuple(c.expand(B, N) for c in vn)
+    n = estimator._block(specular, N, specular, diffuse, view, var_specular, var_diffuse)
+    sl = lambda t, a, b: None if t is None else t[..., a:b]
+    out = {k: specular.new_empty(B, N) for k in names} if n < N else {}
+    for a in range(0, N, n):
+        b = min(N, a + n)
+        rows = _standard_error_rows(estimator, S[..., a:b], sl(D, a, b), tuple(c[..., a:b] for c in vn),
+                                    VS[..., a:b], sl(VD, a, b), sl(cs, a, b), sl(cd, a, b), C)
+        if n == N:
+            out = rows
+            break
+        for k in names:
+            out[k][:, a:b] = rows[k]
+    return {k: torch.nan_to_num(out[k], nan=0.0, posinf=0.0, neginf=0.0).reshape(B, 1, H, W) for k in names}
+
+
+def _specular_rows(estimator: Estimator, S: Tensor, xl: Tensor, vn, Vl: Tensor, cl: Tensor | None,
+                   op: Tensor, w: Sequence[float]) -> dict[str, Tensor]:
+    """``sigma_u``, ``sigma_v``, ``specular_normal_deg`` (and ``tangent_deg``) on pixel rows."""
+    B, _, N = S.shape
+    eps, tiny = torch.finfo(S.dtype).eps, torch.finfo(S.dtype).tiny
+    opx = op
+    if estimator.method == "full":
+        G, val = full_gradients(xl, vn, estimator.tangent)
+        lam = (val["lam1"], val["lam2"])
+    elif estimator.method == "isotropic":
+        G, val = isotropic_gradients(xl, vn, estimator.iso_axis if estimator.iso_mode == "axis" else None)
+        lam = (val["var"],)
+    else:
+        if estimator.gradients == "select":  # the sub-solve each pixel uses (paper section 5.2)
+            sel = [torch.matmul(channel_operator(s.to(S.dtype), w), S) for s in estimator.select_ops]
+            px, py = (xl[:, 0] >= 0)[:, None], (xl[:, 1] >= 0)[:, None]
+            xl = torch.where(px, torch.where(py, sel[0], sel[1]), torch.where(py, sel[2], sel[3]))
+            ops = estimator.select_ops.to(S.dtype)[:, None, :, :, None]  # (4, 1, 9, P, 1)
+            qx, qy = px[:, :, None], py[:, :, None]  # (B, 1, 1, N)
+            opx = torch.where(qx, torch.where(qy, ops[0], ops[1]), torch.where(qy, ops[2], ops[3]))
+            opx = opx.expand(B, 9, op.shape[1], N)
+        G, val = limited_gradients(xl, vn, estimator.has_mz)
+        lam = (val["var"],)
+    var = gradient_variance(G, opx, Vl, cl)
+    k = len(lam)
+    out = {"sigma_u": torch.sqrt(var[:, 0] / (4.0 * lam[0].clamp_min(0)).clamp_min(eps))}
+    out["sigma_v"] = torch.sqrt(var[:, 1] / (4.0 * lam[1].clamp_min(0)).clamp_min(eps)) if k == 2 else out["sigma_u"]
+    out["specular_normal_deg"] = torch.sqrt(var[:, -2] + var[:, -1]) * _DEG
+    if k == 2:
+        split = val["split"]
+        tan = torch.sqrt(var[:, 2]) / split.abs().clamp_min(tiny) * _DEG
+        if estimator.tangent != "halfvector":  # the closed form covers the pull-back; autodiff for "projection"
+            st = val["statistics"]
+            J = autodiff_jacobian(lambda x: torch.stack(full_statistics(x, vn, tangent=estimator.tangent)["tangent"], 1), xl)
+            Gt = (J * torch.stack(cross(st["specular_normal"], st["tangent"]), 1)[:, :, None]).sum(1, keepdim=True)
+            tan = torch.sqrt(gradient_variance(Gt, op, Vl, cl)[:, 0]) * _DEG
+        out["tangent_deg"] = torch.where(split > 0, tan.clamp_max(TANGENT_CAP_DEG), TANGENT_CAP_DEG)
+    return out
+
+
+def _standard_error_rows(estimator: Estimator, S: Tensor, D: Tensor | None, vn, VS: Tensor,
+                         VD: Tensor | None, cs: Tensor | None, cd: Tensor | None, C: int) -> dict[str, Tensor]:
+    """:func:`standard_errors` on pixel rows: ``S, D (B, P*C, n)``, ``VS, VD (B, P, C, n)``, ``cs, cd (B, C, n)``."""
+    dt = S.dtype
+    tiny = torch.finfo(dt).tiny
+    w = channel_weights(C)
+    op = estimator.solver.operator.to(dt)
+    xl = torch.matmul(channel_operator(op, w), S)  # (B, 9, n)
+    Vl, cl = _lum_var(VS, w), _lum_common(cs, w)
+    out = _specular_rows(estimator, S, xl, vn, Vl, cl, op, w)
+    # specular albedo (luminance M0 of the main solve, as the estimator's albedo; linear), relative
+    m0 = xl[:, 3] + xl[:, 4] + xl[:, 5]
+    out["specular_albedo"] = torch.sqrt(_fixed_variance(op[3:6].sum(0), Vl, cl)) / m0.abs().clamp_min(tiny)
+    if D is not None:
+        d = estimator.diffuse_solver.operator.to(dt)
+        d4 = torch.cat([d[0:3], d[3:6].sum(0, keepdim=True)])  # (4, P): M1_x, M1_y, M1_z, M0
+        xd = torch.matmul(channel_operator(d4, w), D)  # luminance (B, 4, n)
+        Vd, cd = _lum_var(VD, w), _lum_common(cd, w)
+        nd, ld = safe_normalize(tuple(xd[:, i] for i in range(3)))
+        invd = torch.where(ld > tiny, 1.0 / ld.clamp_min(tiny), 0.0)
+        Gd = torch.stack([torch.stack([c * invd for c in t], 1) for t in branchless_onb(nd)], 1)  # (B, 2, 3, n)
+        vd = gradient_variance(Gd, d4[:3], Vd, cd)
+        out["diffuse_normal_deg"] = torch.sqrt(vd[:, 0] + vd[:, 1]) * _DEG
+        out["diffuse_albedo"] = torch.sqrt(_fixed_variance(d4[3], Vd, cd)) / xd[:, 3].abs().clamp_min(tiny)
+    return out
+
+
+class StandardErrors(nn.Module):
+    """Module form of :func:`standard_errors`: ``forward(...)`` returns ``(B, K, H, W)`` in the order of
+    :attr:`names` (set on each call from the method and whether diffuse variances are given)."""
+
+    def __init__(self, estimator: Estimator) -> None:
+        super().__init__()
+        self.estimator = estimator
+        self.names: tuple[str, ...] = ()
+
+    def forward(self, specular: Tensor, diffuse: Tensor | None, view: Tensor, var_specular: Tensor,
+                var_diffuse: Tensor | None = None, common_specular: Tensor | None = None,
+                common_diffuse: Tensor | None = None) -> Tensor:
+        se = standard_errors(self.estimator, specular, diffuse, view, var_specular, var_diffuse,
+                             common_specular, common_diffuse)
+        self.names = tuple(se)
+        return torch.cat([se[k] for k in self.names], 1)

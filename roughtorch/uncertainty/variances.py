@@ -1,0 +1,219 @@
+"""Noise model -> response covariance (steps 1-4 of :mod:`roughtorch.uncertainty`).
+
+Image variances from the capture's noise model (``Var(y) = s y + r^2`` of a stored value), their propagation
+through exposure normalisation, the HDR merge, the dark frame and the polarization separation, and the exact
+covariance ``A+ Sigma A+^T`` of the moment unknowns.  numpy on capture-sized arrays, torch for the operator.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..errors import ShapeError
+
+__all__ = ["ResponseVariances", "image_variance", "merged_variance", "pair_variances", "response_variances",
+           "uncertainty_support", "unknowns_covariance"]
+
+
+# ----------------------------------------------------------------------------------------- operator
+def unknowns_covariance(operator: Tensor, variances: Tensor, common: Tensor | None = None,
+                        direction: Tensor | None = None) -> Tensor:
+    """Exact covariance of the unknowns ``x = A+ z``: ``A+ Sigma A+^T`` with ``Sigma = diag(var) + c u u^T``.
+
+    Args:
+        operator: ``(K, P)`` the fixed operator ``A+`` (e.g. :attr:`MomentSolver.operator`, float64).
+        variances: ``(B, P, N)`` per-condition response variances (diagonal of ``Sigma``).
+        common: ``(B, N)`` variance ``c`` of a common-mode term (the dark frame), or None.
+        direction: ``(P,)`` its direction ``u`` (default all ones).
+    Returns:
+        ``(B, K, K, N)`` in the dtype of ``variances``.
+
+    Example:
+        >>> op = torch.tensor([[1.0, 1.0], [1.0, -1.0]])
+        >>> unknowns_covariance(op, torch.tensor([[[1.0], [2.0]]]))[0, :, :, 0]
+        tensor([[ 3., -1.],
+                [-1.,  3.]])
+    """
+    if variances.dim() != 3 or variances.shape[1] != operator.shape[1]:
+        raise ShapeError(f"variances: expected (B, {operator.shape[1]}, N), got {tuple(variances.shape)}")
+    op = operator.to(variances)
+    cov = torch.einsum("kp,lp,bpn->bkln", op, op, variances)
+    if common is not None:
+        u = torch.ones(op.shape[1], dtype=op.dtype, device=op.device) if direction is None else direction.to(op)
+        a = op @ u
+        cov = cov + (a[:, None] * a[None, :])[None, :, :, None] * common[:, None, None, :]
+    return cov
+
+
+# ----------------------------------------------------------------------------------------- image noise
+def image_variance(x, shot: float, read: float, exposure: float = 1.0):
+    """Variance of an exposure-normalised value ``x = y / e`` (``y`` stored, ``Var(y) = s y + r^2``).
+
+    ``Var(x) = (s e x + r^2) / e^2``; negative ``x`` (noise below black) counts as 0 signal.  Works on
+    numpy arrays and tensors alike.
+
+    Example:
+        >>> round(image_variance(0.5, 0.001, 0.002, exposure=2.0), 12)
+        0.000251
+    """
+    a, c = shot / exposure, read * read / (exposure * exposure)  # (s e x + r^2) / e^2 = (s / e) x + r^2 / e^2
+    if isinstance(x, np.ndarray):  # in place on one new array: three passes over memory
+        out = np.maximum(x, 0.0)
+        out *= out.dtype.type(a)
+        out += out.dtype.type(c)
+        return out
+    if isinstance(x, Tensor):
+        return x.clamp_min(0.0) * a + c
+    return a * max(x, 0.0) + c
+
+
+def merged_variance(x: np.ndarray, exposures: Sequence[float], shots: Sequence[float], reads: Sequence[float],
+                    saturation: Sequence[float] | None = None, dark: np.ndarray | float = 0.0) -> np.ndarray:
+    """Variance of an HDR-merged, dark-subtracted value ``x`` (:mod:`roughtorch.io.load` step 4).
+
+    ``x = sum_k w_k (y_k / e_k - d) / sum_k w_k`` with ``w_k = e_k`` where exposure ``k`` is unsaturated;
+    with ``y_k`` predicted as ``e_k (x + d)``, ``Var(x) = sum_k (s_k y_k + r_k^2) / (sum_k e_k)^2``.  The
+    dark frame's own variance is not included (it is common to every condition; see
+    :func:`response_variances`).  A pixel saturated in every exposure gets variance 0 (it is invalid).
+
+    Args:
+        x: merged values (any shape); exposures, shots, reads: per exposure ``k``; saturation: stored level
+            at which exposure ``k`` saturates (``inf`` for EXR), default none; dark: the dark frame (broadcast).
+    """
+    x = np.asarray(x)
+    dtype = x.dtype.type if x.dtype in (np.float32, np.float64) else np.float64
+    if len(exposures) == 1 and (saturation is None or math.isinf(saturation[0])):  # one exposure, no saturation
+        e = float(exposures[0])
+        out = np.add(x, dark, dtype=dtype)
+        np.maximum(out, 0.0, out=out)
+        out *= dtype(shots[0] / e)
+        out += dtype(reads[0] ** 2 / (e * e))
+        return out
+    num = np.zeros(np.shape(x), dtype)
+    den = np.zeros(np.shape(x), dtype)
+    signal = np.maximum(x.astype(dtype) + dark, 0.0)
+    for k, e in enumerate(exposures):
+        y = e * signal
+        ok = np.ones(np.shape(x), bool) if saturation is None else (y < saturation[k])
+        num += np.where(ok, shots[k] * y + reads[k] ** 2, 0.0)
+        den += np.where(ok, e, 0.0)
+    return np.where(den > 0, num / np.where(den > 0, den, 1.0) ** 2, 0.0)
+
+
+def pair_variances(var_parallel, var_cross):
+    """``(Var(S), Var(D), Cov(S, D))`` of ``S = par - cross``, ``D = 2 cross`` from independent images."""
+    return var_parallel + var_cross, 4.0 * var_cross, -2.0 * var_cross
+
+
+# ----------------------------------------------------------------------------------------- capture
+@dataclass
+class ResponseVariances:
+    """Response covariance of a capture (float32 numpy, layout of :class:`roughtorch.io.load.Responses`).
+
+    Attributes:
+        specular: ``(P, C, H, W)`` ``Var(S_p)``; diffuse: ``(P, C, H, W)`` ``Var(D_p)`` or None.
+        specular_diffuse: ``(P, C, H, W)`` ``Cov(S_p, D_p)`` or None (not needed by any output).
+        common_specular, common_diffuse: ``(C, H, W)`` variance of the dark frame's common-mode term (the
+            same for every condition), or None without a dark frame.
+        notes: approximations used, for the report.
+    """
+
+    specular: np.ndarray
+    diffuse: np.ndarray | None
+    specular_diffuse: np.ndarray | None = None
+    common_specular: np.ndarray | None = None
+    common_diffuse: np.ndarray | None = None
+    notes: list[str] = field(default_factory=list)
+
+
+def uncertainty_support(capture) -> str | None:
+    """None when :func:`response_variances` can propagate the capture's noise, else why not (one line)."""
+    if capture.noise is None and not any(e.noise is not None for e in capture.images):
+        return "capture.json has no noise model (\"noise\": {\"shot\": s, \"read\": r}): uncertainty.exr not written"
+    missing = [e.field for e in capture.images if capture.noise_for(e) is None]
+    if missing:
+        return (f"{missing[0]} has no noise model (no top-level \"noise\" and none in the entry): "
+                "uncertainty.exr not written")
+    if capture.olat:
+        return ("one-light-at-a-time capture: the synthesized responses are correlated through every LED image, "
+                "which this propagation does not track: uncertainty.exr not written")
+    if any(c.mode == "series" for c in capture.conditions):
+        return "polarizer-angle series: the series fit is not propagated: uncertainty.exr not written"
+    return None
+
+
+def _saturation_level(path) -> float:
+    """Stored level at which an image saturates: 1 for integer formats (16-bit PNG/TIFF, RAW), inf for EXR."""
+    return math.inf if str(path).lower().endswith(".exr") else 1.0
+
+
+def response_variances(capture, responses) -> ResponseVariances:
+    """The response covariance of a loaded capture (module docstring, steps 1-3).
+
+    Args:
+        capture: a :class:`~roughtorch.io.capture.Capture` with a noise model.
+        responses: its :class:`~roughtorch.io.load.Responses` (``load_responses``).
+
+    Raises:
+        RoughtorchError: :func:`uncertainty_support` refuses the capture (the message says why).
+    """
+    from ..errors import RoughtorchError
+    from ..io.images import read_image
+
+    why = uncertainty_support(capture)
+    if why is not None:
+        raise RoughtorchError(why)
+    S = np.nan_to_num(responses.specular, nan=0.0)  # float32, as the responses (invalid pixels are masked)
+    D = None if responses.diffuse is None else np.nan_to_num(responses.diffuse, nan=0.0)
+    C = S.shape[1]
+    darks: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+
+    def dark(pol):
+        d = capture.dark_for(pol)
+        if d is None:
+            return None
+        fld, path = d
+        if str(path) not in darks:
+            im = read_image(path, field=fld)
+            data = np.nan_to_num(im.data.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+            data = np.broadcast_to(data, (C,) + data.shape[1:]) if data.shape[0] != C else data
+            nz = capture.noise if capture.noise is not None else capture.noise_for(capture.images[0])
+            darks[str(path)] = (data, nz.variance(data))
+        return str(path), darks[str(path)]
+
+    def group_var(x, g):
+        d = dark(g.polarization)
+        es = g.entries
+        nz = [capture.noise_for(e) for e in es]
+        return merged_variance(x, [e.exposure for e in es], [n.shot for n in nz], [n.read for n in nz],
+                               [_saturation_level(e.file) for e in es], 0.0 if d is None else d[1][0]), d
+
+    vs = np.zeros_like(S)
+    vd = None if D is None else np.zeros_like(D)
+    csd = None if D is None else np.zeros_like(D)
+    common_s = common_d = None
+    for p, cond in enumerate(capture.conditions):
+        if cond.mode == "none":
+            vs[p], d = group_var(S[p], cond.groups[0])
+            if d is not None:
+                common_s = d[1][1]
+        else:  # pair: groups are (parallel, cross)
+            cross_x = 0.5 * D[p]
+            v_par, d_par = group_var(S[p] + cross_x, cond.groups[0])
+            v_cross, d_cross = group_var(cross_x, cond.groups[1])
+            vs[p], vd[p], csd[p] = pair_variances(v_par, v_cross)
+            if d_cross is not None:
+                common_d = 4.0 * d_cross[1][1]
+                same = d_par is not None and d_par[0] == d_cross[0]
+                common_s = np.zeros_like(d_cross[1][1]) if same else d_par[1][1] + d_cross[1][1]
+    notes = [("first-order propagation at the measured values; images independent; HDR saturation predicted "
+              "from the merged value (integer formats saturate at 1)")]
+    if common_s is not None:
+        notes.append("dark frame noise propagated as a common-mode term of every condition")
+    f32 = lambda a: None if a is None else np.ascontiguousarray(a, dtype=np.float32)
+    return ResponseVariances(f32(vs), f32(vd), f32(csd), f32(common_s), f32(common_d), notes)
