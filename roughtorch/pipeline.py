@@ -493,6 +493,14 @@ def add_model_maps(
             parts.setdefault(k, []).append(out[k][0].cpu().numpy())
     for k, v in parts.items():
         maps[k] = np.concatenate(v, axis=1).astype(np.int32 if k == "mapping_reason" else np.float32)
+    noisy_fraction = None
+    if "uncertainty" in maps and "uncertainty" in channels:  # noise: a too uncertain roughness is not confident
+        from .uncertainty import NOISY_ROUGHNESS_FRACTION, noisy_roughness
+
+        noisy = noisy_roughness(maps["uncertainty"], channels["uncertainty"], maps["roughness"])
+        maps["mapping_reason"][0] |= np.where(noisy, np.int32(MappingReason.NOISY), np.int32(0))
+        maps["mapping_mask"][0][noisy] = 0.0
+        noisy_fraction = NOISY_ROUGHNESS_FRACTION
     albedo_ch = None
     if "specular_albedo" in maps:
         n_ch = maps["specular_albedo"].shape[0]
@@ -519,7 +527,8 @@ def add_model_maps(
             "table_source": table.source, "table_file": table.path,
             "lights_file": None if lights is None or leds is None else str(lights),
             "table_accuracy": table.accuracy, "refinement": "off", "confident_pixels": int(conf.sum()),
-            "object_pixels": int(obj.sum()), "flags": counts, "parameters": stats, "note": note}
+            "object_pixels": int(obj.sum()), "flags": counts, "parameters": stats, "note": note,
+            "noisy_roughness_fraction": noisy_fraction}
 
 
 def _rescale_band(maps: dict, key: str, n_par: int, model: str, table, view: torch.Tensor, sl: slice) -> None:

@@ -68,7 +68,7 @@ def main(argv=None) -> None:
 
     seeds = 16 if args.quick else 64
     alphas = (0.2,) if args.quick else (0.1, 0.2, 0.3, 0.4)
-    gains = (2e5,) if args.quick else (2e4, 2e5, 2e6)
+    gains = (2.5e5,) if args.quick else (2.5e4, 2.5e5, 2.5e6)  # parallel-image SNR ~100, ~320, ~1000
     lay = geodesic_layout(150)
     emitters = {"continuous": None} if args.quick else {"continuous": None,
                                                          "led150": LEDEmitter(lay.directions, lay.weights)}

@@ -192,6 +192,11 @@ def test_closed_form_gradients_match_autodiff(view_angle):
     m = cross(st["specular_normal"], st["tangent"])  # rotation of the tangent about the normal
     want = sum(J[:, 5 + k] * m[k][:, None] for k in range(3))
     assert torch.allclose(G[:, 2] / val["split"][:, None], want, atol=1e-9 * scale)
+    # the off-diagonal row: rotation of the w-space axis about r times lam1 - lam2
+    Ja = autodiff_jacobian(lambda xx: torch.stack(full_statistics(xx, v)["axis"], 1), x)
+    u2 = cross(st["reflection"], st["axis"])
+    want = sum(Ja[:, k] * u2[k][:, None] for k in range(3)) * (st["sigma_u"] ** 2 - st["variance_minor"])[:, None]
+    assert torch.allclose(G[:, 5], want, atol=1e-8 * scale)
 
 
 @pytest.mark.parametrize("method, option", [("isotropic", None), ("isotropic", (0.0, 1.0, 0.0)),
@@ -249,7 +254,7 @@ def test_standard_errors_match_finite_differences(patterns, method, tangent):
     g = torch.Generator().manual_seed(2)
     VS = 1e-4 * (0.5 + torch.rand(S.shape, generator=g, dtype=torch.float64))
     VD = 1e-4 * (0.5 + torch.rand(D.shape, generator=g, dtype=torch.float64))
-    se = standard_errors(est, S, D, view, VS, VD)
+    se = standard_errors(est, S, D, view, VS, VD, rice=False)  # the plain first order
     assert tuple(se) == output_names(method, est.diffuse_solver is not None)  # LIMITED_7: no diffuse normal
     base = est(S, D, view, mask)
     ns0, nd0 = base["specular_normal"][0], base["diffuse_normal"][0]
@@ -361,6 +366,7 @@ def test_cli_writes_uncertainty(tmp_path, capsys):
     med = rep["uncertainty"]["median_standard_errors"]
     assert rep["uncertainty"]["written"] and set(med) == set(UNCERTAINTY_CHANNELS)
     assert 0 < med["sigma_u"] < 0.05 and 0 < med["specular_normal_deg"] < 5
+    assert (tmp_path / "out" / "previews" / "uncertainty.png").is_file()
     # without a noise block: no uncertainty.exr, and the report says why
     cap = json.loads((tmp_path / "cap" / "capture.json").read_text())
     del cap["noise"]
@@ -375,6 +381,29 @@ def test_cli_writes_uncertainty(tmp_path, capsys):
     (tmp_path / "cap" / "capture.json").write_text(json.dumps(cap))
     assert main(["fit", str(tmp_path / "cap"), "--out", str(tmp_path / "out3"), "--quiet"]) == 2
     assert "noise.shot" in capsys.readouterr().err and not (tmp_path / "out3").exists()
+
+
+def test_mapping_confidence_considers_noise(tmp_path):
+    """``fit --model``: a pixel whose roughness standard error exceeds NOISY_ROUGHNESS_FRACTION of its roughness
+    carries the NOISY flag and is not confident; the report states the fraction."""
+    from roughtorch.cli import main
+    from roughtorch.mapping import MappingReason
+    from roughtorch.uncertainty import NOISY_ROUGHNESS_FRACTION
+
+    assert main(["simulate", "--size", "12", "--alpha", "0.3", "--noise", "3000,300000,5,16",
+                 "--out", str(tmp_path / "cap")]) == 0
+    assert main(["fit", str(tmp_path / "cap"), "--out", str(tmp_path / "out"), "--quiet", "--model", "ward"]) == 0
+    out = tmp_path / "out"
+    se = read_exr(out / "uncertainty.exr", channels=["sigma_u", "sigma_v"]).data
+    rough = read_exr(out / "roughness.exr", channels=["sigma_u", "sigma_v"]).data
+    reason = read_exr(out / "mapping_mask.exr").data[0]
+    noisy = ((se > NOISY_ROUGHNESS_FRACTION * rough).any(0)) & (read_exr(out / "mask.exr").data[0] > 0.5)
+    assert noisy.sum() >= 10  # this capture is noisy enough to flag most pixels
+    assert (reason[noisy] == 0).all()
+    rep = json.loads((out / "report.json").read_text())["mapping"]
+    assert rep["noisy_roughness_fraction"] == NOISY_ROUGHNESS_FRACTION
+    key = [k for k in rep["flags"] if "standard error" in k][0]
+    assert rep["flags"][key] == int(noisy.sum()) and int(MappingReason.NOISY) == 32
 
 
 def test_response_variances_dark_and_support(tmp_path):

@@ -6,7 +6,9 @@
 * ``previews/*.png`` (8-bit, for people): normals and reflection vectors as RGB ``(n + 1) / 2``;
   albedos tone-mapped (99.5th percentile of the object to 1, then ``x^(1/2.2)``); roughness with a
   viridis colour bar labelled in sigma units; tangents as hue (the in-image direction of the tangent modulo
-  180 degrees, ``right`` = red, ``up`` = cyan), brightness = its in-image length; the mask in grey.
+  180 degrees, ``right`` = red, ``up`` = cyan), brightness = its in-image length; the mask in grey;
+  ``uncertainty`` (with ``uncertainty.exr``): the relative roughness standard errors ``se / sigma`` of
+  ``sigma_u`` and ``sigma_v`` side by side, viridis from 0 to 20 %.
   Previews are reduced by an integer stride to at most :data:`PREVIEW_MAX` pixels on the long side.
 
 Atomic output (:func:`roughtorch.io.atomic.atomic_directory`): everything is written into a hidden, locked
@@ -160,6 +162,12 @@ def previews(maps: Mapping[str, np.ndarray], right_up: tuple[np.ndarray, np.ndar
         hue = (np.arctan2(ty, tx) % math.pi) / math.pi
         val = np.clip(np.hypot(tx, ty), 0, 1)
         out["tangent"] = _u8(np.where(m[..., None], _hsv_to_rgb(hue, np.ones_like(hue), val), 0.0))
+    if "uncertainty" in maps and "roughness" in maps:  # uncertainty.exr: channels sigma_u, sigma_v first
+        se = maps["uncertainty"][:2, ::s, ::s].astype(np.float64)
+        rel = se / np.maximum(maps["roughness"][:2, ::s, ::s].astype(np.float64), 1e-12)
+        panels = [np.where(m[..., None], colormap_viridis(rel[i] / 0.2), 1.0) for i in range(2)]
+        img = np.concatenate([panels[0], np.ones((m.shape[0], 6, 3)), panels[1]], 1)
+        out["uncertainty"] = _u8(_colour_bar(img, 0.0, 0.2, "se/sigma"))  # relative, 0 to 20 %
     out["mask"] = _u8(np.repeat(m[..., None].astype(np.float64), 3, -1))
     return out
 

@@ -70,6 +70,7 @@ class MappingReason(enum.IntFlag):
     NOT_CONVERGED = 4
     UNRESOLVED_BY_LAYOUT = 8
     NO_TANGENT = 16
+    NOISY = 32
 
 
 MAPPING_REASON_TEXT = {
@@ -78,6 +79,7 @@ MAPPING_REASON_TEXT = {
     MappingReason.NOT_CONVERGED: "inversion residual above tolerance (inconsistent statistics)",
     MappingReason.UNRESOLVED_BY_LAYOUT: "lobe narrower than the LED layout resolves (stage bias not correctable)",
     MappingReason.NO_TANGENT: "no tangent measured: isotropic inversion (mean variance)",
+    MappingReason.NOISY: "roughness standard error above the stated fraction of the roughness (uncertainty.exr)",
 }
 
 

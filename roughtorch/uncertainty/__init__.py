@@ -58,7 +58,12 @@ from .jacobians import (
     isotropic_gradients,
     limited_gradients,
 )
-from .maps import monte_carlo_spread, uncertainty_maps
+from .maps import (
+    NOISY_ROUGHNESS_FRACTION,
+    monte_carlo_spread,
+    noisy_roughness,
+    uncertainty_maps,
+)
 from .propagate import (
     TANGENT_CAP_DEG,
     UNCERTAINTY_CHANNELS,
@@ -78,11 +83,12 @@ from .variances import (
 )
 
 __all__ = [
+    "NOISY_ROUGHNESS_FRACTION",
     "TANGENT_CAP_DEG",
     "UNCERTAINTY_CHANNELS",
     "ResponseVariances",
-    "StandardErrors",
     "SpecularErrorsGraph",
+    "StandardErrors",
     "StandardErrorsGraph",
     "autodiff_jacobian",
     "export_standard_errors",
@@ -93,6 +99,7 @@ __all__ = [
     "limited_gradients",
     "merged_variance",
     "monte_carlo_spread",
+    "noisy_roughness",
     "output_names",
     "pair_variances",
     "response_variances",

@@ -93,14 +93,16 @@ def _m1_normal(r: Vec3, n: Vec3, len1: Tensor, lrv: Tensor) -> list[list[Tensor]
 
 
 def _stack(rows: list[list[Tensor]]) -> Tensor:
-    """``k`` lists of 9 ``(B, N)`` rows -> ``(B, k, 9, N)``."""
-    return torch.stack([torch.stack(r, 1) for r in rows], 1)
+    """``k`` lists of 9 ``(B, N)`` rows -> ``(B, k, 9, N)`` (one copy)."""
+    B, N = rows[0][0].shape
+    return torch.stack([t.expand(B, N) for r in rows for t in r], 1).view(B, len(rows), 9, N)
 
 
 def full_gradients(x: Tensor, v: Vec3, tangent: str = "halfvector") -> tuple[Tensor, dict]:
     """Gradients of the ``full`` statistics: rows ``lam1``, ``lam2`` (``sigma_u^2``, ``sigma_v^2``), the
-    tangent's rotation about the specular normal times ``split`` (radians), and the specular normal along
-    ``t_1``, ``t_2`` (radians) -> ``G (B, 5, 9, N)``.
+    tangent's rotation about the specular normal times ``split`` (radians), the specular normal along
+    ``t_1``, ``t_2`` (radians), and the block's off-diagonal ``u_1^T Sigma u_2`` in its eigenbasis (the
+    w-space axis' rotation about ``r`` times ``lam1 - lam2``; :mod:`.split`) -> ``G (B, 6, 9, N)``.
 
     Values: ``lam1``, ``lam2``, ``split`` (the eigenvalue split of the surface-plane tensor; the rotation's
     gradient is ``G[:, 2] / split``), ``statistics`` (the :func:`~roughtorch.estimator.full_statistics`).
@@ -139,6 +141,10 @@ def full_gradients(x: Tensor, v: Vec3, tangent: str = "halfvector") -> tuple[Ten
     else:
         rows.append([torch.zeros_like(m0)] * 9)
     rows += _m1_normal(r, n, len1, lrv)
+    # off-diagonal of the block in the eigenbasis (u1, u2) that stays orthogonal to r (the split's second
+    # component): d(u1^T Sigma u2) = (u1^T dM2 u2 - (u1 . dM1)(r^T M2 u2) / |M1| - (u2 . dM1)(r^T M2 u1) / |M1|) / M0
+    k1, k2 = -dot(M2r, u2) * inv1 * inv0, -dot(M2r, u1) * inv1 * inv0
+    rows.append(_quadratic_rows(u1, u2, torch.zeros_like(m0), tuple(k1 * p + k2 * q for p, q in zip(u1, u2)), inv0))
     return _stack(rows), {"lam1": lam1, "lam2": lam2, "split": split, "statistics": st}
 
 

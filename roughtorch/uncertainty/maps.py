@@ -10,7 +10,12 @@ from ..statistics import luminance
 from .propagate import output_names, standard_errors
 from .variances import image_variance, pair_variances, response_variances
 
-__all__ = ["monte_carlo_spread", "uncertainty_maps"]
+__all__ = ["NOISY_ROUGHNESS_FRACTION", "monte_carlo_spread", "noisy_roughness", "uncertainty_maps"]
+
+NOISY_ROUGHNESS_FRACTION = 0.1
+"""A pixel whose roughness standard error exceeds this fraction of its roughness (either axis) is not a
+confident mapping (``mapping_reason`` flag ``NOISY``): 10 %, about the accuracy the paper's Fig. 2 reports
+for the estimator itself, so noise above it dominates the mapped parameters' error."""
 
 
 def uncertainty_maps(capture, responses, estimator: Estimator, *, tile: int = 256,
@@ -97,3 +102,19 @@ def monte_carlo_spread(estimator, parallel: Tensor, cross: Tensor, view: Tensor,
         emp[key] = a.std(0) / a.mean(0)
     predicted = {k: torch.stack([q[k][0, 0] for q in pred]).pow(2).mean(0).sqrt() for k in emp}
     return predicted, emp, valid
+
+
+def noisy_roughness(uncertainty: np.ndarray, names, roughness: np.ndarray,
+                    fraction: float = NOISY_ROUGHNESS_FRACTION) -> np.ndarray:
+    """``(H, W)`` bool: ``sigma_u`` / ``sigma_v`` standard error above ``fraction`` of the roughness.
+
+    Args:
+        uncertainty: ``(K, H, W)`` the ``uncertainty.exr`` channels ``names`` (:func:`uncertainty_maps`).
+        roughness: ``(2, H, W)`` the ``roughness`` map (``sigma_u``, ``sigma_v``).
+    """
+    names = tuple(names)
+    out = np.zeros(roughness.shape[1:], bool)
+    for i, key in enumerate(("sigma_u", "sigma_v")):
+        se = uncertainty[names.index(key)]
+        out |= se > fraction * np.maximum(roughness[i], 0.0)
+    return out

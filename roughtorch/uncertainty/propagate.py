@@ -23,6 +23,7 @@ from .jacobians import (
     isotropic_gradients,
     limited_gradients,
 )
+from .split import rice_factors
 
 __all__ = ["TANGENT_CAP_DEG", "UNCERTAINTY_CHANNELS", "StandardErrors", "gradient_variance", "output_names",
            "standard_errors"]
@@ -92,6 +93,8 @@ def standard_errors(
     var_diffuse: Tensor | None = None,
     common_specular: Tensor | None = None,
     common_diffuse: Tensor | None = None,
+    *,
+    rice: bool = True,
 ) -> dict[str, Tensor]:
     """Per-pixel standard errors of the estimator's maps (module docstring).
 
@@ -101,6 +104,8 @@ def standard_errors(
         view: ``(B|1, 3, H, W)`` unit view vectors.
         var_specular, var_diffuse: ``(B, P, C, H, W)`` response variances (:func:`response_variances`).
         common_specular, common_diffuse: ``(B, C, H, W)`` common-mode (dark frame) variances, or None.
+        rice: ``full`` method: treat the eigenvalue split as Rice distributed (:mod:`.split`; it matters
+            only where the split is within a few noise levels of 0); False gives the plain first order.
     Returns:
         ``{channel: (B, 1, H, W)}`` for :func:`output_names` of the method (finite; 0 where undefined).
 
@@ -132,7 +137,7 @@ def standard_errors(
     for a in range(0, N, n):
         b = min(N, a + n)
         rows = _standard_error_rows(estimator, S[..., a:b], sl(D, a, b), tuple(c[..., a:b] for c in vn),
-                                    VS[..., a:b], sl(VD, a, b), sl(cs, a, b), sl(cd, a, b), C)
+                                    VS[..., a:b], sl(VD, a, b), sl(cs, a, b), sl(cd, a, b), C, rice)
         if n == N:
             out = rows
             break
@@ -142,11 +147,10 @@ def standard_errors(
 
 
 def _specular_rows(estimator: Estimator, S: Tensor, xl: Tensor, vn, Vl: Tensor, cl: Tensor | None,
-                   op: Tensor, w: Sequence[float]) -> dict[str, Tensor]:
+                   op: Tensor, w: Sequence[float], rice: bool = True) -> dict[str, Tensor]:
     """``sigma_u``, ``sigma_v``, ``specular_normal_deg`` (and ``tangent_deg``) on pixel rows."""
-    B, _, N = S.shape
     eps, tiny = torch.finfo(S.dtype).eps, torch.finfo(S.dtype).tiny
-    opx = op
+    pick = None
     if estimator.method == "full":
         G, val = full_gradients(xl, vn, estimator.tangent)
         lam = (val["lam1"], val["lam2"])
@@ -158,17 +162,20 @@ def _specular_rows(estimator: Estimator, S: Tensor, xl: Tensor, vn, Vl: Tensor, 
             sel = [torch.matmul(channel_operator(s.to(S.dtype), w), S) for s in estimator.select_ops]
             px, py = (xl[:, 0] >= 0)[:, None], (xl[:, 1] >= 0)[:, None]
             xl = torch.where(px, torch.where(py, sel[0], sel[1]), torch.where(py, sel[2], sel[3]))
-            ops = estimator.select_ops.to(S.dtype)[:, None, :, :, None]  # (4, 1, 9, P, 1)
-            qx, qy = px[:, :, None], py[:, :, None]  # (B, 1, 1, N)
-            opx = torch.where(qx, torch.where(qy, ops[0], ops[1]), torch.where(qy, ops[2], ops[3]))
-            opx = opx.expand(B, 9, op.shape[1], N)
+            pick = lambda t: torch.where(px, torch.where(py, t[0], t[1]), torch.where(py, t[2], t[3]))
         G, val = limited_gradients(xl, vn, estimator.has_mz)
         lam = (val["var"],)
-    var = gradient_variance(G, opx, Vl, cl)
+    if estimator.method == "full" and rice:  # the mean row lam1 + lam2 for the split's Rice correction (.split)
+        G = torch.cat([G, G[:, :1] + G[:, 1:2]], 1)
+    if pick is None:
+        var = gradient_variance(G, op, Vl, cl)
+    else:  # the variance through each sub-solve's operator, then the pixel's own
+        var = pick([gradient_variance(G, o.to(S.dtype), Vl, cl) for o in estimator.select_ops])
     k = len(lam)
-    out = {"sigma_u": torch.sqrt(var[:, 0] / (4.0 * lam[0].clamp_min(0)).clamp_min(eps))}
-    out["sigma_v"] = torch.sqrt(var[:, 1] / (4.0 * lam[1].clamp_min(0)).clamp_min(eps)) if k == 2 else out["sigma_u"]
-    out["specular_normal_deg"] = torch.sqrt(var[:, -2] + var[:, -1]) * _DEG
+    vl = _split_variances(var, lam[0], lam[1]) if k == 2 and rice else var[:, :k].unbind(1)
+    out = {"sigma_u": torch.sqrt(vl[0] / (4.0 * lam[0].clamp_min(0)).clamp_min(eps))}
+    out["sigma_v"] = torch.sqrt(vl[1] / (4.0 * lam[1].clamp_min(0)).clamp_min(eps)) if k == 2 else out["sigma_u"]
+    out["specular_normal_deg"] = torch.sqrt(var[:, 2 * k - 1] + var[:, 2 * k]) * _DEG  # rows 3, 4 (full) or 1, 2
     if k == 2:
         split = val["split"]
         tan = torch.sqrt(var[:, 2]) / split.abs().clamp_min(tiny) * _DEG
@@ -181,8 +188,32 @@ def _specular_rows(estimator: Estimator, S: Tensor, xl: Tensor, vn, Vl: Tensor, 
     return out
 
 
+def _split_variances(var: Tensor, lam1: Tensor, lam2: Tensor) -> tuple[Tensor, Tensor]:
+    """``Var(lam1)``, ``Var(lam2)`` with the split ``d = (lam1 - lam2) / 2`` Rice distributed (:mod:`.split`).
+
+    ``var (B, 7, N)``: first-order variances of the rows of :func:`~.jacobians.full_gradients` and of
+    ``lam1 + lam2``.  With ``m = (lam1 + lam2) / 2`` and the split's components ``p`` (along the measured
+    split) and ``o`` (the off-diagonal): ``Var(m) = Var(lam1 + lam2) / 4``, ``Cov(m, p) = (Var(lam1) -
+    Var(lam2)) / 4``, ``Var(p) = (Var(lam1) + Var(lam2)) / 2 - Var(m)``; the noise of the split vector
+    ``s^2 = (Var(p) + Var(o)) / 2``, the true split estimated by ``nu^2 = max(d^2 - 2 s^2, 0)``
+    (``E d^2 = nu^2 + 2 s^2``), and ``Var(lam_i) = Var(m) + rho Var(p) +- 2 kappa Cov(m, p)``.  For
+    ``d >> s`` (``rho, kappa -> 1``) this is the first-order result.
+    """
+    vm = 0.25 * var[:, 6]
+    cmp = 0.25 * (var[:, 0] - var[:, 1])
+    vp = (0.5 * (var[:, 0] + var[:, 1]) - vm).clamp_min(0.0)
+    s2 = 0.5 * (vp + var[:, 5])
+    d = 0.5 * (lam1 - lam2)
+    tiny = torch.finfo(var.dtype).tiny
+    x = torch.sqrt((d * d - 2.0 * s2).clamp_min(0.0) / s2.clamp_min(tiny))
+    rho, kappa = rice_factors(x)
+    base = vm + rho * vp
+    return (base + 2.0 * kappa * cmp).clamp_min(0.0), (base - 2.0 * kappa * cmp).clamp_min(0.0)
+
+
 def _standard_error_rows(estimator: Estimator, S: Tensor, D: Tensor | None, vn, VS: Tensor,
-                         VD: Tensor | None, cs: Tensor | None, cd: Tensor | None, C: int) -> dict[str, Tensor]:
+                         VD: Tensor | None, cs: Tensor | None, cd: Tensor | None, C: int,
+                         rice: bool = True) -> dict[str, Tensor]:
     """:func:`standard_errors` on pixel rows: ``S, D (B, P*C, n)``, ``VS, VD (B, P, C, n)``, ``cs, cd (B, C, n)``."""
     dt = S.dtype
     tiny = torch.finfo(dt).tiny
@@ -190,7 +221,7 @@ def _standard_error_rows(estimator: Estimator, S: Tensor, D: Tensor | None, vn, 
     op = estimator.solver.operator.to(dt)
     xl = torch.matmul(channel_operator(op, w), S)  # (B, 9, n)
     Vl, cl = _lum_var(VS, w), _lum_common(cs, w)
-    out = _specular_rows(estimator, S, xl, vn, Vl, cl, op, w)
+    out = _specular_rows(estimator, S, xl, vn, Vl, cl, op, w, rice)
     # specular albedo (luminance M0 of the main solve, as the estimator's albedo; linear), relative
     m0 = xl[:, 3] + xl[:, 4] + xl[:, 5]
     out["specular_albedo"] = torch.sqrt(_fixed_variance(op[3:6].sum(0), Vl, cl)) / m0.abs().clamp_min(tiny)
