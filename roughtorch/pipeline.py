@@ -319,7 +319,7 @@ def fit_capture(
     with _progress(quiet, len(runner.tiles(cap.height, cap.width)), "fitting") as bar:
         maps = runner(resp, progress=bar.update)
     t3 = time.perf_counter()
-    unc_names, unc_report = _add_uncertainty(cap, resp, estimator, maps, tile, dev)
+    unc_names, unc_report = _add_uncertainty(cap, resp, estimator, maps, tile, dev, series)
     t4 = time.perf_counter()
     if chosen != "full":
         maps.pop("lobe_axis", None)  # only the full method measures the lobe's axis
@@ -373,7 +373,7 @@ def _coverage_report(estimator: nn.Module, corrected: np.ndarray | None, resp: R
 
 
 def _add_uncertainty(cap: Capture, resp: Responses, estimator: Estimator, maps: dict, tile: int,
-                     dev: torch.device) -> tuple[tuple[str, ...], dict]:
+                     dev: torch.device, series: str = "lstsq") -> tuple[tuple[str, ...], dict]:
     """``maps["uncertainty"]`` from the capture's noise model (:mod:`roughtorch.uncertainty`), zero where the
     mask is 0; returns its channel names (empty when not computed) and the report section."""
     from .uncertainty import uncertainty_maps, uncertainty_support
@@ -381,7 +381,7 @@ def _add_uncertainty(cap: Capture, resp: Responses, estimator: Estimator, maps: 
     why = uncertainty_support(cap)
     if why is not None:
         return (), {"written": False, "why": why}
-    unc, names, notes = uncertainty_maps(cap, resp, estimator, tile=tile, device=dev)
+    unc, names, notes = uncertainty_maps(cap, resp, estimator, tile=tile, device=dev, series=series)
     valid = maps["mask"][0] > 0.5
     unc *= valid[None]
     maps["uncertainty"] = unc

@@ -47,9 +47,9 @@ from roughtorch.uncertainty import (
     autodiff_jacobian,
     full_gradients,
     gradient_variance,
+    image_variance,
     isotropic_gradients,
     limited_gradients,
-    image_variance,
     merged_variance,
     monte_carlo_spread,
     output_names,
@@ -402,7 +402,7 @@ def test_mapping_confidence_considers_noise(tmp_path):
     assert (reason[noisy] == 0).all()
     rep = json.loads((out / "report.json").read_text())["mapping"]
     assert rep["noisy_roughness_fraction"] == NOISY_ROUGHNESS_FRACTION
-    key = [k for k in rep["flags"] if "standard error" in k][0]
+    key = next(k for k in rep["flags"] if "standard error" in k)
     assert rep["flags"][key] == int(noisy.sum()) and int(MappingReason.NOISY) == 32
 
 
@@ -448,9 +448,16 @@ def test_response_variances_dark_and_support(tmp_path):
                            None, t(rv.common_diffuse))
     assert (more["diffuse_albedo"] > base["diffuse_albedo"]).any()
     assert (more["diffuse_albedo"] >= base["diffuse_albedo"] * (1 - 1e-9)).all()
-    # not propagated: a polarizer series, a capture without a model
+    # a polarizer series is propagated through its fit (series_variances; checked by Monte Carlo below)
     write_capture(tmp_path / "series", SH_9, size=4, polarization="series", extra={"noise": {"shot": s, "read": r}})
-    assert "series" in uncertainty_support(load_capture(tmp_path / "series"))
+    cap = load_capture(tmp_path / "series")
+    assert uncertainty_support(cap) is None
+    for method in ("lstsq", "max_min"):
+        resp = load_responses(cap, series=method)
+        rv = response_variances(cap, resp, method)
+        assert resp.series_angle.shape == resp.specular.shape
+        assert np.isfinite(rv.specular).all() and (rv.diffuse > 0).all() and (rv.specular > 0).all()
+    # not propagated: a capture without a model
     write_capture(tmp_path / "plain", SH_9, size=4)
     assert "no noise model" in uncertainty_support(load_capture(tmp_path / "plain"))
 
@@ -465,7 +472,11 @@ def test_onnx_export_matches_eager(tmp_path, patterns, method):
     pytest.importorskip("onnx")
     pytest.importorskip("onnxscript")
     ort = pytest.importorskip("onnxruntime")
-    from roughtorch.uncertainty import SpecularErrorsGraph, StandardErrorsGraph, export_standard_errors
+    from roughtorch.uncertainty import (
+        SpecularErrorsGraph,
+        StandardErrorsGraph,
+        export_standard_errors,
+    )
 
     path = export_standard_errors(tmp_path / "se.onnx", patterns, method)
     S, D, view, _ = (t.float() for t in _sphere(patterns, size=7, view_angle=20.0))
@@ -484,3 +495,62 @@ def test_onnx_export_matches_eager(tmp_path, patterns, method):
     assert got.shape == (1, len(output_names(method, est.diffuse_solver is not None)), 7, 7)
     assert np.isfinite(got).all()
     assert np.allclose(got, want, rtol=1e-3, atol=1e-6), float(np.abs(got - want).max())
+
+
+def test_rice_factors_exact_and_monte_carlo():
+    """The split's Rice factors: against scipy-free exact Bessel forms (torch.special, 1e-6: the A&S
+    polynomials' 2e-7 relative error, amplified ~4x in 2 + x^2 - mu^2) and 400k Gaussian draws (sampling
+    error of a variance ~0.2 %: 1 % tolerance); the limits 2 - pi / 2 at 0 and 1 at large x."""
+    from roughtorch.uncertainty.split import rice_factors
+
+    x = torch.linspace(0.0, 8.0, 161, dtype=torch.float64)
+    z = x * x / 4
+    i0, i1 = torch.special.i0e(z), torch.special.i1e(z)
+    mu = math.sqrt(math.pi / 2) * ((1 + 2 * z) * i0 + 2 * z * i1)
+    rho, kappa = rice_factors(x)
+    assert torch.allclose(rho, 2 + x * x - mu * mu, atol=1e-6)
+    assert torch.allclose(kappa, math.sqrt(math.pi / 8) * x * (i0 + i1), atol=1e-6)
+    assert float(rho[0]) == pytest.approx(2 - math.pi / 2, abs=1e-6)
+    assert float(rice_factors(torch.tensor(100.0))[0]) == pytest.approx(1.0, abs=1e-4)
+    g = torch.Generator().manual_seed(3)
+    for xv in (0.0, 1.0, 3.0, 10.0):
+        e = torch.randn(2, 400_000, generator=g, dtype=torch.float64)
+        d = torch.hypot(xv + e[0], e[1])
+        r, k = rice_factors(torch.tensor(xv, dtype=torch.float64))
+        assert float(d.var()) == pytest.approx(float(r), rel=0.01)
+        assert float(((xv + e[0]) / d).mean()) == pytest.approx(float(k), abs=0.01)  # Stein: E cos(phi)
+
+
+@pytest.mark.parametrize("angles, method", [((0.0, 45.0, 90.0, 135.0), "lstsq"), ((0.0, 60.0, 120.0), "lstsq"),
+                                            ((10.0, 40.0, 95.0, 150.0, 170.0), "lstsq"),
+                                            ((0.0, 45.0, 90.0, 135.0), "max_min"),
+                                            ((10.0, 40.0, 95.0, 150.0, 170.0), "max_min")])
+def test_series_variances_monte_carlo(angles, method):
+    """Var(S), Var(D), Cov(S, D) of a polarizer-series separation against 20k noisy series per pixel (8 pixels
+    of random amplitude and angle, shot + read noise at SNR ~150): 6 % (sampling error of a variance ~1 %,
+    first-order error ~1 % at this SNR).  ``max_min`` with the angle within 0.1 rad of the first polarizer
+    angle: where two images tie for the brightest or darkest (e.g. 3 equally spaced angles) max/min are order
+    statistics, not first order (series_variances' docstring)."""
+    from roughtorch.separation import PolarizerSeriesFit, separate_max_min
+    from roughtorch.uncertainty import series_variances
+
+    g = torch.Generator().manual_seed(5)
+    n, draws, shot, read = 8, 20000, 2e-5, 1e-3
+    S = 0.3 + 0.5 * torch.rand(n, generator=g, dtype=torch.float64)
+    D = 0.2 + 0.6 * torch.rand(n, generator=g, dtype=torch.float64)
+    th = torch.deg2rad(torch.tensor(angles, dtype=torch.float64))
+    phi = (torch.rand(n, generator=g, dtype=torch.float64) - 0.5) * (0.2 if method == "max_min" else 3.0)
+    phi = phi + (th[0] if method == "max_min" else 0.0)
+    x = (S + D) / 2 + S / 2 * torch.cos(2 * (th[:, None] - phi[None]))  # (K, n)
+    noisy = x + torch.randn(draws, *x.shape, generator=g, dtype=torch.float64) * torch.sqrt(shot * x + read**2)
+    if method == "lstsq":
+        out = PolarizerSeriesFit(angles)(noisy)
+        Sn, Dn = out["specular"], out["diffuse"]
+    else:
+        Sn, Dn = separate_max_min(noisy)
+    var_of = lambda k, xk: shot * np.maximum(xk, 0) + read**2
+    vs, vd, csd = series_variances(angles, S.numpy(), D.numpy(), phi.numpy(), var_of, method)
+    cov = ((Sn - Sn.mean(0)) * (Dn - Dn.mean(0))).mean(0).numpy()
+    assert np.allclose(vs, Sn.var(0).numpy(), rtol=0.06)
+    assert np.allclose(vd, Dn.var(0).numpy(), rtol=0.06)
+    assert np.allclose(csd, cov, rtol=0.06, atol=0.06 * np.sqrt(vs * vd))

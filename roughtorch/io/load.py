@@ -67,6 +67,9 @@ class Responses:
         warnings: decode notes (8-bit files, RAW orientation, ...).
         residual: float32 ``(H, W)`` RMS misfit of the polarizer-series fit (largest over conditions and
             channels), or None without a series.
+        series_angle: float32 ``(P, C, H, W)`` the specular polarization angle ``phi`` (radians) of each
+            series condition (``lstsq``: the fit's; ``max_min``: the angle of the brightest image; 0 for other
+            conditions), or None without a series (not kept for OLAT captures); the uncertainty uses it.
     """
 
     specular: np.ndarray
@@ -78,6 +81,7 @@ class Responses:
     counts: dict[str, int] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     residual: np.ndarray | None = None
+    series_angle: np.ndarray | None = None
 
 
 class _Reader:
@@ -212,7 +216,7 @@ def _check_series(series: str) -> None:
 
 
 def _separate(cond: Condition, merged: list[np.ndarray], series: str, residual: np.ndarray | None,
-              spec_out: np.ndarray, diff_out: np.ndarray | None) -> None:
+              spec_out: np.ndarray, diff_out: np.ndarray | None, angle_out: np.ndarray | None = None) -> None:
     """Write one condition's specular (and diffuse) ``(C, H, W)`` from its merged groups (in order)."""
     if cond.mode == "none":
         spec_out[...] = merged[0]
@@ -221,9 +225,11 @@ def _separate(cond: Condition, merged: list[np.ndarray], series: str, residual: 
         np.subtract(par, cross, out=spec_out)
         np.multiply(cross, np.float32(2), out=diff_out)
     else:
-        s, d = _series(merged, cond.angles, series, residual)
+        s, d, a = _series(merged, cond.angles, series, residual)
         spec_out[...] = s
         diff_out[...] = d
+        if angle_out is not None:
+            angle_out[...] = a
 
 
 def _series(merged: list[np.ndarray], angles: list[float], series: str, residual: np.ndarray | None):
@@ -231,6 +237,8 @@ def _series(merged: list[np.ndarray], angles: list[float], series: str, residual
     K, C, H, W = stack.shape
     spec = np.empty((C, H, W), np.float32)
     diff = np.empty((C, H, W), np.float32)
+    ang = np.empty((C, H, W), np.float32)
+    rad = np.deg2rad(np.asarray(angles, np.float32))
     fit = PolarizerSeriesFit(angles) if series == "lstsq" else None
     with torch.no_grad():
         for r0 in range(0, H, _ROWS):
@@ -238,15 +246,17 @@ def _series(merged: list[np.ndarray], angles: list[float], series: str, residual
             if fit is not None:
                 out = fit(t)
                 s, d = out["specular"][0], out["diffuse"][0]
+                ang[:, r0:r0 + _ROWS] = out["angle"][0].numpy()
                 if residual is not None:
                     res = torch.nan_to_num(out["residual"][0], nan=0.0).amax(0).numpy()
                     np.maximum(residual[r0:r0 + _ROWS], res, out=residual[r0:r0 + _ROWS])
             else:
                 s, d = separate_max_min(t)
                 s, d = s[0], d[0]
+                ang[:, r0:r0 + _ROWS] = rad[np.argmax(stack[:, :, r0:r0 + _ROWS], axis=0)]
             spec[:, r0:r0 + _ROWS] = s.numpy()
             diff[:, r0:r0 + _ROWS] = d.numpy()
-    return spec, diff
+    return spec, diff, ang
 
 
 def load_responses(capture: Capture, *, series: str = "lstsq",
@@ -272,7 +282,7 @@ def load_responses(capture: Capture, *, series: str = "lstsq",
     residual = np.zeros((H, W), np.float32) if has_series and series == "lstsq" else None
     invalid = np.zeros((H, W), bool)
     peak = -np.inf
-    specular = diffuse = None
+    specular = diffuse = angle = None
 
     def alloc(C: int, with_diffuse: bool):
         s = np.zeros((P, C, H, W), np.float32)
@@ -297,7 +307,9 @@ def load_responses(capture: Capture, *, series: str = "lstsq",
                 merged.append(x)
             if specular is None:
                 specular, diffuse = alloc(merged[0].shape[0], cond.mode != "none")
-            _separate(cond, merged, series, residual, specular[p], None if diffuse is None else diffuse[p])
+                angle = np.zeros_like(specular) if has_series else None
+            _separate(cond, merged, series, residual, specular[p], None if diffuse is None else diffuse[p],
+                      None if angle is None else angle[p])
             del merged
     else:
         drive = capture.lights.drive(patterns).to(torch.float32).numpy()  # (P, N)
@@ -338,5 +350,5 @@ def load_responses(capture: Capture, *, series: str = "lstsq",
     return Responses(
         specular=specular, diffuse=diffuse, patterns=patterns, channels=reader.channels or ("Y",), mask=mask,
         invalid=invalid, counts={k: v for k, v in reader.counts.items() if v}, warnings=reader.warnings,
-        residual=residual,
+        residual=residual, series_angle=angle,
     )

@@ -78,6 +78,7 @@ from .variances import (
     merged_variance,
     pair_variances,
     response_variances,
+    series_variances,
     uncertainty_support,
     unknowns_covariance,
 )
@@ -103,6 +104,7 @@ __all__ = [
     "output_names",
     "pair_variances",
     "response_variances",
+    "series_variances",
     "standard_errors",
     "uncertainty_maps",
     "uncertainty_support",

@@ -19,19 +19,21 @@ for the estimator itself, so noise above it dominates the mapped parameters' err
 
 
 def uncertainty_maps(capture, responses, estimator: Estimator, *, tile: int = 256,
-                     device: torch.device | str = "cpu") -> tuple[np.ndarray, tuple[str, ...], list[str]]:
+                     device: torch.device | str = "cpu",
+                     series: str = "lstsq") -> tuple[np.ndarray, tuple[str, ...], list[str]]:
     """``uncertainty.exr`` of a loaded capture: standard errors tile by tile, as :class:`~roughtorch.pipeline.TiledFit`.
 
     Args:
         capture: the :class:`~roughtorch.io.capture.Capture` (with a noise model; :func:`uncertainty_support`).
         responses: its loaded :class:`~roughtorch.io.load.Responses`.
         estimator: the estimator of the fit (its method decides the channels).
-        tile: tile edge in pixels; device: where the tiles are computed.
+        tile: tile edge in pixels; device: where the tiles are computed; series: the polarizer-series
+            separation of the responses (:func:`~roughtorch.uncertainty.response_variances`).
     Returns:
         float32 ``(K, H, W)`` standard errors, their channel names (:func:`output_names`) and notes for the
         report.  Pixels outside the capture mask are 0 (the caller also zeroes masked pixels).
     """
-    rv = response_variances(capture, responses)
+    rv = response_variances(capture, responses, series)
     spec, diff = responses.specular, responses.diffuse
     H, W = spec.shape[2:]
     names = output_names(estimator.method, diff is not None and estimator.diffuse_solver is not None)

@@ -17,7 +17,7 @@ from torch import Tensor
 from ..errors import ShapeError
 
 __all__ = ["ResponseVariances", "image_variance", "merged_variance", "pair_variances", "response_variances",
-           "uncertainty_support", "unknowns_covariance"]
+           "series_variances", "uncertainty_support", "unknowns_covariance"]
 
 
 # ----------------------------------------------------------------------------------------- operator
@@ -142,8 +142,6 @@ def uncertainty_support(capture) -> str | None:
     if capture.olat:
         return ("one-light-at-a-time capture: the synthesized responses are correlated through every LED image, "
                 "which this propagation does not track: uncertainty.exr not written")
-    if any(c.mode == "series" for c in capture.conditions):
-        return "polarizer-angle series: the series fit is not propagated: uncertainty.exr not written"
     return None
 
 
@@ -152,12 +150,55 @@ def _saturation_level(path) -> float:
     return math.inf if str(path).lower().endswith(".exr") else 1.0
 
 
-def response_variances(capture, responses) -> ResponseVariances:
+def series_variances(angles_deg: Sequence[float], S: np.ndarray, D: np.ndarray, phi: np.ndarray, var_of,
+                     series: str = "lstsq") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(Var(S), Var(D), Cov(S, D))`` of a polarizer-series separation (:mod:`roughtorch.separation`).
+
+    The images are predicted from the separation as ``x_k = a + b cos 2(theta_k - phi)`` with
+    ``a = (S + D) / 2``, ``b = S / 2``, and ``var_of(k, x_k)`` gives their variances ``v_k``.  ``lstsq``: the
+    coefficients are ``(a, p, q) = A+ x`` (fixed pseudo-inverse), ``b = sqrt(p^2 + q^2)`` moves along
+    ``(cos 2 phi, sin 2 phi)`` to first order, so with the rows ``o_a = A+_0`` and
+    ``o_b = cos 2phi A+_1 + sin 2phi A+_2``: ``Var(S) = 4 sum o_b^2 v``, ``Var(D) = 4 sum (o_a - o_b)^2 v``,
+    ``Cov(S, D) = 4 sum o_b (o_a - o_b) v``.  ``max_min``: ``S = x_max - x_min``, ``D = 2 x_min`` of the
+    brightest and darkest predicted images (where two images nearly tie for either, e.g. 3 equally spaced
+    angles at ``phi = 0``, max/min are order statistics and this first-order value overestimates).  A value common to every image (the dark frame) moves ``D`` by
+    twice itself and ``S`` not at all, in both (``A+`` reproduces constants: ``sum_k o_a = 1``, ``o_b . 1 = 0``).
+
+    Args:
+        angles_deg: the ``K`` polarizer angles; S, D, phi: arrays of one shape (``phi`` in radians).
+    """
+    from ..separation import PolarizerSeriesFit
+
+    th = np.deg2rad(np.asarray(angles_deg, np.float64))
+    a, b = 0.5 * (S + D), 0.5 * S
+    xs = [a + b * np.cos(2.0 * (t - phi)) for t in th]
+    v = [var_of(k, x) for k, x in enumerate(xs)]
+    if series == "max_min":
+        pred = np.stack(xs)
+        kmax, kmin = np.argmax(pred, 0), np.argmin(pred, 0)
+        vv = np.stack(v)
+        vmax = np.take_along_axis(vv, kmax[None], 0)[0]
+        vmin = np.take_along_axis(vv, kmin[None], 0)[0]
+        return vmax + vmin, 4.0 * vmin, -2.0 * vmin
+    op = PolarizerSeriesFit(angles_deg).operator.numpy()  # (3, K) float64
+    c2, s2 = np.cos(2.0 * phi), np.sin(2.0 * phi)
+    vs, vd, csd = (np.zeros_like(S) for _ in range(3))
+    for k in range(len(th)):
+        ob = op[1, k] * c2 + op[2, k] * s2
+        od = op[0, k] - ob
+        vs += 4.0 * ob * ob * v[k]
+        vd += 4.0 * od * od * v[k]
+        csd += 4.0 * ob * od * v[k]
+    return vs, vd, csd
+
+
+def response_variances(capture, responses, series: str = "lstsq") -> ResponseVariances:
     """The response covariance of a loaded capture (module docstring, steps 1-3).
 
     Args:
         capture: a :class:`~roughtorch.io.capture.Capture` with a noise model.
         responses: its :class:`~roughtorch.io.load.Responses` (``load_responses``).
+        series: the polarizer-series separation the responses were loaded with (``lstsq`` or ``max_min``).
 
     Raises:
         RoughtorchError: :func:`uncertainty_support` refuses the capture (the message says why).
@@ -197,11 +238,25 @@ def response_variances(capture, responses) -> ResponseVariances:
     vd = None if D is None else np.zeros_like(D)
     csd = None if D is None else np.zeros_like(D)
     common_s = common_d = None
+    notes_extra: set[str] = set()
     for p, cond in enumerate(capture.conditions):
         if cond.mode == "none":
             vs[p], d = group_var(S[p], cond.groups[0])
             if d is not None:
                 common_s = d[1][1]
+        elif cond.mode == "series":
+            phi = responses.series_angle[p]
+            ds = [dark(g.polarization) for g in cond.groups]
+            vs[p], vd[p], csd[p] = series_variances(
+                cond.angles, S[p], D[p], phi, lambda k, x: group_var(x, cond.groups[k])[0], series)
+            if ds[0] is not None:
+                if all(d is not None and d[0] == ds[0][0] for d in ds):  # one dark: D shifts by -2 d, S not
+                    common_d = 4.0 * ds[0][1][1]
+                    common_s = np.zeros_like(ds[0][1][1])
+                else:  # per-angle darks: their mean variance, added per condition (approximation)
+                    vd[p] += 4.0 * sum(d[1][1] for d in ds if d is not None) / len(ds)
+                    notes_extra.add("per-angle dark frames of a polarizer series: their noise is added per "
+                                    "condition (its correlation across conditions is not tracked)")
         else:  # pair: groups are (parallel, cross)
             cross_x = 0.5 * D[p]
             v_par, d_par = group_var(S[p] + cross_x, cond.groups[0])
@@ -215,5 +270,9 @@ def response_variances(capture, responses) -> ResponseVariances:
               "from the merged value (integer formats saturate at 1)")]
     if common_s is not None:
         notes.append("dark frame noise propagated as a common-mode term of every condition")
+    if any(c.mode == "series" for c in capture.conditions):
+        notes.append(f"polarizer series ({series}): variances through the separation at the fitted amplitude "
+                     "and angle (first order)")
+    notes += sorted(notes_extra)
     f32 = lambda a: None if a is None else np.ascontiguousarray(a, dtype=np.float32)
     return ResponseVariances(f32(vs), f32(vd), f32(csd), f32(common_s), f32(common_d), notes)
