@@ -9,7 +9,10 @@ Setup (paper §5.3): a unit sphere of uniform isotropic Ward roughness ``alpha``
   9 deg (~600) and 4.5 deg (~2400);
 * the continuous sphere with photon (shot) noise, :class:`roughtorch.sim.CameraNoise` applied to every
   pattern image, at ``SNR = sqrt(electrons)`` of the full-on (constant pattern) specular response of the
-  brightest pixel: 1000, 300 and 100 (no read noise, no quantisation).
+  brightest pixel: 1000, 300 and 100 (no read noise, no quantisation).  For these curves ``cv_predicted``
+  is the same spatial variation predicted from the propagated standard errors (:mod:`roughtorch.uncertainty`):
+  ``sqrt(cv_continuous^2 + mean((se / sigma_true)^2))`` over the same pixels, and ``noise_z_std`` the standard
+  deviation over those pixels of ``(estimate - truth) / se`` (1 when the propagated errors are right).
 
 Per pixel the estimate is compared with the continuous-emitter truth of the same pixel (the exact moments,
 which vary with the view angle, Fig. 3), using the isotropic summary ``sigma = sqrt((sigma_u^2 + sigma_v^2)/2)``.
@@ -38,8 +41,12 @@ import torch
 from _figures import estimate, log_ticks, parse_args, pyplot, rms_sigma, save, write_csv
 
 from roughtorch.calib.leds import geodesic_layout, nearest_neighbour_angles, resolvable_roughness
+from roughtorch.estimator import channel_weights
+from roughtorch.moments import channel_operator
 from roughtorch.patterns import SH_9, LEDEmitter
 from roughtorch.sim import CameraNoise, Material, apply_noise, simulate_capture, sphere_scene
+from roughtorch.statistics import safe_normalize
+from roughtorch.uncertainty import full_gradients, gradient_variance, image_variance
 
 REGION_DEG = 60.0
 THRESHOLDS = (0.01, 0.05, 0.10)
@@ -54,6 +61,29 @@ def _stats(est_sigma: torch.Tensor, true_sigma: torch.Tensor, keep: torch.Tensor
     return {"valid_fraction": float(ok.sum()) / float(region.sum()),
             "cv": float(ratio.std() / ratio.mean()), "bias": float(ratio.mean() - 1.0),
             "rms": float(torch.sqrt(((ratio - 1.0) ** 2).mean()))}
+
+
+def propagated_sigma_error(specular: torch.Tensor, view: torch.Tensor, var: torch.Tensor) -> torch.Tensor:
+    """Propagated standard error ``(H, W)`` of the isotropic summary ``sigma = sqrt((sigma_u^2 + sigma_v^2) / 2)``.
+
+    ``sigma^2 = (lam1 + lam2) / 2`` is smooth (no eigenvalue split), so its first-order variance is
+    ``Var(lam1 + lam2) / 4`` through the rows of :func:`roughtorch.uncertainty.full_gradients`, and
+    ``Var(sigma) = Var(sigma^2) / (4 sigma^2)``.  ``specular, var`` ``(1, 9, C, H, W)`` float64.
+    """
+    from roughtorch.estimator import Estimator
+
+    est = Estimator(SH_9, method="full")
+    _, P, C, H, W = specular.shape
+    w = channel_weights(C)
+    op = est.solver.operator.to(specular.dtype)
+    x = torch.matmul(channel_operator(op, w), specular.reshape(1, P * C, H * W))
+    v, _ = safe_normalize(tuple(view.to(specular).reshape(1, 3, H * W).unbind(1)))
+    G, val = full_gradients(x, v)
+    w2 = torch.tensor([c * c for c in w], dtype=specular.dtype)
+    vl = (var.reshape(1, P, C, H * W) * w2[:, None]).sum(2)
+    var_m = gradient_variance(0.5 * (G[:, :1] + G[:, 1:2]), op, vl, None)[0, 0]  # Var((lam1 + lam2) / 2)
+    m = (0.5 * (val["lam1"] + val["lam2"]))[0].clamp_min(1e-30)
+    return torch.sqrt(var_m / (4.0 * m)).reshape(H, W)
 
 
 def _threshold(sig: np.ndarray, cv: np.ndarray, level: float) -> float:
@@ -100,7 +130,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         def add(curve, kind, spacing, nn, snr, maps):
             st = _stats(rms_sigma(maps["roughness"])[0], truth, maps["mask"][0, 0] > 0, region)
             rows.append({"curve": curve, "kind": kind, "spacing_deg": spacing, "nn_spacing_deg": nn, "snr": snr,
-                         **base, **st})
+                         **base, **st, "cv_predicted": "", "noise_z_std": ""})
 
         add("continuous", "continuous", "", "", "", estimate(ref.specular, scene.view))
         for name, (em, sp, nn) in layouts.items():
@@ -111,7 +141,18 @@ def main(argv: Sequence[str] | None = None) -> dict:
             gain = snr * snr / peak
             noise = CameraNoise(gain=gain, full_well=1e6 * snr * snr, read_noise=0.0, bits=None, shot=True, seed=k + 1)
             noisy = apply_noise(ref.specular, noise)
-            add(f"continuous + shot noise SNR {snr:g}", "noise", "", "", snr, estimate(noisy, scene.view))
+            maps = estimate(noisy, scene.view)
+            add(f"continuous + shot noise SNR {snr:g}", "noise", "", "", snr, maps)
+            # the propagated errors (roughtorch.uncertainty) predict this curve: the noise adds its mean relative
+            # variance over the region's pixels to the noise-free spatial variation
+            blk = noise.capture_block()
+            se = propagated_sigma_error(noisy.double(), scene.view.double(),
+                                        image_variance(noisy.double(), blk["shot"], blk["read"]))
+            ok = (maps["mask"][0, 0] > 0) & region
+            cv0 = next(r["cv"] for r in rows if r["curve"] == "continuous" and r["alpha"] == float(al))
+            rows[-1]["cv_predicted"] = float(math.sqrt(cv0 ** 2 + float(((se / truth) ** 2)[ok].mean())))
+            z = ((rms_sigma(maps["roughness"])[0] - truth) / se.clamp_min(1e-30))[ok]
+            rows[-1]["noise_z_std"] = float(z.std()) if z.numel() > 1 else float("nan")
     csv_path = write_csv(args.out / "fig5_led_resolution.csv", rows)
     curves = list(dict.fromkeys(r["curve"] for r in rows))
     thr_rows = []

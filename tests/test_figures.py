@@ -132,3 +132,13 @@ def test_fig5_led_resolution(out):
     t18 = next(v for k, v in thr.items() if k.startswith("LED 18"))
     assert 0.1 < float(t18["sigma_at_cv_0.05"]) < 0.3
     assert float(t18["nyquist_sigma_min_nominal"]) == pytest.approx(0.2, rel=1e-6)
+    # the shot-noise curve agrees with the propagated standard errors (roughtorch.uncertainty): the pixels'
+    # errors in units of their predicted standard error have a spread of 1 within 20 % (one noise draw over
+    # ~100-200 pixels: sampling error ~7 %), and the predicted spatial variation matches within 25 %, where the
+    # lobe is resolved (sigma > 0.1; at sigma 0.07, SNR 300 the relative error is ~16 % and a third of the
+    # pixels are masked)
+    noisy = [r for k, v in by.items() if "shot noise" in k for r in v if float(r["sigma_true"]) > 0.1]
+    assert noisy
+    for r in noisy:
+        assert 0.8 <= float(r["noise_z_std"]) <= 1.2, r
+        assert 0.75 <= float(r["cv_predicted"]) / float(r["cv"]) <= 1.25, r

@@ -331,10 +331,11 @@ def monte_carlo(patterns, alpha, gain, *, seeds=64, size=16, emitter=None, read_
 
 
 @pytest.mark.parametrize("alpha, gain", [((0.1, 0.1), 2e6), ((0.2, 0.2), 2e5), ((0.4, 0.4), 2e5),
-                                         ((0.3, 0.1), 2e5)])
+                                         ((0.3, 0.1), 2e5), ((0.3, 0.3), 2.5e4)])
 def test_monte_carlo_continuous_sh9(alpha, gain):
+    """SNR ~1000, ~300 and ~100 (the last needs the split's Rice correction: first order gives ~1.13)."""
     ratios, n, snr = monte_carlo(SH_9, alpha, gain, tangent=30.0)
-    assert n >= 30 and 250 <= snr <= 1500
+    assert n >= 30 and 90 <= snr <= 1500
     for k, r in ratios.items():
         assert 0.85 <= r <= 1.15, (k, r, ratios)
 

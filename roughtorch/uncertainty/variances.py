@@ -248,7 +248,7 @@ def response_variances(capture, responses, series: str = "lstsq") -> ResponseVar
             phi = responses.series_angle[p]
             ds = [dark(g.polarization) for g in cond.groups]
             vs[p], vd[p], csd[p] = series_variances(
-                cond.angles, S[p], D[p], phi, lambda k, x: group_var(x, cond.groups[k])[0], series)
+                cond.angles, S[p], D[p], phi, lambda k, x, c=cond: group_var(x, c.groups[k])[0], series)
             if ds[0] is not None:
                 if all(d is not None and d[0] == ds[0][0] for d in ds):  # one dark: D shifts by -2 d, S not
                     common_d = 4.0 * ds[0][1][1]
