@@ -10,7 +10,9 @@ LCD set of eq. 9), RGB specular + diffuse responses of a ``--size``² sphere (th
 - ``variances``: :func:`roughtorch.uncertainty.pair_variances` / ``image_variance`` of the images (numpy),
   the rest of what the fit adds.
 
-Every figure is the median over ``--repeats`` runs; ``ratio`` = (uncertainty + variances) / estimator.
+Every figure is the median over ``--repeats`` runs of the process's CPU time (use ``--threads 1``: then it is
+the work done, whatever else runs on the machine); ``ratio`` = (uncertainty + variances) / estimator, and
+``ratio_unc`` = uncertainty / estimator (the per-pixel propagation alone).
 ``--flush-denormal`` sets :func:`torch.set_flush_denormal` for the run: the bench sphere's float32 rows
 produce denormal intermediates (products of nearly orthogonal directions), which cost ~100x per operation on
 x86 CPUs in both the estimator and the uncertainty.
@@ -38,12 +40,14 @@ from roughtorch.uncertainty import image_variance, pair_variances, standard_erro
 
 
 def _median_time(fn, repeats: int) -> float:
+    """Median CPU time of this process (``time.process_time``) over ``repeats`` calls: with one torch thread
+    it is the work done, unlike wall time insensitive to other jobs on a shared machine."""
     fn()  # warm-up
     ts = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         fn()
-        ts.append(time.perf_counter() - t0)
+        ts.append(time.process_time() - t0)
     return statistics.median(ts)
 
 
@@ -102,7 +106,9 @@ def _bench(method: str, args: argparse.Namespace) -> None:
     tv = _median_time(variances, args.repeats)
     mpix = H * W / 1e6
     print(f"{method:10s} estimator {te * 1e3:8.1f} ms ({mpix / te:6.2f} Mpix/s)   uncertainty {tu * 1e3:8.1f} ms   "
-          f"variances {tv * 1e3:7.1f} ms   ratio (uncertainty + variances) / estimator {(tu + tv) / te:5.2f}",
+          f"variances {tv * 1e3:7.1f} ms   ratio (uncertainty + variances) / estimator {(tu + tv) / te:5.2f}   "
+          f"ratio_unc {tu / te:5.2f}   CPU ns/pixel: estimator {te / (H * W) * 1e9:6.0f} uncertainty "
+          f"{tu / (H * W) * 1e9:6.0f}",
           flush=True)
 
 

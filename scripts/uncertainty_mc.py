@@ -105,7 +105,7 @@ def main(argv=None) -> None:
         for a in (ax.xaxis, ax.yaxis):
             a.set_minor_formatter(NullFormatter())
         ax.set_xlabel(f"empirical ({seeds} seeds)")
-        ax.set_ylabel("predicted (first order)")
+        ax.set_ylabel("predicted (propagated)")
         ax.set_title(k)
     fig.suptitle("Propagated vs Monte Carlo standard errors: 16x16 Ward sphere (alpha 0.1-0.4), 9 SH, "
                  "continuous and 150-LED stage")

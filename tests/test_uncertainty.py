@@ -499,9 +499,9 @@ def test_onnx_export_matches_eager(tmp_path, patterns, method):
 
 
 def test_rice_factors_exact_and_monte_carlo():
-    """The split's Rice factors: against scipy-free exact Bessel forms (torch.special, 1e-6: the A&S
-    polynomials' 2e-7 relative error, amplified ~4x in 2 + x^2 - mu^2) and 400k Gaussian draws (sampling
-    error of a variance ~0.2 %: 1 % tolerance); the limits 2 - pi / 2 at 0 and 1 at large x."""
+    """The split's Rice factors: against the exact Bessel forms (torch.special; 1e-4: the table's linear
+    interpolation, measured ~1e-5) and 400k Gaussian draws (sampling error of a variance ~0.2 %: 1 %
+    tolerance); the limits 2 - pi / 2 at 0 and 1 at large x."""
     from roughtorch.uncertainty.split import rice_factors
 
     x = torch.linspace(0.0, 8.0, 161, dtype=torch.float64)
@@ -509,8 +509,8 @@ def test_rice_factors_exact_and_monte_carlo():
     i0, i1 = torch.special.i0e(z), torch.special.i1e(z)
     mu = math.sqrt(math.pi / 2) * ((1 + 2 * z) * i0 + 2 * z * i1)
     rho, kappa = rice_factors(x)
-    assert torch.allclose(rho, 2 + x * x - mu * mu, atol=1e-6)
-    assert torch.allclose(kappa, math.sqrt(math.pi / 8) * x * (i0 + i1), atol=1e-6)
+    assert torch.allclose(rho, 2 + x * x - mu * mu, atol=1e-4)
+    assert torch.allclose(kappa, math.sqrt(math.pi / 8) * x * (i0 + i1), atol=1e-4)
     assert float(rho[0]) == pytest.approx(2 - math.pi / 2, abs=1e-6)
     assert float(rice_factors(torch.tensor(100.0))[0]) == pytest.approx(1.0, abs=1e-4)
     g = torch.Generator().manual_seed(3)

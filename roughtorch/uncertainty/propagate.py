@@ -38,20 +38,23 @@ TANGENT_CAP_DEG = 90.0 / math.sqrt(3.0)
 _DEG = 180.0 / math.pi
 
 
-def gradient_variance(G: Tensor, op: Tensor, var: Tensor, common: Tensor | None) -> Tensor:
+def gradient_variance(G: Tensor, op: Tensor, var: Tensor, common: Tensor | None,
+                      pairs: Sequence[tuple[int, int]] = ()) -> Tensor:
     """``g^T A+ Sigma A+^T g`` per pixel for gradient rows ``G (B, k, K, N)`` (module docstring, step 5).
 
-    ``op (K, P)`` (or ``(B, K, P, N)`` per pixel); ``var (B, P, N)``; ``common (B, N)`` or None.
+    ``op (K, P)``; ``var (B, P, N)``; ``common (B, N)`` or None.  Returns ``(B, k + len(pairs), N)``: the
+    ``k`` variances, then the covariances ``g_i^T Cov g_j`` of the row ``pairs``.
     """
-    if op.dim() == 2:
-        h = torch.matmul(op.transpose(0, 1), G)  # (B, k, P, N): one batched product for all pixels
-        gc = torch.matmul(op.sum(1), G) if common is not None else None
-    else:
-        h = torch.einsum("bkpn,bjkn->bjpn", op, G)
-        gc = torch.einsum("bkn,bjkn->bjn", op.sum(2), G) if common is not None else None
-    out = (h * h * var[:, None]).sum(2)
+    h = torch.matmul(op.transpose(0, 1), G)  # (B, k, P, N): one batched product for all pixels
+    hv = h * var[:, None]
+    out = (h * hv).sum(2)
+    if pairs:
+        out = torch.cat([out, torch.stack([(h[:, i] * hv[:, j]).sum(1) for i, j in pairs], 1)], 1)
     if common is not None:
-        out = out + gc * gc * common[:, None]
+        gc = torch.matmul(op.sum(1), G)  # (B, k, N)
+        gcc = torch.cat([gc, torch.stack([gc[:, j] for _, j in pairs], 1)], 1) if pairs else gc
+        gci = torch.cat([gc, torch.stack([gc[:, i] for i, _ in pairs], 1)], 1) if pairs else gc
+        out = out + gci * gcc * common[:, None]
     return out
 
 
@@ -68,9 +71,11 @@ def output_names(method: str, has_diffuse: bool) -> tuple[str, ...]:
 
 
 def _lum_var(var: Tensor, w: Sequence[float]) -> Tensor:
-    """``(B, P, C, N)`` per-channel variances -> ``(B, P, N)`` variance of the luminance combination."""
-    w2 = torch.as_tensor([c * c for c in w], dtype=torch.float64).to(var)
-    return (var * w2[:, None]).sum(2)
+    """``(B, P, C, N)`` per-channel variances -> ``(B, P, N)`` variance of the luminance combination (one
+    matrix product with ``I_P (x) w^2``)."""
+    B, P, C, N = var.shape
+    w2 = torch.as_tensor([c * c for c in w], dtype=torch.float64)
+    return torch.matmul(torch.kron(torch.eye(P, dtype=torch.float64), w2[None]).to(var), var.reshape(B, P * C, N))
 
 
 def _lum_common(common: Tensor | None, w: Sequence[float]) -> Tensor | None:
@@ -165,10 +170,9 @@ def _specular_rows(estimator: Estimator, S: Tensor, xl: Tensor, vn, Vl: Tensor, 
             pick = lambda t: torch.where(px, torch.where(py, t[0], t[1]), torch.where(py, t[2], t[3]))
         G, val = limited_gradients(xl, vn, estimator.has_mz)
         lam = (val["var"],)
-    if estimator.method == "full" and rice:  # the mean row lam1 + lam2 for the split's Rice correction (.split)
-        G = torch.cat([G, G[:, :1] + G[:, 1:2]], 1)
+    pairs = ((0, 1),) if estimator.method == "full" and rice else ()  # Cov(lam1, lam2): the split's Rice law
     if pick is None:
-        var = gradient_variance(G, op, Vl, cl)
+        var = gradient_variance(G, op, Vl, cl, pairs)
     else:  # the variance through each sub-solve's operator, then the pixel's own
         var = pick([gradient_variance(G, o.to(S.dtype), Vl, cl) for o in estimator.select_ops])
     k = len(lam)
@@ -191,15 +195,15 @@ def _specular_rows(estimator: Estimator, S: Tensor, xl: Tensor, vn, Vl: Tensor, 
 def _split_variances(var: Tensor, lam1: Tensor, lam2: Tensor) -> tuple[Tensor, Tensor]:
     """``Var(lam1)``, ``Var(lam2)`` with the split ``d = (lam1 - lam2) / 2`` Rice distributed (:mod:`.split`).
 
-    ``var (B, 7, N)``: first-order variances of the rows of :func:`~.jacobians.full_gradients` and of
-    ``lam1 + lam2``.  With ``m = (lam1 + lam2) / 2`` and the split's components ``p`` (along the measured
+    ``var (B, 7, N)``: first-order variances of the rows of :func:`~.jacobians.full_gradients`, then
+    ``Cov(lam1, lam2)``.  With ``m = (lam1 + lam2) / 2`` and the split's components ``p`` (along the measured
     split) and ``o`` (the off-diagonal): ``Var(m) = Var(lam1 + lam2) / 4``, ``Cov(m, p) = (Var(lam1) -
     Var(lam2)) / 4``, ``Var(p) = (Var(lam1) + Var(lam2)) / 2 - Var(m)``; the noise of the split vector
     ``s^2 = (Var(p) + Var(o)) / 2``, the true split estimated by ``nu^2 = max(d^2 - 2 s^2, 0)``
     (``E d^2 = nu^2 + 2 s^2``), and ``Var(lam_i) = Var(m) + rho Var(p) +- 2 kappa Cov(m, p)``.  For
     ``d >> s`` (``rho, kappa -> 1``) this is the first-order result.
     """
-    vm = 0.25 * var[:, 6]
+    vm = 0.25 * (var[:, 0] + var[:, 1] + 2.0 * var[:, 6])
     cmp = 0.25 * (var[:, 0] - var[:, 1])
     vp = (0.5 * (var[:, 0] + var[:, 1]) - vm).clamp_min(0.0)
     s2 = 0.5 * (vp + var[:, 5])

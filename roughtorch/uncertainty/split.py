@@ -12,8 +12,9 @@ near-isotropic lobes at low SNR (``nu ~ sigma``) ``d`` is the length of a Gaussi
 ``kappa(x) = d mu / dx = sqrt(pi / 8) x (I0e(z) + I1e(z))``.
 
 ``I0e``, ``I1e`` (exponentially scaled modified Bessel functions) are the polynomial approximations of
-Abramowitz & Stegun 9.8.1-9.8.4 (relative error < 2e-7), elementwise ops only (ONNX-exportable); above
-``x = 8`` the asymptotic forms ``1 - 1 / (2 x^2)`` replace both factors (error < 3e-4).
+Abramowitz & Stegun 9.8.1-9.8.4 (relative error < 2e-7); above ``x = 8`` the asymptotic forms
+``1 - 1 / (2 x^2)`` replace both factors (error < 3e-4).  They fill a table at import; per pixel
+:func:`rice_factors` interpolates it.
 """
 from __future__ import annotations
 
@@ -52,9 +53,8 @@ def _bessel_scaled(z: Tensor) -> tuple[Tensor, Tensor]:
     return torch.where(small, i0s, _poly(u, _I0_LARGE) * rs), torch.where(small, i1s, _poly(u, _I1_LARGE) * rs)
 
 
-def rice_factors(x: Tensor) -> tuple[Tensor, Tensor]:
-    """``(Var(d) / sigma^2, kappa)`` of a Rice distribution with ``x = nu / sigma >= 0`` (module docstring)."""
-    x = x.clamp_min(0.0)
+def _rice_exact(x: Tensor) -> tuple[Tensor, Tensor]:
+    """``(Var(d) / sigma^2, kappa)`` from the Bessel forms (module docstring), ``x >= 0``."""
     xs = x.clamp_max(_X_ASYMPTOTIC)
     z = 0.25 * xs * xs
     i0, i1 = _bessel_scaled(z)
@@ -64,3 +64,27 @@ def rice_factors(x: Tensor) -> tuple[Tensor, Tensor]:
     far = x > _X_ASYMPTOTIC
     tail = 1.0 - 0.5 / torch.where(far, x * x, 1.0)
     return torch.where(far, tail, rho), torch.where(far, tail, kappa)
+
+
+_TABLE_SIZE = 512
+_T = torch.linspace(0.0, 1.0, _TABLE_SIZE + 1, dtype=torch.float64)
+_X = _T[:-1] / (1.0 - _T[:-1])
+_TABLE = torch.stack(_rice_exact(_X))  # (2, n): rho, kappa at t = x / (1 + x) on a uniform grid
+_TABLE = torch.cat([_TABLE, torch.ones(2, 1, dtype=torch.float64)], 1)  # t = 1: x = inf
+
+
+def rice_factors(x: Tensor) -> tuple[Tensor, Tensor]:
+    """``(Var(d) / sigma^2, kappa)`` of a Rice distribution with ``x = nu / sigma >= 0`` (module docstring).
+
+    Linear interpolation in ``t = x / (1 + x)`` of a 513-entry table of the Bessel forms (float64 at
+    import; error < 2e-4, largest at the asymptotic switch x = 8), a handful of elementwise ops and gathers per pixel (ONNX-exportable).
+    """
+    t = x.clamp_min(0.0)
+    t = t / (1.0 + t) * _TABLE_SIZE
+    i = torch.floor(t).clamp(0, _TABLE_SIZE - 1)
+    f = t - i
+    i = i.long()
+    tab = _TABLE.to(x)
+    lo, hi = tab[:, i], tab[:, i + 1]
+    out = lo + f * (hi - lo)
+    return out[0], out[1]
