@@ -513,6 +513,8 @@ def test_rice_factors_exact_and_monte_carlo():
     assert torch.allclose(kappa, math.sqrt(math.pi / 8) * x * (i0 + i1), atol=1e-4)
     assert float(rho[0]) == pytest.approx(2 - math.pi / 2, abs=1e-6)
     assert float(rice_factors(torch.tensor(100.0))[0]) == pytest.approx(1.0, abs=1e-4)
+    edge = torch.stack(rice_factors(torch.tensor([float("nan"), float("inf"), -1.0])))
+    assert torch.isfinite(edge).all() and (edge >= 0).all() and (edge <= 1).all()
     g = torch.Generator().manual_seed(3)
     for xv in (0.0, 1.0, 3.0, 10.0):
         e = torch.randn(2, 400_000, generator=g, dtype=torch.float64)

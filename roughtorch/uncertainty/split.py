@@ -79,7 +79,7 @@ def rice_factors(x: Tensor) -> tuple[Tensor, Tensor]:
     Linear interpolation in ``t = x / (1 + x)`` of a 513-entry table of the Bessel forms (float64 at
     import; error < 2e-4, largest at the asymptotic switch x = 8), a handful of elementwise ops and gathers per pixel (ONNX-exportable).
     """
-    t = x.clamp_min(0.0)
+    t = torch.nan_to_num(x, nan=0.0, posinf=1e30).clamp(0.0, 1e30)  # undefined pixels: any finite answer
     t = t / (1.0 + t) * _TABLE_SIZE
     i = torch.floor(t).clamp(0, _TABLE_SIZE - 1)
     f = t - i
