@@ -136,7 +136,7 @@ def standard_errors(
     cd = None if common_diffuse is None or not with_diffuse else common_diffuse.to(dt).reshape(B, C, N)
     vn, _ = safe_normalize(tuple(view.to(specular).reshape(view.shape[0], 3, N).unbind(1)))
     vn = tuple(c.expand(B, N) for c in vn)
-    n = estimator._block(specular, N, specular, diffuse, view, var_specular, var_diffuse)
+    n = _block(estimator, N, specular, diffuse, view, var_specular, var_diffuse)
     sl = lambda t, a, b: None if t is None else t[..., a:b]
     out = {k: specular.new_empty(B, N) for k in names} if n < N else {}
     for a in range(0, N, n):
@@ -149,6 +149,16 @@ def standard_errors(
         for k in names:
             out[k][:, a:b] = rows[k]
     return {k: torch.nan_to_num(out[k], nan=0.0, posinf=0.0, neginf=0.0).reshape(B, 1, H, W) for k in names}
+
+
+def _block(estimator: Estimator, N: int, *tensors: Tensor | None) -> int:
+    """Pixels per block: ``estimator.block_pixels`` on the CPU in inference, else all (autograd, export)."""
+    x = tensors[0]
+    if (estimator.block_pixels <= 0 or x.device.type != "cpu" or torch.compiler.is_compiling()
+            or torch.compiler.is_exporting() or torch.onnx.is_in_onnx_export()
+            or (torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors))):
+        return N
+    return min(N, estimator.block_pixels)
 
 
 def _specular_rows(estimator: Estimator, S: Tensor, xl: Tensor, vn, Vl: Tensor, cl: Tensor | None,
