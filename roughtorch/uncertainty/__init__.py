@@ -1,4 +1,5 @@
-"""Per-pixel uncertainty: first-order propagation of the camera noise model through the whole estimate.
+"""Per-pixel uncertainty: propagation of the camera noise model through the whole estimate (first order, plus
+the Rice law of the eigenvalue split).
 
 Chain (capture spec, ``noise`` and ``uncertainty.exr``; design notes "data flow"):
 
@@ -16,9 +17,11 @@ Chain (capture spec, ``noise`` and ``uncertainty.exr``; design notes "data flow"
    response covariance is diagonal over conditions and channels (independent images) plus the dark term.
    ``Cov(S, D)`` is returned but no output needs it: every output channel is a function of the specular
    unknowns alone or of the diffuse unknowns alone (the tangent's re-expression on the diffuse plane keeps
-   its azimuth), so only the marginal covariances enter.  Polarizer series and one-light-at-a-time captures
-   are not propagated (:func:`uncertainty_support` says so; OLAT responses are correlated over all
-   conditions through every LED image, which needs the per-LED images).
+   its azimuth), so only the marginal covariances enter.  A polarizer series goes through its fit
+   (:func:`series_variances`: the images predicted from the fitted amplitude and angle, then the fixed
+   pseudo-inverse or max/min).  One-light-at-a-time captures are not propagated
+   (:func:`uncertainty_support` says so): their responses are correlated over all conditions through every
+   LED image, which needs the per-LED images.
 4. **Moment solve**: the unknowns are ``x = A+ z`` for the fixed pseudo-inverse ``A+``
    (:class:`roughtorch.moments.MomentSolver`), so ``Cov(x) = A+ Sigma A+^T`` exactly
    (:func:`unknowns_covariance`).  Luminance unknowns combine channels with weights ``w_c``:
@@ -27,6 +30,9 @@ Chain (capture spec, ``noise`` and ``uncertainty.exr``; design notes "data flow"
    unknowns.  It is evaluated without forming ``Cov(x)``: ``h = A+^T g`` (one matrix product for all
    pixels) and ``Var(f) = sum_p h_p^2 Var(z_p) + (g . A+ 1)^2 Var(common)``, with closed-form gradients
    for every method (:mod:`.jacobians`).
+6. **Eigenvalue split** (``full``, :mod:`.split`): near isotropy ``(lam1 - lam2) / 2`` is the length of a
+   2-D Gaussian vector, Rice distributed; its variance and its covariance with the mean eigenvalue are
+   scaled by the Rice factors (exact for Gaussian noise, the first-order values for a well resolved split).
 
 Closed-form Jacobians of every method's statistics: :mod:`roughtorch.uncertainty.jacobians`.
 
@@ -34,8 +40,8 @@ ONNX: :func:`export_standard_errors` exports the graph of any method (closed for
 matrix products; only the ``full`` method's ``tangent="projection"`` row uses autodiff and does not export).
 
 Submodules: :mod:`.variances` (noise model -> response covariance, ``A+ Sigma A+^T``), :mod:`.jacobians`,
-:mod:`.propagate` (standard errors), :mod:`.maps` (``uncertainty.exr`` of a capture, Monte Carlo check),
-:mod:`.export` (ONNX).
+:mod:`.split` (Rice factors), :mod:`.propagate` (standard errors), :mod:`.maps` (``uncertainty.exr`` of a
+capture, the mapping's noise flag, Monte Carlo check), :mod:`.export` (ONNX).
 
 Output channels (spec): ``sigma_u``, ``sigma_v`` (roughness units), ``specular_normal_deg``, ``tangent_deg``
 (``full`` only), ``specular_albedo`` (relative), ``diffuse_normal_deg``, ``diffuse_albedo`` (relative) (the
