@@ -39,19 +39,25 @@ _DEG = 180.0 / math.pi
 
 
 def gradient_variance(G: Tensor, op: Tensor, var: Tensor, common: Tensor | None,
-                      pairs: Sequence[tuple[int, int]] = ()) -> Tensor:
+                      pairs: Sequence[tuple[int, int]] = (), select=None) -> Tensor:
     """``g^T A+ Sigma A+^T g`` per pixel for gradient rows ``G (B, k, K, N)`` (module docstring, step 5).
 
-    ``op (K, P)``; ``var (B, P, N)``; ``common (B, N)`` or None.  Returns ``(B, k + len(pairs), N)``: the
-    ``k`` variances, then the covariances ``g_i^T Cov g_j`` of the row ``pairs``.
+    ``op (K, P)``, or ``(s, K, P)`` with ``select`` mapping the ``s`` per-operator tensors to each pixel's
+    own (the limited method's sub-solves); ``var (B, P, N)``; ``common (B, N)`` or None.  Returns
+    ``(B, k + len(pairs), N)``: the ``k`` variances, then the covariances ``g_i^T Cov g_j`` of the row ``pairs``.
     """
-    h = torch.matmul(op.transpose(0, 1), G)  # (B, k, P, N): one batched product for all pixels
+    if select is None:
+        h = torch.matmul(op.transpose(0, 1), G)  # (B, k, P, N): one batched product for all pixels
+    else:  # every sub-solve's operator in one product, then each pixel's own rows
+        s_, K, P = op.shape
+        hs = torch.matmul(op.transpose(1, 2).reshape(s_ * P, K), G)  # (B, k, s P, N)
+        h = select(list(hs.unflatten(2, (s_, P)).unbind(2)))
     hv = h * var[:, None]
     out = (h * hv).sum(2)
     if pairs:
         out = torch.cat([out, torch.stack([(h[:, i] * hv[:, j]).sum(1) for i, j in pairs], 1)], 1)
     if common is not None:
-        gc = torch.matmul(op.sum(1), G)  # (B, k, N)
+        gc = h.sum(2)  # (B, k, N): g . A+ 1 = sum_p (A+^T g)_p
         gcc = torch.cat([gc, torch.stack([gc[:, j] for _, j in pairs], 1)], 1) if pairs else gc
         gci = torch.cat([gc, torch.stack([gc[:, i] for i, _ in pairs], 1)], 1) if pairs else gc
         out = out + gci * gcc * common[:, None]
@@ -177,14 +183,15 @@ def _specular_rows(estimator: Estimator, S: Tensor, xl: Tensor, vn, Vl: Tensor, 
             sel = [torch.matmul(channel_operator(s.to(S.dtype), w), S) for s in estimator.select_ops]
             px, py = (xl[:, 0] >= 0)[:, None], (xl[:, 1] >= 0)[:, None]
             xl = torch.where(px, torch.where(py, sel[0], sel[1]), torch.where(py, sel[2], sel[3]))
-            pick = lambda t: torch.where(px, torch.where(py, t[0], t[1]), torch.where(py, t[2], t[3]))
+            qx, qy = px[:, :, None], py[:, :, None]  # (B, 1, 1, N) for h (B, k, P, N)
+            pick = lambda t: torch.where(qx, torch.where(qy, t[0], t[1]), torch.where(qy, t[2], t[3]))
         G, val = limited_gradients(xl, vn, estimator.has_mz)
         lam = (val["var"],)
     pairs = ((0, 1),) if estimator.method == "full" and rice else ()  # Cov(lam1, lam2): the split's Rice law
     if pick is None:
         var = gradient_variance(G, op, Vl, cl, pairs)
     else:  # the variance through each sub-solve's operator, then the pixel's own
-        var = pick([gradient_variance(G, o.to(S.dtype), Vl, cl) for o in estimator.select_ops])
+        var = gradient_variance(G, estimator.select_ops.to(S.dtype), Vl, cl, select=pick)
     k = len(lam)
     vl = _split_variances(var, lam[0], lam[1]) if k == 2 and rice else var[:, :k].unbind(1)
     out = {"sigma_u": torch.sqrt(vl[0] / (4.0 * lam[0].clamp_min(0)).clamp_min(eps))}
