@@ -79,20 +79,9 @@ from .statistics import (
 from .threads import map_in_workers
 from .validity import REASON_TEXT, Reason, flag, validity_flags
 
-__all__ = [
-    "MAP_CHANNELS",
-    "METHODS",
-    "REASON_TEXT",
-    "Estimator",
-    "Reason",
-    "assemble_maps",
-    "diffuse_statistics",
-    "estimate",
-    "full_statistics",
-    "isotropic_statistics",
-    "limited_statistics",
-    "maps_from_moments",
-]
+__all__ = ["Reason", "REASON_TEXT", "Estimator", "estimate", "maps_from_moments", "MAP_CHANNELS", "METHODS",
+           "full_statistics", "isotropic_statistics", "limited_statistics", "diffuse_statistics",
+           "assemble_maps"]
 
 METHODS = ("auto", "full", "isotropic", "limited")
 
