@@ -435,7 +435,7 @@ def fit_capture(
         maps = runner(resp, progress=bar.update,
                       store=None if spill is None else SpilledMaps(spill, cap.height, cap.width))
     t3 = time.perf_counter()
-    unc_names, unc_report = _add_uncertainty(cap, resp, estimator, maps, tile, dev)
+    unc_names, unc_report = _add_uncertainty(cap, resp, estimator, maps, tile, dev, series)
     t4 = time.perf_counter()
     if chosen != "full":
         if "lobe_axis" in maps:
@@ -490,7 +490,7 @@ def _coverage_report(estimator: nn.Module, corrected: np.ndarray | None, resp: R
 
 
 def _add_uncertainty(cap: Capture, resp: Responses, estimator: Estimator, maps: dict, tile: int,
-                     dev: torch.device) -> tuple[tuple[str, ...], dict]:
+                     dev: torch.device, series: str = "lstsq") -> tuple[tuple[str, ...], dict]:
     """``maps["uncertainty"]`` from the capture's noise model (:mod:`roughtorch.uncertainty`), zero where the
     mask is 0; returns its channel names (empty when not computed) and the report section."""
     from .uncertainty import uncertainty_maps, uncertainty_support
@@ -498,7 +498,7 @@ def _add_uncertainty(cap: Capture, resp: Responses, estimator: Estimator, maps: 
     why = uncertainty_support(cap)
     if why is not None:
         return (), {"written": False, "why": why}
-    unc, names, notes = uncertainty_maps(cap, resp, estimator, tile=tile, device=dev)
+    unc, names, notes = uncertainty_maps(cap, resp, estimator, tile=tile, device=dev, series=series)
     valid = maps["mask"][0] > 0.5
     unc *= valid[None]
     maps["uncertainty"] = unc
@@ -638,6 +638,14 @@ def add_model_maps(
             parts.setdefault(k, []).append(out[k][0].cpu().numpy())
     for k, v in parts.items():
         maps[k] = np.concatenate(v, axis=1).astype(np.int32 if k == "mapping_reason" else np.float32)
+    noisy_fraction = None
+    if "uncertainty" in maps and "uncertainty" in channels:  # noise: a too uncertain roughness is not confident
+        from .uncertainty import NOISY_ROUGHNESS_FRACTION, noisy_roughness
+
+        noisy = noisy_roughness(maps["uncertainty"], channels["uncertainty"], maps["roughness"])
+        maps["mapping_reason"][0] |= np.where(noisy, np.int32(MappingReason.NOISY), np.int32(0))
+        maps["mapping_mask"][0][noisy] = 0.0
+        noisy_fraction = NOISY_ROUGHNESS_FRACTION
     albedo_ch = None
     if "specular_albedo" in maps:
         n_ch = maps["specular_albedo"].shape[0]
@@ -664,7 +672,8 @@ def add_model_maps(
             "table_source": table.source, "table_file": table.path,
             "lights_file": None if lights is None or leds is None else str(lights),
             "table_accuracy": table.accuracy, "refinement": "off", "confident_pixels": int(conf.sum()),
-            "object_pixels": int(obj.sum()), "flags": counts, "parameters": stats, "note": note}
+            "object_pixels": int(obj.sum()), "flags": counts, "parameters": stats, "note": note,
+            "noisy_roughness_fraction": noisy_fraction}
 
 
 def _rescale_band(maps: dict, key: str, n_par: int, model: str, table, view: torch.Tensor, sl: slice) -> None:

@@ -44,10 +44,12 @@ from roughtorch.statistics import branchless_onb, cross, luminance
 from roughtorch.uncertainty import (
     UNCERTAINTY_CHANNELS,
     StandardErrors,
-    _jvp_rows,
-    _variance,
+    autodiff_jacobian,
     full_gradients,
+    gradient_variance,
     image_variance,
+    isotropic_gradients,
+    limited_gradients,
     merged_variance,
     monte_carlo_spread,
     output_names,
@@ -144,7 +146,7 @@ def test_unknowns_covariance_exact_dense():
             assert torch.allclose(got[b, :, :, n], want, rtol=1e-12, atol=1e-12 * float(want.abs().max()))
     # the fast path of standard_errors (h = A+^T g) equals g^T Cov g
     G = torch.randn(2, 3, 9, 5, generator=g, dtype=torch.float64)
-    fast = _variance(G, op, V, c)
+    fast = gradient_variance(G, op, V, c)
     dense = torch.einsum("bjkn,bkln,bjln->bjn", G, got, G)
     assert torch.allclose(fast, dense, rtol=1e-12, atol=0)
 
@@ -173,23 +175,55 @@ def _lobe_unknowns(view_angle_deg: float, n: int = 40) -> tuple[torch.Tensor, tu
 @pytest.mark.parametrize("view_angle", [0.0, 35.0])
 def test_closed_form_gradients_match_autodiff(view_angle):
     x, v = _lobe_unknowns(view_angle)
-    g = full_gradients(x, v)
+    G, val = full_gradients(x, v)
 
     def fn(xx):
         st = full_statistics(xx, v)
         return torch.stack([st["sigma_u"] ** 2, st["variance_minor"], *st["specular_normal"], *st["tangent"]], 1)
 
-    J = _jvp_rows(fn, x)
+    J = autodiff_jacobian(fn, x)
     st = full_statistics(x, v)
     scale = J.abs().amax()
-    assert torch.allclose(g["lam1"][:, 0], J[:, 0], atol=1e-9 * scale)
-    assert torch.allclose(g["lam2"][:, 0], J[:, 1], atol=1e-9 * scale)
+    assert torch.allclose(G[:, 0], J[:, 0], atol=1e-9 * scale)
+    assert torch.allclose(G[:, 1], J[:, 1], atol=1e-9 * scale)
     for i, t in enumerate(branchless_onb(st["specular_normal"])):
         want = sum(J[:, 2 + k] * t[k][:, None] for k in range(3))
-        assert torch.allclose(g["normal"][:, i], want, atol=1e-9 * scale)
+        assert torch.allclose(G[:, 3 + i], want, atol=1e-9 * scale)
     m = cross(st["specular_normal"], st["tangent"])  # rotation of the tangent about the normal
     want = sum(J[:, 5 + k] * m[k][:, None] for k in range(3))
-    assert torch.allclose(g["tangent"][:, 0] / g["split"][:, None], want, atol=1e-9 * scale)
+    assert torch.allclose(G[:, 2] / val["split"][:, None], want, atol=1e-9 * scale)
+    # the off-diagonal row: rotation of the w-space axis about r times lam1 - lam2
+    Ja = autodiff_jacobian(lambda xx: torch.stack(full_statistics(xx, v)["axis"], 1), x)
+    u2 = cross(st["reflection"], st["axis"])
+    want = sum(Ja[:, k] * u2[k][:, None] for k in range(3)) * (st["sigma_u"] ** 2 - st["variance_minor"])[:, None]
+    assert torch.allclose(G[:, 5], want, atol=1e-8 * scale)
+
+
+@pytest.mark.parametrize("method, option", [("isotropic", None), ("isotropic", (0.0, 1.0, 0.0)),
+                                            ("isotropic", (0.6, 0.0, 0.8)), ("limited", True),
+                                            ("limited", False)])
+@pytest.mark.parametrize("view_angle", [0.0, 35.0])
+def test_single_variance_gradients_match_autodiff(method, option, view_angle):
+    """isotropic (no axis, the paper's y axis, an oblique axis) and limited (with / without M1_z) closed forms
+    against forward-mode autodiff of the estimator's statistics, float64: 1e-9 relative (measured ~1e-15)."""
+    from roughtorch.estimator import isotropic_statistics, limited_statistics
+
+    x, v = _lobe_unknowns(view_angle)
+    if method == "isotropic":
+        axis = None if option is None else torch.tensor(option, dtype=torch.float64)
+        G, val = isotropic_gradients(x, v, axis)
+        stats = lambda xx: isotropic_statistics(xx, v, axis)
+    else:
+        G, val = limited_gradients(x, v, option)
+        stats = lambda xx: limited_statistics(xx, v, has_mz=option)
+    J = autodiff_jacobian(lambda xx: torch.stack([stats(xx)["variance_minor"] if method == "isotropic"
+                                                  else stats(xx)["sigma_u"] ** 2, *stats(xx)["specular_normal"]], 1), x)
+    st = stats(x)
+    assert torch.allclose(val["var"], st["sigma_u"] ** 2, rtol=1e-12)
+    scale = J.abs().amax()
+    assert torch.allclose(G[:, 0], J[:, 0], atol=1e-9 * scale)
+    for i, t in enumerate(branchless_onb(st["specular_normal"])):
+        assert torch.allclose(G[:, 1 + i], sum(J[:, 1 + k] * t[k][:, None] for k in range(3)), atol=1e-9 * scale)
 
 
 def _sphere(patterns, alpha=(0.25, 0.15), size=8, emitter=None, view_angle=0.0, tangent=20.0):
@@ -220,7 +254,7 @@ def test_standard_errors_match_finite_differences(patterns, method, tangent):
     g = torch.Generator().manual_seed(2)
     VS = 1e-4 * (0.5 + torch.rand(S.shape, generator=g, dtype=torch.float64))
     VD = 1e-4 * (0.5 + torch.rand(D.shape, generator=g, dtype=torch.float64))
-    se = standard_errors(est, S, D, view, VS, VD)
+    se = standard_errors(est, S, D, view, VS, VD, rice=False)  # the plain first order
     assert tuple(se) == output_names(method, est.diffuse_solver is not None)  # LIMITED_7: no diffuse normal
     base = est(S, D, view, mask)
     ns0, nd0 = base["specular_normal"][0], base["diffuse_normal"][0]
@@ -297,10 +331,11 @@ def monte_carlo(patterns, alpha, gain, *, seeds=64, size=16, emitter=None, read_
 
 
 @pytest.mark.parametrize("alpha, gain", [((0.1, 0.1), 2e6), ((0.2, 0.2), 2e5), ((0.4, 0.4), 2e5),
-                                         ((0.3, 0.1), 2e5)])
+                                         ((0.3, 0.1), 2e5), ((0.3, 0.3), 2.5e4)])
 def test_monte_carlo_continuous_sh9(alpha, gain):
+    """SNR ~1000, ~300 and ~100 (the last needs the split's Rice correction: first order gives ~1.13)."""
     ratios, n, snr = monte_carlo(SH_9, alpha, gain, tangent=30.0)
-    assert n >= 30 and 250 <= snr <= 1500
+    assert n >= 30 and 90 <= snr <= 1500
     for k, r in ratios.items():
         assert 0.85 <= r <= 1.15, (k, r, ratios)
 
@@ -332,6 +367,7 @@ def test_cli_writes_uncertainty(tmp_path, capsys):
     med = rep["uncertainty"]["median_standard_errors"]
     assert rep["uncertainty"]["written"] and set(med) == set(UNCERTAINTY_CHANNELS)
     assert 0 < med["sigma_u"] < 0.05 and 0 < med["specular_normal_deg"] < 5
+    assert (tmp_path / "out" / "previews" / "uncertainty.png").is_file()
     # without a noise block: no uncertainty.exr, and the report says why
     cap = json.loads((tmp_path / "cap" / "capture.json").read_text())
     del cap["noise"]
@@ -346,6 +382,29 @@ def test_cli_writes_uncertainty(tmp_path, capsys):
     (tmp_path / "cap" / "capture.json").write_text(json.dumps(cap))
     assert main(["fit", str(tmp_path / "cap"), "--out", str(tmp_path / "out3"), "--quiet"]) == 2
     assert "noise.shot" in capsys.readouterr().err and not (tmp_path / "out3").exists()
+
+
+def test_mapping_confidence_considers_noise(tmp_path):
+    """``fit --model``: a pixel whose roughness standard error exceeds NOISY_ROUGHNESS_FRACTION of its roughness
+    carries the NOISY flag and is not confident; the report states the fraction."""
+    from roughtorch.cli import main
+    from roughtorch.mapping import MappingReason
+    from roughtorch.uncertainty import NOISY_ROUGHNESS_FRACTION
+
+    assert main(["simulate", "--size", "12", "--alpha", "0.3", "--noise", "3000,300000,5,16",
+                 "--out", str(tmp_path / "cap")]) == 0
+    assert main(["fit", str(tmp_path / "cap"), "--out", str(tmp_path / "out"), "--quiet", "--model", "ward"]) == 0
+    out = tmp_path / "out"
+    se = read_exr(out / "uncertainty.exr", channels=["sigma_u", "sigma_v"]).data
+    rough = read_exr(out / "roughness.exr", channels=["sigma_u", "sigma_v"]).data
+    reason = read_exr(out / "mapping_mask.exr").data[0]
+    noisy = ((se > NOISY_ROUGHNESS_FRACTION * rough).any(0)) & (read_exr(out / "mask.exr").data[0] > 0.5)
+    assert noisy.sum() >= 10  # this capture is noisy enough to flag most pixels
+    assert (reason[noisy] == 0).all()
+    rep = json.loads((out / "report.json").read_text())["mapping"]
+    assert rep["noisy_roughness_fraction"] == NOISY_ROUGHNESS_FRACTION
+    key = next(k for k in rep["flags"] if "standard error" in k)
+    assert rep["flags"][key] == int(noisy.sum()) and int(MappingReason.NOISY) == 32
 
 
 def test_response_variances_dark_and_support(tmp_path):
@@ -390,28 +449,111 @@ def test_response_variances_dark_and_support(tmp_path):
                            None, t(rv.common_diffuse))
     assert (more["diffuse_albedo"] > base["diffuse_albedo"]).any()
     assert (more["diffuse_albedo"] >= base["diffuse_albedo"] * (1 - 1e-9)).all()
-    # not propagated: a polarizer series, a capture without a model
+    # a polarizer series is propagated through its fit (series_variances; checked by Monte Carlo below)
     write_capture(tmp_path / "series", SH_9, size=4, polarization="series", extra={"noise": {"shot": s, "read": r}})
-    assert "series" in uncertainty_support(load_capture(tmp_path / "series"))
+    cap = load_capture(tmp_path / "series")
+    assert uncertainty_support(cap) is None
+    for method in ("lstsq", "max_min"):
+        resp = load_responses(cap, series=method)
+        rv = response_variances(cap, resp, method)
+        assert resp.series_angle.shape == resp.specular.shape
+        assert np.isfinite(rv.specular).all() and (rv.diffuse > 0).all() and (rv.specular > 0).all()
+    # not propagated: a capture without a model
     write_capture(tmp_path / "plain", SH_9, size=4)
     assert "no noise model" in uncertainty_support(load_capture(tmp_path / "plain"))
 
 
 @pytest.mark.slow
-def test_onnx_export_matches_eager(tmp_path):
-    """The full method's standard errors export to ONNX (dynamic H, W) and onnxruntime matches eager (float32)."""
+@pytest.mark.parametrize("patterns, method", [(SH_9, "full"), (PAPER_ISOTROPIC_7, "isotropic"),
+                                              (LIMITED_7, "limited")])
+def test_onnx_export_matches_eager(tmp_path, patterns, method):
+    """Every method's standard errors export to ONNX (dynamic H, W) and onnxruntime matches eager (float32):
+    1e-3 relative + 1e-6 absolute (float32 kernels of the two runtimes differ by a few ulp per op; the
+    chain has ~200 ops, measured max ~1e-5 relative)."""
     pytest.importorskip("onnx")
     pytest.importorskip("onnxscript")
     ort = pytest.importorskip("onnxruntime")
-    from roughtorch.uncertainty import StandardErrorsGraph, export_standard_errors
+    from roughtorch.uncertainty import (
+        SpecularErrorsGraph,
+        StandardErrorsGraph,
+        export_standard_errors,
+    )
 
-    path = export_standard_errors(tmp_path / "se.onnx", SH_9)
-    S, D, view, _ = (t.float() for t in _sphere(SH_9, size=7))
+    path = export_standard_errors(tmp_path / "se.onnx", patterns, method)
+    S, D, view, _ = (t.float() for t in _sphere(patterns, size=7, view_angle=20.0))
     VS, VD, _ = pair_variances(image_variance(S + D / 2, 1e-5, 1e-4), image_variance(D / 2, 1e-5, 1e-4))
+    est = Estimator(patterns, method)
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    feed = {"specular": S.numpy(), "diffuse": D.numpy(), "view": view.expand(1, 3, 7, 7).contiguous().numpy(),
-            "var_specular": VS.numpy(), "var_diffuse": VD.numpy()}
+    v = view.expand(1, 3, 7, 7).contiguous().numpy()
+    if est.diffuse_solver is not None:
+        feed = {"specular": S.numpy(), "diffuse": D.numpy(), "view": v, "var_specular": VS.numpy(),
+                "var_diffuse": VD.numpy()}
+        want = StandardErrorsGraph(est)(S, D, view, VS, VD).numpy()
+    else:
+        feed = {"specular": S.numpy(), "view": v, "var_specular": VS.numpy()}
+        want = SpecularErrorsGraph(est)(S, view, VS).numpy()
     got = sess.run(None, feed)[0]
-    want = StandardErrorsGraph(Estimator(SH_9))(S, D, view, VS, VD).numpy()
-    assert got.shape == (1, len(UNCERTAINTY_CHANNELS), 7, 7)
-    assert np.allclose(got, want, rtol=1e-3, atol=1e-6)
+    assert got.shape == (1, len(output_names(method, est.diffuse_solver is not None)), 7, 7)
+    assert np.isfinite(got).all()
+    assert np.allclose(got, want, rtol=1e-3, atol=1e-6), float(np.abs(got - want).max())
+
+
+def test_rice_factors_exact_and_monte_carlo():
+    """The split's Rice factors: against the exact Bessel forms (torch.special; 1e-4: the table's linear
+    interpolation, measured ~1e-5) and 400k Gaussian draws (sampling error of a variance ~0.2 %: 1 %
+    tolerance); the limits 2 - pi / 2 at 0 and 1 at large x."""
+    from roughtorch.uncertainty.split import rice_factors
+
+    x = torch.linspace(0.0, 8.0, 161, dtype=torch.float64)
+    z = x * x / 4
+    i0, i1 = torch.special.i0e(z), torch.special.i1e(z)
+    mu = math.sqrt(math.pi / 2) * ((1 + 2 * z) * i0 + 2 * z * i1)
+    rho, kappa = rice_factors(x)
+    assert torch.allclose(rho, 2 + x * x - mu * mu, atol=1e-4)
+    assert torch.allclose(kappa, math.sqrt(math.pi / 8) * x * (i0 + i1), atol=1e-4)
+    assert float(rho[0]) == pytest.approx(2 - math.pi / 2, abs=1e-6)
+    assert float(rice_factors(torch.tensor(100.0))[0]) == pytest.approx(1.0, abs=1e-4)
+    edge = torch.stack(rice_factors(torch.tensor([float("nan"), float("inf"), -1.0])))
+    assert torch.isfinite(edge).all() and (edge >= 0).all() and (edge <= 1).all()
+    g = torch.Generator().manual_seed(3)
+    for xv in (0.0, 1.0, 3.0, 10.0):
+        e = torch.randn(2, 400_000, generator=g, dtype=torch.float64)
+        d = torch.hypot(xv + e[0], e[1])
+        r, k = rice_factors(torch.tensor(xv, dtype=torch.float64))
+        assert float(d.var()) == pytest.approx(float(r), rel=0.01)
+        assert float(((xv + e[0]) / d).mean()) == pytest.approx(float(k), abs=0.01)  # Stein: E cos(phi)
+
+
+@pytest.mark.parametrize("angles, method", [((0.0, 45.0, 90.0, 135.0), "lstsq"), ((0.0, 60.0, 120.0), "lstsq"),
+                                            ((10.0, 40.0, 95.0, 150.0, 170.0), "lstsq"),
+                                            ((0.0, 45.0, 90.0, 135.0), "max_min"),
+                                            ((10.0, 40.0, 95.0, 150.0, 170.0), "max_min")])
+def test_series_variances_monte_carlo(angles, method):
+    """Var(S), Var(D), Cov(S, D) of a polarizer-series separation against 20k noisy series per pixel (8 pixels
+    of random amplitude and angle, shot + read noise at SNR ~150): 6 % (sampling error of a variance ~1 %,
+    first-order error ~1 % at this SNR).  ``max_min`` with the angle within 0.1 rad of the first polarizer
+    angle: where two images tie for the brightest or darkest (e.g. 3 equally spaced angles) max/min are order
+    statistics, not first order (series_variances' docstring)."""
+    from roughtorch.separation import PolarizerSeriesFit, separate_max_min
+    from roughtorch.uncertainty import series_variances
+
+    g = torch.Generator().manual_seed(5)
+    n, draws, shot, read = 8, 20000, 2e-5, 1e-3
+    S = 0.3 + 0.5 * torch.rand(n, generator=g, dtype=torch.float64)
+    D = 0.2 + 0.6 * torch.rand(n, generator=g, dtype=torch.float64)
+    th = torch.deg2rad(torch.tensor(angles, dtype=torch.float64))
+    phi = (torch.rand(n, generator=g, dtype=torch.float64) - 0.5) * (0.2 if method == "max_min" else 3.0)
+    phi = phi + (th[0] if method == "max_min" else 0.0)
+    x = (S + D) / 2 + S / 2 * torch.cos(2 * (th[:, None] - phi[None]))  # (K, n)
+    noisy = x + torch.randn(draws, *x.shape, generator=g, dtype=torch.float64) * torch.sqrt(shot * x + read**2)
+    if method == "lstsq":
+        out = PolarizerSeriesFit(angles)(noisy)
+        Sn, Dn = out["specular"], out["diffuse"]
+    else:
+        Sn, Dn = separate_max_min(noisy)
+    var_of = lambda k, xk: shot * np.maximum(xk, 0) + read**2
+    vs, vd, csd = series_variances(angles, S.numpy(), D.numpy(), phi.numpy(), var_of, method)
+    cov = ((Sn - Sn.mean(0)) * (Dn - Dn.mean(0))).mean(0).numpy()
+    assert np.allclose(vs, Sn.var(0).numpy(), rtol=0.06)
+    assert np.allclose(vd, Dn.var(0).numpy(), rtol=0.06)
+    assert np.allclose(csd, cov, rtol=0.06, atol=0.06 * np.sqrt(vs * vd))
