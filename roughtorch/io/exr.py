@@ -41,6 +41,7 @@ from .common import (
     one_line,
     read_bytes,
     select_channels,
+    zeros,
 )
 
 __all__ = ["EXR_EXTENSIONS", "read_exr", "write_exr", "set_exr_threads"]
@@ -133,11 +134,11 @@ def _on_display_window(arrays: list[np.ndarray], data_win, display_win, name: st
     wx0, wy0, wx1, wy1 = display_win
     hh, ww = wy1 - wy0 + 1, wx1 - wx0 + 1
     if data_win == display_win:  # the common case: one converting copy per channel
-        data = np.empty((len(arrays), hh, ww), dtype=np.float32)
+        data = zeros((len(arrays), hh, ww), np.float32)  # huge pages: no per-page faults (io.memory)
         for i, a in enumerate(arrays):
             data[i] = a
         return data, np.ones((hh, ww), dtype=bool)
-    data = np.zeros((len(arrays), hh, ww), dtype=np.float32)
+    data = zeros((len(arrays), hh, ww), np.float32)
     valid = np.zeros((hh, ww), dtype=bool)
     # Intersection of data and display windows, in display-window pixel coordinates.
     x0, x1 = max(dx0, wx0), min(dx1, wx1)

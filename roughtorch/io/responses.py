@@ -45,6 +45,7 @@ from .capture import Capture, Condition, ImageEntry
 from .common import Image
 from .images import read_image
 from .mask import read_mask
+from .memory import zeros
 
 __all__ = ["Responses", "load_responses", "SERIES_METHODS"]
 
@@ -284,8 +285,8 @@ class _Tally:
 
 def _zeros(P: int, C: int, H: int, W: int, with_diffuse: bool) -> tuple[np.ndarray, np.ndarray | None]:
     """Zeroed float32 ``(P, C, H, W)`` specular (and diffuse) responses."""
-    s = np.zeros((P, C, H, W), np.float32)
-    d = np.zeros((P, C, H, W), np.float32) if with_diffuse else None
+    s = zeros((P, C, H, W), np.float32)  # huge pages: filling them costs no per-page faults (io.memory)
+    d = zeros((P, C, H, W), np.float32) if with_diffuse else None
     return s, d
 
 
@@ -304,7 +305,7 @@ def _pattern_responses(capture: Capture, patterns: PatternSet, reader: _Reader, 
             merged.append(x)
         if specular is None:
             specular, diffuse = _zeros(P, merged[0].shape[0], H, W, cond.mode != "none")
-            angle = np.zeros_like(specular) if has_series else None
+            angle = zeros(specular.shape, np.float32) if has_series else None
         _separate(cond, merged, series, residual, specular[p], None if diffuse is None else diffuse[p],
                   None if angle is None else angle[p])
         del merged
@@ -323,7 +324,7 @@ def _olat_responses(capture: Capture, patterns: PatternSet, reader: _Reader, tal
             x, bad = reader.merged(g.entries)
             tally.add(x, bad)
             if g.key not in acc:
-                acc[g.key] = np.zeros((P,) + x.shape, np.float32)
+                acc[g.key] = zeros((P,) + x.shape, np.float32)
             a = acc[g.key]
             for q in range(P):  # a += drive[:, i] x, one pattern at a time (no (P, C, H, W) temporary)
                 a[q] += drive[q, cond.light] * x

@@ -160,8 +160,9 @@ def test_format_modules_import_only_common(name):
     assert _io_deps(name) == {"common"}
 
 
-def test_common_imports_only_the_atomic_writer():
-    assert _io_deps("common") == {"atomic"}
+def test_common_imports_only_the_atomic_writer_and_the_allocator():
+    assert _io_deps("common") == {"atomic", "memory"}
+    assert _io_deps("memory") == set() and _io_deps("atomic") == set()
 
 
 def test_raw_builds_on_rawfile_and_dispatcher_imports_codecs_at_top():
