@@ -11,7 +11,7 @@ from roughtorch.io.memory import HUGE_PAGE_MIN_BYTES, huge_pages_available, zero
 def _backing(a: np.ndarray):
     while isinstance(a, np.ndarray) and a.base is not None:
         a = a.base
-    return a
+    return a.obj if isinstance(a, memoryview) else a
 
 
 def test_small_arrays_are_plain_numpy():
