@@ -385,6 +385,7 @@ def fit_capture(
     series: str = "lstsq",
     quiet: bool = True,
     spill: str | Path | None = None,
+    compile: bool = False,
 ) -> FitResult:
     """Fit a capture (no output files written): manifest -> responses -> tiled estimator -> maps + report.
 
@@ -398,6 +399,8 @@ def fit_capture(
         spill: an existing folder: keep the full-size maps there (:class:`~roughtorch.io.spill.SpilledMaps`,
             written band by band) instead of in memory; ``result.maps[key]`` then reads a copy back.  A
             spilled fit keeps the spec's maps only (not ``lobe_axis``, which only the mapping reads).
+        compile: on the CPU, run the estimator's pixel blocks through ``torch.compile``
+            (:meth:`~roughtorch.estimator.Estimator.compile_blocks`; estimators without it run eagerly).
 
     Raises:
         RoughtorchError (CaptureError, ImageReadError, PatternSetError): bad input, one line naming file and field.
@@ -420,6 +423,8 @@ def fit_capture(
         raise CaptureError("the albedo reference patch needs a diffuse albedo, which an unpolarized capture does "
                            "not separate", file=str(cap.path), field="reference")
     estimator = build_estimator(cap, chosen).to(dev)
+    if compile and dev.type == "cpu" and hasattr(estimator, "compile_blocks"):
+        estimator.compile_blocks()
     if cap.reference is not None and diffuse_support(estimator, True) is not None:
         raise CaptureError(f"the albedo reference patch needs a diffuse albedo, which this capture does not "
                            f"determine: {diffuse_support(estimator, True)}", file=str(cap.path), field="reference")
@@ -814,6 +819,7 @@ def fit(
     previews: bool = True,
     postprocess: Callable[[FitResult], None] | None = None,
     spill: bool | str = "auto",
+    compile: bool = False,
 ) -> FitResult:
     """``roughtorch fit``: fit a capture folder and write the spec's outputs into ``out`` atomically.
 
@@ -858,7 +864,8 @@ def fit(
     use_spill = postprocess is None and (spill is True or (spill == "auto" and cap.height * cap.width >= SPILL_PIXELS))
     with tempfile.TemporaryDirectory(prefix=".roughtorch-maps-", dir=_spill_parent(dst)) if use_spill \
             else _no_folder() as folder:
-        res = fit_capture(cap, method=method, device=device, tile=tile, series=series, quiet=quiet, spill=folder)
+        res = fit_capture(cap, method=method, device=device, tile=tile, series=series, quiet=quiet, spill=folder,
+                          compile=compile)
         if postprocess is not None:
             postprocess(res)
         else:

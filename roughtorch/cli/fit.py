@@ -43,6 +43,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--polarizer-fit", choices=SERIES_METHODS, default="lstsq", dest="series",
                    help="polarizer-angle series: lstsq sinusoid fit (default) or max_min (the paper's)")
     p.add_argument("--no-previews", action="store_true", help="do not write previews/*.png")
+    p.add_argument("--compile", action="store_true",
+                   help="CPU: run the estimator's pixel blocks through torch.compile (Estimator.compile_blocks: "
+                        "fused kernels, several times less CPU per pixel; the first run compiles for 15-60 s, "
+                        "cached on disk); worth it for large captures")
     p.add_argument("--threads", type=int, default=None, metavar="N",
                    help="cores to use for decoding, the estimator and encoding (default: all this process may use)")
     p.add_argument("--model", choices=("ward", "beckmann", "ggx", "blinn_phong", "ashikhmin_shirley"),
@@ -92,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
     post = _add_model_maps(args) if getattr(args, "model", None) else None
     res = fit(args.capture, args.out, method=args.method, device=args.device, quiet=args.quiet,
               overwrite=args.overwrite, tile=args.tile, series=args.series, previews=not args.no_previews,
-              postprocess=post)
+              postprocess=post, compile=getattr(args, "compile", False))
     if not args.quiet:
         r = res.report
         print(f"roughtorch fit: method {res.method}; {r['valid_pixels']} of {r['object_pixels']} object pixels valid "

@@ -304,3 +304,22 @@ def test_reason_counts_priority():
     assert primary == {T[R.INVALID_INPUT]: 1, T[R.NO_SIGNAL]: 1, T[R.NONPOSITIVE_M0]: 1, T[R.UNRESOLVED_VARIANCE]: 1}
     assert every == {T[R.NO_SIGNAL]: 2, T[R.NONPOSITIVE_M0]: 2, T[R.ILL_CONDITIONED]: 1, T[R.NO_DIFFUSE]: 2,
                      T[R.UNRESOLVED_VARIANCE]: 2, T[R.INVALID_INPUT]: 1}
+
+
+def test_fit_compile_flag_compiles_the_estimator_blocks(tmp_path, monkeypatch):
+    """``fit --compile`` turns on Estimator.compile_blocks (CPU); the maps are the same files (this capture's
+    blocks are shorter than Estimator.block_pixels, so they run eagerly: the plumbing is what is checked;
+    tests/test_fast_path.py checks compiled blocks against eager ones)."""
+    from roughtorch.estimator import Estimator
+
+    calls = []
+    real = Estimator.compile_blocks
+    monkeypatch.setattr(Estimator, "compile_blocks", lambda self, *a, **k: calls.append(self) or real(self, *a, **k))
+    write_capture(tmp_path / "cap", SH_9, size=12)
+    assert main(["fit", str(tmp_path / "cap"), "--out", str(tmp_path / "a"), "--quiet"]) == 0
+    assert not calls
+    assert main(["fit", str(tmp_path / "cap"), "--out", str(tmp_path / "b"), "--quiet", "--compile"]) == 0
+    assert len(calls) == 1
+    for stem, names in MAP_CHANNELS.items():
+        a, b = (read_exr(tmp_path / d / f"{stem}.exr", channels=names).data for d in "ab")
+        np.testing.assert_array_equal(a, b, err_msg=stem)
