@@ -54,7 +54,7 @@ from .statistics import REC709_LUMINANCE
 __all__ = [
     "TABLE_NODES",
     "ConeDiffuse",
-    "cone_moment_table",
+    "cone_basis_table",
     "cone_moments_numpy",
     "fit_cone_diffuse",
     "linear_operator",
@@ -109,15 +109,26 @@ def cone_moments_numpy(theta: np.ndarray, half_angle: float, nodes: int = _GL) -
 
 @lru_cache(maxsize=16)
 def _table_cached(half_angle: float, nodes: int) -> np.ndarray:
-    th = np.linspace(0.0, math.pi, nodes)
-    t = cone_moments_numpy(th, half_angle)
+    c = np.linspace(-1.0, 1.0, nodes)
+    # the reduced functions are smooth through the poles; their end values are taken 1e-6 inside (s^2 = 2e-6:
+    # the difference m2_11 - m2_22 keeps ~1e-10 relative, and the offset moves a value by ~1e-6 f')
+    th = np.arccos(np.clip(c, -1.0 + 1e-6, 1.0 - 1e-6))
+    m = cone_moments_numpy(th, half_angle)
+    s = np.sin(th)
+    red = np.stack([m[:, 0], m[:, 1] / s, m[:, 2], m[:, 4], (m[:, 3] - m[:, 4]) / (s * s), m[:, 5], m[:, 6] / s])
+    t = np.concatenate([red[:, :-1], np.diff(red, axis=1)], 0)  # (14, nodes - 1): value at a cell's start, step
     t.setflags(write=False)
     return t
 
 
-def cone_moment_table(half_angle: float, nodes: int = TABLE_NODES) -> Tensor:
-    """The table ``(nodes, 7)`` float64 of :func:`cone_moments_numpy` on ``theta = linspace(0, pi, nodes)``
-    (built once per cone angle and process)."""
+def cone_basis_table(half_angle: float, nodes: int = TABLE_NODES) -> Tensor:
+    """The reduced clipped-cosine moments on ``c = cos(theta) = linspace(-1, 1, nodes)``, ``(14, nodes - 1)``
+    float64: rows 0-6 the values at each cell's lower node, rows 7-13 the step to its upper node.
+
+    The seven functions of ``c`` (module docstring, *Table*): ``m0``, ``m1_1 / s``, ``m1_3``, ``m2_22``,
+    ``(m2_11 - m2_22) / s^2``, ``m2_33``, ``m2_13 / s`` with ``s = sin(theta)``; built once per cone angle
+    and process (about 0.3 s).  ``half_angle`` in radians, ``(0, pi]``.
+    """
     if not (0.0 < half_angle <= math.pi):
         raise ShapeError(f"cone half-angle: expected radians in (0, pi], got {half_angle!r}")
     return torch.from_numpy(_table_cached(float(half_angle), int(nodes)).copy())
@@ -155,17 +166,17 @@ def linear_operator(patterns: PatternSet, axis: Tensor, half_angle: float, n_pol
     return torch.einsum("qp,qi,q->pi", E, w, dw) / math.pi
 
 
-def _interp(table: Tensor, theta: Tensor) -> Tensor:
-    """Linear interpolation of ``table (T, 7)`` at ``theta (...)`` in ``[0, pi]`` -> ``(7, ...)``."""
-    T = int(table.shape[0])  # static table size (an int, not a traced shape)
-    u = (theta * ((T - 1) / math.pi)).clamp(0.0, float(T - 1))  # float bounds: the exporter's clamp takes one kind
-    i0 = torch.floor(u).clamp(max=float(T - 2))  # the last cell includes its end (float32-safe)
+def _lookup(table: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
+    """The reduced moments ``(7, ...)`` at ``c (...)`` in ``[-1, 1]`` (linear interpolation of
+    :func:`cone_basis_table`) and their derivatives ``d/dc`` (the cell's slope), one gather."""
+    T = int(table.shape[1]) + 1  # static table size (an int, not a traced shape)
+    k = (T - 1) / 2.0
+    u = ((c + 1.0) * k).clamp(0.0, float(T - 1))  # float bounds: the exporter's clamp takes one kind
+    i0 = torch.floor(u).clamp(max=float(T - 2))  # the last cell includes its end
     f = u - i0
-    i0 = i0.to(torch.long)
-    flat = i0.reshape(-1)
-    lo = table.index_select(0, flat).T.reshape((7,) + theta.shape)
-    hi = table.index_select(0, flat + 1).T.reshape((7,) + theta.shape)
-    return lo + (hi - lo) * f
+    g = table.index_select(1, i0.to(torch.long).reshape(-1)).reshape((14,) + c.shape)
+    lo, d = g[:7], g[7:]
+    return lo + d * f, d * k
 
 
 def pattern_coefficients(patterns: PatternSet, frame: Tensor) -> Tensor:
@@ -182,41 +193,144 @@ def pattern_coefficients(patterns: PatternSet, frame: Tensor) -> Tensor:
                         A[:, 0, 2], A[:, 1, 2]], 1)
 
 
-def _basis(n: Tensor, table: Tensor, frame: Tensor) -> Tensor:
-    """The ten basis functions ``(B, 10, N)`` of :func:`pattern_coefficients` at unit normals ``n (B, 3, N)``.
+def _basis(loc: Tensor, table: Tensor, tangents: tuple[Tensor, ...] = ()) -> tuple[Tensor, ...]:
+    """The ten basis functions ``(B, 10, N)`` of :func:`pattern_coefficients` at unit normals ``loc (B, 3, N)``
+    in the cone frame, and their directional derivatives along each of ``tangents`` (``(B, 3, N)``, cone frame).
 
-    ``cos(phi), sin(phi)`` fall back to ``(1, 0)`` on the axis, where every term they multiply vanishes
-    (``m1_1``, ``m2_11 - m2_22`` and ``m2_13`` are 0 at ``theta = 0`` and ``pi``), so the model is continuous.
+    With ``n = (u1, u2, c)`` the moments are ``m1 = (g u1, g u2, m1_3)``, ``m2 = alpha I + beta a a^T +
+    delta n_t n_t^T + gamma (a n_t^T + n_t a^T)`` (``n_t = (u1, u2, 0)``), so the basis is polynomial in
+    ``u1, u2`` times the reduced moments of ``c`` (:func:`cone_basis_table`): no angles, no division, and
+    continuous through the axis.
     """
-    loc = torch.einsum("ki,bin->bkn", frame, n)
     u1, u2, c = loc.unbind(1)
-    s = torch.sqrt(u1 * u1 + u2 * u2)
-    den = 1.0 + c  # theta = 2 atan(s / (1 + c)): accurate near the axis, and exports (atan2 is decomposed in ONNX)
-    ratio = s / torch.where(den > 1e-30, den, 1.0)
-    # onnxruntime's CPU Atan has a float32 kernel only: float64 input goes through float32 (1e-7 rad)
-    at = torch.atan(ratio.to(torch.float32)).to(ratio.dtype) if ratio.dtype == torch.float64 else torch.atan(ratio)
-    theta = torch.where(den > 1e-30, 2.0 * at, math.pi)
-    ok = s > 1e-12
-    inv = torch.where(ok, 1.0 / torch.where(ok, s, 1.0), 0.0)
-    cp = torch.where(ok, u1 * inv, 1.0)
-    sp = u2 * inv
-    m0, m11, m13, m211, m222, m233, m213 = _interp(table, theta).unbind(0)
-    cc, ss, cs = cp * cp, sp * sp, cp * sp
-    return torch.stack([m0, m11 * cp, m11 * sp, m13, m211 * cc + m222 * ss, m211 * ss + m222 * cc,
-                        2.0 * (m211 - m222) * cs, m233, 2.0 * m213 * cp, 2.0 * m213 * sp], 1)
+    (m0, g, m13, al, de, m33, ga), (dm0, dg, dm13, dal, dde, dm33, dga) = _lookup(table, c)
+    d11, d22, d12 = de * u1 * u1, de * u2 * u2, de * u1 * u2
+    out = [torch.stack([m0, g * u1, g * u2, m13, al + d11, al + d22, 2.0 * d12, m33, 2.0 * ga * u1,
+                        2.0 * ga * u2], 1)]
+    for t in tangents:
+        t1, t2, tc = t.unbind(1)
+        e1, e2 = 2.0 * de * (u1 * t1), 2.0 * de * (u2 * t2)
+        gc, dec, gac = dg * tc, dde * tc, dga * tc
+        alc = dal * tc
+        out.append(torch.stack([
+            dm0 * tc, g * t1 + gc * u1, g * t2 + gc * u2, dm13 * tc,
+            alc + dec * u1 * u1 + e1, alc + dec * u2 * u2 + e2,
+            2.0 * (dec * u1 * u2 + de * (u2 * t1 + u1 * t2)), dm33 * tc,
+            2.0 * (ga * t1 + gac * u1), 2.0 * (ga * t2 + gac * u2)], 1))
+    return tuple(out)
 
 
 def _model(n: Tensor, table: Tensor, frame: Tensor, K: Tensor) -> Tensor:
-    """Unit-albedo responses ``F (B, P, N)`` of unit normals ``n (B, 3, N)`` (``K (P, 10)``, same dtype)."""
-    return torch.einsum("pk,bkn->bpn", K, _basis(n, table, frame))
+    """Unit-albedo responses ``F (B, P, N)`` of unit normals ``n (B, 3, N)`` (stage frame; ``K (P, 10)``)."""
+    loc = torch.einsum("ki,bin->bkn", frame, n)
+    return torch.matmul(K, _basis(loc, table)[0])
 
 
-def _project(F: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
-    """Albedo ``rho = F.y / F.F`` ``(B, N)`` and the residual ``y - rho F`` ``(B, P, N)``."""
+def _tangents(n: Tensor) -> tuple[Tensor, Tensor]:
+    """A branch-free orthonormal basis ``(B, 3, N)`` x 2 of the plane orthogonal to unit ``n`` (Duff et al. 2017)."""
+    x, yv, z = n.unbind(1)
+    sg = torch.where(z >= 0, 1.0, -1.0).to(z)
+    k = -1.0 / (sg + z)
+    bxy = x * yv * k
+    t1 = torch.stack([1.0 + sg * x * x * k, sg * bxy, -sg * x], 1)
+    t2 = torch.stack([bxy, sg + yv * yv * k, -yv], 1)
+    return t1, t2
+
+
+def _unit(v: Tensor) -> Tensor:
+    """``v / |v|`` over dim 1 of ``(B, 3, N)`` (components summed explicitly: a norm over a 3-long dim is slow)."""
+    n2 = v[:, 0:1] * v[:, 0:1] + v[:, 1:2] * v[:, 1:2] + v[:, 2:3] * v[:, 2:3]
+    return v * torch.rsqrt(n2.clamp_min(1e-60))
+
+
+START_NODES = 1025
+"""Nodes of the start table (:func:`start_table`) on ``cos(theta_0)`` in ``[-1, 1]``."""
+
+
+def start_table(table: Tensor, K: Tensor, G_pinv: Tensor, frame: Tensor, nodes: int = START_NODES,
+                n_azimuth: int = 8) -> Tensor:
+    """The start of the per-pixel solve: ``cos(theta)`` as a function of ``cos(theta_0)``, ``(2, nodes - 1)``
+    float64 (the value at each cell's lower node and the step to its upper node, as :func:`cone_basis_table`).
+
+    ``theta_0`` is the polar angle of the unclipped-regime solution ``x_0 = G^+ F(n)`` of a normal at polar
+    angle ``theta``: equal to ``theta`` inside the unclipped regime, smaller past it (the clipped part of the
+    cone is missing from the responses).  Averaged over ``n_azimuth`` azimuths (exactly azimuth-independent
+    for the limited set, whose ``x_0`` also keeps the azimuth; within a degree for SH 9 under a hemisphere)
+    and inverted on its monotone part, ``theta`` from 0 to where ``theta_0`` is largest (responses vanish
+    beyond ``pi/2 + gamma``); ``cos(theta_0)`` outside that range maps to its end.
+    """
+    T = 4097
+    th = np.linspace(0.0, math.pi, T)
+    ph = (np.arange(n_azimuth) + 0.5) * (2 * math.pi / n_azimuth)
+    st, ct = np.sin(th)[:, None], np.cos(th)[:, None]
+    loc = torch.from_numpy(np.stack([st * np.cos(ph)[None], st * np.sin(ph)[None], np.broadcast_to(ct, (T, n_azimuth))]))
+    loc = loc.reshape(1, 3, -1).to(torch.float64)
+    F = torch.matmul(K.to(torch.float64), _basis(loc, table.to(torch.float64))[0])  # (1, P, T * n_azimuth)
+    x0 = torch.einsum("kp,bpn->bkn", frame.to(torch.float64) @ G_pinv.to(torch.float64), F)[0]
+    l0 = torch.linalg.vector_norm(x0, dim=0).reshape(T, n_azimuth)
+    c0 = (x0[2].reshape(T, n_azimuth) / l0.clamp_min(1e-300)).mean(1).numpy()
+    lit = (l0.min(1).values > 1e-9 * float(l0.max())).numpy()  # responses vanish past pi/2 + gamma
+    n_lit = int(np.argmin(lit)) if not lit.all() else T
+    end = int(np.argmin(c0[:n_lit]))  # theta_0 grows with theta up to here
+    xp, fp = c0[:end + 1][::-1], np.cos(th[:end + 1])[::-1]
+    xp = np.maximum.accumulate(xp)  # increasing for np.interp (flat where round-off makes it wiggle)
+    grid = np.linspace(-1.0, 1.0, nodes)
+    v = np.interp(grid, xp, fp)
+    return torch.from_numpy(np.stack([v[:-1], np.diff(v)]))
+
+
+def _start(x0: Tensor, start: Tensor) -> Tensor:
+    """Unit start normals ``(B, 3, N)`` (cone frame) from ``x0 (B, 3, N)``: the azimuth of ``x0`` and the polar
+    angle of :func:`start_table`; the axis where ``x0 = 0``."""
+    T = int(start.shape[1]) + 1
+    k = (T - 1) / 2.0
+    r2 = x0[:, 0] * x0[:, 0] + x0[:, 1] * x0[:, 1]
+    l2 = r2 + x0[:, 2] * x0[:, 2]
+    okl = l2 > 0
+    c0 = torch.where(okl, x0[:, 2] * torch.rsqrt(torch.where(okl, l2, 1.0)), 1.0)
+    u = ((c0 + 1.0) * k).clamp(0.0, float(T - 1))
+    i0 = torch.floor(u).clamp(max=float(T - 2))
+    g = start.index_select(1, i0.to(torch.long).reshape(-1)).reshape((2,) + c0.shape)
+    c = (g[0] + g[1] * (u - i0)).clamp(-1.0, 1.0)
+    okr = r2 > 0
+    ratio = torch.where(okr, torch.sqrt(1.0 - c * c) * torch.rsqrt(torch.where(okr, r2, 1.0)), 0.0)
+    n = torch.stack([x0[:, 0] * ratio, x0[:, 1] * ratio, torch.where(okr, c, torch.where(c >= 0, 1.0, -1.0))], 1)
+    return _unit(n)
+
+
+def _step(n: Tensor, y: Tensor, yy: Tensor, table: Tensor, K: Tensor) -> tuple[Tensor, Tensor]:
+    """One Gauss-Newton step from unit normals ``n (B, 3, N)`` (cone frame) on ``y (B, P, N)``; returns the new
+    normals and the smallest eigenvalue of ``J^T J / |y|^2`` at ``n`` (``yy = |y|^2``, ``(B, N)``)."""
+    t1, t2 = _tangents(n)
+    b, db1, db2 = _basis(n, table, (t1, t2))
+    F, J1, J2 = torch.matmul(K, torch.stack([b, db1, db2], 1)).unbind(1)  # (B, P, N) each
+    # variable projection (rho = F.y / F.F eliminated): the exact Jacobian of r = y - rho F from dot products
     ff = (F * F).sum(1)
-    ok = ff > 0
-    rho = torch.where(ok, (F * y).sum(1) / torch.where(ok, ff, 1.0), 0.0)
-    return rho, y - rho[:, None] * F
+    okf = ff > 0
+    iff = torch.where(okf, 1.0 / torch.where(okf, ff, 1.0), 0.0)
+    rho = (F * y).sum(1) * iff
+    a1, a2 = (J1 * F).sum(1), (J2 * F).sum(1)
+    e1, e2 = (J1 * y).sum(1), (J2 * y).sum(1)
+    q1, q2 = (e1 - 2.0 * rho * a1) * iff, (e2 - 2.0 * rho * a2) * iff  # d rho / d t_i
+    r2 = rho * rho
+    a11 = r2 * (J1 * J1).sum(1) + 2.0 * rho * q1 * a1 + q1 * q1 * ff
+    a22 = r2 * (J2 * J2).sum(1) + 2.0 * rho * q2 * a2 + q2 * q2 * ff
+    a12 = r2 * (J1 * J2).sum(1) + rho * (q1 * a2 + q2 * a1) + q1 * q2 * ff
+    g1, g2 = -rho * (e1 - rho * a1), -rho * (e2 - rho * a2)  # J_r^T r (F . r = 0)
+    lam = 1e-9 * (a11 + a22) + torch.finfo(y.dtype).tiny
+    d11, d22 = a11 + lam, a22 + lam
+    det = d11 * d22 - a12 * a12
+    okd = det > 0
+    inv = torch.where(okd, 1.0 / torch.where(okd, det, 1.0), 0.0)
+    s1 = -(d22 * g1 - a12 * g2) * inv
+    s2 = -(d11 * g2 - a12 * g1) * inv
+    sl = s1 * s1 + s2 * s2
+    cap = torch.where(sl > 0.09, 0.3 * torch.rsqrt(torch.where(sl > 0.09, sl, 1.0)), 1.0)  # trust region
+    n = _unit(n + (s1 * cap)[:, None] * t1 + (s2 * cap)[:, None] * t2)
+    tr = (a11 + a22) / yy
+    dt = (a11 * a22 - a12 * a12) / (yy * yy)
+    cond = 0.5 * tr - torch.sqrt((0.25 * tr * tr - dt).clamp_min(0.0))
+    return n, cond
 
 
 def fit_cone_diffuse(
@@ -225,75 +339,82 @@ def fit_cone_diffuse(
     frame: Tensor,
     K: Tensor,
     G_pinv: Tensor,
+    start: Tensor | None = None,
     *,
-    iterations: int = 8,
-    step: float = 1e-3,
+    iterations: int = 3,
     min_condition: float = 1e-4,
 ) -> dict[str, Tensor]:
     """Gauss-Newton fit of ``y = rho F(n)`` per pixel (module docstring).
 
     Args:
         y: luminance diffuse responses ``(B, P, N)``.
-        table: :func:`cone_moment_table`; frame: :func:`_cone_frame` rows; K: :func:`pattern_coefficients`;
-            G_pinv: ``(3, P)`` pseudo-inverse of :func:`linear_operator` (all in y's dtype).
-        iterations: Gauss-Newton steps (fixed); step: finite-difference step (radians; forward differences:
-            the Jacobian only steers the steps, the solution is where the residual's gradient vanishes).
+        table: :func:`cone_basis_table`; frame: :func:`_cone_frame` rows; K: :func:`pattern_coefficients`;
+            G_pinv: ``(3, P)`` pseudo-inverse of :func:`linear_operator`; start: :func:`start_table` (None:
+            start from the direction of the unclipped-regime solution) (all in y's dtype).
+        iterations: Gauss-Newton steps (fixed).
         min_condition: smallest eigenvalue of the scaled Gauss-Newton matrix ``J^T J / |y|^2`` (per
             radian^2) at the solution below which the normal is undetermined (e.g. a cone at the horizon).
     Returns:
-        ``albedo (B, N)``, ``normal (B, 3, N)``, ``F (B, P, N)`` (unit-albedo model at the solution) and
-        ``valid (B, N)`` bool.
+        ``albedo (B, N)``, ``normal (B, 3, N)`` (stage frame), ``F (B, P, N)`` (unit-albedo model at the
+        solution) and ``valid (B, N)`` bool.
     """
-    x0 = torch.einsum("kp,bpn->bkn", G_pinv, y)
-    l0 = torch.linalg.vector_norm(x0, dim=1, keepdim=True)
-    a = frame[2][None, :, None].to(y)
-    n = torch.where(l0 > 0, x0 / torch.where(l0 > 0, l0, 1.0), a)
+    x0 = torch.einsum("kp,bpn->bkn", frame @ G_pinv, y)  # the unclipped-regime solution, in the cone frame
+    l0 = x0[:, 0] * x0[:, 0] + x0[:, 1] * x0[:, 1] + x0[:, 2] * x0[:, 2]
+    if start is None:
+        axis = torch.tensor([0.0, 0.0, 1.0], dtype=y.dtype, device=y.device)[None, :, None]
+        n = torch.where((l0 > 0)[:, None], _unit(x0), axis)
+    else:
+        n = _start(x0, start)
     yy = (y * y).sum(1).clamp_min(torch.finfo(y.dtype).tiny)
-
-    def tangents(n: Tensor) -> tuple[Tensor, Tensor]:
-        # a branch-free basis of the plane orthogonal to n (Duff et al. 2017)
-        x, yv, z = n.unbind(1)
-        sg = torch.where(z >= 0, 1.0, -1.0).to(z)
-        k = -1.0 / (sg + z)
-        bxy = x * yv * k
-        t1 = torch.stack([1.0 + sg * x * x * k, sg * bxy, -sg * x], 1)
-        t2 = torch.stack([bxy, sg + yv * yv * k, -yv], 1)
-        return t1, t2
-
-    def resid(n: Tensor) -> Tensor:
-        return _project(_model(n, table, frame, K), y)[1]
-
-    def unit(v: Tensor) -> Tensor:  # components summed explicitly: a norm over the 3-long dim 1 is a slow path
-        n2 = v[:, 0:1] * v[:, 0:1] + v[:, 1:2] * v[:, 1:2] + v[:, 2:3] * v[:, 2:3]
-        return v * torch.rsqrt(n2.clamp_min(1e-60))
-
-    h = float(step)
     cond = torch.zeros_like(yy)
     for _ in range(iterations):  # fixed count: no data-dependent control flow
-        t1, t2 = tangents(n)
-        r = resid(n)
-        j1 = (resid(unit(n + h * t1)) - r) / h
-        j2 = (resid(unit(n + h * t2)) - r) / h
-        a11, a12, a22 = (j1 * j1).sum(1), (j1 * j2).sum(1), (j2 * j2).sum(1)
-        g1, g2 = (j1 * r).sum(1), (j2 * r).sum(1)
-        lam = 1e-9 * (a11 + a22) + torch.finfo(y.dtype).tiny
-        d11, d22 = a11 + lam, a22 + lam
-        det = d11 * d22 - a12 * a12
-        okd = det > 0
-        inv = torch.where(okd, 1.0 / torch.where(okd, det, 1.0), 0.0)
-        s1 = -(d22 * g1 - a12 * g2) * inv
-        s2 = -(d11 * g2 - a12 * g1) * inv
-        sl = torch.sqrt(s1 * s1 + s2 * s2)
-        cap = torch.where(sl > 0.3, 0.3 / torch.where(sl > 0, sl, 1.0), 1.0)  # trust region (radians)
-        n = unit(n + (s1 * cap)[:, None] * t1 + (s2 * cap)[:, None] * t2)
-        tr = (a11 + a22) / yy
-        dt = (a11 * a22 - a12 * a12) / (yy * yy)
-        cond = 0.5 * tr - torch.sqrt((0.25 * tr * tr - dt).clamp_min(0.0))
-    F = _model(n, table, frame, K)
-    rho, _ = _project(F, y)
+        n, cond = _step(n, y, yy, table, K)
+    F = torch.matmul(K, _basis(n, table)[0])
     ff = (F * F).sum(1)
-    valid = (ff > 0) & (rho > 0) & (cond > min_condition) & torch.isfinite(rho) & (l0[:, 0] > 0)
-    return {"albedo": rho, "normal": n, "F": F, "valid": valid}
+    ok = ff > 0
+    rho = torch.where(ok, (F * y).sum(1) / torch.where(ok, ff, 1.0), 0.0)
+    valid = ok & (rho > 0) & (cond > min_condition) & torch.isfinite(rho) & (l0 > 0)
+    return {"albedo": rho, "normal": torch.einsum("ki,bkn->bin", frame, n), "F": F, "valid": valid}
+
+
+MAX_ITERATIONS = 12
+"""Most Gauss-Newton steps :func:`solver_iterations` chooses."""
+
+MIN_ITERATIONS = 2
+"""Fewest: one step beyond an exact start (noisy responses move the least-squares normal off the noise-free
+map the start table inverts; the step removes that offset to second order)."""
+
+CONVERGED_RAD = 1e-8
+"""Normal error (radians) at which :func:`solver_iterations` calls the probe converged."""
+
+
+def solver_iterations(table: Tensor, K: Tensor, G_pinv: Tensor, frame: Tensor, start: Tensor, half_angle: float,
+                      max_theta: float = math.radians(100.0), min_condition: float = 1e-4) -> int:
+    """The number of Gauss-Newton steps that recover every probe normal to :data:`CONVERGED_RAD`, at most
+    :data:`MAX_ITERATIONS` (a property of the pattern set and cone, fixed before any pixel is seen).
+
+    Probes: exact model responses of normals on a grid of polar angles ``0 .. min(max_theta, pi/2 + gamma)``
+    (1 deg steps; a camera along the axis sees at most 90 deg, a little more in perspective) and 24 azimuths,
+    those the solve reports determined.  The limited set needs 2 steps from :func:`start_table` (its start is
+    exact to the table's interpolation), SH 9 under a hemisphere 5.
+    """
+    top = min(max_theta, math.pi / 2 + half_angle - math.radians(1.0))
+    th = torch.arange(0.0, math.degrees(top), 1.0, dtype=torch.float64).deg2rad()
+    ph = (torch.arange(24, dtype=torch.float64) + 0.5) * (2 * math.pi / 24)
+    n = torch.stack([th[:, None].sin() * ph.cos(), th[:, None].sin() * ph.sin(), th[:, None].cos().expand(-1, 24)])
+    n = n.reshape(1, 3, -1)
+    y = torch.matmul(K, _basis(n, table)[0])
+    yy = (y * y).sum(1).clamp_min(torch.finfo(y.dtype).tiny)
+    keep = (_step(n, y, yy, table, K)[1] > min_condition) & ((y * y).sum(1) > 0)  # determined at the solution
+    x0 = torch.einsum("kp,bpn->bkn", frame @ G_pinv, y)
+    m = _start(x0, start)
+    for it in range(1, MAX_ITERATIONS + 1):
+        m = _step(m, y, yy, table, K)[0]
+        sin = torch.linalg.vector_norm(torch.linalg.cross(m, n, dim=1), dim=1)
+        err = torch.where(keep, torch.atan2(sin, (m * n).sum(1)), 0.0)
+        if float(err.max()) <= CONVERGED_RAD:
+            return max(it, MIN_ITERATIONS)
+    return MAX_ITERATIONS
 
 
 class ConeDiffuse(Float64Module):
@@ -320,16 +441,15 @@ class ConeDiffuse(Float64Module):
         True
     """
 
-    def __init__(self, patterns: PatternSet | Sequence, axis, half_angle: float, iterations: int = 8) -> None:
+    def __init__(self, patterns: PatternSet | Sequence, axis, half_angle: float, iterations: int | None = None) -> None:
         super().__init__()
         if not isinstance(patterns, PatternSet):
             patterns = PatternSet.from_specs(patterns)
         self.patterns = patterns
         self.half_angle = float(half_angle)
-        self.iterations = int(iterations)
         ax = torch.as_tensor(axis, dtype=torch.float64).reshape(3)
         self.register_buffer("frame", _cone_frame(ax))
-        self.register_buffer("table", cone_moment_table(self.half_angle))
+        self.register_buffer("table", cone_basis_table(self.half_angle))
         G = linear_operator(patterns, ax, self.half_angle)
         sv = torch.linalg.svdvals(G)
         self.determined = bool(sv.numel() == 3 and float(sv[-1]) > 1e-6 * float(sv[0]))
@@ -339,6 +459,10 @@ class ConeDiffuse(Float64Module):
             "directions: a constant and gradients along two axes across the camera axis are needed)")
         self.register_buffer("G_pinv", torch.linalg.pinv(G))
         self.register_buffer("K", pattern_coefficients(patterns, self.frame))
+        self.register_buffer("start", start_table(self.table, self.K, self.G_pinv, self.frame))
+        self.iterations = int(iterations) if iterations is not None else (
+            solver_iterations(self.table, self.K, self.G_pinv, self.frame, self.start, self.half_angle)
+            if self.determined else 1)
 
     def forward(self, diffuse: Tensor) -> dict[str, Tensor]:
         P = len(self.patterns)
@@ -353,7 +477,7 @@ class ConeDiffuse(Float64Module):
         # the iterative solve runs in float64 (its forward-difference Jacobian and 8 steps would otherwise
         # amplify float32 rounding to ~1e-4 and differ between torch and onnxruntime); a few ops per pixel
         fit = fit_cone_diffuse(yl.to(f64), self.table.to(d, f64), self.frame.to(d, f64),
-                               self.K.to(d, f64), self.G_pinv.to(d, f64),
+                               self.K.to(d, f64), self.G_pinv.to(d, f64), self.start.to(d, f64),
                                iterations=self.iterations)
         F = fit["F"]
         ff = (F * F).sum(1)

@@ -110,8 +110,8 @@ for f in sys.argv[2:]:
 """
 
 
-def _child(cmd: list[str]) -> tuple[float, float, subprocess.CompletedProcess]:
-    """Wall time and peak RSS (GiB) of a fresh child process."""
+def _child(cmd: list[str]) -> tuple[float, float, int, float]:
+    """Wall time, peak RSS (GiB), exit status and CPU time (user + sys, s) of a fresh child process."""
     import os
 
     t = time.perf_counter()
@@ -123,7 +123,7 @@ def _child(cmd: list[str]) -> tuple[float, float, subprocess.CompletedProcess]:
             os._exit(127)
     _, status, ru = os.wait4(pid, 0)
     wall = time.perf_counter() - t
-    return wall, ru.ru_maxrss / 2**20, os.waitstatus_to_exitcode(status)
+    return wall, ru.ru_maxrss / 2**20, os.waitstatus_to_exitcode(status), ru.ru_utime + ru.ru_stime
 
 
 def main() -> int:
@@ -154,21 +154,23 @@ def main() -> int:
     else:
         files = sorted((cap / "img").glob("*.exr"))
     threads = args.threads or len(__import__("os").sched_getaffinity(0))
-    decode, fit, rss = [], [], []
+    decode, fit, rss, decode_cpu, fit_cpu = [], [], [], [], []
     for _ in range(args.repeats):
-        wall, _, code = _child([sys.executable, "-c", _DECODE, str(threads)] + [str(f) for f in files])
+        wall, _, code, cpu = _child([sys.executable, "-c", _DECODE, str(threads)] + [str(f) for f in files])
         if code != 0:
             print(f"decode failed with exit status {code}")
             return 1
         decode.append(wall)
+        decode_cpu.append(cpu)
         shutil.rmtree(out, ignore_errors=True)
-        wall, peak, code = _child([sys.executable, "-m", "roughtorch", "fit", str(cap), "--out", str(out),
+        wall, peak, code, cpu = _child([sys.executable, "-m", "roughtorch", "fit", str(cap), "--out", str(out),
                                    "--quiet", "--device", args.device, "--tile", str(args.tile),
                                    "--threads", str(threads)])
         if code != 0:
             print(f"fit failed with exit status {code}")
             return code
         fit.append(wall)
+        fit_cpu.append(cpu)
         rss.append(peak)
     med = statistics.median
     inputs = len(files) * H * W * args.channels * 4
@@ -181,6 +183,8 @@ def main() -> int:
     rest = fit[-1] - tm["load_s"] - tm["fit_s"]
     print(f"fit wall time:     {med(fit):.2f} s  (runs {', '.join(f'{t:.2f}' for t in fit)}); last run: load "
           f"{tm['load_s']:.2f} s, estimate {tm['fit_s']:.2f} s, start-up + writing {rest:.2f} s")
+    print(f"CPU time:          decode {med(decode_cpu):.2f} s, fit {med(fit_cpu):.2f} s (user + sys, medians; "
+          "on a shared machine the wall time includes waiting for cores)")
     print(f"fit / decode:      {med(fit) / med(decode):.2f}x  (pairwise "
           f"{', '.join(f'{f / d:.2f}' for f, d in zip(fit, decode))})")
     print(f"peak RSS (fit):    {med(rss):.2f} GiB = decoded inputs + {med(rss) - inputs / 2**30:.2f} GiB "

@@ -23,7 +23,7 @@ import torch
 
 from roughtorch.cone_diffuse import (
     ConeDiffuse,
-    cone_moment_table,
+    cone_basis_table,
     cone_moments_numpy,
     linear_operator,
 )
@@ -59,12 +59,13 @@ def test_table_against_brute_force(gamma_deg):
     m = cone_moments_numpy(th, g)
     ref = np.stack([_brute(t, g) for t in th])
     np.testing.assert_allclose(m, ref, atol=1e-5)
-    # the cached table interpolates the same function (linear interpolation error ~1e-7)
-    tab = cone_moment_table(g).numpy()
-    u = th / math.pi * (tab.shape[0] - 1)
-    i = np.minimum(np.floor(u).astype(int), tab.shape[0] - 2)
-    f = (u - i)[:, None]
-    np.testing.assert_allclose(tab[i] * (1 - f) + tab[i + 1] * f, m, atol=1e-6)
+    # the cached table of the reduced moments (functions of cos(theta)) interpolates the same moments
+    from roughtorch.cone_diffuse import _lookup
+
+    (m0, g1, m13, al, de, m33, ga), _ = _lookup(cone_basis_table(g), torch.from_numpy(np.cos(th)))
+    s = torch.from_numpy(np.sin(th))
+    rebuilt = torch.stack([m0, g1 * s, m13, al + de * s * s, al, m33, ga * s], 1).numpy()
+    np.testing.assert_allclose(rebuilt, m, atol=1e-6)
 
 
 def test_unclipped_regime_closed_form():
@@ -168,12 +169,12 @@ def test_normals_facing_away_and_float32_ends():
     assert not out["valid"].any()
     assert all(torch.isfinite(v).all() for k, v in out.items() if k != "valid")
     assert float(out["diffuse_albedo"].abs().max()) == 0.0
-    from roughtorch.cone_diffuse import _interp
+    from roughtorch.cone_diffuse import _lookup
 
-    tab = cone_moment_table(math.radians(50)).float()
-    v = _interp(tab, torch.tensor([math.pi, 0.0], dtype=torch.float32))
-    torch.testing.assert_close(v[:, 0], tab[-1])
-    torch.testing.assert_close(v[:, 1], tab[0])
+    tab = cone_basis_table(math.radians(50)).float()
+    v, _ = _lookup(tab, torch.tensor([-1.0, 1.0], dtype=torch.float32))  # the table's ends (theta = pi, 0)
+    torch.testing.assert_close(v[:, 0], tab[:7, 0])
+    torch.testing.assert_close(v[:, 1], tab[:7, -1] + tab[7:, -1])
 
 
 def _model_responses(gamma: float, thetas_deg, rho: float = 0.6):
