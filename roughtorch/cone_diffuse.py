@@ -472,19 +472,20 @@ class ConeDiffuse(Float64Module):
         dt = diffuse.dtype
         y = diffuse.reshape(B, P, C, H * W)
         w = torch.tensor(list(REC709_LUMINANCE) if C == 3 else [1.0 / C] * C, dtype=dt, device=diffuse.device)
-        yl = (y * w[None, None, :, None]).sum(2)
+        yl = (y * w[None, None, :, None]).sum(2).to(torch.float64)
         d, f64 = diffuse.device, torch.float64
-        # the iterative solve runs in float64 (its forward-difference Jacobian and 8 steps would otherwise
-        # amplify float32 rounding to ~1e-4 and differ between torch and onnxruntime); a few ops per pixel
-        fit = fit_cone_diffuse(yl.to(f64), self.table.to(d, f64), self.frame.to(d, f64),
+        # the iterative solve runs in float64 (torch and onnxruntime then agree to ~1e-12; float32 rounding of
+        # the responses would move the normal by ~1e-6 rad); a few ops per pixel
+        fit = fit_cone_diffuse(yl, self.table.to(d, f64), self.frame.to(d, f64),
                                self.K.to(d, f64), self.G_pinv.to(d, f64), self.start.to(d, f64),
                                iterations=self.iterations)
         F = fit["F"]
         ff = (F * F).sum(1)
-        ok = fit["valid"] & torch.isfinite(y).all(1).all(1)
-        inv = torch.where(ok, 1.0 / torch.where(ok & (ff > 0), ff, 1.0), 0.0)
-        albedo = (torch.einsum("bpn,bpcn->bcn", F, y.to(f64)) * inv[:, None]).to(dt)
-        albedo = torch.nan_to_num(albedo, nan=0.0, posinf=0.0, neginf=0.0)
+        # a non-finite response makes the luminance sum over conditions non-finite (positive weights)
+        ok = fit["valid"] & torch.isfinite(yl.sum(1))
+        inv = torch.where(ok, 1.0 / torch.where(ok & (ff > 0), ff, 1.0), 0.0).to(dt)
+        # per-channel albedos in the input's dtype (rounding ~1e-7 relative)
+        albedo = torch.where(ok[:, None], torch.einsum("bpn,bpcn->bcn", F.to(dt), y) * inv[:, None], 0.0)
         normal = torch.where(ok[:, None], torch.nan_to_num(fit["normal"]).to(dt), 0.0)
         return {"diffuse_albedo": albedo.reshape(B, C, H, W), "diffuse_normal": normal.reshape(B, 3, H, W),
                 "diffuse_normals": normal.repeat(1, C, 1).reshape(B, 3 * C, H, W),
