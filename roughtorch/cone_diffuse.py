@@ -11,25 +11,41 @@ with the clipped-cosine moments ``m0 = 1/pi int_K max(0, n.w) dw``, ``m1 = 1/pi 
 ``M1 = 2/3 rho n``) do not hold under a cone, and the limited pattern set of eq. 9 does not even determine
 ``M1_z``; the response model above does.
 
-**Moments of the clipped cosine** (:func:`cone_moment_table`).  By the cone's symmetry they depend on the
-normal only through its angle ``theta`` to the axis: in the frame ``(e1, e2, a)`` with
+**Moments of the clipped cosine** (:func:`cone_moments_numpy`).  By the cone's symmetry they depend on
+the normal only through its angle ``theta`` to the axis: in the frame ``(e1, e2, a)`` with
 ``n = sin(theta) e1 + cos(theta) a`` the non-zero entries are ``m0``, ``m1_1``, ``m1_3``, ``m2_11``,
 ``m2_22``, ``m2_33``, ``m2_13`` (``e2`` components vanish by the mirror symmetry ``e2 -> -e2``).  Over a
 ring of the cone at polar angle ``alpha`` (``w = (sin a cos b, sin a sin b, cos a)``) the clipped cosine is
 ``A cos(b) + B`` with ``A = sin(theta) sin(alpha)``, ``B = cos(theta) cos(alpha)``, positive on
 ``|b| < b0 = acos(clip(-B/A, -1, 1))``: the azimuthal integrals are closed-form (``int cos^k``, k <= 3) and
 the polar integral is Gauss-Legendre, split at the ring where the horizon starts to cut it
-(``alpha = |pi/2 - theta|``, the only kink).  Tabulated in float64 on 4097 angles over ``[0, pi]`` (linear
-interpolation error ``h^2/8 f'' ~ 1e-7``), built once per cone angle and kept in memory (about 20 ms).
-Exact check: for ``theta <= pi/2 - gamma`` the cone lies in the normal's hemisphere and ``m`` is linear in
-``n`` (tests compare against an independent quadrature, :mod:`roughtorch.sim`).
+(``alpha = |pi/2 - theta|``, the only kink).  Exact check: for ``theta <= pi/2 - gamma`` the cone lies in
+the normal's hemisphere and ``m`` is linear in ``n`` (tests compare against an independent quadrature).
 
-**Per-pixel solve** (:func:`fit_cone_diffuse`).  Start: in the unclipped regime ``y = G (rho n)`` with
-``G_p = 1/pi int_K E_p(w) w dw``, so ``x = G^+ y``, ``rho = |x|``, ``n = x/|x|`` (exact there).  Then a fixed
+**Table** (:func:`cone_basis_table`).  As fields on the sphere the moments are invariant (``m0``) and
+equivariant (``m1``, ``m2``) under rotations about the axis, so with ``c = cos(theta) = n . a``,
+``s = sin(theta)`` and ``n_t = n - c a``:
+
+    m1 = g(c) n_t + m1_3(c) a,    m2 = alpha(c) I + beta(c) a a^T + delta(c) n_t n_t^T + gamma(c) (a n_t^T + n_t a^T)
+
+with ``g = m1_1 / s``, ``alpha = m2_22``, ``delta = (m2_11 - m2_22) / s^2``, ``gamma = m2_13 / s`` smooth
+functions of ``c`` through both poles.  The seven functions ``m0, g, m1_3, alpha, delta, m2_33, gamma``
+are tabulated in float64 on 4097 values of ``c`` in ``[-1, 1]`` (linear interpolation error
+``h^2/8 f'' ~ 1e-7``; built once per cone angle and process, about 0.3 s), so the model is polynomial in
+the normal's components times table values: no angle, no atan (onnxruntime's CPU Atan is float32-only),
+no division, and its derivative is the cell's slope.
+
+**Per-pixel solve** (:func:`fit_cone_diffuse`).  In the unclipped regime ``y = G (rho n)`` with
+``G_p = 1/pi int_K E_p(w) w dw``, so ``x0 = G^+ y`` gives ``n = x0/|x0|`` exactly.  Past it ``x0`` leans
+toward the axis; :func:`start_table` maps its polar angle back (for the limited set ``x0`` keeps the
+azimuth and its polar angle depends on ``theta`` alone, so the start is exact to 1e-5 rad).  Then a fixed
 number of Gauss-Newton steps on the luminance responses over the normal's two tangent-plane angles with the
-albedo eliminated (variable projection, ``rho(n) = F.y / F.F``); the Jacobian by forward differences of the
-interpolated model, the 2x2 system solved in closed form; per-channel albedos ``rho_c = F.y_c / F.F`` at the
-luminance normal.  No data-dependent control flow (ONNX-exportable ops only).
+albedo eliminated (variable projection, ``rho(n) = F.y / F.F``), with the exact Jacobian of the projected
+residual from the analytic derivatives of the interpolated model (:func:`_basis`); the 2x2 system solved in
+closed form, steps capped at 0.3 rad.  The number of steps is fixed per pattern set and cone before any
+pixel is seen (:func:`solver_iterations`: 2 for the limited set, 6 for SH 9 under a hemisphere); per-channel
+albedos ``rho_c = F.y_c / F.F`` at the luminance normal.  No data-dependent control flow (ONNX-exportable
+ops only); the solve runs in float64.
 
 A pattern set whose ``G`` has rank < 3 cannot determine the diffuse normal (:attr:`ConeDiffuse.determined`
 is False, with :attr:`ConeDiffuse.why`): the maps are then not written (capture spec: never a map of zeros).
@@ -47,11 +63,15 @@ import torch
 from torch import Tensor
 
 from ._float64 import Float64Module
-from .errors import ShapeError
+from .errors import RoughtorchError, ShapeError
 from .patterns import PatternSet
 from .statistics import REC709_LUMINANCE
 
 __all__ = [
+    "CONVERGED_RAD",
+    "MAX_ITERATIONS",
+    "MIN_ITERATIONS",
+    "START_NODES",
     "TABLE_NODES",
     "ConeDiffuse",
     "cone_basis_table",
@@ -59,10 +79,12 @@ __all__ = [
     "fit_cone_diffuse",
     "linear_operator",
     "pattern_coefficients",
+    "solver_iterations",
+    "start_table",
 ]
 
 TABLE_NODES = 4097
-"""Angles ``theta`` in ``[0, pi]`` of the clipped-cosine table."""
+"""Values of ``cos(theta)`` in ``[-1, 1]`` of the clipped-cosine table."""
 
 _GL = 96  # Gauss-Legendre nodes per polar piece (the integrand is smooth inside a piece; x^{3/2} at the kink)
 
@@ -423,9 +445,10 @@ class ConeDiffuse(Float64Module):
     Args:
         patterns: the conditions, in the order of the responses' ``P`` axis.
         axis: ``(3,)`` cone axis (toward the camera); half_angle: radians.
-        iterations: Gauss-Newton steps.
+        iterations: Gauss-Newton steps; None: :func:`solver_iterations` (2 for the limited set).
 
     Attributes:
+        iterations: the steps the solve takes (fixed for this pattern set and cone);
         determined: whether the pattern set determines albedo and normal (rank of ``G`` is 3);
         why: the reason when it does not (None otherwise).
 
@@ -437,12 +460,17 @@ class ConeDiffuse(Float64Module):
     Example:
         >>> from roughtorch.patterns import LIMITED_7
         >>> cd = ConeDiffuse(LIMITED_7, torch.tensor([0.0, 0.0, 1.0]), math.radians(50))
-        >>> cd.determined
-        True
+        >>> cd.determined, cd.iterations
+        (True, 2)
     """
 
-    def __init__(self, patterns: PatternSet | Sequence, axis, half_angle: float, iterations: int | None = None) -> None:
+    def __init__(self, patterns: PatternSet | Sequence, axis, half_angle: float,
+                 iterations: int | None = None) -> None:
         super().__init__()
+        if iterations is not None and (isinstance(iterations, bool) or int(iterations) != iterations
+                                       or int(iterations) < 1):
+            raise RoughtorchError(f"iterations: expected a positive whole number of Gauss-Newton steps, "
+                                  f"got {iterations!r}")
         if not isinstance(patterns, PatternSet):
             patterns = PatternSet.from_specs(patterns)
         self.patterns = patterns

@@ -9,8 +9,9 @@ conditions of eq. 9 as 14 images), then in the same run, alternating, ``--repeat
 - **fit**: ``python -m roughtorch fit`` in a child process (``--threads``), its wall time and peak resident
   memory (``getrusage(RUSAGE_CHILDREN)`` of a fresh child each time).
 
-Prints the medians, the fit/decode ratio, the peak RSS against the decoded-input size, and the fit's own
-phase timings from ``report.json``.
+Prints the medians, the CPU time (user + sys) of each child (on a shared machine the wall time includes
+waiting for cores; the CPU time does not), the fit/decode ratio, the peak RSS against the decoded-input size,
+and the fit's own phase timings from ``report.json``.
 
     python scripts/bench_fit.py                                  # 24 MP, Y, 18 images
     python scripts/bench_fit.py --size 2064x2064 --channels 3    # 2064², RGB

@@ -9,6 +9,11 @@
   (the issue's target; measured: < 0.001 deg and < 1e-5 on these).
 * The Gauss-Newton fit recovers normals of the clipped regime from exact model responses; the module
   exports to ONNX and ONNX Runtime matches (normals on both sides of 90 deg from the axis).
+* The solver's parts: the analytic directional derivatives of the basis against central differences
+  (1e-7 step, float64: agreement to ~1e-9), the start table (exact to its interpolation, 1e-5 rad, for the
+  limited set), the iteration count chosen per pattern set and cone (2 for the limited set, 6 for SH 9
+  under a hemisphere) recovering random normals to 1e-6 deg, and on noisy responses the fixed step
+  count staying within 0.1 % of the noise error of the converged least-squares normal.
 * Through ``fit_capture``: the maps are written and match; a capture whose patterns cannot determine them
   does not write them and says why (capture spec: never a map of zeros).
 """
@@ -27,7 +32,7 @@ from roughtorch.cone_diffuse import (
     cone_moments_numpy,
     linear_operator,
 )
-from roughtorch.patterns import LIMITED_7, ConeEmitter, PatternSet
+from roughtorch.patterns import LIMITED_7, SH_9, ConeEmitter, PatternSet
 from roughtorch.sim.capture_writer import write_capture
 from roughtorch.sim.reflectance import Material
 from roughtorch.sim.scenes import sphere_scene
@@ -227,5 +232,91 @@ def test_onnx_export_matches():
     got = sess.run(None, {sess.get_inputs()[0].name: y.numpy()})
     ref = Maps()(y)
     np.testing.assert_array_equal(got[2], ref[2].numpy())
-    np.testing.assert_allclose(got[0], ref[0].numpy(), atol=1e-5)
-    np.testing.assert_allclose(got[1], ref[1].numpy(), atol=1e-5)
+    # the solve is float64 with no float32-only kernel (no atan): measured bit-identical; one float32 ulp allowed
+    np.testing.assert_allclose(got[0], ref[0].numpy(), atol=1e-6)
+    np.testing.assert_allclose(got[1], ref[1].numpy(), atol=1e-6)
+
+
+def _random_normals(n: int, max_theta_deg: float, seed: int = 0) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    th = torch.rand(n, generator=g, dtype=torch.float64) * math.radians(max_theta_deg)
+    ph = torch.rand(n, generator=g, dtype=torch.float64) * (2 * math.pi)
+    return torch.stack([th.sin() * ph.cos(), th.sin() * ph.sin(), th.cos()])[None]  # (1, 3, N)
+
+
+def _angle_t(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Angle (radians) between unit vectors along dim 1 (atan2: accurate near 0, unlike acos)."""
+    return torch.atan2(torch.linalg.vector_norm(torch.linalg.cross(a, b, dim=1), dim=1), (a * b).sum(1))
+
+
+def test_basis_derivatives_against_finite_differences():
+    """The analytic tangent derivatives of the ten basis functions = central differences on the sphere.
+
+    The model is the linear interpolant of the table (piecewise polynomial), so probes within 1 % of a cell
+    width of a node are left out (the one-sided slopes differ there); h = 1e-7 gives ~1e-9 (round-off / h).
+    """
+    from roughtorch.cone_diffuse import _basis, _tangents, _unit
+
+    cd = ConeDiffuse(LIMITED_7, torch.tensor([0.0, 0.0, 1.0]), math.radians(50))
+    n = _random_normals(400, 150.0, seed=3)
+    t1, t2 = _tangents(n)
+    torch.testing.assert_close((t1 * n).sum(1), torch.zeros(1, 400, dtype=torch.float64), atol=1e-15, rtol=0)
+    torch.testing.assert_close((t2 * t1).sum(1), torch.zeros(1, 400, dtype=torch.float64), atol=1e-15, rtol=0)
+    _, d1, d2 = _basis(n, cd.table, (t1, t2))
+    u = (n[0, 2] + 1) * cd.table.shape[1] / 2
+    far = (u - u.round()).abs() > 0.01
+    assert far.sum() > 380
+    h = 1e-7
+    for t, d in ((t1, d1), (t2, d2)):
+        fd = (_basis(_unit(n + h * t), cd.table)[0] - _basis(_unit(n - h * t), cd.table)[0]) / (2 * h)
+        err = (fd - d).abs().amax(1)[0]
+        assert float(err[far].max()) < 1e-7 * float(d.abs().max()) * 10, float(err[far].max())
+
+
+def test_start_table_exact_for_the_limited_set():
+    """For the limited set ``x0 = G^+ F(n)`` keeps the azimuth and its polar angle depends on theta only: the
+    start is the normal to the start table's interpolation (1025 nodes; measured 1.0e-5 rad up to 95 deg)."""
+    from roughtorch.cone_diffuse import _model, _start
+
+    cd = ConeDiffuse(LIMITED_7, torch.tensor([0.0, 0.0, 1.0]), math.radians(50))
+    n = _random_normals(2000, 95.0)
+    y = _model(n, cd.table, cd.frame, cd.K)
+    s = _start(torch.einsum("kp,bpn->bkn", cd.frame @ cd.G_pinv, y), cd.start)
+    assert float(_angle_t(s, n).max()) < 3e-5
+
+
+@pytest.mark.parametrize("patterns,deg,iterations", [(LIMITED_7, 50.0, 2), (LIMITED_7, 70.0, 2), (SH_9, 90.0, 6)])
+def test_iteration_count_recovers_random_normals(patterns, deg, iterations):
+    """The count chosen on the probe grid also recovers random normals (other than the probes) up to 100 deg,
+    from exact model responses, to 1e-6 deg (measured ~1e-10 deg)."""
+    from roughtorch.cone_diffuse import _model
+
+    cd = ConeDiffuse(patterns, torch.tensor([0.0, 0.0, 1.0]), math.radians(deg))
+    assert cd.iterations == iterations
+    n = _random_normals(5000, 100.0, seed=1)
+    y = (0.6 * _model(n, cd.table, cd.frame, cd.K))[:, :, None, None, :]
+    out = cd(y)
+    assert out["valid"].all()
+    err = _angle_t(out["diffuse_normal"][:, :, 0], n)
+    assert float(err.max()) < math.radians(1e-6), math.degrees(float(err.max()))
+    torch.testing.assert_close(out["diffuse_albedo"][0, 0, 0], torch.full((5000,), 0.6, dtype=torch.float64),
+                               rtol=1e-9, atol=0)
+
+
+def test_fixed_steps_on_noisy_responses():
+    """With 0.5 % noise the normal after the fixed steps is within 0.1 % of the noise error of the converged
+    least-squares normal (30 steps); measured: 3e-4 deg against a median noise error of 0.8 deg."""
+    from roughtorch.cone_diffuse import _model, fit_cone_diffuse
+
+    cd = ConeDiffuse(LIMITED_7, torch.tensor([0.0, 0.0, 1.0]), math.radians(50))
+    n = _random_normals(5000, 90.0, seed=2)
+    F = _model(n, cd.table, cd.frame, cd.K)
+    g = torch.Generator().manual_seed(5)
+    y = 0.6 * F * (1 + 0.005 * torch.randn(F.shape, generator=g, dtype=torch.float64))
+    args = (y, cd.table, cd.frame, cd.K, cd.G_pinv, cd.start)
+    ref = fit_cone_diffuse(*args, iterations=30)
+    got = fit_cone_diffuse(*args, iterations=cd.iterations)
+    assert torch.equal(ref["valid"], got["valid"])
+    v = ref["valid"][0]
+    noise = _angle_t(ref["normal"], n)[0][v].median()
+    assert float(_angle_t(got["normal"], ref["normal"])[0][v].max()) < 1e-3 * float(noise)
