@@ -331,14 +331,15 @@ def _step(n: Tensor, y: Tensor, yy: Tensor, table: Tensor, K: Tensor) -> tuple[T
     okf = ff > 0
     iff = torch.where(okf, 1.0 / torch.where(okf, ff, 1.0), 0.0)
     rho = (F * y).sum(1) * iff
+    r = y - rho[:, None] * F  # formed explicitly: J . y - rho J . F would cancel near the solution
     a1, a2 = (J1 * F).sum(1), (J2 * F).sum(1)
-    e1, e2 = (J1 * y).sum(1), (J2 * y).sum(1)
-    q1, q2 = (e1 - 2.0 * rho * a1) * iff, (e2 - 2.0 * rho * a2) * iff  # d rho / d t_i
+    e1, e2 = (J1 * r).sum(1), (J2 * r).sum(1)
+    q1, q2 = (e1 - rho * a1) * iff, (e2 - rho * a2) * iff  # d rho / d t_i = (J_i . y - 2 rho J_i . F) / F . F
     r2 = rho * rho
     a11 = r2 * (J1 * J1).sum(1) + 2.0 * rho * q1 * a1 + q1 * q1 * ff
     a22 = r2 * (J2 * J2).sum(1) + 2.0 * rho * q2 * a2 + q2 * q2 * ff
     a12 = r2 * (J1 * J2).sum(1) + rho * (q1 * a2 + q2 * a1) + q1 * q2 * ff
-    g1, g2 = -rho * (e1 - rho * a1), -rho * (e2 - rho * a2)  # J_r^T r (F . r = 0)
+    g1, g2 = -rho * e1, -rho * e2  # J_r^T r (F . r = 0)
     lam = 1e-9 * (a11 + a22) + torch.finfo(y.dtype).tiny
     d11, d22 = a11 + lam, a22 + lam
     det = d11 * d22 - a12 * a12
