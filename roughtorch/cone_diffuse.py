@@ -217,7 +217,14 @@ def pattern_coefficients(patterns: PatternSet, frame: Tensor) -> Tensor:
 
 def _basis(loc: Tensor, table: Tensor, tangents: tuple[Tensor, ...] = ()) -> tuple[Tensor, ...]:
     """The ten basis functions ``(B, 10, N)`` of :func:`pattern_coefficients` at unit normals ``loc (B, 3, N)``
-    in the cone frame, and their directional derivatives along each of ``tangents`` (``(B, 3, N)``, cone frame).
+    in the cone frame, and their directional derivatives along each of ``tangents`` (``(B, 3, N)``, cone frame)
+    (views of :func:`_basis_stack`).
+    """
+    return _basis_stack(loc, table, tangents).unbind(1)
+
+
+def _basis_stack(loc: Tensor, table: Tensor, tangents: tuple[Tensor, ...] = ()) -> Tensor:
+    """:func:`_basis` as one tensor ``(B, 1 + len(tangents), 10, N)`` (a single copy).
 
     With ``n = (u1, u2, c)`` the moments are ``m1 = (g u1, g u2, m1_3)``, ``m2 = alpha I + beta a a^T +
     delta n_t n_t^T + gamma (a n_t^T + n_t a^T)`` (``n_t = (u1, u2, 0)``), so the basis is polynomial in
@@ -227,19 +234,17 @@ def _basis(loc: Tensor, table: Tensor, tangents: tuple[Tensor, ...] = ()) -> tup
     u1, u2, c = loc.unbind(1)
     (m0, g, m13, al, de, m33, ga), (dm0, dg, dm13, dal, dde, dm33, dga) = _lookup(table, c)
     d11, d22, d12 = de * u1 * u1, de * u2 * u2, de * u1 * u2
-    out = [torch.stack([m0, g * u1, g * u2, m13, al + d11, al + d22, 2.0 * d12, m33, 2.0 * ga * u1,
-                        2.0 * ga * u2], 1)]
+    out = [m0, g * u1, g * u2, m13, al + d11, al + d22, 2.0 * d12, m33, 2.0 * ga * u1, 2.0 * ga * u2]
     for t in tangents:
         t1, t2, tc = t.unbind(1)
         e1, e2 = 2.0 * de * (u1 * t1), 2.0 * de * (u2 * t2)
         gc, dec, gac = dg * tc, dde * tc, dga * tc
         alc = dal * tc
-        out.append(torch.stack([
-            dm0 * tc, g * t1 + gc * u1, g * t2 + gc * u2, dm13 * tc,
-            alc + dec * u1 * u1 + e1, alc + dec * u2 * u2 + e2,
-            2.0 * (dec * u1 * u2 + de * (u2 * t1 + u1 * t2)), dm33 * tc,
-            2.0 * (ga * t1 + gac * u1), 2.0 * (ga * t2 + gac * u2)], 1))
-    return tuple(out)
+        out += [dm0 * tc, g * t1 + gc * u1, g * t2 + gc * u2, dm13 * tc,
+                alc + dec * u1 * u1 + e1, alc + dec * u2 * u2 + e2,
+                2.0 * (dec * u1 * u2 + de * (u2 * t1 + u1 * t2)), dm33 * tc,
+                2.0 * (ga * t1 + gac * u1), 2.0 * (ga * t2 + gac * u2)]
+    return torch.stack(out, 1).unflatten(1, (1 + len(tangents), 10))  # one copy for all (B, 1 + T, 10, N)
 
 
 def _model(n: Tensor, table: Tensor, frame: Tensor, K: Tensor) -> Tensor:
@@ -324,8 +329,7 @@ def _step(n: Tensor, y: Tensor, yy: Tensor, table: Tensor, K: Tensor) -> tuple[T
     """One Gauss-Newton step from unit normals ``n (B, 3, N)`` (cone frame) on ``y (B, P, N)``; returns the new
     normals and the smallest eigenvalue of ``J^T J / |y|^2`` at ``n`` (``yy = |y|^2``, ``(B, N)``)."""
     t1, t2 = _tangents(n)
-    b, db1, db2 = _basis(n, table, (t1, t2))
-    F, J1, J2 = torch.matmul(K, torch.stack([b, db1, db2], 1)).unbind(1)  # (B, P, N) each
+    F, J1, J2 = torch.matmul(K, _basis_stack(n, table, (t1, t2))).unbind(1)  # (B, P, N) each
     # variable projection (rho = F.y / F.F eliminated): the exact Jacobian of r = y - rho F from dot products
     ff = (F * F).sum(1)
     okf = ff > 0
