@@ -298,11 +298,14 @@ def start_table(table: Tensor, K: Tensor, G_pinv: Tensor, frame: Tensor, nodes: 
     c0 = (x0[2].reshape(T, n_azimuth) / l0.clamp_min(1e-300)).mean(1).numpy()
     lit = (l0.min(1).values > 1e-9 * float(l0.max())).numpy()  # responses vanish past pi/2 + gamma
     n_lit = int(np.argmin(lit)) if not lit.all() else T
-    end = int(np.argmin(c0[:n_lit]))  # theta_0 grows with theta up to here
-    xp, fp = c0[:end + 1][::-1], np.cos(th[:end + 1])[::-1]
-    xp = np.maximum.accumulate(xp)  # increasing for np.interp (flat where round-off makes it wiggle)
     grid = np.linspace(-1.0, 1.0, nodes)
-    v = np.interp(grid, xp, fp)
+    if n_lit < 2:  # x0 vanishes even on the axis (no such pattern set is known): start from x0's direction
+        v = grid
+    else:
+        end = int(np.argmin(c0[:n_lit]))  # theta_0 grows with theta up to here
+        xp, fp = c0[:end + 1][::-1], np.cos(th[:end + 1])[::-1]
+        xp = np.maximum.accumulate(xp)  # increasing for np.interp (flat where round-off makes it wiggle)
+        v = np.interp(grid, xp, fp)
     return torch.from_numpy(np.stack([v[:-1], np.diff(v)]))
 
 
