@@ -41,7 +41,14 @@ STALE_AFTER_S = 24 * 3600.0
 
 
 def umask_mode(base: int = 0o666) -> int:
-    """``base & ~umask``: the mode ``open()`` (``base=0o666``) or ``mkdir`` (``base=0o777``) would give."""
+    """``base & ~umask``: the mode ``open()`` (``base=0o666``) or ``mkdir`` (``base=0o777``) would give.
+
+    Examples:
+        >>> old = os.umask(0o022)
+        >>> oct(umask_mode()), oct(umask_mode(0o777))
+        ('0o644', '0o755')
+        >>> _ = os.umask(old)
+    """
     mask = os.umask(0)
     os.umask(mask)
     return base & ~mask
@@ -68,6 +75,15 @@ def atomic_file(path: str | os.PathLike, *, suffix: str = ".part") -> Iterator[P
     For writers that want a file name (OpenEXR, ``numpy.savez``).  ``suffix`` keeps an extension a writer
     insists on (``numpy.savez`` appends ``.npz`` unless the name ends with it).  The parent folder must
     exist.  On an exception the temporary file is removed and ``path`` is left as it was.
+
+    Examples:
+        >>> folder = Path(tempfile.mkdtemp())
+        >>> with atomic_file(folder / "a.txt") as tmp:
+        ...     _ = tmp.write_text("done")
+        ...     tmp.name.startswith(".a.txt."), (folder / "a.txt").exists()
+        (True, False)
+        >>> (folder / "a.txt").read_text(), sorted(p.name for p in folder.iterdir())
+        ('done', ['a.txt'])
     """
     p = Path(path)
     folder = p.parent if str(p.parent) else Path(".")
@@ -90,6 +106,11 @@ def atomic_write(path: str | os.PathLike, data: bytes | str, *, encoding: str = 
     """Write ``data`` (bytes, or text encoded with ``encoding``, newlines unchanged) to ``path`` atomically.
 
     Returns ``path`` as a :class:`~pathlib.Path`.
+
+    Examples:
+        >>> p = atomic_write(Path(tempfile.mkdtemp()) / "report.json", '{"ok": true}')
+        >>> p.name, p.read_bytes()
+        ('report.json', b'{"ok": true}')
     """
     if isinstance(data, str):
         payload = data.encode(encoding)
@@ -140,6 +161,16 @@ def remove_stale_temporaries(out: str | os.PathLike, *, older_than_s: float = ST
 
     A folder is removed when its modification time is older than ``older_than_s`` seconds and no process
     holds its lock.  Returns ``(removed, left)``; ``left`` pairs each folder kept with why it was kept.
+
+    Examples:
+        >>> parent = Path(tempfile.mkdtemp())
+        >>> (parent / ".maps.tmp-abc").mkdir()
+        >>> removed, left = remove_stale_temporaries(parent / "maps")  # just made: kept
+        >>> removed, [why for _, why in left]
+        ([], ['younger than 24 h: may belong to a running process'])
+        >>> removed, left = remove_stale_temporaries(parent / "maps", now=time.time() + 2 * STALE_AFTER_S)
+        >>> [p.name for p in removed], left
+        (['.maps.tmp-abc'], [])
     """
     p = Path(out)
     parent = p.parent if str(p.parent) else Path(".")
@@ -176,7 +207,12 @@ def remove_stale_temporaries(out: str | os.PathLike, *, older_than_s: float = ST
 
 @dataclass
 class AtomicDirectory:
-    """The folder being written (:attr:`tmp`), its destination and the leftovers of earlier runs."""
+    """The folder being written (:attr:`tmp`), its destination and the leftovers of earlier runs.
+
+    Examples:
+        >>> AtomicDirectory(Path("out"), Path(".out.tmp-1"), left=[(Path(".out.tmp-0"), "locked")]).report()
+        {'removed': [], 'left': [{'path': '.out.tmp-0', 'why': 'locked'}]}
+    """
 
     out: Path
     tmp: Path
@@ -199,6 +235,15 @@ def atomic_directory(out: str | os.PathLike, *, overwrite: bool = False,
     ``overwrite`` is True (callers validate that beforehand, e.g. :func:`roughtorch.io.outputs.check_output_dir`);
     otherwise :class:`FileExistsError`.  On an exception the temporary folder is removed and ``out`` is
     left as it was.
+
+    Examples:
+        >>> out = Path(tempfile.mkdtemp()) / "run" / "maps"
+        >>> with atomic_directory(out) as d:
+        ...     _ = (d.tmp / "normal.exr").write_bytes(b"x")
+        ...     d.tmp.name.startswith(".maps.tmp-"), out.exists()
+        (True, False)
+        >>> sorted(p.name for p in out.iterdir()), sorted(p.name for p in out.parent.iterdir())
+        (['normal.exr'], ['maps'])
     """
     out = Path(out)
     parent = out.absolute().parent

@@ -79,6 +79,11 @@ class Image:
         valid: bool ``(H, W)``, False for pixels that hold no data (EXR display-window pixels outside
             the data window, filled with 0).
         finite: bool ``(H, W)``, False where any returned channel is NaN or +-Inf.
+
+    Examples:
+        >>> im = Image(np.zeros((3, 2, 4), np.float32), ("R", "G", "B"), "a.exr", 32, "float32", None)
+        >>> im.shape, im.height, im.width, bool(im.valid.all()), bool(im.finite.all())
+        ((3, 2, 4), 2, 4, True, True)
     """
 
     data: np.ndarray
@@ -135,7 +140,16 @@ def image_error(path: str | os.PathLike, message: str, field: str | None = None)
 
 
 def check_file(path: Path, field: str | None) -> None:
-    """Refuse a missing, non-regular, empty or unreadable image file (:class:`ImageReadError`)."""
+    """Refuse a missing, non-regular, empty or unreadable image file (:class:`ImageReadError`).
+
+    Examples:
+        >>> empty = Path(tempfile.mkdtemp()) / "a.png"
+        >>> _ = empty.write_bytes(b"")
+        >>> check_file(empty, "images[0].file")
+        Traceback (most recent call last):
+        ...
+        roughtorch.errors.ImageReadError: ...a.png: images[0].file: image file is empty (0 bytes)
+    """
     if not path.exists():
         raise image_error(path, "image file not found", field)
     if not path.is_file():
@@ -151,7 +165,14 @@ def check_file(path: Path, field: str | None) -> None:
 
 
 def read_bytes(path: Path, field: str | None, size: int = -1) -> bytes:
-    """The file's bytes (the first ``size`` when ``size >= 0``); an OS error becomes :class:`ImageReadError`."""
+    """The file's bytes (the first ``size`` when ``size >= 0``); an OS error becomes :class:`ImageReadError`.
+
+    Examples:
+        >>> p = Path(tempfile.mkdtemp()) / "a.bin"
+        >>> _ = p.write_bytes(b"PNG rest")
+        >>> read_bytes(p, None, 4), len(read_bytes(p, None))
+        (b'PNG ', 8)
+    """
     try:
         with open(path, "rb") as fh:
             return fh.read(size)
@@ -197,7 +218,14 @@ def select_channels(
 def integer_image(path: Path, planes: np.ndarray, names: tuple[str, ...], bits: int, requested,
                   field: str | None, extra_warnings: Sequence[str] = ()) -> Image:
     """planes: integer ``(C, H, W)`` -> :class:`Image` with ``value / (2**bits - 1)`` (computed in float64,
-    stored as float32) and the saturation mask (any returned channel at ``2**bits - 1``)."""
+    stored as float32) and the saturation mask (any returned channel at ``2**bits - 1``).
+
+    Examples:
+        >>> planes = np.array([[[0, 65535], [32768, 1]]], dtype=np.uint16)  # (1, 2, 2) grey
+        >>> im = integer_image(Path("g.png"), planes, ("Y",), 16, None, None)
+        >>> im.channels, im.data.round(4).tolist(), im.saturation.tolist()
+        (('Y',), [[[0.0, 1.0], [0.5, 0.0]]], [[False, True], [False, False]])
+    """
     sel = select_channels(names, requested, path, field)
     idx = [names.index(c) for c in sel]
     raw = planes[idx]
@@ -214,7 +242,16 @@ def integer_image(path: Path, planes: np.ndarray, names: tuple[str, ...], bits: 
 
 
 def as_planes(data, name: str, dtype) -> np.ndarray:
-    """``data`` as ``(C, H, W)`` with C in 1..4 and exactly ``dtype`` (``(H, W)`` gets C = 1), else ShapeError."""
+    """``data`` as ``(C, H, W)`` with C in 1..4 and exactly ``dtype`` (``(H, W)`` gets C = 1), else ShapeError.
+
+    Examples:
+        >>> as_planes(np.zeros((2, 3), np.uint16), "mask", np.uint16).shape
+        (1, 2, 3)
+        >>> as_planes(np.zeros((2, 3)), "mask", np.uint16)
+        Traceback (most recent call last):
+        ...
+        roughtorch.errors.ShapeError: mask: expected dtype uint16, got float64
+    """
     a = np.asarray(data)
     if a.ndim == 2:
         a = a[None]
@@ -235,6 +272,12 @@ def captured_output() -> Iterator[list[str]]:
 
     Yields a list that receives the captured text (one string) on exit.  Serialised by a lock: the file
     descriptors are process-wide.
+
+    Examples:
+        >>> with captured_output() as out:
+        ...     _ = os.write(2, b"libfoo: bad chunk\\n")
+        >>> out
+        ['libfoo: bad chunk\\n']
     """
     out: list[str] = []
     with _FD_LOCK:
