@@ -55,6 +55,15 @@ def set_exr_threads(threads: int) -> None:
 
     ``0`` decodes in the calling thread only (OpenEXR's default); ``n >= 1`` adds a pool of ``n`` workers
     (OpenEXR's ``setGlobalThreadCount``).  A process-wide setting: applications and the CLI set it once.
+
+    Examples:
+        >>> import OpenEXR
+        >>> before = OpenEXR.global_thread_count()
+        >>> set_exr_threads(2); OpenEXR.global_thread_count()
+        2
+        >>> set_exr_threads(-1); OpenEXR.global_thread_count()  # negative: no pool
+        0
+        >>> set_exr_threads(before)
     """
     import OpenEXR
 
@@ -163,6 +172,16 @@ def read_exr(path: str | os.PathLike, *, channels: Sequence[str] | None = None,
 
     Default channels: R,G,B if present, else X,Y,Z, else Y; ``channels=`` picks named channels explicitly.
     ``Image.saturation`` is None (float data has no maximum code value).
+
+    Examples:
+        >>> import tempfile
+        >>> p = Path(tempfile.mkdtemp()) / "n.exr"
+        >>> write_exr(p, np.array([[[0.5, -1.0]], [[2.0, 0.0]], [[0.0, 3.5]]], np.float32), ("X", "Y", "Z"))
+        >>> im = read_exr(p)
+        >>> im.channels, im.shape, im.data[:, 0, 1].tolist(), im.saturation
+        (('X', 'Y', 'Z'), (3, 1, 2), [-1.0, 0.0, 3.5], None)
+        >>> read_exr(p, channels=["Z"]).data.tolist()
+        [[[0.0, 3.5]]]
     """
     p = Path(path)
     check_file(p, field)
@@ -200,6 +219,14 @@ def write_exr(path: str | os.PathLike, data: np.ndarray, channels: Sequence[str]
 
     Raises:
         ShapeError: wrong shape, non-real dtype, or channel names that do not match ``data``.
+
+    Examples:
+        >>> import tempfile
+        >>> p = Path(tempfile.mkdtemp()) / "mask.exr"
+        >>> write_exr(p, np.eye(2, dtype=np.float32), ("Y",), half=True)
+        >>> im = read_exr(p)
+        >>> im.dtype_on_disk, im.bit_depth, im.data.tolist()
+        ('float16', 16, [[[1.0, 0.0], [0.0, 1.0]]])
     """
     import OpenEXR
 

@@ -73,6 +73,20 @@ def read_image(
 
     Raises:
         ImageReadError: missing/empty/unreadable/truncated/corrupt file, unsupported format, bad channels.
+
+    Examples:
+        >>> import tempfile
+        >>> import numpy as np
+        >>> from roughtorch.io.png import write_png16
+        >>> p = Path(tempfile.mkdtemp()) / "grey.png"
+        >>> write_png16(p, np.array([[65535, 0]], dtype=np.uint16))
+        >>> im = read_image(p)  # dispatched on the extension
+        >>> im.channels, im.data.tolist()
+        (('Y',), [[[1.0, 0.0]]])
+        >>> read_image(p.with_suffix(".jpg"), field="mask")
+        Traceback (most recent call last):
+        ...
+        roughtorch.errors.ImageReadError: ...grey.jpg: mask: ...
     """
     p = Path(path)
     check_file(p, field)

@@ -32,7 +32,12 @@ _MAX_JSON_BYTES = 64 << 20
 
 
 def json_path(parts) -> str:
-    """``["images", 3, "polarization"]`` -> ``images[3].polarization`` (``$`` for the root)."""
+    """``["images", 3, "polarization"]`` -> ``images[3].polarization`` (``$`` for the root).
+
+    Examples:
+        >>> json_path(["images", 3, "polarization"]), json_path([])
+        ('images[3].polarization', '$')
+    """
     out = ""
     for p in parts:
         if isinstance(p, int):
@@ -43,13 +48,24 @@ def json_path(parts) -> str:
 
 
 def schema_path() -> Path:
-    """Filesystem path of the shipped JSON Schema of capture.json (format v1)."""
+    """Filesystem path of the shipped JSON Schema of capture.json (format v1).
+
+    Examples:
+        >>> schema_path().name, schema_path().is_file()
+        ('capture.schema.json', True)
+    """
     return Path(str(resources.files("roughtorch") / "data" / "capture.schema.json"))
 
 
 @lru_cache(maxsize=1)
 def capture_schema() -> dict:
-    """The JSON Schema of capture.json (format v1) as a dict (draft 2020-12)."""
+    """The JSON Schema of capture.json (format v1) as a dict (draft 2020-12).
+
+    Examples:
+        >>> s = capture_schema()
+        >>> s["$schema"], s["type"]
+        ('https://json-schema.org/draft/2020-12/schema', 'object')
+    """
     return json.loads(schema_path().read_text(encoding="utf-8"))
 
 
@@ -63,7 +79,12 @@ def _validator():
 
 
 def short_json(value: Any, limit: int = 60) -> str:
-    """``value`` as JSON text for an error message, cut to ``limit`` characters."""
+    """``value`` as JSON text for an error message, cut to ``limit`` characters.
+
+    Examples:
+        >>> short_json({"a": [1, 2]}), short_json("x" * 100, limit=10)
+        ('{"a": [1, 2]}', '"xxxxxx...')
+    """
     try:
         text = json.dumps(value, allow_nan=True)
     except (TypeError, ValueError):
@@ -103,6 +124,16 @@ def check_schema(data: Any, file: str | Path = "capture.json") -> None:
 
     Raises:
         CaptureError: naming ``file``, the JSON path and the expectation.
+
+    Examples:
+        >>> check_schema([1, 2])
+        Traceback (most recent call last):
+        ...
+        roughtorch.errors.CaptureError: capture.json: $: expected a JSON object at the top level, got list
+        >>> check_schema({"format": "roughtorch.capture/2"})
+        Traceback (most recent call last):
+        ...
+        roughtorch.errors.CaptureError: capture.json: format: expected the string "roughtorch.capture/1", got "roughtorch.capture/2"
     """
     if not isinstance(data, dict):
         raise manifest_error(f"expected a JSON object at the top level, got {type(data).__name__}", file, "$")
@@ -126,6 +157,19 @@ def read_manifest(path: str | Path) -> tuple[Any, Path]:
 
     Raises:
         CaptureError: missing, unreadable, oversized, non-UTF-8 or malformed JSON (NaN/Infinity refused).
+
+    Examples:
+        >>> import tempfile
+        >>> folder = Path(tempfile.mkdtemp())
+        >>> _ = (folder / "capture.json").write_text('{"format": "roughtorch.capture/1"}')
+        >>> data, path = read_manifest(folder)
+        >>> data, path.name
+        ({'format': 'roughtorch.capture/1'}, 'capture.json')
+        >>> _ = (folder / "capture.json").write_text('{"exposure": NaN}')
+        >>> read_manifest(folder)
+        Traceback (most recent call last):
+        ...
+        roughtorch.errors.CaptureError: ...capture.json: malformed JSON: NaN is not valid JSON (numbers must be finite)
     """
     p = Path(path)
     if p.is_dir():

@@ -14,6 +14,20 @@ def read_mask(capture) -> np.ndarray | None:
 
     Raises:
         CaptureError: unreadable, wrong size, or empty (no non-zero pixel).
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from types import SimpleNamespace
+        >>> from roughtorch.io.png import write_png16
+        >>> p = Path(tempfile.mkdtemp()) / "mask.png"
+        >>> write_png16(p, np.array([[0, 7, 0], [65535, 0, 0]], dtype=np.uint16))
+        >>> read_mask(SimpleNamespace(mask=p, width=3, height=2)).tolist()
+        [[False, True, False], [True, False, False]]
+        >>> read_mask(SimpleNamespace(mask=p, width=4, height=2))
+        Traceback (most recent call last):
+        ...
+        roughtorch.errors.CaptureError: ...mask.png: mask: mask is 3x2 pixels, expected 4x2 (camera.width x camera.height)
     """
     if capture.mask is None:
         return None

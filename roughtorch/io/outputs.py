@@ -58,6 +58,17 @@ def check_output_dir(out: str | Path, overwrite: bool = False) -> Path:
 
     Raises:
         CaptureError: naming the folder and the ``--out`` option.
+
+    Examples:
+        >>> import tempfile
+        >>> folder = Path(tempfile.mkdtemp())
+        >>> check_output_dir(folder / "new" / "maps") == folder / "new" / "maps"  # created later, with parents
+        True
+        >>> _ = (folder / "old.txt").write_text("x")
+        >>> check_output_dir(folder)
+        Traceback (most recent call last):
+        ...
+        roughtorch.errors.CaptureError: ...: --out: output folder already holds files: choose a new or empty folder, or pass --overwrite
     """
     p = Path(out)
     if p.exists() and not p.is_dir():
@@ -75,7 +86,12 @@ def check_output_dir(out: str | Path, overwrite: bool = False) -> Path:
 
 
 def colormap_viridis(t: np.ndarray) -> np.ndarray:
-    """Viridis colours ``(..., 3)`` in [0, 1] for ``t`` in [0, 1] (clipped)."""
+    """Viridis colours ``(..., 3)`` in [0, 1] for ``t`` in [0, 1] (clipped).
+
+    Examples:
+        >>> colormap_viridis(np.array([0.0, 1.0, 2.0])).round(3).tolist()  # 2 is clipped to 1
+        [[0.267, 0.005, 0.329], [0.993, 0.906, 0.144], [0.993, 0.906, 0.144]]
+    """
     t = np.clip(np.nan_to_num(np.asarray(t, dtype=np.float64), nan=0.0), 0.0, 1.0) * (len(_VIRIDIS) - 1)
     i = np.minimum(t.astype(np.int64), len(_VIRIDIS) - 2)
     f = (t - i)[..., None]
@@ -129,6 +145,12 @@ def previews(maps: Mapping[str, np.ndarray], right_up: tuple[np.ndarray, np.ndar
         maps: ``(C, H, W)`` float maps keyed by the spec's stems, with ``mask`` ``(1, H, W)``.
         right_up: stage directions of image right and up ``((3,), (3,))`` for the tangent hue; default
             x and y.
+
+    Examples:
+        >>> maps = {"mask": np.ones((1, 2, 3), np.float32), "specular_normal": np.zeros((3, 2, 3), np.float32)}
+        >>> p = previews(maps)
+        >>> sorted(p), p["specular_normal"].shape, int(p["specular_normal"][0, 0, 0])  # (n + 1) / 2 = 0.5
+        (['mask', 'specular_normal'], (3, 2, 3), 128)
     """
     mask = maps["mask"][0] > 0.5
     s = _stride(*mask.shape)
@@ -187,7 +209,12 @@ def _json_safe(x):
 
 
 def available_cores() -> int:
-    """Cores this process may run on (its CPU affinity), at least 1."""
+    """Cores this process may run on (its CPU affinity), at least 1.
+
+    Examples:
+        >>> 1 <= available_cores() <= (os.cpu_count() or 1)
+        True
+    """
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # not on Linux
@@ -234,6 +261,17 @@ def write_outputs(
 
     Raises:
         CaptureError: ``out`` holds files and ``overwrite`` is False.
+
+    Examples:
+        >>> import tempfile
+        >>> from roughtorch.io.exr import read_exr
+        >>> out = Path(tempfile.mkdtemp()) / "maps"
+        >>> maps = {"mask": np.ones((1, 2, 2), np.float32), "roughness": np.full((2, 2, 2), 0.2, np.float32)}
+        >>> _ = write_outputs(out, maps, {"mask": ("Y",), "roughness": ("X", "Y")}, {"method": "full"})
+        >>> sorted(p.name for p in out.iterdir()), read_exr(out / "roughness.exr", channels=("X", "Y")).shape
+        (['mask.exr', 'previews', 'report.json', 'roughness.exr'], (2, 2, 2))
+        >>> sorted(json.loads((out / "report.json").read_text()))
+        ['method', 'temporary_folders']
     """
     out = check_output_dir(out, overwrite)
     with atomic_directory(out, overwrite=overwrite) as state:

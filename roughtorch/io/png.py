@@ -194,7 +194,16 @@ def _decode_png(data: bytes, path: Path, field: str | None):
 
 def read_png(path: str | os.PathLike, *, channels: Sequence[str] | None = None,
              field: str | None = None) -> Image:
-    """Read a PNG exactly (bit depths 1-16, every colour type, non-interlaced); value / (2**bits - 1)."""
+    """Read a PNG exactly (bit depths 1-16, every colour type, non-interlaced); value / (2**bits - 1).
+
+    Examples:
+        >>> import tempfile
+        >>> p = Path(tempfile.mkdtemp()) / "g.png"
+        >>> write_png(p, np.array([[0, 32768, 65535]], dtype=np.uint16))
+        >>> im = read_png(p)
+        >>> im.channels, im.bit_depth, [round(float(v), 5) for v in im.data.ravel()], im.saturation.tolist()
+        (('Y',), 16, [0.0, 0.50001, 1.0], [[False, False, True]])
+    """
     p = Path(path)
     check_file(p, field)
     planes, names, bits, warns = _decode_png(read_bytes(p, field), p, field)
@@ -221,6 +230,13 @@ def write_png(path: str | os.PathLike, data: np.ndarray, *, bit_depth: int = 16)
 
     C = 1 grey, 2 grey+alpha, 3 RGB, 4 RGBA; exact (lossless zlib, filter None).  Note the layout is
     channel-first, like :class:`Image`.
+
+    Examples:
+        >>> import tempfile
+        >>> p = Path(tempfile.mkdtemp()) / "rgb.png"
+        >>> write_png(p, np.full((3, 2, 2), 255, np.uint8), bit_depth=8)
+        >>> p.read_bytes()[:8] == _PNG_SIG, read_png(p).shape, read_png(p).dtype_on_disk
+        (True, (3, 2, 2), 'uint8')
     """
     if bit_depth not in (8, 16):
         raise ShapeError(f"write_png: bit_depth must be 8 or 16, got {bit_depth}")
@@ -229,6 +245,14 @@ def write_png(path: str | os.PathLike, data: np.ndarray, *, bit_depth: int = 16)
 
 
 def write_png16(path: str | os.PathLike, data: np.ndarray) -> None:
-    """Write uint16 ``(H, W)`` or ``(C, H, W)`` data as an exact 16-bit PNG (see :func:`write_png`)."""
+    """Write uint16 ``(H, W)`` or ``(C, H, W)`` data as an exact 16-bit PNG (see :func:`write_png`).
+
+    Examples:
+        >>> import tempfile
+        >>> p = Path(tempfile.mkdtemp()) / "y.png"
+        >>> write_png16(p, np.array([[1, 2], [3, 65535]], dtype=np.uint16))
+        >>> (read_png(p).data[0] * 65535).round().astype(int).tolist()
+        [[1, 2], [3, 65535]]
+    """
     write_png(path, data, bit_depth=16)
 

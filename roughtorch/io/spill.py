@@ -95,6 +95,15 @@ class SpilledMaps(MutableMapping):
     Args:
         folder: where the raw files go.
         height, width: the maps' size in pixels.
+
+    Examples:
+        >>> import tempfile
+        >>> maps = SpilledMaps(tempfile.mkdtemp(), height=2, width=3)
+        >>> maps.allocate("mask", 1, np.float32)
+        >>> maps.band(1, 2)["mask"][:] = 1.0  # rows 1:2, written by flush
+        >>> maps.flush()
+        >>> maps["mask"][0].tolist(), maps.channels("mask"), sorted(p.name for p in maps.folder.iterdir())
+        ([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]], 1, ['mask.raw'])
     """
 
     def __init__(self, folder: str | Path, height: int, width: int) -> None:

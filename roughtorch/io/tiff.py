@@ -47,7 +47,16 @@ class _ListHandler(logging.Handler):
 
 def read_tiff(path: str | os.PathLike, *, channels: Sequence[str] | None = None,
               field: str | None = None) -> Image:
-    """Read the first image of a TIFF with tifffile: uint8/uint16 -> value / (2**bits - 1), float as stored."""
+    """Read the first image of a TIFF with tifffile: uint8/uint16 -> value / (2**bits - 1), float as stored.
+
+    Examples:
+        >>> import tempfile
+        >>> p = Path(tempfile.mkdtemp()) / "g.tif"
+        >>> write_tiff16(p, np.array([[0, 65535]], dtype=np.uint16))
+        >>> im = read_tiff(p)
+        >>> im.channels, im.dtype_on_disk, im.data.tolist(), im.saturation.tolist()
+        (('Y',), 'uint16', [[[0.0, 1.0]]], [[False, True]])
+    """
     import tifffile
 
     p = Path(path)
@@ -109,7 +118,16 @@ def read_tiff(path: str | os.PathLike, *, channels: Sequence[str] | None = None,
 
 
 def write_tiff16(path: str | os.PathLike, data: np.ndarray) -> None:
-    """Write uint16 ``(H, W)`` or ``(C, H, W)`` (C = 1 grey or 3 RGB) as an uncompressed 16-bit TIFF."""
+    """Write uint16 ``(H, W)`` or ``(C, H, W)`` (C = 1 grey or 3 RGB) as an uncompressed 16-bit TIFF.
+
+    Examples:
+        >>> import tempfile
+        >>> p = Path(tempfile.mkdtemp()) / "rgb.tif"
+        >>> write_tiff16(p, np.full((3, 2, 4), 1000, np.uint16))
+        >>> im = read_tiff(p)
+        >>> im.shape, im.channels, round(float(im.data.max()) * 65535)
+        ((3, 2, 4), ('R', 'G', 'B'), 1000)
+    """
     import io
 
     import tifffile
