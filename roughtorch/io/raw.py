@@ -84,7 +84,12 @@ _BAYER = {"RGGB": ((0, 1), (1, 2)), "BGGR": ((2, 1), (1, 0)), "GRBG": ((1, 0), (
 
 
 def cfa_from_string(name: str) -> np.ndarray:
-    """``"RGGB"``, ``"BGGR"``, ``"GRBG"`` or ``"GBRG"`` (row-major top-left 2x2 block) -> int ``(2, 2)``."""
+    """``"RGGB"``, ``"BGGR"``, ``"GRBG"`` or ``"GBRG"`` (row-major top-left 2x2 block) -> int ``(2, 2)``.
+
+    Examples:
+        >>> cfa_from_string("rggb").tolist()  # 0 = R, 1 = G, 2 = B
+        [[0, 1], [1, 2]]
+    """
     key = str(name).upper()
     if key not in _BAYER:
         raise ChoiceError(f"cfa: expected one of {sorted(_BAYER)} or a (2, 2) array of 0/1/2, got {name!r}")
@@ -127,6 +132,14 @@ def demosaic(mosaic: torch.Tensor, cfa, method: str = "bilinear") -> torch.Tenso
 
     Returns:
         ``(B, 3, H', W')`` linear R, G, B on the input's device and dtype.
+
+    Examples:
+        >>> grey = torch.full((1, 1, 4, 4), 0.25)  # a uniform mosaic demosaics to uniform R = G = B
+        >>> demosaic(grey, "RGGB").shape, bool(torch.allclose(demosaic(grey, "RGGB"), torch.tensor(0.25)))
+        (torch.Size([1, 3, 4, 4]), True)
+        >>> m = torch.tensor([[[[1.0, 2.0], [3.0, 4.0]]]])  # one RGGB block: R = 1, G = (2 + 3) / 2, B = 4
+        >>> demosaic(m, "RGGB", "bin2x2").flatten().tolist()
+        [1.0, 2.5, 4.0]
     """
     validate_choice(method, DEMOSAIC_METHODS, "demosaic method")
     pattern = _as_cfa(cfa)
@@ -151,7 +164,12 @@ def demosaic(mosaic: torch.Tensor, cfa, method: str = "bilinear") -> torch.Tenso
 
 
 class Demosaic(nn.Module):
-    """:func:`demosaic` as a module: ``(B, 1, H, W) -> (B, 3, H', W')`` for a fixed CFA and method."""
+    """:func:`demosaic` as a module: ``(B, 1, H, W) -> (B, 3, H', W')`` for a fixed CFA and method.
+
+    Examples:
+        >>> Demosaic("BGGR", "bin2x2")(torch.tensor([[[[1.0, 2.0], [3.0, 4.0]]]])).flatten().tolist()  # R is site (1, 1)
+        [4.0, 2.5, 1.0]
+    """
 
     def __init__(self, cfa, method: str = "bilinear") -> None:
         super().__init__()
@@ -171,6 +189,11 @@ def demosaic_saturation(saturation: np.ndarray | torch.Tensor, cfa, method: str 
 
     ``saturation``: bool ``(H, W)`` on the mosaic.  Both methods use nonnegative weights, so an output is
     contaminated exactly where the demosaic of the indicator is positive.  Returns bool ``(H', W')``.
+
+    Examples:
+        >>> sat = np.zeros((4, 4), bool); sat[0, 0] = True  # one saturated R site
+        >>> demosaic_saturation(sat, "RGGB").astype(int).tolist()  # bilinear: its 3x3 neighbourhood uses it
+        [[1, 1, 0, 0], [1, 1, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0]]
     """
     s = torch.as_tensor(np.asarray(saturation), dtype=torch.float32)[None, None]
     return (demosaic(s, cfa, method) > 0).any(dim=1)[0].numpy()
@@ -182,6 +205,14 @@ def white_balance_gains(raw: RawMosaic | None = None, mode: str | Sequence[float
 
     ``"none"`` -> (1, 1, 1) (default: keeps camera RGB, see the module docstring); ``"camera"`` -> the
     file's as-shot gains; ``"daylight"`` -> the file's daylight gains; three positive numbers -> user gains.
+
+    Examples:
+        >>> white_balance_gains(mode="none").tolist(), white_balance_gains(mode=[2, 1, 1.5]).tolist()
+        ([1.0, 1.0, 1.0], [2.0, 1.0, 1.5])
+        >>> white_balance_gains(mode=[2, 0, 1])
+        Traceback (most recent call last):
+        ...
+        roughtorch.errors.ShapeError: white balance gains: expected 3 positive finite numbers, got [2, 0, 1]
     """
     if isinstance(mode, str):
         if mode == "none":
@@ -202,7 +233,12 @@ def white_balance_gains(raw: RawMosaic | None = None, mode: str | Sequence[float
 
 
 def white_balance(rgb: torch.Tensor, gains) -> torch.Tensor:
-    """Multiply ``rgb`` ``(B, 3, H, W)`` by per-channel ``gains`` (3,) (see :func:`white_balance_gains`)."""
+    """Multiply ``rgb`` ``(B, 3, H, W)`` by per-channel ``gains`` (3,) (see :func:`white_balance_gains`).
+
+    Examples:
+        >>> white_balance(torch.ones(1, 3, 1, 1), [2.0, 1.0, 0.5]).flatten().tolist()
+        [2.0, 1.0, 0.5]
+    """
     check_shape(rgb, ("B", 3, "H", "W"), "rgb")
     check_floating(rgb, "rgb")
     if isinstance(gains, torch.Tensor):
@@ -215,7 +251,12 @@ def white_balance(rgb: torch.Tensor, gains) -> torch.Tensor:
 
 
 class WhiteBalance(nn.Module):
-    """:func:`white_balance` with fixed gains: ``(B, 3, H, W) -> (B, 3, H, W)``."""
+    """:func:`white_balance` with fixed gains: ``(B, 3, H, W) -> (B, 3, H, W)``.
+
+    Examples:
+        >>> WhiteBalance([2.0, 1.0, 4.0])(torch.full((1, 3, 1, 2), 0.5))[0, :, 0, 0].tolist()
+        [1.0, 0.5, 2.0]
+    """
 
     def __init__(self, gains) -> None:
         super().__init__()
@@ -235,6 +276,16 @@ def read_raw_image(path: str | os.PathLike, *, channels: Sequence[str] | None = 
     none).  ``saturation`` is the mosaic's white-level mask carried to the output grid
     (:func:`demosaic_saturation`; skipped, all False, when no site is saturated).  ``valid`` is False where
     an output pixel uses a site outside the DNG default crop; those pixels are 0.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> p = Path(tempfile.mkdtemp()) / "x.dng"
+        >>> _ = p.write_bytes(b"not a camera file" * 8)  # tests/io/test_raw.py reads real and written DNGs
+        >>> read_raw_image(p, field="images[0].file")
+        Traceback (most recent call last):
+        ...
+        roughtorch.errors.ImageReadError: ...x.dng: images[0].file: cannot decode camera RAW file with rawpy/LibRaw (...)
     """
     raw = read_raw(path, field=field)
     lin = torch.from_numpy(linearize(raw))[None, None]

@@ -63,6 +63,13 @@ class RawMosaic:
         path, warnings: the file and notes about the decode.
         valid: bool ``(H, W)``, False outside the file's DNG DefaultCrop (all True without one).
         file_white_level: the file's white level before clipping to the linearisation curve.
+
+    Examples:
+        >>> m = np.array([[100.0, 4095.0], [64.0, 2079.5]], np.float32)
+        >>> raw = RawMosaic(m, np.array([[0, 1], [1, 2]]), np.full((2, 2), 64.0), 4095.0, m >= 4095, None, None,
+        ...                 None, "RGBG", np.array([[0, 1], [3, 2]]), "x.dng")
+        >>> raw.bit_depth, bool(raw.valid.all()), raw.file_white_level
+        (12, True, 4095.0)
     """
 
     mosaic: np.ndarray
@@ -241,6 +248,15 @@ def read_raw(path: str | os.PathLike, *, field: str | None = None) -> RawMosaic:
     Raises:
         ImageReadError: missing/unreadable/corrupt file, a format LibRaw does not read, or a sensor that is
             not a 2x2 R/G/B colour filter array (X-Trans, 4-colour CMYG, Foveon and linear DNGs are refused).
+
+    Examples:
+        >>> import tempfile
+        >>> p = Path(tempfile.mkdtemp()) / "x.nef"
+        >>> _ = p.write_bytes(b"not a camera file" * 8)  # tests/io/test_raw.py reads real and written DNGs
+        >>> read_raw(p)
+        Traceback (most recent call last):
+        ...
+        roughtorch.errors.ImageReadError: ...x.nef: cannot decode camera RAW file with rawpy/LibRaw (...)
     """
     import rawpy
 
@@ -311,7 +327,15 @@ def read_raw(path: str | os.PathLike, *, field: str | None = None) -> RawMosaic:
 
 
 def linearize(raw: RawMosaic) -> np.ndarray:
-    """``(mosaic - black) / (white - black)`` per CFA site, float32 ``(H, W)``; computed in float64, unclipped."""
+    """``(mosaic - black) / (white - black)`` per CFA site, float32 ``(H, W)``; computed in float64, unclipped.
+
+    Examples:
+        >>> m = np.array([[64.0, 4095.0], [2079.5, 64.0]], np.float32)
+        >>> raw = RawMosaic(m, np.array([[0, 1], [1, 2]]), np.full((2, 2), 64.0), 4095.0, m >= 4095, None, None,
+        ...                 None, "RGBG", np.array([[0, 1], [3, 2]]), "x.dng")
+        >>> linearize(raw).tolist()  # (code - black) / (white - black)
+        [[0.0, 1.0], [0.5, 0.0]]
+    """
     h, w = raw.mosaic.shape
     reps = ((h + 1) // 2, (w + 1) // 2)
     black = np.tile(raw.black_level, reps)[:h, :w]
