@@ -85,6 +85,11 @@ class Noise:
     and division by the white-level range), before exposure normalisation and dark subtraction.  ``shot`` is
     in stored units (variance per unit value, e.g. ``1 / gain`` for ``gain`` electrons per unit), ``read``
     a standard deviation in stored units.
+
+    Examples:
+        >>> n = Noise(shot=0.01, read=0.02)
+        >>> round(float(n.variance(0.5)), 6), round(float(n.variance(-1.0)), 6)  # shot * max(x, 0) + read**2
+        (0.0054, 0.0004)
     """
 
     shot: float
@@ -124,6 +129,11 @@ class ImageEntry:
         polarization: ``"cross"``, ``"parallel"``, ``"none"`` or an angle in degrees (float).
         exposure: relative exposure (values are divided by it).
         noise: the entry's own noise model (``images[].noise``), or None (the capture's applies).
+
+    Examples:
+        >>> e = ImageEntry(3, Path("/cap/img/a.exr"), "img/a.exr", None, 17, "cross", 1.0)
+        >>> e.field, e.angle, ImageEntry(0, Path("b"), "b", None, 0, 45.0, 2.0).angle
+        ('images[3]', 90.0, 45.0)
     """
 
     index: int
@@ -153,7 +163,12 @@ class ImageEntry:
 
 @dataclass
 class PolarizationGroup:
-    """The images of one condition under one polarization (several exposures are merged to HDR)."""
+    """The images of one condition under one polarization (several exposures are merged to HDR).
+
+    Examples:
+        >>> PolarizationGroup(45.0, []).key, PolarizationGroup("cross", []).key
+        ('45', 'cross')
+    """
 
     polarization: str | float
     entries: list[ImageEntry]
@@ -169,6 +184,20 @@ class Condition:
 
     ``mode`` is ``"pair"`` (cross + parallel), ``"series"`` (>= 3 polarizer angles) or ``"none"``
     (unpolarized: specular only).  ``groups`` are ordered: pair -> (parallel, cross); series -> by angle.
+
+    Examples:
+        >>> m = {"format": "roughtorch.capture/1", "setup": "led_sphere",
+        ...      "camera": {"model": "orthographic", "width": 4, "height": 2, "view": [0, 0, 1], "up": [0, 1, 0]},
+        ...      "images": [{"file": "c.exr", "pattern": "const", "polarization": "cross"},
+        ...                 {"file": "p.exr", "pattern": "const", "polarization": "parallel", "exposure": 0.5},
+        ...                 {"file": "z0.exr", "pattern": "z", "polarization": 0},
+        ...                 {"file": "z60.exr", "pattern": "z", "polarization": 60},
+        ...                 {"file": "z120.exr", "pattern": "z", "polarization": 120}]}
+        >>> pair, series = parse_manifest(m, check_files=False).conditions
+        >>> pair.name, pair.mode, [g.key for g in pair.groups], [e.rel for e in pair.entries]
+        ('const', 'pair', ['parallel', 'cross'], ['p.exr', 'c.exr'])
+        >>> series.name, series.mode, series.angles
+        ('z', 'series', [0.0, 60.0, 120.0])
     """
 
     key: tuple
@@ -200,6 +229,10 @@ class Reference:
             (half-open, like Python slices ``[v0:v1, u0:u1]``), inside the image.
         albedo: the patch's diffuse reflectance per channel ``(r, g, b)``, each in (0, 1] (e.g. a
             calibrated grey card or a Spectralon tile).
+
+    Examples:
+        >>> Reference(region=(1, 2, 5, 4), albedo=(0.5, 0.5, 0.5)).slices()  # rows 2:4, columns 1:5
+        (slice(2, 4, None), slice(1, 5, None))
     """
 
     region: tuple[int, int, int, int]
@@ -226,7 +259,12 @@ def _reference(value: dict, width: int, height: int, file) -> Reference:
 
 
 def polarization_key(pol: str | float) -> str:
-    """Canonical text of a polarization: ``cross``/``parallel``/``none`` or the angle, e.g. ``45``."""
+    """Canonical text of a polarization: ``cross``/``parallel``/``none`` or the angle, e.g. ``45``.
+
+    Examples:
+        >>> polarization_key("cross"), polarization_key(45.0), polarization_key(22.5)
+        ('cross', '45', '22.5')
+    """
     if isinstance(pol, str):
         return pol
     return f"{float(pol):g}"
@@ -251,6 +289,20 @@ class Capture:
         warnings: notes found while validating (non-fatal).
         reference: the albedo reference patch (:class:`Reference`), or None.
         noise: the capture's camera noise model (:class:`Noise`, ``noise``), or None.
+
+    Examples:
+        >>> m = {"format": "roughtorch.capture/1", "setup": "led_sphere",
+        ...      "camera": {"model": "orthographic", "width": 4, "height": 2, "view": [0, 0, 1], "up": [0, 1, 0]},
+        ...      "images": [{"file": "c.exr", "pattern": "const", "polarization": "cross"},
+        ...                 {"file": "p.exr", "pattern": "const", "polarization": "parallel", "exposure": 0.5},
+        ...                 {"file": "z0.exr", "pattern": "z", "polarization": 0},
+        ...                 {"file": "z60.exr", "pattern": "z", "polarization": 60},
+        ...                 {"file": "z120.exr", "pattern": "z", "polarization": 120}]}
+        >>> c = parse_manifest(m, check_files=False)
+        >>> c.setup, (c.width, c.height), c.polarization_modes, c.has_diffuse, c.olat
+        ('led_sphere', (4, 2), ['pair', 'series'], True, False)
+        >>> [p.name for p in c.pattern_set.patterns], c.dark_for("cross"), c.files()[0]
+        (['const', 'z'], None, ('images[0].file', PosixPath('c.exr')))
     """
 
     path: Path
@@ -366,12 +418,29 @@ def resolve_file(root: Path, rel: str, file, fld: str, *, must_exist: bool = Tru
 
     Raises:
         CaptureError: NUL in the path; with ``must_exist`` a missing file or a directory (naming ``fld``).
+
+    Examples:
+        >>> resolve_file(Path("/cap"), "img/a.exr", "capture.json", "images[0].file", must_exist=False)
+        PosixPath('/cap/img/a.exr')
+        >>> resolve_file(Path("/nonexistent"), "a.exr", "capture.json", "images[0].file")
+        Traceback (most recent call last):
+        ...
+        roughtorch.errors.CaptureError: capture.json: images[0].file: file not found: /nonexistent/a.exr
     """
     return _resolve(root, rel, file, fld, must_exist=must_exist)
 
 
 def parse_reference(value: dict, width: int, height: int, file) -> Reference:
-    """The ``reference`` block (schema-checked) as a :class:`Reference` inside a ``width x height`` image."""
+    """The ``reference`` block (schema-checked) as a :class:`Reference` inside a ``width x height`` image.
+
+    Examples:
+        >>> parse_reference({"region": [0, 0, 2, 2], "albedo": [0.9, 0.9, 0.9]}, 4, 4, "capture.json").region
+        (0, 0, 2, 2)
+        >>> parse_reference({"region": [0, 0, 8, 2], "albedo": [0.9, 0.9, 0.9]}, 4, 4, "capture.json")
+        Traceback (most recent call last):
+        ...
+        roughtorch.errors.CaptureError: capture.json: reference.region: patch [0, 0, 8, 2] extends beyond the 4x4 image: expected u1 <= 4 and v1 <= 4
+    """
     return _reference(value, width, height, file)
 
 
@@ -380,6 +449,14 @@ def load_led_emitter(path: str | Path, *, field: str = "lights") -> LEDEmitter:
 
     Parsing and validation are :func:`roughtorch.calib.leds.read_lights_csv`'s (which returns the
     :class:`~roughtorch.calib.leds.LEDLayout`); ``field`` names the manifest field in error messages.
+
+    Examples:
+        >>> import tempfile
+        >>> csv = Path(tempfile.mkdtemp()) / "lights.csv"
+        >>> _ = csv.write_text("x,y,z,weight\\n0,0,2,1\\n1,0,0,0.5\\n")
+        >>> leds = load_led_emitter(csv)
+        >>> leds.directions.tolist(), leds.weights.tolist()  # directions normalised
+        ([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]], [1.0, 0.5])
     """
     from ..calib.leds import read_lights_csv as _read_layout
     from ..patterns import LEDEmitter
@@ -455,6 +532,22 @@ def parse_manifest(data: Any, *, file: str | Path = "capture.json", root: str | 
 
     Raises:
         CaptureError: naming ``file``, the JSON path and the expectation; nothing else escapes.
+
+    Examples:
+        >>> m = {"format": "roughtorch.capture/1", "setup": "led_sphere",
+        ...      "camera": {"model": "orthographic", "width": 4, "height": 2, "view": [0, 0, 1], "up": [0, 1, 0]},
+        ...      "images": [{"file": "c.exr", "pattern": "const", "polarization": "cross"},
+        ...                 {"file": "p.exr", "pattern": "const", "polarization": "parallel", "exposure": 0.5},
+        ...                 {"file": "z0.exr", "pattern": "z", "polarization": 0},
+        ...                 {"file": "z60.exr", "pattern": "z", "polarization": 60},
+        ...                 {"file": "z120.exr", "pattern": "z", "polarization": 120}]}
+        >>> c = parse_manifest(m, check_files=False)
+        >>> len(c.images), [cond.mode for cond in c.conditions], c.images[1].exposure
+        (5, ['pair', 'series'], 0.5)
+        >>> parse_manifest({**m, "setup": "dome"}, check_files=False)
+        Traceback (most recent call last):
+        ...
+        roughtorch.errors.CaptureError: capture.json: setup: ...
     """
     try:
         return _parse_manifest(data, Path(file), Path(root) if root is not None else Path(file).parent, check_files)
@@ -616,6 +709,24 @@ def load_capture(path: str | Path, *, check_files: bool = True) -> Capture:
     Raises:
         CaptureError: unreadable or malformed JSON, schema or semantic violations (message names the file,
             the JSON path and the expectation).
+
+    Examples:
+        >>> m = {"format": "roughtorch.capture/1", "setup": "led_sphere",
+        ...      "camera": {"model": "orthographic", "width": 4, "height": 2, "view": [0, 0, 1], "up": [0, 1, 0]},
+        ...      "images": [{"file": "c.exr", "pattern": "const", "polarization": "cross"},
+        ...                 {"file": "p.exr", "pattern": "const", "polarization": "parallel", "exposure": 0.5},
+        ...                 {"file": "z0.exr", "pattern": "z", "polarization": 0},
+        ...                 {"file": "z60.exr", "pattern": "z", "polarization": 60},
+        ...                 {"file": "z120.exr", "pattern": "z", "polarization": 120}]}
+        >>> import json, tempfile
+        >>> folder = Path(tempfile.mkdtemp())
+        >>> _ = (folder / "capture.json").write_text(json.dumps(m))
+        >>> load_capture(folder, check_files=False).path.name
+        'capture.json'
+        >>> load_capture(folder)
+        Traceback (most recent call last):
+        ...
+        roughtorch.errors.CaptureError: ...capture.json: images[0].file: file not found: .../c.exr
     """
     data, p = read_manifest(path)
     return parse_manifest(data, file=p, root=p.parent, check_files=check_files)
