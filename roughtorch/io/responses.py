@@ -71,6 +71,13 @@ class Responses:
         series_angle: float32 ``(P, C, H, W)`` the specular polarization angle ``phi`` (radians) of each
             series condition (``lstsq``: the fit's; ``max_min``: the angle of the brightest image; 0 for other
             conditions), or None without a series (not kept for OLAT captures); the uncertainty uses it.
+
+    Examples:
+        >>> from roughtorch.patterns import PatternSet
+        >>> r = Responses(np.zeros((2, 3, 4, 5), np.float32), None, PatternSet.from_specs(["const", "x"]),
+        ...               ("R", "G", "B"), None, np.zeros((4, 5), bool))
+        >>> r.specular.shape, len(r.patterns), r.diffuse is None, r.counts, r.residual
+        ((2, 3, 4, 5), 2, True, {}, None)
     """
 
     specular: np.ndarray
@@ -355,6 +362,22 @@ def load_responses(capture: Capture, *, series: str = "lstsq",
     Raises:
         CaptureError / ImageReadError: unreadable, truncated, corrupt or wrongly sized images, empty mask,
         all-dark capture.
+
+    Examples:
+        >>> import json, tempfile
+        >>> from roughtorch.io.capture import load_capture
+        >>> from roughtorch.io.exr import write_exr
+        >>> folder = Path(tempfile.mkdtemp())
+        >>> write_exr(folder / "c.exr", np.full((1, 2, 3), 0.2, np.float32), ("Y",))
+        >>> write_exr(folder / "p.exr", np.full((1, 2, 3), 0.5, np.float32), ("Y",))
+        >>> m = {"format": "roughtorch.capture/1", "setup": "led_sphere",
+        ...      "camera": {"model": "orthographic", "width": 3, "height": 2, "view": [0, 0, 1], "up": [0, 1, 0]},
+        ...      "images": [{"file": "c.exr", "pattern": "const", "polarization": "cross"},
+        ...                 {"file": "p.exr", "pattern": "const", "polarization": "parallel"}]}
+        >>> _ = (folder / "capture.json").write_text(json.dumps(m))
+        >>> r = load_responses(load_capture(folder))  # specular = parallel - cross, diffuse = 2 cross
+        >>> r.specular.shape, r.channels, round(float(r.specular.mean()), 6), round(float(r.diffuse.mean()), 6)
+        ((1, 1, 2, 3), ('Y',), 0.3, 0.4)
     """
     _check_series(series)
     H, W = capture.height, capture.width
