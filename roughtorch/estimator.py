@@ -177,6 +177,15 @@ def full_statistics(
         ``reflection``, ``specular_normal``, ``tangent``, ``axis`` (Vec3), ``sigma_u``, ``sigma_v``,
         ``variance_minor`` (rows) and ``reason`` (ILL_CONDITIONED flags as float bit values,
         :func:`roughtorch.validity.flag`).
+
+    Examples:
+        >>> # a lobe with mean (0, 0, 0.95) and covariance diag(0.04, 0.01, .): sigma_u = 0.2 along x, sigma_v = 0.1
+        >>> x = torch.tensor([0.0, 0.0, 0.95, 0.04, 0.01, 0.95, 0.0, 0.0, 0.0], dtype=torch.float64).reshape(1, 9, 1)
+        >>> z = torch.zeros(1, 1, dtype=torch.float64)
+        >>> v = (z, z, z + 1.0)  # view along +z, components (B, N)
+        >>> s = full_statistics(x, v)
+        >>> round(float(s["sigma_u"]), 9), round(float(s["sigma_v"]), 9), [float(c) for c in s["tangent"]], float(s["reason"])
+        (0.2, 0.1, [1.0, 0.0, 0.0], 0.0)
     """
     m0, m1, m2 = _split_unknowns(x)
     mu, cov = mean_and_covariance(m0, m1, m2)
@@ -215,6 +224,17 @@ def isotropic_statistics(x: Tensor, v: Vec3, axis: Tensor | None, *, min_mean_le
     set); ``None`` when the set determines everything: the variance is then the mean of the 2x2 block's
     eigenvalues, ``(tr Sigma - r^T Sigma r) / 2`` (no frame needed).  Keys as :func:`full_statistics` (no
     ``axis``).
+
+    Examples:
+        >>> # a lobe with mean (0, 0, 0.95) and covariance diag(0.04, 0.01, .): sigma_u = 0.2 along x, sigma_v = 0.1
+        >>> x = torch.tensor([0.0, 0.0, 0.95, 0.04, 0.01, 0.95, 0.0, 0.0, 0.0], dtype=torch.float64).reshape(1, 9, 1)
+        >>> z = torch.zeros(1, 1, dtype=torch.float64)
+        >>> v = (z, z, z + 1.0)  # view along +z, components (B, N)
+        >>> s = isotropic_statistics(x, v, torch.tensor([0.0, 1.0, 0.0]))  # M2 undetermined along y
+        >>> round(float(s["sigma_u"]), 9)  # the variance along d = y x r = x
+        0.2
+        >>> round(float(isotropic_statistics(x, v, None)["sigma_u"]) ** 2, 9)  # mean of the 2x2 block: (0.04 + 0.01) / 2
+        0.025
     """
     m0, m1, m2 = _split_unknowns(x)
     mu, cov = mean_and_covariance(m0, m1, m2)
@@ -233,7 +253,17 @@ def isotropic_statistics(x: Tensor, v: Vec3, axis: Tensor | None, *, min_mean_le
 
 def limited_statistics(x: Tensor, v: Vec3, *, has_mz: bool, min_mean_length: float = 0.05) -> dict:
     """Limited-coverage estimate (paper eq. 9) from unknown rows ``x (B, 9, N)`` (rows 0-4 used, and row 2
-    when ``has_mz``): ``sigma^2 = (sigma_x^2 + sigma_y^2) / 2``; keys as :func:`isotropic_statistics`."""
+    when ``has_mz``): ``sigma^2 = (sigma_x^2 + sigma_y^2) / 2``; keys as :func:`isotropic_statistics`.
+
+    Examples:
+        >>> # a lobe with mean (0, 0, 0.95) and covariance diag(0.04, 0.01, .): sigma_u = 0.2 along x, sigma_v = 0.1
+        >>> x = torch.tensor([0.0, 0.0, 0.95, 0.04, 0.01, 0.95, 0.0, 0.0, 0.0], dtype=torch.float64).reshape(1, 9, 1)
+        >>> z = torch.zeros(1, 1, dtype=torch.float64)
+        >>> v = (z, z, z + 1.0)  # view along +z, components (B, N)
+        >>> s = limited_statistics(x, v, has_mz=False)  # eq. 9: (sigma_x^2 + sigma_y^2) / 2
+        >>> round(float(s["sigma_u"]) ** 2, 9), [round(float(c), 9) for c in s["reflection"]]
+        (0.025, [0.0, 0.0, 1.0])
+    """
     m0 = x[:, 3] + x[:, 4] + x[:, 5]
     tiny = torch.finfo(m0.dtype).tiny
     inv = torch.clamp_min(m0, tiny).reciprocal() * step(m0 - tiny)
@@ -300,6 +330,17 @@ def assemble_maps(stats: dict, specular_albedo: Sequence[Tensor], reason: Tensor
         ``specular_albedo``, ``reflection``, ``specular_normal``, ``roughness``, ``tangent``, ``lobe_axis``,
         ``anisotropy``, ``mask``, ``reason`` and with ``diffuse`` also ``diffuse_albedo``, ``diffuse_normal``,
         ``diffuse_normals`` (per channel, 3 rows each).
+
+    Examples:
+        >>> # a lobe with mean (0, 0, 0.95) and covariance diag(0.04, 0.01, .): sigma_u = 0.2 along x, sigma_v = 0.1
+        >>> x = torch.tensor([0.0, 0.0, 0.95, 0.04, 0.01, 0.95, 0.0, 0.0, 0.0], dtype=torch.float64).reshape(1, 9, 1)
+        >>> z = torch.zeros(1, 1, dtype=torch.float64)
+        >>> v = (z, z, z + 1.0)  # view along +z, components (B, N)
+        >>> maps = assemble_maps(full_statistics(x, v), [torch.ones(1, 1, dtype=torch.float64)], torch.zeros(1, 1))
+        >>> [round(float(t), 9) for t in maps["roughness"]], round(float(maps["anisotropy"][0]), 9), float(maps["mask"][0])
+        ([0.2, 0.1], 0.5, 1.0)
+        >>> "diffuse_albedo" in maps, maps["reason"][0].dtype
+        (False, torch.int32)
     """
     su, sv = stats["sigma_u"], stats["sigma_v"]
     valid = 1.0 - step(reason.to(su.dtype))  # no flag set
@@ -758,6 +799,15 @@ def maps_from_moments(
     Returns:
         ``specular_albedo``, ``reflection``, ``specular_normal``, ``roughness``, ``tangent``, ``lobe_axis``,
         ``mask``, ``reason`` and with diffuse moments ``diffuse_albedo`` and ``diffuse_normal``.
+
+    Examples:
+        >>> m0 = torch.ones(1, 1, 1, 1, dtype=torch.float64)  # (B, C, H, W)
+        >>> m1 = torch.tensor([0.0, 0.0, 0.95], dtype=torch.float64).reshape(1, 1, 1, 1, 3)
+        >>> m2 = torch.diag(torch.tensor([0.04, 0.01, 0.95], dtype=torch.float64)).reshape(1, 1, 1, 1, 3, 3)
+        >>> view = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).reshape(1, 3, 1, 1)
+        >>> out = maps_from_moments(m0, m1, m2, view)
+        >>> out["roughness"].flatten().round(decimals=9).tolist(), out["tangent"].flatten().tolist(), out["mask"].item()
+        ([0.2, 0.1], [1.0, 0.0, 0.0], 1.0)
     """
     B, C, H, W = spec_m0.shape
     N = H * W
@@ -791,5 +841,18 @@ def estimate(
     method: str = "auto",
     **kwargs,
 ) -> dict[str, Tensor]:
-    """Function form of :class:`Estimator` (builds the operators on every call)."""
+    """Function form of :class:`Estimator` (builds the operators on every call).
+
+    Examples:
+        >>> from roughtorch.moments import responses_from_moments
+        >>> from roughtorch.patterns import SH_9
+        >>> m1 = torch.tensor([0.0, 0.0, 0.95], dtype=torch.float64)  # the lobe of maps_from_moments' example
+        >>> m2 = torch.diag(torch.tensor([0.04, 0.01, 0.95], dtype=torch.float64))
+        >>> I = responses_from_moments(PatternSet.from_specs(SH_9), torch.tensor(1.0, dtype=torch.float64), m1, m2)
+        >>> spec = I.reshape(1, 9, 1, 1, 1).expand(1, 9, 3, 2, 2)  # (B, P, C, H, W): the same lobe at 2x2 pixels
+        >>> view = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).reshape(1, 3, 1, 1).expand(1, 3, 2, 2)
+        >>> out = estimate(spec, SH_9, view)
+        >>> [round(v, 9) for v in out["roughness"][0, :, 0, 0].tolist()], out["mask"].flatten().tolist()
+        ([0.2, 0.1], [1.0, 1.0, 1.0, 1.0])
+    """
     return Estimator(patterns, method, **kwargs).to(specular.device)(specular, diffuse, view)

@@ -73,7 +73,13 @@ def _explain(name: str) -> str:
 
 
 def design_matrix(patterns: PatternSet) -> torch.Tensor:
-    """The ``(P, 9)`` float64 design matrix of a pattern set (module docstring for the row layout)."""
+    """The ``(P, 9)`` float64 design matrix of a pattern set (module docstring for the row layout).
+
+    Examples:
+        >>> D = design_matrix(PatternSet.from_specs(["const", "x", "zz"]))  # (1 + w_x) / 2 -> row b_x = 0.5, M2 diag c
+        >>> D.shape, D.dtype, D[1].tolist()
+        (torch.Size([3, 9]), torch.float64, [0.5, 0.0, 0.0, 0.5, 0.5, 0.5, 0.0, 0.0, 0.0])
+    """
     A, b, c = patterns.A, patterns.b, patterns.c
     return torch.stack(
         [
@@ -86,7 +92,14 @@ def design_matrix(patterns: PatternSet) -> torch.Tensor:
 
 
 def moments_from_unknowns(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Split ``(..., 9)`` unknowns into ``M0 (...)``, ``M1 (..., 3)``, ``M2 (..., 3, 3)``."""
+    """Split ``(..., 9)`` unknowns into ``M0 (...)``, ``M1 (..., 3)``, ``M2 (..., 3, 3)``.
+
+    Examples:
+        >>> x = torch.tensor([0.6, 0.0, 0.8, 0.36, 0.0, 0.64, 0.0, 0.48, 0.0])  # a delta lobe at w = (0.6, 0, 0.8)
+        >>> m0, m1, m2 = moments_from_unknowns(x)
+        >>> round(float(m0), 6), m1.tolist(), m2.shape, round(float(m2[2, 0]), 6)  # M0 = tr M2 = |w|^2 = 1
+        (1.0, [0.6000000238418579, 0.0, 0.800000011920929], torch.Size([3, 3]), 0.48)
+    """
     m1 = x[..., 0:3]
     xx, yy, zz, xy, xz, yz = x[..., 3:9].unbind(-1)
     m2 = torch.stack(
@@ -96,7 +109,13 @@ def moments_from_unknowns(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, 
 
 
 def unknowns_from_moments(m1: torch.Tensor, m2: torch.Tensor) -> torch.Tensor:
-    """Inverse of :func:`moments_from_unknowns` (``M0`` is ``tr M2``)."""
+    """Inverse of :func:`moments_from_unknowns` (``M0`` is ``tr M2``).
+
+    Examples:
+        >>> x = torch.arange(9.0)
+        >>> torch.equal(unknowns_from_moments(*moments_from_unknowns(x)[1:]), x)  # round trip
+        True
+    """
     return torch.cat(
         [m1, torch.stack([m2[..., 0, 0], m2[..., 1, 1], m2[..., 2, 2], m2[..., 0, 1], m2[..., 0, 2], m2[..., 1, 2]], -1)],
         -1,
@@ -110,6 +129,13 @@ def responses_from_moments(patterns: PatternSet, m0: torch.Tensor, m1: torch.Ten
         m0: ``(...)``, m1: ``(..., 3)``, m2: ``(..., 3, 3)``.
     Returns:
         ``(..., P)``.
+
+    Examples:
+        >>> from roughtorch.patterns import SH_9
+        >>> w = torch.tensor([0.6, 0.0, 0.8], dtype=torch.float64)  # a delta lobe: I_p = pattern value at w
+        >>> I = responses_from_moments(PatternSet.from_specs(SH_9), torch.tensor(1.0, dtype=torch.float64), w, torch.outer(w, w))
+        >>> [round(v, 4) for v in I.tolist()]  # sh:1,0 = (1 + z) / 2 = 0.9
+        [1.0, 0.5, 0.9, 0.8, 0.5, 0.5, 0.73, 0.98, 0.68]
     """
     A, b, c = patterns.A.to(m1), patterns.b.to(m1), patterns.c.to(m1)
     return m0[..., None] * c + m1 @ b.transpose(0, 1) + torch.einsum("pij,...ij->...p", A, m2)
@@ -135,6 +161,11 @@ def apply_operator(operator: torch.Tensor, responses: torch.Tensor) -> torch.Ten
 
     A single matrix product over contiguous pixel rows (the estimator's moment solve); the operator is cast
     to the responses' dtype and device.
+
+    Examples:
+        >>> op = torch.tensor([[1.0, -1.0]], dtype=torch.float64)  # (K=1, Q=2): difference of two responses
+        >>> apply_operator(op, torch.tensor([[[3.0, 5.0], [1.0, 1.5]]])).tolist()  # (B=1, Q=2, N=2), float32 kept
+        [[[2.0, 3.5]]]
     """
     return torch.matmul(operator.to(responses), responses)
 
@@ -155,6 +186,20 @@ class MomentSolver(Float64Module):
     Shapes (``forward``):
         responses ``(B, P, C, H, W)`` -> ``M0 (B, C, H, W)``, ``M1 (B, C, H, W, 3)``, ``M2 (B, C, H, W, 3, 3)``.
         Undetermined unknowns come out as their minimum-norm value 0; ``determined`` says which are valid.
+
+    Examples:
+        >>> from roughtorch.patterns import LIMITED_7, SH_9
+        >>> ps = PatternSet.from_specs(SH_9)
+        >>> w = torch.tensor([0.6, 0.0, 0.8], dtype=torch.float64)
+        >>> I = responses_from_moments(ps, torch.tensor(1.0, dtype=torch.float64), w, torch.outer(w, w))
+        >>> solver = MomentSolver(ps)
+        >>> m0, m1, m2 = solver(I.reshape(1, 9, 1, 1, 1))  # (B, P, C, H, W) -> the delta lobe's moments back
+        >>> solver.rank, round(float(m0), 9), [round(v, 9) + 0.0 for v in m1.flatten().tolist()]
+        (9, 1.0, [0.6, 0.0, 0.8])
+        >>> MomentSolver(PatternSet.from_specs(LIMITED_7))
+        Traceback (most recent call last):
+        ...
+        roughtorch.errors.PatternSetError: pattern set ['const', 'x', '-x', 'y', '-y', 'xx', 'yy'] cannot determine: M1_z (no first-order condition along z); ...
     """
 
     def __init__(self, patterns: PatternSet, require: Iterable[str] | None = None, rcond: float = 1e-10) -> None:
@@ -207,7 +252,19 @@ class MomentSolver(Float64Module):
 def solve_moments(
     responses: torch.Tensor, patterns: PatternSet | Sequence, require: Iterable[str] | None = None
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Function form of :class:`MomentSolver` (builds the operator on every call)."""
+    """Function form of :class:`MomentSolver` (builds the operator on every call).
+
+    Examples:
+        >>> from roughtorch.patterns import SH_9
+        >>> z = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)  # a delta lobe along +z at every pixel
+        >>> one = responses_from_moments(PatternSet.from_specs(SH_9), torch.tensor(1.0, dtype=torch.float64), z, torch.outer(z, z))
+        >>> I = one.reshape(1, 9, 1, 1, 1).expand(2, 9, 3, 4, 5)  # (B, P, C, H, W)
+        >>> m0, m1, m2 = solve_moments(I, SH_9)
+        >>> m0.shape, m1.shape, m2.shape
+        (torch.Size([2, 3, 4, 5]), torch.Size([2, 3, 4, 5, 3]), torch.Size([2, 3, 4, 5, 3, 3]))
+        >>> torch.allclose(m1, z), torch.allclose(m0, torch.ones((), dtype=torch.float64))
+        (True, True)
+    """
     if responses.dim() != 5:
         raise ShapeError(f"responses: expected (B, P, C, H, W), got {tuple(responses.shape)}")
     ps = patterns if isinstance(patterns, PatternSet) else PatternSet.from_specs(patterns)

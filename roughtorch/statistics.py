@@ -206,7 +206,12 @@ def safe_normalize(v: VecLike, eps: float | None = None) -> tuple[VecLike, Tenso
 
 
 def safe_atan2(y: Tensor, x: Tensor) -> Tensor:
-    """``atan2(y, x)`` in (-pi, pi], 0 with zero gradient at ``x = y = 0``."""
+    """``atan2(y, x)`` in (-pi, pi], 0 with zero gradient at ``x = y = 0``.
+
+    Examples:
+        >>> safe_atan2(torch.tensor([1.0, 0.0]), torch.tensor([1.0, 0.0]))  # pi/4, and 0 at the origin
+        tensor([0.7854, 0.0000])
+    """
     ok = (x * x + y * y) > _tiny(x)
     return torch.where(ok, torch.atan2(torch.where(ok, y, 0.0), torch.where(ok, x, 1.0)), 0.0)
 
@@ -306,7 +311,13 @@ def tangent_frame(r: VecLike, view: VecLike, reference: VecLike) -> tuple[VecLik
 
 
 def project_2x2(cov: Tensor | Sym3, e1: VecLike, e2: VecLike) -> tuple[Tensor, Tensor, Tensor]:
-    """Entries ``(a, b, c)`` of the 2x2 block ``[[e1.S.e1, e1.S.e2], [e2.S.e1, e2.S.e2]]`` of ``cov``."""
+    """Entries ``(a, b, c)`` of the 2x2 block ``[[e1.S.e1, e1.S.e2], [e2.S.e1, e2.S.e2]]`` of ``cov``.
+
+    Examples:
+        >>> S = torch.diag(torch.tensor([0.01, 0.04, 0.09]))
+        >>> project_2x2(S, torch.tensor([0.0, 1, 0]), torch.tensor([0.0, 0, 1]))  # the (y, z) block
+        (tensor(0.0400), tensor(0.), tensor(0.0900))
+    """
     u, w = _c(e1), _c(e2)
     s = _sym(cov)
     s1, s2 = _sym_apply(s, u), _sym_apply(s, w)
@@ -375,7 +386,13 @@ def principal_axis_2x2(a: Tensor, b: Tensor, c: Tensor) -> tuple[Tensor, Tensor]
 
 
 class Eig2x2Symmetric(nn.Module):
-    """Module form of :func:`eig2x2_symmetric`."""
+    """Module form of :func:`eig2x2_symmetric`.
+
+    Examples:
+        >>> lam1, lam2, ct, st = Eig2x2Symmetric()(torch.tensor([0.03]), torch.tensor([0.01]), torch.tensor([0.03]))
+        >>> lam1, lam2, ct, st  # [[3, 1], [1, 3]] / 100: eigenvalues 0.04, 0.02, major axis at 45 degrees
+        (tensor([0.0400]), tensor([0.0200]), tensor([0.7071]), tensor([0.7071]))
+    """
 
     def forward(self, a: Tensor, b: Tensor, c: Tensor):
         return eig2x2_symmetric(a, b, c)
@@ -471,6 +488,14 @@ def halfvector_tangent(a: Tensor, b: Tensor, c: Tensor, frame: dict) -> VecLike:
 
     Returns:
         the unit tangent (sign-normalised, layout of ``frame["p"]``).
+
+    Examples:
+        >>> f = incidence_frame(torch.tensor([0.0, 0, 1]), torch.tensor([0.6, 0, 0.8]))  # p = x, q = y, vn = 0.8
+        >>> halfvector_tangent(torch.tensor(0.01), torch.tensor(0.0), torch.tensor(0.04), f).round(decimals=6)
+        tensor([0., 1., 0.])
+        >>> # w-space major along w1 (0.04 > 0.03), but 0.04 vn^2 = 0.0256 < 0.03: the surface tangent is q
+        >>> halfvector_tangent(torch.tensor(0.04), torch.tensor(0.0), torch.tensor(0.03), f).round(decimals=6)
+        tensor([0., 1., 0.])
     """
     vn = frame["vn"]
     ct, st = principal_axis_2x2(a * vn * vn, b * vn, c)

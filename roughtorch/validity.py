@@ -17,7 +17,14 @@ __all__ = ["Reason", "REASON_TEXT", "REASON_PRIORITY", "flag", "validity_flags",
 
 
 class Reason(enum.IntFlag):
-    """Why a pixel is masked (bit flags in the ``reason`` map)."""
+    """Why a pixel is masked (bit flags in the ``reason`` map).
+
+    Examples:
+        >>> int(Reason.NO_SIGNAL | Reason.OUTSIDE_MASK), REASON_TEXT[Reason.OUTSIDE_MASK]
+        (129, 'outside the object mask')
+        >>> [r.name for r in Reason if 136 & r]  # decode a reason map value
+        ['NEGATIVE_VARIANCE', 'OUTSIDE_MASK']
+    """
 
     NO_SIGNAL = 1
     NONPOSITIVE_M0 = 2
