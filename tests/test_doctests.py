@@ -83,6 +83,7 @@ NO_EXAMPLE_YET: dict[str, str] = {
     "roughtorch.export.export_estimator": "ONNX export",
     "roughtorch.export.export_mapping": "ONNX export (~40 s CPU)",
     "roughtorch.export_pipeline.export_pipeline": "ONNX export",
+    "roughtorch.uncertainty.export.export_standard_errors": "ONNX export (tests/test_uncertainty.py runs it)",
     "roughtorch.cli.export.run": "ONNX export",
     "roughtorch.batch.local_cluster": "starts a Dask cluster",
     "roughtorch.batch.fit_many": "starts a Dask cluster",
@@ -93,7 +94,7 @@ NO_EXAMPLE_YET: dict[str, str] = {
     "roughtorch.cli.validate.run": "needs fitted maps and a photograph; tests/cli/test_cli.py runs it",
 }
 # modules being rewritten elsewhere while this list was made: their examples are added with that work
-PENDING_MODULES = ("roughtorch.uncertainty", "roughtorch.refine", "roughtorch.cone_diffuse",
+PENDING_MODULES = ("roughtorch.refine", "roughtorch.cone_diffuse",
                    "roughtorch.cone_fit", "roughtorch.coverage", "roughtorch.pipeline.refine_model_maps",
                    "roughtorch.lobe_rule", "roughtorch.pipeline.WrittenMaps")
 

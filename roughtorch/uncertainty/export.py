@@ -12,7 +12,23 @@ __all__ = ["SpecularErrorsGraph", "StandardErrorsGraph", "export_standard_errors
 
 class StandardErrorsGraph(nn.Module):
     """Exportable form of :class:`~roughtorch.uncertainty.StandardErrors` (five required inputs, one
-    ``(B, K, H, W)`` output in :func:`~roughtorch.uncertainty.output_names` order)."""
+    ``(B, K, H, W)`` output in :func:`~roughtorch.uncertainty.output_names` order).
+
+    Examples:
+        >>> from roughtorch.estimator import Estimator
+        >>> from roughtorch.moments import responses_from_moments
+        >>> from roughtorch.patterns import SH_9, PatternSet
+        >>> m1 = torch.tensor([0.0, 0.0, 0.95], dtype=torch.float64)  # sigma_u = 0.2, sigma_v = 0.1 at normal view
+        >>> m2 = torch.diag(torch.tensor([0.04, 0.01, 0.95], dtype=torch.float64))
+        >>> one = responses_from_moments(PatternSet.from_specs(SH_9), torch.tensor(1.0, dtype=torch.float64), m1, m2)
+        >>> spec = one.reshape(1, 9, 1, 1, 1).expand(1, 9, 3, 2, 2).contiguous()  # (B, P, C, H, W)
+        >>> view = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).reshape(1, 3, 1, 1).expand(1, 3, 2, 2)
+        >>> est = Estimator(SH_9)
+        >>> var = torch.full_like(spec, 1e-6)
+        >>> out = StandardErrorsGraph(est)(spec, spec, view, var, var)  # with diffuse responses: 7 channels
+        >>> out.shape
+        torch.Size([1, 7, 2, 2])
+    """
 
     def __init__(self, estimator: Estimator) -> None:
         super().__init__()
@@ -26,7 +42,22 @@ class StandardErrorsGraph(nn.Module):
 
 class SpecularErrorsGraph(StandardErrorsGraph):
     """:class:`StandardErrorsGraph` of an estimator without diffuse moments: inputs ``specular, view,
-    var_specular``."""
+    var_specular``.
+
+    Examples:
+        >>> from roughtorch.estimator import Estimator
+        >>> from roughtorch.moments import responses_from_moments
+        >>> from roughtorch.patterns import SH_9, PatternSet
+        >>> m1 = torch.tensor([0.0, 0.0, 0.95], dtype=torch.float64)  # sigma_u = 0.2, sigma_v = 0.1 at normal view
+        >>> m2 = torch.diag(torch.tensor([0.04, 0.01, 0.95], dtype=torch.float64))
+        >>> one = responses_from_moments(PatternSet.from_specs(SH_9), torch.tensor(1.0, dtype=torch.float64), m1, m2)
+        >>> spec = one.reshape(1, 9, 1, 1, 1).expand(1, 9, 3, 2, 2).contiguous()  # (B, P, C, H, W)
+        >>> view = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).reshape(1, 3, 1, 1).expand(1, 3, 2, 2)
+        >>> est = Estimator(SH_9)
+        >>> out = SpecularErrorsGraph(est)(spec, view, torch.full_like(spec, 1e-6))
+        >>> out.shape, torch.equal(out, torch.cat(list(standard_errors(est, spec, None, view, torch.full_like(spec, 1e-6)).values()), 1))
+        (torch.Size([1, 5, 2, 2]), True)
+    """
 
     def forward(self, specular: Tensor, view: Tensor, var_specular: Tensor) -> Tensor:  # type: ignore[override]
         se = standard_errors(self.estimator, specular, None, view, var_specular)

@@ -81,6 +81,12 @@ def normal_rows(r: Vec3, n: Vec3, scale: Tensor) -> list[list[Tensor]]:
 
     ``scale = 1 / (|d| |r + v|)``; ``t_1, t_2`` = :func:`~roughtorch.statistics.branchless_onb` of ``n``.
     Returns two lists of 3 rows (the gradient with respect to ``d``).
+
+    Examples:
+        >>> one, zero = torch.ones(1), torch.zeros(1)
+        >>> rows = normal_rows((zero, zero, one), (zero, zero, one), torch.full((1,), 0.5))  # r = n = z
+        >>> [[float(c) + 0.0 for c in row] for row in rows]  # P_r t_i / 2 with t_1, t_2 spanning the xy plane
+        [[0.5, 0.0, 0.0], [0.0, 0.5, 0.0]]
     """
     return [[c * scale for c in _proj(r, t)] for t in branchless_onb(n)]
 
@@ -107,6 +113,19 @@ def full_gradients(x: Tensor, v: Vec3, tangent: str = "halfvector") -> tuple[Ten
     Values: ``lam1``, ``lam2``, ``split`` (the eigenvalue split of the surface-plane tensor; the rotation's
     gradient is ``G[:, 2] / split``), ``statistics`` (the :func:`~roughtorch.estimator.full_statistics`).
     ``tangent="projection"``: the tangent row is left 0 (take it from :func:`autodiff_jacobian`).
+
+    Examples:
+        >>> from roughtorch.estimator import full_statistics
+        >>> # a lobe with mean (0, 0, 0.95), covariance diag(0.04, 0.01, .): sigma_u = 0.2, sigma_v = 0.1
+        >>> x = torch.tensor([0.0, 0.0, 0.95, 0.04, 0.01, 0.95, 0.0, 0.0, 0.0], dtype=torch.float64).reshape(1, 9, 1)
+        >>> z = torch.zeros(1, 1, dtype=torch.float64)
+        >>> v = (z, z, z + 1.0)
+        >>> G, values = full_gradients(x, v)
+        >>> G.shape, round(float(values["lam1"]), 9), round(float(values["lam2"]), 9)
+        (torch.Size([1, 6, 9, 1]), 0.04, 0.01)
+        >>> J = autodiff_jacobian(lambda y: full_statistics(y, v)["sigma_u"][:, None] ** 2, x)  # d lam1 / d x
+        >>> torch.allclose(G[:, :1], J)
+        True
     """
     m1 = tuple(x[:, i] for i in range(3))
     m2 = tuple(x[:, 3 + i] for i in range(6))
@@ -150,7 +169,20 @@ def full_gradients(x: Tensor, v: Vec3, tangent: str = "halfvector") -> tuple[Ten
 
 def isotropic_gradients(x: Tensor, v: Vec3, axis: Tensor | None) -> tuple[Tensor, dict]:
     """Gradients of :func:`~roughtorch.estimator.isotropic_statistics`: rows ``var`` (``sigma^2``) and the
-    specular normal along ``t_1``, ``t_2`` -> ``G (B, 3, 9, N)``; values ``var``, ``statistics``."""
+    specular normal along ``t_1``, ``t_2`` -> ``G (B, 3, 9, N)``; values ``var``, ``statistics``.
+
+    Examples:
+        >>> from roughtorch.estimator import full_statistics
+        >>> # a lobe with mean (0, 0, 0.95), covariance diag(0.04, 0.01, .): sigma_u = 0.2, sigma_v = 0.1
+        >>> x = torch.tensor([0.0, 0.0, 0.95, 0.04, 0.01, 0.95, 0.0, 0.0, 0.0], dtype=torch.float64).reshape(1, 9, 1)
+        >>> z = torch.zeros(1, 1, dtype=torch.float64)
+        >>> v = (z, z, z + 1.0)
+        >>> from roughtorch.estimator import isotropic_statistics
+        >>> G, values = isotropic_gradients(x, v, None)
+        >>> J = autodiff_jacobian(lambda y: isotropic_statistics(y, v, None)["variance_minor"][:, None], x)
+        >>> G.shape, round(float(values["var"]), 9), torch.allclose(G[:, :1], J)
+        (torch.Size([1, 3, 9, 1]), 0.025, True)
+    """
     m1 = tuple(x[:, i] for i in range(3))
     m2 = tuple(x[:, 3 + i] for i in range(6))
     m0 = m2[0] + m2[1] + m2[2]
@@ -176,7 +208,22 @@ def isotropic_gradients(x: Tensor, v: Vec3, axis: Tensor | None) -> tuple[Tensor
 
 def limited_gradients(x: Tensor, v: Vec3, has_mz: bool) -> tuple[Tensor, dict]:
     """Gradients of :func:`~roughtorch.estimator.limited_statistics` (paper eq. 9): rows ``var`` and the
-    specular normal along ``t_1``, ``t_2`` -> ``G (B, 3, 9, N)``; values ``var``, ``statistics``."""
+    specular normal along ``t_1``, ``t_2`` -> ``G (B, 3, 9, N)``; values ``var``, ``statistics``.
+
+    Examples:
+        >>> from roughtorch.estimator import full_statistics
+        >>> # a lobe with mean (0, 0, 0.95), covariance diag(0.04, 0.01, .): sigma_u = 0.2, sigma_v = 0.1
+        >>> x = torch.tensor([0.0, 0.0, 0.95, 0.04, 0.01, 0.95, 0.0, 0.0, 0.0], dtype=torch.float64).reshape(1, 9, 1)
+        >>> z = torch.zeros(1, 1, dtype=torch.float64)
+        >>> v = (z, z, z + 1.0)
+        >>> G, values = limited_gradients(x, v, has_mz=True)
+        >>> def eq9(y):  # (sigma_x^2 + sigma_y^2) / 2 written out, (B, 9, N) -> (B, 1, N)
+        ...     m0 = y[:, 3:6].sum(1)
+        ...     return (0.5 * (y[:, 3] / m0 - (y[:, 0] / m0) ** 2 + y[:, 4] / m0 - (y[:, 1] / m0) ** 2))[:, None]
+        >>> J = autodiff_jacobian(eq9, x)
+        >>> G.shape, round(float(values["var"]), 9), torch.allclose(G[:, :1], J)
+        (torch.Size([1, 3, 9, 1]), 0.025, True)
+    """
     st = limited_statistics(x, v, has_mz=has_mz)
     r, n = st["reflection"], st["specular_normal"]
     m0 = x[:, 3] + x[:, 4] + x[:, 5]
@@ -207,6 +254,12 @@ def autodiff_jacobian(fn, x: Tensor) -> Tensor:
 
     The reference for the closed forms (tests) and the ``full`` method's ``tangent="projection"`` row
     (:func:`torch.func.jvp` under :func:`torch.func.vmap`; does not export to ONNX).
+
+    Examples:
+        >>> x = torch.arange(1.0, 10.0, dtype=torch.float64).reshape(1, 9, 1)
+        >>> J = autodiff_jacobian(lambda y: (y[:, :1] * y[:, 1:2]), x)  # d(x0 x1) = (x1, x0, 0, ...)
+        >>> J.shape, J.flatten().tolist()
+        (torch.Size([1, 1, 9, 1]), [2.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
     """
     from torch.func import jvp, vmap
 

@@ -32,6 +32,20 @@ def uncertainty_maps(capture, responses, estimator: Estimator, *, tile: int = 25
     Returns:
         float32 ``(K, H, W)`` standard errors, their channel names (:func:`output_names`) and notes for the
         report.  Pixels outside the capture mask are 0 (the caller also zeroes masked pixels).
+
+    Examples:
+        >>> import tempfile
+        >>> from roughtorch.estimator import Estimator
+        >>> from roughtorch.io.capture import load_capture
+        >>> from roughtorch.io.responses import load_responses
+        >>> from roughtorch.sim import CameraNoise, QuadratureRule, plane_scene, simulate_capture
+        >>> from roughtorch.sim.capture_writer import write_capture
+        >>> sim = simulate_capture(plane_scene(4), noise=CameraNoise(), rule=QuadratureRule(16, 32))  # SH_9, pairs
+        >>> capture = load_capture(write_capture(sim, tempfile.mkdtemp(), ground_truth=False))
+        >>> responses = load_responses(capture)
+        >>> se, names, notes = uncertainty_maps(capture, responses, Estimator(capture.pattern_set))
+        >>> se.shape, names[:4], bool((se >= 0).all())
+        ((7, 4, 4), ('sigma_u', 'sigma_v', 'specular_normal_deg', 'tangent_deg'), True)
     """
     rv = response_variances(capture, responses, series)
     spec, diff = responses.specular, responses.diffuse
@@ -76,6 +90,24 @@ def monte_carlo_spread(estimator, parallel: Tensor, cross: Tensor, view: Tensor,
     ``diffuse_normal_deg``, ``specular_albedo``, ``diffuse_albedo``) the RMS over seeds of
     :func:`standard_errors` and the spread over seeds of the fitted maps (``(H, W)`` each), and the pixels
     valid in every seed (and in ``mask``).
+
+    Examples:
+        >>> from roughtorch.estimator import Estimator
+        >>> from roughtorch.moments import responses_from_moments
+        >>> from roughtorch.patterns import SH_9, PatternSet
+        >>> m1 = torch.tensor([0.0, 0.0, 0.95], dtype=torch.float64)  # sigma_u = 0.2, sigma_v = 0.1 at normal view
+        >>> m2 = torch.diag(torch.tensor([0.04, 0.01, 0.95], dtype=torch.float64))
+        >>> one = responses_from_moments(PatternSet.from_specs(SH_9), torch.tensor(1.0, dtype=torch.float64), m1, m2)
+        >>> spec = one.reshape(1, 9, 1, 1, 1).expand(1, 9, 3, 2, 2).contiguous()  # (B, P, C, H, W)
+        >>> view = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).reshape(1, 3, 1, 1).expand(1, 3, 2, 2)
+        >>> est = Estimator(SH_9)
+        >>> from roughtorch.sim import CameraNoise
+        >>> par, cross = spec.float() + 0.1, torch.full((1, 9, 3, 2, 2), 0.1)  # specular = par - cross
+        >>> mask = torch.ones(1, 1, 2, 2)
+        >>> pred, emp, valid = monte_carlo_spread(est, par, cross, view.float(), mask, CameraNoise(bits=None), 4,
+        ...                                       torch.Generator().manual_seed(0))
+        >>> sorted(pred) == sorted(emp), pred["sigma_u"].shape, valid.shape
+        (True, torch.Size([2, 2]), torch.Size([2, 2]))
     """
     from ..sim import apply_noise
 
@@ -113,6 +145,11 @@ def noisy_roughness(uncertainty: np.ndarray, names, roughness: np.ndarray,
     Args:
         uncertainty: ``(K, H, W)`` the ``uncertainty.exr`` channels ``names`` (:func:`uncertainty_maps`).
         roughness: ``(2, H, W)`` the ``roughness`` map (``sigma_u``, ``sigma_v``).
+
+    Examples:
+        >>> unc = np.array([[[0.01, 0.05]], [[0.01, 0.01]]])  # (K=2, H=1, W=2): sigma_u, sigma_v errors
+        >>> noisy_roughness(unc, ("sigma_u", "sigma_v"), np.full((2, 1, 2), 0.2)).tolist()  # 0.05 > 10 % of 0.2
+        [[False, True]]
     """
     names = tuple(names)
     out = np.zeros(roughness.shape[1:], bool)

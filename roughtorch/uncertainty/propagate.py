@@ -45,6 +45,15 @@ def gradient_variance(G: Tensor, op: Tensor, var: Tensor, common: Tensor | None,
     ``op (K, P)``, or ``(s, K, P)`` with ``select`` mapping the ``s`` per-operator tensors to each pixel's
     own (the limited method's sub-solves); ``var (B, P, N)``; ``common (B, N)`` or None.  Returns
     ``(B, k + len(pairs), N)``: the ``k`` variances, then the covariances ``g_i^T Cov g_j`` of the row ``pairs``.
+
+    Examples:
+        >>> G = torch.tensor([1.0, 2.0]).reshape(1, 1, 2, 1)  # (B, k=1, K=2, N=1): g = (1, 2)
+        >>> op = torch.eye(2)  # A+ = I (K = P = 2)
+        >>> var = torch.tensor([0.5, 0.25]).reshape(1, 2, 1)
+        >>> gradient_variance(G, op, var, None).flatten().tolist()  # 1 * 0.5 + 4 * 0.25
+        [1.5]
+        >>> gradient_variance(G, op, var, torch.tensor([[0.1]])).flatten().tolist()  # + (1 + 2)^2 * 0.1
+        [2.4000000953674316]
     """
     if select is None:
         h = torch.matmul(op.transpose(0, 1), G)  # (B, k, P, N): one batched product for all pixels
@@ -71,7 +80,14 @@ def _fixed_variance(f: Tensor, var: Tensor, common: Tensor | None) -> Tensor:
 
 
 def output_names(method: str, has_diffuse: bool) -> tuple[str, ...]:
-    """The uncertainty channels a method estimates (spec: a quantity the method does not estimate is absent)."""
+    """The uncertainty channels a method estimates (spec: a quantity the method does not estimate is absent).
+
+    Examples:
+        >>> output_names("full", True)
+        ('sigma_u', 'sigma_v', 'specular_normal_deg', 'tangent_deg', 'specular_albedo', 'diffuse_normal_deg', 'diffuse_albedo')
+        >>> output_names("isotropic", False)  # no tangent, no diffuse
+        ('sigma_u', 'sigma_v', 'specular_normal_deg', 'specular_albedo')
+    """
     names = [c for c in UNCERTAINTY_CHANNELS if (method == "full" or c != "tangent_deg")]
     return tuple(c for c in names if has_diffuse or not c.startswith("diffuse"))
 
@@ -122,6 +138,27 @@ def standard_errors(
 
     On the CPU (without autograd) the pixel rows are processed in blocks of ``estimator.block_pixels``, as
     the estimator does; blocks change nothing but speed.
+
+    Examples:
+        >>> from roughtorch.estimator import Estimator
+        >>> from roughtorch.moments import responses_from_moments
+        >>> from roughtorch.patterns import SH_9, PatternSet
+        >>> m1 = torch.tensor([0.0, 0.0, 0.95], dtype=torch.float64)  # sigma_u = 0.2, sigma_v = 0.1 at normal view
+        >>> m2 = torch.diag(torch.tensor([0.04, 0.01, 0.95], dtype=torch.float64))
+        >>> one = responses_from_moments(PatternSet.from_specs(SH_9), torch.tensor(1.0, dtype=torch.float64), m1, m2)
+        >>> spec = one.reshape(1, 9, 1, 1, 1).expand(1, 9, 3, 2, 2).contiguous()  # (B, P, C, H, W)
+        >>> view = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).reshape(1, 3, 1, 1).expand(1, 3, 2, 2)
+        >>> est = Estimator(SH_9)
+        >>> se = standard_errors(est, spec, None, view, torch.full_like(spec, 1e-6))
+        >>> list(se), se["sigma_u"].shape
+        (['sigma_u', 'sigma_v', 'specular_normal_deg', 'tangent_deg', 'specular_albedo'], torch.Size([1, 1, 2, 2]))
+        >>> [round(float(se[k][0, 0, 0, 0]), 4) for k in ("specular_normal_deg", "specular_albedo")]
+        [0.0715, 0.0007]
+        >>> # plain first order (rice=False): 4x the variance gives exactly 2x every error
+        >>> se1 = standard_errors(est, spec, None, view, torch.full_like(spec, 1e-6), rice=False)
+        >>> se4 = standard_errors(est, spec, None, view, torch.full_like(spec, 4e-6), rice=False)
+        >>> all(torch.allclose(se4[k], 2 * se1[k]) for k in se1)
+        True
     """
     if specular.dim() != 5 or var_specular.shape != specular.shape:
         raise ShapeError(f"var_specular: expected {tuple(specular.shape)}, got {tuple(var_specular.shape)}")
@@ -262,7 +299,23 @@ def _standard_error_rows(estimator: Estimator, S: Tensor, D: Tensor | None, vn, 
 
 class StandardErrors(nn.Module):
     """Module form of :func:`standard_errors`: ``forward(...)`` returns ``(B, K, H, W)`` in the order of
-    :attr:`names` (set on each call from the method and whether diffuse variances are given)."""
+    :attr:`names` (set on each call from the method and whether diffuse variances are given).
+
+    Examples:
+        >>> from roughtorch.estimator import Estimator
+        >>> from roughtorch.moments import responses_from_moments
+        >>> from roughtorch.patterns import SH_9, PatternSet
+        >>> m1 = torch.tensor([0.0, 0.0, 0.95], dtype=torch.float64)  # sigma_u = 0.2, sigma_v = 0.1 at normal view
+        >>> m2 = torch.diag(torch.tensor([0.04, 0.01, 0.95], dtype=torch.float64))
+        >>> one = responses_from_moments(PatternSet.from_specs(SH_9), torch.tensor(1.0, dtype=torch.float64), m1, m2)
+        >>> spec = one.reshape(1, 9, 1, 1, 1).expand(1, 9, 3, 2, 2).contiguous()  # (B, P, C, H, W)
+        >>> view = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).reshape(1, 3, 1, 1).expand(1, 3, 2, 2)
+        >>> est = Estimator(SH_9)
+        >>> module = StandardErrors(est)
+        >>> out = module(spec, None, view, torch.full_like(spec, 1e-6))
+        >>> out.shape, module.names[:2]
+        (torch.Size([1, 5, 2, 2]), ('sigma_u', 'sigma_v'))
+    """
 
     def __init__(self, estimator: Estimator) -> None:
         super().__init__()

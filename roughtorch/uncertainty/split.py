@@ -78,6 +78,13 @@ def rice_factors(x: Tensor) -> tuple[Tensor, Tensor]:
 
     Linear interpolation in ``t = x / (1 + x)`` of a 513-entry table of the Bessel forms (float64 at
     import; error < 2e-4, largest at the asymptotic switch x = 8), a handful of elementwise ops and gathers per pixel (ONNX-exportable).
+
+    Examples:
+        >>> var, kappa = rice_factors(torch.tensor([0.0, 100.0], dtype=torch.float64))
+        >>> round(float(var[0]), 4), round(2 - math.pi / 2, 4)  # x = 0: Rayleigh, Var(d) = (2 - pi/2) sigma^2
+        (0.4292, 0.4292)
+        >>> round(float(var[1]), 3), round(float(kappa[1]), 3)  # x >> 1: Gaussian, the first order
+        (1.0, 1.0)
     """
     t = torch.nan_to_num(x, nan=0.0, posinf=1e30).clamp(0.0, 1e30)  # undefined pixels: any finite answer
     t = t / (1.0 + t) * _TABLE_SIZE

@@ -84,6 +84,14 @@ def merged_variance(x: np.ndarray, exposures: Sequence[float], shots: Sequence[f
     Args:
         x: merged values (any shape); exposures, shots, reads: per exposure ``k``; saturation: stored level
             at which exposure ``k`` saturates (``inf`` for EXR), default none; dark: the dark frame (broadcast).
+
+    Examples:
+        >>> x = np.array([0.5])
+        >>> merged_variance(x, [1.0], [0.001], [0.002]).round(9).tolist()  # s x + r^2
+        [0.000504]
+        >>> # two exposures 1 and 4, none saturated: (s 1 x + r^2 + s 4 x + r^2) / (1 + 4)^2
+        >>> merged_variance(x, [1.0, 4.0], [0.001, 0.001], [0.002, 0.002]).round(9).tolist()
+        [0.00010032]
     """
     x = np.asarray(x)
     dtype = x.dtype.type if x.dtype in (np.float32, np.float64) else np.float64
@@ -106,7 +114,12 @@ def merged_variance(x: np.ndarray, exposures: Sequence[float], shots: Sequence[f
 
 
 def pair_variances(var_parallel, var_cross):
-    """``(Var(S), Var(D), Cov(S, D))`` of ``S = par - cross``, ``D = 2 cross`` from independent images."""
+    """``(Var(S), Var(D), Cov(S, D))`` of ``S = par - cross``, ``D = 2 cross`` from independent images.
+
+    Examples:
+        >>> [round(float(x), 12) for x in pair_variances(2e-4, 1e-4)]  # S = par - cross, D = 2 cross
+        [0.0003, 0.0004, -0.0002]
+    """
     return var_parallel + var_cross, 4.0 * var_cross, -2.0 * var_cross
 
 
@@ -121,6 +134,11 @@ class ResponseVariances:
         common_specular, common_diffuse: ``(C, H, W)`` variance of the dark frame's common-mode term (the
             same for every condition), or None without a dark frame.
         notes: approximations used, for the report.
+
+    Examples:
+        >>> rv = ResponseVariances(np.zeros((9, 3, 4, 4), np.float32), None, notes=["images independent"])
+        >>> rv.specular.shape, rv.diffuse, rv.common_specular, rv.notes
+        ((9, 3, 4, 4), None, None, ['images independent'])
     """
 
     specular: np.ndarray
@@ -132,7 +150,13 @@ class ResponseVariances:
 
 
 def uncertainty_support(capture) -> str | None:
-    """None when :func:`response_variances` can propagate the capture's noise, else why not (one line)."""
+    """None when :func:`response_variances` can propagate the capture's noise, else why not (one line).
+
+    Examples:
+        >>> from types import SimpleNamespace
+        >>> print(uncertainty_support(SimpleNamespace(noise=None, images=[SimpleNamespace(noise=None)])))
+        capture.json has no noise model ("noise": {"shot": s, "read": r}): uncertainty.exr not written
+    """
     if capture.noise is None and not any(e.noise is not None for e in capture.images):
         return "capture.json has no noise model (\"noise\": {\"shot\": s, \"read\": r}): uncertainty.exr not written"
     missing = [e.field for e in capture.images if capture.noise_for(e) is None]
@@ -166,6 +190,13 @@ def series_variances(angles_deg: Sequence[float], S: np.ndarray, D: np.ndarray, 
 
     Args:
         angles_deg: the ``K`` polarizer angles; S, D, phi: arrays of one shape (``phi`` in radians).
+
+    Examples:
+        >>> S, D, phi = np.array([0.4]), np.array([0.2]), np.array([0.0])
+        >>> # read noise only (the same v for every image): four angles, Var(S) = 4 sum o_b^2 v = 2 v
+        >>> vs, vd, csd = series_variances([0, 45, 90, 135], S, D, phi, lambda k, x: np.full_like(x, 1e-4))
+        >>> vs.round(12).tolist(), vd.round(12).tolist(), csd.round(12).tolist()
+        ([0.0002], [0.0003], [-0.0002])
     """
     from ..separation import PolarizerSeriesFit
 
@@ -202,6 +233,20 @@ def response_variances(capture, responses, series: str = "lstsq") -> ResponseVar
 
     Raises:
         RoughtorchError: :func:`uncertainty_support` refuses the capture (the message says why).
+
+    Examples:
+        >>> import tempfile
+        >>> from roughtorch.estimator import Estimator
+        >>> from roughtorch.io.capture import load_capture
+        >>> from roughtorch.io.responses import load_responses
+        >>> from roughtorch.sim import CameraNoise, QuadratureRule, plane_scene, simulate_capture
+        >>> from roughtorch.sim.capture_writer import write_capture
+        >>> sim = simulate_capture(plane_scene(4), noise=CameraNoise(), rule=QuadratureRule(16, 32))  # SH_9, pairs
+        >>> capture = load_capture(write_capture(sim, tempfile.mkdtemp(), ground_truth=False))
+        >>> responses = load_responses(capture)
+        >>> rv = response_variances(capture, responses)
+        >>> rv.specular.shape, rv.diffuse.shape, bool((rv.specular > 0).all()), rv.common_specular
+        ((9, 3, 4, 4), (9, 3, 4, 4), True, None)
     """
     from ..errors import RoughtorchError
     from ..io.images import read_image
