@@ -81,7 +81,19 @@ class LobeRule:
     azimuth cos/sin ``cphi, sphi (N, A)`` (float64), and in the working ``dtype`` the radial maps per pixel,
     azimuth and interval ``(N, A, I, 1)``: ``lam`` (``lambda``), ``taulam = tau lambda`` (``tau`` 1 for the
     horizon map ``x = 1 - (1 - u)^2``, 0 for ``x = u``), ``h0 = (lo - s) / 2``, ``hs = s / 2`` and the weight
-    factor ``wscale``; ``u, wu, wu1 = wu (1 - 2 u)`` the Gauss-Legendre nodes ``(R,)``."""
+    factor ``wscale``; ``u, wu, wu1 = wu (1 - 2 u)`` the Gauss-Legendre nodes ``(R,)``.
+
+    Examples:
+        >>> d = torch.float64
+        >>> n = torch.tensor([[0.0, 0.0, 1.0]], dtype=d)  # one pixel, normal view: mirror direction c = n
+        >>> a = torch.tensor([0.3], dtype=d)
+        >>> rule = lobe_rule(n, n, torch.tensor([[1.0, 0.0, 0.0]], dtype=d), a, a, 12, 16, None, d, truncate=False)
+        >>> m, p, wt = rule.nodes(slice(None))  # untruncated: the rule covers the hemisphere about c
+        >>> rule.F.shape, rule.F[0, :, 2].tolist(), rule.cphi.shape, rule.lam.shape  # (N, 3, 3), c, (N, A), (N, A, I, 1)
+        (torch.Size([1, 3, 3]), [0.0, 0.0, 1.0], torch.Size([1, 16]), torch.Size([1, 16, 1, 1]))
+        >>> m.shape, round(float(wt.sum()), 9), round(2 * math.pi, 9)  # (n, A, K); the weights sum to the solid angle
+        (torch.Size([1, 16, 12]), 6.283185307, 6.283185307)
+    """
 
     F: torch.Tensor
     cphi: torch.Tensor
@@ -182,7 +194,20 @@ def _rule_constants(n_radial: int, n_azimuth: int, dtype, device):
 def lobe_rule(n, v, t, au, av, n_radial, n_azimuth, cone, dtype, truncate: bool = True) -> LobeRule:
     """The lobe-adapted rule of the module docstring for ``N`` pixels (inputs float64, ``(N, 3)`` / ``(N,)``;
     ``cone`` a :class:`~roughtorch.patterns.ConeEmitter` or ``None``); ``truncate``: end each interval at
-    :data:`TRUNC` ellipse radii (Gaussian-tailed lobes only).  Node arithmetic in ``dtype``."""
+    :data:`TRUNC` ellipse radii (Gaussian-tailed lobes only).  Node arithmetic in ``dtype``.
+
+    Examples:
+        >>> d = torch.float64
+        >>> n = torch.tensor([[0.0, 0.0, 1.0]], dtype=d)  # one pixel, normal view: mirror direction c = n
+        >>> a = torch.tensor([0.3], dtype=d)
+        >>> rule = lobe_rule(n, n, torch.tensor([[1.0, 0.0, 0.0]], dtype=d), a, a, 12, 16, None, d, truncate=False)
+        >>> m, p, wt = rule.nodes(slice(None))  # untruncated: the rule covers the hemisphere about c
+        >>> round(float(wt.sum()), 9) == round(2 * math.pi, 9)  # the hemisphere's solid angle
+        True
+        >>> trunc = lobe_rule(n, n, torch.tensor([[1.0, 0.0, 0.0]], dtype=d), a, a, 12, 16, None, d)
+        >>> float(trunc.nodes(slice(None))[2].sum()) < 2 * math.pi  # a Gaussian-tailed lobe ends at TRUNC radii
+        True
+    """
     dev = n.device
     c, e1, e2, s1, s2 = _lobe_axes(n, v, t, au, av)
     cpsi, spsi, u, wu, wu1 = _rule_constants(n_radial, n_azimuth, dtype, dev)
@@ -217,7 +242,19 @@ def node_linear(V: torch.Tensor, rule: LobeRule, offset=None, scale=None):
     """Coefficients of ``a.w = k + cm m + cp p`` on the rule's nodes for the vectors ``a = V[:, j]``
     (``V (N, J, 3)`` float64), plus ``offset (N, J)`` where given, all times ``scale (N, J)``:
     ``k, cm (N, J, 1, 1)``, ``cp (N, J, A, 1)`` in the working dtype.  Apply to a sub-block ``sl`` with
-    ``torch.addcmul(k[sl], cm[sl], m[:, None]).addcmul_(cp[sl], p[:, None])`` (``(n, J, A, K)``)."""
+    ``torch.addcmul(k[sl], cm[sl], m[:, None]).addcmul_(cp[sl], p[:, None])`` (``(n, J, A, K)``).
+
+    Examples:
+        >>> d = torch.float64
+        >>> n = torch.tensor([[0.0, 0.0, 1.0]], dtype=d)  # one pixel, normal view: mirror direction c = n
+        >>> a = torch.tensor([0.3], dtype=d)
+        >>> rule = lobe_rule(n, n, torch.tensor([[1.0, 0.0, 0.0]], dtype=d), a, a, 12, 16, None, d, truncate=False)
+        >>> m, p, wt = rule.nodes(slice(None))  # untruncated: the rule covers the hemisphere about c
+        >>> k, cm, cp = node_linear(n[:, None, :], rule)  # a = n: a.w = cos(theta) on the nodes
+        >>> aw = k + cm * m[:, None] + cp * p[:, None]  # (N, J, A, K)
+        >>> aw.shape, round(float((aw[0, 0] * wt[0]).sum()), 9), round(math.pi, 9)  # integral of cos over the hemisphere
+        (torch.Size([1, 1, 16, 12]), 3.141592654, 3.141592654)
+    """
     G = (V[:, :, :, None] * rule.F[:, None]).sum(2)  # (N, J, 3): a.e1, a.e2, a.c
     ac = G[..., 2]
     ad = G[..., 0, None] * rule.cphi[:, None] + G[..., 1, None] * rule.sphi[:, None]  # (N, J, A)
@@ -232,7 +269,18 @@ def node_linear(V: torch.Tensor, rule: LobeRule, offset=None, scale=None):
 def monomial_sums(Q: torch.Tensor, m: torch.Tensor, p: torch.Tensor, c2: torch.Tensor, s2: torch.Tensor):
     """Local-frame monomial sums ``(N, J, 9)`` (float64) of node values ``Q (J, N, A, K)``: one batched
     product with ``(x, y, z, xx, xy, xz, yy, yz, zz)`` of ``w = (2 p cos phi, 2 p sin phi, 1 - 2 m)``;
-    ``c2, s2 = 2 cos phi, 2 sin phi`` ``(N, A, 1)`` in ``Q``'s dtype."""
+    ``c2, s2 = 2 cos phi, 2 sin phi`` ``(N, A, 1)`` in ``Q``'s dtype.
+
+    Examples:
+        >>> d = torch.float64
+        >>> n = torch.tensor([[0.0, 0.0, 1.0]], dtype=d)  # one pixel, normal view: mirror direction c = n
+        >>> a = torch.tensor([0.3], dtype=d)
+        >>> rule = lobe_rule(n, n, torch.tensor([[1.0, 0.0, 0.0]], dtype=d), a, a, 12, 16, None, d, truncate=False)
+        >>> m, p, wt = rule.nodes(slice(None))  # untruncated: the rule covers the hemisphere about c
+        >>> S = monomial_sums(wt[None], m, p, 2 * rule.cphi[..., None], 2 * rule.sphi[..., None])  # Q = the weights
+        >>> [round(float(s), 6) + 0.0 for s in S[0, 0]]  # x, y, z, xx, xy, xz, yy, yz, zz: 0, 0, pi, 2pi/3, 0, 0, 2pi/3, 0, 2pi/3
+        [0.0, 0.0, 3.141593, 2.094395, 0.0, 0.0, 2.094395, 0.0, 2.094395]
+    """
     J, N, A, K = Q.shape
     dt = Q.dtype
     m, p = m.to(dt), p.to(dt)
@@ -251,7 +299,13 @@ _IA, _IB = (0, 0, 0, 1, 1, 2), (0, 1, 2, 1, 2, 2)  # the quadratic monomials xx,
 def response_constants(patterns: PatternSet, dtype=torch.float64, device=None):
     """The pattern-dependent parts of :func:`response_matrix` (build once per batch): ``(A + A^T)`` as
     ``(9, P)``, ``b^T (3, P)``, the weights ``(6, 1)`` (1/2 on the diagonal monomials) and ``c_p`` on the
-    diagonal ones ``(6, P)``, the monomial index pairs."""
+    diagonal ones ``(6, P)``, the monomial index pairs.
+
+    Examples:
+        >>> consts = response_constants(PatternSet.from_specs(["const", "z"]))
+        >>> len(consts), consts[0].shape, consts[1].T.tolist()  # (A + A^T) as (9, P); b^T (3, P)
+        (6, torch.Size([9, 2]), [[0.0, 0.0, 0.0], [0.0, 0.0, 0.5]])
+    """
     A, b, c = (x.to(dtype=dtype, device=device) for x in (patterns.A, patterns.b, patterns.c))
     half = torch.tensor([0.5, 1.0, 1.0, 0.5, 1.0, 0.5], dtype=dtype, device=device)[:, None]
     diag = torch.tensor([1.0, 0.0, 0.0, 1.0, 0.0, 1.0], dtype=dtype, device=device)[:, None]
@@ -264,7 +318,19 @@ def response_matrix(consts, F: torch.Tensor) -> torch.Tensor:
     ``F (N, 3, 3)`` (columns ``f1, f2, f3``; the identity for the stage frame) to the responses
     ``c_p M0 + b_p . M1 + tr(A_p M2)``: ``b_p . f_a`` for ``x_a``; for ``x_a x_b``
     ``f_a^T (A_p + A_p^T) f_b`` (``a < b``), ``f_a^T A_p f_a + c_p`` (``a = b``, unit ``w``: ``M0 = tr M2``).
-    ``consts``: :func:`response_constants` (or a :class:`~roughtorch.patterns.PatternSet`)."""
+    ``consts``: :func:`response_constants` (or a :class:`~roughtorch.patterns.PatternSet`).
+
+    Examples:
+        >>> d = torch.float64
+        >>> n = torch.tensor([[0.0, 0.0, 1.0]], dtype=d)  # one pixel, normal view: mirror direction c = n
+        >>> a = torch.tensor([0.3], dtype=d)
+        >>> rule = lobe_rule(n, n, torch.tensor([[1.0, 0.0, 0.0]], dtype=d), a, a, 12, 16, None, d, truncate=False)
+        >>> m, p, wt = rule.nodes(slice(None))  # untruncated: the rule covers the hemisphere about c
+        >>> S = monomial_sums(wt[None], m, p, 2 * rule.cphi[..., None], 2 * rule.sphi[..., None])
+        >>> Rm = response_matrix(PatternSet.from_specs(["const", "z"]), torch.eye(3, dtype=d)[None])  # stage frame
+        >>> Rm.shape, [round(float(x), 6) for x in S[0, 0] @ Rm[0]]  # hemisphere integrals of 1 and (1 + z) / 2
+        (torch.Size([1, 9, 2]), [6.283185, 4.712389])
+    """
     if isinstance(consts, PatternSet):
         consts = response_constants(consts, F.dtype, F.device)
     As, bT, half, cdiag, ia, ib = consts
