@@ -715,6 +715,19 @@ def refine_model_maps(
     iterations (the most per pixel) and ``mean_iterations`` (run), data term before/after (median over
     refined pixels), pixels refined, improved and worse (always 0), ``never_worse``, ``seconds`` and
     ``pixels_per_second``.
+
+    Examples:
+        >>> import tempfile
+        >>> from roughtorch.io.capture import load_capture
+        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
+        >>> path = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), tempfile.mkdtemp())
+        >>> res = fit_capture(load_capture(path))  # a Ward plane (alpha 0.2) seen along its normal
+        >>> _ = add_model_maps(res.maps, res.channels, res.capture, "ward")
+        >>> rep = refine_model_maps(res, "ward", iterations=20)
+        >>> rep["never_worse"], rep["pixels_refined"], rep["pixels_worse"], rep["emitter"]
+        (True, 4, 0, 'continuous')
+        >>> [round(float(v), 2) for v in res.maps["brdf_ward"][:2, 0, 0]]  # alpha_u, alpha_v
+        [0.2, 0.2]
     """
     from .patterns import ConeEmitter
     from .refine import refine
@@ -881,7 +894,17 @@ def fit(
 
 class WrittenMaps(Mapping):
     """The maps a :func:`fit` wrote into ``out``, read back from their EXR files on access (float32
-    ``(C, H, W)``, keyed by stem as ``channels``); what a spilled fit returns as ``FitResult.maps``."""
+    ``(C, H, W)``, keyed by stem as ``channels``); what a spilled fit returns as ``FitResult.maps``.
+
+    Examples:
+        >>> import tempfile
+        >>> from roughtorch.io.exr import write_exr
+        >>> out = Path(tempfile.mkdtemp())
+        >>> write_exr(out / "mask.exr", np.ones((1, 2, 3), np.float32), ("Y",))
+        >>> maps = WrittenMaps(out, {"mask": ("Y",)})
+        >>> list(maps), maps["mask"].shape, float(maps["mask"].sum())
+        (['mask'], (1, 2, 3), 6.0)
+    """
 
     def __init__(self, out: str | Path, channels: Mapping[str, tuple[str, ...]]) -> None:
         self.out, self.channels = Path(out), dict(channels)

@@ -106,7 +106,13 @@ _FD_STEP = 1e-6
 class RefineReport:
     """Convergence report: data term at the start and the end (medians over pixels), the fraction of pixels
     improved, the number of iterations, and the per-pixel final/initial loss ``(N,)``.  ``mean_iterations``:
-    optimiser iterations actually run per pixel (LM stops converged pixels early)."""
+    optimiser iterations actually run per pixel (LM stops converged pixels early).
+
+    Examples:
+        >>> rep = RefineReport(60, 1e-3, 1e-6, 1.0, torch.tensor([1e-3]), torch.tensor([1e-6]), mean_iterations=6.0)
+        >>> rep.as_dict()
+        {'iterations': 60, 'initial_median': 0.001, 'final_median': 1e-06, 'improved_fraction': 1.0}
+    """
 
     iterations: int
     initial_median: float
@@ -319,7 +325,22 @@ def forward_responses(patterns: PatternSet, model, n, v, t, au, av, leds=None, n
     """Unit-albedo responses ``(N, P)`` of per-pixel lobes (module docstring): the lobe-adapted rule with
     ``n_radial x n_azimuth`` nodes (``cone`` a :class:`~roughtorch.patterns.ConeEmitter` for limited
     coverage), or for a stage ``leds = (dirs (L, 3), weights (L,))`` the LED sums.  Float64 per pixel; the
-    node arithmetic follows ``n``'s dtype.  Returns float64."""
+    node arithmetic follows ``n``'s dtype.  Returns float64.
+
+    Examples:
+        >>> from roughtorch.patterns import SH_9
+        >>> ps = PatternSet.from_specs(SH_9)
+        >>> d = torch.float64
+        >>> n = torch.tensor([[0.0, 0.0, 1.0]], dtype=d)  # one pixel seen along its normal
+        >>> t = torch.tensor([[1.0, 0.0, 0.0]], dtype=d)
+        >>> measured = forward_responses(ps, "ward", n, n, t, torch.tensor([0.2], dtype=d), torch.tensor([0.1], dtype=d))
+        >>> measured.shape, measured.dtype
+        (torch.Size([1, 9]), torch.float64)
+        >>> round(float(measured[0, 0]), 3)  # sh:0,0 (constant) response of a unit-albedo Ward lobe
+        0.932
+        >>> bool(measured[0, 1] == measured[0, 3])  # sh:1,-1 and sh:1,1 alike: the lobe is centred on z
+        True
+    """
     f64 = torch.float64
     n64, _ = safe_normalize(n.detach().to(f64))
     v64, t64 = v.detach().to(f64), t.detach().to(f64)
@@ -459,6 +480,19 @@ def refine_pixels(
     Returns:
         ``({"a_u", "a_v", "normal", "tangent", "albedo", "loss"}, report)`` with the best iterate per pixel
         (``a_u >= a_v``; the tangent is the ``a_u`` direction).
+
+    Examples:
+        >>> from roughtorch.patterns import SH_9
+        >>> ps = PatternSet.from_specs(SH_9)
+        >>> d = torch.float64
+        >>> n = torch.tensor([[0.0, 0.0, 1.0]], dtype=d)  # one pixel seen along its normal
+        >>> t = torch.tensor([[1.0, 0.0, 0.0]], dtype=d)
+        >>> measured = forward_responses(ps, "ward", n, n, t, torch.tensor([0.2], dtype=d), torch.tensor([0.1], dtype=d))
+        >>> out, rep = refine_pixels(ps, "ward", measured, n, n, t, torch.tensor([0.3], dtype=d), torch.tensor([0.15], dtype=d))
+        >>> round(float(out["a_u"]), 6), round(float(out["a_v"]), 6), round(float(out["albedo"]), 6)  # the truth back
+        (0.2, 0.1, 1.0)
+        >>> rep.final_median < 1e-20 < rep.initial_median, rep.improved_fraction
+        (True, 1.0)
     """
     _check_inputs(patterns, model, measured, view, normal, tangent, a_u, a_v)
     if method == "adam":
@@ -515,6 +549,20 @@ def refine(
     Only pixels with ``mapping_mask > 0`` (or all, without it) are refined; returns a new maps dict with
     ``brdf_<model>``, ``surface_normal``, ``surface_tangent`` updated and ``refine_loss`` ``(B, 1, H, W)``.
     ``method``: as :func:`refine_pixels`.
+
+    Examples:
+        >>> from roughtorch.patterns import SH_9
+        >>> ps = PatternSet.from_specs(SH_9)
+        >>> d = torch.float64
+        >>> n = torch.tensor([[0.0, 0.0, 1.0]], dtype=d)  # one pixel seen along its normal
+        >>> t = torch.tensor([[1.0, 0.0, 0.0]], dtype=d)
+        >>> measured = forward_responses(ps, "ward", n, n, t, torch.tensor([0.2], dtype=d), torch.tensor([0.1], dtype=d))
+        >>> maps = {"brdf_ward": torch.tensor([0.3, 0.15], dtype=d).reshape(1, 2, 1, 1),  # a mapping's start
+        ...         "surface_normal": n.reshape(1, 3, 1, 1), "surface_tangent": t.reshape(1, 3, 1, 1)}
+        >>> spec = measured.reshape(1, 9, 1, 1, 1).expand(1, 9, 3, 1, 1)  # (B, P, C, H, W), grey
+        >>> res, rep = refine(maps, spec, ps, n.reshape(1, 3, 1, 1), "ward")
+        >>> [round(v, 6) for v in res["brdf_ward"].flatten().tolist()], sorted(res)
+        ([0.2, 0.1], ['brdf_ward', 'refine_loss', 'surface_normal', 'surface_tangent'])
     """
     from .brdf import MODELS
 

@@ -53,6 +53,17 @@ def refine_adam(patterns, model, measured, view, normal, tangent, a_u, a_v, leds
 
     Returns the refined maps and the fields of :class:`roughtorch.refine.RefineReport` in order (the caller
     builds the report, so this module does not import :mod:`roughtorch.refine`, which imports it).
+
+    Examples:
+        >>> from roughtorch.patterns import SH_9
+        >>> from roughtorch.refine import forward_responses
+        >>> ps, d = PatternSet.from_specs(SH_9), torch.float64
+        >>> n, t = torch.tensor([[0.0, 0.0, 1.0]], dtype=d), torch.tensor([[1.0, 0.0, 0.0]], dtype=d)
+        >>> y = forward_responses(ps, "ward", n, n, t, torch.tensor([0.2], dtype=d), torch.tensor([0.1], dtype=d))
+        >>> out, fields = refine_adam(ps, "ward", y, n, n, t, torch.tensor([0.3], dtype=d), torch.tensor([0.15], dtype=d),
+        ...                           None, 10, 0.01, 8, 16, None)  # 10 Adam steps from (0.3, 0.15) toward (0.2, 0.1)
+        >>> fields[0], fields[2] < fields[1], 0.2 < float(out["a_u"]) < 0.3, 0.1 < float(out["a_v"]) < 0.15
+        (10, True, True, True)
     """
     y = measured.detach()
     n0, _ = safe_normalize(normal.detach())

@@ -94,9 +94,7 @@ NO_EXAMPLE_YET: dict[str, str] = {
     "roughtorch.cli.validate.run": "needs fitted maps and a photograph; tests/cli/test_cli.py runs it",
 }
 # modules being rewritten elsewhere while this list was made: their examples are added with that work
-PENDING_MODULES = ("roughtorch.refine", "roughtorch.cone_diffuse",
-                   "roughtorch.cone_fit", "roughtorch.coverage", "roughtorch.pipeline.refine_model_maps",
-                   "roughtorch.lobe_rule", "roughtorch.pipeline.WrittenMaps")
+PENDING_MODULES = ("roughtorch.cone_diffuse", "roughtorch.cone_fit", "roughtorch.coverage")
 
 
 def _public_without_examples() -> list[str]:
