@@ -1,47 +1,19 @@
 """The composed per-pixel estimator: responses + view vectors in, the capture spec's maps out.
 
-Methods (paper §3 and §5.2; spec ``setup`` picks the default):
+Methods (paper §3 and §5.2; spec ``setup`` picks the default): ``full`` (all nine unknowns: the 2x2
+covariance block orthogonal to the reflection vector gives ``sigma_u >= sigma_v`` and the tangent),
+``isotropic`` (the paper's 7 conditions, or any set whose unknown part of ``M2`` lies along one axis: one
+variance), ``limited`` (LCD panel / dome gradients, eq. 9) and ``auto`` (the first the set supports).  The
+per-pixel path is a chain of pure functions over ``(B, N)`` pixel rows: one moment solve
+(:func:`roughtorch.moments.apply_operator`) -> the method's statistics (:func:`full_statistics`,
+:func:`isotropic_statistics`, :func:`limited_statistics`, :func:`diffuse_statistics`) -> validity flags
+(:mod:`roughtorch.validity`) -> :func:`assemble_maps`; on the CPU in blocks of
+:attr:`Estimator.block_pixels` pixels.
 
-``full``
-    All nine unknowns determined (e.g. the 9 SH conditions, or constant + 3 linear + 5 second-order
-    gradients).  Covariance ``Sigma = M2/M0 - mu mu^T`` rotated into the frame of the reflection vector
-    (the paper's SH rotation), 2x2 block eigensolve -> ``sigma_u >= sigma_v`` and the lobe's major axis,
-    mapped to the surface tangent.
-``isotropic``
-    The paper's 7 conditions (constant, 3 linear, Z^2, XZ, X^2 - Y^2) or any set whose undetermined part of
-    ``M2`` is confined to one axis ``a`` (for the paper's set ``a = y``: ``M2_xy``, ``M2_yz`` are unknown).
-    The variance is read along ``d = normalize(a x r)``, the Z axis of a rotated SH frame orthogonal to the
-    reflection vector (§3): ``sigma^2 = d^T (M2 / M0) d``, reported as ``sigma_u = sigma_v``.  With a set
-    that determines everything, the isotropic variance is the mean of the two eigenvalues.
-``limited``
-    LCD panel / reflective dome (eq. 9): forward and reverse x/y gradients and xx, yy second-order gradients,
-    for near-flat samples whose reflection vectors are close to +z.  ``sigma_x^2 = M2_xx/M0 - mu_x^2``,
-    ``sigma_y^2`` likewise, reported on the spec's scale ``sqrt((sigma_x^2 + sigma_y^2)/2)``.  Following
-    §5.2 the first-order estimate along each axis is taken from the forward or the reverse gradient
-    depending on the side the reflection vector points to (``gradients="select"``, the paper), or from all of
-    them in the least-squares sense (``gradients="lstsq"``).  Without a z gradient,
-    ``mu_z = sqrt(M2_zz / M0)`` (exact up to the lobe's variance along z, O(sigma^4)).
-``auto``
-    ``full`` if the set determines it, else ``isotropic``, else ``limited``.
-
-The per-pixel path is a chain of pure functions over pixel rows: one moment solve for all channels
-(:func:`roughtorch.moments.apply_operator` of a fused operator, responses viewed as ``(B, P*C, N)``) ->
-lobe statistics of the method (:func:`full_statistics`, :func:`isotropic_statistics`,
-:func:`limited_statistics`, :func:`diffuse_statistics`) -> validity flags
-(:mod:`roughtorch.validity`) -> :func:`assemble_maps`, which :func:`maps_from_moments` shares.  Inside it
-every per-pixel quantity is a contiguous ``(B, N)`` row and vectors are ``(x, y, z)`` tuples of rows
-(:mod:`roughtorch.statistics`), so each step is an elementwise pass over contiguous memory.  On the CPU
-the rows are processed in blocks of :attr:`Estimator.block_pixels` pixels, small enough that the
-temporaries stay in cache; on other devices, under autograd and in ONNX export the whole input is one
-block.  The math is the same code in every case.
-
-Outputs are a dict of ``(B, C, H, W)`` tensors named after the spec's files (``diffuse_albedo``,
-``diffuse_normal``, ``specular_albedo``, ``reflection``, ``specular_normal``, ``roughness``
-(sigma_u, sigma_v), ``tangent``, ``mask``), plus ``reason`` (int32 bit flags of :class:`Reason`),
-``anisotropy`` (``1 - sigma_v / sigma_u``), ``diffuse_normals`` (per-channel normals, ``(B, 3C, H, W)``) and
-``lobe_axis`` (the w-space major axis of the lobe, orthogonal to the reflection vector; ``full`` only,
-used by :mod:`roughtorch.mapping`).
-Every value is finite; pixels failing a check are 0 in ``mask`` with their reason set.
+Outputs: ``(B, C, H, W)`` tensors named after the spec's files (:data:`MAP_CHANNELS`), plus ``reason``
+(int32 bit flags of :class:`Reason`), ``anisotropy``, ``diffuse_normals`` and ``lobe_axis``; every value is
+finite, and pixels failing a check are 0 in ``mask`` with their reason set.  The methods in detail:
+``docs/estimator.md``.
 
 References:
     Ghosh et al. (2009), §3 (SH rotation, eq. 8), §5.2 (limited coverage, eq. 9, tangents).
@@ -370,7 +342,7 @@ class Estimator(Float64Module):
 
     Args:
         patterns: the conditions, in the order of the responses' ``P`` axis (PatternSet or specs).
-        method: ``"auto"``, ``"full"``, ``"isotropic"`` or ``"limited"`` (module docstring).
+        method: ``"auto"``, ``"full"``, ``"isotropic"`` or ``"limited"`` (module docstring; ``docs/estimator.md``).
         gradients: limited mode only: ``"select"`` (paper §5.2) or ``"lstsq"``.
         min_signal: luminance specular albedo below which a pixel is "no signal" (image units).
         min_mean_length: ``|mu|`` below which the mean direction is ill-conditioned (a Lambertian lobe has

@@ -1,69 +1,20 @@
 """Per-pixel refinement of model parameters, normal and tangent against the measured responses.
 
-The paper's future work (§7: "the obtained roughness estimates can serve as the starting point for any
-off-line numerical optimization").  Forward model per pixel (paper eqs. 4-6)::
+The paper's future work (§7: the estimates as the starting point of an off-line optimisation).  Per pixel the
+unknowns are ``log a_u, log a_v``, two normal tilts and the tangent's rotation (the albedo is the closed-form
+least-squares scale); the data term is ``sum_p (I_p - rho I^_p)^2 / sum_p I_p^2`` on the luminance responses
+of the forward model ``I_p = rho (c_p M0 + b_p . M1 + tr(A_p M2))`` (paper eqs. 4-6), its moments from the
+lobe-adapted quadrature of :mod:`roughtorch.lobe_rule` (continuous and cone emitters) or the LED sums.
+``method="lm"`` (default): batched Levenberg-Marquardt, steps kept only when they lower the pixel's data term
+(no pixel ends worse than its start); ``method="adam"``: the previous optimiser (:mod:`roughtorch.refine_adam`).
+Per-pixel quantities float64, node arithmetic in the dtype of ``measured``; not exported to ONNX.
 
-    R(w) = f(w, v; n, t, a_u, a_v) max(0, n.w),  M_k = int R w^(k)  (or LED sums),
-    I_p = rho (c_p M0 + b_p . M1 + tr(A_p M2))                                   (responses_from_moments)
+The optimiser's details, the Ward Jacobian, the measured accuracy of the responses (``tests/test_refine.py``)
+and the speed (``scripts/bench_refine.py``) are in ``docs/refinement.md``.
 
-Unknowns per pixel: ``log a_u, log a_v``, the normal's tilts toward the tangent ``t`` and the bitangent
-``b = n x t``, and the tangent's rotation about the normal (5 parameters, a local chart re-centred at every
-accepted step); the albedo ``rho`` is the closed-form least-squares scale (variable projection).  Data term:
-``sum_p (I_p - rho I^_p)^2 / sum_p I_p^2`` (luminance).
-
-**Optimiser** (``method="lm"``, the default): Levenberg-Marquardt (Marquardt 1963, diagonal scaling ``D =
-diag(J^T J)``), all pixels of a batch at once: residual Jacobians ``(N, P, 5)``, the ``5 x 5`` damped normal
-equations solved batched, per-pixel damping (``lambda / 3`` on an accepted step, ``x 5`` on a rejected one).
-A step is kept only if it lowers the pixel's data term, so the current iterate is always the pixel's best and
-no pixel ends worse than its start.  A pixel stops, before evaluating its next step, when the Gauss-Newton
-model of that step predicts a gain below ``1e-4`` of its data term (far below the noise: measured on 0.2%
-noise, the result does not change from ``1e-6`` to ``1e-3``; skipping that last tiny step instead of trying it
-saves ~30% of the evaluations and changes the per-pixel data term by at most 3.5e-4 relative, median 8e-6,
-with identical roughness and normal error statistics against the truth on ``scripts/bench_refine.py``'s
-problem), after 3 consecutive rejected steps, or at ``iterations``; finished pixels leave the batch.  Steps are
-capped at 0.5 (log roughness, radians).  Pixels are split over ``torch.get_num_threads()`` worker threads
-(single-threaded workers, :func:`_parallel`), at most :data:`_LM_BLOCK` per task.  Cost per pixel
-(``scripts/bench_refine.py``: Ward, 9 SH conditions, ``alpha`` 0.05-0.5, 0.2% noise, float32): ~3.4
-evaluations (forward model and Jacobian on 192 nodes, ~10 us per pixel each on one core of this project's
-Xeon), ~11-14 k pixels per CPU-second.
-``method="adam"`` is the previous first-order optimiser (:mod:`roughtorch.refine_adam`), kept for comparison
-(``scripts/bench_refine.py``).
-
-**Forward model and Jacobian.**  Continuous and cone emitters: the per-pixel lobe-adapted quadrature of
-:mod:`roughtorch.lobe_rule` (nodes adapted to the lobe's widths and axes, exact horizon and cone edges, Gaussian
-tails truncated at 8 ellipse radii); its per-pixel part is computed once per evaluation of the whole batch, the
-node arithmetic on cache-sized sub-blocks, the moments as monomial sums mapped to the responses by one
-per-pixel ``9 x P`` matrix.  LED stages: the sums over the LEDs (same as the simulator).
-
-Measured accuracy of the responses (float64, against the simulator's fused kernel with 96 x 192 nodes, twice
-its default; ``tests/test_refine.py``): Ward and Beckmann, ``alpha`` 0.03-0.3, anisotropy up to 2:1, views
-up to 50 deg: the default 12 x 16 rule (192 nodes) max 3.0e-6, median 7.8e-7 (12 x 12: 1.2e-5; 10 x 12:
-6.7e-5).  On a grid of 180 lobes (``alpha`` 0.03-0.5, anisotropy 1:1-4:1, views 0-75 deg, 4 tangent angles)
-at 12 x 16: <= 3.8e-5 for ``alpha <= 0.3``, 2:1, <= 50 deg; <= 7.8e-3 for ``alpha <= 0.3``, 4:1, <= 65 deg;
-median 4.4e-6; worst 0.1 (``alpha_u`` 0.5 at 4:1 and 75 deg: a lobe mostly cut by the horizon); the
-mirror-centred rule with the previous path's 24 x 32 nodes and scale: median 1.6e-5, worst 0.16.  GGX (no truncation):
-max 1.1e-3, median 7.6e-6.  Cone emitters: lobes inside the cone 1e-6; lobes cut by the cone's edge
-converge only algebraically (the kink moves through the azimuths; 1e-3 to 0.2 at 12 x 16, as for the
-simulator's rule; the previous node mask gave 4e-4 to 0.7 at 96 x 192 on the same pixels).  LED sums agree
-with the previous path to 1e-15.
-
-Ward (Walter 2005 form): with ``X = s.t / a_u``, ``Y = s.b / a_v``, ``Z = s.n`` (``s = w + v``),
-``E = (X^2 + Y^2) / Z^2``, the node value is ``q = exp(-E) sqrt(n.w) x weight`` times the per-pixel
-``1 / (4 pi a_u a_v sqrt(n.v))``, and the parameter derivatives are analytic at each node (fixed nodes)::
-
-    d log q / d log a_u = 2 (X/Z)^2 - 1,      d log q / d log a_v = 2 (Y/Z)^2 - 1,
-    tilt to t:  2 (X/Z) (1/a_u + E a_u) + (w.t) / (2 n.w) - (v.t) / (2 n.v)       (dn = t, dt = -n)
-    tilt to b:  2 (Y/Z) (1/a_v + E a_v) + (w.b) / (2 n.w) - (v.b) / (2 n.v)       (dn = b, db = -n)
-    rotation:   2 (X/Z) (Y/Z) (a_u/a_v - a_v/a_u)                                  (dt = b, db = -t)
-
-(the moving horizon adds no term: ``q`` vanishes there; the per-pixel terms are added on the responses, which
-are linear in the node values).  The other models (Beckmann, GGX, Blinn-Phong, Ashikhmin-Shirley) use the same
-rule and LM with forward differences of :func:`roughtorch.brdf.evaluate` (step ``1e-6``, float64) on the same
-nodes.
-
-Precision: per-pixel quantities in float64; node arithmetic in the dtype of ``measured`` (float32 in
-``roughtorch fit``).  This path is not exported to ONNX (``torch.linalg.solve_ex`` and data-dependent batch
-shrinking are used).
+References:
+    Ghosh et al. 2009 (EGSR), §7 and eqs. 4-6; Marquardt 1963 (SIAM J. Appl. Math.); Walter 2005, Notes on
+    the Ward BRDF (PCG-05-06).
 """
 from __future__ import annotations
 
@@ -130,7 +81,7 @@ class RefineReport:
 # ------------------------------------------------------------------------------------------ forward model
 
 def _ward_nodes(wn, X, Y, wt, cos_o, au, av, vt, vb, jac: bool) -> torch.Tensor:
-    """Ward node values and their parameter derivatives (module docstring).
+    """Ward node values and their parameter derivatives (``docs/refinement.md``).
 
     ``wn = n.w``, ``X = s.t / a_u``, ``Y = s.b / a_v`` and the weights ``wt`` are node arrays ``(N, A, K)``
     (consumed); ``cos_o, au, av, vt = v.t, vb = v.b`` per pixel, broadcasting.  Returns ``(J, N, A, K)``:
@@ -368,7 +319,7 @@ def _lm_step(Ja, ra, lam):
 
 
 def _refine_lm(patterns, model, y, v, n, t, au, av, leds, cone, iterations, n_radial, n_azimuth, dtype):
-    """Batched Levenberg-Marquardt (module docstring); all inputs float64.  Returns the final state, albedo,
+    """Batched Levenberg-Marquardt (``docs/refinement.md``); all inputs float64.  Returns the final state, albedo,
     initial and final data terms and the iterations run per pixel.
 
     The optimiser state is kept for the active pixels only (compacted when pixels finish; a finished pixel's
@@ -475,7 +426,7 @@ def refine_pixels(
         lr: Adam's step (``method="adam"`` only).
         n_radial, n_azimuth: rule nodes (default :data:`DEFAULT_N_RADIAL` x :data:`DEFAULT_N_AZIMUTH` for LM,
             24 x 32 mirror-centred nodes for Adam).
-        method: ``"lm"`` (batched Levenberg-Marquardt, module docstring) or ``"adam"`` (the previous
+        method: ``"lm"`` (batched Levenberg-Marquardt, ``docs/refinement.md``) or ``"adam"`` (the previous
             first-order optimiser, :mod:`roughtorch.refine_adam`).
     Returns:
         ``({"a_u", "a_v", "normal", "tangent", "albedo", "loss"}, report)`` with the best iterate per pixel

@@ -1,52 +1,19 @@
 """Camera RAW on the photometric path: rawpy mosaic -> linear -> exportable demosaic, explicit white balance.
 
-Decode (``../shared/spec/capture-format.md``, "Pixels": RAW is linear via its black and white levels)::
+``linear = (mosaic - black) / (white - black)`` per CFA site (:func:`~roughtorch.io.rawfile.linearize`; no
+LibRaw post-processing, values unclipped, ``saturation`` at the white level), then :func:`demosaic`
+(``"bilinear"``: normalised convolution that keeps every sample; ``"bin2x2"``: one pixel per 2x2 block),
+then an explicit :func:`white_balance` (default ``"none"``: the moments do not depend on it, colour albedo
+stays in camera RGB).  Truncated, non-mosaic and corrupt files are refused with one-line
+:class:`~roughtorch.errors.ImageReadError`; pixels outside a DNG default crop are marked not valid.  The
+demosaic is batch-first ``(B, 1, H, W) -> (B, 3, H', W')`` and ONNX-exportable with dynamic H, W.
 
-    linear(i, j) = (mosaic(i, j) - black(i mod 2, j mod 2)) / (white - black(i mod 2, j mod 2))
+The decode rules, the checks and the demosaic kernels in detail: ``docs/camera-raw.md``
+(checked by ``tests/io/test_raw.py``).
 
-``mosaic`` is rawpy's ``raw_image_visible`` (sensor orientation, the file's ``flip`` is *not* applied: every
-image of a capture comes from the same sensor, and a warning says when the file asks for a rotation),
-``black`` the per-CFA-site black level (rawpy ``black_level_per_channel`` indexed by the colour of each
-site) and ``white`` rawpy's ``white_level``, clipped to the top of the file's linearisation curve: LibRaw
-applies a DNG ``LinearizationTable`` (and the decoding curves of other makers) while unpacking, so the
-mosaic can never exceed ``max(tone_curve)``; when that is below ``WhiteLevel`` (seen: 65472 < 65535)
-``white = max(tone_curve)`` and clipped highlights come out as exactly 1 and saturated.  Values are not
-clipped: below-black noise stays negative (unbiased averages; callers mask negatives with a reason) and
-``saturation`` marks sites at/above ``white``.  LibRaw's ``postprocess`` is never used here: it applies a
-gamma curve, auto-brightness and a content-dependent maximum, which break linearity between the images
-of a capture.
-
-Checks before anything is decoded as valid (:class:`~roughtorch.errors.ImageReadError`, one line):
-
-* the raw type first: a ``Stack`` (demosaiced / linear DNG, film scanner, Foveon) file is "not a
-  colour-filter-array mosaic";
-* truncated or header-only files: a file smaller than :data:`MIN_BITS_PER_SITE` bits per sensor site
-  cannot hold the frame (LibRaw then returns uninitialised memory); a mosaic that is 0 everywhere, or
-  holds codes beyond the bit depth that the white level implies (``2^ceil(log2(white + 1)) - 1``), is
-  refused as corrupt;
-* DNG ``DefaultCrop`` (rawpy ``sizes.crop_*``, relative to the full sensor): pixels outside the crop
-  rectangle are kept in the grid (the image keeps rawpy's visible size) but marked not valid
-  (:attr:`RawMosaic.valid`, :attr:`Image.valid`) and set to 0, and so is every demosaiced pixel that
-  interpolates from them.
-
-Demosaic (:func:`demosaic`, :class:`Demosaic`), batch-first ``(B, 1, H, W) -> (B, 3, H', W')``:
-
-* ``"bilinear"``: a sampled channel keeps its sample exactly; missing ones are the normalised convolution
-  ``conv(x * m_c, T) / conv(m_c, T)`` with the tent kernel ``T = [[1,2,1],[2,4,2],[1,2,1]]`` and the CFA
-  mask ``m_c``.  For a Bayer CFA this is exactly bilinear interpolation (the mean of the 2 or 4 nearest
-  same-colour sites); at the borders it averages the neighbours that exist.  Only convolutions,
-  arithmetic and ``where``: ONNX-exportable with dynamic H, W.  (kornia's ``raw_to_rgb`` covers the four
-  Bayer layouts with a different border rule; these fixed kernels serve any 2x2 CFA and keep samples
-  bit-exact.)  Reproduces constant colours everywhere and linear ramps exactly away from the border.
-* ``"bin2x2"``: each 2x2 CFA block gives one pixel (H' = H // 2, W' = W // 2; an odd last row/column is
-  dropped): R and B are the block's samples, G the mean of its greens.  No interpolation, half resolution.
-
-White balance (:func:`white_balance`, :func:`white_balance_gains`) is a separate, explicit step; the
-default everywhere is ``"none"``.  It is a per-channel gain, so it cancels in every ratio of two images of
-the same channel: the moments (M1/M0, M2/M0: normals, reflection vectors, roughness) do not depend on it.
-It does matter for colour albedo (diffuse/specular ``R, G, B``): without it, albedo is in camera RGB
-(sensor primaries under the stage's illuminant).  Use ``"camera"`` (as-shot), ``"daylight"`` or user gains
-only when colour albedo must be comparable across cameras, and apply the same gains to every image.
+References:
+    Capture format v1 ("Pixels": RAW is linear via its black and white levels); Adobe DNG Specification 1.4
+    (BlackLevel, WhiteLevel, LinearizationTable, DefaultCrop).
 """
 from __future__ import annotations
 
@@ -203,7 +170,7 @@ def demosaic_saturation(saturation: np.ndarray | torch.Tensor, cfa, method: str 
 def white_balance_gains(raw: RawMosaic | None = None, mode: str | Sequence[float] = "none") -> np.ndarray:
     """R, G, B gains (float64 ``(3,)``, G = 1 for file modes) for ``mode``.
 
-    ``"none"`` -> (1, 1, 1) (default: keeps camera RGB, see the module docstring); ``"camera"`` -> the
+    ``"none"`` -> (1, 1, 1) (default: keeps camera RGB, see ``docs/camera-raw.md``); ``"camera"`` -> the
     file's as-shot gains; ``"daylight"`` -> the file's daylight gains; three positive numbers -> user gains.
 
     Examples:

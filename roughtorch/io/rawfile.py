@@ -5,8 +5,8 @@ saturation, DNG crop validity) and :func:`linearize` makes it linear::
 
     linear(i, j) = (mosaic(i, j) - black(i mod 2, j mod 2)) / (white - black(i mod 2, j mod 2))
 
-The checks and conventions are documented in :mod:`roughtorch.io.raw` (which re-exports these names and adds
-the exportable demosaic and white balance).  This module holds the decode only, so that a deployment without
+The checks and conventions are documented in ``docs/camera-raw.md``; :mod:`roughtorch.io.raw` re-exports these
+names and adds the exportable demosaic and white balance.  This module holds the decode only, so that a deployment without
 torch (``onnx/run_capture.py``) reads RAW captures with the same code as ``roughtorch fit``.
 """
 from __future__ import annotations
@@ -54,7 +54,7 @@ class RawMosaic:
         cfa: int ``(2, 2)`` colour of each site of the repeating block at the top-left: 0 = R, 1 = G, 2 = B.
         black_level: float64 ``(2, 2)`` black level of each CFA site.
         white_level: float, the saturation code value used for decoding: the file's white level, clipped to
-            the top of its linearisation curve (module docstring).
+            the top of its linearisation curve (``docs/camera-raw.md``).
         saturation: bool ``(H, W)``, True where ``mosaic >= white_level``.
         camera_white_balance: float64 ``(3,)`` as-shot R, G, B gains normalised to G = 1, or None.
         daylight_white_balance: float64 ``(3,)`` daylight gains normalised to G = 1, or None.
@@ -165,7 +165,7 @@ def _rawpy_fields(rawpy, p: Path, field: str | None = None) -> dict:
     """Open with rawpy and copy out what :func:`read_raw` needs (no LibRaw post-processing).
 
     The raw type is checked before anything that needs a flat mosaic, and the file size against the
-    frame before the mosaic is unpacked (module docstring).
+    frame before the mosaic is unpacked (``docs/camera-raw.md``).
     """
     with rawpy.imread(str(p)) as r:  # reads the header only; the mosaic is unpacked on first access
         desc = r.color_desc.decode("ascii", "replace")
@@ -208,7 +208,7 @@ def _rawpy_fields(rawpy, p: Path, field: str | None = None) -> dict:
 
 def _white_level(p: Path, white: float, curve_max: float | None, black: np.ndarray, warnings: list[str],
                  field: str | None) -> float:
-    """The decoding white level: the file's, clipped to the top of its linearisation curve (module docstring)."""
+    """The decoding white level: the file's, clipped to the top of its linearisation curve (``docs/camera-raw.md``)."""
     if curve_max is not None and np.isfinite(white) and black.max() < curve_max < white:
         warnings.append(f"{p.name}: linearisation curve tops out at {curve_max:g}, below the white level "
                         f"{white:g}: white level clipped to {curve_max:g}")

@@ -1,4 +1,4 @@
-"""Standard errors of the estimator's maps (steps 5-6 of :mod:`roughtorch.uncertainty`).
+"""Standard errors of the estimator's maps (steps 5-6 of ``docs/uncertainty.md``).
 
 ``Var(f) = g^T Cov(x) g`` for the gradient ``g`` (:mod:`.jacobians`) of each output ``f`` with respect to the
 unknowns ``x = A+ z``, evaluated without forming ``Cov(x)``: ``h = A+^T g`` (one batched matrix product for all
@@ -40,7 +40,7 @@ _DEG = 180.0 / math.pi
 
 def gradient_variance(G: Tensor, op: Tensor, var: Tensor, common: Tensor | None,
                       pairs: Sequence[tuple[int, int]] = (), select=None) -> Tensor:
-    """``g^T A+ Sigma A+^T g`` per pixel for gradient rows ``G (B, k, K, N)`` (module docstring, step 5).
+    """``g^T A+ Sigma A+^T g`` per pixel for gradient rows ``G (B, k, K, N)`` (``docs/uncertainty.md``, step 5).
 
     ``op (K, P)``, or ``(s, K, P)`` with ``select`` mapping the ``s`` per-operator tensors to each pixel's
     own (the limited method's sub-solves); ``var (B, P, N)``; ``common (B, N)`` or None.  Returns
@@ -123,7 +123,7 @@ def standard_errors(
     *,
     rice: bool = True,
 ) -> dict[str, Tensor]:
-    """Per-pixel standard errors of the estimator's maps (module docstring).
+    """Per-pixel standard errors of the estimator's maps (``docs/uncertainty.md``).
 
     Args:
         estimator: the :class:`~roughtorch.estimator.Estimator` that makes the maps.

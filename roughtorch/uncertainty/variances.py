@@ -1,4 +1,4 @@
-"""Noise model -> response covariance (steps 1-4 of :mod:`roughtorch.uncertainty`).
+"""Noise model -> response covariance (steps 1-4 of ``docs/uncertainty.md``).
 
 Image variances from the capture's noise model (``Var(y) = s y + r^2`` of a stored value), their propagation
 through exposure normalisation, the HDR merge, the dark frame and the polarization separation, and the exact
@@ -224,7 +224,7 @@ def series_variances(angles_deg: Sequence[float], S: np.ndarray, D: np.ndarray, 
 
 
 def response_variances(capture, responses, series: str = "lstsq") -> ResponseVariances:
-    """The response covariance of a loaded capture (module docstring, steps 1-3).
+    """The response covariance of a loaded capture (``docs/uncertainty.md``, steps 1-3).
 
     Args:
         capture: a :class:`~roughtorch.io.capture.Capture` with a noise model.
