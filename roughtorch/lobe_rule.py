@@ -17,7 +17,7 @@ Polar coordinates ``(rho, phi)`` about the mirror direction ``c`` as in :mod:`ro
 Dot products with the nodes are two fused multiply-adds on ``m = sin^2(rho/2)``, ``p = sin(rho/2)
 cos(rho/2)`` (as in :mod:`roughtorch.sim.lobe_kernel`): ``a.w = a.c + (-2 a.c) m + 2 (a.d) p``.
 
-**Evaluation in two parts** (speed, issue 9).  :func:`lobe_rule` computes everything per pixel and per azimuth
+**Evaluation in two parts** (for speed; ``scripts/bench_refine.py`` measures it).  :func:`lobe_rule` computes everything per pixel and per azimuth
 (the frame, the azimuths, the interval ends and radial maps: ``(N, A, I, 1)`` arrays) for a whole batch at
 once; :meth:`LobeRule.nodes` expands a slice of pixels to its ``(n, A, K)`` node arrays, so the node arithmetic
 runs on sub-blocks that stay in the cache while the per-pixel operations are dispatched once per batch

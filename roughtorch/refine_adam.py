@@ -1,4 +1,4 @@
-"""The previous first-order refinement optimiser, kept for comparison (``scripts/bench_refine.py``, issue 9).
+"""The previous first-order refinement optimiser, kept for comparison (``scripts/bench_refine.py`` runs both).
 
 Adam (Kingma & Ba 2015) on the autograd gradient of the data term of :mod:`roughtorch.refine`, with the
 forward model on the mirror-centred rule of :func:`roughtorch.render.mirror_quadrature` (cone emitters as a

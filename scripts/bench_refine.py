@@ -1,4 +1,5 @@
-"""Benchmark: ``--refine`` throughput, batched Levenberg-Marquardt against the previous Adam path (issue 9).
+"""Benchmark: ``--refine`` throughput, batched Levenberg-Marquardt against the previous Adam path
+(``roughtorch.refine_adam``; README, "Refinement (`fit --refine`)").
 
 Fixed problem: simulated Ward pixels under the 9 SH conditions (continuous emitter): random normals up to
 40 deg from the view, tangents, ``alpha_u, alpha_v`` in [0.05, 0.5] (``alpha_u`` uniform, anisotropy up to

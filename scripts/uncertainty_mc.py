@@ -1,4 +1,4 @@
-"""Monte Carlo check of the propagated standard errors (issue 12, :mod:`roughtorch.uncertainty`).
+"""Monte Carlo check of the propagated standard errors (:mod:`roughtorch.uncertainty`, ``docs/uncertainty.md``).
 
 Setup: a 16x16 unit sphere (orthographic view along +z) of Ward roughness ``alpha`` with a grey Lambertian
 diffuse part (0.5) and a white specular part, 9 SH conditions, an ideal cross/parallel pair per condition;

@@ -1,4 +1,5 @@
-"""Diffuse albedo and normals under a cone emitter (issue 11, LCD panel and reflective dome).
+"""Diffuse albedo and normals under a cone emitter (LCD panel and reflective dome;
+README, "LCD panel and reflective dome captures").
 
 * The clipped-cosine table against an independent brute-force quadrature (midpoint rule on a 700 x 700
   grid over the cone, error ~1e-6 absolute) and against the closed form of the unclipped regime
@@ -6,7 +7,7 @@
   second-moment matrix), both to 1e-5.
 * Fits on simulated ``lcd_panel`` (50 deg, the limited 7 conditions) and ``reflective_dome`` (70 deg)
   captures: albedo within 1 % and normals within 0.5 deg where the normal is at least 10 deg inside the cone
-  (the issue's target; measured: < 0.001 deg and < 1e-5 on these).
+  (the target; measured: < 0.001 deg and < 1e-5 on these).
 * The Gauss-Newton fit recovers normals of the clipped regime from exact model responses; the module
   exports to ONNX and ONNX Runtime matches (normals on both sides of 90 deg from the axis).
 * Through ``fit_capture``: the maps are written and match; a capture whose patterns cannot determine them

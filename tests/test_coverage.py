@@ -1,4 +1,5 @@
-"""Truncated lobes under a cone emitter: the simulator-built correction (issue 11, "half the sample is masked").
+"""Truncated lobes under a cone emitter: the simulator-built correction ("half the sample
+is masked"; README, "LCD panel and reflective dome captures").
 
 * The table against an independent brute-force quadrature: Ward lobes (roughtorch.brdf.ward) integrated on
   a midpoint grid in the polar angle about the cone axis (the cone's edge is a grid boundary, so the cut

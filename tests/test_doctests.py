@@ -24,7 +24,7 @@ NOT_IMPORTED: dict[str, str] = {"roughtorch.__main__": "runs the command line wh
 
 MODULES = sorted(m.name for m in pkgutil.walk_packages(roughtorch.__path__, prefix="roughtorch."))
 
-# modules whose public functions must carry examples (issue: a doctest Example for each public function)
+# modules whose public functions must carry examples (each public function has a doctest Example)
 MUST_HAVE_EXAMPLES = (
     "roughtorch._checks",
     "roughtorch.brdf.ward",

@@ -1,7 +1,7 @@
 """A whole capture pipeline as one ONNX graph (``roughtorch export``) run by ``onnx/run_capture.py`` with
 onnxruntime and without torch gives the maps of ``roughtorch fit``.
 
-Three simulated 24x24 captures cover the issue's cases, each exported once (export takes 20-60 s on a loaded
+Three simulated 24x24 captures cover the pipeline's cases, each exported once (export takes 20-60 s on a loaded
 machine) and fitted with a 16-pixel tile (several tiles, a tile without object pixels, RAW halos across tiles
 and image borders):
 
@@ -14,7 +14,7 @@ and image borders):
 
 Tolerances: the graph computes the same float32 operations as the eager path, in onnxruntime's kernels
 (different summation order in the demosaic convolutions and the moment operator), so maps agree to float32
-rounding; the issue's bar is 1e-5 relative (plus 1e-6 of the map's range for values near 0), unit vectors
+rounding; the bar here is 1e-5 relative (plus 1e-6 of the map's range for values near 0), unit vectors
 within 1e-3 degrees (tangents up to sign), masks and reason maps identical.
 """
 from __future__ import annotations

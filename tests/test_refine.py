@@ -98,7 +98,7 @@ def test_led_forward_and_map_wrapper():
         refine_pixels(PATS, "ward", y[:, :5], v, n, t, au, av)
 
 
-# ------------------------------------------------------------------ batched Levenberg-Marquardt (issue 9)
+# ------------------------------------------------------------------ batched Levenberg-Marquardt (docs/refinement.md)
 def _angle_deg(a, b):
     return torch.rad2deg(torch.acos((a * b).sum(-1).abs().clamp(max=1.0)))
 
@@ -220,7 +220,7 @@ def test_lm_never_worse_noisy_emitters_models_and_threads():
         torch.testing.assert_close(one[key], two[key], rtol=1e-5, atol=1e-7)  # per-pixel math: blocking-independent
 
 
-# ------------------------------------------------------------------ batched evaluation internals (issue 9, speed)
+# ------------------------------------------------------------------ batched evaluation internals (speed)
 def test_response_matrix_equals_rotated_moments():
     """The per-pixel 9 x P response matrix of ``roughtorch.lobe_rule`` against the direct path: local monomial
     sums rotated to stage moments (``M1 = F l1``, ``M2 = F L2 F^T``, ``M0 = tr M2``) and

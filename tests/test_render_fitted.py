@@ -84,7 +84,7 @@ def test_render_fitted_maps_matches_true_material(fitted):
     """Directional lights and an SH environment: renders of the fitted maps (render_inputs) within 1 % and
     0.4 % of renders of the true material over the mask (README: 0.5 % and 0.2 %; measured 0.27-0.46 % lights,
     0.04-0.16 % SH: bounds at ~2x the documented figure).  The
-    fallback (specular_albedo as the scale) is reported, and for Ward 10 % off (the issue's 11 %)."""
+    fallback (specular_albedo as the scale) is reported, and for Ward 10 % off (11 % when first measured)."""
     model, scene, _, out = fitted
     truth = _truth_maps(scene, model)
     fit = R.render_inputs(out, model, dtype=torch.float64)

@@ -1,4 +1,4 @@
-"""Per-pixel uncertainty (issue 12): noise model parsing, exact operator covariance, gradients, Monte Carlo.
+"""Per-pixel uncertainty (``docs/uncertainty.md``): noise model parsing, exact operator covariance, gradients, Monte Carlo.
 
 Tolerances and why:
 
@@ -11,7 +11,7 @@ Tolerances and why:
   (responses -> maps, float64, step 1e-6): 1e-4 relative (the finite-difference truncation error).
 * Monte Carlo (64 noise seeds, 16x16 sphere, Ward alpha 0.1 / 0.2 / 0.4 and an anisotropic lobe, continuous
   9 SH and a 150-LED stage, shot + read noise at a parallel-image SNR ~300 and ~1000): the median over valid
-  pixels of predicted / empirical standard deviation within 0.85-1.15 (issue 12).  The sampling error of
+  pixels of predicted / empirical standard deviation within 0.85-1.15.  The sampling error of
   one pixel's empirical standard deviation over 64 seeds is ~9 %, its median over >= 30 pixels ~2 %.
 * The simulator's noise block against the empirical variance of :func:`roughtorch.sim.apply_noise`
   (200k draws): 2 % (sampling error ~0.3 %).

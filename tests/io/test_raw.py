@@ -298,7 +298,7 @@ def test_corrupt_kdc_does_not_exhaust_memory(tmp_path, kdc):
     assert resource.getrlimit(resource.RLIMIT_AS) == before  # the temporary cap is lifted again
 
 
-# ------------------------------------------------------------------ RAW edge cases (issue: real files)
+# ------------------------------------------------------------------ RAW edge cases (seen in real files)
 def test_linearization_table_below_white_level_clips(tmp_path):
     """A DNG LinearizationTable that tops out below WhiteLevel (a Blackmagic DNG: 65472 < 65535): LibRaw
     applies the table while unpacking, so clipped highlights read the table's top; they must come out as

@@ -26,7 +26,7 @@ def test_export_and_onnxruntime_matches_eager(tmp_path):
     t0 = time.process_time()  # CPU time: the wall time on a shared 2-core machine depends on the others' load
     path = X.export_mapping(tmp_path / "mapping.onnx", "ward", table, albedo_channels=1)
     export_s = time.process_time() - t0
-    assert export_s < 60.0, export_s  # the issue: the exportable path must be quick to export (~40 s CPU today)
+    assert export_s < 60.0, export_s  # the exportable path must be quick to export (~40 s CPU today)
     n, v, t, au, av = random_configs(24, 51, True)
     maps, view = estimator_maps(n, v, t, au, av)
     H, W = 3, 8  # not the export's example size (4, 5): dynamic H and W

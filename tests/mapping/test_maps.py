@@ -76,7 +76,7 @@ def test_tangent_conventions(ward_table, convention):
 
 
 def test_raw_sigma_is_not_a_scale_factor(ward_table):
-    """The issue's measurement: sigma / (sqrt(2) alpha) varies with view angle (why a table is needed)."""
+    """The measurement behind the table: sigma / (sqrt(2) alpha) varies with view angle (why a table is needed)."""
     n, v, t, au, av = random_configs(40, 7, False)
     maps, _ = exact_maps(n, v, t, au, av)
     ratio = maps["roughness"][0, 1, 0] / (math.sqrt(2) * au)
