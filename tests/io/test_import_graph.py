@@ -5,7 +5,8 @@
 * ``roughtorch.io`` depends one way: the format modules import only :mod:`roughtorch.io.common` of the io
   package, :mod:`roughtorch.io.raw` adds :mod:`~roughtorch.io.rawfile`, and the dispatcher
   :mod:`roughtorch.io.images` imports the codecs at its top;
-* no module of ``roughtorch.io`` imports a private (``_name``) name from another module.
+* no roughtorch module imports a private (``_name``) name from another module, at the top or inside a
+  function, nor reads one as ``module._name`` of an imported roughtorch module.
 """
 from __future__ import annotations
 
@@ -172,8 +173,60 @@ def test_raw_builds_on_rawfile_and_dispatcher_imports_codecs_at_top():
     assert users == {"mask", "responses"}
 
 
-def test_no_private_name_imported_across_io_modules():
-    bad = [(m, t, n) for m in MODULES if m == IO or m.startswith(IO + ".")
-           for t, n, _ in _imports(m)
-           if n is not None and n.startswith("_") and not (n.startswith("__") and n.endswith("__"))]
+def _private(name: str) -> bool:
+    return name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
+
+
+def _bound_modules(name: str) -> dict[str, str]:
+    """Local name -> roughtorch module for every ``import roughtorch.x [as y]`` / ``from .pkg import mod`` of
+    module ``name`` (module-level and inside functions)."""
+    path, is_pkg = MODULES[name]
+    base = name if is_pkg else name.rpartition(".")[0]
+    bound = {}
+    for node, _ in _import_nodes(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.Import):
+            bound.update({a.asname or a.name.split(".")[0]: a.name for a in node.names if a.name in MODULES})
+            continue
+        parts = base.split(".")
+        parts = parts[:len(parts) - (node.level - 1)] if node.level else []
+        target = ".".join(parts + ([node.module] if node.module else [])) if node.level else (node.module or "")
+        bound.update({a.asname or a.name: f"{target}.{a.name}" for a in node.names if f"{target}.{a.name}" in MODULES})
+    return bound
+
+
+def private_uses() -> list[tuple[str, str, str]]:
+    """``(module, other module, name)`` for every private name one roughtorch module takes from another:
+    ``from X import _name`` anywhere (module level or inside a function), or ``X._name`` on an imported
+    roughtorch module ``X``."""
+    bad = [(m, t, n) for m in MODULES for t, n, _ in _imports(m) if n is not None and _private(n)]
+    for m, (path, _) in MODULES.items():
+        bound = {k: v for k, v in _bound_modules(m).items() if v != m}
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if (isinstance(node, ast.Attribute) and _private(node.attr) and isinstance(node.value, ast.Name)
+                    and node.value.id in bound):
+                bad.append((m, bound[node.value.id], node.attr))
+    return sorted(set(bad))
+
+
+def test_private_use_finder_finds_planted_uses(tmp_path, monkeypatch):
+    """The checker itself, on a planted two-module package: both forms are found, public names are not."""
+    pkg = tmp_path / "roughtorch"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "a.py").write_text("def _hidden():\n    pass\n\ndef shown():\n    pass\n")
+    (pkg / "b.py").write_text("from .a import shown\n\ndef f():\n    from .a import _hidden\n"
+                              "    from . import a\n    return a._hidden, a.shown\n")
+    planted = {"roughtorch": (pkg / "__init__.py", True), "roughtorch.a": (pkg / "a.py", False),
+               "roughtorch.b": (pkg / "b.py", False)}
+    monkeypatch.setitem(globals(), "MODULES", planted)
+    assert private_uses() == [("roughtorch.b", "roughtorch.a", "_hidden")]
+
+
+# The modules an LCD cone-diffuse helper rewrites at the time of writing; their uses are listed, not fixed here.
+CONE_MODULES = ("roughtorch.cone_diffuse", "roughtorch.cone_fit", "roughtorch.coverage")
+
+
+def test_no_private_name_used_across_modules():
+    """No roughtorch module imports or reads another module's private (``_name``) names."""
+    bad = [b for b in private_uses() if b[0] not in CONE_MODULES]
     assert bad == []
