@@ -479,6 +479,7 @@ def _new_table(client, out: Path, options: dict, force: bool, named) -> tuple[di
     return doc, rows
 
 
+# long: the batch's setup, submission and collection in order; 22-line docstring
 def fit_many(
     paths: Sequence[str | Path],
     out: str | Path,

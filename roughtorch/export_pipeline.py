@@ -147,6 +147,7 @@ def _probe(path: Path, fld: str):
     return "decoded", tuple(im.channels), None
 
 
+# long: one pass over the capture's settings into the graph's config, each with its refusal
 def pipeline_config(capture, method: str = "auto", series: str = "lstsq", model: str | None = None) -> PipelineConfig:
     """The configuration of ``capture`` (a :class:`~roughtorch.io.capture.Capture`) for export.
 

@@ -376,6 +376,7 @@ def _versions() -> dict:
             "python": platform.python_version()}
 
 
+# long: the fit's stages in order (load, estimate tile by tile, uncertainty, report) and their timers
 def fit_capture(
     capture: Capture | str | Path,
     *,
@@ -587,6 +588,7 @@ def _report(cap: Capture, resp: Responses, maps, method, why, channels, series, 
         versions=_versions(), extra=cap.extra)
 
 
+# long: band loop over the table look-up that fills five maps in place; docstring with an Example
 def add_model_maps(
     maps: dict[str, np.ndarray],
     channels: dict[str, tuple[str, ...]],
@@ -697,6 +699,7 @@ def _rescale_band(maps: dict, key: str, n_par: int, model: str, table, view: tor
     maps[key][n_par:, sl] = np.where(conf[None], scale, maps[key][n_par:, sl])
 
 
+# long: band loop over the refinement plus its report section; docstring with an Example
 def refine_model_maps(
     res: FitResult,
     model: str,

@@ -400,6 +400,7 @@ def _start_state(model, measured, view, normal, tangent, a_u, a_v):
     return y, v64, n0, t0, au0, au0 if model == "blinn_phong" else av0
 
 
+# long: argument handling for two optimisers and the report; 28-line docstring with an Example
 def refine_pixels(
     patterns: PatternSet,
     model: str,

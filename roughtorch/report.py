@@ -93,6 +93,7 @@ def reason_counts(reason: np.ndarray, sel: np.ndarray, table: ReasonTable) -> tu
     return primary, every
 
 
+# long: the report's warnings and sections built in the spec's order; docstring with an Example
 def build_report(
     *,
     inputs: dict,

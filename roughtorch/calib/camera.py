@@ -566,6 +566,7 @@ def _find_camera_map(data: Mapping[str, Any], path: str) -> Mapping[str, Any]:
                            f"{', '.join(_K_NAMES[:4] + _K_NAMES[4:7])}, any case; the file has: {names})")
 
 
+# long: one pass over the OpenCV file's fields, each checked with its own error; 35-line docstring
 def read_opencv_calibration(path, view: int | None = None) -> dict[str, Any]:
     """Read a camera from an OpenCV calibration file (FileStorage YAML, XML or JSON).
 

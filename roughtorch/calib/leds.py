@@ -471,6 +471,7 @@ def _white_intensities(white_photos: Sequence[torch.Tensor], region: Sequence[in
     return intensity
 
 
+# long: the LED calibration's steps in order, each with its refusal; 41-line docstring
 def calibrate_leds(ball: MirrorBall, photos: Sequence[torch.Tensor] | None = None, *,
                    names: Sequence[str] | None = None, all_lit: torch.Tensor | None = None,
                    all_lit_name: str = "all-lit photo", layout: LEDLayout | None = None,

@@ -247,6 +247,7 @@ def emitter_image(pattern, dmap: "DirectionMap", gamma: float = 2.2, black: floa
 
 
 # -------------------------------------------------------------------------------------------------- decoding
+# long: Gray-code + phase-shift decode of both axes on one frame dict and mask; docstring with an Example
 def decode(photos, sequence: StructuredLightSequence, ball: MirrorBall, *, min_contrast: float = 0.1,
            min_modulation: float = 0.5, dark: torch.Tensor | None = None, names=None
            ) -> tuple[torch.Tensor, torch.Tensor, dict]:
@@ -453,6 +454,7 @@ def _fit_plane(q: torch.Tensor, s: torch.Tensor, r: torch.Tensor, iters: int = 8
     return M
 
 
+# long: one sequence of checks and the direction solve; 32-line docstring
 def direction_map(ball: MirrorBall, coords: torch.Tensor, valid: torch.Tensor, emitter_size: tuple[int, int], *,
                   geometry: str = "plane", distance: float | None = None, origin=(0.0, 0.0, 0.0),
                   max_cell_extent: float = 64.0, stats: dict | None = None) -> DirectionMap:

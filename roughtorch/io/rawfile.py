@@ -242,6 +242,7 @@ def _crop_valid(p: Path, shape: tuple[int, int], crop, warnings: list[str]) -> n
     return valid
 
 
+# long: the RAW checks in the order LibRaw needs them (type, size, crop, codes) before anything is valid
 def read_raw(path: str | os.PathLike, *, field: str | None = None) -> RawMosaic:
     """Read a camera RAW file with rawpy (no post-processing): mosaic, CFA, black/white levels, WB, matrix.
 

@@ -37,6 +37,7 @@ __all__ = [
 ]
 
 
+# long: the two tangent conventions of one exportable per-pixel formula; 32-line docstring with an Example
 def measured_covariance(
     r: torch.Tensor,
     ns: torch.Tensor,
@@ -144,6 +145,7 @@ def _select(pick: torch.Tensor, a: dict[str, torch.Tensor], b: dict[str, torch.T
     return {k: torch.where(pick.reshape(pick.shape + (1,) * (x.dim() - 1)), b[k], x) for k, x in a.items()}
 
 
+# long: the table look-up and inversion of one batch of pixels; 33-line docstring with an Example
 def map_pixels(
     table: MappingTable,
     r: torch.Tensor,

@@ -365,6 +365,7 @@ def _pixel_frames(scene: Scene, material: Material):
 
 # The loop over BRDF models shares a dozen per-pixel arrays between its three paths (fused kernel, LED sums,
 # generic quadrature), which read best side by side; the steps that stand alone are the helpers above.
+# long: one loop over the material's BRDF models, each routed to its integrator; docstring with an Example
 def reflectance_moments(
     scene: Scene,
     material: Material,

@@ -230,6 +230,7 @@ def _responses(patterns: PatternSet, moments: PixelMoments, rgb: torch.Tensor, H
     return (full.reshape(1, -1, 1, H, W) * rgb[:, None]).contiguous()
 
 
+# long: argument checks, moments, responses and the image entries in order; docstring with an Example
 def simulate_capture(
     scene: Scene,
     material: Material | None = None,

@@ -111,6 +111,7 @@ def _rows(t: Tensor | None, B: int, N: int) -> Tensor | None:
     return None if t is None else t.reshape(t.shape[0], *t.shape[1:-2], N).expand(B, *t.shape[1:-2], N)
 
 
+# long: shape checks and the block loop over pixel rows; 37-line docstring with an Example
 def standard_errors(
     estimator: Estimator,
     specular: Tensor,

@@ -223,6 +223,7 @@ def series_variances(angles_deg: Sequence[float], S: np.ndarray, D: np.ndarray, 
     return vs, vd, csd
 
 
+# long: one loop over the conditions' polarization modes sharing the dark frames; docstring with an Example
 def response_variances(capture, responses, series: str = "lstsq") -> ResponseVariances:
     """The response covariance of a loaded capture (``docs/uncertainty.md``, steps 1-3).
 
