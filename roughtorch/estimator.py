@@ -1,47 +1,19 @@
 """The composed per-pixel estimator: responses + view vectors in, the capture spec's maps out.
 
-Methods (paper §3 and §5.2; spec ``setup`` picks the default):
+Methods (paper §3 and §5.2; spec ``setup`` picks the default): ``full`` (all nine unknowns: the 2x2
+covariance block orthogonal to the reflection vector gives ``sigma_u >= sigma_v`` and the tangent),
+``isotropic`` (the paper's 7 conditions, or any set whose unknown part of ``M2`` lies along one axis: one
+variance), ``limited`` (LCD panel / dome gradients, eq. 9) and ``auto`` (the first the set supports).  The
+per-pixel path is a chain of pure functions over ``(B, N)`` pixel rows: one moment solve
+(:func:`roughtorch.moments.apply_operator`) -> the method's statistics (:func:`full_statistics`,
+:func:`isotropic_statistics`, :func:`limited_statistics`, :func:`diffuse_statistics`) -> validity flags
+(:mod:`roughtorch.validity`) -> :func:`assemble_maps`; on the CPU in blocks of
+:attr:`Estimator.block_pixels` pixels.
 
-``full``
-    All nine unknowns determined (e.g. the 9 SH conditions, or constant + 3 linear + 5 second-order
-    gradients).  Covariance ``Sigma = M2/M0 - mu mu^T`` rotated into the frame of the reflection vector
-    (the paper's SH rotation), 2x2 block eigensolve -> ``sigma_u >= sigma_v`` and the lobe's major axis,
-    mapped to the surface tangent.
-``isotropic``
-    The paper's 7 conditions (constant, 3 linear, Z^2, XZ, X^2 - Y^2) or any set whose undetermined part of
-    ``M2`` is confined to one axis ``a`` (for the paper's set ``a = y``: ``M2_xy``, ``M2_yz`` are unknown).
-    The variance is read along ``d = normalize(a x r)``, the Z axis of a rotated SH frame orthogonal to the
-    reflection vector (§3): ``sigma^2 = d^T (M2 / M0) d``, reported as ``sigma_u = sigma_v``.  With a set
-    that determines everything, the isotropic variance is the mean of the two eigenvalues.
-``limited``
-    LCD panel / reflective dome (eq. 9): forward and reverse x/y gradients and xx, yy second-order gradients,
-    for near-flat samples whose reflection vectors are close to +z.  ``sigma_x^2 = M2_xx/M0 - mu_x^2``,
-    ``sigma_y^2`` likewise, reported on the spec's scale ``sqrt((sigma_x^2 + sigma_y^2)/2)``.  Following
-    §5.2 the first-order estimate along each axis is taken from the forward or the reverse gradient
-    depending on the side the reflection vector points to (``gradients="select"``, the paper), or from all of
-    them in the least-squares sense (``gradients="lstsq"``).  Without a z gradient,
-    ``mu_z = sqrt(M2_zz / M0)`` (exact up to the lobe's variance along z, O(sigma^4)).
-``auto``
-    ``full`` if the set determines it, else ``isotropic``, else ``limited``.
-
-The per-pixel path is a chain of pure functions over pixel rows: one moment solve for all channels
-(:func:`roughtorch.moments.apply_operator` of a fused operator, responses viewed as ``(B, P*C, N)``) ->
-lobe statistics of the method (:func:`full_statistics`, :func:`isotropic_statistics`,
-:func:`limited_statistics`, :func:`diffuse_statistics`) -> validity flags
-(:mod:`roughtorch.validity`) -> :func:`assemble_maps`, which :func:`maps_from_moments` shares.  Inside it
-every per-pixel quantity is a contiguous ``(B, N)`` row and vectors are ``(x, y, z)`` tuples of rows
-(:mod:`roughtorch.statistics`), so each step is an elementwise pass over contiguous memory.  On the CPU
-the rows are processed in blocks of :attr:`Estimator.block_pixels` pixels, small enough that the
-temporaries stay in cache; on other devices, under autograd and in ONNX export the whole input is one
-block.  The math is the same code in every case.
-
-Outputs are a dict of ``(B, C, H, W)`` tensors named after the spec's files (``diffuse_albedo``,
-``diffuse_normal``, ``specular_albedo``, ``reflection``, ``specular_normal``, ``roughness``
-(sigma_u, sigma_v), ``tangent``, ``mask``), plus ``reason`` (int32 bit flags of :class:`Reason`),
-``anisotropy`` (``1 - sigma_v / sigma_u``), ``diffuse_normals`` (per-channel normals, ``(B, 3C, H, W)``) and
-``lobe_axis`` (the w-space major axis of the lobe, orthogonal to the reflection vector; ``full`` only,
-used by :mod:`roughtorch.mapping`).
-Every value is finite; pixels failing a check are 0 in ``mask`` with their reason set.
+Outputs: ``(B, C, H, W)`` tensors named after the spec's files (:data:`MAP_CHANNELS`), plus ``reason``
+(int32 bit flags of :class:`Reason`), ``anisotropy``, ``diffuse_normals`` and ``lobe_axis``; every value is
+finite, and pixels failing a check are 0 in ``mask`` with their reason set.  The methods in detail:
+``docs/estimator.md``.
 
 References:
     Ghosh et al. (2009), §3 (SH rotation, eq. 8), §5.2 (limited coverage, eq. 9, tangents).
@@ -177,6 +149,15 @@ def full_statistics(
         ``reflection``, ``specular_normal``, ``tangent``, ``axis`` (Vec3), ``sigma_u``, ``sigma_v``,
         ``variance_minor`` (rows) and ``reason`` (ILL_CONDITIONED flags as float bit values,
         :func:`roughtorch.validity.flag`).
+
+    Examples:
+        >>> # a lobe with mean (0, 0, 0.95) and covariance diag(0.04, 0.01, .): sigma_u = 0.2 along x, sigma_v = 0.1
+        >>> x = torch.tensor([0.0, 0.0, 0.95, 0.04, 0.01, 0.95, 0.0, 0.0, 0.0], dtype=torch.float64).reshape(1, 9, 1)
+        >>> z = torch.zeros(1, 1, dtype=torch.float64)
+        >>> v = (z, z, z + 1.0)  # view along +z, components (B, N)
+        >>> s = full_statistics(x, v)
+        >>> round(float(s["sigma_u"]), 9), round(float(s["sigma_v"]), 9), [float(c) for c in s["tangent"]], float(s["reason"])
+        (0.2, 0.1, [1.0, 0.0, 0.0], 0.0)
     """
     m0, m1, m2 = _split_unknowns(x)
     mu, cov = mean_and_covariance(m0, m1, m2)
@@ -215,6 +196,17 @@ def isotropic_statistics(x: Tensor, v: Vec3, axis: Tensor | None, *, min_mean_le
     set); ``None`` when the set determines everything: the variance is then the mean of the 2x2 block's
     eigenvalues, ``(tr Sigma - r^T Sigma r) / 2`` (no frame needed).  Keys as :func:`full_statistics` (no
     ``axis``).
+
+    Examples:
+        >>> # a lobe with mean (0, 0, 0.95) and covariance diag(0.04, 0.01, .): sigma_u = 0.2 along x, sigma_v = 0.1
+        >>> x = torch.tensor([0.0, 0.0, 0.95, 0.04, 0.01, 0.95, 0.0, 0.0, 0.0], dtype=torch.float64).reshape(1, 9, 1)
+        >>> z = torch.zeros(1, 1, dtype=torch.float64)
+        >>> v = (z, z, z + 1.0)  # view along +z, components (B, N)
+        >>> s = isotropic_statistics(x, v, torch.tensor([0.0, 1.0, 0.0]))  # M2 undetermined along y
+        >>> round(float(s["sigma_u"]), 9)  # the variance along d = y x r = x
+        0.2
+        >>> round(float(isotropic_statistics(x, v, None)["sigma_u"]) ** 2, 9)  # mean of the 2x2 block: (0.04 + 0.01) / 2
+        0.025
     """
     m0, m1, m2 = _split_unknowns(x)
     mu, cov = mean_and_covariance(m0, m1, m2)
@@ -233,7 +225,17 @@ def isotropic_statistics(x: Tensor, v: Vec3, axis: Tensor | None, *, min_mean_le
 
 def limited_statistics(x: Tensor, v: Vec3, *, has_mz: bool, min_mean_length: float = 0.05) -> dict:
     """Limited-coverage estimate (paper eq. 9) from unknown rows ``x (B, 9, N)`` (rows 0-4 used, and row 2
-    when ``has_mz``): ``sigma^2 = (sigma_x^2 + sigma_y^2) / 2``; keys as :func:`isotropic_statistics`."""
+    when ``has_mz``): ``sigma^2 = (sigma_x^2 + sigma_y^2) / 2``; keys as :func:`isotropic_statistics`.
+
+    Examples:
+        >>> # a lobe with mean (0, 0, 0.95) and covariance diag(0.04, 0.01, .): sigma_u = 0.2 along x, sigma_v = 0.1
+        >>> x = torch.tensor([0.0, 0.0, 0.95, 0.04, 0.01, 0.95, 0.0, 0.0, 0.0], dtype=torch.float64).reshape(1, 9, 1)
+        >>> z = torch.zeros(1, 1, dtype=torch.float64)
+        >>> v = (z, z, z + 1.0)  # view along +z, components (B, N)
+        >>> s = limited_statistics(x, v, has_mz=False)  # eq. 9: (sigma_x^2 + sigma_y^2) / 2
+        >>> round(float(s["sigma_u"]) ** 2, 9), [round(float(c), 9) for c in s["reflection"]]
+        (0.025, [0.0, 0.0, 1.0])
+    """
     m0 = x[:, 3] + x[:, 4] + x[:, 5]
     tiny = torch.finfo(m0.dtype).tiny
     inv = torch.clamp_min(m0, tiny).reciprocal() * step(m0 - tiny)
@@ -300,6 +302,17 @@ def assemble_maps(stats: dict, specular_albedo: Sequence[Tensor], reason: Tensor
         ``specular_albedo``, ``reflection``, ``specular_normal``, ``roughness``, ``tangent``, ``lobe_axis``,
         ``anisotropy``, ``mask``, ``reason`` and with ``diffuse`` also ``diffuse_albedo``, ``diffuse_normal``,
         ``diffuse_normals`` (per channel, 3 rows each).
+
+    Examples:
+        >>> # a lobe with mean (0, 0, 0.95) and covariance diag(0.04, 0.01, .): sigma_u = 0.2 along x, sigma_v = 0.1
+        >>> x = torch.tensor([0.0, 0.0, 0.95, 0.04, 0.01, 0.95, 0.0, 0.0, 0.0], dtype=torch.float64).reshape(1, 9, 1)
+        >>> z = torch.zeros(1, 1, dtype=torch.float64)
+        >>> v = (z, z, z + 1.0)  # view along +z, components (B, N)
+        >>> maps = assemble_maps(full_statistics(x, v), [torch.ones(1, 1, dtype=torch.float64)], torch.zeros(1, 1))
+        >>> [round(float(t), 9) for t in maps["roughness"]], round(float(maps["anisotropy"][0]), 9), float(maps["mask"][0])
+        ([0.2, 0.1], 0.5, 1.0)
+        >>> "diffuse_albedo" in maps, maps["reason"][0].dtype
+        (False, torch.int32)
     """
     su, sv = stats["sigma_u"], stats["sigma_v"]
     valid = 1.0 - step(reason.to(su.dtype))  # no flag set
@@ -329,7 +342,7 @@ class Estimator(Float64Module):
 
     Args:
         patterns: the conditions, in the order of the responses' ``P`` axis (PatternSet or specs).
-        method: ``"auto"``, ``"full"``, ``"isotropic"`` or ``"limited"`` (module docstring).
+        method: ``"auto"``, ``"full"``, ``"isotropic"`` or ``"limited"`` (module docstring; ``docs/estimator.md``).
         gradients: limited mode only: ``"select"`` (paper §5.2) or ``"lstsq"``.
         min_signal: luminance specular albedo below which a pixel is "no signal" (image units).
         min_mean_length: ``|mu|`` below which the mean direction is ill-conditioned (a Lambertian lobe has
@@ -758,6 +771,15 @@ def maps_from_moments(
     Returns:
         ``specular_albedo``, ``reflection``, ``specular_normal``, ``roughness``, ``tangent``, ``lobe_axis``,
         ``mask``, ``reason`` and with diffuse moments ``diffuse_albedo`` and ``diffuse_normal``.
+
+    Examples:
+        >>> m0 = torch.ones(1, 1, 1, 1, dtype=torch.float64)  # (B, C, H, W)
+        >>> m1 = torch.tensor([0.0, 0.0, 0.95], dtype=torch.float64).reshape(1, 1, 1, 1, 3)
+        >>> m2 = torch.diag(torch.tensor([0.04, 0.01, 0.95], dtype=torch.float64)).reshape(1, 1, 1, 1, 3, 3)
+        >>> view = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).reshape(1, 3, 1, 1)
+        >>> out = maps_from_moments(m0, m1, m2, view)
+        >>> out["roughness"].flatten().round(decimals=9).tolist(), out["tangent"].flatten().tolist(), out["mask"].item()
+        ([0.2, 0.1], [1.0, 0.0, 0.0], 1.0)
     """
     B, C, H, W = spec_m0.shape
     N = H * W
@@ -791,5 +813,18 @@ def estimate(
     method: str = "auto",
     **kwargs,
 ) -> dict[str, Tensor]:
-    """Function form of :class:`Estimator` (builds the operators on every call)."""
+    """Function form of :class:`Estimator` (builds the operators on every call).
+
+    Examples:
+        >>> from roughtorch.moments import responses_from_moments
+        >>> from roughtorch.patterns import SH_9
+        >>> m1 = torch.tensor([0.0, 0.0, 0.95], dtype=torch.float64)  # the lobe of maps_from_moments' example
+        >>> m2 = torch.diag(torch.tensor([0.04, 0.01, 0.95], dtype=torch.float64))
+        >>> I = responses_from_moments(PatternSet.from_specs(SH_9), torch.tensor(1.0, dtype=torch.float64), m1, m2)
+        >>> spec = I.reshape(1, 9, 1, 1, 1).expand(1, 9, 3, 2, 2)  # (B, P, C, H, W): the same lobe at 2x2 pixels
+        >>> view = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).reshape(1, 3, 1, 1).expand(1, 3, 2, 2)
+        >>> out = estimate(spec, SH_9, view)
+        >>> [round(v, 9) for v in out["roughness"][0, :, 0, 0].tolist()], out["mask"].flatten().tolist()
+        ([0.2, 0.1], [1.0, 1.0, 1.0, 1.0])
+    """
     return Estimator(patterns, method, **kwargs).to(specular.device)(specular, diffuse, view)

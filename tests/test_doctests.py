@@ -24,7 +24,7 @@ NOT_IMPORTED: dict[str, str] = {"roughtorch.__main__": "runs the command line wh
 
 MODULES = sorted(m.name for m in pkgutil.walk_packages(roughtorch.__path__, prefix="roughtorch."))
 
-# modules whose public functions must carry examples (issue: a doctest Example for each public function)
+# modules whose public functions must carry examples (each public function has a doctest Example)
 MUST_HAVE_EXAMPLES = (
     "roughtorch._checks",
     "roughtorch.brdf.ward",
@@ -83,6 +83,7 @@ NO_EXAMPLE_YET: dict[str, str] = {
     "roughtorch.export.export_estimator": "ONNX export",
     "roughtorch.export.export_mapping": "ONNX export (~40 s CPU)",
     "roughtorch.export_pipeline.export_pipeline": "ONNX export",
+    "roughtorch.uncertainty.export.export_standard_errors": "ONNX export (tests/test_uncertainty.py runs it)",
     "roughtorch.cli.export.run": "ONNX export",
     "roughtorch.batch.local_cluster": "starts a Dask cluster",
     "roughtorch.batch.fit_many": "starts a Dask cluster",
@@ -93,10 +94,7 @@ NO_EXAMPLE_YET: dict[str, str] = {
     "roughtorch.cli.validate.run": "needs fitted maps and a photograph; tests/cli/test_cli.py runs it",
 }
 # modules being rewritten elsewhere while this list was made: their examples are added with that work
-PENDING_MODULES = ("roughtorch.io.", "roughtorch.estimator", "roughtorch.statistics", "roughtorch.validity",
-                   "roughtorch.moments", "roughtorch.uncertainty", "roughtorch.refine", "roughtorch.cone_diffuse",
-                   "roughtorch.cone_fit", "roughtorch.coverage", "roughtorch.pipeline.refine_model_maps",
-                   "roughtorch.lobe_rule", "roughtorch.pipeline.WrittenMaps")
+PENDING_MODULES = ("roughtorch.cone_diffuse", "roughtorch.cone_fit", "roughtorch.coverage")
 
 
 def _public_without_examples() -> list[str]:

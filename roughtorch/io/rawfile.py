@@ -5,8 +5,8 @@ saturation, DNG crop validity) and :func:`linearize` makes it linear::
 
     linear(i, j) = (mosaic(i, j) - black(i mod 2, j mod 2)) / (white - black(i mod 2, j mod 2))
 
-The checks and conventions are documented in :mod:`roughtorch.io.raw` (which re-exports these names and adds
-the exportable demosaic and white balance).  This module holds the decode only, so that a deployment without
+The checks and conventions are documented in ``docs/camera-raw.md``; :mod:`roughtorch.io.raw` re-exports these
+names and adds the exportable demosaic and white balance.  This module holds the decode only, so that a deployment without
 torch (``onnx/run_capture.py``) reads RAW captures with the same code as ``roughtorch fit``.
 """
 from __future__ import annotations
@@ -54,7 +54,7 @@ class RawMosaic:
         cfa: int ``(2, 2)`` colour of each site of the repeating block at the top-left: 0 = R, 1 = G, 2 = B.
         black_level: float64 ``(2, 2)`` black level of each CFA site.
         white_level: float, the saturation code value used for decoding: the file's white level, clipped to
-            the top of its linearisation curve (module docstring).
+            the top of its linearisation curve (``docs/camera-raw.md``).
         saturation: bool ``(H, W)``, True where ``mosaic >= white_level``.
         camera_white_balance: float64 ``(3,)`` as-shot R, G, B gains normalised to G = 1, or None.
         daylight_white_balance: float64 ``(3,)`` daylight gains normalised to G = 1, or None.
@@ -63,6 +63,13 @@ class RawMosaic:
         path, warnings: the file and notes about the decode.
         valid: bool ``(H, W)``, False outside the file's DNG DefaultCrop (all True without one).
         file_white_level: the file's white level before clipping to the linearisation curve.
+
+    Examples:
+        >>> m = np.array([[100.0, 4095.0], [64.0, 2079.5]], np.float32)
+        >>> raw = RawMosaic(m, np.array([[0, 1], [1, 2]]), np.full((2, 2), 64.0), 4095.0, m >= 4095, None, None,
+        ...                 None, "RGBG", np.array([[0, 1], [3, 2]]), "x.dng")
+        >>> raw.bit_depth, bool(raw.valid.all()), raw.file_white_level
+        (12, True, 4095.0)
     """
 
     mosaic: np.ndarray
@@ -158,7 +165,7 @@ def _rawpy_fields(rawpy, p: Path, field: str | None = None) -> dict:
     """Open with rawpy and copy out what :func:`read_raw` needs (no LibRaw post-processing).
 
     The raw type is checked before anything that needs a flat mosaic, and the file size against the
-    frame before the mosaic is unpacked (module docstring).
+    frame before the mosaic is unpacked (``docs/camera-raw.md``).
     """
     with rawpy.imread(str(p)) as r:  # reads the header only; the mosaic is unpacked on first access
         desc = r.color_desc.decode("ascii", "replace")
@@ -201,7 +208,7 @@ def _rawpy_fields(rawpy, p: Path, field: str | None = None) -> dict:
 
 def _white_level(p: Path, white: float, curve_max: float | None, black: np.ndarray, warnings: list[str],
                  field: str | None) -> float:
-    """The decoding white level: the file's, clipped to the top of its linearisation curve (module docstring)."""
+    """The decoding white level: the file's, clipped to the top of its linearisation curve (``docs/camera-raw.md``)."""
     if curve_max is not None and np.isfinite(white) and black.max() < curve_max < white:
         warnings.append(f"{p.name}: linearisation curve tops out at {curve_max:g}, below the white level "
                         f"{white:g}: white level clipped to {curve_max:g}")
@@ -235,12 +242,22 @@ def _crop_valid(p: Path, shape: tuple[int, int], crop, warnings: list[str]) -> n
     return valid
 
 
+# long: the RAW checks in the order LibRaw needs them (type, size, crop, codes) before anything is valid
 def read_raw(path: str | os.PathLike, *, field: str | None = None) -> RawMosaic:
     """Read a camera RAW file with rawpy (no post-processing): mosaic, CFA, black/white levels, WB, matrix.
 
     Raises:
         ImageReadError: missing/unreadable/corrupt file, a format LibRaw does not read, or a sensor that is
             not a 2x2 R/G/B colour filter array (X-Trans, 4-colour CMYG, Foveon and linear DNGs are refused).
+
+    Examples:
+        >>> import tempfile
+        >>> p = Path(tempfile.mkdtemp()) / "x.nef"
+        >>> _ = p.write_bytes(b"not a camera file" * 8)  # tests/io/test_raw.py reads real and written DNGs
+        >>> read_raw(p)
+        Traceback (most recent call last):
+        ...
+        roughtorch.errors.ImageReadError: ...x.nef: cannot decode camera RAW file with rawpy/LibRaw (...)
     """
     import rawpy
 
@@ -311,7 +328,15 @@ def read_raw(path: str | os.PathLike, *, field: str | None = None) -> RawMosaic:
 
 
 def linearize(raw: RawMosaic) -> np.ndarray:
-    """``(mosaic - black) / (white - black)`` per CFA site, float32 ``(H, W)``; computed in float64, unclipped."""
+    """``(mosaic - black) / (white - black)`` per CFA site, float32 ``(H, W)``; computed in float64, unclipped.
+
+    Examples:
+        >>> m = np.array([[64.0, 4095.0], [2079.5, 64.0]], np.float32)
+        >>> raw = RawMosaic(m, np.array([[0, 1], [1, 2]]), np.full((2, 2), 64.0), 4095.0, m >= 4095, None, None,
+        ...                 None, "RGBG", np.array([[0, 1], [3, 2]]), "x.dng")
+        >>> linearize(raw).tolist()  # (code - black) / (white - black)
+        [[0.0, 1.0], [0.5, 0.0]]
+    """
     h, w = raw.mosaic.shape
     reps = ((h + 1) // 2, (w + 1) // 2)
     black = np.tile(raw.black_level, reps)[:h, :w]
