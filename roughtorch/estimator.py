@@ -420,7 +420,7 @@ class Estimator(Float64Module):
             if all(probe.determined[k] for k in UNKNOWNS):
                 method = "full"
             elif all(probe.determined[k] for k in ("M0", "M1_x", "M1_y", "M1_z")) and (
-                _find_isotropic_axis(probe._null64) is not None
+                _find_isotropic_axis(probe.null_space64) is not None
             ):
                 method = "isotropic"
             else:
@@ -430,8 +430,8 @@ class Estimator(Float64Module):
             self.solver = MomentSolver(patterns)
         elif method == "isotropic":
             self.solver = MomentSolver(patterns, require=("M0", "M1_x", "M1_y", "M1_z"))
-            axis = _find_isotropic_axis(self.solver._null64)
-            if self.solver._null64.shape[0] == 0:
+            axis = _find_isotropic_axis(self.solver.null_space64)
+            if self.solver.null_space64.shape[0] == 0:
                 self.iso_mode = "mean"
                 axis = torch.zeros(3, dtype=torch.float64)
             elif axis is None:

@@ -231,6 +231,18 @@ class MomentSolver(Float64Module):
         # Noise gain of each unknown for unit i.i.d. response noise: sqrt(diag(D+ D+^T)).
         self.noise_gain = dict(zip(UNKNOWNS, torch.sqrt((pinv**2).sum(-1)).tolist()))
 
+    @property
+    def null_space64(self) -> torch.Tensor:
+        """``(9 - rank, 9)`` float64 basis of the unknowns the conditions leave undetermined (kept in float64
+        when the module is cast; :attr:`null_space` follows the module's dtype).
+
+        Example:
+            >>> from roughtorch.patterns import PAPER_ISOTROPIC_7
+            >>> MomentSolver(PAPER_ISOTROPIC_7, require=()).null_space64.shape
+            torch.Size([2, 9])
+        """
+        return self._null64
+
     def is_determined(self, functional: torch.Tensor, tol: float = 1e-9) -> bool:
         """Whether the linear functional ``f . x`` (``(9,)`` float64) is fixed by the conditions."""
         f = torch.as_tensor(functional, dtype=torch.float64).reshape(9)

@@ -17,6 +17,7 @@ import math
 import numpy as np
 import torch
 
+from ..calib.angles import angle_between
 from ..errors import RoughtorchError
 from ..statistics import dot, safe_normalize
 from .frames import lobe_statistics, lobe_statistics_rows, plane_frame
@@ -274,13 +275,6 @@ def get_table(model: str, leds: tuple[torch.Tensor, torch.Tensor] | None = None,
 
 
 # ------------------------------------------------------------------------------------------ accuracy
-def _angle(a, b, axial=False):
-    c = (a * b).sum(-1)
-    if axial:
-        c = c.abs()
-    return torch.acos(c.clamp(-1.0, 1.0))
-
-
 def round_trip_accuracy(table: MappingTable, points: int = 200, seed: int = 1, leds=None, n_rot: int = 16,
                         rule=None, theta_max_deg: float = 60.0) -> dict:
     """Invert exact measurements of random off-grid configurations (view <= ``theta_max_deg``).
@@ -319,9 +313,10 @@ def round_trip_accuracy(table: MappingTable, points: int = 200, seed: int = 1, l
         keep = (sv_meas >= table.sigma_floor) & (out["spread"] <= 0.05)
     eu = (out["a_u"] / au_t - 1).abs()[keep]
     ev = (out["a_v"] / av_t - 1).abs()[keep]
-    en = torch.rad2deg(_angle(out["normal"], n))[keep]
-    et = torch.rad2deg(_angle(out["tangent"], t, axial=True))[torch.as_tensor(q < 0.64) & keep]
-    e_ns = torch.rad2deg(_angle(m["ns"], n))[keep]
+    en = torch.rad2deg(angle_between(out["normal"], n))[keep]
+    et = torch.rad2deg(angle_between(out["tangent"], t))
+    et = torch.minimum(et, 180.0 - et)[torch.as_tensor(q < 0.64) & keep]  # axial: t and -t are one tangent
+    e_ns = torch.rad2deg(angle_between(m["ns"], n))[keep]
     pct = lambda x, p: float(np.percentile(x.numpy(), p)) if x.numel() else 0.0
     return {
         "points": points,
