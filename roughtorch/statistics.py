@@ -48,6 +48,7 @@ __all__ = [
     "cross",
     "dot",
     "safe_sqrt",
+    "root",
     "step",
     "blend",
     "safe_normalize",
@@ -178,6 +179,24 @@ def blend(mask: Tensor, a: Tensor, b: Tensor | float) -> Tensor:
     return b + mask * (a - b)
 
 
+def root(x: Tensor) -> Tensor:
+    """``sqrt(x)`` for ``x > 0`` as ``x * rsqrt(x)`` (within 1.5 ulp), so that eager torch and the exported
+    ONNX graph give the same bits.
+
+    torch's CPU ``sqrt`` and onnxruntime's ``Sqrt`` differ in the last bit for about 0.6 % of float32
+    values, while ``torch.rsqrt`` and its export (``Reciprocal(Sqrt(x))``) agree exactly (measured on
+    1e5 random values); a last-bit difference in a normal is enough to move a pixel across a threshold of
+    the mapping's inversion, so the per-pixel path uses this form.  ``x`` must be positive: callers clamp
+    it to ``sqrt(tiny)`` (1e-19 in float32), where the derivative ``x^-1.5 / 2`` of ``rsqrt`` is still
+    finite, so a masked-out branch contributes a zero gradient, not ``0 * inf``.
+
+    Example:
+        >>> root(torch.tensor([4.0, 2.0]))
+        tensor([2.0000, 1.4142])
+    """
+    return x * torch.rsqrt(x)
+
+
 def safe_sqrt(x: Tensor) -> Tensor:
     """``sqrt(max(x, 0))`` with gradient 0 (not inf/NaN) at and below 0.
 
@@ -185,7 +204,7 @@ def safe_sqrt(x: Tensor) -> Tensor:
         >>> safe_sqrt(torch.tensor([4.0, -1.0]))
         tensor([2., 0.])
     """
-    return torch.sqrt(torch.clamp_min(x, _tiny(x))) * step(x)
+    return root(torch.clamp_min(x, _SQRT_TINY.get(x.dtype, 1e-19))) * step(x)
 
 
 def safe_normalize(v: VecLike, eps: float | None = None) -> tuple[VecLike, Tensor]:
@@ -200,7 +219,7 @@ def safe_normalize(v: VecLike, eps: float | None = None) -> tuple[VecLike, Tenso
     c = _c(v)
     n2 = _dot(c, c)
     e = torch.finfo(n2.dtype).eps if eps is None else eps
-    inv = torch.sqrt(torch.clamp_min(n2, e * e)).reciprocal() * step(n2 - e * e)
+    inv = torch.rsqrt(torch.clamp_min(n2, e * e)) * step(n2 - e * e)
     n = n2 * inv
     return _like(_scale(inv, c), v), n
 
@@ -349,7 +368,7 @@ def eig2x2_symmetric(a: Tensor, b: Tensor, c: Tensor) -> tuple[Tensor, Tensor, T
     m = 0.5 * (a + c)
     x = h * h + b * b
     eps_d = _SPLIT_EPS.get(a.dtype, 1e-3)
-    d = x / torch.sqrt(x + eps_d * eps_d)
+    d = x * torch.rsqrt(x + eps_d * eps_d)
     ct, st = _half_angle(h, b, x)
     return m + d, m - d, ct, st
 
@@ -364,11 +383,11 @@ def _half_angle(h: Tensor, b: Tensor, x: Tensor) -> tuple[Tensor, Tensor]:
     result is ``(1, 0)`` (``t = 0``), with zero gradient.  On the CPU this costs a third of ``atan2`` +
     ``cos`` + ``sin``; every op exports to ONNX.
     """
-    d = torch.sqrt(torch.clamp_min(x, _tiny(x)))
+    d = root(torch.clamp_min(x, _SQRT_TINY.get(x.dtype, 1e-19)))
     right = 1.0 - step(-h)  # h >= 0
     u = blend(right, h + d, b.abs()) + _SQRT_TINY.get(h.dtype, 1e-19)
     w = blend(right, b, (1.0 - 2.0 * step(-b)) * (d - h))
-    inv = torch.sqrt(u * u + w * w).reciprocal()
+    inv = torch.rsqrt(u * u + w * w)
     return u * inv, w * inv
 
 

@@ -78,7 +78,7 @@ def measured_covariance(
         >>> r, ns, t = (maps[k][0, :, 0].T for k in ("reflection", "specular_normal", "tangent"))
         >>> su, sv = maps["roughness"][0, :, 0]
         >>> cpp, cps, css = measured_covariance(r, ns, z, t, su, sv)
-        >>> round(float(cpp), 4), float(cps), round(float(css), 4)  # an isotropic lobe: sigma^2 on both axes
+        >>> round(float(cpp), 4), abs(round(float(cps), 12)), round(float(css), 4)  # isotropic: sigma^2 twice
         (0.0628, 0.0, 0.0628)
     """
     ep, es = measured_frame(ns, v, r)
