@@ -1,56 +1,32 @@
 """Diffuse albedo and normal under a cone emitter (LCD panel, reflective dome; paper §5.1-5.2).
 
-Under an emitter that covers only the cone ``K`` of half-angle ``gamma`` around the axis ``a`` (the
-direction toward the camera, capture spec ``coverage_deg``), the Lambertian response to a pattern
-``E(w) = w^T A w + b . w + c`` is
+Under an emitter that covers only the cone ``K`` of half-angle ``gamma`` around the axis ``a`` (toward the
+camera, capture spec ``coverage_deg``) the Lambertian response to a pattern ``E(w) = w^T A w + b . w + c`` is
 
-    y = rho F(n),   F(n) = 1/pi int_K E(w) max(0, n . w) dw = c m0(n) + b . m1(n) + tr(A m2(n)),
+    y = rho F(n),   F(n) = 1/pi int_K E(w) max(0, n . w) dw = c m0(n) + b . m1(n) + tr(A m2(n))
 
-with the clipped-cosine moments ``m0 = 1/pi int_K max(0, n.w) dw``, ``m1 = 1/pi int_K w max(0, n.w) dw``,
-``m2 = 1/pi int_K w w^T max(0, n.w) dw``.  The full-sphere identities of Ma et al. (2007) (``M0 = rho``,
-``M1 = 2/3 rho n``) do not hold under a cone, and the limited pattern set of eq. 9 does not even determine
-``M1_z``; the response model above does.
+with the clipped-cosine moments ``m0, m1, m2`` (:func:`cone_moments_numpy`).  The full-sphere identities of
+Ma et al. (2007) (``M0 = rho``, ``M1 = 2/3 rho n``) do not hold under a cone, and the limited pattern set of
+eq. 9 does not even determine ``M1_z``; the response model above does.  The moments are tabulated on
+``cos(theta) = n . a`` (:func:`cone_basis_table`); per pixel (:func:`fit_cone_diffuse`) the unclipped-regime
+solution ``G^+ y`` (:func:`linear_operator`) is mapped to a start (:func:`start_table`), then a fixed number
+of Gauss-Newton steps (:func:`solver_iterations`) on the normal with the albedo eliminated.  No
+data-dependent control flow (ONNX-exportable ops); the solve runs in float64.  A pattern set whose ``G`` has
+rank < 3 cannot determine the normal (:attr:`ConeDiffuse.determined` False, with :attr:`ConeDiffuse.why`):
+the maps are then not written (capture spec: never a map of zeros).
 
-**Moments of the clipped cosine** (:func:`cone_moments_numpy`).  By the cone's symmetry they depend on
-the normal only through its angle ``theta`` to the axis: in the frame ``(e1, e2, a)`` with
-``n = sin(theta) e1 + cos(theta) a`` the non-zero entries are ``m0``, ``m1_1``, ``m1_3``, ``m2_11``,
-``m2_22``, ``m2_33``, ``m2_13`` (``e2`` components vanish by the mirror symmetry ``e2 -> -e2``).  Over a
-ring of the cone at polar angle ``alpha`` (``w = (sin a cos b, sin a sin b, cos a)``) the clipped cosine is
-``A cos(b) + B`` with ``A = sin(theta) sin(alpha)``, ``B = cos(theta) cos(alpha)``, positive on
-``|b| < b0 = acos(clip(-B/A, -1, 1))``: the azimuthal integrals are closed-form (``int cos^k``, k <= 3) and
-the polar integral is Gauss-Legendre, split at the ring where the horizon starts to cut it
-(``alpha = |pi/2 - theta|``, the only kink).  Exact check: for ``theta <= pi/2 - gamma`` the cone lies in
-the normal's hemisphere and ``m`` is linear in ``n`` (tests compare against an independent quadrature).
+The derivation (the moments' symmetry, the closed-form azimuthal integrals, the table's reduced functions,
+the solver) and the measured accuracy (``tests/test_cone_diffuse.py``) are in ``docs/cone-diffuse.md``.
 
-**Table** (:func:`cone_basis_table`).  As fields on the sphere the moments are invariant (``m0``) and
-equivariant (``m1``, ``m2``) under rotations about the axis, so with ``c = cos(theta) = n . a``,
-``s = sin(theta)`` and ``n_t = n - c a``:
-
-    m1 = g(c) n_t + m1_3(c) a,    m2 = alpha(c) I + beta(c) a a^T + delta(c) n_t n_t^T + gamma(c) (a n_t^T + n_t a^T)
-
-with ``g = m1_1 / s``, ``alpha = m2_22``, ``delta = (m2_11 - m2_22) / s^2``, ``gamma = m2_13 / s`` smooth
-functions of ``c`` through both poles.  The seven functions ``m0, g, m1_3, alpha, delta, m2_33, gamma``
-are tabulated in float64 on 4097 values of ``c`` in ``[-1, 1]`` (linear interpolation error
-``h^2/8 f'' ~ 1e-7``; built once per cone angle and process, about 0.3 s), so the model is polynomial in
-the normal's components times table values: no angle, no atan (onnxruntime's CPU Atan is float32-only),
-no division, and its derivative is the cell's slope.
-
-**Per-pixel solve** (:func:`fit_cone_diffuse`).  In the unclipped regime ``y = G (rho n)`` with
-``G_p = 1/pi int_K E_p(w) w dw``, so ``x0 = G^+ y`` gives ``n = x0/|x0|`` exactly.  Past it ``x0`` leans
-toward the axis; :func:`start_table` maps its polar angle back (for the limited set ``x0`` keeps the
-azimuth and its polar angle depends on ``theta`` alone, so the start is exact to 1e-5 rad).  Then a fixed
-number of Gauss-Newton steps on the luminance responses over the normal's two tangent-plane angles with the
-albedo eliminated (variable projection, ``rho(n) = F.y / F.F``), with the exact Jacobian of the projected
-residual from the analytic derivatives of the interpolated model (:func:`_basis`); the 2x2 system solved in
-closed form, steps capped at 0.3 rad.  The number of steps is fixed per pattern set and cone before any
-pixel is seen (:func:`solver_iterations`: 2 for the limited set, 6 for SH 9 under a hemisphere); per-channel
-albedos ``rho_c = F.y_c / F.F`` at the luminance normal.  No data-dependent control flow (ONNX-exportable
-ops only); the solve runs in float64.
-
-A pattern set whose ``G`` has rank < 3 cannot determine the diffuse normal (:attr:`ConeDiffuse.determined`
-is False, with :attr:`ConeDiffuse.why`): the maps are then not written (capture spec: never a map of zeros).
-
-References: Ma et al. (2007) (Lambertian moments, diffuse normals); Ghosh et al. (2009) §5.1-5.2.
+References:
+    Ma, W.-C., Hawkins, T., Peers, P., Chabert, C.-F., Weiss, M., Debevec, P. (2007). Rapid Acquisition of
+    Specular and Diffuse Normal Maps from Polarized Spherical Gradient Illumination. EGSR (Lambertian
+    moments, diffuse normals).
+    Ghosh, A., Chen, T., Peers, P., Wilson, C. A., Debevec, P. (2009). Estimating Specular Roughness and
+    Anisotropy from Second Order Spherical Gradient Illumination. Computer Graphics Forum 28(4), §5.1-5.2
+    (limited coverage: LCD panel, reflective dome).
+    Duff, T., Burgess, J., Christensen, P., Hery, C., Kensler, A., Liani, M., Villemin, R. (2017). Building an
+    Orthonormal Basis, Revisited. Journal of Computer Graphics Techniques 6(1) (the tangents of the solve).
 """
 from __future__ import annotations
 
@@ -106,6 +82,23 @@ def cone_moments_numpy(theta: np.ndarray, half_angle: float, nodes: int = _GL) -
 
     Columns: ``m0, m1_1, m1_3, m2_11, m2_22, m2_33, m2_13`` in the frame ``(e1, e2, a)`` of a normal at
     angle ``theta`` (radians) from the axis; ``half_angle`` in radians, ``(0, pi]``.
+
+    Examples:
+        The hemisphere around the normal (``theta = 0``, ``gamma = 90 deg``) gives the full-sphere Lambertian
+        moments of Ma et al. (2007): ``m0 = 1``, ``m1 = 2/3 n``, ``m2 = diag(1/4, 1/4, 1/2)``:
+
+        >>> cone_moments_numpy(np.array([0.0]), math.pi / 2).round(4)
+        array([[1.    , 0.    , 0.6667, 0.25  , 0.25  , 0.5   , 0.    ]])
+
+        Unclipped regime (``theta <= pi/2 - gamma``): ``m0 = cos(theta) sin^2(gamma)``; a normal more than
+        ``90 deg + gamma`` from the axis sees none of the cone:
+
+        >>> g = math.radians(50)
+        >>> m = cone_moments_numpy(np.radians([20.0, 141.0]), g)
+        >>> round(float(m[0, 0]), 9) == round(math.cos(math.radians(20)) * math.sin(g) ** 2, 9)
+        True
+        >>> float(np.abs(m[1]).max())
+        0.0
     """
     th = np.asarray(theta, dtype=np.float64).reshape(-1)
     g = float(half_angle)
@@ -149,7 +142,21 @@ def cone_basis_table(half_angle: float, nodes: int = TABLE_NODES) -> Tensor:
 
     The seven functions of ``c`` (module docstring, *Table*): ``m0``, ``m1_1 / s``, ``m1_3``, ``m2_22``,
     ``(m2_11 - m2_22) / s^2``, ``m2_33``, ``m2_13 / s`` with ``s = sin(theta)``; built once per cone angle
-    and process (about 0.3 s).  ``half_angle`` in radians, ``(0, pi]``.
+    and process (0.15 s measured, ``docs/cone-diffuse.md``).  ``half_angle`` in radians, ``(0, pi]``.
+
+    Examples:
+        >>> t = cone_basis_table(math.radians(50))
+        >>> tuple(t.shape), t.dtype
+        ((14, 4096), torch.float64)
+
+        ``m0`` at ``c = 1`` (the normal on the axis; upper node of the last cell) is ``sin^2(gamma)``:
+
+        >>> round(float(t[0, -1] + t[7, -1]), 5), round(math.sin(math.radians(50)) ** 2, 5)
+        (0.58682, 0.58682)
+        >>> cone_basis_table(0.0)
+        Traceback (most recent call last):
+        ...
+        roughtorch.errors.ShapeError: cone half-angle: expected radians in (0, pi], got 0.0
     """
     if not (0.0 < half_angle <= math.pi):
         raise ShapeError(f"cone half-angle: expected radians in (0, pi], got {half_angle!r}")
@@ -172,6 +179,14 @@ def linear_operator(patterns: PatternSet, axis: Tensor, half_angle: float, n_pol
 
     ``E_p(w) w`` is a cubic polynomial: the trapezoid rule in azimuth with 16 nodes is exact, Gauss-Legendre
     in ``cos(alpha)`` (64 nodes) exact to round-off.
+
+    Examples:
+        The constant pattern's row is ``1/pi int_K w dw = sin^2(gamma) a``:
+
+        >>> from roughtorch.patterns import LIMITED_7, PatternSet
+        >>> G = linear_operator(PatternSet.from_specs(LIMITED_7), torch.tensor([0.0, 0.0, 1.0]), math.radians(50))
+        >>> tuple(G.shape), round(float(G[0, 2]), 6), float(G[0, :2].abs().max()) < 1e-12
+        ((7, 3), 0.586824, True)
     """
     fr = _cone_frame(axis.to(torch.float64))
     x, wq = np.polynomial.legendre.leggauss(n_polar)
@@ -208,6 +223,15 @@ def pattern_coefficients(patterns: PatternSet, frame: Tensor) -> Tensor:
     With ``n = sin(theta) (cos(phi) e1 + sin(phi) e2) + cos(theta) a`` the frame of the normal is
     ``E1 = cos(phi) e1 + sin(phi) e2``, ``E2 = a x E1``, and ``c m0 + b . m1 + tr(A m2)`` expands into the ten
     products of the coefficients ``c, b1, b2, b3, A11, A22, A12, A33, A13, A23`` with the basis below.
+
+    Examples:
+        The limited set in the frame of the axis ``z`` (identity): ``const`` is ``c = 1``, ``x`` is
+        ``(1 + x) / 2``, ``xx`` is ``x^2``:
+
+        >>> from roughtorch.patterns import LIMITED_7, PatternSet
+        >>> K = pattern_coefficients(PatternSet.from_specs(LIMITED_7), torch.eye(3, dtype=torch.float64))
+        >>> tuple(K.shape), K[0].tolist()[:2], K[1].tolist()[:2], K[5].tolist()[4]
+        ((7, 10), [1.0, 0.0], [0.5, 0.5], 1.0)
     """
     b = patterns.b @ frame.T  # (P, 3) local
     A = frame @ patterns.A @ frame.T  # (P, 3, 3) local
@@ -285,6 +309,23 @@ def start_table(table: Tensor, K: Tensor, G_pinv: Tensor, frame: Tensor, nodes: 
     for the limited set, whose ``x_0`` also keeps the azimuth; within a degree for SH 9 under a hemisphere)
     and inverted on its monotone part, ``theta`` from 0 to where ``theta_0`` is largest (responses vanish
     beyond ``pi/2 + gamma``); ``cos(theta_0)`` outside that range maps to its end.
+
+    Examples:
+        >>> from roughtorch.patterns import LIMITED_7, PatternSet
+        >>> ps, g = PatternSet.from_specs(LIMITED_7), math.radians(50)
+        >>> table, frame = cone_basis_table(g), torch.eye(3, dtype=torch.float64)  # the cone frame of axis z
+        >>> K, G = pattern_coefficients(ps, frame), linear_operator(ps, frame[2], g)
+        >>> st = start_table(table, K, torch.linalg.pinv(G), frame, n_azimuth=1)  # limited: azimuth-free
+        >>> tuple(st.shape)
+        (2, 1024)
+        >>> v = np.append(st[0].numpy(), float(st[0, -1] + st[1, -1]))  # cos(theta) on the nodes of cos(theta_0)
+        >>> start = lambda deg: math.degrees(math.acos(np.interp(math.cos(math.radians(deg)), np.linspace(-1, 1, 1025), v)))
+
+        Inside the unclipped regime (``theta <= 40 deg`` here) the start is the unclipped solution's angle;
+        past it the clipped part of the cone is missing and ``theta_0 < theta``:
+
+        >>> round(start(20.0), 2), start(45.0) > 45.0
+        (20.0, True)
     """
     T = 4097
     th = np.linspace(0.0, math.pi, T)
@@ -387,6 +428,24 @@ def fit_cone_diffuse(
     Returns:
         ``albedo (B, N)``, ``normal (B, 3, N)`` (stage frame), ``F (B, P, N)`` (unit-albedo model at the
         solution) and ``valid (B, N)`` bool.
+
+    Examples:
+        A Lambertian normal 20 deg off the axis of a 50 deg cone, albedo 0.6 (unclipped regime:
+        ``y = rho G n``), and a normal facing away from the whole cone (no response: not valid):
+
+        >>> from roughtorch.patterns import LIMITED_7, PatternSet
+        >>> ps, g = PatternSet.from_specs(LIMITED_7), math.radians(50)
+        >>> table, frame = cone_basis_table(g), torch.eye(3, dtype=torch.float64)  # the cone frame of axis z
+        >>> K, G = pattern_coefficients(ps, frame), linear_operator(ps, frame[2], g)
+        >>> G_pinv = torch.linalg.pinv(G)
+        >>> st = start_table(table, K, G_pinv, frame, n_azimuth=1)
+        >>> n = torch.tensor([math.sin(math.radians(20)), 0.0, math.cos(math.radians(20))], dtype=torch.float64)
+        >>> y = torch.stack([0.6 * G @ n, torch.zeros(7, dtype=torch.float64)], 1)[None]  # (1, 7, 2)
+        >>> out = fit_cone_diffuse(y, table, frame, K, G_pinv, st, iterations=2)
+        >>> round(float(out["albedo"][0, 0]), 6), out["valid"][0].tolist()
+        (0.6, [True, False])
+        >>> float(torch.acos((out["normal"][0, :, 0] @ n).clamp(max=1.0))) < 1e-6  # radians
+        True
     """
     x0 = torch.einsum("kp,bpn->bkn", frame @ G_pinv, y)  # the unclipped-regime solution, in the cone frame
     l0 = x0[:, 0] * x0[:, 0] + x0[:, 1] * x0[:, 1] + x0[:, 2] * x0[:, 2]
@@ -426,7 +485,17 @@ def solver_iterations(table: Tensor, K: Tensor, G_pinv: Tensor, frame: Tensor, s
     Probes: exact model responses of normals on a grid of polar angles ``0 .. min(max_theta, pi/2 + gamma)``
     (1 deg steps; a camera along the axis sees at most 90 deg, a little more in perspective) and 24 azimuths,
     those the solve reports determined.  The limited set needs 2 steps from :func:`start_table` (its start is
-    exact to the table's interpolation), SH 9 under a hemisphere 5.
+    exact to the table's interpolation), SH 9 under a hemisphere 6 (``tests/test_cone_diffuse.py``).
+
+    Examples:
+        >>> from roughtorch.patterns import LIMITED_7, PatternSet
+        >>> ps, g = PatternSet.from_specs(LIMITED_7), math.radians(50)
+        >>> table, frame = cone_basis_table(g), torch.eye(3, dtype=torch.float64)  # the cone frame of axis z
+        >>> K, G = pattern_coefficients(ps, frame), linear_operator(ps, frame[2], g)
+        >>> G_pinv = torch.linalg.pinv(G)
+        >>> st = start_table(table, K, G_pinv, frame, n_azimuth=1)
+        >>> solver_iterations(table, K, G_pinv, frame, st, g)
+        2
     """
     top = min(max_theta, math.pi / 2 + half_angle - math.radians(1.0))
     th = torch.arange(0.0, math.degrees(top), 1.0, dtype=torch.float64).deg2rad()
@@ -470,6 +539,17 @@ class ConeDiffuse(Float64Module):
         >>> cd = ConeDiffuse(LIMITED_7, torch.tensor([0.0, 0.0, 1.0]), math.radians(50))
         >>> cd.determined, cd.iterations
         (True, 2)
+
+        A Lambertian pixel (normal 20 deg off the axis, albedos 0.5, 0.4, 0.3) in the unclipped regime:
+
+        >>> G = linear_operator(cd.patterns, torch.tensor([0.0, 0.0, 1.0]), cd.half_angle)
+        >>> n = torch.tensor([math.sin(math.radians(20)), 0.0, math.cos(math.radians(20))], dtype=torch.float64)
+        >>> rho = torch.tensor([0.5, 0.4, 0.3], dtype=torch.float64)
+        >>> out = cd(((G @ n)[:, None] * rho[None, :]).reshape(1, 7, 3, 1, 1))
+        >>> out["diffuse_albedo"].flatten().round(decimals=6).tolist(), bool(out["valid"])
+        ([0.5, 0.4, 0.3], True)
+        >>> float(torch.acos((out["diffuse_normal"].flatten() @ n).clamp(max=1.0))) < 1e-6  # radians
+        True
     """
 
     def __init__(self, patterns: PatternSet | Sequence, axis, half_angle: float,
