@@ -14,7 +14,16 @@ Composition, same inputs and outputs as :class:`roughtorch.estimator.Estimator`:
    methods keep the core estimator's coverage rule.
 
 Extra output: ``coverage_correction (B, 1, H, W)``, 1 where the correction changed the roughness or the
-specular albedo by more than 0.1 % (the report counts them).
+specular albedo by more than 0.1 % (the report counts them).  Tests: ``tests/test_cone_diffuse.py`` (diffuse
+maps through ``fit_capture``) and ``tests/test_coverage.py`` (the correction and the near-flat target).
+
+References:
+    Ghosh, A., Chen, T., Peers, P., Wilson, C. A., Debevec, P. (2009). Estimating Specular Roughness and
+    Anisotropy from Second Order Spherical Gradient Illumination. Computer Graphics Forum 28(4), §5.1-5.2
+    (limited coverage: LCD panel, reflective dome; the limited pattern set of eq. 9).
+    Ma, W.-C., Hawkins, T., Peers, P., Chabert, C.-F., Weiss, M., Debevec, P. (2007). Rapid Acquisition of
+    Specular and Diffuse Normal Maps from Polarized Spherical Gradient Illumination. EGSR (the full-sphere
+    diffuse identities replaced here).
 """
 from __future__ import annotations
 
@@ -57,6 +66,33 @@ class ConeEstimator(Float64Module):
         ``correction_why`` when it does not apply.
 
     Forward: as :meth:`Estimator.forward`; adds ``coverage_correction``.
+
+    Examples:
+        SH 9 under a 50 deg cone (no truncation table for a non-limited method: the core's rule masks); a
+        Lambertian pixel, normal 20 deg off the axis in the cone's unclipped regime (``y = rho G n``,
+        :func:`~roughtorch.cone_diffuse.linear_operator`), gets its albedos from the cone model, where the
+        full-sphere identities would not hold:
+
+        >>> from roughtorch.cone_diffuse import linear_operator
+        >>> from roughtorch.patterns import SH_9
+        >>> est = ConeEstimator(SH_9, "full", (0.0, 0.0, 1.0), math.radians(50))
+        >>> est.method, est.correction, est.diffuse_determined
+        ('full', None, True)
+        >>> G = linear_operator(est.diffuse.patterns, est.axis, est.half_angle)
+        >>> n = torch.tensor([math.sin(math.radians(20)), 0.0, math.cos(math.radians(20))], dtype=torch.float64)
+        >>> d = ((G @ n)[:, None] * torch.tensor([0.5, 0.4, 0.3], dtype=torch.float64)).reshape(1, 9, 3, 1, 1)
+        >>> view = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).reshape(1, 3, 1, 1)
+        >>> out = est(0.1 * d, d, view)
+        >>> out["diffuse_albedo"].flatten().round(decimals=6).tolist(), tuple(out["coverage_correction"].shape)
+        ([0.5, 0.4, 0.3], (1, 1, 1, 1))
+        >>> float(torch.acos((out["diffuse_normal"].flatten() @ n).clamp(max=1.0))) < 1e-6  # radians
+        True
+
+        The limited set under a 90 deg dome: no truncation table either, and the reason is given:
+
+        >>> from roughtorch.patterns import LIMITED_7
+        >>> ConeEstimator(LIMITED_7, "limited", (0.0, 0.0, 1.0), math.radians(90)).correction_why
+        'cone half-angle of 89 deg or more: no truncation table (the rule masks)'
     """
 
     def __init__(self, patterns: PatternSet | Sequence, method: str, axis, half_angle: float, *,

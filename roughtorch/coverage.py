@@ -2,47 +2,31 @@
 
 Under an LCD panel or a reflective dome (capture spec ``coverage_deg``, cone of half-angle ``gamma`` around
 the camera axis) a lobe that reaches past the cone's edge is measured truncated: its variance and albedo
-come out too small.  Paper §5.1 restricts the estimate to lobes entirely inside the cone; with the
-estimator's rule (mirror direction plus 2.5 sigma inside) that masks half of a near-flat sample with Ward
-alpha 0.08-0.40 under a 50 deg cone.  The truncation is a deterministic function of the lobe (its sigma,
-its mirror direction's angle ``psi`` to the cone axis) and of ``gamma``, so it is corrected here.
+come out too small.  Paper §5.1 restricts the estimate to lobes entirely inside the cone, which masks about
+half of a near-flat sample under a 50 deg cone (``tests/test_coverage.py``).  The truncation is a
+deterministic function of the lobe (its sigma, its mirror direction's angle to the cone axis) and of
+``gamma``, so it is corrected: isotropic Ward lobes are integrated under the cone and over the sphere
+(:func:`forward_grid`), the table is inverted on the measured coordinates ``(s, p)`` of
+:func:`measured_coordinates` (:func:`build_table`, a :class:`CoverageTable` of the factors ``k_sigma``,
+``k_albedo`` and a validity flag), and per pixel :func:`lookup` / :class:`TruncationCorrection` apply it
+(ONNX-exportable ops).  A pixel is masked (``OUTSIDE_COVERAGE``) only where it is out of the table's range
+*and* the estimator's rule says its lobe leaves the cone.  Exact for isotropic Ward lobes, approximate for
+longer-tailed models (GGX); the view is along the cone axis (the setting of eq. 9).  Tables are versioned
+(:data:`TABLE_VERSION`) and cached per cone angle under ``coverage/`` of ``$ROUGHTORCH_CACHE`` or
+``~/.cache/roughtorch`` (:func:`get_table`, :func:`save_table`, :func:`load_table`).
 
-**Measured coordinates** (from moments the limited pattern set determines, paper eq. 9, near-flat samples
-viewed along the cone axis ``z``): ``mu = M1/M0``,
+The construction (coordinates, forward and inverse tables, validity rules) and the measured accuracy
+(``tests/test_coverage.py``) are in ``docs/coverage-correction.md``.
 
-    s = sqrt((M2_xx/M0 - mu_x^2 + M2_yy/M0 - mu_y^2) / 2)   (the estimator's limited sigma)
-    p = sqrt(mu_x^2 + mu_y^2)                               (the mean's offset from the axis)
-
-**Forward table** (:func:`forward_grid`, built with the simulator's fused Ward kernel,
-:func:`roughtorch.sim.lobe_kernel.lobe_moments`): isotropic Ward lobes with ``alpha`` on a log grid and
-normals tilted by ``psi / 2`` from the view ``v = z`` (mirror direction at ``psi`` from the axis) on a
-grid of ``psi in [0, gamma]`` (quadratically denser toward the edge), each integrated once under the cone
-and once over the whole sphere.
-Stored per node: ``s`` and ``p`` under the cone, ``s`` and ``M0`` over the sphere, ``M0`` under the cone.
-
-**Inverse table** (:func:`build_table`): on a regular grid of the measured ``(log s, p)`` a 2-D Newton
-solve (float64, at build time) on the bilinear interpolant of the forward table finds the lobe
-``(log alpha, psi)``; stored are the correction factors ``k_sigma = s_sphere / s_cone`` and
-``k_albedo = M0_sphere / M0_cone`` and a validity flag: the solve converged inside the forward grid and the
-truncation is moderate (``k_albedo <= MAX_ALBEDO_FACTOR``, at least 40 % of the lobe's energy inside the cone;
-beyond that the correction depends on the lobe's far tail, i.e. on the BRDF model, more than on the data)
-and the inversion's noise gain ``d log(alpha) / d log(s)`` is at most :data:`MAX_GAIN`.
-Where the truncation vanishes ``k = 1`` (to the quadrature's round-off).
-
-**Per pixel** (:func:`lookup`, :class:`TruncationCorrection`): bilinear look-up of ``k_sigma``, ``k_albedo``
-and the flag (all four corners valid), no data-dependent control flow (ONNX-exportable ops).  The
-roughness is multiplied by ``k_sigma`` and the specular albedo by ``k_albedo``; a pixel is masked
-(``OUTSIDE_COVERAGE``) only where it is out of the table's range *and* the estimator's rule says its
-lobe leaves the cone.
-
-Model dependence: the table is exact for isotropic Ward lobes; a lobe with a longer tail (GGX) loses more
-energy at the same sigma, so the correction is approximate for other models.  The view is taken along the
-cone axis (orthographic camera looking down the stage's ``z``, the setting of eq. 9).
-
-Tables are versioned (:data:`TABLE_VERSION`) and cached per cone angle in ``$ROUGHTORCH_CACHE`` or
-``~/.cache/roughtorch`` (the mapping tables' folder) under ``coverage/``; a build takes a few seconds.
-
-References: Ghosh et al. (2009) §5.1-5.2 (limited coverage, eq. 9); Ward (1992).
+References:
+    Ghosh, A., Chen, T., Peers, P., Wilson, C. A., Debevec, P. (2009). Estimating Specular Roughness and
+    Anisotropy from Second Order Spherical Gradient Illumination. Computer Graphics Forum 28(4), §5.1-5.2
+    (limited coverage, eq. 9).
+    Ma, W.-C., Hawkins, T., Peers, P., Chabert, C.-F., Weiss, M., Debevec, P. (2007). Rapid Acquisition of
+    Specular and Diffuse Normal Maps from Polarized Spherical Gradient Illumination. EGSR (the spherical
+    gradient moments the limited set extends).
+    Ward, G. J. (1992). Measuring and Modeling Anisotropic Reflection. SIGGRAPH '92, Computer Graphics 26(2)
+    (the lobes of the table).
 """
 from __future__ import annotations
 
@@ -101,6 +85,15 @@ class CoverageTable:
         log_s: ``(Ns,)`` nodes of ``log s``; p: ``(Np,)`` nodes of ``p``.
         values: ``(Ns, Np, 3)`` float64: ``k_sigma``, ``k_albedo``, valid (1/0).
         info: build settings and the forward grid's ranges (reported).
+
+    Examples:
+        A hand-made 2 x 2 table of constant factors (a real one comes from :func:`build_table`):
+
+        >>> g = math.radians(50)
+        >>> const = np.stack([np.full((2, 2), 1.1), np.full((2, 2), 1.3), np.ones((2, 2))], -1)
+        >>> t = CoverageTable(g, np.log([0.02, 0.2]), np.array([0.0, math.sin(g)]), const)  # a 2 x 2 table
+        >>> t.key(), t.values.shape
+        ('cone-50.000000deg-v3', (2, 2, 3))
     """
 
     half_angle: float
@@ -115,7 +108,18 @@ class CoverageTable:
 
 
 def measured_coordinates(m0: Tensor, m1x: Tensor, m1y: Tensor, m2xx: Tensor, m2yy: Tensor) -> tuple[Tensor, Tensor]:
-    """``(s, p)`` of the module docstring from moments (any matching shapes; 0 where ``M0 <= 0``)."""
+    """``(s, p)`` from moments (any matching shapes; 0 where ``M0 <= 0``): ``mu = M1/M0``,
+    ``s = sqrt((M2_xx/M0 - mu_x^2 + M2_yy/M0 - mu_y^2) / 2)`` (the estimator's limited sigma) and
+    ``p = |(mu_x, mu_y)|`` (the mean's offset from the axis), ``docs/coverage-correction.md``.
+
+    Examples:
+        A lobe of energy 2 with mean ``(0.1, 0)`` and variance ``0.0025`` on both axes, and an empty pixel:
+
+        >>> f = lambda *v: torch.tensor(v, dtype=torch.float64)
+        >>> s, p = measured_coordinates(f(2.0, 0.0), f(0.2, 0.0), f(0.0, 0.0), f(0.025, 0.0), f(0.005, 0.0))
+        >>> s.round(decimals=6).tolist(), p.round(decimals=6).tolist()
+        ([0.05, 0.0], [0.1, 0.0])
+    """
     ok = m0 > 0
     inv = torch.where(ok, 1.0 / torch.where(ok, m0, 1.0), 0.0)
     mx, my = m1x * inv, m1y * inv
@@ -149,6 +153,9 @@ def forward_grid(half_angle: float, rule=None, probes: tuple[np.ndarray, np.ndar
 
     ``probes = (alpha (K,), psi (K,))``: extra configurations integrated in the same pass (one simulator
     call per emitter), returned as ``probe_s_cone`` etc. ``(K,)``.
+
+    Not run as a doctest: one call integrates 56 x 48 lobes twice with the simulator (seconds);
+    ``tests/test_coverage.py`` runs it through :func:`build_table`.
     """
     from .sim.quadrature import DEFAULT_RULE
 
@@ -185,7 +192,9 @@ def _bilinear(grid: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 
 def build_table(half_angle: float, rule=None, iterations: int = 40) -> CoverageTable:
-    """Forward grid -> inverse table by Newton on the forward interpolant (module docstring; float64)."""
+    """Forward grid -> inverse table by Newton on the forward interpolant (``docs/coverage-correction.md``;
+    float64).  A build takes about 5 s on one free core (``tests/test_coverage.py``, ``test_build_and_cache``),
+    too long for a doctest; that test runs it and checks the held-out accuracy in ``info["accuracy"]``."""
     if not (0.0 < half_angle < math.pi / 2):
         raise RoughtorchError(f"coverage correction: cone half-angle must be in (0, 90) deg, got "
                               f"{math.degrees(half_angle):g}")
@@ -244,7 +253,21 @@ def build_table(half_angle: float, rule=None, iterations: int = 40) -> CoverageT
 def round_trip_accuracy(table: CoverageTable, probe: dict[str, Tensor]) -> dict:
     """Relative errors of the looked-up factors against the simulator at held-out lobes (``probe``: the
     ``s_cone``, ``p_cone``, ``m0_cone``, ``s_sphere``, ``m0_sphere`` of Ward lobes with alpha in
-    [0.03, 0.6] and mirror angles in [0, gamma]) that the table accepts: median, max and how many."""
+    [0.03, 0.6] and mirror angles in [0, gamma]) that the table accepts: median, max and how many.
+
+    Examples:
+        A constant table (``k_sigma = 1.1``, ``k_albedo = 1.3``) against two probes whose true factors are
+        1.21 and 1.3; the second probe's mean (``p = 0.9 > sin(50 deg)``) is outside the table:
+
+        >>> g = math.radians(50)
+        >>> const = np.stack([np.full((2, 2), 1.1), np.full((2, 2), 1.3), np.ones((2, 2))], -1)
+        >>> t = CoverageTable(g, np.log([0.02, 0.2]), np.array([0.0, math.sin(g)]), const)  # a 2 x 2 table
+        >>> f = lambda *v: torch.tensor(v, dtype=torch.float64)
+        >>> probe = {"s_cone": f(0.05, 0.05), "p_cone": f(0.1, 0.9), "m0_cone": f(2.0, 2.0),
+        ...          "s_sphere": f(0.0605, 0.0605), "m0_sphere": f(2.6, 2.6)}
+        >>> {k: round(v, 4) for k, v in round_trip_accuracy(t, probe).items()}  # 1.1 / 1.21 - 1 = -0.0909
+        {'points': 1, 'of': 2, 'k_sigma_median': 0.0909, 'k_sigma_max': 0.0909, 'k_albedo_median': 0.0, 'k_albedo_max': 0.0}
+    """
     sc, pc, c0 = probe["s_cone"], probe["p_cone"], probe["m0_cone"]
     ss, s0 = probe["s_sphere"], probe["m0_sphere"]
     points = int(sc.numel())
@@ -262,7 +285,18 @@ def round_trip_accuracy(table: CoverageTable, probe: dict[str, Tensor]) -> dict:
 
 # ------------------------------------------------------------------------------------------ persistence
 def save_table(table: CoverageTable, path) -> Path:
-    """Write ``table`` as ``.npz`` atomically."""
+    """Write ``table`` as ``.npz`` atomically; returns the path.
+
+    Examples:
+        >>> g = math.radians(50)
+        >>> const = np.stack([np.full((2, 2), 1.1), np.full((2, 2), 1.3), np.ones((2, 2))], -1)
+        >>> t = CoverageTable(g, np.log([0.02, 0.2]), np.array([0.0, math.sin(g)]), const)  # a 2 x 2 table
+        >>> import tempfile
+        >>> with tempfile.TemporaryDirectory() as d:
+        ...     back = load_table(save_table(t, Path(d) / "t.npz"))
+        >>> back.key(), np.array_equal(back.values, t.values)
+        ('cone-50.000000deg-v3', True)
+    """
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     meta = {"half_angle": table.half_angle, "version": table.version, "info": table.info}
@@ -272,7 +306,19 @@ def save_table(table: CoverageTable, path) -> Path:
 
 
 def load_table(path) -> CoverageTable:
-    """Read a table of :func:`save_table`; refuses another version (RoughtorchError)."""
+    """Read a table of :func:`save_table`; refuses another version or another file (RoughtorchError).
+
+    Examples:
+        (:func:`save_table` shows a round trip.)
+
+        >>> import tempfile
+        >>> with tempfile.TemporaryDirectory() as d:
+        ...     _ = (Path(d) / "t.npz").write_text("not a table")
+        ...     load_table(Path(d) / "t.npz")
+        Traceback (most recent call last):
+        ...
+        roughtorch.errors.RoughtorchError: ...t.npz: not a roughtorch coverage table (...)
+    """
     p = Path(path)
     try:
         z = np.load(p, allow_pickle=False)
@@ -295,7 +341,9 @@ _MEMO: dict[str, CoverageTable] = {}
 
 
 def get_table(half_angle: float) -> CoverageTable:
-    """The table of a cone angle: from memory, the cache (``coverage/``), or built now and cached."""
+    """The table of a cone angle: from memory, the cache (``coverage/``), or built now and cached
+    (:func:`build_table`, seconds; ``tests/test_coverage.py`` runs the build and the cache round trip).
+    ``info["source"]`` says which: ``"cache"``, ``"built"`` or built but not cached."""
     key = CoverageTable(float(half_angle), np.zeros(0), np.zeros(0), np.zeros((0, 0, 3))).key()
     if key in _MEMO:
         return _MEMO[key]
@@ -322,6 +370,17 @@ def lookup(values: Tensor, log_s0: float, dlog_s: float, dp: float, s: Tensor, p
     """Bilinear look-up of ``values (Ns, Np, 3)`` at measured ``s, p`` (any shape, same dtype).
 
     Returns ``k_sigma``, ``k_albedo`` and ``in_range`` (bool: inside the grid and all four corners valid).
+
+    Examples:
+        A 2 x 2 grid (``log s`` nodes ``log 0.05, log 0.1``; ``p`` nodes ``0, 0.1``) whose ``k_sigma`` grows
+        along both axes: the cell's centre is the corners' mean; ``p = 0.2`` lies outside the grid:
+
+        >>> v = torch.zeros(2, 2, 3, dtype=torch.float64)
+        >>> v[..., 0] = torch.tensor([[1.0, 1.2], [1.4, 1.6]]); v[..., 1] = 1.5; v[..., 2] = 1.0
+        >>> s = torch.full((2,), 0.05 * math.sqrt(2), dtype=torch.float64)
+        >>> ks, ka, ok = lookup(v, math.log(0.05), math.log(2.0), 0.1, s, torch.tensor([0.05, 0.2], dtype=torch.float64))
+        >>> round(float(ks[0]), 6), round(float(ka[0]), 6), ok.tolist()
+        (1.3, 1.5, [True, False])
     """
     Ns, Np = int(values.shape[0]), int(values.shape[1])  # static table size (ints, not traced shapes)
     ls = torch.log(s.clamp_min(1e-30))
@@ -356,6 +415,22 @@ class TruncationCorrection(Float64Module):
     Forward:
         ``m0, m1x, m1y, m2xx, m2yy`` luminance moment rows (any matching shape) -> ``k_sigma``, ``k_albedo``,
         ``in_range`` (bool), ``s`` (the measured limited sigma), ``p``.
+
+    Examples:
+        With a hand-made constant table (the default is the simulator-built one of :func:`get_table`): a
+        lobe near the axis is corrected, one whose mean direction is outside the cone (``p = 0.9 >
+        sin(50 deg)``) is out of range:
+
+        >>> g = math.radians(50)
+        >>> const = np.stack([np.full((2, 2), 1.1), np.full((2, 2), 1.3), np.ones((2, 2))], -1)
+        >>> t = CoverageTable(g, np.log([0.02, 0.2]), np.array([0.0, math.sin(g)]), const)  # a 2 x 2 table
+        >>> tc = TruncationCorrection(g, t)
+        >>> f = lambda *v: torch.tensor(v, dtype=torch.float64)
+        >>> out = tc(f(2.0, 2.0), f(0.2, 1.8), f(0.0, 0.0), f(0.025, 1.625), f(0.005, 0.005))
+        >>> out["s"].round(decimals=6).tolist(), out["p"].round(decimals=6).tolist(), out["in_range"].tolist()
+        ([0.05, 0.05], [0.1, 0.9], [True, False])
+        >>> round(float(out["k_sigma"][0]), 6), round(float(out["k_albedo"][0]), 6)
+        (1.1, 1.3)
     """
 
     def __init__(self, half_angle: float, table: CoverageTable | None = None) -> None:
