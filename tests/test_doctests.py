@@ -92,9 +92,11 @@ NO_EXAMPLE_YET: dict[str, str] = {
     "roughtorch.cli.demo.run": "simulates and fits several captures (~8 s)",
     "roughtorch.cli.lut.run": "builds a table (~12 s even with --grid quick)",
     "roughtorch.cli.validate.run": "needs fitted maps and a photograph; tests/cli/test_cli.py runs it",
+    # the simulator-built truncation table (about 5 s per cone angle); tests/test_coverage.py runs them
+    "roughtorch.coverage.forward_grid": "integrates 56 x 48 Ward lobes twice with the simulator (seconds)",
+    "roughtorch.coverage.build_table": "builds a truncation table (about 5 s)",
+    "roughtorch.coverage.get_table": "builds a truncation table on a cold cache (about 5 s)",
 }
-# modules being rewritten elsewhere while this list was made: their examples are added with that work
-PENDING_MODULES = ("roughtorch.cone_diffuse", "roughtorch.cone_fit", "roughtorch.coverage")
 
 
 def _public_without_examples() -> list[str]:
@@ -112,7 +114,7 @@ def _public_without_examples() -> list[str]:
 
 def test_every_public_object_has_an_example():
     missing = _public_without_examples()
-    new = [m for m in missing if m not in NO_EXAMPLE_YET and not m.startswith(PENDING_MODULES)]
+    new = [m for m in missing if m not in NO_EXAMPLE_YET]
     assert not new, f"public functions/classes without an Examples section: {new}"
     gained = [m for m in NO_EXAMPLE_YET if m not in missing]
     assert not gained, f"these have examples now: remove them from NO_EXAMPLE_YET: {gained}"

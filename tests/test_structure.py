@@ -8,15 +8,11 @@ from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "roughtorch"
 MAX_LINES = 80
-# modules another helper rewrites at the time of writing (LCD cone diffuse): checked once that work lands
-PENDING = ("cone_diffuse.py", "cone_fit.py", "coverage.py")
 
 
 def long_functions_without_reason(root: Path = PACKAGE) -> list[str]:
     out = []
     for path in sorted(root.rglob("*.py")):
-        if path.parent == root and path.name in PENDING:
-            continue
         lines = path.read_text(encoding="utf-8").split("\n")
         for node in ast.walk(ast.parse("\n".join(lines))):
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
