@@ -78,7 +78,8 @@ def _azimuth_integrals(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, ...]:
 
 
 def cone_moments_numpy(theta: np.ndarray, half_angle: float, nodes: int = _GL) -> np.ndarray:
-    """Clipped-cosine moments over the cone, ``(len(theta), 7)`` float64 (module docstring).
+    """Clipped-cosine moments over the cone, ``(len(theta), 7)`` float64 (``docs/cone-diffuse.md``,
+    *Moments of the clipped cosine*).
 
     Columns: ``m0, m1_1, m1_3, m2_11, m2_22, m2_33, m2_13`` in the frame ``(e1, e2, a)`` of a normal at
     angle ``theta`` (radians) from the axis; ``half_angle`` in radians, ``(0, pi]``.
@@ -140,8 +141,8 @@ def cone_basis_table(half_angle: float, nodes: int = TABLE_NODES) -> Tensor:
     """The reduced clipped-cosine moments on ``c = cos(theta) = linspace(-1, 1, nodes)``, ``(14, nodes - 1)``
     float64: rows 0-6 the values at each cell's lower node, rows 7-13 the step to its upper node.
 
-    The seven functions of ``c`` (module docstring, *Table*): ``m0``, ``m1_1 / s``, ``m1_3``, ``m2_22``,
-    ``(m2_11 - m2_22) / s^2``, ``m2_33``, ``m2_13 / s`` with ``s = sin(theta)``; built once per cone angle
+    The seven functions of ``c`` (``docs/cone-diffuse.md``, *Table*): ``m0``, ``m1_1 / s``, ``m1_3``,
+    ``m2_22``, ``(m2_11 - m2_22) / s^2``, ``m2_33``, ``m2_13 / s`` with ``s = sin(theta)``; built once per cone angle
     and process (0.15 s measured, ``docs/cone-diffuse.md``).  ``half_angle`` in radians, ``(0, pi]``.
 
     Examples:
@@ -319,7 +320,8 @@ def start_table(table: Tensor, K: Tensor, G_pinv: Tensor, frame: Tensor, nodes: 
         >>> tuple(st.shape)
         (2, 1024)
         >>> v = np.append(st[0].numpy(), float(st[0, -1] + st[1, -1]))  # cos(theta) on the nodes of cos(theta_0)
-        >>> start = lambda deg: math.degrees(math.acos(np.interp(math.cos(math.radians(deg)), np.linspace(-1, 1, 1025), v)))
+        >>> c0 = np.linspace(-1.0, 1.0, 1025)
+        >>> start = lambda deg: math.degrees(math.acos(np.interp(math.cos(math.radians(deg)), c0, v)))
 
         Inside the unclipped regime (``theta <= 40 deg`` here) the start is the unclipped solution's angle;
         past it the clipped part of the cone is missing and ``theta_0 < theta``:
@@ -415,7 +417,7 @@ def fit_cone_diffuse(
     iterations: int = 3,
     min_condition: float = 1e-4,
 ) -> dict[str, Tensor]:
-    """Gauss-Newton fit of ``y = rho F(n)`` per pixel (module docstring).
+    """Gauss-Newton fit of ``y = rho F(n)`` per pixel (``docs/cone-diffuse.md``, *Per-pixel solve*).
 
     Args:
         y: luminance diffuse responses ``(B, P, N)``.

@@ -148,8 +148,8 @@ def _moments(half_angle: float | None, alpha: np.ndarray, psi: np.ndarray, rule)
 
 def forward_grid(half_angle: float, rule=None, probes: tuple[np.ndarray, np.ndarray] | None = None
                  ) -> dict[str, np.ndarray]:
-    """The forward table (module docstring): axes ``log_alpha (Na,)``, ``psi (Npsi,)`` and ``(Na, Npsi)``
-    arrays ``s_cone``, ``p_cone``, ``m0_cone``, ``s_sphere``, ``p_sphere``, ``m0_sphere`` (float64).
+    """The forward table (``docs/coverage-correction.md``): axes ``log_alpha (Na,)``, ``psi (Npsi,)`` and
+    ``(Na, Npsi)`` arrays ``s_cone``, ``p_cone``, ``m0_cone``, ``s_sphere``, ``p_sphere``, ``m0_sphere`` (float64).
 
     ``probes = (alpha (K,), psi (K,))``: extra configurations integrated in the same pass (one simulator
     call per emitter), returned as ``probe_s_cone`` etc. ``(K,)``.
@@ -266,7 +266,8 @@ def round_trip_accuracy(table: CoverageTable, probe: dict[str, Tensor]) -> dict:
         >>> probe = {"s_cone": f(0.05, 0.05), "p_cone": f(0.1, 0.9), "m0_cone": f(2.0, 2.0),
         ...          "s_sphere": f(0.0605, 0.0605), "m0_sphere": f(2.6, 2.6)}
         >>> {k: round(v, 4) for k, v in round_trip_accuracy(t, probe).items()}  # 1.1 / 1.21 - 1 = -0.0909
-        {'points': 1, 'of': 2, 'k_sigma_median': 0.0909, 'k_sigma_max': 0.0909, 'k_albedo_median': 0.0, 'k_albedo_max': 0.0}
+        {'points': 1, 'of': 2, 'k_sigma_median': 0.0909, 'k_sigma_max': 0.0909, 'k_albedo_median': 0.0,
+         'k_albedo_max': 0.0}
     """
     sc, pc, c0 = probe["s_cone"], probe["p_cone"], probe["m0_cone"]
     ss, s0 = probe["s_sphere"], probe["m0_sphere"]
@@ -378,7 +379,8 @@ def lookup(values: Tensor, log_s0: float, dlog_s: float, dp: float, s: Tensor, p
         >>> v = torch.zeros(2, 2, 3, dtype=torch.float64)
         >>> v[..., 0] = torch.tensor([[1.0, 1.2], [1.4, 1.6]]); v[..., 1] = 1.5; v[..., 2] = 1.0
         >>> s = torch.full((2,), 0.05 * math.sqrt(2), dtype=torch.float64)
-        >>> ks, ka, ok = lookup(v, math.log(0.05), math.log(2.0), 0.1, s, torch.tensor([0.05, 0.2], dtype=torch.float64))
+        >>> p = torch.tensor([0.05, 0.2], dtype=torch.float64)
+        >>> ks, ka, ok = lookup(v, math.log(0.05), math.log(2.0), 0.1, s, p)
         >>> round(float(ks[0]), 6), round(float(ka[0]), 6), ok.tolist()
         (1.3, 1.5, [True, False])
     """
@@ -406,7 +408,8 @@ def lookup(values: Tensor, log_s0: float, dlog_s: float, dp: float, s: Tensor, p
 
 
 class TruncationCorrection(Float64Module):
-    """Per-pixel truncation correction of the limited estimate under a cone (module docstring).
+    """Per-pixel truncation correction of the limited estimate under a cone (``docs/coverage-correction.md``,
+    *Per pixel*).
 
     Args:
         half_angle: the cone's half-angle (radians, below 90 deg); table: a :class:`CoverageTable` (default
