@@ -186,7 +186,9 @@ def root(x: Tensor) -> Tensor:
     torch's CPU ``sqrt`` and onnxruntime's ``Sqrt`` differ in the last bit for about 0.6 % of float32
     values, while ``torch.rsqrt`` and its export (``Reciprocal(Sqrt(x))``) agree exactly (measured on
     1e5 random values); a last-bit difference in a normal is enough to move a pixel across a threshold of
-    the mapping's inversion, so the per-pixel path uses this form.  ``x`` must be positive: callers clamp
+    the mapping's inversion, so the 2x2 eigensolve uses this form.  (:func:`safe_sqrt` keeps ``torch.sqrt``:
+    the ``x * rsqrt(x)`` form broke the polarizer-series separation of the exported LED-stage pipeline graph,
+    ``tests/test_export_pipeline.py``; not understood yet.)  ``x`` must be positive: callers clamp
     it to ``sqrt(tiny)`` (1e-19 in float32), where the derivative ``x^-1.5 / 2`` of ``rsqrt`` is still
     finite, so a masked-out branch contributes a zero gradient, not ``0 * inf``.
 
@@ -204,7 +206,7 @@ def safe_sqrt(x: Tensor) -> Tensor:
         >>> safe_sqrt(torch.tensor([4.0, -1.0]))
         tensor([2., 0.])
     """
-    return root(torch.clamp_min(x, _SQRT_TINY.get(x.dtype, 1e-19))) * step(x)
+    return torch.sqrt(torch.clamp_min(x, _SQRT_TINY.get(x.dtype, 1e-19))) * step(x)
 
 
 def safe_normalize(v: VecLike, eps: float | None = None) -> tuple[VecLike, Tensor]:
