@@ -5,9 +5,9 @@ from collections.abc import Iterable, Sequence
 
 import torch
 
-from .errors import ChoiceError, ShapeError
+from .errors import ChoiceError, RoughtorchError, ShapeError
 
-__all__ = ["check_shape", "check_floating", "validate_choice"]
+__all__ = ["check_shape", "check_floating", "validate_choice", "resolve_device"]
 
 
 def check_shape(x: torch.Tensor, shape: Sequence[str | int], name: str = "input") -> None:
@@ -81,3 +81,21 @@ def validate_choice(value, choices: Iterable, name: str):
     if not ok:
         raise ChoiceError(f"{name}: expected one of {', '.join(map(repr, options))}, got {value!r}")
     return value
+
+
+def resolve_device(device: str | torch.device) -> torch.device:
+    """``cpu``/``cuda``/``cuda:N`` -> device; refuses CUDA when it is not available (RoughtorchError).
+
+    Examples:
+        >>> resolve_device("cpu")
+        device(type='cpu')
+    """
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise RoughtorchError(f"--device: expected cpu or cuda, got {device!r}") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise RoughtorchError("--device cuda: CUDA is not available on this machine (use --device cpu)")
+    if dev.type not in ("cpu", "cuda"):
+        raise RoughtorchError(f"--device: expected cpu or cuda, got {device!r}")
+    return dev
