@@ -218,6 +218,13 @@ def tangent_on_diffuse_plane(tangent: Vec3, diffuse: dict) -> Vec3:
     The mean of a rough lobe leans off the surface normal (cosine weighting), which tilts a tangent taken
     orthogonal to the specular normal; the diffuse normal is the unbiased surface normal wherever a diffuse
     signal exists (Ma et al. 2007).  The tangent's azimuth about the normal is unchanged.
+
+    Example:
+        >>> t = (torch.tensor([1.0]), torch.tensor([0.0]), torch.tensor([0.1]))  # tilted off the z plane
+        >>> n = (torch.tensor([0.0]), torch.tensor([0.0]), torch.tensor([1.0]))
+        >>> out = tangent_on_diffuse_plane(t, {"normal": n, "valid": torch.tensor([1.0])})
+        >>> [round(float(c), 4) for c in out]
+        [1.0, 0.0, 0.0]
     """
     t_d, t_len = surface_tangent(tangent, diffuse["normal"])
     use = diffuse["valid"] * step(t_len)
@@ -272,7 +279,12 @@ def assemble_maps(stats: dict, specular_albedo: Sequence[Tensor], reason: Tensor
 
 
 def stacked_rows(rows: list[Tensor] | Tensor) -> Tensor:
-    """A map's channel rows as one ``(B, K, N)`` tensor."""
+    """A map's channel rows as one ``(B, K, N)`` tensor (a tensor is returned as it is).
+
+    Example:
+        >>> stacked_rows([torch.zeros(1, 4), torch.ones(1, 4)]).shape
+        torch.Size([1, 2, 4])
+    """
     return rows if isinstance(rows, Tensor) else torch.stack(torch.broadcast_tensors(*rows), 1)
 
 

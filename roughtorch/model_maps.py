@@ -35,6 +35,7 @@ if TYPE_CHECKING:
 __all__ = ["add_model_maps", "model_maps_postprocess", "refine_model_maps"]
 
 
+# long: band loop over the table look-up that fills five maps in place; docstring with an Example
 def add_model_maps(
     maps: dict[str, np.ndarray],
     channels: dict[str, tuple[str, ...]],

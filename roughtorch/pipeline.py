@@ -570,7 +570,6 @@ def _report(cap: Capture, resp: Responses, maps, method, why, channels, series, 
         versions=_versions(), extra=cap.extra)
 
 
-# long: band loop over the table look-up that fills five maps in place; docstring with an Example
 def fit(
     capture_dir: str | Path,
     out: str | Path,
