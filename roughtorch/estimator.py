@@ -410,7 +410,7 @@ class Estimator(Float64Module):
         self._compiled = torch.compile(self._block_stacked, **{"dynamic": False, **options}) if enable else None
         return self
 
-    def _blockstacked_rows(self, ops, S, D, V, M, C: int) -> dict[str, Tensor]:
+    def _block_stacked(self, ops, S, D, V, M, C: int) -> dict[str, Tensor]:
         return {k: stacked_rows(r) for k, r in self.block_maps(ops, S, D, V, M, C).items()}
 
     def _run_compiled(self, args: tuple) -> dict[str, Tensor]:
