@@ -192,8 +192,8 @@ def input_hash(capture, options: Mapping[str, Any]) -> str:
 
     Examples:
         >>> import tempfile
-        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
-        >>> path = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), tempfile.mkdtemp())
+        >>> from roughtorch.sim import example_capture
+        >>> path = example_capture()
         >>> h = input_hash(path, {"method": "auto"})
         >>> len(h), h == input_hash(path.parent, {"method": "auto"}), h == input_hash(path, {"method": "full"})
         (64, True, False)
@@ -292,8 +292,8 @@ def fit_one(path: str, name: str, dst: str, options: Mapping[str, Any], postproc
 
     Examples:
         >>> import tempfile
-        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
-        >>> path = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), tempfile.mkdtemp())
+        >>> from roughtorch.sim import example_capture
+        >>> path = example_capture()
         >>> import os
         >>> out = os.path.join(tempfile.mkdtemp(), "cap")
         >>> options = dict(FIT_OPTIONS, previews=False)

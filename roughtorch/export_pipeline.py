@@ -93,11 +93,9 @@ class PipelineConfig:
             series separation and the BRDF model (or None).
 
     Examples:
-        >>> import tempfile
         >>> from roughtorch.io.capture import load_capture
-        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
-        >>> cap = load_capture(write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)),
-        ...                                  tempfile.mkdtemp()))
+        >>> from roughtorch.sim import example_capture
+        >>> cap = load_capture(example_capture())
         >>> cfg = pipeline_config(cap)
         >>> cfg.kind, cfg.method, cfg.channels, cfg.has_diffuse, cfg.halo
         ('decoded', 'full', ['R', 'G', 'B'], True, 0)
@@ -159,11 +157,9 @@ def pipeline_config(capture, method: str = "auto", series: str = "lstsq", model:
             unpolarized capture, ...).
 
     Examples:
-        >>> import tempfile
         >>> from roughtorch.io.capture import load_capture
-        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
-        >>> cap = load_capture(write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)),
-        ...                                  tempfile.mkdtemp()))
+        >>> from roughtorch.sim import example_capture
+        >>> cap = load_capture(example_capture())
         >>> cfg = pipeline_config(cap, model="ward")
         >>> cfg.model, len(cfg.conditions), cfg.conditions[0]["mode"]  # 9 cross/parallel pairs
         ('ward', 9, 'pair')
@@ -235,11 +231,9 @@ def output_names(cfg: PipelineConfig) -> list[str]:
     """The graph's outputs: the estimator's maps, ``reason``, the mapping's maps, then ``input_counts``, ``peak``.
 
     Examples:
-        >>> import tempfile
         >>> from roughtorch.io.capture import load_capture
-        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
-        >>> cap = load_capture(write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)),
-        ...                                  tempfile.mkdtemp()))
+        >>> from roughtorch.sim import example_capture
+        >>> cap = load_capture(example_capture())
         >>> output_names(pipeline_config(cap))[-4:]
         ['mask', 'reason', 'input_counts', 'peak']
     """
@@ -257,11 +251,9 @@ def input_names(cfg: PipelineConfig) -> list[str]:
     the view vectors and the object mask (if the capture has one).
 
     Examples:
-        >>> import tempfile
         >>> from roughtorch.io.capture import load_capture
-        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
-        >>> cap = load_capture(write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)),
-        ...                                  tempfile.mkdtemp()))
+        >>> from roughtorch.sim import example_capture
+        >>> cap = load_capture(example_capture())
         >>> input_names(pipeline_config(cap))  # decoded images, no dark frame, the simulator's object mask
         ['planes', 'nodata', 'saturated', 'view_vectors', 'object_mask']
     """
@@ -279,11 +271,9 @@ class CaptureGraph(nn.Module):
     :func:`input_names` order returns the tuple of :func:`output_names`.
 
     Examples:
-        >>> import tempfile
         >>> from roughtorch.io.capture import load_capture
-        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
-        >>> cap = load_capture(write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)),
-        ...                                  tempfile.mkdtemp()))
+        >>> from roughtorch.sim import example_capture
+        >>> cap = load_capture(example_capture())
         >>> cfg = pipeline_config(cap)
         >>> graph = CaptureGraph(cfg, cap).eval()
         >>> out = graph(*_example(cfg, 2, 3))  # example inputs of a 2x3 tile

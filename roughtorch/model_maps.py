@@ -58,10 +58,9 @@ def add_model_maps(
     and ``mapping_mask`` (Y: 1 where the mapping is confident); returns a JSON-able report section.
 
     Examples:
-        >>> import tempfile
         >>> from roughtorch.io.capture import load_capture
-        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
-        >>> path = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), tempfile.mkdtemp())
+        >>> from roughtorch.sim import example_capture
+        >>> path = example_capture()
         >>> cap = load_capture(path)  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
         >>> from roughtorch.pipeline import fit_capture
         >>> res = fit_capture(cap)
@@ -168,10 +167,9 @@ def refine_model_maps(
     ``pixels_per_second``.
 
     Examples:
-        >>> import tempfile
         >>> from roughtorch.io.capture import load_capture
-        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
-        >>> path = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), tempfile.mkdtemp())
+        >>> from roughtorch.sim import example_capture
+        >>> path = example_capture()
         >>> from roughtorch.pipeline import fit_capture
         >>> res = fit_capture(load_capture(path))  # a Ward plane (alpha 0.2) seen along its normal
         >>> _ = add_model_maps(res.maps, res.channels, res.capture, "ward")

@@ -70,8 +70,8 @@ def method_support(capture: Capture) -> dict[str, str | None]:
     Examples:
         >>> import tempfile
         >>> from roughtorch.io.capture import load_capture
-        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
-        >>> path = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), tempfile.mkdtemp())
+        >>> from roughtorch.sim import example_capture
+        >>> path = example_capture()
         >>> cap = load_capture(path)  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
         >>> method_support(cap)  # the 9 SH patterns determine every method
         {'full': None, 'isotropic': None, 'limited': None}
@@ -96,8 +96,8 @@ def choose_method(capture: Capture, requested: str = "auto") -> tuple[str, str]:
     Examples:
         >>> import tempfile
         >>> from roughtorch.io.capture import load_capture
-        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
-        >>> path = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), tempfile.mkdtemp())
+        >>> from roughtorch.sim import example_capture
+        >>> path = example_capture()
         >>> cap = load_capture(path)  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
         >>> choose_method(cap)
         ('full', "setup 'continuous': the pattern set determines all second moments")
@@ -137,8 +137,8 @@ def build_estimator(capture: Capture, method: str) -> nn.Module:
     Examples:
         >>> import tempfile
         >>> from roughtorch.io.capture import load_capture
-        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
-        >>> path = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), tempfile.mkdtemp())
+        >>> from roughtorch.sim import example_capture
+        >>> path = example_capture()
         >>> cap = load_capture(path)  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
         >>> type(build_estimator(cap, "full")).__name__  # no coverage cone: the core estimator
         'Estimator'
@@ -157,8 +157,8 @@ def diffuse_support(estimator: nn.Module, has_diffuse: bool) -> str | None:
     Examples:
         >>> import tempfile
         >>> from roughtorch.io.capture import load_capture
-        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
-        >>> path = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), tempfile.mkdtemp())
+        >>> from roughtorch.sim import example_capture
+        >>> path = example_capture()
         >>> cap = load_capture(path)  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
         >>> est = build_estimator(cap, "full")
         >>> diffuse_support(est, has_diffuse=True), diffuse_support(est, has_diffuse=False)
@@ -234,8 +234,8 @@ class TiledFit(nn.Module):
     Examples:
         >>> import tempfile
         >>> from roughtorch.io.capture import load_capture
-        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
-        >>> path = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), tempfile.mkdtemp())
+        >>> from roughtorch.sim import example_capture
+        >>> path = example_capture()
         >>> cap = load_capture(path)  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
         >>> from roughtorch.io.responses import load_responses
         >>> tiled = TiledFit(build_estimator(cap, "full"), cap.camera, tile=1)  # one pixel per tile
@@ -320,8 +320,8 @@ class FitResult:
     Examples:
         >>> import tempfile
         >>> from roughtorch.io.capture import load_capture
-        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
-        >>> path = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), tempfile.mkdtemp())
+        >>> from roughtorch.sim import example_capture
+        >>> path = example_capture()
         >>> cap = load_capture(path)  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
         >>> res = fit_capture(cap)
         >>> type(res).__name__, res.method, res.maps["mask"].shape, res.responses.specular.shape
@@ -386,8 +386,8 @@ def fit_capture(
     Examples:
         >>> import tempfile
         >>> from roughtorch.io.capture import load_capture
-        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
-        >>> path = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), tempfile.mkdtemp())
+        >>> from roughtorch.sim import example_capture
+        >>> path = example_capture()
         >>> cap = load_capture(path)  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
         >>> res = fit_capture(path.parent)  # the folder (or capture.json, or a Capture)
         >>> res.method, res.report["valid_fraction"], [round(float(s), 3) for s in res.maps["roughness"][:, 0, 0]]
@@ -533,8 +533,8 @@ def report_inputs(cap: Capture, channels: tuple[str, ...], series: str) -> dict:
     Examples:
         >>> import tempfile
         >>> from roughtorch.io.capture import load_capture
-        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
-        >>> path = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), tempfile.mkdtemp())
+        >>> from roughtorch.sim import example_capture
+        >>> path = example_capture()
         >>> cap = load_capture(path)  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
         >>> inputs = report_inputs(cap, ("R", "G", "B"), "lstsq")
         >>> inputs["setup"], inputs["size"], inputs["images"], inputs["patterns"][:2]
@@ -601,8 +601,8 @@ def fit(
     Examples:
         >>> import tempfile
         >>> from roughtorch.io.capture import load_capture
-        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
-        >>> path = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), tempfile.mkdtemp())
+        >>> from roughtorch.sim import example_capture
+        >>> path = example_capture()
         >>> cap = load_capture(path)  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
         >>> import os
         >>> out = os.path.join(tempfile.mkdtemp(), "maps")

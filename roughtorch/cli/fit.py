@@ -73,9 +73,9 @@ def run(args: argparse.Namespace) -> int:
 
     Examples:
         >>> import os, tempfile
-        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
+        >>> from roughtorch.sim import example_capture
         >>> d = tempfile.mkdtemp()
-        >>> cap = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), os.path.join(d, "cap"))
+        >>> cap = example_capture(os.path.join(d, "cap"))
         >>> from roughtorch.cli import build_parser
         >>> args = build_parser().parse_args(["fit", str(cap.parent), "--out", os.path.join(d, "maps"),
         ...                                   "--no-previews"])

@@ -43,9 +43,9 @@ def summarise(capture, decode: bool = True) -> tuple[list[str], list[str]]:
 
     Examples:
         >>> import os, tempfile
-        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
+        >>> from roughtorch.sim import example_capture
         >>> d = tempfile.mkdtemp()
-        >>> cap = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), os.path.join(d, "cap"))
+        >>> cap = example_capture(os.path.join(d, "cap"))
         >>> from roughtorch.io.capture import load_capture
         >>> lines, problems = summarise(load_capture(cap))
         >>> print("\\n".join(line for line in lines if line.startswith(("setup", "auto picks"))))
@@ -114,9 +114,9 @@ def run(args: argparse.Namespace) -> int:
 
     Examples:
         >>> import os, tempfile
-        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
+        >>> from roughtorch.sim import example_capture
         >>> d = tempfile.mkdtemp()
-        >>> cap = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), os.path.join(d, "cap"))
+        >>> cap = example_capture(os.path.join(d, "cap"))
         >>> from roughtorch.cli import build_parser
         >>> run(build_parser().parse_args(["info", str(cap.parent)]))
         capture:      .../cap/capture.json

@@ -89,9 +89,9 @@ def read_maps(folder: str, model: str | None) -> tuple[dict[str, torch.Tensor], 
 
     Examples:
         >>> import os, tempfile
-        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
+        >>> from roughtorch.sim import example_capture
         >>> d = tempfile.mkdtemp()
-        >>> cap = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), os.path.join(d, "cap"))
+        >>> cap = example_capture(os.path.join(d, "cap"))
         >>> from roughtorch.pipeline import fit, model_maps_postprocess
         >>> _ = fit(cap.parent, os.path.join(d, "maps"), previews=False, postprocess=model_maps_postprocess("ward"))
         >>> maps, model = read_maps(os.path.join(d, "maps"), None)
@@ -184,9 +184,9 @@ def render_from_args(args) -> tuple[torch.Tensor, dict[str, torch.Tensor], str]:
 
     Examples:
         >>> import os, tempfile
-        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
+        >>> from roughtorch.sim import example_capture
         >>> d = tempfile.mkdtemp()
-        >>> cap = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), os.path.join(d, "cap"))
+        >>> cap = example_capture(os.path.join(d, "cap"))
         >>> from roughtorch.pipeline import fit, model_maps_postprocess
         >>> _ = fit(cap.parent, os.path.join(d, "maps"), previews=False, postprocess=model_maps_postprocess("ward"))
         >>> from roughtorch.cli import build_parser
@@ -236,9 +236,9 @@ def run(args: argparse.Namespace) -> int:
 
     Examples:
         >>> import os, tempfile
-        >>> from roughtorch.sim import QuadratureRule, plane_scene, simulate_capture, write_capture
+        >>> from roughtorch.sim import example_capture
         >>> d = tempfile.mkdtemp()
-        >>> cap = write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), os.path.join(d, "cap"))
+        >>> cap = example_capture(os.path.join(d, "cap"))
         >>> from roughtorch.pipeline import fit, model_maps_postprocess
         >>> _ = fit(cap.parent, os.path.join(d, "maps"), previews=False, postprocess=model_maps_postprocess("ward"))
         >>> from roughtorch.cli import build_parser

@@ -11,6 +11,7 @@ References:
 from __future__ import annotations
 
 from .capture_writer import write_capture
+from .examples import example_capture
 from .noise import CameraNoise, apply_noise
 from .polarization import polarized_image
 from .quadrature import DEFAULT_RULE, QuadratureRule, integrate_moments, lobe_nodes
@@ -22,4 +23,5 @@ __all__ = [
     "CameraNoise", "apply_noise", "polarized_image", "DEFAULT_RULE", "QuadratureRule", "integrate_moments",
     "lobe_nodes", "Material", "PixelMoments", "disk_rule", "reflectance_moments", "Scene", "maps_scene",
     "plane_scene", "sphere_scene", "SETUPS", "SimResult", "parse_polarization", "simulate_capture", "write_capture",
+    "example_capture",
 ]
