@@ -612,6 +612,7 @@ def fit(
         >>> os.path.isfile(os.path.join(out, "report.json"))
         True
     """
+    import contextlib
     import tempfile
 
     from .io.outputs import check_output_dir, write_outputs
@@ -627,7 +628,7 @@ def fit(
     cap = load_capture(capture_dir)
     use_spill = postprocess is None and (spill is True or (spill == "auto" and cap.height * cap.width >= SPILL_PIXELS))
     with tempfile.TemporaryDirectory(prefix=".roughtorch-maps-", dir=_spill_parent(dst)) if use_spill \
-            else _no_folder() as folder:
+            else contextlib.nullcontext() as folder:
         res = fit_capture(cap, method=method, device=device, tile=tile, series=series, quiet=quiet, spill=folder,
                           compile=compile)
         if postprocess is not None:
@@ -690,13 +691,3 @@ def _spill_parent(dst: Path) -> Path | None:
     """The folder for the spilled maps: beside the output folder (same disk), else the system's default."""
     parent = dst.parent
     return parent if parent.is_dir() else None
-
-
-class _no_folder:
-    """A context manager standing in for the spill folder when maps stay in memory (yields None)."""
-
-    def __enter__(self) -> None:
-        return None
-
-    def __exit__(self, *exc) -> bool:
-        return False

@@ -70,18 +70,15 @@ or unusable first (outside the object, bad input, no signal), then what follows 
 def flag(cond: Tensor, reason: Reason) -> Tensor:
     """``reason``'s bit value where ``cond``, else 0.
 
-    ``cond`` is a float 0/1 indicator (:func:`roughtorch.statistics.step`; the per-pixel chain's form: the
-    result is a float of the same dtype, and flags of different bits combine by addition, exact in float32
-    for every sum of :class:`Reason` bits) or a bool tensor (the result is then int64, combined with ``|``).
-    Cast the combined flags to int32 once.
+    ``cond`` is a float 0/1 indicator (:func:`roughtorch.statistics.step`) or a bool tensor; the result is a
+    float (of ``cond``'s dtype, float32 for bool), and flags of different bits combine by addition, exact in
+    float32 for every sum of :class:`Reason` bits.  Cast the combined flags to int32 once.
 
     Example:
         >>> flag(torch.tensor([1.0, 0.0]), Reason.NO_SIGNAL) + flag(torch.tensor([1.0, 1.0]), Reason.BELOW_HORIZON)
         tensor([5., 4.])
     """
-    if cond.dtype == torch.bool:
-        return torch.where(cond, int(reason), 0)
-    return cond * float(int(reason))
+    return (cond.float() if cond.dtype == torch.bool else cond) * float(int(reason))
 
 
 def validity_flags(
