@@ -57,6 +57,54 @@ def main(argv: Sequence[str] | None = None) -> int:
         >>> main([])  # no command: the help on stderr
         2
     """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    early = _prefetch_early(argv)
+    try:
+        return _main(argv)
+    finally:
+        if early:
+            from ..io.prefetch import discard
+
+            discard()  # a prefetch nobody claimed (bad arguments, an error before loading)
+
+
+def _prefetch_early(argv: list[str]) -> bool:
+    """``fit CAPTURE ...``: start decoding the capture's images before the subcommands (and torch) are imported.
+
+    The capture is the first argument after ``fit`` that names a folder holding ``capture.json`` (or a
+    ``.json`` file) and is not the value of ``--out``; the loader claims the prefetch only if it loads that
+    same capture (:func:`roughtorch.io.prefetch.claim`), so a wrong guess costs idle decoding, never a wrong
+    result.  OpenEXR's pool is sized to ``--threads`` (default: all cores) as :func:`roughtorch.pipeline.set_threads`
+    would.  Returns whether a prefetch was started.
+    """
+    import os
+
+    if argv[:1] != ["fit"] or "--help" in argv or "-h" in argv:
+        return False
+    rest = argv[1:]
+    capture = next((a for i, a in enumerate(rest) if not a.startswith("-") and not (i and rest[i - 1] == "--out")
+                    and _is_capture(a)), None)
+    if capture is None:
+        return False
+    from ..io.exr import set_exr_threads
+    from ..io.outputs import available_cores
+    from ..io.prefetch import start
+
+    threads = next((rest[i + 1] for i, a in enumerate(rest[:-1]) if a == "--threads"), None)
+    threads = next((a.split("=", 1)[1] for a in rest if a.startswith("--threads=")), threads)
+    n = int(threads) if threads is not None and threads.isdigit() and int(threads) > 0 else available_cores()
+    set_exr_threads(n)
+    return start(os.fspath(capture))
+
+
+def _is_capture(arg: str) -> bool:
+    from pathlib import Path
+
+    p = Path(arg)
+    return (p / "capture.json").is_file() or (p.suffix == ".json" and p.is_file())
+
+
+def _main(argv: list[str]) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     debug = bool(getattr(args, "debug", False))

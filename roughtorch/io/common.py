@@ -46,6 +46,7 @@ __all__ = [
     "Image",
     "MAX_PIXELS",
     "one_line",
+    "output_lock",
     "image_error",
     "check_file",
     "read_bytes",
@@ -267,6 +268,23 @@ def as_planes(data, name: str, dtype) -> np.ndarray:
 
 # ------------------------------------------------------------------------------ library diagnostics
 _FD_LOCK = threading.Lock()
+
+
+@contextmanager
+def output_lock() -> Iterator[None]:
+    """Hold off :func:`captured_output` in other threads while this one writes to stdout/stderr.
+
+    A decoder that runs in another thread (:mod:`roughtorch.io.prefetch`) captures the process's output file
+    descriptors; text written meanwhile would land in its capture.  Writers that may run beside a prefetcher
+    (the loader's progress bar) take this lock.
+
+    Example:
+        >>> with output_lock():
+        ...     print("progress")
+        progress
+    """
+    with _FD_LOCK:
+        yield
 
 
 @contextmanager

@@ -279,18 +279,21 @@ def write_outputs(
         def encode(stem: str) -> None:  # each map is fetched when its file is encoded (maps may be on disk)
             write_exr(tmp / f"{stem}.exr", np.asarray(maps[stem], dtype=np.float32), channels[stem])
 
-        n = threads or available_cores()
-        if n > 1 and len(channels) > 1:
-            with ThreadPoolExecutor(min(n, len(channels)), thread_name_prefix="roughtorch-exr") as pool:
-                for f in [pool.submit(encode, stem) for stem in channels]:
-                    f.result()
-        else:
-            for stem in channels:
-                encode(stem)
-        if with_previews:
+        def preview_files() -> None:  # zlib level 1: previews are for people; 4x less CPU than level 6
             (tmp / "previews").mkdir()
             for stem, img in previews(_Only(maps, tuple(channels)), right_up).items():
-                write_png(tmp / "previews" / f"{stem}.png", img, bit_depth=8)
+                write_png(tmp / "previews" / f"{stem}.png", img, bit_depth=8, level=1)
+
+        # the previews (numpy and zlib, both release the GIL) are built while the EXR files are encoded
+        jobs = [lambda s=stem: encode(s) for stem in channels] + ([preview_files] if with_previews else [])
+        n = threads or available_cores()
+        if n > 1 and len(jobs) > 1:
+            with ThreadPoolExecutor(min(n, len(jobs)), thread_name_prefix="roughtorch-write") as pool:
+                for f in [pool.submit(job) for job in jobs[::-1]]:  # the previews first: they read every map
+                    f.result()
+        else:
+            for job in jobs:
+                job()
         if isinstance(report, dict):
             report["temporary_folders"] = state.report()
         full = {**dict(report), "temporary_folders": state.report()}

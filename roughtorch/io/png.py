@@ -210,7 +210,7 @@ def read_png(path: str | os.PathLike, *, channels: Sequence[str] | None = None,
     return integer_image(p, planes, names, bits, channels, field, warns)
 
 
-def _png_bytes(planes: np.ndarray, bits: int) -> bytes:
+def _png_bytes(planes: np.ndarray, bits: int, level: int = 6) -> bytes:
     c, h, w = planes.shape
     ctype = {1: 0, 2: 4, 3: 2, 4: 6}[c]
     px = np.moveaxis(planes, 0, -1)
@@ -222,14 +222,16 @@ def _png_bytes(planes: np.ndarray, bits: int) -> bytes:
         return struct.pack(">I", len(d)) + t + d + struct.pack(">I", zlib.crc32(t + d) & 0xFFFFFFFF)
 
     return (_PNG_SIG + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, bits, ctype, 0, 0, 0))
-            + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
+            + chunk(b"IDAT", zlib.compress(raw, level)) + chunk(b"IEND", b""))
 
 
-def write_png(path: str | os.PathLike, data: np.ndarray, *, bit_depth: int = 16) -> None:
+def write_png(path: str | os.PathLike, data: np.ndarray, *, bit_depth: int = 16, level: int = 6) -> None:
     """Write uint16 (``bit_depth=16``) or uint8 (``bit_depth=8``) ``(H, W)`` or ``(C, H, W)`` data as PNG.
 
     C = 1 grey, 2 grey+alpha, 3 RGB, 4 RGBA; exact (lossless zlib, filter None).  Note the layout is
-    channel-first, like :class:`Image`.
+    channel-first, like :class:`Image`.  ``level`` is zlib's compression level (0-9; the files are
+    lossless at every level: 1 is about 4x faster than 6 on a fit's previews, for files within a few
+    percent of the size).
 
     Examples:
         >>> import tempfile
@@ -240,8 +242,10 @@ def write_png(path: str | os.PathLike, data: np.ndarray, *, bit_depth: int = 16)
     """
     if bit_depth not in (8, 16):
         raise ShapeError(f"write_png: bit_depth must be 8 or 16, got {bit_depth}")
+    if not isinstance(level, int) or isinstance(level, bool) or not 0 <= level <= 9:
+        raise ShapeError(f"write_png: level must be an integer from 0 to 9, got {level!r}")
     planes = as_planes(data, "write_png data", np.uint16 if bit_depth == 16 else np.uint8)
-    atomic_write(path, _png_bytes(planes, bit_depth))
+    atomic_write(path, _png_bytes(planes, bit_depth, level))
 
 
 def write_png16(path: str | os.PathLike, data: np.ndarray) -> None:

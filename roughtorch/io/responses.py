@@ -42,10 +42,11 @@ from ..errors import CaptureError
 from ..patterns import PatternSet
 from ..separation import PolarizerSeriesFit, separate_max_min
 from .capture import Capture, Condition, ImageEntry
-from .common import Image
+from .common import Image, output_lock
 from .images import read_image
 from .mask import read_mask
 from .memory import zeros
+from .prefetch import ImagePrefetcher, capture_plan, claim
 
 __all__ = ["Responses", "load_responses", "SERIES_METHODS"]
 
@@ -96,17 +97,22 @@ class Responses:
 class _Reader:
     """Reads images of one capture with the size/channel checks and per-image invalid masks."""
 
-    def __init__(self, capture: Capture, progress: Callable[[int], None] | None) -> None:
+    def __init__(self, capture: Capture, progress: Callable[[int], None] | None,
+                 prefetch: ImagePrefetcher | None = None) -> None:
         self.capture = capture
         self.channels: tuple[str, ...] | None = None
         self.progress = progress
+        self.prefetch = prefetch
         self.warnings: list[str] = []
         self._darks: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self.counts = {"non-finite (NaN/Inf) input": 0, "negative input": 0,
                        "outside the EXR data window": 0, "saturated in every exposure": 0}
 
-    def read(self, path: Path, fld: str, *, channels=None) -> Image:
-        im = read_image(path, channels=channels, field=fld)
+    def read(self, path: Path, fld: str, *, channels=None, prefetched: bool = False) -> Image:
+        if prefetched and self.prefetch is not None:
+            im = self.prefetch.get(path, fld)
+        else:
+            im = read_image(path, channels=channels, field=fld)
         c = self.capture
         if (im.height, im.width) != (c.height, c.width):
             raise CaptureError(
@@ -130,7 +136,7 @@ class _Reader:
         return nonfinite | outside | neg
 
     def image(self, e: ImageEntry) -> Image:
-        im = self.read(e.file, f"{e.field}.file")
+        im = self.read(e.file, f"{e.field}.file", prefetched=True)
         if self.channels is None:
             self.channels = im.channels
         elif im.channels != self.channels:
@@ -138,7 +144,8 @@ class _Reader:
                 f"image has channels {','.join(im.channels)}, expected {','.join(self.channels)} like the capture's "
                 "first image (every image of a capture needs the same channels)", file=str(e.file), field=f"{e.field}.file")
         if self.progress is not None:
-            self.progress(1)
+            with output_lock():  # not into a background decode's captured output (roughtorch.io.prefetch)
+                self.progress(1)
         return im
 
     def dark(self, pol) -> tuple[np.ndarray, np.ndarray] | None:
@@ -352,13 +359,16 @@ def _olat_responses(capture: Capture, patterns: PatternSet, reader: _Reader, tal
 
 
 def load_responses(capture: Capture, *, series: str = "lstsq",
-                   progress: Callable[[int], None] | None = None) -> Responses:
+                   progress: Callable[[int], None] | None = None, prefetch: bool = True) -> Responses:
     """Decode every image of ``capture`` and build the responses (module docstring).
 
     Args:
         capture: a validated :class:`~roughtorch.io.capture.Capture`.
         series: polarizer-series separation, ``"lstsq"`` (sinusoid fit) or ``"max_min"`` (paper).
         progress: called with 1 after each decoded image.
+        prefetch: decode the next images in a background thread while this one is merged and separated
+            (:mod:`roughtorch.io.prefetch`; the one :func:`roughtorch.io.prefetch.start` began for this
+            capture, if any); False decodes each image when it is needed.  Same responses either way.
 
     Raises:
         CaptureError / ImageReadError: unreadable, truncated, corrupt or wrongly sized images, empty mask,
@@ -381,8 +391,20 @@ def load_responses(capture: Capture, *, series: str = "lstsq",
         ((1, 1, 2, 3), ('Y',), 0.3, 0.4)
     """
     _check_series(series)
+    pre = claim(capture) if prefetch else None
+    if prefetch and pre is None:
+        pre = ImagePrefetcher(capture_plan(capture))
+    try:
+        return _load(capture, series, progress, pre)
+    finally:
+        if pre is not None:
+            pre.close()
+
+
+def _load(capture: Capture, series: str, progress: Callable[[int], None] | None,
+          prefetch: ImagePrefetcher | None) -> Responses:
     H, W = capture.height, capture.width
-    reader = _Reader(capture, progress)
+    reader = _Reader(capture, progress, prefetch)
     mask = read_mask(capture)
     has_series = any(c.mode == "series" for c in capture.conditions)
     residual = np.zeros((H, W), np.float32) if has_series and series == "lstsq" else None

@@ -171,7 +171,7 @@ def test_raw_builds_on_rawfile_and_dispatcher_imports_codecs_at_top():
     assert {"common", *FORMATS} <= _io_deps("images", top_only=True)
     # nothing in io imports the dispatcher but the capture-level modules that read images
     users = {m.removeprefix(IO + ".") for m, deps in GRAPH.items() if f"{IO}.images" in deps and m.startswith(IO)}
-    assert users == {"mask", "responses"}
+    assert users == {"mask", "prefetch", "responses"}
 
 
 def _private(name: str) -> bool:
