@@ -33,6 +33,7 @@ from ._checks import resolve_device, validate_choice
 from .errors import CaptureError, PatternSetError, RoughtorchError
 from .estimator import MAP_CHANNELS, REASON_TEXT, Estimator, Reason
 from .io.capture import LIMITED_SETUPS, Capture, load_capture
+from .io.memory import recycling
 from .io.outputs import available_cores
 from .io.responses import Responses, load_responses
 from .io.spill import InMemoryMaps, SpilledMaps
@@ -407,16 +408,18 @@ def fit_capture(
         raise CaptureError(f"the albedo reference patch needs a diffuse albedo, which this capture does not "
                            f"determine: {diffuse_support(estimator, True)}", file=str(cap.path), field="reference")
     t1 = time.perf_counter()
-    with _progress(quiet, len(cap.images) + (1 if cap.mask else 0), "loading") as bar:
-        resp = load_responses(cap, series=series, progress=bar.update)
-    t2 = time.perf_counter()
-    no_diffuse = diffuse_support(estimator, resp.diffuse is not None)
-    correcting = getattr(estimator, "correction", None) is not None
-    keep = _KEEP if spill is None else tuple(MAP_CHANNELS)  # spilled: no postprocess reads lobe_axis
-    runner = TiledFit(estimator, cap.camera, tile=tile, keep=keep + (("coverage_correction",) if correcting else ()))
-    with _progress(quiet, len(runner.tiles(cap.height, cap.width)), "fitting") as bar:
-        maps = runner(resp, progress=bar.update,
-                      store=None if spill is None else SpilledMaps(spill, cap.height, cap.width))
+    with recycling():  # the decoded images' buffers serve the next decodes, then the maps (io.memory)
+        with _progress(quiet, len(cap.images) + (1 if cap.mask else 0), "loading") as bar:
+            resp = load_responses(cap, series=series, progress=bar.update)
+        t2 = time.perf_counter()
+        no_diffuse = diffuse_support(estimator, resp.diffuse is not None)
+        correcting = getattr(estimator, "correction", None) is not None
+        keep = _KEEP if spill is None else tuple(MAP_CHANNELS)  # spilled: no postprocess reads lobe_axis
+        runner = TiledFit(estimator, cap.camera, tile=tile,
+                          keep=keep + (("coverage_correction",) if correcting else ()))
+        with _progress(quiet, len(runner.tiles(cap.height, cap.width)), "fitting") as bar:
+            maps = runner(resp, progress=bar.update,
+                          store=None if spill is None else SpilledMaps(spill, cap.height, cap.width))
     t3 = time.perf_counter()
     unc_names, unc_report = _add_uncertainty(cap, resp, estimator, maps, tile, dev, series)
     t4 = time.perf_counter()

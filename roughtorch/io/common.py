@@ -18,7 +18,8 @@ Contents:
 * :func:`captured_output` and :func:`library_reason`: OpenEXR and LibRaw print their diagnostics to the
   process's stdout/stderr instead of raising; the readers capture those lines (they would break the command
   line's one-line error contract) and put the library's reason into the error;
-* :func:`zeros`, re-exported from :mod:`roughtorch.io.memory` (large arrays on huge pages);
+* :func:`zeros` and :func:`empty`, re-exported from :mod:`roughtorch.io.memory` (large arrays on huge pages,
+  recycled inside :func:`~roughtorch.io.memory.recycling`);
 * :func:`atomic_write` / :func:`atomic_file`, re-exported from :mod:`roughtorch.io.atomic`, the one writer
   every file roughtorch writes goes through.
 
@@ -40,7 +41,7 @@ import numpy as np
 
 from ..errors import ImageReadError, ShapeError
 from .atomic import atomic_file, atomic_write
-from .memory import zeros
+from .memory import empty, zeros
 
 __all__ = [
     "Image",
@@ -57,6 +58,7 @@ __all__ = [
     "library_reason",
     "atomic_file",
     "zeros",
+    "empty",
     "atomic_write",
 ]
 

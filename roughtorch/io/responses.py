@@ -45,7 +45,7 @@ from .capture import Capture, Condition, ImageEntry
 from .common import Image, output_lock
 from .images import read_image
 from .mask import read_mask
-from .memory import zeros
+from .memory import release, zeros
 from .prefetch import ImagePrefetcher, capture_plan, claim
 
 __all__ = ["Responses", "load_responses", "SERIES_METHODS"]
@@ -218,6 +218,7 @@ class _Reader:
                 den += w
                 all_sat &= sat | bad
                 any_ok |= ok
+                release(x)  # its buffer serves the next decode (io.memory.recycling)
             del im, x
         sat_only = all_sat & ~any_ok
         self.counts["saturated in every exposure"] += int(sat_only.sum())
@@ -322,6 +323,8 @@ def _pattern_responses(capture: Capture, patterns: PatternSet, reader: _Reader, 
             angle = zeros(specular.shape, np.float32) if has_series else None
         _separate(cond, merged, series, residual, specular[p], None if diffuse is None else diffuse[p],
                   None if angle is None else angle[p])
+        for x in merged:  # their buffers serve the next decodes (io.memory.recycling)
+            release(x)
         del merged
     return specular, diffuse, angle
 
@@ -342,6 +345,7 @@ def _olat_responses(capture: Capture, patterns: PatternSet, reader: _Reader, tal
             a = acc[g.key]
             for q in range(P):  # a += drive[:, i] x, one pattern at a time (no (P, C, H, W) temporary)
                 a[q] += drive[q, cond.light] * x
+            release(x)
             del x
     cond0 = capture.conditions[0]  # every LED has the same polarizations (manifest check)
     keys = [g.key for g in cond0.groups]
