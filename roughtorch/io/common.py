@@ -18,7 +18,7 @@ Contents:
 * :func:`captured_output` and :func:`library_reason`: OpenEXR and LibRaw print their diagnostics to the
   process's stdout/stderr instead of raising; the readers capture those lines (they would break the command
   line's one-line error contract) and put the library's reason into the error;
-* :func:`zeros` and :func:`empty`, re-exported from :mod:`roughtorch.io.memory` (large arrays on huge pages,
+* :func:`zeros` and :func:`empty`, re-exported from :mod:`roughtorch.io.memory` (large arrays on their own mappings,
   recycled inside :func:`~roughtorch.io.memory.recycling`);
 * :func:`atomic_write` / :func:`atomic_file`, re-exported from :mod:`roughtorch.io.atomic`, the one writer
   every file roughtorch writes goes through.

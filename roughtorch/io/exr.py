@@ -144,7 +144,7 @@ def _on_display_window(arrays: list[np.ndarray], data_win, display_win, name: st
     wx0, wy0, wx1, wy1 = display_win
     hh, ww = wy1 - wy0 + 1, wx1 - wx0 + 1
     if data_win == display_win:  # the common case: one converting copy per channel
-        data = empty((len(arrays), hh, ww), np.float32)  # huge pages, recycled in a fit (io.memory)
+        data = empty((len(arrays), hh, ww), np.float32)  # recycled in a fit (io.memory)
         for i, a in enumerate(arrays):
             data[i] = a
         return data, np.ones((hh, ww), dtype=bool)

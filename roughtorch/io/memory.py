@@ -1,23 +1,20 @@
-"""Large zeroed numpy arrays backed by transparent huge pages, so that filling them costs no page faults.
+"""Large numpy arrays on anonymous mappings, recycled within a fit.
 
-A fit writes each of its big buffers (the decoded images' planes, the ``(P, C, H, W)`` responses, the maps)
-once, right after allocating it.  Fresh memory is mapped page by page on that first write: one fault per
-4 KiB page.  On the project's virtual machines a fault costs about 10 us, so filling the responses of a
-2064x2064 RGB capture (0.9 GiB) spends over a second in the kernel (``scripts/bench_fit.py``; measured
-1.14 s of system time for 0.46 GiB).  Where the kernel offers transparent huge pages on request
-(``/sys/kernel/mm/transparent_hugepage/enabled`` is ``madvise`` or ``always``), :func:`zeros` maps the array
-with ``MADV_HUGEPAGE``: one fault per 2 MiB, and the same fill took 0.06 s of system time.  Elsewhere (other
-systems, small arrays, huge pages off) it is ``numpy.zeros``.
+A fit decodes one image after another into same-sized buffers and then allocates maps of the same size.
+Fresh memory costs its page faults on first touch; inside :func:`recycling`, a buffer handed back with
+:func:`release` is kept and given to the next :func:`zeros` / :func:`empty` of the same size, so its pages
+are touched once per fit instead of once per image.  Outside :func:`recycling`, :func:`release` does
+nothing, and an array's memory is returned to the system when its last view is freed, as with numpy.
 
-The arrays are ordinary writable numpy arrays; their memory is returned to the system when the last view
-of them is freed.  Importable without torch.
+Arrays of at least :data:`MAPPED_MIN_BYTES` are anonymous mappings (``mmap``), so each one owns its pages
+and can be recycled whole; smaller ones, and systems without anonymous mappings, use numpy.
 
-**Recycling.**  Fresh memory costs its page faults whatever the page size (on the project's machines about
-1.2 s per GiB first touched, which is more than decoding a GiB of EXR pixels).  A fit decodes one image after
-another into same-sized buffers and then allocates maps of the same size: inside :func:`recycling`, a
-buffer handed back with :func:`release` is kept and given to the next :func:`zeros` / :func:`empty` of the
-same size, so its pages are touched once per fit instead of once per image.  Outside :func:`recycling`,
-:func:`release` does nothing and the memory goes back to the system as usual.
+Why not transparent huge pages (``MADV_HUGEPAGE``, one fault per 2 MiB): on the project's machines, with
+the page cache full of the capture's files, the kernel compacts memory to find each huge page (THP
+``defrag=madvise``).  Loading a 2064x2064 RGB capture (18 EXR images) spent 4.9 s in the kernel with huge
+pages and 0.9 s without, and took 5.0 s against 2.9-4.3 s of wall time (same run, 2 cores).
+
+Importable without torch.
 
 Example:
     >>> a = zeros((2, 3), np.float32)
@@ -30,36 +27,17 @@ import mmap
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
-from functools import lru_cache
-from pathlib import Path
 
 import numpy as np
 
-__all__ = ["HUGE_PAGE_MIN_BYTES", "huge_pages_available", "zeros", "empty", "release", "recycling"]
+__all__ = ["MAPPED_MIN_BYTES", "zeros", "empty", "release", "recycling"]
 
-HUGE_PAGE_MIN_BYTES = 8 << 20
-"""Arrays at least this large (8 MiB: four huge pages) are mapped with huge pages; smaller ones use numpy."""
-
-
-@lru_cache(maxsize=1)
-def huge_pages_available() -> bool:
-    """Whether anonymous mappings may ask for transparent huge pages (Linux, THP ``madvise`` or ``always``).
-
-    Example:
-        >>> isinstance(huge_pages_available(), bool)
-        True
-    """
-    if not hasattr(mmap, "MADV_HUGEPAGE"):
-        return False
-    try:
-        mode = Path("/sys/kernel/mm/transparent_hugepage/enabled").read_text()
-    except OSError:
-        return False
-    return "[madvise]" in mode or "[always]" in mode
+MAPPED_MIN_BYTES = 8 << 20
+"""Arrays at least this large (8 MiB) are anonymous mappings that :func:`release` can recycle."""
 
 
 def zeros(shape, dtype=np.float32) -> np.ndarray:
-    """A zeroed C-order array, on huge pages when it is large and the system allows (module docstring).
+    """A zeroed C-order array; a large one on its own mapping, recycled inside :func:`recycling`.
 
     Example:
         >>> a = zeros((4, 1024, 1024))  # 16 MiB
@@ -90,11 +68,11 @@ def empty(shape, dtype=np.float32) -> np.ndarray:
 
 def _allocate(shape, dtype) -> tuple[np.ndarray | None, bool]:
     """``(array, fresh)`` on an anonymous mapping (recycled when one of the size is pooled), or
-    ``(None, True)`` where numpy should allocate (small arrays, no huge pages, no mapping)."""
+    ``(None, True)`` where numpy should allocate (small arrays, no anonymous mappings)."""
     dtype = np.dtype(dtype)
     shape = tuple(int(s) for s in (shape if isinstance(shape, (tuple, list)) else (shape,)))
     nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
-    if nbytes < HUGE_PAGE_MIN_BYTES or not huge_pages_available():
+    if nbytes < MAPPED_MIN_BYTES or not hasattr(mmap, "MAP_ANONYMOUS"):
         return None, True
     buf = _POOL.take(nbytes)
     fresh = buf is None
@@ -103,10 +81,6 @@ def _allocate(shape, dtype) -> tuple[np.ndarray | None, bool]:
             buf = mmap.mmap(-1, nbytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
         except (OSError, ValueError):  # no such mapping here (limits, seccomp): plain numpy
             return None, True
-        try:
-            buf.madvise(mmap.MADV_HUGEPAGE)
-        except (OSError, ValueError):  # refused: the mapping works on small pages
-            pass
     return np.frombuffer(buf, dtype=dtype).reshape(shape), fresh
 
 

@@ -300,7 +300,7 @@ class _Tally:
 
 def _zeros(P: int, C: int, H: int, W: int, with_diffuse: bool) -> tuple[np.ndarray, np.ndarray | None]:
     """Zeroed float32 ``(P, C, H, W)`` specular (and diffuse) responses."""
-    s = zeros((P, C, H, W), np.float32)  # huge pages: filling them costs no per-page faults (io.memory)
+    s = zeros((P, C, H, W), np.float32)
     d = zeros((P, C, H, W), np.float32) if with_diffuse else None
     return s, d
 

@@ -62,7 +62,7 @@ class InMemoryMaps(MutableMapping):
 
     def allocate(self, key: str, channels: int, dtype) -> None:
         """A zero ``(channels, H, W)`` map."""
-        self._arrays[key] = zeros((channels, self.height, self.width), dtype)  # huge pages (io.memory)
+        self._arrays[key] = zeros((channels, self.height, self.width), dtype)  # recycled buffers (io.memory)
 
     def band(self, r0: int, r1: int) -> dict[str, np.ndarray]:
         """Writable ``(C, r1 - r0, W)`` views of rows ``r0:r1`` of every allocated map."""

@@ -16,7 +16,14 @@ from hypothesis import strategies as st
 from PIL import Image as PILImage
 
 from roughtorch.errors import ImageReadError, ShapeError
-from roughtorch.io import Image, read_image, write_exr, write_png, write_png16, write_tiff16
+from roughtorch.io import (
+    Image,
+    read_image,
+    write_exr,
+    write_png,
+    write_png16,
+    write_tiff16,
+)
 
 EXR_FILES = ["AllHalfValues.exr", "BrightRingsNanInf.exr", "ColorCodedLevels.exr", "Garden.exr",
              "GrayRampsHorizontal.exr", "t08.exr"]

@@ -1,11 +1,11 @@
-"""roughtorch.io.memory: large zeroed arrays on transparent huge pages."""
+"""roughtorch.io.memory: large arrays on anonymous mappings, recycled within a fit."""
 from __future__ import annotations
 
 import mmap
 
 import numpy as np
 
-from roughtorch.io.memory import HUGE_PAGE_MIN_BYTES, huge_pages_available, zeros
+from roughtorch.io.memory import MAPPED_MIN_BYTES, zeros
 
 
 def _backing(a: np.ndarray):
@@ -20,14 +20,14 @@ def test_small_arrays_are_plain_numpy():
     assert not isinstance(_backing(a), mmap.mmap)
 
 
-def test_large_arrays_are_zeroed_writable_and_mapped_with_huge_pages_where_offered():
-    n = HUGE_PAGE_MIN_BYTES // 4 + 123  # just over the threshold, not a multiple of the page size
+def test_large_arrays_are_zeroed_writable_and_mapped():
+    n = MAPPED_MIN_BYTES // 4 + 123  # just over the threshold, not a multiple of the page size
     a = zeros((n,), np.float32)
     assert a.shape == (n,) and a.dtype == np.float32 and a.flags.writeable and a.flags.c_contiguous
     assert not a.any()
     a[:] = 2.5
     assert float(a.sum(dtype=np.float64)) == 2.5 * n
-    assert isinstance(_backing(a), mmap.mmap) == huge_pages_available()
+    assert isinstance(_backing(a), mmap.mmap)
     b = zeros((2, 3, 1024, 1024), np.float32)  # multi-dimensional shapes, reshaped views
     b[1, 2, -1, -1] = 1.0
     assert b.shape == (2, 3, 1024, 1024) and float(b.sum()) == 1.0
@@ -41,10 +41,8 @@ from roughtorch.io.memory import empty, recycling, release  # noqa: E402
 
 
 @pytest.fixture
-def mapped(monkeypatch):
-    """Large arrays on anonymous mappings on every Linux machine (the pool does not depend on huge pages)."""
-    monkeypatch.setattr(memory, "huge_pages_available", lambda: True)
-    return HUGE_PAGE_MIN_BYTES // 4  # float32 elements of the smallest mapped array
+def mapped():
+    return MAPPED_MIN_BYTES // 4  # float32 elements of the smallest mapped array
 
 
 def test_released_buffers_serve_the_next_allocation_of_their_size_zeroed(mapped):
@@ -81,11 +79,11 @@ def test_release_outside_recycling_or_of_a_partial_view_keeps_nothing(mapped):
 
 
 def test_the_pool_holds_at_most_its_cap(mapped):
-    with recycling(cap_bytes=HUGE_PAGE_MIN_BYTES):
+    with recycling(cap_bytes=MAPPED_MIN_BYTES):
         bufs = [zeros((mapped,), np.float32) for _ in range(3)]
         for b in bufs:
             release(b)
-        assert memory._POOL.held == HUGE_PAGE_MIN_BYTES  # one buffer kept, two returned to the system
+        assert memory._POOL.held == MAPPED_MIN_BYTES  # one buffer kept, two returned to the system
 
 
 def test_a_fit_that_recycles_its_image_buffers_writes_the_same_responses(mapped, tmp_path, monkeypatch):
@@ -96,7 +94,7 @@ def test_a_fit_that_recycles_its_image_buffers_writes_the_same_responses(mapped,
 
     # the example capture's images replaced by larger noisy ones, mapped at this test's threshold:
     # 18 images of (3, 512, 64) float32 = 384 KiB each
-    monkeypatch.setattr(memory, "HUGE_PAGE_MIN_BYTES", 1 << 16)
+    monkeypatch.setattr(memory, "MAPPED_MIN_BYTES", 1 << 16)
     cap = load_capture(example_capture(tmp_path / "cap"))
     rng = np.random.default_rng(0)
     for e in cap.images:
