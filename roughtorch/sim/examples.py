@@ -1,4 +1,5 @@
-"""A tiny simulated capture for the package's examples: one line instead of a simulate-and-write recipe.
+"""Tiny example data for the package's examples: a simulated capture and a one-pixel set of maps, one line
+each instead of a recipe written out in every docstring.
 
 References:
     Ghosh et al. (2009), §3: the 9 SH conditions; Ward (1992): the plane's material.
@@ -9,12 +10,14 @@ import os
 import tempfile
 from pathlib import Path
 
+import torch
+
 from .capture_writer import write_capture
 from .quadrature import QuadratureRule
 from .scenes import plane_scene
 from .simulator import simulate_capture
 
-__all__ = ["example_capture"]
+__all__ = ["example_capture", "example_maps"]
 
 
 def example_capture(folder: str | os.PathLike | None = None) -> Path:
@@ -31,3 +34,23 @@ def example_capture(folder: str | os.PathLike | None = None) -> Path:
     """
     out = tempfile.mkdtemp() if folder is None else folder
     return write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), out)
+
+
+def example_maps(specular_albedo: float = 0.0, alpha: float = 0.2) -> dict[str, torch.Tensor]:
+    """One pixel of renderer input maps, float64 ``(1, C, 1, 1)``: a surface facing the camera (every normal
+    ``+z``, tangent ``+x``), grey diffuse albedo 0.5, isotropic Ward lobe ``brdf_ward = (alpha, alpha)`` of
+    specular albedo ``specular_albedo`` (the renderer's fallback scale: no scale channel in ``brdf_ward``).
+
+    Example:
+        >>> maps = example_maps(specular_albedo=1.0)
+        >>> sorted(maps)
+        ['brdf_ward', 'diffuse_albedo', 'diffuse_normal', 'specular_albedo', 'specular_normal', 'tangent']
+        >>> maps["diffuse_albedo"].flatten().tolist(), maps["specular_normal"].flatten().tolist()
+        ([0.5, 0.5, 0.5], [0.0, 0.0, 1.0])
+    """
+    f64 = torch.float64
+    n = torch.tensor([0.0, 0.0, 1.0], dtype=f64).reshape(1, 3, 1, 1)
+    return {"diffuse_albedo": torch.full((1, 3, 1, 1), 0.5, dtype=f64), "diffuse_normal": n.clone(),
+            "specular_normal": n.clone(), "specular_albedo": torch.full((1, 1, 1, 1), float(specular_albedo), dtype=f64),
+            "tangent": torch.tensor([1.0, 0.0, 0.0], dtype=f64).reshape(1, 3, 1, 1),
+            "brdf_ward": torch.full((1, 2, 1, 1), float(alpha), dtype=f64)}
