@@ -7,7 +7,7 @@ import time
 
 from .._checks import validate_choice
 from ..errors import RoughtorchError
-from ..io.capture import SETUPS
+from ..io.capture_types import SETUPS
 from ..patterns import NAMED_SET_ALIASES, NAMED_SETS
 from ..sim.capture_writer import IMAGE_FORMATS
 from ._args import parse_floats

@@ -29,7 +29,13 @@ References:
 from __future__ import annotations
 
 from .conditions import pattern_sh_coefficients, render_conditions
-from .environment import RH_BAND_FACTORS, equirect_directions, render_equirect, render_sh, sh_irradiance
+from .environment import (
+    RH_BAND_FACTORS,
+    equirect_directions,
+    render_equirect,
+    render_sh,
+    sh_irradiance,
+)
 from .inputs import model_params_from_maps, render_inputs, specular_scale_from_maps
 from .lights import Lights, directional_lights, point_lights, render_lights
 from .renderer import Renderer

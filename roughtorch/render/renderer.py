@@ -1,6 +1,7 @@
 """The renderer as one ``nn.Module``: lights, an SH environment or an equirectangular map."""
 from __future__ import annotations
 
+import torch
 from torch import nn
 
 from ..errors import RoughtorchError

@@ -1,5 +1,5 @@
-"""Tiny example data for the package's examples: a simulated capture and a one-pixel set of maps, one line
-each instead of a recipe written out in every docstring.
+"""Tiny example data for the package's examples: a simulated capture, a capture manifest and a one-pixel set
+of maps, one line each instead of a recipe written out in every docstring.
 
 References:
     Ghosh et al. (2009), §3: the 9 SH conditions; Ward (1992): the plane's material.
@@ -17,7 +17,7 @@ from .quadrature import QuadratureRule
 from .scenes import plane_scene
 from .simulator import simulate_capture
 
-__all__ = ["example_capture", "example_maps"]
+__all__ = ["example_capture", "example_maps", "example_manifest"]
 
 
 def example_capture(folder: str | os.PathLike | None = None) -> Path:
@@ -54,3 +54,22 @@ def example_maps(specular_albedo: float = 0.0, alpha: float = 0.2) -> dict[str, 
             "specular_normal": n.clone(), "specular_albedo": torch.full((1, 1, 1, 1), float(specular_albedo), dtype=f64),
             "tangent": torch.tensor([1.0, 0.0, 0.0], dtype=f64).reshape(1, 3, 1, 1),
             "brdf_ward": torch.full((1, 2, 1, 1), float(alpha), dtype=f64)}
+
+
+def example_manifest() -> dict:
+    """A parsed ``capture.json`` (format v1, no files behind it) of a 4x2 orthographic LED-sphere capture with
+    two conditions: ``const`` as a cross/parallel pair (the parallel image at exposure 0.5) and ``z`` as a
+    series of three polarizer angles (0, 60, 120 degrees).
+
+    Example:
+        >>> m = example_manifest()
+        >>> m["setup"], [(e["pattern"], e["polarization"]) for e in m["images"]][:3]
+        ('led_sphere', [('const', 'cross'), ('const', 'parallel'), ('z', 0)])
+    """
+    return {"format": "roughtorch.capture/1", "setup": "led_sphere",
+            "camera": {"model": "orthographic", "width": 4, "height": 2, "view": [0, 0, 1], "up": [0, 1, 0]},
+            "images": [{"file": "c.exr", "pattern": "const", "polarization": "cross"},
+                       {"file": "p.exr", "pattern": "const", "polarization": "parallel", "exposure": 0.5},
+                       {"file": "z0.exr", "pattern": "z", "polarization": 0},
+                       {"file": "z60.exr", "pattern": "z", "polarization": 60},
+                       {"file": "z120.exr", "pattern": "z", "polarization": 120}]}

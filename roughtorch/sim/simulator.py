@@ -32,7 +32,7 @@ import torch
 
 from .._checks import validate_choice
 from ..errors import RoughtorchError
-from ..io.capture import POLARIZATIONS, SETUPS
+from ..io.capture_types import POLARIZATIONS, SETUPS
 from ..moments import responses_from_moments
 from ..patterns import ConeEmitter, ContinuousEmitter, Emitter, LEDEmitter, PatternSet, SH_9
 from .noise import CameraNoise, apply_noise
