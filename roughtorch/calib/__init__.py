@@ -6,7 +6,8 @@ detection), :mod:`.highlights` (LED directions from highlights on the ball, para
 spherical-Voronoi weights, white-reference intensities, ``lights.csv``, the whole LED calibration),
 :mod:`.angles` (angles between directions, LED spacing), :mod:`.structured_light` (Gray code + phase shift
 decoding, direction maps, emitter images), :mod:`.stage` (pattern tables, quadrature error),
-:mod:`.colmap` and :mod:`.opencv_storage` (camera files of other tools), :mod:`.albedo` (albedo scale from a
+:mod:`.poses` (camera poses: rotation vectors, stage frame), :mod:`.colmap`, :mod:`.opencv_calibration` and
+:mod:`.opencv_storage` (camera files of other tools), :mod:`.albedo` (albedo scale from a
 reference), :mod:`.synthetic` (exact synthetic calibration photos for tests).
 
 References:
@@ -27,7 +28,9 @@ _NAMES = {
     "camera_axis": "camera",
     "camera_from_dict": "camera",
     "pixel_grid": "camera",
-    "read_opencv_calibration": "camera",
+    "read_opencv_calibration": "opencv_calibration",
+    "pose_in_stage": "poses",
+    "rotation_from_rodrigues": "poses",
     "LEDLayout": "leds",
     "geodesic_layout": "leds",
     "nearest_neighbour_angles": "leds",

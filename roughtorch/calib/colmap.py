@@ -19,7 +19,7 @@ Conventions converted into capture format v1 (schema: ``roughtorch/data/capture.
 
 * **Pose.** COLMAP stores world-to-camera ``x_cam = R(q) x_world + t`` with the Hamilton unit quaternion
   ``q = (qw, qx, qy, qz)`` and OpenCV camera axes (x right, y down, z forward) -- the spec's ``R``, ``t``
-  when the stage frame is COLMAP's world frame; :func:`roughtorch.calib.camera.pose_in_stage` applies a
+  when the stage frame is COLMAP's world frame; :func:`roughtorch.calib.poses.pose_in_stage` applies a
   ``stage_from_world`` similarity otherwise.
 * **Pixels.** COLMAP puts the *corner* of the image at (0, 0), so the centre of the top-left pixel is at
   (0.5, 0.5); the spec (OpenCV) puts that centre at (0, 0).  The principal point therefore moves by -0.5 px

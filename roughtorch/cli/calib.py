@@ -291,7 +291,9 @@ def _camera_size(args, cal: dict, src: str, p: Path, data: dict, old: dict):
 
 
 def _run_camera(args) -> int:
-    from ..calib.camera import PinholeCamera, pose_in_stage, read_opencv_calibration
+    from ..calib.camera import PinholeCamera
+    from ..calib.opencv_calibration import read_opencv_calibration
+    from ..calib.poses import pose_in_stage
 
     if args.colmap is not None:
         from ..calib.colmap import colmap_camera

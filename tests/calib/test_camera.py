@@ -20,10 +20,9 @@ from roughtorch.calib.camera import (
     camera_axis,
     camera_from_dict,
     pixel_grid,
-    pose_in_stage,
-    read_opencv_calibration,
-    rotation_from_rodrigues,
 )
+from roughtorch.calib.opencv_calibration import read_opencv_calibration
+from roughtorch.calib.poses import pose_in_stage, rotation_from_rodrigues
 from roughtorch.calib.opencv_storage import read_opencv_storage
 from roughtorch.cli import main
 from roughtorch.errors import CalibrationError, CaptureError
