@@ -58,12 +58,9 @@ def add_model_maps(
     and ``mapping_mask`` (Y: 1 where the mapping is confident); returns a JSON-able report section.
 
     Examples:
-        >>> from roughtorch.io.capture import load_capture
-        >>> from roughtorch.sim import example_capture
-        >>> path = example_capture()
-        >>> cap = load_capture(path)  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
         >>> from roughtorch.pipeline import fit_capture
-        >>> res = fit_capture(cap)
+        >>> from roughtorch.sim.examples import load_example_capture
+        >>> res = fit_capture(load_example_capture())  # a Ward plane (alpha 0.2) seen along its normal
         >>> rep = add_model_maps(res.maps, res.channels, res.capture, "ward")
         >>> [round(float(v), 2) for v in res.maps["brdf_ward"][:, 0, 0]], rep["model"]  # alpha_u, alpha_v, rho_s
         ([0.2, 0.2, 1.0, 1.0, 1.0], 'ward')
@@ -167,11 +164,9 @@ def refine_model_maps(
     ``pixels_per_second``.
 
     Examples:
-        >>> from roughtorch.io.capture import load_capture
-        >>> from roughtorch.sim import example_capture
-        >>> path = example_capture()
         >>> from roughtorch.pipeline import fit_capture
-        >>> res = fit_capture(load_capture(path))  # a Ward plane (alpha 0.2) seen along its normal
+        >>> from roughtorch.sim.examples import load_example_capture
+        >>> res = fit_capture(load_example_capture())  # a Ward plane (alpha 0.2) seen along its normal
         >>> _ = add_model_maps(res.maps, res.channels, res.capture, "ward")
         >>> rep = refine_model_maps(res, "ward", iterations=20)
         >>> rep["never_worse"], rep["pixels_refined"], rep["pixels_worse"], rep["emitter"]

@@ -68,11 +68,8 @@ def method_support(capture: Capture) -> dict[str, str | None]:
     else the reason (the :class:`PatternSetError` text).
 
     Examples:
-        >>> import tempfile
-        >>> from roughtorch.io.capture import load_capture
-        >>> from roughtorch.sim import example_capture
-        >>> path = example_capture()
-        >>> cap = load_capture(path)  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
+        >>> from roughtorch.sim.examples import load_example_capture
+        >>> cap = load_example_capture()  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
         >>> method_support(cap)  # the 9 SH patterns determine every method
         {'full': None, 'isotropic': None, 'limited': None}
     """
@@ -94,11 +91,8 @@ def choose_method(capture: Capture, requested: str = "auto") -> tuple[str, str]:
             ``auto`` allows for the setup); the message names capture.json, the patterns and what is missing.
 
     Examples:
-        >>> import tempfile
-        >>> from roughtorch.io.capture import load_capture
-        >>> from roughtorch.sim import example_capture
-        >>> path = example_capture()
-        >>> cap = load_capture(path)  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
+        >>> from roughtorch.sim.examples import load_example_capture
+        >>> cap = load_example_capture()  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
         >>> choose_method(cap)
         ('full', "setup 'continuous': the pattern set determines all second moments")
         >>> choose_method(cap, "isotropic")[1]
@@ -135,11 +129,8 @@ def build_estimator(capture: Capture, method: str) -> nn.Module:
     (limited setups) a :class:`~roughtorch.cone_fit.ConeEstimator` (cone diffuse fit, truncation correction).
 
     Examples:
-        >>> import tempfile
-        >>> from roughtorch.io.capture import load_capture
-        >>> from roughtorch.sim import example_capture
-        >>> path = example_capture()
-        >>> cap = load_capture(path)  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
+        >>> from roughtorch.sim.examples import load_example_capture
+        >>> cap = load_example_capture()  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
         >>> type(build_estimator(cap, "full")).__name__  # no coverage cone: the core estimator
         'Estimator'
     """
@@ -155,11 +146,8 @@ def diffuse_support(estimator: nn.Module, has_diffuse: bool) -> str | None:
     """None if the fit writes diffuse maps, else why not (the capture spec: never a map of zeros).
 
     Examples:
-        >>> import tempfile
-        >>> from roughtorch.io.capture import load_capture
-        >>> from roughtorch.sim import example_capture
-        >>> path = example_capture()
-        >>> cap = load_capture(path)  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
+        >>> from roughtorch.sim.examples import load_example_capture
+        >>> cap = load_example_capture()  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
         >>> est = build_estimator(cap, "full")
         >>> diffuse_support(est, has_diffuse=True), diffuse_support(est, has_diffuse=False)
         (None, 'unpolarized capture: no diffuse part is separated')
@@ -232,11 +220,8 @@ class TiledFit(nn.Module):
     are 0 and their reason is ``OUTSIDE_MASK``.
 
     Examples:
-        >>> import tempfile
-        >>> from roughtorch.io.capture import load_capture
-        >>> from roughtorch.sim import example_capture
-        >>> path = example_capture()
-        >>> cap = load_capture(path)  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
+        >>> from roughtorch.sim.examples import load_example_capture
+        >>> cap = load_example_capture()  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
         >>> from roughtorch.io.responses import load_responses
         >>> tiled = TiledFit(build_estimator(cap, "full"), cap.camera, tile=1)  # one pixel per tile
         >>> maps = tiled(load_responses(cap))
@@ -318,11 +303,8 @@ class FitResult:
     ``responses`` are the loaded responses (specular ``(P, C, H, W)``), kept for refinement.
 
     Examples:
-        >>> import tempfile
-        >>> from roughtorch.io.capture import load_capture
-        >>> from roughtorch.sim import example_capture
-        >>> path = example_capture()
-        >>> cap = load_capture(path)  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
+        >>> from roughtorch.sim.examples import load_example_capture
+        >>> cap = load_example_capture()  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
         >>> res = fit_capture(cap)
         >>> type(res).__name__, res.method, res.maps["mask"].shape, res.responses.specular.shape
         ('FitResult', 'full', (1, 2, 2), (9, 3, 2, 2))
@@ -384,12 +366,9 @@ def fit_capture(
         RoughtorchError (CaptureError, ImageReadError, PatternSetError): bad input, one line naming file and field.
 
     Examples:
-        >>> import tempfile
-        >>> from roughtorch.io.capture import load_capture
-        >>> from roughtorch.sim import example_capture
-        >>> path = example_capture()
-        >>> cap = load_capture(path)  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
-        >>> res = fit_capture(path.parent)  # the folder (or capture.json, or a Capture)
+        >>> from roughtorch.sim.examples import load_example_capture
+        >>> cap = load_example_capture()  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
+        >>> res = fit_capture(cap.root)  # the folder (or capture.json, or a Capture)
         >>> res.method, res.report["valid_fraction"], [round(float(s), 3) for s in res.maps["roughness"][:, 0, 0]]
         ('full', 1.0, [0.251, 0.251])
     """
@@ -531,11 +510,8 @@ def report_inputs(cap: Capture, channels: tuple[str, ...], series: str) -> dict:
     """The report's ``inputs`` section for ``cap``.
 
     Examples:
-        >>> import tempfile
-        >>> from roughtorch.io.capture import load_capture
-        >>> from roughtorch.sim import example_capture
-        >>> path = example_capture()
-        >>> cap = load_capture(path)  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
+        >>> from roughtorch.sim.examples import load_example_capture
+        >>> cap = load_example_capture()  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
         >>> inputs = report_inputs(cap, ("R", "G", "B"), "lstsq")
         >>> inputs["setup"], inputs["size"], inputs["images"], inputs["patterns"][:2]
         ('continuous', [2, 2], 18, ['sh:0,0', 'sh:1,-1'])
@@ -599,14 +575,11 @@ def fit(
     memory.  The written files are the same either way.
 
     Examples:
-        >>> import tempfile
-        >>> from roughtorch.io.capture import load_capture
-        >>> from roughtorch.sim import example_capture
-        >>> path = example_capture()
-        >>> cap = load_capture(path)  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
-        >>> import os
+        >>> from roughtorch.sim.examples import load_example_capture
+        >>> cap = load_example_capture()  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
+        >>> import os, tempfile
         >>> out = os.path.join(tempfile.mkdtemp(), "maps")
-        >>> res = fit(path.parent, out)
+        >>> res = fit(cap.root, out)
         >>> sorted(f for f in os.listdir(out) if f.endswith(".exr"))[:4]
         ['diffuse_albedo.exr', 'diffuse_normal.exr', 'mask.exr', 'reflection.exr']
         >>> os.path.isfile(os.path.join(out, "report.json"))

@@ -12,12 +12,13 @@ from pathlib import Path
 
 import torch
 
+from ..io.capture import Capture, load_capture
 from .capture_writer import write_capture
 from .quadrature import QuadratureRule
 from .scenes import plane_scene
 from .simulator import simulate_capture
 
-__all__ = ["example_capture", "example_maps", "example_manifest"]
+__all__ = ["example_capture", "example_manifest", "example_maps", "load_example_capture"]
 
 
 def example_capture(folder: str | os.PathLike | None = None) -> Path:
@@ -34,6 +35,18 @@ def example_capture(folder: str | os.PathLike | None = None) -> Path:
     """
     out = tempfile.mkdtemp() if folder is None else folder
     return write_capture(simulate_capture(plane_scene(2), rule=QuadratureRule(16, 32)), out)
+
+
+def load_example_capture(folder: str | os.PathLike | None = None) -> Capture:
+    """:func:`example_capture` written and read back: the validated :class:`~roughtorch.io.capture.Capture`
+    (its folder is ``capture.root``).
+
+    Example:
+        >>> cap = load_example_capture()  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
+        >>> cap.setup, (cap.width, cap.height), len(cap.conditions), cap.polarization_modes
+        ('continuous', (2, 2), 9, ['pair'])
+    """
+    return load_capture(example_capture(folder))
 
 
 def example_maps(specular_albedo: float = 0.0, alpha: float = 0.2) -> dict[str, torch.Tensor]:
