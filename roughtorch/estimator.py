@@ -51,6 +51,7 @@ from .statistics import (
     step,
 )
 from .threads import map_in_workers
+from .validity import ILL_CONDITIONED_BIT as _ILL
 from .validity import REASON_TEXT, Reason, flag, validity_flags
 
 __all__ = ["Reason", "REASON_TEXT", "Estimator", "estimate", "maps_from_moments", "MAP_CHANNELS", "METHODS",
@@ -72,7 +73,7 @@ MAP_CHANNELS: dict[str, tuple[str, ...]] = {
 """The spec's output maps and their channel names (capture format v1, 'Output of roughtorch fit')."""
 
 _DEFAULT_BLOCK = 32768
-_ILL, _INVALID = float(int(Reason.ILL_CONDITIONED)), float(int(Reason.INVALID_INPUT))  # float bit values
+_INVALID = float(int(Reason.INVALID_INPUT))  # float bit value
 
 
 def _find_isotropic_axis(null: Tensor, tol: float = 1e-8) -> Tensor | None:

@@ -36,12 +36,11 @@ from .statistics import (
     step,
     surface_tangent,
 )
+from .validity import ILL_CONDITIONED_BIT as _ILL
 from .validity import Reason, flag
 
 __all__ = ["channel_weights", "full_statistics", "isotropic_statistics", "limited_statistics", "diffuse_statistics",
            "tangent_on_diffuse_plane", "assemble_maps", "stacked_rows", "maps_from_moments"]
-
-_ILL = float(int(Reason.ILL_CONDITIONED))  # float bit value
 
 
 def channel_weights(C: int) -> list[float]:

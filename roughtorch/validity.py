@@ -13,7 +13,7 @@ from torch import Tensor
 
 from .statistics import step
 
-__all__ = ["Reason", "REASON_TEXT", "REASON_PRIORITY", "flag", "validity_flags", "primary_reason"]
+__all__ = ["Reason", "REASON_TEXT", "REASON_PRIORITY", "ILL_CONDITIONED_BIT", "flag", "validity_flags", "primary_reason"]
 
 
 class Reason(enum.IntFlag):
@@ -65,6 +65,9 @@ REASON_PRIORITY: tuple[Reason, ...] = (
 )
 """Order in which a masked pixel's reasons are reported (:func:`primary_reason`): where the data is absent
 or unusable first (outside the object, bad input, no signal), then what follows from it."""
+
+ILL_CONDITIONED_BIT = float(int(Reason.ILL_CONDITIONED))
+"""``ILL_CONDITIONED`` as a float bit value (:func:`flag`): the flag of statistics that overflowed to NaN."""
 
 
 def flag(cond: Tensor, reason: Reason) -> Tensor:
