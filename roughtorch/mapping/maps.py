@@ -66,15 +66,9 @@ def measured_covariance(
       :func:`apply_mapping`: the candidate whose corrected normal is closer to the diffuse normal).
 
     Examples:
-        >>> from roughtorch.estimator import maps_from_moments
-        >>> from roughtorch.mapping import model_reflectance
-        >>> from roughtorch.sim import QuadratureRule, integrate_moments
-        >>> z, x = torch.eye(3, dtype=torch.float64)[[2, 0]][:, None]  # normal = view = z, tangent x
-        >>> a = torch.tensor([0.2], dtype=torch.float64)  # isotropic Ward, alpha 0.2, seen along the normal
-        >>> R = lambda w, i: model_reflectance("ward", w, z, z, x, a, a)
-        >>> m0, m1, m2 = integrate_moments(R, z, z, 2 * a, QuadratureRule(24, 48))
-        >>> img, view = (lambda t: t.reshape(1, 1, 1, 1, *t.shape[1:])), z.T.reshape(1, 3, 1, 1)
-        >>> maps = maps_from_moments(img(m0), img(m1), img(m2), view, img(torch.ones_like(m0)), img(2 / 3 * z))
+        >>> from roughtorch.sim.examples import example_lobe_maps
+        >>> maps, view = example_lobe_maps()  # isotropic Ward, alpha 0.2, seen along the normal: exact moments
+        >>> z = view[0, :, 0].T  # (1, 3): normal = view = z
         >>> r, ns, t = (maps[k][0, :, 0].T for k in ("reflection", "specular_normal", "tangent"))
         >>> su, sv = maps["roughness"][0, :, 0]
         >>> cpp, cps, css = measured_covariance(r, ns, z, t, su, sv)
@@ -180,15 +174,9 @@ def map_pixels(
         ``albedo_factor (N,)``.
 
     Examples:
-        >>> from roughtorch.estimator import maps_from_moments
-        >>> from roughtorch.mapping import model_reflectance
-        >>> from roughtorch.sim import QuadratureRule, integrate_moments
-        >>> z, x = torch.eye(3, dtype=torch.float64)[[2, 0]][:, None]  # normal = view = z, tangent x
-        >>> a = torch.tensor([0.2], dtype=torch.float64)  # isotropic Ward, alpha 0.2, seen along the normal
-        >>> R = lambda w, i: model_reflectance("ward", w, z, z, x, a, a)
-        >>> m0, m1, m2 = integrate_moments(R, z, z, 2 * a, QuadratureRule(24, 48))
-        >>> img, view = (lambda t: t.reshape(1, 1, 1, 1, *t.shape[1:])), z.T.reshape(1, 3, 1, 1)
-        >>> maps = maps_from_moments(img(m0), img(m1), img(m2), view, img(torch.ones_like(m0)), img(2 / 3 * z))
+        >>> from roughtorch.sim.examples import example_lobe_maps
+        >>> maps, view = example_lobe_maps()  # isotropic Ward, alpha 0.2, seen along the normal: exact moments
+        >>> z = view[0, :, 0].T  # (1, 3): normal = view = z
         >>> r, ns, t = (maps[k][0, :, 0].T for k in ("reflection", "specular_normal", "tangent"))
         >>> su, sv = maps["roughness"][0, :, 0]
         >>> out = map_pixels(get_table("ward"), r, ns, z, t, su, sv)
@@ -296,15 +284,8 @@ def apply_mapping(
         Unconfident pixels keep finite values.
 
     Examples:
-        >>> from roughtorch.estimator import maps_from_moments
-        >>> from roughtorch.mapping import model_reflectance
-        >>> from roughtorch.sim import QuadratureRule, integrate_moments
-        >>> z, x = torch.eye(3, dtype=torch.float64)[[2, 0]][:, None]  # normal = view = z, tangent x
-        >>> a = torch.tensor([0.2], dtype=torch.float64)  # isotropic Ward, alpha 0.2, seen along the normal
-        >>> R = lambda w, i: model_reflectance("ward", w, z, z, x, a, a)
-        >>> m0, m1, m2 = integrate_moments(R, z, z, 2 * a, QuadratureRule(24, 48))
-        >>> img, view = (lambda t: t.reshape(1, 1, 1, 1, *t.shape[1:])), z.T.reshape(1, 3, 1, 1)
-        >>> maps = maps_from_moments(img(m0), img(m1), img(m2), view, img(torch.ones_like(m0)), img(2 / 3 * z))
+        >>> from roughtorch.sim.examples import example_lobe_maps
+        >>> maps, view = example_lobe_maps()  # isotropic Ward, alpha 0.2, seen along the normal: exact moments
         >>> out = apply_mapping(maps, view, "ward")  # the shipped continuous-emitter table
         >>> [round(v, 2) for v in out["brdf_ward"].flatten().tolist()]  # alpha_u, alpha_v, rho_s (specular scale)
         [0.2, 0.2, 1.0]

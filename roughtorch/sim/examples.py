@@ -14,11 +14,11 @@ import torch
 
 from ..io.capture import Capture, load_capture
 from .capture_writer import write_capture
-from .quadrature import QuadratureRule
+from .quadrature import QuadratureRule, integrate_moments
 from .scenes import plane_scene
 from .simulator import simulate_capture
 
-__all__ = ["example_capture", "example_manifest", "example_maps", "load_example_capture"]
+__all__ = ["example_capture", "example_lobe_maps", "example_manifest", "example_maps", "load_example_capture"]
 
 
 def example_capture(folder: str | os.PathLike | None = None) -> Path:
@@ -86,3 +86,34 @@ def example_manifest() -> dict:
                        {"file": "z0.exr", "pattern": "z", "polarization": 0},
                        {"file": "z60.exr", "pattern": "z", "polarization": 60},
                        {"file": "z120.exr", "pattern": "z", "polarization": 120}]}
+
+
+def example_lobe_maps(alpha: float = 0.2) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """The estimator's maps of one pixel from exact moments: an isotropic Ward lobe (``alpha``, unit scale)
+    on a surface seen along its normal (normal = view = ``+z``, tangent ``+x``), integrated with a 24 x 48
+    lobe quadrature, and a white Lambertian diffuse part.
+
+    Returns:
+        ``(maps, view)``: :func:`roughtorch.estimator.maps_from_moments`'s maps ``(1, C, 1, 1)`` and the view
+        ``(1, 3, 1, 1)``.
+
+    Example:
+        >>> maps, view = example_lobe_maps()
+        >>> [round(v, 4) for v in maps["roughness"].flatten().tolist()], round(maps["specular_albedo"].item(), 4)
+        ([0.2507, 0.2507], 0.8949)
+    """
+    from ..brdf import evaluate
+    from ..estimator import maps_from_moments
+
+    f64 = torch.float64
+    z, x = torch.eye(3, dtype=f64)[[2, 0]][:, None]
+    a = torch.tensor([alpha], dtype=f64)
+
+    def ward(w, index):  # R(w) = f_r(w, v) max(0, n.w)
+        n, t = z[index, None].expand_as(w), x[index, None].expand_as(w)
+        return evaluate("ward", w, n, n, t, alpha_u=a[index, None], alpha_v=a[index, None]) * w[..., 2].clamp_min(0.0)
+
+    m0, m1, m2 = integrate_moments(ward, z, z, 2 * a, QuadratureRule(24, 48))
+    img = lambda t: t.reshape(1, 1, 1, 1, *t.shape[1:])  # noqa: E731  (N, ...) -> (B, C, H, W, ...)
+    view = z.T.reshape(1, 3, 1, 1)
+    return maps_from_moments(img(m0), img(m1), img(m2), view, img(torch.ones_like(m0)), img(2 / 3 * z)), view
