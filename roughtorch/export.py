@@ -130,15 +130,8 @@ class MappingModule(nn.Module):
     10 steps 0.23 % / 1.06 % and 0.37 deg (apply_mapping's default).
 
     Examples:
-        >>> from roughtorch.estimator import maps_from_moments
-        >>> from roughtorch.mapping import model_reflectance
-        >>> from roughtorch.sim import QuadratureRule, integrate_moments
-        >>> z, x = torch.eye(3, dtype=torch.float64)[[2, 0]][:, None]  # normal = view = z, tangent x
-        >>> a = torch.tensor([0.2], dtype=torch.float64)  # isotropic Ward, alpha 0.2
-        >>> m0, m1, m2 = integrate_moments(lambda w, i: model_reflectance("ward", w, z, z, x, a, a), z, z, 2 * a,
-        ...                                QuadratureRule(24, 48))
-        >>> img, view = (lambda t: t.reshape(1, 1, 1, 1, *t.shape[1:])), z.T.reshape(1, 3, 1, 1)
-        >>> maps = maps_from_moments(img(m0), img(m1), img(m2), view, img(torch.ones_like(m0)), img(2 / 3 * z))
+        >>> from roughtorch.sim.examples import example_lobe_maps
+        >>> maps, view = example_lobe_maps()  # isotropic Ward, alpha 0.2, seen along the normal: exact moments
         >>> keys = ("reflection", "specular_normal", "roughness", "tangent", "lobe_axis")
         >>> params, normal, tangent, confident, reason = MappingModule("ward")(*(maps[k] for k in keys), view,
         ...                                                                    maps["mask"])

@@ -84,10 +84,8 @@ class LobeRule:
     factor ``wscale``; ``u, wu, wu1 = wu (1 - 2 u)`` the Gauss-Legendre nodes ``(R,)``.
 
     Examples:
-        >>> d = torch.float64
-        >>> n = torch.tensor([[0.0, 0.0, 1.0]], dtype=d)  # one pixel, normal view: mirror direction c = n
-        >>> a = torch.tensor([0.3], dtype=d)
-        >>> rule = lobe_rule(n, n, torch.tensor([[1.0, 0.0, 0.0]], dtype=d), a, a, 12, 16, None, d, truncate=False)
+        >>> from roughtorch.sim.examples import example_lobe_rule
+        >>> rule = example_lobe_rule()  # one pixel seen along its normal: mirror direction c = n = z; alpha 0.3
         >>> m, p, wt = rule.nodes(slice(None))  # untruncated: the rule covers the hemisphere about c
         >>> rule.F.shape, rule.F[0, :, 2].tolist(), rule.cphi.shape, rule.lam.shape  # (N, 3, 3), c, (N, A), (N, A, I, 1)
         (torch.Size([1, 3, 3]), [0.0, 0.0, 1.0], torch.Size([1, 16]), torch.Size([1, 16, 1, 1]))
@@ -245,12 +243,11 @@ def node_linear(V: torch.Tensor, rule: LobeRule, offset=None, scale=None):
     ``torch.addcmul(k[sl], cm[sl], m[:, None]).addcmul_(cp[sl], p[:, None])`` (``(n, J, A, K)``).
 
     Examples:
-        >>> d = torch.float64
-        >>> n = torch.tensor([[0.0, 0.0, 1.0]], dtype=d)  # one pixel, normal view: mirror direction c = n
-        >>> a = torch.tensor([0.3], dtype=d)
-        >>> rule = lobe_rule(n, n, torch.tensor([[1.0, 0.0, 0.0]], dtype=d), a, a, 12, 16, None, d, truncate=False)
+        >>> from roughtorch.sim.examples import example_lobe_rule
+        >>> rule = example_lobe_rule()  # one pixel seen along its normal: mirror direction c = n = z; alpha 0.3
         >>> m, p, wt = rule.nodes(slice(None))  # untruncated: the rule covers the hemisphere about c
-        >>> k, cm, cp = node_linear(n[:, None, :], rule)  # a = n: a.w = cos(theta) on the nodes
+        >>> n = rule.F[:, None, :, 2]  # (N, J, 3): a = n = c
+        >>> k, cm, cp = node_linear(n, rule)  # a.w = cos(theta) on the nodes
         >>> aw = k + cm * m[:, None] + cp * p[:, None]  # (N, J, A, K)
         >>> aw.shape, round(float((aw[0, 0] * wt[0]).sum()), 9), round(math.pi, 9)  # integral of cos over the hemisphere
         (torch.Size([1, 1, 16, 12]), 3.141592654, 3.141592654)
@@ -272,10 +269,8 @@ def monomial_sums(Q: torch.Tensor, m: torch.Tensor, p: torch.Tensor, c2: torch.T
     ``c2, s2 = 2 cos phi, 2 sin phi`` ``(N, A, 1)`` in ``Q``'s dtype.
 
     Examples:
-        >>> d = torch.float64
-        >>> n = torch.tensor([[0.0, 0.0, 1.0]], dtype=d)  # one pixel, normal view: mirror direction c = n
-        >>> a = torch.tensor([0.3], dtype=d)
-        >>> rule = lobe_rule(n, n, torch.tensor([[1.0, 0.0, 0.0]], dtype=d), a, a, 12, 16, None, d, truncate=False)
+        >>> from roughtorch.sim.examples import example_lobe_rule
+        >>> rule = example_lobe_rule()  # one pixel seen along its normal: mirror direction c = n = z; alpha 0.3
         >>> m, p, wt = rule.nodes(slice(None))  # untruncated: the rule covers the hemisphere about c
         >>> S = monomial_sums(wt[None], m, p, 2 * rule.cphi[..., None], 2 * rule.sphi[..., None])  # Q = the weights
         >>> [round(float(s), 6) + 0.0 for s in S[0, 0]]  # x, y, z, xx, xy, xz, yy, yz, zz: 0, 0, pi, 2pi/3, 0, 0, 2pi/3, 0, 2pi/3
@@ -321,13 +316,11 @@ def response_matrix(consts, F: torch.Tensor) -> torch.Tensor:
     ``consts``: :func:`response_constants` (or a :class:`~roughtorch.patterns.PatternSet`).
 
     Examples:
-        >>> d = torch.float64
-        >>> n = torch.tensor([[0.0, 0.0, 1.0]], dtype=d)  # one pixel, normal view: mirror direction c = n
-        >>> a = torch.tensor([0.3], dtype=d)
-        >>> rule = lobe_rule(n, n, torch.tensor([[1.0, 0.0, 0.0]], dtype=d), a, a, 12, 16, None, d, truncate=False)
+        >>> from roughtorch.sim.examples import example_lobe_rule
+        >>> rule = example_lobe_rule()  # one pixel seen along its normal: mirror direction c = n = z; alpha 0.3
         >>> m, p, wt = rule.nodes(slice(None))  # untruncated: the rule covers the hemisphere about c
         >>> S = monomial_sums(wt[None], m, p, 2 * rule.cphi[..., None], 2 * rule.sphi[..., None])
-        >>> Rm = response_matrix(PatternSet.from_specs(["const", "z"]), torch.eye(3, dtype=d)[None])  # stage frame
+        >>> Rm = response_matrix(PatternSet.from_specs(["const", "z"]), torch.eye(3, dtype=torch.float64)[None])  # stage frame
         >>> Rm.shape, [round(float(x), 6) for x in S[0, 0] @ Rm[0]]  # hemisphere integrals of 1 and (1 + z) / 2
         (torch.Size([1, 9, 2]), [6.283185, 4.712389])
     """

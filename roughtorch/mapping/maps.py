@@ -66,11 +66,8 @@ def measured_covariance(
       :func:`apply_mapping`: the candidate whose corrected normal is closer to the diffuse normal).
 
     Examples:
-        >>> from roughtorch.sim.examples import example_lobe_maps
-        >>> maps, view = example_lobe_maps()  # isotropic Ward, alpha 0.2, seen along the normal: exact moments
-        >>> z = view[0, :, 0].T  # (1, 3): normal = view = z
-        >>> r, ns, t = (maps[k][0, :, 0].T for k in ("reflection", "specular_normal", "tangent"))
-        >>> su, sv = maps["roughness"][0, :, 0]
+        >>> from roughtorch.sim.examples import example_lobe_rows
+        >>> r, ns, z, t, su, sv = example_lobe_rows()  # isotropic Ward, alpha 0.2, seen along the normal z
         >>> cpp, cps, css = measured_covariance(r, ns, z, t, su, sv)
         >>> round(float(cpp), 4), abs(round(float(cps), 12)), round(float(css), 4)  # isotropic: sigma^2 twice
         (0.0628, 0.0, 0.0628)
@@ -174,11 +171,8 @@ def map_pixels(
         ``albedo_factor (N,)``.
 
     Examples:
-        >>> from roughtorch.sim.examples import example_lobe_maps
-        >>> maps, view = example_lobe_maps()  # isotropic Ward, alpha 0.2, seen along the normal: exact moments
-        >>> z = view[0, :, 0].T  # (1, 3): normal = view = z
-        >>> r, ns, t = (maps[k][0, :, 0].T for k in ("reflection", "specular_normal", "tangent"))
-        >>> su, sv = maps["roughness"][0, :, 0]
+        >>> from roughtorch.sim.examples import example_lobe_rows
+        >>> r, ns, z, t, su, sv = example_lobe_rows()  # isotropic Ward, alpha 0.2, seen along the normal z
         >>> out = map_pixels(get_table("ward"), r, ns, z, t, su, sv)
         >>> round(float(out["a_u"]), 2), round(float(out["a_v"]), 2), bool(out["confident"])
         (0.2, 0.2, True)

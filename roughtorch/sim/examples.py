@@ -18,7 +18,7 @@ from .quadrature import QuadratureRule, integrate_moments
 from .scenes import plane_scene
 from .simulator import simulate_capture
 
-__all__ = ["example_capture", "example_lobe_maps", "example_manifest", "example_maps", "load_example_capture"]
+__all__ = ["example_capture", "example_lobe_maps", "example_lobe_rows", "example_lobe_rule", "example_manifest", "example_maps", "example_ward_responses", "load_example_capture"]
 
 
 def example_capture(folder: str | os.PathLike | None = None) -> Path:
@@ -117,3 +117,60 @@ def example_lobe_maps(alpha: float = 0.2) -> tuple[dict[str, torch.Tensor], torc
     img = lambda t: t.reshape(1, 1, 1, 1, *t.shape[1:])  # noqa: E731  (N, ...) -> (B, C, H, W, ...)
     view = z.T.reshape(1, 3, 1, 1)
     return maps_from_moments(img(m0), img(m1), img(m2), view, img(torch.ones_like(m0)), img(2 / 3 * z)), view
+
+
+def example_lobe_rows(alpha: float = 0.2) -> tuple[torch.Tensor, ...]:
+    """:func:`example_lobe_maps` as pixel rows, the arguments of the mapping's per-pixel functions
+    (:func:`roughtorch.mapping.map_pixels`): ``r, n_s, v, t (1, 3)`` (reflection, specular normal, view,
+    tangent) and ``sigma_u, sigma_v (1,)``.
+
+    Example:
+        >>> r, ns, v, t, su, sv = example_lobe_rows()
+        >>> v.tolist(), round(float(su), 4), round(float(sv), 4)
+        ([[0.0, 0.0, 1.0]], 0.2507, 0.2507)
+    """
+    maps, view = example_lobe_maps(alpha)
+    r, ns, t = (maps[k][0, :, 0].T for k in ("reflection", "specular_normal", "tangent"))
+    su, sv = maps["roughness"][0, :, 0]
+    return r, ns, view[0, :, 0].T, t, su, sv
+
+
+def example_lobe_rule(alpha: float = 0.3, truncate: bool = False):
+    """The lobe-adapted quadrature rule (:func:`roughtorch.lobe_rule.lobe_rule`, 12 x 16 nodes, float64) of one
+    pixel seen along its normal (normal = view = mirror direction ``+z``, tangent ``+x``) for an isotropic lobe
+    of roughness ``alpha``; untruncated by default, so it covers the hemisphere about ``+z``.
+
+    Example:
+        >>> rule = example_lobe_rule()
+        >>> rule.F[0, :, 2].tolist(), round(float(rule.nodes(slice(None))[2].sum()), 6)  # c; the hemisphere's 2 pi
+        ([0.0, 0.0, 1.0], 6.283185)
+    """
+    from ..lobe_rule import lobe_rule
+
+    f64 = torch.float64
+    n, t = torch.tensor([[0.0, 0.0, 1.0]], dtype=f64), torch.tensor([[1.0, 0.0, 0.0]], dtype=f64)
+    a = torch.tensor([alpha], dtype=f64)
+    return lobe_rule(n, n, t, a, a, 12, 16, None, f64, truncate=truncate)
+
+
+def example_ward_responses(alpha_u: float = 0.2, alpha_v: float = 0.1) -> tuple:
+    """The 9 SH responses of one pixel of a unit-albedo anisotropic Ward lobe seen along its normal (normal =
+    view = ``+z``, tangent ``+x``), by the refinement's forward model
+    (:func:`roughtorch.refine.forward_responses`).
+
+    Returns:
+        ``(patterns, responses (1, 9), normal (1, 3), tangent (1, 3))``, float64.
+
+    Example:
+        >>> ps, measured, n, t = example_ward_responses()
+        >>> len(ps), round(float(measured[0, 0]), 3), n.tolist(), t.tolist()
+        (9, 0.932, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]])
+    """
+    from ..patterns import SH_9, PatternSet
+    from ..refine import forward_responses
+
+    f64 = torch.float64
+    ps = PatternSet.from_specs(SH_9)
+    n, t = torch.tensor([[0.0, 0.0, 1.0]], dtype=f64), torch.tensor([[1.0, 0.0, 0.0]], dtype=f64)
+    au, av = torch.tensor([alpha_u], dtype=f64), torch.tensor([alpha_v], dtype=f64)
+    return ps, forward_responses(ps, "ward", n, n, t, au, av), n, t
