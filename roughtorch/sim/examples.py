@@ -18,7 +18,7 @@ from .quadrature import QuadratureRule, integrate_moments
 from .scenes import plane_scene
 from .simulator import simulate_capture
 
-__all__ = ["example_capture", "example_lobe_maps", "example_lobe_rows", "example_lobe_rule", "example_manifest", "example_maps", "example_ward_responses", "load_example_capture"]
+__all__ = ["example_capture", "example_lobe_maps", "example_lobe_rows", "example_lobe_rule", "example_manifest", "example_maps", "load_example_capture"]
 
 
 def example_capture(folder: str | os.PathLike | None = None) -> Path:
@@ -151,26 +151,3 @@ def example_lobe_rule(alpha: float = 0.3, truncate: bool = False):
     n, t = torch.tensor([[0.0, 0.0, 1.0]], dtype=f64), torch.tensor([[1.0, 0.0, 0.0]], dtype=f64)
     a = torch.tensor([alpha], dtype=f64)
     return lobe_rule(n, n, t, a, a, 12, 16, None, f64, truncate=truncate)
-
-
-def example_ward_responses(alpha_u: float = 0.2, alpha_v: float = 0.1) -> tuple:
-    """The 9 SH responses of one pixel of a unit-albedo anisotropic Ward lobe seen along its normal (normal =
-    view = ``+z``, tangent ``+x``), by the refinement's forward model
-    (:func:`roughtorch.refine.forward_responses`).
-
-    Returns:
-        ``(patterns, responses (1, 9), normal (1, 3), tangent (1, 3))``, float64.
-
-    Example:
-        >>> ps, measured, n, t = example_ward_responses()
-        >>> len(ps), round(float(measured[0, 0]), 3), n.tolist(), t.tolist()
-        (9, 0.932, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]])
-    """
-    from ..patterns import SH_9, PatternSet
-    from ..refine import forward_responses
-
-    f64 = torch.float64
-    ps = PatternSet.from_specs(SH_9)
-    n, t = torch.tensor([[0.0, 0.0, 1.0]], dtype=f64), torch.tensor([[1.0, 0.0, 0.0]], dtype=f64)
-    au, av = torch.tensor([alpha_u], dtype=f64), torch.tensor([alpha_v], dtype=f64)
-    return ps, forward_responses(ps, "ward", n, n, t, au, av), n, t
