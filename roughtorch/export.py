@@ -130,7 +130,7 @@ class MappingModule(nn.Module):
     10 steps 0.23 % / 1.06 % and 0.37 deg (apply_mapping's default).
 
     Examples:
-        >>> from roughtorch.sim.examples import example_lobe_maps
+        >>> from roughtorch.examples import example_lobe_maps
         >>> maps, view = example_lobe_maps()  # isotropic Ward, alpha 0.2, seen along the normal: exact moments
         >>> keys = ("reflection", "specular_normal", "roughness", "tangent", "lobe_axis")
         >>> params, normal, tangent, confident, reason = MappingModule("ward")(*(maps[k] for k in keys), view,

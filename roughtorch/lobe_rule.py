@@ -84,7 +84,7 @@ class LobeRule:
     factor ``wscale``; ``u, wu, wu1 = wu (1 - 2 u)`` the Gauss-Legendre nodes ``(R,)``.
 
     Examples:
-        >>> from roughtorch.sim.examples import example_lobe_rule
+        >>> from roughtorch.examples import example_lobe_rule
         >>> rule = example_lobe_rule()  # one pixel seen along its normal: mirror direction c = n = z; alpha 0.3
         >>> m, p, wt = rule.nodes(slice(None))  # untruncated: the rule covers the hemisphere about c
         >>> rule.F.shape, rule.F[0, :, 2].tolist(), rule.cphi.shape, rule.lam.shape  # (N, 3, 3), c, (N, A), (N, A, I, 1)
@@ -243,7 +243,7 @@ def node_linear(V: torch.Tensor, rule: LobeRule, offset=None, scale=None):
     ``torch.addcmul(k[sl], cm[sl], m[:, None]).addcmul_(cp[sl], p[:, None])`` (``(n, J, A, K)``).
 
     Examples:
-        >>> from roughtorch.sim.examples import example_lobe_rule
+        >>> from roughtorch.examples import example_lobe_rule
         >>> rule = example_lobe_rule()  # one pixel seen along its normal: mirror direction c = n = z; alpha 0.3
         >>> m, p, wt = rule.nodes(slice(None))  # untruncated: the rule covers the hemisphere about c
         >>> n = rule.F[:, None, :, 2]  # (N, J, 3): a = n = c
@@ -269,7 +269,7 @@ def monomial_sums(Q: torch.Tensor, m: torch.Tensor, p: torch.Tensor, c2: torch.T
     ``c2, s2 = 2 cos phi, 2 sin phi`` ``(N, A, 1)`` in ``Q``'s dtype.
 
     Examples:
-        >>> from roughtorch.sim.examples import example_lobe_rule
+        >>> from roughtorch.examples import example_lobe_rule
         >>> rule = example_lobe_rule()  # one pixel seen along its normal: mirror direction c = n = z; alpha 0.3
         >>> m, p, wt = rule.nodes(slice(None))  # untruncated: the rule covers the hemisphere about c
         >>> S = monomial_sums(wt[None], m, p, 2 * rule.cphi[..., None], 2 * rule.sphi[..., None])  # Q = the weights
@@ -316,7 +316,7 @@ def response_matrix(consts, F: torch.Tensor) -> torch.Tensor:
     ``consts``: :func:`response_constants` (or a :class:`~roughtorch.patterns.PatternSet`).
 
     Examples:
-        >>> from roughtorch.sim.examples import example_lobe_rule
+        >>> from roughtorch.examples import example_lobe_rule
         >>> rule = example_lobe_rule()  # one pixel seen along its normal: mirror direction c = n = z; alpha 0.3
         >>> m, p, wt = rule.nodes(slice(None))  # untruncated: the rule covers the hemisphere about c
         >>> S = monomial_sums(wt[None], m, p, 2 * rule.cphi[..., None], 2 * rule.sphi[..., None])

@@ -59,7 +59,7 @@ def add_model_maps(
 
     Examples:
         >>> from roughtorch.pipeline import fit_capture
-        >>> from roughtorch.sim.examples import load_example_capture
+        >>> from roughtorch.examples import load_example_capture
         >>> res = fit_capture(load_example_capture())  # a Ward plane (alpha 0.2) seen along its normal
         >>> rep = add_model_maps(res.maps, res.channels, res.capture, "ward")
         >>> [round(float(v), 2) for v in res.maps["brdf_ward"][:, 0, 0]], rep["model"]  # alpha_u, alpha_v, rho_s
@@ -165,7 +165,7 @@ def refine_model_maps(
 
     Examples:
         >>> from roughtorch.pipeline import fit_capture
-        >>> from roughtorch.sim.examples import load_example_capture
+        >>> from roughtorch.examples import load_example_capture
         >>> res = fit_capture(load_example_capture())  # a Ward plane (alpha 0.2) seen along its normal
         >>> _ = add_model_maps(res.maps, res.channels, res.capture, "ward")
         >>> rep = refine_model_maps(res, "ward", iterations=20)

@@ -68,7 +68,7 @@ def method_support(capture: Capture) -> dict[str, str | None]:
     else the reason (the :class:`PatternSetError` text).
 
     Examples:
-        >>> from roughtorch.sim.examples import load_example_capture
+        >>> from roughtorch.examples import load_example_capture
         >>> cap = load_example_capture()  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
         >>> method_support(cap)  # the 9 SH patterns determine every method
         {'full': None, 'isotropic': None, 'limited': None}
@@ -91,7 +91,7 @@ def choose_method(capture: Capture, requested: str = "auto") -> tuple[str, str]:
             ``auto`` allows for the setup); the message names capture.json, the patterns and what is missing.
 
     Examples:
-        >>> from roughtorch.sim.examples import load_example_capture
+        >>> from roughtorch.examples import load_example_capture
         >>> cap = load_example_capture()  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
         >>> choose_method(cap)
         ('full', "setup 'continuous': the pattern set determines all second moments")
@@ -129,7 +129,7 @@ def build_estimator(capture: Capture, method: str) -> nn.Module:
     (limited setups) a :class:`~roughtorch.cone_fit.ConeEstimator` (cone diffuse fit, truncation correction).
 
     Examples:
-        >>> from roughtorch.sim.examples import load_example_capture
+        >>> from roughtorch.examples import load_example_capture
         >>> cap = load_example_capture()  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
         >>> type(build_estimator(cap, "full")).__name__  # no coverage cone: the core estimator
         'Estimator'
@@ -146,7 +146,7 @@ def diffuse_support(estimator: nn.Module, has_diffuse: bool) -> str | None:
     """None if the fit writes diffuse maps, else why not (the capture spec: never a map of zeros).
 
     Examples:
-        >>> from roughtorch.sim.examples import load_example_capture
+        >>> from roughtorch.examples import load_example_capture
         >>> cap = load_example_capture()  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
         >>> est = build_estimator(cap, "full")
         >>> diffuse_support(est, has_diffuse=True), diffuse_support(est, has_diffuse=False)
@@ -220,7 +220,7 @@ class TiledFit(nn.Module):
     are 0 and their reason is ``OUTSIDE_MASK``.
 
     Examples:
-        >>> from roughtorch.sim.examples import load_example_capture
+        >>> from roughtorch.examples import load_example_capture
         >>> cap = load_example_capture()  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
         >>> from roughtorch.io.responses import load_responses
         >>> tiled = TiledFit(build_estimator(cap, "full"), cap.camera, tile=1)  # one pixel per tile
@@ -303,7 +303,7 @@ class FitResult:
     ``responses`` are the loaded responses (specular ``(P, C, H, W)``), kept for refinement.
 
     Examples:
-        >>> from roughtorch.sim.examples import load_example_capture
+        >>> from roughtorch.examples import load_example_capture
         >>> cap = load_example_capture()  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
         >>> res = fit_capture(cap)
         >>> type(res).__name__, res.method, res.maps["mask"].shape, res.responses.specular.shape
@@ -366,7 +366,7 @@ def fit_capture(
         RoughtorchError (CaptureError, ImageReadError, PatternSetError): bad input, one line naming file and field.
 
     Examples:
-        >>> from roughtorch.sim.examples import load_example_capture
+        >>> from roughtorch.examples import load_example_capture
         >>> cap = load_example_capture()  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
         >>> res = fit_capture(cap.root)  # the folder (or capture.json, or a Capture)
         >>> res.method, res.report["valid_fraction"], [round(float(s), 3) for s in res.maps["roughness"][:, 0, 0]]
@@ -510,7 +510,7 @@ def report_inputs(cap: Capture, channels: tuple[str, ...], series: str) -> dict:
     """The report's ``inputs`` section for ``cap``.
 
     Examples:
-        >>> from roughtorch.sim.examples import load_example_capture
+        >>> from roughtorch.examples import load_example_capture
         >>> cap = load_example_capture()  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
         >>> inputs = report_inputs(cap, ("R", "G", "B"), "lstsq")
         >>> inputs["setup"], inputs["size"], inputs["images"], inputs["patterns"][:2]
@@ -575,7 +575,7 @@ def fit(
     memory.  The written files are the same either way.
 
     Examples:
-        >>> from roughtorch.sim.examples import load_example_capture
+        >>> from roughtorch.examples import load_example_capture
         >>> cap = load_example_capture()  # 9 SH conditions, cross and parallel, a Ward plane seen along its normal
         >>> import os, tempfile
         >>> out = os.path.join(tempfile.mkdtemp(), "maps")

@@ -280,8 +280,10 @@ def forward_responses(patterns: PatternSet, model, n, v, t, au, av, leds=None, n
 
     Examples:
         >>> from roughtorch.patterns import SH_9
-        >>> d, ps = torch.float64, PatternSet.from_specs(SH_9)
-        >>> n, t = torch.tensor([[0.0, 0.0, 1.0]], dtype=d), torch.tensor([[1.0, 0.0, 0.0]], dtype=d)  # seen along n
+        >>> ps = PatternSet.from_specs(SH_9)
+        >>> d = torch.float64
+        >>> n = torch.tensor([[0.0, 0.0, 1.0]], dtype=d)  # one pixel seen along its normal
+        >>> t = torch.tensor([[1.0, 0.0, 0.0]], dtype=d)
         >>> measured = forward_responses(ps, "ward", n, n, t, torch.tensor([0.2], dtype=d), torch.tensor([0.1], dtype=d))
         >>> measured.shape, measured.dtype
         (torch.Size([1, 9]), torch.float64)
@@ -432,10 +434,9 @@ def refine_pixels(
         (``a_u >= a_v``; the tangent is the ``a_u`` direction).
 
     Examples:
-        >>> from roughtorch.patterns import SH_9
-        >>> d, ps = torch.float64, PatternSet.from_specs(SH_9)
-        >>> n, t = torch.tensor([[0.0, 0.0, 1.0]], dtype=d), torch.tensor([[1.0, 0.0, 0.0]], dtype=d)  # seen along n
-        >>> measured = forward_responses(ps, "ward", n, n, t, torch.tensor([0.2], dtype=d), torch.tensor([0.1], dtype=d))
+        >>> from roughtorch.examples import example_ward_responses
+        >>> ps, measured, n, t = example_ward_responses()  # SH_9 responses of Ward (0.2, 0.1) seen along its normal
+        >>> d = torch.float64
         >>> out, rep = refine_pixels(ps, "ward", measured, n, n, t, torch.tensor([0.3], dtype=d), torch.tensor([0.15], dtype=d))
         >>> round(float(out["a_u"]), 6), round(float(out["a_v"]), 6), round(float(out["albedo"]), 6)  # the truth back
         (0.2, 0.1, 1.0)
@@ -499,10 +500,9 @@ def refine(
     ``method``: as :func:`refine_pixels`.
 
     Examples:
-        >>> from roughtorch.patterns import SH_9
-        >>> d, ps = torch.float64, PatternSet.from_specs(SH_9)
-        >>> n, t = torch.tensor([[0.0, 0.0, 1.0]], dtype=d), torch.tensor([[1.0, 0.0, 0.0]], dtype=d)  # seen along n
-        >>> measured = forward_responses(ps, "ward", n, n, t, torch.tensor([0.2], dtype=d), torch.tensor([0.1], dtype=d))
+        >>> from roughtorch.examples import example_ward_responses
+        >>> ps, measured, n, t = example_ward_responses()  # SH_9 responses of Ward (0.2, 0.1) seen along its normal
+        >>> d = torch.float64
         >>> maps = {"brdf_ward": torch.tensor([0.3, 0.15], dtype=d).reshape(1, 2, 1, 1),  # a mapping's start
         ...         "surface_normal": n.reshape(1, 3, 1, 1), "surface_tangent": t.reshape(1, 3, 1, 1)}
         >>> spec = measured.reshape(1, 9, 1, 1, 1).expand(1, 9, 3, 1, 1)  # (B, P, C, H, W), grey

@@ -73,12 +73,10 @@ def run(args: argparse.Namespace) -> int:
 
     Examples:
         >>> import os, tempfile
-        >>> from roughtorch.sim import example_capture
-        >>> d = tempfile.mkdtemp()
-        >>> cap = example_capture(os.path.join(d, "cap"))
         >>> from roughtorch.cli import build_parser
-        >>> args = build_parser().parse_args(["fit", str(cap.parent), "--out", os.path.join(d, "maps"),
-        ...                                   "--no-previews"])
+        >>> from roughtorch.sim import example_capture
+        >>> out = os.path.join(tempfile.mkdtemp(), "maps")
+        >>> args = build_parser().parse_args(["fit", str(example_capture().parent), "--out", out, "--no-previews"])
         >>> run(args)  # (warnings go to stderr)
         roughtorch fit: method full; 4 of 4 object pixels valid (100.0%); wrote 8 maps to .../maps
         0

@@ -42,12 +42,8 @@ def summarise(capture, decode: bool = True) -> tuple[list[str], list[str]]:
     """-> (summary lines, problems) for a validated :class:`~roughtorch.io.capture.Capture`.
 
     Examples:
-        >>> import os, tempfile
-        >>> from roughtorch.sim import example_capture
-        >>> d = tempfile.mkdtemp()
-        >>> cap = example_capture(os.path.join(d, "cap"))
-        >>> from roughtorch.io.capture import load_capture
-        >>> lines, problems = summarise(load_capture(cap))
+        >>> from roughtorch.examples import load_example_capture
+        >>> lines, problems = summarise(load_example_capture())
         >>> print("\\n".join(line for line in lines if line.startswith(("setup", "auto picks"))))
         setup:        continuous
         auto picks:   full (setup 'continuous': the pattern set determines all second moments)
@@ -113,13 +109,10 @@ def run(args: argparse.Namespace) -> int:
     """``roughtorch info``: print the summary of ``args.capture``; a CaptureError (exit 2) when it has problems.
 
     Examples:
-        >>> import os, tempfile
-        >>> from roughtorch.sim import example_capture
-        >>> d = tempfile.mkdtemp()
-        >>> cap = example_capture(os.path.join(d, "cap"))
         >>> from roughtorch.cli import build_parser
-        >>> run(build_parser().parse_args(["info", str(cap.parent)]))
-        capture:      .../cap/capture.json
+        >>> from roughtorch.sim import example_capture
+        >>> run(build_parser().parse_args(["info", str(example_capture().parent)]))
+        capture:      .../capture.json
         setup:        continuous
         ...
         problems:     none

@@ -88,12 +88,9 @@ def read_maps(folder: str, model: str | None) -> tuple[dict[str, torch.Tensor], 
     ``brdf_<model>.exr``).
 
     Examples:
-        >>> import os, tempfile
-        >>> from roughtorch.sim import example_capture
-        >>> d = tempfile.mkdtemp()
-        >>> cap = example_capture(os.path.join(d, "cap"))
-        >>> from roughtorch.pipeline import fit, model_maps_postprocess
-        >>> _ = fit(cap.parent, os.path.join(d, "maps"), previews=False, postprocess=model_maps_postprocess("ward"))
+        >>> import os
+        >>> from roughtorch.examples import example_fitted_maps
+        >>> d = example_fitted_maps().parent  # the example capture fitted with --model ward: d/maps
         >>> maps, model = read_maps(os.path.join(d, "maps"), None)
         >>> model, tuple(maps["brdf_ward"].shape)  # alpha_u, alpha_v, rho_s R G B
         ('ward', (1, 5, 2, 2))
@@ -183,12 +180,9 @@ def render_from_args(args) -> tuple[torch.Tensor, dict[str, torch.Tensor], str]:
     where the specular scale came from (:func:`roughtorch.render.specular_scale_from_maps`).
 
     Examples:
-        >>> import os, tempfile
-        >>> from roughtorch.sim import example_capture
-        >>> d = tempfile.mkdtemp()
-        >>> cap = example_capture(os.path.join(d, "cap"))
-        >>> from roughtorch.pipeline import fit, model_maps_postprocess
-        >>> _ = fit(cap.parent, os.path.join(d, "maps"), previews=False, postprocess=model_maps_postprocess("ward"))
+        >>> import os
+        >>> from roughtorch.examples import example_fitted_maps
+        >>> d = example_fitted_maps().parent  # the example capture fitted with --model ward: d/maps
         >>> from roughtorch.cli import build_parser
         >>> args = build_parser().parse_args(["render", os.path.join(d, "maps"), "--light", "dir:0,0,1",
         ...                                   "--out", os.path.join(d, "img.exr")])
@@ -235,12 +229,9 @@ def run(args: argparse.Namespace) -> int:
     """``roughtorch render``: write the rendering of ``args.maps`` to ``args.out`` (linear EXR).
 
     Examples:
-        >>> import os, tempfile
-        >>> from roughtorch.sim import example_capture
-        >>> d = tempfile.mkdtemp()
-        >>> cap = example_capture(os.path.join(d, "cap"))
-        >>> from roughtorch.pipeline import fit, model_maps_postprocess
-        >>> _ = fit(cap.parent, os.path.join(d, "maps"), previews=False, postprocess=model_maps_postprocess("ward"))
+        >>> import os
+        >>> from roughtorch.examples import example_fitted_maps
+        >>> d = example_fitted_maps().parent  # the example capture fitted with --model ward: d/maps
         >>> from roughtorch.cli import build_parser
         >>> args = build_parser().parse_args(["render", os.path.join(d, "maps"), "--light", "dir:0,0,1",
         ...                                   "--out", os.path.join(d, "img.exr")])

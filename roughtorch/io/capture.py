@@ -242,7 +242,7 @@ def parse_manifest(data: Any, *, file: str | Path = "capture.json", root: str | 
         CaptureError: naming ``file``, the JSON path and the expectation; nothing else escapes.
 
     Examples:
-        >>> from roughtorch.sim.examples import example_manifest
+        >>> from roughtorch.examples import example_manifest
         >>> m = example_manifest()  # const: a cross/parallel pair; z: a series of 3 polarizer angles
         >>> c = parse_manifest(m, check_files=False)
         >>> len(c.images), [cond.mode for cond in c.conditions], c.images[1].exposure
@@ -414,7 +414,7 @@ def load_capture(path: str | Path, *, check_files: bool = True) -> Capture:
             the JSON path and the expectation).
 
     Examples:
-        >>> from roughtorch.sim.examples import example_manifest
+        >>> from roughtorch.examples import example_manifest
         >>> m = example_manifest()  # const: a cross/parallel pair; z: a series of 3 polarizer angles
         >>> import json, tempfile
         >>> folder = Path(tempfile.mkdtemp())

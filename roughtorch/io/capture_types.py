@@ -139,7 +139,7 @@ class Condition:
 
     Examples:
         >>> from roughtorch.io.capture import parse_manifest
-        >>> from roughtorch.sim.examples import example_manifest
+        >>> from roughtorch.examples import example_manifest
         >>> m = example_manifest()  # const: a cross/parallel pair; z: a series of 3 polarizer angles
         >>> pair, series = parse_manifest(m, check_files=False).conditions
         >>> pair.name, pair.mode, [g.key for g in pair.groups], [e.rel for e in pair.entries]
@@ -226,7 +226,7 @@ class Capture:
 
     Examples:
         >>> from roughtorch.io.capture import parse_manifest
-        >>> from roughtorch.sim.examples import example_manifest
+        >>> from roughtorch.examples import example_manifest
         >>> m = example_manifest()  # const: a cross/parallel pair; z: a series of 3 polarizer angles
         >>> c = parse_manifest(m, check_files=False)
         >>> c.setup, (c.width, c.height), c.polarization_modes, c.has_diffuse, c.olat

@@ -66,7 +66,7 @@ def measured_covariance(
       :func:`apply_mapping`: the candidate whose corrected normal is closer to the diffuse normal).
 
     Examples:
-        >>> from roughtorch.sim.examples import example_lobe_rows
+        >>> from roughtorch.examples import example_lobe_rows
         >>> r, ns, z, t, su, sv = example_lobe_rows()  # isotropic Ward, alpha 0.2, seen along the normal z
         >>> cpp, cps, css = measured_covariance(r, ns, z, t, su, sv)
         >>> round(float(cpp), 4), abs(round(float(cps), 12)), round(float(css), 4)  # isotropic: sigma^2 twice
@@ -171,7 +171,7 @@ def map_pixels(
         ``albedo_factor (N,)``.
 
     Examples:
-        >>> from roughtorch.sim.examples import example_lobe_rows
+        >>> from roughtorch.examples import example_lobe_rows
         >>> r, ns, z, t, su, sv = example_lobe_rows()  # isotropic Ward, alpha 0.2, seen along the normal z
         >>> out = map_pixels(get_table("ward"), r, ns, z, t, su, sv)
         >>> round(float(out["a_u"]), 2), round(float(out["a_v"]), 2), bool(out["confident"])
@@ -278,7 +278,7 @@ def apply_mapping(
         Unconfident pixels keep finite values.
 
     Examples:
-        >>> from roughtorch.sim.examples import example_lobe_maps
+        >>> from roughtorch.examples import example_lobe_maps
         >>> maps, view = example_lobe_maps()  # isotropic Ward, alpha 0.2, seen along the normal: exact moments
         >>> out = apply_mapping(maps, view, "ward")  # the shipped continuous-emitter table
         >>> [round(v, 2) for v in out["brdf_ward"].flatten().tolist()]  # alpha_u, alpha_v, rho_s (specular scale)

@@ -60,7 +60,7 @@ def render_conditions(maps: Mapping[str, torch.Tensor], view: torch.Tensor, patt
 
     Examples:
         >>> from roughtorch.patterns import PatternSet
-        >>> from roughtorch.sim.examples import example_maps
+        >>> from roughtorch.examples import example_maps
         >>> maps = example_maps(specular_albedo=1.0)  # one pixel facing the camera, rho_d 0.5
         >>> n = maps["specular_normal"]  # the view: along the normal
         >>> spec, diff = render_conditions(maps, n, PatternSet.from_specs(["sh:0,0", "z"]), "ward")

@@ -67,7 +67,7 @@ def render_sh(
     """Render under a distant SH environment ``L(w) = sum_lm sh[c, lm] Y_lm(w)`` (l <= 2), ``(B, C, H, W)``.
 
     Examples:
-        >>> from roughtorch.sim.examples import example_maps
+        >>> from roughtorch.examples import example_maps
         >>> maps = example_maps()  # one pixel facing the camera, rho_d 0.5, no specular
         >>> n = maps["specular_normal"]  # the view: along the normal
         >>> sh = torch.zeros(3, 9, dtype=torch.float64)
@@ -98,7 +98,7 @@ def sh_diffuse(maps: Mapping[str, torch.Tensor], sh: torch.Tensor) -> tuple[torc
     coefficients (``sh`` padded to l = 2 and broadcast to the ``C`` channels).
 
     Examples:
-        >>> from roughtorch.sim.examples import example_maps
+        >>> from roughtorch.examples import example_maps
         >>> diffuse, coeff = sh_diffuse(example_maps(), torch.tensor([[1 / 0.28209479177387814]]))  # L(w) = 1
         >>> round(diffuse[0, 0].item(), 6), tuple(coeff.shape)  # rho_d
         (0.5, (3, 9))
@@ -171,7 +171,7 @@ def render_equirect(
     mirror-centred quadrature with the map sampled bilinearly at its nodes.
 
     Examples:
-        >>> from roughtorch.sim.examples import example_maps
+        >>> from roughtorch.examples import example_maps
         >>> maps = example_maps()  # one pixel facing the camera, rho_d 0.5, no specular
         >>> n = maps["specular_normal"]  # the view: along the normal
         >>> round(render_equirect(maps, n, torch.ones(3, 8, 16, dtype=torch.float64))[0, 0].item(), 3)  # rho_d (coarse env)

@@ -196,7 +196,7 @@ def shading_inputs(maps: Mapping[str, torch.Tensor], view: torch.Tensor, model: 
         ShapeError: a map missing or of the wrong shape.
 
     Examples:
-        >>> from roughtorch.sim.examples import example_maps
+        >>> from roughtorch.examples import example_maps
         >>> maps = example_maps(specular_albedo=1.0)
         >>> rho_d, rho_s, nd, ns, t, v, params = shading_inputs(maps, maps["specular_normal"], "ward")
         >>> tuple(nd.shape), tuple(ns.shape), sorted(params)

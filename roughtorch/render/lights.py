@@ -91,7 +91,7 @@ def directional_lights(directions, intensity=1.0) -> Lights:
     """Directional lights: ``directions`` ``(L, 3)`` toward the lights, irradiance ``(L, C)``/``(L,)``/scalar.
 
     Examples:
-        >>> from roughtorch.sim.examples import example_maps
+        >>> from roughtorch.examples import example_maps
         >>> maps = example_maps()  # one pixel facing the camera, rho_d 0.5, no specular
         >>> n = maps["specular_normal"]  # the view: along the normal
         >>> [round(v, 6) for v in render_lights(maps, n, directional_lights([[0.0, 0.0, 1.0]])).flatten().tolist()]
@@ -105,7 +105,7 @@ def point_lights(positions, intensity=1.0) -> Lights:
     """Point lights at ``positions`` ``(L, 3)`` (stage units), radiant intensity ``(L, C)``/``(L,)``/scalar.
 
     Examples:
-        >>> from roughtorch.sim.examples import example_maps
+        >>> from roughtorch.examples import example_maps
         >>> maps = example_maps()  # one pixel facing the camera, rho_d 0.5, no specular
         >>> n = maps["specular_normal"]  # the view: along the normal
         >>> lights = point_lights([[0.0, 0.0, 2.0]], 4.0)  # irradiance 4 / 2^2 = 1 at the origin
@@ -128,7 +128,7 @@ def render_lights(
     """Render under directional or point lights; ``points (B, 3, H, W)`` surface positions for point lights.
 
     Examples:
-        >>> from roughtorch.sim.examples import example_maps
+        >>> from roughtorch.examples import example_maps
         >>> maps = example_maps(specular_albedo=1.0)  # one pixel facing the camera, rho_d 0.5
         >>> n = maps["specular_normal"]  # the view: along the normal
         >>> img = render_lights(maps, n, directional_lights([[0.0, 0.0, 1.0]], [[1.0, 1.0, 1.0]]), "ward")

@@ -18,7 +18,7 @@ class Renderer(nn.Module):
 
     Examples:
         >>> from roughtorch.render import directional_lights
-        >>> from roughtorch.sim.examples import example_maps
+        >>> from roughtorch.examples import example_maps
         >>> maps = example_maps()  # one pixel facing the camera, rho_d 0.5, no specular
         >>> n = maps["specular_normal"]  # the view: along the normal
         >>> r = Renderer("ward")

@@ -69,7 +69,7 @@ def shade(
         ``(B, C, H, W)`` linear radiance.
 
     Examples:
-        >>> from roughtorch.sim.examples import example_maps
+        >>> from roughtorch.examples import example_maps
         >>> maps = example_maps()  # one pixel facing the camera, rho_d 0.5, no specular
         >>> n = maps["specular_normal"]  # the view: along the normal
         >>> wi = torch.tensor([0.0, 0.6, 0.8], dtype=torch.float64).reshape(1, 1, 1, 1, 3)  # one light, 36.9 deg off
@@ -168,7 +168,7 @@ def specular_integral(maps: Mapping[str, torch.Tensor], view: torch.Tensor, mode
     nodes do not move with the parameters and the gradient is that of the fixed rule).
 
     Examples:
-        >>> from roughtorch.sim.examples import example_maps
+        >>> from roughtorch.examples import example_maps
         >>> maps = example_maps(specular_albedo=1.0)
         >>> def white(w):  # L(w) = 1 everywhere, 3 channels
         ...     return torch.ones(w.shape[0], w.shape[1], 3, *w.shape[2:4], dtype=w.dtype)
