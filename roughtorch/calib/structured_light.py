@@ -261,17 +261,13 @@ def decode(photos, sequence: StructuredLightSequence, ball: MirrorBall, *, min_c
 
     Examples:
         >>> from roughtorch.calib.camera import OrthographicCamera, pixel_grid
+        >>> from roughtorch.calib.synthetic import panel_hits  # a 32x20 panel in the plane z = 2
         >>> ball = MirrorBall.from_image_circle(OrthographicCamera(40, 40), (19.5, 19.5), 17.0)
-        >>> def panel(x, r):  # reflected rays -> pixels of a 32x20 panel in the plane z = 2 (0.2 units per pixel)
-        ...     lam = (2.0 - x[..., 2]) / r[..., 2].clamp_min(1e-9)
-        ...     p = x + lam[..., None] * r
-        ...     uv = torch.stack([p[..., 0] / 0.2 + 15.5, 9.5 - p[..., 1] / 0.2], -1)
-        ...     return uv, (lam > 0) & ((uv[..., 0] - 15.5).abs() < 16) & ((uv[..., 1] - 9.5).abs() < 10)
         >>> hit, x, _, r = ball.intersect(pixel_grid(40, 40, dtype=torch.float64))
-        >>> q, ok = panel(x, r)  # exact emitter coordinates of the ball pixels (what decode measures)
+        >>> q, ok = panel_hits(x, r)  # exact emitter coordinates of the ball pixels (what decode measures)
         >>> from roughtorch.calib.synthetic import render_emitter_reflection
         >>> seq = structured_light_sequence(32, 20, period=8.0)
-        >>> photos = [render_emitter_reflection(ball.camera, ball.center, ball.radius, img, panel, supersample=1)
+        >>> photos = [render_emitter_reflection(ball.camera, ball.center, ball.radius, img, panel_hits, supersample=1)
         ...           for img in seq.images()]
         >>> coords, valid, stats = decode(photos, seq, ball)
         >>> stats["valid_pixels"] > 100, bool((coords - q).norm(dim=-1)[valid].max() < 0.05)  # emitter pixels
@@ -473,14 +469,10 @@ def direction_map(ball: MirrorBall, coords: torch.Tensor, valid: torch.Tensor, e
 
     Examples:
         >>> from roughtorch.calib.camera import OrthographicCamera, pixel_grid
+        >>> from roughtorch.calib.synthetic import panel_hits  # a 32x20 panel in the plane z = 2
         >>> ball = MirrorBall.from_image_circle(OrthographicCamera(40, 40), (19.5, 19.5), 17.0)
-        >>> def panel(x, r):  # reflected rays -> pixels of a 32x20 panel in the plane z = 2 (0.2 units per pixel)
-        ...     lam = (2.0 - x[..., 2]) / r[..., 2].clamp_min(1e-9)
-        ...     p = x + lam[..., None] * r
-        ...     uv = torch.stack([p[..., 0] / 0.2 + 15.5, 9.5 - p[..., 1] / 0.2], -1)
-        ...     return uv, (lam > 0) & ((uv[..., 0] - 15.5).abs() < 16) & ((uv[..., 1] - 9.5).abs() < 10)
         >>> hit, x, _, r = ball.intersect(pixel_grid(40, 40, dtype=torch.float64))
-        >>> q, ok = panel(x, r)  # exact emitter coordinates of the ball pixels (what decode measures)
+        >>> q, ok = panel_hits(x, r)  # exact emitter coordinates of the ball pixels (what decode measures)
         >>> dmap = direction_map(ball, q, hit & ok, (32, 20))  # emitter size (width, height)
         >>> [round(v, 6) + 0.0 for v in dmap.model[0].tolist()]  # first row of the fitted panel M: exact
         [0.2, 0.0, -3.1]

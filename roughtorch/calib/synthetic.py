@@ -10,7 +10,8 @@ filter).  A ray hits the ball at ``x`` with normal ``n`` and reflects toward ``r
   centre for a distant LED, or of physical radius ``led_size`` at ``position``) with a linear soft edge of
   20 % of its radius; only a window around the analytic highlight is rendered (the rest is background).
 * :func:`render_emitter_reflection`: the ball reflecting an emitter that shows an image, through a map from
-  directions (or points and directions) to emitter pixel coordinates (LCD panel, dome), bilinear lookup.
+  directions (or points and directions) to emitter pixel coordinates (LCD panel, dome), bilinear lookup;
+  :func:`panel_hits` is such a map for a flat panel facing the ball.
 
 References:
     * P. Debevec. "Rendering Synthetic Objects into Real Scenes". SIGGRAPH 1998 (mirrored-ball light probes).
@@ -25,7 +26,7 @@ import torch.nn.functional as F
 
 from .camera import Camera, OrthographicCamera, pixel_grid
 
-__all__ = ["render_ball_photo", "render_led_photo", "render_emitter_reflection", "ball_hits"]
+__all__ = ["render_ball_photo", "render_led_photo", "render_emitter_reflection", "ball_hits", "panel_hits"]
 
 
 def _sub_offsets(s: int) -> torch.Tensor:
@@ -164,6 +165,26 @@ def render_led_photo(camera: Camera, center, radius: float, *, direction=None, p
     if saturation is not None:
         out = out.clamp(max=saturation)
     return out
+
+
+def panel_hits(x: torch.Tensor, r: torch.Tensor, width: int = 32, height: int = 20, distance: float = 2.0,
+               pixel_size: float = 0.2) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where reflected rays (points ``x``, directions ``r``, ``(..., 3)``) meet a flat ``width x height`` panel
+    in the plane ``z = distance``, centred on the ``z`` axis with its rows along ``-y`` (``pixel_size`` stage
+    units per pixel): ``(uv (..., 2)`` emitter pixel coordinates, ``valid (...)`` rays that hit it ahead).
+
+    Examples:
+        >>> x = torch.zeros(2, 3, dtype=torch.float64)
+        >>> r = torch.tensor([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8]], dtype=torch.float64)
+        >>> uv, valid = panel_hits(x, r)  # straight up: the panel's centre; 36.9 deg off: 7.5 pixels right
+        >>> uv.tolist(), valid.tolist()
+        ([[15.5, 9.5], [23.0, 9.5]], [True, True])
+    """
+    cu, cv = (width - 1) / 2.0, (height - 1) / 2.0
+    lam = (distance - x[..., 2]) / r[..., 2].clamp_min(1e-9)
+    p = x + lam[..., None] * r
+    uv = torch.stack([p[..., 0] / pixel_size + cu, cv - p[..., 1] / pixel_size], -1)
+    return uv, (lam > 0) & ((uv[..., 0] - cu).abs() < width / 2) & ((uv[..., 1] - cv).abs() < height / 2)
 
 
 def render_emitter_reflection(camera: Camera, center, radius: float, emitter_image: torch.Tensor,

@@ -88,10 +88,8 @@ def read_maps(folder: str, model: str | None) -> tuple[dict[str, torch.Tensor], 
     ``brdf_<model>.exr``).
 
     Examples:
-        >>> import os
         >>> from roughtorch.examples import example_fitted_maps
-        >>> d = example_fitted_maps().parent  # the example capture fitted with --model ward: d/maps
-        >>> maps, model = read_maps(os.path.join(d, "maps"), None)
+        >>> maps, model = read_maps(example_fitted_maps(), None)  # the example capture fitted with --model ward
         >>> model, tuple(maps["brdf_ward"].shape)  # alpha_u, alpha_v, rho_s R G B
         ('ward', (1, 5, 2, 2))
     """
@@ -180,12 +178,10 @@ def render_from_args(args) -> tuple[torch.Tensor, dict[str, torch.Tensor], str]:
     where the specular scale came from (:func:`roughtorch.render.specular_scale_from_maps`).
 
     Examples:
-        >>> import os
-        >>> from roughtorch.examples import example_fitted_maps
-        >>> d = example_fitted_maps().parent  # the example capture fitted with --model ward: d/maps
         >>> from roughtorch.cli import build_parser
-        >>> args = build_parser().parse_args(["render", os.path.join(d, "maps"), "--light", "dir:0,0,1",
-        ...                                   "--out", os.path.join(d, "img.exr")])
+        >>> from roughtorch.examples import example_fitted_maps
+        >>> maps = example_fitted_maps()  # the example capture fitted with --model ward
+        >>> args = build_parser().parse_args(["render", str(maps), "--light", "dir:0,0,1", "--out", str(maps.parent / "img.exr")])
         >>> img, maps, source = render_from_args(args)
         >>> tuple(img.shape), round(img[0, 0, 0, 0].item(), 2), source  # rho_d / pi + rho_s Ward peak
         ((1, 3, 2, 2), 2.14, 'model')
@@ -229,16 +225,14 @@ def run(args: argparse.Namespace) -> int:
     """``roughtorch render``: write the rendering of ``args.maps`` to ``args.out`` (linear EXR).
 
     Examples:
-        >>> import os
-        >>> from roughtorch.examples import example_fitted_maps
-        >>> d = example_fitted_maps().parent  # the example capture fitted with --model ward: d/maps
         >>> from roughtorch.cli import build_parser
-        >>> args = build_parser().parse_args(["render", os.path.join(d, "maps"), "--light", "dir:0,0,1",
-        ...                                   "--out", os.path.join(d, "img.exr")])
+        >>> from roughtorch.examples import example_fitted_maps
+        >>> maps = example_fitted_maps()  # the example capture fitted with --model ward
+        >>> args = build_parser().parse_args(["render", str(maps), "--light", "dir:0,0,1", "--out", str(maps.parent / "img.exr")])
         >>> run(args)
         wrote .../img.exr (specular scale: model)
         0
-        >>> os.path.isfile(os.path.join(d, "img.exr"))
+        >>> (maps.parent / "img.exr").is_file()
         True
     """
     from ..io import write_exr
