@@ -274,11 +274,10 @@ class LEDCalibration:
 
     Examples:
         >>> from roughtorch.calib.camera import OrthographicCamera
-        >>> from roughtorch.calib.synthetic import render_led_photo
+        >>> from roughtorch.calib.synthetic import render_led_photos
         >>> ball = MirrorBall.from_image_circle(OrthographicCamera(96, 96), (47.5, 47.5), 40.0)
         >>> dirs = torch.tensor([[0.3, 0.2, 1.0], [-0.4, 0.1, 1.0]], dtype=torch.float64)
-        >>> photos = [render_led_photo(ball.camera, ball.center, ball.radius, direction=d, led_radius=math.radians(3.0))
-        ...           for d in dirs]
+        >>> photos = render_led_photos(ball, dirs, led_radius=math.radians(3.0))  # one photo per LED
         >>> cal = led_directions(photos, ball)
         >>> rep = cal.report(nominal=dirs)
         >>> rep["count"], rep["missing"], rep["residual_deg"]["max"] < 0.5
@@ -353,12 +352,11 @@ def led_directions(photos: Sequence[torch.Tensor], ball: MirrorBall, *, names: S
 
     Examples:
         >>> from roughtorch.calib.camera import OrthographicCamera
-        >>> from roughtorch.calib.synthetic import render_led_photo
+        >>> from roughtorch.calib.synthetic import render_led_photos
         >>> ball = MirrorBall.from_image_circle(OrthographicCamera(96, 96), (47.5, 47.5), 40.0)
         >>> dirs = torch.tensor([[0.3, 0.2, 1.0], [-0.4, 0.1, 1.0]], dtype=torch.float64)
         >>> dirs = dirs / dirs.norm(dim=-1, keepdim=True)
-        >>> photos = [render_led_photo(ball.camera, ball.center, ball.radius, direction=d, led_radius=math.radians(3.0))
-        ...           for d in dirs]
+        >>> photos = render_led_photos(ball, dirs, led_radius=math.radians(3.0))  # one photo per LED
         >>> cal = led_directions(photos, ball, names=["led0.exr", "led1.exr"])
         >>> cal.found.tolist(), bool((angle_between(cal.directions, dirs) < math.radians(0.5)).all())
         ([True, True], True)

@@ -8,7 +8,8 @@ filter).  A ray hits the ball at ``x`` with normal ``n`` and reflects toward ``r
   :func:`~roughtorch.calib.mirror_ball.find_ball`), the ball reflecting a dim smooth environment.
 * :func:`render_led_photo`: one LED, a disc of angular radius ``led_radius`` (radians, as seen from the ball
   centre for a distant LED, or of physical radius ``led_size`` at ``position``) with a linear soft edge of
-  20 % of its radius; only a window around the analytic highlight is rendered (the rest is background).
+  20 % of its radius; only a window around the analytic highlight is rendered (the rest is background);
+  :func:`render_led_photos`: one such photo per LED of a layout.
 * :func:`render_emitter_reflection`: the ball reflecting an emitter that shows an image, through a map from
   directions (or points and directions) to emitter pixel coordinates (LCD panel, dome), bilinear lookup;
   :func:`panel_hits` is such a map for a flat panel facing the ball.
@@ -26,7 +27,7 @@ import torch.nn.functional as F
 
 from .camera import Camera, OrthographicCamera, pixel_grid
 
-__all__ = ["render_ball_photo", "render_led_photo", "render_emitter_reflection", "ball_hits", "panel_hits"]
+__all__ = ["render_ball_photo", "render_led_photo", "render_emitter_reflection", "ball_hits", "panel_hits", "render_led_photos"]
 
 
 def _sub_offsets(s: int) -> torch.Tensor:
@@ -166,6 +167,22 @@ def render_led_photo(camera: Camera, center, radius: float, *, direction=None, p
         out = out.clamp(max=saturation)
     return out
 
+
+
+def render_led_photos(ball, directions, **options) -> list[torch.Tensor]:
+    """One :func:`render_led_photo` per distant LED ``directions (N, 3)`` (any length), of a ball given as a
+    :class:`~roughtorch.calib.mirror_ball.MirrorBall` (its ``camera``, ``center``, ``radius``); ``options`` are
+    :func:`render_led_photo`'s.
+
+    Examples:
+        >>> from roughtorch.calib.mirror_ball import MirrorBall
+        >>> ball = MirrorBall.from_image_circle(OrthographicCamera(32, 32), (15.5, 15.5), 12.0)
+        >>> photos = render_led_photos(ball, [[0.0, 0.0, 1.0], [0.3, 0.0, 1.0]], led_radius=math.radians(10.0))
+        >>> len(photos), tuple(photos[0].shape), [round(float(p.max()), 3) for p in photos]  # one highlight each
+        (2, (32, 32), [0.672, 0.764])
+    """
+    return [render_led_photo(ball.camera, ball.center, ball.radius, direction=d, **options)
+            for d in torch.as_tensor(directions, dtype=torch.float64)]
 
 def panel_hits(x: torch.Tensor, r: torch.Tensor, width: int = 32, height: int = 20, distance: float = 2.0,
                pixel_size: float = 0.2) -> tuple[torch.Tensor, torch.Tensor]:
