@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ..errors import CaptureError, PatternError, RoughtorchError
+from . import capture_types
 from .capture_types import (
     LIMITED_SETUPS,
     POLARIZATIONS,
@@ -64,18 +65,9 @@ if TYPE_CHECKING:  # the pattern module needs torch; it is imported where it is 
     from ..patterns import LEDEmitter, Pattern
 
 __all__ = [
-    "SETUPS",
-    "LIMITED_SETUPS",
-    "POLARIZATIONS",
+    *capture_types.__all__,  # the types of a capture: re-exported, this is their documented path
     "OLAT_PATTERNS_FULL",
     "OLAT_PATTERNS_LIMITED",
-    "ImageEntry",
-    "Reference",
-    "Noise",
-    "PolarizationGroup",
-    "Condition",
-    "Capture",
-    "polarization_key",
     "parse_manifest",
     "load_capture",
     "load_led_emitter",
