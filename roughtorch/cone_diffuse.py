@@ -435,15 +435,12 @@ def fit_cone_diffuse(
         A Lambertian normal 20 deg off the axis of a 50 deg cone, albedo 0.6 (unclipped regime:
         ``y = rho G n``), and a normal facing away from the whole cone (no response: not valid):
 
-        >>> from roughtorch.patterns import LIMITED_7, PatternSet
-        >>> ps, g = PatternSet.from_specs(LIMITED_7), math.radians(50)
-        >>> table, frame = cone_basis_table(g), torch.eye(3, dtype=torch.float64)  # the cone frame of axis z
-        >>> K, G = pattern_coefficients(ps, frame), linear_operator(ps, frame[2], g)
-        >>> G_pinv = torch.linalg.pinv(G)
-        >>> st = start_table(table, K, G_pinv, frame, n_azimuth=1)
+        >>> from roughtorch.patterns import LIMITED_7
+        >>> cd = ConeDiffuse(LIMITED_7, torch.tensor([0.0, 0.0, 1.0]), math.radians(50))  # its table, frame, K, ...
+        >>> G = linear_operator(cd.patterns, cd.frame[2], cd.half_angle)
         >>> n = torch.tensor([math.sin(math.radians(20)), 0.0, math.cos(math.radians(20))], dtype=torch.float64)
         >>> y = torch.stack([0.6 * G @ n, torch.zeros(7, dtype=torch.float64)], 1)[None]  # (1, 7, 2)
-        >>> out = fit_cone_diffuse(y, table, frame, K, G_pinv, st, iterations=2)
+        >>> out = fit_cone_diffuse(y, cd.table, cd.frame, cd.K, cd.G_pinv, cd.start, iterations=2)
         >>> round(float(out["albedo"][0, 0]), 6), out["valid"][0].tolist()
         (0.6, [True, False])
         >>> float(torch.acos((out["normal"][0, :, 0] @ n).clamp(max=1.0))) < 1e-6  # radians
@@ -490,13 +487,9 @@ def solver_iterations(table: Tensor, K: Tensor, G_pinv: Tensor, frame: Tensor, s
     exact to the table's interpolation), SH 9 under a hemisphere 6 (``tests/test_cone_diffuse.py``).
 
     Examples:
-        >>> from roughtorch.patterns import LIMITED_7, PatternSet
-        >>> ps, g = PatternSet.from_specs(LIMITED_7), math.radians(50)
-        >>> table, frame = cone_basis_table(g), torch.eye(3, dtype=torch.float64)  # the cone frame of axis z
-        >>> K, G = pattern_coefficients(ps, frame), linear_operator(ps, frame[2], g)
-        >>> G_pinv = torch.linalg.pinv(G)
-        >>> st = start_table(table, K, G_pinv, frame, n_azimuth=1)
-        >>> solver_iterations(table, K, G_pinv, frame, st, g)
+        >>> from roughtorch.patterns import LIMITED_7
+        >>> cd = ConeDiffuse(LIMITED_7, torch.tensor([0.0, 0.0, 1.0]), math.radians(50))  # its table, frame, K, ...
+        >>> solver_iterations(cd.table, cd.K, cd.G_pinv, cd.frame, cd.start, cd.half_angle)
         2
     """
     top = min(max_theta, math.pi / 2 + half_angle - math.radians(1.0))

@@ -54,16 +54,9 @@ def _check_sh(sh: torch.Tensor, C: int, like: torch.Tensor) -> torch.Tensor:
     return torch.nn.functional.pad(sh, (0, 9 - sh.shape[1]))
 
 
-def render_sh(
-    maps: Mapping[str, torch.Tensor],
-    view: torch.Tensor,
-    sh: torch.Tensor,
-    model: str = "ward",
-    n_radial: int = 24,
-    n_azimuth: int = 32,
-    options: Mapping | None = None,
-    lobe_scale: float | torch.Tensor | None = None,
-) -> torch.Tensor:
+def render_sh(maps: Mapping[str, torch.Tensor], view: torch.Tensor, sh: torch.Tensor, model: str = "ward",
+              n_radial: int = 24, n_azimuth: int = 32, options: Mapping | None = None,
+              lobe_scale: float | torch.Tensor | None = None) -> torch.Tensor:
     """Render under a distant SH environment ``L(w) = sum_lm sh[c, lm] Y_lm(w)`` (l <= 2), ``(B, C, H, W)``.
 
     Examples:
@@ -154,17 +147,9 @@ def _sample_equirect(env: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     return out[0, :, :, 0].transpose(0, 1).reshape(*w.shape[:-1], C)
 
 
-def render_equirect(
-    maps: Mapping[str, torch.Tensor],
-    view: torch.Tensor,
-    env: torch.Tensor,
-    model: str = "ward",
-    n_theta: int = 32,
-    n_radial: int = 24,
-    n_azimuth: int = 32,
-    options: Mapping | None = None,
-    lobe_scale: float | torch.Tensor | None = None,
-) -> torch.Tensor:
+def render_equirect(maps: Mapping[str, torch.Tensor], view: torch.Tensor, env: torch.Tensor, model: str = "ward",
+                    n_theta: int = 32, n_radial: int = 24, n_azimuth: int = 32, options: Mapping | None = None,
+                    lobe_scale: float | torch.Tensor | None = None) -> torch.Tensor:
     """Render under an equirectangular environment ``env (C|1, He, We)`` (module docstring), ``(B, C, H, W)``.
 
     Diffuse: stratified ``n_theta x 2 n_theta`` grid (texel centres, exact solid angles).  Specular: the
