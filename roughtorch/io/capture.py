@@ -64,16 +64,9 @@ from .manifest import (
 if TYPE_CHECKING:  # the pattern module needs torch; it is imported where it is used
     from ..patterns import LEDEmitter, Pattern
 
-__all__ = [
-    *capture_types.__all__,  # the types of a capture: re-exported, this is their documented path
-    "OLAT_PATTERNS_FULL",
-    "OLAT_PATTERNS_LIMITED",
-    "parse_manifest",
-    "load_capture",
-    "load_led_emitter",
-    "resolve_file",
-    "parse_reference",
-]
+# the types of a capture are re-exported: this is their documented path
+__all__ = [*capture_types.__all__, "OLAT_PATTERNS_FULL", "OLAT_PATTERNS_LIMITED", "parse_manifest", "load_capture",
+           "load_led_emitter", "resolve_file", "parse_reference"]
 
 #: The synthesized pattern sets of OLAT captures (``roughtorch.patterns.SH_9`` / ``LIMITED_7``); loaded on
 #: first use (PEP 562) so that this module imports without torch.
