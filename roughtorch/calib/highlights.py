@@ -64,9 +64,8 @@ class Highlight:
         stray: fraction of above-threshold ball pixels outside the component (another light, interreflection).
 
     Examples:
-        >>> from roughtorch.calib.camera import OrthographicCamera
-        >>> from roughtorch.calib.synthetic import render_led_photo
-        >>> ball = MirrorBall.from_image_circle(OrthographicCamera(96, 96), (47.5, 47.5), 40.0)
+        >>> from roughtorch.calib.synthetic import centred_ball, render_led_photo
+        >>> ball = centred_ball(96, 40.0)
         >>> w = torch.tensor([0.3, 0.2, 1.0], dtype=torch.float64) / math.sqrt(1.13)
         >>> h = highlight(render_led_photo(ball.camera, ball.center, ball.radius, direction=w,
         ...                                led_radius=math.radians(3.0)), ball)
@@ -136,9 +135,8 @@ def highlight(photo: torch.Tensor, ball: MirrorBall, *, saturation: float | None
         CalibrationError: wrong size, or the ball is mostly saturated.
 
     Examples:
-        >>> from roughtorch.calib.camera import OrthographicCamera
-        >>> from roughtorch.calib.synthetic import render_led_photo
-        >>> ball = MirrorBall.from_image_circle(OrthographicCamera(96, 96), (47.5, 47.5), 40.0)
+        >>> from roughtorch.calib.synthetic import centred_ball, render_led_photo
+        >>> ball = centred_ball(96, 40.0)
         >>> w = torch.tensor([0.3, 0.2, 1.0], dtype=torch.float64) / math.sqrt(1.13)
         >>> photo = render_led_photo(ball.camera, ball.center, ball.radius, direction=w, led_radius=math.radians(3.0))
         >>> h = highlight(photo, ball)
@@ -273,9 +271,8 @@ class LEDCalibration:
     ``points (N, 3)`` ball surface points, ``highlights`` (per-LED :class:`Highlight`), ``names``, ``ball``.
 
     Examples:
-        >>> from roughtorch.calib.camera import OrthographicCamera
-        >>> from roughtorch.calib.synthetic import render_led_photos
-        >>> ball = MirrorBall.from_image_circle(OrthographicCamera(96, 96), (47.5, 47.5), 40.0)
+        >>> from roughtorch.calib.synthetic import centred_ball, render_led_photos
+        >>> ball = centred_ball(96, 40.0)
         >>> dirs = torch.tensor([[0.3, 0.2, 1.0], [-0.4, 0.1, 1.0]], dtype=torch.float64)
         >>> photos = render_led_photos(ball, dirs, led_radius=math.radians(3.0))  # one photo per LED
         >>> cal = led_directions(photos, ball)
@@ -351,9 +348,8 @@ def led_directions(photos: Sequence[torch.Tensor], ball: MirrorBall, *, names: S
             ``allow_missing``), each in one line naming the photos.
 
     Examples:
-        >>> from roughtorch.calib.camera import OrthographicCamera
-        >>> from roughtorch.calib.synthetic import render_led_photos
-        >>> ball = MirrorBall.from_image_circle(OrthographicCamera(96, 96), (47.5, 47.5), 40.0)
+        >>> from roughtorch.calib.synthetic import centred_ball, render_led_photos
+        >>> ball = centred_ball(96, 40.0)
         >>> dirs = torch.tensor([[0.3, 0.2, 1.0], [-0.4, 0.1, 1.0]], dtype=torch.float64)
         >>> dirs = dirs / dirs.norm(dim=-1, keepdim=True)
         >>> photos = render_led_photos(ball, dirs, led_radius=math.radians(3.0))  # one photo per LED
@@ -423,9 +419,8 @@ def label_highlights(photo: torch.Tensor, ball: MirrorBall, approx_directions: t
             (and raise unless every LED is found, since a label cannot be guessed).
 
     Examples:
-        >>> from roughtorch.calib.camera import OrthographicCamera
-        >>> from roughtorch.calib.synthetic import render_led_photo
-        >>> ball = MirrorBall.from_image_circle(OrthographicCamera(96, 96), (47.5, 47.5), 40.0)
+        >>> from roughtorch.calib.synthetic import centred_ball, render_led_photo
+        >>> ball = centred_ball(96, 40.0)
         >>> dirs = torch.tensor([[0.3, 0.2, 1.0], [-0.4, 0.1, 1.0]], dtype=torch.float64)
         >>> dirs = dirs / dirs.norm(dim=-1, keepdim=True)
         >>> photo = sum(render_led_photo(ball.camera, ball.center, ball.radius, direction=d,
@@ -481,8 +476,8 @@ def triangulate_leds(first: LEDCalibration, second: LEDCalibration, origin: Sequ
         CalibrationError: different LED counts, or LEDs missing from either calibration.
 
     Examples:
-        >>> from roughtorch.calib.camera import OrthographicCamera
-        >>> ball = MirrorBall.from_image_circle(OrthographicCamera(8, 8), (3.5, 3.5), 2.0)
+        >>> from roughtorch.calib.synthetic import centred_ball
+        >>> ball = centred_ball(8, 2.0)
         >>> led = torch.tensor([0.0, 0.0, 10.0], dtype=torch.float64)  # the LED's position
         >>> def seen_from(p):  # an exact calibration: ball surface point and direction toward the LED
         ...     p = torch.tensor([p], dtype=torch.float64)

@@ -429,9 +429,8 @@ class LEDStageCalibration:
         report: JSON-ready summary (per-LED rows, missing and grazing LEDs, spacing, weights, notes).
 
     Examples:
-        >>> from roughtorch.calib.camera import OrthographicCamera
-        >>> from roughtorch.calib.synthetic import render_led_photos
-        >>> ball = MirrorBall.from_image_circle(OrthographicCamera(96, 96), (47.5, 47.5), 40.0)
+        >>> from roughtorch.calib.synthetic import centred_ball, render_led_photos
+        >>> ball = centred_ball(96, 40.0)
         >>> dirs = torch.tensor([[0.3, 0.2, 1.0], [-0.4, 0.1, 1.0], [0.1, -0.5, 1.0]], dtype=torch.float64)
         >>> photos = render_led_photos(ball, dirs, led_radius=math.radians(3.0))  # one photo per LED
         >>> stage = calibrate_leds(ball, photos, weights="uniform")
@@ -507,9 +506,8 @@ def calibrate_leds(ball: MirrorBall, photos: Sequence[torch.Tensor] | None = Non
         ChoiceError: unknown ``weights``.
 
     Examples:
-        >>> from roughtorch.calib.camera import OrthographicCamera
-        >>> from roughtorch.calib.synthetic import render_led_photos
-        >>> ball = MirrorBall.from_image_circle(OrthographicCamera(96, 96), (47.5, 47.5), 40.0)
+        >>> from roughtorch.calib.synthetic import centred_ball, render_led_photos
+        >>> ball = centred_ball(96, 40.0)
         >>> dirs = torch.tensor([[0.3, 0.2, 1.0], [-0.4, 0.1, 1.0], [0.1, -0.5, 1.0]], dtype=torch.float64)
         >>> photos = render_led_photos(ball, dirs, led_radius=math.radians(3.0))  # one photo per LED
         >>> stage = calibrate_leds(ball, photos, weights="uniform")

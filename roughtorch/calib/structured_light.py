@@ -260,9 +260,9 @@ def decode(photos, sequence: StructuredLightSequence, ball: MirrorBall, *, min_c
         CalibrationError: wrong number or sizes of photos, or no decodable ball pixel.
 
     Examples:
-        >>> from roughtorch.calib.camera import OrthographicCamera, pixel_grid
-        >>> from roughtorch.calib.synthetic import panel_hits  # a 32x20 panel in the plane z = 2
-        >>> ball = MirrorBall.from_image_circle(OrthographicCamera(40, 40), (19.5, 19.5), 17.0)
+        >>> from roughtorch.calib.camera import pixel_grid
+        >>> from roughtorch.calib.synthetic import centred_ball, panel_hits  # a 32x20 panel in the plane z = 2
+        >>> ball = centred_ball(40, 17.0)
         >>> hit, x, _, r = ball.intersect(pixel_grid(40, 40, dtype=torch.float64))
         >>> q, ok = panel_hits(x, r)  # exact emitter coordinates of the ball pixels (what decode measures)
         >>> from roughtorch.calib.synthetic import render_emitter_reflection
@@ -468,9 +468,9 @@ def direction_map(ball: MirrorBall, coords: torch.Tensor, valid: torch.Tensor, e
         CalibrationError: unknown geometry, too few samples, or an ill-posed plane fit.
 
     Examples:
-        >>> from roughtorch.calib.camera import OrthographicCamera, pixel_grid
-        >>> from roughtorch.calib.synthetic import panel_hits  # a 32x20 panel in the plane z = 2
-        >>> ball = MirrorBall.from_image_circle(OrthographicCamera(40, 40), (19.5, 19.5), 17.0)
+        >>> from roughtorch.calib.camera import pixel_grid
+        >>> from roughtorch.calib.synthetic import centred_ball, panel_hits  # a 32x20 panel in the plane z = 2
+        >>> ball = centred_ball(40, 17.0)
         >>> hit, x, _, r = ball.intersect(pixel_grid(40, 40, dtype=torch.float64))
         >>> q, ok = panel_hits(x, r)  # exact emitter coordinates of the ball pixels (what decode measures)
         >>> dmap = direction_map(ball, q, hit & ok, (32, 20))  # emitter size (width, height)

@@ -26,14 +26,28 @@ import torch
 import torch.nn.functional as F
 
 from .camera import Camera, OrthographicCamera, pixel_grid
+from .mirror_ball import MirrorBall
 
-__all__ = ["render_ball_photo", "render_led_photo", "render_emitter_reflection", "ball_hits", "panel_hits", "render_led_photos"]
+__all__ = ["render_ball_photo", "render_led_photo", "render_emitter_reflection", "ball_hits", "panel_hits", "render_led_photos", "centred_ball"]
 
 
 def _sub_offsets(s: int) -> torch.Tensor:
     o = (torch.arange(s, dtype=torch.float64) + 0.5) / s - 0.5
     oy, ox = torch.meshgrid(o, o, indexing="ij")
     return torch.stack([ox.flatten(), oy.flatten()], -1)  # (s*s, 2)
+
+
+def centred_ball(size: int, radius_px: float) -> MirrorBall:
+    """The mirror ball of a ``size x size`` orthographic view (:class:`~roughtorch.calib.camera.OrthographicCamera`
+    defaults: looking along ``-z``), its image circle centred, ``radius_px`` pixels in radius.
+
+    Examples:
+        >>> ball = centred_ball(96, 40.0)
+        >>> ball.camera.width, round(ball.radius / ball.camera.pixel_size, 9), ball.center.tolist()
+        (96, 40.0, [0.0, 0.0, 0.0])
+    """
+    c = (size - 1) / 2.0
+    return MirrorBall.from_image_circle(OrthographicCamera(size, size), (c, c), radius_px)
 
 
 def ball_hits(camera: Camera, uv: torch.Tensor, center, radius: float):
