@@ -26,11 +26,10 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from functools import lru_cache
 
-import numpy as np
 import torch
 
+from ..sim.quadrature import gauss_legendre01
 from ..statistics import branchless_onb, safe_normalize
 from .inputs import shading_inputs
 
@@ -107,12 +106,6 @@ def _lobe_scale(model: str, params: Mapping[str, torch.Tensor]) -> torch.Tensor:
     return a.clamp(0.005, 1.0)
 
 
-@lru_cache(maxsize=16)
-def _gl01(n: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    x, w = np.polynomial.legendre.leggauss(n)
-    return tuple(((x + 1) / 2).tolist()), tuple((w / 2).tolist())
-
-
 def mirror_quadrature(
     normal: torch.Tensor, view: torch.Tensor, scale: torch.Tensor, n_radial: int = 24, n_azimuth: int = 32
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -139,7 +132,7 @@ def mirror_quadrature(
     nc = (normal * c).sum(-1)
     nd = (normal[None] * d).sum(-1)  # (A, B, H, W)
     rho_h = math.pi / 2 + torch.atan2(nd, nc.expand_as(nd))
-    gx, gw = _gl01(n_radial)
+    gx, gw = gauss_legendre01(n_radial)
     u = torch.tensor(gx, dtype=torch.float64, device=dev).to(dt)
     wu = torch.tensor(gw, dtype=torch.float64, device=dev).to(dt)
     x = 1 - (1 - u) ** 2

@@ -231,3 +231,10 @@ def test_no_private_name_used_across_modules():
     """No roughtorch module imports or reads another module's private (``_name``) names."""
     bad = [b for b in private_uses() if b[0] not in CONE_MODULES]
     assert bad == []
+
+
+def test_nothing_imports_the_examples_module():
+    """``roughtorch.examples`` builds the docstring examples' data on the whole package; a package module
+    importing it would close a cycle through everything it imports, so only docstrings (not read here) use it."""
+    assert "roughtorch.examples" in GRAPH and GRAPH["roughtorch.examples"]
+    assert [m for m, deps in GRAPH.items() if "roughtorch.examples" in deps] == []
