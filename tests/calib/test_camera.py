@@ -1,4 +1,5 @@
-"""Tests of roughtorch.calib.camera: capture-spec cameras, view vectors, distortion, OpenCV import.
+"""Tests of roughtorch.calib.camera (capture-spec cameras, view vectors, distortion), roughtorch.calib.poses and
+roughtorch.calib.opencv_calibration (OpenCV import).
 
 The projection model used as reference is written here independently in numpy (OpenCV's documented
 Brown-Conrady model, ``cv2.projectPoints``), so the round trip tests kornia's undistortion and our conventions.
@@ -22,8 +23,8 @@ from roughtorch.calib.camera import (
     pixel_grid,
 )
 from roughtorch.calib.opencv_calibration import read_opencv_calibration
-from roughtorch.calib.poses import pose_in_stage, rotation_from_rodrigues
 from roughtorch.calib.opencv_storage import read_opencv_storage
+from roughtorch.calib.poses import pose_in_stage, rotation_from_rodrigues
 from roughtorch.cli import main
 from roughtorch.errors import CalibrationError, CaptureError
 from roughtorch.io.png import write_png16
