@@ -40,7 +40,7 @@ from typing import TYPE_CHECKING, Any
 
 from ..errors import CaptureError, PatternError, RoughtorchError
 from . import capture_types
-from .capture_types import (
+from .capture_types import (  # noqa: F401  (every name is re-exported: __all__ below)
     LIMITED_SETUPS,
     POLARIZATIONS,
     SETUPS,
