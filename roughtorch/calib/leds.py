@@ -433,9 +433,11 @@ class LEDStageCalibration:
         >>> ball = centred_ball(96, 40.0)
         >>> dirs = torch.tensor([[0.3, 0.2, 1.0], [-0.4, 0.1, 1.0], [0.1, -0.5, 1.0]], dtype=torch.float64)
         >>> photos = render_led_photos(ball, dirs, led_radius=math.radians(3.0))  # one photo per LED
-        >>> stage = calibrate_leds(ball, photos, weights="uniform")
-        >>> tuple(stage.directions.shape), [round(w, 4) for w in stage.weights.tolist()]  # 4 pi / 3 each
-        ((3, 3), [4.1888, 4.1888, 4.1888])
+        >>> stage = calibrate_leds(ball, photos)  # spherical-Voronoi weights, no white reference
+        >>> tuple(stage.directions.shape), round(float(stage.solid_angles.sum()) / (4 * math.pi), 9)  # cells tile S^2
+        ((3, 3), 1.0)
+        >>> bool(torch.equal(stage.weights, stage.solid_angles * stage.intensities)), stage.intensities.tolist()
+        (True, [1.0, 1.0, 1.0])
     """
 
     directions: torch.Tensor
