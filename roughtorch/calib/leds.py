@@ -429,15 +429,15 @@ class LEDStageCalibration:
         report: JSON-ready summary (per-LED rows, missing and grazing LEDs, spacing, weights, notes).
 
     Examples:
-        >>> from roughtorch.calib.camera import OrthographicCamera
-        >>> from roughtorch.calib.synthetic import render_led_photo
-        >>> ball = MirrorBall.from_image_circle(OrthographicCamera(96, 96), (47.5, 47.5), 40.0)
+        >>> from roughtorch.calib.synthetic import centred_ball, render_led_photos
+        >>> ball = centred_ball(96, 40.0)
         >>> dirs = torch.tensor([[0.3, 0.2, 1.0], [-0.4, 0.1, 1.0], [0.1, -0.5, 1.0]], dtype=torch.float64)
-        >>> photos = [render_led_photo(ball.camera, ball.center, ball.radius, direction=d, led_radius=math.radians(3.0))
-        ...           for d in dirs]
-        >>> stage = calibrate_leds(ball, photos, weights="uniform")
-        >>> tuple(stage.directions.shape), [round(w, 4) for w in stage.weights.tolist()]  # 4 pi / 3 each
-        ((3, 3), [4.1888, 4.1888, 4.1888])
+        >>> photos = render_led_photos(ball, dirs, led_radius=math.radians(3.0))  # one photo per LED
+        >>> stage = calibrate_leds(ball, photos)  # spherical-Voronoi weights, no white reference
+        >>> tuple(stage.directions.shape), round(float(stage.solid_angles.sum()) / (4 * math.pi), 9)  # cells tile S^2
+        ((3, 3), 1.0)
+        >>> bool(torch.equal(stage.weights, stage.solid_angles * stage.intensities)), stage.intensities.tolist()
+        (True, [1.0, 1.0, 1.0])
     """
 
     directions: torch.Tensor
@@ -508,12 +508,10 @@ def calibrate_leds(ball: MirrorBall, photos: Sequence[torch.Tensor] | None = Non
         ChoiceError: unknown ``weights``.
 
     Examples:
-        >>> from roughtorch.calib.camera import OrthographicCamera
-        >>> from roughtorch.calib.synthetic import render_led_photo
-        >>> ball = MirrorBall.from_image_circle(OrthographicCamera(96, 96), (47.5, 47.5), 40.0)
+        >>> from roughtorch.calib.synthetic import centred_ball, render_led_photos
+        >>> ball = centred_ball(96, 40.0)
         >>> dirs = torch.tensor([[0.3, 0.2, 1.0], [-0.4, 0.1, 1.0], [0.1, -0.5, 1.0]], dtype=torch.float64)
-        >>> photos = [render_led_photo(ball.camera, ball.center, ball.radius, direction=d, led_radius=math.radians(3.0))
-        ...           for d in dirs]
+        >>> photos = render_led_photos(ball, dirs, led_radius=math.radians(3.0))  # one photo per LED
         >>> stage = calibrate_leds(ball, photos, weights="uniform")
         >>> cos = (stage.directions * dirs / dirs.norm(dim=-1, keepdim=True)).sum(-1)
         >>> bool((cos > math.cos(math.radians(0.5))).all())  # within 0.5 deg (measured 0.2 deg)

@@ -8,9 +8,11 @@ filter).  A ray hits the ball at ``x`` with normal ``n`` and reflects toward ``r
   :func:`~roughtorch.calib.mirror_ball.find_ball`), the ball reflecting a dim smooth environment.
 * :func:`render_led_photo`: one LED, a disc of angular radius ``led_radius`` (radians, as seen from the ball
   centre for a distant LED, or of physical radius ``led_size`` at ``position``) with a linear soft edge of
-  20 % of its radius; only a window around the analytic highlight is rendered (the rest is background).
+  20 % of its radius; only a window around the analytic highlight is rendered (the rest is background);
+  :func:`render_led_photos`: one such photo per LED of a layout.
 * :func:`render_emitter_reflection`: the ball reflecting an emitter that shows an image, through a map from
-  directions (or points and directions) to emitter pixel coordinates (LCD panel, dome), bilinear lookup.
+  directions (or points and directions) to emitter pixel coordinates (LCD panel, dome), bilinear lookup;
+  :func:`panel_hits` is such a map for a flat panel facing the ball.
 
 References:
     * P. Debevec. "Rendering Synthetic Objects into Real Scenes". SIGGRAPH 1998 (mirrored-ball light probes).
@@ -24,14 +26,28 @@ import torch
 import torch.nn.functional as F
 
 from .camera import Camera, OrthographicCamera, pixel_grid
+from .mirror_ball import MirrorBall
 
-__all__ = ["render_ball_photo", "render_led_photo", "render_emitter_reflection", "ball_hits"]
+__all__ = ["render_ball_photo", "render_led_photo", "render_emitter_reflection", "ball_hits", "panel_hits", "render_led_photos", "centred_ball"]
 
 
 def _sub_offsets(s: int) -> torch.Tensor:
     o = (torch.arange(s, dtype=torch.float64) + 0.5) / s - 0.5
     oy, ox = torch.meshgrid(o, o, indexing="ij")
     return torch.stack([ox.flatten(), oy.flatten()], -1)  # (s*s, 2)
+
+
+def centred_ball(size: int, radius_px: float) -> MirrorBall:
+    """The mirror ball of a ``size x size`` orthographic view (:class:`~roughtorch.calib.camera.OrthographicCamera`
+    defaults: looking along ``-z``), its image circle centred, ``radius_px`` pixels in radius.
+
+    Examples:
+        >>> ball = centred_ball(96, 40.0)
+        >>> ball.camera.width, round(ball.radius / ball.camera.pixel_size, 9), ball.center.tolist()
+        (96, 40.0, [0.0, 0.0, 0.0])
+    """
+    c = (size - 1) / 2.0
+    return MirrorBall.from_image_circle(OrthographicCamera(size, size), (c, c), radius_px)
 
 
 def ball_hits(camera: Camera, uv: torch.Tensor, center, radius: float):
@@ -164,6 +180,42 @@ def render_led_photo(camera: Camera, center, radius: float, *, direction=None, p
     if saturation is not None:
         out = out.clamp(max=saturation)
     return out
+
+
+
+def render_led_photos(ball, directions, **options) -> list[torch.Tensor]:
+    """One :func:`render_led_photo` per distant LED ``directions (N, 3)`` (any length), of a ball given as a
+    :class:`~roughtorch.calib.mirror_ball.MirrorBall` (its ``camera``, ``center``, ``radius``); ``options`` are
+    :func:`render_led_photo`'s.
+
+    Examples:
+        >>> from roughtorch.calib.mirror_ball import MirrorBall
+        >>> ball = MirrorBall.from_image_circle(OrthographicCamera(32, 32), (15.5, 15.5), 12.0)
+        >>> photos = render_led_photos(ball, [[0.0, 0.0, 1.0], [0.3, 0.0, 1.0]], led_radius=math.radians(10.0))
+        >>> len(photos), tuple(photos[0].shape), [round(float(p.max()), 3) for p in photos]  # one highlight each
+        (2, (32, 32), [0.672, 0.764])
+    """
+    return [render_led_photo(ball.camera, ball.center, ball.radius, direction=d, **options)
+            for d in torch.as_tensor(directions, dtype=torch.float64)]
+
+def panel_hits(x: torch.Tensor, r: torch.Tensor, width: int = 32, height: int = 20, distance: float = 2.0,
+               pixel_size: float = 0.2) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where reflected rays (points ``x``, directions ``r``, ``(..., 3)``) meet a flat ``width x height`` panel
+    in the plane ``z = distance``, centred on the ``z`` axis with its rows along ``-y`` (``pixel_size`` stage
+    units per pixel): ``(uv (..., 2)`` emitter pixel coordinates, ``valid (...)`` rays that hit it ahead).
+
+    Examples:
+        >>> x = torch.zeros(2, 3, dtype=torch.float64)
+        >>> r = torch.tensor([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8]], dtype=torch.float64)
+        >>> uv, valid = panel_hits(x, r)  # straight up: the panel's centre; 36.9 deg off: 7.5 pixels right
+        >>> uv.tolist(), valid.tolist()
+        ([[15.5, 9.5], [23.0, 9.5]], [True, True])
+    """
+    cu, cv = (width - 1) / 2.0, (height - 1) / 2.0
+    lam = (distance - x[..., 2]) / r[..., 2].clamp_min(1e-9)
+    p = x + lam[..., None] * r
+    uv = torch.stack([p[..., 0] / pixel_size + cu, cv - p[..., 1] / pixel_size], -1)
+    return uv, (lam > 0) & ((uv[..., 0] - cu).abs() < width / 2) & ((uv[..., 1] - cv).abs() < height / 2)
 
 
 def render_emitter_reflection(camera: Camera, center, radius: float, emitter_image: torch.Tensor,

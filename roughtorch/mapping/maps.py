@@ -66,17 +66,8 @@ def measured_covariance(
       :func:`apply_mapping`: the candidate whose corrected normal is closer to the diffuse normal).
 
     Examples:
-        >>> from roughtorch.estimator import maps_from_moments
-        >>> from roughtorch.mapping import model_reflectance
-        >>> from roughtorch.sim import QuadratureRule, integrate_moments
-        >>> z, x = torch.eye(3, dtype=torch.float64)[[2, 0]][:, None]  # normal = view = z, tangent x
-        >>> a = torch.tensor([0.2], dtype=torch.float64)  # isotropic Ward, alpha 0.2, seen along the normal
-        >>> R = lambda w, i: model_reflectance("ward", w, z, z, x, a, a)
-        >>> m0, m1, m2 = integrate_moments(R, z, z, 2 * a, QuadratureRule(24, 48))
-        >>> img, view = (lambda t: t.reshape(1, 1, 1, 1, *t.shape[1:])), z.T.reshape(1, 3, 1, 1)
-        >>> maps = maps_from_moments(img(m0), img(m1), img(m2), view, img(torch.ones_like(m0)), img(2 / 3 * z))
-        >>> r, ns, t = (maps[k][0, :, 0].T for k in ("reflection", "specular_normal", "tangent"))
-        >>> su, sv = maps["roughness"][0, :, 0]
+        >>> from roughtorch.examples import example_lobe_rows
+        >>> r, ns, z, t, su, sv = example_lobe_rows()  # isotropic Ward, alpha 0.2, seen along the normal z
         >>> cpp, cps, css = measured_covariance(r, ns, z, t, su, sv)
         >>> round(float(cpp), 4), abs(round(float(cps), 12)), round(float(css), 4)  # isotropic: sigma^2 twice
         (0.0628, 0.0, 0.0628)
@@ -180,17 +171,8 @@ def map_pixels(
         ``albedo_factor (N,)``.
 
     Examples:
-        >>> from roughtorch.estimator import maps_from_moments
-        >>> from roughtorch.mapping import model_reflectance
-        >>> from roughtorch.sim import QuadratureRule, integrate_moments
-        >>> z, x = torch.eye(3, dtype=torch.float64)[[2, 0]][:, None]  # normal = view = z, tangent x
-        >>> a = torch.tensor([0.2], dtype=torch.float64)  # isotropic Ward, alpha 0.2, seen along the normal
-        >>> R = lambda w, i: model_reflectance("ward", w, z, z, x, a, a)
-        >>> m0, m1, m2 = integrate_moments(R, z, z, 2 * a, QuadratureRule(24, 48))
-        >>> img, view = (lambda t: t.reshape(1, 1, 1, 1, *t.shape[1:])), z.T.reshape(1, 3, 1, 1)
-        >>> maps = maps_from_moments(img(m0), img(m1), img(m2), view, img(torch.ones_like(m0)), img(2 / 3 * z))
-        >>> r, ns, t = (maps[k][0, :, 0].T for k in ("reflection", "specular_normal", "tangent"))
-        >>> su, sv = maps["roughness"][0, :, 0]
+        >>> from roughtorch.examples import example_lobe_rows
+        >>> r, ns, z, t, su, sv = example_lobe_rows()  # isotropic Ward, alpha 0.2, seen along the normal z
         >>> out = map_pixels(get_table("ward"), r, ns, z, t, su, sv)
         >>> round(float(out["a_u"]), 2), round(float(out["a_v"]), 2), bool(out["confident"])
         (0.2, 0.2, True)
@@ -296,15 +278,8 @@ def apply_mapping(
         Unconfident pixels keep finite values.
 
     Examples:
-        >>> from roughtorch.estimator import maps_from_moments
-        >>> from roughtorch.mapping import model_reflectance
-        >>> from roughtorch.sim import QuadratureRule, integrate_moments
-        >>> z, x = torch.eye(3, dtype=torch.float64)[[2, 0]][:, None]  # normal = view = z, tangent x
-        >>> a = torch.tensor([0.2], dtype=torch.float64)  # isotropic Ward, alpha 0.2, seen along the normal
-        >>> R = lambda w, i: model_reflectance("ward", w, z, z, x, a, a)
-        >>> m0, m1, m2 = integrate_moments(R, z, z, 2 * a, QuadratureRule(24, 48))
-        >>> img, view = (lambda t: t.reshape(1, 1, 1, 1, *t.shape[1:])), z.T.reshape(1, 3, 1, 1)
-        >>> maps = maps_from_moments(img(m0), img(m1), img(m2), view, img(torch.ones_like(m0)), img(2 / 3 * z))
+        >>> from roughtorch.examples import example_lobe_maps
+        >>> maps, view = example_lobe_maps()  # isotropic Ward, alpha 0.2, seen along the normal: exact moments
         >>> out = apply_mapping(maps, view, "ward")  # the shipped continuous-emitter table
         >>> [round(v, 2) for v in out["brdf_ward"].flatten().tolist()]  # alpha_u, alpha_v, rho_s (specular scale)
         [0.2, 0.2, 1.0]
