@@ -8,8 +8,8 @@ moments (:func:`maps_from_moments`, the simulators' ground truth).  Every input 
 :data:`~roughtorch.statistics.Vec3` of rows; the methods in detail: ``docs/estimator.md``.
 
 References:
-    Ghosh et al. (2009), §3 (SH rotation, eq. 8), §5.2 (limited coverage, eq. 9, tangents).
-    Ma et al. (2007): polarized separation, reflection vector and specular normal, diffuse normals.
+    Ghosh et al. (2009): §3 and eq. 8 (full statistics), eq. 9 (limited), §5.2 (tangents).
+    Ma et al. (2007): reflection vector, specular and diffuse normals from first moments.
 """
 from __future__ import annotations
 
