@@ -1,11 +1,11 @@
 """Input checks that raise typed errors (kornia ``core/check.py`` style, surviving ``python -O``)."""
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 
 import torch
 
-from .errors import ChoiceError, RoughtorchError, ShapeError
+from .errors import RoughtorchError, ShapeError, validate_choice
 
 __all__ = ["check_shape", "check_floating", "validate_choice", "resolve_device"]
 
@@ -53,34 +53,6 @@ def check_floating(x: torch.Tensor, name: str = "input") -> None:
         raise ShapeError(f"{name}: expected a floating-point tensor, got {x.dtype}")
 
 
-def validate_choice(value, choices: Iterable, name: str):
-    """Return ``value`` if it is one of ``choices``, else raise :class:`~roughtorch.errors.ChoiceError`.
-
-    The one check behind every option string of the package (the colour-science ``validate_method``
-    pattern): ``choices`` is the registry itself (a tuple, or the keys of a mapping), so the message lists
-    exactly what is accepted.
-
-    Args:
-        value: the option given by the caller.
-        choices: the accepted values (iterated once; a mapping contributes its keys).
-        name: what the option is, as the caller knows it (``"method"``, ``"--brdf"``...), named in the message.
-
-    Examples:
-        >>> validate_choice("ward", ("ward", "ggx"), "model")
-        'ward'
-        >>> validate_choice("phong", ("ward", "ggx"), "model")
-        Traceback (most recent call last):
-        ...
-        roughtorch.errors.ChoiceError: model: expected one of 'ward', 'ggx', got 'phong'
-    """
-    options = tuple(choices)
-    try:
-        ok = value in options
-    except TypeError:  # an unhashable or incomparable value is never a valid choice
-        ok = False
-    if not ok:
-        raise ChoiceError(f"{name}: expected one of {', '.join(map(repr, options))}, got {value!r}")
-    return value
 
 
 def resolve_device(device: str | torch.device) -> torch.device:

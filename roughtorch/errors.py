@@ -6,8 +6,11 @@ so callers can catch one type.  Checks raise these explicitly (never ``assert``)
 """
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 __all__ = [
     "RoughtorchError",
+    "validate_choice",
     "ShapeError",
     "PatternError",
     "PatternSetError",
@@ -99,10 +102,39 @@ class ChoiceError(RoughtorchError):
     """An option string (method, model, setup, named set...) is not one of the names its registry accepts.
 
     Examples:
-        >>> from roughtorch._checks import validate_choice
         >>> try:
         ...     validate_choice("fast", ("auto", "full"), "method")
         ... except ChoiceError as err:
         ...     print(err)
         method: expected one of 'auto', 'full', got 'fast'
     """
+
+
+def validate_choice(value, choices: Iterable, name: str):
+    """Return ``value`` if it is one of ``choices``, else raise :class:`~roughtorch.errors.ChoiceError`.
+
+    The one check behind every option string of the package (the colour-science ``validate_method``
+    pattern): ``choices`` is the registry itself (a tuple, or the keys of a mapping), so the message lists
+    exactly what is accepted.
+
+    Args:
+        value: the option given by the caller.
+        choices: the accepted values (iterated once; a mapping contributes its keys).
+        name: what the option is, as the caller knows it (``"method"``, ``"--brdf"``...), named in the message.
+
+    Examples:
+        >>> validate_choice("ward", ("ward", "ggx"), "model")
+        'ward'
+        >>> validate_choice("phong", ("ward", "ggx"), "model")
+        Traceback (most recent call last):
+        ...
+        roughtorch.errors.ChoiceError: model: expected one of 'ward', 'ggx', got 'phong'
+    """
+    options = tuple(choices)
+    try:
+        ok = value in options
+    except TypeError:  # an unhashable or incomparable value is never a valid choice
+        ok = False
+    if not ok:
+        raise ChoiceError(f"{name}: expected one of {', '.join(map(repr, options))}, got {value!r}")
+    return value

@@ -33,6 +33,7 @@ from ._checks import resolve_device, validate_choice
 from .errors import CaptureError, PatternSetError, RoughtorchError
 from .estimator import MAP_CHANNELS, REASON_TEXT, Estimator, Reason
 from .io.capture import LIMITED_SETUPS, Capture, load_capture
+from .io.exr import EXR_COMPRESSIONS
 from .io.memory import recycling
 from .io.outputs import available_cores
 from .io.responses import Responses, load_responses
@@ -563,8 +564,13 @@ def fit(
     postprocess: Callable[[FitResult], None] | None = None,
     spill: bool | str = "auto",
     compile: bool = False,
+    compression: str = "zip",
 ) -> FitResult:
     """``roughtorch fit``: fit a capture folder and write the spec's outputs into ``out`` atomically.
+
+    ``compression`` is the maps' lossless EXR compression (:data:`~roughtorch.io.exr.EXR_COMPRESSIONS`):
+    ``zip`` (default) or e.g. ``none``, which writes the maps several times faster in files a few percent
+    larger on noisy data.
 
     The output folder is checked first (it must be new or empty unless ``overwrite``), so bad input fails
     before any work; nothing that looks complete is left behind on failure.  ``postprocess(result)`` may add
@@ -601,6 +607,7 @@ def fit(
         raise CaptureError(f"the output folder would replace the capture folder {src}: choose another --out",
                            file=str(out), field="--out")
     validate_choice(spill, (True, False, "auto"), "spill")
+    validate_choice(compression, EXR_COMPRESSIONS, "--compression")
     cap = load_capture(capture_dir)
     use_spill = postprocess is None and (spill is True or (spill == "auto" and cap.height * cap.width >= SPILL_PIXELS))
     with tempfile.TemporaryDirectory(prefix=".roughtorch-maps-", dir=_spill_parent(dst)) if use_spill \
@@ -612,19 +619,22 @@ def fit(
         else:
             res.responses = None  # nothing reads them any more: release the decoded inputs before encoding
         t = time.perf_counter()
-        cam = res.capture.camera
-        right_up = None
-        if hasattr(cam, "right") and hasattr(cam, "up"):
-            right_up = (cam.right.double().numpy(), cam.up.double().numpy())
-        elif hasattr(cam, "R"):
-            R = torch.as_tensor(cam.R).double().numpy()
-            right_up = (R[0], -R[1])
         write_outputs(out, res.maps, res.channels, res.report, overwrite=overwrite, with_previews=previews,
-                      right_up=right_up)
+                      right_up=_right_up(res.capture.camera), compression=compression)
         res.report["timings"]["write_s"] = round(time.perf_counter() - t, 4)
         if use_spill:  # the spill folder goes away: the result reads the written maps back on access
             res.maps = WrittenMaps(out, res.channels)
     return res
+
+
+def _right_up(cam) -> tuple[np.ndarray, np.ndarray] | None:
+    """Stage directions of image right and up (the tangent preview's hue), None when the camera has none."""
+    if hasattr(cam, "right") and hasattr(cam, "up"):
+        return cam.right.double().numpy(), cam.up.double().numpy()
+    if hasattr(cam, "R"):
+        R = torch.as_tensor(cam.R).double().numpy()
+        return R[0], -R[1]
+    return None
 
 
 class WrittenMaps(Mapping):

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import ShapeError
+from ..errors import ChoiceError, ShapeError, validate_choice
 from .common import (
     Image,
     atomic_file,
@@ -45,9 +45,17 @@ from .common import (
     zeros,
 )
 
-__all__ = ["EXR_EXTENSIONS", "read_exr", "write_exr", "set_exr_threads"]
+__all__ = ["EXR_EXTENSIONS", "EXR_COMPRESSIONS", "read_exr", "write_exr", "set_exr_threads"]
 
 EXR_EXTENSIONS = frozenset({".exr"})
+
+EXR_COMPRESSIONS = ("zip", "zips", "piz", "rle", "zstd", "none")
+"""Lossless OpenEXR compressions :func:`write_exr` offers, by the library's names.  CPU to write a 3-channel
+float32 2064x2064 map of noisy data (2 threads, OpenEXR 3.5) and its size: ``zip`` 0.63 s, 48.3 MB (the
+default: every OpenEXR reader has it); ``zips`` (one scanline per block) 50.6 MB; ``piz`` (wavelet, the best
+ratio on grainy images) about 1 s, 41.2 MB; ``rle`` 0.15 s, 51.2 MB; ``zstd`` about 0.2 s, 38.9 MB (needs
+OpenEXR 3.4 or later to read, older readers refuse the file); ``none`` 0.06 s, 51.2 MB.  Smooth or masked
+maps compress far better than this noise."""
 
 _EXR_MAGIC = b"\x76\x2f\x31\x01"
 
@@ -211,16 +219,18 @@ def read_exr(path: str | os.PathLike, *, channels: Sequence[str] | None = None,
 
 
 def write_exr(path: str | os.PathLike, data: np.ndarray, channels: Sequence[str] = ("R", "G", "B"), *,
-              half: bool = False) -> None:
-    """Write ``data`` float ``(C, H, W)`` (or ``(H, W)`` with one channel) as a ZIP scanline OpenEXR file.
+              half: bool = False, compression: str = "zip") -> None:
+    """Write ``data`` float ``(C, H, W)`` (or ``(H, W)`` with one channel) as a scanline OpenEXR file.
 
     Args:
         path: destination; written to a temporary sibling first and renamed when complete.
         data: real array, stored as float32 (default) or half (``half=True``); NaN/Inf are stored as is.
         channels: one unique name per channel, e.g. ``("R", "G", "B")``, ``("Y",)``, ``("sigma_u", "sigma_v")``.
+        compression: one of :data:`EXR_COMPRESSIONS` (default ``"zip"``); all are lossless.
 
     Raises:
         ShapeError: wrong shape, non-real dtype, or channel names that do not match ``data``.
+        ChoiceError: an unknown ``compression``, or ``zstd`` with an OpenEXR binding that lacks it.
 
     Examples:
         >>> import tempfile
@@ -232,6 +242,11 @@ def write_exr(path: str | os.PathLike, data: np.ndarray, channels: Sequence[str]
     """
     import OpenEXR
 
+    validate_choice(compression, EXR_COMPRESSIONS, "EXR compression")
+    method = getattr(OpenEXR, "NO_COMPRESSION" if compression == "none" else f"{compression.upper()}_COMPRESSION", None)
+    if method is None:
+        raise ChoiceError(f"EXR compression {compression!r}: this OpenEXR binding ({OpenEXR.__version__}) does not "
+                          "offer it; expected one of " + ", ".join(c for c in EXR_COMPRESSIONS if c != compression))
     a = np.asarray(data)
     if isinstance(channels, str):
         channels = (channels,)
@@ -249,6 +264,6 @@ def write_exr(path: str | os.PathLike, data: np.ndarray, channels: Sequence[str]
     target = np.float16 if half else np.float32
     # no copy for float32 (C, H, W) maps: each channel plane is already contiguous
     pixels = {c: np.ascontiguousarray(a[i], dtype=target) for i, c in enumerate(channels)}
-    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    header = {"compression": method, "type": OpenEXR.scanlineimage}
     with atomic_file(path, suffix=".part.exr") as tmp, OpenEXR.File(header, pixels) as f:
         f.write(str(tmp))

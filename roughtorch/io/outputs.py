@@ -30,9 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import CaptureError
+from ..errors import CaptureError, validate_choice
 from .atomic import atomic_directory
-from .exr import write_exr
+from .exr import EXR_COMPRESSIONS, write_exr
 from .png import write_png
 
 __all__ = ["available_cores", "check_output_dir", "write_outputs", "previews", "colormap_viridis", "PREVIEW_MAX"]
@@ -249,12 +249,14 @@ def write_outputs(
     with_previews: bool = True,
     right_up: tuple[np.ndarray, np.ndarray] | None = None,
     threads: int | None = None,
+    compression: str = "zip",
 ) -> Path:
     """Write ``maps`` (``(C, H, W)`` float32, keyed by stem; only the keys of ``channels``), the report and
     previews into ``out``, atomically (module docstring).  Returns ``out``.
 
     The EXR files are encoded ``threads`` at a time (default: the cores this process may use; the
-    encoder releases the GIL, and OpenEXR's own pool splits each file's line blocks).
+    encoder releases the GIL, and OpenEXR's own pool splits each file's line blocks), with ``compression``
+    (:data:`~roughtorch.io.exr.EXR_COMPRESSIONS`, default ``zip``).
 
     The written report is ``report`` plus ``temporary_folders`` (earlier runs' leftovers removed/left);
     ``report`` itself is updated with that section too.
@@ -273,11 +275,13 @@ def write_outputs(
         >>> sorted(json.loads((out / "report.json").read_text()))
         ['method', 'temporary_folders']
     """
+    validate_choice(compression, EXR_COMPRESSIONS, "EXR compression")
     out = check_output_dir(out, overwrite)
     with atomic_directory(out, overwrite=overwrite) as state:
         tmp = state.tmp
         def encode(stem: str) -> None:  # each map is fetched when its file is encoded (maps may be on disk)
-            write_exr(tmp / f"{stem}.exr", np.asarray(maps[stem], dtype=np.float32), channels[stem])
+            write_exr(tmp / f"{stem}.exr", np.asarray(maps[stem], dtype=np.float32), channels[stem],
+                      compression=compression)
 
         def preview_files() -> None:  # zlib level 1: previews are for people; 4x less CPU than level 6
             (tmp / "previews").mkdir()
