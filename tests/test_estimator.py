@@ -6,7 +6,14 @@ import torch
 from roughtorch.errors import ChoiceError, PatternSetError, ShapeError
 from roughtorch.estimator import Estimator, Reason, estimate, maps_from_moments
 from roughtorch.moments import responses_from_moments
-from roughtorch.patterns import GRADIENT_9, LIMITED_7, PAPER_ISOTROPIC_7, SH_9, ConeEmitter, PatternSet
+from roughtorch.patterns import (
+    GRADIENT_9,
+    LIMITED_7,
+    PAPER_ISOTROPIC_7,
+    SH_9,
+    ConeEmitter,
+    PatternSet,
+)
 
 from .lobes import gaussian_lobe, moments, polar_rule, tangent_block_eigen
 

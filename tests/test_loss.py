@@ -7,7 +7,13 @@ import pytest
 import torch
 
 from roughtorch.errors import RoughtorchError, ShapeError
-from roughtorch.loss import KINDS, ReconstructionLoss, psnr, reconstruction_loss, relative_error
+from roughtorch.loss import (
+    KINDS,
+    ReconstructionLoss,
+    psnr,
+    reconstruction_loss,
+    relative_error,
+)
 
 
 def _pair(dtype=torch.float64):

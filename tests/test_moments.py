@@ -12,7 +12,14 @@ from roughtorch.moments import (
     solve_moments,
     unknowns_from_moments,
 )
-from roughtorch.patterns import GRADIENT_9, LIMITED_7, PAPER_ISOTROPIC_7, SH_9, LEDEmitter, PatternSet
+from roughtorch.patterns import (
+    GRADIENT_9,
+    LIMITED_7,
+    PAPER_ISOTROPIC_7,
+    SH_9,
+    LEDEmitter,
+    PatternSet,
+)
 
 from .conftest import tol
 from .lobes import gaussian_lobe, moments, polar_rule

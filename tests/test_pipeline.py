@@ -19,13 +19,14 @@ import numpy as np
 import pytest
 import torch
 
-from .capture_factory import sphere_geometry, write_capture
 from roughtorch.cli import main
 from roughtorch.io import read_image, write_exr
 from roughtorch.io.capture import load_capture
 from roughtorch.io.responses import load_responses
 from roughtorch.patterns import LIMITED_7, PAPER_ISOTROPIC_7, SH_9, PatternSet
 from roughtorch.pipeline import TiledFit, build_estimator, fit, fit_capture
+
+from .capture_factory import sphere_geometry, write_capture
 
 
 def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -36,12 +36,20 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from .._checks import validate_choice
 from ..errors import CalibrationError, CaptureError
 from ..io.atomic import atomic_write
-from .._checks import validate_choice
-from .angles import nearest_neighbour_angles, resolvable_roughness  # re-exported: part of the layout API
+from .angles import (  # re-exported: part of the layout API
+    nearest_neighbour_angles,
+    resolvable_roughness,
+)
 from .camera import camera_axis
-from .highlights import LEDCalibration, label_highlights, led_directions, triangulate_leds
+from .highlights import (
+    LEDCalibration,
+    label_highlights,
+    led_directions,
+    triangulate_leds,
+)
 from .mirror_ball import MirrorBall, to_gray
 
 __all__ = [

@@ -405,7 +405,12 @@ def _run_leds(args) -> int:
 
 
 def _run_lcd(args) -> int:
-    from ..calib.structured_light import StructuredLightSequence, decode, direction_map, save_direction_map
+    from ..calib.structured_light import (
+        StructuredLightSequence,
+        decode,
+        direction_map,
+        save_direction_map,
+    )
 
     cam = _camera(args)
     seq = StructuredLightSequence.from_dict(_read_json(Path(args.sequence)))
@@ -494,7 +499,12 @@ def _run_patterns(args) -> int:
 
 
 def _run_layout(args) -> int:
-    from ..calib.leds import geodesic_layout, nearest_neighbour_angles, resolvable_roughness, write_lights_csv
+    from ..calib.leds import (
+        geodesic_layout,
+        nearest_neighbour_angles,
+        resolvable_roughness,
+        write_lights_csv,
+    )
 
     arg = args.count if args.count is not None else math.radians(args.spacing_deg)
     L = geodesic_layout(arg, method=args.method)

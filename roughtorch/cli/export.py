@@ -53,8 +53,9 @@ def run(args: argparse.Namespace) -> int:
     from ..io.outputs import check_output_dir
 
     try:
-        import onnx  # noqa: F401
         import onnxscript  # noqa: F401
+
+        import onnx  # noqa: F401
     except ImportError as e:
         raise RoughtorchError(f"export needs the onnx and onnxscript packages ({e.name} is missing): "
                               "pip install onnx onnxscript") from None

@@ -141,7 +141,13 @@ def run(args: argparse.Namespace) -> int:
     from .. import patterns as P
     from ..calib.leds import geodesic_layout
     from ..io.capture import load_led_emitter
-    from ..sim import CameraNoise, QuadratureRule, plane_scene, simulate_capture, sphere_scene
+    from ..sim import (
+        CameraNoise,
+        QuadratureRule,
+        plane_scene,
+        simulate_capture,
+        sphere_scene,
+    )
     from ..sim.capture_writer import write_capture
 
     t0 = time.perf_counter()

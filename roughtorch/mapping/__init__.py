@@ -40,7 +40,13 @@ from .build import (
     stage_moments_per_node,
 )
 from .frames import covariance_entries, lobe_statistics, measured_frame, plane_frame
-from .invert import TableInterpolator, forward_lookup, inverse_table, invert, lobe_albedo
+from .invert import (
+    TableInterpolator,
+    forward_lookup,
+    inverse_table,
+    invert,
+    lobe_albedo,
+)
 from .maps import (
     apply_mapping,
     brdf_channels,

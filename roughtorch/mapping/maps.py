@@ -25,7 +25,13 @@ from ..statistics import branchless_onb, cross, safe_normalize, sign_normalize_a
 from .build import get_table
 from .frames import measured_frame
 from .invert import invert
-from .table import SCALE_NAMES, MappingReason, MappingTable, check_model, model_parameters
+from .table import (
+    SCALE_NAMES,
+    MappingReason,
+    MappingTable,
+    check_model,
+    model_parameters,
+)
 
 __all__ = [
     "apply_mapping",

@@ -32,8 +32,8 @@ import numpy as np
 import torch
 
 from .. import __version__
-from ..calib.leds import write_lights_csv
 from .._checks import validate_choice
+from ..calib.leds import write_lights_csv
 from ..errors import RoughtorchError
 from ..estimator import MAP_CHANNELS
 from ..io.atomic import atomic_write

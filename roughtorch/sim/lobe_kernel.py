@@ -36,7 +36,13 @@ from ..brdf.microfacet import ALPHA_MIN, beckmann_lambda, ggx_d, ggx_lambda
 from ..errors import RoughtorchError
 from ..statistics import branchless_onb
 from ..statistics import dot as _dot
-from .quadrature import DEFAULT_RULE, QuadratureRule, gauss_legendre01, local_to_stage, radial_intervals
+from .quadrature import (
+    DEFAULT_RULE,
+    QuadratureRule,
+    gauss_legendre01,
+    local_to_stage,
+    radial_intervals,
+)
 
 __all__ = ["FUSED_MODELS", "fused_supported", "lobe_moments"]
 

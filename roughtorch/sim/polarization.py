@@ -26,6 +26,7 @@ import math
 import torch
 
 from ..errors import RoughtorchError
+
 __all__ = ["polarized_image"]
 
 

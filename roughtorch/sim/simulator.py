@@ -34,7 +34,14 @@ from .._checks import validate_choice
 from ..errors import RoughtorchError
 from ..io.capture_types import POLARIZATIONS, SETUPS
 from ..moments import responses_from_moments
-from ..patterns import ConeEmitter, ContinuousEmitter, Emitter, LEDEmitter, PatternSet, SH_9
+from ..patterns import (
+    SH_9,
+    ConeEmitter,
+    ContinuousEmitter,
+    Emitter,
+    LEDEmitter,
+    PatternSet,
+)
 from .noise import CameraNoise, apply_noise
 from .polarization import polarized_image
 from .quadrature import DEFAULT_RULE, QuadratureRule

@@ -19,12 +19,22 @@ import pytest
 import torch
 
 from roughtorch.calib.camera import camera_from_dict
-from roughtorch.calib.colmap import COLMAP_MODELS, colmap_camera, read_colmap_model, rotation_from_quaternion
+from roughtorch.calib.colmap import (
+    COLMAP_MODELS,
+    colmap_camera,
+    read_colmap_model,
+    rotation_from_quaternion,
+)
 from roughtorch.cli import main
 from roughtorch.errors import CalibrationError
 from roughtorch.io.png import write_png16
 
-from ..projection_reference import colmap_project, points_in_view, quat_rotate, rotation_exp
+from ..projection_reference import (
+    colmap_project,
+    points_in_view,
+    quat_rotate,
+    rotation_exp,
+)
 
 W, H = 32, 24
 MODELS = {

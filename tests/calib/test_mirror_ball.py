@@ -13,8 +13,13 @@ import pytest
 import torch
 
 from roughtorch.calib.camera import OrthographicCamera, PinholeCamera, camera_axis
+from roughtorch.calib.highlights import (
+    highlight,
+    label_highlights,
+    led_directions,
+    triangulate_leds,
+)
 from roughtorch.calib.leds import geodesic_layout
-from roughtorch.calib.highlights import highlight, label_highlights, led_directions, triangulate_leds
 from roughtorch.calib.mirror_ball import MirrorBall, find_ball
 from roughtorch.calib.synthetic import render_ball_photo, render_led_photo
 from roughtorch.errors import CalibrationError

@@ -14,7 +14,13 @@ import pytest
 import torch
 
 from roughtorch.calib.leds import fibonacci_directions, geodesic_layout
-from roughtorch.calib.stage import lobe_resolution, pattern_table, quadrature_error, vmf_kappa, vmf_moments
+from roughtorch.calib.stage import (
+    lobe_resolution,
+    pattern_table,
+    quadrature_error,
+    vmf_kappa,
+    vmf_moments,
+)
 from roughtorch.errors import CalibrationError
 from roughtorch.patterns import GRADIENT_9, SH_9, PatternSet
 

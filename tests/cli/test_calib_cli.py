@@ -17,7 +17,11 @@ from roughtorch.calib.structured_light import (
     save_direction_map,
     structured_light_sequence,
 )
-from roughtorch.calib.synthetic import render_ball_photo, render_emitter_reflection, render_led_photo
+from roughtorch.calib.synthetic import (
+    render_ball_photo,
+    render_emitter_reflection,
+    render_led_photo,
+)
 from roughtorch.cli import main
 from roughtorch.io.png import write_png16
 

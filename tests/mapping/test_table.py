@@ -78,7 +78,9 @@ def test_save_table_is_atomic_with_unique_temp_names(tmp_path, monkeypatch):
     failed write leaves neither a partial table nor a temporary file."""
     import os
 
-    from roughtorch.io import atomic as A  # the one atomic writer save_table goes through
+    from roughtorch.io import (
+        atomic as A,  # the one atomic writer save_table goes through
+    )
 
     g = M.TableGrid(n_alpha=2, n_q=2, n_phi=2, n_theta=2)
     tab = M.MappingTable("ward", g.axes(), np.zeros((2, 2, 2, 2, 7), np.float32))

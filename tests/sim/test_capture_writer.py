@@ -6,11 +6,11 @@ import json
 import pytest
 import torch
 
+from roughtorch.calib.leds import geodesic_layout, read_lights_csv
 from roughtorch.cli import main
 from roughtorch.io.capture import load_capture
 from roughtorch.io.images import read_image
 from roughtorch.patterns import LEDEmitter
-from roughtorch.calib.leds import geodesic_layout, read_lights_csv
 from roughtorch.sim import Material, simulate_capture, sphere_scene
 from roughtorch.sim.capture_writer import MAP_CHANNELS, write_capture
 

@@ -9,9 +9,14 @@ import torch
 
 from roughtorch.brdf import beckmann, ward
 from roughtorch.errors import RoughtorchError
-from roughtorch.sim.quadrature import DEFAULT_RULE, QuadratureRule, integrate_moments, lobe_nodes
-from roughtorch.statistics import branchless_onb
+from roughtorch.sim.quadrature import (
+    DEFAULT_RULE,
+    QuadratureRule,
+    integrate_moments,
+    lobe_nodes,
+)
 from roughtorch.sim.reflectance import lobe_scale
+from roughtorch.statistics import branchless_onb
 
 F64 = torch.float64
 

@@ -11,8 +11,16 @@ from roughtorch.brdf import beckmann, ward
 from roughtorch.calib.leds import geodesic_layout
 from roughtorch.errors import RoughtorchError
 from roughtorch.patterns import SH_9, ConeEmitter, LEDEmitter, PatternSet
-from roughtorch.sim import (CameraNoise, Material, apply_noise, parse_polarization, plane_scene, polarized_image,
-                            simulate_capture, sphere_scene)
+from roughtorch.sim import (
+    CameraNoise,
+    Material,
+    apply_noise,
+    parse_polarization,
+    plane_scene,
+    polarized_image,
+    simulate_capture,
+    sphere_scene,
+)
 
 F64 = torch.float64
 
