@@ -34,7 +34,7 @@ from .errors import CaptureError, PatternSetError, RoughtorchError
 from .estimator import MAP_CHANNELS, REASON_TEXT, Estimator, Reason
 from .io.capture import LIMITED_SETUPS, Capture, load_capture
 from .io.exr import EXR_COMPRESSIONS
-from .io.memory import recycling
+from .io.memory import recycling, trim
 from .io.outputs import available_cores
 from .io.responses import Responses, load_responses
 from .io.spill import InMemoryMaps, SpilledMaps
@@ -264,6 +264,7 @@ class TiledFit(nn.Module):
         out = InMemoryMaps(H, W) if store is None else store
         for k, c in self._channels(spec, diff).items():
             out.allocate(k, c, np.int32 if k == "reason" else np.float32)
+        trim()  # the maps took the decoded images' buffers they could use (io.memory.recycling); drop the rest
 
         def one(tile: tuple[int, int, int, int], band: dict[str, np.ndarray]) -> None:
             r0, r1, c0, c1 = tile

@@ -6,7 +6,9 @@ LCD set of eq. 9), RGB specular + diffuse responses of ``--size``² pixels are r
 - ``Estimator`` in eager torch on the CPU (and CUDA when present), called once on the whole image (it runs
   cache-sized blocks of pixels on ``torch.get_num_threads()`` single-threaded workers);
 - the same graph exported to ONNX and run with onnxruntime's CPU provider (and CUDA when present), on the
-  ``--tile`` tiles a deployment runner feeds it;
+  ``--tile`` tiles a deployment runner feeds it: on the CPU ``torch.get_num_threads()`` tiles at once, one
+  intra-op thread each (as ``onnx/run_capture.py`` runs them), and for comparison one tile at a time with
+  that many intra-op threads;
 
 and, in the same run, the *floor*: copying the same input tensors once into preallocated buffers
 (``torch.Tensor.copy_``), the least any per-pixel estimator must pay to read its inputs.  Every figure is
@@ -100,7 +102,11 @@ def floor_time(spec, diff, view, repeats, device) -> float:
     return median_time(copy, repeats, device)
 
 
-def onnx_time(est: Estimator, spec, diff, view, repeats: int, tile: int, provider: str) -> float | None:
+def onnx_time(est: Estimator, spec, diff, view, repeats: int, tile: int, provider: str,
+              workers: int = 1) -> float | None:
+    """Median time of the exported graph over ``tile``² tiles: one tile at a time with ``torch.get_num_threads()``
+    intra-op threads (``workers=1``), or ``workers`` tiles at once on one session with one intra-op thread
+    each (onnxruntime releases the GIL in ``run``; a tile's elementwise nodes then stay in its core's cache)."""
     try:
         import onnxruntime as ort
 
@@ -113,7 +119,7 @@ def onnx_time(est: Estimator, spec, diff, view, repeats: int, tile: int, provide
         with contextlib.redirect_stdout(io.StringIO()):  # the exporter's progress lines
             path = export_estimator(Path(d) / "est.onnx", est.patterns, est.method)
         so = ort.SessionOptions()
-        so.intra_op_num_threads = torch.get_num_threads()
+        so.intra_op_num_threads = 1 if workers > 1 else torch.get_num_threads()
         sess = ort.InferenceSession(str(path), so, providers=[provider])
     names = [o.name for o in sess.get_outputs()]
     S, D, V = (t.cpu().numpy() for t in (spec, diff, view))
@@ -121,12 +127,23 @@ def onnx_time(est: Estimator, spec, diff, view, repeats: int, tile: int, provide
     tiles = [(r, c) for r in range(0, H, tile) for c in range(0, W, tile)]
     feeds = [{"specular": S[..., r:r + tile, c:c + tile].copy(), "diffuse": D[..., r:r + tile, c:c + tile].copy(),
               "view": V[..., r:r + tile, c:c + tile].copy()} for r, c in tiles]
+    if workers > 1:
+        from concurrent.futures import ThreadPoolExecutor
 
-    def run():
-        for f in feeds:
-            sess.run(names, f)
+        pool = ThreadPoolExecutor(workers)
 
-    return median_time(run, repeats)
+        def run():
+            list(pool.map(lambda f: sess.run(names, f), feeds))
+    else:
+        def run():
+            for f in feeds:
+                sess.run(names, f)
+
+    try:
+        return median_time(run, repeats)
+    finally:
+        if workers > 1:
+            pool.shutdown()
 
 
 def main(argv=None) -> int:
@@ -173,10 +190,16 @@ def main(argv=None) -> int:
                       f"{t_compile:.0f} s)")
             if not a.no_onnx:
                 prov = "CPUExecutionProvider" if dev == "cpu" else "CUDAExecutionProvider"
-                t_onnx = onnx_time(est.cpu(), spec, diff, view, a.repeats, a.tile, prov)
+                n = torch.get_num_threads() if dev == "cpu" else 1
+                t_onnx = onnx_time(est.cpu(), spec, diff, view, a.repeats, a.tile, prov, workers=n)
                 if t_onnx is not None:
+                    how = f"{n} tiles at once" if n > 1 else "one tile at a time"
                     print(f"{'':9s} {'':13s} {dev:4s} onnxruntime {mpix / t_onnx:7.1f} Mpix/s "
-                          f"({t_onnx / floor:5.1f}x floor, {t_eager / t_onnx:4.2f}x eager's time)")
+                          f"({t_onnx / floor:5.1f}x floor, {t_eager / t_onnx:4.2f}x eager's time; {how})")
+                if n > 1:
+                    t_one = onnx_time(est.cpu(), spec, diff, view, a.repeats, a.tile, prov)
+                    print(f"{'':9s} {'':13s} {dev:4s} onnxruntime {mpix / t_one:7.1f} Mpix/s one tile at a time, "
+                          f"{n} intra-op threads ({n} tiles at once: {t_one / t_onnx:4.2f}x its speed)")
     return 0
 
 

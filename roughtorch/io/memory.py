@@ -30,7 +30,7 @@ from contextlib import contextmanager
 
 import numpy as np
 
-__all__ = ["MAPPED_MIN_BYTES", "zeros", "empty", "release", "recycling"]
+__all__ = ["MAPPED_MIN_BYTES", "zeros", "empty", "release", "recycling", "trim"]
 
 MAPPED_MIN_BYTES = 8 << 20
 """Arrays at least this large (8 MiB) are anonymous mappings that :func:`release` can recycle."""
@@ -141,6 +141,21 @@ def release(a: np.ndarray) -> None:
         base = base.obj
     if isinstance(base, mmap.mmap) and a.nbytes == len(base) and a.flags.c_contiguous:
         _POOL.put(base)
+
+
+def trim() -> None:
+    """Return the buffers the pool holds to the system now (the pool keeps recycling what is released later).
+
+    A fit calls it once its maps are allocated: what the maps did not take would only add to the peak.
+
+    Example:
+        >>> with recycling():
+        ...     release(zeros((4, 1024, 1024)))
+        ...     trim()
+        ...     _POOL.held
+        0
+    """
+    _POOL.clear()
 
 
 @contextmanager

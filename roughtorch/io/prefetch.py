@@ -31,8 +31,8 @@ from .images import read_image
 
 __all__ = ["PREFETCH_BYTES", "ImagePrefetcher", "start", "claim", "discard"]
 
-PREFETCH_BYTES = 384 << 20
-"""Default budget of decoded images held ahead of use (384 MiB: 7 RGB 2064² float32 images, 4 of 24 MP Y)."""
+PREFETCH_BYTES = 256 << 20
+"""Default budget of decoded images held ahead of use (256 MiB: 5 RGB 2064² float32 images, 2 of 24 MP Y)."""
 
 Plan = Sequence[tuple[Path, str]]
 
@@ -69,6 +69,7 @@ class ImagePrefetcher:
         self._cond = threading.Condition()
         self._ready: dict[int, Image | BaseException] = {}
         self._held = 0
+        self._size = 0  # bytes of the last decoded image: the next one is assumed as large
         self._next = 0  # index of the next image get() hands out
         self._closed = False
         self._thread = threading.Thread(target=self._run, name="roughtorch-prefetch", daemon=True)
@@ -77,8 +78,8 @@ class ImagePrefetcher:
     def _run(self) -> None:
         for i, (path, fld) in enumerate(self.plan):
             with self._cond:
-                # decode ahead while within the budget; the image get() waits for is always decoded
-                while not self._closed and i > self._next and self._held >= self.budget_bytes:
+                # decode ahead while the next image fits the budget; the one get() waits for is always decoded
+                while not self._closed and i > self._next and self._held + self._size > self.budget_bytes:
                     self._cond.wait()
                 if self._closed:
                     return
@@ -92,6 +93,7 @@ class ImagePrefetcher:
                     return
                 self._ready[i] = item
                 self._held += size
+                self._size = max(self._size, size)
                 self._cond.notify_all()
 
     def get(self, path: str | Path, field: str) -> Image:

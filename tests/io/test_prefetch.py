@@ -58,12 +58,12 @@ def test_budget_bounds_the_images_held_ahead(plan):
         return read_exr(path, field=field)
 
     one = read_exr(plan[0][0]).data.nbytes
-    pre = ImagePrefetcher(plan, budget_bytes=one, read=read)  # room for one image ahead
+    pre = ImagePrefetcher(plan, budget_bytes=2 * one, read=read)  # room for two images ahead
     time.sleep(0.3)
-    assert len(decoded) == 1  # it decoded the first, then waits: the budget is full
+    assert len(decoded) == 2  # it decoded two, then waits: a third would not fit the budget
     pre.get(*plan[0])
     time.sleep(0.3)
-    assert len(decoded) == 2
+    assert len(decoded) == 3
     pre.close()
     assert not _prefetch_threads()
 
