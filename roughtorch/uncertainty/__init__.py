@@ -42,12 +42,16 @@ from .propagate import (
     TANGENT_CAP_DEG,
     UNCERTAINTY_CHANNELS,
     StandardErrors,
+    covariance_operators,
     gradient_variance,
     output_names,
+    quadratic_forms,
     standard_errors,
 )
 from .variances import (
     ResponseVariances,
+    common_row,
+    covariance_rows,
     image_variance,
     merged_variance,
     pair_variances,
@@ -55,6 +59,7 @@ from .variances import (
     series_variances,
     uncertainty_support,
     unknowns_covariance,
+    unknowns_covariance_entries,
 )
 
 __all__ = [
@@ -66,6 +71,9 @@ __all__ = [
     "StandardErrors",
     "StandardErrorsGraph",
     "autodiff_jacobian",
+    "common_row",
+    "covariance_operators",
+    "covariance_rows",
     "export_standard_errors",
     "full_gradients",
     "gradient_variance",
@@ -77,10 +85,12 @@ __all__ = [
     "noisy_roughness",
     "output_names",
     "pair_variances",
+    "quadratic_forms",
     "response_variances",
     "series_variances",
     "standard_errors",
     "uncertainty_maps",
     "uncertainty_support",
     "unknowns_covariance",
+    "unknowns_covariance_entries",
 ]

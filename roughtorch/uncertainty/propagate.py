@@ -7,6 +7,7 @@ pixels) and ``Var(f) = sum_p h_p^2 Var(z_p) + (g . A+ 1)^2 Var(common)``.  Pixel
 """
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 
@@ -24,9 +25,10 @@ from .jacobians import (
     limited_gradients,
 )
 from .split import rice_factors
+from .variances import common_row, covariance_rows
 
-__all__ = ["TANGENT_CAP_DEG", "UNCERTAINTY_CHANNELS", "StandardErrors", "gradient_variance", "output_names",
-           "standard_errors"]
+__all__ = ["TANGENT_CAP_DEG", "UNCERTAINTY_CHANNELS", "StandardErrors", "covariance_operators", "gradient_variance",
+           "output_names", "quadratic_forms", "standard_errors"]
 
 UNCERTAINTY_CHANNELS: tuple[str, ...] = ("sigma_u", "sigma_v", "specular_normal_deg", "tangent_deg",
                                          "specular_albedo", "diffuse_normal_deg", "diffuse_albedo")
@@ -73,12 +75,6 @@ def gradient_variance(G: Tensor, op: Tensor, var: Tensor, common: Tensor | None,
     return out
 
 
-def _fixed_variance(f: Tensor, var: Tensor, common: Tensor | None) -> Tensor:
-    """Variance of the fixed linear functional ``f . z`` (``f (P,)``) of responses with ``var (B, P, N)``."""
-    out = torch.matmul(f * f, var)
-    return out if common is None else out + f.sum() ** 2 * common
-
-
 def output_names(method: str, has_diffuse: bool) -> tuple[str, ...]:
     """The uncertainty channels a method estimates (spec: a quantity the method does not estimate is absent).
 
@@ -92,23 +88,93 @@ def output_names(method: str, has_diffuse: bool) -> tuple[str, ...]:
     return tuple(c for c in names if has_diffuse or not c.startswith("diffuse"))
 
 
-def _lum_var(var: Tensor, w: Sequence[float]) -> Tensor:
-    """``(B, P, C, N)`` per-channel variances -> ``(B, P, N)`` variance of the luminance combination (one
-    matrix product with ``I_P (x) w^2``)."""
-    B, P, C, N = var.shape
-    w2 = torch.as_tensor([c * c for c in w], dtype=torch.float64)
-    return torch.matmul(torch.kron(torch.eye(P, dtype=torch.float64), w2[None]).to(var), var.reshape(B, P * C, N))
+def quadratic_forms(G: Tensor, C: Tensor, K: int, pairs: Sequence[tuple[int, int]] = ()) -> Tensor:
+    """``g^T Cov(x) g`` per pixel, ``Cov(x)`` given by its distinct entries (:func:`.covariance_rows` order).
+
+    ``G (B, k, Kg, N)``: gradient rows over the first ``Kg`` of ``K`` unknowns (a row that depends on the
+    first ``Kg`` only needs no zeros for the rest); ``C (B, K (K + 1) / 2, N)``.  Returns
+    ``(B, k + len(pairs), N)``: the ``k`` variances, then the covariances ``g_i^T Cov g_j`` of the row
+    ``pairs``.  ``Cov g`` is accumulated over the ``Kg`` columns (``Kg`` products of ``(B, k, Kg, N)``).
+
+    Examples:
+        >>> G = torch.tensor([1.0, 2.0], dtype=torch.float64).reshape(1, 1, 2, 1)  # (B, k=1, Kg=2, N=1): g = (1, 2)
+        >>> C = torch.tensor([0.5, 0.1, 0.25], dtype=torch.float64).reshape(1, 3, 1)  # [[0.5, 0.1], [0.1, 0.25]]
+        >>> round(quadratic_forms(G, C, 2).item(), 12)  # 0.5 + 2 * 2 * 0.1 + 4 * 0.25
+        1.9
+    """
+    B, k, Kg, N = G.shape
+    idx = _full_index(K, Kg, C.device)
+    Cf = C.index_select(1, idx).view(B, Kg, Kg, N)
+    CG = Cf[:, None, :, 0] * G[:, :, None, 0]
+    for j in range(1, Kg):
+        CG = CG + Cf[:, None, :, j] * G[:, :, None, j]
+    out = (G * CG).sum(2)
+    if pairs:
+        out = torch.cat([out, torch.stack([(G[:, i] * CG[:, j]).sum(1) for i, j in pairs], 1)], 1)
+    return out
 
 
-def _lum_common(common: Tensor | None, w: Sequence[float]) -> Tensor | None:
-    if common is None:
-        return None
-    w2 = torch.as_tensor([c * c for c in w], dtype=torch.float64).to(common)
-    return (common * w2[:, None]).sum(1)
+def _full_index(K: int, Kg: int, device) -> Tensor:
+    """Index of entry ``(i, j)`` (``i, j < Kg``) in the ``K (K + 1) / 2`` upper-triangle entries, row-major."""
+    return torch.tensor(_full_index_list(int(K), int(Kg)), device=device)
 
 
-def _rows(t: Tensor | None, B: int, N: int) -> Tensor | None:
-    return None if t is None else t.reshape(t.shape[0], *t.shape[1:-2], N).expand(B, *t.shape[1:-2], N)
+@functools.lru_cache(maxsize=None)
+def _full_index_list(K: int, Kg: int) -> tuple[int, ...]:
+    pos = {}
+    for e, (i, j) in enumerate((i, j) for i in range(K) for j in range(i, K)):  # torch.triu_indices order
+        pos[(i, j)] = pos[(j, i)] = e
+    return tuple(pos[(i, j)] for i in range(Kg) for j in range(Kg))
+
+
+def _albedo_row(operator: Tensor, mixing: Tensor | None) -> Tensor:
+    """Covariance rows of ``M0 = x_3 + x_4 + x_5`` of ``x = A+ W s``: ``(1, L)`` float64 ``f_l^2``."""
+    f = operator.to(torch.float64)[3:6].sum(0, keepdim=True)
+    return (f if mixing is None else f @ mixing.to(f)) ** 2
+
+
+def covariance_operators(estimator: Estimator, channels: int, mixing: Tensor | None = None,
+                         diffuse: bool = True) -> dict[str, Tensor | None]:
+    """The fixed rows that turn source variances into the unknowns' covariance entries (one matrix product).
+
+    With ``L`` sources (``mixing W (P, L)``: OLAT synthesis weights; default the ``P`` responses) and
+    per-channel variances laid out ``(B, L * C, N)``, common-mode variances ``(B, C, N)``:
+
+    - ``specular (E, L * C)``: the ``45`` luminance covariance entries of the main solve's unknowns
+      (``limited`` with ``gradients="select"``: of each of the 4 sub-solves, ``4 * 45``), then ``Var(M0)``
+      of the main solve (the albedo's);
+    - ``specular_common (E, C)``: the same for a unit common term (direction ``W 1``);
+    - ``diffuse (10, L * C)``, ``diffuse_common (10, C)``: the entries of the diffuse
+      ``(M1_x, M1_y, M1_z, M0)`` (None without diffuse moments or ``diffuse=False``).
+
+    Luminance weights ``w_c`` enter squared (channels independent).  float64.
+
+    Examples:
+        >>> from roughtorch.patterns import SH_9
+        >>> ops = covariance_operators(Estimator(SH_9), 3)
+        >>> tuple(ops["specular"].shape), tuple(ops["specular_common"].shape), tuple(ops["diffuse"].shape)
+        ((46, 27), (46, 3), (10, 27))
+    """
+    w2 = [c * c for c in channel_weights(channels)]
+    op = estimator.solver.operator.to(torch.float64)
+    main = (estimator.select_ops.to(torch.float64)
+            if estimator.method == "limited" and estimator.gradients == "select" else op[None])
+    L = op.shape[1] if mixing is None else mixing.shape[1]
+    mix = None if mixing is None else mixing.to(torch.float64)
+    rows = torch.cat([covariance_rows(main, mix).reshape(-1, L), _albedo_row(op, mix)])
+    G1 = (main if mix is None else torch.matmul(main, mix)).sum(-1)  # (s, K): A+ W 1
+    a0 = (op[3:6].sum(0) if mix is None else op[3:6].sum(0) @ mix).sum()
+    i, j = torch.triu_indices(G1.shape[-1], G1.shape[-1])
+    crow = torch.cat([(G1[:, i] * G1[:, j]).reshape(-1), (a0 * a0).reshape(1)])
+    out: dict[str, Tensor | None] = {"specular": channel_operator(rows, w2),
+                                     "specular_common": crow[:, None] * torch.tensor(w2, dtype=torch.float64)}
+    out["diffuse"] = out["diffuse_common"] = None
+    if diffuse and estimator.diffuse_solver is not None:
+        d = estimator.diffuse_solver.operator.to(torch.float64)
+        d4 = torch.cat([d[0:3], d[3:6].sum(0, keepdim=True)])  # (4, P): M1_x, M1_y, M1_z, M0
+        out["diffuse"] = channel_operator(covariance_rows(d4, mix), w2)
+        out["diffuse_common"] = common_row(d4, mix)[:, None] * torch.tensor(w2, dtype=torch.float64)
+    return out
 
 
 # long: shape checks and the block loop over pixel rows; 37-line docstring with an Example
@@ -117,12 +183,14 @@ def standard_errors(
     specular: Tensor,
     diffuse: Tensor | None,
     view: Tensor,
-    var_specular: Tensor,
+    var_specular: Tensor | None,
     var_diffuse: Tensor | None = None,
     common_specular: Tensor | None = None,
     common_diffuse: Tensor | None = None,
     *,
     rice: bool = True,
+    mixing: Tensor | None = None,
+    covariance: tuple[Tensor, Tensor | None] | None = None,
 ) -> dict[str, Tensor]:
     """Per-pixel standard errors of the estimator's maps (``docs/uncertainty.md``).
 
@@ -130,10 +198,17 @@ def standard_errors(
         estimator: the :class:`~roughtorch.estimator.Estimator` that makes the maps.
         specular, diffuse: responses ``(B, P, C, H, W)`` as given to the estimator (diffuse may be None).
         view: ``(B|1, 3, H, W)`` unit view vectors.
-        var_specular, var_diffuse: ``(B, P, C, H, W)`` response variances (:func:`response_variances`).
+        var_specular, var_diffuse: ``(B, P, C, H, W)`` response variances (:func:`response_variances`); with
+            ``mixing`` ``(B, L, C, H, W)`` variances of the ``L`` independent sources.
         common_specular, common_diffuse: ``(B, C, H, W)`` common-mode (dark frame) variances, or None.
         rice: ``full`` method: treat the eigenvalue split as Rice distributed (:mod:`.split`; it matters
             only where the split is within a few noise levels of 0); False gives the plain first order.
+        mixing: ``(P, L)`` responses as linear combinations of ``L`` independent sources (OLAT: the LED
+            images, :func:`roughtorch.io.responses.synthesis_weights`), so the responses' covariance is
+            ``W diag(var) W^T``, correlated across conditions; None: the responses are independent.
+        covariance: instead of the variances, ``(cov_specular (B, E, H, W), cov_diffuse (B, 10, H, W) or
+            None)``, the unknowns' covariance entries :func:`covariance_operators` makes (what an OLAT
+            capture accumulates image by image, :mod:`.olat`).
     Returns:
         ``{channel: (B, 1, H, W)}`` for :func:`output_names` of the method (finite; 0 where undefined).
 
@@ -161,38 +236,61 @@ def standard_errors(
         >>> all(torch.allclose(se4[k], 2 * se1[k]) for k in se1)
         True
     """
-    if specular.dim() != 5 or var_specular.shape != specular.shape:
-        raise ShapeError(f"var_specular: expected {tuple(specular.shape)}, got {tuple(var_specular.shape)}")
-    if diffuse is not None and var_diffuse is not None and var_diffuse.shape != diffuse.shape:
-        raise ShapeError(f"var_diffuse: expected {tuple(diffuse.shape)}, got {tuple(var_diffuse.shape)}")
-    if view.dim() != 4 or view.shape[1] != 3 or view.shape[2:] != specular.shape[3:]:
+    if view.dim() != 4 or view.shape[1] != 3 or specular.dim() != 5 or view.shape[2:] != specular.shape[3:]:
         raise ShapeError(f"view: expected (B or 1, 3, H, W) like the responses, got {tuple(view.shape)}")
     B, P, C, H, W = specular.shape
     N = H * W
     dt = specular.dtype
-    with_diffuse = diffuse is not None and var_diffuse is not None and estimator.diffuse_solver is not None
+    if covariance is None:
+        L = P if mixing is None else mixing.shape[1]
+        if mixing is not None and tuple(mixing.shape) != (P, L):
+            raise ShapeError(f"mixing: expected ({P}, L), got {tuple(mixing.shape)}")
+        want = (B, L, C, H, W)
+        if var_specular is None or tuple(var_specular.shape) != want:
+            got = None if var_specular is None else tuple(var_specular.shape)
+            raise ShapeError(f"var_specular: expected {want}, got {got}")
+        if diffuse is not None and var_diffuse is not None and tuple(var_diffuse.shape) != want:
+            raise ShapeError(f"var_diffuse: expected {want}, got {tuple(var_diffuse.shape)}")
+        with_diffuse = diffuse is not None and var_diffuse is not None and estimator.diffuse_solver is not None
+    else:
+        with_diffuse = diffuse is not None and covariance[1] is not None and estimator.diffuse_solver is not None
     names = output_names(estimator.method, with_diffuse)
     S = specular.reshape(B, P * C, N)
-    VS = var_specular.to(dt).reshape(B, P, C, N)
     D = diffuse.reshape(B, P * C, N) if with_diffuse else None
-    VD = var_diffuse.to(dt).reshape(B, P, C, N) if with_diffuse else None
-    cs = None if common_specular is None else common_specular.to(dt).reshape(B, C, N)
-    cd = None if common_diffuse is None or not with_diffuse else common_diffuse.to(dt).reshape(B, C, N)
     vn, _ = safe_normalize(tuple(view.to(specular).reshape(view.shape[0], 3, N).unbind(1)))
     vn = tuple(c.expand(B, N) for c in vn)
+    if covariance is None:
+        ops = {k: None if v is None else v.to(dt) for k, v in
+               covariance_operators(estimator, C, mixing, with_diffuse).items()}
+        flat = lambda t: None if t is None else t.to(dt).reshape(B, -1, N)
+        src = [flat(var_specular), flat(common_specular), flat(var_diffuse if with_diffuse else None),
+               flat(common_diffuse if with_diffuse else None)]
+    else:
+        ops = None
+        src = [covariance[0].to(dt).reshape(B, -1, N), None,
+               covariance[1].to(dt).reshape(B, -1, N) if with_diffuse else None, None]
     n = _block(estimator, N, specular, diffuse, view, var_specular, var_diffuse)
     sl = lambda t, a, b: None if t is None else t[..., a:b]
     out = {k: specular.new_empty(B, N) for k in names} if n < N else {}
     for a in range(0, N, n):
         b = min(N, a + n)
         rows = _standard_error_rows(estimator, S[..., a:b], sl(D, a, b), tuple(c[..., a:b] for c in vn),
-                                    VS[..., a:b], sl(VD, a, b), sl(cs, a, b), sl(cd, a, b), C, rice)
+                                    [sl(t, a, b) for t in src], ops, C, rice)
         if n == N:
             out = rows
             break
         for k in names:
             out[k][:, a:b] = rows[k]
     return {k: torch.nan_to_num(out[k], nan=0.0, posinf=0.0, neginf=0.0).reshape(B, 1, H, W) for k in names}
+
+
+def _entries(rows: Tensor | None, common_rows: Tensor | None, var: Tensor | None, common: Tensor | None) -> Tensor:
+    """Covariance entries of one block: ``rows @ var (+ common_rows @ common)``, or ``var`` itself when the
+    entries are given (``rows`` None)."""
+    if rows is None:
+        return var
+    out = torch.matmul(rows, var)
+    return out if common is None else out + torch.matmul(common_rows, common)
 
 
 def _block(estimator: Estimator, N: int, *tensors: Tensor | None) -> int:
@@ -205,11 +303,12 @@ def _block(estimator: Estimator, N: int, *tensors: Tensor | None) -> int:
     return min(N, estimator.block_pixels)
 
 
-def _specular_rows(estimator: Estimator, S: Tensor, xl: Tensor, vn, Vl: Tensor, cl: Tensor | None,
-                   op: Tensor, w: Sequence[float], rice: bool = True) -> dict[str, Tensor]:
-    """``sigma_u``, ``sigma_v``, ``specular_normal_deg`` (and ``tangent_deg``) on pixel rows."""
+def _specular_rows(estimator: Estimator, S: Tensor, xl: Tensor, vn, Cs: Tensor, w: Sequence[float],
+                   rice: bool = True) -> dict[str, Tensor]:
+    """``sigma_u``, ``sigma_v``, ``specular_normal_deg`` (and ``tangent_deg``) on pixel rows; ``Cs (B, E, n)``
+    the covariance entries of :func:`covariance_operators` (the albedo's last)."""
     eps, tiny = torch.finfo(S.dtype).eps, torch.finfo(S.dtype).tiny
-    pick = None
+    C9 = Cs[:, :45]
     if estimator.method == "full":
         G, val = full_gradients(xl, vn, estimator.tangent)
         lam = (val["lam1"], val["lam2"])
@@ -221,15 +320,12 @@ def _specular_rows(estimator: Estimator, S: Tensor, xl: Tensor, vn, Vl: Tensor, 
             sel = [torch.matmul(channel_operator(s.to(S.dtype), w), S) for s in estimator.select_ops]
             px, py = (xl[:, 0] >= 0)[:, None], (xl[:, 1] >= 0)[:, None]
             xl = torch.where(px, torch.where(py, sel[0], sel[1]), torch.where(py, sel[2], sel[3]))
-            qx, qy = px[:, :, None], py[:, :, None]  # (B, 1, 1, N) for h (B, k, P, N)
-            pick = lambda t: torch.where(qx, torch.where(qy, t[0], t[1]), torch.where(qy, t[2], t[3]))
+            c = Cs[:, :180].unflatten(1, (4, 45)).unbind(1)
+            C9 = torch.where(px, torch.where(py, c[0], c[1]), torch.where(py, c[2], c[3]))
         G, val = limited_gradients(xl, vn, estimator.has_mz)
         lam = (val["var"],)
     pairs = ((0, 1),) if estimator.method == "full" and rice else ()  # Cov(lam1, lam2): the split's Rice law
-    if pick is None:
-        var = gradient_variance(G, op, Vl, cl, pairs)
-    else:  # the variance through each sub-solve's operator, then the pixel's own
-        var = gradient_variance(G, estimator.select_ops.to(S.dtype), Vl, cl, select=pick)
+    var = quadratic_forms(G, C9, 9, pairs)
     k = len(lam)
     vl = _split_variances(var, lam[0], lam[1]) if k == 2 and rice else var[:, :k].unbind(1)
     out = {"sigma_u": torch.sqrt(vl[0] / (4.0 * lam[0].clamp_min(0)).clamp_min(eps))}
@@ -242,7 +338,7 @@ def _specular_rows(estimator: Estimator, S: Tensor, xl: Tensor, vn, Vl: Tensor, 
             st = val["statistics"]
             J = autodiff_jacobian(lambda x: torch.stack(full_statistics(x, vn, tangent=estimator.tangent)["tangent"], 1), xl)
             Gt = (J * torch.stack(cross(st["specular_normal"], st["tangent"]), 1)[:, :, None]).sum(1, keepdim=True)
-            tan = torch.sqrt(gradient_variance(Gt, op, Vl, cl)[:, 0]) * _DEG
+            tan = torch.sqrt(quadratic_forms(Gt, C9, 9)[:, 0]) * _DEG
         out["tangent_deg"] = torch.where(split > 0, tan.clamp_max(TANGENT_CAP_DEG), TANGENT_CAP_DEG)
     return out
 
@@ -270,31 +366,34 @@ def _split_variances(var: Tensor, lam1: Tensor, lam2: Tensor) -> tuple[Tensor, T
     return (base + 2.0 * kappa * cmp).clamp_min(0.0), (base - 2.0 * kappa * cmp).clamp_min(0.0)
 
 
-def _standard_error_rows(estimator: Estimator, S: Tensor, D: Tensor | None, vn, VS: Tensor,
-                         VD: Tensor | None, cs: Tensor | None, cd: Tensor | None, C: int,
-                         rice: bool = True) -> dict[str, Tensor]:
-    """:func:`standard_errors` on pixel rows: ``S, D (B, P*C, n)``, ``VS, VD (B, P, C, n)``, ``cs, cd (B, C, n)``."""
+def _standard_error_rows(estimator: Estimator, S: Tensor, D: Tensor | None, vn, src: list, ops: dict | None,
+                         C: int, rice: bool = True) -> dict[str, Tensor]:
+    """:func:`standard_errors` on pixel rows: ``S, D (B, P*C, n)``; ``src`` the block's ``[var_specular
+    (B, L*C, n), common_specular (B, C, n), var_diffuse, common_diffuse]`` with ``ops`` the
+    :func:`covariance_operators`, or ``[cov_specular (B, E, n), None, cov_diffuse (B, 10, n), None]`` with
+    ``ops`` None."""
     dt = S.dtype
     tiny = torch.finfo(dt).tiny
     w = channel_weights(C)
     op = estimator.solver.operator.to(dt)
     xl = torch.matmul(channel_operator(op, w), S)  # (B, 9, n)
-    Vl, cl = _lum_var(VS, w), _lum_common(cs, w)
-    out = _specular_rows(estimator, S, xl, vn, Vl, cl, op, w, rice)
+    o = ops or {}
+    Cs = _entries(o.get("specular"), o.get("specular_common"), src[0], src[1])
+    out = _specular_rows(estimator, S, xl, vn, Cs, w, rice)
     # specular albedo (luminance M0 of the main solve, as the estimator's albedo; linear), relative
     m0 = xl[:, 3] + xl[:, 4] + xl[:, 5]
-    out["specular_albedo"] = torch.sqrt(_fixed_variance(op[3:6].sum(0), Vl, cl)) / m0.abs().clamp_min(tiny)
+    out["specular_albedo"] = torch.sqrt(Cs[:, -1].clamp_min(0.0)) / m0.abs().clamp_min(tiny)
     if D is not None:
         d = estimator.diffuse_solver.operator.to(dt)
         d4 = torch.cat([d[0:3], d[3:6].sum(0, keepdim=True)])  # (4, P): M1_x, M1_y, M1_z, M0
         xd = torch.matmul(channel_operator(d4, w), D)  # luminance (B, 4, n)
-        Vd, cd = _lum_var(VD, w), _lum_common(cd, w)
+        Cd = _entries(o.get("diffuse"), o.get("diffuse_common"), src[2], src[3])
         nd, ld = safe_normalize(tuple(xd[:, i] for i in range(3)))
         invd = torch.where(ld > tiny, 1.0 / ld.clamp_min(tiny), 0.0)
         Gd = torch.stack([torch.stack([c * invd for c in t], 1) for t in branchless_onb(nd)], 1)  # (B, 2, 3, n)
-        vd = gradient_variance(Gd, d4[:3], Vd, cd)
+        vd = quadratic_forms(Gd, Cd, 4)
         out["diffuse_normal_deg"] = torch.sqrt(vd[:, 0] + vd[:, 1]) * _DEG
-        out["diffuse_albedo"] = torch.sqrt(_fixed_variance(d4[3], Vd, cd)) / xd[:, 3].abs().clamp_min(tiny)
+        out["diffuse_albedo"] = torch.sqrt(Cd[:, 9].clamp_min(0.0)) / xd[:, 3].abs().clamp_min(tiny)
     return out
 
 

@@ -16,8 +16,9 @@ from torch import Tensor
 
 from ..errors import ShapeError
 
-__all__ = ["ResponseVariances", "image_variance", "merged_variance", "pair_variances", "response_variances",
-           "series_variances", "uncertainty_support", "unknowns_covariance"]
+__all__ = ["ResponseVariances", "common_row", "covariance_rows", "image_variance", "merged_variance", "pair_variances",
+           "response_variances", "series_variances", "uncertainty_support", "unknowns_covariance",
+           "unknowns_covariance_entries"]
 
 
 # ----------------------------------------------------------------------------------------- operator
@@ -48,6 +49,68 @@ def unknowns_covariance(operator: Tensor, variances: Tensor, common: Tensor | No
         a = op @ u
         cov = cov + (a[:, None] * a[None, :])[None, :, :, None] * common[:, None, None, :]
     return cov
+
+
+def covariance_rows(operator: Tensor, mixing: Tensor | None = None) -> Tensor:
+    """Rows ``G_i * G_j`` (``i <= j``) of ``G = A+ W``: ``Cov(x)_ij = sum_l G_il G_jl var_l``.
+
+    ``operator (..., K, P)``, ``mixing W (P, L)`` (default the identity, ``L = P``): ``W`` maps ``L``
+    independent sources with variances ``var_l`` to the responses (OLAT: the synthesis weights of
+    :func:`roughtorch.io.responses.synthesis_weights`, so ``Cov(z) = W diag(var) W^T``, correlated across
+    conditions).  ``G`` is formed in float64.  Returns ``(..., K (K + 1) / 2, L)`` float64, entries in
+    :func:`torch.triu_indices` order (row-major upper triangle).
+
+    Example:
+        >>> covariance_rows(torch.tensor([[1.0, 1.0], [1.0, -1.0]]))  # entries (0, 0), (0, 1), (1, 1)
+        tensor([[ 1.,  1.],
+                [ 1., -1.],
+                [ 1.,  1.]], dtype=torch.float64)
+    """
+    G = operator.to(torch.float64)
+    if mixing is not None:
+        G = torch.matmul(G, mixing.to(G))
+    i, j = torch.triu_indices(G.shape[-2], G.shape[-2], device=G.device)
+    return G[..., i, :] * G[..., j, :]
+
+
+def unknowns_covariance_entries(operator: Tensor, variances: Tensor, common: Tensor | None = None,
+                                mixing: Tensor | None = None) -> Tensor:
+    """The ``K (K + 1) / 2`` distinct entries of ``Cov(x) = (A+ W) Sigma (A+ W)^T`` in one matrix product.
+
+    ``Sigma = diag(var) + c u u^T`` over the ``L`` sources (``u`` all ones: a common term of every source,
+    the dark frame), ``W`` = ``mixing (P, L)`` or the identity.  ``variances (B, L, N)``, ``common (B, N)``.
+    Returns ``(B, K (K + 1) / 2, N)`` in the dtype of ``variances`` (:func:`covariance_rows` order); equals
+    :func:`unknowns_covariance` (``direction = W 1``) to rounding.
+
+    Example:
+        >>> op = torch.tensor([[1.0, 1.0], [1.0, -1.0]])
+        >>> unknowns_covariance_entries(op, torch.tensor([[[1.0], [2.0]]]))[0, :, 0]  # (0, 0), (0, 1), (1, 1)
+        tensor([ 3., -1.,  3.])
+    """
+    L = operator.shape[-1] if mixing is None else mixing.shape[-1]
+    if variances.dim() != 3 or variances.shape[1] != L:
+        raise ShapeError(f"variances: expected (B, {L}, N), got {tuple(variances.shape)}")
+    rows = covariance_rows(operator, mixing)
+    out = torch.matmul(rows.to(variances), variances)
+    if common is not None:
+        out = out + common_row(operator, mixing).to(variances)[None, :, None] * common[:, None, :]
+    return out
+
+
+def common_row(operator: Tensor, mixing: Tensor | None = None) -> Tensor:
+    """``a_i a_j`` (``i <= j``) for ``a = A+ W 1``: the covariance entries of a unit-variance term common to
+    every source (:func:`unknowns_covariance_entries`); ``(..., K (K + 1) / 2)`` float64.
+
+    Example:
+        >>> common_row(torch.tensor([[0.5, 0.5], [1.0, -1.0]]))  # a = (1, 0): only the (0, 0) entry
+        tensor([1., 0., 0.], dtype=torch.float64)
+    """
+    G = operator.to(torch.float64)
+    if mixing is not None:
+        G = torch.matmul(G, mixing.to(G))
+    a = G.sum(-1)
+    i, j = torch.triu_indices(a.shape[-1], a.shape[-1], device=a.device)
+    return a[..., i] * a[..., j]
 
 
 # ----------------------------------------------------------------------------------------- image noise
