@@ -83,7 +83,7 @@ NO_EXAMPLE_YET: dict[str, str] = {
     "roughtorch.export.export_estimator": "ONNX export",
     "roughtorch.export.export_mapping": "ONNX export (~40 s CPU)",
     "roughtorch.export_pipeline.export_pipeline": "ONNX export",
-    "roughtorch.uncertainty.export.export_standard_errors": "ONNX export (tests/test_uncertainty.py runs it)",
+    "roughtorch.uncertainty.export.export_standard_errors": "ONNX export (tests/uncertainty/test_export.py runs it)",
     "roughtorch.cli.export.run": "ONNX export",
     "roughtorch.batch.local_cluster": "starts a Dask cluster",
     "roughtorch.batch.fit_many": "starts a Dask cluster",

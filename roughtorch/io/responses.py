@@ -47,7 +47,7 @@ from .images import read_image
 from .mask import read_mask
 from .memory import zeros
 
-__all__ = ["Responses", "load_responses", "SERIES_METHODS"]
+__all__ = ["Responses", "load_responses", "synthesis_weights", "SERIES_METHODS"]
 
 SERIES_METHODS = ("lstsq", "max_min")
 _ROWS = 256  # row chunk for per-pixel separation (bounded temporaries)
@@ -317,6 +317,14 @@ def _pattern_responses(capture: Capture, patterns: PatternSet, reader: _Reader, 
                   None if angle is None else angle[p])
         del merged
     return specular, diffuse, angle
+
+
+def synthesis_weights(capture: Capture, patterns: PatternSet | None = None) -> np.ndarray:
+    """OLAT synthesis weights ``W (P, L)`` float64: response ``p = sum_l W[p, l] * image of condition l``
+    (:attr:`Capture.conditions` order, one condition per LED; step 6 of the module docstring, what
+    :func:`_olat_responses` accumulates).  ``patterns`` defaults to :attr:`Capture.pattern_set`."""
+    drive = capture.lights.drive(capture.pattern_set if patterns is None else patterns).to(torch.float64).numpy()
+    return drive[:, [c.light for c in capture.conditions]]
 
 
 def _olat_responses(capture: Capture, patterns: PatternSet, reader: _Reader, tally: _Tally, series: str,

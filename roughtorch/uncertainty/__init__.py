@@ -5,11 +5,13 @@ The stored values' variance ``Var(y) = s y + r^2`` (capture spec ``noise``) is c
 normalisation, the HDR merge and the dark frame (a common term of every condition), the polarization
 separation, the fixed moment solve (``Cov(x) = A+ Sigma A+^T``) and each method's statistics (closed-form
 gradients), with the Rice law of the eigenvalue split near isotropy.  The chain step by step, and how it is
-checked (``tests/test_uncertainty.py``, ``scripts/uncertainty_mc.py``), is in ``docs/uncertainty.md``.
-One-light-at-a-time captures are not propagated (:func:`uncertainty_support` says why).
+checked (``tests/uncertainty/``, ``scripts/uncertainty_mc.py``), is in ``docs/uncertainty.md``.
+One-light-at-a-time captures: every synthesized condition is a linear combination of the LED images, so the
+responses' covariance ``W diag(var) W^T`` is correlated across conditions; :mod:`.olat` propagates it exactly
+through ``A+ W`` (a polarizer series of OLAT images is not propagated; :func:`uncertainty_support` says why).
 
 Submodules: :mod:`.variances` (noise model -> response covariance, ``A+ Sigma A+^T``), :mod:`.jacobians`,
-:mod:`.split` (Rice factors), :mod:`.propagate` (standard errors), :mod:`.maps` (``uncertainty.exr`` of a
+:mod:`.split` (Rice factors), :mod:`.propagate` (standard errors), :mod:`.olat` (OLAT covariance), :mod:`.maps` (``uncertainty.exr`` of a
 capture, the mapping's noise flag, Monte Carlo check), :mod:`.export` (ONNX: closed forms only, so every
 method exports; the ``full`` method's ``tangent="projection"`` row uses autodiff and does not).
 
@@ -32,6 +34,7 @@ from .jacobians import (
     isotropic_gradients,
     limited_gradients,
 )
+from .olat import OlatCovariance, olat_covariance
 from .maps import (
     NOISY_ROUGHNESS_FRACTION,
     monte_carlo_spread,
@@ -64,6 +67,7 @@ from .variances import (
 
 __all__ = [
     "NOISY_ROUGHNESS_FRACTION",
+    "OlatCovariance",
     "TANGENT_CAP_DEG",
     "UNCERTAINTY_CHANNELS",
     "ResponseVariances",
@@ -83,6 +87,7 @@ __all__ = [
     "merged_variance",
     "monte_carlo_spread",
     "noisy_roughness",
+    "olat_covariance",
     "output_names",
     "pair_variances",
     "quadratic_forms",

@@ -7,6 +7,7 @@ from torch import Tensor
 
 from ..estimator import Estimator
 from ..statistics import luminance
+from .olat import olat_covariance
 from .propagate import output_names, standard_errors
 from .variances import image_variance, pair_variances, response_variances
 
@@ -24,7 +25,8 @@ def uncertainty_maps(capture, responses, estimator: Estimator, *, tile: int = 25
     """``uncertainty.exr`` of a loaded capture: standard errors tile by tile, as :class:`~roughtorch.pipeline.TiledFit`.
 
     Args:
-        capture: the :class:`~roughtorch.io.capture.Capture` (with a noise model; :func:`uncertainty_support`).
+        capture: the :class:`~roughtorch.io.capture.Capture` (with a noise model; :func:`uncertainty_support`);
+            one-light-at-a-time captures through :func:`~roughtorch.uncertainty.olat.olat_covariance`.
         responses: its loaded :class:`~roughtorch.io.responses.Responses`.
         estimator: the estimator of the fit (its method decides the channels).
         tile: tile edge in pixels; device: where the tiles are computed; series: the polarizer-series
@@ -47,7 +49,12 @@ def uncertainty_maps(capture, responses, estimator: Estimator, *, tile: int = 25
         >>> se.shape, names[:4], bool((se >= 0).all())
         ((7, 4, 4), ('sigma_u', 'sigma_v', 'specular_normal_deg', 'tangent_deg'), True)
     """
-    rv = response_variances(capture, responses, series)
+    if capture.olat:  # correlated responses: the unknowns' covariance accumulated image by image (.olat)
+        cov = olat_covariance(capture, responses, estimator)
+        rv, notes = None, cov.notes
+    else:
+        rv = response_variances(capture, responses, series)
+        cov, notes = None, rv.notes
     spec, diff = responses.specular, responses.diffuse
     H, W = spec.shape[2:]
     names = output_names(estimator.method, diff is not None and estimator.diffuse_solver is not None)
@@ -71,21 +78,30 @@ def uncertainty_maps(capture, responses, estimator: Estimator, *, tile: int = 25
                 uv = torch.stack([u[None, :].expand(r1 - r0, -1), v[:, None].expand(-1, c1 - c0)], -1)
                 view = capture.camera.pixel_to_view(uv).to(torch.float32).permute(2, 0, 1)[None].to(dev)
                 box = (r0, r1, c0, c1)
-                se = standard_errors(estimator, t(spec, *box), t(diff, *box), view, t(rv.specular, *box),
-                                     t(rv.diffuse, *box), t(rv.common_specular, *box), t(rv.common_diffuse, *box))
+                if cov is not None:
+                    se = standard_errors(estimator, t(spec, *box), t(diff, *box), view, None,
+                                         covariance=(t(cov.specular, *box), t(cov.diffuse, *box)))
+                else:
+                    se = standard_errors(estimator, t(spec, *box), t(diff, *box), view, t(rv.specular, *box),
+                                         t(rv.diffuse, *box), t(rv.common_specular, *box),
+                                         t(rv.common_diffuse, *box))
                 for i, k in enumerate(names):
                     out[i, r0:r1, c0:c1] = se[k][0, 0].cpu().numpy()
     if responses.mask is not None:
         out *= responses.mask[None]
-    return out, names, rv.notes
+    return out, names, notes
 
 
 def monte_carlo_spread(estimator, parallel: Tensor, cross: Tensor, view: Tensor, mask: Tensor, noise,
-                       seeds: int, generator: torch.Generator) -> tuple[dict, dict, Tensor]:
+                       seeds: int, generator: torch.Generator,
+                       mixing: Tensor | None = None) -> tuple[dict, dict, Tensor]:
     """Predicted and empirical standard errors of a cross/parallel pair capture, for checking the propagation.
 
     ``seeds`` noisy copies of the noise-free ``parallel`` and ``cross`` images ``(1, P, C, H, W)`` are drawn
-    with ``noise`` (a :class:`roughtorch.sim.CameraNoise`) and fitted with ``estimator``.  Returns
+    with ``noise`` (a :class:`roughtorch.sim.CameraNoise`) and fitted with ``estimator``.  With ``mixing``
+    ``W (P, L)`` the images are ``(1, L, C, H, W)`` one-light-at-a-time images and the responses are
+    synthesized from the noisy ones, ``S_p = sum_l W_pl (par_l - cross_l)``, ``D_p = 2 sum_l W_pl cross_l``
+    (as :mod:`roughtorch.io.responses` does; the prediction is :func:`standard_errors` with ``mixing``).  Returns
     ``(predicted, empirical, valid)``: per channel (``sigma_u``, ``sigma_v``, ``specular_normal_deg``,
     ``diffuse_normal_deg``, ``specular_albedo``, ``diffuse_albedo``) the RMS over seeds of
     :func:`standard_errors` and the spread over seeds of the fitted maps (``(H, W)`` each), and the pixels
@@ -116,10 +132,12 @@ def monte_carlo_spread(estimator, parallel: Tensor, cross: Tensor, view: Tensor,
     for _ in range(seeds):
         par, cr = apply_noise(parallel, noise, 1.0, generator), apply_noise(cross, noise, 1.0, generator)
         S, D = par - cr, 2 * cr
+        if mixing is not None:
+            S, D = (torch.einsum("pl,blchw->bpchw", mixing.to(S), t) for t in (S, D))
         maps.append(estimator(S, D, view, mask))
         vs, vd, _ = pair_variances(image_variance(par, blk["shot"], blk["read"]),
                                    image_variance(cr, blk["shot"], blk["read"]))
-        pred.append(standard_errors(estimator, S, D, view, vs, vd))
+        pred.append(standard_errors(estimator, S, D, view, vs, vd, mixing=mixing))
     valid = torch.stack([m["mask"][0, 0] > 0 for m in maps]).all(0) & (mask[0, 0] > 0)
 
     def stack(f):

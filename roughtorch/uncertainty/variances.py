@@ -226,9 +226,9 @@ def uncertainty_support(capture) -> str | None:
     if missing:
         return (f"{missing[0]} has no noise model (no top-level \"noise\" and none in the entry): "
                 "uncertainty.exr not written")
-    if capture.olat:
-        return ("one-light-at-a-time capture: the synthesized responses are correlated through every LED image, "
-                "which this propagation does not track: uncertainty.exr not written")
+    if capture.olat and any(c.mode == "series" for c in capture.conditions):
+        return ("one-light-at-a-time capture with a polarizer series: the separation of the synthesized "
+                "responses is not linear in the LED images, which this propagation needs: uncertainty.exr not written")
     return None
 
 
@@ -286,6 +286,44 @@ def series_variances(angles_deg: Sequence[float], S: np.ndarray, D: np.ndarray, 
     return vs, vd, csd
 
 
+class GroupVariances:
+    """Variances of a capture's merged groups (one polarization of one condition or LED) from its noise model.
+
+    :meth:`group` gives ``(Var(x) (C, H, W), dark)`` of a merged, dark-subtracted value ``x`` of a
+    :class:`~roughtorch.io.capture.PolarizationGroup` (:func:`merged_variance` with the group's exposures,
+    noise models and saturation levels); :meth:`dark` the group's dark frame as ``(path, (data, Var(data)))``
+    or None (each dark frame read once).
+    """
+
+    def __init__(self, capture, channels: int) -> None:
+        self.capture, self.channels = capture, channels
+        self._darks: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+
+    def dark(self, pol):
+        from ..io.images import read_image
+
+        capture = self.capture
+        d = capture.dark_for(pol)
+        if d is None:
+            return None
+        fld, path = d
+        if str(path) not in self._darks:
+            im = read_image(path, field=fld)
+            data = np.nan_to_num(im.data.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+            C = self.channels
+            data = np.broadcast_to(data, (C,) + data.shape[1:]) if data.shape[0] != C else data
+            nz = capture.noise if capture.noise is not None else capture.noise_for(capture.images[0])
+            self._darks[str(path)] = (data, nz.variance(data))
+        return str(path), self._darks[str(path)]
+
+    def group(self, x: np.ndarray, g):
+        d = self.dark(g.polarization)
+        es = g.entries
+        nz = [self.capture.noise_for(e) for e in es]
+        return merged_variance(x, [e.exposure for e in es], [n.shot for n in nz], [n.read for n in nz],
+                               [_saturation_level(e.file) for e in es], 0.0 if d is None else d[1][0]), d
+
+
 # long: one loop over the conditions' polarization modes sharing the dark frames; docstring with an Example
 def response_variances(capture, responses, series: str = "lstsq") -> ResponseVariances:
     """The response covariance of a loaded capture (``docs/uncertainty.md``, steps 1-3).
@@ -296,7 +334,8 @@ def response_variances(capture, responses, series: str = "lstsq") -> ResponseVar
         series: the polarizer-series separation the responses were loaded with (``lstsq`` or ``max_min``).
 
     Raises:
-        RoughtorchError: :func:`uncertainty_support` refuses the capture (the message says why).
+        RoughtorchError: :func:`uncertainty_support` refuses the capture (the message says why), or it is a
+            one-light-at-a-time capture (:func:`~roughtorch.uncertainty.olat.olat_covariance` propagates those).
 
     Examples:
         >>> import tempfile
@@ -313,35 +352,18 @@ def response_variances(capture, responses, series: str = "lstsq") -> ResponseVar
         ((9, 3, 4, 4), (9, 3, 4, 4), True, None)
     """
     from ..errors import RoughtorchError
-    from ..io.images import read_image
 
     why = uncertainty_support(capture)
     if why is not None:
         raise RoughtorchError(why)
+    if capture.olat:
+        raise RoughtorchError("one-light-at-a-time capture: its responses are correlated across conditions; "
+                              "use roughtorch.uncertainty.olat_covariance")
     S = np.nan_to_num(responses.specular, nan=0.0)  # float32, as the responses (invalid pixels are masked)
     D = None if responses.diffuse is None else np.nan_to_num(responses.diffuse, nan=0.0)
     C = S.shape[1]
-    darks: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-
-    def dark(pol):
-        d = capture.dark_for(pol)
-        if d is None:
-            return None
-        fld, path = d
-        if str(path) not in darks:
-            im = read_image(path, field=fld)
-            data = np.nan_to_num(im.data.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)
-            data = np.broadcast_to(data, (C,) + data.shape[1:]) if data.shape[0] != C else data
-            nz = capture.noise if capture.noise is not None else capture.noise_for(capture.images[0])
-            darks[str(path)] = (data, nz.variance(data))
-        return str(path), darks[str(path)]
-
-    def group_var(x, g):
-        d = dark(g.polarization)
-        es = g.entries
-        nz = [capture.noise_for(e) for e in es]
-        return merged_variance(x, [e.exposure for e in es], [n.shot for n in nz], [n.read for n in nz],
-                               [_saturation_level(e.file) for e in es], 0.0 if d is None else d[1][0]), d
+    gv = GroupVariances(capture, C)
+    dark, group_var = gv.dark, gv.group
 
     vs = np.zeros_like(S)
     vd = None if D is None else np.zeros_like(D)

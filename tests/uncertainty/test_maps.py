@@ -1,0 +1,70 @@
+"""Capture-level uncertainty (:mod:`roughtorch.uncertainty.maps`): ``roughtorch fit`` writes
+``uncertainty.exr``, the report's medians, the mapping's noise flag."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from roughtorch.io import read_exr
+from roughtorch.uncertainty import (
+    UNCERTAINTY_CHANNELS,
+)
+
+
+# ----------------------------------------------------------------------------------------- end to end
+def test_cli_writes_uncertainty(tmp_path, capsys):
+    from roughtorch.cli import main
+
+    assert main(["simulate", "--size", "12", "--alpha", "0.3", "--noise", "100000,300000,5,16",
+                 "--out", str(tmp_path / "cap")]) == 0
+    block = json.loads((tmp_path / "cap" / "capture.json").read_text())["noise"]
+    assert block["shot"] == pytest.approx(1e-5)
+    assert main(["fit", str(tmp_path / "cap"), "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    im = read_exr(tmp_path / "out" / "uncertainty.exr", channels=list(UNCERTAINTY_CHANNELS))
+    assert im.channels == UNCERTAINTY_CHANNELS and np.isfinite(im.data).all()
+    mask = read_exr(tmp_path / "out" / "mask.exr").data[0] > 0.5
+    assert (im.data[:, ~mask] == 0).all() and (im.data[:, mask] > 0).all()
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    med = rep["uncertainty"]["median_standard_errors"]
+    assert rep["uncertainty"]["written"] and set(med) == set(UNCERTAINTY_CHANNELS)
+    assert 0 < med["sigma_u"] < 0.05 and 0 < med["specular_normal_deg"] < 5
+    assert (tmp_path / "out" / "previews" / "uncertainty.png").is_file()
+    # without a noise block: no uncertainty.exr, and the report says why
+    cap = json.loads((tmp_path / "cap" / "capture.json").read_text())
+    del cap["noise"]
+    (tmp_path / "cap" / "capture.json").write_text(json.dumps(cap))
+    assert main(["fit", str(tmp_path / "cap"), "--out", str(tmp_path / "out2"), "--quiet"]) == 0
+    assert not (tmp_path / "out2" / "uncertainty.exr").exists()
+    rep = json.loads((tmp_path / "out2" / "report.json").read_text())
+    assert rep["uncertainty"]["written"] is False and "no noise model" in rep["uncertainty"]["why"]
+    assert any("no noise model" in w for w in rep["warnings"])
+    # a bad noise block: exit 2, one line naming the field, nothing written
+    cap["noise"] = {"shot": -1.0, "read": 0.0}
+    (tmp_path / "cap" / "capture.json").write_text(json.dumps(cap))
+    assert main(["fit", str(tmp_path / "cap"), "--out", str(tmp_path / "out3"), "--quiet"]) == 2
+    assert "noise.shot" in capsys.readouterr().err and not (tmp_path / "out3").exists()
+
+
+def test_mapping_confidence_considers_noise(tmp_path):
+    """``fit --model``: a pixel whose roughness standard error exceeds NOISY_ROUGHNESS_FRACTION of its roughness
+    carries the NOISY flag and is not confident; the report states the fraction."""
+    from roughtorch.cli import main
+    from roughtorch.mapping import MappingReason
+    from roughtorch.uncertainty import NOISY_ROUGHNESS_FRACTION
+
+    assert main(["simulate", "--size", "12", "--alpha", "0.3", "--noise", "3000,300000,5,16",
+                 "--out", str(tmp_path / "cap")]) == 0
+    assert main(["fit", str(tmp_path / "cap"), "--out", str(tmp_path / "out"), "--quiet", "--model", "ward"]) == 0
+    out = tmp_path / "out"
+    se = read_exr(out / "uncertainty.exr", channels=["sigma_u", "sigma_v"]).data
+    rough = read_exr(out / "roughness.exr", channels=["sigma_u", "sigma_v"]).data
+    reason = read_exr(out / "mapping_mask.exr").data[0]
+    noisy = ((se > NOISY_ROUGHNESS_FRACTION * rough).any(0)) & (read_exr(out / "mask.exr").data[0] > 0.5)
+    assert noisy.sum() >= 10  # this capture is noisy enough to flag most pixels
+    assert (reason[noisy] == 0).all()
+    rep = json.loads((out / "report.json").read_text())["mapping"]
+    assert rep["noisy_roughness_fraction"] == NOISY_ROUGHNESS_FRACTION
+    key = next(k for k in rep["flags"] if "standard error" in k)
+    assert rep["flags"][key] == int(noisy.sum()) and int(MappingReason.NOISY) == 32

@@ -1,0 +1,133 @@
+"""Standard errors (:mod:`roughtorch.uncertainty.propagate`): finite differences and Monte Carlo.
+
+Tolerances and why:
+
+* Standard errors of every method against central finite differences of the whole :class:`Estimator`
+  (responses -> maps, float64, step 1e-6): 1e-4 relative (the finite-difference truncation error).
+* Monte Carlo (64 noise seeds, 16x16 sphere, Ward alpha 0.1 / 0.2 / 0.4 and an anisotropic lobe, continuous
+  9 SH and a 150-LED stage, shot + read noise at a parallel-image SNR ~300 and ~1000): the median over valid
+  pixels of predicted / empirical standard deviation within 0.85-1.15.  The sampling error of
+  one pixel's empirical standard deviation over 64 seeds is ~9 %, its median over >= 30 pixels ~2 %.
+"""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from roughtorch.estimator import Estimator
+from roughtorch.patterns import LIMITED_7, PAPER_ISOTROPIC_7, SH_9, LEDEmitter
+from roughtorch.statistics import branchless_onb, luminance
+from roughtorch.uncertainty import (
+    UNCERTAINTY_CHANNELS,
+    StandardErrors,
+    image_variance,
+    output_names,
+    pair_variances,
+    standard_errors,
+)
+
+from .sphere import monte_carlo, sphere
+
+
+def _angle_rows(n, n0, basis):
+    return [((n - n0) * torch.stack(t, 0)).sum(0) for t in basis]
+
+
+@pytest.mark.parametrize("patterns, method, tangent", [(SH_9, "full", "halfvector"), (SH_9, "full", "projection"),
+                                                       (PAPER_ISOTROPIC_7, "isotropic", "halfvector"),
+                                                       (LIMITED_7, "limited", "halfvector")])
+def test_standard_errors_match_finite_differences(patterns, method, tangent):
+    """Every channel against central differences of the whole Estimator (responses -> maps), float64.
+
+    The tangent is taken on the specular plane (``tangent_plane="specular"``), whose rotation about the
+    specular normal ``tangent_deg`` is; on the diffuse plane (the default) it differs by ~1e-3 relative.
+    """
+    S, D, view, mask = sphere(patterns, view_angle=20.0)
+    est = Estimator(patterns, method, tangent_plane="specular", tangent=tangent)
+    P, C = S.shape[1:3]
+    g = torch.Generator().manual_seed(2)
+    VS = 1e-4 * (0.5 + torch.rand(S.shape, generator=g, dtype=torch.float64))
+    VD = 1e-4 * (0.5 + torch.rand(D.shape, generator=g, dtype=torch.float64))
+    se = standard_errors(est, S, D, view, VS, VD, rice=False)  # the plain first order
+    assert tuple(se) == output_names(method, est.diffuse_solver is not None)  # LIMITED_7: no diffuse normal
+    base = est(S, D, view, mask)
+    ns0, nd0 = base["specular_normal"][0], base["diffuse_normal"][0]
+    bs, bd = branchless_onb(ns0.unbind(0)), branchless_onb(nd0.unbind(0))
+
+    def feats(m):
+        f = {"sigma_u": [m["roughness"][0, 0]], "sigma_v": [m["roughness"][0, 1]],
+             "specular_normal_deg": _angle_rows(m["specular_normal"][0], ns0, bs),
+             "specular_albedo": [luminance(m["specular_albedo"][0], 0) / luminance(base["specular_albedo"][0], 0)],
+             "diffuse_normal_deg": _angle_rows(m["diffuse_normal"][0], nd0, bd),
+             "diffuse_albedo": [luminance(m["diffuse_albedo"][0], 0)
+                                / luminance(base["diffuse_albedo"][0], 0).clamp_min(1e-30)]}
+        if "diffuse_normal_deg" not in se:
+            f = {k: v for k, v in f.items() if not k.startswith("diffuse")}
+        if method == "full":
+            f["tangent_deg"] = [((m["tangent"][0] - base["tangent"][0])
+                                 * torch.linalg.cross(ns0, base["tangent"][0], dim=0)).sum(0)]
+        return f
+
+    h = 1e-6
+    var = {k: 0.0 for k in se}
+    for which, X, V in (("s", S, VS), ("d", D, VD)):
+        for p in range(P):
+            for c in range(C):
+                Xp, Xm = X.clone(), X.clone()
+                Xp[0, p, c] += h
+                Xm[0, p, c] -= h
+                args_p = (Xp, D) if which == "s" else (S, Xp)
+                args_m = (Xm, D) if which == "s" else (S, Xm)
+                fp, fm = feats(est(*args_p, view, mask)), feats(est(*args_m, view, mask))
+                for k in se:
+                    for a, b in zip(fp[k], fm[k]):
+                        var[k] = var[k] + ((a - b) / (2 * h)) ** 2 * V[0, p, c]
+    ok = (base["mask"][0, 0] > 0) & (mask[0, 0] > 0)
+    assert int(ok.sum()) >= 20
+    for k in se:
+        want = var[k].sqrt() * (180 / math.pi if k.endswith("_deg") else 1.0)
+        got = se[k][0, 0]
+        sel = ok if k != "tangent_deg" else ok & (got < 50)
+        assert torch.allclose(got[sel], want[sel], rtol=1e-4, atol=1e-9), k
+
+
+def test_module_equals_function_and_float32():
+    S, D, view, mask = sphere(SH_9)
+    est = Estimator(SH_9)
+    VS, VD, _ = pair_variances(image_variance(S + D / 2, 1e-5, 1e-4), image_variance(D / 2, 1e-5, 1e-4))
+    se = standard_errors(est, S, D, view, VS, VD)
+    mod = StandardErrors(est)
+    out = mod(S, D, view, VS, VD)
+    assert mod.names == UNCERTAINTY_CHANNELS
+    assert torch.equal(out, torch.cat([se[k] for k in mod.names], 1))
+    out32 = mod(S.float(), D.float(), view.float(), VS.float(), VD.float())
+    ok = est(S, D, view, mask)["mask"][0, 0] > 0
+    for i, k in enumerate(mod.names):
+        if k != "tangent_deg":
+            assert torch.allclose(out32[0, i][ok].double(), out[0, i][ok], rtol=2e-3), k
+    assert torch.isfinite(out).all() and torch.isfinite(out32).all()
+    no_diffuse = standard_errors(est, S, None, view, VS)
+    assert tuple(no_diffuse) == output_names("full", False)
+
+
+# ----------------------------------------------------------------------------------------- Monte Carlo
+@pytest.mark.parametrize("alpha, gain", [((0.1, 0.1), 2e6), ((0.2, 0.2), 2e5), ((0.4, 0.4), 2e5),
+                                         ((0.3, 0.1), 2e5), ((0.3, 0.3), 2.5e4)])
+def test_monte_carlo_continuous_sh9(alpha, gain):
+    """SNR ~1000, ~300 and ~100 (the last needs the split's Rice correction: first order gives ~1.13)."""
+    ratios, n, snr = monte_carlo(SH_9, alpha, gain, tangent=30.0)
+    assert n >= 30 and 90 <= snr <= 1500
+    for k, r in ratios.items():
+        assert 0.85 <= r <= 1.15, (k, r, ratios)
+
+
+def test_monte_carlo_led_stage():
+    from roughtorch.calib.leds import geodesic_layout
+
+    lay = geodesic_layout(150)
+    ratios, n, snr = monte_carlo(SH_9, (0.3, 0.3), 2e5, emitter=LEDEmitter(lay.directions, lay.weights))
+    assert n >= 30 and 250 <= snr <= 1500
+    for k, r in ratios.items():
+        assert 0.85 <= r <= 1.15, (k, r, ratios)
