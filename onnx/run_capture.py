@@ -295,9 +295,9 @@ def run_capture(capture: str | Path, graph: str | Path, out: str | Path, *, thre
                                                                        "fit_s": t3 - t2},
         device=device, tile=tile, versions=_versions(), extra=_extra(data))
     report["albedo_calibration"] = calibration
-    unc = spec.get("uncertainty") or {"written": False, "why": "uncertainty.exr is not part of the exported graph"}
-    report["uncertainty"] = unc
-    report["warnings"].append(unc["why"])
+    report["uncertainty"] = _uncertainty_report(spec, maps)
+    if not report["uncertainty"]["written"]:
+        report["warnings"].append(report["uncertainty"]["why"])
     report["engine"] = {"name": "onnxruntime", "graph": str(graph / spec["graph"]), "exported_with": spec["versions"]}
     if spec.get("mapping"):
         report["mapping"] = _mapping_report(maps, channels, spec, maps["mask"][0] > 0)
@@ -385,6 +385,20 @@ def _extra(data: dict) -> dict:
     return {k: v for k, v in data.items() if k not in capture_schema()["properties"]}
 
 
+def _uncertainty_report(spec, maps) -> dict:
+    """The report's ``uncertainty`` section (that of ``roughtorch fit``): pipeline.json's, with the median of
+    every channel over the valid pixels when the graph wrote the map."""
+    unc = dict(spec.get("uncertainty") or {"written": False, "why": "uncertainty.exr is not part of the exported graph"})
+    unc.pop("noisy_roughness_fraction", None)
+    if not unc["written"]:
+        return unc
+    valid = maps["mask"][0] > 0.5
+    med = {n: (float(np.median(maps["uncertainty"][i][valid])) if valid.any() else None)
+           for i, n in enumerate(unc["channels"])}
+    return {"written": True, "noise": unc["noise"], "per_image_noise": unc["per_image_noise"],
+            "channels": unc["channels"], "median_standard_errors": med, "units": unc["units"], "notes": unc["notes"]}
+
+
 def _mapping_report(maps, channels, spec, obj) -> dict:
     """The report's ``mapping`` section (that of ``roughtorch.mapping.add_model_maps``; ``obj``: the fit's valid
     pixels, as there)."""
@@ -402,7 +416,8 @@ def _mapping_report(maps, channels, spec, obj) -> dict:
     rep = {k: mp[k] for k in ("model", "table", "emitter", "sigma_floor", "table_source", "table_file", "lights_file",
                               "table_accuracy")}
     rep.update({"refinement": "off", "confident_pixels": int(conf.sum()), "object_pixels": int(obj.sum()),
-                "flags": counts, "parameters": stats, "note": mp["note"]})
+                "flags": counts, "parameters": stats, "note": mp["note"],
+                "noisy_roughness_fraction": (spec.get("uncertainty") or {}).get("noisy_roughness_fraction")})
     return rep
 
 

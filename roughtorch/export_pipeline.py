@@ -33,6 +33,12 @@ the camera, e.g. from ``camera.onnx``) and ``object_mask (1, 1, h, w)`` (capture
 exposure) and ``peak (1, 1, h, w)`` (largest merged value of the valid, masked pixel; -3e38 elsewhere) that
 the runner needs for the report and the all-dark check.
 
+With a noise model (``capture.json`` ``noise``) the graph also outputs ``uncertainty``: the response
+variances of :func:`roughtorch.uncertainty.response_variances` computed in the graph from the merged groups
+(:class:`roughtorch.uncertainty.graph.ResponseVariancesGraph`), then :func:`roughtorch.uncertainty.standard_errors`,
+so the runner writes the ``uncertainty.exr`` of ``roughtorch fit`` (and ``--model`` flags ``NOISY`` pixels as the
+fit does).
+
 Not exported (refused with :class:`ExportError`, one line): OLAT captures (the synthesis of the patterns
 from one image per LED is a weighted sum over hundreds or thousands of images per tile), captures mixing RAW
 and decoded images, dark frames of another kind or RAW layout than the images.  Outside the graph (numpy, in
@@ -53,7 +59,7 @@ from torch import nn
 from .errors import RoughtorchError
 
 __all__ = ["ExportError", "PipelineConfig", "CaptureGraph", "CameraViews", "pipeline_config", "output_names",
-           "export_pipeline", "RAW_HALO", "COUNT_NAMES", "PIPELINE_FORMAT", "OPSET"]
+           "uncertainty_channels", "export_pipeline", "RAW_HALO", "COUNT_NAMES", "PIPELINE_FORMAT", "OPSET"]
 
 RAW_HALO = 2
 """Halo (pixels) of a RAW tile: the bilinear demosaic reads 1 neighbour; 2 keeps the CFA phase."""
@@ -91,6 +97,9 @@ class PipelineConfig:
         raw: ``{"cfa", "black", "white"}`` for RAW captures.
         method, why, series, model: the estimator method (and the reason it was chosen), the polarizer
             series separation and the BRDF model (or None).
+        noise: the noise model the graph propagates into ``uncertainty``
+            (:func:`roughtorch.uncertainty.graph.noise_config`), or None when the capture has none (or
+            :func:`roughtorch.uncertainty.uncertainty_support` refuses it).
 
     Examples:
         >>> from roughtorch.io.capture import load_capture
@@ -119,6 +128,7 @@ class PipelineConfig:
     has_mask: bool
     has_diffuse: bool
     images: list[dict] = field(default_factory=list)
+    noise: dict | None = None
 
     @property
     def halo(self) -> int:
@@ -167,6 +177,8 @@ def pipeline_config(capture, method: str = "auto", series: str = "lstsq", model:
     from .errors import CaptureError
     from .io.responses import SERIES_METHODS
     from .pipeline import choose_method
+    from .uncertainty import uncertainty_support
+    from .uncertainty.graph import noise_config
 
     if capture.olat:
         raise ExportError(f"{capture.path}: images[].light: one-light-at-a-time captures are not exported as one "
@@ -224,11 +236,12 @@ def pipeline_config(capture, method: str = "auto", series: str = "lstsq", model:
         width=capture.width, height=capture.height, exposures=[e.exposure for e in capture.images],
         dark_of=dark_of, groups=groups, conditions=conditions, darks=darks, raw=raw, method=chosen, why=why,
         series=series, model=model, has_mask=capture.mask is not None, has_diffuse=capture.has_diffuse,
-        images=images)
+        images=images, noise=noise_config(capture) if uncertainty_support(capture) is None else None)
 
 
 def output_names(cfg: PipelineConfig) -> list[str]:
-    """The graph's outputs: the estimator's maps, ``reason``, the mapping's maps, then ``input_counts``, ``peak``.
+    """The graph's outputs: the estimator's maps, ``reason``, the mapping's maps, ``uncertainty`` (with a noise
+    model: the standard errors of :func:`uncertainty_channels`), then ``input_counts``, ``peak``.
 
     Examples:
         >>> from roughtorch.io.capture import load_capture
@@ -243,7 +256,25 @@ def output_names(cfg: PipelineConfig) -> list[str]:
     names.append("reason")
     if cfg.model is not None:
         names += [f"brdf_{cfg.model}", "surface_normal", "surface_tangent", "mapping_mask", "mapping_reason"]
+    if cfg.noise is not None:
+        names.append("uncertainty")
     return names + ["input_counts", "peak"]
+
+
+def uncertainty_channels(cfg: PipelineConfig, estimator) -> tuple[str, ...]:
+    """The ``uncertainty`` output's channels (those of ``roughtorch fit``'s ``uncertainty.exr``).
+
+    Examples:
+        >>> from roughtorch.io.capture import load_capture
+        >>> from roughtorch.pipeline import build_estimator
+        >>> from roughtorch.sim import example_capture
+        >>> cap = load_capture(example_capture())
+        >>> uncertainty_channels(pipeline_config(cap), build_estimator(cap, "full"))[:3]
+        ('sigma_u', 'sigma_v', 'specular_normal_deg')
+    """
+    from .uncertainty import output_names as unc_names
+
+    return unc_names(estimator.method, cfg.has_diffuse and estimator.diffuse_solver is not None)
 
 
 def input_names(cfg: PipelineConfig) -> list[str]:
@@ -303,6 +334,12 @@ class CaptureGraph(nn.Module):
                 self.fits.append(PolarizerSeriesFit(c["angles"]))
             else:
                 self._fit_of.append(-1)
+        self.variances = None
+        if cfg.noise is not None:  # the capture's noise model: standard errors as roughtorch fit writes them
+            from .uncertainty.graph import ResponseVariancesGraph
+
+            self.variances = ResponseVariancesGraph(cfg)
+            self.unc_names = uncertainty_channels(cfg, self.estimator)
         self.table = None
         if cfg.model is not None:
             from .mapping import get_table
@@ -382,10 +419,12 @@ class CaptureGraph(nn.Module):
         return merged, invalid, n_sat, peak
 
     def _separate(self, merged):
-        """Per condition: specular and diffuse responses from its merged groups (pair, series or none)."""
-        spec, diff = [], []
+        """Per condition: specular and diffuse responses from its merged groups (pair, series or none), and
+        a series' specular polarization angle (:attr:`~roughtorch.io.responses.Responses.series_angle`)."""
+        spec, diff, angles = [], [], []
         for c, fi in zip(self.cfg.conditions, self._fit_of):
             gs = [merged[i] for i in c["groups"]]
+            angles.append(None)
             if c["mode"] == "none":
                 spec.append(gs[0])
             elif c["mode"] == "pair":
@@ -396,16 +435,33 @@ class CaptureGraph(nn.Module):
                 out = self.fits[fi](torch.stack(gs, 1))
                 spec.append(out["specular"])
                 diff.append(out["diffuse"])
+                angles[-1] = out["angle"]
             else:
                 from .separation import separate_max_min
 
-                s, d = separate_max_min(torch.stack(gs, 1))
+                st = torch.stack(gs, 1)
+                s, d = separate_max_min(st)
                 spec.append(s)
                 diff.append(d)
-        return spec, diff
+                rad = torch.tensor(np.deg2rad(np.asarray(c["angles"], np.float32)))
+                angles[-1] = rad[st.argmax(1)]
+        return spec, diff, angles
 
-    def _model_maps(self, maps, view_vectors) -> dict:
-        """The ``--model`` outputs (:func:`roughtorch.mapping.apply_mapping`) of the estimator's maps."""
+    def _uncertainty(self, merged, dark, S, D, angles, view, valid) -> torch.Tensor:
+        """``(1, K, h, w)`` standard errors of :func:`uncertainty_channels` (``roughtorch fit``'s
+        :func:`~roughtorch.uncertainty.uncertainty_maps`: NaN-free responses, 0 where the mask is 0)."""
+        from .uncertainty import standard_errors
+
+        S0 = torch.nan_to_num(S, nan=0.0)
+        D0 = None if D is None else torch.nan_to_num(D, nan=0.0)
+        vs, vd, cs, cd = self.variances(merged, dark, S0, D0, angles)
+        se = standard_errors(self.estimator, S0, D0, view, vs, vd, cs, cd)
+        return torch.cat([se[k] for k in self.unc_names], 1) * (valid > 0.5).to(S0.dtype)
+
+    def _model_maps(self, maps, view_vectors, uncertainty=None) -> dict:
+        """The ``--model`` outputs (:func:`roughtorch.mapping.apply_mapping`) of the estimator's maps; with
+        ``uncertainty`` a roughness standard error above ``NOISY_ROUGHNESS_FRACTION`` of the roughness is not
+        confident (flag ``NOISY``, as :func:`roughtorch.model_maps.add_model_maps`)."""
         from .mapping import apply_mapping
 
         model = self.cfg.model
@@ -416,6 +472,17 @@ class CaptureGraph(nn.Module):
         if maps["specular_albedo"].shape[1] == 1:  # Y capture: the scale is written as R, G, B like the albedo
             brdf = torch.cat([brdf, brdf[:, -1:], brdf[:, -1:]], 1)
         mm[f"brdf_{model}"] = brdf
+        if uncertainty is not None:
+            from .mapping import MappingReason
+            from .uncertainty import NOISY_ROUGHNESS_FRACTION
+
+            rough = maps["roughness"].clamp_min(0.0) * NOISY_ROUGHNESS_FRACTION
+            su, sv = (uncertainty[:, self.unc_names.index(k)] for k in ("sigma_u", "sigma_v"))
+            noisy = ((su > rough[:, 0]) | (sv > rough[:, 1]))[:, None]
+            flag = torch.tensor(int(MappingReason.NOISY), dtype=mm["mapping_reason"].dtype)
+            mm["mapping_reason"] = torch.where(noisy, torch.bitwise_or(mm["mapping_reason"], flag),
+                                               mm["mapping_reason"])
+            mm["mapping_mask"] = torch.where(noisy, torch.zeros_like(mm["mapping_mask"]), mm["mapping_mask"])
         return {k: mm[k] for k in (f"brdf_{model}", "surface_normal", "surface_tangent", "mapping_mask",
                                    "mapping_reason")}
 
@@ -441,7 +508,7 @@ class CaptureGraph(nn.Module):
             dark = torch.where(dark_bad[:, :, None], torch.zeros_like(dd), dd)
         mask = x.get("object_mask")
         merged, invalid, n_sat, peak = self._merge_groups(data, bad_all, sat, dark, dark_bad, mask)
-        spec, diff = self._separate(merged)
+        spec, diff, angles = self._separate(merged)
         nan = torch.tensor(float("nan"))
         S = torch.where(invalid[:, None, None], nan, torch.stack(spec, 1))
         D = torch.where(invalid[:, None, None], nan, torch.stack(diff, 1)) if diff else None
@@ -449,8 +516,10 @@ class CaptureGraph(nn.Module):
         if cfg.method != "full":
             maps.pop("lobe_axis", None)
         out = {k: maps[k] for k in self.outputs if k in maps}
+        if self.variances is not None:
+            out["uncertainty"] = self._uncertainty(merged, dark, S, D, angles, x["view_vectors"], maps["mask"])
         if cfg.model is not None:
-            out.update(self._model_maps(maps, x["view_vectors"]))
+            out.update(self._model_maps(maps, x["view_vectors"], out.get("uncertainty")))
         out["input_counts"] = torch.stack([n_nonfinite, n_outside, n_neg, n_sat], 1)
         out["peak"] = peak[:, None]
         return tuple(out[k] for k in self.outputs)
@@ -566,6 +635,8 @@ def export_pipeline(capture, out: str | Path, *, method: str = "auto", series: s
     cprog.save(str(out / "camera.onnx"))
     channels = {k: list(v) for k, v in output_channels(cfg.method, cfg.has_diffuse).items()}
     mapping = None if model is None else _mapping_section(capture, model, graph.table, channels)
+    if cfg.noise is not None:
+        channels["uncertainty"] = list(graph.unc_names)
     right_up = _right_up(capture.camera)
     shapes = {}
     for name, t in zip(input_names(cfg), ex):
@@ -595,7 +666,7 @@ def export_pipeline(capture, out: str | Path, *, method: str = "auto", series: s
         "input_counts": list(COUNT_NAMES),
         "right_up": right_up,
         "mapping": mapping,
-        "uncertainty": _uncertainty_note(capture),
+        "uncertainty": _uncertainty_note(capture, cfg, graph),
         "versions": _versions(),
     }
     from .io.atomic import atomic_write
@@ -604,12 +675,18 @@ def export_pipeline(capture, out: str | Path, *, method: str = "auto", series: s
     return spec
 
 
-def _uncertainty_note(capture) -> dict:
-    """The report's ``uncertainty`` section for the runner: the exported graph holds no noise propagation
-    (:mod:`roughtorch.uncertainty`), so the map is not written; the reason is the fit's own when the capture
-    has no noise model to propagate."""
+def _uncertainty_note(capture, cfg: PipelineConfig, graph: CaptureGraph) -> dict:
+    """The report's ``uncertainty`` section for the runner (that of ``roughtorch fit`` but the medians, which
+    the runner adds from the map); not written, with the fit's reason, when the capture has no noise model."""
     from .uncertainty import uncertainty_support
+    from .uncertainty.graph import variance_notes
 
-    why = uncertainty_support(capture) or ("uncertainty.exr is not part of the exported graph "
-                                           "(roughtorch fit writes it from the capture's noise model)")
-    return {"written": False, "why": why}
+    if cfg.noise is None:
+        return {"written": False, "why": uncertainty_support(capture)}
+    from .uncertainty import NOISY_ROUGHNESS_FRACTION, UNCERTAINTY_UNITS
+
+    names = list(graph.unc_names)
+    return {"written": True, "noise": None if capture.noise is None else capture.noise.to_dict(),
+            "per_image_noise": sum(e.noise is not None for e in capture.images), "channels": names,
+            "units": dict(UNCERTAINTY_UNITS), "notes": variance_notes(capture, cfg.series),
+            "noisy_roughness_fraction": NOISY_ROUGHNESS_FRACTION if cfg.model is not None else None}

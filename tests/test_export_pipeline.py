@@ -12,10 +12,15 @@ and image borders):
 * ``raw``: LCD panel (limited7, coverage cone), camera-RAW DNG mosaics (GRBG, per-site black levels) at two
   exposures with clipped highlights in the long one (HDR merge drops them).
 
+Every case has a noise model, so the graph also computes ``uncertainty.exr`` (pair with a dark frame and the
+mapping's ``NOISY`` flag; polarizer series with a per-image noise model; RAW HDR with saturation levels).
+
 Tolerances: the graph computes the same float32 operations as the eager path, in onnxruntime's kernels
 (different summation order in the demosaic convolutions and the moment operator), so maps agree to float32
 rounding; the bar here is 1e-5 relative (plus 1e-6 of the map's range for values near 0), unit vectors
-within 1e-3 degrees (tangents up to sign), masks and reason maps identical.
+within 1e-3 degrees (tangents up to sign), masks and reason maps identical.  ``uncertainty.exr``: UNC_RTOL
+relative (plus 1e-6 of the channel's range): the standard errors are square roots of sums of squared
+products of those maps' inputs, so their float32 rounding differences are a few times the maps'.
 """
 from __future__ import annotations
 
@@ -44,6 +49,7 @@ from .io.test_raw import write_dng  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 RUNNER = REPO / "onnx" / "run_capture.py"
 SIZE, TILE = 24, 16
+NOISE = {"shot": 1e-4, "read": 1e-3}  # every case propagates it: uncertainty.exr from the graph
 VECTORS = ("diffuse_normal", "reflection", "specular_normal", "tangent", "surface_normal", "surface_tangent")
 
 
@@ -64,6 +70,7 @@ def _sh9_capture(root: Path) -> None:
             im[0, 9, 14] = -0.5
         write_exr(root / e["file"], im.astype(np.float32), ("R", "G", "B"))
     m["dark"] = "dark.exr"
+    m["noise"] = NOISE
     (root / "capture.json").write_text(json.dumps(m, indent=1))
 
 
@@ -83,6 +90,8 @@ def _led_capture(root: Path) -> None:
     (root / "lights.csv").write_text("x,y,z,weight\n" + "".join(f"{a},{b},{c},{d}\n" for (a, b, c), d in zip(L, w)))
     m = info["manifest"]
     m["lights"] = "lights.csv"
+    m["noise"] = NOISE
+    m["images"][5]["noise"] = {"shot": 2e-4, "read": 2e-3}  # an image's own model
     (root / "capture.json").write_text(json.dumps(m, indent=1))
 
 
@@ -115,7 +124,7 @@ def _raw_capture(root: Path) -> None:
     write_png(root / "mask.png", (mom["mask"] * 255).astype(np.uint8), bit_depth=8)
     m = {"format": "roughtorch.capture/1", "setup": "lcd_panel", "coverage_deg": 60,
          "camera": {"model": "orthographic", "width": SIZE, "height": SIZE, "view": [0, 0, 1], "up": [0, 1, 0]},
-         "mask": "mask.png", "images": images}
+         "mask": "mask.png", "images": images, "noise": NOISE}
     (root / "capture.json").write_text(json.dumps(m, indent=1))
 
 
@@ -164,6 +173,9 @@ def _angle_deg(a: np.ndarray, b: np.ndarray, axial: bool) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(dot, -1, 1)))
 
 
+UNC_RTOL = 1e-4
+
+
 def _assert_same_maps(fit: Path, ort: Path) -> None:
     a, b = _maps(fit), _maps(ort)
     assert sorted(a) == sorted(b)
@@ -185,7 +197,8 @@ def _assert_same_maps(fit: Path, ort: Path) -> None:
             assert ang.size == 0 or ang.max() < 1e-3, (k, float(ang.max()))
         else:
             scale = np.abs(x).reshape(x.shape[0], -1).max(1)[:, None, None]
-            assert (np.abs(x - y) <= 1e-5 * np.abs(x) + 1e-6 * scale).all(), (k, float(np.abs(x - y).max()))
+            rtol = UNC_RTOL if k == "uncertainty" else 1e-5
+            assert (np.abs(x - y) <= rtol * np.abs(x) + 1e-6 * scale).all(), (k, float(np.abs(x - y).max()))
 
 
 # ------------------------------------------------------------------------------------------------ fixtures
@@ -222,9 +235,17 @@ def test_run_capture_without_torch_equals_fit(exported, tmp_path, name):
     for k in ("method", "outputs", "object_pixels", "valid_pixels", "masked_pixels_by_reason", "masked_pixels_by_flag",
               "warnings", "albedo_calibration", "capture_extra_fields", "tile"):
         assert ra[k] == rb[k], k
+    ua, ub = ra["uncertainty"], rb["uncertainty"]
+    assert ua["written"] and ub["written"] and "uncertainty" in dict(rb["outputs"])
+    assert {k: v for k, v in ua.items() if k != "median_standard_errors"} == \
+        {k: v for k, v in ub.items() if k != "median_standard_errors"}
+    for c, v in ua["median_standard_errors"].items():
+        assert ub["median_standard_errors"][c] == pytest.approx(v, rel=UNC_RTOL, abs=1e-9), c
     assert ra["inputs"] == rb["inputs"]
     if "mapping" in ra:
-        for k in ("model", "table", "table_accuracy", "confident_pixels", "object_pixels", "refinement"):
+        assert ra["mapping"]["flags"][next(f for f in ra["mapping"]["flags"] if "standard error" in f)] > 0  # NOISY
+        for k in ("model", "table", "table_accuracy", "confident_pixels", "object_pixels", "refinement",
+                  "noisy_roughness_fraction"):
             assert ra["mapping"][k] == rb["mapping"][k], k
         # which failure flag a non-confident pixel gets (outside the table / residual above tolerance) depends
         # on an ill-conditioned Newton iterate (see _assert_same_maps): the confident pixels are identical
@@ -333,3 +354,14 @@ def test_other_tile_size_with_empty_tiles(exported, tmp_path):
     _assert_same_maps(tmp_path / "fit", tmp_path / "ort")
     valid = read_exr(tmp_path / "ort" / "mask.exr").data
     assert (valid[:, :4, :4] == 0).all() and valid.sum() > 300
+
+
+def test_no_noise_model_no_uncertainty_output():
+    """Without a noise model the graph has no ``uncertainty`` output and the runner's report says why (as fit)."""
+    from roughtorch.export_pipeline import output_names, pipeline_config
+    from roughtorch.io.capture import load_capture
+    from roughtorch.sim import example_capture
+
+    cap = load_capture(example_capture())
+    cfg = pipeline_config(cap)
+    assert cfg.noise is None and "uncertainty" not in output_names(cfg)

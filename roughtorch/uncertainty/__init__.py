@@ -34,16 +34,17 @@ from .jacobians import (
     isotropic_gradients,
     limited_gradients,
 )
-from .olat import OlatCovariance, olat_covariance
 from .maps import (
     NOISY_ROUGHNESS_FRACTION,
     monte_carlo_spread,
     noisy_roughness,
     uncertainty_maps,
 )
+from .olat import OlatCovariance, olat_covariance
 from .propagate import (
     TANGENT_CAP_DEG,
     UNCERTAINTY_CHANNELS,
+    UNCERTAINTY_UNITS,
     StandardErrors,
     covariance_operators,
     gradient_variance,
@@ -67,9 +68,10 @@ from .variances import (
 
 __all__ = [
     "NOISY_ROUGHNESS_FRACTION",
-    "OlatCovariance",
     "TANGENT_CAP_DEG",
     "UNCERTAINTY_CHANNELS",
+    "UNCERTAINTY_UNITS",
+    "OlatCovariance",
     "ResponseVariances",
     "SpecularErrorsGraph",
     "StandardErrors",

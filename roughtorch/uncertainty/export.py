@@ -15,15 +15,8 @@ class StandardErrorsGraph(nn.Module):
     ``(B, K, H, W)`` output in :func:`~roughtorch.uncertainty.output_names` order).
 
     Examples:
-        >>> from roughtorch.estimator import Estimator
-        >>> from roughtorch.moments import responses_from_moments
-        >>> from roughtorch.patterns import SH_9, PatternSet
-        >>> m1 = torch.tensor([0.0, 0.0, 0.95], dtype=torch.float64)  # sigma_u = 0.2, sigma_v = 0.1 at normal view
-        >>> m2 = torch.diag(torch.tensor([0.04, 0.01, 0.95], dtype=torch.float64))
-        >>> one = responses_from_moments(PatternSet.from_specs(SH_9), torch.tensor(1.0, dtype=torch.float64), m1, m2)
-        >>> spec = one.reshape(1, 9, 1, 1, 1).expand(1, 9, 3, 2, 2).contiguous()  # (B, P, C, H, W)
-        >>> view = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).reshape(1, 3, 1, 1).expand(1, 3, 2, 2)
-        >>> est = Estimator(SH_9)
+        >>> from roughtorch.uncertainty.examples import example_lobe
+        >>> est, spec, view = example_lobe()  # SH_9; sigma_u = 0.2, sigma_v = 0.1 at normal view; (1, 9, 3, 2, 2)
         >>> var = torch.full_like(spec, 1e-6)
         >>> out = StandardErrorsGraph(est)(spec, spec, view, var, var)  # with diffuse responses: 7 channels
         >>> out.shape
@@ -45,15 +38,8 @@ class SpecularErrorsGraph(StandardErrorsGraph):
     var_specular``.
 
     Examples:
-        >>> from roughtorch.estimator import Estimator
-        >>> from roughtorch.moments import responses_from_moments
-        >>> from roughtorch.patterns import SH_9, PatternSet
-        >>> m1 = torch.tensor([0.0, 0.0, 0.95], dtype=torch.float64)  # sigma_u = 0.2, sigma_v = 0.1 at normal view
-        >>> m2 = torch.diag(torch.tensor([0.04, 0.01, 0.95], dtype=torch.float64))
-        >>> one = responses_from_moments(PatternSet.from_specs(SH_9), torch.tensor(1.0, dtype=torch.float64), m1, m2)
-        >>> spec = one.reshape(1, 9, 1, 1, 1).expand(1, 9, 3, 2, 2).contiguous()  # (B, P, C, H, W)
-        >>> view = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).reshape(1, 3, 1, 1).expand(1, 3, 2, 2)
-        >>> est = Estimator(SH_9)
+        >>> from roughtorch.uncertainty.examples import example_lobe
+        >>> est, spec, view = example_lobe()  # SH_9; sigma_u = 0.2, sigma_v = 0.1 at normal view; (1, 9, 3, 2, 2)
         >>> out = SpecularErrorsGraph(est)(spec, view, torch.full_like(spec, 1e-6))
         >>> out.shape, torch.equal(out, torch.cat(list(standard_errors(est, spec, None, view, torch.full_like(spec, 1e-6)).values()), 1))
         (torch.Size([1, 5, 2, 2]), True)

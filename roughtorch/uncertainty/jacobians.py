@@ -116,10 +116,8 @@ def full_gradients(x: Tensor, v: Vec3, tangent: str = "halfvector") -> tuple[Ten
 
     Examples:
         >>> from roughtorch.estimator import full_statistics
-        >>> # a lobe with mean (0, 0, 0.95), covariance diag(0.04, 0.01, .): sigma_u = 0.2, sigma_v = 0.1
-        >>> x = torch.tensor([0.0, 0.0, 0.95, 0.04, 0.01, 0.95, 0.0, 0.0, 0.0], dtype=torch.float64).reshape(1, 9, 1)
-        >>> z = torch.zeros(1, 1, dtype=torch.float64)
-        >>> v = (z, z, z + 1.0)
+        >>> from roughtorch.uncertainty.examples import example_unknowns
+        >>> x, v = example_unknowns()  # mean (0, 0, 0.95), covariance diag(0.04, 0.01, .): sigma_u = 0.2, sigma_v = 0.1
         >>> G, values = full_gradients(x, v)
         >>> G.shape, round(float(values["lam1"]), 9), round(float(values["lam2"]), 9)
         (torch.Size([1, 6, 9, 1]), 0.04, 0.01)
@@ -173,10 +171,8 @@ def isotropic_gradients(x: Tensor, v: Vec3, axis: Tensor | None) -> tuple[Tensor
 
     Examples:
         >>> from roughtorch.estimator import full_statistics
-        >>> # a lobe with mean (0, 0, 0.95), covariance diag(0.04, 0.01, .): sigma_u = 0.2, sigma_v = 0.1
-        >>> x = torch.tensor([0.0, 0.0, 0.95, 0.04, 0.01, 0.95, 0.0, 0.0, 0.0], dtype=torch.float64).reshape(1, 9, 1)
-        >>> z = torch.zeros(1, 1, dtype=torch.float64)
-        >>> v = (z, z, z + 1.0)
+        >>> from roughtorch.uncertainty.examples import example_unknowns
+        >>> x, v = example_unknowns()  # mean (0, 0, 0.95), covariance diag(0.04, 0.01, .): sigma_u = 0.2, sigma_v = 0.1
         >>> from roughtorch.estimator import isotropic_statistics
         >>> G, values = isotropic_gradients(x, v, None)
         >>> J = autodiff_jacobian(lambda y: isotropic_statistics(y, v, None)["variance_minor"][:, None], x)
@@ -212,10 +208,8 @@ def limited_gradients(x: Tensor, v: Vec3, has_mz: bool) -> tuple[Tensor, dict]:
 
     Examples:
         >>> from roughtorch.estimator import full_statistics
-        >>> # a lobe with mean (0, 0, 0.95), covariance diag(0.04, 0.01, .): sigma_u = 0.2, sigma_v = 0.1
-        >>> x = torch.tensor([0.0, 0.0, 0.95, 0.04, 0.01, 0.95, 0.0, 0.0, 0.0], dtype=torch.float64).reshape(1, 9, 1)
-        >>> z = torch.zeros(1, 1, dtype=torch.float64)
-        >>> v = (z, z, z + 1.0)
+        >>> from roughtorch.uncertainty.examples import example_unknowns
+        >>> x, v = example_unknowns()  # mean (0, 0, 0.95), covariance diag(0.04, 0.01, .): sigma_u = 0.2, sigma_v = 0.1
         >>> G, values = limited_gradients(x, v, has_mz=True)
         >>> def eq9(y):  # (sigma_x^2 + sigma_y^2) / 2 written out, (B, 9, N) -> (B, 1, N)
         ...     m0 = y[:, 3:6].sum(1)

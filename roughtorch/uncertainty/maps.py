@@ -36,15 +36,9 @@ def uncertainty_maps(capture, responses, estimator: Estimator, *, tile: int = 25
         report.  Pixels outside the capture mask are 0 (the caller also zeroes masked pixels).
 
     Examples:
-        >>> import tempfile
         >>> from roughtorch.estimator import Estimator
-        >>> from roughtorch.io.capture import load_capture
-        >>> from roughtorch.io.responses import load_responses
-        >>> from roughtorch.sim import CameraNoise, QuadratureRule, plane_scene, simulate_capture
-        >>> from roughtorch.sim.capture_writer import write_capture
-        >>> sim = simulate_capture(plane_scene(4), noise=CameraNoise(), rule=QuadratureRule(16, 32))  # SH_9, pairs
-        >>> capture = load_capture(write_capture(sim, tempfile.mkdtemp(), ground_truth=False))
-        >>> responses = load_responses(capture)
+        >>> from roughtorch.uncertainty.examples import example_capture_responses
+        >>> capture, responses = example_capture_responses()  # a 4x4 noisy SH_9 capture of pairs, loaded
         >>> se, names, notes = uncertainty_maps(capture, responses, Estimator(capture.pattern_set))
         >>> se.shape, names[:4], bool((se >= 0).all())
         ((7, 4, 4), ('sigma_u', 'sigma_v', 'specular_normal_deg', 'tangent_deg'), True)
@@ -108,15 +102,8 @@ def monte_carlo_spread(estimator, parallel: Tensor, cross: Tensor, view: Tensor,
     valid in every seed (and in ``mask``).
 
     Examples:
-        >>> from roughtorch.estimator import Estimator
-        >>> from roughtorch.moments import responses_from_moments
-        >>> from roughtorch.patterns import SH_9, PatternSet
-        >>> m1 = torch.tensor([0.0, 0.0, 0.95], dtype=torch.float64)  # sigma_u = 0.2, sigma_v = 0.1 at normal view
-        >>> m2 = torch.diag(torch.tensor([0.04, 0.01, 0.95], dtype=torch.float64))
-        >>> one = responses_from_moments(PatternSet.from_specs(SH_9), torch.tensor(1.0, dtype=torch.float64), m1, m2)
-        >>> spec = one.reshape(1, 9, 1, 1, 1).expand(1, 9, 3, 2, 2).contiguous()  # (B, P, C, H, W)
-        >>> view = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).reshape(1, 3, 1, 1).expand(1, 3, 2, 2)
-        >>> est = Estimator(SH_9)
+        >>> from roughtorch.uncertainty.examples import example_lobe
+        >>> est, spec, view = example_lobe()  # SH_9; sigma_u = 0.2, sigma_v = 0.1 at normal view; (1, 9, 3, 2, 2)
         >>> from roughtorch.sim import CameraNoise
         >>> par, cross = spec.float() + 0.1, torch.full((1, 9, 3, 2, 2), 0.1)  # specular = par - cross
         >>> mask = torch.ones(1, 1, 2, 2)

@@ -27,12 +27,17 @@ from .jacobians import (
 from .split import rice_factors
 from .variances import common_row, covariance_rows
 
-__all__ = ["TANGENT_CAP_DEG", "UNCERTAINTY_CHANNELS", "StandardErrors", "covariance_operators", "gradient_variance",
+__all__ = ["TANGENT_CAP_DEG", "UNCERTAINTY_CHANNELS", "UNCERTAINTY_UNITS", "StandardErrors", "covariance_operators", "gradient_variance",
            "output_names", "quadratic_forms", "standard_errors"]
 
 UNCERTAINTY_CHANNELS: tuple[str, ...] = ("sigma_u", "sigma_v", "specular_normal_deg", "tangent_deg",
                                          "specular_albedo", "diffuse_normal_deg", "diffuse_albedo")
 """Channels of ``uncertainty.exr`` (capture spec), in order."""
+
+UNCERTAINTY_UNITS: dict[str, str] = {"sigma_u": "roughness", "sigma_v": "roughness", "specular_normal_deg": "degrees",
+                                     "tangent_deg": "degrees", "specular_albedo": "relative",
+                                     "diffuse_normal_deg": "degrees", "diffuse_albedo": "relative"}
+"""Units of the channels (the report's ``uncertainty.units``)."""
 
 TANGENT_CAP_DEG = 90.0 / math.sqrt(3.0)
 """Largest reported ``tangent_deg``: the standard deviation of a uniformly random axis angle in (-90, 90]."""
@@ -102,7 +107,7 @@ def quadratic_forms(G: Tensor, C: Tensor, K: int, pairs: Sequence[tuple[int, int
         >>> round(quadratic_forms(G, C, 2).item(), 12)  # 0.5 + 2 * 2 * 0.1 + 4 * 0.25
         1.9
     """
-    B, k, Kg, N = G.shape
+    B, _, Kg, N = G.shape
     idx = _full_index(K, Kg, C.device)
     Cf = C.index_select(1, idx).view(B, Kg, Kg, N)
     CG = Cf[:, None, :, 0] * G[:, :, None, 0]
@@ -119,10 +124,11 @@ def _full_index(K: int, Kg: int, device) -> Tensor:
     return torch.tensor(_full_index_list(int(K), int(Kg)), device=device)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _full_index_list(K: int, Kg: int) -> tuple[int, ...]:
     pos = {}
-    for e, (i, j) in enumerate((i, j) for i in range(K) for j in range(i, K)):  # torch.triu_indices order
+    pairs = [(a, b) for a in range(K) for b in range(a, K)]  # torch.triu_indices order
+    for e, (i, j) in enumerate(pairs):
         pos[(i, j)] = pos[(j, i)] = e
     return tuple(pos[(i, j)] for i in range(Kg) for j in range(Kg))
 
@@ -216,15 +222,8 @@ def standard_errors(
     the estimator does; blocks change nothing but speed.
 
     Examples:
-        >>> from roughtorch.estimator import Estimator
-        >>> from roughtorch.moments import responses_from_moments
-        >>> from roughtorch.patterns import SH_9, PatternSet
-        >>> m1 = torch.tensor([0.0, 0.0, 0.95], dtype=torch.float64)  # sigma_u = 0.2, sigma_v = 0.1 at normal view
-        >>> m2 = torch.diag(torch.tensor([0.04, 0.01, 0.95], dtype=torch.float64))
-        >>> one = responses_from_moments(PatternSet.from_specs(SH_9), torch.tensor(1.0, dtype=torch.float64), m1, m2)
-        >>> spec = one.reshape(1, 9, 1, 1, 1).expand(1, 9, 3, 2, 2).contiguous()  # (B, P, C, H, W)
-        >>> view = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).reshape(1, 3, 1, 1).expand(1, 3, 2, 2)
-        >>> est = Estimator(SH_9)
+        >>> from roughtorch.uncertainty.examples import example_lobe
+        >>> est, spec, view = example_lobe()  # SH_9; sigma_u = 0.2, sigma_v = 0.1 at normal view; (1, 9, 3, 2, 2)
         >>> se = standard_errors(est, spec, None, view, torch.full_like(spec, 1e-6))
         >>> list(se), se["sigma_u"].shape
         (['sigma_u', 'sigma_v', 'specular_normal_deg', 'tangent_deg', 'specular_albedo'], torch.Size([1, 1, 2, 2]))
@@ -259,16 +258,15 @@ def standard_errors(
     D = diffuse.reshape(B, P * C, N) if with_diffuse else None
     vn, _ = safe_normalize(tuple(view.to(specular).reshape(view.shape[0], 3, N).unbind(1)))
     vn = tuple(c.expand(B, N) for c in vn)
-    if covariance is None:
-        ops = {k: None if v is None else v.to(dt) for k, v in
-               covariance_operators(estimator, C, mixing, with_diffuse).items()}
-        flat = lambda t: None if t is None else t.to(dt).reshape(B, -1, N)
+    flat = lambda t: None if t is None else t.to(dt).reshape(B, -1, N)
+    if covariance is None:  # mixing: the entries from the sources' variances; else h = A+^T g (independent)
+        ops = None if mixing is None else {k: None if v is None else v.to(dt) for k, v in
+                                           covariance_operators(estimator, C, mixing, with_diffuse).items()}
         src = [flat(var_specular), flat(common_specular), flat(var_diffuse if with_diffuse else None),
                flat(common_diffuse if with_diffuse else None)]
     else:
-        ops = None
-        src = [covariance[0].to(dt).reshape(B, -1, N), None,
-               covariance[1].to(dt).reshape(B, -1, N) if with_diffuse else None, None]
+        ops = {}
+        src = [flat(covariance[0]), None, flat(covariance[1]) if with_diffuse else None, None]
     n = _block(estimator, N, specular, diffuse, view, var_specular, var_diffuse)
     sl = lambda t, a, b: None if t is None else t[..., a:b]
     out = {k: specular.new_empty(B, N) for k in names} if n < N else {}
@@ -284,13 +282,54 @@ def standard_errors(
     return {k: torch.nan_to_num(out[k], nan=0.0, posinf=0.0, neginf=0.0).reshape(B, 1, H, W) for k in names}
 
 
-def _entries(rows: Tensor | None, common_rows: Tensor | None, var: Tensor | None, common: Tensor | None) -> Tensor:
-    """Covariance entries of one block: ``rows @ var (+ common_rows @ common)``, or ``var`` itself when the
-    entries are given (``rows`` None)."""
-    if rows is None:
-        return var
-    out = torch.matmul(rows, var)
-    return out if common is None else out + torch.matmul(common_rows, common)
+class _Independent:
+    """Independent responses (diagonal covariance plus a common term): ``Var(g . x) = sum_p h_p^2 Var(z_p) +
+    (h . 1)^2 Var(common)`` with ``h = A+^T g`` (:func:`gradient_variance`: one batched product, the cheapest
+    form for ``P`` about the number of unknowns).  ``V (B, P*C, n)`` per-channel variances, ``c (B, C, n)``."""
+
+    def __init__(self, V: Tensor, c: Tensor | None, w: Sequence[float]) -> None:
+        B, _, n = V.shape
+        self.V, self.c = _lum_var(V.view(B, -1, len(w), n), w), _lum_common(c, w)
+
+    def quad(self, G: Tensor, op: Tensor, pairs=(), select=None) -> Tensor:
+        return gradient_variance(G, op, self.V, self.c, pairs, select)
+
+    def fixed(self, f: Tensor) -> Tensor:
+        out = torch.matmul(f * f, self.V)
+        return out if self.c is None else out + f.sum() ** 2 * self.c
+
+
+class _Entries:
+    """Correlated responses: the unknowns' covariance entries ``C (B, E, n)`` (:func:`covariance_operators`
+    layout), given or made from the sources' variances with one matrix product; :func:`quadratic_forms`."""
+
+    def __init__(self, C: Tensor, K: int) -> None:
+        self.C, self.K = C, K
+
+    @classmethod
+    def make(cls, rows: Tensor | None, common_rows: Tensor | None, V: Tensor, c: Tensor | None, K: int):
+        if rows is None:
+            return cls(V, K)
+        C = torch.matmul(rows, V)
+        return cls(C if c is None else C + torch.matmul(common_rows, c), K)
+
+    def quad(self, G: Tensor, pairs=(), C: Tensor | None = None) -> Tensor:
+        return quadratic_forms(G, self.C if C is None else C, self.K, pairs)
+
+
+def _lum_var(var: Tensor, w: Sequence[float]) -> Tensor:
+    """``(B, P, C, N)`` per-channel variances -> ``(B, P, N)`` variance of the luminance combination (one
+    matrix product with ``I_P (x) w^2``)."""
+    B, P, C, N = var.shape
+    w2 = torch.as_tensor([c * c for c in w], dtype=torch.float64)
+    return torch.matmul(torch.kron(torch.eye(P, dtype=torch.float64), w2[None]).to(var), var.reshape(B, P * C, N))
+
+
+def _lum_common(common: Tensor | None, w: Sequence[float]) -> Tensor | None:
+    if common is None:
+        return None
+    w2 = torch.as_tensor([c * c for c in w], dtype=torch.float64).to(common)
+    return (common * w2[:, None]).sum(1)
 
 
 def _block(estimator: Estimator, N: int, *tensors: Tensor | None) -> int:
@@ -303,12 +342,14 @@ def _block(estimator: Estimator, N: int, *tensors: Tensor | None) -> int:
     return min(N, estimator.block_pixels)
 
 
-def _specular_rows(estimator: Estimator, S: Tensor, xl: Tensor, vn, Cs: Tensor, w: Sequence[float],
+def _specular_rows(estimator: Estimator, S: Tensor, xl: Tensor, vn, prop, op: Tensor, w: Sequence[float],
                    rice: bool = True) -> dict[str, Tensor]:
-    """``sigma_u``, ``sigma_v``, ``specular_normal_deg`` (and ``tangent_deg``) on pixel rows; ``Cs (B, E, n)``
-    the covariance entries of :func:`covariance_operators` (the albedo's last)."""
+    """``sigma_u``, ``sigma_v``, ``specular_normal_deg`` (and ``tangent_deg``) on pixel rows; ``prop`` an
+    :class:`_Independent` or :class:`_Entries` (:func:`covariance_operators` layout) propagator."""
     eps, tiny = torch.finfo(S.dtype).eps, torch.finfo(S.dtype).tiny
-    C9 = Cs[:, :45]
+    entries = isinstance(prop, _Entries)
+    C9 = prop.C[:, :45] if entries else None
+    pick = None
     if estimator.method == "full":
         G, val = full_gradients(xl, vn, estimator.tangent)
         lam = (val["lam1"], val["lam2"])
@@ -320,12 +361,21 @@ def _specular_rows(estimator: Estimator, S: Tensor, xl: Tensor, vn, Cs: Tensor, 
             sel = [torch.matmul(channel_operator(s.to(S.dtype), w), S) for s in estimator.select_ops]
             px, py = (xl[:, 0] >= 0)[:, None], (xl[:, 1] >= 0)[:, None]
             xl = torch.where(px, torch.where(py, sel[0], sel[1]), torch.where(py, sel[2], sel[3]))
-            c = Cs[:, :180].unflatten(1, (4, 45)).unbind(1)
-            C9 = torch.where(px, torch.where(py, c[0], c[1]), torch.where(py, c[2], c[3]))
+            if entries:
+                c = prop.C[:, :180].unflatten(1, (4, 45)).unbind(1)
+                C9 = torch.where(px, torch.where(py, c[0], c[1]), torch.where(py, c[2], c[3]))
+            else:
+                qx, qy = px[:, :, None], py[:, :, None]  # (B, 1, 1, N) for h (B, k, P, N)
+                pick = lambda t: torch.where(qx, torch.where(qy, t[0], t[1]), torch.where(qy, t[2], t[3]))
         G, val = limited_gradients(xl, vn, estimator.has_mz)
         lam = (val["var"],)
     pairs = ((0, 1),) if estimator.method == "full" and rice else ()  # Cov(lam1, lam2): the split's Rice law
-    var = quadratic_forms(G, C9, 9, pairs)
+    if entries:
+        var = prop.quad(G, pairs, C9)
+    elif pick is None:
+        var = prop.quad(G, op, pairs)
+    else:  # the variance through each sub-solve's operator, then the pixel's own
+        var = prop.quad(G, estimator.select_ops.to(S.dtype), select=pick)
     k = len(lam)
     vl = _split_variances(var, lam[0], lam[1]) if k == 2 and rice else var[:, :k].unbind(1)
     out = {"sigma_u": torch.sqrt(vl[0] / (4.0 * lam[0].clamp_min(0)).clamp_min(eps))}
@@ -338,7 +388,7 @@ def _specular_rows(estimator: Estimator, S: Tensor, xl: Tensor, vn, Cs: Tensor, 
             st = val["statistics"]
             J = autodiff_jacobian(lambda x: torch.stack(full_statistics(x, vn, tangent=estimator.tangent)["tangent"], 1), xl)
             Gt = (J * torch.stack(cross(st["specular_normal"], st["tangent"]), 1)[:, :, None]).sum(1, keepdim=True)
-            tan = torch.sqrt(quadratic_forms(Gt, C9, 9)[:, 0]) * _DEG
+            tan = torch.sqrt((prop.quad(Gt, (), C9) if entries else prop.quad(Gt, op))[:, 0]) * _DEG
         out["tangent_deg"] = torch.where(split > 0, tan.clamp_max(TANGENT_CAP_DEG), TANGENT_CAP_DEG)
     return out
 
@@ -369,31 +419,38 @@ def _split_variances(var: Tensor, lam1: Tensor, lam2: Tensor) -> tuple[Tensor, T
 def _standard_error_rows(estimator: Estimator, S: Tensor, D: Tensor | None, vn, src: list, ops: dict | None,
                          C: int, rice: bool = True) -> dict[str, Tensor]:
     """:func:`standard_errors` on pixel rows: ``S, D (B, P*C, n)``; ``src`` the block's ``[var_specular
-    (B, L*C, n), common_specular (B, C, n), var_diffuse, common_diffuse]`` with ``ops`` the
-    :func:`covariance_operators`, or ``[cov_specular (B, E, n), None, cov_diffuse (B, 10, n), None]`` with
-    ``ops`` None."""
+    (B, L*C, n), common_specular (B, C, n), var_diffuse, common_diffuse]`` with ``ops`` None (independent
+    responses) or the :func:`covariance_operators` (sources mixed), or ``[cov_specular (B, E, n), None,
+    cov_diffuse (B, 10, n), None]`` with ``ops`` empty (entries given)."""
     dt = S.dtype
     tiny = torch.finfo(dt).tiny
     w = channel_weights(C)
     op = estimator.solver.operator.to(dt)
     xl = torch.matmul(channel_operator(op, w), S)  # (B, 9, n)
-    o = ops or {}
-    Cs = _entries(o.get("specular"), o.get("specular_common"), src[0], src[1])
-    out = _specular_rows(estimator, S, xl, vn, Cs, w, rice)
+    if ops is None:
+        ps = _Independent(src[0], src[1], w)
+    else:
+        ps = _Entries.make(ops.get("specular"), ops.get("specular_common"), src[0], src[1], 9)
+    out = _specular_rows(estimator, S, xl, vn, ps, op, w, rice)
     # specular albedo (luminance M0 of the main solve, as the estimator's albedo; linear), relative
     m0 = xl[:, 3] + xl[:, 4] + xl[:, 5]
-    out["specular_albedo"] = torch.sqrt(Cs[:, -1].clamp_min(0.0)) / m0.abs().clamp_min(tiny)
+    va = ps.C[:, -1].clamp_min(0.0) if ops is not None else ps.fixed(op[3:6].sum(0))
+    out["specular_albedo"] = torch.sqrt(va) / m0.abs().clamp_min(tiny)
     if D is not None:
         d = estimator.diffuse_solver.operator.to(dt)
         d4 = torch.cat([d[0:3], d[3:6].sum(0, keepdim=True)])  # (4, P): M1_x, M1_y, M1_z, M0
         xd = torch.matmul(channel_operator(d4, w), D)  # luminance (B, 4, n)
-        Cd = _entries(o.get("diffuse"), o.get("diffuse_common"), src[2], src[3])
+        if ops is None:
+            pd = _Independent(src[2], src[3], w)
+        else:
+            pd = _Entries.make(ops.get("diffuse"), ops.get("diffuse_common"), src[2], src[3], 4)
         nd, ld = safe_normalize(tuple(xd[:, i] for i in range(3)))
         invd = torch.where(ld > tiny, 1.0 / ld.clamp_min(tiny), 0.0)
         Gd = torch.stack([torch.stack([c * invd for c in t], 1) for t in branchless_onb(nd)], 1)  # (B, 2, 3, n)
-        vd = quadratic_forms(Gd, Cd, 4)
+        vd = pd.quad(Gd) if ops is not None else pd.quad(Gd, d4[:3])
         out["diffuse_normal_deg"] = torch.sqrt(vd[:, 0] + vd[:, 1]) * _DEG
-        out["diffuse_albedo"] = torch.sqrt(Cd[:, 9].clamp_min(0.0)) / xd[:, 3].abs().clamp_min(tiny)
+        vda = pd.C[:, 9].clamp_min(0.0) if ops is not None else pd.fixed(d4[3])
+        out["diffuse_albedo"] = torch.sqrt(vda) / xd[:, 3].abs().clamp_min(tiny)
     return out
 
 
@@ -402,15 +459,8 @@ class StandardErrors(nn.Module):
     :attr:`names` (set on each call from the method and whether diffuse variances are given).
 
     Examples:
-        >>> from roughtorch.estimator import Estimator
-        >>> from roughtorch.moments import responses_from_moments
-        >>> from roughtorch.patterns import SH_9, PatternSet
-        >>> m1 = torch.tensor([0.0, 0.0, 0.95], dtype=torch.float64)  # sigma_u = 0.2, sigma_v = 0.1 at normal view
-        >>> m2 = torch.diag(torch.tensor([0.04, 0.01, 0.95], dtype=torch.float64))
-        >>> one = responses_from_moments(PatternSet.from_specs(SH_9), torch.tensor(1.0, dtype=torch.float64), m1, m2)
-        >>> spec = one.reshape(1, 9, 1, 1, 1).expand(1, 9, 3, 2, 2).contiguous()  # (B, P, C, H, W)
-        >>> view = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).reshape(1, 3, 1, 1).expand(1, 3, 2, 2)
-        >>> est = Estimator(SH_9)
+        >>> from roughtorch.uncertainty.examples import example_lobe
+        >>> est, spec, view = example_lobe()  # SH_9; sigma_u = 0.2, sigma_v = 0.1 at normal view; (1, 9, 3, 2, 2)
         >>> module = StandardErrors(est)
         >>> out = module(spec, None, view, torch.full_like(spec, 1e-6))
         >>> out.shape, module.names[:2]

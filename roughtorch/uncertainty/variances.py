@@ -338,15 +338,9 @@ def response_variances(capture, responses, series: str = "lstsq") -> ResponseVar
             one-light-at-a-time capture (:func:`~roughtorch.uncertainty.olat.olat_covariance` propagates those).
 
     Examples:
-        >>> import tempfile
         >>> from roughtorch.estimator import Estimator
-        >>> from roughtorch.io.capture import load_capture
-        >>> from roughtorch.io.responses import load_responses
-        >>> from roughtorch.sim import CameraNoise, QuadratureRule, plane_scene, simulate_capture
-        >>> from roughtorch.sim.capture_writer import write_capture
-        >>> sim = simulate_capture(plane_scene(4), noise=CameraNoise(), rule=QuadratureRule(16, 32))  # SH_9, pairs
-        >>> capture = load_capture(write_capture(sim, tempfile.mkdtemp(), ground_truth=False))
-        >>> responses = load_responses(capture)
+        >>> from roughtorch.uncertainty.examples import example_capture_responses
+        >>> capture, responses = example_capture_responses()  # a 4x4 noisy SH_9 capture of pairs, loaded
         >>> rv = response_variances(capture, responses)
         >>> rv.specular.shape, rv.diffuse.shape, bool((rv.specular > 0).all()), rv.common_specular
         ((9, 3, 4, 4), (9, 3, 4, 4), True, None)
