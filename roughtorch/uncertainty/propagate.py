@@ -18,6 +18,7 @@ from ..errors import ShapeError
 from ..estimator import Estimator, channel_weights, full_statistics
 from ..moments import channel_operator
 from ..statistics import branchless_onb, cross, safe_normalize
+from ..threads import map_in_workers
 from .jacobians import (
     autodiff_jacobian,
     full_gradients,
@@ -218,8 +219,9 @@ def standard_errors(
     Returns:
         ``{channel: (B, 1, H, W)}`` for :func:`output_names` of the method (finite; 0 where undefined).
 
-    On the CPU (without autograd) the pixel rows are processed in blocks of ``estimator.block_pixels``, as
-    the estimator does; blocks change nothing but speed.
+    On the CPU (without autograd) the pixel rows are processed in blocks of ``estimator.block_pixels`` on
+    the estimator's workers (:func:`roughtorch.threads.map_in_workers`), as the estimator does; blocks
+    change nothing but speed.
 
     Examples:
         >>> from roughtorch.uncertainty.examples import example_lobe
@@ -269,16 +271,22 @@ def standard_errors(
         src = [flat(covariance[0]), None, flat(covariance[1]) if with_diffuse else None, None]
     n = _block(estimator, N, specular, diffuse, view, var_specular, var_diffuse)
     sl = lambda t, a, b: None if t is None else t[..., a:b]
-    out = {k: specular.new_empty(B, N) for k in names} if n < N else {}
-    for a in range(0, N, n):
+
+    def rows_of(a: int) -> dict[str, Tensor]:
         b = min(N, a + n)
-        rows = _standard_error_rows(estimator, S[..., a:b], sl(D, a, b), tuple(c[..., a:b] for c in vn),
+        return _standard_error_rows(estimator, S[..., a:b], sl(D, a, b), tuple(c[..., a:b] for c in vn),
                                     [sl(t, a, b) for t in src], ops, C, rice)
-        if n == N:
-            out = rows
-            break
-        for k in names:
-            out[k][:, a:b] = rows[k]
+
+    if n == N:
+        out = rows_of(0)
+    else:  # cache-sized blocks on the estimator's pool of single-threaded workers (roughtorch.threads)
+        out = {k: specular.new_empty(B, N) for k in names}
+
+        def block(a: int) -> None:
+            for k, r in rows_of(a).items():
+                out[k][:, a:a + r.shape[-1]] = r
+
+        map_in_workers(block, range(0, N, n))
     return {k: torch.nan_to_num(out[k], nan=0.0, posinf=0.0, neginf=0.0).reshape(B, 1, H, W) for k in names}
 
 
@@ -318,11 +326,10 @@ class _Entries:
 
 
 def _lum_var(var: Tensor, w: Sequence[float]) -> Tensor:
-    """``(B, P, C, N)`` per-channel variances -> ``(B, P, N)`` variance of the luminance combination (one
-    matrix product with ``I_P (x) w^2``)."""
-    B, P, C, N = var.shape
-    w2 = torch.as_tensor([c * c for c in w], dtype=torch.float64)
-    return torch.matmul(torch.kron(torch.eye(P, dtype=torch.float64), w2[None]).to(var), var.reshape(B, P * C, N))
+    """``(B, P, C, N)`` per-channel variances -> ``(B, P, N)`` variance of the luminance combination
+    ``sum_c w_c^2 Var_c`` (channels independent)."""
+    w2 = torch.as_tensor([c * c for c in w], dtype=torch.float64).to(var)
+    return (var * w2[:, None]).sum(2)
 
 
 def _lum_common(common: Tensor | None, w: Sequence[float]) -> Tensor | None:

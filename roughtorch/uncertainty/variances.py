@@ -226,6 +226,9 @@ def uncertainty_support(capture) -> str | None:
     if missing:
         return (f"{missing[0]} has no noise model (no top-level \"noise\" and none in the entry): "
                 "uncertainty.exr not written")
+    if capture.coverage() is not None:
+        return ("coverage cone (coverage_deg of a limited setup): the cone's diffuse fit and the truncation "
+                "correction of the roughness are not propagated: uncertainty.exr not written")
     if capture.olat and any(c.mode == "series" for c in capture.conditions):
         return ("one-light-at-a-time capture with a polarizer series: the separation of the synthesized "
                 "responses is not linear in the LED images, which this propagation needs: uncertainty.exr not written")
