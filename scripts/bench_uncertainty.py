@@ -13,6 +13,8 @@ LCD set of eq. 9), RGB specular + diffuse responses of a ``--size``² sphere (th
 Every figure is the median over ``--repeats`` runs of the process's CPU time (use ``--threads 1``: then it is
 the work done, whatever else runs on the machine); ``ratio`` = (uncertainty + variances) / estimator, and
 ``ratio_unc`` = uncertainty / estimator (the per-pixel propagation alone).
+``--compile`` compiles the estimator's blocks (:meth:`~roughtorch.estimator.Estimator.compile_blocks`) and so
+the standard errors' (they follow the estimator); the warm-up call compiles (minutes on 2 cores).
 ``--flush-denormal`` sets :func:`torch.set_flush_denormal` for the run: the bench sphere's float32 rows
 produce denormal intermediates (products of nearly orthogonal directions), which cost ~100x per operation on
 x86 CPUs in both the estimator and the uncertainty.
@@ -59,6 +61,8 @@ def main(argv=None) -> None:
     ap.add_argument("--methods", default="full,isotropic,limited")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (default: torch's choice)")
     ap.add_argument("--quick", action="store_true", help="256², 3 repeats")
+    ap.add_argument("--compile", action="store_true",
+                    help="Estimator.compile_blocks() (torch.compile), which the standard errors' blocks follow")
     ap.add_argument("--flush-denormal", action="store_true",
                     help="torch.set_flush_denormal(True) for this run (float32 denormals slow both paths on x86)")
     args = ap.parse_args(argv)
@@ -69,7 +73,7 @@ def main(argv=None) -> None:
     if args.flush_denormal:
         torch.set_flush_denormal(True)
     print(f"size {args.size}^2, tiles {args.tile}^2, torch {torch.__version__}, {torch.get_num_threads()} threads, "
-          f"flush denormals {args.flush_denormal}")
+          f"flush denormals {args.flush_denormal}, compiled {args.compile}")
     for method in args.methods.split(","):
         _bench(method, args)
 
@@ -77,6 +81,8 @@ def main(argv=None) -> None:
 def _bench(method: str, args: argparse.Namespace) -> None:
     """Time one method (module docstring) and print one line."""
     est = Estimator(SETS[method], method)
+    if args.compile:
+        est.compile_blocks()
     spec, diff, view = sphere_responses(est.patterns, args.size)[:3]
     shot, read = 1e-5, 5e-5
     H = W = args.size

@@ -125,9 +125,9 @@ def olat_covariance(capture, responses, estimator, *, chunk: int = _CHUNK) -> Ol
         cov_s += rows_s[:, cols] @ vs.reshape(-1, H * W)
         if cov_d is not None:
             cov_d += rows_d[:, cols] @ vd.reshape(-1, H * W)
-    notes = ["one-light-at-a-time: the synthesized responses' covariance W diag(var) W^T (correlated across "
-             "conditions) propagated exactly through (A+ W); LED images independent, read a second time for "
-             "their variances"]
+    notes = [("one-light-at-a-time: the synthesized responses' covariance W diag(var) W^T (correlated across "
+              "conditions) propagated exactly through (A+ W); LED images independent, read a second time for "
+              "their variances")]
     if common_s is not None:
         cov_s += ops["specular_common"].to(torch.float32).numpy() @ np.ascontiguousarray(common_s).reshape(C, -1)
         notes.append("dark frame noise propagated as a common-mode term of every LED image")

@@ -50,8 +50,8 @@ def gradient_variance(G: Tensor, op: Tensor, var: Tensor, common: Tensor | None,
                       pairs: Sequence[tuple[int, int]] = (), select=None) -> Tensor:
     """``g^T A+ Sigma A+^T g`` per pixel for gradient rows ``G (B, k, K, N)`` (``docs/uncertainty.md``, step 5).
 
-    ``op (K, P)``, or ``(s, K, P)`` with ``select`` mapping the ``s`` per-operator tensors to each pixel's
-    own (the limited method's sub-solves); ``var (B, P, N)``; ``common (B, N)`` or None.  Returns
+    ``op (K, P)``, or ``(s, K, P)`` with ``select`` mapping the ``s`` per-operator ``h = op^T g`` tensors
+    ``(P, B, k, N)`` to each pixel's own (the limited method's sub-solves); ``var (B, P, N)``; ``common (B, N)`` or None.  Returns
     ``(B, k + len(pairs), N)``: the ``k`` variances, then the covariances ``g_i^T Cov g_j`` of the row ``pairs``.
 
     Examples:
@@ -63,18 +63,22 @@ def gradient_variance(G: Tensor, op: Tensor, var: Tensor, common: Tensor | None,
         >>> gradient_variance(G, op, var, torch.tensor([[0.1]])).flatten().tolist()  # + (1 + 2)^2 * 0.1
         [2.4000000953674316]
     """
+    B, k, K, N = G.shape
+    Gf = G.permute(2, 0, 1, 3).reshape(K, B * k * N)  # one (P, K) @ (K, B k N) product: faster than batched
     if select is None:
-        h = torch.matmul(op.transpose(0, 1), G)  # (B, k, P, N): one batched product for all pixels
+        h = torch.matmul(op.transpose(0, 1), Gf).view(-1, B, k, N)  # (P, B, k, N)
     else:  # every sub-solve's operator in one product, then each pixel's own rows
-        s_, K, P = op.shape
-        hs = torch.matmul(op.transpose(1, 2).reshape(s_ * P, K), G)  # (B, k, s P, N)
-        h = select(list(hs.unflatten(2, (s_, P)).unbind(2)))
-    hv = h * var[:, None]
-    out = (h * hv).sum(2)
+        s_, _, P = op.shape
+        hs = torch.matmul(op.transpose(1, 2).reshape(s_ * P, K), Gf).view(s_, P, B, k, N)
+        h = select(list(hs.unbind(0)))
+    v = var.transpose(0, 1)[:, :, None]  # (P, B, 1, N)
     if pairs:
-        out = torch.cat([out, torch.stack([(h[:, i] * hv[:, j]).sum(1) for i, j in pairs], 1)], 1)
+        hv = h * v
+        out = torch.cat([(h * hv).sum(0), torch.stack([(h[:, :, i] * hv[:, :, j]).sum(0) for i, j in pairs], 1)], 1)
+    else:
+        out = (h.square() * v).sum(0)
     if common is not None:
-        gc = h.sum(2)  # (B, k, N): g . A+ 1 = sum_p (A+^T g)_p
+        gc = h.sum(0)  # (B, k, N): g . A+ 1 = sum_p (A+^T g)_p
         gcc = torch.cat([gc, torch.stack([gc[:, j] for _, j in pairs], 1)], 1) if pairs else gc
         gci = torch.cat([gc, torch.stack([gc[:, i] for i, _ in pairs], 1)], 1) if pairs else gc
         out = out + gci * gcc * common[:, None]
@@ -272,10 +276,22 @@ def standard_errors(
     n = _block(estimator, N, specular, diffuse, view, var_specular, var_diffuse)
     sl = lambda t, a, b: None if t is None else t[..., a:b]
 
+    compiled = _compiled_rows(estimator) if n < N else None
+
     def rows_of(a: int) -> dict[str, Tensor]:
         b = min(N, a + n)
-        return _standard_error_rows(estimator, S[..., a:b], sl(D, a, b), tuple(c[..., a:b] for c in vn),
-                                    [sl(t, a, b) for t in src], ops, C, rice)
+        args = (estimator, S[..., a:b], sl(D, a, b), tuple(c[..., a:b] for c in vn), [sl(t, a, b) for t in src],
+                ops, C, rice)
+        if compiled is not None and b - a == n:  # full-size blocks only (one shape), as the estimator
+            try:
+                return compiled(*args)
+            except Exception as e:  # no C++ toolchain, or an inductor limitation: warn once, stay eager
+                _COMPILED.update(failed=True, fn=None)
+                import warnings
+
+                warnings.warn(f"standard_errors: torch.compile failed ({type(e).__name__}); running eagerly",
+                              RuntimeWarning, stacklevel=2)
+        return _standard_error_rows(*args)
 
     if n == N:
         out = rows_of(0)
@@ -339,6 +355,25 @@ def _lum_common(common: Tensor | None, w: Sequence[float]) -> Tensor | None:
     return (common * w2[:, None]).sum(1)
 
 
+_COMPILED: dict = {"fn": None, "failed": False}
+
+
+def _compiled_rows(estimator: Estimator):
+    """The ``torch.compile`` d block function when the estimator's own blocks are compiled
+    (:meth:`~roughtorch.estimator.Estimator.compile_blocks`, e.g. ``roughtorch fit --compile``), else None.
+
+    Eager, a block of standard errors costs some 1400 elementwise passes over its rows (the closed-form
+    Jacobians and the statistics they are taken at); inductor fuses them into a few loops (about 5x less CPU
+    time per pixel; ``scripts/bench_uncertainty.py --compile``).  Compiled once per process (inductor caches
+    the code on disk); a failure warns once and stays eager.
+    """
+    if getattr(estimator, "_compiled", None) is None or _COMPILED["failed"]:  # the estimator's compile switch
+        return None
+    if _COMPILED["fn"] is None:
+        _COMPILED["fn"] = torch.compile(_standard_error_rows, dynamic=False)
+    return _COMPILED["fn"]
+
+
 def _block(estimator: Estimator, N: int, *tensors: Tensor | None) -> int:
     """Pixels per block: ``estimator.block_pixels`` on the CPU in inference, else all (autograd, export)."""
     x = tensors[0]
@@ -372,8 +407,7 @@ def _specular_rows(estimator: Estimator, S: Tensor, xl: Tensor, vn, prop, op: Te
                 c = prop.C[:, :180].unflatten(1, (4, 45)).unbind(1)
                 C9 = torch.where(px, torch.where(py, c[0], c[1]), torch.where(py, c[2], c[3]))
             else:
-                qx, qy = px[:, :, None], py[:, :, None]  # (B, 1, 1, N) for h (B, k, P, N)
-                pick = lambda t: torch.where(qx, torch.where(qy, t[0], t[1]), torch.where(qy, t[2], t[3]))
+                pick = lambda t: torch.where(px, torch.where(py, t[0], t[1]), torch.where(py, t[2], t[3]))  # (P, B, k, N)
         G, val = limited_gradients(xl, vn, estimator.has_mz)
         lam = (val["var"],)
     pairs = ((0, 1),) if estimator.method == "full" and rice else ()  # Cov(lam1, lam2): the split's Rice law
