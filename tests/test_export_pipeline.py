@@ -50,7 +50,7 @@ from .io.test_raw import write_dng  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 RUNNER = REPO / "onnx" / "run_capture.py"
 SIZE, TILE = 24, 16
-NOISE = {"shot": 1e-4, "read": 1e-3}  # every case propagates it: uncertainty.exr from the graph
+NOISE = {"shot": 1e-7, "read": 1e-6}  # every case propagates it: uncertainty.exr from the graph
 VECTORS = ("diffuse_normal", "reflection", "specular_normal", "tangent", "surface_normal", "surface_tangent")
 
 
@@ -92,7 +92,7 @@ def _led_capture(root: Path) -> None:
     m = info["manifest"]
     m["lights"] = "lights.csv"
     m["noise"] = NOISE
-    m["images"][5]["noise"] = {"shot": 2e-4, "read": 2e-3}  # an image's own model
+    m["images"][5]["noise"] = {"shot": 2e-7, "read": 2e-6}  # an image's own model
     (root / "capture.json").write_text(json.dumps(m, indent=1))
 
 

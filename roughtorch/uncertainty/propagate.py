@@ -51,7 +51,7 @@ def gradient_variance(G: Tensor, op: Tensor, var: Tensor, common: Tensor | None,
     """``g^T A+ Sigma A+^T g`` per pixel for gradient rows ``G (B, k, K, N)`` (``docs/uncertainty.md``, step 5).
 
     ``op (K, P)``, or ``(s, K, P)`` with ``select`` mapping the ``s`` per-operator ``h = op^T g`` tensors
-    ``(P, B, k, N)`` to each pixel's own (the limited method's sub-solves); ``var (B, P, N)``; ``common (B, N)`` or None.  Returns
+    ``(B, k, P, N)`` to each pixel's own (the limited method's sub-solves); ``var (B, P, N)``; ``common (B, N)`` or None.  Returns
     ``(B, k + len(pairs), N)``: the ``k`` variances, then the covariances ``g_i^T Cov g_j`` of the row ``pairs``.
 
     Examples:
@@ -63,22 +63,18 @@ def gradient_variance(G: Tensor, op: Tensor, var: Tensor, common: Tensor | None,
         >>> gradient_variance(G, op, var, torch.tensor([[0.1]])).flatten().tolist()  # + (1 + 2)^2 * 0.1
         [2.4000000953674316]
     """
-    B, k, K, N = G.shape
-    Gf = G.permute(2, 0, 1, 3).reshape(K, B * k * N)  # one (P, K) @ (K, B k N) product: faster than batched
     if select is None:
-        h = torch.matmul(op.transpose(0, 1), Gf).view(-1, B, k, N)  # (P, B, k, N)
+        h = torch.matmul(op.transpose(0, 1), G)  # (B, k, P, N): one batched product for all pixels
     else:  # every sub-solve's operator in one product, then each pixel's own rows
-        s_, _, P = op.shape
-        hs = torch.matmul(op.transpose(1, 2).reshape(s_ * P, K), Gf).view(s_, P, B, k, N)
-        h = select(list(hs.unbind(0)))
-    v = var.transpose(0, 1)[:, :, None]  # (P, B, 1, N)
+        s_, K, P = op.shape
+        hs = torch.matmul(op.transpose(1, 2).reshape(s_ * P, K), G)  # (B, k, s P, N)
+        h = select(list(hs.unflatten(2, (s_, P)).unbind(2)))
+    hv = h * var[:, None]
+    out = (h * hv).sum(2)
     if pairs:
-        hv = h * v
-        out = torch.cat([(h * hv).sum(0), torch.stack([(h[:, :, i] * hv[:, :, j]).sum(0) for i, j in pairs], 1)], 1)
-    else:
-        out = (h.square() * v).sum(0)
+        out = torch.cat([out, torch.stack([(h[:, i] * hv[:, j]).sum(1) for i, j in pairs], 1)], 1)
     if common is not None:
-        gc = h.sum(0)  # (B, k, N): g . A+ 1 = sum_p (A+^T g)_p
+        gc = h.sum(2)  # (B, k, N): g . A+ 1 = sum_p (A+^T g)_p
         gcc = torch.cat([gc, torch.stack([gc[:, j] for _, j in pairs], 1)], 1) if pairs else gc
         gci = torch.cat([gc, torch.stack([gc[:, i] for i, _ in pairs], 1)], 1) if pairs else gc
         out = out + gci * gcc * common[:, None]
@@ -302,7 +298,8 @@ def standard_errors(
             for k, r in rows_of(a).items():
                 out[k][:, a:a + r.shape[-1]] = r
 
-        map_in_workers(block, range(0, N, n))
+        map_in_workers(block, [0])  # alone first (a compiled block compiles once), then the rest in parallel
+        map_in_workers(block, range(n, N, n))
     return {k: torch.nan_to_num(out[k], nan=0.0, posinf=0.0, neginf=0.0).reshape(B, 1, H, W) for k in names}
 
 
@@ -343,9 +340,11 @@ class _Entries:
 
 def _lum_var(var: Tensor, w: Sequence[float]) -> Tensor:
     """``(B, P, C, N)`` per-channel variances -> ``(B, P, N)`` variance of the luminance combination
-    ``sum_c w_c^2 Var_c`` (channels independent)."""
-    w2 = torch.as_tensor([c * c for c in w], dtype=torch.float64).to(var)
-    return (var * w2[:, None]).sum(2)
+    ``sum_c w_c^2 Var_c`` (channels independent; one matrix product with ``I_P (x) w^2``, measured faster
+    than the weighted sum over the strided channel axis)."""
+    B, P, C, N = var.shape
+    w2 = torch.as_tensor([c * c for c in w], dtype=torch.float64)
+    return torch.matmul(torch.kron(torch.eye(P, dtype=torch.float64), w2[None]).to(var), var.reshape(B, P * C, N))
 
 
 def _lum_common(common: Tensor | None, w: Sequence[float]) -> Tensor | None:
@@ -407,7 +406,8 @@ def _specular_rows(estimator: Estimator, S: Tensor, xl: Tensor, vn, prop, op: Te
                 c = prop.C[:, :180].unflatten(1, (4, 45)).unbind(1)
                 C9 = torch.where(px, torch.where(py, c[0], c[1]), torch.where(py, c[2], c[3]))
             else:
-                pick = lambda t: torch.where(px, torch.where(py, t[0], t[1]), torch.where(py, t[2], t[3]))  # (P, B, k, N)
+                qx, qy = px[:, :, None], py[:, :, None]  # (B, 1, 1, N) for h (B, k, P, N)
+                pick = lambda t: torch.where(qx, torch.where(qy, t[0], t[1]), torch.where(qy, t[2], t[3]))
         G, val = limited_gradients(xl, vn, estimator.has_mz)
         lam = (val["var"],)
     pairs = ((0, 1),) if estimator.method == "full" and rice else ()  # Cov(lam1, lam2): the split's Rice law
