@@ -322,7 +322,17 @@ def _pattern_responses(capture: Capture, patterns: PatternSet, reader: _Reader, 
 def synthesis_weights(capture: Capture, patterns: PatternSet | None = None) -> np.ndarray:
     """OLAT synthesis weights ``W (P, L)`` float64: response ``p = sum_l W[p, l] * image of condition l``
     (:attr:`Capture.conditions` order, one condition per LED; step 6 of the module docstring, what
-    :func:`_olat_responses` accumulates).  ``patterns`` defaults to :attr:`Capture.pattern_set`."""
+    :func:`_olat_responses` accumulates).  ``patterns`` defaults to :attr:`Capture.pattern_set`.
+
+    Examples:
+        >>> from types import SimpleNamespace
+        >>> from roughtorch.patterns import LEDEmitter
+        >>> lights = LEDEmitter(torch.tensor([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]]), torch.ones(2))
+        >>> cap = SimpleNamespace(lights=lights, pattern_set=PatternSet.from_specs(["const", "x"]),
+        ...                       conditions=[SimpleNamespace(light=1), SimpleNamespace(light=0)])
+        >>> synthesis_weights(cap).tolist()  # rows: const, x = (1 + x) / 2; columns: conditions (LED 1, LED 0)
+        [[1.0, 1.0], [1.0, 0.5]]
+    """
     drive = capture.lights.drive(capture.pattern_set if patterns is None else patterns).to(torch.float64).numpy()
     return drive[:, [c.light for c in capture.conditions]]
 

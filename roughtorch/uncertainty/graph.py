@@ -41,7 +41,14 @@ def noise_config(capture) -> dict:
 
 def variance_notes(capture, series: str = "lstsq") -> list[str]:
     """The notes :func:`~roughtorch.uncertainty.response_variances` reports for ``capture``, from its
-    configuration alone (no image read)."""
+    configuration alone (no image read).
+
+    Examples:
+        >>> from roughtorch.uncertainty.examples import example_capture_responses
+        >>> capture, _ = example_capture_responses()
+        >>> variance_notes(capture)[0][:40]  # pairs without a dark frame: the one general note
+        'first-order propagation at the measured '
+    """
     notes = [("first-order propagation at the measured values; images independent; HDR saturation predicted "
               "from the merged value (integer formats saturate at 1)")]
     common = extra = False
@@ -78,6 +85,18 @@ class ResponseVariancesGraph(nn.Module):
     ``(1, P, C, h, w)`` (NaN-free), ``angles`` per condition the series angle ``phi (1, C, h, w)`` or None.
     Returns ``(var_specular, var_diffuse, common_specular, common_diffuse)`` as
     :func:`~roughtorch.uncertainty.standard_errors` takes them (None where absent).
+
+    Examples:
+        >>> from types import SimpleNamespace
+        >>> cfg = SimpleNamespace(groups=[[0], [1]], conditions=[{"mode": "pair", "groups": [0, 1]}],
+        ...                       exposures=[1.0, 1.0], dark_of=[-1, -1], series="lstsq",
+        ...                       noise={"shot": [0.01, 0.01], "read": [0.0, 0.0], "saturation": [math.inf] * 2,
+        ...                              "dark": {"shot": 0.01, "read": 0.0}})
+        >>> par, cross = torch.full((1, 1, 1, 1), 0.5), torch.full((1, 1, 1, 1), 0.2)
+        >>> vs, vd, cs, cd = ResponseVariancesGraph(cfg)([par, cross], None, (par - cross)[:, None],
+        ...                                              (2 * cross)[:, None], [None])
+        >>> round(float(vs), 6), round(float(vd), 6), cs, cd  # 0.01 (0.5 + 0.2), 4 (0.01 0.2)
+        (0.007, 0.008, None, None)
     """
 
     def __init__(self, cfg) -> None:

@@ -44,6 +44,11 @@ class OlatCovariance:
             method's sub-solves), then ``Var(M0)``; diffuse: ``(10, H, W)`` entries of the diffuse
             ``(M1, M0)`` or None.
         notes: approximations used, for the report.
+
+    Examples:
+        >>> cov = OlatCovariance(np.zeros((46, 2, 3), np.float32), None)
+        >>> cov.specular.shape, cov.diffuse, cov.notes
+        ((46, 2, 3), None, [])
     """
 
     specular: np.ndarray

@@ -296,6 +296,14 @@ class GroupVariances:
     :class:`~roughtorch.io.capture.PolarizationGroup` (:func:`merged_variance` with the group's exposures,
     noise models and saturation levels); :meth:`dark` the group's dark frame as ``(path, (data, Var(data)))``
     or None (each dark frame read once).
+
+    Examples:
+        >>> from roughtorch.uncertainty.examples import example_capture_responses
+        >>> capture, responses = example_capture_responses()
+        >>> cond = capture.conditions[0]  # a cross/parallel pair, one exposure, no dark frame
+        >>> v, dark = GroupVariances(capture, 3).group(np.full((3, 4, 4), 0.5, np.float32), cond.groups[0])
+        >>> v.shape, dark, bool(np.allclose(v, capture.noise.variance(0.5)))  # s x + r^2
+        ((3, 4, 4), None, True)
     """
 
     def __init__(self, capture, channels: int) -> None:
