@@ -635,8 +635,6 @@ def export_pipeline(capture, out: str | Path, *, method: str = "auto", series: s
     cprog.save(str(out / "camera.onnx"))
     channels = {k: list(v) for k, v in output_channels(cfg.method, cfg.has_diffuse).items()}
     mapping = None if model is None else _mapping_section(capture, model, graph.table, channels)
-    if cfg.noise is not None:
-        channels["uncertainty"] = list(graph.unc_names)
     right_up = _right_up(capture.camera)
     shapes = {}
     for name, t in zip(input_names(cfg), ex):
@@ -666,7 +664,7 @@ def export_pipeline(capture, out: str | Path, *, method: str = "auto", series: s
         "input_counts": list(COUNT_NAMES),
         "right_up": right_up,
         "mapping": mapping,
-        "uncertainty": _uncertainty_note(capture, cfg, graph),
+        "uncertainty": _uncertainty_note(capture, cfg, graph, channels),  # adds to the channels above
         "versions": _versions(),
     }
     from .io.atomic import atomic_write
@@ -675,9 +673,10 @@ def export_pipeline(capture, out: str | Path, *, method: str = "auto", series: s
     return spec
 
 
-def _uncertainty_note(capture, cfg: PipelineConfig, graph: CaptureGraph) -> dict:
+def _uncertainty_note(capture, cfg: PipelineConfig, graph: CaptureGraph, channels: dict) -> dict:
     """The report's ``uncertainty`` section for the runner (that of ``roughtorch fit`` but the medians, which
-    the runner adds from the map); not written, with the fit's reason, when the capture has no noise model."""
+    the runner adds from the map); not written, with the fit's reason, when the capture has no noise model.
+    Adds the ``uncertainty`` channels to ``channels`` when written."""
     from .uncertainty import uncertainty_support
     from .uncertainty.graph import variance_notes
 
@@ -686,6 +685,7 @@ def _uncertainty_note(capture, cfg: PipelineConfig, graph: CaptureGraph) -> dict
     from .uncertainty import NOISY_ROUGHNESS_FRACTION, UNCERTAINTY_UNITS
 
     names = list(graph.unc_names)
+    channels["uncertainty"] = names
     return {"written": True, "noise": None if capture.noise is None else capture.noise.to_dict(),
             "per_image_noise": sum(e.noise is not None for e in capture.images), "channels": names,
             "units": dict(UNCERTAINTY_UNITS), "notes": variance_notes(capture, cfg.series),
