@@ -33,6 +33,7 @@ from .jacobians import (
     full_gradients,
     isotropic_gradients,
     limited_gradients,
+    normal_variance,
 )
 from .maps import (
     NOISY_ROUGHNESS_FRACTION,
@@ -89,6 +90,7 @@ __all__ = [
     "merged_variance",
     "monte_carlo_spread",
     "noisy_roughness",
+    "normal_variance",
     "olat_covariance",
     "output_names",
     "pair_variances",

@@ -43,7 +43,8 @@ from ..statistics import (
     safe_normalize,
 )
 
-__all__ = ["autodiff_jacobian", "full_gradients", "isotropic_gradients", "limited_gradients", "normal_rows"]
+__all__ = ["autodiff_jacobian", "full_gradients", "isotropic_gradients", "limited_gradients", "normal_rows",
+           "normal_variance"]
 
 
 def _pack_outer(u: Vec3, w: Vec3) -> list[Tensor]:
@@ -91,6 +92,28 @@ def normal_rows(r: Vec3, n: Vec3, scale: Tensor) -> list[list[Tensor]]:
     return [[c * scale for c in _proj(r, t)] for t in branchless_onb(n)]
 
 
+def normal_variance(C: Tensor, r: Vec3, n: Vec3, scale: Tensor) -> Tensor:
+    """``Var(t_1 . dn) + Var(t_2 . dn)`` of the normal rows (:func:`normal_rows` over ``M1``) in one trace:
+    ``sum_i (P_r t_i)(P_r t_i)^T = P_r - m m^T`` with ``m = P_r n`` (``t_1, t_2, n`` orthonormal), so the sum
+    is ``scale^2 (tr C - r^T C r - m^T C m)``.
+
+    ``C``: the 6 entries ``(xx, xy, xz, yy, yz, zz)`` of ``Cov(M1)`` as a tuple of rows.
+
+    Examples:
+        >>> one, zero = torch.ones(1), torch.zeros(1)
+        >>> C = (one, zero, zero, one, zero, one)  # Cov(M1) = I
+        >>> normal_variance(C, (zero, zero, one), (zero, zero, one), 0.5 * one).tolist()  # 2 rows of 0.5^2
+        [0.5]
+    """
+    xx, xy, xz, yy, yz, zz = C
+
+    def quad(a):
+        return (a[0] * a[0] * xx + a[1] * a[1] * yy + a[2] * a[2] * zz
+                + 2.0 * (a[0] * a[1] * xy + a[0] * a[2] * xz + a[1] * a[2] * yz))
+
+    return (xx + yy + zz - quad(r) - quad(_proj(r, n))).clamp_min(0.0) * scale * scale
+
+
 def _m1_normal(r: Vec3, n: Vec3, len1: Tensor, lrv: Tensor) -> list[list[Tensor]]:
     """Normal rows over the 9 unknowns when ``r = normalize(M1)`` (zero outside ``M1``)."""
     z = torch.zeros_like(len1)
@@ -104,14 +127,16 @@ def _stack(rows: list[list[Tensor]]) -> Tensor:
     return torch.stack([t.expand(B, N) for r in rows for t in r], 1).view(B, len(rows), 9, N)
 
 
-def full_gradients(x: Tensor, v: Vec3, tangent: str = "halfvector") -> tuple[Tensor, dict]:
+def full_gradients(x: Tensor, v: Vec3, tangent: str = "halfvector", normal: bool = True) -> tuple[Tensor, dict]:
     """Gradients of the ``full`` statistics: rows ``lam1``, ``lam2`` (``sigma_u^2``, ``sigma_v^2``), the
     tangent's rotation about the specular normal times ``split`` (radians), the specular normal along
     ``t_1``, ``t_2`` (radians), and the block's off-diagonal ``u_1^T Sigma u_2`` in its eigenbasis (the
     w-space axis' rotation about ``r`` times ``lam1 - lam2``; :mod:`.split`) -> ``G (B, 6, 9, N)``.
 
     Values: ``lam1``, ``lam2``, ``split`` (the eigenvalue split of the surface-plane tensor; the rotation's
-    gradient is ``G[:, 2] / split``), ``statistics`` (the :func:`~roughtorch.estimator.full_statistics`).
+    gradient is ``G[:, 2] / split``), ``statistics`` (the :func:`~roughtorch.estimator.full_statistics`),
+    ``normal_scale`` ``1 / (|M1| |r + v|)``.  ``normal=False`` leaves the two normal rows out
+    (``G (B, 4, 9, N)``: their summed variance has a trace form, :func:`normal_variance`).
     ``tangent="projection"``: the tangent row is left 0 (take it from :func:`autodiff_jacobian`).
 
     Examples:
@@ -157,17 +182,20 @@ def full_gradients(x: Tensor, v: Vec3, tangent: str = "halfvector") -> tuple[Ten
         rows.append(_quadratic_rows(b, a, dot(b, Sa), tuple(c * inv1 for c in _proj(r, c_r)), inv0))
     else:
         rows.append([torch.zeros_like(m0)] * 9)
-    rows += _m1_normal(r, n, len1, lrv)
+    if normal:
+        rows += _m1_normal(r, n, len1, lrv)
     # off-diagonal of the block in the eigenbasis (u1, u2) that stays orthogonal to r (the split's second
     # component): d(u1^T Sigma u2) = (u1^T dM2 u2 - (u1 . dM1)(r^T M2 u2) / |M1| - (u2 . dM1)(r^T M2 u1) / |M1|) / M0
     k1, k2 = -dot(M2r, u2) * inv1 * inv0, -dot(M2r, u1) * inv1 * inv0
     rows.append(_quadratic_rows(u1, u2, torch.zeros_like(m0), tuple(k1 * p + k2 * q for p, q in zip(u1, u2)), inv0))
-    return _stack(rows), {"lam1": lam1, "lam2": lam2, "split": split, "statistics": st}
+    return _stack(rows), {"lam1": lam1, "lam2": lam2, "split": split, "statistics": st,
+                          "normal_scale": inv1 * invrv}
 
 
-def isotropic_gradients(x: Tensor, v: Vec3, axis: Tensor | None) -> tuple[Tensor, dict]:
+def isotropic_gradients(x: Tensor, v: Vec3, axis: Tensor | None, normal: bool = True) -> tuple[Tensor, dict]:
     """Gradients of :func:`~roughtorch.estimator.isotropic_statistics`: rows ``var`` (``sigma^2``) and the
-    specular normal along ``t_1``, ``t_2`` -> ``G (B, 3, 9, N)``; values ``var``, ``statistics``.
+    specular normal along ``t_1``, ``t_2`` -> ``G (B, 3, 9, N)``; values ``var``, ``statistics``,
+    ``normal_scale``; ``normal=False``: the variance row only (:func:`normal_variance`).
 
     Examples:
         >>> from roughtorch.estimator import full_statistics
@@ -198,13 +226,15 @@ def isotropic_gradients(x: Tensor, v: Vec3, axis: Tensor | None) -> tuple[Tensor
         w = _proj(d, _sym_mv(m2, d))
         k = 2.0 * _inv(dl, 1e-3) * inv1 * inv0
         rows = [_quadratic_rows(d, d, var, tuple(c * k for c in _proj(r, cross(w, ax))), inv0)]
-    rows += _m1_normal(r, n, len1, lrv)
-    return _stack(rows), {"var": var, "statistics": st}
+    if normal:
+        rows += _m1_normal(r, n, len1, lrv)
+    return _stack(rows), {"var": var, "statistics": st, "normal_scale": inv1 * _inv(lrv, 1e-6)}
 
 
 def limited_gradients(x: Tensor, v: Vec3, has_mz: bool) -> tuple[Tensor, dict]:
     """Gradients of :func:`~roughtorch.estimator.limited_statistics` (paper eq. 9): rows ``var`` and the
-    specular normal along ``t_1``, ``t_2`` -> ``G (B, 3, 9, N)``; values ``var``, ``statistics``.
+    specular normal along ``t_1``, ``t_2`` -> ``G (B, 3, 9, N)``; values ``var``, ``statistics``,
+    ``normal_scale``; ``normal=False``: the variance row only (:func:`normal_variance`).
 
     Examples:
         >>> from roughtorch.estimator import full_statistics

@@ -17,13 +17,14 @@ from torch import Tensor, nn
 from ..errors import ShapeError
 from ..estimator import Estimator, channel_weights, full_statistics
 from ..moments import channel_operator
-from ..statistics import branchless_onb, cross, safe_normalize
+from ..statistics import cross, safe_normalize
 from ..threads import map_in_workers
 from .jacobians import (
     autodiff_jacobian,
     full_gradients,
     isotropic_gradients,
     limited_gradients,
+    normal_variance,
 )
 from .split import rice_factors
 from .variances import common_row, covariance_rows
@@ -281,7 +282,7 @@ def standard_errors(
         if compiled is not None and b - a == n:  # full-size blocks only (one shape), as the estimator
             try:
                 return compiled(*args)
-            except Exception as e:  # no C++ toolchain, or an inductor limitation: warn once, stay eager
+            except Exception as e:  # noqa: BLE001 -- no C++ toolchain, or an inductor limitation: warn once, stay eager
                 _COMPILED.update(failed=True, fn=None)
                 import warnings
 
@@ -318,6 +319,13 @@ class _Independent:
     def fixed(self, f: Tensor) -> Tensor:
         out = torch.matmul(f * f, self.V)
         return out if self.c is None else out + f.sum() ** 2 * self.c
+
+    def m1_entries(self, op3: Tensor) -> tuple[Tensor, ...]:
+        """The 6 entries of ``Cov(op3 z)`` (``op3 (3, P)``, e.g. ``M1``): one ``(6, P)`` product."""
+        C = torch.matmul(covariance_rows(op3).to(self.V), self.V)
+        if self.c is not None:
+            C = C + common_row(op3).to(self.V)[None, :, None] * self.c[:, None]
+        return C.unbind(1)
 
 
 class _Entries:
@@ -391,11 +399,12 @@ def _specular_rows(estimator: Estimator, S: Tensor, xl: Tensor, vn, prop, op: Te
     entries = isinstance(prop, _Entries)
     C9 = prop.C[:, :45] if entries else None
     pick = None
-    if estimator.method == "full":
-        G, val = full_gradients(xl, vn, estimator.tangent)
+    if estimator.method == "full":  # the normal rows' summed variance in its trace form (normal_variance)
+        G, val = full_gradients(xl, vn, estimator.tangent, normal=False)
         lam = (val["lam1"], val["lam2"])
     elif estimator.method == "isotropic":
-        G, val = isotropic_gradients(xl, vn, estimator.iso_axis if estimator.iso_mode == "axis" else None)
+        G, val = isotropic_gradients(xl, vn, estimator.iso_axis if estimator.iso_mode == "axis" else None,
+                                     normal=False)
         lam = (val["var"],)
     else:
         if estimator.gradients == "select":  # the sub-solve each pixel uses (paper section 5.2)
@@ -418,10 +427,17 @@ def _specular_rows(estimator: Estimator, S: Tensor, xl: Tensor, vn, prop, op: Te
     else:  # the variance through each sub-solve's operator, then the pixel's own
         var = prop.quad(G, estimator.select_ops.to(S.dtype), select=pick)
     k = len(lam)
-    vl = _split_variances(var, lam[0], lam[1]) if k == 2 and rice else var[:, :k].unbind(1)
+    vl = (_split_variances(var[:, 0], var[:, 1], var[:, 3], var[:, 4], lam[0], lam[1]) if k == 2 and rice
+          else var[:, :k].unbind(1))
     out = {"sigma_u": torch.sqrt(vl[0] / (4.0 * lam[0].clamp_min(0)).clamp_min(eps))}
     out["sigma_v"] = torch.sqrt(vl[1] / (4.0 * lam[1].clamp_min(0)).clamp_min(eps)) if k == 2 else out["sigma_u"]
-    out["specular_normal_deg"] = torch.sqrt(var[:, 2 * k - 1] + var[:, 2 * k]) * _DEG  # rows 3, 4 (full) or 1, 2
+    if estimator.method == "limited":  # rows 1, 2 (through M0 as well)
+        vn2 = var[:, 1] + var[:, 2]
+    else:  # Cov(M1): entries (0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)
+        c1 = C9[:, [0, 1, 2, 9, 10, 17]].unbind(1) if entries else prop.m1_entries(op[:3])
+        st = val["statistics"]
+        vn2 = normal_variance(c1, st["reflection"], st["specular_normal"], val["normal_scale"])
+    out["specular_normal_deg"] = torch.sqrt(vn2) * _DEG
     if k == 2:
         split = val["split"]
         tan = torch.sqrt(var[:, 2]) / split.abs().clamp_min(tiny) * _DEG
@@ -434,23 +450,24 @@ def _specular_rows(estimator: Estimator, S: Tensor, xl: Tensor, vn, prop, op: Te
     return out
 
 
-def _split_variances(var: Tensor, lam1: Tensor, lam2: Tensor) -> tuple[Tensor, Tensor]:
+def _split_variances(v1: Tensor, v2: Tensor, v_off: Tensor, c12: Tensor, lam1: Tensor,
+                     lam2: Tensor) -> tuple[Tensor, Tensor]:
     """``Var(lam1)``, ``Var(lam2)`` with the split ``d = (lam1 - lam2) / 2`` Rice distributed (:mod:`.split`).
 
-    ``var (B, 7, N)``: first-order variances of the rows of :func:`~.jacobians.full_gradients`, then
-    ``Cov(lam1, lam2)``.  With ``m = (lam1 + lam2) / 2`` and the split's components ``p`` (along the measured
+    ``v1``, ``v2``, ``v_off``: first-order variances of ``lam1``, ``lam2`` and the block's off-diagonal
+    (:func:`~.jacobians.full_gradients`), ``c12 = Cov(lam1, lam2)``.  With ``m = (lam1 + lam2) / 2`` and the split's components ``p`` (along the measured
     split) and ``o`` (the off-diagonal): ``Var(m) = Var(lam1 + lam2) / 4``, ``Cov(m, p) = (Var(lam1) -
     Var(lam2)) / 4``, ``Var(p) = (Var(lam1) + Var(lam2)) / 2 - Var(m)``; the noise of the split vector
     ``s^2 = (Var(p) + Var(o)) / 2``, the true split estimated by ``nu^2 = max(d^2 - 2 s^2, 0)``
     (``E d^2 = nu^2 + 2 s^2``), and ``Var(lam_i) = Var(m) + rho Var(p) +- 2 kappa Cov(m, p)``.  For
     ``d >> s`` (``rho, kappa -> 1``) this is the first-order result.
     """
-    vm = 0.25 * (var[:, 0] + var[:, 1] + 2.0 * var[:, 6])
-    cmp = 0.25 * (var[:, 0] - var[:, 1])
-    vp = (0.5 * (var[:, 0] + var[:, 1]) - vm).clamp_min(0.0)
-    s2 = 0.5 * (vp + var[:, 5])
+    vm = 0.25 * (v1 + v2 + 2.0 * c12)
+    cmp = 0.25 * (v1 - v2)
+    vp = (0.5 * (v1 + v2) - vm).clamp_min(0.0)
+    s2 = 0.5 * (vp + v_off)
     d = 0.5 * (lam1 - lam2)
-    tiny = torch.finfo(var.dtype).tiny
+    tiny = torch.finfo(v1.dtype).tiny
     x = torch.sqrt((d * d - 2.0 * s2).clamp_min(0.0) / s2.clamp_min(tiny))
     rho, kappa = rice_factors(x)
     base = vm + rho * vp
@@ -481,17 +498,21 @@ def _standard_error_rows(estimator: Estimator, S: Tensor, D: Tensor | None, vn, 
         d = estimator.diffuse_solver.operator.to(dt)
         d4 = torch.cat([d[0:3], d[3:6].sum(0, keepdim=True)])  # (4, P): M1_x, M1_y, M1_z, M0
         xd = torch.matmul(channel_operator(d4, w), D)  # luminance (B, 4, n)
-        if ops is None:
-            pd = _Independent(src[2], src[3], w)
+        if ops is None:  # the 10 entries of Cov(M1_x, M1_y, M1_z, M0): one (10, P) product
+            pi = _Independent(src[2], src[3], w)
+            Cd = torch.matmul(covariance_rows(d4).to(dt), pi.V)
+            if pi.c is not None:
+                Cd = Cd + common_row(d4).to(dt)[None, :, None] * pi.c[:, None]
         else:
-            pd = _Entries.make(ops.get("diffuse"), ops.get("diffuse_common"), src[2], src[3], 4)
+            Cd = _Entries.make(ops.get("diffuse"), ops.get("diffuse_common"), src[2], src[3], 4).C
         nd, ld = safe_normalize(tuple(xd[:, i] for i in range(3)))
         invd = torch.where(ld > tiny, 1.0 / ld.clamp_min(tiny), 0.0)
-        Gd = torch.stack([torch.stack([c * invd for c in t], 1) for t in branchless_onb(nd)], 1)  # (B, 2, 3, n)
-        vd = pd.quad(Gd) if ops is not None else pd.quad(Gd, d4[:3])
-        out["diffuse_normal_deg"] = torch.sqrt(vd[:, 0] + vd[:, 1]) * _DEG
-        vda = pd.C[:, 9].clamp_min(0.0) if ops is not None else pd.fixed(d4[3])
-        out["diffuse_albedo"] = torch.sqrt(vda) / xd[:, 3].abs().clamp_min(tiny)
+        # t_1, t_2, n orthonormal: Var(t_1 . dn) + Var(t_2 . dn) = (tr C - n^T C n) / |M1|^2, C = Cov(M1)
+        c00, c01, c02, c11, c12, c22 = Cd[:, 0], Cd[:, 1], Cd[:, 2], Cd[:, 4], Cd[:, 5], Cd[:, 7]
+        n0, n1, n2 = nd
+        ncn = n0 * n0 * c00 + n1 * n1 * c11 + n2 * n2 * c22 + 2.0 * (n0 * n1 * c01 + n0 * n2 * c02 + n1 * n2 * c12)
+        out["diffuse_normal_deg"] = torch.sqrt((c00 + c11 + c22 - ncn).clamp_min(0.0)) * invd * _DEG
+        out["diffuse_albedo"] = torch.sqrt(Cd[:, 9].clamp_min(0.0)) / xd[:, 3].abs().clamp_min(tiny)
     return out
 
 
