@@ -17,6 +17,7 @@ from roughtorch.uncertainty import (
     full_gradients,
     isotropic_gradients,
     limited_gradients,
+    normal_variance,
 )
 
 
@@ -93,3 +94,27 @@ def test_single_variance_gradients_match_autodiff(method, option, view_angle):
     assert torch.allclose(G[:, 0], J[:, 0], atol=1e-9 * scale)
     for i, t in enumerate(branchless_onb(st["specular_normal"])):
         assert torch.allclose(G[:, 1 + i], sum(J[:, 1 + k] * t[k][:, None] for k in range(3)), atol=1e-9 * scale)
+
+
+@pytest.mark.parametrize("view_angle", [0.0, 35.0])
+def test_normal_variance_trace_form_equals_the_rows(view_angle):
+    """The trace form of the two normal rows' summed variance (what the propagation evaluates) equals
+    ``g_1^T C g_1 + g_2^T C g_2`` of the rows themselves, for a random SPD ``Cov(M1)``: 1e-12 (float64)."""
+    x, v = _lobe_unknowns(view_angle)
+    N = x.shape[-1]
+    g = torch.Generator().manual_seed(5)
+    A = torch.randn(N, 3, 3, generator=g, dtype=torch.float64)
+    C = A @ A.transpose(1, 2) + 0.1 * torch.eye(3, dtype=torch.float64)  # (N, 3, 3)
+    entries = tuple(C[:, i, j][None] for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)))
+    for fn, rows in ((lambda n: full_gradients(x, v, normal=n), (3, 4)),
+                     (lambda n: isotropic_gradients(x, v, None, normal=n), (1, 2)),
+                     (lambda n: isotropic_gradients(x, v, torch.tensor([0.0, 1.0, 0.0]), normal=n), (1, 2))):
+        G, _ = fn(True)
+        Gn = G[0, list(rows), :3]  # (2, 3, N): the rows over M1 (zero elsewhere)
+        assert (G[0, list(rows), 3:] == 0).all()
+        want = torch.einsum("kin,nij,kjn->n", Gn, C, Gn)
+        G4, val4 = fn(False)
+        assert G4.shape[1] == G.shape[1] - 2
+        st = val4["statistics"]
+        got = normal_variance(entries, st["reflection"], st["specular_normal"], val4["normal_scale"])[0]
+        assert torch.allclose(got, want, rtol=1e-12, atol=1e-12 * float(want.abs().max()))
