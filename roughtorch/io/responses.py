@@ -47,7 +47,7 @@ from .images import read_image
 from .mask import read_mask
 from .memory import zeros
 
-__all__ = ["Responses", "load_responses", "synthesis_weights", "SERIES_METHODS"]
+__all__ = ["Responses", "load_responses", "merged_groups", "synthesis_weights", "SERIES_METHODS"]
 
 SERIES_METHODS = ("lstsq", "max_min")
 _ROWS = 256  # row chunk for per-pixel separation (bounded temporaries)
@@ -335,6 +335,24 @@ def synthesis_weights(capture: Capture, patterns: PatternSet | None = None) -> n
     """
     drive = capture.lights.drive(capture.pattern_set if patterns is None else patterns).to(torch.float64).numpy()
     return drive[:, [c.light for c in capture.conditions]]
+
+
+def merged_groups(capture: Capture, conditions: list[Condition] | None = None):
+    """Yield ``(condition, [merged group (C, H, W) float32, ...])`` for ``conditions`` (default all), each
+    group decoded, exposure-normalised, dark-subtracted and HDR-merged as :func:`load_responses` does (steps
+    1-4; invalid pixels 0).  For a second pass over the images (the OLAT uncertainty:
+    :func:`roughtorch.uncertainty.olat.olat_covariance`).
+
+    Examples:
+        >>> from roughtorch.io.capture import load_capture
+        >>> from roughtorch.sim import example_capture
+        >>> cond, groups = next(merged_groups(load_capture(example_capture())))
+        >>> cond.mode, [g.shape for g in groups]  # a cross/parallel pair of a 2x2 RGB capture
+        ('pair', [(3, 2, 2), (3, 2, 2)])
+    """
+    reader = _Reader(capture, None)
+    for cond in capture.conditions if conditions is None else conditions:
+        yield cond, [reader.merged(g.entries)[0] for g in cond.groups]
 
 
 def _olat_responses(capture: Capture, patterns: PatternSet, reader: _Reader, tally: _Tally, series: str,

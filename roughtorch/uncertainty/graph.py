@@ -30,12 +30,12 @@ def noise_config(capture) -> dict:
         >>> noise_config(cap)
         {'shot': [1e-05], 'read': [0.001], 'saturation': [inf], 'dark': {'shot': 1e-05, 'read': 0.001}}
     """
-    from .variances import _saturation_level
+    from .variances import saturation_level
 
     nz = [capture.noise_for(e) for e in capture.images]
     dark = capture.noise if capture.noise is not None else nz[0]
     return {"shot": [n.shot for n in nz], "read": [n.read for n in nz],
-            "saturation": [_saturation_level(e.file) for e in capture.images],
+            "saturation": [saturation_level(e.file) for e in capture.images],
             "dark": {"shot": dark.shot, "read": dark.read}}
 
 

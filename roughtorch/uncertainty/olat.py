@@ -86,7 +86,7 @@ def olat_covariance(capture, responses, estimator, *, chunk: int = _CHUNK) -> Ol
         >>> cov.specular.shape, cov.diffuse.shape  # 45 entries + Var(M0); 10 diffuse entries
         ((46, 2, 2), (10, 2, 2))
     """
-    from ..io.responses import _Reader, synthesis_weights
+    from ..io.responses import merged_groups, synthesis_weights
 
     why = uncertainty_support(capture)
     if why is not None:
@@ -102,15 +102,14 @@ def olat_covariance(capture, responses, estimator, *, chunk: int = _CHUNK) -> Ol
     rows_d = None if ops["diffuse"] is None else ops["diffuse"].to(torch.float32).numpy()
     cov_s = np.zeros((rows_s.shape[0], H * W), np.float32)
     cov_d = None if rows_d is None else np.zeros((rows_d.shape[0], H * W), np.float32)
-    reader, gv = _Reader(capture, None), GroupVariances(capture, C)
+    gv = GroupVariances(capture, C)
     common_s = common_d = None
     conds = capture.conditions
     for l0 in range(0, len(conds), chunk):
         part = conds[l0:l0 + chunk]
         vs = np.empty((len(part), C, H * W), np.float32)
         vd = None if cov_d is None else np.empty_like(vs)
-        for i, cond in enumerate(part):
-            merged = [reader.merged(g.entries)[0] for g in cond.groups]
+        for i, (cond, merged) in enumerate(merged_groups(capture, part)):
             if cond.mode == "none":
                 v, d = gv.group(merged[0], cond.groups[0])
                 vs[i] = v.reshape(C, -1)

@@ -17,7 +17,7 @@ from torch import Tensor
 from ..errors import ShapeError
 
 __all__ = ["ResponseVariances", "common_row", "covariance_rows", "image_variance", "merged_variance", "pair_variances",
-           "response_variances", "series_variances", "uncertainty_support", "unknowns_covariance",
+           "response_variances", "saturation_level", "series_variances", "uncertainty_support", "unknowns_covariance",
            "unknowns_covariance_entries"]
 
 
@@ -235,8 +235,13 @@ def uncertainty_support(capture) -> str | None:
     return None
 
 
-def _saturation_level(path) -> float:
-    """Stored level at which an image saturates: 1 for integer formats (16-bit PNG/TIFF, RAW), inf for EXR."""
+def saturation_level(path) -> float:
+    """Stored level at which an image saturates: 1 for integer formats (16-bit PNG/TIFF, RAW), inf for EXR.
+
+    Examples:
+        >>> saturation_level("a.exr"), saturation_level("b.png")
+        (inf, 1.0)
+    """
     return math.inf if str(path).lower().endswith(".exr") else 1.0
 
 
@@ -332,7 +337,7 @@ class GroupVariances:
         es = g.entries
         nz = [self.capture.noise_for(e) for e in es]
         return merged_variance(x, [e.exposure for e in es], [n.shot for n in nz], [n.read for n in nz],
-                               [_saturation_level(e.file) for e in es], 0.0 if d is None else d[1][0]), d
+                               [saturation_level(e.file) for e in es], 0.0 if d is None else d[1][0]), d
 
 
 # long: one loop over the conditions' polarization modes sharing the dark frames; docstring with an Example
