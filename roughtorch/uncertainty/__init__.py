@@ -11,9 +11,11 @@ responses' covariance ``W diag(var) W^T`` is correlated across conditions; :mod:
 through ``A+ W`` (a polarizer series of OLAT images is not propagated; :func:`uncertainty_support` says why).
 
 Submodules: :mod:`.variances` (noise model -> response covariance, ``A+ Sigma A+^T``), :mod:`.jacobians`,
-:mod:`.split` (Rice factors), :mod:`.propagate` (standard errors), :mod:`.olat` (OLAT covariance), :mod:`.maps` (``uncertainty.exr`` of a
-capture, the mapping's noise flag, Monte Carlo check), :mod:`.export` (ONNX: closed forms only, so every
-method exports; the ``full`` method's ``tangent="projection"`` row uses autodiff and does not).
+:mod:`.split` (Rice factors), :mod:`.propagate` (standard errors), :mod:`.olat` (OLAT covariance),
+:mod:`.maps` (``uncertainty.exr`` of a capture, the mapping's noise flag, Monte Carlo check), :mod:`.export`
+(ONNX: closed forms only, so every method exports; the ``full`` method's ``tangent="projection"`` row uses
+autodiff and does not), :mod:`.graph` (response variances inside the whole-capture graph),
+:mod:`.examples` (the docstrings' inputs).
 
 Output channels (spec): ``sigma_u``, ``sigma_v`` (roughness units), ``specular_normal_deg``, ``tangent_deg``
 (``full`` only; capped at ``90 / sqrt(3)`` degrees, the spread of a uniformly random axis), ``specular_albedo``
