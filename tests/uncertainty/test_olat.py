@@ -28,7 +28,7 @@ from roughtorch.io import read_exr
 from roughtorch.io.capture import load_capture
 from roughtorch.io.exr import write_exr
 from roughtorch.io.responses import load_responses, synthesis_weights
-from roughtorch.patterns import SH_9, LEDEmitter, PatternSet
+from roughtorch.patterns import LIMITED_7, PAPER_ISOTROPIC_7, SH_9, LEDEmitter, PatternSet
 from roughtorch.sim import (
     CameraNoise,
     Material,
@@ -88,15 +88,23 @@ def test_olat_covariance_exact_float64():
     assert torch.allclose(q[:, 4], want[:, 2, 0], rtol=1e-12, atol=1e-14)
 
 
-def test_identity_mixing_equals_independent_responses():
+@pytest.mark.parametrize("patterns, method", [(SH_9, "full"), (PAPER_ISOTROPIC_7, "isotropic"),
+                                              (LIMITED_7, "limited")])
+def test_identity_mixing_equals_independent_responses(patterns, method):
+    """The covariance-entries path (mixing, OLAT) and ``h = A+^T g`` (independent responses) agree when the
+    mixing is the identity; with a common (dark) term too; limited: its per-pixel sub-solves."""
     from .sphere import sphere
 
-    S, D, view, _ = sphere(SH_9)
+    S, D, view, _ = sphere(patterns)
     VS, VD = image_variance(S + D, 1e-5, 1e-4), image_variance(D, 2e-5, 1e-4)
-    est = Estimator(SH_9)
-    a = standard_errors(est, S, D, view, VS, VD)
-    b = standard_errors(est, S, D, view, VS, VD, mixing=torch.eye(9, dtype=torch.float64))
-    assert all(torch.allclose(a[k], b[k], rtol=1e-12, atol=0) for k in a)
+    cs = torch.full_like(S[:, 0], 3e-6)
+    est = Estimator(patterns, method)
+    eye = torch.eye(len(est.patterns), dtype=torch.float64)
+    a = standard_errors(est, S, D, view, VS, VD, cs, 2 * cs)
+    b = standard_errors(est, S, D, view, VS, VD, cs, 2 * cs, mixing=eye)
+    assert a.keys() == b.keys()
+    assert all(torch.allclose(a[k], b[k], rtol=1e-12, atol=1e-14) for k in a), \
+        {k: float((a[k] - b[k]).abs().max()) for k in a}
 
 
 @pytest.mark.parametrize("n_leds, alpha, gain, snr_range", [(150, (0.3, 0.3), 2e5, (150, 400)),
