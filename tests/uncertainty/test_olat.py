@@ -28,7 +28,13 @@ from roughtorch.io import read_exr
 from roughtorch.io.capture import load_capture
 from roughtorch.io.exr import write_exr
 from roughtorch.io.responses import load_responses, synthesis_weights
-from roughtorch.patterns import LIMITED_7, PAPER_ISOTROPIC_7, SH_9, LEDEmitter, PatternSet
+from roughtorch.patterns import (
+    LIMITED_7,
+    PAPER_ISOTROPIC_7,
+    SH_9,
+    LEDEmitter,
+    PatternSet,
+)
 from roughtorch.sim import (
     CameraNoise,
     Material,
