@@ -50,7 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("capture", metavar="CAPTURE", help="folder holding capture.json (or the file)")
     p.add_argument("--graph", required=True, metavar="DIR", help="folder written by roughtorch export")
     p.add_argument("--out", required=True, metavar="MAPS", help="output folder (new or empty unless --overwrite)")
-    p.add_argument("--threads", type=int, default=0, metavar="N", help="onnxruntime intra-op threads (0: its default)")
+    p.add_argument("--threads", type=int, default=0, metavar="N",
+                   help="CPU: tiles run N at a time, one onnxruntime intra-op thread each (0, the default: all cores "
+                        "this process may use)")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="onnxruntime provider (default cpu)")
     p.add_argument("--tile", type=int, default=None, metavar="PIXELS",
                    help="tile edge in pixels (even; default: the export's)")
@@ -190,7 +192,16 @@ def _tile(arr: np.ndarray, r0: int, r1: int, c0: int, c1: int, a: int) -> np.nda
 
 
 def _sessions(graph: Path, spec: dict, device: str, threads: int):
+    """The pipeline and camera sessions and how many tiles run at once.
+
+    On the CPU ``threads`` tiles (default: all cores) run at once on one session, each with one intra-op
+    thread: a tile's few hundred elementwise nodes then stay in its core's cache, which on the project's
+    2-core machines ran the estimator graph 1.8x faster than one tile at a time on two intra-op threads
+    (``scripts/bench_estimator.py``).  On CUDA the tiles run one at a time.
+    """
     import onnxruntime as ort
+
+    from roughtorch.io.outputs import available_cores
 
     providers = ["CPUExecutionProvider"]
     if device == "cuda":
@@ -198,14 +209,15 @@ def _sessions(graph: Path, spec: dict, device: str, threads: int):
             raise RoughtorchError("--device cuda: onnxruntime has no CUDAExecutionProvider here (install "
                                   "onnxruntime-gpu, or use --device cpu)")
         providers = ["CUDAExecutionProvider", "CPUExecutionProvider"]
+    if threads < 0:
+        raise RoughtorchError(f"--threads: expected a non-negative integer, got {threads}")
+    workers = 1 if device == "cuda" else (threads or available_cores())
     opts = ort.SessionOptions()
-    if threads:
-        if threads < 0:
-            raise RoughtorchError(f"--threads: expected a non-negative integer, got {threads}")
-        opts.intra_op_num_threads = threads
+    if device != "cuda":
+        opts.intra_op_num_threads = 1 if workers > 1 else 0
     main = ort.InferenceSession(str(graph / spec["graph"]), opts, providers=providers)
     cam = ort.InferenceSession(str(graph / spec["camera_graph"]["file"]), opts, providers=providers)
-    return main, cam
+    return main, cam, workers
 
 
 # -------------------------------------------------------------------------------------------------- run
@@ -242,7 +254,7 @@ def run_capture(capture: str | Path, graph: str | Path, out: str | Path, *, thre
         fld = d["field"]
         rel = data["dark"] if fld == "dark" else data["dark"][fld.split(".", 1)[1]]
         dark_paths.append((fld, resolve_file(root, rel, file, fld)))
-    session, camera = _sessions(graph, spec, device, threads)
+    session, camera, workers = _sessions(graph, spec, device, threads)
     warnings: list[str] = []
 
     class _Shape:  # what read_mask needs
@@ -265,7 +277,7 @@ def run_capture(capture: str | Path, graph: str | Path, out: str | Path, *, thre
             for j, (fld, p) in enumerate(dark_paths):
                 decode_into(darks, j, p, fld, cfg, warnings, dark=True)
         t2 = time.perf_counter()
-        maps, counts, peak = _run_tiles(session, camera, spec, planes, darks, mask, tile, bar_off)
+        maps, counts, peak = _run_tiles(session, camera, spec, planes, darks, mask, tile, bar_off, workers)
         t3 = time.perf_counter()
     if not np.isfinite(peak) or peak <= 0:
         raise CaptureError("every image is dark (no positive value" + (" inside the mask" if mask is not None else "")
@@ -308,7 +320,14 @@ def run_capture(capture: str | Path, graph: str | Path, out: str | Path, *, thre
     return report
 
 
-def _run_tiles(session, camera, spec, planes: Planes, darks: Planes | None, mask, tile: int, bar_off: bool):
+def _run_tiles(session, camera, spec, planes: Planes, darks: Planes | None, mask, tile: int, bar_off: bool,
+               workers: int = 1):
+    """Every tile through the graph, ``workers`` at a time (the first alone: it allocates the maps); returns the
+    maps, the input counts and the peak value.  The tiles write disjoint regions and the counts and the peak
+    do not depend on the order, so the result is the same for any ``workers``."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
     from tqdm import tqdm
 
     cfg = spec["config"]
@@ -317,11 +336,12 @@ def _run_tiles(session, camera, spec, planes: Planes, darks: Planes | None, mask
     names = spec["outputs"]
     est = [k for k in names if k not in ("input_counts", "peak") and not k.startswith(("brdf_", "surface_", "mapping_"))]
     maps: dict[str, np.ndarray] = {}
-    counts = np.zeros(len(spec["input_counts"]), np.float64)
-    peak = -np.inf
+    lock = threading.Lock()
     tiles = [(r, min(r + tile, H), c, min(c + tile, W)) for r in range(0, H, tile) for c in range(0, W, tile)]
     in_names = list(spec["inputs"])
-    for r0, r1, c0, c1 in tqdm(tiles, desc="fitting", unit="tile", disable=bar_off, leave=False):
+
+    def one(t: tuple[int, int, int, int]) -> tuple[np.ndarray, float]:
+        r0, r1, c0, c1 = t
         feed: dict[str, np.ndarray] = {}
         feed["planes"] = _tile(planes.data, r0, r1, c0, c1, a)[None]
         feed["nodata"] = _tile(planes.nodata, r0, r1, c0, c1, a)[None]
@@ -349,12 +369,23 @@ def _run_tiles(session, camera, spec, planes: Planes, darks: Planes | None, mask
                 continue
             x = res[k][0]
             if k not in maps:
-                maps[k] = np.zeros((x.shape[0], H, W), dtype=np.int32 if x.dtype.kind in "iu" else np.float32)
+                with lock:
+                    if k not in maps:
+                        maps[k] = np.zeros((x.shape[0], H, W), dtype=np.int32 if x.dtype.kind in "iu" else np.float32)
             if empty and k in est:  # roughtorch fit does not evaluate a tile without object pixels
                 x = np.full_like(x, outside_bit) if k == "reason" else np.zeros_like(x)
             maps[k][:, r0:r1, c0:c1] = x
-        counts += res["input_counts"][0].sum(axis=(1, 2), dtype=np.float64)
-        peak = max(peak, float(res["peak"].max()))
+        return res["input_counts"][0].sum(axis=(1, 2), dtype=np.float64), float(res["peak"].max())
+
+    with tqdm(total=len(tiles), desc="fitting", unit="tile", disable=bar_off, leave=False) as bar:
+        results = [one(tiles[0])]
+        bar.update(1)
+        with ThreadPoolExecutor(max(1, workers)) as pool:
+            for r in pool.map(one, tiles[1:]):
+                results.append(r)
+                bar.update(1)
+    counts = np.sum([c for c, _ in results], axis=0)
+    peak = max(p for _, p in results)
     if peak <= -1e38:
         peak = -np.inf
     return maps, {n: int(round(c)) for n, c in zip(spec["input_counts"], counts)}, peak

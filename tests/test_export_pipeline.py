@@ -360,6 +360,30 @@ def test_other_tile_size_with_empty_tiles(exported, tmp_path):
     assert (valid[:, :4, :4] == 0).all() and valid.sum() > 300
 
 
+def test_tiles_on_several_workers_write_the_same_files(exported, tmp_path):
+    """``--threads 3`` runs the 36 tiles of ``--tile 4`` three at a time (one intra-op thread each): the same
+    maps, report counts and previews as one at a time (the tiles write disjoint regions; counts and the peak do
+    not depend on the order)."""
+    root = exported("raw")
+    env = _no_torch_env(tmp_path)
+    runs = {}
+    for n in ("1", "3"):
+        out = tmp_path / f"ort{n}"
+        proc = subprocess.run([sys.executable, str(RUNNER), str(root / "capture"), "--graph", str(root / "graph"),
+                               "--out", str(out), "--threads", n, "--tile", "4", "--quiet"], env=env,
+                              capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr
+        runs[n] = out
+    files = sorted(p.relative_to(runs["1"]) for p in runs["1"].rglob("*") if p.is_file() and p.name != "report.json")
+    assert len(files) > 8
+    for f in files:
+        assert (runs["1"] / f).read_bytes() == (runs["3"] / f).read_bytes(), f
+    r1, r3 = (json.loads((runs[n] / "report.json").read_text()) for n in ("1", "3"))
+    for key in ("valid_pixels", "object_pixels", "masked_pixels_by_reason", "masked_pixels_by_flag", "statistics",
+                "warnings", "uncertainty"):
+        assert r1[key] == r3[key], key
+
+
 def test_no_noise_model_no_uncertainty_output():
     """Without a noise model the graph has no ``uncertainty`` output and the runner's report says why (as fit)."""
     from roughtorch.export_pipeline import output_names, pipeline_config
