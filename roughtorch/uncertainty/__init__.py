@@ -5,13 +5,17 @@ The stored values' variance ``Var(y) = s y + r^2`` (capture spec ``noise``) is c
 normalisation, the HDR merge and the dark frame (a common term of every condition), the polarization
 separation, the fixed moment solve (``Cov(x) = A+ Sigma A+^T``) and each method's statistics (closed-form
 gradients), with the Rice law of the eigenvalue split near isotropy.  The chain step by step, and how it is
-checked (``tests/test_uncertainty.py``, ``scripts/uncertainty_mc.py``), is in ``docs/uncertainty.md``.
-One-light-at-a-time captures are not propagated (:func:`uncertainty_support` says why).
+checked (``tests/uncertainty/``, ``scripts/uncertainty_mc.py``), is in ``docs/uncertainty.md``.
+One-light-at-a-time captures: every synthesized condition is a linear combination of the LED images, so the
+responses' covariance ``W diag(var) W^T`` is correlated across conditions; :mod:`.olat` propagates it exactly
+through ``A+ W`` (a polarizer series of OLAT images is not propagated; :func:`uncertainty_support` says why).
 
 Submodules: :mod:`.variances` (noise model -> response covariance, ``A+ Sigma A+^T``), :mod:`.jacobians`,
-:mod:`.split` (Rice factors), :mod:`.propagate` (standard errors), :mod:`.maps` (``uncertainty.exr`` of a
-capture, the mapping's noise flag, Monte Carlo check), :mod:`.export` (ONNX: closed forms only, so every
-method exports; the ``full`` method's ``tangent="projection"`` row uses autodiff and does not).
+:mod:`.split` (Rice factors), :mod:`.propagate` (standard errors), :mod:`.olat` (OLAT covariance),
+:mod:`.maps` (``uncertainty.exr`` of a capture, the mapping's noise flag, Monte Carlo check), :mod:`.export`
+(ONNX: closed forms only, so every method exports; the ``full`` method's ``tangent="projection"`` row uses
+autodiff and does not), :mod:`.graph` (response variances inside the whole-capture graph),
+:mod:`.examples` (the docstrings' inputs).
 
 Output channels (spec): ``sigma_u``, ``sigma_v`` (roughness units), ``specular_normal_deg``, ``tangent_deg``
 (``full`` only; capped at ``90 / sqrt(3)`` degrees, the spread of a uniformly random axis), ``specular_albedo``
@@ -31,6 +35,7 @@ from .jacobians import (
     full_gradients,
     isotropic_gradients,
     limited_gradients,
+    normal_variance,
 )
 from .maps import (
     NOISY_ROUGHNESS_FRACTION,
@@ -38,16 +43,22 @@ from .maps import (
     noisy_roughness,
     uncertainty_maps,
 )
+from .olat import OlatCovariance, olat_covariance
 from .propagate import (
     TANGENT_CAP_DEG,
     UNCERTAINTY_CHANNELS,
+    UNCERTAINTY_UNITS,
     StandardErrors,
+    covariance_operators,
     gradient_variance,
     output_names,
+    quadratic_forms,
     standard_errors,
 )
 from .variances import (
     ResponseVariances,
+    common_row,
+    covariance_rows,
     image_variance,
     merged_variance,
     pair_variances,
@@ -55,17 +66,23 @@ from .variances import (
     series_variances,
     uncertainty_support,
     unknowns_covariance,
+    unknowns_covariance_entries,
 )
 
 __all__ = [
     "NOISY_ROUGHNESS_FRACTION",
     "TANGENT_CAP_DEG",
     "UNCERTAINTY_CHANNELS",
+    "UNCERTAINTY_UNITS",
+    "OlatCovariance",
     "ResponseVariances",
     "SpecularErrorsGraph",
     "StandardErrors",
     "StandardErrorsGraph",
     "autodiff_jacobian",
+    "common_row",
+    "covariance_operators",
+    "covariance_rows",
     "export_standard_errors",
     "full_gradients",
     "gradient_variance",
@@ -75,12 +92,16 @@ __all__ = [
     "merged_variance",
     "monte_carlo_spread",
     "noisy_roughness",
+    "normal_variance",
+    "olat_covariance",
     "output_names",
     "pair_variances",
+    "quadratic_forms",
     "response_variances",
     "series_variances",
     "standard_errors",
     "uncertainty_maps",
     "uncertainty_support",
     "unknowns_covariance",
+    "unknowns_covariance_entries",
 ]

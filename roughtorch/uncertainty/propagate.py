@@ -7,6 +7,7 @@ pixels) and ``Var(f) = sum_p h_p^2 Var(z_p) + (g . A+ 1)^2 Var(common)``.  Pixel
 """
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 
@@ -16,21 +17,29 @@ from torch import Tensor, nn
 from ..errors import ShapeError
 from ..estimator import Estimator, channel_weights, full_statistics
 from ..moments import channel_operator
-from ..statistics import branchless_onb, cross, safe_normalize
+from ..statistics import cross, safe_normalize
+from ..threads import map_in_workers
 from .jacobians import (
     autodiff_jacobian,
     full_gradients,
     isotropic_gradients,
     limited_gradients,
+    normal_variance,
 )
 from .split import rice_factors
+from .variances import common_row, covariance_rows
 
-__all__ = ["TANGENT_CAP_DEG", "UNCERTAINTY_CHANNELS", "StandardErrors", "gradient_variance", "output_names",
-           "standard_errors"]
+__all__ = ["TANGENT_CAP_DEG", "UNCERTAINTY_CHANNELS", "UNCERTAINTY_UNITS", "StandardErrors", "covariance_operators", "gradient_variance",
+           "output_names", "quadratic_forms", "standard_errors"]
 
 UNCERTAINTY_CHANNELS: tuple[str, ...] = ("sigma_u", "sigma_v", "specular_normal_deg", "tangent_deg",
                                          "specular_albedo", "diffuse_normal_deg", "diffuse_albedo")
 """Channels of ``uncertainty.exr`` (capture spec), in order."""
+
+UNCERTAINTY_UNITS: dict[str, str] = {"sigma_u": "roughness", "sigma_v": "roughness", "specular_normal_deg": "degrees",
+                                     "tangent_deg": "degrees", "specular_albedo": "relative",
+                                     "diffuse_normal_deg": "degrees", "diffuse_albedo": "relative"}
+"""Units of the channels (the report's ``uncertainty.units``)."""
 
 TANGENT_CAP_DEG = 90.0 / math.sqrt(3.0)
 """Largest reported ``tangent_deg``: the standard deviation of a uniformly random axis angle in (-90, 90]."""
@@ -42,8 +51,8 @@ def gradient_variance(G: Tensor, op: Tensor, var: Tensor, common: Tensor | None,
                       pairs: Sequence[tuple[int, int]] = (), select=None) -> Tensor:
     """``g^T A+ Sigma A+^T g`` per pixel for gradient rows ``G (B, k, K, N)`` (``docs/uncertainty.md``, step 5).
 
-    ``op (K, P)``, or ``(s, K, P)`` with ``select`` mapping the ``s`` per-operator tensors to each pixel's
-    own (the limited method's sub-solves); ``var (B, P, N)``; ``common (B, N)`` or None.  Returns
+    ``op (K, P)``, or ``(s, K, P)`` with ``select`` mapping the ``s`` per-operator ``h = op^T g`` tensors
+    ``(B, k, P, N)`` to each pixel's own (the limited method's sub-solves); ``var (B, P, N)``; ``common (B, N)`` or None.  Returns
     ``(B, k + len(pairs), N)``: the ``k`` variances, then the covariances ``g_i^T Cov g_j`` of the row ``pairs``.
 
     Examples:
@@ -73,12 +82,6 @@ def gradient_variance(G: Tensor, op: Tensor, var: Tensor, common: Tensor | None,
     return out
 
 
-def _fixed_variance(f: Tensor, var: Tensor, common: Tensor | None) -> Tensor:
-    """Variance of the fixed linear functional ``f . z`` (``f (P,)``) of responses with ``var (B, P, N)``."""
-    out = torch.matmul(f * f, var)
-    return out if common is None else out + f.sum() ** 2 * common
-
-
 def output_names(method: str, has_diffuse: bool) -> tuple[str, ...]:
     """The uncertainty channels a method estimates (spec: a quantity the method does not estimate is absent).
 
@@ -92,9 +95,261 @@ def output_names(method: str, has_diffuse: bool) -> tuple[str, ...]:
     return tuple(c for c in names if has_diffuse or not c.startswith("diffuse"))
 
 
+def quadratic_forms(G: Tensor, C: Tensor, K: int, pairs: Sequence[tuple[int, int]] = ()) -> Tensor:
+    """``g^T Cov(x) g`` per pixel, ``Cov(x)`` given by its distinct entries (:func:`.covariance_rows` order).
+
+    ``G (B, k, Kg, N)``: gradient rows over the first ``Kg`` of ``K`` unknowns (a row that depends on the
+    first ``Kg`` only needs no zeros for the rest); ``C (B, K (K + 1) / 2, N)``.  Returns
+    ``(B, k + len(pairs), N)``: the ``k`` variances, then the covariances ``g_i^T Cov g_j`` of the row
+    ``pairs``.  ``Cov g`` is accumulated over the ``Kg`` columns (``Kg`` products of ``(B, k, Kg, N)``).
+
+    Examples:
+        >>> G = torch.tensor([1.0, 2.0], dtype=torch.float64).reshape(1, 1, 2, 1)  # (B, k=1, Kg=2, N=1): g = (1, 2)
+        >>> C = torch.tensor([0.5, 0.1, 0.25], dtype=torch.float64).reshape(1, 3, 1)  # [[0.5, 0.1], [0.1, 0.25]]
+        >>> round(quadratic_forms(G, C, 2).item(), 12)  # 0.5 + 2 * 2 * 0.1 + 4 * 0.25
+        1.9
+    """
+    B, _, Kg, N = G.shape
+    idx = _full_index(K, Kg, C.device)
+    Cf = C.index_select(1, idx).view(B, Kg, Kg, N)
+    CG = Cf[:, None, :, 0] * G[:, :, None, 0]
+    for j in range(1, Kg):
+        CG = CG + Cf[:, None, :, j] * G[:, :, None, j]
+    out = (G * CG).sum(2)
+    if pairs:
+        out = torch.cat([out, torch.stack([(G[:, i] * CG[:, j]).sum(1) for i, j in pairs], 1)], 1)
+    return out
+
+
+def _full_index(K: int, Kg: int, device) -> Tensor:
+    """Index of entry ``(i, j)`` (``i, j < Kg``) in the ``K (K + 1) / 2`` upper-triangle entries, row-major."""
+    return torch.tensor(_full_index_list(int(K), int(Kg)), device=device)
+
+
+@functools.cache
+def _full_index_list(K: int, Kg: int) -> tuple[int, ...]:
+    pos = {}
+    pairs = [(a, b) for a in range(K) for b in range(a, K)]  # torch.triu_indices order
+    for e, (i, j) in enumerate(pairs):
+        pos[(i, j)] = pos[(j, i)] = e
+    return tuple(pos[(i, j)] for i in range(Kg) for j in range(Kg))
+
+
+def _albedo_row(operator: Tensor, mixing: Tensor | None) -> Tensor:
+    """Covariance rows of ``M0 = x_3 + x_4 + x_5`` of ``x = A+ W s``: ``(1, L)`` float64 ``f_l^2``."""
+    f = operator.to(torch.float64)[3:6].sum(0, keepdim=True)
+    return (f if mixing is None else f @ mixing.to(f)) ** 2
+
+
+def covariance_operators(estimator: Estimator, channels: int, mixing: Tensor | None = None,
+                         diffuse: bool = True) -> dict[str, Tensor | None]:
+    """The fixed rows that turn source variances into the unknowns' covariance entries (one matrix product).
+
+    With ``L`` sources (``mixing W (P, L)``: OLAT synthesis weights; default the ``P`` responses) and
+    per-channel variances laid out ``(B, L * C, N)``, common-mode variances ``(B, C, N)``:
+
+    - ``specular (E, L * C)``: the ``45`` luminance covariance entries of the main solve's unknowns
+      (``limited`` with ``gradients="select"``: of each of the 4 sub-solves, ``4 * 45``), then ``Var(M0)``
+      of the main solve (the albedo's);
+    - ``specular_common (E, C)``: the same for a unit common term (direction ``W 1``);
+    - ``diffuse (10, L * C)``, ``diffuse_common (10, C)``: the entries of the diffuse
+      ``(M1_x, M1_y, M1_z, M0)`` (None without diffuse moments or ``diffuse=False``).
+
+    Luminance weights ``w_c`` enter squared (channels independent).  float64.
+
+    Examples:
+        >>> from roughtorch.patterns import SH_9
+        >>> ops = covariance_operators(Estimator(SH_9), 3)
+        >>> tuple(ops["specular"].shape), tuple(ops["specular_common"].shape), tuple(ops["diffuse"].shape)
+        ((46, 27), (46, 3), (10, 27))
+    """
+    w2 = [c * c for c in channel_weights(channels)]
+    op = estimator.solver.operator.to(torch.float64)
+    main = (estimator.select_ops.to(torch.float64)
+            if estimator.method == "limited" and estimator.gradients == "select" else op[None])
+    L = op.shape[1] if mixing is None else mixing.shape[1]
+    mix = None if mixing is None else mixing.to(torch.float64)
+    rows = torch.cat([covariance_rows(main, mix).reshape(-1, L), _albedo_row(op, mix)])
+    G1 = (main if mix is None else torch.matmul(main, mix)).sum(-1)  # (s, K): A+ W 1
+    a0 = (op[3:6].sum(0) if mix is None else op[3:6].sum(0) @ mix).sum()
+    i, j = torch.triu_indices(G1.shape[-1], G1.shape[-1])
+    crow = torch.cat([(G1[:, i] * G1[:, j]).reshape(-1), (a0 * a0).reshape(1)])
+    out: dict[str, Tensor | None] = {"specular": channel_operator(rows, w2),
+                                     "specular_common": crow[:, None] * torch.tensor(w2, dtype=torch.float64)}
+    out["diffuse"] = out["diffuse_common"] = None
+    if diffuse and estimator.diffuse_solver is not None:
+        d = estimator.diffuse_solver.operator.to(torch.float64)
+        d4 = torch.cat([d[0:3], d[3:6].sum(0, keepdim=True)])  # (4, P): M1_x, M1_y, M1_z, M0
+        out["diffuse"] = channel_operator(covariance_rows(d4, mix), w2)
+        out["diffuse_common"] = common_row(d4, mix)[:, None] * torch.tensor(w2, dtype=torch.float64)
+    return out
+
+
+# long: shape checks and the block loop over pixel rows; 37-line docstring with an Example
+def standard_errors(
+    estimator: Estimator,
+    specular: Tensor,
+    diffuse: Tensor | None,
+    view: Tensor,
+    var_specular: Tensor | None,
+    var_diffuse: Tensor | None = None,
+    common_specular: Tensor | None = None,
+    common_diffuse: Tensor | None = None,
+    *,
+    rice: bool = True,
+    mixing: Tensor | None = None,
+    covariance: tuple[Tensor, Tensor | None] | None = None,
+) -> dict[str, Tensor]:
+    """Per-pixel standard errors of the estimator's maps (``docs/uncertainty.md``).
+
+    Args:
+        estimator: the :class:`~roughtorch.estimator.Estimator` that makes the maps.
+        specular, diffuse: responses ``(B, P, C, H, W)`` as given to the estimator (diffuse may be None).
+        view: ``(B|1, 3, H, W)`` unit view vectors.
+        var_specular, var_diffuse: ``(B, P, C, H, W)`` response variances (:func:`response_variances`); with
+            ``mixing`` ``(B, L, C, H, W)`` variances of the ``L`` independent sources.
+        common_specular, common_diffuse: ``(B, C, H, W)`` common-mode (dark frame) variances, or None.
+        rice: ``full`` method: treat the eigenvalue split as Rice distributed (:mod:`.split`; it matters
+            only where the split is within a few noise levels of 0); False gives the plain first order.
+        mixing: ``(P, L)`` responses as linear combinations of ``L`` independent sources (OLAT: the LED
+            images, :func:`roughtorch.io.responses.synthesis_weights`), so the responses' covariance is
+            ``W diag(var) W^T``, correlated across conditions; None: the responses are independent.
+        covariance: instead of the variances, ``(cov_specular (B, E, H, W), cov_diffuse (B, 10, H, W) or
+            None)``, the unknowns' covariance entries :func:`covariance_operators` makes (what an OLAT
+            capture accumulates image by image, :mod:`.olat`).
+    Returns:
+        ``{channel: (B, 1, H, W)}`` for :func:`output_names` of the method (finite; 0 where undefined).
+
+    On the CPU (without autograd) the pixel rows are processed in blocks of ``estimator.block_pixels`` on
+    the estimator's workers (:func:`roughtorch.threads.map_in_workers`), as the estimator does; blocks
+    change nothing but speed.
+
+    Examples:
+        >>> from roughtorch.uncertainty.examples import example_lobe
+        >>> est, spec, view = example_lobe()  # SH_9; sigma_u = 0.2, sigma_v = 0.1 at normal view; (1, 9, 3, 2, 2)
+        >>> se = standard_errors(est, spec, None, view, torch.full_like(spec, 1e-6))
+        >>> list(se), se["sigma_u"].shape
+        (['sigma_u', 'sigma_v', 'specular_normal_deg', 'tangent_deg', 'specular_albedo'], torch.Size([1, 1, 2, 2]))
+        >>> [round(float(se[k][0, 0, 0, 0]), 4) for k in ("specular_normal_deg", "specular_albedo")]
+        [0.0715, 0.0007]
+        >>> # plain first order (rice=False): 4x the variance gives exactly 2x every error
+        >>> se1 = standard_errors(est, spec, None, view, torch.full_like(spec, 1e-6), rice=False)
+        >>> se4 = standard_errors(est, spec, None, view, torch.full_like(spec, 4e-6), rice=False)
+        >>> all(torch.allclose(se4[k], 2 * se1[k]) for k in se1)
+        True
+    """
+    if view.dim() != 4 or view.shape[1] != 3 or specular.dim() != 5 or view.shape[2:] != specular.shape[3:]:
+        raise ShapeError(f"view: expected (B or 1, 3, H, W) like the responses, got {tuple(view.shape)}")
+    B, P, C, H, W = specular.shape
+    N = H * W
+    dt = specular.dtype
+    if covariance is None:
+        L = P if mixing is None else mixing.shape[1]
+        if mixing is not None and tuple(mixing.shape) != (P, L):
+            raise ShapeError(f"mixing: expected ({P}, L), got {tuple(mixing.shape)}")
+        want = (B, L, C, H, W)
+        if var_specular is None or tuple(var_specular.shape) != want:
+            got = None if var_specular is None else tuple(var_specular.shape)
+            raise ShapeError(f"var_specular: expected {want}, got {got}")
+        if diffuse is not None and var_diffuse is not None and tuple(var_diffuse.shape) != want:
+            raise ShapeError(f"var_diffuse: expected {want}, got {tuple(var_diffuse.shape)}")
+        with_diffuse = diffuse is not None and var_diffuse is not None and estimator.diffuse_solver is not None
+    else:
+        with_diffuse = diffuse is not None and covariance[1] is not None and estimator.diffuse_solver is not None
+    names = output_names(estimator.method, with_diffuse)
+    S = specular.reshape(B, P * C, N)
+    D = diffuse.reshape(B, P * C, N) if with_diffuse else None
+    vn, _ = safe_normalize(tuple(view.to(specular).reshape(view.shape[0], 3, N).unbind(1)))
+    vn = tuple(c.expand(B, N) for c in vn)
+    flat = lambda t: None if t is None else t.to(dt).reshape(B, -1, N)
+    if covariance is None:  # mixing: the entries from the sources' variances; else h = A+^T g (independent)
+        ops = None if mixing is None else {k: None if v is None else v.to(dt) for k, v in
+                                           covariance_operators(estimator, C, mixing, with_diffuse).items()}
+        src = [flat(var_specular), flat(common_specular), flat(var_diffuse if with_diffuse else None),
+               flat(common_diffuse if with_diffuse else None)]
+    else:
+        ops = {}
+        src = [flat(covariance[0]), None, flat(covariance[1]) if with_diffuse else None, None]
+    n = _block(estimator, N, specular, diffuse, view, var_specular, var_diffuse)
+    sl = lambda t, a, b: None if t is None else t[..., a:b]
+
+    compiled = _compiled_rows(estimator) if n < N else None
+
+    def rows_of(a: int) -> dict[str, Tensor]:
+        b = min(N, a + n)
+        args = (estimator, S[..., a:b], sl(D, a, b), tuple(c[..., a:b] for c in vn), [sl(t, a, b) for t in src],
+                ops, C, rice)
+        if compiled is not None and b - a == n:  # full-size blocks only (one shape), as the estimator
+            try:
+                return compiled(*args)
+            except Exception as e:  # noqa: BLE001 -- no C++ toolchain, or an inductor limitation: warn once, stay eager
+                _COMPILED.update(failed=True, fn=None)
+                import warnings
+
+                warnings.warn(f"standard_errors: torch.compile failed ({type(e).__name__}); running eagerly",
+                              RuntimeWarning, stacklevel=2)
+        return _standard_error_rows(*args)
+
+    if n == N:
+        out = rows_of(0)
+    else:  # cache-sized blocks on the estimator's pool of single-threaded workers (roughtorch.threads)
+        out = {k: specular.new_empty(B, N) for k in names}
+
+        def block(a: int) -> None:
+            for k, r in rows_of(a).items():
+                out[k][:, a:a + r.shape[-1]] = r
+
+        map_in_workers(block, [0])  # alone first (a compiled block compiles once), then the rest in parallel
+        map_in_workers(block, range(n, N, n))
+    return {k: torch.nan_to_num(out[k], nan=0.0, posinf=0.0, neginf=0.0).reshape(B, 1, H, W) for k in names}
+
+
+class _Independent:
+    """Independent responses (diagonal covariance plus a common term): ``Var(g . x) = sum_p h_p^2 Var(z_p) +
+    (h . 1)^2 Var(common)`` with ``h = A+^T g`` (:func:`gradient_variance`: one batched product, the cheapest
+    form for ``P`` about the number of unknowns).  ``V (B, P*C, n)`` per-channel variances, ``c (B, C, n)``."""
+
+    def __init__(self, V: Tensor, c: Tensor | None, w: Sequence[float]) -> None:
+        B, _, n = V.shape
+        self.V, self.c = _lum_var(V.view(B, -1, len(w), n), w), _lum_common(c, w)
+
+    def quad(self, G: Tensor, op: Tensor, pairs=(), select=None) -> Tensor:
+        return gradient_variance(G, op, self.V, self.c, pairs, select)
+
+    def fixed(self, f: Tensor) -> Tensor:
+        out = torch.matmul(f * f, self.V)
+        return out if self.c is None else out + f.sum() ** 2 * self.c
+
+    def m1_entries(self, op3: Tensor) -> tuple[Tensor, ...]:
+        """The 6 entries of ``Cov(op3 z)`` (``op3 (3, P)``, e.g. ``M1``): one ``(6, P)`` product."""
+        C = torch.matmul(covariance_rows(op3).to(self.V), self.V)
+        if self.c is not None:
+            C = C + common_row(op3).to(self.V)[None, :, None] * self.c[:, None]
+        return C.unbind(1)
+
+
+class _Entries:
+    """Correlated responses: the unknowns' covariance entries ``C (B, E, n)`` (:func:`covariance_operators`
+    layout), given or made from the sources' variances with one matrix product; :func:`quadratic_forms`."""
+
+    def __init__(self, C: Tensor, K: int) -> None:
+        self.C, self.K = C, K
+
+    @classmethod
+    def make(cls, rows: Tensor | None, common_rows: Tensor | None, V: Tensor, c: Tensor | None, K: int):
+        if rows is None:
+            return cls(V, K)
+        C = torch.matmul(rows, V)
+        return cls(C if c is None else C + torch.matmul(common_rows, c), K)
+
+    def quad(self, G: Tensor, pairs=(), C: Tensor | None = None) -> Tensor:
+        return quadratic_forms(G, self.C if C is None else C, self.K, pairs)
+
+
 def _lum_var(var: Tensor, w: Sequence[float]) -> Tensor:
-    """``(B, P, C, N)`` per-channel variances -> ``(B, P, N)`` variance of the luminance combination (one
-    matrix product with ``I_P (x) w^2``)."""
+    """``(B, P, C, N)`` per-channel variances -> ``(B, P, N)`` variance of the luminance combination
+    ``sum_c w_c^2 Var_c`` (channels independent; one matrix product with ``I_P (x) w^2``, measured faster
+    than the weighted sum over the strided channel axis)."""
     B, P, C, N = var.shape
     w2 = torch.as_tensor([c * c for c in w], dtype=torch.float64)
     return torch.matmul(torch.kron(torch.eye(P, dtype=torch.float64), w2[None]).to(var), var.reshape(B, P * C, N))
@@ -107,92 +362,23 @@ def _lum_common(common: Tensor | None, w: Sequence[float]) -> Tensor | None:
     return (common * w2[:, None]).sum(1)
 
 
-def _rows(t: Tensor | None, B: int, N: int) -> Tensor | None:
-    return None if t is None else t.reshape(t.shape[0], *t.shape[1:-2], N).expand(B, *t.shape[1:-2], N)
+_COMPILED: dict = {"fn": None, "failed": False}
 
 
-# long: shape checks and the block loop over pixel rows; 37-line docstring with an Example
-def standard_errors(
-    estimator: Estimator,
-    specular: Tensor,
-    diffuse: Tensor | None,
-    view: Tensor,
-    var_specular: Tensor,
-    var_diffuse: Tensor | None = None,
-    common_specular: Tensor | None = None,
-    common_diffuse: Tensor | None = None,
-    *,
-    rice: bool = True,
-) -> dict[str, Tensor]:
-    """Per-pixel standard errors of the estimator's maps (``docs/uncertainty.md``).
+def _compiled_rows(estimator: Estimator):
+    """The ``torch.compile`` d block function when the estimator's own blocks are compiled
+    (:meth:`~roughtorch.estimator.Estimator.compile_blocks`, e.g. ``roughtorch fit --compile``), else None.
 
-    Args:
-        estimator: the :class:`~roughtorch.estimator.Estimator` that makes the maps.
-        specular, diffuse: responses ``(B, P, C, H, W)`` as given to the estimator (diffuse may be None).
-        view: ``(B|1, 3, H, W)`` unit view vectors.
-        var_specular, var_diffuse: ``(B, P, C, H, W)`` response variances (:func:`response_variances`).
-        common_specular, common_diffuse: ``(B, C, H, W)`` common-mode (dark frame) variances, or None.
-        rice: ``full`` method: treat the eigenvalue split as Rice distributed (:mod:`.split`; it matters
-            only where the split is within a few noise levels of 0); False gives the plain first order.
-    Returns:
-        ``{channel: (B, 1, H, W)}`` for :func:`output_names` of the method (finite; 0 where undefined).
-
-    On the CPU (without autograd) the pixel rows are processed in blocks of ``estimator.block_pixels``, as
-    the estimator does; blocks change nothing but speed.
-
-    Examples:
-        >>> from roughtorch.estimator import Estimator
-        >>> from roughtorch.moments import responses_from_moments
-        >>> from roughtorch.patterns import SH_9, PatternSet
-        >>> m1 = torch.tensor([0.0, 0.0, 0.95], dtype=torch.float64)  # sigma_u = 0.2, sigma_v = 0.1 at normal view
-        >>> m2 = torch.diag(torch.tensor([0.04, 0.01, 0.95], dtype=torch.float64))
-        >>> one = responses_from_moments(PatternSet.from_specs(SH_9), torch.tensor(1.0, dtype=torch.float64), m1, m2)
-        >>> spec = one.reshape(1, 9, 1, 1, 1).expand(1, 9, 3, 2, 2).contiguous()  # (B, P, C, H, W)
-        >>> view = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).reshape(1, 3, 1, 1).expand(1, 3, 2, 2)
-        >>> est = Estimator(SH_9)
-        >>> se = standard_errors(est, spec, None, view, torch.full_like(spec, 1e-6))
-        >>> list(se), se["sigma_u"].shape
-        (['sigma_u', 'sigma_v', 'specular_normal_deg', 'tangent_deg', 'specular_albedo'], torch.Size([1, 1, 2, 2]))
-        >>> [round(float(se[k][0, 0, 0, 0]), 4) for k in ("specular_normal_deg", "specular_albedo")]
-        [0.0715, 0.0007]
-        >>> # plain first order (rice=False): 4x the variance gives exactly 2x every error
-        >>> se1 = standard_errors(est, spec, None, view, torch.full_like(spec, 1e-6), rice=False)
-        >>> se4 = standard_errors(est, spec, None, view, torch.full_like(spec, 4e-6), rice=False)
-        >>> all(torch.allclose(se4[k], 2 * se1[k]) for k in se1)
-        True
+    Eager, a block of standard errors costs some 1400 elementwise passes over its rows (the closed-form
+    Jacobians and the statistics they are taken at); inductor fuses them into a few loops (about 5x less CPU
+    time per pixel; ``scripts/bench_uncertainty.py --compile``).  Compiled once per process (inductor caches
+    the code on disk); a failure warns once and stays eager.
     """
-    if specular.dim() != 5 or var_specular.shape != specular.shape:
-        raise ShapeError(f"var_specular: expected {tuple(specular.shape)}, got {tuple(var_specular.shape)}")
-    if diffuse is not None and var_diffuse is not None and var_diffuse.shape != diffuse.shape:
-        raise ShapeError(f"var_diffuse: expected {tuple(diffuse.shape)}, got {tuple(var_diffuse.shape)}")
-    if view.dim() != 4 or view.shape[1] != 3 or view.shape[2:] != specular.shape[3:]:
-        raise ShapeError(f"view: expected (B or 1, 3, H, W) like the responses, got {tuple(view.shape)}")
-    B, P, C, H, W = specular.shape
-    N = H * W
-    dt = specular.dtype
-    with_diffuse = diffuse is not None and var_diffuse is not None and estimator.diffuse_solver is not None
-    names = output_names(estimator.method, with_diffuse)
-    S = specular.reshape(B, P * C, N)
-    VS = var_specular.to(dt).reshape(B, P, C, N)
-    D = diffuse.reshape(B, P * C, N) if with_diffuse else None
-    VD = var_diffuse.to(dt).reshape(B, P, C, N) if with_diffuse else None
-    cs = None if common_specular is None else common_specular.to(dt).reshape(B, C, N)
-    cd = None if common_diffuse is None or not with_diffuse else common_diffuse.to(dt).reshape(B, C, N)
-    vn, _ = safe_normalize(tuple(view.to(specular).reshape(view.shape[0], 3, N).unbind(1)))
-    vn = tuple(c.expand(B, N) for c in vn)
-    n = _block(estimator, N, specular, diffuse, view, var_specular, var_diffuse)
-    sl = lambda t, a, b: None if t is None else t[..., a:b]
-    out = {k: specular.new_empty(B, N) for k in names} if n < N else {}
-    for a in range(0, N, n):
-        b = min(N, a + n)
-        rows = _standard_error_rows(estimator, S[..., a:b], sl(D, a, b), tuple(c[..., a:b] for c in vn),
-                                    VS[..., a:b], sl(VD, a, b), sl(cs, a, b), sl(cd, a, b), C, rice)
-        if n == N:
-            out = rows
-            break
-        for k in names:
-            out[k][:, a:b] = rows[k]
-    return {k: torch.nan_to_num(out[k], nan=0.0, posinf=0.0, neginf=0.0).reshape(B, 1, H, W) for k in names}
+    if getattr(estimator, "_compiled", None) is None or _COMPILED["failed"]:  # the estimator's compile switch
+        return None
+    if _COMPILED["fn"] is None:
+        _COMPILED["fn"] = torch.compile(_standard_error_rows, dynamic=False)
+    return _COMPILED["fn"]
 
 
 def _block(estimator: Estimator, N: int, *tensors: Tensor | None) -> int:
@@ -205,36 +391,53 @@ def _block(estimator: Estimator, N: int, *tensors: Tensor | None) -> int:
     return min(N, estimator.block_pixels)
 
 
-def _specular_rows(estimator: Estimator, S: Tensor, xl: Tensor, vn, Vl: Tensor, cl: Tensor | None,
-                   op: Tensor, w: Sequence[float], rice: bool = True) -> dict[str, Tensor]:
-    """``sigma_u``, ``sigma_v``, ``specular_normal_deg`` (and ``tangent_deg``) on pixel rows."""
+def _specular_rows(estimator: Estimator, S: Tensor, xl: Tensor, vn, prop, op: Tensor, w: Sequence[float],
+                   rice: bool = True) -> dict[str, Tensor]:
+    """``sigma_u``, ``sigma_v``, ``specular_normal_deg`` (and ``tangent_deg``) on pixel rows; ``prop`` an
+    :class:`_Independent` or :class:`_Entries` (:func:`covariance_operators` layout) propagator."""
     eps, tiny = torch.finfo(S.dtype).eps, torch.finfo(S.dtype).tiny
+    entries = isinstance(prop, _Entries)
+    C9 = prop.C[:, :45] if entries else None
     pick = None
-    if estimator.method == "full":
-        G, val = full_gradients(xl, vn, estimator.tangent)
+    if estimator.method == "full":  # the normal rows' summed variance in its trace form (normal_variance)
+        G, val = full_gradients(xl, vn, estimator.tangent, normal=False)
         lam = (val["lam1"], val["lam2"])
     elif estimator.method == "isotropic":
-        G, val = isotropic_gradients(xl, vn, estimator.iso_axis if estimator.iso_mode == "axis" else None)
+        G, val = isotropic_gradients(xl, vn, estimator.iso_axis if estimator.iso_mode == "axis" else None,
+                                     normal=False)
         lam = (val["var"],)
     else:
         if estimator.gradients == "select":  # the sub-solve each pixel uses (paper section 5.2)
             sel = [torch.matmul(channel_operator(s.to(S.dtype), w), S) for s in estimator.select_ops]
             px, py = (xl[:, 0] >= 0)[:, None], (xl[:, 1] >= 0)[:, None]
             xl = torch.where(px, torch.where(py, sel[0], sel[1]), torch.where(py, sel[2], sel[3]))
-            qx, qy = px[:, :, None], py[:, :, None]  # (B, 1, 1, N) for h (B, k, P, N)
-            pick = lambda t: torch.where(qx, torch.where(qy, t[0], t[1]), torch.where(qy, t[2], t[3]))
+            if entries:
+                c = prop.C[:, :180].unflatten(1, (4, 45)).unbind(1)
+                C9 = torch.where(px, torch.where(py, c[0], c[1]), torch.where(py, c[2], c[3]))
+            else:
+                qx, qy = px[:, :, None], py[:, :, None]  # (B, 1, 1, N) for h (B, k, P, N)
+                pick = lambda t: torch.where(qx, torch.where(qy, t[0], t[1]), torch.where(qy, t[2], t[3]))
         G, val = limited_gradients(xl, vn, estimator.has_mz)
         lam = (val["var"],)
     pairs = ((0, 1),) if estimator.method == "full" and rice else ()  # Cov(lam1, lam2): the split's Rice law
-    if pick is None:
-        var = gradient_variance(G, op, Vl, cl, pairs)
+    if entries:
+        var = prop.quad(G, pairs, C9)
+    elif pick is None:
+        var = prop.quad(G, op, pairs)
     else:  # the variance through each sub-solve's operator, then the pixel's own
-        var = gradient_variance(G, estimator.select_ops.to(S.dtype), Vl, cl, select=pick)
+        var = prop.quad(G, estimator.select_ops.to(S.dtype), select=pick)
     k = len(lam)
-    vl = _split_variances(var, lam[0], lam[1]) if k == 2 and rice else var[:, :k].unbind(1)
+    vl = (_split_variances(var[:, 0], var[:, 1], var[:, 3], var[:, 4], lam[0], lam[1]) if k == 2 and rice
+          else var[:, :k].unbind(1))
     out = {"sigma_u": torch.sqrt(vl[0] / (4.0 * lam[0].clamp_min(0)).clamp_min(eps))}
     out["sigma_v"] = torch.sqrt(vl[1] / (4.0 * lam[1].clamp_min(0)).clamp_min(eps)) if k == 2 else out["sigma_u"]
-    out["specular_normal_deg"] = torch.sqrt(var[:, 2 * k - 1] + var[:, 2 * k]) * _DEG  # rows 3, 4 (full) or 1, 2
+    if estimator.method == "limited":  # rows 1, 2 (through M0 as well)
+        vn2 = var[:, 1] + var[:, 2]
+    else:  # Cov(M1): entries (0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)
+        c1 = C9[:, [0, 1, 2, 9, 10, 17]].unbind(1) if entries else prop.m1_entries(op[:3])
+        st = val["statistics"]
+        vn2 = normal_variance(c1, st["reflection"], st["specular_normal"], val["normal_scale"])
+    out["specular_normal_deg"] = torch.sqrt(vn2) * _DEG
     if k == 2:
         split = val["split"]
         tan = torch.sqrt(var[:, 2]) / split.abs().clamp_min(tiny) * _DEG
@@ -242,59 +445,74 @@ def _specular_rows(estimator: Estimator, S: Tensor, xl: Tensor, vn, Vl: Tensor, 
             st = val["statistics"]
             J = autodiff_jacobian(lambda x: torch.stack(full_statistics(x, vn, tangent=estimator.tangent)["tangent"], 1), xl)
             Gt = (J * torch.stack(cross(st["specular_normal"], st["tangent"]), 1)[:, :, None]).sum(1, keepdim=True)
-            tan = torch.sqrt(gradient_variance(Gt, op, Vl, cl)[:, 0]) * _DEG
+            tan = torch.sqrt((prop.quad(Gt, (), C9) if entries else prop.quad(Gt, op))[:, 0]) * _DEG
         out["tangent_deg"] = torch.where(split > 0, tan.clamp_max(TANGENT_CAP_DEG), TANGENT_CAP_DEG)
     return out
 
 
-def _split_variances(var: Tensor, lam1: Tensor, lam2: Tensor) -> tuple[Tensor, Tensor]:
+def _split_variances(v1: Tensor, v2: Tensor, v_off: Tensor, c12: Tensor, lam1: Tensor,
+                     lam2: Tensor) -> tuple[Tensor, Tensor]:
     """``Var(lam1)``, ``Var(lam2)`` with the split ``d = (lam1 - lam2) / 2`` Rice distributed (:mod:`.split`).
 
-    ``var (B, 7, N)``: first-order variances of the rows of :func:`~.jacobians.full_gradients`, then
-    ``Cov(lam1, lam2)``.  With ``m = (lam1 + lam2) / 2`` and the split's components ``p`` (along the measured
+    ``v1``, ``v2``, ``v_off``: first-order variances of ``lam1``, ``lam2`` and the block's off-diagonal
+    (:func:`~.jacobians.full_gradients`), ``c12 = Cov(lam1, lam2)``.  With ``m = (lam1 + lam2) / 2`` and the split's components ``p`` (along the measured
     split) and ``o`` (the off-diagonal): ``Var(m) = Var(lam1 + lam2) / 4``, ``Cov(m, p) = (Var(lam1) -
     Var(lam2)) / 4``, ``Var(p) = (Var(lam1) + Var(lam2)) / 2 - Var(m)``; the noise of the split vector
     ``s^2 = (Var(p) + Var(o)) / 2``, the true split estimated by ``nu^2 = max(d^2 - 2 s^2, 0)``
     (``E d^2 = nu^2 + 2 s^2``), and ``Var(lam_i) = Var(m) + rho Var(p) +- 2 kappa Cov(m, p)``.  For
     ``d >> s`` (``rho, kappa -> 1``) this is the first-order result.
     """
-    vm = 0.25 * (var[:, 0] + var[:, 1] + 2.0 * var[:, 6])
-    cmp = 0.25 * (var[:, 0] - var[:, 1])
-    vp = (0.5 * (var[:, 0] + var[:, 1]) - vm).clamp_min(0.0)
-    s2 = 0.5 * (vp + var[:, 5])
+    vm = 0.25 * (v1 + v2 + 2.0 * c12)
+    cmp = 0.25 * (v1 - v2)
+    vp = (0.5 * (v1 + v2) - vm).clamp_min(0.0)
+    s2 = 0.5 * (vp + v_off)
     d = 0.5 * (lam1 - lam2)
-    tiny = torch.finfo(var.dtype).tiny
+    tiny = torch.finfo(v1.dtype).tiny
     x = torch.sqrt((d * d - 2.0 * s2).clamp_min(0.0) / s2.clamp_min(tiny))
     rho, kappa = rice_factors(x)
     base = vm + rho * vp
     return (base + 2.0 * kappa * cmp).clamp_min(0.0), (base - 2.0 * kappa * cmp).clamp_min(0.0)
 
 
-def _standard_error_rows(estimator: Estimator, S: Tensor, D: Tensor | None, vn, VS: Tensor,
-                         VD: Tensor | None, cs: Tensor | None, cd: Tensor | None, C: int,
-                         rice: bool = True) -> dict[str, Tensor]:
-    """:func:`standard_errors` on pixel rows: ``S, D (B, P*C, n)``, ``VS, VD (B, P, C, n)``, ``cs, cd (B, C, n)``."""
+def _standard_error_rows(estimator: Estimator, S: Tensor, D: Tensor | None, vn, src: list, ops: dict | None,
+                         C: int, rice: bool = True) -> dict[str, Tensor]:
+    """:func:`standard_errors` on pixel rows: ``S, D (B, P*C, n)``; ``src`` the block's ``[var_specular
+    (B, L*C, n), common_specular (B, C, n), var_diffuse, common_diffuse]`` with ``ops`` None (independent
+    responses) or the :func:`covariance_operators` (sources mixed), or ``[cov_specular (B, E, n), None,
+    cov_diffuse (B, 10, n), None]`` with ``ops`` empty (entries given)."""
     dt = S.dtype
     tiny = torch.finfo(dt).tiny
     w = channel_weights(C)
     op = estimator.solver.operator.to(dt)
     xl = torch.matmul(channel_operator(op, w), S)  # (B, 9, n)
-    Vl, cl = _lum_var(VS, w), _lum_common(cs, w)
-    out = _specular_rows(estimator, S, xl, vn, Vl, cl, op, w, rice)
+    if ops is None:
+        ps = _Independent(src[0], src[1], w)
+    else:
+        ps = _Entries.make(ops.get("specular"), ops.get("specular_common"), src[0], src[1], 9)
+    out = _specular_rows(estimator, S, xl, vn, ps, op, w, rice)
     # specular albedo (luminance M0 of the main solve, as the estimator's albedo; linear), relative
     m0 = xl[:, 3] + xl[:, 4] + xl[:, 5]
-    out["specular_albedo"] = torch.sqrt(_fixed_variance(op[3:6].sum(0), Vl, cl)) / m0.abs().clamp_min(tiny)
+    va = ps.C[:, -1].clamp_min(0.0) if ops is not None else ps.fixed(op[3:6].sum(0))
+    out["specular_albedo"] = torch.sqrt(va) / m0.abs().clamp_min(tiny)
     if D is not None:
         d = estimator.diffuse_solver.operator.to(dt)
         d4 = torch.cat([d[0:3], d[3:6].sum(0, keepdim=True)])  # (4, P): M1_x, M1_y, M1_z, M0
         xd = torch.matmul(channel_operator(d4, w), D)  # luminance (B, 4, n)
-        Vd, cd = _lum_var(VD, w), _lum_common(cd, w)
+        if ops is None:  # the 10 entries of Cov(M1_x, M1_y, M1_z, M0): one (10, P) product
+            pi = _Independent(src[2], src[3], w)
+            Cd = torch.matmul(covariance_rows(d4).to(dt), pi.V)
+            if pi.c is not None:
+                Cd = Cd + common_row(d4).to(dt)[None, :, None] * pi.c[:, None]
+        else:
+            Cd = _Entries.make(ops.get("diffuse"), ops.get("diffuse_common"), src[2], src[3], 4).C
         nd, ld = safe_normalize(tuple(xd[:, i] for i in range(3)))
         invd = torch.where(ld > tiny, 1.0 / ld.clamp_min(tiny), 0.0)
-        Gd = torch.stack([torch.stack([c * invd for c in t], 1) for t in branchless_onb(nd)], 1)  # (B, 2, 3, n)
-        vd = gradient_variance(Gd, d4[:3], Vd, cd)
-        out["diffuse_normal_deg"] = torch.sqrt(vd[:, 0] + vd[:, 1]) * _DEG
-        out["diffuse_albedo"] = torch.sqrt(_fixed_variance(d4[3], Vd, cd)) / xd[:, 3].abs().clamp_min(tiny)
+        # t_1, t_2, n orthonormal: Var(t_1 . dn) + Var(t_2 . dn) = (tr C - n^T C n) / |M1|^2, C = Cov(M1)
+        c00, c01, c02, c11, c12, c22 = Cd[:, 0], Cd[:, 1], Cd[:, 2], Cd[:, 4], Cd[:, 5], Cd[:, 7]
+        n0, n1, n2 = nd
+        ncn = n0 * n0 * c00 + n1 * n1 * c11 + n2 * n2 * c22 + 2.0 * (n0 * n1 * c01 + n0 * n2 * c02 + n1 * n2 * c12)
+        out["diffuse_normal_deg"] = torch.sqrt((c00 + c11 + c22 - ncn).clamp_min(0.0)) * invd * _DEG
+        out["diffuse_albedo"] = torch.sqrt(Cd[:, 9].clamp_min(0.0)) / xd[:, 3].abs().clamp_min(tiny)
     return out
 
 
@@ -303,15 +521,8 @@ class StandardErrors(nn.Module):
     :attr:`names` (set on each call from the method and whether diffuse variances are given).
 
     Examples:
-        >>> from roughtorch.estimator import Estimator
-        >>> from roughtorch.moments import responses_from_moments
-        >>> from roughtorch.patterns import SH_9, PatternSet
-        >>> m1 = torch.tensor([0.0, 0.0, 0.95], dtype=torch.float64)  # sigma_u = 0.2, sigma_v = 0.1 at normal view
-        >>> m2 = torch.diag(torch.tensor([0.04, 0.01, 0.95], dtype=torch.float64))
-        >>> one = responses_from_moments(PatternSet.from_specs(SH_9), torch.tensor(1.0, dtype=torch.float64), m1, m2)
-        >>> spec = one.reshape(1, 9, 1, 1, 1).expand(1, 9, 3, 2, 2).contiguous()  # (B, P, C, H, W)
-        >>> view = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).reshape(1, 3, 1, 1).expand(1, 3, 2, 2)
-        >>> est = Estimator(SH_9)
+        >>> from roughtorch.uncertainty.examples import example_lobe
+        >>> est, spec, view = example_lobe()  # SH_9; sigma_u = 0.2, sigma_v = 0.1 at normal view; (1, 9, 3, 2, 2)
         >>> module = StandardErrors(est)
         >>> out = module(spec, None, view, torch.full_like(spec, 1e-6))
         >>> out.shape, module.names[:2]

@@ -16,8 +16,9 @@ from torch import Tensor
 
 from ..errors import ShapeError
 
-__all__ = ["ResponseVariances", "image_variance", "merged_variance", "pair_variances", "response_variances",
-           "series_variances", "uncertainty_support", "unknowns_covariance"]
+__all__ = ["ResponseVariances", "common_row", "covariance_rows", "image_variance", "merged_variance", "pair_variances",
+           "response_variances", "saturation_level", "series_variances", "uncertainty_support", "unknowns_covariance",
+           "unknowns_covariance_entries"]
 
 
 # ----------------------------------------------------------------------------------------- operator
@@ -48,6 +49,68 @@ def unknowns_covariance(operator: Tensor, variances: Tensor, common: Tensor | No
         a = op @ u
         cov = cov + (a[:, None] * a[None, :])[None, :, :, None] * common[:, None, None, :]
     return cov
+
+
+def covariance_rows(operator: Tensor, mixing: Tensor | None = None) -> Tensor:
+    """Rows ``G_i * G_j`` (``i <= j``) of ``G = A+ W``: ``Cov(x)_ij = sum_l G_il G_jl var_l``.
+
+    ``operator (..., K, P)``, ``mixing W (P, L)`` (default the identity, ``L = P``): ``W`` maps ``L``
+    independent sources with variances ``var_l`` to the responses (OLAT: the synthesis weights of
+    :func:`roughtorch.io.responses.synthesis_weights`, so ``Cov(z) = W diag(var) W^T``, correlated across
+    conditions).  ``G`` is formed in float64.  Returns ``(..., K (K + 1) / 2, L)`` float64, entries in
+    :func:`torch.triu_indices` order (row-major upper triangle).
+
+    Example:
+        >>> covariance_rows(torch.tensor([[1.0, 1.0], [1.0, -1.0]]))  # entries (0, 0), (0, 1), (1, 1)
+        tensor([[ 1.,  1.],
+                [ 1., -1.],
+                [ 1.,  1.]], dtype=torch.float64)
+    """
+    G = operator.to(torch.float64)
+    if mixing is not None:
+        G = torch.matmul(G, mixing.to(G))
+    i, j = torch.triu_indices(G.shape[-2], G.shape[-2], device=G.device)
+    return G[..., i, :] * G[..., j, :]
+
+
+def unknowns_covariance_entries(operator: Tensor, variances: Tensor, common: Tensor | None = None,
+                                mixing: Tensor | None = None) -> Tensor:
+    """The ``K (K + 1) / 2`` distinct entries of ``Cov(x) = (A+ W) Sigma (A+ W)^T`` in one matrix product.
+
+    ``Sigma = diag(var) + c u u^T`` over the ``L`` sources (``u`` all ones: a common term of every source,
+    the dark frame), ``W`` = ``mixing (P, L)`` or the identity.  ``variances (B, L, N)``, ``common (B, N)``.
+    Returns ``(B, K (K + 1) / 2, N)`` in the dtype of ``variances`` (:func:`covariance_rows` order); equals
+    :func:`unknowns_covariance` (``direction = W 1``) to rounding.
+
+    Example:
+        >>> op = torch.tensor([[1.0, 1.0], [1.0, -1.0]])
+        >>> unknowns_covariance_entries(op, torch.tensor([[[1.0], [2.0]]]))[0, :, 0]  # (0, 0), (0, 1), (1, 1)
+        tensor([ 3., -1.,  3.])
+    """
+    L = operator.shape[-1] if mixing is None else mixing.shape[-1]
+    if variances.dim() != 3 or variances.shape[1] != L:
+        raise ShapeError(f"variances: expected (B, {L}, N), got {tuple(variances.shape)}")
+    rows = covariance_rows(operator, mixing)
+    out = torch.matmul(rows.to(variances), variances)
+    if common is not None:
+        out = out + common_row(operator, mixing).to(variances)[None, :, None] * common[:, None, :]
+    return out
+
+
+def common_row(operator: Tensor, mixing: Tensor | None = None) -> Tensor:
+    """``a_i a_j`` (``i <= j``) for ``a = A+ W 1``: the covariance entries of a unit-variance term common to
+    every source (:func:`unknowns_covariance_entries`); ``(..., K (K + 1) / 2)`` float64.
+
+    Example:
+        >>> common_row(torch.tensor([[0.5, 0.5], [1.0, -1.0]]))  # a = (1, 0): only the (0, 0) entry
+        tensor([1., 0., 0.], dtype=torch.float64)
+    """
+    G = operator.to(torch.float64)
+    if mixing is not None:
+        G = torch.matmul(G, mixing.to(G))
+    a = G.sum(-1)
+    i, j = torch.triu_indices(a.shape[-1], a.shape[-1], device=a.device)
+    return a[..., i] * a[..., j]
 
 
 # ----------------------------------------------------------------------------------------- image noise
@@ -163,14 +226,22 @@ def uncertainty_support(capture) -> str | None:
     if missing:
         return (f"{missing[0]} has no noise model (no top-level \"noise\" and none in the entry): "
                 "uncertainty.exr not written")
-    if capture.olat:
-        return ("one-light-at-a-time capture: the synthesized responses are correlated through every LED image, "
-                "which this propagation does not track: uncertainty.exr not written")
+    if capture.coverage() is not None:
+        return ("coverage cone (coverage_deg of a limited setup): the cone's diffuse fit and the truncation "
+                "correction of the roughness are not propagated: uncertainty.exr not written")
+    if capture.olat and any(c.mode == "series" for c in capture.conditions):
+        return ("one-light-at-a-time capture with a polarizer series: the separation of the synthesized "
+                "responses is not linear in the LED images, which this propagation needs: uncertainty.exr not written")
     return None
 
 
-def _saturation_level(path) -> float:
-    """Stored level at which an image saturates: 1 for integer formats (16-bit PNG/TIFF, RAW), inf for EXR."""
+def saturation_level(path) -> float:
+    """Stored level at which an image saturates: 1 for integer formats (16-bit PNG/TIFF, RAW), inf for EXR.
+
+    Examples:
+        >>> saturation_level("a.exr"), saturation_level("b.png")
+        (inf, 1.0)
+    """
     return math.inf if str(path).lower().endswith(".exr") else 1.0
 
 
@@ -223,6 +294,52 @@ def series_variances(angles_deg: Sequence[float], S: np.ndarray, D: np.ndarray, 
     return vs, vd, csd
 
 
+class GroupVariances:
+    """Variances of a capture's merged groups (one polarization of one condition or LED) from its noise model.
+
+    :meth:`group` gives ``(Var(x) (C, H, W), dark)`` of a merged, dark-subtracted value ``x`` of a
+    :class:`~roughtorch.io.capture.PolarizationGroup` (:func:`merged_variance` with the group's exposures,
+    noise models and saturation levels); :meth:`dark` the group's dark frame as ``(path, (data, Var(data)))``
+    or None (each dark frame read once).
+
+    Examples:
+        >>> from roughtorch.uncertainty.examples import example_capture_responses
+        >>> capture, responses = example_capture_responses()
+        >>> cond = capture.conditions[0]  # a cross/parallel pair, one exposure, no dark frame
+        >>> v, dark = GroupVariances(capture, 3).group(np.full((3, 4, 4), 0.5, np.float32), cond.groups[0])
+        >>> v.shape, dark, bool(np.allclose(v, capture.noise.variance(0.5)))  # s x + r^2
+        ((3, 4, 4), None, True)
+    """
+
+    def __init__(self, capture, channels: int) -> None:
+        self.capture, self.channels = capture, channels
+        self._darks: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+
+    def dark(self, pol):
+        from ..io.images import read_image
+
+        capture = self.capture
+        d = capture.dark_for(pol)
+        if d is None:
+            return None
+        fld, path = d
+        if str(path) not in self._darks:
+            im = read_image(path, field=fld)
+            data = np.nan_to_num(im.data.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+            C = self.channels
+            data = np.broadcast_to(data, (C,) + data.shape[1:]) if data.shape[0] != C else data
+            nz = capture.noise if capture.noise is not None else capture.noise_for(capture.images[0])
+            self._darks[str(path)] = (data, nz.variance(data))
+        return str(path), self._darks[str(path)]
+
+    def group(self, x: np.ndarray, g):
+        d = self.dark(g.polarization)
+        es = g.entries
+        nz = [self.capture.noise_for(e) for e in es]
+        return merged_variance(x, [e.exposure for e in es], [n.shot for n in nz], [n.read for n in nz],
+                               [saturation_level(e.file) for e in es], 0.0 if d is None else d[1][0]), d
+
+
 # long: one loop over the conditions' polarization modes sharing the dark frames; docstring with an Example
 def response_variances(capture, responses, series: str = "lstsq") -> ResponseVariances:
     """The response covariance of a loaded capture (``docs/uncertainty.md``, steps 1-3).
@@ -233,52 +350,30 @@ def response_variances(capture, responses, series: str = "lstsq") -> ResponseVar
         series: the polarizer-series separation the responses were loaded with (``lstsq`` or ``max_min``).
 
     Raises:
-        RoughtorchError: :func:`uncertainty_support` refuses the capture (the message says why).
+        RoughtorchError: :func:`uncertainty_support` refuses the capture (the message says why), or it is a
+            one-light-at-a-time capture (:func:`~roughtorch.uncertainty.olat.olat_covariance` propagates those).
 
     Examples:
-        >>> import tempfile
         >>> from roughtorch.estimator import Estimator
-        >>> from roughtorch.io.capture import load_capture
-        >>> from roughtorch.io.responses import load_responses
-        >>> from roughtorch.sim import CameraNoise, QuadratureRule, plane_scene, simulate_capture
-        >>> from roughtorch.sim.capture_writer import write_capture
-        >>> sim = simulate_capture(plane_scene(4), noise=CameraNoise(), rule=QuadratureRule(16, 32))  # SH_9, pairs
-        >>> capture = load_capture(write_capture(sim, tempfile.mkdtemp(), ground_truth=False))
-        >>> responses = load_responses(capture)
+        >>> from roughtorch.uncertainty.examples import example_capture_responses
+        >>> capture, responses = example_capture_responses()  # a 4x4 noisy SH_9 capture of pairs, loaded
         >>> rv = response_variances(capture, responses)
         >>> rv.specular.shape, rv.diffuse.shape, bool((rv.specular > 0).all()), rv.common_specular
         ((9, 3, 4, 4), (9, 3, 4, 4), True, None)
     """
     from ..errors import RoughtorchError
-    from ..io.images import read_image
 
     why = uncertainty_support(capture)
     if why is not None:
         raise RoughtorchError(why)
+    if capture.olat:
+        raise RoughtorchError("one-light-at-a-time capture: its responses are correlated across conditions; "
+                              "use roughtorch.uncertainty.olat_covariance")
     S = np.nan_to_num(responses.specular, nan=0.0)  # float32, as the responses (invalid pixels are masked)
     D = None if responses.diffuse is None else np.nan_to_num(responses.diffuse, nan=0.0)
     C = S.shape[1]
-    darks: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-
-    def dark(pol):
-        d = capture.dark_for(pol)
-        if d is None:
-            return None
-        fld, path = d
-        if str(path) not in darks:
-            im = read_image(path, field=fld)
-            data = np.nan_to_num(im.data.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)
-            data = np.broadcast_to(data, (C,) + data.shape[1:]) if data.shape[0] != C else data
-            nz = capture.noise if capture.noise is not None else capture.noise_for(capture.images[0])
-            darks[str(path)] = (data, nz.variance(data))
-        return str(path), darks[str(path)]
-
-    def group_var(x, g):
-        d = dark(g.polarization)
-        es = g.entries
-        nz = [capture.noise_for(e) for e in es]
-        return merged_variance(x, [e.exposure for e in es], [n.shot for n in nz], [n.read for n in nz],
-                               [_saturation_level(e.file) for e in es], 0.0 if d is None else d[1][0]), d
+    gv = GroupVariances(capture, C)
+    dark, group_var = gv.dark, gv.group
 
     vs = np.zeros_like(S)
     vd = None if D is None else np.zeros_like(D)
