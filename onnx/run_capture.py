@@ -224,8 +224,8 @@ def _sessions(graph: Path, spec: dict, device: str, threads: int):
 def run_capture(capture: str | Path, graph: str | Path, out: str | Path, *, threads: int = 0, device: str = "cpu",
                 tile: int | None = None, overwrite: bool = False, previews: bool = True, quiet: bool = True) -> dict:
     """Run ``capture`` through the exported graph in ``graph`` and write the maps into ``out``; returns the report."""
-    from roughtorch.io.outputs import check_output_dir, write_outputs
     from roughtorch.io.mask import read_mask
+    from roughtorch.io.outputs import check_output_dir, write_outputs
     from roughtorch.report import ReasonTable, build_report
 
     t0 = time.perf_counter()

@@ -557,8 +557,9 @@ def _example(cfg: PipelineConfig, h: int, w: int) -> tuple[torch.Tensor, ...]:
 
 
 def _versions() -> dict:
-    import onnx
     import onnxruntime
+
+    import onnx
 
     from . import __version__
 

@@ -98,7 +98,12 @@ def angle_deg(a: torch.Tensor, b: torch.Tensor, axial: bool = False) -> torch.Te
 
 def log_ticks(ax, values: Sequence[float], axis: str = "x") -> None:
     """Log scale on ``axis`` with plain-number labels at ``values`` (no minor labels)."""
-    from matplotlib.ticker import FixedLocator, NullFormatter, NullLocator, ScalarFormatter
+    from matplotlib.ticker import (
+        FixedLocator,
+        NullFormatter,
+        NullLocator,
+        ScalarFormatter,
+    )
 
     a = ax.xaxis if axis == "x" else ax.yaxis
     (ax.set_xscale if axis == "x" else ax.set_yscale)("log")

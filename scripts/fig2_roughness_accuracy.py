@@ -29,8 +29,16 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
-
-from _figures import alpha_of_exponent, estimate, exponent_of_alpha, log_ticks, parse_args, pyplot, save, write_csv
+from _figures import (
+    alpha_of_exponent,
+    estimate,
+    exponent_of_alpha,
+    log_ticks,
+    parse_args,
+    pyplot,
+    save,
+    write_csv,
+)
 
 from roughtorch.calib.camera import OrthographicCamera
 from roughtorch.estimator import maps_from_moments

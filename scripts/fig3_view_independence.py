@@ -26,7 +26,6 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
-
 from _figures import estimate, exponent_of_alpha, parse_args, pyplot, save, write_csv
 
 from roughtorch.patterns import SH_9

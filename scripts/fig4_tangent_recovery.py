@@ -27,7 +27,6 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
-
 from _figures import angle_deg, estimate, parse_args, pyplot, save, write_csv
 
 from roughtorch.calib.camera import OrthographicCamera

@@ -37,14 +37,23 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
-
 from _figures import estimate, log_ticks, parse_args, pyplot, rms_sigma, save, write_csv
 
-from roughtorch.calib.leds import geodesic_layout, nearest_neighbour_angles, resolvable_roughness
+from roughtorch.calib.leds import (
+    geodesic_layout,
+    nearest_neighbour_angles,
+    resolvable_roughness,
+)
 from roughtorch.estimator import channel_weights
 from roughtorch.moments import channel_operator
 from roughtorch.patterns import SH_9, LEDEmitter
-from roughtorch.sim import CameraNoise, Material, apply_noise, simulate_capture, sphere_scene
+from roughtorch.sim import (
+    CameraNoise,
+    Material,
+    apply_noise,
+    simulate_capture,
+    sphere_scene,
+)
 from roughtorch.statistics import safe_normalize
 from roughtorch.uncertainty import full_gradients, gradient_variance, image_variance
 

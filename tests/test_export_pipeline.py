@@ -284,8 +284,9 @@ def test_cases_exercise_what_they_claim(exported):
 
 
 def test_graph_checks_and_shape_inference(exported):
-    import onnx
     import onnxruntime as ort
+
+    import onnx
 
     graph = exported("raw") / "graph"
     spec = json.loads((graph / "pipeline.json").read_text())
