@@ -260,12 +260,8 @@ def decode(photos, sequence: StructuredLightSequence, ball: MirrorBall, *, min_c
         CalibrationError: wrong number or sizes of photos, or no decodable ball pixel.
 
     Examples:
-        >>> from roughtorch.calib.camera import pixel_grid
-        >>> from roughtorch.calib.synthetic import centred_ball, panel_hits  # a 32x20 panel in the plane z = 2
-        >>> ball = centred_ball(40, 17.0)
-        >>> hit, x, _, r = ball.intersect(pixel_grid(40, 40, dtype=torch.float64))
-        >>> q, ok = panel_hits(x, r)  # exact emitter coordinates of the ball pixels (what decode measures)
-        >>> from roughtorch.calib.synthetic import render_emitter_reflection
+        >>> from roughtorch.calib.synthetic import ball_panel_hits, panel_hits, render_emitter_reflection
+        >>> ball, hit, q, ok = ball_panel_hits()  # q: exact emitter coordinates of the ball pixels (what decode measures)
         >>> seq = structured_light_sequence(32, 20, period=8.0)
         >>> photos = [render_emitter_reflection(ball.camera, ball.center, ball.radius, img, panel_hits, supersample=1)
         ...           for img in seq.images()]
@@ -468,11 +464,8 @@ def direction_map(ball: MirrorBall, coords: torch.Tensor, valid: torch.Tensor, e
         CalibrationError: unknown geometry, too few samples, or an ill-posed plane fit.
 
     Examples:
-        >>> from roughtorch.calib.camera import pixel_grid
-        >>> from roughtorch.calib.synthetic import centred_ball, panel_hits  # a 32x20 panel in the plane z = 2
-        >>> ball = centred_ball(40, 17.0)
-        >>> hit, x, _, r = ball.intersect(pixel_grid(40, 40, dtype=torch.float64))
-        >>> q, ok = panel_hits(x, r)  # exact emitter coordinates of the ball pixels (what decode measures)
+        >>> from roughtorch.calib.synthetic import ball_panel_hits
+        >>> ball, hit, q, ok = ball_panel_hits()  # a 32x20 panel in the plane z = 2 seen in a centred ball
         >>> dmap = direction_map(ball, q, hit & ok, (32, 20))  # emitter size (width, height)
         >>> [round(v, 6) + 0.0 for v in dmap.model[0].tolist()]  # first row of the fitted panel M: exact
         [0.2, 0.0, -3.1]

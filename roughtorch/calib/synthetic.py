@@ -28,7 +28,8 @@ import torch.nn.functional as F
 from .camera import Camera, OrthographicCamera, pixel_grid
 from .mirror_ball import MirrorBall
 
-__all__ = ["render_ball_photo", "render_led_photo", "render_emitter_reflection", "ball_hits", "panel_hits", "render_led_photos", "centred_ball"]
+__all__ = ["render_ball_photo", "render_led_photo", "render_emitter_reflection", "ball_hits", "panel_hits", "render_led_photos",
+           "centred_ball", "ball_panel_hits"]
 
 
 def _sub_offsets(s: int) -> torch.Tensor:
@@ -197,6 +198,21 @@ def render_led_photos(ball, directions, **options) -> list[torch.Tensor]:
     """
     return [render_led_photo(ball.camera, ball.center, ball.radius, direction=d, **options)
             for d in torch.as_tensor(directions, dtype=torch.float64)]
+
+def ball_panel_hits(size: int = 40, radius_px: float = 17.0) -> tuple[MirrorBall, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A :func:`centred_ball` and, for each of its pixels, where the mirror reflection meets the default
+    :func:`panel_hits` panel: ``(ball, hit (H, W), q (H, W, 2) exact emitter coordinates, ok (H, W))``.
+
+    Example:
+        >>> ball, hit, q, ok = ball_panel_hits()
+        >>> q.shape, bool((hit & ok).any())
+        (torch.Size([40, 40, 2]), True)
+    """
+    ball = centred_ball(size, radius_px)
+    hit, x, _, r = ball.intersect(pixel_grid(size, size, dtype=torch.float64))
+    q, ok = panel_hits(x, r)
+    return ball, hit, q, ok
+
 
 def panel_hits(x: torch.Tensor, r: torch.Tensor, width: int = 32, height: int = 20, distance: float = 2.0,
                pixel_size: float = 0.2) -> tuple[torch.Tensor, torch.Tensor]:

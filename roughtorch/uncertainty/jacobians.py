@@ -198,10 +198,9 @@ def isotropic_gradients(x: Tensor, v: Vec3, axis: Tensor | None, normal: bool = 
     ``normal_scale``; ``normal=False``: the variance row only (:func:`normal_variance`).
 
     Examples:
-        >>> from roughtorch.estimator import full_statistics
+        >>> from roughtorch.estimator import isotropic_statistics
         >>> from roughtorch.uncertainty.examples import example_unknowns
         >>> x, v = example_unknowns()  # mean (0, 0, 0.95), covariance diag(0.04, 0.01, .): sigma_u = 0.2, sigma_v = 0.1
-        >>> from roughtorch.estimator import isotropic_statistics
         >>> G, values = isotropic_gradients(x, v, None)
         >>> J = autodiff_jacobian(lambda y: isotropic_statistics(y, v, None)["variance_minor"][:, None], x)
         >>> G.shape, round(float(values["var"]), 9), torch.allclose(G[:, :1], J)
@@ -237,9 +236,8 @@ def limited_gradients(x: Tensor, v: Vec3, has_mz: bool) -> tuple[Tensor, dict]:
     ``normal_scale``; ``normal=False``: the variance row only (:func:`normal_variance`).
 
     Examples:
-        >>> from roughtorch.estimator import full_statistics
         >>> from roughtorch.uncertainty.examples import example_unknowns
-        >>> x, v = example_unknowns()  # mean (0, 0, 0.95), covariance diag(0.04, 0.01, .): sigma_u = 0.2, sigma_v = 0.1
+        >>> x, v = example_unknowns()  # the lobe of isotropic_gradients' example
         >>> G, values = limited_gradients(x, v, has_mz=True)
         >>> def eq9(y):  # (sigma_x^2 + sigma_y^2) / 2 written out, (B, 9, N) -> (B, 1, N)
         ...     m0 = y[:, 3:6].sum(1)
