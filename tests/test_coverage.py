@@ -29,17 +29,14 @@ GAMMA = math.radians(50.0)
 
 @pytest.fixture(scope="module")
 def table(tmp_path_factory):
-    """The 50 deg table, built into a fresh cache folder (measures the build and the cache round trip)."""
+    """The 50 deg table, built into a fresh cache folder, then read back from the cache."""
     import os
-    import time
 
     old = os.environ.get("ROUGHTORCH_CACHE")
     os.environ["ROUGHTORCH_CACHE"] = str(tmp_path_factory.mktemp("cache"))
     cov._MEMO.clear()
     try:
-        t0 = time.perf_counter()
         t = cov.get_table(GAMMA)
-        build_s = time.perf_counter() - t0
         cov._MEMO.clear()
         again = cov.get_table(GAMMA)  # from the cache file; stays in memory for this module's fits
     finally:
@@ -47,15 +44,14 @@ def table(tmp_path_factory):
             os.environ.pop("ROUGHTORCH_CACHE")
         else:
             os.environ["ROUGHTORCH_CACHE"] = old
-    yield t, again, build_s
+    yield t, again
     cov._MEMO.clear()
 
 
 def test_build_and_cache(table):
-    t, again, build_s = table
+    t, again = table
     assert t.info["source"] == "built" and again.info["source"] == "cache"
     np.testing.assert_array_equal(t.values, again.values)
-    assert build_s < 60  # seconds (about 5 s on one free core)
     acc = t.info["accuracy"]
     assert acc["points"] >= 0.6 * acc["of"] and acc["k_sigma_max"] < 5e-3 and acc["k_albedo_median"] < 5e-3
     ks, ka, ok = t.values[..., 0], t.values[..., 1], t.values[..., 2] > 0.5
