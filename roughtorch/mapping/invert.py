@@ -83,7 +83,8 @@ class TableInterpolator:
         # per axis, elementwise (no reductions over the short axis dimension: they are slow on CPU)
         base, w = None, None
         for j, d in enumerate(self.active):
-            u = ((coords[d] - self._lo[j]) * self._inv[j]).clamp(0.0, self._umax[j])
+            # a NaN coordinate (a diverged Newton iterate) reads the first node instead of an undefined index
+            u = torch.nan_to_num((coords[d] - self._lo[j]) * self._inv[j], nan=0.0).clamp(0.0, self._umax[j])
             i0 = torch.minimum(torch.floor(u), torch.full_like(u, self._imax[j]))
             f = (u - i0)[..., None]
             term = i0.to(torch.long) * self._strides[j]

@@ -94,3 +94,31 @@ def test_table_interpolator_is_multilinear():
             wgt = np.prod([f if b else 1 - f for b, f in zip(bits, frac)])
             ref[k] += wgt * vals[tuple(i + b for i, b in zip(idx, bits))]
     np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12)
+
+
+def test_table_interpolator_reads_a_nan_coordinate_as_the_first_node():
+    """A diverged Newton iterate (NaN) used to become an undefined integer index (IndexError in ``fit --model``
+    on a noisy 20x20 capture); it now reads the first node of that axis, like a coordinate below the grid."""
+    t = M.load_table(M.shipped_table_path("ward"))
+    interp = M.TableInterpolator(t, torch.zeros(1, dtype=torch.float64))
+    lo = [torch.tensor([float(a[0])], dtype=torch.float64) for a in t.axes]
+    for d in range(4):
+        coords = [c.clone() for c in lo]
+        coords[d] = torch.tensor([float("nan")], dtype=torch.float64)
+        torch.testing.assert_close(interp(coords), interp(lo), rtol=0, atol=0)
+
+
+def test_fit_model_on_a_noisy_capture_writes_finite_maps(tmp_path):
+    """The capture that raised the IndexError: ``simulate --size 20 --alpha 0.3 --noise 3000,300000,5,16``."""
+    import OpenEXR
+
+    from roughtorch.cli import main
+
+    cap, out = tmp_path / "cap", tmp_path / "maps"
+    assert main(["simulate", "--out", str(cap), "--size", "20", "--alpha", "0.3", "--noise", "3000,300000,5,16"]) == 0
+    assert main(["fit", str(cap), "--out", str(out), "--model", "ward", "--quiet", "--no-previews"]) == 0
+    written = sorted(out.glob("*.exr"))
+    assert {"brdf_ward.exr", "mapping_mask.exr"} <= {p.name for p in written}
+    for p in written:
+        for name, ch in OpenEXR.File(str(p), separate_channels=True).channels().items():
+            assert np.isfinite(ch.pixels).all(), (p.name, name)
