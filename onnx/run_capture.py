@@ -214,7 +214,7 @@ def _sessions(graph: Path, spec: dict, device: str, threads: int):
     workers = 1 if device == "cuda" else (threads or available_cores())
     opts = ort.SessionOptions()
     if device != "cuda":
-        opts.intra_op_num_threads = 1 if workers > 1 else 0
+        opts.intra_op_num_threads = 1  # --threads 1: one tile at a time on one core, as the help says
     main = ort.InferenceSession(str(graph / spec["graph"]), opts, providers=providers)
     cam = ort.InferenceSession(str(graph / spec["camera_graph"]["file"]), opts, providers=providers)
     return main, cam, workers

@@ -582,16 +582,6 @@ def _mapping_section(capture, model: str, t, channels: dict) -> dict:
             "reasons": [[int(f), MAPPING_REASON_TEXT[f]] for f in MappingReason]}
 
 
-def _right_up(cam) -> list | None:
-    """The camera's image right and up axes in stage coordinates (for the previews), or None."""
-    if hasattr(cam, "right") and hasattr(cam, "up"):
-        return [cam.right.double().tolist(), cam.up.double().tolist()]
-    if hasattr(cam, "R"):
-        R = torch.as_tensor(cam.R).double()
-        return [R[0].tolist(), (-R[1]).tolist()]
-    return None
-
-
 def export_pipeline(capture, out: str | Path, *, method: str = "auto", series: str = "lstsq",
                     model: str | None = None, tile: int = 256, optimize: bool | None = None) -> dict:
     """Export ``capture``'s pipeline: ``out/pipeline.onnx``, ``out/camera.onnx`` and ``out/pipeline.json``.
@@ -636,7 +626,7 @@ def export_pipeline(capture, out: str | Path, *, method: str = "auto", series: s
     cprog.save(str(out / "camera.onnx"))
     channels = {k: list(v) for k, v in output_channels(cfg.method, cfg.has_diffuse).items()}
     mapping = None if model is None else _mapping_section(capture, model, graph.table, channels)
-    right_up = _right_up(capture.camera)
+    right_up = [a.tolist() for a in capture.camera.image_axes()]
     shapes = {}
     for name, t in zip(input_names(cfg), ex):
         sh = ["1"] + [str(d) for d in t.shape[1:-2]]

@@ -621,21 +621,11 @@ def fit(
             res.responses = None  # nothing reads them any more: release the decoded inputs before encoding
         t = time.perf_counter()
         write_outputs(out, res.maps, res.channels, res.report, overwrite=overwrite, with_previews=previews,
-                      right_up=_right_up(res.capture.camera), compression=compression)
+                      right_up=tuple(a.numpy() for a in res.capture.camera.image_axes()), compression=compression)
         res.report["timings"]["write_s"] = round(time.perf_counter() - t, 4)
         if use_spill:  # the spill folder goes away: the result reads the written maps back on access
             res.maps = WrittenMaps(out, res.channels)
     return res
-
-
-def _right_up(cam) -> tuple[np.ndarray, np.ndarray] | None:
-    """Stage directions of image right and up (the tangent preview's hue), None when the camera has none."""
-    if hasattr(cam, "right") and hasattr(cam, "up"):
-        return cam.right.double().numpy(), cam.up.double().numpy()
-    if hasattr(cam, "R"):
-        R = torch.as_tensor(cam.R).double().numpy()
-        return R[0], -R[1]
-    return None
 
 
 class WrittenMaps(Mapping):

@@ -113,6 +113,17 @@ class Camera(nn.Module, abc.ABC):
     def project(self, points: torch.Tensor) -> torch.Tensor:
         """Pixel coordinates ``(..., 2)`` (``(u, v)``, distortion applied) of stage points ``(..., 3)``."""
 
+    @abc.abstractmethod
+    def image_axes(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Stage directions ``(3,)`` float64 of image right (``+u``) and image up (``-v``), e.g. for the hue of a
+        tangent preview.
+
+        Examples:
+            >>> right, up = OrthographicCamera(5, 4).image_axes()  # looking along -z, up +y
+            >>> right.tolist(), up.tolist()
+            ([1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
+        """
+
     def _grid(self, dtype, device) -> torch.Tensor:
         return pixel_grid(self.height, self.width, dtype=dtype, device=device)
 
@@ -204,6 +215,9 @@ class OrthographicCamera(Camera):
         self.register_buffer("view", v)
         self.register_buffer("up", up_o)
         self.register_buffer("right", right)
+
+    def image_axes(self) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.right.double(), self.up.double()
 
     def pixel_to_ray(self, uv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         dt, dev = uv.dtype, uv.device
@@ -303,6 +317,10 @@ class PinholeCamera(Camera):
         self.register_buffer("t", tv)
         self.register_buffer("center", -(Rm.T @ tv))
         self.register_buffer("distortion", dist if dist is not None else torch.zeros(0, dtype=torch.float64))
+
+    def image_axes(self) -> tuple[torch.Tensor, torch.Tensor]:
+        R = self.R.double()  # rows: the camera's x (image right) and y (image down) axes in the stage frame
+        return R[0], -R[1]
 
     # normalised (z = 1 plane) coordinates of distorted pixels -> undistorted normalised coordinates
     def _undistort_normalized(self, xy: torch.Tensor) -> torch.Tensor:

@@ -49,8 +49,9 @@ __all__ = ["EXR_EXTENSIONS", "EXR_COMPRESSIONS", "read_exr", "write_exr", "set_e
 
 EXR_EXTENSIONS = frozenset({".exr"})
 
-EXR_COMPRESSIONS = ("zip", "zips", "piz", "rle", "zstd", "none")
-"""Lossless OpenEXR compressions :func:`write_exr` offers, by the library's names.  CPU to write a 3-channel
+EXR_COMPRESSIONS = {"zip": "ZIP_COMPRESSION", "zips": "ZIPS_COMPRESSION", "piz": "PIZ_COMPRESSION",
+                    "rle": "RLE_COMPRESSION", "zstd": "ZSTD_COMPRESSION", "none": "NO_COMPRESSION"}
+"""Lossless OpenEXR compressions :func:`write_exr` offers, by name, with the binding's constant for each.  CPU to write a 3-channel
 float32 2064x2064 map of noisy data (2 threads, OpenEXR 3.5) and its size: ``zip`` 0.63 s, 48.3 MB (the
 default: every OpenEXR reader has it); ``zips`` (one scanline per block) 50.6 MB; ``piz`` (wavelet, the best
 ratio on grainy images) about 1 s, 41.2 MB; ``rle`` 0.15 s, 51.2 MB; ``zstd`` about 0.2 s, 38.9 MB (needs
@@ -243,7 +244,7 @@ def write_exr(path: str | os.PathLike, data: np.ndarray, channels: Sequence[str]
     import OpenEXR
 
     validate_choice(compression, EXR_COMPRESSIONS, "EXR compression")
-    method = getattr(OpenEXR, "NO_COMPRESSION" if compression == "none" else f"{compression.upper()}_COMPRESSION", None)
+    method = getattr(OpenEXR, EXR_COMPRESSIONS[compression], None)
     if method is None:
         raise ChoiceError(f"EXR compression {compression!r}: this OpenEXR binding ({OpenEXR.__version__}) does not "
                           "offer it; expected one of " + ", ".join(c for c in EXR_COMPRESSIONS if c != compression))

@@ -8,7 +8,7 @@ import pytest
 from roughtorch.errors import ChoiceError
 from roughtorch.io.exr import EXR_COMPRESSIONS, read_exr, write_exr
 
-OFFERED = [c for c in EXR_COMPRESSIONS if hasattr(OpenEXR, "NO_COMPRESSION" if c == "none" else f"{c.upper()}_COMPRESSION")]
+OFFERED = [c for c, constant in EXR_COMPRESSIONS.items() if hasattr(OpenEXR, constant)]
 
 
 @pytest.mark.parametrize("compression", OFFERED)
@@ -21,8 +21,7 @@ def test_every_compression_round_trips_float32_bit_exactly(tmp_path, compression
     back = read_exr(tmp_path / "m.exr").data
     assert back.tobytes() == data.tobytes()
     header = OpenEXR.File(str(tmp_path / "m.exr"), header_only=True).header()
-    name = "NO_COMPRESSION" if compression == "none" else f"{compression.upper()}_COMPRESSION"
-    assert str(header["compression"]).upper().endswith(name)
+    assert str(header["compression"]).upper().endswith(EXR_COMPRESSIONS[compression])
 
 
 def test_the_binding_offers_the_compressions_every_reader_has():
