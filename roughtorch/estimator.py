@@ -72,7 +72,7 @@ MAP_CHANNELS: dict[str, tuple[str, ...]] = {
 }
 """The spec's output maps and their channel names (capture format v1, 'Output of roughtorch fit')."""
 
-_DEFAULT_BLOCK = 32768
+_DEFAULT_BLOCK = 131072
 _INVALID = float(int(Reason.INVALID_INPUT))  # float bit value
 
 
@@ -138,9 +138,14 @@ class Estimator(Float64Module):
             follows the normal it is made orthogonal to; its azimuth is the same either way.
 
     Attributes:
-        block_pixels: pixels per block of the CPU path (default 32768: a block's live float32 rows of
-            temporaries then stay in the L2/L3 cache; per-core CPU time on the 2-core machines was 3.3,
-            3.6 and 3.0 Mpix/s for 16k, 32k and 64k blocks).
+        block_pixels: pixels per block of the CPU path (default 131072).  Blocks run on single-threaded
+            workers; each of a block's ~700 elementwise ops hands the GIL to the other worker, so short
+            ops scale badly across threads (two threads running 32k-element multiplies took 1.04x the
+            wall time of one), and longer blocks amortise the hand-over.  Measured on the 2-core machines
+            (1024² full method, medians of 6 alternating runs): 5.1 / 6.4 / 7.0 Mpix/s for 32k / 64k /
+            128k-pixel blocks idle, 3.9 / 4.0 / 4.4 with the other core busy (262k: 4.2); splitting each
+            op over OpenMP threads instead was 6.9 idle but 1.7 loaded.  A block's transient rows take
+            ~30 MB.
             0 processes the whole input as one block.  Blocks change nothing but speed.
 
     Forward:
@@ -487,7 +492,10 @@ def _run_blocks(rows_of, B: int, N: int, n: int, like: Tensor) -> dict[str, Tens
 
     The blocks run on :func:`roughtorch.threads.map_in_workers` (``torch.get_num_threads()`` workers of the
     calling thread, each running its ops on one thread: the blocks are small enough for the cache, so
-    parallelism across blocks beats splitting each small op over threads).
+    parallelism across blocks beats splitting each small op over threads).  Each block's rows pass the
+    safety net of :func:`_finite` on their way into the outputs (``nan_to_num(out=...)``: one pass while
+    they are in the cache; a separate pass over the finished maps cost as much as the statistics of
+    the compiled path, scripts/bench_estimator.py).
     """
     out: dict[str, Tensor] = {}
 
@@ -495,26 +503,30 @@ def _run_blocks(rows_of, B: int, N: int, n: int, like: Tensor) -> dict[str, Tens
         for k, r in rows.items():
             dst = out[k][:, :, s:e]
             if isinstance(r, Tensor):
-                dst.copy_(r)
+                _finite_into(r, dst)
             else:
                 for i, row in enumerate(r):
-                    dst[:, i].copy_(row)
+                    _finite_into(row, dst[:, i])
 
     def block(s: int) -> None:
         e = min(N, s + n)
-        rows = rows_of(s, e)
-        if not out:  # the first block (run alone) fixes the outputs' channels and dtypes
-            for k, r in rows.items():
-                K, dtype = (r.shape[1], r.dtype) if isinstance(r, Tensor) else (len(r), r[0].dtype)
-                out[k] = like.new_empty((B, K, N), dtype=dtype)
-        write(s, e, rows)
+        write(s, e, rows_of(s, e))
 
-    map_in_workers(block, [0])
-    map_in_workers(block, range(n, N, n))
-    for t in out.values():  # the safety net of :func:`_finite`, once per contiguous output (all threads)
-        if t.is_floating_point():
-            torch.nan_to_num_(t, nan=0.0, posinf=0.0, neginf=0.0)
+    # one pixel fixes the outputs' channels and dtypes, so that every block runs in parallel (a first
+    # full block run alone to learn them cost 1/16 of the image serially)
+    for k, r in rows_of(0, 1).items():
+        K, dtype = (r.shape[1], r.dtype) if isinstance(r, Tensor) else (len(r), r[0].dtype)
+        out[k] = like.new_empty((B, K, N), dtype=dtype)
+    map_in_workers(block, range(0, N, n))
     return out
+
+
+def _finite_into(src: Tensor, dst: Tensor) -> None:
+    """``dst[...] = _finite(src)`` in one pass (``src`` broadcasts to ``dst``)."""
+    if dst.is_floating_point() and src.shape == dst.shape and src.dtype == dst.dtype:
+        torch.nan_to_num(src, nan=0.0, posinf=0.0, neginf=0.0, out=dst)
+    else:
+        dst.copy_(_finite(src))
 
 
 def estimate(
