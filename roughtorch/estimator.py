@@ -47,6 +47,7 @@ from .statistics import (
     Vec3,
     blend,
     dot,
+    exporting,
     safe_normalize,
     step,
 )
@@ -328,10 +329,7 @@ class Estimator(Float64Module):
             st = isotropic_statistics(xl, v, axis, min_mean_length=self.min_mean_length)
         else:
             if self.gradients == "select":
-                k = 9 + C
-                px, py = (xl[:, 0] >= 0)[:, None], (xl[:, 1] >= 0)[:, None]
-                sel = [xs[:, k + 9 * i:k + 9 * (i + 1)] for i in range(4)]
-                xl = torch.where(px, torch.where(py, sel[0], sel[1]), torch.where(py, sel[2], sel[3]))
+                xl = _select_subsolve(xs, xl, 9 + C)
             st = limited_statistics(xl, v, has_mz=self.has_mz, min_mean_length=self.min_mean_length)
         # flags as float bit sums (each bit set once; validity.flag), cast to int32 in assemble_maps
         reason = st["reason"] + validity_flags(
@@ -351,7 +349,7 @@ class Estimator(Float64Module):
                 st["tangent"] = tangent_on_diffuse_plane(st["tangent"], diffuse)
         # a pixel with non-finite input carries exactly INVALID_INPUT (its other tests read garbage); a
         # pixel whose statistics are not finite (float overflow) is ill-conditioned
-        reason = blend(finite, torch.nan_to_num(reason, nan=_ILL), _INVALID)
+        reason = blend(finite, _nan_to(reason, _ILL), _INVALID)
         if object_mask is not None:
             inside = step(torch.nan_to_num(object_mask.to(reason.dtype).abs(), nan=1.0))  # non-zero = object
             reason = reason + flag(1.0 - inside, Reason.OUTSIDE_MASK)
@@ -467,6 +465,23 @@ class Estimator(Float64Module):
         return maps
 
 
+def _select_subsolve(xs: Tensor, xl: Tensor, k: int) -> Tensor:
+    """The limited method's per-pixel choice among the four sub-solves (``select``, paper §5.2): rows
+    ``k + 9 i .. k + 9 i + 5`` of ``xs`` for ``i`` = (+x+y, +x-y, -x+y, -x-y) by the signs of the full
+    solve's ``M1_x, M1_y`` (``xl``, 0 counts as +).  Returns the 6 rows :func:`limited_statistics` reads
+    (``M1``, ``M2_xx, M2_yy, M2_zz``) as ``(B, 6, n)``.
+
+    Selected by products with 0/1 weights (``w a + (1 - w) b`` is ``a`` or ``b`` exactly for finite
+    values): a broadcast ``torch.where`` costs ~20x a multiply per element in eager torch, and its export
+    took 30 % of the limited graph's onnxruntime time.
+    """
+    px, py = 1.0 - step(-xl[:, 0:1]), 1.0 - step(-xl[:, 1:2])  # (B, 1, n): >= 0
+    qx, qy = 1.0 - px, 1.0 - py
+    w = (px * py, px * qy, qx * py, qx * qy)
+    sel = [xs[:, k + 9 * i:k + 9 * i + 6] for i in range(4)]
+    return sel[0] * w[0] + sel[1] * w[1] + sel[2] * w[2] + sel[3] * w[3]
+
+
 def _all_finite(rows: Tensor, solved: Tensor) -> Tensor:
     """``(B, n)`` float 1/0: every response of the pixel is finite, read from the solved rows when possible.
 
@@ -474,17 +489,35 @@ def _all_finite(rows: Tensor, solved: Tensor) -> Tensor:
     ``c * nan`` are NaN, ``c * inf`` is infinite), so the sum of the ``K`` solved rows is finite exactly
     when the responses are (or when the solve overflows float range, which is then reported as invalid
     input too).  The solved rows are fewer than the ``P * C`` responses, so this reads less memory.  Under
-    tracing (ONNX export) the responses are checked directly, so the graph does not depend on how the
-    runtime's matrix product treats NaN.  ``x * 0`` is 0 for finite ``x`` and NaN otherwise: the test is
-    float arithmetic (``torch.isfinite`` builds a bool tensor at 20x the cost of a multiply on the CPU).
+    export (ONNX) the responses themselves are summed, by a product with a row of ones: no coefficient is
+    zero, so the check does not depend on whether the runtime's matrix product skips zero coefficients
+    of the operator (onnxruntime's ``ReduceSum`` over the row axis took a quarter of the estimator graph's
+    time; the product costs a fraction of the moment solve).  ``x * 0`` is 0 for finite ``x`` and NaN
+    otherwise: the test is float arithmetic (``torch.isfinite`` builds a bool tensor at 20x the cost of a
+    multiply on the CPU).
     """
-    x = rows if torch.onnx.is_in_onnx_export() or torch.compiler.is_exporting() else solved
-    return 1.0 - torch.nan_to_num(x.sum(1) * 0.0, nan=1.0)
+    if exporting():
+        total = torch.matmul(rows.new_ones(1, rows.shape[1]), rows)[:, 0]
+    else:
+        total = solved.sum(1)
+    return 1.0 - _nan_to(total * 0.0, 1.0)
+
+
+def _nan_to(t: Tensor, value: float) -> Tensor:
+    """NaN (and, exported, also +-inf) -> ``value``: eager ``nan_to_num``; exported one ``Where`` on
+    ``t * 0 == 0`` (onnxruntime runs ``nan_to_num``'s export as nine nodes, three of them ``Where``)."""
+    if exporting():
+        return torch.where(t * 0.0 == 0.0, t, value)
+    return torch.nan_to_num(t, nan=value)
 
 
 def _finite(t: Tensor) -> Tensor:
     """The safety net of the contract (every output value finite): NaN/Inf -> 0 (a no-op on valid maps)."""
-    return torch.nan_to_num(t, nan=0.0, posinf=0.0, neginf=0.0) if torch.is_floating_point(t) else t
+    if not torch.is_floating_point(t):
+        return t
+    if exporting():
+        return torch.where(t * 0.0 == 0.0, t, 0.0)
+    return torch.nan_to_num(t, nan=0.0, posinf=0.0, neginf=0.0)
 
 
 def _run_blocks(rows_of, B: int, N: int, n: int, like: Tensor) -> dict[str, Tensor]:

@@ -50,6 +50,7 @@ __all__ = [
     "safe_sqrt",
     "root",
     "step",
+    "exporting",
     "blend",
     "safe_normalize",
     "safe_atan2",
@@ -154,17 +155,36 @@ def dot(a: VecLike, b: VecLike, keepdim: bool = False) -> Tensor:
     return d[..., None] if keepdim else d
 
 
+def exporting() -> bool:
+    """Whether the code runs under graph export (``torch.export`` / ``torch.onnx.export``), where a few
+    primitives take the form that the exported runtime executes fastest (same values; :func:`step`).
+
+    Example:
+        >>> exporting()
+        False
+    """
+    return torch.compiler.is_exporting() or torch.onnx.is_in_onnx_export()
+
+
+_STEP_SCALE = 2.0 ** 100  # applied twice: the smallest positive float32 (2^-149) becomes 2^51 >= 1
+
+
 def step(u: Tensor) -> Tensor:
     """``1.0`` where ``u > 0``, else ``0.0``, in ``u``'s dtype, with zero gradient.
 
     The per-pixel chain builds its masks with this instead of comparisons: on the CPU a comparison (a
     bool tensor) and ``torch.where`` cost 3-5 times a multiply, and a float mask blends with one.  NaN
-    stays NaN (callers sanitise the solved moments first).
+    stays NaN (callers sanitise the solved moments first).  Eager: ``sign(max(u, 0))``; exported:
+    ``clip(u * 2^100 * 2^100, 0, 1)``, the same values (every positive float, denormals included, scales
+    to at least 1; infinities clip; NaN propagates through onnxruntime's ``Clip``), because onnxruntime's
+    ``Sign`` costs ~6x its ``Mul`` or ``Clip`` (32 steps were 9 % of the estimator graph's time).
 
     Example:
         >>> step(torch.tensor([-1.0, 0.0, 2.0]))
         tensor([0., 0., 1.])
     """
+    if exporting():
+        return torch.clamp(u * _STEP_SCALE * _STEP_SCALE, 0.0, 1.0)
     return torch.sign(torch.clamp_min(u, 0.0))
 
 
