@@ -344,8 +344,13 @@ class CaptureGraph(nn.Module):
         if cfg.model is not None:
             from .mapping import get_table
 
+            from .mapping.invert import inverse_table
+
             leds = None if capture.lights is None else (capture.lights.directions, capture.lights.weights)
             self.table = get_table(cfg.model, leds)
+            # the inversion's start table is built (or read from the cache) now: built lazily under
+            # export tracing it failed (.numpy() of a traced tensor) on a machine without the cache
+            inverse_table(self.table)
 
     # ------------------------------------------------------------------------------------------ decode
     def _raw_rgb(self, mosaic: torch.Tensor, nodata: torch.Tensor, support: torch.Tensor):

@@ -394,3 +394,18 @@ def test_no_noise_model_no_uncertainty_output():
     cap = load_capture(example_capture())
     cfg = pipeline_config(cap)
     assert cfg.noise is None and "uncertainty" not in output_names(cfg)
+
+
+def test_mapping_start_table_ready_before_tracing(tmp_path):
+    """The mapping's inverse (start) table is built or read when the graph is built, not lazily under export
+    tracing (where building it failed: ``.numpy()`` of a traced tensor, on a machine without the cache)."""
+    from roughtorch.export_pipeline import CaptureGraph, pipeline_config
+    from roughtorch.io.capture import load_capture
+    from roughtorch.mapping import get_table
+
+    _sh9_capture(tmp_path / "capture")
+    cap = load_capture(tmp_path / "capture")
+    table = get_table("ward")
+    table.inverse = None  # forget the memoised inverse: the graph must fetch it itself
+    graph = CaptureGraph(pipeline_config(cap, "auto", "lstsq", "ward"), cap)
+    assert graph.table is table and table.inverse is not None
