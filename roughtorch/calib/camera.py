@@ -39,7 +39,6 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import torch
-from kornia.geometry.calibration import distort_points, undistort_points
 from torch import nn
 
 from ..errors import CaptureError, ShapeError
@@ -330,6 +329,8 @@ class PinholeCamera(Camera):
         eye = torch.eye(3, dtype=dt, device=dev)
         dist = self.distortion.to(device=dev, dtype=dt)
         flat = xy.reshape(-1, 2)
+        from kornia.geometry.calibration import distort_points, undistort_points  # ~1 s import: on use
+
         x = undistort_points(flat, eye, dist, num_iters=self.undistort_iters)
         # Newton polish of distort(x) = flat (kornia's fixed point converges linearly and can stall for strong
         # lenses); Jacobian by central differences of kornia's forward model, solved in closed form (2x2)
@@ -380,6 +381,8 @@ class PinholeCamera(Camera):
         z = torch.where(z.abs() < tiny, torch.full_like(z, tiny), z)
         xy = xc[..., :2] / z
         if self._distorted:
+            from kornia.geometry.calibration import distort_points
+
             eye = torch.eye(3, dtype=dt, device=dev)
             xy = distort_points(xy.reshape(-1, 2), eye, self.distortion.to(device=dev, dtype=dt)).reshape(xy.shape)
         ones = torch.ones_like(xy[..., :1])

@@ -28,7 +28,6 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import kornia
 import torch
 import torch.nn.functional as F
 
@@ -248,6 +247,8 @@ def _bilinear(img: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
 
 def _edges(gray: torch.Tensor, rel_threshold: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Sub-pixel edge points ``(K, 2)`` (u, v), unit gradient directions ``(K, 2)`` and magnitudes ``(K,)``."""
+    import kornia  # ~1 s import: on use (not at the import of every module that reaches this one)
+
     g = kornia.filters.spatial_gradient(gray[None, None], mode="sobel", order=1, normalized=True)[0, 0]
     gx, gy = g[0], g[1]
     mag = torch.sqrt(gx * gx + gy * gy)

@@ -340,7 +340,7 @@ def exact_measurements(model, au, av, n, v, t, leds=None, n_rot=16, rule=None, r
         >>> z, x = torch.eye(3, dtype=torch.float64)[[2, 0]][:, None]  # normal = view = z, tangent x
         >>> a = torch.tensor([0.2], dtype=torch.float64)
         >>> m = exact_measurements("ward", a, a, z, z, x, rule=QuadratureRule(24, 48))
-        >>> [round(float(c), 5) for c in m["cov"]], round(float(m["m0"]), 4)  # sigma^2 per axis; the albedo
+        >>> [round(float(c), 5) + 0.0 for c in m["cov"]], round(float(m["m0"]), 4)  # sigma^2 per axis; the albedo (+ 0.0: no -0.0)
         ([0.06284, 0.0, 0.06284], 0.8949)
     """
     from ..sim import DEFAULT_RULE, integrate_moments
