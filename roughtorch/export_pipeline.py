@@ -343,7 +343,6 @@ class CaptureGraph(nn.Module):
         self.table = None
         if cfg.model is not None:
             from .mapping import get_table
-
             from .mapping.invert import inverse_table
 
             leds = None if capture.lights is None else (capture.lights.directions, capture.lights.weights)

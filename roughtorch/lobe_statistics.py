@@ -158,7 +158,7 @@ def isotropic_statistics(x: Tensor, v: Vec3, axis: Tensor | None, *, min_mean_le
 
 
 def limited_statistics(x: Tensor, v: Vec3, *, has_mz: bool, min_mean_length: float = 0.05) -> dict:
-    """Limited-coverage estimate (paper eq. 9) from unknown rows ``x (B, 9, N)`` (rows 0-4 used, and row 2
+    """Limited-coverage estimate (paper eq. 9) from unknown rows ``x (B, >= 6, N)`` (rows 0, 1, 3-5 used, and row 2
     when ``has_mz``): ``sigma^2 = (sigma_x^2 + sigma_y^2) / 2``; keys as :func:`isotropic_statistics`.
 
     Examples:

@@ -329,7 +329,8 @@ class PinholeCamera(Camera):
         eye = torch.eye(3, dtype=dt, device=dev)
         dist = self.distortion.to(device=dev, dtype=dt)
         flat = xy.reshape(-1, 2)
-        from kornia.geometry.calibration import distort_points, undistort_points  # ~1 s import: on use
+        # kornia (~1 s to import) is imported on use
+        from kornia.geometry.calibration import distort_points, undistort_points
 
         x = undistort_points(flat, eye, dist, num_iters=self.undistort_iters)
         # Newton polish of distort(x) = flat (kornia's fixed point converges linearly and can stall for strong
