@@ -54,6 +54,7 @@ __all__ = [
     "cone_moments_numpy",
     "fit_cone_diffuse",
     "linear_operator",
+    "model_jacobian",
     "pattern_coefficients",
     "solver_iterations",
     "start_table",
@@ -270,6 +271,33 @@ def _basis_stack(loc: Tensor, table: Tensor, tangents: tuple[Tensor, ...] = ()) 
                 2.0 * (dec * u1 * u2 + de * (u2 * t1 + u1 * t2)), dm33 * tc,
                 2.0 * (ga * t1 + gac * u1), 2.0 * (ga * t2 + gac * u2)]
     return torch.stack(out, 1).unflatten(1, (1 + len(tangents), 10))  # one copy for all (B, 1 + T, 10, N)
+
+
+def model_jacobian(loc: Tensor, table: Tensor, K: Tensor) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor]]:
+    """The unit-albedo model ``F(n)`` and its derivatives along the tangent plane at unit normals ``loc``.
+
+    ``loc (B, 3, N)`` in the cone frame (rows of ``frame``: ``loc = frame @ n``), ``table``
+    (:func:`cone_basis_table`) and ``K (P, 10)`` (:func:`pattern_coefficients`) in one dtype.  Returns ``F
+    (B, P, N)``, ``J (B, 2, P, N)`` (``J_i = dF / dt_i``, the directional derivative along the tangent ``t_i``,
+    per radian) and the tangents ``(t_1, t_2)`` (``(B, 3, N)`` each, cone frame; with ``n`` orthonormal, the
+    Duff et al. basis the solve steps along).  What the Gauss-Newton solve of :func:`fit_cone_diffuse`
+    linearises, for the standard errors of its solution (:mod:`roughtorch.uncertainty.cone`).
+
+    Examples:
+        The limited set under a 50 deg cone, a normal 20 deg off the axis toward ``e1`` (unclipped regime,
+        ``F = G n``): ``J_1 = G t_1``.
+
+        >>> from roughtorch.patterns import LIMITED_7
+        >>> cd = ConeDiffuse(LIMITED_7, torch.tensor([0.0, 0.0, 1.0]), math.radians(50))
+        >>> n = torch.tensor([math.sin(math.radians(20)), 0.0, math.cos(math.radians(20))], dtype=torch.float64)
+        >>> F, J, (t1, t2) = model_jacobian(n.reshape(1, 3, 1), cd.table, cd.K)
+        >>> G = linear_operator(cd.patterns, cd.frame[2], cd.half_angle)
+        >>> tuple(J.shape), torch.allclose(F[0, :, 0], G @ n), torch.allclose(J[0, 0, :, 0], G @ t1[0, :, 0])
+        ((1, 2, 7, 1), True, True)
+    """
+    t = _tangents(loc)
+    F, J1, J2 = torch.matmul(K, _basis_stack(loc, table, t)).unbind(1)
+    return F, torch.stack([J1, J2], 1), t
 
 
 def _model(n: Tensor, table: Tensor, frame: Tensor, K: Tensor) -> Tensor:

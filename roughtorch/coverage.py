@@ -56,6 +56,7 @@ __all__ = [
     "get_table",
     "load_table",
     "lookup",
+    "lookup_gradients",
     "measured_coordinates",
     "round_trip_accuracy",
     "save_table",
@@ -407,6 +408,53 @@ def lookup(values: Tensor, log_s0: float, dlog_s: float, dp: float, s: Tensor, p
     return v[:, 0].reshape(shape), v[:, 1].reshape(shape), in_grid & (allv.reshape(shape) > 0.5)
 
 
+def lookup_gradients(values: Tensor, log_s0: float, dlog_s: float, dp: float, s: Tensor,
+                     p: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Derivatives of :func:`lookup`'s factors with respect to the measured ``s`` and ``p`` (any shape).
+
+    The exact derivatives of the bilinear interpolant inside the cell that :func:`lookup` reads (what
+    forward-mode autodiff of :func:`lookup` gives, in closed form: the same gathers, so ONNX-exportable):
+    ``dv/dx = (1 - fy)(c10 - c00) + fy (c11 - c01)``, ``dv/dy = (1 - fx)(c01 - c00) + fx (c11 - c10)``, with
+    ``dx/ds = 1 / (s dlog_s)`` and ``dy/dp = 1 / dp``.  Returns ``(dk_sigma/ds, dk_sigma/dp, dk_albedo/ds,
+    dk_albedo/dp)``, 0 where ``lookup`` is not ``in_range`` (the factors are then 1, constants).  Used by the
+    standard errors of the corrected estimate (:mod:`roughtorch.uncertainty.cone`).
+
+    Examples:
+        The grid of :func:`lookup`'s example: ``k_sigma`` grows by 0.4 per ``log 2`` of ``s`` and by 0.2 per
+        0.1 of ``p``; ``k_albedo`` is constant:
+
+        >>> v = torch.zeros(2, 2, 3, dtype=torch.float64)
+        >>> v[..., 0] = torch.tensor([[1.0, 1.2], [1.4, 1.6]]); v[..., 1] = 1.5; v[..., 2] = 1.0
+        >>> s = torch.full((1,), 0.05 * math.sqrt(2), dtype=torch.float64)
+        >>> g = lookup_gradients(v, math.log(0.05), math.log(2.0), 0.1, s, torch.tensor([0.05], dtype=torch.float64))
+        >>> round(float(g[0][0] * s[0]), 6), round(float(g[1][0]), 6), float(g[2][0]), float(g[3][0])
+        (0.577078, 2.0, 0.0, 0.0)
+    """
+    Ns, Np = int(values.shape[0]), int(values.shape[1])
+    ls = torch.log(s.clamp_min(1e-30))
+    x = (ls - log_s0) / dlog_s
+    y = p / dp
+    in_grid = (x >= 0) & (x <= Ns - 1) & (y >= 0) & (y <= Np - 1)
+    x = torch.nan_to_num(x, nan=0.0).clamp(0.0, float(Ns - 1))
+    y = torch.nan_to_num(y, nan=0.0).clamp(0.0, float(Np - 1))
+    i, j = torch.floor(x).clamp(max=float(Ns - 2)), torch.floor(y).clamp(max=float(Np - 2))
+    fx, fy = (x - i).reshape(-1, 1), (y - j).reshape(-1, 1)
+    base = (i.to(torch.long) * Np + j.to(torch.long)).reshape(-1)
+    flat = values.reshape(Ns * Np, 3)
+    c00, c10 = flat.index_select(0, base), flat.index_select(0, base + Np)
+    c01, c11 = flat.index_select(0, base + 1), flat.index_select(0, base + Np + 1)
+    dx = (1 - fy) * (c10 - c00) + fy * (c11 - c01)
+    dy = (1 - fx) * (c01 - c00) + fx * (c11 - c10)
+    allv = torch.minimum(torch.minimum(c00[:, 2], c10[:, 2]), torch.minimum(c01[:, 2], c11[:, 2]))
+    shape = s.shape
+    ok = in_grid & (allv.reshape(shape) > 0.5)
+    okf = ok & (s > 0)
+    ds = torch.where(okf, 1.0 / (torch.where(okf, s, 1.0) * dlog_s), 0.0)
+    dpp = torch.where(ok, 1.0 / dp, 0.0)
+    return (dx[:, 0].reshape(shape) * ds, dy[:, 0].reshape(shape) * dpp, dx[:, 1].reshape(shape) * ds,
+            dy[:, 1].reshape(shape) * dpp)
+
+
 class TruncationCorrection(Float64Module):
     """Per-pixel truncation correction of the limited estimate under a cone (``docs/coverage-correction.md``,
     *Per pixel*).
@@ -450,3 +498,7 @@ class TruncationCorrection(Float64Module):
         s, p = measured_coordinates(m0, m1x, m1y, m2xx, m2yy)
         ks, ka, ok = lookup(self.values.to(s), self.log_s0, self.dlog_s, self.dp, s, p)
         return {"k_sigma": ks, "k_albedo": ka, "in_range": ok, "s": s, "p": p}
+
+    def gradients(self, s: Tensor, p: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """:func:`lookup_gradients` of this table at measured ``s``, ``p`` (``forward``'s ``s`` and ``p``)."""
+        return lookup_gradients(self.values.to(s), self.log_s0, self.dlog_s, self.dp, s, p)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["example_capture_responses", "example_lobe", "example_unknowns"]
+__all__ = ["example_capture_responses", "example_limited_lobe", "example_lobe", "example_unknowns"]
 
 
 def example_unknowns() -> tuple[Tensor, tuple[Tensor, Tensor, Tensor]]:
@@ -46,6 +46,27 @@ def example_lobe(size: int = 2):
     spec = one.reshape(1, 9, 1, 1, 1).expand(1, 9, 3, size, size).contiguous()
     view = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).reshape(1, 3, 1, 1).expand(1, 3, size, size)
     return Estimator(SH_9), spec, view
+
+
+def example_limited_lobe(size: int = 2):
+    """``(estimator, specular, view)`` of :func:`example_lobe` under the limited set of eq. 9 (``LIMITED_7``,
+    the ``limited`` method): responses ``(1, 7, 3, size, size)``, float64.
+
+    Example:
+        >>> est, spec, view = example_limited_lobe()
+        >>> est.method, tuple(spec.shape)
+        ('limited', (1, 7, 3, 2, 2))
+    """
+    from ..estimator import Estimator
+    from ..moments import responses_from_moments
+    from ..patterns import LIMITED_7, PatternSet
+
+    m1 = torch.tensor([0.0, 0.0, 0.95], dtype=torch.float64)
+    m2 = torch.diag(torch.tensor([0.04, 0.01, 0.95], dtype=torch.float64))
+    one = responses_from_moments(PatternSet.from_specs(LIMITED_7), torch.tensor(1.0, dtype=torch.float64), m1, m2)
+    spec = one.reshape(1, 7, 1, 1, 1).expand(1, 7, 3, size, size).contiguous()
+    view = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).reshape(1, 3, 1, 1).expand(1, 3, size, size)
+    return Estimator(LIMITED_7, "limited"), spec, view
 
 
 def example_capture_responses(size: int = 4):

@@ -41,3 +41,29 @@ def monte_carlo(patterns, alpha, gain, *, seeds=64, size=16, emitter=None, read_
     ratios = {k: float((pred[k] / e)[valid].median()) for k, e in emp.items()}
     snr = float((par0 / torch.sqrt(image_variance(par0, blk["shot"], blk["read"])))[:, :, :, mask[0, 0] > 0].median())
     return ratios, int(valid.sum()), snr
+
+
+def cone_sample(size=8, alpha=(0.08, 0.3), deg=50.0, tilt=12.0, patterns=None, method="limited"):
+    """A near-flat Ward sample (normals within ``tilt`` deg of the view, alpha varying across the columns)
+    under an LCD-panel cone of half-angle ``deg``: ``(ConeEstimator, S, D, view, mask)`` float64."""
+    from roughtorch.calib.camera import OrthographicCamera
+    from roughtorch.cone_fit import ConeEstimator
+    from roughtorch.patterns import LIMITED_7, ConeEmitter
+    from roughtorch.sim.scenes import maps_scene
+
+    patterns = LIMITED_7 if patterns is None else patterns
+    i, j = torch.meshgrid(torch.linspace(-1, 1, size, dtype=torch.float64),
+                          torch.linspace(-1, 1, size, dtype=torch.float64), indexing="ij")
+    k = math.tan(math.radians(tilt)) / math.sqrt(2)
+    n = torch.stack([j * k, -i * k, torch.ones_like(i)], 0)[None]
+    n = n / torch.linalg.vector_norm(n, dim=1, keepdim=True)
+    tan = torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64).reshape(1, 3, 1, 1).expand(1, 3, size, size)
+    scene = maps_scene(n, tan, OrthographicCamera(size, size))
+    a = (alpha[0] + (alpha[1] - alpha[0]) * (j + 1) / 2)[None, None]
+    mat = Material("ward", {"alpha_u": a, "alpha_v": a}, diffuse_albedo=(0.5, 0.4, 0.3),
+                   specular_albedo=(0.3, 0.3, 0.3))
+    g = math.radians(deg)
+    sim = simulate_capture(scene, mat, patterns, emitter=ConeEmitter((0, 0, 1), g), setup="lcd_panel", rule=RULE)
+    m = sim.scene.mask.double()
+    est = ConeEstimator(patterns, method, (0.0, 0.0, 1.0), g)
+    return est, sim.specular.double() * m[:, None], sim.diffuse.double() * m[:, None], sim.scene.view.double(), m
