@@ -451,11 +451,13 @@ class CaptureGraph(nn.Module):
         """``(1, K, h, w)`` standard errors of :func:`uncertainty_channels` (``roughtorch fit``'s
         :func:`~roughtorch.uncertainty.uncertainty_maps`: NaN-free responses, 0 where the mask is 0)."""
         from .uncertainty import standard_errors
+        from .uncertainty.cone import cone_standard_errors, is_cone_estimator
 
         S0 = torch.nan_to_num(S, nan=0.0)
         D0 = None if D is None else torch.nan_to_num(D, nan=0.0)
         vs, vd, cs, cd = self.variances(merged, dark, S0, D0, angles)
-        se = standard_errors(self.estimator, S0, D0, view, vs, vd, cs, cd)
+        errors = cone_standard_errors if is_cone_estimator(self.estimator) else standard_errors
+        se = errors(self.estimator, S0, D0, view, vs, vd, cs, cd)
         return torch.cat([se[k] for k in self.unc_names], 1) * (valid > 0.5).to(S0.dtype)
 
     def _model_maps(self, maps, view_vectors, uncertainty=None) -> dict:

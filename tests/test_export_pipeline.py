@@ -13,8 +13,8 @@ and image borders):
   exposures with clipped highlights in the long one (HDR merge drops them).
 
 Every case has a noise model, so the graph also computes ``uncertainty.exr`` (pair with a dark frame and the
-mapping's ``NOISY`` flag; polarizer series with a per-image noise model) -- except under the RAW case's
-coverage cone, which is not propagated (as in ``roughtorch fit``, the report says why).
+mapping's ``NOISY`` flag; polarizer series with a per-image noise model; under the RAW case's coverage cone
+the cone's diffuse fit and truncation correction, :mod:`roughtorch.uncertainty.cone`).
 
 Tolerances: the graph computes the same float32 operations as the eager path, in onnxruntime's kernels
 (different summation order in the demosaic convolutions and the moment operator), so maps agree to float32
@@ -239,12 +239,9 @@ def test_run_capture_without_torch_equals_fit(exported, tmp_path, name):
     ua, ub = ra["uncertainty"], rb["uncertainty"]
     assert {k: v for k, v in ua.items() if k != "median_standard_errors"} == \
         {k: v for k, v in ub.items() if k != "median_standard_errors"}
-    if name == "raw":  # the coverage cone's diffuse fit and truncation correction are not propagated
-        assert not ub["written"] and "coverage cone" in ub["why"] and "uncertainty" not in dict(rb["outputs"])
-    else:
-        assert ua["written"] and ub["written"] and "uncertainty" in dict(rb["outputs"])
-        for c, v in ua["median_standard_errors"].items():
-            assert ub["median_standard_errors"][c] == pytest.approx(v, rel=UNC_RTOL, abs=1e-9), c
+    assert ua["written"] and ub["written"] and "uncertainty" in dict(rb["outputs"])
+    for c, v in ua["median_standard_errors"].items():
+        assert ub["median_standard_errors"][c] == pytest.approx(v, rel=UNC_RTOL, abs=1e-9), c
     assert ra["inputs"] == rb["inputs"]
     if "mapping" in ra:
         assert ra["mapping"]["flags"][next(f for f in ra["mapping"]["flags"] if "standard error" in f)] > 0  # NOISY

@@ -29,6 +29,7 @@ References:
 """
 from __future__ import annotations
 
+from .cone import ConeStandardErrors, cone_diffuse_errors, cone_diffuse_rows, cone_standard_errors, truncation_errors
 from .export import SpecularErrorsGraph, StandardErrorsGraph, export_standard_errors
 from .jacobians import (
     autodiff_jacobian,
@@ -74,6 +75,7 @@ __all__ = [
     "TANGENT_CAP_DEG",
     "UNCERTAINTY_CHANNELS",
     "UNCERTAINTY_UNITS",
+    "ConeStandardErrors",
     "OlatCovariance",
     "ResponseVariances",
     "SpecularErrorsGraph",
@@ -81,6 +83,9 @@ __all__ = [
     "StandardErrorsGraph",
     "autodiff_jacobian",
     "common_row",
+    "cone_diffuse_errors",
+    "cone_diffuse_rows",
+    "cone_standard_errors",
     "covariance_operators",
     "covariance_rows",
     "export_standard_errors",
@@ -100,6 +105,7 @@ __all__ = [
     "response_variances",
     "series_variances",
     "standard_errors",
+    "truncation_errors",
     "uncertainty_maps",
     "uncertainty_support",
     "unknowns_covariance",

@@ -178,8 +178,8 @@ def truncation_errors(core: Estimator, correction, specular: Tensor, view: Tenso
     g_p = torch.stack([mux * k, muy * k, z, -p * p * k, -p * p * k, -p * p * k, z, z, z], 1)  # dp / dx
     g_sig = (dks[:, None] * g_s + dkp[:, None] * g_p) * sc[:, None]
     h_sig = ks[:, None, None] * h_core + _to_rows(op, g_sig[:, None])
-    g_alb = (das[:, None] * g_s + dap[:, None] * g_p) * _inv(ka)[:, None]
-    g_alb[:, 3:6] += i0[:, None]  # d M0 / M0
+    g_m0 = torch.stack([z, z, z, i0, i0, i0, z, z, z], 1)  # d M0 / M0
+    g_alb = (das[:, None] * g_s + dap[:, None] * g_p) * _inv(ka)[:, None] + g_m0
     h_alb = _to_rows(op, g_alb[:, None])
     var = row_variance(torch.cat([h_sig, h_alb], 1), V, c)
     out = torch.nan_to_num(torch.sqrt(var.clamp_min(0.0)), nan=0.0, posinf=0.0, neginf=0.0)

@@ -7,6 +7,7 @@ from torch import Tensor
 
 from ..estimator import Estimator
 from ..statistics import luminance
+from .cone import cone_standard_errors, is_cone_estimator
 from .olat import olat_covariance
 from .propagate import output_names, standard_errors
 from .variances import image_variance, pair_variances, response_variances
@@ -75,15 +76,20 @@ def uncertainty_maps(capture, responses, estimator: Estimator, *, tile: int = 25
                 if cov is not None:
                     se = standard_errors(estimator, t(spec, *box), t(diff, *box), view, None,
                                          covariance=(t(cov.specular, *box), t(cov.diffuse, *box)))
-                else:
-                    se = standard_errors(estimator, t(spec, *box), t(diff, *box), view, t(rv.specular, *box),
-                                         t(rv.diffuse, *box), t(rv.common_specular, *box),
-                                         t(rv.common_diffuse, *box))
+                else:  # a cone estimator (limited setups): its diffuse fit and truncation correction (.cone)
+                    se = _errors_of(estimator)(estimator, t(spec, *box), t(diff, *box), view, t(rv.specular, *box),
+                                               t(rv.diffuse, *box), t(rv.common_specular, *box),
+                                               t(rv.common_diffuse, *box))
                 for i, k in enumerate(names):
                     out[i, r0:r1, c0:c1] = se[k][0, 0].cpu().numpy()
     if responses.mask is not None:
         out *= responses.mask[None]
     return out, names, notes
+
+
+def _errors_of(estimator):
+    """The standard-error function of an estimator: :func:`.cone.cone_standard_errors` for a cone estimator."""
+    return cone_standard_errors if is_cone_estimator(estimator) else standard_errors
 
 
 def monte_carlo_spread(estimator, parallel: Tensor, cross: Tensor, view: Tensor, mask: Tensor, noise,
@@ -95,7 +101,8 @@ def monte_carlo_spread(estimator, parallel: Tensor, cross: Tensor, view: Tensor,
     with ``noise`` (a :class:`roughtorch.sim.CameraNoise`) and fitted with ``estimator``.  With ``mixing``
     ``W (P, L)`` the images are ``(1, L, C, H, W)`` one-light-at-a-time images and the responses are
     synthesized from the noisy ones, ``S_p = sum_l W_pl (par_l - cross_l)``, ``D_p = 2 sum_l W_pl cross_l``
-    (as :mod:`roughtorch.io.responses` does; the prediction is :func:`standard_errors` with ``mixing``).  Returns
+    (as :mod:`roughtorch.io.responses` does; the prediction is :func:`standard_errors` with ``mixing``).  A
+    :class:`~roughtorch.cone_fit.ConeEstimator` is predicted by :func:`~.cone.cone_standard_errors`.  Returns
     ``(predicted, empirical, valid)``: per channel (``sigma_u``, ``sigma_v``, ``specular_normal_deg``,
     ``diffuse_normal_deg``, ``specular_albedo``, ``diffuse_albedo``) the RMS over seeds of
     :func:`standard_errors` and the spread over seeds of the fitted maps (``(H, W)`` each), and the pixels
@@ -124,7 +131,10 @@ def monte_carlo_spread(estimator, parallel: Tensor, cross: Tensor, view: Tensor,
         maps.append(estimator(S, D, view, mask))
         vs, vd, _ = pair_variances(image_variance(par, blk["shot"], blk["read"]),
                                    image_variance(cr, blk["shot"], blk["read"]))
-        pred.append(standard_errors(estimator, S, D, view, vs, vd, mixing=mixing))
+        if mixing is None:
+            pred.append(_errors_of(estimator)(estimator, S, D, view, vs, vd))
+        else:
+            pred.append(standard_errors(estimator, S, D, view, vs, vd, mixing=mixing))
     valid = torch.stack([m["mask"][0, 0] > 0 for m in maps]).all(0) & (mask[0, 0] > 0)
 
     def stack(f):

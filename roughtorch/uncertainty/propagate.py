@@ -14,7 +14,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from ..errors import ShapeError
+from ..errors import RoughtorchError, ShapeError
 from ..estimator import Estimator, channel_weights, full_statistics
 from ..moments import channel_operator
 from ..statistics import cross, safe_normalize
@@ -238,6 +238,9 @@ def standard_errors(
         >>> all(torch.allclose(se4[k], 2 * se1[k]) for k in se1)
         True
     """
+    if not isinstance(estimator, Estimator):  # a ConeEstimator: roughtorch.uncertainty.cone (imports this module)
+        raise RoughtorchError(f"standard_errors: expected an Estimator, got {type(estimator).__name__} (a cone "
+                              "estimator's errors are roughtorch.uncertainty.cone.cone_standard_errors)")
     if view.dim() != 4 or view.shape[1] != 3 or specular.dim() != 5 or view.shape[2:] != specular.shape[3:]:
         raise ShapeError(f"view: expected (B or 1, 3, H, W) like the responses, got {tuple(view.shape)}")
     B, P, C, H, W = specular.shape

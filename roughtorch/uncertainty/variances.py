@@ -212,8 +212,12 @@ class ResponseVariances:
     notes: list[str] = field(default_factory=list)
 
 
-def uncertainty_support(capture) -> str | None:
+def uncertainty_support(capture, graph: bool = False) -> str | None:
     """None when :func:`response_variances` can propagate the capture's noise, else why not (one line).
+
+    A coverage cone (limited setups) is propagated by ``roughtorch fit`` (:mod:`.cone`); ``graph=True`` asks
+    for the exported whole-capture graph (``roughtorch export``), which does not carry the cone's diffuse fit
+    and truncation correction into its standard errors.
 
     Examples:
         >>> from types import SimpleNamespace
@@ -226,9 +230,12 @@ def uncertainty_support(capture) -> str | None:
     if missing:
         return (f"{missing[0]} has no noise model (no top-level \"noise\" and none in the entry): "
                 "uncertainty.exr not written")
-    if capture.coverage() is not None:
-        return ("coverage cone (coverage_deg of a limited setup): the cone's diffuse fit and the truncation "
-                "correction of the roughness are not propagated: uncertainty.exr not written")
+    if capture.coverage() is not None and capture.olat:
+        return ("one-light-at-a-time capture under a coverage cone: the cone's diffuse fit needs the synthesized "
+                "responses' full covariance, which is not accumulated: uncertainty.exr not written")
+    if capture.coverage() is not None and graph:
+        return ("coverage cone (coverage_deg of a limited setup): the exported graph does not propagate the cone's "
+                "diffuse fit and truncation correction (roughtorch fit writes uncertainty.exr): not exported")
     if capture.olat and any(c.mode == "series" for c in capture.conditions):
         return ("one-light-at-a-time capture with a polarizer series: the separation of the synthesized "
                 "responses is not linear in the LED images, which this propagation needs: uncertainty.exr not written")

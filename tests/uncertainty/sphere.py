@@ -67,3 +67,15 @@ def cone_sample(size=8, alpha=(0.08, 0.3), deg=50.0, tilt=12.0, patterns=None, m
     m = sim.scene.mask.double()
     est = ConeEstimator(patterns, method, (0.0, 0.0, 1.0), g)
     return est, sim.specular.double() * m[:, None], sim.diffuse.double() * m[:, None], sim.scene.view.double(), m
+
+
+def cone_monte_carlo(gain, *, seeds=64, size=10, read_noise=5.0, **sample):
+    """:func:`monte_carlo` of a :func:`cone_sample` (predicted / empirical per channel, valid pixels, SNR)."""
+    est, S0, D0, view, mask = cone_sample(size, **sample)
+    par0, cr0 = D0 / 2 + S0, D0 / 2
+    noise = CameraNoise(gain=gain, full_well=1e15, read_noise=read_noise, bits=None)
+    blk = noise.capture_block()
+    pred, emp, valid = monte_carlo_spread(est, par0, cr0, view, mask, noise, seeds, torch.Generator().manual_seed(7))
+    ratios = {k: float((pred[k] / e)[valid].median()) for k, e in emp.items()}
+    snr = float((par0 / torch.sqrt(image_variance(par0, blk["shot"], blk["read"])))[:, :, :, mask[0, 0] > 0].median())
+    return ratios, int(valid.sum()), snr

@@ -27,7 +27,17 @@ from roughtorch.statistics import branchless_onb, luminance
 from roughtorch.uncertainty import output_names
 from roughtorch.uncertainty.cone import cone_standard_errors
 
-from .sphere import cone_sample
+from .sphere import cone_monte_carlo, cone_sample
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One intra-op thread: these are pixel rows of ~100 pixels, where a second thread competing with other
+    work on a small machine costs ~30x (the results do not depend on it)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
 
 
 def _angle_rows(n, n0, basis):
@@ -81,3 +91,65 @@ def test_cone_errors_match_finite_differences(deg, patterns, method):
         got = se[k][0, 0]
         close = torch.isclose(got[ok], want[ok], rtol=1e-3, atol=1e-9)
         assert close.all(), (k, got[ok][~close], want[ok][~close])
+
+
+@pytest.mark.parametrize("gain, deg, patterns, method, snr_range", [
+    (2e6, 50.0, None, "limited", (400, 1000)),  # LCD panel, limited 7 (truncation corrected): SNR ~600
+    (6e4, 50.0, None, "limited", (80, 150)),    # the same at SNR ~100
+    (2e5, 70.0, "SH_9", "full", (150, 400)),    # SH 9 under a 70 deg dome (the core's rule, cone diffuse fit)
+])
+def test_monte_carlo_cone(gain, deg, patterns, method, snr_range):
+    from roughtorch.patterns import SH_9
+
+    ratios, n, snr = cone_monte_carlo(gain, deg=deg, patterns=SH_9 if patterns else None, method=method)
+    assert n >= 30 and snr_range[0] <= snr <= snr_range[1], (n, snr)
+    assert set(ratios) >= {"sigma_u", "specular_normal_deg", "specular_albedo", "diffuse_normal_deg",
+                           "diffuse_albedo"}
+    for k, r in ratios.items():
+        assert 0.85 <= r <= 1.15, (k, r, ratios)
+
+
+def test_cli_writes_uncertainty_for_a_cone_capture(tmp_path):
+    """``roughtorch fit`` on a noisy simulated LCD-panel capture: uncertainty.exr with the limited method's
+    channels (no tangent), finite, 0 on masked pixels, positive on valid ones; the report's medians."""
+    import json
+
+    import numpy as np
+
+    from roughtorch.cli import main
+    from roughtorch.io import read_exr
+
+    assert main(["simulate", "--setup", "lcd_panel", "--coverage", "60", "--patterns", "limited7", "--size", "16",
+                 "--alpha", "0.15", "--noise", "100000,300000,5,16", "--quadrature", "24,48",
+                 "--out", str(tmp_path / "cap")]) == 0
+    assert main(["fit", str(tmp_path / "cap"), "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    names = output_names("limited", True)
+    assert "tangent_deg" not in names
+    im = read_exr(tmp_path / "out" / "uncertainty.exr", channels=list(names))
+    assert im.channels == names and np.isfinite(im.data).all()
+    mask = read_exr(tmp_path / "out" / "mask.exr").data[0] > 0.5
+    assert 20 <= mask.sum() < mask.size
+    assert (im.data[:, ~mask] == 0).all() and (im.data[:, mask] > 0).all()
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    unc = rep["uncertainty"]
+    assert unc["written"] and unc["channels"] == list(names)
+    med = unc["median_standard_errors"]
+    assert set(med) == set(names) and all(v > 0 for v in med.values())
+    assert med["sigma_u"] < 0.02 and med["specular_normal_deg"] < 2 and med["diffuse_normal_deg"] < 2
+    assert rep["coverage_correction"]["applied"] and rep["coverage_correction"]["pixels_corrected"] > 0
+    assert not any("uncertainty.exr not written" in w for w in rep["warnings"])
+
+
+def test_support_of_cone_captures(tmp_path):
+    """A cone capture is propagated by the fit; the exported graph and OLAT under a cone still say why not."""
+    from types import SimpleNamespace
+
+    from roughtorch.uncertainty import uncertainty_support
+
+    img = [SimpleNamespace(noise=None, field="images[0]")]
+    cap = SimpleNamespace(noise=object(), images=img, noise_for=lambda e: object(), coverage=lambda: ((0, 0, 1), 1.0),
+                          olat=False, conditions=[])
+    assert uncertainty_support(cap) is None
+    assert "exported graph" in uncertainty_support(cap, graph=True)
+    cap.olat = True
+    assert "one-light-at-a-time capture under a coverage cone" in uncertainty_support(cap)
