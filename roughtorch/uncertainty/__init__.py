@@ -9,9 +9,12 @@ checked (``tests/uncertainty/``, ``scripts/uncertainty_mc.py``), is in ``docs/un
 One-light-at-a-time captures: every synthesized condition is a linear combination of the LED images, so the
 responses' covariance ``W diag(var) W^T`` is correlated across conditions; :mod:`.olat` propagates it exactly
 through ``A+ W`` (a polarizer series of OLAT images is not propagated; :func:`uncertainty_support` says why).
+Coverage cones (:class:`~roughtorch.cone_fit.ConeEstimator`, limited setups): :mod:`.cone` linearises the
+truncation correction (the table's bilinear slopes) and the cone diffuse fit (implicit function theorem).
 
 Submodules: :mod:`.variances` (noise model -> response covariance, ``A+ Sigma A+^T``), :mod:`.jacobians`,
 :mod:`.split` (Rice factors), :mod:`.propagate` (standard errors), :mod:`.olat` (OLAT covariance),
+:mod:`.cone` (coverage cones),
 :mod:`.maps` (``uncertainty.exr`` of a capture, the mapping's noise flag, Monte Carlo check), :mod:`.export`
 (ONNX: closed forms only, so every method exports; the ``full`` method's ``tangent="projection"`` row uses
 autodiff and does not), :mod:`.graph` (response variances inside the whole-capture graph),
