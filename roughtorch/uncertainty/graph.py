@@ -70,6 +70,10 @@ def variance_notes(capture, series: str = "lstsq") -> list[str]:
     if extra:
         notes.append("per-angle dark frames of a polarizer series: their noise is added per condition (its "
                      "correlation across conditions is not tracked)")
+    if capture.coverage() is not None:
+        from .variances import CONE_NOTE
+
+        notes.append(CONE_NOTE)
     return notes
 
 

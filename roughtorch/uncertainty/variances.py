@@ -16,9 +16,15 @@ from torch import Tensor
 
 from ..errors import ShapeError
 
-__all__ = ["ResponseVariances", "common_row", "covariance_rows", "image_variance", "merged_variance", "pair_variances",
+__all__ = ["CONE_NOTE", "ResponseVariances", "common_row", "covariance_rows", "image_variance", "merged_variance", "pair_variances",
            "response_variances", "saturation_level", "series_variances", "uncertainty_support", "unknowns_covariance",
            "unknowns_covariance_entries"]
+
+
+CONE_NOTE = ("coverage cone: the truncation correction (limited method) through the table's bilinear slopes, the "
+             "cone diffuse fit linearised at its converged normal (implicit function theorem, Gauss-Newton Hessian: "
+             "exact at zero residual)")
+"""The report's note for a capture under a coverage cone (:mod:`roughtorch.uncertainty.cone`)."""
 
 
 # ----------------------------------------------------------------------------------------- operator
@@ -422,5 +428,7 @@ def response_variances(capture, responses, series: str = "lstsq") -> ResponseVar
         notes.append(f"polarizer series ({series}): variances through the separation at the fitted amplitude "
                      "and angle (first order)")
     notes += sorted(notes_extra)
+    if capture.coverage() is not None:
+        notes.append(CONE_NOTE)
     f32 = lambda a: None if a is None else np.ascontiguousarray(a, dtype=np.float32)
     return ResponseVariances(f32(vs), f32(vd), f32(csd), f32(common_s), f32(common_d), notes)

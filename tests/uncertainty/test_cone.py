@@ -138,6 +138,9 @@ def test_cli_writes_uncertainty_for_a_cone_capture(tmp_path):
     assert med["sigma_u"] < 0.02 and med["specular_normal_deg"] < 2 and med["diffuse_normal_deg"] < 2
     assert rep["coverage_correction"]["applied"] and rep["coverage_correction"]["pixels_corrected"] > 0
     assert not any("uncertainty.exr not written" in w for w in rep["warnings"])
+    from roughtorch.uncertainty.variances import CONE_NOTE
+
+    assert CONE_NOTE in unc["notes"]
 
 
 def test_support_of_cone_captures(tmp_path):
