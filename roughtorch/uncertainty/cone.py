@@ -112,7 +112,6 @@ def _luminance_inputs(x: Tensor, var: Tensor, common: Tensor | None):
     return y, v, c
 
 
-# long: the corrected sigma's and albedo's rows through the sub-solve and the table; docstring with an Example
 def truncation_errors(core: Estimator, correction, specular: Tensor, view: Tensor, var_specular: Tensor,
                       common_specular: Tensor | None = None) -> dict[str, Tensor]:
     """Standard errors of the truncation-corrected ``limited`` estimate (module docstring).
@@ -148,7 +147,7 @@ def truncation_errors(core: Estimator, correction, specular: Tensor, view: Tenso
     """
     if specular.dim() != 5 or var_specular.shape != specular.shape:
         raise ShapeError(f"var_specular: expected {tuple(specular.shape)}, got {tuple(var_specular.shape)}")
-    B, P, C, H, W = specular.shape
+    B, _, _, H, W = specular.shape
     f = torch.float64
     y, V, c = _luminance_inputs(specular, var_specular, common_specular)
     vn, _ = safe_normalize(tuple(view.to(f).reshape(view.shape[0], 3, H * W).unbind(1)))
@@ -194,14 +193,15 @@ def cone_diffuse_rows(y: Tensor, loc: Tensor, table: Tensor, K: Tensor) -> tuple
         y: ``(B, P, N)`` luminance diffuse responses; loc: ``(B, 3, N)`` the fitted unit normals in the cone
             frame; table, K: the :class:`~roughtorch.cone_diffuse.ConeDiffuse`'s (one dtype, float64 advised).
     Returns:
-        ``h_normal (B, 2, P, N)``: the normal's rotation about the two tangents (radians) per unit response,
+        ``h_normal (B, 2, P, N)``: the normal's displacement along the solve's two tangents ``t_1, t_2``
+        (:func:`~roughtorch.cone_diffuse.model_jacobian`; radians) per unit response,
         and ``h_albedo (B, 1, P, N)``: the albedo's relative change per unit response; 0 where ``rho <= 0``
         or the normal is undetermined (``M`` singular).
 
     Example:
         The unclipped regime is linear, ``y = rho G n``: the rows are those of the least-squares fit of
         ``y = G x`` with ``x = rho n``, so a response change along ``G t_1`` rotates ``n`` by ``1 / rho``
-        radians about ``t_1``'s axis and leaves the albedo:
+        radians along ``t_1`` and leaves the albedo:
 
         >>> import math
         >>> from roughtorch.cone_diffuse import ConeDiffuse, linear_operator, model_jacobian
@@ -264,7 +264,7 @@ def cone_diffuse_errors(diffuse, D: Tensor, var_diffuse: Tensor, common_diffuse:
     if D.dim() != 5 or D.shape[1] != P or var_diffuse.shape != D.shape:
         raise ShapeError(f"diffuse responses and variances: expected (B, {P}, C, H, W) alike, got "
                          f"{tuple(D.shape)} and {tuple(var_diffuse.shape)}")
-    B, _, C, H, W = D.shape
+    B, _, _, H, W = D.shape
     f = torch.float64
     y, V, c = _luminance_inputs(D, var_diffuse, common_diffuse)
     frame, table, K = diffuse.frame.to(f), diffuse.table.to(f), diffuse.K.to(f)
