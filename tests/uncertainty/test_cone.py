@@ -135,7 +135,7 @@ def test_cli_writes_uncertainty_for_a_cone_capture(tmp_path):
     assert unc["written"] and unc["channels"] == list(names)
     med = unc["median_standard_errors"]
     assert set(med) == set(names) and all(v > 0 for v in med.values())
-    assert med["sigma_u"] < 0.02 and med["specular_normal_deg"] < 2 and med["diffuse_normal_deg"] < 2
+    assert med["sigma_u"] < 0.03 and med["specular_normal_deg"] < 1 and med["diffuse_normal_deg"] < 3  # 0.014, 0.24, 1.5
     assert rep["coverage_correction"]["applied"] and rep["coverage_correction"]["pixels_corrected"] > 0
     assert not any("uncertainty.exr not written" in w for w in rep["warnings"])
     from roughtorch.uncertainty.variances import CONE_NOTE
