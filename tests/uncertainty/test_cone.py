@@ -1,0 +1,158 @@
+"""Standard errors under a coverage cone (:mod:`roughtorch.uncertainty.cone`): LCD panel and dome captures.
+
+Tolerances and why:
+
+* Against central finite differences of the whole :class:`~roughtorch.cone_fit.ConeEstimator` (responses ->
+  maps, float64, step 1e-6, noise-free simulated responses): 1e-3 relative.  The diffuse rows come from the
+  implicit function theorem at the converged fit (exact at zero residual; the simulator's Lambertian
+  responses fit the cone model to ~1e-6) and the truncation rows from the table's bilinear slopes (exact
+  inside a cell).  Measured: ~1e-9 for the limited method (the ``full`` core's sigma ~1e-4, its tangent
+  plane's diffuse-normal dependence, as in test_propagate.py).
+* Monte Carlo (64 noise seeds, a 10x10 near-flat sample under a 50 deg LCD panel, Ward alpha 0.08-0.3, the
+  limited 7 conditions, shot + read noise at a parallel-image SNR ~300 and ~100): the median over pixels valid
+  in every seed of predicted / empirical standard deviation within 0.85-1.15, the tolerance of the other
+  setups' Monte Carlo tests (tests/uncertainty/test_propagate.py): one pixel's empirical standard deviation
+  over 64 seeds has a sampling error of ~9 %, the median over >= 30 pixels ~2 %, and the first-order
+  prediction itself is off by O(1 / SNR) (the truncation table's slopes amplify the roughness noise up to
+  8x, roughtorch.coverage.MAX_GAIN, so at SNR 100 its second-order terms are the largest of the package).
+"""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from roughtorch.statistics import branchless_onb, luminance
+from roughtorch.uncertainty import output_names
+from roughtorch.uncertainty.cone import cone_standard_errors
+
+from .sphere import cone_monte_carlo, cone_sample
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One intra-op thread: these are pixel rows of ~100 pixels, where a second thread competing with other
+    work on a small machine costs ~30x (the results do not depend on it)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _angle_rows(n, n0, basis):
+    return [((n - n0) * torch.stack(t, 0)).sum(0) for t in basis]
+
+
+@pytest.mark.parametrize("deg, patterns, method", [(50.0, None, "limited"), (70.0, "SH_9", "full")])
+def test_cone_errors_match_finite_differences(deg, patterns, method):
+    from roughtorch.patterns import SH_9
+
+    est, S, D, view, mask = cone_sample(6, deg=deg, patterns=SH_9 if patterns else None, method=method)
+    P, C = S.shape[1:3]
+    g = torch.Generator().manual_seed(3)
+    VS = 1e-4 * (0.5 + torch.rand(S.shape, generator=g, dtype=torch.float64))
+    VD = 1e-4 * (0.5 + torch.rand(D.shape, generator=g, dtype=torch.float64))
+    se = cone_standard_errors(est, S, D, view, VS, VD, rice=False)
+    assert tuple(se) == output_names(method, True)
+    base = est(S, D, view, mask)
+    ns0, nd0 = base["specular_normal"][0], base["diffuse_normal"][0]
+    bs, bd = branchless_onb(ns0.unbind(0)), branchless_onb(nd0.unbind(0))
+
+    def feats(m):
+        return {"sigma_u": [m["roughness"][0, 0]], "sigma_v": [m["roughness"][0, 1]],
+                "specular_normal_deg": _angle_rows(m["specular_normal"][0], ns0, bs),
+                "specular_albedo": [luminance(m["specular_albedo"][0], 0) / luminance(base["specular_albedo"][0], 0)],
+                "diffuse_normal_deg": _angle_rows(m["diffuse_normal"][0], nd0, bd),
+                "diffuse_albedo": [luminance(m["diffuse_albedo"][0], 0)
+                                   / luminance(base["diffuse_albedo"][0], 0).clamp_min(1e-30)]}
+
+    h = 1e-6
+    keys = [k for k in se if k != "tangent_deg"]
+    var = {k: 0.0 for k in keys}
+    for which, X, V in (("s", S, VS), ("d", D, VD)):
+        for p in range(P):
+            for c in range(C):
+                Xp, Xm = X.clone(), X.clone()
+                Xp[0, p, c] += h
+                Xm[0, p, c] -= h
+                args_p = (Xp, D) if which == "s" else (S, Xp)
+                args_m = (Xm, D) if which == "s" else (S, Xm)
+                fp, fm = feats(est(*args_p, view, mask)), feats(est(*args_m, view, mask))
+                for k in keys:
+                    for a, b in zip(fp[k], fm[k]):
+                        var[k] = var[k] + ((a - b) / (2 * h)) ** 2 * V[0, p, c]
+    ok = (base["mask"][0, 0] > 0) & (mask[0, 0] > 0)
+    assert int(ok.sum()) >= 20
+    if est.correction is not None:
+        assert int(base["coverage_correction"][0, 0][ok].sum()) >= 10  # the correction's rows are exercised
+    for k in keys:
+        want = var[k].sqrt() * (180 / math.pi if k.endswith("_deg") else 1.0)
+        got = se[k][0, 0]
+        close = torch.isclose(got[ok], want[ok], rtol=1e-3, atol=1e-9)
+        assert close.all(), (k, got[ok][~close], want[ok][~close])
+
+
+@pytest.mark.parametrize("gain, deg, patterns, method, snr_range", [
+    (2e6, 50.0, None, "limited", (400, 1000)),  # LCD panel, limited 7 (truncation corrected): SNR ~600
+    (6e4, 50.0, None, "limited", (80, 150)),    # the same at SNR ~100
+    (2e5, 70.0, "SH_9", "full", (150, 400)),    # SH 9 under a 70 deg dome (the core's rule, cone diffuse fit)
+])
+def test_monte_carlo_cone(gain, deg, patterns, method, snr_range):
+    from roughtorch.patterns import SH_9
+
+    ratios, n, snr = cone_monte_carlo(gain, deg=deg, patterns=SH_9 if patterns else None, method=method)
+    assert n >= 30 and snr_range[0] <= snr <= snr_range[1], (n, snr)
+    assert set(ratios) >= {"sigma_u", "specular_normal_deg", "specular_albedo", "diffuse_normal_deg",
+                           "diffuse_albedo"}
+    for k, r in ratios.items():
+        assert 0.85 <= r <= 1.15, (k, r, ratios)
+
+
+def test_cli_writes_uncertainty_for_a_cone_capture(tmp_path):
+    """``roughtorch fit`` on a noisy simulated LCD-panel capture: uncertainty.exr with the limited method's
+    channels (no tangent), finite, 0 on masked pixels, positive on valid ones; the report's medians."""
+    import json
+
+    import numpy as np
+
+    from roughtorch.cli import main
+    from roughtorch.io import read_exr
+
+    assert main(["simulate", "--setup", "lcd_panel", "--coverage", "60", "--patterns", "limited7", "--size", "16",
+                 "--alpha", "0.15", "--noise", "100000,300000,5,16", "--quadrature", "24,48",
+                 "--out", str(tmp_path / "cap")]) == 0
+    assert main(["fit", str(tmp_path / "cap"), "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    names = output_names("limited", True)
+    assert "tangent_deg" not in names
+    im = read_exr(tmp_path / "out" / "uncertainty.exr", channels=list(names))
+    assert im.channels == names and np.isfinite(im.data).all()
+    mask = read_exr(tmp_path / "out" / "mask.exr").data[0] > 0.5
+    assert 20 <= mask.sum() < mask.size
+    assert (im.data[:, ~mask] == 0).all() and (im.data[:, mask] > 0).all()
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    unc = rep["uncertainty"]
+    assert unc["written"] and unc["channels"] == list(names)
+    med = unc["median_standard_errors"]
+    assert set(med) == set(names) and all(v > 0 for v in med.values())
+    assert med["sigma_u"] < 0.03 and med["specular_normal_deg"] < 1 and med["diffuse_normal_deg"] < 3  # 0.014, 0.24, 1.5
+    assert rep["coverage_correction"]["applied"] and rep["coverage_correction"]["pixels_corrected"] > 0
+    assert not any("uncertainty.exr not written" in w for w in rep["warnings"])
+    from roughtorch.uncertainty.variances import CONE_NOTE
+
+    assert CONE_NOTE in unc["notes"]
+
+
+def test_support_of_cone_captures(tmp_path):
+    """A cone capture is propagated by the fit; the exported graph and OLAT under a cone still say why not."""
+    from types import SimpleNamespace
+
+    from roughtorch.uncertainty import uncertainty_support
+
+    img = [SimpleNamespace(noise=None, field="images[0]")]
+    cap = SimpleNamespace(noise=object(), images=img, noise_for=lambda e: object(), coverage=lambda: ((0, 0, 1), 1.0),
+                          olat=False, conditions=[])
+    assert uncertainty_support(cap) is None
+    assert "exported graph" in uncertainty_support(cap, graph=True)
+    cap.olat = True
+    assert "one-light-at-a-time capture under a coverage cone" in uncertainty_support(cap)
