@@ -32,7 +32,13 @@ References:
 """
 from __future__ import annotations
 
-from .cone import ConeStandardErrors, cone_diffuse_errors, cone_diffuse_rows, cone_standard_errors, truncation_errors
+from .cone import (
+    ConeStandardErrors,
+    cone_diffuse_errors,
+    cone_diffuse_rows,
+    cone_standard_errors,
+    truncation_errors,
+)
 from .export import SpecularErrorsGraph, StandardErrorsGraph, export_standard_errors
 from .jacobians import (
     autodiff_jacobian,

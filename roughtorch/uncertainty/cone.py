@@ -32,14 +32,14 @@ from __future__ import annotations
 import math
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from ..cone_diffuse import fit_cone_diffuse, model_jacobian
 from ..errors import ShapeError
 from ..estimator import Estimator, channel_weights
 from ..statistics import safe_normalize
 from .jacobians import limited_gradients
-from .propagate import output_names, standard_errors
+from .propagate import StandardErrors, output_names, standard_errors
 
 __all__ = ["ConeStandardErrors", "cone_diffuse_errors", "cone_diffuse_rows", "cone_standard_errors",
            "is_cone_estimator", "row_variance", "truncation_errors"]
@@ -319,7 +319,7 @@ def cone_standard_errors(estimator, specular: Tensor, diffuse: Tensor | None, vi
     return {k: out[k] for k in output_names(estimator.method, with_diffuse)}
 
 
-class ConeStandardErrors(nn.Module):
+class ConeStandardErrors(StandardErrors):
     """Module form of :func:`cone_standard_errors` (as :class:`~.propagate.StandardErrors`): ``forward``
     returns ``(B, K, H, W)`` in the order of :attr:`names`.
 
@@ -335,15 +335,4 @@ class ConeStandardErrors(nn.Module):
         (torch.Size([1, 5, 2, 2]), ('sigma_u', 'sigma_v'))
     """
 
-    def __init__(self, estimator) -> None:
-        super().__init__()
-        self.estimator = estimator
-        self.names: tuple[str, ...] = ()
-
-    def forward(self, specular: Tensor, diffuse: Tensor | None, view: Tensor, var_specular: Tensor,
-                var_diffuse: Tensor | None = None, common_specular: Tensor | None = None,
-                common_diffuse: Tensor | None = None) -> Tensor:
-        se = cone_standard_errors(self.estimator, specular, diffuse, view, var_specular, var_diffuse,
-                                  common_specular, common_diffuse)
-        self.names = tuple(se)
-        return torch.cat([se[k] for k in self.names], 1)
+    errors = staticmethod(cone_standard_errors)

@@ -532,6 +532,9 @@ class StandardErrors(nn.Module):
         (torch.Size([1, 5, 2, 2]), ('sigma_u', 'sigma_v'))
     """
 
+    errors = staticmethod(standard_errors)
+    """The function the module wraps (:class:`~roughtorch.uncertainty.cone.ConeStandardErrors` swaps it)."""
+
     def __init__(self, estimator: Estimator) -> None:
         super().__init__()
         self.estimator = estimator
@@ -540,7 +543,7 @@ class StandardErrors(nn.Module):
     def forward(self, specular: Tensor, diffuse: Tensor | None, view: Tensor, var_specular: Tensor,
                 var_diffuse: Tensor | None = None, common_specular: Tensor | None = None,
                 common_diffuse: Tensor | None = None) -> Tensor:
-        se = standard_errors(self.estimator, specular, diffuse, view, var_specular, var_diffuse,
-                             common_specular, common_diffuse)
+        se = type(self).errors(self.estimator, specular, diffuse, view, var_specular, var_diffuse,
+                               common_specular, common_diffuse)
         self.names = tuple(se)
         return torch.cat([se[k] for k in self.names], 1)

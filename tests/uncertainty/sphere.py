@@ -79,3 +79,28 @@ def cone_monte_carlo(gain, *, seeds=64, size=10, read_noise=5.0, **sample):
     ratios = {k: float((pred[k] / e)[valid].median()) for k, e in emp.items()}
     snr = float((par0 / torch.sqrt(image_variance(par0, blk["shot"], blk["read"])))[:, :, :, mask[0, 0] > 0].median())
     return ratios, int(valid.sum()), snr
+
+
+def angle_rows(n, n0, basis):
+    """The perturbation ``n - n0`` of unit normals along the two vectors of ``basis`` (radians, rows)."""
+    return [((n - n0) * torch.stack(t, 0)).sum(0) for t in basis]
+
+
+def finite_difference_variances(est, feats, S, D, VS, VD, view, mask, keys, h=1e-6):
+    """``sum_p (df/dy_p)^2 Var(y_p)`` per output of ``feats(est(S, D, view, mask))`` (dict of row lists),
+    by central differences in every specular and diffuse response (float64)."""
+    P, C = S.shape[1:3]
+    var = {k: 0.0 for k in keys}
+    for which, X, V in (("s", S, VS), ("d", D, VD)):
+        for p in range(P):
+            for c in range(C):
+                Xp, Xm = X.clone(), X.clone()
+                Xp[0, p, c] += h
+                Xm[0, p, c] -= h
+                args_p = (Xp, D) if which == "s" else (S, Xp)
+                args_m = (Xm, D) if which == "s" else (S, Xm)
+                fp, fm = feats(est(*args_p, view, mask)), feats(est(*args_m, view, mask))
+                for k in keys:
+                    for a, b in zip(fp[k], fm[k]):
+                        var[k] = var[k] + ((a - b) / (2 * h)) ** 2 * V[0, p, c]
+    return var

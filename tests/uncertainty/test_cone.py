@@ -27,7 +27,12 @@ from roughtorch.statistics import branchless_onb, luminance
 from roughtorch.uncertainty import output_names
 from roughtorch.uncertainty.cone import cone_standard_errors
 
-from .sphere import cone_monte_carlo, cone_sample
+from .sphere import (
+    angle_rows,
+    cone_monte_carlo,
+    cone_sample,
+    finite_difference_variances,
+)
 
 
 @pytest.fixture(autouse=True)
@@ -40,16 +45,11 @@ def _one_thread():
     torch.set_num_threads(n)
 
 
-def _angle_rows(n, n0, basis):
-    return [((n - n0) * torch.stack(t, 0)).sum(0) for t in basis]
-
-
 @pytest.mark.parametrize("deg, patterns, method", [(50.0, None, "limited"), (70.0, "SH_9", "full")])
 def test_cone_errors_match_finite_differences(deg, patterns, method):
     from roughtorch.patterns import SH_9
 
     est, S, D, view, mask = cone_sample(6, deg=deg, patterns=SH_9 if patterns else None, method=method)
-    P, C = S.shape[1:3]
     g = torch.Generator().manual_seed(3)
     VS = 1e-4 * (0.5 + torch.rand(S.shape, generator=g, dtype=torch.float64))
     VD = 1e-4 * (0.5 + torch.rand(D.shape, generator=g, dtype=torch.float64))
@@ -61,27 +61,14 @@ def test_cone_errors_match_finite_differences(deg, patterns, method):
 
     def feats(m):
         return {"sigma_u": [m["roughness"][0, 0]], "sigma_v": [m["roughness"][0, 1]],
-                "specular_normal_deg": _angle_rows(m["specular_normal"][0], ns0, bs),
+                "specular_normal_deg": angle_rows(m["specular_normal"][0], ns0, bs),
                 "specular_albedo": [luminance(m["specular_albedo"][0], 0) / luminance(base["specular_albedo"][0], 0)],
-                "diffuse_normal_deg": _angle_rows(m["diffuse_normal"][0], nd0, bd),
+                "diffuse_normal_deg": angle_rows(m["diffuse_normal"][0], nd0, bd),
                 "diffuse_albedo": [luminance(m["diffuse_albedo"][0], 0)
                                    / luminance(base["diffuse_albedo"][0], 0).clamp_min(1e-30)]}
 
-    h = 1e-6
     keys = [k for k in se if k != "tangent_deg"]
-    var = {k: 0.0 for k in keys}
-    for which, X, V in (("s", S, VS), ("d", D, VD)):
-        for p in range(P):
-            for c in range(C):
-                Xp, Xm = X.clone(), X.clone()
-                Xp[0, p, c] += h
-                Xm[0, p, c] -= h
-                args_p = (Xp, D) if which == "s" else (S, Xp)
-                args_m = (Xm, D) if which == "s" else (S, Xm)
-                fp, fm = feats(est(*args_p, view, mask)), feats(est(*args_m, view, mask))
-                for k in keys:
-                    for a, b in zip(fp[k], fm[k]):
-                        var[k] = var[k] + ((a - b) / (2 * h)) ** 2 * V[0, p, c]
+    var = finite_difference_variances(est, feats, S, D, VS, VD, view, mask, keys)
     ok = (base["mask"][0, 0] > 0) & (mask[0, 0] > 0)
     assert int(ok.sum()) >= 20
     if est.correction is not None:

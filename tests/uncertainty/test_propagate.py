@@ -28,11 +28,7 @@ from roughtorch.uncertainty import (
     standard_errors,
 )
 
-from .sphere import monte_carlo, sphere
-
-
-def _angle_rows(n, n0, basis):
-    return [((n - n0) * torch.stack(t, 0)).sum(0) for t in basis]
+from .sphere import angle_rows, finite_difference_variances, monte_carlo, sphere
 
 
 @pytest.mark.parametrize("patterns, method, tangent", [(SH_9, "full", "halfvector"), (SH_9, "full", "projection"),
@@ -46,7 +42,6 @@ def test_standard_errors_match_finite_differences(patterns, method, tangent):
     """
     S, D, view, mask = sphere(patterns, view_angle=20.0)
     est = Estimator(patterns, method, tangent_plane="specular", tangent=tangent)
-    P, C = S.shape[1:3]
     g = torch.Generator().manual_seed(2)
     VS = 1e-4 * (0.5 + torch.rand(S.shape, generator=g, dtype=torch.float64))
     VD = 1e-4 * (0.5 + torch.rand(D.shape, generator=g, dtype=torch.float64))
@@ -58,9 +53,9 @@ def test_standard_errors_match_finite_differences(patterns, method, tangent):
 
     def feats(m):
         f = {"sigma_u": [m["roughness"][0, 0]], "sigma_v": [m["roughness"][0, 1]],
-             "specular_normal_deg": _angle_rows(m["specular_normal"][0], ns0, bs),
+             "specular_normal_deg": angle_rows(m["specular_normal"][0], ns0, bs),
              "specular_albedo": [luminance(m["specular_albedo"][0], 0) / luminance(base["specular_albedo"][0], 0)],
-             "diffuse_normal_deg": _angle_rows(m["diffuse_normal"][0], nd0, bd),
+             "diffuse_normal_deg": angle_rows(m["diffuse_normal"][0], nd0, bd),
              "diffuse_albedo": [luminance(m["diffuse_albedo"][0], 0)
                                 / luminance(base["diffuse_albedo"][0], 0).clamp_min(1e-30)]}
         if "diffuse_normal_deg" not in se:
@@ -70,20 +65,7 @@ def test_standard_errors_match_finite_differences(patterns, method, tangent):
                                  * torch.linalg.cross(ns0, base["tangent"][0], dim=0)).sum(0)]
         return f
 
-    h = 1e-6
-    var = {k: 0.0 for k in se}
-    for which, X, V in (("s", S, VS), ("d", D, VD)):
-        for p in range(P):
-            for c in range(C):
-                Xp, Xm = X.clone(), X.clone()
-                Xp[0, p, c] += h
-                Xm[0, p, c] -= h
-                args_p = (Xp, D) if which == "s" else (S, Xp)
-                args_m = (Xm, D) if which == "s" else (S, Xm)
-                fp, fm = feats(est(*args_p, view, mask)), feats(est(*args_m, view, mask))
-                for k in se:
-                    for a, b in zip(fp[k], fm[k]):
-                        var[k] = var[k] + ((a - b) / (2 * h)) ** 2 * V[0, p, c]
+    var = finite_difference_variances(est, feats, S, D, VS, VD, view, mask, se)
     ok = (base["mask"][0, 0] > 0) & (mask[0, 0] > 0)
     assert int(ok.sum()) >= 20
     for k in se:
