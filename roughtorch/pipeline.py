@@ -33,7 +33,7 @@ from ._checks import resolve_device, validate_choice
 from .errors import CaptureError, PatternSetError, RoughtorchError
 from .estimator import MAP_CHANNELS, REASON_TEXT, Estimator, Reason
 from .io.capture import LIMITED_SETUPS, Capture, load_capture
-from .io.exr import EXR_COMPRESSIONS
+from .io.exr import EXR_COMPRESSIONS, MAP_COMPRESSION
 from .io.memory import recycling, trim
 from .io.outputs import available_cores
 from .io.responses import Responses, load_responses
@@ -565,13 +565,13 @@ def fit(
     postprocess: Callable[[FitResult], None] | None = None,
     spill: bool | str = "auto",
     compile: bool = False,
-    compression: str = "zip",
+    compression: str = MAP_COMPRESSION,
 ) -> FitResult:
     """``roughtorch fit``: fit a capture folder and write the spec's outputs into ``out`` atomically.
 
     ``compression`` is the maps' lossless EXR compression (:data:`~roughtorch.io.exr.EXR_COMPRESSIONS`):
-    ``zip`` (default) or e.g. ``none``, which writes the maps several times faster in files a few percent
-    larger on noisy data.
+    default :data:`~roughtorch.io.exr.MAP_COMPRESSION` (``rle``: a fifth of ``zip``'s encoding CPU for files a
+    few percent larger), ``zip``/``piz``/``zstd`` for smaller files, ``none`` for the fastest writes.
 
     The output folder is checked first (it must be new or empty unless ``overwrite``), so bad input fails
     before any work; nothing that looks complete is left behind on failure.  ``postprocess(result)`` may add

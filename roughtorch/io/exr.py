@@ -45,18 +45,27 @@ from .common import (
     zeros,
 )
 
-__all__ = ["EXR_EXTENSIONS", "EXR_COMPRESSIONS", "read_exr", "write_exr", "set_exr_threads"]
+__all__ = ["EXR_EXTENSIONS", "EXR_COMPRESSIONS", "MAP_COMPRESSION", "read_exr", "write_exr", "set_exr_threads"]
 
 EXR_EXTENSIONS = frozenset({".exr"})
 
 EXR_COMPRESSIONS = {"zip": "ZIP_COMPRESSION", "zips": "ZIPS_COMPRESSION", "piz": "PIZ_COMPRESSION",
                     "rle": "RLE_COMPRESSION", "zstd": "ZSTD_COMPRESSION", "none": "NO_COMPRESSION"}
-"""Lossless OpenEXR compressions :func:`write_exr` offers, by name, with the binding's constant for each.  CPU to write a 3-channel
-float32 2064x2064 map of noisy data (2 threads, OpenEXR 3.5) and its size: ``zip`` 0.63 s, 48.3 MB (the
-default: every OpenEXR reader has it); ``zips`` (one scanline per block) 50.6 MB; ``piz`` (wavelet, the best
-ratio on grainy images) about 1 s, 41.2 MB; ``rle`` 0.15 s, 51.2 MB; ``zstd`` about 0.2 s, 38.9 MB (needs
-OpenEXR 3.4 or later to read, older readers refuse the file); ``none`` 0.06 s, 51.2 MB.  Smooth or masked
-maps compress far better than this noise."""
+"""Lossless OpenEXR compressions :func:`write_exr` offers, by name, with the binding's constant for each.
+
+CPU time to re-encode the seven float32 maps (20 channels, 2064x2064) of a fitted photo-like capture
+(``scripts/bench_fit.py``'s continuous RGB capture, 96 % valid pixels; OpenEXR 3.5, one process) and their
+total size: ``none`` 0.27 s, 358 MB; ``rle`` 0.60 s, 351 MB; ``zips`` 2.3 s, 339 MB; ``zip`` 3.1 s, 325 MB;
+``piz`` 6.2 s, 283 MB; ``zstd`` 1.4 s, 263 MB.  The same for an LCD capture's maps (34 % valid):
+``none`` 0.23 s, 307 MB; ``rle`` 0.52 s, 294 MB; ``zip`` 2.5 s, 258 MB; ``piz`` 5.1 s, 240 MB; ``zstd``
+1.2 s, 208 MB.  A fitted map's low mantissa bits are noise, so the dictionary coders gain little over
+run-length coding of the masked regions.  ``zstd`` needs OpenEXR 3.4 or later to read (older readers refuse
+the file); every other one is read by every OpenEXR reader."""
+
+MAP_COMPRESSION = "rle"
+"""Default compression of the output maps (``roughtorch fit``, the onnxruntime runner): ``rle`` costs a
+fifth of ``zip``'s encoding CPU for files 2-14 % larger (:data:`EXR_COMPRESSIONS`), and every OpenEXR
+reader has it; ``--compression zip`` or ``piz`` when disk space matters more than time."""
 
 _EXR_MAGIC = b"\x76\x2f\x31\x01"
 

@@ -32,7 +32,7 @@ import numpy as np
 
 from ..errors import CaptureError, validate_choice
 from .atomic import atomic_directory
-from .exr import EXR_COMPRESSIONS, write_exr
+from .exr import EXR_COMPRESSIONS, MAP_COMPRESSION, write_exr
 from .png import write_png
 
 __all__ = ["available_cores", "check_output_dir", "write_outputs", "previews", "colormap_viridis", "PREVIEW_MAX"]
@@ -249,14 +249,14 @@ def write_outputs(
     with_previews: bool = True,
     right_up: tuple[np.ndarray, np.ndarray] | None = None,
     threads: int | None = None,
-    compression: str = "zip",
+    compression: str = MAP_COMPRESSION,
 ) -> Path:
     """Write ``maps`` (``(C, H, W)`` float32, keyed by stem; only the keys of ``channels``), the report and
     previews into ``out``, atomically (module docstring).  Returns ``out``.
 
     The EXR files are encoded ``threads`` at a time (default: the cores this process may use; the
     encoder releases the GIL, and OpenEXR's own pool splits each file's line blocks), with ``compression``
-    (:data:`~roughtorch.io.exr.EXR_COMPRESSIONS`, default ``zip``).
+    (:data:`~roughtorch.io.exr.EXR_COMPRESSIONS`, default :data:`~roughtorch.io.exr.MAP_COMPRESSION`).
 
     The written report is ``report`` plus ``temporary_folders`` (earlier runs' leftovers removed/left);
     ``report`` itself is updated with that section too.

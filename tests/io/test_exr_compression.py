@@ -6,7 +6,7 @@ import OpenEXR
 import pytest
 
 from roughtorch.errors import ChoiceError
-from roughtorch.io.exr import EXR_COMPRESSIONS, read_exr, write_exr
+from roughtorch.io.exr import EXR_COMPRESSIONS, MAP_COMPRESSION, read_exr, write_exr
 
 OFFERED = [c for c, constant in EXR_COMPRESSIONS.items() if hasattr(OpenEXR, constant)]
 
@@ -39,9 +39,16 @@ def test_fit_compression_none_writes_the_same_maps(tmp_path, capsys):
     from roughtorch.sim import example_capture
 
     cap = example_capture(tmp_path / "cap")
-    assert main(["fit", str(cap.parent), "--out", str(tmp_path / "zip"), "--quiet", "--no-previews"]) == 0
+    assert main(["fit", str(cap.parent), "--out", str(tmp_path / "zip"), "--quiet", "--no-previews",
+                 "--compression", "zip"]) == 0
     assert main(["fit", str(cap.parent), "--out", str(tmp_path / "raw"), "--quiet", "--no-previews",
                  "--compression", "none"]) == 0
+    assert main(["fit", str(cap.parent), "--out", str(tmp_path / "default"), "--quiet", "--no-previews"]) == 0
+    for name in ("zip", "raw", "default"):  # every map in the chosen compression; the default is MAP_COMPRESSION
+        want = EXR_COMPRESSIONS[{"raw": "none", "default": MAP_COMPRESSION}.get(name, name)]
+        for f in (tmp_path / name).glob("*.exr"):
+            assert str(OpenEXR.File(str(f), header_only=True).header()["compression"]).upper().endswith(want), f
+    assert MAP_COMPRESSION == "rle"
     files = sorted(p.name for p in (tmp_path / "zip").glob("*.exr"))
     assert files == sorted(p.name for p in (tmp_path / "raw").glob("*.exr")) and len(files) == 8
     for name in files:
