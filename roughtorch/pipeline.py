@@ -548,7 +548,7 @@ def _report(cap: Capture, resp: Responses, maps, method, why, channels, series, 
         method=method, why=why, reasons=reason_table(), warnings=list(cap.warnings) + list(resp.warnings),
         input_counts=resp.counts, luminance_only=resp.specular.shape[1] == 1, has_diffuse=resp.diffuse is not None,
         discrete_leds=cap.lights is not None and not cap.olat, timings=timings, device=str(dev), tile=tile,
-        versions=_versions(), extra=cap.extra)
+        versions=_versions(), extra=cap.extra, threads=torch.get_num_threads())
 
 
 def fit(

@@ -7,6 +7,7 @@ Shared by ``roughtorch fit`` (:func:`roughtorch.pipeline.fit`) and the torch-fre
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -113,6 +114,7 @@ def build_report(
     tile: int,
     versions: dict,
     extra: dict,
+    threads: int = 1,
 ) -> dict:
     """The report dict (``format`` ``roughtorch.report/1``).
 
@@ -123,6 +125,9 @@ def build_report(
         object_mask: bool ``(H, W)`` object pixels (all True without a capture mask).
         warnings: manifest and decode notes, in order; input_counts: pixel counts per kind of invalid input.
         luminance_only / has_diffuse / discrete_leds: facts that add the corresponding warnings.
+        threads: channels whose statistics are computed at once (numpy releases the GIL in the masking,
+            the reductions and the percentiles' partition: 0.28 -> 0.15 s for the 20 channels of a 2064²
+            fit on 2 threads); the result does not depend on it.
 
     Examples:
         >>> t = ReasonTable(((1, "outside mask"),), ((1, "outside mask"),), 1, "invalid input")
@@ -158,11 +163,16 @@ def build_report(
         warn.append(f"method {method!r} does not estimate a tangent: tangent.exr not written")
     if discrete_leds:
         warn.append("discrete LED stage: pattern polynomials used unchanged (moment sums over the LEDs)")
-    stats = {}
-    for stem, names in channels.items():
-        if stem == "mask":
-            continue
-        stats[stem] = {n: map_statistics(maps[stem][i], valid) for i, n in enumerate(names)}
+    jobs = [(stem, i, n) for stem, names in channels.items() if stem != "mask" for i, n in enumerate(names)]
+    one = lambda job: map_statistics(maps[job[0]][job[1]], valid)
+    if threads > 1 and len(jobs) > 1:
+        with ThreadPoolExecutor(min(threads, len(jobs)), thread_name_prefix="roughtorch-report") as pool:
+            values = list(pool.map(one, jobs))
+    else:
+        values = [one(j) for j in jobs]
+    stats: dict[str, dict] = {}
+    for (stem, _, n), v in zip(jobs, values):
+        stats.setdefault(stem, {})[n] = v
     return {
         "format": "roughtorch.report/1",
         "inputs": inputs,
