@@ -41,7 +41,7 @@ from torch import Tensor
 from ._float64 import Float64Module
 from .errors import RoughtorchError, ShapeError
 from .patterns import PatternSet
-from .statistics import REC709_LUMINANCE
+from .statistics import REC709_LUMINANCE, exporting
 
 __all__ = [
     "CONVERGED_RAD",
@@ -211,6 +211,7 @@ def _lookup(table: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
     T = int(table.shape[1]) + 1  # static table size (an int, not a traced shape)
     k = (T - 1) / 2.0
     u = ((c + 1.0) * k).clamp(0.0, float(T - 1))  # float bounds: the exporter's clamp takes one kind
+    u = torch.where(u == u, u, 0.0)  # NaN (non-finite input) -> the first cell: a valid index, garbage value
     i0 = torch.floor(u).clamp(max=float(T - 2))  # the last cell includes its end
     f = u - i0
     g = table.index_select(1, i0.to(torch.long).reshape(-1)).reshape((14,) + c.shape)
@@ -323,6 +324,12 @@ def _unit(v: Tensor) -> Tensor:
     return v * torch.rsqrt(n2.clamp_min(1e-60))
 
 
+BLOCK_PIXELS = 32768
+"""Pixels per block of :class:`ConeDiffuse` on the CPU (inference), so that the float64 solve's few dozen
+live rows stay in cache.  256² tiles of an LCD capture, the fit's 2 single-threaded workers: 29 ms per tile
+in blocks of 32768, 30 in blocks of 16384, 30-31 in one block (two runs each; 36 against 46 ms in blocks of
+16384 against one block on one thread).  The blocks give the bits of one block."""
+
 START_NODES = 1025
 """Nodes of the start table (:func:`start_table`) on ``cos(theta_0)`` in ``[-1, 1]``."""
 
@@ -390,6 +397,7 @@ def _start(x0: Tensor, start: Tensor) -> Tensor:
     okl = l2 > 0
     c0 = torch.where(okl, x0[:, 2] * torch.rsqrt(torch.where(okl, l2, 1.0)), 1.0)
     u = ((c0 + 1.0) * k).clamp(0.0, float(T - 1))
+    u = torch.where(u == u, u, 0.0)  # NaN (non-finite input) -> the first cell: a valid index
     i0 = torch.floor(u).clamp(max=float(T - 2))
     g = start.index_select(1, i0.to(torch.long).reshape(-1)).reshape((2,) + c0.shape)
     c = (g[0] + g[1] * (u - i0)).clamp(-1.0, 1.0)
@@ -608,11 +616,34 @@ class ConeDiffuse(Float64Module):
         if diffuse.dim() != 5 or diffuse.shape[1] != P:
             raise ShapeError(f"diffuse: expected (B, {P}, C, H, W), got {tuple(diffuse.shape)}")
         B, _, C, H, W = diffuse.shape
-        dt = diffuse.dtype
-        y = diffuse.reshape(B, P, C, H * W)
-        w = torch.tensor(list(REC709_LUMINANCE) if C == 3 else [1.0 / C] * C, dtype=dt, device=diffuse.device)
+        N = H * W
+        y = diffuse.reshape(B, P, C, N)
+        n = N
+        if (diffuse.device.type == "cpu" and not (torch.is_grad_enabled() and diffuse.requires_grad)
+                and not torch.compiler.is_compiling() and not exporting()):
+            n = min(N, BLOCK_PIXELS)
+        if n == N:  # one block: export, autograd, other devices, small inputs
+            rows = self._rows(y)
+        else:  # cache-sized blocks of pixel rows (the same ops on each; the result does not depend on n)
+            dt, dev = diffuse.dtype, diffuse.device
+            rows = {"diffuse_albedo": torch.empty(B, C, N, dtype=dt, device=dev),
+                    "diffuse_normal": torch.empty(B, 3, N, dtype=dt, device=dev),
+                    "valid": torch.empty(B, N, dtype=torch.bool, device=dev)}
+            for a in range(0, N, n):
+                for k, v in self._rows(y[..., a:a + n]).items():
+                    rows[k][..., a:a + n] = v
+        normal = rows["diffuse_normal"]
+        return {"diffuse_albedo": rows["diffuse_albedo"].reshape(B, C, H, W), "diffuse_normal": normal.reshape(B, 3, H, W),
+                "diffuse_normals": normal.repeat(1, C, 1).reshape(B, 3 * C, H, W),
+                "valid": rows["valid"].reshape(B, 1, H, W)}
+
+    def _rows(self, y: Tensor) -> dict[str, Tensor]:
+        """:meth:`forward` on pixel rows ``y (B, P, C, n)``: albedo ``(B, C, n)``, normal ``(B, 3, n)``, valid ``(B, n)``."""
+        C = y.shape[2]
+        dt = y.dtype
+        w = torch.tensor(list(REC709_LUMINANCE) if C == 3 else [1.0 / C] * C, dtype=dt, device=y.device)
         yl = (y * w[None, None, :, None]).sum(2).to(torch.float64)
-        d, f64 = diffuse.device, torch.float64
+        d, f64 = y.device, torch.float64
         # the iterative solve runs in float64 (torch and onnxruntime then agree to ~1e-12; float32 rounding of
         # the responses would move the normal by ~1e-6 rad); a few ops per pixel
         fit = fit_cone_diffuse(yl, self.table.to(d, f64), self.frame.to(d, f64),
@@ -626,6 +657,4 @@ class ConeDiffuse(Float64Module):
         # per-channel albedos in the input's dtype (rounding ~1e-7 relative)
         albedo = torch.where(ok[:, None], torch.einsum("bpn,bpcn->bcn", F.to(dt), y) * inv[:, None], 0.0)
         normal = torch.where(ok[:, None], torch.nan_to_num(fit["normal"]).to(dt), 0.0)
-        return {"diffuse_albedo": albedo.reshape(B, C, H, W), "diffuse_normal": normal.reshape(B, 3, H, W),
-                "diffuse_normals": normal.repeat(1, C, 1).reshape(B, 3 * C, H, W),
-                "valid": ok.reshape(B, 1, H, W)}
+        return {"diffuse_albedo": albedo, "diffuse_normal": normal, "valid": ok}

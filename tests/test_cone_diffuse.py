@@ -321,3 +321,22 @@ def test_fixed_steps_on_noisy_responses():
     v = ref["valid"][0]
     noise = _angle_t(ref["normal"], n)[0][v].median()
     assert float(_angle_t(got["normal"], ref["normal"])[0][v].max()) < 1e-3 * float(noise)
+
+
+def test_cpu_blocks_change_nothing(monkeypatch):
+    """The CPU path's cache-sized blocks of pixels (``BLOCK_PIXELS``) give the bits of one block, including a
+    partial last block, NaN/Inf pixels and normals past the horizon."""
+    import roughtorch.cone_diffuse as cdm
+
+    rng = np.random.default_rng(11)
+    thetas = rng.uniform(0.0, 130.0, 37).tolist()
+    cd, y, _ = _model_responses(math.radians(60), thetas)
+    y = (y * torch.from_numpy(rng.uniform(0.5, 1.5, (1, 1, 3, 1, 37)))).float()
+    y[0, 2, 1, 0, 5], y[0, 4, 0, 0, 9] = float("nan"), float("inf")
+    monkeypatch.setattr(cdm, "BLOCK_PIXELS", 1 << 30)
+    whole = cd(y)
+    monkeypatch.setattr(cdm, "BLOCK_PIXELS", 8)  # 4 full blocks and one of 5
+    blocks = cd(y)
+    assert not whole["valid"][0, 0, 0, [5, 9]].any() and whole["valid"].any()
+    for k in whole:
+        assert torch.equal(whole[k], blocks[k]), k
