@@ -342,6 +342,20 @@ def test_io_layer_imports_without_torch(tmp_path):
     assert proc.returncode == 0, proc.stderr
 
 
+def test_manifest_parse_and_prefetch_start_without_torch(tmp_path):
+    """``fit`` starts decoding before torch loads: the manifest's images, patterns and size parse torch-free."""
+    from roughtorch.sim import example_capture
+
+    cap = example_capture(tmp_path / "cap")
+    code = ("import sys; from roughtorch.io.capture import load_capture; from roughtorch.io import prefetch; "
+            f"c = load_capture({str(cap)!r}, build_camera=False); "
+            f"assert c.camera is None and (c.width, c.height) > (0, 0) and len(c.conditions) == 9; "
+            f"assert prefetch.start({str(cap.parent)!r}); pre = prefetch.claim(c); im = pre.get(*prefetch.capture_plan(c)[0]); "
+            "assert im.data.size > 0; pre.close(); assert 'torch' not in sys.modules; print('ok')")
+    proc = subprocess.run([sys.executable, "-c", code], env=_no_torch_env(tmp_path), capture_output=True, text=True)
+    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr
+
+
 def test_other_tile_size_with_empty_tiles(exported, tmp_path):
     """``--tile 4`` (not the export's 16): the four corner tiles hold no object pixel (fit skips them; the runner
     gives their maps as fit does) and every RAW tile takes its halo from its neighbours (36 tiles)."""

@@ -61,7 +61,7 @@ from .manifest import (
     short_json,
 )
 
-if TYPE_CHECKING:  # the pattern module needs torch; it is imported where it is used
+if TYPE_CHECKING:  # the emitters need torch; they are imported where they are used
     from ..patterns import LEDEmitter, Pattern
 
 # the types of a capture are re-exported: this is their documented path
@@ -214,7 +214,7 @@ def _group_condition(key, pattern, light, entries: list[ImageEntry], file) -> Co
 
 
 def parse_manifest(data: Any, *, file: str | Path = "capture.json", root: str | Path | None = None,
-                   check_files: bool = True) -> Capture:
+                   check_files: bool = True, build_camera: bool = True) -> Capture:
     """Validate a parsed capture.json and resolve it into a :class:`Capture`.
 
     Args:
@@ -222,6 +222,9 @@ def parse_manifest(data: Any, *, file: str | Path = "capture.json", root: str | 
         file: name used in error messages (the capture.json path).
         root: folder that relative paths are resolved against (default: the folder of ``file``).
         check_files: require every referenced file to exist (default True).
+        build_camera: build the camera module (``Capture.camera``); False leaves it None and reads only the
+            image size, so the parse imports no torch (what :mod:`roughtorch.io.prefetch` needs to start
+            decoding before torch is imported).
 
     Raises:
         CaptureError: naming ``file``, the JSON path and the expectation; nothing else escapes.
@@ -238,7 +241,8 @@ def parse_manifest(data: Any, *, file: str | Path = "capture.json", root: str | 
         roughtorch.errors.CaptureError: capture.json: setup: ...
     """
     try:
-        return _parse_manifest(data, Path(file), Path(root) if root is not None else Path(file).parent, check_files)
+        return _parse_manifest(data, Path(file), Path(root) if root is not None else Path(file).parent, check_files,
+                               build_camera)
     except CaptureError:
         raise
     except RoughtorchError as e:  # PatternError, ShapeError, CalibrationError from helpers
@@ -252,7 +256,7 @@ def parse_manifest(data: Any, *, file: str | Path = "capture.json", root: str | 
 def _image_entries(images: list, file: Path, root: Path, check_files: bool, lights: LEDEmitter | None,
                    lights_file: Path | None) -> list[ImageEntry]:
     """The ``images[]`` entries (schema-valid) resolved: file, pattern (with gain) or LED, polarization, exposure."""
-    from ..patterns import parse_pattern
+    from ..pattern_specs import parse_pattern  # torch-free
 
     entries: list[ImageEntry] = []
     for i, d in enumerate(images):
@@ -335,7 +339,7 @@ def _manifest_warnings(camera, setup: str, coverage: float | None, lights: LEDEm
                        entries: list[ImageEntry], conditions: list[Condition]) -> list[str]:
     """Non-fatal findings copied into the fit report (ignored camera fields, unflagged cones, unused LEDs...)."""
     warnings: list[str] = []
-    if camera.ignored_fields:
+    if camera is not None and camera.ignored_fields:
         warnings.append(f"camera: unknown field(s) {list(camera.ignored_fields)} ignored")
     if setup in LIMITED_SETUPS and coverage is None:
         warnings.append(f"setup {setup!r} without coverage_deg: pixels whose lobe leaves the emitter cone are not flagged")
@@ -352,13 +356,17 @@ def _manifest_warnings(camera, setup: str, coverage: float | None, lights: LEDEm
     return warnings
 
 
-def _parse_manifest(data: Any, file: Path, root: Path, check_files: bool) -> Capture:
+def _parse_manifest(data: Any, file: Path, root: Path, check_files: bool, build_camera: bool = True) -> Capture:
     check_schema(data, file)
     setup = data["setup"]
-    from ..calib.camera import camera_from_dict
+    if build_camera:
+        from ..calib.camera import camera_from_dict
 
-    camera = camera_from_dict(data["camera"], file=str(file))
-    width, height = int(camera.width), int(camera.height)
+        camera = camera_from_dict(data["camera"], file=str(file))
+        width, height = int(camera.width), int(camera.height)
+    else:  # the image size only: no camera module, so no torch
+        camera = None
+        width, height = _camera_size(data["camera"], file)
 
     lights = lights_file = None
     if "lights" in data:
@@ -391,7 +399,18 @@ def _parse_manifest(data: Any, file: Path, root: Path, check_files: bool) -> Cap
     )
 
 
-def load_capture(path: str | Path, *, check_files: bool = True) -> Capture:
+def _camera_size(block: Any, file: Path) -> tuple[int, int]:
+    """``(width, height)`` of a camera block, checked as :func:`~roughtorch.calib.camera.camera_from_dict` checks them."""
+    out = []
+    for key in ("width", "height"):
+        v = block.get(key) if isinstance(block, dict) else None
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or v != int(v) or int(v) < 1:
+            raise manifest_error(f"expected a positive whole number of pixels, got {v!r}", file, f"camera.{key}")
+        out.append(int(v))
+    return out[0], out[1]
+
+
+def load_capture(path: str | Path, *, check_files: bool = True, build_camera: bool = True) -> Capture:
     """Read and validate ``capture.json`` (``path`` is the file or its folder).
 
     Raises:
@@ -412,7 +431,7 @@ def load_capture(path: str | Path, *, check_files: bool = True) -> Capture:
         roughtorch.errors.CaptureError: ...capture.json: images[0].file: file not found: .../c.exr
     """
     data, p = read_manifest(path)
-    return parse_manifest(data, file=p, root=p.parent, check_files=check_files)
+    return parse_manifest(data, file=p, root=p.parent, check_files=check_files, build_camera=build_camera)
 
 
 def __getattr__(name: str):

@@ -178,7 +178,7 @@ def start(capture_dir: str | Path, *, budget_bytes: int = PREFETCH_BYTES) -> boo
     from .capture import load_capture  # the manifest parser: no image is read
 
     try:
-        cap = load_capture(capture_dir)
+        cap = load_capture(capture_dir, build_camera=False)  # no camera module: torch is not imported
     except Exception:  # bad input: the real load reports it, with its one-line error
         return False
     key = Path(cap.path).resolve()
