@@ -94,6 +94,13 @@ def reason_counts(reason: np.ndarray, sel: np.ndarray, table: ReasonTable) -> tu
     return primary, every
 
 
+def _channel_statistics(x: np.ndarray, sel: np.ndarray, pool: ThreadPoolExecutor | None) -> list[dict]:
+    """:func:`map_statistics` of every channel of ``x (C, H, W)``, on ``pool`` when given."""
+    if pool is None:
+        return [map_statistics(c, sel) for c in x]
+    return list(pool.map(lambda c: map_statistics(c, sel), x))
+
+
 # long: the report's warnings and sections built in the spec's order; docstring with an Example
 def build_report(
     *,
@@ -125,9 +132,10 @@ def build_report(
         object_mask: bool ``(H, W)`` object pixels (all True without a capture mask).
         warnings: manifest and decode notes, in order; input_counts: pixel counts per kind of invalid input.
         luminance_only / has_diffuse / discrete_leds: facts that add the corresponding warnings.
-        threads: channels whose statistics are computed at once (numpy releases the GIL in the masking,
-            the reductions and the percentiles' partition: 0.28 -> 0.15 s for the 20 channels of a 2064²
-            fit on 2 threads); the result does not depend on it.
+        threads: channels of a map whose statistics are computed at once (numpy releases the GIL in the
+            masking, the reductions and the percentiles' partition: 0.28 -> 0.15 s for the 20 channels of a
+            2064² fit on 2 threads); one map is read at a time (a spilled fit's maps come back from disk, so
+            the peak memory holds one map); the result does not depend on it.
 
     Examples:
         >>> t = ReasonTable(((1, "outside mask"),), ((1, "outside mask"),), 1, "invalid input")
@@ -163,16 +171,17 @@ def build_report(
         warn.append(f"method {method!r} does not estimate a tangent: tangent.exr not written")
     if discrete_leds:
         warn.append("discrete LED stage: pattern polynomials used unchanged (moment sums over the LEDs)")
-    jobs = [(stem, i, n) for stem, names in channels.items() if stem != "mask" for i, n in enumerate(names)]
-    one = lambda job: map_statistics(maps[job[0]][job[1]], valid)
-    if threads > 1 and len(jobs) > 1:
-        with ThreadPoolExecutor(min(threads, len(jobs)), thread_name_prefix="roughtorch-report") as pool:
-            values = list(pool.map(one, jobs))
-    else:
-        values = [one(j) for j in jobs]
     stats: dict[str, dict] = {}
-    for (stem, _, n), v in zip(jobs, values):
-        stats.setdefault(stem, {})[n] = v
+    pool = ThreadPoolExecutor(threads, thread_name_prefix="roughtorch-report") if threads > 1 else None
+    try:
+        for stem, names in channels.items():
+            if stem == "mask":
+                continue
+            # each map read once (a spilled map comes back from disk whole), its channels on the threads
+            stats[stem] = dict(zip(names, _channel_statistics(maps[stem], valid, pool)))
+    finally:
+        if pool is not None:
+            pool.shutdown()
     return {
         "format": "roughtorch.report/1",
         "inputs": inputs,
