@@ -290,7 +290,14 @@ class _Tally:
         self.peak = max(self.peak, self._peak(x, bad))
 
     def _peak(self, x: np.ndarray, bad: np.ndarray) -> float:
-        """Largest value over valid (object) pixels: one reduction over channels, no gathered copy."""
+        """Largest value over valid (object) pixels: one reduction over channels, no gathered copy.
+
+        Without an object mask, a positive maximum over all pixels is the answer: the merged groups hold 0 at
+        their invalid pixels, so a positive maximum is a valid pixel's (one pass instead of three)."""
+        if self.mask is None:
+            top = float(x.max())
+            if top > 0:
+                return top
         sel = ~bad if self.mask is None else (~bad & self.mask)
         if not sel.any():
             return -np.inf
