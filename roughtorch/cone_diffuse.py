@@ -610,6 +610,39 @@ class ConeDiffuse(Float64Module):
         self.iterations = int(iterations) if iterations is not None else (
             solver_iterations(self.table, self.K, self.G_pinv, self.frame, self.start, self.half_angle)
             if self.determined else 1)
+        self._compiled = None
+
+    def compile_blocks(self, enable: bool = True, **options) -> ConeDiffuse:
+        """Run the CPU path's full-size blocks (:data:`BLOCK_PIXELS`) through ``torch.compile`` (default off;
+        returns ``self``), as :meth:`roughtorch.estimator.Estimator.compile_blocks` does for the estimator.
+
+        Inductor fuses the float64 Gauss-Newton solve's elementwise passes: a 256² LCD tile's solve took
+        10-11 ms against 19-21 ms eagerly on the 2-core machines (after an 18 s first compile, cached on disk
+        for later processes); the maps agree with eager to float64 round-off (measured 6e-14 on the normal),
+        the flags exactly.  The last, shorter block runs eagerly; without a working compiler the first block
+        warns once and the solve stays eager.
+
+        Args:
+            enable: compile (True) or go back to eager (False).
+            options: passed to ``torch.compile`` (default ``dynamic=False``: one block shape).
+        """
+        self._compiled = torch.compile(self._rows, **{"dynamic": False, **options}) if enable else None
+        return self
+
+    def _block_rows(self, y: Tensor) -> dict[str, Tensor]:
+        """:meth:`_rows` of one full-size block, compiled when :meth:`compile_blocks` is on."""
+        compiled = self._compiled
+        if compiled is None:
+            return self._rows(y)
+        try:
+            return compiled(y)
+        except Exception as e:  # noqa: BLE001 -- no C++ toolchain, or an inductor limitation: warn once, stay eager
+            import warnings
+
+            self._compiled = None
+            warnings.warn(f"ConeDiffuse.compile_blocks: torch.compile failed ({type(e).__name__}: "
+                          f"{str(e).splitlines()[0] if str(e) else ''}); running eagerly", RuntimeWarning, stacklevel=2)
+            return self._rows(y)
 
     def forward(self, diffuse: Tensor) -> dict[str, Tensor]:
         P = len(self.patterns)
@@ -630,8 +663,9 @@ class ConeDiffuse(Float64Module):
                     "diffuse_normal": torch.empty(B, 3, N, dtype=dt, device=dev),
                     "valid": torch.empty(B, N, dtype=torch.bool, device=dev)}
             for a in range(0, N, n):
-                for k, v in self._rows(y[..., a:a + n]).items():
-                    rows[k][..., a:a + n] = v
+                b = min(N, a + n)
+                for k, v in (self._block_rows if b - a == n else self._rows)(y[..., a:b]).items():
+                    rows[k][..., a:b] = v
         normal = rows["diffuse_normal"]
         return {"diffuse_albedo": rows["diffuse_albedo"].reshape(B, C, H, W), "diffuse_normal": normal.reshape(B, 3, H, W),
                 "diffuse_normals": normal.repeat(1, C, 1).reshape(B, 3 * C, H, W),

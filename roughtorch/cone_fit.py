@@ -127,6 +127,14 @@ class ConeEstimator(Float64Module):
             op = MomentSolver(patterns, require=("M0", "M1_x", "M1_y", "M2_xx", "M2_yy")).operator.clone()
         self.register_buffer("moment_op", op)
 
+    def compile_blocks(self, enable: bool = True, **options) -> ConeEstimator:
+        """``torch.compile`` the CPU blocks of the core estimator
+        (:meth:`~roughtorch.estimator.Estimator.compile_blocks`) and of the cone diffuse solve
+        (:meth:`~roughtorch.cone_diffuse.ConeDiffuse.compile_blocks`); returns ``self``."""
+        self.core.compile_blocks(enable, **options)
+        self.diffuse.compile_blocks(enable, **options)
+        return self
+
     @property
     def diffuse_solver(self):  # the pipeline asks the core estimator's question of any estimator
         return self.diffuse if self.diffuse_determined else None

@@ -340,3 +340,37 @@ def test_cpu_blocks_change_nothing(monkeypatch):
     assert not whole["valid"][0, 0, 0, [5, 9]].any() and whole["valid"].any()
     for k in whole:
         assert torch.equal(whole[k], blocks[k]), k
+
+
+def test_compiled_blocks_match_eager(monkeypatch):
+    """ConeDiffuse.compile_blocks(): full-size blocks through torch.compile, the last one eagerly; the maps
+    agree with eager to float64 round-off of fused multiply-adds cast to float32 (one float32 ulp at most),
+    the flags exactly; a failing compile warns once and stays eager with the eager bits."""
+    import roughtorch.cone_diffuse as cdm
+
+    rng = np.random.default_rng(12)
+    cd, y, _ = _model_responses(math.radians(60), rng.uniform(0.0, 130.0, 37).tolist())
+    y = y.float()
+    monkeypatch.setattr(cdm, "BLOCK_PIXELS", 16)  # two compiled blocks and a partial eager one
+    ref = cd(y)
+    with torch.inference_mode():
+        out = cd.compile_blocks()(y)
+    assert cd._compiled is not None  # it compiled (no fallback)
+    for k, t in ref.items():
+        if t.is_floating_point():
+            torch.testing.assert_close(out[k], t, rtol=2e-7, atol=2e-7, msg=k)
+        else:
+            assert torch.equal(out[k], t), k
+
+    def broken(fn, **kw):
+        def run(*a, **k):
+            raise RuntimeError("no compiler")
+        return run
+
+    monkeypatch.setattr(torch, "compile", broken)
+    cd.compile_blocks()
+    with pytest.warns(RuntimeWarning, match="torch.compile failed .*no compiler.*running eagerly"):
+        again = cd(y)
+    assert cd._compiled is None
+    for k, t in ref.items():
+        assert torch.equal(again[k], t), k
