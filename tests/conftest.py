@@ -52,3 +52,15 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.fail(f"shared test data not found at {SHARED_DATA} (CI lays shared/ beside the checkout)")
     return SHARED_DATA
+
+
+@pytest.fixture
+def no_compiler(monkeypatch):
+    """``torch.compile`` whose compiled function fails when it runs, as on a machine without a C++ toolchain."""
+
+    def broken(fn, **kw):
+        def run(*a, **k):
+            raise RuntimeError("no compiler")
+        return run
+
+    monkeypatch.setattr(torch, "compile", broken)

@@ -342,32 +342,33 @@ def test_cpu_blocks_change_nothing(monkeypatch):
         assert torch.equal(whole[k], blocks[k]), k
 
 
-def test_compiled_blocks_match_eager(monkeypatch):
-    """ConeDiffuse.compile_blocks(): full-size blocks through torch.compile, the last one eagerly; the maps
-    agree with eager to float64 round-off of fused multiply-adds cast to float32 (one float32 ulp at most),
-    the flags exactly; a failing compile warns once and stays eager with the eager bits."""
+def _compile_case(monkeypatch):
     import roughtorch.cone_diffuse as cdm
 
     rng = np.random.default_rng(12)
     cd, y, _ = _model_responses(math.radians(60), rng.uniform(0.0, 130.0, 37).tolist())
-    y = y.float()
-    monkeypatch.setattr(cdm, "BLOCK_PIXELS", 16)  # two compiled blocks and a partial eager one
+    monkeypatch.setattr(cdm, "BLOCK_PIXELS", 16)  # two full-size blocks and a partial one
+    return cd, y.float()
+
+
+def test_compiled_blocks_match_eager(monkeypatch):
+    """ConeDiffuse.compile_blocks(): full-size blocks through torch.compile, the last one eagerly; the maps
+    agree with eager to float64 round-off of fused multiply-adds cast to float32 (one float32 ulp at most),
+    the flags exactly."""
+    cd, y = _compile_case(monkeypatch)
     ref = cd(y)
     with torch.inference_mode():
         out = cd.compile_blocks()(y)
-    assert cd._compiled is not None  # it compiled (no fallback)
-    for k, t in ref.items():
-        if t.is_floating_point():
-            torch.testing.assert_close(out[k], t, rtol=2e-7, atol=2e-7, msg=k)
-        else:
-            assert torch.equal(out[k], t), k
+    assert cd._compiled is not None and torch.equal(out["valid"], ref["valid"]) and ref["valid"].any()
+    for k in ("diffuse_albedo", "diffuse_normal", "diffuse_normals"):  # float32 maps
+        torch.testing.assert_close(out[k], ref[k], rtol=2e-7, atol=2e-7, msg=k)
+    assert cd.compile_blocks(False)._compiled is None
 
-    def broken(fn, **kw):
-        def run(*a, **k):
-            raise RuntimeError("no compiler")
-        return run
 
-    monkeypatch.setattr(torch, "compile", broken)
+def test_compiled_blocks_fall_back_to_eager_with_a_warning(monkeypatch, no_compiler):
+    """A failing compile warns once and the solve stays eager, with the eager bits."""
+    cd, y = _compile_case(monkeypatch)
+    ref = cd(y)
     cd.compile_blocks()
     with pytest.warns(RuntimeWarning, match="torch.compile failed .*no compiler.*running eagerly"):
         again = cd(y)

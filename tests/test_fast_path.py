@@ -255,19 +255,12 @@ def test_compiled_blocks_match_eager():
     assert est._compiled is None
 
 
-def test_compiled_blocks_fall_back_to_eager_with_a_warning(monkeypatch):
+def test_compiled_blocks_fall_back_to_eager_with_a_warning(no_compiler):
     """A failing compile (no C++ toolchain) warns once and the estimator stays eager, same maps."""
     S, D, V = _small_sphere_inputs(20)
     est = Estimator(SH_9)
     est.block_pixels = 128
     ref = est(S, D, V)
-
-    def broken(fn, **kw):
-        def run(*a, **k):
-            raise RuntimeError("no compiler")
-        return run
-
-    monkeypatch.setattr(torch, "compile", broken)
     est.compile_blocks()
     with pytest.warns(RuntimeWarning, match="torch.compile failed .*no compiler.*running eagerly"):
         out = est(S, D, V)
