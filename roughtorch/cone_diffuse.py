@@ -41,7 +41,8 @@ from torch import Tensor
 from ._float64 import Float64Module
 from .errors import RoughtorchError, ShapeError
 from .patterns import PatternSet
-from .statistics import REC709_LUMINANCE, exporting
+from .statistics import REC709_LUMINANCE
+from .threads import block_pixels, run_compiled
 
 __all__ = [
     "CONVERGED_RAD",
@@ -631,18 +632,7 @@ class ConeDiffuse(Float64Module):
 
     def _block_rows(self, y: Tensor) -> dict[str, Tensor]:
         """:meth:`_rows` of one full-size block, compiled when :meth:`compile_blocks` is on."""
-        compiled = self._compiled
-        if compiled is None:
-            return self._rows(y)
-        try:
-            return compiled(y)
-        except Exception as e:  # noqa: BLE001 -- no C++ toolchain, or an inductor limitation: warn once, stay eager
-            import warnings
-
-            self._compiled = None
-            warnings.warn(f"ConeDiffuse.compile_blocks: torch.compile failed ({type(e).__name__}: "
-                          f"{str(e).splitlines()[0] if str(e) else ''}); running eagerly", RuntimeWarning, stacklevel=2)
-            return self._rows(y)
+        return self._rows(y) if self._compiled is None else run_compiled(self, self._rows, (y,), "ConeDiffuse")
 
     def forward(self, diffuse: Tensor) -> dict[str, Tensor]:
         P = len(self.patterns)
@@ -651,10 +641,7 @@ class ConeDiffuse(Float64Module):
         B, _, C, H, W = diffuse.shape
         N = H * W
         y = diffuse.reshape(B, P, C, N)
-        n = N
-        if (diffuse.device.type == "cpu" and not (torch.is_grad_enabled() and diffuse.requires_grad)
-                and not torch.compiler.is_compiling() and not exporting()):
-            n = min(N, BLOCK_PIXELS)
+        n = block_pixels(BLOCK_PIXELS, N, diffuse)
         if n == N:  # one block: export, autograd, other devices, small inputs
             rows = self._rows(y)
         else:  # cache-sized blocks of pixel rows (the same ops on each; the result does not depend on n)

@@ -51,7 +51,7 @@ from .statistics import (
     safe_normalize,
     step,
 )
-from .threads import map_in_workers
+from .threads import block_pixels, map_in_workers, run_compiled
 from .validity import ILL_CONDITIONED_BIT as _ILL
 from .validity import REASON_TEXT, Reason, flag, validity_flags
 
@@ -372,14 +372,6 @@ class Estimator(Float64Module):
                                  or mask.shape[0] not in (1, B)):
             raise ShapeError(f"mask: expected (B or 1, 1, {H}, {W}), got {tuple(mask.shape)}")
 
-    def _block(self, x: Tensor, N: int, *tensors: Tensor | None) -> int:
-        """Pixels per block: :attr:`block_pixels` on the CPU in inference; the whole input otherwise."""
-        if (self.block_pixels <= 0 or x.device.type != "cpu" or torch.compiler.is_compiling()
-                or torch.compiler.is_exporting() or torch.onnx.is_in_onnx_export()
-                or (torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors))):
-            return N
-        return min(N, self.block_pixels)
-
     def block_maps(self, ops: tuple[Tensor, Tensor | None], S: Tensor, D: Tensor | None, V: Tensor,
                    M: Tensor | None, C: int) -> dict:
         """The per-pixel chain on one block of pixel rows: moment solve, finiteness, view normalisation,
@@ -417,18 +409,6 @@ class Estimator(Float64Module):
     def _block_stacked(self, ops, S, D, V, M, C: int) -> dict[str, Tensor]:
         return {k: stacked_rows(r) for k, r in self.block_maps(ops, S, D, V, M, C).items()}
 
-    def _run_compiled(self, args: tuple) -> dict[str, Tensor]:
-        compiled = self._compiled
-        try:
-            return compiled(*args)
-        except Exception as e:  # no C++ toolchain, or an inductor limitation: warn once, stay eager
-            import warnings
-
-            self._compiled = None
-            warnings.warn(f"Estimator.compile_blocks: torch.compile failed ({type(e).__name__}: "
-                          f"{str(e).splitlines()[0] if str(e) else ''}); running eagerly", RuntimeWarning, stacklevel=2)
-            return self.block_maps(*args)
-
     def forward(
         self,
         specular: Tensor,
@@ -444,7 +424,7 @@ class Estimator(Float64Module):
         V = view.to(specular).reshape(view.shape[0], 3, N)
         M = None if mask is None else mask.to(specular.device).reshape(mask.shape[0], N)
         ops = self._operators(C, specular.dtype)
-        n = self._block(specular, N, specular, diffuse, view)
+        n = block_pixels(self.block_pixels, N, specular, diffuse, view)  # the CPU in inference, else one block
         if n == N:  # one block: autograd, export, compile and non-CPU devices
             rows = self.block_maps(ops, S, D, V, M, C)
             out = {k: _finite(stacked_rows(r)) for k, r in rows.items()}
@@ -453,7 +433,7 @@ class Estimator(Float64Module):
                 args = (ops, S[..., s:e], None if D is None else D[..., s:e], V[..., s:e],
                         None if M is None else M[:, s:e], C)
                 if self._compiled is not None and e - s == n:
-                    return self._run_compiled(args)
+                    return run_compiled(self, self.block_maps, args, "Estimator")
                 return self.block_maps(*args)
 
             out = _run_blocks(rows_of, B, N, n, specular)

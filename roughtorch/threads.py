@@ -7,6 +7,9 @@ of workers that each run their ops on one thread uses every core without barrier
 GIL inside its ops, so the workers overlap.  Each task makes sure its worker runs one thread
 (``torch.set_num_threads(1)``); OpenMP may share that setting with the calling thread, whose own
 ``torch.get_num_threads()`` is restored when the work is done.
+
+:func:`block_pixels` is the one rule for how long those blocks are, and :func:`run_compiled` the one way a
+block runs through ``torch.compile`` (``compile_blocks`` of the estimator and the cone diffuse solve).
 """
 from __future__ import annotations
 
@@ -17,10 +20,55 @@ from typing import TypeVar
 
 import torch
 
-__all__ = ["worker_pool", "map_in_workers"]
+__all__ = ["worker_pool", "map_in_workers", "block_pixels", "run_compiled"]
 
 T = TypeVar("T")
 R = TypeVar("R")
+
+def block_pixels(limit: int, N: int, *tensors) -> int:
+    """Pixels per block of a per-pixel chain over ``N`` rows: ``limit`` on the CPU in inference, else ``N``
+    (one block): ``limit <= 0``, another device (``tensors[0]``'s), autograd through any of ``tensors``
+    (None allowed), ``torch.compile`` tracing or graph export.
+
+    Example:
+        >>> x = torch.zeros(1, 3, 10)
+        >>> block_pixels(4, 10, x), block_pixels(0, 10, x), block_pixels(4, 10, x.requires_grad_())
+        (4, 10, 10)
+    """
+    x = tensors[0]
+    if (limit <= 0 or x.device.type != "cpu" or torch.compiler.is_compiling()
+            or torch.compiler.is_exporting() or torch.onnx.is_in_onnx_export()
+            or (torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors))):
+        return N
+    return min(N, limit)
+
+
+def run_compiled(owner, eager: Callable[..., R], args: tuple, name: str) -> R:
+    """``owner._compiled(*args)`` (a ``torch.compile`` d block function); if that fails (no C++ toolchain, an
+    inductor limitation) warn once, set ``owner._compiled = None`` so later blocks stay eager, and return
+    ``eager(*args)``.  ``name`` is the class whose ``compile_blocks`` turned compilation on.
+
+    Example:
+        >>> class Owner:
+        ...     _compiled = None
+        >>> o = Owner()
+        >>> o._compiled = lambda x: 1 / 0  # a compile that fails when it runs
+        >>> import warnings
+        >>> with warnings.catch_warnings(record=True) as w:
+        ...     warnings.simplefilter("always")
+        ...     run_compiled(o, lambda x: x + 1, (1,), "Owner"), o._compiled, str(w[0].message)[:40]
+        (2, None, 'Owner.compile_blocks: torch.compile fail')
+    """
+    try:
+        return owner._compiled(*args)
+    except Exception as e:  # noqa: BLE001 -- no C++ toolchain, or an inductor limitation: warn once, stay eager
+        import warnings
+
+        owner._compiled = None
+        warnings.warn(f"{name}.compile_blocks: torch.compile failed ({type(e).__name__}: "
+                      f"{str(e).splitlines()[0] if str(e) else ''}); running eagerly", RuntimeWarning, stacklevel=3)
+        return eager(*args)
+
 
 _POOLS: dict[int, ThreadPoolExecutor] = {}
 _PREFIX = "roughtorch-worker"

@@ -18,7 +18,7 @@ from ..errors import RoughtorchError, ShapeError
 from ..estimator import Estimator, channel_weights, full_statistics
 from ..moments import channel_operator
 from ..statistics import cross, safe_normalize
-from ..threads import map_in_workers
+from ..threads import block_pixels, map_in_workers
 from .jacobians import (
     autodiff_jacobian,
     full_gradients,
@@ -273,7 +273,7 @@ def standard_errors(
     else:
         ops = {}
         src = [flat(covariance[0]), None, flat(covariance[1]) if with_diffuse else None, None]
-    n = _block(estimator, N, specular, diffuse, view, var_specular, var_diffuse)
+    n = block_pixels(estimator.block_pixels, N, specular, diffuse, view, var_specular, var_diffuse)
     sl = lambda t, a, b: None if t is None else t[..., a:b]
 
     compiled = _compiled_rows(estimator) if n < N else None
@@ -382,16 +382,6 @@ def _compiled_rows(estimator: Estimator):
     if _COMPILED["fn"] is None:
         _COMPILED["fn"] = torch.compile(_standard_error_rows, dynamic=False)
     return _COMPILED["fn"]
-
-
-def _block(estimator: Estimator, N: int, *tensors: Tensor | None) -> int:
-    """Pixels per block: ``estimator.block_pixels`` on the CPU in inference, else all (autograd, export)."""
-    x = tensors[0]
-    if (estimator.block_pixels <= 0 or x.device.type != "cpu" or torch.compiler.is_compiling()
-            or torch.compiler.is_exporting() or torch.onnx.is_in_onnx_export()
-            or (torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors))):
-        return N
-    return min(N, estimator.block_pixels)
 
 
 def _specular_rows(estimator: Estimator, S: Tensor, xl: Tensor, vn, prop, op: Tensor, w: Sequence[float],
