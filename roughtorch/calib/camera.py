@@ -42,6 +42,7 @@ import torch
 from torch import nn
 
 from ..errors import CaptureError, ShapeError
+from ..io.manifest import image_size
 from .poses import ROTATION_TOL
 
 __all__ = [
@@ -160,12 +161,6 @@ def _mat3(value, what: str, *, file=None, field=None) -> torch.Tensor:
     return t
 
 
-def _size(value, what: str, *, file=None, field=None) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-        raise CaptureError(f"{what} must be a positive integer, got {value!r}", file=file, field=field)
-    return int(value)
-
-
 class OrthographicCamera(Camera):
     """Orthographic camera with constant view vector (capture spec ``"model": "orthographic"``).
 
@@ -187,8 +182,8 @@ class OrthographicCamera(Camera):
     def __init__(self, width: int, height: int, view: Sequence[float] | torch.Tensor = (0.0, 0.0, 1.0),
                  up: Sequence[float] | torch.Tensor = (0.0, 1.0, 0.0), pixel_size: float | None = None) -> None:
         super().__init__()
-        self.width = _size(width, "width", field="camera.width")
-        self.height = _size(height, "height", field="camera.height")
+        self.width = image_size(width, "width", field="camera.width")
+        self.height = image_size(height, "height", field="camera.height")
         v = _vec3(view, "view", field="camera.view")
         u = _vec3(up, "up", field="camera.up")
         nv, nu = torch.linalg.vector_norm(v), torch.linalg.vector_norm(u)
@@ -274,8 +269,8 @@ class PinholeCamera(Camera):
     def __init__(self, width: int, height: int, K, distortion=None, R=None, t=None, undistort_iters: int = 5,
                  newton_iters: int = 3) -> None:
         super().__init__()
-        self.width = _size(width, "width", field="camera.width")
-        self.height = _size(height, "height", field="camera.height")
+        self.width = image_size(width, "width", field="camera.width")
+        self.height = image_size(height, "height", field="camera.height")
         Km = _mat3(K, "K", field="camera.K")
         if not (Km[0, 0] > 0 and Km[1, 1] > 0):
             raise CaptureError(f"K must have positive focal lengths K[0][0], K[1][1], got {Km[0, 0].item()}, "

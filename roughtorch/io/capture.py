@@ -56,6 +56,7 @@ from .capture_types import (  # noqa: F401  (every name is re-exported: __all__ 
 from .manifest import (
     capture_schema,
     check_schema,
+    image_size,
     manifest_error,
     read_manifest,
     short_json,
@@ -400,14 +401,9 @@ def _parse_manifest(data: Any, file: Path, root: Path, check_files: bool, build_
 
 
 def _camera_size(block: Any, file: Path) -> tuple[int, int]:
-    """``(width, height)`` of a camera block, checked as :func:`~roughtorch.calib.camera.camera_from_dict` checks them."""
-    out = []
-    for key in ("width", "height"):
-        v = block.get(key) if isinstance(block, dict) else None
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or v != int(v) or int(v) < 1:
-            raise manifest_error(f"expected a positive whole number of pixels, got {v!r}", file, f"camera.{key}")
-        out.append(int(v))
-    return out[0], out[1]
+    """``(width, height)`` of a camera block, by the cameras' own rule (:func:`~.manifest.image_size`)."""
+    get = block.get if isinstance(block, dict) else (lambda key: None)
+    return tuple(image_size(get(k), k, file=str(file), field=f"camera.{k}") for k in ("width", "height"))  # type: ignore[return-value]
 
 
 def load_capture(path: str | Path, *, check_files: bool = True, build_camera: bool = True) -> Capture:

@@ -25,7 +25,7 @@ from typing import Any
 from ..errors import CaptureError
 
 __all__ = ["FORMAT", "json_path", "schema_path", "capture_schema", "check_schema", "read_manifest", "manifest_error",
-           "short_json"]
+           "short_json", "image_size"]
 
 FORMAT = "roughtorch.capture/1"
 _MAX_JSON_BYTES = 64 << 20
@@ -106,6 +106,23 @@ def _schema_error_message(err) -> tuple[str, str]:
     if expect:
         return path, f"expected {expect}, got {short_json(err.instance)}"
     return path, " ".join(err.message.split())
+
+
+def image_size(value, what: str, *, file=None, field=None) -> int:
+    """A camera's ``width`` or ``height``: a positive integer, else :class:`~roughtorch.errors.CaptureError`
+    (the rule of :mod:`roughtorch.calib.camera`'s cameras, here without torch for the manifest's parser).
+
+    Examples:
+        >>> image_size(4, "width")
+        4
+        >>> image_size(4.0, "width", field="camera.width")
+        Traceback (most recent call last):
+        ...
+        roughtorch.errors.CaptureError: camera.width: width must be a positive integer, got 4.0
+    """
+    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+        raise CaptureError(f"{what} must be a positive integer, got {value!r}", file=file, field=field)
+    return int(value)
 
 
 def manifest_error(msg: str, file, fld: str | None = None) -> CaptureError:
