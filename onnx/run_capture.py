@@ -305,7 +305,7 @@ def run_capture(capture: str | Path, graph: str | Path, out: str | Path, *, thre
         luminance_only=len(cfg["channels"]) == 1, has_diffuse=cfg["has_diffuse"],
         discrete_leds=spec["capture"]["lights"] is not None, timings={"validate_s": t1 - t0, "load_s": t2 - t1,
                                                                        "fit_s": t3 - t2},
-        device=device, tile=tile, versions=_versions(), extra=_extra(data), threads=max(workers, 1))
+        device=device, tile=tile, versions=_versions(), extra=_extra(data), threads=workers)
     report["albedo_calibration"] = calibration
     report["uncertainty"] = _uncertainty_report(spec, maps)
     if not report["uncertainty"]["written"]:
