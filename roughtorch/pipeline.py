@@ -543,12 +543,16 @@ def report_inputs(cap: Capture, channels: tuple[str, ...], series: str) -> dict:
 
 def _report(cap: Capture, resp: Responses, maps, method, why, channels, series, dev, tile, timings) -> dict:
     obj = resp.mask if resp.mask is not None else np.ones((cap.height, cap.width), bool)
+    # statistics on the threads while the maps are in memory; a spilled (large) fit's are computed one
+    # channel at a time: each thread gathers a full channel beside the still-held responses, which took the
+    # 24 MP fit's peak from inputs + 0.89 to about inputs + 1.0 GiB
+    threads = 1 if isinstance(maps, SpilledMaps) else torch.get_num_threads()
     return build_report(
         inputs=report_inputs(cap, resp.channels, series), maps=maps, channels=channels, object_mask=obj,
         method=method, why=why, reasons=reason_table(), warnings=list(cap.warnings) + list(resp.warnings),
         input_counts=resp.counts, luminance_only=resp.specular.shape[1] == 1, has_diffuse=resp.diffuse is not None,
         discrete_leds=cap.lights is not None and not cap.olat, timings=timings, device=str(dev), tile=tile,
-        versions=_versions(), extra=cap.extra, threads=torch.get_num_threads())
+        versions=_versions(), extra=cap.extra, threads=threads)
 
 
 def fit(
