@@ -51,7 +51,7 @@ from .statistics import (
     safe_normalize,
     step,
 )
-from .threads import block_pixels, map_in_workers, run_compiled
+from .threads import block_pixels, compile_block, map_in_workers, run_compiled
 from .validity import ILL_CONDITIONED_BIT as _ILL
 from .validity import REASON_TEXT, Reason, flag, validity_flags
 
@@ -75,6 +75,7 @@ MAP_CHANNELS: dict[str, tuple[str, ...]] = {
 
 _DEFAULT_BLOCK = 131072
 _INVALID = float(int(Reason.INVALID_INPUT))  # float bit value
+_DIFFUSE_MAPS = ("diffuse_albedo", "diffuse_normal", "diffuse_normals")
 
 
 def _find_isotropic_axis(null: Tensor, tol: float = 1e-8) -> Tensor | None:
@@ -275,9 +276,13 @@ class Estimator(Float64Module):
     def _operators(self, C: int, dtype: torch.dtype) -> tuple[Tensor, Tensor | None]:
         """Fused specular and diffuse operators on responses viewed as ``(B, P*C, N)`` (float64 -> dtype).
 
-        Specular rows: the 9 luminance unknowns, then each channel's ``M0``, then (limited, ``select``) the
-        9 luminance unknowns of each of the four sub-solves.  Diffuse rows: each channel's ``M1_x, M1_y,
-        M1_z, M0``.  Cached per ``(C, dtype, device)`` outside tracing (export/compile build them in the graph).
+        Specular ``(K, P*C)``: the 9 luminance unknowns, then each channel's ``M0``, then (limited,
+        ``select``) the 9 luminance unknowns of each of the four sub-solves, and last a row of ones (the sum
+        of the responses: the finiteness check, :func:`_finite_rows`).  Diffuse ``(C, 5, P)``: per channel
+        ``M1_x, M1_y, M1_z, M0`` and a row of ones, applied to that channel's rows only (a dense
+        ``(4 C, P C)`` operator would be two-thirds zeros: the per-channel products cost 0.75x the dense one,
+        scripts/bench_estimator.py).  Cached per ``(C, dtype, device)`` outside tracing (export/compile build
+        them in the graph).
         """
         tracing = torch.compiler.is_compiling() or torch.compiler.is_exporting() or torch.onnx.is_in_onnx_export()
         key = (C, dtype, self.solver.operator.device)
@@ -291,12 +296,13 @@ class Estimator(Float64Module):
         rows = [channel_operator(op, w)] + [channel_operator(m0, e) for e in eye]
         if self.method == "limited" and self.gradients == "select":
             rows += [channel_operator(s, w) for s in self.select_ops]
+        rows.append(torch.ones_like(rows[0][:1]))
         spec = torch.cat(rows).to(dtype)
         diff = None
         if self.diffuse_solver is not None:
             d = self.diffuse_solver.operator
-            d4 = torch.cat([d[0:3], d[3:6].sum(0, keepdim=True)])
-            diff = torch.cat([channel_operator(d4, e) for e in eye]).to(dtype)
+            d5 = torch.cat([d[0:3], d[3:6].sum(0, keepdim=True), torch.ones_like(d[:1])])
+            diff = d5.expand(C, 5, d5.shape[1]).to(dtype)
         if not tracing:
             cache[key] = (spec, diff)
         return spec, diff
@@ -314,8 +320,8 @@ class Estimator(Float64Module):
         """The per-pixel chain on one block of rows: statistics -> validity -> :func:`assemble_maps`.
 
         Args:
-            xs: ``(B, K, n)`` fused specular unknowns (:meth:`_operators` row order); xd: ``(B, 4C, n)``
-                diffuse moments or None.
+            xs: ``(B, K, n)`` fused specular unknowns (:meth:`_operators` row order); xd: the ``C``
+                channels' ``(B, 5, n)`` diffuse rows ``M1_x, M1_y, M1_z, M0, sum`` or None.
             v: unit view vectors (rows).
             finite: ``(B, n)`` float 1/0: all responses of the pixel finite; object_mask: ``(B|1, n)`` or None.
         """
@@ -341,8 +347,8 @@ class Estimator(Float64Module):
             reason = reason + flag(step(ang + 2.5 * st["sigma_u"] - self.coverage_half_angle), Reason.OUTSIDE_COVERAGE)
         diffuse = None
         if xd is not None:
-            xd = xd.reshape(xd.shape[0], C, 4, -1)
-            diffuse = diffuse_statistics(xd[:, :, 3], xd[:, :, :3], channel_weights(C))
+            diffuse = diffuse_statistics([x[:, 3] for x in xd], [tuple(x[:, :3].unbind(1)) for x in xd],
+                                         channel_weights(C))
             if self.require_diffuse:
                 reason = reason + flag(1.0 - diffuse["valid"], Reason.NO_DIFFUSE)
             if self.method == "full" and self.tangent_plane == "auto":
@@ -383,8 +389,8 @@ class Estimator(Float64Module):
                 M: ``(B|1, n)`` object mask or None.
         """
         xs = apply_operator(ops[0], S)
-        xd = None if D is None else apply_operator(ops[1], D)
-        fin = _all_finite(S, xs) if xd is None else _all_finite(S, xs) * _all_finite(D, xd)
+        xd = None if D is None else [apply_operator(ops[1][c], D[:, c::C]) for c in range(C)]
+        fin = _finite_rows(xs[:, -1] if xd is None else xs[:, -1] + sum(x[:, 4] for x in xd))
         v, _ = safe_normalize(tuple(V.unbind(1)))
         return self.estimate_rows(xs, xd, v, fin, M, C)
 
@@ -401,13 +407,33 @@ class Estimator(Float64Module):
 
         Args:
             enable: compile (True) or go back to eager (False).
-            options: passed to ``torch.compile`` (default ``dynamic=False``: one block shape).
+            options: passed to ``torch.compile`` (defaults of :func:`roughtorch.threads.compile_block`: one
+                block shape, the C++ wrapper that releases the GIL).
         """
-        self._compiled = torch.compile(self._block_stacked, **{"dynamic": False, **options}) if enable else None
+        self._compiled = compile_block(self._block_into, **options) if enable else None
         return self
 
-    def _block_stacked(self, ops, S, D, V, M, C: int) -> dict[str, Tensor]:
-        return {k: stacked_rows(r) for k, r in self.block_maps(ops, S, D, V, M, C).items()}
+    def _block_into(self, ops, S, D, V, M, C: int, dst: dict[str, Tensor]) -> None:
+        """:meth:`block_maps` written through the safety net of :func:`_finite` into ``dst`` (the block's
+        ``(B, K, n)`` slices of the outputs): the compiled form, so that the fused kernels store straight
+        into the outputs (no block-sized intermediate maps, no second pass)."""
+        for k, r in self.block_maps(ops, S, D, V, M, C).items():
+            dst[k].copy_(_finite(stacked_rows(r)))
+
+    @staticmethod
+    def _check_out(out: dict[str, Tensor], like: Tensor, B: int, C: int, H: int, W: int) -> None:
+        channels = {**{k: len(v) for k, v in MAP_CHANNELS.items()}, "reason": 1, "anisotropy": 1,
+                    "lobe_axis": 3, "diffuse_normals": 3 * C, "specular_albedo": C, "diffuse_albedo": C}
+        for k, t in out.items():
+            if k not in channels:
+                raise ShapeError(f"out: {k!r} is not a map of the estimator (maps: {sorted(channels)})")
+            shape = (B, channels[k], H, W)
+            dtype = torch.int32 if k == "reason" else like.dtype
+            if (not isinstance(t, Tensor) or tuple(t.shape) != shape or t.dtype != dtype
+                    or t.device != like.device or not t.is_contiguous()):
+                got = (f"{tuple(t.shape)} {t.dtype} on {t.device}{'' if t.is_contiguous() else ', not contiguous'}"
+                       if isinstance(t, Tensor) else type(t).__name__)
+                raise ShapeError(f"out[{k!r}]: expected a contiguous {shape} {dtype} tensor on {like.device}, got {got}")
 
     def forward(
         self,
@@ -415,33 +441,57 @@ class Estimator(Float64Module):
         diffuse: Tensor | None = None,
         view: Tensor | None = None,
         mask: Tensor | None = None,
+        *,
+        out: dict[str, Tensor] | None = None,
     ) -> dict[str, Tensor]:
+        """The maps of the given responses (class docstring).
+
+        ``out``: optional preallocated maps, by name (any of the returned ones), each a contiguous
+        ``(B, K, H, W)`` tensor of the responses' dtype (``reason``: int32) and device; they are filled and
+        returned in the result (as ``torch`` ``out=`` arguments: no gradient flows into them).  A caller that
+        estimates many images of one size saves the allocation: first-touching fresh output pages cost the
+        2-core machines about as much as the compiled estimate itself (``scripts/bench_estimator.py``).
+        """
         self._check(specular, diffuse, view, mask)
         B, P, C, H, W = specular.shape
         N = H * W
         S = specular.reshape(B, P * C, N)
         D = None if diffuse is None or self.diffuse_solver is None else diffuse.reshape(B, P * C, N)
+        if out is not None:
+            self._check_out(out, specular, B, C, H, W)
+            out = dict(out)
+            zeros = {k: out.pop(k) for k in _DIFFUSE_MAPS if D is None and k in out}  # no diffuse solve: 0
         V = view.to(specular).reshape(view.shape[0], 3, N)
         M = None if mask is None else mask.to(specular.device).reshape(mask.shape[0], N)
         ops = self._operators(C, specular.dtype)
         n = block_pixels(self.block_pixels, N, specular, diffuse, view)  # the CPU in inference, else one block
+        given = {} if out is None else {k: t.reshape(B, t.shape[1], N) for k, t in out.items()}
         if n == N:  # one block: autograd, export, compile and non-CPU devices
             rows = self.block_maps(ops, S, D, V, M, C)
-            out = {k: _finite(stacked_rows(r)) for k, r in rows.items()}
+            res = {k: _finite(stacked_rows(r)) for k, r in rows.items()}
+            for k, t in given.items():
+                with torch.no_grad():
+                    t.copy_(res[k])
+                res[k] = t
         else:
             def rows_of(s: int, e: int) -> dict:
-                args = (ops, S[..., s:e], None if D is None else D[..., s:e], V[..., s:e],
-                        None if M is None else M[:, s:e], C)
-                if self._compiled is not None and e - s == n:
-                    return run_compiled(self, self.block_maps, args, "Estimator")
-                return self.block_maps(*args)
+                return self.block_maps(ops, S[..., s:e], None if D is None else D[..., s:e], V[..., s:e],
+                                       None if M is None else M[:, s:e], C)
 
-            out = _run_blocks(rows_of, B, N, n, specular)
-        maps = {k: t.reshape(B, t.shape[1], H, W) for k, t in out.items()}
+            def into(s: int, e: int, dst: dict) -> bool:
+                if self._compiled is None or e - s != n:
+                    return False
+                args = (ops, S[..., s:e], None if D is None else D[..., s:e], V[..., s:e],
+                        None if M is None else M[:, s:e], C, dst)
+                run_compiled(self, lambda *a: _write_rows(self.block_maps(*a[:-1]), a[-1]), args, "Estimator")
+                return True
+
+            res = _run_blocks(rows_of, B, N, n, specular, given, into)
+        maps = {k: t.reshape(B, t.shape[1], H, W) for k, t in res.items()}
+        maps.update(out or {})  # the caller's own tensors, not views of them
         if "diffuse_albedo" not in maps:
-            maps["diffuse_albedo"] = specular.new_zeros(B, C, H, W)
-            maps["diffuse_normal"] = specular.new_zeros(B, 3, H, W)
-            maps["diffuse_normals"] = specular.new_zeros(B, 3 * C, H, W)
+            for k, K in zip(_DIFFUSE_MAPS, (C, 3, 3 * C)):
+                maps[k] = zeros[k].zero_() if out is not None and k in zeros else specular.new_zeros(B, K, H, W)
         return maps
 
 
@@ -462,24 +512,18 @@ def _select_subsolve(xs: Tensor, xl: Tensor, k: int) -> Tensor:
     return sel[0] * w[0] + sel[1] * w[1] + sel[2] * w[2] + sel[3] * w[3]
 
 
-def _all_finite(rows: Tensor, solved: Tensor) -> Tensor:
-    """``(B, n)`` float 1/0: every response of the pixel is finite, read from the solved rows when possible.
+def _finite_rows(total: Tensor) -> Tensor:
+    """``(B, n)`` float 1/0: every response of the pixel is finite, from ``total``, the sum of its responses
+    (the ones rows of :meth:`Estimator._operators`, one more row of the moment solve).
 
-    A NaN or infinite response reaches every unknown of a dense matrix product (IEEE: ``0 * inf`` and
-    ``c * nan`` are NaN, ``c * inf`` is infinite), so the sum of the ``K`` solved rows is finite exactly
-    when the responses are (or when the solve overflows float range, which is then reported as invalid
-    input too).  The solved rows are fewer than the ``P * C`` responses, so this reads less memory.  Under
-    export (ONNX) the responses themselves are summed, by a product with a row of ones: no coefficient is
-    zero, so the check does not depend on whether the runtime's matrix product skips zero coefficients
-    of the operator (onnxruntime's ``ReduceSum`` over the row axis took a quarter of the estimator graph's
-    time; the product costs a fraction of the moment solve).  ``x * 0`` is 0 for finite ``x`` and NaN
-    otherwise: the test is float arithmetic (``torch.isfinite`` builds a bool tensor at 20x the cost of a
-    multiply on the CPU).
+    A NaN or infinite response makes the sum NaN or infinite (IEEE: ``1 * inf`` is infinite, ``inf - inf``
+    and ``1 * nan`` are NaN; a row of ones has no zero coefficient that a runtime's matrix product might
+    skip); the sum of finite responses overflows only beyond float range, which is then reported as invalid
+    input too.  ``x * 0`` is 0 for finite ``x`` and NaN otherwise: the test is float arithmetic
+    (``torch.isfinite`` builds a bool tensor at 20x the cost of a multiply on the CPU), and it is the same
+    in eager torch and the exported graph (onnxruntime's ``ReduceSum`` over the response rows had taken a
+    quarter of the estimator graph's time).
     """
-    if exporting():
-        total = torch.matmul(rows.new_ones(1, rows.shape[1]), rows)[:, 0]
-    else:
-        total = solved.sum(1)
     return 1.0 - _nan_to(total * 0.0, 1.0)
 
 
@@ -500,38 +544,46 @@ def _finite(t: Tensor) -> Tensor:
     return torch.nan_to_num(t, nan=0.0, posinf=0.0, neginf=0.0)
 
 
-def _run_blocks(rows_of, B: int, N: int, n: int, like: Tensor) -> dict[str, Tensor]:
-    """Evaluate ``rows_of(s, e)`` over blocks of ``n`` pixels into preallocated ``(B, K, N)`` outputs.
+def _run_blocks(rows_of, B: int, N: int, n: int, like: Tensor, out: dict[str, Tensor] | None = None,
+                into=None) -> dict[str, Tensor]:
+    """Evaluate ``rows_of(s, e)`` over blocks of ``n`` pixels into ``(B, K, N)`` outputs (``out``'s given
+    ones, the others allocated here).
 
     The blocks run on :func:`roughtorch.threads.map_in_workers` (``torch.get_num_threads()`` workers of the
     calling thread, each running its ops on one thread: the blocks are small enough for the cache, so
     parallelism across blocks beats splitting each small op over threads).  Each block's rows pass the
-    safety net of :func:`_finite` on their way into the outputs (``nan_to_num(out=...)``: one pass while
-    they are in the cache; a separate pass over the finished maps cost as much as the statistics of
-    the compiled path, scripts/bench_estimator.py).
+    safety net of :func:`_finite` on their way into the outputs (:func:`_write_rows`: one pass while they
+    are in the cache; a separate pass over the finished maps cost as much as the statistics of the
+    compiled path, scripts/bench_estimator.py).  ``into(s, e, dst)``, when given, may write a block
+    itself (the compiled path) and returns whether it did.
     """
-    out: dict[str, Tensor] = {}
-
-    def write(s: int, e: int, rows: dict) -> None:
-        for k, r in rows.items():
-            dst = out[k][:, :, s:e]
-            if isinstance(r, Tensor):
-                _finite_into(r, dst)
-            else:
-                for i, row in enumerate(r):
-                    _finite_into(row, dst[:, i])
+    out = dict(out or {})
 
     def block(s: int) -> None:
         e = min(N, s + n)
-        write(s, e, rows_of(s, e))
+        dst = {k: t[:, :, s:e] for k, t in out.items()}
+        if into is None or not into(s, e, dst):
+            _write_rows(rows_of(s, e), dst)
 
     # one pixel fixes the outputs' channels and dtypes, so that every block runs in parallel (a first
     # full block run alone to learn them cost 1/16 of the image serially)
     for k, r in rows_of(0, 1).items():
-        K, dtype = (r.shape[1], r.dtype) if isinstance(r, Tensor) else (len(r), r[0].dtype)
-        out[k] = like.new_empty((B, K, N), dtype=dtype)
+        if k not in out:
+            K, dtype = (r.shape[1], r.dtype) if isinstance(r, Tensor) else (len(r), r[0].dtype)
+            out[k] = like.new_empty((B, K, N), dtype=dtype)
     map_in_workers(block, range(0, N, n))
     return out
+
+
+def _write_rows(rows: dict, dst: dict[str, Tensor]) -> None:
+    """Write a block's maps (rows or ``(B, K, n)`` tensors) into their ``dst`` slices through :func:`_finite`."""
+    for k, r in rows.items():
+        d = dst[k]
+        if isinstance(r, Tensor):
+            _finite_into(r, d)
+        else:
+            for i, row in enumerate(r):
+                _finite_into(row, d[:, i])
 
 
 def _finite_into(src: Tensor, dst: Tensor) -> None:

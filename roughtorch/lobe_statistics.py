@@ -182,32 +182,33 @@ def limited_statistics(x: Tensor, v: Vec3, *, has_mz: bool, min_mean_length: flo
     return _single_variance(r, ns, 0.5 * (vx + vy), torch.minimum(vx, vy), step(min_mean_length - length))
 
 
-def diffuse_statistics(m0: Tensor, m1: Tensor, weights: Sequence[float]) -> dict:
+def diffuse_statistics(m0: Tensor | Sequence[Tensor], m1: Tensor | Sequence[Vec3], weights: Sequence[float]) -> dict:
     """Diffuse albedo and normals from per-channel first-order moments (Ma et al. 2007).
 
     For a Lambertian reflectance ``rho/pi max(0, n . w)`` over the whole sphere ``M0 = rho`` and
     ``M1 = (2/3) rho n``: the zeroth moment is the albedo and the normalised first moment the normal, exactly.
 
     Args:
-        m0: ``(B, C, N)`` per-channel ``M0``; m1: ``(B, C, 3, N)`` per-channel ``M1``; weights: the ``C``
-            channel weights of the luminance normal (Rec. 709 for RGB).
+        m0: ``(B, C, N)`` per-channel ``M0``, or its ``C`` rows; m1: ``(B, C, 3, N)`` per-channel ``M1``, or
+            its ``C`` :data:`~roughtorch.statistics.Vec3` of rows; weights: the ``C`` channel weights of the
+            luminance normal (Rec. 709 for RGB).
     Returns:
-        ``albedo (B, C, N)``, ``normal`` (Vec3 rows, luminance), ``normals (B, C, 3, N)`` (per channel; they
-        differ for translucent materials, Ma et al.'s hybrid normals) and ``valid`` (a float 0/1 indicator:
-        luminance ``M0 > 0`` and a defined normal).
+        ``albedo`` (``m0`` as given), ``normal`` (Vec3 rows, luminance), ``normals`` (the ``3 C`` rows of the
+        per-channel unit normals, channel-major; they differ for translucent materials, Ma et al.'s hybrid
+        normals) and ``valid`` (a float 0/1 indicator: luminance ``M0 > 0`` and a defined normal).
 
     Example:
         >>> d = diffuse_statistics(torch.tensor([[[0.5]]]), torch.tensor([[[[0.0], [0.0], [1 / 3]]]]), [1.0])
-        >>> [float(c) for c in d["normal"]], bool(d["valid"])
-        ([0.0, 0.0, 1.0], True)
+        >>> [float(c) for c in d["normal"]], bool(d["valid"]), len(d["normals"])
+        ([0.0, 0.0, 1.0], True, 3)
     """
     w = [float(x) for x in weights]
-    rows0 = m0.unbind(1)
-    rows1 = [tuple(m1[:, c].unbind(1)) for c in range(m0.shape[1])]
+    rows0 = m0.unbind(1) if isinstance(m0, Tensor) else tuple(m0)
+    rows1 = [tuple(m1[:, c].unbind(1)) for c in range(m1.shape[1])] if isinstance(m1, Tensor) else [tuple(r) for r in m1]
     lum0 = sum(wc * r for wc, r in zip(w, rows0))
     lum1 = tuple(sum(wc * r[i] for wc, r in zip(w, rows1)) for i in range(3))
     normal, length = safe_normalize(lum1)
-    normals = torch.stack([t for r in rows1 for t in safe_normalize(r)[0]], 1).reshape(m1.shape)
+    normals = [t for r in rows1 for t in safe_normalize(r)[0]]  # rows, not a stacked copy: they go to the maps
     return {"albedo": m0, "normal": normal, "normals": normals, "valid": step(lum0) * step(length)}
 
 
@@ -270,10 +271,10 @@ def assemble_maps(stats: dict, specular_albedo: Sequence[Tensor], reason: Tensor
         "reason": [reason],
     }
     if diffuse is not None:
-        B, C = diffuse["normals"].shape[:2]
-        maps["diffuse_albedo"] = diffuse["albedo"]
+        albedo = diffuse["albedo"]
+        maps["diffuse_albedo"] = albedo if isinstance(albedo, Tensor) else list(albedo)
         maps["diffuse_normal"] = list(diffuse["normal"])
-        maps["diffuse_normals"] = diffuse["normals"].reshape(B, 3 * C, -1)
+        maps["diffuse_normals"] = list(diffuse["normals"])
     return maps
 
 

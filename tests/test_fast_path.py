@@ -11,6 +11,7 @@ import threading
 import pytest
 import torch
 
+from roughtorch.errors import ShapeError
 from roughtorch.estimator import Estimator
 from roughtorch.moments import (
     MomentSolver,
@@ -267,3 +268,60 @@ def test_compiled_blocks_fall_back_to_eager_with_a_warning(no_compiler):
     assert est._compiled is None
     for k, t in ref.items():
         assert torch.equal(out[k], t), k
+
+
+def test_out_maps_are_filled_and_returned():
+    """``forward(out=...)``: the given preallocated maps are filled in place (every block, blocked CPU path
+    and the one-block path) with exactly the values of a fresh call, and are the returned tensors."""
+    S, D, V = _small_sphere_inputs()
+    est = Estimator(SH_9)
+    for block in (512, 0):  # blocks of 512 pixels (three full and a partial one), or one block
+        est.block_pixels = block
+        ref = est(S, D, V)
+        out = {k: torch.full_like(ref[k], 7) for k in ("roughness", "reason", "diffuse_normals", "mask")}
+        got = est(S, D, V, out=out)
+        for k, t in ref.items():
+            assert torch.equal(got[k], t), (block, k)
+        for k, t in out.items():
+            assert got[k] is t and torch.equal(t, ref[k]), (block, k)
+
+
+def test_out_maps_compiled_blocks():
+    """The compiled blocks store straight into given outputs; same maps as eager to the bound of
+    :func:`test_compiled_blocks_match_eager` (fused multiply-adds), flags exactly."""
+    S, D, V = _small_sphere_inputs()
+    est = Estimator(SH_9)
+    est.block_pixels = 512
+    ref = est(S, D, V)
+    out = {k: torch.full_like(t, 7) for k, t in ref.items() if k in ("roughness", "tangent", "reason")}
+    with torch.inference_mode():
+        got = est.compile_blocks()(S, D, V, out=out)
+    assert est._compiled is not None
+    for k, t in ref.items():
+        if t.is_floating_point():
+            torch.testing.assert_close(got[k], t, rtol=1e-5, atol=1e-5, msg=k)
+        else:
+            assert torch.equal(got[k], t), k
+    assert all(got[k] is t for k, t in out.items())
+
+
+@pytest.mark.parametrize("bad, match", [
+    ({"roughness": torch.zeros(1, 3, 40, 40)}, r"out\['roughness'\]: expected a contiguous \(1, 2, 40, 40\) torch.float32"),
+    ({"reason": torch.zeros(1, 1, 40, 40)}, r"out\['reason'\]: expected .* torch.int32 .* got \(1, 1, 40, 40\) torch.float32"),
+    ({"mask": torch.zeros(1, 1, 40, 80)[..., ::2]}, r"out\['mask'\].*not contiguous"),
+    ({"albedo": torch.zeros(1, 3, 40, 40)}, r"out: 'albedo' is not a map of the estimator"),
+])
+def test_out_maps_are_checked(bad, match):
+    S, D, V = _small_sphere_inputs()
+    with pytest.raises(ShapeError, match=match):
+        Estimator(SH_9)(S, D, V, out=bad)
+
+
+def test_out_diffuse_maps_without_diffuse_responses_are_zeroed():
+    """Without diffuse responses the diffuse maps are 0, also when given as outputs (so that a caller can
+    pass every map of one call as ``out`` of the next)."""
+    S, _, V = _small_sphere_inputs()
+    est = Estimator(SH_9)
+    out = {k: torch.full_like(t, 7) for k, t in est(S, None, V).items()}
+    got = est(S, None, V, out=out)
+    assert got["diffuse_normals"] is out["diffuse_normals"] and not out["diffuse_albedo"].any()
