@@ -42,7 +42,7 @@ from ._float64 import Float64Module
 from .errors import RoughtorchError, ShapeError
 from .patterns import PatternSet
 from .statistics import REC709_LUMINANCE
-from .threads import block_pixels, run_compiled
+from .threads import block_pixels, compile_block, run_compiled
 
 __all__ = [
     "CONVERGED_RAD",
@@ -625,9 +625,10 @@ class ConeDiffuse(Float64Module):
 
         Args:
             enable: compile (True) or go back to eager (False).
-            options: passed to ``torch.compile`` (default ``dynamic=False``: one block shape).
+            options: passed to ``torch.compile`` (defaults of :func:`roughtorch.threads.compile_block`: one
+                block shape, the C++ wrapper that releases the GIL).
         """
-        self._compiled = torch.compile(self._rows, **{"dynamic": False, **options}) if enable else None
+        self._compiled = compile_block(self._rows, **options) if enable else None
         return self
 
     def _block_rows(self, y: Tensor) -> dict[str, Tensor]:

@@ -20,7 +20,7 @@ from typing import TypeVar
 
 import torch
 
-__all__ = ["worker_pool", "map_in_workers", "block_pixels", "run_compiled"]
+__all__ = ["worker_pool", "map_in_workers", "block_pixels", "compile_block", "run_compiled"]
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -41,6 +41,25 @@ def block_pixels(limit: int, N: int, *tensors) -> int:
             or (torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors))):
         return N
     return min(N, limit)
+
+
+def compile_block(fn: Callable[..., R], **options) -> Callable[..., R]:
+    """``torch.compile(fn)`` for blocks that run on :func:`worker_pool` workers: one block shape
+    (``dynamic=False``) and inductor's C++ wrapper (``options={"cpp_wrapper": True}``).
+
+    The C++ wrapper runs the whole compiled block with the GIL released.  With inductor's default Python
+    wrapper each fused kernel is called from Python holding the GIL, so two workers' kernels ran one at a
+    time: on the 2-core machines two workers gave 1.2-1.4x one worker's speed for the estimator's block,
+    and 1.8-1.9x with the C++ wrapper (3.3-3.5 against 4.3-4.9 ms per 131072-pixel block).  The first
+    compile of a block takes 10-15 s on 2 cores, 1.5 s once inductor has cached it on disk.  ``options``
+    override these defaults (``options={"options": {...}}`` replaces inductor's options).
+
+    Example:
+        >>> f = compile_block(lambda x: x + 1)  # compiles on its first call
+        >>> callable(f)
+        True
+    """
+    return torch.compile(fn, **{"dynamic": False, "options": {"cpp_wrapper": True}, **options})
 
 
 def run_compiled(owner, eager: Callable[..., R], args: tuple, name: str) -> R:

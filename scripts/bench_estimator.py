@@ -4,7 +4,9 @@ For each method (``full`` with the 9 SH conditions, ``isotropic`` with the paper
 LCD set of eq. 9), RGB specular + diffuse responses of ``--size``² pixels are run through
 
 - ``Estimator`` in eager torch on the CPU (and CUDA when present), called once on the whole image (it runs
-  cache-sized blocks of pixels on ``torch.get_num_threads()`` single-threaded workers);
+  cache-sized blocks of pixels on ``torch.get_num_threads()`` single-threaded workers), with fresh output
+  maps and again into preallocated ones (``out=``: the floor copies into preallocated buffers too, and a
+  fresh map's first-touched pages cost about as much as the compiled estimate);
 - the same graph exported to ONNX and run with onnxruntime's CPU provider (and CUDA when present), on the
   ``--tile`` tiles a deployment runner feeds it: on the CPU ``torch.get_num_threads()`` tiles at once, one
   intra-op thread each (as ``onnx/run_capture.py`` runs them), and for comparison one tile at a time with
@@ -174,9 +176,13 @@ def main(argv=None) -> int:
             with torch.inference_mode():
                 floor = floor_time(spec, diff, view, a.repeats, dev)
                 t_eager = median_time(functools.partial(est, spec, diff, view), a.repeats, dev)
+                bufs = {k: torch.empty_like(t) for k, t in est(spec, diff, view).items()}
+                t_out = median_time(functools.partial(est, spec, diff, view, out=bufs), a.repeats, dev)
             valid = float(est(spec[..., :64, :64], diff[..., :64, :64], view[..., :64, :64])["mask"].mean())
             print(f"{method:9s} {len(ps)} conditions  {dev:4s} floor {mpix / floor:8.1f} Mpix/s | "
                   f"eager {mpix / t_eager:7.1f} Mpix/s ({t_eager / floor:5.1f}x floor)  [valid {valid:.2f}]")
+            print(f"{'':9s} {'':13s} {dev:4s} eager, out= {mpix / t_out:7.1f} Mpix/s ({t_out / floor:5.1f}x floor; "
+                  f"into preallocated maps, as the floor copies into preallocated buffers)")
             if a.compiled and dev == "cpu":
                 est.compile_blocks()
                 with torch.inference_mode():
@@ -184,10 +190,13 @@ def main(argv=None) -> int:
                     est(spec, diff, view)  # the first call compiles
                     t_compile = time.perf_counter() - t0
                     t_comp = median_time(functools.partial(est, spec, diff, view), a.repeats, dev)
+                    t_comp_out = median_time(functools.partial(est, spec, diff, view, out=bufs), a.repeats, dev)
                 est.compile_blocks(False)
                 print(f"{'':9s} {'':13s} {dev:4s} compiled {mpix / t_comp:7.1f} Mpix/s "
                       f"({t_comp / floor:5.1f}x floor, {t_eager / t_comp:4.2f}x eager's speed; first call "
                       f"{t_compile:.0f} s)")
+                print(f"{'':9s} {'':13s} {dev:4s} compiled, out= {mpix / t_comp_out:7.1f} Mpix/s "
+                      f"({t_comp_out / floor:5.1f}x floor, {t_out / t_comp_out:4.2f}x eager out='s speed)")
             if not a.no_onnx:
                 prov = "CPUExecutionProvider" if dev == "cpu" else "CUDAExecutionProvider"
                 n = torch.get_num_threads() if dev == "cpu" else 1

@@ -18,7 +18,7 @@ from ..errors import RoughtorchError, ShapeError
 from ..estimator import Estimator, channel_weights, full_statistics
 from ..moments import channel_operator
 from ..statistics import cross, safe_normalize
-from ..threads import block_pixels, map_in_workers
+from ..threads import block_pixels, compile_block, map_in_workers
 from .jacobians import (
     autodiff_jacobian,
     full_gradients,
@@ -380,7 +380,7 @@ def _compiled_rows(estimator: Estimator):
     if getattr(estimator, "_compiled", None) is None or _COMPILED["failed"]:  # the estimator's compile switch
         return None
     if _COMPILED["fn"] is None:
-        _COMPILED["fn"] = torch.compile(_standard_error_rows, dynamic=False)
+        _COMPILED["fn"] = compile_block(_standard_error_rows)
     return _COMPILED["fn"]
 
 
