@@ -33,7 +33,7 @@ from ._checks import resolve_device, validate_choice
 from .errors import CaptureError, PatternSetError, RoughtorchError
 from .estimator import MAP_CHANNELS, REASON_TEXT, Estimator, Reason
 from .io.capture import LIMITED_SETUPS, Capture, load_capture
-from .io.exr import EXR_COMPRESSIONS, MAP_COMPRESSION
+from .io.exr import MAP_COMPRESSION, MAP_COMPRESSIONS
 from .io.memory import recycling, trim
 from .io.outputs import available_cores
 from .io.responses import Responses, load_responses
@@ -573,9 +573,10 @@ def fit(
 ) -> FitResult:
     """``roughtorch fit``: fit a capture folder and write the spec's outputs into ``out`` atomically.
 
-    ``compression`` is the maps' lossless EXR compression (:data:`~roughtorch.io.exr.EXR_COMPRESSIONS`):
-    default :data:`~roughtorch.io.exr.MAP_COMPRESSION` (``rle``: a fifth of ``zip``'s encoding CPU for files a
-    few percent larger), ``zip``/``piz``/``zstd`` for smaller files, ``none`` for the fastest writes.
+    ``compression`` is the maps' lossless EXR compression (:data:`~roughtorch.io.exr.MAP_COMPRESSIONS`):
+    default :data:`~roughtorch.io.exr.MAP_COMPRESSION` (``auto``: ``rle`` for a map with runs of equal pixels,
+    ``none`` for the others, :func:`~roughtorch.io.exr.map_compression`), ``zip``/``piz``/``zstd`` for smaller
+    files.
 
     The output folder is checked first (it must be new or empty unless ``overwrite``), so bad input fails
     before any work; nothing that looks complete is left behind on failure.  ``postprocess(result)`` may add
@@ -612,7 +613,7 @@ def fit(
         raise CaptureError(f"the output folder would replace the capture folder {src}: choose another --out",
                            file=str(out), field="--out")
     validate_choice(spill, (True, False, "auto"), "spill")
-    validate_choice(compression, EXR_COMPRESSIONS, "--compression")
+    validate_choice(compression, MAP_COMPRESSIONS, "--compression")
     cap = load_capture(capture_dir)
     use_spill = postprocess is None and (spill is True or (spill == "auto" and cap.height * cap.width >= SPILL_PIXELS))
     with tempfile.TemporaryDirectory(prefix=".roughtorch-maps-", dir=_spill_parent(dst)) if use_spill \

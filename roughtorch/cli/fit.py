@@ -9,7 +9,7 @@ import argparse
 import sys
 
 from ..estimator import METHODS
-from ..io.exr import EXR_COMPRESSIONS, MAP_COMPRESSION
+from ..io.exr import MAP_COMPRESSION, MAP_COMPRESSIONS
 from ..io.responses import SERIES_METHODS
 
 __all__ = ["add_parser", "run"]
@@ -44,10 +44,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--polarizer-fit", choices=SERIES_METHODS, default="lstsq", dest="series",
                    help="polarizer-angle series: lstsq sinusoid fit (default) or max_min (the paper's)")
     p.add_argument("--no-previews", action="store_true", help="do not write previews/*.png")
-    p.add_argument("--compression", choices=EXR_COMPRESSIONS, default=MAP_COMPRESSION,
-                   help="lossless EXR compression of the maps: rle (default: fast, read everywhere), zip or zips "
-                        "(files ~10%% smaller, 5x the encoding time), piz (smaller still, slower), zstd (fast and "
-                        "small; OpenEXR 3.4+ readers only) or none (fastest to write)")
+    p.add_argument("--compression", choices=MAP_COMPRESSIONS, default=MAP_COMPRESSION,
+                   help="lossless EXR compression of the maps: auto (default: rle for a map with runs of equal "
+                        "pixels, such as masked-out ones or the mask, none for the others), rle, none (fastest to write), "
+                        "zip or zips (files ~10%% smaller, 5-10x the encoding time), piz (smaller still, slower) "
+                        "or zstd (fast and small; OpenEXR 3.4+ readers only)")
     p.add_argument("--compile", action="store_true",
                    help="CPU: run the estimator's pixel blocks through torch.compile (Estimator.compile_blocks: "
                         "fused kernels, several times less CPU per pixel; the first run compiles for 15-60 s, "

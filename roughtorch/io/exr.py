@@ -45,7 +45,8 @@ from .common import (
     zeros,
 )
 
-__all__ = ["EXR_EXTENSIONS", "EXR_COMPRESSIONS", "MAP_COMPRESSION", "read_exr", "write_exr", "set_exr_threads"]
+__all__ = ["EXR_EXTENSIONS", "EXR_COMPRESSIONS", "MAP_COMPRESSION", "MAP_COMPRESSIONS", "map_compression", "read_exr",
+           "write_exr", "set_exr_threads"]
 
 EXR_EXTENSIONS = frozenset({".exr"})
 
@@ -62,10 +63,38 @@ total size: ``none`` 0.27 s, 358 MB; ``rle`` 0.60 s, 351 MB; ``zips`` 2.3 s, 339
 run-length coding of the masked regions.  ``zstd`` needs OpenEXR 3.4 or later to read (older readers refuse
 the file); every other one is read by every OpenEXR reader."""
 
-MAP_COMPRESSION = "rle"
-"""Default compression of the output maps (``roughtorch fit``, the onnxruntime runner): ``rle`` costs a
-fifth of ``zip``'s encoding CPU for files 2-14 % larger (:data:`EXR_COMPRESSIONS`), and every OpenEXR
-reader has it; ``--compression zip`` or ``piz`` when disk space matters more than time."""
+MAP_COMPRESSION = "auto"
+"""Default compression of the output maps (``roughtorch fit``, the onnxruntime runner): ``auto``, per map
+(:func:`map_compression`): ``rle`` where runs of equal pixels make it pay, else ``none``.  On a fitted map the
+low mantissa bits are noise, so only runs of equal values compress: ``rle`` took 2.2x the CPU of ``none``
+to save 2 % of the seven maps of a photo-like RGB fit and 4 % of an LCD fit's (:data:`EXR_COMPRESSIONS`),
+but it halves an object-masked map, whose outside pixels are 0, and the mask (runs of 0 and 1).  ``--compression zip``,
+``piz`` or ``zstd`` when disk space matters more than time."""
+
+MAP_COMPRESSIONS = ("auto", *EXR_COMPRESSIONS)
+"""The names the map writers accept: ``auto`` (:func:`map_compression`) and :data:`EXR_COMPRESSIONS`."""
+
+_RUN_FRACTION = 0.25
+_SAMPLE_ROWS = 16
+
+
+def map_compression(data: np.ndarray) -> str:
+    """``auto``'s choice for one ``(C, H, W)`` map: ``"rle"`` when at least a quarter of its pixels repeat
+    their left neighbour in every channel (runs: masked-out or constant regions, the mask itself), else
+    ``"none"``.  Judged on every 16th row (a sixteenth of a pass over the map); either choice is lossless.
+
+    Examples:
+        >>> noisy = np.random.default_rng(0).random((3, 64, 64), dtype=np.float32)
+        >>> masked = noisy.copy(); masked[:, :, :32] = 0  # half the pixels outside the object
+        >>> map_compression(noisy), map_compression(masked), map_compression(np.ones((1, 64, 64), np.float32))
+        ('none', 'rle', 'rle')
+    """
+    rows = np.asarray(data)[:, ::_SAMPLE_ROWS]
+    if rows.shape[-1] < 2 or rows.size == 0:
+        return "none"
+    repeat = np.all(rows[:, :, 1:] == rows[:, :, :-1], axis=0)
+    return "rle" if float(repeat.mean()) >= _RUN_FRACTION else "none"
+
 
 _EXR_MAGIC = b"\x76\x2f\x31\x01"
 

@@ -32,7 +32,7 @@ import numpy as np
 
 from ..errors import CaptureError, validate_choice
 from .atomic import atomic_directory
-from .exr import EXR_COMPRESSIONS, MAP_COMPRESSION, write_exr
+from .exr import MAP_COMPRESSION, MAP_COMPRESSIONS, map_compression, write_exr
 from .png import write_png
 
 __all__ = ["available_cores", "check_output_dir", "write_outputs", "previews", "colormap_viridis", "PREVIEW_MAX"]
@@ -256,7 +256,8 @@ def write_outputs(
 
     The EXR files are encoded ``threads`` at a time (default: the cores this process may use; the
     encoder releases the GIL, and OpenEXR's own pool splits each file's line blocks), with ``compression``
-    (:data:`~roughtorch.io.exr.EXR_COMPRESSIONS`, default :data:`~roughtorch.io.exr.MAP_COMPRESSION`).
+    (:data:`~roughtorch.io.exr.MAP_COMPRESSIONS`; default :data:`~roughtorch.io.exr.MAP_COMPRESSION`, ``auto``:
+    each map ``rle`` or ``none`` by :func:`~roughtorch.io.exr.map_compression`).
 
     The written report is ``report`` plus ``temporary_folders`` (earlier runs' leftovers removed/left);
     ``report`` itself is updated with that section too.
@@ -275,13 +276,14 @@ def write_outputs(
         >>> sorted(json.loads((out / "report.json").read_text()))
         ['method', 'temporary_folders']
     """
-    validate_choice(compression, EXR_COMPRESSIONS, "EXR compression")
+    validate_choice(compression, MAP_COMPRESSIONS, "EXR compression")
     out = check_output_dir(out, overwrite)
     with atomic_directory(out, overwrite=overwrite) as state:
         tmp = state.tmp
         def encode(stem: str) -> None:  # each map is fetched when its file is encoded (maps may be on disk)
-            write_exr(tmp / f"{stem}.exr", np.asarray(maps[stem], dtype=np.float32), channels[stem],
-                      compression=compression)
+            data = np.asarray(maps[stem], dtype=np.float32)
+            write_exr(tmp / f"{stem}.exr", data, channels[stem],
+                      compression=map_compression(data) if compression == "auto" else compression)
 
         def preview_files() -> None:  # zlib level 1: previews are for people; 4x less CPU than level 6
             (tmp / "previews").mkdir()
