@@ -6,7 +6,13 @@ import OpenEXR
 import pytest
 
 from roughtorch.errors import ChoiceError
-from roughtorch.io.exr import EXR_COMPRESSIONS, MAP_COMPRESSION, map_compression, read_exr, write_exr
+from roughtorch.io.exr import (
+    EXR_COMPRESSIONS,
+    MAP_COMPRESSION,
+    map_compression,
+    read_exr,
+    write_exr,
+)
 
 OFFERED = [c for c, constant in EXR_COMPRESSIONS.items() if hasattr(OpenEXR, constant)]
 
