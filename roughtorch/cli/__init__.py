@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 import traceback
 from collections.abc import Sequence
 
 from ..errors import RoughtorchError
 
-__all__ = ["main", "build_parser", "COMMANDS"]
+__all__ = ["main", "entry", "build_parser", "COMMANDS"]
 
 #: Subcommand modules, in the order ``--help`` lists them.
 COMMANDS: tuple[str, ...] = ("fit", "export", "info", "demo", "lut", "render", "validate", "simulate", "calib",
@@ -66,6 +67,32 @@ def main(argv: Sequence[str] | None = None) -> int:
             from ..io.prefetch import discard
 
             discard()  # a prefetch nobody claimed (bad arguments, an error before loading)
+
+
+def entry() -> None:
+    """The console script and ``python -m roughtorch``: :func:`main`, then the process exits with its status
+    without tearing the interpreter down.
+
+    When :func:`main` returns every output is complete and in place (atomic writes; temporary folders are
+    removed by context managers, and nothing in roughtorch waits for interpreter exit), so the teardown only
+    frees memory the kernel reclaims anyway: after a 2064² LCD fit (5.3 s wall on the 2-core machines) it
+    took 0.30-0.40 s to free the responses, the maps and torch's state.  Standard output and error are
+    flushed first; ``--help``, ``--version`` and argument errors (argparse's ``SystemExit``) exit normally.
+
+    Example:
+        >>> import subprocess, sys  # python -m roughtorch runs entry(): the status and the error line come through
+        >>> r = subprocess.run([sys.executable, "-m", "roughtorch", "info", "/nonexistent/capture"],
+        ...                    capture_output=True, text=True)
+        >>> r.returncode, r.stderr.split(":")[0]
+        (2, 'roughtorch info')
+    """
+    status = main()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe or stream: nothing more can be said on it
+            pass
+    os._exit(status)
 
 
 def _prefetch_early(argv: list[str]) -> bool:
