@@ -398,9 +398,10 @@ class Estimator(Float64Module):
         """Run the CPU path's full-size blocks through ``torch.compile`` (default off; returns ``self``).
 
         Eager, a block costs some 600 elementwise passes over its rows; inductor fuses them into a few C++
-        loops (about 4x less CPU time per pixel on the 2-core machines, scripts/bench_estimator.py).  The
-        first block compiles (15-60 s on 2 cores; inductor caches the code on disk for later processes),
-        so this pays off for large or repeated inputs.  Blocks other than :attr:`block_pixels` long (the
+        loops, run with the GIL released (:func:`roughtorch.threads.compile_block`; 1.6-2x eager's speed
+        on the 2-core machines, scripts/bench_estimator.py, where the moment solve's matrix products are
+        then about 40 % of a block).  The first block compiles (10-15 s on 2 cores; about 2 s in a later
+        process, which loads inductor's cached code), so this pays off for large or repeated inputs.  Blocks other than :attr:`block_pixels` long (the
         last one) run eagerly; compiled blocks agree with eager ones to float32 round-off (fused
         multiply-adds).  Without a working compiler the first block warns once and the estimator stays
         eager.  CUDA, autograd and export run the whole input as one eager block, as before.

@@ -51,7 +51,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "or zstd (fast and small; OpenEXR 3.4+ readers only)")
     p.add_argument("--compile", action="store_true",
                    help="CPU: run the estimator's pixel blocks through torch.compile (Estimator.compile_blocks: "
-                        "fused kernels, several times less CPU per pixel; the first run compiles for 15-60 s, "
+                        "fused kernels, about half the CPU per pixel; the first run compiles for 10-15 s, "
                         "cached on disk); worth it for large captures")
     p.add_argument("--threads", type=int, default=None, metavar="N",
                    help="cores to use for decoding, the estimator and encoding (default: all this process may use)")
