@@ -152,23 +152,37 @@ def previews(maps: Mapping[str, np.ndarray], right_up: tuple[np.ndarray, np.ndar
         >>> sorted(p), p["specular_normal"].shape, int(p["specular_normal"][0, 0, 0])  # (n + 1) / 2 = 0.5
         (['mask', 'specular_normal'], (3, 2, 3), 128)
     """
-    mask = maps["mask"][0] > 0.5
+    m, s, keys = _preview_plan(maps)
+    return {k: _preview(k, maps, m, s, right_up) for k in keys}
+
+
+_PREVIEW_ORDER = ("diffuse_normal", "specular_normal", "reflection", "diffuse_albedo", "specular_albedo",
+                  "roughness", "tangent", "uncertainty", "mask")
+
+
+def _preview_plan(maps: Mapping[str, np.ndarray]) -> tuple[np.ndarray, int, list[str]]:
+    """The thumbnail mask, the stride and the stems that get a preview (each made by :func:`_preview`, so that
+    :func:`write_outputs` builds them as separate jobs; the mask is read once)."""
+    mask = np.asarray(maps["mask"][0]) > 0.5
     s = _stride(*mask.shape)
-    m = mask[::s, ::s]
-    out: dict[str, np.ndarray] = {}
-    for key in ("diffuse_normal", "specular_normal", "reflection"):
-        if key in maps:
-            n = np.moveaxis(maps[key][:, ::s, ::s], 0, -1).astype(np.float64)
-            out[key] = _u8(np.where(m[..., None], (n + 1) / 2, 0.0))
-    for key in ("diffuse_albedo", "specular_albedo"):
-        if key in maps:
-            a = np.moveaxis(maps[key][:, ::s, ::s], 0, -1).astype(np.float64)
-            if a.shape[-1] == 1:
-                a = np.repeat(a, 3, -1)
-            ref = float(np.percentile(a[m], 99.5)) if m.any() else 1.0
-            ref = ref if ref > 0 and math.isfinite(ref) else 1.0
-            out[key] = _u8(np.where(m[..., None], np.clip(a / ref, 0, 1) ** (1 / 2.2), 0.0))
-    if "roughness" in maps:
+    keys = [k for k in _PREVIEW_ORDER if k == "mask" or (k in maps and (k != "uncertainty" or "roughness" in maps))]
+    return mask[::s, ::s], s, keys
+
+
+def _preview(key: str, maps: Mapping[str, np.ndarray], m: np.ndarray, s: int,
+             right_up: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:
+    """One preview of :func:`previews` (``m``: the thumbnail mask, ``s``: the stride)."""
+    if key in ("diffuse_normal", "specular_normal", "reflection"):
+        n = np.moveaxis(maps[key][:, ::s, ::s], 0, -1).astype(np.float64)
+        return _u8(np.where(m[..., None], (n + 1) / 2, 0.0))
+    if key in ("diffuse_albedo", "specular_albedo"):
+        a = np.moveaxis(maps[key][:, ::s, ::s], 0, -1).astype(np.float64)
+        if a.shape[-1] == 1:
+            a = np.repeat(a, 3, -1)
+        ref = float(np.percentile(a[m], 99.5)) if m.any() else 1.0
+        ref = ref if ref > 0 and math.isfinite(ref) else 1.0
+        return _u8(np.where(m[..., None], np.clip(a / ref, 0, 1) ** (1 / 2.2), 0.0))
+    if key == "roughness":
         r = maps["roughness"][:, ::s, ::s].astype(np.float64)
         vals = r[:, m]
         hi = float(np.percentile(vals, 99)) if vals.size else 1.0
@@ -176,22 +190,21 @@ def previews(maps: Mapping[str, np.ndarray], right_up: tuple[np.ndarray, np.ndar
         panels = [np.where(m[..., None], colormap_viridis(r[i] / hi), 1.0) for i in range(r.shape[0])]
         gap = np.ones((m.shape[0], 6, 3))
         img = np.concatenate([panels[0], gap, panels[1]], 1) if len(panels) == 2 else panels[0]
-        out["roughness"] = _u8(_colour_bar(img, 0.0, hi, "sigma"))
-    if "tangent" in maps:
+        return _u8(_colour_bar(img, 0.0, hi, "sigma"))
+    if key == "tangent":
         t = np.moveaxis(maps["tangent"][:, ::s, ::s], 0, -1).astype(np.float64)
         right, up = right_up if right_up is not None else (np.array([1.0, 0, 0]), np.array([0, 1.0, 0]))
         tx, ty = t @ np.asarray(right, np.float64), t @ np.asarray(up, np.float64)
         hue = (np.arctan2(ty, tx) % math.pi) / math.pi
         val = np.clip(np.hypot(tx, ty), 0, 1)
-        out["tangent"] = _u8(np.where(m[..., None], _hsv_to_rgb(hue, np.ones_like(hue), val), 0.0))
-    if "uncertainty" in maps and "roughness" in maps:  # uncertainty.exr: channels sigma_u, sigma_v first
+        return _u8(np.where(m[..., None], _hsv_to_rgb(hue, np.ones_like(hue), val), 0.0))
+    if key == "uncertainty":  # uncertainty.exr: channels sigma_u, sigma_v first
         se = maps["uncertainty"][:2, ::s, ::s].astype(np.float64)
         rel = se / np.maximum(maps["roughness"][:2, ::s, ::s].astype(np.float64), 1e-12)
         panels = [np.where(m[..., None], colormap_viridis(rel[i] / 0.2), 1.0) for i in range(2)]
         img = np.concatenate([panels[0], np.ones((m.shape[0], 6, 3)), panels[1]], 1)
-        out["uncertainty"] = _u8(_colour_bar(img, 0.0, 0.2, "se/sigma"))  # relative, 0 to 20 %
-    out["mask"] = _u8(np.repeat(m[..., None].astype(np.float64), 3, -1))
-    return out
+        return _u8(_colour_bar(img, 0.0, 0.2, "se/sigma"))  # relative, 0 to 20 %
+    return _u8(np.repeat(m[..., None].astype(np.float64), 3, -1))  # the mask
 
 
 def _json_safe(x):
@@ -285,13 +298,17 @@ def write_outputs(
             write_exr(tmp / f"{stem}.exr", data, channels[stem],
                       compression=map_compression(data) if compression == "auto" else compression)
 
-        def preview_files() -> None:  # zlib level 1: previews are for people; 4x less CPU than level 6
+        preview_jobs = []
+        if with_previews:  # one job per preview (numpy and zlib release the GIL), beside the EXR encodes
             (tmp / "previews").mkdir()
-            for stem, img in previews(_Only(maps, tuple(channels)), right_up).items():
-                write_png(tmp / "previews" / f"{stem}.png", img, bit_depth=8, level=1)
+            only = _Only(maps, tuple(channels))
+            m, s, keys = _preview_plan(only)
 
-        # the previews (numpy and zlib, both release the GIL) are built while the EXR files are encoded
-        jobs = [lambda s=stem: encode(s) for stem in channels] + ([preview_files] if with_previews else [])
+            def preview_file(key: str) -> None:  # zlib level 1: previews are for people; 4x less CPU than 6
+                write_png(tmp / "previews" / f"{key}.png", _preview(key, only, m, s, right_up), bit_depth=8, level=1)
+
+            preview_jobs = [lambda k=key: preview_file(k) for key in keys]
+        jobs = [lambda s=stem: encode(s) for stem in channels] + preview_jobs
         n = threads or available_cores()
         if n > 1 and len(jobs) > 1:
             with ThreadPoolExecutor(min(n, len(jobs)), thread_name_prefix="roughtorch-write") as pool:
