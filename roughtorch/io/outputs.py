@@ -312,7 +312,7 @@ def write_outputs(
         n = threads or available_cores()
         if n > 1 and len(jobs) > 1:
             with ThreadPoolExecutor(min(n, len(jobs)), thread_name_prefix="roughtorch-write") as pool:
-                for f in [pool.submit(job) for job in jobs[::-1]]:  # the previews first: they read every map
+                for f in [pool.submit(job) for job in jobs]:  # the EXR files, then the previews' short jobs
                     f.result()
         else:
             for job in jobs:
