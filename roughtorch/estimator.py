@@ -55,8 +55,8 @@ from .threads import block_pixels, compile_block, map_in_workers, run_compiled
 from .validity import ILL_CONDITIONED_BIT as _ILL
 from .validity import REASON_TEXT, Reason, flag, validity_flags
 
-__all__ = ["Reason", "REASON_TEXT", "Estimator", "estimate", "maps_from_moments", "MAP_CHANNELS", "METHODS",
-           "full_statistics", "isotropic_statistics", "limited_statistics", "diffuse_statistics",
+__all__ = ["Reason", "REASON_TEXT", "Estimator", "estimate", "maps_from_moments", "MAP_CHANNELS", "map_channel_counts",
+           "METHODS", "full_statistics", "isotropic_statistics", "limited_statistics", "diffuse_statistics",
            "assemble_maps", "channel_weights"]
 
 METHODS = ("auto", "full", "isotropic", "limited")
@@ -76,6 +76,18 @@ MAP_CHANNELS: dict[str, tuple[str, ...]] = {
 _DEFAULT_BLOCK = 131072
 _INVALID = float(int(Reason.INVALID_INPUT))  # float bit value
 _DIFFUSE_MAPS = ("diffuse_albedo", "diffuse_normal", "diffuse_normals")
+
+
+def map_channel_counts(C: int) -> dict[str, int]:
+    """Channels of every map :class:`Estimator` returns, for ``C`` response channels.
+
+    Example:
+        >>> counts = map_channel_counts(3)
+        >>> counts["roughness"], counts["diffuse_normals"], counts["reason"]
+        (2, 9, 1)
+    """
+    return {**{k: len(v) for k, v in MAP_CHANNELS.items()}, "specular_albedo": C, "diffuse_albedo": C,
+            "reason": 1, "anisotropy": 1, "lobe_axis": 3, "diffuse_normals": 3 * C}
 
 
 def _find_isotropic_axis(null: Tensor, tol: float = 1e-8) -> Tensor | None:
@@ -423,8 +435,7 @@ class Estimator(Float64Module):
 
     @staticmethod
     def _check_out(out: dict[str, Tensor], like: Tensor, B: int, C: int, H: int, W: int) -> None:
-        channels = {**{k: len(v) for k, v in MAP_CHANNELS.items()}, "reason": 1, "anisotropy": 1,
-                    "lobe_axis": 3, "diffuse_normals": 3 * C, "specular_albedo": C, "diffuse_albedo": C}
+        channels = map_channel_counts(C)
         for k, t in out.items():
             if k not in channels:
                 raise ShapeError(f"out: {k!r} is not a map of the estimator (maps: {sorted(channels)})")
@@ -458,10 +469,11 @@ class Estimator(Float64Module):
         N = H * W
         S = specular.reshape(B, P * C, N)
         D = None if diffuse is None or self.diffuse_solver is None else diffuse.reshape(B, P * C, N)
+        zeros: dict[str, Tensor] = {}  # given diffuse maps without a diffuse solve: filled with 0
         if out is not None:
             self._check_out(out, specular, B, C, H, W)
             out = dict(out)
-            zeros = {k: out.pop(k) for k in _DIFFUSE_MAPS if D is None and k in out}  # no diffuse solve: 0
+            zeros = {k: out.pop(k) for k in _DIFFUSE_MAPS if D is None and k in out}
         V = view.to(specular).reshape(view.shape[0], 3, N)
         M = None if mask is None else mask.to(specular.device).reshape(mask.shape[0], N)
         ops = self._operators(C, specular.dtype)
@@ -475,16 +487,17 @@ class Estimator(Float64Module):
                     t.copy_(res[k])
                 res[k] = t
         else:
+            def args_of(s: int, e: int) -> tuple:
+                return (ops, S[..., s:e], None if D is None else D[..., s:e], V[..., s:e],
+                        None if M is None else M[:, s:e], C)
+
             def rows_of(s: int, e: int) -> dict:
-                return self.block_maps(ops, S[..., s:e], None if D is None else D[..., s:e], V[..., s:e],
-                                       None if M is None else M[:, s:e], C)
+                return self.block_maps(*args_of(s, e))
 
             def into(s: int, e: int, dst: dict) -> bool:
                 if self._compiled is None or e - s != n:
                     return False
-                args = (ops, S[..., s:e], None if D is None else D[..., s:e], V[..., s:e],
-                        None if M is None else M[:, s:e], C, dst)
-                run_compiled(self, lambda *a: _write_rows(self.block_maps(*a[:-1]), a[-1]), args, "Estimator")
+                run_compiled(self, self._block_into, (*args_of(s, e), dst), "Estimator")
                 return True
 
             res = _run_blocks(rows_of, B, N, n, specular, given, into)
@@ -492,7 +505,7 @@ class Estimator(Float64Module):
         maps.update(out or {})  # the caller's own tensors, not views of them
         if "diffuse_albedo" not in maps:
             for k, K in zip(_DIFFUSE_MAPS, (C, 3, 3 * C)):
-                maps[k] = zeros[k].zero_() if out is not None and k in zeros else specular.new_zeros(B, K, H, W)
+                maps[k] = zeros[k].zero_() if k in zeros else specular.new_zeros(B, K, H, W)
         return maps
 
 

@@ -31,7 +31,7 @@ from torch import nn
 
 from ._checks import resolve_device, validate_choice
 from .errors import CaptureError, PatternSetError, RoughtorchError
-from .estimator import MAP_CHANNELS, REASON_TEXT, Estimator, Reason
+from .estimator import MAP_CHANNELS, REASON_TEXT, Estimator, Reason, map_channel_counts
 from .io.capture import LIMITED_SETUPS, Capture, load_capture
 from .io.exr import MAP_COMPRESSION, MAP_COMPRESSIONS
 from .io.memory import recycling, trim
@@ -245,9 +245,7 @@ class TiledFit(nn.Module):
         return [(r, min(r + t, H), c, min(c + t, W)) for r in range(0, H, t) for c in range(0, W, t)]
 
     def _channels(self, spec: np.ndarray, diff: np.ndarray | None) -> dict[str, int]:
-        C = spec.shape[1]
-        n = {"diffuse_albedo": C, "specular_albedo": C, "roughness": 2, "mask": 1, "reason": 1,
-             "coverage_correction": 1}
+        n = {**map_channel_counts(spec.shape[1]), "coverage_correction": 1}
         return {k: n.get(k, 3) for k in self.keep + ("reason",)}
 
     @torch.inference_mode()

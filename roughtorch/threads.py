@@ -8,8 +8,9 @@ GIL inside its ops, so the workers overlap.  Each task makes sure its worker run
 (``torch.set_num_threads(1)``); OpenMP may share that setting with the calling thread, whose own
 ``torch.get_num_threads()`` is restored when the work is done.
 
-:func:`block_pixels` is the one rule for how long those blocks are, and :func:`run_compiled` the one way a
-block runs through ``torch.compile`` (``compile_blocks`` of the estimator and the cone diffuse solve).
+:func:`block_pixels` is the one rule for how long those blocks are; :func:`compile_block` and
+:func:`run_compiled` the one way a block is compiled and run through ``torch.compile`` (``compile_blocks`` of
+the estimator and the cone diffuse solve, the compiled standard errors).
 """
 from __future__ import annotations
 
