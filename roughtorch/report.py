@@ -12,9 +12,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["ReasonTable", "map_statistics", "reason_counts", "build_report", "STATS_SAMPLE"]
+__all__ = ["ReasonTable", "map_statistics", "reason_counts", "build_report", "STATS_SAMPLE", "STATS_CHUNK"]
 
 STATS_SAMPLE = 1_000_000
+"""Most values a map's percentiles are taken over (a regular subsample of the valid pixels beyond it)."""
+
+STATS_CHUNK = 1 << 20
+"""Pixels per chunk of the report's statistics (:func:`map_statistics`): a chunk's values stay in cache."""
 
 
 @dataclass(frozen=True)
@@ -60,13 +64,51 @@ def map_statistics(x: np.ndarray, sel: np.ndarray) -> dict:
         >>> s["count"], s["min"], s["max"], s["mean"], s["median"]
         (4, 1.0, 4.0, 2.5, 2.5)
     """
-    v = x[sel]
-    if v.size == 0:
-        return {"count": 0}
-    q = v[:: v.size // STATS_SAMPLE + 1].astype(np.float64)
-    p01, med, p99 = np.percentile(q, [1, 50, 99])
-    return {"count": int(v.size), "min": float(v.min()), "max": float(v.max()), "mean": float(v.mean(dtype=np.float64)),
-            "median": float(med), "p01": float(p01), "p99": float(p99)}
+    chunks = _Chunks(sel)
+    return chunks.finish([chunks.part(x, i) for i in range(len(chunks))])
+
+
+class _Chunks:
+    """``sel`` cut into runs of :data:`STATS_CHUNK` pixels, for statistics computed chunk by chunk.
+
+    A chunk's valid values are gathered in cache (a whole-map boolean gather of a 24 MP map took 66 ms and a
+    96 MB copy); min, max and the float64 sum merge exactly, and the subsample is the one of the gathered
+    whole: every ``step``-th valid value, ``step = count // STATS_SAMPLE + 1``, the chunk's first one found
+    from the valid count before it.  The result does not depend on how the chunks are shared out.
+    """
+
+    def __init__(self, sel: np.ndarray) -> None:
+        self.sel = np.asarray(sel, dtype=bool).reshape(-1)
+        n = self.sel.size
+        self.bounds = [(a, min(a + STATS_CHUNK, n)) for a in range(0, n, STATS_CHUNK)] or [(0, 0)]
+        counts = [int(np.count_nonzero(self.sel[a:b])) for a, b in self.bounds]
+        self.before = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64).tolist()
+        self.count = int(sum(counts))
+        self.step = self.count // STATS_SAMPLE + 1
+
+    def __len__(self) -> int:
+        return len(self.bounds)
+
+    def part(self, x: np.ndarray, i: int):
+        """``(min, max, float64 sum, subsample)`` of chunk ``i`` of ``x`` (any shape of ``sel``'s size), or None."""
+        a, b = self.bounds[i]
+        v = np.asarray(x).reshape(-1)[a:b][self.sel[a:b]]
+        if v.size == 0:
+            return None
+        return v.min(), v.max(), v.sum(dtype=np.float64), v[(-self.before[i]) % self.step::self.step]
+
+    def finish(self, parts: list) -> dict:
+        """The statistics from the chunks' :meth:`part` s, in chunk order."""
+        parts = [p for p in parts if p is not None]
+        if not parts:
+            return {"count": 0}
+        q = np.concatenate([p[3] for p in parts]).astype(np.float64)
+        p01, med, p99 = np.percentile(q, [1, 50, 99])
+        total = 0.0
+        for p in parts:
+            total += float(p[2])
+        return {"count": self.count, "min": float(min(p[0] for p in parts)), "max": float(max(p[1] for p in parts)),
+                "mean": total / self.count, "median": float(med), "p01": float(p01), "p99": float(p99)}
 
 
 def reason_counts(reason: np.ndarray, sel: np.ndarray, table: ReasonTable) -> tuple[dict[str, int], dict[str, int]]:
@@ -81,24 +123,45 @@ def reason_counts(reason: np.ndarray, sel: np.ndarray, table: ReasonTable) -> tu
         >>> reason_counts(reason, np.ones(5, dtype=bool), t)
         ({'saturated': 2, 'too dark': 1}, {'saturated': 2, 'too dark': 2})
     """
-    r = reason[sel]
+    sel = np.asarray(sel, dtype=bool).reshape(-1)
+    flat = np.asarray(reason).reshape(-1)
+    hist = np.zeros(0, np.int64)
+    rest = []  # values beyond the histogram's range (not reason bits of this package)
+    for a in range(0, flat.size, STATS_CHUNK):  # a histogram of the few distinct values, chunk by chunk in cache
+        r = flat[a:a + STATS_CHUNK][sel[a:a + STATS_CHUNK]]
+        if r.size == 0:
+            continue
+        if int(r.min()) < 0 or int(r.max()) >= 1 << 20:
+            rest.append(r)
+            continue
+        h = np.bincount(r)
+        hist = np.pad(hist, (0, max(0, h.size - hist.size)))
+        hist[:h.size] += h
+    values = np.flatnonzero(hist)
+    counts = hist[values]
+    if rest:
+        v, c = np.unique(np.concatenate(rest), return_counts=True)
+        values, counts = np.concatenate([values, v]), np.concatenate([counts, c])
     primary: dict[str, int] = {}
-    left = r != 0
+    left = values != 0
     for bit, text in table.primary:
-        hit = left & ((r & bit) != 0)
+        hit = left & ((values & bit) != 0)
         left &= ~hit
         if bit != table.outside_mask and hit.any():
-            primary[text] = int(hit.sum())
-    every = {text: int(((r & bit) != 0).sum()) for bit, text in table.every
-             if bit != table.outside_mask and ((r & bit) != 0).any()}
+            primary[text] = int(counts[hit].sum())
+    every = {text: int(counts[(values & bit) != 0].sum()) for bit, text in table.every
+             if bit != table.outside_mask and ((values & bit) != 0).any()}
     return primary, every
 
 
-def _channel_statistics(x: np.ndarray, sel: np.ndarray, pool: ThreadPoolExecutor | None) -> list[dict]:
-    """:func:`map_statistics` of every channel of ``x (C, H, W)``, on ``pool`` when given."""
-    if pool is None:
-        return [map_statistics(c, sel) for c in x]
-    return list(pool.map(lambda c: map_statistics(c, sel), x))
+def _channel_statistics(x: np.ndarray, chunks: _Chunks, pool: ThreadPoolExecutor | None) -> list[dict]:
+    """:func:`map_statistics` of every channel of ``x (C, H, W)``, chunk by chunk on ``pool`` when given."""
+    tasks = [(c, i) for c in range(x.shape[0]) for i in range(len(chunks))]
+    run = (lambda t: chunks.part(x[t[0]], t[1]))
+    parts = list(map(run, tasks) if pool is None else pool.map(run, tasks))
+    n = len(chunks)
+    finish = (lambda c: chunks.finish(parts[c * n:(c + 1) * n]))
+    return list(map(finish, range(x.shape[0])) if pool is None else pool.map(finish, range(x.shape[0])))
 
 
 # long: the report's warnings and sections built in the spec's order; docstring with an Example
@@ -132,10 +195,10 @@ def build_report(
         object_mask: bool ``(H, W)`` object pixels (all True without a capture mask).
         warnings: manifest and decode notes, in order; input_counts: pixel counts per kind of invalid input.
         luminance_only / has_diffuse / discrete_leds: facts that add the corresponding warnings.
-        threads: channels of a map whose statistics are computed at once (numpy releases the GIL in the
-            masking, the reductions and the percentiles' partition: 0.28 -> 0.15 s for the 20 channels of a
-            2064² fit on 2 threads); one map is read at a time (a spilled fit's maps come back from disk, so
-            the peak memory holds one map); the result does not depend on it.
+        threads: threads for the statistics: each map's channels go in chunks of :data:`STATS_CHUNK` pixels
+            (numpy releases the GIL in the masking and the reductions; a chunk's values stay in cache), then
+            the channels' percentiles; one map is read at a time (a spilled fit's maps come back from disk,
+            so the peak memory holds one map and the chunks); the result does not depend on it.
 
     Examples:
         >>> t = ReasonTable(((1, "outside mask"),), ((1, "outside mask"),), 1, "invalid input")
@@ -172,13 +235,14 @@ def build_report(
     if discrete_leds:
         warn.append("discrete LED stage: pattern polynomials used unchanged (moment sums over the LEDs)")
     stats: dict[str, dict] = {}
+    chunks = _Chunks(valid)
     pool = ThreadPoolExecutor(threads, thread_name_prefix="roughtorch-report") if threads > 1 else None
     try:
         for stem, names in channels.items():
             if stem == "mask":
                 continue
             # each map read once (a spilled map comes back from disk whole), its channels on the threads
-            stats[stem] = dict(zip(names, _channel_statistics(maps[stem], valid, pool)))
+            stats[stem] = dict(zip(names, _channel_statistics(maps[stem], chunks, pool)))
     finally:
         if pool is not None:
             pool.shutdown()
