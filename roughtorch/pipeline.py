@@ -22,6 +22,7 @@ import platform
 import sys
 import time
 from collections.abc import Callable, Mapping
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -254,7 +255,7 @@ class TiledFit(nn.Module):
         """Fit every tile, one row band of tiles at a time, into ``store`` (default: maps in memory).
 
         A :class:`~roughtorch.io.spill.SpilledMaps` store receives each finished band as one write per map
-        channel, so only one band of maps is ever held in memory.
+        channel, written while the next band is computed: at most two bands of maps are held in memory.
         """
         spec, diff = responses.specular, responses.diffuse
         P, C, H, W = spec.shape
@@ -359,7 +360,8 @@ def fit_capture(
         quiet: no progress bars (they are also off when stderr is not a terminal).
         spill: an existing folder: keep the full-size maps there (:class:`~roughtorch.io.spill.SpilledMaps`,
             written band by band) instead of in memory; ``result.maps[key]`` then reads a copy back.  A
-            spilled fit keeps the spec's maps only (not ``lobe_axis``, which only the mapping reads).
+            spilled fit keeps the spec's maps only (not ``lobe_axis``, which only the mapping reads), and
+            releases the decoded images before its report (``result.responses`` is None).
         compile: on the CPU, run the estimator's pixel blocks through ``torch.compile``
             (:meth:`~roughtorch.estimator.Estimator.compile_blocks`; estimators without it run eagerly).
 
@@ -402,12 +404,22 @@ def fit_capture(
     t3 = time.perf_counter()
     unc_names, unc_report = _add_uncertainty(cap, resp, estimator, maps, tile, dev, series)
     t4 = time.perf_counter()
+    if spill is not None:  # a spilled (large) fit: nothing reads the decoded images any more, and the report
+        # would hold them beside each map it reads (fit() drops them before encoding); what the report reads
+        # of the responses (mask, counts, channels, whether diffuse) stays, the images become (P, C, 0, 0)
+        P, C = resp.specular.shape[:2]
+        none = np.empty((P, C, 0, 0), np.float32)
+        resp = dataclasses.replace(resp, specular=none, diffuse=None if resp.diffuse is None else none,
+                                   series_angle=None)
     if chosen != "full":
         if "lobe_axis" in maps:
             del maps["lobe_axis"]  # only the full method measures the lobe's axis
     if resp.specular.shape[1] == 1:  # luminance-only capture: the spec's albedo maps are R, G, B
         for k in ("diffuse_albedo", "specular_albedo"):
-            maps[k] = np.repeat(maps[k], 3, axis=0)
+            if isinstance(maps, SpilledMaps):  # read back as 3 equal channels; nothing written again
+                maps.repeat_channels(k, 3)
+            else:  # writable arrays for the caller
+                maps[k] = np.repeat(maps[k], 3, axis=0)
     calibration = None
     if cap.reference is not None:  # absolute albedo from the reference patch (roughtorch.calib.albedo)
         from .calib.albedo import apply_albedo_scale, reference_scale
@@ -430,7 +442,8 @@ def fit_capture(
     report["uncertainty"] = unc_report
     if not unc_names:
         report["warnings"].append(unc_report["why"])
-    return FitResult(maps=maps, channels=channels, method=chosen, report=report, capture=cap, responses=resp)
+    return FitResult(maps=maps, channels=channels, method=chosen, report=report, capture=cap,
+                     responses=None if spill is not None else resp)
 
 
 def _diffuse_report(estimator: nn.Module, no_diffuse: str | None) -> dict:
@@ -541,12 +554,12 @@ def report_inputs(cap: Capture, channels: tuple[str, ...], series: str) -> dict:
 
 def _report(cap: Capture, resp: Responses, maps, method, why, channels, series, dev, tile, timings) -> dict:
     obj = resp.mask if resp.mask is not None else np.ones((cap.height, cap.width), bool)
-    # statistics on the threads while the maps are in memory; a spilled (large) fit's are computed one
-    # channel at a time: each thread gathers a full channel beside the still-held responses, which took the
-    # 24 MP fit's peak from inputs + 0.89 to about inputs + 1.0 GiB
-    threads = 1 if isinstance(maps, SpilledMaps) else torch.get_num_threads()
+    # statistics on the threads, chunk by chunk (roughtorch.report.STATS_CHUNK): a spilled (large) fit's maps
+    # come back from disk one at a time and the chunks add a few MB, so the peak stays the fit's
+    threads = torch.get_num_threads()
     return build_report(
-        inputs=report_inputs(cap, resp.channels, series), maps=maps, channels=channels, object_mask=obj,
+        inputs=report_inputs(cap, resp.channels, series),
+        maps=maps.views() if isinstance(maps, SpilledMaps) else maps, channels=channels, object_mask=obj,
         method=method, why=why, reasons=reason_table(), warnings=list(cap.warnings) + list(resp.warnings),
         input_counts=resp.counts, luminance_only=resp.specular.shape[1] == 1, has_diffuse=resp.diffuse is not None,
         discrete_leds=cap.lights is not None and not cap.olat, timings=timings, device=str(dev), tile=tile,
@@ -583,7 +596,7 @@ def fit(
     Memory: without ``postprocess`` the decoded responses are released before the maps are encoded, and
     with ``spill`` (``"auto"``: captures of :data:`SPILL_PIXELS` pixels or more; ``True``; ``False``) the
     full-size maps wait in raw files beside ``out`` (:class:`~roughtorch.io.spill.SpilledMaps`, removed
-    afterwards) instead of in memory, so the fit holds its inputs plus one band of maps, then one map
+    afterwards) instead of in memory, so the fit holds its inputs plus two bands of maps, then one map
     being encoded at a time per encoder thread.  ``postprocess`` edits maps in place, so it keeps them in
     memory.  The written files are the same either way.
 
@@ -623,7 +636,8 @@ def fit(
         else:
             res.responses = None  # nothing reads them any more: release the decoded inputs before encoding
         t = time.perf_counter()
-        write_outputs(out, res.maps, res.channels, res.report, overwrite=overwrite, with_previews=previews,
+        write_outputs(out, res.maps.views() if isinstance(res.maps, SpilledMaps) else res.maps, res.channels,
+                      res.report, overwrite=overwrite, with_previews=previews,
                       right_up=tuple(a.numpy() for a in res.capture.camera.image_axes()), compression=compression)
         res.report["timings"]["write_s"] = round(time.perf_counter() - t, 4)
         if use_spill:  # the spill folder goes away: the result reads the written maps back on access

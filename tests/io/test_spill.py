@@ -41,6 +41,15 @@ def test_spilled_store_round_trip(tmp_path):
     assert sorted(store) == ["a", "reason"] and len(store) == 2
     with pytest.raises(ValueError, match="expected"):
         store["c"] = np.zeros((2, 3))
+    store["y"] = a[:1]  # a one-channel map read back as 3 equal channels (a luminance fit's albedo)
+    store.repeat_channels("y", 3)
+    assert store.channels("y") == 3 and store["y"].shape == (3, 5, 4) and not store["y"].flags.writeable
+    np.testing.assert_array_equal(store["y"], np.repeat(a[:1], 3, axis=0))
+    store["y"] = a[:2]  # assigning a map again stores what is given
+    assert store.channels("y") == 2
+    np.testing.assert_array_equal(store["y"], a[:2])
+    with pytest.raises(ValueError, match="one channel"):
+        store.repeat_channels("a", 3)
 
 
 @pytest.mark.parametrize("channels", [("R", "G", "B"), ("Y",)])
