@@ -18,11 +18,11 @@ methods do not estimate a tangent); the diffuse maps only when polarization sepa
 """
 from __future__ import annotations
 
+import dataclasses
 import platform
 import sys
 import time
 from collections.abc import Callable, Mapping
-import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
