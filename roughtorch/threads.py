@@ -21,7 +21,8 @@ from typing import TypeVar
 
 import torch
 
-__all__ = ["worker_pool", "map_in_workers", "block_pixels", "compile_block", "run_compiled"]
+__all__ = ["worker_pool", "map_in_workers", "block_pixels", "cpu_inference", "Workspace", "compile_block",
+           "run_compiled"]
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -36,12 +37,63 @@ def block_pixels(limit: int, N: int, *tensors) -> int:
         >>> block_pixels(4, 10, x), block_pixels(0, 10, x), block_pixels(4, 10, x.requires_grad_())
         (4, 10, 10)
     """
-    x = tensors[0]
-    if (limit <= 0 or x.device.type != "cpu" or torch.compiler.is_compiling()
-            or torch.compiler.is_exporting() or torch.onnx.is_in_onnx_export()
-            or (torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors))):
+    if limit <= 0 or not cpu_inference(*tensors):
         return N
     return min(N, limit)
+
+
+def cpu_inference(*tensors) -> bool:
+    """True where a per-pixel chain runs eagerly on the CPU in inference: ``tensors[0]`` on the CPU, no
+    autograd through any of ``tensors`` (None allowed), no ``torch.compile`` tracing, no graph export.
+
+    Example:
+        >>> x = torch.zeros(2)
+        >>> cpu_inference(x, None), cpu_inference(x.requires_grad_())
+        (True, False)
+    """
+    x = tensors[0]
+    return not (x.device.type != "cpu" or torch.compiler.is_compiling() or torch.compiler.is_exporting()
+                or torch.onnx.is_in_onnx_export()
+                or (torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors)))
+
+
+class Workspace(threading.local):
+    """Buffers a thread reuses for the large intermediates of its pixel blocks, by name.
+
+    A block's largest temporaries (the standard errors' ``(B, k, P, n)`` gradient rows and their products
+    with the operator, some 10 MB each for a 256² tile) are fresh allocations in eager torch, and glibc hands
+    such sizes back to the system when they are freed, so every block paid their page faults again: 12k faults
+    and half the CPU time of a 256² tile's standard errors (``scripts/bench_uncertainty.py``).  :meth:`take`
+    returns a view of a flat buffer kept per thread and name, grown when a larger one is asked for.
+
+    What :meth:`take` returns is overwritten by the next :meth:`take` of the same name in the same thread:
+    use it for temporaries of one block only, and only in eager CPU inference (:func:`cpu_inference`;
+    ``out=`` arguments do not record autograd, and a traced graph must not capture a buffer).
+
+    Example:
+        >>> work = Workspace()
+        >>> a = work.take("h", (2, 3), torch.zeros(1))
+        >>> b = work.take("h", (3,), torch.zeros(1))  # the same memory, a smaller view
+        >>> a.shape, b.shape, a.data_ptr() == b.data_ptr()
+        (torch.Size([2, 3]), torch.Size([3]), True)
+    """
+
+    def __init__(self) -> None:
+        self.buffers: dict[str, torch.Tensor] = {}
+
+    def take(self, name: str, shape: tuple[int, ...], like: torch.Tensor) -> torch.Tensor:
+        """An uninitialised contiguous tensor of ``shape`` with ``like``'s dtype and device."""
+        n = 1
+        for d in shape:
+            n *= int(d)
+        buf = self.buffers.get(name)
+        if buf is None or buf.numel() < n or buf.dtype != like.dtype or buf.device != like.device:
+            buf = self.buffers[name] = torch.empty(n, dtype=like.dtype, device=like.device)
+        return buf[:n].view(shape)
+
+    def clear(self) -> None:
+        """Drop this thread's buffers."""
+        self.buffers.clear()
 
 
 def compile_block(fn: Callable[..., R], **options) -> Callable[..., R]:

@@ -42,6 +42,7 @@ from ..statistics import (
     mean_and_covariance,
     safe_normalize,
 )
+from ..threads import Workspace
 
 __all__ = ["autodiff_jacobian", "full_gradients", "isotropic_gradients", "limited_gradients", "normal_rows",
            "normal_variance"]
@@ -121,13 +122,15 @@ def _m1_normal(r: Vec3, n: Vec3, len1: Tensor, lrv: Tensor) -> list[list[Tensor]
     return [[*row, z, z, z, z, z, z] for row in rows]
 
 
-def _stack(rows: list[list[Tensor]]) -> Tensor:
-    """``k`` lists of 9 ``(B, N)`` rows -> ``(B, k, 9, N)`` (one copy)."""
+def _stack(rows: list[list[Tensor]], workspace: Workspace | None = None) -> Tensor:
+    """``k`` lists of 9 ``(B, N)`` rows -> ``(B, k, 9, N)`` (one copy; into ``workspace``'s ``"G"`` buffer)."""
     B, N = rows[0][0].shape
-    return torch.stack([t.expand(B, N) for r in rows for t in r], 1).view(B, len(rows), 9, N)
+    out = None if workspace is None else workspace.take("G", (B, len(rows) * 9, N), rows[0][0])
+    return torch.stack([t.expand(B, N) for r in rows for t in r], 1, out=out).view(B, len(rows), 9, N)
 
 
-def full_gradients(x: Tensor, v: Vec3, tangent: str = "halfvector", normal: bool = True) -> tuple[Tensor, dict]:
+def full_gradients(x: Tensor, v: Vec3, tangent: str = "halfvector", normal: bool = True, *,
+                   workspace: Workspace | None = None) -> tuple[Tensor, dict]:
     """Gradients of the ``full`` statistics: rows ``lam1``, ``lam2`` (``sigma_u^2``, ``sigma_v^2``), the
     tangent's rotation about the specular normal times ``split`` (radians), the specular normal along
     ``t_1``, ``t_2`` (radians), and the block's off-diagonal ``u_1^T Sigma u_2`` in its eigenbasis (the
@@ -138,6 +141,8 @@ def full_gradients(x: Tensor, v: Vec3, tangent: str = "halfvector", normal: bool
     ``normal_scale`` ``1 / (|M1| |r + v|)``.  ``normal=False`` leaves the two normal rows out
     (``G (B, 4, 9, N)``: their summed variance has a trace form, :func:`normal_variance`).
     ``tangent="projection"``: the tangent row is left 0 (take it from :func:`autodiff_jacobian`).
+    ``workspace`` (:class:`~roughtorch.threads.Workspace`, eager CPU inference only): ``G`` is written into
+    its reused buffer, valid until the next call with the same workspace (the standard errors' blocks).
 
     Examples:
         >>> from roughtorch.estimator import full_statistics
@@ -188,11 +193,12 @@ def full_gradients(x: Tensor, v: Vec3, tangent: str = "halfvector", normal: bool
     # component): d(u1^T Sigma u2) = (u1^T dM2 u2 - (u1 . dM1)(r^T M2 u2) / |M1| - (u2 . dM1)(r^T M2 u1) / |M1|) / M0
     k1, k2 = -dot(M2r, u2) * inv1 * inv0, -dot(M2r, u1) * inv1 * inv0
     rows.append(_quadratic_rows(u1, u2, torch.zeros_like(m0), tuple(k1 * p + k2 * q for p, q in zip(u1, u2)), inv0))
-    return _stack(rows), {"lam1": lam1, "lam2": lam2, "split": split, "statistics": st,
+    return _stack(rows, workspace), {"lam1": lam1, "lam2": lam2, "split": split, "statistics": st,
                           "normal_scale": inv1 * invrv}
 
 
-def isotropic_gradients(x: Tensor, v: Vec3, axis: Tensor | None, normal: bool = True) -> tuple[Tensor, dict]:
+def isotropic_gradients(x: Tensor, v: Vec3, axis: Tensor | None, normal: bool = True, *,
+                        workspace: Workspace | None = None) -> tuple[Tensor, dict]:
     """Gradients of :func:`~roughtorch.estimator.isotropic_statistics`: rows ``var`` (``sigma^2``) and the
     specular normal along ``t_1``, ``t_2`` -> ``G (B, 3, 9, N)``; values ``var``, ``statistics``,
     ``normal_scale``; ``normal=False``: the variance row only (:func:`normal_variance`).
@@ -227,10 +233,10 @@ def isotropic_gradients(x: Tensor, v: Vec3, axis: Tensor | None, normal: bool = 
         rows = [_quadratic_rows(d, d, var, tuple(c * k for c in _proj(r, cross(w, ax))), inv0)]
     if normal:
         rows += _m1_normal(r, n, len1, lrv)
-    return _stack(rows), {"var": var, "statistics": st, "normal_scale": inv1 * _inv(lrv, 1e-6)}
+    return _stack(rows, workspace), {"var": var, "statistics": st, "normal_scale": inv1 * _inv(lrv, 1e-6)}
 
 
-def limited_gradients(x: Tensor, v: Vec3, has_mz: bool) -> tuple[Tensor, dict]:
+def limited_gradients(x: Tensor, v: Vec3, has_mz: bool, *, workspace: Workspace | None = None) -> tuple[Tensor, dict]:
     """Gradients of :func:`~roughtorch.estimator.limited_statistics` (paper eq. 9): rows ``var`` and the
     specular normal along ``t_1``, ``t_2`` -> ``G (B, 3, 9, N)``; values ``var``, ``statistics``,
     ``normal_scale``; ``normal=False``: the variance row only (:func:`normal_variance`).
@@ -268,7 +274,7 @@ def limited_gradients(x: Tensor, v: Vec3, has_mz: bool) -> tuple[Tensor, dict]:
             kz = -0.5 * y[2] * _inv(mz) * inv0
             d0 = d0 - kz * (mxx + myy)
             rows.append([y[0] * inv0, y[1] * inv0, z, d0 + kz, d0 + kz, d0, z, z, z])
-    return _stack(rows), {"var": var, "statistics": st}
+    return _stack(rows, workspace), {"var": var, "statistics": st}
 
 
 def autodiff_jacobian(fn, x: Tensor) -> Tensor:

@@ -18,7 +18,13 @@ from ..errors import RoughtorchError, ShapeError
 from ..estimator import Estimator, channel_weights, full_statistics
 from ..moments import channel_operator
 from ..statistics import cross, safe_normalize
-from ..threads import block_pixels, compile_block, map_in_workers
+from ..threads import (
+    Workspace,
+    block_pixels,
+    compile_block,
+    cpu_inference,
+    map_in_workers,
+)
 from .jacobians import (
     autodiff_jacobian,
     full_gradients,
@@ -48,12 +54,15 @@ _DEG = 180.0 / math.pi
 
 
 def gradient_variance(G: Tensor, op: Tensor, var: Tensor, common: Tensor | None,
-                      pairs: Sequence[tuple[int, int]] = (), select=None) -> Tensor:
+                      pairs: Sequence[tuple[int, int]] = (), select=None, *,
+                      workspace: Workspace | None = None) -> Tensor:
     """``g^T A+ Sigma A+^T g`` per pixel for gradient rows ``G (B, k, K, N)`` (``docs/uncertainty.md``, step 5).
 
     ``op (K, P)``, or ``(s, K, P)`` with ``select`` mapping the ``s`` per-operator ``h = op^T g`` tensors
     ``(B, k, P, N)`` to each pixel's own (the limited method's sub-solves); ``var (B, P, N)``; ``common (B, N)`` or None.  Returns
     ``(B, k + len(pairs), N)``: the ``k`` variances, then the covariances ``g_i^T Cov g_j`` of the row ``pairs``.
+    ``workspace`` (:class:`~roughtorch.threads.Workspace`, eager CPU inference only): the ``(B, k, P, N)``
+    temporaries go into its reused buffers instead of fresh memory.
 
     Examples:
         >>> G = torch.tensor([1.0, 2.0]).reshape(1, 1, 2, 1)  # (B, k=1, K=2, N=1): g = (1, 2)
@@ -64,18 +73,22 @@ def gradient_variance(G: Tensor, op: Tensor, var: Tensor, common: Tensor | None,
         >>> gradient_variance(G, op, var, torch.tensor([[0.1]])).flatten().tolist()  # + (1 + 2)^2 * 0.1
         [2.4000000953674316]
     """
+    take = (lambda name, shape: None) if workspace is None else (lambda name, shape: workspace.take(name, shape, G))
+    B, k, _, N = G.shape
     if select is None:
-        h = torch.matmul(op.transpose(0, 1), G)  # (B, k, P, N): one batched product for all pixels
+        P = op.shape[1]  # (B, k, P, N): one batched product for all pixels
+        h = torch.matmul(op.transpose(0, 1), G, out=take("h", (B, k, P, N)))
     else:  # every sub-solve's operator in one product, then each pixel's own rows
         s_, K, P = op.shape
-        hs = torch.matmul(op.transpose(1, 2).reshape(s_ * P, K), G)  # (B, k, s P, N)
+        hs = torch.matmul(op.transpose(1, 2).reshape(s_ * P, K), G, out=take("hs", (B, k, s_ * P, N)))  # (B, k, s P, N)
         h = select(list(hs.unflatten(2, (s_, P)).unbind(2)))
-    hv = h * var[:, None]
-    out = (h * hv).sum(2)
+    hv = torch.mul(h, var[:, None], out=take("hv", (B, k, P, N)))
+    pair = [(h[:, i] * hv[:, j]).sum(1) for i, j in pairs]  # before hv becomes h * hv
+    gc = None if common is None else h.sum(2)  # (B, k, N): g . A+ 1 = sum_p (A+^T g)_p
+    out = (hv.mul_(h) if workspace is not None else h * hv).sum(2)
     if pairs:
-        out = torch.cat([out, torch.stack([(h[:, i] * hv[:, j]).sum(1) for i, j in pairs], 1)], 1)
+        out = torch.cat([out, torch.stack(pair, 1)], 1)
     if common is not None:
-        gc = h.sum(2)  # (B, k, N): g . A+ 1 = sum_p (A+^T g)_p
         gcc = torch.cat([gc, torch.stack([gc[:, j] for _, j in pairs], 1)], 1) if pairs else gc
         gci = torch.cat([gc, torch.stack([gc[:, i] for i, _ in pairs], 1)], 1) if pairs else gc
         out = out + gci * gcc * common[:, None]
@@ -316,8 +329,8 @@ class _Independent:
         B, _, n = V.shape
         self.V, self.c = _lum_var(V.view(B, -1, len(w), n), w), _lum_common(c, w)
 
-    def quad(self, G: Tensor, op: Tensor, pairs=(), select=None) -> Tensor:
-        return gradient_variance(G, op, self.V, self.c, pairs, select)
+    def quad(self, G: Tensor, op: Tensor, pairs=(), select=None, workspace: Workspace | None = None) -> Tensor:
+        return gradient_variance(G, op, self.V, self.c, pairs, select, workspace=workspace)
 
     def fixed(self, f: Tensor) -> Tensor:
         out = torch.matmul(f * f, self.V)
@@ -367,6 +380,9 @@ def _lum_common(common: Tensor | None, w: Sequence[float]) -> Tensor | None:
 
 _COMPILED: dict = {"fn": None, "failed": False}
 
+_WORK = Workspace()
+"""Each thread's buffers for the standard errors' ``(B, k, P, n)`` temporaries (:class:`~roughtorch.threads.Workspace`)."""
+
 
 def _compiled_rows(estimator: Estimator):
     """The ``torch.compile`` d block function when the estimator's own blocks are compiled
@@ -385,19 +401,20 @@ def _compiled_rows(estimator: Estimator):
 
 
 def _specular_rows(estimator: Estimator, S: Tensor, xl: Tensor, vn, prop, op: Tensor, w: Sequence[float],
-                   rice: bool = True) -> dict[str, Tensor]:
+                   rice: bool = True, work: Workspace | None = None) -> dict[str, Tensor]:
     """``sigma_u``, ``sigma_v``, ``specular_normal_deg`` (and ``tangent_deg``) on pixel rows; ``prop`` an
-    :class:`_Independent` or :class:`_Entries` (:func:`covariance_operators` layout) propagator."""
+    :class:`_Independent` or :class:`_Entries` (:func:`covariance_operators` layout) propagator; ``work``
+    the thread's :class:`~roughtorch.threads.Workspace` in eager CPU inference, else None."""
     eps, tiny = torch.finfo(S.dtype).eps, torch.finfo(S.dtype).tiny
     entries = isinstance(prop, _Entries)
     C9 = prop.C[:, :45] if entries else None
     pick = None
     if estimator.method == "full":  # the normal rows' summed variance in its trace form (normal_variance)
-        G, val = full_gradients(xl, vn, estimator.tangent, normal=False)
+        G, val = full_gradients(xl, vn, estimator.tangent, normal=False, workspace=work)
         lam = (val["lam1"], val["lam2"])
     elif estimator.method == "isotropic":
         G, val = isotropic_gradients(xl, vn, estimator.iso_axis if estimator.iso_mode == "axis" else None,
-                                     normal=False)
+                                     normal=False, workspace=work)
         lam = (val["var"],)
     else:
         if estimator.gradients == "select":  # the sub-solve each pixel uses (paper section 5.2)
@@ -410,15 +427,15 @@ def _specular_rows(estimator: Estimator, S: Tensor, xl: Tensor, vn, prop, op: Te
             else:
                 qx, qy = px[:, :, None], py[:, :, None]  # (B, 1, 1, N) for h (B, k, P, N)
                 pick = lambda t: torch.where(qx, torch.where(qy, t[0], t[1]), torch.where(qy, t[2], t[3]))
-        G, val = limited_gradients(xl, vn, estimator.has_mz)
+        G, val = limited_gradients(xl, vn, estimator.has_mz, workspace=work)
         lam = (val["var"],)
     pairs = ((0, 1),) if estimator.method == "full" and rice else ()  # Cov(lam1, lam2): the split's Rice law
     if entries:
         var = prop.quad(G, pairs, C9)
     elif pick is None:
-        var = prop.quad(G, op, pairs)
+        var = prop.quad(G, op, pairs, workspace=work)
     else:  # the variance through each sub-solve's operator, then the pixel's own
-        var = prop.quad(G, estimator.select_ops.to(S.dtype), select=pick)
+        var = prop.quad(G, estimator.select_ops.to(S.dtype), select=pick, workspace=work)
     k = len(lam)
     vl = (_split_variances(var[:, 0], var[:, 1], var[:, 3], var[:, 4], lam[0], lam[1]) if k == 2 and rice
           else var[:, :k].unbind(1))
@@ -482,7 +499,8 @@ def _standard_error_rows(estimator: Estimator, S: Tensor, D: Tensor | None, vn, 
         ps = _Independent(src[0], src[1], w)
     else:
         ps = _Entries.make(ops.get("specular"), ops.get("specular_common"), src[0], src[1], 9)
-    out = _specular_rows(estimator, S, xl, vn, ps, op, w, rice)
+    work = _WORK if cpu_inference(S, D, src[0]) else None  # eager CPU: the large temporaries reuse buffers
+    out = _specular_rows(estimator, S, xl, vn, ps, op, w, rice, work)
     # specular albedo (luminance M0 of the main solve, as the estimator's albedo; linear), relative
     m0 = xl[:, 3] + xl[:, 4] + xl[:, 5]
     va = ps.C[:, -1].clamp_min(0.0) if ops is not None else ps.fixed(op[3:6].sum(0))

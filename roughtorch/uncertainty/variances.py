@@ -388,14 +388,16 @@ def response_variances(capture, responses, series: str = "lstsq") -> ResponseVar
     gv = GroupVariances(capture, C)
     dark, group_var = gv.dark, gv.group
 
-    vs = np.zeros_like(S)
-    vd = None if D is None else np.zeros_like(D)
-    csd = None if D is None else np.zeros_like(D)
+    vs = np.empty_like(S)  # every condition writes its rows whole (below)
+    vd = None if D is None else np.empty_like(D)
+    csd = None if D is None else np.empty_like(D)
     common_s = common_d = None
     notes_extra: set[str] = set()
     for p, cond in enumerate(capture.conditions):
         if cond.mode == "none":
             vs[p], d = group_var(S[p], cond.groups[0])
+            if vd is not None:  # no diffuse part measured in this condition
+                vd[p] = csd[p] = 0.0
             if d is not None:
                 common_s = d[1][1]
         elif cond.mode == "series":
