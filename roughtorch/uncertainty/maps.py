@@ -10,7 +10,12 @@ from ..statistics import luminance
 from .cone import cone_standard_errors, is_cone_estimator
 from .olat import olat_covariance
 from .propagate import output_names, standard_errors
-from .variances import image_variance, pair_variances, response_variances
+from .variances import (
+    GroupVariances,
+    image_variance,
+    pair_variances,
+    response_variances,
+)
 
 __all__ = ["NOISY_ROUGHNESS_FRACTION", "monte_carlo_spread", "noisy_roughness", "uncertainty_maps"]
 
@@ -47,9 +52,11 @@ def uncertainty_maps(capture, responses, estimator: Estimator, *, tile: int = 25
     if capture.olat:  # correlated responses: the unknowns' covariance accumulated image by image (.olat)
         cov = olat_covariance(capture, responses, estimator)
         rv, notes = None, cov.notes
-    else:
-        rv = response_variances(capture, responses, series)
-        cov, notes = None, rv.notes
+    else:  # the response variances tile by tile (below): per pixel, so no full-size variance arrays
+        gv = GroupVariances(capture, responses.specular.shape[1])
+        rv = None
+        # the notes depend on the capture only: those of a one-pixel window (which also reads the dark frames)
+        cov, notes = None, response_variances(capture, responses, series, window=(0, 1, 0, 1), groups=gv).notes
     spec, diff = responses.specular, responses.diffuse
     H, W = spec.shape[2:]
     names = output_names(estimator.method, diff is not None and estimator.diffuse_solver is not None)
@@ -76,10 +83,11 @@ def uncertainty_maps(capture, responses, estimator: Estimator, *, tile: int = 25
                 if cov is not None:
                     se = standard_errors(estimator, t(spec, *box), t(diff, *box), view, None,
                                          covariance=(t(cov.specular, *box), t(cov.diffuse, *box)))
-                else:  # a cone estimator (limited setups): its diffuse fit and truncation correction (.cone)
-                    se = _errors_of(estimator)(estimator, t(spec, *box), t(diff, *box), view, t(rv.specular, *box),
-                                               t(rv.diffuse, *box), t(rv.common_specular, *box),
-                                               t(rv.common_diffuse, *box))
+                else:  # independent responses; a cone estimator: its diffuse fit and truncation correction (.cone)
+                    rv = response_variances(capture, responses, series, window=box, groups=gv)
+                    w = lambda a: None if a is None else torch.from_numpy(np.ascontiguousarray(a))[None].to(dev)
+                    se = _errors_of(estimator)(estimator, t(spec, *box), t(diff, *box), view, w(rv.specular),
+                                               w(rv.diffuse), w(rv.common_specular), w(rv.common_diffuse))
                 for i, k in enumerate(names):
                     out[i, r0:r1, c0:c1] = se[k][0, 0].cpu().numpy()
     if responses.mask is not None:

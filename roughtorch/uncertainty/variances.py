@@ -345,8 +345,13 @@ class GroupVariances:
             self._darks[str(path)] = (data, nz.variance(data))
         return str(path), self._darks[str(path)]
 
-    def group(self, x: np.ndarray, g):
+    def group(self, x: np.ndarray, g, window: tuple[int, int, int, int] | None = None):
+        """``(Var(x), dark)`` of merged values ``x`` of group ``g``; ``window = (r0, r1, c0, c1)``: ``x`` is
+        that window of the image, and the dark frame's data and variance are cut to it."""
         d = self.dark(g.polarization)
+        if d is not None and window is not None:
+            r0, r1, c0, c1 = window
+            d = (d[0], (d[1][0][..., r0:r1, c0:c1], d[1][1][..., r0:r1, c0:c1]))
         es = g.entries
         nz = [self.capture.noise_for(e) for e in es]
         return merged_variance(x, [e.exposure for e in es], [n.shot for n in nz], [n.read for n in nz],
@@ -354,13 +359,19 @@ class GroupVariances:
 
 
 # long: one loop over the conditions' polarization modes sharing the dark frames; docstring with an Example
-def response_variances(capture, responses, series: str = "lstsq") -> ResponseVariances:
+def response_variances(capture, responses, series: str = "lstsq", *,
+                       window: tuple[int, int, int, int] | None = None,
+                       groups: GroupVariances | None = None) -> ResponseVariances:
     """The response covariance of a loaded capture (``docs/uncertainty.md``, steps 1-3).
 
     Args:
         capture: a :class:`~roughtorch.io.capture.Capture` with a noise model.
         responses: its :class:`~roughtorch.io.responses.Responses` (``load_responses``).
         series: the polarizer-series separation the responses were loaded with (``lstsq`` or ``max_min``).
+        window: ``(r0, r1, c0, c1)``: the variances of that window only (every step is per pixel), as
+            :func:`~roughtorch.uncertainty.uncertainty_maps` computes them tile by tile: the whole capture's
+            three ``(P, C, H, W)`` arrays are never held (1.4 GB for a 2064² RGB capture of 9 conditions).
+        groups: the :class:`GroupVariances` to use (it keeps the dark frames read), e.g. one for all tiles.
 
     Raises:
         RoughtorchError: :func:`uncertainty_support` refuses the capture (the message says why), or it is a
@@ -382,11 +393,19 @@ def response_variances(capture, responses, series: str = "lstsq") -> ResponseVar
     if capture.olat:
         raise RoughtorchError("one-light-at-a-time capture: its responses are correlated across conditions; "
                               "use roughtorch.uncertainty.olat_covariance")
-    S = np.nan_to_num(responses.specular, nan=0.0)  # float32, as the responses (invalid pixels are masked)
-    D = None if responses.diffuse is None else np.nan_to_num(responses.diffuse, nan=0.0)
+    r0, r1, c0, c1 = (0, responses.specular.shape[2], 0, responses.specular.shape[3]) if window is None else window
+    cut = lambda a: a[..., r0:r1, c0:c1]
+    S = np.nan_to_num(cut(responses.specular), nan=0.0)  # float32, as the responses (invalid pixels are masked)
+    D = None if responses.diffuse is None else np.nan_to_num(cut(responses.diffuse), nan=0.0)
     C = S.shape[1]
-    gv = GroupVariances(capture, C)
-    dark, group_var = gv.dark, gv.group
+    gv = GroupVariances(capture, C) if groups is None else groups
+
+    def dark(pol):
+        d = gv.dark(pol)
+        return None if d is None else (d[0], (cut(d[1][0]), cut(d[1][1])))
+
+    def group_var(x, g):
+        return gv.group(x, g, (r0, r1, c0, c1))
 
     vs = np.empty_like(S)  # every condition writes its rows whole (below)
     vd = None if D is None else np.empty_like(D)
@@ -401,7 +420,7 @@ def response_variances(capture, responses, series: str = "lstsq") -> ResponseVar
             if d is not None:
                 common_s = d[1][1]
         elif cond.mode == "series":
-            phi = responses.series_angle[p]
+            phi = cut(responses.series_angle[p])
             ds = [dark(g.polarization) for g in cond.groups]
             vs[p], vd[p], csd[p] = series_variances(
                 cond.angles, S[p], D[p], phi, lambda k, x, c=cond: group_var(x, c.groups[k])[0], series)

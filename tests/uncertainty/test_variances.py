@@ -183,6 +183,43 @@ def test_response_variances_dark_and_support(tmp_path):
     assert "no noise model" in uncertainty_support(load_capture(tmp_path / "plain"))
 
 
+def test_windowed_response_variances_are_the_cut_of_the_whole(tmp_path):
+    """``response_variances(window=...)`` (uncertainty_maps' tiles) is the window of the whole capture's
+    arrays, bit for bit (every step is per pixel): pairs with per-polarization dark frames, and a polarizer
+    series; the dark frames are read once for all windows (one GroupVariances)."""
+    from roughtorch.io.capture import load_capture
+    from roughtorch.io.exr import write_exr
+    from roughtorch.io.responses import load_responses
+    from roughtorch.uncertainty import response_variances
+    from roughtorch.uncertainty.variances import GroupVariances
+
+    from ..capture_factory import write_capture
+
+    rng = np.random.default_rng(2)
+    for k in ("dc", "dp"):
+        write_exr(tmp_path / f"{k}.exr", (0.01 + 0.01 * rng.random((3, 9, 9))).astype(np.float32), ("R", "G", "B"))
+    noise = {"noise": {"shot": 1e-3, "read": 2e-3}}
+    write_capture(tmp_path / "pair", SH_9, size=9, extra={**noise, "dark": {"cross": "../dc.exr",
+                                                                          "parallel": "../dp.exr"}})
+    write_capture(tmp_path / "series", SH_9, size=9, polarization="series", extra=noise)
+    for name in ("pair", "series"):
+        cap = load_capture(tmp_path / name)
+        resp = load_responses(cap)
+        whole = response_variances(cap, resp)
+        gv = GroupVariances(cap, 3)
+        for box in ((0, 3, 0, 4), (3, 9, 4, 9), (2, 5, 1, 8)):
+            part = response_variances(cap, resp, window=box, groups=gv)
+            r0, r1, c0, c1 = box
+            for f in ("specular", "diffuse", "specular_diffuse", "common_specular", "common_diffuse"):
+                a, b = getattr(whole, f), getattr(part, f)
+                assert (a is None) == (b is None), (name, f)
+                if a is not None:
+                    np.testing.assert_array_equal(a[..., r0:r1, c0:c1], b, err_msg=f"{name} {f} {box}")
+            assert part.notes == whole.notes
+        if name == "pair":
+            assert len(gv._darks) == 2 and whole.common_specular is not None
+
+
 @pytest.mark.parametrize("angles, method", [((0.0, 45.0, 90.0, 135.0), "lstsq"), ((0.0, 60.0, 120.0), "lstsq"),
                                             ((10.0, 40.0, 95.0, 150.0, 170.0), "lstsq"),
                                             ((0.0, 45.0, 90.0, 135.0), "max_min"),
