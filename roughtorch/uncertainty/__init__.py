@@ -10,7 +10,9 @@ One-light-at-a-time captures: every synthesized condition is a linear combinatio
 responses' covariance ``W diag(var) W^T`` is correlated across conditions; :mod:`.olat` propagates it exactly
 through ``A+ W`` (a polarizer series of OLAT images is not propagated; :func:`uncertainty_support` says why).
 Coverage cones (:class:`~roughtorch.cone_fit.ConeEstimator`, limited setups): :mod:`.cone` linearises the
-truncation correction (the table's bilinear slopes) and the cone diffuse fit (implicit function theorem).
+truncation correction (the table's bilinear slopes) and the cone diffuse fit (implicit function theorem) as
+response-space rows; an OLAT capture under a cone gets the synthesized responses' own covariance
+(:func:`.olat.olat_covariance` ``of="responses"``, :func:`.propagate.covariance_from_responses`).
 
 Submodules: :mod:`.variances` (noise model -> response covariance, ``A+ Sigma A+^T``), :mod:`.jacobians`,
 :mod:`.split` (Rice factors), :mod:`.propagate` (standard errors), :mod:`.olat` (OLAT covariance),
@@ -59,10 +61,12 @@ from .propagate import (
     UNCERTAINTY_CHANNELS,
     UNCERTAINTY_UNITS,
     StandardErrors,
+    covariance_from_responses,
     covariance_operators,
     gradient_variance,
     output_names,
     quadratic_forms,
+    response_covariance_operators,
     standard_errors,
 )
 from .variances import (
@@ -92,6 +96,7 @@ __all__ = [
     "StandardErrorsGraph",
     "autodiff_jacobian",
     "common_row",
+    "covariance_from_responses",
     "cone_diffuse_errors",
     "cone_diffuse_rows",
     "cone_standard_errors",
@@ -111,6 +116,7 @@ __all__ = [
     "output_names",
     "pair_variances",
     "quadratic_forms",
+    "response_covariance_operators",
     "response_variances",
     "series_variances",
     "standard_errors",

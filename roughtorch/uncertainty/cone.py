@@ -24,8 +24,10 @@ closed-form rows of :mod:`.jacobians` do not cover; both are linearised here, as
   the derivative of the iterated map is the same; forward-mode autodiff through its steps would give it
   at ``P`` times the cost of all the steps (and not export), one evaluation of ``F`` and ``J`` does here.
 
-Not covered: one-light-at-a-time captures under a cone (the diffuse fit needs the responses' full
-covariance, which :mod:`.olat` does not accumulate; :func:`~.variances.uncertainty_support` says so).
+Correlated responses (one-light-at-a-time captures under a cone): the rows are response-space rows, so
+``Var(f) = h^T Cov(Y) h`` with the luminance responses' covariance entries (``W diag(var) W^T``, accumulated
+image by image by :func:`~roughtorch.uncertainty.olat.olat_covariance` with ``of="responses"``), and the core's
+unknowns get ``A+ Cov(Y) A+^T`` (:func:`cone_standard_errors`, ``mixing`` or ``response_covariance``).
 """
 from __future__ import annotations
 
@@ -39,7 +41,14 @@ from ..errors import ShapeError
 from ..estimator import Estimator, channel_weights
 from ..statistics import safe_normalize
 from .jacobians import limited_gradients
-from .propagate import StandardErrors, output_names, standard_errors
+from .propagate import (
+    StandardErrors,
+    covariance_from_responses,
+    output_names,
+    quadratic_forms,
+    response_covariance_operators,
+    standard_errors,
+)
 
 __all__ = ["ConeStandardErrors", "cone_diffuse_errors", "cone_diffuse_rows", "cone_standard_errors",
            "is_cone_estimator", "row_variance", "truncation_errors"]
@@ -87,6 +96,12 @@ def row_variance(h: Tensor, var: Tensor, common: Tensor | None = None) -> Tensor
     return out
 
 
+def _rows_variance(h: Tensor, V: Tensor | None, c: Tensor | None, R: Tensor | None) -> Tensor:
+    """:func:`row_variance` for independent responses, or ``h^T R h`` for the luminance responses' covariance
+    entries ``R (B, P (P + 1) / 2, N)`` (correlated responses: OLAT, :func:`cone_standard_errors`)."""
+    return row_variance(h, V, c) if R is None else quadratic_forms(h, R.to(h), h.shape[2])
+
+
 def _pick(t: list[Tensor], px: Tensor, py: Tensor) -> Tensor:
     """The sub-solve of each pixel from the four ``t`` (order +x+y, +x-y, -x+y, -x-y; ``px, py (B, N)`` the
     signs of the main solve's ``M1_x``, ``M1_y``), broadcast over the middle axes of ``(B, ..., N)``."""
@@ -98,6 +113,22 @@ def _pick(t: list[Tensor], px: Tensor, py: Tensor) -> Tensor:
 def _to_rows(op: Tensor, g: Tensor) -> Tensor:
     """``op^T g``: unknown-space rows ``g (B, k, 9, N)`` -> response space ``(B, k, P, N)`` (``op (9, P)``)."""
     return torch.matmul(op.transpose(0, 1).to(g), g)
+
+
+def _luminance_or_covariance(x: Tensor, var: Tensor | None, common: Tensor | None, R: Tensor | None, name: str):
+    """``(y, V, c, None)`` of :func:`_luminance_inputs`, or ``(y, None, None, R)`` with ``R`` the given luminance
+    covariance entries ``(B, T, H, W)`` as float64 rows ``(B, T, N)``; shapes checked."""
+    B, P, C, H, W = x.shape if x.dim() == 5 else (0,) * 5
+    if R is None:
+        if x.dim() != 5 or var is None or var.shape != x.shape:
+            raise ShapeError(f"{name}: expected {tuple(x.shape)}, got {None if var is None else tuple(var.shape)}")
+        return (*_luminance_inputs(x, var, common), None)
+    T = P * (P + 1) // 2
+    if x.dim() != 5 or tuple(R.shape) != (B, T, H, W):
+        raise ShapeError(f"response covariance: expected ({B}, {T}, {H}, {W}) for responses {tuple(x.shape)}, "
+                         f"got {tuple(R.shape)}")
+    y = _luminance(x.to(torch.float64), channel_weights(C), 2).reshape(B, P, H * W)
+    return y, None, None, R.to(torch.float64).reshape(B, T, H * W)
 
 
 def _luminance_inputs(x: Tensor, var: Tensor, common: Tensor | None):
@@ -112,8 +143,9 @@ def _luminance_inputs(x: Tensor, var: Tensor, common: Tensor | None):
     return y, v, c
 
 
-def truncation_errors(core: Estimator, correction, specular: Tensor, view: Tensor, var_specular: Tensor,
-                      common_specular: Tensor | None = None) -> dict[str, Tensor]:
+def truncation_errors(core: Estimator, correction, specular: Tensor, view: Tensor, var_specular: Tensor | None,
+                      common_specular: Tensor | None = None, *,
+                      response_covariance: Tensor | None = None) -> dict[str, Tensor]:
     """Standard errors of the truncation-corrected ``limited`` estimate (module docstring).
 
     Args:
@@ -123,6 +155,8 @@ def truncation_errors(core: Estimator, correction, specular: Tensor, view: Tenso
         correction: the :class:`~roughtorch.coverage.TruncationCorrection`.
         specular: ``(B, P, C, H, W)`` responses; view: ``(B|1, 3, H, W)``; var_specular: their variances;
             common_specular: ``(B, C, H, W)`` dark-frame variance or None.
+        response_covariance: instead of the variances, ``(B, P (P + 1) / 2, H, W)`` the luminance responses'
+            covariance entries (:func:`~.propagate.response_covariance_operators`; correlated responses).
     Returns:
         ``sigma_u``, ``sigma_v`` (equal; roughness units) and ``specular_albedo`` (relative), ``(B, 1, H, W)``
         in the input's dtype, 0 where undefined.  Where the table does not apply the factors are 1 and the
@@ -145,11 +179,10 @@ def truncation_errors(core: Estimator, correction, specular: Tensor, view: Tenso
         >>> [round(float(se[k][0, 0, 0, 0] / base[k][0, 0, 0, 0]), 6) for k in ("sigma_u", "specular_albedo")]
         [1.1, 1.0]
     """
-    if specular.dim() != 5 or var_specular.shape != specular.shape:
-        raise ShapeError(f"var_specular: expected {tuple(specular.shape)}, got {tuple(var_specular.shape)}")
     B, _, _, H, W = specular.shape
     f = torch.float64
-    y, V, c = _luminance_inputs(specular, var_specular, common_specular)
+    y, V, c, R = _luminance_or_covariance(specular, var_specular, common_specular, response_covariance,
+                                          "var_specular")
     vn, _ = safe_normalize(tuple(view.to(f).reshape(view.shape[0], 3, H * W).unbind(1)))
     vn = tuple(t.expand(B, H * W) for t in vn)
     op = core.solver.operator.to(f)
@@ -180,7 +213,7 @@ def truncation_errors(core: Estimator, correction, specular: Tensor, view: Tenso
     g_m0 = torch.stack([z, z, z, i0, i0, i0, z, z, z], 1)  # d M0 / M0
     g_alb = (das[:, None] * g_s + dap[:, None] * g_p) * _inv(ka)[:, None] + g_m0
     h_alb = _to_rows(op, g_alb[:, None])
-    var = row_variance(torch.cat([h_sig, h_alb], 1), V, c)
+    var = _rows_variance(torch.cat([h_sig, h_alb], 1), V, c, R)
     out = torch.nan_to_num(torch.sqrt(var.clamp_min(0.0)), nan=0.0, posinf=0.0, neginf=0.0)
     out = out.to(specular.dtype).reshape(B, 2, 1, H, W)
     return {"sigma_u": out[:, 0], "sigma_v": out[:, 0].clone(), "specular_albedo": out[:, 1]}
@@ -234,14 +267,16 @@ def cone_diffuse_rows(y: Tensor, loc: Tensor, table: Tensor, K: Tensor) -> tuple
     return torch.stack([h1, h2], 1), ha[:, None]
 
 
-def cone_diffuse_errors(diffuse, D: Tensor, var_diffuse: Tensor, common_diffuse: Tensor | None = None
-                        ) -> dict[str, Tensor]:
+def cone_diffuse_errors(diffuse, D: Tensor, var_diffuse: Tensor | None, common_diffuse: Tensor | None = None, *,
+                        response_covariance: Tensor | None = None) -> dict[str, Tensor]:
     """``diffuse_normal_deg`` and ``diffuse_albedo`` (relative, luminance) of the cone diffuse fit.
 
     Args:
         diffuse: the :class:`~roughtorch.cone_diffuse.ConeDiffuse` (``ConeEstimator.diffuse``).
         D: ``(B, P, C, H, W)`` diffuse responses; var_diffuse: their variances; common_diffuse: ``(B, C, H, W)``
             dark-frame variance or None.
+        response_covariance: instead of the variances, ``(B, P (P + 1) / 2, H, W)`` the luminance responses'
+            covariance entries (correlated responses, :func:`cone_standard_errors`).
     Returns:
         ``(B, 1, H, W)`` each in ``D``'s dtype; 0 where the fit is not valid.  The solve is re-run (float64,
         as the estimator's) for the normal the rows are taken at (:func:`cone_diffuse_rows`).
@@ -261,18 +296,19 @@ def cone_diffuse_errors(diffuse, D: Tensor, var_diffuse: Tensor, common_diffuse:
         (['diffuse_albedo', 'diffuse_normal_deg'], [1.483, 6.666])
     """
     P = len(diffuse.patterns)
-    if D.dim() != 5 or D.shape[1] != P or var_diffuse.shape != D.shape:
+    if D.dim() != 5 or D.shape[1] != P or (response_covariance is None and (var_diffuse is None
+                                                                           or var_diffuse.shape != D.shape)):
         raise ShapeError(f"diffuse responses and variances: expected (B, {P}, C, H, W) alike, got "
-                         f"{tuple(D.shape)} and {tuple(var_diffuse.shape)}")
+                         f"{tuple(D.shape)} and {None if var_diffuse is None else tuple(var_diffuse.shape)}")
     B, _, _, H, W = D.shape
     f = torch.float64
-    y, V, c = _luminance_inputs(D, var_diffuse, common_diffuse)
+    y, V, c, R = _luminance_or_covariance(D, var_diffuse, common_diffuse, response_covariance, "var_diffuse")
     frame, table, K = diffuse.frame.to(f), diffuse.table.to(f), diffuse.K.to(f)
     fit = fit_cone_diffuse(y, table, frame, K, diffuse.G_pinv.to(f), diffuse.start.to(f),
                            iterations=diffuse.iterations)
     loc = torch.einsum("ki,bin->bkn", frame, fit["normal"])
     hn, ha = cone_diffuse_rows(y, loc, table, K)
-    var = row_variance(torch.cat([hn, ha], 1), V, c)
+    var = _rows_variance(torch.cat([hn, ha], 1), V, c, R)
     ok = (fit["valid"] & torch.isfinite(y.sum(1)))[:, None]
     sd = torch.where(ok, torch.sqrt(torch.cat([var[:, :2].sum(1, keepdim=True), var[:, 2:]], 1).clamp_min(0.0)), 0.0)
     sd = torch.nan_to_num(sd, nan=0.0, posinf=0.0, neginf=0.0)
@@ -281,10 +317,19 @@ def cone_diffuse_errors(diffuse, D: Tensor, var_diffuse: Tensor, common_diffuse:
 
 
 def cone_standard_errors(estimator, specular: Tensor, diffuse: Tensor | None, view: Tensor,
-                         var_specular: Tensor, var_diffuse: Tensor | None = None,
+                         var_specular: Tensor | None, var_diffuse: Tensor | None = None,
                          common_specular: Tensor | None = None, common_diffuse: Tensor | None = None, *,
-                         rice: bool = True) -> dict[str, Tensor]:
+                         rice: bool = True, mixing: Tensor | None = None,
+                         response_covariance: tuple[Tensor, Tensor | None] | None = None) -> dict[str, Tensor]:
     """:func:`~.propagate.standard_errors` of a :class:`~roughtorch.cone_fit.ConeEstimator` (same arguments).
+
+    Correlated responses (one-light-at-a-time captures): ``mixing W (P, L)`` with ``var_specular``,
+    ``var_diffuse`` the ``(B, L, C, H, W)`` variances of ``L`` independent sources (``common_*`` a term common
+    to every source), as for :func:`~.propagate.standard_errors`; or ``response_covariance = (R_specular,
+    R_diffuse or None)``, the luminance responses' covariance entries ``(B, P (P + 1) / 2, H, W)`` that
+    :func:`~roughtorch.uncertainty.olat.olat_covariance` accumulates image by image (the variances are then
+    not used).  The cone's rows are response-space rows ``h``, so ``Var = h^T Cov(Y) h``; the core's unknowns
+    get ``A+ Cov(Y) A+^T`` (:func:`~.propagate.covariance_from_responses`).
 
     The specular channels are the core estimator's (:func:`~.propagate.standard_errors`), with ``sigma_u``,
     ``sigma_v`` and ``specular_albedo`` through the truncation correction where the cone estimator applies it
@@ -308,15 +353,41 @@ def cone_standard_errors(estimator, specular: Tensor, diffuse: Tensor | None, vi
         >>> list(se)[-2:], bool(se["diffuse_normal_deg"] > 0)
         (['diffuse_normal_deg', 'diffuse_albedo'], True)
     """
-    with_diffuse = diffuse is not None and var_diffuse is not None and estimator.diffuse_determined
-    out = standard_errors(estimator.core, specular, None, view, var_specular, None, common_specular, None,
-                          rice=rice)
+    if mixing is not None:  # the sources' variances -> the responses' covariance entries (one product each)
+        response_covariance = tuple(None if v is None else _mixed_covariance(v, c, mixing)
+                                    for v, c in ((var_specular, common_specular), (var_diffuse, common_diffuse)))
+    if response_covariance is None:
+        with_diffuse = diffuse is not None and var_diffuse is not None and estimator.diffuse_determined
+        out = standard_errors(estimator.core, specular, None, view, var_specular, None, common_specular, None,
+                              rice=rice)
+        Rs = Rd = None
+    else:
+        Rs, Rd = response_covariance
+        with_diffuse = diffuse is not None and Rd is not None and estimator.diffuse_determined
+        B, T, H, W = Rs.shape
+        cov = covariance_from_responses(estimator.core, Rs.reshape(B, T, H * W)).reshape(B, -1, H, W)
+        out = standard_errors(estimator.core, specular, None, view, None, rice=rice, covariance=(cov, None))
     if estimator.correction is not None:
         out.update(truncation_errors(estimator.core, estimator.correction, specular, view, var_specular,
-                                     common_specular))
+                                     common_specular, response_covariance=Rs))
     if with_diffuse:
-        out.update(cone_diffuse_errors(estimator.diffuse, diffuse, var_diffuse, common_diffuse))
+        out.update(cone_diffuse_errors(estimator.diffuse, diffuse, var_diffuse, common_diffuse,
+                                       response_covariance=Rd))
     return {k: out[k] for k in output_names(estimator.method, with_diffuse)}
+
+
+def _mixed_covariance(var: Tensor, common: Tensor | None, mixing: Tensor) -> Tensor:
+    """Luminance responses' covariance entries ``(B, T, H, W)`` of sources with variances ``var (B, L, C, H, W)``
+    (``common (B, C, H, W)``: a term common to every source) mixed by ``W (P, L)``."""
+    B, L, C, H, W = var.shape
+    P = mixing.shape[0]
+    if tuple(mixing.shape) != (P, L):
+        raise ShapeError(f"mixing: expected (P, {L}), got {tuple(mixing.shape)}")
+    ops = response_covariance_operators(P, C, mixing)
+    R = torch.matmul(ops["rows"].to(var), var.reshape(B, L * C, H * W))
+    if common is not None:
+        R = R + torch.matmul(ops["common"].to(var), common.reshape(B, C, H * W))
+    return R.reshape(B, -1, H, W)
 
 
 class ConeStandardErrors(StandardErrors):

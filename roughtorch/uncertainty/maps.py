@@ -49,8 +49,10 @@ def uncertainty_maps(capture, responses, estimator: Estimator, *, tile: int = 25
         >>> se.shape, names[:4], bool((se >= 0).all())
         ((7, 4, 4), ('sigma_u', 'sigma_v', 'specular_normal_deg', 'tangent_deg'), True)
     """
-    if capture.olat:  # correlated responses: the unknowns' covariance accumulated image by image (.olat)
-        cov = olat_covariance(capture, responses, estimator)
+    cone = is_cone_estimator(estimator)
+    if capture.olat:  # correlated responses: their covariance accumulated image by image (.olat); a cone's rows
+        # are response-space rows, so it gets the responses' own covariance entries
+        cov = olat_covariance(capture, responses, estimator, of="responses" if cone else "unknowns")
         rv, notes = None, cov.notes
     else:  # the response variances tile by tile (below): per pixel, so no full-size variance arrays
         gv = GroupVariances(capture, responses.specular.shape[1])
@@ -80,7 +82,10 @@ def uncertainty_maps(capture, responses, estimator: Estimator, *, tile: int = 25
                 uv = torch.stack([u[None, :].expand(r1 - r0, -1), v[:, None].expand(-1, c1 - c0)], -1)
                 view = capture.camera.pixel_to_view(uv).to(torch.float32).permute(2, 0, 1)[None].to(dev)
                 box = (r0, r1, c0, c1)
-                if cov is not None:
+                if cov is not None and cone:
+                    se = cone_standard_errors(estimator, t(spec, *box), t(diff, *box), view, None,
+                                              response_covariance=(t(cov.specular, *box), t(cov.diffuse, *box)))
+                elif cov is not None:
                     se = standard_errors(estimator, t(spec, *box), t(diff, *box), view, None,
                                          covariance=(t(cov.specular, *box), t(cov.diffuse, *box)))
                 else:  # independent responses; a cone estimator: its diffuse fit and truncation correction (.cone)
@@ -110,7 +115,8 @@ def monte_carlo_spread(estimator, parallel: Tensor, cross: Tensor, view: Tensor,
     ``W (P, L)`` the images are ``(1, L, C, H, W)`` one-light-at-a-time images and the responses are
     synthesized from the noisy ones, ``S_p = sum_l W_pl (par_l - cross_l)``, ``D_p = 2 sum_l W_pl cross_l``
     (as :mod:`roughtorch.io.responses` does; the prediction is :func:`standard_errors` with ``mixing``).  A
-    :class:`~roughtorch.cone_fit.ConeEstimator` is predicted by :func:`~.cone.cone_standard_errors`.  Returns
+    :class:`~roughtorch.cone_fit.ConeEstimator` is predicted by :func:`~.cone.cone_standard_errors` (with or
+    without ``mixing``).  Returns
     ``(predicted, empirical, valid)``: per channel (``sigma_u``, ``sigma_v``, ``specular_normal_deg``,
     ``diffuse_normal_deg``, ``specular_albedo``, ``diffuse_albedo``) the RMS over seeds of
     :func:`standard_errors` and the spread over seeds of the fitted maps (``(H, W)`` each), and the pixels
@@ -139,10 +145,7 @@ def monte_carlo_spread(estimator, parallel: Tensor, cross: Tensor, view: Tensor,
         maps.append(estimator(S, D, view, mask))
         vs, vd, _ = pair_variances(image_variance(par, blk["shot"], blk["read"]),
                                    image_variance(cr, blk["shot"], blk["read"]))
-        if mixing is None:
-            pred.append(_errors_of(estimator)(estimator, S, D, view, vs, vd))
-        else:
-            pred.append(standard_errors(estimator, S, D, view, vs, vd, mixing=mixing))
+        pred.append(_errors_of(estimator)(estimator, S, D, view, vs, vd, mixing=mixing))
     valid = torch.stack([m["mask"][0, 0] > 0 for m in maps]).all(0) & (mask[0, 0] > 0)
 
     def stack(f):

@@ -11,6 +11,10 @@ a ``(P, P)`` covariance per pixel is ever held.  The variances of the LED images
 noise model at the merged (HDR, dark-subtracted) values, which needs the images once more: the responses
 keep only their sums.
 
+Under a coverage cone the estimator's diffuse fit and truncation correction are linearised as response-space
+rows (:mod:`.cone`), so ``of="responses"`` accumulates the synthesized (luminance) responses' own covariance
+entries instead, ``P (P + 1) / 2`` per pixel and polarization (28 for the limited set).
+
 Polarization: a cross/parallel pair gives each LED the sources ``s_l = par_l - cross_l`` and
 ``d_l = 2 cross_l`` (``Var = v_par + v_cross`` and ``4 v_cross``); ``none`` gives ``s_l`` only.  A
 polarizer series separates the synthesized responses non-linearly and is not propagated
@@ -25,7 +29,7 @@ import numpy as np
 import torch
 
 from ..errors import RoughtorchError
-from .propagate import covariance_operators
+from .propagate import covariance_operators, response_covariance_operators
 from .variances import GroupVariances, uncertainty_support
 
 __all__ = ["OlatCovariance", "olat_covariance"]
@@ -42,7 +46,8 @@ class OlatCovariance:
     Attributes:
         specular: ``(E, H, W)``: the 45 luminance entries of the moment unknowns (4 x 45 for the ``limited``
             method's sub-solves), then ``Var(M0)``; diffuse: ``(10, H, W)`` entries of the diffuse
-            ``(M1, M0)`` or None.
+            ``(M1, M0)`` or None (:func:`olat_covariance` ``of="responses"``: the luminance responses'
+            ``P (P + 1) / 2`` entries, each).
         notes: approximations used, for the report.
 
     Examples:
@@ -57,7 +62,7 @@ class OlatCovariance:
 
 
 # long: one pass over the LEDs' merged groups with the chunked matrix products; docstring with an Example
-def olat_covariance(capture, responses, estimator, *, chunk: int = _CHUNK) -> OlatCovariance:
+def olat_covariance(capture, responses, estimator, *, chunk: int = _CHUNK, of: str = "unknowns") -> OlatCovariance:
     """Covariance entries of the unknowns of an OLAT capture's synthesized responses (module docstring).
 
     Args:
@@ -65,6 +70,10 @@ def olat_covariance(capture, responses, estimator, *, chunk: int = _CHUNK) -> Ol
         responses: its :class:`~roughtorch.io.responses.Responses` (for the channels and pattern set).
         estimator: the estimator of the fit (its operators, method and diffuse solver).
         chunk: LED images per matrix product.
+        of: ``"unknowns"``: the unknowns' entries (``specular (E, H, W)``, ``diffuse (10, H, W)``);
+            ``"responses"``: the luminance synthesized responses' own entries ``(P (P + 1) / 2, H, W)`` each
+            (:func:`~roughtorch.uncertainty.propagate.response_covariance_operators`), which a cone estimator's
+            response-space rows need (:func:`~roughtorch.uncertainty.cone.cone_standard_errors`).
 
     Raises:
         RoughtorchError: :func:`uncertainty_support` refuses the capture, or it is not OLAT.
@@ -97,7 +106,14 @@ def olat_covariance(capture, responses, estimator, *, chunk: int = _CHUNK) -> Ol
     H, W = capture.height, capture.width
     mixing = torch.from_numpy(synthesis_weights(capture, responses.patterns))  # (P, L) float64
     with_diffuse = responses.diffuse is not None
-    ops = covariance_operators(estimator, C, mixing, with_diffuse)
+    if of == "responses":
+        r = response_covariance_operators(mixing.shape[0], C, mixing)
+        ops = {"specular": r["rows"], "specular_common": r["common"],
+               "diffuse": r["rows"] if with_diffuse else None, "diffuse_common": r["common"]}
+    elif of == "unknowns":
+        ops = covariance_operators(estimator, C, mixing, with_diffuse)
+    else:
+        raise ValueError(f"olat_covariance: of must be 'unknowns' or 'responses', got {of!r}")
     rows_s = ops["specular"].to(torch.float32).numpy()  # (E, L C)
     rows_d = None if ops["diffuse"] is None else ops["diffuse"].to(torch.float32).numpy()
     cov_s = np.zeros((rows_s.shape[0], H * W), np.float32)
@@ -130,8 +146,9 @@ def olat_covariance(capture, responses, estimator, *, chunk: int = _CHUNK) -> Ol
         if cov_d is not None:
             cov_d += rows_d[:, cols] @ vd.reshape(-1, H * W)
     notes = [("one-light-at-a-time: the synthesized responses' covariance W diag(var) W^T (correlated across "
-              "conditions) propagated exactly through (A+ W); LED images independent, read a second time for "
-              "their variances")]
+              "conditions) propagated exactly through " + ("(A+ W)" if of == "unknowns" else
+                                                           "the coverage cone's response-space rows") +
+              "; LED images independent, read a second time for their variances")]
     if common_s is not None:
         cov_s += ops["specular_common"].to(torch.float32).numpy() @ np.ascontiguousarray(common_s).reshape(C, -1)
         notes.append("dark frame noise propagated as a common-mode term of every LED image")

@@ -35,8 +35,9 @@ from .jacobians import (
 from .split import rice_factors
 from .variances import common_row, covariance_rows
 
-__all__ = ["TANGENT_CAP_DEG", "UNCERTAINTY_CHANNELS", "UNCERTAINTY_UNITS", "StandardErrors", "covariance_operators", "gradient_variance",
-           "output_names", "quadratic_forms", "standard_errors"]
+__all__ = ["TANGENT_CAP_DEG", "UNCERTAINTY_CHANNELS", "UNCERTAINTY_UNITS", "StandardErrors", "covariance_from_responses",
+           "covariance_operators", "gradient_variance", "output_names", "quadratic_forms",
+           "response_covariance_operators", "standard_errors"]
 
 UNCERTAINTY_CHANNELS: tuple[str, ...] = ("sigma_u", "sigma_v", "specular_normal_deg", "tangent_deg",
                                          "specular_albedo", "diffuse_normal_deg", "diffuse_albedo")
@@ -196,6 +197,60 @@ def covariance_operators(estimator: Estimator, channels: int, mixing: Tensor | N
         out["diffuse"] = channel_operator(covariance_rows(d4, mix), w2)
         out["diffuse_common"] = common_row(d4, mix)[:, None] * torch.tensor(w2, dtype=torch.float64)
     return out
+
+
+def response_covariance_operators(patterns: int, channels: int, mixing: Tensor) -> dict[str, Tensor]:
+    """The fixed rows that turn source variances into the luminance responses' covariance entries.
+
+    With the responses ``z = W s`` of ``L`` independent sources (``mixing W (P, L)``, OLAT: the LED images),
+    per-channel source variances laid out ``(B, L * C, N)`` and channels independent, the luminance responses
+    ``Y_p = sum_c w_c z_pc`` have ``Cov(Y_p, Y_q) = sum_l W_pl W_ql sum_c w_c^2 var_lc``: ``rows (T, L * C)``
+    with ``T = P (P + 1) / 2`` entries in :func:`torch.triu_indices` order, and ``common (T, C)`` the same for a
+    unit term common to every source (the dark frame: direction ``W 1``).  float64.  What the cone's
+    response-space rows (:mod:`.cone`) need of an OLAT capture, where the responses are correlated.
+
+    Example:
+        >>> ops = response_covariance_operators(2, 1, torch.tensor([[1.0, 1.0], [0.0, 1.0]]))  # z0 = s0 + s1, z1 = s1
+        >>> ops["rows"].tolist()  # Var(z0) = v0 + v1, Cov(z0, z1) = v1, Var(z1) = v1
+        [[1.0, 1.0], [0.0, 1.0], [0.0, 1.0]]
+    """
+    w2 = [c * c for c in channel_weights(channels)]
+    eye = torch.eye(int(patterns), dtype=torch.float64)
+    mix = mixing.to(torch.float64)
+    return {"rows": channel_operator(covariance_rows(eye, mix), w2),
+            "common": common_row(eye, mix)[:, None] * torch.tensor(w2, dtype=torch.float64)}
+
+
+def covariance_from_responses(estimator: Estimator, R: Tensor) -> Tensor:
+    """The unknowns' covariance entries (:func:`covariance_operators` layout, luminance, no diffuse) of the
+    luminance responses' covariance entries ``R (B, P (P + 1) / 2, N)`` (:func:`response_covariance_operators`
+    order): ``Cov(x) = A+ R A+^T`` of the main solve (``limited`` with ``gradients="select"``: of each of the 4
+    sub-solves), then ``Var(M0)``.  Returns ``(B, E, N)`` in ``R``'s dtype.
+
+    Example:
+        >>> from roughtorch.patterns import SH_9
+        >>> est = Estimator(SH_9)
+        >>> i, j = torch.triu_indices(9, 9)
+        >>> R = torch.eye(9, dtype=torch.float64)[i, j][None, :, None]  # independent unit-variance responses
+        >>> E = covariance_from_responses(est, R)
+        >>> op = est.solver.operator
+        >>> E.shape, torch.allclose(E[0, :45, 0], (op @ op.T)[i, j])
+        (torch.Size([1, 46, 1]), True)
+    """
+    B, T, N = R.shape
+    op = estimator.solver.operator.to(R)
+    main = (estimator.select_ops.to(R) if estimator.method == "limited" and estimator.gradients == "select"
+            else op[None])  # (s, K, P)
+    P = op.shape[1]
+    if T != P * (P + 1) // 2:
+        raise ShapeError(f"response covariance: expected {P * (P + 1) // 2} entries for {P} responses, got {T}")
+    Rf = R.index_select(1, _full_index(P, P, R.device)).view(B, P, P, N)
+    f = op[3:6].sum(0)  # M0 of the main solve
+    AR = torch.einsum("skp,bpqn->bskqn", main, Rf)
+    C = torch.einsum("bskqn,sjq->bskjn", AR, main)  # (B, s, K, K, N)
+    i, j = torch.triu_indices(op.shape[0], op.shape[0], device=R.device)
+    m0 = torch.einsum("p,bpqn,q->bn", f, Rf, f)
+    return torch.cat([C[:, :, i, j].reshape(B, -1, N), m0[:, None]], 1)
 
 
 # long: shape checks and the block loop over pixel rows; 37-line docstring with an Example

@@ -236,9 +236,6 @@ def uncertainty_support(capture, graph: bool = False) -> str | None:
     if missing:
         return (f"{missing[0]} has no noise model (no top-level \"noise\" and none in the entry): "
                 "uncertainty.exr not written")
-    if capture.coverage() is not None and capture.olat:
-        return ("one-light-at-a-time capture under a coverage cone: the cone's diffuse fit needs the synthesized "
-                "responses' full covariance, which is not accumulated: uncertainty.exr not written")
     if capture.coverage() is not None and graph:
         return ("coverage cone (coverage_deg of a limited setup): the exported graph does not propagate the cone's "
                 "diffuse fit and truncation correction (roughtorch fit writes uncertainty.exr): not exported")

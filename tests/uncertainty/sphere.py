@@ -69,15 +69,35 @@ def cone_sample(size=8, alpha=(0.08, 0.3), deg=50.0, tilt=12.0, patterns=None, m
     return est, sim.specular.double() * m[:, None], sim.diffuse.double() * m[:, None], sim.scene.view.double(), m
 
 
-def cone_monte_carlo(gain, *, seeds=64, size=10, read_noise=5.0, **sample):
-    """:func:`monte_carlo` of a :func:`cone_sample` (predicted / empirical per channel, valid pixels, SNR)."""
+def cone_monte_carlo(gain, *, seeds=64, size=10, read_noise=5.0, sources=0, **sample):
+    """:func:`monte_carlo` of a :func:`cone_sample` (predicted / empirical per channel, valid pixels, SNR).
+
+    ``sources > 0``: the responses are synthesized from ``P + sources`` independent images (one light at a
+    time), ``W = [I, B]`` with a random ``B >= 0``: the noise of the extra images reaches several conditions
+    (correlated responses); the SNR is then that of the synthesized parallel responses."""
     est, S0, D0, view, mask = cone_sample(size, **sample)
     par0, cr0 = D0 / 2 + S0, D0 / 2
+    mixing = None
+    if sources:
+        P = par0.shape[1]
+        g = torch.Generator().manual_seed(11)
+        B = 0.3 * torch.rand(P, sources, generator=g, dtype=torch.float64)
+        mixing = torch.cat([torch.eye(P, dtype=torch.float64), B], 1)
+
+        def split(x):  # L images whose synthesis is x: the extra ones small, the first P what is left
+            t = 0.05 * x.amin(1, keepdim=True).expand(-1, sources, -1, -1, -1)
+            return torch.cat([x - torch.einsum("pl,blchw->bpchw", B, t), t], 1)
+
+        par0, cr0 = split(par0), split(cr0)
     noise = CameraNoise(gain=gain, full_well=1e15, read_noise=read_noise, bits=None)
     blk = noise.capture_block()
-    pred, emp, valid = monte_carlo_spread(est, par0, cr0, view, mask, noise, seeds, torch.Generator().manual_seed(7))
+    pred, emp, valid = monte_carlo_spread(est, par0, cr0, view, mask, noise, seeds, torch.Generator().manual_seed(7),
+                                          mixing=mixing)
     ratios = {k: float((pred[k] / e)[valid].median()) for k, e in emp.items()}
-    snr = float((par0 / torch.sqrt(image_variance(par0, blk["shot"], blk["read"])))[:, :, :, mask[0, 0] > 0].median())
+    var = image_variance(par0, blk["shot"], blk["read"])
+    if mixing is not None:  # the synthesized parallel responses and their variances
+        par0, var = (torch.einsum("pl,blchw->bpchw", w, x) for w, x in ((mixing, par0), (mixing ** 2, var)))
+    snr = float((par0 / torch.sqrt(var))[:, :, :, mask[0, 0] > 0].median())
     return ratios, int(valid.sum()), snr
 
 

@@ -45,16 +45,9 @@ def _one_thread():
     torch.set_num_threads(n)
 
 
-@pytest.mark.parametrize("deg, patterns, method", [(50.0, None, "limited"), (70.0, "SH_9", "full")])
-def test_cone_errors_match_finite_differences(deg, patterns, method):
-    from roughtorch.patterns import SH_9
-
-    est, S, D, view, mask = cone_sample(6, deg=deg, patterns=SH_9 if patterns else None, method=method)
-    g = torch.Generator().manual_seed(3)
-    VS = 1e-4 * (0.5 + torch.rand(S.shape, generator=g, dtype=torch.float64))
-    VD = 1e-4 * (0.5 + torch.rand(D.shape, generator=g, dtype=torch.float64))
-    se = cone_standard_errors(est, S, D, view, VS, VD, rice=False)
-    assert tuple(se) == output_names(method, True)
+def _features(est, S, D, view, mask):
+    """The estimator's maps at ``(S, D)`` and ``feats(maps)``: each channel's rows as the standard errors
+    define them (normals as angles along an orthonormal pair, albedos relative)."""
     base = est(S, D, view, mask)
     ns0, nd0 = base["specular_normal"][0], base["diffuse_normal"][0]
     bs, bd = branchless_onb(ns0.unbind(0)), branchless_onb(nd0.unbind(0))
@@ -67,6 +60,20 @@ def test_cone_errors_match_finite_differences(deg, patterns, method):
                 "diffuse_albedo": [luminance(m["diffuse_albedo"][0], 0)
                                    / luminance(base["diffuse_albedo"][0], 0).clamp_min(1e-30)]}
 
+    return base, feats
+
+
+@pytest.mark.parametrize("deg, patterns, method", [(50.0, None, "limited"), (70.0, "SH_9", "full")])
+def test_cone_errors_match_finite_differences(deg, patterns, method):
+    from roughtorch.patterns import SH_9
+
+    est, S, D, view, mask = cone_sample(6, deg=deg, patterns=SH_9 if patterns else None, method=method)
+    g = torch.Generator().manual_seed(3)
+    VS = 1e-4 * (0.5 + torch.rand(S.shape, generator=g, dtype=torch.float64))
+    VD = 1e-4 * (0.5 + torch.rand(D.shape, generator=g, dtype=torch.float64))
+    se = cone_standard_errors(est, S, D, view, VS, VD, rice=False)
+    assert tuple(se) == output_names(method, True)
+    base, feats = _features(est, S, D, view, mask)
     keys = [k for k in se if k != "tangent_deg"]
     var = finite_difference_variances(est, feats, S, D, VS, VD, view, mask, keys)
     ok = (base["mask"][0, 0] > 0) & (mask[0, 0] > 0)
@@ -80,20 +87,80 @@ def test_cone_errors_match_finite_differences(deg, patterns, method):
         assert close.all(), (k, got[ok][~close], want[ok][~close])
 
 
+@pytest.mark.parametrize("deg, patterns, method", [(50.0, None, "limited"), (70.0, "SH_9", "full")])
+def test_correlated_responses_under_a_cone(deg, patterns, method):
+    """One-light-at-a-time responses under a cone, ``y = W s`` with ``L`` independent sources: with ``W = I``
+    the result is the independent path's (1e-12: the same sums in another order); with a random ``W`` every
+    channel matches central finite differences of the whole ConeEstimator along each source's direction
+    ``W[:, l]`` (1e-3, as for independent responses above), and the capture path's form (the responses'
+    covariance entries given) is the same number."""
+    from roughtorch.patterns import SH_9
+    from roughtorch.uncertainty.propagate import response_covariance_operators
+
+    est, S, D, view, mask = cone_sample(6, deg=deg, patterns=SH_9 if patterns else None, method=method)
+    P = S.shape[1]
+    g = torch.Generator().manual_seed(4)
+    VS = 1e-4 * (0.5 + torch.rand(S.shape, generator=g, dtype=torch.float64))
+    VD = 1e-4 * (0.5 + torch.rand(D.shape, generator=g, dtype=torch.float64))
+    cs = torch.full_like(S[:, 0], 3e-6)
+    a = cone_standard_errors(est, S, D, view, VS, VD, cs, 2 * cs)
+    b = cone_standard_errors(est, S, D, view, VS, VD, cs, 2 * cs, mixing=torch.eye(P, dtype=torch.float64))
+    assert all(torch.allclose(a[k], b[k], rtol=1e-12, atol=1e-15) for k in a)
+    L = P + 5
+    W = torch.cat([torch.eye(P, dtype=torch.float64), 0.3 * torch.rand(P, 5, generator=g, dtype=torch.float64)], 1)
+    shape = (1, L) + tuple(S.shape[2:])
+    VS = 1e-4 * (0.5 + torch.rand(shape, generator=g, dtype=torch.float64))
+    VD = 1e-4 * (0.5 + torch.rand(shape, generator=g, dtype=torch.float64))
+    se = cone_standard_errors(est, S, D, view, VS, VD, rice=False, mixing=W)
+    assert tuple(se) == output_names(method, True)
+    base, feats = _features(est, S, D, view, mask)
+    keys = [k for k in se if k != "tangent_deg"]
+    var, h = {k: 0.0 for k in keys}, 1e-6
+    for which, X, V in (("s", S, VS), ("d", D, VD)):
+        for l in range(L):
+            for c in range(S.shape[2]):
+                step = torch.zeros_like(X)
+                step[0, :, c] = h * W[:, l, None, None]
+                fp = feats(est(X + step, D, view, mask) if which == "s" else est(S, X + step, view, mask))
+                fm = feats(est(X - step, D, view, mask) if which == "s" else est(S, X - step, view, mask))
+                for k in keys:
+                    for u, v in zip(fp[k], fm[k]):
+                        var[k] = var[k] + ((u - v) / (2 * h)) ** 2 * V[0, l, c]
+    ok = (base["mask"][0, 0] > 0) & (mask[0, 0] > 0)
+    assert int(ok.sum()) >= 20
+    for k in keys:
+        want = var[k].sqrt() * (180 / math.pi if k.endswith("_deg") else 1.0)
+        close = torch.isclose(se[k][0, 0][ok], want[ok], rtol=1e-3, atol=1e-9)
+        assert close.all(), (k, se[k][0, 0][ok][~close], want[ok][~close])
+    ops = response_covariance_operators(P, S.shape[2], W)
+    R = lambda v: (ops["rows"] @ v.reshape(1, -1, 36)).reshape(1, -1, 6, 6)
+    given = cone_standard_errors(est, S, D, view, None, None, rice=False, response_covariance=(R(VS), R(VD)))
+    assert all(torch.allclose(se[k], given[k], rtol=1e-12, atol=1e-15) for k in se)
+
+
 @pytest.mark.parametrize("gain, deg, patterns, method, snr_range", [
     (2e6, 50.0, None, "limited", (400, 1000)),  # LCD panel, limited 7 (truncation corrected): SNR ~600
     (6e4, 50.0, None, "limited", (80, 150)),    # the same at SNR ~100
     (2e5, 70.0, "SH_9", "full", (150, 400)),    # SH 9 under a 70 deg dome (the core's rule, cone diffuse fit)
 ])
-def test_monte_carlo_cone(gain, deg, patterns, method, snr_range):
+def test_monte_carlo_cone(gain, deg, patterns, method, snr_range, sources=0):
     from roughtorch.patterns import SH_9
 
-    ratios, n, snr = cone_monte_carlo(gain, deg=deg, patterns=SH_9 if patterns else None, method=method)
+    ratios, n, snr = cone_monte_carlo(gain, deg=deg, patterns=SH_9 if patterns else None, method=method,
+                                      sources=sources)
     assert n >= 30 and snr_range[0] <= snr <= snr_range[1], (n, snr)
     assert set(ratios) >= {"sigma_u", "specular_normal_deg", "specular_albedo", "diffuse_normal_deg",
                            "diffuse_albedo"}
     for k, r in ratios.items():
         assert 0.85 <= r <= 1.15, (k, r, ratios)
+
+
+@pytest.mark.parametrize("gain, snr_range", [(2e6, (400, 1000)), (6e4, (80, 150))])
+def test_monte_carlo_cone_olat(gain, snr_range):
+    """One light at a time under the 50 deg LCD cone: 12 independent noisy images per polarization
+    synthesized into the 7 limited conditions (``W = [I, B]``, the extra images' noise correlated across
+    conditions), the prediction through the responses' covariance; the same tolerance as above."""
+    test_monte_carlo_cone(gain, 50.0, None, "limited", snr_range, sources=5)
 
 
 def test_cli_writes_uncertainty_for_a_cone_capture(tmp_path):
@@ -130,8 +197,80 @@ def test_cli_writes_uncertainty_for_a_cone_capture(tmp_path):
     assert CONE_NOTE in unc["notes"]
 
 
+def test_olat_capture_under_a_cone(tmp_path):
+    """An OLAT capture under a 50 deg cone (LEDs inside it, ``lcd_panel``, ``coverage_deg``): the LED images'
+    variances accumulate into the synthesized responses' covariance entries (against the formula on the
+    stored images, 1e-4: float32 accumulation), and ``roughtorch fit`` writes ``uncertainty.exr`` equal to
+    :func:`cone_standard_errors` with the synthesis weights and those variances (1e-3 relative: float32
+    tiles against float64)."""
+    import json
+
+    import numpy as np
+
+    from roughtorch.calib.leds import geodesic_layout
+    from roughtorch.cli import main
+    from roughtorch.io import read_exr
+    from roughtorch.io.capture import load_capture
+    from roughtorch.io.responses import load_responses, synthesis_weights
+    from roughtorch.patterns import LEDEmitter
+    from roughtorch.pipeline import build_estimator
+    from roughtorch.sim import (
+        CameraNoise,
+        Material,
+        QuadratureRule,
+        plane_scene,
+        simulate_capture,
+    )
+    from roughtorch.sim.capture_writer import write_capture
+    from roughtorch.uncertainty import olat_covariance, uncertainty_support
+    from roughtorch.uncertainty.propagate import response_covariance_operators
+
+    lay = geodesic_layout(200)
+    keep = lay.directions[:, 2] > math.cos(math.radians(50.0))
+    em = LEDEmitter(lay.directions[keep], lay.weights[keep])
+    sim = simulate_capture(plane_scene(6), Material(params={"alpha_u": 0.2, "alpha_v": 0.2}), emitter=em, olat=True,
+                           rule=QuadratureRule(12, 24), noise=CameraNoise(gain=1e5, read_noise=5.0, bits=None))
+    path = write_capture(sim, tmp_path / "cap", ground_truth=False)
+    m = json.loads(path.read_text())
+    s, r = 1e-5, 3e-4
+    m.update(setup="lcd_panel", coverage_deg=50.0, noise={"shot": s, "read": r})
+    path.write_text(json.dumps(m))
+    cap = load_capture(tmp_path / "cap")
+    assert cap.olat and cap.coverage() is not None and uncertainty_support(cap) is None
+    resp = load_responses(cap)
+    est = build_estimator(cap, "limited")
+    cov = olat_covariance(cap, resp, est, chunk=7, of="responses")
+    img = {e.rel: torch.from_numpy(read_exr(e.file).data).double() for e in cap.images}
+    var = lambda y: s * y.clamp_min(0) + r * r
+    vs = torch.stack([var(img[c.groups[0].entries[0].rel]) + var(img[c.groups[1].entries[0].rel])
+                      for c in cap.conditions])[None]  # (1, L, C, H, W)
+    vd = torch.stack([4 * var(img[c.groups[1].entries[0].rel]) for c in cap.conditions])[None]
+    W = torch.from_numpy(synthesis_weights(cap, resp.patterns))
+    rows = response_covariance_operators(W.shape[0], 3, W)["rows"]
+    for got, v in ((cov.specular, vs), (cov.diffuse, vd)):
+        want = rows @ v.reshape(1, -1, 36)
+        got = torch.from_numpy(got).double().reshape(1, -1, 36)
+        assert got.shape[1] == W.shape[0] * (W.shape[0] + 1) // 2
+        assert torch.allclose(got, want, rtol=1e-4, atol=1e-4 * float(want.abs().max()))
+    assert main(["fit", str(tmp_path / "cap"), "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    names = rep["uncertainty"]["channels"]
+    assert rep["uncertainty"]["written"] and "tangent_deg" not in names and "diffuse_albedo" in names
+    assert any("coverage cone's response-space rows" in n for n in rep["uncertainty"]["notes"])
+    unc = read_exr(tmp_path / "out" / "uncertainty.exr", channels=names).data
+    t = lambda a: torch.from_numpy(np.nan_to_num(a)).double()[None]
+    view = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).reshape(1, 3, 1, 1).expand(1, 3, 6, 6)
+    se = cone_standard_errors(est.double(), t(resp.specular), t(resp.diffuse), view, vs, vd, mixing=W)
+    valid = read_exr(tmp_path / "out" / "mask.exr", channels=["Y"]).data[0] > 0.5
+    assert valid.sum() >= 20
+    for i, k in enumerate(names):
+        want = se[k][0, 0].numpy()
+        assert np.isfinite(unc[i]).all() and (unc[i][valid] > 0).all(), k
+        np.testing.assert_allclose(unc[i][valid], want[valid], rtol=1e-3, err_msg=k)
+
+
 def test_support_of_cone_captures(tmp_path):
-    """A cone capture is propagated by the fit; the exported graph and OLAT under a cone still say why not."""
+    """A cone capture is propagated by the fit, OLAT or not; the exported graph still says why not."""
     from types import SimpleNamespace
 
     from roughtorch.uncertainty import uncertainty_support
@@ -142,4 +281,4 @@ def test_support_of_cone_captures(tmp_path):
     assert uncertainty_support(cap) is None
     assert "exported graph" in uncertainty_support(cap, graph=True)
     cap.olat = True
-    assert "one-light-at-a-time capture under a coverage cone" in uncertainty_support(cap)
+    assert uncertainty_support(cap) is None
