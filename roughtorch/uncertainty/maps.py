@@ -53,12 +53,11 @@ def uncertainty_maps(capture, responses, estimator: Estimator, *, tile: int = 25
     if capture.olat:  # correlated responses: their covariance accumulated image by image (.olat); a cone's rows
         # are response-space rows, so it gets the responses' own covariance entries
         cov = olat_covariance(capture, responses, estimator, of="responses" if cone else "unknowns")
-        rv, notes = None, cov.notes
+        notes = cov.notes
     else:  # the response variances tile by tile (below): per pixel, so no full-size variance arrays
-        gv = GroupVariances(capture, responses.specular.shape[1])
-        rv = None
+        cov, gv = None, GroupVariances(capture, responses.specular.shape[1])
         # the notes depend on the capture only: those of a one-pixel window (which also reads the dark frames)
-        cov, notes = None, response_variances(capture, responses, series, window=(0, 1, 0, 1), groups=gv).notes
+        notes = response_variances(capture, responses, series, window=(0, 1, 0, 1), groups=gv).notes
     spec, diff = responses.specular, responses.diffuse
     H, W = spec.shape[2:]
     names = output_names(estimator.method, diff is not None and estimator.diffuse_solver is not None)
