@@ -559,11 +559,17 @@ def _report(cap: Capture, resp: Responses, maps, method, why, channels, series, 
     threads = torch.get_num_threads()
     return build_report(
         inputs=report_inputs(cap, resp.channels, series),
-        maps=maps.views() if isinstance(maps, SpilledMaps) else maps, channels=channels, object_mask=obj,
+        maps=_readable(maps), channels=channels, object_mask=obj,
         method=method, why=why, reasons=reason_table(), warnings=list(cap.warnings) + list(resp.warnings),
         input_counts=resp.counts, luminance_only=resp.specular.shape[1] == 1, has_diffuse=resp.diffuse is not None,
         discrete_leds=cap.lights is not None and not cap.olat, timings=timings, device=str(dev), tile=tile,
         versions=_versions(), extra=cap.extra, threads=threads)
+
+
+def _readable(maps):
+    """``maps`` for readers that only look (the report, the encoder): a spilled store's read-only memory maps
+    (:meth:`~roughtorch.io.spill.SpilledMaps.views`), the maps themselves otherwise."""
+    return maps.views() if isinstance(maps, SpilledMaps) else maps
 
 
 def fit(
@@ -636,8 +642,8 @@ def fit(
         else:
             res.responses = None  # nothing reads them any more: release the decoded inputs before encoding
         t = time.perf_counter()
-        write_outputs(out, res.maps.views() if isinstance(res.maps, SpilledMaps) else res.maps, res.channels,
-                      res.report, overwrite=overwrite, with_previews=previews,
+        write_outputs(out, _readable(res.maps), res.channels, res.report, overwrite=overwrite,
+                      with_previews=previews,
                       right_up=tuple(a.numpy() for a in res.capture.camera.image_axes()), compression=compression)
         res.report["timings"]["write_s"] = round(time.perf_counter() - t, 4)
         if use_spill:  # the spill folder goes away: the result reads the written maps back on access

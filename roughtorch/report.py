@@ -89,10 +89,14 @@ class _Chunks:
     def __len__(self) -> int:
         return len(self.bounds)
 
+    def values(self, x: np.ndarray, i: int) -> np.ndarray:
+        """The selected values of chunk ``i`` of ``x`` (any shape of ``sel``'s size)."""
+        a, b = self.bounds[i]
+        return np.asarray(x).reshape(-1)[a:b][self.sel[a:b]]
+
     def part(self, x: np.ndarray, i: int):
         """``(min, max, float64 sum, subsample)`` of chunk ``i`` of ``x`` (any shape of ``sel``'s size), or None."""
-        a, b = self.bounds[i]
-        v = np.asarray(x).reshape(-1)[a:b][self.sel[a:b]]
+        v = self.values(x, i)
         if v.size == 0:
             return None
         return v.min(), v.max(), v.sum(dtype=np.float64), v[(-self.before[i]) % self.step::self.step]
@@ -123,12 +127,11 @@ def reason_counts(reason: np.ndarray, sel: np.ndarray, table: ReasonTable) -> tu
         >>> reason_counts(reason, np.ones(5, dtype=bool), t)
         ({'saturated': 2, 'too dark': 1}, {'saturated': 2, 'too dark': 2})
     """
-    sel = np.asarray(sel, dtype=bool).reshape(-1)
-    flat = np.asarray(reason).reshape(-1)
+    chunks = _Chunks(sel)
     hist = np.zeros(0, np.int64)
     rest = []  # values beyond the histogram's range (not reason bits of this package)
-    for a in range(0, flat.size, STATS_CHUNK):  # a histogram of the few distinct values, chunk by chunk in cache
-        r = flat[a:a + STATS_CHUNK][sel[a:a + STATS_CHUNK]]
+    for i in range(len(chunks)):  # a histogram of the few distinct values, chunk by chunk in cache
+        r = chunks.values(reason, i)
         if r.size == 0:
             continue
         if int(r.min()) < 0 or int(r.max()) >= 1 << 20:
@@ -241,7 +244,7 @@ def build_report(
         for stem, names in channels.items():
             if stem == "mask":
                 continue
-            # each map read once (a spilled map comes back from disk whole), its channels on the threads
+            # each map fetched once (a spilled fit's as a memory map of its file), its chunks on the threads
             stats[stem] = dict(zip(names, _channel_statistics(maps[stem], chunks, pool)))
     finally:
         if pool is not None:

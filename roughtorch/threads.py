@@ -61,10 +61,11 @@ class Workspace(threading.local):
     """Buffers a thread reuses for the large intermediates of its pixel blocks, by name.
 
     A block's largest temporaries (the standard errors' ``(B, k, P, n)`` gradient rows and their products
-    with the operator, some 10 MB each for a 256² tile) are fresh allocations in eager torch, and glibc hands
-    such sizes back to the system when they are freed, so every block paid their page faults again: 12k faults
-    and half the CPU time of a 256² tile's standard errors (``scripts/bench_uncertainty.py``).  :meth:`take`
-    returns a view of a flat buffer kept per thread and name, grown when a larger one is asked for.
+    with the operator, some 10 MB each for a 256² tile) are fresh allocations in eager torch.  Where glibc
+    had handed such sizes back to the system, every block paid their page faults again: in a process that
+    called the standard errors on one 256² tile repeatedly, 12k faults and half the tile's CPU time (37 -> 19
+    ms, full method); ``scripts/bench_uncertainty.py``'s process, whose heap keeps them, shows no change.
+    :meth:`take` returns a view of a flat buffer kept per thread and name, grown when a larger one is asked for.
 
     What :meth:`take` returns is overwritten by the next :meth:`take` of the same name in the same thread:
     use it for temporaries of one block only, and only in eager CPU inference (:func:`cpu_inference`;

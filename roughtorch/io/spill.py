@@ -5,8 +5,8 @@ files of a folder, one per map, written band by band as the tiles of a row band 
 (:meth:`SpilledMaps.band` / :meth:`SpilledMaps.flush`) or whole by assignment; ``maps[key]`` reads a
 fresh copy back (:meth:`SpilledMaps.repeat_channels`: a one-channel map read back as several).  A fit
 of a 24-megapixel capture then holds its decoded inputs, two bands of maps (one being written while the
-next is computed) and the map being encoded, instead of every full-size map at once (the written maps of a 24 MP luminance capture
-are 17 float32 planes, 1.5 GiB).  The files go through the page cache, which the kernel can write back
+next is computed) and the map being encoded, instead of every full-size map at once (the written maps of
+a 24 MP luminance capture are 17 float32 planes, 1.5 GiB).  The files go through the page cache, which the kernel can write back
 and evict under memory pressure, unlike the process's own memory.
 
 :class:`InMemoryMaps` has the same interface over plain arrays (small captures, and fits whose
@@ -219,7 +219,10 @@ class SpilledMaps(MutableMapping):
 
     def _view(self, key: str) -> np.ndarray:
         c, dt = self._meta[key]
-        a = np.memmap(self._path(key), dtype=dt, mode="r", shape=(c, self.height, self.width))
+        return self._repeated(key, np.memmap(self._path(key), dtype=dt, mode="r", shape=(c, self.height, self.width)))
+
+    def _repeated(self, key: str, a: np.ndarray) -> np.ndarray:
+        """``a`` as the ``(n, H, W)`` broadcast of :meth:`repeat_channels` when ``key`` is repeated."""
         return np.broadcast_to(a, (self._repeat[key], self.height, self.width)) if key in self._repeat else a
 
     def __getitem__(self, key: str) -> np.ndarray:
@@ -227,8 +230,7 @@ class SpilledMaps(MutableMapping):
             raise KeyError(key)
         self.wait()
         c, dt = self._meta[key]
-        a = np.fromfile(self._path(key), dtype=dt).reshape(c, self.height, self.width)
-        return np.broadcast_to(a, (self._repeat[key], self.height, self.width)) if key in self._repeat else a
+        return self._repeated(key, np.fromfile(self._path(key), dtype=dt).reshape(c, self.height, self.width))
 
     def __setitem__(self, key: str, value: np.ndarray) -> None:
         value = np.asarray(value)

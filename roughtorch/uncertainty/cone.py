@@ -296,11 +296,9 @@ def cone_diffuse_errors(diffuse, D: Tensor, var_diffuse: Tensor | None, common_d
         (['diffuse_albedo', 'diffuse_normal_deg'], [1.483, 6.666])
     """
     P = len(diffuse.patterns)
-    if D.dim() != 5 or D.shape[1] != P or (response_covariance is None and (var_diffuse is None
-                                                                           or var_diffuse.shape != D.shape)):
-        raise ShapeError(f"diffuse responses and variances: expected (B, {P}, C, H, W) alike, got "
-                         f"{tuple(D.shape)} and {None if var_diffuse is None else tuple(var_diffuse.shape)}")
-    B, _, _, H, W = D.shape
+    if D.dim() != 5 or D.shape[1] != P:
+        raise ShapeError(f"diffuse responses: expected (B, {P}, C, H, W), got {tuple(D.shape)}")
+    B, _, _, H, W = D.shape  # the variances (or covariance entries) are checked against D below
     f = torch.float64
     y, V, c, R = _luminance_or_covariance(D, var_diffuse, common_diffuse, response_covariance, "var_diffuse")
     frame, table, K = diffuse.frame.to(f), diffuse.table.to(f), diffuse.K.to(f)

@@ -325,7 +325,9 @@ class GroupVariances:
         self.capture, self.channels = capture, channels
         self._darks: dict[str, tuple[np.ndarray, np.ndarray]] = {}
 
-    def dark(self, pol):
+    def dark(self, pol, window: tuple[int, int, int, int] | None = None):
+        """``(path, (data, Var(data)))`` of the dark frame of polarization ``pol`` (cut to ``window =
+        (r0, r1, c0, c1)`` when given), or None."""
         from ..io.images import read_image
 
         capture = self.capture
@@ -340,15 +342,16 @@ class GroupVariances:
             data = np.broadcast_to(data, (C,) + data.shape[1:]) if data.shape[0] != C else data
             nz = capture.noise if capture.noise is not None else capture.noise_for(capture.images[0])
             self._darks[str(path)] = (data, nz.variance(data))
-        return str(path), self._darks[str(path)]
+        data, var = self._darks[str(path)]
+        if window is not None:
+            r0, r1, c0, c1 = window
+            data, var = data[..., r0:r1, c0:c1], var[..., r0:r1, c0:c1]
+        return str(path), (data, var)
 
     def group(self, x: np.ndarray, g, window: tuple[int, int, int, int] | None = None):
         """``(Var(x), dark)`` of merged values ``x`` of group ``g``; ``window = (r0, r1, c0, c1)``: ``x`` is
         that window of the image, and the dark frame's data and variance are cut to it."""
-        d = self.dark(g.polarization)
-        if d is not None and window is not None:
-            r0, r1, c0, c1 = window
-            d = (d[0], (d[1][0][..., r0:r1, c0:c1], d[1][1][..., r0:r1, c0:c1]))
+        d = self.dark(g.polarization, window)
         es = g.entries
         nz = [self.capture.noise_for(e) for e in es]
         return merged_variance(x, [e.exposure for e in es], [n.shot for n in nz], [n.read for n in nz],
@@ -396,13 +399,9 @@ def response_variances(capture, responses, series: str = "lstsq", *,
     D = None if responses.diffuse is None else np.nan_to_num(cut(responses.diffuse), nan=0.0)
     C = S.shape[1]
     gv = GroupVariances(capture, C) if groups is None else groups
-
-    def dark(pol):
-        d = gv.dark(pol)
-        return None if d is None else (d[0], (cut(d[1][0]), cut(d[1][1])))
-
-    def group_var(x, g):
-        return gv.group(x, g, (r0, r1, c0, c1))
+    box = (r0, r1, c0, c1)
+    dark = lambda pol: gv.dark(pol, box)
+    group_var = lambda x, g: gv.group(x, g, box)
 
     vs = np.empty_like(S)  # every condition writes its rows whole (below)
     vd = None if D is None else np.empty_like(D)
