@@ -261,8 +261,8 @@ class TiledFit(nn.Module):
         P, C, H, W = spec.shape
         dev = next(iter(self.estimator.buffers()), torch.zeros(0)).device
         out = InMemoryMaps(H, W) if store is None else store
-        for k, c in self._channels(spec, diff).items():
-            out.allocate(k, c, np.int32 if k == "reason" else np.float32)
+        for k, c in self._channels(spec, diff).items():  # a spilled map with its output channels: that EXR file
+            out.allocate(k, c, np.int32 if k == "reason" else np.float32, names=MAP_CHANNELS.get(k))
         trim()  # the maps took the decoded images' buffers they could use (io.memory.recycling); drop the rest
 
         def one(tile: tuple[int, int, int, int], band: dict[str, np.ndarray]) -> None:

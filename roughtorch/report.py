@@ -69,7 +69,8 @@ def map_statistics(x: np.ndarray, sel: np.ndarray) -> dict:
 
 
 class _Chunks:
-    """``sel`` cut into runs of :data:`STATS_CHUNK` pixels, for statistics computed chunk by chunk.
+    """``sel`` cut into runs of about :data:`STATS_CHUNK` pixels (whole rows of a 2-D ``sel``), for statistics
+    computed chunk by chunk.
 
     A chunk's valid values are gathered in cache (a whole-map boolean gather of a 24 MP map took 66 ms and a
     96 MB copy); min, max and the float64 sum merge exactly, and the subsample is the one of the gathered
@@ -78,9 +79,12 @@ class _Chunks:
     """
 
     def __init__(self, sel: np.ndarray) -> None:
-        self.sel = np.asarray(sel, dtype=bool).reshape(-1)
+        sel = np.asarray(sel, dtype=bool)
+        self.width = int(sel.shape[-1]) if sel.ndim >= 2 and sel.shape[-1] > 0 else 1
+        self.sel = sel.reshape(-1)
         n = self.sel.size
-        self.bounds = [(a, min(a + STATS_CHUNK, n)) for a in range(0, n, STATS_CHUNK)] or [(0, 0)]
+        step = max(1, STATS_CHUNK // self.width) * self.width  # whole rows of a 2-D selection
+        self.bounds = [(a, min(a + step, n)) for a in range(0, n, step)] or [(0, 0)]
         counts = [int(np.count_nonzero(self.sel[a:b])) for a, b in self.bounds]
         self.before = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64).tolist()
         self.count = int(sum(counts))
@@ -90,9 +94,12 @@ class _Chunks:
         return len(self.bounds)
 
     def values(self, x: np.ndarray, i: int) -> np.ndarray:
-        """The selected values of chunk ``i`` of ``x`` (any shape of ``sel``'s size)."""
+        """The selected values of chunk ``i`` of ``x`` (any shape of ``sel``'s size).  A chunk is whole rows
+        of a 2-D selection, cut from ``x`` before it is flattened: a strided ``x`` (a spilled fit's OpenEXR
+        file, :class:`~roughtorch.io.spill.SpilledMaps`) is then copied chunk by chunk, not whole."""
         a, b = self.bounds[i]
-        return np.asarray(x).reshape(-1)[a:b][self.sel[a:b]]
+        rows = np.asarray(x).reshape(-1, self.width)[a // self.width:-(-b // self.width)]
+        return rows.reshape(-1)[self.sel[a:b]]
 
     def part(self, x: np.ndarray, i: int):
         """``(min, max, float64 sum, subsample)`` of chunk ``i`` of ``x`` (any shape of ``sel``'s size), or None."""

@@ -34,7 +34,7 @@ except ImportError:  # pragma: no cover - Windows
     fcntl = None  # type: ignore[assignment]
 
 __all__ = ["atomic_file", "atomic_write", "atomic_directory", "AtomicDirectory", "umask_mode",
-           "remove_stale_temporaries", "STALE_AFTER_S"]
+           "remove_stale_temporaries", "STALE_AFTER_S", "pwrite_all"]
 
 STALE_AFTER_S = 24 * 3600.0
 """A temporary output folder untouched for this long (seconds), and not locked, is a killed run's leftover."""
@@ -52,6 +52,22 @@ def umask_mode(base: int = 0o666) -> int:
     mask = os.umask(0)
     os.umask(mask)
     return base & ~mask
+
+
+def pwrite_all(fd: int, data, offset: int) -> None:
+    """Write all of ``data`` (a contiguous buffer, e.g. a numpy array) at byte ``offset`` of the open file ``fd``
+    (``os.pwrite`` may write less than asked: the rest follows).
+
+    Example:
+        >>> fd, p = tempfile.mkstemp()
+        >>> pwrite_all(fd, b"abc", 2); os.close(fd)
+        >>> Path(p).read_bytes()
+        b'\\x00\\x00abc'
+    """
+    view = memoryview(data).cast("B")
+    while view.nbytes:
+        n = os.pwrite(fd, view, offset)
+        view, offset = view[n:], offset + n
 
 
 def _fsync_dir(folder: Path) -> None:

@@ -252,6 +252,27 @@ class _Only(Mapping):
         return len(self._keys)
 
 
+def _link_written(maps: Mapping[str, np.ndarray], stem: str, names: tuple[str, ...], dst: Path) -> bool:
+    """Link ``dst`` to the map's file if ``maps`` already holds it as the uncompressed OpenEXR file of
+    ``names`` (a spilled fit's store, :meth:`~roughtorch.io.spill.SpilledMaps.exr_file`), synced to disk like
+    every written file (:func:`~roughtorch.io.atomic.atomic_file`); False where it does not or the link
+    fails (another file system): the map is then encoded."""
+    src = getattr(maps, "exr_file", None)
+    path = src(stem, names) if src is not None else None
+    if path is None:
+        return False
+    try:
+        os.link(path, dst)
+    except OSError:
+        return False
+    fd = os.open(dst, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    return True
+
+
 def write_outputs(
     out: str | Path,
     maps: Mapping[str, np.ndarray],
@@ -295,8 +316,10 @@ def write_outputs(
         tmp = state.tmp
         def encode(stem: str) -> None:  # each map is fetched when its file is encoded (maps may be on disk)
             data = np.asarray(maps[stem], dtype=np.float32)
-            write_exr(tmp / f"{stem}.exr", data, channels[stem],
-                      compression=map_compression(data) if compression == "auto" else compression)
+            method = map_compression(data) if compression == "auto" else compression
+            if method == "none" and _link_written(maps, stem, tuple(channels[stem]), tmp / f"{stem}.exr"):
+                return
+            write_exr(tmp / f"{stem}.exr", data, channels[stem], compression=method)
 
         preview_jobs = []
         if with_previews:  # one job per preview (numpy and zlib release the GIL), beside the EXR encodes

@@ -1,7 +1,7 @@
 """Full-size maps kept on disk while a fit runs: bounded memory for large captures.
 
-:class:`SpilledMaps` is a mapping of map name -> ``(C, H, W)`` numpy array whose arrays live in raw
-files of a folder, one per map, written band by band as the tiles of a row band finish
+:class:`SpilledMaps` is a mapping of map name -> ``(C, H, W)`` numpy array whose arrays live in files
+of a folder, one per map (a named float32 map as its uncompressed OpenEXR output file, others raw), written band by band as the tiles of a row band finish
 (:meth:`SpilledMaps.band` / :meth:`SpilledMaps.flush`) or whole by assignment; ``maps[key]`` reads a
 fresh copy back (:meth:`SpilledMaps.repeat_channels`: a one-channel map read back as several).  A fit
 of a 24-megapixel capture then holds its decoded inputs, two bands of maps (one being written while the
@@ -35,16 +35,48 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import pwrite_all
+from .exr_scanlines import ScanlineLayout
 from .memory import zeros
 
 __all__ = ["InMemoryMaps", "SpilledMaps"]
 
 
-def _pwrite_all(fd: int, a: np.ndarray, offset: int) -> None:
-    view = memoryview(a).cast("B")
-    while view.nbytes:
-        n = os.pwrite(fd, view, offset)
-        view, offset = view[n:], offset + n
+class _PlanarLayout:
+    """A raw ``(C, H, W)`` C-order file (maps without channel names, and non-float32 maps such as ``reason``)."""
+
+    suffix = ".raw"
+
+    def __init__(self, height: int, width: int, channels: int, dtype: np.dtype) -> None:
+        self.height, self.width, self.count, self.dtype = height, width, channels, np.dtype(dtype)
+
+    def create(self, path: Path) -> None:
+        with open(path, "wb") as f:  # a sparse file of the right size: zero until written
+            f.truncate(self.count * self.height * self.width * self.dtype.itemsize)
+
+    def write_rows(self, path: Path, y0: int, data: np.ndarray) -> None:
+        plane = self.height * self.width * self.dtype.itemsize
+        fd = os.open(path, os.O_WRONLY)
+        try:
+            for i in range(self.count):  # one contiguous write per channel
+                pwrite_all(fd, np.ascontiguousarray(data[i], dtype=self.dtype), i * plane + y0 * self.width * self.dtype.itemsize)
+        finally:
+            os.close(fd)
+
+    def view(self, path: Path) -> np.ndarray:
+        return np.memmap(path, dtype=self.dtype, mode="r", shape=(self.count, self.height, self.width))
+
+
+class _ExrLayout(ScanlineLayout):
+    """A float32 map stored as the uncompressed OpenEXR file of its output channels
+    (:class:`~roughtorch.io.exr_scanlines.ScanlineLayout`)."""
+
+    suffix = ".exr"
+    dtype = np.dtype(np.float32)
+
+    @property
+    def count(self) -> int:
+        return len(self.channels)
 
 
 class InMemoryMaps(MutableMapping):
@@ -62,8 +94,8 @@ class InMemoryMaps(MutableMapping):
         self.height, self.width = int(height), int(width)
         self._arrays: dict[str, np.ndarray] = {}
 
-    def allocate(self, key: str, channels: int, dtype) -> None:
-        """A zero ``(channels, H, W)`` map."""
+    def allocate(self, key: str, channels: int, dtype, names: tuple[str, ...] | None = None) -> None:
+        """A zero ``(channels, H, W)`` map (``names``: as for :meth:`SpilledMaps.allocate`, unused here)."""
         self._arrays[key] = zeros((channels, self.height, self.width), dtype)  # recycled buffers (io.memory)
 
     def band(self, r0: int, r1: int) -> dict[str, np.ndarray]:
@@ -90,46 +122,82 @@ class InMemoryMaps(MutableMapping):
 
 
 class SpilledMaps(MutableMapping):
-    """Maps in raw files under ``folder`` (C-order ``(C, H, W)``, one file per map), read back on access.
+    """Maps in files under ``folder``, one per map, read back on access.
+
+    A float32 map allocated with its channel names (``allocate(..., names=)``) is stored as the uncompressed
+    OpenEXR file of those channels (:class:`~roughtorch.io.exr_scanlines.ScanlineLayout`; ``key.exr``): once
+    every row is written, :meth:`exr_file` gives it to the encoder, which links it into the output instead
+    of encoding the map again (the 24 MP fit wrote its 1.5 GB of maps twice).  Other maps (``reason``, maps
+    assigned whole without names) are raw C-order ``(C, H, W)`` files (``key.raw``).
 
     ``maps[key]`` returns a new array each time: edit it and assign it back (``maps[key] = edited``) to
     keep a change.  ``folder`` must exist; the files are removed by :meth:`clear` / ``del`` (the fit puts
     the folder in a temporary directory of its own).
 
     Args:
-        folder: where the raw files go.
+        folder: where the files go.
         height, width: the maps' size in pixels.
 
     Examples:
         >>> import tempfile
         >>> maps = SpilledMaps(tempfile.mkdtemp(), height=2, width=3)
-        >>> maps.allocate("mask", 1, np.float32)
+        >>> maps.allocate("mask", 1, np.float32, names=("Y",))
+        >>> maps.allocate("reason", 1, np.int32)
         >>> maps.band(1, 2)["mask"][:] = 1.0  # rows 1:2, written by flush
         >>> maps.flush()
         >>> maps["mask"][0].tolist(), maps.channels("mask"), sorted(p.name for p in maps.folder.iterdir())
-        ([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]], 1, ['mask.raw'])
+        ([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]], 1, ['mask.exr', 'reason.raw'])
+        >>> maps.exr_file("mask", ("Y",)) is None  # row 0 was never written
+        True
     """
 
     def __init__(self, folder: str | Path, height: int, width: int) -> None:
         self.folder = Path(folder)
         self.height, self.width = int(height), int(width)
-        self._meta: dict[str, tuple[int, np.dtype]] = {}
+        self._layout: dict[str, _PlanarLayout | _ExrLayout] = {}
+        self._rows: dict[str, np.ndarray] = {}  # rows written, per map stored as OpenEXR
         self._repeat: dict[str, int] = {}
-        self._pending: tuple[int, int, dict[str, np.ndarray]] | None = None
+        self._pending: tuple[int, int, dict[str, np.ndarray], dict[str, np.ndarray]] | None = None
         self._writing: threading.Thread | None = None
         self._error: BaseException | None = None
+        self._buffers: list[dict[str, np.ndarray]] = []  # the two sets of band buffers, reused
+        self._busy: dict[str, np.ndarray] | None = None  # the set the writer thread holds
 
     def _path(self, key: str) -> Path:
-        return self.folder / f"{key}.raw"
+        return self.folder / f"{key}{self._layout[key].suffix}"
 
-    def allocate(self, key: str, channels: int, dtype) -> None:
-        """A zero ``(channels, H, W)`` map (a sparse file of the right size)."""
+    def _store_as(self, key: str, layout: _PlanarLayout | _ExrLayout) -> None:
+        if key in self._layout:
+            self._path(key).unlink(missing_ok=True)
+        self._layout[key] = layout
+        self._repeat.pop(key, None)
+        self._rows.pop(key, None)
+        if isinstance(layout, _ExrLayout):
+            self._rows[key] = np.zeros(self.height, dtype=bool)
+        layout.create(self._path(key))
+
+    def allocate(self, key: str, channels: int, dtype, names: tuple[str, ...] | None = None) -> None:
+        """A zero ``(channels, H, W)`` map; float32 with ``names`` (one per channel, in the map's order, that a
+        strided view can express: sorted or reverse-sorted, e.g. R, G, B): stored as that OpenEXR file."""
         dtype = np.dtype(dtype)
         self.wait()
-        with open(self._path(key), "wb") as f:
-            f.truncate(channels * self.height * self.width * dtype.itemsize)
-        self._meta[key] = (int(channels), dtype)
-        self._repeat.pop(key, None)
+        self._buffers.clear()
+        if names is not None and dtype == np.float32 and len(names) == channels:
+            layout = _ExrLayout(self.height, self.width, names)
+            if layout.viewable:
+                self._store_as(key, layout)
+                return
+        self._store_as(key, _PlanarLayout(self.height, self.width, int(channels), dtype))
+
+    def exr_file(self, key: str, names: tuple[str, ...]) -> Path | None:
+        """The file of map ``key`` if it is already the uncompressed OpenEXR file of channels ``names`` (every
+        row written, not repeated), else None: the encoder may then link it instead of encoding the map."""
+        self.wait()
+        layout = self._layout.get(key)
+        if (not isinstance(layout, _ExrLayout) or layout.channels != tuple(names) or key in self._repeat
+                or not bool(self._rows[key].all())):
+            return None
+        return self._path(key)
 
     def repeat_channels(self, key: str, n: int) -> None:
         """Make the one-channel map ``key`` read back as ``n`` equal channels, without writing them: ``maps[key]``
@@ -145,30 +213,46 @@ class SpilledMaps(MutableMapping):
             ((3, 1, 2), 3, [[0.25, 0.5]])
         """
         self.wait()
-        if self._meta[key][0] != 1:
-            raise ValueError(f"map {key!r}: repeat_channels needs one channel, it has {self._meta[key][0]}")
+        if self._layout[key].count != 1:
+            raise ValueError(f"map {key!r}: repeat_channels needs one channel, it has {self._layout[key].count}")
         self._repeat[key] = int(n)
 
     def band(self, r0: int, r1: int) -> dict[str, np.ndarray]:
-        """Zero ``(C, r1 - r0, W)`` buffers of rows ``r0:r1`` of every map, written by :meth:`flush`."""
+        """Zero ``(C, r1 - r0, W)`` buffers of rows ``r0:r1`` of every map, written by :meth:`flush`.
+
+        Two sets of buffers serve the bands in turn (one is filled while the writer thread writes the
+        other), so their pages are touched once per fit, not once per band (fresh zeroed buffers cost a
+        24 MP fit some 400k page faults)."""
         if self._pending is not None:
             self.flush()
-        bufs = {k: np.zeros((c, r1 - r0, self.width), dtype=dt) for k, (c, dt) in self._meta.items()}
-        self._pending = (int(r0), int(r1), bufs)
+        h = int(r1) - int(r0)
+        free = [b for b in self._buffers if b is not self._busy and all(a.shape[1] >= h for a in b.values())]
+        if free:
+            owner = free[0]
+            bufs = {k: a[:, :h] for k, a in owner.items()}
+            for a in bufs.values():
+                a.fill(0)
+        else:
+            owner = {k: np.zeros((lay.count, h, self.width), dtype=lay.dtype) for k, lay in self._layout.items()}
+            if len(self._buffers) < 2:
+                self._buffers.append(owner)
+            bufs = dict(owner)
+        self._pending = (int(r0), int(r1), bufs, owner)
         return bufs
 
     def flush(self) -> None:
-        """Start writing the pending band (one contiguous write per map and channel) on a writer thread, and
-        return: the next band is computed while this one goes to the page cache (the 24 MP fit's writes,
-        1.6 s, had been serial between the bands).  At most one band is being written: a second flush, and
-        every read, assignment and deletion, first waits for it (:meth:`wait`)."""
+        """Start writing the pending band (one contiguous write per map, or per channel of a raw map) on a
+        writer thread, and return: the next band is computed while this one goes to the page cache (the
+        24 MP fit's writes, 1.6 s, had been serial between the bands).  At most one band is being written: a
+        second flush, and every read, assignment and deletion, first waits for it (:meth:`wait`)."""
         if self._pending is None:
             return
-        r0, r1, bufs = self._pending
+        r0, r1, bufs, owner = self._pending
         self._pending = None
         self.wait()
-        meta = {k: self._meta[k] for k in bufs}
-        self._writing = threading.Thread(target=self._write, args=(r0, bufs, meta), name="roughtorch-spill",
+        self._busy = owner
+        jobs = [(self._layout[k], self._path(k), self._rows.get(k), buf) for k, buf in bufs.items()]
+        self._writing = threading.Thread(target=self._write, args=(r0, r1, jobs), name="roughtorch-spill",
                                          daemon=True)
         self._writing.start()
 
@@ -177,34 +261,30 @@ class SpilledMaps(MutableMapping):
         t, self._writing = self._writing, None
         if t is not None:
             t.join()
+        self._busy = None
         err, self._error = self._error, None
         if err is not None:
             raise err
 
-    def _write(self, r0: int, bufs: dict[str, np.ndarray], meta: dict) -> None:
+    def _write(self, r0: int, r1: int, jobs: list) -> None:
         try:
-            for k, buf in bufs.items():
-                c, dt = meta[k]
-                plane = self.height * self.width * dt.itemsize
-                fd = os.open(self._path(k), os.O_WRONLY)
-                try:
-                    for i in range(c):
-                        _pwrite_all(fd, np.ascontiguousarray(buf[i]), i * plane + r0 * self.width * dt.itemsize)
-                finally:
-                    os.close(fd)
+            for layout, path, rows, buf in jobs:
+                layout.write_rows(path, r0, buf)
+                if rows is not None:
+                    rows[r0:r1] = True
         except BaseException as e:  # noqa: BLE001 -- re-raised by wait() in the caller's thread
             self._error = e
 
     def channels(self, key: str) -> int:
         """Number of channels of map ``key`` without reading it."""
-        return self._repeat.get(key, self._meta[key][0])
+        return self._repeat.get(key, self._layout[key].count)
 
     def views(self) -> Mapping[str, np.ndarray]:
-        """The maps as read-only memory maps of their files (``(C, H, W)``; a repeated map broadcast), for
-        readers that only look: the report's statistics, the encoder and the previews then read the page
-        cache where it is instead of a copy in fresh memory (each full read of a 24 MP fit's maps had
-        cost some 390k page faults), and a thumbnail touches only its rows.  Waits for the band being
-        written; valid until the store changes.
+        """The maps as read-only memory maps of their files (``(C, H, W)``, strided for an OpenEXR file; a
+        repeated map broadcast), for readers that only look: the report's statistics, the encoder and the
+        previews then read the page cache where it is instead of a copy in fresh memory (each full read of
+        a 24 MP fit's maps had cost some 390k page faults), and a thumbnail touches only its rows.  Waits
+        for the band being written; valid until the store changes.
 
         Example:
             >>> import tempfile
@@ -218,40 +298,49 @@ class SpilledMaps(MutableMapping):
         return _Views(self)
 
     def _view(self, key: str) -> np.ndarray:
-        c, dt = self._meta[key]
-        return self._repeated(key, np.memmap(self._path(key), dtype=dt, mode="r", shape=(c, self.height, self.width)))
+        return self._repeated(key, self._layout[key].view(self._path(key)))
 
     def _repeated(self, key: str, a: np.ndarray) -> np.ndarray:
         """``a`` as the ``(n, H, W)`` broadcast of :meth:`repeat_channels` when ``key`` is repeated."""
         return np.broadcast_to(a, (self._repeat[key], self.height, self.width)) if key in self._repeat else a
 
     def __getitem__(self, key: str) -> np.ndarray:
-        if key not in self._meta:
+        if key not in self._layout:
             raise KeyError(key)
         self.wait()
-        c, dt = self._meta[key]
-        return self._repeated(key, np.fromfile(self._path(key), dtype=dt).reshape(c, self.height, self.width))
+        a = np.array(self._layout[key].view(self._path(key)), order="C")  # a fresh C-order copy
+        return self._repeated(key, a)
 
     def __setitem__(self, key: str, value: np.ndarray) -> None:
         value = np.asarray(value)
         self.wait()
         if value.ndim != 3 or value.shape[1:] != (self.height, self.width):
             raise ValueError(f"map {key!r}: expected (C, {self.height}, {self.width}), got {value.shape}")
-        np.ascontiguousarray(value).tofile(self._path(key))
-        self._meta[key] = (value.shape[0], value.dtype)
-        self._repeat.pop(key, None)
+        old = self._layout.get(key)
+        self._buffers.clear()
+        if isinstance(old, _ExrLayout) and value.shape[0] == old.count and value.dtype == np.float32:
+            layout: _PlanarLayout | _ExrLayout = _ExrLayout(self.height, self.width, old.channels)  # same names
+        else:
+            layout = _PlanarLayout(self.height, self.width, value.shape[0], value.dtype)
+        self._store_as(key, layout)
+        layout.write_rows(self._path(key), 0, value)
+        if key in self._rows:
+            self._rows[key][:] = True
 
     def __delitem__(self, key: str) -> None:
         self.wait()
-        del self._meta[key]
+        path = self._path(key)
+        del self._layout[key]
         self._repeat.pop(key, None)
-        self._path(key).unlink(missing_ok=True)
+        self._rows.pop(key, None)
+        self._buffers.clear()
+        path.unlink(missing_ok=True)
 
     def __iter__(self) -> Iterator[str]:
-        return iter(list(self._meta))
+        return iter(list(self._layout))
 
     def __len__(self) -> int:
-        return len(self._meta)
+        return len(self._layout)
 
 
 class _Views(Mapping):
@@ -260,8 +349,12 @@ class _Views(Mapping):
     def __init__(self, store: SpilledMaps) -> None:
         self._store = store
 
+    def exr_file(self, key: str, names: tuple[str, ...]) -> Path | None:
+        """:meth:`SpilledMaps.exr_file` of the store."""
+        return self._store.exr_file(key, names)
+
     def __getitem__(self, key: str) -> np.ndarray:
-        if key not in self._store._meta:
+        if key not in self._store._layout:
             raise KeyError(key)
         return self._store._view(key)
 

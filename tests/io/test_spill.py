@@ -52,6 +52,55 @@ def test_spilled_store_round_trip(tmp_path):
         store.repeat_channels("a", 3)
 
 
+def test_spilled_maps_as_their_exr_files(tmp_path):
+    """A float32 map allocated with its channel names is stored as that uncompressed OpenEXR file, offered to
+    the encoder only once every row is written, with its channels as given (R, G, B stored B, G, R)."""
+    rng = np.random.default_rng(1)
+    store = SpilledMaps(tmp_path, height=5, width=4)
+    store.allocate("albedo", 3, np.float32, names=("R", "G", "B"))
+    store.allocate("reason", 1, np.int32, names=("Y",))  # not float32: a raw file
+    store.allocate("odd", 3, np.float32, names=("G", "R", "B"))  # no strided view of that order: a raw file
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["albedo.exr", "odd.raw", "reason.raw"]
+    a = rng.standard_normal((3, 5, 4)).astype(np.float32)
+    for r0, r1 in ((0, 2), (2, 4)):
+        store.band(r0, r1)["albedo"][:] = a[:, r0:r1]
+        store.flush()
+        assert store.exr_file("albedo", ("R", "G", "B")) is None  # row 4 not written yet
+    store.band(4, 5)["albedo"][:] = a[:, 4:]
+    store.flush()
+    path = store.exr_file("albedo", ("R", "G", "B"))
+    assert path == tmp_path / "albedo.exr"
+    assert store.exr_file("albedo", ("X", "Y", "Z")) is None and store.exr_file("reason", ("Y",)) is None
+    np.testing.assert_array_equal(read_image(path, channels=("R", "G", "B")).data, a)
+    np.testing.assert_array_equal(store["albedo"], a)
+    assert store["albedo"].flags.c_contiguous and store["albedo"].flags.writeable  # a fresh copy
+    np.testing.assert_array_equal(store.views()["albedo"], a)
+    store["albedo"] = a * 2  # assigned whole: still its OpenEXR file
+    assert store.exr_file("albedo", ("R", "G", "B")) == path
+    np.testing.assert_array_equal(read_image(path, channels=("R", "G", "B")).data, a * 2)
+    store["albedo"] = a[:1]  # another shape: a raw file, no longer offered
+    assert store.exr_file("albedo", ("R", "G", "B")) is None and not path.exists()
+    np.testing.assert_array_equal(store["albedo"], a[:1])
+
+
+def test_band_buffers_are_reused_and_zeroed(tmp_path):
+    """Two sets of band buffers serve the bands in turn; a reused buffer starts at zero again."""
+    store = SpilledMaps(tmp_path, height=7, width=3)
+    store.allocate("m", 2, np.float32, names=("sigma_u", "sigma_v"))
+    seen = []
+    for r0 in range(0, 7, 3):
+        b = store.band(r0, min(r0 + 3, 7))["m"]
+        assert not b.any()  # zero, whatever the buffer held before
+        seen.append(b.base if b.base is not None else b)
+        b[:, :, 1] = r0 + 1
+        store.flush()
+    assert seen[2] is seen[0] and seen[1] is not seen[0]
+    expect = np.zeros((2, 7, 3), np.float32)
+    for r0 in range(0, 7, 3):
+        expect[:, r0:r0 + 3, 1] = r0 + 1
+    np.testing.assert_array_equal(store["m"], expect)
+
+
 @pytest.mark.parametrize("channels", [("R", "G", "B"), ("Y",)])
 def test_spilled_fit_writes_the_same_files(tmp_path, channels):
     """A masked capture (tiles outside the mask are skipped), tiles that straddle band ends, RGB and Y."""
@@ -79,3 +128,31 @@ def test_spilled_fit_writes_the_same_files(tmp_path, channels):
         assert (tmp_path / "disk" / "previews" / f"{stem}.png").read_bytes() == \
             (tmp_path / "mem" / "previews" / f"{stem}.png").read_bytes()
     assert not list(tmp_path.glob(".roughtorch-maps-*"))  # the spill folder is gone
+
+
+@pytest.mark.parametrize("channels", [("R", "G", "B"), ("Y",)])
+def test_spilled_fit_links_its_uncompressed_maps(tmp_path, channels, monkeypatch):
+    """With uncompressed output, a spilled fit's float32 maps are already their output files: only the maps
+    that are not (a luminance fit's albedo, read back as R, G, B) are encoded, and every file is the one
+    OpenEXR writes from the in-memory fit's maps, byte for byte."""
+    import roughtorch.io.outputs as outputs
+
+    write_capture(tmp_path / "cap", SH_9, size=23, anisotropic=True)
+    if channels == ("Y",):
+        from roughtorch.io import write_exr
+
+        m = json.loads((tmp_path / "cap" / "capture.json").read_text())
+        for e in m["images"]:
+            p = tmp_path / "cap" / e["file"]
+            write_exr(p, read_image(p).data.mean(0, keepdims=True), ("Y",))
+    encoded = []
+    real = outputs.write_exr
+    monkeypatch.setattr(outputs, "write_exr", lambda path, *a, **k: (encoded.append(path.stem), real(path, *a, **k)))
+    a = fit(tmp_path / "cap", tmp_path / "mem", tile=8, spill=False, compression="none")
+    assert sorted(encoded) == sorted(a.channels)
+    encoded.clear()
+    fit(tmp_path / "cap", tmp_path / "disk", tile=8, spill=True, compression="none")
+    assert sorted(encoded) == ([] if channels == ("R", "G", "B") else ["diffuse_albedo", "specular_albedo"])
+    for stem in a.channels:
+        assert (tmp_path / "disk" / f"{stem}.exr").read_bytes() == (tmp_path / "mem" / f"{stem}.exr").read_bytes()
+        assert (tmp_path / "disk" / f"{stem}.exr").stat().st_nlink == 1  # the spill folder's name is gone
