@@ -165,7 +165,11 @@ def reason_counts(reason: np.ndarray, sel: np.ndarray, table: ReasonTable) -> tu
 
 
 def _channel_statistics(x: np.ndarray, chunks: _Chunks, pool: ThreadPoolExecutor | None) -> list[dict]:
-    """:func:`map_statistics` of every channel of ``x (C, H, W)``, chunk by chunk on ``pool`` when given."""
+    """:func:`map_statistics` of every channel of ``x (C, H, W)``, chunk by chunk on ``pool`` when given; the
+    channels of a broadcast (a luminance fit's albedo read back as R, G, B) are one plane, counted once."""
+    if x.shape[0] > 1 and x.strides[0] == 0:
+        one = _channel_statistics(x[:1], chunks, pool)[0]
+        return [dict(one) for _ in range(x.shape[0])]
     tasks = [(c, i) for c in range(x.shape[0]) for i in range(len(chunks))]
     run = (lambda t: chunks.part(x[t[0]], t[1]))
     parts = list(map(run, tasks) if pool is None else pool.map(run, tasks))

@@ -99,8 +99,26 @@ def colormap_viridis(t: np.ndarray) -> np.ndarray:
 
 
 def _u8(rgb: np.ndarray) -> np.ndarray:
-    """(H, W, 3) float [0, 1] -> (3, H, W) uint8."""
-    return np.ascontiguousarray(np.moveaxis(np.clip(np.round(np.nan_to_num(rgb) * 255), 0, 255).astype(np.uint8), -1, 0))
+    """(H, W, 3) float [0, 1] -> (3, H, W) uint8 (NaN -> 0)."""
+    x = np.nan_to_num(np.asarray(rgb, dtype=np.float32).transpose(2, 0, 1), nan=0.0)
+    np.multiply(x, np.float32(255), out=x)
+    np.clip(np.rint(x, out=x), 0, 255, out=x)
+    return x.astype(np.uint8)
+
+
+_LUT_SIZE = 4096
+_VIRIDIS_U8 = None  # (LUT_SIZE, 3) uint8, made on first use
+
+
+def _viridis_u8(t: np.ndarray) -> np.ndarray:
+    """Viridis ``(..., 3)`` uint8 for ``t`` in [0, 1] (clipped, NaN as 0), from a table of :data:`_LUT_SIZE`
+    levels (each within half a level of :func:`colormap_viridis` rounded: previews are for people)."""
+    global _VIRIDIS_U8
+    if _VIRIDIS_U8 is None:
+        _VIRIDIS_U8 = np.rint(colormap_viridis(np.linspace(0.0, 1.0, _LUT_SIZE)) * 255).astype(np.uint8)
+    x = np.nan_to_num(np.asarray(t, dtype=np.float32), nan=0.0)
+    np.clip(x, 0, 1, out=x)
+    return _VIRIDIS_U8[np.rint(x * np.float32(_LUT_SIZE - 1)).astype(np.intp)]
 
 
 def _stride(h: int, w: int) -> int:
@@ -118,24 +136,35 @@ def _hsv_to_rgb(h: np.ndarray, s: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 
 def _colour_bar(img: np.ndarray, lo: float, hi: float, label: str) -> np.ndarray:
-    """Append a vertical viridis bar with tick labels to an (H, W, 3) float image."""
+    """Append a vertical viridis bar with tick labels to an (H, W, 3) uint8 image; (3, H', W') uint8 back."""
     from PIL import Image as PILImage
     from PIL import ImageDraw
 
     h = max(img.shape[0], 64)
     bar_w, text_w = max(8, h // 24), 64
-    ramp = colormap_viridis(np.linspace(1.0, 0.0, h))[:, None, :].repeat(bar_w, 1)
-    canvas = np.ones((h, img.shape[1] + 6 + bar_w + text_w, 3))
+    canvas = np.full((h, img.shape[1] + 6 + bar_w + text_w, 3), 255, np.uint8)
     canvas[: img.shape[0], : img.shape[1]] = img
-    canvas[:, img.shape[1] + 6: img.shape[1] + 6 + bar_w] = ramp
-    pil = PILImage.fromarray(np.clip(canvas * 255, 0, 255).astype(np.uint8))
+    canvas[:, img.shape[1] + 6: img.shape[1] + 6 + bar_w] = _viridis_u8(np.linspace(1.0, 0.0, h))[:, None, :]
+    pil = PILImage.fromarray(canvas)
     draw = ImageDraw.Draw(pil)
     x = img.shape[1] + 8 + bar_w
     for frac in (0.0, 0.5, 1.0):
         y = int((h - 12) * (1 - frac))
         draw.text((x, y), f"{lo + frac * (hi - lo):.3g}", fill=(0, 0, 0))
     draw.text((x, int((h - 12) * 0.25)), label, fill=(90, 90, 90))
-    return np.asarray(pil, dtype=np.float64) / 255.0
+    return np.ascontiguousarray(np.asarray(pil).transpose(2, 0, 1))
+
+
+def _panels(values: list[np.ndarray], m: np.ndarray, hi: float) -> np.ndarray:
+    """Viridis panels of ``values / hi`` side by side (6 white columns between), white outside ``m``;
+    (h, w, 3) uint8."""
+    panels = []
+    for v in values:
+        rgb = _viridis_u8(v / np.float32(hi))
+        rgb[~m] = 255
+        panels.append(rgb)
+    gap = np.full((m.shape[0], 6, 3), 255, np.uint8)
+    return np.concatenate([x for p in panels for x in (gap, p)][1:], 1)
 
 
 def previews(maps: Mapping[str, np.ndarray], right_up: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, np.ndarray]:
@@ -171,40 +200,38 @@ def _preview_plan(maps: Mapping[str, np.ndarray]) -> tuple[np.ndarray, int, list
 
 def _preview(key: str, maps: Mapping[str, np.ndarray], m: np.ndarray, s: int,
              right_up: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:
-    """One preview of :func:`previews` (``m``: the thumbnail mask, ``s``: the stride)."""
+    """One preview of :func:`previews` (``m``: the thumbnail mask, ``s``: the stride); float32 arithmetic."""
+    f32 = np.float32
     if key in ("diffuse_normal", "specular_normal", "reflection"):
-        n = np.moveaxis(maps[key][:, ::s, ::s], 0, -1).astype(np.float64)
-        return _u8(np.where(m[..., None], (n + 1) / 2, 0.0))
+        n = np.asarray(maps[key][:, ::s, ::s], dtype=f32).transpose(1, 2, 0)
+        return _u8(np.where(m[..., None], (n + f32(1)) * f32(0.5), f32(0)))
     if key in ("diffuse_albedo", "specular_albedo"):
-        a = np.moveaxis(maps[key][:, ::s, ::s], 0, -1).astype(np.float64)
+        a = np.asarray(maps[key][:, ::s, ::s], dtype=f32).transpose(1, 2, 0)
         if a.shape[-1] == 1:
             a = np.repeat(a, 3, -1)
         ref = float(np.percentile(a[m], 99.5)) if m.any() else 1.0
         ref = ref if ref > 0 and math.isfinite(ref) else 1.0
-        return _u8(np.where(m[..., None], np.clip(a / ref, 0, 1) ** (1 / 2.2), 0.0))
+        x = np.clip(a / f32(ref), 0, 1)
+        return _u8(np.where(m[..., None], np.power(x, f32(1 / 2.2), out=x), f32(0)))
     if key == "roughness":
-        r = maps["roughness"][:, ::s, ::s].astype(np.float64)
+        r = np.asarray(maps["roughness"][:, ::s, ::s], dtype=f32)
         vals = r[:, m]
         hi = float(np.percentile(vals, 99)) if vals.size else 1.0
         hi = hi if hi > 0 and math.isfinite(hi) else 1.0
-        panels = [np.where(m[..., None], colormap_viridis(r[i] / hi), 1.0) for i in range(r.shape[0])]
-        gap = np.ones((m.shape[0], 6, 3))
-        img = np.concatenate([panels[0], gap, panels[1]], 1) if len(panels) == 2 else panels[0]
-        return _u8(_colour_bar(img, 0.0, hi, "sigma"))
+        return _colour_bar(_panels(list(r), m, hi), 0.0, hi, "sigma")
     if key == "tangent":
-        t = np.moveaxis(maps["tangent"][:, ::s, ::s], 0, -1).astype(np.float64)
+        t = np.asarray(maps["tangent"][:, ::s, ::s], dtype=f32)
         right, up = right_up if right_up is not None else (np.array([1.0, 0, 0]), np.array([0, 1.0, 0]))
-        tx, ty = t @ np.asarray(right, np.float64), t @ np.asarray(up, np.float64)
-        hue = (np.arctan2(ty, tx) % math.pi) / math.pi
-        val = np.clip(np.hypot(tx, ty), 0, 1)
-        return _u8(np.where(m[..., None], _hsv_to_rgb(hue, np.ones_like(hue), val), 0.0))
+        tx = np.tensordot(np.asarray(right, f32), t, 1)
+        ty = np.tensordot(np.asarray(up, f32), t, 1)
+        hue = (np.arctan2(ty, tx) % f32(math.pi)) / f32(math.pi)
+        val = np.where(m, np.clip(np.hypot(tx, ty), 0, 1), f32(0))
+        return _u8(_hsv_to_rgb(hue, np.ones_like(hue), val))
     if key == "uncertainty":  # uncertainty.exr: channels sigma_u, sigma_v first
-        se = maps["uncertainty"][:2, ::s, ::s].astype(np.float64)
-        rel = se / np.maximum(maps["roughness"][:2, ::s, ::s].astype(np.float64), 1e-12)
-        panels = [np.where(m[..., None], colormap_viridis(rel[i] / 0.2), 1.0) for i in range(2)]
-        img = np.concatenate([panels[0], np.ones((m.shape[0], 6, 3)), panels[1]], 1)
-        return _u8(_colour_bar(img, 0.0, 0.2, "se/sigma"))  # relative, 0 to 20 %
-    return _u8(np.repeat(m[..., None].astype(np.float64), 3, -1))  # the mask
+        se = np.asarray(maps["uncertainty"][:2, ::s, ::s], dtype=f32)
+        rel = se / np.maximum(np.asarray(maps["roughness"][:2, ::s, ::s], dtype=f32), f32(1e-12))
+        return _colour_bar(_panels(list(rel), m, 0.2), 0.0, 0.2, "se/sigma")  # relative, 0 to 20 %
+    return np.repeat((m * np.uint8(255))[None], 3, 0)  # the mask
 
 
 def _json_safe(x):

@@ -128,11 +128,12 @@ class _Reader:
         outside = ~im.valid
         neg = np.zeros_like(nonfinite)
         if im.dtype_on_disk != "raw":
-            with np.errstate(invalid="ignore"):
-                neg = (im.data < 0).any(axis=0) & ~nonfinite
-        self.counts["non-finite (NaN/Inf) input"] += int(nonfinite.sum())
-        self.counts["outside the EXR data window"] += int((outside & ~nonfinite).sum())
-        self.counts["negative input"] += int(neg.sum())
+            with np.errstate(invalid="ignore"):  # the channels' minimum: one pass per plane, NaN -> not < 0
+                np.less(np.minimum.reduce(im.data, axis=0) if im.data.shape[0] > 1 else im.data[0], 0, out=neg)
+            neg &= im.finite
+        self.counts["non-finite (NaN/Inf) input"] += int(np.count_nonzero(nonfinite))
+        self.counts["outside the EXR data window"] += int(np.count_nonzero(outside & im.finite))
+        self.counts["negative input"] += int(np.count_nonzero(neg))
         return nonfinite | outside | neg
 
     def image(self, e: ImageEntry) -> Image:
