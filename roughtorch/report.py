@@ -6,6 +6,7 @@ Shared by ``roughtorch fit`` (:func:`roughtorch.pipeline.fit`) and the torch-fre
 """
 from __future__ import annotations
 
+import threading
 from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -68,6 +69,18 @@ def map_statistics(x: np.ndarray, sel: np.ndarray) -> dict:
     return chunks.finish([chunks.part(x, i) for i in range(len(chunks))])
 
 
+_SCRATCH = threading.local()
+
+
+def _scratch(name: str, n: int, dtype) -> np.ndarray:
+    """``n`` elements of this thread's reusable buffer ``name`` (grown as needed; contents undefined)."""
+    buf = getattr(_SCRATCH, name, None)
+    if buf is None or buf.dtype != dtype or buf.size < n:
+        buf = np.empty(max(n, 1), dtype)
+        setattr(_SCRATCH, name, buf)
+    return buf[:n]
+
+
 class _Chunks:
     """``sel`` cut into runs of about :data:`STATS_CHUNK` pixels (whole rows of a 2-D ``sel``), for statistics
     computed chunk by chunk.
@@ -85,28 +98,34 @@ class _Chunks:
         n = self.sel.size
         step = max(1, STATS_CHUNK // self.width) * self.width  # whole rows of a 2-D selection
         self.bounds = [(a, min(a + step, n)) for a in range(0, n, step)] or [(0, 0)]
-        counts = [int(np.count_nonzero(self.sel[a:b])) for a, b in self.bounds]
-        self.before = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64).tolist()
-        self.count = int(sum(counts))
+        self.counts = [int(np.count_nonzero(self.sel[a:b])) for a, b in self.bounds]
+        self.before = np.concatenate([[0], np.cumsum(self.counts)[:-1]]).astype(np.int64).tolist()
+        self.count = int(sum(self.counts))
         self.step = self.count // STATS_SAMPLE + 1
 
     def __len__(self) -> int:
         return len(self.bounds)
 
     def values(self, x: np.ndarray, i: int) -> np.ndarray:
-        """The selected values of chunk ``i`` of ``x`` (any shape of ``sel``'s size).  A chunk is whole rows
-        of a 2-D selection, cut from ``x`` before it is flattened: a strided ``x`` (a spilled fit's OpenEXR
-        file, :class:`~roughtorch.io.spill.SpilledMaps`) is then copied chunk by chunk, not whole."""
+        """The selected values of chunk ``i`` of ``x`` (any shape of ``sel``'s size), in this thread's scratch
+        buffer: valid until its next call (copy what is kept).  A chunk is whole rows of a 2-D selection, cut
+        from ``x`` before it is flattened: a strided ``x`` (a spilled fit's OpenEXR file,
+        :class:`~roughtorch.io.spill.SpilledMaps`) is copied chunk by chunk, into the same buffer each time
+        (fresh chunk-sized copies cost a 24 MP report ~150k page faults)."""
         a, b = self.bounds[i]
         rows = np.asarray(x).reshape(-1, self.width)[a // self.width:-(-b // self.width)]
-        return rows.reshape(-1)[self.sel[a:b]]
+        if not rows.flags.c_contiguous:
+            flat = _scratch("rows", rows.size, rows.dtype)
+            np.copyto(flat.reshape(rows.shape), rows)
+            rows = flat
+        return np.compress(self.sel[a:b], rows.reshape(-1), out=_scratch("values", self.counts[i], rows.dtype))
 
     def part(self, x: np.ndarray, i: int):
         """``(min, max, float64 sum, subsample)`` of chunk ``i`` of ``x`` (any shape of ``sel``'s size), or None."""
         v = self.values(x, i)
         if v.size == 0:
             return None
-        return v.min(), v.max(), v.sum(dtype=np.float64), v[(-self.before[i]) % self.step::self.step]
+        return v.min(), v.max(), v.sum(dtype=np.float64), v[(-self.before[i]) % self.step::self.step].copy()
 
     def finish(self, parts: list) -> dict:
         """The statistics from the chunks' :meth:`part` s, in chunk order."""
@@ -142,7 +161,7 @@ def reason_counts(reason: np.ndarray, sel: np.ndarray, table: ReasonTable) -> tu
         if r.size == 0:
             continue
         if int(r.min()) < 0 or int(r.max()) >= 1 << 20:
-            rest.append(r)
+            rest.append(r.copy())
             continue
         h = np.bincount(r)
         hist = np.pad(hist, (0, max(0, h.size - hist.size)))
