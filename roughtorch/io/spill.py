@@ -69,14 +69,25 @@ class _PlanarLayout:
 
 class _ExrLayout(ScanlineLayout):
     """A float32 map stored as the uncompressed OpenEXR file of its output channels
-    (:class:`~roughtorch.io.exr_scanlines.ScanlineLayout`)."""
+    (:class:`~roughtorch.io.exr_scanlines.ScanlineLayout`).  ``planes=1`` with several channels: the map is
+    one plane written as every channel (a luminance fit's albedo, whose output is R, G, B), read back as a
+    broadcast of the first."""
 
     suffix = ".exr"
     dtype = np.dtype(np.float32)
 
-    @property
-    def count(self) -> int:
-        return len(self.channels)
+    def __init__(self, height: int, width: int, channels, planes: int | None = None) -> None:
+        super().__init__(height, width, channels)
+        self.count = len(self.channels) if planes is None else int(planes)  # planes of a band buffer
+
+    def write_rows(self, path, y0: int, data: np.ndarray) -> None:
+        if self.count != len(self.channels):
+            data = np.broadcast_to(data, (len(self.channels),) + data.shape[1:])
+        super().write_rows(path, y0, data)
+
+    def view(self, path) -> np.ndarray:
+        v = super().view(path)
+        return np.broadcast_to(v[:1], v.shape) if self.count != len(self.channels) else v
 
 
 class InMemoryMaps(MutableMapping):
@@ -178,12 +189,14 @@ class SpilledMaps(MutableMapping):
 
     def allocate(self, key: str, channels: int, dtype, names: tuple[str, ...] | None = None) -> None:
         """A zero ``(channels, H, W)`` map; float32 with ``names`` (one per channel, in the map's order, that a
-        strided view can express: sorted or reverse-sorted, e.g. R, G, B): stored as that OpenEXR file."""
+        strided view can express: sorted or reverse-sorted, e.g. R, G, B): stored as that OpenEXR file.  A
+        one-channel map with several ``names`` is written as each of them and reads back as that many equal
+        channels (as after :meth:`repeat_channels`, but its file is the output)."""
         dtype = np.dtype(dtype)
         self.wait()
         self._buffers.clear()
-        if names is not None and dtype == np.float32 and len(names) == channels:
-            layout = _ExrLayout(self.height, self.width, names)
+        if names is not None and dtype == np.float32 and (len(names) == channels or channels == 1):
+            layout = _ExrLayout(self.height, self.width, names, planes=channels)
             if layout.viewable:
                 self._store_as(key, layout)
                 return
@@ -213,8 +226,11 @@ class SpilledMaps(MutableMapping):
             ((3, 1, 2), 3, [[0.25, 0.5]])
         """
         self.wait()
-        if self._layout[key].count != 1:
-            raise ValueError(f"map {key!r}: repeat_channels needs one channel, it has {self._layout[key].count}")
+        layout = self._layout[key]
+        if isinstance(layout, _ExrLayout) and layout.count == 1 and len(layout.channels) == n:
+            return  # already one plane stored as n channels
+        if layout.count != 1:
+            raise ValueError(f"map {key!r}: repeat_channels needs one channel, it has {layout.count}")
         self._repeat[key] = int(n)
 
     def band(self, r0: int, r1: int) -> dict[str, np.ndarray]:
@@ -277,7 +293,8 @@ class SpilledMaps(MutableMapping):
 
     def channels(self, key: str) -> int:
         """Number of channels of map ``key`` without reading it."""
-        return self._repeat.get(key, self._layout[key].count)
+        layout = self._layout[key]
+        return self._repeat.get(key, len(layout.channels) if isinstance(layout, _ExrLayout) else layout.count)
 
     def views(self) -> Mapping[str, np.ndarray]:
         """The maps as read-only memory maps of their files (``(C, H, W)``, strided for an OpenEXR file; a
@@ -308,8 +325,10 @@ class SpilledMaps(MutableMapping):
         if key not in self._layout:
             raise KeyError(key)
         self.wait()
-        a = np.array(self._layout[key].view(self._path(key)), order="C")  # a fresh C-order copy
-        return self._repeated(key, a)
+        v = self._layout[key].view(self._path(key))
+        if v.shape[0] > 1 and v.strides[0] == 0:  # one plane stored as every channel: a read-only broadcast
+            return np.broadcast_to(np.array(v[:1], order="C"), v.shape)
+        return self._repeated(key, np.array(v, order="C"))  # a fresh C-order copy
 
     def __setitem__(self, key: str, value: np.ndarray) -> None:
         value = np.asarray(value)
@@ -318,7 +337,7 @@ class SpilledMaps(MutableMapping):
             raise ValueError(f"map {key!r}: expected (C, {self.height}, {self.width}), got {value.shape}")
         old = self._layout.get(key)
         self._buffers.clear()
-        if isinstance(old, _ExrLayout) and value.shape[0] == old.count and value.dtype == np.float32:
+        if isinstance(old, _ExrLayout) and value.shape[0] == len(old.channels) and value.dtype == np.float32:
             layout: _PlanarLayout | _ExrLayout = _ExrLayout(self.height, self.width, old.channels)  # same names
         else:
             layout = _PlanarLayout(self.height, self.width, value.shape[0], value.dtype)

@@ -83,6 +83,27 @@ def test_spilled_maps_as_their_exr_files(tmp_path):
     np.testing.assert_array_equal(store["albedo"], a[:1])
 
 
+def test_one_plane_stored_as_every_channel(tmp_path):
+    """A one-channel map allocated with three names (a luminance fit's albedo): its band buffers have one
+    plane, its file is the R, G, B output with that plane in each, and it reads back as a broadcast."""
+    rng = np.random.default_rng(2)
+    store = SpilledMaps(tmp_path, height=3, width=4)
+    store.allocate("albedo", 1, np.float32, names=("R", "G", "B"))
+    y = rng.random((1, 3, 4), dtype=np.float32)
+    band = store.band(0, 3)
+    assert band["albedo"].shape == (1, 3, 4)
+    band["albedo"][:] = y
+    store.flush()
+    store.repeat_channels("albedo", 3)  # already stored as three channels: nothing changes
+    assert store.channels("albedo") == 3
+    np.testing.assert_array_equal(read_image(store.exr_file("albedo", ("R", "G", "B")), channels=("R", "G", "B")).data,
+                                  np.repeat(y, 3, axis=0))
+    back = store["albedo"]
+    assert back.shape == (3, 3, 4) and back.strides[0] == 0 and not back.flags.writeable
+    np.testing.assert_array_equal(back, np.repeat(y, 3, axis=0))
+    assert store.views()["albedo"].strides[0] == 0  # the report counts its channels once
+
+
 def test_band_buffers_are_reused_and_zeroed(tmp_path):
     """Two sets of band buffers serve the bands in turn; a reused buffer starts at zero again."""
     store = SpilledMaps(tmp_path, height=7, width=3)
@@ -132,9 +153,9 @@ def test_spilled_fit_writes_the_same_files(tmp_path, channels):
 
 @pytest.mark.parametrize("channels", [("R", "G", "B"), ("Y",)])
 def test_spilled_fit_links_its_uncompressed_maps(tmp_path, channels, monkeypatch):
-    """With uncompressed output, a spilled fit's float32 maps are already their output files: only the maps
-    that are not (a luminance fit's albedo, read back as R, G, B) are encoded, and every file is the one
-    OpenEXR writes from the in-memory fit's maps, byte for byte."""
+    """With uncompressed output, a spilled fit's float32 maps are already their output files (a luminance
+    fit's albedo too, its plane written as R, G and B): nothing is encoded, and every file is the one OpenEXR
+    writes from the in-memory fit's maps, byte for byte."""
     import roughtorch.io.outputs as outputs
 
     write_capture(tmp_path / "cap", SH_9, size=23, anisotropic=True)
@@ -152,7 +173,7 @@ def test_spilled_fit_links_its_uncompressed_maps(tmp_path, channels, monkeypatch
     assert sorted(encoded) == sorted(a.channels)
     encoded.clear()
     fit(tmp_path / "cap", tmp_path / "disk", tile=8, spill=True, compression="none")
-    assert sorted(encoded) == ([] if channels == ("R", "G", "B") else ["diffuse_albedo", "specular_albedo"])
+    assert encoded == []
     for stem in a.channels:
         assert (tmp_path / "disk" / f"{stem}.exr").read_bytes() == (tmp_path / "mem" / f"{stem}.exr").read_bytes()
         assert (tmp_path / "disk" / f"{stem}.exr").stat().st_nlink == 1  # the spill folder's name is gone
