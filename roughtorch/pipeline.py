@@ -348,6 +348,7 @@ def fit_capture(
     quiet: bool = True,
     spill: str | Path | None = None,
     compile: bool = False,
+    estimate_noise: bool = False,
 ) -> FitResult:
     """Fit a capture (no output files written): manifest -> responses -> tiled estimator -> maps + report.
 
@@ -364,6 +365,10 @@ def fit_capture(
             releases the decoded images before its report (``result.responses`` is None).
         compile: on the CPU, run the estimator's pixel blocks through ``torch.compile``
             (:meth:`~roughtorch.estimator.Estimator.compile_blocks`; estimators without it run eagerly).
+        estimate_noise: estimate the camera noise model from the capture's repeated frames
+            (:func:`roughtorch.uncertainty.noise_estimate.estimate_noise_model`) and, where ``capture.json``
+            gives none, use it for ``uncertainty.exr``; the report's ``uncertainty`` section gives the estimate
+            (beside a given model, as a check of it) and ``noise_source``.
 
     Raises:
         RoughtorchError (CaptureError, ImageReadError, PatternSetError): bad input, one line naming file and field.
@@ -377,6 +382,17 @@ def fit_capture(
     """
     t0 = time.perf_counter()
     cap = capture if isinstance(capture, Capture) else load_capture(capture)
+    noise_estimate = None
+    if estimate_noise:  # before any other work: a capture without repeated frames fails here, in one line
+        from .io.capture_types import Noise
+        from .uncertainty.noise_estimate import estimate_noise_model
+
+        noise_estimate = estimate_noise_model(cap)
+        if cap.noise is None and not any(e.noise is not None for e in cap.images):
+            cap = dataclasses.replace(cap, noise=Noise(shot=noise_estimate.shot, read=noise_estimate.read))
+            noise_estimate = (noise_estimate, "estimated from repeated frames")
+        else:
+            noise_estimate = (noise_estimate, "capture.json")
     dev = resolve_device(device)
     chosen, why = choose_method(cap, method)
     if cap.reference is not None and not cap.has_diffuse:
@@ -440,6 +456,9 @@ def fit_capture(
     if cap.coverage() is not None:
         report["coverage_correction"] = _coverage_report(estimator, corrected_map, resp, maps)
     report["uncertainty"] = unc_report
+    if noise_estimate is not None:
+        unc_report["noise_source"] = noise_estimate[1]
+        unc_report["noise_estimate"] = noise_estimate[0].to_dict()
     if not unc_names:
         report["warnings"].append(unc_report["why"])
     return FitResult(maps=maps, channels=channels, method=chosen, report=report, capture=cap,
@@ -587,8 +606,11 @@ def fit(
     spill: bool | str = "auto",
     compile: bool = False,
     compression: str = MAP_COMPRESSION,
+    estimate_noise: bool = False,
 ) -> FitResult:
     """``roughtorch fit``: fit a capture folder and write the spec's outputs into ``out`` atomically.
+
+    ``estimate_noise``: as for :func:`fit_capture` (the noise model from repeated frames).
 
     ``compression`` is the maps' lossless EXR compression (:data:`~roughtorch.io.exr.MAP_COMPRESSIONS`):
     default :data:`~roughtorch.io.exr.MAP_COMPRESSION` (``auto``: ``rle`` for a map with runs of equal pixels,
@@ -636,7 +658,7 @@ def fit(
     with tempfile.TemporaryDirectory(prefix=".roughtorch-maps-", dir=_spill_parent(dst)) if use_spill \
             else contextlib.nullcontext() as folder:
         res = fit_capture(cap, method=method, device=device, tile=tile, series=series, quiet=quiet, spill=folder,
-                          compile=compile)
+                          compile=compile, estimate_noise=estimate_noise)
         if postprocess is not None:
             postprocess(res)
         else:

@@ -53,6 +53,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="CPU: run the estimator's pixel blocks through torch.compile (Estimator.compile_blocks: "
                         "fused kernels, about half the CPU per pixel; the first run compiles for 10-15 s, "
                         "cached on disk); worth it for large captures")
+    p.add_argument("--estimate-noise", action="store_true",
+                   help="estimate the camera noise model from repeated frames (images of one pattern, polarization "
+                        "and exposure: the photon transfer curve) and, where capture.json gives none, write "
+                        "uncertainty.exr with it; report.json gives the estimate")
     p.add_argument("--threads", type=int, default=None, metavar="N",
                    help="cores to use for decoding, the estimator and encoding (default: all this process may use)")
     p.add_argument("--model", choices=("ward", "beckmann", "ggx", "blinn_phong", "ashikhmin_shirley"),
@@ -101,7 +105,8 @@ def run(args: argparse.Namespace) -> int:
     res = fit(args.capture, args.out, method=args.method, device=args.device, quiet=args.quiet,
               overwrite=args.overwrite, tile=args.tile, series=args.series, previews=not args.no_previews,
               postprocess=post, compile=getattr(args, "compile", False),
-              compression=getattr(args, "compression", MAP_COMPRESSION))
+              compression=getattr(args, "compression", MAP_COMPRESSION),
+              estimate_noise=getattr(args, "estimate_noise", False))
     if not args.quiet:
         r = res.report
         print(f"roughtorch fit: method {res.method}; {r['valid_pixels']} of {r['object_pixels']} object pixels valid "
