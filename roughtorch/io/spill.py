@@ -1,8 +1,9 @@
 """Full-size maps kept on disk while a fit runs: bounded memory for large captures.
 
 :class:`SpilledMaps` is a mapping of map name -> ``(C, H, W)`` numpy array whose arrays live in files
-of a folder, one per map (a named float32 map as its uncompressed OpenEXR output file, others raw), written band by band as the tiles of a row band finish
-(:meth:`SpilledMaps.band` / :meth:`SpilledMaps.flush`) or whole by assignment; ``maps[key]`` reads a
+of a folder, one per map (a named float32 map as its uncompressed OpenEXR output file, others raw),
+written band by band as the tiles of a row band finish (:meth:`SpilledMaps.band` /
+:meth:`SpilledMaps.flush`) or whole by assignment; ``maps[key]`` reads a
 fresh copy back (:meth:`SpilledMaps.repeat_channels`: a one-channel map read back as several).  A fit
 of a 24-megapixel capture then holds its decoded inputs, two bands of maps (one being written while the
 next is computed) and the map being encoded, instead of every full-size map at once (the written maps of
@@ -59,7 +60,8 @@ class _PlanarLayout:
         fd = os.open(path, os.O_WRONLY)
         try:
             for i in range(self.count):  # one contiguous write per channel
-                pwrite_all(fd, np.ascontiguousarray(data[i], dtype=self.dtype), i * plane + y0 * self.width * self.dtype.itemsize)
+                pwrite_all(fd, np.ascontiguousarray(data[i], dtype=self.dtype),
+                           i * plane + y0 * self.width * self.dtype.itemsize)
         finally:
             os.close(fd)
 
