@@ -24,7 +24,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -279,11 +279,13 @@ class _Only(Mapping):
         return len(self._keys)
 
 
-def _link_written(maps: Mapping[str, np.ndarray], stem: str, names: tuple[str, ...], dst: Path) -> bool:
+def _link_written(maps: Mapping[str, np.ndarray], stem: str, names: tuple[str, ...], dst: Path,
+                  sync: Callable[[Path], None] = None) -> bool:
     """Link ``dst`` to the map's file if ``maps`` already holds it as the uncompressed OpenEXR file of
-    ``names`` (a spilled fit's store, :meth:`~roughtorch.io.spill.SpilledMaps.exr_file`), synced to disk like
-    every written file (:func:`~roughtorch.io.atomic.atomic_file`); False where it does not or the link
-    fails (another file system): the map is then encoded."""
+    ``names`` (a spilled fit's store, :meth:`~roughtorch.io.spill.SpilledMaps.exr_file`); False where it does
+    not or the link fails (another file system): the map is then encoded.  The link is then synced to disk
+    like every written file (:func:`~roughtorch.io.atomic.atomic_file`), by ``sync(dst)`` when given (the
+    encoder's background sync: the other maps and the previews go on meanwhile)."""
     src = getattr(maps, "exr_file", None)
     path = src(stem, names) if src is not None else None
     if path is None:
@@ -292,12 +294,16 @@ def _link_written(maps: Mapping[str, np.ndarray], stem: str, names: tuple[str, .
         os.link(path, dst)
     except OSError:
         return False
-    fd = os.open(dst, os.O_RDONLY)
+    (sync or _fsync)(dst)
+    return True
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
     finally:
         os.close(fd)
-    return True
 
 
 def write_outputs(
@@ -344,10 +350,12 @@ def write_outputs(
         def encode(stem: str) -> None:  # each map is fetched when its file is encoded (maps may be on disk)
             data = np.asarray(maps[stem], dtype=np.float32)
             method = map_compression(data) if compression == "auto" else compression
-            if method == "none" and _link_written(maps, stem, tuple(channels[stem]), tmp / f"{stem}.exr"):
+            if method == "none" and _link_written(maps, stem, tuple(channels[stem]), tmp / f"{stem}.exr",
+                                                  sync=lambda p: syncs.append(sync_pool.submit(_fsync, p))):
                 return
             write_exr(tmp / f"{stem}.exr", data, channels[stem], compression=method)
 
+        syncs: list = []
         preview_jobs = []
         if with_previews:  # one job per preview (numpy and zlib release the GIL), beside the EXR encodes
             (tmp / "previews").mkdir()
@@ -360,13 +368,16 @@ def write_outputs(
             preview_jobs = [lambda k=key: preview_file(k) for key in keys]
         jobs = [lambda s=stem: encode(s) for stem in channels] + preview_jobs
         n = threads or available_cores()
-        if n > 1 and len(jobs) > 1:
-            with ThreadPoolExecutor(min(n, len(jobs)), thread_name_prefix="roughtorch-write") as pool:
-                for f in [pool.submit(job) for job in jobs]:  # the EXR files, then the previews' short jobs
-                    f.result()
-        else:
-            for job in jobs:
-                job()
+        with ThreadPoolExecutor(1, thread_name_prefix="roughtorch-sync") as sync_pool:  # waits on the disk
+            if n > 1 and len(jobs) > 1:
+                with ThreadPoolExecutor(min(n, len(jobs)), thread_name_prefix="roughtorch-write") as pool:
+                    for f in [pool.submit(job) for job in jobs]:  # the EXR files, then the previews' short jobs
+                        f.result()
+            else:
+                for job in jobs:
+                    job()
+            for f in syncs:  # every linked file on disk before the folder is renamed into place
+                f.result()
         if isinstance(report, dict):
             report["temporary_folders"] = state.report()
         full = {**dict(report), "temporary_folders": state.report()}
