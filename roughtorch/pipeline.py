@@ -382,17 +382,16 @@ def fit_capture(
     """
     t0 = time.perf_counter()
     cap = capture if isinstance(capture, Capture) else load_capture(capture)
-    noise_estimate = None
+    noise_estimate = noise_source = None
     if estimate_noise:  # before any other work: a capture without repeated frames fails here, in one line
         from .io.capture_types import Noise
         from .uncertainty.noise_estimate import estimate_noise_model
 
         noise_estimate = estimate_noise_model(cap)
+        noise_source = "capture.json"  # a given model is used; the estimate is reported beside it
         if cap.noise is None and not any(e.noise is not None for e in cap.images):
             cap = dataclasses.replace(cap, noise=Noise(shot=noise_estimate.shot, read=noise_estimate.read))
-            noise_estimate = (noise_estimate, "estimated from repeated frames")
-        else:
-            noise_estimate = (noise_estimate, "capture.json")
+            noise_source = "estimated from repeated frames"
     dev = resolve_device(device)
     chosen, why = choose_method(cap, method)
     if cap.reference is not None and not cap.has_diffuse:
@@ -457,8 +456,8 @@ def fit_capture(
         report["coverage_correction"] = _coverage_report(estimator, corrected_map, resp, maps)
     report["uncertainty"] = unc_report
     if noise_estimate is not None:
-        unc_report["noise_source"] = noise_estimate[1]
-        unc_report["noise_estimate"] = noise_estimate[0].to_dict()
+        unc_report["noise_source"] = noise_source
+        unc_report["noise_estimate"] = noise_estimate.to_dict()
     if not unc_names:
         report["warnings"].append(unc_report["why"])
     return FitResult(maps=maps, channels=channels, method=chosen, report=report, capture=cap,

@@ -280,7 +280,7 @@ class _Only(Mapping):
 
 
 def _link_written(maps: Mapping[str, np.ndarray], stem: str, names: tuple[str, ...], dst: Path,
-                  sync: Callable[[Path], None] = None) -> bool:
+                  sync: Callable[[Path], None] | None = None) -> bool:
     """Link ``dst`` to the map's file if ``maps`` already holds it as the uncompressed OpenEXR file of
     ``names`` (a spilled fit's store, :meth:`~roughtorch.io.spill.SpilledMaps.exr_file`); False where it does
     not or the link fails (another file system): the map is then encoded.  The link is then synced to disk

@@ -49,7 +49,8 @@ class NoiseEstimate:
 
     Attributes:
         shot, read: the model (capture spec ``noise``: ``Var(x) = shot * x + read**2``, stored units).
-        pairs: the ``(file, file)`` pairs used; pixels: their valid pixels (per pair and channel, summed).
+        pairs: the ``(file, file)`` pairs used (as in capture.json); pixels: their valid pixels (per pair and
+            channel, summed).
         curve: the photon transfer curve ``(mean, variance, count)`` per bin.
         rms_relative_residual: root mean square of ``(binned - model) / model`` over the bins (a model
             that fits the sensor gives about ``sqrt(2 / n)`` per bin).
@@ -214,6 +215,7 @@ def estimate_noise_model(capture, *, max_pairs: int = 4, read=None) -> NoiseEsti
         raise CaptureError(f"the noise model cannot be estimated: {int(n.sum())} valid pixels in the repeated frames "
                            f"(at least {_MIN_PIXELS} are needed)", file=where, field="images")
     shot, rd, res = fit_noise_model(mean, var, n)
-    return NoiseEstimate(shot=shot, read=rd, pairs=tuple((str(a.file), str(b.file)) for a, b in pairs),
+    name = (lambda e: str(getattr(e, "rel", e.file)))  # as written in capture.json
+    return NoiseEstimate(shot=shot, read=rd, pairs=tuple((name(a), name(b)) for a, b in pairs),
                          pixels=int(n.sum()), curve=tuple(zip(mean.tolist(), var.tolist(), n.tolist())),
                          rms_relative_residual=res)
