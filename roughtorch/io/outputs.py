@@ -24,7 +24,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -279,13 +279,11 @@ class _Only(Mapping):
         return len(self._keys)
 
 
-def _link_written(maps: Mapping[str, np.ndarray], stem: str, names: tuple[str, ...], dst: Path,
-                  sync: Callable[[Path], None] | None = None) -> bool:
+def _link_written(maps: Mapping[str, np.ndarray], stem: str, names: tuple[str, ...], dst: Path) -> bool:
     """Link ``dst`` to the map's file if ``maps`` already holds it as the uncompressed OpenEXR file of
     ``names`` (a spilled fit's store, :meth:`~roughtorch.io.spill.SpilledMaps.exr_file`); False where it does
-    not or the link fails (another file system): the map is then encoded.  The link is then synced to disk
-    like every written file (:func:`~roughtorch.io.atomic.atomic_file`), by ``sync(dst)`` when given (the
-    encoder's background sync: the other maps and the previews go on meanwhile)."""
+    not or the link fails (another file system): the map is then encoded.  The caller syncs the link to disk
+    like every written file (:func:`~roughtorch.io.atomic.atomic_file`)."""
     src = getattr(maps, "exr_file", None)
     path = src(stem, names) if src is not None else None
     if path is None:
@@ -294,7 +292,6 @@ def _link_written(maps: Mapping[str, np.ndarray], stem: str, names: tuple[str, .
         os.link(path, dst)
     except OSError:
         return False
-    (sync or _fsync)(dst)
     return True
 
 
@@ -350,10 +347,11 @@ def write_outputs(
         def encode(stem: str) -> None:  # each map is fetched when its file is encoded (maps may be on disk)
             data = np.asarray(maps[stem], dtype=np.float32)
             method = map_compression(data) if compression == "auto" else compression
-            if method == "none" and _link_written(maps, stem, tuple(channels[stem]), tmp / f"{stem}.exr",
-                                                  sync=lambda p: syncs.append(sync_pool.submit(_fsync, p))):
+            dst = tmp / f"{stem}.exr"
+            if method == "none" and _link_written(maps, stem, tuple(channels[stem]), dst):
+                syncs.append(sync_pool.submit(_fsync, dst))  # on disk meanwhile: the other maps go on
                 return
-            write_exr(tmp / f"{stem}.exr", data, channels[stem], compression=method)
+            write_exr(dst, data, channels[stem], compression=method)
 
         syncs: list = []
         preview_jobs = []

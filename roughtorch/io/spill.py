@@ -327,10 +327,10 @@ class SpilledMaps(MutableMapping):
         if key not in self._layout:
             raise KeyError(key)
         self.wait()
-        v = self._layout[key].view(self._path(key))
-        if v.shape[0] > 1 and v.strides[0] == 0:  # one plane stored as every channel: a read-only broadcast
-            return np.broadcast_to(np.array(v[:1], order="C"), v.shape)
-        return self._repeated(key, np.array(v, order="C"))  # a fresh C-order copy
+        v = self._view(key)
+        if v.shape[0] > 1 and v.strides[0] == 0:  # one plane read as every channel (stored so, or repeated):
+            return np.broadcast_to(np.array(v[:1], order="C"), v.shape)  # a read-only broadcast of its copy
+        return np.array(v, order="C")  # a fresh C-order copy
 
     def __setitem__(self, key: str, value: np.ndarray) -> None:
         value = np.asarray(value)
