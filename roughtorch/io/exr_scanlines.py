@@ -40,6 +40,7 @@ import numpy as np
 
 from ..errors import ShapeError
 from .atomic import pwrite_all
+from .direct_write import DirectFile
 
 __all__ = ["ScanlineLayout", "WRITE_BYTES"]
 
@@ -150,6 +151,23 @@ class ScanlineLayout:
                 pwrite_all(fd, block, self.data_offset + (y0 + a) * self.line_bytes)
         finally:
             os.close(fd)
+
+    def write_file(self, path: str | os.PathLike, data: np.ndarray) -> None:
+        """Write the whole file of float32 ``(C, H, W)`` ``data`` front to back, past the page cache where the
+        file system allows it (:class:`~roughtorch.io.direct_write.DirectFile`): the same bytes as
+        :meth:`create` followed by :meth:`write_rows` of every row."""
+        data = np.asarray(data)
+        if data.ndim != 3 or data.shape != (len(self.channels), self.height, self.width):
+            self.lines(0, data)  # the shape check's error
+            raise ShapeError(f"OpenEXR scanline file: expected {(len(self.channels), self.height, self.width)}, "
+                             f"got {data.shape}")
+        step = max(1, WRITE_BYTES // self.line_bytes)
+        buf = np.empty((min(step, self.height), self.line_bytes), np.uint8)
+        with DirectFile(path) as f:
+            f.write(self._head)
+            for a in range(0, self.height, step):
+                b = min(a + step, self.height)
+                f.write(self.lines(a, data[:, a:b], out=buf))
 
     def view(self, path: str | os.PathLike) -> np.ndarray:
         """The file's pixels as a read-only ``(C, H, W)`` float32 view of its memory map, in the caller's

@@ -33,6 +33,7 @@ import numpy as np
 from ..errors import CaptureError, validate_choice
 from .atomic import atomic_directory
 from .exr import MAP_COMPRESSION, MAP_COMPRESSIONS, map_compression, write_exr
+from .exr_scanlines import ScanlineLayout
 from .png import write_png
 
 __all__ = ["available_cores", "check_output_dir", "write_outputs", "previews", "colormap_viridis", "PREVIEW_MAX"]
@@ -295,6 +296,23 @@ def _link_written(maps: Mapping[str, np.ndarray], stem: str, names: tuple[str, .
     return True
 
 
+def _write_map(maps: Mapping[str, np.ndarray], stem: str, names: tuple[str, ...], dst: Path, compression: str) -> bool:
+    """Write map ``stem`` as ``dst``; returns whether the caller still has to sync the file.
+
+    Uncompressed (``none``, or ``auto``'s choice), the map is linked where ``maps`` already holds its file
+    (:func:`_link_written`), else laid out here (:meth:`~roughtorch.io.exr_scanlines.ScanlineLayout.write_file`:
+    OpenEXR's bytes, written past the page cache; OpenEXR's own writer took 0.17-0.22 s for a 2064² RGB
+    map, mostly in the kernel, against about 0.03 s); compressed, OpenEXR encodes it and syncs it."""
+    data = np.asarray(maps[stem], dtype=np.float32)
+    method = map_compression(data) if compression == "auto" else compression
+    if method != "none":
+        write_exr(dst, data, names, compression=method)
+        return False
+    if not _link_written(maps, stem, names, dst):
+        ScanlineLayout(*data.shape[1:], names).write_file(dst, data)
+    return True
+
+
 def _fsync(path: Path) -> None:
     fd = os.open(path, os.O_RDONLY)
     try:
@@ -345,13 +363,9 @@ def write_outputs(
     with atomic_directory(out, overwrite=overwrite) as state:
         tmp = state.tmp
         def encode(stem: str) -> None:  # each map is fetched when its file is encoded (maps may be on disk)
-            data = np.asarray(maps[stem], dtype=np.float32)
-            method = map_compression(data) if compression == "auto" else compression
             dst = tmp / f"{stem}.exr"
-            if method == "none" and _link_written(maps, stem, tuple(channels[stem]), dst):
+            if _write_map(maps, stem, tuple(channels[stem]), dst, compression):
                 syncs.append(sync_pool.submit(_fsync, dst))  # on disk meanwhile: the other maps go on
-                return
-            write_exr(dst, data, channels[stem], compression=method)
 
         syncs: list = []
         preview_jobs = []

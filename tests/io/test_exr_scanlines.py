@@ -40,6 +40,27 @@ def test_bytes_equal_openexr_uncompressed(tmp_path, channels, monkeypatch):
         np.testing.assert_array_equal(view, data)
 
 
+@pytest.mark.parametrize("channels", CHANNELS)
+@pytest.mark.parametrize("direct", [True, False])
+def test_whole_file_equals_openexr_uncompressed(tmp_path, channels, direct, monkeypatch):
+    """:meth:`ScanlineLayout.write_file` (the output writer of an uncompressed map): OpenEXR's file, byte for
+    byte, past the page cache or through it, with chunks and buffers that split rows and blocks."""
+    from roughtorch.io import direct_write
+
+    monkeypatch.setattr(exr_scanlines, "WRITE_BYTES", 3 * (8 + 4 * len(channels) * 7))
+    monkeypatch.setattr(direct_write, "BUFFER_BYTES", 8192)  # a multiple of the block, smaller than the file
+    real = direct_write.DirectFile
+    monkeypatch.setattr(exr_scanlines, "DirectFile", lambda path: real(path, direct=direct))
+    data = np.random.default_rng(7).standard_normal((len(channels), 97, 7)).astype(np.float32)
+    data[0, 2, 3] = np.nan
+    write_exr(tmp_path / "ref.exr", data, channels, compression="none")
+    layout = ScanlineLayout(97, 7, channels)
+    layout.write_file(tmp_path / "ours.exr", data)
+    assert (tmp_path / "ours.exr").read_bytes() == (tmp_path / "ref.exr").read_bytes()
+    with pytest.raises(ShapeError, match="expected"):
+        layout.write_file(tmp_path / "bad.exr", data[:, :5])
+
+
 def test_channel_order_and_view_limits(tmp_path):
     assert ScanlineLayout(1, 1, ("R", "G", "B")).file_order == (2, 1, 0)  # stored B, G, R
     assert ScanlineLayout(1, 1, ("X", "Y", "Z")).viewable

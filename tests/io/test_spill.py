@@ -154,8 +154,9 @@ def test_spilled_fit_writes_the_same_files(tmp_path, channels):
 @pytest.mark.parametrize("channels", [("R", "G", "B"), ("Y",)])
 def test_spilled_fit_links_its_uncompressed_maps(tmp_path, channels, monkeypatch):
     """With uncompressed output, a spilled fit's float32 maps are already their output files (a luminance
-    fit's albedo too, its plane written as R, G and B): nothing is encoded, and every file is the one OpenEXR
-    writes from the in-memory fit's maps, byte for byte."""
+    fit's albedo too, its plane written as R, G and B) and an in-memory fit lays its maps out itself
+    (``ScanlineLayout.write_file``): OpenEXR encodes nothing, and every file is the one OpenEXR writes from
+    the in-memory fit's maps, byte for byte."""
     import roughtorch.io.outputs as outputs
 
     write_capture(tmp_path / "cap", SH_9, size=23, anisotropic=True)
@@ -166,14 +167,20 @@ def test_spilled_fit_links_its_uncompressed_maps(tmp_path, channels, monkeypatch
         for e in m["images"]:
             p = tmp_path / "cap" / e["file"]
             write_exr(p, read_image(p).data.mean(0, keepdims=True), ("Y",))
-    encoded = []
-    real = outputs.write_exr
+    encoded, laid_out = [], []
+    real, layout_write = outputs.write_exr, outputs.ScanlineLayout.write_file
     monkeypatch.setattr(outputs, "write_exr", lambda path, *a, **k: (encoded.append(path.stem), real(path, *a, **k)))
+    monkeypatch.setattr(outputs.ScanlineLayout, "write_file",
+                        lambda self, path, data: (laid_out.append(path.stem), layout_write(self, path, data)))
     a = fit(tmp_path / "cap", tmp_path / "mem", tile=8, spill=False, compression="none")
-    assert sorted(encoded) == sorted(a.channels)
-    encoded.clear()
+    assert encoded == [] and sorted(laid_out) == sorted(a.channels)  # in memory: laid out, not encoded
+    laid_out.clear()
     fit(tmp_path / "cap", tmp_path / "disk", tile=8, spill=True, compression="none")
-    assert encoded == []
+    assert encoded == [] and laid_out == []  # spilled: every map already is its file
+    (tmp_path / "ref").mkdir()
     for stem in a.channels:
-        assert (tmp_path / "disk" / f"{stem}.exr").read_bytes() == (tmp_path / "mem" / f"{stem}.exr").read_bytes()
+        ref = tmp_path / "ref" / f"{stem}.exr"  # the file OpenEXR writes from the in-memory fit's map
+        real(ref, a.maps[stem], a.channels[stem], compression="none")
+        assert (tmp_path / "mem" / f"{stem}.exr").read_bytes() == ref.read_bytes()
+        assert (tmp_path / "disk" / f"{stem}.exr").read_bytes() == ref.read_bytes()
         assert (tmp_path / "disk" / f"{stem}.exr").stat().st_nlink == 1  # the spill folder's name is gone
