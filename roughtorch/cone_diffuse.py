@@ -41,7 +41,7 @@ from torch import Tensor
 from ._float64 import Float64Module
 from .errors import RoughtorchError, ShapeError
 from .patterns import PatternSet
-from .statistics import REC709_LUMINANCE
+from .statistics import REC709_LUMINANCE, exporting
 from .threads import block_pixels, compile_block, run_compiled
 
 __all__ = [
@@ -206,6 +206,15 @@ def linear_operator(patterns: PatternSet, axis: Tensor, half_angle: float, n_pol
     return torch.einsum("qp,qi,q->pi", E, w, dw) / math.pi
 
 
+def _columns(table: Tensor, idx: Tensor) -> Tensor:
+    """``table[:, idx]`` for flat int64 ``idx``: eagerly ``gather`` over the expanded indices, exported
+    ``index_select`` (one ONNX ``Gather``); the same values.  torch's CPU ``index_select`` along dim 1 took
+    5.6x as long (0.95 against 0.17 ms for the 14 rows of 32768 pixels), 14 % of a block of the solve."""
+    if exporting():
+        return table.index_select(1, idx)
+    return table.gather(1, idx[None].expand(table.shape[0], -1))
+
+
 def _lookup(table: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
     """The reduced moments ``(7, ...)`` at ``c (...)`` in ``[-1, 1]`` (linear interpolation of
     :func:`cone_basis_table`) and their derivatives ``d/dc`` (the cell's slope), one gather."""
@@ -215,7 +224,7 @@ def _lookup(table: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
     u = torch.where(u == u, u, 0.0)  # NaN (non-finite input) -> the first cell: a valid index, garbage value
     i0 = torch.floor(u).clamp(max=float(T - 2))  # the last cell includes its end
     f = u - i0
-    g = table.index_select(1, i0.to(torch.long).reshape(-1)).reshape((14,) + c.shape)
+    g = _columns(table, i0.to(torch.long).reshape(-1)).reshape((14,) + c.shape)
     lo, d = g[:7], g[7:]
     return lo + d * f, d * k
 
@@ -400,7 +409,7 @@ def _start(x0: Tensor, start: Tensor) -> Tensor:
     u = ((c0 + 1.0) * k).clamp(0.0, float(T - 1))
     u = torch.where(u == u, u, 0.0)  # NaN (non-finite input) -> the first cell: a valid index
     i0 = torch.floor(u).clamp(max=float(T - 2))
-    g = start.index_select(1, i0.to(torch.long).reshape(-1)).reshape((2,) + c0.shape)
+    g = _columns(start, i0.to(torch.long).reshape(-1)).reshape((2,) + c0.shape)
     c = (g[0] + g[1] * (u - i0)).clamp(-1.0, 1.0)
     okr = r2 > 0
     ratio = torch.where(okr, torch.sqrt(1.0 - c * c) * torch.rsqrt(torch.where(okr, r2, 1.0)), 0.0)
