@@ -10,12 +10,15 @@ and predicts the standard errors with :func:`roughtorch.uncertainty.standard_err
 images and the simulator's noise block (:meth:`CameraNoise.capture_block`).
 
 Per pixel valid in every draw: empirical = standard deviation over the draws (albedos: relative, of the
-luminance; normals: RMS angle to the mean direction), predicted = RMS over the draws of the prediction.
+luminance; normals: RMS angle to the mean direction), predicted = RMS over the draws of the prediction
+(``ratio_*``) and, beside it, the median over the draws (``ratio_median_*``: the error a typical single
+capture predicts; where first order breaks down a few draws predict very large errors and dominate the RMS).
 The table gives, per emitter, alpha and SNR (median over object pixels of ``value / std`` of the parallel
-images), the median ratio predicted / empirical per channel; the figure plots predicted against empirical
-per pixel for every channel (log-log, the line is equality).
+images), the median over pixels of each ratio predicted / empirical per channel; the figure plots the RMS
+prediction against empirical per pixel for every channel (log-log, the line is equality).
 
-Writes ``uncertainty_mc.png`` and ``uncertainty_mc.csv`` into ``--out`` (default ``docs/figures``).
+Writes ``uncertainty_mc.png`` and ``uncertainty_mc.csv`` into ``--out`` (default ``figures``; the committed ones are
+``docs/figures``, written with ``--out docs/figures``).
 Usage: ``python scripts/uncertainty_mc.py [--out DIR] [--quick] [--seeds 64]``.
 """
 from __future__ import annotations
@@ -55,9 +58,10 @@ def monte_carlo(alpha: float, gain: float, emitter=None, seeds: int = 64, size: 
     par0, cr0 = D0 / 2 + S0, D0 / 2
     noise = CameraNoise(gain=gain, full_well=1e15, read_noise=read_noise, bits=None)
     blk = noise.capture_block()
-    pred, emp, valid = monte_carlo_spread(Estimator(SH_9), par0, cr0, view, mask, noise, seeds,
-                                          torch.Generator().manual_seed(11))
-    out = {k: (pred[k][valid], emp[k][valid]) for k in CHANNELS}
+    draws, emp, valid = monte_carlo_spread(Estimator(SH_9), par0, cr0, view, mask, noise, seeds,
+                                           torch.Generator().manual_seed(11), per_draw=True)
+    out = {k: (draws[k].pow(2).mean(0).sqrt()[valid], emp[k][valid], draws[k].median(0).values[valid])
+           for k in CHANNELS}
     sel = mask[0, 0] > 0
     snr = float((par0 / torch.sqrt(image_variance(par0, blk["shot"], blk["read"])))[:, :, :, sel].median())
     return out, snr
@@ -82,8 +86,9 @@ def main(argv=None) -> None:
                 row = {"emitter": ename, "alpha": alpha, "gain_e_per_unit": gain, "snr": round(snr, 1),
                        "pixels": int(res["sigma_u"][0].numel())}
                 for k in CHANNELS:
-                    p, e = res[k]
+                    p, e, pm = res[k]
                     row[f"ratio_{k}"] = round(float((p / e).median()), 3) if p.numel() else float("nan")
+                    row[f"ratio_median_{k}"] = round(float((pm / e).median()), 3) if p.numel() else float("nan")
                     row[f"median_pred_{k}"] = float(p.median()) if p.numel() else float("nan")
                     points[k][0].append(e)
                     points[k][1].append(p)

@@ -106,7 +106,7 @@ def _errors_of(estimator):
 
 def monte_carlo_spread(estimator, parallel: Tensor, cross: Tensor, view: Tensor, mask: Tensor, noise,
                        seeds: int, generator: torch.Generator,
-                       mixing: Tensor | None = None) -> tuple[dict, dict, Tensor]:
+                       mixing: Tensor | None = None, per_draw: bool = False) -> tuple[dict, dict, Tensor]:
     """Predicted and empirical standard errors of a cross/parallel pair capture, for checking the propagation.
 
     ``seeds`` noisy copies of the noise-free ``parallel`` and ``cross`` images ``(1, P, C, H, W)`` are drawn
@@ -119,7 +119,9 @@ def monte_carlo_spread(estimator, parallel: Tensor, cross: Tensor, view: Tensor,
     ``(predicted, empirical, valid)``: per channel (``sigma_u``, ``sigma_v``, ``specular_normal_deg``,
     ``diffuse_normal_deg``, ``specular_albedo``, ``diffuse_albedo``) the RMS over seeds of
     :func:`standard_errors` and the spread over seeds of the fitted maps (``(H, W)`` each), and the pixels
-    valid in every seed (and in ``mask``).
+    valid in every seed (and in ``mask``).  ``per_draw=True``: each channel's predictions of every draw,
+    ``(seeds, H, W)``, instead of their RMS (for other summaries: where first order breaks down, a few draws
+    predict very large errors and dominate the RMS; ``scripts/uncertainty_mc.py`` reports the median too).
 
     Examples:
         >>> from roughtorch.uncertainty.examples import example_lobe
@@ -159,7 +161,8 @@ def monte_carlo_spread(estimator, parallel: Tensor, cross: Tensor, view: Tensor,
     for key in ("specular_albedo", "diffuse_albedo"):
         a = stack(lambda m, key=key: luminance(m[key][0], 0))
         emp[key] = a.std(0) / a.mean(0)
-    predicted = {k: torch.stack([q[k][0, 0] for q in pred]).pow(2).mean(0).sqrt() for k in emp}
+    draws = {k: torch.stack([q[k][0, 0] for q in pred]) for k in emp}
+    predicted = draws if per_draw else {k: d.pow(2).mean(0).sqrt() for k, d in draws.items()}
     return predicted, emp, valid
 
 

@@ -68,3 +68,23 @@ def test_mapping_confidence_considers_noise(tmp_path):
     assert rep["noisy_roughness_fraction"] == NOISY_ROUGHNESS_FRACTION
     key = next(k for k in rep["flags"] if "standard error" in k)
     assert rep["flags"][key] == int(noisy.sum()) and int(MappingReason.NOISY) == 32
+
+
+def test_monte_carlo_spread_per_draw_predictions():
+    """``per_draw=True`` hands out every draw's prediction, ``(seeds, H, W)``, whose RMS is the default summary
+    (the same draws: the generator is seeded alike)."""
+    import torch
+
+    from roughtorch.sim import CameraNoise
+    from roughtorch.uncertainty import monte_carlo_spread
+    from roughtorch.uncertainty.examples import example_lobe
+
+    est, spec, view = example_lobe()
+    par, cross = spec.float() + 0.1, torch.full((1, 9, 3, 2, 2), 0.1)
+    args = (est, par, cross, view.float(), torch.ones(1, 1, 2, 2), CameraNoise(bits=None), 5)
+    rms, emp, valid = monte_carlo_spread(*args, torch.Generator().manual_seed(3))
+    draws, emp2, valid2 = monte_carlo_spread(*args, torch.Generator().manual_seed(3), per_draw=True)
+    assert sorted(draws) == sorted(rms) and torch.equal(valid, valid2)
+    for k in rms:
+        assert draws[k].shape == (5, 2, 2) and torch.equal(emp[k], emp2[k])
+        torch.testing.assert_close(draws[k].pow(2).mean(0).sqrt(), rms[k], rtol=0, atol=0)
