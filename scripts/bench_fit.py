@@ -10,8 +10,8 @@ conditions of eq. 9 as 14 images), then in the same run, alternating, ``--repeat
   memory (``getrusage(RUSAGE_CHILDREN)`` of a fresh child each time).
 
 Prints the medians, the CPU time (user + sys) of each child (on a shared machine the wall time includes
-waiting for cores; the CPU time does not), the fit/decode ratio, the peak RSS against the decoded-input size,
-and the fit's own phase timings from ``report.json``.
+waiting for cores; the CPU time does not) and its kernel part (sys), the fit/decode ratio, the peak RSS
+against the decoded-input size, and the fit's own phase timings from ``report.json``.
 
     python scripts/bench_fit.py                                  # 24 MP, Y, 18 images
     python scripts/bench_fit.py --size 2064x2064 --channels 3    # 2064², RGB
@@ -111,8 +111,9 @@ for f in sys.argv[2:]:
 """
 
 
-def _child(cmd: list[str]) -> tuple[float, float, int, float]:
-    """Wall time, peak RSS (GiB), exit status and CPU time (user + sys, s) of a fresh child process."""
+def _child(cmd: list[str]) -> tuple[float, float, int, float, float]:
+    """Wall time, peak RSS (GiB), exit status, CPU time (user + sys, s) and kernel time (sys, s) of a fresh
+    child process."""
     import os
 
     t = time.perf_counter()
@@ -124,7 +125,7 @@ def _child(cmd: list[str]) -> tuple[float, float, int, float]:
             os._exit(127)
     _, status, ru = os.wait4(pid, 0)
     wall = time.perf_counter() - t
-    return wall, ru.ru_maxrss / 2**20, os.waitstatus_to_exitcode(status), ru.ru_utime + ru.ru_stime
+    return wall, ru.ru_maxrss / 2**20, os.waitstatus_to_exitcode(status), ru.ru_utime + ru.ru_stime, ru.ru_stime
 
 
 def main() -> int:
@@ -155,16 +156,17 @@ def main() -> int:
     else:
         files = sorted((cap / "img").glob("*.exr"))
     threads = args.threads or len(__import__("os").sched_getaffinity(0))
-    decode, fit, rss, decode_cpu, fit_cpu = [], [], [], [], []
+    decode, fit, rss, decode_cpu, fit_cpu, decode_sys, fit_sys = [], [], [], [], [], [], []
     for _ in range(args.repeats):
-        wall, _, code, cpu = _child([sys.executable, "-c", _DECODE, str(threads)] + [str(f) for f in files])
+        wall, _, code, cpu, kernel = _child([sys.executable, "-c", _DECODE, str(threads)] + [str(f) for f in files])
         if code != 0:
             print(f"decode failed with exit status {code}")
             return 1
         decode.append(wall)
         decode_cpu.append(cpu)
+        decode_sys.append(kernel)
         shutil.rmtree(out, ignore_errors=True)
-        wall, peak, code, cpu = _child([sys.executable, "-m", "roughtorch", "fit", str(cap), "--out", str(out),
+        wall, peak, code, cpu, kernel = _child([sys.executable, "-m", "roughtorch", "fit", str(cap), "--out", str(out),
                                    "--quiet", "--device", args.device, "--tile", str(args.tile),
                                    "--threads", str(threads)])
         if code != 0:
@@ -172,6 +174,7 @@ def main() -> int:
             return code
         fit.append(wall)
         fit_cpu.append(cpu)
+        fit_sys.append(kernel)
         rss.append(peak)
     med = statistics.median
     inputs = len(files) * H * W * args.channels * 4
@@ -186,6 +189,8 @@ def main() -> int:
           f"{tm['load_s']:.2f} s, estimate {tm['fit_s']:.2f} s, start-up + writing {rest:.2f} s")
     print(f"CPU time:          decode {med(decode_cpu):.2f} s, fit {med(fit_cpu):.2f} s (user + sys, medians; "
           "on a shared machine the wall time includes waiting for cores)")
+    print(f"kernel time:       decode {med(decode_sys):.2f} s, fit {med(fit_sys):.2f} s (sys, medians: mostly first "
+          "touches of fresh memory and page-cache writes, README 'Benchmarks')")
     print(f"fit / decode:      {med(fit) / med(decode):.2f}x  (pairwise "
           f"{', '.join(f'{f / d:.2f}' for f, d in zip(fit, decode))})")
     print(f"peak RSS (fit):    {med(rss):.2f} GiB = decoded inputs + {med(rss) - inputs / 2**30:.2f} GiB "
