@@ -157,8 +157,7 @@ class ScanlineLayout:
         file system allows it (:class:`~roughtorch.io.direct_write.DirectFile`): the same bytes as
         :meth:`create` followed by :meth:`write_rows` of every row."""
         data = np.asarray(data)
-        if data.ndim != 3 or data.shape != (len(self.channels), self.height, self.width):
-            self.lines(0, data)  # the shape check's error
+        if data.shape != (len(self.channels), self.height, self.width):
             raise ShapeError(f"OpenEXR scanline file: expected {(len(self.channels), self.height, self.width)}, "
                              f"got {data.shape}")
         step = max(1, WRITE_BYTES // self.line_bytes)

@@ -301,8 +301,9 @@ def _write_map(maps: Mapping[str, np.ndarray], stem: str, names: tuple[str, ...]
 
     Uncompressed (``none``, or ``auto``'s choice), the map is linked where ``maps`` already holds its file
     (:func:`_link_written`), else laid out here (:meth:`~roughtorch.io.exr_scanlines.ScanlineLayout.write_file`:
-    OpenEXR's bytes, written past the page cache; OpenEXR's own writer took 0.17-0.22 s for a 2064² RGB
-    map, mostly in the kernel, against about 0.03 s); compressed, OpenEXR encodes it and syncs it."""
+    OpenEXR's bytes, written past the page cache; inside a fit OpenEXR's own writer took 0.17-0.22 s per
+    2064² RGB map, mostly in the kernel; alone 0.06 s against 0.02 s); compressed, OpenEXR encodes it and
+    syncs it."""
     data = np.asarray(maps[stem], dtype=np.float32)
     method = map_compression(data) if compression == "auto" else compression
     if method != "none":

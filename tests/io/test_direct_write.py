@@ -72,3 +72,27 @@ def test_error_inside_leaves_the_rest_unwritten(tmp_path):
             f.write(b"abc")
             raise RuntimeError("stop")
     assert p.read_bytes() == b""  # the buffered bytes are not written; the caller removes the file
+
+
+def test_network_file_systems_are_written_through_the_page_cache(tmp_path, monkeypatch):
+    """``O_DIRECT`` only on local disk file systems: on a network share each write would wait on the server."""
+    monkeypatch.setattr(direct_write, "file_system", lambda path: "nfs4")
+    with DirectFile(tmp_path / "f.bin") as f:
+        f.write(b"abc" * 3000)
+    assert not f.direct and (tmp_path / "f.bin").read_bytes() == b"abc" * 3000
+
+
+def test_file_system_is_the_longest_mount_point(tmp_path, monkeypatch):
+    mounts = tmp_path / "mounts"
+    mounts.write_text("/dev/vda / ext4 rw 0 0\ntmpfs /dev/shm tmpfs rw 0 0\nserver:/x /mnt/my\\040share nfs4 rw 0 0\n")
+    real = open
+
+    def fake_open(path, *a, **k):
+        return real(mounts, *a, **k) if path == "/proc/self/mounts" else real(path, *a, **k)
+
+    monkeypatch.setattr("builtins.open", fake_open)
+    monkeypatch.setattr(direct_write.os.path, "realpath", lambda p: str(p))
+    assert direct_write.file_system("/work/x") == "ext4"
+    assert direct_write.file_system("/dev/shm/a") == "tmpfs"
+    assert direct_write.file_system("/dev/shmx") == "ext4"  # a prefix of the name is not the mount point
+    assert direct_write.file_system("/mnt/my share/f.exr") == "nfs4"
