@@ -34,7 +34,7 @@ except ImportError:  # pragma: no cover - Windows
     fcntl = None  # type: ignore[assignment]
 
 __all__ = ["atomic_file", "atomic_write", "atomic_directory", "AtomicDirectory", "umask_mode",
-           "remove_stale_temporaries", "STALE_AFTER_S", "pwrite_all"]
+           "remove_stale_temporaries", "STALE_AFTER_S", "pwrite_all", "fsync_file"]
 
 STALE_AFTER_S = 24 * 3600.0
 """A temporary output folder untouched for this long (seconds), and not locked, is a killed run's leftover."""
@@ -68,6 +68,17 @@ def pwrite_all(fd: int, data, offset: int) -> None:
     while view.nbytes:
         n = os.pwrite(fd, view, offset)
         view, offset = view[n:], offset + n
+
+
+def fsync_file(path: str | os.PathLike) -> None:
+    """Flush the file ``path`` to disk (``fsync``; opened for writing, as some platforms require).
+
+    Example:
+        >>> fd, p = tempfile.mkstemp(); os.close(fd)
+        >>> fsync_file(p)
+    """
+    with open(path, "rb+") as fh:
+        os.fsync(fh.fileno())
 
 
 def _fsync_dir(folder: Path) -> None:
@@ -108,8 +119,7 @@ def atomic_file(path: str | os.PathLike, *, suffix: str = ".part") -> Iterator[P
     tmp = Path(name)
     try:
         yield tmp
-        with open(tmp, "rb+") as fh:  # the writer may have replaced the file: sync what is there now
-            os.fsync(fh.fileno())
+        fsync_file(tmp)  # the writer may have replaced the file: sync what is there now
         os.chmod(tmp, umask_mode(0o666))
         os.replace(tmp, p)
     except BaseException:

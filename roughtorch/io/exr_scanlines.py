@@ -140,17 +140,21 @@ class ScanlineLayout:
         if data.ndim != 3 or data.shape[1] == 0:
             self.lines(y0, data)  # the shape check (nothing to write for no rows)
             return
+        fd = os.open(path, os.O_WRONLY)
+        try:
+            for y, block in self._blocks(y0, data):
+                pwrite_all(fd, block, self.data_offset + y * self.line_bytes)
+        finally:
+            os.close(fd)
+
+    def _blocks(self, y0: int, data: np.ndarray):
+        """``(y, blocks)`` for rows ``y0 : y0 + h`` of ``(C, h, W)`` data, :data:`WRITE_BYTES` at a time, each
+        ``blocks`` in the same reused buffer (valid until the next one)."""
         h = data.shape[1]
         step = max(1, WRITE_BYTES // self.line_bytes)
         buf = np.empty((min(step, h), self.line_bytes), np.uint8)
-        fd = os.open(path, os.O_WRONLY)
-        try:
-            for a in range(0, h, step):
-                b = min(a + step, h)
-                block = self.lines(y0 + a, data[:, a:b], out=buf)
-                pwrite_all(fd, block, self.data_offset + (y0 + a) * self.line_bytes)
-        finally:
-            os.close(fd)
+        for a in range(0, h, step):
+            yield y0 + a, self.lines(y0 + a, data[:, a:a + step], out=buf)
 
     def write_file(self, path: str | os.PathLike, data: np.ndarray) -> None:
         """Write the whole file of float32 ``(C, H, W)`` ``data`` front to back, past the page cache where the
@@ -160,13 +164,10 @@ class ScanlineLayout:
         if data.shape != (len(self.channels), self.height, self.width):
             raise ShapeError(f"OpenEXR scanline file: expected {(len(self.channels), self.height, self.width)}, "
                              f"got {data.shape}")
-        step = max(1, WRITE_BYTES // self.line_bytes)
-        buf = np.empty((min(step, self.height), self.line_bytes), np.uint8)
         with DirectFile(path) as f:
             f.write(self._head)
-            for a in range(0, self.height, step):
-                b = min(a + step, self.height)
-                f.write(self.lines(a, data[:, a:b], out=buf))
+            for _, block in self._blocks(0, data):
+                f.write(block)
 
     def view(self, path: str | os.PathLike) -> np.ndarray:
         """The file's pixels as a read-only ``(C, H, W)`` float32 view of its memory map, in the caller's

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import CaptureError, validate_choice
-from .atomic import atomic_directory
+from .atomic import atomic_directory, fsync_file
 from .exr import MAP_COMPRESSION, MAP_COMPRESSIONS, map_compression, write_exr
 from .exr_scanlines import ScanlineLayout
 from .png import write_png
@@ -314,14 +314,6 @@ def _write_map(maps: Mapping[str, np.ndarray], stem: str, names: tuple[str, ...]
     return True
 
 
-def _fsync(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def write_outputs(
     out: str | Path,
     maps: Mapping[str, np.ndarray],
@@ -366,7 +358,7 @@ def write_outputs(
         def encode(stem: str) -> None:  # each map is fetched when its file is encoded (maps may be on disk)
             dst = tmp / f"{stem}.exr"
             if _write_map(maps, stem, tuple(channels[stem]), dst, compression):
-                syncs.append(sync_pool.submit(_fsync, dst))  # on disk meanwhile: the other maps go on
+                syncs.append(sync_pool.submit(fsync_file, dst))  # on disk meanwhile: the other maps go on
 
         syncs: list = []
         preview_jobs = []
