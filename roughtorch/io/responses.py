@@ -72,7 +72,8 @@ class Responses:
             channels), or None without a series.
         series_angle: float32 ``(P, C, H, W)`` the specular polarization angle ``phi`` (radians) of each
             series condition (``lstsq``: the fit's; ``max_min``: the angle of the brightest image; 0 for other
-            conditions), or None without a series (not kept for OLAT captures); the uncertainty uses it.
+            conditions; OLAT: of each synthesized pattern's series), or None without a series; the uncertainty
+            uses it.
 
     Examples:
         >>> from roughtorch.patterns import PatternSet
@@ -355,10 +356,11 @@ def synthesis_weights(capture: Capture, patterns: PatternSet | None = None) -> n
     return drive[:, [c.light for c in capture.conditions]]
 
 
-def merged_groups(capture: Capture, conditions: list[Condition] | None = None):
+def merged_groups(capture: Capture, conditions: list[Condition] | None = None, group: int | None = None):
     """Yield ``(condition, [merged group (C, H, W) float32, ...])`` for ``conditions`` (default all), each
     group decoded, exposure-normalised, dark-subtracted and HDR-merged as :func:`load_responses` does (steps
-    1-4; invalid pixels 0).  For a second pass over the images (the OLAT uncertainty:
+    1-4; invalid pixels 0); ``group``: only each condition's group of that index (e.g. one polarizer angle),
+    so the list has one entry.  For a second pass over the images (the OLAT uncertainty:
     :func:`roughtorch.uncertainty.olat.olat_covariance`).
 
     Examples:
@@ -370,13 +372,14 @@ def merged_groups(capture: Capture, conditions: list[Condition] | None = None):
     """
     reader = _Reader(capture, None)
     for cond in capture.conditions if conditions is None else conditions:
-        yield cond, [reader.merged(g.entries)[0] for g in cond.groups]
+        groups = cond.groups if group is None else [cond.groups[group]]
+        yield cond, [reader.merged(g.entries)[0] for g in groups]
 
 
 def _olat_responses(capture: Capture, patterns: PatternSet, reader: _Reader, tally: _Tally, series: str,
-                    residual: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+                    residual: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     """OLAT captures: every LED's merged groups streamed into the synthesized ``patterns`` (module docstring,
-    step 6), then separated once per pattern."""
+    step 6), then separated once per pattern; ``(specular, diffuse, series angle or None)``."""
     P = len(patterns)
     drive = capture.lights.drive(patterns).to(torch.float32).numpy()  # (P, N)
     acc: dict[str, np.ndarray] = {}
@@ -394,16 +397,17 @@ def _olat_responses(capture: Capture, patterns: PatternSet, reader: _Reader, tal
     cond0 = capture.conditions[0]  # every LED has the same polarizations (manifest check)
     keys = [g.key for g in cond0.groups]
     if cond0.mode == "none":
-        return acc[keys[0]], None
+        return acc[keys[0]], None, None
     if cond0.mode == "pair":  # separate in place: no second copy of the responses
         specular, diffuse = acc[keys[0]], acc[keys[1]]
         specular -= diffuse
         diffuse *= np.float32(2)
-        return specular, diffuse
+        return specular, diffuse, None
     specular, diffuse = _zeros(P, next(iter(acc.values())).shape[1], capture.height, capture.width, True)
+    angle = np.empty_like(specular)
     for p in range(P):
-        _separate(cond0, [acc[k][p] for k in keys], series, residual, specular[p], diffuse[p])
-    return specular, diffuse
+        _separate(cond0, [acc[k][p] for k in keys], series, residual, specular[p], diffuse[p], angle[p])
+    return specular, diffuse, angle
 
 
 def load_responses(capture: Capture, *, series: str = "lstsq",
@@ -459,8 +463,7 @@ def _load(capture: Capture, series: str, progress: Callable[[int], None] | None,
     tally = _Tally((H, W), mask)
     patterns = capture.pattern_set
     if capture.olat:
-        specular, diffuse = _olat_responses(capture, patterns, reader, tally, series, residual)
-        angle = None  # OLAT: no per-condition polarizer angle (uncertainty is not propagated for OLAT)
+        specular, diffuse, angle = _olat_responses(capture, patterns, reader, tally, series, residual)
     else:
         specular, diffuse, angle = _pattern_responses(capture, patterns, reader, tally, series, residual, has_series)
     if not np.isfinite(tally.peak) or tally.peak <= 0:

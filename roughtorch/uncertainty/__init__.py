@@ -8,7 +8,8 @@ gradients), with the Rice law of the eigenvalue split near isotropy.  The chain 
 checked (``tests/uncertainty/``, ``scripts/uncertainty_mc.py``), is in ``docs/uncertainty.md``.
 One-light-at-a-time captures: every synthesized condition is a linear combination of the LED images, so the
 responses' covariance ``W diag(var) W^T`` is correlated across conditions; :mod:`.olat` propagates it exactly
-through ``A+ W`` (a polarizer series of OLAT images is not propagated; :func:`uncertainty_support` says why).
+through ``A+ W``; a polarizer series of OLAT images, separated after the synthesis, through the first-order
+weights of each pattern's separation (:class:`.olat.SeriesCovariance`).
 Coverage cones (:class:`~roughtorch.cone_fit.ConeEstimator`, limited setups): :mod:`.cone` linearises the
 truncation correction (the table's bilinear slopes) and the cone diffuse fit (implicit function theorem) as
 response-space rows; an OLAT capture under a cone gets the synthesized responses' own covariance
@@ -52,10 +53,11 @@ from .jacobians import (
 from .maps import (
     NOISY_ROUGHNESS_FRACTION,
     monte_carlo_spread,
+    monte_carlo_spread_series,
     noisy_roughness,
     uncertainty_maps,
 )
-from .olat import OlatCovariance, olat_covariance
+from .olat import OlatCovariance, SeriesCovariance, olat_covariance
 from .propagate import (
     TANGENT_CAP_DEG,
     UNCERTAINTY_CHANNELS,
@@ -77,6 +79,7 @@ from .variances import (
     merged_variance,
     pair_variances,
     response_variances,
+    series_coefficients,
     series_variances,
     uncertainty_support,
     unknowns_covariance,
@@ -91,6 +94,7 @@ __all__ = [
     "ConeStandardErrors",
     "OlatCovariance",
     "ResponseVariances",
+    "SeriesCovariance",
     "SpecularErrorsGraph",
     "StandardErrors",
     "StandardErrorsGraph",
@@ -110,6 +114,7 @@ __all__ = [
     "limited_gradients",
     "merged_variance",
     "monte_carlo_spread",
+    "monte_carlo_spread_series",
     "noisy_roughness",
     "normal_variance",
     "olat_covariance",
@@ -118,6 +123,7 @@ __all__ = [
     "quadratic_forms",
     "response_covariance_operators",
     "response_variances",
+    "series_coefficients",
     "series_variances",
     "standard_errors",
     "truncation_errors",

@@ -8,8 +8,8 @@ from torch import Tensor
 from ..estimator import Estimator
 from ..statistics import luminance
 from .cone import cone_standard_errors, is_cone_estimator
-from .olat import olat_covariance
-from .propagate import output_names, standard_errors
+from .olat import SeriesCovariance, olat_covariance
+from .propagate import covariance_from_responses, output_names, standard_errors
 from .variances import (
     GroupVariances,
     image_variance,
@@ -17,7 +17,8 @@ from .variances import (
     response_variances,
 )
 
-__all__ = ["NOISY_ROUGHNESS_FRACTION", "monte_carlo_spread", "noisy_roughness", "uncertainty_maps"]
+__all__ = ["NOISY_ROUGHNESS_FRACTION", "monte_carlo_spread", "monte_carlo_spread_series", "noisy_roughness",
+           "uncertainty_maps"]
 
 NOISY_ROUGHNESS_FRACTION = 0.1
 """A pixel whose roughness standard error exceeds this fraction of its roughness (either axis) is not a
@@ -52,7 +53,7 @@ def uncertainty_maps(capture, responses, estimator: Estimator, *, tile: int = 25
     cone = is_cone_estimator(estimator)
     if capture.olat:  # correlated responses: their covariance accumulated image by image (.olat); a cone's rows
         # are response-space rows, so it gets the responses' own covariance entries
-        cov = olat_covariance(capture, responses, estimator, of="responses" if cone else "unknowns")
+        cov = olat_covariance(capture, responses, estimator, of="responses" if cone else "unknowns", series=series)
         notes = cov.notes
     else:  # the response variances tile by tile (below): per pixel, so no full-size variance arrays
         cov, gv = None, GroupVariances(capture, responses.specular.shape[1])
@@ -147,6 +148,75 @@ def monte_carlo_spread(estimator, parallel: Tensor, cross: Tensor, view: Tensor,
         vs, vd, _ = pair_variances(image_variance(par, blk["shot"], blk["read"]),
                                    image_variance(cr, blk["shot"], blk["read"]))
         pred.append(_errors_of(estimator)(estimator, S, D, view, vs, vd, mixing=mixing))
+    return _spread(maps, pred, mask, per_draw)
+
+
+def monte_carlo_spread_series(estimator, images: Tensor, angles_deg, mixing: Tensor, view: Tensor, mask: Tensor,
+                              noise, seeds: int, generator: torch.Generator, series: str = "lstsq",
+                              per_draw: bool = False) -> tuple[dict, dict, Tensor]:
+    """:func:`monte_carlo_spread` of a one-light-at-a-time polarizer-series capture.
+
+    ``images (L, K, C, H, W)``: the noise-free image of every LED ``l`` at every polarizer angle ``k``
+    (``angles_deg``).  Each draw adds ``noise`` to every image, synthesizes the series ``z_pk = sum_l W_pl
+    I_lk`` (``mixing W (P, L)``) and separates it per pattern (``series``: ``lstsq`` or ``max_min``), as
+    :mod:`roughtorch.io.responses` does; the prediction is :class:`~.olat.SeriesCovariance` at the draw's
+    image variances and separation, then :func:`standard_errors` (a cone estimator:
+    :func:`~.cone.cone_standard_errors` with the response entries).  Returns what :func:`monte_carlo_spread`
+    returns.
+
+    Example:
+        >>> from roughtorch.uncertainty.examples import example_lobe
+        >>> from roughtorch.sim import CameraNoise
+        >>> est, spec, view = example_lobe()  # SH_9 responses (1, 9, 3, 2, 2); here 9 "LEDs", W = I
+        >>> th = torch.deg2rad(torch.tensor([0.0, 45.0, 90.0, 135.0])).reshape(1, 4, 1, 1, 1)
+        >>> images = 0.1 + spec[0][:, None].float() * (1 + torch.cos(2 * th)) / 2  # polarized along 0 deg
+        >>> pred, emp, valid = monte_carlo_spread_series(est, images, [0, 45, 90, 135], torch.eye(9), view.float(),
+        ...                                              torch.ones(1, 1, 2, 2), CameraNoise(bits=None), 4,
+        ...                                              torch.Generator().manual_seed(0))
+        >>> sorted(pred) == sorted(emp), pred["sigma_u"].shape
+        (True, torch.Size([2, 2]))
+    """
+    from ..separation import PolarizerSeriesFit, separate_max_min
+    from ..sim import apply_noise
+
+    L, K, C, H, W = images.shape
+    blk = noise.capture_block()
+    Wm = mixing.to(images)
+    fit = PolarizerSeriesFit(angles_deg) if series == "lstsq" else None
+    rad = torch.deg2rad(torch.as_tensor([float(a) for a in angles_deg], dtype=images.dtype))
+    cone = is_cone_estimator(estimator)
+    maps, pred = [], []
+    for _ in range(seeds):
+        x = apply_noise(images, noise, 1.0, generator)
+        z = torch.einsum("pl,lkchw->pkchw", Wm, x)
+        if fit is not None:
+            sep = fit(z)
+            S, D, phi = sep["specular"], sep["diffuse"], sep["angle"]
+        else:
+            S, D = separate_max_min(z)
+            phi = rad[z.argmax(1)]
+        maps.append(estimator(S[None], D[None], view, mask))
+        flat = lambda t: t.reshape(t.shape[0], C, H * W).numpy()
+        acc = SeriesCovariance(mixing.double().numpy(), angles_deg, series, flat(S), flat(D), flat(phi))
+        var = image_variance(x, blk["shot"], blk["read"])
+        for k in range(K):
+            acc.add(k, slice(0, L), flat(var[:, k]))
+            acc.close(k)
+        rs, rd = (torch.from_numpy(r)[None] for r in acc.result())
+        if cone:
+            se = cone_standard_errors(estimator, S[None], D[None], view, None,
+                                      response_covariance=tuple(r.reshape(1, -1, H, W) for r in (rs, rd)))
+        else:
+            cov = (covariance_from_responses(estimator, rs), covariance_from_responses(estimator, rd, diffuse=True))
+            se = standard_errors(estimator, S[None], D[None], view, None,
+                                 covariance=tuple(c.reshape(1, -1, H, W) for c in cov))
+        pred.append(se)
+    return _spread(maps, pred, mask, per_draw)
+
+
+def _spread(maps: list[dict], pred: list[dict], mask: Tensor, per_draw: bool) -> tuple[dict, dict, Tensor]:
+    """The Monte Carlo summary of :func:`monte_carlo_spread`: each draw's fitted ``maps`` and predicted
+    standard errors ``pred`` -> ``(predicted, empirical, valid)``."""
     valid = torch.stack([m["mask"][0, 0] > 0 for m in maps]).all(0) & (mask[0, 0] > 0)
 
     def stack(f):

@@ -221,11 +221,12 @@ def response_covariance_operators(patterns: int, channels: int, mixing: Tensor) 
             "common": common_row(eye, mix)[:, None] * torch.tensor(w2, dtype=torch.float64)}
 
 
-def covariance_from_responses(estimator: Estimator, R: Tensor) -> Tensor:
-    """The unknowns' covariance entries (:func:`covariance_operators` layout, luminance, no diffuse) of the
-    luminance responses' covariance entries ``R (B, P (P + 1) / 2, N)`` (:func:`response_covariance_operators`
-    order): ``Cov(x) = A+ R A+^T`` of the main solve (``limited`` with ``gradients="select"``: of each of the 4
-    sub-solves), then ``Var(M0)``.  Returns ``(B, E, N)`` in ``R``'s dtype.
+def covariance_from_responses(estimator: Estimator, R: Tensor, diffuse: bool = False) -> Tensor:
+    """The unknowns' covariance entries (:func:`covariance_operators` layout, luminance) of the luminance
+    responses' covariance entries ``R (B, P (P + 1) / 2, N)`` (:func:`response_covariance_operators` order):
+    ``Cov(x) = A+ R A+^T`` of the main solve (``limited`` with ``gradients="select"``: of each of the 4
+    sub-solves), then ``Var(M0)``; ``diffuse=True``: ``R`` of the diffuse responses and the 10 entries of the
+    diffuse solve's ``(M1_x, M1_y, M1_z, M0)``.  Returns ``(B, E, N)`` in ``R``'s dtype.
 
     Example:
         >>> from roughtorch.patterns import SH_9
@@ -238,17 +239,25 @@ def covariance_from_responses(estimator: Estimator, R: Tensor) -> Tensor:
         (torch.Size([1, 46, 1]), True)
     """
     B, T, N = R.shape
-    op = estimator.solver.operator.to(R)
-    main = (estimator.select_ops.to(R) if estimator.method == "limited" and estimator.gradients == "select"
-            else op[None])  # (s, K, P)
-    P = op.shape[1]
+    if diffuse:
+        if estimator.diffuse_solver is None:
+            raise RoughtorchError("covariance_from_responses: the estimator has no diffuse solve")
+        d = estimator.diffuse_solver.operator.to(R)
+        op = main = torch.cat([d[0:3], d[3:6].sum(0, keepdim=True)])[None]  # (1, 4, P): M1_x, M1_y, M1_z, M0
+    else:
+        op = estimator.solver.operator.to(R)
+        main = (estimator.select_ops.to(R) if estimator.method == "limited" and estimator.gradients == "select"
+                else op[None])  # (s, K, P)
+    P = op.shape[-1]
     if T != P * (P + 1) // 2:
         raise ShapeError(f"response covariance: expected {P * (P + 1) // 2} entries for {P} responses, got {T}")
     Rf = R.index_select(1, _full_index(P, P, R.device)).view(B, P, P, N)
-    f = op[3:6].sum(0)  # M0 of the main solve
     AR = torch.einsum("skp,bpqn->bskqn", main, Rf)
     C = torch.einsum("bskqn,sjq->bskjn", AR, main)  # (B, s, K, K, N)
-    i, j = torch.triu_indices(op.shape[0], op.shape[0], device=R.device)
+    i, j = torch.triu_indices(main.shape[1], main.shape[1], device=R.device)
+    if diffuse:
+        return C[:, 0, i, j]
+    f = op[3:6].sum(0)  # M0 of the main solve
     m0 = torch.einsum("p,bpqn,q->bn", f, Rf, f)
     return torch.cat([C[:, :, i, j].reshape(B, -1, N), m0[:, None]], 1)
 

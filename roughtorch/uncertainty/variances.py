@@ -239,9 +239,6 @@ def uncertainty_support(capture, graph: bool = False) -> str | None:
     if capture.coverage() is not None and graph:
         return ("coverage cone (coverage_deg of a limited setup): the exported graph does not propagate the cone's "
                 "diffuse fit and truncation correction (roughtorch fit writes uncertainty.exr): not exported")
-    if capture.olat and any(c.mode == "series" for c in capture.conditions):
-        return ("one-light-at-a-time capture with a polarizer series: the separation of the synthesized "
-                "responses is not linear in the LED images, which this propagation needs: uncertainty.exr not written")
     return None
 
 
@@ -279,8 +276,6 @@ def series_variances(angles_deg: Sequence[float], S: np.ndarray, D: np.ndarray, 
         >>> vs.round(12).tolist(), vd.round(12).tolist(), csd.round(12).tolist()
         ([0.0002], [0.0003], [-0.0002])
     """
-    from ..separation import PolarizerSeriesFit
-
     th = np.deg2rad(np.asarray(angles_deg, np.float64))
     a, b = 0.5 * (S + D), 0.5 * S
     xs = [a + b * np.cos(2.0 * (t - phi)) for t in th]
@@ -292,16 +287,46 @@ def series_variances(angles_deg: Sequence[float], S: np.ndarray, D: np.ndarray, 
         vmax = np.take_along_axis(vv, kmax[None], 0)[0]
         vmin = np.take_along_axis(vv, kmin[None], 0)[0]
         return vmax + vmin, 4.0 * vmin, -2.0 * vmin
-    op = PolarizerSeriesFit(angles_deg).operator.numpy()  # (3, K) float64
-    c2, s2 = np.cos(2.0 * phi), np.sin(2.0 * phi)
     vs, vd, csd = (np.zeros_like(S) for _ in range(3))
     for k in range(len(th)):
-        ob = op[1, k] * c2 + op[2, k] * s2
-        od = op[0, k] - ob
-        vs += 4.0 * ob * ob * v[k]
-        vd += 4.0 * od * od * v[k]
-        csd += 4.0 * ob * od * v[k]
+        cs, cd = series_coefficients(angles_deg, S, D, phi, k, series)
+        vs += cs * cs * v[k]
+        vd += cd * cd * v[k]
+        csd += cs * cd * v[k]
     return vs, vd, csd
+
+
+def series_coefficients(angles_deg: Sequence[float], S: np.ndarray, D: np.ndarray, phi: np.ndarray, k: int,
+                        series: str = "lstsq") -> tuple[np.ndarray, np.ndarray]:
+    """First-order weights ``(c_S, c_D)`` of image ``k`` of a polarizer series in its separation:
+    ``dS = sum_k c_S,k dx_k`` and ``dD = sum_k c_D,k dx_k`` (:func:`series_variances`).
+
+    ``lstsq``: ``c_S = 2 o_b``, ``c_D = 2 (o_a - o_b)`` with ``o_a = A+_0``, ``o_b = cos 2phi A+_1 +
+    sin 2phi A+_2`` (the fit's pseudo-inverse ``A+``); ``max_min``: ``S = x_max - x_min``, ``D = 2 x_min`` of
+    the brightest and darkest images predicted from ``(S, D, phi)``, so ``c_S`` is ``+1`` / ``-1`` at those
+    and ``c_D`` is 2 at the darkest.  The weights of every image sum to 0 for ``S`` and 2 for ``D`` (a value
+    common to the images, the dark frame, moves ``D`` by twice itself and ``S`` not at all).  Arrays of
+    ``S``'s shape (``lstsq``: float64, as the fit's operator).
+
+    Examples:
+        >>> one, phi = np.ones(1), np.zeros(1)  # S = D = 1, polarized along 0 degrees
+        >>> [round(float(series_coefficients([0, 45, 90, 135], one, one, phi, k)[1][0]), 6) for k in range(4)]
+        [-0.5, 0.5, 1.5, 0.5]
+        >>> [series_coefficients([0, 45, 90, 135], one, one, phi, k, "max_min")[0].tolist() for k in range(4)]
+        [[1.0], [0.0], [-1.0], [0.0]]
+    """
+    if series == "max_min":
+        th = np.deg2rad(np.asarray(angles_deg, np.float64))
+        a, b = 0.5 * (S + D), 0.5 * S
+        pred = np.stack([a + b * np.cos(2.0 * (t - phi)) for t in th])
+        hi, lo = np.argmax(pred, 0) == k, np.argmin(pred, 0) == k
+        one = np.ones_like(S)
+        return np.where(hi, one, 0) - np.where(lo, one, 0), np.where(lo, 2 * one, 0)
+    from ..separation import PolarizerSeriesFit
+
+    op = PolarizerSeriesFit(angles_deg).operator.numpy()  # (3, K) float64
+    ob = op[1, k] * np.cos(2.0 * phi) + op[2, k] * np.sin(2.0 * phi)
+    return 2.0 * ob, 2.0 * (op[0, k] - ob)
 
 
 class GroupVariances:
