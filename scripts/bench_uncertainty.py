@@ -7,7 +7,8 @@ LCD set of eq. 9), RGB specular + diffuse responses of a ``--size``² sphere (th
 - ``estimator``: :class:`~roughtorch.estimator.Estimator` on every tile (eager torch, CPU, float32);
 - ``uncertainty``: :func:`roughtorch.uncertainty.standard_errors` on the same tiles (the response variances
   given, as the fit computes them once per capture);
-- ``variances``: :func:`roughtorch.uncertainty.pair_variances` / ``image_variance`` of the images (numpy),
+- ``variances``: :func:`roughtorch.uncertainty.pair_variances` / ``image_variance`` of the images (numpy;
+  the images themselves are made once, outside the timing, as the fit has them decoded),
   the rest of what the fit adds.
 
 Every figure is the median over ``--repeats`` runs of the process's CPU time (use ``--threads 1``: then it is
@@ -89,8 +90,9 @@ def _bench(method: str, args: argparse.Namespace) -> None:
     t = args.tile
     tiles = [(r, min(r + t, H), c, min(c + t, W)) for r in range(0, H, t) for c in range(0, W, t)]
 
+    par, cr = (spec + diff / 2).numpy(), (diff / 2).numpy()  # the decoded images, as the fit has them
+
     def variances():
-        par, cr = (spec + diff / 2).numpy(), (diff / 2).numpy()
         return pair_variances(image_variance(par, shot, read), image_variance(cr, shot, read))
 
     vs, vd, _ = variances()
