@@ -100,7 +100,8 @@ class SeriesCovariance:
     angle), end the angle with :meth:`close` (its dark frame's variance, if any), then :meth:`result` gives
     ``(specular (T, N), diffuse (T, N))``: ``T = P (P + 1) / 2`` entries of the luminance responses'
     covariance in :func:`torch.triu_indices` order, in ``specular``'s dtype (float32 in a fit; float64 for
-    checks against an exact reference).
+    checks against an exact reference).  Memory: one open angle's ``(C, T, N)`` entries and the two results;
+    a dark frame keeps the ``(P, C, N)`` weights summed over its angles until :meth:`result`.
 
     Example:
         >>> W = np.eye(2)  # two LEDs, each its own pattern; 4 angles, 1 channel, 1 pixel, unpolarized light
@@ -116,6 +117,8 @@ class SeriesCovariance:
 
     def __init__(self, mixing, angles_deg, series: str, specular: np.ndarray, diffuse: np.ndarray,
                  angle: np.ndarray) -> None:
+        if series not in ("lstsq", "max_min"):
+            raise ValueError(f"SeriesCovariance: series must be 'lstsq' or 'max_min', got {series!r}")
         W = torch.as_tensor(np.asarray(mixing, np.float64))
         self.P, self.L = W.shape
         self.C, self.N = specular.shape[1:]
