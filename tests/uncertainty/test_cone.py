@@ -197,6 +197,31 @@ def test_cli_writes_uncertainty_for_a_cone_capture(tmp_path):
     assert CONE_NOTE in unc["notes"]
 
 
+def _plane_inputs(resp):
+    """``(specular, diffuse, view)`` float64 tensors of a loaded 6x6 plane capture seen along z."""
+    import numpy as np
+
+    t = lambda a: torch.from_numpy(np.nan_to_num(a)).double()[None]
+    view = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).reshape(1, 3, 1, 1).expand(1, 3, 6, 6)
+    return t(resp.specular), t(resp.diffuse), view
+
+
+def _assert_written_errors(out, names, se):
+    """The fit's ``uncertainty.exr`` in ``out`` equals the standard errors ``se`` on its valid pixels (1e-3
+    relative: float32 tiles against float64), finite and positive there."""
+    import numpy as np
+
+    from roughtorch.io import read_exr
+
+    unc = read_exr(out / "uncertainty.exr", channels=names).data
+    valid = read_exr(out / "mask.exr", channels=["Y"]).data[0] > 0.5
+    assert valid.sum() >= 20
+    for i, k in enumerate(names):
+        want = se[k][0, 0].numpy()
+        assert np.isfinite(unc[i]).all() and (unc[i][valid] > 0).all(), k
+        np.testing.assert_allclose(unc[i][valid], want[valid], rtol=1e-3, err_msg=k)
+
+
 def test_olat_capture_under_a_cone(tmp_path):
     """An OLAT capture under a 50 deg cone (LEDs inside it, ``lcd_panel``, ``coverage_deg``): the LED images'
     variances accumulate into the synthesized responses' covariance entries (against the formula on the
@@ -205,37 +230,20 @@ def test_olat_capture_under_a_cone(tmp_path):
     tiles against float64)."""
     import json
 
-    import numpy as np
-
-    from roughtorch.calib.leds import geodesic_layout
     from roughtorch.cli import main
     from roughtorch.io import read_exr
-    from roughtorch.io.capture import load_capture
     from roughtorch.io.responses import load_responses, synthesis_weights
-    from roughtorch.patterns import LEDEmitter
     from roughtorch.pipeline import build_estimator
-    from roughtorch.sim import (
-        CameraNoise,
-        Material,
-        QuadratureRule,
-        plane_scene,
-        simulate_capture,
-    )
-    from roughtorch.sim.capture_writer import write_capture
+    from roughtorch.sim import Material, QuadratureRule
     from roughtorch.uncertainty import olat_covariance, uncertainty_support
     from roughtorch.uncertainty.propagate import response_covariance_operators
 
-    lay = geodesic_layout(200)
-    keep = lay.directions[:, 2] > math.cos(math.radians(50.0))
-    em = LEDEmitter(lay.directions[keep], lay.weights[keep])
-    sim = simulate_capture(plane_scene(6), Material(params={"alpha_u": 0.2, "alpha_v": 0.2}), emitter=em, olat=True,
-                           rule=QuadratureRule(12, 24), noise=CameraNoise(gain=1e5, read_noise=5.0, bits=None))
-    path = write_capture(sim, tmp_path / "cap", ground_truth=False)
-    m = json.loads(path.read_text())
-    s, r = 1e-5, 3e-4
-    m.update(setup="lcd_panel", coverage_deg=50.0, noise={"shot": s, "read": r})
-    path.write_text(json.dumps(m))
-    cap = load_capture(tmp_path / "cap")
+    from .olat_captures import READ as r
+    from .olat_captures import SHOT as s
+    from .olat_captures import olat_capture
+
+    cap = olat_capture(tmp_path / "cap", 200, Material(params={"alpha_u": 0.2, "alpha_v": 0.2}), cone_deg=50.0,
+                       rule=QuadratureRule(12, 24))
     assert cap.olat and cap.coverage() is not None and uncertainty_support(cap) is None
     resp = load_responses(cap)
     est = build_estimator(cap, "limited")
@@ -257,16 +265,8 @@ def test_olat_capture_under_a_cone(tmp_path):
     names = rep["uncertainty"]["channels"]
     assert rep["uncertainty"]["written"] and "tangent_deg" not in names and "diffuse_albedo" in names
     assert any("coverage cone's response-space rows" in n for n in rep["uncertainty"]["notes"])
-    unc = read_exr(tmp_path / "out" / "uncertainty.exr", channels=names).data
-    t = lambda a: torch.from_numpy(np.nan_to_num(a)).double()[None]
-    view = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).reshape(1, 3, 1, 1).expand(1, 3, 6, 6)
-    se = cone_standard_errors(est.double(), t(resp.specular), t(resp.diffuse), view, vs, vd, mixing=W)
-    valid = read_exr(tmp_path / "out" / "mask.exr", channels=["Y"]).data[0] > 0.5
-    assert valid.sum() >= 20
-    for i, k in enumerate(names):
-        want = se[k][0, 0].numpy()
-        assert np.isfinite(unc[i]).all() and (unc[i][valid] > 0).all(), k
-        np.testing.assert_allclose(unc[i][valid], want[valid], rtol=1e-3, err_msg=k)
+    se = cone_standard_errors(est.double(), *_plane_inputs(resp), vs, vd, mixing=W)
+    _assert_written_errors(tmp_path / "out", names, se)
 
 
 def test_olat_series_capture_under_a_cone(tmp_path):
@@ -276,65 +276,27 @@ def test_olat_series_capture_under_a_cone(tmp_path):
     relative: float32 tiles against float64)."""
     import json
 
-    import numpy as np
-
-    from roughtorch.calib.leds import geodesic_layout
     from roughtorch.cli import main
-    from roughtorch.io import read_exr
-    from roughtorch.io.capture import load_capture
-    from roughtorch.io.responses import load_responses, synthesis_weights
-    from roughtorch.patterns import LEDEmitter
+    from roughtorch.io.responses import load_responses
     from roughtorch.pipeline import build_estimator
-    from roughtorch.sim import (
-        CameraNoise,
-        Material,
-        QuadratureRule,
-        plane_scene,
-        simulate_capture,
-    )
-    from roughtorch.sim.capture_writer import write_capture
-    from roughtorch.uncertainty import SeriesCovariance, uncertainty_support
+    from roughtorch.sim import Material, QuadratureRule
+    from roughtorch.uncertainty import uncertainty_support
 
-    lay = geodesic_layout(200)
-    keep = lay.directions[:, 2] > math.cos(math.radians(50.0))
-    em = LEDEmitter(lay.directions[keep], lay.weights[keep])
+    from .olat_captures import olat_capture, stored_series_covariance
+
     angles = [0.0, 60.0, 120.0]
-    sim = simulate_capture(plane_scene(6), Material(params={"alpha_u": 0.2, "alpha_v": 0.2}), emitter=em, olat=True,
-                           polarization=angles, rule=QuadratureRule(12, 24),
-                           noise=CameraNoise(gain=1e5, read_noise=5.0, bits=None))
-    path = write_capture(sim, tmp_path / "cap", ground_truth=False)
-    m = json.loads(path.read_text())
-    s, r = 1e-5, 3e-4
-    m.update(setup="lcd_panel", coverage_deg=50.0, noise={"shot": s, "read": r})
-    path.write_text(json.dumps(m))
-    cap = load_capture(tmp_path / "cap")
+    cap = olat_capture(tmp_path / "cap", 200, Material(params={"alpha_u": 0.2, "alpha_v": 0.2}), cone_deg=50.0,
+                       polarization=angles, rule=QuadratureRule(12, 24))
     assert cap.olat and cap.coverage() is not None and uncertainty_support(cap) is None
     resp = load_responses(cap)
     est = build_estimator(cap, "limited")
-    flat = lambda a: np.nan_to_num(a, nan=0.0).reshape(a.shape[0], 3, 36).astype(np.float64)
-    acc = SeriesCovariance(synthesis_weights(cap, resp.patterns), angles, "lstsq", flat(resp.specular),
-                           flat(resp.diffuse), flat(resp.series_angle))
-    var = lambda y: s * np.maximum(y, 0) + r * r
-    for k in range(3):
-        y = np.stack([read_exr(c.groups[k].entries[0].file).data for c in cap.conditions]).astype(np.float64)
-        acc.add(k, slice(0, len(cap.conditions)), var(y).reshape(-1, 3, 36))
-        acc.close(k)
-    rs, rd = (torch.from_numpy(a).reshape(1, -1, 6, 6) for a in acc.result())
+    rs, rd = (torch.from_numpy(a).reshape(1, -1, 6, 6) for a in stored_series_covariance(cap, resp, angles))
     assert main(["fit", str(tmp_path / "cap"), "--out", str(tmp_path / "out"), "--quiet"]) == 0
     rep = json.loads((tmp_path / "out" / "report.json").read_text())
     names = rep["uncertainty"]["channels"]
     assert rep["uncertainty"]["written"] and any("polarizer series" in n for n in rep["uncertainty"]["notes"])
-    unc = read_exr(tmp_path / "out" / "uncertainty.exr", channels=names).data
-    t = lambda a: torch.from_numpy(np.nan_to_num(a)).double()[None]
-    view = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).reshape(1, 3, 1, 1).expand(1, 3, 6, 6)
-    se = cone_standard_errors(est.double(), t(resp.specular), t(resp.diffuse), view, None,
-                              response_covariance=(rs, rd))
-    valid = read_exr(tmp_path / "out" / "mask.exr", channels=["Y"]).data[0] > 0.5
-    assert valid.sum() >= 20
-    for i, k in enumerate(names):
-        want = se[k][0, 0].numpy()
-        assert np.isfinite(unc[i]).all() and (unc[i][valid] > 0).all(), k
-        np.testing.assert_allclose(unc[i][valid], want[valid], rtol=1e-3, err_msg=k)
+    se = cone_standard_errors(est.double(), *_plane_inputs(resp), None, response_covariance=(rs, rd))
+    _assert_written_errors(tmp_path / "out", names, se)
 
 
 def test_support_of_cone_captures(tmp_path):

@@ -29,8 +29,6 @@ import torch
 from roughtorch.calib.leds import geodesic_layout
 from roughtorch.estimator import Estimator
 from roughtorch.io import read_exr
-from roughtorch.io.capture import load_capture
-from roughtorch.io.exr import write_exr
 from roughtorch.io.responses import load_responses, synthesis_weights
 from roughtorch.patterns import (
     LIMITED_7,
@@ -47,7 +45,6 @@ from roughtorch.sim import (
     simulate_capture,
     sphere_scene,
 )
-from roughtorch.sim.capture_writer import write_capture
 from roughtorch.uncertainty import (
     covariance_operators,
     image_variance,
@@ -146,15 +143,12 @@ def test_olat_capture_covariance_and_fit(tmp_path):
     ``roughtorch fit`` writes ``uncertainty.exr`` for an OLAT capture and the report says how."""
     from roughtorch.cli import main
 
-    s, r = 1e-5, 3e-4
-    sim, _ = _olat_sim(40, (0.3, 0.2), 6, noise=CameraNoise(gain=1e5, read_noise=5.0, bits=None), plane=True)
-    path = write_capture(sim, tmp_path / "cap", ground_truth=False)
-    m = json.loads(path.read_text())
-    m["noise"] = {"shot": s, "read": r}
-    write_exr(tmp_path / "cap" / "dark.exr", np.full((3, 6, 6), 0.001, np.float32), ("R", "G", "B"))
-    m["dark"] = "dark.exr"
-    path.write_text(json.dumps(m))
-    cap = load_capture(tmp_path / "cap")
+    from .olat_captures import READ as r
+    from .olat_captures import SHOT as s
+    from .olat_captures import olat_capture
+
+    cap = olat_capture(tmp_path / "cap", 40, Material(params={"alpha_u": 0.3, "alpha_v": 0.2},
+                                                      tangent_angle=math.radians(30.0)), dark=True, rule=RULE)
     assert cap.olat and uncertainty_support(cap) is None
     resp = load_responses(cap)
     est = Estimator(cap.pattern_set)
@@ -318,21 +312,12 @@ def test_olat_series_capture_covariance_and_fit(tmp_path):
     angle) equals :class:`SeriesCovariance` on the stored images' variances; ``roughtorch fit`` writes
     ``uncertainty.exr`` and the report says how."""
     from roughtorch.cli import main
-    from roughtorch.uncertainty import SeriesCovariance
 
-    s, r = 1e-5, 3e-4
-    lay = geodesic_layout(24)
+    from .olat_captures import olat_capture, stored_series_covariance
+
     angles = [0.0, 60.0, 120.0]
-    sim = simulate_capture(plane_scene(6), Material(params={"alpha_u": 0.3, "alpha_v": 0.2}),
-                           emitter=LEDEmitter(lay.directions, lay.weights), olat=True, polarization=angles,
-                           noise=CameraNoise(gain=1e5, read_noise=5.0, bits=None), rule=QuadratureRule(8, 16))
-    path = write_capture(sim, tmp_path / "cap", ground_truth=False)
-    m = json.loads(path.read_text())
-    m["noise"] = {"shot": s, "read": r}
-    write_exr(tmp_path / "cap" / "dark.exr", np.full((3, 6, 6), 0.001, np.float32), ("R", "G", "B"))
-    m["dark"] = "dark.exr"
-    path.write_text(json.dumps(m))
-    cap = load_capture(tmp_path / "cap")
+    cap = olat_capture(tmp_path / "cap", 24, Material(params={"alpha_u": 0.3, "alpha_v": 0.2}), polarization=angles,
+                       dark=True)
     assert cap.olat and uncertainty_support(cap) is None
     resp = load_responses(cap)
     assert resp.series_angle.shape == resp.specular.shape
@@ -342,16 +327,7 @@ def test_olat_series_capture_covariance_and_fit(tmp_path):
     assert cov.specular.shape == (46, 6, 6) and cov.diffuse.shape == (10, 6, 6)
     assert rcov.specular.shape == (45, 6, 6) and rcov.diffuse.shape == (45, 6, 6)
     # the formula on the stored images: variances s y + r^2 of the stored values, dark-subtracted merged values
-    var = lambda y: s * np.maximum(y, 0) + r * r
-    flat = lambda a: np.nan_to_num(a, nan=0.0).reshape(a.shape[0], 3, 36).astype(np.float64)
-    acc = SeriesCovariance(synthesis_weights(cap), angles, "lstsq", flat(resp.specular), flat(resp.diffuse),
-                           flat(resp.series_angle))
-    for k in range(3):
-        y = np.stack([read_exr(c.groups[k].entries[0].file).data for c in cap.conditions]).astype(np.float64)
-        acc.add(k, slice(0, len(cap.conditions)), var(y).reshape(-1, 3, 36))
-        acc.close(k, ("dark.exr", np.full((3, 36), var(0.001))))
-    want_s, want_d = acc.result()
-    for got, want in ((rcov.specular, want_s), (rcov.diffuse, want_d)):
+    for got, want in zip((rcov.specular, rcov.diffuse), stored_series_covariance(cap, resp, angles, dark=True)):
         got = got.reshape(45, 36).astype(np.float64)
         np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4 * np.abs(want).max())
     assert main(["fit", str(tmp_path / "cap"), "--out", str(tmp_path / "out"), "--quiet"]) == 0
