@@ -315,11 +315,11 @@ def series_coefficients(angles_deg: Sequence[float], S: np.ndarray, D: np.ndarra
         >>> [series_coefficients([0, 45, 90, 135], one, one, phi, k, "max_min")[0].tolist() for k in range(4)]
         [[1.0], [0.0], [-1.0], [0.0]]
     """
-    if series == "max_min":
+    if series == "max_min":  # the predicted images a + b cos 2(theta - phi) rank as b cos 2(theta - phi)
         th = np.deg2rad(np.asarray(angles_deg, np.float64))
-        a, b = 0.5 * (S + D), 0.5 * S
-        pred = np.stack([a + b * np.cos(2.0 * (t - phi)) for t in th])
-        hi, lo = np.argmax(pred, 0) == k, np.argmin(pred, 0) == k
+        c2, s2 = np.cos(2.0 * phi), np.sin(2.0 * phi)
+        score = np.stack([S * (float(np.cos(2.0 * t)) * c2 + float(np.sin(2.0 * t)) * s2) for t in th])
+        hi, lo = np.argmax(score, 0) == k, np.argmin(score, 0) == k
         one = np.ones_like(S)
         return np.where(hi, one, 0) - np.where(lo, one, 0), np.where(lo, 2 * one, 0)
     from ..separation import PolarizerSeriesFit
