@@ -34,6 +34,7 @@ angle only through that angle's.  The result is the luminance responses' entries
 """
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -256,11 +257,12 @@ def olat_covariance(capture, responses, estimator, *, chunk: int = _CHUNK, of: s
     gv = GroupVariances(capture, C)
     common_s = common_d = None
     conds = capture.conditions
+    stream = merged_groups(capture)  # one reader for the pass: the dark frames read once
     for l0 in range(0, len(conds), chunk):
         part = conds[l0:l0 + chunk]
         vs = np.empty((len(part), C, H * W), np.float32)
         vd = None if cov_d is None else np.empty_like(vs)
-        for i, (cond, merged) in enumerate(merged_groups(capture, part)):
+        for i, (cond, merged) in enumerate(itertools.islice(stream, len(part))):
             if cond.mode == "none":
                 v, d = gv.group(merged[0], cond.groups[0])
                 vs[i] = v.reshape(C, -1)
@@ -313,10 +315,11 @@ def _series_covariance(capture, responses, estimator, mixing, chunk: int, of: st
     darks = False
     for k in range(len(cond0.groups)):
         dark = None
+        stream = merged_groups(capture, group=k)  # one reader per angle: its dark frame read once
         for l0 in range(0, len(conds), chunk):
             part = conds[l0:l0 + chunk]
             var = np.empty((len(part), C, H * W), np.float32)
-            for i, (cond, merged) in enumerate(merged_groups(capture, part, group=k)):
+            for i, (cond, merged) in enumerate(itertools.islice(stream, len(part))):
                 v, dark = gv.group(merged[0], cond.groups[k])
                 var[i] = v.reshape(C, -1)
                 del merged
