@@ -38,7 +38,7 @@ from .io.exr import MAP_COMPRESSION, MAP_COMPRESSIONS
 from .io.memory import recycling, trim
 from .io.outputs import available_cores
 from .io.responses import Responses, load_responses
-from .io.spill import InMemoryMaps, SpilledMaps
+from .io.spill import InMemoryMaps, ReusedMaps, SpilledMaps
 from .model_maps import add_model_maps, model_maps_postprocess, refine_model_maps
 from .report import ReasonTable, build_report, reason_counts
 from .threads import map_in_workers
@@ -251,11 +251,14 @@ class TiledFit(nn.Module):
 
     @torch.inference_mode()
     def forward(self, responses: Responses, progress: Callable[[int], None] | None = None,
-                store: SpilledMaps | None = None) -> dict[str, np.ndarray] | SpilledMaps:
+                store: SpilledMaps | ReusedMaps | None = None) -> dict[str, np.ndarray] | SpilledMaps | ReusedMaps:
         """Fit every tile, one row band of tiles at a time, into ``store`` (default: maps in memory).
 
         A :class:`~roughtorch.io.spill.SpilledMaps` store receives each finished band as one write per map
-        channel, written while the next band is computed: at most two bands of maps are held in memory.
+        channel, written while the next band is computed: at most two bands of maps are held in memory.  A
+        :class:`~roughtorch.io.spill.ReusedMaps` store lays the maps over the responses' own planes: each tile
+        copies its responses before it writes its maps over the same pixels, and every pixel of every map is
+        written (the responses are gone afterwards).
         """
         spec, diff = responses.specular, responses.diffuse
         P, C, H, W = spec.shape
@@ -268,7 +271,9 @@ class TiledFit(nn.Module):
         def one(tile: tuple[int, int, int, int], band: dict[str, np.ndarray]) -> None:
             r0, r1, c0, c1 = tile
             if responses.mask is not None and not responses.mask[r0:r1, c0:c1].any():
-                band["reason"][:, :, c0:c1] = int(Reason.OUTSIDE_MASK)  # nothing to fit: maps stay 0
+                for a in band.values():  # nothing to fit: maps 0 (a ReusedMaps store is not zeroed beforehand)
+                    a[:, :, c0:c1] = 0
+                band["reason"][:, :, c0:c1] = int(Reason.OUTSIDE_MASK)
                 return
             s = torch.from_numpy(np.ascontiguousarray(spec[:, :, r0:r1, c0:c1]))[None].to(dev)
             d = None if diff is None else torch.from_numpy(np.ascontiguousarray(diff[:, :, r0:r1, c0:c1]))[None].to(dev)
@@ -349,6 +354,7 @@ def fit_capture(
     spill: str | Path | None = None,
     compile: bool = False,
     estimate_noise: bool = False,
+    reuse_responses: bool = False,
 ) -> FitResult:
     """Fit a capture (no output files written): manifest -> responses -> tiled estimator -> maps + report.
 
@@ -369,6 +375,11 @@ def fit_capture(
             (:func:`roughtorch.uncertainty.noise_estimate.estimate_noise_model`) and, where ``capture.json``
             gives none, use it for ``uncertainty.exr``; the report's ``uncertainty`` section gives the estimate
             (beside a given model, as a check of it) and ``noise_source``.
+        reuse_responses: where nothing reads the decoded responses after the tiles (no ``uncertainty.exr``
+            to compute, no ``spill``), lay the maps over their memory (:class:`~roughtorch.io.spill.ReusedMaps`)
+            instead of fresh memory: the fit then holds its inputs and nothing of the maps' size
+            (``result.responses`` is None, ``lobe_axis`` is not kept and a luminance capture's albedo maps
+            are read-only R, G, B broadcasts).  What :func:`fit` does when it has no ``postprocess``.
 
     Raises:
         RoughtorchError (CaptureError, ImageReadError, PatternSetError): bad input, one line naming file and field.
@@ -410,18 +421,30 @@ def fit_capture(
         t2 = time.perf_counter()
         no_diffuse = diffuse_support(estimator, resp.diffuse is not None)
         correcting = getattr(estimator, "correction", None) is not None
-        keep = _KEEP if spill is None else tuple(MAP_CHANNELS)  # spilled: no postprocess reads lobe_axis
+        from .uncertainty import uncertainty_support
+
+        reuse = reuse_responses and spill is None and uncertainty_support(cap) is not None
+        keep = _KEEP if spill is None and not reuse else tuple(MAP_CHANNELS)  # no postprocess reads lobe_axis
         runner = TiledFit(estimator, cap.camera, tile=tile,
                           keep=keep + (("coverage_correction",) if correcting else ()))
+        if spill is not None:
+            store = SpilledMaps(spill, cap.height, cap.width)
+        elif reuse:  # the maps over the responses' planes: nothing reads the responses after their tile
+            H, W = cap.height, cap.width
+            store = ReusedMaps(H, W, [a.reshape(-1, H, W) for a in (resp.specular, resp.diffuse) if a is not None])
+        else:
+            store = None
         with _progress(quiet, len(runner.tiles(cap.height, cap.width)), "fitting") as bar:
-            maps = runner(resp, progress=bar.update,
-                          store=None if spill is None else SpilledMaps(spill, cap.height, cap.width))
+            maps = runner(resp, progress=bar.update, store=store)
+        if reuse:
+            maps = dict(maps)
     t3 = time.perf_counter()
     unc_names, unc_report = _add_uncertainty(cap, resp, estimator, maps, tile, dev, series)
     t4 = time.perf_counter()
-    if spill is not None:  # a spilled (large) fit: nothing reads the decoded images any more, and the report
-        # would hold them beside each map it reads (fit() drops them before encoding); what the report reads
-        # of the responses (mask, counts, channels, whether diffuse) stays, the images become (P, C, 0, 0)
+    if spill is not None or reuse:  # a spilled (large) fit: nothing reads the decoded images any more, and the
+        # report would hold them beside each map it reads (fit() drops them before encoding); reused: the maps
+        # overwrote them.  What the report reads of the responses (mask, counts, channels, whether diffuse)
+        # stays, the images become (P, C, 0, 0)
         P, C = resp.specular.shape[:2]
         none = np.empty((P, C, 0, 0), np.float32)
         resp = dataclasses.replace(resp, specular=none, diffuse=None if resp.diffuse is None else none,
@@ -433,6 +456,8 @@ def fit_capture(
         for k in ("diffuse_albedo", "specular_albedo"):
             if isinstance(maps, SpilledMaps):  # read back as 3 equal channels; nothing written again
                 maps.repeat_channels(k, 3)
+            elif reuse:  # read-only broadcasts (fit() writes them; a copy would be fresh memory)
+                maps[k] = np.broadcast_to(maps[k], (3,) + maps[k].shape[1:])
             else:  # writable arrays for the caller
                 maps[k] = np.repeat(maps[k], 3, axis=0)
     calibration = None
@@ -461,7 +486,7 @@ def fit_capture(
     if not unc_names:
         report["warnings"].append(unc_report["why"])
     return FitResult(maps=maps, channels=channels, method=chosen, report=report, capture=cap,
-                     responses=None if spill is not None else resp)
+                     responses=None if spill is not None or reuse else resp)
 
 
 def _diffuse_report(estimator: nn.Module, no_diffuse: str | None) -> dict:
@@ -620,12 +645,15 @@ def fit(
     before any work; nothing that looks complete is left behind on failure.  ``postprocess(result)`` may add
     maps (with their channel names in ``result.channels``) and report sections before anything is written.
 
-    Memory: without ``postprocess`` the decoded responses are released before the maps are encoded, and
-    with ``spill`` (``"auto"``: captures of :data:`SPILL_PIXELS` pixels or more; ``True``; ``False``) the
-    full-size maps wait in raw files beside ``out`` (:class:`~roughtorch.io.spill.SpilledMaps`, removed
-    afterwards) instead of in memory, so the fit holds its inputs plus two bands of maps, then one map
-    being encoded at a time per encoder thread.  ``postprocess`` edits maps in place, so it keeps them in
-    memory.  The written files are the same either way.
+    Memory: without ``postprocess`` the decoded responses are released before the maps are encoded.  When
+    there is no ``uncertainty.exr`` to compute either, nothing reads the responses after their tiles, so the
+    maps are laid over the responses' memory (:class:`~roughtorch.io.spill.ReusedMaps`; not with
+    ``spill=True``): the fit holds its inputs and no full-size memory of its own.  Otherwise, with ``spill``
+    (``"auto"``: captures of :data:`SPILL_PIXELS` pixels or more; ``True``; ``False``) the full-size maps
+    wait in raw files beside ``out`` (:class:`~roughtorch.io.spill.SpilledMaps`, removed afterwards) instead
+    of in memory, so the fit holds its inputs plus two bands of maps, then one map being encoded at a time
+    per encoder thread.  ``postprocess`` edits maps in place, so it keeps them in memory.  The written files
+    are the same either way.
 
     Examples:
         >>> from roughtorch.examples import load_example_capture
@@ -653,11 +681,17 @@ def fit(
     validate_choice(spill, (True, False, "auto"), "spill")
     validate_choice(compression, MAP_COMPRESSIONS, "--compression")
     cap = load_capture(capture_dir)
-    use_spill = postprocess is None and (spill is True or (spill == "auto" and cap.height * cap.width >= SPILL_PIXELS))
+    from .uncertainty import uncertainty_support
+
+    # without uncertainty.exr to compute, nothing reads the responses after their tiles: the maps take their
+    # memory (ReusedMaps), in place of fresh memory or a spill to disk
+    reuse = postprocess is None and spill is not True and not estimate_noise and uncertainty_support(cap) is not None
+    use_spill = postprocess is None and not reuse and (
+        spill is True or (spill == "auto" and cap.height * cap.width >= SPILL_PIXELS))
     with tempfile.TemporaryDirectory(prefix=".roughtorch-maps-", dir=_spill_parent(dst)) if use_spill \
             else contextlib.nullcontext() as folder:
         res = fit_capture(cap, method=method, device=device, tile=tile, series=series, quiet=quiet, spill=folder,
-                          compile=compile, estimate_noise=estimate_noise)
+                          compile=compile, estimate_noise=estimate_noise, reuse_responses=reuse)
         if postprocess is not None:
             postprocess(res)
         else:

@@ -40,7 +40,7 @@ from .atomic import pwrite_all
 from .exr_scanlines import ScanlineLayout
 from .memory import zeros
 
-__all__ = ["InMemoryMaps", "SpilledMaps"]
+__all__ = ["InMemoryMaps", "ReusedMaps", "SpilledMaps"]
 
 
 class _PlanarLayout:
@@ -132,6 +132,47 @@ class InMemoryMaps(MutableMapping):
 
     def __len__(self) -> int:
         return len(self._arrays)
+
+
+class ReusedMaps(InMemoryMaps):
+    """:class:`InMemoryMaps` laid over memory that is no longer needed once its rows are fitted: the fit's
+    decoded responses (``pools`` of ``(Q, H, W)`` float32 planes, e.g. ``specular.reshape(P * C, H, W)``).
+
+    A map of ``channels`` planes takes the next ``channels`` unused planes of the first pool that has them
+    (an int32 map, ``reason``, as an int32 view), else fresh memory.  A fit reads the responses of a tile and
+    then writes that tile's maps over the same pixels, so no map needs memory of its own: a 24 MP luminance
+    fit's 18 map planes fit in its 18 response planes (fresh pages for its 1.6 GB of maps, or page cache to
+    spill them, had cost 4-10 s of kernel time on the project's machines, README 'Benchmarks').
+
+    The maps are **not zeroed**: whoever fills them writes every pixel of every map
+    (:class:`~roughtorch.pipeline.TiledFit` does, tile by tile), and the pools' contents are gone.
+
+    Example:
+        >>> pool = np.full((3, 2, 2), 7.0, np.float32)  # three planes of consumed inputs
+        >>> maps = ReusedMaps(2, 2, [pool])
+        >>> maps.allocate("roughness", 2, np.float32); maps.allocate("reason", 1, np.int32)
+        >>> maps.allocate("mask", 1, np.float32)  # no plane left: fresh zeros
+        >>> np.shares_memory(maps["roughness"], pool), maps["reason"].dtype, np.shares_memory(maps["mask"], pool)
+        (True, dtype('int32'), False)
+    """
+
+    def __init__(self, height: int, width: int, pools) -> None:
+        super().__init__(height, width)
+        self._pools = [[p, 0] for p in pools if p.ndim == 3 and p.shape[1:] == (self.height, self.width)
+                       and p.dtype.itemsize == 4 and p.flags.c_contiguous and p.flags.writeable]
+
+    def allocate(self, key: str, channels: int, dtype, names: tuple[str, ...] | None = None) -> None:
+        """``channels`` unused pool planes for map ``key`` (class docstring), else a zero map."""
+        dtype = np.dtype(dtype)
+        if dtype.itemsize == 4:
+            for slot in self._pools:
+                pool, used = slot
+                if pool.shape[0] - used >= channels:
+                    planes = pool[used:used + channels]
+                    self._arrays[key] = planes if planes.dtype == dtype else planes.view(dtype)
+                    slot[1] = used + channels
+                    return
+        super().allocate(key, channels, dtype, names)
 
 
 class SpilledMaps(MutableMapping):

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from roughtorch.io import read_image
-from roughtorch.io.spill import InMemoryMaps, SpilledMaps
+from roughtorch.io.spill import InMemoryMaps, ReusedMaps, SpilledMaps
 from roughtorch.patterns import SH_9
 from roughtorch.pipeline import fit
 
@@ -123,8 +123,12 @@ def test_band_buffers_are_reused_and_zeroed(tmp_path):
 
 
 @pytest.mark.parametrize("channels", [("R", "G", "B"), ("Y",)])
-def test_spilled_fit_writes_the_same_files(tmp_path, channels):
-    """A masked capture (tiles outside the mask are skipped), tiles that straddle band ends, RGB and Y."""
+def test_spilled_fit_writes_the_same_files(tmp_path, channels, monkeypatch):
+    """A masked capture (tiles outside the mask are skipped), tiles that straddle band ends, RGB and Y: the
+    fit whose maps overwrite its responses (:class:`ReusedMaps`, every map in their planes), the spilled fit
+    and the fit with fresh zeroed maps (a ``postprocess`` keeps them) write the same files and report."""
+    import roughtorch.pipeline as pipeline
+
     write_capture(tmp_path / "cap", SH_9, size=23, anisotropic=True)
     if channels == ("Y",):  # luminance-only: rewrite the images with one channel
         from roughtorch.io import write_exr
@@ -133,21 +137,38 @@ def test_spilled_fit_writes_the_same_files(tmp_path, channels):
         for e in m["images"]:
             p = tmp_path / "cap" / e["file"]
             write_exr(p, read_image(p).data.mean(0, keepdims=True), ("Y",))
-    a = fit(tmp_path / "cap", tmp_path / "mem", tile=8, spill=False)
-    b = fit(tmp_path / "cap", tmp_path / "disk", tile=8, spill=True)
-    assert sorted(a.channels) == sorted(b.channels)
+    stores = []
+
+    class Recorded(ReusedMaps):
+        def __init__(self, *args) -> None:
+            super().__init__(*args)
+            stores.append(self)
+
+    monkeypatch.setattr(pipeline, "ReusedMaps", Recorded)
+    mask = read_image(tmp_path / "cap" / "mask.png").data[0] > 0
+    assert not mask[:5, 20:].any() and mask[:5].any()  # 5-pixel tiles: a corner tile is skipped, its band is not
+    a = fit(tmp_path / "cap", tmp_path / "mem", tile=5, spill=False)
+    assert len(stores) == 1 and all(np.shares_memory(stores[0][k], stores[0]._pools[0][0]) or
+                                    np.shares_memory(stores[0][k], stores[0]._pools[1][0]) for k in stores[0])
+    b = fit(tmp_path / "cap", tmp_path / "disk", tile=5, spill=True)
+    c = fit(tmp_path / "cap", tmp_path / "fresh", tile=5, spill=False, postprocess=lambda res: None)
+    assert len(stores) == 1  # neither the spilled fit nor the one with a postprocess reuses its responses
+    assert sorted(a.channels) == sorted(b.channels) == sorted(c.channels)
     for stem, names in a.channels.items():
         x = read_image(tmp_path / "mem" / f"{stem}.exr", channels=names).data
-        y = read_image(tmp_path / "disk" / f"{stem}.exr", channels=names).data
-        np.testing.assert_array_equal(x, y, err_msg=stem)
+        for other in ("disk", "fresh"):
+            y = read_image(tmp_path / other / f"{stem}.exr", channels=names).data
+            np.testing.assert_array_equal(x, y, err_msg=f"{stem} {other}")
         np.testing.assert_array_equal(b.maps[stem], x, err_msg=stem)  # the result reads the written files
+        np.testing.assert_array_equal(a.maps[stem], x, err_msg=stem)
     ra = json.loads((tmp_path / "mem" / "report.json").read_text())
-    rb = json.loads((tmp_path / "disk" / "report.json").read_text())
-    for key in ("statistics", "masked_pixels_by_reason", "valid_pixels"):
-        assert ra[key] == rb[key], key
-    for stem in ("roughness", "mask"):
-        assert (tmp_path / "disk" / "previews" / f"{stem}.png").read_bytes() == \
-            (tmp_path / "mem" / "previews" / f"{stem}.png").read_bytes()
+    for other in ("disk", "fresh"):
+        rb = json.loads((tmp_path / other / "report.json").read_text())
+        for key in ("statistics", "masked_pixels_by_reason", "valid_pixels"):
+            assert ra[key] == rb[key], (key, other)
+        for stem in ("roughness", "mask"):
+            assert (tmp_path / other / "previews" / f"{stem}.png").read_bytes() == \
+                (tmp_path / "mem" / "previews" / f"{stem}.png").read_bytes()
     assert not list(tmp_path.glob(".roughtorch-maps-*"))  # the spill folder is gone
 
 
