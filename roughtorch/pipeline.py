@@ -391,6 +391,30 @@ def fit_capture(
         >>> res.method, res.report["valid_fraction"], [round(float(s), 3) for s in res.maps["roughness"][:, 0, 0]]
         ('full', 1.0, [0.251, 0.251])
     """
+    res, finish = _fit_capture(capture, method=method, device=device, tile=tile, series=series, quiet=quiet,
+                               spill=spill, compile=compile, estimate_noise=estimate_noise,
+                               reuse_responses=reuse_responses)
+    finish()
+    return res
+
+
+def _fit_capture(
+    capture: Capture | str | Path,
+    *,
+    method: str = "auto",
+    device: str | torch.device = "cpu",
+    tile: int = 256,
+    series: str = "lstsq",
+    quiet: bool = True,
+    spill: str | Path | None = None,
+    compile: bool = False,
+    estimate_noise: bool = False,
+    reuse_responses: bool = False,
+) -> tuple[FitResult, Callable[[], dict]]:
+    """:func:`fit_capture` without its report: ``(result, finish)``, where ``finish()`` builds the report into
+    ``result.report`` (and returns it).  :func:`fit` calls it while the maps are being written: the report's
+    statistics and the encoders then share the cores.  The report reads the maps and what it needs of the
+    responses (mask, counts, channels), so ``finish`` holds no decoded images where the result holds none."""
     t0 = time.perf_counter()
     cap = capture if isinstance(capture, Capture) else load_capture(capture)
     noise_estimate = noise_source = None
@@ -441,14 +465,6 @@ def fit_capture(
     t3 = time.perf_counter()
     unc_names, unc_report = _add_uncertainty(cap, resp, estimator, maps, tile, dev, series)
     t4 = time.perf_counter()
-    if spill is not None or reuse:  # a spilled (large) fit: nothing reads the decoded images any more, and the
-        # report would hold them beside each map it reads (fit() drops them before encoding); reused: the maps
-        # overwrote them.  What the report reads of the responses (mask, counts, channels, whether diffuse)
-        # stays, the images become (P, C, 0, 0)
-        P, C = resp.specular.shape[:2]
-        none = np.empty((P, C, 0, 0), np.float32)
-        resp = dataclasses.replace(resp, specular=none, diffuse=None if resp.diffuse is None else none,
-                                   series_angle=None)
     if chosen != "full":
         if "lobe_axis" in maps:
             del maps["lobe_axis"]  # only the full method measures the lobe's axis
@@ -471,22 +487,39 @@ def fit_capture(
     corrected_map = maps.pop("coverage_correction", None)
     if unc_names:
         channels["uncertainty"] = unc_names
-    report = _report(cap, resp, maps, chosen, why, channels, series, dev, tile,
-                     {"validate_s": t1 - t0, "load_s": t2 - t1, "fit_s": t3 - t2, "uncertainty_s": t4 - t3})
-    report["albedo_calibration"] = calibration
-    report["diffuse"] = _diffuse_report(estimator, no_diffuse)
-    if no_diffuse is not None and resp.diffuse is not None:
-        report["warnings"].append(f"diffuse_albedo.exr and diffuse_normal.exr not written: {no_diffuse}")
-    if cap.coverage() is not None:
-        report["coverage_correction"] = _coverage_report(estimator, corrected_map, resp, maps)
-    report["uncertainty"] = unc_report
-    if noise_estimate is not None:
-        unc_report["noise_source"] = noise_source
-        unc_report["noise_estimate"] = noise_estimate.to_dict()
-    if not unc_names:
-        report["warnings"].append(unc_report["why"])
-    return FitResult(maps=maps, channels=channels, method=chosen, report=report, capture=cap,
-                     responses=None if spill is not None or reuse else resp)
+    timings = {"validate_s": t1 - t0, "load_s": t2 - t1, "fit_s": t3 - t2, "uncertainty_s": t4 - t3}
+    res = FitResult(maps=maps, channels=channels, method=chosen, report={}, capture=cap,
+                    responses=None if spill is not None or reuse else resp)
+    resp = _without_images(resp)  # what the report reads: the caller may release the images before finish()
+
+    def finish() -> dict:
+        report = _report(cap, resp, res.maps, chosen, why, channels, series, dev, tile, timings)
+        report["albedo_calibration"] = calibration
+        report["diffuse"] = _diffuse_report(estimator, no_diffuse)
+        if no_diffuse is not None and resp.diffuse is not None:
+            report["warnings"].append(f"diffuse_albedo.exr and diffuse_normal.exr not written: {no_diffuse}")
+        if cap.coverage() is not None:
+            report["coverage_correction"] = _coverage_report(estimator, corrected_map, resp, res.maps)
+        report["uncertainty"] = unc_report
+        if noise_estimate is not None:
+            unc_report["noise_source"] = noise_source
+            unc_report["noise_estimate"] = noise_estimate.to_dict()
+        if not unc_names:
+            report["warnings"].append(unc_report["why"])
+        res.report = report
+        return report
+
+    return res, finish
+
+
+def _without_images(resp: Responses) -> Responses:
+    """``resp`` with its images as ``(P, C, 0, 0)`` arrays: what the report reads of the responses (mask,
+    counts, channels, whether diffuse) without holding the decoded images (a spilled fit's are released
+    before its report, a reused fit's maps overwrote them)."""
+    P, C = resp.specular.shape[:2]
+    none = np.empty((P, C, 0, 0), np.float32)
+    return dataclasses.replace(resp, specular=none, diffuse=None if resp.diffuse is None else none,
+                               series_angle=None)
 
 
 def _diffuse_report(estimator: nn.Module, no_diffuse: str | None) -> dict:
@@ -690,14 +723,18 @@ def fit(
         spill is True or (spill == "auto" and cap.height * cap.width >= SPILL_PIXELS))
     with tempfile.TemporaryDirectory(prefix=".roughtorch-maps-", dir=_spill_parent(dst)) if use_spill \
             else contextlib.nullcontext() as folder:
-        res = fit_capture(cap, method=method, device=device, tile=tile, series=series, quiet=quiet, spill=folder,
-                          compile=compile, estimate_noise=estimate_noise, reuse_responses=reuse)
-        if postprocess is not None:
+        res, finish = _fit_capture(cap, method=method, device=device, tile=tile, series=series, quiet=quiet,
+                                   spill=folder, compile=compile, estimate_noise=estimate_noise,
+                                   reuse_responses=reuse)
+        if postprocess is not None:  # it may add maps and report sections: the report first
+            finish()
             postprocess(res)
         else:
             res.responses = None  # nothing reads them any more: release the decoded inputs before encoding
         t = time.perf_counter()
-        write_outputs(out, _readable(res.maps), res.channels, res.report, overwrite=overwrite,
+        # without a postprocess the report is built while the maps are written (its statistics beside the encoders)
+        write_outputs(out, _readable(res.maps), res.channels, res.report if postprocess is not None else finish,
+                      overwrite=overwrite,
                       with_previews=previews,
                       right_up=tuple(a.numpy() for a in res.capture.camera.image_axes()), compression=compression)
         res.report["timings"]["write_s"] = round(time.perf_counter() - t, 4)

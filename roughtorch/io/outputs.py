@@ -24,7 +24,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -318,7 +318,7 @@ def write_outputs(
     out: str | Path,
     maps: Mapping[str, np.ndarray],
     channels: Mapping[str, tuple[str, ...]],
-    report: Mapping,
+    report: Mapping | Callable[[], Mapping],
     *,
     overwrite: bool = False,
     with_previews: bool = True,
@@ -335,7 +335,9 @@ def write_outputs(
     each map ``rle`` or ``none`` by :func:`~roughtorch.io.exr.map_compression`).
 
     The written report is ``report`` plus ``temporary_folders`` (earlier runs' leftovers removed/left);
-    ``report`` itself is updated with that section too.
+    ``report`` itself is updated with that section too.  ``report`` may be a function returning it: it is
+    then called in this thread while the maps and previews are being written (a fit's report statistics
+    beside the encoders), and what it returns is written and updated.
 
     Raises:
         CaptureError: ``out`` holds files and ``overwrite`` is False.
@@ -376,13 +378,18 @@ def write_outputs(
         with ThreadPoolExecutor(1, thread_name_prefix="roughtorch-sync") as sync_pool:  # waits on the disk
             if n > 1 and len(jobs) > 1:
                 with ThreadPoolExecutor(min(n, len(jobs)), thread_name_prefix="roughtorch-write") as pool:
-                    for f in [pool.submit(job) for job in jobs]:  # the EXR files, then the previews' short jobs
+                    futures = [pool.submit(job) for job in jobs]  # the EXR files, then the previews' short jobs
+                    if callable(report):
+                        report = report()
+                    for f in futures:
                         f.result()
             else:
                 for job in jobs:
                     job()
             for f in syncs:  # every linked file on disk before the folder is renamed into place
                 f.result()
+        if callable(report):
+            report = report()
         if isinstance(report, dict):
             report["temporary_folders"] = state.report()
         full = {**dict(report), "temporary_folders": state.report()}
