@@ -342,7 +342,6 @@ def _versions() -> dict:
             "python": platform.python_version()}
 
 
-# long: the fit's stages in order (load, estimate tile by tile, uncertainty, report) and their timers
 def fit_capture(
     capture: Capture | str | Path,
     *,
@@ -398,6 +397,7 @@ def fit_capture(
     return res
 
 
+# long: the fit's stages in order (load, estimate tile by tile, uncertainty, report) and their timers
 def _fit_capture(
     capture: Capture | str | Path,
     *,
@@ -648,6 +648,7 @@ def _readable(maps):
     return maps.views() if isinstance(maps, SpilledMaps) else maps
 
 
+# long: output folder checks, the maps' memory (reused, spilled or fresh), fit and write; docstring example
 def fit(
     capture_dir: str | Path,
     out: str | Path,

@@ -314,6 +314,7 @@ def _write_map(maps: Mapping[str, np.ndarray], stem: str, names: tuple[str, ...]
     return True
 
 
+# long: the atomic folder, map and preview jobs on the writer pool beside the report, syncs; docstring example
 def write_outputs(
     out: str | Path,
     maps: Mapping[str, np.ndarray],
