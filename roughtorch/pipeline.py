@@ -398,23 +398,13 @@ def fit_capture(
 
 
 # long: the fit's stages in order (load, estimate tile by tile, uncertainty, report) and their timers
-def _fit_capture(
-    capture: Capture | str | Path,
-    *,
-    method: str = "auto",
-    device: str | torch.device = "cpu",
-    tile: int = 256,
-    series: str = "lstsq",
-    quiet: bool = True,
-    spill: str | Path | None = None,
-    compile: bool = False,
-    estimate_noise: bool = False,
-    reuse_responses: bool = False,
-) -> tuple[FitResult, Callable[[], dict]]:
-    """:func:`fit_capture` without its report: ``(result, finish)``, where ``finish()`` builds the report into
-    ``result.report`` (and returns it).  :func:`fit` calls it while the maps are being written: the report's
-    statistics and the encoders then share the cores.  The report reads the maps and what it needs of the
-    responses (mask, counts, channels), so ``finish`` holds no decoded images where the result holds none."""
+def _fit_capture(capture, *, method, device, tile, series, quiet, spill, compile, estimate_noise,
+                 reuse_responses) -> tuple[FitResult, Callable[[], dict]]:
+    """:func:`fit_capture` (its arguments, all given) without its report: ``(result, finish)``, where
+    ``finish()`` builds the report into ``result.report`` (and returns it).  :func:`fit` calls it while the
+    maps are being written: the report's statistics and the encoders then share the cores.  The report reads
+    the maps and what it needs of the responses (mask, counts, channels), so ``finish`` holds no decoded
+    images where the result holds none."""
     t0 = time.perf_counter()
     cap = capture if isinstance(capture, Capture) else load_capture(capture)
     noise_estimate = noise_source = None
