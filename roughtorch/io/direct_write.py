@@ -34,6 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import pwrite_all
+
 __all__ = ["DirectFile", "BUFFER_BYTES", "DIRECT_FILE_SYSTEMS", "file_system"]
 
 BUFFER_BYTES = 4 << 20
@@ -120,16 +122,13 @@ class DirectFile:
 
     def _flush(self, nbytes: int) -> None:
         view = memoryview(self._buf)[:nbytes]
-        off = self._offset
-        while view.nbytes:
-            try:
-                n = os.pwrite(self._fd, view, off)
-            except OSError:
-                if not self.direct:
-                    raise
-                self._reopen_buffered()  # direct I/O refused after all (EINVAL): the page cache, same bytes
-                continue
-            view, off = view[n:], off + n
+        try:
+            pwrite_all(self._fd, view, self._offset)
+        except OSError:
+            if not self.direct:
+                raise
+            self._reopen_buffered()  # direct I/O refused after all (EINVAL): the page cache, same bytes
+            pwrite_all(self._fd, view, self._offset)
         self._offset += nbytes
         self._fill = 0
 

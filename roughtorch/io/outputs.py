@@ -387,10 +387,10 @@ def write_outputs(
             else:
                 for job in jobs:
                     job()
+                if callable(report):
+                    report = report()
             for f in syncs:  # every linked file on disk before the folder is renamed into place
                 f.result()
-        if callable(report):
-            report = report()
         if isinstance(report, dict):
             report["temporary_folders"] = state.report()
         full = {**dict(report), "temporary_folders": state.report()}

@@ -6,6 +6,7 @@ covariance ``A+ Sigma A+^T`` of the moment unknowns.  numpy on capture-sized arr
 """
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -288,18 +289,27 @@ def series_variances(angles_deg: Sequence[float], S: np.ndarray, D: np.ndarray, 
         vmin = np.take_along_axis(vv, kmin[None], 0)[0]
         return vmax + vmin, 4.0 * vmin, -2.0 * vmin
     vs, vd, csd = (np.zeros_like(S) for _ in range(3))
-    for k in range(len(th)):
-        cs, cd = series_coefficients(angles_deg, S, D, phi, k, series)
-        vs += cs * cs * v[k]
-        vd += cd * cd * v[k]
-        csd += cs * cd * v[k]
+    cs_all, cd_all = series_coefficients(angles_deg, S, D, phi, None, series)  # every image's: one cos, one sin
+    for cs, cd, vk in zip(cs_all, cd_all, v):
+        vs += cs * cs * vk
+        vd += cd * cd * vk
+        csd += cs * cd * vk
     return vs, vd, csd
 
 
-def series_coefficients(angles_deg: Sequence[float], S: np.ndarray, D: np.ndarray, phi: np.ndarray, k: int,
-                        series: str = "lstsq") -> tuple[np.ndarray, np.ndarray]:
+@functools.lru_cache(maxsize=32)
+def _series_pinv(angles_deg: tuple[float, ...]) -> np.ndarray:
+    """The polarizer-series fit's pseudo-inverse ``(3, K)`` float64, made once per set of angles."""
+    from ..separation import PolarizerSeriesFit
+
+    return PolarizerSeriesFit(angles_deg).operator.numpy()
+
+
+def series_coefficients(angles_deg: Sequence[float], S: np.ndarray, D: np.ndarray, phi: np.ndarray,
+                        k: int | None, series: str = "lstsq") -> tuple[np.ndarray, np.ndarray]:
     """First-order weights ``(c_S, c_D)`` of image ``k`` of a polarizer series in its separation:
-    ``dS = sum_k c_S,k dx_k`` and ``dD = sum_k c_D,k dx_k`` (:func:`series_variances`).
+    ``dS = sum_k c_S,k dx_k`` and ``dD = sum_k c_D,k dx_k`` (:func:`series_variances`); ``k=None``: every
+    image's, stacked ``(K, ...)``.
 
     ``lstsq``: ``c_S = 2 o_b``, ``c_D = 2 (o_a - o_b)`` with ``o_a = A+_0``, ``o_b = cos 2phi A+_1 +
     sin 2phi A+_2`` (the fit's pseudo-inverse ``A+``); ``max_min``: ``S = x_max - x_min``, ``D = 2 x_min`` of
@@ -315,18 +325,21 @@ def series_coefficients(angles_deg: Sequence[float], S: np.ndarray, D: np.ndarra
         >>> [series_coefficients([0, 45, 90, 135], one, one, phi, k, "max_min")[0].tolist() for k in range(4)]
         [[1.0], [0.0], [-1.0], [0.0]]
     """
+    K = len(angles_deg)
+    ks = np.arange(K) if k is None else np.array([k])
+    c2, s2 = np.cos(2.0 * phi), np.sin(2.0 * phi)
     if series == "max_min":  # the predicted images a + b cos 2(theta - phi) rank as b cos 2(theta - phi)
         th = np.deg2rad(np.asarray(angles_deg, np.float64))
-        c2, s2 = np.cos(2.0 * phi), np.sin(2.0 * phi)
         score = np.stack([S * (float(np.cos(2.0 * t)) * c2 + float(np.sin(2.0 * t)) * s2) for t in th])
-        hi, lo = np.argmax(score, 0) == k, np.argmin(score, 0) == k
+        hi, lo = np.argmax(score, 0), np.argmin(score, 0)
         one = np.ones_like(S)
-        return np.where(hi, one, 0) - np.where(lo, one, 0), np.where(lo, 2 * one, 0)
-    from ..separation import PolarizerSeriesFit
-
-    op = PolarizerSeriesFit(angles_deg).operator.numpy()  # (3, K) float64
-    ob = op[1, k] * np.cos(2.0 * phi) + op[2, k] * np.sin(2.0 * phi)
-    return 2.0 * ob, 2.0 * (op[0, k] - ob)
+        cs = np.stack([np.where(hi == j, one, 0) - np.where(lo == j, one, 0) for j in ks])
+        cd = np.stack([np.where(lo == j, 2 * one, 0) for j in ks])
+    else:
+        op = _series_pinv(tuple(float(a) for a in angles_deg))  # (3, K) float64
+        ob = np.stack([op[1, j] * c2 + op[2, j] * s2 for j in ks])
+        cs, cd = 2.0 * ob, 2.0 * (op[0, ks].reshape((-1,) + (1,) * phi.ndim) - ob)
+    return (cs, cd) if k is None else (cs[0], cd[0])
 
 
 class GroupVariances:
