@@ -28,6 +28,7 @@ numpy and the standard library only: importable without torch.
 from __future__ import annotations
 
 import ctypes
+import math
 import os
 import sys
 import tempfile
@@ -84,7 +85,8 @@ class Image:
         warnings: human-readable notes about the decode (8-bit sRGB caveat, cropped data window, ...).
         valid: bool ``(H, W)``, False for pixels that hold no data (EXR display-window pixels outside
             the data window, filled with 0).
-        finite: bool ``(H, W)``, False where any returned channel is NaN or +-Inf.
+        finite: bool ``(H, W)``, False where any returned channel is NaN or +-Inf (a property, computed on
+            first use: a loader that finds the image :meth:`clean` never builds it).
 
     Examples:
         >>> im = Image(np.zeros((3, 2, 4), np.float32), ("R", "G", "B"), "a.exr", 32, "float32", None)
@@ -100,14 +102,38 @@ class Image:
     saturation: np.ndarray | None
     warnings: list[str] = field(default_factory=list)
     valid: np.ndarray | None = None
-    finite: np.ndarray | None = None
+    _finite: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         h, w = self.data.shape[1:]
         if self.valid is None:
             self.valid = np.ones((h, w), dtype=bool)
-        if self.finite is None:
-            self.finite = np.isfinite(self.data).all(axis=0)
+
+    @property
+    def finite(self) -> np.ndarray:
+        """bool ``(H, W)``: True where every returned channel is finite (computed once, on first use)."""
+        if self._finite is None:
+            self._finite = np.isfinite(self.data).all(axis=0)
+        return self._finite
+
+    def clean(self) -> float | None:
+        """The largest value if every pixel holds data and every value is finite and ``>= 0``, else None.
+
+        Two reductions over the data (``min`` and ``max``: NaN propagates into both, ``-inf`` makes the
+        minimum negative, ``+inf`` the maximum infinite) instead of the per-pixel masks, which a clean image,
+        the common case, does not need.
+
+        Example:
+            >>> im = Image(np.array([[[0.0, 2.5]]], np.float32), ("Y",), "a.exr", 32, "float32", None)
+            >>> im.clean(), Image(np.array([[[np.nan, 1.0]]], np.float32), ("Y",), "a.exr", 32, "float32", None).clean()
+            (2.5, None)
+        """
+        if self.data.size == 0:
+            return None
+        lo, hi = float(np.min(self.data)), float(np.max(self.data))
+        if not (lo >= 0.0 and hi < math.inf) or not self.valid.all():
+            return None
+        return hi
 
     @property
     def shape(self) -> tuple[int, int, int]:

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -125,6 +126,10 @@ class _Reader:
         return im
 
     def bad(self, im: Image) -> np.ndarray:
+        """bool ``(H, W)``: the pixels of ``im`` that are not finite, outside its data window or negative
+        (counted in :attr:`counts`); :func:`_no_bad_pixels` (shared, read-only) for a clean image."""
+        if im.clean() is not None:  # the common case: two reductions instead of the masks below
+            return _no_bad_pixels(im.data.shape[1:])
         nonfinite = ~im.finite
         outside = ~im.valid
         neg = np.zeros_like(nonfinite)
@@ -191,7 +196,7 @@ class _Reader:
                 sat_only = im.saturation & ~bad
                 self.counts["saturated in every exposure"] += int(np.count_nonzero(sat_only))
                 bad = bad | im.saturation
-            if bad.any():
+            if bad is not _no_bad_pixels(bad.shape) and bad.any():
                 x[:, bad] = 0
             return x, bad
         num = den = None
@@ -201,7 +206,8 @@ class _Reader:
             im = self.image(e)
             bad = self.bad(im)
             x = im.data if (im.data.flags.writeable and im.data.dtype == np.float32) else im.data.astype(np.float32)
-            x[:, bad] = 0
+            if bad is not _no_bad_pixels(bad.shape):
+                x[:, bad] = 0
             x *= np.float32(1.0 / e.exposure)
             d = self.dark(e.polarization)
             if d is not None:
@@ -228,6 +234,22 @@ class _Reader:
         den[invalid] = 1
         num /= den[None]
         return num, invalid
+
+
+@lru_cache(maxsize=4)
+def _no_bad_pixels(shape: tuple[int, int]) -> np.ndarray:
+    """A read-only all-False bool ``(H, W)`` mask, one per shape: the bad pixels of every clean image
+    (:meth:`Image.clean <roughtorch.io.common.Image.clean>`).  Callers may test for it by identity and skip
+    work on it; it is never written (``np.zeros``: the kernel's shared zero pages until then).
+
+    Example:
+        >>> m = _no_bad_pixels((2, 3))
+        >>> m is _no_bad_pixels((2, 3)), bool(m.any()), m.flags.writeable
+        (True, False, False)
+    """
+    m = np.zeros(shape, bool)
+    m.setflags(write=False)
+    return m
 
 
 def _check_series(series: str) -> None:
@@ -288,7 +310,8 @@ class _Tally:
 
     def add(self, x: np.ndarray, bad: np.ndarray) -> None:
         """Count one merged group ``x`` ``(C, H, W)`` with its invalid pixels ``bad`` ``(H, W)``."""
-        self.invalid |= bad
+        if bad is not _no_bad_pixels(bad.shape):
+            self.invalid |= bad
         self.peak = max(self.peak, self._peak(x, bad))
 
     def _peak(self, x: np.ndarray, bad: np.ndarray) -> float:
