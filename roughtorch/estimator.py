@@ -296,7 +296,7 @@ class Estimator(Float64Module):
         scripts/bench_estimator.py).  Cached per ``(C, dtype, device)`` outside tracing (export/compile build
         them in the graph).
         """
-        tracing = torch.compiler.is_compiling() or torch.compiler.is_exporting() or torch.onnx.is_in_onnx_export()
+        tracing = torch.compiler.is_compiling() or exporting()
         key = (C, dtype, self.solver.operator.device)
         cache = self._operator_cache
         if not tracing and key in cache:

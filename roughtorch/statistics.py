@@ -39,6 +39,8 @@ References:
 """
 from __future__ import annotations
 
+import sys
+
 import torch
 from torch import Tensor, nn
 
@@ -159,11 +161,17 @@ def exporting() -> bool:
     """Whether the code runs under graph export (``torch.export`` / ``torch.onnx.export``), where a few
     primitives take the form that the exported runtime executes fastest (same values; :func:`step`).
 
+    ``torch.onnx`` is asked only once something has imported it (no export can run before): importing it
+    for the question cost a fit 20-80 ms in its first tiles.
+
     Example:
         >>> exporting()
         False
     """
-    return torch.compiler.is_exporting() or torch.onnx.is_in_onnx_export()
+    if torch.compiler.is_exporting():
+        return True
+    onnx = sys.modules.get("torch.onnx")
+    return onnx is not None and onnx.is_in_onnx_export()
 
 
 _STEP_SCALE = 2.0 ** 100  # applied twice: the smallest positive float32 (2^-149) becomes 2^51 >= 1

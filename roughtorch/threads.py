@@ -21,6 +21,8 @@ from typing import TypeVar
 
 import torch
 
+from .statistics import exporting
+
 __all__ = ["worker_pool", "map_in_workers", "block_pixels", "cpu_inference", "Workspace", "compile_block",
            "run_compiled"]
 
@@ -52,8 +54,7 @@ def cpu_inference(*tensors) -> bool:
         (True, False)
     """
     x = tensors[0]
-    return not (x.device.type != "cpu" or torch.compiler.is_compiling() or torch.compiler.is_exporting()
-                or torch.onnx.is_in_onnx_export()
+    return not (x.device.type != "cpu" or torch.compiler.is_compiling() or exporting()
                 or (torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors)))
 
 

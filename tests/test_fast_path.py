@@ -325,3 +325,31 @@ def test_out_diffuse_maps_without_diffuse_responses_are_zeroed():
     out = {k: torch.full_like(t, 7) for k, t in est(S, None, V).items()}
     got = est(S, None, V, out=out)
     assert got["diffuse_normals"] is out["diffuse_normals"] and not out["diffuse_albedo"].any()
+
+
+def test_a_fit_does_not_import_torch_onnx():
+    """The per-pixel path asks whether it runs under an ONNX export only once ``torch.onnx`` is imported
+    (``statistics.exporting``): a fit that exports nothing never imports it (20-80 ms per fit before)."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from roughtorch.sim import example_capture; from roughtorch.pipeline import fit_capture; "
+            "fit_capture(example_capture().parent); print('torch.onnx' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip().splitlines()[-1] == "False"
+
+
+def test_exporting_is_seen_inside_an_onnx_export(tmp_path):
+    """...and under an export it is True (the exported graph takes the export forms of ``step``)."""
+    pytest.importorskip("onnx")
+    from roughtorch.statistics import exporting
+
+    seen = []
+
+    class Probe(torch.nn.Module):
+        def forward(self, x):
+            seen.append(exporting())
+            return x + 1
+
+    torch.onnx.export(Probe(), (torch.zeros(2),), str(tmp_path / "p.onnx"), dynamo=False)
+    assert seen and all(seen) and not exporting()
