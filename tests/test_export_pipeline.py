@@ -336,7 +336,8 @@ def test_olat_capture_refused(tmp_path, capsys):
 def test_io_layer_imports_without_torch(tmp_path):
     code = ("import roughtorch, roughtorch.io, roughtorch.io.capture, roughtorch.io.manifest, roughtorch.io.common, "
             "roughtorch.io.images, roughtorch.io.png, roughtorch.io.tiff, roughtorch.io.exr, roughtorch.io.rawfile, "
-            "roughtorch.io.outputs, roughtorch.io.mask, roughtorch.report, roughtorch.calib.albedo, "
+            "roughtorch.io.outputs, roughtorch.io.mask, roughtorch.io.responses, roughtorch.io.prefetch, "
+            "roughtorch.io.memory, roughtorch.io.spill, roughtorch.report, roughtorch.calib.albedo, "
             "sys; assert 'torch' not in sys.modules; print(roughtorch.__version__)")
     proc = subprocess.run([sys.executable, "-c", code], env=_no_torch_env(tmp_path), capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr

@@ -34,20 +34,20 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
-from .._checks import validate_choice
-from ..errors import CaptureError
-from ..patterns import PatternSet
-from ..separation import PolarizerSeriesFit, separate_max_min
+from ..errors import CaptureError, validate_choice
 from .capture import Capture, Condition, ImageEntry
 from .common import Image, output_lock
 from .images import read_image
 from .mask import read_mask
 from .memory import release, zeros
 from .prefetch import ImagePrefetcher, capture_plan, claim
+
+if TYPE_CHECKING:
+    from ..patterns import PatternSet
 
 __all__ = ["Responses", "load_responses", "merged_groups", "synthesis_weights", "SERIES_METHODS"]
 
@@ -274,6 +274,10 @@ def _separate(cond: Condition, merged: list[np.ndarray], series: str, residual: 
 
 
 def _series(merged: list[np.ndarray], angles: list[float], series: str, residual: np.ndarray | None):
+    import torch  # the series fit is torch's; a capture of pairs loads with numpy alone
+
+    from ..separation import PolarizerSeriesFit, separate_max_min
+
     stack = np.stack(merged)  # (K, C, H, W)
     K, C, H, W = stack.shape
     spec = np.empty((C, H, W), np.float32)
@@ -368,14 +372,15 @@ def synthesis_weights(capture: Capture, patterns: PatternSet | None = None) -> n
 
     Examples:
         >>> from types import SimpleNamespace
-        >>> from roughtorch.patterns import LEDEmitter
+        >>> import torch
+        >>> from roughtorch.patterns import LEDEmitter, PatternSet
         >>> lights = LEDEmitter(torch.tensor([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]]), torch.ones(2))
         >>> cap = SimpleNamespace(lights=lights, pattern_set=PatternSet.from_specs(["const", "x"]),
         ...                       conditions=[SimpleNamespace(light=1), SimpleNamespace(light=0)])
         >>> synthesis_weights(cap).tolist()  # rows: const, x = (1 + x) / 2; columns: conditions (LED 1, LED 0)
         [[1.0, 1.0], [1.0, 0.5]]
     """
-    drive = capture.lights.drive(capture.pattern_set if patterns is None else patterns).to(torch.float64).numpy()
+    drive = capture.lights.drive(capture.pattern_set if patterns is None else patterns).double().numpy()
     return drive[:, [c.light for c in capture.conditions]]
 
 
@@ -404,7 +409,7 @@ def _olat_responses(capture: Capture, patterns: PatternSet, reader: _Reader, tal
     """OLAT captures: every LED's merged groups streamed into the synthesized ``patterns`` (module docstring,
     step 6), then separated once per pattern; ``(specular, diffuse, series angle or None)``."""
     P = len(patterns)
-    drive = capture.lights.drive(patterns).to(torch.float32).numpy()  # (P, N)
+    drive = capture.lights.drive(patterns).float().numpy()  # (P, N)
     acc: dict[str, np.ndarray] = {}
     for cond in capture.conditions:
         for g in cond.groups:
