@@ -339,7 +339,8 @@ def test_a_fit_does_not_import_torch_onnx():
     assert out.strip().splitlines()[-1] == "False"
 
 
-def test_exporting_is_seen_inside_an_onnx_export(tmp_path):
+@pytest.mark.parametrize("dynamo", [True, False])  # roughtorch's exports use dynamo=True
+def test_exporting_is_seen_inside_an_onnx_export(tmp_path, dynamo):
     """...and under an export it is True (the exported graph takes the export forms of ``step``)."""
     pytest.importorskip("onnx")
     from roughtorch.statistics import exporting
@@ -351,5 +352,5 @@ def test_exporting_is_seen_inside_an_onnx_export(tmp_path):
             seen.append(exporting())
             return x + 1
 
-    torch.onnx.export(Probe(), (torch.zeros(2),), str(tmp_path / "p.onnx"), dynamo=False)
+    torch.onnx.export(Probe(), (torch.zeros(2),), str(tmp_path / "p.onnx"), dynamo=dynamo)
     assert seen and all(seen) and not exporting()
