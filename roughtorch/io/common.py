@@ -102,7 +102,7 @@ class Image:
     saturation: np.ndarray | None
     warnings: list[str] = field(default_factory=list)
     valid: np.ndarray | None = None
-    _finite: np.ndarray | None = field(default=None, repr=False, compare=False)
+    _finite: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         h, w = self.data.shape[1:]
