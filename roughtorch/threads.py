@@ -99,8 +99,14 @@ class Workspace(threading.local):
 
 
 def compile_block(fn: Callable[..., R], **options) -> Callable[..., R]:
-    """``torch.compile(fn)`` for blocks that run on :func:`worker_pool` workers: one block shape
-    (``dynamic=False``) and inductor's C++ wrapper (``options={"cpp_wrapper": True}``).
+    """``torch.compile(fn)`` for blocks that run on :func:`worker_pool` workers: inductor's C++ wrapper
+    (``options={"cpp_wrapper": True}``) and automatic dynamic shapes (``dynamic=None``).
+
+    A block is a slice of its tile's rows, so its strides follow the tile's size, which changes at an
+    image's edges.  With ``dynamic=False`` every tile size compiled anew (four compiles for a 24 MP fit at
+    ``--tile 1024``, 2 s each with inductor's cache warm, ~17 s cold); with automatic dynamic shapes the
+    second size compiles once with those strides symbolic and no later size compiles
+    (``tests/test_fast_path.py``).  The block's length stays static: callers compile only full-size blocks.
 
     The C++ wrapper runs the whole compiled block with the GIL released.  With inductor's default Python
     wrapper each fused kernel is called from Python holding the GIL, so two workers' kernels ran one at a
@@ -114,7 +120,7 @@ def compile_block(fn: Callable[..., R], **options) -> Callable[..., R]:
         >>> callable(f)
         True
     """
-    return torch.compile(fn, **{"dynamic": False, "options": {"cpp_wrapper": True}, **options})
+    return torch.compile(fn, **{"dynamic": None, "options": {"cpp_wrapper": True}, **options})
 
 
 def run_compiled(owner, eager: Callable[..., R], args: tuple, name: str) -> R:

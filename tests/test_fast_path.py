@@ -256,6 +256,35 @@ def test_compiled_blocks_match_eager():
     assert est._compiled is None
 
 
+def test_compiled_blocks_compile_once_more_for_other_tile_sizes():
+    """A fit's tiles differ in size at the image's edges, and so do the strides of their blocks (slices of
+    a tile's rows). Inductor compiles a second time with those strides dynamic, and then never again
+    (``dynamic=False`` compiled once per tile size: four times for a 24 MP fit at ``--tile 1024``, 2-17 s
+    each). The maps of every size agree with eager to the bound of
+    :func:`test_compiled_blocks_match_eager`."""
+    from torch._dynamo.utils import counters
+
+    torch._dynamo.reset()  # what earlier compiles of the same code learnt about its shapes is forgotten
+    S, D, V = _small_sphere_inputs()
+    est = Estimator(SH_9)
+    est.block_pixels = 256
+    est.compile_blocks()
+    graphs = []
+    with torch.inference_mode():
+        for h, w in ((40, 40), (40, 32), (24, 40), (36, 36)):  # 1600, 1280, 960 and 1296 pixels
+            s, d, v = (t[..., :h, :w].contiguous() for t in (S, D, V))
+            before = counters["frames"]["ok"]
+            out = est(s, d, v)
+            graphs.append(counters["frames"]["ok"] - before)
+            ref = Estimator(SH_9)(s, d, v)
+            for k, t in ref.items():
+                if t.is_floating_point():
+                    torch.testing.assert_close(out[k], t, rtol=1e-5, atol=1e-5, msg=f"{(h, w)} {k}")
+                else:
+                    assert torch.equal(out[k], t), (h, w, k)
+    assert est._compiled is not None and graphs[0] > 0 and graphs[1] > 0 and graphs[2:] == [0, 0], graphs
+
+
 def test_compiled_blocks_fall_back_to_eager_with_a_warning(no_compiler):
     """A failing compile (no C++ toolchain) warns once and the estimator stays eager, same maps."""
     S, D, V = _small_sphere_inputs(20)
