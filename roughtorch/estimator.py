@@ -412,8 +412,11 @@ class Estimator(Float64Module):
         Eager, a block costs some 600 elementwise passes over its rows; inductor fuses them into a few C++
         loops, run with the GIL released (:func:`roughtorch.threads.compile_block`; 1.6-2x eager's speed
         on the 2-core machines, scripts/bench_estimator.py, where the moment solve's matrix products are
-        then about 40 % of a block).  The first block compiles (10-15 s on 2 cores; about 2 s in a later
-        process, which loads inductor's cached code), so this pays off for large or repeated inputs.  Blocks other than :attr:`block_pixels` long (the
+        then about 40 % of a block).  The first block compiles (10-20 s on 2 cores; 2-5 s in a later
+        process, which loads inductor's cached code), and inputs of a second size (other block strides)
+        once more (:func:`~roughtorch.threads.compile_block`), so this pays off for repeated inputs in one
+        process (a training loop, a batch worker), not for one fit: ~7 s of set-up with a warm cache
+        against a 24 MP fit's 2.5 s eager estimate.  Blocks other than :attr:`block_pixels` long (the
         last one) run eagerly; compiled blocks agree with eager ones to float32 round-off (fused
         multiply-adds).  Without a working compiler the first block warns once and the estimator stays
         eager.  CUDA, autograd and export run the whole input as one eager block, as before.

@@ -50,9 +50,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "zip or zips (files ~10%% smaller, 5-10x the encoding time), piz (smaller still, slower) "
                         "or zstd (fast and small; OpenEXR 3.4+ readers only)")
     p.add_argument("--compile", action="store_true",
-                   help="CPU: run the estimator's pixel blocks through torch.compile (Estimator.compile_blocks: "
-                        "fused kernels, about half the CPU per pixel; the first run compiles for 10-15 s, "
-                        "cached on disk); worth it for large captures")
+                   help="CPU: run the estimator's pixel blocks of 131072 pixels (the cone solve's of 32768) "
+                        "through torch.compile (Estimator.compile_blocks: fused kernels, about half the CPU per "
+                        "pixel). Setting it up costs ~7 s per process even with inductor's cache warm (10-40 s "
+                        "cold), more than a 24 MP fit's whole eager estimate (~2.5 s), so a single fit does not "
+                        "gain; tiles smaller than a block (the default --tile 256) run eagerly")
     p.add_argument("--estimate-noise", action="store_true",
                    help="estimate the camera noise model from repeated frames (images of one pattern, polarization "
                         "and exposure: the photon transfer curve) and, where capture.json gives none, write "

@@ -323,3 +323,8 @@ def test_fit_compile_flag_compiles_the_estimator_blocks(tmp_path, monkeypatch):
     for stem, names in MAP_CHANNELS.items():
         a, b = (read_exr(tmp_path / d / f"{stem}.exr", channels=names).data for d in "ab")
         np.testing.assert_array_equal(a, b, err_msg=stem)
+    # the tiles (256², this 12² capture one of them) are shorter than a compiled block: the report says so
+    warns = {d: json.loads((tmp_path / d / "report.json").read_text())["warnings"] for d in "ab"}
+    note = [w for w in warns["b"] if w.startswith("--compile:")]
+    assert not any(w.startswith("--compile:") for w in warns["a"])
+    assert len(note) == 1 and "smaller than the estimator's compiled blocks of 131072 pixels" in note[0]
