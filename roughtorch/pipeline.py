@@ -497,31 +497,33 @@ def _fit_capture(capture, *, method, device, tile, series, quiet, spill, compile
             unc_report["noise_estimate"] = noise_estimate.to_dict()
         if not unc_names:
             report["warnings"].append(unc_report["why"])
-        if compile and dev.type == "cpu" and _eager_blocks(estimator, tile) is not None:
-            report["warnings"].append(_eager_blocks(estimator, tile))
+        eager = _eager_blocks(estimator, min(tile, cap.height), min(tile, cap.width)) if compile else None
+        if eager is not None and dev.type == "cpu":
+            report["warnings"].append(eager)
         res.report = report
         return report
 
     return res, finish
 
 
-def _eager_blocks(estimator: nn.Module, tile: int) -> str | None:
-    """Why ``compile`` left the estimator's blocks eager (tiles smaller than its compiled blocks), or None.
+def _eager_blocks(estimator: nn.Module, height: int, width: int) -> str | None:
+    """Why ``compile`` left the estimator's blocks eager, or None: its largest tile (``height x width``
+    pixels: the tile size, or the image where it is smaller) is shorter than one compiled block.
 
     Example:
         >>> from roughtorch.patterns import SH_9
-        >>> print(_eager_blocks(Estimator(SH_9), 256))
+        >>> print(_eager_blocks(Estimator(SH_9), 256, 256))
         --compile: tiles of 256x256 pixels are smaller than the estimator's compiled blocks of 131072 pixels, so its blocks ran eagerly (tiles of 363x363 or more are compiled)
-        >>> _eager_blocks(Estimator(SH_9), 512) is None
+        >>> _eager_blocks(Estimator(SH_9), 512, 512) is None
         True
     """
     core = getattr(estimator, "core", estimator)  # ConeEstimator: the cone solve's own blocks are smaller
     n = int(getattr(core, "block_pixels", 0) or 0)
-    if n <= 0 or tile * tile >= n:
+    if n <= 0 or height * width >= n:
         return None
     side = math.isqrt(n - 1) + 1
-    return (f"--compile: tiles of {tile}x{tile} pixels are smaller than the estimator's compiled blocks of {n} "
-            f"pixels, so its blocks ran eagerly (tiles of {side}x{side} or more are compiled)")
+    return (f"--compile: tiles of {height}x{width} pixels are smaller than the estimator's compiled blocks of "
+            f"{n} pixels, so its blocks ran eagerly (tiles of {side}x{side} or more are compiled)")
 
 
 def _without_images(resp: Responses) -> Responses:

@@ -327,4 +327,5 @@ def test_fit_compile_flag_compiles_the_estimator_blocks(tmp_path, monkeypatch):
     warns = {d: json.loads((tmp_path / d / "report.json").read_text())["warnings"] for d in "ab"}
     note = [w for w in warns["b"] if w.startswith("--compile:")]
     assert not any(w.startswith("--compile:") for w in warns["a"])
-    assert len(note) == 1 and "smaller than the estimator's compiled blocks of 131072 pixels" in note[0]
+    assert len(note) == 1 and note[0].startswith("--compile: tiles of 12x12 pixels are smaller than the estimator's "
+                                                 "compiled blocks of 131072 pixels")
