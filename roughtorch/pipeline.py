@@ -424,7 +424,8 @@ def _fit_capture(capture, *, method, device, tile, series, quiet, spill, compile
         raise CaptureError("the albedo reference patch needs a diffuse albedo, which an unpolarized capture does "
                            "not separate", file=str(cap.path), field="reference")
     estimator = build_estimator(cap, chosen).to(dev)
-    if compile and dev.type == "cpu" and hasattr(estimator, "compile_blocks"):
+    compiling = compile and dev.type == "cpu" and hasattr(estimator, "compile_blocks")
+    if compiling:
         estimator.compile_blocks()
     if cap.reference is not None and diffuse_support(estimator, True) is not None:
         raise CaptureError(f"the albedo reference patch needs a diffuse albedo, which this capture does not "
@@ -497,8 +498,8 @@ def _fit_capture(capture, *, method, device, tile, series, quiet, spill, compile
             unc_report["noise_estimate"] = noise_estimate.to_dict()
         if not unc_names:
             report["warnings"].append(unc_report["why"])
-        eager = _eager_blocks(estimator, min(tile, cap.height), min(tile, cap.width)) if compile else None
-        if eager is not None and dev.type == "cpu":
+        eager = _eager_blocks(estimator, min(tile, cap.height), min(tile, cap.width)) if compiling else None
+        if eager is not None:
             report["warnings"].append(eager)
         res.report = report
         return report
