@@ -7,6 +7,7 @@ from torch import Tensor
 
 from ..estimator import Estimator
 from ..statistics import luminance
+from ..threads import map_in_workers
 from .cone import cone_standard_errors, is_cone_estimator
 from .olat import SeriesCovariance, olat_covariance
 from .propagate import covariance_from_responses, output_names, standard_errors
@@ -71,30 +72,36 @@ def uncertainty_maps(capture, responses, estimator: Estimator, *, tile: int = 25
         x = np.ascontiguousarray(a[..., r0:r1, c0:c1])
         return torch.from_numpy(np.nan_to_num(x, nan=0.0))[None].to(dev)
 
+    def one(box: tuple[int, int, int, int]) -> None:
+        r0, r1, c0, c1 = box
+        if responses.mask is not None and not responses.mask[r0:r1, c0:c1].any():
+            return
+        v = torch.arange(r0, r1, dtype=torch.float64)
+        u = torch.arange(c0, c1, dtype=torch.float64)
+        uv = torch.stack([u[None, :].expand(r1 - r0, -1), v[:, None].expand(-1, c1 - c0)], -1)
+        view = capture.camera.pixel_to_view(uv).to(torch.float32).permute(2, 0, 1)[None].to(dev)
+        if cov is not None and cone:
+            se = cone_standard_errors(estimator, t(spec, *box), t(diff, *box), view, None,
+                                      response_covariance=(t(cov.specular, *box), t(cov.diffuse, *box)))
+        elif cov is not None:
+            se = standard_errors(estimator, t(spec, *box), t(diff, *box), view, None,
+                                 covariance=(t(cov.specular, *box), t(cov.diffuse, *box)))
+        else:  # independent responses; a cone estimator: its diffuse fit and truncation correction (.cone)
+            rv = response_variances(capture, responses, series, window=box, groups=gv)
+            w = lambda a: None if a is None else torch.from_numpy(np.ascontiguousarray(a))[None].to(dev)
+            se = _errors_of(estimator)(estimator, t(spec, *box), t(diff, *box), view, w(rv.specular),
+                                       w(rv.diffuse), w(rv.common_specular), w(rv.common_diffuse))
+        for i, k in enumerate(names):
+            out[i, r0:r1, c0:c1] = se[k][0, 0].cpu().numpy()
+
+    # CPU: the tiles on the single-threaded workers of roughtorch.threads, one per core, as TiledFit's (a
+    # 256² tile is one block of the standard errors, which would otherwise run on this thread alone); the
+    # first tile alone (a compiled block compiles once).  Other devices: tiles in order.
+    threads = torch.get_num_threads() if dev.type == "cpu" else 1
+    tiles = [(r0, min(H, r0 + tile), c0, min(W, c0 + tile)) for r0 in range(0, H, tile) for c0 in range(0, W, tile)]
     with torch.no_grad():
-        for r0 in range(0, H, tile):
-            for c0 in range(0, W, tile):
-                r1, c1 = min(H, r0 + tile), min(W, c0 + tile)
-                if responses.mask is not None and not responses.mask[r0:r1, c0:c1].any():
-                    continue
-                v = torch.arange(r0, r1, dtype=torch.float64)
-                u = torch.arange(c0, c1, dtype=torch.float64)
-                uv = torch.stack([u[None, :].expand(r1 - r0, -1), v[:, None].expand(-1, c1 - c0)], -1)
-                view = capture.camera.pixel_to_view(uv).to(torch.float32).permute(2, 0, 1)[None].to(dev)
-                box = (r0, r1, c0, c1)
-                if cov is not None and cone:
-                    se = cone_standard_errors(estimator, t(spec, *box), t(diff, *box), view, None,
-                                              response_covariance=(t(cov.specular, *box), t(cov.diffuse, *box)))
-                elif cov is not None:
-                    se = standard_errors(estimator, t(spec, *box), t(diff, *box), view, None,
-                                         covariance=(t(cov.specular, *box), t(cov.diffuse, *box)))
-                else:  # independent responses; a cone estimator: its diffuse fit and truncation correction (.cone)
-                    rv = response_variances(capture, responses, series, window=box, groups=gv)
-                    w = lambda a: None if a is None else torch.from_numpy(np.ascontiguousarray(a))[None].to(dev)
-                    se = _errors_of(estimator)(estimator, t(spec, *box), t(diff, *box), view, w(rv.specular),
-                                               w(rv.diffuse), w(rv.common_specular), w(rv.common_diffuse))
-                for i, k in enumerate(names):
-                    out[i, r0:r1, c0:c1] = se[k][0, 0].cpu().numpy()
+        map_in_workers(one, tiles[:1], threads)
+        map_in_workers(one, tiles[1:], threads)
     if responses.mask is not None:
         out *= responses.mask[None]
     return out, names, notes

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import math
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -362,29 +363,34 @@ class GroupVariances:
     def __init__(self, capture, channels: int) -> None:
         self.capture, self.channels = capture, channels
         self._darks: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self._lock = threading.Lock()  # tiles run on several workers (uncertainty_maps): each frame read once
 
     def dark(self, pol, window: tuple[int, int, int, int] | None = None):
         """``(path, (data, Var(data)))`` of the dark frame of polarization ``pol`` (cut to ``window =
         (r0, r1, c0, c1)`` when given), or None."""
-        from ..io.images import read_image
-
-        capture = self.capture
-        d = capture.dark_for(pol)
+        d = self.capture.dark_for(pol)
         if d is None:
             return None
         fld, path = d
-        if str(path) not in self._darks:
-            im = read_image(path, field=fld)
-            data = np.nan_to_num(im.data.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)
-            C = self.channels
-            data = np.broadcast_to(data, (C,) + data.shape[1:]) if data.shape[0] != C else data
-            nz = capture.noise if capture.noise is not None else capture.noise_for(capture.images[0])
-            self._darks[str(path)] = (data, nz.variance(data))
+        with self._lock:
+            if str(path) not in self._darks:
+                self._darks[str(path)] = self._read_dark(fld, path)
         data, var = self._darks[str(path)]
         if window is not None:
             r0, r1, c0, c1 = window
             data, var = data[..., r0:r1, c0:c1], var[..., r0:r1, c0:c1]
         return str(path), (data, var)
+
+    def _read_dark(self, fld, path) -> tuple[np.ndarray, np.ndarray]:
+        """The dark frame's data (finite, broadcast to the channels) and its variance from the noise model."""
+        from ..io.images import read_image
+
+        im = read_image(path, field=fld)
+        data = np.nan_to_num(im.data.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+        C = self.channels
+        data = np.broadcast_to(data, (C,) + data.shape[1:]) if data.shape[0] != C else data
+        nz = self.capture.noise if self.capture.noise is not None else self.capture.noise_for(self.capture.images[0])
+        return data, nz.variance(data)
 
     def group(self, x: np.ndarray, g, window: tuple[int, int, int, int] | None = None):
         """``(Var(x), dark)`` of merged values ``x`` of group ``g``; ``window = (r0, r1, c0, c1)``: ``x`` is

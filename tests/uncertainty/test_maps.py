@@ -88,3 +88,34 @@ def test_monte_carlo_spread_per_draw_predictions():
     for k in rms:
         assert draws[k].shape == (5, 2, 2) and torch.equal(emp[k], emp2[k])
         torch.testing.assert_close(draws[k].pow(2).mean(0).sqrt(), rms[k], rtol=0, atol=0)
+
+
+def test_uncertainty_maps_tiles_on_workers_match_one_tile(tmp_path):
+    """The tiles run on the worker pool (two threads) in any order; each pixel's errors are those of one
+    whole-image tile on one thread, to float32 round-off (the workers' ops run single-threaded, the
+    one-tile reductions need not)."""
+    import torch
+
+    from roughtorch.cli import main
+    from roughtorch.io.capture import load_capture
+    from roughtorch.io.responses import load_responses
+    from roughtorch.pipeline import build_estimator
+    from roughtorch.uncertainty import uncertainty_maps
+
+    assert main(["simulate", "--size", "13", "--alpha", "0.25,0.15", "--noise", "100000,300000,5,16",
+                 "--out", str(tmp_path / "cap")]) == 0
+    cap = load_capture(tmp_path / "cap")
+    resp = load_responses(cap)
+    est = build_estimator(cap, "full")
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        ref, names, notes = uncertainty_maps(cap, resp, est, tile=64)
+        torch.set_num_threads(2)
+        got, names2, notes2 = uncertainty_maps(cap, resp, est, tile=5)  # 9 tiles of 5², 5x3, 3x5, 3²
+    finally:
+        torch.set_num_threads(threads)
+    assert names2 == names and notes2 == notes and got.shape == ref.shape == (len(names), 13, 13)
+    inside = resp.mask if resp.mask is not None else np.ones((13, 13), bool)
+    assert (ref[:, inside] > 0).any() and np.isfinite(got).all()
+    np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-12)
