@@ -84,12 +84,17 @@ class Workspace(threading.local):
         self.buffers: dict[str, torch.Tensor] = {}
 
     def take(self, name: str, shape: tuple[int, ...], like: torch.Tensor) -> torch.Tensor:
-        """An uninitialised contiguous tensor of ``shape`` with ``like``'s dtype and device."""
+        """An uninitialised contiguous tensor of ``shape`` with ``like``'s dtype and device.
+
+        A buffer made under :func:`torch.inference_mode` is an inference tensor, which cannot be written
+        outside it: such a buffer is replaced when asked for outside inference mode (a fit's tiles run in
+        inference mode, a later call of the same worker may run under ``no_grad`` only)."""
         n = 1
         for d in shape:
             n *= int(d)
         buf = self.buffers.get(name)
-        if buf is None or buf.numel() < n or buf.dtype != like.dtype or buf.device != like.device:
+        if (buf is None or buf.numel() < n or buf.dtype != like.dtype or buf.device != like.device
+                or (buf.is_inference() and not torch.is_inference_mode_enabled())):
             buf = self.buffers[name] = torch.empty(n, dtype=like.dtype, device=like.device)
         return buf[:n].view(shape)
 

@@ -383,3 +383,23 @@ def test_exporting_is_seen_inside_an_onnx_export(tmp_path, dynamo):
 
     torch.onnx.export(Probe(), (torch.zeros(2),), str(tmp_path / "p.onnx"), dynamo=dynamo)
     assert seen and all(seen) and not exporting()
+
+
+def test_workspace_buffer_made_in_inference_mode_serves_no_grad_callers():
+    """A worker's buffer first taken under ``torch.inference_mode`` (an inference tensor) is replaced when the
+    same thread asks for it under ``no_grad`` only, where writing an inference tensor is an error."""
+    from roughtorch.threads import Workspace
+
+    work = Workspace()
+    like = torch.zeros(1)
+    with torch.inference_mode():
+        a = work.take("h", (4,), like)
+        torch.mul(torch.ones(4), 2.0, out=a)
+        assert a.is_inference()
+    with torch.no_grad():
+        b = work.take("h", (4,), like)
+        torch.mul(torch.ones(4), 3.0, out=b)  # raised "Inplace update to inference tensor" before
+        assert not b.is_inference() and b.tolist() == [3.0] * 4
+        assert work.take("h", (2,), like).data_ptr() == b.data_ptr()  # kept from now on
+    with torch.inference_mode():  # a normal tensor may be written in inference mode: kept
+        assert work.take("h", (4,), like).data_ptr() == b.data_ptr()
