@@ -328,6 +328,7 @@ class Estimator(Float64Module):
         finite: Tensor,
         object_mask: Tensor | None,
         C: int,
+        keep: dict | None = None,
     ) -> dict[str, list[Tensor]]:
         """The per-pixel chain on one block of rows: statistics -> validity -> :func:`assemble_maps`.
 
@@ -336,6 +337,10 @@ class Estimator(Float64Module):
                 channels' ``(B, 5, n)`` diffuse rows ``M1_x, M1_y, M1_z, M0, sum`` or None.
             v: unit view vectors (rows).
             finite: ``(B, n)`` float 1/0: all responses of the pixel finite; object_mask: ``(B|1, n)`` or None.
+            keep: a dict that receives what a second chain on the same rows can share (the standard errors,
+                :func:`roughtorch.uncertainty.estimate_with_errors`): ``xs``, ``v`` and ``statistics``, the
+                lobe statistics of the luminance unknowns (the half-vector tangent, before
+                :func:`tangent_on_diffuse_plane`); None: nothing kept.
         """
         xl = xs[:, :9]
         albedo = list(xs[:, 9:9 + C].unbind(1))
@@ -349,6 +354,8 @@ class Estimator(Float64Module):
             if self.gradients == "select":
                 xl = _select_subsolve(xs, xl, 9 + C)
             st = limited_statistics(xl, v, has_mz=self.has_mz, min_mean_length=self.min_mean_length)
+        if keep is not None:
+            keep.update(xs=xs, v=v, statistics=dict(st))
         # flags as float bit sums (each bit set once; validity.flag), cast to int32 in assemble_maps
         reason = st["reason"] + validity_flags(
             m0l, dot(st["specular_normal"], v), st["variance_minor"], min_signal=self.min_signal,
@@ -391,7 +398,7 @@ class Estimator(Float64Module):
             raise ShapeError(f"mask: expected (B or 1, 1, {H}, {W}), got {tuple(mask.shape)}")
 
     def block_maps(self, ops: tuple[Tensor, Tensor | None], S: Tensor, D: Tensor | None, V: Tensor,
-                   M: Tensor | None, C: int) -> dict:
+                   M: Tensor | None, C: int, keep: dict | None = None) -> dict:
         """The per-pixel chain on one block of pixel rows: moment solve, finiteness, view normalisation,
         :meth:`estimate_rows`.
 
@@ -399,12 +406,13 @@ class Estimator(Float64Module):
             ops: the fused operators of :meth:`_operators` (in the responses' dtype and device).
             S, D: ``(B, P*C, n)`` specular / diffuse responses (D may be None); V: ``(B|1, 3, n)`` views;
                 M: ``(B|1, n)`` object mask or None.
+            keep: passed to :meth:`estimate_rows`.
         """
         xs = apply_operator(ops[0], S)
         xd = None if D is None else [apply_operator(ops[1][c], D[:, c::C]) for c in range(C)]
         fin = _finite_rows(xs[:, -1] if xd is None else xs[:, -1] + sum(x[:, 4] for x in xd))
         v, _ = safe_normalize(tuple(V.unbind(1)))
-        return self.estimate_rows(xs, xd, v, fin, M, C)
+        return self.estimate_rows(xs, xd, v, fin, M, C, keep)
 
     def compile_blocks(self, enable: bool = True, **options) -> Estimator:
         """Run the CPU path's full-size blocks through ``torch.compile`` (default off; returns ``self``).
@@ -467,6 +475,15 @@ class Estimator(Float64Module):
         estimates many images of one size saves the allocation: first-touching fresh output pages cost the
         2-core machines about as much as the compiled estimate itself (``scripts/bench_estimator.py``).
         """
+        return self._estimate(specular, diffuse, view, mask, out)
+
+    # long: the block loop of forward, shared with a second chain on the same rows (``extra``)
+    def _estimate(self, specular: Tensor, diffuse: Tensor | None, view: Tensor | None, mask: Tensor | None,
+                  out: dict[str, Tensor] | None, extra=None) -> dict[str, Tensor]:
+        """:meth:`forward`; ``extra(s, e, keep)``, when given, returns more ``(B, K, n)`` outputs of the block
+        of pixel rows ``s:e`` from what :meth:`estimate_rows` kept of it (``keep``), and they are returned
+        with the maps, as ``(B, K, H, W)`` (:func:`roughtorch.uncertainty.estimate_with_errors`; the blocks
+        then run eagerly)."""
         self._check(specular, diffuse, view, mask)
         B, P, C, H, W = specular.shape
         N = H * W
@@ -482,28 +499,33 @@ class Estimator(Float64Module):
         ops = self._operators(C, specular.dtype)
         n = block_pixels(self.block_pixels, N, specular, diffuse, view)  # the CPU in inference, else one block
         given = {} if out is None else {k: t.reshape(B, t.shape[1], N) for k, t in out.items()}
+
+        def extended(s: int, e: int) -> dict:
+            if extra is None:
+                return self.block_maps(*args_of(s, e))
+            keep: dict = {}
+            rows = self.block_maps(*args_of(s, e), keep=keep)
+            return {**rows, **extra(s, e, keep)}
+
+        def args_of(s: int, e: int) -> tuple:
+            return (ops, S[..., s:e], None if D is None else D[..., s:e], V[..., s:e],
+                    None if M is None else M[:, s:e], C)
+
         if n == N:  # one block: autograd, export, compile and non-CPU devices
-            rows = self.block_maps(ops, S, D, V, M, C)
+            rows = extended(0, N)
             res = {k: _finite(stacked_rows(r)) for k, r in rows.items()}
             for k, t in given.items():
                 with torch.no_grad():
                     t.copy_(res[k])
                 res[k] = t
         else:
-            def args_of(s: int, e: int) -> tuple:
-                return (ops, S[..., s:e], None if D is None else D[..., s:e], V[..., s:e],
-                        None if M is None else M[:, s:e], C)
-
-            def rows_of(s: int, e: int) -> dict:
-                return self.block_maps(*args_of(s, e))
-
             def into(s: int, e: int, dst: dict) -> bool:
-                if self._compiled is None or e - s != n:
+                if self._compiled is None or e - s != n or extra is not None:
                     return False
                 run_compiled(self, self._block_into, (*args_of(s, e), dst), "Estimator")
                 return True
 
-            res = _run_blocks(rows_of, B, N, n, specular, given, into)
+            res = _run_blocks(extended, B, N, n, specular, given, into)
         maps = {k: t.reshape(B, t.shape[1], H, W) for k, t in res.items()}
         maps.update(out or {})  # the caller's own tensors, not views of them
         if "diffuse_albedo" not in maps:

@@ -82,7 +82,9 @@ def full_statistics(
     Returns:
         ``reflection``, ``specular_normal``, ``tangent``, ``axis`` (Vec3), ``sigma_u``, ``sigma_v``,
         ``variance_minor`` (rows) and ``reason`` (ILL_CONDITIONED flags as float bit values,
-        :func:`roughtorch.validity.flag`).
+        :func:`roughtorch.validity.flag`); for the Jacobians of :mod:`roughtorch.uncertainty`, the packed
+        covariance ``Sigma`` (``covariance``, ``(xx, yy, zz, xy, xz, yz)`` rows) and ``|r + v|``
+        (``normal_length``).
 
     Examples:
         >>> # a lobe with mean (0, 0, 0.95) and covariance diag(0.04, 0.01, .): sigma_u = 0.2 along x, sigma_v = 0.1
@@ -96,7 +98,7 @@ def full_statistics(
     m0, m1, m2 = _split_unknowns(x)
     mu, cov = mean_and_covariance(m0, m1, m2)
     r, length = safe_normalize(mu)
-    ns, _ = specular_normal(r, v)
+    ns, lrv = specular_normal(r, v)
     fr = incidence_frame(ns, v)
     a, b, c = project_2x2(cov, fr["w1"], fr["q"])
     lam1, lam2, ct, st = eig2x2_symmetric(a, b, c)
@@ -111,16 +113,17 @@ def full_statistics(
     ill = torch.maximum(torch.maximum(step(min_mean_length - length), 1.0 - step(tlen2)),
                         1.0 - step(1.0 + dot(r, v) - 1e-6))
     return {"reflection": r, "specular_normal": ns, "sigma_u": safe_sqrt(lam1), "sigma_v": safe_sqrt(lam2),
-            "variance_minor": lam2, "tangent": t_out, "axis": axis, "reason": flag(ill, Reason.ILL_CONDITIONED)}
+            "variance_minor": lam2, "tangent": t_out, "axis": axis, "reason": flag(ill, Reason.ILL_CONDITIONED),
+            "covariance": cov, "normal_length": lrv}
 
 
-def _single_variance(r: Vec3, ns: Vec3, var: Tensor, minor: Tensor, ill: Tensor) -> dict:
+def _single_variance(r: Vec3, ns: Vec3, var: Tensor, minor: Tensor, ill: Tensor, lrv: Tensor) -> dict:
     """Statistics of a method that reports one variance (``sigma_u = sigma_v``) and no tangent (``ill``: a
-    float 0/1 indicator)."""
+    float 0/1 indicator; ``lrv = |r + v|``)."""
     s = safe_sqrt(var)
     zero = torch.zeros_like(s)
     return {"reflection": r, "specular_normal": ns, "sigma_u": s, "sigma_v": s, "variance_minor": minor,
-            "tangent": (zero, zero, zero), "reason": flag(ill, Reason.ILL_CONDITIONED)}
+            "tangent": (zero, zero, zero), "reason": flag(ill, Reason.ILL_CONDITIONED), "normal_length": lrv}
 
 
 def isotropic_statistics(x: Tensor, v: Vec3, axis: Tensor | None, *, min_mean_length: float = 0.05) -> dict:
@@ -129,7 +132,7 @@ def isotropic_statistics(x: Tensor, v: Vec3, axis: Tensor | None, *, min_mean_le
     ``axis`` ``(3,)`` is the direction along which the set leaves ``M2`` undetermined (``y`` for the paper's
     set); ``None`` when the set determines everything: the variance is then the mean of the 2x2 block's
     eigenvalues, ``(tr Sigma - r^T Sigma r) / 2`` (no frame needed).  Keys as :func:`full_statistics` (no
-    ``axis``).
+    ``axis``, no ``covariance``).
 
     Examples:
         >>> # a lobe with mean (0, 0, 0.95) and covariance diag(0.04, 0.01, .): sigma_u = 0.2 along x, sigma_v = 0.1
@@ -145,7 +148,7 @@ def isotropic_statistics(x: Tensor, v: Vec3, axis: Tensor | None, *, min_mean_le
     m0, m1, m2 = _split_unknowns(x)
     mu, cov = mean_and_covariance(m0, m1, m2)
     r, length = safe_normalize(mu)
-    ns, _ = specular_normal(r, v)
+    ns, lrv = specular_normal(r, v)
     if axis is None:
         var = 0.5 * (cov[0] + cov[1] + cov[2] - project_2x2(cov, r, r)[0])
         ill = step(min_mean_length - length)
@@ -154,7 +157,7 @@ def isotropic_statistics(x: Tensor, v: Vec3, axis: Tensor | None, *, min_mean_le
         d, dl = safe_normalize(cross(ax, r), eps=1e-3)
         var = project_2x2(cov, d, d)[0]
         ill = torch.maximum(step(min_mean_length - length), 1.0 - step(dl))
-    return _single_variance(r, ns, var, var, ill)
+    return _single_variance(r, ns, var, var, ill, lrv)
 
 
 def limited_statistics(x: Tensor, v: Vec3, *, has_mz: bool, min_mean_length: float = 0.05) -> dict:
@@ -178,8 +181,8 @@ def limited_statistics(x: Tensor, v: Vec3, *, has_mz: bool, min_mean_length: flo
     mz = x[:, 2] * inv if has_mz else safe_sqrt(1.0 - mxx - myy)
     vx, vy = mxx - mux * mux, myy - muy * muy
     r, length = safe_normalize((mux, muy, mz))
-    ns, _ = specular_normal(r, v)
-    return _single_variance(r, ns, 0.5 * (vx + vy), torch.minimum(vx, vy), step(min_mean_length - length))
+    ns, lrv = specular_normal(r, v)
+    return _single_variance(r, ns, 0.5 * (vx + vy), torch.minimum(vx, vy), step(min_mean_length - length), lrv)
 
 
 def diffuse_statistics(m0: Tensor | Sequence[Tensor], m1: Tensor | Sequence[Vec3], weights: Sequence[float]) -> dict:

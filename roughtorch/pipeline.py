@@ -252,8 +252,14 @@ class TiledFit(nn.Module):
 
     @torch.inference_mode()
     def forward(self, responses: Responses, progress: Callable[[int], None] | None = None,
-                store: SpilledMaps | ReusedMaps | None = None) -> dict[str, np.ndarray] | SpilledMaps | ReusedMaps:
+                store: SpilledMaps | ReusedMaps | None = None,
+                errors=None) -> dict[str, np.ndarray] | SpilledMaps | ReusedMaps:
         """Fit every tile, one row band of tiles at a time, into ``store`` (default: maps in memory).
+
+        ``errors``: a :class:`~roughtorch.uncertainty.TileVariances` of the capture: each tile then also
+        computes its standard errors in the same chain as its maps
+        (:func:`~roughtorch.uncertainty.estimate_with_errors`), into the map ``uncertainty`` (channels
+        ``errors.names``; 0 in tiles without object pixels).
 
         A :class:`~roughtorch.io.spill.SpilledMaps` store receives each finished band as one write per map
         channel, written while the next band is computed: at most two bands of maps are held in memory.  A
@@ -267,6 +273,10 @@ class TiledFit(nn.Module):
         out = InMemoryMaps(H, W) if store is None else store
         for k, c in self._channels(spec, diff).items():  # a spilled map with its output channels: that EXR file
             out.allocate(k, c, np.int32 if k == "reason" else np.float32, names=MAP_CHANNELS.get(k))
+        if errors is not None:
+            from .uncertainty import estimate_with_errors
+
+            out.allocate("uncertainty", len(errors.names), np.float32)
         trim()  # the maps took the decoded images' buffers they could use (io.memory.recycling); drop the rest
 
         def one(tile: tuple[int, int, int, int], band: dict[str, np.ndarray]) -> None:
@@ -285,9 +295,18 @@ class TiledFit(nn.Module):
             m = None
             if responses.mask is not None:
                 m = torch.from_numpy(responses.mask[r0:r1, c0:c1].astype(np.float32))[None, None].to(dev)
-            maps = self.estimator(s, d, view, m)
+            if errors is None:
+                maps = self.estimator(s, d, view, m)
+            else:  # the standard errors share the tile's solve and statistics
+                rv = errors(*tile)
+                w = lambda a: None if a is None else torch.from_numpy(np.ascontiguousarray(a))[None].to(dev)
+                maps, se = estimate_with_errors(self.estimator, s, d, view, w(rv.specular), w(rv.diffuse),
+                                                w(rv.common_specular), w(rv.common_diffuse), m)
+                for i, k in enumerate(errors.names):
+                    band["uncertainty"][i, :, c0:c1] = se[k][0, 0].cpu().numpy()
             for k in band:
-                band[k][:, :, c0:c1] = maps[k][0].cpu().numpy()
+                if k != "uncertainty":
+                    band[k][:, :, c0:c1] = maps[k][0].cpu().numpy()
 
         # CPU: the tiles of a band on single-threaded workers (roughtorch.threads), one per core; the
         # estimator then runs each tile's blocks in its worker.  Other devices: tiles in order.
@@ -437,9 +456,11 @@ def _fit_capture(capture, *, method, device, tile, series, quiet, spill, compile
         t2 = time.perf_counter()
         no_diffuse = diffuse_support(estimator, resp.diffuse is not None)
         correcting = getattr(estimator, "correction", None) is not None
-        from .uncertainty import uncertainty_support
+        from .uncertainty import TileVariances, uncertainty_support
 
         reuse = reuse_responses and spill is None and uncertainty_support(cap) is not None
+        # the standard errors in the maps' own tiles where they can (independent responses, a plain estimator)
+        tile_errors = TileVariances(cap, resp, estimator, series) if TileVariances.supports(cap, estimator) else None
         keep = _KEEP if spill is None and not reuse else tuple(MAP_CHANNELS)  # no postprocess reads lobe_axis
         runner = TiledFit(estimator, cap.camera, tile=tile,
                           keep=keep + (("coverage_correction",) if correcting else ()))
@@ -451,11 +472,11 @@ def _fit_capture(capture, *, method, device, tile, series, quiet, spill, compile
         else:
             store = None
         with _progress(quiet, len(runner.tiles(cap.height, cap.width)), "fitting") as bar:
-            maps = runner(resp, progress=bar.update, store=store)
+            maps = runner(resp, progress=bar.update, store=store, errors=tile_errors)
         if reuse:
             maps = dict(maps)
     t3 = time.perf_counter()
-    unc_names, unc_report = _add_uncertainty(cap, resp, estimator, maps, tile, dev, series)
+    unc_names, unc_report = _add_uncertainty(cap, resp, estimator, maps, tile, dev, series, tile_errors)
     t4 = time.perf_counter()
     if chosen != "full":
         if "lobe_axis" in maps:
@@ -559,15 +580,20 @@ def _coverage_report(estimator: nn.Module, corrected: np.ndarray | None, resp: R
 
 
 def _add_uncertainty(cap: Capture, resp: Responses, estimator: Estimator, maps: dict, tile: int,
-                     dev: torch.device, series: str = "lstsq") -> tuple[tuple[str, ...], dict]:
+                     dev: torch.device, series: str = "lstsq", tile_errors=None) -> tuple[tuple[str, ...], dict]:
     """``maps["uncertainty"]`` from the capture's noise model (:mod:`roughtorch.uncertainty`), zero where the
-    mask is 0; returns its channel names (empty when not computed) and the report section."""
+    mask is 0; returns its channel names (empty when not computed) and the report section.  With
+    ``tile_errors`` (the :class:`~roughtorch.uncertainty.TileVariances` the fit's tiles used) the map is
+    already there; else :func:`~roughtorch.uncertainty.uncertainty_maps` computes it now."""
     from .uncertainty import uncertainty_maps, uncertainty_support
 
     why = uncertainty_support(cap)
     if why is not None:
         return (), {"written": False, "why": why}
-    unc, names, notes = uncertainty_maps(cap, resp, estimator, tile=tile, device=dev, series=series)
+    if tile_errors is not None:
+        unc, names, notes = maps["uncertainty"], tile_errors.names, tile_errors.notes
+    else:
+        unc, names, notes = uncertainty_maps(cap, resp, estimator, tile=tile, device=dev, series=series)
     valid = maps["mask"][0] > 0.5
     unc *= valid[None]
     maps["uncertainty"] = unc

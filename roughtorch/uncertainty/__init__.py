@@ -52,6 +52,7 @@ from .jacobians import (
 )
 from .maps import (
     NOISY_ROUGHNESS_FRACTION,
+    TileVariances,
     monte_carlo_spread,
     monte_carlo_spread_series,
     noisy_roughness,
@@ -65,6 +66,7 @@ from .propagate import (
     StandardErrors,
     covariance_from_responses,
     covariance_operators,
+    estimate_with_errors,
     gradient_variance,
     output_names,
     quadratic_forms,
@@ -98,6 +100,7 @@ __all__ = [
     "SpecularErrorsGraph",
     "StandardErrors",
     "StandardErrorsGraph",
+    "TileVariances",
     "autodiff_jacobian",
     "common_row",
     "covariance_from_responses",
@@ -106,6 +109,7 @@ __all__ = [
     "cone_standard_errors",
     "covariance_operators",
     "covariance_rows",
+    "estimate_with_errors",
     "export_standard_errors",
     "full_gradients",
     "gradient_variance",

@@ -30,6 +30,8 @@ orthogonal to it, so a normal's error is given along an orthonormal pair ``t_1, 
 """
 from __future__ import annotations
 
+import threading
+
 import torch
 from torch import Tensor
 
@@ -39,7 +41,6 @@ from ..statistics import (
     branchless_onb,
     cross,
     dot,
-    mean_and_covariance,
     safe_normalize,
 )
 from ..threads import Workspace
@@ -130,7 +131,7 @@ def _stack(rows: list[list[Tensor]], workspace: Workspace | None = None) -> Tens
 
 
 def full_gradients(x: Tensor, v: Vec3, tangent: str = "halfvector", normal: bool = True, *,
-                   workspace: Workspace | None = None) -> tuple[Tensor, dict]:
+                   workspace: Workspace | None = None, statistics: dict | None = None) -> tuple[Tensor, dict]:
     """Gradients of the ``full`` statistics: rows ``lam1``, ``lam2`` (``sigma_u^2``, ``sigma_v^2``), the
     tangent's rotation about the specular normal times ``split`` (radians), the specular normal along
     ``t_1``, ``t_2`` (radians), and the block's off-diagonal ``u_1^T Sigma u_2`` in its eigenbasis (the
@@ -143,6 +144,8 @@ def full_gradients(x: Tensor, v: Vec3, tangent: str = "halfvector", normal: bool
     ``tangent="projection"``: the tangent row is left 0 (take it from :func:`autodiff_jacobian`).
     ``workspace`` (:class:`~roughtorch.threads.Workspace`, eager CPU inference only): ``G`` is written into
     its reused buffer, valid until the next call with the same workspace (the standard errors' blocks).
+    ``statistics``: the :func:`~roughtorch.estimator.full_statistics` of ``x`` and ``v`` when the caller has
+    them (the estimator's own, :func:`~roughtorch.uncertainty.estimate_with_errors`), else computed here.
 
     Examples:
         >>> from roughtorch.estimator import full_statistics
@@ -158,10 +161,10 @@ def full_gradients(x: Tensor, v: Vec3, tangent: str = "halfvector", normal: bool
     m1 = tuple(x[:, i] for i in range(3))
     m2 = tuple(x[:, 3 + i] for i in range(6))
     m0 = m2[0] + m2[1] + m2[2]
-    st = full_statistics(x, v, tangent=tangent)
+    st = full_statistics(x, v, tangent=tangent) if statistics is None else statistics
     r, n, u1 = st["reflection"], st["specular_normal"], st["axis"]
     _, len1 = safe_normalize(m1)
-    _, lrv = safe_normalize(tuple(a + b for a, b in zip(r, v)))
+    lrv = st["normal_length"]  # |r + v|
     inv0, inv1, invrv = _inv(m0), _inv(len1), _inv(lrv, 1e-6)
     M2r = _sym_mv(m2, r)
     u2 = cross(r, u1)
@@ -171,7 +174,7 @@ def full_gradients(x: Tensor, v: Vec3, tangent: str = "halfvector", normal: bool
         kappa = -2.0 * dot(u, M2r) * inv1 * inv0
         rows.append(_quadratic_rows(u, u, lam, tuple(kappa * c for c in u), inv0))
     # tangent: rotation about n of the major eigenvector t of T = P_n P_r Sigma P_r P_n
-    _, cov = mean_and_covariance(m0, m1, m2)
+    cov = st["covariance"]
     t = st["tangent"]
     m = cross(n, t)
     a, b = _proj(r, t), _proj(r, m)
@@ -198,10 +201,11 @@ def full_gradients(x: Tensor, v: Vec3, tangent: str = "halfvector", normal: bool
 
 
 def isotropic_gradients(x: Tensor, v: Vec3, axis: Tensor | None, normal: bool = True, *,
-                        workspace: Workspace | None = None) -> tuple[Tensor, dict]:
+                        workspace: Workspace | None = None, statistics: dict | None = None) -> tuple[Tensor, dict]:
     """Gradients of :func:`~roughtorch.estimator.isotropic_statistics`: rows ``var`` (``sigma^2``) and the
     specular normal along ``t_1``, ``t_2`` -> ``G (B, 3, 9, N)``; values ``var``, ``statistics``,
-    ``normal_scale``; ``normal=False``: the variance row only (:func:`normal_variance`).
+    ``normal_scale``; ``normal=False``: the variance row only (:func:`normal_variance`); ``statistics``: the
+    :func:`~roughtorch.estimator.isotropic_statistics` when given (as :func:`full_gradients`).
 
     Examples:
         >>> from roughtorch.estimator import isotropic_statistics
@@ -215,11 +219,11 @@ def isotropic_gradients(x: Tensor, v: Vec3, axis: Tensor | None, normal: bool = 
     m1 = tuple(x[:, i] for i in range(3))
     m2 = tuple(x[:, 3 + i] for i in range(6))
     m0 = m2[0] + m2[1] + m2[2]
-    st = isotropic_statistics(x, v, axis)
+    st = isotropic_statistics(x, v, axis) if statistics is None else statistics
     r, n = st["reflection"], st["specular_normal"]
     var = st["variance_minor"]
     _, len1 = safe_normalize(m1)
-    _, lrv = safe_normalize(tuple(a + b for a, b in zip(r, v)))
+    lrv = st["normal_length"]  # |r + v|
     inv0, inv1 = _inv(m0), _inv(len1)
     if axis is None:  # var = (1 - q) / 2, q = r^T M2 r / M0
         q = dot(r, _sym_mv(m2, r)) * inv0
@@ -236,10 +240,12 @@ def isotropic_gradients(x: Tensor, v: Vec3, axis: Tensor | None, normal: bool = 
     return _stack(rows, workspace), {"var": var, "statistics": st, "normal_scale": inv1 * _inv(lrv, 1e-6)}
 
 
-def limited_gradients(x: Tensor, v: Vec3, has_mz: bool, *, workspace: Workspace | None = None) -> tuple[Tensor, dict]:
+def limited_gradients(x: Tensor, v: Vec3, has_mz: bool, *, workspace: Workspace | None = None,
+                      statistics: dict | None = None) -> tuple[Tensor, dict]:
     """Gradients of :func:`~roughtorch.estimator.limited_statistics` (paper eq. 9): rows ``var`` and the
     specular normal along ``t_1``, ``t_2`` -> ``G (B, 3, 9, N)``; values ``var``, ``statistics``,
-    ``normal_scale``; ``normal=False``: the variance row only (:func:`normal_variance`).
+    ``normal_scale``; ``normal=False``: the variance row only (:func:`normal_variance`); ``statistics``: the
+    :func:`~roughtorch.estimator.limited_statistics` when given (as :func:`full_gradients`).
 
     Examples:
         >>> from roughtorch.uncertainty.examples import example_unknowns
@@ -252,7 +258,7 @@ def limited_gradients(x: Tensor, v: Vec3, has_mz: bool, *, workspace: Workspace 
         >>> G.shape, round(float(values["var"]), 9), torch.allclose(G[:, :1], J)
         (torch.Size([1, 3, 9, 1]), 0.025, True)
     """
-    st = limited_statistics(x, v, has_mz=has_mz)
+    st = limited_statistics(x, v, has_mz=has_mz) if statistics is None else statistics
     r, n = st["reflection"], st["specular_normal"]
     m0 = x[:, 3] + x[:, 4] + x[:, 5]
     inv0 = _inv(m0)
@@ -264,7 +270,7 @@ def limited_gradients(x: Tensor, v: Vec3, has_mz: bool, *, workspace: Workspace 
     mz = x[:, 2] * inv0 if has_mz else torch.sqrt((1.0 - mxx - myy).clamp_min(0.0))
     mu = (mux, muy, mz)
     _, lmu = safe_normalize(mu)
-    _, lrv = safe_normalize(tuple(a + b for a, b in zip(r, v)))
+    lrv = st["normal_length"]  # |r + v|
     for y in normal_rows(r, n, _inv(lmu) * _inv(lrv, 1e-6)):  # rows over mu' -> over x
         d0 = -(y[0] * mux + y[1] * muy) * inv0  # through dM0 of mu_x, mu_y
         if has_mz:
@@ -293,5 +299,13 @@ def autodiff_jacobian(fn, x: Tensor) -> Tensor:
 
     B, K, N = x.shape
     eye = torch.eye(K, dtype=x.dtype, device=x.device)[:, None, :, None].expand(K, B, K, N)
-    J = vmap(lambda t: jvp(fn, (x,), (t,))[1])(eye)  # (9, B, k, N)
+    with _FORWARD_AD:  # one at a time: forward AD's dual level is process-wide (blocks run on several workers)
+        J = vmap(lambda t: jvp(fn, (x,), (t,))[1])(eye)  # (9, B, k, N)
     return J.permute(1, 2, 0, 3)
+
+
+_FORWARD_AD = threading.Lock()
+"""Serialises :func:`autodiff_jacobian`: :func:`torch.func.jvp` enters and leaves a forward-AD level that
+``torch.autograd.forward_ad`` keeps per process, so two workers' blocks (the standard errors of the
+``full`` method with ``tangent="projection"``) interleaving their levels failed ("no level exists") or
+returned wrong tangents."""

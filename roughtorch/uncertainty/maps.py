@@ -18,8 +18,8 @@ from .variances import (
     response_variances,
 )
 
-__all__ = ["NOISY_ROUGHNESS_FRACTION", "monte_carlo_spread", "monte_carlo_spread_series", "noisy_roughness",
-           "uncertainty_maps"]
+__all__ = ["NOISY_ROUGHNESS_FRACTION", "TileVariances", "monte_carlo_spread", "monte_carlo_spread_series",
+           "noisy_roughness", "uncertainty_maps"]
 
 NOISY_ROUGHNESS_FRACTION = 0.1
 """A pixel whose roughness standard error exceeds this fraction of its roughness (either axis) is not a
@@ -105,6 +105,45 @@ def uncertainty_maps(capture, responses, estimator: Estimator, *, tile: int = 25
     if responses.mask is not None:
         out *= responses.mask[None]
     return out, names, notes
+
+
+class TileVariances:
+    """The response variances of a capture tile by tile, for :class:`~roughtorch.pipeline.TiledFit`'s tiles
+    that compute the maps and their standard errors in one chain (:func:`.propagate.estimate_with_errors`).
+
+    ``variances(box)`` is :func:`response_variances` of the window ``box = (r0, r1, c0, c1)``; ``names`` the
+    channels of ``uncertainty.exr`` (:func:`output_names`), ``notes`` the report's notes.  For captures of
+    independent responses and a plain :class:`~roughtorch.estimator.Estimator` (:meth:`supports`); others
+    (one light at a time, coverage cones) go through :func:`uncertainty_maps` after the fit.
+
+    Example:
+        >>> from roughtorch.uncertainty.examples import example_capture_responses
+        >>> capture, responses = example_capture_responses()  # a 4x4 noisy SH_9 capture of pairs, loaded
+        >>> est = Estimator(capture.pattern_set)
+        >>> tv = TileVariances(capture, responses, est)
+        >>> TileVariances.supports(capture, est), tv(0, 2, 0, 4).specular.shape, tv.names[:2]
+        (True, (9, 3, 2, 4), ('sigma_u', 'sigma_v'))
+    """
+
+    def __init__(self, capture, responses, estimator: Estimator, series: str = "lstsq") -> None:
+        self.capture, self.responses, self.series = capture, responses, series
+        self.groups = GroupVariances(capture, responses.specular.shape[1])
+        # the notes depend on the capture only: those of a one-pixel window (which also reads the dark frames)
+        self.notes = response_variances(capture, responses, series, window=(0, 1, 0, 1), groups=self.groups).notes
+        self.names = output_names(estimator.method, responses.diffuse is not None
+                                  and estimator.diffuse_solver is not None)
+
+    @staticmethod
+    def supports(capture, estimator) -> bool:
+        """Whether the capture's errors can be computed with the maps' tiles (class docstring)."""
+        from .variances import uncertainty_support
+
+        return (isinstance(estimator, Estimator) and not is_cone_estimator(estimator) and not capture.olat
+                and uncertainty_support(capture) is None)
+
+    def __call__(self, r0: int, r1: int, c0: int, c1: int):
+        return response_variances(self.capture, self.responses, self.series, window=(r0, r1, c0, c1),
+                                  groups=self.groups)
 
 
 def _errors_of(estimator):

@@ -36,7 +36,7 @@ from .split import rice_factors
 from .variances import common_row, covariance_rows
 
 __all__ = ["TANGENT_CAP_DEG", "UNCERTAINTY_CHANNELS", "UNCERTAINTY_UNITS", "StandardErrors", "covariance_from_responses",
-           "covariance_operators", "gradient_variance", "output_names", "quadratic_forms",
+           "covariance_operators", "estimate_with_errors", "gradient_variance", "output_names", "quadratic_forms",
            "response_covariance_operators", "standard_errors"]
 
 UNCERTAINTY_CHANNELS: tuple[str, ...] = ("sigma_u", "sigma_v", "specular_normal_deg", "tangent_deg",
@@ -322,34 +322,13 @@ def standard_errors(
         raise ShapeError(f"view: expected (B or 1, 3, H, W) like the responses, got {tuple(view.shape)}")
     B, P, C, H, W = specular.shape
     N = H * W
-    dt = specular.dtype
-    if covariance is None:
-        L = P if mixing is None else mixing.shape[1]
-        if mixing is not None and tuple(mixing.shape) != (P, L):
-            raise ShapeError(f"mixing: expected ({P}, L), got {tuple(mixing.shape)}")
-        want = (B, L, C, H, W)
-        if var_specular is None or tuple(var_specular.shape) != want:
-            got = None if var_specular is None else tuple(var_specular.shape)
-            raise ShapeError(f"var_specular: expected {want}, got {got}")
-        if diffuse is not None and var_diffuse is not None and tuple(var_diffuse.shape) != want:
-            raise ShapeError(f"var_diffuse: expected {want}, got {tuple(var_diffuse.shape)}")
-        with_diffuse = diffuse is not None and var_diffuse is not None and estimator.diffuse_solver is not None
-    else:
-        with_diffuse = diffuse is not None and covariance[1] is not None and estimator.diffuse_solver is not None
+    with_diffuse, ops, src = _sources(estimator, specular, diffuse, var_specular, var_diffuse, common_specular,
+                                      common_diffuse, mixing, covariance)
     names = output_names(estimator.method, with_diffuse)
     S = specular.reshape(B, P * C, N)
     D = diffuse.reshape(B, P * C, N) if with_diffuse else None
     vn, _ = safe_normalize(tuple(view.to(specular).reshape(view.shape[0], 3, N).unbind(1)))
     vn = tuple(c.expand(B, N) for c in vn)
-    flat = lambda t: None if t is None else t.to(dt).reshape(B, -1, N)
-    if covariance is None:  # mixing: the entries from the sources' variances; else h = A+^T g (independent)
-        ops = None if mixing is None else {k: None if v is None else v.to(dt) for k, v in
-                                           covariance_operators(estimator, C, mixing, with_diffuse).items()}
-        src = [flat(var_specular), flat(common_specular), flat(var_diffuse if with_diffuse else None),
-               flat(common_diffuse if with_diffuse else None)]
-    else:
-        ops = {}
-        src = [flat(covariance[0]), None, flat(covariance[1]) if with_diffuse else None, None]
     n = block_pixels(estimator.block_pixels, N, specular, diffuse, view, var_specular, var_diffuse)
     sl = lambda t, a, b: None if t is None else t[..., a:b]
 
@@ -382,6 +361,116 @@ def standard_errors(
         map_in_workers(block, [0])  # alone first (a compiled block compiles once), then the rest in parallel
         map_in_workers(block, range(n, N, n))
     return {k: torch.nan_to_num(out[k], nan=0.0, posinf=0.0, neginf=0.0).reshape(B, 1, H, W) for k in names}
+
+
+# long: argument checks and the shared block chain; 30-line docstring with an Example
+def estimate_with_errors(
+    estimator: Estimator,
+    specular: Tensor,
+    diffuse: Tensor | None,
+    view: Tensor,
+    var_specular: Tensor | None,
+    var_diffuse: Tensor | None = None,
+    common_specular: Tensor | None = None,
+    common_diffuse: Tensor | None = None,
+    mask: Tensor | None = None,
+    *,
+    rice: bool = True,
+    mixing: Tensor | None = None,
+    covariance: tuple[Tensor, Tensor | None] | None = None,
+) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+    """The estimator's maps and their standard errors in one chain: ``(estimator(specular, diffuse, view,
+    mask), standard_errors(estimator, specular, diffuse, view, var_specular, ...))``.
+
+    Arguments as :meth:`Estimator.forward <roughtorch.estimator.Estimator.forward>` and
+    :func:`standard_errors`.  Each block of pixel rows is solved once: the standard errors take the
+    estimator's unknowns, view rows and lobe statistics of the same block
+    (:meth:`~roughtorch.estimator.Estimator.estimate_rows` ``keep``) instead of computing them again (for
+    the ``full`` method about 0.3 of the separate standard errors' element passes), so the same pixels give
+    the same values to float32 round-off.  A compiled estimator
+    (:meth:`~roughtorch.estimator.Estimator.compile_blocks`) runs its compiled blocks and the compiled
+    standard errors separately instead.
+
+    Returns:
+        ``(maps, errors)``: the estimator's maps, and ``{channel: (B, 1, H, W)}`` for :func:`output_names`
+        of the method (finite; 0 where undefined).
+
+    Examples:
+        >>> from roughtorch.uncertainty.examples import example_lobe
+        >>> est, spec, view = example_lobe()  # SH_9; sigma_u = 0.2, sigma_v = 0.1 at normal view; (1, 9, 3, 2, 2)
+        >>> var = torch.full_like(spec, 1e-6)
+        >>> maps, se = estimate_with_errors(est, spec, None, view, var)
+        >>> ref = standard_errors(est, spec, None, view, var)
+        >>> list(se) == list(ref), all(torch.allclose(se[k], ref[k]) for k in se)
+        (True, True)
+        >>> torch.equal(maps["roughness"], est(spec, None, view)["roughness"])
+        True
+    """
+    if not isinstance(estimator, Estimator):
+        raise RoughtorchError(f"estimate_with_errors: expected an Estimator, got {type(estimator).__name__} (a cone "
+                              "estimator's errors are roughtorch.uncertainty.cone.cone_standard_errors)")
+    if view is None or view.dim() != 4 or view.shape[1] != 3 or specular.dim() != 5 or view.shape[2:] != specular.shape[3:]:
+        raise ShapeError(f"view: expected (B or 1, 3, H, W) like the responses, got "
+                         f"{None if view is None else tuple(view.shape)}")
+    if getattr(estimator, "_compiled", None) is not None:  # compiled blocks do not hand out their statistics
+        maps = estimator(specular, diffuse, view, mask)
+        return maps, standard_errors(estimator, specular, diffuse, view, var_specular, var_diffuse, common_specular,
+                                     common_diffuse, rice=rice, mixing=mixing, covariance=covariance)
+    B, P, C, H, W = specular.shape
+    N = H * W
+    with_diffuse, ops, src = _sources(estimator, specular, diffuse, var_specular, var_diffuse, common_specular,
+                                      common_diffuse, mixing, covariance)
+    names = output_names(estimator.method, with_diffuse)
+    S = specular.reshape(B, P * C, N)
+    D = diffuse.reshape(B, P * C, N) if with_diffuse else None
+    sl = lambda t, a, b: None if t is None else t[..., a:b]
+
+    def errors(s: int, e: int, keep: dict) -> dict[str, Tensor]:
+        vn = tuple(c.expand(B, e - s) for c in keep["v"])
+        se = _standard_error_rows(estimator, S[..., s:e], sl(D, s, e), vn, [sl(t, s, e) for t in src], ops, C,
+                                  rice, shared=keep)
+        return {_ERROR_KEY + k: se[k][:, None] for k in names}
+
+    out = estimator._estimate(specular, diffuse, view, mask, None, errors)
+    return ({k: t for k, t in out.items() if not k.startswith(_ERROR_KEY)},
+            {k: out[_ERROR_KEY + k] for k in names})
+
+
+_ERROR_KEY = "standard_error:"
+"""Prefix of the standard errors among the block outputs of :func:`estimate_with_errors`."""
+
+
+def _sources(estimator: Estimator, specular: Tensor, diffuse: Tensor | None, var_specular, var_diffuse,
+             common_specular, common_diffuse, mixing, covariance) -> tuple[bool, dict | None, list]:
+    """The checked noise inputs of :func:`standard_errors` as pixel rows: ``(with_diffuse, ops, src)`` for
+    :func:`_standard_error_rows` (``ops`` None for independent responses, the :func:`covariance_operators`
+    with ``mixing``, empty with ``covariance``)."""
+    B, P, C, H, W = specular.shape
+    N = H * W
+    dt = specular.dtype
+    if covariance is None:
+        L = P if mixing is None else mixing.shape[1]
+        if mixing is not None and tuple(mixing.shape) != (P, L):
+            raise ShapeError(f"mixing: expected ({P}, L), got {tuple(mixing.shape)}")
+        want = (B, L, C, H, W)
+        if var_specular is None or tuple(var_specular.shape) != want:
+            got = None if var_specular is None else tuple(var_specular.shape)
+            raise ShapeError(f"var_specular: expected {want}, got {got}")
+        if diffuse is not None and var_diffuse is not None and tuple(var_diffuse.shape) != want:
+            raise ShapeError(f"var_diffuse: expected {want}, got {tuple(var_diffuse.shape)}")
+        with_diffuse = diffuse is not None and var_diffuse is not None and estimator.diffuse_solver is not None
+    else:
+        with_diffuse = diffuse is not None and covariance[1] is not None and estimator.diffuse_solver is not None
+    flat = lambda t: None if t is None else t.to(dt).reshape(B, -1, N)
+    if covariance is None:  # mixing: the entries from the sources' variances; else h = A+^T g (independent)
+        ops = None if mixing is None else {k: None if v is None else v.to(dt) for k, v in
+                                           covariance_operators(estimator, C, mixing, with_diffuse).items()}
+        src = [flat(var_specular), flat(common_specular), flat(var_diffuse if with_diffuse else None),
+               flat(common_diffuse if with_diffuse else None)]
+    else:
+        ops = {}
+        src = [flat(covariance[0]), None, flat(covariance[1]) if with_diffuse else None, None]
+    return with_diffuse, ops, src
 
 
 class _Independent:
@@ -465,24 +554,30 @@ def _compiled_rows(estimator: Estimator):
 
 
 def _specular_rows(estimator: Estimator, S: Tensor, xl: Tensor, vn, prop, op: Tensor, w: Sequence[float],
-                   rice: bool = True, work: Workspace | None = None) -> dict[str, Tensor]:
+                   rice: bool = True, work: Workspace | None = None, shared: dict | None = None) -> dict[str, Tensor]:
     """``sigma_u``, ``sigma_v``, ``specular_normal_deg`` (and ``tangent_deg``) on pixel rows; ``prop`` an
     :class:`_Independent` or :class:`_Entries` (:func:`covariance_operators` layout) propagator; ``work``
-    the thread's :class:`~roughtorch.threads.Workspace` in eager CPU inference, else None."""
+    the thread's :class:`~roughtorch.threads.Workspace` in eager CPU inference, else None; ``shared``: what
+    the estimator's chain kept of the same rows (:meth:`~roughtorch.estimator.Estimator.estimate_rows`), or None."""
     eps, tiny = torch.finfo(S.dtype).eps, torch.finfo(S.dtype).tiny
     entries = isinstance(prop, _Entries)
     C9 = prop.C[:, :45] if entries else None
     pick = None
+    st = None if shared is None else shared["statistics"]
     if estimator.method == "full":  # the normal rows' summed variance in its trace form (normal_variance)
-        G, val = full_gradients(xl, vn, estimator.tangent, normal=False, workspace=work)
+        G, val = full_gradients(xl, vn, estimator.tangent, normal=False, workspace=work, statistics=st)
         lam = (val["lam1"], val["lam2"])
     elif estimator.method == "isotropic":
         G, val = isotropic_gradients(xl, vn, estimator.iso_axis if estimator.iso_mode == "axis" else None,
-                                     normal=False, workspace=work)
+                                     normal=False, workspace=work, statistics=st)
         lam = (val["var"],)
     else:
         if estimator.gradients == "select":  # the sub-solve each pixel uses (paper section 5.2)
-            sel = [torch.matmul(channel_operator(s.to(S.dtype), w), S) for s in estimator.select_ops]
+            if shared is None:
+                sel = [torch.matmul(channel_operator(s.to(S.dtype), w), S) for s in estimator.select_ops]
+            else:  # the estimator's fused solve has them: rows 9 + C + 9 i of its unknowns
+                k = 9 + len(w)
+                sel = [shared["xs"][:, k + 9 * i:k + 9 * i + 9] for i in range(4)]
             px, py = (xl[:, 0] >= 0)[:, None], (xl[:, 1] >= 0)[:, None]
             xl = torch.where(px, torch.where(py, sel[0], sel[1]), torch.where(py, sel[2], sel[3]))
             if entries:
@@ -491,7 +586,7 @@ def _specular_rows(estimator: Estimator, S: Tensor, xl: Tensor, vn, prop, op: Te
             else:
                 qx, qy = px[:, :, None], py[:, :, None]  # (B, 1, 1, N) for h (B, k, P, N)
                 pick = lambda t: torch.where(qx, torch.where(qy, t[0], t[1]), torch.where(qy, t[2], t[3]))
-        G, val = limited_gradients(xl, vn, estimator.has_mz, workspace=work)
+        G, val = limited_gradients(xl, vn, estimator.has_mz, workspace=work, statistics=st)
         lam = (val["var"],)
     pairs = ((0, 1),) if estimator.method == "full" and rice else ()  # Cov(lam1, lam2): the split's Rice law
     if entries:
@@ -549,22 +644,24 @@ def _split_variances(v1: Tensor, v2: Tensor, v_off: Tensor, c12: Tensor, lam1: T
 
 
 def _standard_error_rows(estimator: Estimator, S: Tensor, D: Tensor | None, vn, src: list, ops: dict | None,
-                         C: int, rice: bool = True) -> dict[str, Tensor]:
+                         C: int, rice: bool = True, shared: dict | None = None) -> dict[str, Tensor]:
     """:func:`standard_errors` on pixel rows: ``S, D (B, P*C, n)``; ``src`` the block's ``[var_specular
     (B, L*C, n), common_specular (B, C, n), var_diffuse, common_diffuse]`` with ``ops`` None (independent
     responses) or the :func:`covariance_operators` (sources mixed), or ``[cov_specular (B, E, n), None,
-    cov_diffuse (B, 10, n), None]`` with ``ops`` empty (entries given)."""
+    cov_diffuse (B, 10, n), None]`` with ``ops`` empty (entries given).  ``shared``: what the estimator's
+    chain on the same rows kept (:meth:`~roughtorch.estimator.Estimator.estimate_rows`: its unknowns and
+    lobe statistics, :func:`estimate_with_errors`), or None (computed here)."""
     dt = S.dtype
     tiny = torch.finfo(dt).tiny
     w = channel_weights(C)
     op = estimator.solver.operator.to(dt)
-    xl = torch.matmul(channel_operator(op, w), S)  # (B, 9, n)
+    xl = torch.matmul(channel_operator(op, w), S) if shared is None else shared["xs"][:, :9]  # (B, 9, n)
     if ops is None:
         ps = _Independent(src[0], src[1], w)
     else:
         ps = _Entries.make(ops.get("specular"), ops.get("specular_common"), src[0], src[1], 9)
     work = _WORK if cpu_inference(S, D, src[0]) else None  # eager CPU: the large temporaries reuse buffers
-    out = _specular_rows(estimator, S, xl, vn, ps, op, w, rice, work)
+    out = _specular_rows(estimator, S, xl, vn, ps, op, w, rice, work, shared)
     # specular albedo (luminance M0 of the main solve, as the estimator's albedo; linear), relative
     m0 = xl[:, 3] + xl[:, 4] + xl[:, 5]
     va = ps.C[:, -1].clamp_min(0.0) if ops is not None else ps.fixed(op[3:6].sum(0))

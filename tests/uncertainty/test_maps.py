@@ -119,3 +119,31 @@ def test_uncertainty_maps_tiles_on_workers_match_one_tile(tmp_path):
     inside = resp.mask if resp.mask is not None else np.ones((13, 13), bool)
     assert (ref[:, inside] > 0).any() and np.isfinite(got).all()
     np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-12)
+
+
+def test_fit_tiles_compute_the_errors_with_the_maps(tmp_path):
+    """``fit`` computes the standard errors in the maps' own tiles (one chain, ``estimate_with_errors``): the
+    same ``uncertainty`` map as :func:`uncertainty_maps` after the fit on the valid pixels, 0 outside the mask;
+    with ``--tile 5`` too.  2e-4 relative: float32 round-off of the unknowns (the estimator's fused operator
+    against the standard errors' own), amplified by the tangent's division by the eigenvalue split (4e-5 at
+    most on the 512² bench sphere)."""
+    from roughtorch.cli import main
+    from roughtorch.io.capture import load_capture
+    from roughtorch.io.responses import load_responses
+    from roughtorch.pipeline import build_estimator, fit_capture
+    from roughtorch.uncertainty import TileVariances, uncertainty_maps
+
+    assert main(["simulate", "--size", "13", "--alpha", "0.3,0.15", "--noise", "100000,300000,5,16",
+                 "--out", str(tmp_path / "cap")]) == 0
+    cap = load_capture(tmp_path / "cap")
+    est = build_estimator(cap, "full")
+    assert TileVariances.supports(cap, est)
+    ref, names, notes = uncertainty_maps(cap, load_responses(cap), est)
+    for tile in (256, 5):
+        res = fit_capture(cap, tile=tile, quiet=True)
+        unc = res.maps["uncertainty"]
+        valid = (res.maps["mask"][0] > 0.5) & (res.maps["reason"][0] == 0)
+        assert unc.shape == ref.shape and valid.sum() >= 30
+        assert res.report["uncertainty"]["channels"] == list(names) and res.report["uncertainty"]["notes"] == notes
+        np.testing.assert_allclose(unc[:, valid], ref[:, valid], rtol=2e-4, atol=1e-9)
+        assert (unc[:, res.maps["mask"][0] < 0.5] == 0).all() and np.isfinite(unc).all()

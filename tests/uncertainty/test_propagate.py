@@ -113,3 +113,62 @@ def test_monte_carlo_led_stage():
     assert n >= 30 and 250 <= snr <= 1500
     for k, r in ratios.items():
         assert 0.85 <= r <= 1.15, (k, r, ratios)
+
+
+# ----------------------------------------------------------------------------------------- one chain
+@pytest.mark.parametrize("patterns, method, tangent, inference", [
+    (SH_9, "full", "halfvector", True), (SH_9, "full", "projection", False),
+    (PAPER_ISOTROPIC_7, "isotropic", "halfvector", True), (LIMITED_7, "limited", "halfvector", True)])
+def test_estimate_with_errors_equals_estimator_and_standard_errors(patterns, method, tangent, inference):
+    """The one-chain form gives the estimator's maps exactly and the separate standard errors to float64
+    round-off (the same formulas at the estimator's own unknowns and statistics, whose operator rows are cast
+    once more), over blocks of 7 pixels on the workers and in one block, with diffuse and dark-frame terms;
+    the separate standard errors in blocks of 7 equal those of one block."""
+    from roughtorch.uncertainty import estimate_with_errors
+
+    S, D, view, mask = sphere(patterns, view_angle=20.0)
+    est = Estimator(patterns, method, tangent=tangent)
+    g = torch.Generator().manual_seed(3)
+    VS = 1e-4 * (0.5 + torch.rand(S.shape, generator=g, dtype=torch.float64))
+    VD = 1e-4 * (0.5 + torch.rand(D.shape, generator=g, dtype=torch.float64))
+    CS, CD = 1e-5 * torch.ones(1, 3, 8, 8, dtype=torch.float64), 4e-5 * torch.ones(1, 3, 8, 8, dtype=torch.float64)
+    ref = standard_errors(est, S, D, view, VS, VD, CS, CD)
+    base = est(S, D, view, mask)
+    ok = (base["reason"][0, 0] == 0) & (mask[0, 0] > 0)
+    assert int(ok.sum()) >= 20
+    for blocks in (7, 0):  # 10 blocks of at most 7 pixels; one block
+        est.block_pixels = blocks
+        with torch.inference_mode(inference):
+            maps, se = estimate_with_errors(est, S, D, view, VS, VD, CS, CD, mask)
+            same = est(S, D, view, mask)  # the estimator's own blocks of the same length
+            apart = standard_errors(est, S, D, view, VS, VD, CS, CD)  # its blocks on the workers too
+        assert sorted(maps) == sorted(base) and all(torch.equal(maps[k], same[k]) for k in base), blocks
+        assert tuple(se) == tuple(ref)
+        for k in se:
+            assert se[k].shape == (1, 1, 8, 8) and torch.isfinite(se[k]).all()
+            assert torch.allclose(se[k][0, 0][ok], ref[k][0, 0][ok], rtol=1e-9, atol=1e-15), (k, blocks)
+            # every pixel (projection: forward AD on two workers at once had failed or given wrong tangents)
+            assert torch.allclose(apart[k], ref[k], rtol=1e-9, atol=1e-12), (k, blocks)
+
+
+def test_estimate_with_errors_mixed_sources_and_given_covariance():
+    """Correlated responses: with ``mixing`` and with the unknowns' covariance entries given, as
+    :func:`standard_errors` (float64 round-off)."""
+    from roughtorch.uncertainty import covariance_operators, estimate_with_errors
+
+    S, D, view, mask = sphere(SH_9)
+    est = Estimator(SH_9)
+    g = torch.Generator().manual_seed(4)
+    W = torch.eye(9, dtype=torch.float64) + 0.2 * torch.rand(9, 9, generator=g, dtype=torch.float64)
+    VS = 1e-4 * (0.5 + torch.rand(S.shape, generator=g, dtype=torch.float64))
+    ok = (est(S, None, view, mask)["reason"][0, 0] == 0) & (mask[0, 0] > 0)
+    ref = standard_errors(est, S, None, view, VS, mixing=W)
+    _, se = estimate_with_errors(est, S, None, view, VS, mixing=W)
+    ops = covariance_operators(est, 3, W, diffuse=False)
+    cov = torch.einsum("el,bln->ben", ops["specular"], VS.reshape(1, 27, 64)).reshape(1, -1, 8, 8)
+    ref_c = standard_errors(est, S, None, view, None, covariance=(cov, None))
+    _, se_c = estimate_with_errors(est, S, None, view, None, covariance=(cov, None))
+    for k in ref:
+        assert torch.allclose(se[k][0, 0][ok], ref[k][0, 0][ok], rtol=1e-9, atol=1e-15), k
+        assert torch.allclose(se_c[k][0, 0][ok], ref_c[k][0, 0][ok], rtol=1e-9, atol=1e-15), k
+        assert torch.allclose(ref_c[k][0, 0][ok], ref[k][0, 0][ok], rtol=1e-9, atol=1e-15), k
