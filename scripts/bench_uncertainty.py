@@ -9,11 +9,16 @@ LCD set of eq. 9), RGB specular + diffuse responses of a ``--size``² sphere (th
   given, as the fit computes them once per capture);
 - ``variances``: :func:`roughtorch.uncertainty.pair_variances` / ``image_variance`` of the images (numpy;
   the images themselves are made once, outside the timing, as the fit has them decoded),
-  the rest of what the fit adds.
+  the rest of what the fit adds;
+- ``one chain``: :func:`roughtorch.uncertainty.estimate_with_errors` on the same tiles, the maps and their
+  standard errors together, as ``roughtorch fit`` computes them (the errors take the estimator's unknowns
+  and lobe statistics instead of computing them again).
 
-Every figure is the median over ``--repeats`` runs of the process's CPU time (use ``--threads 1``: then it is
-the work done, whatever else runs on the machine); ``ratio`` = (uncertainty + variances) / estimator, and
-``ratio_unc`` = uncertainty / estimator (the per-pixel propagation alone).
+Every figure is the median over ``--repeats`` rounds of the process's CPU time (use ``--threads 1``: then it
+is the work done, whatever else runs on the machine), the estimator, the uncertainty and the one chain timed
+in turn in each round (the variances in rounds of their own); each ratio is the median of the rounds' ratios: ``ratio`` = (uncertainty + variances) / estimator, and
+``ratio_unc`` = uncertainty / estimator (the per-pixel propagation alone), ``added`` = (one chain -
+estimator) / estimator: what the standard errors add to the estimator's time when computed with it.
 ``--compile`` compiles the estimator's blocks (:meth:`~roughtorch.estimator.Estimator.compile_blocks`) and so
 the standard errors' (they follow the estimator); the warm-up call compiles (minutes on 2 cores).
 ``--flush-denormal`` sets :func:`torch.set_flush_denormal` for the run: the bench sphere's float32 rows
@@ -39,19 +44,27 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_estimator import SETS, sphere_responses
 
 from roughtorch import Estimator
-from roughtorch.uncertainty import image_variance, pair_variances, standard_errors
+from roughtorch.uncertainty import (
+    estimate_with_errors,
+    image_variance,
+    pair_variances,
+    standard_errors,
+)
 
 
-def _median_time(fn, repeats: int) -> float:
-    """Median CPU time of this process (``time.process_time``) over ``repeats`` calls: with one torch thread
-    it is the work done, unlike wall time insensitive to other jobs on a shared machine."""
-    fn()  # warm-up
-    ts = []
-    for _ in range(repeats):
-        t0 = time.process_time()
+def _interleaved(fns, repeats: int) -> list[list[float]]:
+    """CPU times of this process (``time.process_time``) of each of ``fns``, called in turn ``repeats``
+    times after one warm-up round: with one torch thread the work done, unlike wall time insensitive to other
+    jobs on a shared machine; in turn, so that each round's ratios compare the same minutes of the machine."""
+    for fn in fns:  # warm-up
         fn()
-        ts.append(time.process_time() - t0)
-    return statistics.median(ts)
+    ts: list[list[float]] = [[] for _ in fns]
+    for _ in range(repeats):
+        for fn, t in zip(fns, ts):
+            t0 = time.process_time()
+            fn()
+            t.append(time.process_time() - t0)
+    return ts
 
 
 def main(argv=None) -> None:
@@ -109,14 +122,24 @@ def _bench(method: str, args: argparse.Namespace) -> None:
                 standard_errors(est, spec[..., r0:r1, c0:c1], diff[..., r0:r1, c0:c1], view[..., r0:r1, c0:c1],
                                 vs[..., r0:r1, c0:c1], vd[..., r0:r1, c0:c1])
 
-    te = _median_time(run_est, args.repeats)
-    tu = _median_time(run_unc, args.repeats)
-    tv = _median_time(variances, args.repeats)
+    def run_both():
+        with torch.inference_mode():
+            for r0, r1, c0, c1 in tiles:
+                estimate_with_errors(est, spec[..., r0:r1, c0:c1], diff[..., r0:r1, c0:c1], view[..., r0:r1, c0:c1],
+                                     vs[..., r0:r1, c0:c1], vd[..., r0:r1, c0:c1])
+
+    te, tu, tb = _interleaved((run_est, run_unc, run_both), args.repeats)
+    tv = _interleaved((variances,), args.repeats)[0]  # alone: between the others its arrays are faulted in anew
     mpix = H * W / 1e6
+    ratio = statistics.median((u + v) / e for e, u, v in zip(te, tu, tv))
+    ratio_unc = statistics.median(u / e for e, u in zip(te, tu))
+    added = statistics.median((b - e) / e for e, b in zip(te, tb))
+    te, tu, tb, tv = (statistics.median(t) for t in (te, tu, tb, tv))
     print(f"{method:10s} estimator {te * 1e3:8.1f} ms ({mpix / te:6.2f} Mpix/s)   uncertainty {tu * 1e3:8.1f} ms   "
-          f"variances {tv * 1e3:7.1f} ms   ratio (uncertainty + variances) / estimator {(tu + tv) / te:5.2f}   "
-          f"ratio_unc {tu / te:5.2f}   CPU ns/pixel: estimator {te / (H * W) * 1e9:6.0f} uncertainty "
-          f"{tu / (H * W) * 1e9:6.0f}",
+          f"one chain {tb * 1e3:8.1f} ms   variances {tv * 1e3:7.1f} ms   "
+          f"ratio (uncertainty + variances) / estimator {ratio:5.2f}   ratio_unc {ratio_unc:5.2f}   "
+          f"added {added:5.2f}   CPU ns/pixel: estimator {te / (H * W) * 1e9:6.0f} uncertainty "
+          f"{tu / (H * W) * 1e9:6.0f} added {(tb - te) / (H * W) * 1e9:6.0f}",
           flush=True)
 
 
