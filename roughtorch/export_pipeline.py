@@ -451,18 +451,22 @@ class CaptureGraph(nn.Module):
                 angles[-1] = rad[st.argmax(1)]
         return spec, diff, angles
 
-    def _uncertainty(self, merged, dark, S, D, angles, view, valid) -> torch.Tensor:
-        """``(1, K, h, w)`` standard errors of :func:`uncertainty_channels` (``roughtorch fit``'s
-        :func:`~roughtorch.uncertainty.uncertainty_maps`: NaN-free responses, 0 where the mask is 0)."""
-        from .uncertainty import standard_errors
+    def _maps_and_errors(self, merged, dark, S, D, angles, view, mask) -> tuple[dict, dict]:
+        """The estimator's maps and the standard errors of :func:`uncertainty_channels` (``roughtorch fit``'s:
+        the variances of the NaN-free responses; the errors in the estimator's own chain,
+        :func:`~roughtorch.uncertainty.estimate_with_errors`, or a cone's
+        :func:`~roughtorch.uncertainty.cone.cone_standard_errors` after it).  The caller zeroes the errors
+        where the mask is 0 (there the responses are NaN)."""
+        from .uncertainty import estimate_with_errors
         from .uncertainty.cone import cone_standard_errors, is_cone_estimator
 
         S0 = torch.nan_to_num(S, nan=0.0)
         D0 = None if D is None else torch.nan_to_num(D, nan=0.0)
         vs, vd, cs, cd = self.variances(merged, dark, S0, D0, angles)
-        errors = cone_standard_errors if is_cone_estimator(self.estimator) else standard_errors
-        se = errors(self.estimator, S0, D0, view, vs, vd, cs, cd)
-        return torch.cat([se[k] for k in self.unc_names], 1) * (valid > 0.5).to(S0.dtype)
+        if is_cone_estimator(self.estimator):
+            maps = self.estimator(S, D, view, mask)
+            return maps, cone_standard_errors(self.estimator, S0, D0, view, vs, vd, cs, cd)
+        return estimate_with_errors(self.estimator, S, D, view, vs, vd, cs, cd, mask)
 
     def _model_maps(self, maps, view_vectors, uncertainty=None) -> dict:
         """The ``--model`` outputs (:func:`roughtorch.mapping.apply_mapping`) of the estimator's maps; with
@@ -518,12 +522,16 @@ class CaptureGraph(nn.Module):
         nan = torch.tensor(float("nan"))
         S = torch.where(invalid[:, None, None], nan, torch.stack(spec, 1))
         D = torch.where(invalid[:, None, None], nan, torch.stack(diff, 1)) if diff else None
-        maps = self.estimator(S, D, x["view_vectors"], mask)
+        errors = None
+        if self.variances is not None:
+            maps, errors = self._maps_and_errors(merged, dark, S, D, angles, x["view_vectors"], mask)
+        else:
+            maps = self.estimator(S, D, x["view_vectors"], mask)
         if cfg.method != "full":
             maps.pop("lobe_axis", None)
         out = {k: maps[k] for k in self.outputs if k in maps}
-        if self.variances is not None:
-            out["uncertainty"] = self._uncertainty(merged, dark, S, D, angles, x["view_vectors"], maps["mask"])
+        if errors is not None:
+            out["uncertainty"] = torch.cat([errors[k] for k in self.unc_names], 1) * (maps["mask"] > 0.5).to(S.dtype)
         if cfg.model is not None:
             out.update(self._model_maps(maps, x["view_vectors"], out.get("uncertainty")))
         out["input_counts"] = torch.stack([n_nonfinite, n_outside, n_neg, n_sat], 1)
