@@ -598,7 +598,8 @@ def _add_uncertainty(cap: Capture, resp: Responses, estimator: Estimator, maps: 
     unc *= valid[None]
     maps["uncertainty"] = unc
     med = {n: (float(np.median(unc[i][valid])) if valid.any() else None) for i, n in enumerate(names)}
-    return names, {"written": True, "noise": None if cap.noise is None else cap.noise.to_dict(),
+    return names, {"written": True, "computed_with_maps": tile_errors is not None,
+                   "noise": None if cap.noise is None else cap.noise.to_dict(),
                    "per_image_noise": sum(e.noise is not None for e in cap.images), "channels": list(names),
                    "median_standard_errors": med,
                    "units": {"sigma_u": "roughness", "sigma_v": "roughness", "specular_normal_deg": "degrees",

@@ -147,3 +147,12 @@ def test_fit_tiles_compute_the_errors_with_the_maps(tmp_path):
         assert res.report["uncertainty"]["channels"] == list(names) and res.report["uncertainty"]["notes"] == notes
         np.testing.assert_allclose(unc[:, valid], ref[:, valid], rtol=2e-4, atol=1e-9)
         assert (unc[:, res.maps["mask"][0] < 0.5] == 0).all() and np.isfinite(unc).all()
+        assert res.report["uncertainty"]["computed_with_maps"] is True
+    # the maps kept in spill files (large captures): the same uncertainty.exr as in memory
+    from roughtorch.pipeline import fit
+
+    fit(tmp_path / "cap", tmp_path / "mem", spill=False, quiet=True)
+    fit(tmp_path / "cap", tmp_path / "spill", spill=True, quiet=True)
+    a = read_exr(tmp_path / "mem" / "uncertainty.exr", channels=list(names)).data
+    b = read_exr(tmp_path / "spill" / "uncertainty.exr", channels=list(names)).data
+    assert np.array_equal(a, b) and (a > 0).any()
