@@ -315,18 +315,11 @@ def standard_errors(
         >>> all(torch.allclose(se4[k], 2 * se1[k]) for k in se1)
         True
     """
-    if not isinstance(estimator, Estimator):  # a ConeEstimator: roughtorch.uncertainty.cone (imports this module)
-        raise RoughtorchError(f"standard_errors: expected an Estimator, got {type(estimator).__name__} (a cone "
-                              "estimator's errors are roughtorch.uncertainty.cone.cone_standard_errors)")
-    if view.dim() != 4 or view.shape[1] != 3 or specular.dim() != 5 or view.shape[2:] != specular.shape[3:]:
-        raise ShapeError(f"view: expected (B or 1, 3, H, W) like the responses, got {tuple(view.shape)}")
+    _check_inputs("standard_errors", estimator, specular, view)
     B, P, C, H, W = specular.shape
     N = H * W
-    with_diffuse, ops, src = _sources(estimator, specular, diffuse, var_specular, var_diffuse, common_specular,
-                                      common_diffuse, mixing, covariance)
-    names = output_names(estimator.method, with_diffuse)
-    S = specular.reshape(B, P * C, N)
-    D = diffuse.reshape(B, P * C, N) if with_diffuse else None
+    names, ops, src, S, D = _sources(estimator, specular, diffuse, var_specular, var_diffuse, common_specular,
+                                     common_diffuse, mixing, covariance)
     vn, _ = safe_normalize(tuple(view.to(specular).reshape(view.shape[0], 3, N).unbind(1)))
     vn = tuple(c.expand(B, N) for c in vn)
     n = block_pixels(estimator.block_pixels, N, specular, diffuse, view, var_specular, var_diffuse)
@@ -406,23 +399,14 @@ def estimate_with_errors(
         >>> torch.equal(maps["roughness"], est(spec, None, view)["roughness"])
         True
     """
-    if not isinstance(estimator, Estimator):
-        raise RoughtorchError(f"estimate_with_errors: expected an Estimator, got {type(estimator).__name__} (a cone "
-                              "estimator's errors are roughtorch.uncertainty.cone.cone_standard_errors)")
-    if view is None or view.dim() != 4 or view.shape[1] != 3 or specular.dim() != 5 or view.shape[2:] != specular.shape[3:]:
-        raise ShapeError(f"view: expected (B or 1, 3, H, W) like the responses, got "
-                         f"{None if view is None else tuple(view.shape)}")
+    _check_inputs("estimate_with_errors", estimator, specular, view)
     if getattr(estimator, "_compiled", None) is not None:  # compiled blocks do not hand out their statistics
         maps = estimator(specular, diffuse, view, mask)
         return maps, standard_errors(estimator, specular, diffuse, view, var_specular, var_diffuse, common_specular,
                                      common_diffuse, rice=rice, mixing=mixing, covariance=covariance)
-    B, P, C, H, W = specular.shape
-    N = H * W
-    with_diffuse, ops, src = _sources(estimator, specular, diffuse, var_specular, var_diffuse, common_specular,
-                                      common_diffuse, mixing, covariance)
-    names = output_names(estimator.method, with_diffuse)
-    S = specular.reshape(B, P * C, N)
-    D = diffuse.reshape(B, P * C, N) if with_diffuse else None
+    B, C = specular.shape[0], specular.shape[2]
+    names, ops, src, S, D = _sources(estimator, specular, diffuse, var_specular, var_diffuse, common_specular,
+                                     common_diffuse, mixing, covariance)
     sl = lambda t, a, b: None if t is None else t[..., a:b]
 
     def errors(s: int, e: int, keep: dict) -> dict[str, Tensor]:
@@ -440,11 +424,24 @@ _ERROR_KEY = "standard_error:"
 """Prefix of the standard errors among the block outputs of :func:`estimate_with_errors`."""
 
 
+def _check_inputs(name: str, estimator, specular: Tensor, view: Tensor | None) -> None:
+    """A plain :class:`Estimator` (a ``ConeEstimator``'s errors are :mod:`.cone`'s, which imports this module)
+    and ``(B|1, 3, H, W)`` views of ``(B, P, C, H, W)`` responses, else a one-line error naming ``name``."""
+    if not isinstance(estimator, Estimator):
+        raise RoughtorchError(f"{name}: expected an Estimator, got {type(estimator).__name__} (a cone "
+                              "estimator's errors are roughtorch.uncertainty.cone.cone_standard_errors)")
+    if view is None or view.dim() != 4 or view.shape[1] != 3 or specular.dim() != 5 or view.shape[2:] != specular.shape[3:]:
+        raise ShapeError(f"view: expected (B or 1, 3, H, W) like the responses, got "
+                         f"{None if view is None else tuple(view.shape)}")
+
+
 def _sources(estimator: Estimator, specular: Tensor, diffuse: Tensor | None, var_specular, var_diffuse,
-             common_specular, common_diffuse, mixing, covariance) -> tuple[bool, dict | None, list]:
-    """The checked noise inputs of :func:`standard_errors` as pixel rows: ``(with_diffuse, ops, src)`` for
-    :func:`_standard_error_rows` (``ops`` None for independent responses, the :func:`covariance_operators`
-    with ``mixing``, empty with ``covariance``)."""
+             common_specular, common_diffuse, mixing, covariance) -> tuple[tuple[str, ...], dict | None, list,
+                                                                            Tensor, Tensor | None]:
+    """The checked inputs of :func:`standard_errors` as pixel rows: ``(names, ops, src, S, D)``, the output
+    channels (:func:`output_names`), then ``ops`` and ``src`` for :func:`_standard_error_rows` (``ops`` None
+    for independent responses, the :func:`covariance_operators` with ``mixing``, empty with ``covariance``)
+    and the responses ``(B, P*C, N)`` (``D`` None without diffuse errors)."""
     B, P, C, H, W = specular.shape
     N = H * W
     dt = specular.dtype
@@ -470,7 +467,9 @@ def _sources(estimator: Estimator, specular: Tensor, diffuse: Tensor | None, var
     else:
         ops = {}
         src = [flat(covariance[0]), None, flat(covariance[1]) if with_diffuse else None, None]
-    return with_diffuse, ops, src
+    S = specular.reshape(B, P * C, N)
+    D = diffuse.reshape(B, P * C, N) if with_diffuse else None
+    return output_names(estimator.method, with_diffuse), ops, src, S, D
 
 
 class _Independent:
