@@ -426,7 +426,9 @@ def _uncertainty_report(spec, maps) -> dict:
     valid = maps["mask"][0] > 0.5
     med = {n: (float(np.median(maps["uncertainty"][i][valid])) if valid.any() else None)
            for i, n in enumerate(unc["channels"])}
-    return {"written": True, "noise": unc["noise"], "per_image_noise": unc["per_image_noise"],
+    # graphs exported before the errors shared the estimator's chain have no computed_with_maps
+    return {"written": True, "computed_with_maps": unc.get("computed_with_maps", False), "noise": unc["noise"],
+            "per_image_noise": unc["per_image_noise"],
             "channels": unc["channels"], "median_standard_errors": med, "units": unc["units"], "notes": unc["notes"]}
 
 

@@ -688,10 +688,13 @@ def _uncertainty_note(capture, cfg: PipelineConfig, graph: CaptureGraph, channel
     if cfg.noise is None:
         return {"written": False, "why": uncertainty_support(capture)}
     from .uncertainty import NOISY_ROUGHNESS_FRACTION, UNCERTAINTY_UNITS
+    from .uncertainty.cone import is_cone_estimator
 
     names = list(graph.unc_names)
     channels["uncertainty"] = names
-    return {"written": True, "noise": None if capture.noise is None else capture.noise.to_dict(),
+    return {"written": True,  # in the estimator's chain (estimate_with_errors), a cone's after it (_maps_and_errors)
+            "computed_with_maps": not is_cone_estimator(graph.estimator),
+            "noise": None if capture.noise is None else capture.noise.to_dict(),
             "per_image_noise": sum(e.noise is not None for e in capture.images), "channels": names,
             "units": dict(UNCERTAINTY_UNITS), "notes": variance_notes(capture, cfg.series),
             "noisy_roughness_fraction": NOISY_ROUGHNESS_FRACTION if cfg.model is not None else None}
