@@ -57,9 +57,8 @@ def uncertainty_maps(capture, responses, estimator: Estimator, *, tile: int = 25
         cov = olat_covariance(capture, responses, estimator, of="responses" if cone else "unknowns", series=series)
         notes = cov.notes
     else:  # the response variances tile by tile (below): per pixel, so no full-size variance arrays
-        cov, gv = None, GroupVariances(capture, responses.specular.shape[1])
-        # the notes depend on the capture only: those of a one-pixel window (which also reads the dark frames)
-        notes = response_variances(capture, responses, series, window=(0, 1, 0, 1), groups=gv).notes
+        cov, tv = None, TileVariances(capture, responses, estimator, series)
+        notes = tv.notes
     spec, diff = responses.specular, responses.diffuse
     H, W = spec.shape[2:]
     names = output_names(estimator.method, diff is not None and estimator.diffuse_solver is not None)
@@ -87,7 +86,7 @@ def uncertainty_maps(capture, responses, estimator: Estimator, *, tile: int = 25
             se = standard_errors(estimator, t(spec, *box), t(diff, *box), view, None,
                                  covariance=(t(cov.specular, *box), t(cov.diffuse, *box)))
         else:  # independent responses; a cone estimator: its diffuse fit and truncation correction (.cone)
-            rv = response_variances(capture, responses, series, window=box, groups=gv)
+            rv = tv(*box)
             w = lambda a: None if a is None else torch.from_numpy(np.ascontiguousarray(a))[None].to(dev)
             se = _errors_of(estimator)(estimator, t(spec, *box), t(diff, *box), view, w(rv.specular),
                                        w(rv.diffuse), w(rv.common_specular), w(rv.common_diffuse))
@@ -111,8 +110,9 @@ class TileVariances:
     """The response variances of a capture tile by tile, for :class:`~roughtorch.pipeline.TiledFit`'s tiles
     that compute the maps and their standard errors in one chain (:func:`.propagate.estimate_with_errors`).
 
-    ``variances(box)`` is :func:`response_variances` of the window ``box = (r0, r1, c0, c1)``; ``names`` the
-    channels of ``uncertainty.exr`` (:func:`output_names`), ``notes`` the report's notes.  For captures of
+    ``tv(r0, r1, c0, c1)`` is :func:`response_variances` of that window (the dark frames read once, on
+    construction, with the report's ``notes``); ``names`` the channels of ``uncertainty.exr``
+    (:func:`output_names`).  For captures of
     independent responses and a plain :class:`~roughtorch.estimator.Estimator` (:meth:`supports`); others
     (one light at a time, coverage cones) go through :func:`uncertainty_maps` after the fit.
 
