@@ -338,7 +338,7 @@ class Estimator(Float64Module):
             v: unit view vectors (rows).
             finite: ``(B, n)`` float 1/0: all responses of the pixel finite; object_mask: ``(B|1, n)`` or None.
             keep: a dict that receives what a second chain on the same rows can share (the standard errors,
-                :func:`roughtorch.uncertainty.estimate_with_errors`): ``xs``, ``v`` and ``statistics``, the
+                :func:`roughtorch.uncertainty.estimate_with_errors`): ``xs``, ``xd``, ``v`` and ``statistics``, the
                 lobe statistics of the luminance unknowns (the half-vector tangent, before
                 :func:`tangent_on_diffuse_plane`); None: nothing kept.
         """
@@ -355,7 +355,7 @@ class Estimator(Float64Module):
                 xl = _select_subsolve(xs, xl, 9 + C)
             st = limited_statistics(xl, v, has_mz=self.has_mz, min_mean_length=self.min_mean_length)
         if keep is not None:
-            keep.update(xs=xs, v=v, statistics=dict(st))
+            keep.update(xs=xs, xd=xd, v=v, statistics=dict(st))
         # flags as float bit sums (each bit set once; validity.flag), cast to int32 in assemble_maps
         reason = st["reason"] + validity_flags(
             m0l, dot(st["specular_normal"], v), st["variance_minor"], min_signal=self.min_signal,

@@ -668,7 +668,10 @@ def _standard_error_rows(estimator: Estimator, S: Tensor, D: Tensor | None, vn, 
     if D is not None:
         d = estimator.diffuse_solver.operator.to(dt)
         d4 = torch.cat([d[0:3], d[3:6].sum(0, keepdim=True)])  # (4, P): M1_x, M1_y, M1_z, M0
-        xd = torch.matmul(channel_operator(d4, w), D)  # luminance (B, 4, n)
+        if shared is None or shared.get("xd") is None:
+            xd = torch.matmul(channel_operator(d4, w), D)  # luminance (B, 4, n)
+        else:  # the luminance of the estimator's per-channel diffuse rows (linear: the same solve)
+            xd = sum(wc * x[:, :4] for wc, x in zip(w, shared["xd"]))
         if ops is None:  # the 10 entries of Cov(M1_x, M1_y, M1_z, M0): one (10, P) product
             pi = _Independent(src[2], src[3], w)
             Cd = torch.matmul(covariance_rows(d4).to(dt), pi.V)
