@@ -405,14 +405,15 @@ def estimate_with_errors(
         return maps, standard_errors(estimator, specular, diffuse, view, var_specular, var_diffuse, common_specular,
                                      common_diffuse, rice=rice, mixing=mixing, covariance=covariance)
     B, C = specular.shape[0], specular.shape[2]
-    names, ops, src, S, D = _sources(estimator, specular, diffuse, var_specular, var_diffuse, common_specular,
-                                     common_diffuse, mixing, covariance)
+    names, ops, src, _, _ = _sources(estimator, specular, diffuse, var_specular, var_diffuse, common_specular,
+                                     common_diffuse, mixing, covariance, responses=False)
+    with_diffuse = "diffuse_albedo" in names
     sl = lambda t, a, b: None if t is None else t[..., a:b]
 
     def errors(s: int, e: int, keep: dict) -> dict[str, Tensor]:
         vn = tuple(c.expand(B, e - s) for c in keep["v"])
-        se = _standard_error_rows(estimator, S[..., s:e], sl(D, s, e), vn, [sl(t, s, e) for t in src], ops, C,
-                                  rice, shared=keep)
+        se = _standard_error_rows(estimator, None, None, vn, [sl(t, s, e) for t in src], ops, C, rice,
+                                  shared=keep, diffuse=with_diffuse)
         return {_ERROR_KEY + k: se[k][:, None] for k in names}
 
     out = estimator._estimate(specular, diffuse, view, mask, None, errors)
@@ -436,12 +437,14 @@ def _check_inputs(name: str, estimator, specular: Tensor, view: Tensor | None) -
 
 
 def _sources(estimator: Estimator, specular: Tensor, diffuse: Tensor | None, var_specular, var_diffuse,
-             common_specular, common_diffuse, mixing, covariance) -> tuple[tuple[str, ...], dict | None, list,
-                                                                            Tensor, Tensor | None]:
+             common_specular, common_diffuse, mixing, covariance, responses: bool = True
+             ) -> tuple[tuple[str, ...], dict | None, list, Tensor | None, Tensor | None]:
     """The checked inputs of :func:`standard_errors` as pixel rows: ``(names, ops, src, S, D)``, the output
     channels (:func:`output_names`), then ``ops`` and ``src`` for :func:`_standard_error_rows` (``ops`` None
     for independent responses, the :func:`covariance_operators` with ``mixing``, empty with ``covariance``)
-    and the responses ``(B, P*C, N)`` (``D`` None without diffuse errors)."""
+    and the responses ``(B, P*C, N)`` (``D`` None without diffuse errors; both None with
+    ``responses=False``: the estimator's chain has their unknowns, :func:`estimate_with_errors`, and a
+    tile's responses are not contiguous rows, so they would be copied for nothing)."""
     B, P, C, H, W = specular.shape
     N = H * W
     dt = specular.dtype
@@ -467,8 +470,8 @@ def _sources(estimator: Estimator, specular: Tensor, diffuse: Tensor | None, var
     else:
         ops = {}
         src = [flat(covariance[0]), None, flat(covariance[1]) if with_diffuse else None, None]
-    S = specular.reshape(B, P * C, N)
-    D = diffuse.reshape(B, P * C, N) if with_diffuse else None
+    S = specular.reshape(B, P * C, N) if responses else None
+    D = diffuse.reshape(B, P * C, N) if with_diffuse and responses else None
     return output_names(estimator.method, with_diffuse), ops, src, S, D
 
 
@@ -642,14 +645,22 @@ def _split_variances(v1: Tensor, v2: Tensor, v_off: Tensor, c12: Tensor, lam1: T
     return (base + 2.0 * kappa * cmp).clamp_min(0.0), (base - 2.0 * kappa * cmp).clamp_min(0.0)
 
 
-def _standard_error_rows(estimator: Estimator, S: Tensor, D: Tensor | None, vn, src: list, ops: dict | None,
-                         C: int, rice: bool = True, shared: dict | None = None) -> dict[str, Tensor]:
+def _standard_error_rows(estimator: Estimator, S: Tensor | None, D: Tensor | None, vn, src: list, ops: dict | None,
+                         C: int, rice: bool = True, shared: dict | None = None,
+                         diffuse: bool | None = None) -> dict[str, Tensor]:
     """:func:`standard_errors` on pixel rows: ``S, D (B, P*C, n)``; ``src`` the block's ``[var_specular
     (B, L*C, n), common_specular (B, C, n), var_diffuse, common_diffuse]`` with ``ops`` None (independent
     responses) or the :func:`covariance_operators` (sources mixed), or ``[cov_specular (B, E, n), None,
     cov_diffuse (B, 10, n), None]`` with ``ops`` empty (entries given).  ``shared``: what the estimator's
     chain on the same rows kept (:meth:`~roughtorch.estimator.Estimator.estimate_rows`: its unknowns and
-    lobe statistics, :func:`estimate_with_errors`), or None (computed here)."""
+    lobe statistics, :func:`estimate_with_errors`), or None (computed here).  With ``shared``, ``S`` and
+    ``D`` may be None (the kept unknowns stand for them) and ``diffuse`` says whether the diffuse errors
+    are wanted (default: ``D`` given)."""
+    if shared is not None and S is None:
+        S = shared["xs"]  # read for its dtype, device and autograd only
+        D = shared["xd"][0] if diffuse and shared.get("xd") is not None else None
+    elif diffuse is not None and not diffuse:
+        D = None
     dt = S.dtype
     tiny = torch.finfo(dt).tiny
     w = channel_weights(C)
