@@ -338,9 +338,10 @@ class Estimator(Float64Module):
             v: unit view vectors (rows).
             finite: ``(B, n)`` float 1/0: all responses of the pixel finite; object_mask: ``(B|1, n)`` or None.
             keep: a dict that receives what a second chain on the same rows can share (the standard errors,
-                :func:`roughtorch.uncertainty.estimate_with_errors`): ``xs``, ``xd``, ``v`` and ``statistics``, the
+                :func:`roughtorch.uncertainty.estimate_with_errors`): ``xs``, ``xd``, ``v``, ``statistics``, the
                 lobe statistics of the luminance unknowns (the half-vector tangent, before
-                :func:`tangent_on_diffuse_plane`); None: nothing kept.
+                :func:`tangent_on_diffuse_plane`), and ``selected``, the rows the statistics were taken
+                at (the limited method's sub-solve); None: nothing kept.
         """
         xl = xs[:, :9]
         albedo = list(xs[:, 9:9 + C].unbind(1))
@@ -355,7 +356,7 @@ class Estimator(Float64Module):
                 xl = _select_subsolve(xs, xl, 9 + C)
             st = limited_statistics(xl, v, has_mz=self.has_mz, min_mean_length=self.min_mean_length)
         if keep is not None:
-            keep.update(xs=xs, xd=xd, v=v, statistics=dict(st))
+            keep.update(xs=xs, xd=xd, v=v, statistics=dict(st), selected=xl)
         # flags as float bit sums (each bit set once; validity.flag), cast to int32 in assemble_maps
         reason = st["reason"] + validity_flags(
             m0l, dot(st["specular_normal"], v), st["variance_minor"], min_signal=self.min_signal,
@@ -544,11 +545,18 @@ def _select_subsolve(xs: Tensor, xl: Tensor, k: int) -> Tensor:
     values): a broadcast ``torch.where`` costs ~20x a multiply per element in eager torch, and its export
     took 30 % of the limited graph's onnxruntime time.
     """
-    px, py = 1.0 - step(-xl[:, 0:1]), 1.0 - step(-xl[:, 1:2])  # (B, 1, n): >= 0
-    qx, qy = 1.0 - px, 1.0 - py
-    w = (px * py, px * qy, qx * py, qx * qy)
+    w = select_weights(xl)
     sel = [xs[:, k + 9 * i:k + 9 * i + 6] for i in range(4)]
     return sel[0] * w[0] + sel[1] * w[1] + sel[2] * w[2] + sel[3] * w[3]
+
+
+def select_weights(xl: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The 0/1 weights ``(B, 1, n)`` of the four sub-solves (+x+y, +x-y, -x+y, -x-y) for the signs of the
+    full solve's ``M1_x, M1_y`` (``xl (B, >=2, n)``, 0 counts as +): :func:`_select_subsolve`, and the
+    standard errors' choice of the same sub-solve's operator."""
+    px, py = 1.0 - step(-xl[:, 0:1]), 1.0 - step(-xl[:, 1:2])  # (B, 1, n): >= 0
+    qx, qy = 1.0 - px, 1.0 - py
+    return px * py, px * qy, qx * py, qx * qy
 
 
 def _finite_rows(total: Tensor) -> Tensor:

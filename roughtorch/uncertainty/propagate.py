@@ -15,7 +15,7 @@ import torch
 from torch import Tensor, nn
 
 from ..errors import RoughtorchError, ShapeError
-from ..estimator import Estimator, channel_weights, full_statistics
+from ..estimator import Estimator, channel_weights, full_statistics, select_weights
 from ..moments import channel_operator
 from ..statistics import cross, safe_normalize
 from ..threads import (
@@ -575,19 +575,17 @@ def _specular_rows(estimator: Estimator, S: Tensor, xl: Tensor, vn, prop, op: Te
         lam = (val["var"],)
     else:
         if estimator.gradients == "select":  # the sub-solve each pixel uses (paper section 5.2)
+            sw = select_weights(xl)  # 0/1 weights (B, 1, N), as the estimator's choice (products, not where)
             if shared is None:
                 sel = [torch.matmul(channel_operator(s.to(S.dtype), w), S) for s in estimator.select_ops]
-            else:  # the estimator's fused solve has them: rows 9 + C + 9 i of its unknowns
-                k = 9 + len(w)
-                sel = [shared["xs"][:, k + 9 * i:k + 9 * i + 9] for i in range(4)]
-            px, py = (xl[:, 0] >= 0)[:, None], (xl[:, 1] >= 0)[:, None]
-            xl = torch.where(px, torch.where(py, sel[0], sel[1]), torch.where(py, sel[2], sel[3]))
+                xl = sum(s * c for s, c in zip(sel, sw))
+            else:  # the rows the estimator's statistics were taken at
+                xl = shared["selected"]
             if entries:
-                c = prop.C[:, :180].unflatten(1, (4, 45)).unbind(1)
-                C9 = torch.where(px, torch.where(py, c[0], c[1]), torch.where(py, c[2], c[3]))
+                C9 = sum(c * q for c, q in zip(prop.C[:, :180].unflatten(1, (4, 45)).unbind(1), sw))
             else:
-                qx, qy = px[:, :, None], py[:, :, None]  # (B, 1, 1, N) for h (B, k, P, N)
-                pick = lambda t: torch.where(qx, torch.where(qy, t[0], t[1]), torch.where(qy, t[2], t[3]))
+                qw = [q[:, :, None] for q in sw]  # (B, 1, 1, N) for h (B, k, P, N)
+                pick = lambda t: t[0] * qw[0] + t[1] * qw[1] + t[2] * qw[2] + t[3] * qw[3]
         G, val = limited_gradients(xl, vn, estimator.has_mz, workspace=work, statistics=st)
         lam = (val["var"],)
     pairs = ((0, 1),) if estimator.method == "full" and rice else ()  # Cov(lam1, lam2): the split's Rice law
