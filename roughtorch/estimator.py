@@ -553,7 +553,13 @@ def _select_subsolve(xs: Tensor, xl: Tensor, k: int) -> Tensor:
 def select_weights(xl: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """The 0/1 weights ``(B, 1, n)`` of the four sub-solves (+x+y, +x-y, -x+y, -x-y) for the signs of the
     full solve's ``M1_x, M1_y`` (``xl (B, >=2, n)``, 0 counts as +): :func:`_select_subsolve`, and the
-    standard errors' choice of the same sub-solve's operator."""
+    standard errors' choice of the same sub-solve's operator.  Exactly one weight is 1 per pixel.
+
+    Examples:
+        >>> xl = torch.tensor([[[0.3, 0.0, -0.2], [-0.1, 0.4, 0.0]]])  # (1, 2, 3): signs (+-), (++), (-+)
+        >>> [w.flatten().tolist() for w in select_weights(xl)]
+        [[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, 0.0]]
+    """
     px, py = 1.0 - step(-xl[:, 0:1]), 1.0 - step(-xl[:, 1:2])  # (B, 1, n): >= 0
     qx, qy = 1.0 - px, 1.0 - py
     return px * py, px * qy, qx * py, qx * qy
