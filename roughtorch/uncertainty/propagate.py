@@ -407,13 +407,12 @@ def estimate_with_errors(
     B, C = specular.shape[0], specular.shape[2]
     names, ops, src, _, _ = _sources(estimator, specular, diffuse, var_specular, var_diffuse, common_specular,
                                      common_diffuse, mixing, covariance, responses=False)
-    with_diffuse = "diffuse_albedo" in names
     sl = lambda t, a, b: None if t is None else t[..., a:b]
 
     def errors(s: int, e: int, keep: dict) -> dict[str, Tensor]:
         vn = tuple(c.expand(B, e - s) for c in keep["v"])
         se = _standard_error_rows(estimator, None, None, vn, [sl(t, s, e) for t in src], ops, C, rice,
-                                  shared=keep, diffuse=with_diffuse)
+                                  shared=keep)
         return {_ERROR_KEY + k: se[k][:, None] for k in names}
 
     out = estimator._estimate(specular, diffuse, view, mask, None, errors)
@@ -644,21 +643,16 @@ def _split_variances(v1: Tensor, v2: Tensor, v_off: Tensor, c12: Tensor, lam1: T
 
 
 def _standard_error_rows(estimator: Estimator, S: Tensor | None, D: Tensor | None, vn, src: list, ops: dict | None,
-                         C: int, rice: bool = True, shared: dict | None = None,
-                         diffuse: bool | None = None) -> dict[str, Tensor]:
+                         C: int, rice: bool = True, shared: dict | None = None) -> dict[str, Tensor]:
     """:func:`standard_errors` on pixel rows: ``S, D (B, P*C, n)``; ``src`` the block's ``[var_specular
     (B, L*C, n), common_specular (B, C, n), var_diffuse, common_diffuse]`` with ``ops`` None (independent
     responses) or the :func:`covariance_operators` (sources mixed), or ``[cov_specular (B, E, n), None,
     cov_diffuse (B, 10, n), None]`` with ``ops`` empty (entries given).  ``shared``: what the estimator's
     chain on the same rows kept (:meth:`~roughtorch.estimator.Estimator.estimate_rows`: its unknowns and
-    lobe statistics, :func:`estimate_with_errors`), or None (computed here).  With ``shared``, ``S`` and
-    ``D`` may be None (the kept unknowns stand for them) and ``diffuse`` says whether the diffuse errors
-    are wanted (default: ``D`` given)."""
-    if shared is not None and S is None:
-        S = shared["xs"]  # read for its dtype, device and autograd only
-        D = shared["xd"][0] if diffuse and shared.get("xd") is not None else None
-    elif diffuse is not None and not diffuse:
-        D = None
+    lobe statistics, :func:`estimate_with_errors`), or None (computed here); then ``S`` and ``D`` are None
+    (the kept unknowns stand for them).  The diffuse errors are computed where ``src`` has diffuse sources."""
+    if shared is not None:  # the kept unknowns stand for the responses: their dtype, device and autograd
+        S, D = shared["xs"], (shared["xd"] or [None])[0]
     dt = S.dtype
     tiny = torch.finfo(dt).tiny
     w = channel_weights(C)
@@ -674,10 +668,10 @@ def _standard_error_rows(estimator: Estimator, S: Tensor | None, D: Tensor | Non
     m0 = xl[:, 3] + xl[:, 4] + xl[:, 5]
     va = ps.C[:, -1].clamp_min(0.0) if ops is not None else ps.fixed(op[3:6].sum(0))
     out["specular_albedo"] = torch.sqrt(va) / m0.abs().clamp_min(tiny)
-    if D is not None:
+    if src[2] is not None:  # diffuse sources: with_diffuse of _sources
         d = estimator.diffuse_solver.operator.to(dt)
         d4 = torch.cat([d[0:3], d[3:6].sum(0, keepdim=True)])  # (4, P): M1_x, M1_y, M1_z, M0
-        if shared is None or shared.get("xd") is None:
+        if shared is None:
             xd = torch.matmul(channel_operator(d4, w), D)  # luminance (B, 4, n)
         else:  # the luminance of the estimator's per-channel diffuse rows (linear: the same solve)
             xd = sum(wc * x[:, :4] for wc, x in zip(w, shared["xd"]))
