@@ -298,10 +298,7 @@ class TiledFit(nn.Module):
             if errors is None:
                 maps = self.estimator(s, d, view, m)
             else:  # the standard errors share the tile's solve and statistics
-                rv = errors(*tile)
-                w = lambda a: None if a is None else torch.from_numpy(np.ascontiguousarray(a))[None].to(dev)
-                maps, se = estimate_with_errors(self.estimator, s, d, view, w(rv.specular), w(rv.diffuse),
-                                                w(rv.common_specular), w(rv.common_diffuse), m)
+                maps, se = estimate_with_errors(self.estimator, s, d, view, *errors.tensors(*tile, dev), m)
                 for i, k in enumerate(errors.names):
                     band["uncertainty"][i, :, c0:c1] = se[k][0, 0].cpu().numpy()
             for k in band:

@@ -86,10 +86,7 @@ def uncertainty_maps(capture, responses, estimator: Estimator, *, tile: int = 25
             se = standard_errors(estimator, t(spec, *box), t(diff, *box), view, None,
                                  covariance=(t(cov.specular, *box), t(cov.diffuse, *box)))
         else:  # independent responses; a cone estimator: its diffuse fit and truncation correction (.cone)
-            rv = tv(*box)
-            w = lambda a: None if a is None else torch.from_numpy(np.ascontiguousarray(a))[None].to(dev)
-            se = _errors_of(estimator)(estimator, t(spec, *box), t(diff, *box), view, w(rv.specular),
-                                       w(rv.diffuse), w(rv.common_specular), w(rv.common_diffuse))
+            se = _errors_of(estimator)(estimator, t(spec, *box), t(diff, *box), view, *tv.tensors(*box, dev))
         for i, k in enumerate(names):
             out[i, r0:r1, c0:c1] = se[k][0, 0].cpu().numpy()
 
@@ -111,7 +108,8 @@ class TileVariances:
     that compute the maps and their standard errors in one chain (:func:`.propagate.estimate_with_errors`).
 
     ``tv(r0, r1, c0, c1)`` is :func:`response_variances` of that window (the dark frames read once, on
-    construction, with the report's ``notes``); ``names`` the channels of ``uncertainty.exr``
+    construction, with the report's ``notes``), :meth:`tensors` the same as the ``var_*`` and ``common_*``
+    arguments of the standard errors; ``names`` the channels of ``uncertainty.exr``
     (:func:`output_names`).  For captures of
     independent responses and a plain :class:`~roughtorch.estimator.Estimator` (:meth:`supports`); others
     (one light at a time, coverage cones) go through :func:`uncertainty_maps` after the fit.
@@ -123,6 +121,8 @@ class TileVariances:
         >>> tv = TileVariances(capture, responses, est)
         >>> TileVariances.supports(capture, est), tv(0, 2, 0, 4).specular.shape, tv.names[:2]
         (True, (9, 3, 2, 4), ('sigma_u', 'sigma_v'))
+        >>> tv.tensors(0, 2, 0, 4, torch.device("cpu"))[0].shape  # var_specular of the window, batch-first
+        torch.Size([1, 9, 3, 2, 4])
     """
 
     def __init__(self, capture, responses, estimator: Estimator, series: str = "lstsq") -> None:
@@ -144,6 +144,14 @@ class TileVariances:
     def __call__(self, r0: int, r1: int, c0: int, c1: int):
         return response_variances(self.capture, self.responses, self.series, window=(r0, r1, c0, c1),
                                   groups=self.groups)
+
+    def tensors(self, r0: int, r1: int, c0: int, c1: int, device: torch.device) -> tuple[Tensor | None, ...]:
+        """``(var_specular, var_diffuse, common_specular, common_diffuse)`` of the window as ``(1, ...)``
+        tensors on ``device`` (None where the capture has none), for :func:`.propagate.standard_errors`
+        and :func:`.propagate.estimate_with_errors`."""
+        rv = self(r0, r1, c0, c1)
+        return tuple(None if a is None else torch.from_numpy(np.ascontiguousarray(a))[None].to(device)
+                     for a in (rv.specular, rv.diffuse, rv.common_specular, rv.common_diffuse))
 
 
 def _errors_of(estimator):
