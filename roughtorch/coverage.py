@@ -44,6 +44,7 @@ from torch import Tensor
 from ._float64 import Float64Module
 from .errors import RoughtorchError
 from .io.atomic import atomic_file
+from .statistics import clamp_nan
 
 __all__ = [
     "MAX_ALBEDO_FACTOR",
@@ -390,8 +391,8 @@ def lookup(values: Tensor, log_s0: float, dlog_s: float, dp: float, s: Tensor, p
     x = (ls - log_s0) / dlog_s
     y = p / dp
     in_grid = (x >= 0) & (x <= Ns - 1) & (y >= 0) & (y <= Np - 1)  # False for NaN
-    x = torch.nan_to_num(x, nan=0.0).clamp(0.0, float(Ns - 1))  # float bounds: the exporter's clamp takes one kind
-    y = torch.nan_to_num(y, nan=0.0).clamp(0.0, float(Np - 1))
+    x = clamp_nan(x, 0.0, float(Ns - 1))  # float bounds: the exporter's clamp takes one kind
+    y = clamp_nan(y, 0.0, float(Np - 1))
     i, j = torch.floor(x).clamp(max=float(Ns - 2)), torch.floor(y).clamp(max=float(Np - 2))  # the last cell includes its end
     fx, fy = x - i, y - j
     i, j = i.to(torch.long), j.to(torch.long)
@@ -435,8 +436,8 @@ def lookup_gradients(values: Tensor, log_s0: float, dlog_s: float, dp: float, s:
     x = (ls - log_s0) / dlog_s
     y = p / dp
     in_grid = (x >= 0) & (x <= Ns - 1) & (y >= 0) & (y <= Np - 1)
-    x = torch.nan_to_num(x, nan=0.0).clamp(0.0, float(Ns - 1))
-    y = torch.nan_to_num(y, nan=0.0).clamp(0.0, float(Np - 1))
+    x = clamp_nan(x, 0.0, float(Ns - 1))
+    y = clamp_nan(y, 0.0, float(Np - 1))
     i, j = torch.floor(x).clamp(max=float(Ns - 2)), torch.floor(y).clamp(max=float(Np - 2))
     fx, fy = (x - i).reshape(-1, 1), (y - j).reshape(-1, 1)
     base = (i.to(torch.long) * Np + j.to(torch.long)).reshape(-1)

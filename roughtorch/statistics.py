@@ -54,6 +54,7 @@ __all__ = [
     "step",
     "exporting",
     "blend",
+    "clamp_nan",
     "safe_normalize",
     "safe_atan2",
     "mean_and_covariance",
@@ -194,6 +195,23 @@ def step(u: Tensor) -> Tensor:
     if exporting():
         return torch.clamp(u * _STEP_SCALE * _STEP_SCALE, 0.0, 1.0)
     return torch.sign(torch.clamp_min(u, 0.0))
+
+
+def clamp_nan(x: Tensor, lo: float, hi: float) -> Tensor:
+    """``x`` clamped to ``[lo, hi]`` with NaN -> ``lo``: a table coordinate that is always on the grid (a NaN
+    one, e.g. from a diverged iterate, reads the first node instead of an undefined index).
+
+    Eager ``nan_to_num(x, nan=lo).clamp(lo, hi)``; exported ``where(x == x, x, lo).clamp(lo, hi)``, the same
+    values (an infinity clamps to a bound either way), one ``Where`` where ``nan_to_num`` exports as some twenty
+    nodes: the mapping's graph has ~200 such coordinates (its table look-ups, unrolled over the Newton steps).
+
+    Example:
+        >>> clamp_nan(torch.tensor([float("nan"), -1.0, 0.5, float("inf")]), 0.0, 2.0)
+        tensor([0.0000, 0.0000, 0.5000, 2.0000])
+    """
+    if exporting():
+        return torch.where(x == x, x, lo).clamp(lo, hi)
+    return torch.nan_to_num(x, nan=lo).clamp(lo, hi)
 
 
 def blend(mask: Tensor, a: Tensor, b: Tensor | float) -> Tensor:

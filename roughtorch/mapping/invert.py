@@ -23,6 +23,7 @@ import torch
 
 from ..errors import RoughtorchError
 from ..statistics import (
+    clamp_nan,
     dot,
     eig2x2_symmetric,
     rotate_minimal,
@@ -84,7 +85,7 @@ class TableInterpolator:
         base, w = None, None
         for j, d in enumerate(self.active):
             # a NaN coordinate (a diverged Newton iterate) reads the first node instead of an undefined index
-            u = torch.nan_to_num((coords[d] - self._lo[j]) * self._inv[j], nan=0.0).clamp(0.0, self._umax[j])
+            u = clamp_nan((coords[d] - self._lo[j]) * self._inv[j], 0.0, self._umax[j])
             i0 = torch.minimum(torch.floor(u), torch.full_like(u, self._imax[j]))
             f = (u - i0)[..., None]
             term = i0.to(torch.long) * self._strides[j]
