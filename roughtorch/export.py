@@ -26,6 +26,7 @@ from .mapping import (
     pixels_to_image,
     specular_scale,
 )
+from .onnx_export import export_onnx
 from .patterns import PatternSet
 from .statistics import safe_normalize
 
@@ -98,10 +99,9 @@ def export_estimator(
     b, h, w = dim("batch", min=1), dim("height", min=1), dim("width", min=1)
     dynamic = ({0: b, 3: h, 4: w}, {0: b, 3: h, 4: w}, {0: b, 2: h, 3: w})
     path = Path(path)
-    program = torch.onnx.export(
+    program = export_onnx(
         graph,
         (spec, diff, view),
-        dynamo=True,
         dynamic_shapes=dynamic,
         input_names=["specular", "diffuse", "view"],
         output_names=list(OUTPUT_NAMES),
@@ -196,7 +196,7 @@ def export_mapping(path, model: str, table: MappingTable | None = None, iteratio
     dim = torch.export.Dim
     b, h, w = dim("batch", min=1), dim("height", min=1), dim("width", min=1)
     dyn = tuple({0: b, 2: h, 3: w} for _ in ex)
-    program = torch.onnx.export(mod, ex, dynamo=True, dynamic_shapes=dyn,
+    program = export_onnx(mod, ex, dynamic_shapes=dyn,
                                 input_names=names, output_names=list(MAPPING_OUTPUTS))
     path = Path(path)
     program.save(str(path))

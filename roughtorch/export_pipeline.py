@@ -57,6 +57,7 @@ import torch
 from torch import nn
 
 from .errors import RoughtorchError
+from .onnx_export import export_onnx
 
 __all__ = ["ExportError", "PipelineConfig", "CaptureGraph", "CameraViews", "pipeline_config", "output_names",
            "uncertainty_channels", "export_pipeline", "RAW_HALO", "COUNT_NAMES", "PIPELINE_FORMAT", "OPSET"]
@@ -629,14 +630,14 @@ def export_pipeline(capture, out: str | Path, *, method: str = "auto", series: s
         else:
             dyn.append({t.dim() - 2: h + 2 * a, t.dim() - 1: w + 2 * a})
     with torch.no_grad():
-        program = torch.onnx.export(graph, ex, dynamo=True, dynamic_shapes=(tuple(dyn),), input_names=input_names(cfg),
-                                    output_names=output_names(cfg), opset_version=OPSET, optimize=optimize)
+        program = export_onnx(graph, ex, dynamic_shapes=(tuple(dyn),), input_names=input_names(cfg),
+                              output_names=output_names(cfg), opset_version=OPSET, optimize=optimize)
     program.save(str(out / "pipeline.onnx"))
     cam = CameraViews(capture.camera).eval()
     uv = torch.rand(12, 2, dtype=torch.float64) * 4
     with torch.no_grad():
-        cprog = torch.onnx.export(cam, (uv,), dynamo=True, dynamic_shapes=({0: dim("pixels", min=1)},),
-                                  input_names=["uv"], output_names=["pixel_view"], opset_version=OPSET)
+        cprog = export_onnx(cam, (uv,), dynamic_shapes=({0: dim("pixels", min=1)},),
+                            input_names=["uv"], output_names=["pixel_view"], opset_version=OPSET)
     cprog.save(str(out / "camera.onnx"))
     channels = {k: list(v) for k, v in output_channels(cfg.method, cfg.has_diffuse).items()}
     mapping = None if model is None else _mapping_section(capture, model, graph.table, channels)

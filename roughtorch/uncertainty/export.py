@@ -5,6 +5,7 @@ import torch
 from torch import Tensor, nn
 
 from ..estimator import Estimator
+from ..onnx_export import export_onnx
 from .propagate import standard_errors
 
 __all__ = ["SpecularErrorsGraph", "StandardErrorsGraph", "export_standard_errors"]
@@ -83,8 +84,7 @@ def export_standard_errors(path, patterns, method: str = "full", *, channels: in
         names = ["specular", "diffuse", "view", "var_specular", "var_diffuse"]
     else:
         args, shapes, names = (spec, view, var), (r5, r4, r5), ["specular", "view", "var_specular"]
-    program = torch.onnx.export(graph, args, dynamo=True, dynamic_shapes=shapes, input_names=names,
-                                output_names=["standard_errors"])
+    program = export_onnx(graph, args, dynamic_shapes=shapes, input_names=names, output_names=["standard_errors"])
     path = Path(path)
     program.save(str(path))
     return path
