@@ -601,9 +601,13 @@ def export_pipeline(capture, out: str | Path, *, method: str = "auto", series: s
                     model: str | None = None, tile: int = 256, optimize: bool | None = None) -> dict:
     """Export ``capture``'s pipeline: ``out/pipeline.onnx``, ``out/camera.onnx`` and ``out/pipeline.json``.
 
-    ``optimize``: run onnxscript's graph optimizer (constant folding, pattern rewrites) on the exported
-    graph; default: only without ``model`` (the mapping's graph makes the rewriter take tens of minutes on
-    two cores, while onnxruntime's own graph optimizations still apply when the session loads it).
+    ``optimize``: run onnxscript's graph optimizer (constant folding, pattern rewrites; without the one
+    rewrite that took most of its time, :mod:`roughtorch.onnx_export`) on the exported graph (default
+    True).  With ``--model ward`` it takes the graph of a continuous SH capture from 30473 to 18613 nodes
+    (the mapping's Newton steps are unrolled: most of the nodes are theirs) and the export from 184 to 225 s
+    on two cores; onnxruntime's time per tile was within noise of the unoptimized graph's (0.98x, 1.05x
+    in two runs).  Before the slow rewrite was left out, the optimizer took tens of minutes on that graph
+    and was off by default with ``model``.
 
     Returns the pipeline.json dict.  Requires onnx and onnxscript (the ``test`` extra).
 
@@ -615,7 +619,7 @@ def export_pipeline(capture, out: str | Path, *, method: str = "auto", series: s
     if int(tile) < 2 or int(tile) % 2:
         raise ExportError(f"--tile: expected an even number of pixels >= 2 (RAW tiles keep the CFA phase), got {tile}")
     cfg = pipeline_config(capture, method, series, model)
-    optimize = model is None if optimize is None else bool(optimize)
+    optimize = True if optimize is None else bool(optimize)
     graph = CaptureGraph(cfg, capture).eval()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
