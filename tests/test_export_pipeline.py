@@ -1,9 +1,9 @@
 """A whole capture pipeline as one ONNX graph (``roughtorch export``) run by ``onnx/run_capture.py`` with
 onnxruntime and without torch gives the maps of ``roughtorch fit``.
 
-Three simulated 24x24 captures cover the pipeline's cases, each exported once (export takes 20-60 s on a loaded
-machine) and fitted with a 16-pixel tile (several tiles, a tile without object pixels, RAW halos across tiles
-and image borders):
+Three simulated 24x24 captures cover the pipeline's cases, each exported once (60-200 s each on two cores, the
+``--model ward`` case the longest) and fitted with a 16-pixel tile (several tiles, a tile without object
+pixels, RAW halos across tiles and image borders):
 
 * ``sh9``: continuous stage, 9 SH patterns, cross/parallel EXR pairs, a dark frame, NaN and negative input
   pixels, ``--model ward`` (full method; the mapping runs inside the graph);
