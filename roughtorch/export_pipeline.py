@@ -601,13 +601,9 @@ def export_pipeline(capture, out: str | Path, *, method: str = "auto", series: s
                     model: str | None = None, tile: int = 256, optimize: bool | None = None) -> dict:
     """Export ``capture``'s pipeline: ``out/pipeline.onnx``, ``out/camera.onnx`` and ``out/pipeline.json``.
 
-    ``optimize``: run onnxscript's graph optimizer (constant folding, pattern rewrites; without the one
-    rewrite that took most of its time, :mod:`roughtorch.onnx_export`) on the exported graph (default
-    True).  With ``--model ward`` it takes the graph of a continuous SH capture from 30473 to 18613 nodes
-    (the mapping's Newton steps are unrolled: most of the nodes are theirs) and the export from 184 to 225 s
-    on two cores; onnxruntime's time per tile was within noise of the unoptimized graph's (0.98x, 1.05x
-    in two runs).  Before the slow rewrite was left out, the optimizer took tens of minutes on that graph
-    and was off by default with ``model``.
+    ``optimize``: run onnxscript's graph optimizer (:mod:`roughtorch.onnx_export`; default True).  With
+    ``--model ward`` it took a continuous SH capture's graph from 30473 to 18613 nodes (mostly the mapping's
+    unrolled Newton steps) and its export from 184 to 225 s on two cores, onnxruntime's time within noise.
 
     Returns the pipeline.json dict.  Requires onnx and onnxscript (the ``test`` extra).
 
