@@ -196,8 +196,7 @@ def export_mapping(path, model: str, table: MappingTable | None = None, iteratio
     dim = torch.export.Dim
     b, h, w = dim("batch", min=1), dim("height", min=1), dim("width", min=1)
     dyn = tuple({0: b, 2: h, 3: w} for _ in ex)
-    program = export_onnx(mod, ex, dynamic_shapes=dyn,
-                                input_names=names, output_names=list(MAPPING_OUTPUTS))
+    program = export_onnx(mod, ex, dynamic_shapes=dyn, input_names=names, output_names=list(MAPPING_OUTPUTS))
     path = Path(path)
     program.save(str(path))
     return path

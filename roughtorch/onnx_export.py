@@ -15,11 +15,14 @@ Requires onnx and onnxscript (the ``test`` extra), as any export does.
 from __future__ import annotations
 
 import contextlib
+import threading
 from collections.abc import Iterator
 
 import torch
 
 __all__ = ["export_onnx", "slow_rewrites_removed"]
+
+_RULES_LOCK = threading.RLock()  # onnxscript's rule list is module state (slow_rewrites_removed)
 
 
 @contextlib.contextmanager
@@ -27,7 +30,9 @@ def slow_rewrites_removed() -> Iterator[None]:
     """Inside: onnxscript's default rewrite rules without ``SlicesSplit`` (module docstring).
 
     An onnxscript without that rule, or that keeps its defaults elsewhere, is left as it is (the export is
-    then as slow as torch's own, never different).
+    then as slow as torch's own, never different).  The rules are onnxscript's module state, so the block
+    holds a process-wide lock: exports in two threads run one after the other (tracing holds the GIL
+    anyway).
 
     Example:
         >>> import onnxscript.rewriter as rewriter
@@ -43,15 +48,16 @@ def slow_rewrites_removed() -> Iterator[None]:
     except ImportError:
         yield
         return
-    rules = getattr(rewriter, "_DEFAULT_REWRITE_RULES", None)
-    if rules is None:
-        yield
-        return
-    rewriter._DEFAULT_REWRITE_RULES = type(rules)(r for r in rules if r is not slice_split_rule)
-    try:
-        yield
-    finally:
-        rewriter._DEFAULT_REWRITE_RULES = rules
+    with _RULES_LOCK:
+        rules = getattr(rewriter, "_DEFAULT_REWRITE_RULES", None)
+        if rules is None:
+            yield
+            return
+        rewriter._DEFAULT_REWRITE_RULES = type(rules)(r for r in rules if r is not slice_split_rule)
+        try:
+            yield
+        finally:
+            rewriter._DEFAULT_REWRITE_RULES = rules
 
 
 def export_onnx(module: torch.nn.Module, args: tuple, **kwargs):
