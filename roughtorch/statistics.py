@@ -203,7 +203,8 @@ def clamp_nan(x: Tensor, lo: float, hi: float) -> Tensor:
 
     Eager ``nan_to_num(x, nan=lo).clamp(lo, hi)``; exported ``where(x == x, x, lo).clamp(lo, hi)``, the same
     values (an infinity clamps to a bound either way), one ``Where`` where ``nan_to_num`` exports as some twenty
-    nodes: the mapping's graph has ~200 such coordinates (its table look-ups, unrolled over the Newton steps).
+    nodes: the mapping's graph has ~200 such coordinates (its table look-ups, unrolled over the Newton steps);
+    the coverage look-ups and the Rice split's table (:func:`roughtorch.uncertainty.split.rice_factors`) too.
 
     Example:
         >>> clamp_nan(torch.tensor([float("nan"), -1.0, 0.5, float("inf")]), 0.0, 2.0)

@@ -23,6 +23,8 @@ import math
 import torch
 from torch import Tensor
 
+from ..statistics import clamp_nan
+
 __all__ = ["rice_factors"]
 
 _I0_SMALL = (1.0, 3.5156229, 3.0899424, 1.2067492, 0.2659732, 0.0360768, 0.0045813)
@@ -86,7 +88,7 @@ def rice_factors(x: Tensor) -> tuple[Tensor, Tensor]:
         >>> round(float(var[1]), 3), round(float(kappa[1]), 3)  # x >> 1: Gaussian, the first order
         (1.0, 1.0)
     """
-    t = torch.nan_to_num(x, nan=0.0, posinf=1e30).clamp(0.0, 1e30)  # undefined pixels: any finite answer
+    t = clamp_nan(x, 0.0, 1e30)  # undefined pixels: any finite answer
     t = t / (1.0 + t) * _TABLE_SIZE
     i = torch.floor(t).clamp(0, _TABLE_SIZE - 1)
     f = t - i
