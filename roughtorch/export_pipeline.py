@@ -598,10 +598,10 @@ def _mapping_section(capture, model: str, t, channels: dict) -> dict:
 
 
 def export_pipeline(capture, out: str | Path, *, method: str = "auto", series: str = "lstsq",
-                    model: str | None = None, tile: int = 256, optimize: bool | None = None) -> dict:
+                    model: str | None = None, tile: int = 256, optimize: bool = True) -> dict:
     """Export ``capture``'s pipeline: ``out/pipeline.onnx``, ``out/camera.onnx`` and ``out/pipeline.json``.
 
-    ``optimize``: run onnxscript's graph optimizer (:mod:`roughtorch.onnx_export`; default True).  With
+    ``optimize``: run onnxscript's graph optimizer (:mod:`roughtorch.onnx_export`).  With
     ``--model ward`` it took a continuous SH capture's graph from 30473 to 18613 nodes (mostly the mapping's
     unrolled Newton steps) and its export from 184 to 225 s on two cores, onnxruntime's time within noise.
 
@@ -615,7 +615,6 @@ def export_pipeline(capture, out: str | Path, *, method: str = "auto", series: s
     if int(tile) < 2 or int(tile) % 2:
         raise ExportError(f"--tile: expected an even number of pixels >= 2 (RAW tiles keep the CFA phase), got {tile}")
     cfg = pipeline_config(capture, method, series, model)
-    optimize = True if optimize is None else bool(optimize)
     graph = CaptureGraph(cfg, capture).eval()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -631,7 +630,7 @@ def export_pipeline(capture, out: str | Path, *, method: str = "auto", series: s
             dyn.append({t.dim() - 2: h + 2 * a, t.dim() - 1: w + 2 * a})
     with torch.no_grad():
         program = export_onnx(graph, ex, dynamic_shapes=(tuple(dyn),), input_names=input_names(cfg),
-                              output_names=output_names(cfg), opset_version=OPSET, optimize=optimize)
+                              output_names=output_names(cfg), opset_version=OPSET, optimize=bool(optimize))
     program.save(str(out / "pipeline.onnx"))
     cam = CameraViews(capture.camera).eval()
     uv = torch.rand(12, 2, dtype=torch.float64) * 4
