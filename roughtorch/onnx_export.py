@@ -1,14 +1,23 @@
 """``torch.onnx.export(dynamo=True)`` as every graph of this package is exported: :func:`export_onnx`.
 
 torch's exporter runs onnxscript's graph optimizer (constant folding, then a set of pattern rewrites, then
-clean-up passes).  One of its default rewrites, ``SlicesSplit`` (several ``Slice`` nodes of one tensor into
-one ``Split``), searches the whole graph for each ``Slice`` it tries, and this package's graphs slice their
-row tensors everywhere: on the whole-capture graph of an LCD capture with RAW images (``roughtorch export``,
-~10k nodes before optimizing) it took 113 of the optimizer's 126 s, while the export itself took 80 s.  It
-rewrote nothing in the graphs measured (that capture graph: the same op sequence with and without it; the
-estimator's full and limited graphs: the same node counts and bit-identical onnxruntime maps), so
-:func:`export_onnx` runs the optimizer without it; the other rewrites and passes run as torch runs them.
-That capture's ``roughtorch export`` took 89 s instead of 254 s.
+clean-up passes).  :func:`export_onnx` runs it without two kinds of its default rewrites; the other rewrites
+and passes run as torch runs them.
+
+- ``SlicesSplit`` (several ``Slice`` nodes of one tensor into one ``Split``) is slow: it searches the whole
+  graph for each ``Slice`` it tries, and this package's graphs slice their row tensors everywhere.  On the
+  whole-capture graph of an LCD capture with RAW images (``roughtorch export``, ~10k nodes before
+  optimizing) it took 113 of the optimizer's 126 s, while the export itself took 80 s, and it rewrote
+  nothing in the graphs measured (that capture graph: the same op sequence with and without it; the
+  estimator's full and limited graphs: the same node counts and bit-identical onnxruntime maps).  That
+  capture's ``roughtorch export`` took 89 s instead of 254 s.
+- The no-op rules ``x + 0``, ``x - 0``, ``x * 1``, ``x / 1`` are wrong for this package's graphs: they match
+  their constant within a tolerance (``math.isclose``, ``abs_tol=1e-8``, ``rel_tol=1e-5``), so they deleted
+  ``n2 - eps**2`` in :func:`~roughtorch.statistics.safe_normalize` (``eps**2`` = 1.4e-14 in float32) and the
+  ``+ 1e-19`` guards of the 2x2 eigensolve.  Exported graphs then returned non-unit "normals" for pixels
+  whose moments are below ~1e-7 (a diffuse normal of length 2e-6 at responses of 1e-12, reported valid),
+  where eager torch masks them (``tests/test_onnx_export.py``, responses from 1e-40 to 1e38).  Leaving
+  them out adds 20 nodes (the restored subtractions and additions) to the full estimator's 666.
 
 Requires onnx and onnxscript (the ``test`` extra), as any export does.
 """
@@ -20,31 +29,49 @@ from collections.abc import Iterator
 
 import torch
 
-__all__ = ["export_onnx", "slow_rewrites_removed"]
+__all__ = ["export_onnx", "rewrites_filtered"]
 
-_RULES_LOCK = threading.RLock()  # onnxscript's rule list is module state (slow_rewrites_removed)
+_RULES_LOCK = threading.RLock()  # onnxscript's rule list is module state (rewrites_filtered)
+
+
+def _left_out(rewriter) -> list:
+    """The default rules :func:`rewrites_filtered` leaves out (module docstring), those this onnxscript has."""
+    out = []
+    try:
+        from onnxscript.rewriter.rules.common import slice_split_rule
+
+        out.append(slice_split_rule)
+    except ImportError:
+        pass
+    try:
+        from onnxscript.rewriter.rules.common import _no_op
+
+        keep = {id(getattr(_no_op, n, None)) for n in ("dropout_zero_rule", "dropout_inference_rule")}
+        out += [r for r in _no_op.rules if id(r) not in keep]  # x + 0, x - 0, x * 1, x / 1 (and commuted)
+    except (ImportError, AttributeError, TypeError):
+        pass
+    return out
 
 
 @contextlib.contextmanager
-def slow_rewrites_removed() -> Iterator[None]:
-    """Inside: onnxscript's default rewrite rules without ``SlicesSplit`` (module docstring).
+def rewrites_filtered() -> Iterator[None]:
+    """Inside: onnxscript's default rewrite rules without ``SlicesSplit`` and without the tolerant no-op rules
+    (module docstring).
 
-    An onnxscript without that rule, or that keeps its defaults elsewhere, is left as it is (the export is
-    then as slow as torch's own, never different).  The rules are onnxscript's module state, so the block
-    holds a process-wide lock: exports in two threads run one after the other (tracing holds the GIL
-    anyway).
+    An onnxscript without those rules, or that keeps its defaults elsewhere, is left as it is.  The rules are
+    onnxscript's module state, so the block holds a process-wide lock: exports in two threads run one after
+    the other (tracing holds the GIL anyway).
 
     Example:
         >>> import onnxscript.rewriter as rewriter
         >>> before = len(rewriter._DEFAULT_REWRITE_RULES)
-        >>> with slow_rewrites_removed():
+        >>> with rewrites_filtered():
         ...     inside = len(rewriter._DEFAULT_REWRITE_RULES)
-        >>> before - inside, len(rewriter._DEFAULT_REWRITE_RULES) == before
-        (1, True)
+        >>> before - inside, len(rewriter._DEFAULT_REWRITE_RULES) == before  # SlicesSplit, 6 no-op rules
+        (7, True)
     """
     try:
         import onnxscript.rewriter as rewriter
-        from onnxscript.rewriter.rules.common import slice_split_rule
     except ImportError:
         yield
         return
@@ -53,7 +80,8 @@ def slow_rewrites_removed() -> Iterator[None]:
         if rules is None:
             yield
             return
-        rewriter._DEFAULT_REWRITE_RULES = type(rules)(r for r in rules if r is not slice_split_rule)
+        left_out = {id(r) for r in _left_out(rewriter)}
+        rewriter._DEFAULT_REWRITE_RULES = type(rules)(r for r in rules if id(r) not in left_out)
         try:
             yield
         finally:
@@ -61,8 +89,8 @@ def slow_rewrites_removed() -> Iterator[None]:
 
 
 def export_onnx(module: torch.nn.Module, args: tuple, **kwargs):
-    """``torch.onnx.export(module, args, dynamo=True, **kwargs)`` with :func:`slow_rewrites_removed`; returns
-    the ``ONNXProgram``.
+    """``torch.onnx.export(module, args, dynamo=True, **kwargs)`` with :func:`rewrites_filtered`; returns the
+    ``ONNXProgram``.
 
     Example:
         >>> class Twice(torch.nn.Module):
@@ -72,5 +100,5 @@ def export_onnx(module: torch.nn.Module, args: tuple, **kwargs):
         >>> [node.op_type for node in program.model.graph]
         ['Mul']
     """
-    with slow_rewrites_removed():
+    with rewrites_filtered():
         return torch.onnx.export(module, args, dynamo=True, **kwargs)
