@@ -21,6 +21,7 @@ from torch import Tensor
 from .statistics import (
     REC709_LUMINANCE,
     Vec3,
+    at_least,
     blend,
     cross,
     dot,
@@ -175,7 +176,7 @@ def limited_statistics(x: Tensor, v: Vec3, *, has_mz: bool, min_mean_length: flo
     """
     m0 = x[:, 3] + x[:, 4] + x[:, 5]
     tiny = torch.finfo(m0.dtype).tiny
-    inv = torch.clamp_min(m0, tiny).reciprocal() * step(m0 - tiny)
+    inv = at_least(m0, tiny).reciprocal() * step(m0 - tiny)
     mux, muy = x[:, 0] * inv, x[:, 1] * inv
     mxx, myy = x[:, 3] * inv, x[:, 4] * inv
     mz = x[:, 2] * inv if has_mz else safe_sqrt(1.0 - mxx - myy)
@@ -269,7 +270,7 @@ def assemble_maps(stats: dict, specular_albedo: Sequence[Tensor], reason: Tensor
         "roughness": [su, sv],
         "tangent": list(stats["tangent"]),
         "lobe_axis": list(stats.get("axis", (torch.zeros_like(su),) * 3)),
-        "anisotropy": [(1.0 - sv / torch.clamp_min(su, torch.finfo(su.dtype).tiny)) * step(su)],
+        "anisotropy": [(1.0 - sv / at_least(su, torch.finfo(su.dtype).tiny)) * step(su)],
         "mask": [valid],
         "reason": [reason],
     }

@@ -39,6 +39,7 @@ References:
 """
 from __future__ import annotations
 
+import math
 import sys
 
 import torch
@@ -55,6 +56,7 @@ __all__ = [
     "exporting",
     "blend",
     "clamp_nan",
+    "at_least",
     "safe_normalize",
     "safe_atan2",
     "mean_and_covariance",
@@ -197,6 +199,23 @@ def step(u: Tensor) -> Tensor:
     return torch.sign(torch.clamp_min(u, 0.0))
 
 
+def at_least(x: Tensor, lo: float) -> Tensor:
+    """``max(x, lo)`` with NaN kept NaN and ``+inf`` kept ``+inf``, eager and exported alike.
+
+    Eager ``clamp_min``; exported ``Clip(x, lo, +inf)``: onnxruntime's ``Clip`` without a maximum clamps
+    ``+inf`` to the largest float, so an overflowed ``|v|^2`` came out as 3.4e38 instead of infinity and
+    :func:`safe_normalize` returned a tiny non-zero "unit" vector where eager torch returns 0 and masks the
+    pixel (a diffuse normal of length 13 at responses of 1e21, reported valid).
+
+    Example:
+        >>> at_least(torch.tensor([-1.0, 2.0, float("inf"), float("nan")]), 0.5)
+        tensor([0.5000, 2.0000,    inf,    nan])
+    """
+    if exporting():
+        return torch.clamp(x, lo, math.inf)
+    return torch.clamp_min(x, lo)
+
+
 def clamp_nan(x: Tensor, lo: float, hi: float) -> Tensor:
     """``x`` clamped to ``[lo, hi]`` with NaN -> ``lo``: a table coordinate that is always on the grid (a NaN
     one, e.g. from a diverged iterate, reads the first node instead of an undefined index).
@@ -253,7 +272,7 @@ def safe_sqrt(x: Tensor) -> Tensor:
         >>> safe_sqrt(torch.tensor([4.0, -1.0]))
         tensor([2., 0.])
     """
-    return torch.sqrt(torch.clamp_min(x, _SQRT_TINY.get(x.dtype, 1e-19))) * step(x)
+    return torch.sqrt(at_least(x, _SQRT_TINY.get(x.dtype, 1e-19))) * step(x)
 
 
 def safe_normalize(v: VecLike, eps: float | None = None) -> tuple[VecLike, Tensor]:
@@ -268,7 +287,7 @@ def safe_normalize(v: VecLike, eps: float | None = None) -> tuple[VecLike, Tenso
     c = _c(v)
     n2 = _dot(c, c)
     e = torch.finfo(n2.dtype).eps if eps is None else eps
-    inv = torch.rsqrt(torch.clamp_min(n2, e * e)) * step(n2 - e * e)
+    inv = torch.rsqrt(at_least(n2, e * e)) * step(n2 - e * e)
     n = n2 * inv
     return _like(_scale(inv, c), v), n
 
@@ -295,7 +314,7 @@ def mean_and_covariance(m0: Tensor, m1: VecLike, m2: Tensor | Sym3) -> tuple[Vec
         >>> mu, cov.diagonal()
         (tensor([0.0000, 0.0000, 0.9000]), tensor([0.0100, 0.0100, 0.1700]))
     """
-    inv = torch.clamp_min(m0, _tiny(m0)).reciprocal() * step(m0 - _tiny(m0))
+    inv = at_least(m0, _tiny(m0)).reciprocal() * step(m0 - _tiny(m0))
     mx, my, mz = _scale(inv, _c(m1))
     xx, yy, zz, xy, xz, yz = _sym(m2)
     cov = (xx * inv - mx * mx, yy * inv - my * my, zz * inv - mz * mz,
@@ -432,7 +451,7 @@ def _half_angle(h: Tensor, b: Tensor, x: Tensor) -> tuple[Tensor, Tensor]:
     result is ``(1, 0)`` (``t = 0``), with zero gradient.  On the CPU this costs a third of ``atan2`` +
     ``cos`` + ``sin``; every op exports to ONNX.
     """
-    d = root(torch.clamp_min(x, _SQRT_TINY.get(x.dtype, 1e-19)))
+    d = root(at_least(x, _SQRT_TINY.get(x.dtype, 1e-19)))
     right = 1.0 - step(-h)  # h >= 0
     u = blend(right, h + d, b.abs()) + _SQRT_TINY.get(h.dtype, 1e-19)
     w = blend(right, b, (1.0 - 2.0 * step(-b)) * (d - h))
