@@ -185,18 +185,22 @@ def step(u: Tensor) -> Tensor:
 
     The per-pixel chain builds its masks with this instead of comparisons: on the CPU a comparison (a
     bool tensor) and ``torch.where`` cost 3-5 times a multiply, and a float mask blends with one.  NaN
-    stays NaN (callers sanitise the solved moments first).  Eager: ``sign(max(u, 0))``; exported:
-    ``clip(u * 2^100 * 2^100, 0, 1)``, the same values (every positive float, denormals included, scales
-    to at least 1; infinities clip; NaN propagates through onnxruntime's ``Clip``), because onnxruntime's
-    ``Sign`` costs ~6x its ``Mul`` or ``Clip`` (32 steps were 9 % of the estimator graph's time).
+    stays NaN, eager and exported, so a statistic that overflowed makes its pixel's reason NaN, which the
+    estimator reports as ill-conditioned.  Eager: ``ceil(clip(u, 0, 1))``, the cost of the former
+    ``sign(max(u, 0))``, which turned NaN into 0 (``torch.sign(nan)`` is 0), so that eager and exported
+    graphs flagged such pixels differently;
+    exported: ``clip(u * 2^100 * 2^100, 0, 1)``, the same values (every positive float, denormals
+    included, scales to at least 1; infinities clip; NaN propagates through onnxruntime's ``Clip``),
+    because onnxruntime's ``Sign`` costs ~6x its ``Mul`` or ``Clip`` (32 steps were 9 % of the estimator
+    graph's time) and its ``Ceil`` 1.4x a ``Mul``.
 
     Example:
-        >>> step(torch.tensor([-1.0, 0.0, 2.0]))
-        tensor([0., 0., 1.])
+        >>> step(torch.tensor([-1.0, 0.0, 2.0, 1e-45, float("inf"), float("nan")]))
+        tensor([0., 0., 1., 1., 1., nan])
     """
     if exporting():
         return torch.clamp(u * _STEP_SCALE * _STEP_SCALE, 0.0, 1.0)
-    return torch.sign(torch.clamp_min(u, 0.0))
+    return torch.ceil(torch.clamp(u, 0.0, 1.0))
 
 
 def at_least(x: Tensor, lo: float) -> Tensor:
