@@ -88,6 +88,43 @@ def test_export_matches_eager(exported, method):
                 np.testing.assert_allclose(o, e, rtol=1e-5, atol=1e-5, err_msg=name)
 
 
+@pytest.mark.parametrize("method", list(SETS))
+def test_export_matches_eager_at_every_scale(exported, method):
+    """Responses from 1e-40 to 1e38 (underflowing and overflowing float32 in the statistics), physical and
+    random: onnxruntime gives eager's reason and mask at every pixel, and its maps where both are valid.
+
+    This failed before two fixes: onnxscript's no-op rules deleted ``x - 1.4e-14`` and ``x + 1e-19`` (their
+    constants match 0 within ``abs_tol=1e-8``), and onnxruntime's ``Clip`` without a maximum turns ``+inf``
+    into 3.4e38; the graph then reported non-unit normals as valid (e.g. a diffuse normal of length 13 at
+    1e21).  Eager ``step`` had also turned NaN into 0 where the graph keeps NaN."""
+    ps = PatternSet.from_specs(SETS[method])
+    sess = ort.InferenceSession(str(exported(method)), providers=["CPUExecutionProvider"])
+    graph = EstimatorGraph(Estimator(ps, method).eval())
+    spec, diff, view = _inputs(ps, 1, 24, 24)
+    g = torch.Generator().manual_seed(1)
+    scale = torch.logspace(-40, 38, 24 * 24, dtype=torch.float64).reshape(1, 1, 1, 24, 24).float()
+    spec = torch.cat([spec * scale, torch.rand(spec.shape, generator=g) * scale])
+    diff = torch.cat([diff * scale, torch.rand(diff.shape, generator=g) * scale])
+    view = view.expand(2, -1, -1, -1).contiguous()
+    with torch.no_grad():
+        eager = dict(zip(OUTPUT_NAMES, graph(spec, diff, view)))
+    got = dict(zip(OUTPUT_NAMES, sess.run(None, {"specular": spec.numpy(), "diffuse": diff.numpy(),
+                                                 "view": view.numpy()})))
+    np.testing.assert_array_equal(got["reason"], eager["reason"].numpy())
+    np.testing.assert_array_equal(got["mask"], eager["mask"].numpy())
+    valid = eager["mask"].numpy() > 0.5
+    assert 0.1 < valid.mean() < 0.8  # both ends of the range are masked, the middle is not
+    for name in ("reflection", "specular_normal", "diffuse_normal", "roughness", "specular_albedo"):
+        e, o = eager[name].numpy(), got[name]
+        assert np.isfinite(o).all(), name
+        ok = np.broadcast_to(valid, e.shape)
+        np.testing.assert_allclose(o[ok], e[ok], rtol=1e-5, atol=1e-6, err_msg=name)
+    for name in ("reflection", "specular_normal", "diffuse_normal"):  # valid pixels carry unit vectors
+        length = np.linalg.norm(got[name], axis=1)[valid[:, 0]]
+        unit = name != "diffuse_normal" or method != "limited"  # the LCD's diffuse normals: ConeDiffuse's
+        np.testing.assert_allclose(length, 1.0 if unit else 0.0, atol=1e-5, err_msg=name)
+
+
 def test_torch_free_runner(tmp_path, exported):
     """onnx/run_onnx.py runs the exported graph with onnxruntime + numpy, with torch made unimportable."""
     import subprocess
