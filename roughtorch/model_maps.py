@@ -26,13 +26,19 @@ from .mapping import (
     apply_mapping,
     brdf_channels,
     get_table,
+    inverse_table,
     specular_scale,
 )
+from .threads import map_in_workers
 
 if TYPE_CHECKING:
     from .pipeline import FitResult
 
-__all__ = ["add_model_maps", "model_maps_postprocess", "refine_model_maps"]
+__all__ = ["MAPPING_BAND_PIXELS", "add_model_maps", "model_maps_postprocess", "refine_model_maps"]
+
+
+MAPPING_BAND_PIXELS = 1 << 17
+"""Pixels per band of :func:`add_model_maps` (the table look-ups' temporaries: ~0.8 GB a band)."""
 
 
 # long: band loop over the table look-up that fills five maps in place; docstring with an Example
@@ -42,7 +48,7 @@ def add_model_maps(
     capture,
     model: str,
     device: str | torch.device = "cpu",
-    rows_per_chunk: int = 128,
+    rows_per_chunk: int | None = None,
 ) -> dict:
     """Integration with ``roughtorch fit --model``: add the model maps to a fit's numpy maps in place.
 
@@ -53,6 +59,10 @@ def add_model_maps(
         capture: the :class:`roughtorch.io.capture.Capture` (its ``camera`` gives the view vectors and its
             ``lights`` (an LEDEmitter or None) picks the stage-aware table).
         model: one of :data:`roughtorch.mapping.MAPPED_MODELS`.
+        rows_per_chunk: rows per band (default: :data:`MAPPING_BAND_PIXELS` pixels' worth).  On the CPU up to
+            ``torch.get_num_threads()`` bands run at once, one per single-threaded worker
+            (:func:`roughtorch.threads.map_in_workers`), while they hold at most twice a default band's
+            pixels (~6 kB of temporaries per pixel).
     Adds ``brdf_<model>`` (the model's parameter names, then its specular scale per channel of
     ``specular_albedo`` when the fit has one: :func:`roughtorch.mapping.brdf_channels`), ``surface_normal``, ``surface_tangent`` (X, Y, Z)
     and ``mapping_mask`` (Y: 1 where the mapping is confident); returns a JSON-able report section.
@@ -75,15 +85,25 @@ def add_model_maps(
     H, W = maps["roughness"].shape[1:]
     keys = ("reflection", "specular_normal", "roughness", "tangent", "mask", "diffuse_normal", "lobe_axis",
             "specular_albedo")
-    parts: dict[str, list[np.ndarray]] = {}
-    for r0 in range(0, H, rows_per_chunk):  # bounded memory: a fixed number of row bands
-        sl = slice(r0, min(H, r0 + rows_per_chunk))
+    out_keys = (f"brdf_{model}", "surface_normal", "surface_tangent", "mapping_mask", "mapping_reason")
+    # CPU: bands on single-threaded workers, 1.2-1.3x the speed of one band at a time on torch's threads on
+    # 2 cores (the look-ups' gathers and small products parallelise poorly inside an op).  A band's rows
+    # follow the width alone, so the maps do not depend on the thread count (torch's vectorised kernels and
+    # their scalar tails round differently: a band's length moves the last bits of some pixels)
+    rows = int(rows_per_chunk) if rows_per_chunk else max(1, MAPPING_BAND_PIXELS // W)
+    workers = torch.get_num_threads() if dev.type == "cpu" else 1
+    workers = max(1, min(workers, 2 * MAPPING_BAND_PIXELS // (rows * W)))  # at most 2 default bands' memory
+
+    def band(r0: int) -> list[np.ndarray]:
+        sl = slice(r0, min(H, r0 + rows))
         m = {k: torch.from_numpy(np.ascontiguousarray(maps[k][:, sl])).to(dev)[None] for k in keys if k in maps}
         out = apply_mapping(m, view[:, :, sl], model, table)
-        for k in (f"brdf_{model}", "surface_normal", "surface_tangent", "mapping_mask", "mapping_reason"):
-            parts.setdefault(k, []).append(out[k][0].cpu().numpy())
-    for k, v in parts.items():
-        maps[k] = np.concatenate(v, axis=1).astype(np.int32 if k == "mapping_reason" else np.float32)
+        return [out[k][0].cpu().numpy() for k in out_keys]
+
+    inverse_table(table)  # built (or loaded) once here, not by two workers at once
+    parts = map_in_workers(band, range(0, H, rows), threads=workers)
+    for i, k in enumerate(out_keys):
+        maps[k] = np.concatenate([p[i] for p in parts], axis=1).astype(np.int32 if k == "mapping_reason" else np.float32)
     noisy_fraction = None
     if "uncertainty" in maps and "uncertainty" in channels:  # noise: a too uncertain roughness is not confident
         from .uncertainty import NOISY_ROUGHNESS_FRACTION, noisy_roughness

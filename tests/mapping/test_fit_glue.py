@@ -48,3 +48,31 @@ def test_add_model_maps_writes_the_specular_scale():
     assert np_maps["brdf_ward"].shape == (5, 1, 12) and np.isfinite(np_maps["brdf_ward"]).all()
     np.testing.assert_allclose(np_maps["brdf_ward"][2:, 0], np.broadcast_to(rho[:, 0], (3, 12)), rtol=0.01)
     assert abs(rep["parameters"]["rho_s.G"]["median"] / 0.7 - 1) < 0.01
+
+
+def test_add_model_maps_bands_on_the_workers_give_the_same_maps():
+    """The row bands run on torch.get_num_threads() single-threaded workers; a band's rows do not depend on
+    the thread count, so one worker and two give the same maps, bit for bit."""
+    from types import SimpleNamespace
+
+    from roughtorch.calib.camera import OrthographicCamera
+
+    n, v, t, au, av = random_configs(12, 23, True)
+    maps, _ = exact_maps(n, v, t, au, av)
+    keys = ("reflection", "specular_normal", "roughness", "tangent", "mask")
+    base = {k: np.ascontiguousarray(maps[k][0].float().numpy().reshape(-1, 4, 3)) for k in keys}  # 4 rows of 3
+    cap = SimpleNamespace(camera=OrthographicCamera(3, 4), lights=None, coverage_deg=None)
+    before = torch.get_num_threads()
+    got = []
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            m = {k: a.copy() for k, a in base.items()}
+            add_model_maps(m, {}, cap, "ward", rows_per_chunk=1)
+            got.append(m)
+    finally:
+        torch.set_num_threads(before)
+    for k in ("brdf_ward", "surface_normal", "surface_tangent", "mapping_mask", "mapping_reason"):
+        assert got[0][k].shape[1:] == (4, 3), k
+        np.testing.assert_array_equal(got[0][k], got[1][k], err_msg=k)
+    assert float(got[0]["mapping_mask"].mean()) > 0.9
