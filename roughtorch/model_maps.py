@@ -34,11 +34,16 @@ from .threads import map_in_workers
 if TYPE_CHECKING:
     from .pipeline import FitResult
 
-__all__ = ["MAPPING_BAND_PIXELS", "add_model_maps", "model_maps_postprocess", "refine_model_maps"]
+__all__ = ["MAPPING_BAND_PIXELS", "MAPPING_IN_FLIGHT_PIXELS", "add_model_maps", "model_maps_postprocess", "refine_model_maps"]
 
 
-MAPPING_BAND_PIXELS = 1 << 17
-"""Pixels per band of :func:`add_model_maps` (the table look-ups' temporaries: ~0.8 GB a band)."""
+MAPPING_BAND_PIXELS = 1 << 13
+"""Pixels per band of :func:`add_model_maps` (whole rows; the table look-ups' temporaries, ~6 kB a pixel,
+then stay below glibc's 32 MiB mapping threshold and are reused instead of mapped and faulted in afresh:
+a 2064-wide capture's mapping ran at 23-24 kpix/s with 8192-pixel bands, 13.6 with 131072, 10.4-10.7
+at one 128-row band on torch's threads, 2 cores; its kernel time fell from 18.5 to ~5 s)."""
+MAPPING_IN_FLIGHT_PIXELS = 1 << 17
+"""Most pixels :func:`add_model_maps` maps at once across its workers (~0.8 GB of temporaries)."""
 
 
 # long: band loop over the table look-up that fills five maps in place; docstring with an Example
@@ -61,8 +66,8 @@ def add_model_maps(
         model: one of :data:`roughtorch.mapping.MAPPED_MODELS`.
         rows_per_chunk: rows per band (default: :data:`MAPPING_BAND_PIXELS` pixels' worth).  On the CPU up to
             ``torch.get_num_threads()`` bands run at once, one per single-threaded worker
-            (:func:`roughtorch.threads.map_in_workers`), while they hold at most twice a default band's
-            pixels (~6 kB of temporaries per pixel).
+            (:func:`roughtorch.threads.map_in_workers`), holding at most :data:`MAPPING_IN_FLIGHT_PIXELS`
+            pixels.
     Adds ``brdf_<model>`` (the model's parameter names, then its specular scale per channel of
     ``specular_albedo`` when the fit has one: :func:`roughtorch.mapping.brdf_channels`), ``surface_normal``, ``surface_tangent`` (X, Y, Z)
     and ``mapping_mask`` (Y: 1 where the mapping is confident); returns a JSON-able report section.
@@ -86,13 +91,13 @@ def add_model_maps(
     keys = ("reflection", "specular_normal", "roughness", "tangent", "mask", "diffuse_normal", "lobe_axis",
             "specular_albedo")
     out_keys = (f"brdf_{model}", "surface_normal", "surface_tangent", "mapping_mask", "mapping_reason")
-    # CPU: bands on single-threaded workers, 1.2-1.3x the speed of one band at a time on torch's threads on
-    # 2 cores (the look-ups' gathers and small products parallelise poorly inside an op).  A band's rows
-    # follow the width alone, so the maps do not depend on the thread count (torch's vectorised kernels and
-    # their scalar tails round differently: a band's length moves the last bits of some pixels)
+    # CPU: small bands on single-threaded workers (the look-ups' gathers and small products parallelise
+    # poorly inside an op; MAPPING_BAND_PIXELS).  A band's rows follow the width alone, so the maps do not
+    # depend on the thread count (torch's vectorised kernels and their scalar tails round differently: a
+    # band's length moves the last bits of some pixels)
     rows = int(rows_per_chunk) if rows_per_chunk else max(1, MAPPING_BAND_PIXELS // W)
     workers = torch.get_num_threads() if dev.type == "cpu" else 1
-    workers = max(1, min(workers, 2 * MAPPING_BAND_PIXELS // (rows * W)))  # at most 2 default bands' memory
+    workers = max(1, min(workers, MAPPING_IN_FLIGHT_PIXELS // (rows * W)))
 
     def band(r0: int) -> list[np.ndarray]:
         sl = slice(r0, min(H, r0 + rows))
