@@ -34,7 +34,7 @@ __all__ = ["export_onnx", "rewrites_filtered"]
 _RULES_LOCK = threading.RLock()  # onnxscript's rule list is module state (rewrites_filtered)
 
 
-def _left_out(rewriter) -> list:
+def _left_out() -> list:
     """The default rules :func:`rewrites_filtered` leaves out (module docstring), those this onnxscript has."""
     out = []
     try:
@@ -80,7 +80,7 @@ def rewrites_filtered() -> Iterator[None]:
         if rules is None:
             yield
             return
-        left_out = {id(r) for r in _left_out(rewriter)}
+        left_out = {id(r) for r in _left_out()}
         rewriter._DEFAULT_REWRITE_RULES = type(rules)(r for r in rules if id(r) not in left_out)
         try:
             yield
