@@ -601,9 +601,9 @@ def export_pipeline(capture, out: str | Path, *, method: str = "auto", series: s
                     model: str | None = None, tile: int = 256, optimize: bool = True) -> dict:
     """Export ``capture``'s pipeline: ``out/pipeline.onnx``, ``out/camera.onnx`` and ``out/pipeline.json``.
 
-    ``optimize``: run onnxscript's graph optimizer (:mod:`roughtorch.onnx_export`).  With
-    ``--model ward`` it took a continuous SH capture's graph from 30473 to 18613 nodes (mostly the mapping's
-    unrolled Newton steps) and its export from 184 to 225 s on two cores, onnxruntime's time within noise.
+    ``optimize``: run onnxscript's graph optimizer (:mod:`roughtorch.onnx_export`): the example capture's
+    ``--model ward`` graph 18106 nodes against 28652 unoptimized, with bit-identical outputs (30473 -> 18613
+    for a continuous SH capture with the tolerant no-op rules that are now left out).
 
     Returns the pipeline.json dict.  Requires onnx and onnxscript (the ``test`` extra).
 
