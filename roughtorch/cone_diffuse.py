@@ -417,9 +417,11 @@ def _start(x0: Tensor, start: Tensor) -> Tensor:
     return _unit(n)
 
 
-def _step(n: Tensor, y: Tensor, yy: Tensor, table: Tensor, K: Tensor) -> tuple[Tensor, Tensor]:
+def _step(n: Tensor, y: Tensor, yy: Tensor, table: Tensor, K: Tensor,
+          condition: bool = True) -> tuple[Tensor, Tensor | None]:
     """One Gauss-Newton step from unit normals ``n (B, 3, N)`` (cone frame) on ``y (B, P, N)``; returns the new
-    normals and the smallest eigenvalue of ``J^T J / |y|^2`` at ``n`` (``yy = |y|^2``, ``(B, N)``)."""
+    normals and the smallest eigenvalue of ``J^T J / |y|^2`` at ``n`` (``yy = |y|^2``, ``(B, N)``), or None
+    without ``condition`` (the solve reads it at its last step only)."""
     t1, t2 = _tangents(n)
     F, J1, J2 = torch.matmul(K, _basis_stack(n, table, (t1, t2))).unbind(1)  # (B, P, N) each
     # variable projection (rho = F.y / F.F eliminated): the exact Jacobian of r = y - rho F from dot products
@@ -446,6 +448,8 @@ def _step(n: Tensor, y: Tensor, yy: Tensor, table: Tensor, K: Tensor) -> tuple[T
     sl = s1 * s1 + s2 * s2
     cap = torch.where(sl > 0.09, 0.3 * torch.rsqrt(torch.where(sl > 0.09, sl, 1.0)), 1.0)  # trust region
     n = _unit(n + (s1 * cap)[:, None] * t1 + (s2 * cap)[:, None] * t2)
+    if not condition:
+        return n, None
     tr = (a11 + a22) / yy
     dt = (a11 * a22 - a12 * a12) / (yy * yy)
     cond = 0.5 * tr - torch.sqrt((0.25 * tr * tr - dt).clamp_min(0.0))
@@ -475,7 +479,7 @@ def fit_cone_diffuse(
             radian^2) at the solution below which the normal is undetermined (e.g. a cone at the horizon).
     Returns:
         ``albedo (B, N)``, ``normal (B, 3, N)`` (stage frame), ``F (B, P, N)`` (unit-albedo model at the
-        solution) and ``valid (B, N)`` bool.
+        solution), ``FF (B, N)`` (``F . F``) and ``valid (B, N)`` bool.
 
     Examples:
         A Lambertian normal 20 deg off the axis of a 50 deg cone, albedo 0.6 (unclipped regime:
@@ -501,14 +505,15 @@ def fit_cone_diffuse(
         n = _start(x0, start)
     yy = (y * y).sum(1).clamp_min(torch.finfo(y.dtype).tiny)
     cond = torch.zeros_like(yy)
-    for _ in range(iterations):  # fixed count: no data-dependent control flow
-        n, cond = _step(n, y, yy, table, K)
+    for i in range(iterations):  # fixed count: no data-dependent control flow
+        n, c = _step(n, y, yy, table, K, condition=i == iterations - 1)
+        cond = cond if c is None else c
     F = torch.matmul(K, _basis(n, table)[0])
     ff = (F * F).sum(1)
     ok = ff > 0
     rho = torch.where(ok, (F * y).sum(1) / torch.where(ok, ff, 1.0), 0.0)
     valid = ok & (rho > 0) & (cond > min_condition) & torch.isfinite(rho) & (l0 > 0)
-    return {"albedo": rho, "normal": torch.einsum("ki,bkn->bin", frame, n), "F": F, "valid": valid}
+    return {"albedo": rho, "normal": torch.einsum("ki,bkn->bin", frame, n), "F": F, "FF": ff, "valid": valid}
 
 
 MAX_ITERATIONS = 12
@@ -549,7 +554,7 @@ def solver_iterations(table: Tensor, K: Tensor, G_pinv: Tensor, frame: Tensor, s
     x0 = torch.einsum("kp,bpn->bkn", frame @ G_pinv, y)
     m = _start(x0, start)
     for it in range(1, MAX_ITERATIONS + 1):
-        m = _step(m, y, yy, table, K)[0]
+        m = _step(m, y, yy, table, K, condition=False)[0]
         sin = torch.linalg.vector_norm(torch.linalg.cross(m, n, dim=1), dim=1)
         err = torch.where(keep, torch.atan2(sin, (m * n).sum(1)), 0.0)
         if float(err.max()) <= CONVERGED_RAD:
@@ -680,12 +685,17 @@ class ConeDiffuse(Float64Module):
         fit = fit_cone_diffuse(yl, self.table.to(d, f64), self.frame.to(d, f64),
                                self.K.to(d, f64), self.G_pinv.to(d, f64), self.start.to(d, f64),
                                iterations=self.iterations)
-        F = fit["F"]
-        ff = (F * F).sum(1)
+        F, ff = fit["F"], fit["FF"]
         # a non-finite response makes the luminance sum over conditions non-finite (positive weights)
         ok = fit["valid"] & torch.isfinite(yl.sum(1))
         inv = torch.where(ok, 1.0 / torch.where(ok & (ff > 0), ff, 1.0), 0.0).to(dt)
-        # per-channel albedos in the input's dtype (rounding ~1e-7 relative)
-        albedo = torch.where(ok[:, None], torch.einsum("bpn,bpcn->bcn", F.to(dt), y) * inv[:, None], 0.0)
+        # per-channel albedos in the input's dtype (rounding ~1e-7 relative), summed over the conditions in
+        # order: einsum's batched (1, P) x (P, C) products per pixel cost 9x as much, and a sum over the
+        # condition axis rounds by the row's length (the blocks would not give the bits of one block)
+        Fd = F.to(dt)
+        fy = Fd[:, 0, None] * y[:, 0]
+        for p in range(1, y.shape[1]):
+            fy = fy + Fd[:, p, None] * y[:, p]
+        albedo = torch.where(ok[:, None], fy * inv[:, None], 0.0)
         normal = torch.where(ok[:, None], torch.nan_to_num(fit["normal"]).to(dt), 0.0)
         return {"diffuse_albedo": albedo, "diffuse_normal": normal, "valid": ok}
