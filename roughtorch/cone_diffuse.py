@@ -696,6 +696,10 @@ class ConeDiffuse(Float64Module):
         fy = Fd[:, 0, None] * y[:, 0]
         for p in range(1, y.shape[1]):
             fy = fy + Fd[:, p, None] * y[:, p]
-        albedo = torch.where(ok[:, None], fy * inv[:, None], 0.0)
+        albedo = fy * inv[:, None]
+        # an albedo beyond the input dtype's range (responses near its largest values: the float64 solve
+        # does not overflow, its float32 albedo does) is no map value: the pixel is not valid
+        ok = ok & torch.isfinite(albedo).all(1)
+        albedo = torch.where(ok[:, None], albedo, 0.0)
         normal = torch.where(ok[:, None], torch.nan_to_num(fit["normal"]).to(dt), 0.0)
         return {"diffuse_albedo": albedo, "diffuse_normal": normal, "valid": ok}

@@ -238,6 +238,65 @@ def test_onnx_export_matches():
     np.testing.assert_allclose(got[1], ref[1].numpy(), atol=1e-6)
 
 
+def test_maps_finite_at_every_scale():
+    """Responses from 1e-40 up to 1e38 (float32's largest is 3.4e38): every map value is finite, in eager torch
+    and in the exported graph (:func:`roughtorch.onnx_export.export_onnx`, as the pipeline export), and both
+    agree on validity at every pixel.  Their maps agree within 1e-3 relative on the albedo and 1e-5 on the
+    normals (measured 5.9e-5 and 4.2e-7): these responses are off the cone model, where the fixed two
+    Gauss-Newton steps are not converged, so float32 rounding differences of the two runtimes move the
+    iterate (on the model's own responses they agree bit for bit, :func:`test_onnx_export_matches`).
+
+    The responses are full-sphere Lambertian ones (Ma et al.'s moments, albedo 0.6, normals 0-80 deg), which
+    the cone model fits with an albedo up to ~3x theirs: near float32's largest value that albedo overflows
+    float32 while the float64 solve does not.  Such a pixel is not valid now; before, it was valid with an
+    infinite albedo (this test fails at a75de3b).  The pixels valid in the float64 solve whose albedo fits
+    float32 stay valid (more than 95 %; measured all)."""
+    import contextlib
+    import io
+
+    ort = pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnxscript")
+    from roughtorch.moments import responses_from_moments
+    from roughtorch.onnx_export import export_onnx
+
+    N = 512
+    cd = ConeDiffuse(LIMITED_7, torch.tensor([0.0, 0.0, 1.0]), math.radians(50))
+    n = _random_normals(N, 80.0, seed=4)[0].T  # (N, 3)
+    outer = n[:, :, None] * n[:, None, :]
+    y = responses_from_moments(cd.patterns, torch.full((N,), 0.6, dtype=torch.float64), 0.4 * n,
+                               0.15 * (torch.eye(3, dtype=torch.float64) + outer))  # (N, P)
+    scale = torch.logspace(-40, 38, N, dtype=torch.float64)
+    y32 = (y.T[None, :, None, None, :] * scale).expand(1, 7, 3, 1, N).float().contiguous()
+
+    class Maps(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.cd = cd
+
+        def forward(self, d):
+            o = self.cd(d)
+            return o["diffuse_albedo"], o["diffuse_normal"], o["valid"]
+
+    with torch.no_grad():
+        eager = [t.numpy() for t in Maps()(y32)]
+        ref = cd(y32.double())  # the same solve, its albedo in float64
+    for t in eager[:2]:
+        assert np.isfinite(t).all()
+    valid, ref_valid = eager[2][0, 0, 0], ref["valid"][0, 0, 0].numpy()
+    ref_albedo = ref["diffuse_albedo"][0, :, 0].numpy()
+    beyond = (ref_albedo > np.finfo(np.float32).max).any(0)
+    assert beyond.any() and not valid[beyond].any()  # an albedo beyond float32 is not a valid value
+    assert valid[ref_valid & ~beyond].mean() > 0.95  # the rest stay valid (measured: all)
+    with contextlib.redirect_stdout(io.StringIO()):  # the exporter's progress lines
+        program = export_onnx(Maps().eval(), (y32,), input_names=["responses"])
+    sess = ort.InferenceSession(program.model_proto.SerializeToString(), providers=["CPUExecutionProvider"])
+    got = sess.run(None, {"responses": y32.numpy()})
+    np.testing.assert_array_equal(got[2], eager[2])
+    assert np.isfinite(got[0]).all() and np.isfinite(got[1]).all()
+    np.testing.assert_allclose(got[0], eager[0], rtol=1e-3, atol=0)
+    np.testing.assert_allclose(got[1], eager[1], rtol=0, atol=1e-5)
+
+
 def _random_normals(n: int, max_theta_deg: float, seed: int = 0) -> torch.Tensor:
     g = torch.Generator().manual_seed(seed)
     th = torch.rand(n, generator=g, dtype=torch.float64) * math.radians(max_theta_deg)
