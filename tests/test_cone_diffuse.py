@@ -208,6 +208,18 @@ def test_round_trip_in_the_clipped_regime():
     np.testing.assert_allclose(out["diffuse_albedo"][0, :, 0].numpy(), 0.6, rtol=1e-6)
 
 
+class _Maps(torch.nn.Module):
+    """``ConeDiffuse`` with its maps as a tuple (albedo, normal, valid): the form the ONNX exporters take."""
+
+    def __init__(self, cd: ConeDiffuse):
+        super().__init__()
+        self.cd = cd
+
+    def forward(self, d):
+        o = self.cd(d)
+        return o["diffuse_albedo"], o["diffuse_normal"], o["valid"]
+
+
 @pytest.mark.filterwarnings("ignore::torch.jit.TracerWarning")
 def test_onnx_export_matches():
     """Exportable ops only: ONNX Runtime gives the same maps (normals on both sides of 90 deg from the axis)."""
@@ -218,20 +230,11 @@ def test_onnx_export_matches():
     cd, y, _ = _model_responses(math.radians(70), [5.0, 40.0, 80.0, 95.0, 110.0, 130.0])
     y = y.float()
 
-    class Maps(torch.nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.cd = cd
-
-        def forward(self, d):
-            o = self.cd(d)
-            return o["diffuse_albedo"], o["diffuse_normal"], o["valid"]
-
     f = io.BytesIO()
-    torch.onnx.export(Maps(), (y,), f, opset_version=17, dynamo=False)
+    torch.onnx.export(_Maps(cd), (y,), f, opset_version=17, dynamo=False)
     sess = ort.InferenceSession(f.getvalue())
     got = sess.run(None, {sess.get_inputs()[0].name: y.numpy()})
-    ref = Maps()(y)
+    ref = _Maps(cd)(y)
     np.testing.assert_array_equal(got[2], ref[2].numpy())
     # the solve is float64 with no float32-only kernel (no atan): measured bit-identical; one float32 ulp allowed
     np.testing.assert_allclose(got[0], ref[0].numpy(), atol=1e-6)
@@ -268,17 +271,8 @@ def test_maps_finite_at_every_scale():
     scale = torch.logspace(-40, 38, N, dtype=torch.float64)
     y32 = (y.T[None, :, None, None, :] * scale).expand(1, 7, 3, 1, N).float().contiguous()
 
-    class Maps(torch.nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.cd = cd
-
-        def forward(self, d):
-            o = self.cd(d)
-            return o["diffuse_albedo"], o["diffuse_normal"], o["valid"]
-
     with torch.no_grad():
-        eager = [t.numpy() for t in Maps()(y32)]
+        eager = [t.numpy() for t in _Maps(cd)(y32)]
         ref = cd(y32.double())  # the same solve, its albedo in float64
     for t in eager[:2]:
         assert np.isfinite(t).all()
@@ -288,7 +282,7 @@ def test_maps_finite_at_every_scale():
     assert beyond.any() and not valid[beyond].any()  # an albedo beyond float32 is not a valid value
     assert valid[ref_valid & ~beyond].mean() > 0.95  # the rest stay valid (measured: all)
     with contextlib.redirect_stdout(io.StringIO()):  # the exporter's progress lines
-        program = export_onnx(Maps().eval(), (y32,), input_names=["responses"])
+        program = export_onnx(_Maps(cd).eval(), (y32,), input_names=["responses"])
     sess = ort.InferenceSession(program.model_proto.SerializeToString(), providers=["CPUExecutionProvider"])
     got = sess.run(None, {"responses": y32.numpy()})
     np.testing.assert_array_equal(got[2], eager[2])
