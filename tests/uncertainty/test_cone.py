@@ -312,3 +312,52 @@ def test_support_of_cone_captures(tmp_path):
     assert "exported graph" in uncertainty_support(cap, graph=True)
     cap.olat = True
     assert uncertainty_support(cap) is None
+
+
+def _full_frame_sphere(patterns, size: int):
+    """Float32 ``(1, P, 3, size, size)`` specular and diffuse responses and views of a sphere filling the frame
+    (as ``scripts/bench_estimator.py``): an isotropic lobe around the mirror direction (variance 0.02, M0 0.3)
+    and full-sphere Lambertian moments (Ma et al. 2007, albedo 0.5), which the cone model does not follow."""
+    from roughtorch.moments import responses_from_moments
+    from roughtorch.patterns import PatternSet
+
+    ps = PatternSet.from_specs(patterns)
+    t = torch.linspace(-0.95, 0.95, size, dtype=torch.float64)
+    y, x = torch.meshgrid(-t, t, indexing="ij")
+    n = torch.stack([x, y, torch.sqrt((1 - x * x - y * y).clamp_min(0.02))], -1)
+    n = n / torch.linalg.vector_norm(n, dim=-1, keepdim=True)
+    r = 2 * n[..., 2:3] * n - torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    eye, rr = torch.eye(3, dtype=torch.float64), r[..., :, None] * r[..., None, :]
+    one = torch.ones_like(x)
+    spec = responses_from_moments(ps, one, math.sqrt(0.96) * r, 0.02 * (eye - rr) + 0.96 * rr)
+    diff = responses_from_moments(ps, one, (2 / 3) * n, 0.25 * (eye + n[..., :, None] * n[..., None, :]))
+    as_rgb = lambda a, g: (g * a.permute(2, 0, 1)[None, :, None].expand(1, -1, 3, -1, -1)).float().contiguous()
+    view = torch.zeros(1, 3, size, size)
+    view[:, 2] = 1.0
+    return as_rgb(spec, 0.3), as_rgb(diff, 0.5), view
+
+
+def test_errors_and_maps_finite_at_every_scale():
+    """Responses from 1e-40 to 1e38 (their variances from the noise model with them): every standard error and
+    every map of the cone estimator is finite (capture spec: no NaN or Inf in an output map).
+
+    The float64 propagation's errors are cast to float32 last, and the cast can overflow: before, the diffuse
+    errors were infinite at masked pixels near the range's top, and so was the diffuse albedo map at valid
+    ones (the cone model fits these full-sphere responses with a larger albedo; this test fails at
+    a75de3b)."""
+    from roughtorch.cone_fit import ConeEstimator
+    from roughtorch.patterns import LIMITED_7
+    from roughtorch.uncertainty import image_variance, pair_variances
+
+    S, D, view = _full_frame_sphere(LIMITED_7, 24)
+    scale = torch.logspace(-40, 38, 24 * 24, dtype=torch.float64).reshape(1, 1, 1, 24, 24).float()
+    S, D = S * scale, D * scale
+    VS, VD, _ = pair_variances(image_variance((S + D / 2).numpy(), 1e-5, 1e-4),
+                               image_variance((D / 2).numpy(), 1e-5, 1e-4))
+    est = ConeEstimator(LIMITED_7, "limited", (0.0, 0.0, 1.0), math.radians(50))
+    with torch.no_grad():
+        se = cone_standard_errors(est, S, D, view, torch.from_numpy(VS), torch.from_numpy(VD))
+        maps = est(S, D, view)
+    assert 0.1 < float(maps["mask"].mean()) < 0.8  # both ends of the range are masked, the middle is not
+    for k, v in list(se.items()) + [(k, m) for k, m in maps.items() if m.is_floating_point()]:
+        assert bool(torch.isfinite(v).all()), (k, int((~torch.isfinite(v)).sum()))
