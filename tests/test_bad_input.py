@@ -198,6 +198,21 @@ def test_all_dark_images(cap, capsys):
     check_refused(cap, capsys, "capture.json", "images", "dark")
 
 
+def test_images_dark_but_for_invalid_pixels_say_so(cap, capsys):
+    """The only bright pixels overflowed to infinity (a capture scaled past float32's range) or are NaN: the
+    images are dark among the valid pixels, and the error says which pixels were masked, and why."""
+    m = manifest(cap)
+    for e in m["images"]:
+        img = np.zeros((3, 8, 8), np.float32)
+        img[:, 2:4, 2:5] = np.inf
+        img[0, 6, 6] = np.nan
+        write_exr(cap / e["file"], img)
+    n = len(m["images"])
+    line = check_refused(cap, capsys, "capture.json", "images", "dark (no positive value among the valid pixels",
+                         f"masked: {n * 7} pixel value(s) non-finite (NaN/Inf) input)")  # 7 per image
+    assert "negative" not in line
+
+
 def test_output_folder_with_other_files(cap, capsys):
     out = cap.parent / "out"
     out.mkdir()

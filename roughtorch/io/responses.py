@@ -495,10 +495,11 @@ def _load(capture: Capture, series: str, progress: Callable[[int], None] | None,
     else:
         specular, diffuse, angle = _pattern_responses(capture, patterns, reader, tally, series, residual, has_series)
     if not np.isfinite(tally.peak) or tally.peak <= 0:
+        bad = "; ".join(f"{v} pixel value(s) {k}" for k, v in reader.counts.items() if v)
         raise CaptureError(
-            "every image is dark (no positive value" + (" inside the mask" if mask is not None else "")
-            + " after exposure normalisation and dark subtraction): nothing to fit", file=str(capture.path),
-            field="images")
+            "every image is dark (no positive value" + (" among the valid pixels" if bad else "")
+            + (" inside the mask" if mask is not None else "") + " after exposure normalisation and dark subtraction"
+            + (f"; masked: {bad}" if bad else "") + "): nothing to fit", file=str(capture.path), field="images")
     invalid = tally.invalid
     if invalid.any():
         specular[:, :, invalid] = np.nan
