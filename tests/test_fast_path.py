@@ -403,3 +403,33 @@ def test_workspace_buffer_made_in_inference_mode_serves_no_grad_callers():
         assert work.take("h", (2,), like).data_ptr() == b.data_ptr()  # kept from now on
     with torch.inference_mode():  # a normal tensor may be written in inference mode: kept
         assert work.take("h", (4,), like).data_ptr() == b.data_ptr()
+
+
+@pytest.mark.parametrize("names,method", [(SH_9, "full"), (PAPER_ISOTROPIC_7, "isotropic"), (LIMITED_7, "limited")])
+def test_exposure_scaling_scales_the_albedos_and_changes_nothing_else(names, method):
+    """Responses are linear in the images and every statistic is homogeneous of degree 0 in the moments, so
+    an exposure of ``2^k`` (exact in binary floating point) must scale the albedo maps by exactly ``2^k`` and
+    leave every other map, the mask and every flag bit-identical.  A threshold or guard that mixes an
+    absolute constant into scaled quantities would break it.  The range is bounded by the documented
+    absolute floors (``min_signal`` 1e-6 and a unit-vector length of float32 epsilon, in image units) and
+    by float32's range for the diffuse first moment's squared length (``|M1| < 2^64``); these responses
+    (0.1-0.5) stay inside it from ``2^-16`` to ``2^63``.  The cone estimator (LCD, dome), whose diffuse solve
+    runs in float64, the same up to ``2^100``."""
+    from roughtorch.cone_fit import ConeEstimator
+
+    ps = PatternSet.from_specs(names)
+    S, D, V = _random_lobes(ps, 1000, dtype=torch.float32)
+    ests = [(Estimator(ps, method), (-16, -8, 8, 30, 63))]
+    if method == "limited":
+        ests.append((ConeEstimator(names, "limited", (0.0, 0.0, 1.0), math.radians(50.0)), (-16, 30, 63, 100)))
+    for est, powers in ests:
+        with torch.inference_mode():
+            ref = est(S, D, V)
+            assert float(ref["mask"].mean()) > 0.4, type(est).__name__  # mostly valid: the test means something
+            for k in powers:
+                s = 2.0 ** k
+                out = est(S * s, D * s, V)
+                assert out.keys() == ref.keys()
+                for key, t in out.items():
+                    want = ref[key] * s if key in ("specular_albedo", "diffuse_albedo") else ref[key]
+                    assert torch.equal(t, want), (type(est).__name__, k, key)

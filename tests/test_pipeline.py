@@ -362,3 +362,22 @@ def test_auto_method_follows_setup(tmp_path):
     for i, (setup, pats, expect) in enumerate(cases):
         write_capture(tmp_path / f"c{i}", pats, size=4, setup=setup, mask=False)
         assert choose_method(load_capture(tmp_path / f"c{i}"))[0] == expect, (setup, pats)
+
+
+@pytest.mark.parametrize("names,setup", [(SH_9, "continuous"), (LIMITED_7, "lcd_panel")])
+def test_fit_scales_albedos_with_the_images_and_undoes_their_exposure(tmp_path, names, setup):
+    """A capture whose images are all ``2^20`` times brighter fits to the same maps, mask and flags bit for
+    bit, with albedos ``2^20`` times larger (the responses are linear in the images; power-of-two scaling is
+    exact, so any absolute constant mixed into scaled values would show); the same images declared with
+    ``exposure: 2^20`` fit to the unscaled capture's maps exactly (the loader divides by the exposure).
+    Polarization separation, masking, tiling and, for the LCD panel, the cone solve are all in the chain."""
+    s = 2.0 ** 20
+    kw = dict(size=12, setup=setup, coverage_deg=50.0 if setup == "lcd_panel" else None)
+    for name, extra in (("one", {}), ("bright", {"scale": s}), ("declared", {"scale": s, "exposures": (s,)})):
+        write_capture(tmp_path / name, names, **kw, **extra)
+    one, bright, declared = (fit_capture(tmp_path / n, tile=8).maps for n in ("one", "bright", "declared"))
+    assert int(one["mask"].sum()) >= 12  # valid pixels for the comparison to mean something (LCD: 14 of 144)
+    for k, want in one.items():
+        scaled = want * s if k in ("specular_albedo", "diffuse_albedo") else want
+        assert np.array_equal(bright[k], scaled), k
+        assert np.array_equal(declared[k], want), k
