@@ -381,3 +381,33 @@ def test_fit_scales_albedos_with_the_images_and_undoes_their_exposure(tmp_path, 
         scaled = want * s if k in ("specular_albedo", "diffuse_albedo") else want
         assert np.array_equal(bright[k], scaled), k
         assert np.array_equal(declared[k], want), k
+
+
+def test_values_that_overflow_their_exposure_are_masked_not_fatal(tmp_path):
+    """Images stored at ``2^-120`` of their values with ``exposure: 2^-120`` declared fit like the plain
+    capture; a few stored values so large that dividing them by the exposure leaves float32 (1e30 / 2^-120)
+    are masked as invalid input and counted in the report's warnings, and every other pixel's maps are the
+    plain capture's, bit for bit (the overflow used to make the whole capture "dark")."""
+    from roughtorch.io import read_exr
+    from roughtorch.io.responses import OVERFLOW_COUNT
+    from roughtorch.validity import Reason
+
+    s = 2.0 ** -120
+    write_capture(tmp_path / "plain", SH_9, size=12)
+    info = write_capture(tmp_path / "tiny", SH_9, size=12, scale=s, exposures=(s,))
+    first = tmp_path / "tiny" / info["manifest"]["images"][0]["file"]
+    img = read_exr(first).data.copy()
+    hot = [(3, 4), (6, 6), (7, 2)]
+    for r, c in hot:
+        img[:, r, c] = 1e30
+    write_exr(first, img)
+    plain, tiny = fit_capture(tmp_path / "plain", tile=8), fit_capture(tmp_path / "tiny", tile=8)
+    rows, cols = zip(*hot)
+    assert (tiny.maps["mask"][0, rows, cols] == 0).all()
+    assert all(int(r) & int(Reason.INVALID_INPUT) for r in tiny.maps["reason"][0, rows, cols])
+    keep = np.ones((12, 12), bool)
+    keep[rows, cols] = False
+    assert keep[plain.maps["mask"][0] > 0.5].sum() > 50  # valid pixels left to compare
+    for k, want in plain.maps.items():
+        assert np.array_equal(tiny.maps[k][..., keep], want[..., keep]), k
+    assert any(f"{len(hot)} pixel(s) with {OVERFLOW_COUNT} masked" in w for w in tiny.report["warnings"]), tiny.report["warnings"]

@@ -52,6 +52,8 @@ if TYPE_CHECKING:
 __all__ = ["Responses", "load_responses", "merged_groups", "synthesis_weights", "SERIES_METHODS"]
 
 SERIES_METHODS = ("lstsq", "max_min")
+OVERFLOW_COUNT = "a value beyond float32's range once divided by its exposure"
+"""``Responses.counts`` key: pixels of merged groups that overflowed when divided by their exposure (masked)."""
 _ROWS = 256  # row chunk for per-pixel separation (bounded temporaries)
 
 
@@ -311,12 +313,24 @@ class _Tally:
         self.mask = mask
         self.invalid = np.zeros(shape, bool)
         self.peak = -np.inf
+        self.overflowed = 0
 
     def add(self, x: np.ndarray, bad: np.ndarray) -> None:
-        """Count one merged group ``x`` ``(C, H, W)`` with its invalid pixels ``bad`` ``(H, W)``."""
+        """Count one merged group ``x`` ``(C, H, W)`` with its invalid pixels ``bad`` ``(H, W)``.
+
+        A value that left float32's range when divided by its exposure (finite inputs; their bad pixels are
+        already 0) makes the group's maximum non-finite: only then are such pixels found, set to 0 and made
+        invalid (counted in :attr:`overflowed`), so a clean group costs nothing more than its maximum."""
         if bad is not _no_bad_pixels(bad.shape):
             self.invalid |= bad
-        self.peak = max(self.peak, self._peak(x, bad))
+        top = self._peak(x, bad)
+        if not np.isfinite(top):
+            over = ~np.isfinite(x).all(axis=0)
+            x[:, over] = 0
+            self.overflowed += int(np.count_nonzero(over & ~bad))
+            self.invalid |= over
+            top = self._peak(x, bad | over)
+        self.peak = max(self.peak, top)
 
     def _peak(self, x: np.ndarray, bad: np.ndarray) -> float:
         """Largest value over valid (object) pixels: one reduction over channels, no gathered copy.
@@ -494,6 +508,8 @@ def _load(capture: Capture, series: str, progress: Callable[[int], None] | None,
         specular, diffuse, angle = _olat_responses(capture, patterns, reader, tally, series, residual)
     else:
         specular, diffuse, angle = _pattern_responses(capture, patterns, reader, tally, series, residual, has_series)
+    if tally.overflowed:
+        reader.counts[OVERFLOW_COUNT] = tally.overflowed
     if not np.isfinite(tally.peak) or tally.peak <= 0:
         bad = "; ".join(f"{v} pixel value(s) {k}" for k, v in reader.counts.items() if v)
         raise CaptureError(
