@@ -81,6 +81,16 @@ def test_unknown_field_in_image_entry(cap, capsys):
     check_refused(cap, capsys, "capture.json", "images[3]", "expsure")
 
 
+@pytest.mark.parametrize("exposure", [0, -2, 1e-320, 2e-39])
+def test_exposure_without_a_float32_reciprocal_is_refused(cap, capsys, exposure):
+    """Values are divided by the exposure in float32: zero, negative and exposures whose reciprocal is no
+    float32 (below 3e-39; 1e-320 once made every value infinite and the capture "dark") are refused."""
+    m = manifest(cap)
+    m["images"][3]["exposure"] = exposure
+    save(cap, m)
+    check_refused(cap, capsys, "capture.json", "images[3].exposure", "at least 3e-39", f"got {json.dumps(exposure)}")
+
+
 def test_bad_polarization_names_path(cap, capsys):
     m = manifest(cap)
     m["images"][3]["polarization"] = "diagonal"
