@@ -219,8 +219,19 @@ def test_images_dark_but_for_invalid_pixels_say_so(cap, capsys):
         write_exr(cap / e["file"], img)
     n = len(m["images"])
     line = check_refused(cap, capsys, "capture.json", "images", "dark (no positive value among the valid pixels",
-                         f"masked: {n * 7} pixel value(s) non-finite (NaN/Inf) input)")  # 7 per image
+                         f"masked: {n * 7} pixel(s) with non-finite (NaN/Inf) input)")  # 7 per image
     assert "negative" not in line
+
+
+def test_a_dark_frame_without_finite_values_is_named(cap, capsys):
+    """A dark frame of NaN masks every pixel of the images it is subtracted from: the error names the frame
+    and its pixel count instead of calling the images dark without a reason."""
+    write_exr(cap / "dark.exr", np.full((3, 8, 8), np.nan, np.float32))
+    m = manifest(cap)
+    m["dark"] = "dark.exr"
+    save(cap, m)
+    check_refused(cap, capsys, "capture.json", "images", "among the valid pixels",
+                  "masked: 64 pixel(s) with a non-finite or missing value in the dark frame dark.exr")
 
 
 def test_output_folder_with_other_files(cap, capsys):

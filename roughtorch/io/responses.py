@@ -166,6 +166,10 @@ class _Reader:
         if key not in self._darks:
             im = self.read(path, fld)
             bad = ~im.finite | ~im.valid
+            n = int(np.count_nonzero(bad))
+            if n:  # they mask every image the frame is subtracted from: said once, with the frame
+                k = f"a non-finite or missing value in the dark frame {path.name}"
+                self.counts[k] = self.counts.get(k, 0) + n
             data = np.where(bad[None], 0.0, im.data).astype(np.float32)
             if self.channels is not None and im.channels != self.channels:
                 if im.channels == ("Y",):
@@ -511,7 +515,7 @@ def _load(capture: Capture, series: str, progress: Callable[[int], None] | None,
     if tally.overflowed:
         reader.counts[OVERFLOW_COUNT] = tally.overflowed
     if not np.isfinite(tally.peak) or tally.peak <= 0:
-        bad = "; ".join(f"{v} pixel value(s) {k}" for k, v in reader.counts.items() if v)
+        bad = "; ".join(f"{v} pixel(s) with {k}" for k, v in reader.counts.items() if v)
         raise CaptureError(
             "every image is dark (no positive value" + (" among the valid pixels" if bad else "")
             + (" inside the mask" if mask is not None else "") + " after exposure normalisation and dark subtraction"
