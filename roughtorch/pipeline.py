@@ -32,6 +32,7 @@ import torch
 from torch import nn
 
 from ._checks import resolve_device, validate_choice
+from .calib.camera import check_inversion
 from .errors import CaptureError, PatternSetError, RoughtorchError
 from .estimator import MAP_CHANNELS, REASON_TEXT, Estimator, Reason, map_channel_counts
 from .io.capture import LIMITED_SETUPS, Capture, load_capture
@@ -450,6 +451,8 @@ def _fit_capture(capture, *, method, device, tile, series, quiet, spill, compile
     with recycling():  # the decoded images' buffers serve the next decodes, then the maps (io.memory)
         with _progress(quiet, len(cap.images) + (1 if cap.mask else 0), "loading") as bar:
             resp = load_responses(cap, series=series, progress=bar.update)
+        # a lens model that does not cover the object's pixels would give them wrong view vectors
+        check_inversion(cap.camera, resp.mask, file=str(cap.path))
         t2 = time.perf_counter()
         no_diffuse = diffuse_support(estimator, resp.diffuse is not None)
         correcting = getattr(estimator, "correction", None) is not None

@@ -91,6 +91,22 @@ def test_exposure_without_a_float32_reciprocal_is_refused(cap, capsys, exposure)
     check_refused(cap, capsys, "capture.json", "images[3].exposure", "at least 3e-39", f"got {json.dumps(exposure)}")
 
 
+def test_lens_distortion_that_does_not_cover_the_object_is_refused(cap, capsys):
+    """A barrel k1 = -0.3 with a wide field of view (f = 4 px on 8x8) peaks before the image's edge: those
+    pixels have no undistorted ray and would be fitted with wrong view vectors.  Refused, naming
+    camera.distortion, when object pixels are affected; fitted when the mask leaves them out."""
+    m = manifest(cap)
+    m["camera"] = {"model": "pinhole", "width": 8, "height": 8, "K": [[4.0, 0, 3.5], [0, 4.0, 3.5], [0, 0, 1]],
+                   "distortion": [-0.3, 0, 0, 0], "t": [0, 0, 5]}
+    save(cap, m)
+    check_refused(cap, capsys, "capture.json", "camera.distortion", "cannot be inverted", "object pixels")
+    centre = np.zeros((8, 8), np.uint8)
+    centre[2:6, 2:6] = 255  # distorted radius <= 0.53 there; the model peaks at 0.70 (the corners: 1.24)
+    write_png(cap / "mask.png", centre, bit_depth=8)
+    rc, err = run_fit(cap, capsys)
+    assert rc == 0, err
+
+
 def test_bad_polarization_names_path(cap, capsys):
     m = manifest(cap)
     m["images"][3]["polarization"] = "diagonal"

@@ -47,6 +47,8 @@ from .poses import ROTATION_TOL
 
 __all__ = [
     "DISTORTION_SIZES",
+    "ROUND_TRIP_TOL_PX",
+    "check_inversion",
     "Camera",
     "OrthographicCamera",
     "PinholeCamera",
@@ -394,6 +396,59 @@ class PinholeCamera(Camera):
 
     def extra_repr(self) -> str:
         return f"width={self.width}, height={self.height}, distortion={self.distortion.numel()} coefficients"
+
+
+ROUND_TRIP_TOL_PX = 0.01
+"""Largest pixel -> ray -> pixel error (px) :func:`check_inversion` accepts (a lens model that covers the
+image inverts to ~1e-12 px in float64; a pixel beyond its monotonic range is off by pixels)."""
+
+
+def check_inversion(camera: Camera, mask=None, step: int | None = None, *, file: str | None = None) -> None:
+    """Refuse a pinhole camera whose lens distortion cannot be inverted at the image's (object) pixels.
+
+    Outside the range where the distortion model is monotonic (for a barrel ``k1 < 0``, beyond the radius
+    where ``r (1 + k1 r^2 + ...)`` peaks) a distorted pixel has no undistorted preimage; the undistortion
+    then returns a ray that does not project back to its pixel, and every map there would be fitted with a
+    wrong view vector.  Pixels every ``step`` (default: about 64 per side, and the last row and column),
+    inside ``mask`` (bool ``(H, W)``, object pixels) when given, go pixel -> ray -> pixel in float64; an
+    error above :data:`ROUND_TRIP_TOL_PX` raises :class:`~roughtorch.errors.CaptureError` naming
+    ``camera.distortion``.  Other cameras, and pinholes without distortion, pass at no cost.
+
+    Examples:
+        >>> K = [[6.0, 0, 3.5], [0, 6.0, 3.5], [0, 0, 1]]  # 8x8 pixels, a wide field of view
+        >>> check_inversion(PinholeCamera(8, 8, K, distortion=[0.2, 0, 0, 0]))  # pincushion: invertible
+        >>> try:
+        ...     check_inversion(PinholeCamera(8, 8, K, distortion=[-0.3, 0, 0, 0]))  # barrel beyond its range
+        ... except CaptureError as e:
+        ...     print(str(e).split(":")[0])
+        camera.distortion
+    """
+    if not isinstance(camera, PinholeCamera) or not camera._distorted:
+        return
+    H, W = camera.height, camera.width
+    step = int(step) if step is not None else max(1, min(H, W) // 64)
+    rows = sorted(set(range(0, H, step)) | {H - 1})
+    cols = sorted(set(range(0, W, step)) | {W - 1})
+    v, u = torch.meshgrid(torch.tensor(rows, dtype=torch.float64), torch.tensor(cols, dtype=torch.float64),
+                          indexing="ij")
+    uv = torch.stack([u, v], -1).reshape(-1, 2)
+    if mask is not None:
+        m = torch.as_tensor(mask)[rows][:, cols].reshape(-1).bool()
+        uv = uv[m]
+    if uv.shape[0] == 0:
+        return
+    o, d = camera.pixel_to_ray(uv)
+    err = (camera.project(o + d) - uv).norm(dim=-1)
+    err = torch.where(torch.isfinite(err), err, torch.full_like(err, math.inf))
+    bad = err > ROUND_TRIP_TOL_PX
+    if bool(bad.any()):
+        worst = int(err.argmax())
+        u0, v0 = (int(x) for x in uv[worst].tolist())
+        raise CaptureError(
+            f"the lens distortion cannot be inverted at {int(bad.sum())} of {uv.shape[0]} sampled "
+            f"{'object ' if mask is not None else ''}pixels (pixel -> ray -> pixel off by up to {float(err.max()):.3g} "
+            f"px, at (u, v) = ({u0}, {v0})): the coefficients do not describe the lens out to there; calibrate "
+            "over the whole frame, or give a mask that leaves those pixels out", file=file, field="camera.distortion")
 
 
 def camera_axis(camera: Camera) -> torch.Tensor:
