@@ -60,7 +60,8 @@ from .errors import RoughtorchError
 from .onnx_export import export_onnx
 
 __all__ = ["ExportError", "PipelineConfig", "CaptureGraph", "CameraViews", "pipeline_config", "output_names",
-           "uncertainty_channels", "export_pipeline", "RAW_HALO", "COUNT_NAMES", "PIPELINE_FORMAT", "OPSET"]
+           "uncertainty_channels", "export_pipeline", "check_camera_views", "RAW_HALO", "COUNT_NAMES",
+           "PIPELINE_FORMAT", "OPSET"]
 
 RAW_HALO = 2
 """Halo (pixels) of a RAW tile: the bilinear demosaic reads 1 neighbour; 2 keeps the CFA phase."""
@@ -597,6 +598,32 @@ def _mapping_section(capture, model: str, t, channels: dict) -> dict:
             "reasons": [[int(f), MAPPING_REASON_TEXT[f]] for f in MappingReason]}
 
 
+def check_camera_views(capture) -> None:
+    """Refuse ``capture``'s camera where ``camera.onnx`` would give the runner wrong view vectors: a lens model
+    that cannot be inverted at the object's pixels (the capture mask's, else every pixel), as ``roughtorch
+    fit`` refuses it (:func:`roughtorch.calib.camera.check_inversion`: CaptureError naming
+    ``camera.distortion``), before anything is written.
+
+    Examples:
+        >>> from types import SimpleNamespace
+        >>> from roughtorch.calib.camera import PinholeCamera
+        >>> from roughtorch.errors import CaptureError
+        >>> K = [[4.0, 0, 3.5], [0, 4.0, 3.5], [0, 0, 1]]  # 8x8 pixels, a wide field of view, no mask
+        >>> check_camera_views(SimpleNamespace(camera=PinholeCamera(8, 8, K, distortion=[0.2, 0, 0, 0]), mask=None,
+        ...                                    path="capture.json"))  # pincushion: invertible everywhere
+        >>> try:  # a barrel that peaks before the image's corners
+        ...     check_camera_views(SimpleNamespace(camera=PinholeCamera(8, 8, K, distortion=[-0.3, 0, 0, 0]),
+        ...                                        mask=None, path="capture.json"))
+        ... except CaptureError as e:
+        ...     print(e.file, e.field)
+        capture.json camera.distortion
+    """
+    from .calib.camera import check_inversion
+    from .io.mask import read_mask
+
+    check_inversion(capture.camera, read_mask(capture), file=str(capture.path))
+
+
 def export_pipeline(capture, out: str | Path, *, method: str = "auto", series: str = "lstsq",
                     model: str | None = None, tile: int = 256, optimize: bool = True) -> dict:
     """Export ``capture``'s pipeline: ``out/pipeline.onnx``, ``out/camera.onnx`` and ``out/pipeline.json``.
@@ -608,13 +635,14 @@ def export_pipeline(capture, out: str | Path, *, method: str = "auto", series: s
     Returns the pipeline.json dict.  Requires onnx and onnxscript (the ``test`` extra).
 
     Raises:
-        ExportError and the errors of :func:`pipeline_config`.
+        ExportError and the errors of :func:`pipeline_config` and :func:`check_camera_views`.
     """
     from .pipeline import output_channels, reason_table
 
     if int(tile) < 2 or int(tile) % 2:
         raise ExportError(f"--tile: expected an even number of pixels >= 2 (RAW tiles keep the CFA phase), got {tile}")
     cfg = pipeline_config(capture, method, series, model)
+    check_camera_views(capture)
     graph = CaptureGraph(cfg, capture).eval()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

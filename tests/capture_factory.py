@@ -33,6 +33,12 @@ SIGMA_R2 = 1e-3
 RHO_D = (0.5, 0.4, 0.3)
 RHO_S = 0.25
 
+BARREL_BEYOND_ITS_RANGE = {"model": "pinhole", "width": 8, "height": 8, "K": [[4.0, 0, 3.5], [0, 4.0, 3.5], [0, 0, 1]],
+                           "distortion": [-0.3, 0, 0, 0], "t": [0, 0, 5]}
+"""An 8x8 pinhole camera whose lens model cannot be inverted at the image's corners: a barrel k1 = -0.3 with
+a wide field of view (f = 4 px) peaks at a distorted radius of 0.70, the corners sit at 1.24; pixels within
+2 of the centre (distorted radius <= 0.53) are invertible (``roughtorch.calib.camera.check_inversion``)."""
+
 
 def sphere_geometry(size: int):
     """-> normals (H, W, 3) float64, object mask (H, W) bool."""

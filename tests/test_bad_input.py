@@ -15,7 +15,7 @@ from roughtorch.errors import RoughtorchError
 from roughtorch.io import write_exr, write_png
 from roughtorch.patterns import PAPER_ISOTROPIC_7, SH_9
 
-from .capture_factory import write_capture
+from .capture_factory import BARREL_BEYOND_ITS_RANGE, write_capture
 
 
 @pytest.fixture(scope="module")
@@ -96,8 +96,7 @@ def test_lens_distortion_that_does_not_cover_the_object_is_refused(cap, capsys):
     pixels have no undistorted ray and would be fitted with wrong view vectors.  Refused, naming
     camera.distortion, when object pixels are affected; fitted when the mask leaves them out."""
     m = manifest(cap)
-    m["camera"] = {"model": "pinhole", "width": 8, "height": 8, "K": [[4.0, 0, 3.5], [0, 4.0, 3.5], [0, 0, 1]],
-                   "distortion": [-0.3, 0, 0, 0], "t": [0, 0, 5]}
+    m["camera"] = BARREL_BEYOND_ITS_RANGE
     save(cap, m)
     check_refused(cap, capsys, "capture.json", "camera.distortion", "cannot be inverted", "object pixels")
     centre = np.zeros((8, 8), np.uint8)

@@ -44,7 +44,7 @@ from roughtorch.io.exr import read_exr, write_exr  # noqa: E402
 from roughtorch.io.png import write_png  # noqa: E402
 from roughtorch.patterns import LIMITED_7, SH_9  # noqa: E402
 
-from .capture_factory import moments, responses, write_capture  # noqa: E402
+from .capture_factory import BARREL_BEYOND_ITS_RANGE, moments, responses, write_capture  # noqa: E402
 from .io.test_raw import write_dng  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -331,6 +331,39 @@ def test_olat_capture_refused(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "one-light-at-a-time" in err and "images[].light" in err
     assert not (tmp_path / "g").exists()
+
+
+def test_lens_distortion_that_cannot_be_inverted_is_refused(tmp_path, capsys, monkeypatch):
+    """camera.onnx gives the runner its view vectors: a lens model that cannot be inverted at the object's
+    pixels is refused as ``roughtorch fit`` refuses it (one line naming camera.distortion, exit 2, nothing
+    written); with a mask that leaves those pixels out the export goes on (stopped here at its first graph)."""
+    import roughtorch.export_pipeline as ep
+    from roughtorch.io.capture import load_capture
+
+    root = tmp_path / "cap"
+    write_capture(root, SH_9, size=8)
+    m = json.loads((root / "capture.json").read_text())
+    m["camera"] = BARREL_BEYOND_ITS_RANGE
+    (root / "capture.json").write_text(json.dumps(m))
+    assert cli_main(["export", str(root), "--out", str(tmp_path / "g"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "camera.distortion" in err and "cannot be inverted" in err, err
+    assert not (tmp_path / "g").exists()
+    centre = np.zeros((8, 8), np.uint8)
+    centre[2:6, 2:6] = 255  # the invertible centre (capture_factory.BARREL_BEYOND_ITS_RANGE)
+    write_png(root / "mask.png", centre, bit_depth=8)
+    m["mask"] = "mask.png"
+    (root / "capture.json").write_text(json.dumps(m))
+
+    class Reached(Exception):
+        pass
+
+    def stop(*args, **kwargs):
+        raise Reached
+
+    monkeypatch.setattr(ep, "export_onnx", stop)
+    with pytest.raises(Reached):
+        ep.export_pipeline(load_capture(root), tmp_path / "g2")
 
 
 def test_io_layer_imports_without_torch(tmp_path):

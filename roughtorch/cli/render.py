@@ -141,9 +141,11 @@ def _load_brdf(load, model: str) -> torch.Tensor:
     return load(stem, MODELS[model].params)
 
 
-def view_and_points(args, H: int, W: int, dtype=torch.float32):
+def view_and_points(args, H: int, W: int, dtype=torch.float32, mask=None):
     """View vectors and surface points ``(1, 3, H, W)`` of the options' camera (``--capture`` or
-    ``--view``/``--up``; ``--sphere``: the unit sphere).
+    ``--view``/``--up``; ``--sphere``: the unit sphere).  A ``--capture`` camera whose lens distortion cannot
+    be inverted at the pixels of ``mask`` (bool ``(H, W)``, the pixels rendered; None: all) is refused, naming
+    ``camera.distortion`` (:func:`~roughtorch.calib.camera.check_inversion`): their view vectors would be wrong.
 
     Examples:
         >>> p = argparse.ArgumentParser()
@@ -152,7 +154,7 @@ def view_and_points(args, H: int, W: int, dtype=torch.float32):
         >>> tuple(view.shape), view[0, :, 0, 0].tolist(), round(points.norm(dim=1).max().item(), 6)
         ((1, 3, 2, 2), [0.0, 0.0, 1.0], 1.0)
     """
-    from ..calib.camera import OrthographicCamera, camera_from_dict
+    from ..calib.camera import OrthographicCamera, camera_from_dict, check_inversion
 
     if args.capture:
         try:
@@ -160,6 +162,10 @@ def view_and_points(args, H: int, W: int, dtype=torch.float32):
         except (OSError, ValueError, KeyError) as err:
             raise CaptureError(f"expected a readable capture.json with a camera block ({err})", file=args.capture) from None
         cam = camera_from_dict(cam_d, file=args.capture)
+        if (cam.height, cam.width) != (H, W):
+            raise CaptureError(f"camera is {cam.width}x{cam.height} pixels, the maps {W}x{H}: expected the capture "
+                               "the maps were fitted from", file=args.capture, field="camera")
+        check_inversion(cam, mask, file=args.capture)
     else:
         cam = OrthographicCamera(W, H, parse_floats(args.view, "--view", 3), parse_floats(args.up, "--up", 3))
     view = cam(dtype=dtype)
@@ -192,7 +198,7 @@ def render_from_args(args) -> tuple[torch.Tensor, dict[str, torch.Tensor], str]:
     dev = torch.device(args.device)
     maps = {k: v.to(dev) for k, v in maps.items()}
     _, C, H, W = maps["diffuse_albedo"].shape
-    view, points = view_and_points(args, H, W)
+    view, points = view_and_points(args, H, W, mask=maps["mask"][0, 0].cpu() > 0)  # the pixels rendered
     view, points = view.to(dev), points.to(dev)
     given = [bool(args.light), bool(args.env), bool(args.sh)]
     if sum(given) != 1:

@@ -265,3 +265,43 @@ def test_cli_render_and_validate(tmp_path):
     # bad input: exit status 2, one line
     assert main(["render", str(tmp_path / "maps"), "--light", "spot:0,0,1", "--out", str(out)]) == 2
     assert main(["render", str(tmp_path / "nope"), "--light", "dir:0,0,1", "--out", str(out)]) == 2
+
+
+def test_cli_render_refuses_a_capture_camera_that_does_not_fit_the_maps(tmp_path, capsys):
+    """``render --capture``: view vectors from a lens model that cannot be inverted at the rendered pixels
+    would be wrong, and a camera of another size is not the maps' camera; each is refused in one line (exit
+    2, nothing written).  The maps' own mask decides which pixels are rendered: a fit whose mask leaves the
+    uninvertible corners out renders."""
+    import json
+    import shutil
+
+    from roughtorch.cli import main
+    from roughtorch.io import write_png
+    from roughtorch.patterns import SH_9
+
+    from ..capture_factory import BARREL_BEYOND_ITS_RANGE, write_capture
+
+    cap = tmp_path / "cap"
+    write_capture(cap, SH_9, size=8)
+    m = json.loads((cap / "capture.json").read_text())
+    centre = np.zeros((8, 8), np.uint8)
+    centre[2:6, 2:6] = 255  # the invertible centre
+    write_png(cap / "mask.png", centre, bit_depth=8)
+    m.update(camera=BARREL_BEYOND_ITS_RANGE, mask="mask.png")
+    (cap / "capture.json").write_text(json.dumps(m))
+    assert main(["fit", str(cap), "--out", str(tmp_path / "maps"), "--model", "ward", "--quiet"]) == 0
+    light = ["--light", "dir:0,0,1", "--capture", str(cap / "capture.json")]
+    assert main(["render", str(tmp_path / "maps"), *light, "--out", str(tmp_path / "a.exr")]) == 0
+    capsys.readouterr()
+    shutil.copytree(tmp_path / "maps", tmp_path / "all")
+    (tmp_path / "all" / "mask.exr").unlink()  # every pixel rendered, the corners too
+    wide = dict(m, camera=dict(BARREL_BEYOND_ITS_RANGE, width=10, K=[[4.0, 0, 4.5], [0, 4.0, 3.5], [0, 0, 1]]))
+    (tmp_path / "wide.json").write_text(json.dumps(wide))
+    for maps, args, needles in [("all", light, ("camera.distortion", "cannot be inverted")),
+                                ("maps", ["--light", "dir:0,0,1", "--capture", str(tmp_path / "wide.json")],
+                                 ("camera:", "10x8", "the maps 8x8"))]:
+        out = tmp_path / f"{maps}.exr"
+        assert main(["render", str(tmp_path / maps), *args, "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert "\n" not in err and all(n in err for n in needles), err
+        assert not out.exists()
