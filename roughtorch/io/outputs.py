@@ -212,7 +212,8 @@ def _preview(key: str, maps: Mapping[str, np.ndarray], m: np.ndarray, s: int,
             a = np.repeat(a, 3, -1)
         ref = float(np.percentile(a[m], 99.5)) if m.any() else 1.0
         ref = ref if ref > 0 and math.isfinite(ref) else 1.0
-        x = np.clip(a / f32(ref), 0, 1)
+        with np.errstate(over="ignore"):  # a masked pixel's albedo may exceed float32 / ref: it clips to 1, unseen
+            x = np.clip(a / f32(ref), 0, 1)
         return _u8(np.where(m[..., None], np.power(x, f32(1 / 2.2), out=x), f32(0)))
     if key == "roughness":
         r = np.asarray(maps["roughness"][:, ::s, ::s], dtype=f32)

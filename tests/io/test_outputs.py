@@ -50,3 +50,21 @@ def test_report_function_that_fails_leaves_nothing(tmp_path):
         write_outputs(tmp_path / "out", maps, channels, report, threads=2)
     assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".out")]
+
+
+def test_albedo_preview_of_a_masked_huge_value_warns_nothing():
+    """A masked pixel may hold an albedo near float32's largest value (responses that overflowed; the pixel is
+    flagged, the map finite): its preview pixel is black, and the scaling by the valid pixels' 99.5th
+    percentile must not print numpy's overflow warning on the command line's stderr."""
+    import warnings
+
+    from roughtorch.io.outputs import previews
+
+    mask = np.ones((1, 4, 4), np.float32)
+    mask[0, 1, 2] = 0.0
+    albedo = np.full((3, 4, 4), 0.25, np.float32)
+    albedo[:, 1, 2] = 3e38
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        p = previews({"mask": mask, "diffuse_albedo": albedo})
+    assert int(p["diffuse_albedo"][:, 1, 2].max()) == 0 and int(p["diffuse_albedo"][:, 0, 0].min()) == 255
