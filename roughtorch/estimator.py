@@ -48,6 +48,7 @@ from .statistics import (
     blend,
     dot,
     exporting,
+    finite_or_zero,
     safe_normalize,
     step,
 )
@@ -439,11 +440,11 @@ class Estimator(Float64Module):
         return self
 
     def _block_into(self, ops, S, D, V, M, C: int, dst: dict[str, Tensor]) -> None:
-        """:meth:`block_maps` written through the safety net of :func:`_finite` into ``dst`` (the block's
+        """:meth:`block_maps` written through the safety net of :func:`finite_or_zero` into ``dst`` (the block's
         ``(B, K, n)`` slices of the outputs): the compiled form, so that the fused kernels store straight
         into the outputs (no block-sized intermediate maps, no second pass)."""
         for k, r in self.block_maps(ops, S, D, V, M, C).items():
-            dst[k].copy_(_finite(stacked_rows(r)))
+            dst[k].copy_(finite_or_zero(stacked_rows(r)))
 
     @staticmethod
     def _check_out(out: dict[str, Tensor], like: Tensor, B: int, C: int, H: int, W: int) -> None:
@@ -514,7 +515,7 @@ class Estimator(Float64Module):
 
         if n == N:  # one block: autograd, export, compile and non-CPU devices
             rows = extended(0, N)
-            res = {k: _finite(stacked_rows(r)) for k, r in rows.items()}
+            res = {k: finite_or_zero(stacked_rows(r)) for k, r in rows.items()}
             for k, t in given.items():
                 with torch.no_grad():
                     t.copy_(res[k])
@@ -588,15 +589,6 @@ def _nan_to(t: Tensor, value: float) -> Tensor:
     return torch.nan_to_num(t, nan=value)
 
 
-def _finite(t: Tensor) -> Tensor:
-    """The safety net of the contract (every output value finite): NaN/Inf -> 0 (a no-op on valid maps)."""
-    if not torch.is_floating_point(t):
-        return t
-    if exporting():
-        return torch.where(t * 0.0 == 0.0, t, 0.0)
-    return torch.nan_to_num(t, nan=0.0, posinf=0.0, neginf=0.0)
-
-
 def _run_blocks(rows_of, B: int, N: int, n: int, like: Tensor, out: dict[str, Tensor] | None = None,
                 into=None) -> dict[str, Tensor]:
     """Evaluate ``rows_of(s, e)`` over blocks of ``n`` pixels into ``(B, K, N)`` outputs (``out``'s given
@@ -605,7 +597,7 @@ def _run_blocks(rows_of, B: int, N: int, n: int, like: Tensor, out: dict[str, Te
     The blocks run on :func:`roughtorch.threads.map_in_workers` (``torch.get_num_threads()`` workers of the
     calling thread, each running its ops on one thread: the blocks are small enough for the cache, so
     parallelism across blocks beats splitting each small op over threads).  Each block's rows pass the
-    safety net of :func:`_finite` on their way into the outputs (:func:`_write_rows`: one pass while they
+    safety net of :func:`finite_or_zero` on their way into the outputs (:func:`_write_rows`: one pass while they
     are in the cache; a separate pass over the finished maps cost as much as the statistics of the
     compiled path, scripts/bench_estimator.py).  ``into(s, e, dst)``, when given, may write a block
     itself (the compiled path) and returns whether it did.
@@ -629,7 +621,7 @@ def _run_blocks(rows_of, B: int, N: int, n: int, like: Tensor, out: dict[str, Te
 
 
 def _write_rows(rows: dict, dst: dict[str, Tensor]) -> None:
-    """Write a block's maps (rows or ``(B, K, n)`` tensors) into their ``dst`` slices through :func:`_finite`."""
+    """Write a block's maps (rows or ``(B, K, n)`` tensors) into their ``dst`` slices through :func:`finite_or_zero`."""
     for k, r in rows.items():
         d = dst[k]
         if isinstance(r, Tensor):
@@ -640,11 +632,11 @@ def _write_rows(rows: dict, dst: dict[str, Tensor]) -> None:
 
 
 def _finite_into(src: Tensor, dst: Tensor) -> None:
-    """``dst[...] = _finite(src)`` in one pass (``src`` broadcasts to ``dst``)."""
+    """``dst[...] = finite_or_zero(src)`` in one pass (``src`` broadcasts to ``dst``)."""
     if dst.is_floating_point() and src.shape == dst.shape and src.dtype == dst.dtype:
         torch.nan_to_num(src, nan=0.0, posinf=0.0, neginf=0.0, out=dst)
     else:
-        dst.copy_(_finite(src))
+        dst.copy_(finite_or_zero(src))
 
 
 def estimate(

@@ -56,6 +56,7 @@ __all__ = [
     "exporting",
     "blend",
     "clamp_nan",
+    "finite_or_zero",
     "at_least",
     "safe_normalize",
     "safe_atan2",
@@ -236,6 +237,24 @@ def clamp_nan(x: Tensor, lo: float, hi: float) -> Tensor:
     if exporting():
         return torch.where(x == x, x, lo).clamp(lo, hi)
     return torch.nan_to_num(x, nan=lo).clamp(lo, hi)
+
+
+def finite_or_zero(t: Tensor) -> Tensor:
+    """``t`` with NaN and +-inf sent to 0 (integer tensors unchanged): the safety net of the contract that no
+    output value is NaN or Inf (a no-op on valid maps; the pixels it touches carry a reason flag).
+
+    Eager ``nan_to_num``; exported one ``Where`` on ``t * 0 == 0`` (false for NaN and +-inf), the same
+    values: onnxruntime runs ``nan_to_num``'s export as nine nodes, three of them ``Where``.
+
+    Example:
+        >>> finite_or_zero(torch.tensor([1.5, float("nan"), float("inf"), -float("inf")]))
+        tensor([1.5000, 0.0000, 0.0000, 0.0000])
+    """
+    if not torch.is_floating_point(t):
+        return t
+    if exporting():
+        return torch.where(t * 0.0 == 0.0, t, 0.0)
+    return torch.nan_to_num(t, nan=0.0, posinf=0.0, neginf=0.0)
 
 
 def blend(mask: Tensor, a: Tensor, b: Tensor | float) -> Tensor:

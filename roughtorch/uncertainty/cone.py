@@ -39,7 +39,7 @@ from torch import Tensor
 from ..cone_diffuse import fit_cone_diffuse, model_jacobian
 from ..errors import ShapeError
 from ..estimator import Estimator, channel_weights
-from ..statistics import safe_normalize
+from ..statistics import finite_or_zero, safe_normalize
 from .jacobians import limited_gradients
 from .propagate import (
     StandardErrors,
@@ -214,14 +214,8 @@ def truncation_errors(core: Estimator, correction, specular: Tensor, view: Tenso
     g_alb = (das[:, None] * g_s + dap[:, None] * g_p) * _inv(ka)[:, None] + g_m0
     h_alb = _to_rows(op, g_alb[:, None])
     var = _rows_variance(torch.cat([h_sig, h_alb], 1), V, c, R)
-    out = _finite_as(torch.sqrt(var.clamp_min(0.0)), specular.dtype).reshape(B, 2, 1, H, W)
+    out = finite_or_zero(torch.sqrt(var.clamp_min(0.0)).to(specular.dtype)).reshape(B, 2, 1, H, W)
     return {"sigma_u": out[:, 0], "sigma_v": out[:, 0].clone(), "specular_albedo": out[:, 1]}
-
-
-def _finite_as(t: Tensor, dtype: torch.dtype) -> Tensor:
-    """``t`` (float64 standard errors) in ``dtype`` with NaN and what overflows it sent to 0, as
-    :func:`~.propagate.standard_errors` does: the cast after the float64 propagation can overflow float32."""
-    return torch.nan_to_num(t.to(dtype), nan=0.0, posinf=0.0, neginf=0.0)
 
 
 def cone_diffuse_rows(y: Tensor, loc: Tensor, table: Tensor, K: Tensor) -> tuple[Tensor, Tensor]:
@@ -315,8 +309,9 @@ def cone_diffuse_errors(diffuse, D: Tensor, var_diffuse: Tensor | None, common_d
     ok = (fit["valid"] & torch.isfinite(y.sum(1)))[:, None]
     sd = torch.where(ok, torch.sqrt(torch.cat([var[:, :2].sum(1, keepdim=True), var[:, 2:]], 1).clamp_min(0.0)), 0.0)
     sd = sd.reshape(B, 2, 1, H, W)
-    return {"diffuse_normal_deg": _finite_as(sd[:, 0] * _DEG, D.dtype),
-            "diffuse_albedo": _finite_as(sd[:, 1], D.dtype)}
+    # the cast after the float64 propagation can overflow float32: sent to 0 with NaN, as standard_errors does
+    return {"diffuse_normal_deg": finite_or_zero((sd[:, 0] * _DEG).to(D.dtype)),
+            "diffuse_albedo": finite_or_zero(sd[:, 1].to(D.dtype))}
 
 
 def cone_standard_errors(estimator, specular: Tensor, diffuse: Tensor | None, view: Tensor,

@@ -17,7 +17,7 @@ from torch import Tensor, nn
 from ..errors import RoughtorchError, ShapeError
 from ..estimator import Estimator, channel_weights, full_statistics, select_weights
 from ..moments import channel_operator
-from ..statistics import cross, safe_normalize
+from ..statistics import cross, finite_or_zero, safe_normalize
 from ..threads import (
     Workspace,
     block_pixels,
@@ -353,7 +353,7 @@ def standard_errors(
 
         map_in_workers(block, [0])  # alone first (a compiled block compiles once), then the rest in parallel
         map_in_workers(block, range(n, N, n))
-    return {k: torch.nan_to_num(out[k], nan=0.0, posinf=0.0, neginf=0.0).reshape(B, 1, H, W) for k in names}
+    return {k: finite_or_zero(out[k]).reshape(B, 1, H, W) for k in names}
 
 
 # long: argument checks and the shared block chain; 30-line docstring with an Example
