@@ -89,8 +89,9 @@ def rewrites_filtered() -> Iterator[None]:
 
 
 def export_onnx(module: torch.nn.Module, args: tuple, **kwargs):
-    """``torch.onnx.export(module, args, dynamo=True, **kwargs)`` with :func:`rewrites_filtered`; returns the
-    ``ONNXProgram``.
+    """``torch.onnx.export(module, args, dynamo=True, **kwargs)`` with :func:`rewrites_filtered`, quietly
+    (``verbose`` False unless given; the exporter's warnings about its own internals muted,
+    :func:`_exporter_chatter_muted`); returns the ``ONNXProgram``.
 
     Example:
         >>> class Twice(torch.nn.Module):
@@ -100,5 +101,31 @@ def export_onnx(module: torch.nn.Module, args: tuple, **kwargs):
         >>> [node.op_type for node in program.model.graph]
         ['Mul']
     """
-    with rewrites_filtered():
+    kwargs.setdefault("verbose", False)  # torch's "[torch.onnx] Obtain model graph ..." progress lines on stdout
+    with rewrites_filtered(), _exporter_chatter_muted():
         return torch.onnx.export(module, args, dynamo=True, **kwargs)
+
+
+_CHATTER = (r".*will not be used, since it shares the same shape constraints with another axis",
+            r".*isinstance\(treespec, LeafSpec\)` is deprecated")
+"""Warnings torch's exporter gives about its own internals on every export of these graphs (a dynamic axis
+named twice, a pytree deprecation): nothing a user of ``roughtorch export`` can act on."""
+
+
+@contextlib.contextmanager
+def _exporter_chatter_muted() -> Iterator[None]:
+    """Mute :data:`_CHATTER` and the registry's "torchvision is not installed" log lines during an export
+    (other warnings still show); the caller's filters and log level are restored on exit."""
+    import logging
+    import warnings
+
+    log = logging.getLogger("torch.onnx._internal.exporter._registration")
+    level = log.level
+    log.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings():
+            for message in _CHATTER:
+                warnings.filterwarnings("ignore", message=message)
+            yield
+    finally:
+        log.setLevel(level)

@@ -146,3 +146,29 @@ def test_torch_free_runner(tmp_path, exported):
     eager = EstimatorGraph(Estimator(ps, "full").eval())(spec, diff, view)
     with np.load(tmp_path / "out.npz") as out:
         np.testing.assert_allclose(out["roughness"], eager[5].numpy(), rtol=1e-5, atol=1e-5)
+
+
+def test_export_says_nothing_about_the_exporters_internals():
+    """Inputs that share dynamic axes (as the estimator's specular, diffuse and view share batch, height and
+    width) made torch's exporter warn that the repeated axis names "will not be used", and a pytree
+    deprecation on every export (24 lines of ``scripts/bench_estimator.py --quick --methods full``);
+    ``export_onnx`` mutes those and its progress lines, and the graph is unchanged."""
+    import warnings
+
+    from roughtorch.onnx_export import export_onnx
+
+    class Add(torch.nn.Module):
+        def forward(self, a, b):
+            return a + b
+
+    h = torch.export.Dim("height", min=2)
+    x = torch.ones(1, 3, 4)
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        program = export_onnx(Add().eval(), (x, x), dynamic_shapes=({1: h}, {1: h}), input_names=["a", "b"],
+                              output_names=["c"])
+    assert [str(w.message)[:80] for w in seen] == []
+    assert [n.op_type for n in program.model.graph] == ["Add"]
+    sess = ort.InferenceSession(program.model_proto.SerializeToString(), providers=["CPUExecutionProvider"])
+    y = np.arange(20, dtype=np.float32).reshape(1, 5, 4)  # another height
+    np.testing.assert_array_equal(sess.run(None, {"a": y, "b": y})[0], 2 * y)
