@@ -40,6 +40,16 @@ a wide field of view (f = 4 px) peaks at a distorted radius of 0.70, the corners
 2 of the centre (distorted radius <= 0.53) are invertible (``roughtorch.calib.camera.check_inversion``)."""
 
 
+def write_invertible_centre_mask(path: Path) -> None:
+    """An 8-bit PNG mask for :data:`BARREL_BEYOND_ITS_RANGE`: the 4x4 centre (distorted radius <= 0.53, where
+    the model is invertible), leaving out the corners (1.24, beyond its peak at 0.70)."""
+    from roughtorch.io import write_png
+
+    centre = np.zeros((8, 8), np.uint8)
+    centre[2:6, 2:6] = 255
+    write_png(path, centre, bit_depth=8)
+
+
 def sphere_geometry(size: int):
     """-> normals (H, W, 3) float64, object mask (H, W) bool."""
     H = W = size

@@ -15,7 +15,11 @@ from roughtorch.errors import RoughtorchError
 from roughtorch.io import write_exr, write_png
 from roughtorch.patterns import PAPER_ISOTROPIC_7, SH_9
 
-from .capture_factory import BARREL_BEYOND_ITS_RANGE, write_capture
+from .capture_factory import (
+    BARREL_BEYOND_ITS_RANGE,
+    write_capture,
+    write_invertible_centre_mask,
+)
 
 
 @pytest.fixture(scope="module")
@@ -99,9 +103,7 @@ def test_lens_distortion_that_does_not_cover_the_object_is_refused(cap, capsys):
     m["camera"] = BARREL_BEYOND_ITS_RANGE
     save(cap, m)
     check_refused(cap, capsys, "capture.json", "camera.distortion", "cannot be inverted", "object pixels")
-    centre = np.zeros((8, 8), np.uint8)
-    centre[2:6, 2:6] = 255  # distorted radius <= 0.53 there; the model peaks at 0.70 (the corners: 1.24)
-    write_png(cap / "mask.png", centre, bit_depth=8)
+    write_invertible_centre_mask(cap / "mask.png")
     rc, err = run_fit(cap, capsys)
     assert rc == 0, err
 

@@ -44,7 +44,13 @@ from roughtorch.io.exr import read_exr, write_exr  # noqa: E402
 from roughtorch.io.png import write_png  # noqa: E402
 from roughtorch.patterns import LIMITED_7, SH_9  # noqa: E402
 
-from .capture_factory import BARREL_BEYOND_ITS_RANGE, moments, responses, write_capture  # noqa: E402
+from .capture_factory import (  # noqa: E402
+    BARREL_BEYOND_ITS_RANGE,
+    moments,
+    responses,
+    write_capture,
+    write_invertible_centre_mask,
+)
 from .io.test_raw import write_dng  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -349,9 +355,7 @@ def test_lens_distortion_that_cannot_be_inverted_is_refused(tmp_path, capsys, mo
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "camera.distortion" in err and "cannot be inverted" in err, err
     assert not (tmp_path / "g").exists()
-    centre = np.zeros((8, 8), np.uint8)
-    centre[2:6, 2:6] = 255  # the invertible centre (capture_factory.BARREL_BEYOND_ITS_RANGE)
-    write_png(root / "mask.png", centre, bit_depth=8)
+    write_invertible_centre_mask(root / "mask.png")
     m["mask"] = "mask.png"
     (root / "capture.json").write_text(json.dumps(m))
 

@@ -276,17 +276,18 @@ def test_cli_render_refuses_a_capture_camera_that_does_not_fit_the_maps(tmp_path
     import shutil
 
     from roughtorch.cli import main
-    from roughtorch.io import write_png
     from roughtorch.patterns import SH_9
 
-    from ..capture_factory import BARREL_BEYOND_ITS_RANGE, write_capture
+    from ..capture_factory import (
+        BARREL_BEYOND_ITS_RANGE,
+        write_capture,
+        write_invertible_centre_mask,
+    )
 
     cap = tmp_path / "cap"
     write_capture(cap, SH_9, size=8)
     m = json.loads((cap / "capture.json").read_text())
-    centre = np.zeros((8, 8), np.uint8)
-    centre[2:6, 2:6] = 255  # the invertible centre
-    write_png(cap / "mask.png", centre, bit_depth=8)
+    write_invertible_centre_mask(cap / "mask.png")
     m.update(camera=BARREL_BEYOND_ITS_RANGE, mask="mask.png")
     (cap / "capture.json").write_text(json.dumps(m))
     assert main(["fit", str(cap), "--out", str(tmp_path / "maps"), "--model", "ward", "--quiet"]) == 0
